@@ -1,0 +1,58 @@
+"""The driver protocol: how the loop reads the joints and writes the voltages.
+
+A driver is opened once, then each tick ``read()`` returns a :class:`Sample` and ``write()``
+applies the voltages (already clamped to +-Vmax by the loop, eq. (9)). ``safe_stop()`` writes
+zero volts whatever state the link is in and never raises; ``close()`` releases the link. A
+driver is a context manager (``close`` on exit). In the ``lockstep`` clock, ``write`` also
+advances the hardware (or its emulator) by exactly one period.
+
+A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
+says what was lost.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+
+@dataclass
+class Sample:
+    """One tick's measurements: joint positions (rad) and velocities (rad/s), the time (s) the
+    hardware says they were taken, and the raw values behind them (codes, frames)."""
+
+    time: float
+    positions: list[float]
+    velocities: list[float]
+    raw: tuple = ()
+
+
+class Driver:
+    """Base class of the backends (one module each, chosen by ``[driver] kind``)."""
+
+    kind = "abstract"
+
+    def open(self) -> None:
+        """Connect; raises DriverError if the hardware does not answer."""
+
+    def read(self) -> Sample:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def write(self, voltages: Sequence[float]) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def safe_stop(self) -> None:
+        """Zero volts on every joint; must not raise."""
+
+    def close(self) -> None:
+        """Release the link (after safe_stop)."""
+
+    def __enter__(self) -> Driver:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.safe_stop()
+        finally:
+            self.close()

@@ -1,0 +1,70 @@
+"""The ``inprocess`` driver: the plant stepped in the controller's own process.
+
+The fastest backend, for tuning and tests. Each ``write`` holds the voltages for one control
+period and steps the plant (``emulator/plant.py``) ``physics_substeps`` times, the sensor chain
+(``emulator/sensors.py``: potentiometer noise, 10 Hz RC filter, tacho, 12-bit A/D) with it;
+``read`` returns what the sensors show. With ``[driver.inprocess.sensors] enabled = false`` it
+reads the plant's true state. Time is the plant's simulated time, in either clock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from drivers.base import Driver, Sample
+from emulator.plant import make_plant
+from emulator.sensors import SensorChain, SensorParams, parse_sensors
+from rtloop.config import Section
+
+
+@dataclass(frozen=True)
+class InProcessParams:
+    sensors: SensorParams
+
+
+def parse(s: Section) -> InProcessParams:
+    params = InProcessParams(parse_sensors(s.section("sensors")))
+    s.finish()
+    return params
+
+
+class InProcessDriver(Driver):
+    """Plant + sensor chain in this process; see the module docstring."""
+
+    kind = "inprocess"
+
+    def __init__(self, params: InProcessParams, config) -> None:
+        self.params = params
+        self.period = config.run.period
+        self.substeps = config.physics_substeps
+        self.h = self.period / self.substeps
+        self.plant = make_plant(config.plant_kind, config.plant, self.h)
+        self.sensors = SensorChain(params.sensors, self.plant.dof, self.h, config.run.seed)
+        self.ticks = 0
+        self.last_written: list[float] = [0.0] * self.plant.dof
+
+    def open(self) -> None:
+        self.plant.reset()
+        self.sensors.reset(self.plant.positions)
+        self.ticks = 0
+
+    def read(self) -> Sample:
+        if self.params.sensors.enabled:
+            positions, velocities = self.sensors.measure()
+        else:
+            positions, velocities = list(self.plant.positions), list(self.plant.velocities)
+        return Sample(self.ticks * self.period, positions, velocities)
+
+    def write(self, voltages: Sequence[float]) -> None:
+        self.last_written = list(voltages)
+        plant, sensors, h = self.plant, self.sensors, self.h
+        chain = self.params.sensors.enabled
+        for _ in range(self.substeps):
+            plant.step(voltages, h)
+            if chain:
+                sensors.step(plant.positions, plant.velocities)
+        self.ticks += 1
+
+    def safe_stop(self) -> None:
+        self.last_written = [0.0] * self.plant.dof

@@ -1,0 +1,370 @@
+"""Plant models, chosen by ``[plant] kind``: ``identified`` (a transfer function) or ``arm``.
+
+Every plant has ``dof`` joints, ``positions`` and ``velocities`` (rad, rad/s, joint side),
+``reset()`` and ``step(voltages, h)``: one fixed physics step of ``h`` seconds with the voltages
+held. Fixed steps make a lockstep run bit-for-bit reproducible.
+
+``identified``: the paper's actuator model (62),
+``T(s) = (-0.01216 s + 1.91) / (s^2 + 24.15 s + 1.201e-12)`` (volts in, joint angle out), or any
+strictly proper transfer function, stepped by its exact zero-order-hold discretisation at the
+physics step. The payload's gravity (Section 4.4: 0.25 N m at the arm's end) enters as a
+voltage-equivalent load ``gravity_voltage * cos(q)`` subtracted from the input; its default,
+0.0625 V, is 0.25 N m times ``R r / Km`` of the default arm motor below.
+
+``arm``: the electrically driven arm of eqs. (1)-(8) in a vertical plane, 1 link (the paper's
+joint, second link released) or the 2-link elbow (coupled D(q), C(q, q'), G(q)), integrated with
+RK4. Per joint a permanent-magnet DC motor behind a gear with ``q' = r theta'``
+(``r = 1 / gear_reduction``):
+
+    Jm theta'' + Bm theta' + r tau_l = Km i              (2)
+    L di/dt + R i = V - Kb theta'                        (3)   (L = 0: the singular limit (7))
+    D(q) q'' + C(q, q') q' + G(q) + F(q') = tau_l        (1)
+
+so on the joint side ``(D + Jm / r^2) q'' = Km i / r - Bm q' / r^2 - C q' - G - F``. Friction is
+viscous plus Coulomb, the latter smoothed as ``fc tanh(q' / coulomb_velocity)`` so RK4 sees a
+smooth right-hand side.
+
+Derivation of the 1-link defaults, so that its linearisation at q' = 0 is T(s) of (62) without
+its small right-half-plane zero: in volts (8) reads ``M q'' + N q' + ... = V`` with
+``M = R Jm / (Km r) + R r D / Km`` and ``N = R Bm / (Km r) + Kb / r``. T(s) asks
+``1 / M = 1.91`` and ``N / M = 24.15``, i.e. M = 0.52356 V s^2/rad and N = 12.644 V s/rad.
+With R = 3 ohm, Km = Kb = 0.1 N m/A, gear_reduction = 120 and the payload of Section 4.4 as a
+point mass of 0.2953 kg at 0.0863 m (gravity 0.25 N m, inertia 0.0022 kg m^2, link mass lumped
+into the motor's identified inertia): ``Kb / r = 12``, so ``Bm = 0.644 Km r / R = 1.7888e-4`` and
+``Jm = (M - R r D / Km) Km r / R = 1.4528e-4 kg m^2``. :func:`linearise_one_link` checks it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from rtloop.config import Section
+
+GRAVITY = 9.81
+
+
+class Plant:
+    """Interface of every plant: ``dof``, ``positions``, ``velocities``, reset, step."""
+
+    dof: int
+    positions: list[float]
+    velocities: list[float]
+
+    def reset(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def step(self, voltages: Sequence[float], h: float) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+
+# ---------------------------------------------------------------------------- identified
+
+
+@dataclass(frozen=True)
+class IdentifiedParams:
+    """A strictly proper transfer function, volts -> rad, and a gravity load in volts."""
+
+    num: tuple[float, ...] = (-0.01216, 1.91)
+    den: tuple[float, ...] = (1.0, 24.15, 1.201e-12)
+    gravity_voltage: float = 0.0625
+    initial_position: float = 0.0
+
+    dof = 1
+
+
+def parse_identified(s: Section) -> IdentifiedParams:
+    d = IdentifiedParams()
+    num = s.numbers("num", list(d.num), min_length=1)
+    den = s.numbers("den", list(d.den), min_length=2)
+    if den[0] == 0.0:
+        raise s.error("den", "leading coefficient must not be 0")
+    while len(num) > 1 and num[0] == 0.0:
+        num = num[1:]
+    if len(num) >= len(den):
+        raise s.error("num", "the transfer function must be strictly proper "
+                             "(fewer numerator than denominator coefficients)")
+    params = IdentifiedParams(tuple(num), tuple(den),
+                              s.number("gravity_voltage", d.gravity_voltage),
+                              s.number("initial_position", d.initial_position))
+    s.finish()
+    return params
+
+
+class IdentifiedPlant(Plant):
+    """``T(s)`` in controllable canonical form, stepped by its exact ZOH at the physics step.
+
+    The output is the joint angle; the velocity is its exact derivative ``C (A x + B u)`` (a
+    tacho on the same shaft), which the relative-degree-1 zero of (62) makes depend on u.
+    """
+
+    dof = 1
+
+    def __init__(self, params: IdentifiedParams, h: float) -> None:
+        self.params = params
+        a, b, c, _ = signal.tf2ss(params.num, params.den)
+        self._a, self._b, self._c = a, b, c
+        ad, bd, *_ = signal.cont2discrete((a, b, c, np.zeros((1, 1))), h, method="zoh")
+        self.h = h
+        self._ad = [[float(v) for v in row] for row in ad]
+        self._bd = [float(v) for v in bd[:, 0]]
+        self._c_row = [float(v) for v in c[0]]
+        self._ca = [float(v) for v in (c @ a)[0]]
+        self._cb = float((c @ b)[0, 0])
+        self._x0 = self._rest_state(params.initial_position)
+        self.reset()
+
+    def _rest_state(self, position: float) -> list[float]:
+        if position == 0.0:
+            return [0.0] * len(self._bd)
+        # At rest x' = A x = 0 and C x = position: least-squares on [A; C] x = [0; position].
+        n = self._a.shape[0]
+        lhs = np.vstack([self._a, self._c])
+        rhs = np.concatenate([np.zeros(n), [position]])
+        x, *_ = np.linalg.lstsq(lhs, rhs, rcond=None)
+        return [float(v) for v in x]
+
+    def reset(self) -> None:
+        self.state = list(self._x0)
+        self.input = 0.0
+        self.positions = [self.output(self.state)]
+        self.velocities = [self._velocity(self.state, 0.0)]
+
+    def output(self, state: Sequence[float]) -> float:
+        return sum(c * x for c, x in zip(self._c_row, state))
+
+    def _velocity(self, state: Sequence[float], u: float) -> float:
+        return sum(c * x for c, x in zip(self._ca, state)) + self._cb * u
+
+    def step(self, voltages: Sequence[float], h: float) -> None:
+        if h != self.h:
+            raise ValueError(f"IdentifiedPlant was discretised at h = {self.h}, not {h}")
+        q = self.positions[0]
+        u = voltages[0] - self.params.gravity_voltage * math.cos(q)
+        x = self.state
+        if len(x) == 2:  # the paper's T(s): unrolled, it is the hot path of a lockstep run
+            (a11, a12), (a21, a22) = self._ad
+            b1, b2 = self._bd
+            self.state = [a11 * x[0] + a12 * x[1] + b1 * u, a21 * x[0] + a22 * x[1] + b2 * u]
+        else:
+            self.state = [sum(a * xi for a, xi in zip(row, x)) + bk * u
+                          for row, bk in zip(self._ad, self._bd)]
+        self.input = u
+        self.positions[0] = self.output(self.state)
+        self.velocities[0] = self._velocity(self.state, u)
+
+
+# ---------------------------------------------------------------------------- arm
+
+
+_ARM_DEFAULTS: dict[int, dict[str, list[float]]] = {
+    1: {
+        "resistance": [3.0], "inductance": [0.0], "torque_constant": [0.1],
+        "back_emf_constant": [0.1], "rotor_inertia": [1.452807e-4],
+        "rotor_damping": [1.788830e-4], "gear_reduction": [120.0],
+        "link_mass": [0.0], "link_length": [0.0863], "link_com": [0.0431],
+        "link_inertia": [0.0], "viscous_friction": [0.0], "coulomb_friction": [0.0],
+        "initial_position": [0.0],
+    },
+    2: {
+        "resistance": [3.0, 3.0], "inductance": [0.0, 0.0], "torque_constant": [0.1, 0.1],
+        "back_emf_constant": [0.1, 0.1], "rotor_inertia": [1.452807e-4, 1.452807e-4],
+        "rotor_damping": [1.788830e-4, 1.788830e-4], "gear_reduction": [120.0, 120.0],
+        "link_mass": [0.5, 0.3], "link_length": [0.3, 0.25], "link_com": [0.15, 0.125],
+        "link_inertia": [3.75e-3, 1.5625e-3], "viscous_friction": [0.0, 0.0],
+        "coulomb_friction": [0.0, 0.0], "initial_position": [0.0, 0.0],
+    },
+}
+
+
+@dataclass(frozen=True)
+class ArmParams:
+    """Per-joint motor and link parameters (SI units, joint side unless named rotor_)."""
+
+    links: int
+    resistance: tuple[float, ...]
+    inductance: tuple[float, ...]
+    torque_constant: tuple[float, ...]
+    back_emf_constant: tuple[float, ...]
+    rotor_inertia: tuple[float, ...]
+    rotor_damping: tuple[float, ...]
+    gear_reduction: tuple[float, ...]
+    link_mass: tuple[float, ...]
+    link_length: tuple[float, ...]
+    link_com: tuple[float, ...]
+    link_inertia: tuple[float, ...]
+    viscous_friction: tuple[float, ...]
+    coulomb_friction: tuple[float, ...]
+    initial_position: tuple[float, ...]
+    payload_mass: float
+    coulomb_velocity: float
+    gravity: float
+
+    @property
+    def dof(self) -> int:
+        return self.links
+
+
+def parse_arm(s: Section) -> ArmParams:
+    links = s.integer("links", 1, ge=1, le=2)
+    defaults = _ARM_DEFAULTS[links]
+    positive = {"resistance", "torque_constant", "back_emf_constant", "rotor_inertia",
+                "gear_reduction", "link_length"}
+    values = {}
+    for name, default in defaults.items():
+        if name in positive:
+            values[name] = tuple(s.numbers(name, default, length=links, gt=0.0))
+        elif name == "initial_position":
+            values[name] = tuple(s.numbers(name, default, length=links))
+        else:
+            values[name] = tuple(s.numbers(name, default, length=links, ge=0.0))
+    params = ArmParams(
+        links=links, **values,
+        payload_mass=s.number("payload_mass", 0.2953 if links == 1 else 0.1, ge=0.0),
+        coulomb_velocity=s.number("coulomb_velocity", 1e-3, gt=0.0),
+        gravity=s.number("gravity", GRAVITY, ge=0.0),
+    )
+    s.finish()
+    return params
+
+
+def _with_payload(mass: float, com: float, inertia: float, length: float,
+                  payload: float) -> tuple[float, float, float]:
+    """The last link with a point payload at its end: combined mass, centre, inertia."""
+    total = mass + payload
+    if total == 0.0:
+        return 0.0, com, inertia
+    c = (mass * com + payload * length) / total
+    i = inertia + mass * (com - c) ** 2 + payload * (length - c) ** 2
+    return total, c, i
+
+
+class ArmPlant(Plant):
+    """Eqs. (1)-(8), 1 or 2 links, RK4; state q, q' (and the currents when L > 0)."""
+
+    def __init__(self, params: ArmParams, h: float) -> None:
+        self.params = params
+        self.dof = n = params.links
+        self.h = h
+        masses, coms, inertias = (list(params.link_mass), list(params.link_com),
+                                  list(params.link_inertia))
+        masses[-1], coms[-1], inertias[-1] = _with_payload(
+            masses[-1], coms[-1], inertias[-1], params.link_length[-1], params.payload_mass)
+        self._m, self._lc, self._i = masses, coms, inertias
+        self._r = [1.0 / g for g in params.gear_reduction]
+        # Reflected rotor inertia and damping on the joint side: Jm / r^2, Bm / r^2.
+        self._jr = [jm / r**2 for jm, r in zip(params.rotor_inertia, self._r)]
+        self._br = [bm / r**2 for bm, r in zip(params.rotor_damping, self._r)]
+        self._electrical = any(L > 0.0 for L in params.inductance)
+        if self._electrical and not all(L > 0.0 for L in params.inductance):
+            raise ValueError("arm: inductance must be > 0 on every joint or on none")
+        self._n = n
+        self.reset()
+
+    def reset(self) -> None:
+        n = self._n
+        self.positions = list(self.params.initial_position)
+        self.velocities = [0.0] * n
+        self.currents = [0.0] * n
+
+    # Dynamics ----------------------------------------------------------------------------
+
+    def currents_static(self, voltages: Sequence[float], qd: Sequence[float]) -> list[float]:
+        """L = 0: ``i = (V - Kb theta') / R`` with ``theta' = q' / r``."""
+        p = self.params
+        return [(v - kb * w / r) / res for v, kb, w, r, res in
+                zip(voltages, p.back_emf_constant, qd, self._r, p.resistance)]
+
+    def accelerations(self, q: Sequence[float], qd: Sequence[float],
+                      currents: Sequence[float]) -> list[float]:
+        """Joint accelerations from ``(D + Jm/r^2) q'' = Km i / r - Bm q'/r^2 - C q' - G - F``."""
+        p = self.params
+        g = p.gravity
+        torque = [km * i / r - br * w - b * w - fc * math.tanh(w / p.coulomb_velocity)
+                  for km, i, r, br, w, b, fc in zip(p.torque_constant, currents, self._r,
+                                                    self._br, qd, p.viscous_friction,
+                                                    p.coulomb_friction)]
+        m, lc, inertia = self._m, self._lc, self._i
+        if self._n == 1:
+            d11 = m[0] * lc[0] ** 2 + inertia[0] + self._jr[0]
+            torque[0] -= m[0] * g * lc[0] * math.cos(q[0])
+            return [torque[0] / d11]
+        l1 = p.link_length[0]
+        c2, s2 = math.cos(q[1]), math.sin(q[1])
+        d11 = (m[0] * lc[0] ** 2 + m[1] * (l1**2 + lc[1] ** 2 + 2.0 * l1 * lc[1] * c2)
+               + inertia[0] + inertia[1] + self._jr[0])
+        d12 = m[1] * (lc[1] ** 2 + l1 * lc[1] * c2) + inertia[1]
+        d22 = m[1] * lc[1] ** 2 + inertia[1] + self._jr[1]
+        hc = -m[1] * l1 * lc[1] * s2
+        # C(q, q') q' of the elbow arm, and gravity G(q) in the vertical plane.
+        cq1 = hc * qd[1] * (2.0 * qd[0] + qd[1])
+        cq2 = -hc * qd[0] ** 2
+        c12 = math.cos(q[0] + q[1])
+        g1 = (m[0] * lc[0] + m[1] * l1) * g * math.cos(q[0]) + m[1] * lc[1] * g * c12
+        g2 = m[1] * lc[1] * g * c12
+        r1, r2 = torque[0] - cq1 - g1, torque[1] - cq2 - g2
+        det = d11 * d22 - d12 * d12
+        return [(d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det]
+
+    def _derivative(self, state: list[float], voltages: Sequence[float]) -> list[float]:
+        n = self._n
+        q, qd = state[:n], state[n:2 * n]
+        if self._electrical:
+            p = self.params
+            i = state[2 * n:]
+            di = [(v - res * ii - kb * w / r) / L for v, res, ii, kb, w, r, L in
+                  zip(voltages, p.resistance, i, p.back_emf_constant, qd, self._r,
+                      p.inductance)]
+            return qd + self.accelerations(q, qd, i) + di
+        return qd + self.accelerations(q, qd, self.currents_static(voltages, qd))
+
+    def step(self, voltages: Sequence[float], h: float) -> None:
+        """One RK4 step of ``h`` with the voltages held."""
+        state = self.positions + self.velocities
+        if self._electrical:
+            state += self.currents
+        f = self._derivative
+        k1 = f(state, voltages)
+        k2 = f([s + 0.5 * h * k for s, k in zip(state, k1)], voltages)
+        k3 = f([s + 0.5 * h * k for s, k in zip(state, k2)], voltages)
+        k4 = f([s + h * k for s, k in zip(state, k3)], voltages)
+        new = [s + h / 6.0 * (a + 2.0 * b + 2.0 * c + d)
+               for s, a, b, c, d in zip(state, k1, k2, k3, k4)]
+        n = self._n
+        self.positions, self.velocities = new[:n], new[n:2 * n]
+        if self._electrical:
+            self.currents = new[2 * n:]
+        else:
+            self.currents = self.currents_static(voltages, self.velocities)
+
+
+def linearise_one_link(params: ArmParams) -> tuple[float, float]:
+    """``(gain, pole)`` of the 1-link arm's voltage -> angle model ``gain / (s (s + pole))``
+    at q' = 0 with L = 0 (gravity, a load, left out), from the voltage form (8)."""
+    if params.links != 1:
+        raise ValueError("linearise_one_link needs links = 1")
+    r = 1.0 / params.gear_reduction[0]
+    res, km, kb = params.resistance[0], params.torque_constant[0], params.back_emf_constant[0]
+    mass, com, inertia = _with_payload(params.link_mass[0], params.link_com[0],
+                                       params.link_inertia[0], params.link_length[0],
+                                       params.payload_mass)
+    d = mass * com**2 + inertia
+    m_volts = res * params.rotor_inertia[0] / (km * r) + res * r * d / km
+    n_volts = (res * params.rotor_damping[0] / (km * r) + kb / r
+               + res * r * params.viscous_friction[0] / km)
+    return 1.0 / m_volts, n_volts / m_volts
+
+
+# ---------------------------------------------------------------------------- registry
+
+PLANTS = {"identified": parse_identified, "arm": parse_arm}
+_CLASSES = {"identified": IdentifiedPlant, "arm": ArmPlant}
+
+
+def make_plant(kind: str, params: IdentifiedParams | ArmParams, h: float) -> Plant:
+    """Build the plant ``kind`` with its validated parameters and physics step ``h``."""
+    return _CLASSES[kind](params, h)

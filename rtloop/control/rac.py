@@ -1,0 +1,254 @@
+"""The robust adaptive controller (RAC) of Section 3, one joint, any order p >= 1.
+
+Per tick, with measured ``x = [q, q']`` and reference nu_d:
+
+- reference model (15)-(16) gives ``xd = [yd, yd']``; errors (17) ``e = x - xd = [xi, xi']``;
+- the derivatives xi'', ..., xi^(p+1) come from cascaded filtered derivatives of xi'
+  (:mod:`rtloop.control.derivative`);
+- eq. (20): ``delta = e^(p) - sum_j b_j e^(p-j)`` (a 2-vector);
+- eq. (30): ``z = [xi, xi', ..., xi^(p-1), delta_1, delta_2]``, length p + 2;
+- eq. (42): the weighted error ``theta = w . z`` with w the last row of P of the Lyapunov
+  equation (37) ``Am^T P + P Am + Q = 0`` (Am of (36) from alpha, alpha0), or w given directly as
+  the experiments do (``theta = 1e-3 e'' + e' + 17 e`` is ``w = [17, 1, 1e-3]``);
+- eq. (41), in the proportional-plus-integral form of (63)/(67) (K0^-1 folded into the gains):
+  ``mu_j = mu_j(0) + rho_bar_j xi^(p-j) theta + rho_j^-1 int(xi^(p-j) theta)``,
+  ``mu0_i = mu0_i(0) + rho_bar_0i delta_i theta + rho_0i^-1 int(delta_i theta)``;
+- eq. (33): ``Lambda = -mu0 . delta - sum_j mu_j xi^(p-j)``;
+- eq. (21) integrated: ``aleph^(p) = Lambda + sum_j b_j aleph^(p-j)`` (for p = 1, b1 = 0:
+  ``aleph' = Lambda``), discretised exactly (ZOH on Lambda);
+- eq. (50): ``nu = nu_d + aleph``; eq. (13): ``V = -K x + K0 nu``.
+
+The integrals are rectangle sums that include the current tick: ``I_k = I_{k-1} + T x_k``.
+Everything the controller carries is an attribute, reset by :meth:`reset`; it does no I/O and
+reads no clock. The per-tick path is plain Python floats.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import linalg
+
+from rtloop.config import Section
+from rtloop.control.derivative import FilteredDerivative
+from rtloop.control.reference_model import InnerLoopGains, ReferenceModel, discretise_zoh
+
+
+def error_model_matrix(b: list[float], alpha: list[float], alpha0: list[float]) -> np.ndarray:
+    """``Am`` of eq. (36), (p+2) x (p+2), for z = [xi, ..., xi^(p-1), delta_1, delta_2].
+
+    Rows 0..p-2 shift the chain; row p-1 is ``[b_p ... b_1, C]`` with C = [1, 0]
+    (xi^(p) = delta_1 + sum_j b_j xi^(p-j)); the delta rows are ``A - B alpha0`` with
+    ``-B alpha_j`` on xi^(p-j).
+    """
+    p = len(b)
+    am = np.zeros((p + 2, p + 2))
+    for i in range(p - 1):
+        am[i, i + 1] = 1.0
+    for j in range(1, p + 1):
+        am[p - 1, p - j] = b[j - 1]
+        am[p + 1, p - j] = -alpha[j - 1]
+    am[p - 1, p] = 1.0
+    am[p, p + 1] = 1.0
+    am[p + 1, p] = -alpha0[0]
+    am[p + 1, p + 1] = -alpha0[1]
+    return am
+
+
+def lyapunov_weights(b: list[float], alpha: list[float], alpha0: list[float],
+                     q: np.ndarray) -> list[float]:
+    """The last row of P solving eq. (37) ``Am^T P + P Am + Q = 0``: the weights of theta (42).
+
+    Raises ValueError if Am is not Hurwitz (then no positive-definite P exists).
+    """
+    am = error_model_matrix(b, alpha, alpha0)
+    eig = np.linalg.eigvals(am)
+    if not np.all(eig.real < 0.0):
+        raise ValueError(f"Am of eq. (36) is not Hurwitz (eigenvalues {np.round(eig, 4)})")
+    p_matrix = linalg.solve_continuous_lyapunov(am.T, -q)
+    return [float(v) for v in p_matrix[-1, :]]
+
+
+def aleph_chain_matrices(b: list[float], period: float) -> tuple[np.ndarray, np.ndarray]:
+    """ZOH of the chain ``aleph^(p) = Lambda + sum_j b_j aleph^(p-j)`` (eq. (21)),
+    state ``[aleph, aleph', ..., aleph^(p-1)]``."""
+    p = len(b)
+    a = np.zeros((p, p))
+    for i in range(p - 1):
+        a[i, i + 1] = 1.0
+    for j in range(1, p + 1):
+        a[p - 1, p - j] += b[j - 1]
+    bvec = np.zeros((p, 1))
+    bvec[p - 1, 0] = 1.0
+    return discretise_zoh(a, bvec, period)
+
+
+@dataclass(frozen=True)
+class RacParams:
+    """Validated parameters of one joint's RAC (the config's ``controller`` table)."""
+
+    gains: InnerLoopGains
+    b: tuple[float, ...]
+    theta_weights: tuple[float, ...]
+    mu_initial: tuple[float, ...]
+    mu_proportional: tuple[float, ...]
+    mu_integral: tuple[float, ...]
+    mu0_initial: tuple[float, float]
+    mu0_proportional: tuple[float, float]
+    mu0_integral: tuple[float, float]
+    derivative_cutoff_hz: float
+
+    @property
+    def order(self) -> int:
+        return len(self.b)
+
+
+def parse(s: Section, period: float) -> RacParams:
+    """Read ``K``, ``K0`` and the ``[controller.rac]`` table."""
+    gains = InnerLoopGains.parse(s)
+    r = s.section("rac")
+    p = r.integer("p", 1, ge=1, le=8)
+    b = r.numbers("b", [0.0] * p, length=p, ge=0.0)
+    if r.has("theta_weights") and r.has("lyapunov"):
+        raise r.error("lyapunov", "give either theta_weights or lyapunov, not both")
+    if r.has("lyapunov"):
+        ly = r.section("lyapunov")
+        alpha = ly.numbers("alpha", length=p)
+        alpha0 = ly.numbers("alpha0", length=2)
+        q_diag = ly.numbers("Q_diagonal", [1.0] * (p + 2), length=p + 2, gt=0.0)
+        ly.finish()
+        try:
+            weights = lyapunov_weights(b, alpha, alpha0, np.diag(q_diag))
+        except ValueError as exc:
+            raise ly.error("alpha", str(exc)) from None
+    else:
+        weights = r.numbers("theta_weights", length=p + 2)
+    nyquist = 0.5 / period
+    params = RacParams(
+        gains=gains,
+        b=tuple(b),
+        theta_weights=tuple(weights),
+        mu_initial=tuple(r.numbers("mu_initial", [0.0] * p, length=p)),
+        mu_proportional=tuple(r.numbers("mu_proportional", [0.0] * p, length=p, ge=0.0)),
+        mu_integral=tuple(r.numbers("mu_integral", [0.0] * p, length=p, ge=0.0)),
+        mu0_initial=tuple(r.numbers("mu0_initial", [0.0, 0.0], length=2)),
+        mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, ge=0.0)),
+        mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, ge=0.0)),
+        derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
+    )
+    r.finish()
+    return params
+
+
+class RobustAdaptiveController:
+    """The RAC of Section 3 for one joint (see the module docstring for the equations)."""
+
+    kind = "rac"
+
+    def __init__(self, params: RacParams, period: float) -> None:
+        self.params = params
+        self.period = period
+        p = params.order
+        self.p = p
+        self.gains = params.gains
+        self.reference_model = ReferenceModel(params.gains, period)
+        self._derivatives = [FilteredDerivative(params.derivative_cutoff_hz, period)
+                             for _ in range(p)]
+        ad, bd = aleph_chain_matrices(list(params.b), period)
+        self._aleph_a = [[float(v) for v in row] for row in ad]
+        self._aleph_b = [float(v) for v in bd[:, 0]]
+        self._b = list(params.b)
+        self._w = list(params.theta_weights)
+        self.signal_names = (
+            ("desired_velocity", "xi", "xi_dot", "xi_ddot", "delta_1", "delta_2", "theta",
+             "lambda", "aleph", "nu")
+            + tuple(f"mu{j}" for j in range(1, p + 1)) + ("mu0_1", "mu0_2"))
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the state before the first tick (adaptive gains at their initial values)."""
+        p = self.p
+        self.reference_model.reset()
+        for d in self._derivatives:
+            d.reset()
+        self.aleph_state = [0.0] * p  # [aleph, aleph', ..., aleph^(p-1)]
+        self.mu_integrals = [0.0] * p  # int(xi^(p-j) theta), j = 1..p
+        self.mu0_integrals = [0.0, 0.0]  # int(delta_i theta)
+        self.mu = list(self.params.mu_initial)
+        self.mu0 = list(self.params.mu0_initial)
+        self.error_derivatives = [0.0] * (p + 2)  # xi, xi', ..., xi^(p+1)
+        self.delta = [0.0, 0.0]
+        self.theta = 0.0
+        self.corrective_rate = 0.0  # Lambda of (21), (33)
+        self.aleph = 0.0
+        self.nu = 0.0
+        self.desired = 0.0
+        self.desired_velocity = 0.0
+        self.voltage = 0.0
+
+    def step(self, reference: float, position: float, velocity: float) -> float:
+        """One tick: measured q, q' and nu_d in, the voltage command V of (13) out."""
+        prm, p, dt = self.params, self.p, self.period
+        model = self.reference_model
+        if not model.started:
+            model.start(position, velocity)
+        self.desired, self.desired_velocity = model.position, model.velocity
+
+        # (17) errors and their derivatives: xi, xi' measured; xi'' .. xi^(p+1) filtered.
+        xi = [position - model.position, velocity - model.velocity]
+        for d in self._derivatives:
+            xi.append(d.update(xi[-1]))
+        self.error_derivatives = xi
+
+        # (20) delta = e^(p) - sum_j b_j e^(p-j), with e^(k) = [xi^(k), xi^(k+1)].
+        b = self._b
+        delta_1, delta_2 = xi[p], xi[p + 1]
+        for j in range(1, p + 1):
+            delta_1 -= b[j - 1] * xi[p - j]
+            delta_2 -= b[j - 1] * xi[p - j + 1]
+        self.delta = [delta_1, delta_2]
+
+        # (30), (42): theta = w . z, z = [xi .. xi^(p-1), delta_1, delta_2].
+        w = self._w
+        theta = w[p] * delta_1 + w[p + 1] * delta_2
+        for i in range(p):
+            theta += w[i] * xi[i]
+        self.theta = theta
+
+        # (41) as (63)/(67): proportional plus integral adaptation.
+        mu = self.mu
+        lam = 0.0
+        for j in range(1, p + 1):
+            regressor = xi[p - j] * theta
+            self.mu_integrals[j - 1] += dt * regressor
+            mu[j - 1] = (prm.mu_initial[j - 1] + prm.mu_proportional[j - 1] * regressor
+                         + prm.mu_integral[j - 1] * self.mu_integrals[j - 1])
+            lam -= mu[j - 1] * xi[p - j]
+        mu0 = self.mu0
+        for i, d_i in enumerate((delta_1, delta_2)):
+            regressor = d_i * theta
+            self.mu0_integrals[i] += dt * regressor
+            mu0[i] = (prm.mu0_initial[i] + prm.mu0_proportional[i] * regressor
+                      + prm.mu0_integral[i] * self.mu0_integrals[i])
+        # (33) Lambda = -mu0 . delta - sum_j mu_j xi^(p-j)
+        lam -= mu0[0] * delta_1 + mu0[1] * delta_2
+        self.corrective_rate = lam
+
+        # (50) nu = nu_d + aleph; (13) V = -K x + K0 nu.
+        self.aleph = self.aleph_state[0]
+        self.nu = reference + self.aleph
+        self.voltage = self.gains.voltage(position, velocity, self.nu)
+
+        # Advance the states held over the period: aleph chain (21) and the reference model.
+        state = self.aleph_state
+        self.aleph_state = [sum(a * s for a, s in zip(row, state)) + bk * lam
+                            for row, bk in zip(self._aleph_a, self._aleph_b)]
+        model.advance(reference)
+        return self.voltage
+
+    def signals(self) -> tuple[float, ...]:
+        """The values of :attr:`signal_names` at the last tick."""
+        xi = self.error_derivatives
+        return (self.desired_velocity, xi[0], xi[1], xi[2], self.delta[0], self.delta[1],
+                self.theta, self.corrective_rate, self.aleph, self.nu, *self.mu, *self.mu0)

@@ -1,0 +1,88 @@
+"""The reference model (15)-(16) and the inner state feedback (13), for one joint.
+
+Inner loop (13): ``V = -K x + K0 nu`` with ``x = [q, q']``, ``K = [k1, k2]``; ``K0 = k1`` gives
+unit DC gain from nu to q on a double integrator.
+
+Reference model (15)-(16): ``xd' = (A - B K) xd + B K0 nu_d``, ``yd = C xd``, the double
+integrator ``A = [[0, 1], [0, 0]], B = [0, 1]^T`` closed by the same K. It is discretised exactly
+(zero-order hold on nu_d) at the loop period with scipy, once, at construction; the per-tick
+update is plain float arithmetic. Remark 3.2: it starts at the measured state, so the initial
+tracking error is zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from rtloop.config import Section
+
+
+@dataclass(frozen=True)
+class InnerLoopGains:
+    """``K = [k1, k2]`` and ``K0`` of (13)."""
+
+    k1: float
+    k2: float
+    k0: float
+
+    @classmethod
+    def parse(cls, s: Section) -> InnerLoopGains:
+        k1, k2 = s.numbers("K", length=2, gt=0.0)
+        return cls(k1, k2, s.number("K0", k1, gt=0.0))
+
+    def voltage(self, position: float, velocity: float, nu: float) -> float:
+        """Eq. (13): ``V = -k1 q - k2 q' + K0 nu``."""
+        return -self.k1 * position - self.k2 * velocity + self.k0 * nu
+
+
+def reference_model_matrices(gains: InnerLoopGains) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous ``(A - B K, B K0)`` of eq. (15)."""
+    a = np.array([[0.0, 1.0], [-gains.k1, -gains.k2]])
+    b = np.array([[0.0], [gains.k0]])
+    return a, b
+
+
+def discretise_zoh(a: np.ndarray, b: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation ``(Ad, Bd)`` of ``x' = a x + b u``."""
+    n = a.shape[0]
+    ad, bd, *_ = signal.cont2discrete((a, b, np.eye(n), np.zeros((n, b.shape[1]))), period,
+                                      method="zoh")
+    return ad, bd
+
+
+class ReferenceModel:
+    """Eqs. (15)-(16) discretised by ZOH: state ``xd = [yd, yd']``, input nu_d.
+
+    ``started`` is False until :meth:`start` sets the state to the measured one (Remark 3.2).
+    """
+
+    def __init__(self, gains: InnerLoopGains, period: float) -> None:
+        self.gains = gains
+        ad, bd = discretise_zoh(*reference_model_matrices(gains), period)
+        self._a11, self._a12 = float(ad[0, 0]), float(ad[0, 1])
+        self._a21, self._a22 = float(ad[1, 0]), float(ad[1, 1])
+        self._b1, self._b2 = float(bd[0, 0]), float(bd[1, 0])
+        self.reset()
+
+    def reset(self) -> None:
+        self.position = 0.0  # yd
+        self.velocity = 0.0  # yd'
+        self.started = False
+
+    def start(self, position: float, velocity: float) -> None:
+        """Remark 3.2: start at the measured state, so that z_m(0) = 0 (48)."""
+        self.position, self.velocity, self.started = position, velocity, True
+
+    def acceleration(self, reference: float) -> float:
+        """``yd''`` at the current state, exactly, from (15)."""
+        g = self.gains
+        return -g.k1 * self.position - g.k2 * self.velocity + g.k0 * reference
+
+    def advance(self, reference: float) -> None:
+        """One period with nu_d held (ZOH)."""
+        p, v = self.position, self.velocity
+        self.position = self._a11 * p + self._a12 * v + self._b1 * reference
+        self.velocity = self._a21 * p + self._a22 * v + self._b2 * reference

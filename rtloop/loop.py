@@ -1,0 +1,255 @@
+"""The control loop: one tick reads read -> control -> disturbance -> clamp -> write -> record.
+
+:meth:`Loop.tick` is the whole data flow of a tick, in order, in one function. :meth:`Loop.run` is
+the run's life: a small state machine (configured -> armed -> running -> stopping -> stopped, or
+fault, latched), with every way out of ``running`` writing zero volts through the driver's
+``safe_stop()``, closing the run log and saying why with a distinct exit code
+(:class:`rtloop.errors.ExitCode`).
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivers.base import Driver
+from rtloop.config import Config
+from rtloop.control import make_controller
+from rtloop.errors import DriverError, ExitCode, FaultError
+
+JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
+                 "disturbance", "voltage_applied")
+
+
+def clamp(voltage: float, vmax: float) -> float:
+    """The voltage space (9): ``|V| <= vmax``; a NaN becomes 0 V (inf clamps to the rail)."""
+    if voltage != voltage:
+        return 0.0
+    return vmax if voltage > vmax else -vmax if voltage < -vmax else voltage
+
+
+class RunState(enum.Enum):
+    CONFIGURED = "configured"
+    ARMED = "armed"
+    RUNNING = "running"
+    STOPPING = "stopping"
+    STOPPED = "stopped"
+    FAULT = "fault"
+
+
+class JointMetrics:
+    """Per-joint figures of merit, accumulated in constant memory, one update a tick.
+
+    ``error`` is against the reference nu_d, ``error_desired`` against the reference model's yd.
+    """
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.ticks = 0
+        self.saturated = 0
+        self.max_error = self.final_error = self.iae = self.ise = 0.0
+        self.max_error_desired = self.final_error_desired = 0.0
+        self.iae_desired = self.ise_desired = 0.0
+        self.min_voltage = float("inf")
+        self.max_voltage = float("-inf")
+
+    def update(self, error: float, error_desired: float, voltage: float, saturated: bool) -> None:
+        dt = self.period
+        a, ad = abs(error), abs(error_desired)
+        self.ticks += 1
+        self.final_error, self.final_error_desired = a, ad
+        if a > self.max_error:
+            self.max_error = a
+        if ad > self.max_error_desired:
+            self.max_error_desired = ad
+        self.iae += a * dt
+        self.ise += a * a * dt
+        self.iae_desired += ad * dt
+        self.ise_desired += ad * ad * dt
+        if voltage < self.min_voltage:
+            self.min_voltage = voltage
+        if voltage > self.max_voltage:
+            self.max_voltage = voltage
+        if saturated:
+            self.saturated += 1
+
+    def summary(self) -> dict[str, float]:
+        n = max(self.ticks, 1)
+        return {
+            "max_abs_error": self.max_error, "final_abs_error": self.final_error,
+            "iae": self.iae, "ise": self.ise,
+            "max_abs_error_desired": self.max_error_desired,
+            "final_abs_error_desired": self.final_error_desired,
+            "iae_desired": self.iae_desired, "ise_desired": self.ise_desired,
+            "min_voltage": self.min_voltage if self.ticks else 0.0,
+            "max_voltage": self.max_voltage if self.ticks else 0.0,
+            "saturation_fraction": self.saturated / n,
+        }
+
+
+@dataclass
+class RunResult:
+    """How a run ended."""
+
+    exit_code: ExitCode
+    reason: str
+    message: str
+    ticks: int
+    wall_time: float
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+class Loop:
+    """One run of the controllers of ``config`` against ``driver`` on ``clock``."""
+
+    def __init__(self, config: Config, driver: Driver, clock: Any, recorder: Any = None) -> None:
+        self.config = config
+        self.driver = driver
+        self.clock = clock
+        self.recorder = recorder
+        self.period = config.run.period
+        self.joints = config.joints
+        self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
+                            for j in config.joints]
+        self.references = [j.reference for j in config.joints]
+        self.disturbances = [j.disturbance for j in config.joints]
+        self.vmax = [j.vmax for j in config.joints]
+        self.metrics = [JointMetrics(self.period) for _ in config.joints]
+        self.columns = ["t"]
+        for joint, controller in zip(config.joints, self.controllers):
+            self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
+        self.state = RunState.CONFIGURED
+        self.ticks_done = 0
+        self.last_written: list[float] = [0.0] * len(config.joints)
+        self._stop_reason: str | None = None
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to stop at the next tick boundary (safe to call from a signal handler)."""
+        self._stop_reason = reason
+
+    # ------------------------------------------------------------------ the tick
+
+    def tick(self, k: int) -> None:
+        """One tick: read -> control -> disturbance -> clamp -> write -> record."""
+        t = k * self.period
+        sample = self.driver.read()  # read
+        positions, velocities = sample.positions, sample.velocities
+        row = [t]
+        voltages = []
+        for j, controller in enumerate(self.controllers):
+            q, qd = positions[j], velocities[j]
+            self._check_sensor(j, q, qd)
+            reference = self.references[j].value(t)
+            command = controller.step(reference, q, qd)  # control
+            if command - command != 0.0:
+                raise FaultError(f"joint {self.joints[j].name}: the controller's voltage is "
+                                 f"not finite ({command}) at t = {t:.3f} s",
+                                 ExitCode.CONTROLLER)
+            disturbance = self.disturbances[j].value(t)
+            requested = command + disturbance  # the disturbance enters before the saturation
+            vmax = self.vmax[j]
+            applied = clamp(requested, vmax)  # clamp, eq. (9)
+            voltages.append(applied)
+            error = reference - q
+            self.metrics[j].update(error, controller.desired - q, applied,
+                                   requested > vmax or requested < -vmax)
+            row += (reference, controller.desired, q, qd, error, command, disturbance, applied)
+            row += controller.signals()
+        self.driver.write(voltages)  # write
+        self.last_written = voltages
+        if self.recorder is not None:
+            self.recorder.record(row)  # record
+        self.ticks_done = k + 1
+
+    def _check_sensor(self, j: int, position: float, velocity: float) -> None:
+        joint = self.joints[j]
+        if position - position != 0.0 or velocity - velocity != 0.0:
+            raise FaultError(f"joint {joint.name}: sensor value not finite "
+                             f"(position {position}, velocity {velocity})", ExitCode.SENSOR)
+        if joint.position_limit is not None and abs(position) > joint.position_limit:
+            raise FaultError(f"joint {joint.name}: position {position:.4f} rad beyond its limit "
+                             f"+-{joint.position_limit:g} rad", ExitCode.LIMIT)
+        if joint.speed_limit is not None and abs(velocity) > joint.speed_limit:
+            raise FaultError(f"joint {joint.name}: speed {velocity:.4f} rad/s beyond its limit "
+                             f"+-{joint.speed_limit:g} rad/s", ExitCode.LIMIT)
+
+    # ------------------------------------------------------------------ the run
+
+    def run(self) -> RunResult:
+        """Arm, run every tick (or until stopped or faulted), safe-stop, close the log."""
+        ticks = self.config.run.ticks
+        exit_code, reason, message = ExitCode.OK, "completed", "the trajectory ran to its end"
+        started = time.perf_counter()
+        self.state = RunState.ARMED
+        try:
+            self.driver.open()
+            self.state = RunState.RUNNING
+            self.clock.start()
+            wait, tick = self.clock.wait, self.tick
+            recorder_failed = self._recorder_failed
+            for k in range(ticks):
+                wait(k)
+                tick(k)
+                if self._stop_reason is not None:
+                    exit_code, reason = ExitCode.INTERRUPTED, "interrupted"
+                    message = f"stopped by {self._stop_reason}"
+                    break
+                if recorder_failed():
+                    raise FaultError(self.recorder.error, ExitCode.LOG)
+        except FaultError as exc:
+            exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
+        except DriverError as exc:
+            exit_code, reason, message = ExitCode.DRIVER, "driver", str(exc)
+        except KeyboardInterrupt:
+            exit_code, reason, message = ExitCode.INTERRUPTED, "interrupted", "stopped by SIGINT"
+        except Exception as exc:  # noqa: BLE001 - a bug still ends in a safe stop
+            exit_code, reason = ExitCode.INTERNAL, "internal"
+            message = f"internal error: {type(exc).__name__}: {exc}"
+        self.state = RunState.STOPPING if exit_code in (ExitCode.OK, ExitCode.INTERRUPTED) \
+            else RunState.FAULT
+        self._safe_stop()
+        self.clock.stop()
+        wall = time.perf_counter() - started
+        result = RunResult(exit_code, reason, message, self.ticks_done, wall)
+        result.summary = self.summary(result)
+        if self.recorder is not None:
+            if exit_code != ExitCode.OK:
+                self.recorder.event(reason, tick=self.ticks_done, message=message)
+            self.recorder.close(result.summary)
+            if self.recorder.error and exit_code == ExitCode.OK:
+                result.exit_code, result.reason = ExitCode.LOG, "log"
+                result.message = self.recorder.error
+                result.summary.update(exit_code=int(ExitCode.LOG), exit_reason="log",
+                                      message=self.recorder.error)
+        if self.state is RunState.STOPPING:
+            self.state = RunState.STOPPED
+        return result
+
+    def _recorder_failed(self) -> bool:
+        return self.recorder is not None and self.recorder.error is not None
+
+    def _safe_stop(self) -> None:
+        self.last_written = [0.0] * len(self.joints)
+        try:
+            self.driver.safe_stop()
+        finally:
+            try:
+                self.driver.close()
+            except Exception:  # noqa: BLE001 - closing a dead link must not hide the reason
+                pass
+
+    def summary(self, result: RunResult) -> dict[str, Any]:
+        run = self.config.run
+        return {
+            "ticks": result.ticks,
+            "clock": self.clock.name,
+            "period": run.period,
+            "simulated_time": result.ticks * run.period,
+            "wall_time": result.wall_time,
+            "exit_reason": result.reason,
+            "exit_code": int(result.exit_code),
+            "message": result.message,
+            "joints": {j.name: m.summary() for j, m in zip(self.joints, self.metrics)},
+        }

@@ -1,0 +1,188 @@
+"""The run log: every tick of a run, append-only, written by a thread of its own.
+
+Format: a stream of msgpack objects (no pickle, nothing but maps, arrays, str and numbers):
+
+1. a header map: ``{"format": "rtloop-log", "version": 1, "columns": [...], "config": {...},
+   "config_file", "started", "versions": {...}, "period", "clock"}``;
+2. one array per tick, the values in ``columns`` order (``t`` first);
+3. event maps ``{"event": "fault", "tick": k, "message": ...}`` where something happened;
+4. a closing map ``{"end": {...}}`` with the run's summary.
+
+Because every object stands alone, a log cut short by a crash or ``kill -9`` reads back up to the
+last whole record (:func:`read_log` stops there and says so). The loop only puts rows on a queue
+(:meth:`Recorder.record` never blocks); the writer thread packs them and hands them to the OS in
+batches, so the log stays complete even when telemetry subscribers fall behind.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import queue
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+FORMAT = "rtloop-log"
+VERSION = 1
+MAX_RECORD_BYTES = 64 * 1024 * 1024  # no header or row is larger; bounds the reader's buffer
+
+_STOP = object()
+
+
+class Recorder:
+    """Writes the run log from a queue fed by the loop (one writer thread, started by open)."""
+
+    def __init__(self, path: str | Path, header: dict[str, Any]) -> None:
+        self.path = Path(path)
+        self.header = header
+        self.rows_written = 0
+        self.error: str | None = None
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._file = None
+
+    def open(self) -> None:
+        """Create the file and write the header synchronously: a run whose log cannot be
+        written does not start (raises OSError)."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "xb")  # noqa: SIM115 - closed by the writer thread
+        self._file.write(msgpack.packb(self.header, use_bin_type=True))
+        self._file.flush()
+        self._thread = threading.Thread(target=self._write_loop, name="rtloop-recorder",
+                                        daemon=True)
+        self._thread.start()
+
+    def record(self, row: Sequence[float]) -> None:
+        """Queue one tick's row; never blocks."""
+        self._queue.put(row)
+
+    def event(self, kind: str, **fields: Any) -> None:
+        self._queue.put({"event": kind, **fields})
+
+    def close(self, end: dict[str, Any]) -> None:
+        """Queue the closing map, wait for the writer to drain, fsync and close."""
+        if self._thread is None:
+            return
+        self._queue.put({"end": end})
+        self._queue.put(_STOP)
+        self._thread.join()
+        self._thread = None
+
+    def _write_loop(self) -> None:
+        f, packer = self._file, msgpack.Packer(use_bin_type=True)
+        get = self._queue.get
+        stop = False
+        try:
+            while not stop:
+                items = [get()]
+                try:
+                    while len(items) < 4096:
+                        items.append(self._queue.get_nowait())
+                except queue.Empty:
+                    pass
+                chunks = []
+                for item in items:
+                    if item is _STOP:
+                        stop = True
+                        break
+                    chunks.append(packer.pack(item))
+                    if not isinstance(item, dict):
+                        self.rows_written += 1
+                if self.error is None:
+                    f.write(b"".join(chunks))
+                    f.flush()
+            os.fsync(f.fileno())
+        except OSError as exc:
+            self.error = f"cannot write the run log {self.path}: {exc.strerror or exc}"
+            while not stop:  # keep draining so the loop never blocks on a dead disk
+                stop = get() is _STOP
+        finally:
+            try:
+                f.close()
+            except OSError as exc:
+                self.error = self.error or f"cannot close the run log {self.path}: {exc}"
+
+
+@dataclass
+class RunLog:
+    """A run log read back: header, tick rows as an array (one column per name), events, the
+    closing map (None if the run did not end cleanly) and whether the file was cut short."""
+
+    header: dict[str, Any]
+    columns: list[str]
+    data: np.ndarray
+    events: list[dict[str, Any]] = field(default_factory=list)
+    end: dict[str, Any] | None = None
+    truncated: bool = False
+
+    def column(self, name: str) -> np.ndarray:
+        try:
+            return self.data[:, self.columns.index(name)]
+        except ValueError:
+            raise KeyError(f"the log has no column {name!r}") from None
+
+
+class LogError(Exception):
+    """The file is not a readable rtloop run log."""
+
+
+def read_log(path: str | Path) -> RunLog:
+    """Read a run log, up to its last whole record."""
+    path = Path(path)
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=MAX_RECORD_BYTES,
+                                strict_map_key=True)
+    rows: list[list[float]] = []
+    events: list[dict[str, Any]] = []
+    header: dict[str, Any] | None = None
+    end = None
+    truncated = False
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                unpacker.feed(chunk)
+                for obj in unpacker:
+                    if header is None:
+                        if not (isinstance(obj, dict) and obj.get("format") == FORMAT):
+                            raise LogError(f"{path}: not an rtloop run log")
+                        header = obj
+                    elif isinstance(obj, list):
+                        rows.append(obj)
+                    elif isinstance(obj, dict) and "end" in obj:
+                        end = obj["end"]
+                    elif isinstance(obj, dict):
+                        events.append(obj)
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+        if header is None:
+            raise LogError(f"{path}: not an rtloop run log ({exc})") from None
+        truncated = True
+    if header is None:
+        raise LogError(f"{path}: empty or not an rtloop run log")
+    if unpacker.tell() < path.stat().st_size:
+        truncated = True  # a partial last record: kept out
+    columns = list(header["columns"])
+    width = len(columns)
+    good = [r for r in rows if len(r) == width]
+    data = np.array(good, dtype=float).reshape(len(good), width)
+    return RunLog(header, columns, data, events, end, truncated or end is None)
+
+
+def export_csv(log: RunLog, path: str | Path) -> None:
+    """Write the tick rows as CSV, one header row of column names."""
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f)
+        writer.writerow(log.columns)
+        for row in log.data:
+            writer.writerow([_fmt(v) for v in row])
+
+
+def _fmt(value: float) -> str:
+    return repr(float(value)) if math.isfinite(value) else str(value)

@@ -1,0 +1,217 @@
+"""Reference trajectories and disturbance schedules: functions of time, chosen by ``kind``.
+
+Each signal is a small object with ``value(t) -> float`` (plain floats: it runs every tick).
+The same kinds serve as a joint's ``reference`` (the paper's nu_d) and its ``disturbance`` (a
+voltage added to the controller's output before the saturation, as (65) is).
+
+Kinds: ``hold`` (a constant), ``step``, ``steps`` (a sum of steps: (65) is
+``times = [4, 10, 16], values = [20, -10, 5]``), ``ramp``, ``sine``, ``cycloid`` (66), ``table``
+(piecewise linear or held, from inline points or a two-column CSV file).
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from rtloop.config import Section
+
+
+class Signal:
+    """A scalar function of time (seconds since the start of the run)."""
+
+    def value(self, t: float) -> float:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Hold(Signal):
+    """A constant ``value``."""
+
+    level: float = 0.0
+
+    def value(self, t: float) -> float:
+        return self.level
+
+
+@dataclass(frozen=True)
+class Step(Signal):
+    """``initial`` before ``time``, ``final`` from ``time`` on (u(t - time) of (65))."""
+
+    time: float = 0.0
+    initial: float = 0.0
+    final: float = 1.0
+
+    def value(self, t: float) -> float:
+        return self.final if t >= self.time else self.initial
+
+
+@dataclass(frozen=True)
+class Steps(Signal):
+    """``initial + sum_i values[i] u(t - times[i])``, e.g. the disturbance (65)."""
+
+    times: tuple[float, ...]
+    values: tuple[float, ...]
+    initial: float = 0.0
+
+    def value(self, t: float) -> float:
+        total = self.initial
+        for time, jump in zip(self.times, self.values):
+            if t >= time:
+                total += jump
+        return total
+
+
+@dataclass(frozen=True)
+class Ramp(Signal):
+    """``initial`` until ``start``, then rising at ``slope`` per second until ``stop`` (held)."""
+
+    slope: float
+    start: float = 0.0
+    stop: float = math.inf
+    initial: float = 0.0
+
+    def value(self, t: float) -> float:
+        return self.initial + self.slope * (min(max(t, self.start), self.stop) - self.start)
+
+
+@dataclass(frozen=True)
+class Sine(Signal):
+    """``offset + amplitude sin(2 pi frequency (t - start) + phase)`` from ``start`` on."""
+
+    amplitude: float
+    frequency: float
+    phase: float = 0.0
+    offset: float = 0.0
+    start: float = 0.0
+
+    def value(self, t: float) -> float:
+        if t < self.start:
+            return self.offset + self.amplitude * math.sin(self.phase)
+        return self.offset + self.amplitude * math.sin(
+            2.0 * math.pi * self.frequency * (t - self.start) + self.phase)
+
+
+@dataclass(frozen=True)
+class Cycloid(Signal):
+    """The cycloid (66): a rest-to-rest move of ``distance`` in ``duration`` seconds, then hold.
+
+    ``x(t) = initial + distance / (2 pi) (2 pi s / duration - sin(2 pi s / duration))``,
+    ``s = t - start``. The paper's (66), ``0.25 (0.2 pi t - sin(0.2 pi t))`` for t <= 10 and
+    pi/2 after, is ``distance = pi/2, duration = 10``.
+    """
+
+    distance: float
+    duration: float
+    start: float = 0.0
+    initial: float = 0.0
+
+    def value(self, t: float) -> float:
+        s = min(max(t - self.start, 0.0), self.duration)
+        w = 2.0 * math.pi / self.duration
+        return self.initial + self.distance / (2.0 * math.pi) * (w * s - math.sin(w * s))
+
+
+@dataclass(frozen=True)
+class Table(Signal):
+    """Piecewise ``linear`` (or ``hold``: zero-order) through (time, value) points; held
+    beyond the ends."""
+
+    times: tuple[float, ...]
+    values: tuple[float, ...]
+    interpolation: str = "linear"
+
+    def value(self, t: float) -> float:
+        i = bisect.bisect_right(self.times, t)
+        if i == 0:
+            return self.values[0]
+        if i == len(self.times) or self.interpolation == "hold":
+            return self.values[i - 1]
+        t0, t1 = self.times[i - 1], self.times[i]
+        v0, v1 = self.values[i - 1], self.values[i]
+        return v0 + (v1 - v0) * (t - t0) / (t1 - t0)
+
+
+MAX_TABLE_POINTS = 1_000_000
+
+
+def _read_csv_points(s: Section, name: str) -> list[list[float]]:
+    path = Path(s.string(name))
+    if not path.is_absolute():
+        path = Path(s.file).parent / path
+    try:
+        if path.stat().st_size > 64 * 1024 * 1024:
+            raise s.error(name, f"{path}: larger than 64 MB")
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    except OSError as exc:
+        raise s.error(name, f"cannot read {path}: {exc}") from None
+    points = []
+    for lineno, row in enumerate(rows, 1):
+        try:
+            points.append([float(row[0]), float(row[1])])
+        except (ValueError, IndexError):
+            if lineno == 1:  # a header row
+                continue
+            raise s.error(name, f"{path}: row {lineno} is not two numbers: {row!r}") from None
+    return points
+
+
+def _parse_table(s: Section) -> Table:
+    if s.has("file") == s.has("points"):
+        raise s.error("points", "give exactly one of 'points' or 'file'")
+    if s.has("file"):
+        points = _read_csv_points(s, "file")
+    else:
+        raw = s.raw("points")
+        if not isinstance(raw, list):
+            raise s.error("points", "must be an array of [time, value] pairs")
+        points = []
+        for i, p in enumerate(raw):
+            if not (isinstance(p, list) and len(p) == 2):
+                raise s.error(f"points[{i}]", "must be a [time, value] pair")
+            sub = Section({"t": p[0], "v": p[1]}, s.file, s.key(f"points[{i}]"))
+            points.append([sub.number("t"), sub.number("v")])
+    if not 1 <= len(points) <= MAX_TABLE_POINTS:
+        raise s.error("points", f"needs 1 to {MAX_TABLE_POINTS} points (got {len(points)})")
+    times = [p[0] for p in points]
+    if any(b <= a for a, b in zip(times, times[1:])):
+        raise s.error("points", "times must be strictly increasing")
+    interpolation = s.string("interpolation", "linear", choices=("linear", "hold"))
+    return Table(tuple(times), tuple(p[1] for p in points), interpolation)
+
+
+def _parse_steps(s: Section) -> Steps:
+    times = s.numbers("times", min_length=1)
+    values = s.numbers("values", length=len(times))
+    return Steps(tuple(times), tuple(values), s.number("initial", 0.0))
+
+
+_PARSERS = {
+    "hold": lambda s: Hold(s.number("value", 0.0)),
+    "step": lambda s: Step(s.number("time", 0.0), s.number("initial", 0.0),
+                           s.number("final", 1.0)),
+    "steps": _parse_steps,
+    "ramp": lambda s: Ramp(s.number("slope"), s.number("start", 0.0),
+                           s.number("stop", math.inf) if s.has("stop") else math.inf,
+                           s.number("initial", 0.0)),
+    "sine": lambda s: Sine(s.number("amplitude"), s.number("frequency", gt=0.0),
+                           s.number("phase", 0.0), s.number("offset", 0.0),
+                           s.number("start", 0.0)),
+    "cycloid": lambda s: Cycloid(s.number("distance"), s.number("duration", gt=0.0),
+                                 s.number("start", 0.0), s.number("initial", 0.0)),
+    "table": _parse_table,
+}
+
+KINDS = tuple(_PARSERS)
+
+
+def parse_signal(s: Section) -> Signal:
+    """Build a signal from its table (``kind`` and that kind's keys, in the same table)."""
+    kind = s.string("kind", choices=KINDS)
+    signal = _PARSERS[kind](s)
+    s.finish()
+    return signal
