@@ -19,6 +19,7 @@ from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.errors import DriverError, ExitCode, FaultError
 
+# Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
                  "disturbance", "voltage_applied")
 
@@ -104,11 +105,14 @@ class RunResult:
 class Loop:
     """One run of the controllers of ``config`` against ``driver`` on ``clock``."""
 
-    def __init__(self, config: Config, driver: Driver, clock: Any, recorder: Any = None) -> None:
+    def __init__(self, config: Config, driver: Driver, clock: Any, recorder: Any = None,
+                 sinks: list[Any] | None = None) -> None:
         self.config = config
         self.driver = driver
         self.clock = clock
         self.recorder = recorder
+        # Other consumers of each tick's row (telemetry): ``record(row)`` must never block.
+        self.sinks = list(sinks or [])
         self.period = config.run.period
         self.joints = config.joints
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
@@ -161,6 +165,8 @@ class Loop:
         self.last_written = voltages
         if self.recorder is not None:
             self.recorder.record(row)  # record
+        for sink in self.sinks:
+            sink.record(row)  # publish
         self.ticks_done = k + 1
 
     def _check_sensor(self, j: int, position: float, velocity: float) -> None:
