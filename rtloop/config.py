@@ -144,11 +144,14 @@ class Section:
                ) -> tuple[str, Any]:
         """Read ``kind``, then let that kind parse its own table ``[<this>.<kind>]``.
 
-        The tables of the other registered kinds are allowed and left unread.
+        The tables of the other registered kinds are allowed, and validated too, so that a typo
+        there does not wait for the day someone switches kinds.
         """
         kind = self.string("kind", default if default is not None else _MISSING,
                            choices=sorted(registry))
-        self.ignore(*(k for k in registry if k != kind))
+        for other in registry:
+            if other != kind and self.has(other):
+                registry[other](self.section(other))
         return kind, registry[kind](self.section(kind))
 
     def finish(self) -> None:

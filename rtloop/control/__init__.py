@@ -39,7 +39,9 @@ CONTROLLERS: dict[str, tuple[Any, Any]] = {
 def parse_controller(s: Section, period: float) -> tuple[str, Any]:
     """Validate a ``controller`` table: its ``kind``, shared keys and its own sub-table."""
     kind = s.string("kind", choices=sorted(CONTROLLERS))
-    s.ignore(*(k for k in CONTROLLERS if k != kind))
+    for other, (parse, _) in CONTROLLERS.items():  # validate the other kinds' tables too
+        if other != kind and s.has(other):
+            parse(s, period)
     params = CONTROLLERS[kind][0](s, period)
     s.finish()
     return kind, params

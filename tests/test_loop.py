@@ -1,0 +1,207 @@
+"""The loop: the clamp, safe stops, exit codes, determinism, the run log and its export."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from runs import CONFIGS
+
+from drivers import make_driver
+from drivers.base import Driver, Sample
+from rtloop.cli import main
+from rtloop.clock import LockstepClock
+from rtloop.config import load_config
+from rtloop.errors import ExitCode
+from rtloop.loop import Loop, RunState, clamp
+from rtloop.runlog import Recorder, read_log
+
+STEP = CONFIGS / "step.toml"
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@given(any_float, st.floats(min_value=1e-3, max_value=1e3))
+def test_clamp_is_always_finite_and_within_vmax(voltage, vmax):
+    v = clamp(voltage, vmax)
+    assert math.isfinite(v) and -vmax <= v <= vmax
+    if math.isfinite(voltage) and abs(voltage) <= vmax:
+        assert v == voltage
+
+
+class ScriptedHardware(Driver):
+    """Hardware that reports whatever the test scripts (a faulty sensor, a runaway joint) and
+    keeps every voltage it is given."""
+
+    kind = "scripted"
+
+    def __init__(self, samples):
+        self.samples = list(samples)
+        self.written: list[list[float]] = []
+        self.safe_stops = 0
+        self.k = 0
+
+    def read(self) -> Sample:
+        q, qd = self.samples[min(self.k, len(self.samples) - 1)]
+        return Sample(self.k * 0.005, [q], [qd])
+
+    def write(self, voltages):
+        self.written.append(list(voltages))
+        self.k += 1
+
+    def safe_stop(self):
+        self.safe_stops += 1
+        self.written.append([0.0])
+
+
+def run_scripted(samples, *overrides, duration="0.1"):
+    config = load_config(STEP, ["run.duration=" + duration, *overrides])
+    hardware = ScriptedHardware(samples)
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    return loop, hardware, loop.run()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(any_float, any_float), min_size=1, max_size=20))
+def test_the_voltage_written_is_always_finite_and_within_vmax(samples):
+    loop, hardware, result = run_scripted(samples)
+    for voltages in hardware.written:
+        assert all(math.isfinite(v) and abs(v) <= 12.0 for v in voltages)
+    assert hardware.written[-1] == [0.0]  # every run ends in a safe stop
+    if all(math.isfinite(q) and math.isfinite(qd) for q, qd in samples):
+        assert result.exit_code in (ExitCode.OK, ExitCode.CONTROLLER)
+    else:
+        assert result.exit_code in (ExitCode.SENSOR, ExitCode.CONTROLLER)
+
+
+def test_a_nan_sensor_stops_safely_with_exit_4():
+    loop, hardware, result = run_scripted([(0.0, 0.0)] * 5 + [(float("nan"), 0.0)])
+    assert result.exit_code == ExitCode.SENSOR and "not finite" in result.message
+    assert result.ticks == 5 and hardware.written[-1] == [0.0]
+    assert loop.state is RunState.FAULT
+
+
+def test_a_position_limit_stops_safely_with_exit_5():
+    samples = [(0.1 * k, 0.0) for k in range(30)]
+    loop, hardware, result = run_scripted(samples, "joints.joint1.limits.position=1.5")
+    assert result.exit_code == ExitCode.LIMIT
+    assert result.ticks == 16  # q = 1.6 at tick 16 trips before its control
+    assert hardware.written[-1] == [0.0]
+
+
+def test_a_speed_limit_stops_safely_with_exit_5():
+    loop, hardware, result = run_scripted([(0.0, 0.0)] * 3 + [(0.0, 9.0)],
+                                          "joints.joint1.limits.speed=5")
+    assert result.exit_code == ExitCode.LIMIT and "speed" in result.message
+
+
+def test_huge_sensor_values_are_clamped_or_stop_safely():
+    loop, hardware, result = run_scripted([(1e300, -1e300)] * 3)
+    assert all(abs(v[0]) <= 12.0 for v in hardware.written)
+    assert result.exit_code in (ExitCode.OK, ExitCode.CONTROLLER)
+
+
+def test_request_stop_ends_at_a_tick_boundary_with_exit_130(tmp_path):
+    config = load_config(STEP)
+    driver = make_driver(config)
+    recorder = Recorder(tmp_path / "stop.rtlog", {"format": "rtloop-log", "columns": []})
+    loop = Loop(config, driver, LockstepClock(config.run.period))
+    recorder.header["columns"] = loop.columns
+    recorder.open()
+    loop.recorder = recorder
+    original = loop.tick
+
+    def tick(k):
+        original(k)
+        if k == 99:
+            loop.request_stop("SIGTERM")
+
+    loop.tick = tick
+    result = loop.run()
+    assert result.exit_code == ExitCode.INTERRUPTED and result.ticks == 100
+    assert "SIGTERM" in result.message and driver.last_written == [0.0]
+    log = read_log(tmp_path / "stop.rtlog")
+    assert log.data.shape[0] == 100 and not log.truncated
+    assert log.events[-1]["event"] == "interrupted"
+
+
+def test_two_runs_with_the_same_seed_give_identical_logs(run_config):
+    a = run_config("step.toml", "run.duration=5")
+    b = run_config("step.toml", "run.duration=5")
+    c = run_config("step.toml", "run.duration=5", "run.seed=2")
+    assert a.log.columns == b.log.columns
+    assert np.array_equal(a.log.data, b.log.data)
+    assert not np.array_equal(a.log.data, c.log.data)
+
+
+def test_summary_json_has_the_figures(run_config):
+    run = run_config("step.toml", "run.duration=2")
+    s = run.summary
+    assert s["ticks"] == 400 and s["clock"] == "lockstep" and s["exit_reason"] == "completed"
+    assert set(run.joint()) >= {"max_abs_error", "final_abs_error", "iae", "ise",
+                                "max_abs_error_desired", "final_abs_error_desired",
+                                "min_voltage", "max_voltage", "saturation_fraction"}
+    e = run.log.column("joint1.error")
+    assert run.joint()["max_abs_error"] == pytest.approx(np.abs(e).max())
+    assert run.joint()["iae"] == pytest.approx(np.abs(e).sum() * 0.005)
+    assert run.joint()["ise"] == pytest.approx((e**2).sum() * 0.005)
+    assert run.log.end["ticks"] == 400  # the closing record holds the summary
+
+
+def test_export_csv_round_trip(run_config, tmp_path, capsys):
+    run = run_config("step.toml", "run.duration=1")
+    log_path = tmp_path / "run0.rtlog"
+    out = tmp_path / "run.csv"
+    assert main(["export", str(log_path), "--csv", str(out)]) == 0
+    with open(out, newline="") as f:
+        rows = list(csv.reader(f))
+    header = rows[0]
+    for name in ("t", "reference", "desired", "position", "velocity", "error",
+                 "voltage_command", "disturbance", "voltage_applied", "nu", "aleph", "mu1",
+                 "mu0_1", "mu0_2"):
+        assert name == "t" or f"joint1.{name}" in header
+    values = np.array(rows[1:], dtype=float)
+    assert np.array_equal(values, run.log.data)
+
+
+def test_a_log_cut_short_reads_up_to_the_last_whole_record(run_config, tmp_path):
+    run_config("step.toml", "run.duration=1")
+    data = (tmp_path / "run0.rtlog").read_bytes()
+    full = read_log(tmp_path / "run0.rtlog")
+    cut = tmp_path / "cut.rtlog"
+    for fraction in (0.3, 0.77, 0.999):
+        cut.write_bytes(data[: int(len(data) * fraction)])
+        log = read_log(cut)
+        assert log.truncated and log.end is None
+        assert 0 < log.data.shape[0] <= full.data.shape[0]  # 0.999 cuts the closing map
+        assert np.array_equal(log.data, full.data[: log.data.shape[0]])
+
+
+def test_an_unwritable_log_directory_refuses_to_start(tmp_path, capsys):
+    blocked = tmp_path / "blocked"
+    blocked.write_text("a file, not a directory")
+    code = main(["run", str(STEP), "--log", str(blocked / "x.rtlog")])
+    assert code == ExitCode.LOG
+    assert "not starting" in capsys.readouterr().err
+
+
+def test_export_of_a_non_log_says_so(tmp_path, capsys):
+    junk = tmp_path / "junk.rtlog"
+    junk.write_bytes(os.urandom(256))
+    assert main(["export", str(junk), "--csv", str(tmp_path / "x.csv")]) == 2
+    assert "run log" in capsys.readouterr().err
+
+
+def test_cli_summary_file_and_print(tmp_path, capsys):
+    summary = tmp_path / "s.json"
+    assert main(["run", str(STEP), "--duration", "0.5", "--out", str(tmp_path),
+                 "--summary", str(summary)]) == 0
+    out = capsys.readouterr().out
+    assert "completed" in out and "joint1" in out and "log:" in out
+    assert json.loads(summary.read_text())["ticks"] == 100
+    assert len(list(tmp_path.glob("step-*.rtlog"))) == 1
