@@ -130,6 +130,27 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from rtloop import compare
+
+    cases = compare.expand_cases(args.configs, args.variant or [], args.sweep or [],
+                                 list(args.set or []))
+    for case in cases:  # validate every case before running any
+        load_config(case.config, case.overrides)
+    with tempfile.TemporaryDirectory(prefix="rtloop-compare-") as tmp:
+        directory = Path(args.keep) if args.keep else Path(tmp)
+        directory.mkdir(parents=True, exist_ok=True)
+        results = compare.run_cases(cases, directory, args.jobs, args.cluster, args.band)
+        print(compare.format_table(results, args.band))
+        if args.json:
+            Path(args.json).write_text(compare.results_json(results) + "\n")
+        if args.out:
+            print(f"figure: {compare.comparison_figure(results, args.out)}")
+    return 0 if all(r.exit_code == 0 for r in results) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -146,6 +167,24 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override any config key, e.g. --set plant.kind=arm (repeatable)")
     run.add_argument("--summary", metavar="FILE.json", help="write the JSON summary here")
     run.set_defaults(func=cmd_run)
+
+    comp = sub.add_parser("compare", help="compare configs, variants or a gain sweep")
+    comp.add_argument("configs", nargs="+", metavar="CONFIG")
+    comp.add_argument("--set", action="append", metavar="KEY=VALUE",
+                      help="override for every case (repeatable)")
+    comp.add_argument("--variant", action="append", nargs="+", metavar="NAME KEY=VALUE",
+                      help="a case: the first config with these overrides (repeatable)")
+    comp.add_argument("--sweep", action="append", metavar="KEY=V1,V2,...",
+                      help="sweep a key over values; several sweeps make a grid")
+    comp.add_argument("--jobs", type=int, help="parallel runs (default: all cores)")
+    comp.add_argument("--cluster", metavar="ADDRESS",
+                      help="run the cases on a Dask cluster (optional extra 'cluster')")
+    comp.add_argument("--band", type=float, default=0.02,
+                      help="settling band in rad (default 0.02)")
+    comp.add_argument("--out", metavar="FIG.png", help="write the comparison figure")
+    comp.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    comp.add_argument("--keep", metavar="DIR", help="keep the runs' logs in DIR")
+    comp.set_defaults(func=cmd_compare)
 
     export = sub.add_parser("export", help="export a run log")
     export.add_argument("log", help="a .rtlog file")

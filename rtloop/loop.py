@@ -117,6 +117,8 @@ class Loop:
         self.joints = config.joints
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
                             for j in config.joints]
+        # Anti-windup: controllers that want to know what the clamp cut off (else None).
+        self.saturation_feedback = [getattr(c, "saturation", None) for c in self.controllers]
         self.references = [j.reference for j in config.joints]
         self.disturbances = [j.disturbance for j in config.joints]
         self.vmax = [j.vmax for j in config.joints]
@@ -155,6 +157,8 @@ class Loop:
             requested = command + disturbance  # the disturbance enters before the saturation
             vmax = self.vmax[j]
             applied = clamp(requested, vmax)  # clamp, eq. (9)
+            if self.saturation_feedback[j] is not None:
+                self.saturation_feedback[j](requested - applied)
             voltages.append(applied)
             error = reference - q
             self.metrics[j].update(error, controller.desired - q, applied,

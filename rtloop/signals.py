@@ -26,6 +26,10 @@ class Signal:
     def value(self, t: float) -> float:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def jumps(self) -> tuple[float, ...]:
+        """Times at which the signal jumps (for settling times); none for smooth signals."""
+        return ()
+
 
 @dataclass(frozen=True)
 class Hold(Signal):
@@ -48,6 +52,9 @@ class Step(Signal):
     def value(self, t: float) -> float:
         return self.final if t >= self.time else self.initial
 
+    def jumps(self) -> tuple[float, ...]:
+        return (self.time,) if self.final != self.initial else ()
+
 
 @dataclass(frozen=True)
 class Steps(Signal):
@@ -63,6 +70,9 @@ class Steps(Signal):
             if t >= time:
                 total += jump
         return total
+
+    def jumps(self) -> tuple[float, ...]:
+        return tuple(t for t, v in zip(self.times, self.values) if v != 0.0)
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,9 @@ Every controller is pure computation (no I/O, no clock, no globals) with the sam
   the voltage command out (before the loop's disturbance and clamp);
 - ``desired``: the desired output yd of the tick just computed (its reference model's);
 - ``signal_names`` and ``signals()``: every internal signal of that tick, for the run log;
-- ``reset()``: back to the state before the first tick.
+- ``reset()``: back to the state before the first tick;
+- optionally ``saturation(excess)``: told after the loop's clamp how many volts it cut off this
+  tick's request (0 when none), for anti-windup.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 from rtloop.config import Section
-from rtloop.control import inner_loop, rac
+from rtloop.control import inner_loop, pid, rac
 
 
 class Controller(Protocol):
@@ -33,6 +35,8 @@ class Controller(Protocol):
 CONTROLLERS: dict[str, tuple[Any, Any]] = {
     "rac": (rac.parse, rac.RobustAdaptiveController),
     "without_rac": (inner_loop.parse, inner_loop.InnerLoopController),
+    "pid": (pid.parse_pid, pid.PidController),
+    "pd_gravity": (pid.parse_pd_gravity, pid.PidController),
 }
 
 

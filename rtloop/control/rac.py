@@ -19,6 +19,13 @@ Per tick, with measured ``x = [q, q']`` and reference nu_d:
 - eq. (50): ``nu = nu_d + aleph``; eq. (13): ``V = -K x + K0 nu``.
 
 The integrals are rectangle sums that include the current tick: ``I_k = I_{k-1} + T x_k``.
+
+Saturation (an option beyond the paper; ``saturation = "paper"`` is the default and the paper's
+law): the aleph integrator of (21) keeps integrating while the voltage is saturated, which winds
+it up and overshoots after a saturated step. ``"back_calculation"`` feeds the clamp's excess s
+(requested minus applied volts, told by the loop) back into the chain,
+``aleph^(p) = Lambda + sum_j b_j aleph^(p-j) - k_aw s / K0`` (s / K0 is the excess in units of
+nu); ``"freeze"`` holds aleph and the adaptation integrals on every saturated tick.
 Everything the controller carries is an attribute, reset by :meth:`reset`; it does no I/O and
 reads no clock. The per-tick path is plain Python floats.
 """
@@ -84,6 +91,9 @@ def aleph_chain_matrices(b: list[float], period: float) -> tuple[np.ndarray, np.
     return discretise_zoh(a, bvec, period)
 
 
+SATURATION_MODES = ("paper", "back_calculation", "freeze")
+
+
 @dataclass(frozen=True)
 class RacParams:
     """Validated parameters of one joint's RAC (the config's ``controller`` table)."""
@@ -98,6 +108,8 @@ class RacParams:
     mu0_proportional: tuple[float, float]
     mu0_integral: tuple[float, float]
     derivative_cutoff_hz: float
+    saturation: str = "paper"
+    antiwindup_gain: float = 0.0
 
     @property
     def order(self) -> int:
@@ -136,6 +148,8 @@ def parse(s: Section, period: float) -> RacParams:
         mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, ge=0.0)),
         mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, ge=0.0)),
         derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
+        saturation=r.string("saturation", "paper", choices=SATURATION_MODES),
+        antiwindup_gain=r.number("antiwindup_gain", 20.0, ge=0.0),
     )
     r.finish()
     return params
@@ -186,6 +200,8 @@ class RobustAdaptiveController:
         self.desired = 0.0
         self.desired_velocity = 0.0
         self.voltage = 0.0
+        self.saturation_excess = 0.0
+        self._held = ([0.0] * p, [0.0] * p, [0.0, 0.0])
 
     def step(self, reference: float, position: float, velocity: float) -> float:
         """One tick: measured q, q' and nu_d in, the voltage command V of (13) out."""
@@ -242,10 +258,30 @@ class RobustAdaptiveController:
 
         # Advance the states held over the period: aleph chain (21) and the reference model.
         state = self.aleph_state
+        if prm.saturation == "freeze":
+            self._held = (state, list(self.mu_integrals), list(self.mu0_integrals))
         self.aleph_state = [sum(a * s for a, s in zip(row, state)) + bk * lam
                             for row, bk in zip(self._aleph_a, self._aleph_b)]
         model.advance(reference)
         return self.voltage
+
+    def saturation(self, excess: float) -> None:
+        """The loop's clamp cut ``excess`` volts off this tick's request (0 when it did not).
+
+        The paper's law ignores it; the saturation-aware modes act on the states just advanced.
+        """
+        self.saturation_excess = excess
+        mode = self.params.saturation
+        if mode == "paper" or excess == 0.0:
+            return
+        if mode == "back_calculation":
+            correction = -self.params.antiwindup_gain * excess / self.gains.k0
+            self.aleph_state = [s + bk * correction
+                                for s, bk in zip(self.aleph_state, self._aleph_b)]
+        else:  # freeze: aleph and the adaptation integrals keep their values of this tick
+            aleph_state, mu_integrals, mu0_integrals = self._held
+            self.aleph_state = aleph_state
+            self.mu_integrals, self.mu0_integrals = mu_integrals, mu0_integrals
 
     def signals(self) -> tuple[float, ...]:
         """The values of :attr:`signal_names` at the last tick."""

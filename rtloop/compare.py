@@ -1,0 +1,280 @@
+"""``rtloop compare``: several controllers, gains or plants on the same scenario, as numbers.
+
+Each case is a config plus ``--set`` overrides. Cases run as real ``rtloop run`` processes in
+lockstep (so a sweep uses every core, and nothing but files crosses between processes: the JSON
+summary and the msgpack run log, never pickle), then the logs are read back and measured:
+
+- IAE, ISE and max |error| against the reference nu_d;
+- overshoot after each reference jump (beyond the new reference, in its direction);
+- settling time after each jump of the reference or the disturbance: the time until |error|
+  stays within ``band`` up to the next jump (``None`` if it never does);
+- time in saturation (the clamp cut the request) and the energy ``sum V^2 dt`` of the applied
+  voltage.
+
+Forms: ``rtloop compare A.toml B.toml`` (configs side by side), ``--variant NAME KEY=VALUE ...``
+(the first config with overrides), ``--sweep KEY=V1,V2,...`` (the grid of every sweep, on the
+first config and every variant), ``--cluster ADDRESS`` (the same grid on a Dask cluster).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import itertools
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtloop.config import Config, parse_config
+from rtloop.errors import ConfigError
+from rtloop.runlog import RunLog, read_log
+
+
+@dataclass
+class Case:
+    """One run to compare: a label, a config file and its overrides."""
+
+    label: str
+    config: str
+    overrides: list[str] = field(default_factory=list)
+
+
+@dataclass
+class CaseResult:
+    case: Case
+    exit_code: int
+    message: str
+    log: RunLog | None
+    config: Config | None
+    metrics: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def split_values(text: str) -> list[str]:
+    """Split ``v1,v2,...`` on the commas outside brackets and quotes (``[64,16],[80,18]``)."""
+    values, depth, quote, current = [], 0, "", []
+    for ch in text:
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            values.append("".join(current).strip())
+            current = []
+            continue
+        current.append(ch)
+    values.append("".join(current).strip())
+    return [v for v in values if v]
+
+
+def expand_cases(configs: list[str], variants: list[list[str]], sweeps: list[str],
+                 common: list[str]) -> list[Case]:
+    """The cases of a comparison: every config, every variant, times the sweep grid."""
+    if not configs:
+        raise ConfigError("rtloop compare", "CONFIG", "give at least one config")
+    base = [Case(Path(c).stem, c, list(common)) for c in configs]
+    for variant in variants:
+        if len(variant) < 2:
+            raise ConfigError("rtloop compare", "--variant", "needs NAME KEY=VALUE [KEY=VALUE...]")
+        base.append(Case(variant[0], configs[0], list(common) + variant[1:]))
+    if not sweeps:
+        return base
+    axes = []
+    for sweep in sweeps:
+        key, sep, values = sweep.partition("=")
+        if not sep or not split_values(values):
+            raise ConfigError("rtloop compare", "--sweep", f"{sweep!r}: use KEY=V1,V2,...")
+        axes.append([(key.strip(), v) for v in split_values(values)])
+    cases = []
+    for case in base:
+        for point in itertools.product(*axes):
+            label = case.label + " " + " ".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in point)
+            cases.append(Case(label, case.config,
+                              case.overrides + [f"{k}={v}" for k, v in point]))
+    return cases
+
+
+def run_command(case: Case, log: Path, summary: Path) -> list[str]:
+    command = [sys.executable, "-m", "rtloop.cli", "run", case.config, "--clock", "lockstep",
+               "--log", str(log), "--summary", str(summary)]
+    for o in case.overrides:
+        command += ["--set", o]
+    return command
+
+
+def run_case(case: Case, directory: Path, index: int) -> tuple[int, str, Path]:
+    """Run one case as ``rtloop run``; returns (exit code, last stderr line, log path)."""
+    log, summary = directory / f"case{index}.rtlog", directory / f"case{index}.json"
+    proc = subprocess.run(run_command(case, log, summary), capture_output=True, text=True)
+    message = (proc.stderr.strip().splitlines() or [""])[-1]
+    return proc.returncode, message, log
+
+
+def run_cases(cases: list[Case], directory: Path, jobs: int | None = None,
+              cluster: str | None = None, band: float = 0.02) -> list[CaseResult]:
+    """Run every case (a local pool of processes, or a Dask cluster) and measure the logs."""
+    if cluster:
+        outcomes = _run_on_cluster(cases, directory, cluster)
+    else:
+        workers = jobs or os.cpu_count() or 1
+        with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+            outcomes = list(pool.map(lambda ic: run_case(ic[1], directory, ic[0]),
+                                     enumerate(cases)))
+    return [measure(case, code, message, log, band) for case, (code, message, log)
+            in zip(cases, outcomes)]
+
+
+def _run_on_cluster(cases: list[Case], directory: Path, address: str
+                    ) -> list[tuple[int, str, Path]]:
+    """The same runs on the workers of a Dask cluster; each returns its log's bytes."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ConfigError("rtloop compare", "--cluster",
+                          "needs the optional extra: pip install 'rtloop[cluster]'") from None
+    with Client(address) as client:
+        futures = [client.submit(_remote_run, case.config, case.overrides, pure=False)
+                   for case in cases]
+        results = client.gather(futures)
+    outcomes = []
+    for index, (code, message, data) in enumerate(results):
+        log = directory / f"case{index}.rtlog"
+        log.write_bytes(data)
+        outcomes.append((code, message, log))
+    return outcomes
+
+
+def _remote_run(config: str, overrides: list[str]) -> tuple[int, str, bytes]:
+    """On a cluster worker: run the case in a scratch directory, return the log's bytes."""
+    with tempfile.TemporaryDirectory() as tmp:
+        code, message, log = run_case(Case("", config, overrides), Path(tmp), 0)
+        return code, message, log.read_bytes() if log.exists() else b""
+
+
+def measure(case: Case, code: int, message: str, log_path: Path,
+            band: float = 0.02) -> CaseResult:
+    if not log_path.exists() or log_path.stat().st_size == 0:
+        return CaseResult(case, code, message or "no run log", None, None)
+    log = read_log(log_path)
+    config = parse_config(log.header["config"], log.header.get("config_file", case.config))
+    result = CaseResult(case, code, message, log, config)
+    result.metrics = {j.name: joint_metrics(log, config, j.name, band) for j in config.joints}
+    return result
+
+
+def joint_metrics(log: RunLog, config: Config, joint: str, band: float = 0.02
+                  ) -> dict[str, Any]:
+    """The figures of one joint of one run (see the module docstring)."""
+    settings = next(j for j in config.joints if j.name == joint)
+    dt = config.run.period
+    t = log.column("t")
+    reference = log.column(f"{joint}.reference")
+    position = log.column(f"{joint}.position")
+    error = log.column(f"{joint}.error")
+    applied = log.column(f"{joint}.voltage_applied")
+    requested = log.column(f"{joint}.voltage_command") + log.column(f"{joint}.disturbance")
+    end = t[-1] + dt if len(t) else 0.0
+    jumps = sorted(set(settings.reference.jumps()) | set(settings.disturbance.jumps()))
+    edges = [j for j in jumps if j < end] + [end]
+    settling, overshoot = [], []
+    for start, stop in zip(edges, edges[1:]):
+        window = (t >= start) & (t < stop)
+        outside = np.flatnonzero(np.abs(error[window]) > band)
+        if not outside.size:
+            settling.append(0.0)
+        elif outside[-1] == window.sum() - 1:
+            settling.append(None)  # still outside the band when the next jump comes
+        else:
+            settling.append(float(t[window][outside[-1] + 1] - start))
+        if start in settings.reference.jumps():
+            before = settings.reference.value(start - dt)
+            direction = np.sign(settings.reference.value(start) - before)
+            overshoot.append(float(max(0.0, np.max(direction * (position[window]
+                                                               - reference[window])))))
+    return {
+        "iae": float(np.abs(error).sum() * dt),
+        "ise": float((error**2).sum() * dt),
+        "max_abs_error": float(np.abs(error).max()) if len(error) else 0.0,
+        "overshoot": max(overshoot) if overshoot else 0.0,
+        "jumps": [float(j) for j in edges[:-1]],
+        "settling_times": settling,
+        "time_in_saturation": float(np.count_nonzero(np.abs(requested) > settings.vmax) * dt),
+        "energy": float((applied**2).sum() * dt),
+    }
+
+
+def format_table(results: list[CaseResult], band: float = 0.02) -> str:
+    """A plain-text table, one row per case and joint."""
+    w = max([4] + [len(r.case.label) for r in results])
+    head = (f"{'case':{w}s} {'joint':8s} {'IAE':>8s} {'ISE':>8s} {'max|e|':>7s} {'oversh':>7s} "
+            f"{'t_sat':>6s} {'energy':>8s}  settling after each jump (s, band {band:g} rad)")
+    lines = [head, "-" * len(head)]
+    for r in results:
+        if r.log is None or r.exit_code != 0:
+            lines.append(f"{r.case.label:{w}s} failed (exit {r.exit_code}): {r.message}")
+            if r.log is None:
+                continue
+        for joint, m in r.metrics.items():
+            settle = " ".join(f"{j:g}:{'-' if s is None else f'{s:.2f}'}"
+                              for j, s in zip(m["jumps"], m["settling_times"]))
+            lines.append(f"{r.case.label:{w}s} {joint[:8]:8s} {m['iae']:8.4f} "
+                         f"{m['ise']:8.4f} {m['max_abs_error']:7.4f} {m['overshoot']:7.4f} "
+                         f"{m['time_in_saturation']:6.2f} {m['energy']:8.1f}  {settle}")
+    return "\n".join(lines)
+
+
+def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
+    """One PNG: per joint, position against the reference, the error, the applied voltage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [r for r in results if r.log is not None]
+    joints = [j.name for j in shown[0].config.joints] if shown else []
+    fig, axes = plt.subplots(3, max(len(joints), 1), figsize=(7 * max(len(joints), 1), 9),
+                             sharex=True, squeeze=False)
+    for col, joint in enumerate(joints):
+        top, mid, bottom = axes[0][col], axes[1][col], axes[2][col]
+        first = shown[0].log
+        top.plot(first.column("t"), first.column(f"{joint}.reference"), "k--", lw=1,
+                 label="reference")
+        for r in shown:
+            t = r.log.column("t")
+            top.plot(t, r.log.column(f"{joint}.position"), lw=1, label=r.case.label)
+            mid.plot(t, r.log.column(f"{joint}.error"), lw=1, label=r.case.label)
+            bottom.plot(t, r.log.column(f"{joint}.voltage_applied"), lw=1, label=r.case.label)
+        vmax = next(j.vmax for j in shown[0].config.joints if j.name == joint)
+        for v in (vmax, -vmax):
+            bottom.axhline(v, color="r", ls=":", lw=1)
+        top.set_title(f"{joint}: response")
+        top.set_ylabel("position (rad)")
+        mid.set_title(f"{joint}: tracking error")
+        mid.set_ylabel("error (rad)")
+        bottom.set_title(f"{joint}: applied voltage")
+        bottom.set_ylabel("V")
+        bottom.set_xlabel("t (s)")
+        top.legend(fontsize=8)
+        for ax in (top, mid, bottom):
+            ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def results_json(results: list[CaseResult]) -> str:
+    return json.dumps([{"label": r.case.label, "config": r.case.config,
+                        "overrides": r.case.overrides, "exit_code": r.exit_code,
+                        "message": r.message, "joints": r.metrics} for r in results], indent=2)

@@ -1,0 +1,118 @@
+"""Baselines behind the controller interface: PID with anti-windup, PD with gravity compensation.
+
+What an engineer would use instead of the RAC, tuned on the same plant. With ``e = nu_d - q``:
+
+    V = kp e + I + D + g(q),   D = -kd q'_f,   g(q) = gravity_voltage cos(q)
+
+- ``q'_f``: the joint velocity, from the tacho (``derivative = "tacho"``) or from a filtered
+  derivative of the measured position (``"filtered"``, cut-off ``derivative_cutoff_hz``); on the
+  measurement, not on the error, so a reference step gives no derivative kick.
+- ``I``: ``I += T ki e`` with anti-windup (``antiwindup``):
+  ``"back_calculation"``: ``I += T (ki e - kt s)`` where s is the saturation excess (requested
+  minus applied voltage, told by the loop after its clamp; the tracking gain ``kt``, in 1/s,
+  defaults to ``ki / kp``: a tracking time constant equal to the integral time, the usual rule);
+  ``"conditional"``: no integration on a tick where the output is saturated and the error pushes
+  further into the saturation; ``"none"``: the plain integrator that winds up.
+- ``pd_gravity``: the same law with ``ki = 0`` and a gravity model (``gravity_voltage`` is
+  required): the textbook PD plus gravity compensation of robot arms.
+
+The loop reports the saturation through :meth:`PidController.saturation` after each clamp.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rtloop.config import Section
+from rtloop.control.derivative import FilteredDerivative
+
+ANTIWINDUP = ("back_calculation", "conditional", "none")
+
+
+@dataclass(frozen=True)
+class PidParams:
+    kp: float
+    ki: float
+    kd: float
+    antiwindup: str
+    tracking_gain: float
+    derivative: str
+    derivative_cutoff_hz: float
+    gravity_voltage: float
+
+
+def _parse(s: Section, period: float, kind: str) -> PidParams:
+    t = s.section(kind)
+    kp = t.number("kp", gt=0.0)
+    ki = 0.0 if kind == "pd_gravity" else t.number("ki", 0.0, ge=0.0)
+    kd = t.number("kd", 0.0, ge=0.0)
+    params = PidParams(
+        kp=kp, ki=ki, kd=kd,
+        antiwindup="none" if kind == "pd_gravity" else
+        t.string("antiwindup", "back_calculation", choices=ANTIWINDUP),
+        tracking_gain=0.0 if kind == "pd_gravity" else
+        t.number("tracking_gain", ki / kp, ge=0.0),
+        derivative=t.string("derivative", "tacho", choices=("tacho", "filtered")),
+        derivative_cutoff_hz=t.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=0.5 / period),
+        gravity_voltage=t.number("gravity_voltage") if kind == "pd_gravity" else
+        t.number("gravity_voltage", 0.0),
+    )
+    t.finish()
+    return params
+
+
+def parse_pid(s: Section, period: float) -> PidParams:
+    return _parse(s, period, "pid")
+
+
+def parse_pd_gravity(s: Section, period: float) -> PidParams:
+    return _parse(s, period, "pd_gravity")
+
+
+class PidController:
+    """PID / PD + gravity, see the module docstring. ``desired`` is the reference itself."""
+
+    kind = "pid"
+    signal_names = ("proportional", "integral", "derivative", "gravity", "saturation_excess")
+
+    def __init__(self, params: PidParams, period: float) -> None:
+        self.params = params
+        self.period = period
+        self._velocity = FilteredDerivative(params.derivative_cutoff_hz, period)
+        self.reset()
+
+    def reset(self) -> None:
+        self._velocity.reset()
+        self.integral = 0.0
+        self._last_increment = 0.0
+        self.desired = 0.0
+        self.error = self.proportional = self.derivative = self.gravity = 0.0
+        self.excess = 0.0
+        self.voltage = 0.0
+
+    def step(self, reference: float, position: float, velocity: float) -> float:
+        p, dt = self.params, self.period
+        self.desired = reference
+        self.error = e = reference - position
+        if p.derivative == "filtered":
+            velocity = self._velocity.update(position)
+        self.proportional = p.kp * e
+        self.derivative = -p.kd * velocity
+        self.gravity = p.gravity_voltage * math.cos(position) if p.gravity_voltage else 0.0
+        self.voltage = self.proportional + self.integral + self.derivative + self.gravity
+        self._last_increment = dt * p.ki * e
+        self.integral += self._last_increment
+        return self.voltage
+
+    def saturation(self, excess: float) -> None:
+        """The loop's clamp cut ``excess`` volts off this tick's request (0 when it did not)."""
+        self.excess = excess
+        p = self.params
+        if p.antiwindup == "back_calculation":
+            self.integral -= self.period * p.tracking_gain * excess
+        elif p.antiwindup == "conditional" and excess * self.error > 0.0:
+            self.integral -= self._last_increment  # saturated and pushing further: hold I
+
+    def signals(self) -> tuple[float, ...]:
+        return (self.proportional, self.integral, self.derivative, self.gravity, self.excess)
