@@ -142,7 +142,8 @@ def _run_on_cluster(cases: list[Case], directory: Path, address: str
         raise ConfigError("rtloop compare", "--cluster",
                           "needs the optional extra: pip install 'rtloop[cluster]'") from None
     with Client(address) as client:
-        futures = [client.submit(_remote_run, case.config, case.overrides, pure=False)
+        futures = [client.submit(_remote_run, Path(case.config).name,
+                                 Path(case.config).read_text(), case.overrides, pure=False)
                    for case in cases]
         results = client.gather(futures)
     outcomes = []
@@ -153,10 +154,17 @@ def _run_on_cluster(cases: list[Case], directory: Path, address: str
     return outcomes
 
 
-def _remote_run(config: str, overrides: list[str]) -> tuple[int, str, bytes]:
-    """On a cluster worker: run the case in a scratch directory, return the log's bytes."""
+def _remote_run(name: str, text: str, overrides: list[str]) -> tuple[int, str, bytes]:
+    """On a cluster worker: write the config's text to a scratch directory, run the case
+    there, return the log's bytes (the worker needs rtloop installed, not our files).
+
+    Dask moves this function and its plain arguments with its own serialisation (pickle-based,
+    between the nodes of the user's own cluster); rtloop's data stays msgpack and JSON.
+    """
     with tempfile.TemporaryDirectory() as tmp:
-        code, message, log = run_case(Case("", config, overrides), Path(tmp), 0)
+        config = Path(tmp) / name
+        config.write_text(text)
+        code, message, log = run_case(Case("", str(config), overrides), Path(tmp), 0)
         return code, message, log.read_bytes() if log.exists() else b""
 
 
