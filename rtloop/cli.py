@@ -15,10 +15,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import msgpack
-import numpy as np
-import scipy
-
 import rtloop
 from rtloop.config import Config, load_config
 from rtloop.errors import ConfigError, ExitCode
@@ -36,6 +32,10 @@ def _log_path(config: Config, out: str | None, log: str | None) -> Path:
 
 
 def _header(config: Config, columns: list[str]) -> dict[str, Any]:
+    import msgpack
+    import numpy as np
+    import scipy
+
     from rtloop.runlog import FORMAT, VERSION
 
     return {
@@ -93,6 +93,22 @@ def cmd_run(args: argparse.Namespace) -> int:
             return ExitCode.LOG
         loop.recorder = recorder
 
+    channel = None
+    if args.control or config.control.enabled:
+        from rtloop.control_channel import ControlChannel
+
+        endpoint = args.control if isinstance(args.control, str) else config.control.endpoint
+        channel = ControlChannel(loop, endpoint)
+        try:
+            channel.start()
+        except Exception as exc:  # zmq.ZMQError: address in use, bad endpoint
+            print(f"rtloop: cannot open the control channel on {endpoint}: {exc}; "
+                  "not starting", file=sys.stderr)
+            if loop.recorder is not None:
+                loop.recorder.close({"exit_reason": "not started"})
+            return ExitCode.CONFIG
+        print(f"control channel: {channel.endpoint}", flush=True)
+
     def on_signal(signum: int, _frame: Any) -> None:
         loop.request_stop(signal.Signals(signum).name)
 
@@ -103,6 +119,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        if channel is not None:
+            channel.close()
     if args.summary:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2) + "\n")
     _print_summary(result.summary, log_path)
@@ -151,6 +169,28 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0 if all(r.exit_code == 0 for r in results) else 1
 
 
+def cmd_control(args: argparse.Namespace) -> int:
+    """``rtloop get KEY`` / ``set KEY VALUE`` / ``stop`` / ``status``: one request, one reply."""
+    from rtloop.control_channel import request
+
+    message: dict[str, Any] = {"op": args.command}
+    if args.command in ("get", "set"):
+        message["key"] = args.key
+    if args.command == "set":
+        message["value"] = args.value
+    try:
+        reply = request(args.endpoint, message, args.timeout)
+    except TimeoutError as exc:
+        print(f"rtloop: {exc}", file=sys.stderr)
+        return ExitCode.DRIVER
+    if not reply.get("ok"):
+        print(f"rtloop: refused: {reply.get('error')}", file=sys.stderr)
+        return ExitCode.CONFIG
+    value = reply.get("value")
+    print(json.dumps(value) if not isinstance(value, str) else value)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -166,7 +206,24 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override any config key, e.g. --set plant.kind=arm (repeatable)")
     run.add_argument("--summary", metavar="FILE.json", help="write the JSON summary here")
+    run.add_argument("--control", nargs="?", const=True, metavar="ENDPOINT",
+                     help="open the run-time tuning channel (default tcp://127.0.0.1:9873)")
     run.set_defaults(func=cmd_run)
+
+    from rtloop.control_channel import DEFAULT_ENDPOINT
+
+    for name, text in (("get", "read a parameter or live signal of a running loop"),
+                       ("set", "change a parameter or the reference of a running loop"),
+                       ("stop", "stop a running loop (safe stop)"),
+                       ("status", "tick, time and state of a running loop")):
+        c = sub.add_parser(name, help=text)
+        if name in ("get", "set"):
+            c.add_argument("key", help="e.g. joints.joint1.controller.rac.mu_integral")
+        if name == "set":
+            c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
+        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
+        c.add_argument("--timeout", type=int, default=2000, help="ms (default 2000)")
+        c.set_defaults(func=cmd_control)
 
     comp = sub.add_parser("compare", help="compare configs, variants or a gain sweep")
     comp.add_argument("configs", nargs="+", metavar="CONFIG")

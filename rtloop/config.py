@@ -265,6 +265,22 @@ class Config:
     driver_kind: str
     driver: Any
     joints: list[JointSettings] = field(default_factory=list)
+    control: ControlSettings | None = None
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """``[control]``: the run-time tuning channel (rtloop/control_channel.py)."""
+
+    enabled: bool = False
+    endpoint: str = "tcp://127.0.0.1:9873"
+
+
+def _parse_control(s: Section) -> ControlSettings:
+    d = ControlSettings()
+    control = ControlSettings(s.boolean("enabled", d.enabled), s.string("endpoint", d.endpoint))
+    s.finish()
+    return control
 
 
 CLOCKS = ("lockstep", "realtime")
@@ -286,7 +302,8 @@ def _parse_run(s: Section) -> RunSettings:
     return run
 
 
-def _parse_joint(name: str, s: Section, period: float) -> JointSettings:
+def parse_joint(name: str, s: Section, period: float) -> JointSettings:
+    """Validate one ``[joints.<name>]`` table (also used for run-time changes)."""
     from rtloop import control, signals
 
     vmax = s.number("vmax", 12.0, gt=0.0, le=1000.0)
@@ -325,15 +342,17 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_section.finish()
 
     joints_section = top.section("joints", required=True)
-    joints = [_parse_joint(name, js, run.period) for name, js in joints_section.tables()]
+    joints = [parse_joint(name, js, run.period) for name, js in joints_section.tables()]
     if not joints:
         raise joints_section.error("", "needs at least one [joints.<name>] table")
     dof = plant.dof
     if len(joints) != dof:
         raise ConfigError(file, "joints", f"the {plant_kind} plant has {dof} joint(s), "
                                           f"the config names {len(joints)}")
+    control = _parse_control(top.section("control"))
     top.finish()
-    return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints)
+    return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
+                  control)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:

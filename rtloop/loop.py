@@ -9,6 +9,7 @@ fault, latched), with every way out of ``running`` writing zero volts through th
 
 from __future__ import annotations
 
+import collections
 import enum
 import time
 from dataclasses import dataclass, field
@@ -117,8 +118,12 @@ class Loop:
         self.joints = config.joints
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
                             for j in config.joints]
+        self.controller_settings = [j.controller for j in config.joints]
         # Anti-windup: controllers that want to know what the clamp cut off (else None).
         self.saturation_feedback = [getattr(c, "saturation", None) for c in self.controllers]
+        # Run-time changes, appended by the control channel's thread, taken at a tick boundary.
+        self.changes: collections.deque = collections.deque()
+        self.last_row: list[float] | None = None
         self.references = [j.reference for j in config.joints]
         self.disturbances = [j.disturbance for j in config.joints]
         self.vmax = [j.vmax for j in config.joints]
@@ -139,6 +144,8 @@ class Loop:
 
     def tick(self, k: int) -> None:
         """One tick: read -> control -> disturbance -> clamp -> write -> record."""
+        if self.changes:
+            self._apply_changes(k)
         t = k * self.period
         sample = self.driver.read()  # read
         positions, velocities = sample.positions, sample.velocities
@@ -171,7 +178,25 @@ class Loop:
             self.recorder.record(row)  # record
         for sink in self.sinks:
             sink.record(row)  # publish
+        self.last_row = row
         self.ticks_done = k + 1
+
+    def _apply_changes(self, k: int) -> None:
+        """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
+        while self.changes:
+            change = self.changes.popleft()
+            j = change["joint"]
+            if change["controller"] is not None:
+                change["controller"].adopt_state(self.controllers[j])
+                self.controllers[j] = change["controller"]
+                self.saturation_feedback[j] = getattr(change["controller"], "saturation", None)
+                self.controller_settings[j] = change["controller_settings"]
+            self.references[j] = change["reference"]
+            self.disturbances[j] = change["disturbance"]
+            self.vmax[j] = change["vmax"]
+            if self.recorder is not None:
+                self.recorder.event("set", tick=k, t=k * self.period, key=change["key"],
+                                    value=change["value"])
 
     def _check_sensor(self, j: int, position: float, velocity: float) -> None:
         joint = self.joints[j]

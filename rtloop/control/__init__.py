@@ -7,6 +7,8 @@ Every controller is pure computation (no I/O, no clock, no globals) with the sam
 - ``desired``: the desired output yd of the tick just computed (its reference model's);
 - ``signal_names`` and ``signals()``: every internal signal of that tick, for the run log;
 - ``reset()``: back to the state before the first tick;
+- ``adopt_state(old)``: take over the state of ``old`` (same kind), so a run can go on with
+  new parameters built off the loop thread;
 - optionally ``saturation(excess)``: told after the loop's clamp how many volts it cut off this
   tick's request (0 when none), for anti-windup.
 """
@@ -25,6 +27,8 @@ class Controller(Protocol):
     desired: float
 
     def reset(self) -> None: ...
+
+    def adopt_state(self, old: Controller) -> None: ...
 
     def step(self, reference: float, position: float, velocity: float) -> float: ...
 

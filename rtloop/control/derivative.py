@@ -29,6 +29,10 @@ class FilteredDerivative:
         self._previous = 0.0
         self._primed = False
 
+    def adopt(self, other: FilteredDerivative) -> None:
+        """Continue from ``other``'s state (e.g. after a change of cut-off)."""
+        self.output, self._previous, self._primed = other.output, other._previous, other._primed
+
     def update(self, value: float) -> float:
         if not self._primed:
             self._previous, self._primed = value, True

@@ -44,6 +44,9 @@ class InnerLoopController:
         self.xi = self.xi_dot = 0.0
         self.nu = self.voltage = 0.0
 
+    def adopt_state(self, old: InnerLoopController) -> None:
+        self.reference_model.adopt(old.reference_model)
+
     def step(self, reference: float, position: float, velocity: float) -> float:
         model = self.reference_model
         if not model.started:

@@ -91,6 +91,11 @@ class PidController:
         self.excess = 0.0
         self.voltage = 0.0
 
+    def adopt_state(self, old: PidController) -> None:
+        """Take over ``old``'s integral and derivative filter (a bumpless gain change of I)."""
+        self.integral = old.integral
+        self._velocity.adopt(old._velocity)
+
     def step(self, reference: float, position: float, velocity: float) -> float:
         p, dt = self.params, self.period
         self.desired = reference

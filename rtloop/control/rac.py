@@ -203,6 +203,15 @@ class RobustAdaptiveController:
         self.saturation_excess = 0.0
         self._held = ([0.0] * p, [0.0] * p, [0.0, 0.0])
 
+    def adopt_state(self, old: RobustAdaptiveController) -> None:
+        """Take over ``old``'s state, so a run goes on with this one's parameters (same p)."""
+        self.reference_model.adopt(old.reference_model)
+        for mine, theirs in zip(self._derivatives, old._derivatives):
+            mine.adopt(theirs)
+        self.aleph_state = list(old.aleph_state)
+        self.mu_integrals = list(old.mu_integrals)
+        self.mu0_integrals = list(old.mu0_integrals)
+
     def step(self, reference: float, position: float, velocity: float) -> float:
         """One tick: measured q, q' and nu_d in, the voltage command V of (13) out."""
         prm, p, dt = self.params, self.p, self.period

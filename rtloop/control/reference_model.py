@@ -72,6 +72,10 @@ class ReferenceModel:
         self.velocity = 0.0  # yd'
         self.started = False
 
+    def adopt(self, other: ReferenceModel) -> None:
+        """Continue from ``other``'s state (new gains, same trajectory so far)."""
+        self.position, self.velocity, self.started = other.position, other.velocity, other.started
+
     def start(self, position: float, velocity: float) -> None:
         """Remark 3.2: start at the measured state, so that z_m(0) = 0 (48)."""
         self.position, self.velocity, self.started = position, velocity, True

@@ -1,0 +1,152 @@
+"""Run-time tuning: changes through the control channel show in the next tick and the log."""
+
+from __future__ import annotations
+
+import msgpack
+import pytest
+import zmq
+from runs import CONFIGS
+
+from drivers import make_driver
+from rtloop.clock import LockstepClock
+from rtloop.config import load_config
+from rtloop.control_channel import ControlChannel, is_local, request
+from rtloop.loop import Loop
+from rtloop.runlog import Recorder, read_log
+
+
+@pytest.fixture
+def tuned(tmp_path):
+    """A loop ticked by hand, its recorder and a control channel on an ipc socket."""
+    config = load_config(CONFIGS / "step.toml")
+    loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
+    loop.recorder = Recorder(tmp_path / "tuned.rtlog",
+                             {"format": "rtloop-log", "columns": loop.columns})
+    loop.recorder.open()
+    channel = ControlChannel(loop, f"ipc://{tmp_path}/control")
+    channel.start()
+    loop.driver.open()
+    yield loop, channel, tmp_path / "tuned.rtlog"
+    channel.close()
+    loop.recorder.close({})
+
+
+def column(loop, name):
+    return loop.last_row[loop.columns.index(name)]
+
+
+def test_a_gain_set_during_a_run_shows_in_the_next_tick_and_the_log(tuned):
+    loop, channel, log_path = tuned
+    for k in range(100):
+        loop.tick(k)
+    reply = request(channel.endpoint, {"op": "set", "key": "joints.joint1.controller.K",
+                                       "value": "[80.0, 18.0]"})
+    assert reply == {"ok": True, "value": [80.0, 18.0]}
+    assert loop.controllers[0].gains.k1 == 64.0  # not yet: it waits for a tick boundary
+    loop.tick(100)
+    assert loop.controllers[0].gains.k1 == 80.0 and loop.controllers[0].gains.k0 == 80.0
+    q, qd, nu = (column(loop, f"joint1.{n}") for n in ("position", "velocity", "nu"))
+    assert column(loop, "joint1.voltage_command") == pytest.approx(-80 * q - 18 * qd + 80 * nu)
+    loop.recorder.close({})
+    log = read_log(log_path)
+    assert log.events == [{"event": "set", "tick": 100, "t": 0.5,
+                           "key": "joints.joint1.controller.K", "value": [80.0, 18.0]}]
+
+
+def test_the_state_carries_over_a_change(tuned):
+    loop, channel, _ = tuned
+    for k in range(300):
+        loop.tick(k)
+    before = loop.controllers[0]
+    aleph, integrals = list(before.aleph_state), list(before.mu_integrals)
+    request(channel.endpoint, {"op": "set", "key": "joints.joint1.controller.rac.mu_integral",
+                               "value": "[0.5]"})
+    loop._apply_changes(300)
+    after = loop.controllers[0]
+    assert after is not before and after.params.mu_integral == (0.5,)
+    assert after.aleph_state == aleph and after.mu_integrals == integrals
+    assert after.reference_model.position == before.reference_model.position
+
+
+def test_an_out_of_range_value_is_refused_and_the_loop_goes_on(tuned):
+    loop, channel, _ = tuned
+    loop.tick(0)
+    for key, value, words in [
+        ("joints.joint1.controller.rac.mu_integral", "[-1]", "must be >= 0"),
+        ("joints.joint1.vmax", "0", "must be > 0"),
+        ("joints.joint1.controller.kind", '"pid"', "kind cannot change"),
+        ("joints.joint1.controller.rac.p", "2", "must have 2 elements"),
+        ("joints.nobody.vmax", "3", "joints are joint1"),
+        ("run.period", "0.001", "keys look like joints"),
+    ]:
+        reply = request(channel.endpoint, {"op": "set", "key": key, "value": value})
+        assert reply["ok"] is False and words in reply["error"], (key, reply)
+    assert not loop.changes
+    loop.tick(1)
+    assert channel.rejected == 6
+
+
+def test_reference_change_and_live_get(tuned):
+    loop, channel, _ = tuned
+    loop.tick(0)
+    request(channel.endpoint, {"op": "set", "key": "joints.joint1.reference",
+                               "value": '{kind = "hold", value = 0.25}'})
+    loop.tick(1)
+    assert column(loop, "joint1.reference") == 0.25
+    got = request(channel.endpoint, {"op": "get", "key": "joints.joint1.reference"})
+    assert got["value"] == {"kind": "hold", "value": 0.25}
+    live = request(channel.endpoint, {"op": "get", "key": "joints.joint1.voltage_applied"})
+    assert live["value"] == column(loop, "joint1.voltage_applied")
+    status = request(channel.endpoint, {"op": "status"})["value"]
+    assert status["tick"] == 2 and status["state"] == "configured"
+
+
+def test_stop_request_stops_the_loop(tuned):
+    loop, channel, _ = tuned
+    assert request(channel.endpoint, {"op": "stop"})["ok"]
+    assert loop._stop_reason == "the control channel"
+
+
+@pytest.mark.parametrize("frames", [
+    [b"\xc1"],  # never-used msgpack byte
+    [msgpack.packb([1, 2, 3])],
+    [msgpack.packb({"op": "fly"})],
+    [msgpack.packb({"op": "get"})],
+    [msgpack.packb({"op": "set", "key": "joints.joint1.vmax", "value": 3})],
+    [msgpack.packb({1: 2})],
+    [b"a", b"b"],
+])
+def test_malformed_requests_get_an_error_reply_and_are_counted(tuned, frames):
+    loop, channel, _ = tuned
+    ctx = zmq.Context.instance()
+    sock = ctx.socket(zmq.REQ)
+    sock.setsockopt(zmq.RCVTIMEO, 2000)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(channel.endpoint)
+    sock.send_multipart(frames)
+    reply = msgpack.unpackb(sock.recv(), raw=False)
+    sock.close()
+    assert reply["ok"] is False and reply["error"]
+    assert channel.rejected == 1
+    assert request(channel.endpoint, {"op": "status"})["ok"]  # still serving
+
+
+def test_an_oversize_request_is_dropped_and_the_channel_still_serves(tuned):
+    loop, channel, _ = tuned
+    sock = zmq.Context.instance().socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(channel.endpoint)
+    sock.send(b"x" * 200_000)  # beyond MAXMSGSIZE: zmq drops the connection
+    sock.close()
+    assert request(channel.endpoint, {"op": "status"})["ok"]
+
+
+def test_client_times_out_cleanly_without_a_server(tmp_path):
+    with pytest.raises(TimeoutError, match="no rtloop run answers"):
+        request(f"ipc://{tmp_path}/nobody", {"op": "status"}, timeout_ms=100)
+
+
+def test_loopback_detection():
+    assert is_local("tcp://127.0.0.1:9873") and is_local("ipc:///tmp/x")
+    assert is_local("tcp://localhost:1") and is_local("tcp://[::1]:5")
+    assert not is_local("tcp://0.0.0.0:9873") and not is_local("tcp://192.0.2.7:1")
