@@ -98,7 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         from rtloop.control_channel import ControlChannel
 
         endpoint = args.control if isinstance(args.control, str) else config.control.endpoint
-        channel = ControlChannel(loop, endpoint)
+        channel = ControlChannel(loop, endpoint, curve=config.control.curve)
         try:
             channel.start()
         except Exception as exc:  # zmq.ZMQError: address in use, bad endpoint
@@ -178,8 +178,19 @@ def cmd_control(args: argparse.Namespace) -> int:
         message["key"] = args.key
     if args.command == "set":
         message["value"] = args.value
+    curve = None
+    if args.curve_key or args.server_key:
+        from rtloop.security import CurveClient
+
+        if not (args.curve_key and args.server_key):
+            print("rtloop: CURVE needs both --curve-key and --server-key", file=sys.stderr)
+            return ExitCode.CONFIG
+        curve = CurveClient(args.curve_key, args.server_key)
     try:
-        reply = request(args.endpoint, message, args.timeout)
+        reply = request(args.endpoint, message, args.timeout, curve)
+    except (OSError, ValueError) as exc:  # a missing or unreadable key file
+        print(f"rtloop: {exc}", file=sys.stderr)
+        return ExitCode.CONFIG
     except TimeoutError as exc:
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.DRIVER
@@ -188,6 +199,15 @@ def cmd_control(args: argparse.Namespace) -> int:
         return ExitCode.CONFIG
     value = reply.get("value")
     print(json.dumps(value) if not isinstance(value, str) else value)
+    return 0
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from rtloop.security import generate_keys
+
+    public, secret = generate_keys(args.directory, args.name)
+    print(f"public key (give it to the other side): {public}")
+    print(f"secret key (keep it, mode 600):        {secret}")
     return 0
 
 
@@ -223,7 +243,14 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
         c.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
         c.add_argument("--timeout", type=int, default=2000, help="ms (default 2000)")
+        c.add_argument("--curve-key", metavar="NAME.key_secret", help="own CURVE secret key")
+        c.add_argument("--server-key", metavar="NAME.key", help="the server's CURVE public key")
         c.set_defaults(func=cmd_control)
+
+    keys = sub.add_parser("keys", help="generate a CURVE key pair (NAME.key, NAME.key_secret)")
+    keys.add_argument("directory")
+    keys.add_argument("--name", default="rtloop")
+    keys.set_defaults(func=cmd_keys)
 
     comp = sub.add_parser("compare", help="compare configs, variants or a gain sweep")
     comp.add_argument("configs", nargs="+", metavar="CONFIG")

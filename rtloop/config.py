@@ -274,11 +274,15 @@ class ControlSettings:
 
     enabled: bool = False
     endpoint: str = "tcp://127.0.0.1:9873"
+    curve: Any = None  # rtloop.security.CurveServer, for an endpoint beyond loopback
 
 
 def _parse_control(s: Section) -> ControlSettings:
+    from rtloop.security import parse_curve_server
+
     d = ControlSettings()
-    control = ControlSettings(s.boolean("enabled", d.enabled), s.string("endpoint", d.endpoint))
+    control = ControlSettings(s.boolean("enabled", d.enabled), s.string("endpoint", d.endpoint),
+                              parse_curve_server(s.section("curve")))
     s.finish()
     return control
 

@@ -10,7 +10,8 @@ terminal reads and sets controller parameters and the reference, or stops the ru
     rtloop stop
 
 The server is a thread with a ZeroMQ REP socket (``tcp://127.0.0.1:9873`` by default; loopback
-or ipc, a warning otherwise). A ``set`` is validated exactly as the config file is (the same
+or ipc, a warning otherwise unless CURVE is configured: ``[control.curve]``, see
+:mod:`rtloop.security`). A ``set`` is validated exactly as the config file is (the same
 parser, so the same ranges and one-line errors), the new controller is built in the server's
 thread (its scipy design work stays off the loop), and the change is queued; the loop takes it
 at the start of its next tick (a tick boundary), hands the running state over
@@ -37,6 +38,7 @@ import zmq
 
 from rtloop.config import Section, apply_overrides, parse_joint
 from rtloop.errors import ConfigError
+from rtloop.security import CurveClient, CurveServer, secure_client, secure_server
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_MESSAGE = 64 * 1024
@@ -54,9 +56,11 @@ class ControlChannel:
     """The server side, attached to a :class:`rtloop.loop.Loop` (see the module docstring)."""
 
     def __init__(self, loop: Any, endpoint: str = DEFAULT_ENDPOINT,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, curve: CurveServer | None = None) -> None:
         self.loop = loop
         self.endpoint = endpoint
+        self.curve = curve
+        self._auth = None
         self.requests = 0
         self.rejected = 0
         self._tables = {j.name: copy.deepcopy(loop.config.raw["joints"][j.name])
@@ -68,14 +72,21 @@ class ControlChannel:
 
     def start(self) -> None:
         """Bind (raises zmq.ZMQError if the endpoint is taken) and serve in a thread."""
-        if not is_local(self.endpoint):
+        if not is_local(self.endpoint) and self.curve is None:
             print(f"rtloop: warning: the control channel listens on {self.endpoint}, beyond "
-                  "this machine; anyone who reaches it can change the controller",
-                  file=sys.stderr)
+                  "this machine, without CURVE; anyone who reaches it can change the "
+                  "controller", file=sys.stderr)
         sock = self._context.socket(zmq.REP)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
-        sock.bind(self.endpoint)
+        if self.curve is not None:
+            self._auth = secure_server(sock, self.curve, self._context)
+        try:
+            sock.bind(self.endpoint)
+        except zmq.ZMQError:
+            sock.close(0)
+            self._stop_auth()
+            raise
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)  # resolves a port of 0 / *
         self._socket, self._running = sock, True
         self._thread = threading.Thread(target=self._serve, name="rtloop-control", daemon=True)
@@ -86,6 +97,12 @@ class ControlChannel:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
+        self._stop_auth()
+
+    def _stop_auth(self) -> None:
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
 
     def _serve(self) -> None:
         sock = self._socket
@@ -203,10 +220,14 @@ class ControlChannel:
         return value
 
 
-def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000) -> dict[str, Any]:
-    """Send one request to a running loop's control channel; raises TimeoutError."""
+def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
+            curve: CurveClient | None = None) -> dict[str, Any]:
+    """Send one request to a running loop's control channel; raises TimeoutError (also when
+    CURVE refuses us: the server then says nothing)."""
     context = zmq.Context.instance()
     sock = context.socket(zmq.REQ)
+    if curve is not None:
+        secure_client(sock, curve)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.RCVTIMEO, timeout_ms)
     sock.setsockopt(zmq.SNDTIMEO, timeout_ms)

@@ -150,3 +150,39 @@ def test_loopback_detection():
     assert is_local("tcp://127.0.0.1:9873") and is_local("ipc:///tmp/x")
     assert is_local("tcp://localhost:1") and is_local("tcp://[::1]:5")
     assert not is_local("tcp://0.0.0.0:9873") and not is_local("tcp://192.0.2.7:1")
+
+
+def test_curve_admits_only_the_allowed_client_keys(tmp_path):
+    from rtloop.security import CurveClient, CurveServer, generate_keys
+
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    server_public, server_secret = generate_keys(keys, "server")
+    client_public, client_secret = generate_keys(keys, "lab-pc")
+    _, stranger_secret = generate_keys(keys, "stranger")
+    allowed.mkdir()
+    (allowed / "lab-pc.key").write_bytes(client_public.read_bytes())
+
+    config = load_config(CONFIGS / "step.toml")
+    loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
+    channel = ControlChannel(loop, "tcp://127.0.0.1:0",
+                             curve=CurveServer(str(server_secret), str(allowed)))
+    channel.start()
+    try:
+        good = CurveClient(str(client_secret), str(server_public))
+        assert request(channel.endpoint, {"op": "status"}, 2000, good)["ok"]
+        bad = CurveClient(str(stranger_secret), str(server_public))
+        with pytest.raises(TimeoutError):
+            request(channel.endpoint, {"op": "status"}, 300, bad)
+        with pytest.raises(TimeoutError):
+            request(channel.endpoint, {"op": "status"}, 300)  # plaintext
+        assert channel.requests == 1
+    finally:
+        channel.close()
+
+
+def test_config_curve_table_names_missing_files(tmp_path):
+    from rtloop.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="control.curve.secret_key"):
+        load_config(CONFIGS / "step.toml",
+                    [f'control.curve={{secret_key="{tmp_path}/none", allowed_clients="."}}'])

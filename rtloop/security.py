@@ -1,0 +1,97 @@
+"""CURVE encryption and authentication for the sockets that leave the machine.
+
+Every socket binds loopback or ipc by default. When one must listen beyond the machine (an
+emulator on another host, a control channel reached from a lab PC), CURVE encrypts it and a ZAP
+authenticator lets in only the clients whose public keys sit in an allow-list directory.
+
+Keys (``rtloop keys DIR --name NAME``) are ZeroMQ certificate files made by
+``zmq.auth.create_certificates``: ``NAME.key`` (public, give it away) and ``NAME.key_secret``
+(keep it). A server needs its secret file and a directory of allowed clients' ``.key`` files; a
+client needs its own secret file and the server's public ``.key``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import zmq
+import zmq.auth
+from zmq.auth.thread import ThreadAuthenticator
+
+from rtloop.config import Section
+
+
+@dataclass(frozen=True)
+class CurveServer:
+    """A server's own secret certificate and the directory of allowed client public keys."""
+
+    secret_key: str
+    allowed_clients: str
+
+
+@dataclass(frozen=True)
+class CurveClient:
+    """A client's own secret certificate and the server's public certificate."""
+
+    secret_key: str
+    server_key: str
+
+
+def parse_curve_server(s: Section) -> CurveServer | None:
+    """``curve = { secret_key = "...", allowed_clients = "dir" }`` or absent (None)."""
+    if not s.data:
+        return None
+    base = Path(s.file).parent
+    secret = _existing(s, "secret_key", base)
+    clients = _existing(s, "allowed_clients", base, directory=True)
+    s.finish()
+    return CurveServer(secret, clients)
+
+
+def _existing(s: Section, name: str, base: Path, directory: bool = False) -> str:
+    path = Path(s.string(name))
+    if not path.is_absolute():
+        path = base / path
+    if not (path.is_dir() if directory else path.is_file()):
+        raise s.error(name, f"{path}: no such {'directory' if directory else 'file'}")
+    return str(path)
+
+
+def generate_keys(directory: str | Path, name: str) -> tuple[Path, Path]:
+    """Write ``NAME.key`` and ``NAME.key_secret`` into ``directory``; returns both paths."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    public, secret = zmq.auth.create_certificates(str(directory), name)
+    Path(secret).chmod(0o600)
+    return Path(public), Path(secret)
+
+
+def secure_server(socket: zmq.Socket, curve: CurveServer,
+                  context: zmq.Context) -> ThreadAuthenticator:
+    """Make ``socket`` (before bind) a CURVE server that admits only the allowed clients.
+
+    Returns the running authenticator; stop it when the socket closes.
+    """
+    auth = ThreadAuthenticator(context)
+    auth.start()
+    auth.configure_curve(domain="*", location=curve.allowed_clients)
+    public, secret = zmq.auth.load_certificate(curve.secret_key)
+    if secret is None:
+        auth.stop()
+        raise ValueError(f"{curve.secret_key} holds no secret key")
+    socket.curve_secretkey = secret
+    socket.curve_publickey = public
+    socket.curve_server = True
+    return auth
+
+
+def secure_client(socket: zmq.Socket, curve: CurveClient) -> None:
+    """Make ``socket`` (before connect) a CURVE client of the server whose key is given."""
+    public, secret = zmq.auth.load_certificate(curve.secret_key)
+    if secret is None:
+        raise ValueError(f"{curve.secret_key} holds no secret key")
+    server_public, _ = zmq.auth.load_certificate(curve.server_key)
+    socket.curve_secretkey = secret
+    socket.curve_publickey = public
+    socket.curve_serverkey = server_public
