@@ -5,6 +5,8 @@ from __future__ import annotations
 import msgpack
 import pytest
 import zmq
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from runs import CONFIGS
 
 from drivers import make_driver
@@ -186,3 +188,37 @@ def test_config_curve_table_names_missing_files(tmp_path):
     with pytest.raises(ConfigError, match="control.curve.secret_key"):
         load_config(CONFIGS / "step.toml",
                     [f'control.curve={{secret_key="{tmp_path}/none", allowed_clients="."}}'])
+
+
+msgpack_values = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1),
+              st.floats(allow_nan=True),
+              st.text(max_size=20), st.binary(max_size=20)),
+    lambda children: st.one_of(st.lists(children, max_size=4),
+                               st.dictionaries(st.text(max_size=8), children, max_size=4)),
+    max_leaves=12)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                 HealthCheck.function_scoped_fixture])
+@given(st.one_of(
+    st.binary(max_size=300),
+    msgpack_values.map(lambda v: msgpack.packb(v, use_bin_type=True)),
+    st.fixed_dictionaries({"op": st.sampled_from(["get", "set", "stop", "status", "x"]),
+                           "key": st.one_of(st.text(max_size=40),
+                                            st.sampled_from(["joints.joint1.vmax",
+                                                             "joints.joint1.controller.K"])),
+                           "value": msgpack_values}).map(msgpack.packb)))
+def test_fuzzed_requests_never_crash_the_channel(fuzz_channel, data):
+    loop, channel = fuzz_channel
+    reply = channel.handle_bytes([data])
+    assert isinstance(reply, dict) and isinstance(reply["ok"], bool)
+    msgpack.packb(reply)  # the reply itself can always be sent
+    loop.changes.clear()
+
+
+@pytest.fixture(scope="module")
+def fuzz_channel():
+    config = load_config(CONFIGS / "step.toml")
+    loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
+    return loop, ControlChannel(loop, "inproc://unused")
