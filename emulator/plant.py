@@ -10,6 +10,8 @@ strictly proper transfer function, stepped by its exact zero-order-hold discreti
 physics step. The payload's gravity (Section 4.4: 0.25 N m at the arm's end) enters as a
 voltage-equivalent load ``gravity_voltage * cos(q)`` subtracted from the input; its default,
 0.0625 V, is 0.25 N m times ``R r / Km`` of the default arm motor below.
+``model = "file.toml"`` (relative to the config file) takes the transfer function from a model
+file written by ``rtloop identify`` instead of ``num``/``den``.
 
 ``arm``: the electrically driven arm of eqs. (1)-(8) in a vertical plane, 1 link (the paper's
 joint, second link released) or the 2-link elbow (coupled D(q), C(q, q'), G(q)), integrated with
@@ -79,8 +81,11 @@ class IdentifiedParams:
 
 def parse_identified(s: Section) -> IdentifiedParams:
     d = IdentifiedParams()
-    num = s.numbers("num", list(d.num), min_length=1)
-    den = s.numbers("den", list(d.den), min_length=2)
+    if s.has("model"):  # a model file written by `rtloop identify` (rtloop/ident.py)
+        num, den = _read_model_file(s)
+    else:
+        num = s.numbers("num", list(d.num), min_length=1)
+        den = s.numbers("den", list(d.den), min_length=2)
     if den[0] == 0.0:
         raise s.error("den", "leading coefficient must not be 0")
     while len(num) > 1 and num[0] == 0.0:
@@ -93,6 +98,23 @@ def parse_identified(s: Section) -> IdentifiedParams:
                               s.number("initial_position", d.initial_position))
     s.finish()
     return params
+
+
+def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
+    """``model = "file.toml"`` (relative to the config file): its validated continuous T(s).
+
+    It takes the place of ``num`` and ``den`` (left unread), so that
+    ``--set plant.identified.model=...`` switches a config such as step.toml to it."""
+    from pathlib import Path
+
+    from rtloop.ident import read_model
+
+    s.ignore("num", "den")
+    path = Path(s.string("model"))
+    if not path.is_absolute():
+        path = Path(s.file).parent / path
+    model = read_model(path)  # a ConfigError names the model file and its key
+    return list(model.num), list(model.den)
 
 
 class IdentifiedPlant(Plant):

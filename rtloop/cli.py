@@ -1,4 +1,4 @@
-"""The ``rtloop`` command: ``run`` a config, ``export`` a run log.
+"""The ``rtloop`` command: ``run`` a config, ``export`` a run log, ``identify`` an actuator.
 
 Errors the user can fix (a bad config, an unreadable log) print one line and exit with the code
 of :class:`rtloop.errors.ExitCode`; nothing prints a traceback except a bug.
@@ -130,6 +130,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    from rtloop.ident_cli import cmd_identify as identify
+
+    return identify(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -151,6 +157,18 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("log", help="a .rtlog file")
     export.add_argument("--csv", metavar="FILE", help="write CSV with a header row")
     export.set_defaults(func=cmd_export)
+
+    identify = sub.add_parser("identify", help="identify the actuator in closed loop (RLS, "
+                                               "the paper's Section 4)")
+    identify.add_argument("config", help="TOML config with an [identify] table, e.g. "
+                                         "configs/identify.toml")
+    identify.add_argument("--set", action="append", metavar="KEY=VALUE",
+                          help="override any config key (repeatable)")
+    identify.add_argument("--out", metavar="MODEL.toml", help="model file (default: "
+                                                              "identify.out)")
+    identify.add_argument("--plot", metavar="DIR", help="write the figures (PNG) here")
+    identify.add_argument("--log", metavar="FILE", help="also write the run log here")
+    identify.set_defaults(func=cmd_identify)
     return parser
 
 

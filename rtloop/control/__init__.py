@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 from rtloop.config import Section
-from rtloop.control import inner_loop, rac
+from rtloop.control import inner_loop, pd, rac
 
 
 class Controller(Protocol):
@@ -33,6 +33,7 @@ class Controller(Protocol):
 CONTROLLERS: dict[str, tuple[Any, Any]] = {
     "rac": (rac.parse, rac.RobustAdaptiveController),
     "without_rac": (inner_loop.parse, inner_loop.InnerLoopController),
+    "pd": (pd.parse, pd.PdRegulator),  # the identification experiment's regulator
 }
 
 

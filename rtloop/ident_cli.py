@@ -1,0 +1,340 @@
+"""``rtloop identify CONFIG``: the closed-loop identification experiment of the paper's Section 4.
+
+A normal run config (plant, driver, joints, a stabilising controller such as ``pd``) plus an
+``[identify]`` table. The command
+
+1. builds the set-point sequence: ``steps`` (estimation) then ``validation_steps``, each held for
+   ``dwell`` seconds, as the identified joint's reference (a held table), and sets
+   ``run.duration`` to its length (so neither may be in the config);
+2. runs it through the ordinary :class:`rtloop.loop.Loop` and driver registry (any driver;
+   lockstep by default), the loop's clamp keeping the excitation within +-Vmax, with an
+   :class:`rtloop.ident.OnlineArxEstimator` as a sink: applied voltage in, measured angle out,
+   decimated to ``sample_time``, RLS (60) online on the estimation part;
+3. converts the final estimate to continuous time (ZOH d2c), simulates it on the validation
+   part and reports the fit; prints the models, poles and zeros; writes the model file that the
+   ``identified`` plant reads, and with ``--plot DIR`` the figures of :mod:`rtloop.ident_plots`.
+
+``[identify]`` keys: ``joint`` (default: the first), ``sample_time`` (s, a multiple of
+``run.period``; default 0.05), ``na``, ``nb``, ``delay`` (ARX orders; default 2, 2, 1 as (56)),
+``c`` (P(0) = c I; default 1000), ``forgetting`` (default 1), ``dwell`` (s), ``steps``,
+``validation_steps`` (rad), ``out`` (model file; default ``models/<config name>.toml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import signal
+import sys
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import rtloop
+from rtloop.config import Config, Section, apply_overrides, parse_config, read_toml
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.ident import (
+    ArxStructure,
+    IdentificationError,
+    IdentifiedModel,
+    OnlineArxEstimator,
+    RlsDiagnostics,
+    arx_regression,
+    fit_percent,
+    format_polynomial,
+    format_roots,
+    poles_zeros,
+    rls_diagnostics,
+    simulate_arx,
+    write_model,
+)
+
+MAX_SET_POINTS = 10_000
+
+
+@dataclass(frozen=True)
+class IdentifySettings:
+    """``[identify]``, validated."""
+
+    joint: str
+    sample_time: float
+    structure: ArxStructure
+    c: float
+    forgetting: float
+    dwell: float
+    steps: tuple[float, ...]
+    validation_steps: tuple[float, ...]
+    out: str
+
+    @property
+    def duration(self) -> float:
+        return self.dwell * (len(self.steps) + len(self.validation_steps))
+
+    @property
+    def estimation_samples(self) -> int:
+        return round(self.dwell * len(self.steps) / self.sample_time)
+
+    def reference_points(self) -> list[list[float]]:
+        levels = self.steps + self.validation_steps
+        return [[i * self.dwell, level] for i, level in enumerate(levels)]
+
+
+def parse_identify(s: Section, first_joint: str, config_file: str) -> IdentifySettings:
+    na = s.integer("na", 2, ge=1, le=10)
+    nb = s.integer("nb", 2, ge=1, le=10)
+    delay = s.integer("delay", 1, ge=0, le=10)
+    sample_time = s.number("sample_time", 0.05, gt=0.0, le=10.0)
+    dwell = s.number("dwell", gt=0.0, le=3600.0)
+    if dwell < 10 * sample_time:
+        raise s.error("dwell", f"must hold each set point for at least 10 samples "
+                               f"({10 * sample_time:g} s)")
+    steps = s.numbers("steps", min_length=2)
+    validation = s.numbers("validation_steps", min_length=1)
+    if len(steps) + len(validation) > MAX_SET_POINTS:
+        raise s.error("steps", f"at most {MAX_SET_POINTS} set points in all")
+    if abs(round(dwell / sample_time) * sample_time - dwell) > 1e-9 * dwell:
+        raise s.error("dwell", f"must be a multiple of sample_time = {sample_time:g} s")
+    settings = IdentifySettings(
+        joint=s.string("joint", first_joint),
+        sample_time=sample_time,
+        structure=ArxStructure(na, nb, delay),
+        c=s.number("c", 1000.0, gt=0.0, le=1e12),
+        forgetting=s.number("forgetting", 1.0, gt=0.0, le=1.0),
+        dwell=dwell,
+        steps=tuple(steps),
+        validation_steps=tuple(validation),
+        out=s.string("out", str(Path("models") / f"{Path(config_file).stem}.toml")),
+    )
+    s.finish()
+    return settings
+
+
+def load_identify_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (),
+                         ) -> tuple[Config, IdentifySettings]:
+    """Read the config, take out ``[identify]``, set the reference and duration it implies,
+    validate the rest as a run config. Errors name the file and key (ConfigError)."""
+    file = str(path)
+    data = apply_overrides(read_toml(path), overrides, file)
+    top = Section(data, file)
+    joints = data.get("joints")
+    first = next(iter(joints), "") if isinstance(joints, dict) else ""
+    settings = parse_identify(top.section("identify", required=True), first, file)
+    data = {k: v for k, v in data.items() if k != "identify"}
+    run = data.get("run")
+    if isinstance(run, dict):
+        if "duration" in run:
+            raise ConfigError(file, "run.duration", "is set by [identify]: dwell x number of "
+                                                    "set points; remove it")
+        run["duration"] = settings.duration
+    if isinstance(joints, dict):
+        joint = joints.get(settings.joint)
+        if not isinstance(joint, dict):
+            raise ConfigError(file, "identify.joint", f"no joint {settings.joint!r} "
+                                                      f"(joints: {', '.join(joints)})")
+        if "reference" in joint:
+            raise ConfigError(file, f"joints.{settings.joint}.reference",
+                              "is set by [identify] (steps, validation_steps); remove it")
+        joint["reference"] = {"kind": "table", "interpolation": "hold",
+                              "points": settings.reference_points()}
+    config = parse_config(data, file)
+    ratio = settings.sample_time / config.run.period
+    if round(ratio) < 1 or abs(round(ratio) - ratio) > 1e-9 * ratio:
+        raise ConfigError(file, "identify.sample_time", f"must be a multiple of run.period = "
+                                                        f"{config.run.period:g} s")
+    return config, settings
+
+
+@dataclass
+class IdentificationResult:
+    """What an identification experiment found, with the data behind it (for plots)."""
+
+    settings: IdentifySettings
+    model: IdentifiedModel
+    diagnostics: RlsDiagnostics
+    history: np.ndarray  # Theta after each RLS update, one row per update
+    history_times: np.ndarray  # s, the time of each update's sample
+    validation_times: np.ndarray
+    validation_measured: np.ndarray
+    validation_simulated: np.ndarray
+    fit: float
+    decimation: int = 1  # loop ticks per model sample
+    unsettled: list[str] = field(default_factory=list)
+
+
+def analyse(estimator: OnlineArxEstimator, settings: IdentifySettings) -> IdentificationResult:
+    """The final RLS estimate as a model, its diagnostics, and its fit on the validation part."""
+    structure, ts = settings.structure, settings.sample_time
+    n, n_est = estimator.samples, settings.estimation_samples
+    u, y = estimator.u[:n], estimator.y[:n]
+    if estimator.rls.updates < 5 * structure.n_params:
+        raise IdentificationError(f"only {estimator.rls.updates} RLS updates: the run ended "
+                                  "too early for an estimate")
+    if n - n_est <= structure.lag + 1:
+        raise IdentificationError("the run ended before the validation steps")
+    phi, target = arx_regression(u[:n_est], y[:n_est], structure)
+    diagnostics = rls_diagnostics(estimator.rls, phi, target)
+    theta = estimator.rls.theta
+    model = IdentifiedModel.from_theta(theta, structure, ts)
+    # Validation: the model's simulation over the validation steps, started from the measured
+    # samples just before them (initial conditions), compared after those.
+    lag = structure.lag
+    start = n_est - lag
+    simulated = simulate_arx(theta, structure, u[start:], y[start:])[lag:]
+    measured = y[n_est:]
+    unsettled = []
+    levels = settings.steps + settings.validation_steps
+    per_level = round(settings.dwell / ts)
+    previous = 0.0
+    for i, level in enumerate(levels):
+        j = (i + 1) * per_level - 1
+        if j < n:
+            error = abs(y[j] - level)
+            if error > max(0.02, 0.05 * abs(level - previous)):
+                unsettled.append(f"set point {i + 1} ({level:g} rad at t = "
+                                 f"{i * settings.dwell:g} s): still {error:.3f} rad away at the "
+                                 "end of its dwell")
+        previous = level
+    history = np.array(estimator.rls.history)
+    return IdentificationResult(
+        settings, model, diagnostics, history,
+        np.array(estimator.update_samples, dtype=float) * ts,
+        np.arange(n_est, n) * ts, measured, simulated, fit_percent(measured, simulated),
+        estimator.factor, unsettled)
+
+
+def run_identification(config: Config, settings: IdentifySettings, recorder: Any = None,
+                       on_loop: Any = None) -> tuple[Any, IdentificationResult | None, str]:
+    """Run the experiment; returns (RunResult, result or None, why there is none)."""
+    from drivers import make_driver
+    from rtloop.clock import make_clock
+    from rtloop.loop import Loop
+
+    loop = Loop(config, make_driver(config), make_clock(config.run.clock, config.run.period),
+                recorder)
+    factor = round(settings.sample_time / config.run.period)
+    estimator = OnlineArxEstimator(loop.columns, settings.joint, factor, settings.structure,
+                                   settings.c, settings.forgetting,
+                                   settings.estimation_samples, config.run.ticks // factor)
+    loop.sinks.append(estimator)
+    if on_loop is not None:
+        on_loop(loop)
+    run = loop.run()
+    try:
+        return run, analyse(estimator, settings), ""
+    except IdentificationError as exc:
+        return run, None, str(exc)
+
+
+def model_info(config: Config, result: IdentificationResult) -> dict[str, Any]:
+    s = result.settings
+    return {
+        "config": config.file, "joint": s.joint, "plant": config.plant_kind,
+        "driver": config.driver_kind, "seed": config.run.seed,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "rtloop": rtloop.__version__, "loop_period": config.run.period,
+        "estimation_samples": s.estimation_samples,
+        "validation_samples": len(result.validation_measured),
+        "rls_c": s.c, "forgetting": s.forgetting,
+        "theta_names": s.structure.names(), "theta": result.model.theta,
+        "fit_percent": result.fit,
+    }
+
+
+def report(result: IdentificationResult) -> list[str]:
+    """The printed summary: discrete model (61), continuous (62), poles/zeros, fit."""
+    s, m = result.settings, result.model
+    lines = [f"identified {s.joint}: ARX(na={s.structure.na}, nb={s.structure.nb}, "
+             f"delay={s.structure.delay}) at Ts = {s.sample_time:g} s, RLS (60) with P(0) = "
+             f"{s.c:g} I, lambda = {s.forgetting:g}, {len(result.history)} updates",
+             f"  decimated {result.decimation}:1 from the loop: the angle sampled at each model "
+             "instant, the applied voltage averaged over each sample",
+             "  " + result.diagnostics.message]
+    lines.append("  Theta = [" + ", ".join(f"{n} = {v:.6g}" for n, v in
+                                         zip(s.structure.names(), m.theta)) + "]")
+    lines.append(f"  discrete (like (61)):   B/A = ({format_polynomial(m.num_d, 'q')}) / "
+                 f"({format_polynomial(m.den_d, 'q')})")
+    pz_d = poles_zeros(m.num_d, m.den_d, discrete=True)
+    lines.append(f"    poles z = {format_roots(pz_d.poles)}; zeros z = "
+                 f"{format_roots(pz_d.zeros)}"
+                 + ("  (a zero outside the unit circle)" if pz_d.nonminimum_phase else ""))
+    if m.num_c is None:
+        lines.append(f"  continuous: none ({m.continuous_error})")
+    else:
+        lines.append(f"  continuous (like (62)): T(s) = ({format_polynomial(m.num_c, 's')}) / "
+                     f"({format_polynomial(m.den_c, 's')})")
+        pz = poles_zeros(m.num_c, m.den_c)
+        lines.append(f"    poles s = {format_roots(pz.poles, 'rad/s')}; zeros s = "
+                     f"{format_roots(pz.zeros, 'rad/s')}")
+        if pz.nonminimum_phase:
+            lines.append("    NON-MINIMUM PHASE: a zero in the right half plane")
+        gain, pole = m.gain_and_pole()
+        lines.append(f"    T(s) ~ K / (s (s + a)) with K = {gain:.4g}, a = {pole:.4g} rad/s")
+    lines.append(f"  fit on the validation steps (t = {result.validation_times[0]:g} .. "
+                 f"{result.validation_times[-1]:g} s): {result.fit:.1f} %")
+    lines += [f"  warning: {text}" for text in result.unsettled]
+    return lines
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from rtloop.cli import _header
+    from rtloop.runlog import Recorder
+
+    config, settings = load_identify_config(args.config, list(args.set or []))
+    recorder = None
+    if args.log:
+        header = _header(config, [])
+        recorder = Recorder(args.log, header)
+    state: dict[str, Any] = {}
+
+    def on_loop(loop: Any) -> None:
+        state["loop"] = loop
+        if recorder is not None:
+            recorder.header["columns"] = loop.columns
+            recorder.header["identify"] = read_toml(args.config).get("identify", {})
+            recorder.open()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        if "loop" in state:
+            state["loop"].request_stop(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, on_signal)
+                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # logm's accuracy notes: the checks below decide
+            run, result, why = run_identification(config, settings, recorder, on_loop)
+    except OSError as exc:
+        print(f"rtloop: cannot write the run log {args.log}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return ExitCode.LOG
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(f"{run.reason}: {run.message} ({run.ticks} ticks, {run.ticks * config.run.period:g} s)")
+    if run.exit_code != ExitCode.OK:
+        print(f"rtloop: the experiment did not complete: {run.message} "
+              f"(exit {int(run.exit_code)})", file=sys.stderr)
+        return int(run.exit_code)
+    if result is None:
+        print(f"rtloop: identification failed: {why}", file=sys.stderr)
+        return ExitCode.CONFIG
+    for line in report(result):
+        print(line)
+    if result.model.num_c is None:
+        print("rtloop: no continuous model, so no model file for the identified plant",
+              file=sys.stderr)
+        return ExitCode.CONFIG
+    out = Path(args.out or settings.out)
+    write_model(out, result.model, model_info(config, result))
+    print(f"  model: {out}")
+    print(f"  simulate on it: rtloop run configs/step.toml "
+          f"--set plant.identified.model={out.resolve()}")
+    if args.plot:
+        from rtloop.ident_plots import plot_identification
+
+        for path in plot_identification(result, args.plot):
+            print(f"  plot: {path}")
+    return 0
