@@ -207,9 +207,10 @@ def rls_diagnostics(rls: RecursiveLeastSquares, phi: np.ndarray, target: np.ndar
                    f"of P(0) = c I with c = {rls.c:g}, {where} the paper's {low:g} < c < "
                    f"{high:g}): a larger c, more data or richer excitation is needed")
     else:
-        message = (f"RLS converged: {100 * bias:.2g} % from batch least squares, settled "
-                   f"after {100 * settling:.0f} % of the data (c = {rls.c:g}, {where} "
-                   f"{low:g}..{high:g})")
+        message = (f"RLS converged: {100 * bias:.2g} % from batch least squares (c = "
+                   f"{rls.c:g}, {where} {low:g}..{high:g}); every parameter within "
+                   f"{100 * tolerance:g} % of its final value from {100 * settling:.0f} % of "
+                   "the data on")
     return RlsDiagnostics(bias, settling, tolerance, rls.c, slow, message)
 
 
