@@ -31,6 +31,7 @@ estimator's one small update per model sample.
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from collections.abc import Sequence
@@ -274,10 +275,16 @@ def d2c(num: Sequence[float], den: Sequence[float], ts: float) -> tuple[np.ndarr
     n = a.shape[0]
     augmented = np.zeros((n + 1, n + 1))
     augmented[:n, :n], augmented[:n, n:], augmented[n, n] = a, b, 1.0
-    log = linalg.logm(augmented) / ts
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # logm's own accuracy estimate: checked below instead
+        log = linalg.logm(augmented) / ts
     if np.max(np.abs(np.imag(log))) > 1e-8 * max(1.0, float(np.max(np.abs(log)))):
         raise IdentificationError("no real continuous ZOH equivalent (complex logarithm)")
     log = np.real(log)
+    # The check that matters: discretising the result again gives the model back.
+    if not np.allclose(linalg.expm(log * ts), augmented, rtol=1e-8, atol=1e-10):
+        raise IdentificationError("the matrix logarithm is inaccurate for this model (poles "
+                                  "too close together or too near z = 0)")
     numc, denc = signal.ss2tf(log[:n, :n], log[:n, n:], c, d)
     return _normalise(numc[0], denc)
 
@@ -488,8 +495,6 @@ MAX_COEFFICIENTS = 21  # order 20: far beyond any actuator model, bounds the pla
 
 
 def _toml_value(value: Any) -> str:
-    import json
-
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, np.integer)):

@@ -26,14 +26,15 @@ import argparse
 import datetime as _dt
 import signal
 import sys
-import warnings
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 import rtloop
+from drivers import make_driver
+from rtloop.clock import make_clock
 from rtloop.config import Config, Section, apply_overrides, parse_config, read_toml
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.ident import (
@@ -51,6 +52,7 @@ from rtloop.ident import (
     simulate_arx,
     write_model,
 )
+from rtloop.loop import Loop, RunResult
 
 MAX_SET_POINTS = 10_000
 
@@ -205,27 +207,66 @@ def analyse(estimator: OnlineArxEstimator, settings: IdentifySettings) -> Identi
         estimator.factor, unsettled)
 
 
-def run_identification(config: Config, settings: IdentifySettings, recorder: Any = None,
-                       on_loop: Any = None) -> tuple[Any, IdentificationResult | None, str]:
-    """Run the experiment; returns (RunResult, result or None, why there is none)."""
-    from drivers import make_driver
-    from rtloop.clock import make_clock
-    from rtloop.loop import Loop
-
-    loop = Loop(config, make_driver(config), make_clock(config.run.clock, config.run.period),
-                recorder)
+def make_experiment(config: Config, settings: IdentifySettings,
+                    ) -> tuple[Loop, OnlineArxEstimator]:
+    """The ordinary loop of ``config`` (driver registry, clock) with the estimator as a sink."""
+    loop = Loop(config, make_driver(config), make_clock(config.run.clock, config.run.period))
     factor = round(settings.sample_time / config.run.period)
     estimator = OnlineArxEstimator(loop.columns, settings.joint, factor, settings.structure,
                                    settings.c, settings.forgetting,
                                    settings.estimation_samples, config.run.ticks // factor)
     loop.sinks.append(estimator)
-    if on_loop is not None:
-        on_loop(loop)
+    return loop, estimator
+
+
+def run_identification(config: Config, settings: IdentifySettings,
+                       ) -> tuple[RunResult, IdentificationResult | None, str]:
+    """Run the experiment; returns (how the run ended, the result or None, why there is none)."""
+    loop, estimator = make_experiment(config, settings)
     run = loop.run()
+    result, why = _analyse_or_why(estimator, settings)
+    return run, result, why
+
+
+def _analyse_or_why(estimator: OnlineArxEstimator, settings: IdentifySettings,
+                    ) -> tuple[IdentificationResult | None, str]:
     try:
-        return run, analyse(estimator, settings), ""
+        return analyse(estimator, settings), ""
     except IdentificationError as exc:
-        return run, None, str(exc)
+        return None, str(exc)
+
+
+def settings_record(settings: IdentifySettings) -> dict[str, Any]:
+    """``settings`` as plain values, for the run log's header."""
+    record = asdict(settings)
+    record.update(record.pop("structure"))
+    return record
+
+
+def result_from_log(path: str | Path) -> IdentificationResult:
+    """Replay the run log of ``rtloop identify --log`` through a fresh estimator: the same
+    samples, RLS history and model as online (for ``rtloop plot``). Raises LogError or
+    IdentificationError."""
+    from rtloop.runlog import LogError, read_log
+
+    log = read_log(path)
+    record = log.header.get("identify")
+    if not isinstance(record, dict):
+        raise LogError(f"{path}: not the log of an identification run (no 'identify' header)")
+    try:
+        record = dict(record)
+        structure = ArxStructure(record.pop("na"), record.pop("nb"), record.pop("delay"))
+        settings = IdentifySettings(structure=structure, **{
+            k: tuple(v) if isinstance(v, list) else v for k, v in record.items()})
+    except (TypeError, KeyError, ValueError) as exc:
+        raise LogError(f"{path}: unreadable 'identify' header ({exc})") from None
+    factor = round(settings.sample_time / log.header["period"])
+    estimator = OnlineArxEstimator(log.columns, settings.joint, factor, settings.structure,
+                                   settings.c, settings.forgetting,
+                                   settings.estimation_samples, len(log.data) // factor)
+    for row in log.data.tolist():
+        estimator.record(row)
+    return analyse(estimator, settings)
 
 
 def model_info(config: Config, result: IdentificationResult) -> dict[str, Any]:
@@ -251,7 +292,7 @@ def report(result: IdentificationResult) -> list[str]:
              f"{s.c:g} I, lambda = {s.forgetting:g}, {len(result.history)} updates",
              f"  decimated {result.decimation}:1 from the loop: the angle sampled at each model "
              "instant, the applied voltage averaged over each sample",
-             "  " + result.diagnostics.message]
+             ("  warning: " if result.diagnostics.slow else "  ") + result.diagnostics.message]
     lines.append("  Theta = [" + ", ".join(f"{n} = {v:.6g}" for n, v in
                                          zip(s.structure.names(), m.theta)) + "]")
     lines.append(f"  discrete (like (61)):   B/A = ({format_polynomial(m.num_d, 'q')}) / "
@@ -283,33 +324,28 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from rtloop.runlog import Recorder
 
     config, settings = load_identify_config(args.config, list(args.set or []))
-    recorder = None
+    loop, estimator = make_experiment(config, settings)
+    if note := _hold_note(config, settings):
+        print(note)
     if args.log:
-        header = _header(config, [])
+        header = _header(config, loop.columns)
+        header["identify"] = settings_record(settings)
         recorder = Recorder(args.log, header)
-    state: dict[str, Any] = {}
-
-    def on_loop(loop: Any) -> None:
-        state["loop"] = loop
-        if recorder is not None:
-            recorder.header["columns"] = loop.columns
-            recorder.header["identify"] = read_toml(args.config).get("identify", {})
+        try:
             recorder.open()
+        except OSError as exc:
+            print(f"rtloop: cannot write the run log {args.log}: {exc.strerror or exc}; "
+                  "not starting", file=sys.stderr)
+            return ExitCode.LOG
+        loop.recorder = recorder
 
     def on_signal(signum: int, _frame: Any) -> None:
-        if "loop" in state:
-            state["loop"].request_stop(signal.Signals(signum).name)
+        loop.request_stop(signal.Signals(signum).name)
 
     previous = {s: signal.signal(s, on_signal)
                 for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # logm's accuracy notes: the checks below decide
-            run, result, why = run_identification(config, settings, recorder, on_loop)
-    except OSError as exc:
-        print(f"rtloop: cannot write the run log {args.log}: {exc.strerror or exc}",
-              file=sys.stderr)
-        return ExitCode.LOG
+        run = loop.run()
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -318,6 +354,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
         print(f"rtloop: the experiment did not complete: {run.message} "
               f"(exit {int(run.exit_code)})", file=sys.stderr)
         return int(run.exit_code)
+    result, why = _analyse_or_why(estimator, settings)
     if result is None:
         print(f"rtloop: identification failed: {why}", file=sys.stderr)
         return ExitCode.CONFIG
@@ -328,13 +365,29 @@ def cmd_identify(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return ExitCode.CONFIG
     out = Path(args.out or settings.out)
-    write_model(out, result.model, model_info(config, result))
-    print(f"  model: {out}")
-    print(f"  simulate on it: rtloop run configs/step.toml "
-          f"--set plant.identified.model={out.resolve()}")
-    if args.plot:
-        from rtloop.ident_plots import plot_identification
+    try:
+        write_model(out, result.model, model_info(config, result))
+        print(f"  model: {out}")
+        print(f"  simulate on it: rtloop run configs/step.toml "
+              f"--set plant.identified.model={out.resolve()}")
+        if args.plot:
+            from rtloop.ident_plots import plot_identification
 
-        for path in plot_identification(result, args.plot):
-            print(f"  plot: {path}")
+            for path in plot_identification(result, args.plot):
+                print(f"  plot: {path}")
+    except OSError as exc:
+        print(f"rtloop: cannot write {exc.filename or out}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return ExitCode.CONFIG
     return 0
+
+
+def _hold_note(config: Config, settings: IdentifySettings) -> str:
+    """A note when the identified joint's controller does not hold its voltage for Ts."""
+    joint = next(j for j in config.joints if j.name == settings.joint)
+    ticks = round(settings.sample_time / config.run.period)
+    if joint.controller_kind == "pd" and joint.controller.hold_ticks == ticks:
+        return ""
+    return (f"note: the {joint.controller_kind!r} controller of {joint.name} does not hold its "
+            f"voltage for the sample time ({settings.sample_time:g} s): the model input is the "
+            "mean voltage over each sample, which a ZOH model only approximates")

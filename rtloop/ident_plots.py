@@ -4,7 +4,10 @@
   parameter, like the paper's Fig. 4.
 - :func:`plot_validation`: the measured angle against the identified model's simulation on the
   validation steps, with the fit, like the paper's Fig. 5.
-- :func:`plot_identification`: both, for an :class:`rtloop.ident_cli.IdentificationResult`.
+- :func:`plot_identification`: both, for an :class:`rtloop.ident_cli.IdentificationResult`:
+  the one ``rtloop identify --plot DIR`` just computed, or one replayed from the run log of
+  ``rtloop identify --log FILE`` by :func:`rtloop.ident_cli.result_from_log` (how ``rtloop plot``
+  can draw them from a log).
 """
 
 from __future__ import annotations

@@ -243,6 +243,8 @@ def test_model_file_round_trip_and_gain_and_pole(tmp_path):
     model = model_from_paper()
     gain, pole = model.gain_and_pole()
     assert gain == pytest.approx(1.91, rel=1e-3) and pole == pytest.approx(24.15, rel=1e-3)
+    assert model.discrete().dt == TS and model.continuous().dt is None
+    np.testing.assert_allclose(model.continuous().den, model.den_c)
     path = tmp_path / "m.toml"
     ident.write_model(path, model, {"fit_percent": 93.5, "joint": "joint1", "theta": model.theta})
     read = ident.read_model(path)

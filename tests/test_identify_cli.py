@@ -29,6 +29,11 @@ def run_cli(*argv: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def identified(tmp_path_factory):
     """`rtloop identify configs/identify.toml` on the identified plant T(s) (62)."""
+    from rtloop.ident_cli import load_identify_config
+
+    config, _ = load_identify_config(IDENTIFY)
+    assert config.plant_kind == "identified" and config.driver.sensors.enabled
+    assert config.driver.sensors.pot_noise > 0 and config.driver.sensors.filter_hz == 10.0
     tmp = tmp_path_factory.mktemp("identify")
     model, figures, log = tmp / "model.toml", tmp / "figures", tmp / "identify.rtlog"
     code, out, err = run_cli("identify", str(IDENTIFY), "--out", str(model), "--plot",
@@ -74,22 +79,35 @@ def test_identify_writes_the_figures(identified):
 
 
 def test_the_run_log_replayed_offline_gives_the_online_estimate(identified):
-    """The estimator is a sink: feeding the logged rows to a fresh one reproduces the online
-    RLS exactly, and the log holds every tick of the experiment."""
+    """The estimator is a sink: replaying the logged rows (result_from_log, for `rtloop plot`)
+    reproduces the online RLS exactly, and the log holds every tick of the experiment."""
+    from rtloop.ident_cli import result_from_log
+
     code, out, _, model_path, _, log_path = identified
     assert code == 0
     log = read_log(log_path)
     assert not log.truncated and len(log.data) == 11600
     assert log.header["identify"]["sample_time"] == 0.05
-    est = ident.OnlineArxEstimator(log.columns, "joint1", 10, ident.ArxStructure(2, 2, 1), 1e6,
-                                   1.0, estimation_samples=960, capacity=1160)
-    for row in log.data:
-        est.record(row.tolist())
-    theta = ident.read_model(model_path).info["theta"]
-    np.testing.assert_allclose(est.rls.theta, theta, rtol=1e-12)
+    replayed = result_from_log(log_path)
+    info = ident.read_model(model_path).info
+    np.testing.assert_allclose(replayed.model.theta, info["theta"], rtol=1e-12)
+    assert replayed.fit == pytest.approx(info["fit_percent"], rel=1e-12)
+    assert len(replayed.history) == 958  # one update per estimation sample after the first 2
     # Excitation within +-Vmax (the loop's clamp), and it uses the whole range.
     volts = log.column("joint1.voltage_applied")
     assert np.max(np.abs(volts)) == 12.0
+
+
+def test_result_from_log_refuses_a_log_of_another_run(tmp_path):
+    from rtloop.ident_cli import result_from_log
+    from rtloop.runlog import LogError
+
+    log = tmp_path / "step.rtlog"
+    code, _, _ = run_cli("run", str(ROOT / "configs" / "step.toml"), "--duration", "0.1",
+                         "--log", str(log))
+    assert code == 0
+    with pytest.raises(LogError, match="not the log of an identification run"):
+        result_from_log(log)
 
 
 def run_step(config: Path, model: Path) -> tuple[dict, np.ndarray, list[str]]:
@@ -185,3 +203,14 @@ def test_a_fault_during_the_experiment_safe_stops_and_writes_no_model(tmp_path):
     assert code == 5  # ExitCode.LIMIT
     assert "did not complete" in err and "beyond its limit" in err
     assert not (tmp_path / "m.toml").exists()
+
+
+def test_a_controller_that_does_not_hold_is_noted_and_an_unwritable_model_is_reported(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    code, out, err = run_cli("identify", str(IDENTIFY), "--set",
+                             "joints.joint1.controller.pd.hold=0.0", "--out",
+                             str(blocker / "m.toml"))
+    assert "does not hold its voltage" in out
+    assert "fit on the validation steps" in out  # it still identifies
+    assert code == 2 and "cannot write" in err and "Traceback" not in err
