@@ -50,7 +50,7 @@ PAPER_C_RANGE = (100.0, 10000.0)
 
 
 class SlowConvergenceWarning(UserWarning):
-    """The RLS estimate had not settled by the end of the data (see :func:`rls_diagnostics`)."""
+    """P(0) still pulls the RLS estimate away from least squares (see :func:`rls_diagnostics`)."""
 
 
 class IdentificationError(ValueError):
