@@ -18,7 +18,7 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 from rtloop.config import Section
-from rtloop.control import inner_loop, pid, rac
+from rtloop.control import inner_loop, pd, pid, rac
 
 
 class Controller(Protocol):
@@ -41,6 +41,7 @@ CONTROLLERS: dict[str, tuple[Any, Any]] = {
     "without_rac": (inner_loop.parse, inner_loop.InnerLoopController),
     "pid": (pid.parse_pid, pid.PidController),
     "pd_gravity": (pid.parse_pd_gravity, pid.PidController),
+    "pd": (pd.parse, pd.PdRegulator),  # the identification experiment's regulator
 }
 
 
