@@ -41,6 +41,8 @@ class ConfigError(RtloopError):
 
     def __init__(self, file: str, key: str, problem: str) -> None:
         self.file, self.key, self.problem = file, key, problem
+        if not key.isprintable():  # a key from a fuzzed or hostile file: keep it one line
+            key = key.encode("unicode_escape").decode("ascii")
         where = f"{file}: {key}" if key else file
         super().__init__(f"{where}: {problem}")
 
