@@ -6,7 +6,8 @@ held. Fixed steps make a lockstep run bit-for-bit reproducible.
 
 ``identified``: the paper's actuator model (62),
 ``T(s) = (-0.01216 s + 1.91) / (s^2 + 24.15 s + 1.201e-12)`` (volts in, joint angle out), or any
-strictly proper transfer function, stepped by its exact zero-order-hold discretisation at the
+strictly proper transfer function (``num``, ``den``), state space (``A``, ``B``, ``C``) or model
+file written by ``rtloop identify`` (``model``), stepped by its exact zero-order-hold discretisation at the
 physics step. The payload's gravity (Section 4.4: 0.25 N m at the arm's end) enters as a
 voltage-equivalent load ``gravity_voltage * cos(q)`` subtracted from the input; its default,
 0.0625 V, is 0.25 N m times ``R r / Km`` of the default arm motor below.
@@ -83,6 +84,8 @@ def parse_identified(s: Section) -> IdentifiedParams:
     d = IdentifiedParams()
     if s.has("model"):  # a model file written by `rtloop identify` (rtloop/ident.py)
         num, den = _read_model_file(s)
+    elif s.has("A"):
+        num, den = _read_state_space(s)
     else:
         num = s.numbers("num", list(d.num), min_length=1)
         den = s.numbers("den", list(d.den), min_length=2)
@@ -115,6 +118,26 @@ def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
         path = Path(s.file).parent / path
     model = read_model(path)  # a ConfigError names the model file and its key
     return list(model.num), list(model.den)
+
+
+def _read_state_space(s: Section) -> tuple[list[float], list[float]]:
+    """``A`` (n x n), ``B`` (n), ``C`` (n) of ``x' = A x + B V, q = C x``: converted to T(s)
+    with scipy (single input, single output, D = 0). It takes the place of ``num``/``den``."""
+    s.ignore("num", "den")
+    raw = s.raw("A")
+    if not (isinstance(raw, list) and raw and all(isinstance(r, list) for r in raw)):
+        raise s.error("A", "must be an array of rows, e.g. [[0, 1], [0, -24.15]]")
+    n = len(raw)
+    rows = [Section({"row": r}, s.file, s.key(f"A[{i}]")).numbers("row", length=n)
+            for i, r in enumerate(raw)]
+    b = s.numbers("B", length=n)
+    c = s.numbers("C", length=n)
+    num, den = signal.ss2tf(np.array(rows), np.array(b)[:, None], np.array([c]),
+                            np.zeros((1, 1)))
+    num = [float(v) for v in np.trim_zeros(np.round(num[0], 15), "f")] or [0.0]
+    if not any(num):
+        raise s.error("C", "the output does not see the state: C (sI - A)^-1 B is 0")
+    return num, [float(v) for v in den]
 
 
 class IdentifiedPlant(Plant):

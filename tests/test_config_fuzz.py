@@ -17,6 +17,7 @@ from runs import CONFIGS
 from rtloop.config import parse_config
 from rtloop.errors import ConfigError
 
+
 def _runnable(name: str) -> bool:
     try:
         parse_config(tomllib.loads((CONFIGS / name).read_text()), name)

@@ -160,3 +160,17 @@ def test_sensor_noise_is_reproducible_for_a_seed():
 
     assert draw(7) == draw(7)
     assert draw(7) != draw(8)
+
+
+def test_identified_plant_from_state_space_equals_its_transfer_function():
+    from emulator.plant import parse_identified
+    from rtloop.errors import ConfigError
+
+    ss = parse_identified(Section({"A": [[0.0, 1.0], [0.0, -24.15]], "B": [0.0, 1.91],
+                                   "C": [1.0, 0.0], "gravity_voltage": 0.0}, "t.toml", "p"))
+    assert ss.den == pytest.approx((1.0, 24.15, 0.0)) and ss.num == pytest.approx((1.91,))
+    with pytest.raises(ConfigError, match="p.A"):
+        parse_identified(Section({"A": [1.0], "B": [1.0], "C": [1.0]}, "t.toml", "p"))
+    with pytest.raises(ConfigError, match=r"p.A\[1\]"):
+        parse_identified(Section({"A": [[0.0, 1.0], [0.0]], "B": [0.0, 1.0], "C": [1.0, 0.0]},
+                                 "t.toml", "p"))
