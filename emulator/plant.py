@@ -6,13 +6,12 @@ held. Fixed steps make a lockstep run bit-for-bit reproducible.
 
 ``identified``: the paper's actuator model (62),
 ``T(s) = (-0.01216 s + 1.91) / (s^2 + 24.15 s + 1.201e-12)`` (volts in, joint angle out), or any
-strictly proper transfer function (``num``, ``den``), state space (``A``, ``B``, ``C``) or model
-file written by ``rtloop identify`` (``model``), stepped by its exact zero-order-hold discretisation at the
-physics step. The payload's gravity (Section 4.4: 0.25 N m at the arm's end) enters as a
-voltage-equivalent load ``gravity_voltage * cos(q)`` subtracted from the input; its default,
-0.0625 V, is 0.25 N m times ``R r / Km`` of the default arm motor below.
-``model = "file.toml"`` (relative to the config file) takes the transfer function from a model
-file written by ``rtloop identify`` instead of ``num``/``den``.
+strictly proper transfer function (``num``, ``den``), state space (``A``, ``B``, ``C``), or a
+model file written by ``rtloop identify`` (``model = "file.toml"``, relative to the config
+file), stepped by its exact zero-order-hold discretisation at the physics step. The payload's
+gravity (Section 4.4: 0.25 N m at the arm's end) enters as a voltage-equivalent load
+``gravity_voltage * cos(q)`` subtracted from the input; its default, 0.0625 V, is 0.25 N m
+times ``R r / Km`` of the default arm motor below.
 
 ``arm``: the electrically driven arm of eqs. (1)-(8) in a vertical plane, 1 link (the paper's
 joint, second link released) or the 2-link elbow (coupled D(q), C(q, q'), G(q)), integrated with
