@@ -71,6 +71,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from rtloop.clock import make_clock
     from rtloop.loop import Loop
     from rtloop.runlog import Recorder
+    from rtloop.telemetry import TelemetryError
 
     overrides = list(args.set or [])
     if args.clock:
@@ -81,6 +82,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     driver = make_driver(config)
     clock = make_clock(config.run.clock, config.run.period)
     loop = Loop(config, driver, clock)
+    try:
+        publisher = _start_telemetry(config, args.telemetry, loop)
+    except TelemetryError as exc:
+        print(f"rtloop: {exc}; not starting", file=sys.stderr)
+        return ExitCode.CONFIG
     log_path = None
     if not args.no_log:
         log_path = _log_path(config, args.out, args.log)
@@ -90,12 +96,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         except OSError as exc:
             print(f"rtloop: cannot write the run log {log_path}: {exc.strerror or exc}; "
                   "not starting", file=sys.stderr)
+            if publisher is not None:
+                publisher.close()
             return ExitCode.LOG
         loop.recorder = recorder
 
     def on_signal(signum: int, _frame: Any) -> None:
         loop.request_stop(signal.Signals(signum).name)
 
+    progress = None
+    if sys.stdout.isatty():
+        from rtloop.progress import Progress
+
+        progress = Progress(loop.columns, sys.stdout, config.run.duration,
+                            getattr(loop, "timing", None))
+        loop.sinks.append(progress)
+        progress.start()
     previous = {s: signal.signal(s, on_signal)
                 for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
@@ -103,12 +119,51 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        if progress is not None:
+            progress.stop()
+        if publisher is not None:
+            publisher.close()
     if args.summary:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2) + "\n")
     _print_summary(result.summary, log_path)
+    if args.plot and log_path is None:
+        print("rtloop: --plot needs the run log (not --no-log)", file=sys.stderr)
+    elif args.plot and result.ticks:
+        from rtloop.plots import plot_logs
+
+        files = plot_logs([log_path])
+        print(f"  plots: {len(files)} PNG files in {files[0].parent}")
     if result.exit_code != ExitCode.OK:
         print(f"rtloop: {result.message} (exit {int(result.exit_code)})", file=sys.stderr)
     return int(result.exit_code)
+
+
+def _start_telemetry(config: Config, endpoint: str | None, loop: Any) -> Any:
+    """The publisher of ``[telemetry]`` (``--telemetry ENDPOINT`` enables it), bound and
+    added to the loop's sinks; None if not enabled. Raises TelemetryError if it cannot bind."""
+    import dataclasses
+
+    from rtloop.telemetry import Publisher, loopback_warning
+
+    settings = config.telemetry
+    if endpoint:
+        settings = dataclasses.replace(settings, enabled=True, endpoint=endpoint)
+    if not settings.enabled:
+        return None
+    warning = loopback_warning(settings.endpoint)
+    if warning:
+        print(f"rtloop: warning: {warning}", file=sys.stderr)
+    publisher = Publisher.for_loop(loop, settings)
+    endpoint = publisher.bind()
+    print(f"telemetry: {endpoint} topic {settings.topic!r}"
+          + (f", every {settings.decimation} ticks" if settings.decimation > 1 else ""))
+    if settings.wait_for_subscriber > 0:
+        sys.stdout.flush()
+        if not publisher.wait_for_subscriber(settings.wait_for_subscriber):
+            print(f"telemetry: no subscriber within {settings.wait_for_subscriber:g} s; "
+                  "starting anyway")
+    loop.sinks.append(publisher)
+    return publisher
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -122,11 +177,64 @@ def cmd_export(args: argparse.Namespace) -> int:
     if log.truncated:
         print(f"rtloop: note: {args.log} ends without its closing record (the run did not "
               f"end cleanly); exporting the {len(log.data)} whole ticks", file=sys.stderr)
-    if not args.csv:
-        print("rtloop export: give --csv FILE", file=sys.stderr)
+    if not args.csv and not args.mat:
+        print("rtloop export: give --csv FILE and/or --mat FILE", file=sys.stderr)
         return ExitCode.CONFIG
-    export_csv(log, args.csv)
-    print(f"{args.csv}: {len(log.data)} rows x {len(log.columns)} columns")
+    try:
+        if args.csv:
+            export_csv(log, args.csv)
+            print(f"{args.csv}: {len(log.data)} rows x {len(log.columns)} columns")
+        if args.mat:
+            from rtloop.runlog import export_mat
+
+            export_mat(log, args.mat)
+            print(f"{args.mat}: {len(log.data)} rows x {len(log.columns)} columns (MATLAB)")
+    except OSError as exc:
+        print(f"rtloop: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
+        return ExitCode.LOG
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from rtloop.watch import interactive_backend, watch
+
+    if args.plot and not interactive_backend():
+        print("rtloop watch: --plot needs a display (matplotlib has no window backend here); "
+              "use --record FILE and rtloop plot FILE", file=sys.stderr)
+        return ExitCode.CONFIG
+    if args.record and Path(args.record).exists():
+        print(f"rtloop watch: {args.record} exists; not overwriting it", file=sys.stderr)
+        return ExitCode.CONFIG
+    try:
+        watch(args.endpoint, args.topic, args.record, args.plot, args.count)
+    except OSError as exc:
+        print(f"rtloop watch: cannot write {args.record}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return ExitCode.LOG
+    except Exception as exc:  # zmq.ZMQError: a malformed endpoint
+        import zmq
+
+        if not isinstance(exc, zmq.ZMQError):
+            raise
+        print(f"rtloop watch: cannot connect to {args.endpoint}: {exc}", file=sys.stderr)
+        return ExitCode.CONFIG
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from rtloop.plots import plot_logs
+    from rtloop.runlog import LogError
+
+    try:
+        files = plot_logs(args.logs, args.out)
+    except LogError as exc:
+        print(f"rtloop: {exc}", file=sys.stderr)
+        return ExitCode.CONFIG
+    except KeyError as exc:
+        print(f"rtloop plot: {exc.args[0]}", file=sys.stderr)
+        return ExitCode.CONFIG
+    for f in files:
+        print(f)
     return 0
 
 
@@ -145,12 +253,34 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override any config key, e.g. --set plant.kind=arm (repeatable)")
     run.add_argument("--summary", metavar="FILE.json", help="write the JSON summary here")
+    run.add_argument("--telemetry", nargs="?", const="tcp://127.0.0.1:9872",
+                     metavar="ENDPOINT", help="publish every tick on ZeroMQ (default "
+                     "tcp://127.0.0.1:9872; also [telemetry] in the config)")
+    run.add_argument("--plot", action="store_true",
+                     help="write the paper's figures of the run log at the end")
     run.set_defaults(func=cmd_run)
 
     export = sub.add_parser("export", help="export a run log")
     export.add_argument("log", help="a .rtlog file")
     export.add_argument("--csv", metavar="FILE", help="write CSV with a header row")
+    export.add_argument("--mat", metavar="FILE", help="write a MATLAB .mat file")
     export.set_defaults(func=cmd_export)
+
+    watch = sub.add_parser("watch", help="live view of a run's telemetry")
+    watch.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:9872",
+                       help="the publisher's endpoint (default tcp://127.0.0.1:9872)")
+    watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
+    watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
+    watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")
+    watch.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    watch.set_defaults(func=cmd_watch)
+
+    plot = sub.add_parser("plot", help="the paper's figures of run logs, as PNG")
+    plot.add_argument("logs", nargs="+", metavar="LOG",
+                      help="one .rtlog, or several to compare on one figure")
+    plot.add_argument("--out", metavar="DIR", help="directory of the PNG files (default: "
+                      "beside the log, named after it)")
+    plot.set_defaults(func=cmd_plot)
     return parser
 
 

@@ -262,6 +262,40 @@ class Config:
     driver_kind: str
     driver: Any
     joints: list[JointSettings] = field(default_factory=list)
+    telemetry: TelemetrySettings = field(default_factory=lambda: TelemetrySettings())
+
+
+@dataclass(frozen=True)
+class TelemetrySettings:
+    """``[telemetry]``: the ZeroMQ publisher of every tick (:mod:`rtloop.telemetry`).
+
+    ``sndhwm`` bounds the messages queued per subscriber (beyond it a slow subscriber misses
+    messages, the loop never waits); ``wait_for_subscriber`` (s) holds the start of the run
+    until a subscriber is connected, at most that long (0: start at once).
+    """
+
+    enabled: bool = False
+    endpoint: str = "tcp://127.0.0.1:9872"
+    topic: str = "rtloop"
+    decimation: int = 1
+    sndhwm: int = 1000
+    wait_for_subscriber: float = 0.0
+
+
+def _parse_telemetry(s: Section) -> TelemetrySettings:
+    endpoint = s.string("endpoint", TelemetrySettings.endpoint)
+    if not endpoint.startswith(("tcp://", "ipc://")):
+        raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
+    telemetry = TelemetrySettings(
+        enabled=s.boolean("enabled", False),
+        endpoint=endpoint,
+        topic=s.string("topic", TelemetrySettings.topic),
+        decimation=s.integer("decimation", 1, ge=1, le=100_000),
+        sndhwm=s.integer("sndhwm", 1000, ge=1, le=10_000_000),
+        wait_for_subscriber=s.number("wait_for_subscriber", 0.0, ge=0.0, le=3600.0),
+    )
+    s.finish()
+    return telemetry
 
 
 CLOCKS = ("lockstep", "realtime")
@@ -329,8 +363,10 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     if len(joints) != dof:
         raise ConfigError(file, "joints", f"the {plant_kind} plant has {dof} joint(s), "
                                           f"the config names {len(joints)}")
+    telemetry = _parse_telemetry(top.section("telemetry"))
     top.finish()
-    return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints)
+    return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
+                  telemetry)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:

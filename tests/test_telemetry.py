@@ -1,0 +1,338 @@
+"""The ZeroMQ publisher: layout, PlotJuggler's rules, no loss when queues fit, loss only at the
+subscriber when it is slow (never in the run log), a run log that survives kill -9."""
+
+from __future__ import annotations
+
+import json
+import os
+import pty
+import signal
+import subprocess
+import textwrap
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+from helpers_telemetry import CONFIGS, PYTHON, ROOT, make_loop, run_cli
+
+from rtloop.config import TelemetrySettings, load_config
+from rtloop.errors import ConfigError
+from rtloop.runlog import read_log
+from rtloop.telemetry import LAYOUT_VERSION, Publisher, loopback_warning, numbers_only
+
+# A subscriber that knows nothing of rtloop: pyzmq and msgpack only. It reports, per message,
+# the frames, the key and value types (for PlotJuggler's rules) and the map flattened with "/"
+# the way PlotJuggler's msgpack parser names series.
+CLIENT = textwrap.dedent("""
+    import json, sys
+    import msgpack, zmq
+    endpoint, topic, count, out = sys.argv[1], sys.argv[2].encode(), int(sys.argv[3]), sys.argv[4]
+    sub = zmq.Context().socket(zmq.SUB)
+    sub.setsockopt(zmq.RCVHWM, 100000)
+    sub.setsockopt(zmq.SUBSCRIBE, topic)
+    sub.connect(endpoint)
+    def walk(m, prefix, keys, values, flat):
+        for k, v in m.items():
+            keys.add(type(k).__name__)
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}/", keys, values, flat)
+            else:
+                values.add(type(v).__name__)
+                flat[f"{prefix}{k}"] = v
+    with open(out, "w") as f:
+        for _ in range(count):
+            if not sub.poll(60000):
+                break
+            frames = sub.recv_multipart()
+            m = msgpack.unpackb(frames[-1], raw=False, strict_map_key=False)
+            keys, values, flat = set(), set(), {}
+            walk(m, "", keys, values, flat)
+            f.write(json.dumps({"nframes": len(frames), "topic": frames[0].decode(),
+                                "top": list(m), "keys": sorted(keys),
+                                "values": sorted(values), "flat": flat}) + "\\n")
+""")
+
+
+def test_a_plain_msgpack_client_receives_every_tick_in_order(tmp_path):
+    """Every tick of a lockstep run reaches a separate process that uses only pyzmq and
+    msgpack, in order, with PlotJuggler's rules (two frames, str keys, numbers only, top-level
+    t) and the same values as the run log. No loss is possible: the queues hold the whole run
+    (sndhwm and the client's rcvhwm >= ticks) and the publisher waits for the subscription."""
+    loop = make_loop("step.toml", 1.0)
+    ticks = loop.config.run.ticks
+    rows = []
+
+    class Keep:
+        def record(self, row):
+            rows.append(list(row))
+
+    publisher = Publisher.for_loop(loop, TelemetrySettings(
+        enabled=True, endpoint="tcp://127.0.0.1:*", topic="rig", sndhwm=10 * ticks))
+    endpoint = publisher.bind()
+    assert endpoint.startswith("tcp://127.0.0.1:")
+    out = tmp_path / "received.jsonl"
+    client = subprocess.Popen([PYTHON, "-c", CLIENT, endpoint, "rig", str(ticks), str(out)])
+    try:
+        assert publisher.wait_for_subscriber(30.0)
+        loop.sinks += [Keep(), publisher]
+        result = loop.run()
+        assert result.ticks == ticks
+        assert client.wait(timeout=60) == 0
+    finally:
+        client.kill()
+        publisher.close()
+    messages = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(messages) == ticks
+    assert [m["flat"]["seq"] for m in messages] == list(range(ticks))
+    for m, row in zip(messages, rows):
+        assert m["nframes"] == 2 and m["topic"] == "rig"
+        assert m["keys"] == ["str"]
+        assert set(m["values"]) <= {"int", "float"}
+        assert m["top"][:2] == ["t", "seq"]
+        flat = m["flat"]
+        assert flat["layout"] == LAYOUT_VERSION and flat["decimation"] == 1
+        expected = {"t": row[0]}
+        expected.update({c.replace(".", "/"): v for c, v in zip(loop.columns[1:], row[1:])})
+        assert {k: flat[k] for k in expected} == expected
+        assert set(flat) == set(expected) | {"seq", "layout", "decimation"}
+    assert "joint1/position" in messages[0]["flat"] and "joint1/mu0_2" in messages[0]["flat"]
+
+
+def test_decimation_publishes_every_nth_tick():
+    loop = make_loop("step.toml", 0.5)
+    settings = TelemetrySettings(enabled=True, endpoint="tcp://127.0.0.1:*", decimation=7,
+                                 sndhwm=1000)
+    publisher = Publisher.for_loop(loop, settings)
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"rtloop")
+    sub.connect(publisher.bind())
+    try:
+        assert publisher.wait_for_subscriber(30.0)
+        loop.sinks.append(publisher)
+        loop.run()
+        expected = list(range(0, loop.config.run.ticks, 7))
+        got = []
+        while len(got) < len(expected) and sub.poll(30000):
+            got.append(msgpack.unpackb(sub.recv_multipart()[1]))
+    finally:
+        publisher.close()
+        sub.close(0)
+    assert [m["seq"] for m in got] == expected
+    assert [m["t"] for m in got] == [k * loop.period for k in expected]
+    assert all(m["decimation"] == 7 for m in got)
+    assert publisher.sent == len(expected) and publisher.ticks == loop.config.run.ticks
+
+
+def test_a_slow_subscriber_loses_messages_the_run_log_keeps_every_tick(tmp_path):
+    """A subscriber that reads nothing until the run is over gets only what the small queues
+    held; the run log, fed by its own queue, has every tick. What the subscriber did get is in
+    order and equal to the log's rows at those seq numbers."""
+    endpoint = f"ipc://{tmp_path}/tl.ipc"
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.RCVHWM, 5)
+    sub.setsockopt(zmq.RCVBUF, 4096)
+    sub.setsockopt(zmq.SUBSCRIBE, b"rtloop")
+    sub.connect(endpoint)
+    log = tmp_path / "run.rtlog"
+    try:
+        code = run_cli("run", CONFIGS / "step.toml", "--log", log, "--telemetry", endpoint,
+                       "--set", "telemetry.sndhwm=5", "--set", "telemetry.wait_for_subscriber=30")
+        assert code == 0
+        received = []
+        while sub.poll(1000):
+            received.append(msgpack.unpackb(sub.recv_multipart()[1]))
+    finally:
+        sub.close(0)
+    run = read_log(log)
+    ticks = 4000
+    assert len(run.data) == ticks and not run.truncated
+    assert 0 < len(received) < ticks // 4  # it lost messages, and a lot of them
+    seqs = [m["seq"] for m in received]
+    assert seqs == sorted(set(seqs))
+    position = run.column("joint1.position")
+    for m in received:
+        assert m["joint1"]["position"] == position[m["seq"]]
+        assert m["t"] == run.data[m["seq"], 0]
+
+
+def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
+    """A realtime run (telemetry on) killed with SIGKILL mid-run: the log reads back to its
+    last whole tick, flagged truncated, with consecutive ticks from 0."""
+    log = tmp_path / "killed.rtlog"
+    proc = subprocess.Popen(
+        [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), "--clock", "realtime",
+         "--duration", "60", "--log", str(log), "--telemetry", f"ipc://{tmp_path}/k.ipc"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        rows = 0
+        while rows < 100 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+            if log.exists():
+                try:
+                    rows = len(read_log(log).data)
+                except Exception:  # noqa: BLE001 - the header may not be there yet
+                    rows = 0
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        proc.kill()
+    run = read_log(log)
+    assert run.truncated and run.end is None
+    n = len(run.data)
+    assert n >= 100
+    np.testing.assert_array_equal(run.column("t"), np.arange(n) * 0.005)
+    assert np.all(np.isfinite(run.data))
+
+
+class LiveTiming:
+    """Stands in for the loop's timing statistics (another branch): anything with live()."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def live(self):
+        self.calls += 1
+        return {"overruns": 3, "late": {"p99_us": 12.5, "max_us": 40}, "tripped": False,
+                "name": "not a number", "calls": self.calls}
+
+
+def test_timing_statistics_ride_along_ten_times_a_second():
+    loop = make_loop("step.toml", 1.0)
+    loop.timing = LiveTiming()
+    publisher = Publisher.for_loop(loop, TelemetrySettings(
+        enabled=True, endpoint="tcp://127.0.0.1:*", sndhwm=1000))
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"rtloop")
+    sub.connect(publisher.bind())
+    try:
+        assert publisher.wait_for_subscriber(30.0)
+        loop.sinks.append(publisher)
+        loop.run()
+        decoded = []
+        while len(decoded) < 200 and sub.poll(30000):
+            decoded.append(msgpack.unpackb(sub.recv_multipart()[1]))
+    finally:
+        publisher.close()
+        sub.close(0)
+    with_timing = [m["seq"] for m in decoded if "timing" in m]
+    assert with_timing == list(range(0, 200, 20))  # 10 Hz at a 5 ms period
+    assert decoded[0]["timing"] == {"overruns": 3, "late": {"p99_us": 12.5, "max_us": 40},
+                                    "tripped": 0, "calls": 1}
+    assert loop.timing.calls == 10
+
+
+def test_numbers_only_keeps_plotjuggler_happy():
+    assert numbers_only({1: 2.5, "a": True, "b": "x", "c": [1], "d": {"e": np.float64(1.5)}}) \
+        == {"1": 2.5, "a": 1, "d": {"e": 1.5}}
+    assert type(numbers_only({"e": np.float64(1.5)})["e"]) is float
+
+
+def test_record_never_blocks_or_raises_without_subscribers():
+    loop = make_loop("step.toml", 0.1)
+    publisher = Publisher.for_loop(loop, TelemetrySettings(
+        enabled=True, endpoint="tcp://127.0.0.1:*", sndhwm=1))
+    publisher.bind()
+    try:
+        row = [0.0] * len(loop.columns)
+        for _ in range(20000):
+            publisher.record(row)
+    finally:
+        publisher.close()
+    assert publisher.ticks == 20000 and publisher.sent + publisher.dropped == 20000
+    Publisher.for_loop(loop, TelemetrySettings(enabled=True)).record(row)  # unbound: no-op
+
+
+@pytest.mark.parametrize("endpoint, warns", [
+    ("tcp://127.0.0.1:9872", False), ("tcp://127.0.0.2:1", False), ("tcp://localhost:1", False),
+    ("tcp://[::1]:1", False), ("ipc:///tmp/x", False), ("tcp://0.0.0.0:9872", True),
+    ("tcp://*:9872", True), ("tcp://192.168.1.2:9", True), ("tcp://eth0:9", True)])
+def test_loopback_warning(endpoint, warns):
+    assert (loopback_warning(endpoint) is not None) == warns
+
+
+def test_non_loopback_endpoint_warns_on_the_command_line(tmp_path, capsys):
+    code = run_cli("run", CONFIGS / "step.toml", "--duration", "0.05", "--no-log",
+                   "--telemetry", "tcp://0.0.0.0:*")
+    assert code == 0
+    assert "reachable from beyond this machine" in capsys.readouterr().err
+
+
+def test_telemetry_table_is_validated(tmp_path):
+    cfg = load_config(CONFIGS / "step.toml", ["telemetry.enabled=true", "telemetry.decimation=4",
+                                              'telemetry.endpoint="ipc:///tmp/a"'])
+    assert cfg.telemetry == TelemetrySettings(True, "ipc:///tmp/a", "rtloop", 4, 1000, 0.0)
+    assert load_config(CONFIGS / "step.toml").telemetry.enabled is False
+    for override, key in (('telemetry.endpoint="udp://x:1"', "telemetry.endpoint"),
+                          ("telemetry.decimation=0", "telemetry.decimation"),
+                          ("telemetry.sndhwm=1.5", "telemetry.sndhwm"),
+                          ("telemetry.enabled=1", "telemetry.enabled"),
+                          ("telemetry.endpiont=1", "telemetry.endpiont")):
+        with pytest.raises(ConfigError) as err:
+            load_config(CONFIGS / "step.toml", [override])
+        assert err.value.key == key
+
+
+def test_bad_telemetry_config_and_busy_endpoint_exit_2(tmp_path, capsys):
+    assert run_cli("run", CONFIGS / "step.toml", "--set", "telemetry.decimation=-1") == 2
+    assert "telemetry.decimation" in capsys.readouterr().err
+    busy = zmq.Context.instance().socket(zmq.PUB)
+    busy.bind("tcp://127.0.0.1:*")
+    try:
+        endpoint = busy.getsockopt_string(zmq.LAST_ENDPOINT)
+        log = tmp_path / "never.rtlog"
+        assert run_cli("run", CONFIGS / "step.toml", "--log", log, "--telemetry", endpoint) == 2
+        err = capsys.readouterr().err
+        assert "cannot bind the telemetry endpoint" in err and len(err.splitlines()) == 1
+        assert not log.exists()
+    finally:
+        busy.close(0)
+
+
+def test_progress_line_on_a_terminal_only(tmp_path):
+    """On a pseudo-terminal `rtloop run` shows the progress line (time, error, voltage with the
+    saturation marker), ending with the last state; through a pipe it does not."""
+    args = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), "--no-log",
+            "--duration", "2"]
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=slave, stderr=subprocess.DEVNULL)
+    os.close(slave)
+    out = b""
+    while True:
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:
+            break
+        if not chunk:
+            break
+        out += chunk
+    os.close(master)
+    assert proc.wait(timeout=60) == 0
+    text = out.decode()
+    assert "\r" in text
+    last = [line for line in text.replace("\r", "\n").splitlines() if line.startswith("t ")][-1]
+    assert "t    1.995 / 2.000 s" in last and "joint1 e" in last and " V" in last
+    piped = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert piped.returncode == 0 and "\r" not in piped.stdout
+    assert piped.stdout.startswith("completed")
+
+
+def test_progress_marks_saturation():
+    from rtloop.progress import Progress
+
+    loop = make_loop("step.toml", 0.1)
+    p = Progress(loop.columns, None, 20.0)
+    row = dict.fromkeys(loop.columns, 0.0)
+    row.update({"t": 1.5, "joint1.error": 0.25, "joint1.voltage_command": 40.0,
+                "joint1.disturbance": 0.0, "joint1.voltage_applied": 12.0})
+    line = p.line([row[c] for c in loop.columns])
+    assert line.startswith("t    1.500 / 20.000 s") and "e +0.2500 rad V +12.00 V SAT" in line
+    row["joint1.voltage_command"] = 3.0
+    row["joint1.voltage_applied"] = 3.0
+    assert "SAT" not in p.line([row[c] for c in loop.columns])
+    loop.timing = LiveTiming()
+    assert "overruns 3" in Progress(loop.columns, None, 20.0, loop.timing).line(
+        [row[c] for c in loop.columns])
