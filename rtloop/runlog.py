@@ -168,11 +168,17 @@ def read_log(path: str | Path) -> RunLog:
         raise LogError(f"{path}: empty or not an rtloop run log")
     if unpacker.tell() < path.stat().st_size:
         truncated = True  # a partial last record: kept out
-    columns = list(header["columns"])
+    columns = header.get("columns")
+    if not (isinstance(columns, list) and columns and all(isinstance(c, str) for c in columns)):
+        raise LogError(f"{path}: the header has no list of column names")
     width = len(columns)
     good = [r for r in rows if len(r) == width]
-    data = np.array(good, dtype=float).reshape(len(good), width)
-    return RunLog(header, columns, data, events, end, truncated or end is None)
+    try:
+        data = np.array(good, dtype=float).reshape(len(good), width)
+    except (TypeError, ValueError):  # a row holding something else than numbers: left out
+        good = [r for r in good if all(isinstance(v, (int, float)) for v in r)]
+        data = np.array(good, dtype=float).reshape(len(good), width)
+    return RunLog(header, list(columns), data, events, end, truncated or end is None)
 
 
 def export_csv(log: RunLog, path: str | Path) -> None:
@@ -182,6 +188,47 @@ def export_csv(log: RunLog, path: str | Path) -> None:
         writer.writerow(log.columns)
         for row in log.data:
             writer.writerow([_fmt(v) for v in row])
+
+
+def matlab_name(name: str) -> str:
+    """``name`` as a MATLAB identifier: letters, digits and ``_``, a letter first, <= 63."""
+    ident = "".join(c if c.isascii() and (c.isalnum() or c == "_") else "_" for c in name)
+    if not ident[:1].isalpha():
+        ident = "x" + ident
+    return ident[:63]
+
+
+def export_mat(log: RunLog, path: str | Path) -> None:
+    """Write the run as a MATLAB .mat file (version 5, via scipy.io.savemat).
+
+    Variables: ``t`` (N x 1, s); one struct per joint whose fields are that joint's signals
+    (``joint1.position``, ``joint1.voltage_applied``, ``joint1.mu1``, ... each N x 1), so that
+    ``load run.mat; plot(t, joint1.position)`` works; any other column as its own variable
+    (``seq``); ``data`` (N x C, every column) with ``columns`` (the names, a cell array); and
+    ``period``, ``config_file``, ``started``, ``truncated``, ``header_json`` (the whole header).
+    Names that are not MATLAB identifiers are made into one (``matlab_name``).
+    """
+    import json
+
+    from scipy.io import savemat
+
+    variables: dict[str, Any] = {}
+    joints: dict[str, dict[str, np.ndarray]] = {}
+    for i, name in enumerate(log.columns):
+        column = log.data[:, i].reshape(-1, 1)
+        joint, dot, signal = name.partition(".")
+        if dot:
+            joints.setdefault(matlab_name(joint), {})[matlab_name(signal)] = column
+        else:
+            variables[matlab_name(name)] = column
+    variables.update(joints)
+    header = log.header
+    variables.update(
+        data=log.data, columns=np.array(log.columns, dtype=object).reshape(-1, 1),
+        period=float(header.get("period", float("nan"))),
+        config_file=str(header.get("config_file", "")), started=str(header.get("started", "")),
+        truncated=bool(log.truncated), header_json=json.dumps(header, default=str))
+    savemat(str(path), variables, long_field_names=True, do_compression=True, oned_as="column")
 
 
 def _fmt(value: float) -> str:
