@@ -30,6 +30,7 @@ avoided on purpose.
 from __future__ import annotations
 
 import ipaddress
+import numbers
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -42,7 +43,7 @@ from rtloop.config import TelemetrySettings
 LAYOUT_VERSION = 1
 DEFAULT_ENDPOINT = TelemetrySettings.endpoint
 TIMING_RATE_HZ = 10.0  # how often the timing statistics ride along
-CLOSE_LINGER_MS = 200  # at the end of a run, at most this long to flush to subscribers
+CLOSE_LINGER_MS = 500  # at the end of a run, at most this long to flush to subscribers
 
 
 class TelemetryError(Exception):
@@ -70,10 +71,10 @@ def numbers_only(value: Any) -> Any:
     booleans become 0/1, anything else is left out (PlotJuggler plots numbers only)."""
     out = {}
     for key, v in value.items():
-        if isinstance(v, bool):
+        if isinstance(v, numbers.Integral):  # bool and numpy integers too
             out[str(key)] = int(v)
-        elif isinstance(v, (int, float)):
-            out[str(key)] = v if isinstance(v, int) else float(v)
+        elif isinstance(v, numbers.Real):
+            out[str(key)] = float(v)
         elif isinstance(v, dict):
             out[str(key)] = numbers_only(v)
     return out

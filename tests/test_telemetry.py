@@ -226,9 +226,12 @@ def test_timing_statistics_ride_along_ten_times_a_second():
 
 
 def test_numbers_only_keeps_plotjuggler_happy():
-    assert numbers_only({1: 2.5, "a": True, "b": "x", "c": [1], "d": {"e": np.float64(1.5)}}) \
-        == {"1": 2.5, "a": 1, "d": {"e": 1.5}}
+    assert numbers_only({1: 2.5, "a": True, "b": "x", "c": [1], "d": {"e": np.float64(1.5)},
+                         "n": np.int64(7)}) == {"1": 2.5, "a": 1, "d": {"e": 1.5}, "n": 7}
     assert type(numbers_only({"e": np.float64(1.5)})["e"]) is float
+    assert type(numbers_only({"n": np.int64(7)})["n"]) is int
+    assert msgpack.unpackb(msgpack.packb(numbers_only({"n": np.uint8(3), "f": np.float32(2)})))\
+        == {"n": 3, "f": 2.0}
 
 
 def test_record_never_blocks_or_raises_without_subscribers():
