@@ -3,9 +3,11 @@
     python bench/telemetry.py [--quick]
 
 1. Publish cost: ``Publisher.record(row)`` timed inside lockstep runs of configs/step.toml
-   (4000 ticks each) with one subscriber process draining; and the whole tick (run wall time
-   per tick) without a publisher (the baseline), with a publisher and nobody subscribed, and
-   with one subscriber, in the same invocation.
+   (4000 ticks each, hot caches) with one subscriber process draining; the whole tick (run
+   wall time per tick) without a publisher (the baseline), with a publisher and nobody
+   subscribed, and with one subscriber, in the same invocation. Then (1b) the compute time of
+   each tick of a realtime run at the 5 ms period, without and with the publisher: the cost
+   as a real loop pays it (cold caches after each sleep).
 2. End-to-end latency on loopback (tcp and ipc): rows published at the loop's 5 ms period,
    time taken just before ``record()`` and when a separate subscriber process (pyzmq + msgpack,
    nothing of rtloop) has the decoded map; both on CLOCK_MONOTONIC.
@@ -152,6 +154,40 @@ def bench_publish_cost(tmp: Path, runs: int) -> None:
         print(f"   whole tick, {case:<26}: {m:6.2f} us/tick (x{m / base:.2f} the baseline)")
 
 
+def bench_paced_tick(tmp: Path, seconds: float) -> None:
+    print(f"1b. the whole tick at the 5 ms pace (realtime clock, {seconds:g} s each), "
+          "compute time of Loop.tick")
+    results = {}
+    for case in ("no publisher (baseline)", "publisher, one subscriber"):
+        loop = loop_of(seconds)
+        loop.clock = make_clock("realtime", loop.period)
+        pub = sub = None
+        if case != "no publisher (baseline)":
+            pub = publisher(loop.columns, f"ipc://{tmp}/paced.ipc")
+            sub = Subscriber(pub.endpoint, loop.config.run.ticks, tmp)
+            assert pub.wait_for_subscriber(30)
+            loop.sinks.append(pub)
+        costs: list[int] = []
+        tick, ns = loop.tick, time.perf_counter_ns
+
+        def timed(k: int, tick=tick, costs=costs, ns=ns) -> None:
+            t0 = ns()
+            tick(k)
+            costs.append(ns() - t0)
+
+        loop.tick = timed  # Loop.run calls self.tick
+        loop.run()
+        if sub is not None:
+            seqs, _ = sub.result()
+            pub.close()
+            assert len(seqs) == loop.config.run.ticks, "lost messages"
+        results[case] = costs
+        print(f"   {case:<26} us: {figures(costs)}")
+    base = np.median(results["no publisher (baseline)"])
+    with_pub = np.median(results["publisher, one subscriber"])
+    print(f"   median ratio x{with_pub / base:.2f}, difference {(with_pub - base) / 1e3:.1f} us")
+
+
 def bench_latency(columns: list[str], rows: list[list[float]], tmp: Path, count: int) -> None:
     print(f"2. end-to-end latency, loop -> subscriber, one message every 5 ms ({count} each)")
     period_ns = 5_000_000
@@ -222,6 +258,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         bench_publish_cost(tmp, 1 if args.quick else 3)
+        bench_paced_tick(tmp, 2.0 if args.quick else 10.0)
         bench_latency(columns, rows, tmp, 400 if args.quick else 2000)
         bench_rate(columns, rows, tmp, 0.5 if args.quick else 2.0,
                    [1000, 2000, 5000, 10_000, 20_000, 40_000])

@@ -82,12 +82,17 @@ class WatchState:
         self.malformed = 0
         self.dropped = 0  # ticks missed, from gaps in seq
         self.restarts = 0  # seq went back: a new run on the same endpoint
+        self.other_topics = 0  # messages of a longer topic with ours as prefix, ignored
         self.last: dict[str, Any] | None = None
         self.last_time: float | None = None  # monotonic time of the last message
         self.timing: dict[str, Any] | None = None
 
     def feed(self, frames: list[bytes], topic: bytes, now: float) -> dict[str, Any] | None:
-        """Account for one received message; returns it if valid."""
+        """Account for one received message; returns it if valid. A message of another topic
+        that merely starts with ours (SUB filters by prefix: "rtloop2") is ignored."""
+        if len(frames) == 2 and frames[0] != topic and frames[0].startswith(topic):
+            self.other_topics += 1
+            return None
         msg = decode(frames, topic)
         if msg is None:
             self.malformed += 1

@@ -43,6 +43,8 @@ def test_gaps_in_seq_count_as_dropped_restarts_do_not():
     for seq in (0, 10, 20, 40):
         decimated.feed(frames(message(seq, decimation=10)), TOPIC, 0.0)
     assert decimated.dropped == 1
+    assert state.feed(frames(message(4), b"rtloop2"), TOPIC, 0.0) is None
+    assert (state.other_topics, state.malformed, state.received) == (1, 0, 8)
 
 
 @pytest.mark.parametrize("bad", [
