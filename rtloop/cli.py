@@ -107,9 +107,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = None
     if sys.stdout.isatty():
         from rtloop.progress import Progress
+        from rtloop.telemetry import LoopTiming
 
-        progress = Progress(loop.columns, sys.stdout, config.run.duration,
-                            getattr(loop, "timing", None))
+        progress = Progress(loop.columns, sys.stdout, config.run.duration, LoopTiming(loop))
         loop.sinks.append(progress)
         progress.start()
     previous = {s: signal.signal(s, on_signal)
@@ -196,6 +196,8 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
+    import zmq
+
     from rtloop.watch import interactive_backend, watch
 
     if args.plot and not interactive_backend():
@@ -211,11 +213,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
         print(f"rtloop watch: cannot write {args.record}: {exc.strerror or exc}",
               file=sys.stderr)
         return ExitCode.LOG
-    except Exception as exc:  # zmq.ZMQError: a malformed endpoint
-        import zmq
-
-        if not isinstance(exc, zmq.ZMQError):
-            raise
+    except zmq.ZMQError as exc:  # a malformed endpoint
         print(f"rtloop watch: cannot connect to {args.endpoint}: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
     return 0

@@ -250,22 +250,6 @@ class JointSettings:
 
 
 @dataclass(frozen=True)
-class Config:
-    """A whole validated config, plus the raw table it came from (kept in the run log)."""
-
-    file: str
-    raw: dict[str, Any]
-    run: RunSettings
-    plant_kind: str
-    plant: Any
-    physics_substeps: int
-    driver_kind: str
-    driver: Any
-    joints: list[JointSettings] = field(default_factory=list)
-    telemetry: TelemetrySettings = field(default_factory=lambda: TelemetrySettings())
-
-
-@dataclass(frozen=True)
 class TelemetrySettings:
     """``[telemetry]``: the ZeroMQ publisher of every tick (:mod:`rtloop.telemetry`).
 
@@ -280,6 +264,22 @@ class TelemetrySettings:
     decimation: int = 1
     sndhwm: int = 1000
     wait_for_subscriber: float = 0.0
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole validated config, plus the raw table it came from (kept in the run log)."""
+
+    file: str
+    raw: dict[str, Any]
+    run: RunSettings
+    plant_kind: str
+    plant: Any
+    physics_substeps: int
+    driver_kind: str
+    driver: Any
+    joints: list[JointSettings] = field(default_factory=list)
+    telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
 
 
 def _parse_telemetry(s: Section) -> TelemetrySettings:

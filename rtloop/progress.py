@@ -47,7 +47,7 @@ class Progress:
                          f"{' SAT' if saturated else '    '}")
         if self._live is not None:
             try:
-                overruns = self._live().get("overruns")
+                overruns = (self._live() or {}).get("overruns")
             except Exception:  # noqa: BLE001 - the statistics are optional here
                 overruns = None
             if isinstance(overruns, (int, float)):

@@ -80,6 +80,18 @@ def numbers_only(value: Any) -> Any:
     return out
 
 
+class LoopTiming:
+    """The loop's timing statistics (``loop.timing.live()``), looked up at each call: a loop
+    may keep none, or create them only when the run starts."""
+
+    def __init__(self, loop: Any) -> None:
+        self.loop = loop
+
+    def live(self) -> dict[str, Any] | None:
+        live = getattr(getattr(self.loop, "timing", None), "live", None)
+        return live() if live is not None else None
+
+
 class Publisher:
     """A sink of the loop that publishes each tick's row (see the module docstring).
 
@@ -114,13 +126,13 @@ class Publisher:
         self.endpoint = self.settings.endpoint  # the bound address (a port chosen by "*")
         self.ticks = 0  # rows seen
         self.sent = 0  # messages handed to ZeroMQ
-        self.dropped = 0  # messages ZeroMQ refused at once (its queue full)
+        self.dropped = 0  # sends that failed; a full subscriber queue drops silently (seq)
         self.timing_errors = 0
 
     @classmethod
     def for_loop(cls, loop: Any, settings: TelemetrySettings) -> Publisher:
         """A publisher of ``loop``'s rows, with its timing statistics if it keeps any."""
-        return cls(loop.columns, settings, getattr(loop, "timing", None), loop.period)
+        return cls(loop.columns, settings, LoopTiming(loop), loop.period)
 
     def bind(self) -> str:
         """Create and bind the socket; returns the endpoint bound (raises TelemetryError)."""
@@ -154,13 +166,6 @@ class Publisher:
             if message[:1] == b"\x01":  # a subscription, not an unsubscription
                 return True
 
-    def open(self) -> str:
-        """Bind, then wait for a subscriber if the settings ask for it."""
-        endpoint = self.bind()
-        if self.settings.wait_for_subscriber > 0:
-            self.wait_for_subscriber(self.settings.wait_for_subscriber)
-        return endpoint
-
     def message(self, row: Sequence[float], seq: int) -> dict[str, Any]:
         """The map published for ``row`` (tick ``seq``), layout :data:`LAYOUT_VERSION`."""
         msg: dict[str, Any] = {"t": row[0], "seq": seq, "layout": LAYOUT_VERSION,
@@ -178,7 +183,9 @@ class Publisher:
         msg = self.message(row, seq)
         if self._live is not None and (seq // self.decimation) % self._timing_every == 0:
             try:
-                msg["timing"] = numbers_only(self._live())
+                live = self._live()
+                if live:
+                    msg["timing"] = numbers_only(live)
             except Exception:  # noqa: BLE001 - a statistics bug must not stop the loop
                 self.timing_errors += 1
         try:
@@ -194,10 +201,3 @@ class Publisher:
             self._socket.setsockopt(zmq.LINGER, CLOSE_LINGER_MS)
             self._socket.close()
             self._socket = None
-
-    def __enter__(self) -> Publisher:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

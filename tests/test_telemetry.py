@@ -202,9 +202,9 @@ class LiveTiming:
 
 def test_timing_statistics_ride_along_ten_times_a_second():
     loop = make_loop("step.toml", 1.0)
-    loop.timing = LiveTiming()
     publisher = Publisher.for_loop(loop, TelemetrySettings(
         enabled=True, endpoint="tcp://127.0.0.1:*", sndhwm=1000))
+    loop.timing = LiveTiming()  # looked up when needed: it may appear only at the start
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"rtloop")
     sub.connect(publisher.bind())
