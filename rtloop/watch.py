@@ -225,17 +225,19 @@ class Watcher:
         self.reconnect_after = RECONNECT_AFTER
         self.reconnects = 0
         self._quiet_since = time.monotonic()
+        self._interval = 0.0  # s between the last two batches of messages
 
     def poll(self, timeout: float) -> int:
         """Wait up to ``timeout`` s for messages, take all that are there; returns how many.
 
         ZeroMQ reconnects by itself when a publisher goes away, but not after a protocol error
         (a message beyond MAXMSGSIZE ends that connection for good), so after
-        ``reconnect_after`` s of silence the watcher connects again itself."""
+        ``reconnect_after`` s of silence (or three of the publisher's intervals, if longer,
+        up to 30 s: a strongly decimated run) the watcher connects again itself."""
         n = 0
         if not self._socket.poll(int(timeout * 1000), zmq.POLLIN):
             now = time.monotonic()
-            if now - self._quiet_since > self.reconnect_after:
+            if now - self._quiet_since > max(self.reconnect_after, min(3 * self._interval, 30)):
                 try:
                     self._socket.disconnect(self.endpoint)
                 except zmq.ZMQError:
@@ -244,7 +246,10 @@ class Watcher:
                 self.reconnects += 1
                 self._quiet_since = now
             return 0
-        self._quiet_since = time.monotonic()
+        now = time.monotonic()
+        if self.state.last_time is not None:
+            self._interval = now - self.state.last_time
+        self._quiet_since = now
         state = self.state
         while True:
             try:
