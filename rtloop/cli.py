@@ -123,6 +123,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             progress.stop()
         if publisher is not None:
             publisher.close()
+            if publisher.dropped:
+                print(f"rtloop: telemetry: {publisher.dropped} of {publisher.ticks} messages "
+                      "could not be sent", file=sys.stderr)
     if args.summary:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2) + "\n")
     _print_summary(result.summary, log_path)

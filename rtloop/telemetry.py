@@ -126,7 +126,8 @@ class Publisher:
         self.endpoint = self.settings.endpoint  # the bound address (a port chosen by "*")
         self.ticks = 0  # rows seen
         self.sent = 0  # messages handed to ZeroMQ
-        self.dropped = 0  # sends that failed; a full subscriber queue drops silently (seq)
+        self.dropped = 0  # messages not sent (an error); a full subscriber queue drops
+        # silently instead, and the subscriber sees it as a gap in seq
         self.timing_errors = 0
 
     @classmethod
@@ -191,7 +192,7 @@ class Publisher:
         try:
             self._socket.send_multipart((self.topic, self._packer.pack(msg)), zmq.NOBLOCK)
             self.sent += 1
-        except zmq.ZMQError:
+        except (zmq.ZMQError, TypeError, ValueError, OverflowError):  # never stop the loop
             self.dropped += 1
 
     def close(self) -> None:

@@ -246,6 +246,13 @@ def test_record_never_blocks_or_raises_without_subscribers():
     finally:
         publisher.close()
     assert publisher.ticks == 20000 and publisher.sent + publisher.dropped == 20000
+    publisher.bind()
+    try:
+        publisher.record([0.0, "not a number"] + row[2:])  # packs, but is counted as sent
+        publisher.record([0.0, object()] + row[2:])  # cannot pack: counted, not raised
+    finally:
+        publisher.close()
+    assert publisher.ticks == 20002 and publisher.dropped == 1
     Publisher.for_loop(loop, TelemetrySettings(enabled=True)).record(row)  # unbound: no-op
 
 
