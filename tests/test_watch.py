@@ -11,6 +11,8 @@ import msgpack
 import pytest
 import zmq
 from helpers_telemetry import PYTHON, ROOT, make_loop
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rtloop.config import TelemetrySettings
 from rtloop.runlog import read_log
@@ -72,6 +74,30 @@ def test_malformed_messages_are_dropped_and_counted(bad):
     assert (state.malformed, state.received) == (1, 0)
     assert state.last is None
     assert decode(frames(message(0)), TOPIC) is not None
+
+
+SCALARS = (st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats()
+           | st.text(max_size=8))
+DOCUMENTS = st.recursive(SCALARS, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+    st.text(max_size=8) | st.integers(-9, 9), inner, max_size=4), max_leaves=20)
+NEAR_MESSAGES = st.fixed_dictionaries(
+    {"t": SCALARS, "seq": SCALARS},
+    optional={"decimation": SCALARS, "layout": SCALARS, "timing": DOCUMENTS,
+              "joint1": st.dictionaries(st.text(max_size=8), SCALARS, max_size=4)})
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.binary(max_size=200), max_size=4), DOCUMENTS | NEAR_MESSAGES)
+def test_no_input_crashes_the_watcher(raw_frames, obj):
+    """Random frames and random msgpack documents: each is counted, valid or malformed, and
+    whatever is accepted has the documented shape."""
+    state = WatchState()
+    for f in (raw_frames, [TOPIC, msgpack.packb(obj)]):
+        msg = state.feed(f, TOPIC, 0.0)
+        if msg is not None:
+            assert isinstance(msg["t"], (int, float)) and isinstance(msg["seq"], int)
+            render(state, "x", "rtloop", 0.0)
+    assert state.received + state.malformed + state.other_topics == 2
 
 
 def test_render_shows_joints_saturation_gains_timing_and_status():
