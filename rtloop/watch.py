@@ -360,6 +360,14 @@ def watch(endpoint: str, topic: str, record: str | None = None, plot: bool = Fal
         live = LivePlot()
         watcher.listeners.append(live)
     last_shown, last_received = time.monotonic(), 0
+
+    def show(now: float, rate: float) -> None:
+        screen = render(watcher.state, endpoint, topic, now, rate)
+        # a terminal is redrawn in place; a pipe gets one status line a refresh
+        stream.write("\x1b[H\x1b[J" + screen + "\n" if tty else screen.splitlines()[1] + "\n")
+        stream.flush()
+
+    show(last_shown, 0.0)
     try:
         while count is None or watcher.state.received < count:
             watcher.poll(refresh if live is None else 0.0)
@@ -371,15 +379,13 @@ def watch(endpoint: str, topic: str, record: str | None = None, plot: bool = Fal
             if now - last_shown >= refresh:
                 rate = (watcher.state.received - last_received) / (now - last_shown)
                 last_shown, last_received = now, watcher.state.received
-                screen = render(watcher.state, endpoint, topic, now, rate)
-                # a terminal is redrawn in place; a pipe gets one status line a refresh
-                stream.write("\x1b[H\x1b[J" + screen + "\n" if tty
-                             else screen.splitlines()[1] + "\n")
-                stream.flush()
+                show(now, rate)
     except KeyboardInterrupt:
         pass
     finally:
         watcher.close()
+    if tty:
+        show(time.monotonic(), 0.0)  # the last state stays on the screen
     state = watcher.state
     stream.write(f"rtloop watch: received {state.received}, dropped {state.dropped}, "
                  f"malformed {state.malformed}, restarts {state.restarts}"

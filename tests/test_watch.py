@@ -204,7 +204,7 @@ def test_oversized_message_is_never_delivered(tmp_path):
     endpoint = f"ipc://{tmp_path}/big.ipc"
     context = zmq.Context.instance()
     watcher = Watcher(endpoint, "rtloop", None, context)
-    watcher.reconnect_after = 0.2
+    watcher.reconnect_after = 1.0  # short for the test, long enough to finish a handshake
     raw = context.socket(zmq.XPUB)
     raw.bind(endpoint)
     try:
@@ -215,7 +215,7 @@ def test_oversized_message_is_never_delivered(tmp_path):
         big["pad"] = {f"k{i}": 1.0 for i in range(MAX_MESSAGE_BYTES // 8)}
         raw.send_multipart(frames(big))
         # the connection is dropped and made again: the subscription arrives once more
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             watcher.poll(0.05)
             if raw.poll(0) and raw.recv()[:1] == b"\x01":
@@ -288,3 +288,33 @@ def test_watch_bad_endpoint_and_existing_record_exit_2(tmp_path):
     done = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", "--record", str(existing)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and existing.read_text() == "keep me"
+
+
+def test_on_a_terminal_the_view_is_redrawn_in_place(tmp_path):
+    import pty
+
+    endpoint = f"ipc://{tmp_path}/tty.ipc"
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "watch", endpoint, "--count", "40"],
+                            cwd=ROOT, stdout=slave, stderr=subprocess.DEVNULL)
+    os.close(slave)
+    try:
+        publisher, _ = _publish_run(endpoint, 0.2, zmq.Context.instance())
+        out = b""
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            out += chunk
+        assert proc.wait(timeout=60) == 0
+        publisher.close()
+    finally:
+        proc.kill()
+        os.close(master)
+    text = out.decode()
+    assert "\x1b[H\x1b[J" in text  # cleared and redrawn, not scrolled
+    assert "rtloop watch  " + endpoint in text and "joint1" in text
+    assert "received 40, dropped 0, malformed 0, restarts 0" in text
