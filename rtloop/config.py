@@ -253,6 +253,32 @@ class JointSettings:
 
 
 @dataclass(frozen=True)
+class TelemetrySettings:
+    """``[telemetry]``: the ZeroMQ publisher of every tick (:mod:`rtloop.telemetry`).
+
+    ``sndhwm`` bounds the messages queued per subscriber (beyond it a slow subscriber misses
+    messages, the loop never waits); ``wait_for_subscriber`` (s) holds the start of the run
+    until a subscriber is connected, at most that long (0: start at once).
+    """
+
+    enabled: bool = False
+    endpoint: str = "tcp://127.0.0.1:9872"
+    topic: str = "rtloop"
+    decimation: int = 1
+    sndhwm: int = 1000
+    wait_for_subscriber: float = 0.0
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """``[control]``: the run-time tuning channel (rtloop/control_channel.py)."""
+
+    enabled: bool = False
+    endpoint: str = "tcp://127.0.0.1:9873"
+    curve: Any = None  # rtloop.security.CurveServer, for an endpoint beyond loopback
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole validated config, plus the raw table it came from (kept in the run log)."""
 
@@ -265,16 +291,8 @@ class Config:
     driver_kind: str
     driver: Any
     joints: list[JointSettings] = field(default_factory=list)
-    control: ControlSettings | None = None
-
-
-@dataclass(frozen=True)
-class ControlSettings:
-    """``[control]``: the run-time tuning channel (rtloop/control_channel.py)."""
-
-    enabled: bool = False
-    endpoint: str = "tcp://127.0.0.1:9873"
-    curve: Any = None  # rtloop.security.CurveServer, for an endpoint beyond loopback
+    control: ControlSettings = field(default_factory=ControlSettings)
+    telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
 
 
 def _parse_control(s: Section) -> ControlSettings:
@@ -285,6 +303,22 @@ def _parse_control(s: Section) -> ControlSettings:
                               parse_curve_server(s.section("curve")))
     s.finish()
     return control
+
+
+def _parse_telemetry(s: Section) -> TelemetrySettings:
+    endpoint = s.string("endpoint", TelemetrySettings.endpoint)
+    if not endpoint.startswith(("tcp://", "ipc://")):
+        raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
+    telemetry = TelemetrySettings(
+        enabled=s.boolean("enabled", False),
+        endpoint=endpoint,
+        topic=s.string("topic", TelemetrySettings.topic),
+        decimation=s.integer("decimation", 1, ge=1, le=100_000),
+        sndhwm=s.integer("sndhwm", 1000, ge=1, le=10_000_000),
+        wait_for_subscriber=s.number("wait_for_subscriber", 0.0, ge=0.0, le=3600.0),
+    )
+    s.finish()
+    return telemetry
 
 
 CLOCKS = ("lockstep", "realtime")
@@ -354,9 +388,10 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
         raise ConfigError(file, "joints", f"the {plant_kind} plant has {dof} joint(s), "
                                           f"the config names {len(joints)}")
     control = _parse_control(top.section("control"))
+    telemetry = _parse_telemetry(top.section("telemetry"))
     top.finish()
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
-                  control)
+                  control, telemetry)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
