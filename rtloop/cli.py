@@ -248,15 +248,35 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     try:
         files = plot_logs(args.logs, args.out)
+        files += _identification_plots(args.logs, files[0].parent if files else args.out)
     except LogError as exc:
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
     except KeyError as exc:
         print(f"rtloop plot: {exc.args[0]}", file=sys.stderr)
         return ExitCode.CONFIG
+    except ValueError as exc:  # rtloop.ident.IdentificationError: a log it cannot replay
+        print(f"rtloop plot: {exc}", file=sys.stderr)
+        return ExitCode.CONFIG
     for f in files:
         print(f)
     return 0
+
+
+def _identification_plots(logs: list[str], directory: Any) -> list[Path]:
+    """For the log of an ``rtloop identify --log`` run: Figs. 4 and 5 (estimates over time,
+    measured against simulated response), replayed from the log."""
+    from rtloop.runlog import read_log
+
+    files: list[Path] = []
+    for path in logs:
+        if "identify" not in read_log(path).header:
+            continue
+        from rtloop.ident_cli import result_from_log
+        from rtloop.ident_plots import plot_identification
+
+        files += plot_identification(result_from_log(path), directory)
+    return files
 
 
 def cmd_compare(args: argparse.Namespace) -> int:

@@ -98,6 +98,16 @@ def test_the_run_log_replayed_offline_gives_the_online_estimate(identified):
     assert np.max(np.abs(volts)) == 12.0
 
 
+def test_rtloop_plot_of_an_identification_log_adds_figs_4_and_5(identified, tmp_path):
+    log_path = identified[5]
+    code, out, err = run_cli("plot", str(log_path), "--out", str(tmp_path / "plots"))
+    assert code == 0, err
+    names = {Path(line).name for line in out.split()}
+    assert {"parameters.png", "validation.png", "joint1_response.png"} <= names
+    for name in ("parameters.png", "validation.png"):
+        assert (tmp_path / "plots" / name).read_bytes()[:4] == b"\x89PNG"
+
+
 def test_result_from_log_refuses_a_log_of_another_run(tmp_path):
     from rtloop.ident_cli import result_from_log
     from rtloop.runlog import LogError
