@@ -173,7 +173,7 @@ def _start_telemetry(config: Config, endpoint: str | None, loop: Any) -> Any:
         settings = dataclasses.replace(settings, enabled=True, endpoint=endpoint)
     if not settings.enabled:
         return None
-    warning = loopback_warning(settings.endpoint)
+    warning = loopback_warning(settings.endpoint, settings.curve is not None)
     if warning:
         print(f"rtloop: warning: {warning}", file=sys.stderr)
     publisher = Publisher.for_loop(loop, settings)
@@ -231,7 +231,12 @@ def cmd_watch(args: argparse.Namespace) -> int:
         print(f"rtloop watch: {args.record} exists; not overwriting it", file=sys.stderr)
         return ExitCode.CONFIG
     try:
-        watch(args.endpoint, args.topic, args.record, args.plot, args.count)
+        curve = _curve_client(args)
+    except ValueError as exc:
+        print(f"rtloop watch: {exc}", file=sys.stderr)
+        return ExitCode.CONFIG
+    try:
+        watch(args.endpoint, args.topic, args.record, args.plot, args.count, curve=curve)
     except OSError as exc:
         print(f"rtloop watch: cannot write {args.record}: {exc.strerror or exc}",
               file=sys.stderr)
@@ -309,15 +314,8 @@ def cmd_control(args: argparse.Namespace) -> int:
         message["key"] = args.key
     if args.command == "set":
         message["value"] = args.value
-    curve = None
-    if args.curve_key or args.server_key:
-        from rtloop.security import CurveClient
-
-        if not (args.curve_key and args.server_key):
-            print("rtloop: CURVE needs both --curve-key and --server-key", file=sys.stderr)
-            return ExitCode.CONFIG
-        curve = CurveClient(args.curve_key, args.server_key)
     try:
+        curve = _curve_client(args)
         reply = request(args.endpoint, message, args.timeout, curve)
     except (OSError, ValueError) as exc:  # a missing or unreadable key file
         print(f"rtloop: {exc}", file=sys.stderr)
@@ -331,6 +329,25 @@ def cmd_control(args: argparse.Namespace) -> int:
     value = reply.get("value")
     print(json.dumps(value) if not isinstance(value, str) else value)
     return 0
+
+
+def _curve_client(args: argparse.Namespace) -> Any:
+    """``--curve-key`` and ``--server-key`` as a CurveClient (None without them)."""
+    if not (args.curve_key or args.server_key):
+        return None
+    from rtloop.security import CurveClient
+
+    if not (args.curve_key and args.server_key):
+        raise ValueError("CURVE needs both --curve-key and --server-key")
+    for path in (args.curve_key, args.server_key):
+        if not Path(path).is_file():
+            raise ValueError(f"{path}: no such key file")
+    return CurveClient(args.curve_key, args.server_key)
+
+
+def _add_curve_client_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--curve-key", metavar="NAME.key_secret", help="own CURVE secret key")
+    parser.add_argument("--server-key", metavar="NAME.key", help="the server's CURVE public key")
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
@@ -385,8 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
         c.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
         c.add_argument("--timeout", type=int, default=2000, help="ms (default 2000)")
-        c.add_argument("--curve-key", metavar="NAME.key_secret", help="own CURVE secret key")
-        c.add_argument("--server-key", metavar="NAME.key", help="the server's CURVE public key")
+        _add_curve_client_options(c)
         c.set_defaults(func=cmd_control)
 
     keys = sub.add_parser("keys", help="generate a CURVE key pair (NAME.key, NAME.key_secret)")
@@ -436,6 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")
     watch.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    _add_curve_client_options(watch)
     watch.set_defaults(func=cmd_watch)
 
     plot = sub.add_parser("plot", help="the paper's figures of run logs, as PNG")

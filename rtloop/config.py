@@ -267,6 +267,7 @@ class TelemetrySettings:
     decimation: int = 1
     sndhwm: int = 1000
     wait_for_subscriber: float = 0.0
+    curve: Any = None  # rtloop.security.CurveServer: encrypt, admit only allowed subscribers
 
 
 @dataclass(frozen=True)
@@ -306,6 +307,8 @@ def _parse_control(s: Section) -> ControlSettings:
 
 
 def _parse_telemetry(s: Section) -> TelemetrySettings:
+    from rtloop.security import parse_curve_server
+
     endpoint = s.string("endpoint", TelemetrySettings.endpoint)
     if not endpoint.startswith(("tcp://", "ipc://")):
         raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
@@ -316,6 +319,7 @@ def _parse_telemetry(s: Section) -> TelemetrySettings:
         decimation=s.integer("decimation", 1, ge=1, le=100_000),
         sndhwm=s.integer("sndhwm", 1000, ge=1, le=10_000_000),
         wait_for_subscriber=s.number("wait_for_subscriber", 0.0, ge=0.0, le=3600.0),
+        curve=parse_curve_server(s.section("curve")),
     )
     s.finish()
     return telemetry

@@ -38,18 +38,10 @@ import zmq
 
 from rtloop.config import Section, apply_overrides, parse_joint
 from rtloop.errors import ConfigError
-from rtloop.security import CurveClient, CurveServer, secure_client, secure_server
+from rtloop.security import CurveClient, CurveServer, is_loopback, secure_client, secure_server
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_MESSAGE = 64 * 1024
-
-
-def is_local(endpoint: str) -> bool:
-    """True for ipc://, inproc:// and tcp on a loopback address."""
-    if endpoint.startswith(("ipc://", "inproc://")):
-        return True
-    host = endpoint.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
-    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 class ControlChannel:
@@ -72,7 +64,7 @@ class ControlChannel:
 
     def start(self) -> None:
         """Bind (raises zmq.ZMQError if the endpoint is taken) and serve in a thread."""
-        if not is_local(self.endpoint) and self.curve is None:
+        if not is_loopback(self.endpoint) and self.curve is None:
             print(f"rtloop: warning: the control channel listens on {self.endpoint}, beyond "
                   "this machine, without CURVE; anyone who reaches it can change the "
                   "controller", file=sys.stderr)

@@ -12,6 +12,7 @@ client needs its own secret file and the server's public ``.key``.
 
 from __future__ import annotations
 
+import ipaddress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +37,22 @@ class CurveClient:
 
     secret_key: str
     server_key: str
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for ipc://, inproc:// and tcp on a loopback address (or ``localhost``); False for
+    anything that may be reached from beyond this machine (``*``, 0.0.0.0, a host name)."""
+    if endpoint.startswith(("ipc://", "inproc://")):
+        return True
+    if not endpoint.startswith("tcp://"):
+        return False
+    host = endpoint[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def parse_curve_server(s: Section) -> CurveServer | None:

@@ -29,7 +29,6 @@ avoided on purpose.
 
 from __future__ import annotations
 
-import ipaddress
 import numbers
 import time
 from collections.abc import Sequence
@@ -39,6 +38,7 @@ import msgpack
 import zmq
 
 from rtloop.config import TelemetrySettings
+from rtloop.security import is_loopback, secure_server
 
 LAYOUT_VERSION = 1
 DEFAULT_ENDPOINT = TelemetrySettings.endpoint
@@ -50,20 +50,12 @@ class TelemetryError(Exception):
     """The publisher cannot bind its endpoint (in use, bad address, no permission)."""
 
 
-def loopback_warning(endpoint: str) -> str | None:
-    """A warning if ``endpoint`` is a TCP address reachable from beyond this machine."""
-    if not endpoint.startswith("tcp://"):
+def loopback_warning(endpoint: str, curve: bool = False) -> str | None:
+    """A warning if ``endpoint`` is reachable from beyond this machine without CURVE."""
+    if curve or is_loopback(endpoint):
         return None
-    host = endpoint[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
-    if host == "localhost":
-        return None
-    try:
-        if ipaddress.ip_address(host).is_loopback:
-            return None
-    except ValueError:
-        pass  # "*", an interface name or a host name: not known to be loopback
     return (f"telemetry on {endpoint} is reachable from beyond this machine, without "
-            "authentication; bind tcp://127.0.0.1:PORT or ipc:// unless that is wanted")
+            "authentication; bind tcp://127.0.0.1:PORT or ipc://, or set [telemetry.curve]")
 
 
 def numbers_only(value: Any) -> Any:
@@ -122,6 +114,7 @@ class Publisher:
         self._timing_every = max(1, round(1.0 / (TIMING_RATE_HZ * period * self.decimation)))
         self._context = context or zmq.Context.instance()
         self._socket: zmq.Socket | None = None
+        self._auth = None  # the ZAP authenticator, with [telemetry.curve]
         self._packer = msgpack.Packer(use_bin_type=True)
         self.endpoint = self.settings.endpoint  # the bound address (a port chosen by "*")
         self.ticks = 0  # rows seen
@@ -143,10 +136,13 @@ class Publisher:
         sock.setsockopt(zmq.SNDHWM, self.settings.sndhwm)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.RCVHWM, 64)  # subscription messages, ignored after the start
+        if self.settings.curve is not None:  # only allowed subscribers' keys get in
+            self._auth = secure_server(sock, self.settings.curve, self._context)
         try:
             sock.bind(self.settings.endpoint)
         except zmq.ZMQError as exc:
             sock.close(0)
+            self._stop_auth()
             raise TelemetryError(f"cannot bind the telemetry endpoint "
                                  f"{self.settings.endpoint}: {exc}") from None
         self._socket = sock
@@ -202,3 +198,9 @@ class Publisher:
             self._socket.setsockopt(zmq.LINGER, CLOSE_LINGER_MS)
             self._socket.close()
             self._socket = None
+        self._stop_auth()
+
+    def _stop_auth(self) -> None:
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None

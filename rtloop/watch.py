@@ -210,13 +210,18 @@ class Watcher:
     """A SUB socket on ``endpoint`` feeding a :class:`WatchState` (and a recorder, a plot)."""
 
     def __init__(self, endpoint: str = DEFAULT_ENDPOINT, topic: str = "rtloop",
-                 record: str | Path | None = None, context: zmq.Context | None = None) -> None:
+                 record: str | Path | None = None, context: zmq.Context | None = None,
+                 curve: Any = None) -> None:
         self.endpoint, self.topic = endpoint, topic
         self._topic = topic.encode("utf-8")
         self.state = WatchState()
         self.recorder = WatchRecorder(record, endpoint, topic) if record else None
         self.listeners: list[Any] = []  # objects with add(msg), e.g. the live plot
         self._socket = (context or zmq.Context.instance()).socket(zmq.SUB)
+        if curve is not None:  # rtloop.security.CurveClient: a publisher with [telemetry.curve]
+            from rtloop.security import secure_client
+
+            secure_client(self._socket, curve)
         self._socket.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
         self._socket.setsockopt(zmq.RCVHWM, RCVHWM)
         self._socket.setsockopt(zmq.LINGER, 0)
@@ -348,13 +353,14 @@ def interactive_backend() -> bool:
 
 
 def watch(endpoint: str, topic: str, record: str | None = None, plot: bool = False,
-          count: int | None = None, refresh: float = 0.25, stream: Any = None) -> WatchState:
+          count: int | None = None, refresh: float = 0.25, stream: Any = None,
+          curve: Any = None) -> WatchState:
     """The ``rtloop watch`` loop: until Ctrl-C, ``count`` messages, or the window closes."""
     import sys
 
     stream = stream or sys.stdout
     tty = stream.isatty()
-    watcher = Watcher(endpoint, topic, record)
+    watcher = Watcher(endpoint, topic, record, curve=curve)
     live = None
     if plot:
         live = LivePlot()

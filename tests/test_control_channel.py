@@ -12,7 +12,7 @@ from runs import CONFIGS
 from drivers import make_driver
 from rtloop.clock import LockstepClock
 from rtloop.config import load_config
-from rtloop.control_channel import ControlChannel, is_local, request
+from rtloop.control_channel import ControlChannel, request
 from rtloop.loop import Loop
 from rtloop.runlog import Recorder, read_log
 
@@ -149,9 +149,13 @@ def test_client_times_out_cleanly_without_a_server(tmp_path):
 
 
 def test_loopback_detection():
-    assert is_local("tcp://127.0.0.1:9873") and is_local("ipc:///tmp/x")
-    assert is_local("tcp://localhost:1") and is_local("tcp://[::1]:5")
-    assert not is_local("tcp://0.0.0.0:9873") and not is_local("tcp://192.0.2.7:1")
+    from rtloop.security import is_loopback
+
+    assert is_loopback("tcp://127.0.0.1:9873") and is_loopback("ipc:///tmp/x")
+    assert is_loopback("tcp://localhost:1") and is_loopback("tcp://[::1]:5")
+    assert is_loopback("tcp://127.3.4.5:1")
+    assert not is_loopback("tcp://0.0.0.0:9873") and not is_loopback("tcp://192.0.2.7:1")
+    assert not is_loopback("tcp://*:9873") and not is_loopback("tcp://robot-pc:1")
 
 
 def test_curve_admits_only_the_allowed_client_keys(tmp_path):

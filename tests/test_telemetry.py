@@ -346,3 +346,44 @@ def test_progress_marks_saturation():
     loop.timing = LiveTiming()
     assert "overruns 3" in Progress(loop.columns, None, 20.0, loop.timing).line(
         [row[c] for c in loop.columns])
+
+
+def test_curve_telemetry_reaches_only_allowed_subscribers(tmp_path):
+    import zmq
+
+    from rtloop.config import TelemetrySettings
+    from rtloop.security import CurveClient, CurveServer, generate_keys, secure_client
+
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    server_public, server_secret = generate_keys(keys, "robot")
+    viewer_public, viewer_secret = generate_keys(keys, "viewer")
+    _, stranger_secret = generate_keys(keys, "stranger")
+    allowed.mkdir()
+    (allowed / "viewer.key").write_bytes(viewer_public.read_bytes())
+    settings = TelemetrySettings(enabled=True, endpoint="tcp://127.0.0.1:0",
+                                 curve=CurveServer(str(server_secret), str(allowed)))
+    publisher = Publisher(["t", "j.position"], settings)
+    endpoint = publisher.bind()
+    assert loopback_warning("tcp://0.0.0.0:9872", curve=True) is None
+    ctx = zmq.Context.instance()
+    subs = {}
+    for name, secret in (("viewer", viewer_secret), ("stranger", stranger_secret),
+                         ("plain", None)):
+        sock = ctx.socket(zmq.SUB)
+        sock.setsockopt(zmq.LINGER, 0)
+        if secret is not None:
+            secure_client(sock, CurveClient(str(secret), str(server_public)))
+        sock.setsockopt(zmq.SUBSCRIBE, b"")
+        sock.connect(endpoint)
+        subs[name] = sock
+    try:
+        assert publisher.wait_for_subscriber(5.0)  # the allowed viewer's subscription
+        for k in range(50):
+            publisher.record([k * 0.005, 0.1 * k])
+        got = subs["viewer"].poll(2000)
+        assert got and subs["viewer"].recv_multipart()[0] == b"rtloop"
+        assert not subs["stranger"].poll(200) and not subs["plain"].poll(200)
+    finally:
+        for sock in subs.values():
+            sock.close()
+        publisher.close()
