@@ -1,0 +1,251 @@
+"""The VESC motor controller's CAN frames: pure encode / decode, no bus.
+
+Read off the VESC firmware (vedderb/bldc, ``comm/comm_can.c`` and ``datatypes.h``). Every frame
+is a 29-bit extended frame, ``id = packet << 8 | controller_id`` (controller id 255 addresses
+every drive), payloads big-endian:
+
+=========== ====== === ==========================================================================
+frame       packet len payload
+=========== ====== === ==========================================================================
+SET_DUTY    0      4   int32 duty * 1e5 (the drive clamps to its max duty, default +-0.95)
+SET_CURRENT 1      4   int32 motor current (A) * 1e3 (6 bytes: + int16 off delay * 1e3, ignored)
+STATUS      9      8   int32 ERPM, int16 motor current (A) * 10, int16 duty * 1000
+STATUS_4    16     8   int16 T_fet * 10, int16 T_motor * 10 (deg C), int16 input current * 10,
+                       int16 pid_pos * 50 (motor shaft angle, 0..360 deg)
+PING        17     1   uint8 id of the sender (the PONG goes to it)
+PONG        18     2   uint8 own controller id, uint8 hardware type (0: a VESC)
+STATUS_5    27     8   int32 tachometer (counts), int16 V_in * 10, int16 reserved (0)
+=========== ====== === ==========================================================================
+
+Scaling follows the firmware: a float is multiplied by its scale and cast to an integer, and the
+C cast truncates toward zero, so ``encode`` truncates (``int()``), and ``decode`` divides. Where
+the firmware's cast would overflow (undefined in C) ``encode`` saturates at the integer's range.
+``drivers/vesc.dbc`` describes the same frames for cantools, SavvyCAN and candump users.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+SET_DUTY = 0
+SET_CURRENT = 1
+STATUS = 9
+STATUS_4 = 16
+PING = 17
+PONG = 18
+STATUS_5 = 27
+
+BROADCAST_ID = 255  # a command to controller id 255 reaches every drive
+HW_TYPE_VESC = 0
+
+NAMES = {SET_DUTY: "SET_DUTY", SET_CURRENT: "SET_CURRENT", STATUS: "STATUS",
+         STATUS_4: "STATUS_4", PING: "PING", PONG: "PONG", STATUS_5: "STATUS_5"}
+
+# Scales of the firmware (value * scale -> integer on the wire).
+DUTY_SCALE = 1e5
+CURRENT_COMMAND_SCALE = 1e3
+STATUS_CURRENT_SCALE = 10.0
+STATUS_DUTY_SCALE = 1e3
+TEMPERATURE_SCALE = 10.0
+PID_POS_SCALE = 50.0
+V_IN_SCALE = 10.0
+
+_INT32 = (-(2**31), 2**31 - 1)
+_INT16 = (-(2**15), 2**15 - 1)
+_I32 = struct.Struct(">i")
+_STATUS = struct.Struct(">ihh")
+_STATUS_4 = struct.Struct(">hhhh")
+_STATUS_5 = struct.Struct(">ihh")
+
+
+class FrameError(ValueError):
+    """A payload that does not have the layout of its packet (wrong length)."""
+
+
+def frame_id(packet: int, controller_id: int) -> int:
+    """The 29-bit extended id ``packet << 8 | controller_id``."""
+    return (packet << 8) | (controller_id & 0xFF)
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    """``(packet, controller_id)`` of an extended id."""
+    return (arbitration_id >> 8) & 0x1FFFFF, arbitration_id & 0xFF
+
+
+def to_int(value: float, scale: float, bits: int = 32) -> int:
+    """``(intN_t)(value * scale)``: truncation toward zero, saturated at the range."""
+    lo, hi = _INT32 if bits == 32 else _INT16
+    scaled = value * scale
+    if scaled != scaled:  # NaN: nothing sensible to send; a zero command is the safe one
+        return 0
+    if scaled >= hi:
+        return hi
+    if scaled <= lo:
+        return lo
+    return int(scaled)
+
+
+def _check(data: bytes | bytearray, length: int, name: str, exact: bool = True) -> None:
+    if len(data) < length or (exact and len(data) != length):
+        raise FrameError(f"{name}: {len(data)} bytes, expected {length}")
+
+
+# ---------------------------------------------------------------------------- commands
+
+
+def encode_set_duty(duty: float) -> bytes:
+    return _I32.pack(to_int(duty, DUTY_SCALE))
+
+
+def decode_set_duty(data: bytes | bytearray) -> float:
+    _check(data, 4, "SET_DUTY")
+    return _I32.unpack(data)[0] / DUTY_SCALE
+
+
+def encode_set_current(current: float) -> bytes:
+    return _I32.pack(to_int(current, CURRENT_COMMAND_SCALE))
+
+
+def decode_set_current(data: bytes | bytearray) -> float:
+    """4 bytes, or 6 with the firmware's optional off-delay (ignored here)."""
+    if len(data) not in (4, 6):
+        raise FrameError(f"SET_CURRENT: {len(data)} bytes, expected 4 or 6")
+    return _I32.unpack_from(data)[0] / CURRENT_COMMAND_SCALE
+
+
+def encode_ping(sender_id: int) -> bytes:
+    return bytes((sender_id & 0xFF,))
+
+
+def decode_ping(data: bytes | bytearray) -> int:
+    """The id the PONG must be addressed to."""
+    _check(data, 1, "PING")
+    return data[0]
+
+
+def encode_pong(controller_id: int, hw_type: int = HW_TYPE_VESC) -> bytes:
+    return bytes((controller_id & 0xFF, hw_type & 0xFF))
+
+
+def decode_pong(data: bytes | bytearray) -> tuple[int, int]:
+    """``(controller_id, hw_type)``; old firmware sends 1 byte (a VESC then)."""
+    if len(data) not in (1, 2):
+        raise FrameError(f"PONG: {len(data)} bytes, expected 2")
+    return data[0], data[1] if len(data) == 2 else HW_TYPE_VESC
+
+
+# ---------------------------------------------------------------------------- status
+
+
+@dataclass(frozen=True)
+class Status:
+    """STATUS (packet 9): electrical RPM, motor current (A), duty now (-1..1)."""
+
+    erpm: float
+    current: float
+    duty: float
+
+
+@dataclass(frozen=True)
+class Status4:
+    """STATUS_4 (packet 16): temperatures (deg C), input current (A), pid_pos (deg, 0..360)."""
+
+    temp_fet: float
+    temp_motor: float
+    current_in: float
+    pid_pos: float
+
+
+@dataclass(frozen=True)
+class Status5:
+    """STATUS_5 (packet 27): tachometer (counts, signed), input voltage V_in (V)."""
+
+    tachometer: int
+    v_in: float
+
+
+def encode_status(erpm: float, current: float, duty: float) -> bytes:
+    return _STATUS.pack(to_int(erpm, 1.0), to_int(current, STATUS_CURRENT_SCALE, 16),
+                        to_int(duty, STATUS_DUTY_SCALE, 16))
+
+
+def decode_status(data: bytes | bytearray) -> Status:
+    _check(data, 8, "STATUS")
+    erpm, current, duty = _STATUS.unpack(data)
+    return Status(float(erpm), current / STATUS_CURRENT_SCALE, duty / STATUS_DUTY_SCALE)
+
+
+def encode_status_4(temp_fet: float, temp_motor: float, current_in: float,
+                    pid_pos: float) -> bytes:
+    return _STATUS_4.pack(to_int(temp_fet, TEMPERATURE_SCALE, 16),
+                          to_int(temp_motor, TEMPERATURE_SCALE, 16),
+                          to_int(current_in, STATUS_CURRENT_SCALE, 16),
+                          to_int(pid_pos, PID_POS_SCALE, 16))
+
+
+def decode_status_4(data: bytes | bytearray) -> Status4:
+    _check(data, 8, "STATUS_4")
+    fet, motor, current_in, pos = _STATUS_4.unpack(data)
+    return Status4(fet / TEMPERATURE_SCALE, motor / TEMPERATURE_SCALE,
+                   current_in / STATUS_CURRENT_SCALE, pos / PID_POS_SCALE)
+
+
+def encode_status_5(tachometer: int, v_in: float) -> bytes:
+    return _STATUS_5.pack(to_int(tachometer, 1.0), to_int(v_in, V_IN_SCALE, 16), 0)
+
+
+def decode_status_5(data: bytes | bytearray) -> Status5:
+    _check(data, 8, "STATUS_5")
+    tacho, v_in, _reserved = _STATUS_5.unpack(data)
+    return Status5(tacho, v_in / V_IN_SCALE)
+
+
+# ---------------------------------------------------------------------------- mounting
+
+
+@dataclass(frozen=True)
+class Mounting:
+    """How one drive sits on one joint: its controller id, the gear between motor and joint
+    (motor turns per joint turn), the sign (+1: positive duty turns the joint positive) and the
+    motor's pole pairs (ERPM = pole_pairs * RPM). The joint's zero is where the drive's
+    tachometer reads 0.
+
+    The driver and the emulated drive use the same conversions, so a test of them here covers
+    both ends of the link.
+    """
+
+    controller_id: int
+    gear_ratio: float = 1.0
+    sign: int = 1
+    pole_pairs: int = 1
+
+    def motor_angle(self, position: float) -> float:
+        """Motor shaft angle (rad) of a joint position (rad)."""
+        return self.sign * self.gear_ratio * position
+
+    def joint_position(self, motor_degrees: float) -> float:
+        """Joint position (rad) of an unwrapped motor angle (deg)."""
+        return self.sign * math.radians(motor_degrees) / self.gear_ratio
+
+    def erpm(self, velocity: float) -> float:
+        """Electrical RPM of a joint velocity (rad/s)."""
+        return self.sign * self.gear_ratio * velocity * (30.0 / math.pi) * self.pole_pairs
+
+    def joint_velocity(self, erpm: float) -> float:
+        """Joint velocity (rad/s) of an electrical RPM."""
+        return self.sign * erpm / self.pole_pairs * (math.pi / 30.0) / self.gear_ratio
+
+    @property
+    def tacho_step(self) -> float:
+        """Motor degrees per tachometer count: the firmware counts 60-degree electrical steps."""
+        return 60.0 / self.pole_pairs
+
+    def tachometer(self, position: float) -> int:
+        """Tachometer count of a joint position (floor of the motor angle in steps)."""
+        return math.floor(math.degrees(self.motor_angle(position)) / self.tacho_step)
+
+    def pid_pos(self, position: float) -> float:
+        """pid_pos (deg, 0..360) of a joint position."""
+        return math.degrees(self.motor_angle(position)) % 360.0

@@ -1,0 +1,464 @@
+"""The CAN driver (drivers/can.py) against the emulated drive: in-process on python-can's
+virtual bus (the drive in a thread), and as two processes over the socketcand protocol with
+python-can's stock client (emulator/can_server.py, emulator/socketcand_server.py). Lockstep
+throughout, except one realtime smoke run."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from can.interfaces.socketcand.socketcand import (
+    convert_ascii_message_to_can_message,
+    convert_can_message_to_ascii_message,
+)
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers import make_driver, vesc
+from emulator import can_server
+from emulator.socketcand_server import format_frame, parse_send
+from rtloop.clock import make_clock
+from rtloop.config import load_config
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.loop import Loop
+from rtloop.runlog import LogError, read_log
+
+ROOT = Path(__file__).resolve().parents[1]
+STEP = ROOT / "configs" / "can_step.toml"
+_channels = itertools.count()
+
+
+def virtual_config(*overrides: str):
+    channel = f"test-link-{os.getpid()}-{next(_channels)}"
+    return load_config(STEP, ['driver.can.interface="virtual"', f'driver.can.channel="{channel}"',
+                              "driver.can.spawn_emulator=false", *overrides])
+
+
+class Rows:
+    """A loop sink that keeps every row."""
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def record(self, row) -> None:
+        self.rows.append(list(row))
+
+
+class Sniffer:
+    """Another node on the virtual bus: keeps every frame it sees."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+
+    def frames(self) -> list[can.Message]:
+        out = []
+        msg = self.bus.recv(0.0)
+        while msg is not None:
+            out.append(msg)
+            msg = self.bus.recv(0.0)
+        self.bus.shutdown()
+        return out
+
+
+class VirtualDrive:
+    """The emulated drive of ``config`` on its virtual bus, served by a thread.
+
+    ``answer_ticks``: stop answering after that many control periods (a drive that dies).
+    ``junk``: on each command, also put frames on the bus that the driver must ignore.
+    """
+
+    def __init__(self, config, answer_ticks: int | None = None, junk: bool = False) -> None:
+        self.bus = can.Bus(interface="virtual", channel=config.driver.channel)
+        self.emu = can_server.build_drives(config, self.bus)
+        self.limit = None if answer_ticks is None else answer_ticks * config.physics_substeps
+        self.junk = can.Bus(interface="virtual", channel=config.driver.channel) if junk else None
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+
+    def _serve(self) -> None:
+        emu = self.emu
+        while not self.stop.is_set() and (self.limit is None or emu.steps < self.limit):
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                continue
+            if self.junk is not None and vesc.split_id(msg.arbitration_id)[0] == vesc.SET_DUTY:
+                for bad in (
+                    can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False),
+                    can.Message(arbitration_id=vesc.frame_id(vesc.STATUS, 1), data=b"\x00" * 7,
+                                is_extended_id=True),  # too short
+                    can.Message(arbitration_id=vesc.frame_id(vesc.STATUS_4, 9), data=bytes(8),
+                                is_extended_id=True),  # another drive
+                    can.Message(arbitration_id=vesc.frame_id(vesc.PONG, 254), data=b"\x09\x00",
+                                is_extended_id=True),  # a PONG from a drive we did not ping
+                    can.Message(arbitration_id=vesc.frame_id(0x55, 1), data=bytes(3),
+                                is_extended_id=True),  # no such packet
+                ):
+                    self.junk.send(bad)  # a third node: the driver and the drive see it
+            emu.handle(msg)
+
+    def __enter__(self) -> VirtualDrive:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        self.bus.shutdown()
+        if self.junk is not None:
+            self.junk.shutdown()
+
+
+def run(config, drive: VirtualDrive | None = None):
+    driver = make_driver(config)
+    rows = Rows()
+    loop = Loop(config, driver, make_clock(config.run.clock, config.run.period), sinks=[rows])
+    if drive is None:
+        result = loop.run()
+    else:
+        with drive:
+            result = loop.run()
+    return result, np.array(rows.rows), loop.columns, driver
+
+
+def column(columns, data, name):
+    return data[:, columns.index(name)]
+
+
+# ---------------------------------------------------------------------------- in-process
+
+
+def test_closed_loop_over_the_virtual_bus_tracks_the_in_process_plant():
+    config = virtual_config("run.duration=3.0")
+    result, data, columns, driver = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.OK, result.message
+    assert len(data) == 600
+    # The same run on the in-process plant with ideal sensors: the CAN path only quantises.
+    ideal = load_config(STEP, ["run.duration=3.0", 'driver.kind="inprocess"',
+                               "driver.inprocess.sensors.enabled=false"])
+    ref, ref_data, _, _ = run(ideal)
+    assert ref.exit_code == ExitCode.OK
+    q = column(columns, data, "joint1.position")
+    q_ref = column(columns, ref_data, "joint1.position")
+    assert np.max(np.abs(q - q_ref)) < 5e-3
+    assert np.max(q) > 0.9  # it did move: the step
+    w = column(columns, data, "joint1.velocity")
+    assert np.max(np.abs(w - column(columns, ref_data, "joint1.velocity"))) < 0.05
+    assert driver.stats["foreign"] == 0 and driver.stats["malformed"] == 0
+
+
+def test_a_reversed_drive_gives_the_same_joint_motion_with_negative_duty():
+    plain = virtual_config("run.duration=1.0")
+    _, data, columns, _ = run(plain, VirtualDrive(plain))
+    config = virtual_config("run.duration=1.0", "driver.can.joints.joint1.sign=-1")
+    sniffer = Sniffer(config.driver.channel)
+    result, reversed_data, _, _ = run(config, VirtualDrive(config))
+    frames = sniffer.frames()
+    assert result.exit_code == ExitCode.OK
+    assert np.max(np.abs(column(columns, data, "joint1.position")
+                         - column(columns, reversed_data, "joint1.position"))) < 1e-3
+    duties = [vesc.decode_set_duty(m.data) for m in frames
+              if m.arbitration_id == vesc.frame_id(vesc.SET_DUTY, 1)]
+    volts = column(columns, reversed_data, "joint1.voltage_applied")
+    assert volts[0] > 11.9 and duties[0] == pytest.approx(-volts[0] / 24.0, abs=1e-5)
+
+
+def test_a_drive_that_stops_answering_ends_in_a_safe_stop():
+    config = virtual_config("driver.can.lockstep_timeout_ms=200.0")
+    sniffer = Sniffer(config.driver.channel)
+    result, data, _, driver = run(config, VirtualDrive(config, answer_ticks=50))
+    frames = sniffer.frames()
+    assert result.exit_code == ExitCode.DRIVER
+    assert "silent" in result.message and "joint1 (id 1)" in result.message
+    # Ticks 0..50 ran (tick 50 read the answer to command 49); command 50 got no answer.
+    assert result.ticks == 51 and len(data) == 51
+    commands = [vesc.decode_set_duty(m.data) for m in frames
+                if m.arbitration_id == vesc.frame_id(vesc.SET_DUTY, 1)]
+    assert len(commands) == 52 and commands[-1] == 0.0  # 51 ticks, then the safe stop
+    assert abs(commands[-2]) > 0.1
+
+
+def test_no_drive_on_the_bus_fails_at_open():
+    config = virtual_config("driver.can.ping_timeout_ms=100.0")
+    result, data, _, _ = run(config)
+    assert result.exit_code == ExitCode.DRIVER and len(data) == 0
+    assert "no PONG" in result.message and "joint1 (id 1)" in result.message
+
+
+def test_a_supply_too_low_for_vmax_fails_at_open():
+    config = virtual_config("driver.can.emulator.v_in=12.0")
+    result, _, _, _ = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.DRIVER
+    assert "V_in = 12.0 V" in result.message and "vmax 12 V" in result.message
+
+
+def test_junk_on_the_bus_is_ignored_and_counted():
+    clean = virtual_config("run.duration=1.0")
+    _, clean_data, _, _ = run(clean, VirtualDrive(clean))
+    config = virtual_config("run.duration=1.0")
+    drive = VirtualDrive(config, junk=True)
+    result, data, _, driver = run(config, drive)
+    assert result.exit_code == ExitCode.OK
+    assert np.array_equal(data, clean_data)  # bit for bit: the junk changed nothing
+    assert driver.stats["malformed"] > 0 and driver.stats["foreign"] > 0
+    assert drive.emu.stats["foreign"] > 0 and drive.emu.stats["unknown"] > 0
+
+
+def test_a_status_rate_too_low_for_the_shaft_is_detected_by_the_tachometer():
+    # 5000 motor turns per joint turn: the motor moves more than half a turn between statuses.
+    config = virtual_config("driver.can.joints.joint1.gear_ratio=5000.0")
+    result, _, _, _ = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.DRIVER
+    assert "tachometer disagree" in result.message
+
+
+@pytest.mark.parametrize("override, key", [
+    ('driver.can.interface="socketcan"', "driver.can.spawn_emulator"),
+    ('driver.can.host="10.0.0.2"', "driver.can.spawn_emulator"),
+    ('driver.can.interface="nosuchbus"', "driver.can.interface"),
+    ("driver.can.joints.joint1.sign=0", "driver.can.joints.joint1.sign"),
+    ("driver.can.joints.joint1.controller_id=300", "driver.can.joints.joint1.controller_id"),
+    ("driver.can.joints.joint1.gear=2", "driver.can.joints.joint1.gear"),
+    ("driver.can.host_id=1", "driver.can.host_id"),
+    ("driver.can.emulator.min_duty=0.99", "driver.can.emulator.min_duty"),
+])
+def test_config_errors_name_the_key(override, key):
+    with pytest.raises(ConfigError) as err:
+        load_config(STEP, [override])
+    assert err.value.key == key
+
+
+def test_every_joint_needs_a_drive():
+    config = load_config(STEP, ["driver.can.joints.other.controller_id=2"])
+    with pytest.raises(ConfigError) as err:
+        make_driver(config)
+    assert err.value.key == "driver.can.joints"
+
+
+# ---------------------------------------------------------------------------- two processes
+
+
+def rtloop(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rtloop.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def logged_ticks(path: Path) -> int:
+    try:
+        return len(read_log(path).data)
+    except LogError:  # not written yet
+        return 0
+
+
+def last_second(t, e, end):
+    return np.max(np.abs(e[(t >= end - 1.0) & (t < end)]))
+
+
+def test_experiment_1_through_the_emulated_drive_process(tmp_path):
+    logs = {}
+    for kind in ("rac", "without_rac"):
+        log = tmp_path / f"{kind}.rtlog"
+        done = rtloop("run", str(STEP), "--log", str(log), "--summary", str(tmp_path / kind),
+                      "--set", f'joints.joint1.controller.kind="{kind}"')
+        assert done.returncode == 0, done.stderr
+        summary = json.loads((tmp_path / kind).read_text())
+        assert summary["ticks"] == 4000 and summary["clock"] == "lockstep"
+        assert "0 malformed" in done.stderr and "4001 commands" in done.stderr  # + safe stop
+        logs[kind] = read_log(log)
+    rac, base = logs["rac"], logs["without_rac"]
+    t = rac.data[:, rac.columns.index("t")]
+    e = rac.data[:, rac.columns.index("joint1.error")]
+    v = rac.data[:, rac.columns.index("joint1.voltage_applied")]
+    for end in (10.0, 16.0, 20.0):  # the error vanishes between the disturbance jumps
+        assert last_second(t, e, end) < 0.03, end
+    e_base = base.data[:, base.columns.index("joint1.error")]
+    between = (t >= 4.0) & (t <= 10.0)
+    assert np.min(np.abs(e_base[between][200:])) > 0.2  # without the RAC it stays
+    iae = np.sum(np.abs(e)) * 0.005
+    assert iae < 0.5 * np.sum(np.abs(e_base)) * 0.005
+    assert np.max(np.abs(v)) <= 12.0 and np.sum(np.abs(v) >= 12.0) > 10  # it saturates
+
+
+def test_realtime_over_socketcand():
+    done = rtloop("run", str(STEP), "--clock", "realtime", "--duration", "0.5", "--no-log",
+                  "--set", "driver.can.status_timeout_ms=500.0")
+    assert done.returncode == 0, done.stderr
+    assert "100 ticks" in done.stdout
+
+
+def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
+    server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(STEP),
+                               "--port", "0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        line = server.stdout.readline()
+        assert line.startswith(can_server.READY), line
+        port = line.split()[2].rsplit(":", 1)[1]
+        log = tmp_path / "killed.rtlog"
+        run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
+                                 "--duration", "600", "--log", str(log),
+                                 "--set", "driver.can.spawn_emulator=false",
+                                 "--set", f"driver.can.port={port}",
+                                 "--set", "driver.can.lockstep_timeout_ms=500.0"],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        deadline = time.monotonic() + 60.0
+        while logged_ticks(log) <= 200:  # it runs: ticks logged
+            assert run_.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        server.send_signal(signal.SIGKILL)
+        out, err = run_.communicate(timeout=30)
+        assert run_.returncode == ExitCode.DRIVER, err
+        assert "driver:" in out and ("silent" in err or "failed" in err)
+        ticks = len(read_log(log).data)
+        assert 200 < ticks < 120000  # ended mid-run, every tick up to the loss logged
+    finally:
+        server.kill()
+        server.wait()
+
+
+# ---------------------------------------------------------------------------- socketcand
+
+
+@pytest.fixture
+def served():
+    """The emulated drive served by socketcand in a thread: yields (port, stats holder)."""
+    config = load_config(STEP)
+    stop = threading.Event()
+    ready = threading.Event()
+    box: dict = {}
+
+    def target():
+        box["stats"] = can_server.serve(config, ready=lambda h, p: (box.update(port=p),
+                                                                     ready.set()), stop=stop)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    assert ready.wait(10)
+    yield box
+    stop.set()
+    thread.join(5)
+
+
+def test_the_stock_socketcand_client_pings_the_drive(served):
+    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=served["port"])
+    try:
+        bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.PING, 1),
+                             data=vesc.encode_ping(254), is_extended_id=True))
+        got = [bus.recv(5.0) for _ in range(4)]
+    finally:
+        bus.shutdown()
+    assert [vesc.split_id(m.arbitration_id) for m in got] == [
+        (vesc.PONG, 254), (vesc.STATUS, 1), (vesc.STATUS_4, 1), (vesc.STATUS_5, 1)]
+    assert vesc.decode_pong(got[0].data) == (1, 0) and got[0].is_extended_id
+    assert vesc.decode_status_5(got[3].data).v_in == 24.0
+
+
+def _read_until(sock: socket.socket, text: str) -> str:
+    got = ""
+    sock.settimeout(5.0)
+    while text not in got:
+        chunk = sock.recv(4096).decode("ascii")
+        assert chunk, f"connection closed, got {got!r}"
+        got += chunk
+    return got
+
+
+def test_malformed_socketcand_input_is_counted_never_a_crash(served):
+    sock = socket.create_connection(("127.0.0.1", served["port"]))
+    try:
+        assert _read_until(sock, "< hi >") == "< hi >"
+        sock.sendall(b"hello world < send 00000001 4 0 0 0 0 >")  # text outside, send before open
+        sock.sendall(b"<" + b"x" * 5000)  # a command that never ends
+        sock.sendall(b"> \xff\xfe < open can9 >")
+        assert "< error" in _read_until(sock, ">")
+        sock.sendall(b"< open can0 >< rawmode >")
+        _read_until(sock, "< ok >< ok >")
+        for bad in (b"< send 1FFFFFFFF 1 0 >", b"< send 00000101 9 0 0 0 0 0 0 0 0 0 >",
+                    b"< send zz 1 0 >", b"< send 00001101 2 fe >", b"< send 00001101 1 1fe >",
+                    b"< send >", b"< frobnicate >", b"< send 800 0 >"):
+            sock.sendall(bad)
+        sock.sendall(b"< echo >")
+        _read_until(sock, "< echo >")
+        # Still serving: a PING to drive 1 gets its PONG (and, lockstep, its status frames).
+        sock.sendall(b"< send 00001101 1 fe >")
+        reply = _read_until(sock, "< frame 00001B01")
+        pong = convert_ascii_message_to_can_message(reply[reply.index("< frame 000012FE"):]
+                                                    .split(">")[0] + ">")
+        assert pong.arbitration_id == 0x12FE and bytes(pong.data) == b"\x01\x00"
+    finally:
+        sock.close()
+    # A second client after all that still gets a clean handshake from the stock client.
+    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=served["port"])
+    bus.shutdown()
+
+
+def test_socketcand_counters_after_malformed_input():
+    config = load_config(STEP)
+    stop = threading.Event()
+    box: dict = {}
+    ready = threading.Event()
+    thread = threading.Thread(target=lambda: box.update(stats=can_server.serve(
+        config, ready=lambda h, p: (box.update(port=p), ready.set()), stop=stop, once=True)))
+    thread.start()
+    assert ready.wait(10)
+    sock = socket.create_connection(("127.0.0.1", box["port"]))
+    _read_until(sock, "< hi >")
+    sock.sendall(b"< open can0 >")
+    _read_until(sock, "< ok >")
+    sock.sendall(b"< rawmode >")
+    _read_until(sock, "< ok >")
+    sock.sendall(b"junk < send zz 1 0 > < send 00000001 3 0 0 0 > < send 00000007 4 0 0 0 0 >")
+    sock.sendall(b"< echo >")
+    _read_until(sock, "< echo >")
+    sock.close()
+    thread.join(10)
+    assert not thread.is_alive()  # --once: the server ends when its client has gone
+    socketcand, drives = box["stats"]["socketcand"], box["stats"]["drives"]
+    assert socketcand["malformed"] == 2  # the text outside < > and the bad id
+    assert socketcand["frames_in"] == 2
+    assert drives["malformed"] == 1 and drives["foreign"] == 1  # 3-byte SET_DUTY; id 7
+
+
+def test_frames_from_one_client_reach_the_others(served):
+    a = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=served["port"])
+    b = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=served["port"])
+    try:
+        b.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))  # b receives
+        time.sleep(0.1)  # let a's grace after rawmode pass (a has sent nothing)
+        a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        got = b.recv(5.0)
+        while got is not None and got.arbitration_id == 0x7FF:
+            got = b.recv(5.0)
+    finally:
+        a.shutdown()
+        b.shutdown()
+    assert got.arbitration_id == 0x123 and not got.is_extended_id and bytes(got.data) == b"\x01\x02"
+
+
+@given(st.integers(0, 0x1FFFFFFF), st.binary(max_size=8), st.booleans())
+def test_our_frame_lines_are_the_stock_clients(arbitration_id, data, extended):
+    if not extended:
+        arbitration_id &= 0x7FF
+    msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended,
+                      timestamp=1234.5678)
+    # What the stock client sends, we parse; what we send, the stock client parses.
+    sent = convert_can_message_to_ascii_message(msg)
+    assert sent.startswith("< send ") and sent.endswith(" >")
+    parsed = parse_send(sent[1:-1].split()[1:])
+    assert (parsed.arbitration_id, parsed.is_extended_id, bytes(parsed.data)) == (
+        arbitration_id, extended, data)
+    back = convert_ascii_message_to_can_message(format_frame(msg))
+    assert (back.arbitration_id, back.is_extended_id, bytes(back.data)) == (
+        arbitration_id, extended, data)
+    assert back.timestamp == pytest.approx(1234.5678)
