@@ -28,12 +28,15 @@ turns per joint turn), the sign and the motor's pole pairs (:class:`drivers.vesc
 - Frames that are not for this driver (other ids, standard frames, wrong lengths) are ignored
   and counted in ``stats``.
 
-With ``spawn_emulator = true`` (socketcand on a loopback host) open starts
-``python -m emulator.can_server`` as a child (:func:`emulator.can_server.spawn`) and close stops it.
+With ``spawn_emulator = true`` and a socketcand bus on a loopback host, open starts
+``python -m emulator.can_server`` as a child (:func:`emulator.can_server.spawn`) and close stops
+it; on any other bus the key does nothing, so ``interface = "socketcan"`` and
+``channel = "can0"`` are the only changes a real drive needs.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import time
@@ -74,10 +77,8 @@ class CanParams:
 def parse(s: Section) -> CanParams:
     interface = s.string("interface", "socketcand", choices=sorted(can.VALID_INTERFACES))
     host = s.string("host", "127.0.0.1")
-    spawn = s.boolean("spawn_emulator", False)
-    if spawn and (interface != "socketcand" or host not in LOOPBACK):
-        raise s.error("spawn_emulator", "needs interface = \"socketcand\" and a loopback host "
-                                        f"(got interface {interface!r}, host {host!r})")
+    # Only a socketcand bus on this machine can be the emulator's; a real bus has real drives.
+    spawn = s.boolean("spawn_emulator", False) and interface == "socketcand" and host in LOOPBACK
     joints: dict[str, vesc.Mounting] = {}
     ids: set[int] = set()
     js = s.section("joints", required=True)
@@ -180,6 +181,8 @@ class CanDriver(Driver):
         where = f"{p.interface} {p.channel}" + (f" at {p.host}:{port}"
                                                  if p.interface == "socketcand" else "")
         if p.interface == "socketcand":
+            # A TCP read that ends mid-frame is normal; the stock client warns of each one.
+            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
             # The stock client retries a refused connect for 10 s, logging each try: ask once.
             try:
                 socket.create_connection((p.host, port), timeout=p.ping_timeout).close()

@@ -182,8 +182,9 @@ def spawn(config: Config, timeout: float = 15.0) -> SpawnedServer:
         command = [sys.executable, "-m", "emulator.can_server", str(path), "--port", "0",
                    "--once", "--host", config.driver.host]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        try:
-            process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True, env=env)
+        try:  # its own session: a Ctrl-C at the terminal stops the run, which then stops it
+            process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True, env=env,
+                                       start_new_session=True)
         except OSError as exc:
             raise DriverError(f"cannot start the emulated CAN drive: {exc}") from None
         deadline = time.monotonic() + timeout

@@ -237,19 +237,23 @@ class SocketcandServer:
     def _receiving(self, client: _Client, now: float) -> bool:
         return client.state == "raw" and (client.sent_frame or now - client.raw_since > self.grace)
 
-    def _broadcast(self, line: str, exclude: _Client | None = None) -> None:
+    def _broadcast(self, text: str, exclude: _Client | None = None, frames: int = 1) -> None:
         now = time.monotonic()
         with self._clients_lock:
             clients = list(self.clients)
         for client in clients:
-            if client is not exclude and self._receiving(client, now) and client.write(line):
-                self.stats["frames_out"] += 1
+            if client is not exclude and self._receiving(client, now) and client.write(text):
+                self.stats["frames_out"] += frames
 
     def _forward(self, stop: threading.Event) -> None:
         while not stop.is_set():
             try:
                 msg = self.bus.recv(0.1)
+                lines = []
+                while msg is not None and len(lines) < 64:  # what is there goes in one write
+                    lines.append(format_frame(msg))
+                    msg = self.bus.recv(0.0) if len(lines) < 64 else None
             except (can.CanError, OSError):
                 continue
-            if msg is not None:
-                self._broadcast(format_frame(msg))
+            if lines:
+                self._broadcast("".join(lines), frames=len(lines))

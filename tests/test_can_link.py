@@ -224,8 +224,6 @@ def test_a_status_rate_too_low_for_the_shaft_is_detected_by_the_tachometer():
 
 
 @pytest.mark.parametrize("override, key", [
-    ('driver.can.interface="socketcan"', "driver.can.spawn_emulator"),
-    ('driver.can.host="10.0.0.2"', "driver.can.spawn_emulator"),
     ('driver.can.interface="nosuchbus"', "driver.can.interface"),
     ("driver.can.joints.joint1.sign=0", "driver.can.joints.joint1.sign"),
     ("driver.can.joints.joint1.controller_id=300", "driver.can.joints.joint1.controller_id"),
@@ -237,6 +235,17 @@ def test_config_errors_name_the_key(override, key):
     with pytest.raises(ConfigError) as err:
         load_config(STEP, [override])
     assert err.value.key == key
+
+
+def test_a_real_bus_is_two_keys_away():
+    # interface + channel: the emulator is not spawned, the driver opens SocketCAN's can0 (which
+    # this machine does not have: a clear driver error, exit 3, nothing started).
+    config = load_config(STEP, ['driver.can.interface="socketcan"', 'driver.can.channel="can0"'])
+    assert config.driver.spawn_emulator is False
+    result, data, _, driver = run(config)
+    assert result.exit_code == ExitCode.DRIVER and len(data) == 0
+    assert "cannot open the CAN bus (socketcan can0)" in result.message
+    assert driver.server is None
 
 
 def test_every_joint_needs_a_drive():
