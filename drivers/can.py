@@ -127,7 +127,6 @@ class _DriveState:
 
     def __init__(self) -> None:
         self.fresh = 0  # bits of _STATUS_BITS received since the last command
-        self.seen = 0  # bits ever received
         self.last_status = -math.inf  # monotonic time of the last status frame
         self.erpm = self.current = self.duty = 0.0
         self.pid_pos: float | None = None
@@ -173,26 +172,7 @@ class CanDriver(Driver):
 
             self.server = spawn(self.config)
             port = self.server.port
-        kwargs = {"interface": p.interface, "channel": p.channel}
-        if p.bitrate is not None:
-            kwargs["bitrate"] = p.bitrate
-        if p.interface == "socketcand":
-            kwargs.update(host=p.host, port=port, tcp_tune=p.tcp_tune)
-        where = f"{p.interface} {p.channel}" + (f" at {p.host}:{port}"
-                                                 if p.interface == "socketcand" else "")
-        if p.interface == "socketcand":
-            # A TCP read that ends mid-frame is normal; the stock client warns of each one.
-            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
-            # The stock client retries a refused connect for 10 s, logging each try: ask once.
-            try:
-                socket.create_connection((p.host, port), timeout=p.ping_timeout).close()
-            except OSError as exc:
-                raise DriverError(f"cannot reach the socketcand server at {p.host}:{port}: "
-                                  f"{exc.strerror or exc}") from None
-        try:
-            self.bus = can.Bus(**kwargs)
-        except Exception as exc:  # noqa: BLE001 - every interface fails its own way
-            raise DriverError(f"cannot open the CAN bus ({where}): {exc}") from None
+        where = self._open_bus(port)
         self._states = [_DriveState() for _ in self.mounts]
         self.ticks = 0
         self._opened_at = time.monotonic()
@@ -213,6 +193,30 @@ class CanDriver(Driver):
                                   f"drive reports V_in = {state.v_in:.1f} V")
         for i in range(len(self.mounts)):
             self._check_position(i)
+
+    def _open_bus(self, port: int) -> str:
+        """``can.Bus`` from the config; returns where it is, for messages."""
+        p = self.params
+        kwargs = {"interface": p.interface, "channel": p.channel}
+        if p.bitrate is not None:
+            kwargs["bitrate"] = p.bitrate
+        where = f"{p.interface} {p.channel}"
+        if p.interface == "socketcand":
+            kwargs.update(host=p.host, port=port, tcp_tune=p.tcp_tune)
+            where += f" at {p.host}:{port}"
+            # A TCP read that ends mid-frame is normal; the stock client warns of each one.
+            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+            # The stock client retries a refused connect for 10 s, logging each try: ask once.
+            try:
+                socket.create_connection((p.host, port), timeout=p.ping_timeout).close()
+            except OSError as exc:
+                raise DriverError(f"cannot reach the socketcand server at {p.host}:{port}: "
+                                  f"{exc.strerror or exc}") from None
+        try:
+            self.bus = can.Bus(**kwargs)
+        except Exception as exc:  # noqa: BLE001 - every interface fails its own way
+            raise DriverError(f"cannot open the CAN bus ({where}): {exc}") from None
+        return where
 
     def close(self) -> None:
         if self.bus is not None:
@@ -348,7 +352,6 @@ class CanDriver(Driver):
             self.stats["malformed"] += 1
             return
         s.fresh |= bit
-        s.seen |= bit
         s.last_status = time.monotonic()
 
     def _check_position(self, i: int) -> None:

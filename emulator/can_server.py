@@ -35,6 +35,7 @@ from rtloop.config import Config, load_config, parse_config
 from rtloop.errors import ConfigError, DriverError, ExitCode
 
 READY = "listening on"
+QUEUE_SIZE = 4096  # frames waiting at the drives, or for the TCP clients
 
 
 def _mounts(config: Config) -> list:
@@ -68,8 +69,10 @@ def serve(config: Config, host: str = "127.0.0.1", port: int = 0, once: bool = F
     _mounts(config)
     stop = stop or threading.Event()
     name = f"rtloop-can-{uuid.uuid4().hex}"  # a private virtual bus: drives + server only
-    drive_bus = can.Bus(interface="virtual", channel=name)
-    hub_bus = can.Bus(interface="virtual", channel=name)
+    # Bounded queues: a client that floods the bus is slowed to what the drives take (the
+    # server's send waits), it cannot grow the server's memory.
+    drive_bus = can.Bus(interface="virtual", channel=name, rx_queue_size=QUEUE_SIZE)
+    hub_bus = can.Bus(interface="virtual", channel=name, rx_queue_size=QUEUE_SIZE)
     drives = build_drives(config, drive_bus)
     try:
         server = SocketcandServer(hub_bus, config.driver.channel, host, port)

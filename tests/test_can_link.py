@@ -158,6 +158,14 @@ def test_closed_loop_over_the_virtual_bus_tracks_the_in_process_plant():
     assert driver.stats["foreign"] == 0 and driver.stats["malformed"] == 0
 
 
+def test_the_arm_plant_behind_the_drive():
+    # The electrically driven arm of (1)-(8): a DC motor from its data (R, Km, Kb, Jm, Bm, gear).
+    config = virtual_config("run.duration=2.0", 'plant.kind="arm"')
+    result, data, columns, _ = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.OK, result.message
+    assert np.max(column(columns, data, "joint1.position")) > 0.9
+
+
 def test_a_reversed_drive_gives_the_same_joint_motion_with_negative_duty():
     plain = virtual_config("run.duration=1.0")
     _, data, columns, _ = run(plain, VirtualDrive(plain))
