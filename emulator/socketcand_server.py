@@ -177,10 +177,10 @@ class SocketcandServer:
         buffer = client.buffer
         while buffer:
             start = buffer.find("<")
-            if start < 0:
-                if buffer.strip():
+            if start < 0:  # stray text: counted once its end (a "<") or its bound is reached
+                if len(buffer) > MAX_COMMAND:
                     self.stats["malformed"] += 1
-                buffer = ""
+                    buffer = ""
                 break
             if buffer[:start].strip():
                 self.stats["malformed"] += 1

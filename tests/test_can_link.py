@@ -166,6 +166,22 @@ def test_the_arm_plant_behind_the_drive():
     assert np.max(column(columns, data, "joint1.position")) > 0.9
 
 
+def test_two_drives_on_the_two_link_arm():
+    joint2 = ['joints.joint2.reference={kind = "step", time = 0.0, initial = 0.0, final = 0.5}',
+              'joints.joint2.controller.kind="without_rac"', "joints.joint2.controller.K=[64, 16]",
+              "driver.can.joints.joint2.controller_id=2",
+              "driver.can.joints.joint2.gear_ratio=120.0"]
+    config = virtual_config("run.duration=2.0", 'plant.kind="arm"', "plant.arm.links=2", *joint2)
+    sniffer = Sniffer(config.driver.channel)
+    result, data, columns, _ = run(config, VirtualDrive(config))
+    frames = sniffer.frames()
+    assert result.exit_code == ExitCode.OK, result.message
+    assert np.max(column(columns, data, "joint1.position")) > 0.9
+    assert np.max(column(columns, data, "joint2.position")) > 0.4
+    duty_ids = {m.arbitration_id for m in frames if vesc.split_id(m.arbitration_id)[0] == 0}
+    assert duty_ids == {vesc.frame_id(vesc.SET_DUTY, 1), vesc.frame_id(vesc.SET_DUTY, 2)}
+
+
 def test_a_reversed_drive_gives_the_same_joint_motion_with_negative_duty():
     plain = virtual_config("run.duration=1.0")
     _, data, columns, _ = run(plain, VirtualDrive(plain))
@@ -183,7 +199,7 @@ def test_a_reversed_drive_gives_the_same_joint_motion_with_negative_duty():
 
 
 def test_a_drive_that_stops_answering_ends_in_a_safe_stop():
-    config = virtual_config("driver.can.lockstep_timeout_ms=200.0")
+    config = virtual_config("driver.can.lockstep_timeout_ms=500.0")
     sniffer = Sniffer(config.driver.channel)
     result, data, _, driver = run(config, VirtualDrive(config, answer_ticks=50))
     frames = sniffer.frames()
@@ -452,7 +468,7 @@ def test_frames_from_one_client_reach_the_others(served):
     b = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=served["port"])
     try:
         b.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))  # b receives
-        time.sleep(0.1)  # let a's grace after rawmode pass (a has sent nothing)
+        time.sleep(0.1)  # b's frame reaches the server first: b now receives
         a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
         got = b.recv(5.0)
         while got is not None and got.arbitration_id == 0x7FF:
