@@ -160,14 +160,17 @@ class SpawnedServer:
         self.process = process
         self.port = port
 
-    def stop(self, timeout: float = 5.0) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
+    def stop(self, grace: float = 2.0, timeout: float = 5.0) -> None:
+        """Let it end by itself (``--once``: its client has gone, after its last frames), then
+        SIGTERM, then SIGKILL."""
+        for ask in (None, self.process.terminate, self.process.kill):
+            if ask is not None:
+                ask()
             try:
-                self.process.wait(timeout)
+                self.process.wait(grace if ask is None else timeout)
+                break
             except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+                continue
         if self.process.stdout is not None:
             self.process.stdout.close()
 
@@ -201,7 +204,7 @@ def spawn(config: Config, timeout: float = 15.0) -> SpawnedServer:
             elif process.poll() is not None:
                 break
         if not line.startswith(READY):
-            SpawnedServer(process, 0).stop()
+            SpawnedServer(process, 0).stop(grace=0.0)
             raise DriverError(f"the emulated CAN drive did not start within {timeout:g} s "
                               f"(exit {process.returncode}): see its messages above")
     port = int(line.split()[2].rsplit(":", 1)[1])
