@@ -62,6 +62,11 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
               f"{m['final_abs_error']:.4f} rad, IAE {m['iae']:.4f} rad s, "
               f"V [{m['min_voltage']:+.2f}, {m['max_voltage']:+.2f}] V, "
               f"saturated {100 * m['saturation_fraction']:.1f} %")
+    if "timing" in summary:
+        from rtloop.timing import format_summary
+
+        for line in format_summary(summary["timing"], summary["clock"]):
+            print(f"  {line}")
     if log_path is not None:
         print(f"  log: {log_path}")
 
@@ -79,7 +84,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"run.duration={args.duration!r}")
     config = load_config(args.config, overrides)
     driver = make_driver(config)
-    clock = make_clock(config.run.clock, config.run.period)
+    clock = make_clock(config.run.clock, config.run.period, config.run.realtime,
+                       config.run.overrun)
     loop = Loop(config, driver, clock)
     log_path = None
     if not args.no_log:

@@ -5,7 +5,8 @@ dotted key it is reading, so that any error names both (exit code 2, no tracebac
 driver, controller and signal kind validates its own table (python-can style: each interface
 owns its parameters); this module holds the mechanism and the top-level layout:
 
-``[run]`` (duration, period, clock, seed, out), ``[plant]``, ``[driver]`` and one
+``[run]`` (duration, period, clock, seed, out; ``[run.realtime]`` and ``[run.overrun]`` for the
+``realtime`` clock), ``[plant]``, ``[driver]`` and one
 ``[joints.<name>]`` table per joint, in the plant's joint order.
 
 A kind-specific table sits beside the ``kind`` key, named after the kind (``[plant.arm]``,
@@ -219,6 +220,34 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 # ---------------------------------------------------------------------------- top level
 
 
+OVERRUN_POLICIES = ("skip", "catch_up", "trip")
+
+
+@dataclass(frozen=True)
+class RealtimeSettings:
+    """``[run.realtime]``: what the ``realtime`` clock asks of the OS for the run (each step
+    that is refused is reported once and the run goes on; all are undone at the end)."""
+
+    priority: int = 80  # SCHED_FIFO priority of the loop thread, 1..99; 0: stay SCHED_OTHER
+    cpu: int = -1  # pin the loop thread to this CPU; -1: leave the affinity as it is
+    mlockall: bool = True  # lock all pages in RAM (no page faults at tick time)
+    gc_freeze: bool = True  # gc.collect(); gc.freeze(); gc.disable() for the run
+    cpu_dma_latency: bool = True  # hold /dev/cpu_dma_latency at 0 (no deep C-states)
+    busy_wait_us: float = 250.0  # sleep to deadline - this, then spin; only under SCHED_FIFO
+
+
+@dataclass(frozen=True)
+class OverrunSettings:
+    """``[run.overrun]``: what the ``realtime`` clock does when a tick ends after the next one
+    was due. ``skip``: count the missed grid points and keep the phase; ``catch_up``: run the
+    late ticks back to back; ``trip``: like skip, but stop safely (exit 7) after
+    ``consecutive`` overruns in a row or ``total`` in all (0: no total limit)."""
+
+    policy: str = "skip"
+    consecutive: int = 3
+    total: int = 0
+
+
 @dataclass(frozen=True)
 class RunSettings:
     """``[run]``: how long, how fast, which clock, which seed, where the log goes."""
@@ -228,6 +257,8 @@ class RunSettings:
     clock: str
     seed: int
     out: str
+    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
+    overrun: OverrunSettings = field(default_factory=OverrunSettings)
 
     @property
     def ticks(self) -> int:
@@ -278,9 +309,40 @@ def _parse_run(s: Section) -> RunSettings:
         clock=s.string("clock", "lockstep", choices=CLOCKS),
         seed=s.integer("seed", 1, ge=0, le=2**63 - 1),
         out=s.string("out", "runs"),
+        realtime=_parse_realtime(s.section("realtime"), period),
+        overrun=_parse_overrun(s.section("overrun")),
     )
     s.finish()
     return run
+
+
+def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
+    d = RealtimeSettings()
+    busy_wait_us = s.number("busy_wait_us", d.busy_wait_us, ge=0.0)
+    if busy_wait_us * 1e-6 >= period:
+        raise s.error("busy_wait_us", f"must be less than run.period = {period * 1e6:g} us "
+                                      f"(got {busy_wait_us:g})")
+    settings = RealtimeSettings(
+        priority=s.integer("priority", d.priority, ge=0, le=99),
+        cpu=s.integer("cpu", d.cpu, ge=-1, le=4095),
+        mlockall=s.boolean("mlockall", d.mlockall),
+        gc_freeze=s.boolean("gc_freeze", d.gc_freeze),
+        cpu_dma_latency=s.boolean("cpu_dma_latency", d.cpu_dma_latency),
+        busy_wait_us=busy_wait_us,
+    )
+    s.finish()
+    return settings
+
+
+def _parse_overrun(s: Section) -> OverrunSettings:
+    d = OverrunSettings()
+    settings = OverrunSettings(
+        policy=s.string("policy", d.policy, choices=OVERRUN_POLICIES),
+        consecutive=s.integer("consecutive", d.consecutive, ge=1),
+        total=s.integer("total", d.total, ge=0),
+    )
+    s.finish()
+    return settings
 
 
 def _parse_joint(name: str, s: Section, period: float) -> JointSettings:

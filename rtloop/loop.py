@@ -110,6 +110,9 @@ class Loop:
         self.config = config
         self.driver = driver
         self.clock = clock
+        # The run's timing statistics: the clock records wake-ups and overruns, the tick the
+        # compute time of its phases; ``timing.live()`` is for telemetry.
+        self.timing = clock.timing
         self.recorder = recorder
         # Other consumers of each tick's row (telemetry): ``record(row)`` must never block.
         self.sinks = list(sinks or [])
@@ -136,9 +139,16 @@ class Loop:
     # ------------------------------------------------------------------ the tick
 
     def tick(self, k: int) -> None:
-        """One tick: read -> control -> disturbance -> clamp -> write -> record."""
+        """One tick: read -> control -> disturbance -> clamp -> write -> record -> publish.
+
+        The compute time of each phase (read, control with the clamp, write, record + publish)
+        goes into ``self.timing``.
+        """
+        clock_ns = time.perf_counter_ns
         t = k * self.period
+        started = clock_ns()
         sample = self.driver.read()  # read
+        read_done = clock_ns()
         positions, velocities = sample.positions, sample.velocities
         row = [t]
         voltages = []
@@ -161,12 +171,16 @@ class Loop:
                                    requested > vmax or requested < -vmax)
             row += (reference, controller.desired, q, qd, error, command, disturbance, applied)
             row += controller.signals()
+        control_done = clock_ns()
         self.driver.write(voltages)  # write
+        write_done = clock_ns()
         self.last_written = voltages
         if self.recorder is not None:
             self.recorder.record(row)  # record
         for sink in self.sinks:
             sink.record(row)  # publish
+        self.timing.phases(read_done - started, control_done - read_done,
+                           write_done - control_done, clock_ns() - write_done)
         self.ticks_done = k + 1
 
     def _check_sensor(self, j: int, position: float, velocity: float) -> None:
@@ -193,9 +207,10 @@ class Loop:
             self.driver.open()
             self.state = RunState.RUNNING
             self.clock.start()
-            wait, tick = self.clock.wait, self.tick
+            wait, tick, next_tick = self.clock.wait, self.tick, self.clock.next_tick
             recorder_failed = self._recorder_failed
-            for k in range(ticks):
+            k = 0
+            while k < ticks:
                 wait(k)
                 tick(k)
                 if self._stop_reason is not None:
@@ -204,6 +219,7 @@ class Loop:
                     break
                 if recorder_failed():
                     raise FaultError(self.recorder.error, ExitCode.LOG)
+                k = next_tick(k)  # the overrun policy: k + 1, or a later grid point; may trip
         except FaultError as exc:
             exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
         except DriverError as exc:
@@ -215,8 +231,10 @@ class Loop:
             message = f"internal error: {type(exc).__name__}: {exc}"
         self.state = RunState.STOPPING if exit_code in (ExitCode.OK, ExitCode.INTERRUPTED) \
             else RunState.FAULT
-        self._safe_stop()
-        self.clock.stop()
+        try:
+            self._safe_stop()
+        finally:
+            self.clock.stop()  # gives back SCHED_FIFO, mlockall, gc, ... whatever happened
         wall = time.perf_counter() - started
         result = RunResult(exit_code, reason, message, self.ticks_done, wall)
         result.summary = self.summary(result)
@@ -258,4 +276,5 @@ class Loop:
             "exit_code": int(result.exit_code),
             "message": result.message,
             "joints": {j.name: m.summary() for j, m in zip(self.joints, self.metrics)},
+            "timing": self.timing.summary(),
         }

@@ -1,0 +1,221 @@
+"""Timing statistics of a run, in constant memory: how late each tick woke, how long each phase
+took, how many ticks overran or were missed, and the period actually achieved.
+
+- :class:`LogHistogram`: integer nanoseconds in log-scale bins (HDR-histogram style: 32 bins per
+  octave, so a bin is at most 1/32 = 3.1 % of its value wide; exact below 64 ns), from 0 to about
+  9.8 hours; percentiles (the upper edge of the bin holding the rank, never above the maximum),
+  exact count, mean, min and max. Recording is a few integer operations on plain ints.
+- :class:`Welford`: running mean and standard deviation (Welford's update), for the period.
+- :class:`TimingStats`: one run's figures. The clock records wake-ups (``woke``) and overruns;
+  the loop records the compute time of each phase of the tick (``phases``). ``summary()`` is the
+  nested map that goes into the JSON summary and the run log's closing record; ``live()`` is a
+  flat map of plain numbers for telemetry, cheap enough to call a few times a second.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left
+from itertools import accumulate
+from typing import Any
+
+SUB_BITS = 5  # 2**5 = 32 bins per octave
+_SUB = 1 << SUB_BITS
+_LINEAR = 2 * _SUB  # values below this have a bin of their own
+_MAX_SHIFT = 40  # the last bin starts at 2**(40 + 5) ns, about 9.8 h: later values land in it
+NBINS = (_MAX_SHIFT + 2) * _SUB
+
+PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))
+PHASES = ("read", "control", "write", "publish")
+
+
+def bin_index(value: int) -> int:
+    """The bin of a value in ns (negative values count as 0)."""
+    if value < _LINEAR:
+        return value if value > 0 else 0
+    shift = value.bit_length() - SUB_BITS - 1
+    index = (shift << SUB_BITS) + (value >> shift)
+    return index if index < NBINS else NBINS - 1
+
+
+def bin_range(index: int) -> tuple[int, int]:
+    """The values ``[low, high)`` (ns) of bin ``index`` (the last bin also takes all above)."""
+    if index < _LINEAR:
+        return index, index + 1
+    shift = (index >> SUB_BITS) - 1
+    mantissa = index - (shift << SUB_BITS)
+    return mantissa << shift, (mantissa + 1) << shift
+
+
+class LogHistogram:
+    """Integer-ns values in log-scale bins; constant memory (NBINS counters)."""
+
+    def __init__(self) -> None:
+        self.counts = [0] * NBINS
+        self.count = 0
+        self.total = 0
+        self.min = 0
+        self.max = 0
+        self._low = NBINS  # the occupied bins, so percentiles walk only those
+        self._high = -1
+
+    def record(self, value: int) -> None:
+        if value < 0:
+            value = 0
+        index = bin_index(value)
+        self.counts[index] += 1
+        if self.count == 0 or value < self.min:
+            self.min = value
+        if value > self.max:
+            self.max = value
+        self.count += 1
+        self.total += value
+        if index < self._low:
+            self._low = index
+        if index > self._high:
+            self._high = index
+
+    def mean(self) -> float:
+        return self.total / self.count if self.count else 0.0
+
+    def percentiles(self, fractions: tuple[float, ...]) -> list[int]:
+        """For each fraction q the smallest bin holding at least ``ceil(q * count)`` values,
+        as that bin's largest value (capped at the maximum seen): within one bin of the exact
+        percentile. All 0 for an empty histogram."""
+        if not self.count:
+            return [0 for _ in fractions]
+        low = self._low
+        cumulative = list(accumulate(self.counts[low:self._high + 1]))
+        out = []
+        for q in fractions:
+            rank = max(1, math.ceil(q * self.count))
+            index = low + bisect_left(cumulative, rank)
+            top = bin_range(index)[1] - 1 if index < NBINS - 1 else self.max  # last: open
+            out.append(max(self.min, min(top, self.max)))
+        return out
+
+    def summary_us(self) -> dict[str, float]:
+        """p50, p99, p999 (p99.9), max, min and mean in microseconds."""
+        values = self.percentiles(tuple(q for _, q in PERCENTILES))
+        out = {name: v / 1e3 for (name, _), v in zip(PERCENTILES, values)}
+        out.update(max=self.max / 1e3, min=self.min / 1e3, mean=self.mean() / 1e3)
+        return out
+
+
+class Welford:
+    """Running mean and (sample) standard deviation, Welford's update: constant memory, no
+    cancellation."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.mean = 0.0
+        self._m2 = 0.0
+
+    def add(self, x: float) -> None:
+        self.count += 1
+        delta = x - self.mean
+        self.mean += delta / self.count
+        self._m2 += delta * (x - self.mean)
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(self._m2 / (self.count - 1)) if self.count > 1 else 0.0
+
+
+class TimingStats:
+    """The timing figures of one run (see the module docstring); all times in ns."""
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = period_ns
+        self.lateness = LogHistogram()
+        self.phase = {name: LogHistogram() for name in PHASES}
+        self.tick = LogHistogram()  # read + control + write + publish
+        self.period = Welford()  # between successive wake-ups of executed ticks
+        self.ticks = 0
+        self.overruns = 0
+        self.missed = 0
+        self.first_overrun_tick = -1
+        self.last_overrun_tick = -1
+        self._last_wake = -1
+        # Set by the clock: what the real-time set-up got (shown in the summary).
+        self.setup: dict[str, Any] = {}
+        self.policy = ""
+
+    def woke(self, wake_ns: int, lateness_ns: int) -> None:
+        """A tick started at ``wake_ns`` (the clock's time), ``lateness_ns`` after its deadline;
+        the period is the time since the previous tick started."""
+        self.lateness.record(lateness_ns)
+        if self._last_wake >= 0:
+            self.period.add(wake_ns - self._last_wake)
+        self._last_wake = wake_ns
+        self.ticks += 1
+
+    def phases(self, read_ns: int, control_ns: int, write_ns: int, publish_ns: int) -> None:
+        """The compute time of each phase of one tick."""
+        phase = self.phase
+        phase["read"].record(read_ns)
+        phase["control"].record(control_ns)
+        phase["write"].record(write_ns)
+        phase["publish"].record(publish_ns)
+        self.tick.record(read_ns + control_ns + write_ns + publish_ns)
+
+    def overran(self, tick: int, missed: int) -> None:
+        """Tick ``tick`` ended after the next one was due; ``missed`` grid points are skipped."""
+        self.overruns += 1
+        self.missed += missed
+        if self.first_overrun_tick < 0:
+            self.first_overrun_tick = tick
+        self.last_overrun_tick = tick
+
+    def summary(self) -> dict[str, Any]:
+        """Everything, nested, in microseconds: for the JSON summary and the run log."""
+        out: dict[str, Any] = {
+            "ticks": self.ticks, "overruns": self.overruns, "missed": self.missed,
+            "overrun_policy": self.policy,
+            "first_overrun_tick": self.first_overrun_tick,
+            "last_overrun_tick": self.last_overrun_tick,
+            "period_us": self.period_ns / 1e3,
+            "period_mean_us": self.period.mean / 1e3, "period_std_us": self.period.std / 1e3,
+            "lateness_us": self.lateness.summary_us(),
+            "tick_us": self.tick.summary_us(),
+        }
+        for name, histogram in self.phase.items():
+            out[f"{name}_us"] = histogram.summary_us()
+        out["realtime"] = dict(self.setup)
+        return out
+
+    def live(self) -> dict[str, float]:
+        """A flat map of plain numbers for telemetry (a few tens of microseconds to compute)."""
+        late_p50, late_p99, late_p999 = self.lateness.percentiles((0.5, 0.99, 0.999))
+        tick_p50, tick_p99 = self.tick.percentiles((0.5, 0.99))
+        return {
+            "ticks": self.ticks, "overruns": self.overruns, "missed": self.missed,
+            "lateness_p50_us": late_p50 / 1e3, "lateness_p99_us": late_p99 / 1e3,
+            "lateness_p999_us": late_p999 / 1e3, "lateness_max_us": self.lateness.max / 1e3,
+            "tick_p50_us": tick_p50 / 1e3, "tick_p99_us": tick_p99 / 1e3,
+            "tick_max_us": self.tick.max / 1e3,
+            "period_mean_us": self.period.mean / 1e3, "period_std_us": self.period.std / 1e3,
+        }
+
+
+def format_summary(timing: dict[str, Any], clock: str) -> list[str]:
+    """A few lines for the end of a run (the ``timing`` map of a summary)."""
+
+    def four(h: dict[str, float]) -> str:
+        return (f"p50 {h['p50']:.1f} / p99 {h['p99']:.1f} / p99.9 {h['p999']:.1f} / "
+                f"max {h['max']:.1f} us")
+
+    lines = []
+    phases = ", ".join(f"{name} {timing[f'{name}_us']['p99']:.1f}" for name in PHASES)
+    lines.append(f"tick compute {four(timing['tick_us'])} (p99: {phases} us)")
+    if clock != "lockstep":
+        lines.append(f"wake-up lateness {four(timing['lateness_us'])}; "
+                     f"period {timing['period_mean_us']:.2f} +- {timing['period_std_us']:.2f} us")
+        lines.append(f"{timing['overruns']} overruns, {timing['missed']} missed ticks "
+                     f"(policy {timing['overrun_policy']})")
+        setup = timing.get("realtime") or {}
+        if setup:
+            granted = ", ".join(setup.get("granted", [])) or "nothing"
+            refused = ", ".join(setup.get("refused", {})) or "nothing"
+            lines.append(f"real-time set-up: {granted}; refused: {refused}")
+    return lines
