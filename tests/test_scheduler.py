@@ -473,3 +473,31 @@ def test_bad_timing_settings_name_the_key(override, key, problem):
     with pytest.raises(ConfigError) as info:
         load_config(STEP, [override])
     assert info.value.key == key and problem in info.value.problem
+
+
+# ---------------------------------------------------------------------------- bench/jitter.py
+
+
+def load_bench():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("jitter", ROOT / "bench" / "jitter.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cyclictest_histogram_percentiles():
+    jitter = load_bench()
+    histogram = {20: 500, 30: 490, 90: 9}  # and one cycle beyond the histogram
+    figures = jitter.histogram_percentiles(histogram, cycles=1000, maximum=2500)
+    assert figures == {"p50": 20.0, "p99": 30.0, "p999": 90.0, "max": 2500.0}
+    assert jitter.histogram_percentiles({5: 1}, 2, 700)["p99"] == 700.0  # rank in the overflow
+
+
+def test_bench_says_what_to_install_when_the_tools_are_missing(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "jitter.py"), "--seconds", "1"],
+                          capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PATH": str(tmp_path)})
+    assert proc.returncode == 2
+    assert "apt-get install -y rt-tests stress-ng" in proc.stderr

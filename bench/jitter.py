@@ -1,0 +1,286 @@
+"""Wake-up jitter of rtloop's realtime clock against cyclictest, in one invocation, idle and
+with the other core(s) loaded; and the full tick of the RAC against the in-process plant.
+
+    python bench/jitter.py                  # 60 s per measurement (the figures of bench/README.md)
+    python bench/jitter.py --seconds 5      # a short trial
+    python bench/jitter.py --json out.json  # also write every figure as JSON
+
+For each condition (``idle``, ``loaded``: stress-ng on the CPUs other than the measured one)
+it runs, one after the other, on the same CPU at the same SCHED_FIFO priority and period:
+
+1. ``cyclictest -m -p PRIO -i PERIOD -a CPU -t 1 -h ...`` (rt-tests): the C baseline, a
+   clock_nanosleep to each deadline (it also holds /dev/cpu_dma_latency at 0 while it runs);
+2. the rtloop ``realtime`` clock with a trivial tick: sleep to deadline - busy_wait_us, spin;
+3. the same with ``busy_wait_us = 0`` (sleep only, like cyclictest), to show what the spin buys;
+4. ``rtloop run CONFIG --clock realtime`` (default configs/step.toml: the RAC against the
+   in-process plant), with its run log and without (``--no-log``: no recorder thread to share
+   the GIL with): the full tick's compute time per phase, as % of the period, and its lateness.
+
+It prints the lateness percentiles (p50 / p99 / p99.9 / max, us) of 1-3 and their ratios
+rtloop / cyclictest, and the RAC tick's figures. Needs root (or CAP_SYS_NICE + CAP_IPC_LOCK) for
+SCHED_FIFO and mlockall, and cyclictest and stress-ng:
+
+    apt-get update && apt-get install -y rt-tests stress-ng
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # run from a checkout without installing, too
+
+from rtloop.clock import RealtimeClock  # noqa: E402
+from rtloop.config import OverrunSettings, RealtimeSettings  # noqa: E402
+
+PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))
+INSTALL = "apt-get update && apt-get install -y rt-tests stress-ng"
+
+
+def histogram_percentiles(histogram: dict[int, int], cycles: int, maximum: float,
+                          ) -> dict[str, float]:
+    """p50/p99/p99.9/max from cyclictest's 1-us histogram (values beyond it: its maximum)."""
+    out = {}
+    for name, q in PERCENTILES:
+        rank, seen, value = max(1, math.ceil(q * cycles)), 0, maximum
+        for us in sorted(histogram):
+            seen += histogram[us]
+            if seen >= rank:
+                value = float(us)
+                break
+        out[name] = value
+    out["max"] = float(maximum)
+    return out
+
+
+def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "cyclictest.json"
+        histogram_us = max(10 * period_us, 20_000)
+        cmd = ["cyclictest", "-m", "-p", str(priority), "-i", str(period_us), "-a", str(cpu),
+               "-t", "1", "-q", "-D", f"{max(1, round(seconds))}", "-h", str(histogram_us),
+               f"--json={report}"]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0 or not report.exists():
+            raise SystemExit(f"jitter: cyclictest failed ({proc.returncode}): "
+                             f"{proc.stderr.strip() or proc.stdout.strip()}")
+        thread = json.loads(report.read_text())["thread"]["0"]
+    histogram = {int(us): n for us, n in thread["histogram"].items()}
+    figures = histogram_percentiles(histogram, thread["cycles"], thread["max"])
+    figures["ticks"] = thread["cycles"]
+    figures["command"] = " ".join(cmd[:-1])
+    return figures
+
+
+def run_rtloop_clock(seconds: float, period: float, settings: RealtimeSettings,
+                     ) -> dict[str, Any]:
+    """The realtime clock with a trivial tick (a float update)."""
+    messages: list[str] = []
+    clock = RealtimeClock(period, settings, OverrunSettings("skip"), report=messages.append)
+    ticks = round(seconds / period)
+    x = 0.0
+    clock.start()
+    try:
+        k = 0
+        while k < ticks:
+            clock.wait(k)
+            x = x * 0.5 + 1.0  # the trivial tick
+            k = clock.next_tick(k)
+    finally:
+        clock.stop()
+    summary = clock.timing.summary()
+    figures = {name: summary["lateness_us"][name] for name in ("p50", "p99", "p999", "max")}
+    figures.update(ticks=summary["ticks"], overruns=summary["overruns"],
+                   missed=summary["missed"], refused=list(summary["realtime"]["refused"]))
+    return figures
+
+
+def run_rac(seconds: float, config: str, overrides: list[str], log: bool = True,
+            ) -> dict[str, Any]:
+    """``rtloop run CONFIG --clock realtime`` in this process, with its run log or without."""
+    from rtloop.cli import main
+
+    with tempfile.TemporaryDirectory() as tmp:
+        summary_path = Path(tmp) / "summary.json"
+        argv = ["run", config, "--clock", "realtime", "--duration", str(seconds),
+                *(["--log", str(Path(tmp) / "run.rtlog")] if log else ["--no-log"]),
+                "--summary", str(summary_path)]
+        for override in overrides:
+            argv += ["--set", override]
+        with contextlib.redirect_stdout(io.StringIO()):
+            code = main(argv)
+        if code != 0 or not summary_path.exists():
+            raise SystemExit(f"jitter: rtloop run {config} ended with exit code {code}")
+        return json.loads(summary_path.read_text())
+
+
+def start_load(args: argparse.Namespace, cpu: int) -> subprocess.Popen | None:
+    others = sorted(os.sched_getaffinity(0) - {cpu}) or [cpu]
+    cmd = ["stress-ng", *args.stress.split(), "--taskset", ",".join(map(str, others)),
+           "--timeout", "24h", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    time.sleep(2.0)  # let the workers spin up
+    if proc.poll() is not None:
+        raise SystemExit(f"jitter: stress-ng exited at once: {' '.join(cmd)}")
+    print(f"  load: {' '.join(cmd)}")
+    return proc
+
+
+def stop_load(proc: subprocess.Popen | None) -> None:
+    if proc is None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)  # stress-ng and its workers, the group we started
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def row(name: str, figures: dict[str, float]) -> str:
+    cells = "".join(f"{figures[k]:>10.1f}" for k in ("p50", "p99", "p999", "max"))
+    return f"    {name:<26}{cells}"
+
+
+def ratio_row(name: str, a: dict[str, float], b: dict[str, float]) -> str:
+    cells = "".join(f"{a[k] / b[k] if b[k] else float('nan'):>10.3f}"
+                    for k in ("p50", "p99", "p999", "max"))
+    return f"    {name:<26}{cells}"
+
+
+def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
+    period = args.period_us * 1e-6
+    print(f"\n{name}: {args.seconds:g} s per measurement at {args.period_us} us, "
+          f"SCHED_FIFO {args.priority}, cpu {cpu}")
+    load = start_load(args, cpu) if name == "loaded" else None
+    try:
+        settings = RealtimeSettings(priority=args.priority, cpu=cpu,
+                                    busy_wait_us=args.busy_wait_us)
+        sleep_only = RealtimeSettings(priority=args.priority, cpu=cpu, busy_wait_us=0.0)
+        results = {
+            "cyclictest": run_cyclictest(args.seconds, args.period_us, args.priority, cpu),
+            "rtloop": run_rtloop_clock(args.seconds, period, settings),
+            "rtloop_sleep_only": run_rtloop_clock(args.seconds, period, sleep_only),
+        }
+        rac_overrides = [f"run.period={period!r}", f"run.realtime.priority={args.priority}",
+                         f"run.realtime.cpu={cpu}",
+                         f"run.realtime.busy_wait_us={args.busy_wait_us!r}", *args.rac_set]
+        results["rac_inprocess"] = run_rac(args.seconds, args.config, rac_overrides)["timing"]
+        # The same without the recorder thread: what the log writer costs the tick in the GIL.
+        results["rac_inprocess_no_log"] = run_rac(args.seconds, args.config, rac_overrides,
+                                                  log=False)["timing"]
+        # LEAD: the emulator process backend (issue of the emulator helper). Once it exists,
+        # `--emulator-cmd "python -m emulator configs/step.toml"` with
+        # `--emulator-set driver.kind=daq` runs the same RAC tick against that process.
+        if args.emulator_cmd:
+            results["rac_emulator"] = run_rac_against_emulator(args, rac_overrides)
+    finally:
+        stop_load(load)
+    ct, rt, so = results["cyclictest"], results["rtloop"], results["rtloop_sleep_only"]
+    print(f"    {'lateness (us)':<26}{'p50':>10}{'p99':>10}{'p99.9':>10}{'max':>10}")
+    print(row("cyclictest", ct))
+    print(row(f"rtloop (spin {args.busy_wait_us:g} us)", rt))
+    print(row("rtloop (sleep only)", so))
+    print(ratio_row("rtloop / cyclictest", rt, ct))
+    print(ratio_row("sleep only / cyclictest", so, ct))
+    for label, r in (("rtloop", rt), ("sleep only", so)):
+        refused = f"; refused: {', '.join(r['refused'])}" if r["refused"] else ""
+        print(f"    {label}: {r['ticks']} ticks, {r['overruns']} overruns, "
+              f"{r['missed']} missed{refused}")
+    for key, label in (("rac_inprocess", "RAC + in-process plant"),
+                       ("rac_inprocess_no_log", "the same, no run log"),
+                       ("rac_emulator", "RAC + emulator process")):
+        if key in results:
+            print_rac(label, results[key], args.period_us)
+    return results
+
+
+def print_rac(label: str, timing: dict[str, Any], period_us: float) -> None:
+    tick = timing["tick_us"]
+    phases = ", ".join(f"{p} {timing[f'{p}_us']['p99']:.1f}"
+                       for p in ("read", "control", "write", "publish"))
+    print(f"    {label}: tick p50 {tick['p50']:.1f} / p99 {tick['p99']:.1f} / p99.9 "
+          f"{tick['p999']:.1f} / max {tick['max']:.1f} us; p99 = "
+          f"{100 * tick['p99'] / period_us:.2f} % of the period (p99: {phases} us)")
+    late = timing["lateness_us"]
+    print(f"      lateness p99 {late['p99']:.1f} / max {late['max']:.1f} us; "
+          f"{timing['ticks']} ticks, {timing['overruns']} overruns, {timing['missed']} missed")
+
+
+def run_rac_against_emulator(args: argparse.Namespace, overrides: list[str]) -> dict[str, Any]:
+    """Start ``--emulator-cmd`` (our own child, its own process group), run the RAC with the
+    ``--emulator-set`` driver overrides against it, stop it."""
+    proc = subprocess.Popen(args.emulator_cmd.split(), cwd=ROOT, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.0)
+        if proc.poll() is not None:
+            raise SystemExit(f"jitter: the emulator exited at once: {proc.stderr.read()}")
+        return run_rac(args.seconds, args.config, overrides + args.emulator_set)["timing"]
+    finally:
+        stop_load(proc)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0, help="per measurement (60)")
+    parser.add_argument("--period-us", type=int, default=5000, help="period (5000 us)")
+    parser.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (80)")
+    parser.add_argument("--cpu", type=int, help="CPU to measure on (default: the last one)")
+    parser.add_argument("--busy-wait-us", type=float, default=250.0,
+                        help="rtloop's spin before each deadline (250)")
+    parser.add_argument("--conditions", default="idle,loaded", help="idle,loaded")
+    parser.add_argument("--stress", default="--cpu 1 --vm 1 --vm-bytes 128M",
+                        help="stress-ng workers for 'loaded' (pinned to the other CPUs)")
+    parser.add_argument("--config", default=str(ROOT / "configs" / "step.toml"),
+                        help="config of the full-tick run (configs/step.toml)")
+    parser.add_argument("--rac-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override for the full-tick run (repeatable)")
+    parser.add_argument("--emulator-cmd", help="start this emulator process and also run the "
+                        "full tick against it (with --emulator-set)")
+    parser.add_argument("--emulator-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="driver overrides for the emulator run, e.g. driver.kind=daq")
+    parser.add_argument("--json", metavar="FILE", help="write every figure here")
+    args = parser.parse_args(argv)
+
+    missing = [tool for tool, package in (("cyclictest", "rt-tests"), ("stress-ng", "stress-ng"))
+               if shutil.which(tool) is None]
+    if missing:
+        print(f"jitter: {' and '.join(missing)} not found; install them with:\n    {INSTALL}",
+              file=sys.stderr)
+        return 2
+    if os.geteuid() != 0:
+        print("jitter: not root: SCHED_FIFO, mlockall and /dev/cpu_dma_latency will be "
+              "refused and the figures will not compare", file=sys.stderr)
+    cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
+    results = {"seconds": args.seconds, "period_us": args.period_us,
+               "priority": args.priority, "cpu": cpu, "busy_wait_us": args.busy_wait_us,
+               "uname": " ".join(os.uname()), "conditions": {}}
+    for name in args.conditions.split(","):
+        if name not in ("idle", "loaded"):
+            parser.error(f"unknown condition {name!r} (idle, loaded)")
+        results["conditions"][name] = condition(name, args, cpu)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+        print(f"\nfigures: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
