@@ -21,6 +21,7 @@ import math
 import os
 import queue
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +33,10 @@ import numpy as np
 FORMAT = "rtloop-log"
 VERSION = 1
 MAX_RECORD_BYTES = 64 * 1024 * 1024  # no header or row is larger; bounds the reader's buffer
+# The writer sleeps this long before each batch, so that it finds rows waiting and is not woken
+# by the loop's put: a put with no thread waiting is a plain append, where waking the writer
+# is a futex call and a cross-CPU wake-up (measured 30-50 us at p99 in the tick, on a VM).
+BATCH_SECONDS = 0.02
 
 _STOP = object()
 
@@ -81,6 +86,7 @@ class Recorder:
         stop = False
         try:
             while not stop:
+                time.sleep(BATCH_SECONDS)
                 items = [get()]
                 try:
                     while len(items) < 4096:
