@@ -213,8 +213,8 @@ class RealtimeClock:
         total = self.timing.overruns
         if self.consecutive >= limits.consecutive or 0 < limits.total <= total:
             raise FaultError(
-                f"overrun: tick {tick} ended {late_ns / 1e3:.0f} us after tick {tick + 1} was "
-                f"due; {self.consecutive} overruns in a row (limit {limits.consecutive}), "
+                f"tick {tick} overran: it ended {late_ns / 1e3:.0f} us after tick {tick + 1} "
+                f"was due; {self.consecutive} overruns in a row (limit {limits.consecutive}), "
                 f"{total} in all (limit {limits.total or 'none'}); run.overrun.policy = 'trip'",
                 ExitCode.OVERRUN)
 
