@@ -9,7 +9,7 @@ took, how many ticks overran or were missed, and the period actually achieved.
 - :class:`TimingStats`: one run's figures. The clock records wake-ups (``woke``) and overruns;
   the loop records the compute time of each phase of the tick (``phases``). ``summary()`` is the
   nested map that goes into the JSON summary and the run log's closing record; ``live()`` is a
-  flat map of plain numbers for telemetry, cheap enough to call a few times a second.
+  flat map of plain numbers for telemetry, to call a few times a second.
 """
 
 from __future__ import annotations
@@ -185,10 +185,11 @@ class TimingStats:
         return out
 
     def live(self) -> dict[str, float]:
-        """A flat map of plain numbers for telemetry (a few tens of microseconds to compute)."""
+        """A flat map of plain numbers for telemetry. It walks six histograms (25-60 us, more
+        for wide distributions): call it a few times a second, not every tick."""
         late_p50, late_p99, late_p999 = self.lateness.percentiles((0.5, 0.99, 0.999))
         tick_p50, tick_p99 = self.tick.percentiles((0.5, 0.99))
-        return {
+        live = {
             "ticks": self.ticks, "overruns": self.overruns, "missed": self.missed,
             "lateness_p50_us": late_p50 / 1e3, "lateness_p99_us": late_p99 / 1e3,
             "lateness_p999_us": late_p999 / 1e3, "lateness_max_us": self.lateness.max / 1e3,
@@ -196,6 +197,9 @@ class TimingStats:
             "tick_max_us": self.tick.max / 1e3,
             "period_mean_us": self.period.mean / 1e3, "period_std_us": self.period.std / 1e3,
         }
+        for name, histogram in self.phase.items():
+            live[f"{name}_p99_us"] = histogram.percentiles((0.99,))[0] / 1e3
+        return live
 
 
 def format_summary(timing: dict[str, Any], clock: str) -> list[str]:

@@ -134,7 +134,9 @@ def test_live_is_flat_plain_numbers_and_summary_serialises():
     live = stats.live()
     assert all(isinstance(k, str) and type(v) in (int, float) for k, v in live.items())
     assert live["ticks"] == 100 and live["lateness_max_us"] == 0.099
-    for key in ("lateness_p99_us", "overruns", "missed", "period_mean_us", "tick_p99_us"):
+    assert live["write_p99_us"] == 30.0 and live["read_p99_us"] == 10.099
+    for key in ("lateness_p99_us", "overruns", "missed", "period_mean_us", "tick_p99_us",
+                "control_p99_us", "publish_p99_us"):
         assert key in live
     summary = stats.summary()
     assert json.loads(json.dumps(summary)) == summary
