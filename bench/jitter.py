@@ -258,6 +258,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="driver overrides for the emulator run, e.g. driver.kind=daq")
     parser.add_argument("--json", metavar="FILE", help="write every figure here")
     args = parser.parse_args(argv)
+    conditions = args.conditions.split(",")
+    for name in conditions:
+        if name not in ("idle", "loaded"):
+            parser.error(f"unknown condition {name!r} (idle, loaded)")
 
     missing = [tool for tool, package in (("cyclictest", "rt-tests"), ("stress-ng", "stress-ng"))
                if shutil.which(tool) is None]
@@ -272,9 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {"seconds": args.seconds, "period_us": args.period_us,
                "priority": args.priority, "cpu": cpu, "busy_wait_us": args.busy_wait_us,
                "uname": " ".join(os.uname()), "conditions": {}}
-    for name in args.conditions.split(","):
-        if name not in ("idle", "loaded"):
-            parser.error(f"unknown condition {name!r} (idle, loaded)")
+    for name in conditions:
         results["conditions"][name] = condition(name, args, cpu)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")

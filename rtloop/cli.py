@@ -136,6 +136,22 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Run ``bench/<name>.py`` of the checkout this package runs from, with its options."""
+    import subprocess
+
+    bench = Path(__file__).resolve().parent.parent / "bench"
+    script = bench / f"{args.name}.py"
+    if not script.is_file():
+        found = sorted(p.stem for p in bench.glob("*.py")) if bench.is_dir() else []
+        print(f"rtloop bench: no benchmark {args.name!r}"
+              + (f" (there are: {', '.join(found)})" if found else
+                 " (the benchmarks are in bench/ of a checkout of the repository)"),
+              file=sys.stderr)
+        return ExitCode.CONFIG
+    return subprocess.call([sys.executable, str(script), *args.args])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -157,6 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("log", help="a .rtlog file")
     export.add_argument("--csv", metavar="FILE", help="write CSV with a header row")
     export.set_defaults(func=cmd_export)
+
+    bench = sub.add_parser("bench", help="run a benchmark of bench/, e.g. rtloop bench jitter")
+    bench.add_argument("name", help="the script bench/NAME.py, e.g. jitter")
+    bench.add_argument("args", nargs=argparse.REMAINDER, help="its options, e.g. --seconds 5")
+    bench.set_defaults(func=cmd_bench)
     return parser
 
 

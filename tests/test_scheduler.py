@@ -501,3 +501,10 @@ def test_bench_says_what_to_install_when_the_tools_are_missing(tmp_path):
                           env={**os.environ, "PATH": str(tmp_path)})
     assert proc.returncode == 2
     assert "apt-get install -y rt-tests stress-ng" in proc.stderr
+
+
+def test_rtloop_bench_runs_the_checkout_script(capfd):
+    assert main(["bench", "jitter", "--help"]) == 0
+    assert "cyclictest" in capfd.readouterr().out
+    assert main(["bench", "no_such_bench"]) == ExitCode.CONFIG
+    assert "there are: " in capfd.readouterr().err
