@@ -3,7 +3,7 @@ took, how many ticks overran or were missed, and the period actually achieved.
 
 - :class:`LogHistogram`: integer nanoseconds in log-scale bins (HDR-histogram style: 32 bins per
   octave, so a bin is at most 1/32 = 3.1 % of its value wide; exact below 64 ns), from 0 to about
-  9.8 hours; percentiles (the upper edge of the bin holding the rank, never above the maximum),
+  19.5 hours; percentiles (the upper edge of the bin holding the rank, never above the maximum),
   exact count, mean, min and max. Recording is a few integer operations on plain ints.
 - :class:`Welford`: running mean and standard deviation (Welford's update), for the period.
 - :class:`TimingStats`: one run's figures. The clock records wake-ups (``woke``) and overruns;
@@ -22,7 +22,7 @@ from typing import Any
 SUB_BITS = 5  # 2**5 = 32 bins per octave
 _SUB = 1 << SUB_BITS
 _LINEAR = 2 * _SUB  # values below this have a bin of their own
-_MAX_SHIFT = 40  # the last bin starts at 2**(40 + 5) ns, about 9.8 h: later values land in it
+_MAX_SHIFT = 40  # regular bins up to 2**46 ns (19.5 h); the last bin takes everything above
 NBINS = (_MAX_SHIFT + 2) * _SUB
 
 PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))

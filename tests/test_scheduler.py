@@ -344,7 +344,8 @@ def test_real_set_up_is_granted_and_undone():
     cpu = min(os.sched_getaffinity(0))
     settings = RealtimeSettings(priority=10, cpu=cpu, busy_wait_us=100.0)
     messages: list[str] = []
-    clock = RealtimeClock(0.001, settings, report=messages.append)
+    # catch_up: all 10 ticks run whatever the machine does (skip could skip one)
+    clock = RealtimeClock(0.001, settings, OverrunSettings("catch_up"), report=messages.append)
     clock.start()
     try:
         during = os.sched_getscheduler(0), gc.isenabled(), os.sched_getaffinity(0)
@@ -374,7 +375,8 @@ def test_cli_without_capabilities_degrades_gracefully(tmp_path):
     proc = subprocess.run(
         ["setpriv", "--bounding-set", "-all", "--inh-caps", "-all", sys.executable, "-m",
          "rtloop.cli", "run", str(STEP), "--clock", "realtime", "--duration", "0.05",
-         "--no-log", "--summary", str(summary), "--set", "run.realtime.cpu=0"],
+         "--no-log", "--summary", str(summary), "--set", "run.realtime.cpu=0",
+         "--set", "run.overrun.policy=catch_up"],  # all 10 ticks run, however loaded
         capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     refused = json.loads(summary.read_text())["timing"]["realtime"]["refused"]
@@ -432,11 +434,12 @@ def test_cli_prints_and_keeps_the_timing(tmp_path, capsys):
 def test_cli_realtime_run_prints_lateness_and_overruns(tmp_path, capsys):
     summary = tmp_path / "summary.json"
     assert main(["run", str(STEP), "--clock", "realtime", "--duration", "0.05", "--no-log",
-                 "--summary", str(summary), "--set", "run.realtime.mlockall=false"]) == 0
+                 "--summary", str(summary), "--set", "run.realtime.mlockall=false",
+                 "--set", "run.overrun.policy=catch_up"]) == 0  # all 10 ticks run
     out = capsys.readouterr().out
     assert "wake-up lateness p50" in out and "overruns" in out and "real-time set-up" in out
     timing = json.loads(summary.read_text())["timing"]
-    assert timing["ticks"] == 10 and timing["overrun_policy"] == "skip"
+    assert timing["ticks"] == 10 and timing["overrun_policy"] == "catch_up"
     assert os.sched_getscheduler(0) == os.SCHED_OTHER and gc.isenabled()
 
 
