@@ -140,7 +140,8 @@ def start_load(args: argparse.Namespace, cpu: int) -> subprocess.Popen | None:
     return proc
 
 
-def stop_load(proc: subprocess.Popen | None) -> None:
+def stop_group(proc: subprocess.Popen | None) -> None:
+    """End a child we started in its own session: its whole process group, by its id."""
     if proc is None:
         return
     with contextlib.suppress(ProcessLookupError):
@@ -190,7 +191,7 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         if args.emulator_cmd:
             results["rac_emulator"] = run_rac_against_emulator(args, rac_overrides)
     finally:
-        stop_load(load)
+        stop_group(load)
     ct, rt, so = results["cyclictest"], results["rtloop"], results["rtloop_sleep_only"]
     print(f"    {'lateness (us)':<26}{'p50':>10}{'p99':>10}{'p99.9':>10}{'max':>10}")
     print(row("cyclictest", ct))
@@ -233,7 +234,7 @@ def run_rac_against_emulator(args: argparse.Namespace, overrides: list[str]) -> 
             raise SystemExit(f"jitter: the emulator exited at once: {proc.stderr.read()}")
         return run_rac(args.seconds, args.config, overrides + args.emulator_set)["timing"]
     finally:
-        stop_load(proc)
+        stop_group(proc)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -87,10 +87,10 @@ class System:
                                      use_errno=True)
         return self._libc
 
-    def _check(self, result: int, what: str) -> None:
+    def _check(self, result: int) -> None:
         if result != 0:
             err = ctypes.get_errno()
-            raise OSError(err, f"{what}: {os.strerror(err)}")
+            raise OSError(err, os.strerror(err))
 
     def get_scheduler(self) -> tuple[int, int]:
         return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
@@ -105,17 +105,16 @@ class System:
         os.sched_setaffinity(0, cpus)
 
     def mlockall(self) -> None:
-        self._check(self.libc().mlockall(_MCL_CURRENT | _MCL_FUTURE), "mlockall")
+        self._check(self.libc().mlockall(_MCL_CURRENT | _MCL_FUTURE))
 
     def munlockall(self) -> None:
-        self._check(self.libc().munlockall(), "munlockall")
+        self._check(self.libc().munlockall())
 
     def get_timer_slack(self) -> int:
         return int(self.libc().prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0))
 
     def set_timer_slack(self, ns: int) -> None:
-        self._check(self.libc().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0),
-                    "prctl(PR_SET_TIMERSLACK)")
+        self._check(self.libc().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0))
 
     def hold_dma_latency(self) -> Any:
         """Open /dev/cpu_dma_latency and write 0 (us): the request holds while it is open."""

@@ -2,7 +2,8 @@
 real-time set-up and its undoing (granted, refused, for real), lockstep reproducibility.
 
 No wall-clock assertions: the realtime clock runs on a fake monotonic time source that moves
-only when the clock sleeps or a test says a tick took long.
+only when the clock sleeps or a test says a tick took long. The few tests that run the real
+clock (as root) check what was granted, reported and given back, never how late a tick was.
 """
 
 from __future__ import annotations
