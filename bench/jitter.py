@@ -45,8 +45,8 @@ sys.path.insert(0, str(ROOT))  # run from a checkout without installing, too
 
 from rtloop.clock import RealtimeClock  # noqa: E402
 from rtloop.config import OverrunSettings, RealtimeSettings  # noqa: E402
+from rtloop.timing import PERCENTILES  # noqa: E402
 
-PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))
 INSTALL = "apt-get update && apt-get install -y rt-tests stress-ng"
 
 
