@@ -62,6 +62,11 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
               f"{m['final_abs_error']:.4f} rad, IAE {m['iae']:.4f} rad s, "
               f"V [{m['min_voltage']:+.2f}, {m['max_voltage']:+.2f}] V, "
               f"saturated {100 * m['saturation_fraction']:.1f} %")
+    if "timing" in summary:
+        from rtloop.timing import format_summary
+
+        for line in format_summary(summary["timing"], summary["clock"]):
+            print(f"  {line}")
     if log_path is not None:
         print(f"  log: {log_path}")
 
@@ -80,7 +85,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"run.duration={args.duration!r}")
     config = load_config(args.config, overrides)
     driver = make_driver(config)
-    clock = make_clock(config.run.clock, config.run.period)
+    clock = make_clock(config.run.clock, config.run.period, config.run.realtime,
+                       config.run.overrun)
     loop = Loop(config, driver, clock)
     try:
         publisher = _start_telemetry(config, args.telemetry, loop)
@@ -365,6 +371,22 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return identify(args)
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Run ``bench/<name>.py`` of the checkout this package runs from, with its options."""
+    import subprocess
+
+    bench = Path(__file__).resolve().parent.parent / "bench"
+    script = bench / f"{args.name}.py"
+    if not script.is_file():
+        found = sorted(p.stem for p in bench.glob("*.py")) if bench.is_dir() else []
+        print(f"rtloop bench: no benchmark {args.name!r}"
+              + (f" (there are: {', '.join(found)})" if found else
+                 " (the benchmarks are in bench/ of a checkout of the repository)"),
+              file=sys.stderr)
+        return ExitCode.CONFIG
+    return subprocess.call([sys.executable, str(script), *args.args])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -461,6 +483,11 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--out", metavar="DIR", help="directory of the PNG files (default: "
                       "beside the log, named after it)")
     plot.set_defaults(func=cmd_plot)
+
+    bench = sub.add_parser("bench", help="run a benchmark of bench/, e.g. rtloop bench jitter")
+    bench.add_argument("name", help="the script bench/NAME.py, e.g. jitter")
+    bench.add_argument("args", nargs=argparse.REMAINDER, help="its options, e.g. --seconds 5")
+    bench.set_defaults(func=cmd_bench)
     return parser
 
 

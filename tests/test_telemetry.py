@@ -96,8 +96,12 @@ def test_a_plain_msgpack_client_receives_every_tick_in_order(tmp_path):
         expected = {"t": row[0]}
         expected.update({c.replace(".", "/"): v for c, v in zip(loop.columns[1:], row[1:])})
         assert {k: flat[k] for k in expected} == expected
-        assert set(flat) == set(expected) | {"seq", "layout", "decimation"}
+        timing = {k for k in flat if k.startswith("timing/")}  # the loop's live statistics
+        assert set(flat) == set(expected) | {"seq", "layout", "decimation"} | timing
     assert "joint1/position" in messages[0]["flat"] and "joint1/mu0_2" in messages[0]["flat"]
+    # about ten times a second: every 20th tick at 5 ms
+    with_timing = [m["flat"]["seq"] for m in messages if "timing/overruns" in m["flat"]]
+    assert with_timing[:3] == [0, 20, 40] and "timing/lateness_p99_us" in messages[0]["flat"]
 
 
 def test_decimation_publishes_every_nth_tick():
@@ -188,23 +192,27 @@ def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     assert np.all(np.isfinite(run.data))
 
 
-class LiveTiming:
-    """Stands in for the loop's timing statistics (another branch): anything with live()."""
+class CountingTiming:
+    """The loop's real timing statistics, counting the calls of live() and adding values
+    PlotJuggler cannot take (a nested map, a bool, a string), which must be cleaned."""
 
-    def __init__(self):
-        self.calls = 0
+    def __init__(self, timing):
+        self.timing, self.calls = timing, 0
+
+    def __getattr__(self, name):
+        return getattr(self.timing, name)
 
     def live(self):
         self.calls += 1
-        return {"overruns": 3, "late": {"p99_us": 12.5, "max_us": 40}, "tripped": False,
-                "name": "not a number", "calls": self.calls}
+        return {**self.timing.live(), "late": {"p99_us": 12.5}, "tripped": False,
+                "name": "not a number"}
 
 
 def test_timing_statistics_ride_along_ten_times_a_second():
     loop = make_loop("step.toml", 1.0)
+    loop.timing = CountingTiming(loop.timing)  # looked up when needed, as the loop's own
     publisher = Publisher.for_loop(loop, TelemetrySettings(
         enabled=True, endpoint="tcp://127.0.0.1:*", sndhwm=1000))
-    loop.timing = LiveTiming()  # looked up when needed: it may appear only at the start
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"rtloop")
     sub.connect(publisher.bind())
@@ -220,8 +228,9 @@ def test_timing_statistics_ride_along_ten_times_a_second():
         sub.close(0)
     with_timing = [m["seq"] for m in decoded if "timing" in m]
     assert with_timing == list(range(0, 200, 20))  # 10 Hz at a 5 ms period
-    assert decoded[0]["timing"] == {"overruns": 3, "late": {"p99_us": 12.5, "max_us": 40},
-                                    "tripped": 0, "calls": 1}
+    first = decoded[0]["timing"]
+    assert first["overruns"] == 0 and first["late"] == {"p99_us": 12.5} and first["tripped"] == 0
+    assert "name" not in first and "lateness_p99_us" in first
     assert loop.timing.calls == 10
 
 
@@ -343,7 +352,8 @@ def test_progress_marks_saturation():
     row["joint1.voltage_command"] = 3.0
     row["joint1.voltage_applied"] = 3.0
     assert "SAT" not in p.line([row[c] for c in loop.columns])
-    loop.timing = LiveTiming()
+    for tick in (10, 20, 30):  # the loop's own statistics, told of three overruns
+        loop.timing.overran(tick, 1)
     assert "overruns 3" in Progress(loop.columns, None, 20.0, loop.timing).line(
         [row[c] for c in loop.columns])
 
