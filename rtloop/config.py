@@ -281,6 +281,8 @@ class JointSettings:
     controller: Any
     position_limit: float | None = None
     speed_limit: float | None = None
+    plausibility: float = 0.05  # rad over plausibility_window ticks; 0 = off
+    plausibility_window: int = 20
 
 
 @dataclass(frozen=True)
@@ -420,10 +422,12 @@ def parse_joint(name: str, s: Section, period: float) -> JointSettings:
     limits = s.section("limits")
     position_limit = limits.number("position", None, gt=0.0) if limits.has("position") else None
     speed_limit = limits.number("speed", None, gt=0.0) if limits.has("speed") else None
+    plausibility = limits.number("plausibility", 0.05, ge=0.0)
+    plausibility_window = limits.integer("plausibility_window", 20, ge=2, le=100_000)
     limits.finish()
     s.finish()
     return JointSettings(name, vmax, reference, disturbance, kind, params, position_limit,
-                         speed_limit)
+                         speed_limit, plausibility, plausibility_window)
 
 
 def parse_config(data: dict[str, Any], file: str) -> Config:

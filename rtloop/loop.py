@@ -19,6 +19,7 @@ from drivers.base import Driver
 from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.errors import DriverError, ExitCode, FaultError
+from rtloop.safety import Plausibility, SafetyLatch
 
 # Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
@@ -135,6 +136,10 @@ class Loop:
         for joint, controller in zip(config.joints, self.controllers):
             self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
         self.state = RunState.CONFIGURED
+        # Boots tripped: no volts leave the loop before run() arms it; a fault latches it.
+        self.latch = SafetyLatch()
+        self.plausibility = [Plausibility(self.period, j.plausibility_window)
+                             if j.plausibility > 0 else None for j in config.joints]
         self.ticks_done = 0
         self.last_written: list[float] = [0.0] * len(config.joints)
         self._stop_reason: str | None = None
@@ -155,6 +160,7 @@ class Loop:
             self._apply_changes(k)
         clock_ns = time.perf_counter_ns
         t = k * self.period
+        enabled = not self.latch.tripped
         started = clock_ns()
         sample = self.driver.read()  # read
         read_done = clock_ns()
@@ -173,7 +179,8 @@ class Loop:
             disturbance = self.disturbances[j].value(t)
             requested = command + disturbance  # the disturbance enters before the saturation
             vmax = self.vmax[j]
-            applied = clamp(requested, vmax)  # clamp, eq. (9)
+            # clamp, eq. (9); nothing but 0 V while the safety latch is tripped
+            applied = clamp(requested, vmax) if enabled else 0.0
             if self.saturation_feedback[j] is not None:
                 self.saturation_feedback[j](requested - applied)
             voltages.append(applied)
@@ -217,6 +224,15 @@ class Loop:
         if position - position != 0.0 or velocity - velocity != 0.0:
             raise FaultError(f"joint {joint.name}: sensor value not finite "
                              f"(position {position}, velocity {velocity})", ExitCode.SENSOR)
+        check = self.plausibility[j]
+        if check is not None:
+            mismatch = check.update(position, velocity)
+            if mismatch > joint.plausibility:
+                window_ms = joint.plausibility_window * self.period * 1e3
+                raise FaultError(f"joint {joint.name}: the position moved {mismatch:.3f} rad "
+                                 f"unlike the velocity over {window_ms:.0f} ms (limit "
+                                 f"{joint.plausibility:g} rad): a frozen, noisy or "
+                                 "disconnected sensor?", ExitCode.SENSOR)
         if joint.position_limit is not None and abs(position) > joint.position_limit:
             raise FaultError(f"joint {joint.name}: position {position:.4f} rad beyond its limit "
                              f"+-{joint.position_limit:g} rad", ExitCode.LIMIT)
@@ -227,10 +243,18 @@ class Loop:
     # ------------------------------------------------------------------ the run
 
     def run(self) -> RunResult:
-        """Arm, run every tick (or until stopped or faulted), safe-stop, close the log."""
+        """Arm, run every tick (or until stopped or faulted), safe-stop, close the log.
+
+        Arming is the explicit reset of the safety latch (the operator starting the run); a
+        loop whose last run faulted stays latched and refuses until :meth:`reset`.
+        """
         ticks = self.config.run.ticks
         exit_code, reason, message = ExitCode.OK, "completed", "the trajectory ran to its end"
         started = time.perf_counter()
+        if self.state is RunState.FAULT:
+            raise RuntimeError(f"the safety latch is tripped ({self.latch.reason}): "
+                               "reset() before running again")
+        self.latch.reset()
         self.state = RunState.ARMED
         try:
             self.driver.open()
@@ -260,6 +284,7 @@ class Loop:
             message = f"internal error: {type(exc).__name__}: {exc}"
         self.state = RunState.STOPPING if exit_code in (ExitCode.OK, ExitCode.INTERRUPTED) \
             else RunState.FAULT
+        self.latch.trip(message)  # outputs off from here until the next arming
         try:
             self._safe_stop()
         finally:
@@ -279,6 +304,11 @@ class Loop:
         if self.state is RunState.STOPPING:
             self.state = RunState.STOPPED
         return result
+
+    def reset(self) -> None:
+        """Clear a latched fault (the operator's explicit reset): the loop can run again."""
+        if self.state is RunState.FAULT:
+            self.state = RunState.CONFIGURED
 
     def _recorder_failed(self) -> bool:
         return self.recorder is not None and self.recorder.error is not None

@@ -205,3 +205,45 @@ def test_cli_summary_file_and_print(tmp_path, capsys):
     assert "completed" in out and "joint1" in out and "log:" in out
     assert json.loads(summary.read_text())["ticks"] == 100
     assert len(list(tmp_path.glob("step-*.rtlog"))) == 1
+
+
+def test_the_latch_boots_tripped_so_a_loop_not_armed_writes_zero_volts():
+    config = load_config(STEP)
+    hardware = ScriptedHardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    loop.tick(0)  # never armed: the controller computes, nothing leaves the loop
+    assert loop.last_row[loop.columns.index("joint1.voltage_command")] == pytest.approx(64.0)
+    assert hardware.written == [[0.0]]
+
+
+def test_a_fault_latches_until_an_explicit_reset():
+    loop, hardware, result = run_scripted([(0.0, 0.0)] * 3 + [(float("nan"), 0.0)])
+    assert result.exit_code == ExitCode.SENSOR and loop.latch.tripped
+    assert "not finite" in loop.latch.reason
+    with pytest.raises(RuntimeError, match="safety latch is tripped"):
+        loop.run()
+    loop.reset()
+    hardware.k = 0
+    hardware.samples = [(0.0, 0.0)] * 30
+    assert loop.run().exit_code == ExitCode.OK
+
+
+def test_a_frozen_position_while_the_tacho_says_moving_stops_safely():
+    # 1 rad/s on the tacho, the potentiometer stuck from tick 10: 0.05 rad of mismatch
+    # builds up in 50 ms, inside the check's 100 ms window
+    samples = [(0.005 * k, 1.0) for k in range(10)] + [(0.045, 1.0)] * 40
+    loop, hardware, result = run_scripted(samples, duration="0.25")
+    assert result.exit_code == ExitCode.SENSOR and "unlike the velocity" in result.message
+    assert 10 + 10 <= result.ticks <= 10 + 20 and hardware.written[-1] == [0.0]
+
+
+def test_a_noisy_position_stops_safely_and_the_check_can_be_turned_off():
+    import random
+
+    rng = random.Random(1)
+    samples = [(rng.gauss(0.0, 0.05), 0.0) for _ in range(100)]
+    loop, hardware, result = run_scripted(samples, duration="0.5")
+    assert result.exit_code == ExitCode.SENSOR
+    loop, hardware, result = run_scripted(samples, "joints.joint1.limits.plausibility=0",
+                                          duration="0.5")
+    assert result.exit_code == ExitCode.OK
