@@ -105,8 +105,9 @@ class Recorder:
                     f.write(b"".join(chunks))
                     f.flush()
             os.fsync(f.fileno())
-        except OSError as exc:
-            self.error = f"cannot write the run log {self.path}: {exc.strerror or exc}"
+        except Exception as exc:  # noqa: BLE001 - a disk error, or anything: the loop must know
+            text = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            self.error = f"cannot write the run log {self.path}: {text}"
             while not stop:  # keep draining so the loop never blocks on a dead disk
                 stop = get() is _STOP
         finally:
