@@ -5,12 +5,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivers import inprocess
+from drivers import daq, inprocess
 from drivers.base import Driver, Sample
 
 # kind -> (parse(section) -> params, class(params, config))
 _BACKENDS: dict[str, tuple[Any, Any]] = {
     "inprocess": (inprocess.parse, inprocess.InProcessDriver),
+    "daq": (daq.parse, daq.DaqDriver),
 }
 
 DRIVERS = {kind: parse for kind, (parse, _) in _BACKENDS.items()}

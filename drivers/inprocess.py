@@ -5,6 +5,11 @@ period and steps the plant (``emulator/plant.py``) ``physics_substeps`` times, t
 (``emulator/sensors.py``: potentiometer noise, 10 Hz RC filter, tacho, 12-bit A/D) with it;
 ``read`` returns what the sensors show. With ``[driver.inprocess.sensors] enabled = false`` it
 reads the plant's true state. Time is the plant's simulated time, in either clock.
+
+With ``[driver.inprocess.output] enabled = true`` each voltage also goes through the 12-bit D/A
+and the PWM amplifier of the emulated card (:class:`emulator.daq_card.OutputStage`, the same
+arithmetic as the ``daq`` driver and the card), so that a run matches the same run through the
+emulator process to the bit. Off by default: the voltage reaches the plant as computed.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from drivers.base import Driver, Sample
+from emulator.daq_card import OutputParams, OutputStage, parse_output
 from emulator.plant import make_plant
 from emulator.sensors import SensorChain, SensorParams, parse_sensors
 from rtloop.config import Section
@@ -21,10 +27,13 @@ from rtloop.config import Section
 @dataclass(frozen=True)
 class InProcessParams:
     sensors: SensorParams
+    output: OutputParams = OutputParams(enabled=False)
 
 
 def parse(s: Section) -> InProcessParams:
-    params = InProcessParams(parse_sensors(s.section("sensors")))
+    output = s.section("output")
+    params = InProcessParams(parse_sensors(s.section("sensors")), parse_output(output, False))
+    output.finish()
     s.finish()
     return params
 
@@ -43,6 +52,7 @@ class InProcessDriver(Driver):
         self.sensors = SensorChain(params.sensors, self.plant.dof, self.h, config.run.seed)
         self.ticks = 0
         self.last_written: list[float] = [0.0] * self.plant.dof
+        self.output = OutputStage(params.output) if params.output.enabled else None
 
     def open(self) -> None:
         self.plant.reset()
@@ -58,6 +68,8 @@ class InProcessDriver(Driver):
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)
+        if self.output is not None:
+            voltages = [self.output.apply(v) for v in voltages]
         plant, sensors, h = self.plant, self.sensors, self.h
         chain = self.params.sensors.enabled
         for _ in range(self.substeps):

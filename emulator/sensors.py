@@ -80,6 +80,27 @@ def parse_sensors(s: Section) -> SensorParams:
     return params
 
 
+def comedi_to_phys(raw: int, lo: float, hi: float, maxdata: int) -> float:
+    """comedilib's ``comedi_to_phys``: ``raw (hi - lo) / maxdata + lo``, operation for operation.
+
+    The A/D of the in-process path, the emulated card and the DAQ driver all convert with this
+    one function, so the three agree to the last bit.
+    """
+    return raw * (hi - lo) / maxdata + lo
+
+
+def comedi_from_phys(volts: float, lo: float, hi: float, maxdata: int) -> int:
+    """comedilib's ``comedi_from_phys``: the nearest code, clipped to 0..maxdata (NaN: 0 V)."""
+    if volts != volts:
+        volts = 0.0
+    scaled = (volts - lo) / (hi - lo) * maxdata
+    if scaled < 0.0:
+        return 0
+    if scaled > maxdata:
+        return maxdata
+    return math.floor(scaled + 0.5)
+
+
 class Adc:
     """An ideal bipolar A/D of ``bits`` over +-``span`` volts (comedi's to_phys convention)."""
 
@@ -90,13 +111,10 @@ class Adc:
 
     def to_raw(self, volts: float) -> int:
         """The code for ``volts``: nearest step, clipped to 0..maxdata (NaN reads as 0 V)."""
-        if volts != volts:
-            volts = 0.0
-        raw = round((volts + self.span) / self.lsb)
-        return 0 if raw < 0 else self.maxdata if raw > self.maxdata else raw
+        return comedi_from_phys(volts, -self.span, self.span, self.maxdata)
 
     def to_phys(self, raw: int) -> float:
-        return -self.span + raw * self.lsb
+        return comedi_to_phys(raw, -self.span, self.span, self.maxdata)
 
     def sample(self, volts: float) -> float:
         """Quantise and clip ``volts`` (identity when bits = 0)."""

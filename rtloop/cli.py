@@ -130,6 +130,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_emulator(args: argparse.Namespace) -> int:
+    from emulator.server import run
+
+    return run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -151,6 +157,13 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("log", help="a .rtlog file")
     export.add_argument("--csv", metavar="FILE", help="write CSV with a header row")
     export.set_defaults(func=cmd_export)
+
+    from emulator.server import add_arguments
+
+    emu = sub.add_parser("emulator", help="run the hardware-in-the-loop emulator (the "
+                                          "PCL-818L-style card and the config's plant)")
+    add_arguments(emu)
+    emu.set_defaults(func=cmd_emulator)
     return parser
 
 

@@ -320,6 +320,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
     driver_section.finish()
+    top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
 
     joints_section = top.section("joints", required=True)
     joints = [_parse_joint(name, js, run.period) for name, js in joints_section.tables()]

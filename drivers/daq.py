@@ -1,0 +1,322 @@
+"""The ``daq`` driver: a PCL-818L-style card behind the emulator's link (:mod:`emulator.server`),
+or any server of the same protocol.
+
+Channel level, as comedi is: each joint's potentiometer and tacho are A/D channels read with a
+range (gain) code, its motor command one D/A channel, the amplifier's enable a DO bit and its
+ready signal a DI bit. The card tells its ranges and resolution in its hello (as
+``comedi_get_range`` / ``comedi_get_maxdata`` would); the calibration in ``[driver.daq]`` turns
+codes into physical units with comedi's ``to_phys`` / ``from_phys``
+(:func:`emulator.sensors.comedi_to_phys`, the very function the card and the in-process path use):
+
+- position ``q = (to_phys(raw) - pot_offset) / pot_gain`` (V/rad, V),
+- velocity ``q' = to_phys(raw) / tacho_gain`` (V per rad/s),
+- D/A code ``from_phys(V / amplifier_gain + amplifier_offset)`` on the D/A's 0..10 V range
+  (:func:`emulator.daq_card.dac_code`): the amplifier maps 0..10 V onto -12..+12 V.
+
+No ``endpoint``: :meth:`DaqDriver.open` starts its own emulator as a child process
+(:mod:`emulator.launch`) on a private ``ipc://`` path, with the run's effective config, waits
+for it to be ready, and stops it in :meth:`close`. With an ``endpoint`` it connects to one already
+running (``rtloop emulator CONFIG`` in another terminal, or on another host over tcp).
+
+One exchange per tick in ``lockstep``: ``write`` sends the D/A codes, "advance one period" and
+the reads of the next tick, whose codes ``read`` then returns (the card's time does not move in
+between). In ``realtime`` ``read`` and ``write`` are an exchange each, and the card runs on its
+own clock. Every exchange waits at most ``timeout`` per attempt, ``retries`` more attempts on a
+fresh socket (a retry carries the same ``seq``, so the card does not run it twice); then a
+:class:`rtloop.errors.DriverError` says the emulator is dead or silent.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import zmq
+
+from drivers.base import Driver, Sample
+from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
+from emulator.sensors import comedi_to_phys
+from emulator.server import unpack
+from rtloop.config import Section
+from rtloop.errors import ConfigError, DriverError
+
+PROTOCOL = 1
+
+
+@dataclass(frozen=True)
+class DaqParams:
+    """``[driver.daq]``: the link, the wiring (None: the card's default wiring) and calibration."""
+
+    endpoint: str | None = None
+    timeout: float = 0.05
+    retries: int = 2
+    reset: bool = True
+    pot_channels: tuple[int, ...] | None = None
+    tacho_channels: tuple[int, ...] | None = None
+    ao_channels: tuple[int, ...] | None = None
+    pot_range: int = 0
+    tacho_range: int = 0
+    pot_gain: float = 1.5
+    pot_offset: float = 0.0
+    tacho_gain: float = 5.0
+    amplifier_gain: float = 2.4
+    amplifier_offset: float = 5.0
+    enable_bit: int = 0
+    ready_bit: int = 0
+
+
+def parse(s: Section) -> DaqParams:
+    d = DaqParams()
+
+    def channels(name: str) -> tuple[int, ...] | None:
+        if not s.has(name):
+            return None
+        values = s.raw(name)
+        if not isinstance(values, list) or not all(
+                isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 64 for v in values):
+            raise s.error(name, "must be an array of channel numbers (integers 0..63)")
+        return tuple(values)
+
+    endpoint = s.string("endpoint", "") or None
+    if endpoint is not None and not endpoint.startswith(("ipc://", "tcp://")):
+        raise s.error("endpoint", f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
+    params = DaqParams(
+        endpoint=endpoint,
+        timeout=s.number("timeout", d.timeout, gt=0.0, le=60.0),
+        retries=s.integer("retries", d.retries, ge=0, le=100),
+        reset=s.boolean("reset", d.reset),
+        pot_channels=channels("pot_channels"),
+        tacho_channels=channels("tacho_channels"),
+        ao_channels=channels("ao_channels"),
+        pot_range=s.integer("pot_range", d.pot_range, ge=0, le=15),
+        tacho_range=s.integer("tacho_range", d.tacho_range, ge=0, le=15),
+        pot_gain=s.number("pot_gain", d.pot_gain, gt=0.0),
+        pot_offset=s.number("pot_offset", d.pot_offset),
+        tacho_gain=s.number("tacho_gain", d.tacho_gain, gt=0.0),
+        amplifier_gain=s.number("amplifier_gain", d.amplifier_gain, gt=0.0),
+        amplifier_offset=s.number("amplifier_offset", d.amplifier_offset),
+        enable_bit=s.integer("enable_bit", d.enable_bit, ge=-1, le=63),
+        ready_bit=s.integer("ready_bit", d.ready_bit, ge=-1, le=63),
+    )
+    s.finish()
+    return params
+
+
+class DaqDriver(Driver):
+    """See the module docstring."""
+
+    kind = "daq"
+
+    def __init__(self, params: DaqParams, config: Any) -> None:
+        self.params, self.config = params, config
+        dof = config.plant.dof
+        self.dof = dof
+        self.pot = self._wiring(params.pot_channels, [2 * j for j in range(dof)], "pot_channels")
+        self.tacho = self._wiring(params.tacho_channels, [2 * j + 1 for j in range(dof)],
+                                  "tacho_channels")
+        self.ao = self._wiring(params.ao_channels, list(range(dof)), "ao_channels")
+        self.lockstep = config.run.clock == "lockstep"
+        if params.endpoint is None:  # the child reads [emulator]: its errors are config errors
+            from emulator.server import parse_settings
+
+            parse_settings(config)
+        self._reads = ([[SUBDEV_AI, c, params.pot_range] for c in self.pot]
+                       + [[SUBDEV_AI, c, params.tacho_range] for c in self.tacho])
+        if params.ready_bit >= 0:
+            self._reads.append([SUBDEV_DI, params.ready_bit, 0])
+        self.endpoint = params.endpoint or ""
+        self.child: Any = None
+        self.context: zmq.Context | None = None
+        self.socket: zmq.Socket | None = None
+        self.hello: dict[str, Any] = {}
+        self._seq = 0
+        self._pending: Sample | None = None
+        self._timeout_ms = max(1, round(params.timeout * 1000))
+        self.last_written: list[float] = [0.0] * dof
+
+    def _wiring(self, given: tuple[int, ...] | None, default: list[int], name: str) -> list[int]:
+        if given is None:
+            return default
+        if len(given) != self.dof:
+            raise ConfigError(self.config.file, f"driver.daq.{name}",
+                              f"needs one channel per joint ({self.dof}, got {len(given)})")
+        return list(given)
+
+    # ------------------------------------------------------------------ the link
+
+    def _connect(self) -> None:
+        if self.socket is not None:
+            self.socket.close(0)
+        sock = self.context.socket(zmq.REQ)
+        for option, value in ((zmq.LINGER, 0), (zmq.RCVTIMEO, self._timeout_ms),
+                              (zmq.SNDTIMEO, self._timeout_ms),
+                              (zmq.MAXMSGSIZE, 64 * 1024)):
+            sock.setsockopt(option, value)
+        sock.connect(self.endpoint)
+        self.socket = sock
+
+    def _exchange(self, message: dict[str, Any], what: str, attempts: int | None = None,
+                  ) -> dict[str, Any]:
+        """Send one request, return its reply; DriverError after the bounded wait."""
+        data = msgpack.packb(message)
+        attempts = self.params.retries + 1 if attempts is None else attempts
+        for _ in range(attempts):
+            try:
+                self.socket.send(data)
+                reply = self.socket.recv()
+                break
+            except zmq.ZMQError:  # Again (a timeout), or a socket left in a bad state
+                self._connect()  # a fresh socket: a lost reply must not wedge REQ
+                if self.child is not None and not self.child.alive():
+                    raise DriverError(f"the emulator process died ({self.child.describe_exit()})"
+                                      f" during the {what} exchange") from None
+        else:
+            raise DriverError(f"the emulator at {self.endpoint} did not answer the {what} request "
+                              f"within {attempts} x {self._timeout_ms} ms: it is dead, stopped "
+                              "or silent")
+        try:
+            answer = unpack(reply)
+        except ValueError as exc:
+            raise DriverError(f"malformed reply from the emulator at {self.endpoint}: "
+                              f"{exc}") from None
+        if not isinstance(answer, dict) or answer.get("ok") is not True:
+            error = answer.get("error") if isinstance(answer, dict) else repr(answer)[:80]
+            raise DriverError(f"the emulator at {self.endpoint} refused the {what} request: "
+                              f"{error}")
+        return answer
+
+    def _io(self, what: str, writes: list[list[int]], advance: int = 0,
+            read: bool = False) -> dict[str, Any]:
+        self._seq += 1
+        message: dict[str, Any] = {"op": "io", "seq": self._seq, "write": writes}
+        if advance:
+            message["advance"] = advance
+        if read:
+            message["read"] = self._reads
+        return self._exchange(message, what)
+
+    # ------------------------------------------------------------------ the protocol
+
+    def open(self) -> None:
+        self.context = zmq.Context()
+        if self.params.endpoint is None:
+            from emulator.launch import EmulatorProcess
+
+            self.child = EmulatorProcess(self.config.raw)
+            self.child.args = ["--endpoint", self.child.ipc_endpoint("daq"),
+                               "--clock", self.config.run.clock]
+            self.endpoint = self.child.start()["endpoint"]
+        self._connect()
+        self.hello = self._exchange({"op": "hello"}, "hello")
+        self._check_hello(self.hello)
+        if self.params.reset:
+            self._exchange({"op": "reset"}, "reset")
+        self._seq = 0
+        self._pending = None
+        if self.params.enable_bit >= 0:
+            self._io("enable", [[SUBDEV_DO, self.params.enable_bit, 1]])
+
+    def _check_hello(self, hello: dict[str, Any]) -> None:
+        where = f"the emulator at {self.endpoint}"
+        try:
+            if hello["protocol"] != PROTOCOL:
+                raise DriverError(f"{where} speaks protocol {hello['protocol']}, this driver "
+                                  f"{PROTOCOL}")
+            clock = self.config.run.clock
+            if hello["clock"] != clock:
+                raise DriverError(f"{where} runs the {hello['clock']} clock, this run the "
+                                  f"{clock} clock: start it with --clock {clock}")
+            period_ns = round(self.config.run.period * 1e9)
+            if self.lockstep and hello["period_ns"] != period_ns:
+                raise DriverError(f"{where} advances {hello['period_ns'] * 1e-9:g} s a period, "
+                                  f"this run's period is {self.config.run.period:g} s")
+            ai, ao = hello["ai"], hello["ao"]
+            ranges = ai["ranges"]
+            for name, channels, limit in (("pot_channels", self.pot, ai["channels"]),
+                                          ("tacho_channels", self.tacho, ai["channels"]),
+                                          ("ao_channels", self.ao, ao["channels"])):
+                bad = [c for c in channels if c >= limit]
+                if bad:
+                    raise DriverError(f"{where} has no channel {bad[0]} for driver.daq.{name} "
+                                      f"(it has {limit})")
+            for name in ("pot_range", "tacho_range"):
+                if getattr(self.params, name) >= len(ranges):
+                    raise DriverError(f"{where} has no A/D range {getattr(self.params, name)} "
+                                      f"for driver.daq.{name} (it has {len(ranges)})")
+            self._pot_scale = (*map(float, ranges[self.params.pot_range]), int(ai["maxdata"]))
+            self._tacho_scale = (*map(float, ranges[self.params.tacho_range]),
+                                 int(ai["maxdata"]))
+            lo, hi = map(float, ao["ranges"][0])
+            if lo != 0.0:
+                raise DriverError(f"{where}: the D/A range must be unipolar from 0 V")
+            self._ao_scale = (hi, int(ao["maxdata"]))
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise DriverError(f"{where} sent an unexpected hello ({type(exc).__name__}: "
+                              f"{exc})") from None
+
+    def _sample(self, reply: dict[str, Any]) -> Sample:
+        codes = reply.get("read")
+        n = self.dof
+        if not isinstance(codes, list) or len(codes) != len(self._reads) \
+                or not all(isinstance(c, int) for c in codes):
+            raise DriverError(f"the emulator at {self.endpoint} sent a malformed io reply")
+        p = self.params
+        if p.ready_bit >= 0 and codes[-1] != 1:
+            raise DriverError("the amplifier is disabled (its watchdog tripped, or its enable "
+                              "was lost): no torque on the joints")
+        lo, hi, maxdata = self._pot_scale
+        positions = [(comedi_to_phys(raw, lo, hi, maxdata) - p.pot_offset) / p.pot_gain
+                     for raw in codes[:n]]
+        lo, hi, maxdata = self._tacho_scale
+        velocities = [comedi_to_phys(raw, lo, hi, maxdata) / p.tacho_gain
+                      for raw in codes[n:2 * n]]
+        return Sample(reply.get("time_ns", 0) * 1e-9, positions, velocities, tuple(codes))
+
+    def read(self) -> Sample:
+        if self._pending is not None:
+            sample, self._pending = self._pending, None
+            return sample
+        return self._sample(self._io("read", [], read=True))
+
+    def codes(self, voltages: Sequence[float]) -> list[int]:
+        """The D/A codes of motor voltages, with the amplifier's calibration."""
+        p = self.params
+        hi, maxdata = self._ao_scale
+        return [dac_code(v, p.amplifier_gain, p.amplifier_offset, hi, maxdata)
+                for v in voltages]
+
+    def write(self, voltages: Sequence[float]) -> None:
+        self.last_written = list(voltages)
+        writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(voltages))]
+        if self.lockstep:
+            self._pending = self._sample(self._io("write", writes, advance=1, read=True))
+        else:
+            self._io("write", writes)
+
+    def safe_stop(self) -> None:
+        """The 0 V codes and the amplifier disabled, one bounded attempt; never raises."""
+        self.last_written = [0.0] * self.dof
+        self._pending = None
+        if self.socket is None or not hasattr(self, "_ao_scale"):
+            return
+        writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(self.last_written))]
+        if self.params.enable_bit >= 0:
+            writes.append([SUBDEV_DO, self.params.enable_bit, 0])
+        self._seq += 1
+        try:
+            self._exchange({"op": "io", "seq": self._seq, "write": writes}, "safe stop",
+                           attempts=1)
+        except Exception:  # noqa: BLE001 - the link may be gone; the amplifier's watchdog acts
+            pass
+
+    def close(self) -> None:
+        if self.socket is not None:
+            self.socket.close(0)
+            self.socket = None
+        if self.context is not None:
+            self.context.term()
+            self.context = None
+        if self.child is not None:
+            self.child.stop()

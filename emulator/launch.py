@@ -1,0 +1,170 @@
+"""Start an emulator as a child process, wait until it is ready, stop it: for any emulator.
+
+The child is ``python -m <module> CONFIG --exit-with-parent [args]`` where CONFIG is the run's
+effective config (after ``--set`` overrides) written as TOML into a private temporary directory,
+so the child sees exactly what the parent validated. The child says it is ready by printing one
+JSON line with ``"ready": true`` (and whatever it wants to tell, e.g. its ``endpoint``) on stdout;
+its stderr goes to a file in the same directory, whose tail is quoted if it dies. ``stop()``
+sends SIGTERM, then SIGKILL after a grace period, and removes the directory.
+
+The DAQ driver uses it with ``module = "emulator"`` and an ``ipc://`` endpoint in the directory
+(:meth:`EmulatorProcess.ipc_endpoint`); any other emulator that prints the same ready line can.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rtloop.errors import DriverError
+
+
+def toml_value(value: Any) -> str:
+    """One TOML value (inline form) for the types a config holds."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a TOML basic string
+    if isinstance(value, list):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_value(v)}"
+                               for k, v in value.items()) + "}"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as TOML")
+
+
+def write_toml(data: dict[str, Any], path: str | Path) -> None:
+    """Write a config table as TOML that ``tomllib`` reads back equal (one line per key)."""
+    lines = [f"{json.dumps(str(k))} = {toml_value(v)}" for k, v in data.items()]
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+class EmulatorProcess:
+    """A child emulator: :meth:`start` (returns its ready line), :meth:`stop`, context manager."""
+
+    def __init__(self, config: dict[str, Any], module: str = "emulator",
+                 args: Sequence[str] = (), ready_timeout: float = 30.0,
+                 stop_timeout: float = 2.0) -> None:
+        self.config, self.module, self.args = config, module, list(args)
+        self.ready_timeout, self.stop_timeout = ready_timeout, stop_timeout
+        self.directory = Path(tempfile.mkdtemp(prefix="rtloop-emulator-"))
+        self.process: subprocess.Popen | None = None
+        self.ready: dict[str, Any] = {}
+
+    def ipc_endpoint(self, name: str = "link") -> str:
+        """A private ``ipc://`` path in this process's directory."""
+        return f"ipc://{self.directory / (name + '.ipc')}"
+
+    @property
+    def log_path(self) -> Path:
+        return self.directory / "stderr.log"
+
+    def start(self) -> dict[str, Any]:
+        """Start the child and wait for its ready line; DriverError if it fails or is late."""
+        config_path = self.directory / "config.toml"
+        write_toml(self.config, config_path)
+        argv = [sys.executable, "-m", self.module, str(config_path), "--exit-with-parent",
+                *self.args]
+        with open(self.log_path, "wb") as log:
+            self.process = subprocess.Popen(argv, stdin=subprocess.DEVNULL,
+                                            stdout=subprocess.PIPE, stderr=log,
+                                            start_new_session=True)
+        deadline = time.monotonic() + self.ready_timeout
+        line = b""
+        out = self.process.stdout
+        while not line.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self._fail(f"did not say it was ready within {self.ready_timeout:g} s")
+            readable, _, _ = select.select([out], [], [], min(left, 0.1))
+            if readable:
+                chunk = os.read(out.fileno(), 4096)
+                if not chunk:
+                    break  # its stdout closed: it ended
+                line += chunk
+                if len(line) > 65536:
+                    break
+        try:
+            ready = json.loads(line.decode("utf-8", "replace").splitlines()[0])
+        except (ValueError, IndexError):
+            ready = None
+        if not isinstance(ready, dict) or ready.get("ready") is not True:
+            try:
+                self.process.wait(timeout=self.stop_timeout)
+            except subprocess.TimeoutExpired:
+                pass
+            self._fail("failed to start")
+        self.ready = ready
+        return ready
+
+    def _fail(self, what: str) -> None:
+        message = f"the {self.module} process {what} ({self.describe_exit()}){self._tail()}"
+        self.stop()
+        raise DriverError(message)
+
+    def _tail(self, limit: int = 800) -> str:
+        try:
+            text = self.log_path.read_text(encoding="utf-8", errors="replace").strip()
+        except OSError:
+            return ""
+        return f": {text[-limit:]}" if text else ""
+
+    def alive(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    def describe_exit(self) -> str:
+        """How the child ended (or that it is still running), for messages."""
+        if self.process is None:
+            return "not started"
+        code = self.process.poll()
+        if code is None:
+            return f"pid {self.process.pid} still running"
+        if code < 0:
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            return f"pid {self.process.pid} killed by {name}"
+        return f"pid {self.process.pid} exited with code {code}"
+
+    def stop(self) -> None:
+        """SIGTERM, then SIGKILL after ``stop_timeout``; remove the directory. Never raises."""
+        process, self.process = self.process, None
+        if process is not None:
+            if process.poll() is None:
+                process.terminate()
+                try:
+                    process.wait(timeout=self.stop_timeout)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+            if process.stdout is not None:
+                process.stdout.close()
+            self.process = process  # kept for describe_exit()
+        shutil.rmtree(self.directory, ignore_errors=True)
+
+    def __enter__(self) -> EmulatorProcess:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

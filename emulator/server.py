@@ -1,0 +1,407 @@
+"""The emulator process's link: the card of :mod:`emulator.daq_card` served over ZeroMQ.
+
+A REP socket that speaks to REQ clients in small msgpack maps with str keys, at channel level
+as comedi does: a subdevice (0 A/D, 1 D/A, 2 DI, 3 DO), a channel, a range code, raw codes.
+Never pickle. Requests (``op``) and replies (``ok``: true, or false with ``error``):
+
+- ``hello`` -> ``protocol``, ``clock``, ``period_ns``, ``physics_step_ns``, ``time_ns`` and the
+  card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts).
+- ``reset`` -> plant, sensors and card back to power-on (amplifier off), time 0.
+- ``io`` with ``write``: [[subdevice, channel, value], ...] (D/A codes, DO bits), ``advance``:
+  n control periods (``lockstep`` only), ``read``: [[subdevice, channel, range], ...], done in
+  that order -> ``read``: [codes or bits], ``time_ns``. An ``io`` with the ``seq`` of the one
+  before it is a retry: it gets the same reply again and is not executed twice.
+- ``fault`` with ``action``: ``freeze`` / ``noise`` (``std`` V) / ``disconnect`` (``volts``) on
+  ``subdevice``/``channel``, ``silence`` (answer nothing for ``seconds``, default forever, then
+  drop what queued up meanwhile), or ``clear``.
+- ``status`` -> counters: requests, errors (malformed or refused), dropped, retried, stalls.
+
+Clocks. ``lockstep``: time moves only by ``advance``, so a run is reproducible and as fast as the
+link allows. ``realtime``: the card integrates at its physics step on CLOCK_MONOTONIC, catching
+up to the present before each request, so a read returns the latest sample, like hardware (a lag
+beyond 0.2 s is counted as a stall and skipped, not replayed).
+
+Limits: ``zmq.MAXMSGSIZE`` (a larger message drops its sender's connection, inside ZeroMQ),
+bounded msgpack lengths; a malformed request gets an error reply and is counted, never a crash.
+Binds loopback (or ipc) by default.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import zmq
+
+from emulator.daq_card import (
+    CardError,
+    CardParams,
+    DaqCard,
+    parse_card,
+    parse_card_sensors,
+)
+from emulator.plant import make_plant
+from emulator.sensors import SensorParams
+from rtloop.config import Config, Section
+
+PROTOCOL = 1
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
+MAX_MESSAGE = 64 * 1024  # bytes: zmq.MAXMSGSIZE on both ends of the link
+UNPACK_LIMITS = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
+                 "max_array_len": 512, "max_map_len": 32}
+MAX_ADVANCE = 100_000  # control periods in one request
+MAX_LAG = 0.2  # s: a realtime emulator further behind than this skips ahead (a stall)
+
+
+def unpack(data: bytes) -> Any:
+    """msgpack with bounded lengths, str keys only; raises ValueError on anything else."""
+    try:
+        return msgpack.unpackb(data, raw=False, strict_map_key=True, **UNPACK_LIMITS)
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
+            msgpack.StackError) as exc:
+        raise ValueError(f"not a msgpack message ({type(exc).__name__}: {exc})") from None
+
+
+def check_endpoint(s: Section, name: str, endpoint: str) -> str:
+    """An ``ipc://`` or ``tcp://host:port`` endpoint (``*`` as the port picks a free one)."""
+    if not endpoint.startswith(("ipc://", "tcp://")) or len(endpoint) > 200:
+        raise s.error(name, f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
+    return endpoint
+
+
+@dataclass(frozen=True)
+class EmulatorSettings:
+    """``[emulator]``: where the card listens, the card, the sensors wired to it."""
+
+    endpoint: str
+    card: CardParams
+    sensors: SensorParams
+
+
+def parse_settings(config: Config) -> EmulatorSettings:
+    """Validate ``[emulator]`` of a loaded config (errors name the file and key). Sub-tables
+    other than ``card`` and ``sensors`` are left to the other emulators."""
+    data = config.raw.get("emulator", {})
+    s = Section(data, config.file, "emulator")
+    settings = EmulatorSettings(
+        endpoint=check_endpoint(s, "endpoint", s.string("endpoint", DEFAULT_ENDPOINT)),
+        card=parse_card(s.section("card"), config.plant.dof),
+        sensors=parse_card_sensors(s.section("sensors")),
+    )
+    s.ignore(*(k for k, v in data.items() if isinstance(v, dict)))
+    s.finish()
+    return settings
+
+
+def make_card(config: Config, settings: EmulatorSettings) -> DaqCard:
+    """The config's plant inside the card, at the config's physics step and seed."""
+    h = config.run.period / config.physics_substeps
+    plant = make_plant(config.plant_kind, config.plant, h)
+    return DaqCard(settings.card, settings.sensors, plant, h, config.physics_substeps,
+                   config.run.seed)
+
+
+class RequestError(ValueError):
+    """A request that is well-formed msgpack but not a valid request."""
+
+
+def _ints(item: Any, n: int, what: str) -> list[int]:
+    if (not isinstance(item, list) or len(item) != n
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in item)):
+        raise RequestError(f"{what}: each item must be [{n} integers] (got {item!r:.80})")
+    return item
+
+
+def _number(msg: dict, name: str, default: float) -> float:
+    value = msg.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise RequestError(f"{name} must be a number")
+    return float(value)
+
+
+class DaqServer:
+    """Serves one :class:`DaqCard` on ``endpoint`` with the ``lockstep`` or ``realtime`` clock."""
+
+    def __init__(self, card: DaqCard, clock: str, period: float, endpoint: str,
+                 context: zmq.Context | None = None) -> None:
+        if clock not in ("lockstep", "realtime"):
+            raise ValueError(f"unknown clock {clock!r}")
+        self.card, self.clock, self.period = card, clock, period
+        self.h_ns = round(card.h * 1e9)
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self.socket = self._bind(endpoint)
+        self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.counters = {"requests": 0, "errors": 0, "dropped": 0, "retried": 0, "stalls": 0}
+        self.last_error = ""
+        self._silent_until = 0.0
+        self._last_seq: Any = None
+        self._last_reply = b""
+        self._start_ns = time.monotonic_ns()
+        self._ops: dict[str, Callable[[dict], dict]] = {
+            "hello": self._hello, "reset": self._reset, "io": self._io,
+            "fault": self._fault, "status": self._status}
+
+    def _bind(self, endpoint: str) -> zmq.Socket:
+        sock = self.context.socket(zmq.REP)
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.RCVHWM, 1000)
+        sock.setsockopt(zmq.SNDHWM, 1000)
+        sock.setsockopt(zmq.RCVTIMEO, 100)  # ms: wake up to check for a stop
+        sock.bind(endpoint)
+        return sock
+
+    # ------------------------------------------------------------------ serving
+
+    def serve(self, should_stop: Callable[[], bool] = lambda: False) -> None:
+        """Answer requests until ``should_stop()`` (checked at least every 100 ms)."""
+        realtime = self.clock == "realtime"
+        if realtime:
+            self.socket.setsockopt(zmq.RCVTIMEO, 1)  # the physics needs a turn every ms
+            self._start_ns = time.monotonic_ns() - self.card.steps * self.h_ns
+        sock = self.socket
+        while not should_stop():
+            if realtime:
+                self._catch_up()
+            if self._silent_until:
+                self._keep_silent(should_stop)
+                sock = self.socket
+                continue
+            try:
+                body = sock.recv()
+            except zmq.Again:
+                continue
+            if sock.getsockopt(zmq.RCVMORE):  # a multi-part request: not ours
+                while sock.getsockopt(zmq.RCVMORE):
+                    sock.recv()
+                self.counters["requests"] += 1
+                reply = self._error("a request is one msgpack frame")
+            else:
+                if realtime:
+                    self._catch_up()
+                self.counters["requests"] += 1
+                reply = self.reply(body)
+            try:
+                sock.send(reply, zmq.NOBLOCK)
+            except zmq.ZMQError:  # the client went away: its loss
+                self.counters["dropped"] += 1
+
+    def _keep_silent(self, should_stop: Callable[[], bool]) -> None:
+        """The ``silence`` fault: answer nothing until it ends, then drop whatever queued up
+        (a fresh socket on the same endpoint), as a card that was unplugged would."""
+        while time.monotonic() < self._silent_until and not should_stop():
+            if self.clock == "realtime":
+                self._catch_up()
+            time.sleep(0.001)
+        self._silent_until = 0.0
+        self.socket.close(0)
+        self.socket = self._bind(self.endpoint)
+
+    def _catch_up(self) -> None:
+        card = self.card
+        due = (time.monotonic_ns() - self._start_ns) // self.h_ns
+        lag = due - card.steps
+        if lag * self.h_ns > MAX_LAG * 1e9:
+            self.counters["stalls"] += 1
+            self._start_ns += lag * self.h_ns
+            return
+        step = card.step
+        for _ in range(lag):
+            step()
+
+    def reply(self, body: bytes) -> bytes:
+        """The packed reply to one packed request; errors become ``ok: false`` and count."""
+        try:
+            msg = unpack(body)
+            if not isinstance(msg, dict) or not isinstance(msg.get("op"), str):
+                raise RequestError("a request is a map with a string 'op'")
+            op = self._ops.get(msg["op"])
+            if op is None:
+                raise RequestError(f"unknown op {msg['op']!r:.40} (one of {', '.join(self._ops)})")
+            if op == self._io and msg.get("seq") is not None and msg.get("seq") == self._last_seq:
+                self.counters["retried"] += 1
+                return self._last_reply
+            result = op(msg)
+        except (RequestError, CardError, ValueError, TypeError, OverflowError) as exc:
+            return self._error(str(exc))
+        except Exception as exc:  # noqa: BLE001 - a bug must not take the card down
+            return self._error(f"internal error: {type(exc).__name__}: {exc}")
+        packed = msgpack.packb(result)
+        if op == self._io:
+            self._last_seq, self._last_reply = msg.get("seq"), packed
+        return packed
+
+    def _error(self, message: str) -> bytes:
+        self.counters["errors"] += 1
+        self.last_error = message
+        return msgpack.packb({"ok": False, "error": message})
+
+    # ------------------------------------------------------------------ ops
+
+    def _hello(self, msg: dict) -> dict:
+        return {"ok": True, "protocol": PROTOCOL, "clock": self.clock,
+                "period_ns": round(self.period * 1e9), "physics_step_ns": self.h_ns,
+                "time_ns": self.card.steps * self.h_ns, **self.card.info()}
+
+    def _reset(self, msg: dict) -> dict:
+        self.card.reset()
+        self._last_seq = None
+        self._start_ns = time.monotonic_ns()
+        return {"ok": True, "time_ns": 0}
+
+    def _io(self, msg: dict) -> dict:
+        card = self.card
+        writes, reads = msg.get("write", []), msg.get("read", [])
+        if not isinstance(writes, list) or not isinstance(reads, list):
+            raise RequestError("write and read must be arrays")
+        advance = msg.get("advance", 0)
+        if isinstance(advance, bool) or not isinstance(advance, int) \
+                or not 0 <= advance <= MAX_ADVANCE:
+            raise RequestError(f"advance must be an integer 0..{MAX_ADVANCE}")
+        if advance and self.clock != "lockstep":
+            raise RequestError("advance: this emulator runs the realtime clock")
+        writes = [_ints(w, 3, "write") for w in writes]
+        reads = [_ints(r, 3, "read") for r in reads]
+        for subdevice, channel, value in writes:
+            card.write(subdevice, channel, value)
+        if advance:
+            card.advance(advance)
+        read = card.read
+        return {"ok": True, "seq": msg.get("seq"), "time_ns": card.steps * self.h_ns,
+                "read": [read(s, c, r) for s, c, r in reads]}
+
+    def _fault(self, msg: dict) -> dict:
+        action = msg.get("action")
+        if not isinstance(action, str):
+            raise RequestError("fault: give an 'action'")
+        if action == "silence":
+            seconds = _number(msg, "seconds", math.inf)
+            self._silent_until = time.monotonic() + seconds if seconds > 0 else 0.0
+        else:
+            subdevice, channel = msg.get("subdevice", 0), msg.get("channel", 0)
+            _ints([subdevice, channel], 2, "fault")
+            self.card.inject(action, subdevice, channel, _number(msg, "std", 0.0),
+                             _number(msg, "volts", 0.0))
+        return {"ok": True, "time_ns": self.card.steps * self.h_ns}
+
+    def _status(self, msg: dict) -> dict:
+        card = self.card
+        return {"ok": True, "time_ns": card.steps * self.h_ns, "enabled": card.enabled,
+                "watchdog_tripped": card.watchdog_tripped, "last_error": self.last_error,
+                **self.counters}
+
+    def close(self) -> None:
+        self.socket.close(0)
+        if self._own_context:
+            self.context.term()
+        if self.endpoint.startswith("ipc://"):
+            try:
+                os.unlink(self.endpoint[len("ipc://"):])
+            except OSError:
+                pass
+
+
+def warn_if_not_loopback(endpoint: str) -> None:
+    """Say so on stderr when the card listens beyond this machine (no authentication)."""
+    if endpoint.startswith("tcp://"):
+        host = endpoint[len("tcp://"):].rsplit(":", 1)[0]
+        if host not in ("127.0.0.1", "localhost", "[::1]", "::1"):
+            print(f"emulator: warning: listening on {endpoint}, beyond loopback, with no "
+                  "authentication", file=sys.stderr)
+
+
+# ---------------------------------------------------------------------------- the process
+
+
+class _Stop(Exception):
+    """Raised by the signal handler to leave the serving loop."""
+
+
+def add_arguments(parser: Any) -> None:
+    """The command line of ``rtloop emulator`` and ``python -m emulator``."""
+    parser.add_argument("config", help="the run's TOML config ([plant], [run], [emulator])")
+    parser.add_argument("--endpoint", help="override [emulator] endpoint, e.g. "
+                                           "ipc:///tmp/daq.ipc or tcp://127.0.0.1:9873")
+    parser.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override any config key, as for rtloop run (repeatable)")
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="stop when the process that started this one ends")
+
+
+def run(args: Any) -> int:
+    """Load the config, bind, print one JSON line ``{"ready": true, "endpoint": ...}`` on
+    stdout, serve until SIGINT/SIGTERM/SIGHUP (or the parent's end). Raises ConfigError."""
+    import json
+    import signal
+
+    from rtloop.config import load_config
+    from rtloop.errors import ExitCode
+
+    config = load_config(args.config, list(args.set or []))
+    settings = parse_settings(config)
+    endpoint = settings.endpoint
+    if args.endpoint:
+        endpoint = check_endpoint(Section({}, "--endpoint", ""), "--endpoint", args.endpoint)
+    clock = args.clock or config.run.clock
+    card = make_card(config, settings)
+    try:
+        server = DaqServer(card, clock, config.run.period, endpoint)
+    except zmq.ZMQError as exc:
+        print(f"emulator: cannot listen on {endpoint}: {exc}", file=sys.stderr)
+        return int(ExitCode.DRIVER)
+    warn_if_not_loopback(server.endpoint)
+    stop: list[str] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.append(signal.Signals(signum).name)
+        raise _Stop  # out of a blocking recv at once, not at its next timeout
+
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, on_signal)
+    parent = os.getppid()
+    with_parent = args.exit_with_parent
+
+    def should_stop() -> bool:
+        if with_parent and os.getppid() != parent:
+            stop.append("the end of its parent")
+        return bool(stop)
+
+    print(json.dumps({"ready": True, "endpoint": server.endpoint, "clock": clock,
+                      "protocol": PROTOCOL, "pid": os.getpid()}), flush=True)
+    try:
+        server.serve(should_stop)
+    except _Stop:
+        pass
+    finally:
+        server.close()
+    c = server.counters
+    print(f"emulator: stopped by {stop[0] if stop else 'request'} at t = {card.time:.3f} s: "
+          f"{c['requests']} requests, {c['errors']} errors, {c['dropped']} dropped, "
+          f"{c['retried']} retried, {c['stalls']} stalls", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from rtloop.errors import ConfigError, ExitCode
+
+    parser = argparse.ArgumentParser(
+        prog="python -m emulator",
+        description="The hardware-in-the-loop emulator: a PCL-818L-style card and the "
+                    "config's plant, served over ZeroMQ.")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ConfigError as exc:
+        print(f"emulator: config error: {exc}", file=sys.stderr)
+        return int(ExitCode.CONFIG)

@@ -1,0 +1,227 @@
+"""The emulated PCL-818L-style card behaves like the card: A/D codes and rails, the 10 Hz filter,
+the D/A + amplifier's saturation, the enable and its watchdog, noise levels, faults."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from emulator.daq_card import (
+    AI_RANGES,
+    SUBDEV_AI,
+    SUBDEV_AO,
+    SUBDEV_DI,
+    SUBDEV_DO,
+    CardError,
+    DaqCard,
+    OutputParams,
+    OutputStage,
+    dac_code,
+    parse_card,
+    parse_card_sensors,
+)
+from emulator.plant import IdentifiedParams, IdentifiedPlant
+from emulator.sensors import Adc, SensorParams, comedi_from_phys, comedi_to_phys
+from rtloop.config import Section
+from rtloop.errors import ConfigError
+
+H = 0.0005  # the configs' physics step
+
+
+def make_card(sensors: SensorParams | None = None, **card: object) -> DaqCard:
+    params = parse_card(Section(dict(card), "test.toml", "emulator.card"), 1)
+    plant = IdentifiedPlant(IdentifiedParams(gravity_voltage=0.0), H)  # rests at 0 V
+    return DaqCard(params, sensors or SensorParams(), plant, H, 10, seed=7)
+
+
+QUIET = SensorParams(pot_noise=0.0, tacho_noise=0.0, filter_hz=0.0)
+
+
+def test_comedi_conversions_agree_to_the_bit_for_every_code_of_every_range():
+    for lo, hi in AI_RANGES:
+        adc = Adc(12, hi)
+        for raw in range(4096):
+            phys = comedi_to_phys(raw, lo, hi, 4095)
+            assert adc.to_phys(raw) == phys
+            assert adc.to_raw(phys) == raw == comedi_from_phys(phys, lo, hi, 4095)
+
+
+@pytest.mark.parametrize("gain_code", range(4))
+def test_a_d_steps_one_lsb_of_the_chosen_range_and_clips_at_the_rails(gain_code):
+    card = make_card(QUIET)
+    lo, hi = AI_RANGES[gain_code]
+    lsb = (hi - lo) / 4095
+    previous = None
+    for volts in np.linspace(lo, hi, 20001):
+        card.inject("disconnect", SUBDEV_AI, 5, volts=float(volts))  # a source on channel 5
+        raw = card.read(SUBDEV_AI, 5, gain_code)
+        assert abs(comedi_to_phys(raw, lo, hi, 4095) - volts) <= lsb / 2 + 1e-12
+        if previous is not None:
+            assert raw - previous in (0, 1)  # never skips a code
+        previous = raw
+    assert previous == 4095
+    for volts, code in ((hi + 3.0, 4095), (lo - 3.0, 0), (1e9, 4095), (-1e9, 0)):
+        card.inject("disconnect", SUBDEV_AI, 5, volts=volts)
+        assert card.read(SUBDEV_AI, 5, gain_code) == code
+
+
+def _tone_gain_db(freq: float) -> float:
+    """Drive the potentiometer with a 2 rad tone at ``freq``; the A/D's amplitude in dB."""
+    card = make_card(SensorParams(pot_noise=0.0, tacho_noise=0.0, filter_hz=10.0))
+    sensors = card.sensors
+    amplitude_v = 1.5 * 2.0
+    t = np.arange(0, 2.0, H)
+    codes = []
+    for tk in t:
+        sensors.step([2.0 * math.sin(2 * math.pi * freq * tk)], [0.0])
+        codes.append(card.read(SUBDEV_AI, 0, 0))
+    settled = t >= 1.0  # ten time constants
+    volts = np.array([comedi_to_phys(c, -10.0, 10.0, 4095) for c in codes])[settled]
+    basis = np.column_stack([np.sin(2 * math.pi * freq * t[settled]),
+                             np.cos(2 * math.pi * freq * t[settled])])
+    (a, b), *_ = np.linalg.lstsq(basis, volts, rcond=None)
+    return 20 * math.log10(math.hypot(a, b) / amplitude_v)
+
+
+def test_the_10_hz_filter_attenuates_3_db_at_10_hz_and_about_14_db_at_50_hz():
+    assert _tone_gain_db(10.0) == pytest.approx(-3.01, abs=0.5)
+    assert _tone_gain_db(50.0) == pytest.approx(-14.15, abs=0.7)
+    assert _tone_gain_db(1.0) == pytest.approx(0.0, abs=0.1)
+
+
+def test_the_d_a_and_amplifier_saturate_at_12_volts_and_are_linear_between():
+    stage = OutputStage(OutputParams())
+    lsb_motor = 24.0 / 4095
+    for volts in np.linspace(-12.0, 12.0, 481):
+        assert abs(stage.apply(float(volts)) - volts) <= lsb_motor / 2 + 1e-12
+    for volts, rail in ((20.0, 12.0), (12.5, 12.0), (1e6, 12.0), (-20.0, -12.0), (-1e6, -12.0)):
+        assert stage.apply(volts) == rail
+    assert stage.code(20.0) == 4095 and stage.code(-20.0) == 0
+    # A 0..5 V D/A (the jumper) with the amplifier's gain left too high still stops at +-12 V.
+    jumper = OutputStage(OutputParams(da_range=5.0, gain=9.6, offset=2.5))
+    assert jumper.apply(100.0) == 12.0 and jumper.apply(-100.0) == -12.0
+
+
+def test_the_card_output_is_zero_until_enabled_and_follows_the_enable_bit():
+    card = make_card(QUIET)
+    card.write(SUBDEV_AO, 0, 4095)
+    assert card.motor == [0.0] and card.read(SUBDEV_DI, 0) == 0
+    card.write(SUBDEV_DO, 0, 1)
+    assert card.motor == [12.0] and card.read(SUBDEV_DI, 0) == 1
+    assert card.read(SUBDEV_DO, 0) == 1
+    card.write(SUBDEV_AO, 0, 0)
+    assert card.motor == [-12.0]
+    card.write(SUBDEV_AO, 0, dac_code(3.0, 2.4, 5.0, 10.0, 4095))
+    assert card.motor[0] == pytest.approx(3.0, abs=24.0 / 4095)
+    card.write(SUBDEV_DO, 0, 0)
+    assert card.motor == [0.0]
+    card.advance(10)
+    assert card.plant.velocities[0] == pytest.approx(0.0, abs=1e-6)  # no torque at all
+
+
+def test_the_watchdog_disables_the_amplifier_when_the_writes_stop():
+    card = make_card(QUIET, watchdog=0.1)
+    card.write(SUBDEV_DO, 0, 1)
+    card.write(SUBDEV_AO, 0, 4095)
+    for _ in range(19):  # 95 ms of writes every 5 ms: stays on
+        card.advance(1)
+        card.write(SUBDEV_AO, 0, 4095)
+    assert card.enabled
+    card.advance(20)  # 100 ms of silence: still within the watchdog
+    assert card.enabled
+    card.step()
+    assert not card.enabled and card.watchdog_tripped
+    assert card.motor == [0.0] and card.read(SUBDEV_DI, 0) == 0
+    card.write(SUBDEV_AO, 0, 4095)  # a late write alone does not re-enable it
+    assert card.motor == [0.0]
+    card.write(SUBDEV_DO, 0, 1)  # the enable bit does
+    assert card.motor == [12.0] and not card.watchdog_tripped
+    off = make_card(QUIET, watchdog=0.0)
+    off.write(SUBDEV_DO, 0, 1)
+    off.advance(1000)
+    assert off.enabled
+
+
+def _std_of_channel(card: DaqCard, channel: int, n: int = 20000) -> float:
+    codes = []
+    for _ in range(n):
+        card.step()
+        codes.append(card.read(SUBDEV_AI, channel, 3))  # +-1.25 V: LSB 0.6 mV
+    return float(np.std([comedi_to_phys(c, -1.25, 1.25, 4095) for c in codes]))
+
+
+def test_sensor_noise_has_the_configured_standard_deviation():
+    card = make_card(SensorParams(pot_noise=0.02, tacho_noise=0.005, filter_hz=0.0))
+    assert _std_of_channel(card, 0) == pytest.approx(0.02, rel=0.05)
+    card.reset()
+    assert _std_of_channel(card, 1) == pytest.approx(0.005, rel=0.05)
+
+
+def test_faults_freeze_add_noise_disconnect_and_clear():
+    card = make_card(QUIET, watchdog=0.0)
+    card.write(SUBDEV_DO, 0, 1)
+    card.write(SUBDEV_AO, 0, 3000)  # about +5.6 V: the joint turns
+    card.advance(20)
+    card.inject("freeze", SUBDEV_AI, 0)
+    frozen = card.read(SUBDEV_AI, 0, 0)
+    card.advance(20)
+    assert card.read(SUBDEV_AI, 0, 0) == frozen
+    card.inject("clear")
+    assert card.read(SUBDEV_AI, 0, 0) > frozen
+    card.inject("noise", SUBDEV_AI, 1, std=0.05)
+    card.inject("disconnect", SUBDEV_AI, 0, volts=0.0)
+    assert card.read(SUBDEV_AI, 0, 0) == 2048  # 0 V
+    card.inject("clear")
+    card.write(SUBDEV_AO, 0, 2048)
+    card.advance(200)  # let it come to rest
+    card.inject("noise", SUBDEV_AI, 1, std=0.05)
+    assert _std_of_channel(card, 1, 5000) == pytest.approx(0.05, rel=0.08)
+    card.inject("disconnect", SUBDEV_AO, 0)
+    assert card.motor == [0.0]
+    card.inject("clear")
+    assert card.motor != [0.0]
+    with pytest.raises(CardError):
+        card.inject("melt", SUBDEV_AI, 0)
+
+
+def test_requests_outside_the_card_are_refused():
+    card = make_card()
+    for call in (lambda: card.read(SUBDEV_AI, 16, 0), lambda: card.read(SUBDEV_AI, 0, 4),
+                 lambda: card.write(SUBDEV_AO, 1, 0), lambda: card.write(SUBDEV_AO, 0, 4096),
+                 lambda: card.write(SUBDEV_DO, 16, 1), lambda: card.write(SUBDEV_DO, 0, 2),
+                 lambda: card.write(SUBDEV_AI, 0, 1), lambda: card.read(7, 0, 0)):
+        with pytest.raises(CardError):
+            call()
+
+
+def test_ideal_sensors_read_the_shaft_through_the_a_d_only():
+    card = make_card(SensorParams(enabled=False))
+    card.write(SUBDEV_DO, 0, 1)
+    card.write(SUBDEV_AO, 0, 2600)
+    card.advance(100)
+    q, qd = card.plant.positions[0], card.plant.velocities[0]
+    assert card.read(SUBDEV_AI, 0, 0) == Adc(12, 10.0).to_raw(1.5 * q)
+    assert card.read(SUBDEV_AI, 1, 0) == Adc(12, 10.0).to_raw(5.0 * qd)
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"pot_channels": [0], "tacho_channels": [0]}, "emulator.card.tacho_channels"),
+    ({"pot_channels": [16]}, "emulator.card.pot_channels"),
+    ({"pot_channels": [0, 2]}, "emulator.card.pot_channels"),
+    ({"da_range": 7.0}, "emulator.card.da_range"),
+    ({"watchdog": -1.0}, "emulator.card.watchdog"),
+    ({"enable_bit": 16}, "emulator.card.enable_bit"),
+    ({"wachdog": 0.1}, "emulator.card.wachdog"),
+])
+def test_card_config_errors_name_the_key(table, key):
+    with pytest.raises(ConfigError) as info:
+        parse_card(Section(table, "test.toml", "emulator.card"), 1)
+    assert info.value.key == key and info.value.file == "test.toml"
+
+
+def test_the_card_sensors_leave_the_a_d_to_the_card():
+    with pytest.raises(ConfigError) as info:
+        parse_card_sensors(Section({"bits": 10}, "test.toml", "emulator.sensors"))
+    assert info.value.key == "emulator.sensors.bits"

@@ -1,0 +1,426 @@
+"""The emulator's link and the DAQ driver: the protocol, bad input, silence and timeouts, the
+equivalence with the in-process backend, the paper's claims through the emulator process, a
+real kill of the emulator during a run, and a realtime run end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from drivers import make_driver
+from emulator.launch import EmulatorProcess, write_toml
+from emulator.server import MAX_MESSAGE, DaqServer, make_card, parse_settings
+from rtloop.clock import make_clock
+from rtloop.config import load_config
+from rtloop.errors import DriverError, ExitCode
+from rtloop.loop import Loop
+from rtloop.runlog import read_log
+
+ROOT = Path(__file__).resolve().parents[1]
+STEP, WITHOUT_RAC, CYCLOID = (str(ROOT / "configs" / f"{n}.toml")
+                              for n in ("step", "step_without_rac", "cycloid"))
+RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.exit(main())"]
+
+
+class ServerThread:
+    """A real DaqServer on an ipc path, served by a thread of this process."""
+
+    def __init__(self, endpoint: str, clock: str = "lockstep", config: str = STEP) -> None:
+        cfg = load_config(config)
+        self.card = make_card(cfg, parse_settings(cfg))
+        self.server = DaqServer(self.card, clock, cfg.run.period, endpoint)
+        self._stop = False
+        self.thread = threading.Thread(target=self.server.serve, args=(lambda: self._stop,))
+        self.thread.start()
+
+    def close(self) -> None:
+        self._stop = True
+        self.thread.join()
+        self.server.close()
+
+
+@pytest.fixture
+def server(tmp_path):
+    s = ServerThread(f"ipc://{tmp_path}/daq.ipc")
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def client(server):
+    ctx = zmq.Context()
+
+    def request(message, raw: bool = False):
+        sock = ctx.socket(zmq.REQ)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.RCVTIMEO, 5000)
+        sock.connect(server.server.endpoint)
+        sock.send(message if raw else msgpack.packb(message))
+        reply = msgpack.unpackb(sock.recv())
+        sock.close()
+        return reply
+
+    yield request
+    ctx.term()
+
+
+# ---------------------------------------------------------------------------- the protocol
+
+
+def test_hello_describes_the_card_and_io_reads_writes_and_advances(client):
+    hello = client({"op": "hello"})
+    assert hello["ok"] and hello["protocol"] == 1 and hello["clock"] == "lockstep"
+    assert hello["period_ns"] == 5_000_000 and hello["physics_step_ns"] == 500_000
+    assert hello["ai"] == {"channels": 16, "maxdata": 4095,
+                           "ranges": [[-10.0, 10.0], [-5.0, 5.0], [-2.5, 2.5], [-1.25, 1.25]]}
+    assert hello["ao"]["ranges"] == [[0.0, 10.0]] and hello["do"] == 16
+    assert client({"op": "reset"}) == {"ok": True, "time_ns": 0}
+    reply = client({"op": "io", "seq": 1, "write": [[3, 0, 1], [1, 0, 4095]], "advance": 2,
+                    "read": [[0, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0]]})
+    assert reply["ok"] and reply["time_ns"] == 10_000_000 and reply["read"][2:] == [1, 1]
+    assert reply["read"][1] > 2048  # +12 V for 10 ms: the tacho shows the joint turning
+    status = client({"op": "status"})
+    assert status["enabled"] and status["errors"] == 0
+
+
+def test_a_retried_io_is_answered_again_without_running_twice(client):
+    client({"op": "reset"})
+    first = client({"op": "io", "seq": 7, "advance": 1, "read": [[0, 0, 0]]})
+    again = client({"op": "io", "seq": 7, "advance": 1, "read": [[0, 0, 0]]})
+    assert again == first and again["time_ns"] == 5_000_000
+    assert client({"op": "io", "seq": 8, "advance": 1})["time_ns"] == 10_000_000
+    assert client({"op": "status"})["retried"] == 1
+
+
+@pytest.mark.parametrize("request_bytes", [
+    b"\xc1garbage",  # not msgpack
+    msgpack.packb([1, 2, 3]),  # not a map
+    msgpack.packb({"op": 5}),
+    msgpack.packb({"op": "explode"}),
+    msgpack.packb({1: "int keys"}),
+    msgpack.packb({"op": "io", "write": [[1, 0]]}),
+    msgpack.packb({"op": "io", "write": [[1, 0, 99999]]}),  # a code beyond 4095
+    msgpack.packb({"op": "io", "read": [[0, 99, 0]]}),  # no such channel
+    msgpack.packb({"op": "io", "read": [[0, 0, 9]]}),  # no such range
+    msgpack.packb({"op": "io", "advance": -1}),
+    msgpack.packb({"op": "io", "advance": True}),
+    msgpack.packb({"op": "io", "write": "x" * 2000}),  # longer than the bounded string
+    msgpack.packb({"op": "io", "read": [[0, 0, 0]] * 600}),  # longer than the bounded array
+    msgpack.packb({"op": "fault", "action": "melt"}),
+    msgpack.packb({"op": "fault"}),
+    msgpack.packb({"op": "io"}) + b"trailing",
+])
+def test_a_malformed_request_gets_an_error_reply_and_is_counted(client, request_bytes):
+    reply = client(request_bytes, raw=True)
+    assert reply["ok"] is False and isinstance(reply["error"], str) and reply["error"]
+    status = client({"op": "status"})
+    assert status["errors"] == 1
+    assert client({"op": "hello"})["ok"]  # and the card still answers
+
+
+def test_a_multi_part_or_oversized_message_does_not_take_the_server_down(server, client):
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RCVTIMEO, 5000)
+    sock.connect(server.server.endpoint)
+    sock.send_multipart([msgpack.packb({"op": "hello"}), b"extra"])
+    assert msgpack.unpackb(sock.recv())["ok"] is False
+    sock.send(b"\x00" * (MAX_MESSAGE + 1))  # ZeroMQ drops this connection for its size
+    sock.setsockopt(zmq.RCVTIMEO, 300)
+    with pytest.raises(zmq.Again):
+        sock.recv()
+    sock.close()
+    ctx.term()
+    assert client({"op": "hello"})["ok"]
+    assert client({"op": "status"})["errors"] == 1
+
+
+def test_advance_is_refused_by_a_realtime_emulator(tmp_path):
+    s = ServerThread(f"ipc://{tmp_path}/rt.ipc", clock="realtime")
+    try:
+        ctx = zmq.Context()
+        sock = ctx.socket(zmq.REQ)
+        sock.setsockopt(zmq.RCVTIMEO, 5000)
+        sock.connect(s.server.endpoint)
+        sock.send(msgpack.packb({"op": "io", "advance": 1}))
+        reply = msgpack.unpackb(sock.recv())
+        assert reply["ok"] is False and "realtime" in reply["error"]
+        sock.send(msgpack.packb({"op": "hello"}))
+        t0 = msgpack.unpackb(sock.recv())["time_ns"]
+        time.sleep(0.05)
+        sock.send(msgpack.packb({"op": "hello"}))
+        assert msgpack.unpackb(sock.recv())["time_ns"] > t0  # its own clock moves it
+        sock.close(0)
+        ctx.term()
+    finally:
+        s.close()
+
+
+# ---------------------------------------------------------------------------- the driver
+
+
+def _daq_config(endpoint: str, *more: str):
+    return load_config(STEP, ['driver.kind="daq"', f'driver.daq.endpoint="{endpoint}"', *more])
+
+
+def test_the_driver_reads_calibrated_units_and_a_silent_emulator_is_a_bounded_driver_error(
+        server, client):
+    driver = make_driver(_daq_config(server.server.endpoint, "driver.daq.timeout=0.05",
+                                     "driver.daq.retries=1"))
+    driver.open()
+    sample = driver.read()
+    assert sample.positions[0] == pytest.approx(0.0, abs=0.01) and sample.time == 0.0
+    for _ in range(10):
+        driver.write([12.0])
+        sample = driver.read()
+    assert sample.time == pytest.approx(0.05) and sample.velocities[0] > 0.5
+    assert server.card.ao_codes == [4095] and server.card.motor == [12.0]
+    client({"op": "fault", "action": "silence", "seconds": 1.0})
+    started = time.monotonic()
+    with pytest.raises(DriverError, match="did not answer the write request within 2 x 50 ms"):
+        driver.write([1.0])
+    assert time.monotonic() - started < 1.0  # bounded: 2 attempts of 50 ms, not a hang
+    driver.safe_stop()  # the link is silent: one bounded attempt, no exception
+    driver.close()
+    time.sleep(1.0)  # the silence ends; what queued meanwhile was dropped
+    assert client({"op": "status"})["time_ns"] == 50_000_000  # the lost write never ran
+
+
+def test_the_amplifier_watchdog_ends_a_run_whose_controller_stalls(tmp_path):
+    s = ServerThread(f"ipc://{tmp_path}/rt.ipc", clock="realtime")
+    try:
+        driver = make_driver(load_config(STEP, [
+            'driver.kind="daq"', f'driver.daq.endpoint="{s.server.endpoint}"',
+            'run.clock="realtime"']))
+        driver.open()
+        driver.read()
+        driver.write([0.0])
+        time.sleep(0.3)  # the controller stalls beyond the 0.1 s watchdog
+        with pytest.raises(DriverError, match="amplifier is disabled"):
+            driver.read()
+        assert s.card.watchdog_tripped and s.card.motor == [0.0]
+        driver.close()
+    finally:
+        s.close()
+
+
+def test_a_driver_and_an_emulator_on_different_clocks_refuse_to_start(server):
+    driver = make_driver(_daq_config(server.server.endpoint, 'run.clock="realtime"'))
+    with pytest.raises(DriverError, match="runs the lockstep clock, this run the realtime"):
+        driver.open()
+    driver.close()
+
+
+def test_the_effective_config_reaches_the_child_as_toml_unchanged(tmp_path):
+    for path in (STEP, WITHOUT_RAC, CYCLOID):
+        raw = load_config(path, ['plant.kind="arm"', 'joints.joint1.vmax=11.5']).raw
+        write_toml(raw, tmp_path / "c.toml")
+        assert tomllib.loads((tmp_path / "c.toml").read_text()) == raw
+    tricky = {"a b": {"s": 'q"uote\\ and \u00e9\n', "f": [1e-300, -0.0, 1.5], "t": True}}
+    write_toml(tricky, tmp_path / "t.toml")
+    assert tomllib.loads((tmp_path / "t.toml").read_text()) == tricky
+
+
+def test_a_child_that_cannot_start_is_a_driver_error_with_its_reason():
+    raw = load_config(STEP).raw
+    raw["emulator"] = {"card": {"da_range": 3.0}}
+    child = EmulatorProcess(raw)
+    with pytest.raises(DriverError, match="da_range"):
+        child.start()
+    assert not child.directory.exists()
+
+
+# ---------------------------------------------------------------------------- closed loop
+
+
+class Rows:
+    """A sink that keeps every row (the loop's publish step)."""
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def record(self, row) -> None:
+        self.rows.append(row)
+
+
+def run_rows(path: str, *overrides: str):
+    config = load_config(path, list(overrides))
+    rows = Rows()
+    loop = Loop(config, make_driver(config), make_clock(config.run.clock, config.run.period),
+                sinks=[rows])
+    result = loop.run()
+    assert result.exit_code == ExitCode.OK, result.message
+    return result, loop.columns, np.array(rows.rows)
+
+
+def _column(columns, data, name):
+    return data[:, columns.index(name)]
+
+
+def check_claims(path: str, columns, data) -> None:
+    """The paper's claims, as the foundation states them."""
+    t = data[:, 0]
+    error = np.abs(_column(columns, data, "joint1.error"))
+    applied = _column(columns, data, "joint1.voltage_applied")
+    assert np.max(np.abs(applied)) <= 12.0
+    if path == CYCLOID:
+        assert error.max() < 0.1
+        return
+    assert np.max(np.abs(applied)) == 12.0  # it saturates
+    if path == STEP:
+        for end in (10.0, 16.0, 20.0):
+            window = (t >= end - 1.0) & (t < end)
+            assert error[window].max() < 0.03, f"RAC error before t = {end}"
+    else:
+        window = (t >= 4.5) & (t < 10.0)
+        assert error[window].min() > 0.2
+
+
+@pytest.mark.parametrize("plant", ["identified", "arm"])
+def test_the_experiments_through_the_emulator_process_match_the_in_process_log(plant):
+    """Each paper experiment: the daq driver with its own emulator child in lockstep gives the
+    in-process backend's log, to the bit, and meets the paper's claims."""
+    iae = {}
+    for path in (STEP, WITHOUT_RAC, CYCLOID):
+        kind = f'plant.kind="{plant}"'
+        local, columns, expected = run_rows(path, kind)
+        remote, remote_columns, got = run_rows(path, kind, 'driver.kind="daq"',
+                                               "driver.daq.timeout=1.0")
+        assert remote_columns == columns and got.shape == expected.shape == (4000, len(columns))
+        np.testing.assert_array_equal(got, expected)
+        check_claims(path, columns, got)
+        iae[path] = remote.summary["joints"]["joint1"]["iae"]
+    assert iae[STEP] < 0.5 * iae[WITHOUT_RAC]
+
+
+def test_ideal_output_stage_off_still_close_to_the_card():
+    """Without the modelled D/A the in-process run differs only by the D/A's quantisation."""
+    _, columns, card = run_rows(CYCLOID)
+    _, _, ideal = run_rows(CYCLOID, "driver.inprocess.output.enabled=false")
+    position = columns.index("joint1.position")
+    assert 0 < np.max(np.abs(card[:, position] - ideal[:, position])) < 0.01
+
+
+# ---------------------------------------------------------------------------- processes
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(p) for p in text.split()]
+
+
+def _wait_for_rows(log: Path, rows: int, process: subprocess.Popen, limit: float = 60.0):
+    deadline = time.monotonic() + limit
+    while time.monotonic() < deadline:
+        assert process.poll() is None, process.communicate()
+        if log.exists():
+            try:
+                if len(read_log(log).data) >= rows:
+                    return
+            except Exception:  # noqa: BLE001 - the header may not be complete yet
+                pass
+        time.sleep(0.05)
+    raise AssertionError("the run did not get going")
+
+
+def _check_log_up_to_the_kill(log: Path) -> None:
+    run = read_log(log)
+    t = run.column("t")
+    assert len(t) >= 200
+    np.testing.assert_allclose(t, np.arange(len(t)) * 0.005)  # every tick, none missing
+    assert [e["event"] for e in run.events] == ["driver"]
+    assert run.end is not None and run.end["exit_code"] == ExitCode.DRIVER
+
+
+def test_killing_the_embedded_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path):
+    log = tmp_path / "run.rtlog"
+    run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                            "--duration", "3600", "--log", str(log)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_rows(log, 200, run)
+        (child,) = _children(run.pid)
+        os.kill(child, signal.SIGKILL)
+        killed = time.monotonic()
+        out, err = run.communicate(timeout=20)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert time.monotonic() - killed < 10.0
+    assert run.returncode == ExitCode.DRIVER, err
+    assert "the emulator process died" in err and "killed by SIGKILL" in err
+    _check_log_up_to_the_kill(log)
+
+
+def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
+    endpoint = f"ipc://{tmp_path}/hand.ipc"
+    emulator = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = tmp_path / "run.rtlog"
+    run = None
+    try:
+        ready = json.loads(emulator.stdout.readline())
+        assert ready["ready"] and ready["endpoint"] == endpoint
+        run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                                "--set", f'driver.daq.endpoint="{endpoint}"',
+                                "--duration", "3600", "--log", str(log)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _wait_for_rows(log, 200, run)
+        emulator.kill()
+        killed = time.monotonic()
+        out, err = run.communicate(timeout=20)
+    finally:
+        for p in (run, emulator):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    assert time.monotonic() - killed < 10.0
+    assert run.returncode == ExitCode.DRIVER, err
+    assert f"the emulator at {endpoint} did not answer" in err
+    _check_log_up_to_the_kill(log)
+
+
+def test_a_realtime_run_through_the_emulator_works_end_to_end(tmp_path):
+    summary = tmp_path / "summary.json"
+    done = subprocess.run([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                           "--clock", "realtime", "--duration", "2", "--no-log",
+                           "--summary", str(summary)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(summary.read_text())
+    assert result["ticks"] == 400 and result["clock"] == "realtime"
+    lockstep, _, _ = run_rows(STEP, "run.duration=2.0")
+    got, want = result["joints"]["joint1"], lockstep.summary["joints"]["joint1"]
+    assert got["final_abs_error"] == pytest.approx(want["final_abs_error"], abs=0.02)
+    assert got["iae"] == pytest.approx(want["iae"], rel=0.05)  # it tracks as in virtual time
+
+
+def test_config_errors_of_the_emulator_exit_2_naming_file_and_key(tmp_path):
+    bad = subprocess.run([*RTLOOP, "emulator", STEP, "--set", "emulator.card.ad_bits=40"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == ExitCode.CONFIG
+    assert bad.stderr.strip().endswith("step.toml: emulator.card.ad_bits: must be <= 24 (got 40)")
+    run = subprocess.run([*RTLOOP, "run", STEP, "--no-log", "--set", 'driver.kind="daq"',
+                          "--set", "driver.daq.pot_channels=[0, 2]"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == ExitCode.CONFIG
+    assert "driver.daq.pot_channels: needs one channel per joint" in run.stderr
+    module = subprocess.run([sys.executable, "-m", "emulator", STEP, "--endpoint", "udp://x"],
+                            capture_output=True, text=True, timeout=60)
+    assert module.returncode == ExitCode.CONFIG and "--endpoint" in module.stderr
