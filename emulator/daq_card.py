@@ -195,6 +195,11 @@ class DaqCard:
         self.wiring.update({c: (False, j) for j, c in enumerate(params.tacho_channels)})
         self._watchdog_steps = round(params.watchdog / h) if params.watchdog > 0 else 0
         self._fault_seed = seed + 1  # its own stream: a fault never shifts the sensors' draws
+        # Faults model the wiring, not the card's state: a reset keeps them (``clear`` ends them).
+        self.frozen: dict[int, float] = {}
+        self.disconnected: dict[int, float] = {}
+        self.noisy: dict[int, float] = {}
+        self.ao_disconnected: set[int] = set()
         self.reset()
 
     def reset(self) -> None:
@@ -210,10 +215,6 @@ class DaqCard:
         self.steps = 0
         self._last_write = 0
         self.motor = [0.0] * self.dof
-        self.frozen: dict[int, float] = {}
-        self.disconnected: dict[int, float] = {}
-        self.noisy: dict[int, float] = {}
-        self.ao_disconnected: set[int] = set()
         self._fault_noise = GaussianNoise(self._fault_seed)
 
     @property
@@ -271,9 +272,20 @@ class DaqCard:
 
     def advance(self, periods: int = 1) -> None:
         """Lockstep: ``periods`` control periods of physics steps."""
-        step = self.step
-        for _ in range(periods * self.substeps):
-            step()
+        n = periods * self.substeps
+        if (self._watchdog_steps and self.enabled
+                and self.steps + n - self._last_write > self._watchdog_steps):
+            for _ in range(n):  # the watchdog trips on the way: step by step
+                self.step()
+            return
+        plant, motor, h = self.plant, self.motor, self.h  # the same steps as step(), inlined
+        plant_step = plant.step
+        sense = self.sensors.step if self._sensing else None
+        for _ in range(n):
+            plant_step(motor, h)
+            if sense is not None:
+                sense(plant.positions, plant.velocities)
+        self.steps += n
 
     # ----------------------------------------------------------------- inputs
 

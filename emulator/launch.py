@@ -3,9 +3,10 @@
 The child is ``python -m <module> CONFIG --exit-with-parent [args]`` where CONFIG is the run's
 effective config (after ``--set`` overrides) written as TOML into a private temporary directory,
 so the child sees exactly what the parent validated. The child says it is ready by printing one
-JSON line with ``"ready": true`` (and whatever it wants to tell, e.g. its ``endpoint``) on stdout;
-its stderr goes to a file in the same directory, whose tail is quoted if it dies. ``stop()``
-sends SIGTERM, then SIGKILL after a grace period, and removes the directory.
+JSON line with ``"ready": true`` (and whatever it wants to tell, e.g. its ``endpoint``) on stdout,
+and nothing more there (the pipe is not read after that line); its stderr goes to a file in
+the same directory, whose tail is quoted if it dies. ``stop()`` sends SIGTERM, then SIGKILL
+after a grace period, and removes the directory.
 
 The DAQ driver uses it with ``module = "emulator"`` and an ``ipc://`` endpoint in the directory
 (:meth:`EmulatorProcess.ipc_endpoint`); any other emulator that prints the same ready line can.

@@ -6,7 +6,8 @@ Never pickle. Requests (``op``) and replies (``ok``: true, or false with ``error
 
 - ``hello`` -> ``protocol``, ``clock``, ``period_ns``, ``physics_step_ns``, ``time_ns`` and the
   card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts).
-- ``reset`` -> plant, sensors and card back to power-on (amplifier off), time 0.
+- ``reset`` -> plant, sensors and card back to power-on (amplifier off), time 0; injected
+  faults stay until ``clear``.
 - ``io`` with ``write``: [[subdevice, channel, value], ...] (D/A codes, DO bits), ``advance``:
   n control periods (``lockstep`` only), ``read``: [[subdevice, channel, range], ...], done in
   that order -> ``read``: [codes or bits], ``time_ns``. An ``io`` with the ``seq`` of the one

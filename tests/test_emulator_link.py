@@ -199,6 +199,26 @@ def test_the_driver_reads_calibrated_units_and_a_silent_emulator_is_a_bounded_dr
     assert client({"op": "status"})["time_ns"] == 50_000_000  # the lost write never ran
 
 
+def test_faults_sent_over_the_link_act_on_the_driver_s_readings_and_survive_its_reset(
+        server, client):
+    client({"op": "fault", "action": "disconnect", "subdevice": 0, "channel": 0, "volts": 3.0})
+    client({"op": "fault", "action": "freeze", "subdevice": 0, "channel": 1})
+    driver = make_driver(_daq_config(server.server.endpoint))
+    driver.open()  # resets the card: the faults stay
+    for _ in range(20):
+        driver.write([12.0])
+        sample = driver.read()
+    assert sample.positions[0] == pytest.approx(2.0, abs=1e-3)  # 3 V / 1.5 V/rad
+    assert sample.velocities[0] == pytest.approx(0.0, abs=0.01)  # frozen at rest
+    assert server.card.plant.velocities[0] > 0.5  # while the joint turns
+    client({"op": "fault", "action": "clear"})
+    driver.write([12.0])
+    assert driver.read().velocities[0] > 0.5
+    driver.safe_stop()
+    assert server.card.motor == [0.0] and not server.card.enabled
+    driver.close()
+
+
 def test_the_amplifier_watchdog_ends_a_run_whose_controller_stalls(tmp_path):
     s = ServerThread(f"ipc://{tmp_path}/rt.ipc", clock="realtime")
     try:

@@ -1,0 +1,177 @@
+"""The DAQ link's speed: one tick's exchange over ipc and tcp loopback, and the paper's 20 s
+experiment through the emulator process against the in-process backend, in one invocation.
+
+    python bench/daq_roundtrip.py [--ticks 5000] [--repeat 3] [--realtime 5] [--json FILE]
+
+1. Round trip of one lockstep tick's exchange (D/A write + advance one period + read the pot,
+   the tacho and the ready bit), as the driver does it, over ``ipc://`` and over
+   ``tcp://127.0.0.1``: median, p99, max in us. Also the same exchange without the advance
+   (the link and the request handling alone, no physics).
+2. ``configs/step.toml`` (20 s) in lockstep, in-process vs through the emulator process
+   (``driver.kind = daq``, its own child): the loop's ticks alone (first to last tick), and the
+   whole run including starting and stopping the child; each as a multiple of real time, best
+   and median of ``--repeat``.
+3. A realtime run of ``--realtime`` seconds through the emulator: per-tick read and write
+   exchange times, and the tracking against the same run in lockstep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from drivers import make_driver  # noqa: E402
+from emulator.launch import EmulatorProcess  # noqa: E402
+from rtloop.clock import make_clock  # noqa: E402
+from rtloop.config import load_config  # noqa: E402
+from rtloop.loop import Loop  # noqa: E402
+
+STEP = str(ROOT / "configs" / "step.toml")
+
+
+def percentiles(samples_ns: list[int]) -> dict[str, float]:
+    s = sorted(samples_ns)
+    n = len(s)
+    return {"median_us": s[n // 2] / 1e3, "p99_us": s[min(n - 1, int(n * 0.99))] / 1e3,
+            "max_us": s[-1] / 1e3, "n": n}
+
+
+def round_trips(transport: str, ticks: int) -> dict[str, dict[str, float]]:
+    config = load_config(STEP, ['driver.kind="daq"'])
+    child = EmulatorProcess(config.raw)
+    endpoint = child.ipc_endpoint() if transport == "ipc" else "tcp://127.0.0.1:*"
+    child.args = ["--endpoint", endpoint]
+    child.start()
+    try:
+        driver = make_driver(load_config(STEP, [
+            'driver.kind="daq"', f'driver.daq.endpoint="{child.ready["endpoint"]}"',
+            "driver.daq.timeout=2.0"]))
+        driver.open()
+        driver.read()
+        tick, link = [], []
+        for k in range(ticks + 200):
+            voltage = [6.0 if (k // 400) % 2 else -6.0]  # keep the joint near the middle
+            t0 = time.perf_counter_ns()
+            driver.write(voltage)  # one exchange: D/A, advance, the next tick's reads
+            driver.read()
+            t1 = time.perf_counter_ns()
+            driver._exchange({"op": "io", "seq": -k - 1, "read": driver._reads}, "read")
+            t2 = time.perf_counter_ns()
+            if k >= 200:  # warmed up
+                tick.append(t1 - t0)
+                link.append(t2 - t1)
+        driver.safe_stop()
+        driver.close()
+    finally:
+        child.stop()
+    return {"tick_exchange": percentiles(tick), "without_physics": percentiles(link)}
+
+
+class TickTimes:
+    """A sink noting when the first and the last tick were published."""
+
+    def __init__(self) -> None:
+        self.first = self.last = 0
+
+    def record(self, row: list[float]) -> None:
+        now = time.perf_counter_ns()
+        if not self.first:
+            self.first = now
+        self.last = now
+
+
+def experiment(kind: str, overrides: list[str] = ()) -> dict[str, float]:
+    config = load_config(STEP, [f'driver.kind="{kind}"', *overrides])
+    times = TickTimes()
+    loop = Loop(config, make_driver(config), make_clock("lockstep", config.run.period),
+                sinks=[times])
+    started = time.perf_counter()
+    result = loop.run()
+    whole = time.perf_counter() - started
+    assert result.exit_code == 0, result.message
+    ticks = (times.last - times.first) * 1e-9 * result.ticks / (result.ticks - 1)
+    simulated = result.ticks * config.run.period
+    return {"ticks_s": ticks, "whole_s": whole, "ticks_x_real_time": simulated / ticks,
+            "whole_x_real_time": simulated / whole,
+            "iae": result.summary["joints"]["joint1"]["iae"]}
+
+
+def realtime(seconds: float) -> dict[str, object]:
+    config = load_config(STEP, ['driver.kind="daq"', 'run.clock="realtime"',
+                                f"run.duration={seconds}"])
+    driver = make_driver(config)
+    reads, writes = [], []
+    read, write = driver.read, driver.write
+
+    def timed_read():
+        t0 = time.perf_counter_ns()
+        sample = read()
+        reads.append(time.perf_counter_ns() - t0)
+        return sample
+
+    def timed_write(voltages):
+        t0 = time.perf_counter_ns()
+        write(voltages)
+        writes.append(time.perf_counter_ns() - t0)
+
+    driver.read, driver.write = timed_read, timed_write
+    loop = Loop(config, driver, make_clock("realtime", config.run.period))
+    result = loop.run()
+    lockstep = experiment("inprocess", [f"run.duration={seconds}"])
+    return {"exit": result.reason, "ticks": result.ticks, "wall_s": result.wall_time,
+            "read": percentiles(reads), "write": percentiles(writes),
+            "iae": result.summary["joints"]["joint1"]["iae"], "iae_lockstep": lockstep["iae"]}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=5000, help="round trips per transport")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of the 20 s experiment")
+    parser.add_argument("--realtime", type=float, default=5.0, help="s of realtime run (0: no)")
+    parser.add_argument("--json", help="write the figures here too")
+    args = parser.parse_args()
+    figures: dict[str, object] = {}
+
+    print("1. one lockstep tick's exchange (D/A + advance 5 ms + 3 reads), us")
+    for transport in ("ipc", "tcp"):
+        figures[transport] = r = round_trips(transport, args.ticks)
+        for name, p in r.items():
+            print(f"   {transport} {name:16s} median {p['median_us']:7.1f}  p99 "
+                  f"{p['p99_us']:7.1f}  max {p['max_us']:8.1f}  (n = {p['n']})")
+
+    print(f"2. configs/step.toml, 20 s in lockstep, {args.repeat} runs each")
+    for kind in ("inprocess", "daq"):
+        runs = [experiment(kind) for _ in range(args.repeat)]
+        figures[kind] = runs
+        ticks = [r["ticks_x_real_time"] for r in runs]
+        whole = [r["whole_x_real_time"] for r in runs]
+        print(f"   {kind:9s} ticks: best {max(ticks):6.1f}x, median "
+              f"{statistics.median(ticks):6.1f}x real time; whole run: best "
+              f"{max(whole):6.1f}x, median {statistics.median(whole):6.1f}x")
+    best = {k: max(r["ticks_x_real_time"] for r in figures[k]) for k in ("inprocess", "daq")}
+    print("   through the process / in-process (ticks, best): "
+          f"{best['daq'] / best['inprocess']:.2f}")
+
+    if args.realtime > 0:
+        figures["realtime"] = r = realtime(args.realtime)
+        print(f"3. realtime, {args.realtime:g} s through the emulator: {r['exit']}, "
+              f"{r['ticks']} ticks in {r['wall_s']:.2f} s wall (with the child's start)")
+        for name in ("read", "write"):
+            p = r[name]
+            print(f"   {name:5s} exchange median {p['median_us']:7.1f}  p99 {p['p99_us']:7.1f}  "
+                  f"max {p['max_us']:8.1f} us")
+        print(f"   IAE {r['iae']:.4f} rad s (lockstep in-process: {r['iae_lockstep']:.4f})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
