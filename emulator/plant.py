@@ -149,10 +149,17 @@ class IdentifiedPlant(Plant):
         if len(x) == 2:  # the paper's T(s): unrolled, it is the hot path of a lockstep run
             (a11, a12), (a21, a22) = self._ad
             b1, b2 = self._bd
-            self.state = [a11 * x[0] + a12 * x[1] + b1 * u, a21 * x[0] + a22 * x[1] + b2 * u]
-        else:
-            self.state = [sum(a * xi for a, xi in zip(row, x)) + bk * u
-                          for row, bk in zip(self._ad, self._bd)]
+            x0 = a11 * x[0] + a12 * x[1] + b1 * u
+            x1 = a21 * x[0] + a22 * x[1] + b2 * u
+            self.state = [x0, x1]
+            self.input = u
+            # output() and _velocity() written out: the same operations, in the same order
+            (c0, c1), (d0, d1) = self._c_row, self._ca
+            self.positions[0] = c0 * x0 + c1 * x1
+            self.velocities[0] = d0 * x0 + d1 * x1 + self._cb * u
+            return
+        self.state = [sum(a * xi for a, xi in zip(row, x)) + bk * u
+                      for row, bk in zip(self._ad, self._bd)]
         self.input = u
         self.positions[0] = self.output(self.state)
         self.velocities[0] = self._velocity(self.state, u)
