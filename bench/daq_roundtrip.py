@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -137,7 +138,9 @@ def main() -> int:
     parser.add_argument("--realtime", type=float, default=5.0, help="s of realtime run (0: no)")
     parser.add_argument("--json", help="write the figures here too")
     args = parser.parse_args()
-    figures: dict[str, object] = {}
+    figures: dict[str, object] = {"loadavg_before": os.getloadavg()[0]}
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (other work on the "
+          "machine shows in the p99 and the ratios)")
 
     print("1. one lockstep tick's exchange (D/A + advance 5 ms + 3 reads), us")
     for transport in ("ipc", "tcp"):
@@ -168,6 +171,8 @@ def main() -> int:
             print(f"   {name:5s} exchange median {p['median_us']:7.1f}  p99 {p['p99_us']:7.1f}  "
                   f"max {p['max_us']:8.1f} us")
         print(f"   IAE {r['iae']:.4f} rad s (lockstep in-process: {r['iae_lockstep']:.4f})")
+    figures["loadavg_after"] = os.getloadavg()[0]
+    print(f"load average {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
     return 0

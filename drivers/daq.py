@@ -38,11 +38,9 @@ import zmq
 from drivers.base import Driver, Sample
 from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
 from emulator.sensors import comedi_to_phys
-from emulator.server import unpack
+from emulator.server import PROTOCOL, unpack
 from rtloop.config import Section
 from rtloop.errors import ConfigError, DriverError
-
-PROTOCOL = 1
 
 
 @dataclass(frozen=True)

@@ -99,8 +99,9 @@ def parse_output(s: Section, enabled: bool | None = None) -> OutputParams:
 
 
 class OutputStage:
-    """D/A + amplifier of one joint, host command to motor voltage, for the in-process driver:
-    exactly the arithmetic of the DAQ driver's :func:`dac_code` and the card's amplifier."""
+    """D/A + amplifier of one joint: :meth:`code` is the host's side (the DAQ driver's
+    :func:`dac_code`), :meth:`motor_voltage` the card's; the card and the in-process driver
+    both use this class, so the two paths share the arithmetic."""
 
     def __init__(self, params: OutputParams) -> None:
         self.params = params
@@ -187,9 +188,8 @@ class DaqCard:
         self._sensing = sensors.enabled  # off: ideal sensor voltages (still through the A/D)
         self.maxdata = (1 << params.ad_bits) - 1
         self.adcs = [Adc(params.ad_bits, hi) for _, hi in AI_RANGES]
-        out = params.output
-        self.ao_maxdata = (1 << out.da_bits) - 1
-        self.amplifier = Amplifier(out.gain, out.offset, out.supply)
+        self.output = OutputStage(params.output)
+        self.ao_maxdata = self.output.maxdata
         # A/D channel -> (reads the pot?, joint)
         self.wiring = {c: (True, j) for j, c in enumerate(params.pot_channels)}
         self.wiring.update({c: (False, j) for j, c in enumerate(params.tacho_channels)})
@@ -206,9 +206,7 @@ class DaqCard:
         """Power-on: plant at rest, sensors settled, amplifier off, D/A at its 0 V code."""
         self.plant.reset()
         self.sensors.reset(self.plant.positions)
-        out = self.params.output
-        zero = dac_code(0.0, out.gain, out.offset, out.da_range, self.ao_maxdata)
-        self.ao_codes = [zero] * self.dof
+        self.ao_codes = [self.output.code(0.0)] * self.dof
         self.do_bits = 0
         self.enabled = False
         self.watchdog_tripped = False
@@ -228,9 +226,8 @@ class DaqCard:
         if not self.enabled:
             self.motor = [0.0] * self.dof
             return
-        out, amp = self.params.output, self.amplifier
-        self.motor = [0.0 if j in self.ao_disconnected else
-                      amp.output(comedi_to_phys(code, 0.0, out.da_range, self.ao_maxdata))
+        motor_voltage = self.output.motor_voltage
+        self.motor = [0.0 if j in self.ao_disconnected else motor_voltage(code)
                       for j, code in enumerate(self.ao_codes)]
 
     def write(self, subdevice: int, channel: int, value: int) -> None:
