@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -202,7 +203,8 @@ class DaqDriver(Driver):
         if self.params.endpoint is None:
             from emulator.launch import EmulatorProcess
 
-            self.child = EmulatorProcess(self.config.raw)
+            self.child = EmulatorProcess(self.config.raw,
+                                         config_name=str(Path(self.config.file).resolve()))
             self.child.args = ["--endpoint", self.child.ipc_endpoint("daq"),
                                "--clock", self.config.run.clock]
             self.endpoint = self.child.start()["endpoint"]

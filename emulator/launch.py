@@ -2,11 +2,12 @@
 
 The child is ``python -m <module> CONFIG --exit-with-parent [args]`` where CONFIG is the run's
 effective config (after ``--set`` overrides) written as TOML into a private temporary directory,
-so the child sees exactly what the parent validated. The child says it is ready by printing one
-JSON line with ``"ready": true`` (and whatever it wants to tell, e.g. its ``endpoint``) on stdout,
-and nothing more there (the pipe is not read after that line); its stderr goes to a file in
-the same directory, whose tail is quoted if it dies. ``stop()`` sends SIGTERM, then SIGKILL
-after a grace period, and removes the directory.
+so the child sees exactly what the parent validated (given ``config_name``, the child also gets
+``--config-name`` with the original path, for its messages and relative paths). The child says
+it is ready by printing one JSON line with ``"ready": true`` (and whatever it wants to tell,
+e.g. its ``endpoint``) on stdout, and nothing more there (the pipe is not read after that
+line); its stderr goes to a file in the same directory, whose tail is quoted if it dies.
+``stop()`` sends SIGTERM, then SIGKILL after a grace period, and removes the directory.
 
 The DAQ driver uses it with ``module = "emulator"`` and an ``ipc://`` endpoint in the directory
 (:meth:`EmulatorProcess.ipc_endpoint`); any other emulator that prints the same ready line can.
@@ -63,9 +64,10 @@ class EmulatorProcess:
     """A child emulator: :meth:`start` (returns its ready line), :meth:`stop`, context manager."""
 
     def __init__(self, config: dict[str, Any], module: str = "emulator",
-                 args: Sequence[str] = (), ready_timeout: float = 30.0,
-                 stop_timeout: float = 2.0) -> None:
+                 args: Sequence[str] = (), config_name: str | None = None,
+                 ready_timeout: float = 30.0, stop_timeout: float = 2.0) -> None:
         self.config, self.module, self.args = config, module, list(args)
+        self.config_name = config_name
         self.ready_timeout, self.stop_timeout = ready_timeout, stop_timeout
         self.directory = Path(tempfile.mkdtemp(prefix="rtloop-emulator-"))
         self.process: subprocess.Popen | None = None
@@ -85,6 +87,8 @@ class EmulatorProcess:
         write_toml(self.config, config_path)
         argv = [sys.executable, "-m", self.module, str(config_path), "--exit-with-parent",
                 *self.args]
+        if self.config_name:
+            argv += ["--config-name", self.config_name]
         with open(self.log_path, "wb") as log:
             self.process = subprocess.Popen(argv, stdin=subprocess.DEVNULL,
                                             stdout=subprocess.PIPE, stderr=log,

@@ -335,6 +335,9 @@ def add_arguments(parser: Any) -> None:
                         help="override any config key, as for rtloop run (repeatable)")
     parser.add_argument("--exit-with-parent", action="store_true",
                         help="stop when the process that started this one ends")
+    parser.add_argument("--config-name", metavar="PATH",
+                        help="the config's original path, for messages and relative paths "
+                             "(when CONFIG is a launcher's copy of it)")
 
 
 def run(args: Any) -> int:
@@ -343,10 +346,12 @@ def run(args: Any) -> int:
     import json
     import signal
 
-    from rtloop.config import load_config
+    from rtloop.config import apply_overrides, parse_config, read_toml
     from rtloop.errors import ExitCode
 
-    config = load_config(args.config, list(args.set or []))
+    name = args.config_name or args.config
+    config = parse_config(apply_overrides(read_toml(args.config), list(args.set or []), name),
+                          name)
     settings = parse_settings(config)
     endpoint = settings.endpoint
     if args.endpoint:
