@@ -322,18 +322,24 @@ def check_claims(path: str, columns, data) -> None:
 
 @pytest.mark.parametrize("plant", ["identified", "arm"])
 def test_the_experiments_through_the_emulator_process_match_the_in_process_log(plant):
-    """Each paper experiment: the daq driver with its own emulator child in lockstep gives the
-    in-process backend's log, to the bit, and meets the paper's claims."""
+    """Each paper experiment in lockstep through an emulator process gives the in-process
+    backend's log, to the bit, and meets the paper's claims. (The three configs share their
+    [run], [plant] and [emulator] tables, so one emulator serves the three runs; the driver
+    resets it at the start of each. The driver's own child is the kill test's.)"""
+    kind = f'plant.kind="{plant}"'
     iae = {}
-    for path in (STEP, WITHOUT_RAC, CYCLOID):
-        kind = f'plant.kind="{plant}"'
-        local, columns, expected = run_rows(path, kind)
-        remote, remote_columns, got = run_rows(path, kind, 'driver.kind="daq"',
-                                               "driver.daq.timeout=1.0")
-        assert remote_columns == columns and got.shape == expected.shape == (4000, len(columns))
-        np.testing.assert_array_equal(got, expected)
-        check_claims(path, columns, got)
-        iae[path] = remote.summary["joints"]["joint1"]["iae"]
+    with EmulatorProcess(load_config(STEP, [kind]).raw,
+                         args=["--endpoint", "tcp://127.0.0.1:*"]) as child:  # a free port
+        for path in (STEP, WITHOUT_RAC, CYCLOID):
+            local, columns, expected = run_rows(path, kind)
+            remote, remote_columns, got = run_rows(
+                path, kind, 'driver.kind="daq"', "driver.daq.timeout=1.0",
+                f'driver.daq.endpoint="{child.ready["endpoint"]}"')
+            assert remote_columns == columns
+            assert got.shape == expected.shape == (4000, len(columns))
+            np.testing.assert_array_equal(got, expected)
+            check_claims(path, columns, got)
+            iae[path] = remote.summary["joints"]["joint1"]["iae"]
     assert iae[STEP] < 0.5 * iae[WITHOUT_RAC]
 
 
