@@ -76,14 +76,17 @@ def round_trips(transport: str, ticks: int) -> dict[str, dict[str, float]]:
 
 
 class TickTimes:
-    """A sink noting when the first and the last tick were published."""
+    """A sink noting when each tick was published."""
 
     def __init__(self) -> None:
         self.first = self.last = 0
+        self.intervals: list[int] = []
 
     def record(self, row: list[float]) -> None:
         now = time.perf_counter_ns()
-        if not self.first:
+        if self.first:
+            self.intervals.append(now - self.last)
+        else:
             self.first = now
         self.last = now
 
@@ -99,7 +102,10 @@ def experiment(kind: str, overrides: list[str] = ()) -> dict[str, float]:
     assert result.exit_code == 0, result.message
     ticks = (times.last - times.first) * 1e-9 * result.ticks / (result.ticks - 1)
     simulated = result.ticks * config.run.period
+    median_tick = sorted(times.intervals)[len(times.intervals) // 2] * 1e-9
     return {"ticks_s": ticks, "whole_s": whole, "ticks_x_real_time": simulated / ticks,
+            "median_tick_us": median_tick * 1e6,
+            "median_tick_x_real_time": config.run.period / median_tick,
             "whole_x_real_time": simulated / whole,
             "iae": result.summary["joints"]["joint1"]["iae"]}
 
@@ -155,9 +161,11 @@ def main() -> int:
         figures[kind] = runs
         ticks = [r["ticks_x_real_time"] for r in runs]
         whole = [r["whole_x_real_time"] for r in runs]
+        tick = statistics.median(r["median_tick_us"] for r in runs)
         print(f"   {kind:9s} ticks: best {max(ticks):6.1f}x, median "
               f"{statistics.median(ticks):6.1f}x real time; whole run: best "
-              f"{max(whole):6.1f}x, median {statistics.median(whole):6.1f}x")
+              f"{max(whole):6.1f}x, median {statistics.median(whole):6.1f}x; median tick "
+              f"{tick:.1f} us ({5000 / tick:.0f}x)")
     best = {k: max(r["ticks_x_real_time"] for r in figures[k]) for k in ("inprocess", "daq")}
     print("   through the process / in-process (ticks, best): "
           f"{best['daq'] / best['inprocess']:.2f}")

@@ -24,13 +24,15 @@ beyond 0.2 s is counted as a stall and skipped, not replayed).
 
 Limits: ``zmq.MAXMSGSIZE`` (a larger message drops its sender's connection, inside ZeroMQ),
 bounded msgpack lengths; a malformed request gets an error reply and is counted, never a crash.
-Binds loopback (or ipc) by default.
+Binds loopback (or ipc) by default. While it serves, the process holds /dev/cpu_dma_latency at
+0 us (``[emulator] hold_cpu_dma_latency``, default true) where permitted.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import struct
 import sys
 import time
 from collections.abc import Callable
@@ -83,6 +85,7 @@ class EmulatorSettings:
     endpoint: str
     card: CardParams
     sensors: SensorParams
+    hold_cpu_dma_latency: bool = True
 
 
 def parse_settings(config: Config) -> EmulatorSettings:
@@ -94,6 +97,7 @@ def parse_settings(config: Config) -> EmulatorSettings:
         endpoint=check_endpoint(s, "endpoint", s.string("endpoint", DEFAULT_ENDPOINT)),
         card=parse_card(s.section("card"), config.plant.dof),
         sensors=parse_card_sensors(s.section("sensors")),
+        hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
     )
     s.ignore(*(k for k, v in data.items() if isinstance(v, dict)))
     s.finish()
@@ -321,6 +325,20 @@ def warn_if_not_loopback(endpoint: str) -> None:
 # ---------------------------------------------------------------------------- the process
 
 
+def hold_cpu_dma_latency() -> int | None:
+    """Ask the kernel for 0 us wake-up latency (PM QoS) while the returned fd stays open: idle
+    CPUs then poll instead of halting, which on this VM makes a round trip 3-4x faster. Where it
+    is refused, say so once and carry on (returns None)."""
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(fd, struct.pack("i", 0))
+        return fd
+    except OSError as exc:
+        print(f"emulator: note: cannot hold /dev/cpu_dma_latency at 0 "
+              f"({exc.strerror or exc}): round trips will be slower", file=sys.stderr)
+        return None
+
+
 class _Stop(Exception):
     """Raised by the signal handler to leave the serving loop."""
 
@@ -380,6 +398,7 @@ def run(args: Any) -> int:
             stop.append("the end of its parent")
         return bool(stop)
 
+    latency_fd = hold_cpu_dma_latency() if settings.hold_cpu_dma_latency else None
     print(json.dumps({"ready": True, "endpoint": server.endpoint, "clock": clock,
                       "protocol": PROTOCOL, "pid": os.getpid()}), flush=True)
     try:
@@ -388,6 +407,8 @@ def run(args: Any) -> int:
         pass
     finally:
         server.close()
+        if latency_fd is not None:
+            os.close(latency_fd)
     c = server.counters
     print(f"emulator: stopped by {stop[0] if stop else 'request'} at t = {card.time:.3f} s: "
           f"{c['requests']} requests, {c['errors']} errors, {c['dropped']} dropped, "

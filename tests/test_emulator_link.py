@@ -265,6 +265,20 @@ def test_the_child_resolves_the_config_s_relative_paths_as_the_parent_did(tmp_pa
     assert result.ticks == 100 and data[-1, 1] == pytest.approx(0.495)
 
 
+def _holds_cpu_dma_latency(pid: int) -> bool:
+    fds = Path(f"/proc/{pid}/fd")
+    return any(os.readlink(fd) == "/dev/cpu_dma_latency" for fd in fds.iterdir())
+
+
+@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK),
+                    reason="needs a writable /dev/cpu_dma_latency")
+def test_the_emulator_holds_cpu_dma_latency_while_it_serves_unless_told_not_to():
+    for hold in (True, False):
+        raw = load_config(STEP, [f"emulator.hold_cpu_dma_latency={str(hold).lower()}"]).raw
+        with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:
+            assert _holds_cpu_dma_latency(child.ready["pid"]) is hold
+
+
 def test_a_child_that_cannot_start_is_a_driver_error_with_its_reason():
     raw = load_config(STEP).raw
     raw["emulator"] = {"card": {"da_range": 3.0}}
