@@ -44,8 +44,11 @@ def percentiles(samples_ns: list[int]) -> dict[str, float]:
             "max_us": s[-1] / 1e3, "n": n}
 
 
+EXTRA: list[str] = []  # --set overrides for every run (e.g. --no-latency-hold)
+
+
 def round_trips(transport: str, ticks: int) -> dict[str, dict[str, float]]:
-    config = load_config(STEP, ['driver.kind="daq"'])
+    config = load_config(STEP, ['driver.kind="daq"', *EXTRA])
     child = EmulatorProcess(config.raw)
     endpoint = child.ipc_endpoint() if transport == "ipc" else "tcp://127.0.0.1:*"
     child.args = ["--endpoint", endpoint]
@@ -53,7 +56,7 @@ def round_trips(transport: str, ticks: int) -> dict[str, dict[str, float]]:
     try:
         driver = make_driver(load_config(STEP, [
             'driver.kind="daq"', f'driver.daq.endpoint="{child.ready["endpoint"]}"',
-            "driver.daq.timeout=2.0"]))
+            "driver.daq.timeout=2.0", *EXTRA]))
         driver.open()
         driver.read()
         tick, link = [], []
@@ -92,7 +95,7 @@ class TickTimes:
 
 
 def experiment(kind: str, overrides: list[str] = ()) -> dict[str, float]:
-    config = load_config(STEP, [f'driver.kind="{kind}"', *overrides])
+    config = load_config(STEP, [f'driver.kind="{kind}"', *overrides, *EXTRA])
     times = TickTimes()
     loop = Loop(config, make_driver(config), make_clock("lockstep", config.run.period),
                 sinks=[times])
@@ -112,7 +115,7 @@ def experiment(kind: str, overrides: list[str] = ()) -> dict[str, float]:
 
 def realtime(seconds: float) -> dict[str, object]:
     config = load_config(STEP, ['driver.kind="daq"', 'run.clock="realtime"',
-                                f"run.duration={seconds}"])
+                                f"run.duration={seconds}", *EXTRA])
     driver = make_driver(config)
     reads, writes = [], []
     read, write = driver.read, driver.write
@@ -143,7 +146,11 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs of the 20 s experiment")
     parser.add_argument("--realtime", type=float, default=5.0, help="s of realtime run (0: no)")
     parser.add_argument("--json", help="write the figures here too")
+    parser.add_argument("--no-latency-hold", action="store_true",
+                        help="emulator.hold_cpu_dma_latency = false (for the comparison)")
     args = parser.parse_args()
+    if args.no_latency_hold:
+        EXTRA.append("emulator.hold_cpu_dma_latency=false")
     figures: dict[str, object] = {"loadavg_before": os.getloadavg()[0]}
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (other work on the "
           "machine shows in the p99 and the ratios)")

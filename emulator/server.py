@@ -373,7 +373,8 @@ def run(args: Any) -> int:
     settings = parse_settings(config)
     endpoint = settings.endpoint
     if args.endpoint:
-        endpoint = check_endpoint(Section({}, "--endpoint", ""), "--endpoint", args.endpoint)
+        endpoint = check_endpoint(Section({}, "command line", ""), "--endpoint",
+                                  args.endpoint)
     clock = args.clock or config.run.clock
     card = make_card(config, settings)
     try:
