@@ -21,8 +21,9 @@ went silent); writing the enable bit again re-enables it.
 
 The sensors are :class:`emulator.sensors.SensorChain` (potentiometer with noise, the 10 Hz RC
 filter at the physics rate, tacho with ripple and noise), wired to A/D channels by
-``pot_channels`` / ``tacho_channels``. :class:`OutputStage` is the D/A + amplifier seen from the
-host side, for the in-process driver to model the very same stage.
+``pot_channels`` / ``tacho_channels``. :class:`OutputStage` is one joint's D/A + amplifier (the
+host's code for a voltage, the motor's voltage for a code), used by the card and by the
+in-process driver alike.
 
 Faults (for tests and drills): freeze an A/D channel at its present voltage, add white noise to
 it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the motor sees 0 V).

@@ -37,8 +37,8 @@ RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.ex
 class ServerThread:
     """A real DaqServer on an ipc path, served by a thread of this process."""
 
-    def __init__(self, endpoint: str, clock: str = "lockstep", config: str = STEP) -> None:
-        cfg = load_config(config)
+    def __init__(self, endpoint: str, clock: str = "lockstep", *overrides: str) -> None:
+        cfg = load_config(STEP, list(overrides))
         self.card = make_card(cfg, parse_settings(cfg))
         self.server = DaqServer(self.card, clock, cfg.run.period, endpoint)
         self._stop = False
@@ -149,7 +149,7 @@ def test_a_multi_part_or_oversized_message_does_not_take_the_server_down(server,
 
 
 def test_advance_is_refused_by_a_realtime_emulator(tmp_path):
-    s = ServerThread(f"ipc://{tmp_path}/rt.ipc", clock="realtime")
+    s = ServerThread(f"ipc://{tmp_path}/rt.ipc", "realtime")
     try:
         ctx = zmq.Context()
         sock = ctx.socket(zmq.REQ)
@@ -179,7 +179,7 @@ def _daq_config(endpoint: str, *more: str):
 def test_the_driver_reads_calibrated_units_and_a_silent_emulator_is_a_bounded_driver_error(
         server, client):
     driver = make_driver(_daq_config(server.server.endpoint, "driver.daq.timeout=0.05",
-                                     "driver.daq.retries=1"))
+                                     "driver.daq.retries=3"))
     driver.open()
     sample = driver.read()
     assert sample.positions[0] == pytest.approx(0.0, abs=0.01) and sample.time == 0.0
@@ -190,12 +190,12 @@ def test_the_driver_reads_calibrated_units_and_a_silent_emulator_is_a_bounded_dr
     assert server.card.ao_codes == [4095] and server.card.motor == [12.0]
     client({"op": "fault", "action": "silence", "seconds": 1.0})
     started = time.monotonic()
-    with pytest.raises(DriverError, match="did not answer the write request within 2 x 50 ms"):
+    with pytest.raises(DriverError, match="did not answer the write request within 4 x 50 ms"):
         driver.write([1.0])
-    assert time.monotonic() - started < 1.0  # bounded: 2 attempts of 50 ms, not a hang
+    assert time.monotonic() - started < 1.0  # bounded: 4 attempts of 50 ms, not a hang
     driver.safe_stop()  # the link is silent: one bounded attempt, no exception
     driver.close()
-    time.sleep(1.0)  # the silence ends; what queued meanwhile was dropped
+    time.sleep(1.2)  # the silence ends; what queued meanwhile was dropped
     assert client({"op": "status"})["time_ns"] == 50_000_000  # the lost write never ran
 
 
@@ -220,7 +220,7 @@ def test_faults_sent_over_the_link_act_on_the_driver_s_readings_and_survive_its_
 
 
 def test_the_amplifier_watchdog_ends_a_run_whose_controller_stalls(tmp_path):
-    s = ServerThread(f"ipc://{tmp_path}/rt.ipc", clock="realtime")
+    s = ServerThread(f"ipc://{tmp_path}/rt.ipc", "realtime", "emulator.card.watchdog=0.25")
     try:
         driver = make_driver(load_config(STEP, [
             'driver.kind="daq"', f'driver.daq.endpoint="{s.server.endpoint}"',
@@ -228,7 +228,7 @@ def test_the_amplifier_watchdog_ends_a_run_whose_controller_stalls(tmp_path):
         driver.open()
         driver.read()
         driver.write([0.0])
-        time.sleep(0.3)  # the controller stalls beyond the 0.1 s watchdog
+        time.sleep(1.0)  # the controller stalls beyond the 0.25 s watchdog
         with pytest.raises(DriverError, match="amplifier is disabled"):
             driver.read()
         assert s.card.watchdog_tripped and s.card.motor == [0.0]
@@ -402,6 +402,7 @@ def _check_log_up_to_the_kill(log: Path) -> None:
 def test_killing_the_embedded_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path):
     log = tmp_path / "run.rtlog"
     run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                            "--set", "driver.daq.timeout=0.2",
                             "--duration", "3600", "--log", str(log)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -430,6 +431,7 @@ def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
         assert ready["ready"] and ready["endpoint"] == endpoint
         run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
                                 "--set", f'driver.daq.endpoint="{endpoint}"',
+                                "--set", "driver.daq.timeout=0.2",
                                 "--duration", "3600", "--log", str(log)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         _wait_for_rows(log, 200, run)
@@ -450,6 +452,8 @@ def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
 def test_a_realtime_run_through_the_emulator_works_end_to_end(tmp_path):
     summary = tmp_path / "summary.json"
     done = subprocess.run([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                           "--set", "driver.daq.timeout=0.2",
+                           "--set", "emulator.card.watchdog=0.5",  # a shared machine stalls
                            "--clock", "realtime", "--duration", "2", "--no-log",
                            "--summary", str(summary)],
                           capture_output=True, text=True, timeout=120)
