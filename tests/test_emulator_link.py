@@ -357,6 +357,19 @@ def test_the_experiments_through_the_emulator_process_match_the_in_process_log(p
     assert iae[STEP] < 0.5 * iae[WITHOUT_RAC]
 
 
+def test_the_2_link_arm_gets_two_d_a_channels_and_the_same_log(tmp_path):
+    """The default wiring for n joints (pot 2j, tacho 2j + 1, D/A j) on the coupled elbow arm."""
+    text = Path(STEP).read_text()
+    joint2 = text[text.index("[joints.joint1]"):].replace("joints.joint1", "joints.joint2")
+    (tmp_path / "two.toml").write_text(text + "\n" + joint2.replace("final = 1.0", "final = 0.5"))
+    two = ['plant.kind="arm"', "plant.arm.links=2", "run.duration=1.0"]
+    _, columns, expected = run_rows(str(tmp_path / "two.toml"), *two)
+    _, _, got = run_rows(str(tmp_path / "two.toml"), *two, 'driver.kind="daq"',
+                         "driver.daq.timeout=1.0")
+    np.testing.assert_array_equal(got, expected)
+    assert np.abs(_column(columns, got, "joint2.position")).max() > 0.1  # both joints moved
+
+
 def test_ideal_output_stage_off_still_close_to_the_card():
     """Without the modelled D/A the in-process run differs only by the D/A's quantisation."""
     _, columns, card = run_rows(CYCLOID)
