@@ -387,6 +387,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return subprocess.call([sys.executable, str(script), *args.args])
 
 
+def cmd_emulator(args: argparse.Namespace) -> int:
+    from emulator.server import run
+
+    return run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -488,6 +494,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("name", help="the script bench/NAME.py, e.g. jitter")
     bench.add_argument("args", nargs=argparse.REMAINDER, help="its options, e.g. --seconds 5")
     bench.set_defaults(func=cmd_bench)
+
+    from emulator.server import add_arguments
+
+    emu = sub.add_parser("emulator", help="run the hardware-in-the-loop emulator (the "
+                                          "PCL-818L-style card and the config's plant)")
+    add_arguments(emu)
+    emu.set_defaults(func=cmd_emulator)
     return parser
 
 
