@@ -185,11 +185,11 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         # The same without the recorder thread: what the log writer costs the tick in the GIL.
         results["rac_inprocess_no_log"] = run_rac(args.seconds, args.config, rac_overrides,
                                                   log=False)["timing"]
-        # LEAD: the emulator process backend (issue of the emulator helper). Once it exists,
-        # `--emulator-cmd "python -m emulator configs/step.toml"` with
-        # `--emulator-set driver.kind=daq` runs the same RAC tick against that process.
-        if args.emulator_cmd:
-            results["rac_emulator"] = run_rac_against_emulator(args, rac_overrides)
+        # The same RAC tick through the DAQ driver against the emulator process, which the
+        # run starts as its own child (realtime: the card integrates on its own clock).
+        if not args.no_emulator:
+            results["rac_emulator"] = run_rac(args.seconds, args.config,
+                                              rac_overrides + ["driver.kind=daq"])["timing"]
     finally:
         stop_group(load)
     ct, rt, so = results["cyclictest"], results["rtloop"], results["rtloop_sleep_only"]
@@ -223,20 +223,6 @@ def print_rac(label: str, timing: dict[str, Any], period_us: float) -> None:
           f"{timing['ticks']} ticks, {timing['overruns']} overruns, {timing['missed']} missed")
 
 
-def run_rac_against_emulator(args: argparse.Namespace, overrides: list[str]) -> dict[str, Any]:
-    """Start ``--emulator-cmd`` (our own child, its own process group), run the RAC with the
-    ``--emulator-set`` driver overrides against it, stop it."""
-    proc = subprocess.Popen(args.emulator_cmd.split(), cwd=ROOT, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        time.sleep(1.0)
-        if proc.poll() is not None:
-            raise SystemExit(f"jitter: the emulator exited at once: {proc.stderr.read()}")
-        return run_rac(args.seconds, args.config, overrides + args.emulator_set)["timing"]
-    finally:
-        stop_group(proc)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -253,10 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="config of the full-tick run (configs/step.toml)")
     parser.add_argument("--rac-set", action="append", default=[], metavar="KEY=VALUE",
                         help="override for the full-tick run (repeatable)")
-    parser.add_argument("--emulator-cmd", help="start this emulator process and also run the "
-                        "full tick against it (with --emulator-set)")
-    parser.add_argument("--emulator-set", action="append", default=[], metavar="KEY=VALUE",
-                        help="driver overrides for the emulator run, e.g. driver.kind=daq")
+    parser.add_argument("--no-emulator", action="store_true",
+                        help="skip the full tick against the emulator process (driver daq)")
     parser.add_argument("--json", metavar="FILE", help="write every figure here")
     args = parser.parse_args(argv)
     conditions = args.conditions.split(",")

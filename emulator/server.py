@@ -358,6 +358,25 @@ def add_arguments(parser: Any) -> None:
                              "(when CONFIG is a launcher's copy of it)")
 
 
+def _serve_can(args: Any) -> int:
+    """``rtloop emulator`` on a config whose driver is ``can``: the emulated VESC drive(s)
+    behind a socketcand server (:mod:`emulator.can_server`); ``--endpoint tcp://HOST:PORT``
+    chooses where it listens."""
+    from emulator import can_server
+
+    argv = [args.config, *(f"--set={s}" for s in args.set or [])]
+    if args.clock:
+        argv += ["--clock", args.clock]
+    if args.endpoint:
+        host, _, port = args.endpoint.removeprefix("tcp://").rpartition(":")
+        if not args.endpoint.startswith("tcp://") or not port.isdigit():
+            print(f"emulator: a CAN drive listens on tcp://HOST:PORT (got {args.endpoint})",
+                  file=sys.stderr)
+            return 2
+        argv += ["--host", host.strip("[]"), "--port", port]
+    return can_server.main(argv)
+
+
 def run(args: Any) -> int:
     """Load the config, bind, print one JSON line ``{"ready": true, "endpoint": ...}`` on
     stdout, serve until SIGINT/SIGTERM/SIGHUP (or the parent's end). Raises ConfigError."""
@@ -370,6 +389,8 @@ def run(args: Any) -> int:
     name = args.config_name or args.config
     config = parse_config(apply_overrides(read_toml(args.config), list(args.set or []), name),
                           name)
+    if config.driver_kind == "can":  # the config's hardware is a CAN drive, not the card
+        return _serve_can(args)
     settings = parse_settings(config)
     endpoint = settings.endpoint
     if args.endpoint:

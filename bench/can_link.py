@@ -1,6 +1,6 @@
 """CAN link figures: the tick round trip and the frame rates over socketcand on loopback.
 
-    python bench/can.py [--ticks 4000] [--seconds 2]
+    python bench/can_link.py [--ticks 4000] [--seconds 2]
 
 1. Tick round trip, lockstep: ``driver.write`` (SET_DUTY out) then ``driver.read`` (fresh
    STATUS, STATUS_4, STATUS_5 in) of drivers/can.py against the emulated drive in its own
@@ -22,11 +22,8 @@ import threading
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-# Run as a script, this file's folder comes first on sys.path and this file, can.py, would
-# shadow python-can: put the repository there instead.
-sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != HERE]
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 import can  # noqa: E402
 
