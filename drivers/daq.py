@@ -130,6 +130,8 @@ class DaqDriver(Driver):
         self.context: zmq.Context | None = None
         self.socket: zmq.Socket | None = None
         self.hello: dict[str, Any] = {}
+        self._enabled = False  # the amplifier: enabled by the first write
+        self._boot: int | None = None  # the emulator process's id, from its hello
         self._seq = 0
         self._pending: Sample | None = None
         self._timeout_ms = max(1, round(params.timeout * 1000))
@@ -211,12 +213,14 @@ class DaqDriver(Driver):
         self._connect()
         self.hello = self._exchange({"op": "hello"}, "hello")
         self._check_hello(self.hello)
+        self._boot = self.hello.get("boot")
         if self.params.reset:
             self._exchange({"op": "reset"}, "reset")
         self._seq = 0
         self._pending = None
-        if self.params.enable_bit >= 0:
-            self._io("enable", [[SUBDEV_DO, self.params.enable_bit, 1]])
+        # The amplifier is enabled by the first write, with the first D/A codes: not at open,
+        # where the real-time set-up that follows (mlockall, gc) could outlast its watchdog.
+        self._enabled = self.params.enable_bit < 0
 
     def _check_hello(self, hello: dict[str, Any]) -> None:
         where = f"the emulator at {self.endpoint}"
@@ -262,8 +266,11 @@ class DaqDriver(Driver):
         if not isinstance(codes, list) or len(codes) != len(self._reads) \
                 or not all(isinstance(c, int) for c in codes):
             raise DriverError(f"the emulator at {self.endpoint} sent a malformed io reply")
+        if reply.get("boot") != self._boot:
+            raise DriverError(f"the emulator at {self.endpoint} restarted during the run (a new "
+                              "process answers): its plant and card are not this run's")
         p = self.params
-        if p.ready_bit >= 0 and codes[-1] != 1:
+        if p.ready_bit >= 0 and self._enabled and codes[-1] != 1:
             raise DriverError("the amplifier is disabled (its watchdog tripped, or its enable "
                               "was lost): no torque on the joints")
         lo, hi, maxdata = self._pot_scale
@@ -290,10 +297,15 @@ class DaqDriver(Driver):
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)
         writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(voltages))]
+        if not self._enabled:  # the run's first write: the amplifier on, then the codes
+            writes.insert(0, [SUBDEV_DO, self.params.enable_bit, 1])
         if self.lockstep:
-            self._pending = self._sample(self._io("write", writes, advance=1, read=True))
+            reply = self._io("write", writes, advance=1, read=True)
+            self._enabled = True
+            self._pending = self._sample(reply)
         else:
             self._io("write", writes)
+            self._enabled = True
 
     def safe_stop(self) -> None:
         """The 0 V codes and the amplifier disabled, one bounded attempt; never raises."""

@@ -4,6 +4,8 @@ A REP socket that speaks to REQ clients in small msgpack maps with str keys, at 
 as comedi does: a subdevice (0 A/D, 1 D/A, 2 DI, 3 DO), a channel, a range code, raw codes.
 Never pickle. Requests (``op``) and replies (``ok``: true, or false with ``error``):
 
+- every ``hello`` and ``io`` reply carries ``boot``, a random id of the serving process: a
+  client that sees it change knows the emulator restarted under it.
 - ``hello`` -> ``protocol``, ``clock``, ``period_ns``, ``physics_step_ns``, ``time_ns`` and the
   card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts).
 - ``reset`` -> plant, sensors and card back to power-on (amplifier off), time 0; injected
@@ -149,6 +151,9 @@ class DaqServer:
         self._last_seq: Any = None
         self._last_reply = b""
         self._start_ns = time.monotonic_ns()
+        # Told in every hello and io reply: a driver that sees it change knows a new process
+        # answers at its endpoint (an emulator restarted mid-run) and stops.
+        self.boot = int.from_bytes(os.urandom(6), "big")
         self._ops: dict[str, Callable[[dict], dict]] = {
             "hello": self._hello, "reset": self._reset, "io": self._io,
             "fault": self._fault, "status": self._status}
@@ -251,7 +256,7 @@ class DaqServer:
     # ------------------------------------------------------------------ ops
 
     def _hello(self, msg: dict) -> dict:
-        return {"ok": True, "protocol": PROTOCOL, "clock": self.clock,
+        return {"ok": True, "protocol": PROTOCOL, "clock": self.clock, "boot": self.boot,
                 "period_ns": round(self.period * 1e9), "physics_step_ns": self.h_ns,
                 "time_ns": self.card.steps * self.h_ns, **self.card.info()}
 
@@ -279,7 +284,8 @@ class DaqServer:
         if advance:
             card.advance(advance)
         read = card.read
-        return {"ok": True, "seq": msg.get("seq"), "time_ns": card.steps * self.h_ns,
+        return {"ok": True, "seq": msg.get("seq"), "boot": self.boot,
+                "time_ns": card.steps * self.h_ns,
                 "read": [read(s, c, r) for s, c, r in reads]}
 
     def _fault(self, msg: dict) -> dict:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import os
 import platform
 import signal
 import sys
@@ -511,6 +512,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"rtloop: config error: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
+    except BrokenPipeError:  # `rtloop run ... | head`: the reader left; the run itself ended
+        devnull = os.open(os.devnull, os.O_WRONLY)  # so that the exit's flush stays quiet
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

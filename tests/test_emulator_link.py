@@ -4,6 +4,7 @@ real kill of the emulator during a run, and a realtime run end to end."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -459,6 +460,66 @@ def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
     assert time.monotonic() - killed < 10.0
     assert run.returncode == ExitCode.DRIVER, err
     assert f"the emulator at {endpoint} did not answer" in err
+    _check_log_up_to_the_kill(log)
+
+
+def test_a_hung_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path):
+    """SIGSTOP: the process is there, its socket too, and nothing answers."""
+    log = tmp_path / "run.rtlog"
+    run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                            "--set", "driver.daq.timeout=0.2",
+                            "--duration", "3600", "--log", str(log)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    child = None
+    try:
+        _wait_for_rows(log, 200, run)
+        (child,) = _children(run.pid)
+        os.kill(child, signal.SIGSTOP)
+        hung = time.monotonic()
+        out, err = run.communicate(timeout=30)
+    finally:
+        if child is not None:
+            with contextlib.suppress(ProcessLookupError):  # the run's stop may have killed it
+                os.kill(child, signal.SIGCONT)
+        if run.poll() is None:
+            run.kill()
+    assert time.monotonic() - hung < 10.0
+    assert run.returncode == ExitCode.DRIVER, err
+    assert "did not answer" in err and "dead, stopped or silent" in err
+    _check_log_up_to_the_kill(log)
+
+
+def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path):
+    """A new emulator process on the same endpoint answers the driver: its plant is not the
+    run's (time 0, at rest), so the run must stop, not drive on."""
+    endpoint = f"ipc://{tmp_path}/again.ipc"
+
+    def start_emulator():
+        p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert json.loads(p.stdout.readline())["ready"]
+        return p
+
+    first, second, run = start_emulator(), None, None
+    log = tmp_path / "run.rtlog"
+    try:
+        run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                                "--set", f'driver.daq.endpoint="{endpoint}"',
+                                "--set", "driver.daq.timeout=0.5", "--set", "driver.daq.retries=20",
+                                "--duration", "3600", "--log", str(log)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _wait_for_rows(log, 200, run)
+        first.kill()
+        first.wait()
+        second = start_emulator()
+        out, err = run.communicate(timeout=60)
+    finally:
+        for p in (run, first, second):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    assert run.returncode == ExitCode.DRIVER, err
+    assert "restarted during the run" in err
     _check_log_up_to_the_kill(log)
 
 
