@@ -88,24 +88,33 @@ def main() -> int:
     expected = round(seconds / result["period"])
     warm = [kib for t, kib in samples if t >= 10.0] or [kib for _, kib in samples]
     timing = result.get("timing", {})
+    missed = int(timing.get("missed", 0))
+    run = result["ticks"] - missed  # the skip policy leaves grid points out: not run, not logged
     t = data.column("t")
-    consecutive = bool(len(t) < 2 or abs((t[1:] - t[:-1]) - result["period"]).max() < 1e-9)
+    steps = (t[1:] - t[:-1]) / result["period"] if len(t) > 1 else t[:0]
+    # t goes up one period a tick, or more where the overrun policy skipped grid points
+    on_grid = bool(len(steps) == 0 or (abs(steps - steps.round()).max() < 1e-6
+                                        and steps.min() > 0.5))
+    skipped = int((steps.round() - 1).sum()) if len(steps) else 0
     print("\nsoak figures")
     print(f"  exit: {result['exit_reason']} (code {result['exit_code']})")
-    print(f"  ticks: {result['ticks']} of {expected} expected")
-    for key in ("overruns", "missed_ticks", "lateness_p50_us", "lateness_p99_us",
-                "lateness_p999_us", "lateness_max_us"):
-        if key in timing:
-            print(f"  {key}: {timing[key]}")
-    if not timing:
+    print(f"  grid ticks: {result['ticks']} of {expected}; run: {run}; skipped by the overrun "
+          f"policy: {missed}")
+    if timing:
+        late, tick = timing["lateness_us"], timing["tick_us"]
+        print(f"  overruns: {timing['overruns']}; lateness p50 {late['p50']:.1f} / p99 "
+              f"{late['p99']:.1f} / p99.9 {late['p999']:.1f} / max {late['max']:.1f} us; "
+              f"tick p99 {tick['p99']:.1f} us, max {tick['max']:.1f} us")
+    else:
         print("  (no timing statistics in the summary)")
     if warm:
         print(f"  RSS: {warm[0] / 1024:.1f} MiB after warm-up, {warm[-1] / 1024:.1f} MiB at the "
               f"end, growth {(warm[-1] - warm[0]) / 1024:+.2f} MiB (peak "
               f"{max(warm) / 1024:.1f} MiB)")
-    print(f"  log: {len(data.data)} rows for {result['ticks']} ticks, t consecutive: "
-          f"{consecutive}, closing record: {data.end is not None}, "
-          f"complete: {len(data.data) == result['ticks'] and consecutive}")
+    complete = len(data.data) == run and on_grid and skipped == missed
+    print(f"  log: {len(data.data)} rows for {run} ticks run, t on the grid: {on_grid}, gaps = "
+          f"skipped ticks: {skipped == missed}, closing record: {data.end is not None}, "
+          f"complete: {complete}")
     return 0
 
 

@@ -242,15 +242,14 @@ def format_table(results: list[CaseResult], band: float = 0.02) -> str:
 
 def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
     """One PNG: per joint, position against the reference, the error, the applied voltage."""
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from rtloop.plots import save_figure
 
     shown = [r for r in results if r.log is not None]
     joints = [j.name for j in shown[0].config.joints] if shown else []
-    fig, axes = plt.subplots(3, max(len(joints), 1), figsize=(7 * max(len(joints), 1), 9),
-                             sharex=True, squeeze=False)
+    fig = Figure(figsize=(7 * max(len(joints), 1), 9))
+    axes = fig.subplots(3, max(len(joints), 1), sharex=True, squeeze=False)
     for col, joint in enumerate(joints):
         top, mid, bottom = axes[0][col], axes[1][col], axes[2][col]
         first = shown[0].log
@@ -275,11 +274,7 @@ def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
         for ax in (top, mid, bottom):
             ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def results_json(results: list[CaseResult]) -> str:

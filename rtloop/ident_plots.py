@@ -1,4 +1,4 @@
-"""Figures of an identification experiment (matplotlib, Agg backend: files, no display).
+"""Figures of an identification experiment (matplotlib Figures, no pyplot: files, no display).
 
 - :func:`plot_parameter_history`: the RLS estimates of Theta over time, one panel per
   parameter, like the paper's Fig. 4.
@@ -16,11 +16,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402 - after choosing the backend
-import numpy as np  # noqa: E402
+from rtloop.plots import save_figure
 
 
 def plot_parameter_history(times: Sequence[float], history: np.ndarray, names: Sequence[str],
@@ -28,7 +27,8 @@ def plot_parameter_history(times: Sequence[float], history: np.ndarray, names: S
     """One panel per parameter of Theta against time (Fig. 4)."""
     history = np.asarray(history, dtype=float)
     n = history.shape[1]
-    fig, axes = plt.subplots(n, 1, sharex=True, figsize=(7.0, 1.6 * n + 1.0), squeeze=False)
+    fig = Figure(figsize=(7.0, 1.6 * n + 1.0))
+    axes = fig.subplots(n, 1, sharex=True, squeeze=False)
     for i, (ax, name) in enumerate(zip(axes[:, 0], names)):
         ax.plot(times, history[:, i], lw=1.2)
         ax.set_ylabel(name)
@@ -38,18 +38,15 @@ def plot_parameter_history(times: Sequence[float], history: np.ndarray, names: S
     axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_validation(times: Sequence[float], measured: Sequence[float],
                     simulated: Sequence[float], fit: float, path: str | Path,
                     title: str = "Validation: measured and simulated response") -> Path:
     """Measured angle and the model's simulation on the same input (Fig. 5)."""
-    fig, ax = plt.subplots(figsize=(7.0, 3.5))
+    fig = Figure(figsize=(7.0, 3.5))
+    ax = fig.subplots()
     ax.plot(times, measured, label="measured", lw=1.4)
     ax.plot(times, simulated, "--", label=f"identified model (fit {fit:.1f} %)", lw=1.2)
     ax.set_xlabel("time (s)")
@@ -58,11 +55,7 @@ def plot_validation(times: Sequence[float], measured: Sequence[float],
     ax.legend()
     ax.set_title(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 def plot_identification(result: Any, directory: str | Path) -> list[Path]:

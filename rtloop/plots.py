@@ -190,13 +190,13 @@ def plot_logs(paths: Sequence[str | Path], out: str | Path | None = None) -> lis
         prefix = f"{Path(path).stem}_" if several else ""
         for joint in joints_of(log):
             for name, fig in joint_figures(log, joint, Path(path).stem).items():
-                written.append(_save(fig, base / f"{prefix}{joint}_{name}.png"))
+                written.append(save_figure(fig, base / f"{prefix}{joint}_{name}.png"))
     if several:
         labels = _unique([label_of(log, p) for log, p in zip(logs, paths)],
                          [Path(p).stem for p in paths])
         shared = [j for j in joints_of(logs[0]) if all(j in joints_of(g) for g in logs[1:])]
         for joint in shared:
-            written.append(_save(compare_figure(logs, labels, joint),
+            written.append(save_figure(compare_figure(logs, labels, joint),
                                  base / f"compare_{joint}.png"))
     return written
 
@@ -205,6 +205,10 @@ def _unique(labels: list[str], fallbacks: list[str]) -> list[str]:
     return labels if len(set(labels)) == len(labels) else fallbacks
 
 
-def _save(fig: Figure, path: Path) -> Path:
-    fig.savefig(path, dpi=110)
+def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
+    """Write ``fig`` as PNG (its directory made if need be). A bare Figure, no pyplot: nothing
+    to close, no backend chosen for the whole process."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
     return path
