@@ -15,6 +15,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from rtloop.errors import ExitCode, FaultError
+
 
 @dataclass
 class Sample:
@@ -25,6 +27,16 @@ class Sample:
     positions: list[float]
     velocities: list[float]
     raw: tuple = ()
+
+
+def check_rails(codes: Sequence[int], maxdata: int, sensor: str) -> None:
+    """A/D codes at a rail (0 or maxdata) are out of range, not measurements: a disconnected
+    or broken wire, or a joint beyond what the sensor covers. Raises a SENSOR fault."""
+    for joint, code in enumerate(codes):
+        if code <= 0 or code >= maxdata:
+            raise FaultError(f"joint {joint + 1}: the {sensor} reads the A/D rail (code {code} "
+                             f"of 0..{maxdata}): disconnected, or beyond its range",
+                             ExitCode.SENSOR)
 
 
 class Driver:

@@ -36,7 +36,7 @@ from typing import Any
 import msgpack
 import zmq
 
-from drivers.base import Driver, Sample
+from drivers.base import Driver, Sample, check_rails
 from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
 from emulator.sensors import comedi_to_phys
 from emulator.server import PROTOCOL, unpack
@@ -274,9 +274,11 @@ class DaqDriver(Driver):
             raise DriverError("the amplifier is disabled (its watchdog tripped, or its enable "
                               "was lost): no torque on the joints")
         lo, hi, maxdata = self._pot_scale
+        check_rails(codes[:n], maxdata, "potentiometer")
         positions = [(comedi_to_phys(raw, lo, hi, maxdata) - p.pot_offset) / p.pot_gain
                      for raw in codes[:n]]
         lo, hi, maxdata = self._tacho_scale
+        check_rails(codes[n:2 * n], maxdata, "tacho")
         velocities = [comedi_to_phys(raw, lo, hi, maxdata) / p.tacho_gain
                       for raw in codes[n:2 * n]]
         return Sample(reply.get("time_ns", 0) * 1e-9, positions, velocities, tuple(codes))

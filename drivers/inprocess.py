@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from drivers.base import Driver, Sample
+from drivers.base import Driver, Sample, check_rails
 from emulator.daq_card import OutputParams, OutputStage, parse_output
 from emulator.plant import make_plant
 from emulator.sensors import SensorChain, SensorParams, parse_sensors
@@ -61,6 +61,11 @@ class InProcessDriver(Driver):
 
     def read(self) -> Sample:
         if self.params.sensors.enabled:
+            adc = self.sensors.adc
+            if adc.bits:
+                check_rails([adc.to_raw(v) for v in self.sensors.pot_filtered], adc.maxdata,
+                            "potentiometer")
+                check_rails([adc.to_raw(v) for v in self.sensors.tacho], adc.maxdata, "tacho")
             positions, velocities = self.sensors.measure()
         else:
             positions, velocities = list(self.plant.positions), list(self.plant.velocities)

@@ -247,3 +247,13 @@ def test_a_noisy_position_stops_safely_and_the_check_can_be_turned_off():
     loop, hardware, result = run_scripted(samples, "joints.joint1.limits.plausibility=0",
                                           duration="0.5")
     assert result.exit_code == ExitCode.OK
+
+
+@pytest.mark.parametrize("driver", ["inprocess", "daq"])
+def test_a_sensor_at_the_a_d_rail_is_out_of_range_and_stops_safely(run_config, driver):
+    # 7 rad on a 1.5 V/rad potentiometer is 10.5 V: beyond the +-10 V range, the A/D's rail,
+    # which is also what a broken wire pulled to the rail reads.
+    run = run_config("step.toml", f'driver.kind="{driver}"', "plant.identified.initial_position=7")
+    assert run.code == ExitCode.SENSOR
+    assert "reads the A/D rail" in run.summary["message"]
+    assert run.summary["ticks"] == 0 and run.log.data.shape[0] == 0
