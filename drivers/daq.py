@@ -42,6 +42,7 @@ from emulator.sensors import comedi_to_phys
 from emulator.server import PROTOCOL, unpack
 from rtloop.config import Section
 from rtloop.errors import ConfigError, DriverError
+from rtloop.security import CurveClient, parse_curve_client, secure_client
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class DaqParams:
     amplifier_offset: float = 5.0
     enable_bit: int = 0
     ready_bit: int = 0
+    curve: CurveClient | None = None  # for an emulator with [emulator.curve]
 
 
 def parse(s: Section) -> DaqParams:
@@ -98,6 +100,7 @@ def parse(s: Section) -> DaqParams:
         amplifier_offset=s.number("amplifier_offset", d.amplifier_offset),
         enable_bit=s.integer("enable_bit", d.enable_bit, ge=-1, le=63),
         ready_bit=s.integer("ready_bit", d.ready_bit, ge=-1, le=63),
+        curve=parse_curve_client(s.section("curve")),
     )
     s.finish()
     return params
@@ -151,6 +154,8 @@ class DaqDriver(Driver):
         if self.socket is not None:
             self.socket.close(0)
         sock = self.context.socket(zmq.REQ)
+        if self.params.curve is not None:
+            secure_client(sock, self.params.curve)
         for option, value in ((zmq.LINGER, 0), (zmq.RCVTIMEO, self._timeout_ms),
                               (zmq.SNDTIMEO, self._timeout_ms),
                               (zmq.MAXMSGSIZE, 64 * 1024)):

@@ -54,6 +54,13 @@ from emulator.daq_card import (
 from emulator.plant import make_plant
 from emulator.sensors import SensorParams
 from rtloop.config import Config, Section
+from rtloop.security import (
+    CurveServer,
+    curve_server_socket,
+    is_loopback,
+    parse_curve_server,
+    start_authenticator,
+)
 
 PROTOCOL = 1
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
@@ -88,6 +95,7 @@ class EmulatorSettings:
     card: CardParams
     sensors: SensorParams
     hold_cpu_dma_latency: bool = True
+    curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
 
 
 def parse_settings(config: Config) -> EmulatorSettings:
@@ -100,6 +108,7 @@ def parse_settings(config: Config) -> EmulatorSettings:
         card=parse_card(s.section("card"), config.plant.dof),
         sensors=parse_card_sensors(s.section("sensors")),
         hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
+        curve=parse_curve_server(s.section("curve")),
     )
     s.ignore(*(k for k, v in data.items() if isinstance(v, dict)))
     s.finish()
@@ -136,13 +145,15 @@ class DaqServer:
     """Serves one :class:`DaqCard` on ``endpoint`` with the ``lockstep`` or ``realtime`` clock."""
 
     def __init__(self, card: DaqCard, clock: str, period: float, endpoint: str,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, curve: CurveServer | None = None) -> None:
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"unknown clock {clock!r}")
         self.card, self.clock, self.period = card, clock, period
         self.h_ns = round(card.h * 1e9)
         self._own_context = context is None
         self.context = context or zmq.Context()
+        self.curve = curve
+        self._auth = start_authenticator(self.context, curve) if curve else None
         self.socket = self._bind(endpoint)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.counters = {"requests": 0, "errors": 0, "dropped": 0, "retried": 0, "stalls": 0}
@@ -165,6 +176,8 @@ class DaqServer:
         sock.setsockopt(zmq.RCVHWM, 1000)
         sock.setsockopt(zmq.SNDHWM, 1000)
         sock.setsockopt(zmq.RCVTIMEO, 100)  # ms: wake up to check for a stop
+        if self.curve is not None:
+            curve_server_socket(sock, self.curve)
         sock.bind(endpoint)
         return sock
 
@@ -310,6 +323,8 @@ class DaqServer:
 
     def close(self) -> None:
         self.socket.close(0)
+        if self._auth is not None:
+            self._auth.stop()
         if self._own_context:
             self.context.term()
         if self.endpoint.startswith("ipc://"):
@@ -319,13 +334,11 @@ class DaqServer:
                 pass
 
 
-def warn_if_not_loopback(endpoint: str) -> None:
-    """Say so on stderr when the card listens beyond this machine (no authentication)."""
-    if endpoint.startswith("tcp://"):
-        host = endpoint[len("tcp://"):].rsplit(":", 1)[0]
-        if host not in ("127.0.0.1", "localhost", "[::1]", "::1"):
-            print(f"emulator: warning: listening on {endpoint}, beyond loopback, with no "
-                  "authentication", file=sys.stderr)
+def warn_if_not_loopback(endpoint: str, curve: bool = False) -> None:
+    """Say so on stderr when the card listens beyond this machine without CURVE."""
+    if not curve and not is_loopback(endpoint):
+        print(f"emulator: warning: listening on {endpoint}, beyond loopback, with no "
+              "authentication (set [emulator.curve])", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------- the process
@@ -405,11 +418,11 @@ def run(args: Any) -> int:
     clock = args.clock or config.run.clock
     card = make_card(config, settings)
     try:
-        server = DaqServer(card, clock, config.run.period, endpoint)
+        server = DaqServer(card, clock, config.run.period, endpoint, curve=settings.curve)
     except zmq.ZMQError as exc:
         print(f"emulator: cannot listen on {endpoint}: {exc}", file=sys.stderr)
         return int(ExitCode.DRIVER)
-    warn_if_not_loopback(server.endpoint)
+    warn_if_not_loopback(server.endpoint, settings.curve is not None)
     stop: list[str] = []
 
     def on_signal(signum: int, _frame: Any) -> None:

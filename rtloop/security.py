@@ -75,6 +75,16 @@ def _existing(s: Section, name: str, base: Path, directory: bool = False) -> str
     return str(path)
 
 
+def parse_curve_client(s: Section) -> CurveClient | None:
+    """``curve = { secret_key = "...", server_key = "..." }`` or absent (None)."""
+    if not s.data:
+        return None
+    base = Path(s.file).parent
+    client = CurveClient(_existing(s, "secret_key", base), _existing(s, "server_key", base))
+    s.finish()
+    return client
+
+
 def generate_keys(directory: str | Path, name: str) -> tuple[Path, Path]:
     """Write ``NAME.key`` and ``NAME.key_secret`` into ``directory``; returns both paths."""
     directory = Path(directory)
@@ -88,19 +98,35 @@ def secure_server(socket: zmq.Socket, curve: CurveServer,
                   context: zmq.Context) -> ThreadAuthenticator:
     """Make ``socket`` (before bind) a CURVE server that admits only the allowed clients.
 
-    Returns the running authenticator; stop it when the socket closes.
+    Returns the running authenticator (one per context); stop it when the socket closes.
     """
+    auth = start_authenticator(context, curve)
+    try:
+        curve_server_socket(socket, curve)
+    except ValueError:
+        auth.stop()
+        raise
+    return auth
+
+
+def start_authenticator(context: zmq.Context, curve: CurveServer) -> ThreadAuthenticator:
+    """The ZAP authenticator of ``context``: CURVE clients whose public key is in the
+    allow-list directory get in, no one else."""
     auth = ThreadAuthenticator(context)
     auth.start()
     auth.configure_curve(domain="*", location=curve.allowed_clients)
+    return auth
+
+
+def curve_server_socket(socket: zmq.Socket, curve: CurveServer) -> None:
+    """The CURVE server options of ``socket`` (before bind), for a context whose
+    authenticator already runs (a socket bound again)."""
     public, secret = zmq.auth.load_certificate(curve.secret_key)
     if secret is None:
-        auth.stop()
         raise ValueError(f"{curve.secret_key} holds no secret key")
     socket.curve_secretkey = secret
     socket.curve_publickey = public
     socket.curve_server = True
-    return auth
 
 
 def secure_client(socket: zmq.Socket, curve: CurveClient) -> None:

@@ -553,3 +553,71 @@ def test_config_errors_of_the_emulator_exit_2_naming_file_and_key(tmp_path):
     module = subprocess.run([sys.executable, "-m", "emulator", STEP, "--endpoint", "udp://x"],
                             capture_output=True, text=True, timeout=60)
     assert module.returncode == ExitCode.CONFIG and "--endpoint" in module.stderr
+
+
+def test_curve_on_the_emulator_link_admits_only_the_allowed_driver_keys(tmp_path):
+    """For an emulator on another host: encrypted, and only allowed drivers get an answer."""
+    from rtloop.security import CurveServer, generate_keys
+
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    card_public, card_secret = generate_keys(keys, "card")
+    pc_public, pc_secret = generate_keys(keys, "lab-pc")
+    _, stranger_secret = generate_keys(keys, "stranger")
+    allowed.mkdir()
+    (allowed / "lab-pc.key").write_bytes(pc_public.read_bytes())
+    cfg = load_config(STEP)
+    card = make_card(cfg, parse_settings(cfg))
+    server = DaqServer(card, "lockstep", cfg.run.period, "tcp://127.0.0.1:0",
+                       curve=CurveServer(str(card_secret), str(allowed)))
+    stop = []
+    thread = threading.Thread(target=server.serve, args=(lambda: bool(stop),))
+    thread.start()
+    try:
+        curve = f'{{secret_key="{pc_secret}", server_key="{card_public}"}}'
+        driver = make_driver(_daq_config(server.endpoint, f"driver.daq.curve={curve}"))
+        driver.open()
+        driver.write([3.0])
+        assert driver.read().time == pytest.approx(0.005)
+        driver.safe_stop()
+        driver.close()
+        for extra in ([f'driver.daq.curve={{secret_key="{stranger_secret}", '
+                       f'server_key="{card_public}"}}'], []):
+            stranger = make_driver(_daq_config(server.endpoint, "driver.daq.timeout=0.1",
+                                               "driver.daq.retries=1", *extra))
+            with pytest.raises(DriverError, match="did not answer the hello"):
+                stranger.open()
+            stranger.close()
+        assert server.counters["requests"] >= 1
+    finally:
+        stop.append(True)
+        thread.join()
+        server.close()
+
+
+def test_the_emulator_link_survives_fuzzed_requests(server):
+    """Hypothesis: random bytes and random msgpack at the card's server: always an ok/error
+    map back, and the card still answers a real request afterwards."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    leaves = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1),
+                       st.floats(allow_nan=True), st.text(max_size=12), st.binary(max_size=12))
+    values = st.recursive(leaves, lambda c: st.one_of(
+        st.lists(c, max_size=4), st.dictionaries(st.text(max_size=8), c, max_size=4)),
+        max_leaves=10)
+    requests = st.one_of(
+        st.binary(max_size=200), values.map(msgpack.packb),
+        st.fixed_dictionaries({"op": st.sampled_from(["hello", "io", "fault", "status", "reset",
+                                                      "x"]),
+                               "write": values, "read": values, "advance": values,
+                               "action": values, "seq": values}).map(msgpack.packb))
+
+    @settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(requests)
+    def fuzz(body):
+        reply = msgpack.unpackb(server.server.reply(body))
+        assert isinstance(reply, dict) and reply.get("ok") in (True, False)
+
+    fuzz()
+    server.server.reply(msgpack.packb({"op": "fault", "action": "clear"}))
+    assert msgpack.unpackb(server.server.reply(msgpack.packb({"op": "hello"})))["ok"] is True
