@@ -360,6 +360,68 @@ def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
         server.wait()
 
 
+def _drive_process(port: str = "0") -> tuple[subprocess.Popen, str]:
+    server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(STEP),
+                               "--port", port], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    line = server.stdout.readline()
+    assert line.startswith(can_server.READY), line
+    return server, line.split()[2].rsplit(":", 1)[1]
+
+
+def _run_against(port: str, log: Path) -> subprocess.Popen:
+    run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
+                             "--duration", "600", "--log", str(log),
+                             "--set", "driver.can.spawn_emulator=false",
+                             "--set", f"driver.can.port={port}",
+                             "--set", "driver.can.lockstep_timeout_ms=500.0"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60.0
+    while logged_ticks(log) <= 200:  # it runs: ticks logged
+        assert run_.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    return run_
+
+
+def test_a_hung_drive_process_ends_the_run_in_a_safe_stop(tmp_path):
+    """SIGSTOP: the TCP connection stays up, no frame comes."""
+    server, port = _drive_process()
+    try:
+        log = tmp_path / "hung.rtlog"
+        run_ = _run_against(port, log)
+        server.send_signal(signal.SIGSTOP)
+        hung = time.monotonic()
+        out, err = run_.communicate(timeout=30)
+        assert time.monotonic() - hung < 10.0
+        assert run_.returncode == ExitCode.DRIVER, err
+        assert "silent" in err
+        assert 200 < len(read_log(log).data) < 120000
+    finally:
+        server.send_signal(signal.SIGCONT)
+        server.kill()
+        server.wait()
+
+
+def test_a_drive_restarted_under_the_run_ends_it_in_a_safe_stop(tmp_path):
+    """A new drive process on the same port: the run's link to the old one is gone, and the
+    new drive's plant is not the run's; the run must stop, not carry on."""
+    server, port = _drive_process()
+    again = None
+    try:
+        log = tmp_path / "restarted.rtlog"
+        run_ = _run_against(port, log)
+        server.kill()
+        server.wait()
+        again, _ = _drive_process(port)
+        out, err = run_.communicate(timeout=30)
+        assert run_.returncode == ExitCode.DRIVER, err
+        assert 200 < len(read_log(log).data) < 120000
+    finally:
+        for p in (server, again):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+
+
 # ---------------------------------------------------------------------------- socketcand
 
 
