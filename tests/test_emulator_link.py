@@ -621,3 +621,80 @@ def test_the_emulator_link_survives_fuzzed_requests(server):
     fuzz()
     server.server.reply(msgpack.packb({"op": "fault", "action": "clear"}))
     assert msgpack.unpackb(server.server.reply(msgpack.packb({"op": "hello"})))["ok"] is True
+
+
+class FaultAt:
+    """A sink that injects a card fault over the link when the run reaches ``tick``."""
+
+    def __init__(self, request, tick: int, fault: dict) -> None:
+        self.request, self.tick, self.fault, self.k = request, tick, fault, 0
+
+    def record(self, row) -> None:
+        self.k += 1
+        if self.k == self.tick:
+            assert self.request({"op": "fault", **self.fault})["ok"]
+
+
+@pytest.mark.parametrize("fault, words", [
+    ({"action": "freeze", "subdevice": 0, "channel": 0}, "unlike the velocity"),
+    ({"action": "noise", "subdevice": 0, "channel": 0, "std": 0.3}, "unlike the velocity"),
+    ({"action": "disconnect", "subdevice": 0, "channel": 0, "volts": 10.0}, "A/D rail"),
+    ({"action": "disconnect", "subdevice": 0, "channel": 1, "volts": -10.0}, "A/D rail"),
+])
+def test_a_sensor_fault_injected_mid_run_ends_in_a_safe_stop(server, client, tmp_path, fault,
+                                                            words):
+    """The card's fault injection while the joint moves: frozen or noisy potentiometer (the
+    plausibility check), a wire pulled to a rail (out of range). Zero volts at the card, the
+    amplifier off, exit 4, every tick before the fault in the log."""
+    from rtloop.clock import LockstepClock
+    from rtloop.loop import Loop
+    from rtloop.runlog import Recorder
+
+    config = _daq_config(server.server.endpoint)
+    driver = make_driver(config)
+    loop = Loop(config, driver, LockstepClock(config.run.period))
+    loop.recorder = Recorder(tmp_path / "fault.rtlog", {"format": "rtloop-log",
+                                                        "columns": loop.columns})
+    loop.recorder.open()
+    loop.sinks.append(FaultAt(client, 100, fault))  # t = 0.5 s: the saturated first move
+    result = loop.run()
+    assert result.exit_code == ExitCode.SENSOR and words in result.message, result.message
+    assert 100 <= result.ticks < 100 + 40  # caught within the check's window
+    assert server.card.motor == [0.0] and not server.card.enabled  # the safe stop, at the card
+    data = read_log(tmp_path / "fault.rtlog")
+    assert len(data.data) == result.ticks and data.end["exit_code"] == ExitCode.SENSOR
+    np.testing.assert_allclose(data.column("t"), np.arange(result.ticks) * 0.005)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_to_the_run_leaves_the_card_at_zero_volts_amplifier_off(tmp_path, signum):
+    endpoint = f"ipc://{tmp_path}/sig.ipc"
+    emulator = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log, run = tmp_path / "run.rtlog", None
+    try:
+        assert json.loads(emulator.stdout.readline())["ready"]
+        run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                                "--set", f'driver.daq.endpoint="{endpoint}"',
+                                "--duration", "3600", "--log", str(log)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        _wait_for_rows(log, 200, run)
+        run.send_signal(signum)
+        out, err = run.communicate(timeout=20)
+        assert run.returncode == ExitCode.INTERRUPTED, err
+        sock = zmq.Context.instance().socket(zmq.REQ)
+        sock.setsockopt(zmq.RCVTIMEO, 5000)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(endpoint)
+        sock.send(msgpack.packb({"op": "status"}))
+        status = msgpack.unpackb(sock.recv())
+        sock.close()
+        assert status["enabled"] is False  # the safe stop disabled the amplifier: 0 V out
+    finally:
+        for p in (run, emulator):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    data = read_log(log)
+    assert data.end["exit_code"] == 130 and len(data.data) == data.end["ticks"] >= 200
+    np.testing.assert_allclose(data.column("t"), np.arange(len(data.data)) * 0.005)
