@@ -33,6 +33,7 @@ import can
 
 from rtloop.config import Config, load_config, parse_config
 from rtloop.errors import ConfigError, DriverError, ExitCode
+from rtloop.security import is_loopback
 
 READY = "listening on"
 QUEUE_SIZE = 4096  # frames waiting at the drives, or for the TCP clients
@@ -129,6 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"emulator: config error: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
     port = args.port if args.port is not None else config.driver.port
+    if not is_loopback(f"tcp://{args.host}:{port}"):
+        print(f"emulator: warning: the socketcand server listens on {args.host}, beyond "
+              "loopback, with no authentication (socketcand has none: use an ssh tunnel)",
+              file=sys.stderr)
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())

@@ -557,3 +557,15 @@ def test_our_frame_lines_are_the_stock_clients(arbitration_id, data, extended):
     assert (back.arbitration_id, back.is_extended_id, bytes(back.data)) == (
         arbitration_id, extended, data)
     assert back.timestamp == pytest.approx(1234.5678)
+
+
+def test_a_drive_listening_beyond_loopback_says_so():
+    server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(STEP),
+                               "--host", "0.0.0.0", "--port", "0"], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout.readline().startswith(can_server.READY)
+    finally:
+        server.terminate()
+        _, err = server.communicate(timeout=10)
+    assert "beyond loopback, with no authentication" in err
