@@ -11,7 +11,6 @@ import datetime as _dt
 import json
 import os
 import platform
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -75,7 +74,7 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from drivers import make_driver
     from rtloop.clock import make_clock
-    from rtloop.loop import Loop
+    from rtloop.loop import Loop, stop_on_signals
     from rtloop.runlog import Recorder
     from rtloop.telemetry import TelemetryError
 
@@ -126,9 +125,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             return ExitCode.CONFIG
         print(f"control channel: {channel.endpoint}", flush=True)
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        loop.request_stop(signal.Signals(signum).name)
-
     progress = None
     if sys.stdout.isatty():
         from rtloop.progress import Progress
@@ -137,13 +133,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress = Progress(loop.columns, sys.stdout, config.run.duration, LoopTiming(loop))
         loop.sinks.append(progress)
         progress.start()
-    previous = {s: signal.signal(s, on_signal)
-                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
-        result = loop.run()
+        with stop_on_signals(loop):
+            result = loop.run()
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
         if channel is not None:
             channel.close()
         if progress is not None:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import signal
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -52,7 +51,7 @@ from rtloop.ident import (
     simulate_arx,
     write_model,
 )
-from rtloop.loop import Loop, RunResult
+from rtloop.loop import Loop, RunResult, stop_on_signals
 
 MAX_SET_POINTS = 10_000
 
@@ -339,16 +338,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
             return ExitCode.LOG
         loop.recorder = recorder
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        loop.request_stop(signal.Signals(signum).name)
-
-    previous = {s: signal.signal(s, on_signal)
-                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    try:
+    with stop_on_signals(loop):
         run = loop.run()
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
     print(f"{run.reason}: {run.message} ({run.ticks} ticks, {run.ticks * config.run.period:g} s)")
     if run.exit_code != ExitCode.OK:
         print(f"rtloop: the experiment did not complete: {run.message} "

@@ -10,8 +10,11 @@ fault, latched), with every way out of ``running`` writing zero volts through th
 from __future__ import annotations
 
 import collections
+import contextlib
 import enum
+import signal
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,6 +27,23 @@ from rtloop.safety import Plausibility, SafetyLatch
 # Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
                  "disturbance", "voltage_applied")
+
+
+@contextlib.contextmanager
+def stop_on_signals(loop: Loop) -> Iterator[None]:
+    """While inside, SIGINT, SIGTERM and SIGHUP ask ``loop`` to stop at its next tick boundary
+    (a safe stop, exit 130); the previous handlers come back on the way out."""
+
+    def on_signal(signum: int, _frame: object) -> None:
+        loop.request_stop(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, on_signal)
+                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def clamp(voltage: float, vmax: float) -> float:
