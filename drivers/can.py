@@ -48,8 +48,8 @@ import can
 from drivers import vesc
 from drivers.base import Driver, Sample
 from emulator.can_drive import DriveParams, parse_drive
-from rtloop.config import Section
 from rtloop.errors import ConfigError, DriverError
+from rtloop.settings import Section
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 

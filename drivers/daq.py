@@ -40,9 +40,9 @@ from drivers.base import Driver, Sample, check_rails
 from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
 from emulator.sensors import comedi_to_phys
 from emulator.server import PROTOCOL, unpack
-from rtloop.config import Section
 from rtloop.errors import ConfigError, DriverError
 from rtloop.security import CurveClient, parse_curve_client, secure_client
+from rtloop.settings import Section
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from drivers.base import Driver, Sample, check_rails
 from emulator.daq_card import OutputParams, OutputStage, parse_output
 from emulator.plant import make_plant
 from emulator.sensors import SensorChain, SensorParams, parse_sensors
-from rtloop.config import Section
+from rtloop.settings import Section
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import can
 
 from drivers import vesc
-from rtloop.config import Section
+from rtloop.settings import Section
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from emulator.sensors import (
     comedi_to_phys,
     parse_sensors,
 )
-from rtloop.config import Section
+from rtloop.settings import Section
 
 SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3
 AI_CHANNELS = 16

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from rtloop.config import Section
+from rtloop.settings import Section
 
 GRAVITY = 9.81
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtloop.config import Section
+from rtloop.settings import Section
 
 
 class GaussianNoise:

@@ -53,7 +53,7 @@ from emulator.daq_card import (
 )
 from emulator.plant import make_plant
 from emulator.sensors import SensorParams
-from rtloop.config import Config, Section
+from rtloop.config import Config
 from rtloop.security import (
     CurveServer,
     curve_server_socket,
@@ -61,6 +61,7 @@ from rtloop.security import (
     parse_curve_server,
     start_authenticator,
 )
+from rtloop.settings import Section
 
 PROTOCOL = 1
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
@@ -402,8 +403,9 @@ def run(args: Any) -> int:
     import json
     import signal
 
-    from rtloop.config import apply_overrides, parse_config, read_toml
+    from rtloop.config import parse_config
     from rtloop.errors import ExitCode
+    from rtloop.settings import apply_overrides, read_toml
 
     name = args.config_name or args.config
     config = parse_config(apply_overrides(read_toml(args.config), list(args.set or []), name),

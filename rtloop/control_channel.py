@@ -36,9 +36,10 @@ from typing import Any
 import msgpack
 import zmq
 
-from rtloop.config import Section, apply_overrides, parse_joint
+from rtloop.config import parse_joint
 from rtloop.errors import ConfigError
 from rtloop.security import CurveClient, CurveServer, is_loopback, secure_client, secure_server
+from rtloop.settings import Section, apply_overrides
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_MESSAGE = 64 * 1024

@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 from scipy import linalg, signal
 
-from rtloop.config import Section, read_toml
 from rtloop.errors import ConfigError
+from rtloop.settings import Section, read_toml
 
 # The paper's advice for P(0) = c I (Section 4).
 PAPER_C_RANGE = (100.0, 10000.0)

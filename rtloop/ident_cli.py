@@ -34,7 +34,7 @@ import numpy as np
 import rtloop
 from drivers import make_driver
 from rtloop.clock import make_clock
-from rtloop.config import Config, Section, apply_overrides, parse_config, read_toml
+from rtloop.config import Config, parse_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.ident import (
     ArxStructure,
@@ -52,6 +52,7 @@ from rtloop.ident import (
     write_model,
 )
 from rtloop.loop import Loop, RunResult, stop_on_signals
+from rtloop.settings import Section, apply_overrides, read_toml
 
 MAX_SET_POINTS = 10_000
 

@@ -20,7 +20,7 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from rtloop.config import Section
+from rtloop.settings import Section
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtloop.config import Section
+from rtloop.settings import Section
 
 
 class Signal:

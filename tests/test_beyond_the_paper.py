@@ -11,9 +11,9 @@ from runs import CONFIGS
 
 from rtloop import compare
 from rtloop.cli import main
-from rtloop.config import Section
 from rtloop.control.pid import PidController, parse_pd_gravity, parse_pid
 from rtloop.errors import ConfigError
+from rtloop.settings import Section
 
 STEP = str(CONFIGS / "step.toml")
 T = 0.005

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from drivers import vesc
 from emulator.can_drive import CanDriveEmulator, DriveParams
 from emulator.plant import ArmParams, IdentifiedParams, make_plant, parse_arm
-from rtloop.config import Section
+from rtloop.settings import Section
 
 H = 0.0005
 _channels = itertools.count()

@@ -11,9 +11,10 @@ import pytest
 from runs import CONFIGS
 
 from rtloop.cli import main
-from rtloop.config import apply_overrides, load_config, parse_config, parse_override
+from rtloop.config import load_config, parse_config
 from rtloop.control.rac import lyapunov_weights
 from rtloop.errors import ConfigError
+from rtloop.settings import apply_overrides, parse_override
 
 STEP = CONFIGS / "step.toml"
 

@@ -24,8 +24,8 @@ from emulator.daq_card import (
 )
 from emulator.plant import IdentifiedParams, IdentifiedPlant
 from emulator.sensors import Adc, SensorParams, comedi_from_phys, comedi_to_phys
-from rtloop.config import Section
 from rtloop.errors import ConfigError
+from rtloop.settings import Section
 
 H = 0.0005  # the configs' physics step
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from rtloop import ident
-from rtloop.config import Section
 from rtloop.errors import ConfigError
+from rtloop.settings import Section
 
 TS = 0.05
 # The paper's (61) at Ts = 50 ms and (62), as printed.

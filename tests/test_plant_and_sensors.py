@@ -16,7 +16,7 @@ from emulator.plant import (
     parse_arm,
 )
 from emulator.sensors import Adc, SensorChain, SensorParams
-from rtloop.config import Section
+from rtloop.settings import Section
 
 H = 0.0005
 

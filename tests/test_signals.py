@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from rtloop.config import Section
 from rtloop.errors import ConfigError
+from rtloop.settings import Section
 from rtloop.signals import parse_signal
 
 

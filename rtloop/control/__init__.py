@@ -17,8 +17,8 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-from rtloop.config import Section
 from rtloop.control import inner_loop, pd, pid, rac
+from rtloop.settings import Section
 
 
 class Controller(Protocol):

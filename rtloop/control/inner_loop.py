@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtloop.config import Section
 from rtloop.control.reference_model import InnerLoopGains, ReferenceModel
+from rtloop.settings import Section
 
 
 @dataclass(frozen=True)

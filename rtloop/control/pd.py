@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtloop.config import Section
+from rtloop.settings import Section
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rtloop.config import Section
 from rtloop.control.derivative import FilteredDerivative
+from rtloop.settings import Section
 
 ANTIWINDUP = ("back_calculation", "conditional", "none")
 

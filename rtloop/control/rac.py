@@ -37,9 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-from rtloop.config import Section
 from rtloop.control.derivative import FilteredDerivative
 from rtloop.control.reference_model import InnerLoopGains, ReferenceModel, discretise_zoh
+from rtloop.settings import Section
 
 
 def error_model_matrix(b: list[float], alpha: list[float], alpha0: list[float]) -> np.ndarray:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from rtloop.config import Section
+from rtloop.settings import Section
 
 
 @dataclass(frozen=True)
