@@ -1,44 +1,97 @@
-"""The run log: every tick of a run, append-only, written by a thread of its own.
+"""The run log: every tick of a run, append-only, each record framed and checksummed.
 
-Format: a stream of msgpack objects (no pickle, nothing but maps, arrays, str and numbers):
+Format (version 2). The file is a sequence of framed records::
 
-1. a header map: ``{"format": "rtloop-log", "version": 1, "columns": [...], "config": {...},
-   "config_file", "started", "versions": {...}, "period", "clock"}``;
+    SYNC (4 bytes: C1 52 54 C1) | length u32 | seq u32 | rows_before u32 | crc32 u32 | payload
+
+little-endian; ``payload`` is ``length`` bytes of msgpack (no pickle: maps, arrays, str and
+numbers); ``seq`` counts the records from 0; ``rows_before`` is how many tick rows the log holds
+before this record; ``crc32`` (zlib) covers ``length``, ``seq``, ``rows_before`` and the payload.
+0xC1 is the one byte msgpack never uses, so the marker is rare inside payloads, and a false one
+fails its checksum. The records are, in order:
+
+1. the header map, twice (a damaged bit in the one that names the columns costs nothing):
+   ``{"format": "rtloop-log", "version": 2, "columns": [...], "config": {...}, ...}``;
 2. one array per tick, the values in ``columns`` order (``t`` first);
 3. event maps ``{"event": "fault", "tick": k, "message": ...}`` where something happened;
-4. a closing map ``{"end": {...}}`` with the run's summary.
+4. a closing map ``{"end": {...}, "rows": N}``: the run's summary and the number of tick rows
+   written, so a log that lost rows at its end is told from a complete one.
 
-Because every object stands alone, a log cut short by a crash or ``kill -9`` reads back up to the
-last whole record (:func:`read_log` stops there and says so). The loop only puts rows on a queue
-(:meth:`Recorder.record` never blocks); the writer thread packs them and hands them to the OS in
-batches, so the log stays complete even when telemetry subscribers fall behind.
+The reader (:func:`read_log`) checks every record; after a damaged one (a bad marker, length or
+checksum) it finds the next good record by its marker, and it says what it could not read:
+:attr:`RunLog.damage` lists every damaged or missing stretch with the rows lost there and the
+ticks and times around it (the counters of the frames make the count exact). A log cut short (a
+crash, ``kill -9``) reads back up to its last whole record, and says so. Version 1 logs (bare
+msgpack objects, no frames) are still read.
+
+Writing: :class:`LogWriter` frames and writes records synchronously (one writer, no thread);
+:class:`Recorder` puts it behind a queue and a thread so the loop's ``record`` never blocks.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import mmap
 import os
 import queue
+import struct
 import threading
 import time
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import msgpack
 import numpy as np
 
 FORMAT = "rtloop-log"
-VERSION = 1
+VERSION = 2
 MAX_RECORD_BYTES = 64 * 1024 * 1024  # no header or row is larger; bounds the reader's buffer
+SYNC = b"\xc1RT\xc1"
+_FRAME = struct.Struct("<4sIIII")  # sync, length, seq, rows_before, crc32
+_COUNTERS = struct.Struct("<III")  # what the checksum covers besides the payload
 # The writer sleeps this long before each batch, so that it finds rows waiting and is not woken
 # by the loop's put: a put with no thread waiting is a plain append, where waking the writer
 # is a futex call and a cross-CPU wake-up (measured 30-50 us at p99 in the tick, on a VM).
 BATCH_SECONDS = 0.02
 
 _STOP = object()
+
+
+def frame(payload: bytes, seq: int, rows_before: int) -> bytes:
+    """One record of the format: marker, counters, checksum, payload."""
+    counters = _COUNTERS.pack(len(payload), seq, rows_before)
+    crc = zlib.crc32(payload, zlib.crc32(counters))
+    return SYNC + counters + struct.pack("<I", crc) + payload
+
+
+class LogWriter:
+    """Frames records onto an open binary file, synchronously (no thread, no queue).
+
+    ``rows`` and ``records`` count what was framed. The header goes out twice.
+    """
+
+    def __init__(self, file: BinaryIO, header: dict[str, Any]) -> None:
+        self.file = file
+        self.rows = 0
+        self.records = 0
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self.file.write(self.pack(header) + self.pack(header))
+
+    def pack(self, item: Sequence[float] | dict[str, Any]) -> bytes:
+        """The framed record of a row (a sequence) or a map; counts it."""
+        data = frame(self._packer.pack(item), self.records, self.rows)
+        self.records += 1
+        if not isinstance(item, dict):
+            self.rows += 1
+        return data
+
+    def end(self, summary: dict[str, Any]) -> bytes:
+        """The framed closing map: the summary and the number of rows written."""
+        return self.pack({"end": summary, "rows": self.rows})
 
 
 class Recorder:
@@ -52,14 +105,19 @@ class Recorder:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._file = None
+        self._writer: LogWriter | None = None
 
     def open(self) -> None:
         """Create the file and write the header synchronously: a run whose log cannot be
         written does not start (raises OSError)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "xb")  # noqa: SIM115 - closed by the writer thread
-        self._file.write(msgpack.packb(self.header, use_bin_type=True))
-        self._file.flush()
+        try:
+            self._writer = LogWriter(self._file, self.header)
+            self._file.flush()
+        except BaseException:
+            self._file.close()
+            raise
         self._thread = threading.Thread(target=self._write_loop, name="rtloop-recorder",
                                         daemon=True)
         self._thread.start()
@@ -75,13 +133,13 @@ class Recorder:
         """Queue the closing map, wait for the writer to drain, fsync and close."""
         if self._thread is None:
             return
-        self._queue.put({"end": end})
+        self._queue.put(_End(end))
         self._queue.put(_STOP)
         self._thread.join()
         self._thread = None
 
     def _write_loop(self) -> None:
-        f, packer = self._file, msgpack.Packer(use_bin_type=True)
+        f, writer = self._file, self._writer
         get = self._queue.get
         stop = False
         try:
@@ -98,9 +156,11 @@ class Recorder:
                     if item is _STOP:
                         stop = True
                         break
-                    chunks.append(packer.pack(item))
-                    if not isinstance(item, dict):
-                        self.rows_written += 1
+                    if isinstance(item, _End):
+                        chunks.append(writer.end(item.summary))
+                    else:
+                        chunks.append(writer.pack(item))
+                self.rows_written = writer.rows
                 if self.error is None:
                     f.write(b"".join(chunks))
                     f.flush()
@@ -117,10 +177,81 @@ class Recorder:
                 self.error = self.error or f"cannot close the run log {self.path}: {exc}"
 
 
+@dataclass(frozen=True)
+class _End:
+    summary: dict[str, Any]
+
+
+# ---------------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True)
+class Damage:
+    """A stretch of the log that could not be read, or that is missing.
+
+    ``kind``: ``"damaged"`` (bytes that are not good records: a flipped bit, garbage),
+    ``"cut"`` (the file ends inside a record, or without its closing map), ``"missing"`` (the
+    counters of the records on each side, or the closing map, say rows are not there).
+    ``offset``/``size``: where in the file (bytes). ``rows_lost``: tick rows lost there (None
+    where no later record tells). ``records_lost``: records of any kind (rows, events) lost.
+    ``after``/``before``: the (tick, t) of the last good row before and the first after, or None.
+    """
+
+    kind: str
+    offset: int
+    size: int
+    rows_lost: int | None
+    records_lost: int | None
+    after: tuple[int, float] | None
+    before: tuple[int, float] | None
+    note: str = ""
+
+    def describe(self) -> str:
+        where = _where(self.after, self.before)
+        first = self.after[0] + 1 if self.after else 0  # the ticks lost, where the rows
+        if self.before and self.rows_lost and self.before[0] - first == self.rows_lost:
+            last = self.before[0] - 1  # on each side leave no doubt
+            ticks = f"tick {first}" if first == last else f"ticks {first}..{last}"
+            where = f"({ticks}, {where})"
+        lost = ("an unknown number of rows" if self.rows_lost is None
+                else f"{self.rows_lost} row{'s' if self.rows_lost != 1 else ''}")
+        others = ""
+        if self.records_lost is not None and self.rows_lost is not None \
+                and self.records_lost > self.rows_lost:
+            n = self.records_lost - self.rows_lost
+            others = f" and {n} event{'s' if n != 1 else ''}"
+        span = f"bytes {self.offset}..{self.offset + self.size}" if self.size else \
+            f"at byte {self.offset}"
+        if self.note:
+            return f"{self.kind}: {span}, {self.note}"
+        if self.kind == "damaged":
+            return f"damaged: {span}, {lost}{others} lost {where}"
+        if self.kind == "cut" and not self.size:
+            return f"cut short: no closing record (the run did not end cleanly), {lost} lost " \
+                   f"{where}"
+        if self.kind == "cut":
+            return f"cut short: {span} are a partial record, {lost} lost {where}"
+        return f"missing: {lost}{others} {where}"
+
+
+def _where(after: tuple[int, float] | None, before: tuple[int, float] | None) -> str:
+    def tick(p: tuple[int, float]) -> str:
+        return f"tick {p[0]} (t = {p[1]:.6g} s)"
+
+    if after and before:
+        return f"between {tick(after)} and {tick(before)}"
+    if after:
+        return f"after {tick(after)}"
+    if before:
+        return f"before {tick(before)}"
+    return "(no tick row on either side)"
+
+
 @dataclass
 class RunLog:
     """A run log read back: header, tick rows as an array (one column per name), events, the
-    closing map (None if the run did not end cleanly) and whether the file was cut short."""
+    closing map (None if the run did not end cleanly), whether the file was cut short, and
+    every stretch that could not be read (:attr:`damage`; empty for an intact log)."""
 
     header: dict[str, Any]
     columns: list[str]
@@ -128,6 +259,7 @@ class RunLog:
     events: list[dict[str, Any]] = field(default_factory=list)
     end: dict[str, Any] | None = None
     truncated: bool = False
+    damage: list[Damage] = field(default_factory=list)
 
     def column(self, name: str) -> np.ndarray:
         try:
@@ -135,46 +267,170 @@ class RunLog:
         except ValueError:
             raise KeyError(f"the log has no column {name!r}") from None
 
+    @property
+    def intact(self) -> bool:
+        """Every record read back, the closing map there and its row count met."""
+        return not self.damage and not self.truncated
+
+    @property
+    def rows_lost(self) -> int:
+        """Rows known lost (a stretch of unknown size counts as none here: see damage)."""
+        return sum(d.rows_lost or 0 for d in self.damage)
+
+    def problems(self) -> list[str]:
+        """One line per damaged or missing stretch."""
+        return [d.describe() for d in self.damage]
+
 
 class LogError(Exception):
     """The file is not a readable rtloop run log."""
 
 
 def read_log(path: str | Path) -> RunLog:
-    """Read a run log, up to its last whole record."""
+    """Read a run log: every good record, with a report of the stretches it could not read."""
     path = Path(path)
-    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=MAX_RECORD_BYTES,
-                                strict_map_key=True)
-    rows: list[list[float]] = []
-    events: list[dict[str, Any]] = []
-    header: dict[str, Any] | None = None
-    end = None
-    truncated = False
     try:
         with open(path, "rb") as f:
-            while chunk := f.read(1 << 20):
-                unpacker.feed(chunk)
-                for obj in unpacker:
-                    if header is None:
-                        if not (isinstance(obj, dict) and obj.get("format") == FORMAT):
-                            raise LogError(f"{path}: not an rtloop run log")
-                        header = obj
-                    elif isinstance(obj, list):
-                        rows.append(obj)
-                    elif isinstance(obj, dict) and "end" in obj:
-                        end = obj["end"]
-                    elif isinstance(obj, dict):
-                        events.append(obj)
+            size = os.fstat(f.fileno()).st_size
+            if size == 0:
+                raise LogError(f"{path}: empty or not an rtloop run log")
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+                if buf.find(SYNC, 0, 1 << 20) < 0:  # no frame in the first MB: version 1
+                    return _read_v1(path, buf)
+                return _read_framed(path, buf)
     except OSError as exc:
         raise LogError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+
+
+def _unpack(payload: bytes) -> Any:
+    return msgpack.unpackb(payload, raw=False, strict_map_key=True)
+
+
+def _records(buf: mmap.mmap):
+    """(offset, seq, rows_before, object) of each good record, and (offset, size) of each
+    stretch between them that is not one (None as the object)."""
+    size = len(buf)
+    pos = 0
+    bad_from: int | None = None
+    header_size = _FRAME.size
+    while pos < size:
+        good = False
+        if pos + header_size <= size:
+            sync, length, seq, rows_before, crc = _FRAME.unpack_from(buf, pos)
+            end = pos + header_size + length
+            if sync == SYNC and length <= MAX_RECORD_BYTES and end <= size:
+                payload = buf[pos + header_size:end]
+                counters = buf[pos + 4:pos + 16]
+                if zlib.crc32(payload, zlib.crc32(counters)) == crc:
+                    try:
+                        obj = _unpack(payload)
+                        good = True
+                    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
+                            msgpack.StackError):
+                        pass  # a good checksum over a bad payload: a writer's bug, still damage
+        if good:
+            if bad_from is not None:
+                yield bad_from, None, None, (pos - bad_from)
+                bad_from = None
+            yield pos, seq, rows_before, obj
+            pos = end
+            continue
+        if bad_from is None:
+            bad_from = pos
+        found = buf.find(SYNC, pos + 1)
+        pos = size if found < 0 else found
+    if bad_from is not None:
+        yield bad_from, None, None, (size - bad_from)
+
+
+def _read_framed(path: Path, buf: mmap.mmap) -> RunLog:
+    header: dict[str, Any] | None = None
+    period = 0.0
+    rows: list[list[float]] = []
+    events: list[dict[str, Any]] = []
+    end: dict[str, Any] | None = None
+    end_rows: int | None = None
+    damage: list[Damage] = []
+    # The last good record: its seq, the rows counted up to and including it, the last row.
+    last_seq, last_rows = -1, 0
+    last_row: tuple[int, float] | None = None
+    pending: tuple[int, int] | None = None  # a damaged stretch waiting for the next good record
+    after_end = False
+
+    def tick_of(row: list) -> tuple[int, float] | None:
+        t = row[0] if row and isinstance(row[0], (int, float)) else None
+        if t is None or not math.isfinite(t):
+            return None
+        return (round(t / period) if period > 0 else -1, float(t))
+
+    for offset, seq, rows_before, obj in _records(buf):
+        if seq is None:  # a stretch that is not a good record
+            pending = (offset, obj)
+            continue
+        if isinstance(obj, dict) and obj.get("format") == FORMAT and seq <= 1:
+            if header is None:
+                header = obj
+                period = float(obj.get("period") or 0.0) if isinstance(
+                    obj.get("period"), (int, float)) else 0.0
+            if pending is not None or seq != last_seq + 1:
+                off, sz = pending if pending is not None else (offset, 0)
+                damage.append(Damage("damaged", off, sz, 0, 1, None, None,
+                                     "one of the two copies of the header (the other was read)"))
+                pending = None
+            last_seq = seq
+            continue
         if header is None:
-            raise LogError(f"{path}: not an rtloop run log ({exc})") from None
-        truncated = True
+            raise LogError(f"{path}: its header is damaged or missing: not readable")
+        row_now = tick_of(obj) if isinstance(obj, list) else None
+        lost_records = seq - last_seq - 1
+        lost_rows = rows_before - last_rows
+        if pending is not None or lost_records > 0 or lost_rows != 0:
+            off, sz = pending if pending is not None else (offset, 0)
+            kind = "damaged" if pending is not None else "missing"
+            note = ""
+            if last_seq == 0:  # the second copy of the header is among the records lost
+                lost_records -= 1
+                note = "" if lost_records or lost_rows else \
+                    "one of the two copies of the header (the other was read)"
+            damage.append(Damage(kind, off, sz, max(lost_rows, 0), max(lost_records, 0),
+                                 last_row, row_now, note))
+            pending = None
+        last_seq, last_rows = seq, rows_before
+        if isinstance(obj, list):
+            rows.append(obj)
+            last_rows += 1
+            if row_now is not None:
+                last_row = row_now
+        elif isinstance(obj, dict) and "end" in obj:
+            end = obj["end"] if isinstance(obj["end"], dict) else {}
+            end_rows = obj.get("rows") if isinstance(obj.get("rows"), int) else None
+            after_end = True
+        elif isinstance(obj, dict):
+            events.append(obj)
     if header is None:
-        raise LogError(f"{path}: empty or not an rtloop run log")
-    if unpacker.tell() < path.stat().st_size:
-        truncated = True  # a partial last record: kept out
+        raise LogError(f"{path}: not an rtloop run log (no readable header)")
+    truncated = end is None
+    if pending is not None:  # bytes after the last good record: a partial record, or garbage
+        kind = "cut" if not after_end and _partial(buf, pending[0]) else "damaged"
+        damage.append(Damage(kind, pending[0], pending[1], None, None, last_row, None))
+        truncated = True
+    elif end is None:
+        damage.append(Damage("cut", len(buf), 0, None, None, last_row, None))
+    if end_rows is not None and end_rows != last_rows:
+        damage.append(Damage("missing", len(buf), 0, end_rows - last_rows, None, last_row, None))
+    return _assemble(path, header, rows, events, end, truncated, damage)
+
+
+def _partial(buf: mmap.mmap, offset: int) -> bool:
+    """Does a record start at ``offset`` that the end of the file cuts short?"""
+    if len(buf) - offset < _FRAME.size:
+        return buf[offset:offset + 4] == SYNC[:len(buf) - offset][:4]
+    sync, length = _FRAME.unpack_from(buf, offset)[:2]
+    return sync == SYNC and offset + _FRAME.size + length > len(buf)
+
+
+def _assemble(path: Path, header: dict[str, Any], rows: list, events: list,
+              end: dict[str, Any] | None, truncated: bool, damage: list[Damage]) -> RunLog:
     columns = header.get("columns")
     if not (isinstance(columns, list) and columns and all(isinstance(c, str) for c in columns)):
         raise LogError(f"{path}: the header has no list of column names")
@@ -185,9 +441,45 @@ def read_log(path: str | Path) -> RunLog:
     except (TypeError, ValueError):  # a row holding something else than numbers: left out
         good = [r for r in good if all(isinstance(v, (int, float)) for v in r)]
         data = np.array(good, dtype=float).reshape(len(good), width)
-    return RunLog(header, list(columns), data, events, end, truncated or end is None)
+    return RunLog(header, list(columns), data, events, end, truncated or end is None, damage)
 
 
+def _read_v1(path: Path, buf: mmap.mmap) -> RunLog:
+    """Version 1: bare msgpack objects, no checksums; read up to the last whole record."""
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=MAX_RECORD_BYTES,
+                                strict_map_key=True)
+    rows: list[list[float]] = []
+    events: list[dict[str, Any]] = []
+    header: dict[str, Any] | None = None
+    end = None
+    truncated = False
+    try:
+        for start in range(0, len(buf), 1 << 20):
+            unpacker.feed(buf[start:start + (1 << 20)])
+            for obj in unpacker:
+                if header is None:
+                    if not (isinstance(obj, dict) and obj.get("format") == FORMAT):
+                        raise LogError(f"{path}: not an rtloop run log")
+                    header = obj
+                elif isinstance(obj, list):
+                    rows.append(obj)
+                elif isinstance(obj, dict) and "end" in obj:
+                    end = obj["end"]
+                elif isinstance(obj, dict):
+                    events.append(obj)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+        if header is None:
+            raise LogError(f"{path}: not an rtloop run log ({exc})") from None
+        truncated = True
+    if header is None:
+        raise LogError(f"{path}: empty or not an rtloop run log")
+    if unpacker.tell() < len(buf):
+        truncated = True  # a partial last record: kept out
+    damage = []
+    if truncated:  # version 1 cannot tell where or how much: say only that
+        damage.append(Damage("cut", unpacker.tell(), len(buf) - unpacker.tell(), None, None,
+                             None, None))
+    return _assemble(path, header, rows, events, end, truncated, damage)
 def export_csv(log: RunLog, path: str | Path) -> None:
     """Write the tick rows as CSV, one header row of column names."""
     with open(path, "w", newline="", encoding="utf-8") as f:
