@@ -90,7 +90,8 @@ def test_one_flipped_bit_anywhere_is_reported_and_costs_one_record_at_most(run_l
         tick = record - 2
         np.testing.assert_array_equal(log.data, rows_minus(rows, [tick]))
         assert log.rows_lost == 1 and not log.truncated
-        assert f"tick {tick}" in log.problems()[0] and "1 row lost" in log.problems()[0]
+        named = f"tick {tick}" if tick < 99 else "after tick 98"  # the last row: no row after
+        assert named in log.problems()[0] and "1 row lost" in log.problems()[0]
     else:  # a header copy or the closing record: every row is back
         np.testing.assert_array_equal(log.data, rows)
         assert (log.end is None) == (record == 102)
