@@ -53,8 +53,10 @@ class Driver:
     def write(self, voltages: Sequence[float]) -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def safe_stop(self) -> None:
-        """Zero volts on every joint; must not raise."""
+    def safe_stop(self) -> str | None:
+        """Zero volts on every joint; must not raise. A driver that can tell whether the
+        hardware took it returns one line saying so (logged as a ``safe_stop`` event)."""
+        return None
 
     def close(self) -> None:
         """Release the link (after safe_stop)."""

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import socket
 import time
 from collections.abc import Sequence
@@ -68,6 +69,7 @@ class CanParams:
     ping_timeout: float
     status_timeout: float
     lockstep_timeout: float
+    command_timeout: float
     max_duty: float
     spawn_emulator: bool
     joints: dict[str, vesc.Mounting]
@@ -107,6 +109,10 @@ def parse(s: Section) -> CanParams:
         ping_timeout=s.number("ping_timeout_ms", 1000.0, gt=0.0) * 1e-3,
         status_timeout=s.number("status_timeout_ms", 100.0, gt=0.0) * 1e-3,
         lockstep_timeout=s.number("lockstep_timeout_ms", 2000.0, gt=0.0) * 1e-3,
+        # The drives' own command timeout (VESC app setting timeout_msec, 1000 ms by default):
+        # a safe stop the drive does not confirm is repeated this long, after which the drive
+        # has released its motor by itself.
+        command_timeout=s.number("command_timeout_ms", 1000.0, gt=0.0, le=60000.0) * 1e-3,
         max_duty=s.number("max_duty", 0.95, gt=0.0, le=1.0),
         spawn_emulator=spawn,
         joints=joints,
@@ -161,6 +167,7 @@ class CanDriver(Driver):
         self.stats = {"frames_in": 0, "frames_out": 0, "foreign": 0, "malformed": 0}
         self._states = [_DriveState() for _ in self.mounts]
         self._opened_at = 0.0
+        self._status_interval = math.inf  # realtime: s between status sets, measured at open
 
     # ------------------------------------------------------------------ open / close
 
@@ -193,6 +200,8 @@ class CanDriver(Driver):
                                   f"drive reports V_in = {state.v_in:.1f} V")
         for i in range(len(self.mounts)):
             self._check_position(i)
+        if not self.lockstep:
+            self._learn_status_interval()
 
     def _open_bus(self, port: int) -> str:
         """``can.Bus`` from the config; returns where it is, for messages."""
@@ -218,9 +227,35 @@ class CanDriver(Driver):
             raise DriverError(f"cannot open the CAN bus ({where}): {exc}") from None
         return where
 
+    def _learn_status_interval(self, sets: int = 4) -> None:
+        """Realtime: how often the drives send their status sets, measured at open, so that
+        read can tell the usual wait for the next set from a drive that has stopped."""
+        times = []
+        for _ in range(sets + 1):
+            for s in self._states:
+                s.fresh = 0
+            self._wait_status("at open", self.params.status_timeout)
+            times.append(time.monotonic())
+        self._status_interval = (times[-1] - times[0]) / sets
+
+    def _wait_fresh(self) -> None:
+        """Realtime: status older than 3 status intervals is a stalled drive, not a late one:
+        wait for the next (until ``status_timeout``; read then calls the drive silent), so a
+        frozen position never reaches the loop as the measurement of a frozen sensor."""
+        stale = 3.0 * self._status_interval
+        states = self._states
+        oldest = min(s.last_status for s in states)
+        now = time.monotonic()
+        if now - oldest <= stale:
+            return
+        self._receive_until(lambda: all(time.monotonic() - s.last_status <= stale
+                                        for s in states),
+                            oldest + self.params.status_timeout + 1e-3 - now)
+
     def close(self) -> None:
         if self.bus is not None:
             try:
+                self._drain_link()
                 self.bus.shutdown()
             except Exception:  # noqa: BLE001 - closing a dead link must not hide the reason
                 pass
@@ -228,6 +263,27 @@ class CanDriver(Driver):
         if self.server is not None:
             self.server.stop()
             self.server = None
+
+    def _drain_link(self, timeout: float = 0.2) -> None:
+        """Close a socketcand link in order: our FIN goes after the last frames we sent, then
+        what the server still sends is read until it closes too (at most ``timeout``).
+
+        python-can's socketcand client closes its socket as it is; a socket closed with unread
+        data sends a reset, which may overtake (and discard) our last frames at the server.
+        The client keeps its socket private: reached by its mangled name, only here.
+        """
+        sock = getattr(self.bus, "_SocketCanDaemonBus__socket", None)
+        if not isinstance(sock, socket.socket):
+            return
+        try:
+            sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + timeout
+            while (remaining := deadline - time.monotonic()) > 0:
+                ready, _, _ = select.select([sock], [], [], remaining)
+                if ready and not sock.recv(65536):
+                    return  # the server has read everything and closed
+        except OSError:
+            pass
 
     # ------------------------------------------------------------------ the tick
 
@@ -237,6 +293,7 @@ class CanDriver(Driver):
             self._wait_status(f"after the command of tick {self.ticks}", p.lockstep_timeout)
         else:
             self._drain()
+            self._wait_fresh()
             now = time.monotonic()
             for name, mount, s in zip(self.names, self.mounts, self._states):
                 if now - s.last_status > p.status_timeout:
@@ -258,16 +315,60 @@ class CanDriver(Driver):
                        vesc.encode_set_duty(mount.sign * v / s.v_in))
         self.ticks += 1
 
-    def safe_stop(self) -> None:
+    def safe_stop(self) -> str | None:
+        """Duty 0 to every drive, until each confirms it in its STATUS (duty 0 reported) or
+        until the drives' command timeout; returns what happened, in one line. Never raises."""
         if self.bus is None:
-            return
-        for mount in self.mounts:
+            return None
+        p = self.params
+        names = [f"{n} (id {m.controller_id})" for n, m in zip(self.names, self.mounts)]
+        start = time.monotonic()
+        deadline = start + p.command_timeout
+        confirmed = [False] * len(self.mounts)
+        for s in self._states:
+            s.fresh = 0
+        while True:
+            for mount, done in zip(self.mounts, confirmed):
+                if done:
+                    continue
+                try:
+                    self.bus.send(can.Message(
+                        arbitration_id=vesc.frame_id(vesc.SET_DUTY, mount.controller_id),
+                        data=vesc.encode_set_duty(0.0), is_extended_id=True))
+                except Exception as exc:  # noqa: BLE001 - the link is gone: the drive's timeout
+                    return (f"safe stop not confirmed: the CAN link is gone ({exc}); the "
+                            f"drives release their motors after their command timeout "
+                            f"({p.command_timeout * 1e3:g} ms)")
+            if self.ticks == 0:  # no command was ever sent: nothing to take back
+                return None
             try:
-                self.bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.SET_DUTY,
-                                                                       mount.controller_id),
-                                          data=vesc.encode_set_duty(0.0), is_extended_id=True))
-            except Exception:  # noqa: BLE001 - the link may be gone; the drive's timeout acts
-                pass
+                self._confirm(confirmed, min(time.monotonic() + self.period, deadline))
+            except Exception as exc:  # noqa: BLE001 - DriverError, or anything the bus raises
+                return (f"safe stop not confirmed: the CAN link failed ({exc}); the drives "
+                        f"release their motors after their command timeout "
+                        f"({p.command_timeout * 1e3:g} ms)")
+            if all(confirmed):
+                return (f"safe stop confirmed: the drive of {', '.join(names)} reported duty 0 "
+                        f"after {(time.monotonic() - start) * 1e3:.0f} ms")
+            if time.monotonic() >= deadline:
+                silent = [n for n, done in zip(names, confirmed) if not done]
+                return (f"safe stop not confirmed: no status with duty 0 from the drive of "
+                        f"{', '.join(silent)}; duty 0 sent every {self.period * 1e3:g} ms for "
+                        f"{p.command_timeout * 1e3:g} ms, the drive's command timeout, after "
+                        "which it releases its motor by itself")
+
+    def _confirm(self, confirmed: list[bool], until: float) -> None:
+        """Read status frames until ``until`` or every drive has reported duty 0."""
+        while not all(confirmed) and (remaining := until - time.monotonic()) > 0:
+            msg = self._recv(remaining)
+            if msg is None:
+                time.sleep(min(remaining, 1e-3))  # a closed socket reads as "nothing", at once
+                continue
+            self._handle(msg)
+            for i, s in enumerate(self._states):
+                # A STATUS received since the stop was sent; duty is in steps of 1e-3.
+                if s.fresh & _STATUS_BITS[vesc.STATUS] and abs(s.duty) < 5e-4:
+                    confirmed[i] = True
 
     # ------------------------------------------------------------------ frames
 

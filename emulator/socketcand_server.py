@@ -19,6 +19,11 @@ frames only once it has sent its first frame or ``grace`` seconds after its ``< 
 Input is bounded: a command longer than ``MAX_COMMAND`` characters, text outside ``< >``,
 non-ASCII bytes, unknown commands and bad frames are dropped and counted in ``stats``; at most
 ``max_clients`` connections. Nothing a client sends can make the server raise.
+
+Nothing a client sent is dropped: its input is read and put on the bus until its end of stream,
+even after writing to it failed (a client that closed with frames in flight, or that stopped
+reading), and a server that stops takes what its clients sent before it closes them. A client's
+last frames are its safe stop.
 """
 
 from __future__ import annotations
@@ -123,6 +128,7 @@ class SocketcandServer:
             stop.set()
             forwarder.join(1.0)
             for client in list(self.clients):
+                self._drain(client)
                 self._drop(selector, client)
             selector.close()
             self.listener.close()
@@ -137,7 +143,9 @@ class SocketcandServer:
             sock.close()
             return
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.settimeout(1.0)  # a client that stops reading for 1 s is dropped by write()
+        # A client that stops reading for 1 s is written to no more (write() fails); what it
+        # sends is still taken until it closes.
+        sock.settimeout(1.0)
         client = _Client(sock, address)
         self.stats["connections"] += 1
         if client.write("< hi >"):
@@ -160,13 +168,29 @@ class SocketcandServer:
         client.sock.close()
 
     def _read(self, selector: selectors.BaseSelector, client: _Client) -> None:
+        # What a client sent is taken even once writing to it has failed (it closed, or stopped
+        # reading): its last frames are its safe stop. It is dropped at its end of stream.
         try:
             data = client.sock.recv(RECV_SIZE)
         except OSError:
             data = b""
-        if not data or not client.alive:
+        if not data:
             self._drop(selector, client)
             return
+        self._take(client, data)
+
+    def _drain(self, client: _Client) -> None:
+        """Take what a client has sent and not yet been read (the server is stopping)."""
+        for _ in range(64):  # bounded: a client still sending cannot hold the stop up
+            try:
+                data = client.sock.recv(RECV_SIZE, socket.MSG_DONTWAIT)
+            except OSError:
+                return
+            if not data:
+                return
+            self._take(client, data)
+
+    def _take(self, client: _Client, data: bytes) -> None:
         text = data.decode("ascii", errors="replace")
         if "\ufffd" in text:
             self.stats["malformed"] += 1

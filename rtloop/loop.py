@@ -305,16 +305,22 @@ class Loop:
         self.state = RunState.STOPPING if exit_code in (ExitCode.OK, ExitCode.INTERRUPTED) \
             else RunState.FAULT
         self.latch.trip(message)  # outputs off from here until the next arming
+        stop_account = None
         try:
-            self._safe_stop()
+            stop_account = self._safe_stop()
         finally:
             self.clock.stop()  # gives back SCHED_FIFO, mlockall, gc, ... whatever happened
+        if stop_account and exit_code != ExitCode.OK:  # confirmed by the hardware, or not
+            message = f"{message}; {stop_account}"
         wall = time.perf_counter() - started
         result = RunResult(exit_code, reason, message, self.ticks_done, wall)
         result.summary = self.summary(result)
         if self.recorder is not None:
             if exit_code != ExitCode.OK:
                 self.recorder.event(reason, tick=self.ticks_done, message=message)
+            if stop_account:
+                self.recorder.event("safe_stop", tick=self.ticks_done, message=stop_account,
+                                    confirmed=stop_account.startswith("safe stop confirmed"))
             self.recorder.close(result.summary)
             if self.recorder.error and exit_code == ExitCode.OK:
                 result.exit_code, result.reason = ExitCode.LOG, "log"
@@ -333,10 +339,12 @@ class Loop:
     def _recorder_failed(self) -> bool:
         return self.recorder is not None and self.recorder.error is not None
 
-    def _safe_stop(self) -> None:
+    def _safe_stop(self) -> str | None:
+        """The driver's safe stop, then close; returns the driver's account of the stop."""
         self.last_written = [0.0] * len(self.joints)
         try:
-            self.driver.safe_stop()
+            account = self.driver.safe_stop()
+            return account if isinstance(account, str) else None
         finally:
             try:
                 self.driver.close()

@@ -209,8 +209,11 @@ def test_a_drive_that_stops_answering_ends_in_a_safe_stop():
     assert result.ticks == 51 and len(data) == 51
     commands = [vesc.decode_set_duty(m.data) for m in frames
                 if m.arbitration_id == vesc.frame_id(vesc.SET_DUTY, 1)]
-    assert len(commands) == 52 and commands[-1] == 0.0  # 51 ticks, then the safe stop
-    assert abs(commands[-2]) > 0.1
+    # 51 ticks, then the safe stop: duty 0 every period until the drive's command timeout
+    # (1000 ms), since no status confirms it; the message says so.
+    assert abs(commands[50]) > 0.1 and all(c == 0.0 for c in commands[51:])
+    assert 100 <= len(commands) - 51 <= 201
+    assert "safe stop not confirmed" in result.message and "1000 ms" in result.message
 
 
 def test_no_drive_on_the_bus_fails_at_open():
