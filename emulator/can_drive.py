@@ -17,7 +17,10 @@ motor. Like the firmware (vedderb/bldc ``comm_can.c``, ``mcpwm.c``, ``timeout.c`
 
 Time is the drive's own: ``time`` (s), advanced in fixed physics steps, so it can be driven by
 the wall clock (:meth:`CanDriveEmulator.run` in realtime) or by a test, step by step
-(:meth:`advance_to`): the watchdog then runs on the same time as the plant.
+(:meth:`advance_to`): the watchdog then runs on the same time as the plant. In lockstep the
+drive's time stops when the controller does, so the command timeout also runs on the wall clock
+(:meth:`CanDriveEmulator.expire_commands`, called by :meth:`run`): a controller killed mid-run
+leaves the motor released after ``timeout_ms`` of wall time, as a real drive would.
 
 Lockstep (``period`` given): the drives' time advances only with the controller's commands.
 When every drive has received a SET_* frame since the last step, the plant advances exactly
@@ -87,6 +90,7 @@ class _Drive:
         self.current_set = 0.0
         self.duty_now = 0.0
         self.last_command = -math.inf  # drive time of the last SET_* frame
+        self.last_command_wall = -math.inf  # wall-clock time of it (the lockstep timeout)
         self.commanded = False  # lockstep: a SET_* frame since the last step
 
 
@@ -115,6 +119,7 @@ class CanDriveEmulator:
         self.status_interval = 1.0 / params.status_rate_hz
         self._next_status = 0.0
         self._voltages = [0.0] * plant.dof
+        self.wall_clock: Callable[[], float] = time.monotonic  # injectable, for tests
         self.stats = {"frames_in": 0, "frames_out": 0, "commands": 0, "pings": 0,
                       "foreign": 0, "unknown": 0, "malformed": 0, "unsupported": 0,
                       "timeouts": 0, "send_errors": 0}
@@ -166,8 +171,10 @@ class CanDriveEmulator:
 
     def _command(self, targets: list[_Drive], mode: str, value: float) -> None:
         self.stats["commands"] += 1
+        wall = self.wall_clock()
         for drive in targets:
             drive.last_command = self.time
+            drive.last_command_wall = wall
             drive.commanded = True
             if mode == CURRENT and not hasattr(self.plant, "currents"):
                 self.stats["unsupported"] += 1
@@ -186,6 +193,18 @@ class CanDriveEmulator:
                 self._send_status(d)
 
     # ------------------------------------------------------------------ time
+
+    def expire_commands(self) -> None:
+        """Lockstep: release every drive whose last SET_* frame is ``timeout_ms`` of wall time
+        old (no physics step runs without commands, so the release is applied here)."""
+        now = self.wall_clock()
+        limit = self.params.timeout_ms * 1e-3
+        for j, d in enumerate(self.drives):
+            if d.mode != OFF and now - d.last_command_wall > limit:
+                d.mode = OFF
+                d.duty_now = 0.0
+                self._voltages[j] = 0.0
+                self.stats["timeouts"] += 1
 
     def advance_to(self, t: float) -> None:
         """Realtime: integrate up to drive time ``t`` in physics steps, status frames when due."""
@@ -260,8 +279,10 @@ class CanDriveEmulator:
     def run(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> None:
         """Serve until ``stop`` is set: lockstep, frames drive time; realtime, the wall clock."""
         if self.lockstep:
+            wake = min(0.1, self.params.timeout_ms * 1e-3 / 5)
             while not stop.is_set():
-                msg = self.bus.recv(0.1)
+                self.expire_commands()
+                msg = self.bus.recv(wake)
                 if msg is not None:
                     self.handle(msg)
             return

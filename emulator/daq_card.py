@@ -17,7 +17,9 @@ Behind each D/A channel sits a PWM amplifier (:class:`Amplifier`): its input map
 (da_range / 2)) and it saturates at +-supply, 12 V: so the saturation sits between the
 controller's output and the PWM stage, as in the paper. Disabled, it outputs 0 V. Its watchdog
 disables it when no D/A write arrives within ``watchdog`` seconds of card time (the controller
-went silent); writing the enable bit again re-enables it.
+went silent), or within ``wall_watchdog`` seconds of wall-clock time: in lockstep card time stops
+when the controller does, so only the wall clock sees a controller that died (the server checks
+it, :meth:`DaqCard.check_wall_watchdog`); writing the enable bit again re-enables it.
 
 The sensors are :class:`emulator.sensors.SensorChain` (potentiometer with noise, the 10 Hz RC
 filter at the physics rate, tacho with ripple and noise), wired to A/D channels by
@@ -31,6 +33,7 @@ it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the mo
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -132,6 +135,7 @@ class CardParams:
     enable_bit: int
     ready_bit: int
     watchdog: float
+    wall_watchdog: float
 
 
 def parse_card(s: Section, dof: int) -> CardParams:
@@ -156,6 +160,9 @@ def parse_card(s: Section, dof: int) -> CardParams:
         enable_bit=s.integer("enable_bit", 0, ge=0, le=DIO_BITS - 1),
         ready_bit=s.integer("ready_bit", 0, ge=0, le=DIO_BITS - 1),
         watchdog=s.number("watchdog", 0.1, ge=0.0),
+        # Wall-clock seconds (lockstep too): longer than the card-time watchdog so that a loaded
+        # machine pausing a lockstep run between two requests does not trip it.
+        wall_watchdog=s.number("wall_watchdog", 0.5, ge=0.0, le=3600.0),
     )
     s.finish()
     return params
@@ -195,6 +202,7 @@ class DaqCard:
         self.wiring = {c: (True, j) for j, c in enumerate(params.pot_channels)}
         self.wiring.update({c: (False, j) for j, c in enumerate(params.tacho_channels)})
         self._watchdog_steps = round(params.watchdog / h) if params.watchdog > 0 else 0
+        self.wall_clock = time.monotonic  # injectable: the wall-clock watchdog's time
         self._fault_seed = seed + 1  # its own stream: a fault never shifts the sensors' draws
         # Faults model the wiring, not the card's state: a reset keeps them (``clear`` ends them).
         self.frozen: dict[int, float] = {}
@@ -213,6 +221,7 @@ class DaqCard:
         self.watchdog_tripped = False
         self.steps = 0
         self._last_write = 0
+        self._last_write_wall = self.wall_clock()
         self.motor = [0.0] * self.dof
         self._fault_noise = GaussianNoise(self._fault_seed)
 
@@ -240,6 +249,7 @@ class DaqCard:
                 raise CardError(f"D/A code {value} out of 0..{self.ao_maxdata}")
             self.ao_codes[channel] = value
             self._last_write = self.steps
+            self._last_write_wall = self.wall_clock()
         elif subdevice == SUBDEV_DO:
             if not 0 <= channel < DIO_BITS or value not in (0, 1):
                 raise CardError(f"DO bit {channel} = {value}: bits are 0..{DIO_BITS - 1}, "
@@ -249,6 +259,7 @@ class DaqCard:
                 self.enabled = bool(value)
                 self.watchdog_tripped = False
                 self._last_write = self.steps
+                self._last_write_wall = self.wall_clock()
         else:
             raise CardError(f"subdevice {subdevice} cannot be written (1 = D/A, 3 = DO)")
         self._update_motor()
@@ -267,6 +278,17 @@ class DaqCard:
             self.enabled = False
             self.watchdog_tripped = True
             self._update_motor()
+
+    def check_wall_watchdog(self) -> bool:
+        """Disable the amplifier if no D/A write came for ``wall_watchdog`` s of wall-clock
+        time; True if it tripped now. Called by the server between requests."""
+        limit = self.params.wall_watchdog
+        if limit > 0 and self.enabled and self.wall_clock() - self._last_write_wall > limit:
+            self.enabled = False
+            self.watchdog_tripped = True
+            self._update_motor()
+            return True
+        return False
 
     def advance(self, periods: int = 1) -> None:
         """Lockstep: ``periods`` control periods of physics steps."""

@@ -190,8 +190,13 @@ class DaqServer:
         if realtime:
             self.socket.setsockopt(zmq.RCVTIMEO, 1)  # the physics needs a turn every ms
             self._start_ns = time.monotonic_ns() - self.card.steps * self.h_ns
+        elif self.card.params.wall_watchdog > 0:  # its wall-clock watchdog needs a turn too
+            wake_ms = max(1, min(100, round(self.card.params.wall_watchdog * 200)))
+            self.socket.setsockopt(zmq.RCVTIMEO, wake_ms)
         sock = self.socket
+        check_wall_watchdog = self.card.check_wall_watchdog
         while not should_stop():
+            check_wall_watchdog()  # lockstep: card time stops with a dead controller
             if realtime:
                 self._catch_up()
             if self._silent_until:
@@ -221,6 +226,7 @@ class DaqServer:
         """The ``silence`` fault: answer nothing until it ends, then drop whatever queued up
         (a fresh socket on the same endpoint), as a card that was unplugged would."""
         while time.monotonic() < self._silent_until and not should_stop():
+            self.card.check_wall_watchdog()
             if self.clock == "realtime":
                 self._catch_up()
             time.sleep(0.001)
@@ -319,7 +325,8 @@ class DaqServer:
     def _status(self, msg: dict) -> dict:
         card = self.card
         return {"ok": True, "time_ns": card.steps * self.h_ns, "enabled": card.enabled,
-                "watchdog_tripped": card.watchdog_tripped, "last_error": self.last_error,
+                "watchdog_tripped": card.watchdog_tripped, "motor": list(card.motor),
+                "last_error": self.last_error,
                 **self.counters}
 
     def close(self) -> None:
