@@ -60,10 +60,11 @@ def build_drives(config: Config, bus: can.BusABC):
 
 def serve(config: Config, host: str = "127.0.0.1", port: int = 0, once: bool = False,
           ready: Callable[[str, int], None] | None = None,
-          stop: threading.Event | None = None) -> dict[str, dict[str, int]]:
+          stop: threading.Event | None = None) -> dict[str, dict]:
     """Serve the emulated drives of ``config`` until ``stop`` (or the client left, ``once``).
 
-    ``ready(host, port)`` is called once the server accepts. Returns the counters.
+    ``ready(host, port)`` is called once the server accepts. Returns the counters and each
+    drive's last commanded duty (``duty_set``, by controller id).
     """
     from emulator.socketcand_server import SocketcandServer
 
@@ -93,7 +94,8 @@ def serve(config: Config, host: str = "127.0.0.1", port: int = 0, once: bool = F
         drives.receive(0.05)  # the client's last frames (its safe stop) still reach the drives
         drive_bus.shutdown()
         hub_bus.shutdown()
-    return {"drives": dict(drives.stats), "socketcand": dict(server.stats)}
+    return {"drives": dict(drives.stats), "socketcand": dict(server.stats),
+            "duty_set": {d.mount.controller_id: d.duty_set for d in drives.drives}}
 
 
 def _load(path: str, overrides: list[str]) -> Config:

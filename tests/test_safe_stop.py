@@ -1,0 +1,378 @@
+"""A safe stop that arrives (issue 12 items 5 and 6): the CAN driver's duty 0 reaches the drive
+and is confirmed from its status, or repeated until the drive's command timeout, and the run
+says which; the socketcand server never drops what a client sent; the emulated card's watchdog
+and the emulated drive's command timeout act on wall-clock time in lockstep, so a controller
+killed mid-run leaves the motor at 0 V."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import msgpack
+import pytest
+import zmq
+
+from drivers import make_driver, vesc
+from emulator import can_server
+from emulator.can_drive import CanDriveEmulator, DriveParams
+from emulator.daq_card import SUBDEV_AO, SUBDEV_DO, DaqCard, parse_card
+from emulator.plant import IdentifiedParams, IdentifiedPlant, make_plant
+from emulator.sensors import SensorParams
+from emulator.socketcand_server import SocketcandServer
+from rtloop.clock import make_clock
+from rtloop.config import load_config
+from rtloop.errors import ExitCode
+from rtloop.loop import Loop
+from rtloop.runlog import LogError, read_log
+from rtloop.settings import Section
+
+ROOT = Path(__file__).resolve().parents[1]
+CAN_STEP = ROOT / "configs" / "can_step.toml"
+STEP = ROOT / "configs" / "step.toml"
+H = 0.0005
+_channels = itertools.count()
+
+
+class FakeWallClock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+# ---------------------------------------------------------------------------- watchdogs, unit
+
+
+def test_the_card_watchdog_trips_on_wall_clock_time_while_card_time_stands_still():
+    params = parse_card(Section({"watchdog": 0.1, "wall_watchdog": 0.5}, "t.toml",
+                                "emulator.card"), 1)
+    card = DaqCard(params, SensorParams(pot_noise=0.0, tacho_noise=0.0, filter_hz=0.0),
+                   IdentifiedPlant(IdentifiedParams(gravity_voltage=0.0), H), H, 10, seed=7)
+    clock = FakeWallClock()
+    card.wall_clock = clock
+    card.write(SUBDEV_DO, 0, 1)
+    card.write(SUBDEV_AO, 0, 4095)  # +12 V
+    assert card.motor == [12.0]
+    clock.now += 0.5  # lockstep: no advance, no write; card time stands at 0
+    assert not card.check_wall_watchdog() and card.motor == [12.0]
+    clock.now += 0.01
+    assert card.check_wall_watchdog()
+    assert not card.enabled and card.watchdog_tripped and card.motor == [0.0]
+    assert card.time == 0.0  # it was the wall clock, not card time
+    card.write(SUBDEV_DO, 0, 1)  # the enable bit re-enables it, as after the card-time one
+    assert card.motor == [12.0] and not card.watchdog_tripped
+
+
+def test_the_drive_command_timeout_runs_on_wall_clock_time_in_lockstep():
+    channel = f"test-safe-stop-{os.getpid()}-{next(_channels)}"
+    drive_bus = can.Bus(interface="virtual", channel=channel)
+    host = can.Bus(interface="virtual", channel=channel)
+    try:
+        emu = CanDriveEmulator(drive_bus, make_plant("identified", IdentifiedParams(), H),
+                               [vesc.Mounting(1, 120.0)], DriveParams(timeout_ms=1000.0), H,
+                               period=0.005)
+        clock = FakeWallClock()
+        emu.wall_clock = clock
+        host.send(can.Message(arbitration_id=vesc.frame_id(vesc.SET_DUTY, 1),
+                              data=vesc.encode_set_duty(0.5), is_extended_id=True))
+        emu.receive(1.0)
+        assert emu.applied_voltages() == [12.0]
+        clock.now += 1.0
+        emu.expire_commands()
+        assert emu.applied_voltages() == [12.0]  # not yet: 1 s is the limit
+        clock.now += 0.01
+        emu.expire_commands()
+        assert emu.applied_voltages() == [0.0] and emu.drives[0].duty_now == 0.0
+        assert emu.stats["timeouts"] == 1 and emu.time == 0.005  # drive time did not move
+    finally:
+        drive_bus.shutdown()
+        host.shutdown()
+
+
+# ---------------------------------------------------------------------------- socketcand
+
+
+def _raw_client(port: int) -> socket.socket:
+    sock = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+    got = b""
+    for line in (b"", b"< open can0 >", b"< rawmode >"):
+        if line:
+            sock.sendall(line)
+        while not got.endswith(b">"):
+            got += sock.recv(100)
+        got = b""
+    return sock
+
+
+@pytest.fixture
+def socketcand():
+    """A SocketcandServer on a fresh virtual bus: yields (server, the bus's other end)."""
+    channel = f"test-socketcand-{os.getpid()}-{next(_channels)}"
+    hub = can.Bus(interface="virtual", channel=channel)
+    drive = can.Bus(interface="virtual", channel=channel)
+    server = SocketcandServer(hub, "can0")
+    stop = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(stop,), daemon=True)
+    thread.start()
+    yield server, drive
+    stop.set()
+    thread.join(5)
+    hub.shutdown()
+    drive.shutdown()
+
+
+def _frames(bus: can.BusABC, n: int, timeout: float = 5.0) -> list[can.Message]:
+    out, deadline = [], time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < deadline:
+        msg = bus.recv(0.05)
+        if msg is not None:
+            out.append(msg)
+    return out
+
+
+def test_frames_from_a_client_written_to_no_more_still_reach_the_bus(socketcand):
+    server, drive = socketcand
+    sock = _raw_client(server.port)
+    try:
+        deadline = time.monotonic() + 5.0
+        while not server.clients and time.monotonic() < deadline:
+            time.sleep(0.01)
+        server.clients[0].alive = False  # a write to it failed (it stopped reading, or closed)
+        sock.sendall(b"< send 00000001 4 0 0 0 0 >")  # its safe stop: duty 0
+        [msg] = _frames(drive, 1)
+        assert msg.arbitration_id == vesc.frame_id(vesc.SET_DUTY, 1) and bytes(msg.data) == bytes(4)
+    finally:
+        sock.close()
+
+
+def test_frames_sent_just_before_a_reset_reach_the_bus(socketcand):
+    server, drive = socketcand
+    for _ in range(5):
+        sock = _raw_client(server.port)
+        sock.sendall(b"< send 00000001 4 0 0 0 0 >< send 00000002 4 0 0 0 0 >")
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        sock.close()  # a reset, not a FIN: what a socket closed with unread data sends
+        got = _frames(drive, 2)
+        assert [m.arbitration_id for m in got] == [vesc.frame_id(vesc.SET_DUTY, 1),
+                                                    vesc.frame_id(vesc.SET_DUTY, 2)]
+
+
+# ---------------------------------------------------------------------------- runs
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_every_run_delivers_its_final_duty_0_to_the_drive(clock):
+    """Many short runs over socketcand: each ends with duty 0 received by the drive (the last
+    command it took), after every tick's command. Realtime, the drive streams its status, so
+    the client has unread frames whenever it closes."""
+    for n in range(12):
+        config = load_config(CAN_STEP, ["run.duration=0.05", f'run.clock="{clock}"'])
+        stop, ready, box = threading.Event(), threading.Event(), {}
+
+        def serve(config=config, stop=stop, ready=ready, box=box):
+            box["stats"] = can_server.serve(config, once=True, stop=stop, ready=lambda h, p: (
+                box.update(port=p), ready.set()))
+
+        thread = threading.Thread(target=serve, daemon=True)
+        thread.start()
+        assert ready.wait(10)
+        run_config = load_config(CAN_STEP, [
+            "run.duration=0.05", f'run.clock="{clock}"', "driver.can.spawn_emulator=false",
+            f"driver.can.port={box['port']}", "driver.can.status_timeout_ms=500.0"])
+        driver = make_driver(run_config)
+        loop = Loop(run_config, driver, make_clock(clock, run_config.run.period))
+        result = loop.run()
+        thread.join(10)
+        assert not thread.is_alive()
+        assert result.exit_code == ExitCode.OK and driver.ticks >= 1, result.message
+        stats = box["stats"]
+        assert stats["duty_set"] == {1: 0.0}, n  # the last command the drive took: duty 0
+        commands = stats["drives"]["commands"]
+        if clock == "lockstep":  # every tick's, then the safe stop, confirmed at once
+            assert result.ticks == 10 and commands == 10 + 1, n
+            assert stats["socketcand"]["frames_in"] == 1 + 10 + 1, n  # PING, ticks, stop
+        else:  # (a late tick may be skipped: the driver counts the commands it wrote)
+            assert commands >= driver.ticks + 1, n
+
+
+def _drive_process(*args: str) -> tuple[subprocess.Popen, str]:
+    server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(CAN_STEP),
+                               "--port", "0", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    line = server.stdout.readline()
+    assert line.startswith(can_server.READY), line
+    return server, line.split()[2].rsplit(":", 1)[1]
+
+
+def _rows(path: Path) -> int:
+    try:
+        return len(read_log(path).data)
+    except LogError:
+        return 0
+
+
+def _run_against(port: str, log: Path, *overrides: str) -> subprocess.Popen:
+    args = [sys.executable, "-m", "rtloop.cli", "run", str(CAN_STEP), "--duration", "600",
+            "--log", str(log), "--set", "driver.can.spawn_emulator=false",
+            "--set", f"driver.can.port={port}"]
+    for o in overrides:
+        args += ["--set", o]
+    run_ = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 60.0
+    while _rows(log) <= 50:
+        assert run_.poll() is None, run_.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    return run_
+
+
+def _drive_status(port: str) -> vesc.Status:
+    """A new client's view of drive 1: its STATUS after a PING (lockstep answers a PING with
+    its status; realtime streams it)."""
+    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=int(port))
+    try:
+        bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.PING, 1),
+                             data=vesc.encode_ping(200), is_extended_id=True))
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            msg = bus.recv(0.5)
+            if msg is not None and msg.arbitration_id == vesc.frame_id(vesc.STATUS, 1):
+                return vesc.decode_status(msg.data)
+        raise AssertionError("no STATUS from drive 1")
+    finally:
+        bus.shutdown()
+
+
+def _commands(stderr: str) -> int:
+    return int(re.search(r"(\d+) commands", stderr).group(1))
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_stalled_drive_ends_the_run_with_exit_3_and_the_safe_stop_stated(tmp_path, clock):
+    """SIGSTOP of the drive process: the TCP link stays up and nothing answers. The run ends
+    as a driver fault (not as a frozen sensor), says that duty 0 went unconfirmed for the
+    drive's command timeout, and every one of those frames reaches the drive once it runs
+    again: it does not hold the old voltage."""
+    server, port = _drive_process("--clock", clock)
+    log = tmp_path / "stalled.rtlog"
+    try:
+        overrides = [f'run.clock="{clock}"', "driver.can.lockstep_timeout_ms=500.0"]
+        if clock == "realtime":  # a shared machine delays the drive's status now and then
+            overrides.append("driver.can.status_timeout_ms=300.0")
+        run_ = _run_against(port, log, *overrides)
+        server.send_signal(signal.SIGSTOP)
+        out, err = run_.communicate(timeout=30)
+        assert run_.returncode == ExitCode.DRIVER, err
+        assert "silent" in err and "safe stop not confirmed" in err and "1000 ms" in err
+        run_log = read_log(log)
+        [stop] = [e for e in run_log.events if e["event"] == "safe_stop"]
+        assert stop["confirmed"] is False and "command timeout" in stop["message"]
+        ticks = len(run_log.data)
+        server.send_signal(signal.SIGCONT)
+        status = _drive_status(port)
+        assert status.duty == 0.0  # the drive does not hold the old voltage
+    finally:
+        server.send_signal(signal.SIGCONT)
+        server.terminate()
+        _, drive_err = server.communicate(timeout=10)
+    # Every tick's command, then duty 0 every period for the timeout (1000 ms / 5 ms, less
+    # what the repeat loop's own time costs): all of it reached the drive after SIGCONT.
+    assert _commands(drive_err) >= ticks + 100, (ticks, drive_err)
+
+
+def test_a_drive_that_answers_confirms_the_safe_stop_in_the_log(tmp_path):
+    server, port = _drive_process()
+    log = tmp_path / "interrupted.rtlog"
+    try:
+        run_ = _run_against(port, log)
+        run_.send_signal(signal.SIGINT)
+        out, err = run_.communicate(timeout=30)
+        assert run_.returncode == ExitCode.INTERRUPTED, err
+        assert "safe stop confirmed: the drive of joint1 (id 1) reported duty 0" in err
+        [stop] = [e for e in read_log(log).events if e["event"] == "safe_stop"]
+        assert stop["confirmed"] is True
+        assert _drive_status(port).duty == 0.0
+    finally:
+        server.terminate()
+        server.communicate(timeout=10)
+
+
+def test_a_sigkilled_lockstep_run_leaves_the_can_drive_released_within_its_timeout(tmp_path):
+    server, port = _drive_process()
+    try:
+        run_ = _run_against(port, tmp_path / "killed.rtlog")
+        run_.send_signal(signal.SIGKILL)  # no safe stop at all
+        run_.wait(10)
+        killed = time.monotonic()
+        time.sleep(1.2)  # the drive's command timeout is 1000 ms of wall time
+        status = _drive_status(port)
+        assert status.duty == 0.0
+        assert time.monotonic() - killed < 10.0
+    finally:
+        server.terminate()
+        _, err = server.communicate(timeout=10)
+    assert "1 command timeouts" in err
+
+
+def test_a_sigkilled_lockstep_run_leaves_the_card_at_0_v_within_its_wall_watchdog(tmp_path):
+    endpoint = f"ipc://{tmp_path}/card.ipc"
+    emulator = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "emulator", str(STEP),
+                                 "--endpoint", endpoint, "--clock", "lockstep"], cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = tmp_path / "run.rtlog"
+    run_ = None
+    ctx = zmq.Context()
+    try:
+        assert json.loads(emulator.stdout.readline())["ready"]
+        run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
+                                 "--clock", "lockstep", "--duration", "3600", "--log", str(log),
+                                 "--set", 'driver.kind="daq"',
+                                 "--set", f'driver.daq.endpoint="{endpoint}"'],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 60.0
+        while _rows(log) <= 50:
+            assert run_.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        run_.send_signal(signal.SIGKILL)  # no safe stop: the amplifier is on at its last code
+        run_.wait(10)
+        killed = time.monotonic()
+
+        def status() -> dict:
+            sock = ctx.socket(zmq.REQ)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.RCVTIMEO, 5000)
+            sock.connect(endpoint)
+            sock.send(msgpack.packb({"op": "status"}))
+            reply = msgpack.unpackb(sock.recv())
+            sock.close()
+            return reply
+
+        reply = status()
+        while reply["enabled"] and time.monotonic() - killed < 5.0:
+            time.sleep(0.02)
+            reply = status()
+        tripped = time.monotonic() - killed
+        assert not reply["enabled"] and reply["watchdog_tripped"] and reply["motor"] == [0.0]
+        # The wall watchdog is 0.5 s; the card checks it every 100 ms at least. The bound is
+        # loose (a shared machine); what matters is that it trips with card time stopped.
+        assert tripped < 3.0
+    finally:
+        ctx.term()
+        if run_ is not None and run_.poll() is None:
+            run_.kill()
+        emulator.terminate()
+        emulator.communicate(timeout=10)
