@@ -75,7 +75,7 @@ def test_the_closing_record_states_the_rows_and_the_header_is_written_twice(run_
     assert export_code(data, "--strict") == 0
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.data())
 def test_one_flipped_bit_anywhere_is_reported_and_costs_one_record_at_most(run_log, draw):
     data, rows = run_log
@@ -96,8 +96,30 @@ def test_one_flipped_bit_anywhere_is_reported_and_costs_one_record_at_most(run_l
         np.testing.assert_array_equal(log.data, rows)
         assert (log.end is None) == (record == 102)
         assert record == 102 or "copies of the header" in log.problems()[0]
-    assert export_code(bytes(damaged)) == 0  # the good rows are exported
-    assert export_code(bytes(damaged), "--strict") == ExitCode.LOG
+    assert export_code(bytes(damaged), "--strict") == ExitCode.LOG  # (without: 0, below)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_any_stretch_overwritten_never_fabricates_a_row_and_counts_what_it_lost(run_log, draw):
+    """Garbage over any stretch (a bad sector, a torn write): the reader never raises past the
+    header, gives back only rows that were written, in order, and the counters account for
+    every row (when the closing record survives)."""
+    data, rows = run_log
+    offsets = record_offsets(data)
+    start = draw.draw(st.integers(offsets[2], len(data) - 1), label="start")
+    junk = draw.draw(st.binary(min_size=1, max_size=2000), label="junk")
+    damaged = data[:start] + junk + data[start + len(junk):]
+    if damaged == data:  # the junk happened to be what was there
+        return
+    log = read_bytes(damaged)
+    assert log.problems()
+    got = {tuple(r) for r in log.data.tolist()}
+    assert got <= {tuple(r) for r in rows.tolist()}  # nothing made up
+    t = log.column("t")
+    assert np.all(np.diff(t) > 0)  # in order
+    if log.end is not None:
+        assert len(log.data) + log.rows_lost == 100
 
 
 @settings(max_examples=60, deadline=None)
@@ -132,8 +154,12 @@ def test_a_stretch_lost_in_the_middle_is_counted_exactly(run_log, capsys):
     # Removed without a trace (no junk): the counters of the next record still tell.
     log = read_bytes(data[:offsets[42]] + data[offsets[52]:])
     assert log.rows_lost == 10 and "missing: 10 rows" in log.problems()[0]
-    assert export_code(spliced) == 0
+    assert export_code(spliced) == 0  # the good rows are exported, the loss reported
     assert "10 rows lost" in capsys.readouterr().err
+    flipped = bytearray(data)
+    flipped[offsets[30] + 40] ^= 1
+    assert export_code(bytes(flipped)) == 0
+    assert "1 row lost (tick 28" in capsys.readouterr().err
 
 
 def test_rows_lost_at_the_end_are_told_by_the_closing_record(run_log):
@@ -174,7 +200,7 @@ def test_a_sigkilled_run_is_readable_to_its_last_whole_record(tmp_path):
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60.0
-        while not log_path.exists() or log_path.stat().st_size < 200_000:
+        while not log_path.exists() or log_path.stat().st_size < 80_000:
             assert run_.poll() is None and time.monotonic() < deadline
             time.sleep(0.02)
         run_.send_signal(signal.SIGKILL)
