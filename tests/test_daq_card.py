@@ -144,6 +144,29 @@ def test_the_watchdog_disables_the_amplifier_when_the_writes_stop():
     assert off.enabled
 
 
+def test_the_watchdog_trips_on_wall_clock_time_while_card_time_stands_still():
+    """Lockstep: card time stops with a dead controller; the wall clock does not."""
+    card = make_card(QUIET, watchdog=0.1, wall_watchdog=0.5)
+    wall = [1000.0]
+    card.wall_clock = lambda: wall[0]
+    card.write(SUBDEV_DO, 0, 1)
+    card.write(SUBDEV_AO, 0, 4095)  # +12 V
+    assert card.motor == [12.0]
+    wall[0] += 0.5  # no advance, no write: card time stays at 0
+    assert not card.check_wall_watchdog() and card.motor == [12.0]
+    wall[0] += 0.01
+    assert card.check_wall_watchdog()
+    assert not card.enabled and card.watchdog_tripped and card.motor == [0.0]
+    assert card.time == 0.0 and card.read(SUBDEV_DI, 0) == 0  # the wall clock did it
+    card.write(SUBDEV_DO, 0, 1)  # the enable bit re-enables it, as after the card-time one
+    assert card.motor == [12.0] and not card.watchdog_tripped
+    off = make_card(QUIET, wall_watchdog=0.0)
+    off.write(SUBDEV_DO, 0, 1)
+    wall_off = off.wall_clock() + 1e6
+    off.wall_clock = lambda: wall_off
+    assert not off.check_wall_watchdog() and off.enabled
+
+
 def _std_of_channel(card: DaqCard, channel: int, n: int = 20000) -> float:
     codes = []
     for _ in range(n):

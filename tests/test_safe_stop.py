@@ -27,16 +27,13 @@ import zmq
 from drivers import make_driver, vesc
 from emulator import can_server
 from emulator.can_drive import CanDriveEmulator, DriveParams
-from emulator.daq_card import SUBDEV_AO, SUBDEV_DO, DaqCard, parse_card
-from emulator.plant import IdentifiedParams, IdentifiedPlant, make_plant
-from emulator.sensors import SensorParams
+from emulator.plant import IdentifiedParams, make_plant
 from emulator.socketcand_server import SocketcandServer
 from rtloop.clock import make_clock
 from rtloop.config import load_config
 from rtloop.errors import ExitCode
 from rtloop.loop import Loop
 from rtloop.runlog import LogError, read_log
-from rtloop.settings import Section
 
 ROOT = Path(__file__).resolve().parents[1]
 CAN_STEP = ROOT / "configs" / "can_step.toml"
@@ -54,26 +51,6 @@ class FakeWallClock:
 
 
 # ---------------------------------------------------------------------------- watchdogs, unit
-
-
-def test_the_card_watchdog_trips_on_wall_clock_time_while_card_time_stands_still():
-    params = parse_card(Section({"watchdog": 0.1, "wall_watchdog": 0.5}, "t.toml",
-                                "emulator.card"), 1)
-    card = DaqCard(params, SensorParams(pot_noise=0.0, tacho_noise=0.0, filter_hz=0.0),
-                   IdentifiedPlant(IdentifiedParams(gravity_voltage=0.0), H), H, 10, seed=7)
-    clock = FakeWallClock()
-    card.wall_clock = clock
-    card.write(SUBDEV_DO, 0, 1)
-    card.write(SUBDEV_AO, 0, 4095)  # +12 V
-    assert card.motor == [12.0]
-    clock.now += 0.5  # lockstep: no advance, no write; card time stands at 0
-    assert not card.check_wall_watchdog() and card.motor == [12.0]
-    clock.now += 0.01
-    assert card.check_wall_watchdog()
-    assert not card.enabled and card.watchdog_tripped and card.motor == [0.0]
-    assert card.time == 0.0  # it was the wall clock, not card time
-    card.write(SUBDEV_DO, 0, 1)  # the enable bit re-enables it, as after the card-time one
-    assert card.motor == [12.0] and not card.watchdog_tripped
 
 
 def test_the_drive_command_timeout_runs_on_wall_clock_time_in_lockstep():
