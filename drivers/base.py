@@ -1,7 +1,9 @@
 """The driver protocol: how the loop reads the joints and writes the voltages.
 
 A driver is opened once, then each tick ``read()`` returns a :class:`Sample` and ``write()``
-applies the voltages (already clamped to +-Vmax by the loop, eq. (9)). ``safe_stop()`` writes
+applies the voltages (already within the safety envelope, :mod:`rtloop.envelope`: +-Vmax of
+eq. (9), and within ``voltage_bounds()``, what the driver says its hardware can apply: the
+card's amplifier supply, a drive's ``V_in x`` its duty limit; known after ``open()``). ``safe_stop()`` writes
 zero volts whatever state the link is in and never raises; ``close()`` releases the link. A
 driver is a context manager (``close`` on exit). In the ``lockstep`` clock, ``write`` also
 advances the hardware (or its emulator) by exactly one period.
@@ -12,6 +14,7 @@ says what was lost.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -39,6 +42,16 @@ def check_rails(codes: Sequence[int], maxdata: int, sensor: str) -> None:
                              ExitCode.SENSOR)
 
 
+class _NoBound:
+    """``voltage_bounds()`` of a driver that knows no bound: inf for every joint."""
+
+    def __getitem__(self, joint: int) -> float:
+        return math.inf
+
+
+NO_BOUND = _NoBound()
+
+
 class Driver:
     """Base class of the backends (one module each, chosen by ``[driver] kind``)."""
 
@@ -52,6 +65,11 @@ class Driver:
 
     def write(self, voltages: Sequence[float]) -> None:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def voltage_bounds(self) -> Sequence[float]:
+        """Per joint, the largest ``|V|`` (V) the hardware can apply now; after ``open()``, and
+        each tick (a drive's V_in moves). ``inf``: this driver knows no bound (a test double)."""
+        return NO_BOUND
 
     def safe_stop(self) -> None:
         """Zero volts on every joint; must not raise."""

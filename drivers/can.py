@@ -9,9 +9,15 @@ Per joint (``[driver.can.joints.<joint>]``) a drive: its controller id, the gear
 turns per joint turn), the sign and the motor's pole pairs (:class:`drivers.vesc.Mounting`).
 
 - open: the bus, a PING to every drive (each must PONG within ``ping_timeout_ms``), then a full
-  set of status frames from each; the supply V_in they report must allow ``vmax`` within the
-  duty limit ``max_duty`` (the firmware clamps at 0.95), else the run would clip silently.
-- write: ``duty = sign * V / V_in`` (V_in from the drive's last STATUS_5) as SET_DUTY.
+  set of status frames from each; the supply V_in they report then is the nominal V_in. The
+  driver's ``voltage_bounds()`` is ``V_in x`` the duty limit, and the safety envelope refuses a
+  ``vmax`` above ``max_duty x V_in`` (the firmware clamps at 0.95) with a config error (exit 2):
+  the run would clip silently.
+- write: ``duty = sign * V / V_in`` (V_in from the drive's last STATUS_5) as SET_DUTY, and
+  ``|duty| <= min(max_duty, vmax / nominal V_in)`` whatever V_in a frame claims: a spoofed or
+  sagging V_in can make the drive apply less than asked, never more than ``vmax``. A V_in
+  outside ``v_in_range`` or changing faster than ``v_in_rate`` between two STATUS_5 frames is a
+  DriverError (exit 3) with the reason: a faulty supply or a frame that is not the drive's.
 - read: position from STATUS_4's pid_pos (the motor angle modulo 360 deg) unwrapped from
   status to status, its turn count taken once from the tachometer (STATUS_5) at open and then
   cross-checked against it every tick (a mismatch of half a motor turn means the status rate
@@ -69,6 +75,8 @@ class CanParams:
     status_timeout: float
     lockstep_timeout: float
     max_duty: float
+    v_in_range: tuple[float, float]  # V: a STATUS_5 V_in outside it is a driver fault
+    v_in_rate: float  # V/s: the fastest plausible change of V_in between STATUS_5 frames
     spawn_emulator: bool
     joints: dict[str, vesc.Mounting]
     emulator: DriveParams
@@ -108,6 +116,8 @@ def parse(s: Section) -> CanParams:
         status_timeout=s.number("status_timeout_ms", 100.0, gt=0.0) * 1e-3,
         lockstep_timeout=s.number("lockstep_timeout_ms", 2000.0, gt=0.0) * 1e-3,
         max_duty=s.number("max_duty", 0.95, gt=0.0, le=1.0),
+        v_in_range=_v_in_range(s),
+        v_in_rate=s.number("v_in_rate", 100.0, gt=0.0, le=1e6),
         spawn_emulator=spawn,
         joints=joints,
         emulator=parse_drive(s.section("emulator")),
@@ -117,6 +127,18 @@ def parse(s: Section) -> CanParams:
     s.finish()
     return params
 
+
+def _v_in_range(s: Section) -> tuple[float, float]:
+    """``v_in_range = [min, max]`` V; the default is the VESC firmware's own input limits
+    (``l_min_vin`` 8 V, ``l_max_vin`` 57 V)."""
+    lo, hi = s.numbers("v_in_range", [8.0, 57.0], length=2, gt=0.0, le=1000.0)
+    if lo >= hi:
+        raise s.error("v_in_range", f"must be [min, max] with min < max (got [{lo:g}, {hi:g}])")
+    return lo, hi
+
+
+# V_in's resolution in STATUS_5 (int16, x 10): a change of one count is always plausible.
+_V_IN_RESOLUTION = 0.1
 
 _STATUS_BITS = {vesc.STATUS: 1, vesc.STATUS_4: 2, vesc.STATUS_5: 4}
 _ALL_STATUS = 7
@@ -133,6 +155,7 @@ class _DriveState:
         self.motor_degrees: float | None = None  # unwrapped pid_pos
         self.tachometer = 0
         self.v_in = 0.0
+        self.v_in_time: float | None = None  # when the last V_in came (s, see _v_in_now)
         self.pong: int | None = None  # hw type of the PONG
 
 
@@ -152,6 +175,8 @@ class CanDriver(Driver):
         self.names = names
         self.mounts = [params.joints[n] for n in names]
         self.vmax = [j.vmax for j in config.joints]
+        # |duty| <= min(max_duty, vmax / nominal V_in) per joint, set at open.
+        self.duty_limit = [params.max_duty] * len(names)
         self.lockstep = config.run.clock == "lockstep"
         self.period = config.run.period
         self._index = {m.controller_id: i for i, m in enumerate(self.mounts)}
@@ -186,11 +211,9 @@ class CanDriver(Driver):
                               f"{', '.join(missing)} on {where}: is it powered, on this bus, "
                               "with this controller id?")
         self._wait_status("after the PING", max(p.ping_timeout, p.status_timeout))
-        for name, vmax, state in zip(self.names, self.vmax, self._states):
-            if vmax > p.max_duty * state.v_in:
-                raise DriverError(f"joint {name}: vmax {vmax:g} V needs a supply above "
-                                  f"{vmax / p.max_duty:.2f} V at max duty {p.max_duty:g}, the "
-                                  f"drive reports V_in = {state.v_in:.1f} V")
+        for i, (vmax, state) in enumerate(zip(self.vmax, self._states)):
+            nominal = max(state.v_in, _V_IN_RESOLUTION)  # in v_in_range: _handle checked it
+            self.duty_limit[i] = min(p.max_duty, vmax / nominal)
         for i in range(len(self.mounts)):
             self._check_position(i)
 
@@ -251,11 +274,18 @@ class CanDriver(Driver):
         t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
         return Sample(t, positions, velocities, tuple(raw))
 
+    def voltage_bounds(self) -> list[float]:
+        """``V_in x`` the duty limit per joint: what the duty sent can represent at this V_in."""
+        return [limit * s.v_in for limit, s in zip(self.duty_limit, self._states)]
+
     def write(self, voltages: Sequence[float]) -> None:
-        for mount, s, v in zip(self.mounts, self._states, voltages):
+        for mount, s, v, limit in zip(self.mounts, self._states, voltages, self.duty_limit):
             s.fresh = 0
+            duty = mount.sign * v / s.v_in if s.v_in > 0.0 else 0.0
+            # the last line, whatever V_in a frame claimed and whatever V reached us
+            duty = limit if duty > limit else -limit if duty < -limit else duty
             self._send(vesc.frame_id(vesc.SET_DUTY, mount.controller_id),
-                       vesc.encode_set_duty(mount.sign * v / s.v_in))
+                       vesc.encode_set_duty(duty if duty == duty else 0.0))
         self.ticks += 1
 
     def safe_stop(self) -> None:
@@ -347,12 +377,33 @@ class CanDriver(Driver):
                 s.pid_pos = pid_pos
             else:
                 status5 = vesc.decode_status_5(msg.data)
+                self._check_v_in(i, status5.v_in)
                 s.tachometer, s.v_in = status5.tachometer, status5.v_in
         except vesc.FrameError:
             self.stats["malformed"] += 1
             return
         s.fresh |= bit
         s.last_status = time.monotonic()
+
+    def _check_v_in(self, i: int, v_in: float) -> None:
+        """A STATUS_5's V_in must lie in ``v_in_range`` and move no faster than ``v_in_rate``
+        (plus one count) since the last: else it is not the drive's supply. DriverError."""
+        p, s = self.params, self._states[i]
+        now = self.ticks * self.period if self.lockstep else time.monotonic()
+        lo, hi = p.v_in_range
+        where = f"the drive of joint {self.names[i]} (id {self.mounts[i].controller_id})"
+        if not lo <= v_in <= hi:
+            raise DriverError(f"{where} reports V_in = {v_in:.1f} V, outside the plausible "
+                              f"{lo:g}..{hi:g} V (driver.can.v_in_range): a faulty supply or a "
+                              "frame that is not the drive's")
+        if s.v_in_time is not None:
+            allowed = p.v_in_rate * (now - s.v_in_time) + _V_IN_RESOLUTION + 1e-9
+            if abs(v_in - s.v_in) > allowed:
+                raise DriverError(f"{where} reports V_in = {v_in:.1f} V, {s.v_in:.1f} V "
+                                  f"{(now - s.v_in_time) * 1e3:.0f} ms before: faster than "
+                                  f"{p.v_in_rate:g} V/s (driver.can.v_in_rate), a faulty supply "
+                                  "or a frame that is not the drive's")
+        s.v_in_time = now
 
     def _check_position(self, i: int) -> None:
         """Take the turn count from the tachometer once, then hold the unwrap to it."""

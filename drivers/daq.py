@@ -139,6 +139,7 @@ class DaqDriver(Driver):
         self._pending: Sample | None = None
         self._timeout_ms = max(1, round(params.timeout * 1000))
         self.last_written: list[float] = [0.0] * dof
+        self._supply = [0.0] * dof  # the amplifier's supply: unknown (0 V) until the hello
 
     def _wiring(self, given: tuple[int, ...] | None, default: list[int], name: str) -> list[int]:
         if given is None:
@@ -261,9 +262,17 @@ class DaqDriver(Driver):
             if lo != 0.0:
                 raise DriverError(f"{where}: the D/A range must be unipolar from 0 V")
             self._ao_scale = (hi, int(ao["maxdata"]))
+            supply = float(ao["supply"])  # the amplifier's saturation: what it can apply
+            if not 0.0 < supply < float("inf"):
+                raise DriverError(f"{where} reports an amplifier supply of {supply} V")
+            self._supply = [supply] * self.dof
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise DriverError(f"{where} sent an unexpected hello ({type(exc).__name__}: "
                               f"{exc})") from None
+
+    def voltage_bounds(self) -> list[float]:
+        """The amplifier's supply, as the card's hello told it (+-V at the motor)."""
+        return self._supply
 
     def _sample(self, reply: dict[str, Any]) -> Sample:
         codes = reply.get("read")

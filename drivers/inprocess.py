@@ -53,6 +53,8 @@ class InProcessDriver(Driver):
         self.ticks = 0
         self.last_written: list[float] = [0.0] * self.plant.dof
         self.output = OutputStage(params.output) if params.output.enabled else None
+        # The card's amplifier this path models saturates at its supply (on or off the stage).
+        self._supply = [params.output.supply] * self.plant.dof
 
     def open(self) -> None:
         self.plant.reset()
@@ -70,6 +72,10 @@ class InProcessDriver(Driver):
         else:
             positions, velocities = list(self.plant.positions), list(self.plant.velocities)
         return Sample(self.ticks * self.period, positions, velocities)
+
+    def voltage_bounds(self) -> list[float]:
+        """The amplifier's supply of the output stage (``[driver.inprocess.output] supply``)."""
+        return self._supply
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)

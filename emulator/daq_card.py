@@ -365,7 +365,8 @@ class DaqCard:
             "ai": {"channels": AI_CHANNELS, "maxdata": self.maxdata,
                    "ranges": [list(r) for r in AI_RANGES]},
             "ao": {"channels": self.dof, "maxdata": self.ao_maxdata,
-                   "ranges": [[0.0, self.params.output.da_range]]},
+                   "ranges": [[0.0, self.params.output.da_range]],
+                   "supply": self.params.output.supply},  # the amplifier's +-V at the motor
             "di": DIO_BITS, "do": DIO_BITS,
             "enable_bit": self.params.enable_bit, "ready_bit": self.params.ready_bit,
         }

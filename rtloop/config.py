@@ -16,6 +16,7 @@ kind's parameters turning into unknown keys.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,7 @@ from typing import Any
 
 from rtloop.errors import ConfigError
 from rtloop.settings import (
+    FileAccess,
     Section,
     apply_overrides,
     read_toml,
@@ -79,7 +81,11 @@ class RunSettings:
 
 @dataclass(frozen=True)
 class JointSettings:
-    """``[joints.<name>]``: one joint's limits, signals and controller (all validated)."""
+    """``[joints.<name>]``: one joint's limits, signals and controller (all validated).
+
+    ``vmax`` (eq. (9)) and ``[limits]`` are what the safety envelope (:mod:`rtloop.envelope`)
+    enforces every tick; the reference's range over the run lies within ``position_limit``.
+    """
 
     name: str
     vmax: float
@@ -216,11 +222,18 @@ def _parse_overrun(s: Section) -> OverrunSettings:
     return settings
 
 
-def parse_joint(name: str, s: Section, period: float) -> JointSettings:
-    """Validate one ``[joints.<name>]`` table (also used for run-time changes)."""
-    from rtloop import control, signals
+MIN_PHYSICS_STEP = 1e-6  # s
+MAX_PHYSICS_SUBSTEPS = 1000  # physics steps per control tick
 
-    vmax = s.number("vmax", 12.0, gt=0.0, le=1000.0)
+
+def parse_joint(name: str, s: Section, period: float, duration: float = math.inf,
+                ) -> JointSettings:
+    """Validate one ``[joints.<name>]`` table (also used for run-time changes, where ``s``
+    carries no file access: a table file cannot be read there). The reference's range over
+    ``0 <= t <= duration`` must lie within the position limit."""
+    from rtloop import control, envelope, signals
+
+    vmax = s.number("vmax", 12.0, gt=0.0, le=envelope.MAX_VMAX)
     reference = signals.parse_signal(s.section("reference", required=True))
     disturbance = signals.parse_signal(s.section("disturbance")) if s.has("disturbance") \
         else signals.parse_signal(Section({"kind": "hold", "value": 0.0}, s.file,
@@ -228,11 +241,19 @@ def parse_joint(name: str, s: Section, period: float) -> JointSettings:
     c = s.section("controller", required=True)
     kind, params = control.parse_controller(c, period)
     limits = s.section("limits")
-    position_limit = limits.number("position", None, gt=0.0) if limits.has("position") else None
-    speed_limit = limits.number("speed", None, gt=0.0) if limits.has("speed") else None
-    plausibility = limits.number("plausibility", 0.05, ge=0.0)
+    position_limit = limits.number("position", None, gt=0.0, le=envelope.MAX_POSITION) \
+        if limits.has("position") else None
+    speed_limit = limits.number("speed", None, gt=0.0, le=envelope.MAX_SPEED) \
+        if limits.has("speed") else None
+    plausibility = limits.number("plausibility", 0.05, ge=0.0, le=envelope.MAX_POSITION)
     plausibility_window = limits.integer("plausibility_window", 20, ge=2, le=100_000)
     limits.finish()
+    if position_limit is not None:
+        lo, hi = reference.bounds(duration)
+        if lo < -position_limit or hi > position_limit:
+            raise s.error("reference", f"ranges over [{lo:g}, {hi:g}] rad, beyond the position "
+                                       f"limit +-{position_limit:g} rad "
+                                       f"({s.key('limits.position')})")
     s.finish()
     return JointSettings(name, vmax, reference, disturbance, kind, params, position_limit,
                          speed_limit, plausibility, plausibility_window)
@@ -244,11 +265,21 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     from emulator import plant as plants
 
     top = Section(data, file)
-    run = _parse_run(top.section("run", required=True))
+    run_section = top.section("run", required=True)
+    # Files the config names (table CSVs): under its own directory, or those it allows.
+    table_dirs = run_section.raw("table_dirs", [])
+    if not isinstance(table_dirs, list) or not all(isinstance(d, str) for d in table_dirs):
+        raise run_section.error("table_dirs", "must be an array of directory names")
+    top.files = FileAccess.for_config(file, table_dirs)
+    run = _parse_run(run_section)
     ps = top.section("plant", required=True)
     plant_kind, plant = ps.choose(plants.PLANTS)
-    physics_step = ps.number("physics_step", 0.0005, gt=0.0, le=run.period)
+    # Bounded below, and in steps per tick, so that no config makes one tick take forever.
+    physics_step = ps.number("physics_step", 0.0005, ge=MIN_PHYSICS_STEP, le=run.period)
     substeps = round(run.period / physics_step)
+    if substeps > MAX_PHYSICS_SUBSTEPS:
+        raise ps.error("physics_step", f"gives {substeps} physics steps per tick, at most "
+                                       f"{MAX_PHYSICS_SUBSTEPS} (run.period / {physics_step:g} s)")
     if abs(substeps * physics_step - run.period) > 1e-9 * run.period:
         raise ps.error("physics_step", f"must divide run.period = {run.period:g} s "
                                        f"(got {physics_step:g} s)")
@@ -259,7 +290,8 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
 
     joints_section = top.section("joints", required=True)
-    joints = [parse_joint(name, js, run.period) for name, js in joints_section.tables()]
+    joints = [parse_joint(name, js, run.period, run.duration)
+              for name, js in joints_section.tables()]
     if not joints:
         raise joints_section.error("", "needs at least one [joints.<name>] table")
     dof = plant.dof

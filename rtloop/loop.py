@@ -1,4 +1,4 @@
-"""The control loop: one tick reads read -> control -> disturbance -> clamp -> write -> record.
+"""The control loop: one tick reads read -> control -> disturbance -> envelope -> write -> record.
 
 :meth:`Loop.tick` is the whole data flow of a tick, in order, in one function. :meth:`Loop.run` is
 the run's life: a small state machine (configured -> armed -> running -> stopping -> stopped, or
@@ -21,8 +21,8 @@ from typing import Any
 from drivers.base import Driver
 from rtloop.config import Config
 from rtloop.control import make_controller
-from rtloop.errors import DriverError, ExitCode, FaultError
-from rtloop.safety import Plausibility, SafetyLatch
+from rtloop.envelope import Envelope, clamp  # noqa: F401 - clamp: the voltage space (9)
+from rtloop.errors import ExitCode, FaultError, RtloopError
 
 # Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
@@ -44,13 +44,6 @@ def stop_on_signals(loop: Loop) -> Iterator[None]:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-
-
-def clamp(voltage: float, vmax: float) -> float:
-    """The voltage space (9): ``|V| <= vmax``; a NaN becomes 0 V (inf clamps to the rail)."""
-    if voltage != voltage:
-        return 0.0
-    return vmax if voltage > vmax else -vmax if voltage < -vmax else voltage
 
 
 class RunState(enum.Enum):
@@ -150,16 +143,15 @@ class Loop:
         self.last_row: list[float] | None = None
         self.references = [j.reference for j in config.joints]
         self.disturbances = [j.disturbance for j in config.joints]
-        self.vmax = [j.vmax for j in config.joints]
+        # The safety envelope: every sensor value, reference and voltage of a tick passes it.
+        self.envelope = Envelope(config.joints, self.period)
+        self.vmax = self.envelope.vmax  # the envelope's list: a change to it is enforced
+        self.latch = self.envelope.latch  # boots tripped; a fault latches it until reset
         self.metrics = [JointMetrics(self.period) for _ in config.joints]
         self.columns = ["t"]
         for joint, controller in zip(config.joints, self.controllers):
             self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
         self.state = RunState.CONFIGURED
-        # Boots tripped: no volts leave the loop before run() arms it; a fault latches it.
-        self.latch = SafetyLatch()
-        self.plausibility = [Plausibility(self.period, j.plausibility_window)
-                             if j.plausibility > 0 else None for j in config.joints]
         self.ticks_done = 0
         self.last_written: list[float] = [0.0] * len(config.joints)
         self._stop_reason: str | None = None
@@ -171,42 +163,38 @@ class Loop:
     # ------------------------------------------------------------------ the tick
 
     def tick(self, k: int) -> None:
-        """One tick: read -> control -> disturbance -> clamp -> write -> record -> publish.
+        """One tick: read -> control -> disturbance -> envelope -> write -> record -> publish.
 
-        The compute time of each phase (read, control with the clamp, write, record + publish)
-        goes into ``self.timing``.
+        The compute time of each phase (read, control with the envelope, write, record +
+        publish) goes into ``self.timing``.
         """
         if self.changes:
             self._apply_changes(k)
         clock_ns = time.perf_counter_ns
         t = k * self.period
-        enabled = not self.latch.tripped
+        envelope = self.envelope
         started = clock_ns()
         sample = self.driver.read()  # read
+        hardware = self.driver.voltage_bounds()  # what the hardware can apply now, per joint
         read_done = clock_ns()
         positions, velocities = sample.positions, sample.velocities
         row = [t]
         voltages = []
         for j, controller in enumerate(self.controllers):
             q, qd = positions[j], velocities[j]
-            self._check_sensor(j, q, qd)
-            reference = self.references[j].value(t)
+            envelope.check_sensor(j, q, qd)  # finite, plausible, within the limits
+            reference = envelope.reference(j, self.references[j].value(t), t)  # clipped
             command = controller.step(reference, q, qd)  # control
-            if command - command != 0.0:
-                raise FaultError(f"joint {self.joints[j].name}: the controller's voltage is "
-                                 f"not finite ({command}) at t = {t:.3f} s",
-                                 ExitCode.CONTROLLER)
+            envelope.check_command(j, command, t)
             disturbance = self.disturbances[j].value(t)
             requested = command + disturbance  # the disturbance enters before the saturation
-            vmax = self.vmax[j]
-            # clamp, eq. (9); nothing but 0 V while the safety latch is tripped
-            applied = clamp(requested, vmax) if enabled else 0.0
+            # eq. (9) and the hardware's bound; nothing but 0 V while the latch is tripped
+            applied = envelope.voltage(j, requested, hardware[j])
             if self.saturation_feedback[j] is not None:
                 self.saturation_feedback[j](requested - applied)
             voltages.append(applied)
             error = reference - q
-            self.metrics[j].update(error, controller.desired - q, applied,
-                                   requested > vmax or requested < -vmax)
+            self.metrics[j].update(error, controller.desired - q, applied, applied != requested)
             row += (reference, controller.desired, q, qd, error, command, disturbance, applied)
             row += controller.signals()
         control_done = clock_ns()
@@ -239,27 +227,6 @@ class Loop:
                 self.recorder.event("set", tick=k, t=k * self.period, key=change["key"],
                                     value=change["value"])
 
-    def _check_sensor(self, j: int, position: float, velocity: float) -> None:
-        joint = self.joints[j]
-        if position - position != 0.0 or velocity - velocity != 0.0:
-            raise FaultError(f"joint {joint.name}: sensor value not finite "
-                             f"(position {position}, velocity {velocity})", ExitCode.SENSOR)
-        check = self.plausibility[j]
-        if check is not None:
-            mismatch = check.update(position, velocity)
-            if mismatch > joint.plausibility:
-                window_ms = joint.plausibility_window * self.period * 1e3
-                raise FaultError(f"joint {joint.name}: the position moved {mismatch:.3f} rad "
-                                 f"unlike the velocity over {window_ms:.0f} ms (limit "
-                                 f"{joint.plausibility:g} rad): a frozen, noisy or "
-                                 "disconnected sensor?", ExitCode.SENSOR)
-        if joint.position_limit is not None and abs(position) > joint.position_limit:
-            raise FaultError(f"joint {joint.name}: position {position:.4f} rad beyond its limit "
-                             f"+-{joint.position_limit:g} rad", ExitCode.LIMIT)
-        if joint.speed_limit is not None and abs(velocity) > joint.speed_limit:
-            raise FaultError(f"joint {joint.name}: speed {velocity:.4f} rad/s beyond its limit "
-                             f"+-{joint.speed_limit:g} rad/s", ExitCode.LIMIT)
-
     # ------------------------------------------------------------------ the run
 
     def run(self) -> RunResult:
@@ -278,6 +245,8 @@ class Loop:
         self.state = RunState.ARMED
         try:
             self.driver.open()
+            # vmax within what the open driver's hardware can apply, else a config error
+            self.envelope.admit(self.driver.voltage_bounds(), self.config.file)
             self.state = RunState.RUNNING
             self.clock.start()
             wait, tick, next_tick = self.clock.wait, self.tick, self.clock.next_tick
@@ -293,10 +262,8 @@ class Loop:
                 if recorder_failed():
                     raise FaultError(self.recorder.error, ExitCode.LOG)
                 k = next_tick(k)  # the overrun policy: k + 1, or a later grid point; may trip
-        except FaultError as exc:
+        except RtloopError as exc:  # a fault, a driver error, the hardware refusing the config
             exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
-        except DriverError as exc:
-            exit_code, reason, message = ExitCode.DRIVER, "driver", str(exc)
         except KeyboardInterrupt:
             exit_code, reason, message = ExitCode.INTERRUPTED, "interrupted", "stopped by SIGINT"
         except Exception as exc:  # noqa: BLE001 - a bug still ends in a safe stop

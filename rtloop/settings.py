@@ -1,22 +1,38 @@
 """The settings helper: read TOML tables with type and range checks, every error naming its file
-and dotted key (:class:`Section`), ``--set`` overrides, and bounded TOML reading.
+and dotted key (:class:`Section`), ``--set`` overrides, and bounded reading of what comes from
+outside.
 
 This is the bottom layer of the project's settings: it imports nothing of rtloop but its errors,
 so the schema (:mod:`rtloop.config`), the drivers and the emulator can all build on it.
+
+Every input is bounded here, so that every path (a config file, a model file, ``--set``, the
+control channel) gets the same checks: :func:`read_text_file` reads only a regular file of at
+most a given size, as UTF-8 text (a FIFO, a device such as /dev/zero, a directory or a binary
+file is refused in one line that never echoes the file's contents); :func:`parse_toml` refuses
+values nested deeper than :data:`MAX_DEPTH` (a config is 6 levels deep; 500 would otherwise
+end in a RecursionError, in a file's parser or in the control channel's thread). Files a config
+names (``table`` CSVs) are read through its :class:`FileAccess`: only under the config's own
+directory or the directories it allows, and nothing at all through a run-time change.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import os
+import stat
 import tomllib
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from rtloop.errors import ConfigError
 
 _MISSING = object()
+
+MAX_DEPTH = 32  # nesting of tables and arrays in any TOML input (configs are ~6 deep)
+MAX_CONFIG_BYTES = 1_000_000  # a config file, or a model file `rtloop identify` wrote
 
 
 def _type_name(value: Any) -> str:
@@ -31,10 +47,13 @@ class Section:
     version). ``path`` is the dotted key of this table, for messages.
     """
 
-    def __init__(self, data: dict[str, Any], file: str, path: str = "") -> None:
+    def __init__(self, data: dict[str, Any], file: str, path: str = "",
+                 files: FileAccess | None = None) -> None:
         if not isinstance(data, dict):
             raise ConfigError(file, path, f"must be a table (got {_type_name(data)})")
         self.data, self.file, self.path = data, file, path
+        # Where files this table names may be read (None: nowhere, e.g. a run-time change).
+        self.files = files
         self._used: set[str] = set()
 
     def key(self, name: str) -> str:
@@ -124,7 +143,7 @@ class Section:
     def section(self, name: str, required: bool = False) -> Section:
         """A sub-table; an absent one reads as empty unless ``required``."""
         value = self.raw(name, _MISSING if required else {})
-        return Section(value, self.file, self.key(name))
+        return Section(value, self.file, self.key(name), self.files)
 
     def tables(self) -> Iterator[tuple[str, Section]]:
         """Every key of this table as a sub-table, in file order (for ``[joints.<name>]``)."""
@@ -162,6 +181,50 @@ def _did_you_mean(name: str, known: set[str]) -> str:
 # ---------------------------------------------------------------------------- loading
 
 
+def depth(value: Any) -> int:
+    """How deeply tables and arrays nest in ``value`` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        item, level = stack.pop()
+        children = item.values() if isinstance(item, dict) else item \
+            if isinstance(item, list) else None
+        if children is None:
+            continue
+        level += 1
+        if level > deepest:
+            deepest = level
+            if deepest > MAX_DEPTH:  # no need to walk the rest
+                break
+        stack.extend((child, level) for child in children)
+    return deepest
+
+
+def parse_toml(text: str, file: str, key: str = "") -> dict[str, Any]:
+    """``tomllib.loads`` with the nesting bounded by :data:`MAX_DEPTH`; a ConfigError (naming
+    ``file`` and ``key``) for malformed or too deeply nested text."""
+    too_deep = f"nested deeper than {MAX_DEPTH} tables or arrays: not a config"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(file, key, f"not valid TOML: {exc}") from None
+    except RecursionError:  # tomllib recurses per level: a few hundred levels exhaust the stack
+        raise ConfigError(file, key, too_deep) from None
+    if depth(data) > MAX_DEPTH:
+        raise ConfigError(file, key, too_deep)
+    return data
+
+
+def parse_value(text: str, file: str, key: str = "") -> Any:
+    """A ``--set`` or control-channel value: TOML (``1.5``, ``[64, 16]``, ``{kind = "hold"}``),
+    or a bare string when it is not TOML; nested at most :data:`MAX_DEPTH` deep."""
+    try:
+        return parse_toml(f"v = {text.strip()}", file, key)["v"]
+    except ConfigError as exc:
+        if "nested deeper" in exc.problem:
+            raise
+        return text.strip()
+
+
 def parse_override(text: str, file: str = "--set") -> tuple[list[str], Any]:
     """Parse ``dotted.key=value``; the value is read as TOML, or taken as a bare string."""
     if "=" not in text:
@@ -171,10 +234,12 @@ def parse_override(text: str, file: str = "--set") -> tuple[list[str], Any]:
     parts = key.split(".")
     if not key or any(not p for p in parts):
         raise ConfigError(file, key, "an override needs a dotted key such as run.duration")
-    try:
-        value = tomllib.loads(f"v = {value_text.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = value_text.strip()
+    if len(parts) > MAX_DEPTH:
+        raise ConfigError(file, key[:80], f"a key of more than {MAX_DEPTH} parts: not a config key")
+    value = parse_value(value_text, file, key)
+    if len(parts) + depth(value) > MAX_DEPTH:
+        raise ConfigError(file, key, f"nested deeper than {MAX_DEPTH} tables or arrays: "
+                                     "not a config")
     return parts, value
 
 
@@ -193,18 +258,90 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str], file: str) -
     return data
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; a missing, unreadable or malformed file is a ConfigError."""
-    path = Path(path)
+def read_text_file(path: str | Path, max_bytes: int, what: str = "file",
+                   follow_symlinks: bool = True) -> str:
+    """The UTF-8 text of the regular file ``path``, at most ``max_bytes`` long.
+
+    Anything else is a ConfigError naming the path and what it is, never its contents: a FIFO
+    (opened without blocking, so a FIFO nobody writes cannot hang the reader), a device such as
+    /dev/zero (it would be read until memory runs out), a directory, a socket, a file larger than
+    the cap (also one that grows while read), a binary file (a NUL byte, or not UTF-8).
+    """
+    name = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC
+                     | (0 if follow_symlinks else os.O_NOFOLLOW))
     except FileNotFoundError:
-        raise ConfigError(str(path), "", "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(path), "", f"cannot read: {exc}") from None
-    if len(text) > 1_000_000:
-        raise ConfigError(str(path), "", "larger than 1 MB: not a config file")
+        raise ConfigError(name, "", "no such file") from None
+    except OSError as exc:
+        raise ConfigError(name, "", f"cannot read the {what}: {exc.strerror or exc}") from None
     try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), "", f"not valid TOML: {exc}") from None
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = ("a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode)
+                    else "a socket" if stat.S_ISSOCK(mode) else "a device"
+                    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file")
+            raise ConfigError(name, "", f"is {kind}, not a regular {what}")
+        chunks, size = [], 0
+        while size <= max_bytes:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as exc:
+        raise ConfigError(name, "", f"cannot read the {what}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if size > max_bytes:
+        raise ConfigError(name, "", f"larger than {max_bytes} bytes: not a {what} rtloop reads")
+    data = b"".join(chunks)
+    if b"\0" in data:
+        raise ConfigError(name, "", f"a binary file (it holds NUL bytes), not a text {what}")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(name, "", f"not UTF-8 text at byte {exc.start} (a binary file?), "
+                                    f"not a {what}") from None
+
+
+def read_toml(path: str | Path, max_bytes: int = MAX_CONFIG_BYTES) -> dict[str, Any]:
+    """Read a TOML file: a regular UTF-8 file of at most ``max_bytes``, nested at most
+    :data:`MAX_DEPTH` deep; anything else is a one-line ConfigError naming the file."""
+    return parse_toml(read_text_file(path, max_bytes, "TOML file"), str(path))
+
+
+@dataclass(frozen=True)
+class FileAccess:
+    """Where the files a config names (``table`` CSVs) may be read from: regular files under one
+    of ``roots`` (the config's own directory, and those its ``run.table_dirs`` allows), after
+    symlinks are resolved, of at most ``max_bytes``."""
+
+    roots: tuple[Path, ...]
+    max_bytes: int = 16 * 1024 * 1024
+
+    @classmethod
+    def for_config(cls, file: str, allowed: Sequence[str] = ()) -> FileAccess:
+        """The config's directory, and ``allowed`` (relative to it, or absolute)."""
+        here = Path(file).resolve().parent
+        return cls(tuple([here] + [(here / a).resolve() for a in allowed]))
+
+    def read_text(self, s: Section, name: str, what: str = "file") -> str:
+        """The text of the file named by key ``name`` of ``s`` (relative to the config's
+        directory); a ConfigError naming the key if it lies outside the roots or is no
+        regular text file within the size cap."""
+        given = s.string(name)
+        path = Path(given)
+        if not path.is_absolute():
+            path = self.roots[0] / path
+        real = path.resolve()
+        if not any(real.is_relative_to(root) for root in self.roots):
+            raise s.error(name, f"{given}: outside the config's directory {self.roots[0]} "
+                                "(run.table_dirs allows others)")
+        try:
+            # No symlink followed: the path was resolved above, a swapped one is refused.
+            return read_text_file(real, self.max_bytes, what, follow_symlinks=False)
+        except ConfigError as exc:
+            raise s.error(name, f"{given}: {exc.problem}") from None
+
+

@@ -7,12 +7,21 @@ voltage added to the controller's output before the saturation, as (65) is).
 Kinds: ``hold`` (a constant), ``step``, ``steps`` (a sum of steps: (65) is
 ``times = [4, 10, 16], values = [20, -10, 5]``), ``ramp``, ``sine``, ``cycloid`` (66), ``table``
 (piecewise linear or held, from inline points or a two-column CSV file).
+
+Every signal knows its range over a run, :meth:`Signal.bounds` (``t`` from 0 to a horizon), so
+that a reference beyond a joint's position limit is refused at load (the envelope,
+:mod:`rtloop.envelope`, also clips it in the tick). A ``table`` file is read through the
+config's :class:`rtloop.settings.FileAccess`: a regular UTF-8 file under the config's directory
+(or one ``run.table_dirs`` allows), at most 16 MB and :data:`MAX_TABLE_POINTS` rows; a run-time
+change (the control channel) reads no file at all: its tables come by value (``points``).
+Errors name the row, never echo its contents.
 """
 
 from __future__ import annotations
 
 import bisect
 import csv
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +39,10 @@ class Signal:
         """Times at which the signal jumps (for settling times); none for smooth signals."""
         return ()
 
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        """The least and greatest value for ``0 <= t <= horizon`` (or wider: never narrower)."""
+        raise NotImplementedError  # pragma: no cover - interface
+
 
 @dataclass(frozen=True)
 class Hold(Signal):
@@ -39,6 +52,9 @@ class Hold(Signal):
 
     def value(self, t: float) -> float:
         return self.level
+
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        return self.level, self.level
 
 
 @dataclass(frozen=True)
@@ -54,6 +70,9 @@ class Step(Signal):
 
     def jumps(self) -> tuple[float, ...]:
         return (self.time,) if self.final != self.initial else ()
+
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        return min(self.initial, self.final), max(self.initial, self.final)
 
 
 @dataclass(frozen=True)
@@ -74,6 +93,13 @@ class Steps(Signal):
     def jumps(self) -> tuple[float, ...]:
         return tuple(t for t, v in zip(self.times, self.values) if v != 0.0)
 
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        lo = hi = total = self.initial  # every partial sum, in time order
+        for _, jump in sorted(zip(self.times, self.values)):
+            total += jump
+            lo, hi = min(lo, total), max(hi, total)
+        return lo, hi
+
 
 @dataclass(frozen=True)
 class Ramp(Signal):
@@ -86,6 +112,11 @@ class Ramp(Signal):
 
     def value(self, t: float) -> float:
         return self.initial + self.slope * (min(max(t, self.start), self.stop) - self.start)
+
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        ends = (self.value(0.0), self.value(min(horizon, self.stop))) if self.slope \
+            else (self.initial, self.initial)
+        return min(ends), max(ends)
 
 
 @dataclass(frozen=True)
@@ -103,6 +134,10 @@ class Sine(Signal):
             return self.offset + self.amplitude * math.sin(self.phase)
         return self.offset + self.amplitude * math.sin(
             2.0 * math.pi * self.frequency * (t - self.start) + self.phase)
+
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        a = abs(self.amplitude)
+        return self.offset - a, self.offset + a
 
 
 @dataclass(frozen=True)
@@ -124,6 +159,10 @@ class Cycloid(Signal):
         w = 2.0 * math.pi / self.duration
         return self.initial + self.distance / (2.0 * math.pi) * (w * s - math.sin(w * s))
 
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        end = self.initial + self.distance  # monotone from initial to initial + distance
+        return min(self.initial, end), max(self.initial, end)
+
 
 @dataclass(frozen=True)
 class Table(Signal):
@@ -144,29 +183,39 @@ class Table(Signal):
         v0, v1 = self.values[i - 1], self.values[i]
         return v0 + (v1 - v0) * (t - t0) / (t1 - t0)
 
+    def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
+        return min(self.values), max(self.values)  # linear or held: never beyond the points
+
 
 MAX_TABLE_POINTS = 1_000_000
 
 
 def _read_csv_points(s: Section, name: str) -> list[list[float]]:
-    path = Path(s.string(name))
-    if not path.is_absolute():
-        path = Path(s.file).parent / path
+    if s.files is None:
+        raise s.error(name, "a table file is read only from a config file; give the table by "
+                            "value here: points = [[t, value], ...]")
+    text = s.files.read_text(s, name, "CSV table")
+    points: list[list[float]] = []
+    rows = 0
+    reader = csv.reader(io.StringIO(text, newline=""))
     try:
-        if path.stat().st_size > 64 * 1024 * 1024:
-            raise s.error(name, f"{path}: larger than 64 MB")
-        with path.open(newline="", encoding="utf-8") as f:
-            rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
-    except OSError as exc:
-        raise s.error(name, f"cannot read {path}: {exc}") from None
-    points = []
-    for lineno, row in enumerate(rows, 1):
-        try:
-            points.append([float(row[0]), float(row[1])])
-        except (ValueError, IndexError):
-            if lineno == 1:  # a header row
+        for row in reader:
+            if not row or row[0].lstrip().startswith("#"):
                 continue
-            raise s.error(name, f"{path}: row {lineno} is not two numbers: {row!r}") from None
+            rows += 1
+            try:
+                point = [float(row[0]), float(row[1])]
+            except (ValueError, IndexError):
+                if rows == 1:  # a header row
+                    continue
+                raise s.error(name, f"row {reader.line_num} is not two numbers") from None
+            if not (math.isfinite(point[0]) and math.isfinite(point[1])):
+                raise s.error(name, f"row {reader.line_num}: the numbers must be finite")
+            points.append(point)
+            if len(points) > MAX_TABLE_POINTS:
+                raise s.error(name, f"more than {MAX_TABLE_POINTS} points")
+    except csv.Error:  # a field beyond csv's size limit, a stray quote
+        raise s.error(name, f"row {reader.line_num} is not CSV") from None
     return points
 
 

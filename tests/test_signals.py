@@ -7,12 +7,13 @@ import math
 import pytest
 
 from rtloop.errors import ConfigError
-from rtloop.settings import Section
+from rtloop.settings import FileAccess, Section
 from rtloop.signals import parse_signal
 
 
 def sig(**table):
-    return parse_signal(Section(table, "t.toml", "joints.j.reference"))
+    return parse_signal(Section(table, "t.toml", "joints.j.reference",
+                                FileAccess.for_config("t.toml")))
 
 
 def test_cycloid_is_eq_66():
@@ -48,8 +49,9 @@ def test_table_inline_linear_and_hold():
 
 def test_table_from_csv_relative_to_the_config(tmp_path):
     (tmp_path / "traj.csv").write_text("time,angle\n0,0\n2,1\n")
-    table = parse_signal(Section({"kind": "table", "file": "traj.csv"},
-                                 str(tmp_path / "cfg.toml"), "x"))
+    config = str(tmp_path / "cfg.toml")
+    table = parse_signal(Section({"kind": "table", "file": "traj.csv"}, config, "x",
+                                 FileAccess.for_config(config)))
     assert table.value(1.0) == pytest.approx(0.5)
 
 
@@ -59,7 +61,7 @@ def test_table_from_csv_relative_to_the_config(tmp_path):
     ({"kind": "table"}, "exactly one"),
     ({"kind": "cycloid", "distance": 1.0, "duration": 0.0}, "must be > 0"),
     ({"kind": "step", "time": 1.0, "level": 2.0}, "unknown key"),
-    ({"kind": "table", "file": "missing.csv"}, "cannot read"),
+    ({"kind": "table", "file": "missing.csv"}, "no such file"),
 ])
 def test_bad_signals_are_config_errors(table, words):
     with pytest.raises(ConfigError, match=words):
