@@ -3,10 +3,10 @@
 A driver is opened once, then each tick ``read()`` returns a :class:`Sample` and ``write()``
 applies the voltages (already within the safety envelope, :mod:`rtloop.envelope`: +-Vmax of
 eq. (9), and within ``voltage_bounds()``, what the driver says its hardware can apply: the
-card's amplifier supply, a drive's ``V_in x`` its duty limit; known after ``open()``). ``safe_stop()`` writes
-zero volts whatever state the link is in and never raises; ``close()`` releases the link. A
-driver is a context manager (``close`` on exit). In the ``lockstep`` clock, ``write`` also
-advances the hardware (or its emulator) by exactly one period.
+card's amplifier supply, a drive's ``V_in x`` its duty limit; known after ``open()``).
+``safe_stop()`` writes zero volts whatever state the link is in and never raises; ``close()``
+releases the link. A driver is a context manager (``close`` on exit). In the ``lockstep``
+clock, ``write`` also advances the hardware (or its emulator) by exactly one period.
 
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
 says what was lost.

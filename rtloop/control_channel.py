@@ -30,7 +30,6 @@ from __future__ import annotations
 import copy
 import sys
 import threading
-import tomllib
 from typing import Any
 
 import msgpack
@@ -39,7 +38,7 @@ import zmq
 from rtloop.config import parse_joint
 from rtloop.errors import ConfigError
 from rtloop.security import CurveClient, CurveServer, is_loopback, secure_client, secure_server
-from rtloop.settings import Section, apply_overrides
+from rtloop.settings import Section, apply_overrides, parse_value
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_MESSAGE = 64 * 1024
@@ -185,10 +184,7 @@ class ControlChannel:
     def set(self, key: str, text: str) -> Any:
         """Validate, prepare and queue a change; it takes effect at the next tick."""
         j, name, rest = self._joint_key(key)
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text
+        value = parse_value(text, "control channel", key)  # nesting bounded: no RecursionError
         table = apply_overrides({"joints": {name: self._tables[name]}},
                                 [f"joints.{name}.{rest}={text}"], "control channel")
         table = table["joints"][name]

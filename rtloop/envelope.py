@@ -24,8 +24,9 @@ change swapped in at a tick boundary is enforced from that tick on, and the hard
 holds whatever ``vmax`` a change brings. The log's ``voltage_applied`` is the value returned
 by :meth:`Envelope.voltage`: what the hardware was told after every clamp.
 
-The bounds every parser puts on what the envelope and the controllers take are here too
-(:data:`MAX_VMAX`, :data:`MAX_GAIN`, ...), declared once.
+The bounds the parsers put on what the envelope takes are declared here once
+(:data:`MAX_VMAX`, :data:`MAX_POSITION`, :data:`MAX_SPEED`); the controllers' gains are bounded
+by :data:`rtloop.settings.MAX_GAIN` in their parsers.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from rtloop.safety import Plausibility, SafetyLatch
 MAX_VMAX = 1000.0  # V: the largest vmax any parser accepts (the hardware's bound is lower)
 MAX_POSITION = 1e4  # rad: the largest position limit (and plausibility tolerance)
 MAX_SPEED = 1e4  # rad/s: the largest speed limit
-MAX_GAIN = 1e6  # the largest |gain| of any controller parameter (V/rad, 1/s, ...)
+# (the controllers' gains are bounded by rtloop.settings.MAX_GAIN in their parsers)
 
 
 def clamp(voltage: float, vmax: float) -> float:

@@ -33,6 +33,9 @@ _MISSING = object()
 
 MAX_DEPTH = 32  # nesting of tables and arrays in any TOML input (configs are ~6 deep)
 MAX_CONFIG_BYTES = 1_000_000  # a config file, or a model file `rtloop identify` wrote
+# The largest |value| of any controller gain (V/rad, V s/rad, 1/s, weights of z, ...): finite
+# and bounded, so that no accepted gain overflows a tick's arithmetic (1e308 did).
+MAX_GAIN = 1e6
 
 
 def _type_name(value: Any) -> str:

@@ -24,7 +24,6 @@ import csv
 import io
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 from rtloop.settings import Section
 

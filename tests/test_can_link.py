@@ -221,10 +221,12 @@ def test_no_drive_on_the_bus_fails_at_open():
 
 
 def test_a_supply_too_low_for_vmax_fails_at_open():
+    # A config error since the safety envelope checks vmax against every driver's hardware
+    # (was a driver error, exit 3): the key to change is vmax, the drive is fine.
     config = virtual_config("driver.can.emulator.v_in=12.0")
     result, _, _, _ = run(config, VirtualDrive(config))
-    assert result.exit_code == ExitCode.DRIVER
-    assert "V_in = 12.0 V" in result.message and "vmax 12 V" in result.message
+    assert result.exit_code == ExitCode.CONFIG
+    assert "11.4 V" in result.message and "joints.joint1.vmax: 12 V" in result.message
 
 
 def test_junk_on_the_bus_is_ignored_and_counted():

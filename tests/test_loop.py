@@ -73,10 +73,11 @@ def test_the_voltage_written_is_always_finite_and_within_vmax(samples):
     for voltages in hardware.written:
         assert all(math.isfinite(v) and abs(v) <= 12.0 for v in voltages)
     assert hardware.written[-1] == [0.0]  # every run ends in a safe stop
+    # (step.toml sets position and speed limits, so finite values beyond them trip: LIMIT)
     if all(math.isfinite(q) and math.isfinite(qd) for q, qd in samples):
-        assert result.exit_code in (ExitCode.OK, ExitCode.CONTROLLER)
+        assert result.exit_code in (ExitCode.OK, ExitCode.CONTROLLER, ExitCode.LIMIT)
     else:
-        assert result.exit_code in (ExitCode.SENSOR, ExitCode.CONTROLLER)
+        assert result.exit_code in (ExitCode.SENSOR, ExitCode.CONTROLLER, ExitCode.LIMIT)
 
 
 def test_a_nan_sensor_stops_safely_with_exit_4():
@@ -103,7 +104,8 @@ def test_a_speed_limit_stops_safely_with_exit_5():
 def test_huge_sensor_values_are_clamped_or_stop_safely():
     loop, hardware, result = run_scripted([(1e300, -1e300)] * 3)
     assert all(abs(v[0]) <= 12.0 for v in hardware.written)
-    assert result.exit_code in (ExitCode.OK, ExitCode.CONTROLLER)
+    # step.toml's limits (+-2 rad, +-1.5 rad/s) trip first now
+    assert result.exit_code in (ExitCode.OK, ExitCode.CONTROLLER, ExitCode.LIMIT)
 
 
 def test_request_stop_ends_at_a_tick_boundary_with_exit_130(tmp_path):

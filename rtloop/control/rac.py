@@ -39,7 +39,10 @@ from scipy import linalg
 
 from rtloop.control.derivative import FilteredDerivative
 from rtloop.control.reference_model import InnerLoopGains, ReferenceModel, discretise_zoh
-from rtloop.settings import Section
+from rtloop.settings import MAX_GAIN, Section
+
+GAIN = {"ge": 0.0, "le": MAX_GAIN}  # an adaptation gain: finite, bounded
+SIGNED = {"ge": -MAX_GAIN, "le": MAX_GAIN}  # an initial value of a gain
 
 
 def error_model_matrix(b: list[float], alpha: list[float], alpha0: list[float]) -> np.ndarray:
@@ -121,35 +124,35 @@ def parse(s: Section, period: float) -> RacParams:
     gains = InnerLoopGains.parse(s)
     r = s.section("rac")
     p = r.integer("p", 1, ge=1, le=8)
-    b = r.numbers("b", [0.0] * p, length=p, ge=0.0)
+    b = r.numbers("b", [0.0] * p, length=p, ge=0.0, le=MAX_GAIN)
     if r.has("theta_weights") and r.has("lyapunov"):
         raise r.error("lyapunov", "give either theta_weights or lyapunov, not both")
     if r.has("lyapunov"):
         ly = r.section("lyapunov")
-        alpha = ly.numbers("alpha", length=p)
-        alpha0 = ly.numbers("alpha0", length=2)
-        q_diag = ly.numbers("Q_diagonal", [1.0] * (p + 2), length=p + 2, gt=0.0)
+        alpha = ly.numbers("alpha", length=p, ge=-MAX_GAIN, le=MAX_GAIN)
+        alpha0 = ly.numbers("alpha0", length=2, ge=-MAX_GAIN, le=MAX_GAIN)
+        q_diag = ly.numbers("Q_diagonal", [1.0] * (p + 2), length=p + 2, gt=0.0, le=MAX_GAIN)
         ly.finish()
         try:
             weights = lyapunov_weights(b, alpha, alpha0, np.diag(q_diag))
         except ValueError as exc:
             raise ly.error("alpha", str(exc)) from None
     else:
-        weights = r.numbers("theta_weights", length=p + 2)
+        weights = r.numbers("theta_weights", length=p + 2, ge=-MAX_GAIN, le=MAX_GAIN)
     nyquist = 0.5 / period
     params = RacParams(
         gains=gains,
         b=tuple(b),
         theta_weights=tuple(weights),
-        mu_initial=tuple(r.numbers("mu_initial", [0.0] * p, length=p)),
-        mu_proportional=tuple(r.numbers("mu_proportional", [0.0] * p, length=p, ge=0.0)),
-        mu_integral=tuple(r.numbers("mu_integral", [0.0] * p, length=p, ge=0.0)),
-        mu0_initial=tuple(r.numbers("mu0_initial", [0.0, 0.0], length=2)),
-        mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, ge=0.0)),
-        mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, ge=0.0)),
+        mu_initial=tuple(r.numbers("mu_initial", [0.0] * p, length=p, **SIGNED)),
+        mu_proportional=tuple(r.numbers("mu_proportional", [0.0] * p, length=p, **GAIN)),
+        mu_integral=tuple(r.numbers("mu_integral", [0.0] * p, length=p, **GAIN)),
+        mu0_initial=tuple(r.numbers("mu0_initial", [0.0, 0.0], length=2, **SIGNED)),
+        mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, **GAIN)),
+        mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, **GAIN)),
         derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
         saturation=r.string("saturation", "paper", choices=SATURATION_MODES),
-        antiwindup_gain=r.number("antiwindup_gain", 20.0, ge=0.0),
+        antiwindup_gain=r.number("antiwindup_gain", 20.0, ge=0.0, le=MAX_GAIN),
     )
     r.finish()
     return params

@@ -1,0 +1,341 @@
+"""The safety envelope (rtloop/envelope.py): every value that reaches an actuator passes it.
+
+Each attack of issue 12 item 2 as a test that reproduces it: a vmax above what the hardware can
+apply (the card's supply, in-process and through the emulator's hello; the CAN drive's
+V_in x max duty) is refused at start with exit 2; a spoofed STATUS_5 V_in never makes the
+driver send |duty| above vmax / nominal V_in; limits trip within one tick; a reference beyond
+the position limit is refused at load and clipped in the tick; gains are bounded.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from runs import CONFIGS
+from test_can_link import Rows, Sniffer, VirtualDrive, run, virtual_config
+
+from drivers import vesc
+from drivers.base import Driver, Sample
+from emulator import can_server
+from rtloop.cli import main
+from rtloop.clock import LockstepClock
+from rtloop.config import load_config
+from rtloop.envelope import Envelope
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.loop import Loop
+
+STEP = CONFIGS / "step.toml"
+
+
+# ---------------------------------------------------------------------------- the voltage
+
+
+class Hardware(Driver):
+    """A joint that reports whatever the test scripts, behind hardware that can apply at most
+    ``bound`` volts (or a bound that changes per tick); keeps every voltage it is told."""
+
+    kind = "scripted"
+
+    def __init__(self, samples, bound=math.inf):
+        self.samples, self.bound = list(samples), bound
+        self.written: list[list[float]] = []
+        self.k = 0
+
+    def read(self) -> Sample:
+        q, qd = self.samples[min(self.k, len(self.samples) - 1)]
+        return Sample(self.k * 0.005, [q], [qd])
+
+    def voltage_bounds(self):
+        return [self.bound(self.k) if callable(self.bound) else self.bound]
+
+    def write(self, voltages):
+        self.written.append(list(voltages))
+        self.k += 1
+
+    def safe_stop(self):
+        self.written.append([0.0])
+
+
+def scripted_run(samples, *overrides, bound=math.inf, duration="0.1"):
+    config = load_config(STEP, ["run.duration=" + duration, *overrides])
+    hardware = Hardware(samples, bound)
+    rows = Rows()
+    loop = Loop(config, hardware, LockstepClock(config.run.period), sinks=[rows])
+    return loop, hardware, loop.run(), rows.rows
+
+
+def test_a_vmax_above_what_the_hardware_can_apply_is_refused_at_start_with_exit_2():
+    loop, hardware, result, rows = scripted_run([(0.0, 0.0)], bound=10.0)
+    assert result.exit_code == ExitCode.CONFIG
+    assert "joints.joint1.vmax" in result.message and str(STEP) in result.message
+    assert "10 V" in result.message
+    assert rows == [] and hardware.written == [[0.0]]  # nothing but the safe stop
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.0, 30.0), min_size=1, max_size=30))
+def test_no_voltage_beyond_vmax_or_what_the_hardware_can_apply_at_that_tick(bounds):
+    # The hardware's bound moves per tick (a drive's V_in): the envelope follows it, and the log
+    # says what the hardware was told. The first bound is the one admitted at start.
+    bounds = [max(bounds[0], 12.0)] + bounds[1:]
+    loop, hardware, result, rows = scripted_run(
+        [(0.0, 0.0)], "joints.joint1.controller.kind=\"without_rac\"",
+        'joints.joint1.reference={kind = "step", final = 1.5}',
+        bound=lambda k: bounds[min(k, len(bounds) - 1)])
+    applied = loop.columns.index("joint1.voltage_applied")
+    for k, (voltages, row) in enumerate(zip(hardware.written, rows)):
+        bound = bounds[min(k, len(bounds) - 1)]
+        assert abs(voltages[0]) <= min(12.0, bound)
+        assert row[applied] == voltages[0]  # the log is what the hardware was told
+    assert result.exit_code == ExitCode.OK
+
+
+def test_a_vmax_raised_at_run_time_never_passes_the_hardware_bound():
+    # Whatever reaches the loop's vmax (a change that bypassed the channel's refusal), the
+    # bound admitted at start holds every tick.
+    config = load_config(STEP, ["run.duration=0.1", 'joints.joint1.controller.kind="without_rac"'])
+    hardware = Hardware([(0.0, 0.0)], bound=12.0)
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    loop.vmax[0] = 100.0
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONFIG  # at start: refused
+    envelope = Envelope(config.joints, config.run.period)
+    envelope.admit([12.0], "x.toml")
+    envelope.latch.reset()
+    envelope.vmax[0] = 100.0
+    assert envelope.voltage(0, 80.0, 12.0) == 12.0 and envelope.voltage(0, -1e300, 12.0) == -12.0
+    with pytest.raises(ConfigError, match="joints.joint1.vmax"):
+        envelope.check_vmax(0, 100.0, "x.toml")
+
+
+def test_vmax_above_the_in_process_output_stage_supply_is_refused(tmp_path, capsys):
+    code = main(["run", str(STEP), "--set", "joints.joint1.vmax=20", "--set",
+                 "run.duration=0.1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == ExitCode.CONFIG
+    assert "joints.joint1.vmax: 20 V is more than the hardware can apply (12 V" in err
+    assert "Traceback" not in err
+
+
+def test_vmax_above_the_card_supply_told_by_the_emulator_hello_is_refused(tmp_path, capsys):
+    # The card's amplifier saturates at 10 V here: its hello says so, the daq driver reports it.
+    code = main(["run", str(STEP), "--set", 'driver.kind="daq"', "--set",
+                 "emulator.card.supply=10.0", "--set", "run.duration=0.1",
+                 "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == ExitCode.CONFIG
+    assert "joints.joint1.vmax: 12 V is more than the hardware can apply (10 V" in err
+
+
+# ---------------------------------------------------------------------------- CAN: V_in
+
+
+class SpoofedSupply:
+    """An attacker on the wire between the drive and the driver: from command ``after`` on,
+    every STATUS_5 the drive sends claims the V_in that ``claim(k)`` says (its real supply
+    stays 24 V). Records each claim."""
+
+    def __init__(self, bus: can.BusABC, claim, after: int) -> None:
+        self.bus, self.claim, self.after = bus, claim, after
+        self.status5 = 0
+        self.claims: list[float] = []
+
+    def send(self, msg: can.Message, timeout=None) -> None:
+        packet, _ = vesc.split_id(msg.arbitration_id)
+        if packet == vesc.STATUS_5:
+            self.status5 += 1
+            if self.status5 > self.after:
+                v_in = self.claim(self.status5)
+                tacho = vesc.decode_status_5(msg.data).tachometer
+                msg = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=True,
+                                  data=vesc.encode_status_5(tacho, v_in))
+                self.claims.append(v_in)
+        self.bus.send(msg, timeout)
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
+class SpoofedDrive(VirtualDrive):
+    def __init__(self, config, claim, after: int = 20) -> None:
+        super().__init__(config)
+        self.spoof = SpoofedSupply(self.bus, claim, after)
+        self.emu = can_server.build_drives(config, self.spoof)
+
+
+def duties(frames) -> list[float]:
+    return [vesc.decode_set_duty(m.data) for m in frames
+            if m.arbitration_id == vesc.frame_id(vesc.SET_DUTY, 1)]
+
+
+def test_a_spoofed_v_in_of_1_5_volts_is_a_driver_fault_and_never_a_big_duty():
+    # On main: V_in = 1.5 V made the driver send duty 8.0, the drive applied 22.8 V for 1.2 s.
+    config = virtual_config("run.duration=1.0")
+    sniffer = Sniffer(config.driver.channel)
+    result, data, columns, _ = run(config, SpoofedDrive(config, lambda k: 1.5))
+    sent = duties(sniffer.frames())
+    assert result.exit_code == ExitCode.DRIVER
+    assert "V_in = 1.5 V" in result.message and "driver.can.v_in_range" in result.message
+    assert max(abs(d) for d in sent) <= 12.0 / 24.0 + 1e-5  # vmax / nominal V_in
+    assert sent[-1] == 0.0 and result.ticks < 25
+
+
+def test_a_v_in_jump_within_the_range_is_a_driver_fault():
+    config = virtual_config("run.duration=1.0")
+    result, _, _, _ = run(config, SpoofedDrive(config, lambda k: 12.0))
+    assert result.exit_code == ExitCode.DRIVER
+    assert "faster than 100 V/s" in result.message and "V_in = 12.0 V" in result.message
+
+
+def test_whatever_v_in_a_frame_claims_the_duty_stays_within_vmax_over_the_nominal_v_in():
+    # The plausibility checks opened wide, so that every claim is taken: the duty bound alone
+    # must hold, and the log must say what the duty sent represents at the V_in claimed.
+    config = virtual_config("run.duration=1.0", "driver.can.v_in_range=[1.0, 1000.0]",
+                            "driver.can.v_in_rate=1e6")
+    rng = random.Random(1)
+    claims = [round(rng.uniform(1.5, 100.0), 1) for _ in range(1000)]
+    drive = SpoofedDrive(config, lambda k: claims[k % len(claims)], after=5)
+    sniffer = Sniffer(config.driver.channel)
+
+    class VinAtWrite:
+        """A sink (called after each write): the V_in the driver held for that write."""
+
+        def __init__(self) -> None:
+            self.v_in: list[float] = []
+
+        def record(self, row) -> None:
+            self.v_in.append(driver_ref[0]._states[0].v_in)
+
+    driver_ref: list = []
+    from drivers import make_driver
+    from rtloop.clock import make_clock
+
+    driver = make_driver(config)
+    driver_ref.append(driver)
+    seen, rows = VinAtWrite(), Rows()
+    loop = Loop(config, driver, make_clock("lockstep", config.run.period), sinks=[rows, seen])
+    with drive:
+        result = loop.run()
+    sent = duties(sniffer.frames())
+    assert result.exit_code == ExitCode.OK, result.message
+    assert len(drive.spoof.claims) > 150 and min(seen.v_in) < 5.0  # the claims were taken
+    assert max(abs(d) for d in sent) <= 12.0 / 24.0 + 1e-5
+    applied = loop.columns.index("joint1.voltage_applied")
+    for duty, v_in, row in zip(sent, seen.v_in, rows.rows):
+        assert abs(row[applied]) <= 12.0
+        assert duty * v_in == pytest.approx(row[applied], abs=1e-4 * v_in)  # what was told
+
+
+def test_a_can_supply_too_low_for_vmax_is_refused_at_start_with_exit_2():
+    config = virtual_config("driver.can.emulator.v_in=12.0")
+    result, data, _, _ = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.CONFIG and len(data) == 0
+    assert "joints.joint1.vmax: 12 V is more than the hardware can apply (11.4 V" in result.message
+
+
+def test_a_v_in_range_upside_down_is_a_config_error():
+    with pytest.raises(ConfigError, match="driver.can.v_in_range: must be"):
+        virtual_config("driver.can.v_in_range=[30.0, 10.0]")
+
+
+# ---------------------------------------------------------------------------- limits
+
+
+@pytest.mark.parametrize("name", ["step", "step_without_rac", "cycloid", "two_link", "can_step",
+                                  "identify"])
+def test_every_shipped_config_sets_position_and_speed_limits(name):
+    from rtloop.ident_cli import load_identify_config
+
+    path = CONFIGS / f"{name}.toml"
+    config = load_identify_config(path)[0] if name == "identify" else load_config(path)
+    for joint in config.joints:
+        assert joint.position_limit is not None and joint.position_limit <= 2.5
+        assert joint.speed_limit is not None and joint.speed_limit <= 3.0
+
+
+def test_a_position_limit_trips_within_one_tick():
+    samples = [(0.0, 0.0)] * 10 + [(2.0001, 0.0)]
+    loop, hardware, result, rows = scripted_run(samples)  # step.toml: +-2 rad
+    assert result.exit_code == ExitCode.LIMIT and "position 2.0001 rad" in result.message
+    assert result.ticks == 10  # the tick that read it wrote nothing but the safe stop
+    assert hardware.written[-1] == [0.0] and len(hardware.written) == 11
+
+
+def test_a_speed_limit_trips_within_one_tick():
+    loop, hardware, result, rows = scripted_run([(0.0, 0.0)] * 4 + [(0.0, -1.6)])
+    assert result.exit_code == ExitCode.LIMIT and "speed -1.6000 rad/s" in result.message
+    assert result.ticks == 4
+
+
+def test_a_reference_beyond_the_position_limit_is_refused_at_load(capsys):
+    code = main(["run", str(STEP), "--set", 'joints.joint1.reference={kind="hold", value=1e9}'])
+    err = capsys.readouterr().err
+    assert code == ExitCode.CONFIG and "Traceback" not in err
+    assert "joints.joint1.reference: ranges over [1e+09, 1e+09] rad, beyond the position " \
+           "limit +-2 rad" in err
+
+
+@pytest.mark.parametrize("reference", [
+    '{kind="step", final=-2.5}', '{kind="steps", times=[1, 2], values=[1.5, 1.0]}',
+    '{kind="ramp", slope=0.2}', '{kind="sine", amplitude=1.5, frequency=1, offset=0.6}',
+    '{kind="cycloid", distance=3.0, duration=5.0}', '{kind="table", points=[[0, 0], [1, 2.1]]}',
+])
+def test_every_signal_kind_is_refused_when_its_range_passes_the_limit(reference):
+    with pytest.raises(ConfigError, match="beyond the position limit"):
+        load_config(STEP, [f"joints.joint1.reference={reference}"])
+
+
+def test_a_ramp_within_the_limit_over_the_run_is_accepted():
+    config = load_config(STEP, ['joints.joint1.reference={kind="ramp", slope=0.09}'])
+    assert config.joints[0].reference.bounds(20.0) == (0.0, pytest.approx(1.8))
+
+
+def test_the_reference_is_clipped_in_the_tick_whatever_a_signal_returns():
+    class Wild:
+        def value(self, t):
+            return 1e9 if t > 0.02 else -1e9
+
+    config = load_config(STEP, ["run.duration=0.05"])
+    hardware = Hardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period), sinks=[rows := Rows()])
+    loop.references[0] = Wild()
+    assert loop.run().exit_code == ExitCode.OK
+    reference = [r[loop.columns.index("joint1.reference")] for r in rows.rows]
+    assert set(reference) == {-2.0, 2.0}
+
+
+def test_a_nan_reference_is_a_controller_fault():
+    class Broken:
+        def value(self, t):
+            return float("nan")
+
+    config = load_config(STEP, ["run.duration=0.05"])
+    hardware = Hardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    loop.references[0] = Broken()
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONTROLLER and "reference is not finite" in result.message
+    assert hardware.written == [[0.0]]
+
+
+# ---------------------------------------------------------------------------- gains
+
+
+@pytest.mark.parametrize("key", [
+    "joints.joint1.controller.K=[1e308, 16]", "joints.joint1.controller.K0=1e7",
+    "joints.joint1.controller.rac.mu_integral=[1e308]",
+    "joints.joint1.controller.rac.mu0_initial=[-1e308, 0]",
+    "joints.joint1.controller.rac.theta_weights=[1e308, 1, 1e-3]",
+    "joints.joint1.controller.rac.antiwindup_gain=1e9",
+    "joints.joint1.controller.pid.kp=1e308", "joints.joint1.controller.pid.ki=1e7",
+    "joints.joint1.controller.pid.kd=1e7",
+    "joints.joint1.controller.pd_gravity.gravity_voltage=1e9",
+])
+def test_gains_are_finite_and_bounded(key):
+    with pytest.raises(ConfigError, match="must be (<=|>=) "):
+        load_config(STEP, [key])
