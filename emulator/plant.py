@@ -67,6 +67,9 @@ class Plant:
 # ---------------------------------------------------------------------------- identified
 
 
+MAX_ORDER = 20  # of an identified plant: far beyond any actuator model (rtloop.ident's too)
+
+
 @dataclass(frozen=True)
 class IdentifiedParams:
     """A strictly proper transfer function, volts -> rad, and a gravity load in volts."""
@@ -88,6 +91,8 @@ def parse_identified(s: Section) -> IdentifiedParams:
     else:
         num = s.numbers("num", list(d.num), min_length=1)
         den = s.numbers("den", list(d.den), min_length=2)
+    if len(den) > MAX_ORDER + 1:  # bounds the plant's state (and scipy's work on it)
+        raise s.error("den", f"has {len(den)} coefficients; at most {MAX_ORDER + 1}")
     if den[0] == 0.0:
         raise s.error("den", "leading coefficient must not be 0")
     while len(num) > 1 and num[0] == 0.0:
@@ -127,6 +132,8 @@ def _read_state_space(s: Section) -> tuple[list[float], list[float]]:
     if not (isinstance(raw, list) and raw and all(isinstance(r, list) for r in raw)):
         raise s.error("A", "must be an array of rows, e.g. [[0, 1], [0, -24.15]]")
     n = len(raw)
+    if n > MAX_ORDER:
+        raise s.error("A", f"is {n} x {n}; at most {MAX_ORDER} x {MAX_ORDER}")
     rows = [Section({"row": r}, s.file, s.key(f"A[{i}]")).numbers("row", length=n)
             for i, r in enumerate(raw)]
     b = s.numbers("B", length=n)

@@ -289,3 +289,13 @@ def test_physics_step_is_bounded_below_and_in_steps_per_tick(step, words):
 def test_the_finest_physics_step_allowed_still_runs():
     config = load_config(STEP, ["plant.physics_step=5e-6", "run.duration=0.01"])
     assert config.physics_substeps == 1000
+
+
+@pytest.mark.parametrize("override, words", [
+    ("plant.identified.den=[" + ", ".join(["1.0"] * 5000) + "]", "at most 21"),
+    ("plant.identified.A=[" + ", ".join(["[" + ", ".join(["0.0"] * 30) + "]"] * 30) + "]",
+     "at most 20 x 20"),
+])
+def test_an_identified_plant_of_huge_order_is_refused(override, words):
+    with pytest.raises(ConfigError, match=words):
+        load_config(STEP, [override])
