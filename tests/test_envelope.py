@@ -96,21 +96,63 @@ def test_no_voltage_beyond_vmax_or_what_the_hardware_can_apply_at_that_tick(boun
 
 
 def test_a_vmax_raised_at_run_time_never_passes_the_hardware_bound():
-    # Whatever reaches the loop's vmax (a change that bypassed the channel's refusal), the
-    # bound admitted at start holds every tick.
-    config = load_config(STEP, ["run.duration=0.1", 'joints.joint1.controller.kind="without_rac"'])
+    # Whatever reaches the loop's vmax at a tick boundary (the channel refuses it; this is
+    # anything that went around), the bound of the hardware holds from that tick on.
+    config = load_config(STEP, ["run.duration=0.1", 'joints.joint1.controller.kind="without_rac"',
+                                'joints.joint1.reference={kind = "step", final = 1.5}'])
     hardware = Hardware([(0.0, 0.0)], bound=12.0)
+    rows = Rows()
+    loop = Loop(config, hardware, LockstepClock(config.run.period), sinks=[rows])
+    tick = loop.tick
+
+    def tick_with_a_change(k):
+        if k == 5:
+            loop.vmax[0] = 100.0
+        tick(k)
+
+    loop.tick = tick_with_a_change
+    assert loop.run().exit_code == ExitCode.OK
+    applied = [r[loop.columns.index("joint1.voltage_applied")] for r in rows.rows]
+    requested = [r[loop.columns.index("joint1.voltage_command")] for r in rows.rows]
+    assert max(requested) > 90.0 and max(applied) == 12.0
+    assert [v[0] for v in hardware.written[:-1]] == applied
+    envelope = loop.envelope
+    with pytest.raises(ConfigError, match="joints.joint1.vmax: 100 V is more than"):
+        envelope.check_vmax(0, 100.0, "x.toml")  # what a run-time change gets told
+
+
+def test_limits_changed_at_a_tick_boundary_trip_within_one_tick():
+    # The envelope reads its limits each tick: a tightened limit trips at the next tick.
+    samples = [(0.01 * k, 0.0) for k in range(20)]
+    config = load_config(STEP, ["run.duration=0.1"])
+    hardware = Hardware(samples)
     loop = Loop(config, hardware, LockstepClock(config.run.period))
-    loop.vmax[0] = 100.0
+    tick = loop.tick
+
+    def tick_with_a_change(k):
+        if k == 8:
+            loop.envelope.position_limit[0] = 0.075
+        tick(k)
+
+    loop.tick = tick_with_a_change
     result = loop.run()
-    assert result.exit_code == ExitCode.CONFIG  # at start: refused
+    assert result.exit_code == ExitCode.LIMIT and result.ticks == 8  # q = 0.08 at tick 8
+
+
+@given(st.floats(allow_nan=True, allow_infinity=True), st.floats(1e-3, 1e3),
+       st.floats(0.0, 1e4) | st.just(math.inf), st.booleans())
+def test_the_envelope_voltage_is_finite_within_vmax_and_the_hardware(requested, vmax, bound,
+                                                                     armed):
+    config = load_config(STEP, [f"joints.joint1.vmax={vmax}"])
     envelope = Envelope(config.joints, config.run.period)
-    envelope.admit([12.0], "x.toml")
-    envelope.latch.reset()
-    envelope.vmax[0] = 100.0
-    assert envelope.voltage(0, 80.0, 12.0) == 12.0 and envelope.voltage(0, -1e300, 12.0) == -12.0
-    with pytest.raises(ConfigError, match="joints.joint1.vmax"):
-        envelope.check_vmax(0, 100.0, "x.toml")
+    if armed:
+        envelope.latch.reset()
+    v = envelope.voltage(0, requested, bound)
+    assert math.isfinite(v) and abs(v) <= min(vmax, bound)
+    if not armed:
+        assert v == 0.0
+    elif math.isfinite(requested) and abs(requested) <= min(vmax, bound):
+        assert v == requested
 
 
 def test_vmax_above_the_in_process_output_stage_supply_is_refused(tmp_path, capsys):
