@@ -34,6 +34,7 @@ import numpy as np
 from rtloop.config import Config, parse_config
 from rtloop.errors import ConfigError
 from rtloop.runlog import RunLog, read_log
+from rtloop.settings import MAX_CONFIG_BYTES, read_text_file
 
 
 @dataclass
@@ -143,7 +144,8 @@ def _run_on_cluster(cases: list[Case], directory: Path, address: str
                           "needs the optional extra: pip install 'rtloop[cluster]'") from None
     with Client(address) as client:
         futures = [client.submit(_remote_run, Path(case.config).name,
-                                 Path(case.config).read_text(), case.overrides, pure=False)
+                                 read_text_file(case.config, MAX_CONFIG_BYTES, "config"),
+                                 case.overrides, pure=False)
                    for case in cases]
         results = client.gather(futures)
     outcomes = []

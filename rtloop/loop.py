@@ -23,6 +23,7 @@ from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.envelope import Envelope, clamp  # noqa: F401 - clamp: the voltage space (9)
 from rtloop.errors import ExitCode, FaultError, RtloopError
+from rtloop.safety import SafetyLatch
 
 # Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
@@ -145,8 +146,6 @@ class Loop:
         self.disturbances = [j.disturbance for j in config.joints]
         # The safety envelope: every sensor value, reference and voltage of a tick passes it.
         self.envelope = Envelope(config.joints, self.period)
-        self.vmax = self.envelope.vmax  # the envelope's list: a change to it is enforced
-        self.latch = self.envelope.latch  # boots tripped; a fault latches it until reset
         self.metrics = [JointMetrics(self.period) for _ in config.joints]
         self.columns = ["t"]
         for joint, controller in zip(config.joints, self.controllers):
@@ -155,6 +154,16 @@ class Loop:
         self.ticks_done = 0
         self.last_written: list[float] = [0.0] * len(config.joints)
         self._stop_reason: str | None = None
+
+    @property
+    def vmax(self) -> list[float]:
+        """The envelope's per-joint vmax (set an item to change one; the list is its own)."""
+        return self.envelope.vmax
+
+    @property
+    def latch(self) -> SafetyLatch:
+        """The envelope's safety latch: boots tripped, a fault latches it until reset."""
+        return self.envelope.latch
 
     def request_stop(self, reason: str) -> None:
         """Ask the loop to stop at the next tick boundary (safe to call from a signal handler)."""
