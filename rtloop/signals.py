@@ -242,8 +242,14 @@ def _parse_table(s: Section) -> Table:
     return Table(tuple(times), tuple(p[1] for p in points), interpolation)
 
 
+MAX_STEPS = 1000  # a steps signal sums every step each tick: bounded (a table holds more)
+
+
 def _parse_steps(s: Section) -> Steps:
     times = s.numbers("times", min_length=1)
+    if len(times) > MAX_STEPS:
+        raise s.error("times", f"has {len(times)} steps; at most {MAX_STEPS} (a table with "
+                               "interpolation = \"hold\" takes more)")
     values = s.numbers("values", length=len(times))
     return Steps(tuple(times), tuple(values), s.number("initial", 0.0))
 

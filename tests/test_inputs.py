@@ -297,5 +297,13 @@ def test_the_finest_physics_step_allowed_still_runs():
      "at most 20 x 20"),
 ])
 def test_an_identified_plant_of_huge_order_is_refused(override, words):
+    # (each would make every tick, or the start, as slow as the attacker likes)
     with pytest.raises(ConfigError, match=words):
         load_config(STEP, [override])
+
+
+def test_a_steps_signal_of_a_million_steps_is_refused():
+    steps = ", ".join(["1.0"] * 1001)
+    with pytest.raises(ConfigError, match="at most 1000"):
+        load_config(STEP, [f"joints.joint1.disturbance={{kind = \"steps\", times = [{steps}], "
+                           f"values = [{steps}]}}"])
