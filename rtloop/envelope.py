@@ -72,6 +72,14 @@ class Envelope:
 
     # ------------------------------------------------------------------ at start
 
+    def arm(self) -> None:
+        """The operator's explicit reset at the start of a run: the latch cleared, the
+        plausibility windows emptied (a window must not span two runs)."""
+        for check in self.plausibility:
+            if check is not None:
+                check.reset()
+        self.latch.reset()
+
     def admit(self, bounds: Sequence[float], file: str) -> None:
         """Refuse (exit 2) a ``vmax`` above what the open driver's hardware can apply."""
         for j, vmax in enumerate(self.vmax):

@@ -250,7 +250,7 @@ class Loop:
         if self.state is RunState.FAULT:
             raise RuntimeError(f"the safety latch is tripped ({self.latch.reason}): "
                                "reset() before running again")
-        self.latch.reset()
+        self.envelope.arm()
         self.state = RunState.ARMED
         try:
             self.driver.open()
