@@ -202,30 +202,37 @@ def depth(value: Any) -> int:
     return deepest
 
 
+def _too_deep(file: str, key: str) -> ConfigError:
+    return ConfigError(file, key, f"nested deeper than {MAX_DEPTH} tables or arrays: not a config")
+
+
 def parse_toml(text: str, file: str, key: str = "") -> dict[str, Any]:
     """``tomllib.loads`` with the nesting bounded by :data:`MAX_DEPTH`; a ConfigError (naming
     ``file`` and ``key``) for malformed or too deeply nested text."""
-    too_deep = f"nested deeper than {MAX_DEPTH} tables or arrays: not a config"
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(file, key, f"not valid TOML: {exc}") from None
     except RecursionError:  # tomllib recurses per level: a few hundred levels exhaust the stack
-        raise ConfigError(file, key, too_deep) from None
+        raise _too_deep(file, key) from None
     if depth(data) > MAX_DEPTH:
-        raise ConfigError(file, key, too_deep)
+        raise _too_deep(file, key)
     return data
 
 
 def parse_value(text: str, file: str, key: str = "") -> Any:
     """A ``--set`` or control-channel value: TOML (``1.5``, ``[64, 16]``, ``{kind = "hold"}``),
     or a bare string when it is not TOML; nested at most :data:`MAX_DEPTH` deep."""
+    text = text.strip()
     try:
-        return parse_toml(f"v = {text.strip()}", file, key)["v"]
-    except ConfigError as exc:
-        if "nested deeper" in exc.problem:
-            raise
-        return text.strip()
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+    except RecursionError:
+        raise _too_deep(file, key) from None
+    if depth(value) > MAX_DEPTH:
+        raise _too_deep(file, key)
+    return value
 
 
 def parse_override(text: str, file: str = "--set") -> tuple[list[str], Any]:
@@ -241,8 +248,7 @@ def parse_override(text: str, file: str = "--set") -> tuple[list[str], Any]:
         raise ConfigError(file, key[:80], f"a key of more than {MAX_DEPTH} parts: not a config key")
     value = parse_value(value_text, file, key)
     if len(parts) + depth(value) > MAX_DEPTH:
-        raise ConfigError(file, key, f"nested deeper than {MAX_DEPTH} tables or arrays: "
-                                     "not a config")
+        raise _too_deep(file, key)
     return parts, value
 
 
