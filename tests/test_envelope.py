@@ -381,3 +381,14 @@ def test_a_nan_reference_is_a_controller_fault():
 def test_gains_are_finite_and_bounded(key):
     with pytest.raises(ConfigError, match="must be (<=|>=) "):
         load_config(STEP, [key])
+
+
+def test_arming_a_run_empties_the_plausibility_window():
+    # A run that ends with the joint at 1 rad, then a run that starts at 0 rad: the window of
+    # the first must not make the second's first ticks look like a jump of 1 rad.
+    config = load_config(STEP, ["run.duration=0.2", "joints.joint1.limits.plausibility=0.05"])
+    hardware = Hardware([(1.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    assert loop.run().exit_code == ExitCode.OK
+    hardware.samples, hardware.k = [(0.0, 0.0)], 0
+    assert loop.run().exit_code == ExitCode.OK

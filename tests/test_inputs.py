@@ -307,3 +307,17 @@ def test_a_steps_signal_of_a_million_steps_is_refused():
     with pytest.raises(ConfigError, match="at most 1000"):
         load_config(STEP, [f"joints.joint1.disturbance={{kind = \"steps\", times = [{steps}], "
                            f"values = [{steps}]}}"])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.lists(st.sampled_from(["0", "1.5", "-2", "nan", "1e999", "SECRET4711", "",
+                                         '"', "#", " ", "\t", "x,y"]), max_size=4)
+                .map(",".join), max_size=8))
+def test_no_table_file_ever_echoes_its_contents(tmp_path_factory, lines):
+    here = tmp_path_factory.mktemp("tree")
+    shutil.copy(STEP, here / "step.toml")
+    (here / "t.csv").write_text("\n".join(lines) + "\n")
+    try:
+        load_table(here, "t.csv")
+    except ConfigError as exc:
+        assert "SECRET" not in str(exc) and "\n" not in str(exc)
