@@ -1,4 +1,5 @@
-"""Safety pieces of the loop: the latch, and a plausibility check of position against velocity.
+"""Safety pieces of the envelope (:mod:`rtloop.envelope`): the latch, and a plausibility check
+of position against velocity.
 
 :class:`SafetyLatch` is LinuxCNC's estop_latch: it boots tripped, so no voltage leaves the loop
 before an explicit :meth:`~SafetyLatch.reset` (the operator starting a run); any fault trips it
