@@ -189,46 +189,36 @@ def _start_telemetry(config: Config, endpoint: str | None, loop: Any) -> Any:
     return publisher
 
 
-def _exporters() -> dict[str, tuple[Any, str]]:
-    """``--FORMAT FILE`` of ``rtloop export``: the writer of each format and its label."""
-    from rtloop import runlog
-
-    return {"csv": (runlog.export_csv, ""), "mat": (runlog.export_mat, " (MATLAB)")}
-
-
 def cmd_export(args: argparse.Namespace) -> int:
-    from rtloop.runlog import LogError, read_log
+    from rtloop.runlog import LogError, export_csv, read_log
 
     try:
         log = read_log(args.log)
     except LogError as exc:
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
-    for problem in log.problems():  # every damaged or missing stretch, where and how much
+    for problem in log.problems():  # every damaged or missing stretch: where, rows lost
         print(f"rtloop: {args.log}: {problem}", file=sys.stderr)
     if log.truncated:
         print(f"rtloop: note: {args.log} ends without its closing record (the run did not "
               f"end cleanly); exporting the {len(log.data)} whole ticks", file=sys.stderr)
-    elif log.damage:
-        print(f"rtloop: note: {args.log} is damaged ({len(log.damage)} stretches, "
-              f"{log.rows_lost} rows lost); exporting the {len(log.data)} good ticks",
-              file=sys.stderr)
-    exporters = _exporters()
-    wanted = [(name, getattr(args, name)) for name in exporters if getattr(args, name, None)]
-    if not wanted:
-        print(f"rtloop export: give {' and/or '.join(f'--{n} FILE' for n in exporters)}",
-              file=sys.stderr)
+    if not args.csv and not args.mat:
+        print("rtloop export: give --csv FILE and/or --mat FILE", file=sys.stderr)
         return ExitCode.CONFIG
     try:
-        for name, out in wanted:
-            write, label = exporters[name]
-            write(log, out)
-            print(f"{out}: {len(log.data)} rows x {len(log.columns)} columns{label}")
+        if args.csv:
+            export_csv(log, args.csv)
+            print(f"{args.csv}: {len(log.data)} rows x {len(log.columns)} columns")
+        if args.mat:
+            from rtloop.runlog import export_mat
+
+            export_mat(log, args.mat)
+            print(f"{args.mat}: {len(log.data)} rows x {len(log.columns)} columns (MATLAB)")
     except OSError as exc:
         print(f"rtloop: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return ExitCode.LOG
     if args.strict and not log.intact:
-        print(f"rtloop: {args.log} is not intact (--strict)", file=sys.stderr)
+        print(f"rtloop: {args.log} is damaged or cut short (--strict)", file=sys.stderr)
         return ExitCode.LOG
     return 0
 
