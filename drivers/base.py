@@ -6,6 +6,11 @@ zero volts whatever state the link is in and never raises; ``close()`` releases 
 driver is a context manager (``close`` on exit). In the ``lockstep`` clock, ``write`` also
 advances the hardware (or its emulator) by exactly one period.
 
+A driver says whether what it talks to can be stepped (:attr:`Driver.steppable`): an emulator
+or an in-process plant can, a real bus or card cannot (its time is the world's). The ``lockstep``
+clock with a driver that cannot be stepped is refused where the driver is made
+(:func:`drivers.make_driver`), before anything is opened: one line, exit 2.
+
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
 says what was lost.
 """
@@ -43,6 +48,13 @@ class Driver:
     """Base class of the backends (one module each, chosen by ``[driver] kind``)."""
 
     kind = "abstract"
+    #: True if the other end can be stepped (an emulator, an in-process plant); a real bus or
+    #: card sets it False (a property where it depends on the config), so lockstep is refused.
+    steppable: bool = True
+
+    def link(self) -> str:
+        """What the driver talks to, for messages (e.g. ``socketcan can0``)."""
+        return self.kind
 
     def open(self) -> None:
         """Connect; raises DriverError if the hardware does not answer."""

@@ -6,19 +6,40 @@ The bus is ``can.Bus(interface, channel, ...)`` from ``[driver.can]``: ``socketc
 (in-process tests) or any other python-can interface; the code below is the same for all.
 
 Per joint (``[driver.can.joints.<joint>]``) a drive: its controller id, the gear ratio (motor
-turns per joint turn), the sign and the motor's pole pairs (:class:`drivers.vesc.Mounting`).
+turns per joint turn), the sign, the motor's pole pairs (:class:`drivers.vesc.Mounting`), and
+where the joint's position comes from (``position_source``; what the firmware's values are:
+:mod:`drivers.vesc`):
 
-- open: the bus, a PING to every drive (each must PONG within ``ping_timeout_ms``), then a full
-  set of status frames from each; the supply V_in they report must allow ``vmax`` within the
-  duty limit ``max_duty`` (the firmware clamps at 0.95), else the run would clip silently.
+- ``"tachometer"`` (the default; any BLDC or FOC drive, with or without sensors): STATUS_5's
+  count of 60-degree electrical steps, ``6 x pole_pairs x gear_ratio`` per joint turn; it never
+  aliases (the firmware counts in its control interrupt). A brushed (DC) motor's tachometer does
+  not count: use pid_pos with an encoder there.
+- ``"pid_pos"`` (only with ``encoder = true``: without one the firmware sends the *electrical*
+  phase): STATUS_4's encoder angle, ``p_pid_ang_div`` as set on the drive, unwrapped from status
+  to status; a shaft that may turn more than a quarter of pid_pos's period between two status
+  frames (from STATUS's ERPM) is a DriverError, not a silent jump. The drive's ``p_pid_offset``
+  only moves pid_pos's zero, which the driver does not use (below).
+- ``"both"``: pid_pos, cross-checked every tick against the tachometer: both measure the motor
+  angle, so they agree within one tachometer step; more than two is a DriverError (a status
+  rate too low for an unwrap, a drive without the encoder, another ``p_pid_ang_div``).
+
+The joint's zero is where it is at open (neither value has a zero that is the joint's: the
+tachometer counts from the drive's boot, a single-turn encoder repeats every motor turn). One line
+at open says which source and resolution each joint uses. Velocity is STATUS's ERPM / pole
+pairs; everything goes through the gear and the sign.
+
+- open: the bus; on the emulator's path (``virtual``, or ``socketcand`` on loopback) the rtloop
+  hello (:func:`drivers.vesc.encode_hello`), which the emulated drive answers with its clock: in
+  another clock than the run's it is refused, in the same it starts the run from rest; then a
+  PING to every drive (each must PONG within ``ping_timeout_ms``) and a full status set from
+  each: a drive that sends none is set as a stock VESC is, and the message says which VESC Tool
+  setting enables them. The supply V_in they report must allow ``vmax`` within the duty limit
+  ``max_duty`` (the firmware clamps at 0.95), else the run would clip silently. Realtime: the
+  status rate must be at least the loop rate.
 - write: ``duty = sign * V / V_in`` (V_in from the drive's last STATUS_5) as SET_DUTY.
-- read: position from STATUS_4's pid_pos (the motor angle modulo 360 deg) unwrapped from
-  status to status, its turn count taken once from the tachometer (STATUS_5) at open and then
-  cross-checked against it every tick (a mismatch of half a motor turn means the status rate
-  no longer beats the shaft speed: a DriverError, not a silent jump); velocity from STATUS's
-  ERPM / pole pairs; both through the gear and the sign.
-- lockstep: after each command the driver waits for fresh STATUS, STATUS_4 and STATUS_5 from
-  every drive (the emulator steps one period per command and then answers; see
+- lockstep (the emulated drive only: a real bus is refused before it is opened,
+  :attr:`CanDriver.steppable`): after each command the driver waits for fresh STATUS, STATUS_4
+  and STATUS_5 from every drive (the emulator steps one period per command and then answers; see
   :mod:`emulator.can_drive`); no answer within ``lockstep_timeout_ms`` of wall time is a silent
   drive. realtime: read takes the latest frames without waiting; a drive whose last status is
   older than ``status_timeout_ms`` is silent.
@@ -39,6 +60,7 @@ from __future__ import annotations
 import logging
 import math
 import socket
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -47,11 +69,27 @@ import can
 
 from drivers import vesc
 from drivers.base import Driver, Sample
-from emulator.can_drive import DriveParams, parse_drive
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings import Section
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+SOURCES = ("tachometer", "pid_pos", "both")
+# What enables the status frames on a VESC (App Settings > General in VESC Tool).
+STATUS_SETTING = ("VESC Tool, App Settings > General: CAN Messages Rate 1 = STATUS 1, 4 and 5 "
+                  "(can_status_msgs_r1 = 0x19), CAN Status Rate 1 >= {rate:g} Hz (the loop rate)")
+
+
+@dataclass(frozen=True)
+class PositionSource:
+    """``position_source``, ``encoder`` and ``p_pid_ang_div`` of one joint (module docstring)."""
+
+    source: str = "tachometer"
+    encoder: bool = False
+    ang_div: float = 1.0
+
+    @property
+    def uses_pid_pos(self) -> bool:
+        return self.source != "tachometer"
 
 
 @dataclass(frozen=True)
@@ -71,7 +109,7 @@ class CanParams:
     max_duty: float
     spawn_emulator: bool
     joints: dict[str, vesc.Mounting]
-    emulator: DriveParams
+    sources: dict[str, PositionSource]
 
 
 def parse(s: Section) -> CanParams:
@@ -80,6 +118,7 @@ def parse(s: Section) -> CanParams:
     # Only a socketcand bus on this machine can be the emulator's; a real bus has real drives.
     spawn = s.boolean("spawn_emulator", False) and interface == "socketcand" and host in LOOPBACK
     joints: dict[str, vesc.Mounting] = {}
+    sources: dict[str, PositionSource] = {}
     ids: set[int] = set()
     js = s.section("joints", required=True)
     for name, j in js.tables():
@@ -94,8 +133,18 @@ def parse(s: Section) -> CanParams:
         if mount.controller_id in ids:
             raise j.error("controller_id", f"{mount.controller_id} is used by another joint")
         ids.add(mount.controller_id)
+        source = PositionSource(
+            source=j.string("position_source", "tachometer", choices=SOURCES),
+            encoder=j.boolean("encoder", False),
+            ang_div=j.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
+        )
+        if source.uses_pid_pos and not source.encoder:
+            raise j.error("position_source", f"{source.source!r} needs encoder = true: without "
+                          "an encoder the firmware's pid_pos is the rotor's electrical phase "
+                          "(mcpwm_foc.c), not a shaft angle; use \"tachometer\"")
         j.finish()
         joints[name] = mount
+        sources[name] = source
     params = CanParams(
         interface=interface,
         channel=s.string("channel", "can0"),
@@ -110,8 +159,10 @@ def parse(s: Section) -> CanParams:
         max_duty=s.number("max_duty", 0.95, gt=0.0, le=1.0),
         spawn_emulator=spawn,
         joints=joints,
-        emulator=parse_drive(s.section("emulator")),
+        sources=sources,
     )
+    if s.has("emulator"):
+        raise s.error("emulator", "the emulated drive's settings moved to [emulator.can]")
     if params.host_id in ids:
         raise s.error("host_id", f"{params.host_id} is also a drive's controller_id")
     s.finish()
@@ -120,20 +171,28 @@ def parse(s: Section) -> CanParams:
 
 _STATUS_BITS = {vesc.STATUS: 1, vesc.STATUS_4: 2, vesc.STATUS_5: 4}
 _ALL_STATUS = 7
+_STATUS_NAMES = ((1, "STATUS"), (2, "STATUS_4"), (4, "STATUS_5"))
+_RATE_SETS = 6  # realtime, at open: the status rate is the mean over this many sets
 
 
 class _DriveState:
-    """What one drive last said, and the unwrapped motor angle."""
+    """What one drive last said, pid_pos unwrapped, and the values at open (the joint's zero)."""
 
     def __init__(self) -> None:
         self.fresh = 0  # bits of _STATUS_BITS received since the last command
+        self.seen = 0  # bits of _STATUS_BITS ever received
         self.last_status = -math.inf  # monotonic time of the last status frame
         self.erpm = self.current = self.duty = 0.0
         self.pid_pos: float | None = None
-        self.motor_degrees: float | None = None  # unwrapped pid_pos
+        self.pid_unwrapped = 0.0  # deg of pid_pos, unwrapped from status to status
+        self.pid_stamp: float | None = None  # timestamp of the last STATUS_4
+        self.pid_step = 0.0  # largest |shaft turn| (pid_pos deg) possible between two STATUS_4
         self.tachometer = 0
+        self.stamps5: list[float] = []  # timestamps of the first STATUS_5 frames (the rate)
         self.v_in = 0.0
         self.pong: int | None = None  # hw type of the PONG
+        self.tacho_zero = 0  # the tachometer at open
+        self.pid_zero = 0.0  # pid_unwrapped at open
 
 
 class CanDriver(Driver):
@@ -151,6 +210,7 @@ class CanDriver(Driver):
         self.config = config
         self.names = names
         self.mounts = [params.joints[n] for n in names]
+        self.sources = [params.sources[n] for n in names]
         self.vmax = [j.vmax for j in config.joints]
         self.lockstep = config.run.clock == "lockstep"
         self.period = config.run.period
@@ -161,6 +221,24 @@ class CanDriver(Driver):
         self.stats = {"frames_in": 0, "frames_out": 0, "foreign": 0, "malformed": 0}
         self._states = [_DriveState() for _ in self.mounts]
         self._opened_at = 0.0
+        self._hello: tuple[str, float] | None = None  # the emulated drive's clock and period
+        if self.steppable and params.spawn_emulator:
+            from emulator.can_drive import parse_emulator_can
+
+            parse_emulator_can(config)  # its [emulator.can] errors now, exit 2, not in a child
+
+    @property
+    def steppable(self) -> bool:
+        """Only the emulated drive's paths can be stepped: python-can's ``virtual`` bus, or
+        ``socketcand`` on this machine; any other interface (``socketcan``, ``pcan``,
+        ``kvaser``, ...) or a remote socketcand is a real bus with real drives."""
+        p = self.params
+        return p.interface == "virtual" or (p.interface == "socketcand" and p.host in LOOPBACK)
+
+    def link(self) -> str:
+        p = self.params
+        where = f"the CAN bus {p.interface} {p.channel}"
+        return where + (f" at {p.host}:{p.port}" if p.interface == "socketcand" else "")
 
     # ------------------------------------------------------------------ open / close
 
@@ -174,8 +252,13 @@ class CanDriver(Driver):
             port = self.server.port
         where = self._open_bus(port)
         self._states = [_DriveState() for _ in self.mounts]
+        self._hello = None
         self.ticks = 0
         self._opened_at = time.monotonic()
+        clock = self.config.run.clock
+        if self.steppable:  # the emulated drive answers, and starts the run from rest
+            self._send(vesc.frame_id(vesc.RTLOOP_HELLO, vesc.BROADCAST_ID),
+                       vesc.encode_hello(clock, self.period))
         for mount in self.mounts:
             self._send(vesc.frame_id(vesc.PING, mount.controller_id), vesc.encode_ping(p.host_id))
         if not self._receive_until(lambda: all(s.pong is not None for s in self._states),
@@ -184,15 +267,88 @@ class CanDriver(Driver):
                        zip(self.names, self.mounts, self._states) if s.pong is None]
             raise DriverError(f"no PONG within {p.ping_timeout * 1e3:g} ms from the drive of "
                               f"{', '.join(missing)} on {where}: is it powered, on this bus, "
-                              "with this controller id?")
-        self._wait_status("after the PING", max(p.ping_timeout, p.status_timeout))
+                              "with this controller id (VESC Tool: App Settings > General > "
+                              "VESC ID)?")
+        self._check_hello(where, clock)
+        self._wait_open_status(where)
         for name, vmax, state in zip(self.names, self.vmax, self._states):
             if vmax > p.max_duty * state.v_in:
                 raise DriverError(f"joint {name}: vmax {vmax:g} V needs a supply above "
                                   f"{vmax / p.max_duty:.2f} V at max duty {p.max_duty:g}, the "
                                   f"drive reports V_in = {state.v_in:.1f} V")
-        for i in range(len(self.mounts)):
-            self._check_position(i)
+        for i, s in enumerate(self._states):
+            if s.v_in < 1.0:
+                raise DriverError(f"joint {self.names[i]}: the drive reports V_in = "
+                                  f"{s.v_in:.1f} V: no motor supply")
+            s.tacho_zero, s.pid_zero = s.tachometer, s.pid_unwrapped
+        print("can: position " + "; ".join(self.describe_position(i)
+                                           for i in range(len(self.mounts))),
+              file=sys.stderr, flush=True)
+
+    def describe_position(self, i: int) -> str:
+        """``joint1 (id 1) from the tachometer, 5040 counts/turn (1.25 mrad)``."""
+        m, src = self.mounts[i], self.sources[i]
+        counts = m.counts_per_joint_turn
+        text = (f"{self.names[i]} (id {m.controller_id}) from the tachometer, 6 x "
+                f"{m.pole_pairs} pole pairs x gear {m.gear_ratio:g} = {counts:g} counts/turn "
+                f"({2e3 * math.pi / counts:.3g} mrad)")
+        if src.uses_pid_pos:
+            pid_res = math.radians(1.0 / vesc.PID_POS_SCALE) * src.ang_div / m.gear_ratio
+            text = (f"{self.names[i]} (id {m.controller_id}) from the encoder's pid_pos "
+                    f"(ang_div {src.ang_div:g}, gear {m.gear_ratio:g}: {pid_res * 1e3:.3g} mrad)")
+            if src.source == "both":
+                text += f", checked against the tachometer ({counts:g} counts/turn)"
+        return text
+
+    def _check_hello(self, where: str, clock: str) -> None:
+        """The emulated drive's clock must be the run's (as the DAQ emulator's hello)."""
+        if not self.steppable:
+            return
+        if self._hello is None:
+            if self.lockstep:
+                raise DriverError(f"no answer to the rtloop hello on {where}: the drives are "
+                                  "not rtloop's emulated drive, and a real drive cannot be "
+                                  'stepped: use clock = "realtime"')
+            return  # a real socketcand with real drives behind it, in realtime: fine
+        theirs, period = self._hello
+        if theirs != clock or (self.lockstep and abs(period - self.period) > 1e-6):
+            its = f"the {theirs} clock" + (f" at {period * 1e3:g} ms" if theirs == "lockstep"
+                                           else "")
+            raise DriverError(f"the emulated drive on {where} runs {its}, this run the {clock} "
+                              f"clock at {self.period * 1e3:g} ms: start it with --clock "
+                              f"{clock} (and the run's period)")
+
+    def _wait_open_status(self, where: str) -> None:
+        """A full status set from every drive; realtime, a few, to see the rate (their mean
+        interval: one late frame of a loaded sender does not refuse the run)."""
+        p = self.params
+        rate = 1.0 / self.period
+        timeout = max(p.ping_timeout, p.status_timeout)
+        states = self._states
+        if not self._receive_until(lambda: all(s.seen == _ALL_STATUS for s in states), timeout):
+            for name, mount, s in zip(self.names, self.mounts, states):
+                if s.seen != _ALL_STATUS:
+                    missing = ", ".join(n for bit, n in _STATUS_NAMES if not s.seen & bit)
+                    raise DriverError(
+                        f"the drive of joint {name} (id {mount.controller_id}) on {where} is "
+                        f"silent: no {missing} within {timeout * 1e3:g} ms of its PONG; a "
+                        "stock VESC sends no status at all: enable them in "
+                        + STATUS_SETTING.format(rate=rate))
+        if self.lockstep:
+            return
+        if not self._receive_until(lambda: all(len(s.stamps5) >= _RATE_SETS for s in states),
+                                   timeout):
+            slow = [n for n, s in zip(self.names, states) if len(s.stamps5) < _RATE_SETS]
+            raise DriverError(f"the drive of joint {', '.join(slow)} sent fewer than "
+                              f"{_RATE_SETS} status sets in {timeout * 1e3:g} ms: set "
+                              + STATUS_SETTING.format(rate=rate))
+        for name, s in zip(self.names, states):
+            interval = (s.stamps5[-1] - s.stamps5[0]) / (len(s.stamps5) - 1)
+            if interval > 1.5 * self.period:
+                raise DriverError(f"the drive of joint {name} sends its status every "
+                                  f"{interval * 1e3:.3g} ms, the loop runs every "
+                                  f"{self.period * 1e3:g} ms: set "
+                                  + STATUS_SETTING.format(rate=rate))
 
     def _open_bus(self, port: int) -> str:
         """``can.Bus`` from the config; returns where it is, for messages."""
@@ -244,8 +400,7 @@ class CanDriver(Driver):
                                       f"is silent: no status for {p.status_timeout * 1e3:g} ms")
         positions, velocities, raw = [], [], []
         for i, (mount, s) in enumerate(zip(self.mounts, self._states)):
-            self._check_position(i)
-            positions.append(mount.joint_position(s.motor_degrees))
+            positions.append(mount.joint_position(self._motor_degrees(i)))
             velocities.append(mount.joint_velocity(s.erpm))
             raw.append((s.erpm, s.pid_pos, s.tachometer, s.duty, s.v_in))
         t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
@@ -311,7 +466,8 @@ class CanDriver(Driver):
         silent = [f"{n} (id {m.controller_id})" for n, m, s in
                   zip(self.names, self.mounts, states) if s.fresh != _ALL_STATUS]
         raise DriverError(f"the drive of joint {', '.join(silent)} is silent: no STATUS, "
-                          f"STATUS_4 and STATUS_5 within {timeout * 1e3:g} ms {when}")
+                          f"STATUS_4 and STATUS_5 within {timeout * 1e3:g} ms {when} (each "
+                          f"tick needs them: {STATUS_SETTING.format(rate=1.0 / self.period)})")
 
     def _handle(self, msg: can.Message) -> None:
         self.stats["frames_in"] += 1
@@ -331,6 +487,9 @@ class CanDriver(Driver):
                     return
                 self._states[i].pong = hw_type
                 return
+            if packet == vesc.RTLOOP_HELLO_REPLY:
+                self._hello = vesc.decode_hello_reply(msg.data)
+                return
             i = self._index.get(controller_id)
             bit = _STATUS_BITS.get(packet)
             if i is None or bit is None:  # another node's frame, or a command on the bus
@@ -341,31 +500,48 @@ class CanDriver(Driver):
                 status = vesc.decode_status(msg.data)
                 s.erpm, s.current, s.duty = status.erpm, status.current, status.duty
             elif packet == vesc.STATUS_4:
-                pid_pos = vesc.decode_status_4(msg.data).pid_pos
-                if s.motor_degrees is not None:
-                    s.motor_degrees += (pid_pos - s.pid_pos + 180.0) % 360.0 - 180.0
-                s.pid_pos = pid_pos
+                self._unwrap(i, vesc.decode_status_4(msg.data).pid_pos, msg.timestamp)
             else:
                 status5 = vesc.decode_status_5(msg.data)
                 s.tachometer, s.v_in = status5.tachometer, status5.v_in
+                if len(s.stamps5) < _RATE_SETS:
+                    s.stamps5.append(msg.timestamp)
         except vesc.FrameError:
             self.stats["malformed"] += 1
             return
         s.fresh |= bit
+        s.seen |= bit
         s.last_status = time.monotonic()
 
-    def _check_position(self, i: int) -> None:
-        """Take the turn count from the tachometer once, then hold the unwrap to it."""
-        s, mount, name = self._states[i], self.mounts[i], self.names[i]
-        if s.v_in < 1.0:
-            raise DriverError(f"joint {name}: the drive reports V_in = {s.v_in:.1f} V: "
-                              "no motor supply")
-        step = mount.tacho_step
-        tacho_degrees = (s.tachometer + 0.5) * step  # the middle of the count's step
-        if s.motor_degrees is None:
-            turns = round((tacho_degrees - s.pid_pos) / 360.0)
-            s.motor_degrees = 360.0 * turns + s.pid_pos
-        elif abs(s.motor_degrees - tacho_degrees) > 180.0:
+    def _unwrap(self, i: int, pid_pos: float, stamp: float) -> None:
+        """pid_pos unwrapped; how far the shaft may have turned since the last one (ERPM)."""
+        s, mount = self._states[i], self.mounts[i]
+        if s.pid_pos is None:
+            s.pid_unwrapped = pid_pos
+        else:
+            s.pid_unwrapped += (pid_pos - s.pid_pos + 180.0) % 360.0 - 180.0
+            gap = self.period if self.lockstep or s.pid_stamp is None else stamp - s.pid_stamp
+            gap = gap if 0.0 < gap < 10.0 else self.period
+            motor_deg_per_s = abs(s.erpm) / mount.pole_pairs * 6.0  # RPM * 360 / 60
+            s.pid_step = max(s.pid_step, motor_deg_per_s * gap / self.sources[i].ang_div)
+        s.pid_pos, s.pid_stamp = pid_pos, stamp
+
+    def _motor_degrees(self, i: int) -> float:
+        """The motor angle (deg) since open, from the joint's position source."""
+        s, mount, name, src = self._states[i], self.mounts[i], self.names[i], self.sources[i]
+        tacho = (s.tachometer - s.tacho_zero) * mount.tacho_step
+        if not src.uses_pid_pos:
+            return tacho
+        if s.pid_step > 90.0:
+            raise DriverError(f"joint {name}: the shaft turns {s.pid_step:.0f} degrees of "
+                              "pid_pos between two status frames, more than a quarter of its "
+                              "turn: the status rate is too low for the shaft speed to unwrap "
+                              "pid_pos (raise CAN Status Rate 1, or use the tachometer)")
+        pid = (s.pid_unwrapped - s.pid_zero) * src.ang_div
+        if src.source == "both" and abs(pid - tacho) > 2.0 * mount.tacho_step:
             raise DriverError(f"joint {name}: pid_pos and the tachometer disagree by "
-                              f"{(s.motor_degrees - tacho_degrees) / 360.0:+.1f} motor turns: "
-                              "the status rate is too low for the shaft speed")
+                              f"{pid - tacho:+.1f} motor degrees (more than two tachometer "
+                              f"steps of {mount.tacho_step:.3g}): the status rate is too low "
+                              "for the shaft speed, or the drive has no encoder, or another "
+                              f"p_pid_ang_div than {src.ang_div:g}")
+        return pid

@@ -17,6 +17,25 @@ PONG        18     2   uint8 own controller id, uint8 hardware type (0: a VESC)
 STATUS_5    27     8   int32 tachometer (counts), int16 V_in * 10, int16 reserved (0)
 =========== ====== === ==========================================================================
 
+What the status values mean, in the firmware (read before trusting them as a position):
+
+- ERPM is electrical: ``mc_interface_get_rpm`` is the motor's RPM times its pole pairs.
+- The tachometer (``mcpwm_foc.c`` ``mcpwm_foc_adc_int_handler`` for FOC, ``mcpwm.c``
+  ``update_rpm_tacho`` for BLDC) counts 60-degree steps of the electrical angle, 6 per electrical
+  revolution, so ``6 * pole_pairs`` per motor turn, from the drive's boot (its first count jumps by
+  the boot position's step, -2..3): its zero is the boot position, unrelated to pid_pos's. A
+  brushed (``MOTOR_TYPE_DC``) motor has no commutation and its tachometer stays at 0.
+- pid_pos (``mc_interface_get_pid_pos_now``, ``mcpwm_foc.c`` "Track position control angle") is,
+  with an encoder, the encoder's angle; without one (hall sensors, sensorless), the rotor's
+  *electrical* phase ``RAD2DEG_f(state_now->phase)``. Either is divided by ``p_pid_ang_div``
+  (an accumulator across its wraps when it is not 1), minus ``p_pid_offset``, modulo 360.
+- The status frames go out only if enabled: ``CAN Messages Rate 1/2`` (``can_status_msgs_r1/r2``,
+  bit 0 STATUS, 1 STATUS_2, 2 STATUS_3, 3 STATUS_4, 4 STATUS_5, 5 STATUS_6) at ``CAN Status Rate
+  1/2`` Hz (``comm_can.c`` ``cancom_status_thread``); both masks are 0 on a stock drive
+  (``appconf_default.h``), which then sends nothing at all.
+- A PING is answered with ``data[0]`` = the id the PING was addressed to: 255 for a broadcast
+  PING, whichever drive answers (``comm_can.c`` ``decode_msg``, ``CAN_PACKET_PING``).
+
 Scaling follows the firmware: a float is multiplied by its scale and cast to an integer, and the
 C cast truncates toward zero, so ``encode`` truncates (``int()``), and ``decode`` divides. Where
 the firmware's cast would overflow (undefined in C) ``encode`` saturates at the integer's range.
@@ -36,12 +55,25 @@ STATUS_4 = 16
 PING = 17
 PONG = 18
 STATUS_5 = 27
+STATUS_2, STATUS_3, STATUS_6 = 14, 15, 58  # energy counters and ADCs: not used here
+
+# Status message bits of can_status_msgs_r1/r2 (comm_can.c send_can_status), in sending order.
+STATUS_BITS = ((0, STATUS), (1, STATUS_2), (2, STATUS_3), (3, STATUS_4), (4, STATUS_5),
+               (5, STATUS_6))
+NEEDED_STATUS_MSGS = 0x19  # STATUS, STATUS_4, STATUS_5: what the driver reads
+
+# The rtloop emulated drive's own handshake: packet ids far above the firmware's (<= 68), which
+# a VESC ignores (decode_msg has no case for them). See :func:`encode_hello`.
+RTLOOP_HELLO = 0xF0
+RTLOOP_HELLO_REPLY = 0xF1
 
 BROADCAST_ID = 255  # a command to controller id 255 reaches every drive
 HW_TYPE_VESC = 0
 
 NAMES = {SET_DUTY: "SET_DUTY", SET_CURRENT: "SET_CURRENT", STATUS: "STATUS",
-         STATUS_4: "STATUS_4", PING: "PING", PONG: "PONG", STATUS_5: "STATUS_5"}
+         STATUS_4: "STATUS_4", PING: "PING", PONG: "PONG", STATUS_5: "STATUS_5",
+         STATUS_2: "STATUS_2", STATUS_3: "STATUS_3", STATUS_6: "STATUS_6",
+         RTLOOP_HELLO: "RTLOOP_HELLO", RTLOOP_HELLO_REPLY: "RTLOOP_HELLO_REPLY"}
 
 # Scales of the firmware (value * scale -> integer on the wire).
 DUTY_SCALE = 1e5
@@ -136,6 +168,34 @@ def decode_pong(data: bytes | bytearray) -> tuple[int, int]:
     return data[0], data[1] if len(data) == 2 else HW_TYPE_VESC
 
 
+# ---------------------------------------------------------------------------- rtloop hello
+
+CLOCKS = ("lockstep", "realtime")
+_HELLO = struct.Struct(">BI")  # clock index, period (us)
+
+
+def encode_hello(clock: str, period: float) -> bytes:
+    """The driver's hello to the emulated drive (to the broadcast id, from the host id): the
+    run's clock and period. Only the rtloop emulator answers; a VESC ignores the packet.
+
+    The emulator compares them with its own (the DAQ emulator's ``hello`` does the same) and,
+    when they agree, resets its plant and drives to rest for the new run."""
+    return _HELLO.pack(CLOCKS.index(clock), round(period * 1e6))
+
+
+def decode_hello(data: bytes | bytearray) -> tuple[str, float]:
+    """``(clock, period)`` of a hello or of its reply."""
+    _check(data, _HELLO.size, "RTLOOP_HELLO")
+    index, period_us = _HELLO.unpack(data)
+    if index >= len(CLOCKS):
+        raise FrameError(f"RTLOOP_HELLO: clock {index}, expected 0 or 1")
+    return CLOCKS[index], period_us * 1e-6
+
+
+encode_hello_reply = encode_hello  # the emulator's own clock and period, same layout
+decode_hello_reply = decode_hello
+
+
 # ---------------------------------------------------------------------------- status
 
 
@@ -209,8 +269,7 @@ def decode_status_5(data: bytes | bytearray) -> Status5:
 class Mounting:
     """How one drive sits on one joint: its controller id, the gear between motor and joint
     (motor turns per joint turn), the sign (+1: positive duty turns the joint positive) and the
-    motor's pole pairs (ERPM = pole_pairs * RPM). The joint's zero is where the drive's
-    tachometer reads 0.
+    motor's pole pairs (ERPM = pole_pairs * RPM).
 
     The driver and the emulated drive use the same conversions, so a test of them here covers
     both ends of the link.
@@ -239,13 +298,10 @@ class Mounting:
 
     @property
     def tacho_step(self) -> float:
-        """Motor degrees per tachometer count: the firmware counts 60-degree electrical steps."""
+        """Motor degrees per tachometer count: 6 counts per electrical revolution (BLDC, FOC)."""
         return 60.0 / self.pole_pairs
 
-    def tachometer(self, position: float) -> int:
-        """Tachometer count of a joint position (floor of the motor angle in steps)."""
-        return math.floor(math.degrees(self.motor_angle(position)) / self.tacho_step)
-
-    def pid_pos(self, position: float) -> float:
-        """pid_pos (deg, 0..360) of a joint position."""
-        return math.degrees(self.motor_angle(position)) % 360.0
+    @property
+    def counts_per_joint_turn(self) -> float:
+        """Tachometer counts per joint turn: 6 x pole pairs x gear ratio."""
+        return 6.0 * self.pole_pairs * self.gear_ratio

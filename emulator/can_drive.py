@@ -1,32 +1,44 @@
-"""Emulated VESC-compatible motor drives on a python-can bus, driving a plant.
+"""Emulated VESC motor drives on a python-can bus, driving a plant, as the firmware behaves.
 
-One drive per joint (its controller id, gear, sign and pole pairs: :class:`drivers.vesc.Mounting`),
-all on one bus and one plant from :mod:`emulator.plant` (the identified T(s) of (62) or the
-arm of (1)-(8)): each drive is a brushed-DC H-bridge that puts ``duty * V_in`` volts on its
-motor. Like the firmware (vedderb/bldc ``comm_can.c``, ``mcpwm.c``, ``timeout.c``) a drive
+One drive per joint, all on one bus and one plant from :mod:`emulator.plant` (the identified
+T(s) of (62) or the arm of (1)-(8)): each drive puts ``duty * V_in`` volts on its motor. What it
+reports is what the VESC firmware (vedderb/bldc) reports, read off its sources:
 
-- takes SET_DUTY (clamped to +-``max_duty``; below ``min_duty`` the bridge is off, 0 V) and
-  SET_CURRENT (an integrating current loop on the plant's motor current: only plants that have
-  one, the arm; elsewhere the command releases the motor and counts as unsupported);
-- answers a PING with a PONG addressed to the id in the PING;
-- sends STATUS, STATUS_4 and STATUS_5 (``status_rate_hz``);
-- releases the motor (0 V) when no SET_* frame came for ``timeout_ms`` (the firmware default is
-  1 s), and resumes on the next one;
-- ignores and counts what is not for it: standard or error frames, other controller ids,
-  packets it does not handle, payloads of the wrong length. Nothing on the bus can make it raise.
+- the settings of ``[emulator.can]`` are the drive's app configuration with the firmware's
+  defaults (``applications/appconf_default.h``): **no status messages at all**
+  (``can_status_msgs_r1 = r2 = 0``, rates 50 and 5 Hz), a 1000 ms command timeout. A stock
+  drive is silent; ``configs/can_step.toml`` enables what the driver reads (0x19).
+- Status sets go out per rate group as ``comm_can.c`` ``cancom_status_thread`` sends them: the
+  set at time 0, then every ``CH_CFG_ST_FREQUENCY / rate`` system ticks (10 kHz, an integer:
+  300 Hz is every 3.3 ms), in the order of ``send_can_status`` (bit 0 STATUS .. bit 5 STATUS_6).
+- per drive (``[emulator.can.joints.<joint>]``, defaults from ``[driver.can.joints.<joint>]``, so
+  the emulated rig can differ from what the driver believes): the controller id, gear, sign,
+  pole pairs, ``position_sensor = "encoder" | "hall" | "sensorless"`` (a FOC drive), where the
+  encoder and the rotor's electrical angle are at the joint's zero, ``p_pid_offset``,
+  ``p_pid_ang_div``. From them, :class:`FirmwarePosition` computes the tachometer and pid_pos as
+  ``mcpwm_foc.c`` does (see :mod:`drivers.vesc` for what they mean).
+- SET_DUTY (clamped to +-``max_duty``; below ``min_duty`` the bridge is off, 0 V) and SET_CURRENT
+  (an integrating current loop on the plant's motor current: only plants that have one, the
+  arm; elsewhere the command releases the motor and counts as unsupported); the motor is
+  released (0 V) when no SET_* came for ``timeout_ms`` (``timeout.c``), until the next one.
+- a PING is answered with a PONG to the id in its payload, ``data[0]`` = the id the PING was
+  addressed to (255 for a broadcast PING: every drive answers, each with 255), ``comm_can.c``
+  ``decode_msg``.
+- frames not for it (standard or error frames, other ids, packets it does not handle, wrong
+  lengths) are ignored and counted. Nothing on the bus can make it raise.
 
-Time is the drive's own: ``time`` (s), advanced in fixed physics steps, so it can be driven by
-the wall clock (:meth:`CanDriveEmulator.run` in realtime) or by a test, step by step
-(:meth:`advance_to`): the watchdog then runs on the same time as the plant.
+The run's handshake (not the firmware's, a packet a VESC ignores; :func:`drivers.vesc.encode_hello`):
+the driver says its clock and period; the drive answers with its own. When they agree the drive
+starts the run from rest: plant at its initial state, drives off, tachometer and pid_pos as after
+a power-on, drive time 0 and the time-0 status set; when they differ it changes nothing and the
+driver refuses the run (a hand-started drive in another clock, as the DAQ emulator's hello).
 
-Lockstep (``period`` given): the drives' time advances only with the controller's commands.
-When every drive has received a SET_* frame since the last step, the plant advances exactly
-one control period and every drive sends its three status frames; a PING is answered with the
-PONG and the drive's status frames, so a controller that has just connected reads the state
-before its first command. The traffic is exactly a real drive's whose status rate equals the
-control rate and is in phase with the commands: SET_DUTY out, STATUS/STATUS_4/STATUS_5 back.
-No frame that a VESC would not send is needed, and the controller, by waiting for fresh status
-frames after each command, is paced by the emulator's steps.
+Time is the drive's own (``time``, s, in fixed physics steps). Realtime: :meth:`advance_to` from
+the wall clock (:meth:`run`). Lockstep (``period`` given): the time advances only with commands;
+when every drive has received a SET_* since the last step, the plant advances exactly one control
+period, the status sets due in it going out as they fall due. With ``CAN Status Rate 1`` at the
+loop rate that is one set per tick, in phase with the commands; slower, some ticks get none (the
+driver then reports the drive silent, naming the setting).
 """
 
 from __future__ import annotations
@@ -42,35 +54,166 @@ import can
 from drivers import vesc
 from rtloop.settings import Section
 
+SENSORS = ("encoder", "hall", "sensorless")
+SYSTEM_TICK_HZ = 10_000  # ChibiOS CH_CFG_ST_FREQUENCY (chconf.h): the status threads sleep in ticks
+
 
 @dataclass(frozen=True)
 class DriveParams:
-    """``[driver.can.emulator]``: what the emulated drives are (the firmware's defaults)."""
+    """``[emulator.can]``: the drives' app configuration (the firmware's defaults) and supply."""
 
     v_in: float = 24.0  # V, supply; max duty 0.95 gives +-22.8 V, room for the paper's +-12 V
-    status_rate_hz: float = 200.0  # realtime: STATUS, STATUS_4, STATUS_5 this often
-    timeout_ms: float = 1000.0  # release the motor after this long without a SET_* frame
-    max_duty: float = 0.95
-    min_duty: float = 0.005
+    status_msgs_r1: int = 0  # APPCONF_CAN_STATUS_MSGS_R1: bits of STATUS..STATUS_6, none
+    status_rate_1_hz: int = 50  # APPCONF_CAN_STATUS_RATE_1
+    status_msgs_r2: int = 0  # APPCONF_CAN_STATUS_MSGS_R2
+    status_rate_2_hz: int = 5  # APPCONF_CAN_STATUS_RATE_2
+    timeout_ms: float = 1000.0  # APPCONF_TIMEOUT_MSEC: release the motor without a SET_* frame
+    max_duty: float = 0.95  # MCCONF_L_MAX_DUTY
+    min_duty: float = 0.005  # MCCONF_L_MIN_DUTY
     temperature: float = 25.0  # deg C reported for the FETs and the motor
     current_loop_gain: float = 1.0  # V per A of current error, per physics step (SET_CURRENT)
 
 
+@dataclass(frozen=True)
+class DriveSetup:
+    """One emulated drive: how it sits on its joint and how its position sensing is set up."""
+
+    mount: vesc.Mounting
+    position_sensor: str = "sensorless"  # FOC: "encoder" | "hall" | "sensorless"
+    encoder_offset_deg: float = 0.0  # what the encoder reads (motor deg) at the joint's zero
+    electrical_offset_deg: float = 0.0  # the rotor's electrical angle at the joint's zero
+    p_pid_offset: float = 0.0  # deg, subtracted from pid_pos (VESC Tool: position offset)
+    p_pid_ang_div: float = 1.0  # pid_pos's angle divider
+
+
 def parse_drive(s: Section) -> DriveParams:
+    """``[emulator.can]`` without its ``joints`` tables."""
     d = DriveParams()
     params = DriveParams(
         v_in=s.number("v_in", d.v_in, gt=0.0, lt=3276.7),
-        status_rate_hz=s.number("status_rate_hz", d.status_rate_hz, gt=0.0, le=10000.0),
+        status_msgs_r1=s.integer("status_msgs_r1", d.status_msgs_r1, ge=0, le=0x3F),
+        status_rate_1_hz=s.integer("status_rate_1_hz", d.status_rate_1_hz, ge=1,
+                                   le=SYSTEM_TICK_HZ),
+        status_msgs_r2=s.integer("status_msgs_r2", d.status_msgs_r2, ge=0, le=0x3F),
+        status_rate_2_hz=s.integer("status_rate_2_hz", d.status_rate_2_hz, ge=1,
+                                   le=SYSTEM_TICK_HZ),
         timeout_ms=s.number("timeout_ms", d.timeout_ms, gt=0.0),
         max_duty=s.number("max_duty", d.max_duty, gt=0.0, le=1.0),
         min_duty=s.number("min_duty", d.min_duty, ge=0.0, lt=1.0),
-        temperature=s.number("temperature", d.temperature),
+        temperature=s.number("temperature", d.temperature, ge=-3276.8, le=3276.7),
         current_loop_gain=s.number("current_loop_gain", d.current_loop_gain, gt=0.0),
     )
     if params.min_duty >= params.max_duty:
         raise s.error("min_duty", f"must be < max_duty = {params.max_duty:g}")
-    s.finish()
     return params
+
+
+def parse_setup(s: Section, believed: vesc.Mounting) -> DriveSetup:
+    """``[emulator.can.joints.<joint>]``; what is not given is what the driver believes."""
+    mount = vesc.Mounting(
+        controller_id=s.integer("controller_id", believed.controller_id, ge=0, le=254),
+        gear_ratio=s.number("gear_ratio", believed.gear_ratio, gt=0.0),
+        sign=s.integer("sign", believed.sign, ge=-1, le=1),
+        pole_pairs=s.integer("pole_pairs", believed.pole_pairs, ge=1, le=1000),
+    )
+    if mount.sign == 0:
+        raise s.error("sign", "must be 1 or -1 (got 0)")
+    setup = DriveSetup(
+        mount=mount,
+        position_sensor=s.string("position_sensor", "sensorless", choices=SENSORS),
+        encoder_offset_deg=s.number("encoder_offset_deg", 0.0, ge=-360.0, le=360.0),
+        electrical_offset_deg=s.number("electrical_offset_deg", 0.0, ge=-360.0, le=360.0),
+        p_pid_offset=s.number("p_pid_offset", 0.0, ge=-360.0, le=360.0),
+        p_pid_ang_div=s.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
+    )
+    s.finish()
+    return setup
+
+
+def parse_emulator_can(config) -> tuple[DriveParams, list[DriveSetup]]:
+    """``[emulator.can]`` of a loaded CAN config: the bus settings and one drive per joint (in
+    the plant's joint order). Errors name the file and key."""
+    top = Section(config.raw.get("emulator", {}), config.file, "emulator")
+    s = top.section("can")
+    params = parse_drive(s)
+    js = s.section("joints")
+    names = [j.name for j in config.joints]
+    setups = []
+    for name in names:
+        setups.append(parse_setup(js.section(name), config.driver.joints[name]))
+    extra = [n for n in js.data if n not in names]
+    if extra:
+        raise js.error(extra[0], f"no such joint (the joints are {', '.join(names)})")
+    ids = [d.mount.controller_id for d in setups]
+    if len(set(ids)) != len(ids):
+        raise js.error("", f"two drives share a controller id ({ids})")
+    s.finish()
+    return params, setups
+
+
+def norm_deg(angle: float) -> float:
+    """``utils_norm_angle``: into [0, 360)."""
+    angle = math.fmod(angle, 360.0)
+    return angle + 360.0 if angle < 0.0 else angle
+
+
+class FirmwarePosition:
+    """The tachometer and pid_pos of one FOC drive, as ``mcpwm_foc.c`` computes them each
+    control interrupt (``mcpwm_foc_adc_int_handler``: "Update tachometer", "Track position
+    control angle") and ``mc_interface.c`` ``mc_interface_get_pid_pos_now`` reports them.
+
+    The interrupt runs at tens of kHz, fast enough never to miss a step; here the count is exact
+    at every physics step (the 60-degree boundaries crossed since boot), with the firmware's
+    first count at boot: the step of the boot angle minus 0, wrapped into -2..3. pid_pos with
+    ``p_pid_ang_div`` != 1 is the firmware's accumulator in closed form: the unwrapped angle since
+    boot divided by it, starting from the boot angle taken in (-90, 270].
+    """
+
+    def __init__(self, setup: DriveSetup) -> None:
+        self.setup = setup
+        self.boot(0.0)
+
+    def electrical_deg(self, position: float) -> float:
+        """The rotor's electrical angle (deg, unwrapped) at a joint position (rad)."""
+        s = self.setup
+        return (s.mount.pole_pairs * math.degrees(s.mount.motor_angle(position))
+                + s.electrical_offset_deg)
+
+    def tracked_deg(self, position: float) -> float:
+        """What the position tracking follows (deg, unwrapped): the encoder's angle with one,
+        the electrical phase without (``angle_now = RAD2DEG_f(state_now->phase)``)."""
+        s = self.setup
+        if s.position_sensor == "encoder":
+            return math.degrees(s.mount.motor_angle(position)) + s.encoder_offset_deg
+        return self.electrical_deg(position)
+
+    @staticmethod
+    def _step(electrical: float) -> int:
+        """The unwrapped 60-degree step index: ``floor((phase + pi) / (2 pi) * 6)``."""
+        return math.floor((electrical + 180.0) / 60.0)
+
+    def boot(self, position: float) -> None:
+        """Power-on at ``position``: the counters start again."""
+        e = self.electrical_deg(position)
+        first = self._step(e) % 6  # the step of the normalised phase, 0..5
+        self._tacho_at_boot = first - 6 if first > 3 else first  # diff = step - 0, wrapped
+        self._step_at_boot = self._step(e)
+        a = self.tracked_deg(position)
+        a0 = norm_deg(a)
+        self._tracked_at_boot = a
+        self._tracked_start = a0 - 360.0 if a0 > 270.0 else a0  # m_pid_div_angle_last = 0
+
+    def tachometer(self, position: float) -> int:
+        return self._tacho_at_boot + self._step(self.electrical_deg(position)) - self._step_at_boot
+
+    def pid_pos(self, position: float) -> float:
+        s = self.setup
+        a = self.tracked_deg(position)
+        if 0.98 < s.p_pid_ang_div < 1.02:
+            angle = norm_deg(a)
+        else:
+            angle = norm_deg((a - self._tracked_at_boot + self._tracked_start) / s.p_pid_ang_div)
+        return norm_deg(angle - s.p_pid_offset)
 
 
 OFF, DUTY, CURRENT = "off", "duty", "current"
@@ -79,9 +222,14 @@ OFF, DUTY, CURRENT = "off", "duty", "current"
 class _Drive:
     """One drive's state: its mode and set-point, the duty it applies, its watchdog."""
 
-    def __init__(self, joint: int, mount: vesc.Mounting) -> None:
+    def __init__(self, joint: int, setup: DriveSetup) -> None:
         self.joint = joint  # index in the plant
-        self.mount = mount
+        self.setup = setup
+        self.mount = setup.mount
+        self.position = FirmwarePosition(setup)
+        self.reset()
+
+    def reset(self) -> None:
         self.mode = OFF
         self.duty_set = 0.0
         self.current_set = 0.0
@@ -90,43 +238,73 @@ class _Drive:
         self.commanded = False  # lockstep: a SET_* frame since the last step
 
 
+class _StatusGroup:
+    """One of the firmware's two status threads: a set of messages every ``ticks`` ticks."""
+
+    def __init__(self, mask: int, rate_hz: int) -> None:
+        self.mask = mask
+        self.interval = max(1, SYSTEM_TICK_HZ // rate_hz) / SYSTEM_TICK_HZ
+        self.sent = 0  # sets sent since time 0; the next is due at sent * interval
+
+    def due(self, t: float) -> bool:
+        return self.mask != 0 and t >= self.sent * self.interval - 1e-9
+
+
 class CanDriveEmulator:
-    """The drives of ``mounts`` on ``bus`` (one per plant joint, in order) driving ``plant``.
+    """The drives of ``setups`` on ``bus`` (one per plant joint, in order) driving ``plant``.
 
     ``period`` set: lockstep (see the module docstring); ``None``: the drives' time is moved by
-    :meth:`advance_to` (:meth:`run` does it from the wall clock) and status frames go out at
-    ``status_rate_hz``. ``stats`` counts every frame in and out by what became of it.
+    :meth:`advance_to` (:meth:`run` does it from the wall clock). ``setups`` may also be plain
+    :class:`drivers.vesc.Mounting` (a sensorless drive each). ``stats`` counts every frame in
+    and out by what became of it.
     """
 
-    def __init__(self, bus: can.BusABC, plant, mounts: Sequence[vesc.Mounting],
+    def __init__(self, bus: can.BusABC, plant, setups: Sequence[DriveSetup | vesc.Mounting],
                  params: DriveParams, physics_step: float, period: float | None = None) -> None:
-        if len(mounts) != plant.dof:
-            raise ValueError(f"{len(mounts)} drives for a plant of {plant.dof} joints")
+        if len(setups) != plant.dof:
+            raise ValueError(f"{len(setups)} drives for a plant of {plant.dof} joints")
+        setups = [s if isinstance(s, DriveSetup) else DriveSetup(s) for s in setups]
         self.bus = bus
         self.plant = plant
         self.params = params
         self.h = physics_step
         self.period = period
         self.substeps = round(period / physics_step) if period is not None else 0
-        self.drives = [_Drive(j, m) for j, m in enumerate(mounts)]
-        self._by_id = {m.controller_id: d for m, d in zip(mounts, self.drives)}
-        self.time = 0.0
-        self.steps = 0  # physics steps done
-        self.status_interval = 1.0 / params.status_rate_hz
-        self._next_status = 0.0
-        self._voltages = [0.0] * plant.dof
+        self.drives = [_Drive(j, s) for j, s in enumerate(setups)]
+        self._by_id = {d.mount.controller_id: d for d in self.drives}
         self.stats = {"frames_in": 0, "frames_out": 0, "commands": 0, "pings": 0,
                       "foreign": 0, "unknown": 0, "malformed": 0, "unsupported": 0,
-                      "timeouts": 0, "send_errors": 0}
-        plant.reset()
+                      "timeouts": 0, "send_errors": 0, "runs": 0, "refused_runs": 0}
+        self._clock: Callable[[], float] = time.monotonic
+        self._t0 = 0.0  # realtime: the wall clock at drive time 0
+        self._restart()
 
     @property
     def lockstep(self) -> bool:
         return self.period is not None
 
+    @property
+    def clock(self) -> str:
+        return "lockstep" if self.lockstep else "realtime"
+
     def applied_voltages(self) -> list[float]:
         """The voltages (plant side) of the last physics step."""
         return list(self._voltages)
+
+    def _restart(self) -> None:
+        """Power-on at rest: the plant's initial state, drive time 0, the counters at boot."""
+        self.plant.reset()
+        self.time = 0.0
+        self.steps = 0  # physics steps done
+        self._voltages = [0.0] * self.plant.dof
+        p = self.params
+        self._groups = [_StatusGroup(p.status_msgs_r1, p.status_rate_1_hz),
+                        _StatusGroup(p.status_msgs_r2, p.status_rate_2_hz)]
+        for d in self.drives:
+            d.reset()
+            d.position.boot(self.plant.positions[d.joint])
+        self._t0 = self._clock()
+        self._send_due_status()  # the status threads' set at time 0
 
     # ------------------------------------------------------------------ frames in
 
@@ -154,15 +332,25 @@ class CanDriveEmulator:
             elif packet == vesc.PING:
                 sender = vesc.decode_ping(msg.data)
                 stats["pings"] += 1
-                for drive in targets:
-                    self._send(vesc.frame_id(vesc.PONG, sender),
-                               vesc.encode_pong(drive.mount.controller_id))
-                    if self.lockstep:
-                        self._send_status(drive)
+                for _ in targets:  # buffer[0] = id: the id the PING was addressed to
+                    self._send(vesc.frame_id(vesc.PONG, sender), vesc.encode_pong(controller_id))
+            elif packet == vesc.RTLOOP_HELLO and controller_id == vesc.BROADCAST_ID:
+                self._hello(*vesc.decode_hello(msg.data))
             else:
                 stats["unknown"] += 1
         except vesc.FrameError:
             stats["malformed"] += 1
+
+    def _hello(self, clock: str, period: float) -> None:
+        """A run starts: reply with our clock; if it is the run's, start it from rest."""
+        own_period = self.period if self.lockstep else 0.0
+        self._send(vesc.frame_id(vesc.RTLOOP_HELLO_REPLY, 255),
+                   vesc.encode_hello_reply(self.clock, own_period))
+        if clock != self.clock or (self.lockstep and abs(period - self.period) > 1e-6):
+            self.stats["refused_runs"] += 1
+            return
+        self.stats["runs"] += 1
+        self._restart()
 
     def _command(self, targets: list[_Drive], mode: str, value: float) -> None:
         self.stats["commands"] += 1
@@ -179,23 +367,21 @@ class CanDriveEmulator:
                 drive.current_set = value
             drive.mode = mode
         if self.lockstep and all(d.commanded for d in self.drives):
-            for _ in range(self.substeps):
-                self._physics_step()
             for d in self.drives:
                 d.commanded = False
-                self._send_status(d)
+            for _ in range(self.substeps):
+                self._physics_step()
+                self._send_due_status()
 
     # ------------------------------------------------------------------ time
 
     def advance_to(self, t: float) -> None:
-        """Realtime: integrate up to drive time ``t`` in physics steps, status frames when due."""
+        """Realtime: integrate up to drive time ``t`` in physics steps, status sets when due."""
         h = self.h
+        self._send_due_status()
         while self.time + h <= t + 1e-12:
             self._physics_step()
-            if self.time >= self._next_status - 1e-12:
-                for d in self.drives:
-                    self._send_status(d)
-                self._next_status += self.status_interval
+            self._send_due_status()
 
     def _physics_step(self) -> None:
         p = self.params
@@ -222,20 +408,34 @@ class CanDriveEmulator:
 
     # ------------------------------------------------------------------ frames out
 
-    def _send_status(self, d: _Drive) -> None:
+    def _send_due_status(self) -> None:
+        for group in self._groups:
+            if group.due(self.time):
+                for d in self.drives:
+                    self._send_status(d, group.mask)
+                group.sent = math.floor(self.time / group.interval + 1e-6) + 1
+
+    def _send_status(self, d: _Drive, mask: int) -> None:
+        """``send_can_status``: the messages of ``mask`` in bit order."""
         j, m = d.joint, d.mount
         p = self.params
         q, qd = self.plant.positions[j], self.plant.velocities[j]
         currents = getattr(self.plant, "currents", None)
         current = m.sign * currents[j] if currents is not None else 0.0
         cid = m.controller_id
-        self._send(vesc.frame_id(vesc.STATUS, cid),
-                   vesc.encode_status(m.erpm(qd), current, d.duty_now))
-        self._send(vesc.frame_id(vesc.STATUS_4, cid),
-                   vesc.encode_status_4(p.temperature, p.temperature, current * d.duty_now,
-                                        m.pid_pos(q)))
-        self._send(vesc.frame_id(vesc.STATUS_5, cid),
-                   vesc.encode_status_5(m.tachometer(q), p.v_in))
+        for bit, packet in vesc.STATUS_BITS:
+            if not (mask >> bit) & 1:
+                continue
+            if packet == vesc.STATUS:
+                data = vesc.encode_status(m.erpm(qd), current, d.duty_now)
+            elif packet == vesc.STATUS_4:
+                data = vesc.encode_status_4(p.temperature, p.temperature, current * d.duty_now,
+                                            d.position.pid_pos(q))
+            elif packet == vesc.STATUS_5:
+                data = vesc.encode_status_5(d.position.tachometer(q), p.v_in)
+            else:  # energy counters and ADC inputs: zero here
+                data = bytes(8)
+            self._send(vesc.frame_id(packet, cid), data)
 
     def _send(self, arbitration_id: int, data: bytes) -> None:
         try:
@@ -258,17 +458,21 @@ class CanDriveEmulator:
         return n
 
     def run(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> None:
-        """Serve until ``stop`` is set: lockstep, frames drive time; realtime, the wall clock."""
+        """Serve until ``stop`` is set: lockstep, frames drive time; realtime, the wall clock
+        (restarted at each run's hello)."""
         if self.lockstep:
             while not stop.is_set():
                 msg = self.bus.recv(0.1)
                 if msg is not None:
                     self.handle(msg)
             return
-        t0 = clock()
+        self._clock = clock
+        self._t0 = clock()
         while not stop.is_set():
-            wait = self._next_status - (clock() - t0)
+            due = min(g.sent * g.interval for g in self._groups) if any(
+                g.mask for g in self._groups) else self.time + 0.01
+            wait = due - (clock() - self._t0)
             msg = self.bus.recv(min(max(wait, 0.0), 0.01))
-            self.advance_to(clock() - t0)  # the plant catches up to the frame's arrival
+            self.advance_to(clock() - self._t0)  # the plant catches up to the frame's arrival
             if msg is not None:
                 self.handle(msg)

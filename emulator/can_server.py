@@ -1,8 +1,8 @@
 """``python -m emulator.can_server CONFIG [--port P]``: the emulated CAN drives as a process.
 
 Reads the same config as ``rtloop run`` (``[plant]``, ``[run]`` for the clock and the period,
-``[driver.can]`` for the drives' ids and mounting and ``[driver.can.emulator]`` for what the
-drives are), puts the drives (:mod:`emulator.can_drive`) on a private python-can ``virtual``
+``[driver.can]`` for the drives' ids and mounting as the driver believes them, ``[emulator.can]``
+for what the drives are: their app settings and, per joint, how they really are), puts the drives (:mod:`emulator.can_drive`) on a private python-can ``virtual``
 bus and serves that bus with the socketcand protocol (:mod:`emulator.socketcand_server`) on
 127.0.0.1, channel ``[driver.can] channel``. The controller connects with python-can's stock
 ``socketcand`` interface. It prints ``listening on HOST:PORT channel CHANNEL`` on stdout once
@@ -48,14 +48,15 @@ def _mounts(config: Config) -> list:
 
 def build_drives(config: Config, bus: can.BusABC):
     """The emulated drives of ``config`` on ``bus``, with their plant (lockstep if the run is)."""
-    from emulator.can_drive import CanDriveEmulator
+    from emulator.can_drive import CanDriveEmulator, parse_emulator_can
     from emulator.plant import make_plant
 
-    mounts = _mounts(config)
+    _mounts(config)
+    params, setups = parse_emulator_can(config)
     h = config.run.period / config.physics_substeps
     plant = make_plant(config.plant_kind, config.plant, h)
     period = config.run.period if config.run.clock == "lockstep" else None
-    return CanDriveEmulator(bus, plant, mounts, config.driver.emulator, h, period)
+    return CanDriveEmulator(bus, plant, setups, params, h, period)
 
 
 def serve(config: Config, host: str = "127.0.0.1", port: int = 0, once: bool = False,
@@ -126,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = _load(args.config, overrides)
         _mounts(config)
+        from emulator.can_drive import parse_emulator_can
+
+        parse_emulator_can(config)
     except ConfigError as exc:
         print(f"emulator: config error: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
@@ -148,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"emulator: cannot serve on {args.host}:{port}: {exc}", file=sys.stderr)
         return ExitCode.DRIVER
     d, s = stats["drives"], stats["socketcand"]
-    print(f"emulator: {d['commands']} commands, {d['frames_out']} frames out, ignored "
+    print(f"emulator: {d['runs']} runs ({d['refused_runs']} refused: another clock), "
+          f"{d['commands']} commands, {d['frames_out']} frames out, ignored "
           f"{d['foreign']} foreign / {d['unknown']} unknown / {d['malformed']} malformed, "
           f"{d['timeouts']} command timeouts; socketcand: {s['connections']} connections, "
           f"{s['malformed']} malformed, {s['unsupported']} unsupported", file=sys.stderr)

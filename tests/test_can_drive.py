@@ -5,6 +5,7 @@ the command timeout, status frames, PING/PONG, SET_CURRENT, and frames it must i
 from __future__ import annotations
 
 import itertools
+import math
 
 import can
 import pytest
@@ -34,12 +35,15 @@ class Rig:
     """A drive emulator and a test node on one fresh virtual bus."""
 
     def __init__(self, mounts=(ONE,), period=None, plant=None, **params):
+        # Status as can_step.toml enables it (a stock drive sends none: test_vesc_firmware.py).
+        params = {"status_msgs_r1": vesc.NEEDED_STATUS_MSGS, "status_rate_1_hz": 200, **params}
         channel = f"test-drive-{next(_channels)}"
         self.drive_bus = can.Bus(interface="virtual", channel=channel)
         self.bus = can.Bus(interface="virtual", channel=channel)
         plant = plant or make_plant("identified", IdentifiedParams(), H)
         self.emu = CanDriveEmulator(self.drive_bus, plant, list(mounts), DriveParams(**params),
                                     H, period)
+        self.boot = self.frames()  # the status set a drive sends at power-on (time 0)
 
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
@@ -100,7 +104,7 @@ def test_sign_reverses_the_motor_on_the_plant(rig):
 
 
 def test_the_command_timeout_releases_the_motor_and_the_next_command_resumes(rig):
-    r = rig(timeout_ms=100.0, status_rate_hz=1000.0)
+    r = rig(timeout_ms=100.0, status_rate_1_hz=1000)
     r.send(frame(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.5)))
     r.emu.advance_to(0.1)  # exactly the timeout: still driven
     assert r.emu.applied_voltages() == [12.0]
@@ -126,10 +130,10 @@ def test_the_command_timeout_releases_the_motor_and_the_next_command_resumes(rig
 
 
 def test_status_frames_at_the_status_rate_carry_the_plant_state(rig):
-    r = rig(status_rate_hz=100.0, v_in=24.0)
+    r = rig(status_rate_1_hz=100, v_in=24.0)
     r.send(frame(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.5)))
-    r.emu.advance_to(0.99)  # statuses at t = 0.0005 (the first step), 0.01, ..., 0.99
-    frames = r.frames()
+    r.emu.advance_to(0.99)  # status sets at t = 0 (boot), 0.01, ..., 0.99
+    frames = r.boot + r.frames()
     ids = [m.arbitration_id for m in frames]
     assert ids == [vesc.frame_id(p, 1) for p in (vesc.STATUS, vesc.STATUS_4, vesc.STATUS_5)] * 100
     mount = vesc.Mounting(1, 120.0)
@@ -138,8 +142,11 @@ def test_status_frames_at_the_status_rate_carry_the_plant_state(rig):
     s4 = statuses(frames, vesc.STATUS_4, vesc.decode_status_4)[-1]
     s5 = statuses(frames, vesc.STATUS_5, vesc.decode_status_5)[-1]
     assert s.erpm == int(mount.erpm(qd))
-    assert s4.pid_pos == pytest.approx(mount.pid_pos(q), abs=0.02)
-    assert s5.tachometer == mount.tachometer(q) and s5.tachometer > 6  # a few motor turns
+    # Sensorless, 1 pole pair: pid_pos is the electrical phase = the motor angle here; the
+    # tachometer counts 60-degree steps of it from boot, where it read 3 (the step of phase 0).
+    motor_deg = math.degrees(120.0 * q)
+    assert s4.pid_pos == pytest.approx(motor_deg % 360.0, abs=0.02)
+    assert s5.tachometer == math.floor((motor_deg + 180.0) / 60.0) and s5.tachometer > 6
     assert s5.v_in == 24.0 and s4.temp_fet == 25.0
 
 
@@ -165,8 +172,7 @@ def test_lockstep_steps_one_period_when_every_drive_has_its_command(rig):
     plant = make_plant("arm", arm_params(2), H)
     r = rig(mounts=(vesc.Mounting(1), vesc.Mounting(2)), plant=plant, period=0.005)
     r.send(frame(vesc.PING, 1, vesc.encode_ping(254)))
-    assert [vesc.split_id(m.arbitration_id) for m in r.frames()] == [
-        (vesc.PONG, 254), (vesc.STATUS, 1), (vesc.STATUS_4, 1), (vesc.STATUS_5, 1)]
+    assert [vesc.split_id(m.arbitration_id) for m in r.frames()] == [(vesc.PONG, 254)]
     r.send(frame(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.2)))
     assert r.emu.steps == 0 and r.frames() == []  # waits for drive 2
     r.send(frame(vesc.SET_DUTY, 2, vesc.encode_set_duty(-0.2)))

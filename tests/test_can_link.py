@@ -190,8 +190,11 @@ def test_a_reversed_drive_gives_the_same_joint_motion_with_negative_duty():
     result, reversed_data, _, _ = run(config, VirtualDrive(config))
     frames = sniffer.frames()
     assert result.exit_code == ExitCode.OK
+    # Within one tachometer count (6 x 7 pole pairs x 120 a joint turn): the counts of a
+    # reversed motor fall on the other side of the same angle.
+    count = 2 * np.pi / 5040
     assert np.max(np.abs(column(columns, data, "joint1.position")
-                         - column(columns, reversed_data, "joint1.position"))) < 1e-3
+                         - column(columns, reversed_data, "joint1.position"))) <= count + 1e-9
     duties = [vesc.decode_set_duty(m.data) for m in frames
               if m.arbitration_id == vesc.frame_id(vesc.SET_DUTY, 1)]
     volts = column(columns, reversed_data, "joint1.voltage_applied")
@@ -221,7 +224,7 @@ def test_no_drive_on_the_bus_fails_at_open():
 
 
 def test_a_supply_too_low_for_vmax_fails_at_open():
-    config = virtual_config("driver.can.emulator.v_in=12.0")
+    config = virtual_config("emulator.can.v_in=12.0")
     result, _, _, _ = run(config, VirtualDrive(config))
     assert result.exit_code == ExitCode.DRIVER
     assert "V_in = 12.0 V" in result.message and "vmax 12 V" in result.message
@@ -239,12 +242,37 @@ def test_junk_on_the_bus_is_ignored_and_counted():
     assert drive.emu.stats["foreign"] > 0 and drive.emu.stats["unknown"] > 0
 
 
-def test_a_status_rate_too_low_for_the_shaft_is_detected_by_the_tachometer():
-    # 5000 motor turns per joint turn: the motor moves more than half a turn between statuses.
-    config = virtual_config("driver.can.joints.joint1.gear_ratio=5000.0")
+ENCODER = ['emulator.can.joints.joint1.position_sensor="encoder"',
+           "driver.can.joints.joint1.encoder=true"]
+
+
+@pytest.mark.parametrize("source", ["pid_pos", "both"])
+def test_a_status_rate_too_low_to_unwrap_pid_pos_is_detected(source):
+    # 5000 motor turns per joint turn: the motor turns more than a quarter turn between statuses.
+    config = virtual_config("driver.can.joints.joint1.gear_ratio=5000.0", *ENCODER,
+                            f'driver.can.joints.joint1.position_source="{source}"')
     result, _, _, _ = run(config, VirtualDrive(config))
     assert result.exit_code == ExitCode.DRIVER
-    assert "tachometer disagree" in result.message
+    assert "status rate is too low" in result.message and "pid_pos" in result.message
+
+
+def test_the_tachometer_never_aliases():
+    # The same shaft speed on the tachometer (counted by the drive, not sampled): the run is fine.
+    config = virtual_config("driver.can.joints.joint1.gear_ratio=5000.0", "run.duration=2.0")
+    result, data, columns, _ = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.OK, result.message
+    assert np.max(column(columns, data, "joint1.position")) > 0.9
+
+
+def test_both_sources_catch_a_drive_without_the_encoder_the_config_claims():
+    # The driver believes in an encoder, the drive has none: its pid_pos is the electrical phase,
+    # turning 7 times as fast as the shaft; the tachometer disagrees within a few ticks.
+    config = virtual_config("driver.can.joints.joint1.encoder=true",
+                            'driver.can.joints.joint1.position_source="both"')
+    result, data, _, _ = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.DRIVER
+    assert "disagree" in result.message and "no encoder" in result.message
+    assert len(data) < 100
 
 
 @pytest.mark.parametrize("override, key", [
@@ -253,7 +281,11 @@ def test_a_status_rate_too_low_for_the_shaft_is_detected_by_the_tachometer():
     ("driver.can.joints.joint1.controller_id=300", "driver.can.joints.joint1.controller_id"),
     ("driver.can.joints.joint1.gear=2", "driver.can.joints.joint1.gear"),
     ("driver.can.host_id=1", "driver.can.host_id"),
-    ("driver.can.emulator.min_duty=0.99", "driver.can.emulator.min_duty"),
+    ("driver.can.emulator.min_duty=0.5", "driver.can.emulator"),  # moved to [emulator.can]
+    ('driver.can.joints.joint1.position_source="pid_pos"',  # without encoder = true
+     "driver.can.joints.joint1.position_source"),
+    ('driver.can.joints.joint1.position_source="both"', "driver.can.joints.joint1.position_source"),
+    ("driver.can.joints.joint1.p_pid_ang_div=0", "driver.can.joints.joint1.p_pid_ang_div"),
 ])
 def test_config_errors_name_the_key(override, key):
     with pytest.raises(ConfigError) as err:
@@ -261,15 +293,67 @@ def test_config_errors_name_the_key(override, key):
     assert err.value.key == key
 
 
-def test_a_real_bus_is_two_keys_away():
-    # interface + channel: the emulator is not spawned, the driver opens SocketCAN's can0 (which
-    # this machine does not have: a clear driver error, exit 3, nothing started).
-    config = load_config(STEP, ['driver.can.interface="socketcan"', 'driver.can.channel="can0"'])
+@pytest.mark.parametrize("override, key", [
+    ("emulator.can.min_duty=0.99", "emulator.can.min_duty"),
+    ("emulator.can.status_msgs_r1=64", "emulator.can.status_msgs_r1"),
+    ("emulator.can.status_rate_1_hz=0", "emulator.can.status_rate_1_hz"),
+    ('emulator.can.joints.joint1.position_sensor="resolver"',
+     "emulator.can.joints.joint1.position_sensor"),
+    ("emulator.can.joints.joint9.pole_pairs=7", "emulator.can.joints.joint9"),
+    ("emulator.can.joints.joint1.colour=1", "emulator.can.joints.joint1.colour"),
+])
+def test_emulated_drive_errors_name_the_key_before_it_is_spawned(override, key):
+    # The run's side reads [emulator.can] when it is to spawn the drive: exit 2, no child.
+    config = load_config(STEP, [override])
+    with pytest.raises(ConfigError) as err:
+        make_driver(config)
+    assert err.value.key == key
+
+
+def test_a_real_bus_is_three_keys_away():
+    # interface + channel + a realtime clock: the emulator is not spawned, the driver opens
+    # SocketCAN's can0 (which this machine does not have: a clear driver error, exit 3, nothing
+    # started). Lockstep is refused before that (next test).
+    config = load_config(STEP, ['driver.can.interface="socketcan"', 'driver.can.channel="can0"',
+                                'run.clock="realtime"'])
     assert config.driver.spawn_emulator is False
     result, data, _, driver = run(config)
     assert result.exit_code == ExitCode.DRIVER and len(data) == 0
     assert "cannot open the CAN bus (socketcan can0)" in result.message
     assert driver.server is None
+
+
+REAL_BUSES = [['driver.can.interface="socketcan"'], ['driver.can.interface="pcan"'],
+              ['driver.can.interface="kvaser"'], ['driver.can.interface="slcan"'],
+              ['driver.can.host="192.0.2.7"']]  # a socketcand on another machine: a real bus
+
+
+@pytest.mark.parametrize("real", REAL_BUSES)
+def test_lockstep_on_a_real_bus_is_refused_before_anything_is_opened(real, monkeypatch):
+    opened = []
+
+    def refuse(*args, **kwargs):  # would open a bus or a socket: the test fails on it
+        opened.append((args, kwargs))
+        raise AssertionError("opened")
+
+    monkeypatch.setattr(can, "Bus", refuse)
+    monkeypatch.setattr(socket, "socket", refuse)
+    monkeypatch.setattr(subprocess, "Popen", refuse)
+    config = load_config(STEP, real)
+    assert config.run.clock == "lockstep"
+    with pytest.raises(ConfigError) as err:
+        make_driver(config)
+    assert err.value.key == "run.clock" and "cannot be stepped" in str(err.value)
+    assert opened == []
+
+
+def test_lockstep_on_socketcan_exits_2_with_one_line():
+    done = rtloop("run", str(STEP), "--no-log", "--set", 'driver.can.interface="socketcan"')
+    assert done.returncode == ExitCode.CONFIG
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert "run.clock" in lines[0] and "socketcan can0" in lines[0] and "realtime" in lines[0]
+    assert "can: position" not in done.stderr and done.stdout == ""
 
 
 def test_every_joint_needs_a_drive():
@@ -448,14 +532,22 @@ def served():
 def test_the_stock_socketcand_client_pings_the_drive(served):
     bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=served["port"])
     try:
+        # As the firmware: a PING gets its PONG and nothing else (lockstep: no time passes).
         bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.PING, 1),
                              data=vesc.encode_ping(254), is_extended_id=True))
+        pong = bus.recv(5.0)
+        assert bus.recv(0.2) is None
+        # The run's hello: the drive's clock, then the time-0 status set of a fresh run.
+        bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.RTLOOP_HELLO, 255),
+                             data=vesc.encode_hello("lockstep", 0.005), is_extended_id=True))
         got = [bus.recv(5.0) for _ in range(4)]
     finally:
         bus.shutdown()
+    assert vesc.split_id(pong.arbitration_id) == (vesc.PONG, 254) and pong.is_extended_id
+    assert vesc.decode_pong(pong.data) == (1, 0)
     assert [vesc.split_id(m.arbitration_id) for m in got] == [
-        (vesc.PONG, 254), (vesc.STATUS, 1), (vesc.STATUS_4, 1), (vesc.STATUS_5, 1)]
-    assert vesc.decode_pong(got[0].data) == (1, 0) and got[0].is_extended_id
+        (vesc.RTLOOP_HELLO_REPLY, 255), (vesc.STATUS, 1), (vesc.STATUS_4, 1), (vesc.STATUS_5, 1)]
+    assert vesc.decode_hello_reply(got[0].data) == ("lockstep", 0.005)
     assert vesc.decode_status_5(got[3].data).v_in == 24.0
 
 
@@ -485,9 +577,11 @@ def test_malformed_socketcand_input_is_counted_never_a_crash(served):
             sock.sendall(bad)
         sock.sendall(b"< echo >")
         _read_until(sock, "< echo >")
-        # Still serving: a PING to drive 1 gets its PONG (and, lockstep, its status frames).
+        # Still serving: a PING to drive 1 gets its PONG.
         sock.sendall(b"< send 00001101 1 fe >")
-        reply = _read_until(sock, "< frame 00001B01")
+        reply = _read_until(sock, "< frame 000012FE")
+        while ">" not in reply[reply.index("< frame 000012FE"):]:
+            reply += _read_until(sock, ">")
         pong = convert_ascii_message_to_can_message(reply[reply.index("< frame 000012FE"):]
                                                     .split(">")[0] + ">")
         assert pong.arbitration_id == 0x12FE and bytes(pong.data) == b"\x01\x00"

@@ -188,13 +188,12 @@ def test_mounting_conversions_by_hand():
     # 1 rad/s at the joint = 120 rad/s at the motor = 1145.9 RPM = 8021.4 ERPM with 7 pole pairs
     assert m.erpm(1.0) == pytest.approx(120.0 * 60.0 / (2 * math.pi) * 7)
     assert m.joint_velocity(m.erpm(0.37)) == pytest.approx(0.37)
-    # 0.1 rad at the joint = 12 rad = 687.55 motor degrees: 1 turn + 327.55 deg
-    assert m.pid_pos(0.1) == pytest.approx(math.degrees(12.0) - 360.0)
-    assert m.tacho_step == pytest.approx(60.0 / 7)
-    assert m.tachometer(0.1) == math.floor(math.degrees(12.0) / (60.0 / 7))
+    # 0.1 rad at the joint = 12 rad = 687.55 motor degrees
+    assert m.motor_angle(0.1) == pytest.approx(12.0)
+    assert m.tacho_step == pytest.approx(60.0 / 7)  # 6 counts per electrical revolution
+    assert m.counts_per_joint_turn == 6 * 7 * 120
     assert m.joint_position(math.degrees(12.0)) == pytest.approx(0.1)
     r = vesc.Mounting(controller_id=2, gear_ratio=10.0, sign=-1, pole_pairs=1)
     assert r.erpm(1.0) == pytest.approx(-10.0 * 60.0 / (2 * math.pi))
-    assert r.tachometer(0.01) == -1  # -5.7 motor degrees: floor(-0.095) steps
-    assert r.pid_pos(0.01) == pytest.approx(360.0 - math.degrees(0.1))
+    assert r.motor_angle(0.01) == pytest.approx(-0.1)
     assert r.joint_position(-math.degrees(0.1)) == pytest.approx(0.01)
