@@ -98,8 +98,8 @@ def experiment_1() -> None:
 
 def realtime_config(status_rate: float, physics_step: float = 0.0005):
     return load_config(STEP, ['run.clock="realtime"', f"plant.physics_step={physics_step}",
-                              f"driver.can.emulator.status_rate_hz={status_rate}",
-                              "driver.can.emulator.timeout_ms=100000.0"])
+                              f"emulator.can.status_rate_1_hz={round(status_rate)}",
+                              "emulator.can.timeout_ms=100000.0"])
 
 
 def connect(port: int) -> can.BusABC:

@@ -489,6 +489,10 @@ class CanDriver(Driver):
                 return
             if packet == vesc.RTLOOP_HELLO_REPLY:
                 self._hello = vesc.decode_hello_reply(msg.data)
+                for s in self._states:  # what came before is the previous run's; keep PONGs
+                    s.fresh = s.seen = 0
+                    s.stamps5.clear()
+                    s.pid_pos = s.pid_stamp = None
                 return
             i = self._index.get(controller_id)
             bit = _STATUS_BITS.get(packet)

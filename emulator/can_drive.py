@@ -27,11 +27,12 @@ reports is what the VESC firmware (vedderb/bldc) reports, read off its sources:
 - frames not for it (standard or error frames, other ids, packets it does not handle, wrong
   lengths) are ignored and counted. Nothing on the bus can make it raise.
 
-The run's handshake (not the firmware's, a packet a VESC ignores; :func:`drivers.vesc.encode_hello`):
-the driver says its clock and period; the drive answers with its own. When they agree the drive
-starts the run from rest: plant at its initial state, drives off, tachometer and pid_pos as after
-a power-on, drive time 0 and the time-0 status set; when they differ it changes nothing and the
-driver refuses the run (a hand-started drive in another clock, as the DAQ emulator's hello).
+The run's handshake (not the firmware's: a packet a VESC ignores,
+:func:`drivers.vesc.encode_hello`): the driver says its clock and period, the drive answers with
+its own. When they agree the drive starts the run from rest: plant at its initial state, drives
+off, tachometer and pid_pos as after a power-on, drive time 0 and the time-0 status set; when
+they differ it changes nothing and the driver refuses the run (a hand-started drive in another
+clock, as the DAQ emulator's hello).
 
 Time is the drive's own (``time``, s, in fixed physics steps). Realtime: :meth:`advance_to` from
 the wall clock (:meth:`run`). Lockstep (``period`` given): the time advances only with commands;

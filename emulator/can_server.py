@@ -2,10 +2,11 @@
 
 Reads the same config as ``rtloop run`` (``[plant]``, ``[run]`` for the clock and the period,
 ``[driver.can]`` for the drives' ids and mounting as the driver believes them, ``[emulator.can]``
-for what the drives are: their app settings and, per joint, how they really are), puts the drives (:mod:`emulator.can_drive`) on a private python-can ``virtual``
-bus and serves that bus with the socketcand protocol (:mod:`emulator.socketcand_server`) on
-127.0.0.1, channel ``[driver.can] channel``. The controller connects with python-can's stock
-``socketcand`` interface. It prints ``listening on HOST:PORT channel CHANNEL`` on stdout once
+for what the drives are: their app settings and, per joint, how they really are), puts the
+drives (:mod:`emulator.can_drive`) on a private python-can ``virtual`` bus and serves that bus
+with the socketcand protocol (:mod:`emulator.socketcand_server`) on 127.0.0.1, channel
+``[driver.can] channel``. The controller connects with python-can's stock ``socketcand``
+interface. It prints ``listening on HOST:PORT channel CHANNEL`` on stdout once
 it accepts, its counters on stderr when it ends (SIGINT / SIGTERM, or with ``--once`` when its
 client has gone).
 

@@ -489,6 +489,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("args", nargs=argparse.REMAINDER, help="its options, e.g. --seconds 5")
     bench.set_defaults(func=cmd_bench)
 
+    from drivers import vesc_dbc
+
+    dbc = sub.add_parser("dbc", help="write the DBC of the VESC frames for given controller ids")
+    vesc_dbc.add_arguments(dbc)
+    dbc.set_defaults(func=vesc_dbc.run)
+
     from emulator.server import add_arguments
 
     emu = sub.add_parser("emulator", help="run the hardware-in-the-loop emulator (the "

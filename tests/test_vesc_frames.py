@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import cantools
@@ -197,3 +199,62 @@ def test_mounting_conversions_by_hand():
     assert r.erpm(1.0) == pytest.approx(-10.0 * 60.0 / (2 * math.pi))
     assert r.motor_angle(0.01) == pytest.approx(-0.1)
     assert r.joint_position(-math.degrees(0.1)) == pytest.approx(0.01)
+
+
+# ---------------------------------------------------------------------------- the DBC generator
+
+
+def test_the_shipped_dbc_is_the_generated_one_for_id_1():
+    from drivers.vesc_dbc import dbc_text
+
+    assert DBC.read_text() == dbc_text([1], 254)
+
+
+def test_rtloop_dbc_writes_the_dbc_of_other_ids(tmp_path):
+    from rtloop.cli import main
+
+    out = tmp_path / "two.dbc"
+    assert main(["dbc", "--id", "2", "--id", "3", "--host-id", "200", "--out", str(out)]) == 0
+    db = cantools.database.load_file(str(out))
+    for cid in (2, 3):
+        m = db.get_message_by_name(f"VESC_SET_DUTY_{cid}")
+        assert (m.frame_id, m.is_extended_frame) == (vesc.frame_id(vesc.SET_DUTY, cid), True)
+        decoded = db.decode_message(vesc.frame_id(vesc.STATUS_5, cid),
+                                    vesc.encode_status_5(-12, 24.0), force_extended_id=True)
+        assert decoded["tachometer"] == -12 and decoded["v_in"] == pytest.approx(24.0)
+    assert db.get_message_by_name("VESC_PONG_200").frame_id == vesc.frame_id(vesc.PONG, 200)
+    erpm = db.get_message_by_name("VESC_STATUS_2").get_signal_by_name("erpm")  # drive 2
+    assert erpm.unit == "erpm" and "pole pairs" in erpm.comment  # electrical, not shaft RPM
+    assert main(["dbc", "--id", "200", "--host-id", "200", "--out", str(out)]) == 2
+    assert main(["dbc", "--id", "255", "--out", str(out)]) == 2
+
+
+def _candump_line(packet: int, controller_id: int, data: bytes) -> str:
+    """A line as ``candump can0`` prints an extended frame."""
+    return (f"  can0  {vesc.frame_id(packet, controller_id):08X}   [{len(data)}]  "
+            + " ".join(f"{b:02X}" for b in data))
+
+
+def test_the_readmes_cantools_decode_call_decodes_set_duty(tmp_path):
+    from drivers.vesc_dbc import SED_MARK_EXTENDED
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert f"candump can0 | {SED_MARK_EXTENDED} | cantools decode drivers/vesc.dbc" in readme
+    dump = tmp_path / "candump.txt"
+    dump.write_text("\n".join([
+        _candump_line(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.25)),
+        _candump_line(vesc.SET_CURRENT, 1, vesc.encode_set_current(-1.5)),
+        _candump_line(vesc.STATUS, 1, vesc.encode_status(1234.0, 2.5, 0.25)),
+        _candump_line(vesc.STATUS_5, 1, vesc.encode_status_5(77, 24.0)),
+        _candump_line(vesc.PONG, 254, vesc.encode_pong(1)),
+    ]) + "\n")
+    cantools_cli = f"{sys.executable} -m cantools"
+    done = subprocess.run(["bash", "-c", f"{SED_MARK_EXTENDED} < {dump} | {cantools_cli} decode "
+                          f"-s {DBC}"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert "VESC_SET_DUTY_1(duty: 0.25)" in lines[0]
+    assert "VESC_SET_CURRENT_1(current: -1.5 A)" in lines[1]
+    assert "VESC_STATUS_1(erpm: 1234 erpm" in lines[2]
+    assert "tachometer: 77 steps" in lines[3] and "VESC_PONG_254(controller_id: 1" in lines[4]
+    assert "Unknown" not in done.stdout
