@@ -222,6 +222,7 @@ class CanDriver(Driver):
         self._states = [_DriveState() for _ in self.mounts]
         self._opened_at = 0.0
         self._hello: tuple[str, float] | None = None  # the emulated drive's clock and period
+        self._opening = False  # the hello's reply is taken only while opening
         if self.steppable and params.spawn_emulator:
             from emulator.can_drive import parse_emulator_can
 
@@ -253,6 +254,7 @@ class CanDriver(Driver):
         where = self._open_bus(port)
         self._states = [_DriveState() for _ in self.mounts]
         self._hello = None
+        self._opening = True
         self.ticks = 0
         self._opened_at = time.monotonic()
         clock = self.config.run.clock
@@ -281,6 +283,7 @@ class CanDriver(Driver):
                 raise DriverError(f"joint {self.names[i]}: the drive reports V_in = "
                                   f"{s.v_in:.1f} V: no motor supply")
             s.tacho_zero, s.pid_zero = s.tachometer, s.pid_unwrapped
+        self._opening = False
         print("can: position " + "; ".join(self.describe_position(i)
                                            for i in range(len(self.mounts))),
               file=sys.stderr, flush=True)
@@ -488,6 +491,9 @@ class CanDriver(Driver):
                 self._states[i].pong = hw_type
                 return
             if packet == vesc.RTLOOP_HELLO_REPLY:
+                if not self._opening or self._hello is not None:  # one, at open: a stray
+                    self.stats["foreign"] += 1  # reply mid-run must not reset the unwrap
+                    return
                 self._hello = vesc.decode_hello_reply(msg.data)
                 for s in self._states:  # what came before is the previous run's; keep PONGs
                     s.fresh = s.seen = 0

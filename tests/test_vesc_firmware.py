@@ -373,14 +373,43 @@ def test_a_second_run_on_a_hand_started_drive_starts_from_rest(tmp_path):
     assert "2 runs" in err
 
 
-def test_a_hand_started_drive_in_another_clock_is_refused(tmp_path):
-    server, port = _hand_started("--clock", "realtime")
+@pytest.mark.parametrize("drive_clock, run_clock", [("realtime", "lockstep"),
+                                                   ("lockstep", "realtime")])
+def test_a_hand_started_drive_in_another_clock_is_refused(drive_clock, run_clock, tmp_path):
+    server, port = _hand_started("--clock", drive_clock)
     try:
-        done = _run_on(port, tmp_path / "refused.rtlog")
+        done = _run_on(port, tmp_path / "refused.rtlog", "--clock", run_clock)
     finally:
         server.terminate()
         _, err = server.communicate(timeout=10)
-    assert done.returncode == ExitCode.DRIVER
-    assert "runs the realtime clock, this run the lockstep clock" in done.stderr
-    assert "start it with --clock lockstep" in done.stderr
+    assert done.returncode == ExitCode.DRIVER, done.stderr
+    assert f"runs the {drive_clock} clock" in done.stderr
+    assert f"this run the {run_clock} clock" in done.stderr
+    assert f"start it with --clock {run_clock}" in done.stderr
     assert "0 runs (1 refused" in err and "1 commands" in err  # only the safe stop's duty 0
+
+
+def test_a_stray_hello_reply_mid_run_changes_nothing():
+    # A node that answers hellos during the run: ignored after open, the run is bit for bit.
+    clean = virtual_config("run.duration=0.5")
+    _, clean_data, _, _ = run(clean, VirtualDrive(clean))
+    config = virtual_config("run.duration=0.5")
+    drive = VirtualDrive(config)
+    stray = can.Bus(interface="virtual", channel=config.driver.channel)
+    original = drive.emu.handle
+
+    def handle(msg):  # after each command, a reply nobody asked for
+        original(msg)
+        if vesc.split_id(msg.arbitration_id)[0] == vesc.SET_DUTY:
+            stray.send(can.Message(arbitration_id=vesc.frame_id(vesc.RTLOOP_HELLO_REPLY, 255),
+                                   data=vesc.encode_hello_reply("lockstep", 0.005),
+                                   is_extended_id=True))
+
+    drive.emu.handle = handle
+    try:
+        result, data, _, driver = run(config, drive)
+    finally:
+        stray.shutdown()
+    assert result.exit_code == ExitCode.OK, result.message
+    assert np.array_equal(data, clean_data)
+    assert driver.stats["foreign"] >= 90
