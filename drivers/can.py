@@ -12,8 +12,8 @@ where the joint's position comes from (``position_source``; what the firmware's 
 
 - ``"tachometer"`` (the default; any BLDC or FOC drive, with or without sensors): STATUS_5's
   count of 60-degree electrical steps, ``6 x pole_pairs x gear_ratio`` per joint turn; it never
-  aliases (the firmware counts in its control interrupt). A brushed (DC) motor's tachometer does
-  not count: use pid_pos with an encoder there.
+  aliases (the firmware counts in its control interrupt). A brushed motor's (``motor_type =
+  "dc"``) tachometer does not count: use pid_pos with an encoder there.
 - ``"pid_pos"`` (only with ``encoder = true``: without one the firmware sends the *electrical*
   phase): STATUS_4's encoder angle, ``p_pid_ang_div`` as set on the drive, unwrapped from status
   to status; a shaft that may turn more than a quarter of pid_pos's period between two status
@@ -74,6 +74,7 @@ from rtloop.settings import Section
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 SOURCES = ("tachometer", "pid_pos", "both")
+MOTOR_TYPES = ("foc", "bldc", "dc")
 # What enables the status frames on a VESC (App Settings > General in VESC Tool).
 STATUS_SETTING = ("VESC Tool, App Settings > General: CAN Messages Rate 1 = STATUS 1, 4 and 5 "
                   "(can_status_msgs_r1 = 0x19), CAN Status Rate 1 >= {rate:g} Hz (the loop rate)")
@@ -86,6 +87,7 @@ class PositionSource:
     source: str = "tachometer"
     encoder: bool = False
     ang_div: float = 1.0
+    motor_type: str = "foc"  # "foc" | "bldc" | "dc" (brushed)
 
     @property
     def uses_pid_pos(self) -> bool:
@@ -137,7 +139,18 @@ def parse(s: Section) -> CanParams:
             source=j.string("position_source", "tachometer", choices=SOURCES),
             encoder=j.boolean("encoder", False),
             ang_div=j.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
+            motor_type=j.string("motor_type", "foc", choices=MOTOR_TYPES),
         )
+        if source.motor_type == "dc" and source.source != "pid_pos":
+            raise j.error("position_source", "a DC (brushed) motor's tachometer never counts "
+                          "(mcpwm.c update_rpm_tacho runs for BLDC commutation only): use "
+                          "\"pid_pos\" with encoder = true")
+        if source.motor_type == "dc" and mount.pole_pairs != 1:
+            raise j.error("pole_pairs", "a DC motor's RPM is its encoder's shaft RPM, no pole "
+                          "pairs: leave it 1")
+        if source.motor_type != "foc" and source.ang_div != 1.0:
+            raise j.error("p_pid_ang_div", f"only FOC divides pid_pos (mcpwm_foc.c); a "
+                          f"{source.motor_type} drive sends the encoder's angle: leave it 1")
         if source.uses_pid_pos and not source.encoder:
             raise j.error("position_source", f"{source.source!r} needs encoder = true: without "
                           "an encoder the firmware's pid_pos is the rotor's electrical phase "
@@ -298,7 +311,8 @@ class CanDriver(Driver):
         if src.uses_pid_pos:
             pid_res = math.radians(1.0 / vesc.PID_POS_SCALE) * src.ang_div / m.gear_ratio
             text = (f"{self.names[i]} (id {m.controller_id}) from the encoder's pid_pos "
-                    f"(ang_div {src.ang_div:g}, gear {m.gear_ratio:g}: {pid_res * 1e3:.3g} mrad)")
+                    f"(ang_div {src.ang_div:g}, gear {m.gear_ratio:g}: {pid_res * 1e3:.3g} mrad"
+                    + (", a DC motor)" if src.motor_type == "dc" else ")"))
             if src.source == "both":
                 text += f", checked against the tachometer ({counts:g} counts/turn)"
         return text
@@ -404,7 +418,9 @@ class CanDriver(Driver):
         positions, velocities, raw = [], [], []
         for i, (mount, s) in enumerate(zip(self.mounts, self._states)):
             positions.append(mount.joint_position(self._motor_degrees(i)))
-            velocities.append(mount.joint_velocity(s.erpm))
+            # A DC motor's "ERPM" is its encoder's RPM from pll_run(-angle): the sign flips.
+            dc = self.sources[i].motor_type == "dc"
+            velocities.append(mount.joint_velocity(-s.erpm if dc else s.erpm))
             raw.append((s.erpm, s.pid_pos, s.tachometer, s.duty, s.v_in))
         t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
         return Sample(t, positions, velocities, tuple(raw))

@@ -56,6 +56,7 @@ from drivers import vesc
 from rtloop.settings import Section
 
 SENSORS = ("encoder", "hall", "sensorless")
+MOTOR_TYPES = ("foc", "bldc", "dc")  # mc_configuration.motor_type: FOC, BLDC, DC (brushed)
 SYSTEM_TICK_HZ = 10_000  # ChibiOS CH_CFG_ST_FREQUENCY (chconf.h): the status threads sleep in ticks
 
 
@@ -80,7 +81,8 @@ class DriveSetup:
     """One emulated drive: how it sits on its joint and how its position sensing is set up."""
 
     mount: vesc.Mounting
-    position_sensor: str = "sensorless"  # FOC: "encoder" | "hall" | "sensorless"
+    position_sensor: str = "sensorless"  # "encoder" | "hall" | "sensorless"
+    motor_type: str = "foc"  # "foc" | "bldc" | "dc" (brushed: no commutation, no tachometer)
     encoder_offset_deg: float = 0.0  # what the encoder reads (motor deg) at the joint's zero
     electrical_offset_deg: float = 0.0  # the rotor's electrical angle at the joint's zero
     p_pid_offset: float = 0.0  # deg, subtracted from pid_pos (VESC Tool: position offset)
@@ -109,8 +111,10 @@ def parse_drive(s: Section) -> DriveParams:
     return params
 
 
-def parse_setup(s: Section, believed: vesc.Mounting) -> DriveSetup:
-    """``[emulator.can.joints.<joint>]``; what is not given is what the driver believes."""
+def parse_setup(s: Section, believed: vesc.Mounting, encoder: bool = False,
+                motor_type: str = "foc") -> DriveSetup:
+    """``[emulator.can.joints.<joint>]``; what is not given is what the driver believes (its
+    mounting, whether there is an encoder, the motor type)."""
     mount = vesc.Mounting(
         controller_id=s.integer("controller_id", believed.controller_id, ge=0, le=254),
         gear_ratio=s.number("gear_ratio", believed.gear_ratio, gt=0.0),
@@ -121,12 +125,17 @@ def parse_setup(s: Section, believed: vesc.Mounting) -> DriveSetup:
         raise s.error("sign", "must be 1 or -1 (got 0)")
     setup = DriveSetup(
         mount=mount,
-        position_sensor=s.string("position_sensor", "sensorless", choices=SENSORS),
+        position_sensor=s.string("position_sensor", "encoder" if encoder else "sensorless",
+                                 choices=SENSORS),
+        motor_type=s.string("motor_type", motor_type, choices=MOTOR_TYPES),
         encoder_offset_deg=s.number("encoder_offset_deg", 0.0, ge=-360.0, le=360.0),
         electrical_offset_deg=s.number("electrical_offset_deg", 0.0, ge=-360.0, le=360.0),
         p_pid_offset=s.number("p_pid_offset", 0.0, ge=-360.0, le=360.0),
         p_pid_ang_div=s.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
     )
+    if setup.motor_type == "dc" and setup.position_sensor == "hall":
+        raise s.error("position_sensor", 'a DC motor has no hall sensors: "encoder" or '
+                                         '"sensorless" (no position at all)')
     s.finish()
     return setup
 
@@ -141,7 +150,9 @@ def parse_emulator_can(config) -> tuple[DriveParams, list[DriveSetup]]:
     names = [j.name for j in config.joints]
     setups = []
     for name in names:
-        setups.append(parse_setup(js.section(name), config.driver.joints[name]))
+        source = config.driver.sources[name]
+        setups.append(parse_setup(js.section(name), config.driver.joints[name], source.encoder,
+                                  source.motor_type))
     extra = [n for n in js.data if n not in names]
     if extra:
         raise js.error(extra[0], f"no such joint (the joints are {', '.join(names)})")
@@ -159,9 +170,16 @@ def norm_deg(angle: float) -> float:
 
 
 class FirmwarePosition:
-    """The tachometer and pid_pos of one FOC drive, as ``mcpwm_foc.c`` computes them each
-    control interrupt (``mcpwm_foc_adc_int_handler``: "Update tachometer", "Track position
-    control angle") and ``mc_interface.c`` ``mc_interface_get_pid_pos_now`` reports them.
+    """The tachometer, pid_pos and RPM of one drive as the firmware computes them.
+
+    FOC (``mcpwm_foc.c``, each control interrupt, ``mcpwm_foc_adc_int_handler``: "Update
+    tachometer", "Track position control angle"; ``mc_interface.c``
+    ``mc_interface_get_pid_pos_now``): as below. BLDC and DC (``mcpwm.c``): pid_pos is
+    ``encoder_read_deg()`` (0 without an encoder) minus ``p_pid_offset``, no ``p_pid_ang_div``;
+    the BLDC tachometer counts the same 60-degree steps from 0 at boot (``update_rpm_tacho``), a
+    DC motor's never moves (``update_rpm_tacho`` runs only for BLDC commutation); a DC motor's
+    RPM is the encoder's shaft RPM from ``pll_run(-DEG2RAD_f(pos), ...)``, note the sign (0
+    without an encoder), the others' the electrical RPM.
 
     The interrupt runs at tens of kHz, fast enough never to miss a step; here the count is exact
     at every physics step (the 60-degree boundaries crossed since boot), with the firmware's
@@ -205,12 +223,28 @@ class FirmwarePosition:
         self._tracked_start = a0 - 360.0 if a0 > 270.0 else a0  # m_pid_div_angle_last = 0
 
     def tachometer(self, position: float) -> int:
-        return self._tacho_at_boot + self._step(self.electrical_deg(position)) - self._step_at_boot
+        steps = self._step(self.electrical_deg(position)) - self._step_at_boot
+        if self.setup.motor_type == "dc":
+            return 0
+        if self.setup.motor_type == "bldc":
+            return steps
+        return self._tacho_at_boot + steps
+
+    def rpm(self, velocity: float) -> float:
+        """What STATUS reports as ERPM at a joint velocity (rad/s)."""
+        s = self.setup
+        if s.motor_type != "dc":
+            return s.mount.erpm(velocity)
+        if s.position_sensor != "encoder":
+            return 0.0
+        return -s.mount.gear_ratio * s.mount.sign * velocity * (30.0 / math.pi)
 
     def pid_pos(self, position: float) -> float:
         s = self.setup
         a = self.tracked_deg(position)
-        if 0.98 < s.p_pid_ang_div < 1.02:
+        if s.motor_type != "foc":
+            angle = norm_deg(a) if s.position_sensor == "encoder" else 0.0
+        elif 0.98 < s.p_pid_ang_div < 1.02:
             angle = norm_deg(a)
         else:
             angle = norm_deg((a - self._tracked_at_boot + self._tracked_start) / s.p_pid_ang_div)
@@ -428,7 +462,7 @@ class CanDriveEmulator:
             if not (mask >> bit) & 1:
                 continue
             if packet == vesc.STATUS:
-                data = vesc.encode_status(m.erpm(qd), current, d.duty_now)
+                data = vesc.encode_status(d.position.rpm(qd), current, d.duty_now)
             elif packet == vesc.STATUS_4:
                 data = vesc.encode_status_4(p.temperature, p.temperature, current * d.duty_now,
                                             d.position.pid_pos(q))

@@ -413,3 +413,48 @@ def test_a_stray_hello_reply_mid_run_changes_nothing():
     assert result.exit_code == ExitCode.OK, result.message
     assert np.array_equal(data, clean_data)
     assert driver.stats["foreign"] >= 90
+
+
+# ---------------------------------------------------------------------------- brushed (DC) motors
+
+
+def test_a_dc_drive_has_no_tachometer_and_its_rpm_is_the_encoders_reversed():
+    setup = DriveSetup(vesc.Mounting(1, 120.0), "encoder", motor_type="dc",
+                       encoder_offset_deg=90.0, p_pid_offset=10.0)
+    position = FirmwarePosition(setup)
+    q = 0.1  # 12 rad = 687.5 motor degrees
+    assert position.tachometer(q) == 0 and position.tachometer(-q) == 0  # mcpwm.c: never counts
+    assert position.pid_pos(q) == pytest.approx((687.549 + 90.0 - 10.0) % 360.0, abs=1e-3)
+    # mcpwm.c: pll_run(-DEG2RAD_f(pos), ...), mcpwm_get_rpm = RADPS2RPM_f(m_pll_speed)
+    assert position.rpm(1.0) == pytest.approx(-120.0 * 30.0 / math.pi)
+    blind = FirmwarePosition(DriveSetup(vesc.Mounting(1, 120.0), "sensorless", motor_type="dc"))
+    assert (blind.pid_pos(q), blind.rpm(1.0)) == (0.0, 0.0)  # encoder_read_deg(): 0 without one
+    bldc = FirmwarePosition(DriveSetup(vesc.Mounting(1, 1.0, pole_pairs=7), "sensorless",
+                                       motor_type="bldc"))
+    assert bldc.tachometer(0.0) == 0 and bldc.tachometer(math.radians(30.0)) == 3
+    assert bldc.pid_pos(1.0) == 0.0
+
+
+@pytest.mark.parametrize("override, key", [
+    ('driver.can.joints.joint1.motor_type="dc"', "driver.can.joints.joint1.position_source"),
+    ('driver.can.joints.joint1.motor_type="brushless"', "driver.can.joints.joint1.motor_type"),
+])
+def test_a_dc_drive_needs_pid_pos_with_an_encoder(override, key):
+    from rtloop.config import load_config
+    from rtloop.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        load_config(STEP, [override])
+    assert err.value.key == key
+
+
+DC = ['driver.can.joints.joint1.motor_type="dc"', "driver.can.joints.joint1.pole_pairs=1",
+      'driver.can.joints.joint1.position_source="pid_pos"', "driver.can.joints.joint1.encoder=true",
+      'emulator.can.joints.joint1.position_sensor="encoder"',
+      "emulator.can.joints.joint1.encoder_offset_deg=250.0"]
+
+
+def test_experiment_1_on_a_brushed_dc_motor_with_an_encoder(capfd):
+    # The paper's motor is a brushed DC motor: on a VESC in DC mode, with an encoder.
+    assert_the_claims(experiment_1(*DC))
+    assert "a DC motor" in capfd.readouterr().err
