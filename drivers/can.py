@@ -26,7 +26,8 @@ where the joint's position comes from (``position_source``; what the firmware's 
 The joint's zero is where it is at open (neither value has a zero that is the joint's: the
 tachometer counts from the drive's boot, a single-turn encoder repeats every motor turn). One line
 at open says which source and resolution each joint uses. Velocity is STATUS's ERPM / pole
-pairs; everything goes through the gear and the sign.
+pairs (a DC motor's: its encoder's RPM, reversed, ``mcpwm.c``); everything goes through the
+gear and the sign.
 
 - open: the bus; on the emulator's path (``virtual``, or ``socketcand`` on loopback) the rtloop
   hello (:func:`drivers.vesc.encode_hello`), which the emulated drive answers with its clock: in
@@ -51,8 +52,9 @@ pairs; everything goes through the gear and the sign.
 
 With ``spawn_emulator = true`` and a socketcand bus on a loopback host, open starts
 ``python -m emulator.can_server`` as a child (:func:`emulator.can_server.spawn`) and close stops
-it; on any other bus the key does nothing, so ``interface = "socketcan"`` and
-``channel = "can0"`` are the only changes a real drive needs.
+it; on any other bus the key does nothing, so ``interface = "socketcan"``, ``channel =
+"can0"`` and the realtime clock are the only changes a real drive needs (README: "Real
+hardware: bringing up a VESC").
 """
 
 from __future__ import annotations
