@@ -458,3 +458,13 @@ def test_experiment_1_on_a_brushed_dc_motor_with_an_encoder(capfd):
     # The paper's motor is a brushed DC motor: on a VESC in DC mode, with an encoder.
     assert_the_claims(experiment_1(*DC))
     assert "a DC motor" in capfd.readouterr().err
+
+
+def test_a_drive_with_another_controller_id_names_the_vesc_id_setting():
+    # A stock drive derives its id from its UUID (hw_id_from_uuid): it is not the config's.
+    config = virtual_config("emulator.can.joints.joint1.controller_id=77",
+                            "driver.can.ping_timeout_ms=200.0")
+    result, data, _, _ = run(config, VirtualDrive(config))
+    assert result.exit_code == ExitCode.DRIVER and len(data) == 0
+    assert "no PONG" in result.message and "joint1 (id 1)" in result.message
+    assert "App Settings > General > VESC ID" in result.message
