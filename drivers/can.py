@@ -238,10 +238,6 @@ class CanDriver(Driver):
         self._opened_at = 0.0
         self._hello: tuple[str, float] | None = None  # the emulated drive's clock and period
         self._opening = False  # the hello's reply is taken only while opening
-        if self.steppable and params.spawn_emulator:
-            from emulator.can_drive import parse_emulator_can
-
-            parse_emulator_can(config)  # its [emulator.can] errors now, exit 2, not in a child
 
     @property
     def steppable(self) -> bool:

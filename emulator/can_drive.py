@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import can
 
 from drivers import vesc
+from rtloop.errors import ConfigError
 from rtloop.settings import Section
 
 SENSORS = ("encoder", "hall", "sensorless")
@@ -140,22 +141,26 @@ def parse_setup(s: Section, believed: vesc.Mounting, encoder: bool = False,
     return setup
 
 
-def parse_emulator_can(config) -> tuple[DriveParams, list[DriveSetup]]:
-    """``[emulator.can]`` of a loaded CAN config: the bus settings and one drive per joint (in
-    the plant's joint order). Errors name the file and key."""
-    top = Section(config.raw.get("emulator", {}), config.file, "emulator")
+def parse_emulator_can(data: dict, file: str, joints: Sequence[str],
+                       driver) -> tuple[DriveParams, list[DriveSetup]]:
+    """``[emulator.can]`` of a CAN config's table ``data``: the bus settings and one drive per
+    joint (in the order of ``joints``), the defaults from the driver's ``[driver.can]`` params
+    (``driver``: :class:`drivers.can.CanParams`). Errors name the file and key."""
+    if sorted(driver.joints) != sorted(joints):
+        raise ConfigError(file, "driver.can.joints", f"needs one table per joint "
+                          f"({', '.join(joints)}), got {', '.join(driver.joints) or 'none'}")
+    top = Section(data.get("emulator", {}), file, "emulator")
     s = top.section("can")
     params = parse_drive(s)
     js = s.section("joints")
-    names = [j.name for j in config.joints]
     setups = []
-    for name in names:
-        source = config.driver.sources[name]
-        setups.append(parse_setup(js.section(name), config.driver.joints[name], source.encoder,
+    for name in joints:
+        source = driver.sources[name]
+        setups.append(parse_setup(js.section(name), driver.joints[name], source.encoder,
                                   source.motor_type))
-    extra = [n for n in js.data if n not in names]
+    extra = [n for n in js.data if n not in joints]
     if extra:
-        raise js.error(extra[0], f"no such joint (the joints are {', '.join(names)})")
+        raise js.error(extra[0], f"no such joint (the joints are {', '.join(joints)})")
     ids = [d.mount.controller_id for d in setups]
     if len(set(ids)) != len(ids):
         raise js.error("", f"two drives share a controller id ({ids})")

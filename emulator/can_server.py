@@ -53,7 +53,8 @@ def build_drives(config: Config, bus: can.BusABC):
     from emulator.plant import make_plant
 
     _mounts(config)
-    params, setups = parse_emulator_can(config)
+    params, setups = parse_emulator_can(config.raw, config.file,
+                                        [j.name for j in config.joints], config.driver)
     h = config.run.period / config.physics_substeps
     plant = make_plant(config.plant_kind, config.plant, h)
     period = config.run.period if config.run.clock == "lockstep" else None
@@ -127,10 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"run.clock={json.dumps(args.clock)}")
     try:
         config = _load(args.config, overrides)
-        _mounts(config)
-        from emulator.can_drive import parse_emulator_can
-
-        parse_emulator_can(config)
+        _mounts(config)  # (rtloop.config has validated [emulator.can] too)
     except ConfigError as exc:
         print(f"emulator: config error: {exc}", file=sys.stderr)
         return ExitCode.CONFIG

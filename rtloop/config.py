@@ -266,6 +266,10 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     if len(joints) != dof:
         raise ConfigError(file, "joints", f"the {plant_kind} plant has {dof} joint(s), "
                                           f"the config names {len(joints)}")
+    if driver_kind == "can":  # the emulated drives' table, now (exit 2) rather than in a child
+        from emulator.can_drive import parse_emulator_can
+
+        parse_emulator_can(data, file, [j.name for j in joints], driver)
     control = _parse_control(top.section("control"))
     telemetry = _parse_telemetry(top.section("telemetry"))
     top.finish()

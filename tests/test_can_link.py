@@ -303,10 +303,9 @@ def test_config_errors_name_the_key(override, key):
     ("emulator.can.joints.joint1.colour=1", "emulator.can.joints.joint1.colour"),
 ])
 def test_emulated_drive_errors_name_the_key_before_it_is_spawned(override, key):
-    # The run's side reads [emulator.can] when it is to spawn the drive: exit 2, no child.
-    config = load_config(STEP, [override])
+    # The run's config reads [emulator.can] too: exit 2, no child started with a bad table.
     with pytest.raises(ConfigError) as err:
-        make_driver(config)
+        load_config(STEP, [override])
     assert err.value.key == key
 
 
@@ -356,10 +355,11 @@ def test_lockstep_on_socketcan_exits_2_with_one_line():
     assert "can: position" not in done.stderr and done.stdout == ""
 
 
-def test_every_joint_needs_a_drive():
-    config = load_config(STEP, ["driver.can.joints.other.controller_id=2"])
+@pytest.mark.parametrize("override", ["driver.can.joints.other.controller_id=2",
+                                      "driver.can.joints={}"])
+def test_every_joint_needs_a_drive(override):
     with pytest.raises(ConfigError) as err:
-        make_driver(config)
+        make_driver(load_config(STEP, [override]))
     assert err.value.key == "driver.can.joints"
 
 
