@@ -13,10 +13,11 @@ reports is what the VESC firmware (vedderb/bldc) reports, read off its sources:
   300 Hz is every 3.3 ms), in the order of ``send_can_status`` (bit 0 STATUS .. bit 5 STATUS_6).
 - per drive (``[emulator.can.joints.<joint>]``, defaults from ``[driver.can.joints.<joint>]``, so
   the emulated rig can differ from what the driver believes): the controller id, gear, sign,
-  pole pairs, ``position_sensor = "encoder" | "hall" | "sensorless"`` (a FOC drive), where the
-  encoder and the rotor's electrical angle are at the joint's zero, ``p_pid_offset``,
-  ``p_pid_ang_div``. From them, :class:`FirmwarePosition` computes the tachometer and pid_pos as
-  ``mcpwm_foc.c`` does (see :mod:`drivers.vesc` for what they mean).
+  pole pairs, ``position_sensor = "encoder" | "hall" | "sensorless"``, ``motor_type = "foc" |
+  "bldc" | "dc"``, where the encoder and the rotor's electrical angle are at the joint's zero,
+  ``p_pid_offset``, ``p_pid_ang_div``. From them, :class:`FirmwarePosition` computes the
+  tachometer, pid_pos and ERPM as ``mcpwm_foc.c`` and ``mcpwm.c`` do (see :mod:`drivers.vesc`
+  for what they mean).
 - SET_DUTY (clamped to +-``max_duty``; below ``min_duty`` the bridge is off, 0 V) and SET_CURRENT
   (an integrating current loop on the plant's motor current: only plants that have one, the
   arm; elsewhere the command releases the motor and counts as unsupported); the motor is
