@@ -468,3 +468,21 @@ def test_a_drive_with_another_controller_id_names_the_vesc_id_setting():
     assert result.exit_code == ExitCode.DRIVER and len(data) == 0
     assert "no PONG" in result.message and "joint1 (id 1)" in result.message
     assert "App Settings > General > VESC ID" in result.message
+
+
+def test_lockstep_with_drives_that_ignore_the_hello_is_refused():
+    # A socketcand on this machine bridging a real bus: its drives PONG, but nothing answers the
+    # rtloop hello (a VESC ignores the packet), so they cannot be the emulator: exit 3 at open.
+    config = virtual_config()
+    drive = VirtualDrive(config)
+    original = drive.emu.handle
+
+    def like_a_vesc(msg):
+        if vesc.split_id(msg.arbitration_id)[0] != vesc.RTLOOP_HELLO:
+            original(msg)
+
+    drive.emu.handle = like_a_vesc
+    result, data, _, _ = run(config, drive)
+    assert result.exit_code == ExitCode.DRIVER and len(data) == 0
+    assert "no answer to the rtloop hello" in result.message and "realtime" in result.message
+    assert drive.emu.stats["commands"] <= 1  # at most the safe stop's duty 0
