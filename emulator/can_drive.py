@@ -447,6 +447,12 @@ class CanDriveEmulator:
         self.steps += 1
         self.time = self.steps * self.h
 
+    def next_status_due(self) -> float:
+        """Drive time of the next status set (a group that sends nothing is never due; with
+        none, 10 ms on: the realtime loop's longest sleep)."""
+        return min((g.sent * g.interval for g in self._groups if g.mask),
+                   default=self.time + 0.01)
+
     # ------------------------------------------------------------------ frames out
 
     def _send_due_status(self) -> None:
@@ -510,9 +516,7 @@ class CanDriveEmulator:
         self._clock = clock
         self._t0 = clock()
         while not stop.is_set():
-            due = min(g.sent * g.interval for g in self._groups) if any(
-                g.mask for g in self._groups) else self.time + 0.01
-            wait = due - (clock() - self._t0)
+            wait = self.next_status_due() - (clock() - self._t0)
             msg = self.bus.recv(min(max(wait, 0.0), 0.01))
             self.advance_to(clock() - self._t0)  # the plant catches up to the frame's arrival
             if msg is not None:

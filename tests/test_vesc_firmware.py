@@ -193,6 +193,16 @@ def test_two_status_groups_at_their_rates_on_the_firmware_tick(rig):
                                              vesc.STATUS_4, vesc.STATUS_5, vesc.STATUS_6]
 
 
+def test_the_realtime_drive_sleeps_until_its_next_status_set(rig):
+    # Rate 2 sends nothing: it must not make the serving loop spin (a due time of 0 forever).
+    r = rig(DriveParams(status_msgs_r1=0x19, status_rate_1_hz=200))
+    r.emu.advance_to(0.0123)
+    assert r.emu.next_status_due() == pytest.approx(0.015)
+    stock = rig(DriveParams())
+    stock.emu.advance_to(0.0123)
+    assert stock.emu.next_status_due() == pytest.approx(0.0223)
+
+
 def test_a_broadcast_ping_is_answered_by_every_drive_with_255(rig):
     from emulator.plant import parse_arm
     from rtloop.settings import Section
