@@ -116,6 +116,32 @@ class CanParams:
     sources: dict[str, PositionSource]
 
 
+def parse_position_source(j: Section, mount: vesc.Mounting) -> PositionSource:
+    """``position_source``, ``encoder``, ``p_pid_ang_div``, ``motor_type`` of a joint's table,
+    checked against what the firmware sends for that motor and sensor."""
+    source = PositionSource(
+        source=j.string("position_source", "tachometer", choices=SOURCES),
+        encoder=j.boolean("encoder", False),
+        ang_div=j.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
+        motor_type=j.string("motor_type", "foc", choices=MOTOR_TYPES),
+    )
+    if source.motor_type == "dc" and source.source != "pid_pos":
+        raise j.error("position_source", "a DC (brushed) motor's tachometer never counts "
+                      "(mcpwm.c update_rpm_tacho runs for BLDC commutation only): use "
+                      "\"pid_pos\" with encoder = true")
+    if source.motor_type == "dc" and mount.pole_pairs != 1:
+        raise j.error("pole_pairs", "a DC motor's RPM is its encoder's shaft RPM, no pole "
+                      "pairs: leave it 1")
+    if source.motor_type != "foc" and source.ang_div != 1.0:
+        raise j.error("p_pid_ang_div", f"only FOC divides pid_pos (mcpwm_foc.c); a "
+                      f"{source.motor_type} drive sends the encoder's angle: leave it 1")
+    if source.uses_pid_pos and not source.encoder:
+        raise j.error("position_source", f"{source.source!r} needs encoder = true: without "
+                      "an encoder the firmware's pid_pos is the rotor's electrical phase "
+                      "(mcpwm_foc.c), not a shaft angle; use \"tachometer\"")
+    return source
+
+
 def parse(s: Section) -> CanParams:
     interface = s.string("interface", "socketcand", choices=sorted(can.VALID_INTERFACES))
     host = s.string("host", "127.0.0.1")
@@ -137,26 +163,7 @@ def parse(s: Section) -> CanParams:
         if mount.controller_id in ids:
             raise j.error("controller_id", f"{mount.controller_id} is used by another joint")
         ids.add(mount.controller_id)
-        source = PositionSource(
-            source=j.string("position_source", "tachometer", choices=SOURCES),
-            encoder=j.boolean("encoder", False),
-            ang_div=j.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
-            motor_type=j.string("motor_type", "foc", choices=MOTOR_TYPES),
-        )
-        if source.motor_type == "dc" and source.source != "pid_pos":
-            raise j.error("position_source", "a DC (brushed) motor's tachometer never counts "
-                          "(mcpwm.c update_rpm_tacho runs for BLDC commutation only): use "
-                          "\"pid_pos\" with encoder = true")
-        if source.motor_type == "dc" and mount.pole_pairs != 1:
-            raise j.error("pole_pairs", "a DC motor's RPM is its encoder's shaft RPM, no pole "
-                          "pairs: leave it 1")
-        if source.motor_type != "foc" and source.ang_div != 1.0:
-            raise j.error("p_pid_ang_div", f"only FOC divides pid_pos (mcpwm_foc.c); a "
-                          f"{source.motor_type} drive sends the encoder's angle: leave it 1")
-        if source.uses_pid_pos and not source.encoder:
-            raise j.error("position_source", f"{source.source!r} needs encoder = true: without "
-                          "an encoder the firmware's pid_pos is the rotor's electrical phase "
-                          "(mcpwm_foc.c), not a shaft angle; use \"tachometer\"")
+        source = parse_position_source(j, mount)
         j.finish()
         joints[name] = mount
         sources[name] = source
