@@ -445,16 +445,22 @@ def test_a_dc_drive_has_no_tachometer_and_its_rpm_is_the_encoders_reversed():
     assert bldc.pid_pos(1.0) == 0.0
 
 
-@pytest.mark.parametrize("override, key", [
-    ('driver.can.joints.joint1.motor_type="dc"', "driver.can.joints.joint1.position_source"),
-    ('driver.can.joints.joint1.motor_type="brushless"', "driver.can.joints.joint1.motor_type"),
+J = "driver.can.joints.joint1."
+
+
+@pytest.mark.parametrize("overrides, key", [
+    ([J + 'motor_type="dc"'], J + "position_source"),  # the tachometer: never counts
+    ([J + 'motor_type="brushless"'], J + "motor_type"),
+    ([J + 'motor_type="dc"', J + 'position_source="pid_pos"', J + "encoder=true"],
+     J + "pole_pairs"),  # 7 in can_step.toml: a DC motor's RPM has none
+    ([J + 'motor_type="bldc"', J + "p_pid_ang_div=2.0"], J + "p_pid_ang_div"),  # FOC only
 ])
-def test_a_dc_drive_needs_pid_pos_with_an_encoder(override, key):
+def test_a_dc_drive_needs_pid_pos_with_an_encoder(overrides, key):
     from rtloop.config import load_config
     from rtloop.errors import ConfigError
 
     with pytest.raises(ConfigError) as err:
-        load_config(STEP, [override])
+        load_config(STEP, overrides)
     assert err.value.key == key
 
 
