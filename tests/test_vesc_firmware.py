@@ -104,14 +104,14 @@ def test_tachometer_and_pid_pos_are_the_firmware_interrupts(setup):
     port = InterruptPort(setup)
     # A trajectory with turns both ways, sampled finely enough for the interrupt (< 60 electrical
     # degrees a sample), as the drive's 20 kHz interrupt samples any real shaft.
-    t = np.linspace(0.0, 4.0, 200_001)
+    t = np.linspace(0.0, 4.0, 40_001)  # 0.1 ms: < 10 electrical degrees a sample here
     q = 0.3 * np.sin(2.1 * t) - 0.5 * t + 0.01 * rng.standard_normal(t.size).cumsum() / 50
     model.boot(float(q[0]))
     for k, position in enumerate(q):
         position = float(position)
         phase = math.radians(model.electrical_deg(position))
         port.interrupt(phase, model.tracked_deg(position))
-        if k % 997 == 0 or k == len(q) - 1:
+        if k % 197 == 0 or k == len(q) - 1:
             assert model.tachometer(position) == port.tachometer, k
             assert angle_close(model.pid_pos(position), port.pid_pos()), k
     turns = abs(port.tachometer) / (6 * setup.mount.pole_pairs)
