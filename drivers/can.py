@@ -267,7 +267,8 @@ class CanDriver(Driver):
         self.stats = {"frames_in": 0, "frames_out": 0, "foreign": 0, "malformed": 0}
         self._states = [_DriveState() for _ in self.mounts]
         self._opened_at = 0.0
-        self._hello: tuple[str, float] | None = None  # the emulated drive's clock and period
+        self._hello: tuple[str, float, bool] | None = None  # the emulated drive's clock,
+        # period and whether it is busy with another run
         self._opening = False  # the hello's reply is taken only while opening
 
     @property
@@ -314,6 +315,7 @@ class CanDriver(Driver):
                               "with this controller id (VESC Tool: App Settings > General > "
                               "VESC ID)?")
         self._check_hello(where, clock)
+        self._wait_until_free(where, clock)
         self._wait_open_status(where)
         for i, (vmax, state) in enumerate(zip(self.vmax, self._states)):
             nominal = max(state.v_in, _V_IN_RESOLUTION)  # in v_in_range: _handle checked it
@@ -344,6 +346,21 @@ class CanDriver(Driver):
                 text += f", checked against the tachometer ({counts:g} counts/turn)"
         return text
 
+    def _wait_until_free(self, where: str, clock: str) -> None:
+        """The emulated drive serving another run answers "busy": ask again until it is free
+        (the run before has just ended) or ``ping_timeout``, then refuse."""
+        deadline = time.monotonic() + self.params.ping_timeout
+        while self._hello is not None and self._hello[2]:
+            if time.monotonic() >= deadline:
+                raise DriverError(f"the emulated drive on {where} is serving another run (its "
+                                  "commands keep coming): one run at a time per drive")
+            self._hello = None
+            self._send(vesc.frame_id(vesc.RTLOOP_HELLO, vesc.BROADCAST_ID),
+                       vesc.encode_hello(clock, self.period))
+            self._receive_until(lambda: self._hello is not None, 0.05)
+            if self._hello is None or self._hello[2]:
+                time.sleep(0.05)
+
     def _check_hello(self, where: str, clock: str) -> None:
         """The emulated drive's clock must be the run's (as the DAQ emulator's hello)."""
         if not self.steppable:
@@ -354,7 +371,7 @@ class CanDriver(Driver):
                                   "not rtloop's emulated drive, and a real drive cannot be "
                                   'stepped: use clock = "realtime"')
             return  # a real socketcand with real drives behind it, in realtime: fine
-        theirs, period = self._hello
+        theirs, period, _ = self._hello
         if theirs != clock or (self.lockstep and abs(period - self.period) > 1e-6):
             its = f"the {theirs} clock" + (f" at {period * 1e3:g} ms" if theirs == "lockstep"
                                            else "")

@@ -192,8 +192,23 @@ def decode_hello(data: bytes | bytearray) -> tuple[str, float]:
     return CLOCKS[index], period_us * 1e-6
 
 
-encode_hello_reply = encode_hello  # the emulator's own clock and period, same layout
-decode_hello_reply = decode_hello
+_HELLO_REPLY = struct.Struct(">BIB")  # clock index, period (us), busy (0/1)
+
+
+def encode_hello_reply(clock: str, period: float, busy: bool = False) -> bytes:
+    """The emulator's answer: its own clock and period, and whether it is serving another run
+    (a command came within :data:`emulator.can_drive.BUSY_S` of wall time: it then keeps its
+    state; the driver asks again, and refuses the run if it stays busy)."""
+    return _HELLO_REPLY.pack(CLOCKS.index(clock), round(period * 1e6), int(busy))
+
+
+def decode_hello_reply(data: bytes | bytearray) -> tuple[str, float, bool]:
+    """``(clock, period, busy)`` of a hello's reply."""
+    _check(data, _HELLO_REPLY.size, "RTLOOP_HELLO_REPLY")
+    index, period_us, busy = _HELLO_REPLY.unpack(data)
+    if index >= len(CLOCKS) or busy > 1:
+        raise FrameError(f"RTLOOP_HELLO_REPLY: clock {index}, busy {busy}")
+    return CLOCKS[index], period_us * 1e-6, bool(busy)
 
 
 # ---------------------------------------------------------------------------- status

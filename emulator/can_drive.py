@@ -30,7 +30,9 @@ reports is what the VESC firmware (vedderb/bldc) reports, read off its sources:
 
 The run's handshake (not the firmware's: a packet a VESC ignores,
 :func:`drivers.vesc.encode_hello`): the driver says its clock and period, the drive answers with
-its own. When they agree the drive starts the run from rest: plant at its initial state, drives
+its own, and whether another run is going (a command within ``BUSY_S``: it then changes nothing,
+the driver asks again and refuses the run if it stays busy). When they agree the drive starts
+the run from rest: plant at its initial state, drives
 off, tachometer and pid_pos as after a power-on, drive time 0 and the time-0 status set; when
 they differ it changes nothing and the driver refuses the run (a hand-started drive in another
 clock, as the DAQ emulator's hello).
@@ -60,6 +62,7 @@ from rtloop.settings import Section
 SENSORS = ("encoder", "hall", "sensorless")
 MOTOR_TYPES = ("foc", "bldc", "dc")  # mc_configuration.motor_type: FOC, BLDC, DC (brushed)
 SYSTEM_TICK_HZ = 10_000  # ChibiOS CH_CFG_ST_FREQUENCY (chconf.h): the status threads sleep in ticks
+BUSY_S = 0.25  # s of wall time since the last command: a run is still going, a hello must wait
 
 
 @dataclass(frozen=True)
@@ -315,8 +318,9 @@ class CanDriveEmulator:
         self._by_id = {d.mount.controller_id: d for d in self.drives}
         self.stats = {"frames_in": 0, "frames_out": 0, "commands": 0, "pings": 0,
                       "foreign": 0, "unknown": 0, "malformed": 0, "unsupported": 0,
-                      "timeouts": 0, "send_errors": 0, "runs": 0, "refused_runs": 0}
-        self._clock: Callable[[], float] = time.monotonic
+                      "timeouts": 0, "send_errors": 0, "runs": 0, "refused_runs": 0, "busy": 0}
+        self.wall_clock: Callable[[], float] = time.monotonic  # injectable, for tests
+        self._last_command_wall = -math.inf  # wall_clock() of the last SET_* frame
         self._t0 = 0.0  # realtime: the wall clock at drive time 0
         self._restart()
 
@@ -344,7 +348,7 @@ class CanDriveEmulator:
         for d in self.drives:
             d.reset()
             d.position.boot(self.plant.positions[d.joint])
-        self._t0 = self._clock()
+        self._t0 = self.wall_clock()
         self._send_due_status()  # the status threads' set at time 0
 
     # ------------------------------------------------------------------ frames in
@@ -383,18 +387,24 @@ class CanDriveEmulator:
             stats["malformed"] += 1
 
     def _hello(self, clock: str, period: float) -> None:
-        """A run starts: reply with our clock; if it is the run's, start it from rest."""
+        """A run starts: reply with our clock; if it is the run's and no other run is going
+        (a command within ``BUSY_S``), start it from rest."""
         own_period = self.period if self.lockstep else 0.0
+        busy = self.wall_clock() - self._last_command_wall < BUSY_S
         self._send(vesc.frame_id(vesc.RTLOOP_HELLO_REPLY, 255),
-                   vesc.encode_hello_reply(self.clock, own_period))
+                   vesc.encode_hello_reply(self.clock, own_period, busy))
         if clock != self.clock or (self.lockstep and abs(period - self.period) > 1e-6):
             self.stats["refused_runs"] += 1
+            return
+        if busy:
+            self.stats["busy"] += 1
             return
         self.stats["runs"] += 1
         self._restart()
 
     def _command(self, targets: list[_Drive], mode: str, value: float) -> None:
         self.stats["commands"] += 1
+        self._last_command_wall = self.wall_clock()
         for drive in targets:
             drive.last_command = self.time
             drive.commanded = True
@@ -513,7 +523,7 @@ class CanDriveEmulator:
                 if msg is not None:
                     self.handle(msg)
             return
-        self._clock = clock
+        self.wall_clock = clock
         self._t0 = clock()
         while not stop.is_set():
             wait = self.next_status_due() - (clock() - self._t0)

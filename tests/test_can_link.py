@@ -549,7 +549,7 @@ def test_the_stock_socketcand_client_pings_the_drive(served):
     assert vesc.decode_pong(pong.data) == (1, 0)
     assert [vesc.split_id(m.arbitration_id) for m in got] == [
         (vesc.RTLOOP_HELLO_REPLY, 255), (vesc.STATUS, 1), (vesc.STATUS_4, 1), (vesc.STATUS_5, 1)]
-    assert vesc.decode_hello_reply(got[0].data) == ("lockstep", 0.005)
+    assert vesc.decode_hello_reply(got[0].data) == ("lockstep", 0.005, False)
     assert vesc.decode_status_5(got[3].data).v_in == 24.0
 
 

@@ -220,14 +220,17 @@ def test_a_broadcast_ping_is_answered_by_every_drive_with_255(rig):
 def test_the_hello_restarts_the_rig_from_rest_or_refuses_another_clock(rig):
     params = DriveParams(status_msgs_r1=0x19, status_rate_1_hz=200)
     r = rig(params, period=0.005)
+    now = [100.0]
+    r.emu.wall_clock = lambda: now[0]
     for _ in range(200):
         r.send(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.4))
+    now[0] += 1.0  # that run has ended
     assert r.emu.plant.positions[0] > 0.2 and r.emu.time == pytest.approx(1.0)
     r.frames()
     r.send(vesc.RTLOOP_HELLO, 255, vesc.encode_hello("realtime", 0.005))  # another clock
     (reply,) = r.frames()
     assert reply[:2] == (vesc.RTLOOP_HELLO_REPLY, 255)
-    assert vesc.decode_hello_reply(reply[2]) == ("lockstep", 0.005)
+    assert vesc.decode_hello_reply(reply[2]) == ("lockstep", 0.005, False)
     assert r.emu.plant.positions[0] > 0.2 and r.emu.stats["refused_runs"] == 1  # untouched
     r.send(vesc.RTLOOP_HELLO, 255, vesc.encode_hello("lockstep", 0.010))  # another period
     assert r.emu.stats["refused_runs"] == 2 and r.emu.time > 0.9
@@ -502,3 +505,60 @@ def test_lockstep_with_drives_that_ignore_the_hello_is_refused():
     assert result.exit_code == ExitCode.DRIVER and len(data) == 0
     assert "no answer to the rtloop hello" in result.message and "realtime" in result.message
     assert drive.emu.stats["commands"] <= 1  # at most the safe stop's duty 0
+
+
+def test_a_hello_while_another_run_commands_the_drive_is_busy(rig):
+    r = rig(DriveParams(status_msgs_r1=0x19, status_rate_1_hz=200), period=0.005)
+    now = [100.0]
+    r.emu.wall_clock = lambda: now[0]
+    for _ in range(40):
+        r.send(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.4))
+    r.frames()
+    now[0] += 0.1  # the other run's last command was 100 ms ago: it is still going
+    r.send(vesc.RTLOOP_HELLO, 255, vesc.encode_hello("lockstep", 0.005))
+    (reply,) = r.frames()
+    assert vesc.decode_hello_reply(reply[2]) == ("lockstep", 0.005, True)
+    assert r.emu.time == pytest.approx(0.2) and r.emu.stats["busy"] == 1  # untouched
+    now[0] += 0.2  # 300 ms without a command: that run has ended
+    r.send(vesc.RTLOOP_HELLO, 255, vesc.encode_hello("lockstep", 0.005))
+    reply = r.frames()[0]
+    assert vesc.decode_hello_reply(reply[2]) == ("lockstep", 0.005, False)
+    assert r.emu.time == 0.0 and r.emu.stats["runs"] == 1
+
+
+def test_a_second_run_while_the_first_commands_the_drive_is_refused():
+    config = virtual_config("driver.can.ping_timeout_ms=400.0")
+    drive = VirtualDrive(config)
+    other = can.Bus(interface="virtual", channel=config.driver.channel)
+    stop = threading.Event()
+
+    def first_run():  # another controller commanding drive 1 every 10 ms
+        while not stop.is_set():
+            other.send(can.Message(arbitration_id=vesc.frame_id(vesc.SET_DUTY, 1),
+                                   data=vesc.encode_set_duty(0.2), is_extended_id=True))
+            stop.wait(0.01)
+
+    thread = threading.Thread(target=first_run, daemon=True)
+    thread.start()
+    try:
+        result, data, _, _ = run(config, drive)
+    finally:
+        stop.set()
+        thread.join(2.0)
+        other.shutdown()
+    assert result.exit_code == ExitCode.DRIVER and len(data) == 0
+    assert "is serving another run" in result.message
+    assert drive.emu.stats["busy"] >= 2 and drive.emu.stats["runs"] == 0
+
+
+def test_a_run_right_after_another_waits_for_the_drive_and_starts_from_rest():
+    config = virtual_config("run.duration=0.2")
+    drive = VirtualDrive(config)
+    for _ in range(20):  # the run before: its last commands, just now
+        drive.emu.handle(can.Message(arbitration_id=vesc.frame_id(vesc.SET_DUTY, 1),
+                                     data=vesc.encode_set_duty(0.5), is_extended_id=True))
+    assert drive.emu.plant.positions[0] != 0.0
+    result, data, columns, _ = run(config, drive)
+    assert result.exit_code == ExitCode.OK, result.message
+    assert column(columns, data, "joint1.position")[0] == 0.0
+    assert drive.emu.stats["busy"] >= 1 and drive.emu.stats["runs"] == 1
