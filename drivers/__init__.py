@@ -19,16 +19,32 @@ _BACKENDS: dict[str, tuple[Any, Any]] = {
 DRIVERS = {kind: parse for kind, (parse, _) in _BACKENDS.items()}
 
 
+def steppable(kind: str, params: Any = None) -> bool:
+    """Whether the driver of ``kind`` with these parsed ``params`` talks to something the
+    ``lockstep`` clock can step (an emulator, an in-process plant). The params answer where it
+    depends on the config (``CanParams.steppable``: the bus's interface), else the driver class
+    (``Driver.steppable``; a real card's driver sets it False)."""
+    own = getattr(params, "steppable", None)
+    if isinstance(own, bool):
+        return own
+    value = getattr(_BACKENDS[kind][1], "steppable", True)
+    return value if isinstance(value, bool) else True
+
+
+def check_clock(kind: str, params: Any, clock: str, file: str) -> None:
+    """Lockstep with real hardware is a config error (``run.clock``, exit 2): checked where the
+    config is built, before any bus, card or socket is opened."""
+    if clock == "lockstep" and not steppable(kind, params):
+        link = getattr(params, "link", None) or f"the {kind} driver's hardware"
+        raise ConfigError(file, "run.clock", f'"lockstep" steps an emulator, but {link} is real '
+                                             'hardware, which cannot be stepped: use clock = '
+                                             '"realtime" (or --clock realtime)')
+
+
 def make_driver(config: Any) -> Driver:
     """The driver of ``config.driver_kind`` (a validated :class:`rtloop.config.Config`), not
-    opened yet. Lockstep with real hardware (:attr:`Driver.steppable` false) is a config error
-    here, before any bus, card or socket is opened."""
-    driver = _BACKENDS[config.driver_kind][1](config.driver, config)
-    if config.run.clock == "lockstep" and not driver.steppable:
-        raise ConfigError(config.file, "run.clock",
-                          f'"lockstep" steps an emulator, but {driver.link()} is real hardware, '
-                          'which cannot be stepped: use clock = "realtime"')
-    return driver
+    opened yet."""
+    return _BACKENDS[config.driver_kind][1](config.driver, config)
 
 
-__all__ = ["DRIVERS", "Driver", "Sample", "make_driver"]
+__all__ = ["DRIVERS", "Driver", "Sample", "check_clock", "make_driver", "steppable"]

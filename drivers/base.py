@@ -10,8 +10,9 @@ clock, ``write`` also advances the hardware (or its emulator) by exactly one per
 
 A driver says whether what it talks to can be stepped (:attr:`Driver.steppable`): an emulator
 or an in-process plant can, a real bus or card cannot (its time is the world's). The ``lockstep``
-clock with a driver that cannot be stepped is refused where the driver is made
-(:func:`drivers.make_driver`), before anything is opened: one line, exit 2.
+clock with a driver that cannot be stepped is refused where the config is built
+(:func:`drivers.check_clock` from :mod:`rtloop.config`), before anything is opened: one line,
+exit 2.
 
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
 says what was lost.

@@ -43,12 +43,12 @@ gear and the sign.
   sagging V_in can make the drive apply less than asked, never more than ``vmax``. A V_in
   outside ``v_in_range`` or changing faster than ``v_in_rate`` between two STATUS_5 frames is a
   DriverError (exit 3) with the reason: a faulty supply or a frame that is not the drive's.
-- lockstep (the emulated drive only: a real bus is refused before it is opened,
-  :attr:`CanDriver.steppable`): after each command the driver waits for fresh STATUS, STATUS_4
-  and STATUS_5 from every drive (the emulator steps one period per command and then answers; see
-  :mod:`emulator.can_drive`); no answer within ``lockstep_timeout_ms`` of wall time is a silent
-  drive. realtime: read takes the latest frames without waiting; a drive whose last status is
-  older than ``status_timeout_ms`` is silent.
+- lockstep (the emulated drive only: a real bus is refused with the config, before anything is
+  opened, :attr:`CanParams.steppable`): after each command the driver waits for fresh STATUS,
+  STATUS_4 and STATUS_5 from every drive (the emulator steps one period per command and then
+  answers; see :mod:`emulator.can_drive`); no answer within ``lockstep_timeout_ms`` of wall
+  time is a silent drive. realtime: read takes the latest frames without waiting; a drive whose
+  last status is older than ``status_timeout_ms`` is silent.
 - A silent drive, a lost link or a failing send raise :class:`rtloop.errors.DriverError`
   (exit code 3). safe_stop sends duty 0 to every drive and never raises; the drive's own
   command timeout covers a controller that dies.
@@ -121,6 +121,20 @@ class CanParams:
     spawn_emulator: bool
     joints: dict[str, vesc.Mounting]
     sources: dict[str, PositionSource]
+
+    @property
+    def steppable(self) -> bool:
+        """Only the emulated drive's paths can be stepped: python-can's ``virtual`` bus, or
+        ``socketcand`` on this machine; any other interface (``socketcan``, ``pcan``,
+        ``kvaser``, ...) or a remote socketcand is a real bus with real drives."""
+        return self.interface == "virtual" or (self.interface == "socketcand"
+                                               and self.host in LOOPBACK)
+
+    @property
+    def link(self) -> str:
+        """The bus, for messages: ``the CAN bus socketcan can0``."""
+        where = f"the CAN bus {self.interface} {self.channel}"
+        return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
 
 
 def parse_position_source(j: Section, mount: vesc.Mounting) -> PositionSource:
@@ -273,16 +287,11 @@ class CanDriver(Driver):
 
     @property
     def steppable(self) -> bool:
-        """Only the emulated drive's paths can be stepped: python-can's ``virtual`` bus, or
-        ``socketcand`` on this machine; any other interface (``socketcan``, ``pcan``,
-        ``kvaser``, ...) or a remote socketcand is a real bus with real drives."""
-        p = self.params
-        return p.interface == "virtual" or (p.interface == "socketcand" and p.host in LOOPBACK)
+        """:attr:`CanParams.steppable`: the emulated drive's paths only."""
+        return self.params.steppable
 
     def link(self) -> str:
-        p = self.params
-        where = f"the CAN bus {p.interface} {p.channel}"
-        return where + (f" at {p.host}:{p.port}" if p.interface == "socketcand" else "")
+        return self.params.link
 
     # ------------------------------------------------------------------ open / close
 

@@ -287,6 +287,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
     driver_section.finish()
+    drivers.check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
     top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
 
     joints_section = top.section("joints", required=True)

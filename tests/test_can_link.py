@@ -340,12 +340,33 @@ def test_lockstep_on_a_real_bus_is_refused_before_anything_is_opened(real, monke
     monkeypatch.setattr(can, "Bus", refuse)
     monkeypatch.setattr(socket, "socket", refuse)
     monkeypatch.setattr(subprocess, "Popen", refuse)
-    config = load_config(STEP, real)
-    assert config.run.clock == "lockstep"
     with pytest.raises(ConfigError) as err:
-        make_driver(config)
+        load_config(STEP, real)  # [run] clock = "lockstep"
     assert err.value.key == "run.clock" and "cannot be stepped" in str(err.value)
     assert opened == []
+    config = load_config(STEP, [*real, 'run.clock="realtime"'])  # realtime: it may be opened
+    assert not make_driver(config).steppable and opened == []
+
+
+def test_a_driver_class_that_cannot_be_stepped_is_refused_in_lockstep(monkeypatch):
+    # The general mechanism: a real card's driver sets Driver.steppable = False (no params rule).
+    import drivers
+    from drivers.base import Driver
+
+    class RealCard(Driver):
+        kind = "realcard"
+        steppable = False
+
+    monkeypatch.setitem(drivers._BACKENDS, "realcard", (lambda s: None, RealCard))
+    assert not drivers.steppable("realcard") and drivers.steppable("inprocess")
+    with pytest.raises(ConfigError) as err:
+        drivers.check_clock("realcard", None, "lockstep", "rig.toml")
+    assert err.value.key == "run.clock" and "the realcard driver's hardware" in str(err.value)
+    drivers.check_clock("realcard", None, "realtime", "rig.toml")  # realtime: fine
+    # The CAN driver's answer depends on its params: the class's property is not an answer.
+    assert drivers.steppable("can", load_config(STEP).driver)
+    assert not drivers.steppable("can", load_config(STEP, ['run.clock="realtime"',
+                                                           'driver.can.interface="pcan"']).driver)
 
 
 def test_lockstep_on_socketcan_exits_2_with_one_line():
