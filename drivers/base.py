@@ -62,13 +62,10 @@ class Driver:
     """Base class of the backends (one module each, chosen by ``[driver] kind``)."""
 
     kind = "abstract"
-    #: True if the other end can be stepped (an emulator, an in-process plant); a real bus or
-    #: card sets it False (a property where it depends on the config), so lockstep is refused.
+    #: True if the other end can be stepped (an emulator, an in-process plant); a real card's
+    #: driver sets it False. Where it depends on the config, the parsed params say it (and the
+    #: hardware's name for messages, ``link``): ``CanParams.steppable``. See drivers.steppable.
     steppable: bool = True
-
-    def link(self) -> str:
-        """What the driver talks to, for messages (e.g. ``socketcan can0``)."""
-        return self.kind
 
     def open(self) -> None:
         """Connect; raises DriverError if the hardware does not answer."""

@@ -290,9 +290,6 @@ class CanDriver(Driver):
         """:attr:`CanParams.steppable`: the emulated drive's paths only."""
         return self.params.steppable
 
-    def link(self) -> str:
-        return self.params.link
-
     # ------------------------------------------------------------------ open / close
 
     def open(self) -> None:
