@@ -8,6 +8,12 @@ card's amplifier supply, a drive's ``V_in x`` its duty limit; known after ``open
 releases the link. A driver is a context manager (``close`` on exit). In the ``lockstep``
 clock, ``write`` also advances the hardware (or its emulator) by exactly one period.
 
+A driver says whether what it talks to can be stepped (:attr:`Driver.steppable`): an emulator
+or an in-process plant can, a real bus or card cannot (its time is the world's). The ``lockstep``
+clock with a driver that cannot be stepped is refused where the config is built
+(:func:`drivers.check_clock` from :mod:`rtloop.config`), before anything is opened: one line,
+exit 2.
+
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
 says what was lost.
 """
@@ -56,6 +62,10 @@ class Driver:
     """Base class of the backends (one module each, chosen by ``[driver] kind``)."""
 
     kind = "abstract"
+    #: True if the other end can be stepped (an emulator, an in-process plant); a real card's
+    #: driver sets it False. Where it depends on the config, the parsed params say it (and the
+    #: hardware's name for messages, ``link``): ``CanParams.steppable``. See drivers.steppable.
+    steppable: bool = True
 
     def open(self) -> None:
         """Connect; raises DriverError if the hardware does not answer."""

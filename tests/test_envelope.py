@@ -274,7 +274,7 @@ def test_whatever_v_in_a_frame_claims_the_duty_stays_within_vmax_over_the_nomina
 
 
 def test_a_can_supply_too_low_for_vmax_is_refused_at_start_with_exit_2():
-    config = virtual_config("driver.can.emulator.v_in=12.0")
+    config = virtual_config("emulator.can.v_in=12.0")
     result, data, _, _ = run(config, VirtualDrive(config))
     assert result.exit_code == ExitCode.CONFIG and len(data) == 0
     assert "joints.joint1.vmax: 12 V is more than the hardware can apply (11.4 V" in result.message
