@@ -180,7 +180,8 @@ def test_every_run_delivers_its_final_duty_0_to_the_drive(clock):
         commands = stats["drives"]["commands"]
         if clock == "lockstep":  # every tick's, then the safe stop, confirmed at once
             assert result.ticks == 10 and commands == 10 + 1, n
-            assert stats["socketcand"]["frames_in"] == 1 + 10 + 1, n  # PING, ticks, stop
+            # the run's hello and the PING, the ticks, the stop: nothing else, nothing lost
+            assert stats["socketcand"]["frames_in"] == 2 + 10 + 1, n
         else:  # (a late tick may be skipped: the driver counts the commands it wrote)
             assert commands >= driver.ticks + 1, n
 
@@ -217,21 +218,10 @@ def _run_against(port: str, log: Path, *overrides: str) -> subprocess.Popen:
     return run_
 
 
-def _drive_status(port: str) -> vesc.Status:
-    """A new client's view of drive 1: its STATUS after a PING (lockstep answers a PING with
-    its status; realtime streams it)."""
-    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=int(port))
-    try:
-        bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.PING, 1),
-                             data=vesc.encode_ping(200), is_extended_id=True))
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
-            msg = bus.recv(0.5)
-            if msg is not None and msg.arbitration_id == vesc.frame_id(vesc.STATUS, 1):
-                return vesc.decode_status(msg.data)
-        raise AssertionError("no STATUS from drive 1")
-    finally:
-        bus.shutdown()
+def _motors(stderr: str) -> list[float]:
+    """The voltages the drive process applied when it ended (its last stderr line)."""
+    volts = re.search(r"motors at ([-+0-9., ]+) V", stderr).group(1)
+    return [float(v) for v in volts.split(",")]
 
 
 def _commands(stderr: str) -> int:
@@ -260,15 +250,16 @@ def test_a_stalled_drive_ends_the_run_with_exit_3_and_the_safe_stop_stated(tmp_p
         assert stop["confirmed"] is False and "command timeout" in stop["message"]
         ticks = len(run_log.data)
         server.send_signal(signal.SIGCONT)
-        status = _drive_status(port)
-        assert status.duty == 0.0  # the drive does not hold the old voltage
+        time.sleep(0.5)  # it takes what queued up while it was stopped
     finally:
         server.send_signal(signal.SIGCONT)
         server.terminate()
         _, drive_err = server.communicate(timeout=10)
     # Every tick's command, then duty 0 every period for the timeout (1000 ms / 5 ms, less
-    # what the repeat loop's own time costs): all of it reached the drive after SIGCONT.
+    # what the repeat loop's own time costs): all of it reached the drive after SIGCONT, and
+    # it does not hold the old voltage.
     assert _commands(drive_err) >= ticks + 100, (ticks, drive_err)
+    assert _motors(drive_err) == [0.0], drive_err
 
 
 def test_a_drive_that_answers_confirms_the_safe_stop_in_the_log(tmp_path):
@@ -282,27 +273,24 @@ def test_a_drive_that_answers_confirms_the_safe_stop_in_the_log(tmp_path):
         assert "safe stop confirmed: the drive of joint1 (id 1) reported duty 0" in err
         [stop] = [e for e in read_log(log).events if e["event"] == "safe_stop"]
         assert stop["confirmed"] is True
-        assert _drive_status(port).duty == 0.0
     finally:
         server.terminate()
-        server.communicate(timeout=10)
+        _, drive_err = server.communicate(timeout=10)
+    assert _motors(drive_err) == [0.0] and "0 command timeouts" in drive_err, drive_err
 
 
 def test_a_sigkilled_lockstep_run_leaves_the_can_drive_released_within_its_timeout(tmp_path):
     server, port = _drive_process()
     try:
         run_ = _run_against(port, tmp_path / "killed.rtlog")
-        run_.send_signal(signal.SIGKILL)  # no safe stop at all
+        run_.send_signal(signal.SIGKILL)  # no safe stop at all: the drive holds its duty
         run_.wait(10)
-        killed = time.monotonic()
-        time.sleep(1.2)  # the drive's command timeout is 1000 ms of wall time
-        status = _drive_status(port)
-        assert status.duty == 0.0
-        assert time.monotonic() - killed < 10.0
+        time.sleep(1.3)  # the drive's command timeout is 1000 ms of wall time
     finally:
         server.terminate()
         _, err = server.communicate(timeout=10)
-    assert "1 command timeouts" in err
+    # Released by its timeout on the wall clock (drive time stood still since the kill).
+    assert "1 command timeouts" in err and _motors(err) == [0.0], err
 
 
 def test_a_sigkilled_lockstep_run_leaves_the_card_at_0_v_within_its_wall_watchdog(tmp_path):
