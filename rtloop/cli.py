@@ -10,7 +10,6 @@ import argparse
 import datetime as _dt
 import json
 import os
-import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -32,22 +31,9 @@ def _log_path(config: Config, out: str | None, log: str | None) -> Path:
 
 
 def _header(config: Config, columns: list[str]) -> dict[str, Any]:
-    import msgpack
-    import numpy as np
-    import scipy
+    from rtloop.session import run_header
 
-    from rtloop.runlog import FORMAT, VERSION
-
-    return {
-        "format": FORMAT, "version": VERSION, "columns": columns,
-        "config_file": config.file, "config": config.raw,
-        "started": _dt.datetime.now(_dt.UTC).isoformat(),
-        "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
-        "joints": [j.name for j in config.joints],
-        "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
-                     "numpy": np.__version__, "scipy": scipy.__version__,
-                     "msgpack": ".".join(map(str, msgpack.version))},
-    }
+    return run_header(config, columns)
 
 
 def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
@@ -72,11 +58,7 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from drivers import make_driver
-    from rtloop.clock import make_clock
-    from rtloop.loop import Loop, stop_on_signals
-    from rtloop.runlog import Recorder
-    from rtloop.telemetry import TelemetryError
+    from rtloop.session import RunSession, SessionOptions, StartError
 
     overrides = list(args.set or [])
     if args.clock:
@@ -84,68 +66,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         overrides.append(f"run.duration={args.duration!r}")
     config = load_config(args.config, overrides)
-    driver = make_driver(config)
-    clock = make_clock(config.run.clock, config.run.period, config.run.realtime,
-                       config.run.overrun)
-    loop = Loop(config, driver, clock)
+    log_path = None if args.no_log else _log_path(config, args.out, args.log)
+    options = SessionOptions(log_path=log_path, telemetry=args.telemetry,
+                             control=args.control, progress=sys.stdout.isatty(),
+                             ring_seconds=args.ring_seconds)
+    session = RunSession(config, options, args.config, overrides)
     try:
-        publisher = _start_telemetry(config, args.telemetry, loop)
-    except TelemetryError as exc:
+        with session:
+            for line in session.warnings:
+                print(f"rtloop: {line}", file=sys.stderr)
+            for line in session.notes:
+                print(line, flush=True)
+            result = session.run()
+    except StartError as exc:
+        for line in session.warnings:
+            print(f"rtloop: {line}", file=sys.stderr)
         print(f"rtloop: {exc}; not starting", file=sys.stderr)
-        return ExitCode.CONFIG
-    log_path = None
-    if not args.no_log:
-        log_path = _log_path(config, args.out, args.log)
-        recorder = Recorder(log_path, _header(config, loop.columns))
-        try:
-            recorder.open()
-        except OSError as exc:
-            print(f"rtloop: cannot write the run log {log_path}: {exc.strerror or exc}; "
-                  "not starting", file=sys.stderr)
-            if publisher is not None:
-                publisher.close()
-            return ExitCode.LOG
-        loop.recorder = recorder
-
-    channel = None
-    if args.control or config.control.enabled:
-        from rtloop.control_channel import ControlChannel
-
-        endpoint = args.control if isinstance(args.control, str) else config.control.endpoint
-        channel = ControlChannel(loop, endpoint, curve=config.control.curve)
-        try:
-            channel.start()
-        except Exception as exc:  # zmq.ZMQError: address in use, bad endpoint
-            print(f"rtloop: cannot open the control channel on {endpoint}: {exc}; "
-                  "not starting", file=sys.stderr)
-            if loop.recorder is not None:
-                loop.recorder.close({"exit_reason": "not started"})
-            if publisher is not None:
-                publisher.close()
-            return ExitCode.CONFIG
-        print(f"control channel: {channel.endpoint}", flush=True)
-
-    progress = None
-    if sys.stdout.isatty():
-        from rtloop.progress import Progress
-        from rtloop.telemetry import LoopTiming
-
-        progress = Progress(loop.columns, sys.stdout, config.run.duration, LoopTiming(loop))
-        loop.sinks.append(progress)
-        progress.start()
-    try:
-        with stop_on_signals(loop):
-            result = loop.run()
-    finally:
-        if channel is not None:
-            channel.close()
-        if progress is not None:
-            progress.stop()
-        if publisher is not None:
-            publisher.close()
-            if publisher.dropped:
-                print(f"rtloop: telemetry: {publisher.dropped} of {publisher.ticks} messages "
-                      "could not be sent", file=sys.stderr)
+        return int(exc.exit_code)
     if args.summary:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2) + "\n")
     _print_summary(result.summary, log_path)
@@ -159,34 +96,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     if result.exit_code != ExitCode.OK:
         print(f"rtloop: {result.message} (exit {int(result.exit_code)})", file=sys.stderr)
     return int(result.exit_code)
-
-
-def _start_telemetry(config: Config, endpoint: str | None, loop: Any) -> Any:
-    """The publisher of ``[telemetry]`` (``--telemetry ENDPOINT`` enables it), bound and
-    added to the loop's sinks; None if not enabled. Raises TelemetryError if it cannot bind."""
-    import dataclasses
-
-    from rtloop.telemetry import Publisher, loopback_warning
-
-    settings = config.telemetry
-    if endpoint:
-        settings = dataclasses.replace(settings, enabled=True, endpoint=endpoint)
-    if not settings.enabled:
-        return None
-    warning = loopback_warning(settings.endpoint, settings.curve is not None)
-    if warning:
-        print(f"rtloop: warning: {warning}", file=sys.stderr)
-    publisher = Publisher.for_loop(loop, settings)
-    endpoint = publisher.bind()
-    print(f"telemetry: {endpoint} topic {settings.topic!r}"
-          + (f", every {settings.decimation} ticks" if settings.decimation > 1 else ""))
-    if settings.wait_for_subscriber > 0:
-        sys.stdout.flush()
-        if not publisher.wait_for_subscriber(settings.wait_for_subscriber):
-            print(f"telemetry: no subscriber within {settings.wait_for_subscriber:g} s; "
-                  "starting anyway")
-    loop.sinks.append(publisher)
-    return publisher
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -409,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "tcp://127.0.0.1:9872; also [telemetry] in the config)")
     run.add_argument("--plot", action="store_true",
                      help="write the paper's figures of the run log at the end")
+    run.add_argument("--ring-seconds", type=float, default=10.0, metavar="S",
+                     help="seconds of ticks the ring to the companion process (run log, "
+                     "telemetry) holds before the run stops with exit 8 (default 10)")
     run.set_defaults(func=cmd_run)
 
     from rtloop.control_channel import DEFAULT_ENDPOINT

@@ -136,6 +136,9 @@ class Loop:
         # compute time of its phases; ``timing.live()`` is for telemetry.
         self.timing = clock.timing
         self.recorder = recorder
+        # The run's companion process's messages (rtloop.session.RingRecorder: stop requests,
+        # run-time changes, the run log's failure), looked at each tick boundary; or None.
+        self.inbox: Any = None
         # Other consumers of each tick's row (telemetry): ``record(row)`` must never block.
         self.sinks = list(sinks or [])
         self.period = config.run.period
@@ -178,6 +181,8 @@ class Loop:
         """
         if self.changes:
             self._apply_changes(k)
+        if self.inbox is not None and self.inbox.pending():
+            self.inbox.take_messages(k)
         clock_ns = time.perf_counter_ns
         t = k * self.period
         enabled = not self.latch.tripped

@@ -94,24 +94,68 @@ def generate_keys(directory: str | Path, name: str) -> tuple[Path, Path]:
     return Path(public), Path(secret)
 
 
+class SharedAuthenticator:
+    """A hold on the one ZAP authenticator of a context (see :func:`secure_server`).
+
+    ZeroMQ serves ZAP on a single ``inproc://zeromq.zap.01`` endpoint per context, so two
+    ``ThreadAuthenticator`` on one context cannot both start ("Address already in use"): the
+    control channel and telemetry with CURVE at once share this one, each socket in a ZAP
+    domain of its own (its own allow-list). ``stop()`` gives the hold back; the last one stops
+    the authenticator's thread.
+    """
+
+    def __init__(self, context: zmq.Context, auth: ThreadAuthenticator) -> None:
+        self.context, self.auth = context, auth
+        self.holds = 0
+        self.domains: dict[str, str] = {}  # allow-list directory -> ZAP domain
+
+    def domain(self, allowed_clients: str) -> str:
+        domain = self.domains.get(allowed_clients)
+        if domain is None:
+            domain = self.domains[allowed_clients] = f"rtloop-{len(self.domains)}"
+            self.auth.configure_curve(domain=domain, location=allowed_clients)
+        return domain
+
+    def stop(self) -> None:
+        self.holds -= 1
+        if self.holds <= 0 and _AUTHENTICATORS.get(id(self.context)) is self:
+            del _AUTHENTICATORS[id(self.context)]
+            self.auth.stop()
+
+
+_AUTHENTICATORS: dict[int, SharedAuthenticator] = {}
+
+
+def shared_authenticator(context: zmq.Context) -> SharedAuthenticator:
+    """The running authenticator of ``context`` (started on first use), with one more hold."""
+    shared = _AUTHENTICATORS.get(id(context))
+    if shared is None:
+        auth = ThreadAuthenticator(context)
+        auth.start()
+        shared = _AUTHENTICATORS[id(context)] = SharedAuthenticator(context, auth)
+    shared.holds += 1
+    return shared
+
+
 def secure_server(socket: zmq.Socket, curve: CurveServer,
-                  context: zmq.Context) -> ThreadAuthenticator:
+                  context: zmq.Context) -> SharedAuthenticator:
     """Make ``socket`` (before bind) a CURVE server that admits only the allowed clients.
 
-    Returns the running authenticator (one per context); stop it when the socket closes.
+    Returns a hold on the context's one authenticator; ``stop()`` it when the socket closes.
     """
-    auth = start_authenticator(context, curve)
+    shared = shared_authenticator(context)
     try:
+        socket.zap_domain = shared.domain(curve.allowed_clients).encode()
         curve_server_socket(socket, curve)
     except ValueError:
-        auth.stop()
+        shared.stop()
         raise
-    return auth
+    return shared
 
 
 def start_authenticator(context: zmq.Context, curve: CurveServer) -> ThreadAuthenticator:
     """The ZAP authenticator of ``context``: CURVE clients whose public key is in the
-    allow-list directory get in, no one else."""
+    allow-list directory get in, no one else (every ZAP domain)."""
     auth = ThreadAuthenticator(context)
     auth.start()
     auth.configure_curve(domain="*", location=curve.allowed_clients)

@@ -137,6 +137,10 @@ class TimingStats:
         self.first_overrun_tick = -1
         self.last_overrun_tick = -1
         self._last_wake = -1
+        # The last tick's figures (ns), for the run's companion: the loop sends them along
+        # with the tick's row (rtloop.session.RingRecorder).
+        self.last_lateness = 0
+        self.last_read = self.last_control = self.last_write = self.last_publish = 0
         # Set by the clock: what the real-time set-up got (shown in the summary).
         self.setup: dict[str, Any] = {}
         self.policy = ""
@@ -145,6 +149,7 @@ class TimingStats:
         """A tick started at ``wake_ns`` (the clock's time), ``lateness_ns`` after its deadline;
         the period is the time since the previous tick started."""
         self.lateness.record(lateness_ns)
+        self.last_lateness = lateness_ns
         if self._last_wake >= 0:
             self.period.add(wake_ns - self._last_wake)
         self._last_wake = wake_ns
@@ -153,6 +158,8 @@ class TimingStats:
     def phases(self, read_ns: int, control_ns: int, write_ns: int, publish_ns: int) -> None:
         """The compute time of each phase of one tick."""
         phase = self.phase
+        self.last_read, self.last_control = read_ns, control_ns
+        self.last_write, self.last_publish = write_ns, publish_ns
         phase["read"].record(read_ns)
         phase["control"].record(control_ns)
         phase["write"].record(write_ns)

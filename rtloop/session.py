@@ -1,0 +1,441 @@
+"""One run of ``rtloop run``: a session object that owns everything the run starts.
+
+:class:`RunSession` composes the driver, the clock, the loop, the two rings and the companion
+process (and, through the driver, the emulator child it spawns) on one
+:class:`contextlib.ExitStack`, so that whatever fails at whatever step, everything started is
+stopped in reverse order and ``cli.py`` is only argparse and printing.
+
+The process split (issue 12): this process, after set-up, runs only the tick and the driver.
+Everything else a run does (packing and writing the run log, telemetry, the progress line, the
+control channel and its CURVE/ZAP authentication) lives in the companion
+(:mod:`rtloop.companion`), a child process started and stopped with the run. Between them:
+
+- the out-ring (:mod:`rtloop.ring`): each tick's row, with the tick's timing, as one fixed-size
+  record; events (a change applied, the fault, the end summary) as records of the same ring;
+- the in-ring, companion -> loop: stop requests, run-time changes (fixed-length float64
+  records, ``rtloop.changes``), and the run log's failure; the loop looks at it at each tick
+  boundary without waiting.
+
+:class:`RingRecorder` is the loop's recorder on this transport. A full out-ring is a defined
+outcome: in real time the run faults at once with exit 8 ("the run log's ring is full: the
+recorder fell behind"), never a blocked tick or a lost row; in lockstep (virtual time, where
+waiting costs nothing real) the tick waits for room, at most :data:`LOCKSTEP_FULL_WAIT` s.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import shutil
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+import rtloop
+from rtloop import ring
+from rtloop.errors import ExitCode
+
+RING_FULL = "the run log's ring is full: the recorder fell behind"
+LOCKSTEP_FULL_WAIT = 30.0  # s a lockstep tick waits for the companion before it is a fault
+CLOSE_WAIT = 10.0  # s, after the safe stop, for room for the end record and the companion
+READY_TIMEOUT = 60.0  # s for the companion's ready line
+RING_SECONDS = 10.0  # default ring length: this many seconds of ticks
+MIN_RECORDS = 1024
+# Before a row in its record: lateness, read, control, write, record (ns), overruns, missed.
+TIMING_FIELDS = 7
+CHANGE_SLOT_FLOATS = 16  # in-ring payload floats, enough for rtloop.changes.CHANGE_FLOATS
+LOG_FAILED = 7  # in-ring kind: the run log cannot be written (utf-8 message)
+
+
+def shm_directory() -> Path:
+    """A private directory (mode 700) for the rings: on /dev/shm when there is one."""
+    base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+    return Path(tempfile.mkdtemp(prefix="rtloop-run-", dir=base))
+
+
+def plain(value: Any) -> Any:
+    """``value`` as msgpack-able plain data: dataclasses as maps, tuples as lists, anything
+    else that is not a number, str, bool or None as its repr."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return repr(value)
+
+
+def run_header(config: Any, columns: list[str]) -> dict[str, Any]:
+    """The run log's header: columns, the raw config (as written, after ``--set``) and the
+    validated settings the run uses (``settings``: every default filled in, so readers such
+    as the plots need not guess one)."""
+    import numpy as np
+    import scipy
+
+    from rtloop.runlog import FORMAT, VERSION
+
+    settings = {"run": plain(config.run), "driver_kind": config.driver_kind,
+                "plant_kind": config.plant_kind,
+                "joints": {j.name: {"vmax": j.vmax, "controller_kind": j.controller_kind,
+                                    "controller": plain(j.controller),
+                                    "position_limit": j.position_limit,
+                                    "speed_limit": j.speed_limit,
+                                    "plausibility": j.plausibility,
+                                    "plausibility_window": j.plausibility_window}
+                           for j in config.joints}}
+    return {
+        "format": FORMAT, "version": VERSION, "columns": columns,
+        "config_file": config.file, "config": config.raw, "settings": settings,
+        "started": _dt.datetime.now(_dt.UTC).isoformat(),
+        "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
+        "joints": [j.name for j in config.joints],
+        "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
+                     "numpy": np.__version__, "scipy": scipy.__version__,
+                     "msgpack": ".".join(map(str, msgpack.version))},
+    }
+
+
+class RingRecorder:
+    """The loop's recorder when the companion writes the log: rows and events into the
+    out-ring, the companion's messages (stop, changes, the log's failure) from the in-ring.
+
+    ``record(row)`` packs the row and the tick's timing into the next slot: memory stores
+    only. ``error`` is set when the ring is full or the companion says the log failed; the
+    loop checks it after every tick and faults with exit 8.
+    """
+
+    def __init__(self, out_path: Path, in_path: Path, columns: Sequence[str], timing: Any,
+                 lockstep: bool, companion: Companion | None = None) -> None:
+        self.out = ring.RingWriter(out_path)
+        self.inbox = ring.RingReader(in_path)
+        self.row = struct.Struct(f"<{TIMING_FIELDS + len(columns)}d")
+        self.timing = timing
+        self.lockstep = lockstep
+        self.companion = companion
+        self.error: str | None = None
+        self.loop: Any = None  # for stop requests and changes
+        self._packer = msgpack.Packer(use_bin_type=True)
+
+    # -------------------------------------------------------------- out: rows and events
+
+    def record(self, row: Sequence[float]) -> None:
+        """Commit one tick's row; never blocks in real time (a full ring sets ``error``)."""
+        if self._put_row(row):
+            return
+        if not (self.lockstep and self._wait_for_room(LOCKSTEP_FULL_WAIT) and self._put_row(row)):
+            self.error = self.error or RING_FULL
+
+    def _put_row(self, row: Sequence[float]) -> bool:
+        timing = self.timing
+        return self.out.try_put(ring.ROW, self.row, timing.last_lateness, timing.last_read,
+                                timing.last_control, timing.last_write, timing.last_publish,
+                                timing.overruns, timing.missed, *row)
+
+    def event(self, kind: str, **fields: Any) -> None:
+        """Commit an event (a change applied, the reason a run ended): rare, not per tick."""
+        self._message(ring.EVENT, {"event": kind, **fields})
+
+    def close(self, summary: dict[str, Any] | None) -> None:
+        """Commit the end record (the run's summary), then wait for the companion to write
+        it and exit; a failure it reports becomes ``error``."""
+        self._message(ring.END, summary if summary is not None else {})
+        if self.companion is not None:
+            self.companion.wait(CLOSE_WAIT)
+            self.take_messages()
+            failure = self.companion.failure()
+            if failure and not self.error:
+                self.error = failure
+
+    def _message(self, kind: int, value: dict[str, Any]) -> None:
+        try:
+            data = self._packer.pack(value)
+        except (TypeError, ValueError, OverflowError):
+            data = self._packer.pack(plain(value))
+        if self.out.put_message(kind, data):
+            return
+        running = self.loop is not None and self.loop.state.value == "running"
+        wait = (1.0 if self.error == RING_FULL else CLOSE_WAIT) if not running \
+            else LOCKSTEP_FULL_WAIT if self.lockstep else 0.0
+        if not (wait and self._wait_for_room(wait, len(data) // self.out.payload_bytes + 1)
+                and self.out.put_message(kind, data)):
+            self.error = self.error or RING_FULL
+
+    def _wait_for_room(self, seconds: float, records: int = 1) -> bool:
+        deadline = time.monotonic() + seconds
+        while True:
+            self.out._free_until = 0  # read the reader's index afresh
+            if self.out.has_room() and self.out._free_until - self.out.position >= records:
+                return True
+            if time.monotonic() > deadline or (self.companion is not None
+                                                and not self.companion.alive()):
+                return False
+            time.sleep(0.0005)
+
+    # -------------------------------------------------------------- in: the companion's
+
+    def pending(self) -> bool:
+        """Whether the companion has sent something (one slot header read, no syscall)."""
+        return self.inbox.pending()
+
+    def take_messages(self, k: int = -1) -> None:
+        """At a tick boundary: act on what the companion sent (stop, a change, a failure)."""
+        while (record := self.inbox.get()) is not None:
+            kind, payload = record
+            if kind == ring.STOP and self.loop is not None:
+                self.loop.request_stop(payload.decode("utf-8", "replace") or "the companion")
+            elif kind == LOG_FAILED:
+                self.error = self.error or payload.decode("utf-8", "replace")
+            elif kind == ring.CHANGE and self.loop is not None:
+                self._apply_change(payload, k)
+
+    def _apply_change(self, payload: bytes, k: int) -> None:
+        try:
+            from rtloop import changes
+        except ImportError:  # run-time changes arrive with rtloop.changes
+            return
+        import numpy as np
+
+        record = np.frombuffer(payload, dtype="<f8")[:changes.CHANGE_FLOATS]
+        changes.apply(self.loop, record, k)
+
+    def release(self) -> None:
+        self.out.close()
+        self.inbox.close()
+
+
+class Companion:
+    """The companion process of a run: ``python -m rtloop.companion``, a JSON ready line on
+    stdout, stderr kept in a file for the error message (the pattern of emulator/launch.py)."""
+
+    def __init__(self, argv: list[str], directory: Path, progress_fd: int | None) -> None:
+        self.argv, self.directory, self.progress_fd = argv, directory, progress_fd
+        self.process: subprocess.Popen | None = None
+        self.ready: dict[str, Any] = {}
+        self.stderr_path = directory / "companion.err"
+
+    def start(self) -> None:
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"]
+                                    if env.get("PYTHONPATH") else "")
+        with open(self.stderr_path, "wb") as err:
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "rtloop.companion", *self.argv], stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE, stderr=err, env=env,
+                pass_fds=(self.progress_fd,) if self.progress_fd is not None else (),
+                start_new_session=True)
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT) -> dict[str, Any]:
+        """The ready line as a map; ``{"ready": False, "error": ...}`` if it failed."""
+        import select
+
+        assert self.process is not None and self.process.stdout is not None
+        out, line = self.process.stdout, b""
+        deadline = time.monotonic() + timeout
+        while not line.endswith(b"\n") and len(line) < 65536:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            readable, _, _ = select.select([out], [], [], min(left, 0.1))
+            if readable:
+                chunk = os.read(out.fileno(), 4096)
+                if not chunk:
+                    break
+                line += chunk
+        try:
+            ready = json.loads(line.decode("utf-8", "replace").splitlines()[0])
+        except (ValueError, IndexError):
+            ready = None
+        if not isinstance(ready, dict):
+            self.wait(2.0)
+            ready = {"ready": False, "exit": int(ExitCode.INTERNAL),
+                     "error": f"the companion process failed to start ({self.describe()})"
+                              f"{self.tail()}"}
+        self.ready = ready
+        return ready
+
+    def alive(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    def wait(self, timeout: float) -> None:
+        if self.process is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.process.wait(timeout=timeout)
+
+    def failure(self) -> str | None:
+        """What went wrong in the companion, once it ended (its last stderr line), or None."""
+        if self.process is None or self.process.poll() in (None, 0):
+            return None
+        return f"the companion process ended ({self.describe()}){self.tail()}"
+
+    def describe(self) -> str:
+        code = None if self.process is None else self.process.poll()
+        if code is None:
+            return "still running"
+        return f"killed by signal {-code}" if code < 0 else f"exit {code}"
+
+    def tail(self, limit: int = 600) -> str:
+        try:
+            text = self.stderr_path.read_text("utf-8", "replace").strip()
+        except OSError:
+            return ""
+        return f": {text.splitlines()[-1][-limit:]}" if text else ""
+
+    def stop(self) -> None:
+        """Wait a little for it to end by itself, then SIGTERM, then SIGKILL."""
+        process = self.process
+        if process is None:
+            return
+        if process.poll() is None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(timeout=2.0)
+        if process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(timeout=3.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        if process.stdout is not None:
+            process.stdout.close()
+
+
+@dataclasses.dataclass
+class SessionOptions:
+    """What ``rtloop run`` asks of a session beyond the config (its command-line flags)."""
+
+    log_path: Path | None = None
+    telemetry: str | None = None  # --telemetry ENDPOINT
+    control: str | bool | None = None  # --control [ENDPOINT]
+    progress: bool = False  # stdout is a terminal
+    ring_seconds: float = RING_SECONDS
+
+
+class StartError(Exception):
+    """The run cannot start (the companion could not open the log, bind a socket, ...)."""
+
+    def __init__(self, message: str, exit_code: ExitCode) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class RunSession:
+    """Driver, clock, loop, rings and companion of one run, on one ExitStack.
+
+    ``with RunSession(config, options) as session: result = session.run()``; ``notes`` are
+    the lines to print before the run (endpoints), ``warnings`` those for stderr.
+    """
+
+    def __init__(self, config: Any, options: SessionOptions, config_file: str = "",
+                 overrides: Sequence[str] = ()) -> None:
+        self.config, self.options = config, options
+        self.config_file, self.overrides = config_file or config.file, list(overrides)
+        self.stack = contextlib.ExitStack()
+        self.loop: Any = None
+        self.recorder: RingRecorder | None = None
+        self.companion: Companion | None = None
+        self.notes: list[str] = []
+        self.warnings: list[str] = []
+
+    def telemetry_settings(self) -> Any:
+        settings = self.config.telemetry
+        if self.options.telemetry:
+            settings = dataclasses.replace(settings, enabled=True,
+                                           endpoint=self.options.telemetry)
+        return settings
+
+    def control_endpoint(self) -> str | None:
+        control = self.options.control
+        if not (control or self.config.control.enabled):
+            return None
+        return control if isinstance(control, str) else self.config.control.endpoint
+
+    def __enter__(self) -> RunSession:
+        try:
+            self._start()
+        except BaseException:
+            self.stack.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stack.close()
+
+    def _start(self) -> None:
+        from drivers import make_driver
+        from rtloop.clock import make_clock
+        from rtloop.loop import Loop
+
+        config, options = self.config, self.options
+        telemetry, control = self.telemetry_settings(), self.control_endpoint()
+        if telemetry.enabled:
+            from rtloop.telemetry import loopback_warning
+
+            warning = loopback_warning(telemetry.endpoint, telemetry.curve is not None)
+            if warning:
+                self.warnings.append(f"warning: {warning}")
+        driver = make_driver(config)
+        clock = make_clock(config.run.clock, config.run.period, config.run.realtime,
+                           config.run.overrun)
+        self.loop = loop = Loop(config, driver, clock)
+        if not (options.log_path or telemetry.enabled or control or options.progress):
+            return  # nothing to do beside the tick: no companion, no ring
+        directory = shm_directory()
+        self.stack.callback(shutil.rmtree, directory, True)
+        records = max(MIN_RECORDS, math.ceil(options.ring_seconds / config.run.period))
+        out_path, in_path = directory / "out.ring", directory / "in.ring"
+        ring.create(out_path, records, 8 * (TIMING_FIELDS + len(loop.columns)))
+        ring.create(in_path, 64, 8 * CHANGE_SLOT_FLOATS)
+        header = run_header(config, loop.columns)
+        (directory / "header.msgpack").write_bytes(msgpack.packb(plain(header),
+                                                                 use_bin_type=True))
+        argv = ["--dir", str(directory), "--loop-pid", str(os.getpid()),
+                "--duration", repr(config.run.duration), "--config", self.config_file]
+        for o in self.overrides:
+            argv += ["--set", o]
+        if options.log_path:
+            argv += ["--log", str(options.log_path)]
+        if telemetry.enabled:
+            argv += ["--telemetry", telemetry.endpoint]
+        if control:
+            argv += ["--control", control]
+        progress_fd = None
+        if options.progress:
+            progress_fd = os.dup(sys.stdout.fileno())
+            self.stack.callback(os.close, progress_fd)
+            argv += ["--progress-fd", str(progress_fd)]
+        self.companion = companion = Companion(argv, directory, progress_fd)
+        companion.start()
+        self.stack.callback(companion.stop)
+        ready = companion.wait_ready()
+        if not ready.get("ready"):
+            raise StartError(str(ready.get("error", "the companion did not start")),
+                             ExitCode(int(ready.get("exit", ExitCode.INTERNAL))))
+        self.notes += [str(n) for n in ready.get("notes", [])]
+        self.warnings += [str(w) for w in ready.get("warnings", [])]
+        self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing,
+                                     config.run.clock == "lockstep", companion)
+        self.recorder.loop = loop
+        self.stack.callback(self.recorder.release)
+        loop.recorder = loop.inbox = self.recorder
+
+    def run(self) -> Any:
+        """The run itself (signals ask for a safe stop); its :class:`RunResult`."""
+        from rtloop.loop import stop_on_signals
+
+        with stop_on_signals(self.loop):
+            return self.loop.run()
