@@ -14,9 +14,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import rtloop
-from rtloop.config import Config, load_config
-from rtloop.errors import ConfigError, ExitCode
+# Before numpy and scipy load: their OpenBLAS would start a worker thread each in the loop's
+# process (idle, but threads beside the tick); the loop's matrices are 2x2 to 4x4, where BLAS
+# threads only cost. A value set by the user is kept.
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import rtloop  # noqa: E402
+from rtloop.config import Config, load_config  # noqa: E402
+from rtloop.errors import ConfigError, ExitCode  # noqa: E402
 
 
 def _log_path(config: Config, out: str | None, log: str | None) -> Path:

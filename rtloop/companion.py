@@ -273,6 +273,10 @@ class Companion:
         if self.recorder is not None:
             self.recorder.event("loop_lost", tick=ticks, message=why)
         self.close(None)  # no summary: the loop did not write one (the log reads truncated)
+        if not self.terminated and self.directory.name.startswith("rtloop-run-"):
+            import shutil  # the loop's session cannot remove its rings any more
+
+            shutil.rmtree(self.directory, ignore_errors=True)
         print(f"rtloop companion: {why}; {ticks} ticks written", file=sys.stderr)
         return 0
 

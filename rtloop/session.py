@@ -32,6 +32,7 @@ import math
 import os
 import platform
 import shutil
+import signal
 import struct
 import subprocess
 import sys
@@ -52,7 +53,7 @@ LOCKSTEP_FULL_WAIT = 30.0  # s a lockstep tick waits for the companion before it
 CLOSE_WAIT = 10.0  # s, after the safe stop, for room for the end record and the companion
 READY_TIMEOUT = 60.0  # s for the companion's ready line
 RING_SECONDS = 10.0  # default ring length: this many seconds of ticks
-MIN_RECORDS = 1024
+MIN_RECORDS = 16
 # Before a row in its record: lateness, read, control, write, record (ns), overruns, missed.
 TIMING_FIELDS = 7
 CHANGE_SLOT_FLOATS = 16  # in-ring payload floats, enough for rtloop.changes.CHANGE_FLOATS
@@ -154,7 +155,7 @@ class RingRecorder:
         it and exit; a failure it reports becomes ``error``."""
         self._message(ring.END, summary if summary is not None else {})
         if self.companion is not None:
-            self.companion.wait(CLOSE_WAIT)
+            self.companion.wait(1.0 if self.error == RING_FULL else CLOSE_WAIT)
             self.take_messages()
             failure = self.companion.failure()
             if failure and not self.error:
@@ -305,6 +306,8 @@ class Companion:
                 process.wait(timeout=2.0)
         if process.poll() is None:
             process.terminate()
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(process.pid, signal.SIGCONT)  # a stopped companion handles SIGTERM
             try:
                 process.wait(timeout=3.0)
             except subprocess.TimeoutExpired:

@@ -1,0 +1,364 @@
+"""The real-time process holds the tick and the driver, nothing else (issue 12, items 1 and 4).
+
+Each test runs a real ``rtloop run`` (in a subprocess, observed from inside the loop's process
+by tests/probe_run.py where the property is about that process) and would fail if the loop's
+process again served telemetry, the run log, the control channel or ZAP itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from rtloop import ring
+from rtloop.errors import ExitCode
+from rtloop.runlog import read_log
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+PROBE = ROOT / "tests" / "probe_run.py"
+PYTHON = sys.executable
+MEMORY_SYSCALLS = {"mmap", "munmap", "brk", "madvise", "mremap", "mprotect"}
+
+
+def probe(tmp_path: Path, *args: str, sample: str = "", mark: str = "", ticks_fd=None,
+          wrap: list[str] | None = None, **popen) -> subprocess.Popen:
+    """``rtloop ARGS`` under tests/probe_run.py (PROBE.json in tmp_path)."""
+    argv = [PYTHON, str(PROBE), str(tmp_path / "probe.json")]
+    if sample:
+        argv += ["--sample", sample]
+    if mark:
+        argv += ["--mark", mark]
+    if ticks_fd is not None:
+        argv += ["--ticks-fd", str(ticks_fd)]
+        popen["pass_fds"] = (ticks_fd,)
+    argv += ["--", *map(str, args)]
+    return subprocess.Popen((wrap or []) + argv, cwd=ROOT, **popen)
+
+
+def companions_of(marker: str) -> list[int]:
+    """Pids of companion processes whose command line holds ``marker`` (a path of the test)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"rtloop.companion" in cmdline and any(marker.encode() in a for a in cmdline):
+            pids.append(int(entry.name))
+    return pids
+
+
+def kill_companions(marker: str) -> None:
+    for pid in companions_of(marker):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def consecutive_ticks(log) -> int:
+    t = log.column("t")
+    np.testing.assert_array_equal(np.round(t / 0.005), np.arange(len(t)))
+    return len(t)
+
+
+# ------------------------------------------------------------------------- the ring itself
+
+def test_a_full_ring_refuses_and_never_overwrites(tmp_path):
+    path = tmp_path / "r"
+    ring.create(path, 8, 16)
+    writer, reader = ring.RingWriter(path), ring.RingReader(path)
+    record = struct.Struct("<2d")
+    assert all(writer.try_put(ring.ROW, record, k, -k) for k in range(8))
+    assert not writer.try_put(ring.ROW, record, 99, 99) and writer.full == 1
+    assert [record.unpack(reader.get()[1]) for _ in range(3)] == [(0, 0), (1, -1), (2, -2)]
+    assert all(writer.try_put(ring.ROW, record, k, -k) for k in range(8, 11))  # room again
+    assert not writer.try_put(ring.ROW, record, 99, 99)
+    got = [record.unpack(r[1])[0] for r in iter(reader.get, None)]
+    assert got == list(range(3, 11)) and reader.get() is None
+    assert writer.put_message(ring.EVENT, b"e" * 40)  # three slots of 16 bytes
+    assert reader.get_message() == (ring.EVENT, b"e" * 40)
+    writer.close()
+    reader.close()
+
+
+def test_a_reader_after_the_writer_was_killed_drains_every_committed_record(tmp_path):
+    """The writer is a process SIGKILLed at a random point of a stream of records; a reader
+    that attaches afterwards gets exactly 0..n-1, no more, nothing torn."""
+    path = tmp_path / "r"
+    ring.create(path, 1 << 16, 64)
+    script = (f"import struct, sys\nsys.path.insert(0, {str(ROOT)!r})\nfrom rtloop import ring\n"
+              f"w = ring.RingWriter({str(path)!r}); s = struct.Struct('<8d'); k = 0\n"
+              "print('go', flush=True)\n"
+              "while w.try_put(ring.ROW, s, k, *[k * 0.5] * 7): k += 1\n"
+              "import time; time.sleep(60)\n")
+    proc = subprocess.Popen([PYTHON, "-c", script], stdout=subprocess.PIPE)
+    assert proc.stdout.readline() == b"go\n"
+    time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    reader = ring.RingReader(path)
+    values = [struct.unpack("<8d", r[1]) for r in iter(reader.get, None)]
+    assert values and [v[0] for v in values] == list(range(len(values)))
+    assert all(v[1:] == (v[0] * 0.5,) * 7 for v in values)
+    reader.close()
+    # A record whose seq is there but whose payload is not (a weakly ordered CPU, or a writer
+    # killed mid-record) is not read: its CRC does not match.
+    ring.create(tmp_path / "t", 4, 16)
+    writer = ring.RingWriter(tmp_path / "t")
+    writer.try_put(ring.ROW, struct.Struct("<2d"), 1.0, 2.0)
+    writer.try_put(ring.ROW, struct.Struct("<2d"), 3.0, 4.0)
+    slot = ring.SLOTS_OFFSET + writer.slot_size + ring.SLOT_HEADER
+    writer._mm[slot:slot + 8] = struct.pack("<d", 5.0)
+    reader = ring.RingReader(tmp_path / "t")
+    assert reader.get() is not None and reader.get() is None
+    writer.close()
+    reader.close()
+    assert zlib.crc32(b"") == 0
+
+
+# ------------------------------------------------------------------------- the loop's process
+
+def test_the_loop_process_has_no_threads_but_its_own(tmp_path):
+    """With the run log, telemetry and the control channel on, the loop's process has one
+    Python thread, one OS task and no socket; the companion serves all three."""
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+                 "--log", tmp_path / "a.rtlog", "--telemetry", f"ipc://{tmp_path}/tl",
+                 "--control", f"ipc://{tmp_path}/ctl", sample="10,2000,3990",
+                 stdout=subprocess.DEVNULL)
+    assert proc.wait(timeout=120) == 0
+    result = json.loads((tmp_path / "probe.json").read_text())
+    assert len(result["samples"]) == 3
+    for s in result["samples"]:
+        assert s["threads"] == ["MainThread"], s
+        assert len(s["tasks"]) == 1, s  # no OpenBLAS, ZMQ or ZAP thread either
+        assert s["sockets"] == [], s
+    assert len(read_log(tmp_path / "a.rtlog").data) == 4000
+
+
+def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path):
+    """The daq driver's own ZeroMQ socket brings libzmq's two threads (its I/O thread and its
+    reaper, not Python threads, no GIL) and one socket: those, and nothing else."""
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+                 "--duration", "1", "--log", tmp_path / "a.rtlog",
+                 "--telemetry", f"ipc://{tmp_path}/tl", "--set", 'driver.kind="daq"',
+                 sample="10,150", stdout=subprocess.DEVNULL)
+    assert proc.wait(timeout=120) == 0
+    for s in json.loads((tmp_path / "probe.json").read_text())["samples"]:
+        assert s["threads"] == ["MainThread"], s
+        assert sorted(s["tasks"][1:]) == ["ZMQbg/IO/0", "ZMQbg/Reaper"], s
+        assert len(s["sockets"]) == 1, s
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="strace is not installed")
+def test_a_tick_makes_no_system_call_for_telemetry_or_the_log(tmp_path):
+    """strace of a run with the log, telemetry (a subscriber connected) and the control
+    channel on, in-process driver: between ticks 1000 and 1100 the loop's thread makes no
+    system call at all but the probe's markers (and the allocator's memory calls, if any)."""
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.connect(f"ipc://{tmp_path}/tl")
+    traces = tmp_path / "trace"
+    traces.mkdir()
+    try:
+        proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+                     "--log", tmp_path / "a.rtlog", "--telemetry", f"ipc://{tmp_path}/tl",
+                     "--control", f"ipc://{tmp_path}/ctl",
+                     "--set", "telemetry.wait_for_subscriber=30", mark="1000:1100",
+                     wrap=["strace", "-ff", "-qq", "-o", str(traces / "t")],
+                     stdout=subprocess.DEVNULL)
+        assert proc.wait(timeout=180) == 0
+        assert sub.poll(5000)  # the subscriber got ticks: telemetry was really on
+    finally:
+        sub.close()
+    pid = json.loads((tmp_path / "probe.json").read_text())["pid"]
+    lines = (traces / f"t.{pid}").read_text().splitlines()
+    first = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/1000" in line)
+    last = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/1099" in line)
+    calls = [line.split("(", 1)[0] for line in lines[first:last + 1]
+             if "rtloop-probe-mark/" not in line]
+    assert set(calls) <= MEMORY_SYSCALLS, calls
+    assert len(read_log(tmp_path / "a.rtlog").data) == 4000
+
+
+ATTACKER = """
+import os, sys, zmq
+sub = zmq.Context().socket(zmq.SUB)
+sub.connect(sys.argv[1])
+for _ in range(10):
+    sub.setsockopt(zmq.SUBSCRIBE, os.urandom(1 << 20))
+for i in range(20_000):
+    sub.setsockopt(zmq.SUBSCRIBE, f"flood-{i}".encode())
+print("done", flush=True)
+sys.stdin.read() if False else __import__("time").sleep(600)
+"""
+
+
+def test_subscription_attacks_land_in_the_companion(tmp_path):
+    """10 subscriptions with 1 MB topics, then a flood of 20 000 small distinct ones, while a
+    lockstep run publishes: every tick reaches the log, no tick is missed, and the loop's
+    process does not grow (on main it took +0.5 GB and froze a tick for a second)."""
+    endpoint = f"ipc://{tmp_path}/tl"
+    log = tmp_path / "a.rtlog"
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+                 "--duration", "60", "--log", log, "--telemetry", endpoint,
+                 "--summary", tmp_path / "s.json",
+                 "--set", "telemetry.wait_for_subscriber=30", sample="1,11999",
+                 stdout=subprocess.DEVNULL)
+    # The adversary is a process of its own: libzmq's subscription trie on its side recurses
+    # over a topic's bytes, so tearing down 1 MB topics may crash it (never the publisher).
+    attacker = subprocess.Popen([PYTHON, "-c", ATTACKER, endpoint], stdout=subprocess.PIPE)
+    try:
+        assert proc.wait(timeout=180) == 0
+    finally:
+        attacker.kill()
+        attacker.wait()
+        proc.kill()
+    result = json.loads((tmp_path / "probe.json").read_text())
+    first, last = result["samples"]
+    assert last["vm_hwm_kb"] - first["vm_hwm_kb"] < 20_000, result  # < 20 MB
+    timing = json.loads((tmp_path / "s.json").read_text())["timing"]
+    assert timing["missed"] == 0 and timing["overruns"] == 0
+    assert consecutive_ticks(read_log(log)) == 12000
+
+
+def test_sigkill_of_the_loop_process_leaves_every_tick_that_reached_the_driver(tmp_path):
+    """A lockstep run (the companion a few thousand ticks behind) killed with SIGKILL: the
+    companion drains the ring and the log has every tick whose driver.write returned (all but
+    at most the one tick in flight between the driver and the ring), notes the loss, and the
+    companion exits by itself."""
+    log = tmp_path / "killed.rtlog"
+    ticks_path = tmp_path / "ticks"
+    fd = os.open(ticks_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+                     "--duration", "600", "--log", log, ticks_fd=fd,
+                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    finally:
+        os.close(fd)
+    try:
+        deadline = time.monotonic() + 120
+        while ticks_path.stat().st_size < 8 * 5000 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+        deadline = time.monotonic() + 60
+        while companions_of(str(log)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not companions_of(str(log)), "the companion did not end by itself"
+    finally:
+        proc.kill()
+        kill_companions(str(log))
+    data = ticks_path.read_bytes()
+    reached = struct.unpack(f"<{len(data) // 8}q", data[:len(data) // 8 * 8])
+    assert list(reached) == list(range(len(reached)))
+    run = read_log(log)
+    n = consecutive_ticks(run)
+    assert len(reached) <= n + 1 and n <= len(reached), (n, len(reached))
+    assert run.truncated and [e["event"] for e in run.events] == ["loop_lost"]
+
+
+def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
+    """The companion stopped (SIGSTOP) under a realtime run with a 0.1 s ring: the ring fills
+    and the run stops safely with exit 8 and the reason, instead of blocking or dropping."""
+    log = tmp_path / "full.rtlog"
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                             "--clock", "realtime", "--duration", "60", "--log", str(log),
+                             "--summary", str(tmp_path / "s.json"), "--ring-seconds", "0.1"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not companions_of(str(log)) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        companion = companions_of(str(log))[0]
+        while (not log.exists() or log.stat().st_size < 20_000) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(companion, signal.SIGSTOP)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        kill_companions(str(log))
+    assert proc.returncode == ExitCode.LOG, err
+    assert "the run log's ring is full: the recorder fell behind (exit 8)" in err
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["exit_reason"] == "log" and summary["ticks"] < 12000
+    consecutive_ticks(read_log(log))  # what was written is whole, in order
+
+
+def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
+    """CURVE on both channels (one ZAP authenticator in the companion): both answer allowed
+    clients; 300 handshakes with unknown keys meanwhile never reach the loop's process (one
+    thread, no socket there while it happens), and the channel answers after them."""
+    from rtloop.control_channel import request
+    from rtloop.security import CurveClient, generate_keys, secure_client
+
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    server_public, server_secret = generate_keys(keys, "robot")
+    client_public, client_secret = generate_keys(keys, "lab")
+    allowed.mkdir()
+    (allowed / "lab.key").write_bytes(client_public.read_bytes())
+    curve = f'{{secret_key="{server_secret}", allowed_clients="{allowed}"}}'
+    control, telemetry = f"ipc://{tmp_path}/ctl", f"ipc://{tmp_path}/tl"
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "realtime",
+                 "--duration", "30", "--no-log", "--control", control, "--telemetry", telemetry,
+                 "--set", f"control.curve={curve}", "--set", f"telemetry.curve={curve}",
+                 sample=",".join(str(k) for k in range(20, 6000, 20)),
+                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    good = CurveClient(str(client_secret), str(server_public))
+    ctx = zmq.Context.instance()
+    sub = ctx.socket(zmq.SUB)
+    flood = []
+    try:
+        deadline, status = time.monotonic() + 60, None
+        while status is None and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                status = request(control, {"op": "status"}, 500, good)
+            except TimeoutError:
+                pass
+        assert status is not None and status["ok"], proc.poll()
+        sub.setsockopt(zmq.LINGER, 0)
+        secure_client(sub, good)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(telemetry)
+        assert sub.poll(10_000) and sub.recv_multipart()[0] == b"rtloop"
+        before = request(control, {"op": "status"}, 5000, good)["value"]["tick"]
+        for _ in range(300):  # unknown client keys: each a CURVE handshake ZAP refuses
+            stranger = ctx.socket(zmq.REQ)
+            stranger.setsockopt(zmq.LINGER, 0)
+            public, secret = zmq.curve_keypair()
+            stranger.curve_secretkey, stranger.curve_publickey = secret, public
+            stranger.curve_serverkey = zmq.auth.load_certificate(str(server_public))[0]
+            stranger.connect(control)
+            stranger.send(msgpack.packb({"op": "stop"}))
+            flood.append(stranger)
+        time.sleep(1.0)
+        after = request(control, {"op": "status"}, 5000, good)["value"]["tick"]
+        assert request(control, {"op": "stop"}, 5000, good)["ok"]  # only ours stops it
+        out, err = proc.communicate(timeout=60)
+    finally:
+        for s in flood + [sub]:
+            s.close()
+        proc.kill()
+    assert proc.returncode == ExitCode.INTERRUPTED, err
+    assert "stopped by the control channel" in err
+    samples = json.loads((tmp_path / "probe.json").read_text())["samples"]
+    assert [s for s in samples if before <= s["tick"] <= after]  # seen during the flood
+    for s in samples:
+        assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1 and not s["sockets"], s
