@@ -11,38 +11,37 @@ terminal reads and sets controller parameters and the reference, or stops the ru
 
 The server is a thread with a ZeroMQ REP socket (``tcp://127.0.0.1:9873`` by default; loopback
 or ipc, a warning otherwise unless CURVE is configured: ``[control.curve]``, see
-:mod:`rtloop.security`). A ``set`` is validated exactly as the config file is (the same
-parser, so the same ranges and one-line errors), the new controller is built in the server's
-thread (its scipy design work stays off the loop), and the change is queued; the loop takes it
-at the start of its next tick (a tick boundary), hands the running state over
-(``adopt_state``), and records the change in the run log. The loop never waits for the channel.
-What cannot change while running: a joint's controller kind and the RAC's order p (they would
-change the logged signals); the plant and the driver.
+:mod:`rtloop.security`). A ``set`` goes through :func:`rtloop.changes.prepare` in the server's
+thread: validated exactly as the config file is (the same parser, so the same ranges and
+one-line errors), designed (scipy) and encoded as plain-number records, which are queued; the
+loop applies them at the start of its next tick (a tick boundary) with
+:func:`rtloop.changes.apply`, the controller keeping its state, and logs a ``set`` event (the
+channel logs the ``request`` it accepted, with the key and value, under the same change
+number). The loop never waits for the channel. What can and cannot change while running is
+listed in :mod:`rtloop.changes`; a refused key is answered with the reason, in one line.
 
 Requests and replies are msgpack maps of at most :data:`MAX_MESSAGE` bytes:
 ``{"op": "get" | "set" | "stop" | "status", "key": str, "value": TOML text}`` ->
-``{"ok": true, "value": ...}`` or ``{"ok": false, "error": str}``. A malformed request gets an
-error reply and is counted; nothing is unpickled.
+``{"ok": true, "value": ...}`` or ``{"ok": false, "error": str}`` (one line, at most
+:data:`MAX_ERROR` characters). A malformed request gets an error reply and is counted; no request
+ends the server (it answers ``status`` and ``stop`` after anything); nothing is unpickled.
 """
 
 from __future__ import annotations
 
-import copy
 import sys
 import threading
-import tomllib
 from typing import Any
 
 import msgpack
 import zmq
 
-from rtloop.config import parse_joint
 from rtloop.errors import ConfigError
 from rtloop.security import CurveClient, CurveServer, is_loopback, secure_client, secure_server
-from rtloop.settings import Section, apply_overrides
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_MESSAGE = 64 * 1024
+MAX_ERROR = 400  # characters of an error reply
 
 
 class ControlChannel:
@@ -56,8 +55,9 @@ class ControlChannel:
         self._auth = None
         self.requests = 0
         self.rejected = 0
-        self._tables = {j.name: copy.deepcopy(loop.config.raw["joints"][j.name])
-                        for j in loop.config.joints}
+        # The config with every change accepted so far (what ``get`` reads, what the next
+        # ``set`` builds on).
+        self.config = loop.config
         self._context = context or zmq.Context.instance()
         self._socket: zmq.Socket | None = None
         self._thread: threading.Thread | None = None
@@ -125,15 +125,20 @@ class ControlChannel:
             request = msgpack.unpackb(frames[0], raw=False, strict_map_key=True)
             if not isinstance(request, dict):
                 raise ValueError("a request is a map")
-        except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        except (ValueError, TypeError, RecursionError, msgpack.UnpackException) as exc:
             self.rejected += 1
-            return {"ok": False, "error": f"malformed request: {exc}"}
+            return {"ok": False, "error": _one_line(f"malformed request: {exc}")}
         try:
-            return {"ok": True, **self.handle(request)}
+            reply = {"ok": True, **self.handle(request)}
+            msgpack.packb(reply, use_bin_type=True)  # a reply that cannot be sent is an error
+            return reply
         except (ConfigError, ValueError, KeyError, TypeError) as exc:
             self.rejected += 1
             text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
-            return {"ok": False, "error": str(text)}
+            return {"ok": False, "error": _one_line(str(text))}
+        except Exception as exc:  # noqa: BLE001 - no request may end the channel
+            self.rejected += 1
+            return {"ok": False, "error": _one_line(f"refused: {type(exc).__name__}")}
 
     def handle(self, request: dict[str, Any]) -> dict[str, Any]:
         op = request.get("op")
@@ -157,19 +162,19 @@ class ControlChannel:
             return {"value": self.set(key, value)}
         raise ValueError(f"unknown op {op!r}: use get, set, stop or status")
 
-    def _joint_key(self, key: str) -> tuple[int, str, str]:
+    def _joint_key(self, key: str) -> tuple[str, str]:
         parts = key.split(".", 2)
-        names = [j.name for j in self.loop.config.joints]
+        names = [j.name for j in self.config.joints]
         if len(parts) < 3 or parts[0] != "joints" or parts[1] not in names:
             raise ValueError(f"{key}: keys look like joints.<name>.<key>, joints are "
                              f"{', '.join(names)}")
-        return names.index(parts[1]), parts[1], parts[2]
+        return parts[1], parts[2]
 
     def get(self, key: str) -> Any:
         """A config value as the run uses it now (what ``set`` changes), else a live signal of
         the last tick (a column of the run log, e.g. ``joints.joint1.position``)."""
-        j, name, rest = self._joint_key(key)
-        value: Any = self._tables[name]
+        name, rest = self._joint_key(key)
+        value: Any = self.config.raw["joints"][name]
         for part in rest.split("."):
             if not isinstance(value, dict) or part not in value:
                 break
@@ -183,34 +188,26 @@ class ControlChannel:
         raise KeyError(f"{key}: not set in the config, and not a signal of the run")
 
     def set(self, key: str, text: str) -> Any:
-        """Validate, prepare and queue a change; it takes effect at the next tick."""
-        j, name, rest = self._joint_key(key)
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text
-        table = apply_overrides({"joints": {name: self._tables[name]}},
-                                [f"joints.{name}.{rest}={text}"], "control channel")
-        table = table["joints"][name]
-        config = self.loop.config
-        old = config.joints[j]
-        new = parse_joint(name, Section(table, "control channel", f"joints.{name}"),
-                          config.run.period)
-        if new.controller_kind != old.controller_kind:
-            raise ValueError(f"{key}: the controller kind cannot change while running")
-        controller = None
-        if new.controller != self.loop.controller_settings[j]:
-            if getattr(new.controller, "order", None) != getattr(old.controller, "order", None):
-                raise ValueError(f"{key}: the RAC's order p cannot change while running")
-            from rtloop.control import make_controller  # here: the client needs no scipy
+        """Validate, prepare and queue a change; the loop applies it at its next tick."""
+        from rtloop.changes import CHANGE, prepare  # here: the client needs no scipy
 
-            controller = make_controller(new.controller_kind, new.controller, config.run.period)
-        self.loop.changes.append({"joint": j, "controller": controller,
-                                  "controller_settings": new.controller,
-                                  "reference": new.reference, "disturbance": new.disturbance,
-                                  "vmax": new.vmax, "key": key, "value": value})
-        self._tables[name] = table
+        records, config = prepare(self.config, key, text)
+        name, rest = self._joint_key(key)
+        value: Any = config.raw["joints"][name]
+        for part in rest.split("."):
+            value = value[part]
+        if self.loop.recorder is not None:
+            self.loop.recorder.event("request", change=int(records[0][CHANGE]), key=key,
+                                     value=value, tick=self.loop.ticks_done)
+        self.loop.changes.extend(records)
+        self.config = config
         return value
+
+
+def _one_line(text: str) -> str:
+    """An error reply: one line, bounded (it may quote the request, never a file)."""
+    text = " ".join(text.split())
+    return text if len(text) <= MAX_ERROR else text[:MAX_ERROR - 3] + "..."
 
 
 def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,

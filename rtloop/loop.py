@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drivers.base import Driver
+from rtloop.changes import ChangeAssembly
+from rtloop.changes import apply as apply_change
 from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.errors import DriverError, ExitCode, FaultError
@@ -142,11 +144,12 @@ class Loop:
         self.joints = config.joints
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
                             for j in config.joints]
-        self.controller_settings = [j.controller for j in config.joints]
-        # Anti-windup: controllers that want to know what the clamp cut off (else None).
-        self.saturation_feedback = [getattr(c, "saturation", None) for c in self.controllers]
-        # Run-time changes, appended by the control channel's thread, taken at a tick boundary.
+        # Anti-windup: each controller is told what the clamp cut off (Controller.clamp_feedback).
+        self.saturation_feedback = [c.clamp_feedback for c in self.controllers]
+        # Run-time changes: records of rtloop.changes (plain numbers, prepared off this thread),
+        # appended by the control channel, applied at a tick boundary.
         self.changes: collections.deque = collections.deque()
+        self.change_assembly = ChangeAssembly()
         self.last_row: list[float] | None = None
         self.references = [j.reference for j in config.joints]
         self.disturbances = [j.disturbance for j in config.joints]
@@ -225,19 +228,7 @@ class Loop:
     def _apply_changes(self, k: int) -> None:
         """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
         while self.changes:
-            change = self.changes.popleft()
-            j = change["joint"]
-            if change["controller"] is not None:
-                change["controller"].adopt_state(self.controllers[j])
-                self.controllers[j] = change["controller"]
-                self.saturation_feedback[j] = getattr(change["controller"], "saturation", None)
-                self.controller_settings[j] = change["controller_settings"]
-            self.references[j] = change["reference"]
-            self.disturbances[j] = change["disturbance"]
-            self.vmax[j] = change["vmax"]
-            if self.recorder is not None:
-                self.recorder.event("set", tick=k, t=k * self.period, key=change["key"],
-                                    value=change["value"])
+            apply_change(self, self.changes.popleft(), k)
 
     def _check_sensor(self, j: int, position: float, velocity: float) -> None:
         joint = self.joints[j]

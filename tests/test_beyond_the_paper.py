@@ -37,7 +37,7 @@ def test_pid_back_calculation_bleeds_the_integral_while_saturated():
     for c in (wound, guarded):
         for _ in range(200):
             v = c.step(1.0, 0.0, 0.0)
-            c.saturation(v - 12.0)  # the clamp cut everything above 12 V
+            c.clamp_feedback(v - 12.0)  # the clamp cut everything above 12 V
     assert wound.integral == pytest.approx(200 * T * 50.0)
     assert guarded.integral < 0.5 * wound.integral
 
@@ -45,10 +45,10 @@ def test_pid_back_calculation_bleeds_the_integral_while_saturated():
 def test_pid_conditional_integration_holds_only_when_pushing_further():
     c = pid(kp=10.0, ki=50.0, antiwindup="conditional")
     c.step(1.0, 0.0, 0.0)
-    c.saturation(5.0)  # saturated high, error positive: hold
+    c.clamp_feedback(5.0)  # saturated high, error positive: hold
     assert c.integral == 0.0
     c.step(-1.0, 0.0, 0.0)
-    c.saturation(5.0)  # saturated high, error negative: integrating brings it back: allowed
+    c.clamp_feedback(5.0)  # saturated high, error negative: integrating brings it back: allowed
     assert c.integral == pytest.approx(-T * 50.0)
 
 

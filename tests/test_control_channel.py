@@ -51,23 +51,32 @@ def test_a_gain_set_during_a_run_shows_in_the_next_tick_and_the_log(tuned):
     assert column(loop, "joint1.voltage_command") == pytest.approx(-80 * q - 18 * qd + 80 * nu)
     loop.recorder.close({})
     log = read_log(log_path)
-    assert log.events == [{"event": "set", "tick": 100, "t": 0.5,
-                           "key": "joints.joint1.controller.K", "value": [80.0, 18.0]}]
+    # The channel logs the request it accepted (key, value), the loop the change it applied
+    # (plain numbers cross to the loop, not text): the same change number joins them.
+    request_event, set_event = log.events
+    change = request_event["change"]
+    assert request_event == {"event": "request", "change": change, "tick": 100,
+                             "key": "joints.joint1.controller.K", "value": [80.0, 18.0]}
+    assert set_event == {"event": "set", "tick": 100, "t": 0.5, "change": change,
+                         "joint": "joint1", "target": "controller"}
 
 
 def test_the_state_carries_over_a_change(tuned):
+    # The controller loads its new numbers in place (no new object, no adopt_state): its state
+    # is untouched by the change.
     loop, channel, _ = tuned
     for k in range(300):
         loop.tick(k)
     before = loop.controllers[0]
     aleph, integrals = list(before.aleph_state), list(before.mu_integrals)
+    model = (before.reference_model.position, before.reference_model.velocity)
     request(channel.endpoint, {"op": "set", "key": "joints.joint1.controller.rac.mu_integral",
                                "value": "[0.5]"})
     loop._apply_changes(300)
     after = loop.controllers[0]
-    assert after is not before and after.params.mu_integral == (0.5,)
+    assert after is before and after.params.mu_integral == (0.5,)
     assert after.aleph_state == aleph and after.mu_integrals == integrals
-    assert after.reference_model.position == before.reference_model.position
+    assert (after.reference_model.position, after.reference_model.velocity) == model
 
 
 def test_an_out_of_range_value_is_refused_and_the_loop_goes_on(tuned):
@@ -75,9 +84,11 @@ def test_an_out_of_range_value_is_refused_and_the_loop_goes_on(tuned):
     loop.tick(0)
     for key, value, words in [
         ("joints.joint1.controller.rac.mu_integral", "[-1]", "must be >= 0"),
-        ("joints.joint1.vmax", "0", "must be > 0"),
+        # vmax and the order p are refused whatever the value (issue 12: vmax is checked
+        # against the hardware at start; issue 15: "p cannot change", not a message about b)
+        ("joints.joint1.vmax", "0", "vmax cannot change while running"),
         ("joints.joint1.controller.kind", '"pid"', "kind cannot change"),
-        ("joints.joint1.controller.rac.p", "2", "must have 2 elements"),
+        ("joints.joint1.controller.rac.p", "2", "p cannot change while running"),
         ("joints.nobody.vmax", "3", "joints are joint1"),
         ("run.period", "0.001", "keys look like joints"),
     ]:

@@ -19,19 +19,19 @@ class FilteredDerivative:
     """Backward-Euler ``s / (tau s + 1)``; ``cutoff_hz`` sets tau = 1 / (2 pi f_c)."""
 
     def __init__(self, cutoff_hz: float, period: float) -> None:
-        self.tau = 1.0 / (2.0 * math.pi * cutoff_hz)
         self.period = period
-        self._gain = 1.0 / (self.tau + period)
+        self.set_cutoff(cutoff_hz)
         self.reset()
+
+    def set_cutoff(self, cutoff_hz: float) -> None:
+        """A new cut-off, the state kept (a run-time change of the filter)."""
+        self.tau = 1.0 / (2.0 * math.pi * cutoff_hz)
+        self._gain = 1.0 / (self.tau + self.period)
 
     def reset(self) -> None:
         self.output = 0.0
         self._previous = 0.0
         self._primed = False
-
-    def adopt(self, other: FilteredDerivative) -> None:
-        """Continue from ``other``'s state (e.g. after a change of cut-off)."""
-        self.output, self._previous, self._primed = other.output, other._previous, other._primed
 
     def update(self, value: float) -> float:
         if not self._primed:

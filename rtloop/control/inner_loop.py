@@ -9,7 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtloop.control.reference_model import InnerLoopGains, ReferenceModel
+from rtloop.control.base import Controller, ParameterLayout
+from rtloop.control.reference_model import (
+    InnerLoopGains,
+    ReferenceModel,
+    reference_model_coefficients,
+)
 from rtloop.settings import Section
 
 
@@ -26,26 +31,38 @@ def parse(s: Section, period: float) -> InnerLoopParams:
     return params
 
 
-class InnerLoopController:
+class InnerLoopController(Controller):
     """Eq. (13) with nu = nu_d."""
 
     kind = "without_rac"
     signal_names = ("desired_velocity", "xi", "xi_dot", "aleph", "nu")
 
     def __init__(self, params: InnerLoopParams, period: float) -> None:
-        self.params = params
-        self.gains = params.gains
         self.reference_model = ReferenceModel(params.gains, period)
-        self.reset()
+        super().__init__(params, period)
+
+    @classmethod
+    def layout(cls, params: InnerLoopParams) -> ParameterLayout:
+        return ParameterLayout(("K", 3), ("reference_model", 6))
+
+    @classmethod
+    def encode(cls, params: InnerLoopParams, period: float) -> list[float]:
+        g = params.gains
+        return [g.k1, g.k2, g.k0, *reference_model_coefficients(g, period)]
+
+    @classmethod
+    def decode(cls, fields: dict[str, list[float]]) -> InnerLoopParams:
+        return InnerLoopParams(InnerLoopGains(*fields["K"]))
+
+    def _load(self, fields: dict[str, list[float]]) -> None:
+        self.gains = InnerLoopGains(*fields["K"])
+        self.reference_model.load(self.gains, fields["reference_model"])
 
     def reset(self) -> None:
         self.reference_model.reset()
         self.desired = self.desired_velocity = 0.0
         self.xi = self.xi_dot = 0.0
         self.nu = self.voltage = 0.0
-
-    def adopt_state(self, old: InnerLoopController) -> None:
-        self.reference_model.adopt(old.reference_model)
 
     def step(self, reference: float, position: float, velocity: float) -> float:
         model = self.reference_model

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from rtloop.control.base import Controller, ParameterLayout
 from rtloop.settings import Section
 
 
@@ -41,15 +42,35 @@ def parse(s: Section, period: float) -> PdParams:
     return PdParams(kp, kd, ticks)
 
 
-class PdRegulator:
+class PdRegulator(Controller):
     """``V = kp (nu_d - q) - kd q'``, recomputed every ``hold_ticks`` ticks and held."""
 
     kind = "pd"
     signal_names = ("hold_phase",)
 
     def __init__(self, params: PdParams, period: float) -> None:
-        self.params = params
-        self.reset()
+        self.phase = 0
+        super().__init__(params, period)
+
+    @classmethod
+    def layout(cls, params: PdParams) -> ParameterLayout:
+        return ParameterLayout(("kp", 1), ("kd", 1), ("hold_ticks", 1))
+
+    @classmethod
+    def encode(cls, params: PdParams, period: float) -> list[float]:
+        return [params.kp, params.kd, float(params.hold_ticks)]
+
+    @classmethod
+    def decode(cls, fields: dict[str, list[float]]) -> PdParams:
+        return PdParams(fields["kp"][0], fields["kd"][0], int(fields["hold_ticks"][0]))
+
+    def _load(self, fields: dict[str, list[float]]) -> None:
+        hold_ticks = fields["hold_ticks"][0]
+        if hold_ticks != int(hold_ticks) or hold_ticks < 1:
+            raise ValueError(f"pd: hold_ticks must be a positive integer (got {hold_ticks!r})")
+        self.kp, self.kd, self.hold_ticks = fields["kp"][0], fields["kd"][0], int(hold_ticks)
+        if self.phase >= self.hold_ticks:  # a shorter hold: compute next tick
+            self.phase = 0
 
     def reset(self) -> None:
         self.desired = 0.0
@@ -57,11 +78,10 @@ class PdRegulator:
         self.phase = 0  # ticks since the voltage was last computed
 
     def step(self, reference: float, position: float, velocity: float) -> float:
-        p = self.params
         self.desired = reference
         if self.phase == 0:
-            self.voltage = p.kp * (reference - position) - p.kd * velocity
-        self.phase = (self.phase + 1) % p.hold_ticks
+            self.voltage = self.kp * (reference - position) - self.kd * velocity
+        self.phase = (self.phase + 1) % self.hold_ticks
         return self.voltage
 
     def signals(self) -> tuple[float, ...]:

@@ -16,7 +16,7 @@ What an engineer would use instead of the RAC, tuned on the same plant. With ``e
 - ``pd_gravity``: the same law with ``ki = 0`` and a gravity model (``gravity_voltage`` is
   required): the textbook PD plus gravity compensation of robot arms.
 
-The loop reports the saturation through :meth:`PidController.saturation` after each clamp.
+The loop reports the saturation through :meth:`PidController.clamp_feedback` after each clamp.
 """
 
 from __future__ import annotations
@@ -24,10 +24,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
 from rtloop.settings import Section
 
 ANTIWINDUP = ("back_calculation", "conditional", "none")
+DERIVATIVES = ("tacho", "filtered")
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,10 @@ class PidParams:
     gravity_voltage: float
 
 
+_FIELDS = ("kp", "ki", "kd", "antiwindup", "tracking_gain", "derivative",
+           "derivative_cutoff_hz", "gravity_voltage")  # the numeric form, one float each
+
+
 def _parse(s: Section, period: float, kind: str) -> PidParams:
     t = s.section(kind)
     kp = t.number("kp", gt=0.0)
@@ -53,7 +59,7 @@ def _parse(s: Section, period: float, kind: str) -> PidParams:
         t.string("antiwindup", "back_calculation", choices=ANTIWINDUP),
         tracking_gain=0.0 if kind == "pd_gravity" else
         t.number("tracking_gain", ki / kp, ge=0.0),
-        derivative=t.string("derivative", "tacho", choices=("tacho", "filtered")),
+        derivative=t.string("derivative", "tacho", choices=DERIVATIVES),
         derivative_cutoff_hz=t.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=0.5 / period),
         gravity_voltage=t.number("gravity_voltage") if kind == "pd_gravity" else
         t.number("gravity_voltage", 0.0),
@@ -70,17 +76,44 @@ def parse_pd_gravity(s: Section, period: float) -> PidParams:
     return _parse(s, period, "pd_gravity")
 
 
-class PidController:
-    """PID / PD + gravity, see the module docstring. ``desired`` is the reference itself."""
+class PidController(Controller):
+    """PID with anti-windup, see the module docstring. ``desired`` is the reference itself."""
 
     kind = "pid"
     signal_names = ("proportional", "integral", "derivative", "gravity", "saturation_excess")
 
     def __init__(self, params: PidParams, period: float) -> None:
-        self.params = params
-        self.period = period
         self._velocity = FilteredDerivative(params.derivative_cutoff_hz, period)
-        self.reset()
+        super().__init__(params, period)
+
+    @classmethod
+    def layout(cls, params: PidParams) -> ParameterLayout:
+        return ParameterLayout(*((name, 1) for name in _FIELDS))
+
+    @classmethod
+    def encode(cls, params: PidParams, period: float) -> list[float]:
+        return [float(ANTIWINDUP.index(params.antiwindup)) if name == "antiwindup" else
+                float(DERIVATIVES.index(params.derivative)) if name == "derivative" else
+                getattr(params, name) for name in _FIELDS]
+
+    @classmethod
+    def decode(cls, fields: dict[str, list[float]]) -> PidParams:
+        values = {name: fields[name][0] for name in _FIELDS}
+        values["antiwindup"] = ANTIWINDUP[int(values["antiwindup"])]
+        values["derivative"] = DERIVATIVES[int(values["derivative"])]
+        return PidParams(**values)
+
+    def _load(self, fields: dict[str, list[float]]) -> None:
+        antiwindup = choice(ANTIWINDUP, fields["antiwindup"][0], "antiwindup")
+        derivative = choice(DERIVATIVES, fields["derivative"][0], "derivative")
+        cutoff = fields["derivative_cutoff_hz"][0]
+        if not cutoff > 0.0:
+            raise ValueError(f"derivative_cutoff_hz must be > 0 (got {cutoff!r})")
+        self.kp, self.ki, self.kd = fields["kp"][0], fields["ki"][0], fields["kd"][0]
+        self.antiwindup, self.derivative_source = antiwindup, derivative
+        self.tracking_gain = fields["tracking_gain"][0]
+        self.gravity_voltage = fields["gravity_voltage"][0]
+        self._velocity.set_cutoff(cutoff)
 
     def reset(self) -> None:
         self._velocity.reset()
@@ -91,33 +124,35 @@ class PidController:
         self.excess = 0.0
         self.voltage = 0.0
 
-    def adopt_state(self, old: PidController) -> None:
-        """Take over ``old``'s integral and derivative filter (a bumpless gain change of I)."""
-        self.integral = old.integral
-        self._velocity.adopt(old._velocity)
-
     def step(self, reference: float, position: float, velocity: float) -> float:
-        p, dt = self.params, self.period
+        dt = self.period
         self.desired = reference
         self.error = e = reference - position
-        if p.derivative == "filtered":
-            velocity = self._velocity.update(position)
-        self.proportional = p.kp * e
-        self.derivative = -p.kd * velocity
-        self.gravity = p.gravity_voltage * math.cos(position) if p.gravity_voltage else 0.0
+        # The filter runs on every tick, so that a run-time switch to it is bumpless.
+        filtered = self._velocity.update(position)
+        if self.derivative_source == "filtered":
+            velocity = filtered
+        self.proportional = self.kp * e
+        self.derivative = -self.kd * velocity
+        self.gravity = self.gravity_voltage * math.cos(position) if self.gravity_voltage else 0.0
         self.voltage = self.proportional + self.integral + self.derivative + self.gravity
-        self._last_increment = dt * p.ki * e
+        self._last_increment = dt * self.ki * e
         self.integral += self._last_increment
         return self.voltage
 
-    def saturation(self, excess: float) -> None:
+    def clamp_feedback(self, excess: float) -> None:
         """The loop's clamp cut ``excess`` volts off this tick's request (0 when it did not)."""
         self.excess = excess
-        p = self.params
-        if p.antiwindup == "back_calculation":
-            self.integral -= self.period * p.tracking_gain * excess
-        elif p.antiwindup == "conditional" and excess * self.error > 0.0:
+        if self.antiwindup == "back_calculation":
+            self.integral -= self.period * self.tracking_gain * excess
+        elif self.antiwindup == "conditional" and excess * self.error > 0.0:
             self.integral -= self._last_increment  # saturated and pushing further: hold I
 
     def signals(self) -> tuple[float, ...]:
         return (self.proportional, self.integral, self.derivative, self.gravity, self.excess)
+
+
+class PdGravityController(PidController):
+    """PD plus gravity compensation: the PID law with ``ki = 0`` (its parser sets it)."""
+
+    kind = "pd_gravity"

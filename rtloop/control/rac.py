@@ -37,8 +37,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
+from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
-from rtloop.control.reference_model import InnerLoopGains, ReferenceModel, discretise_zoh
+from rtloop.control.reference_model import (
+    InnerLoopGains,
+    ReferenceModel,
+    discretise_zoh,
+    reference_model_coefficients,
+)
 from rtloop.settings import Section
 
 
@@ -109,7 +115,7 @@ class RacParams:
     mu0_integral: tuple[float, float]
     derivative_cutoff_hz: float
     saturation: str = "paper"
-    antiwindup_gain: float = 0.0
+    antiwindup_gain: float = 20.0  # 1/s; the parser's default is this one
 
     @property
     def order(self) -> int:
@@ -148,37 +154,98 @@ def parse(s: Section, period: float) -> RacParams:
         mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, ge=0.0)),
         mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, ge=0.0)),
         derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
-        saturation=r.string("saturation", "paper", choices=SATURATION_MODES),
-        antiwindup_gain=r.number("antiwindup_gain", 20.0, ge=0.0),
+        saturation=r.string("saturation", RacParams.saturation, choices=SATURATION_MODES),
+        antiwindup_gain=r.number("antiwindup_gain", RacParams.antiwindup_gain, ge=0.0),
     )
     r.finish()
     return params
 
 
-class RobustAdaptiveController:
+class RobustAdaptiveController(Controller):
     """The RAC of Section 3 for one joint (see the module docstring for the equations)."""
 
     kind = "rac"
 
     def __init__(self, params: RacParams, period: float) -> None:
-        self.params = params
-        self.period = period
         p = params.order
         self.p = p
-        self.gains = params.gains
         self.reference_model = ReferenceModel(params.gains, period)
         self._derivatives = [FilteredDerivative(params.derivative_cutoff_hz, period)
                              for _ in range(p)]
-        ad, bd = aleph_chain_matrices(list(params.b), period)
-        self._aleph_a = [[float(v) for v in row] for row in ad]
-        self._aleph_b = [float(v) for v in bd[:, 0]]
-        self._b = list(params.b)
-        self._w = list(params.theta_weights)
         self.signal_names = (
             ("desired_velocity", "xi", "xi_dot", "xi_ddot", "delta_1", "delta_2", "theta",
              "lambda", "aleph", "nu")
             + tuple(f"mu{j}" for j in range(1, p + 1)) + ("mu0_1", "mu0_2"))
-        self.reset()
+        super().__init__(params, period)
+
+    # ---------------------------------------------------------------- the parameter forms
+
+    @classmethod
+    def layout(cls, params: RacParams) -> ParameterLayout:
+        p = params.order
+        return ParameterLayout(
+            ("K", 3), ("reference_model", 6), ("b", p), ("theta_weights", p + 2),
+            ("mu_initial", p), ("mu_proportional", p), ("mu_integral", p),
+            ("mu0_initial", 2), ("mu0_proportional", 2), ("mu0_integral", 2),
+            ("derivative_cutoff_hz", 1), ("saturation", 1), ("antiwindup_gain", 1),
+            ("aleph_a", p * p), ("aleph_b", p))
+
+    @classmethod
+    def encode(cls, params: RacParams, period: float) -> list[float]:
+        """The numeric form, with the ZOH of the reference model (15) and of the aleph chain
+        (21) computed here (scipy)."""
+        g = params.gains
+        ad, bd = aleph_chain_matrices(list(params.b), period)
+        return [g.k1, g.k2, g.k0, *reference_model_coefficients(g, period), *params.b,
+                *params.theta_weights, *params.mu_initial, *params.mu_proportional,
+                *params.mu_integral, *params.mu0_initial, *params.mu0_proportional,
+                *params.mu0_integral, params.derivative_cutoff_hz,
+                float(SATURATION_MODES.index(params.saturation)), params.antiwindup_gain,
+                *(float(v) for v in ad.ravel()), *(float(v) for v in bd[:, 0])]
+
+    @classmethod
+    def decode(cls, fields: dict[str, list[float]]) -> RacParams:
+        f = {name: tuple(v) for name, v in fields.items()}
+        return RacParams(
+            gains=InnerLoopGains(*f["K"]), b=f["b"], theta_weights=f["theta_weights"],
+            mu_initial=f["mu_initial"], mu_proportional=f["mu_proportional"],
+            mu_integral=f["mu_integral"], mu0_initial=f["mu0_initial"],
+            mu0_proportional=f["mu0_proportional"], mu0_integral=f["mu0_integral"],
+            derivative_cutoff_hz=f["derivative_cutoff_hz"][0],
+            saturation=SATURATION_MODES[int(f["saturation"][0])],
+            antiwindup_gain=f["antiwindup_gain"][0])
+
+    @classmethod
+    def structure_change(cls, old: RacParams, new: RacParams) -> str | None:
+        if old.order != new.order:
+            return "the RAC's order p cannot change while running (it sizes the logged signals)"
+        return None
+
+    def _load(self, fields: dict[str, list[float]]) -> None:
+        saturation = choice(SATURATION_MODES, fields["saturation"][0], "saturation")
+        cutoff = fields["derivative_cutoff_hz"][0]
+        if not cutoff > 0.0:
+            raise ValueError(f"derivative_cutoff_hz must be > 0 (got {cutoff!r})")
+        p = self.p
+        self.gains = InnerLoopGains(*fields["K"])
+        self.reference_model.load(self.gains, fields["reference_model"])
+        for d in self._derivatives:
+            d.set_cutoff(cutoff)
+        self._b = fields["b"]
+        self._w = fields["theta_weights"]
+        self._mu_initial = fields["mu_initial"]
+        self._mu_proportional = fields["mu_proportional"]
+        self._mu_integral = fields["mu_integral"]
+        self._mu0_initial = fields["mu0_initial"]
+        self._mu0_proportional = fields["mu0_proportional"]
+        self._mu0_integral = fields["mu0_integral"]
+        self._saturation = saturation
+        self._antiwindup_gain = fields["antiwindup_gain"][0]
+        a = fields["aleph_a"]
+        self._aleph_a = [a[i * p:(i + 1) * p] for i in range(p)]
+        self._aleph_b = fields["aleph_b"]
+
+    # ---------------------------------------------------------------- the tick
 
     def reset(self) -> None:
         """Back to the state before the first tick (adaptive gains at their initial values)."""
@@ -189,8 +256,8 @@ class RobustAdaptiveController:
         self.aleph_state = [0.0] * p  # [aleph, aleph', ..., aleph^(p-1)]
         self.mu_integrals = [0.0] * p  # int(xi^(p-j) theta), j = 1..p
         self.mu0_integrals = [0.0, 0.0]  # int(delta_i theta)
-        self.mu = list(self.params.mu_initial)
-        self.mu0 = list(self.params.mu0_initial)
+        self.mu = list(self._mu_initial)
+        self.mu0 = list(self._mu0_initial)
         self.error_derivatives = [0.0] * (p + 2)  # xi, xi', ..., xi^(p+1)
         self.delta = [0.0, 0.0]
         self.theta = 0.0
@@ -203,18 +270,9 @@ class RobustAdaptiveController:
         self.saturation_excess = 0.0
         self._held = ([0.0] * p, [0.0] * p, [0.0, 0.0])
 
-    def adopt_state(self, old: RobustAdaptiveController) -> None:
-        """Take over ``old``'s state, so a run goes on with this one's parameters (same p)."""
-        self.reference_model.adopt(old.reference_model)
-        for mine, theirs in zip(self._derivatives, old._derivatives):
-            mine.adopt(theirs)
-        self.aleph_state = list(old.aleph_state)
-        self.mu_integrals = list(old.mu_integrals)
-        self.mu0_integrals = list(old.mu0_integrals)
-
     def step(self, reference: float, position: float, velocity: float) -> float:
         """One tick: measured q, q' and nu_d in, the voltage command V of (13) out."""
-        prm, p, dt = self.params, self.p, self.period
+        p, dt = self.p, self.period
         model = self.reference_model
         if not model.started:
             model.start(position, velocity)
@@ -242,20 +300,21 @@ class RobustAdaptiveController:
         self.theta = theta
 
         # (41) as (63)/(67): proportional plus integral adaptation.
-        mu = self.mu
+        mu, mu_initial = self.mu, self._mu_initial
+        mu_proportional, mu_integral = self._mu_proportional, self._mu_integral
         lam = 0.0
         for j in range(1, p + 1):
             regressor = xi[p - j] * theta
             self.mu_integrals[j - 1] += dt * regressor
-            mu[j - 1] = (prm.mu_initial[j - 1] + prm.mu_proportional[j - 1] * regressor
-                         + prm.mu_integral[j - 1] * self.mu_integrals[j - 1])
+            mu[j - 1] = (mu_initial[j - 1] + mu_proportional[j - 1] * regressor
+                         + mu_integral[j - 1] * self.mu_integrals[j - 1])
             lam -= mu[j - 1] * xi[p - j]
         mu0 = self.mu0
         for i, d_i in enumerate((delta_1, delta_2)):
             regressor = d_i * theta
             self.mu0_integrals[i] += dt * regressor
-            mu0[i] = (prm.mu0_initial[i] + prm.mu0_proportional[i] * regressor
-                      + prm.mu0_integral[i] * self.mu0_integrals[i])
+            mu0[i] = (self._mu0_initial[i] + self._mu0_proportional[i] * regressor
+                      + self._mu0_integral[i] * self.mu0_integrals[i])
         # (33) Lambda = -mu0 . delta - sum_j mu_j xi^(p-j)
         lam -= mu0[0] * delta_1 + mu0[1] * delta_2
         self.corrective_rate = lam
@@ -267,24 +326,24 @@ class RobustAdaptiveController:
 
         # Advance the states held over the period: aleph chain (21) and the reference model.
         state = self.aleph_state
-        if prm.saturation == "freeze":
+        if self._saturation == "freeze":
             self._held = (state, list(self.mu_integrals), list(self.mu0_integrals))
         self.aleph_state = [sum(a * s for a, s in zip(row, state)) + bk * lam
                             for row, bk in zip(self._aleph_a, self._aleph_b)]
         model.advance(reference)
         return self.voltage
 
-    def saturation(self, excess: float) -> None:
+    def clamp_feedback(self, excess: float) -> None:
         """The loop's clamp cut ``excess`` volts off this tick's request (0 when it did not).
 
         The paper's law ignores it; the saturation-aware modes act on the states just advanced.
         """
         self.saturation_excess = excess
-        mode = self.params.saturation
+        mode = self._saturation
         if mode == "paper" or excess == 0.0:
             return
         if mode == "back_calculation":
-            correction = -self.params.antiwindup_gain * excess / self.gains.k0
+            correction = -self._antiwindup_gain * excess / self.gains.k0
             self.aleph_state = [s + bk * correction
                                 for s, bk in zip(self.aleph_state, self._aleph_b)]
         else:  # freeze: aleph and the adaptation integrals keep their values of this tick

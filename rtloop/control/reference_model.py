@@ -53,6 +53,14 @@ def discretise_zoh(a: np.ndarray, b: np.ndarray, period: float) -> tuple[np.ndar
     return ad, bd
 
 
+def reference_model_coefficients(gains: InnerLoopGains, period: float) -> list[float]:
+    """``[a11, a12, a21, a22, b1, b2]`` of the ZOH discretisation of (15) (scipy: at build time
+    or outside the loop process)."""
+    ad, bd = discretise_zoh(*reference_model_matrices(gains), period)
+    return [float(ad[0, 0]), float(ad[0, 1]), float(ad[1, 0]), float(ad[1, 1]),
+            float(bd[0, 0]), float(bd[1, 0])]
+
+
 class ReferenceModel:
     """Eqs. (15)-(16) discretised by ZOH: state ``xd = [yd, yd']``, input nu_d.
 
@@ -60,21 +68,18 @@ class ReferenceModel:
     """
 
     def __init__(self, gains: InnerLoopGains, period: float) -> None:
-        self.gains = gains
-        ad, bd = discretise_zoh(*reference_model_matrices(gains), period)
-        self._a11, self._a12 = float(ad[0, 0]), float(ad[0, 1])
-        self._a21, self._a22 = float(ad[1, 0]), float(ad[1, 1])
-        self._b1, self._b2 = float(bd[0, 0]), float(bd[1, 0])
+        self.load(gains, reference_model_coefficients(gains, period))
         self.reset()
+
+    def load(self, gains: InnerLoopGains, coefficients: list[float]) -> None:
+        """New gains and their :func:`reference_model_coefficients`, the state kept."""
+        self.gains = gains
+        self._a11, self._a12, self._a21, self._a22, self._b1, self._b2 = coefficients
 
     def reset(self) -> None:
         self.position = 0.0  # yd
         self.velocity = 0.0  # yd'
         self.started = False
-
-    def adopt(self, other: ReferenceModel) -> None:
-        """Continue from ``other``'s state (new gains, same trajectory so far)."""
-        self.position, self.velocity, self.started = other.position, other.velocity, other.started
 
     def start(self, position: float, velocity: float) -> None:
         """Remark 3.2: start at the measured state, so that z_m(0) = 0 (48)."""

@@ -1,0 +1,150 @@
+"""The controller interface, enforced: every kind of :data:`rtloop.control.CONTROLLERS` is a
+subclass of :class:`Controller`, which holds the defaults and the parameter mechanism.
+
+A controller's parameters have two forms:
+
+- the validated *params*, a frozen dataclass made by the kind's ``parse`` from the config table;
+- the *numeric form*, a fixed-length list of floats: the params plus every number derived from
+  them by design work (the reference model's ZOH, the aleph chain's ZOH, ...). Its layout
+  (:class:`ParameterLayout`) is fixed at build time by the controller's structure (the RAC's
+  order p), so a run-time change is plain numbers of a known count.
+
+``encode(params, period)`` makes the numeric form (it may call scipy: outside the loop process),
+``load_parameters(values)`` takes it at a tick boundary (plain numbers, the state is kept: a
+bumpless change), ``parameters()`` gives back the one in use and ``params`` decodes it. The
+constructor goes through the same ``encode`` and ``load_parameters``, so what runs from the
+first tick and what a change loads are made the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+
+class ParameterLayout:
+    """Named fields of a numeric parameter form, each a fixed count of floats, in order."""
+
+    def __init__(self, *fields: tuple[str, int]) -> None:
+        self.fields = fields
+        self.size = sum(n for _, n in fields)
+
+    def unpack(self, values: Sequence[float]) -> dict[str, list[float]]:
+        """Split ``values`` (of :attr:`size` floats) into a list per field."""
+        out, i = {}, 0
+        for name, n in self.fields:
+            out[name] = list(values[i:i + n])
+            i += n
+        return out
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ParameterLayout) and self.fields == other.fields
+
+    def __hash__(self) -> int:
+        return hash(self.fields)
+
+
+def choice(options: Sequence[str], code: float, what: str) -> str:
+    """A mode encoded as its index in ``options`` (a float of the numeric form)."""
+    i = int(code)
+    if i != code or not 0 <= i < len(options):
+        raise ValueError(f"{what}: mode code {code!r} is not one of 0..{len(options) - 1}")
+    return options[i]
+
+
+class Controller:
+    """One joint's control law: pure computation, no I/O, no clock, no globals.
+
+    - ``step(reference, position, velocity) -> voltage``: one tick; nu_d and the measured q, q'
+      in, the voltage command out (before the loop's disturbance and clamp);
+    - ``desired``: the desired output yd of the tick just computed;
+    - ``signal_names`` and ``signals()``: every internal signal of that tick, for the run log;
+    - ``reset()``: back to the state before the first tick (parameters kept);
+    - ``clamp_feedback(excess)``: told after the loop's clamp how many volts it cut off this
+      tick's request (0 when none), for anti-windup; the default ignores it;
+    - the parameter forms of the module docstring.
+
+    A subclass sets ``kind``, builds its structure (e.g. p filters) in ``__init__`` before
+    calling ``super().__init__``, and implements ``layout``, ``encode``, ``decode``, ``_load``,
+    ``reset`` and ``step``.
+    """
+
+    kind: ClassVar[str] = ""
+    signal_names: tuple[str, ...] = ()
+
+    def __init__(self, params: Any, period: float) -> None:
+        self.period = period
+        self.desired = 0.0
+        self.parameter_layout = self.layout(params)
+        self.parameter_count = self.parameter_layout.size
+        self._values = [0.0] * self.parameter_count
+        self.load_parameters(self.encode(params, period))
+        self.reset()
+
+    # ---------------------------------------------------------------- the parameter forms
+
+    @classmethod
+    def layout(cls, params: Any) -> ParameterLayout:
+        """The numeric form's fields for ``params``' structure."""
+        raise NotImplementedError
+
+    @classmethod
+    def encode(cls, params: Any, period: float) -> list[float]:
+        """The numeric form of ``params`` (design work included; may call scipy)."""
+        raise NotImplementedError
+
+    @classmethod
+    def decode(cls, fields: dict[str, list[float]]) -> Any:
+        """The params a numeric form encodes (the inverse of :meth:`encode`)."""
+        raise NotImplementedError
+
+    @classmethod
+    def structure_change(cls, old: Any, new: Any) -> str | None:
+        """Why ``new`` cannot replace ``old`` in a running controller, or None if it can."""
+        if cls.layout(old) != cls.layout(new):
+            return "its structure cannot change while running"
+        return None
+
+    def _load(self, fields: dict[str, list[float]]) -> None:
+        """Take the unpacked numeric form; check everything before assigning anything."""
+        raise NotImplementedError
+
+    def load_parameters(self, values: Sequence[float]) -> None:
+        """Take new parameters (the numeric form) and keep the state: plain numbers only.
+
+        Raises ValueError, leaving the controller as it was, if ``values`` is not a numeric form
+        of this controller's layout (wrong count, not finite, a mode code out of range).
+        """
+        if len(values) != self.parameter_count:
+            raise ValueError(f"{self.kind}: {len(values)} parameters given, "
+                             f"{self.parameter_count} expected")
+        values = [float(v) for v in values]
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"{self.kind}: a parameter is not finite")
+        self._load(self.parameter_layout.unpack(values))
+        self._values[:] = values
+
+    def parameters(self) -> tuple[float, ...]:
+        """The numeric form in use."""
+        return tuple(self._values)
+
+    @property
+    def params(self) -> Any:
+        """The params in use, decoded from the numeric form."""
+        return self.decode(self.parameter_layout.unpack(self._values))
+
+    # ---------------------------------------------------------------- the tick
+
+    def reset(self) -> None:
+        raise NotImplementedError
+
+    def step(self, reference: float, position: float, velocity: float) -> float:
+        raise NotImplementedError
+
+    def clamp_feedback(self, excess: float) -> None:
+        """The loop's clamp cut ``excess`` volts off this tick's request (0 when it did not)."""
+
+    def signals(self) -> tuple[float, ...]:
+        """The values of :attr:`signal_names` at the last tick."""
+        return ()
