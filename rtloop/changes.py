@@ -14,9 +14,9 @@ A ``set`` of the control channel becomes one or more fixed-length float64 record
 What can change while running: a joint's controller parameters (gains, adaptation, filters,
 modes), its reference and its disturbance. What cannot, refused with the reason: ``vmax`` and
 ``limits.*`` (the safety envelope and the start-up checks), the controller's kind and the RAC's
-order p (they size the logged signals), another kind's table (it would have no effect), anything
-outside ``joints.*``. A ``table`` signal goes by value (``points``, at most
-:data:`MAX_TABLE_POINTS` of them), never by file.
+order p (they size the logged signals), another kind's table or a key the running kind does not
+read (no effect), anything outside ``joints.*``. A ``table`` signal goes by value (``points``,
+at most :data:`MAX_TABLE_POINTS` of them), never by file.
 
 A record (:data:`CHANGE_FLOATS` floats) is a header then a slice of the change's payload::
 
@@ -100,11 +100,16 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
         reason = cls.structure_change(old.controller, params)
         if reason:
             raise ChangeRefused(f"{key}: {reason}")
+        if params == old.controller:  # e.g. K while a pd runs: read by the rac table's check
+            raise ChangeRefused(f"{key}: no effect on the running {kind} controller (a key it "
+                                "does not use, or the value already in use)")
         payload = cls.encode(params, period)
         new_joint = replace(old, controller=params)
     else:
         _refuse_signal_by_file(key, table.get(target), target)
         signal = signals.parse_signal(joint.section(target, required=True))
+        if signal == getattr(old, target):
+            raise ChangeRefused(f"{key}: no effect (the {target} already in use)")
         payload = encode_signal(signal)
         new_joint = replace(old, **{target: signal})
     if len(payload) > MAX_PAYLOAD:

@@ -127,7 +127,8 @@ class ControlChannel:
                 raise ValueError("a request is a map")
         except (ValueError, TypeError, RecursionError, msgpack.UnpackException) as exc:
             self.rejected += 1
-            return {"ok": False, "error": _one_line(f"malformed request: {exc}")}
+            return {"ok": False,
+                    "error": _one_line(f"malformed request: {exc or type(exc).__name__}")}
         try:
             reply = {"ok": True, **self.handle(request)}
             msgpack.packb(reply, use_bin_type=True)  # a reply that cannot be sent is an error

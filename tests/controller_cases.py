@@ -1,0 +1,39 @@
+"""Test helper: one config per controller kind (the RAC with both weight forms and two orders),
+from configs/step.toml."""
+
+from __future__ import annotations
+
+from runs import CONFIGS
+
+from rtloop.config import Config, parse_config
+from rtloop.settings import read_toml
+
+
+def step_config(kind: str, table: dict | None = None, joint_extra: dict | None = None) -> Config:
+    """configs/step.toml with the joint's controller kind set (and its table replaced)."""
+    data = read_toml(CONFIGS / "step.toml")
+    joint = data["joints"]["joint1"]
+    joint["controller"]["kind"] = kind
+    if table is not None:
+        joint["controller"][kind] = table
+    joint.setdefault("limits", {"position": 3.0, "speed": 50.0})  # so that they are walked too
+    joint.update(joint_extra or {})
+    return parse_config(data, str(CONFIGS / "step.toml"))
+
+
+LYAPUNOV_P2 = {"p": 2, "b": [0.0, 0.0], "mu_initial": [1.0, 1.0], "mu_proportional": [0.0, 0.0],
+               "mu_integral": [0.1, 0.1], "mu0_initial": [1.34, 1e-3],
+               "mu0_proportional": [0.05, 1e-4], "mu0_integral": [0.05, 1e-4],
+               "lyapunov": {"alpha": [50.0, 24.0], "alpha0": [35.0, 10.0]}}
+
+CASES = {  # every kind, the RAC with both of its weight forms and two orders
+    "rac": lambda: step_config("rac"),
+    "rac_lyapunov_p2": lambda: step_config("rac", LYAPUNOV_P2),
+    "without_rac": lambda: step_config("without_rac"),
+    "pid": lambda: step_config("pid", {"kp": 64.0, "ki": 120.0, "kd": 16.0,
+                                       "antiwindup": "back_calculation", "tracking_gain": 2.0,
+                                       "derivative": "tacho", "derivative_cutoff_hz": 20.0,
+                                       "gravity_voltage": 0.0}),
+    "pd_gravity": lambda: step_config("pd_gravity"),
+    "pd": lambda: step_config("pd", {"kp": 120.0, "kd": 0.5, "hold": 0.05}),
+}
