@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 
 from rtloop import ring
 
@@ -51,32 +52,60 @@ class RemoteState:
 class LoopView:
     """What the control channel reads of the loop, as this process sees it from the rows
     (``ticks_done``, ``last_row``, ``state``) and the config it parsed itself; ``changes`` and
-    ``request_stop`` go to the loop through the in-ring."""
+    ``request_stop`` go to the loop through the in-ring; ``recorder`` is this process's."""
 
-    def __init__(self, config: Any, columns: list[str], inbox: ring.RingWriter) -> None:
+    def __init__(self, config: Any, columns: list[str], inbox: InRing) -> None:
         self.config = config
         self.columns = columns
         self.period = config.run.period
-        self.controller_settings = [j.controller for j in config.joints]
         self.ticks_done = 0
         self.last_row: list[float] | None = None
         self.state = RemoteState("armed")
+        self.recorder: Any = None
         self.inbox = inbox
         self.changes = ChangeOutbox(inbox)
 
     def request_stop(self, reason: str) -> None:
-        self.inbox.put_bytes(ring.STOP, reason.encode("utf-8")[:self.inbox.payload_bytes])
+        self.inbox.put([reason.encode("utf-8")], ring.STOP)
+
+
+class InRing:
+    """The companion -> loop ring; its one producer is this process, whose control channel
+    thread and main thread both put, hence the lock (never held by the loop: it only reads)."""
+
+    def __init__(self, path: Path) -> None:
+        import threading
+
+        self.writer = ring.RingWriter(path)
+        self.payload_bytes = self.writer.payload_bytes
+        self._lock = threading.Lock()
+
+    def put(self, payloads: list[bytes], kind: int) -> bool:
+        """All of ``payloads`` as records of ``kind`` (each cut to a slot), or none if full."""
+        with self._lock:
+            writer = self.writer
+            writer._free_until = 0  # look at the reader's index afresh
+            if not writer.has_room() or writer._free_until - writer.position < len(payloads):
+                return False
+            for payload in payloads:
+                writer.put_bytes(kind, payload[:self.payload_bytes])
+            return True
 
 
 class ChangeOutbox:
-    """Run-time changes as fixed-length float64 records into the in-ring (rtloop.changes)."""
+    """Run-time changes (records of :mod:`rtloop.changes`, float64) into the in-ring, all the
+    records of one change or none; the loop applies them at its next tick boundary."""
 
-    def __init__(self, inbox: ring.RingWriter) -> None:
+    def __init__(self, inbox: InRing) -> None:
         self.inbox = inbox
 
-    def append(self, change: Any) -> None:
-        raise ValueError("run-time changes of a running loop arrive with rtloop.changes; "
-                         "this run cannot take them")
+    def extend(self, records: Any) -> None:
+        payloads = [np.asarray(r, dtype="<f8").tobytes() for r in records]
+        if not self.inbox.put(payloads, ring.CHANGE):
+            raise ValueError("the loop has not taken the previous changes yet; try again")
+
+    def append(self, record: Any) -> None:
+        self.extend([record])
 
     def clear(self) -> None:
         pass
@@ -117,7 +146,7 @@ class Companion:
         self.columns: list[str] = list(self.header["columns"])
         self.period = float(self.header["period"])
         self.rows = ring.RingReader(self.directory / "out.ring")
-        self.inbox = ring.RingWriter(self.directory / "in.ring")
+        self.inbox = InRing(self.directory / "in.ring")
         self.row = struct.Struct(f"<{TIMING_FIELDS + len(self.columns)}d")
         self.timing = TimingReplica(self.period)
         self.recorder: Any = None
@@ -147,6 +176,8 @@ class Companion:
                 self.recorder = None
                 raise _NotReady(f"cannot write the run log {args.log}: "
                                 f"{exc.strerror or exc}", 8) from None
+        if self.view is not None:
+            self.view.recorder = self.recorder  # the channel logs the requests it accepts
         if args.progress_fd is not None:
             from rtloop.progress import Progress
 
@@ -248,8 +279,7 @@ class Companion:
         recorder = self.recorder
         if recorder is not None and recorder.error and not self.log_failed:
             self.log_failed = True
-            message = recorder.error.encode("utf-8")[:self.inbox.payload_bytes]
-            self.inbox.put_bytes(LOG_FAILED, message)
+            self.inbox.put([recorder.error.encode("utf-8")], LOG_FAILED)
 
     def _end(self, summary: Any) -> int:
         if self.view is not None:

@@ -46,6 +46,7 @@ import msgpack
 
 import rtloop
 from rtloop import ring
+from rtloop.changes import CHANGE_FLOATS
 from rtloop.errors import ExitCode
 
 RING_FULL = "the run log's ring is full: the recorder fell behind"
@@ -56,7 +57,6 @@ RING_SECONDS = 10.0  # default ring length: this many seconds of ticks
 MIN_RECORDS = 16
 # Before a row in its record: lateness, read, control, write, record (ns), overruns, missed.
 TIMING_FIELDS = 7
-CHANGE_SLOT_FLOATS = 16  # in-ring payload floats, enough for rtloop.changes.CHANGE_FLOATS
 LOG_FAILED = 7  # in-ring kind: the run log cannot be written (utf-8 message)
 
 
@@ -204,14 +204,11 @@ class RingRecorder:
                 self._apply_change(payload, k)
 
     def _apply_change(self, payload: bytes, k: int) -> None:
-        try:
-            from rtloop import changes
-        except ImportError:  # run-time changes arrive with rtloop.changes
-            return
         import numpy as np
 
-        record = np.frombuffer(payload, dtype="<f8")[:changes.CHANGE_FLOATS]
-        changes.apply(self.loop, record, k)
+        from rtloop.changes import apply
+
+        apply(self.loop, np.frombuffer(payload, dtype="<f8"), k)  # plain numbers only
 
     def release(self) -> None:
         self.out.close()
@@ -402,7 +399,7 @@ class RunSession:
         records = max(MIN_RECORDS, math.ceil(options.ring_seconds / config.run.period))
         out_path, in_path = directory / "out.ring", directory / "in.ring"
         ring.create(out_path, records, 8 * (TIMING_FIELDS + len(loop.columns)))
-        ring.create(in_path, 64, 8 * CHANGE_SLOT_FLOATS)
+        ring.create(in_path, 64, 8 * CHANGE_FLOATS)
         header = run_header(config, loop.columns)
         (directory / "header.msgpack").write_bytes(msgpack.packb(plain(header),
                                                                  use_bin_type=True))

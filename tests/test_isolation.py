@@ -362,3 +362,51 @@ def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
     assert [s for s in samples if before <= s["tick"] <= after]  # seen during the flood
     for s in samples:
         assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1 and not s["sockets"], s
+
+
+def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_path):
+    """``rtloop set`` on a running ``rtloop run --control``: the companion parses and prepares
+    the change (rtloop.changes), the loop takes its plain-number records from the in-ring at a
+    tick boundary; from that tick on the voltage follows the new gains, and the log holds the
+    request (key, value) and the tick it was applied at, under one change number."""
+    from rtloop.control_channel import request
+
+    control, log = f"ipc://{tmp_path}/ctl", tmp_path / "set.rtlog"
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                             "--clock", "realtime", "--duration", "60", "--log", str(log),
+                             "--control", control], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline, status = time.monotonic() + 60, None
+        while status is None and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                status = request(control, {"op": "status"}, 500)
+            except TimeoutError:
+                pass
+        reply = request(control, {"op": "set", "key": "joints.joint1.controller.K",
+                                  "value": "[80.0, 18.0]"}, 5000)
+        assert reply == {"ok": True, "value": [80.0, 18.0]}
+        refused = request(control, {"op": "set", "key": "joints.joint1.vmax", "value": "3"})
+        assert not refused["ok"] and "vmax cannot change" in refused["error"]
+        start = request(control, {"op": "status"})["value"]["tick"]
+        while request(control, {"op": "status"})["value"]["tick"] < start + 20:
+            time.sleep(0.02)
+        assert request(control, {"op": "stop"})["ok"]
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == ExitCode.INTERRUPTED, err
+    run = read_log(log)
+    (asked,) = [e for e in run.events if e["event"] == "request"]
+    (applied,) = [e for e in run.events if e["event"] == "set"]
+    assert asked["key"] == "joints.joint1.controller.K" and asked["value"] == [80.0, 18.0]
+    assert applied["change"] == asked["change"] and applied["tick"] >= asked["tick"]
+    c = {n: run.columns.index(f"joint1.{n}") for n in ("position", "velocity", "nu",
+                                                     "voltage_command")}
+    k = applied["tick"]
+    for row in run.data[k:k + 10]:
+        assert row[c["voltage_command"]] == pytest.approx(
+            -80 * row[c["position"]] - 18 * row[c["velocity"]] + 80 * row[c["nu"]])
+    before = run.data[k - 1]
+    assert before[c["voltage_command"]] != pytest.approx(
+        -80 * before[c["position"]] - 18 * before[c["velocity"]] + 80 * before[c["nu"]])
