@@ -287,7 +287,7 @@ class Companion:
             self.view.state.value = "stopped" if reason in ("completed", "interrupted") \
                 else "fault"
         self.close(summary if isinstance(summary, dict) else {})
-        return 0
+        return 8 if self.recorder is not None and self.recorder.error else 0
 
     def _loop_lost(self) -> int:
         """The loop process is gone: drain what it committed, say so, close."""
@@ -323,6 +323,7 @@ class Companion:
         if self.recorder is not None:
             self.recorder.close(summary)  # type: ignore[arg-type]
             if self.recorder.error:
+                self._check_log()  # the loop, waiting for us, reads it from the in-ring
                 print(f"rtloop: {self.recorder.error}", file=sys.stderr)
 
 

@@ -115,6 +115,10 @@ class RingWriter(_Ring):
         self._free_until = self.position  # read the reader's index when we get there
         self.full = 0  # refused puts
 
+    def consumed(self) -> int:
+        """How many records the reader has taken so far (its index)."""
+        return _INDEX.unpack_from(self._mm, READER_OFFSET)[0]
+
     def has_room(self) -> bool:
         if self.position < self._free_until:
             return True

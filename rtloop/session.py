@@ -138,7 +138,16 @@ class RingRecorder:
         if self._put_row(row):
             return
         if not (self.lockstep and self._wait_for_room(LOCKSTEP_FULL_WAIT) and self._put_row(row)):
-            self.error = self.error or RING_FULL
+            self._full()
+
+    def _full(self) -> None:
+        """The ring is full: the recorder fell behind, or its process is gone (one waitpid,
+        on this failure path only)."""
+        if self.error:
+            return
+        gone = self.companion is not None and not self.companion.alive()
+        self.error = (self.companion.failure() or "the companion process ended") if gone \
+            else RING_FULL
 
     def _put_row(self, row: Sequence[float]) -> bool:
         timing = self.timing
@@ -155,11 +164,25 @@ class RingRecorder:
         it and exit; a failure it reports becomes ``error``."""
         self._message(ring.END, summary if summary is not None else {})
         if self.companion is not None:
-            self.companion.wait(1.0 if self.error == RING_FULL else CLOSE_WAIT)
+            self._wait_for_companion()
             self.take_messages()
             failure = self.companion.failure()
             if failure and not self.error:
                 self.error = failure
+
+    def _wait_for_companion(self) -> None:
+        """Until the companion has written everything and exited: as long as it makes
+        progress through the ring (a lockstep run may leave it far behind), else at most
+        CLOSE_WAIT s (1 s if it is already known to be stuck)."""
+        patience = 1.0 if self.error == RING_FULL else CLOSE_WAIT
+        consumed, since = self.out.consumed(), time.monotonic()
+        while self.companion is not None and self.companion.alive():
+            self.companion.wait(0.1)
+            now, position = time.monotonic(), self.out.consumed()
+            if position != consumed:
+                consumed, since = position, now
+            elif now - since > patience:
+                return
 
     def _message(self, kind: int, value: dict[str, Any]) -> None:
         try:
@@ -173,7 +196,7 @@ class RingRecorder:
             else LOCKSTEP_FULL_WAIT if self.lockstep else 0.0
         if not (wait and self._wait_for_room(wait, len(data) // self.out.payload_bytes + 1)
                 and self.out.put_message(kind, data)):
-            self.error = self.error or RING_FULL
+            self._full()
 
     def _wait_for_room(self, seconds: float, records: int = 1) -> bool:
         deadline = time.monotonic() + seconds

@@ -410,3 +410,24 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
     before = run.data[k - 1]
     assert before[c["voltage_command"]] != pytest.approx(
         -80 * before[c["position"]] - 18 * before[c["velocity"]] + 80 * before[c["nu"]])
+
+
+def test_a_dead_companion_stops_the_run_with_exit_8_and_says_so(tmp_path):
+    """SIGKILL of the companion mid-run (realtime, 0.2 s ring): the loop finds the ring full,
+    sees why, and stops safely with exit 8 naming the companion, instead of running on with
+    nothing written."""
+    log = tmp_path / "orphan.rtlog"
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                             "--clock", "realtime", "--duration", "60", "--log", str(log),
+                             "--ring-seconds", "0.2"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while (not log.exists() or log.stat().st_size < 20_000) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(companions_of(str(log))[0], signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == ExitCode.LOG, err
+    assert "the companion process ended (killed by signal 9)" in err
