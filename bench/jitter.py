@@ -13,8 +13,12 @@ it runs, one after the other, on the same CPU at the same SCHED_FIFO priority an
 2. the rtloop ``realtime`` clock with a trivial tick: sleep to deadline - busy_wait_us, spin;
 3. the same with ``busy_wait_us = 0`` (sleep only, like cyclictest), to show what the spin buys;
 4. ``rtloop run CONFIG --clock realtime`` (default configs/step.toml: the RAC against the
-   in-process plant), with its run log and without (``--no-log``: no recorder thread to share
-   the GIL with): the full tick's compute time per phase, as % of the period, and its lateness.
+   in-process plant), with its run log and without (``--no-log``): the full tick's compute
+   time per phase, as % of the period, and its lateness;
+5. with ``--telemetry``: the same run with the log and telemetry on and one subscriber process
+   draining it, then the same under a subscription flood from another process (10
+   subscriptions with 1 MB topics, then 20 000 small distinct ones, repeated while the run
+   lasts): the attack of issue 12, which on the single-process design froze ticks.
 
 It prints the lateness percentiles (p50 / p99 / p99.9 / max, us) of 1-3 and their ratios
 rtloop / cyclictest, and the RAC tick's figures. Needs root (or CAP_SYS_NICE + CAP_IPC_LOCK) for
@@ -108,9 +112,35 @@ def run_rtloop_clock(seconds: float, period: float, settings: RealtimeSettings,
     return figures
 
 
+# A subscriber that drains the telemetry (pyzmq only), and the adversary of issue 12.
+SUBSCRIBER = """
+import sys, zmq
+sub = zmq.Context().socket(zmq.SUB)
+sub.setsockopt(zmq.SUBSCRIBE, b"")
+sub.connect(sys.argv[1])
+while True:
+    sub.recv_multipart()
+"""
+FLOOD = """
+import os, sys, time, zmq
+ctx = zmq.Context()
+while True:
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.connect(sys.argv[1])
+    for _ in range(10):
+        sub.setsockopt(zmq.SUBSCRIBE, os.urandom(1 << 20))
+    for i in range(20_000):
+        sub.setsockopt(zmq.SUBSCRIBE, f"flood-{i}".encode())
+    time.sleep(0.5)
+    sub.close()  # its subscriptions go; the next round makes them again
+"""
+
+
 def run_rac(seconds: float, config: str, overrides: list[str], log: bool = True,
-            ) -> dict[str, Any]:
-    """``rtloop run CONFIG --clock realtime`` in this process, with its run log or without."""
+            telemetry: str = "") -> dict[str, Any]:
+    """``rtloop run CONFIG --clock realtime`` in this process, with its run log or without;
+    ``telemetry``: "subscriber" (one subscriber process) or "flood" (and the adversary)."""
     from rtloop.cli import main
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -120,8 +150,21 @@ def run_rac(seconds: float, config: str, overrides: list[str], log: bool = True,
                 "--summary", str(summary_path)]
         for override in overrides:
             argv += ["--set", override]
-        with contextlib.redirect_stdout(io.StringIO()):
-            code = main(argv)
+        children = []
+        if telemetry:
+            endpoint = f"ipc://{tmp}/telemetry"
+            argv += ["--telemetry", endpoint, "--set", "telemetry.wait_for_subscriber=30"]
+            scripts = [SUBSCRIBER] + ([FLOOD] if telemetry == "flood" else [])
+            children = [subprocess.Popen([sys.executable, "-c", script, endpoint],
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                        for script in scripts]
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                code = main(argv)
+        finally:
+            for child in children:
+                child.kill()
+                child.wait()
         if code != 0 or not summary_path.exists():
             raise SystemExit(f"jitter: rtloop run {config} ended with exit code {code}")
         return json.loads(summary_path.read_text())
@@ -185,6 +228,11 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         # The same without the recorder thread: what the log writer costs the tick in the GIL.
         results["rac_inprocess_no_log"] = run_rac(args.seconds, args.config, rac_overrides,
                                                   log=False)["timing"]
+        if args.telemetry:
+            results["rac_telemetry"] = run_rac(args.seconds, args.config, rac_overrides,
+                                               telemetry="subscriber")["timing"]
+            results["rac_telemetry_flood"] = run_rac(args.seconds, args.config, rac_overrides,
+                                                     telemetry="flood")["timing"]
         # The same RAC tick through the DAQ driver against the emulator process, which the
         # run starts as its own child (realtime: the card integrates on its own clock).
         if not args.no_emulator:
@@ -205,6 +253,8 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
               f"{r['missed']} missed{refused}")
     for key, label in (("rac_inprocess", "RAC + in-process plant"),
                        ("rac_inprocess_no_log", "the same, no run log"),
+                       ("rac_telemetry", "RAC + log + telemetry, 1 subscriber"),
+                       ("rac_telemetry_flood", "the same under a subscription flood"),
                        ("rac_emulator", "RAC + emulator process")):
         if key in results:
             print_rac(label, results[key], args.period_us)
@@ -241,6 +291,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="override for the full-tick run (repeatable)")
     parser.add_argument("--no-emulator", action="store_true",
                         help="skip the full tick against the emulator process (driver daq)")
+    parser.add_argument("--telemetry", action="store_true",
+                        help="also the full tick with telemetry and one subscriber, and under "
+                        "a subscription flood")
     parser.add_argument("--json", metavar="FILE", help="write every figure here")
     args = parser.parse_args(argv)
     conditions = args.conditions.split(",")

@@ -83,7 +83,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                 print(f"rtloop: {line}", file=sys.stderr)
             for line in session.notes:
                 print(line, flush=True)
+            told = len(session.warnings)
             result = session.run()
+            for line in session.warnings[told:]:  # the companion's, at its end
+                print(line, file=sys.stderr)
     except StartError as exc:
         for line in session.warnings:
             print(f"rtloop: {line}", file=sys.stderr)

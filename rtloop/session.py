@@ -309,6 +309,17 @@ class Companion:
             return "still running"
         return f"killed by signal {-code}" if code < 0 else f"exit {code}"
 
+    def notes(self) -> list[str]:
+        """What the companion told its stderr for the operator (``rtloop: ...`` lines, e.g.
+        telemetry messages that could not be sent), once it ended; not the log's failure,
+        which the run reports itself."""
+        try:
+            text = self.stderr_path.read_text("utf-8", "replace")
+        except OSError:
+            return []
+        return [line for line in text.splitlines()
+                if line.startswith("rtloop: ") and "the run log" not in line][:20]
+
     def tail(self, limit: int = 600) -> str:
         try:
             text = self.stderr_path.read_text("utf-8", "replace").strip()
@@ -417,15 +428,18 @@ class RunSession:
         self.loop = loop = Loop(config, driver, clock)
         if not (options.log_path or telemetry.enabled or control or options.progress):
             return  # nothing to do beside the tick: no companion, no ring
-        directory = shm_directory()
-        self.stack.callback(shutil.rmtree, directory, True)
         records = max(MIN_RECORDS, math.ceil(options.ring_seconds / config.run.period))
-        out_path, in_path = directory / "out.ring", directory / "in.ring"
-        ring.create(out_path, records, 8 * (TIMING_FIELDS + len(loop.columns)))
-        ring.create(in_path, 64, 8 * CHANGE_FLOATS)
-        header = run_header(config, loop.columns)
-        (directory / "header.msgpack").write_bytes(msgpack.packb(plain(header),
-                                                                 use_bin_type=True))
+        try:
+            directory = shm_directory()
+            self.stack.callback(shutil.rmtree, directory, True)
+            out_path, in_path = directory / "out.ring", directory / "in.ring"
+            ring.create(out_path, records, 8 * (TIMING_FIELDS + len(loop.columns)))
+            ring.create(in_path, 64, 8 * CHANGE_FLOATS)
+            header = run_header(config, loop.columns)
+            (directory / "header.msgpack").write_bytes(msgpack.packb(plain(header),
+                                                                     use_bin_type=True))
+        except (OSError, ValueError) as exc:
+            raise StartError(f"cannot make the run's rings: {exc}", ExitCode.LOG) from None
         argv = ["--dir", str(directory), "--loop-pid", str(os.getpid()),
                 "--duration", repr(config.run.duration), "--config", self.config_file]
         for o in self.overrides:
@@ -457,8 +471,12 @@ class RunSession:
         loop.recorder = loop.inbox = self.recorder
 
     def run(self) -> Any:
-        """The run itself (signals ask for a safe stop); its :class:`RunResult`."""
+        """The run itself (signals ask for a safe stop); its :class:`RunResult`. After it,
+        ``warnings`` holds what the companion said at its end."""
         from rtloop.loop import stop_on_signals
 
         with stop_on_signals(self.loop):
-            return self.loop.run()
+            result = self.loop.run()
+        if self.companion is not None:
+            self.warnings += self.companion.notes()
+        return result
