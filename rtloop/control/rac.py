@@ -312,12 +312,13 @@ class RobustAdaptiveController(Controller):
             mu[j - 1] = (mu_initial[j - 1] + mu_proportional[j - 1] * regressor
                          + mu_integral[j - 1] * self.mu_integrals[j - 1])
             lam -= mu[j - 1] * xi[p - j]
-        mu0 = self.mu0
+        mu0, mu0_initial = self.mu0, self._mu0_initial
+        mu0_proportional, mu0_integral = self._mu0_proportional, self._mu0_integral
         for i, d_i in enumerate((delta_1, delta_2)):
             regressor = d_i * theta
             self.mu0_integrals[i] += dt * regressor
-            mu0[i] = (self._mu0_initial[i] + self._mu0_proportional[i] * regressor
-                      + self._mu0_integral[i] * self.mu0_integrals[i])
+            mu0[i] = (mu0_initial[i] + mu0_proportional[i] * regressor
+                      + mu0_integral[i] * self.mu0_integrals[i])
         # (33) Lambda = -mu0 . delta - sum_j mu_j xi^(p-j)
         lam -= mu0[0] * delta_1 + mu0[1] * delta_2
         self.corrective_rate = lam
