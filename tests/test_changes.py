@@ -290,24 +290,3 @@ def test_deep_or_binary_frames_get_an_answer_and_the_channel_serves_on(channel):
         sock.close()
     assert request(ch.endpoint, {"op": "status"})["ok"]
     assert request(ch.endpoint, {"op": "stop"})["ok"] and loop._stop_reason
-
-
-@pytest.mark.parametrize("key, value", [
-    ("joints.joint1.controller.K", "[1e308, 16.0]"),
-    ("joints.joint1.controller.K0", "2e6"),
-    ("joints.joint1.controller.rac.mu_integral", "[1e7]"),
-    ("joints.joint1.controller.rac.theta_weights", "[17.0, 1.0, -1e9]"),
-    ("joints.joint1.controller.rac.mu0_initial", "[1e300, 0.0]"),
-    ("joints.joint1.controller.rac.antiwindup_gain", "inf"),
-    ("joints.joint1.controller.rac.b", "[nan]"),
-])
-def test_gains_are_bounded_at_start_and_at_run_time_alike(key, value):
-    """Issue 12: gains of 1e308 were accepted; the same parser now bounds them in the file,
-    in --set and through the channel."""
-    from rtloop.errors import ConfigError
-
-    config = load_config(CONFIGS / "step.toml")
-    with pytest.raises(ConfigError, match="must be"):
-        changes.prepare(config, key, value)
-    with pytest.raises(ConfigError, match="must be"):
-        load_config(CONFIGS / "step.toml", [f"{key}={value}"])

@@ -22,10 +22,6 @@ import math
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
-# The magnitude bound of every controller coefficient (gains, weights, adaptation rates): far
-# beyond any tuning of a 12 V joint, small enough that no product of them overflows a float.
-MAX_GAIN = 1e6
-
 
 class ParameterLayout:
     """Named fields of a numeric parameter form, each a fixed count of floats, in order."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtloop.control.base import MAX_GAIN, Controller, ParameterLayout
+from rtloop.control.base import Controller, ParameterLayout
 from rtloop.settings import Section
 
 
@@ -32,8 +32,8 @@ class PdParams:
 
 def parse(s: Section, period: float) -> PdParams:
     t = s.section("pd", required=True)
-    kp = t.number("kp", gt=0.0, le=MAX_GAIN)
-    kd = t.number("kd", 0.0, ge=0.0, le=MAX_GAIN)
+    kp = t.number("kp", gt=0.0, le=1e6)
+    kd = t.number("kd", 0.0, ge=0.0, le=1e6)
     hold = t.number("hold", 0.0, ge=0.0, le=60.0)
     ticks = max(1, round(hold / period))
     if hold and abs(ticks * period - hold) > 1e-9 * hold:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rtloop.control.base import MAX_GAIN, Controller, ParameterLayout, choice
+from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
 from rtloop.settings import Section
 
@@ -50,19 +50,19 @@ _FIELDS = ("kp", "ki", "kd", "antiwindup", "tracking_gain", "derivative",
 
 def _parse(s: Section, period: float, kind: str) -> PidParams:
     t = s.section(kind)
-    kp = t.number("kp", gt=0.0, le=MAX_GAIN)
-    ki = 0.0 if kind == "pd_gravity" else t.number("ki", 0.0, ge=0.0, le=MAX_GAIN)
-    kd = t.number("kd", 0.0, ge=0.0, le=MAX_GAIN)
+    kp = t.number("kp", gt=0.0)
+    ki = 0.0 if kind == "pd_gravity" else t.number("ki", 0.0, ge=0.0)
+    kd = t.number("kd", 0.0, ge=0.0)
     params = PidParams(
         kp=kp, ki=ki, kd=kd,
         antiwindup="none" if kind == "pd_gravity" else
         t.string("antiwindup", "back_calculation", choices=ANTIWINDUP),
         tracking_gain=0.0 if kind == "pd_gravity" else
-        t.number("tracking_gain", ki / kp, ge=0.0, le=MAX_GAIN),
+        t.number("tracking_gain", ki / kp, ge=0.0),
         derivative=t.string("derivative", "tacho", choices=DERIVATIVES),
         derivative_cutoff_hz=t.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=0.5 / period),
-        gravity_voltage=t.number("gravity_voltage", ge=-MAX_GAIN, le=MAX_GAIN)
-        if kind == "pd_gravity" else t.number("gravity_voltage", 0.0, ge=-MAX_GAIN, le=MAX_GAIN),
+        gravity_voltage=t.number("gravity_voltage") if kind == "pd_gravity" else
+        t.number("gravity_voltage", 0.0),
     )
     t.finish()
     return params

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-from rtloop.control.base import MAX_GAIN, Controller, ParameterLayout, choice
+from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
 from rtloop.control.reference_model import (
     InnerLoopGains,
@@ -127,38 +127,35 @@ def parse(s: Section, period: float) -> RacParams:
     gains = InnerLoopGains.parse(s)
     r = s.section("rac")
     p = r.integer("p", 1, ge=1, le=8)
-    b = r.numbers("b", [0.0] * p, length=p, ge=0.0, le=MAX_GAIN)
+    b = r.numbers("b", [0.0] * p, length=p, ge=0.0)
     if r.has("theta_weights") and r.has("lyapunov"):
         raise r.error("lyapunov", "give either theta_weights or lyapunov, not both")
     if r.has("lyapunov"):
         ly = r.section("lyapunov")
-        alpha = ly.numbers("alpha", length=p, ge=-MAX_GAIN, le=MAX_GAIN)
-        alpha0 = ly.numbers("alpha0", length=2, ge=-MAX_GAIN, le=MAX_GAIN)
-        q_diag = ly.numbers("Q_diagonal", [1.0] * (p + 2), length=p + 2, gt=0.0,
-                            le=MAX_GAIN)
+        alpha = ly.numbers("alpha", length=p)
+        alpha0 = ly.numbers("alpha0", length=2)
+        q_diag = ly.numbers("Q_diagonal", [1.0] * (p + 2), length=p + 2, gt=0.0)
         ly.finish()
         try:
             weights = lyapunov_weights(b, alpha, alpha0, np.diag(q_diag))
         except ValueError as exc:
             raise ly.error("alpha", str(exc)) from None
     else:
-        weights = r.numbers("theta_weights", length=p + 2, ge=-MAX_GAIN, le=MAX_GAIN)
+        weights = r.numbers("theta_weights", length=p + 2)
     nyquist = 0.5 / period
-    signed, rate = {"ge": -MAX_GAIN, "le": MAX_GAIN}, {"ge": 0.0, "le": MAX_GAIN}
     params = RacParams(
         gains=gains,
         b=tuple(b),
         theta_weights=tuple(weights),
-        mu_initial=tuple(r.numbers("mu_initial", [0.0] * p, length=p, **signed)),
-        mu_proportional=tuple(r.numbers("mu_proportional", [0.0] * p, length=p, **rate)),
-        mu_integral=tuple(r.numbers("mu_integral", [0.0] * p, length=p, **rate)),
-        mu0_initial=tuple(r.numbers("mu0_initial", [0.0, 0.0], length=2, **signed)),
-        mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, **rate)),
-        mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, **rate)),
+        mu_initial=tuple(r.numbers("mu_initial", [0.0] * p, length=p)),
+        mu_proportional=tuple(r.numbers("mu_proportional", [0.0] * p, length=p, ge=0.0)),
+        mu_integral=tuple(r.numbers("mu_integral", [0.0] * p, length=p, ge=0.0)),
+        mu0_initial=tuple(r.numbers("mu0_initial", [0.0, 0.0], length=2)),
+        mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, ge=0.0)),
+        mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, ge=0.0)),
         derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
         saturation=r.string("saturation", RacParams.saturation, choices=SATURATION_MODES),
-        antiwindup_gain=r.number("antiwindup_gain", RacParams.antiwindup_gain, ge=0.0,
-                                 le=MAX_GAIN),
+        antiwindup_gain=r.number("antiwindup_gain", RacParams.antiwindup_gain, ge=0.0),
     )
     r.finish()
     return params

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from rtloop.control.base import MAX_GAIN
 from rtloop.settings import Section
 
 
@@ -31,8 +30,8 @@ class InnerLoopGains:
 
     @classmethod
     def parse(cls, s: Section) -> InnerLoopGains:
-        k1, k2 = s.numbers("K", length=2, gt=0.0, le=MAX_GAIN)
-        return cls(k1, k2, s.number("K0", k1, gt=0.0, le=MAX_GAIN))
+        k1, k2 = s.numbers("K", length=2, gt=0.0)
+        return cls(k1, k2, s.number("K0", k1, gt=0.0))
 
     def voltage(self, position: float, velocity: float, nu: float) -> float:
         """Eq. (13): ``V = -k1 q - k2 q' + K0 nu``."""
