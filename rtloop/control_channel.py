@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import sys
 import threading
-from typing import Any
+from collections.abc import Iterable
+from typing import Any, Protocol
 
 import msgpack
 import zmq
@@ -44,10 +45,35 @@ MAX_MESSAGE = 64 * 1024
 MAX_ERROR = 400  # characters of an error reply
 
 
-class ControlChannel:
-    """The server side, attached to a :class:`rtloop.loop.Loop` (see the module docstring)."""
+class ChangeQueue(Protocol):
+    def extend(self, records: Iterable[Any]) -> None: ...
 
-    def __init__(self, loop: Any, endpoint: str = DEFAULT_ENDPOINT,
+
+class Recorder(Protocol):
+    def event(self, kind: str, **fields: Any) -> None: ...
+
+
+class ChannelLoop(Protocol):
+    """What the channel reads of the loop: a :class:`rtloop.loop.Loop`, or a view of one in
+    another process. ``changes`` takes the records of :func:`rtloop.changes.prepare` (the loop
+    applies them at a tick boundary); ``recorder`` (or None) gets the ``request`` events."""
+
+    config: Any
+    columns: list[str]
+    last_row: list[float] | None
+    ticks_done: int
+    period: float
+    state: Any  # .value: the run state's name
+    changes: ChangeQueue
+    recorder: Recorder | None
+
+    def request_stop(self, reason: str) -> None: ...
+
+
+class ControlChannel:
+    """The server side, attached to a :class:`ChannelLoop` (see the module docstring)."""
+
+    def __init__(self, loop: ChannelLoop, endpoint: str = DEFAULT_ENDPOINT,
                  context: zmq.Context | None = None, curve: CurveServer | None = None) -> None:
         self.loop = loop
         self.endpoint = endpoint
