@@ -17,10 +17,10 @@ from runs import CONFIGS
 from drivers import make_driver
 from rtloop import changes, signals
 from rtloop.clock import LockstepClock
-from rtloop.config import load_config
+from rtloop.config import load_config, parse_config
 from rtloop.control_channel import ControlChannel, request
 from rtloop.loop import Loop
-from rtloop.settings import Section
+from rtloop.settings import Section, read_toml
 
 
 class Events:
@@ -290,3 +290,32 @@ def test_deep_or_binary_frames_get_an_answer_and_the_channel_serves_on(channel):
         sock.close()
     assert request(ch.endpoint, {"op": "status"})["ok"]
     assert request(ch.endpoint, {"op": "stop"})["ok"] and loop._stop_reason
+
+
+def test_a_set_reads_no_file_even_when_the_run_started_from_one(tmp_path):
+    """A controller change parses the controller table only: a reference read from a CSV file at
+    start is not read again (the file may be gone, or have become a FIFO), and a change of that
+    reference's keys is refused (by value only through the channel)."""
+    data = read_toml(CONFIGS / "step.toml")
+    csv = tmp_path / "reference.csv"
+    csv.write_text("t,v\n0,0\n1,0.5\n")
+    data["joints"]["joint1"]["reference"] = {"kind": "table", "file": str(csv)}
+    config = parse_config(data, str(tmp_path / "step.toml"))
+    csv.unlink()
+    os.mkfifo(csv)  # reading it now would block for ever
+    records, config = changes.prepare(config, "joints.joint1.controller.K", "[80.0, 18.0]")
+    assert records
+    with pytest.raises(changes.ChangeRefused, match="never by file"):
+        changes.prepare(config, "joints.joint1.reference.interpolation", '"hold"')
+
+
+def test_a_change_reaches_its_own_joint_only():
+    loop = make_loop(load_config(CONFIGS / "two_link.toml"))
+    loop.tick(0)
+    shoulder = loop.controllers[0].parameters()
+    records, _ = changes.prepare(loop.config, "joints.elbow.controller.K", "[150.0, 15.0]")
+    for record in records:
+        changes.apply(loop, record, 1)
+    assert loop.controllers[0].parameters() == shoulder
+    assert loop.controllers[1].gains.k1 == 150.0
+    assert loop.recorder.events[-1]["joint"] == "elbow"
