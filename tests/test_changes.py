@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import zmq
 from controller_cases import step_config
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from runs import CONFIGS
 
 from drivers import make_driver
@@ -319,3 +321,86 @@ def test_a_change_reaches_its_own_joint_only():
     assert loop.controllers[0].parameters() == shoulder
     assert loop.controllers[1].gains.k1 == 150.0
     assert loop.recorder.events[-1]["joint"] == "elbow"
+
+
+JOINT_KEYS = ["joints.joint1." + k for k in (
+    "vmax", "limits.position", "reference", "reference.final", "reference.kind", "disturbance",
+    "disturbance.values", "controller", "controller.K", "controller.K0", "controller.kind",
+    "controller.rac", "controller.rac.p", "controller.rac.b", "controller.rac.theta_weights",
+    "controller.rac.lyapunov", "controller.rac.lyapunov.alpha", "controller.rac.saturation",
+    "controller.rac.mu_integral", "controller.pid.kp", "controller.nothing", "reference.file")]
+
+toml_values = st.recursive(
+    st.one_of(st.integers(-10**20, 10**20).map(str),
+              st.floats(allow_nan=True, allow_infinity=True).map(
+                  lambda f: {"nan": "nan", "inf": "inf", "-inf": "-inf"}.get(repr(f), repr(f))),
+              st.sampled_from(['"paper"', '"freeze"', '"hold"', '"table"', "true", '"x"']),
+              st.text(max_size=12)),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4).map(lambda xs: "[" + ", ".join(xs) + "]"),
+        st.dictionaries(st.sampled_from(["kind", "value", "points", "p", "b", "K", "time",
+                                         "final", "rac", "file", "alpha", "times", "values"]),
+                        inner, max_size=4).map(
+            lambda d: "{" + ", ".join(f"{k} = {v}" for k, v in d.items()) + "}")),
+    max_leaves=10)
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(key=st.one_of(st.sampled_from(JOINT_KEYS), st.text(max_size=30)), value=toml_values)
+def test_fuzzed_sets_are_prepared_or_refused_in_one_line_and_apply_cleanly(fuzz_loop, key,
+                                                                          value):
+    _prepare_and_apply(fuzz_loop, key, value)
+
+
+number = st.floats(-1e3, 1e3).map(repr)
+numbers = st.lists(number, min_size=0, max_size=4).map(lambda xs: "[" + ", ".join(xs) + "]")
+near_valid = st.one_of(  # keys with values of the right shape, right or wrong in range
+    st.tuples(st.just("joints.joint1.controller.K"), numbers),
+    st.tuples(st.just("joints.joint1.controller.K0"), number),
+    st.tuples(st.sampled_from([f"joints.joint1.controller.rac.{k}" for k in (
+        "b", "mu_initial", "mu_proportional", "mu_integral", "mu0_initial", "mu0_integral",
+        "theta_weights", "derivative_cutoff_hz", "antiwindup_gain")]), st.one_of(numbers, number)),
+    st.tuples(st.just("joints.joint1.controller.rac.saturation"),
+              st.sampled_from(['"paper"', '"freeze"', '"back_calculation"', '"other"'])),
+    st.tuples(st.sampled_from(["joints.joint1.reference", "joints.joint1.disturbance"]),
+              st.tuples(st.sampled_from(list(signals.KINDS)), number, number).map(
+                  lambda t: f'{{kind = "{t[0]}", value = {t[1]}, time = {t[2]}, '
+                            f'final = {t[1]}}}' if t[0] in ("hold", "step") else
+                  f'{{kind = "{t[0]}", slope = {t[1]}, amplitude = {t[1]}, frequency = {t[2]}}}'
+                  if t[0] in ("ramp", "sine") else
+                  f'{{kind = "{t[0]}", points = [[0, {t[1]}], [{t[2]}, 1]]}}')),
+)
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(near_valid)
+def test_near_valid_sets_are_prepared_or_refused_in_one_line_and_apply_cleanly(fuzz_loop, kv):
+    _prepare_and_apply(fuzz_loop, *kv)
+
+
+def _prepare_and_apply(loop, key, value):
+    from rtloop.errors import ConfigError
+
+    try:
+        records, config = changes.prepare(loop.config, key, value)
+    except (changes.ChangeRefused, ConfigError) as exc:
+        assert str(exc) and "\n" not in str(exc)
+        return
+    events = len(loop.recorder.events)
+    for record in records:
+        changes.apply(loop, record, 1)
+    assert [e["event"] for e in loop.recorder.events[events:]] == ["set"]
+    joint = config.joints[0]
+    assert loop.controllers[0].params == joint.controller
+    assert (loop.references[0], loop.disturbances[0]) == (joint.reference, joint.disturbance)
+    loop.controllers[0].load_parameters(  # back to the start, for the next example
+        type(loop.controllers[0]).encode(loop.config.joints[0].controller, 0.005))
+    loop.references[0], loop.disturbances[0] = (loop.config.joints[0].reference,
+                                                loop.config.joints[0].disturbance)
+
+
+@pytest.fixture(scope="module")
+def fuzz_loop():
+    return make_loop()
