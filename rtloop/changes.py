@@ -220,13 +220,16 @@ def encode_signal(signal: signals.Signal) -> list[float]:
 
 def decode_signal(values: Any) -> signals.Signal:
     """The signal of a numeric form (plain numbers; raises ValueError if they do not fit)."""
-    v = [float(x) for x in values]
-    if not v:
+    numbers = np.asarray(values, dtype=np.float64)
+    if not numbers.size:
         raise ValueError("a signal needs numbers")
-    kind = signals.KINDS[_index(v[0], len(signals.KINDS), "signal kind")]
-    if not all(math.isfinite(x) or (kind == "ramp" and i == 3 and x == math.inf)
-               for i, x in enumerate(v)):  # a ramp may rise for ever (stop = inf)
+    kind = signals.KINDS[_index(float(numbers[0]), len(signals.KINDS), "signal kind")]
+    finite = np.isfinite(numbers)
+    if kind == "ramp" and numbers.size > 3 and numbers[3] == math.inf:
+        finite[3] = True  # a ramp may rise for ever (stop = inf)
+    if not finite.all():
         raise ValueError(f"a {kind} signal's numbers must be finite")
+    v = numbers.tolist()  # plain floats for the signal's per-tick arithmetic
     fixed = {"hold": 2, "step": 4, "ramp": 5, "sine": 6, "cycloid": 5}
     if kind in fixed:
         if len(v) != fixed[kind]:
@@ -249,12 +252,12 @@ def decode_signal(values: Any) -> signals.Signal:
     if len(v) != head + 2 * n or n < 1:
         raise ValueError(f"a {kind} signal of {n} points needs {head + 2 * n} numbers "
                          f"(got {len(v)})")
-    times, values = tuple(v[head:head + n]), tuple(v[head + n:])
+    times, levels = tuple(v[head:head + n]), tuple(v[head + n:])
     if kind == "steps":
-        return signals.Steps(times, values, v[2])
-    if any(b <= a for a, b in zip(times, times[1:])):
+        return signals.Steps(times, levels, v[2])
+    if n > 1 and not (np.diff(numbers[head:head + n]) > 0.0).all():
         raise ValueError("a table's times must be strictly increasing")
-    return signals.Table(times, values, ("linear", "hold")[_index(v[2], 2, "interpolation")])
+    return signals.Table(times, levels, ("linear", "hold")[_index(v[2], 2, "interpolation")])
 
 
 def _index(value: float, count: int, what: str) -> int:
@@ -280,7 +283,7 @@ class ChangeAssembly:
         if len(record) != CHANGE_FLOATS:
             self.header = None
             raise ValueError(f"a change record has {CHANGE_FLOATS} floats (got {len(record)})")
-        h = [float(x) for x in record[:HEADER_FLOATS]]
+        h = [float(x) for x in record[:HEADER_FLOATS]]  # plain floats: exact int checks
         try:
             target = _index(h[0], max(TARGET_NAMES) + 1, "target")
             if target not in TARGET_NAMES:

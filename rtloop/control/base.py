@@ -119,7 +119,8 @@ class Controller:
         if len(values) != self.parameter_count:
             raise ValueError(f"{self.kind}: {len(values)} parameters given, "
                              f"{self.parameter_count} expected")
-        values = [float(v) for v in values]
+        # plain Python floats (a record's view is numpy's): the tick's arithmetic stays plain
+        values = values.tolist() if hasattr(values, "tolist") else [float(v) for v in values]
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"{self.kind}: a parameter is not finite")
         self._load(self.parameter_layout.unpack(values))
