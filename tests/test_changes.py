@@ -404,3 +404,46 @@ def _prepare_and_apply(loop, key, value):
 @pytest.fixture(scope="module")
 def fuzz_loop():
     return make_loop()
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("joints.joint1.controller", '{kind = "pid", pid = {kp = 10.0}}', "kind cannot change"),
+    ("joints.joint1.controller.rac", "{p = 2, b = [0.0, 0.0], theta_weights = [1, 1, 1, 1]}",
+     "order p cannot change"),
+    ("joints.joint1.controller.rac.p", "1", "p cannot change"),  # even to its own value
+    ("joints.joint1.controller.K", "[64.0, 16.0]", "no effect"),  # the value in use
+    ("joints.joint1.limits", "{position = 100.0}", "limits cannot change"),
+    ("joints.joint1.limits.plausibility", "0", "limits cannot change"),
+    ("joints.joint1.vmax", "12.0", "vmax cannot change"),
+    ("joints.joint1.reference", '{kind = "step", time = 0.0, initial = 0.0, final = 1.0}',
+     "no effect"),
+    ("joints.joint1.nothing", "1", "unknown key"),
+    ("joints.joint1.controller.rac.nothing", "1", "unknown key"),
+    ("joints.joint1.controller.K", '"[80, 18]"', "must be an array"),
+    ("joints.joint1..K", "1", "a key is dotted names"),
+    ("joints.joint1.controller.K\n", "1", "a key is dotted names"),
+])
+def test_whole_tables_and_odd_keys_are_refused_with_their_reason(key, value, words):
+    from rtloop.errors import ConfigError
+
+    config = load_config(CONFIGS / "step.toml")
+    with pytest.raises((changes.ChangeRefused, ConfigError)) as info:
+        changes.prepare(config, key, value)
+    assert words in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_whole_controller_table_of_the_same_kind_and_order_is_applied():
+    loop = make_loop()
+    loop.tick(0)
+    rac = dict(loop.config.raw["joints"]["joint1"]["controller"]["rac"], mu_integral=[0.4],
+               saturation="freeze")
+    records, config = changes.prepare(
+        loop.config, "joints.joint1.controller",
+        "{kind = \"rac\", K = [70.0, 17.0], rac = {"
+        + ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in rac.items()) + "}}")
+    for record in records:
+        changes.apply(loop, record, 1)
+    params = loop.controllers[0].params
+    assert params == config.joints[0].controller
+    assert params.gains.k1 == 70.0 and params.mu_integral == (0.4,)
+    assert params.saturation == "freeze"
