@@ -126,9 +126,9 @@ def _joint_key(config: Config, key: str) -> tuple[int, str, str]:
     names = [j.name for j in config.joints]
     parts = key.split(".", 2) if isinstance(key, str) else []
     if len(parts) < 3 or parts[0] != "joints" or parts[1] not in names:
-        raise ChangeRefused(f"{_printable(key)}: only keys like joints.<name>.<key> can change "
-                            f"while running (the plant, driver and run are fixed at start); "
-                            f"keys look like joints.<name>.<key>, joints are {', '.join(names)}")
+        raise ChangeRefused(f"{_printable(key)}: cannot change while running, only a joint's "
+                            f"keys can (keys look like joints.<name>.<key>, joints are "
+                            f"{', '.join(names)}; the run, plant and driver are fixed at start)")
     if len(key) > 256 or not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
         raise ChangeRefused(f"{_printable(key)}: a key is dotted names of letters, digits, "
                             "'_' and '-'")

@@ -288,5 +288,5 @@ def test_keys_outside_joints_are_refused_with_the_reason():
     config = load_config(CONFIGS / "step.toml")
     for key in ("run.period", "plant.kind", "driver.kind", "control.endpoint",
                 "telemetry.enabled", "joints", "joints.joint1"):
-        with pytest.raises(changes.ChangeRefused, match="only keys like joints"):
+        with pytest.raises(changes.ChangeRefused, match="only a joint.s keys can"):
             changes.prepare(config, key, "1")
