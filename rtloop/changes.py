@@ -104,6 +104,9 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
             raise ChangeRefused(f"{key}: no effect on the running {kind} controller (a key it "
                                 "does not use, or the value already in use)")
         payload = cls.encode(params, period)
+        if not all(math.isfinite(x) for x in payload):  # e.g. a ZOH of a gain of 1e40
+            raise ChangeRefused(f"{key}: the controller designed with this value has "
+                                "non-finite numbers (a gain too large?)")
         new_joint = replace(old, controller=params)
     else:
         _refuse_signal_by_file(key, table.get(target), target)
@@ -111,6 +114,10 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
         if signal == getattr(old, target):
             raise ChangeRefused(f"{key}: no effect (the {target} already in use)")
         payload = encode_signal(signal)
+        try:
+            decode_signal(payload)  # what the loop will check, checked here first
+        except ValueError as exc:
+            raise ChangeRefused(f"{key}: {exc}") from None
         new_joint = replace(old, **{target: signal})
     if len(payload) > MAX_PAYLOAD:
         raise ChangeRefused(f"{key}: {len(payload)} numbers, at most {MAX_PAYLOAD} can change "

@@ -447,3 +447,14 @@ def test_a_whole_controller_table_of_the_same_kind_and_order_is_applied():
     assert params == config.joints[0].controller
     assert params.gains.k1 == 70.0 and params.mu_integral == (0.4,)
     assert params.saturation == "freeze"
+
+
+def test_a_value_whose_design_is_not_finite_is_refused_before_the_loop_sees_it():
+    """Found by the fuzz: K = [1, 6.8e40] passed the parser and made a reference model of
+    non-finite numbers, which the loop then refused; prepare refuses it first, in one line."""
+    from rtloop.errors import ConfigError
+
+    config = load_config(CONFIGS / "step.toml")
+    with pytest.raises((changes.ChangeRefused, ConfigError)) as info:
+        changes.prepare(config, "joints.joint1.controller.K", "[1, 6.805647338418769e+40]")
+    assert "\n" not in str(info.value)
