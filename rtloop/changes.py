@@ -104,6 +104,9 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
             raise ChangeRefused(f"{key}: no effect on the running {kind} controller (a key it "
                                 "does not use, or the value already in use)")
         payload = cls.encode(params, period)
+        if not all(math.isfinite(x) for x in payload):  # e.g. a ZOH of a gain of 1e40
+            raise ChangeRefused(f"{key}: the controller designed with this value has "
+                                "non-finite numbers (a gain too large?)")
         new_joint = replace(old, controller=params)
     else:
         _refuse_signal_by_file(key, table.get(target), target)
@@ -111,6 +114,10 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
         if signal == getattr(old, target):
             raise ChangeRefused(f"{key}: no effect (the {target} already in use)")
         payload = encode_signal(signal)
+        try:
+            decode_signal(payload)  # what the loop will check, checked here first
+        except ValueError as exc:
+            raise ChangeRefused(f"{key}: {exc}") from None
         new_joint = replace(old, **{target: signal})
     if len(payload) > MAX_PAYLOAD:
         raise ChangeRefused(f"{key}: {len(payload)} numbers, at most {MAX_PAYLOAD} can change "
@@ -126,9 +133,9 @@ def _joint_key(config: Config, key: str) -> tuple[int, str, str]:
     names = [j.name for j in config.joints]
     parts = key.split(".", 2) if isinstance(key, str) else []
     if len(parts) < 3 or parts[0] != "joints" or parts[1] not in names:
-        raise ChangeRefused(f"{_printable(key)}: only keys like joints.<name>.<key> can change "
-                            f"while running (the plant, driver and run are fixed at start); "
-                            f"keys look like joints.<name>.<key>, joints are {', '.join(names)}")
+        raise ChangeRefused(f"{_printable(key)}: cannot change while running, only a joint's "
+                            f"keys can (keys look like joints.<name>.<key>, joints are "
+                            f"{', '.join(names)}; the run, plant and driver are fixed at start)")
     if len(key) > 256 or not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
         raise ChangeRefused(f"{_printable(key)}: a key is dotted names of letters, digits, "
                             "'_' and '-'")
@@ -220,13 +227,16 @@ def encode_signal(signal: signals.Signal) -> list[float]:
 
 def decode_signal(values: Any) -> signals.Signal:
     """The signal of a numeric form (plain numbers; raises ValueError if they do not fit)."""
-    v = [float(x) for x in values]
-    if not v:
+    numbers = np.asarray(values, dtype=np.float64)
+    if not numbers.size:
         raise ValueError("a signal needs numbers")
-    kind = signals.KINDS[_index(v[0], len(signals.KINDS), "signal kind")]
-    if not all(math.isfinite(x) or (kind == "ramp" and i == 3 and x == math.inf)
-               for i, x in enumerate(v)):  # a ramp may rise for ever (stop = inf)
+    kind = signals.KINDS[_index(float(numbers[0]), len(signals.KINDS), "signal kind")]
+    finite = np.isfinite(numbers)
+    if kind == "ramp" and numbers.size > 3 and numbers[3] == math.inf:
+        finite[3] = True  # a ramp may rise for ever (stop = inf)
+    if not finite.all():
         raise ValueError(f"a {kind} signal's numbers must be finite")
+    v = numbers.tolist()  # plain floats for the signal's per-tick arithmetic
     fixed = {"hold": 2, "step": 4, "ramp": 5, "sine": 6, "cycloid": 5}
     if kind in fixed:
         if len(v) != fixed[kind]:
@@ -249,12 +259,12 @@ def decode_signal(values: Any) -> signals.Signal:
     if len(v) != head + 2 * n or n < 1:
         raise ValueError(f"a {kind} signal of {n} points needs {head + 2 * n} numbers "
                          f"(got {len(v)})")
-    times, values = tuple(v[head:head + n]), tuple(v[head + n:])
+    times, levels = tuple(v[head:head + n]), tuple(v[head + n:])
     if kind == "steps":
-        return signals.Steps(times, values, v[2])
-    if any(b <= a for a, b in zip(times, times[1:])):
+        return signals.Steps(times, levels, v[2])
+    if n > 1 and not (np.diff(numbers[head:head + n]) > 0.0).all():
         raise ValueError("a table's times must be strictly increasing")
-    return signals.Table(times, values, ("linear", "hold")[_index(v[2], 2, "interpolation")])
+    return signals.Table(times, levels, ("linear", "hold")[_index(v[2], 2, "interpolation")])
 
 
 def _index(value: float, count: int, what: str) -> int:
@@ -280,7 +290,7 @@ class ChangeAssembly:
         if len(record) != CHANGE_FLOATS:
             self.header = None
             raise ValueError(f"a change record has {CHANGE_FLOATS} floats (got {len(record)})")
-        h = [float(x) for x in record[:HEADER_FLOATS]]
+        h = [float(x) for x in record[:HEADER_FLOATS]]  # plain floats: exact int checks
         try:
             target = _index(h[0], max(TARGET_NAMES) + 1, "target")
             if target not in TARGET_NAMES:

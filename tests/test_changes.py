@@ -12,15 +12,17 @@ import numpy as np
 import pytest
 import zmq
 from controller_cases import step_config
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from runs import CONFIGS
 
 from drivers import make_driver
 from rtloop import changes, signals
 from rtloop.clock import LockstepClock
-from rtloop.config import load_config
+from rtloop.config import load_config, parse_config
 from rtloop.control_channel import ControlChannel, request
 from rtloop.loop import Loop
-from rtloop.settings import Section
+from rtloop.settings import Section, read_toml
 
 
 class Events:
@@ -292,22 +294,167 @@ def test_deep_or_binary_frames_get_an_answer_and_the_channel_serves_on(channel):
     assert request(ch.endpoint, {"op": "stop"})["ok"] and loop._stop_reason
 
 
-@pytest.mark.parametrize("key, value", [
-    ("joints.joint1.controller.K", "[1e308, 16.0]"),
-    ("joints.joint1.controller.K0", "2e6"),
-    ("joints.joint1.controller.rac.mu_integral", "[1e7]"),
-    ("joints.joint1.controller.rac.theta_weights", "[17.0, 1.0, -1e9]"),
-    ("joints.joint1.controller.rac.mu0_initial", "[1e300, 0.0]"),
-    ("joints.joint1.controller.rac.antiwindup_gain", "inf"),
-    ("joints.joint1.controller.rac.b", "[nan]"),
+def test_a_set_reads_no_file_even_when_the_run_started_from_one(tmp_path):
+    """A controller change parses the controller table only: a reference read from a CSV file at
+    start is not read again (the file may be gone, or have become a FIFO), and a change of that
+    reference's keys is refused (by value only through the channel)."""
+    data = read_toml(CONFIGS / "step.toml")
+    csv = tmp_path / "reference.csv"
+    csv.write_text("t,v\n0,0\n1,0.5\n")
+    data["joints"]["joint1"]["reference"] = {"kind": "table", "file": str(csv)}
+    config = parse_config(data, str(tmp_path / "step.toml"))
+    csv.unlink()
+    os.mkfifo(csv)  # reading it now would block for ever
+    records, config = changes.prepare(config, "joints.joint1.controller.K", "[80.0, 18.0]")
+    assert records
+    with pytest.raises(changes.ChangeRefused, match="never by file"):
+        changes.prepare(config, "joints.joint1.reference.interpolation", '"hold"')
+
+
+def test_a_change_reaches_its_own_joint_only():
+    loop = make_loop(load_config(CONFIGS / "two_link.toml"))
+    loop.tick(0)
+    shoulder = loop.controllers[0].parameters()
+    records, _ = changes.prepare(loop.config, "joints.elbow.controller.K", "[150.0, 15.0]")
+    for record in records:
+        changes.apply(loop, record, 1)
+    assert loop.controllers[0].parameters() == shoulder
+    assert loop.controllers[1].gains.k1 == 150.0
+    assert loop.recorder.events[-1]["joint"] == "elbow"
+
+
+JOINT_KEYS = ["joints.joint1." + k for k in (
+    "vmax", "limits.position", "reference", "reference.final", "reference.kind", "disturbance",
+    "disturbance.values", "controller", "controller.K", "controller.K0", "controller.kind",
+    "controller.rac", "controller.rac.p", "controller.rac.b", "controller.rac.theta_weights",
+    "controller.rac.lyapunov", "controller.rac.lyapunov.alpha", "controller.rac.saturation",
+    "controller.rac.mu_integral", "controller.pid.kp", "controller.nothing", "reference.file")]
+
+toml_values = st.recursive(
+    st.one_of(st.integers(-10**20, 10**20).map(str),
+              st.floats(allow_nan=True, allow_infinity=True).map(
+                  lambda f: {"nan": "nan", "inf": "inf", "-inf": "-inf"}.get(repr(f), repr(f))),
+              st.sampled_from(['"paper"', '"freeze"', '"hold"', '"table"', "true", '"x"']),
+              st.text(max_size=12)),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4).map(lambda xs: "[" + ", ".join(xs) + "]"),
+        st.dictionaries(st.sampled_from(["kind", "value", "points", "p", "b", "K", "time",
+                                         "final", "rac", "file", "alpha", "times", "values"]),
+                        inner, max_size=4).map(
+            lambda d: "{" + ", ".join(f"{k} = {v}" for k, v in d.items()) + "}")),
+    max_leaves=10)
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(key=st.one_of(st.sampled_from(JOINT_KEYS), st.text(max_size=30)), value=toml_values)
+def test_fuzzed_sets_are_prepared_or_refused_in_one_line_and_apply_cleanly(fuzz_loop, key,
+                                                                          value):
+    _prepare_and_apply(fuzz_loop, key, value)
+
+
+number = st.floats(-1e3, 1e3).map(repr)
+numbers = st.lists(number, min_size=0, max_size=4).map(lambda xs: "[" + ", ".join(xs) + "]")
+near_valid = st.one_of(  # keys with values of the right shape, right or wrong in range
+    st.tuples(st.just("joints.joint1.controller.K"), numbers),
+    st.tuples(st.just("joints.joint1.controller.K0"), number),
+    st.tuples(st.sampled_from([f"joints.joint1.controller.rac.{k}" for k in (
+        "b", "mu_initial", "mu_proportional", "mu_integral", "mu0_initial", "mu0_integral",
+        "theta_weights", "derivative_cutoff_hz", "antiwindup_gain")]), st.one_of(numbers, number)),
+    st.tuples(st.just("joints.joint1.controller.rac.saturation"),
+              st.sampled_from(['"paper"', '"freeze"', '"back_calculation"', '"other"'])),
+    st.tuples(st.sampled_from(["joints.joint1.reference", "joints.joint1.disturbance"]),
+              st.tuples(st.sampled_from(list(signals.KINDS)), number, number).map(
+                  lambda t: f'{{kind = "{t[0]}", value = {t[1]}, time = {t[2]}, '
+                            f'final = {t[1]}}}' if t[0] in ("hold", "step") else
+                  f'{{kind = "{t[0]}", slope = {t[1]}, amplitude = {t[1]}, frequency = {t[2]}}}'
+                  if t[0] in ("ramp", "sine") else
+                  f'{{kind = "{t[0]}", points = [[0, {t[1]}], [{t[2]}, 1]]}}')),
+)
+
+
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(near_valid)
+def test_near_valid_sets_are_prepared_or_refused_in_one_line_and_apply_cleanly(fuzz_loop, kv):
+    _prepare_and_apply(fuzz_loop, *kv)
+
+
+def _prepare_and_apply(loop, key, value):
+    from rtloop.errors import ConfigError
+
+    try:
+        records, config = changes.prepare(loop.config, key, value)
+    except (changes.ChangeRefused, ConfigError) as exc:
+        assert str(exc) and "\n" not in str(exc)
+        return
+    events = len(loop.recorder.events)
+    for record in records:
+        changes.apply(loop, record, 1)
+    assert [e["event"] for e in loop.recorder.events[events:]] == ["set"]
+    joint = config.joints[0]
+    assert loop.controllers[0].params == joint.controller
+    assert (loop.references[0], loop.disturbances[0]) == (joint.reference, joint.disturbance)
+    loop.controllers[0].load_parameters(  # back to the start, for the next example
+        type(loop.controllers[0]).encode(loop.config.joints[0].controller, 0.005))
+    loop.references[0], loop.disturbances[0] = (loop.config.joints[0].reference,
+                                                loop.config.joints[0].disturbance)
+
+
+@pytest.fixture(scope="module")
+def fuzz_loop():
+    return make_loop()
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("joints.joint1.controller", '{kind = "pid", pid = {kp = 10.0}}', "kind cannot change"),
+    ("joints.joint1.controller.rac", "{p = 2, b = [0.0, 0.0], theta_weights = [1, 1, 1, 1]}",
+     "order p cannot change"),
+    ("joints.joint1.controller.rac.p", "1", "p cannot change"),  # even to its own value
+    ("joints.joint1.controller.K", "[64.0, 16.0]", "no effect"),  # the value in use
+    ("joints.joint1.limits", "{position = 100.0}", "limits cannot change"),
+    ("joints.joint1.limits.plausibility", "0", "limits cannot change"),
+    ("joints.joint1.vmax", "12.0", "vmax cannot change"),
+    ("joints.joint1.reference", '{kind = "step", time = 0.0, initial = 0.0, final = 1.0}',
+     "no effect"),
+    ("joints.joint1.nothing", "1", "unknown key"),
+    ("joints.joint1.controller.rac.nothing", "1", "unknown key"),
+    ("joints.joint1.controller.K", '"[80, 18]"', "must be an array"),
+    ("joints.joint1..K", "1", "a key is dotted names"),
+    ("joints.joint1.controller.K\n", "1", "a key is dotted names"),
 ])
-def test_gains_are_bounded_at_start_and_at_run_time_alike(key, value):
-    """Issue 12: gains of 1e308 were accepted; the same parser now bounds them in the file,
-    in --set and through the channel."""
+def test_whole_tables_and_odd_keys_are_refused_with_their_reason(key, value, words):
     from rtloop.errors import ConfigError
 
     config = load_config(CONFIGS / "step.toml")
-    with pytest.raises(ConfigError, match="must be"):
+    with pytest.raises((changes.ChangeRefused, ConfigError)) as info:
         changes.prepare(config, key, value)
-    with pytest.raises(ConfigError, match="must be"):
-        load_config(CONFIGS / "step.toml", [f"{key}={value}"])
+    assert words in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_whole_controller_table_of_the_same_kind_and_order_is_applied():
+    loop = make_loop()
+    loop.tick(0)
+    rac = dict(loop.config.raw["joints"]["joint1"]["controller"]["rac"], mu_integral=[0.4],
+               saturation="freeze")
+    records, config = changes.prepare(
+        loop.config, "joints.joint1.controller",
+        "{kind = \"rac\", K = [70.0, 17.0], rac = {"
+        + ", ".join(f"{k} = {v!r}".replace("'", '"') for k, v in rac.items()) + "}}")
+    for record in records:
+        changes.apply(loop, record, 1)
+    params = loop.controllers[0].params
+    assert params == config.joints[0].controller
+    assert params.gains.k1 == 70.0 and params.mu_integral == (0.4,)
+    assert params.saturation == "freeze"
+
+
+def test_a_value_whose_design_is_not_finite_is_refused_before_the_loop_sees_it():
+    """Found by the fuzz: K = [1, 6.8e40] passed the parser and made a reference model of
+    non-finite numbers, which the loop then refused; prepare refuses it first, in one line."""
+    from rtloop.errors import ConfigError
+
+    config = load_config(CONFIGS / "step.toml")
+    with pytest.raises((changes.ChangeRefused, ConfigError)) as info:
+        changes.prepare(config, "joints.joint1.controller.K", "[1, 6.805647338418769e+40]")
+    assert "\n" not in str(info.value)

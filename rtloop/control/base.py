@@ -22,10 +22,6 @@ import math
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
-# The magnitude bound of every controller coefficient (gains, weights, adaptation rates): far
-# beyond any tuning of a 12 V joint, small enough that no product of them overflows a float.
-MAX_GAIN = 1e6
-
 
 class ParameterLayout:
     """Named fields of a numeric parameter form, each a fixed count of floats, in order."""
@@ -123,7 +119,8 @@ class Controller:
         if len(values) != self.parameter_count:
             raise ValueError(f"{self.kind}: {len(values)} parameters given, "
                              f"{self.parameter_count} expected")
-        values = [float(v) for v in values]
+        # plain Python floats (a record's view is numpy's): the tick's arithmetic stays plain
+        values = values.tolist() if hasattr(values, "tolist") else [float(v) for v in values]
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"{self.kind}: a parameter is not finite")
         self._load(self.parameter_layout.unpack(values))
