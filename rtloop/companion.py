@@ -18,8 +18,9 @@ stopped by :class:`rtloop.session.RunSession`. It attaches to the run's two ring
 It says it is ready with one JSON line on stdout (``{"ready": true, "notes": [...]}``, or
 ``{"ready": false, "error": ..., "exit": code}``), then reads the out-ring until the end record.
 If the loop process dies (its parent changes: SIGKILL), it drains every committed record, writes
-them, notes ``loop_lost`` in the log and exits; a run log that fails to write is told to the loop
-through the in-ring (exit 8 at its next tick) while the ring keeps being drained.
+them, notes ``loop_lost`` in the log (an event, and a closing record with ``exit_reason =
+"loop_lost"`` in place of the run's summary) and exits; a run log that fails to write is told
+to the loop through the in-ring (exit 8 at its next tick) while the ring keeps being drained.
 """
 
 from __future__ import annotations
@@ -302,7 +303,9 @@ class Companion:
         ticks = self.timing.stats.ticks
         if self.recorder is not None:
             self.recorder.event("loop_lost", tick=ticks, message=why)
-        self.close(None)  # no summary: the loop did not write one (the log reads truncated)
+        # The loop wrote no summary; the closing record says why, and (run log v2) how many
+        # rows came before it, so a reader knows the log is whole up to the loss.
+        self.close({"exit_reason": "loop_lost", "message": why, "ticks": ticks})
         if not self.terminated and self.directory.name.startswith("rtloop-run-"):
             import shutil  # the loop's session cannot remove its rings any more
 

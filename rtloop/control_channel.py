@@ -20,6 +20,10 @@ channel logs the ``request`` it accepted, with the key and value, under the same
 number). The loop never waits for the channel. What can and cannot change while running is
 listed in :mod:`rtloop.changes`; a refused key is answered with the reason, in one line.
 
+In ``rtloop run`` the server runs in the run's companion process (:mod:`rtloop.companion`),
+attached to a view of the loop there: requests, their parsing and design work and their CURVE
+handshakes never touch the loop's process.
+
 Requests and replies are msgpack maps of at most :data:`MAX_MESSAGE` bytes:
 ``{"op": "get" | "set" | "stop" | "status", "key": str, "value": TOML text}`` ->
 ``{"ok": true, "value": ...}`` or ``{"ok": false, "error": str}`` (one line, at most

@@ -1,7 +1,10 @@
 """Telemetry: every tick (or every n-th) published on a ZeroMQ PUB socket as a msgpack map.
 
-The :class:`Publisher` is a sink of the loop (:attr:`rtloop.loop.Loop.sinks`): ``record(row)``
-packs the row and hands it to ZeroMQ without ever waiting. The socket keeps at most ``sndhwm``
+In ``rtloop run`` the :class:`Publisher` lives in the run's companion process
+(:mod:`rtloop.companion`), fed from the ring the loop writes, so subscriptions and their floods
+cost that process and never the loop's; it can also be a sink of an in-process loop
+(:attr:`rtloop.loop.Loop.sinks`). ``record(row)`` packs the row and hands it to ZeroMQ without
+ever waiting. The socket keeps at most ``sndhwm``
 messages per subscriber; beyond that ZeroMQ drops them for that subscriber only (PUB
 semantics), and ``linger = 0`` while the run lasts, so a slow, stuck or absent subscriber never
 holds up the loop. A subscriber sees what it missed as gaps in ``seq``. The run log does not

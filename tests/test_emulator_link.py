@@ -383,11 +383,21 @@ def test_ideal_output_stage_off_still_close_to_the_card():
 
 
 def _children(pid: int) -> list[int]:
+    """The run's child processes but its companion (the run log's and telemetry's process,
+    rtloop/companion.py): the emulator it started."""
     try:
         text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
     except OSError:
         return []
-    return [int(p) for p in text.split()]
+    children = []
+    for child in map(int, text.split()):
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"rtloop.companion" not in cmdline:
+            children.append(child)
+    return children
 
 
 def _wait_for_rows(log: Path, rows: int, process: subprocess.Popen, limit: float = 60.0):

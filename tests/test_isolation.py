@@ -272,7 +272,8 @@ def test_sigkill_of_the_loop_process_leaves_every_tick_that_reached_the_driver(t
     run = read_log(log)
     n = consecutive_ticks(run)
     assert len(reached) <= n + 1 and n <= len(reached), (n, len(reached))
-    assert run.truncated and [e["event"] for e in run.events] == ["loop_lost"]
+    assert [e["event"] for e in run.events] == ["loop_lost"]
+    assert run.end["exit_reason"] == "loop_lost" and run.end["ticks"] == n
 
 
 def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):

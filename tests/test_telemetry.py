@@ -185,7 +185,9 @@ def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     finally:
         proc.kill()
     run = read_log(log)
-    assert run.truncated and run.end is None
+    # The loop's process wrote no summary; the companion, which outlives it, drains the ring
+    # and closes the log saying so (before the process split the log was cut: truncated).
+    assert run.end["exit_reason"] == "loop_lost"
     n = len(run.data)
     assert n >= 100
     np.testing.assert_array_equal(run.column("t"), np.arange(n) * 0.005)
