@@ -458,6 +458,7 @@ class RunSession:
         self.companion = companion = Companion(argv, directory, progress_fd)
         companion.start()
         self.stack.callback(companion.stop)
+        self._keep_off_the_loops_cpu(companion)
         ready = companion.wait_ready()
         if not ready.get("ready"):
             raise StartError(str(ready.get("error", "the companion did not start")),
@@ -469,6 +470,16 @@ class RunSession:
         self.recorder.loop = loop
         self.stack.callback(self.recorder.release)
         loop.recorder = loop.inbox = self.recorder
+
+    def _keep_off_the_loops_cpu(self, companion: Companion) -> None:
+        """With ``[run.realtime] cpu`` set, the companion runs on the other CPUs (if any)."""
+        cpu = self.config.run.realtime.cpu
+        if self.config.run.clock != "realtime" or cpu < 0 or companion.process is None:
+            return
+        others = os.sched_getaffinity(0) - {cpu}
+        if others:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(companion.process.pid, others)
 
     def run(self) -> Any:
         """The run itself (signals ask for a safe stop); its :class:`RunResult`. After it,

@@ -432,3 +432,36 @@ def test_a_dead_companion_stops_the_run_with_exit_8_and_says_so(tmp_path):
         proc.kill()
     assert proc.returncode == ExitCode.LOG, err
     assert "the companion process ended (killed by signal 9)" in err
+
+
+def test_a_run_that_cannot_start_leaves_no_companion_and_says_why_in_one_line(tmp_path):
+    """The control endpoint is taken: the companion says so in its ready line, the session
+    stops it and removes what it made; one line, exit 2, no log written."""
+    busy = zmq.Context.instance().socket(zmq.REP)
+    busy.bind("tcp://127.0.0.1:*")
+    taken = busy.getsockopt_string(zmq.LAST_ENDPOINT)
+    log = tmp_path / "never.rtlog"
+    try:
+        proc = subprocess.run([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                               "--log", str(log), "--control", taken,
+                               "--telemetry", f"ipc://{tmp_path}/tl"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        busy.close(0)
+    assert proc.returncode == ExitCode.CONFIG, proc.stderr
+    assert "cannot open the control channel" in proc.stderr and "not starting" in proc.stderr
+    assert proc.stderr.count("\n") == 1 and not log.exists()
+    assert not companions_of(str(log))
+
+
+def test_the_log_header_holds_the_validated_settings(tmp_path):
+    """The header keeps the raw TOML and the settings the run used, defaults filled in."""
+    from runs import run_cli
+
+    run = run_cli("step.toml", tmp_path, "run.duration=0.1", "joints.joint1.vmax=10.0")
+    settings = run.log.header["settings"]
+    joint = settings["joints"]["joint1"]
+    assert joint["vmax"] == 10.0 and joint["controller_kind"] == "rac"
+    assert joint["plausibility_window"] == 20 and settings["driver_kind"] == "inprocess"
+    assert settings["run"]["period"] == 0.005 and settings["run"]["clock"] == "lockstep"
+    assert run.log.header["config"]["joints"]["joint1"]["vmax"] == 10.0
