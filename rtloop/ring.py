@@ -21,7 +21,9 @@ A record is committed when its slot's ``seq`` equals its position + 1; the write
 payload, its CRC and kind first and ``seq`` last, then its index. On x86 stores become visible
 in program order; on weakly ordered CPUs (ARM) the reader may see ``seq`` before the payload, so
 it also checks the CRC and retries a record whose payload does not match yet instead of reading
-it torn. A reader that attaches after the writer died (SIGKILL) therefore drains exactly the
+it torn. The reader gives a slot back (its index) only after the CRC check of its copy, a
+control dependency that keeps the copy before that store on ARM too. A reader that attaches
+after the writer died (SIGKILL) therefore drains exactly the
 records that were committed: a record cut in the middle fails its seq or CRC and ends the drain.
 """
 

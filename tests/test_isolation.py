@@ -217,6 +217,11 @@ def test_subscription_attacks_land_in_the_companion(tmp_path):
     process does not grow (on main it took +0.5 GB and froze a tick for a second)."""
     endpoint = f"ipc://{tmp_path}/tl"
     log = tmp_path / "a.rtlog"
+    quiet = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+                  "--duration", "1", "--log", tmp_path / "quiet.rtlog", "--telemetry", endpoint,
+                  stdout=subprocess.DEVNULL)
+    assert quiet.wait(timeout=120) == 0
+    baseline = json.loads((tmp_path / "probe.json").read_text())["vm_hwm_kb"]
     proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
                  "--duration", "60", "--log", log, "--telemetry", endpoint,
                  "--summary", tmp_path / "s.json",
@@ -233,7 +238,10 @@ def test_subscription_attacks_land_in_the_companion(tmp_path):
         proc.kill()
     result = json.loads((tmp_path / "probe.json").read_text())
     first, last = result["samples"]
-    assert last["vm_hwm_kb"] - first["vm_hwm_kb"] < 20_000, result  # < 20 MB
+    # The loop's peak memory, the whole run: within 30 MB of the same run without the attack
+    # (main's single process: +500 MB, taken before the first tick).
+    assert result["vm_hwm_kb"] - baseline < 30_000, (result, baseline)
+    assert last["vm_hwm_kb"] - first["vm_hwm_kb"] < 20_000, result
     timing = json.loads((tmp_path / "s.json").read_text())["timing"]
     assert timing["missed"] == 0 and timing["overruns"] == 0
     assert consecutive_ticks(read_log(log)) == 12000
