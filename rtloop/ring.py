@@ -23,8 +23,8 @@ in program order; on weakly ordered CPUs (ARM) the reader may see ``seq`` before
 it also checks the CRC and retries a record whose payload does not match yet instead of reading
 it torn. The reader gives a slot back (its index) only after the CRC check of its copy, a
 control dependency that keeps the copy before that store on ARM too. A reader that attaches
-after the writer died (SIGKILL) therefore drains exactly the
-records that were committed: a record cut in the middle fails its seq or CRC and ends the drain.
+after the writer died (SIGKILL) therefore drains exactly the records that were committed: a
+record cut in the middle fails its seq or CRC and ends the drain.
 """
 
 from __future__ import annotations
