@@ -317,8 +317,8 @@ class Companion:
             text = self.stderr_path.read_text("utf-8", "replace")
         except OSError:
             return []
-        return [line for line in text.splitlines()
-                if line.startswith("rtloop: ") and "the run log" not in line][:20]
+        return [line for line in text.splitlines() if line.startswith("rtloop: ")
+                and "the run log" not in line and not line.startswith("rtloop: warning:")][:20]
 
     def tail(self, limit: int = 600) -> str:
         try:
@@ -422,6 +422,13 @@ class RunSession:
             warning = loopback_warning(telemetry.endpoint, telemetry.curve is not None)
             if warning:
                 self.warnings.append(f"warning: {warning}")
+        if control:
+            from rtloop.security import is_loopback
+
+            if not is_loopback(control) and config.control.curve is None:
+                self.warnings.append(f"warning: the control channel listens on {control}, "
+                                     "beyond this machine, without CURVE; anyone who reaches "
+                                     "it can change the controller")
         driver = make_driver(config)
         clock = make_clock(config.run.clock, config.run.period, config.run.realtime,
                            config.run.overrun)
