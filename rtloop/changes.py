@@ -104,9 +104,6 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
             raise ChangeRefused(f"{key}: no effect on the running {kind} controller (a key it "
                                 "does not use, or the value already in use)")
         payload = cls.encode(params, period)
-        if not all(math.isfinite(x) for x in payload):  # e.g. a ZOH of a gain of 1e40
-            raise ChangeRefused(f"{key}: the controller designed with this value has "
-                                "non-finite numbers (a gain too large?)")
         new_joint = replace(old, controller=params)
     else:
         _refuse_signal_by_file(key, table.get(target), target)

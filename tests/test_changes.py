@@ -451,10 +451,15 @@ def test_a_whole_controller_table_of_the_same_kind_and_order_is_applied():
 
 def test_a_value_whose_design_is_not_finite_is_refused_before_the_loop_sees_it():
     """Found by the fuzz: K = [1, 6.8e40] passed the parser and made a reference model of
-    non-finite numbers, which the loop then refused; prepare refuses it first, in one line."""
+    non-finite numbers, which the loop then refused; the parser refuses it now, in one line."""
     from rtloop.errors import ConfigError
 
     config = load_config(CONFIGS / "step.toml")
     with pytest.raises((changes.ChangeRefused, ConfigError)) as info:
         changes.prepare(config, "joints.joint1.controller.K", "[1, 6.805647338418769e+40]")
     assert "\n" not in str(info.value)
+    # In the file it is a config error naming the key (it was a traceback from the loop's
+    # constructor, exit 1).
+    with pytest.raises(ConfigError, match="joints.joint1.controller"):
+        load_config(CONFIGS / "step.toml",
+                    ["joints.joint1.controller.K=[1, 6.805647338418769e+40]"])

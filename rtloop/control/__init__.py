@@ -7,6 +7,7 @@ the parser of its table.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -34,6 +35,11 @@ def parse_controller(s: Section, period: float) -> tuple[str, Any]:
             parse(s, period)
     params = CONTROLLERS[kind][0](s, period)
     s.finish()
+    # The design (ZOH, ...) of extreme but finite values can still overflow: refuse it here,
+    # with the file and key, rather than when the loop builds the controller.
+    if not all(math.isfinite(x) for x in CONTROLLERS[kind][1].encode(params, period)):
+        raise s.error(kind, "the controller designed from these values has non-finite numbers "
+                            "(a gain too large?)")
     return kind, params
 
 
