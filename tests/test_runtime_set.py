@@ -40,7 +40,7 @@ class RecordingSection(Section):
     def section(self, name, required=False):
         s = super().section(name, required)
         self.log[self.key(name)] = ("section", {}, s.data)
-        return RecordingSection(s.data, s.file, s.path, self.log)
+        return RecordingSection(s.data, s.file, s.path, log=self.log)
 
     def _note(self, how, name, default, value, **extra):
         self.log[self.key(name)] = (how, extra, self.data.get(name, default))
