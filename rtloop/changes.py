@@ -51,6 +51,7 @@ PAYLOAD_FLOATS = CHANGE_FLOATS - HEADER_FLOATS
 MAX_TABLE_POINTS = 1024  # a table signal through the channel, by value
 MAX_PAYLOAD = 2 * MAX_TABLE_POINTS + 8  # floats of one change (a RAC of p = 8 needs 132)
 MAX_VALUE_TEXT = 64 * 1024
+MAX_KEY_PARTS = 32
 
 CONTROLLER, REFERENCE, DISTURBANCE = 1, 2, 3
 TARGETS = {"controller": CONTROLLER, "reference": REFERENCE, "disturbance": DISTURBANCE}
@@ -77,18 +78,18 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
     j, name, rest = _joint_key(config, key)
     old = config.joints[j]
     target = rest.split(".", 1)[0]
-    _refuse_fixed(key, rest, old.controller_kind)
-    if target not in TARGETS:
-        raise ConfigError(SOURCE, key, "unknown key (a joint's keys that change while running: "
-                                       "controller.*, reference, disturbance)")
     if not isinstance(value_text, str) or len(value_text) > MAX_VALUE_TEXT:
         raise ChangeRefused(f"{key}: the value must be TOML text of at most "
                             f"{MAX_VALUE_TEXT} characters")
-    try:
+    try:  # the value first (its nesting bounded), then what it may change
         tables = apply_overrides({"joints": {name: config.raw["joints"][name]}},
                                  [f"{key}={value_text}"], SOURCE)
     except RecursionError:
         raise ChangeRefused(f"{key}: the value is nested too deep") from None
+    _refuse_fixed(key, rest, old.controller_kind)
+    if target not in TARGETS:
+        raise ConfigError(SOURCE, key, "unknown key (a joint's keys that change while running: "
+                                       "controller.*, reference, disturbance)")
     table = tables["joints"][name]
     joint = Section(table, SOURCE, f"joints.{name}")
     period = config.run.period
@@ -133,7 +134,9 @@ def _joint_key(config: Config, key: str) -> tuple[int, str, str]:
         raise ChangeRefused(f"{_printable(key)}: cannot change while running, only a joint's "
                             f"keys can (keys look like joints.<name>.<key>, joints are "
                             f"{', '.join(names)}; the run, plant and driver are fixed at start)")
-    if len(key) > 256 or not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
+    if key.count(".") >= MAX_KEY_PARTS:
+        raise ChangeRefused(f"{_printable(key)}: a key of more than {MAX_KEY_PARTS} parts")
+    if not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
         raise ChangeRefused(f"{_printable(key)}: a key is dotted names of letters, digits, "
                             "'_' and '-'")
     return names.index(parts[1]), parts[1], parts[2]
@@ -164,7 +167,8 @@ def _refuse_signal_by_file(key: str, table: Any, target: str) -> None:
         return
     if "file" in table:
         raise ChangeRefused(f"{key}: a table {target} through the control channel goes by "
-                            "value (points = [[t, v], ...]), never by file")
+                            "value (points = [[t, v], ...]), never by file (files are read "
+                            "only from a config file)")
     points = table.get("points")
     if isinstance(points, list) and len(points) > MAX_TABLE_POINTS:
         raise ChangeRefused(f"{key}: at most {MAX_TABLE_POINTS} points through the control "
