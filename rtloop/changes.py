@@ -116,7 +116,8 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
             decode_signal(payload)  # what the loop will check, checked here first
         except ValueError as exc:
             raise ChangeRefused(f"{key}: {exc}") from None
-        new_joint = replace(old, **{target: signal})
+        new_joint = replace(old, reference=signal) if target == "reference" \
+            else replace(old, disturbance=signal)
     if len(payload) > MAX_PAYLOAD:
         raise ChangeRefused(f"{key}: {len(payload)} numbers, at most {MAX_PAYLOAD} can change "
                             "at once")

@@ -98,10 +98,13 @@ class PidController(Controller):
 
     @classmethod
     def decode(cls, fields: dict[str, list[float]]) -> PidParams:
-        values = {name: fields[name][0] for name in _FIELDS}
-        values["antiwindup"] = ANTIWINDUP[int(values["antiwindup"])]
-        values["derivative"] = DERIVATIVES[int(values["derivative"])]
-        return PidParams(**values)
+        f = {name: fields[name][0] for name in _FIELDS}
+        return PidParams(kp=f["kp"], ki=f["ki"], kd=f["kd"],
+                         antiwindup=ANTIWINDUP[int(f["antiwindup"])],
+                         tracking_gain=f["tracking_gain"],
+                         derivative=DERIVATIVES[int(f["derivative"])],
+                         derivative_cutoff_hz=f["derivative_cutoff_hz"],
+                         gravity_voltage=f["gravity_voltage"])
 
     def _load(self, fields: dict[str, list[float]]) -> None:
         antiwindup = choice(ANTIWINDUP, fields["antiwindup"][0], "antiwindup")

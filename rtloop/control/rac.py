@@ -206,11 +206,15 @@ class RobustAdaptiveController(Controller):
     @classmethod
     def decode(cls, fields: dict[str, list[float]]) -> RacParams:
         f = {name: tuple(v) for name, v in fields.items()}
+
+        def pair(name: str) -> tuple[float, float]:
+            return fields[name][0], fields[name][1]
+
         return RacParams(
             gains=InnerLoopGains(*f["K"]), b=f["b"], theta_weights=f["theta_weights"],
             mu_initial=f["mu_initial"], mu_proportional=f["mu_proportional"],
-            mu_integral=f["mu_integral"], mu0_initial=f["mu0_initial"],
-            mu0_proportional=f["mu0_proportional"], mu0_integral=f["mu0_integral"],
+            mu_integral=f["mu_integral"], mu0_initial=pair("mu0_initial"),
+            mu0_proportional=pair("mu0_proportional"), mu0_integral=pair("mu0_integral"),
             derivative_cutoff_hz=f["derivative_cutoff_hz"][0],
             saturation=SATURATION_MODES[int(f["saturation"][0])],
             antiwindup_gain=f["antiwindup_gain"][0])
