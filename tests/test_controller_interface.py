@@ -103,19 +103,20 @@ def test_numbers_that_do_not_fit_are_refused_and_change_nothing(built, damage):
     modes = [n for n in ("saturation", "antiwindup", "derivative", "hold_ticks") if n in fields]
     if damage == "mode" and not modes:
         pytest.skip(f"{kind} has no mode codes")
-    bad = {"short": values[:-1], "long": values + [1.0],
-           "nan": values[:1] + [math.nan] + values[2:],
-           "inf": [math.inf] + values[1:]}.get(damage)
-    if damage == "mode":
-        offset = 0
-        for name, n in c.parameter_layout.fields:
-            if name == modes[0]:
-                break
-            offset += n
-        bad = values[:offset] + [0.5] + values[offset + 1:]  # not an integer code
+    bads = {"short": [values[:-1]], "long": [values + [1.0]],
+            "nan": [values[:1] + [math.nan] + values[2:]],
+            "inf": [[math.inf] + values[1:]]}.get(damage, [])
+    offsets, i = {}, 0
+    for name, n in c.parameter_layout.fields:
+        offsets[name], i = i, i + n
+    for mode in modes if damage == "mode" else []:  # a code not an integer, or out of range
+        for code in (0.5, -1.0, 3.0 if mode != "hold_ticks" else 0.0, 1e300):
+            bads.append(values[:offsets[mode]] + [code] + values[offsets[mode] + 1:])
+    assert bads
     twin = copy.deepcopy(c)
-    with pytest.raises(ValueError):
-        c.load_parameters(bad)
+    for bad in bads:
+        with pytest.raises(ValueError):
+            c.load_parameters(bad)
     assert c.parameters() == twin.parameters()
     assert drive(c, 20, 50) == drive(twin, 20, 50)
 

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from rtloop.control.base import Controller, ParameterLayout
 from rtloop.settings import Section
 
+MAX_HOLD = 60.0  # s, the longest sample-and-hold
+
 
 @dataclass(frozen=True)
 class PdParams:
@@ -34,7 +36,7 @@ def parse(s: Section, period: float) -> PdParams:
     t = s.section("pd", required=True)
     kp = t.number("kp", gt=0.0, le=1e6)
     kd = t.number("kd", 0.0, ge=0.0, le=1e6)
-    hold = t.number("hold", 0.0, ge=0.0, le=60.0)
+    hold = t.number("hold", 0.0, ge=0.0, le=MAX_HOLD)
     ticks = max(1, round(hold / period))
     if hold and abs(ticks * period - hold) > 1e-9 * hold:
         raise t.error("hold", f"must be a multiple of run.period = {period:g} s (got {hold:g} s)")
@@ -66,8 +68,10 @@ class PdRegulator(Controller):
 
     def _load(self, fields: dict[str, list[float]]) -> None:
         hold_ticks = fields["hold_ticks"][0]
-        if hold_ticks != int(hold_ticks) or hold_ticks < 1:
-            raise ValueError(f"pd: hold_ticks must be a positive integer (got {hold_ticks!r})")
+        most = max(1, round(MAX_HOLD / self.period))
+        if hold_ticks != int(hold_ticks) or not 1 <= hold_ticks <= most:
+            raise ValueError(f"pd: hold_ticks must be an integer from 1 to {most} "
+                             f"(got {hold_ticks!r})")
         self.kp, self.kd, self.hold_ticks = fields["kp"][0], fields["kd"][0], int(hold_ticks)
         if self.phase >= self.hold_ticks:  # a shorter hold: compute next tick
             self.phase = 0
