@@ -138,8 +138,6 @@ class Loop:
         self.joints = config.joints
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
                             for j in config.joints]
-        # Anti-windup: each controller is told what the clamp cut off (Controller.clamp_feedback).
-        self.saturation_feedback = [c.clamp_feedback for c in self.controllers]
         # Run-time changes: records of rtloop.changes (plain numbers, prepared off this thread),
         # appended by the control channel, applied at a tick boundary.
         self.changes: collections.deque = collections.deque()
@@ -202,8 +200,7 @@ class Loop:
             requested = command + disturbance  # the disturbance enters before the saturation
             # eq. (9) and the hardware's bound; nothing but 0 V while the latch is tripped
             applied = envelope.voltage(j, requested, hardware[j])
-            if self.saturation_feedback[j] is not None:
-                self.saturation_feedback[j](requested - applied)
+            controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
             voltages.append(applied)
             error = reference - q
             self.metrics[j].update(error, controller.desired - q, applied, applied != requested)
