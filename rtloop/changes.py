@@ -51,6 +51,7 @@ PAYLOAD_FLOATS = CHANGE_FLOATS - HEADER_FLOATS
 MAX_TABLE_POINTS = 1024  # a table signal through the channel, by value
 MAX_PAYLOAD = 2 * MAX_TABLE_POINTS + 8  # floats of one change (a RAC of p = 8 needs 132)
 MAX_VALUE_TEXT = 64 * 1024
+MAX_KEY_PARTS = 32
 
 CONTROLLER, REFERENCE, DISTURBANCE = 1, 2, 3
 TARGETS = {"controller": CONTROLLER, "reference": REFERENCE, "disturbance": DISTURBANCE}
@@ -77,18 +78,18 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
     j, name, rest = _joint_key(config, key)
     old = config.joints[j]
     target = rest.split(".", 1)[0]
-    _refuse_fixed(key, rest, old.controller_kind)
-    if target not in TARGETS:
-        raise ConfigError(SOURCE, key, "unknown key (a joint's keys that change while running: "
-                                       "controller.*, reference, disturbance)")
     if not isinstance(value_text, str) or len(value_text) > MAX_VALUE_TEXT:
         raise ChangeRefused(f"{key}: the value must be TOML text of at most "
                             f"{MAX_VALUE_TEXT} characters")
-    try:
+    try:  # the value first (its nesting bounded), then what it may change
         tables = apply_overrides({"joints": {name: config.raw["joints"][name]}},
                                  [f"{key}={value_text}"], SOURCE)
     except RecursionError:
         raise ChangeRefused(f"{key}: the value is nested too deep") from None
+    _refuse_fixed(key, rest, old.controller_kind)
+    if target not in TARGETS:
+        raise ConfigError(SOURCE, key, "unknown key (a joint's keys that change while running: "
+                                       "controller.*, reference, disturbance)")
     table = tables["joints"][name]
     joint = Section(table, SOURCE, f"joints.{name}")
     period = config.run.period
@@ -104,9 +105,6 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
             raise ChangeRefused(f"{key}: no effect on the running {kind} controller (a key it "
                                 "does not use, or the value already in use)")
         payload = cls.encode(params, period)
-        if not all(math.isfinite(x) for x in payload):  # e.g. a ZOH of a gain of 1e40
-            raise ChangeRefused(f"{key}: the controller designed with this value has "
-                                "non-finite numbers (a gain too large?)")
         new_joint = replace(old, controller=params)
     else:
         _refuse_signal_by_file(key, table.get(target), target)
@@ -118,7 +116,8 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
             decode_signal(payload)  # what the loop will check, checked here first
         except ValueError as exc:
             raise ChangeRefused(f"{key}: {exc}") from None
-        new_joint = replace(old, **{target: signal})
+        new_joint = replace(old, reference=signal) if target == "reference" \
+            else replace(old, disturbance=signal)
     if len(payload) > MAX_PAYLOAD:
         raise ChangeRefused(f"{key}: {len(payload)} numbers, at most {MAX_PAYLOAD} can change "
                             "at once")
@@ -136,7 +135,9 @@ def _joint_key(config: Config, key: str) -> tuple[int, str, str]:
         raise ChangeRefused(f"{_printable(key)}: cannot change while running, only a joint's "
                             f"keys can (keys look like joints.<name>.<key>, joints are "
                             f"{', '.join(names)}; the run, plant and driver are fixed at start)")
-    if len(key) > 256 or not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
+    if key.count(".") >= MAX_KEY_PARTS:
+        raise ChangeRefused(f"{_printable(key)}: a key of more than {MAX_KEY_PARTS} parts")
+    if not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
         raise ChangeRefused(f"{_printable(key)}: a key is dotted names of letters, digits, "
                             "'_' and '-'")
     return names.index(parts[1]), parts[1], parts[2]
@@ -167,7 +168,8 @@ def _refuse_signal_by_file(key: str, table: Any, target: str) -> None:
         return
     if "file" in table:
         raise ChangeRefused(f"{key}: a table {target} through the control channel goes by "
-                            "value (points = [[t, v], ...]), never by file")
+                            "value (points = [[t, v], ...]), never by file (files are read "
+                            "only from a config file)")
     points = table.get("points")
     if isinstance(points, list) and len(points) > MAX_TABLE_POINTS:
         raise ChangeRefused(f"{key}: at most {MAX_TABLE_POINTS} points through the control "
