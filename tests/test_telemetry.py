@@ -163,7 +163,7 @@ def test_a_slow_subscriber_loses_messages_the_run_log_keeps_every_tick(tmp_path)
 
 def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     """A realtime run (telemetry on) killed with SIGKILL mid-run: the log reads back to its
-    last whole tick, flagged truncated, with consecutive ticks from 0."""
+    last whole tick, with consecutive ticks from 0, closed by the companion (loop_lost)."""
     log = tmp_path / "killed.rtlog"
     proc = subprocess.Popen(
         [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), "--clock", "realtime",
@@ -184,10 +184,12 @@ def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
         assert proc.wait(timeout=30) == -signal.SIGKILL
     finally:
         proc.kill()
-    run = read_log(log)
     # The loop's process wrote no summary; the companion, which outlives it, drains the ring
     # and closes the log saying so (before the process split the log was cut: truncated).
-    assert run.end["exit_reason"] == "loop_lost"
+    deadline = time.monotonic() + 30
+    while (run := read_log(log)).end is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert run.end is not None and run.end["exit_reason"] == "loop_lost"
     n = len(run.data)
     assert n >= 100
     np.testing.assert_array_equal(run.column("t"), np.arange(n) * 0.005)
