@@ -166,6 +166,19 @@ def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path
         assert len(s["sockets"]) == 1, s
 
 
+def test_with_the_can_driver_one_thread_and_the_drivers_socket(tmp_path):
+    """The CAN driver (python-can's socketcand client to the spawned drive) needs no thread of
+    its own in the loop's process: one task, and its one socket."""
+    proc = probe(tmp_path, "run", CONFIGS / "can_step.toml", "--clock", "lockstep",
+                 "--duration", "1", "--log", tmp_path / "a.rtlog",
+                 "--telemetry", f"ipc://{tmp_path}/tl", sample="10,150",
+                 stdout=subprocess.DEVNULL)
+    assert proc.wait(timeout=120) == 0
+    for s in json.loads((tmp_path / "probe.json").read_text())["samples"]:
+        assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1, s
+        assert len(s["sockets"]) == 1, s
+
+
 @pytest.mark.skipif(shutil.which("strace") is None, reason="strace is not installed")
 def test_a_tick_makes_no_system_call_for_telemetry_or_the_log(tmp_path):
     """strace of a run with the log, telemetry (a subscriber connected) and the control
