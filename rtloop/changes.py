@@ -111,6 +111,12 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
         signal = signals.parse_signal(joint.section(target, required=True))
         if signal == getattr(old, target):
             raise ChangeRefused(f"{key}: no effect (the {target} already in use)")
+        if target == "reference" and old.position_limit is not None:  # as at start (config.py)
+            lo, hi = signal.bounds(config.run.duration)
+            if lo < -old.position_limit or hi > old.position_limit:
+                raise ChangeRefused(f"{key}: ranges over [{lo:g}, {hi:g}] rad, beyond the "
+                                    f"position limit +-{old.position_limit:g} rad "
+                                    f"(joints.{name}.limits.position)")
         payload = encode_signal(signal)
         try:
             decode_signal(payload)  # what the loop will check, checked here first

@@ -21,6 +21,7 @@ from rtloop import changes, signals
 from rtloop.clock import LockstepClock
 from rtloop.config import load_config, parse_config
 from rtloop.control_channel import ControlChannel, request
+from rtloop.errors import ConfigError
 from rtloop.loop import Loop
 from rtloop.settings import Section, read_toml
 
@@ -463,3 +464,23 @@ def test_a_value_whose_design_is_not_finite_is_refused_before_the_loop_sees_it()
     with pytest.raises(ConfigError, match="joints.joint1.controller"):
         load_config(CONFIGS / "step.toml",
                     ["joints.joint1.controller.K=[1, 6.805647338418769e+40]"])
+
+
+@pytest.mark.parametrize("value", [
+    '{kind = "hold", value = 1e9}',  # issue 12: a reference of 1e9 rad was accepted
+    '{kind = "step", final = 2.5}',
+    '{kind = "sine", amplitude = 1.5, frequency = 0.1, offset = 1.0}',
+    '{kind = "ramp", slope = 0.2}',  # beyond the limit within the run's 20 s
+    '{kind = "table", points = [[0.0, 0.0], [5.0, -2.1]]}',
+])
+def test_a_reference_beyond_the_position_limit_is_refused_as_at_start(value):
+    config = load_config(CONFIGS / "step.toml")
+    limit = config.joints[0].position_limit
+    assert limit is not None
+    with pytest.raises(changes.ChangeRefused, match="beyond the position limit"):
+        changes.prepare(config, "joints.joint1.reference", value)
+    with pytest.raises(ConfigError, match="beyond the position limit"):
+        load_config(CONFIGS / "step.toml", [f"joints.joint1.reference={value}"])
+    records, _ = changes.prepare(config, "joints.joint1.reference",
+                                 f'{{kind = "hold", value = {limit}}}')  # at the limit: fine
+    assert records
