@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivers import can, daq, inprocess
+from drivers import can, comedi, daq, inprocess
 from drivers.base import Driver, Sample
 
 # kind -> (parse(section) -> params, class(params, config))
@@ -13,9 +13,16 @@ _BACKENDS: dict[str, tuple[Any, Any]] = {
     "inprocess": (inprocess.parse, inprocess.InProcessDriver),
     "can": (can.parse, can.CanDriver),
     "daq": (daq.parse, daq.DaqDriver),
+    "comedi": (comedi.parse, comedi.ComediDriver),
 }
 
 DRIVERS = {kind: parse for kind, (parse, _) in _BACKENDS.items()}
+
+
+def steppable(kind: str) -> bool:
+    """Whether the driver of ``kind`` talks to something the ``lockstep`` clock can step (an
+    emulator); real hardware runs on its own time and is never stepped."""
+    return getattr(_BACKENDS[kind][1], "steppable", True)
 
 
 def make_driver(config: Any) -> Driver:
@@ -23,4 +30,4 @@ def make_driver(config: Any) -> Driver:
     return _BACKENDS[config.driver_kind][1](config.driver, config)
 
 
-__all__ = ["DRIVERS", "Driver", "Sample", "make_driver"]
+__all__ = ["DRIVERS", "Driver", "Sample", "make_driver", "steppable"]

@@ -41,7 +41,7 @@ from emulator.sensors import (
     SensorChain,
     SensorParams,
     comedi_from_phys,
-    comedi_to_phys,
+    dac_output,
     parse_sensors,
 )
 from rtloop.settings import Section
@@ -114,8 +114,7 @@ class OutputStage:
         return dac_code(volts, p.gain, p.offset, p.da_range, self.maxdata)
 
     def motor_voltage(self, code: int) -> float:
-        return self.amplifier.output(comedi_to_phys(code, 0.0, self.params.da_range,
-                                                    self.maxdata))
+        return self.amplifier.output(dac_output(code, 0.0, self.params.da_range, self.maxdata))
 
     def apply(self, volts: float) -> float:
         return self.motor_voltage(self.code(volts))

@@ -81,12 +81,27 @@ def parse_sensors(s: Section) -> SensorParams:
 
 
 def comedi_to_phys(raw: int, lo: float, hi: float, maxdata: int) -> float:
-    """comedilib's ``comedi_to_phys``: ``raw (hi - lo) / maxdata + lo``, operation for operation.
+    """comedilib's ``comedi_to_phys`` (``lib/range.c``), operation for operation:
+    ``x = raw; x /= maxdata; x *= (hi - lo); x += lo``, and NaN for the out-of-range codes 0 and
+    maxdata (``COMEDI_OOR_NAN``, comedilib's default).
 
     The A/D of the in-process path, the emulated card and the DAQ driver all convert with this
-    one function, so the three agree to the last bit.
+    one function, so the three agree to the last bit, and with comedilib (tests/test_comedi.py
+    checks every code of every range against the real library).
     """
-    return raw * (hi - lo) / maxdata + lo
+    if not maxdata or raw == 0 or raw == maxdata:
+        return math.nan
+    x = raw / maxdata
+    x *= hi - lo
+    return x + lo
+
+
+def dac_output(code: int, lo: float, hi: float, maxdata: int) -> float:
+    """The voltage a D/A puts out for ``code``: linear over its range, rails included (a D/A has
+    no out-of-range codes; comedilib's NaN is for readings)."""
+    x = code / maxdata
+    x *= hi - lo
+    return x + lo
 
 
 def comedi_from_phys(volts: float, lo: float, hi: float, maxdata: int) -> int:

@@ -256,6 +256,10 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
     driver_section.finish()
+    if run.clock == "lockstep" and not drivers.steppable(driver_kind):
+        raise ConfigError(file, "run.clock", f"lockstep steps an emulator, and the "
+                          f"{driver_kind} driver talks to real hardware, which runs on its own "
+                          "time: use clock = \"realtime\" (or --clock realtime)")
     top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
 
     joints_section = top.section("joints", required=True)

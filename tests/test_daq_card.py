@@ -42,10 +42,12 @@ QUIET = SensorParams(pot_noise=0.0, tacho_noise=0.0, filter_hz=0.0)
 def test_comedi_conversions_agree_to_the_bit_for_every_code_of_every_range():
     for lo, hi in AI_RANGES:
         adc = Adc(12, hi)
-        for raw in range(4096):
+        for raw in range(1, 4095):
             phys = comedi_to_phys(raw, lo, hi, 4095)
             assert adc.to_phys(raw) == phys
             assert adc.to_raw(phys) == raw == comedi_from_phys(phys, lo, hi, 4095)
+        # the rails are out of range: NaN, as comedilib's COMEDI_OOR_NAN reads them
+        assert math.isnan(adc.to_phys(0)) and math.isnan(adc.to_phys(4095))
 
 
 @pytest.mark.parametrize("gain_code", range(4))
@@ -57,7 +59,8 @@ def test_a_d_steps_one_lsb_of_the_chosen_range_and_clips_at_the_rails(gain_code)
     for volts in np.linspace(lo, hi, 20001):
         card.inject("disconnect", SUBDEV_AI, 5, volts=float(volts))  # a source on channel 5
         raw = card.read(SUBDEV_AI, 5, gain_code)
-        assert abs(comedi_to_phys(raw, lo, hi, 4095) - volts) <= lsb / 2 + 1e-12
+        if 0 < raw < 4095:  # the rails read NaN (out of range), as comedilib reads them
+            assert abs(comedi_to_phys(raw, lo, hi, 4095) - volts) <= lsb / 2 + 1e-12
         if previous is not None:
             assert raw - previous in (0, 1)  # never skips a code
         previous = raw
