@@ -314,7 +314,36 @@ class ArmPlant(Plant):
         if self._electrical and not all(L > 0.0 for L in params.inductance):
             raise ValueError("arm: inductance must be > 0 on every joint or on none")
         self._n = n
+        # L = 0 (the paper's model): the dynamics in closed form per step, plain floats.
+        self._fast = None if self._electrical else (self._step_one_link if n == 1
+                                                    else self._step_two_link)
+        self._precompute()
         self.reset()
+
+    def _precompute(self) -> None:
+        """The constants of the closed-form L = 0 dynamics: with ``i = (V - Kb q'/r) / R``,
+        joint j's motor torque is ``km_r V / R - (km_r kb_r / R + Bm/r^2 + b) q'`` minus its
+        Coulomb friction, ``km_r = Km / r`` and ``kb_r = Kb / r``."""
+        p = self.params
+        self._kb_r = [kb / r for kb, r in zip(p.back_emf_constant, self._r)]
+        self._drive = [km / r / res for km, r, res in
+                       zip(p.torque_constant, self._r, p.resistance)]
+        self._damping = [km / r * kbr / res + br + b for km, r, kbr, res, br, b in
+                         zip(p.torque_constant, self._r, self._kb_r, p.resistance, self._br,
+                             p.viscous_friction)]
+        m, lc, inertia, g = self._m, self._lc, self._i, p.gravity
+        if self._n == 1:
+            self._inv_d11 = 1.0 / (m[0] * lc[0] ** 2 + inertia[0] + self._jr[0])
+            self._g1 = m[0] * g * lc[0]
+            return
+        l1 = p.link_length[0]
+        self._d11_0 = m[0] * lc[0] ** 2 + m[1] * (l1**2 + lc[1] ** 2) + inertia[0] \
+            + inertia[1] + self._jr[0]
+        self._d11_c = 2.0 * m[1] * l1 * lc[1]
+        self._d12_0, self._d12_c = m[1] * lc[1] ** 2 + inertia[1], m[1] * l1 * lc[1]
+        self._d22 = m[1] * lc[1] ** 2 + inertia[1] + self._jr[1]
+        self._hc = m[1] * l1 * lc[1]
+        self._g1a, self._g12 = (m[0] * lc[0] + m[1] * l1) * g, m[1] * lc[1] * g
 
     def reset(self) -> None:
         n = self._n
@@ -375,6 +404,9 @@ class ArmPlant(Plant):
 
     def step(self, voltages: Sequence[float], h: float) -> None:
         """One RK4 step of ``h`` with the voltages held."""
+        if self._fast is not None:
+            self._fast(voltages, h)
+            return
         state = self.positions + self.velocities
         if self._electrical:
             state += self.currents
@@ -391,6 +423,76 @@ class ArmPlant(Plant):
             self.currents = new[2 * n:]
         else:
             self.currents = self.currents_static(voltages, self.velocities)
+
+
+    # The closed-form L = 0 steps: the same RK4 and dynamics as :meth:`accelerations`, unrolled
+    # on plain floats (about 4x faster, which is what lockstep sweeps of the arm pay for).
+
+    def _acceleration_one_link(self, q: float, w: float, v: float) -> float:
+        friction = self.params.coulomb_friction[0]
+        torque = self._drive[0] * v - self._damping[0] * w - self._g1 * math.cos(q)
+        if friction:
+            torque -= friction * math.tanh(w / self.params.coulomb_velocity)
+        return torque * self._inv_d11
+
+    def _step_one_link(self, voltages: Sequence[float], h: float) -> None:
+        v = voltages[0]
+        q, w = self.positions[0], self.velocities[0]
+        f, half = self._acceleration_one_link, 0.5 * h
+        a1 = f(q, w, v)
+        w2 = w + half * a1
+        a2 = f(q + half * w, w2, v)
+        w3 = w + half * a2
+        a3 = f(q + half * w2, w3, v)
+        w4 = w + h * a3
+        a4 = f(q + h * w3, w4, v)
+        w_new = w + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        self.positions = [q + h / 6.0 * (w + 2.0 * w2 + 2.0 * w3 + w4)]
+        self.velocities = [w_new]
+        self.currents = [(v - self._kb_r[0] * w_new) / self.params.resistance[0]]
+
+    def _acceleration_two_link(self, q1: float, q2: float, w1: float, w2: float, v1: float,
+                               v2: float) -> tuple[float, float]:
+        p = self.params
+        t1 = self._drive[0] * v1 - self._damping[0] * w1
+        t2 = self._drive[1] * v2 - self._damping[1] * w2
+        f1, f2 = p.coulomb_friction
+        if f1:
+            t1 -= f1 * math.tanh(w1 / p.coulomb_velocity)
+        if f2:
+            t2 -= f2 * math.tanh(w2 / p.coulomb_velocity)
+        c2, s2 = math.cos(q2), math.sin(q2)
+        d11 = self._d11_0 + self._d11_c * c2
+        d12 = self._d12_0 + self._d12_c * c2
+        d22 = self._d22
+        hc = -self._hc * s2
+        c12 = math.cos(q1 + q2)
+        g2 = self._g12 * c12
+        r1 = t1 - hc * w2 * (2.0 * w1 + w2) - self._g1a * math.cos(q1) - g2
+        r2 = t2 + hc * w1 * w1 - g2
+        det = d11 * d22 - d12 * d12
+        return (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
+
+    def _step_two_link(self, voltages: Sequence[float], h: float) -> None:
+        v1, v2 = voltages[0], voltages[1]
+        q1, q2 = self.positions
+        w1, w2 = self.velocities
+        f, half = self._acceleration_two_link, 0.5 * h
+        a1, b1 = f(q1, q2, w1, w2, v1, v2)
+        w1b, w2b = w1 + half * a1, w2 + half * b1
+        a2, b2 = f(q1 + half * w1, q2 + half * w2, w1b, w2b, v1, v2)
+        w1c, w2c = w1 + half * a2, w2 + half * b2
+        a3, b3 = f(q1 + half * w1b, q2 + half * w2b, w1c, w2c, v1, v2)
+        w1d, w2d = w1 + h * a3, w2 + h * b3
+        a4, b4 = f(q1 + h * w1c, q2 + h * w2c, w1d, w2d, v1, v2)
+        sixth = h / 6.0
+        n1 = w1 + sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        n2 = w2 + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        self.positions = [q1 + sixth * (w1 + 2.0 * w1b + 2.0 * w1c + w1d),
+                          q2 + sixth * (w2 + 2.0 * w2b + 2.0 * w2c + w2d)]
+        self.velocities = [n1, n2]
+        res = self.params.resistance
+        self.currents = [(v1 - self._kb_r[0] * n1) / res[0], (v2 - self._kb_r[1] * n2) / res[1]]
 
 
 def linearise_one_link(params: ArmParams) -> tuple[float, float]:
