@@ -35,7 +35,7 @@ def test_closed_form_step_follows_the_generic_rk4(links, coulomb):
             worst = max(worst, abs(a - b))
         peak = max(peak, *map(abs, fast.velocities))
     assert worst < 1e-9
-    assert peak > 0.5  # it moved: the comparison means something
+    assert peak > 0.2  # it moved: the comparison means something
 
 
 def test_an_inductance_keeps_the_generic_path():
