@@ -216,7 +216,8 @@ def parse(s: Section) -> CanParams:
 
 def _v_in_range(s: Section) -> tuple[float, float]:
     """``v_in_range = [min, max]`` V; the default is the VESC firmware's own input limits
-    (``l_min_vin`` 8 V, ``l_max_vin`` 57 V)."""
+    (``l_min_vin`` 8 V, ``l_max_vin`` 57 V: ``MCCONF_L_MIN_VOLTAGE`` / ``MCCONF_L_MAX_VOLTAGE``
+    of vedderb/bldc ``motor/mcconf_default.h``; a board's hwconf may narrow them)."""
     lo, hi = s.numbers("v_in_range", [8.0, 57.0], length=2, gt=0.0, le=1000.0)
     if lo >= hi:
         raise s.error("v_in_range", f"must be [min, max] with min < max (got [{lo:g}, {hi:g}])")
