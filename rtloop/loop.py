@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drivers.base import Driver
+from rtloop.changes import ChangeAssembly
+from rtloop.changes import apply as apply_change
 from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.envelope import Envelope, clamp  # noqa: F401 - clamp: the voltage space (9)
@@ -130,17 +132,19 @@ class Loop:
         # compute time of its phases; ``timing.live()`` is for telemetry.
         self.timing = clock.timing
         self.recorder = recorder
+        # The run's companion process's messages (rtloop.session.RingRecorder: stop requests,
+        # run-time changes, the run log's failure), looked at each tick boundary; or None.
+        self.inbox: Any = None
         # Other consumers of each tick's row (telemetry): ``record(row)`` must never block.
         self.sinks = list(sinks or [])
         self.period = config.run.period
         self.joints = config.joints
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
                             for j in config.joints]
-        self.controller_settings = [j.controller for j in config.joints]
-        # Anti-windup: controllers that want to know what the clamp cut off (else None).
-        self.saturation_feedback = [getattr(c, "saturation", None) for c in self.controllers]
-        # Run-time changes, appended by the control channel's thread, taken at a tick boundary.
+        # Run-time changes: records of rtloop.changes (plain numbers, prepared off this thread),
+        # appended by the control channel, applied at a tick boundary.
         self.changes: collections.deque = collections.deque()
+        self.change_assembly = ChangeAssembly()
         self.last_row: list[float] | None = None
         self.references = [j.reference for j in config.joints]
         self.disturbances = [j.disturbance for j in config.joints]
@@ -179,6 +183,8 @@ class Loop:
         """
         if self.changes:
             self._apply_changes(k)
+        if self.inbox is not None and self.inbox.pending():
+            self.inbox.take_messages(k)
         clock_ns = time.perf_counter_ns
         t = k * self.period
         envelope = self.envelope
@@ -199,8 +205,7 @@ class Loop:
             requested = command + disturbance  # the disturbance enters before the saturation
             # eq. (9) and the hardware's bound; nothing but 0 V while the latch is tripped
             applied = envelope.voltage(j, requested, hardware[j])
-            if self.saturation_feedback[j] is not None:
-                self.saturation_feedback[j](requested - applied)
+            controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
             voltages.append(applied)
             error = reference - q
             self.metrics[j].update(error, controller.desired - q, applied, applied != requested)
@@ -222,19 +227,7 @@ class Loop:
     def _apply_changes(self, k: int) -> None:
         """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
         while self.changes:
-            change = self.changes.popleft()
-            j = change["joint"]
-            if change["controller"] is not None:
-                change["controller"].adopt_state(self.controllers[j])
-                self.controllers[j] = change["controller"]
-                self.saturation_feedback[j] = getattr(change["controller"], "saturation", None)
-                self.controller_settings[j] = change["controller_settings"]
-            self.references[j] = change["reference"]
-            self.disturbances[j] = change["disturbance"]
-            self.vmax[j] = change["vmax"]
-            if self.recorder is not None:
-                self.recorder.event("set", tick=k, t=k * self.period, key=change["key"],
-                                    value=change["value"])
+            apply_change(self, self.changes.popleft(), k)
 
     # ------------------------------------------------------------------ the run
 
