@@ -6,6 +6,8 @@ read up to its last whole record and said to be cut."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 import struct
 import subprocess
@@ -203,7 +205,12 @@ def test_a_sigkilled_run_is_readable_to_its_last_whole_record(tmp_path):
         while not log_path.exists() or log_path.stat().st_size < 80_000:
             assert run_.poll() is None and time.monotonic() < deadline
             time.sleep(0.02)
-        run_.send_signal(signal.SIGKILL)
+        # Everything at once, as a power cut: the run and its companion (which writes the log
+        # and, were it alone to survive, would close it after the loop's death).
+        children = Path(f"/proc/{run_.pid}/task/{run_.pid}/children").read_text().split()
+        for pid in [*map(int, children), run_.pid]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         run_.wait(10)
     finally:
         run_.kill()
