@@ -115,8 +115,9 @@ class RunResult:
     exit_code: ExitCode
     reason: str
     message: str
-    ticks: int
+    ticks: int  # the grid position reached (ticks run + ticks skipped by the overrun policy)
     wall_time: float
+    ticks_run: int = 0  # the ticks that ran: the rows of the run log
     summary: dict[str, Any] = field(default_factory=dict)
 
 
@@ -155,7 +156,8 @@ class Loop:
         for joint, controller in zip(config.joints, self.controllers):
             self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
         self.state = RunState.CONFIGURED
-        self.ticks_done = 0
+        self.ticks_done = 0  # the grid position reached: the last tick run + 1
+        self.ticks_run = 0  # the ticks that ran (rows in the log); fewer after skipped ones
         self.last_written: list[float] = [0.0] * len(config.joints)
         self._stop_reason: str | None = None
 
@@ -223,6 +225,7 @@ class Loop:
                            write_done - control_done, clock_ns() - write_done)
         self.last_row = row
         self.ticks_done = k + 1
+        self.ticks_run += 1
 
     def _apply_changes(self, k: int) -> None:
         """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
@@ -279,7 +282,8 @@ class Loop:
         finally:
             self.clock.stop()  # gives back SCHED_FIFO, mlockall, gc, ... whatever happened
         wall = time.perf_counter() - started
-        result = RunResult(exit_code, reason, message, self.ticks_done, wall)
+        result = RunResult(exit_code, reason, message, self.ticks_done, wall,
+                           ticks_run=self.ticks_run)
         result.summary = self.summary(result)
         if self.recorder is not None:
             if exit_code != ExitCode.OK:
@@ -315,7 +319,8 @@ class Loop:
     def summary(self, result: RunResult) -> dict[str, Any]:
         run = self.config.run
         return {
-            "ticks": result.ticks,
+            "ticks": result.ticks,  # grid positions reached (ticks run + skipped)
+            "ticks_run": result.ticks_run,  # the rows of the log
             "clock": self.clock.name,
             "period": run.period,
             "simulated_time": result.ticks * run.period,

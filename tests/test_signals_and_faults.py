@@ -45,7 +45,10 @@ def test_a_signal_stops_the_run_safely_with_exit_130_and_a_complete_log(tmp_path
     result = json.loads(summary.read_text())
     data = read_log(log)
     assert not data.truncated and data.end["exit_code"] == 130
-    assert len(data.data) == result["ticks"] >= 40  # every tick up to the stop
+    # every tick that ran, up to the stop (on a loaded machine the skip policy may pass over
+    # grid points: those never ran, and the summary counts them apart)
+    assert len(data.data) == result["ticks_run"] >= 40
+    assert result["ticks"] - result["ticks_run"] == result["timing"]["missed"]
     assert data.events[-1]["event"] == "interrupted" and name in data.events[-1]["message"]
 
 
