@@ -42,7 +42,10 @@ the wall clock (:meth:`run`). Lockstep (``period`` given): the time advances onl
 when every drive has received a SET_* since the last step, the plant advances exactly one control
 period, the status sets due in it going out as they fall due. With ``CAN Status Rate 1`` at the
 loop rate that is one set per tick, in phase with the commands; slower, some ticks get none (the
-driver then reports the drive silent, naming the setting).
+driver then reports the drive silent, naming the setting). In lockstep the drive's time stops
+when the controller does, so the command timeout also runs on the wall clock
+(:meth:`CanDriveEmulator.expire_commands`, called by :meth:`run`): a controller killed mid-run
+leaves the motor released after ``timeout_ms`` of wall time, as a real drive would.
 """
 
 from __future__ import annotations
@@ -279,6 +282,7 @@ class _Drive:
         self.current_set = 0.0
         self.duty_now = 0.0
         self.last_command = -math.inf  # drive time of the last SET_* frame
+        self.last_command_wall = -math.inf  # wall-clock time of it (the lockstep timeout)
         self.commanded = False  # lockstep: a SET_* frame since the last step
 
 
@@ -404,9 +408,10 @@ class CanDriveEmulator:
 
     def _command(self, targets: list[_Drive], mode: str, value: float) -> None:
         self.stats["commands"] += 1
-        self._last_command_wall = self.wall_clock()
+        wall = self._last_command_wall = self.wall_clock()
         for drive in targets:
             drive.last_command = self.time
+            drive.last_command_wall = wall
             drive.commanded = True
             if mode == CURRENT and not hasattr(self.plant, "currents"):
                 self.stats["unsupported"] += 1
@@ -425,6 +430,18 @@ class CanDriveEmulator:
                 self._send_due_status()
 
     # ------------------------------------------------------------------ time
+
+    def expire_commands(self) -> None:
+        """Lockstep: release every drive whose last SET_* frame is ``timeout_ms`` of wall time
+        old (no physics step runs without commands, so the release is applied here)."""
+        now = self.wall_clock()
+        limit = self.params.timeout_ms * 1e-3
+        for j, d in enumerate(self.drives):
+            if d.mode != OFF and now - d.last_command_wall > limit:
+                d.mode = OFF
+                d.duty_now = 0.0
+                self._voltages[j] = 0.0
+                self.stats["timeouts"] += 1
 
     def advance_to(self, t: float) -> None:
         """Realtime: integrate up to drive time ``t`` in physics steps, status sets when due."""
@@ -518,8 +535,10 @@ class CanDriveEmulator:
         """Serve until ``stop`` is set: lockstep, frames drive time; realtime, the wall clock
         (restarted at each run's hello)."""
         if self.lockstep:
+            wake = min(0.1, self.params.timeout_ms * 1e-3 / 5)
             while not stop.is_set():
-                msg = self.bus.recv(0.1)
+                self.expire_commands()
+                msg = self.bus.recv(wake)
                 if msg is not None:
                     self.handle(msg)
             return
