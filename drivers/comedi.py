@@ -23,6 +23,7 @@ which and how to get it (exit 3).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -287,7 +288,7 @@ class ComediDriver(Driver):
         if w.ready_bit >= 0 and self._enabled and not self._digital_in(w.ready_bit):
             raise DriverError("the amplifier is disabled (its ready line is low): no torque on "
                               "the joints")
-        return Sample(0.0, positions, velocities, tuple(pot + tacho))
+        return Sample(time.monotonic(), positions, velocities, tuple(pot + tacho))
 
     def codes(self, voltages: Sequence[float]) -> list[int]:
         """The D/A codes of motor voltages (comedilib's ``comedi_from_phys``); NaN -> 0 V."""

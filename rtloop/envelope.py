@@ -97,14 +97,15 @@ class Envelope:
 
     # ------------------------------------------------------------------ every tick
 
-    def check_sensor(self, j: int, position: float, velocity: float) -> None:
-        """Finite, plausible (exit 4) and within the position and speed limits (exit 5)."""
+    def check_sensor(self, j: int, position: float, velocity: float, dt: float = 0.0) -> None:
+        """Finite, plausible (exit 4) and within the position and speed limits (exit 5).
+        ``dt``: the hardware's time since the previous sample (0: one period)."""
         if position - position != 0.0 or velocity - velocity != 0.0:
             raise FaultError(f"joint {self.names[j]}: sensor value not finite "
                              f"(position {position}, velocity {velocity})", ExitCode.SENSOR)
         check = self.plausibility[j]
         if check is not None:
-            mismatch = check.update(position, velocity)
+            mismatch = check.update(position, velocity, dt)
             if mismatch > self.plausibility_tolerance[j]:
                 raise FaultError(f"joint {self.names[j]}: the position moved {mismatch:.3f} rad "
                                  f"unlike the velocity over {self.plausibility_ms[j]:.0f} ms "

@@ -158,6 +158,7 @@ class Loop:
         self.state = RunState.CONFIGURED
         self.ticks_done = 0  # the grid position reached: the last tick run + 1
         self.ticks_run = 0  # the ticks that ran (rows in the log); fewer after skipped ones
+        self._last_sample_time = 0.0
         self.last_written: list[float] = [0.0] * len(config.joints)
         self._stop_reason: str | None = None
 
@@ -195,11 +196,13 @@ class Loop:
         hardware = self.driver.voltage_bounds()  # what the hardware can apply now, per joint
         read_done = clock_ns()
         positions, velocities = sample.positions, sample.velocities
+        # the hardware's own time between samples: a stall stretches it (0: the driver has none)
+        dt, self._last_sample_time = sample.time - self._last_sample_time, sample.time
         row = [t]
         voltages = []
         for j, controller in enumerate(self.controllers):
             q, qd = positions[j], velocities[j]
-            envelope.check_sensor(j, q, qd)  # finite, plausible, within the limits
+            envelope.check_sensor(j, q, qd, dt)  # finite, plausible, within the limits
             reference = envelope.reference(j, self.references[j].value(t), t)  # clipped
             command = controller.step(reference, q, qd)  # control
             envelope.check_command(j, command, t)
@@ -247,6 +250,7 @@ class Loop:
             raise RuntimeError(f"the safety latch is tripped ({self.latch.reason}): "
                                "reset() before running again")
         self.envelope.arm()
+        self._last_sample_time = 0.0  # a plausibility interval must not span two runs
         self.state = RunState.ARMED
         try:
             self.driver.open()

@@ -50,9 +50,12 @@ class Plausibility:
         self._integral = 0.0
         self._last_velocity = 0.0
 
-    def update(self, position: float, velocity: float) -> float:
+    def update(self, position: float, velocity: float, dt: float = 0.0) -> float:
+        """``dt``: the hardware's time since the previous sample (a stalled loop sees a longer
+        one, and the position moved for all of it); 0 or less: one period."""
         if self._count:
-            self._integral += 0.5 * self.period * (velocity + self._last_velocity)
+            self._integral += 0.5 * (dt if dt > 0.0 else self.period) * (
+                velocity + self._last_velocity)
         self._last_velocity = velocity
         i = self._count % self.window
         oldest_position, oldest_travel = self._positions[i], self._travel[i]

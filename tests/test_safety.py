@@ -59,3 +59,28 @@ def test_a_ramp_by_hand():
     assert out[:4] == [0.0] * 4 and max(out) < 1e-12
     with pytest.raises(ValueError):
         Plausibility(0.01, window=1)
+
+
+def test_plausibility_integrates_over_the_hardware_s_time_across_a_stall():
+    """A stalled loop (one sample 60 ms after the last, at 5 ms) sees the joint where its speed
+    took it: not a sensor fault. With the period assumed instead, the same motion trips."""
+    from rtloop.safety import Plausibility
+
+    speed, period = 1.0, 0.005
+    times = [k * period for k in range(30)] + [0.205 + k * period for k in range(30)]
+    for use_time, should_trip in ((True, False), (False, True)):
+        check, last, worst = Plausibility(period, 20), 0.0, 0.0
+        for t in times:
+            dt = t - last if use_time else 0.0
+            last = t
+            worst = max(worst, check.update(speed * t, speed, dt))
+        assert (worst > 0.05) is should_trip, (use_time, worst)
+
+
+def test_plausibility_over_the_hardware_s_time_still_catches_a_frozen_sensor():
+    from rtloop.safety import Plausibility
+
+    check, worst = Plausibility(0.005, 20), 0.0
+    for k in range(60):  # the pot frozen at 0.1 rad while the tacho says 1 rad/s
+        worst = max(worst, check.update(0.1, 1.0, 0.005))
+    assert worst > 0.05
