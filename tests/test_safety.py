@@ -81,6 +81,6 @@ def test_plausibility_over_the_hardware_s_time_still_catches_a_frozen_sensor():
     from rtloop.safety import Plausibility
 
     check, worst = Plausibility(0.005, 20), 0.0
-    for k in range(60):  # the pot frozen at 0.1 rad while the tacho says 1 rad/s
+    for _ in range(60):  # the pot frozen at 0.1 rad while the tacho says 1 rad/s
         worst = max(worst, check.update(0.1, 1.0, 0.005))
     assert worst > 0.05
