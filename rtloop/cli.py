@@ -50,10 +50,35 @@ def _header(config: Config, columns: list[str]) -> dict[str, Any]:
     }
 
 
-def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
+def describe_run(config: Config, driver: Any = None) -> str:
+    """One line naming the driver, the plant, the clock and the period of a run."""
+    driver_text = config.driver_kind
+    if config.driver_kind == "daq":
+        endpoint = getattr(config.driver, "endpoint", None)
+        child = getattr(getattr(driver, "child", None), "process", None)
+        if endpoint:
+            driver_text += f" (emulator at {endpoint})"
+        else:
+            driver_text += " (emulator process" + (f" pid {child.pid}" if child else "") \
+                + " spawned for the run)"
+    elif config.driver_kind == "inprocess":
+        driver_text += " (the plant in this process)"
+    clock = config.run.clock
+    clock_text = clock + (" (virtual time, as fast as it computes)" if clock == "lockstep"
+                          else " (paced at the period)")
+    return (f"driver {driver_text}, plant {config.plant_kind}, clock {clock_text}, "
+            f"period {config.run.period * 1e3:g} ms")
+
+
+def _print_summary(summary: dict[str, Any], log_path: Path | None, described: str = "") -> None:
+    """The end of a run: what ran (``described``), how it ended, the figures per joint, the
+    timing, the log and the next command."""
     wall = summary["wall_time"]
     sim = summary["simulated_time"]
-    ratio = f", {sim / wall:.0f}x real time" if wall > 0 and summary["clock"] == "lockstep" else ""
+    lockstep = summary["clock"] == "lockstep"
+    ratio = f", {sim / wall:.0f}x real time" if wall > 0 and lockstep else ""
+    if described:
+        print(described)
     print(f"{summary['exit_reason']}: {summary['message']}")
     print(f"  {summary['ticks']} ticks, {sim:.3f} s simulated, {wall:.3f} s wall"
           f" ({summary['clock']}{ratio})")
@@ -62,13 +87,21 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
               f"{m['final_abs_error']:.4f} rad, IAE {m['iae']:.4f} rad s, "
               f"V [{m['min_voltage']:+.2f}, {m['max_voltage']:+.2f}] V, "
               f"saturated {100 * m['saturation_fraction']:.1f} %")
-    if "timing" in summary:
+    timing = summary.get("timing")
+    if timing and lockstep:
+        # virtual time: no tick has a deadline, so no lateness, overruns or set-up; the
+        # compute time is the machine's speed, not a deadline missed
+        tick = timing["tick_us"]
+        print(f"  compute per tick (wall clock; lockstep has no deadlines): p50 "
+              f"{tick['p50']:.1f} / p99 {tick['p99']:.1f} us")
+    elif timing:
         from rtloop.timing import format_summary
 
-        for line in format_summary(summary["timing"], summary["clock"]):
+        for line in format_summary(timing, summary["clock"]):
             print(f"  {line}")
     if log_path is not None:
         print(f"  log: {log_path}")
+        print(f"next: rtloop plot {log_path}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -91,8 +124,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         publisher = _start_telemetry(config, args.telemetry, loop)
     except TelemetryError as exc:
-        print(f"rtloop: {exc}; not starting", file=sys.stderr)
-        return ExitCode.CONFIG
+        print(f"rtloop: {exc}; not starting (exit {int(ExitCode.ENDPOINT)})", file=sys.stderr)
+        return ExitCode.ENDPOINT
     log_path = None
     if not args.no_log:
         log_path = _log_path(config, args.out, args.log)
@@ -117,12 +150,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             channel.start()
         except Exception as exc:  # zmq.ZMQError: address in use, bad endpoint
             print(f"rtloop: cannot open the control channel on {endpoint}: {exc}; "
-                  "not starting", file=sys.stderr)
+                  f"not starting (exit {int(ExitCode.ENDPOINT)})", file=sys.stderr)
             if loop.recorder is not None:
                 loop.recorder.close({"exit_reason": "not started"})
+                log_path.unlink(missing_ok=True)  # nothing ran: no empty log left behind
             if publisher is not None:
                 publisher.close()
-            return ExitCode.CONFIG
+            return ExitCode.ENDPOINT
         print(f"control channel: {channel.endpoint}", flush=True)
 
     progress = None
@@ -148,7 +182,15 @@ def cmd_run(args: argparse.Namespace) -> int:
                       "could not be sent", file=sys.stderr)
     if args.summary:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2) + "\n")
-    _print_summary(result.summary, log_path)
+    if result.ticks == 0 and result.exit_code != ExitCode.OK:
+        # failed before its first tick (an emulator that cannot start, a link refused): one
+        # line, and no log of nothing
+        if log_path is not None:
+            log_path.unlink(missing_ok=True)
+        print(f"rtloop: {result.message}; nothing ran (exit {int(result.exit_code)})",
+              file=sys.stderr)
+        return int(result.exit_code)
+    _print_summary(result.summary, log_path, describe_run(config, driver))
     if args.plot and log_path is None:
         print("rtloop: --plot needs the run log (not --no-log)", file=sys.stderr)
     elif args.plot and result.ticks:

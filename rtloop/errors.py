@@ -21,6 +21,7 @@ class ExitCode(enum.IntEnum):
     CONTROLLER = 6  # the controller produced a non-finite voltage
     OVERRUN = 7  # the overrun policy tripped
     LOG = 8  # the run log could not be written
+    ENDPOINT = 9  # a telemetry or control endpoint is in use (or cannot be bound); not started
     INTERRUPTED = 130  # SIGINT / SIGTERM / SIGHUP asked the run to stop
 
 

@@ -1,4 +1,10 @@
-"""Test helper: run a config through the real CLI in lockstep and read back its log."""
+"""Test helper: run a config through the real CLI in lockstep and read back its log.
+
+The shipped configs run the mission by default (the ``realtime`` clock, the emulator process,
+telemetry on the default endpoint). Tests name the fast, deterministic shape explicitly
+(:data:`OFFLINE`: lockstep, the in-process plant, no telemetry), so that no test waits on the
+wall clock or binds a fixed port that other test processes on the machine may hold.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +16,12 @@ from rtloop.runlog import RunLog, read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
+
+# overrides for load_config(...) (a test's own overrides go after: the last one wins)
+OFFLINE = ('run.clock="lockstep"', 'driver.kind="inprocess"', "telemetry.enabled=false")
+# the same as `rtloop run` options, before the test's own
+OFFLINE_ARGS = ["--clock", "lockstep", "--set", 'driver.kind="inprocess"',
+                "--set", "telemetry.enabled=false"]
 
 
 class Run:
@@ -23,9 +35,10 @@ class Run:
 
 
 def run_cli(config: str | Path, directory: Path, *overrides: str, name: str = "run") -> Run:
-    """``rtloop run CONFIG --clock lockstep --set ...`` with its log and summary in directory."""
+    """``rtloop run CONFIG --clock lockstep --set ...`` with its log and summary in directory
+    (in-process, no telemetry, unless ``overrides`` say otherwise)."""
     log, summary = directory / f"{name}.rtlog", directory / f"{name}.json"
-    args = ["run", str(CONFIGS / config), "--clock", "lockstep", "--log", str(log),
+    args = ["run", str(CONFIGS / config), *OFFLINE_ARGS, "--log", str(log),
             "--summary", str(summary)]
     for o in overrides:
         args += ["--set", o]

@@ -7,7 +7,7 @@ import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS
+from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop.clock import LockstepClock
@@ -20,7 +20,7 @@ from rtloop.runlog import Recorder, read_log
 @pytest.fixture
 def tuned(tmp_path):
     """A loop ticked by hand, its recorder and a control channel on an ipc socket."""
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
     loop.recorder = Recorder(tmp_path / "tuned.rtlog",
                              {"format": "rtloop-log", "columns": loop.columns})
@@ -168,7 +168,7 @@ def test_curve_admits_only_the_allowed_client_keys(tmp_path):
     allowed.mkdir()
     (allowed / "lab-pc.key").write_bytes(client_public.read_bytes())
 
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
     channel = ControlChannel(loop, "tcp://127.0.0.1:0",
                              curve=CurveServer(str(server_secret), str(allowed)))
@@ -223,6 +223,6 @@ def test_fuzzed_requests_never_crash_the_channel(fuzz_channel, data):
 
 @pytest.fixture(scope="module")
 def fuzz_channel():
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
     return loop, ControlChannel(loop, "inproc://unused")

@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from runs import OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
 from emulator.launch import EmulatorProcess, write_toml
@@ -174,7 +175,8 @@ def test_advance_is_refused_by_a_realtime_emulator(tmp_path):
 
 
 def _daq_config(endpoint: str, *more: str):
-    return load_config(STEP, ['driver.kind="daq"', f'driver.daq.endpoint="{endpoint}"', *more])
+    return load_config(STEP, [*OFFLINE,
+                              'driver.kind="daq"', f'driver.daq.endpoint="{endpoint}"', *more])
 
 
 def test_the_driver_reads_calibrated_units_and_a_silent_emulator_is_a_bounded_driver_error(
@@ -223,7 +225,7 @@ def test_faults_sent_over_the_link_act_on_the_driver_s_readings_and_survive_its_
 def test_the_amplifier_watchdog_ends_a_run_whose_controller_stalls(tmp_path):
     s = ServerThread(f"ipc://{tmp_path}/rt.ipc", "realtime", "emulator.card.watchdog=0.25")
     try:
-        driver = make_driver(load_config(STEP, [
+        driver = make_driver(load_config(STEP, [*OFFLINE,
             'driver.kind="daq"', f'driver.daq.endpoint="{s.server.endpoint}"',
             'run.clock="realtime"']))
         driver.open()
@@ -275,13 +277,14 @@ def _holds_cpu_dma_latency(pid: int) -> bool:
                     reason="needs a writable /dev/cpu_dma_latency")
 def test_the_emulator_holds_cpu_dma_latency_while_it_serves_unless_told_not_to():
     for hold in (True, False):
-        raw = load_config(STEP, [f"emulator.hold_cpu_dma_latency={str(hold).lower()}"]).raw
+        raw = load_config(STEP, [*OFFLINE,
+                                 f"emulator.hold_cpu_dma_latency={str(hold).lower()}"]).raw
         with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:
             assert _holds_cpu_dma_latency(child.ready["pid"]) is hold
 
 
 def test_a_child_that_cannot_start_is_a_driver_error_with_its_reason():
-    raw = load_config(STEP).raw
+    raw = load_config(STEP, OFFLINE).raw
     raw["emulator"] = {"card": {"da_range": 3.0}}
     child = EmulatorProcess(raw)
     with pytest.raises(DriverError, match="da_range"):
@@ -343,7 +346,7 @@ def test_the_experiments_through_the_emulator_process_match_the_in_process_log(p
     resets it at the start of each. The driver's own child is the kill test's.)"""
     kind = f'plant.kind="{plant}"'
     iae = {}
-    with EmulatorProcess(load_config(STEP, [kind]).raw,
+    with EmulatorProcess(load_config(STEP, [*OFFLINE, kind]).raw,
                          args=["--endpoint", "tcp://127.0.0.1:*"]) as child:  # a free port
         for path in (STEP, WITHOUT_RAC, CYCLOID):
             local, columns, expected = run_rows(path, kind)
@@ -415,7 +418,7 @@ def _check_log_up_to_the_kill(log: Path) -> None:
 
 def test_killing_the_embedded_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path):
     log = tmp_path / "run.rtlog"
-    run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+    run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                             "--set", "driver.daq.timeout=0.2",
                             "--duration", "3600", "--log", str(log)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -443,7 +446,7 @@ def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
     try:
         ready = json.loads(emulator.stdout.readline())
         assert ready["ready"] and ready["endpoint"] == endpoint
-        run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+        run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                                 "--set", f'driver.daq.endpoint="{endpoint}"',
                                 "--set", "driver.daq.timeout=0.2",
                                 "--duration", "3600", "--log", str(log)],
@@ -466,7 +469,7 @@ def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
 def test_a_hung_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path):
     """SIGSTOP: the process is there, its socket too, and nothing answers."""
     log = tmp_path / "run.rtlog"
-    run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+    run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                             "--set", "driver.daq.timeout=0.2",
                             "--duration", "3600", "--log", str(log)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -503,7 +506,7 @@ def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path
     first, second, run = start_emulator(), None, None
     log = tmp_path / "run.rtlog"
     try:
-        run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+        run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                                 "--set", f'driver.daq.endpoint="{endpoint}"',
                                 "--set", "driver.daq.timeout=0.5", "--set", "driver.daq.retries=20",
                                 "--duration", "3600", "--log", str(log)],
@@ -525,7 +528,7 @@ def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path
 
 def test_a_realtime_run_through_the_emulator_works_end_to_end(tmp_path):
     summary = tmp_path / "summary.json"
-    done = subprocess.run([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+    done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                            "--set", "driver.daq.timeout=0.2",
                            "--set", "emulator.card.watchdog=0.5",  # a shared machine stalls
                            "--clock", "realtime", "--duration", "2", "--no-log",
@@ -545,7 +548,8 @@ def test_config_errors_of_the_emulator_exit_2_naming_file_and_key(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == ExitCode.CONFIG
     assert bad.stderr.strip().endswith("step.toml: emulator.card.ad_bits: must be <= 24 (got 40)")
-    run = subprocess.run([*RTLOOP, "run", STEP, "--no-log", "--set", 'driver.kind="daq"',
+    run = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS,
+                          "--no-log", "--set", 'driver.kind="daq"',
                           "--set", "driver.daq.pot_channels=[0, 2]"],
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == ExitCode.CONFIG
@@ -565,7 +569,7 @@ def test_curve_on_the_emulator_link_admits_only_the_allowed_driver_keys(tmp_path
     _, stranger_secret = generate_keys(keys, "stranger")
     allowed.mkdir()
     (allowed / "lab-pc.key").write_bytes(pc_public.read_bytes())
-    cfg = load_config(STEP)
+    cfg = load_config(STEP, OFFLINE)
     card = make_card(cfg, parse_settings(cfg))
     server = DaqServer(card, "lockstep", cfg.run.period, "tcp://127.0.0.1:0",
                        curve=CurveServer(str(card_secret), str(allowed)))
@@ -674,7 +678,7 @@ def test_a_signal_to_the_run_leaves_the_card_at_zero_volts_amplifier_off(tmp_pat
     log, run = tmp_path / "run.rtlog", None
     try:
         assert json.loads(emulator.stdout.readline())["ready"]
-        run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+        run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                                 "--set", f'driver.daq.endpoint="{endpoint}"',
                                 "--duration", "3600", "--log", str(log)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from runs import OFFLINE_ARGS
 
 from rtloop import ident
 from rtloop.cli import main
@@ -113,7 +114,8 @@ def test_result_from_log_refuses_a_log_of_another_run(tmp_path):
     from rtloop.runlog import LogError
 
     log = tmp_path / "step.rtlog"
-    code, _, _ = run_cli("run", str(ROOT / "configs" / "step.toml"), "--duration", "0.1",
+    code, _, _ = run_cli("run", str(ROOT / "configs" / "step.toml"), *OFFLINE_ARGS,
+                         "--duration", "0.1",
                          "--log", str(log))
     assert code == 0
     with pytest.raises(LogError, match="not the log of an identification run"):

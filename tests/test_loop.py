@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS
+from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
 from drivers.base import Driver, Sample
@@ -60,7 +60,7 @@ class ScriptedHardware(Driver):
 
 
 def run_scripted(samples, *overrides, duration="0.1"):
-    config = load_config(STEP, ["run.duration=" + duration, *overrides])
+    config = load_config(STEP, [*OFFLINE, "run.duration=" + duration, *overrides])
     hardware = ScriptedHardware(samples)
     loop = Loop(config, hardware, LockstepClock(config.run.period))
     return loop, hardware, loop.run()
@@ -107,7 +107,7 @@ def test_huge_sensor_values_are_clamped_or_stop_safely():
 
 
 def test_request_stop_ends_at_a_tick_boundary_with_exit_130(tmp_path):
-    config = load_config(STEP)
+    config = load_config(STEP, OFFLINE)
     driver = make_driver(config)
     recorder = Recorder(tmp_path / "stop.rtlog", {"format": "rtloop-log", "columns": []})
     loop = Loop(config, driver, LockstepClock(config.run.period))
@@ -185,7 +185,7 @@ def test_a_log_cut_short_reads_up_to_the_last_whole_record(run_config, tmp_path)
 def test_an_unwritable_log_directory_refuses_to_start(tmp_path, capsys):
     blocked = tmp_path / "blocked"
     blocked.write_text("a file, not a directory")
-    code = main(["run", str(STEP), "--log", str(blocked / "x.rtlog")])
+    code = main(["run", str(STEP), *OFFLINE_ARGS, "--log", str(blocked / "x.rtlog")])
     assert code == ExitCode.LOG
     assert "not starting" in capsys.readouterr().err
 
@@ -199,7 +199,7 @@ def test_export_of_a_non_log_says_so(tmp_path, capsys):
 
 def test_cli_summary_file_and_print(tmp_path, capsys):
     summary = tmp_path / "s.json"
-    assert main(["run", str(STEP), "--duration", "0.5", "--out", str(tmp_path),
+    assert main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "0.5", "--out", str(tmp_path),
                  "--summary", str(summary)]) == 0
     out = capsys.readouterr().out
     assert "completed" in out and "joint1" in out and "log:" in out
@@ -208,7 +208,7 @@ def test_cli_summary_file_and_print(tmp_path, capsys):
 
 
 def test_the_latch_boots_tripped_so_a_loop_not_armed_writes_zero_volts():
-    config = load_config(STEP)
+    config = load_config(STEP, OFFLINE)
     hardware = ScriptedHardware([(0.0, 0.0)])
     loop = Loop(config, hardware, LockstepClock(config.run.period))
     loop.tick(0)  # never armed: the controller computes, nothing leaves the loop

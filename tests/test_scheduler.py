@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from runs import OFFLINE, OFFLINE_ARGS
 
 from drivers.inprocess import InProcessDriver
 from rtloop.cli import main
@@ -135,7 +136,7 @@ class SlowDriver(InProcessDriver):
 def realtime_run(tmp_path, policy="skip", slow=None, duration=1.0, consecutive=3, total=0,
                  settings=QUIET, system=None, step=0):
     """A realtime run of configs/step.toml on fake time; returns (result, loop, log, fake)."""
-    config = load_config(STEP, [f"run.duration={duration}"])
+    config = load_config(STEP, [*OFFLINE, f"run.duration={duration}"])
     fake = FakeTime(step=step)
     messages: list[str] = []
     clock = make_clock("realtime", config.run.period, settings,
@@ -375,7 +376,7 @@ def test_cli_without_capabilities_degrades_gracefully(tmp_path):
     summary = tmp_path / "summary.json"
     proc = subprocess.run(
         ["setpriv", "--bounding-set", "-all", "--inh-caps", "-all", sys.executable, "-m",
-         "rtloop.cli", "run", str(STEP), "--clock", "realtime", "--duration", "0.05",
+         "rtloop.cli", "run", str(STEP), *OFFLINE_ARGS, "--clock", "realtime", "--duration", "0.05",
          "--no-log", "--summary", str(summary), "--set", "run.realtime.cpu=0",
          "--set", "run.overrun.policy=catch_up"],  # all 10 ticks run, however loaded
         capture_output=True, text=True, timeout=120)
@@ -394,7 +395,7 @@ def test_cli_without_capabilities_degrades_gracefully(tmp_path):
 
 def lockstep_log(tmp_path, name, seed):
     log = tmp_path / f"{name}.rtlog"
-    code = main(["run", str(STEP), "--duration", "2", "--log", str(log),
+    code = main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "2", "--log", str(log),
                  "--set", f"run.seed={seed}"])
     assert code == 0
     return read_log(log)
@@ -422,7 +423,7 @@ def test_lockstep_clock_is_virtual_time():
 
 def test_cli_prints_and_keeps_the_timing(tmp_path, capsys):
     log, summary = tmp_path / "run.rtlog", tmp_path / "summary.json"
-    assert main(["run", str(STEP), "--duration", "0.5", "--log", str(log),
+    assert main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "0.5", "--log", str(log),
                  "--summary", str(summary)]) == 0
     out = capsys.readouterr().out
     assert "tick compute p50" in out and "lateness" not in out  # virtual time: no lateness
@@ -434,7 +435,8 @@ def test_cli_prints_and_keeps_the_timing(tmp_path, capsys):
 @pytest.mark.skipif(os.geteuid() != 0, reason="a realtime run as root asks for SCHED_FIFO")
 def test_cli_realtime_run_prints_lateness_and_overruns(tmp_path, capsys):
     summary = tmp_path / "summary.json"
-    assert main(["run", str(STEP), "--clock", "realtime", "--duration", "0.05", "--no-log",
+    assert main(["run", str(STEP), *OFFLINE_ARGS,
+                 "--clock", "realtime", "--duration", "0.05", "--no-log",
                  "--summary", str(summary), "--set", "run.realtime.mlockall=false",
                  "--set", "run.overrun.policy=catch_up"]) == 0  # all 10 ticks run
     out = capsys.readouterr().out
@@ -445,7 +447,7 @@ def test_cli_realtime_run_prints_lateness_and_overruns(tmp_path, capsys):
 
 
 def test_loop_exposes_live_timing_for_telemetry():
-    config = load_config(STEP, ["run.duration=0.1"])
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.1"])
     from drivers import make_driver
 
     loop = Loop(config, make_driver(config), make_clock("lockstep", config.run.period))
@@ -458,9 +460,9 @@ def test_loop_exposes_live_timing_for_telemetry():
 
 
 def test_realtime_and_overrun_settings_from_the_config():
-    run = load_config(STEP).run
+    run = load_config(STEP, OFFLINE).run
     assert run.realtime == RealtimeSettings() and run.overrun == OverrunSettings()
-    run = load_config(STEP, ["run.realtime.priority=50", "run.realtime.cpu=1",
+    run = load_config(STEP, [*OFFLINE, "run.realtime.priority=50", "run.realtime.cpu=1",
                              "run.overrun.policy=trip", "run.overrun.total=5"]).run
     assert (run.realtime.priority, run.realtime.cpu) == (50, 1)
     assert run.overrun == OverrunSettings("trip", 3, 5)
@@ -475,7 +477,7 @@ def test_realtime_and_overrun_settings_from_the_config():
 ])
 def test_bad_timing_settings_name_the_key(override, key, problem):
     with pytest.raises(ConfigError) as info:
-        load_config(STEP, [override])
+        load_config(STEP, [*OFFLINE, override])
     assert info.value.key == key and problem in info.value.problem
 
 

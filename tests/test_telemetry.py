@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zmq
 from helpers_telemetry import CONFIGS, PYTHON, ROOT, make_loop, run_cli
+from runs import OFFLINE, OFFLINE_ARGS
 
 from rtloop.config import TelemetrySettings, load_config
 from rtloop.errors import ConfigError
@@ -166,7 +167,8 @@ def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     last whole tick, flagged truncated, with consecutive ticks from 0."""
     log = tmp_path / "killed.rtlog"
     proc = subprocess.Popen(
-        [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), "--clock", "realtime",
+        [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+         "--clock", "realtime",
          "--duration", "60", "--log", str(log), "--telemetry", f"ipc://{tmp_path}/k.ipc"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -281,17 +283,19 @@ def test_non_loopback_endpoint_warns_on_the_command_line(tmp_path, capsys):
 
 
 def test_telemetry_table_is_validated(tmp_path):
-    cfg = load_config(CONFIGS / "step.toml", ["telemetry.enabled=true", "telemetry.decimation=4",
+    cfg = load_config(CONFIGS / "step.toml", [*OFFLINE,
+                                              "telemetry.enabled=true", "telemetry.decimation=4",
                                               'telemetry.endpoint="ipc:///tmp/a"'])
     assert cfg.telemetry == TelemetrySettings(True, "ipc:///tmp/a", "rtloop", 4, 1000, 0.0)
-    assert load_config(CONFIGS / "step.toml").telemetry.enabled is False
+    assert load_config(CONFIGS / "step.toml").telemetry.enabled is True  # the mission
+    assert load_config(CONFIGS / "step.toml", OFFLINE).telemetry.enabled is False
     for override, key in (('telemetry.endpoint="udp://x:1"', "telemetry.endpoint"),
                           ("telemetry.decimation=0", "telemetry.decimation"),
                           ("telemetry.sndhwm=1.5", "telemetry.sndhwm"),
                           ("telemetry.enabled=1", "telemetry.enabled"),
                           ("telemetry.endpiont=1", "telemetry.endpiont")):
         with pytest.raises(ConfigError) as err:
-            load_config(CONFIGS / "step.toml", [override])
+            load_config(CONFIGS / "step.toml", [*OFFLINE, override])
         assert err.value.key == key
 
 
@@ -314,7 +318,8 @@ def test_bad_telemetry_config_and_busy_endpoint_exit_2(tmp_path, capsys):
 def test_progress_line_on_a_terminal_only(tmp_path):
     """On a pseudo-terminal `rtloop run` shows the progress line (time, error, voltage with the
     saturation marker), ending with the last state; through a pipe it does not."""
-    args = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), "--no-log",
+    args = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+            "--no-log",
             "--duration", "2"]
     master, slave = pty.openpty()
     proc = subprocess.Popen(args, cwd=ROOT, stdout=slave, stderr=subprocess.DEVNULL)
