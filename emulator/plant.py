@@ -7,8 +7,8 @@ held. Fixed steps make a lockstep run bit-for-bit reproducible.
 ``identified``: the paper's actuator model (62),
 ``T(s) = (-0.01216 s + 1.91) / (s^2 + 24.15 s + 1.201e-12)`` (volts in, joint angle out), or any
 strictly proper transfer function (``num``, ``den``), state space (``A``, ``B``, ``C``), or a
-model file written by ``rtloop identify`` (``model = "file.toml"``, relative to the config
-file), stepped by its exact zero-order-hold discretisation at the physics step. The payload's
+model file written by ``rtloop identify`` (``model = "file.toml"``, relative to the current
+directory), stepped by its exact zero-order-hold discretisation at the physics step. The payload's
 gravity (Section 4.4: 0.25 N m at the arm's end) enters as a voltage-equivalent load
 ``gravity_voltage * cos(q)`` subtracted from the input; its default, 0.0625 V, is 0.25 N m
 times ``R r / Km`` of the default arm motor below.
@@ -103,7 +103,7 @@ def parse_identified(s: Section) -> IdentifiedParams:
 
 
 def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
-    """``model = "file.toml"`` (relative to the config file): its validated continuous T(s).
+    """``model = "file.toml"`` (relative to the current directory): its validated continuous T(s).
 
     It takes the place of ``num`` and ``den`` (left unread), so that
     ``--set plant.identified.model=...`` switches a config such as step.toml to it."""
@@ -112,9 +112,7 @@ def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
     from rtloop.ident import read_model
 
     s.ignore("num", "den")
-    path = Path(s.string("model"))
-    if not path.is_absolute():
-        path = Path(s.file).parent / path
+    path = Path(s.string("model"))  # relative: to the current directory (the README's rule)
     model = read_model(path)  # a ConfigError names the model file and its key
     return list(model.num), list(model.den)
 

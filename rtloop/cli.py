@@ -1,4 +1,4 @@
-"""The ``rtloop`` command: ``run`` a config, ``export`` a run log, ``identify`` an actuator.
+"""The ``rtloop`` command: one subcommand per task (``rtloop --help`` lists them all).
 
 Errors the user can fix (a bad config, an unreadable log) print one line and exit with the code
 of :class:`rtloop.errors.ExitCode`; nothing prints a traceback except a bug.
@@ -335,10 +335,21 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                  list(args.set or []))
     for case in cases:  # validate every case before running any
         load_config(case.config, case.overrides)
+    progress = None
+    if sys.stdout.isatty():  # one line, rewritten as each case ends
+        def progress(done: int, total: int, label: str, code: int) -> None:
+            state = "ok" if code == 0 else f"exit {code}"
+            print(f"\r\x1b[K[{done}/{total}] {label}: {state}", end="" if done < total
+                  else "\n", flush=True)
     with tempfile.TemporaryDirectory(prefix="rtloop-compare-") as tmp:
         directory = Path(args.keep) if args.keep else Path(tmp)
         directory.mkdir(parents=True, exist_ok=True)
-        results = compare.run_cases(cases, directory, args.jobs, args.cluster, args.band)
+        try:
+            results = compare.run_cases(cases, directory, args.jobs, args.cluster, args.band,
+                                        progress)
+        except compare.ClusterError as exc:
+            print(f"rtloop compare: {exc}", file=sys.stderr)
+            return ExitCode.DRIVER
         print(compare.format_table(results, args.band))
         if args.json:
             Path(args.json).write_text(compare.results_json(results) + "\n")
@@ -359,12 +370,12 @@ def cmd_control(args: argparse.Namespace) -> int:
     try:
         curve = _curve_client(args)
         reply = request(args.endpoint, message, args.timeout, curve)
+    except TimeoutError as exc:  # nothing answers (an OSError too: caught first)
+        print(f"rtloop: {exc}", file=sys.stderr)
+        return ExitCode.DRIVER
     except (OSError, ValueError) as exc:  # a missing or unreadable key file
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
-    except TimeoutError as exc:
-        print(f"rtloop: {exc}", file=sys.stderr)
-        return ExitCode.DRIVER
     if not reply.get("ok"):
         print(f"rtloop: refused: {reply.get('error')}", file=sys.stderr)
         return ExitCode.CONFIG
@@ -395,7 +406,20 @@ def _add_curve_client_options(parser: argparse.ArgumentParser) -> None:
 def cmd_keys(args: argparse.Namespace) -> int:
     from rtloop.security import generate_keys
 
-    public, secret = generate_keys(args.directory, args.name)
+    directory = Path(args.directory)
+    existing = [p for p in (directory / f"{args.name}.key", directory / f"{args.name}.key_secret")
+                if p.exists()]
+    if existing and not args.force:
+        print(f"rtloop keys: {existing[0]} exists; not overwriting a key pair (--force to "
+              "replace it: whoever holds the old public key is then locked out)",
+              file=sys.stderr)
+        return ExitCode.CONFIG
+    try:
+        public, secret = generate_keys(directory, args.name)
+    except OSError as exc:
+        print(f"rtloop keys: cannot write into {directory}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return ExitCode.CONFIG
     print(f"public key (give it to the other side): {public}")
     print(f"secret key (keep it, mode 600):        {secret}")
     return 0
@@ -429,12 +453,20 @@ def cmd_emulator(args: argparse.Namespace) -> int:
     return run(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+DESCRIPTION = """\
+Real-time data-acquisition control loops with hardware-in-the-loop emulation.
+Start with: rtloop run configs/step.toml (and rtloop watch in a second terminal)."""
 
-    run = sub.add_parser("run", help="run a controller config")
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rtloop", description=DESCRIPTION,
+                                     epilog="rtloop COMMAND --help: the options of a command.",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, title="commands",
+                                metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run a config: the control loop, its driver, its log")
     run.add_argument("config", help="TOML config file, e.g. configs/step.toml")
     run.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
     run.add_argument("--duration", type=float, help="override run.duration (s)")
@@ -464,14 +496,20 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("key", help="e.g. joints.joint1.controller.rac.mu_integral")
         if name == "set":
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
-        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
-        c.add_argument("--timeout", type=int, default=2000, help="ms (default 2000)")
+        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+                       help=f"the run's control channel (default {DEFAULT_ENDPOINT}, as "
+                            "`rtloop run --control`)")
+        c.add_argument("--timeout", type=int, default=2000,
+                       help="ms to wait for the answer; exit 3 without one (default 2000)")
         _add_curve_client_options(c)
         c.set_defaults(func=cmd_control)
 
     keys = sub.add_parser("keys", help="generate a CURVE key pair (NAME.key, NAME.key_secret)")
-    keys.add_argument("directory")
-    keys.add_argument("--name", default="rtloop")
+    keys.add_argument("directory", help="where to write the pair, e.g. keys (created if absent)")
+    keys.add_argument("--name", default="rtloop",
+                      help="file name of the pair: NAME.key, NAME.key_secret (default rtloop)")
+    keys.add_argument("--force", action="store_true",
+                      help="replace an existing pair of that name (default: refuse)")
     keys.set_defaults(func=cmd_keys)
 
     comp = sub.add_parser("compare", help="compare configs, variants or a gain sweep")
@@ -492,24 +530,26 @@ def build_parser() -> argparse.ArgumentParser:
     comp.add_argument("--keep", metavar="DIR", help="keep the runs' logs in DIR")
     comp.set_defaults(func=cmd_compare)
 
-    export = sub.add_parser("export", help="export a run log")
+    export = sub.add_parser("export", help="export a run log as CSV, MATLAB .mat or MCAP")
     export.add_argument("log", help="a .rtlog file")
     export.add_argument("--csv", metavar="FILE", help="write CSV with a header row")
     export.add_argument("--mat", metavar="FILE", help="write a MATLAB .mat file")
     export.set_defaults(func=cmd_export)
 
     identify = sub.add_parser("identify", help="identify the actuator in closed loop (RLS, "
-                                               "the paper's Section 4)")
+                                               "Section 4)")
     identify.add_argument("config", help="TOML config with an [identify] table, e.g. "
                                          "configs/identify.toml")
     identify.add_argument("--set", action="append", metavar="KEY=VALUE",
                           help="override any config key (repeatable)")
-    identify.add_argument("--out", metavar="MODEL.toml", help="model file (default: "
-                                                              "identify.out)")
+    identify.add_argument("--out", metavar="MODEL.toml",
+                          help="model file (default: the config's [identify] out key, else "
+                               "models/<config name>.toml; relative to the current directory)")
     identify.add_argument("--plot", metavar="DIR", help="write the figures (PNG) here")
     identify.add_argument("--log", metavar="FILE", help="also write the run log here")
     identify.set_defaults(func=cmd_identify)
-    watch = sub.add_parser("watch", help="live view of a run's telemetry")
+    watch = sub.add_parser("watch", help="live view of a run's telemetry (or serve it to "
+                                         "Foxglove)")
     watch.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:9872",
                        help="the publisher's endpoint (default tcp://127.0.0.1:9872)")
     watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
@@ -533,8 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from emulator.server import add_arguments
 
-    emu = sub.add_parser("emulator", help="run the hardware-in-the-loop emulator (the "
-                                          "PCL-818L-style card and the config's plant)")
+    emu = sub.add_parser("emulator", help="serve the emulated card or CAN drive, and "
+                                          "its plant")
     add_arguments(emu)
     emu.set_defaults(func=cmd_emulator)
     return parser

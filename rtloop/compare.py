@@ -103,8 +103,27 @@ def expand_cases(configs: list[str], variants: list[list[str]], sweeps: list[str
     return cases
 
 
+# Every case runs fast and reproducibly, whatever the config's own run shape (the shipped
+# configs run the mission: realtime, the emulator process, telemetry): lockstep, the plant in
+# process, no telemetry (parallel cases would fight over one endpoint). A case's own overrides
+# come after, so a variant may still say driver.kind=daq.
+CASE_OPTIONS = ("--clock", "lockstep", "--set", 'driver.kind="inprocess"',
+                "--set", "telemetry.enabled=false", "--set", "control.enabled=false")
+CLUSTER_TIMEOUT = 3  # s to reach a Dask scheduler before giving up
+
+
+class ClusterError(Exception):
+    """The Dask cluster cannot be reached (exit 3, like a lost driver link)."""
+
+
+def case_name(index: int, label: str) -> str:
+    """A file name for case ``index``, after its label: ``03-pid_ki_60``."""
+    slug = "".join(c if c.isalnum() or c in "-_." else "_" for c in label.strip())
+    return f"{index:02d}-{slug.strip('_')[:60] or 'case'}"
+
+
 def run_command(case: Case, log: Path, summary: Path) -> list[str]:
-    command = [sys.executable, "-m", "rtloop.cli", "run", case.config, "--clock", "lockstep",
+    command = [sys.executable, "-m", "rtloop.cli", "run", case.config, *CASE_OPTIONS,
                "--log", str(log), "--summary", str(summary)]
     for o in case.overrides:
         command += ["--set", o]
@@ -113,22 +132,31 @@ def run_command(case: Case, log: Path, summary: Path) -> list[str]:
 
 def run_case(case: Case, directory: Path, index: int) -> tuple[int, str, Path]:
     """Run one case as ``rtloop run``; returns (exit code, last stderr line, log path)."""
-    log, summary = directory / f"case{index}.rtlog", directory / f"case{index}.json"
+    name = case_name(index, case.label)
+    log, summary = directory / f"{name}.rtlog", directory / f"{name}.json"
     proc = subprocess.run(run_command(case, log, summary), capture_output=True, text=True)
     message = (proc.stderr.strip().splitlines() or [""])[-1]
     return proc.returncode, message, log
 
 
 def run_cases(cases: list[Case], directory: Path, jobs: int | None = None,
-              cluster: str | None = None, band: float = 0.02) -> list[CaseResult]:
-    """Run every case (a local pool of processes, or a Dask cluster) and measure the logs."""
+              cluster: str | None = None, band: float = 0.02,
+              progress: Any = None) -> list[CaseResult]:
+    """Run every case (a local pool of processes, or a Dask cluster) and measure the logs.
+    ``progress(done, total, label, code)`` is called as each local case ends."""
     if cluster:
         outcomes = _run_on_cluster(cases, directory, cluster)
     else:
         workers = jobs or os.cpu_count() or 1
+        outcomes: list[Any] = [None] * len(cases)
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
-            outcomes = list(pool.map(lambda ic: run_case(ic[1], directory, ic[0]),
-                                     enumerate(cases)))
+            futures = {pool.submit(run_case, case, directory, i): i
+                       for i, case in enumerate(cases)}
+            for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                i = futures[future]
+                outcomes[i] = future.result()
+                if progress is not None:
+                    progress(done, len(cases), cases[i].label, outcomes[i][0])
     return [measure(case, code, message, log, band) for case, (code, message, log)
             in zip(cases, outcomes)]
 
@@ -141,14 +169,19 @@ def _run_on_cluster(cases: list[Case], directory: Path, address: str
     except ImportError:
         raise ConfigError("rtloop compare", "--cluster",
                           "needs the optional extra: pip install 'rtloop[cluster]'") from None
-    with Client(address) as client:
+    try:
+        client = Client(address, timeout=CLUSTER_TIMEOUT)
+    except (OSError, TimeoutError, ValueError) as exc:  # nothing listening, a bad address
+        raise ClusterError(f"no Dask scheduler answers at {address} within "
+                           f"{CLUSTER_TIMEOUT} s ({type(exc).__name__})") from None
+    with client:
         futures = [client.submit(_remote_run, Path(case.config).name,
                                  Path(case.config).read_text(), case.overrides, pure=False)
                    for case in cases]
         results = client.gather(futures)
     outcomes = []
     for index, (code, message, data) in enumerate(results):
-        log = directory / f"case{index}.rtlog"
+        log = directory / f"{case_name(index, cases[index].label)}.rtlog"
         log.write_bytes(data)
         outcomes.append((code, message, log))
     return outcomes
@@ -164,7 +197,7 @@ def _remote_run(name: str, text: str, overrides: list[str]) -> tuple[int, str, b
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / name
         config.write_text(text)
-        code, message, log = run_case(Case("", str(config), overrides), Path(tmp), 0)
+        code, message, log = run_case(Case("remote", str(config), overrides), Path(tmp), 0)
         return code, message, log.read_bytes() if log.exists() else b""
 
 
@@ -241,7 +274,10 @@ def format_table(results: list[CaseResult], band: float = 0.02) -> str:
 
 
 def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
-    """One PNG: per joint, position against the reference, the error, the applied voltage."""
+    """One PNG: per joint, position against the reference, the tracking error, the applied
+    voltage; one line per case, its legend the case's label. The error is the paper's
+    xi = q - yd, against the reference model's yd, as in ``rtloop plot`` (the table's figures
+    are against the reference nu_d, as the run summary's)."""
     from matplotlib.figure import Figure
 
     from rtloop.plots import save_figure
@@ -258,19 +294,21 @@ def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
         for r in shown:
             t = r.log.column("t")
             top.plot(t, r.log.column(f"{joint}.position"), lw=1, label=r.case.label)
-            mid.plot(t, r.log.column(f"{joint}.error"), lw=1, label=r.case.label)
+            mid.plot(t, r.log.column(f"{joint}.position") - r.log.column(f"{joint}.desired"),
+                     lw=1, label=r.case.label)
             bottom.plot(t, r.log.column(f"{joint}.voltage_applied"), lw=1, label=r.case.label)
         vmax = next(j.vmax for j in shown[0].config.joints if j.name == joint)
         for v in (vmax, -vmax):
             bottom.axhline(v, color="r", ls=":", lw=1)
         top.set_title(f"{joint}: response")
         top.set_ylabel("position (rad)")
-        mid.set_title(f"{joint}: tracking error")
-        mid.set_ylabel("error (rad)")
+        mid.set_title(f"{joint}: tracking error xi = q - yd")
+        mid.set_ylabel("xi (rad)")
         bottom.set_title(f"{joint}: applied voltage")
         bottom.set_ylabel("V")
         bottom.set_xlabel("t (s)")
-        top.legend(fontsize=8)
+        for ax in (top, mid, bottom):
+            ax.legend(fontsize=8)
         for ax in (top, mid, bottom):
             ax.grid(True, alpha=0.3)
     fig.tight_layout()

@@ -59,28 +59,27 @@ def parse_curve_server(s: Section) -> CurveServer | None:
     """``curve = { secret_key = "...", allowed_clients = "dir" }`` or absent (None)."""
     if not s.data:
         return None
-    base = Path(s.file).parent
-    secret = _existing(s, "secret_key", base)
-    clients = _existing(s, "allowed_clients", base, directory=True)
+    secret = _existing(s, "secret_key")
+    clients = _existing(s, "allowed_clients", directory=True)
     s.finish()
     return CurveServer(secret, clients)
 
 
-def _existing(s: Section, name: str, base: Path, directory: bool = False) -> str:
+def _existing(s: Section, name: str, directory: bool = False) -> str:
+    """The path of key ``name``, which must exist; a relative path is relative to the current
+    directory, as everywhere in rtloop (the README's rule)."""
     path = Path(s.string(name))
-    if not path.is_absolute():
-        path = base / path
     if not (path.is_dir() if directory else path.is_file()):
-        raise s.error(name, f"{path}: no such {'directory' if directory else 'file'}")
-    return str(path)
+        where = "" if path.is_absolute() else f" in the current directory {Path.cwd()}"
+        raise s.error(name, f"{path}: no such {'directory' if directory else 'file'}{where}")
+    return str(path.resolve())
 
 
 def parse_curve_client(s: Section) -> CurveClient | None:
     """``curve = { secret_key = "...", server_key = "..." }`` or absent (None)."""
     if not s.data:
         return None
-    base = Path(s.file).parent
-    client = CurveClient(_existing(s, "secret_key", base), _existing(s, "server_key", base))
+    client = CurveClient(_existing(s, "secret_key"), _existing(s, "server_key"))
     s.finish()
     return client
 

@@ -149,9 +149,7 @@ MAX_TABLE_POINTS = 1_000_000
 
 
 def _read_csv_points(s: Section, name: str) -> list[list[float]]:
-    path = Path(s.string(name))
-    if not path.is_absolute():
-        path = Path(s.file).parent / path
+    path = Path(s.string(name))  # relative: to the current directory (the README's rule)
     try:
         if path.stat().st_size > 64 * 1024 * 1024:
             raise s.error(name, f"{path}: larger than 64 MB")

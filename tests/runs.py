@@ -25,9 +25,9 @@ OFFLINE_ARGS = ["--clock", "lockstep", "--set", 'driver.kind="inprocess"',
 
 
 class Run:
-    """A finished run: exit code, JSON summary and the run log."""
+    """A finished run: exit code, JSON summary and the run log (None: nothing ran)."""
 
-    def __init__(self, code: int, summary: dict, log: RunLog) -> None:
+    def __init__(self, code: int, summary: dict, log: RunLog | None) -> None:
         self.code, self.summary, self.log = code, summary, log
 
     def joint(self, name: str = "joint1") -> dict:
@@ -43,4 +43,5 @@ def run_cli(config: str | Path, directory: Path, *overrides: str, name: str = "r
     for o in overrides:
         args += ["--set", o]
     code = main(args)
-    return Run(code, json.loads(summary.read_text()), read_log(log))
+    # a run that fails before its first tick leaves no log (nothing ran)
+    return Run(code, json.loads(summary.read_text()), read_log(log) if log.exists() else None)

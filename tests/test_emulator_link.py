@@ -257,14 +257,18 @@ def test_the_effective_config_reaches_the_child_as_toml_unchanged(tmp_path):
     assert tomllib.loads((tmp_path / "t.toml").read_text()) == tricky
 
 
-def test_the_child_resolves_the_config_s_relative_paths_as_the_parent_did(tmp_path):
+def test_the_child_resolves_the_config_s_relative_paths_as_the_parent_did(tmp_path,
+                                                                         monkeypatch):
+    # relative paths are relative to the current directory (the README's rule), not to the
+    # config's folder: the child, in the same directory, finds the same file
     (tmp_path / "reference.csv").write_text("t,v\n0,0\n1,1\n")
     text = Path(STEP).read_text().replace(
         'reference = { kind = "step", time = 0.0, initial = 0.0, final = 1.0 }',
         'reference = { kind = "table", file = "reference.csv" }')
-    (tmp_path / "table.toml").write_text(text)
-    result, _, data = run_rows(str(tmp_path / "table.toml"), 'driver.kind="daq"',
-                               "run.duration=0.5")
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "table.toml").write_text(text)
+    monkeypatch.chdir(tmp_path)
+    result, _, data = run_rows("configs/table.toml", 'driver.kind="daq"', "run.duration=0.5")
     assert result.ticks == 100 and data[-1, 1] == pytest.approx(0.495)
 
 

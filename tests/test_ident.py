@@ -289,12 +289,14 @@ def test_model_file_size_is_bounded(tmp_path):
         ident.read_model(tmp_path / "absent.toml")
 
 
-def test_identified_plant_reads_a_model_file_relative_to_the_config(tmp_path):
+def test_identified_plant_reads_a_model_file_relative_to_the_current_directory(tmp_path,
+                                                                              monkeypatch):
     from emulator.plant import IdentifiedPlant, parse_identified
 
     (tmp_path / "models").mkdir()
     ident.write_model(tmp_path / "models" / "m.toml", model_from_paper(), {})
-    config_file = str(tmp_path / "run.toml")
+    monkeypatch.chdir(tmp_path)  # the README's rule: relative to the current directory
+    config_file = str(tmp_path / "configs" / "run.toml")  # not to the config's folder
     # model replaces num/den (so --set plant.identified.model=... works on step.toml)
     params = parse_identified(Section({"model": "models/m.toml", "num": [9.0],
                                        "den": [1.0, 9.0]}, config_file, "plant.identified"))

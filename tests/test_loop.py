@@ -256,4 +256,5 @@ def test_a_sensor_at_the_a_d_rail_is_out_of_range_and_stops_safely(run_config, d
     run = run_config("step.toml", f'driver.kind="{driver}"', "plant.identified.initial_position=7")
     assert run.code == ExitCode.SENSOR
     assert "reads the A/D rail" in run.summary["message"]
-    assert run.summary["ticks"] == 0 and run.log.data.shape[0] == 0
+    # it failed before its first tick: no empty log is left behind (issue 15)
+    assert run.summary["ticks"] == 0 and run.log is None

@@ -46,11 +46,19 @@ def test_table_inline_linear_and_hold():
     assert held.value(0.99) == 0.0 and held.value(1.0) == 2.0
 
 
-def test_table_from_csv_relative_to_the_config(tmp_path):
+def test_table_from_csv_relative_to_the_current_directory(tmp_path, monkeypatch):
+    # the README's one rule: a relative path is relative to the current directory, wherever
+    # it is written (here a config in another folder)
     (tmp_path / "traj.csv").write_text("time,angle\n0,0\n2,1\n")
+    (tmp_path / "configs").mkdir()
+    monkeypatch.chdir(tmp_path)
     table = parse_signal(Section({"kind": "table", "file": "traj.csv"},
-                                 str(tmp_path / "cfg.toml"), "x"))
+                                 str(tmp_path / "configs" / "cfg.toml"), "x"))
     assert table.value(1.0) == pytest.approx(0.5)
+    monkeypatch.chdir(tmp_path / "configs")
+    with pytest.raises(ConfigError, match="cannot read"):
+        parse_signal(Section({"kind": "table", "file": "traj.csv"},
+                             str(tmp_path / "configs" / "cfg.toml"), "x"))
 
 
 @pytest.mark.parametrize("table, words", [

@@ -299,7 +299,9 @@ def test_telemetry_table_is_validated(tmp_path):
         assert err.value.key == key
 
 
-def test_bad_telemetry_config_and_busy_endpoint_exit_2(tmp_path, capsys):
+def test_bad_telemetry_config_exits_2_and_a_busy_endpoint_exits_9(tmp_path, capsys):
+    """A busy endpoint is not a config error: its own exit code (9, issue 15), one line, before
+    the run starts (no log)."""
     assert run_cli("run", CONFIGS / "step.toml", "--set", "telemetry.decimation=-1") == 2
     assert "telemetry.decimation" in capsys.readouterr().err
     busy = zmq.Context.instance().socket(zmq.PUB)
@@ -307,7 +309,7 @@ def test_bad_telemetry_config_and_busy_endpoint_exit_2(tmp_path, capsys):
     try:
         endpoint = busy.getsockopt_string(zmq.LAST_ENDPOINT)
         log = tmp_path / "never.rtlog"
-        assert run_cli("run", CONFIGS / "step.toml", "--log", log, "--telemetry", endpoint) == 2
+        assert run_cli("run", CONFIGS / "step.toml", "--log", log, "--telemetry", endpoint) == 9
         err = capsys.readouterr().err
         assert "cannot bind the telemetry endpoint" in err and len(err.splitlines()) == 1
         assert not log.exists()
@@ -341,7 +343,8 @@ def test_progress_line_on_a_terminal_only(tmp_path):
     assert "t    1.995 / 2.000 s" in last and "joint1 e" in last and " V" in last
     piped = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert piped.returncode == 0 and "\r" not in piped.stdout
-    assert piped.stdout.startswith("completed")
+    assert piped.stdout.startswith("driver inprocess")  # the summary names what ran first
+    assert piped.stdout.splitlines()[1].startswith("completed")
 
 
 def test_progress_marks_saturation():
