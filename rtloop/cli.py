@@ -242,8 +242,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     if log.truncated:
         print(f"rtloop: note: {args.log} ends without its closing record (the run did not "
               f"end cleanly); exporting the {len(log.data)} whole ticks", file=sys.stderr)
-    if not args.csv and not args.mat:
-        print("rtloop export: give --csv FILE and/or --mat FILE", file=sys.stderr)
+    if not args.csv and not args.mat and not args.mcap:
+        print("rtloop export: give --csv FILE, --mat FILE and/or --mcap FILE", file=sys.stderr)
         return ExitCode.CONFIG
     try:
         if args.csv:
@@ -254,6 +254,16 @@ def cmd_export(args: argparse.Namespace) -> int:
 
             export_mat(log, args.mat)
             print(f"{args.mat}: {len(log.data)} rows x {len(log.columns)} columns (MATLAB)")
+        if args.mcap:
+            from rtloop.mcap_export import export_mcap
+
+            try:
+                counts = export_mcap(log, args.mcap)
+            except ImportError as exc:
+                print(f"rtloop export: {exc}", file=sys.stderr)
+                return ExitCode.CONFIG
+            print(f"{args.mcap}: {len(log.data)} ticks on {len(counts) - 1} channels and "
+                  f"{counts['/events']} events (MCAP, for Foxglove and PlotJuggler)")
     except OSError as exc:
         print(f"rtloop: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return ExitCode.LOG
@@ -277,8 +287,26 @@ def cmd_watch(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"rtloop watch: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
+    if args.foxglove:
+        from rtloop.foxglove import parse_url
+
+        try:
+            parse_url(args.foxglove)
+            import foxglove  # noqa: F401 - the optional extra, checked before anything starts
+        except ValueError as exc:
+            print(f"rtloop watch: {exc}", file=sys.stderr)
+            return ExitCode.CONFIG
+        except ImportError:
+            print("rtloop watch: --foxglove needs the optional extra: "
+                  "pip install -e '.[foxglove]'", file=sys.stderr)
+            return ExitCode.CONFIG
     try:
-        watch(args.endpoint, args.topic, args.record, args.plot, args.count, curve=curve)
+        watch(args.endpoint, args.topic, args.record, args.plot, args.count, curve=curve,
+              foxglove=args.foxglove)
+    except RuntimeError as exc:  # foxglove-sdk: the WebSocket port is in use
+        print(f"rtloop watch: cannot serve Foxglove on {args.foxglove}: {exc}",
+              file=sys.stderr)
+        return ExitCode.ENDPOINT
     except OSError as exc:
         print(f"rtloop watch: cannot write {args.record}: {exc.strerror or exc}",
               file=sys.stderr)
@@ -534,6 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("log", help="a .rtlog file")
     export.add_argument("--csv", metavar="FILE", help="write CSV with a header row")
     export.add_argument("--mat", metavar="FILE", help="write a MATLAB .mat file")
+    export.add_argument("--mcap", metavar="FILE", help="write an MCAP file (Foxglove, "
+                        "PlotJuggler; optional extra 'foxglove')")
     export.set_defaults(func=cmd_export)
 
     identify = sub.add_parser("identify", help="identify the actuator in closed loop (RLS, "
@@ -556,6 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")
     watch.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    watch.add_argument("--foxglove", nargs="?", const="ws://127.0.0.1:8765", metavar="URL",
+                       help="also serve the run to Foxglove over its WebSocket protocol "
+                            "(default ws://127.0.0.1:8765; optional extra 'foxglove')")
     _add_curve_client_options(watch)
     watch.set_defaults(func=cmd_watch)
 

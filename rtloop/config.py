@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from rtloop.errors import ConfigError
+from rtloop.names import joint_name_problem
 from rtloop.settings import (
     Section,
     apply_overrides,
@@ -259,7 +260,11 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
 
     joints_section = top.section("joints", required=True)
-    joints = [parse_joint(name, js, run.period) for name, js in joints_section.tables()]
+    joints = []
+    for name, js in joints_section.tables():
+        if problem := joint_name_problem(name):
+            raise ConfigError(file, f"joints.{name}", f"the joint name {problem}")
+        joints.append(parse_joint(name, js, run.period))
     if not joints:
         raise joints_section.error("", "needs at least one [joints.<name>] table")
     dof = plant.dof

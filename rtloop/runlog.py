@@ -211,13 +211,17 @@ def export_mat(log: RunLog, path: str | Path) -> None:
     Variables: ``t`` (N x 1, s); one struct per joint whose fields are that joint's signals
     (``joint1.position``, ``joint1.voltage_applied``, ``joint1.mu1``, ... each N x 1), so that
     ``load run.mat; plot(t, joint1.position)`` works; any other column as its own variable
-    (``seq``); ``data`` (N x C, every column) with ``columns`` (the names, a cell array); and
-    ``period``, ``config_file``, ``started``, ``truncated``, ``header_json`` (the whole header).
-    Names that are not MATLAB identifiers are made into one (``matlab_name``).
+    (``seq``); ``data`` (N x C, every column) with ``column_names`` (the names, a cell array;
+    not ``columns``, an Octave built-in); and ``period``, ``config_file``, ``started``,
+    ``truncated``, ``header_json`` (the whole header). Names that are not MATLAB identifiers are
+    made into one (``matlab_name``); a joint whose name would overwrite one of those variables
+    or shadow a built-in (a log older than the check of :mod:`rtloop.names`) is ``joint_<name>``.
     """
     import json
 
     from scipy.io import savemat
+
+    from rtloop.names import joint_name_problem
 
     variables: dict[str, Any] = {}
     joints: dict[str, dict[str, np.ndarray]] = {}
@@ -225,13 +229,16 @@ def export_mat(log: RunLog, path: str | Path) -> None:
         column = log.data[:, i].reshape(-1, 1)
         joint, dot, signal = name.partition(".")
         if dot:
-            joints.setdefault(matlab_name(joint), {})[matlab_name(signal)] = column
+            struct = matlab_name(joint)
+            if joint_name_problem(struct):
+                struct = matlab_name(f"joint_{struct}")
+            joints.setdefault(struct, {})[matlab_name(signal)] = column
         else:
             variables[matlab_name(name)] = column
     variables.update(joints)
     header = log.header
     variables.update(
-        data=log.data, columns=np.array(log.columns, dtype=object).reshape(-1, 1),
+        data=log.data, column_names=np.array(log.columns, dtype=object).reshape(-1, 1),
         period=float(header.get("period", float("nan"))),
         config_file=str(header.get("config_file", "")), started=str(header.get("started", "")),
         truncated=bool(log.truncated), header_json=json.dumps(header, default=str))

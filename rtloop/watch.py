@@ -32,7 +32,7 @@ MAX_MESSAGE_BYTES = 1 << 20  # ZMQ_MAXMSGSIZE: no telemetry message comes near i
 RCVHWM = 10_000
 STALE_AFTER = 1.0  # s without a message: the publisher is shown as silent
 RECONNECT_AFTER = 3.0  # s without a message: connect again (see Watcher.poll)
-TOP_KEYS = ("t", "seq", "layout", "decimation", "timing")
+TOP_KEYS = ("t", "stamp", "run_start", "seq", "layout", "decimation", "timing")
 
 
 def _number(v: Any) -> bool:
@@ -66,6 +66,9 @@ def decode(frames: list[bytes], topic: bytes) -> dict[str, Any] | None:
             return None
     if "timing" in msg and not isinstance(msg["timing"], dict):
         return None
+    for key in ("stamp", "run_start"):
+        if key in msg and not (_number(msg[key]) and math.isfinite(msg[key])):
+            return None
     return msg
 
 
@@ -354,13 +357,25 @@ def interactive_backend() -> bool:
 
 def watch(endpoint: str, topic: str, record: str | None = None, plot: bool = False,
           count: int | None = None, refresh: float = 0.25, stream: Any = None,
-          curve: Any = None) -> WatchState:
-    """The ``rtloop watch`` loop: until Ctrl-C, ``count`` messages, or the window closes."""
+          curve: Any = None, foxglove: str | None = None) -> WatchState:
+    """The ``rtloop watch`` loop: until Ctrl-C, ``count`` messages, or the window closes.
+    ``foxglove`` (``ws://HOST:PORT``) also serves every message to Foxglove
+    (:mod:`rtloop.foxglove`)."""
     import sys
 
     stream = stream or sys.stdout
     tty = stream.isatty()
+    bridge = None
+    if foxglove:
+        from rtloop.foxglove import FoxgloveBridge
+
+        bridge = FoxgloveBridge(foxglove)  # first: a busy port fails before anything else
+        stream.write(f"foxglove: {bridge.url} (in Foxglove: Open connection, Foxglove "
+                     "WebSocket, this URL)\n")
+        stream.flush()
     watcher = Watcher(endpoint, topic, record, curve=curve)
+    if bridge is not None:
+        watcher.listeners.append(bridge)
     live = None
     if plot:
         live = LivePlot()
@@ -390,6 +405,8 @@ def watch(endpoint: str, topic: str, record: str | None = None, plot: bool = Fal
         pass
     finally:
         watcher.close()
+        if bridge is not None:
+            bridge.close()
     if tty:
         show(time.monotonic(), 0.0)  # the last state stays on the screen
     state = watcher.state

@@ -1,0 +1,170 @@
+"""Foxglove after the run (``rtloop export --mcap``, read back with the ``mcap`` reader) and live
+(``rtloop watch --foxglove``, received by a plain ``websockets`` client speaking the Foxglove
+WebSocket protocol). The test extra installs both, so these never skip."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import struct
+import subprocess
+import time
+
+import pytest
+from helpers_telemetry import CONFIGS, PYTHON, ROOT, run_cli
+from mcap.reader import make_reader
+from runs import OFFLINE_ARGS
+from websockets.sync.client import connect
+
+from rtloop.foxglove import parse_url
+from rtloop.mcap_export import EVENTS_TOPIC, nanoseconds
+from rtloop.runlog import read_log
+
+SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server accepts (not the older .websocket.v1)
+
+
+def _read_mcap(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = [(channel.topic, message.log_time, json.loads(message.data))
+                    for _, channel, message in reader.iter_messages(log_time_order=False)]
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    return summary, messages, metadata
+
+
+@pytest.mark.parametrize("config, duration", [("step.toml", "2"), ("two_link.toml", "0.5")])
+def test_mcap_export_holds_every_tick_every_column_at_the_tick_s_time(tmp_path, config,
+                                                                      duration):
+    log_path, out = tmp_path / "run.rtlog", tmp_path / "run.mcap"
+    assert run_cli("run", CONFIGS / config, "--duration", duration, "--log", log_path) == 0
+    assert run_cli("export", log_path, "--mcap", out) == 0
+    log = read_log(log_path)
+    summary, messages, metadata = _read_mcap(out)
+    joints = log.header["joints"]
+    topics = {c.topic: c for c in summary.channels.values()}
+    assert set(topics) == {f"/{j}" for j in joints} | {EVENTS_TOPIC}
+    for topic, channel in topics.items():
+        assert channel.message_encoding == "json"
+        assert summary.schemas[channel.schema_id].encoding == "jsonschema"
+    for joint in joints:
+        columns = [c for c in log.columns if c.startswith(f"{joint}.")]
+        schema = json.loads(summary.schemas[topics[f"/{joint}"].schema_id].data)
+        assert set(schema["properties"]) == {"t"} | {c.partition(".")[2] for c in columns}
+        got = [(t, m) for topic, t, m in messages if topic == f"/{joint}"]
+        assert len(got) == len(log.data)  # every tick
+        for k, (log_time, message) in enumerate(got):
+            t = log.data[k, 0]
+            assert message["t"] == t and log_time == nanoseconds(t) == round(t * 1e9)
+            for c in columns:  # every column, exactly (JSON keeps a float's repr)
+                assert message[c.partition(".")[2]] == log.column(c)[k], (k, c)
+    events = [m for topic, _, m in messages if topic == EVENTS_TOPIC]
+    assert events[-1]["event"] == "end" and events[-1]["ticks"] == len(log.data)
+    assert metadata["rtloop"]["period"] == "0.005"
+
+
+def test_mcap_export_writes_null_for_values_json_cannot_hold(tmp_path):
+    import msgpack
+
+    path = tmp_path / "nan.rtlog"
+    header = {"format": "rtloop-log", "version": 1, "columns": ["t", "j1.position"],
+              "period": 0.005}
+    path.write_bytes(b"".join(msgpack.packb(o) for o in (
+        header, [0.0, 1.0], [0.005, math.nan], [0.01, math.inf], {"end": {"ticks": 3}})))
+    assert run_cli("export", path, "--mcap", tmp_path / "nan.mcap") == 0
+    _, messages, _ = _read_mcap(tmp_path / "nan.mcap")
+    assert [m["position"] for topic, _, m in messages if topic == "/j1"] == [1.0, None, None]
+
+
+def test_foxglove_url_is_checked():
+    assert parse_url("ws://127.0.0.1:0") == ("127.0.0.1", 0)
+    assert parse_url("ws://localhost") == ("localhost", 8765)
+    for bad in ("http://127.0.0.1:8765", "ws://127.0.0.1:8765/path", "ws://:1", "ws://h:x"):
+        with pytest.raises(ValueError):
+            parse_url(bad)
+
+
+def _foxglove_url(watch: subprocess.Popen) -> str:
+    for _ in range(20):
+        line = watch.stdout.readline()
+        if line.startswith("foxglove: "):
+            return line.split()[1]
+        assert line, "rtloop watch ended before serving Foxglove"
+    raise AssertionError("no foxglove line")
+
+
+def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_run(tmp_path):
+    """`rtloop watch --foxglove` bridges a realtime run's telemetry: a Foxglove WebSocket
+    client (the protocol spoken with the `websockets` package) sees /joint1 and /timing
+    advertised with JSON schemas, subscribes, and receives the run's ticks, equal to the log's
+    rows, with the wall-clock stamp as log time."""
+    endpoint = f"ipc://{tmp_path}/t.ipc"
+    log_path = tmp_path / "run.rtlog"
+    watch = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "watch", endpoint,
+                              "--foxglove", "ws://127.0.0.1:0"], cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = None
+    try:
+        url = _foxglove_url(watch)
+        with connect(url, subprotocols=[SUBPROTOCOL, "foxglove.websocket.v1"],
+                     open_timeout=10) as ws:
+            assert ws.subprotocol == SUBPROTOCOL
+            assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
+            run = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run",
+                                    str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+                                    "--clock", "realtime", "--duration", "2",
+                                    "--telemetry", endpoint, "--log", str(log_path),
+                                    "--set", "run.realtime.mlockall=false"],
+                                   cwd=ROOT, stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.DEVNULL)
+            channels, subscriptions, received = {}, {}, {}
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                try:
+                    frame = ws.recv(timeout=1.0)
+                except TimeoutError:
+                    if run.poll() is not None:
+                        break
+                    continue
+                if isinstance(frame, str):
+                    op = json.loads(frame)
+                    if op["op"] == "advertise":
+                        subs = []
+                        for channel in op["channels"]:
+                            channels[channel["id"]] = channel
+                            subscriptions[len(subscriptions) + 1] = channel["topic"]
+                            subs.append({"id": len(subscriptions), "channelId": channel["id"]})
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    continue
+                assert frame[0] == 0x01  # message data
+                sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+                received.setdefault(subscriptions[sub_id], []).append(
+                    (log_time, json.loads(frame[13:])))
+            assert run.wait(timeout=30) == 0
+    finally:
+        for proc in (run, watch):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+    topics = {c["topic"]: c for c in channels.values()}
+    assert set(topics) == {"/joint1", "/timing"}
+    log = read_log(log_path)
+    signals = [c.partition(".")[2] for c in log.columns if c.startswith("joint1.")]
+    for channel in topics.values():
+        assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
+    schema = json.loads(topics["/joint1"]["schema"])
+    assert set(schema["properties"]) == {"t", "stamp", "seq", *signals}
+    ticks = received["/joint1"]
+    assert len(ticks) > 100  # all but those before the subscription (2 s: 400 ticks)
+    seqs = [m["seq"] for _, m in ticks]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost on the way
+    for log_time, m in ticks:
+        row = log.data[m["seq"]]
+        assert m["t"] == row[0] and log_time == round(m["stamp"] * 1e9)
+        assert [m[s] for s in signals] == [float(v) for v in row[1:len(signals) + 1]]
+    assert received["/timing"] and all("tick_p99_us" in m for _, m in received["/timing"])
