@@ -45,7 +45,7 @@ def test_mcap_export_holds_every_tick_every_column_at_the_tick_s_time(tmp_path, 
     joints = log.header["joints"]
     topics = {c.topic: c for c in summary.channels.values()}
     assert set(topics) == {f"/{j}" for j in joints} | {EVENTS_TOPIC}
-    for topic, channel in topics.items():
+    for channel in topics.values():
         assert channel.message_encoding == "json"
         assert summary.schemas[channel.schema_id].encoding == "jsonschema"
     for joint in joints:
