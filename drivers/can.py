@@ -54,6 +54,13 @@ from rtloop.settings import Section
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
+def _one_line(exc: BaseException) -> str:
+    """A python-can error as one line: python-can's socketcand client puts the whole traceback
+    into some of its messages (``Failed to receive: ... Traceback (most recent call last):``)."""
+    text = str(exc).split("Traceback (most recent call last)")[0]
+    return " ".join(text.split()) or type(exc).__name__
+
+
 @dataclass(frozen=True)
 class CanParams:
     """``[driver.can]``: the python-can bus, the drives per joint, the timeouts."""
@@ -204,8 +211,10 @@ class CanDriver(Driver):
         if p.interface == "socketcand":
             kwargs.update(host=p.host, port=port, tcp_tune=p.tcp_tune)
             where += f" at {p.host}:{port}"
-            # A TCP read that ends mid-frame is normal; the stock client warns of each one.
-            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+            # A TCP read that ends mid-frame is normal; the stock client warns of each one, and
+            # logs each failure with its traceback before raising it: the DriverError says it,
+            # once, in one line (_one_line).
+            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
             # The stock client retries a refused connect for 10 s, logging each try: ask once.
             try:
                 socket.create_connection((p.host, port), timeout=p.ping_timeout).close()
@@ -215,7 +224,7 @@ class CanDriver(Driver):
         try:
             self.bus = can.Bus(**kwargs)
         except Exception as exc:  # noqa: BLE001 - every interface fails its own way
-            raise DriverError(f"cannot open the CAN bus ({where}): {exc}") from None
+            raise DriverError(f"cannot open the CAN bus ({where}): {_one_line(exc)}") from None
         return where
 
     def close(self) -> None:
@@ -277,7 +286,7 @@ class CanDriver(Driver):
                                       is_extended_id=True))
         except (can.CanError, OSError) as exc:
             raise DriverError(f"CAN send failed ({self.params.interface} "
-                              f"{self.params.channel}): {exc}") from None
+                              f"{self.params.channel}): {_one_line(exc)}") from None
         self.stats["frames_out"] += 1
 
     def _recv(self, timeout: float) -> can.Message | None:
@@ -285,7 +294,7 @@ class CanDriver(Driver):
             return self.bus.recv(timeout)
         except (can.CanError, OSError) as exc:
             raise DriverError(f"CAN receive failed ({self.params.interface} "
-                              f"{self.params.channel}): {exc}") from None
+                              f"{self.params.channel}): {_one_line(exc)}") from None
 
     def _drain(self) -> None:
         msg = self._recv(0.0)
