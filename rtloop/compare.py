@@ -274,13 +274,18 @@ def format_table(results: list[CaseResult], band: float = 0.02) -> str:
 
 
 def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
+    """Write :func:`build_comparison_figure` as a PNG."""
+    from rtloop.plots import save_figure
+
+    return save_figure(build_comparison_figure(results), path, dpi=100)
+
+
+def build_comparison_figure(results: list[CaseResult]) -> Any:
     """One PNG: per joint, position against the reference, the tracking error, the applied
     voltage; one line per case, its legend the case's label. The error is the paper's
     xi = q - yd, against the reference model's yd, as in ``rtloop plot`` (the table's figures
     are against the reference nu_d, as the run summary's)."""
     from matplotlib.figure import Figure
-
-    from rtloop.plots import save_figure
 
     shown = [r for r in results if r.log is not None]
     joints = [j.name for j in shown[0].config.joints] if shown else []
@@ -312,7 +317,7 @@ def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
         for ax in (top, mid, bottom):
             ax.grid(True, alpha=0.3)
     fig.tight_layout()
-    return save_figure(fig, path, dpi=100)
+    return fig
 
 
 def results_json(results: list[CaseResult]) -> str:
