@@ -119,7 +119,10 @@ def test_the_readme_first_command_from_a_fresh_clone_runs_the_mission(tmp_path):
     # and the subscriber received the ticks, in order, at the 5 ms grid
     messages = seen["messages"]
     seqs = [m["seq"] for m in messages]
-    assert len(seqs) >= 150 and seqs == list(range(seqs[0], 200)), seqs[:5]
+    # (PUB/SUB may lose the first few before the connection and the last few at the close:
+    # what arrives is consecutive)
+    assert len(seqs) >= 150 and seqs == list(range(seqs[0], seqs[0] + len(seqs))), seqs[:5]
+    assert seqs[-1] <= 199
     for m in messages:
         assert m["t"] == pytest.approx(m["seq"] * 0.005, abs=1e-12)
     # the run log went to runs/ of the current directory, the README's rule
