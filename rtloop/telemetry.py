@@ -12,10 +12,10 @@ Wire format, layout version 1 (:data:`LAYOUT_VERSION`), two frames ``[topic, pay
 ``payload`` is a msgpack map with str keys and plain int/float values only::
 
     {"t": 1.25,              # s, the tick's time in the run (restarts at 0 with each run)
+     "seq": 250,             # tick number; consecutive messages differ by ``decimation``
      "stamp": 1765780000.25, # s since the Unix epoch: the run's start on the wall clock + t;
                              # PlotJuggler's timestamp field, so reruns follow each other
      "run_start": 1765780000.0,  # s since the Unix epoch: when tick 0 was published
-     "seq": 250,             # tick number; consecutive messages differ by ``decimation``
      "layout": 1,            # this layout's version
      "decimation": 1,        # every n-th tick is published
      "joint1": {"reference": ..., "desired": ..., "position": ..., "velocity": ...,
@@ -171,9 +171,9 @@ class Publisher:
         """The map published for ``row`` (tick ``seq``), layout :data:`LAYOUT_VERSION`."""
         if self.run_start is None:  # once, at the first row: the run's start, less its t
             self.run_start = time.time() - float(row[0])
-        msg: dict[str, Any] = {"t": row[0], "stamp": self.run_start + row[0],
-                               "run_start": self.run_start, "seq": seq,
-                               "layout": LAYOUT_VERSION, "decimation": self.decimation}
+        msg: dict[str, Any] = {"t": row[0], "seq": seq, "stamp": self.run_start + row[0],
+                               "run_start": self.run_start, "layout": LAYOUT_VERSION,
+                               "decimation": self.decimation}
         for joint, start, signals in self._joints:
             msg[joint] = dict(zip(signals, row[start:start + len(signals)]))
         return msg

@@ -40,7 +40,7 @@ class ServerThread:
     """A real DaqServer on an ipc path, served by a thread of this process."""
 
     def __init__(self, endpoint: str, clock: str = "lockstep", *overrides: str) -> None:
-        cfg = load_config(STEP, list(overrides))
+        cfg = load_config(STEP, [*OFFLINE, *overrides])
         self.card = make_card(cfg, parse_settings(cfg))
         self.server = DaqServer(self.card, clock, cfg.run.period, endpoint)
         self._stop = False
@@ -310,7 +310,7 @@ class Rows:
 
 
 def run_rows(path: str, *overrides: str):
-    config = load_config(path, list(overrides))
+    config = load_config(path, [*OFFLINE, *overrides])
     rows = Rows()
     loop = Loop(config, make_driver(config), make_clock(config.run.clock, config.run.period),
                 sinks=[rows])
@@ -443,7 +443,8 @@ def test_killing_the_embedded_emulator_ends_the_run_in_a_safe_stop_with_exit_3(t
 
 def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
     endpoint = f"ipc://{tmp_path}/hand.ipc"
-    emulator = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+    emulator = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep",
+                                 "--endpoint", endpoint],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = tmp_path / "run.rtlog"
     run = None
@@ -502,7 +503,8 @@ def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path
     endpoint = f"ipc://{tmp_path}/again.ipc"
 
     def start_emulator():
-        p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+        p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep",
+                              "--endpoint", endpoint],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert json.loads(p.stdout.readline())["ready"]
         return p
@@ -677,7 +679,8 @@ def test_a_sensor_fault_injected_mid_run_ends_in_a_safe_stop(server, client, tmp
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
 def test_a_signal_to_the_run_leaves_the_card_at_zero_volts_amplifier_off(tmp_path, signum):
     endpoint = f"ipc://{tmp_path}/sig.ipc"
-    emulator = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+    emulator = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep",
+                                 "--endpoint", endpoint],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log, run = tmp_path / "run.rtlog", None
     try:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from runs import OFFLINE_ARGS
+from runs import OFFLINE, OFFLINE_ARGS
 
 from rtloop import ident
 from rtloop.cli import main
@@ -127,7 +127,7 @@ def run_step(config: Path, model: Path) -> tuple[dict, np.ndarray, list[str]]:
     from rtloop.clock import make_clock
     from rtloop.loop import Loop
 
-    cfg = load_config(config, [f"plant.identified.model={model}"])
+    cfg = load_config(config, [*OFFLINE, f"plant.identified.model={model}"])
     assert cfg.plant.num != (-0.01216, 1.91)  # really the identified model
 
     class Rows:

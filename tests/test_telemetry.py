@@ -98,7 +98,9 @@ def test_a_plain_msgpack_client_receives_every_tick_in_order(tmp_path):
         expected.update({c.replace(".", "/"): v for c, v in zip(loop.columns[1:], row[1:])})
         assert {k: flat[k] for k in expected} == expected
         timing = {k for k in flat if k.startswith("timing/")}  # the loop's live statistics
-        assert set(flat) == set(expected) | {"seq", "layout", "decimation"} | timing
+        assert set(flat) == set(expected) | {"seq", "layout", "decimation", "stamp",
+                                             "run_start"} | timing
+        assert flat["stamp"] == flat["run_start"] + flat["t"]  # the wall clock's (issue 15)
     assert "joint1/position" in messages[0]["flat"] and "joint1/mu0_2" in messages[0]["flat"]
     # about ten times a second: every 20th tick at 5 ms
     with_timing = [m["flat"]["seq"] for m in messages if "timing/overruns" in m["flat"]]
