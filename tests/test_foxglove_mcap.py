@@ -113,19 +113,20 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
             assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
             run = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run",
                                     str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
-                                    "--clock", "realtime", "--duration", "2",
+                                    "--clock", "realtime", "--duration", "600",
                                     "--telemetry", endpoint, "--log", str(log_path),
                                     "--set", "run.realtime.mlockall=false"],
                                    cwd=ROOT, stdout=subprocess.DEVNULL,
                                    stderr=subprocess.DEVNULL)
             channels, subscriptions, received = {}, {}, {}
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and run.poll() is None:
+                if len(received.get("/joint1", ())) >= 200 and received.get("/timing"):
+                    run.send_signal(signal.SIGINT)  # enough: stop the run (safe stop, exit 130)
+                    break
                 try:
                     frame = ws.recv(timeout=1.0)
                 except TimeoutError:
-                    if run.poll() is not None:
-                        break
                     continue
                 if isinstance(frame, str):
                     op = json.loads(frame)
@@ -141,7 +142,7 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
                 sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
                 received.setdefault(subscriptions[sub_id], []).append(
                     (log_time, json.loads(frame[13:])))
-            assert run.wait(timeout=30) == 0
+            assert run.wait(timeout=30) == 130
     finally:
         for proc in (run, watch):
             if proc is not None and proc.poll() is None:
@@ -160,7 +161,7 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
     schema = json.loads(topics["/joint1"]["schema"])
     assert set(schema["properties"]) == {"t", "stamp", "seq", *signals}
     ticks = received["/joint1"]
-    assert len(ticks) > 100  # all but those before the subscription (2 s: 400 ticks)
+    assert len(ticks) >= 200
     seqs = [m["seq"] for _, m in ticks]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost on the way
     for log_time, m in ticks:
