@@ -116,6 +116,7 @@ def test_the_telemetry_time_goes_on_from_one_run_to_the_next(tmp_path):
             assert main(["run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS, "--clock",
                          "realtime", "--duration", "0.2", "--no-log", "--telemetry", endpoint,
                          "--set", "telemetry.wait_for_subscriber=10",
+                         "--set", "run.overrun.policy=catch_up",  # a loaded machine: no skips
                          "--set", "run.realtime.mlockall=false"]) == 0
             messages = []
             while sub.poll(1000):
