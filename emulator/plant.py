@@ -7,8 +7,8 @@ held. Fixed steps make a lockstep run bit-for-bit reproducible.
 ``identified``: the paper's actuator model (62),
 ``T(s) = (-0.01216 s + 1.91) / (s^2 + 24.15 s + 1.201e-12)`` (volts in, joint angle out), or any
 strictly proper transfer function (``num``, ``den``), state space (``A``, ``B``, ``C``), or a
-model file written by ``rtloop identify`` (``model = "file.toml"``, relative to the current
-directory), stepped by its exact zero-order-hold discretisation at the physics step. The payload's
+model file written by ``rtloop identify`` (``model = "file.toml"``, relative to the config
+file), stepped by its exact zero-order-hold discretisation at the physics step. The payload's
 gravity (Section 4.4: 0.25 N m at the arm's end) enters as a voltage-equivalent load
 ``gravity_voltage * cos(q)`` subtracted from the input; its default, 0.0625 V, is 0.25 N m
 times ``R r / Km`` of the default arm motor below.
@@ -67,6 +67,9 @@ class Plant:
 # ---------------------------------------------------------------------------- identified
 
 
+MAX_ORDER = 20  # of an identified plant: far beyond any actuator model (rtloop.ident's too)
+
+
 @dataclass(frozen=True)
 class IdentifiedParams:
     """A strictly proper transfer function, volts -> rad, and a gravity load in volts."""
@@ -88,6 +91,8 @@ def parse_identified(s: Section) -> IdentifiedParams:
     else:
         num = s.numbers("num", list(d.num), min_length=1)
         den = s.numbers("den", list(d.den), min_length=2)
+    if len(den) > MAX_ORDER + 1:  # bounds the plant's state (and scipy's work on it)
+        raise s.error("den", f"has {len(den)} coefficients; at most {MAX_ORDER + 1}")
     if den[0] == 0.0:
         raise s.error("den", "leading coefficient must not be 0")
     while len(num) > 1 and num[0] == 0.0:
@@ -103,7 +108,7 @@ def parse_identified(s: Section) -> IdentifiedParams:
 
 
 def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
-    """``model = "file.toml"`` (relative to the current directory): its validated continuous T(s).
+    """``model = "file.toml"`` (relative to the config file): its validated continuous T(s).
 
     It takes the place of ``num`` and ``den`` (left unread), so that
     ``--set plant.identified.model=...`` switches a config such as step.toml to it."""
@@ -112,7 +117,9 @@ def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
     from rtloop.ident import read_model
 
     s.ignore("num", "den")
-    path = Path(s.string("model"))  # relative: to the current directory (the README's rule)
+    path = Path(s.string("model"))
+    if not path.is_absolute():
+        path = Path(s.file).parent / path
     model = read_model(path)  # a ConfigError names the model file and its key
     return list(model.num), list(model.den)
 
@@ -125,6 +132,8 @@ def _read_state_space(s: Section) -> tuple[list[float], list[float]]:
     if not (isinstance(raw, list) and raw and all(isinstance(r, list) for r in raw)):
         raise s.error("A", "must be an array of rows, e.g. [[0, 1], [0, -24.15]]")
     n = len(raw)
+    if n > MAX_ORDER:
+        raise s.error("A", f"is {n} x {n}; at most {MAX_ORDER} x {MAX_ORDER}")
     rows = [Section({"row": r}, s.file, s.key(f"A[{i}]")).numbers("row", length=n)
             for i, r in enumerate(raw)]
     b = s.numbers("B", length=n)

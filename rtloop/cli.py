@@ -20,11 +20,26 @@ from rtloop.config import Config, load_config
 from rtloop.errors import ConfigError, ExitCode
 
 
+def in_config_folder(config_file: str, path: str) -> Path:
+    """A path written in a config file (or its ``--set``), resolved by the README's rule:
+    relative to the config file's folder."""
+    return Path(config_file).parent / path
+
+
 def _log_path(config: Config, out: str | None, log: str | None) -> Path:
+    """``--log`` or ``--out`` (relative to the current directory), else ``run.out`` written in
+    the config (relative to its folder), else ``runs/`` of the current directory."""
     if log:
         return Path(log)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(out or config.run.out) / f"{Path(config.file).stem}-{stamp}"
+    run_table = config.raw.get("run")
+    if out:
+        directory = Path(out)
+    elif isinstance(run_table, dict) and "out" in run_table:
+        directory = in_config_folder(config.file, config.run.out)
+    else:
+        directory = Path("runs")
+    base = directory / f"{Path(config.file).stem}-{stamp}"
     path, n = base.with_suffix(".rtlog"), 1
     while path.exists():
         path, n = Path(f"{base}-{n}.rtlog"), n + 1
@@ -498,7 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("config", help="TOML config file, e.g. configs/step.toml")
     run.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
     run.add_argument("--duration", type=float, help="override run.duration (s)")
-    run.add_argument("--out", help="directory for the run log (default: run.out)")
+    run.add_argument("--out", help="directory for the run log (default: the config's run.out, "
+                     "relative to its folder, else runs/)")
     run.add_argument("--log", help="exact path of the run log")
     run.add_argument("--no-log", action="store_true", help="do not write a run log")
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -573,8 +589,9 @@ def build_parser() -> argparse.ArgumentParser:
     identify.add_argument("--set", action="append", metavar="KEY=VALUE",
                           help="override any config key (repeatable)")
     identify.add_argument("--out", metavar="MODEL.toml",
-                          help="model file (default: the config's [identify] out key, else "
-                               "models/<config name>.toml; relative to the current directory)")
+                          help="model file, relative to the current directory (default: the "
+                               "config's [identify] out key, relative to the config's folder, "
+                               "else models/<config name>.toml)")
     identify.add_argument("--plot", metavar="DIR", help="write the figures (PNG) here")
     identify.add_argument("--log", metavar="FILE", help="also write the run log here")
     identify.set_defaults(func=cmd_identify)

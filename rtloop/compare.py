@@ -34,6 +34,7 @@ import numpy as np
 from rtloop.config import Config, parse_config
 from rtloop.errors import ConfigError
 from rtloop.runlog import RunLog, read_log
+from rtloop.settings import MAX_CONFIG_BYTES, read_text_file
 
 
 @dataclass
@@ -176,7 +177,8 @@ def _run_on_cluster(cases: list[Case], directory: Path, address: str
                            f"{CLUSTER_TIMEOUT} s ({type(exc).__name__})") from None
     with client:
         futures = [client.submit(_remote_run, Path(case.config).name,
-                                 Path(case.config).read_text(), case.overrides, pure=False)
+                                 read_text_file(case.config, MAX_CONFIG_BYTES, "config"),
+                                 case.overrides, pure=False)
                    for case in cases]
         results = client.gather(futures)
     outcomes = []

@@ -10,6 +10,7 @@ import os
 import pty
 import re
 import shlex
+import shutil
 import socket
 import subprocess
 import sys
@@ -195,21 +196,24 @@ def test_gitignore_keeps_keys_runs_and_models_out_of_git():
     assert kept.stdout == ""
 
 
-def _readme_curve_example() -> tuple[list[str], str]:
-    """The README's CURVE example: its shell commands and the config's curve line."""
+def _readme_curve_example() -> tuple[list[str], str, list[str]]:
+    """The README's CURVE example: its shell commands, the config's curve line and the
+    client's key options."""
     section = README[README.index("### Beyond this machine: CURVE"):]
     section = section[:section.index("\n## ")]
     commands = [line.split("#")[0].strip() for line in section.splitlines()
                 if line.startswith(("    rtloop keys", "    mkdir"))]
     curve = next(line.strip() for line in section.splitlines()
                  if line.strip().startswith("curve = { secret_key"))
-    return commands, curve
+    client = re.search(r"(--curve-key \S+) (--server-key \S+)", section)
+    return commands, curve, " ".join(client.groups()).split()
 
 
 def test_the_readme_curve_example_works_as_written_from_the_repository_root(tmp_path):
     """In a copy of the repository's layout: the README's key commands, its [control] table in
-    a config under configs/, a run from the root, and `rtloop status` with the client's keys."""
-    commands, curve = _readme_curve_example()
+    a config under configs/ (its paths relative to configs/), a run from the root, and `rtloop
+    status` with the client's keys as the README gives them (relative to the root)."""
+    commands, curve, client_keys = _readme_curve_example()
     assert len(commands) == 3
     (tmp_path / "configs").mkdir()
     for command in commands:  # as written, from the root
@@ -227,8 +231,7 @@ def test_the_readme_curve_example_works_as_written_from_the_repository_root(tmp_
                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     try:
-        client = ["--endpoint", f"tcp://127.0.0.1:{port}", "--curve-key",
-                  "keys/lab-pc.key_secret", "--server-key", "keys/server.key"]
+        client = ["--endpoint", f"tcp://127.0.0.1:{port}", *client_keys]
         deadline = time.monotonic() + 60
         while True:
             status = _rtloop("status", *client, "--timeout", "500", cwd=tmp_path)
@@ -256,17 +259,44 @@ def _free_port() -> int:
 
 
 def test_identify_writes_where_its_help_and_the_readme_say(tmp_path):
-    """No --out: the config's [identify] out (models/identified.toml), relative to the current
-    directory, as `rtloop identify --help` and the README say."""
+    """No --out and no [identify] out: models/<config name>.toml of the current directory;
+    [identify] out in the config: relative to the config's folder; --out: to the current
+    directory; as `rtloop identify --help` and the README say."""
     helptext = build_parser()._subparsers._group_actions[0].choices["identify"].format_help()
-    assert "[identify] out" in " ".join(helptext.split())
+    helptext = " ".join(helptext.split())
+    assert "[identify] out key, relative to the config's folder" in helptext
     assert "identify.out" not in README
-    done = _rtloop("identify", CONFIGS / "identify.toml", "--set", "identify.steps=[0.3, 0.6]",
-                   "--set", "identify.validation_steps=[0.4]", cwd=tmp_path)
+    short = ["--set", "identify.steps=[0.3, 0.6]", "--set", "identify.validation_steps=[0.4]"]
+    done = _rtloop("identify", CONFIGS / "identify.toml", *short, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
-    assert (tmp_path / "models" / "identified.toml").is_file()
-    assert "  model: models/identified.toml" in done.stdout.splitlines()
-    assert not (CONFIGS / "models").exists()
+    assert (tmp_path / "models" / "identify.toml").is_file()
+    assert "  model: models/identify.toml" in done.stdout.splitlines()
+    (tmp_path / "configs").mkdir()
+    shutil.copy(CONFIGS / "identify.toml", tmp_path / "configs" / "mine.toml")
+    done = _rtloop("identify", "configs/mine.toml", *short, "--set", 'identify.out="m.toml"',
+                   cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "configs" / "m.toml").is_file() and not (tmp_path / "m.toml").exists()
+    done = _rtloop("identify", "configs/mine.toml", *short, "--set", 'identify.out="m.toml"',
+                   "--out", "here.toml", cwd=tmp_path)
+    assert done.returncode == 0 and (tmp_path / "here.toml").is_file()
+
+
+def test_run_logs_follow_the_one_rule_for_relative_paths(tmp_path):
+    (tmp_path / "configs").mkdir()
+    shutil.copy(CONFIGS / "step.toml", tmp_path / "configs" / "s.toml")
+    common = ["run", "configs/s.toml", *OFFLINE_ARGS, "--duration", "0.05"]
+    assert _rtloop(*common, cwd=tmp_path).returncode == 0  # no run.out: runs/ here
+    assert len(list((tmp_path / "runs").glob("s-*.rtlog"))) == 1
+    assert _rtloop(*common, "--set", 'run.out="logs"', cwd=tmp_path).returncode == 0
+    assert len(list((tmp_path / "configs" / "logs").glob("s-*.rtlog"))) == 1  # its folder
+    assert _rtloop(*common, "--set", 'run.out="logs"', "--out", "mine",
+                   cwd=tmp_path).returncode == 0
+    assert len(list((tmp_path / "mine").glob("s-*.rtlog"))) == 1  # an option: here
+    assert not (CONFIGS / "runs").exists()
+    for name in ("step", "step_without_rac", "cycloid", "two_link", "identify", "can_step"):
+        raw = tomllib.loads((CONFIGS / f"{name}.toml").read_text())
+        assert "out" not in raw["run"] and "out" not in raw.get("identify", {})
 
 
 def test_compare_with_no_cluster_listening_is_one_line_exit_3(tmp_path):
