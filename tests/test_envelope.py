@@ -16,7 +16,7 @@ import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS
+from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 from test_can_link import Rows, Sniffer, VirtualDrive, run, virtual_config
 
 from drivers import vesc
@@ -62,7 +62,7 @@ class Hardware(Driver):
 
 
 def scripted_run(samples, *overrides, bound=math.inf, duration="0.1"):
-    config = load_config(STEP, ["run.duration=" + duration, *overrides])
+    config = load_config(STEP, [*OFFLINE, "run.duration=" + duration, *overrides])
     hardware = Hardware(samples, bound)
     rows = Rows()
     loop = Loop(config, hardware, LockstepClock(config.run.period), sinks=[rows])
@@ -98,7 +98,8 @@ def test_no_voltage_beyond_vmax_or_what_the_hardware_can_apply_at_that_tick(boun
 def test_a_vmax_raised_at_run_time_never_passes_the_hardware_bound():
     # Whatever reaches the loop's vmax at a tick boundary (the channel refuses it; this is
     # anything that went around), the bound of the hardware holds from that tick on.
-    config = load_config(STEP, ["run.duration=0.1", 'joints.joint1.controller.kind="without_rac"',
+    config = load_config(STEP, [*OFFLINE,
+                                "run.duration=0.1", 'joints.joint1.controller.kind="without_rac"',
                                 'joints.joint1.reference={kind = "step", final = 1.5}'])
     hardware = Hardware([(0.0, 0.0)], bound=12.0)
     rows = Rows()
@@ -124,7 +125,7 @@ def test_a_vmax_raised_at_run_time_never_passes_the_hardware_bound():
 def test_limits_changed_at_a_tick_boundary_trip_within_one_tick():
     # The envelope reads its limits each tick: a tightened limit trips at the next tick.
     samples = [(0.01 * k, 0.0) for k in range(20)]
-    config = load_config(STEP, ["run.duration=0.1"])
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.1"])
     hardware = Hardware(samples)
     loop = Loop(config, hardware, LockstepClock(config.run.period))
     tick = loop.tick
@@ -143,7 +144,7 @@ def test_limits_changed_at_a_tick_boundary_trip_within_one_tick():
        st.floats(0.0, 1e4) | st.just(math.inf), st.booleans())
 def test_the_envelope_voltage_is_finite_within_vmax_and_the_hardware(requested, vmax, bound,
                                                                      armed):
-    config = load_config(STEP, [f"joints.joint1.vmax={vmax}"])
+    config = load_config(STEP, [*OFFLINE, f"joints.joint1.vmax={vmax}"])
     envelope = Envelope(config.joints, config.run.period)
     if armed:
         envelope.latch.reset()
@@ -156,7 +157,7 @@ def test_the_envelope_voltage_is_finite_within_vmax_and_the_hardware(requested, 
 
 
 def test_vmax_above_the_in_process_output_stage_supply_is_refused(tmp_path, capsys):
-    code = main(["run", str(STEP), "--set", "joints.joint1.vmax=20", "--set",
+    code = main(["run", str(STEP), *OFFLINE_ARGS, "--set", "joints.joint1.vmax=20", "--set",
                  "run.duration=0.1", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == ExitCode.CONFIG
@@ -166,7 +167,7 @@ def test_vmax_above_the_in_process_output_stage_supply_is_refused(tmp_path, caps
 
 def test_vmax_above_the_card_supply_told_by_the_emulator_hello_is_refused(tmp_path, capsys):
     # The card's amplifier saturates at 10 V here: its hello says so, the daq driver reports it.
-    code = main(["run", str(STEP), "--set", 'driver.kind="daq"', "--set",
+    code = main(["run", str(STEP), *OFFLINE_ARGS, "--set", 'driver.kind="daq"', "--set",
                  "emulator.card.supply=10.0", "--set", "run.duration=0.1",
                  "--out", str(tmp_path)])
     err = capsys.readouterr().err
@@ -315,7 +316,8 @@ def test_a_speed_limit_trips_within_one_tick():
 
 
 def test_a_reference_beyond_the_position_limit_is_refused_at_load(capsys):
-    code = main(["run", str(STEP), "--set", 'joints.joint1.reference={kind="hold", value=1e9}'])
+    code = main(["run", str(STEP), *OFFLINE_ARGS,
+                 "--set", 'joints.joint1.reference={kind="hold", value=1e9}'])
     err = capsys.readouterr().err
     assert code == ExitCode.CONFIG and "Traceback" not in err
     assert "joints.joint1.reference: ranges over [1e+09, 1e+09] rad, beyond the position " \
@@ -329,11 +331,11 @@ def test_a_reference_beyond_the_position_limit_is_refused_at_load(capsys):
 ])
 def test_every_signal_kind_is_refused_when_its_range_passes_the_limit(reference):
     with pytest.raises(ConfigError, match="beyond the position limit"):
-        load_config(STEP, [f"joints.joint1.reference={reference}"])
+        load_config(STEP, [*OFFLINE, f"joints.joint1.reference={reference}"])
 
 
 def test_a_ramp_within_the_limit_over_the_run_is_accepted():
-    config = load_config(STEP, ['joints.joint1.reference={kind="ramp", slope=0.09}'])
+    config = load_config(STEP, [*OFFLINE, 'joints.joint1.reference={kind="ramp", slope=0.09}'])
     assert config.joints[0].reference.bounds(20.0) == (0.0, pytest.approx(1.8))
 
 
@@ -342,7 +344,7 @@ def test_the_reference_is_clipped_in_the_tick_whatever_a_signal_returns():
         def value(self, t):
             return 1e9 if t > 0.02 else -1e9
 
-    config = load_config(STEP, ["run.duration=0.05"])
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
     hardware = Hardware([(0.0, 0.0)])
     loop = Loop(config, hardware, LockstepClock(config.run.period), sinks=[rows := Rows()])
     loop.references[0] = Wild()
@@ -356,7 +358,7 @@ def test_a_nan_reference_is_a_controller_fault():
         def value(self, t):
             return float("nan")
 
-    config = load_config(STEP, ["run.duration=0.05"])
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
     hardware = Hardware([(0.0, 0.0)])
     loop = Loop(config, hardware, LockstepClock(config.run.period))
     loop.references[0] = Broken()
@@ -380,13 +382,14 @@ def test_a_nan_reference_is_a_controller_fault():
 ])
 def test_gains_are_finite_and_bounded(key):
     with pytest.raises(ConfigError, match="must be (<=|>=) "):
-        load_config(STEP, [key])
+        load_config(STEP, [*OFFLINE, key])
 
 
 def test_arming_a_run_empties_the_plausibility_window():
     # A run that ends with the joint at 1 rad, then a run that starts at 0 rad: the window of
     # the first must not make the second's first ticks look like a jump of 1 rad.
-    config = load_config(STEP, ["run.duration=0.2", "joints.joint1.limits.plausibility=0.05"])
+    config = load_config(STEP, [*OFFLINE,
+                                "run.duration=0.2", "joints.joint1.limits.plausibility=0.05"])
     hardware = Hardware([(1.0, 0.0)])
     loop = Loop(config, hardware, LockstepClock(config.run.period))
     assert loop.run().exit_code == ExitCode.OK
