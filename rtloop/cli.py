@@ -78,6 +78,9 @@ def describe_run(config: Config, driver: Any = None) -> str:
                 + " spawned for the run)"
     elif config.driver_kind == "inprocess":
         driver_text += " (the plant in this process)"
+    elif config.driver_kind == "can":
+        can = config.driver
+        driver_text += f" ({getattr(can, 'interface', '?')} {getattr(can, 'channel', '?')})"
     clock = config.run.clock
     clock_text = clock + (" (virtual time, as fast as it computes)" if clock == "lockstep"
                           else " (paced at the period)")
@@ -288,6 +291,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_watch(args: argparse.Namespace) -> int:
     import zmq
 
+    from rtloop.foxglove import BridgeError  # the SDK itself only with --foxglove
     from rtloop.watch import interactive_backend, watch
 
     if args.plot and not interactive_backend():
@@ -318,9 +322,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
     try:
         watch(args.endpoint, args.topic, args.record, args.plot, args.count, curve=curve,
               foxglove=args.foxglove)
-    except RuntimeError as exc:  # foxglove-sdk: the WebSocket port is in use
-        print(f"rtloop watch: cannot serve Foxglove on {args.foxglove}: {exc}",
-              file=sys.stderr)
+    except BridgeError as exc:  # the WebSocket port is in use
+        print(f"rtloop watch: {exc} (exit {int(ExitCode.ENDPOINT)})", file=sys.stderr)
         return ExitCode.ENDPOINT
     except OSError as exc:
         print(f"rtloop watch: cannot write {args.record}: {exc.strerror or exc}",

@@ -26,6 +26,10 @@ DEFAULT_URL = "ws://127.0.0.1:8765"
 TIMING_TOPIC = "/timing"
 
 
+class BridgeError(Exception):
+    """The Foxglove WebSocket server cannot start (the port is in use, no permission)."""
+
+
 def parse_url(url: str) -> tuple[str, int]:
     """``ws://HOST:PORT`` as (host, port); port 0 picks a free one. Raises ValueError."""
     parts = urlsplit(url if "://" in url else f"ws://{url}")
@@ -55,8 +59,11 @@ class FoxgloveBridge:
         self._foxglove = foxglove
         host, port = parse_url(url)
         self.context = foxglove.Context()  # our own: nothing else logs into it
-        self.server = foxglove.start_server(name="rtloop", host=host, port=port,
-                                            context=self.context)
+        try:
+            self.server = foxglove.start_server(name="rtloop", host=host, port=port,
+                                                context=self.context)
+        except RuntimeError as exc:  # foxglove-sdk's FoxgloveError: "Failed to bind port: ..."
+            raise BridgeError(f"cannot serve Foxglove on ws://{host}:{port}: {exc}") from None
         self.url = f"ws://{host}:{self.server.port}"
         self.channels: dict[str, tuple[tuple[str, ...], Any]] = {}
         self.messages = 0

@@ -56,6 +56,12 @@ def test_the_shipped_experiments_run_the_mission_by_default(name):
         ("lockstep", "inprocess", False)
 
 
+def test_rtloop_watch_listens_where_the_shipped_configs_publish():
+    watch = build_parser()._subparsers._group_actions[0].choices["watch"]
+    endpoint = next(a for a in watch._actions if a.dest == "endpoint").default
+    assert endpoint == load_config(CONFIGS / "step.toml").telemetry.endpoint
+
+
 def test_a_lockstep_summary_names_what_ran_and_prints_no_deadline_statistics(tmp_path, capsys):
     log = tmp_path / "run.rtlog"
     assert main(["run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS, "--duration", "0.5",

@@ -85,6 +85,21 @@ def test_foxglove_url_is_checked():
             parse_url(bad)
 
 
+def test_a_foxglove_port_in_use_is_one_line_exit_9(tmp_path):
+    import socket
+
+    with socket.create_server(("127.0.0.1", 0)) as busy:
+        port = busy.getsockname()[1]
+        done = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", f"ipc://{tmp_path}/x.ipc",
+                               "--foxglove", f"ws://127.0.0.1:{port}", "--count", "1"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 9, done.stderr
+    assert len(done.stderr.splitlines()) == 1 and "cannot serve Foxglove" in done.stderr
+    bad = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", "--foxglove", "http://x:1"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "ws://HOST:PORT" in bad.stderr
+
+
 def _foxglove_url(watch: subprocess.Popen) -> str:
     for _ in range(20):
         line = watch.stdout.readline()
