@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS
+from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
 from rtloop.cli import main
@@ -59,7 +59,7 @@ def test_a_config_nested_500_deep_is_one_line_exit_2(tmp_path, capsys, nested):
     "joints." + ".".join(["a"] * DEEP) + "=1",
 ])
 def test_a_set_nested_500_deep_is_one_line_exit_2(capsys, override):
-    err = one_line_config_error(capsys, "run", str(STEP), "--set", override)
+    err = one_line_config_error(capsys, "run", str(STEP), *OFFLINE_ARGS, "--set", override)
     assert "nested deeper" in err or "more than 32 parts" in err
 
 
@@ -83,7 +83,7 @@ def test_any_nesting_parses_within_the_depth_or_is_a_config_error(value, wrap):
 
 @pytest.fixture
 def channel(tmp_path):
-    config = load_config(STEP)
+    config = load_config(STEP, OFFLINE)
     loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
     control = ControlChannel(loop, f"ipc://{tmp_path}/control")
     control.start()
@@ -283,11 +283,11 @@ def test_parse_toml_names_the_file_and_key():
 ])
 def test_physics_step_is_bounded_below_and_in_steps_per_tick(step, words):
     with pytest.raises(ConfigError, match=words):
-        load_config(STEP, [f"plant.physics_step={step}"])
+        load_config(STEP, [*OFFLINE, f"plant.physics_step={step}"])
 
 
 def test_the_finest_physics_step_allowed_still_runs():
-    config = load_config(STEP, ["plant.physics_step=5e-6", "run.duration=0.01"])
+    config = load_config(STEP, [*OFFLINE, "plant.physics_step=5e-6", "run.duration=0.01"])
     assert config.physics_substeps == 1000
 
 
@@ -299,13 +299,14 @@ def test_the_finest_physics_step_allowed_still_runs():
 def test_an_identified_plant_of_huge_order_is_refused(override, words):
     # (each would make every tick, or the start, as slow as the attacker likes)
     with pytest.raises(ConfigError, match=words):
-        load_config(STEP, [override])
+        load_config(STEP, [*OFFLINE, override])
 
 
 def test_a_steps_signal_of_a_million_steps_is_refused():
     steps = ", ".join(["1.0"] * 1001)
     with pytest.raises(ConfigError, match="at most 1000"):
-        load_config(STEP, [f"joints.joint1.disturbance={{kind = \"steps\", times = [{steps}], "
+        load_config(STEP, [*OFFLINE,
+                           f"joints.joint1.disturbance={{kind = \"steps\", times = [{steps}], "
                            f"values = [{steps}]}}"])
 
 
