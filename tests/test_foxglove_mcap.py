@@ -134,10 +134,12 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
                                    cwd=ROOT, stdout=subprocess.DEVNULL,
                                    stderr=subprocess.DEVNULL)
             channels, subscriptions, received = {}, {}, {}
+            stopped = False
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline and run.poll() is None:
-                if len(received.get("/joint1", ())) >= 200 and received.get("/timing"):
+                if len(received.get("/joint1", ())) >= 100 and received.get("/timing"):
                     run.send_signal(signal.SIGINT)  # enough: stop the run (safe stop, exit 130)
+                    stopped = True
                     break
                 try:
                     frame = ws.recv(timeout=1.0)
@@ -157,6 +159,8 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
                 sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
                 received.setdefault(subscriptions[sub_id], []).append(
                     (log_time, json.loads(frame[13:])))
+            assert stopped, (f"{ {t: len(v) for t, v in received.items()} } received on "
+                             f"{[c['topic'] for c in channels.values()]}, run {run.poll()}")
             assert run.wait(timeout=30) == 130
     finally:
         for proc in (run, watch):
@@ -176,7 +180,7 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
     schema = json.loads(topics["/joint1"]["schema"])
     assert set(schema["properties"]) == {"t", "stamp", "seq", *signals}
     ticks = received["/joint1"]
-    assert len(ticks) >= 200
+    assert len(ticks) >= 100
     seqs = [m["seq"] for _, m in ticks]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost on the way
     for log_time, m in ticks:

@@ -170,7 +170,7 @@ def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     log = tmp_path / "killed.rtlog"
     proc = subprocess.Popen(
         [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
-         "--clock", "realtime",
+         "--clock", "realtime", "--set", "run.overrun.policy=catch_up",  # no gaps in t
          "--duration", "60", "--log", str(log), "--telemetry", f"ipc://{tmp_path}/k.ipc"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
