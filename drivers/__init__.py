@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivers import can, daq, inprocess
+from drivers import can, comedi, daq, inprocess
 from drivers.base import Driver, Sample
 from rtloop.errors import ConfigError
 
@@ -14,6 +14,7 @@ _BACKENDS: dict[str, tuple[Any, Any]] = {
     "inprocess": (inprocess.parse, inprocess.InProcessDriver),
     "can": (can.parse, can.CanDriver),
     "daq": (daq.parse, daq.DaqDriver),
+    "comedi": (comedi.parse, comedi.ComediDriver),
 }
 
 DRIVERS = {kind: parse for kind, (parse, _) in _BACKENDS.items()}
