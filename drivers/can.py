@@ -47,11 +47,13 @@ gear and the sign.
   opened, :attr:`CanParams.steppable`): after each command the driver waits for fresh STATUS,
   STATUS_4 and STATUS_5 from every drive (the emulator steps one period per command and then
   answers; see :mod:`emulator.can_drive`); no answer within ``lockstep_timeout_ms`` of wall
-  time is a silent drive. realtime: read takes the latest frames without waiting; a drive whose
-  last status is older than ``status_timeout_ms`` is silent.
+  time is a silent drive. realtime: read takes the latest frames without waiting (status older
+  than 3 periods is waited for); a drive whose last status is older than ``status_timeout_ms``
+  is silent.
 - A silent drive, a lost link or a failing send raise :class:`rtloop.errors.DriverError`
-  (exit code 3). safe_stop sends duty 0 to every drive and never raises; the drive's own
-  command timeout covers a controller that dies.
+  (exit code 3). safe_stop sends duty 0 to every drive until each reports duty 0 in its STATUS
+  or for ``command_timeout_ms`` (the drive's own timeout, which covers a controller that dies),
+  says which, and never raises; close ends the socketcand link in order, after the last frame.
 - Frames that are not for this driver (other ids, standard frames, wrong lengths) are ignored
   and counted in ``stats``.
 
@@ -66,6 +68,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import socket
 import sys
 import time
@@ -122,6 +125,7 @@ class CanParams:
     ping_timeout: float
     status_timeout: float
     lockstep_timeout: float
+    command_timeout: float
     max_duty: float
     v_in_range: tuple[float, float]  # V: a STATUS_5 V_in outside it is a driver fault
     v_in_rate: float  # V/s: the fastest plausible change of V_in between STATUS_5 frames
@@ -206,6 +210,10 @@ def parse(s: Section) -> CanParams:
         ping_timeout=s.number("ping_timeout_ms", 1000.0, gt=0.0, le=60_000.0) * 1e-3,
         status_timeout=s.number("status_timeout_ms", 100.0, gt=0.0, le=60_000.0) * 1e-3,
         lockstep_timeout=s.number("lockstep_timeout_ms", 2000.0, gt=0.0, le=60_000.0) * 1e-3,
+        # The drives' own command timeout (VESC app setting timeout_msec, 1000 ms by default):
+        # a safe stop the drive does not confirm is repeated this long, after which the drive
+        # has released its motor by itself.
+        command_timeout=s.number("command_timeout_ms", 1000.0, gt=0.0, le=60_000.0) * 1e-3,
         max_duty=s.number("max_duty", 0.95, gt=0.0, le=1.0),
         v_in_range=_v_in_range(s),
         v_in_rate=s.number("v_in_rate", 100.0, gt=0.0, le=1e6),
@@ -451,9 +459,25 @@ class CanDriver(Driver):
             raise DriverError(f"cannot open the CAN bus ({where}): {_one_line(exc)}") from None
         return where
 
+    def _wait_fresh(self) -> None:
+        """Realtime: status older than 3 periods (2 status sets at least: open refuses a drive
+        slower than 1.5 periods) is a stalled drive, not a late one: wait for the next (until
+        ``status_timeout``; read then calls the drive silent), so a frozen position never
+        reaches the loop as the measurement of a frozen sensor."""
+        stale = 3.0 * self.period
+        states = self._states
+        oldest = min(s.last_status for s in states)
+        now = time.monotonic()
+        if now - oldest <= stale:
+            return
+        self._receive_until(lambda: all(time.monotonic() - s.last_status <= stale
+                                        for s in states),
+                            oldest + self.params.status_timeout + 1e-3 - now)
+
     def close(self) -> None:
         if self.bus is not None:
             try:
+                self._drain_link()
                 self.bus.shutdown()
             except Exception:  # noqa: BLE001 - closing a dead link must not hide the reason
                 pass
@@ -461,6 +485,27 @@ class CanDriver(Driver):
         if self.server is not None:
             self.server.stop()
             self.server = None
+
+    def _drain_link(self, timeout: float = 0.2) -> None:
+        """Close a socketcand link in order: our FIN goes after the last frames we sent, then
+        what the server still sends is read until it closes too (at most ``timeout``).
+
+        python-can's socketcand client closes its socket as it is; a socket closed with unread
+        data sends a reset, which may overtake (and discard) our last frames at the server.
+        The client keeps its socket private: reached by its mangled name, only here.
+        """
+        sock = getattr(self.bus, "_SocketCanDaemonBus__socket", None)
+        if not isinstance(sock, socket.socket):
+            return
+        try:
+            sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + timeout
+            while (remaining := deadline - time.monotonic()) > 0:
+                ready, _, _ = select.select([sock], [], [], remaining)
+                if ready and not sock.recv(65536):
+                    return  # the server has read everything and closed
+        except OSError:
+            pass
 
     # ------------------------------------------------------------------ the tick
 
@@ -470,6 +515,7 @@ class CanDriver(Driver):
             self._wait_status(f"after the command of tick {self.ticks}", p.lockstep_timeout)
         else:
             self._drain()
+            self._wait_fresh()
             now = time.monotonic()
             for name, mount, s in zip(self.names, self.mounts, self._states):
                 if now - s.last_status > p.status_timeout:
@@ -499,16 +545,60 @@ class CanDriver(Driver):
                        vesc.encode_set_duty(duty if duty == duty else 0.0))
         self.ticks += 1
 
-    def safe_stop(self) -> None:
+    def safe_stop(self) -> str | None:
+        """Duty 0 to every drive, until each confirms it in its STATUS (duty 0 reported) or
+        until the drives' command timeout; returns what happened, in one line. Never raises."""
         if self.bus is None:
-            return
-        for mount in self.mounts:
+            return None
+        p = self.params
+        names = [f"{n} (id {m.controller_id})" for n, m in zip(self.names, self.mounts)]
+        start = time.monotonic()
+        deadline = start + p.command_timeout
+        confirmed = [False] * len(self.mounts)
+        for s in self._states:
+            s.fresh = 0
+        while True:
+            for mount, done in zip(self.mounts, confirmed):
+                if done:
+                    continue
+                try:
+                    self.bus.send(can.Message(
+                        arbitration_id=vesc.frame_id(vesc.SET_DUTY, mount.controller_id),
+                        data=vesc.encode_set_duty(0.0), is_extended_id=True))
+                except Exception as exc:  # noqa: BLE001 - the link is gone: the drive's timeout
+                    return (f"safe stop not confirmed: the CAN link is gone ({exc}); the "
+                            f"drives release their motors after their command timeout "
+                            f"({p.command_timeout * 1e3:g} ms)")
+            if self.ticks == 0:  # no command was ever sent: nothing to take back
+                return None
             try:
-                self.bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.SET_DUTY,
-                                                                       mount.controller_id),
-                                          data=vesc.encode_set_duty(0.0), is_extended_id=True))
-            except Exception:  # noqa: BLE001 - the link may be gone; the drive's timeout acts
-                pass
+                self._confirm(confirmed, min(time.monotonic() + self.period, deadline))
+            except Exception as exc:  # noqa: BLE001 - DriverError, or anything the bus raises
+                return (f"safe stop not confirmed: the CAN link failed ({exc}); the drives "
+                        f"release their motors after their command timeout "
+                        f"({p.command_timeout * 1e3:g} ms)")
+            if all(confirmed):
+                return (f"safe stop confirmed: the drive of {', '.join(names)} reported duty 0 "
+                        f"after {(time.monotonic() - start) * 1e3:.0f} ms")
+            if time.monotonic() >= deadline:
+                silent = [n for n, done in zip(names, confirmed) if not done]
+                return (f"safe stop not confirmed: no status with duty 0 from the drive of "
+                        f"{', '.join(silent)}; duty 0 sent every {self.period * 1e3:g} ms for "
+                        f"{p.command_timeout * 1e3:g} ms, the drive's command timeout, after "
+                        "which it releases its motor by itself")
+
+    def _confirm(self, confirmed: list[bool], until: float) -> None:
+        """Read status frames until ``until`` or every drive has reported duty 0."""
+        while not all(confirmed) and (remaining := until - time.monotonic()) > 0:
+            msg = self._recv(remaining)
+            if msg is None:
+                time.sleep(min(remaining, 1e-3))  # a closed socket reads as "nothing", at once
+                continue
+            self._handle(msg)
+            for i, s in enumerate(self._states):
+                # A STATUS received since the stop was sent; duty is in steps of 1e-3.
+                if s.fresh & _STATUS_BITS[vesc.STATUS] and abs(s.duty) < 5e-4:
+                    confirmed[i] = True
 
     # ------------------------------------------------------------------ frames
 

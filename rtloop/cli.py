@@ -175,6 +175,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     except LogError as exc:
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
+    for problem in log.problems():  # every damaged or missing stretch: where, rows lost
+        print(f"rtloop: {args.log}: {problem}", file=sys.stderr)
     if log.truncated:
         print(f"rtloop: note: {args.log} ends without its closing record (the run did not "
               f"end cleanly); exporting the {len(log.data)} whole ticks", file=sys.stderr)
@@ -202,6 +204,9 @@ def cmd_export(args: argparse.Namespace) -> int:
                   f"{counts['/events']} events (MCAP, for Foxglove and PlotJuggler)")
     except OSError as exc:
         print(f"rtloop: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
+        return ExitCode.LOG
+    if args.strict and not log.intact:
+        print(f"rtloop: {args.log} is damaged or cut short (--strict)", file=sys.stderr)
         return ExitCode.LOG
     return 0
 
@@ -504,6 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--mat", metavar="FILE", help="write a MATLAB .mat file")
     export.add_argument("--mcap", metavar="FILE", help="write an MCAP file (Foxglove, "
                         "PlotJuggler; optional extra 'foxglove')")
+    export.add_argument("--strict", action="store_true",
+                        help="exit 8 if the log is damaged, cut short or misses rows (every "
+                             "such stretch is reported either way; the good rows are exported)")
     export.set_defaults(func=cmd_export)
 
     identify = sub.add_parser("identify", help="identify the actuator in closed loop (RLS, "

@@ -115,8 +115,9 @@ class RunResult:
     exit_code: ExitCode
     reason: str
     message: str
-    ticks: int
+    ticks: int  # the grid position reached (ticks run + ticks skipped by the overrun policy)
     wall_time: float
+    ticks_run: int = 0  # the ticks that ran: the rows of the run log
     summary: dict[str, Any] = field(default_factory=dict)
 
 
@@ -155,7 +156,8 @@ class Loop:
         for joint, controller in zip(config.joints, self.controllers):
             self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
         self.state = RunState.CONFIGURED
-        self.ticks_done = 0
+        self.ticks_done = 0  # the grid position reached: the last tick run + 1
+        self.ticks_run = 0  # the ticks that ran (rows in the log); fewer after skipped ones
         self.last_written: list[float] = [0.0] * len(config.joints)
         self._stop_reason: str | None = None
 
@@ -223,6 +225,7 @@ class Loop:
                            write_done - control_done, clock_ns() - write_done)
         self.last_row = row
         self.ticks_done = k + 1
+        self.ticks_run += 1
 
     def _apply_changes(self, k: int) -> None:
         """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
@@ -274,16 +277,23 @@ class Loop:
         self.state = RunState.STOPPING if exit_code in (ExitCode.OK, ExitCode.INTERRUPTED) \
             else RunState.FAULT
         self.latch.trip(message)  # outputs off from here until the next arming
+        stop_account = None
         try:
-            self._safe_stop()
+            stop_account = self._safe_stop()
         finally:
             self.clock.stop()  # gives back SCHED_FIFO, mlockall, gc, ... whatever happened
+        if stop_account and exit_code != ExitCode.OK:  # confirmed by the hardware, or not
+            message = f"{message}; {stop_account}"
         wall = time.perf_counter() - started
-        result = RunResult(exit_code, reason, message, self.ticks_done, wall)
+        result = RunResult(exit_code, reason, message, self.ticks_done, wall,
+                           ticks_run=self.ticks_run)
         result.summary = self.summary(result)
         if self.recorder is not None:
             if exit_code != ExitCode.OK:
                 self.recorder.event(reason, tick=self.ticks_done, message=message)
+            if stop_account:
+                self.recorder.event("safe_stop", tick=self.ticks_done, message=stop_account,
+                                    confirmed=stop_account.startswith("safe stop confirmed"))
             self.recorder.close(result.summary)
             if self.recorder.error and exit_code == ExitCode.OK:
                 result.exit_code, result.reason = ExitCode.LOG, "log"
@@ -302,10 +312,12 @@ class Loop:
     def _recorder_failed(self) -> bool:
         return self.recorder is not None and self.recorder.error is not None
 
-    def _safe_stop(self) -> None:
+    def _safe_stop(self) -> str | None:
+        """The driver's safe stop, then close; returns the driver's account of the stop."""
         self.last_written = [0.0] * len(self.joints)
         try:
-            self.driver.safe_stop()
+            account = self.driver.safe_stop()
+            return account if isinstance(account, str) else None
         finally:
             try:
                 self.driver.close()
@@ -315,7 +327,8 @@ class Loop:
     def summary(self, result: RunResult) -> dict[str, Any]:
         run = self.config.run
         return {
-            "ticks": result.ticks,
+            "ticks": result.ticks,  # grid positions reached (ticks run + skipped)
+            "ticks_run": result.ticks_run,  # the rows of the log
             "clock": self.clock.name,
             "period": run.period,
             "simulated_time": result.ticks * run.period,
