@@ -1,4 +1,4 @@
-"""The ``rtloop`` command: ``run`` a config, ``export`` a run log, ``identify`` an actuator.
+"""The ``rtloop`` command: one subcommand per task (``rtloop --help`` lists them all).
 
 Errors the user can fix (a bad config, an unreadable log) print one line and exit with the code
 of :class:`rtloop.errors.ExitCode`; nothing prints a traceback except a bug.
@@ -25,11 +25,26 @@ from rtloop.config import Config, load_config  # noqa: E402
 from rtloop.errors import ConfigError, ExitCode  # noqa: E402
 
 
+def in_config_folder(config_file: str, path: str) -> Path:
+    """A path written in a config file (or its ``--set``), resolved by the README's rule:
+    relative to the config file's folder."""
+    return Path(config_file).parent / path
+
+
 def _log_path(config: Config, out: str | None, log: str | None) -> Path:
+    """``--log`` or ``--out`` (relative to the current directory), else ``run.out`` written in
+    the config (relative to its folder), else ``runs/`` of the current directory."""
     if log:
         return Path(log)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(out or config.run.out) / f"{Path(config.file).stem}-{stamp}"
+    run_table = config.raw.get("run")
+    if out:
+        directory = Path(out)
+    elif isinstance(run_table, dict) and "out" in run_table:
+        directory = in_config_folder(config.file, config.run.out)
+    else:
+        directory = Path("runs")
+    base = directory / f"{Path(config.file).stem}-{stamp}"
     path, n = base.with_suffix(".rtlog"), 1
     while path.exists():
         path, n = Path(f"{base}-{n}.rtlog"), n + 1
@@ -42,10 +57,38 @@ def _header(config: Config, columns: list[str]) -> dict[str, Any]:
     return run_header(config, columns)
 
 
-def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
+def describe_run(config: Config, driver: Any = None) -> str:
+    """One line naming the driver, the plant, the clock and the period of a run."""
+    driver_text = config.driver_kind
+    if config.driver_kind == "daq":
+        endpoint = getattr(config.driver, "endpoint", None)
+        child = getattr(getattr(driver, "child", None), "process", None)
+        if endpoint:
+            driver_text += f" (emulator at {endpoint})"
+        else:
+            driver_text += " (emulator process" + (f" pid {child.pid}" if child else "") \
+                + " spawned for the run)"
+    elif config.driver_kind == "inprocess":
+        driver_text += " (the plant in this process)"
+    elif config.driver_kind == "can":
+        can = config.driver
+        driver_text += f" ({getattr(can, 'interface', '?')} {getattr(can, 'channel', '?')})"
+    clock = config.run.clock
+    clock_text = clock + (" (virtual time, as fast as it computes)" if clock == "lockstep"
+                          else " (paced at the period)")
+    return (f"driver {driver_text}, plant {config.plant_kind}, clock {clock_text}, "
+            f"period {config.run.period * 1e3:g} ms")
+
+
+def _print_summary(summary: dict[str, Any], log_path: Path | None, described: str = "") -> None:
+    """The end of a run: what ran (``described``), how it ended, the figures per joint, the
+    timing, the log and the next command."""
     wall = summary["wall_time"]
     sim = summary["simulated_time"]
-    ratio = f", {sim / wall:.0f}x real time" if wall > 0 and summary["clock"] == "lockstep" else ""
+    lockstep = summary["clock"] == "lockstep"
+    ratio = f", {sim / wall:.0f}x real time" if wall > 0 and lockstep else ""
+    if described:
+        print(described)
     print(f"{summary['exit_reason']}: {summary['message']}")
     print(f"  {summary['ticks']} ticks, {sim:.3f} s simulated, {wall:.3f} s wall"
           f" ({summary['clock']}{ratio})")
@@ -54,13 +97,21 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
               f"{m['final_abs_error']:.4f} rad, IAE {m['iae']:.4f} rad s, "
               f"V [{m['min_voltage']:+.2f}, {m['max_voltage']:+.2f}] V, "
               f"saturated {100 * m['saturation_fraction']:.1f} %")
-    if "timing" in summary:
+    timing = summary.get("timing")
+    if timing and lockstep:
+        # virtual time: no tick has a deadline, so no lateness, overruns or set-up; the
+        # compute time is the machine's speed, not a deadline missed
+        tick = timing["tick_us"]
+        print(f"  compute per tick (wall clock; lockstep has no deadlines): p50 "
+              f"{tick['p50']:.1f} / p99 {tick['p99']:.1f} us")
+    elif timing:
         from rtloop.timing import format_summary
 
-        for line in format_summary(summary["timing"], summary["clock"]):
+        for line in format_summary(timing, summary["clock"]):
             print(f"  {line}")
     if log_path is not None:
         print(f"  log: {log_path}")
+        print(f"next: rtloop plot {log_path}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -90,11 +141,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     except StartError as exc:
         for line in session.warnings:
             print(f"rtloop: {line}", file=sys.stderr)
-        print(f"rtloop: {exc}; not starting", file=sys.stderr)
+        print(f"rtloop: {exc}; not starting (exit {int(exc.exit_code)})", file=sys.stderr)
         return int(exc.exit_code)
     if args.summary:
         Path(args.summary).write_text(json.dumps(result.summary, indent=2) + "\n")
-    _print_summary(result.summary, log_path)
+    if result.ticks == 0 and result.exit_code != ExitCode.OK:
+        # failed before its first tick (an emulator that cannot start, a link refused): one
+        # line, and no log of nothing
+        if log_path is not None:
+            log_path.unlink(missing_ok=True)
+        print(f"rtloop: {result.message}; nothing ran (exit {int(result.exit_code)})",
+              file=sys.stderr)
+        return int(result.exit_code)
+    _print_summary(result.summary, log_path,
+                   describe_run(config, getattr(session.loop, "driver", None)))
     if args.plot and log_path is None:
         print("rtloop: --plot needs the run log (not --no-log)", file=sys.stderr)
     elif args.plot and result.ticks:
@@ -120,8 +180,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     if log.truncated:
         print(f"rtloop: note: {args.log} ends without its closing record (the run did not "
               f"end cleanly); exporting the {len(log.data)} whole ticks", file=sys.stderr)
-    if not args.csv and not args.mat:
-        print("rtloop export: give --csv FILE and/or --mat FILE", file=sys.stderr)
+    if not args.csv and not args.mat and not args.mcap:
+        print("rtloop export: give --csv FILE, --mat FILE and/or --mcap FILE", file=sys.stderr)
         return ExitCode.CONFIG
     try:
         if args.csv:
@@ -132,6 +192,16 @@ def cmd_export(args: argparse.Namespace) -> int:
 
             export_mat(log, args.mat)
             print(f"{args.mat}: {len(log.data)} rows x {len(log.columns)} columns (MATLAB)")
+        if args.mcap:
+            from rtloop.mcap_export import export_mcap
+
+            try:
+                counts = export_mcap(log, args.mcap)
+            except ImportError as exc:
+                print(f"rtloop export: {exc}", file=sys.stderr)
+                return ExitCode.CONFIG
+            print(f"{args.mcap}: {len(log.data)} ticks on {len(counts) - 1} channels and "
+                  f"{counts['/events']} events (MCAP, for Foxglove and PlotJuggler)")
     except OSError as exc:
         print(f"rtloop: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return ExitCode.LOG
@@ -144,6 +214,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_watch(args: argparse.Namespace) -> int:
     import zmq
 
+    from rtloop.foxglove import BridgeError  # the SDK itself only with --foxglove
     from rtloop.watch import interactive_backend, watch
 
     if args.plot and not interactive_backend():
@@ -158,8 +229,25 @@ def cmd_watch(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"rtloop watch: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
+    if args.foxglove:
+        from rtloop.foxglove import parse_url
+
+        try:
+            parse_url(args.foxglove)
+            import foxglove  # noqa: F401 - the optional extra, checked before anything starts
+        except ValueError as exc:
+            print(f"rtloop watch: {exc}", file=sys.stderr)
+            return ExitCode.CONFIG
+        except ImportError:
+            print("rtloop watch: --foxglove needs the optional extra: "
+                  "pip install -e '.[foxglove]'", file=sys.stderr)
+            return ExitCode.CONFIG
     try:
-        watch(args.endpoint, args.topic, args.record, args.plot, args.count, curve=curve)
+        watch(args.endpoint, args.topic, args.record, args.plot, args.count, curve=curve,
+              foxglove=args.foxglove)
+    except BridgeError as exc:  # the WebSocket port is in use
+        print(f"rtloop watch: {exc} (exit {int(ExitCode.ENDPOINT)})", file=sys.stderr)
+        return ExitCode.ENDPOINT
     except OSError as exc:
         print(f"rtloop watch: cannot write {args.record}: {exc.strerror or exc}",
               file=sys.stderr)
@@ -216,10 +304,21 @@ def cmd_compare(args: argparse.Namespace) -> int:
                                  list(args.set or []))
     for case in cases:  # validate every case before running any
         load_config(case.config, case.overrides)
+    progress = None
+    if sys.stdout.isatty():  # one line, rewritten as each case ends
+        def progress(done: int, total: int, label: str, code: int) -> None:
+            state = "ok" if code == 0 else f"exit {code}"
+            print(f"\r\x1b[K[{done}/{total}] {label}: {state}", end="" if done < total
+                  else "\n", flush=True)
     with tempfile.TemporaryDirectory(prefix="rtloop-compare-") as tmp:
         directory = Path(args.keep) if args.keep else Path(tmp)
         directory.mkdir(parents=True, exist_ok=True)
-        results = compare.run_cases(cases, directory, args.jobs, args.cluster, args.band)
+        try:
+            results = compare.run_cases(cases, directory, args.jobs, args.cluster, args.band,
+                                        progress)
+        except compare.ClusterError as exc:
+            print(f"rtloop compare: {exc}", file=sys.stderr)
+            return ExitCode.DRIVER
         print(compare.format_table(results, args.band))
         if args.json:
             Path(args.json).write_text(compare.results_json(results) + "\n")
@@ -240,12 +339,12 @@ def cmd_control(args: argparse.Namespace) -> int:
     try:
         curve = _curve_client(args)
         reply = request(args.endpoint, message, args.timeout, curve)
+    except TimeoutError as exc:  # nothing answers (an OSError too: caught first)
+        print(f"rtloop: {exc}", file=sys.stderr)
+        return ExitCode.DRIVER
     except (OSError, ValueError) as exc:  # a missing or unreadable key file
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
-    except TimeoutError as exc:
-        print(f"rtloop: {exc}", file=sys.stderr)
-        return ExitCode.DRIVER
     if not reply.get("ok"):
         print(f"rtloop: refused: {reply.get('error')}", file=sys.stderr)
         return ExitCode.CONFIG
@@ -276,7 +375,20 @@ def _add_curve_client_options(parser: argparse.ArgumentParser) -> None:
 def cmd_keys(args: argparse.Namespace) -> int:
     from rtloop.security import generate_keys
 
-    public, secret = generate_keys(args.directory, args.name)
+    directory = Path(args.directory)
+    existing = [p for p in (directory / f"{args.name}.key", directory / f"{args.name}.key_secret")
+                if p.exists()]
+    if existing and not args.force:
+        print(f"rtloop keys: {existing[0]} exists; not overwriting a key pair (--force to "
+              "replace it: whoever holds the old public key is then locked out)",
+              file=sys.stderr)
+        return ExitCode.CONFIG
+    try:
+        public, secret = generate_keys(directory, args.name)
+    except OSError as exc:
+        print(f"rtloop keys: cannot write into {directory}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return ExitCode.CONFIG
     print(f"public key (give it to the other side): {public}")
     print(f"secret key (keep it, mode 600):        {secret}")
     return 0
@@ -310,16 +422,25 @@ def cmd_emulator(args: argparse.Namespace) -> int:
     return run(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+DESCRIPTION = """\
+Real-time data-acquisition control loops with hardware-in-the-loop emulation.
+Start with: rtloop run configs/step.toml (and rtloop watch in a second terminal)."""
 
-    run = sub.add_parser("run", help="run a controller config")
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rtloop", description=DESCRIPTION,
+                                     epilog="rtloop COMMAND --help: the options of a command.",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, title="commands",
+                                metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run a config: the control loop, its driver, its log")
     run.add_argument("config", help="TOML config file, e.g. configs/step.toml")
     run.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
     run.add_argument("--duration", type=float, help="override run.duration (s)")
-    run.add_argument("--out", help="directory for the run log (default: run.out)")
+    run.add_argument("--out", help="directory for the run log (default: the config's run.out, "
+                     "relative to its folder, else runs/)")
     run.add_argument("--log", help="exact path of the run log")
     run.add_argument("--no-log", action="store_true", help="do not write a run log")
     run.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -348,14 +469,20 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("key", help="e.g. joints.joint1.controller.rac.mu_integral")
         if name == "set":
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
-        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
-        c.add_argument("--timeout", type=int, default=2000, help="ms (default 2000)")
+        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+                       help=f"the run's control channel (default {DEFAULT_ENDPOINT}, as "
+                            "`rtloop run --control`)")
+        c.add_argument("--timeout", type=int, default=2000,
+                       help="ms to wait for the answer; exit 3 without one (default 2000)")
         _add_curve_client_options(c)
         c.set_defaults(func=cmd_control)
 
     keys = sub.add_parser("keys", help="generate a CURVE key pair (NAME.key, NAME.key_secret)")
-    keys.add_argument("directory")
-    keys.add_argument("--name", default="rtloop")
+    keys.add_argument("directory", help="where to write the pair, e.g. keys (created if absent)")
+    keys.add_argument("--name", default="rtloop",
+                      help="file name of the pair: NAME.key, NAME.key_secret (default rtloop)")
+    keys.add_argument("--force", action="store_true",
+                      help="replace an existing pair of that name (default: refuse)")
     keys.set_defaults(func=cmd_keys)
 
     comp = sub.add_parser("compare", help="compare configs, variants or a gain sweep")
@@ -376,33 +503,41 @@ def build_parser() -> argparse.ArgumentParser:
     comp.add_argument("--keep", metavar="DIR", help="keep the runs' logs in DIR")
     comp.set_defaults(func=cmd_compare)
 
-    export = sub.add_parser("export", help="export a run log")
+    export = sub.add_parser("export", help="export a run log as CSV, MATLAB .mat or MCAP")
     export.add_argument("log", help="a .rtlog file")
     export.add_argument("--csv", metavar="FILE", help="write CSV with a header row")
     export.add_argument("--mat", metavar="FILE", help="write a MATLAB .mat file")
+    export.add_argument("--mcap", metavar="FILE", help="write an MCAP file (Foxglove, "
+                        "PlotJuggler; optional extra 'foxglove')")
     export.add_argument("--strict", action="store_true",
                         help="exit 8 if the log is damaged, cut short or misses rows (every "
                              "such stretch is reported either way; the good rows are exported)")
     export.set_defaults(func=cmd_export)
 
     identify = sub.add_parser("identify", help="identify the actuator in closed loop (RLS, "
-                                               "the paper's Section 4)")
+                                               "Section 4)")
     identify.add_argument("config", help="TOML config with an [identify] table, e.g. "
                                          "configs/identify.toml")
     identify.add_argument("--set", action="append", metavar="KEY=VALUE",
                           help="override any config key (repeatable)")
-    identify.add_argument("--out", metavar="MODEL.toml", help="model file (default: "
-                                                              "identify.out)")
+    identify.add_argument("--out", metavar="MODEL.toml",
+                          help="model file, relative to the current directory (default: the "
+                               "config's [identify] out key, relative to the config's folder, "
+                               "else models/<config name>.toml)")
     identify.add_argument("--plot", metavar="DIR", help="write the figures (PNG) here")
     identify.add_argument("--log", metavar="FILE", help="also write the run log here")
     identify.set_defaults(func=cmd_identify)
-    watch = sub.add_parser("watch", help="live view of a run's telemetry")
+    watch = sub.add_parser("watch", help="live view of a run's telemetry (or serve it to "
+                                         "Foxglove)")
     watch.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:9872",
                        help="the publisher's endpoint (default tcp://127.0.0.1:9872)")
     watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")
     watch.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    watch.add_argument("--foxglove", nargs="?", const="ws://127.0.0.1:8765", metavar="URL",
+                       help="also serve the run to Foxglove over its WebSocket protocol "
+                            "(default ws://127.0.0.1:8765; optional extra 'foxglove')")
     _add_curve_client_options(watch)
     watch.set_defaults(func=cmd_watch)
 
@@ -426,8 +561,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from emulator.server import add_arguments
 
-    emu = sub.add_parser("emulator", help="run the hardware-in-the-loop emulator (the "
-                                          "PCL-818L-style card and the config's plant)")
+    emu = sub.add_parser("emulator", help="serve the emulated card or CAN drive, and "
+                                          "its plant")
     add_arguments(emu)
     emu.set_defaults(func=cmd_emulator)
     return parser

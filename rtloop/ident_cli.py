@@ -17,7 +17,8 @@ A normal run config (plant, driver, joints, a stabilising controller such as ``p
 ``[identify]`` keys: ``joint`` (default: the first), ``sample_time`` (s, a multiple of
 ``run.period``; default 0.05), ``na``, ``nb``, ``delay`` (ARX orders; default 2, 2, 1 as (56)),
 ``c`` (P(0) = c I; default 1000), ``forgetting`` (default 1), ``dwell`` (s), ``steps``,
-``validation_steps`` (rad), ``out`` (model file; default ``models/<config name>.toml``).
+``validation_steps`` (rad), ``out`` (model file, relative to the config's folder; default
+``models/<config name>.toml`` in the current directory).
 """
 
 from __future__ import annotations
@@ -108,7 +109,10 @@ def parse_identify(s: Section, first_joint: str, config_file: str) -> IdentifySe
         dwell=dwell,
         steps=tuple(steps),
         validation_steps=tuple(validation),
-        out=s.string("out", str(Path("models") / f"{Path(config_file).stem}.toml")),
+        # written here: relative to the config's folder (the README's rule); else the default
+        # in the current directory
+        out=str(Path(config_file).parent / s.string("out")) if s.has("out")
+        else str(Path("models") / f"{Path(config_file).stem}.toml"),
     )
     s.finish()
     return settings

@@ -14,7 +14,7 @@ import zmq
 from controller_cases import step_config
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS
+from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop import changes, signals
@@ -40,7 +40,7 @@ class Events:
 
 
 def make_loop(config=None):
-    config = config or load_config(CONFIGS / "step.toml")
+    config = config or load_config(CONFIGS / "step.toml", OFFLINE)
     loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
     loop.recorder = Events()
     loop.driver.open()
@@ -99,7 +99,7 @@ def test_a_table_of_the_most_points_spans_records_and_is_applied_whole():
 
 
 def test_a_table_beyond_the_bound_or_by_file_is_refused_without_reading_it(tmp_path):
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     too_many = changes.MAX_TABLE_POINTS + 1
     with pytest.raises(changes.ChangeRefused, match=f"at most {too_many - 1} points"):
         changes.prepare(config, "joints.joint1.reference",
@@ -313,7 +313,7 @@ def test_a_set_reads_no_file_even_when_the_run_started_from_one(tmp_path):
 
 
 def test_a_change_reaches_its_own_joint_only():
-    loop = make_loop(load_config(CONFIGS / "two_link.toml"))
+    loop = make_loop(load_config(CONFIGS / "two_link.toml", OFFLINE))
     loop.tick(0)
     shoulder = loop.controllers[0].parameters()
     records, _ = changes.prepare(loop.config, "joints.elbow.controller.K", "[150.0, 15.0]")
@@ -427,7 +427,7 @@ def fuzz_loop():
 def test_whole_tables_and_odd_keys_are_refused_with_their_reason(key, value, words):
     from rtloop.errors import ConfigError
 
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     with pytest.raises((changes.ChangeRefused, ConfigError)) as info:
         changes.prepare(config, key, value)
     assert words in str(info.value) and "\n" not in str(info.value)
@@ -455,7 +455,7 @@ def test_a_value_whose_design_is_not_finite_is_refused_before_the_loop_sees_it()
     non-finite numbers, which the loop then refused; the parser refuses it now, in one line."""
     from rtloop.errors import ConfigError
 
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     with pytest.raises((changes.ChangeRefused, ConfigError)) as info:
         changes.prepare(config, "joints.joint1.controller.K", "[1, 6.805647338418769e+40]")
     assert "\n" not in str(info.value)
@@ -474,13 +474,13 @@ def test_a_value_whose_design_is_not_finite_is_refused_before_the_loop_sees_it()
     '{kind = "table", points = [[0.0, 0.0], [5.0, -2.1]]}',
 ])
 def test_a_reference_beyond_the_position_limit_is_refused_as_at_start(value):
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     limit = config.joints[0].position_limit
     assert limit is not None
     with pytest.raises(changes.ChangeRefused, match="beyond the position limit"):
         changes.prepare(config, "joints.joint1.reference", value)
     with pytest.raises(ConfigError, match="beyond the position limit"):
-        load_config(CONFIGS / "step.toml", [f"joints.joint1.reference={value}"])
+        load_config(CONFIGS / "step.toml", [*OFFLINE, f"joints.joint1.reference={value}"])
     records, _ = changes.prepare(config, "joints.joint1.reference",
                                  f'{{kind = "hold", value = {limit}}}')  # at the limit: fine
     assert records

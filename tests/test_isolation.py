@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from runs import OFFLINE_ARGS
 
 from rtloop import ring
 from rtloop.errors import ExitCode
@@ -138,7 +139,7 @@ def test_a_reader_after_the_writer_was_killed_drains_every_committed_record(tmp_
 def test_the_loop_process_has_no_threads_but_its_own(tmp_path):
     """With the run log, telemetry and the control channel on, the loop's process has one
     Python thread, one OS task and no socket; the companion serves all three."""
-    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                  "--log", tmp_path / "a.rtlog", "--telemetry", f"ipc://{tmp_path}/tl",
                  "--control", f"ipc://{tmp_path}/ctl", sample="10,2000,3990",
                  stdout=subprocess.DEVNULL)
@@ -155,7 +156,7 @@ def test_the_loop_process_has_no_threads_but_its_own(tmp_path):
 def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path):
     """The daq driver's own ZeroMQ socket brings libzmq's two threads (its I/O thread and its
     reaper, not Python threads, no GIL) and one socket: those, and nothing else."""
-    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                  "--duration", "1", "--log", tmp_path / "a.rtlog",
                  "--telemetry", f"ipc://{tmp_path}/tl", "--set", 'driver.kind="daq"',
                  sample="10,150", stdout=subprocess.DEVNULL)
@@ -191,7 +192,7 @@ def test_a_tick_makes_no_system_call_for_telemetry_or_the_log(tmp_path):
     traces = tmp_path / "trace"
     traces.mkdir()
     try:
-        proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+        proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                      "--log", tmp_path / "a.rtlog", "--telemetry", f"ipc://{tmp_path}/tl",
                      "--control", f"ipc://{tmp_path}/ctl",
                      "--set", "telemetry.wait_for_subscriber=30", mark="1000:1100",
@@ -230,12 +231,12 @@ def test_subscription_attacks_land_in_the_companion(tmp_path):
     process does not grow (on main it took +0.5 GB and froze a tick for a second)."""
     endpoint = f"ipc://{tmp_path}/tl"
     log = tmp_path / "a.rtlog"
-    quiet = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+    quiet = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                   "--duration", "1", "--log", tmp_path / "quiet.rtlog", "--telemetry", endpoint,
                   stdout=subprocess.DEVNULL)
     assert quiet.wait(timeout=120) == 0
     baseline = json.loads((tmp_path / "probe.json").read_text())["vm_hwm_kb"]
-    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                  "--duration", "60", "--log", log, "--telemetry", endpoint,
                  "--summary", tmp_path / "s.json",
                  "--set", "telemetry.wait_for_subscriber=30", sample="1,11999",
@@ -269,7 +270,7 @@ def test_sigkill_of_the_loop_process_leaves_every_tick_that_reached_the_driver(t
     ticks_path = tmp_path / "ticks"
     fd = os.open(ticks_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
     try:
-        proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
+        proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                      "--duration", "600", "--log", log, ticks_fd=fd,
                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     finally:
@@ -302,6 +303,7 @@ def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
     and the run stops safely with exit 8 and the reason, instead of blocking or dropping."""
     log = tmp_path / "full.rtlog"
     proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                             *OFFLINE_ARGS,
                              "--clock", "realtime", "--duration", "60", "--log", str(log),
                              "--summary", str(tmp_path / "s.json"), "--ring-seconds", "0.1"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -338,7 +340,7 @@ def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
     (allowed / "lab.key").write_bytes(client_public.read_bytes())
     curve = f'{{secret_key="{server_secret}", allowed_clients="{allowed}"}}'
     control, telemetry = f"ipc://{tmp_path}/ctl", f"ipc://{tmp_path}/tl"
-    proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "realtime",
+    proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "realtime",
                  "--duration", "30", "--no-log", "--control", control, "--telemetry", telemetry,
                  "--set", f"control.curve={curve}", "--set", f"telemetry.curve={curve}",
                  sample=",".join(str(k) for k in range(20, 6000, 20)),
@@ -395,6 +397,7 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
 
     control, log = f"ipc://{tmp_path}/ctl", tmp_path / "set.rtlog"
     proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                             *OFFLINE_ARGS,
                              "--clock", "realtime", "--duration", "60", "--log", str(log),
                              "--control", control], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
@@ -440,6 +443,7 @@ def test_a_dead_companion_stops_the_run_with_exit_8_and_says_so(tmp_path):
     nothing written."""
     log = tmp_path / "orphan.rtlog"
     proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                             *OFFLINE_ARGS,
                              "--clock", "realtime", "--duration", "60", "--log", str(log),
                              "--ring-seconds", "0.2"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -457,19 +461,21 @@ def test_a_dead_companion_stops_the_run_with_exit_8_and_says_so(tmp_path):
 
 def test_a_run_that_cannot_start_leaves_no_companion_and_says_why_in_one_line(tmp_path):
     """The control endpoint is taken: the companion says so in its ready line, the session
-    stops it and removes what it made; one line, exit 2, no log written."""
+    stops it and removes what it made; one line, exit 9 (an endpoint in use, issue 15), no log
+    written."""
     busy = zmq.Context.instance().socket(zmq.REP)
     busy.bind("tcp://127.0.0.1:*")
     taken = busy.getsockopt_string(zmq.LAST_ENDPOINT)
     log = tmp_path / "never.rtlog"
     try:
         proc = subprocess.run([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                               *OFFLINE_ARGS,
                                "--log", str(log), "--control", taken,
                                "--telemetry", f"ipc://{tmp_path}/tl"],
                               cwd=ROOT, capture_output=True, text=True, timeout=120)
     finally:
         busy.close(0)
-    assert proc.returncode == ExitCode.CONFIG, proc.stderr
+    assert proc.returncode == ExitCode.ENDPOINT, proc.stderr
     assert "cannot open the control channel" in proc.stderr and "not starting" in proc.stderr
     assert proc.stderr.count("\n") == 1 and not log.exists()
     assert not companions_of(str(log))

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zmq
 from helpers_telemetry import CONFIGS, PYTHON, ROOT, make_loop, run_cli
+from runs import OFFLINE, OFFLINE_ARGS
 
 from rtloop.config import TelemetrySettings, load_config
 from rtloop.errors import ConfigError
@@ -97,7 +98,9 @@ def test_a_plain_msgpack_client_receives_every_tick_in_order(tmp_path):
         expected.update({c.replace(".", "/"): v for c, v in zip(loop.columns[1:], row[1:])})
         assert {k: flat[k] for k in expected} == expected
         timing = {k for k in flat if k.startswith("timing/")}  # the loop's live statistics
-        assert set(flat) == set(expected) | {"seq", "layout", "decimation"} | timing
+        assert set(flat) == set(expected) | {"seq", "layout", "decimation", "stamp",
+                                             "run_start"} | timing
+        assert flat["stamp"] == flat["run_start"] + flat["t"]  # the wall clock's (issue 15)
     assert "joint1/position" in messages[0]["flat"] and "joint1/mu0_2" in messages[0]["flat"]
     # about ten times a second: every 20th tick at 5 ms
     with_timing = [m["flat"]["seq"] for m in messages if "timing/overruns" in m["flat"]]
@@ -166,7 +169,8 @@ def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     last whole tick, with consecutive ticks from 0, closed by the companion (loop_lost)."""
     log = tmp_path / "killed.rtlog"
     proc = subprocess.Popen(
-        [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), "--clock", "realtime",
+        [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+         "--clock", "realtime", "--set", "run.overrun.policy=catch_up",  # no gaps in t
          "--duration", "60", "--log", str(log), "--telemetry", f"ipc://{tmp_path}/k.ipc"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -285,21 +289,25 @@ def test_non_loopback_endpoint_warns_on_the_command_line(tmp_path, capsys):
 
 
 def test_telemetry_table_is_validated(tmp_path):
-    cfg = load_config(CONFIGS / "step.toml", ["telemetry.enabled=true", "telemetry.decimation=4",
+    cfg = load_config(CONFIGS / "step.toml", [*OFFLINE,
+                                              "telemetry.enabled=true", "telemetry.decimation=4",
                                               'telemetry.endpoint="ipc:///tmp/a"'])
     assert cfg.telemetry == TelemetrySettings(True, "ipc:///tmp/a", "rtloop", 4, 1000, 0.0)
-    assert load_config(CONFIGS / "step.toml").telemetry.enabled is False
+    assert load_config(CONFIGS / "step.toml").telemetry.enabled is True  # the mission
+    assert load_config(CONFIGS / "step.toml", OFFLINE).telemetry.enabled is False
     for override, key in (('telemetry.endpoint="udp://x:1"', "telemetry.endpoint"),
                           ("telemetry.decimation=0", "telemetry.decimation"),
                           ("telemetry.sndhwm=1.5", "telemetry.sndhwm"),
                           ("telemetry.enabled=1", "telemetry.enabled"),
                           ("telemetry.endpiont=1", "telemetry.endpiont")):
         with pytest.raises(ConfigError) as err:
-            load_config(CONFIGS / "step.toml", [override])
+            load_config(CONFIGS / "step.toml", [*OFFLINE, override])
         assert err.value.key == key
 
 
-def test_bad_telemetry_config_and_busy_endpoint_exit_2(tmp_path, capsys):
+def test_bad_telemetry_config_exits_2_and_a_busy_endpoint_exits_9(tmp_path, capsys):
+    """A busy endpoint is not a config error: its own exit code (9, issue 15), one line, before
+    the run starts (no log)."""
     assert run_cli("run", CONFIGS / "step.toml", "--set", "telemetry.decimation=-1") == 2
     assert "telemetry.decimation" in capsys.readouterr().err
     busy = zmq.Context.instance().socket(zmq.PUB)
@@ -307,7 +315,7 @@ def test_bad_telemetry_config_and_busy_endpoint_exit_2(tmp_path, capsys):
     try:
         endpoint = busy.getsockopt_string(zmq.LAST_ENDPOINT)
         log = tmp_path / "never.rtlog"
-        assert run_cli("run", CONFIGS / "step.toml", "--log", log, "--telemetry", endpoint) == 2
+        assert run_cli("run", CONFIGS / "step.toml", "--log", log, "--telemetry", endpoint) == 9
         err = capsys.readouterr().err
         assert "cannot bind the telemetry endpoint" in err and len(err.splitlines()) == 1
         assert not log.exists()
@@ -318,7 +326,8 @@ def test_bad_telemetry_config_and_busy_endpoint_exit_2(tmp_path, capsys):
 def test_progress_line_on_a_terminal_only(tmp_path):
     """On a pseudo-terminal `rtloop run` shows the progress line (time, error, voltage with the
     saturation marker), ending with the last state; through a pipe it does not."""
-    args = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), "--no-log",
+    args = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+            "--no-log",
             "--duration", "2"]
     master, slave = pty.openpty()
     proc = subprocess.Popen(args, cwd=ROOT, stdout=slave, stderr=subprocess.DEVNULL)
@@ -340,7 +349,8 @@ def test_progress_line_on_a_terminal_only(tmp_path):
     assert "t    1.995 / 2.000 s" in last and "joint1 e" in last and " V" in last
     piped = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert piped.returncode == 0 and "\r" not in piped.stdout
-    assert piped.stdout.startswith("completed")
+    assert piped.stdout.startswith("driver inprocess")  # the summary names what ran first
+    assert piped.stdout.splitlines()[1].startswith("completed")
 
 
 def test_progress_marks_saturation():
