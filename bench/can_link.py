@@ -27,11 +27,12 @@ sys.path.insert(0, str(ROOT))
 
 import can  # noqa: E402
 
-from drivers import make_driver, vesc  # noqa: E402
+from drivers import make_driver  # noqa: E402
 from emulator import can_server  # noqa: E402
 from rtloop.clock import make_clock  # noqa: E402
 from rtloop.config import load_config  # noqa: E402
 from rtloop.loop import Loop  # noqa: E402
+from rtloop.wire import vesc  # noqa: E402
 
 STEP = ROOT / "configs" / "can_step.toml"
 

@@ -29,9 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers import make_driver  # noqa: E402
-from emulator.launch import EmulatorProcess  # noqa: E402
 from rtloop.clock import make_clock  # noqa: E402
 from rtloop.config import load_config  # noqa: E402
+from rtloop.launch import EmulatorProcess  # noqa: E402
 from rtloop.loop import Loop  # noqa: E402
 
 STEP = str(ROOT / "configs" / "step.toml")

@@ -6,7 +6,7 @@ The bus is ``can.Bus(interface, channel, ...)`` from ``[driver.can]``: ``socketc
 (in-process tests) or any other python-can interface; the code below is the same for all.
 
 Per joint (``[driver.can.joints.<joint>]``) a drive: its controller id, the gear ratio (motor
-turns per joint turn), the sign and the motor's pole pairs (:class:`drivers.vesc.Mounting`).
+turns per joint turn), the sign and the motor's pole pairs (:class:`rtloop.wire.vesc.Mounting`).
 
 - open: the bus, a PING to every drive (each must PONG within ``ping_timeout_ms``), then a full
   set of status frames from each; the supply V_in they report must allow ``vmax`` within the
@@ -45,11 +45,11 @@ from dataclasses import dataclass
 
 import can
 
-from drivers import vesc
 from drivers.base import Driver, Sample
 from emulator.can_drive import DriveParams, parse_drive
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings import Section
+from rtloop.wire import vesc
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 

@@ -14,7 +14,7 @@ codes into physical units with comedi's ``to_phys`` / ``from_phys``
   (:func:`emulator.daq_card.dac_code`): the amplifier maps 0..10 V onto -12..+12 V.
 
 No ``endpoint``: :meth:`DaqDriver.open` starts its own emulator as a child process
-(:mod:`emulator.launch`) on a private ``ipc://`` path, with the run's effective config, waits
+(:mod:`rtloop.launch`) on a private ``ipc://`` path, with the run's effective config, waits
 for it to be ready, and stops it in :meth:`close`. With an ``endpoint`` it connects to one already
 running (``rtloop emulator CONFIG`` in another terminal, or on another host over tcp).
 
@@ -37,12 +37,19 @@ import msgpack
 import zmq
 
 from drivers.base import Driver, Sample, check_rails
-from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
-from emulator.sensors import comedi_to_phys
-from emulator.server import PROTOCOL, unpack
 from rtloop.errors import ConfigError, DriverError
 from rtloop.security import CurveClient, parse_curve_client, secure_client
 from rtloop.settings import Section
+from rtloop.wire.daq import (
+    PROTOCOL,
+    SUBDEV_AI,
+    SUBDEV_AO,
+    SUBDEV_DI,
+    SUBDEV_DO,
+    comedi_to_phys,
+    dac_code,
+    unpack,
+)
 
 
 @dataclass(frozen=True)
@@ -208,7 +215,7 @@ class DaqDriver(Driver):
     def open(self) -> None:
         self.context = zmq.Context()
         if self.params.endpoint is None:
-            from emulator.launch import EmulatorProcess
+            from rtloop.launch import EmulatorProcess
 
             self.child = EmulatorProcess(self.config.raw,
                                          config_name=str(Path(self.config.file).resolve()))

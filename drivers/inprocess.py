@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from drivers.base import Driver, Sample, check_rails
-from emulator.daq_card import OutputParams, OutputStage, parse_output
+from emulator.output import OutputParams, OutputStage, parse_output
 from emulator.plant import make_plant
 from emulator.sensors import SensorChain, SensorParams, parse_sensors
 from rtloop.settings import Section

@@ -1,7 +1,7 @@
 """Emulated VESC-compatible motor drives on a python-can bus, driving a plant.
 
-One drive per joint (its controller id, gear, sign and pole pairs: :class:`drivers.vesc.Mounting`),
-all on one bus and one plant from :mod:`emulator.plant` (the identified T(s) of (62) or the
+One drive per joint (its controller id, gear, sign and pole pairs:
+:class:`rtloop.wire.vesc.Mounting`), all on one bus and one plant from :mod:`emulator.plant` (the identified T(s) of (62) or the
 arm of (1)-(8)): each drive is a brushed-DC H-bridge that puts ``duty * V_in`` volts on its
 motor. Like the firmware (vedderb/bldc ``comm_can.c``, ``mcpwm.c``, ``timeout.c``) a drive
 
@@ -39,8 +39,8 @@ from dataclasses import dataclass
 
 import can
 
-from drivers import vesc
 from rtloop.settings import Section
+from rtloop.wire import vesc
 
 
 @dataclass(frozen=True)

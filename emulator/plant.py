@@ -109,7 +109,7 @@ def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
     ``--set plant.identified.model=...`` switches a config such as step.toml to it."""
     from pathlib import Path
 
-    from rtloop.ident import read_model
+    from rtloop.model_file import read_model
 
     s.ignore("num", "den")
     path = Path(s.string("model"))

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtloop.settings import Section
+from rtloop.wire.daq import comedi_from_phys, comedi_to_phys
 
 
 class GaussianNoise:
@@ -78,27 +79,6 @@ def parse_sensors(s: Section) -> SensorParams:
     )
     s.finish()
     return params
-
-
-def comedi_to_phys(raw: int, lo: float, hi: float, maxdata: int) -> float:
-    """comedilib's ``comedi_to_phys``: ``raw (hi - lo) / maxdata + lo``, operation for operation.
-
-    The A/D of the in-process path, the emulated card and the DAQ driver all convert with this
-    one function, so the three agree to the last bit.
-    """
-    return raw * (hi - lo) / maxdata + lo
-
-
-def comedi_from_phys(volts: float, lo: float, hi: float, maxdata: int) -> int:
-    """comedilib's ``comedi_from_phys``: the nearest code, clipped to 0..maxdata (NaN: 0 V)."""
-    if volts != volts:
-        volts = 0.0
-    scaled = (volts - lo) / (hi - lo) * maxdata
-    if scaled < 0.0:
-        return 0
-    if scaled > maxdata:
-        return maxdata
-    return math.floor(scaled + 0.5)
 
 
 class Adc:

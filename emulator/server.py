@@ -62,23 +62,11 @@ from rtloop.security import (
     start_authenticator,
 )
 from rtloop.settings import Section
+from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, unpack
 
-PROTOCOL = 1
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
-MAX_MESSAGE = 64 * 1024  # bytes: zmq.MAXMSGSIZE on both ends of the link
-UNPACK_LIMITS = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
-                 "max_array_len": 512, "max_map_len": 32}
 MAX_ADVANCE = 100_000  # control periods in one request
 MAX_LAG = 0.2  # s: a realtime emulator further behind than this skips ahead (a stall)
-
-
-def unpack(data: bytes) -> Any:
-    """msgpack with bounded lengths, str keys only; raises ValueError on anything else."""
-    try:
-        return msgpack.unpackb(data, raw=False, strict_map_key=True, **UNPACK_LIMITS)
-    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
-            msgpack.StackError) as exc:
-        raise ValueError(f"not a msgpack message ({type(exc).__name__}: {exc})") from None
 
 
 def check_endpoint(s: Section, name: str, endpoint: str) -> str:

@@ -10,7 +10,6 @@ import argparse
 import datetime as _dt
 import json
 import os
-import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,25 +28,6 @@ def _log_path(config: Config, out: str | None, log: str | None) -> Path:
     while path.exists():
         path, n = Path(f"{base}-{n}.rtlog"), n + 1
     return path
-
-
-def _header(config: Config, columns: list[str]) -> dict[str, Any]:
-    import msgpack
-    import numpy as np
-    import scipy
-
-    from rtloop.runlog import FORMAT, VERSION
-
-    return {
-        "format": FORMAT, "version": VERSION, "columns": columns,
-        "config_file": config.file, "config": config.raw,
-        "started": _dt.datetime.now(_dt.UTC).isoformat(),
-        "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
-        "joints": [j.name for j in config.joints],
-        "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
-                     "numpy": np.__version__, "scipy": scipy.__version__,
-                     "msgpack": ".".join(map(str, msgpack.version))},
-    }
 
 
 def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
@@ -75,7 +55,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from drivers import make_driver
     from rtloop.clock import make_clock
     from rtloop.loop import Loop, stop_on_signals
-    from rtloop.runlog import Recorder
+    from rtloop.runlog import Recorder, run_header
     from rtloop.telemetry import TelemetryError
 
     overrides = list(args.set or [])
@@ -96,7 +76,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     log_path = None
     if not args.no_log:
         log_path = _log_path(config, args.out, args.log)
-        recorder = Recorder(log_path, _header(config, loop.columns))
+        recorder = Recorder(log_path, run_header(config, loop.columns))
         try:
             recorder.open()
         except OSError as exc:

@@ -21,9 +21,9 @@
 - :class:`OnlineArxEstimator` is a loop sink (``record(row)``, constant work per tick) that
   decimates one joint's applied voltage and measured angle to the model's sample time and runs
   the RLS online, keeping the parameter history (the paper's Fig. 4).
-- The model file (TOML, :func:`write_model` / :func:`read_model`) is what the ``identified``
-  plant reads: ``[continuous] num, den`` (used), ``[discrete] sample_time, num, den`` (kept for
-  reference) and ``[identification]`` (how it was made).
+- The model file (TOML, :func:`write_model` / :func:`rtloop.model_file.read_model`) is what the
+  ``identified`` plant reads: ``[continuous] num, den`` (used), ``[discrete] sample_time, num,
+  den`` (kept for reference) and ``[identification]`` (how it was made).
 
 numpy / scipy throughout: this is design-time work, off the per-tick path except for the
 estimator's one small update per model sample.
@@ -35,15 +35,18 @@ import json
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy import linalg, signal
 
-from rtloop.errors import ConfigError
-from rtloop.settings import Section, read_toml
+from rtloop.model_file import (
+    MODEL_FORMAT,
+    MODEL_VERSION,
+)
+from rtloop.model_file import trim_polynomial as _trim
 
 # The paper's advice for P(0) = c I (Section 4).
 PAPER_C_RANGE = (100.0, 10000.0)
@@ -230,16 +233,6 @@ def fit_rls(u: Sequence[float], y: Sequence[float], structure: ArxStructure, c: 
 
 
 # ---------------------------------------------------------------------------- ZOH d2c / c2d
-
-
-def _trim(poly: Sequence[float], rel: float = 1e-12) -> np.ndarray:
-    """Drop leading coefficients that are rounding residue (relative to the largest)."""
-    poly = np.atleast_1d(np.asarray(poly, dtype=float))
-    big = float(np.max(np.abs(poly))) if poly.size else 0.0
-    i = 0
-    while i < len(poly) - 1 and abs(poly[i]) <= rel * big:
-        i += 1
-    return poly[i:]
 
 
 def _normalise(num: Sequence[float], den: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -488,12 +481,6 @@ class OnlineArxEstimator:
 
 # ---------------------------------------------------------------------------- model file
 
-MODEL_FORMAT = "rtloop-model"
-MODEL_VERSION = 1
-MAX_MODEL_BYTES = 64 * 1024
-MAX_COEFFICIENTS = 21  # order 20: far beyond any actuator model, bounds the plant's state
-
-
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -536,62 +523,3 @@ def write_model(path: str | Path, model: IdentifiedModel, info: dict[str, Any]) 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-
-
-@dataclass(frozen=True)
-class ModelFile:
-    """A model file read back and validated: continuous num/den (strictly proper), and the
-    discrete model it came from, if it is there."""
-
-    num: tuple[float, ...]
-    den: tuple[float, ...]
-    sample_time: float | None = None
-    num_d: tuple[float, ...] = ()
-    den_d: tuple[float, ...] = ()
-    info: dict[str, Any] = field(default_factory=dict)
-
-
-def _polynomial(s: Section, name: str, min_length: int) -> list[float]:
-    values = s.numbers(name, min_length=min_length)
-    if len(values) > MAX_COEFFICIENTS:
-        raise s.error(name, f"has {len(values)} coefficients; at most {MAX_COEFFICIENTS}")
-    return values
-
-
-def read_model(path: str | Path) -> ModelFile:
-    """Read and validate a model file; errors are :class:`ConfigError` naming it and the key."""
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot read the model file: "
-                                         f"{exc.strerror or exc}") from None
-    if size > MAX_MODEL_BYTES:
-        raise ConfigError(str(path), "", f"larger than {MAX_MODEL_BYTES // 1024} KB: "
-                                         "not a model file")
-    top = Section(read_toml(path), str(path))
-    if top.string("format") != MODEL_FORMAT:
-        raise top.error("format", f"must be {MODEL_FORMAT!r} (not an rtloop model file)")
-    version = top.integer("version")
-    if version != MODEL_VERSION:
-        raise top.error("version", f"this rtloop reads version {MODEL_VERSION} (got {version})")
-    cont = top.section("continuous", required=True)
-    num, den = _polynomial(cont, "num", 1), _polynomial(cont, "den", 2)
-    cont.finish()
-    if den[0] == 0.0:
-        raise cont.error("den", "leading coefficient must not be 0")
-    num = list(_trim(num)) if any(num) else [0.0]
-    if len(num) >= len(den):
-        raise cont.error("num", "the transfer function must be strictly proper "
-                                "(fewer numerator than denominator coefficients)")
-    sample_time, num_d, den_d = None, [], []
-    if top.has("discrete"):
-        disc = top.section("discrete")
-        sample_time = disc.number("sample_time", gt=0.0, le=60.0)
-        num_d, den_d = _polynomial(disc, "num", 1), _polynomial(disc, "den", 2)
-        disc.ignore("na", "nb", "delay")
-        disc.finish()
-    info = top.section("identification").data if top.has("identification") else {}
-    top.finish()
-    return ModelFile(tuple(float(v) for v in num), tuple(den), sample_time, tuple(num_d),
-                     tuple(den_d), dict(info))

@@ -320,15 +320,14 @@ def report(result: IdentificationResult) -> list[str]:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from rtloop.cli import _header
-    from rtloop.runlog import Recorder
+    from rtloop.runlog import Recorder, run_header
 
     config, settings = load_identify_config(args.config, list(args.set or []))
     loop, estimator = make_experiment(config, settings)
     if note := _hold_note(config, settings):
         print(note)
     if args.log:
-        header = _header(config, loop.columns)
+        header = run_header(config, loop.columns)
         header["identify"] = settings_record(settings)
         recorder = Recorder(args.log, header)
         try:

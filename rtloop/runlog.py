@@ -17,18 +17,23 @@ batches, so the log stays complete even when telemetry subscribers fall behind.
 from __future__ import annotations
 
 import csv
+import datetime as _dt
 import math
 import os
+import platform
 import queue
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
+
+if TYPE_CHECKING:
+    from rtloop.config import Config
 
 FORMAT = "rtloop-log"
 VERSION = 1
@@ -37,6 +42,25 @@ MAX_RECORD_BYTES = 64 * 1024 * 1024  # no header or row is larger; bounds the re
 # by the loop's put: a put with no thread waiting is a plain append, where waking the writer
 # is a futex call and a cross-CPU wake-up (measured 30-50 us at p99 in the tick, on a VM).
 BATCH_SECONDS = 0.02
+
+
+def run_header(config: Config, columns: list[str]) -> dict[str, Any]:
+    """The header of a run's log: the format, the columns, the config (raw, as read, after
+    overrides) and what the run was made with."""
+    import scipy
+
+    import rtloop
+
+    return {
+        "format": FORMAT, "version": VERSION, "columns": columns,
+        "config_file": config.file, "config": config.raw,
+        "started": _dt.datetime.now(_dt.UTC).isoformat(),
+        "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
+        "joints": [j.name for j in config.joints],
+        "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
+                     "numpy": np.__version__, "scipy": scipy.__version__,
+                     "msgpack": ".".join(map(str, msgpack.version))},
+    }
 
 _STOP = object()
 

@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import vesc
 from emulator.can_drive import CanDriveEmulator, DriveParams
 from emulator.plant import ArmParams, IdentifiedParams, make_plant, parse_arm
 from rtloop.settings import Section
+from rtloop.wire import vesc
 
 H = 0.0005
 _channels = itertools.count()

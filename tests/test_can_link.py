@@ -26,7 +26,7 @@ from can.interfaces.socketcand.socketcand import (
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers import make_driver, vesc
+from drivers import make_driver
 from emulator import can_server
 from emulator.socketcand_server import format_frame, parse_send
 from rtloop.clock import make_clock
@@ -34,6 +34,7 @@ from rtloop.config import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.loop import Loop
 from rtloop.runlog import LogError, read_log
+from rtloop.wire import vesc
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = ROOT / "configs" / "can_step.toml"

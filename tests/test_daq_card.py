@@ -10,22 +10,25 @@ import pytest
 
 from emulator.daq_card import (
     AI_RANGES,
+    CardError,
+    DaqCard,
+    parse_card,
+    parse_card_sensors,
+)
+from emulator.output import OutputParams, OutputStage
+from emulator.plant import IdentifiedParams, IdentifiedPlant
+from emulator.sensors import Adc, SensorParams
+from rtloop.errors import ConfigError
+from rtloop.settings import Section
+from rtloop.wire.daq import (
     SUBDEV_AI,
     SUBDEV_AO,
     SUBDEV_DI,
     SUBDEV_DO,
-    CardError,
-    DaqCard,
-    OutputParams,
-    OutputStage,
+    comedi_from_phys,
+    comedi_to_phys,
     dac_code,
-    parse_card,
-    parse_card_sensors,
 )
-from emulator.plant import IdentifiedParams, IdentifiedPlant
-from emulator.sensors import Adc, SensorParams, comedi_from_phys, comedi_to_phys
-from rtloop.errors import ConfigError
-from rtloop.settings import Section
 
 H = 0.0005  # the configs' physics step
 

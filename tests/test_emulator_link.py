@@ -21,13 +21,14 @@ import pytest
 import zmq
 
 from drivers import make_driver
-from emulator.launch import EmulatorProcess, write_toml
-from emulator.server import MAX_MESSAGE, DaqServer, make_card, parse_settings
+from emulator.server import DaqServer, make_card, parse_settings
 from rtloop.clock import make_clock
 from rtloop.config import load_config
 from rtloop.errors import DriverError, ExitCode
+from rtloop.launch import EmulatorProcess, write_toml
 from rtloop.loop import Loop
 from rtloop.runlog import read_log
+from rtloop.wire.daq import MAX_MESSAGE
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP, WITHOUT_RAC, CYCLOID = (str(ROOT / "configs" / f"{n}.toml")

@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from rtloop import ident
+from rtloop import ident, model_file
 from rtloop.errors import ConfigError
 from rtloop.settings import Section
 
@@ -247,7 +247,7 @@ def test_model_file_round_trip_and_gain_and_pole(tmp_path):
     np.testing.assert_allclose(model.continuous().den, model.den_c)
     path = tmp_path / "m.toml"
     ident.write_model(path, model, {"fit_percent": 93.5, "joint": "joint1", "theta": model.theta})
-    read = ident.read_model(path)
+    read = model_file.read_model(path)
     np.testing.assert_array_equal(read.num, model.num_c)
     np.testing.assert_array_equal(read.den, model.den_c)
     assert read.sample_time == TS and read.num_d == tuple(NUM_61)
@@ -275,18 +275,18 @@ def test_bad_model_files_name_the_file_and_the_key(tmp_path, text, key, problem)
     path = tmp_path / "bad.toml"
     path.write_text(text)
     with pytest.raises(ConfigError) as info:
-        ident.read_model(path)
+        model_file.read_model(path)
     assert info.value.file == str(path) and info.value.key == key
     assert problem in info.value.problem
 
 
 def test_model_file_size_is_bounded(tmp_path):
     path = tmp_path / "huge.toml"
-    path.write_text("# " + "x" * (ident.MAX_MODEL_BYTES + 1))
+    path.write_text("# " + "x" * (model_file.MAX_MODEL_BYTES + 1))
     with pytest.raises(ConfigError, match="not a model file"):
-        ident.read_model(path)
+        model_file.read_model(path)
     with pytest.raises(ConfigError, match="cannot read the model file"):
-        ident.read_model(tmp_path / "absent.toml")
+        model_file.read_model(tmp_path / "absent.toml")
 
 
 def test_identified_plant_reads_a_model_file_relative_to_the_config(tmp_path):

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtloop import ident
+from rtloop import ident, model_file
 from rtloop.cli import main
 from rtloop.config import load_config
 from rtloop.runlog import read_log
@@ -44,7 +44,7 @@ def identified(tmp_path_factory):
 def test_identify_recovers_the_pole_and_gain_of_the_identified_plant(identified):
     code, out, err, model_path, _, _ = identified
     assert code == 0, err
-    model = ident.read_model(model_path)
+    model = model_file.read_model(model_path)
     num, den = np.array(model.num), np.array(model.den)
     poles = np.roots(den)
     fast = -poles[np.argmax(np.abs(poles))].real
@@ -89,7 +89,7 @@ def test_the_run_log_replayed_offline_gives_the_online_estimate(identified):
     assert not log.truncated and len(log.data) == 11600
     assert log.header["identify"]["sample_time"] == 0.05
     replayed = result_from_log(log_path)
-    info = ident.read_model(model_path).info
+    info = model_file.read_model(model_path).info
     np.testing.assert_allclose(replayed.model.theta, info["theta"], rtol=1e-12)
     assert replayed.fit == pytest.approx(info["fit_percent"], rel=1e-12)
     assert len(replayed.history) == 958  # one update per estimation sample after the first 2
@@ -166,7 +166,7 @@ def test_identify_the_arm_gives_a_usable_low_order_model(tmp_path):
     code, out, err = run_cli("identify", str(IDENTIFY), "--set", "plant.kind=arm", "--out",
                              str(model_path))
     assert code == 0, err
-    model = ident.read_model(model_path)
+    model = model_file.read_model(model_path)
     assert len(model.den) == 3  # second order
     assert model.info["fit_percent"] > 80.0
     assert model.info["plant"] == "arm"

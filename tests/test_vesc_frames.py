@@ -1,6 +1,6 @@
-"""The VESC frames of drivers/vesc.py against the firmware's layouts (vedderb/bldc comm_can.c:
+"""The VESC frames of rtloop/wire/vesc.py against the firmware's layouts (vedderb/bldc comm_can.c:
 ``buffer_append_int32/int16`` of ``(intN_t)(value * scale)``, big-endian) and, independently,
-against cantools decoding the shipped drivers/vesc.dbc."""
+against cantools decoding the shipped rtloop/wire/vesc.dbc."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers import vesc
+from rtloop.wire import vesc
 
-DBC = Path(__file__).resolve().parents[1] / "drivers" / "vesc.dbc"
+DBC = Path(__file__).resolve().parents[1] / "rtloop" / "wire" / "vesc.dbc"
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ STATUS_5    27     8   int32 tachometer (counts), int16 V_in * 10, int16 reserve
 Scaling follows the firmware: a float is multiplied by its scale and cast to an integer, and the
 C cast truncates toward zero, so ``encode`` truncates (``int()``), and ``decode`` divides. Where
 the firmware's cast would overflow (undefined in C) ``encode`` saturates at the integer's range.
-``drivers/vesc.dbc`` describes the same frames for cantools, SavvyCAN and candump users.
+``rtloop/wire/vesc.dbc`` describes the same frames for cantools, SavvyCAN and candump users.
 """
 
 from __future__ import annotations

@@ -1,0 +1,60 @@
+"""The DAQ card link: what the ``daq`` driver and the emulated card (or any server of the same
+protocol) both speak, so neither end imports the other.
+
+- Subdevices, numbered as comedi's ``pcl818`` driver numbers them: 0 A/D, 1 D/A, 2 DI, 3 DO.
+- comedi's conversions between raw codes and volts (:func:`comedi_to_phys`,
+  :func:`comedi_from_phys`) and the host side of the output stage (:func:`dac_code`): the A/D of
+  the in-process path, the emulated card and the driver convert with these very functions.
+- The exchange: small msgpack maps with str keys over ZeroMQ REQ/REP, at most
+  :data:`MAX_MESSAGE` bytes, read back with bounded lengths (:func:`unpack`); the request and
+  reply fields are described in :mod:`emulator.server`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+
+PROTOCOL = 1
+SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3
+MAX_MESSAGE = 64 * 1024  # bytes: zmq.MAXMSGSIZE on both ends of the link
+UNPACK_LIMITS = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
+                 "max_array_len": 512, "max_map_len": 32}
+
+
+def unpack(data: bytes) -> Any:
+    """msgpack with bounded lengths, str keys only; raises ValueError on anything else."""
+    try:
+        return msgpack.unpackb(data, raw=False, strict_map_key=True, **UNPACK_LIMITS)
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
+            msgpack.StackError) as exc:
+        raise ValueError(f"not a msgpack message ({type(exc).__name__}: {exc})") from None
+
+
+def comedi_to_phys(raw: int, lo: float, hi: float, maxdata: int) -> float:
+    """comedilib's ``comedi_to_phys``: ``raw (hi - lo) / maxdata + lo``, operation for operation.
+
+    The A/D of the in-process path, the emulated card and the DAQ driver all convert with this
+    one function, so the three agree to the last bit.
+    """
+    return raw * (hi - lo) / maxdata + lo
+
+
+def comedi_from_phys(volts: float, lo: float, hi: float, maxdata: int) -> int:
+    """comedilib's ``comedi_from_phys``: the nearest code, clipped to 0..maxdata (NaN: 0 V)."""
+    if volts != volts:
+        volts = 0.0
+    scaled = (volts - lo) / (hi - lo) * maxdata
+    if scaled < 0.0:
+        return 0
+    if scaled > maxdata:
+        return maxdata
+    return math.floor(scaled + 0.5)
+
+
+def dac_code(volts: float, gain: float, offset: float, da_range: float, maxdata: int) -> int:
+    """The host side of the output stage: the D/A code for a motor voltage, with the amplifier's
+    calibration (``v_dac = volts / gain + offset``) and comedi's ``from_phys``."""
+    return comedi_from_phys(volts / gain + offset, 0.0, da_range, maxdata)
