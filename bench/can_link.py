@@ -29,8 +29,10 @@ import can  # noqa: E402
 
 from drivers import make_driver  # noqa: E402
 from emulator import can_server  # noqa: E402
+from emulator.config import parse_emulator_config  # noqa: E402
 from rtloop.clock import make_clock  # noqa: E402
 from rtloop.config import load_config  # noqa: E402
+from rtloop.launch import EmulatorProcess  # noqa: E402
 from rtloop.loop import Loop  # noqa: E402
 from rtloop.wire import vesc  # noqa: E402
 
@@ -68,7 +70,7 @@ def virtual_round_trips(ticks: int) -> list[float]:
     config = load_config(STEP, ['driver.can.interface="virtual"', 'driver.can.channel="bench"',
                                 "driver.can.spawn_emulator=false"])
     bus = can.Bus(interface="virtual", channel="bench")
-    drives = can_server.build_drives(config, bus)
+    drives = can_server.build_drives(parse_emulator_config(config.raw, config.file), bus)
     stop = threading.Event()
     thread = threading.Thread(target=drives.run, args=(stop,), daemon=True)
     thread.start()
@@ -103,6 +105,13 @@ def realtime_config(status_rate: float, physics_step: float = 0.0005):
                               "driver.can.emulator.timeout_ms=100000.0"])
 
 
+def spawn(config) -> tuple[EmulatorProcess, int]:
+    """The emulated drive of ``config`` as a child process, and the port it serves."""
+    server = EmulatorProcess(config.raw, module="emulator.can_server", args=["--port", "0"],
+                             config_name=str(STEP))
+    return server, server.start()["port"]
+
+
 def connect(port: int) -> can.BusABC:
     return can.Bus(interface="socketcand", channel="can0", host="127.0.0.1", port=port,
                    tcp_tune=True)
@@ -110,8 +119,8 @@ def connect(port: int) -> can.BusABC:
 
 def command_flood(seconds: float) -> None:
     """SET_DUTY frames back to back from the stock client; the drive counts them."""
-    server = can_server.spawn(realtime_config(50.0))
-    bus = connect(server.port)
+    server, port = spawn(realtime_config(50.0))
+    bus = connect(port)
     try:
         duty = can.Message(arbitration_id=vesc.frame_id(vesc.SET_DUTY, 1),
                            data=vesc.encode_set_duty(0.1), is_extended_id=True)
@@ -140,8 +149,8 @@ def status_flood(seconds: float) -> None:
     """Status frames the stock client receives, for rising status rates."""
     for rate, step in ((1000.0, 0.0005), (2000.0, 0.0005), (5000.0, 0.0001),
                        (10000.0, 0.0001)):
-        server = can_server.spawn(realtime_config(rate, step))
-        bus = connect(server.port)
+        server, port = spawn(realtime_config(rate, step))
+        bus = connect(port)
         try:
             bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.SET_DUTY, 1),
                                  data=vesc.encode_set_duty(0.1), is_extended_id=True))

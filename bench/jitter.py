@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing, too
 
 from rtloop.clock import RealtimeClock  # noqa: E402
-from rtloop.config import OverrunSettings, RealtimeSettings  # noqa: E402
+from rtloop.run_settings import OverrunSettings, RealtimeSettings  # noqa: E402
 from rtloop.timing import PERCENTILES  # noqa: E402
 
 INSTALL = "apt-get update && apt-get install -y rt-tests stress-ng"

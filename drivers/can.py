@@ -29,8 +29,8 @@ turns per joint turn), the sign and the motor's pole pairs (:class:`rtloop.wire.
   and counted in ``stats``.
 
 With ``spawn_emulator = true`` and a socketcand bus on a loopback host, open starts
-``python -m emulator.can_server`` as a child (:func:`emulator.can_server.spawn`) and close stops
-it; on any other bus the key does nothing, so ``interface = "socketcan"`` and
+``python -m emulator.can_server`` as a child (:class:`rtloop.launch.EmulatorProcess`) and close
+stops it; on any other bus the key does nothing, so ``interface = "socketcan"`` and
 ``channel = "can0"`` are the only changes a real drive needs.
 """
 
@@ -42,11 +42,12 @@ import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import can
 
 from drivers.base import Driver, Sample
-from emulator.can_drive import DriveParams, parse_drive
+from rtloop import endpoints
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings import Section
 from rtloop.wire import vesc
@@ -71,37 +72,28 @@ class CanParams:
     max_duty: float
     spawn_emulator: bool
     joints: dict[str, vesc.Mounting]
-    emulator: DriveParams
 
 
 def parse(s: Section) -> CanParams:
     interface = s.string("interface", "socketcand", choices=sorted(can.VALID_INTERFACES))
-    host = s.string("host", "127.0.0.1")
+    host = s.string("host", endpoints.CAN_EMULATOR_HOST)
     # Only a socketcand bus on this machine can be the emulator's; a real bus has real drives.
     spawn = s.boolean("spawn_emulator", False) and interface == "socketcand" and host in LOOPBACK
     joints: dict[str, vesc.Mounting] = {}
     ids: set[int] = set()
     js = s.section("joints", required=True)
     for name, j in js.tables():
-        mount = vesc.Mounting(
-            controller_id=j.integer("controller_id", ge=0, le=254),
-            gear_ratio=j.number("gear_ratio", 1.0, gt=0.0),
-            sign=j.integer("sign", 1, ge=-1, le=1),
-            pole_pairs=j.integer("pole_pairs", 1, ge=1, le=1000),
-        )
-        if mount.sign == 0:
-            raise j.error("sign", "must be 1 or -1 (got 0)")
+        mount = vesc.parse_mounting(j)
         if mount.controller_id in ids:
             raise j.error("controller_id", f"{mount.controller_id} is used by another joint")
         ids.add(mount.controller_id)
-        j.finish()
         joints[name] = mount
     params = CanParams(
         interface=interface,
-        channel=s.string("channel", "can0"),
+        channel=s.string("channel", endpoints.CAN_CHANNEL),
         bitrate=s.integer("bitrate", ge=1000, le=8_000_000) if s.has("bitrate") else None,
         host=host,
-        port=s.integer("port", 29536, ge=0, le=65535),
+        port=s.integer("port", endpoints.CAN_EMULATOR_PORT, ge=0, le=65535),
         tcp_tune=s.boolean("tcp_tune", True),
         host_id=s.integer("host_id", 254, ge=0, le=254),
         ping_timeout=s.number("ping_timeout_ms", 1000.0, gt=0.0) * 1e-3,
@@ -110,8 +102,8 @@ def parse(s: Section) -> CanParams:
         max_duty=s.number("max_duty", 0.95, gt=0.0, le=1.0),
         spawn_emulator=spawn,
         joints=joints,
-        emulator=parse_drive(s.section("emulator")),
     )
+    s.ignore("emulator")  # [driver.can.emulator]: the emulated drives' (emulator.config)
     if params.host_id in ids:
         raise s.error("host_id", f"{params.host_id} is also a drive's controller_id")
     s.finish()
@@ -168,10 +160,14 @@ class CanDriver(Driver):
         p = self.params
         port = p.port
         if p.spawn_emulator:
-            from emulator.can_server import spawn
+            from rtloop.launch import EmulatorProcess
 
-            self.server = spawn(self.config)
-            port = self.server.port
+            self.server = EmulatorProcess(
+                self.config.raw, module="emulator.can_server",
+                args=["--port", "0", "--once", "--host", p.host],
+                config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
+                echo_stderr=True)
+            port = self.server.start()["port"]
         where = self._open_bus(port)
         self._states = [_DriveState() for _ in self.mounts]
         self.ticks = 0

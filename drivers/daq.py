@@ -127,10 +127,6 @@ class DaqDriver(Driver):
                                   "tacho_channels")
         self.ao = self._wiring(params.ao_channels, list(range(dof)), "ao_channels")
         self.lockstep = config.run.clock == "lockstep"
-        if params.endpoint is None:  # the child reads [emulator]: its errors are config errors
-            from emulator.server import parse_settings
-
-            parse_settings(config)
         self._reads = ([[SUBDEV_AI, c, params.pot_range] for c in self.pot]
                        + [[SUBDEV_AI, c, params.tacho_range] for c in self.tacho])
         if params.ready_bit >= 0:

@@ -1,9 +1,10 @@
 """Emulated VESC-compatible motor drives on a python-can bus, driving a plant.
 
 One drive per joint (its controller id, gear, sign and pole pairs:
-:class:`rtloop.wire.vesc.Mounting`), all on one bus and one plant from :mod:`emulator.plant` (the identified T(s) of (62) or the
-arm of (1)-(8)): each drive is a brushed-DC H-bridge that puts ``duty * V_in`` volts on its
-motor. Like the firmware (vedderb/bldc ``comm_can.c``, ``mcpwm.c``, ``timeout.c``) a drive
+:class:`rtloop.wire.vesc.Mounting`), all on one bus and one plant from :mod:`emulator.plant` (the
+identified T(s) of (62) or the arm of (1)-(8)): each drive is a brushed-DC H-bridge that puts
+``duty * V_in`` volts on its motor. Like the firmware (vedderb/bldc ``comm_can.c``, ``mcpwm.c``,
+``timeout.c``) a drive
 
 - takes SET_DUTY (clamped to +-``max_duty``; below ``min_duty`` the bridge is off, 0 V) and
   SET_CURRENT (an integrating current loop on the plant's motor current: only plants that have

@@ -419,3 +419,29 @@ _CLASSES = {"identified": IdentifiedPlant, "arm": ArmPlant}
 def make_plant(kind: str, params: IdentifiedParams | ArmParams, h: float) -> Plant:
     """Build the plant ``kind`` with its validated parameters and physics step ``h``."""
     return _CLASSES[kind](params, h)
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """``[plant]``: the kind, its validated table, and the physics steps per control period
+    (``physics_step``, default 0.5 ms, must divide ``run.period``)."""
+
+    kind: str
+    params: IdentifiedParams | ArmParams
+    substeps: int
+
+    @property
+    def dof(self) -> int:
+        return self.params.dof
+
+
+def parse_plant_settings(s: Section, period: float) -> PlantSettings:
+    """Validate ``[plant]`` for a run of control period ``period`` (s); finishes ``s``."""
+    kind, params = s.choose(PLANTS)
+    physics_step = s.number("physics_step", 0.0005, gt=0.0, le=period)
+    substeps = round(period / physics_step)
+    if abs(substeps * physics_step - period) > 1e-9 * period:
+        raise s.error("physics_step", f"must divide run.period = {period:g} s "
+                                      f"(got {physics_step:g} s)")
+    s.finish()
+    return PlantSettings(kind, params, substeps)

@@ -1,8 +1,10 @@
 """The emulator process's link: the card of :mod:`emulator.daq_card` served over ZeroMQ.
 
 A REP socket that speaks to REQ clients in small msgpack maps with str keys, at channel level
-as comedi does: a subdevice (0 A/D, 1 D/A, 2 DI, 3 DO), a channel, a range code, raw codes.
-Never pickle. Requests (``op``) and replies (``ok``: true, or false with ``error``):
+as comedi does: a subdevice (0 A/D, 1 D/A, 2 DI, 3 DO), a channel, a range code, raw codes
+(the link itself: :mod:`rtloop.wire.daq`). Never pickle. Requests (``op``) and replies (``ok``:
+true, or false with ``error``; every reply has ``service``: ``"rtloop-emulator"``, so that a
+client that reached another service can tell):
 
 - every ``hello`` and ``io`` reply carries ``boot``, a random id of the serving process: a
   client that sees it change knows the emulator restarted under it.
@@ -34,81 +36,40 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import zmq
 
-from emulator.daq_card import (
-    CardError,
-    CardParams,
-    DaqCard,
-    parse_card,
-    parse_card_sensors,
+from emulator.config import (
+    EmulatorConfig,
+    EmulatorSettings,
+    check_endpoint,
+    load_emulator_config,
+    parse_settings,
 )
+from emulator.daq_card import CardError, DaqCard
 from emulator.plant import make_plant
-from emulator.sensors import SensorParams
-from rtloop.config import Config
-from rtloop.security import (
-    CurveServer,
-    curve_server_socket,
-    is_loopback,
-    parse_curve_server,
-    start_authenticator,
-)
+from rtloop import endpoints
+from rtloop.endpoints import EMULATOR_SERVICE
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.process import hold_dma_latency, on_stop_signals, parent_watch
+from rtloop.security import CurveServer, curve_server_socket, is_loopback, start_authenticator
 from rtloop.settings import Section
 from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, unpack
 
-DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_ADVANCE = 100_000  # control periods in one request
 MAX_LAG = 0.2  # s: a realtime emulator further behind than this skips ahead (a stall)
 
 
-def check_endpoint(s: Section, name: str, endpoint: str) -> str:
-    """An ``ipc://`` or ``tcp://host:port`` endpoint (``*`` as the port picks a free one)."""
-    if not endpoint.startswith(("ipc://", "tcp://")) or len(endpoint) > 200:
-        raise s.error(name, f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
-    return endpoint
-
-
-@dataclass(frozen=True)
-class EmulatorSettings:
-    """``[emulator]``: where the card listens, the card, the sensors wired to it."""
-
-    endpoint: str
-    card: CardParams
-    sensors: SensorParams
-    hold_cpu_dma_latency: bool = True
-    curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
-
-
-def parse_settings(config: Config) -> EmulatorSettings:
-    """Validate ``[emulator]`` of a loaded config (errors name the file and key). Sub-tables
-    other than ``card`` and ``sensors`` are left to the other emulators."""
-    data = config.raw.get("emulator", {})
-    s = Section(data, config.file, "emulator")
-    settings = EmulatorSettings(
-        endpoint=check_endpoint(s, "endpoint", s.string("endpoint", DEFAULT_ENDPOINT)),
-        card=parse_card(s.section("card"), config.plant.dof),
-        sensors=parse_card_sensors(s.section("sensors")),
-        hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
-        curve=parse_curve_server(s.section("curve")),
-    )
-    s.ignore(*(k for k, v in data.items() if isinstance(v, dict)))
-    s.finish()
-    return settings
-
-
-def make_card(config: Config, settings: EmulatorSettings) -> DaqCard:
+def make_card(config: EmulatorConfig, settings: EmulatorSettings) -> DaqCard:
     """The config's plant inside the card, at the config's physics step and seed."""
-    h = config.run.period / config.physics_substeps
-    plant = make_plant(config.plant_kind, config.plant, h)
-    return DaqCard(settings.card, settings.sensors, plant, h, config.physics_substeps,
+    h = config.physics_step
+    plant = make_plant(config.plant.kind, config.plant.params, h)
+    return DaqCard(settings.card, settings.sensors, plant, h, config.plant.substeps,
                    config.run.seed)
 
 
@@ -245,6 +206,7 @@ class DaqServer:
             return self._error(str(exc))
         except Exception as exc:  # noqa: BLE001 - a bug must not take the card down
             return self._error(f"internal error: {type(exc).__name__}: {exc}")
+        result["service"] = EMULATOR_SERVICE
         packed = msgpack.packb(result)
         if op == self._io:
             self._last_seq, self._last_reply = msg.get("seq"), packed
@@ -253,7 +215,7 @@ class DaqServer:
     def _error(self, message: str) -> bytes:
         self.counters["errors"] += 1
         self.last_error = message
-        return msgpack.packb({"ok": False, "error": message})
+        return msgpack.packb({"ok": False, "error": message, "service": EMULATOR_SERVICE})
 
     # ------------------------------------------------------------------ ops
 
@@ -333,14 +295,12 @@ def warn_if_not_loopback(endpoint: str, curve: bool = False) -> None:
 # ---------------------------------------------------------------------------- the process
 
 
-def hold_cpu_dma_latency() -> int | None:
-    """Ask the kernel for 0 us wake-up latency (PM QoS) while the returned fd stays open: idle
-    CPUs then poll instead of halting, which on this VM makes a round trip 3-4x faster. Where it
-    is refused, say so once and carry on (returns None)."""
+def hold_cpu_dma_latency() -> Any:
+    """Hold /dev/cpu_dma_latency at 0 us while the returned file stays open: idle CPUs then
+    poll instead of halting, which on this VM makes a round trip 3-4x faster. Where it is
+    refused, say so once and carry on (returns None)."""
     try:
-        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
-        os.write(fd, struct.pack("i", 0))
-        return fd
+        return hold_dma_latency()
     except OSError as exc:
         print(f"emulator: note: cannot hold /dev/cpu_dma_latency at 0 "
               f"({exc.strerror or exc}): round trips will be slower", file=sys.stderr)
@@ -354,8 +314,8 @@ class _Stop(Exception):
 def add_arguments(parser: Any) -> None:
     """The command line of ``rtloop emulator`` and ``python -m emulator``."""
     parser.add_argument("config", help="the run's TOML config ([plant], [run], [emulator])")
-    parser.add_argument("--endpoint", help="override [emulator] endpoint, e.g. "
-                                           "ipc:///tmp/daq.ipc or tcp://127.0.0.1:9873")
+    parser.add_argument("--endpoint", help="override [emulator] endpoint (default "
+                                           f"{endpoints.DAQ_EMULATOR}), e.g. ipc:///tmp/daq.ipc")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override any config key, as for rtloop run (repeatable)")
@@ -389,15 +349,8 @@ def run(args: Any) -> int:
     """Load the config, bind, print one JSON line ``{"ready": true, "endpoint": ...}`` on
     stdout, serve until SIGINT/SIGTERM/SIGHUP (or the parent's end). Raises ConfigError."""
     import json
-    import signal
 
-    from rtloop.config import parse_config
-    from rtloop.errors import ExitCode
-    from rtloop.settings import apply_overrides, read_toml
-
-    name = args.config_name or args.config
-    config = parse_config(apply_overrides(read_toml(args.config), list(args.set or []), name),
-                          name)
+    config = load_emulator_config(args.config, list(args.set or []), args.config_name)
     if config.driver_kind == "can":  # the config's hardware is a CAN drive, not the card
         return _serve_can(args)
     settings = parse_settings(config)
@@ -415,31 +368,30 @@ def run(args: Any) -> int:
     warn_if_not_loopback(server.endpoint, settings.curve is not None)
     stop: list[str] = []
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.append(signal.Signals(signum).name)
+    def on_signal(name: str) -> None:
+        stop.append(name)
         raise _Stop  # out of a blocking recv at once, not at its next timeout
 
-    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(s, on_signal)
-    parent = os.getppid()
-    with_parent = args.exit_with_parent
+    parent_gone = parent_watch() if args.exit_with_parent else (lambda: False)
 
     def should_stop() -> bool:
-        if with_parent and os.getppid() != parent:
+        if parent_gone():
             stop.append("the end of its parent")
         return bool(stop)
 
-    latency_fd = hold_cpu_dma_latency() if settings.hold_cpu_dma_latency else None
-    print(json.dumps({"ready": True, "endpoint": server.endpoint, "clock": clock,
-                      "protocol": PROTOCOL, "pid": os.getpid()}), flush=True)
+    latency = hold_cpu_dma_latency() if settings.hold_cpu_dma_latency else None
     try:
-        server.serve(should_stop)
+        with on_stop_signals(on_signal):
+            print(json.dumps({"ready": True, "service": EMULATOR_SERVICE,
+                              "endpoint": server.endpoint, "clock": clock,
+                              "protocol": PROTOCOL, "pid": os.getpid()}), flush=True)
+            server.serve(should_stop)
     except _Stop:
         pass
     finally:
         server.close()
-        if latency_fd is not None:
-            os.close(latency_fd)
+        if latency is not None:
+            latency.close()
     c = server.counters
     print(f"emulator: stopped by {stop[0] if stop else 'request'} at t = {card.time:.3f} s: "
           f"{c['requests']} requests, {c['errors']} errors, {c['dropped']} dropped, "
@@ -449,8 +401,6 @@ def run(args: Any) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     import argparse
-
-    from rtloop.errors import ConfigError, ExitCode
 
     parser = argparse.ArgumentParser(
         prog="python -m emulator",

@@ -364,6 +364,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_emulator(args: argparse.Namespace) -> int:
     from emulator.server import run
 
+    # The whole file, with the run's schema, as rtloop run will read it: the emulator itself
+    # reads only its tables, and a typo elsewhere should not wait for the run to be told.
+    load_config(args.config, list(args.set or []))
     return run(args)
 
 

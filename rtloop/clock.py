@@ -32,20 +32,19 @@ import ctypes
 import ctypes.util
 import gc
 import os
-import struct
 import sys
 import time
 from collections.abc import Callable
 from fractions import Fraction
 from typing import Any
 
-from rtloop.config import OverrunSettings, RealtimeSettings
 from rtloop.errors import ExitCode, FaultError
+from rtloop.process import DMA_LATENCY_PATH, hold_dma_latency
+from rtloop.run_settings import OverrunSettings, RealtimeSettings
 from rtloop.timing import TimingStats
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
-DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
 
 
 class LockstepClock:
@@ -117,14 +116,8 @@ class System:
         self._check(self.libc().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0))
 
     def hold_dma_latency(self) -> Any:
-        """Open /dev/cpu_dma_latency and write 0 (us): the request holds while it is open."""
-        f = open(DMA_LATENCY_PATH, "wb", buffering=0)  # noqa: SIM115 - held for the run
-        try:
-            f.write(struct.pack("i", 0))
-        except OSError:
-            f.close()
-            raise
-        return f
+        """Hold /dev/cpu_dma_latency at 0 us while the returned file is open."""
+        return hold_dma_latency(DMA_LATENCY_PATH)
 
 
 def _report(message: str) -> None:

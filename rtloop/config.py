@@ -5,8 +5,7 @@ dotted key it is reading, so that any error names both (exit code 2, no tracebac
 driver, controller and signal kind validates its own table (python-can style: each interface
 owns its parameters); this module holds the mechanism and the top-level layout:
 
-``[run]`` (duration, period, clock, seed, out; ``[run.realtime]`` and ``[run.overrun]`` for the
-``realtime`` clock), ``[plant]``, ``[driver]`` and one
+``[run]`` (:mod:`rtloop.run_settings`), ``[plant]``, ``[driver]`` and one
 ``[joints.<name>]`` table per joint, in the plant's joint order.
 
 A kind-specific table sits beside the ``kind`` key, named after the kind (``[plant.arm]``,
@@ -22,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from rtloop.errors import ConfigError
+from rtloop.run_settings import RunSettings, parse_run
 from rtloop.settings import (
     Section,
     apply_overrides,
@@ -29,52 +29,6 @@ from rtloop.settings import (
 )
 
 # ---------------------------------------------------------------------------- top level
-
-
-OVERRUN_POLICIES = ("skip", "catch_up", "trip")
-
-
-@dataclass(frozen=True)
-class RealtimeSettings:
-    """``[run.realtime]``: what the ``realtime`` clock asks of the OS for the run (each step
-    that is refused is reported once and the run goes on; all are undone at the end)."""
-
-    priority: int = 80  # SCHED_FIFO priority of the loop thread, 1..99; 0: stay SCHED_OTHER
-    cpu: int = -1  # pin the loop thread to this CPU; -1: leave the affinity as it is
-    mlockall: bool = True  # lock all pages in RAM (no page faults at tick time)
-    gc_freeze: bool = True  # gc.collect(); gc.freeze(); gc.disable() for the run
-    cpu_dma_latency: bool = True  # hold /dev/cpu_dma_latency at 0 (no deep C-states)
-    busy_wait_us: float = 250.0  # sleep to deadline - this, then spin; only under SCHED_FIFO
-
-
-@dataclass(frozen=True)
-class OverrunSettings:
-    """``[run.overrun]``: what the ``realtime`` clock does when a tick ends after the next one
-    was due. ``skip``: count the missed grid points and keep the phase; ``catch_up``: run the
-    late ticks back to back; ``trip``: like skip, but stop safely (exit 7) after
-    ``consecutive`` overruns in a row or ``total`` in all (0: no total limit)."""
-
-    policy: str = "skip"
-    consecutive: int = 3
-    total: int = 0
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    """``[run]``: how long, how fast, which clock, which seed, where the log goes."""
-
-    duration: float
-    period: float
-    clock: str
-    seed: int
-    out: str
-    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
-    overrun: OverrunSettings = field(default_factory=OverrunSettings)
-
-    @property
-    def ticks(self) -> int:
-        """Number of control ticks: t = 0, T, ..., duration - T."""
-        return int(round(self.duration / self.period))
 
 
 @dataclass(frozen=True)
@@ -166,56 +120,6 @@ def _parse_telemetry(s: Section) -> TelemetrySettings:
     return telemetry
 
 
-CLOCKS = ("lockstep", "realtime")
-
-
-def _parse_run(s: Section) -> RunSettings:
-    period = s.number("period", 0.005, gt=0.0, le=1.0)
-    duration = s.number("duration", gt=0.0, le=7 * 24 * 3600.0)
-    if duration < period:
-        raise s.error("duration", f"must be at least one period ({period:g} s)")
-    run = RunSettings(
-        duration=duration,
-        period=period,
-        clock=s.string("clock", "lockstep", choices=CLOCKS),
-        seed=s.integer("seed", 1, ge=0, le=2**63 - 1),
-        out=s.string("out", "runs"),
-        realtime=_parse_realtime(s.section("realtime"), period),
-        overrun=_parse_overrun(s.section("overrun")),
-    )
-    s.finish()
-    return run
-
-
-def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
-    d = RealtimeSettings()
-    busy_wait_us = s.number("busy_wait_us", d.busy_wait_us, ge=0.0)
-    if busy_wait_us * 1e-6 >= period:
-        raise s.error("busy_wait_us", f"must be less than run.period = {period * 1e6:g} us "
-                                      f"(got {busy_wait_us:g})")
-    settings = RealtimeSettings(
-        priority=s.integer("priority", d.priority, ge=0, le=99),
-        cpu=s.integer("cpu", d.cpu, ge=-1, le=4095),
-        mlockall=s.boolean("mlockall", d.mlockall),
-        gc_freeze=s.boolean("gc_freeze", d.gc_freeze),
-        cpu_dma_latency=s.boolean("cpu_dma_latency", d.cpu_dma_latency),
-        busy_wait_us=busy_wait_us,
-    )
-    s.finish()
-    return settings
-
-
-def _parse_overrun(s: Section) -> OverrunSettings:
-    d = OverrunSettings()
-    settings = OverrunSettings(
-        policy=s.string("policy", d.policy, choices=OVERRUN_POLICIES),
-        consecutive=s.integer("consecutive", d.consecutive, ge=1),
-        total=s.integer("total", d.total, ge=0),
-    )
-    s.finish()
-    return settings
-
-
 def parse_joint(name: str, s: Section, period: float) -> JointSettings:
     """Validate one ``[joints.<name>]`` table (also used for run-time changes)."""
     from rtloop import control, signals
@@ -238,25 +142,32 @@ def parse_joint(name: str, s: Section, period: float) -> JointSettings:
                          speed_limit, plausibility, plausibility_window)
 
 
+def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
+                           driver: Any) -> None:
+    """The tables the run's own emulator child will read, validated now with the emulator's
+    parsers (so their errors are config errors at load): ``[driver.can]``'s drives for a CAN
+    run, ``[emulator]`` for a daq run without an ``endpoint`` (it starts its emulator)."""
+    from emulator import config as emulator
+
+    if driver_kind == "can":
+        emulator.parse_can_settings(emulator.parse_emulator_config(data, file))
+    elif driver_kind == "daq" and driver.endpoint is None:
+        emulator.parse_settings(emulator.parse_emulator_config(data, file))
+
+
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
     import drivers
     from emulator import plant as plants
 
     top = Section(data, file)
-    run = _parse_run(top.section("run", required=True))
-    ps = top.section("plant", required=True)
-    plant_kind, plant = ps.choose(plants.PLANTS)
-    physics_step = ps.number("physics_step", 0.0005, gt=0.0, le=run.period)
-    substeps = round(run.period / physics_step)
-    if abs(substeps * physics_step - run.period) > 1e-9 * run.period:
-        raise ps.error("physics_step", f"must divide run.period = {run.period:g} s "
-                                       f"(got {physics_step:g} s)")
-    ps.finish()
+    run = parse_run(top.section("run", required=True))
+    rig = plants.parse_plant_settings(top.section("plant", required=True), run.period)
+    plant_kind, plant, substeps = rig.kind, rig.params, rig.substeps
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
     driver_section.finish()
-    top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
+    top.ignore("emulator")  # the hardware side's table: see _check_emulator_tables
 
     joints_section = top.section("joints", required=True)
     joints = [parse_joint(name, js, run.period) for name, js in joints_section.tables()]
@@ -269,6 +180,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     control = _parse_control(top.section("control"))
     telemetry = _parse_telemetry(top.section("telemetry"))
     top.finish()
+    _check_emulator_tables(data, file, driver_kind, driver)
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
                   control, telemetry)
 

@@ -7,10 +7,16 @@ so the child sees exactly what the parent validated (given ``config_name``, the 
 it is ready by printing one JSON line with ``"ready": true`` (and whatever it wants to tell,
 e.g. its ``endpoint``) on stdout, and nothing more there (the pipe is not read after that
 line); its stderr goes to a file in the same directory, whose tail is quoted if it dies.
-``stop()`` sends SIGTERM, then SIGKILL after a grace period, and removes the directory.
+The child ends with its parent (``--exit-with-parent``), so a killed run leaves none behind.
+``stop()`` waits ``stop_grace`` for the child to end by itself, then sends SIGTERM, then SIGKILL
+after ``stop_timeout``, and removes the directory (with ``echo_stderr``, after printing what the
+child said there: the CAN drives' counters).
 
-The DAQ driver uses it with ``module = "emulator"`` and an ``ipc://`` endpoint in the directory
-(:meth:`EmulatorProcess.ipc_endpoint`); any other emulator that prints the same ready line can.
+Every emulator is started with it: the DAQ driver's with ``module = "emulator"`` and an
+``ipc://`` endpoint in the directory (:meth:`EmulatorProcess.ipc_endpoint`), the CAN driver's
+with ``module = "emulator.can_server"`` (``--once``: it ends when its client has gone, after
+the client's last frames, hence a grace period). It lives here, not in :mod:`emulator`, so that
+a driver starts an emulator without importing it.
 """
 
 from __future__ import annotations
@@ -65,10 +71,13 @@ class EmulatorProcess:
 
     def __init__(self, config: dict[str, Any], module: str = "emulator",
                  args: Sequence[str] = (), config_name: str | None = None,
-                 ready_timeout: float = 30.0, stop_timeout: float = 2.0) -> None:
+                 ready_timeout: float = 30.0, stop_timeout: float = 2.0,
+                 stop_grace: float = 0.0, echo_stderr: bool = False) -> None:
         self.config, self.module, self.args = config, module, list(args)
         self.config_name = config_name
         self.ready_timeout, self.stop_timeout = ready_timeout, stop_timeout
+        self.stop_grace = stop_grace
+        self.echo_stderr = echo_stderr  # at stop, print what the child said on stderr
         self.directory = Path(tempfile.mkdtemp(prefix="rtloop-emulator-"))
         self.process: subprocess.Popen | None = None
         self.ready: dict[str, Any] = {}
@@ -152,9 +161,15 @@ class EmulatorProcess:
         return f"pid {self.process.pid} exited with code {code}"
 
     def stop(self) -> None:
-        """SIGTERM, then SIGKILL after ``stop_timeout``; remove the directory. Never raises."""
+        """Wait ``stop_grace``, then SIGTERM, then SIGKILL after ``stop_timeout``; remove the
+        directory. Never raises."""
         process, self.process = self.process, None
         if process is not None:
+            if process.poll() is None and self.stop_grace > 0:
+                try:
+                    process.wait(timeout=self.stop_grace)
+                except subprocess.TimeoutExpired:
+                    pass
             if process.poll() is None:
                 process.terminate()
                 try:
@@ -165,6 +180,10 @@ class EmulatorProcess:
             if process.stdout is not None:
                 process.stdout.close()
             self.process = process  # kept for describe_exit()
+            if self.echo_stderr:
+                said = self._tail(limit=8000).removeprefix(": ")
+                if said:
+                    print(said, file=sys.stderr)
         shutil.rmtree(self.directory, ignore_errors=True)
 
     def __enter__(self) -> EmulatorProcess:

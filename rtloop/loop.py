@@ -10,11 +10,9 @@ fault, latched), with every way out of ``running`` writing zero volts through th
 from __future__ import annotations
 
 import collections
-import contextlib
 import enum
-import signal
 import time
-from collections.abc import Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +20,7 @@ from drivers.base import Driver
 from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.errors import DriverError, ExitCode, FaultError
+from rtloop.process import on_stop_signals
 from rtloop.safety import Plausibility, SafetyLatch
 
 # Per-joint columns of every row (then the controller's ``signal_names``).
@@ -29,21 +28,10 @@ JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "volta
                  "disturbance", "voltage_applied")
 
 
-@contextlib.contextmanager
-def stop_on_signals(loop: Loop) -> Iterator[None]:
+def stop_on_signals(loop: Loop) -> AbstractContextManager[None]:
     """While inside, SIGINT, SIGTERM and SIGHUP ask ``loop`` to stop at its next tick boundary
     (a safe stop, exit 130); the previous handlers come back on the way out."""
-
-    def on_signal(signum: int, _frame: object) -> None:
-        loop.request_stop(signal.Signals(signum).name)
-
-    previous = {s: signal.signal(s, on_signal)
-                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    return on_stop_signals(loop.request_stop)
 
 
 def clamp(voltage: float, vmax: float) -> float:

@@ -28,6 +28,7 @@ from hypothesis import strategies as st
 
 from drivers import make_driver
 from emulator import can_server
+from emulator.config import load_emulator_config, parse_emulator_config
 from emulator.socketcand_server import format_frame, parse_send
 from rtloop.clock import make_clock
 from rtloop.config import load_config
@@ -82,7 +83,8 @@ class VirtualDrive:
 
     def __init__(self, config, answer_ticks: int | None = None, junk: bool = False) -> None:
         self.bus = can.Bus(interface="virtual", channel=config.driver.channel)
-        self.emu = can_server.build_drives(config, self.bus)
+        self.emu = can_server.build_drives(parse_emulator_config(config.raw, config.file),
+                                           self.bus)
         self.limit = None if answer_ticks is None else answer_ticks * config.physics_substeps
         self.junk = can.Bus(interface="virtual", channel=config.driver.channel) if junk else None
         self.stop = threading.Event()
@@ -336,8 +338,9 @@ def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
                                "--port", "0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         line = server.stdout.readline()
-        assert line.startswith(can_server.READY), line
-        port = line.split()[2].rsplit(":", 1)[1]
+        ready = json.loads(line)
+        assert ready["ready"] is True, line
+        port = str(ready["port"])
         log = tmp_path / "killed.rtlog"
         run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
                                  "--duration", "600", "--log", str(log),
@@ -365,8 +368,9 @@ def _drive_process(port: str = "0") -> tuple[subprocess.Popen, str]:
     server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(STEP),
                                "--port", port], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     line = server.stdout.readline()
-    assert line.startswith(can_server.READY), line
-    return server, line.split()[2].rsplit(":", 1)[1]
+    ready = json.loads(line)
+    assert ready["ready"] is True, line
+    return server, str(ready["port"])
 
 
 def _run_against(port: str, log: Path) -> subprocess.Popen:
@@ -429,7 +433,7 @@ def test_a_drive_restarted_under_the_run_ends_it_in_a_safe_stop(tmp_path):
 @pytest.fixture
 def served():
     """The emulated drive served by socketcand in a thread: yields (port, stats holder)."""
-    config = load_config(STEP)
+    config = load_emulator_config(STEP)
     stop = threading.Event()
     ready = threading.Event()
     box: dict = {}
@@ -500,7 +504,7 @@ def test_malformed_socketcand_input_is_counted_never_a_crash(served):
 
 
 def test_socketcand_counters_after_malformed_input():
-    config = load_config(STEP)
+    config = load_emulator_config(STEP)
     stop = threading.Event()
     box: dict = {}
     ready = threading.Event()
@@ -565,7 +569,7 @@ def test_a_drive_listening_beyond_loopback_says_so():
                                "--host", "0.0.0.0", "--port", "0"], cwd=ROOT,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert server.stdout.readline().startswith(can_server.READY)
+        assert json.loads(server.stdout.readline())["ready"] is True
     finally:
         server.terminate()
         _, err = server.communicate(timeout=10)

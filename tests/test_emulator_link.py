@@ -21,7 +21,8 @@ import pytest
 import zmq
 
 from drivers import make_driver
-from emulator.server import DaqServer, make_card, parse_settings
+from emulator.config import load_emulator_config, parse_settings
+from emulator.server import DaqServer, make_card
 from rtloop.clock import make_clock
 from rtloop.config import load_config
 from rtloop.errors import DriverError, ExitCode
@@ -40,7 +41,7 @@ class ServerThread:
     """A real DaqServer on an ipc path, served by a thread of this process."""
 
     def __init__(self, endpoint: str, clock: str = "lockstep", *overrides: str) -> None:
-        cfg = load_config(STEP, list(overrides))
+        cfg = load_emulator_config(STEP, list(overrides))
         self.card = make_card(cfg, parse_settings(cfg))
         self.server = DaqServer(self.card, clock, cfg.run.period, endpoint)
         self._stop = False
@@ -88,7 +89,8 @@ def test_hello_describes_the_card_and_io_reads_writes_and_advances(client):
     assert hello["ai"] == {"channels": 16, "maxdata": 4095,
                            "ranges": [[-10.0, 10.0], [-5.0, 5.0], [-2.5, 2.5], [-1.25, 1.25]]}
     assert hello["ao"]["ranges"] == [[0.0, 10.0]] and hello["do"] == 16
-    assert client({"op": "reset"}) == {"ok": True, "time_ns": 0}
+    # every reply names its service, so that a client that reached another one can tell
+    assert client({"op": "reset"}) == {"ok": True, "time_ns": 0, "service": "rtloop-emulator"}
     reply = client({"op": "io", "seq": 1, "write": [[3, 0, 1], [1, 0, 4095]], "advance": 2,
                     "read": [[0, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0]]})
     assert reply["ok"] and reply["time_ns"] == 10_000_000 and reply["read"][2:] == [1, 1]
@@ -566,7 +568,7 @@ def test_curve_on_the_emulator_link_admits_only_the_allowed_driver_keys(tmp_path
     _, stranger_secret = generate_keys(keys, "stranger")
     allowed.mkdir()
     (allowed / "lab-pc.key").write_bytes(pc_public.read_bytes())
-    cfg = load_config(STEP)
+    cfg = load_emulator_config(STEP)
     card = make_card(cfg, parse_settings(cfg))
     server = DaqServer(card, "lockstep", cfg.run.period, "tcp://127.0.0.1:0",
                        curve=CurveServer(str(card_secret), str(allowed)))

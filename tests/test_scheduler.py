@@ -25,9 +25,10 @@ import pytest
 from drivers.inprocess import InProcessDriver
 from rtloop.cli import main
 from rtloop.clock import LockstepClock, RealtimeClock, System, make_clock
-from rtloop.config import OverrunSettings, RealtimeSettings, load_config
+from rtloop.config import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.loop import Loop
+from rtloop.run_settings import OverrunSettings, RealtimeSettings
 from rtloop.runlog import Recorder, read_log
 
 ROOT = Path(__file__).resolve().parent.parent

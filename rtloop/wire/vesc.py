@@ -29,6 +29,8 @@ import math
 import struct
 from dataclasses import dataclass
 
+from rtloop.settings import Section
+
 SET_DUTY = 0
 SET_CURRENT = 1
 STATUS = 9
@@ -249,3 +251,18 @@ class Mounting:
     def pid_pos(self, position: float) -> float:
         """pid_pos (deg, 0..360) of a joint position."""
         return math.degrees(self.motor_angle(position)) % 360.0
+
+
+def parse_mounting(j: Section) -> Mounting:
+    """One ``[driver.can.joints.<joint>]`` table (the driver's and the emulated drive's view of
+    the same drive); finishes ``j``."""
+    mount = Mounting(
+        controller_id=j.integer("controller_id", ge=0, le=254),
+        gear_ratio=j.number("gear_ratio", 1.0, gt=0.0),
+        sign=j.integer("sign", 1, ge=-1, le=1),
+        pole_pairs=j.integer("pole_pairs", 1, ge=1, le=1000),
+    )
+    if mount.sign == 0:
+        raise j.error("sign", "must be 1 or -1 (got 0)")
+    j.finish()
+    return mount
