@@ -37,6 +37,7 @@ import msgpack
 import zmq
 
 from drivers.base import Driver, Sample, check_rails
+from rtloop.endpoints import EMULATOR_SERVICE, wrong_service
 from rtloop.errors import ConfigError, DriverError
 from rtloop.security import CurveClient, parse_curve_client, secure_client
 from rtloop.settings import Section
@@ -190,10 +191,12 @@ class DaqDriver(Driver):
         except ValueError as exc:
             raise DriverError(f"malformed reply from the emulator at {self.endpoint}: "
                               f"{exc}") from None
-        if not isinstance(answer, dict) or answer.get("ok") is not True:
-            error = answer.get("error") if isinstance(answer, dict) else repr(answer)[:80]
+        problem = wrong_service(self.endpoint, answer, EMULATOR_SERVICE)  # a control channel?
+        if problem is not None:
+            raise DriverError(problem)
+        if answer.get("ok") is not True:
             raise DriverError(f"the emulator at {self.endpoint} refused the {what} request: "
-                              f"{error}")
+                              f"{answer.get('error')}")
         return answer
 
     def _io(self, what: str, writes: list[list[int]], advance: int = 0,

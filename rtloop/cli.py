@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import rtloop
+from rtloop import endpoints
 from rtloop.config import Config, load_config
 from rtloop.errors import ConfigError, ExitCode
 
@@ -294,15 +295,17 @@ def cmd_control(args: argparse.Namespace) -> int:
         message["key"] = args.key
     if args.command == "set":
         message["value"] = args.value
+    from rtloop.endpoints import WrongService
+
     try:
         curve = _curve_client(args)
         reply = request(args.endpoint, message, args.timeout, curve)
+    except (TimeoutError, WrongService) as exc:  # nothing, or another service, answered
+        print(f"rtloop: {exc}", file=sys.stderr)
+        return ExitCode.DRIVER
     except (OSError, ValueError) as exc:  # a missing or unreadable key file
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
-    except TimeoutError as exc:
-        print(f"rtloop: {exc}", file=sys.stderr)
-        return ExitCode.DRIVER
     if not reply.get("ok"):
         print(f"rtloop: refused: {reply.get('error')}", file=sys.stderr)
         return ExitCode.CONFIG
@@ -386,15 +389,13 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override any config key, e.g. --set plant.kind=arm (repeatable)")
     run.add_argument("--summary", metavar="FILE.json", help="write the JSON summary here")
     run.add_argument("--control", nargs="?", const=True, metavar="ENDPOINT",
-                     help="open the run-time tuning channel (default tcp://127.0.0.1:9873)")
-    run.add_argument("--telemetry", nargs="?", const="tcp://127.0.0.1:9872",
+                     help=f"open the run-time tuning channel (default {endpoints.CONTROL})")
+    run.add_argument("--telemetry", nargs="?", const=endpoints.TELEMETRY,
                      metavar="ENDPOINT", help="publish every tick on ZeroMQ (default "
-                     "tcp://127.0.0.1:9872; also [telemetry] in the config)")
+                     f"{endpoints.TELEMETRY}; also [telemetry] in the config)")
     run.add_argument("--plot", action="store_true",
                      help="write the paper's figures of the run log at the end")
     run.set_defaults(func=cmd_run)
-
-    from rtloop.control_channel import DEFAULT_ENDPOINT
 
     for name, text in (("get", "read a parameter or live signal of a running loop"),
                        ("set", "change a parameter or the reference of a running loop"),
@@ -405,7 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("key", help="e.g. joints.joint1.controller.rac.mu_integral")
         if name == "set":
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
-        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
+        c.add_argument("--endpoint", default=endpoints.CONTROL,
+                       help=f"the run's control channel (default {endpoints.CONTROL})")
         c.add_argument("--timeout", type=int, default=2000, help="ms (default 2000)")
         _add_curve_client_options(c)
         c.set_defaults(func=cmd_control)
@@ -451,8 +453,8 @@ def build_parser() -> argparse.ArgumentParser:
     identify.add_argument("--log", metavar="FILE", help="also write the run log here")
     identify.set_defaults(func=cmd_identify)
     watch = sub.add_parser("watch", help="live view of a run's telemetry")
-    watch.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:9872",
-                       help="the publisher's endpoint (default tcp://127.0.0.1:9872)")
+    watch.add_argument("endpoint", nargs="?", default=endpoints.TELEMETRY,
+                       help=f"the publisher's endpoint (default {endpoints.TELEMETRY})")
     watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")

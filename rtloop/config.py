@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rtloop import endpoints
 from rtloop.errors import ConfigError
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.settings import (
@@ -57,7 +58,7 @@ class TelemetrySettings:
     """
 
     enabled: bool = False
-    endpoint: str = "tcp://127.0.0.1:9872"
+    endpoint: str = endpoints.TELEMETRY
     topic: str = "rtloop"
     decimation: int = 1
     sndhwm: int = 1000
@@ -70,7 +71,7 @@ class ControlSettings:
     """``[control]``: the run-time tuning channel (rtloop/control_channel.py)."""
 
     enabled: bool = False
-    endpoint: str = "tcp://127.0.0.1:9873"
+    endpoint: str = endpoints.CONTROL
     curve: Any = None  # rtloop.security.CurveServer, for an endpoint beyond loopback
 
 

@@ -9,8 +9,8 @@ terminal reads and sets controller parameters and the reference, or stops the ru
     rtloop get joints.joint1.position          # a live signal of the last tick
     rtloop stop
 
-The server is a thread with a ZeroMQ REP socket (``tcp://127.0.0.1:9873`` by default; loopback
-or ipc, a warning otherwise unless CURVE is configured: ``[control.curve]``, see
+The server is a thread with a ZeroMQ REP socket (:data:`rtloop.endpoints.CONTROL` by default;
+loopback or ipc, a warning otherwise unless CURVE is configured: ``[control.curve]``, see
 :mod:`rtloop.security`). A ``set`` is validated exactly as the config file is (the same
 parser, so the same ranges and one-line errors), the new controller is built in the server's
 thread (its scipy design work stays off the loop), and the change is queued; the loop takes it
@@ -21,8 +21,9 @@ change the logged signals); the plant and the driver.
 
 Requests and replies are msgpack maps of at most :data:`MAX_MESSAGE` bytes:
 ``{"op": "get" | "set" | "stop" | "status", "key": str, "value": TOML text}`` ->
-``{"ok": true, "value": ...}`` or ``{"ok": false, "error": str}``. A malformed request gets an
-error reply and is counted; nothing is unpickled.
+``{"ok": true, "value": ...}`` or ``{"ok": false, "error": str}``, each with ``"service":
+"rtloop-control"`` (a client checks it: another service at the endpoint is told, not obeyed). A
+malformed request gets an error reply and is counted; nothing is unpickled.
 """
 
 from __future__ import annotations
@@ -36,19 +37,20 @@ from typing import Any
 import msgpack
 import zmq
 
+from rtloop import endpoints
 from rtloop.config import parse_joint
+from rtloop.endpoints import CONTROL_SERVICE, WrongService, wrong_service
 from rtloop.errors import ConfigError
 from rtloop.security import CurveClient, CurveServer, is_loopback, secure_client, secure_server
 from rtloop.settings import Section, apply_overrides
 
-DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_MESSAGE = 64 * 1024
 
 
 class ControlChannel:
     """The server side, attached to a :class:`rtloop.loop.Loop` (see the module docstring)."""
 
-    def __init__(self, loop: Any, endpoint: str = DEFAULT_ENDPOINT,
+    def __init__(self, loop: Any, endpoint: str = endpoints.CONTROL,
                  context: zmq.Context | None = None, curve: CurveServer | None = None) -> None:
         self.loop = loop
         self.endpoint = endpoint
@@ -117,6 +119,10 @@ class ControlChannel:
     # ------------------------------------------------------------------ requests
 
     def handle_bytes(self, frames: list[bytes]) -> dict[str, Any]:
+        """The reply to one request (its frames); every reply names this service."""
+        return {**self._answer(frames), "service": CONTROL_SERVICE}
+
+    def _answer(self, frames: list[bytes]) -> dict[str, Any]:
         self.requests += 1
         try:
             if len(frames) != 1:
@@ -215,8 +221,9 @@ class ControlChannel:
 
 def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
             curve: CurveClient | None = None) -> dict[str, Any]:
-    """Send one request to a running loop's control channel; raises TimeoutError (also when
-    CURVE refuses us: the server then says nothing)."""
+    """Send one request to a running loop's control channel and return its reply (without
+    ``service``, checked); raises TimeoutError (also when CURVE refuses us: the server then
+    says nothing), WrongService when another service answered (an emulator, say)."""
     context = zmq.Context.instance()
     sock = context.socket(zmq.REQ)
     if curve is not None:
@@ -238,6 +245,10 @@ def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
             reply = None
         if not isinstance(reply, dict):
             raise TimeoutError(f"{endpoint} answered something that is not rtloop")
+        problem = wrong_service(endpoint, reply, CONTROL_SERVICE)
+        if problem is not None:
+            raise WrongService(problem)
+        del reply["service"]
         return reply
     finally:
         sock.close(0)

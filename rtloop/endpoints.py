@@ -25,6 +25,10 @@ EMULATOR_SERVICE = "rtloop-emulator"
 SERVICES = {CONTROL_SERVICE: "a run's control channel", EMULATOR_SERVICE: "an rtloop emulator"}
 
 
+class WrongService(Exception):
+    """Another service than the one a client expects answered at its endpoint."""
+
+
 def wrong_service(endpoint: str, reply: Any, expected: str) -> str | None:
     """None when ``reply`` (a decoded reply) names the ``expected`` service; else the one line
     that says what answered at ``endpoint`` instead."""

@@ -41,7 +41,6 @@ from rtloop.config import TelemetrySettings
 from rtloop.security import is_loopback, secure_server
 
 LAYOUT_VERSION = 1
-DEFAULT_ENDPOINT = TelemetrySettings.endpoint
 TIMING_RATE_HZ = 10.0  # how often the timing statistics ride along
 CLOSE_LINGER_MS = 500  # at the end of a run, at most this long to flush to subscribers
 

@@ -26,7 +26,8 @@ from typing import Any
 import msgpack
 import zmq
 
-from rtloop.telemetry import DEFAULT_ENDPOINT, LAYOUT_VERSION
+from rtloop import endpoints
+from rtloop.telemetry import LAYOUT_VERSION
 
 MAX_MESSAGE_BYTES = 1 << 20  # ZMQ_MAXMSGSIZE: no telemetry message comes near it
 RCVHWM = 10_000
@@ -209,7 +210,7 @@ class WatchRecorder:
 class Watcher:
     """A SUB socket on ``endpoint`` feeding a :class:`WatchState` (and a recorder, a plot)."""
 
-    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, topic: str = "rtloop",
+    def __init__(self, endpoint: str = endpoints.TELEMETRY, topic: str = "rtloop",
                  record: str | Path | None = None, context: zmq.Context | None = None,
                  curve: Any = None) -> None:
         self.endpoint, self.topic = endpoint, topic

@@ -1,0 +1,248 @@
+"""Default endpoints: one per service, written once (rtloop/endpoints.py) and used by the
+schema, the command line and the README; every reply names its service and every client checks
+it, so a client pointed at the wrong service says what answered (exit 3)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import pytest
+import zmq
+from runs import CONFIGS, ROOT
+
+from drivers import make_driver
+from emulator.config import load_emulator_config, parse_can_settings, parse_settings
+from emulator.server import DaqServer, make_card
+from rtloop import endpoints
+from rtloop.cli import build_parser, main
+from rtloop.clock import LockstepClock
+from rtloop.config import ControlSettings, TelemetrySettings, load_config
+from rtloop.control_channel import ControlChannel, request
+from rtloop.endpoints import WrongService
+from rtloop.errors import DriverError, ExitCode
+from rtloop.loop import Loop
+
+STEP = CONFIGS / "step.toml"
+RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.exit(main())"]
+DEFAULTS = {"telemetry": endpoints.TELEMETRY, "control": endpoints.CONTROL,
+            "DAQ emulator": endpoints.DAQ_EMULATOR, "CAN emulator": endpoints.CAN_EMULATOR}
+
+
+def port(endpoint: str) -> int:
+    return int(endpoint.rsplit(":", 1)[1])
+
+
+# ---------------------------------------------------------------------------- one place
+
+
+def test_each_service_has_its_own_default_port():
+    assert len({port(e) for e in DEFAULTS.values()}) == len(DEFAULTS)
+    assert all(e.startswith("tcp://127.0.0.1:") for e in DEFAULTS.values())
+
+
+def test_the_schema_the_emulators_and_the_command_line_default_to_the_endpoints_module():
+    assert TelemetrySettings().endpoint == endpoints.TELEMETRY
+    assert ControlSettings().endpoint == endpoints.CONTROL
+    assert parse_settings(load_emulator_config(STEP)).endpoint == endpoints.DAQ_EMULATOR
+    can = parse_can_settings(load_emulator_config(CONFIGS / "can_step.toml",
+                                                  ["driver.can.port=29536"]))
+    assert f"tcp://{can.host}:{can.port}" == endpoints.CAN_EMULATOR
+    parser = build_parser()
+    for command in ("status", "stop", "get x", "set x 1"):
+        assert parser.parse_args(command.split()).endpoint == endpoints.CONTROL
+    assert parser.parse_args(["watch"]).endpoint == endpoints.TELEMETRY
+    assert parser.parse_args(["run", "c.toml", "--telemetry"]).telemetry == endpoints.TELEMETRY
+
+
+def test_the_readme_table_of_default_endpoints_is_the_endpoints_module():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    rows = dict(re.findall(r"^\| ([^|]+?) \| `(tcp://[^`]+)` \|", readme, re.M))
+    assert rows == {"telemetry (every tick, PUB)": endpoints.TELEMETRY,
+                    "control channel": endpoints.CONTROL,
+                    "DAQ emulator (the card)": endpoints.DAQ_EMULATOR,
+                    "CAN emulator (socketcand)": endpoints.CAN_EMULATOR}
+
+
+def test_every_loopback_endpoint_in_the_readme_and_configs_is_its_service_default():
+    """A line that names an emulator (or the daq driver's endpoint) uses an emulator's port,
+    never the control channel's or the telemetry's: the clash this module ended."""
+    emulators = {port(endpoints.DAQ_EMULATOR), port(endpoints.CAN_EMULATOR)}
+    files = [ROOT / "README.md", *sorted(CONFIGS.glob("*.toml"))]
+    seen = 0
+    for path in files:
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            for found in re.findall(r"tcp://127\.0\.0\.1:(\d+)", line):
+                seen += 1
+                where = f"{path.name}:{n}: {line.strip()}"
+                assert int(found) in {port(e) for e in DEFAULTS.values()}, where
+                if re.search(r"emulator|driver\.daq", line, re.I) and "rtloop status" not in line:
+                    assert int(found) in emulators, where
+    assert seen >= 8
+
+
+# ---------------------------------------------------------------------------- the wrong service
+
+
+@pytest.fixture
+def emulator_endpoint():
+    """A DAQ emulator (the real server) in a thread on a free loopback port."""
+    config = load_emulator_config(STEP)
+    server = DaqServer(make_card(config, parse_settings(config)), "lockstep", 0.005,
+                       "tcp://127.0.0.1:*")
+    done = threading.Event()
+    thread = threading.Thread(target=server.serve, args=(done.is_set,), daemon=True)
+    thread.start()
+    yield server.endpoint
+    done.set()
+    thread.join(5)
+    server.close()
+
+
+@pytest.mark.parametrize("command", [["status"], ["stop"], ["get", "joints.joint1.vmax"],
+                                     ["set", "joints.joint1.vmax", "10"]])
+def test_rtloop_control_commands_pointed_at_an_emulator_say_so_and_exit_3(
+        emulator_endpoint, command, capsys):
+    code = main([*command, "--endpoint", emulator_endpoint])
+    err = capsys.readouterr().err
+    assert code == ExitCode.DRIVER == 3
+    assert f"{emulator_endpoint} is an rtloop emulator, not a run's control channel" in err
+    assert err.count("\n") == 1  # one line
+
+
+@pytest.fixture
+def control_endpoint(tmp_path):
+    """A run's control channel (on a loop that is not ticking) on a free loopback port."""
+    config = load_config(STEP)
+    loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
+    channel = ControlChannel(loop, "tcp://127.0.0.1:*")
+    channel.start()
+    yield channel.endpoint
+    channel.close()
+
+
+def test_the_daq_driver_pointed_at_a_control_channel_says_so(control_endpoint):
+    config = load_config(STEP, ['driver.kind="daq"', f'driver.daq.endpoint="{control_endpoint}"'])
+    driver = make_driver(config)
+    with pytest.raises(DriverError) as raised:
+        driver.open()
+    driver.close()
+    assert str(raised.value) == (f"{control_endpoint} is a run's control channel, "
+                                 "not an rtloop emulator")
+    assert raised.value.exit_code == ExitCode.DRIVER
+
+
+@pytest.fixture
+def foreign_endpoint():
+    """A REP socket that answers every request with a map that names no service."""
+    context = zmq.Context()
+    sock = context.socket(zmq.REP)
+    sock.setsockopt(zmq.RCVTIMEO, 100)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.bind("tcp://127.0.0.1:*")
+    endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+    done = threading.Event()
+
+    def serve() -> None:
+        while not done.is_set():
+            with contextlib.suppress(zmq.Again):
+                sock.recv()
+                sock.send(msgpack.packb({"ok": True, "value": None, "protocol": 1}))
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    yield endpoint
+    done.set()
+    thread.join(5)
+    sock.close(0)
+    context.term()
+
+
+def test_clients_refuse_a_server_that_names_no_service(foreign_endpoint):
+    with pytest.raises(WrongService, match="is no rtloop service, not a run's control channel"):
+        request(foreign_endpoint, {"op": "status"})
+    config = load_config(STEP, ['driver.kind="daq"', f'driver.daq.endpoint="{foreign_endpoint}"'])
+    driver = make_driver(config)
+    with pytest.raises(DriverError, match="is no rtloop service, not an rtloop emulator"):
+        driver.open()
+    driver.close()
+
+
+# ---------------------------------------------------------------------------- side by side
+
+
+def free(p: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", p))
+        except OSError:
+            return False
+    return True
+
+
+def wait_for(what, check, seconds: float = 60.0):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"{what}: not within {seconds:g} s")
+
+
+def test_the_emulator_and_a_run_with_its_control_channel_side_by_side_on_the_defaults(tmp_path):
+    """`rtloop emulator configs/step.toml` and `rtloop run ... --set driver.kind=daq
+    --set driver.daq.endpoint=<the emulator's default> --control`, both on their defaults (on
+    purpose: they used to clash); `rtloop status` reaches the run, and pointed at the emulator
+    says what answered."""
+    taken = [e for e in (endpoints.DAQ_EMULATOR, endpoints.CONTROL) if not free(port(e))]
+    if taken:
+        pytest.skip(f"another process on this machine holds {', '.join(taken)}")
+    emulator = subprocess.Popen([*RTLOOP, "emulator", str(STEP)], cwd=ROOT, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    run = None
+    try:
+        ready = json.loads(emulator.stdout.readline() or "{}")
+        if not ready and "Address already in use" in emulator.stderr.read():
+            pytest.skip(f"{endpoints.DAQ_EMULATOR} was taken meanwhile")
+        assert ready["endpoint"] == endpoints.DAQ_EMULATOR
+        run = subprocess.Popen([*RTLOOP, "run", str(STEP), "--set", 'driver.kind="daq"',
+                                "--set", f'driver.daq.endpoint="{endpoints.DAQ_EMULATOR}"',
+                                "--control", "--duration", "3600", "--no-log"],
+                               cwd=ROOT, text=True, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE)
+
+        def status() -> dict | None:
+            assert run.poll() is None, run.communicate()[1]
+            done = subprocess.run([*RTLOOP, "status"], cwd=ROOT, capture_output=True,
+                                  text=True, timeout=30)
+            return json.loads(done.stdout) if done.returncode == 0 else None
+        state = wait_for("the run's control channel answers", status)
+        assert state["state"] in ("armed", "running")
+        wait_for("the run ticks through the emulator", lambda: status()["tick"] > 0)
+        wrong = subprocess.run([*RTLOOP, "status", "--endpoint", endpoints.DAQ_EMULATOR],
+                               cwd=ROOT, capture_output=True, text=True, timeout=30)
+        assert wrong.returncode == 3
+        assert wrong.stderr.strip() == (f"rtloop: {endpoints.DAQ_EMULATOR} is an rtloop "
+                                        "emulator, not a run's control channel")
+        assert subprocess.run([*RTLOOP, "stop"], cwd=ROOT, capture_output=True,
+                              timeout=30).returncode == 0
+        out, err = run.communicate(timeout=60)
+        assert run.returncode == ExitCode.INTERRUPTED, err
+        assert emulator.poll() is None  # the emulator serves on, for the next run
+    finally:
+        for process in (run, emulator):
+            if process is not None and process.poll() is None:
+                process.terminate()
+                process.wait(10)
+        for process in (run, emulator):
+            if process is not None:
+                for pipe in (process.stdout, process.stderr):
+                    if pipe is not None:
+                        pipe.close()
