@@ -26,10 +26,16 @@ from rtloop.run_settings import RunSettings, parse_run
 from rtloop.settings import (
     Section,
     apply_overrides,
+    read_setting,
+    read_settings,
     read_toml,
+    setting,
 )
 
 # ---------------------------------------------------------------------------- top level
+
+
+DEFAULT_VMAX = 12.0  # V: the voltage space (9) of a joint without a vmax key
 
 
 @dataclass(frozen=True)
@@ -57,12 +63,15 @@ class TelemetrySettings:
     until a subscriber is connected, at most that long (0: start at once).
     """
 
-    enabled: bool = False
-    endpoint: str = endpoints.TELEMETRY
-    topic: str = "rtloop"
-    decimation: int = 1
-    sndhwm: int = 1000
-    wait_for_subscriber: float = 0.0
+    enabled: bool = setting(False, "publish every tick")
+    endpoint: str = setting(endpoints.TELEMETRY, "tcp://HOST:PORT or ipc://PATH; a warning if "
+                                                 "not loopback")
+    topic: str = setting("rtloop", "the first frame of every message")
+    decimation: int = setting(1, "publish every n-th tick", ge=1, le=100_000)
+    sndhwm: int = setting(1000, "queued per subscriber; it misses what is beyond",
+                          ge=1, le=10_000_000)
+    wait_for_subscriber: float = setting(0.0, "s: hold the start until a subscriber is there",
+                                         ge=0.0, le=3600.0)
     curve: Any = None  # rtloop.security.CurveServer: encrypt, admit only allowed subscribers
 
 
@@ -70,8 +79,9 @@ class TelemetrySettings:
 class ControlSettings:
     """``[control]``: the run-time tuning channel (rtloop/control_channel.py)."""
 
-    enabled: bool = False
-    endpoint: str = endpoints.CONTROL
+    enabled: bool = setting(False, "open the run-time tuning channel")
+    endpoint: str = setting(endpoints.CONTROL, "tcp://HOST:PORT or ipc://PATH; a warning if "
+                                               "not loopback")
     curve: Any = None  # rtloop.security.CurveServer, for an endpoint beyond loopback
 
 
@@ -95,9 +105,7 @@ class Config:
 def _parse_control(s: Section) -> ControlSettings:
     from rtloop.security import parse_curve_server
 
-    d = ControlSettings()
-    control = ControlSettings(s.boolean("enabled", d.enabled), s.string("endpoint", d.endpoint),
-                              parse_curve_server(s.section("curve")))
+    control = read_settings(ControlSettings, s, curve=parse_curve_server(s.section("curve")))
     s.finish()
     return control
 
@@ -105,18 +113,11 @@ def _parse_control(s: Section) -> ControlSettings:
 def _parse_telemetry(s: Section) -> TelemetrySettings:
     from rtloop.security import parse_curve_server
 
-    endpoint = s.string("endpoint", TelemetrySettings.endpoint)
+    endpoint = read_setting(TelemetrySettings, s, "endpoint")
     if not endpoint.startswith(("tcp://", "ipc://")):
         raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
-    telemetry = TelemetrySettings(
-        enabled=s.boolean("enabled", False),
-        endpoint=endpoint,
-        topic=s.string("topic", TelemetrySettings.topic),
-        decimation=s.integer("decimation", 1, ge=1, le=100_000),
-        sndhwm=s.integer("sndhwm", 1000, ge=1, le=10_000_000),
-        wait_for_subscriber=s.number("wait_for_subscriber", 0.0, ge=0.0, le=3600.0),
-        curve=parse_curve_server(s.section("curve")),
-    )
+    telemetry = read_settings(TelemetrySettings, s, endpoint=endpoint,
+                              curve=parse_curve_server(s.section("curve")))
     s.finish()
     return telemetry
 
@@ -125,7 +126,7 @@ def parse_joint(name: str, s: Section, period: float) -> JointSettings:
     """Validate one ``[joints.<name>]`` table (also used for run-time changes)."""
     from rtloop import control, signals
 
-    vmax = s.number("vmax", 12.0, gt=0.0, le=1000.0)
+    vmax = s.number("vmax", DEFAULT_VMAX, gt=0.0, le=1000.0)
     reference = signals.parse_signal(s.section("reference", required=True))
     disturbance = signals.parse_signal(s.section("disturbance")) if s.has("disturbance") \
         else signals.parse_signal(Section({"kind": "hold", "value": 0.0}, s.file,
@@ -135,8 +136,9 @@ def parse_joint(name: str, s: Section, period: float) -> JointSettings:
     limits = s.section("limits")
     position_limit = limits.number("position", None, gt=0.0) if limits.has("position") else None
     speed_limit = limits.number("speed", None, gt=0.0) if limits.has("speed") else None
-    plausibility = limits.number("plausibility", 0.05, ge=0.0)
-    plausibility_window = limits.integer("plausibility_window", 20, ge=2, le=100_000)
+    plausibility = limits.number("plausibility", JointSettings.plausibility, ge=0.0)
+    plausibility_window = limits.integer("plausibility_window", JointSettings.plausibility_window,
+                                         ge=2, le=100_000)
     limits.finish()
     s.finish()
     return JointSettings(name, vmax, reference, disturbance, kind, params, position_limit,

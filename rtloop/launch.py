@@ -22,7 +22,6 @@ a driver starts an emulator without importing it.
 from __future__ import annotations
 
 import json
-import math
 import os
 import select
 import shutil
@@ -36,34 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from rtloop.errors import DriverError
-
-
-def toml_value(value: Any) -> str:
-    """One TOML value (inline form) for the types a config holds."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a TOML basic string
-    if isinstance(value, list):
-        return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_value(v)}"
-                               for k, v in value.items()) + "}"
-    raise TypeError(f"cannot write {type(value).__name__} {value!r} as TOML")
-
-
-def write_toml(data: dict[str, Any], path: str | Path) -> None:
-    """Write a config table as TOML that ``tomllib`` reads back equal (one line per key)."""
-    lines = [f"{json.dumps(str(k))} = {toml_value(v)}" for k, v in data.items()]
-    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+from rtloop.settings import write_toml
 
 
 class EmulatorProcess:

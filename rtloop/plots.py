@@ -27,8 +27,6 @@ from matplotlib.figure import Figure
 
 from rtloop.runlog import RunLog, read_log
 
-DEFAULT_VMAX = 12.0  # the config's default
-
 
 def joints_of(log: RunLog) -> list[str]:
     """The joint names of a log, in column order."""
@@ -37,13 +35,17 @@ def joints_of(log: RunLog) -> list[str]:
 
 
 def vmax_of(log: RunLog, joint: str) -> float | None:
-    """The joint's voltage limit from the config kept in the log's header (None if unknown)."""
-    config = log.header.get("config")
-    if not isinstance(config, dict):
-        return None
-    table = config.get("joints", {}).get(joint, {})
-    value = table.get("vmax", DEFAULT_VMAX) if isinstance(table, dict) else None
-    return float(value) if isinstance(value, (int, float)) else None
+    """The joint's voltage limit as the run validated it (the header's ``vmax``); for a log
+    written before the header kept it, the config's explicit ``vmax``; None if unknown."""
+    limits = log.header.get("vmax")
+    value = limits.get(joint) if isinstance(limits, dict) else None
+    if value is None:
+        config = log.header.get("config")
+        joints = config.get("joints") if isinstance(config, dict) else None
+        table = joints.get(joint) if isinstance(joints, dict) else None
+        value = table.get("vmax") if isinstance(table, dict) else None
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) \
+        else None
 
 
 def label_of(log: RunLog, path: str | Path) -> str:

@@ -7,11 +7,12 @@ the run's period, clock and seed from the same table with the same checks and de
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
 
-from rtloop.settings import Section
+from rtloop.settings import Section, read_setting, read_settings, setting
 
 OVERRUN_POLICIES = ("skip", "catch_up", "trip")
+CLOCKS = ("lockstep", "realtime")
 
 
 @dataclass(frozen=True)
@@ -19,12 +20,15 @@ class RealtimeSettings:
     """``[run.realtime]``: what the ``realtime`` clock asks of the OS for the run (each step
     that is refused is reported once and the run goes on; all are undone at the end)."""
 
-    priority: int = 80  # SCHED_FIFO priority of the loop thread, 1..99; 0: stay SCHED_OTHER
-    cpu: int = -1  # pin the loop thread to this CPU; -1: leave the affinity as it is
-    mlockall: bool = True  # lock all pages in RAM (no page faults at tick time)
-    gc_freeze: bool = True  # gc.collect(); gc.freeze(); gc.disable() for the run
-    cpu_dma_latency: bool = True  # hold /dev/cpu_dma_latency at 0 (no deep C-states)
-    busy_wait_us: float = 250.0  # sleep to deadline - this, then spin; only under SCHED_FIFO
+    priority: int = setting(80, "SCHED_FIFO priority of the loop thread; 0: SCHED_OTHER",
+                            ge=0, le=99)
+    cpu: int = setting(-1, "pin the loop thread to this CPU; -1: leave it",
+                       ge=-1, le=4095)
+    mlockall: bool = setting(True, "lock all pages in RAM (no page faults at tick time)")
+    gc_freeze: bool = setting(True, "gc.collect(); gc.freeze(); gc.disable() for the run")
+    cpu_dma_latency: bool = setting(True, "hold /dev/cpu_dma_latency at 0 (no deep C-states)")
+    busy_wait_us: float = setting(250.0, "spin before each deadline (SCHED_FIFO only); "
+                                         "< the period", ge=0.0)
 
 
 @dataclass(frozen=True)
@@ -34,20 +38,21 @@ class OverrunSettings:
     late ticks back to back; ``trip``: like skip, but stop safely (exit 7) after
     ``consecutive`` overruns in a row or ``total`` in all (0: no total limit)."""
 
-    policy: str = "skip"
-    consecutive: int = 3
-    total: int = 0
+    policy: str = setting("skip", "what follows an overrun", choices=OVERRUN_POLICIES)
+    consecutive: int = setting(3, "trip: stop after this many overruns in a row", ge=1)
+    total: int = setting(0, "trip: ... or after this many in all; 0: no limit", ge=0)
 
 
 @dataclass(frozen=True)
 class RunSettings:
     """``[run]``: how long, how fast, which clock, which seed, where the log goes."""
 
-    duration: float
-    period: float
-    clock: str
-    seed: int
-    out: str
+    duration: float = setting(MISSING, "s of trajectory, at least one period",
+                              gt=0.0, le=7 * 24 * 3600.0)
+    period: float = setting(0.005, "s, the control period", gt=0.0, le=1.0)
+    clock: str = setting("lockstep", "lockstep (virtual time) or realtime", choices=CLOCKS)
+    seed: int = setting(1, "the seed of every noise source", ge=0, le=2**63 - 1)
+    out: str = setting("runs", "the directory of the run logs")
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
     overrun: OverrunSettings = field(default_factory=OverrunSettings)
 
@@ -57,51 +62,23 @@ class RunSettings:
         return int(round(self.duration / self.period))
 
 
-CLOCKS = ("lockstep", "realtime")
-
-
 def parse_run(s: Section) -> RunSettings:
-    period = s.number("period", 0.005, gt=0.0, le=1.0)
-    duration = s.number("duration", gt=0.0, le=7 * 24 * 3600.0)
-    if duration < period:
+    period = read_setting(RunSettings, s, "period")
+    overrun = s.section("overrun")
+    run = read_settings(RunSettings, s, period=period,
+                        realtime=_parse_realtime(s.section("realtime"), period),
+                        overrun=read_settings(OverrunSettings, overrun))
+    if run.duration < period:
         raise s.error("duration", f"must be at least one period ({period:g} s)")
-    run = RunSettings(
-        duration=duration,
-        period=period,
-        clock=s.string("clock", "lockstep", choices=CLOCKS),
-        seed=s.integer("seed", 1, ge=0, le=2**63 - 1),
-        out=s.string("out", "runs"),
-        realtime=_parse_realtime(s.section("realtime"), period),
-        overrun=_parse_overrun(s.section("overrun")),
-    )
+    overrun.finish()
     s.finish()
     return run
 
 
 def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
-    d = RealtimeSettings()
-    busy_wait_us = s.number("busy_wait_us", d.busy_wait_us, ge=0.0)
-    if busy_wait_us * 1e-6 >= period:
+    settings = read_settings(RealtimeSettings, s)
+    if settings.busy_wait_us * 1e-6 >= period:
         raise s.error("busy_wait_us", f"must be less than run.period = {period * 1e6:g} us "
-                                      f"(got {busy_wait_us:g})")
-    settings = RealtimeSettings(
-        priority=s.integer("priority", d.priority, ge=0, le=99),
-        cpu=s.integer("cpu", d.cpu, ge=-1, le=4095),
-        mlockall=s.boolean("mlockall", d.mlockall),
-        gc_freeze=s.boolean("gc_freeze", d.gc_freeze),
-        cpu_dma_latency=s.boolean("cpu_dma_latency", d.cpu_dma_latency),
-        busy_wait_us=busy_wait_us,
-    )
-    s.finish()
-    return settings
-
-
-def _parse_overrun(s: Section) -> OverrunSettings:
-    d = OverrunSettings()
-    settings = OverrunSettings(
-        policy=s.string("policy", d.policy, choices=OVERRUN_POLICIES),
-        consecutive=s.integer("consecutive", d.consecutive, ge=1),
-        total=s.integer("total", d.total, ge=0),
-    )
+                                      f"(got {settings.busy_wait_us:g})")
     s.finish()
     return settings

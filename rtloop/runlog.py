@@ -2,8 +2,10 @@
 
 Format: a stream of msgpack objects (no pickle, nothing but maps, arrays, str and numbers):
 
-1. a header map: ``{"format": "rtloop-log", "version": 1, "columns": [...], "config": {...},
-   "config_file", "started", "versions": {...}, "period", "clock"}``;
+1. a header map (:func:`run_header`): ``{"format": "rtloop-log", "version": 1, "columns":
+   [...], "config": {...}, "config_file", "started", "versions": {...}, "period", "clock",
+   "seed", "joints", "vmax": {joint: V}}`` (``config`` is the raw table, after overrides; the
+   rest are validated values);
 2. one array per tick, the values in ``columns`` order (``t`` first);
 3. event maps ``{"event": "fault", "tick": k, "message": ...}`` where something happened;
 4. a closing map ``{"end": {...}}`` with the run's summary.
@@ -57,6 +59,7 @@ def run_header(config: Config, columns: list[str]) -> dict[str, Any]:
         "started": _dt.datetime.now(_dt.UTC).isoformat(),
         "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
         "joints": [j.name for j in config.joints],
+        "vmax": {j.name: j.vmax for j in config.joints},  # as validated: what the clamp used
         "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
                      "numpy": np.__version__, "scipy": scipy.__version__,
                      "msgpack": ".".join(map(str, msgpack.version))},

@@ -1,6 +1,12 @@
 """The settings helper: read TOML tables with type and range checks, every error naming its file
 and dotted key (:class:`Section`), ``--set`` overrides, and bounded TOML reading.
 
+A table's plain keys can be declared once, as the fields of a frozen dataclass made with
+:func:`setting` (default, bounds, choices, a one-line doc): :func:`read_settings` then reads the
+table from that declaration and :func:`declared_keys` lists it (the README's key reference is
+tested against it), so the default is written in one place, not in the dataclass and again in
+the parser.
+
 This is the bottom layer of the project's settings: it imports nothing of rtloop but its errors,
 so the schema (:mod:`rtloop.config`), the drivers and the emulator can all build on it.
 """
@@ -8,11 +14,14 @@ so the schema (:mod:`rtloop.config`), the drivers and the emulator can all build
 from __future__ import annotations
 
 import copy
+import dataclasses
+import json
 import math
 import tomllib
+import typing
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from rtloop.errors import ConfigError
 
@@ -208,3 +217,106 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), "", f"not valid TOML: {exc}") from None
+
+
+# ---------------------------------------------------------------------------- writing TOML
+
+
+def toml_value(value: Any) -> str:
+    """One TOML value (inline form) for the types a config holds."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a TOML basic string
+    if isinstance(value, list):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_value(v)}"
+                               for k, v in value.items()) + "}"
+    raise TypeError(f"cannot write {type(value).__name__} {value!r} as TOML")
+
+
+def write_toml(data: dict[str, Any], path: str | Path) -> None:
+    """Write a config table as TOML that ``tomllib`` reads back equal (one line per key)."""
+    lines = [f"{json.dumps(str(k))} = {toml_value(v)}" for k, v in data.items()]
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+# ---------------------------------------------------------------------------- declared tables
+
+T = TypeVar("T")
+
+
+def setting(default: Any, doc: str, *, gt: float | None = None, ge: float | None = None,
+            lt: float | None = None, le: float | None = None,
+            choices: Sequence[str] | None = None) -> Any:
+    """One key of a table, declared as a dataclass field: its default, bounds (numbers),
+    choices (strings) and a one-line doc."""
+    bounds = {"gt": gt, "ge": ge, "lt": lt, "le": le}
+    return dataclasses.field(default=default, metadata={
+        "doc": doc, "bounds": {k: v for k, v in bounds.items() if v is not None},
+        "choices": tuple(choices) if choices is not None else None})
+
+
+def declared_keys(cls: type) -> dict[str, dataclasses.Field]:
+    """The keys that ``cls`` (a dataclass) declares with :func:`setting`, in order."""
+    return {f.name: f for f in dataclasses.fields(cls) if "doc" in f.metadata}
+
+
+def read_setting(cls: type, s: Section, name: str) -> Any:
+    """The key ``name`` of ``s`` as the dataclass ``cls`` declares it with :func:`setting`: by
+    its annotated type (bool, int, float, str), bounds, choices and default (none: required)."""
+    f = declared_keys(cls)[name]
+    kind = typing.get_type_hints(cls)[name]
+    bounds = f.metadata["bounds"]
+    default = _MISSING if f.default is dataclasses.MISSING else f.default
+    if kind is bool:
+        return s.boolean(name, default)
+    if kind is int:
+        return s.integer(name, default, ge=bounds.get("ge"), le=bounds.get("le"))
+    if kind is float:
+        return s.number(name, default, **bounds)
+    if kind is str:
+        return s.string(name, default, choices=f.metadata["choices"])
+    raise TypeError(f"{cls.__name__}.{name}: a declared key is a bool, int, float or str")
+
+
+def read_settings(cls: type[T], s: Section, **given: Any) -> T:
+    """``cls`` read from ``s``: each key it declares with :func:`setting`
+    (:func:`read_setting`), and the fields in ``given`` (sub-tables, keys with checks of their
+    own) as they are. Does not finish ``s``."""
+    values = dict(given)
+    for name in declared_keys(cls):
+        if name not in values:
+            values[name] = read_setting(cls, s, name)
+    return cls(**values)
+
+
+def _number_text(value: float) -> str:
+    return str(int(value)) if float(value).is_integer() else f"{value:g}"
+
+
+def key_reference(table: str, cls: type) -> str:
+    """The keys ``cls`` declares as a TOML block: each at its default, its doc, bounds and
+    choices as a comment. The README's key reference is this text (tests/test_settings.py)."""
+    rows = []
+    for name, f in declared_keys(cls).items():
+        left = f"# {name} (required)" if f.default is dataclasses.MISSING \
+            else f"{name} = {toml_value(f.default)}"
+        note = f.metadata["doc"]
+        bounds = f.metadata["bounds"]
+        limits = [f"{word} {_number_text(bounds[key])}" for key, word in
+                  (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if key in bounds]
+        if f.metadata["choices"]:
+            limits.append("one of " + ", ".join(map(toml_value, f.metadata["choices"])))
+        rows.append((left, f"{note} ({'; '.join(limits)})" if limits else note))
+    width = max(len(left) for left, _ in rows)
+    return "\n".join([f"[{table}]", *(f"{left.ljust(width)}  # {note}" for left, note in rows)])

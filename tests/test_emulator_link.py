@@ -26,9 +26,10 @@ from emulator.server import DaqServer, make_card
 from rtloop.clock import make_clock
 from rtloop.config import load_config
 from rtloop.errors import DriverError, ExitCode
-from rtloop.launch import EmulatorProcess, write_toml
+from rtloop.launch import EmulatorProcess
 from rtloop.loop import Loop
 from rtloop.runlog import read_log
+from rtloop.settings import write_toml
 from rtloop.wire.daq import MAX_MESSAGE
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -109,7 +109,7 @@ class RacParams:
     mu0_integral: tuple[float, float]
     derivative_cutoff_hz: float
     saturation: str = "paper"
-    antiwindup_gain: float = 0.0
+    antiwindup_gain: float = 20.0  # back_calculation only
 
     @property
     def order(self) -> int:
@@ -148,8 +148,8 @@ def parse(s: Section, period: float) -> RacParams:
         mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, ge=0.0)),
         mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, ge=0.0)),
         derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
-        saturation=r.string("saturation", "paper", choices=SATURATION_MODES),
-        antiwindup_gain=r.number("antiwindup_gain", 20.0, ge=0.0),
+        saturation=r.string("saturation", RacParams.saturation, choices=SATURATION_MODES),
+        antiwindup_gain=r.number("antiwindup_gain", RacParams.antiwindup_gain, ge=0.0),
     )
     r.finish()
     return params
