@@ -43,12 +43,14 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import can
 
 from drivers.base import Driver, Sample
 from rtloop import endpoints
 from rtloop.errors import ConfigError, DriverError
+from rtloop.launch import EmulatorProcess
 from rtloop.settings import Section
 from rtloop.wire import vesc
 
@@ -148,7 +150,7 @@ class CanDriver(Driver):
         self.period = config.run.period
         self._index = {m.controller_id: i for i, m in enumerate(self.mounts)}
         self.bus: can.BusABC | None = None
-        self.server = None
+        self.server: EmulatorProcess | None = None
         self.ticks = 0
         self.stats = {"frames_in": 0, "frames_out": 0, "foreign": 0, "malformed": 0}
         self._states = [_DriveState() for _ in self.mounts]
@@ -160,8 +162,6 @@ class CanDriver(Driver):
         p = self.params
         port = p.port
         if p.spawn_emulator:
-            from rtloop.launch import EmulatorProcess
-
             self.server = EmulatorProcess(
                 self.config.raw, module="emulator.can_server",
                 args=["--port", "0", "--once", "--host", p.host],
@@ -193,7 +193,7 @@ class CanDriver(Driver):
     def _open_bus(self, port: int) -> str:
         """``can.Bus`` from the config; returns where it is, for messages."""
         p = self.params
-        kwargs = {"interface": p.interface, "channel": p.channel}
+        kwargs: dict[str, Any] = {"interface": p.interface, "channel": p.channel}
         if p.bitrate is not None:
             kwargs["bitrate"] = p.bitrate
         where = f"{p.interface} {p.channel}"
@@ -240,8 +240,7 @@ class CanDriver(Driver):
                                       f"is silent: no status for {p.status_timeout * 1e3:g} ms")
         positions, velocities, raw = [], [], []
         for i, (mount, s) in enumerate(zip(self.mounts, self._states)):
-            self._check_position(i)
-            positions.append(mount.joint_position(s.motor_degrees))
+            positions.append(mount.joint_position(self._check_position(i)))
             velocities.append(mount.joint_velocity(s.erpm))
             raw.append((s.erpm, s.pid_pos, s.tachometer, s.duty, s.v_in))
         t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
@@ -268,6 +267,8 @@ class CanDriver(Driver):
     # ------------------------------------------------------------------ frames
 
     def _send(self, arbitration_id: int, data: bytes) -> None:
+        if self.bus is None:
+            raise DriverError("the CAN bus is not open")
         try:
             self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
                                       is_extended_id=True))
@@ -277,6 +278,8 @@ class CanDriver(Driver):
         self.stats["frames_out"] += 1
 
     def _recv(self, timeout: float) -> can.Message | None:
+        if self.bus is None:
+            raise DriverError("the CAN bus is not open")
         try:
             return self.bus.recv(timeout)
         except (can.CanError, OSError) as exc:
@@ -338,7 +341,7 @@ class CanDriver(Driver):
                 s.erpm, s.current, s.duty = status.erpm, status.current, status.duty
             elif packet == vesc.STATUS_4:
                 pid_pos = vesc.decode_status_4(msg.data).pid_pos
-                if s.motor_degrees is not None:
+                if s.motor_degrees is not None and s.pid_pos is not None:
                     s.motor_degrees += (pid_pos - s.pid_pos + 180.0) % 360.0 - 180.0
                 s.pid_pos = pid_pos
             else:
@@ -350,14 +353,17 @@ class CanDriver(Driver):
         s.fresh |= bit
         s.last_status = time.monotonic()
 
-    def _check_position(self, i: int) -> None:
-        """Take the turn count from the tachometer once, then hold the unwrap to it."""
+    def _check_position(self, i: int) -> float:
+        """Take the turn count from the tachometer once, then hold the unwrap to it; returns
+        the unwrapped motor angle (deg)."""
         s, mount, name = self._states[i], self.mounts[i], self.names[i]
         if s.v_in < 1.0:
             raise DriverError(f"joint {name}: the drive reports V_in = {s.v_in:.1f} V: "
                               "no motor supply")
         step = mount.tacho_step
         tacho_degrees = (s.tachometer + 0.5) * step  # the middle of the count's step
+        if s.pid_pos is None:
+            raise DriverError(f"joint {name}: no STATUS_4 (pid_pos) from its drive")
         if s.motor_degrees is None:
             turns = round((tacho_degrees - s.pid_pos) / 360.0)
             s.motor_degrees = 360.0 * turns + s.pid_pos
@@ -365,3 +371,4 @@ class CanDriver(Driver):
             raise DriverError(f"joint {name}: pid_pos and the tachometer disagree by "
                               f"{(s.motor_degrees - tacho_degrees) / 360.0:+.1f} motor turns: "
                               "the status rate is too low for the shaft speed")
+        return s.motor_degrees

@@ -157,6 +157,7 @@ class DaqDriver(Driver):
     def _connect(self) -> None:
         if self.socket is not None:
             self.socket.close(0)
+        assert self.context is not None  # open() made it
         sock = self.context.socket(zmq.REQ)
         if self.params.curve is not None:
             secure_client(sock, self.params.curve)
@@ -173,9 +174,11 @@ class DaqDriver(Driver):
         data = msgpack.packb(message)
         attempts = self.params.retries + 1 if attempts is None else attempts
         for _ in range(attempts):
+            sock = self.socket
+            assert sock is not None  # open() connected it
             try:
-                self.socket.send(data)
-                reply = self.socket.recv()
+                sock.send(data)
+                reply = sock.recv()
                 break
             except zmq.ZMQError:  # Again (a timeout), or a socket left in a bad state
                 self._connect()  # a fresh socket: a lost reply must not wedge REQ
@@ -260,9 +263,11 @@ class DaqDriver(Driver):
                 if getattr(self.params, name) >= len(ranges):
                     raise DriverError(f"{where} has no A/D range {getattr(self.params, name)} "
                                       f"for driver.daq.{name} (it has {len(ranges)})")
-            self._pot_scale = (*map(float, ranges[self.params.pot_range]), int(ai["maxdata"]))
-            self._tacho_scale = (*map(float, ranges[self.params.tacho_range]),
-                                 int(ai["maxdata"]))
+            maxdata = int(ai["maxdata"])
+            pot_lo, pot_hi = map(float, ranges[self.params.pot_range])
+            tacho_lo, tacho_hi = map(float, ranges[self.params.tacho_range])
+            self._pot_scale = (pot_lo, pot_hi, maxdata)
+            self._tacho_scale = (tacho_lo, tacho_hi, maxdata)
             lo, hi = map(float, ao["ranges"][0])
             if lo != 0.0:
                 raise DriverError(f"{where}: the D/A range must be unipolar from 0 V")

@@ -210,7 +210,7 @@ class CanDriveEmulator:
             if d.mode == DUTY:
                 duty = min(max(d.duty_set, -p.max_duty), p.max_duty)
                 d.duty_now = duty if abs(duty) >= p.min_duty else 0.0
-            elif d.mode == CURRENT:
+            elif d.mode == CURRENT and currents is not None:
                 current = d.mount.sign * currents[j]
                 duty = d.duty_now + p.current_loop_gain * (d.current_set - current) / p.v_in
                 d.duty_now = min(max(duty, -p.max_duty), p.max_duty)

@@ -249,7 +249,7 @@ class SocketcandServer:
         while not stop.is_set():
             try:
                 msg = self.bus.recv(0.1)
-                lines = []
+                lines: list[str] = []
                 while msg is not None and len(lines) < 64:  # what is there goes in one write
                     lines.append(format_frame(msg))
                     msg = self.bus.recv(0.0) if len(lines) < 64 else None

@@ -132,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _print_summary(result.summary, log_path)
     if args.plot and log_path is None:
         print("rtloop: --plot needs the run log (not --no-log)", file=sys.stderr)
-    elif args.plot and result.ticks:
+    elif args.plot and log_path is not None and result.ticks:
         from rtloop.plots import plot_logs
 
         files = plot_logs([log_path])

@@ -57,7 +57,9 @@ class CaseResult:
 
 def split_values(text: str) -> list[str]:
     """Split ``v1,v2,...`` on the commas outside brackets and quotes (``[64,16],[80,18]``)."""
-    values, depth, quote, current = [], 0, "", []
+    values: list[str] = []
+    current: list[str] = []
+    depth, quote = 0, ""
     for ch in text:
         if quote:
             quote = "" if ch == quote else quote
@@ -193,7 +195,8 @@ def joint_metrics(log: RunLog, config: Config, joint: str, band: float = 0.02
     end = t[-1] + dt if len(t) else 0.0
     jumps = sorted(set(settings.reference.jumps()) | set(settings.disturbance.jumps()))
     edges = [j for j in jumps if j < end] + [end]
-    settling, overshoot = [], []
+    settling: list[float | None] = []
+    overshoot: list[float] = []
     for start, stop in zip(edges, edges[1:]):
         window = (t >= start) & (t < stop)
         outside = np.flatnonzero(np.abs(error[window]) > band)
@@ -246,21 +249,22 @@ def comparison_figure(results: list[CaseResult], path: str | Path) -> Path:
 
     from rtloop.plots import save_figure
 
-    shown = [r for r in results if r.log is not None]
-    joints = [j.name for j in shown[0].config.joints] if shown else []
+    shown = [(r.case.label, r.log, r.config) for r in results
+             if r.log is not None and r.config is not None]
+    joints = [j.name for j in shown[0][2].joints] if shown else []
     fig = Figure(figsize=(7 * max(len(joints), 1), 9))
     axes = fig.subplots(3, max(len(joints), 1), sharex=True, squeeze=False)
     for col, joint in enumerate(joints):
         top, mid, bottom = axes[0][col], axes[1][col], axes[2][col]
-        first = shown[0].log
+        _, first, config = shown[0]
         top.plot(first.column("t"), first.column(f"{joint}.reference"), "k--", lw=1,
                  label="reference")
-        for r in shown:
-            t = r.log.column("t")
-            top.plot(t, r.log.column(f"{joint}.position"), lw=1, label=r.case.label)
-            mid.plot(t, r.log.column(f"{joint}.error"), lw=1, label=r.case.label)
-            bottom.plot(t, r.log.column(f"{joint}.voltage_applied"), lw=1, label=r.case.label)
-        vmax = next(j.vmax for j in shown[0].config.joints if j.name == joint)
+        for label, log, _ in shown:
+            t = log.column("t")
+            top.plot(t, log.column(f"{joint}.position"), lw=1, label=label)
+            mid.plot(t, log.column(f"{joint}.error"), lw=1, label=label)
+            bottom.plot(t, log.column(f"{joint}.voltage_applied"), lw=1, label=label)
+        vmax = next(j.vmax for j in config.joints if j.name == joint)
         for v in (vmax, -vmax):
             bottom.axhline(v, color="r", ls=":", lw=1)
         top.set_title(f"{joint}: response")

@@ -32,7 +32,7 @@ import copy
 import sys
 import threading
 import tomllib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import zmq
@@ -43,6 +43,9 @@ from rtloop.endpoints import CONTROL_SERVICE, WrongService, wrong_service
 from rtloop.errors import ConfigError
 from rtloop.security import CurveClient, CurveServer, is_loopback, secure_client, secure_server
 from rtloop.settings import Section, apply_overrides
+
+if TYPE_CHECKING:
+    from zmq.auth.thread import ThreadAuthenticator
 
 MAX_MESSAGE = 64 * 1024
 
@@ -55,7 +58,7 @@ class ControlChannel:
         self.loop = loop
         self.endpoint = endpoint
         self.curve = curve
-        self._auth = None
+        self._auth: ThreadAuthenticator | None = None
         self.requests = 0
         self.rejected = 0
         self._tables = {j.name: copy.deepcopy(loop.config.raw["joints"][j.name])
@@ -101,6 +104,7 @@ class ControlChannel:
 
     def _serve(self) -> None:
         sock = self._socket
+        assert sock is not None  # start() bound it
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
         try:
@@ -224,7 +228,7 @@ def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
     """Send one request to a running loop's control channel and return its reply (without
     ``service``, checked); raises TimeoutError (also when CURVE refuses us: the server then
     says nothing), WrongService when another service answered (an emulator, say)."""
-    context = zmq.Context.instance()
+    context: zmq.Context = zmq.Context.instance()
     sock = context.socket(zmq.REQ)
     if curve is not None:
         secure_client(sock, curve)

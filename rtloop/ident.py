@@ -45,6 +45,7 @@ from scipy import linalg, signal
 from rtloop.model_file import (
     MODEL_FORMAT,
     MODEL_VERSION,
+    Numbers,
 )
 from rtloop.model_file import trim_polynomial as _trim
 
@@ -89,12 +90,12 @@ class ArxStructure:
         """``b0 .. b_(nb-1), a1 .. a_na``, the order of Theta."""
         return [f"b{i}" for i in range(self.nb)] + [f"a{i + 1}" for i in range(self.na)]
 
-    def regressor(self, u: Sequence[float], y: Sequence[float], t: int) -> np.ndarray:
+    def regressor(self, u: Numbers, y: Numbers, t: int) -> np.ndarray:
         """``phi(t-1)`` of (57): ``[u(t-d) .. u(t-d-nb+1), -y(t-1) .. -y(t-na)]``."""
         return np.array([u[t - self.delay - i] for i in range(self.nb)]
                         + [-y[t - 1 - i] for i in range(self.na)], dtype=float)
 
-    def polynomials(self, theta: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def polynomials(self, theta: Numbers) -> tuple[np.ndarray, np.ndarray]:
         """Theta as a discrete transfer function in z, highest power first.
 
         ``B(z)/A(z)`` times ``z^m / z^m`` with ``m = lag``: for (61) ``(b0 z + b1) / (z^2 + a1 z
@@ -108,7 +109,7 @@ class ArxStructure:
         return _trim(num), den
 
 
-def arx_regression(u: Sequence[float], y: Sequence[float],
+def arx_regression(u: Numbers, y: Numbers,
                    structure: ArxStructure) -> tuple[np.ndarray, np.ndarray]:
     """The regression ``Y = Phi Theta + e`` over every predictable sample of (u, y)."""
     if len(u) != len(y):
@@ -138,7 +139,7 @@ class RecursiveLeastSquares:
     """
 
     def __init__(self, n_params: int, c: float = 1000.0, forgetting: float = 1.0,
-                 theta0: Sequence[float] | None = None, keep_history: bool = True) -> None:
+                 theta0: Numbers | None = None, keep_history: bool = True) -> None:
         if not (c > 0.0 and math.isfinite(c)):
             raise ValueError(f"P(0) = c I needs a finite c > 0 (got {c})")
         if not 0.0 < forgetting <= 1.0:
@@ -218,7 +219,7 @@ def rls_diagnostics(rls: RecursiveLeastSquares, phi: np.ndarray, target: np.ndar
     return RlsDiagnostics(bias, settling, tolerance, rls.c, slow, message)
 
 
-def fit_rls(u: Sequence[float], y: Sequence[float], structure: ArxStructure, c: float = 1000.0,
+def fit_rls(u: Numbers, y: Numbers, structure: ArxStructure, c: float = 1000.0,
             forgetting: float = 1.0, tolerance: float = 0.02,
             ) -> tuple[RecursiveLeastSquares, RlsDiagnostics]:
     """RLS (60) over a whole record; warns (:class:`SlowConvergenceWarning`) if it is slow."""
@@ -235,21 +236,21 @@ def fit_rls(u: Sequence[float], y: Sequence[float], structure: ArxStructure, c: 
 # ---------------------------------------------------------------------------- ZOH d2c / c2d
 
 
-def _normalise(num: Sequence[float], den: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+def _normalise(num: Numbers, den: Numbers) -> tuple[np.ndarray, np.ndarray]:
     num, den = _trim(num), _trim(den)
     if den[0] == 0.0:
         raise ValueError("the denominator is zero")
     return num / den[0], den / den[0]
 
 
-def c2d(num: Sequence[float], den: Sequence[float], ts: float) -> tuple[np.ndarray, np.ndarray]:
+def c2d(num: Numbers, den: Numbers, ts: float) -> tuple[np.ndarray, np.ndarray]:
     """ZOH discretisation of ``num(s)/den(s)`` at ``ts`` (scipy.signal.cont2discrete)."""
     numd, dend, _ = signal.cont2discrete((np.asarray(num, float), np.asarray(den, float)), ts,
                                          method="zoh")
     return _normalise(np.atleast_2d(numd)[0], dend)
 
 
-def d2c(num: Sequence[float], den: Sequence[float], ts: float) -> tuple[np.ndarray, np.ndarray]:
+def d2c(num: Numbers, den: Numbers, ts: float) -> tuple[np.ndarray, np.ndarray]:
     """The continuous ``num(s)/den(s)`` whose ZOH discretisation at ``ts`` is ``num(z)/den(z)``.
 
     Through the matrix logarithm of the ZOH augmented matrix (module docstring). Raises
@@ -282,7 +283,7 @@ def d2c(num: Sequence[float], den: Sequence[float], ts: float) -> tuple[np.ndarr
     return _normalise(numc[0], denc)
 
 
-def to_lti(num: Sequence[float], den: Sequence[float],
+def to_lti(num: Numbers, den: Numbers,
            ts: float | None = None) -> signal.TransferFunction:
     """A scipy.signal transfer function: continuous, or discrete with ``dt = ts``."""
     if ts is None:
@@ -301,7 +302,7 @@ class PolesZeros:
     nonminimum_phase: bool
 
 
-def poles_zeros(num: Sequence[float], den: Sequence[float], discrete: bool = False,
+def poles_zeros(num: Numbers, den: Numbers, discrete: bool = False,
                 ) -> PolesZeros:
     num, den = _normalise(num, den)
     poles, zeros = np.roots(den), np.roots(num)
@@ -312,8 +313,8 @@ def poles_zeros(num: Sequence[float], den: Sequence[float], discrete: bool = Fal
 # ---------------------------------------------------------------------------- validation
 
 
-def simulate_arx(theta: Sequence[float], structure: ArxStructure, u: Sequence[float],
-                 y: Sequence[float]) -> np.ndarray:
+def simulate_arx(theta: Numbers, structure: ArxStructure, u: Numbers,
+                 y: Numbers) -> np.ndarray:
     """The model's own output on the input ``u`` (a simulation, not a one-step prediction).
 
     The first ``lag`` samples of the measured ``y`` (and of ``u``) give the initial
@@ -331,7 +332,7 @@ def simulate_arx(theta: Sequence[float], structure: ArxStructure, u: Sequence[fl
     return np.concatenate([y[:lag], out])
 
 
-def fit_percent(measured: Sequence[float], simulated: Sequence[float]) -> float:
+def fit_percent(measured: Numbers, simulated: Numbers) -> float:
     """NRMSE fit, as MATLAB's ``compare``: ``100 (1 - |y - yhat| / |y - mean(y)|)``."""
     y, yhat = np.asarray(measured, float), np.asarray(simulated, float)
     spread = float(np.linalg.norm(y - y.mean()))
@@ -357,9 +358,11 @@ class IdentifiedModel:
     continuous_error: str = ""
 
     @classmethod
-    def from_theta(cls, theta: Sequence[float], structure: ArxStructure,
+    def from_theta(cls, theta: Numbers, structure: ArxStructure,
                    sample_time: float) -> IdentifiedModel:
         num_d, den_d = structure.polynomials(theta)
+        num_c: np.ndarray | None
+        den_c: np.ndarray | None
         try:
             num_c, den_c = d2c(num_d, den_d, sample_time)
             error = ""
@@ -373,21 +376,21 @@ class IdentifiedModel:
         return to_lti(self.num_d, self.den_d, self.sample_time)
 
     def continuous(self) -> signal.TransferFunction:
-        if self.num_c is None:
+        if self.num_c is None or self.den_c is None:
             raise IdentificationError(self.continuous_error)
         return to_lti(self.num_c, self.den_c)
 
     def gain_and_pole(self) -> tuple[float, float]:
         """``(K, a)`` of ``T(s) ~ K / (s (s + a))``: the numerator's constant (den monic) and
         the fastest real pole's magnitude. The paper's (62): K = 1.91, a = 24.15 rad/s."""
-        if self.num_c is None:
+        if self.num_c is None or self.den_c is None:
             raise IdentificationError(self.continuous_error)
         poles = np.roots(self.den_c)
         fastest = poles[np.argmax(np.abs(poles))]
         return float(self.num_c[-1]), float(-fastest.real)
 
 
-def format_polynomial(coefficients: Sequence[float], var: str, digits: int = 4) -> str:
+def format_polynomial(coefficients: Numbers, var: str, digits: int = 4) -> str:
     """``[1, -1.299, 0.299]`` -> ``q^2 - 1.299 q + 0.299``."""
     coefficients = list(coefficients)
     n = len(coefficients) - 1

@@ -256,8 +256,9 @@ def result_from_log(path: str | Path) -> IdentificationResult:
     try:
         record = dict(record)
         structure = ArxStructure(record.pop("na"), record.pop("nb"), record.pop("delay"))
-        settings = IdentifySettings(structure=structure, **{
-            k: tuple(v) if isinstance(v, list) else v for k, v in record.items()})
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                                  for k, v in record.items()}
+        settings = IdentifySettings(structure=structure, **values)
     except (TypeError, KeyError, ValueError) as exc:
         raise LogError(f"{path}: unreadable 'identify' header ({exc})") from None
     factor = round(settings.sample_time / log.header["period"])
@@ -301,7 +302,7 @@ def report(result: IdentificationResult) -> list[str]:
     lines.append(f"    poles z = {format_roots(pz_d.poles)}; zeros z = "
                  f"{format_roots(pz_d.zeros)}"
                  + ("  (a zero outside the unit circle)" if pz_d.nonminimum_phase else ""))
-    if m.num_c is None:
+    if m.num_c is None or m.den_c is None:
         lines.append(f"  continuous: none ({m.continuous_error})")
     else:
         lines.append(f"  continuous (like (62)): T(s) = ({format_polynomial(m.num_c, 's')}) / "

@@ -77,6 +77,7 @@ class EmulatorProcess:
         deadline = time.monotonic() + self.ready_timeout
         line = b""
         out = self.process.stdout
+        assert out is not None  # stdout=PIPE
         while not line.endswith(b"\n"):
             left = deadline - time.monotonic()
             if left <= 0:

@@ -12,9 +12,10 @@ from __future__ import annotations
 import collections
 import enum
 import time
+from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from drivers.base import Driver
 from rtloop.config import Config
@@ -22,6 +23,7 @@ from rtloop.control import make_controller
 from rtloop.errors import DriverError, ExitCode, FaultError
 from rtloop.process import on_stop_signals
 from rtloop.safety import Plausibility, SafetyLatch
+from rtloop.timing import TimingStats
 
 # Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
@@ -112,11 +114,49 @@ class RunResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
+class Clock(Protocol):
+    """What the loop asks of its clock (:mod:`rtloop.clock`: ``lockstep``, ``realtime``)."""
+
+    name: str
+    timing: TimingStats  # wake-ups and overruns (the clock's), the tick's phases (the loop's)
+
+    def start(self) -> None: ...
+
+    def wait(self, tick: int) -> int:
+        """Return when tick ``tick`` is due; its lateness in ns."""
+        ...
+
+    def next_tick(self, tick: int) -> int:
+        """The tick after ``tick`` (the overrun policy: ``tick + 1`` or a later one; may raise
+        FaultError)."""
+        ...
+
+    def stop(self) -> None: ...
+
+
+class Sink(Protocol):
+    """A consumer of each tick's row (telemetry, an online estimator): never blocks."""
+
+    def record(self, row: Sequence[float]) -> None: ...
+
+
+class RunRecorder(Sink, Protocol):
+    """The run log's writer (:class:`rtloop.runlog.Recorder`): rows, events, the end; ``error``
+    is set (never raised) once writing failed."""
+
+    error: str | None
+
+    def event(self, kind: str, **fields: Any) -> None: ...
+
+    def close(self, end: dict[str, Any]) -> None: ...
+
+
 class Loop:
     """One run of the controllers of ``config`` against ``driver`` on ``clock``."""
 
-    def __init__(self, config: Config, driver: Driver, clock: Any, recorder: Any = None,
-                 sinks: list[Any] | None = None) -> None:
+    def __init__(self, config: Config, driver: Driver, clock: Clock,
+                 recorder: RunRecorder | None = None,
+                 sinks: Sequence[Sink] | None = None) -> None:
         self.config = config
         self.driver = driver
         self.clock = clock
@@ -132,7 +172,8 @@ class Loop:
                             for j in config.joints]
         self.controller_settings = [j.controller for j in config.joints]
         # Anti-windup: controllers that want to know what the clamp cut off (else None).
-        self.saturation_feedback = [getattr(c, "saturation", None) for c in self.controllers]
+        self.saturation_feedback: list[Callable[[float], None] | None] = [
+            getattr(c, "saturation", None) for c in self.controllers]
         # Run-time changes, appended by the control channel's thread, taken at a tick boundary.
         self.changes: collections.deque = collections.deque()
         self.last_row: list[float] | None = None
@@ -189,8 +230,9 @@ class Loop:
             vmax = self.vmax[j]
             # clamp, eq. (9); nothing but 0 V while the safety latch is tripped
             applied = clamp(requested, vmax) if enabled else 0.0
-            if self.saturation_feedback[j] is not None:
-                self.saturation_feedback[j](requested - applied)
+            feedback = self.saturation_feedback[j]
+            if feedback is not None:
+                feedback(requested - applied)
             voltages.append(applied)
             error = reference - q
             self.metrics[j].update(error, controller.desired - q, applied,
@@ -269,7 +311,7 @@ class Loop:
             self.state = RunState.RUNNING
             self.clock.start()
             wait, tick, next_tick = self.clock.wait, self.tick, self.clock.next_tick
-            recorder_failed = self._recorder_failed
+            recorder_error = self._recorder_error
             k = 0
             while k < ticks:
                 wait(k)
@@ -278,8 +320,9 @@ class Loop:
                     exit_code, reason = ExitCode.INTERRUPTED, "interrupted"
                     message = f"stopped by {self._stop_reason}"
                     break
-                if recorder_failed():
-                    raise FaultError(self.recorder.error, ExitCode.LOG)
+                log_error = recorder_error()
+                if log_error is not None:
+                    raise FaultError(log_error, ExitCode.LOG)
                 k = next_tick(k)  # the overrun policy: k + 1, or a later grid point; may trip
         except FaultError as exc:
             exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
@@ -318,8 +361,8 @@ class Loop:
         if self.state is RunState.FAULT:
             self.state = RunState.CONFIGURED
 
-    def _recorder_failed(self) -> bool:
-        return self.recorder is not None and self.recorder.error is not None
+    def _recorder_error(self) -> str | None:
+        return None if self.recorder is None else self.recorder.error
 
     def _safe_stop(self) -> None:
         self.last_written = [0.0] * len(self.joints)

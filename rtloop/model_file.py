@@ -9,12 +9,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 
 from rtloop.errors import ConfigError
 from rtloop.settings import Section, read_toml
+
+Numbers: TypeAlias = Sequence[float] | np.ndarray  # coefficients or samples: a list, an array
 
 MODEL_FORMAT = "rtloop-model"
 MODEL_VERSION = 1
@@ -22,14 +24,14 @@ MAX_MODEL_BYTES = 64 * 1024
 MAX_COEFFICIENTS = 21  # order 20: far beyond any actuator model, bounds the plant's state
 
 
-def trim_polynomial(poly: Sequence[float], rel: float = 1e-12) -> np.ndarray:
+def trim_polynomial(poly: Numbers, rel: float = 1e-12) -> np.ndarray:
     """Drop leading coefficients that are rounding residue (relative to the largest)."""
-    poly = np.atleast_1d(np.asarray(poly, dtype=float))
-    big = float(np.max(np.abs(poly))) if poly.size else 0.0
+    array = np.atleast_1d(np.asarray(poly, dtype=float))
+    big = float(np.max(np.abs(array))) if array.size else 0.0
     i = 0
-    while i < len(poly) - 1 and abs(poly[i]) <= rel * big:
+    while i < len(array) - 1 and abs(array[i]) <= rel * big:
         i += 1
-    return poly[i:]
+    return array[i:]
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -51,7 +52,7 @@ def vmax_of(log: RunLog, joint: str) -> float | None:
 def label_of(log: RunLog, path: str | Path) -> str:
     """A legend label: the log's config name and its first joint's controller kind."""
     stem = Path(str(log.header.get("config_file") or path)).stem
-    config = log.header.get("config")
+    config: Any = log.header.get("config")
     try:
         kind = next(iter(config["joints"].values()))["controller"]["kind"]
     except (TypeError, KeyError, AttributeError, StopIteration):

@@ -23,11 +23,13 @@ class Progress:
         self.interval = interval
         self._live = getattr(timing, "live", None)
         index = {name: i for i, name in enumerate(columns)}
-        self._joints = []  # (name, error, command, disturbance, applied) column indices
+        # (name, error, command, disturbance, applied): column indices
+        self._joints: list[tuple[str, int, int, int, int]] = []
         for name in dict.fromkeys(c.partition(".")[0] for c in columns[1:]):
             try:
-                self._joints.append((name, *(index[f"{name}.{s}"] for s in (
-                    "error", "voltage_command", "disturbance", "voltage_applied"))))
+                e, c, d, a = (index[f"{name}.{s}"] for s in (
+                    "error", "voltage_command", "disturbance", "voltage_applied"))
+                self._joints.append((name, e, c, d, a))
             except KeyError:
                 continue
         self._row: Sequence[float] | None = None

@@ -29,7 +29,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import msgpack
 import numpy as np
@@ -78,7 +78,7 @@ class Recorder:
         self.error: str | None = None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
-        self._file = None
+        self._file: BinaryIO | None = None
 
     def open(self) -> None:
         """Create the file and write the header synchronously: a run whose log cannot be
@@ -109,6 +109,7 @@ class Recorder:
 
     def _write_loop(self) -> None:
         f, packer = self._file, msgpack.Packer(use_bin_type=True)
+        assert f is not None  # open() made it
         get = self._queue.get
         stop = False
         try:

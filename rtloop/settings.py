@@ -19,7 +19,7 @@ import json
 import math
 import tomllib
 import typing
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -140,7 +140,7 @@ class Section:
         for name in list(self.data):
             yield name, self.section(name)
 
-    def choose(self, registry: dict[str, Callable[[Section], Any]], default: str | None = None,
+    def choose(self, registry: Mapping[str, Callable[[Section], Any]], default: str | None = None,
                ) -> tuple[str, Any]:
         """Read ``kind``, then let that kind parse its own table ``[<this>.<kind>]``.
 

@@ -32,13 +32,16 @@ from __future__ import annotations
 import numbers
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import zmq
 
 from rtloop.config import TelemetrySettings
 from rtloop.security import is_loopback, secure_server
+
+if TYPE_CHECKING:
+    from zmq.auth.thread import ThreadAuthenticator
 
 LAYOUT_VERSION = 1
 TIMING_RATE_HZ = 10.0  # how often the timing statistics ride along
@@ -60,7 +63,7 @@ def loopback_warning(endpoint: str, curve: bool = False) -> str | None:
 def numbers_only(value: Any) -> Any:
     """``value`` (a map of numbers, maybe nested) with str keys and int/float values only:
     booleans become 0/1, anything else is left out (PlotJuggler plots numbers only)."""
-    out = {}
+    out: dict[str, Any] = {}
     for key, v in value.items():
         if isinstance(v, numbers.Integral):  # bool and numpy integers too
             out[str(key)] = int(v)
@@ -113,7 +116,7 @@ class Publisher:
         self._timing_every = max(1, round(1.0 / (TIMING_RATE_HZ * period * self.decimation)))
         self._context = context or zmq.Context.instance()
         self._socket: zmq.Socket | None = None
-        self._auth = None  # the ZAP authenticator, with [telemetry.curve]
+        self._auth: ThreadAuthenticator | None = None  # ZAP, with [telemetry.curve]
         self._packer = msgpack.Packer(use_bin_type=True)
         self.endpoint = self.settings.endpoint  # the bound address (a port chosen by "*")
         self.ticks = 0  # rows seen

@@ -21,13 +21,16 @@ import math
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import zmq
 
 from rtloop import endpoints
 from rtloop.telemetry import LAYOUT_VERSION
+
+if TYPE_CHECKING:
+    from rtloop.runlog import Recorder
 
 MAX_MESSAGE_BYTES = 1 << 20  # ZMQ_MAXMSGSIZE: no telemetry message comes near it
 RCVHWM = 10_000
@@ -172,7 +175,7 @@ class WatchRecorder:
     def __init__(self, path: str | Path, endpoint: str, topic: str) -> None:
         self.path = Path(path)
         self.endpoint, self.topic = endpoint, topic
-        self.recorder = None
+        self.recorder: Recorder | None = None
         self.keys: list[tuple[str, str]] = []
         self.skipped = 0  # messages whose layout differs from the first one's
 
@@ -198,6 +201,7 @@ class WatchRecorder:
         except (KeyError, TypeError):
             self.skipped += 1
             return
+        assert self.recorder is not None  # opened above
         self.recorder.record(row)  # the columns are fixed by the first message
 
     def close(self, state: WatchState) -> None:
@@ -290,7 +294,7 @@ class LivePlot:
         self.plt = plt
         self.window = window
         self.points = points
-        self.figure = None
+        self.figure: Any = None  # a matplotlib Figure, once built
         self.series: dict[str, dict[str, deque]] = {}
         self.lines: dict[tuple[str, str], Any] = {}
         self.axes: dict[str, Any] = {}

@@ -104,9 +104,9 @@ class RacParams:
     mu_initial: tuple[float, ...]
     mu_proportional: tuple[float, ...]
     mu_integral: tuple[float, ...]
-    mu0_initial: tuple[float, float]
-    mu0_proportional: tuple[float, float]
-    mu0_integral: tuple[float, float]
+    mu0_initial: tuple[float, ...]  # 2 values
+    mu0_proportional: tuple[float, ...]  # 2 values
+    mu0_integral: tuple[float, ...]  # 2 values
     derivative_cutoff_hz: float
     saturation: str = "paper"
     antiwindup_gain: float = 20.0  # back_calculation only

@@ -20,7 +20,7 @@ import msgpack
 PROTOCOL = 1
 SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3
 MAX_MESSAGE = 64 * 1024  # bytes: zmq.MAXMSGSIZE on both ends of the link
-UNPACK_LIMITS = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
+UNPACK_LIMITS: dict[str, Any] = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
                  "max_array_len": 512, "max_map_len": 32}
 
 
