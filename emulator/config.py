@@ -28,14 +28,7 @@ from rtloop import endpoints
 from rtloop.errors import ConfigError
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.security import CurveServer, parse_curve_server
-from rtloop.settings import (
-    Section,
-    apply_overrides,
-    read_setting,
-    read_settings,
-    read_toml,
-    setting,
-)
+from rtloop.settings import Section, apply_overrides, read_toml
 from rtloop.wire import vesc
 
 
@@ -87,12 +80,10 @@ def check_endpoint(s: Section, name: str, endpoint: str) -> str:
 class EmulatorSettings:
     """``[emulator]``: where the card listens, the card, the sensors wired to it."""
 
+    endpoint: str
     card: CardParams
     sensors: SensorParams
-    endpoint: str = setting(endpoints.DAQ_EMULATOR, "where the card listens: ipc://PATH or "
-                                                    "tcp://HOST:PORT (port * picks one)")
-    hold_cpu_dma_latency: bool = setting(True, "hold /dev/cpu_dma_latency at 0 while serving "
-                                               "(3-4x faster exchanges on a VM)")
+    hold_cpu_dma_latency: bool = True
     curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
 
 
@@ -101,11 +92,11 @@ def parse_settings(config: EmulatorConfig) -> EmulatorSettings:
     and ``sensors`` are left to the other emulators."""
     data = config.raw.get("emulator", {})
     s = Section(data, config.file, "emulator")
-    settings = read_settings(
-        EmulatorSettings, s,
-        endpoint=check_endpoint(s, "endpoint", read_setting(EmulatorSettings, s, "endpoint")),
+    settings = EmulatorSettings(
+        endpoint=check_endpoint(s, "endpoint", s.string("endpoint", endpoints.DAQ_EMULATOR)),
         card=parse_card(s.section("card"), config.plant.dof),
         sensors=parse_card_sensors(s.section("sensors")),
+        hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
         curve=parse_curve_server(s.section("curve")),
     )
     s.ignore(*(k for k, v in data.items() if isinstance(v, dict)))

@@ -11,7 +11,6 @@ import tomllib
 import pytest
 from runs import CONFIGS, ROOT
 
-from emulator.config import EmulatorSettings
 from rtloop.config import ControlSettings, TelemetrySettings, load_config
 from rtloop.control import rac
 from rtloop.errors import ConfigError
@@ -19,8 +18,7 @@ from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, 
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
 
 TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
-          "telemetry": TelemetrySettings, "control": ControlSettings,
-          "emulator": EmulatorSettings}
+          "telemetry": TelemetrySettings, "control": ControlSettings}
 
 
 @pytest.mark.parametrize("table", TABLES)
