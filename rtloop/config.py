@@ -160,7 +160,7 @@ def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    import drivers
+    from drivers.registry import DRIVERS
     from emulator import plant as plants
 
     top = Section(data, file)
@@ -168,7 +168,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     rig = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = rig.kind, rig.params, rig.substeps
     driver_section = top.section("driver")
-    driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
+    driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
     driver_section.finish()
     top.ignore("emulator")  # the hardware side's table: see _check_emulator_tables
 

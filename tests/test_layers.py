@@ -8,6 +8,8 @@ Every import counts, the lazy ones inside functions too (they run, later); only 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import grimp
@@ -78,3 +80,31 @@ def test_the_import_contracts_hold(monkeypatch):
     monkeypatch.setenv("NO_COLOR", "1")
     assert os.path.exists("pyproject.toml")
     assert lint.lint_imports(no_cache=True) == 0  # the broken contract is printed above
+
+
+def imported_by(statement: str) -> set[str]:
+    """The project's modules a fresh interpreter has loaded after ``statement``."""
+    code = (f"import sys; {statement}; print(' '.join(m for m in sys.modules "
+            f"if m.split('.')[0] in {PACKAGES!r}))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return set(done.stdout.split())
+
+
+def test_a_real_hardware_driver_loads_without_the_emulator():
+    """What runs, not only what the contracts read: importing the daq or CAN backend (or the
+    package) loads nothing of the emulator (the registry, which the in-process backend brings
+    the rig's physics into, is imported only to make a driver)."""
+    loaded = imported_by("import drivers, drivers.daq, drivers.can")
+    assert {"drivers.daq", "drivers.can"} <= loaded
+    assert not {m for m in loaded if m.split(".")[0] == "emulator"}, sorted(loaded)
+
+
+def test_the_emulator_loads_nothing_of_the_controller():
+    loaded = imported_by("import emulator.server, emulator.can_server")
+    assert "emulator.server" in loaded
+    controller = {m for m in loaded if m.split(".")[0] == "drivers"
+                  or m in ("rtloop.config", "rtloop.loop", "rtloop.clock", "rtloop.ident")
+                  or m == "rtloop.control" or m.startswith("rtloop.control.")}
+    assert not controller, sorted(controller)
