@@ -1,15 +1,16 @@
 """``python -m emulator.can_server CONFIG [--port P]``: the emulated CAN drives as a process.
 
 Reads the same config as ``rtloop run`` (``[plant]``, ``[run]`` for the clock and the period,
-``[driver.can]`` for the drives' ids and mounting and ``[driver.can.emulator]`` for what the
-drives are; :func:`emulator.config.parse_can_settings`), puts the drives
-(:mod:`emulator.can_drive`) on a private python-can ``virtual`` bus and serves that bus with the
-socketcand protocol (:mod:`emulator.socketcand_server`) on 127.0.0.1, channel ``[driver.can]
-channel``. The controller connects with python-can's stock ``socketcand`` interface. Once it
-accepts it prints one JSON line on stdout, ``{"ready": true, "endpoint": "tcp://HOST:PORT",
-"port": PORT, "channel": ..., ...}`` (the ready line of :mod:`rtloop.launch`, which starts it
-as the CAN driver's child), and its counters on stderr when it ends (SIGINT / SIGTERM / SIGHUP,
-the end of its parent with ``--exit-with-parent``, or with ``--once`` when its client has gone).
+``[driver.can]`` for the drives' ids and mounting as the driver believes them, ``[emulator.can]``
+for what the drives are: their app settings and, per joint, how they really are;
+:func:`emulator.config.parse_can_settings`), puts the drives (:mod:`emulator.can_drive`) on a
+private python-can ``virtual`` bus and serves that bus with the socketcand protocol
+(:mod:`emulator.socketcand_server`) on 127.0.0.1, channel ``[driver.can] channel``. The
+controller connects with python-can's stock ``socketcand`` interface. Once it accepts it prints
+one JSON line on stdout, ``{"ready": true, "endpoint": "tcp://HOST:PORT", "port": PORT,
+"channel": ..., ...}`` (the ready line of :mod:`rtloop.launch`, which starts it as the CAN
+driver's child), and its counters on stderr when it ends (SIGINT / SIGTERM / SIGHUP, the end of
+its parent with ``--exit-with-parent``, or with ``--once`` when its client has gone).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def build_drives(config: EmulatorConfig, bus: can.BusABC,
     h = config.physics_step
     plant = make_plant(config.plant.kind, config.plant.params, h)
     period = config.run.period if config.run.clock == "lockstep" else None
-    return CanDriveEmulator(bus, plant, list(drives.mounts), drives.drive, h, period)
+    return CanDriveEmulator(bus, plant, list(drives.setups), drives.drive, h, period)
 
 
 def serve(config: EmulatorConfig, host: str = "127.0.0.1", port: int = 0, once: bool = False,
@@ -141,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"emulator: cannot serve on {args.host}:{port}: {exc}", file=sys.stderr)
         return ExitCode.DRIVER
     d, s = stats["drives"], stats["socketcand"]
-    print(f"emulator: {d['commands']} commands, {d['frames_out']} frames out, ignored "
+    print(f"emulator: {d['runs']} runs ({d['refused_runs']} refused: another clock), "
+          f"{d['commands']} commands, {d['frames_out']} frames out, ignored "
           f"{d['foreign']} foreign / {d['unknown']} unknown / {d['malformed']} malformed, "
           f"{d['timeouts']} command timeouts; socketcand: {s['connections']} connections, "
           f"{s['malformed']} malformed, {s['unsupported']} unsupported", file=sys.stderr)

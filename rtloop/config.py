@@ -178,7 +178,7 @@ def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    from drivers.registry import DRIVERS
+    from drivers.registry import DRIVERS, check_clock
     from emulator import plant as plants
 
     top = Section(data, file)
@@ -194,6 +194,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
     driver_section.finish()
+    check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
     top.ignore("emulator")  # the hardware side's table: see _check_emulator_tables
 
     joints_section = top.section("joints", required=True)
