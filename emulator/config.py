@@ -51,9 +51,7 @@ class EmulatorConfig:
 def parse_emulator_config(data: dict[str, Any], file: str) -> EmulatorConfig:
     """Validate the emulator's part of a config table (after overrides)."""
     top = Section(data, file)
-    run_section = top.section("run", required=True)
-    run_section.ignore("table_dirs")  # the schema's: where the run's table files may be read
-    run = parse_run(run_section)
+    run = parse_run(top.section("run", required=True))
     plant = parse_plant_settings(top.section("plant", required=True), run.period)
     driver_kind = top.section("driver").string("kind", "inprocess")
     joints = tuple(name for name, _ in top.section("joints", required=True).tables())

@@ -182,13 +182,9 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     from emulator import plant as plants
 
     top = Section(data, file)
-    run_section = top.section("run", required=True)
+    run = parse_run(top.section("run", required=True))
     # Files the config names (table CSVs): under its own directory, or those it allows.
-    table_dirs = run_section.raw("table_dirs", [])
-    if not isinstance(table_dirs, list) or not all(isinstance(d, str) for d in table_dirs):
-        raise run_section.error("table_dirs", "must be an array of directory names")
-    top.files = FileAccess.for_config(file, table_dirs)
-    run = parse_run(run_section)
+    top.files = FileAccess.for_config(file, run.table_dirs)
     rig = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = rig.kind, rig.params, rig.substeps
     driver_section = top.section("driver")

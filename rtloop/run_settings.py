@@ -53,6 +53,8 @@ class RunSettings:
     clock: str = setting("lockstep", "lockstep (virtual time) or realtime", choices=CLOCKS)
     seed: int = setting(1, "the seed of every noise source", ge=0, le=2**63 - 1)
     out: str = setting("runs", "the directory of the run logs")
+    table_dirs: tuple[str, ...] = setting((), "directories besides the config's own where its "
+                                              "table files may be read")
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
     overrun: OverrunSettings = field(default_factory=OverrunSettings)
 

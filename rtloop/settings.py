@@ -380,7 +380,7 @@ def toml_value(value: Any) -> str:
         return repr(value)
     if isinstance(value, str):
         return json.dumps(value)  # a JSON string is a TOML basic string
-    if isinstance(value, list):
+    if isinstance(value, (list, tuple)):
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
     if isinstance(value, dict):
         return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_value(v)}"
@@ -417,7 +417,8 @@ def declared_keys(cls: type) -> dict[str, dataclasses.Field]:
 
 def read_setting(cls: type, s: Section, name: str) -> Any:
     """The key ``name`` of ``s`` as the dataclass ``cls`` declares it with :func:`setting`: by
-    its annotated type (bool, int, float, str), bounds, choices and default (none: required)."""
+    its annotated type (bool, int, float, str, or an array of strings: ``tuple[str, ...]``),
+    bounds, choices and default (none: required)."""
     f = declared_keys(cls)[name]
     kind = typing.get_type_hints(cls)[name]
     bounds = f.metadata["bounds"]
@@ -430,7 +431,13 @@ def read_setting(cls: type, s: Section, name: str) -> Any:
         return s.number(name, default, **bounds)
     if kind is str:
         return s.string(name, default, choices=f.metadata["choices"])
-    raise TypeError(f"{cls.__name__}.{name}: a declared key is a bool, int, float or str")
+    if kind == tuple[str, ...]:
+        value = s.raw(name, default)
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise s.error(name, f"must be an array of strings (got {_type_name(value)})")
+        return tuple(value)
+    raise TypeError(f"{cls.__name__}.{name}: a declared key is a bool, int, float, str or "
+                    "tuple[str, ...]")
 
 
 def read_settings(cls: type[T], s: Section, **given: Any) -> T:

@@ -36,6 +36,7 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
         data = data[part]
     defaults = {name: f.default for name, f in declared_keys(cls).items()
                 if f.default is not dataclasses.MISSING}
+    data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     assert data == defaults and data  # every declared default, nothing else
 
 
