@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from rtloop.settings import Section
-from rtloop.wire.daq import comedi_to_phys, dac_code
+from rtloop.wire.daq import dac_code, dac_output
 
 AO_RANGES = (10.0, 5.0)  # unipolar 0..10 V or 0..5 V (jumper)
 
@@ -73,8 +73,7 @@ class OutputStage:
         return dac_code(volts, p.gain, p.offset, p.da_range, self.maxdata)
 
     def motor_voltage(self, code: int) -> float:
-        return self.amplifier.output(comedi_to_phys(code, 0.0, self.params.da_range,
-                                                    self.maxdata))
+        return self.amplifier.output(dac_output(code, 0.0, self.params.da_range, self.maxdata))
 
     def apply(self, volts: float) -> float:
         return self.motor_voltage(self.code(volts))

@@ -36,10 +36,12 @@ def joints_of(log: RunLog) -> list[str]:
 
 
 def vmax_of(log: RunLog, joint: str) -> float | None:
-    """The joint's voltage limit as the run validated it (the header's ``vmax``); for a log
-    written before the header kept it, the config's explicit ``vmax``; None if unknown."""
-    limits = log.header.get("vmax")
-    value = limits.get(joint) if isinstance(limits, dict) else None
+    """The joint's voltage limit as the run validated it (the header's ``settings``); for a log
+    written before the header kept them, the config's explicit ``vmax``; None if unknown."""
+    settings = log.header.get("settings")
+    joints = settings.get("joints") if isinstance(settings, dict) else None
+    validated = joints.get(joint) if isinstance(joints, dict) else None
+    value = validated.get("vmax") if isinstance(validated, dict) else None
     if value is None:
         config = log.header.get("config")
         joints = config.get("joints") if isinstance(config, dict) else None

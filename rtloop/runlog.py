@@ -3,9 +3,9 @@
 Format: a stream of msgpack objects (no pickle, nothing but maps, arrays, str and numbers):
 
 1. a header map (:func:`run_header`): ``{"format": "rtloop-log", "version": 1, "columns":
-   [...], "config": {...}, "config_file", "started", "versions": {...}, "period", "clock",
-   "seed", "joints", "vmax": {joint: V}}`` (``config`` is the raw table, after overrides; the
-   rest are validated values);
+   [...], "config": {...}, "settings": {...}, "config_file", "started", "versions": {...},
+   "period", "clock", "seed", "joints"}`` (``config`` is the raw table, after overrides;
+   ``settings`` what the run validated and used, every default filled in);
 2. one array per tick, the values in ``columns`` order (``t`` first);
 3. event maps ``{"event": "fault", "tick": k, "message": ...}`` where something happened;
 4. a closing map ``{"end": {...}}`` with the run's summary.
@@ -19,6 +19,7 @@ batches, so the log stays complete even when telemetry subscribers fall behind.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime as _dt
 import math
 import os
@@ -46,24 +47,48 @@ MAX_RECORD_BYTES = 64 * 1024 * 1024  # no header or row is larger; bounds the re
 BATCH_SECONDS = 0.02
 
 
+def plain(value: Any) -> Any:
+    """``value`` as msgpack-able plain data: dataclasses as maps, tuples as lists, anything
+    else that is not a number, str, bool or None as its repr."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return repr(value)
+
+
 def run_header(config: Config, columns: list[str]) -> dict[str, Any]:
-    """The header of a run's log: the format, the columns, the config (raw, as read, after
-    overrides) and what the run was made with."""
+    """The run log's header: columns, the raw config (as written, after ``--set``) and the
+    validated settings the run uses (``settings``: every default filled in, so readers such
+    as the plots need not guess one)."""
     import scipy
 
     import rtloop
 
+    settings = {"run": plain(config.run), "driver_kind": config.driver_kind,
+                "plant_kind": config.plant_kind,
+                "joints": {j.name: {"vmax": j.vmax, "controller_kind": j.controller_kind,
+                                    "controller": plain(j.controller),
+                                    "position_limit": j.position_limit,
+                                    "speed_limit": j.speed_limit,
+                                    "plausibility": j.plausibility,
+                                    "plausibility_window": j.plausibility_window}
+                           for j in config.joints}}
     return {
         "format": FORMAT, "version": VERSION, "columns": columns,
-        "config_file": config.file, "config": config.raw,
+        "config_file": config.file, "config": config.raw, "settings": settings,
         "started": _dt.datetime.now(_dt.UTC).isoformat(),
         "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
         "joints": [j.name for j in config.joints],
-        "vmax": {j.name: j.vmax for j in config.joints},  # as validated: what the clamp used
         "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
                      "numpy": np.__version__, "scipy": scipy.__version__,
                      "msgpack": ".".join(map(str, msgpack.version))},
     }
+
 
 _STOP = object()
 
