@@ -24,9 +24,10 @@ import msgpack
 import pytest
 import zmq
 
-from drivers import make_driver, vesc
+from drivers import make_driver
 from emulator import can_server
 from emulator.can_drive import CanDriveEmulator, DriveParams
+from emulator.config import load_emulator_config
 from emulator.plant import IdentifiedParams, make_plant
 from emulator.socketcand_server import SocketcandServer
 from rtloop.clock import make_clock
@@ -34,6 +35,7 @@ from rtloop.config import load_config
 from rtloop.errors import ExitCode
 from rtloop.loop import Loop
 from rtloop.runlog import LogError, read_log
+from rtloop.wire import vesc
 
 ROOT = Path(__file__).resolve().parents[1]
 CAN_STEP = ROOT / "configs" / "can_step.toml"
@@ -156,7 +158,7 @@ def test_every_run_delivers_its_final_duty_0_to_the_drive(clock):
     command it took), after every tick's command. Realtime, the drive streams its status, so
     the client has unread frames whenever it closes."""
     for n in range(12):
-        config = load_config(CAN_STEP, ["run.duration=0.05", f'run.clock="{clock}"'])
+        config = load_emulator_config(CAN_STEP, ["run.duration=0.05", f'run.clock="{clock}"'])
         stop, ready, box = threading.Event(), threading.Event(), {}
 
         def serve(config=config, stop=stop, ready=ready, box=box):
@@ -191,8 +193,9 @@ def _drive_process(*args: str) -> tuple[subprocess.Popen, str]:
                                "--port", "0", *args], cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
     line = server.stdout.readline()
-    assert line.startswith(can_server.READY), line
-    return server, line.split()[2].rsplit(":", 1)[1]
+    ready = json.loads(line)
+    assert ready["ready"] is True, line
+    return server, str(ready["port"])
 
 
 def _rows(path: Path) -> int:
