@@ -11,8 +11,8 @@ clock, ``write`` also advances the hardware (or its emulator) by exactly one per
 A driver says whether what it talks to can be stepped (:attr:`Driver.steppable`): an emulator
 or an in-process plant can, a real bus or card cannot (its time is the world's). The ``lockstep``
 clock with a driver that cannot be stepped is refused where the config is built
-(:func:`drivers.check_clock` from :mod:`rtloop.config`), before anything is opened: one line,
-exit 2.
+(:func:`drivers.registry.check_clock` from :mod:`rtloop.config`), before anything is opened:
+one line, exit 2.
 
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
 says what was lost.
@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 from rtloop.errors import ExitCode, FaultError
 
@@ -48,6 +49,12 @@ def check_rails(codes: Sequence[int], maxdata: int, sensor: str) -> None:
                              ExitCode.SENSOR)
 
 
+class VoltageBounds(Protocol):
+    """Per joint, the largest ``|V|`` the hardware can apply (a list, or :data:`NO_BOUND`)."""
+
+    def __getitem__(self, joint: int) -> float: ...
+
+
 class _NoBound:
     """``voltage_bounds()`` of a driver that knows no bound: inf for every joint."""
 
@@ -64,7 +71,8 @@ class Driver:
     kind = "abstract"
     #: True if the other end can be stepped (an emulator, an in-process plant); a real card's
     #: driver sets it False. Where it depends on the config, the parsed params say it (and the
-    #: hardware's name for messages, ``link``): ``CanParams.steppable``. See drivers.steppable.
+    #: hardware's name for messages, ``link``): ``CanParams.steppable``. See
+    #: drivers.registry.steppable.
     steppable: bool = True
 
     def open(self) -> None:
@@ -76,7 +84,7 @@ class Driver:
     def write(self, voltages: Sequence[float]) -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def voltage_bounds(self) -> Sequence[float]:
+    def voltage_bounds(self) -> VoltageBounds:
         """Per joint, the largest ``|V|`` (V) the hardware can apply now; after ``open()``, and
         each tick (a drive's V_in moves). ``inf``: this driver knows no bound (a test double)."""
         return NO_BOUND

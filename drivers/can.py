@@ -6,9 +6,9 @@ The bus is ``can.Bus(interface, channel, ...)`` from ``[driver.can]``: ``socketc
 (in-process tests) or any other python-can interface; the code below is the same for all.
 
 Per joint (``[driver.can.joints.<joint>]``) a drive: its controller id, the gear ratio (motor
-turns per joint turn), the sign, the motor's pole pairs (:class:`drivers.vesc.Mounting`), and
+turns per joint turn), the sign, the motor's pole pairs (:class:`rtloop.wire.vesc.Mounting`), and
 where the joint's position comes from (``position_source``; what the firmware's values are:
-:mod:`drivers.vesc`):
+:mod:`rtloop.wire.vesc`):
 
 - ``"tachometer"`` (the default; any BLDC or FOC drive, with or without sensors): STATUS_5's
   count of 60-degree electrical steps, ``6 x pole_pairs x gear_ratio`` per joint turn; it never
@@ -30,7 +30,7 @@ pairs (a DC motor's: its encoder's RPM, reversed, ``mcpwm.c``); everything goes 
 gear and the sign.
 
 - open: the bus; on the emulator's path (``virtual``, or ``socketcand`` on loopback) the rtloop
-  hello (:func:`drivers.vesc.encode_hello`), which the emulated drive answers with its clock: in
+  hello (:func:`rtloop.wire.vesc.encode_hello`), which the emulated drive answers with its clock: in
   another clock than the run's it is refused, in the same it starts the run from rest; then a
   PING to every drive (each must PONG within ``ping_timeout_ms``) and a full status set from
   each: a drive that sends none is set as a stock VESC is, and the message says which VESC Tool
@@ -58,8 +58,8 @@ gear and the sign.
   and counted in ``stats``.
 
 With ``spawn_emulator = true`` and a socketcand bus on a loopback host, open starts
-``python -m emulator.can_server`` as a child (:func:`emulator.can_server.spawn`) and close stops
-it; on any other bus the key does nothing, so ``interface = "socketcan"``, ``channel =
+``python -m emulator.can_server`` as a child (:class:`rtloop.launch.EmulatorProcess`) and close
+stops it; on any other bus the key does nothing, so ``interface = "socketcan"``, ``channel =
 "can0"`` and the realtime clock are the only changes a real drive needs (README: "Real
 hardware: bringing up a VESC").
 """
@@ -74,34 +74,22 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import can
 
-from drivers import vesc
 from drivers.base import Driver, Sample
+from rtloop import endpoints
 from rtloop.errors import ConfigError, DriverError
+from rtloop.launch import EmulatorProcess
 from rtloop.settings import Section
+from rtloop.wire import vesc
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
-SOURCES = ("tachometer", "pid_pos", "both")
-MOTOR_TYPES = ("foc", "bldc", "dc")
 # What enables the status frames on a VESC (App Settings > General in VESC Tool).
 STATUS_SETTING = ("VESC Tool, App Settings > General: CAN Messages Rate 1 = STATUS 1, 4 and 5 "
                   "(can_status_msgs_r1 = 0x19), CAN Status Rate 1 >= {rate:g} Hz (the loop rate)")
-
-
-@dataclass(frozen=True)
-class PositionSource:
-    """``position_source``, ``encoder`` and ``p_pid_ang_div`` of one joint (module docstring)."""
-
-    source: str = "tachometer"
-    encoder: bool = False
-    ang_div: float = 1.0
-    motor_type: str = "foc"  # "foc" | "bldc" | "dc" (brushed)
-
-    @property
-    def uses_pid_pos(self) -> bool:
-        return self.source != "tachometer"
 
 
 def _one_line(exc: BaseException) -> str:
@@ -131,7 +119,7 @@ class CanParams:
     v_in_rate: float  # V/s: the fastest plausible change of V_in between STATUS_5 frames
     spawn_emulator: bool
     joints: dict[str, vesc.Mounting]
-    sources: dict[str, PositionSource]
+    sources: dict[str, vesc.PositionSource]
 
     @property
     def steppable(self) -> bool:
@@ -148,63 +136,28 @@ class CanParams:
         return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
 
 
-def parse_position_source(j: Section, mount: vesc.Mounting) -> PositionSource:
-    """``position_source``, ``encoder``, ``p_pid_ang_div``, ``motor_type`` of a joint's table,
-    checked against what the firmware sends for that motor and sensor."""
-    source = PositionSource(
-        source=j.string("position_source", "tachometer", choices=SOURCES),
-        encoder=j.boolean("encoder", False),
-        ang_div=j.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
-        motor_type=j.string("motor_type", "foc", choices=MOTOR_TYPES),
-    )
-    if source.motor_type == "dc" and source.source != "pid_pos":
-        raise j.error("position_source", "a DC (brushed) motor's tachometer never counts "
-                      "(mcpwm.c update_rpm_tacho runs for BLDC commutation only): use "
-                      "\"pid_pos\" with encoder = true")
-    if source.motor_type == "dc" and mount.pole_pairs != 1:
-        raise j.error("pole_pairs", "a DC motor's RPM is its encoder's shaft RPM, no pole "
-                      "pairs: leave it 1")
-    if source.motor_type != "foc" and source.ang_div != 1.0:
-        raise j.error("p_pid_ang_div", f"only FOC divides pid_pos (mcpwm_foc.c); a "
-                      f"{source.motor_type} drive sends the encoder's angle: leave it 1")
-    if source.uses_pid_pos and not source.encoder:
-        raise j.error("position_source", f"{source.source!r} needs encoder = true: without "
-                      "an encoder the firmware's pid_pos is the rotor's electrical phase "
-                      "(mcpwm_foc.c), not a shaft angle; use \"tachometer\"")
-    return source
-
-
 def parse(s: Section) -> CanParams:
     interface = s.string("interface", "socketcand", choices=sorted(can.VALID_INTERFACES))
-    host = s.string("host", "127.0.0.1")
+    host = s.string("host", endpoints.CAN_EMULATOR_HOST)
     # Only a socketcand bus on this machine can be the emulator's; a real bus has real drives.
     spawn = s.boolean("spawn_emulator", False) and interface == "socketcand" and host in LOOPBACK
     joints: dict[str, vesc.Mounting] = {}
-    sources: dict[str, PositionSource] = {}
+    sources: dict[str, vesc.PositionSource] = {}
     ids: set[int] = set()
     js = s.section("joints", required=True)
     for name, j in js.tables():
-        mount = vesc.Mounting(
-            controller_id=j.integer("controller_id", ge=0, le=254),
-            gear_ratio=j.number("gear_ratio", 1.0, gt=0.0),
-            sign=j.integer("sign", 1, ge=-1, le=1),
-            pole_pairs=j.integer("pole_pairs", 1, ge=1, le=1000),
-        )
-        if mount.sign == 0:
-            raise j.error("sign", "must be 1 or -1 (got 0)")
+        mount, source = vesc.parse_joint_drive(j)
         if mount.controller_id in ids:
             raise j.error("controller_id", f"{mount.controller_id} is used by another joint")
         ids.add(mount.controller_id)
-        source = parse_position_source(j, mount)
-        j.finish()
         joints[name] = mount
         sources[name] = source
     params = CanParams(
         interface=interface,
-        channel=s.string("channel", "can0"),
+        channel=s.string("channel", endpoints.CAN_CHANNEL),
         bitrate=s.integer("bitrate", ge=1000, le=8_000_000) if s.has("bitrate") else None,
         host=host,
-        port=s.integer("port", 29536, ge=0, le=65535),
+        port=s.integer("port", endpoints.CAN_EMULATOR_PORT, ge=0, le=65535),
         tcp_tune=s.boolean("tcp_tune", True),
         host_id=s.integer("host_id", 254, ge=0, le=254),
         ping_timeout=s.number("ping_timeout_ms", 1000.0, gt=0.0, le=60_000.0) * 1e-3,
@@ -292,7 +245,7 @@ class CanDriver(Driver):
         self.period = config.run.period
         self._index = {m.controller_id: i for i, m in enumerate(self.mounts)}
         self.bus: can.BusABC | None = None
-        self.server = None
+        self.server: EmulatorProcess | None = None
         self.ticks = 0
         self.stats = {"frames_in": 0, "frames_out": 0, "foreign": 0, "malformed": 0}
         self._states = [_DriveState() for _ in self.mounts]
@@ -301,8 +254,9 @@ class CanDriver(Driver):
         # period and whether it is busy with another run
         self._opening = False  # the hello's reply is taken only while opening
 
+    # Driver.steppable is a class attribute; here it depends on the bus the config names.
     @property
-    def steppable(self) -> bool:
+    def steppable(self) -> bool:  # type: ignore[override]
         """:attr:`CanParams.steppable`: the emulated drive's paths only."""
         return self.params.steppable
 
@@ -312,10 +266,12 @@ class CanDriver(Driver):
         p = self.params
         port = p.port
         if p.spawn_emulator:
-            from emulator.can_server import spawn
-
-            self.server = spawn(self.config)
-            port = self.server.port
+            self.server = EmulatorProcess(
+                self.config.raw, module="emulator.can_server",
+                args=["--port", "0", "--once", "--host", p.host],
+                config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
+                echo_stderr=True)
+            port = self.server.start()["port"]
         where = self._open_bus(port)
         self._states = [_DriveState() for _ in self.mounts]
         self._hello = None
@@ -436,7 +392,7 @@ class CanDriver(Driver):
     def _open_bus(self, port: int) -> str:
         """``can.Bus`` from the config; returns where it is, for messages."""
         p = self.params
-        kwargs = {"interface": p.interface, "channel": p.channel}
+        kwargs: dict[str, Any] = {"interface": p.interface, "channel": p.channel}
         if p.bitrate is not None:
             kwargs["bitrate"] = p.bitrate
         where = f"{p.interface} {p.channel}"
@@ -603,6 +559,8 @@ class CanDriver(Driver):
     # ------------------------------------------------------------------ frames
 
     def _send(self, arbitration_id: int, data: bytes) -> None:
+        if self.bus is None:
+            raise DriverError("the CAN bus is not open")
         try:
             self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
                                       is_extended_id=True))
@@ -612,6 +570,8 @@ class CanDriver(Driver):
         self.stats["frames_out"] += 1
 
     def _recv(self, timeout: float) -> can.Message | None:
+        if self.bus is None:
+            raise DriverError("the CAN bus is not open")
         try:
             return self.bus.recv(timeout)
         except (can.CanError, OSError) as exc:

@@ -14,7 +14,7 @@ codes into physical units with comedi's ``to_phys`` / ``from_phys``
   (:func:`emulator.daq_card.dac_code`): the amplifier maps 0..10 V onto -12..+12 V.
 
 No ``endpoint``: :meth:`DaqDriver.open` starts its own emulator as a child process
-(:mod:`emulator.launch`) on a private ``ipc://`` path, with the run's effective config, waits
+(:mod:`rtloop.launch`) on a private ``ipc://`` path, with the run's effective config, waits
 for it to be ready, and stops it in :meth:`close`. With an ``endpoint`` it connects to one already
 running (``rtloop emulator CONFIG`` in another terminal, or on another host over tcp).
 
@@ -37,12 +37,20 @@ import msgpack
 import zmq
 
 from drivers.base import Driver, Sample, check_rails
-from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
-from emulator.sensors import comedi_to_phys
-from emulator.server import PROTOCOL, unpack
+from rtloop.endpoints import EMULATOR_SERVICE, wrong_service
 from rtloop.errors import ConfigError, DriverError
 from rtloop.security import CurveClient, parse_curve_client, secure_client
 from rtloop.settings import Section
+from rtloop.wire.daq import (
+    PROTOCOL,
+    SUBDEV_AI,
+    SUBDEV_AO,
+    SUBDEV_DI,
+    SUBDEV_DO,
+    comedi_to_phys,
+    dac_code,
+    unpack,
+)
 
 
 @dataclass(frozen=True)
@@ -120,10 +128,6 @@ class DaqDriver(Driver):
                                   "tacho_channels")
         self.ao = self._wiring(params.ao_channels, list(range(dof)), "ao_channels")
         self.lockstep = config.run.clock == "lockstep"
-        if params.endpoint is None:  # the child reads [emulator]: its errors are config errors
-            from emulator.server import parse_settings
-
-            parse_settings(config)
         self._reads = ([[SUBDEV_AI, c, params.pot_range] for c in self.pot]
                        + [[SUBDEV_AI, c, params.tacho_range] for c in self.tacho])
         if params.ready_bit >= 0:
@@ -154,6 +158,7 @@ class DaqDriver(Driver):
     def _connect(self) -> None:
         if self.socket is not None:
             self.socket.close(0)
+        assert self.context is not None  # open() made it
         sock = self.context.socket(zmq.REQ)
         if self.params.curve is not None:
             secure_client(sock, self.params.curve)
@@ -170,9 +175,11 @@ class DaqDriver(Driver):
         data = msgpack.packb(message)
         attempts = self.params.retries + 1 if attempts is None else attempts
         for _ in range(attempts):
+            sock = self.socket
+            assert sock is not None  # open() connected it
             try:
-                self.socket.send(data)
-                reply = self.socket.recv()
+                sock.send(data)
+                reply = sock.recv()
                 break
             except zmq.ZMQError:  # Again (a timeout), or a socket left in a bad state
                 self._connect()  # a fresh socket: a lost reply must not wedge REQ
@@ -188,10 +195,12 @@ class DaqDriver(Driver):
         except ValueError as exc:
             raise DriverError(f"malformed reply from the emulator at {self.endpoint}: "
                               f"{exc}") from None
-        if not isinstance(answer, dict) or answer.get("ok") is not True:
-            error = answer.get("error") if isinstance(answer, dict) else repr(answer)[:80]
+        problem = wrong_service(self.endpoint, answer, EMULATOR_SERVICE)  # a control channel?
+        if problem is not None:
+            raise DriverError(problem)
+        if answer.get("ok") is not True:
             raise DriverError(f"the emulator at {self.endpoint} refused the {what} request: "
-                              f"{error}")
+                              f"{answer.get('error')}")
         return answer
 
     def _io(self, what: str, writes: list[list[int]], advance: int = 0,
@@ -209,7 +218,7 @@ class DaqDriver(Driver):
     def open(self) -> None:
         self.context = zmq.Context()
         if self.params.endpoint is None:
-            from emulator.launch import EmulatorProcess
+            from rtloop.launch import EmulatorProcess
 
             self.child = EmulatorProcess(self.config.raw,
                                          config_name=str(Path(self.config.file).resolve()))
@@ -255,9 +264,11 @@ class DaqDriver(Driver):
                 if getattr(self.params, name) >= len(ranges):
                     raise DriverError(f"{where} has no A/D range {getattr(self.params, name)} "
                                       f"for driver.daq.{name} (it has {len(ranges)})")
-            self._pot_scale = (*map(float, ranges[self.params.pot_range]), int(ai["maxdata"]))
-            self._tacho_scale = (*map(float, ranges[self.params.tacho_range]),
-                                 int(ai["maxdata"]))
+            maxdata = int(ai["maxdata"])
+            pot_lo, pot_hi = map(float, ranges[self.params.pot_range])
+            tacho_lo, tacho_hi = map(float, ranges[self.params.tacho_range])
+            self._pot_scale = (pot_lo, pot_hi, maxdata)
+            self._tacho_scale = (tacho_lo, tacho_hi, maxdata)
             lo, hi = map(float, ao["ranges"][0])
             if lo != 0.0:
                 raise DriverError(f"{where}: the D/A range must be unipolar from 0 V")

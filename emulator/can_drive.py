@@ -16,7 +16,7 @@ reports is what the VESC firmware (vedderb/bldc) reports, read off its sources:
   pole pairs, ``position_sensor = "encoder" | "hall" | "sensorless"``, ``motor_type = "foc" |
   "bldc" | "dc"``, where the encoder and the rotor's electrical angle are at the joint's zero,
   ``p_pid_offset``, ``p_pid_ang_div``. From them, :class:`FirmwarePosition` computes the
-  tachometer, pid_pos and ERPM as ``mcpwm_foc.c`` and ``mcpwm.c`` do (see :mod:`drivers.vesc`
+  tachometer, pid_pos and ERPM as ``mcpwm_foc.c`` and ``mcpwm.c`` do (see :mod:`rtloop.wire.vesc`
   for what they mean).
 - SET_DUTY (clamped to +-``max_duty``; below ``min_duty`` the bridge is off, 0 V) and SET_CURRENT
   (an integrating current loop on the plant's motor current: only plants that have one, the
@@ -29,7 +29,7 @@ reports is what the VESC firmware (vedderb/bldc) reports, read off its sources:
   lengths) are ignored and counted. Nothing on the bus can make it raise.
 
 The run's handshake (not the firmware's: a packet a VESC ignores,
-:func:`drivers.vesc.encode_hello`): the driver says its clock and period, the drive answers with
+:func:`rtloop.wire.vesc.encode_hello`): the driver says its clock and period, the drive answers with
 its own, and whether another run is going (a command within ``BUSY_S``: it then changes nothing,
 the driver asks again and refuses the run if it stays busy). When they agree the drive starts
 the run from rest: plant at its initial state, drives
@@ -58,12 +58,12 @@ from dataclasses import dataclass
 
 import can
 
-from drivers import vesc
 from rtloop.errors import ConfigError
 from rtloop.settings import Section
+from rtloop.wire import vesc
 
 SENSORS = ("encoder", "hall", "sensorless")
-MOTOR_TYPES = ("foc", "bldc", "dc")  # mc_configuration.motor_type: FOC, BLDC, DC (brushed)
+MOTOR_TYPES = vesc.MOTOR_TYPES
 SYSTEM_TICK_HZ = 10_000  # ChibiOS CH_CFG_ST_FREQUENCY (chconf.h): the status threads sleep in ticks
 BUSY_S = 0.25  # s of wall time since the last command: a run is still going, a hello must wait
 
@@ -151,8 +151,9 @@ def parse_setup(s: Section, believed: vesc.Mounting, encoder: bool = False,
 def parse_emulator_can(data: dict, file: str, joints: Sequence[str],
                        driver) -> tuple[DriveParams, list[DriveSetup]]:
     """``[emulator.can]`` of a CAN config's table ``data``: the bus settings and one drive per
-    joint (in the order of ``joints``), the defaults from the driver's ``[driver.can]`` params
-    (``driver``: :class:`drivers.can.CanParams`). Errors name the file and key."""
+    joint (in the order of ``joints``), the defaults from what the driver believes (``driver``:
+    ``joints`` and ``sources`` of ``[driver.can.joints]``, as
+    :func:`rtloop.wire.vesc.parse_joint_drive` reads them). Errors name the file and key."""
     if sorted(driver.joints) != sorted(joints):
         raise ConfigError(file, "driver.can.joints", f"needs one table per joint "
                           f"({', '.join(joints)}), got {', '.join(driver.joints) or 'none'}")
@@ -303,7 +304,7 @@ class CanDriveEmulator:
 
     ``period`` set: lockstep (see the module docstring); ``None``: the drives' time is moved by
     :meth:`advance_to` (:meth:`run` does it from the wall clock). ``setups`` may also be plain
-    :class:`drivers.vesc.Mounting` (a sensorless drive each). ``stats`` counts every frame in
+    :class:`rtloop.wire.vesc.Mounting` (a sensorless drive each). ``stats`` counts every frame in
     and out by what became of it.
     """
 
@@ -311,14 +312,14 @@ class CanDriveEmulator:
                  params: DriveParams, physics_step: float, period: float | None = None) -> None:
         if len(setups) != plant.dof:
             raise ValueError(f"{len(setups)} drives for a plant of {plant.dof} joints")
-        setups = [s if isinstance(s, DriveSetup) else DriveSetup(s) for s in setups]
+        drive_setups = [s if isinstance(s, DriveSetup) else DriveSetup(s) for s in setups]
         self.bus = bus
         self.plant = plant
         self.params = params
         self.h = physics_step
         self.period = period
         self.substeps = round(period / physics_step) if period is not None else 0
-        self.drives = [_Drive(j, s) for j, s in enumerate(setups)]
+        self.drives = [_Drive(j, s) for j, s in enumerate(drive_setups)]
         self._by_id = {d.mount.controller_id: d for d in self.drives}
         self.stats = {"frames_in": 0, "frames_out": 0, "commands": 0, "pings": 0,
                       "foreign": 0, "unknown": 0, "malformed": 0, "unsupported": 0,
@@ -393,11 +394,11 @@ class CanDriveEmulator:
     def _hello(self, clock: str, period: float) -> None:
         """A run starts: reply with our clock; if it is the run's and no other run is going
         (a command within ``BUSY_S``), start it from rest."""
-        own_period = self.period if self.lockstep else 0.0
+        own_period = self.period if self.period is not None else 0.0  # None: realtime
         busy = self.wall_clock() - self._last_command_wall < BUSY_S
         self._send(vesc.frame_id(vesc.RTLOOP_HELLO_REPLY, 255),
                    vesc.encode_hello_reply(self.clock, own_period, busy))
-        if clock != self.clock or (self.lockstep and abs(period - self.period) > 1e-6):
+        if clock != self.clock or (self.period is not None and abs(period - self.period) > 1e-6):
             self.stats["refused_runs"] += 1
             return
         if busy:
@@ -463,7 +464,7 @@ class CanDriveEmulator:
             if d.mode == DUTY:
                 duty = min(max(d.duty_set, -p.max_duty), p.max_duty)
                 d.duty_now = duty if abs(duty) >= p.min_duty else 0.0
-            elif d.mode == CURRENT:
+            elif d.mode == CURRENT and currents is not None:
                 current = d.mount.sign * currents[j]
                 duty = d.duty_now + p.current_loop_gain * (d.current_set - current) / p.v_in
                 d.duty_now = min(max(duty, -p.max_duty), p.max_duty)

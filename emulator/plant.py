@@ -114,7 +114,7 @@ def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
     ``--set plant.identified.model=...`` switches a config such as step.toml to it."""
     from pathlib import Path
 
-    from rtloop.ident import read_model
+    from rtloop.model_file import read_model
 
     s.ignore("num", "den")
     path = Path(s.string("model"))
@@ -528,3 +528,38 @@ _CLASSES = {"identified": IdentifiedPlant, "arm": ArmPlant}
 def make_plant(kind: str, params: IdentifiedParams | ArmParams, h: float) -> Plant:
     """Build the plant ``kind`` with its validated parameters and physics step ``h``."""
     return _CLASSES[kind](params, h)
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """``[plant]``: the kind, its validated table, and the physics steps per control period
+    (``physics_step``, default 0.5 ms, must divide ``run.period``)."""
+
+    kind: str
+    params: IdentifiedParams | ArmParams
+    substeps: int
+
+    @property
+    def dof(self) -> int:
+        return self.params.dof
+
+
+MIN_PHYSICS_STEP = 1e-6  # s
+MAX_PHYSICS_SUBSTEPS = 1000  # physics steps per control tick
+
+
+def parse_plant_settings(s: Section, period: float) -> PlantSettings:
+    """Validate ``[plant]`` for a run of control period ``period`` (s); finishes ``s``. The
+    physics step is bounded below, and in steps per tick, so that no config makes one tick take
+    forever."""
+    kind, params = s.choose(PLANTS)
+    physics_step = s.number("physics_step", 0.0005, ge=MIN_PHYSICS_STEP, le=period)
+    substeps = round(period / physics_step)
+    if substeps > MAX_PHYSICS_SUBSTEPS:
+        raise s.error("physics_step", f"gives {substeps} physics steps per tick, at most "
+                                      f"{MAX_PHYSICS_SUBSTEPS} (run.period / {physics_step:g} s)")
+    if abs(substeps * physics_step - period) > 1e-9 * period:
+        raise s.error("physics_step", f"must divide run.period = {period:g} s "
+                                      f"(got {physics_step:g} s)")
+    s.finish()
+    return PlantSettings(kind, params, substeps)

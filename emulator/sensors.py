@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtloop.settings import Section
+from rtloop.wire.daq import comedi_from_phys, comedi_to_phys
 
 
 class GaussianNoise:
@@ -78,42 +79,6 @@ def parse_sensors(s: Section) -> SensorParams:
     )
     s.finish()
     return params
-
-
-def comedi_to_phys(raw: int, lo: float, hi: float, maxdata: int) -> float:
-    """comedilib's ``comedi_to_phys`` (``lib/range.c``), operation for operation:
-    ``x = raw; x /= maxdata; x *= (hi - lo); x += lo``, and NaN for the out-of-range codes 0 and
-    maxdata (``COMEDI_OOR_NAN``, comedilib's default).
-
-    The A/D of the in-process path, the emulated card and the DAQ driver all convert with this
-    one function, so the three agree to the last bit, and with comedilib (tests/test_comedi.py
-    checks every code of every range against the real library).
-    """
-    if not maxdata or raw == 0 or raw == maxdata:
-        return math.nan
-    x = raw / maxdata
-    x *= hi - lo
-    return x + lo
-
-
-def dac_output(code: int, lo: float, hi: float, maxdata: int) -> float:
-    """The voltage a D/A puts out for ``code``: linear over its range, rails included (a D/A has
-    no out-of-range codes; comedilib's NaN is for readings)."""
-    x = code / maxdata
-    x *= hi - lo
-    return x + lo
-
-
-def comedi_from_phys(volts: float, lo: float, hi: float, maxdata: int) -> int:
-    """comedilib's ``comedi_from_phys``: the nearest code, clipped to 0..maxdata (NaN: 0 V)."""
-    if volts != volts:
-        volts = 0.0
-    scaled = (volts - lo) / (hi - lo) * maxdata
-    if scaled < 0.0:
-        return 0
-    if scaled > maxdata:
-        return maxdata
-    return math.floor(scaled + 0.5)
 
 
 class Adc:

@@ -21,6 +21,7 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import rtloop  # noqa: E402
+from rtloop import endpoints  # noqa: E402
 from rtloop.config import Config, load_config  # noqa: E402
 from rtloop.errors import ConfigError, ExitCode  # noqa: E402
 
@@ -49,12 +50,6 @@ def _log_path(config: Config, out: str | None, log: str | None) -> Path:
     while path.exists():
         path, n = Path(f"{base}-{n}.rtlog"), n + 1
     return path
-
-
-def _header(config: Config, columns: list[str]) -> dict[str, Any]:
-    from rtloop.session import run_header
-
-    return run_header(config, columns)
 
 
 def describe_run(config: Config, driver: Any = None) -> str:
@@ -157,7 +152,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                    describe_run(config, getattr(session.loop, "driver", None)))
     if args.plot and log_path is None:
         print("rtloop: --plot needs the run log (not --no-log)", file=sys.stderr)
-    elif args.plot and result.ticks:
+    elif args.plot and log_path is not None and result.ticks:
         from rtloop.plots import plot_logs
 
         files = plot_logs([log_path])
@@ -336,10 +331,13 @@ def cmd_control(args: argparse.Namespace) -> int:
         message["key"] = args.key
     if args.command == "set":
         message["value"] = args.value
+    from rtloop.endpoints import WrongService
+
     try:
         curve = _curve_client(args)
         reply = request(args.endpoint, message, args.timeout, curve)
-    except TimeoutError as exc:  # nothing answers (an OSError too: caught first)
+    except (TimeoutError, WrongService) as exc:  # nothing, or another service, answered
+        # (a TimeoutError is an OSError too: caught first)
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.DRIVER
     except (OSError, ValueError) as exc:  # a missing or unreadable key file
@@ -419,6 +417,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_emulator(args: argparse.Namespace) -> int:
     from emulator.server import run
 
+    # The whole file, with the run's schema, as rtloop run will read it: the emulator itself
+    # reads only its tables, and a typo elsewhere should not wait for the run to be told.
+    load_config(args.config, list(args.set or []))
     return run(args)
 
 
@@ -447,18 +448,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override any config key, e.g. --set plant.kind=arm (repeatable)")
     run.add_argument("--summary", metavar="FILE.json", help="write the JSON summary here")
     run.add_argument("--control", nargs="?", const=True, metavar="ENDPOINT",
-                     help="open the run-time tuning channel (default tcp://127.0.0.1:9873)")
-    run.add_argument("--telemetry", nargs="?", const="tcp://127.0.0.1:9872",
+                     help=f"open the run-time tuning channel (default {endpoints.CONTROL})")
+    run.add_argument("--telemetry", nargs="?", const=endpoints.TELEMETRY,
                      metavar="ENDPOINT", help="publish every tick on ZeroMQ (default "
-                     "tcp://127.0.0.1:9872; also [telemetry] in the config)")
+                     f"{endpoints.TELEMETRY}; also [telemetry] in the config)")
     run.add_argument("--plot", action="store_true",
                      help="write the paper's figures of the run log at the end")
     run.add_argument("--ring-seconds", type=float, default=10.0, metavar="S",
                      help="seconds of ticks the ring to the companion process (run log, "
                      "telemetry) holds before the run stops with exit 8 (default 10)")
     run.set_defaults(func=cmd_run)
-
-    from rtloop.control_channel import DEFAULT_ENDPOINT
 
     for name, text in (("get", "read a parameter or live signal of a running loop"),
                        ("set", "change a parameter or the reference of a running loop"),
@@ -469,8 +468,8 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("key", help="e.g. joints.joint1.controller.rac.mu_integral")
         if name == "set":
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
-        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
-                       help=f"the run's control channel (default {DEFAULT_ENDPOINT}, as "
+        c.add_argument("--endpoint", default=endpoints.CONTROL,
+                       help=f"the run's control channel (default {endpoints.CONTROL}, as "
                             "`rtloop run --control`)")
         c.add_argument("--timeout", type=int, default=2000,
                        help="ms to wait for the answer; exit 3 without one (default 2000)")
@@ -529,8 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
     identify.set_defaults(func=cmd_identify)
     watch = sub.add_parser("watch", help="live view of a run's telemetry (or serve it to "
                                          "Foxglove)")
-    watch.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:9872",
-                       help="the publisher's endpoint (default tcp://127.0.0.1:9872)")
+    watch.add_argument("endpoint", nargs="?", default=endpoints.TELEMETRY,
+                       help=f"the publisher's endpoint (default {endpoints.TELEMETRY})")
     watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")
@@ -553,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("args", nargs=argparse.REMAINDER, help="its options, e.g. --seconds 5")
     bench.set_defaults(func=cmd_bench)
 
-    from drivers import vesc_dbc
+    from rtloop.wire import vesc_dbc
 
     dbc = sub.add_parser("dbc", help="write the DBC of the VESC frames for given controller ids")
     vesc_dbc.add_arguments(dbc)

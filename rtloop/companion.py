@@ -199,7 +199,7 @@ class Companion:
             config = load_config(args.config, args.set or [])
         except ConfigError as exc:
             raise _NotReady(f"config error: {exc}", 2) from None
-        context = zmq.Context.instance()
+        context: zmq.Context = zmq.Context.instance()
         if args.telemetry:
             from rtloop.telemetry import Publisher, TelemetryError
 
@@ -324,7 +324,7 @@ class Companion:
                 print(f"rtloop: telemetry: {self.publisher.dropped} of {self.publisher.ticks} "
                       "messages could not be sent", file=sys.stderr)
         if self.recorder is not None:
-            self.recorder.close(summary)  # type: ignore[arg-type]
+            self.recorder.close(summary)
             if self.recorder.error:
                 self._check_log()  # the loop, waiting for us, reads it from the in-ring
                 print(f"rtloop: {self.recorder.error}", file=sys.stderr)

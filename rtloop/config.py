@@ -5,8 +5,7 @@ dotted key it is reading, so that any error names both (exit code 2, no tracebac
 driver, controller and signal kind validates its own table (python-can style: each interface
 owns its parameters); this module holds the mechanism and the top-level layout:
 
-``[run]`` (duration, period, clock, seed, out; ``[run.realtime]`` and ``[run.overrun]`` for the
-``realtime`` clock), ``[plant]``, ``[driver]`` and one
+``[run]`` (:mod:`rtloop.run_settings`), ``[plant]``, ``[driver]`` and one
 ``[joints.<name>]`` table per joint, in the plant's joint order.
 
 A kind-specific table sits beside the ``kind`` key, named after the kind (``[plant.arm]``,
@@ -22,62 +21,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rtloop import endpoints
 from rtloop.errors import ConfigError
 from rtloop.names import joint_name_problem
+from rtloop.run_settings import RunSettings, parse_run
 from rtloop.settings import (
     FileAccess,
     Section,
     apply_overrides,
+    read_setting,
+    read_settings,
     read_toml,
+    setting,
 )
 
 # ---------------------------------------------------------------------------- top level
 
 
-OVERRUN_POLICIES = ("skip", "catch_up", "trip")
-
-
-@dataclass(frozen=True)
-class RealtimeSettings:
-    """``[run.realtime]``: what the ``realtime`` clock asks of the OS for the run (each step
-    that is refused is reported once and the run goes on; all are undone at the end)."""
-
-    priority: int = 80  # SCHED_FIFO priority of the loop thread, 1..99; 0: stay SCHED_OTHER
-    cpu: int = -1  # pin the loop thread to this CPU; -1: leave the affinity as it is
-    mlockall: bool = True  # lock all pages in RAM (no page faults at tick time)
-    gc_freeze: bool = True  # gc.collect(); gc.freeze(); gc.disable() for the run
-    cpu_dma_latency: bool = True  # hold /dev/cpu_dma_latency at 0 (no deep C-states)
-    busy_wait_us: float = 250.0  # sleep to deadline - this, then spin; only under SCHED_FIFO
-
-
-@dataclass(frozen=True)
-class OverrunSettings:
-    """``[run.overrun]``: what the ``realtime`` clock does when a tick ends after the next one
-    was due. ``skip``: count the missed grid points and keep the phase; ``catch_up``: run the
-    late ticks back to back; ``trip``: like skip, but stop safely (exit 7) after
-    ``consecutive`` overruns in a row or ``total`` in all (0: no total limit)."""
-
-    policy: str = "skip"
-    consecutive: int = 3
-    total: int = 0
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    """``[run]``: how long, how fast, which clock, which seed, where the log goes."""
-
-    duration: float
-    period: float
-    clock: str
-    seed: int
-    out: str
-    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
-    overrun: OverrunSettings = field(default_factory=OverrunSettings)
-
-    @property
-    def ticks(self) -> int:
-        """Number of control ticks: t = 0, T, ..., duration - T."""
-        return int(round(self.duration / self.period))
+DEFAULT_VMAX = 12.0  # V: the voltage space (9) of a joint without a vmax key
 
 
 @dataclass(frozen=True)
@@ -109,12 +70,15 @@ class TelemetrySettings:
     until a subscriber is connected, at most that long (0: start at once).
     """
 
-    enabled: bool = False
-    endpoint: str = "tcp://127.0.0.1:9872"
-    topic: str = "rtloop"
-    decimation: int = 1
-    sndhwm: int = 1000
-    wait_for_subscriber: float = 0.0
+    enabled: bool = setting(False, "publish every tick")
+    endpoint: str = setting(endpoints.TELEMETRY, "tcp://HOST:PORT or ipc://PATH; a warning if "
+                                                 "not loopback")
+    topic: str = setting("rtloop", "the first frame of every message")
+    decimation: int = setting(1, "publish every n-th tick", ge=1, le=100_000)
+    sndhwm: int = setting(1000, "queued per subscriber; it misses what is beyond",
+                          ge=1, le=10_000_000)
+    wait_for_subscriber: float = setting(0.0, "s: hold the start until a subscriber is there",
+                                         ge=0.0, le=3600.0)
     curve: Any = None  # rtloop.security.CurveServer: encrypt, admit only allowed subscribers
 
 
@@ -122,8 +86,9 @@ class TelemetrySettings:
 class ControlSettings:
     """``[control]``: the run-time tuning channel (rtloop/control_channel.py)."""
 
-    enabled: bool = False
-    endpoint: str = "tcp://127.0.0.1:9873"
+    enabled: bool = setting(False, "open the run-time tuning channel")
+    endpoint: str = setting(endpoints.CONTROL, "tcp://HOST:PORT or ipc://PATH; a warning if "
+                                               "not loopback")
     curve: Any = None  # rtloop.security.CurveServer, for an endpoint beyond loopback
 
 
@@ -147,9 +112,7 @@ class Config:
 def _parse_control(s: Section) -> ControlSettings:
     from rtloop.security import parse_curve_server
 
-    d = ControlSettings()
-    control = ControlSettings(s.boolean("enabled", d.enabled), s.string("endpoint", d.endpoint),
-                              parse_curve_server(s.section("curve")))
+    control = read_settings(ControlSettings, s, curve=parse_curve_server(s.section("curve")))
     s.finish()
     return control
 
@@ -157,74 +120,13 @@ def _parse_control(s: Section) -> ControlSettings:
 def _parse_telemetry(s: Section) -> TelemetrySettings:
     from rtloop.security import parse_curve_server
 
-    endpoint = s.string("endpoint", TelemetrySettings.endpoint)
+    endpoint = read_setting(TelemetrySettings, s, "endpoint")
     if not endpoint.startswith(("tcp://", "ipc://")):
         raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
-    telemetry = TelemetrySettings(
-        enabled=s.boolean("enabled", False),
-        endpoint=endpoint,
-        topic=s.string("topic", TelemetrySettings.topic),
-        decimation=s.integer("decimation", 1, ge=1, le=100_000),
-        sndhwm=s.integer("sndhwm", 1000, ge=1, le=10_000_000),
-        wait_for_subscriber=s.number("wait_for_subscriber", 0.0, ge=0.0, le=3600.0),
-        curve=parse_curve_server(s.section("curve")),
-    )
+    telemetry = read_settings(TelemetrySettings, s, endpoint=endpoint,
+                              curve=parse_curve_server(s.section("curve")))
     s.finish()
     return telemetry
-
-
-CLOCKS = ("lockstep", "realtime")
-
-
-def _parse_run(s: Section) -> RunSettings:
-    period = s.number("period", 0.005, gt=0.0, le=1.0)
-    duration = s.number("duration", gt=0.0, le=7 * 24 * 3600.0)
-    if duration < period:
-        raise s.error("duration", f"must be at least one period ({period:g} s)")
-    run = RunSettings(
-        duration=duration,
-        period=period,
-        clock=s.string("clock", "lockstep", choices=CLOCKS),
-        seed=s.integer("seed", 1, ge=0, le=2**63 - 1),
-        out=s.string("out", "runs"),
-        realtime=_parse_realtime(s.section("realtime"), period),
-        overrun=_parse_overrun(s.section("overrun")),
-    )
-    s.finish()
-    return run
-
-
-def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
-    d = RealtimeSettings()
-    busy_wait_us = s.number("busy_wait_us", d.busy_wait_us, ge=0.0)
-    if busy_wait_us * 1e-6 >= period:
-        raise s.error("busy_wait_us", f"must be less than run.period = {period * 1e6:g} us "
-                                      f"(got {busy_wait_us:g})")
-    settings = RealtimeSettings(
-        priority=s.integer("priority", d.priority, ge=0, le=99),
-        cpu=s.integer("cpu", d.cpu, ge=-1, le=4095),
-        mlockall=s.boolean("mlockall", d.mlockall),
-        gc_freeze=s.boolean("gc_freeze", d.gc_freeze),
-        cpu_dma_latency=s.boolean("cpu_dma_latency", d.cpu_dma_latency),
-        busy_wait_us=busy_wait_us,
-    )
-    s.finish()
-    return settings
-
-
-def _parse_overrun(s: Section) -> OverrunSettings:
-    d = OverrunSettings()
-    settings = OverrunSettings(
-        policy=s.string("policy", d.policy, choices=OVERRUN_POLICIES),
-        consecutive=s.integer("consecutive", d.consecutive, ge=1),
-        total=s.integer("total", d.total, ge=0),
-    )
-    s.finish()
-    return settings
-
-
-MIN_PHYSICS_STEP = 1e-6  # s
-MAX_PHYSICS_SUBSTEPS = 1000  # physics steps per control tick
 
 
 def parse_joint(name: str, s: Section, period: float, duration: float = math.inf,
@@ -234,7 +136,7 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
     ``0 <= t <= duration`` must lie within the position limit."""
     from rtloop import control, envelope, signals
 
-    vmax = s.number("vmax", 12.0, gt=0.0, le=envelope.MAX_VMAX)
+    vmax = s.number("vmax", DEFAULT_VMAX, gt=0.0, le=envelope.MAX_VMAX)
     reference = signals.parse_signal(s.section("reference", required=True))
     disturbance = signals.parse_signal(s.section("disturbance")) if s.has("disturbance") \
         else signals.parse_signal(Section({"kind": "hold", "value": 0.0}, s.file,
@@ -246,8 +148,10 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
         if limits.has("position") else None
     speed_limit = limits.number("speed", None, gt=0.0, le=envelope.MAX_SPEED) \
         if limits.has("speed") else None
-    plausibility = limits.number("plausibility", 0.05, ge=0.0, le=envelope.MAX_POSITION)
-    plausibility_window = limits.integer("plausibility_window", 20, ge=2, le=100_000)
+    plausibility = limits.number("plausibility", JointSettings.plausibility, ge=0.0,
+                                 le=envelope.MAX_POSITION)
+    plausibility_window = limits.integer("plausibility_window", JointSettings.plausibility_window,
+                                         ge=2, le=100_000)
     limits.finish()
     if position_limit is not None:
         lo, hi = reference.bounds(duration)
@@ -260,36 +164,35 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
                          speed_limit, plausibility, plausibility_window)
 
 
+def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
+                           driver: Any) -> None:
+    """The tables the run's own emulator child will read, validated now with the emulator's
+    parsers (so their errors are config errors at load): ``[driver.can]``'s drives for a CAN
+    run, ``[emulator]`` for a daq run without an ``endpoint`` (it starts its emulator)."""
+    from emulator import config as emulator
+
+    if driver_kind == "can":
+        emulator.parse_can_settings(emulator.parse_emulator_config(data, file))
+    elif driver_kind == "daq" and driver.endpoint is None:
+        emulator.parse_settings(emulator.parse_emulator_config(data, file))
+
+
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    import drivers
+    from drivers.registry import DRIVERS, check_clock
     from emulator import plant as plants
 
     top = Section(data, file)
-    run_section = top.section("run", required=True)
+    run = parse_run(top.section("run", required=True))
     # Files the config names (table CSVs): under its own directory, or those it allows.
-    table_dirs = run_section.raw("table_dirs", [])
-    if not isinstance(table_dirs, list) or not all(isinstance(d, str) for d in table_dirs):
-        raise run_section.error("table_dirs", "must be an array of directory names")
-    top.files = FileAccess.for_config(file, table_dirs)
-    run = _parse_run(run_section)
-    ps = top.section("plant", required=True)
-    plant_kind, plant = ps.choose(plants.PLANTS)
-    # Bounded below, and in steps per tick, so that no config makes one tick take forever.
-    physics_step = ps.number("physics_step", 0.0005, ge=MIN_PHYSICS_STEP, le=run.period)
-    substeps = round(run.period / physics_step)
-    if substeps > MAX_PHYSICS_SUBSTEPS:
-        raise ps.error("physics_step", f"gives {substeps} physics steps per tick, at most "
-                                       f"{MAX_PHYSICS_SUBSTEPS} (run.period / {physics_step:g} s)")
-    if abs(substeps * physics_step - run.period) > 1e-9 * run.period:
-        raise ps.error("physics_step", f"must divide run.period = {run.period:g} s "
-                                       f"(got {physics_step:g} s)")
-    ps.finish()
+    top.files = FileAccess.for_config(file, run.table_dirs)
+    rig = plants.parse_plant_settings(top.section("plant", required=True), run.period)
+    plant_kind, plant, substeps = rig.kind, rig.params, rig.substeps
     driver_section = top.section("driver")
-    driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
+    driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
     driver_section.finish()
-    drivers.check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
-    top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
+    check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
+    top.ignore("emulator")  # the hardware side's table: see _check_emulator_tables
 
     joints_section = top.section("joints", required=True)
     joints = []
@@ -303,13 +206,10 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     if len(joints) != dof:
         raise ConfigError(file, "joints", f"the {plant_kind} plant has {dof} joint(s), "
                                           f"the config names {len(joints)}")
-    if driver_kind == "can":  # the emulated drives' table, now (exit 2) rather than in a child
-        from emulator.can_drive import parse_emulator_can
-
-        parse_emulator_can(data, file, [j.name for j in joints], driver)
     control = _parse_control(top.section("control"))
     telemetry = _parse_telemetry(top.section("telemetry"))
     top.finish()
+    _check_emulator_tables(data, file, driver_kind, driver)
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
                   control, telemetry)
 

@@ -9,8 +9,8 @@ terminal reads and sets controller parameters and the reference, or stops the ru
     rtloop get joints.joint1.position          # a live signal of the last tick
     rtloop stop
 
-The server is a thread with a ZeroMQ REP socket (``tcp://127.0.0.1:9873`` by default; loopback
-or ipc, a warning otherwise unless CURVE is configured: ``[control.curve]``, see
+The server is a thread with a ZeroMQ REP socket (:data:`rtloop.endpoints.CONTROL` by default;
+loopback or ipc, a warning otherwise unless CURVE is configured: ``[control.curve]``, see
 :mod:`rtloop.security`). A ``set`` goes through :func:`rtloop.changes.prepare` in the server's
 thread: validated exactly as the config file is (the same parser, so the same ranges and
 one-line errors), designed (scipy) and encoded as plain-number records, which are queued; the
@@ -27,8 +27,10 @@ handshakes never touch the loop's process.
 Requests and replies are msgpack maps of at most :data:`MAX_MESSAGE` bytes:
 ``{"op": "get" | "set" | "stop" | "status", "key": str, "value": TOML text}`` ->
 ``{"ok": true, "value": ...}`` or ``{"ok": false, "error": str}`` (one line, at most
-:data:`MAX_ERROR` characters). A malformed request gets an error reply and is counted; no request
-ends the server (it answers ``status`` and ``stop`` after anything); nothing is unpickled.
+:data:`MAX_ERROR` characters), each with ``"service": "rtloop-control"`` (a client checks it:
+another service at the endpoint is told, not obeyed). A malformed request gets an error reply
+and is counted; no request ends the server (it answers ``status`` and ``stop`` after anything);
+nothing is unpickled.
 """
 
 from __future__ import annotations
@@ -41,10 +43,18 @@ from typing import Any, Protocol
 import msgpack
 import zmq
 
+from rtloop import endpoints
+from rtloop.endpoints import CONTROL_SERVICE, WrongService, wrong_service
 from rtloop.errors import ConfigError
-from rtloop.security import CurveClient, CurveServer, is_loopback, secure_client, secure_server
+from rtloop.security import (
+    CurveClient,
+    CurveServer,
+    SharedAuthenticator,
+    is_loopback,
+    secure_client,
+    secure_server,
+)
 
-DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
 MAX_MESSAGE = 64 * 1024
 MAX_ERROR = 400  # characters of an error reply
 
@@ -68,8 +78,10 @@ class ChannelLoop(Protocol):
     ticks_done: int
     period: float
     state: Any  # .value: the run state's name
-    changes: ChangeQueue
     recorder: Recorder | None
+
+    @property
+    def changes(self) -> ChangeQueue: ...
 
     def request_stop(self, reason: str) -> None: ...
 
@@ -77,12 +89,12 @@ class ChannelLoop(Protocol):
 class ControlChannel:
     """The server side, attached to a :class:`ChannelLoop` (see the module docstring)."""
 
-    def __init__(self, loop: ChannelLoop, endpoint: str = DEFAULT_ENDPOINT,
+    def __init__(self, loop: ChannelLoop, endpoint: str = endpoints.CONTROL,
                  context: zmq.Context | None = None, curve: CurveServer | None = None) -> None:
         self.loop = loop
         self.endpoint = endpoint
         self.curve = curve
-        self._auth = None
+        self._auth: SharedAuthenticator | None = None
         self.requests = 0
         self.rejected = 0
         # The config with every change accepted so far (what ``get`` reads, what the next
@@ -129,6 +141,7 @@ class ControlChannel:
 
     def _serve(self) -> None:
         sock = self._socket
+        assert sock is not None  # start() bound it
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
         try:
@@ -147,6 +160,10 @@ class ControlChannel:
     # ------------------------------------------------------------------ requests
 
     def handle_bytes(self, frames: list[bytes]) -> dict[str, Any]:
+        """The reply to one request (its frames); every reply names this service."""
+        return {**self._answer(frames), "service": CONTROL_SERVICE}
+
+    def _answer(self, frames: list[bytes]) -> dict[str, Any]:
         self.requests += 1
         try:
             if len(frames) != 1:
@@ -243,9 +260,10 @@ def _one_line(text: str) -> str:
 
 def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
             curve: CurveClient | None = None) -> dict[str, Any]:
-    """Send one request to a running loop's control channel; raises TimeoutError (also when
-    CURVE refuses us: the server then says nothing)."""
-    context = zmq.Context.instance()
+    """Send one request to a running loop's control channel and return its reply (without
+    ``service``, checked); raises TimeoutError (also when CURVE refuses us: the server then
+    says nothing), WrongService when another service answered (an emulator, say)."""
+    context: zmq.Context = zmq.Context.instance()
     sock = context.socket(zmq.REQ)
     if curve is not None:
         secure_client(sock, curve)
@@ -266,6 +284,10 @@ def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
             reply = None
         if not isinstance(reply, dict):
             raise TimeoutError(f"{endpoint} answered something that is not rtloop")
+        problem = wrong_service(endpoint, reply, CONTROL_SERVICE)
+        if problem is not None:
+            raise WrongService(problem)
+        del reply["service"]
         return reply
     finally:
         sock.close(0)

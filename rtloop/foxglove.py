@@ -20,7 +20,7 @@ from __future__ import annotations
 from typing import Any
 from urllib.parse import urlsplit
 
-from rtloop.watch import joints_of
+from rtloop.telemetry import joints_of
 
 DEFAULT_URL = "ws://127.0.0.1:8765"
 TIMING_TOPIC = "/timing"

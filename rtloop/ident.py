@@ -21,9 +21,9 @@
 - :class:`OnlineArxEstimator` is a loop sink (``record(row)``, constant work per tick) that
   decimates one joint's applied voltage and measured angle to the model's sample time and runs
   the RLS online, keeping the parameter history (the paper's Fig. 4).
-- The model file (TOML, :func:`write_model` / :func:`read_model`) is what the ``identified``
-  plant reads: ``[continuous] num, den`` (used), ``[discrete] sample_time, num, den`` (kept for
-  reference) and ``[identification]`` (how it was made).
+- The model file (TOML, :func:`write_model` / :func:`rtloop.model_file.read_model`) is what the
+  ``identified`` plant reads: ``[continuous] num, den`` (used), ``[discrete] sample_time, num,
+  den`` (kept for reference) and ``[identification]`` (how it was made).
 
 numpy / scipy throughout: this is design-time work, off the per-tick path except for the
 estimator's one small update per model sample.
@@ -35,15 +35,19 @@ import json
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy import linalg, signal
 
-from rtloop.errors import ConfigError
-from rtloop.settings import Section, read_toml
+from rtloop.model_file import (
+    MODEL_FORMAT,
+    MODEL_VERSION,
+    Numbers,
+)
+from rtloop.model_file import trim_polynomial as _trim
 
 # The paper's advice for P(0) = c I (Section 4).
 PAPER_C_RANGE = (100.0, 10000.0)
@@ -86,12 +90,12 @@ class ArxStructure:
         """``b0 .. b_(nb-1), a1 .. a_na``, the order of Theta."""
         return [f"b{i}" for i in range(self.nb)] + [f"a{i + 1}" for i in range(self.na)]
 
-    def regressor(self, u: Sequence[float], y: Sequence[float], t: int) -> np.ndarray:
+    def regressor(self, u: Numbers, y: Numbers, t: int) -> np.ndarray:
         """``phi(t-1)`` of (57): ``[u(t-d) .. u(t-d-nb+1), -y(t-1) .. -y(t-na)]``."""
         return np.array([u[t - self.delay - i] for i in range(self.nb)]
                         + [-y[t - 1 - i] for i in range(self.na)], dtype=float)
 
-    def polynomials(self, theta: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def polynomials(self, theta: Numbers) -> tuple[np.ndarray, np.ndarray]:
         """Theta as a discrete transfer function in z, highest power first.
 
         ``B(z)/A(z)`` times ``z^m / z^m`` with ``m = lag``: for (61) ``(b0 z + b1) / (z^2 + a1 z
@@ -105,7 +109,7 @@ class ArxStructure:
         return _trim(num), den
 
 
-def arx_regression(u: Sequence[float], y: Sequence[float],
+def arx_regression(u: Numbers, y: Numbers,
                    structure: ArxStructure) -> tuple[np.ndarray, np.ndarray]:
     """The regression ``Y = Phi Theta + e`` over every predictable sample of (u, y)."""
     if len(u) != len(y):
@@ -135,7 +139,7 @@ class RecursiveLeastSquares:
     """
 
     def __init__(self, n_params: int, c: float = 1000.0, forgetting: float = 1.0,
-                 theta0: Sequence[float] | None = None, keep_history: bool = True) -> None:
+                 theta0: Numbers | None = None, keep_history: bool = True) -> None:
         if not (c > 0.0 and math.isfinite(c)):
             raise ValueError(f"P(0) = c I needs a finite c > 0 (got {c})")
         if not 0.0 < forgetting <= 1.0:
@@ -215,7 +219,7 @@ def rls_diagnostics(rls: RecursiveLeastSquares, phi: np.ndarray, target: np.ndar
     return RlsDiagnostics(bias, settling, tolerance, rls.c, slow, message)
 
 
-def fit_rls(u: Sequence[float], y: Sequence[float], structure: ArxStructure, c: float = 1000.0,
+def fit_rls(u: Numbers, y: Numbers, structure: ArxStructure, c: float = 1000.0,
             forgetting: float = 1.0, tolerance: float = 0.02,
             ) -> tuple[RecursiveLeastSquares, RlsDiagnostics]:
     """RLS (60) over a whole record; warns (:class:`SlowConvergenceWarning`) if it is slow."""
@@ -232,31 +236,21 @@ def fit_rls(u: Sequence[float], y: Sequence[float], structure: ArxStructure, c: 
 # ---------------------------------------------------------------------------- ZOH d2c / c2d
 
 
-def _trim(poly: Sequence[float], rel: float = 1e-12) -> np.ndarray:
-    """Drop leading coefficients that are rounding residue (relative to the largest)."""
-    poly = np.atleast_1d(np.asarray(poly, dtype=float))
-    big = float(np.max(np.abs(poly))) if poly.size else 0.0
-    i = 0
-    while i < len(poly) - 1 and abs(poly[i]) <= rel * big:
-        i += 1
-    return poly[i:]
-
-
-def _normalise(num: Sequence[float], den: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+def _normalise(num: Numbers, den: Numbers) -> tuple[np.ndarray, np.ndarray]:
     num, den = _trim(num), _trim(den)
     if den[0] == 0.0:
         raise ValueError("the denominator is zero")
     return num / den[0], den / den[0]
 
 
-def c2d(num: Sequence[float], den: Sequence[float], ts: float) -> tuple[np.ndarray, np.ndarray]:
+def c2d(num: Numbers, den: Numbers, ts: float) -> tuple[np.ndarray, np.ndarray]:
     """ZOH discretisation of ``num(s)/den(s)`` at ``ts`` (scipy.signal.cont2discrete)."""
     numd, dend, _ = signal.cont2discrete((np.asarray(num, float), np.asarray(den, float)), ts,
                                          method="zoh")
     return _normalise(np.atleast_2d(numd)[0], dend)
 
 
-def d2c(num: Sequence[float], den: Sequence[float], ts: float) -> tuple[np.ndarray, np.ndarray]:
+def d2c(num: Numbers, den: Numbers, ts: float) -> tuple[np.ndarray, np.ndarray]:
     """The continuous ``num(s)/den(s)`` whose ZOH discretisation at ``ts`` is ``num(z)/den(z)``.
 
     Through the matrix logarithm of the ZOH augmented matrix (module docstring). Raises
@@ -289,7 +283,7 @@ def d2c(num: Sequence[float], den: Sequence[float], ts: float) -> tuple[np.ndarr
     return _normalise(numc[0], denc)
 
 
-def to_lti(num: Sequence[float], den: Sequence[float],
+def to_lti(num: Numbers, den: Numbers,
            ts: float | None = None) -> signal.TransferFunction:
     """A scipy.signal transfer function: continuous, or discrete with ``dt = ts``."""
     if ts is None:
@@ -308,7 +302,7 @@ class PolesZeros:
     nonminimum_phase: bool
 
 
-def poles_zeros(num: Sequence[float], den: Sequence[float], discrete: bool = False,
+def poles_zeros(num: Numbers, den: Numbers, discrete: bool = False,
                 ) -> PolesZeros:
     num, den = _normalise(num, den)
     poles, zeros = np.roots(den), np.roots(num)
@@ -319,8 +313,8 @@ def poles_zeros(num: Sequence[float], den: Sequence[float], discrete: bool = Fal
 # ---------------------------------------------------------------------------- validation
 
 
-def simulate_arx(theta: Sequence[float], structure: ArxStructure, u: Sequence[float],
-                 y: Sequence[float]) -> np.ndarray:
+def simulate_arx(theta: Numbers, structure: ArxStructure, u: Numbers,
+                 y: Numbers) -> np.ndarray:
     """The model's own output on the input ``u`` (a simulation, not a one-step prediction).
 
     The first ``lag`` samples of the measured ``y`` (and of ``u``) give the initial
@@ -338,7 +332,7 @@ def simulate_arx(theta: Sequence[float], structure: ArxStructure, u: Sequence[fl
     return np.concatenate([y[:lag], out])
 
 
-def fit_percent(measured: Sequence[float], simulated: Sequence[float]) -> float:
+def fit_percent(measured: Numbers, simulated: Numbers) -> float:
     """NRMSE fit, as MATLAB's ``compare``: ``100 (1 - |y - yhat| / |y - mean(y)|)``."""
     y, yhat = np.asarray(measured, float), np.asarray(simulated, float)
     spread = float(np.linalg.norm(y - y.mean()))
@@ -364,9 +358,11 @@ class IdentifiedModel:
     continuous_error: str = ""
 
     @classmethod
-    def from_theta(cls, theta: Sequence[float], structure: ArxStructure,
+    def from_theta(cls, theta: Numbers, structure: ArxStructure,
                    sample_time: float) -> IdentifiedModel:
         num_d, den_d = structure.polynomials(theta)
+        num_c: np.ndarray | None
+        den_c: np.ndarray | None
         try:
             num_c, den_c = d2c(num_d, den_d, sample_time)
             error = ""
@@ -380,21 +376,21 @@ class IdentifiedModel:
         return to_lti(self.num_d, self.den_d, self.sample_time)
 
     def continuous(self) -> signal.TransferFunction:
-        if self.num_c is None:
+        if self.num_c is None or self.den_c is None:
             raise IdentificationError(self.continuous_error)
         return to_lti(self.num_c, self.den_c)
 
     def gain_and_pole(self) -> tuple[float, float]:
         """``(K, a)`` of ``T(s) ~ K / (s (s + a))``: the numerator's constant (den monic) and
         the fastest real pole's magnitude. The paper's (62): K = 1.91, a = 24.15 rad/s."""
-        if self.num_c is None:
+        if self.num_c is None or self.den_c is None:
             raise IdentificationError(self.continuous_error)
         poles = np.roots(self.den_c)
         fastest = poles[np.argmax(np.abs(poles))]
         return float(self.num_c[-1]), float(-fastest.real)
 
 
-def format_polynomial(coefficients: Sequence[float], var: str, digits: int = 4) -> str:
+def format_polynomial(coefficients: Numbers, var: str, digits: int = 4) -> str:
     """``[1, -1.299, 0.299]`` -> ``q^2 - 1.299 q + 0.299``."""
     coefficients = list(coefficients)
     n = len(coefficients) - 1
@@ -488,12 +484,6 @@ class OnlineArxEstimator:
 
 # ---------------------------------------------------------------------------- model file
 
-MODEL_FORMAT = "rtloop-model"
-MODEL_VERSION = 1
-MAX_MODEL_BYTES = 64 * 1024
-MAX_COEFFICIENTS = 21  # order 20: far beyond any actuator model, bounds the plant's state
-
-
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -536,62 +526,3 @@ def write_model(path: str | Path, model: IdentifiedModel, info: dict[str, Any]) 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-
-
-@dataclass(frozen=True)
-class ModelFile:
-    """A model file read back and validated: continuous num/den (strictly proper), and the
-    discrete model it came from, if it is there."""
-
-    num: tuple[float, ...]
-    den: tuple[float, ...]
-    sample_time: float | None = None
-    num_d: tuple[float, ...] = ()
-    den_d: tuple[float, ...] = ()
-    info: dict[str, Any] = field(default_factory=dict)
-
-
-def _polynomial(s: Section, name: str, min_length: int) -> list[float]:
-    values = s.numbers(name, min_length=min_length)
-    if len(values) > MAX_COEFFICIENTS:
-        raise s.error(name, f"has {len(values)} coefficients; at most {MAX_COEFFICIENTS}")
-    return values
-
-
-def read_model(path: str | Path) -> ModelFile:
-    """Read and validate a model file; errors are :class:`ConfigError` naming it and the key."""
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot read the model file: "
-                                         f"{exc.strerror or exc}") from None
-    if size > MAX_MODEL_BYTES:
-        raise ConfigError(str(path), "", f"larger than {MAX_MODEL_BYTES // 1024} KB: "
-                                         "not a model file")
-    top = Section(read_toml(path), str(path))
-    if top.string("format") != MODEL_FORMAT:
-        raise top.error("format", f"must be {MODEL_FORMAT!r} (not an rtloop model file)")
-    version = top.integer("version")
-    if version != MODEL_VERSION:
-        raise top.error("version", f"this rtloop reads version {MODEL_VERSION} (got {version})")
-    cont = top.section("continuous", required=True)
-    num, den = _polynomial(cont, "num", 1), _polynomial(cont, "den", 2)
-    cont.finish()
-    if den[0] == 0.0:
-        raise cont.error("den", "leading coefficient must not be 0")
-    num = list(_trim(num)) if any(num) else [0.0]
-    if len(num) >= len(den):
-        raise cont.error("num", "the transfer function must be strictly proper "
-                                "(fewer numerator than denominator coefficients)")
-    sample_time, num_d, den_d = None, [], []
-    if top.has("discrete"):
-        disc = top.section("discrete")
-        sample_time = disc.number("sample_time", gt=0.0, le=60.0)
-        num_d, den_d = _polynomial(disc, "num", 1), _polynomial(disc, "den", 2)
-        disc.ignore("na", "nb", "delay")
-        disc.finish()
-    info = top.section("identification").data if top.has("identification") else {}
-    top.finish()
-    return ModelFile(tuple(float(v) for v in num), tuple(den), sample_time, tuple(num_d),
-                     tuple(den_d), dict(info))

@@ -10,13 +10,12 @@ fault, latched), with every way out of ``running`` writing zero volts through th
 from __future__ import annotations
 
 import collections
-import contextlib
 import enum
-import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from drivers.base import Driver
 from rtloop.changes import ChangeAssembly
@@ -25,28 +24,19 @@ from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.envelope import Envelope, clamp  # noqa: F401 - clamp: the voltage space (9)
 from rtloop.errors import ExitCode, FaultError, RtloopError
+from rtloop.process import on_stop_signals
 from rtloop.safety import SafetyLatch
+from rtloop.timing import TimingStats
 
 # Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
                  "disturbance", "voltage_applied")
 
 
-@contextlib.contextmanager
-def stop_on_signals(loop: Loop) -> Iterator[None]:
+def stop_on_signals(loop: Loop) -> AbstractContextManager[None]:
     """While inside, SIGINT, SIGTERM and SIGHUP ask ``loop`` to stop at its next tick boundary
     (a safe stop, exit 130); the previous handlers come back on the way out."""
-
-    def on_signal(signum: int, _frame: object) -> None:
-        loop.request_stop(signal.Signals(signum).name)
-
-    previous = {s: signal.signal(s, on_signal)
-                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    return on_stop_signals(loop.request_stop)
 
 
 class RunState(enum.Enum):
@@ -121,11 +111,49 @@ class RunResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
+class Clock(Protocol):
+    """What the loop asks of its clock (:mod:`rtloop.clock`: ``lockstep``, ``realtime``)."""
+
+    name: str
+    timing: TimingStats  # wake-ups and overruns (the clock's), the tick's phases (the loop's)
+
+    def start(self) -> None: ...
+
+    def wait(self, tick: int) -> int:
+        """Return when tick ``tick`` is due; its lateness in ns."""
+        ...
+
+    def next_tick(self, tick: int) -> int:
+        """The tick after ``tick`` (the overrun policy: ``tick + 1`` or a later one; may raise
+        FaultError)."""
+        ...
+
+    def stop(self) -> None: ...
+
+
+class Sink(Protocol):
+    """A consumer of each tick's row (telemetry, an online estimator): never blocks."""
+
+    def record(self, row: Sequence[float]) -> None: ...
+
+
+class RunRecorder(Sink, Protocol):
+    """The run log's writer (:class:`rtloop.runlog.Recorder`): rows, events, the end; ``error``
+    is set (never raised) once writing failed."""
+
+    error: str | None
+
+    def event(self, kind: str, **fields: Any) -> None: ...
+
+    def close(self, end: dict[str, Any]) -> None: ...
+
+
 class Loop:
     """One run of the controllers of ``config`` against ``driver`` on ``clock``."""
 
-    def __init__(self, config: Config, driver: Driver, clock: Any, recorder: Any = None,
-                 sinks: list[Any] | None = None) -> None:
+    def __init__(self, config: Config, driver: Driver, clock: Clock,
+                 recorder: RunRecorder | None = None,
+                 sinks: Sequence[Sink] | None = None) -> None:
         self.config = config
         self.driver = driver
         self.clock = clock
@@ -259,7 +287,7 @@ class Loop:
             self.state = RunState.RUNNING
             self.clock.start()
             wait, tick, next_tick = self.clock.wait, self.tick, self.clock.next_tick
-            recorder_failed = self._recorder_failed
+            recorder_error = self._recorder_error
             k = 0
             while k < ticks:
                 wait(k)
@@ -268,8 +296,9 @@ class Loop:
                     exit_code, reason = ExitCode.INTERRUPTED, "interrupted"
                     message = f"stopped by {self._stop_reason}"
                     break
-                if recorder_failed():
-                    raise FaultError(self.recorder.error, ExitCode.LOG)
+                log_error = recorder_error()
+                if log_error is not None:
+                    raise FaultError(log_error, ExitCode.LOG)
                 k = next_tick(k)  # the overrun policy: k + 1, or a later grid point; may trip
         except RtloopError as exc:  # a fault, a driver error, the hardware refusing the config
             exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
@@ -313,8 +342,8 @@ class Loop:
         if self.state is RunState.FAULT:
             self.state = RunState.CONFIGURED
 
-    def _recorder_failed(self) -> bool:
-        return self.recorder is not None and self.recorder.error is not None
+    def _recorder_error(self) -> str | None:
+        return None if self.recorder is None else self.recorder.error
 
     def _safe_stop(self) -> str | None:
         """The driver's safe stop, then close; returns the driver's account of the stop."""

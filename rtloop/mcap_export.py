@@ -91,7 +91,7 @@ def export_mcap(log: RunLog, path: str | Path) -> dict[str, int]:
             t = float(row[0])
             stamp = nanoseconds(t)
             for topic, fields in layout.items():
-                message = {"t": t}
+                message: dict[str, float | None] = {"t": t}
                 message.update({name: _number(row[i]) for name, i in fields})
                 writer.add_message(channels[topic], stamp, json.dumps(message).encode(), stamp,
                                    sequence=k)

@@ -21,13 +21,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from rtloop.runlog import RunLog, read_log
-
-DEFAULT_VMAX = 12.0  # the config's default
 
 
 def joints_of(log: RunLog) -> list[str]:
@@ -37,19 +36,25 @@ def joints_of(log: RunLog) -> list[str]:
 
 
 def vmax_of(log: RunLog, joint: str) -> float | None:
-    """The joint's voltage limit from the config kept in the log's header (None if unknown)."""
-    config = log.header.get("config")
-    if not isinstance(config, dict):
-        return None
-    table = config.get("joints", {}).get(joint, {})
-    value = table.get("vmax", DEFAULT_VMAX) if isinstance(table, dict) else None
-    return float(value) if isinstance(value, (int, float)) else None
+    """The joint's voltage limit as the run validated it (the header's ``settings``); for a log
+    written before the header kept them, the config's explicit ``vmax``; None if unknown."""
+    settings = log.header.get("settings")
+    joints = settings.get("joints") if isinstance(settings, dict) else None
+    validated = joints.get(joint) if isinstance(joints, dict) else None
+    value = validated.get("vmax") if isinstance(validated, dict) else None
+    if value is None:
+        config = log.header.get("config")
+        joints = config.get("joints") if isinstance(config, dict) else None
+        table = joints.get(joint) if isinstance(joints, dict) else None
+        value = table.get("vmax") if isinstance(table, dict) else None
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) \
+        else None
 
 
 def label_of(log: RunLog, path: str | Path) -> str:
     """A legend label: the log's config name and its first joint's controller kind."""
     stem = Path(str(log.header.get("config_file") or path)).stem
-    config = log.header.get("config")
+    config: Any = log.header.get("config")
     try:
         kind = next(iter(config["joints"].values()))["controller"]["kind"]
     except (TypeError, KeyError, AttributeError, StopIteration):

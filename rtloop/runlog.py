@@ -10,8 +10,10 @@ before this record; ``crc32`` (zlib) covers ``length``, ``seq``, ``rows_before``
 0xC1 is the one byte msgpack never uses, so the marker is rare inside payloads, and a false one
 fails its checksum. The records are, in order:
 
-1. the header map, twice (a damaged bit in the one that names the columns costs nothing):
-   ``{"format": "rtloop-log", "version": 2, "columns": [...], "config": {...}, ...}``;
+1. the header map (:func:`run_header`), twice (a damaged bit in the one that names the columns
+   costs nothing): ``{"format": "rtloop-log", "version": 2, "columns": [...], "config": {...},
+   "settings": {...}, ...}`` (``config`` the raw table, after overrides; ``settings`` what the
+   run validated and used, every default filled in);
 2. one array per tick, the values in ``columns`` order (``t`` first);
 3. event maps ``{"event": "fault", "tick": k, "message": ...}`` where something happened;
 4. a closing map ``{"end": {...}, "rows": N}``: the run's summary and the number of tick rows
@@ -31,9 +33,12 @@ Writing: :class:`LogWriter` frames and writes records synchronously (one writer,
 from __future__ import annotations
 
 import csv
+import dataclasses
+import datetime as _dt
 import math
 import mmap
 import os
+import platform
 import queue
 import struct
 import threading
@@ -42,10 +47,13 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import msgpack
 import numpy as np
+
+if TYPE_CHECKING:
+    from rtloop.config import Config
 
 FORMAT = "rtloop-log"
 VERSION = 2
@@ -57,6 +65,50 @@ _COUNTERS = struct.Struct("<III")  # what the checksum covers besides the payloa
 # by the loop's put: a put with no thread waiting is a plain append, where waking the writer
 # is a futex call and a cross-CPU wake-up (measured 30-50 us at p99 in the tick, on a VM).
 BATCH_SECONDS = 0.02
+
+
+def plain(value: Any) -> Any:
+    """``value`` as msgpack-able plain data: dataclasses as maps, tuples as lists, anything
+    else that is not a number, str, bool or None as its repr."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return repr(value)
+
+
+def run_header(config: Config, columns: list[str]) -> dict[str, Any]:
+    """The run log's header: columns, the raw config (as written, after ``--set``) and the
+    validated settings the run uses (``settings``: every default filled in, so readers such
+    as the plots need not guess one)."""
+    import scipy
+
+    import rtloop
+
+    settings = {"run": plain(config.run), "driver_kind": config.driver_kind,
+                "plant_kind": config.plant_kind,
+                "joints": {j.name: {"vmax": j.vmax, "controller_kind": j.controller_kind,
+                                    "controller": plain(j.controller),
+                                    "position_limit": j.position_limit,
+                                    "speed_limit": j.speed_limit,
+                                    "plausibility": j.plausibility,
+                                    "plausibility_window": j.plausibility_window}
+                           for j in config.joints}}
+    return {
+        "format": FORMAT, "version": VERSION, "columns": columns,
+        "config_file": config.file, "config": config.raw, "settings": settings,
+        "started": _dt.datetime.now(_dt.UTC).isoformat(),
+        "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
+        "joints": [j.name for j in config.joints],
+        "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
+                     "numpy": np.__version__, "scipy": scipy.__version__,
+                     "msgpack": ".".join(map(str, msgpack.version))},
+    }
+
 
 _STOP = object()
 
@@ -104,7 +156,7 @@ class Recorder:
         self.error: str | None = None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
-        self._file = None
+        self._file: BinaryIO | None = None
         self._writer: LogWriter | None = None
 
     def open(self) -> None:
@@ -140,6 +192,7 @@ class Recorder:
 
     def _write_loop(self) -> None:
         f, writer = self._file, self._writer
+        assert f is not None and writer is not None  # open() made them
         get = self._queue.get
         stop = False
         try:

@@ -26,11 +26,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import datetime as _dt
 import json
 import math
 import os
-import platform
 import shutil
 import signal
 import struct
@@ -44,10 +42,10 @@ from typing import Any
 
 import msgpack
 
-import rtloop
 from rtloop import ring
 from rtloop.changes import CHANGE_FLOATS
 from rtloop.errors import ExitCode
+from rtloop.runlog import plain, run_header
 
 RING_FULL = "the run log's ring is full: the recorder fell behind"
 LOCKSTEP_FULL_WAIT = 30.0  # s a lockstep tick waits for the companion before it is a fault
@@ -64,50 +62,6 @@ def shm_directory() -> Path:
     """A private directory (mode 700) for the rings: on /dev/shm when there is one."""
     base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
     return Path(tempfile.mkdtemp(prefix="rtloop-run-", dir=base))
-
-
-def plain(value: Any) -> Any:
-    """``value`` as msgpack-able plain data: dataclasses as maps, tuples as lists, anything
-    else that is not a number, str, bool or None as its repr."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, dict):
-        return {str(k): plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [plain(v) for v in value]
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    return repr(value)
-
-
-def run_header(config: Any, columns: list[str]) -> dict[str, Any]:
-    """The run log's header: columns, the raw config (as written, after ``--set``) and the
-    validated settings the run uses (``settings``: every default filled in, so readers such
-    as the plots need not guess one)."""
-    import numpy as np
-    import scipy
-
-    from rtloop.runlog import FORMAT, VERSION
-
-    settings = {"run": plain(config.run), "driver_kind": config.driver_kind,
-                "plant_kind": config.plant_kind,
-                "joints": {j.name: {"vmax": j.vmax, "controller_kind": j.controller_kind,
-                                    "controller": plain(j.controller),
-                                    "position_limit": j.position_limit,
-                                    "speed_limit": j.speed_limit,
-                                    "plausibility": j.plausibility,
-                                    "plausibility_window": j.plausibility_window}
-                           for j in config.joints}}
-    return {
-        "format": FORMAT, "version": VERSION, "columns": columns,
-        "config_file": config.file, "config": config.raw, "settings": settings,
-        "started": _dt.datetime.now(_dt.UTC).isoformat(),
-        "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
-        "joints": [j.name for j in config.joints],
-        "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
-                     "numpy": np.__version__, "scipy": scipy.__version__,
-                     "msgpack": ".".join(map(str, msgpack.version))},
-    }
 
 
 class RingRecorder:
@@ -145,9 +99,11 @@ class RingRecorder:
         on this failure path only)."""
         if self.error:
             return
-        gone = self.companion is not None and not self.companion.alive()
-        self.error = (self.companion.failure() or "the companion process ended") if gone \
-            else RING_FULL
+        companion = self.companion
+        if companion is not None and not companion.alive():
+            self.error = companion.failure() or "the companion process ended"
+        else:
+            self.error = RING_FULL
 
     def _put_row(self, row: Sequence[float]) -> bool:
         timing = self.timing

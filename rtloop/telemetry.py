@@ -44,10 +44,16 @@ import msgpack
 import zmq
 
 from rtloop.config import TelemetrySettings
-from rtloop.security import is_loopback, secure_server
+from rtloop.security import SharedAuthenticator, is_loopback, secure_server
 
 LAYOUT_VERSION = 1
-DEFAULT_ENDPOINT = TelemetrySettings.endpoint
+# The keys of a message that are not joints (every other map is a joint's signals).
+TOP_KEYS = ("t", "stamp", "run_start", "seq", "layout", "decimation", "timing")
+
+
+def joints_of(msg: dict[str, Any]) -> list[str]:
+    """The joint names of a message, in its order."""
+    return [k for k, v in msg.items() if k not in TOP_KEYS and isinstance(v, dict)]
 TIMING_RATE_HZ = 10.0  # how often the timing statistics ride along
 CLOSE_LINGER_MS = 500  # at the end of a run, at most this long to flush to subscribers
 
@@ -67,7 +73,7 @@ def loopback_warning(endpoint: str, curve: bool = False) -> str | None:
 def numbers_only(value: Any) -> Any:
     """``value`` (a map of numbers, maybe nested) with str keys and int/float values only:
     booleans become 0/1, anything else is left out (PlotJuggler plots numbers only)."""
-    out = {}
+    out: dict[str, Any] = {}
     for key, v in value.items():
         if isinstance(v, numbers.Integral):  # bool and numpy integers too
             out[str(key)] = int(v)
@@ -120,7 +126,7 @@ class Publisher:
         self._timing_every = max(1, round(1.0 / (TIMING_RATE_HZ * period * self.decimation)))
         self._context = context or zmq.Context.instance()
         self._socket: zmq.Socket | None = None
-        self._auth = None  # the ZAP authenticator, with [telemetry.curve]
+        self._auth: SharedAuthenticator | None = None  # ZAP, with [telemetry.curve]
         self._packer = msgpack.Packer(use_bin_type=True)
         self.endpoint = self.settings.endpoint  # the bound address (a port chosen by "*")
         self.ticks = 0  # rows seen

@@ -21,18 +21,21 @@ import math
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import zmq
 
-from rtloop.telemetry import DEFAULT_ENDPOINT, LAYOUT_VERSION
+from rtloop import endpoints
+from rtloop.telemetry import LAYOUT_VERSION, TOP_KEYS, joints_of
+
+if TYPE_CHECKING:
+    from rtloop.runlog import Recorder
 
 MAX_MESSAGE_BYTES = 1 << 20  # ZMQ_MAXMSGSIZE: no telemetry message comes near it
 RCVHWM = 10_000
 STALE_AFTER = 1.0  # s without a message: the publisher is shown as silent
 RECONNECT_AFTER = 3.0  # s without a message: connect again (see Watcher.poll)
-TOP_KEYS = ("t", "stamp", "run_start", "seq", "layout", "decimation", "timing")
 
 
 def _number(v: Any) -> bool:
@@ -70,11 +73,6 @@ def decode(frames: list[bytes], topic: bytes) -> dict[str, Any] | None:
         if key in msg and not (_number(msg[key]) and math.isfinite(msg[key])):
             return None
     return msg
-
-
-def joints_of(msg: dict[str, Any]) -> list[str]:
-    """The joint names of a message, in its order."""
-    return [k for k, v in msg.items() if k not in TOP_KEYS and isinstance(v, dict)]
 
 
 class WatchState:
@@ -174,7 +172,7 @@ class WatchRecorder:
     def __init__(self, path: str | Path, endpoint: str, topic: str) -> None:
         self.path = Path(path)
         self.endpoint, self.topic = endpoint, topic
-        self.recorder = None
+        self.recorder: Recorder | None = None
         self.keys: list[tuple[str, str]] = []
         self.skipped = 0  # messages whose layout differs from the first one's
 
@@ -200,6 +198,7 @@ class WatchRecorder:
         except (KeyError, TypeError):
             self.skipped += 1
             return
+        assert self.recorder is not None  # opened above
         self.recorder.record(row)  # the columns are fixed by the first message
 
     def close(self, state: WatchState) -> None:
@@ -212,7 +211,7 @@ class WatchRecorder:
 class Watcher:
     """A SUB socket on ``endpoint`` feeding a :class:`WatchState` (and a recorder, a plot)."""
 
-    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, topic: str = "rtloop",
+    def __init__(self, endpoint: str = endpoints.TELEMETRY, topic: str = "rtloop",
                  record: str | Path | None = None, context: zmq.Context | None = None,
                  curve: Any = None) -> None:
         self.endpoint, self.topic = endpoint, topic
@@ -292,7 +291,7 @@ class LivePlot:
         self.plt = plt
         self.window = window
         self.points = points
-        self.figure = None
+        self.figure: Any = None  # a matplotlib Figure, once built
         self.series: dict[str, dict[str, deque]] = {}
         self.lines: dict[tuple[str, str], Any] = {}
         self.axes: dict[str, Any] = {}

@@ -19,9 +19,9 @@ import pytest
 from runs import OFFLINE_ARGS
 
 from drivers import comedilib
-from emulator.sensors import comedi_from_phys as emulator_from_phys
-from emulator.sensors import comedi_to_phys as emulator_to_phys
 from rtloop.cli import main
+from rtloop.wire.daq import comedi_from_phys as emulator_from_phys
+from rtloop.wire.daq import comedi_to_phys as emulator_to_phys
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 HEADER = Path("/usr/include/comedilib.h")

@@ -19,15 +19,16 @@ from hypothesis import strategies as st
 from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 from test_can_link import Rows, Sniffer, VirtualDrive, run, virtual_config
 
-from drivers import vesc
 from drivers.base import Driver, Sample
 from emulator import can_server
+from emulator.config import parse_emulator_config
 from rtloop.cli import main
 from rtloop.clock import LockstepClock
 from rtloop.config import load_config
 from rtloop.envelope import Envelope
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.loop import Loop
+from rtloop.wire import vesc
 
 STEP = CONFIGS / "step.toml"
 
@@ -208,7 +209,8 @@ class SpoofedDrive(VirtualDrive):
     def __init__(self, config, claim, after: int = 20) -> None:
         super().__init__(config)
         self.spoof = SpoofedSupply(self.bus, claim, after)
-        self.emu = can_server.build_drives(config, self.spoof)
+        self.emu = can_server.build_drives(parse_emulator_config(config.raw, config.file),
+                                           self.spoof)
 
 
 def duties(frames) -> list[float]:

@@ -8,6 +8,7 @@ from rest, a drive in another clock refused."""
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import os
 import re
@@ -21,12 +22,13 @@ import numpy as np
 import pytest
 from test_can_link import ENCODER, VirtualDrive, column, run, virtual_config
 
-from drivers import vesc
 from emulator import can_server
 from emulator.can_drive import CanDriveEmulator, DriveParams, DriveSetup, FirmwarePosition
+from emulator.config import parse_emulator_config
 from emulator.plant import IdentifiedParams, make_plant
 from rtloop.errors import ExitCode
 from rtloop.runlog import read_log
+from rtloop.wire import vesc
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = ROOT / "configs" / "can_step.toml"
@@ -336,7 +338,7 @@ def test_a_status_rate_below_the_loop_rate_is_named(tmp_path):
 def test_a_realtime_drive_streaming_too_slowly_is_refused_at_open():
     config = virtual_config('run.clock="realtime"', "emulator.can.status_rate_1_hz=50")
     bus = can.Bus(interface="virtual", channel=config.driver.channel)
-    emu = can_server.build_drives(config, bus)
+    emu = can_server.build_drives(parse_emulator_config(config.raw, config.file), bus)
     stop = threading.Event()
     thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
     thread.start()
@@ -358,8 +360,9 @@ def _hand_started(*args: str) -> tuple[subprocess.Popen, str]:
                                "--port", "0", *args], cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
     line = server.stdout.readline()
-    assert line.startswith(can_server.READY), line
-    return server, line.split()[2].rsplit(":", 1)[1]
+    ready = json.loads(line)
+    assert ready["ready"] is True, line
+    return server, str(ready["port"])
 
 
 def _run_on(port: str, log: Path, *extra: str) -> subprocess.CompletedProcess:

@@ -1,6 +1,6 @@
-"""The VESC frames of drivers/vesc.py against the firmware's layouts (vedderb/bldc comm_can.c:
+"""The VESC frames of rtloop/wire/vesc.py against the firmware's layouts (vedderb/bldc comm_can.c:
 ``buffer_append_int32/int16`` of ``(intN_t)(value * scale)``, big-endian) and, independently,
-against cantools decoding the shipped drivers/vesc.dbc."""
+against cantools decoding the shipped rtloop/wire/vesc.dbc."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers import vesc
+from rtloop.wire import vesc
 
-DBC = Path(__file__).resolve().parents[1] / "drivers" / "vesc.dbc"
+DBC = Path(__file__).resolve().parents[1] / "rtloop" / "wire" / "vesc.dbc"
 
 
 @pytest.fixture(scope="module")
@@ -205,7 +205,7 @@ def test_mounting_conversions_by_hand():
 
 
 def test_the_shipped_dbc_is_the_generated_one_for_id_1():
-    from drivers.vesc_dbc import dbc_text
+    from rtloop.wire.vesc_dbc import dbc_text
 
     assert DBC.read_text() == dbc_text([1], 254)
 
@@ -236,10 +236,10 @@ def _candump_line(packet: int, controller_id: int, data: bytes) -> str:
 
 
 def test_the_readmes_cantools_decode_call_decodes_set_duty(tmp_path):
-    from drivers.vesc_dbc import SED_MARK_EXTENDED
+    from rtloop.wire.vesc_dbc import SED_MARK_EXTENDED
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert f"candump can0 | {SED_MARK_EXTENDED} | cantools decode drivers/vesc.dbc" in readme
+    assert f"candump can0 | {SED_MARK_EXTENDED} | cantools decode rtloop/wire/vesc.dbc" in readme
     dump = tmp_path / "candump.txt"
     dump.write_text("\n".join([
         _candump_line(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.25)),

@@ -33,6 +33,7 @@ reads no clock. The per-tick path is plain Python floats.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import linalg
@@ -47,8 +48,8 @@ from rtloop.control.reference_model import (
 )
 from rtloop.settings import MAX_GAIN, Section
 
-GAIN = {"ge": 0.0, "le": MAX_GAIN}  # an adaptation gain: finite, bounded
-SIGNED = {"ge": -MAX_GAIN, "le": MAX_GAIN}  # an initial value of a gain
+GAIN: dict[str, Any] = {"ge": 0.0, "le": MAX_GAIN}  # an adaptation gain: finite, bounded
+SIGNED: dict[str, Any] = {"ge": -MAX_GAIN, "le": MAX_GAIN}  # an initial value of a gain
 
 
 def error_model_matrix(b: list[float], alpha: list[float], alpha0: list[float]) -> np.ndarray:
@@ -113,9 +114,9 @@ class RacParams:
     mu_initial: tuple[float, ...]
     mu_proportional: tuple[float, ...]
     mu_integral: tuple[float, ...]
-    mu0_initial: tuple[float, float]
-    mu0_proportional: tuple[float, float]
-    mu0_integral: tuple[float, float]
+    mu0_initial: tuple[float, ...]  # 2 values
+    mu0_proportional: tuple[float, ...]  # 2 values
+    mu0_integral: tuple[float, ...]  # 2 values
     derivative_cutoff_hz: float
     saturation: str = "paper"
     antiwindup_gain: float = 20.0  # 1/s; the parser's default is this one

@@ -1,8 +1,8 @@
 """The DBC of the VESC frames rtloop uses, for any controller ids: ``rtloop dbc --id N``.
 
 A DBC names each frame by its full id, and a VESC id carries the drive's controller id
-(``packet << 8 | controller_id``, :mod:`drivers.vesc`), so a DBC is written for given drives
-and host: ``rtloop dbc --id 1 --id 2 --out vesc_1_2.dbc``. The shipped ``drivers/vesc.dbc`` is
+(``packet << 8 | controller_id``, :mod:`rtloop.wire.vesc`), so a DBC is written for given drives
+and host: ``rtloop dbc --id 1 --id 2 --out vesc_1_2.dbc``. The shipped ``rtloop/wire/vesc.dbc`` is
 ``dbc_text([1])`` (a test keeps them equal). Every id carries the DBC's extended-frame bit
 (0x80000000): all VESC frames are 29-bit, including SET_DUTY and SET_CURRENT whose ids are
 below 0x800.
@@ -20,13 +20,13 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from drivers import vesc
+from rtloop.wire import vesc
 
 EXTENDED = 0x80000000
 HOST = "RTLOOP"
 # candump's default lines ("  can0  00000001   [4]  00 00 C3 50"): extended ids get the DBC's bit.
 SED_MARK_EXTENDED = r"sed -E 's/^( *[^ ]+ +)0([0-9A-F]{7}) /\18\2 /'"
-CANDUMP_DECODE = f"candump can0 | {SED_MARK_EXTENDED} | cantools decode drivers/vesc.dbc"
+CANDUMP_DECODE = f"candump can0 | {SED_MARK_EXTENDED} | cantools decode rtloop/wire/vesc.dbc"
 
 # name, packet, length, sender is the drive, signals:
 # (name, start bit (big-endian, DBC numbering), bits, signed, scale, min, max, unit)

@@ -39,7 +39,7 @@ What the status values mean, in the firmware (read before trusting them as a pos
 Scaling follows the firmware: a float is multiplied by its scale and cast to an integer, and the
 C cast truncates toward zero, so ``encode`` truncates (``int()``), and ``decode`` divides. Where
 the firmware's cast would overflow (undefined in C) ``encode`` saturates at the integer's range.
-``drivers/vesc.dbc`` describes the same frames for cantools, SavvyCAN and candump users.
+``rtloop/wire/vesc.dbc`` describes the same frames for cantools, SavvyCAN and candump users.
 """
 
 from __future__ import annotations
@@ -47,6 +47,8 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+
+from rtloop.settings import Section
 
 SET_DUTY = 0
 SET_CURRENT = 1
@@ -320,3 +322,73 @@ class Mounting:
     def counts_per_joint_turn(self) -> float:
         """Tachometer counts per joint turn: 6 x pole pairs x gear ratio."""
         return 6.0 * self.pole_pairs * self.gear_ratio
+
+
+# ---------------------------------------------------------------------------- one joint's drive
+# What [driver.can.joints.<joint>] says of its drive: read by the driver (what it believes) and
+# by the emulated drive (the defaults of what it is), with the same checks.
+
+SOURCES = ("tachometer", "pid_pos", "both")
+MOTOR_TYPES = ("foc", "bldc", "dc")  # mc_configuration.motor_type: FOC, BLDC, DC (brushed)
+
+
+@dataclass(frozen=True)
+class PositionSource:
+    """``position_source``, ``encoder`` and ``p_pid_ang_div`` of one joint (module docstring)."""
+
+    source: str = "tachometer"
+    encoder: bool = False
+    ang_div: float = 1.0
+    motor_type: str = "foc"  # "foc" | "bldc" | "dc" (brushed)
+
+    @property
+    def uses_pid_pos(self) -> bool:
+        return self.source != "tachometer"
+
+
+def parse_mounting(j: Section) -> Mounting:
+    """The mounting keys of a joint's drive table (the caller finishes ``j``)."""
+    mount = Mounting(
+        controller_id=j.integer("controller_id", ge=0, le=254),
+        gear_ratio=j.number("gear_ratio", 1.0, gt=0.0),
+        sign=j.integer("sign", 1, ge=-1, le=1),
+        pole_pairs=j.integer("pole_pairs", 1, ge=1, le=1000),
+    )
+    if mount.sign == 0:
+        raise j.error("sign", "must be 1 or -1 (got 0)")
+    return mount
+
+
+def parse_position_source(j: Section, mount: Mounting) -> PositionSource:
+    """``position_source``, ``encoder``, ``p_pid_ang_div``, ``motor_type`` of a joint's table,
+    checked against what the firmware sends for that motor and sensor."""
+    source = PositionSource(
+        source=j.string("position_source", "tachometer", choices=SOURCES),
+        encoder=j.boolean("encoder", False),
+        ang_div=j.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
+        motor_type=j.string("motor_type", "foc", choices=MOTOR_TYPES),
+    )
+    if source.motor_type == "dc" and source.source != "pid_pos":
+        raise j.error("position_source", "a DC (brushed) motor's tachometer never counts "
+                      "(mcpwm.c update_rpm_tacho runs for BLDC commutation only): use "
+                      "\"pid_pos\" with encoder = true")
+    if source.motor_type == "dc" and mount.pole_pairs != 1:
+        raise j.error("pole_pairs", "a DC motor's RPM is its encoder's shaft RPM, no pole "
+                      "pairs: leave it 1")
+    if source.motor_type != "foc" and source.ang_div != 1.0:
+        raise j.error("p_pid_ang_div", f"only FOC divides pid_pos (mcpwm_foc.c); a "
+                      f"{source.motor_type} drive sends the encoder's angle: leave it 1")
+    if source.uses_pid_pos and not source.encoder:
+        raise j.error("position_source", f"{source.source!r} needs encoder = true: without "
+                      "an encoder the firmware's pid_pos is the rotor's electrical phase "
+                      "(mcpwm_foc.c), not a shaft angle; use \"tachometer\"")
+    return source
+
+
+def parse_joint_drive(j: Section) -> tuple[Mounting, PositionSource]:
+    """One ``[driver.can.joints.<joint>]`` table: the drive's mounting and position source;
+    finishes ``j``."""
+    mount = parse_mounting(j)
+    source = parse_position_source(j, mount)
+    j.finish()
+    return mount, source

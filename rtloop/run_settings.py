@@ -1,0 +1,86 @@
+"""``[run]``: how long, how fast, which clock, which seed, where the log goes; ``[run.realtime]``
+and ``[run.overrun]`` for the ``realtime`` clock.
+
+Below the schema (:mod:`rtloop.config`): the clock reads these settings, and the emulator reads
+the run's period, clock and seed from the same table with the same checks and defaults.
+"""
+
+from __future__ import annotations
+
+from dataclasses import MISSING, dataclass, field
+
+from rtloop.settings import Section, read_setting, read_settings, setting
+
+OVERRUN_POLICIES = ("skip", "catch_up", "trip")
+CLOCKS = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class RealtimeSettings:
+    """``[run.realtime]``: what the ``realtime`` clock asks of the OS for the run (each step
+    that is refused is reported once and the run goes on; all are undone at the end)."""
+
+    priority: int = setting(80, "SCHED_FIFO priority of the loop thread; 0: SCHED_OTHER",
+                            ge=0, le=99)
+    cpu: int = setting(-1, "pin the loop thread to this CPU; -1: leave it",
+                       ge=-1, le=4095)
+    mlockall: bool = setting(True, "lock all pages in RAM (no page faults at tick time)")
+    gc_freeze: bool = setting(True, "gc.collect(); gc.freeze(); gc.disable() for the run")
+    cpu_dma_latency: bool = setting(True, "hold /dev/cpu_dma_latency at 0 (no deep C-states)")
+    busy_wait_us: float = setting(250.0, "spin before each deadline (SCHED_FIFO only); "
+                                         "< the period", ge=0.0)
+
+
+@dataclass(frozen=True)
+class OverrunSettings:
+    """``[run.overrun]``: what the ``realtime`` clock does when a tick ends after the next one
+    was due. ``skip``: count the missed grid points and keep the phase; ``catch_up``: run the
+    late ticks back to back; ``trip``: like skip, but stop safely (exit 7) after
+    ``consecutive`` overruns in a row or ``total`` in all (0: no total limit)."""
+
+    policy: str = setting("skip", "what follows an overrun", choices=OVERRUN_POLICIES)
+    consecutive: int = setting(3, "trip: stop after this many overruns in a row", ge=1)
+    total: int = setting(0, "trip: ... or after this many in all; 0: no limit", ge=0)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """``[run]``: how long, how fast, which clock, which seed, where the log goes."""
+
+    duration: float = setting(MISSING, "s of trajectory, at least one period",
+                              gt=0.0, le=7 * 24 * 3600.0)
+    period: float = setting(0.005, "s, the control period", gt=0.0, le=1.0)
+    clock: str = setting("lockstep", "lockstep (virtual time) or realtime", choices=CLOCKS)
+    seed: int = setting(1, "the seed of every noise source", ge=0, le=2**63 - 1)
+    out: str = setting("runs", "the directory of the run logs")
+    table_dirs: tuple[str, ...] = setting((), "directories besides the config's own where its "
+                                              "table files may be read")
+    realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
+    overrun: OverrunSettings = field(default_factory=OverrunSettings)
+
+    @property
+    def ticks(self) -> int:
+        """Number of control ticks: t = 0, T, ..., duration - T."""
+        return int(round(self.duration / self.period))
+
+
+def parse_run(s: Section) -> RunSettings:
+    period = read_setting(RunSettings, s, "period")
+    overrun = s.section("overrun")
+    run = read_settings(RunSettings, s, period=period,
+                        realtime=_parse_realtime(s.section("realtime"), period),
+                        overrun=read_settings(OverrunSettings, overrun))
+    if run.duration < period:
+        raise s.error("duration", f"must be at least one period ({period:g} s)")
+    overrun.finish()
+    s.finish()
+    return run
+
+
+def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
+    settings = read_settings(RealtimeSettings, s)
+    if settings.busy_wait_us * 1e-6 >= period:
+        raise s.error("busy_wait_us", f"must be less than run.period = {period * 1e6:g} us "
+                                      f"(got {settings.busy_wait_us:g})")
+    s.finish()
+    return settings
