@@ -4,14 +4,19 @@ or any server of the same protocol.
 Channel level, as comedi is: each joint's potentiometer and tacho are A/D channels read with a
 range (gain) code, its motor command one D/A channel, the amplifier's enable a DO bit and its
 ready signal a DI bit. The card tells its ranges and resolution in its hello (as
-``comedi_get_range`` / ``comedi_get_maxdata`` would); the calibration in ``[driver.daq]`` turns
-codes into physical units with comedi's ``to_phys`` / ``from_phys``
-(:func:`emulator.sensors.comedi_to_phys`, the very function the card and the in-process path use):
+``comedi_get_range`` / ``comedi_get_maxdata`` would); the wiring and calibration of the rig
+table (``[rig]``, per joint ``[rig.joints.<name>]``, :mod:`rtloop.rig`: the same table the
+emulated card is built from) turn codes into physical units with comedi's ``to_phys`` /
+``from_phys`` (:func:`emulator.sensors.comedi_to_phys`, the very function the card and the
+in-process path use):
 
 - position ``q = (to_phys(raw) - pot_offset) / pot_gain`` (V/rad, V),
 - velocity ``q' = to_phys(raw) / tacho_gain`` (V per rad/s),
 - D/A code ``from_phys(V / amplifier_gain + amplifier_offset)`` on the D/A's 0..10 V range
   (:func:`emulator.daq_card.dac_code`): the amplifier maps 0..10 V onto -12..+12 V.
+
+The emulator's hello reports the calibration it serves; where it differs from this run's rig
+table the driver refuses at open with one line naming the key (a :class:`DriverError`, exit 3).
 
 No ``endpoint``: :meth:`DaqDriver.open` starts its own emulator as a child process
 (:mod:`emulator.launch`) on a private ``ipc://`` path, with the run's effective config, waits
@@ -40,46 +45,34 @@ from drivers.base import Driver, Sample, check_rails
 from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
 from emulator.sensors import comedi_to_phys
 from emulator.server import PROTOCOL, unpack
-from rtloop.errors import ConfigError, DriverError
+from rtloop.errors import DriverError
+from rtloop.rig import calibration, calibration_mismatch
 from rtloop.security import CurveClient, parse_curve_client, secure_client
 from rtloop.settings import Section
 
 
 @dataclass(frozen=True)
 class DaqParams:
-    """``[driver.daq]``: the link, the wiring (None: the card's default wiring) and calibration."""
+    """``[driver.daq]``: the link (the wiring and calibration are the rig table's)."""
 
     endpoint: str | None = None
     timeout: float = 0.05
     retries: int = 2
     reset: bool = True
-    pot_channels: tuple[int, ...] | None = None
-    tacho_channels: tuple[int, ...] | None = None
-    ao_channels: tuple[int, ...] | None = None
-    pot_range: int = 0
-    tacho_range: int = 0
-    pot_gain: float = 1.5
-    pot_offset: float = 0.0
-    tacho_gain: float = 5.0
-    amplifier_gain: float = 2.4
-    amplifier_offset: float = 5.0
-    enable_bit: int = 0
-    ready_bit: int = 0
     curve: CurveClient | None = None  # for an emulator with [emulator.curve]
+
+
+_MOVED = ("pot_channels", "tacho_channels", "ao_channels", "pot_range", "tacho_range",
+          "pot_gain", "pot_offset", "tacho_gain", "amplifier_gain", "amplifier_offset",
+          "enable_bit", "ready_bit")
 
 
 def parse(s: Section) -> DaqParams:
     d = DaqParams()
-
-    def channels(name: str) -> tuple[int, ...] | None:
-        if not s.has(name):
-            return None
-        values = s.raw(name)
-        if not isinstance(values, list) or not all(
-                isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 64 for v in values):
-            raise s.error(name, "must be an array of channel numbers (integers 0..63)")
-        return tuple(values)
-
+    for name in _MOVED:
+        if s.has(name):
+            raise s.error(name, "the wiring and calibration are written once, in [rig] (per "
+                                "joint: [rig.joints.<name>])")
     endpoint = s.string("endpoint", "") or None
     if endpoint is not None and not endpoint.startswith(("ipc://", "tcp://")):
         raise s.error("endpoint", f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
@@ -88,18 +81,6 @@ def parse(s: Section) -> DaqParams:
         timeout=s.number("timeout", d.timeout, gt=0.0, le=60.0),
         retries=s.integer("retries", d.retries, ge=0, le=100),
         reset=s.boolean("reset", d.reset),
-        pot_channels=channels("pot_channels"),
-        tacho_channels=channels("tacho_channels"),
-        ao_channels=channels("ao_channels"),
-        pot_range=s.integer("pot_range", d.pot_range, ge=0, le=15),
-        tacho_range=s.integer("tacho_range", d.tacho_range, ge=0, le=15),
-        pot_gain=s.number("pot_gain", d.pot_gain, gt=0.0),
-        pot_offset=s.number("pot_offset", d.pot_offset),
-        tacho_gain=s.number("tacho_gain", d.tacho_gain, gt=0.0),
-        amplifier_gain=s.number("amplifier_gain", d.amplifier_gain, gt=0.0),
-        amplifier_offset=s.number("amplifier_offset", d.amplifier_offset),
-        enable_bit=s.integer("enable_bit", d.enable_bit, ge=-1, le=63),
-        ready_bit=s.integer("ready_bit", d.ready_bit, ge=-1, le=63),
         curve=parse_curve_client(s.section("curve")),
     )
     s.finish()
@@ -115,19 +96,21 @@ class DaqDriver(Driver):
         self.params, self.config = params, config
         dof = config.plant.dof
         self.dof = dof
-        self.pot = self._wiring(params.pot_channels, [2 * j for j in range(dof)], "pot_channels")
-        self.tacho = self._wiring(params.tacho_channels, [2 * j + 1 for j in range(dof)],
-                                  "tacho_channels")
-        self.ao = self._wiring(params.ao_channels, list(range(dof)), "ao_channels")
+        rig = self.rig = config.rig
+        self.joints = rig.joints  # the calibration this driver converts with
+        self.pot = [j.pot_channel for j in rig.joints]
+        self.tacho = [j.tacho_channel for j in rig.joints]
+        self.ao = [j.ao_channel for j in rig.joints]
+        self.enable_bit, self.ready_bit = rig.enable_bit, rig.ready_bit
         self.lockstep = config.run.clock == "lockstep"
-        if params.endpoint is None:  # the child reads [emulator]: its errors are config errors
-            from emulator.server import parse_settings
+        if params.endpoint is None:  # the child's card from this rig: its errors are ours
+            from emulator.daq_card import check_card_wiring
 
-            parse_settings(config)
-        self._reads = ([[SUBDEV_AI, c, params.pot_range] for c in self.pot]
-                       + [[SUBDEV_AI, c, params.tacho_range] for c in self.tacho])
-        if params.ready_bit >= 0:
-            self._reads.append([SUBDEV_DI, params.ready_bit, 0])
+            check_card_wiring(rig, config.file)
+        self._reads = ([[SUBDEV_AI, j.pot_channel, j.pot_range] for j in rig.joints]
+                       + [[SUBDEV_AI, j.tacho_channel, j.tacho_range] for j in rig.joints])
+        if self.ready_bit >= 0:
+            self._reads.append([SUBDEV_DI, self.ready_bit, 0])
         self.endpoint = params.endpoint or ""
         self.child: Any = None
         self.context: zmq.Context | None = None
@@ -139,14 +122,6 @@ class DaqDriver(Driver):
         self._pending: Sample | None = None
         self._timeout_ms = max(1, round(params.timeout * 1000))
         self.last_written: list[float] = [0.0] * dof
-
-    def _wiring(self, given: tuple[int, ...] | None, default: list[int], name: str) -> list[int]:
-        if given is None:
-            return default
-        if len(given) != self.dof:
-            raise ConfigError(self.config.file, f"driver.daq.{name}",
-                              f"needs one channel per joint ({self.dof}, got {len(given)})")
-        return list(given)
 
     # ------------------------------------------------------------------ the link
 
@@ -225,7 +200,7 @@ class DaqDriver(Driver):
         self._pending = None
         # The amplifier is enabled by the first write, with the first D/A codes: not at open,
         # where the real-time set-up that follows (mlockall, gc) could outlast its watchdog.
-        self._enabled = self.params.enable_bit < 0
+        self._enabled = self.enable_bit < 0
 
     def _check_hello(self, hello: dict[str, Any]) -> None:
         where = f"the emulator at {self.endpoint}"
@@ -241,22 +216,27 @@ class DaqDriver(Driver):
             if self.lockstep and hello["period_ns"] != period_ns:
                 raise DriverError(f"{where} advances {hello['period_ns'] * 1e-9:g} s a period, "
                                   f"this run's period is {self.config.run.period:g} s")
+            if "calibration" in hello:  # an emulator tells the rig it serves; a card cannot
+                mismatch = calibration_mismatch(calibration(self.rig), hello["calibration"])
+                if mismatch:
+                    raise DriverError(f"{where} {mismatch}")
             ai, ao = hello["ai"], hello["ao"]
             ranges = ai["ranges"]
-            for name, channels, limit in (("pot_channels", self.pot, ai["channels"]),
-                                          ("tacho_channels", self.tacho, ai["channels"]),
-                                          ("ao_channels", self.ao, ao["channels"])):
-                bad = [c for c in channels if c >= limit]
-                if bad:
-                    raise DriverError(f"{where} has no channel {bad[0]} for driver.daq.{name} "
-                                      f"(it has {limit})")
-            for name in ("pot_range", "tacho_range"):
-                if getattr(self.params, name) >= len(ranges):
-                    raise DriverError(f"{where} has no A/D range {getattr(self.params, name)} "
-                                      f"for driver.daq.{name} (it has {len(ranges)})")
-            self._pot_scale = (*map(float, ranges[self.params.pot_range]), int(ai["maxdata"]))
-            self._tacho_scale = (*map(float, ranges[self.params.tacho_range]),
-                                 int(ai["maxdata"]))
+            for name, j in zip(self.rig.names, self.joints):
+                for key, limit in (("pot_channel", ai["channels"]),
+                                   ("tacho_channel", ai["channels"]),
+                                   ("ao_channel", ao["channels"])):
+                    if getattr(j, key) >= limit:
+                        raise DriverError(f"{where} has no channel {getattr(j, key)} for "
+                                          f"rig.joints.{name}.{key} (it has {limit})")
+                for key in ("pot_range", "tacho_range"):
+                    if getattr(j, key) >= len(ranges):
+                        raise DriverError(f"{where} has no A/D range {getattr(j, key)} for "
+                                          f"rig.joints.{name}.{key} (it has {len(ranges)})")
+            maxdata = int(ai["maxdata"])
+            self._pot_scale = [(*map(float, ranges[j.pot_range]), maxdata) for j in self.joints]
+            self._tacho_scale = [(*map(float, ranges[j.tacho_range]), maxdata)
+                                 for j in self.joints]
             lo, hi = map(float, ao["ranges"][0])
             if lo != 0.0:
                 raise DriverError(f"{where}: the D/A range must be unipolar from 0 V")
@@ -274,18 +254,16 @@ class DaqDriver(Driver):
         if reply.get("boot") != self._boot:
             raise DriverError(f"the emulator at {self.endpoint} restarted during the run (a new "
                               "process answers): its plant and card are not this run's")
-        p = self.params
-        if p.ready_bit >= 0 and self._enabled and codes[-1] != 1:
+        if self.ready_bit >= 0 and self._enabled and codes[-1] != 1:
             raise DriverError("the amplifier is disabled (its watchdog tripped, or its enable "
                               "was lost): no torque on the joints")
-        lo, hi, maxdata = self._pot_scale
-        check_rails(codes[:n], maxdata, "potentiometer")
-        positions = [(comedi_to_phys(raw, lo, hi, maxdata) - p.pot_offset) / p.pot_gain
-                     for raw in codes[:n]]
-        lo, hi, maxdata = self._tacho_scale
-        check_rails(codes[n:2 * n], maxdata, "tacho")
-        velocities = [comedi_to_phys(raw, lo, hi, maxdata) / p.tacho_gain
-                      for raw in codes[n:2 * n]]
+        pot, tacho = codes[:n], codes[n:2 * n]
+        check_rails(pot, self._pot_scale[0][2], "potentiometer")
+        positions = [(comedi_to_phys(raw, lo, hi, maxdata) - j.pot_offset) / j.pot_gain
+                     for (lo, hi, maxdata), raw, j in zip(self._pot_scale, pot, self.joints)]
+        check_rails(tacho, self._tacho_scale[0][2], "tacho")
+        velocities = [comedi_to_phys(raw, lo, hi, maxdata) / j.tacho_gain
+                      for (lo, hi, maxdata), raw, j in zip(self._tacho_scale, tacho, self.joints)]
         return Sample(reply.get("time_ns", 0) * 1e-9, positions, velocities, tuple(codes))
 
     def read(self) -> Sample:
@@ -296,16 +274,15 @@ class DaqDriver(Driver):
 
     def codes(self, voltages: Sequence[float]) -> list[int]:
         """The D/A codes of motor voltages, with the amplifier's calibration."""
-        p = self.params
         hi, maxdata = self._ao_scale
-        return [dac_code(v, p.amplifier_gain, p.amplifier_offset, hi, maxdata)
-                for v in voltages]
+        return [dac_code(v, j.amplifier_gain, j.amplifier_offset, hi, maxdata)
+                for v, j in zip(voltages, self.joints)]
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)
         writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(voltages))]
         if not self._enabled:  # the run's first write: the amplifier on, then the codes
-            writes.insert(0, [SUBDEV_DO, self.params.enable_bit, 1])
+            writes.insert(0, [SUBDEV_DO, self.enable_bit, 1])
         if self.lockstep:
             reply = self._io("write", writes, advance=1, read=True)
             self._enabled = True
@@ -321,8 +298,8 @@ class DaqDriver(Driver):
         if self.socket is None or not hasattr(self, "_ao_scale"):
             return
         writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(self.last_written))]
-        if self.params.enable_bit >= 0:
-            writes.append([SUBDEV_DO, self.params.enable_bit, 0])
+        if self.enable_bit >= 0:
+            writes.append([SUBDEV_DO, self.enable_bit, 0])
         self._seq += 1
         try:
             self._exchange({"op": "io", "seq": self._seq, "write": writes}, "safe stop",

@@ -2,14 +2,20 @@
 
 The fastest backend, for tuning and tests. Each ``write`` holds the voltages for one control
 period and steps the plant (``emulator/plant.py``) ``physics_substeps`` times, the sensor chain
-(``emulator/sensors.py``: potentiometer noise, 10 Hz RC filter, tacho, 12-bit A/D) with it;
-``read`` returns what the sensors show. With ``[driver.inprocess.sensors] enabled = false`` it
-reads the plant's true state. Time is the plant's simulated time, in either clock.
+(``emulator/sensors.py``: potentiometer noise, 10 Hz RC filter, tacho) with it; ``read`` returns
+what the A/D shows, converted with the rig table's calibration as the ``daq`` driver converts
+(comedi's ``to_phys`` on each joint's range, then ``pot_gain``/``pot_offset``/``tacho_gain``).
+The sensors, A/D, D/A and amplifier are the rig table's (``[rig]``, :mod:`rtloop.rig`), so this
+path and the emulator process model one rig; ``[emulator.truth]`` makes the modelled hardware
+differ from the calibration on purpose here as there. With ``[driver.inprocess.sensors]
+enabled = false`` it reads the plant's true state. Time is the plant's simulated time, in
+either clock.
 
 With ``[driver.inprocess.output] enabled = true`` each voltage also goes through the 12-bit D/A
-and the PWM amplifier of the emulated card (:class:`emulator.daq_card.OutputStage`, the same
-arithmetic as the ``daq`` driver and the card), so that a run matches the same run through the
-emulator process to the bit. Off by default: the voltage reaches the plant as computed.
+and the PWM amplifier of the emulated card (:class:`emulator.daq_card.OutputStage`: the D/A code
+from the calibration, the motor's voltage from the true amplifier), so that a run matches the
+same run through the emulator process to the bit. Off by default: the voltage reaches the plant
+as computed (and ``[emulator.truth]`` may then not change the amplifier).
 """
 
 from __future__ import annotations
@@ -18,21 +24,40 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from drivers.base import Driver, Sample, check_rails
-from emulator.daq_card import OutputParams, OutputStage, parse_output
+from emulator.daq_card import AI_RANGES, OutputStage, check_card_wiring, output_params
 from emulator.plant import make_plant
-from emulator.sensors import SensorChain, SensorParams, parse_sensors
+from emulator.sensors import Adc, SensorChain, sensor_params
+from rtloop.errors import ConfigError
 from rtloop.settings import Section
+
+# The old tables' keys: the rig table holds them now.
+_MOVED = ("pot_gain", "pot_offset", "pot_noise", "filter_hz", "tacho_gain", "tacho_noise",
+          "tacho_ripple", "tacho_ripple_cycles", "bits", "adc_range", "da_bits", "da_range",
+          "supply", "amplifier_gain", "amplifier_offset")
+_AMPLIFIER_KEYS = ("amplifier_gain", "amplifier_offset", "supply", "dead_band")
 
 
 @dataclass(frozen=True)
 class InProcessParams:
-    sensors: SensorParams
-    output: OutputParams = OutputParams(enabled=False)
+    """``[driver.inprocess]``: ideal sensors or the rig's, the card's output stage or not."""
+
+    sensors: bool = True
+    output: bool = False
+
+
+def _moved(s: Section) -> None:
+    for name in _MOVED:
+        if s.has(name):
+            raise s.error(name, "the sensors, calibration and amplifier are written once, in "
+                                "[rig] (per joint: [rig.joints.<name>])")
 
 
 def parse(s: Section) -> InProcessParams:
-    output = s.section("output")
-    params = InProcessParams(parse_sensors(s.section("sensors")), parse_output(output, False))
+    sensors, output = s.section("sensors"), s.section("output")
+    _moved(sensors)
+    _moved(output)
+    params = InProcessParams(sensors.boolean("enabled", True), output.boolean("enabled", False))
+    sensors.finish()
     output.finish()
     s.finish()
     return params
@@ -49,10 +74,30 @@ class InProcessDriver(Driver):
         self.substeps = config.physics_substeps
         self.h = self.period / self.substeps
         self.plant = make_plant(config.plant_kind, config.plant, self.h)
-        self.sensors = SensorChain(params.sensors, self.plant.dof, self.h, config.run.seed)
+        rig = config.rig
+        check_card_wiring(rig, config.file)
+        truth = config.emulator.hardware if config.emulator is not None else None
+        hardware = truth or rig.joints
+        if truth is not None and not params.output:
+            for name, believed, true in zip(rig.names, rig.joints, truth):
+                for key in _AMPLIFIER_KEYS:
+                    if getattr(believed, key) != getattr(true, key):
+                        raise ConfigError(config.file, f"emulator.truth.{key}",
+                                          "the amplifier is not modelled in-process without "
+                                          "[driver.inprocess.output] enabled = true")
+        self.calibration = rig.joints
+        self.sensors = SensorChain([sensor_params(j, params.sensors) for j in hardware],
+                                   self.plant.dof, self.h, config.run.seed)
+        self.pot_adcs = [Adc(rig.ad_bits, AI_RANGES[j.pot_range][1]) for j in rig.joints]
+        self.tacho_adcs = [Adc(rig.ad_bits, AI_RANGES[j.tacho_range][1]) for j in rig.joints]
+        self.maxdata = self.pot_adcs[0].maxdata
         self.ticks = 0
         self.last_written: list[float] = [0.0] * self.plant.dof
-        self.output = OutputStage(params.output) if params.output.enabled else None
+        # The host's side of the output stage (the calibration) and the card's (the truth).
+        self.codes = [OutputStage(output_params(rig, j)) for j in rig.joints] \
+            if params.output else None
+        self.amplifiers = [OutputStage(output_params(rig, j)) for j in hardware] \
+            if params.output else None
 
     def open(self) -> None:
         self.plant.reset()
@@ -60,23 +105,27 @@ class InProcessDriver(Driver):
         self.ticks = 0
 
     def read(self) -> Sample:
-        if self.params.sensors.enabled:
-            adc = self.sensors.adc
-            if adc.bits:
-                check_rails([adc.to_raw(v) for v in self.sensors.pot_filtered], adc.maxdata,
-                            "potentiometer")
-                check_rails([adc.to_raw(v) for v in self.sensors.tacho], adc.maxdata, "tacho")
-            positions, velocities = self.sensors.measure()
+        if self.params.sensors:
+            sensors = self.sensors
+            pot = [adc.to_raw(v) for adc, v in zip(self.pot_adcs, sensors.pot_filtered)]
+            tacho = [adc.to_raw(v) for adc, v in zip(self.tacho_adcs, sensors.tacho)]
+            check_rails(pot, self.maxdata, "potentiometer")
+            check_rails(tacho, self.maxdata, "tacho")
+            positions = [(adc.to_phys(raw) - c.pot_offset) / c.pot_gain
+                         for adc, raw, c in zip(self.pot_adcs, pot, self.calibration)]
+            velocities = [adc.to_phys(raw) / c.tacho_gain
+                          for adc, raw, c in zip(self.tacho_adcs, tacho, self.calibration)]
         else:
             positions, velocities = list(self.plant.positions), list(self.plant.velocities)
         return Sample(self.ticks * self.period, positions, velocities)
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)
-        if self.output is not None:
-            voltages = [self.output.apply(v) for v in voltages]
+        if self.codes is not None:
+            voltages = [amplifier.motor_voltage(stage.code(v))
+                        for stage, amplifier, v in zip(self.codes, self.amplifiers, voltages)]
         plant, sensors, h = self.plant, self.sensors, self.h
-        chain = self.params.sensors.enabled
+        chain = self.params.sensors
         for _ in range(self.substeps):
             plant.step(voltages, h)
             if chain:

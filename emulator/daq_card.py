@@ -34,6 +34,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from collections.abc import Sequence
+
 from emulator.plant import Plant
 from emulator.sensors import (
     Adc,
@@ -42,15 +44,15 @@ from emulator.sensors import (
     SensorParams,
     comedi_from_phys,
     comedi_to_phys,
-    parse_sensors,
 )
+from rtloop.errors import ConfigError
+from rtloop.rig import AO_RANGES, JointRig, RigSettings
 from rtloop.settings import Section
 
 SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3
 AI_CHANNELS = 16
 DIO_BITS = 16
 AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25))  # gain codes 0-3
-AO_RANGES = (10.0, 5.0)  # unipolar 0..10 V or 0..5 V (jumper)
 
 
 def dac_code(volts: float, gain: float, offset: float, da_range: float, maxdata: int) -> int:
@@ -61,15 +63,21 @@ def dac_code(volts: float, gain: float, offset: float, da_range: float, maxdata:
 
 class Amplifier:
     """The PWM amplifier behind one D/A channel: ``gain (v_dac - offset)``, saturated at
-    +-``supply``; 0 V when disabled."""
+    +-``supply``, then a dead band (``|v| <= dead_band`` gives 0 V, beyond it ``v`` less the
+    band: the motor's static friction, the PWM stage's minimum pulse); 0 V when disabled. A
+    negative gain is a reversed motor."""
 
-    def __init__(self, gain: float, offset: float, supply: float) -> None:
-        self.gain, self.offset, self.supply = gain, offset, supply
+    def __init__(self, gain: float, offset: float, supply: float, dead_band: float = 0.0) -> None:
+        self.gain, self.offset, self.supply, self.dead_band = gain, offset, supply, dead_band
 
     def output(self, v_dac: float) -> float:
         v = self.gain * (v_dac - self.offset)
         supply = self.supply
-        return supply if v > supply else -supply if v < -supply else v
+        v = supply if v > supply else -supply if v < -supply else v
+        band = self.dead_band
+        if band:
+            v = 0.0 if -band <= v <= band else v - band if v > 0 else v + band
+        return v
 
 
 @dataclass(frozen=True)
@@ -82,21 +90,13 @@ class OutputParams:
     supply: float = 12.0
     gain: float = 2.4
     offset: float = 5.0
+    dead_band: float = 0.0
 
 
-def parse_output(s: Section, enabled: bool | None = None) -> OutputParams:
-    """``da_bits``, ``da_range`` (10 or 5), ``supply``, and ``amplifier_gain`` /
-    ``amplifier_offset`` (default: the range's full scale onto +-supply); with ``enabled`` a
-    default, also the ``enabled`` switch. The caller finishes ``s``."""
-    on = s.boolean("enabled", enabled) if enabled is not None else True
-    da_bits = s.integer("da_bits", 12, ge=1, le=16)
-    da_range = s.number("da_range", 10.0)
-    if da_range not in AO_RANGES:
-        raise s.error("da_range", f"must be 10 or 5 (the D/A's jumper settings; got {da_range:g})")
-    supply = s.number("supply", 12.0, gt=0.0, le=1000.0)
-    return OutputParams(on, da_bits, da_range, supply,
-                        s.number("amplifier_gain", supply / (da_range / 2.0), gt=0.0),
-                        s.number("amplifier_offset", da_range / 2.0, ge=0.0, le=da_range))
+def output_params(rig: RigSettings, joint: JointRig, enabled: bool = True) -> OutputParams:
+    """One joint's D/A and amplifier from the rig table (:mod:`rtloop.rig`)."""
+    return OutputParams(enabled, rig.da_bits, rig.da_range, joint.supply, joint.amplifier_gain,
+                        joint.amplifier_offset, joint.dead_band)
 
 
 class OutputStage:
@@ -107,7 +107,7 @@ class OutputStage:
     def __init__(self, params: OutputParams) -> None:
         self.params = params
         self.maxdata = (1 << params.da_bits) - 1
-        self.amplifier = Amplifier(params.gain, params.offset, params.supply)
+        self.amplifier = Amplifier(params.gain, params.offset, params.supply, params.dead_band)
 
     def code(self, volts: float) -> int:
         p = self.params
@@ -123,52 +123,63 @@ class OutputStage:
 
 @dataclass(frozen=True)
 class CardParams:
-    """``[emulator.card]``: wiring, resolution, output stage, DIO bits, watchdog."""
+    """The card as wired: channels per joint, resolution, each joint's output stage (its true
+    amplifier), DIO bits (-1: none; an amplifier without an enable bit is always on), and
+    ``[emulator.card]``'s watchdog."""
 
     pot_channels: tuple[int, ...]
     tacho_channels: tuple[int, ...]
     ad_bits: int
-    output: OutputParams
+    output: OutputParams | tuple[OutputParams, ...]
     enable_bit: int
     ready_bit: int
     watchdog: float
+    ao_channels: tuple[int, ...] | None = None  # None: joint j on D/A channel j
+
+    def outputs(self, dof: int) -> tuple[OutputParams, ...]:
+        return self.output if isinstance(self.output, tuple) else (self.output,) * dof
 
 
-def parse_card(s: Section, dof: int) -> CardParams:
-    """Validate ``[emulator.card]`` for a plant of ``dof`` joints."""
-    pot = s.raw("pot_channels", [2 * j for j in range(dof)])
-    tacho = s.raw("tacho_channels", [2 * j + 1 for j in range(dof)])
-    wiring = {}
-    for name, channels in (("pot_channels", pot), ("tacho_channels", tacho)):
-        if not (isinstance(channels, list) and len(channels) == dof
-                and all(isinstance(c, int) and not isinstance(c, bool) for c in channels)):
-            raise s.error(name, f"must be an array of {dof} integer channel numbers")
-        for c in channels:
-            if not 0 <= c < AI_CHANNELS:
-                raise s.error(name, f"channel {c} does not exist (0..{AI_CHANNELS - 1})")
-            if c in wiring:
-                raise s.error(name, f"channel {c} is wired twice")
-            wiring[c] = name
-    params = CardParams(
-        pot_channels=tuple(pot), tacho_channels=tuple(tacho),
-        ad_bits=s.integer("ad_bits", 12, ge=8, le=24),
-        output=parse_output(s),
-        enable_bit=s.integer("enable_bit", 0, ge=0, le=DIO_BITS - 1),
-        ready_bit=s.integer("ready_bit", 0, ge=0, le=DIO_BITS - 1),
+def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None = None,
+               ) -> CardParams:
+    """``[emulator.card]`` (``watchdog``) and the rig table's wiring, checked against what
+    this card has (errors name the rig's keys); ``hardware``: the joints as they truly are
+    (``[emulator.truth]``), the rig's by default. The caller finishes ``s``."""
+    check_card_wiring(rig, s.file)
+    joints = tuple(hardware) if hardware is not None else rig.joints
+    return CardParams(
+        pot_channels=tuple(j.pot_channel for j in rig.joints),
+        tacho_channels=tuple(j.tacho_channel for j in rig.joints),
+        ad_bits=rig.ad_bits,
+        output=tuple(output_params(rig, j) for j in joints),
+        enable_bit=rig.enable_bit,
+        ready_bit=rig.ready_bit,
         watchdog=s.number("watchdog", 0.1, ge=0.0),
+        ao_channels=tuple(j.ao_channel for j in rig.joints),
     )
-    s.finish()
-    return params
 
 
-def parse_card_sensors(s: Section) -> SensorParams:
-    """``[emulator.sensors]``: :func:`emulator.sensors.parse_sensors` without ``bits`` and
-    ``adc_range``, which on the card are ``ad_bits`` and the driver's range codes."""
-    for name in ("bits", "adc_range"):
-        if s.has(name):
-            raise s.error(name, "not a sensor setting on the card: the A/D resolution is "
-                                "[emulator.card] ad_bits, its range the driver's range code")
-    return parse_sensors(s)
+def check_card_wiring(rig: RigSettings, file: str) -> None:
+    """The rig's channels, range codes and DIO bits exist on this card (ConfigError naming the
+    rig's key otherwise): the in-process driver, which models the same card, checks them too."""
+    dof = len(rig.joints)
+    for name, joint in zip(rig.names, rig.joints):
+        key = f"rig.joints.{name}"
+        for item in ("pot_channel", "tacho_channel"):
+            if getattr(joint, item) >= AI_CHANNELS:
+                raise ConfigError(file, f"{key}.{item}", f"channel {getattr(joint, item)} does "
+                                  f"not exist on the card (0..{AI_CHANNELS - 1})")
+        for item in ("pot_range", "tacho_range"):
+            if getattr(joint, item) >= len(AI_RANGES):
+                raise ConfigError(file, f"{key}.{item}", f"the card has no A/D range "
+                                  f"{getattr(joint, item)} (0..{len(AI_RANGES) - 1})")
+        if joint.ao_channel >= dof:
+            raise ConfigError(file, f"{key}.ao_channel", f"the card has one D/A channel per "
+                              f"joint (0..{dof - 1}; got {joint.ao_channel})")
+    for item in ("enable_bit", "ready_bit"):
+        if getattr(rig, item) >= DIO_BITS:
+            raise ConfigError(file, f"rig.{item}", f"the card has DIO bits 0..{DIO_BITS - 1} "
+                                                   f"(got {getattr(rig, item)})")
 
 
 class CardError(ValueError):
@@ -181,16 +192,21 @@ class DaqCard:
     ``substeps`` physics steps of ``h`` make one control period (:meth:`advance`).
     """
 
-    def __init__(self, params: CardParams, sensors: SensorParams, plant: Plant, h: float,
-                 substeps: int, seed: int) -> None:
+    def __init__(self, params: CardParams, sensors: SensorParams | Sequence[SensorParams],
+                 plant: Plant, h: float, substeps: int, seed: int,
+                 calibration: dict[str, Any] | None = None) -> None:
         self.params, self.plant, self.h, self.substeps = params, plant, h, substeps
         self.dof = plant.dof
         self.sensors = SensorChain(sensors, self.dof, h, seed)
-        self._sensing = sensors.enabled  # off: ideal sensor voltages (still through the A/D)
+        # off: ideal sensor voltages (still through the A/D)
+        self._sensing = self.sensors.params.enabled
         self.maxdata = (1 << params.ad_bits) - 1
         self.adcs = [Adc(params.ad_bits, hi) for _, hi in AI_RANGES]
-        self.output = OutputStage(params.output)
+        self.outputs = [OutputStage(p) for p in params.outputs(self.dof)]
+        self.output = self.outputs[0]
         self.ao_maxdata = self.output.maxdata
+        self.ao = list(params.ao_channels or range(self.dof))  # joint j's D/A channel
+        self.calibration = calibration  # what the hello reports (the rig as calibrated)
         # A/D channel -> (reads the pot?, joint)
         self.wiring = {c: (True, j) for j, c in enumerate(params.pot_channels)}
         self.wiring.update({c: (False, j) for j, c in enumerate(params.tacho_channels)})
@@ -207,9 +223,11 @@ class DaqCard:
         """Power-on: plant at rest, sensors settled, amplifier off, D/A at its 0 V code."""
         self.plant.reset()
         self.sensors.reset(self.plant.positions)
-        self.ao_codes = [self.output.code(0.0)] * self.dof
+        self.ao_codes = [0] * self.dof
+        for j, channel in enumerate(self.ao):
+            self.ao_codes[channel] = self.outputs[j].code(0.0)
         self.do_bits = 0
-        self.enabled = False
+        self.enabled = self.params.enable_bit < 0  # no enable bit: always on
         self.watchdog_tripped = False
         self.steps = 0
         self._last_write = 0
@@ -227,9 +245,9 @@ class DaqCard:
         if not self.enabled:
             self.motor = [0.0] * self.dof
             return
-        motor_voltage = self.output.motor_voltage
-        self.motor = [0.0 if j in self.ao_disconnected else motor_voltage(code)
-                      for j, code in enumerate(self.ao_codes)]
+        codes, off = self.ao_codes, self.ao_disconnected
+        self.motor = [0.0 if c in off else stage.motor_voltage(codes[c])
+                      for stage, c in zip(self.outputs, self.ao)]
 
     def write(self, subdevice: int, channel: int, value: int) -> None:
         """A D/A code (subdevice 1) or a DO bit (subdevice 3)."""
@@ -298,7 +316,8 @@ class DaqCard:
             if wired is None:
                 v = 0.0
             elif not self._sensing:
-                p, j = self.sensors.params, wired[1]
+                j = wired[1]
+                p = self.sensors.joints[j]
                 v = (p.pot_gain * self.plant.positions[j] + p.pot_offset if wired[0]
                      else p.tacho_gain * self.plant.velocities[j])
             elif wired[0]:
@@ -365,7 +384,8 @@ class DaqCard:
             "ai": {"channels": AI_CHANNELS, "maxdata": self.maxdata,
                    "ranges": [list(r) for r in AI_RANGES]},
             "ao": {"channels": self.dof, "maxdata": self.ao_maxdata,
-                   "ranges": [[0.0, self.params.output.da_range]]},
+                   "ranges": [[0.0, self.output.params.da_range]]},
             "di": DIO_BITS, "do": DIO_BITS,
             "enable_bit": self.params.enable_bit, "ready_bit": self.params.ready_bit,
+            **({"calibration": self.calibration} if self.calibration is not None else {}),
         }

@@ -9,20 +9,23 @@
 - A/D (:class:`Adc`): ``bits`` over the bipolar range +-``adc_range``, comedi's convention
   ``phys = min + raw (max - min) / maxdata``, clipping at the rails.
 
-Every imperfection switches off on its own (noise 0, ``filter_hz = 0``, ``ripple = 0``,
-``bits = 0`` for no quantisation), and ``enabled = false`` turns the whole chain into ideal
-sensors. The noise comes from numpy's PCG64 seeded with the run's seed, drawn in blocks
-(:class:`GaussianNoise`): reproducible for a given seed, and cheap per sample.
+The values come from the rig table (``[rig]``, :mod:`rtloop.rig`; :func:`sensor_params`), one
+:class:`SensorParams` per joint. Every imperfection switches off on its own (noise 0,
+``filter_hz = 0``, ``ripple = 0``, ``bits = 0`` for no quantisation), and ``enabled = false``
+turns the whole chain into ideal sensors. The noise comes from numpy's PCG64 seeded with the
+run's seed, drawn in blocks (:class:`GaussianNoise`): reproducible for a given seed, and cheap
+per sample.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from rtloop.settings import Section
+from rtloop.rig import JointRig
 
 
 class GaussianNoise:
@@ -61,23 +64,12 @@ class SensorParams:
     adc_range: float = 10.0  # V, bipolar +-range
 
 
-def parse_sensors(s: Section) -> SensorParams:
-    d = SensorParams()
-    params = SensorParams(
-        enabled=s.boolean("enabled", d.enabled),
-        pot_gain=s.number("pot_gain", d.pot_gain, gt=0.0),
-        pot_offset=s.number("pot_offset", d.pot_offset),
-        pot_noise=s.number("pot_noise", d.pot_noise, ge=0.0),
-        filter_hz=s.number("filter_hz", d.filter_hz, ge=0.0),
-        tacho_gain=s.number("tacho_gain", d.tacho_gain, gt=0.0),
-        tacho_noise=s.number("tacho_noise", d.tacho_noise, ge=0.0),
-        tacho_ripple=s.number("tacho_ripple", d.tacho_ripple, ge=0.0, lt=1.0),
-        tacho_ripple_cycles=s.number("tacho_ripple_cycles", d.tacho_ripple_cycles, ge=0.0),
-        bits=s.integer("bits", d.bits, ge=0, le=24),
-        adc_range=s.number("adc_range", d.adc_range, gt=0.0),
-    )
-    s.finish()
-    return params
+def sensor_params(joint: JointRig, enabled: bool = True, bits: int = 12,
+                  adc_range: float = 10.0) -> SensorParams:
+    """The sensor chain of one joint of the rig table (:mod:`rtloop.rig`)."""
+    return SensorParams(enabled, joint.pot_gain, joint.pot_offset, joint.pot_noise,
+                        joint.filter_hz, joint.tacho_gain, joint.tacho_noise, joint.tacho_ripple,
+                        joint.tacho_ripple_cycles, bits, adc_range)
 
 
 def comedi_to_phys(raw: int, lo: float, hi: float, maxdata: int) -> float:
@@ -124,31 +116,36 @@ class Adc:
 
 
 class SensorChain:
-    """Analog sensor voltages of ``dof`` joints, advanced at the physics rate."""
+    """Analog sensor voltages of ``dof`` joints, advanced at the physics rate; ``params`` is one
+    :class:`SensorParams` for every joint, or one per joint."""
 
-    def __init__(self, params: SensorParams, dof: int, h: float, seed: int) -> None:
-        self.params, self.dof, self.h, self.seed = params, dof, h, seed
-        tau = 1.0 / (2.0 * math.pi * params.filter_hz) if params.filter_hz > 0 else 0.0
-        self._alpha = 1.0 - math.exp(-h / tau) if tau > 0 else 1.0
-        self.adc = Adc(params.bits, params.adc_range)
+    def __init__(self, params: SensorParams | Sequence[SensorParams], dof: int, h: float,
+                 seed: int) -> None:
+        self.joints = list(params) if isinstance(params, (list, tuple)) else [params] * dof
+        if len(self.joints) != dof:
+            raise ValueError(f"{len(self.joints)} sensor tables for {dof} joints")
+        self.params, self.dof, self.h, self.seed = self.joints[0], dof, h, seed
+        self._alpha = []
+        for p in self.joints:
+            tau = 1.0 / (2.0 * math.pi * p.filter_hz) if p.filter_hz > 0 else 0.0
+            self._alpha.append(1.0 - math.exp(-h / tau) if tau > 0 else 1.0)
+        self.adc = Adc(self.params.bits, self.params.adc_range)
         self.reset()
 
     def reset(self, positions: list[float] | None = None) -> None:
         self._noise = GaussianNoise(self.seed)
-        p = self.params
         q0 = positions or [0.0] * self.dof
-        self.pot_filtered = [p.pot_gain * q + p.pot_offset for q in q0]
+        self.pot_filtered = [p.pot_gain * q + p.pot_offset for p, q in zip(self.joints, q0)]
         self.tacho = [0.0] * self.dof
 
     def step(self, positions: list[float], velocities: list[float]) -> None:
         """One physics step: noisy potentiometer through the RC filter, noisy tacho."""
-        p, noise = self.params, self._noise
-        alpha = self._alpha
-        for j in range(self.dof):
+        noise, alphas = self._noise, self._alpha
+        for j, p in enumerate(self.joints):
             pot = p.pot_gain * positions[j] + p.pot_offset
             if p.pot_noise:
                 pot += p.pot_noise * noise()
-            self.pot_filtered[j] += alpha * (pot - self.pot_filtered[j])
+            self.pot_filtered[j] += alphas[j] * (pot - self.pot_filtered[j])
             tacho = p.tacho_gain * velocities[j]
             if p.tacho_ripple:
                 tacho *= 1.0 + p.tacho_ripple * math.sin(p.tacho_ripple_cycles * positions[j])
@@ -157,8 +154,9 @@ class SensorChain:
             self.tacho[j] = tacho
 
     def measure(self) -> tuple[list[float], list[float]]:
-        """Positions and velocities as the A/D and the calibration give them."""
-        p, adc = self.params, self.adc
-        positions = [(adc.sample(v) - p.pot_offset) / p.pot_gain for v in self.pot_filtered]
-        velocities = [adc.sample(v) / p.tacho_gain for v in self.tacho]
+        """Positions and velocities as the A/D and each joint's own calibration give them."""
+        adc = self.adc
+        positions = [(adc.sample(v) - p.pot_offset) / p.pot_gain
+                     for p, v in zip(self.joints, self.pot_filtered)]
+        velocities = [adc.sample(v) / p.tacho_gain for p, v in zip(self.joints, self.tacho)]
         return positions, velocities

@@ -7,7 +7,9 @@ Never pickle. Requests (``op``) and replies (``ok``: true, or false with ``error
 - every ``hello`` and ``io`` reply carries ``boot``, a random id of the serving process: a
   client that sees it change knows the emulator restarted under it.
 - ``hello`` -> ``protocol``, ``clock``, ``period_ns``, ``physics_step_ns``, ``time_ns`` and the
-  card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts).
+  card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts), and
+  ``calibration``: the rig table's calibration it serves (:func:`rtloop.rig.calibration`,
+  dotted keys such as ``rig.joints.joint1.pot_gain``), which the driver compares with its own.
 - ``reset`` -> plant, sensors and card back to power-on (amplifier off), time 0; injected
   faults stay until ``clear``.
 - ``io`` with ``write``: [[subdevice, channel, value], ...] (D/A codes, DO bits), ``advance``:
@@ -46,14 +48,13 @@ import zmq
 
 from emulator.daq_card import (
     CardError,
-    CardParams,
     DaqCard,
     parse_card,
-    parse_card_sensors,
 )
 from emulator.plant import make_plant
-from emulator.sensors import SensorParams
+from emulator.sensors import sensor_params
 from rtloop.config import Config
+from rtloop.rig import JointRig, RigSettings, calibration, parse_truth
 from rtloop.security import (
     CurveServer,
     curve_server_socket,
@@ -90,38 +91,69 @@ def check_endpoint(s: Section, name: str, endpoint: str) -> str:
 
 @dataclass(frozen=True)
 class EmulatorSettings:
-    """``[emulator]``: where the card listens, the card, the sensors wired to it."""
+    """``[emulator]``: where the card listens, its watchdog, ideal sensors or not, and the
+    hardware's joints as they truly are (``[emulator.truth]`` over the rig table)."""
 
     endpoint: str
-    card: CardParams
-    sensors: SensorParams
+    watchdog: float
+    ideal_sensors: bool
+    hardware: tuple[JointRig, ...] | None  # None: exactly the rig ([rig]), no deviation
     hold_cpu_dma_latency: bool = True
     curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
 
 
-def parse_settings(config: Config) -> EmulatorSettings:
-    """Validate ``[emulator]`` of a loaded config (errors name the file and key). Sub-tables
-    other than ``card`` and ``sensors`` are left to the other emulators."""
-    data = config.raw.get("emulator", {})
-    s = Section(data, config.file, "emulator")
+# Keys of the tables the rig table replaced: a config that still has them is told where they went.
+MOVED_TO_RIG = ("pot_channels", "tacho_channels", "ad_bits", "da_bits", "da_range", "supply",
+                "enable_bit", "ready_bit", "amplifier_gain", "amplifier_offset")
+
+
+def moved_to_rig(s: Section, name: str) -> None:
+    """A key of the sensor or calibration tables that ``[rig]`` replaced: say where it went."""
+    if s.has(name):
+        raise s.error(name, "the sensors, calibration and amplifier are written once, in [rig] "
+                            "(per joint: [rig.joints.<name>]); a deliberate difference of the "
+                            "emulated hardware goes in [emulator.truth]")
+
+
+def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
+    """Validate ``[emulator]`` (at load, whatever the driver; errors name the file and key).
+    ``[emulator.can]`` is the CAN drive emulator's table, read where it is used."""
+    moved_to_rig(s, "sensors")
+    card = s.section("card")
+    for name in MOVED_TO_RIG:
+        moved_to_rig(card, name)
     settings = EmulatorSettings(
         endpoint=check_endpoint(s, "endpoint", s.string("endpoint", DEFAULT_ENDPOINT)),
-        card=parse_card(s.section("card"), config.plant.dof),
-        sensors=parse_card_sensors(s.section("sensors")),
+        watchdog=card.number("watchdog", 0.1, ge=0.0),
+        ideal_sensors=card.boolean("ideal_sensors", False),
+        hardware=parse_truth(s.section("truth"), rig),
         hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
         curve=parse_curve_server(s.section("curve")),
     )
-    s.ignore(*(k for k, v in data.items() if isinstance(v, dict)))
+    card.finish()
+    s.ignore("can")
     s.finish()
     return settings
 
 
+def parse_settings(config: Config) -> EmulatorSettings:
+    """The validated ``[emulator]`` of a loaded config."""
+    return config.emulator
+
+
 def make_card(config: Config, settings: EmulatorSettings) -> DaqCard:
-    """The config's plant inside the card, at the config's physics step and seed."""
+    """The config's plant inside the card, at the config's physics step and seed, with the rig
+    table's sensors, wiring and amplifiers (the true ones of ``[emulator.truth]``); its hello
+    reports the rig's calibration, which the driver compares with its own."""
     h = config.run.period / config.physics_substeps
     plant = make_plant(config.plant_kind, config.plant, h)
-    return DaqCard(settings.card, settings.sensors, plant, h, config.physics_substeps,
-                   config.run.seed)
+    rig = config.rig
+    card = parse_card(Section({"watchdog": settings.watchdog}, config.file, "emulator.card"),
+                      rig, settings.hardware)
+    hardware = settings.hardware or rig.joints
+    sensors = [sensor_params(j, not settings.ideal_sensors) for j in hardware]
+    return DaqCard(card, sensors, plant, h, config.physics_substeps, config.run.seed,
+                   calibration=calibration(rig))
 
 
 class RequestError(ValueError):

@@ -6,8 +6,9 @@ driver, controller and signal kind validates its own table (python-can style: ea
 owns its parameters); this module holds the mechanism and the top-level layout:
 
 ``[run]`` (duration, period, clock, seed, out; ``[run.realtime]`` and ``[run.overrun]`` for the
-``realtime`` clock), ``[plant]``, ``[driver]`` and one
-``[joints.<name>]`` table per joint, in the plant's joint order.
+``realtime`` clock), ``[plant]``, ``[driver]``, ``[rig]`` (the sensors, calibration and amplifier
+of every joint, :mod:`rtloop.rig`), ``[emulator]`` (the emulated hardware, validated whatever the
+driver) and one ``[joints.<name>]`` table per joint, in the plant's joint order.
 
 A kind-specific table sits beside the ``kind`` key, named after the kind (``[plant.arm]``,
 ``[joints.j1.controller.rac]``), so that ``--set plant.kind=arm`` switches kinds without the other
@@ -135,6 +136,8 @@ class Config:
     joints: list[JointSettings] = field(default_factory=list)
     control: ControlSettings = field(default_factory=ControlSettings)
     telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
+    rig: Any = None  # rtloop.rig.RigSettings
+    emulator: Any = None  # emulator.server.EmulatorSettings
 
 
 def _parse_control(s: Section) -> ControlSettings:
@@ -242,7 +245,10 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
     import drivers
     from emulator import plant as plants
+    from emulator.server import parse_emulator
+    from rtloop.rig import parse_rig, resolve_include
 
+    data = resolve_include(data, file)
     top = Section(data, file)
     run = _parse_run(top.section("run", required=True))
     ps = top.section("plant", required=True)
@@ -256,8 +262,6 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
     driver_section.finish()
-    top.ignore("emulator")  # the hardware side's table: validated by emulator/ where it is used
-
     joints_section = top.section("joints", required=True)
     joints = [parse_joint(name, js, run.period) for name, js in joints_section.tables()]
     if not joints:
@@ -268,9 +272,11 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                                           f"the config names {len(joints)}")
     control = _parse_control(top.section("control"))
     telemetry = _parse_telemetry(top.section("telemetry"))
+    rig = parse_rig(top.section("rig"), [j.name for j in joints])
+    emulator = parse_emulator(top.section("emulator"), rig)
     top.finish()
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
-                  control, telemetry)
+                  control, telemetry, rig, emulator)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
