@@ -215,10 +215,12 @@ def parse_rig(s: Section, names: Sequence[str]) -> RigSettings:
         js = per_joint.section(name)
         values = {"pot_channel": 2 * j, "tacho_channel": 2 * j + 1, "ao_channel": j, **common}
         values = _read_joint_keys(js, values, JOINT_KEYS + WIRING_KEYS, da_range)
+        js.ignore(*JOINT_KEYS, *WIRING_KEYS)
         js.finish()
         joints.append(JointRig(**values))
     per_joint.finish()
     _check_wiring(per_joint, names, joints)
+    s.ignore(*JOINT_KEYS)  # known keys, for "did you mean" on a typo
     s.finish()
     return RigSettings(tuple(names), tuple(joints), ad_bits, da_bits, da_range, enable_bit,
                        ready_bit)
@@ -260,13 +262,14 @@ def parse_truth(s: Section, rig: RigSettings) -> tuple[JointRig, ...] | None:
         values = _read_joint_keys(js, values, keys, rig.da_range)
         reverse = js.boolean("motor_reversed", None) if js.has("motor_reversed") \
             else reversed_all
+        js.ignore(*keys, "motor_reversed")
         js.finish()
         if reverse is not None:
             gain = abs(values["amplifier_gain"])
             values["amplifier_gain"] = -gain if reverse else gain
         hardware.append(JointRig(**values))
     per_joint.finish()
-    s.ignore(*common)
+    s.ignore(*keys, "motor_reversed")
     s.finish()
     return tuple(hardware)
 

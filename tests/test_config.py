@@ -44,9 +44,10 @@ STEP = CONFIGS / "step.toml"
     ("plant.arm.links=3", "plant.arm.links", "must be <= 2"),
     ("plant.kind=\"arm\"", None, None),  # valid: the arm's table is there
     ("plant.identified.num=[1, 2, 3]", "plant.identified.num", "strictly proper"),
-    ("driver.inprocess.sensors.bits=-1", "driver.inprocess.sensors.bits", "must be >= 0"),
-    ("driver.inprocess.sensors.filter=10", "driver.inprocess.sensors.filter",
-     "did you mean 'filter_hz'"),
+    # The sensor chain is the rig table's now (written once for every driver and the emulator).
+    ("rig.ad_bits=4", "rig.ad_bits", "must be >= 8"),
+    ("rig.filter=10", "rig.filter", "did you mean 'filter_hz'"),
+    ("driver.inprocess.sensors.bits=12", "driver.inprocess.sensors.bits", "written once, in [rig]"),
     ("driver.kind=\"ethercat\"", "driver.kind", "must be one of"),
     ("joints.joint1.controller.rac.lyapunov={alpha=[-1.0], alpha0=[1.0, 1.0]}",
      "joints.joint1.controller.rac.lyapunov", "give either theta_weights or lyapunov"),

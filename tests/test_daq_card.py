@@ -20,18 +20,21 @@ from emulator.daq_card import (
     OutputStage,
     dac_code,
     parse_card,
-    parse_card_sensors,
 )
 from emulator.plant import IdentifiedParams, IdentifiedPlant
 from emulator.sensors import Adc, SensorParams, comedi_from_phys, comedi_to_phys
 from rtloop.errors import ConfigError
+from rtloop.rig import parse_rig
 from rtloop.settings import Section
 
 H = 0.0005  # the configs' physics step
 
 
-def make_card(sensors: SensorParams | None = None, **card: object) -> DaqCard:
-    params = parse_card(Section(dict(card), "test.toml", "emulator.card"), 1)
+def make_card(sensors: SensorParams | None = None, rig: dict | None = None,
+              **card: object) -> DaqCard:
+    """A one-joint card: ``rig`` is a [rig] table, ``card`` the [emulator.card] keys."""
+    rig_settings = parse_rig(Section(dict(rig or {}), "test.toml", "rig"), ["joint1"])
+    params = parse_card(Section(dict(card), "test.toml", "emulator.card"), rig_settings)
     plant = IdentifiedPlant(IdentifiedParams(gravity_voltage=0.0), H)  # rests at 0 V
     return DaqCard(params, sensors or SensorParams(), plant, H, 10, seed=7)
 
@@ -206,22 +209,23 @@ def test_ideal_sensors_read_the_shaft_through_the_a_d_only():
     assert card.read(SUBDEV_AI, 1, 0) == Adc(12, 10.0).to_raw(5.0 * qd)
 
 
-@pytest.mark.parametrize("table, key", [
-    ({"pot_channels": [0], "tacho_channels": [0]}, "emulator.card.tacho_channels"),
-    ({"pot_channels": [16]}, "emulator.card.pot_channels"),
-    ({"pot_channels": [0, 2]}, "emulator.card.pot_channels"),
-    ({"da_range": 7.0}, "emulator.card.da_range"),
-    ({"watchdog": -1.0}, "emulator.card.watchdog"),
-    ({"enable_bit": 16}, "emulator.card.enable_bit"),
-    ({"wachdog": 0.1}, "emulator.card.wachdog"),
+# The wiring moved from [emulator.card] to the rig table (one table for the drivers and the
+# card), so the errors of the same mistakes now name the rig's keys.
+@pytest.mark.parametrize("rig, card, key", [
+    ({"joints": {"joint1": {"pot_channel": 0, "tacho_channel": 0}}}, {},
+     "rig.joints.joint1.tacho_channel"),
+    ({"joints": {"joint1": {"pot_channel": 16}}}, {}, "rig.joints.joint1.pot_channel"),
+    ({"joints": {"joint1": {"pot_range": 4}}}, {}, "rig.joints.joint1.pot_range"),
+    ({"joints": {"joint1": {"ao_channel": 1}}}, {}, "rig.joints.joint1.ao_channel"),
+    ({"joints": {"joint2": {"pot_gain": 1.0}}}, {}, "rig.joints.joint2"),
+    ({"da_range": 7.0}, {}, "rig.da_range"),
+    ({"pot_gain": 0.0}, {}, "rig.pot_gain"),
+    ({"pot_channel": 3}, {}, "rig.pot_channel"),
+    ({"enable_bit": 16}, {}, "rig.enable_bit"),
+    ({"pot_gian": 1.5}, {}, "rig.pot_gian"),
+    ({}, {"watchdog": -1.0}, "emulator.card.watchdog"),
 ])
-def test_card_config_errors_name_the_key(table, key):
+def test_card_config_errors_name_the_key(rig, card, key):
     with pytest.raises(ConfigError) as info:
-        parse_card(Section(table, "test.toml", "emulator.card"), 1)
+        make_card(QUIET, rig, **card)
     assert info.value.key == key and info.value.file == "test.toml"
-
-
-def test_the_card_sensors_leave_the_a_d_to_the_card():
-    with pytest.raises(ConfigError) as info:
-        parse_card_sensors(Section({"bits": 10}, "test.toml", "emulator.sensors"))
-    assert info.value.key == "emulator.sensors.bits"

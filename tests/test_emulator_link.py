@@ -541,15 +541,16 @@ def test_a_realtime_run_through_the_emulator_works_end_to_end(tmp_path):
 
 
 def test_config_errors_of_the_emulator_exit_2_naming_file_and_key(tmp_path):
-    bad = subprocess.run([*RTLOOP, "emulator", STEP, "--set", "emulator.card.ad_bits=40"],
+    # The card's resolution and the wiring are the rig table's now ([rig], read by both ends).
+    bad = subprocess.run([*RTLOOP, "emulator", STEP, "--set", "rig.ad_bits=40"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == ExitCode.CONFIG
-    assert bad.stderr.strip().endswith("step.toml: emulator.card.ad_bits: must be <= 24 (got 40)")
+    assert bad.stderr.strip().endswith("step.toml: rig.ad_bits: must be <= 24 (got 40)")
     run = subprocess.run([*RTLOOP, "run", STEP, "--no-log", "--set", 'driver.kind="daq"',
-                          "--set", "driver.daq.pot_channels=[0, 2]"],
+                          "--set", "rig.joints.joint1.pot_channel=16"],
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == ExitCode.CONFIG
-    assert "driver.daq.pot_channels: needs one channel per joint" in run.stderr
+    assert "rig.joints.joint1.pot_channel: channel 16 does not exist on the card" in run.stderr
     module = subprocess.run([sys.executable, "-m", "emulator", STEP, "--endpoint", "udp://x"],
                             capture_output=True, text=True, timeout=60)
     assert module.returncode == ExitCode.CONFIG and "--endpoint" in module.stderr

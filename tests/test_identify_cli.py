@@ -32,8 +32,8 @@ def identified(tmp_path_factory):
     from rtloop.ident_cli import load_identify_config
 
     config, _ = load_identify_config(IDENTIFY)
-    assert config.plant_kind == "identified" and config.driver.sensors.enabled
-    assert config.driver.sensors.pot_noise > 0 and config.driver.sensors.filter_hz == 10.0
+    assert config.plant_kind == "identified" and config.driver.sensors  # the rig's sensor chain
+    assert config.rig.joints[0].pot_noise > 0 and config.rig.joints[0].filter_hz == 10.0
     tmp = tmp_path_factory.mktemp("identify")
     model, figures, log = tmp / "model.toml", tmp / "figures", tmp / "identify.rtlog"
     code, out, err = run_cli("identify", str(IDENTIFY), "--out", str(model), "--plot",
