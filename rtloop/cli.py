@@ -387,6 +387,12 @@ def cmd_emulator(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def cmd_bringup(args: argparse.Namespace) -> int:
+    from rtloop.bringup import main as bringup
+
+    return bringup(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"rtloop {rtloop.__version__}")
@@ -495,6 +501,14 @@ def build_parser() -> argparse.ArgumentParser:
                                           "PCL-818L-style card and the config's plant)")
     add_arguments(emu)
     emu.set_defaults(func=cmd_emulator)
+
+    from rtloop.bringup import add_arguments as bringup_arguments
+
+    bring = sub.add_parser("bringup", help="measure a new rig's sensors, sign, gains, offset "
+                                           "and dead band with small pulses; write a corrected "
+                                           "[rig] calibration")
+    bringup_arguments(bring)
+    bring.set_defaults(func=cmd_bringup)
     return parser
 
 
