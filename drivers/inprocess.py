@@ -79,7 +79,7 @@ class InProcessDriver(Driver):
         truth = config.emulator.hardware if config.emulator is not None else None
         hardware = truth or rig.joints
         if truth is not None and not params.output:
-            for name, believed, true in zip(rig.names, rig.joints, truth):
+            for believed, true in zip(rig.joints, truth):
                 for key in _AMPLIFIER_KEYS:
                     if getattr(believed, key) != getattr(true, key):
                         raise ConfigError(config.file, f"emulator.truth.{key}",

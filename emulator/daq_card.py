@@ -31,10 +31,9 @@ it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the mo
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
-
-from collections.abc import Sequence
 
 from emulator.plant import Plant
 from emulator.sensors import (
@@ -46,7 +45,7 @@ from emulator.sensors import (
     comedi_to_phys,
 )
 from rtloop.errors import ConfigError
-from rtloop.rig import AO_RANGES, JointRig, RigSettings
+from rtloop.rig import JointRig, RigSettings
 from rtloop.settings import Section
 
 SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3

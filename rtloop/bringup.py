@@ -120,10 +120,36 @@ class Figures:
 
     pot_noise: float  # rad rms at rest
     tacho_noise: float  # rad/s rms at rest
-    velocity_per_volt: float  # rad/s per V through the tacho (signed)
-    offset: float  # command V at which the motor sees 0 V, negated: the motor sees V + offset
-    dead_band: float | None  # V (command), None when one side never moved
+    commands: np.ndarray  # V of each segment (the rest, then the pulses)
+    speeds: np.ndarray  # rad/s: its steady velocity through the tacho
     pot_per_tacho: float  # d(pot angle) / d(integral of the tacho's velocity)
+    # From fit(): velocity = slope dead_zone(command + offset, dead_band) + load.
+    slope: float = 0.0  # rad/s per V (signed): the velocity per volt
+    offset: float = 0.0  # V: the motor sees command + offset
+    dead_band: float | None = None  # V (command), None when one direction never moved
+
+    def fit(self, load: float) -> Figures:
+        """Fit slope, offset and dead band, given ``load``: the velocity (rad/s, as this rig's
+        tacho reads it) with 0 V at the motor, which gravity gives."""
+        u, w = self.commands, self.speeds - load
+        threshold = max(4.0 * self.tacho_noise, 0.03 * float(np.max(np.abs(w))), 1e-9)
+        moving = np.abs(w) > threshold
+        if moving.sum() < 2:
+            raise FaultError(f"the joint did not move with these pulses (steady speeds "
+                             f"{np.round(self.speeds, 4).tolist()} rad/s): amplifier off, a dead "
+                             "band beyond --volts, or a broken wire", ExitCode.SENSOR)
+        slope, _ = np.polyfit(u[moving], w[moving], 1)
+        side = np.sign(w / slope)  # +1: the motor sees positive volts
+        plus, minus = moving & (side > 0), moving & (side < 0)
+        if plus.sum() and minus.sum() and moving.sum() >= 3:
+            a = np.column_stack([u, plus.astype(float), minus.astype(float)])[moving]
+            k, c_plus, c_minus = np.linalg.lstsq(a, w[moving], rcond=None)[0]
+            offset, band = (c_plus + c_minus) / (2.0 * k), (c_minus - c_plus) / (2.0 * k)
+        else:
+            k, c = np.polyfit(u[moving], w[moving], 1)
+            offset, band = c / k, None
+        return replace(self, slope=float(k), offset=float(offset),
+                       dead_band=None if band is None else float(band))
 
 
 def _detrended_std(y: np.ndarray) -> float:
@@ -133,7 +159,7 @@ def _detrended_std(y: np.ndarray) -> float:
 
 
 def figures(record: Record, plan: Plan, period: float, filter_hz: float) -> Figures:
-    """The figures of one experiment (see the module docstring)."""
+    """The figures of one experiment before the amplifier's fit (see the module docstring)."""
     segments = plan.segments(period)
     q, v = record.positions, record.velocities
     rest = segments[0][1]
@@ -142,30 +168,11 @@ def figures(record: Record, plan: Plan, period: float, filter_hz: float) -> Figu
     tacho_noise = _detrended_std(v[settle:rest + 1])
     # Steady velocity of each segment: the mean over its second half (the readings after its
     # writes: reading k follows write k - 1).
-    points, start = [], 0
+    commands, speeds, start = [], [], 0
     for volts, n in segments[:-1]:
-        window = v[start + n // 2 + 1:start + n + 1]
-        points.append((volts, float(np.mean(window))))
+        commands.append(volts)
+        speeds.append(float(np.mean(v[start + n // 2 + 1:start + n + 1])))
         start += n
-    u = np.array([p[0] for p in points])
-    w = np.array([p[1] for p in points])
-    threshold = max(4.0 * tacho_noise, 0.03 * float(np.max(np.abs(w))), 1e-9)
-    moving = np.abs(w) > threshold
-    if moving.sum() < 2:
-        raise FaultError(f"the joint did not move with +-{plan.volts:g} V (steady speeds "
-                         f"{np.round(w, 4).tolist()} rad/s): amplifier off, a dead band beyond "
-                         "--volts, or a broken wire", ExitCode.SENSOR)
-    slope, _ = np.polyfit(u[moving], w[moving], 1)
-    side = np.sign(w / slope)  # +1: the motor sees positive volts
-    plus, minus = moving & (side > 0), moving & (side < 0)
-    if plus.any() and minus.any():
-        a = np.column_stack([u, plus.astype(float), minus.astype(float)])[moving]
-        k, c_plus, c_minus = np.linalg.lstsq(a, w[moving], rcond=None)[0]
-        offset = (c_plus + c_minus) / (2.0 * k)
-        dead_band: float | None = (c_minus - c_plus) / (2.0 * k)
-    else:
-        k, c = np.polyfit(u[moving], w[moving], 1)
-        offset, dead_band = c / k, None
     # The potentiometer against the integral of the tacho, through the same RC filter as the
     # potentiometer's (so that its lag does not bias the fit).
     integral = np.concatenate([[0.0], np.cumsum(v[:-1]) * period])
@@ -179,8 +186,7 @@ def figures(record: Record, plan: Plan, period: float, filter_hz: float) -> Figu
         integral = filtered
     moved = slice(rest, None)
     pot_per_tacho = float(np.polyfit(integral[moved], q[moved] - q[rest], 1)[0])
-    return Figures(pot_noise, tacho_noise, float(k), float(offset),
-                   None if dead_band is None else float(dead_band), pot_per_tacho)
+    return Figures(pot_noise, tacho_noise, np.array(commands), np.array(speeds), pot_per_tacho)
 
 
 # ---------------------------------------------------------------------------- the verdict
@@ -213,37 +219,27 @@ def judge(name: str, rig: Figures, model: Figures, joint: Any) -> JointReport:
     configured = {"pot_gain": joint.pot_gain, "tacho_gain": joint.tacho_gain,
                   "amplifier_gain": joint.amplifier_gain,
                   "amplifier_offset": joint.amplifier_offset, "dead_band": joint.dead_band}
+    # The model's load: its velocity at rest, 0 V at its (exact) motor. The rig's tacho reads
+    # the same load scaled by its own gain: fitted once with the model's, then with the tacho's
+    # ratio the first fit explains.
+    load = float(model.speeds[0])
+    model = model.fit(load)
+    rig = rig.fit(load)
+    rig = rig.fit(load * _explain(rig, model).tacho_signed)
     report = JointReport(name, rig, model, configured, dict(configured))
-    through_tacho = rig.velocity_per_volt / model.velocity_per_volt
-    pot_vs_tacho = rig.pot_per_tacho / model.pot_per_tacho
-    through_pot = through_tacho * pot_vs_tacho
-    signs = (through_tacho > 0, through_pot > 0)
-    motor_sign = tacho_sign = pot_sign = 1.0
-    if signs == (False, False):
-        report.reversed, motor_sign = "motor", -1.0
-    elif signs == (False, True):
-        report.reversed, tacho_sign = "tacho", -1.0
-    elif signs == (True, False):
-        report.reversed, pot_sign = "potentiometer", -1.0
-    mt, mp = abs(through_tacho), abs(through_pot)
-    # (motor/amplifier, tacho, pot) ratios under each explanation; the fewest differences wins.
-    explanations = [(mt, 1.0, mp / mt), (1.0, mt, mp), (mp, mt / mp, 1.0)]
-    counts = [sum(_off(r) for r in e) for e in explanations]
-    best = min(counts)
-    motor, tacho, pot = explanations[counts.index(best)]
-    if best >= 2 and counts.count(best) == 3 and len({tuple(np.round(e, 3))
-                                                       for e in explanations}) > 1:
+    x = _explain(rig, model)
+    report.reversed = x.reversed
+    through_tacho, motor, tacho, pot = x.through_tacho, x.motor, x.tacho, x.pot
+    motor_sign, tacho_sign, pot_sign = x.signs
+    if x.ambiguous:
         report.notes.append("the amplifier/motor, the tacho and the potentiometer cannot all be "
                             "told apart: the tacho's gain was trusted")
-        motor, tacho, pot = explanations[0]
     c = report.corrected
     for key, ratio, sign in (("amplifier_gain", motor, motor_sign), ("tacho_gain", tacho,
                              tacho_sign), ("pot_gain", pot, pot_sign)):
         if _off(ratio) or sign < 0:  # within the tolerance only the sign changes
             c[key] = _round(configured[key] * (ratio if _off(ratio) else 1.0) * sign)
-    # The fit's offset holds the load (gravity) too, which acts on the joint, not on the
-    # command: through a reversed or stronger motor it shows as -load or load / gain.
-    offset = rig.offset - model.offset / (motor * motor_sign)  # command volts
+    offset = rig.offset - model.offset  # command volts (the model's: the D/A's rounding)
     if abs(offset) > VOLT_TOLERANCE:
         c["amplifier_offset"] = _round(joint.amplifier_offset - offset / joint.amplifier_gain)
     band = None
@@ -261,8 +257,8 @@ def judge(name: str, rig: Figures, model: Figures, joint: Any) -> JointReport:
          not _similar_noise(rig.pot_noise, model.pot_noise)),
         ("tacho noise at rest (rad/s)", f"{rig.tacho_noise:.5f}", f"{model.tacho_noise:.5f}",
          not _similar_noise(rig.tacho_noise, model.tacho_noise)),
-        ("velocity per volt (rad/s/V)", f"{rig.velocity_per_volt:+.5f}",
-         f"{model.velocity_per_volt:+.5f}", _off(through_tacho)),
+        ("velocity per volt (rad/s/V)", f"{rig.slope:+.5f}", f"{model.slope:+.5f}",
+         _off(through_tacho)),
         ("pot_gain (V/rad)", f"{abs(joint.pot_gain * pot):.4f}", f"{abs(joint.pot_gain):.4f}",
          _off(pot)),
         ("tacho_gain (V per rad/s)", f"{abs(joint.tacho_gain * tacho):.4f}",
@@ -274,6 +270,43 @@ def judge(name: str, rig: Figures, model: Figures, joint: Any) -> JointReport:
          f"{joint.dead_band:.3f}", band is not None and abs(band) > VOLT_TOLERANCE),
     ]
     return report
+
+
+@dataclass(frozen=True)
+class Explanation:
+    """The simplest account of a rig's figures against the model's: what is reversed and the
+    true/configured ratio of the amplifier-and-motor, the tacho and the potentiometer."""
+
+    through_tacho: float  # velocity per volt through the tacho, rig / model (signed)
+    reversed: str | None
+    signs: tuple[float, float, float]  # motor, tacho, pot: -1 where reversed
+    motor: float
+    tacho: float
+    pot: float
+    ambiguous: bool
+
+    @property
+    def tacho_signed(self) -> float:
+        return self.tacho * self.signs[1]
+
+
+def _explain(rig: Figures, model: Figures) -> Explanation:
+    """Velocity per volt through the tacho and through the potentiometer, against the model's,
+    tell the three suspects apart: the explanation with the fewest differences wins; when all
+    three differ, the tacho's gain is trusted."""
+    through_tacho = rig.slope / model.slope
+    through_pot = through_tacho * rig.pot_per_tacho / model.pot_per_tacho
+    which = {(False, False): "motor", (False, True): "tacho",
+             (True, False): "potentiometer"}.get((through_tacho > 0, through_pot > 0))
+    signs = tuple(-1.0 if which == s else 1.0 for s in ("motor", "tacho", "potentiometer"))
+    mt, mp = abs(through_tacho), abs(through_pot)
+    # (motor/amplifier, tacho, pot) ratios under each explanation.
+    explanations = [(mt, 1.0, mp / mt), (1.0, mt, mp), (mp, mt / mp, 1.0)]
+    counts = [sum(_off(r) for r in e) for e in explanations]
+    best = min(counts)
+    ambiguous = best >= 2 and counts.count(best) == 3
+    motor, tacho, pot = explanations[0 if ambiguous else counts.index(best)]
+    return Explanation(through_tacho, which, signs, motor, tacho, pot, ambiguous)
 
 
 def _similar_noise(rig: float, model: float) -> bool:
