@@ -15,15 +15,20 @@ Subdevices, numbered as comedi's ``pcl818`` driver numbers them:
 Behind each D/A channel sits a PWM amplifier (:class:`Amplifier`): its input maps 0..da_range V to
 -supply..+supply (``motor = gain (v_dac - offset)``, offset da_range / 2, gain supply /
 (da_range / 2)) and it saturates at +-supply, 12 V: so the saturation sits between the
-controller's output and the PWM stage, as in the paper. Disabled, it outputs 0 V. Its watchdog
+controller's output and the PWM stage, as in the paper; a ``dead_band`` (0 by default) and a
+negative gain (a reversed motor) model a rig that is not as calibrated. Disabled, it outputs 0 V.
+Its watchdog
 disables it when no D/A write arrives within ``watchdog`` seconds of card time (the controller
 went silent); writing the enable bit again re-enables it.
 
 The sensors are :class:`emulator.sensors.SensorChain` (potentiometer with noise, the 10 Hz RC
-filter at the physics rate, tacho with ripple and noise), wired to A/D channels by
-``pot_channels`` / ``tacho_channels``. :class:`OutputStage` is one joint's D/A + amplifier (the
-host's code for a voltage, the motor's voltage for a code), used by the card and by the
-in-process driver alike.
+filter at the physics rate, tacho with ripple and noise). Everything above (wiring, resolution,
+sensors, amplifiers, DIO bits) is the rig table's (``[rig]``, :mod:`rtloop.rig`), the very table
+the drivers convert with; ``[emulator.truth]`` gives the hardware's true values where it should
+differ, and :meth:`DaqCard.info` reports the rig's calibration in the hello. ``[emulator.card]``
+keeps the card's own ``watchdog`` and ``ideal_sensors``. :class:`OutputStage` is one joint's D/A
++ amplifier (the host's code for a voltage, the motor's voltage for a code), used by the card and
+by the in-process driver alike.
 
 Faults (for tests and drills): freeze an A/D channel at its present voltage, add white noise to
 it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the motor sees 0 V).
@@ -49,6 +54,8 @@ from rtloop.rig import JointRig, RigSettings
 from rtloop.settings import Section
 
 SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3
+WATCHDOG = 0.1  # s without a D/A write before the amplifier disables itself (default)
+_RIG = JointRig(0, 0, 0)  # the rig table's defaults (rtloop/rig.py)
 AI_CHANNELS = 16
 DIO_BITS = 16
 AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25))  # gain codes 0-3
@@ -84,12 +91,12 @@ class OutputParams:
     """The D/A and amplifier: bits, range (V), supply (V), gain (V/V), offset (V at the D/A)."""
 
     enabled: bool = True
-    da_bits: int = 12
-    da_range: float = 10.0
-    supply: float = 12.0
-    gain: float = 2.4
-    offset: float = 5.0
-    dead_band: float = 0.0
+    da_bits: int = RigSettings.da_bits
+    da_range: float = RigSettings.da_range
+    supply: float = _RIG.supply
+    gain: float = _RIG.amplifier_gain
+    offset: float = _RIG.amplifier_offset
+    dead_band: float = _RIG.dead_band
 
 
 def output_params(rig: RigSettings, joint: JointRig, enabled: bool = True) -> OutputParams:
@@ -153,7 +160,7 @@ def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None
         output=tuple(output_params(rig, j) for j in joints),
         enable_bit=rig.enable_bit,
         ready_bit=rig.ready_bit,
-        watchdog=s.number("watchdog", 0.1, ge=0.0),
+        watchdog=s.number("watchdog", WATCHDOG, ge=0.0),
         ao_channels=tuple(j.ao_channel for j in rig.joints),
     )
 

@@ -47,19 +47,22 @@ class GaussianNoise:
         return value
 
 
+_RIG = JointRig(0, 0, 0)  # the defaults are the rig table's (rtloop/rig.py), not written again
+
+
 @dataclass(frozen=True)
 class SensorParams:
     """Calibration and imperfections of the potentiometer, filter, tacho and A/D."""
 
     enabled: bool = True
-    pot_gain: float = 1.5  # V/rad
-    pot_offset: float = 0.0  # V
-    pot_noise: float = 0.02  # V, std, per physics step
-    filter_hz: float = 10.0  # RC cut-off; 0 = no filter
-    tacho_gain: float = 5.0  # V per rad/s
-    tacho_noise: float = 0.005  # V, std
-    tacho_ripple: float = 0.0  # fraction of the reading
-    tacho_ripple_cycles: float = 12.0  # ripple periods per radian of the joint
+    pot_gain: float = _RIG.pot_gain  # V/rad
+    pot_offset: float = _RIG.pot_offset  # V
+    pot_noise: float = _RIG.pot_noise  # V, std, per physics step
+    filter_hz: float = _RIG.filter_hz  # RC cut-off; 0 = no filter
+    tacho_gain: float = _RIG.tacho_gain  # V per rad/s
+    tacho_noise: float = _RIG.tacho_noise  # V, std
+    tacho_ripple: float = _RIG.tacho_ripple  # fraction of the reading
+    tacho_ripple_cycles: float = _RIG.tacho_ripple_cycles  # ripple periods per radian
     bits: int = 12  # 0 = no quantisation
     adc_range: float = 10.0  # V, bipolar +-range
 

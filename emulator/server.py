@@ -47,6 +47,7 @@ import msgpack
 import zmq
 
 from emulator.daq_card import (
+    WATCHDOG,
     CardError,
     DaqCard,
     parse_card,
@@ -124,7 +125,7 @@ def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
         moved_to_rig(card, name)
     settings = EmulatorSettings(
         endpoint=check_endpoint(s, "endpoint", s.string("endpoint", DEFAULT_ENDPOINT)),
-        watchdog=card.number("watchdog", 0.1, ge=0.0),
+        watchdog=card.number("watchdog", WATCHDOG, ge=0.0),
         ideal_sensors=card.boolean("ideal_sensors", False),
         hardware=parse_truth(s.section("truth"), rig),
         hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
