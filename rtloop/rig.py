@@ -274,29 +274,45 @@ def parse_truth(s: Section, rig: RigSettings) -> tuple[JointRig, ...] | None:
     return tuple(hardware)
 
 
-def calibration(rig: RigSettings) -> dict[str, float | int]:
-    """The calibration a driver converts with, as dotted keys (the emulator's hello reports
-    it; the driver compares it with its own)."""
-    out: dict[str, float | int] = {f"rig.{k}": getattr(rig, k) for k in CARD_CALIBRATION_KEYS}
-    for name, joint in zip(rig.names, rig.joints):
-        for key in CALIBRATION_KEYS:
-            out[f"rig.joints.{name}.{key}"] = getattr(joint, key)
+def calibration(rig: RigSettings) -> dict[str, Any]:
+    """The calibration a driver converts with, as the emulator's hello reports it (the driver
+    compares it with its own): the card-wide keys and ``joints: {name: {key: value}}`` (small
+    maps, within the link's bounded unpacking for any number of joints)."""
+    out: dict[str, Any] = {k: getattr(rig, k) for k in CARD_CALIBRATION_KEYS}
+    out["joints"] = {name: {key: getattr(joint, key) for key in CALIBRATION_KEYS}
+                     for name, joint in zip(rig.names, rig.joints)}
+    return out
+
+
+def _dotted(table: dict[str, Any]) -> dict[str, Any]:
+    out = {f"rig.{k}": v for k, v in table.items() if k != "joints"}
+    joints = table.get("joints")
+    if isinstance(joints, dict):
+        for name, keys in joints.items():
+            if isinstance(keys, dict):
+                out.update({f"rig.joints.{name}.{k}": v for k, v in keys.items()})
+            else:
+                out[f"rig.joints.{name}"] = keys
+    elif "joints" in table:
+        out["rig.joints"] = joints
     return out
 
 
 def calibration_mismatch(mine: dict[str, Any], served: Any) -> str | None:
-    """The first key whose served value differs from ``mine``, as one line; None if equal."""
+    """The first key (dotted, as in the config) whose served value differs from ``mine``, as
+    one line; None if equal."""
     if not isinstance(served, dict):
-        return "sent no calibration table"
+        return "sent a malformed calibration table"
+    mine, served = _dotted(mine), _dotted(served)
     for key, value in mine.items():
         if key not in served:
             return f"serves no {key} (this run's config: {value!r})"
         if served[key] != value:
-            return (f"serves {key} = {served[key]!r}, this run's config says {value!r}: start it "
-                    "with this run's config (a deliberate difference goes in [emulator.truth])")
+            return (f"serves {key} = {served[key]!r:.40}, this run's config says {value!r}: start "
+                    "it with this run's config (a deliberate difference goes in [emulator.truth])")
     extra = [k for k in served if k not in mine]
     if extra:
-        return f"serves {extra[0]}, which this run's config does not have"
+        return f"serves {extra[0]!r:.80}, which this run's config does not have"
     return None
 
 

@@ -218,3 +218,23 @@ def test_a_bad_calibration_file_is_a_config_error_naming_its_key(tmp_path, text,
     assert info.value.key == key
     with pytest.raises(ConfigError, match="no such file"):
         load_config(STEP, [f'rig.include="{tmp_path / "missing.toml"}"'])
+
+
+def test_a_malformed_or_foreign_calibration_in_a_hello_is_one_line_never_a_crash():
+    from rtloop.rig import calibration, calibration_mismatch
+
+    mine = calibration(load_config(TWO_LINK).rig)
+    assert calibration_mismatch(mine, calibration(load_config(TWO_LINK).rig)) is None
+    joints = mine["joints"]
+    for served, words in [
+        ("x", "malformed"),
+        ({**mine, "joints": 5}, "serves no rig.joints.shoulder.pot_channel"),
+        ({**mine, "joints": {**joints, "shoulder": [1]}}, "serves no rig.joints.shoulder."),
+        ({**mine, "joints": {"shoulder": joints["shoulder"]}}, "serves no rig.joints.elbow."),
+        ({**mine, "joints": {**joints, "wrist": joints["elbow"]}},
+         "'rig.joints.wrist.pot_channel'"),
+        ({**mine, "enable_bit": "a\nb" * 100}, "serves rig.enable_bit = 'a\\nba"),
+    ]:
+        problem = calibration_mismatch(mine, served)
+        assert problem is not None and words in problem and "\n" not in problem
+        assert len(problem) < 200
