@@ -7,19 +7,19 @@ ready signal a DI bit. The card tells its ranges and resolution in its hello (as
 ``comedi_get_range`` / ``comedi_get_maxdata`` would); the wiring and calibration of the rig
 table (``[rig]``, per joint ``[rig.joints.<name>]``, :mod:`rtloop.rig`: the same table the
 emulated card is built from) turn codes into physical units with comedi's ``to_phys`` /
-``from_phys`` (:func:`emulator.sensors.comedi_to_phys`, the very function the card and the
+``from_phys`` (:func:`rtloop.wire.daq.comedi_to_phys`, the very function the card and the
 in-process path use):
 
 - position ``q = (to_phys(raw) - pot_offset) / pot_gain`` (V/rad, V),
 - velocity ``q' = to_phys(raw) / tacho_gain`` (V per rad/s),
 - D/A code ``from_phys(V / amplifier_gain + amplifier_offset)`` on the D/A's 0..10 V range
-  (:func:`emulator.daq_card.dac_code`): the amplifier maps 0..10 V onto -12..+12 V.
+  (:func:`rtloop.wire.daq.dac_code`): the amplifier maps 0..10 V onto -12..+12 V.
 
 The emulator's hello reports the calibration it serves; where it differs from this run's rig
 table the driver refuses at open with one line naming the key (a :class:`DriverError`, exit 3).
 
 No ``endpoint``: :meth:`DaqDriver.open` starts its own emulator as a child process
-(:mod:`emulator.launch`) on a private ``ipc://`` path, with the run's effective config, waits
+(:mod:`rtloop.launch`) on a private ``ipc://`` path, with the run's effective config, waits
 for it to be ready, and stops it in :meth:`close`. With an ``endpoint`` it connects to one already
 running (``rtloop emulator CONFIG`` in another terminal, or on another host over tcp).
 
@@ -42,13 +42,21 @@ import msgpack
 import zmq
 
 from drivers.base import Driver, Sample, check_rails
-from emulator.daq_card import SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO, dac_code
-from emulator.sensors import comedi_to_phys
-from emulator.server import PROTOCOL, unpack
+from rtloop.endpoints import EMULATOR_SERVICE, wrong_service
 from rtloop.errors import DriverError
 from rtloop.rig import calibration, calibration_mismatch
 from rtloop.security import CurveClient, parse_curve_client, secure_client
 from rtloop.settings import Section
+from rtloop.wire.daq import (
+    PROTOCOL,
+    SUBDEV_AI,
+    SUBDEV_AO,
+    SUBDEV_DI,
+    SUBDEV_DO,
+    comedi_to_phys,
+    dac_code,
+    unpack,
+)
 
 
 @dataclass(frozen=True)
@@ -103,10 +111,6 @@ class DaqDriver(Driver):
         self.ao = [j.ao_channel for j in rig.joints]
         self.enable_bit, self.ready_bit = rig.enable_bit, rig.ready_bit
         self.lockstep = config.run.clock == "lockstep"
-        if params.endpoint is None:  # the child's card from this rig: its errors are ours
-            from emulator.daq_card import check_card_wiring
-
-            check_card_wiring(rig, config.file)
         self._reads = ([[SUBDEV_AI, j.pot_channel, j.pot_range] for j in rig.joints]
                        + [[SUBDEV_AI, j.tacho_channel, j.tacho_range] for j in rig.joints])
         if self.ready_bit >= 0:
@@ -162,10 +166,12 @@ class DaqDriver(Driver):
         except ValueError as exc:
             raise DriverError(f"malformed reply from the emulator at {self.endpoint}: "
                               f"{exc}") from None
-        if not isinstance(answer, dict) or answer.get("ok") is not True:
-            error = answer.get("error") if isinstance(answer, dict) else repr(answer)[:80]
+        problem = wrong_service(self.endpoint, answer, EMULATOR_SERVICE)  # a control channel?
+        if problem is not None:
+            raise DriverError(problem)
+        if answer.get("ok") is not True:
             raise DriverError(f"the emulator at {self.endpoint} refused the {what} request: "
-                              f"{error}")
+                              f"{answer.get('error')}")
         return answer
 
     def _io(self, what: str, writes: list[list[int]], advance: int = 0,
@@ -183,7 +189,7 @@ class DaqDriver(Driver):
     def open(self) -> None:
         self.context = zmq.Context()
         if self.params.endpoint is None:
-            from emulator.launch import EmulatorProcess
+            from rtloop.launch import EmulatorProcess
 
             self.child = EmulatorProcess(self.config.raw,
                                          config_name=str(Path(self.config.file).resolve()))
@@ -234,9 +240,10 @@ class DaqDriver(Driver):
                         raise DriverError(f"{where} has no A/D range {getattr(j, key)} for "
                                           f"rig.joints.{name}.{key} (it has {len(ranges)})")
             maxdata = int(ai["maxdata"])
-            self._pot_scale = [(*map(float, ranges[j.pot_range]), maxdata) for j in self.joints]
-            self._tacho_scale = [(*map(float, ranges[j.tacho_range]), maxdata)
-                                 for j in self.joints]
+            self._pot_scale = [(float(ranges[j.pot_range][0]), float(ranges[j.pot_range][1]),
+                                maxdata) for j in self.joints]
+            self._tacho_scale = [(float(ranges[j.tacho_range][0]),
+                                  float(ranges[j.tacho_range][1]), maxdata) for j in self.joints]
             lo, hi = map(float, ao["ranges"][0])
             if lo != 0.0:
                 raise DriverError(f"{where}: the D/A range must be unipolar from 0 V")

@@ -24,9 +24,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from drivers.base import Driver, Sample, check_rails
-from emulator.daq_card import AI_RANGES, OutputStage, check_card_wiring, output_params
+from emulator.output import OutputStage, output_params
 from emulator.plant import make_plant
-from emulator.sensors import Adc, SensorChain, sensor_params
+from emulator.sensors import AI_RANGES, Adc, SensorChain, check_ranges, sensor_params
 from rtloop.errors import ConfigError
 from rtloop.settings import Section
 
@@ -75,7 +75,7 @@ class InProcessDriver(Driver):
         self.h = self.period / self.substeps
         self.plant = make_plant(config.plant_kind, config.plant, self.h)
         rig = config.rig
-        check_card_wiring(rig, config.file)
+        check_ranges(rig, config.file)
         truth = config.emulator.hardware if config.emulator is not None else None
         hardware = truth or rig.joints
         if truth is not None and not params.output:
@@ -121,7 +121,7 @@ class InProcessDriver(Driver):
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)
-        if self.codes is not None:
+        if self.codes is not None and self.amplifiers is not None:
             voltages = [amplifier.motor_voltage(stage.code(v))
                         for stage, amplifier, v in zip(self.codes, self.amplifiers, voltages)]
         plant, sensors, h = self.plant, self.sensors, self.h

@@ -12,10 +12,10 @@ Subdevices, numbered as comedi's ``pcl818`` driver numbers them:
 - 2, DI and 3, DO: 16 bits each. DO bit ``enable_bit`` enables the amplifier; DI bit
   ``ready_bit`` reads back whether the amplifier is enabled (its watchdog has not tripped).
 
-Behind each D/A channel sits a PWM amplifier (:class:`Amplifier`): its input maps 0..da_range V to
--supply..+supply (``motor = gain (v_dac - offset)``, offset da_range / 2, gain supply /
-(da_range / 2)) and it saturates at +-supply, 12 V: so the saturation sits between the
-controller's output and the PWM stage, as in the paper; a ``dead_band`` (0 by default) and a
+Behind each D/A channel sits a PWM amplifier (:class:`emulator.output.Amplifier`): its input
+maps 0..da_range V to -supply..+supply (``motor = gain (v_dac - offset)``, offset da_range / 2,
+gain supply / (da_range / 2)) and it saturates at +-supply, 12 V: so the saturation sits between
+the controller's output and the PWM stage, as in the paper; a ``dead_band`` (0 by default) and a
 negative gain (a reversed motor) model a rig that is not as calibrated. Disabled, it outputs 0 V.
 Its watchdog
 disables it when no D/A write arrives within ``watchdog`` seconds of card time (the controller
@@ -26,8 +26,9 @@ filter at the physics rate, tacho with ripple and noise). Everything above (wiri
 sensors, amplifiers, DIO bits) is the rig table's (``[rig]``, :mod:`rtloop.rig`), the very table
 the drivers convert with; ``[emulator.truth]`` gives the hardware's true values where it should
 differ, and :meth:`DaqCard.info` reports the rig's calibration in the hello. ``[emulator.card]``
-keeps the card's own ``watchdog`` and ``ideal_sensors``. :class:`OutputStage` is one joint's D/A
-+ amplifier (the host's code for a voltage, the motor's voltage for a code), used by the card and
+keeps the card's own ``watchdog`` and ``ideal_sensors``. :class:`emulator.output.OutputStage` is
+one joint's D/A + amplifier (the host's code for a voltage, the motor's voltage for a code), used
+by the card and
 by the in-process driver alike.
 
 Faults (for tests and drills): freeze an A/D channel at its present voltage, add white noise to
@@ -40,91 +41,30 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from emulator.output import OutputParams, OutputStage, output_params
 from emulator.plant import Plant
 from emulator.sensors import (
+    AI_RANGES,
     Adc,
     GaussianNoise,
     SensorChain,
     SensorParams,
-    comedi_from_phys,
-    comedi_to_phys,
+    check_ranges,
 )
 from rtloop.errors import ConfigError
 from rtloop.rig import JointRig, RigSettings
 from rtloop.settings import Section
+from rtloop.wire.daq import (
+    SUBDEV_AI,
+    SUBDEV_AO,
+    SUBDEV_DI,
+    SUBDEV_DO,
+)
 
-SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3
 WATCHDOG = 0.1  # s without a D/A write before the amplifier disables itself (default)
-_RIG = JointRig(0, 0, 0)  # the rig table's defaults (rtloop/rig.py)
 AI_CHANNELS = 16
 DIO_BITS = 16
-AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25))  # gain codes 0-3
-
-
-def dac_code(volts: float, gain: float, offset: float, da_range: float, maxdata: int) -> int:
-    """The host side of the output stage: the D/A code for a motor voltage, with the amplifier's
-    calibration (``v_dac = volts / gain + offset``) and comedi's ``from_phys``."""
-    return comedi_from_phys(volts / gain + offset, 0.0, da_range, maxdata)
-
-
-class Amplifier:
-    """The PWM amplifier behind one D/A channel: ``gain (v_dac - offset)``, saturated at
-    +-``supply``, then a dead band (``|v| <= dead_band`` gives 0 V, beyond it ``v`` less the
-    band: the motor's static friction, the PWM stage's minimum pulse); 0 V when disabled. A
-    negative gain is a reversed motor."""
-
-    def __init__(self, gain: float, offset: float, supply: float, dead_band: float = 0.0) -> None:
-        self.gain, self.offset, self.supply, self.dead_band = gain, offset, supply, dead_band
-
-    def output(self, v_dac: float) -> float:
-        v = self.gain * (v_dac - self.offset)
-        supply = self.supply
-        v = supply if v > supply else -supply if v < -supply else v
-        band = self.dead_band
-        if band:
-            v = 0.0 if -band <= v <= band else v - band if v > 0 else v + band
-        return v
-
-
-@dataclass(frozen=True)
-class OutputParams:
-    """The D/A and amplifier: bits, range (V), supply (V), gain (V/V), offset (V at the D/A)."""
-
-    enabled: bool = True
-    da_bits: int = RigSettings.da_bits
-    da_range: float = RigSettings.da_range
-    supply: float = _RIG.supply
-    gain: float = _RIG.amplifier_gain
-    offset: float = _RIG.amplifier_offset
-    dead_band: float = _RIG.dead_band
-
-
-def output_params(rig: RigSettings, joint: JointRig, enabled: bool = True) -> OutputParams:
-    """One joint's D/A and amplifier from the rig table (:mod:`rtloop.rig`)."""
-    return OutputParams(enabled, rig.da_bits, rig.da_range, joint.supply, joint.amplifier_gain,
-                        joint.amplifier_offset, joint.dead_band)
-
-
-class OutputStage:
-    """D/A + amplifier of one joint: :meth:`code` is the host's side (the DAQ driver's
-    :func:`dac_code`), :meth:`motor_voltage` the card's; the card and the in-process driver
-    both use this class, so the two paths share the arithmetic."""
-
-    def __init__(self, params: OutputParams) -> None:
-        self.params = params
-        self.maxdata = (1 << params.da_bits) - 1
-        self.amplifier = Amplifier(params.gain, params.offset, params.supply, params.dead_band)
-
-    def code(self, volts: float) -> int:
-        p = self.params
-        return dac_code(volts, p.gain, p.offset, p.da_range, self.maxdata)
-
-    def motor_voltage(self, code: int) -> float:
-        return self.amplifier.output(comedi_to_phys(code, 0.0, self.params.da_range,
-                                                    self.maxdata))
-
-    def apply(self, volts: float) -> float:
-        return self.motor_voltage(self.code(volts))
+__all__ = ["AI_RANGES", "CardError", "CardParams", "DaqCard", "check_card_wiring", "parse_card"]
 
 
 @dataclass(frozen=True)
@@ -168,6 +108,7 @@ def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None
 def check_card_wiring(rig: RigSettings, file: str) -> None:
     """The rig's channels, range codes and DIO bits exist on this card (ConfigError naming the
     rig's key otherwise): the in-process driver, which models the same card, checks them too."""
+    check_ranges(rig, file)
     dof = len(rig.joints)
     for name, joint in zip(rig.names, rig.joints):
         key = f"rig.joints.{name}"
@@ -175,10 +116,6 @@ def check_card_wiring(rig: RigSettings, file: str) -> None:
             if getattr(joint, item) >= AI_CHANNELS:
                 raise ConfigError(file, f"{key}.{item}", f"channel {getattr(joint, item)} does "
                                   f"not exist on the card (0..{AI_CHANNELS - 1})")
-        for item in ("pot_range", "tacho_range"):
-            if getattr(joint, item) >= len(AI_RANGES):
-                raise ConfigError(file, f"{key}.{item}", f"the card has no A/D range "
-                                  f"{getattr(joint, item)} (0..{len(AI_RANGES) - 1})")
         if joint.ao_channel >= dof:
             raise ConfigError(file, f"{key}.ao_channel", f"the card has one D/A channel per "
                               f"joint (0..{dof - 1}; got {joint.ao_channel})")

@@ -25,7 +25,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtloop.rig import JointRig
+from rtloop.errors import ConfigError
+from rtloop.rig import JointRig, RigSettings
+from rtloop.wire.daq import comedi_from_phys, comedi_to_phys
+
+# The A/D's bipolar ranges, by gain code (comedi's range table of the emulated card).
+AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25))
+
+
+def check_ranges(rig: RigSettings, file: str) -> None:
+    """Every joint's range codes exist in :data:`AI_RANGES` (ConfigError naming the rig's key)."""
+    for name, joint in zip(rig.names, rig.joints):
+        for item in ("pot_range", "tacho_range"):
+            if getattr(joint, item) >= len(AI_RANGES):
+                raise ConfigError(file, f"rig.joints.{name}.{item}", f"the card has no A/D range "
+                                  f"{getattr(joint, item)} (0..{len(AI_RANGES) - 1})")
 
 
 class GaussianNoise:
@@ -75,27 +89,6 @@ def sensor_params(joint: JointRig, enabled: bool = True, bits: int = 12,
                         joint.tacho_ripple_cycles, bits, adc_range)
 
 
-def comedi_to_phys(raw: int, lo: float, hi: float, maxdata: int) -> float:
-    """comedilib's ``comedi_to_phys``: ``raw (hi - lo) / maxdata + lo``, operation for operation.
-
-    The A/D of the in-process path, the emulated card and the DAQ driver all convert with this
-    one function, so the three agree to the last bit.
-    """
-    return raw * (hi - lo) / maxdata + lo
-
-
-def comedi_from_phys(volts: float, lo: float, hi: float, maxdata: int) -> int:
-    """comedilib's ``comedi_from_phys``: the nearest code, clipped to 0..maxdata (NaN: 0 V)."""
-    if volts != volts:
-        volts = 0.0
-    scaled = (volts - lo) / (hi - lo) * maxdata
-    if scaled < 0.0:
-        return 0
-    if scaled > maxdata:
-        return maxdata
-    return math.floor(scaled + 0.5)
-
-
 class Adc:
     """An ideal bipolar A/D of ``bits`` over +-``span`` volts (comedi's to_phys convention)."""
 
@@ -124,7 +117,8 @@ class SensorChain:
 
     def __init__(self, params: SensorParams | Sequence[SensorParams], dof: int, h: float,
                  seed: int) -> None:
-        self.joints = list(params) if isinstance(params, (list, tuple)) else [params] * dof
+        self.joints: list[SensorParams] = ([params] * dof if isinstance(params, SensorParams)
+                                           else list(params))
         if len(self.joints) != dof:
             raise ValueError(f"{len(self.joints)} sensor tables for {dof} joints")
         self.params, self.dof, self.h, self.seed = self.joints[0], dof, h, seed

@@ -1,8 +1,10 @@
 """The emulator process's link: the card of :mod:`emulator.daq_card` served over ZeroMQ.
 
 A REP socket that speaks to REQ clients in small msgpack maps with str keys, at channel level
-as comedi does: a subdevice (0 A/D, 1 D/A, 2 DI, 3 DO), a channel, a range code, raw codes.
-Never pickle. Requests (``op``) and replies (``ok``: true, or false with ``error``):
+as comedi does: a subdevice (0 A/D, 1 D/A, 2 DI, 3 DO), a channel, a range code, raw codes
+(the link itself: :mod:`rtloop.wire.daq`). Never pickle. Requests (``op``) and replies (``ok``:
+true, or false with ``error``; every reply has ``service``: ``"rtloop-emulator"``, so that a
+client that reached another service can tell):
 
 - every ``hello`` and ``io`` reply carries ``boot``, a random id of the serving process: a
   client that sees it change knows the emulator restarted under it.
@@ -36,124 +38,49 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import zmq
 
-from emulator.daq_card import (
-    WATCHDOG,
-    CardError,
-    DaqCard,
-    parse_card,
+from emulator.config import (
+    EmulatorConfig,
+    EmulatorSettings,
+    check_endpoint,
+    load_emulator_config,
+    parse_settings,
 )
+from emulator.daq_card import CardError, DaqCard, parse_card
 from emulator.plant import make_plant
 from emulator.sensors import sensor_params
-from rtloop.config import Config
-from rtloop.rig import JointRig, RigSettings, calibration, parse_truth
-from rtloop.security import (
-    CurveServer,
-    curve_server_socket,
-    is_loopback,
-    parse_curve_server,
-    start_authenticator,
-)
+from rtloop import endpoints
+from rtloop.endpoints import EMULATOR_SERVICE
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.process import hold_dma_latency, on_stop_signals, parent_watch
+from rtloop.rig import calibration
+from rtloop.security import CurveServer, curve_server_socket, is_loopback, start_authenticator
 from rtloop.settings import Section
+from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, unpack
 
-PROTOCOL = 1
-DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
-MAX_MESSAGE = 64 * 1024  # bytes: zmq.MAXMSGSIZE on both ends of the link
-UNPACK_LIMITS = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
-                 "max_array_len": 512, "max_map_len": 32}
 MAX_ADVANCE = 100_000  # control periods in one request
 MAX_LAG = 0.2  # s: a realtime emulator further behind than this skips ahead (a stall)
 
 
-def unpack(data: bytes) -> Any:
-    """msgpack with bounded lengths, str keys only; raises ValueError on anything else."""
-    try:
-        return msgpack.unpackb(data, raw=False, strict_map_key=True, **UNPACK_LIMITS)
-    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
-            msgpack.StackError) as exc:
-        raise ValueError(f"not a msgpack message ({type(exc).__name__}: {exc})") from None
-
-
-def check_endpoint(s: Section, name: str, endpoint: str) -> str:
-    """An ``ipc://`` or ``tcp://host:port`` endpoint (``*`` as the port picks a free one)."""
-    if not endpoint.startswith(("ipc://", "tcp://")) or len(endpoint) > 200:
-        raise s.error(name, f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
-    return endpoint
-
-
-@dataclass(frozen=True)
-class EmulatorSettings:
-    """``[emulator]``: where the card listens, its watchdog, ideal sensors or not, and the
-    hardware's joints as they truly are (``[emulator.truth]`` over the rig table)."""
-
-    endpoint: str
-    watchdog: float
-    ideal_sensors: bool
-    hardware: tuple[JointRig, ...] | None  # None: exactly the rig ([rig]), no deviation
-    hold_cpu_dma_latency: bool = True
-    curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
-
-
-# Keys of the tables the rig table replaced: a config that still has them is told where they went.
-MOVED_TO_RIG = ("pot_channels", "tacho_channels", "ad_bits", "da_bits", "da_range", "supply",
-                "enable_bit", "ready_bit", "amplifier_gain", "amplifier_offset")
-
-
-def moved_to_rig(s: Section, name: str) -> None:
-    """A key of the sensor or calibration tables that ``[rig]`` replaced: say where it went."""
-    if s.has(name):
-        raise s.error(name, "the sensors, calibration and amplifier are written once, in [rig] "
-                            "(per joint: [rig.joints.<name>]); a deliberate difference of the "
-                            "emulated hardware goes in [emulator.truth]")
-
-
-def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
-    """Validate ``[emulator]`` (at load, whatever the driver; errors name the file and key).
-    ``[emulator.can]`` is the CAN drive emulator's table, read where it is used."""
-    moved_to_rig(s, "sensors")
-    card = s.section("card")
-    for name in MOVED_TO_RIG:
-        moved_to_rig(card, name)
-    settings = EmulatorSettings(
-        endpoint=check_endpoint(s, "endpoint", s.string("endpoint", DEFAULT_ENDPOINT)),
-        watchdog=card.number("watchdog", WATCHDOG, ge=0.0),
-        ideal_sensors=card.boolean("ideal_sensors", False),
-        hardware=parse_truth(s.section("truth"), rig),
-        hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
-        curve=parse_curve_server(s.section("curve")),
-    )
-    card.finish()
-    s.ignore("can")
-    s.finish()
-    return settings
-
-
-def parse_settings(config: Config) -> EmulatorSettings:
-    """The validated ``[emulator]`` of a loaded config."""
-    return config.emulator
-
-
-def make_card(config: Config, settings: EmulatorSettings) -> DaqCard:
+def make_card(config: EmulatorConfig, settings: EmulatorSettings) -> DaqCard:
     """The config's plant inside the card, at the config's physics step and seed, with the rig
     table's sensors, wiring and amplifiers (the true ones of ``[emulator.truth]``); its hello
     reports the rig's calibration, which the driver compares with its own."""
-    h = config.run.period / config.physics_substeps
-    plant = make_plant(config.plant_kind, config.plant, h)
+    h = config.physics_step
+    plant = make_plant(config.plant.kind, config.plant.params, h)
     rig = config.rig
     card = parse_card(Section({"watchdog": settings.watchdog}, config.file, "emulator.card"),
                       rig, settings.hardware)
     hardware = settings.hardware or rig.joints
     sensors = [sensor_params(j, not settings.ideal_sensors) for j in hardware]
-    return DaqCard(card, sensors, plant, h, config.physics_substeps, config.run.seed,
+    return DaqCard(card, sensors, plant, h, config.plant.substeps, config.run.seed,
                    calibration=calibration(rig))
 
 
@@ -290,6 +217,7 @@ class DaqServer:
             return self._error(str(exc))
         except Exception as exc:  # noqa: BLE001 - a bug must not take the card down
             return self._error(f"internal error: {type(exc).__name__}: {exc}")
+        result["service"] = EMULATOR_SERVICE
         packed = msgpack.packb(result)
         if op == self._io:
             self._last_seq, self._last_reply = msg.get("seq"), packed
@@ -298,7 +226,7 @@ class DaqServer:
     def _error(self, message: str) -> bytes:
         self.counters["errors"] += 1
         self.last_error = message
-        return msgpack.packb({"ok": False, "error": message})
+        return msgpack.packb({"ok": False, "error": message, "service": EMULATOR_SERVICE})
 
     # ------------------------------------------------------------------ ops
 
@@ -378,14 +306,12 @@ def warn_if_not_loopback(endpoint: str, curve: bool = False) -> None:
 # ---------------------------------------------------------------------------- the process
 
 
-def hold_cpu_dma_latency() -> int | None:
-    """Ask the kernel for 0 us wake-up latency (PM QoS) while the returned fd stays open: idle
-    CPUs then poll instead of halting, which on this VM makes a round trip 3-4x faster. Where it
-    is refused, say so once and carry on (returns None)."""
+def hold_cpu_dma_latency() -> Any:
+    """Hold /dev/cpu_dma_latency at 0 us while the returned file stays open: idle CPUs then
+    poll instead of halting, which on this VM makes a round trip 3-4x faster. Where it is
+    refused, say so once and carry on (returns None)."""
     try:
-        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
-        os.write(fd, struct.pack("i", 0))
-        return fd
+        return hold_dma_latency()
     except OSError as exc:
         print(f"emulator: note: cannot hold /dev/cpu_dma_latency at 0 "
               f"({exc.strerror or exc}): round trips will be slower", file=sys.stderr)
@@ -399,8 +325,8 @@ class _Stop(Exception):
 def add_arguments(parser: Any) -> None:
     """The command line of ``rtloop emulator`` and ``python -m emulator``."""
     parser.add_argument("config", help="the run's TOML config ([plant], [run], [emulator])")
-    parser.add_argument("--endpoint", help="override [emulator] endpoint, e.g. "
-                                           "ipc:///tmp/daq.ipc or tcp://127.0.0.1:9873")
+    parser.add_argument("--endpoint", help="override [emulator] endpoint (default "
+                                           f"{endpoints.DAQ_EMULATOR}), e.g. ipc:///tmp/daq.ipc")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE",
                         help="override any config key, as for rtloop run (repeatable)")
@@ -434,15 +360,8 @@ def run(args: Any) -> int:
     """Load the config, bind, print one JSON line ``{"ready": true, "endpoint": ...}`` on
     stdout, serve until SIGINT/SIGTERM/SIGHUP (or the parent's end). Raises ConfigError."""
     import json
-    import signal
 
-    from rtloop.config import parse_config
-    from rtloop.errors import ExitCode
-    from rtloop.settings import apply_overrides, read_toml
-
-    name = args.config_name or args.config
-    config = parse_config(apply_overrides(read_toml(args.config), list(args.set or []), name),
-                          name)
+    config = load_emulator_config(args.config, list(args.set or []), args.config_name)
     if config.driver_kind == "can":  # the config's hardware is a CAN drive, not the card
         return _serve_can(args)
     settings = parse_settings(config)
@@ -460,31 +379,30 @@ def run(args: Any) -> int:
     warn_if_not_loopback(server.endpoint, settings.curve is not None)
     stop: list[str] = []
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.append(signal.Signals(signum).name)
+    def on_signal(name: str) -> None:
+        stop.append(name)
         raise _Stop  # out of a blocking recv at once, not at its next timeout
 
-    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(s, on_signal)
-    parent = os.getppid()
-    with_parent = args.exit_with_parent
+    parent_gone = parent_watch() if args.exit_with_parent else (lambda: False)
 
     def should_stop() -> bool:
-        if with_parent and os.getppid() != parent:
+        if parent_gone():
             stop.append("the end of its parent")
         return bool(stop)
 
-    latency_fd = hold_cpu_dma_latency() if settings.hold_cpu_dma_latency else None
-    print(json.dumps({"ready": True, "endpoint": server.endpoint, "clock": clock,
-                      "protocol": PROTOCOL, "pid": os.getpid()}), flush=True)
+    latency = hold_cpu_dma_latency() if settings.hold_cpu_dma_latency else None
     try:
-        server.serve(should_stop)
+        with on_stop_signals(on_signal):
+            print(json.dumps({"ready": True, "service": EMULATOR_SERVICE,
+                              "endpoint": server.endpoint, "clock": clock,
+                              "protocol": PROTOCOL, "pid": os.getpid()}), flush=True)
+            server.serve(should_stop)
     except _Stop:
         pass
     finally:
         server.close()
-        if latency_fd is not None:
-            os.close(latency_fd)
+        if latency is not None:
+            latency.close()
     c = server.counters
     print(f"emulator: stopped by {stop[0] if stop else 'request'} at t = {card.time:.3f} s: "
           f"{c['requests']} requests, {c['errors']} errors, {c['dropped']} dropped, "
@@ -494,8 +412,6 @@ def run(args: Any) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     import argparse
-
-    from rtloop.errors import ConfigError, ExitCode
 
     parser = argparse.ArgumentParser(
         prog="python -m emulator",

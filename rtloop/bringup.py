@@ -298,7 +298,8 @@ def _explain(rig: Figures, model: Figures) -> Explanation:
     through_pot = through_tacho * rig.pot_per_tacho / model.pot_per_tacho
     which = {(False, False): "motor", (False, True): "tacho",
              (True, False): "potentiometer"}.get((through_tacho > 0, through_pot > 0))
-    signs = tuple(-1.0 if which == s else 1.0 for s in ("motor", "tacho", "potentiometer"))
+    motor_sign, tacho_sign, pot_sign = (-1.0 if which == s else 1.0
+                                        for s in ("motor", "tacho", "potentiometer"))
     mt, mp = abs(through_tacho), abs(through_pot)
     # (motor/amplifier, tacho, pot) ratios under each explanation.
     explanations = [(mt, 1.0, mp / mt), (1.0, mt, mp), (mp, mt / mp, 1.0)]
@@ -306,7 +307,8 @@ def _explain(rig: Figures, model: Figures) -> Explanation:
     best = min(counts)
     ambiguous = best >= 2 and counts.count(best) == 3
     motor, tacho, pot = explanations[0 if ambiguous else counts.index(best)]
-    return Explanation(through_tacho, which, signs, motor, tacho, pot, ambiguous)
+    return Explanation(through_tacho, which, (motor_sign, tacho_sign, pot_sign), motor, tacho,
+                       pot, ambiguous)
 
 
 def _similar_noise(rig: float, model: float) -> bool:

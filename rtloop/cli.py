@@ -10,12 +10,12 @@ import argparse
 import datetime as _dt
 import json
 import os
-import platform
 import sys
 from pathlib import Path
 from typing import Any
 
 import rtloop
+from rtloop import endpoints
 from rtloop.config import Config, load_config
 from rtloop.errors import ConfigError, ExitCode
 
@@ -29,25 +29,6 @@ def _log_path(config: Config, out: str | None, log: str | None) -> Path:
     while path.exists():
         path, n = Path(f"{base}-{n}.rtlog"), n + 1
     return path
-
-
-def _header(config: Config, columns: list[str]) -> dict[str, Any]:
-    import msgpack
-    import numpy as np
-    import scipy
-
-    from rtloop.runlog import FORMAT, VERSION
-
-    return {
-        "format": FORMAT, "version": VERSION, "columns": columns,
-        "config_file": config.file, "config": config.raw,
-        "started": _dt.datetime.now(_dt.UTC).isoformat(),
-        "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
-        "joints": [j.name for j in config.joints],
-        "versions": {"rtloop": rtloop.__version__, "python": platform.python_version(),
-                     "numpy": np.__version__, "scipy": scipy.__version__,
-                     "msgpack": ".".join(map(str, msgpack.version))},
-    }
 
 
 def _print_summary(summary: dict[str, Any], log_path: Path | None) -> None:
@@ -75,7 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from drivers import make_driver
     from rtloop.clock import make_clock
     from rtloop.loop import Loop, stop_on_signals
-    from rtloop.runlog import Recorder
+    from rtloop.runlog import Recorder, run_header
     from rtloop.telemetry import TelemetryError
 
     overrides = list(args.set or [])
@@ -96,7 +77,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     log_path = None
     if not args.no_log:
         log_path = _log_path(config, args.out, args.log)
-        recorder = Recorder(log_path, _header(config, loop.columns))
+        recorder = Recorder(log_path, run_header(config, loop.columns))
         try:
             recorder.open()
         except OSError as exc:
@@ -314,15 +295,17 @@ def cmd_control(args: argparse.Namespace) -> int:
         message["key"] = args.key
     if args.command == "set":
         message["value"] = args.value
+    from rtloop.endpoints import WrongService
+
     try:
         curve = _curve_client(args)
         reply = request(args.endpoint, message, args.timeout, curve)
+    except (TimeoutError, WrongService) as exc:  # nothing, or another service, answered
+        print(f"rtloop: {exc}", file=sys.stderr)
+        return ExitCode.DRIVER
     except (OSError, ValueError) as exc:  # a missing or unreadable key file
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
-    except TimeoutError as exc:
-        print(f"rtloop: {exc}", file=sys.stderr)
-        return ExitCode.DRIVER
     if not reply.get("ok"):
         print(f"rtloop: refused: {reply.get('error')}", file=sys.stderr)
         return ExitCode.CONFIG
@@ -384,6 +367,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_emulator(args: argparse.Namespace) -> int:
     from emulator.server import run
 
+    # The whole file, with the run's schema, as rtloop run will read it: the emulator itself
+    # reads only its tables, and a typo elsewhere should not wait for the run to be told.
+    load_config(args.config, list(args.set or []))
     return run(args)
 
 
@@ -409,15 +395,13 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override any config key, e.g. --set plant.kind=arm (repeatable)")
     run.add_argument("--summary", metavar="FILE.json", help="write the JSON summary here")
     run.add_argument("--control", nargs="?", const=True, metavar="ENDPOINT",
-                     help="open the run-time tuning channel (default tcp://127.0.0.1:9873)")
-    run.add_argument("--telemetry", nargs="?", const="tcp://127.0.0.1:9872",
+                     help=f"open the run-time tuning channel (default {endpoints.CONTROL})")
+    run.add_argument("--telemetry", nargs="?", const=endpoints.TELEMETRY,
                      metavar="ENDPOINT", help="publish every tick on ZeroMQ (default "
-                     "tcp://127.0.0.1:9872; also [telemetry] in the config)")
+                     f"{endpoints.TELEMETRY}; also [telemetry] in the config)")
     run.add_argument("--plot", action="store_true",
                      help="write the paper's figures of the run log at the end")
     run.set_defaults(func=cmd_run)
-
-    from rtloop.control_channel import DEFAULT_ENDPOINT
 
     for name, text in (("get", "read a parameter or live signal of a running loop"),
                        ("set", "change a parameter or the reference of a running loop"),
@@ -428,7 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
             c.add_argument("key", help="e.g. joints.joint1.controller.rac.mu_integral")
         if name == "set":
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
-        c.add_argument("--endpoint", default=DEFAULT_ENDPOINT)
+        c.add_argument("--endpoint", default=endpoints.CONTROL,
+                       help=f"the run's control channel (default {endpoints.CONTROL})")
         c.add_argument("--timeout", type=int, default=2000, help="ms (default 2000)")
         _add_curve_client_options(c)
         c.set_defaults(func=cmd_control)
@@ -474,8 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     identify.add_argument("--log", metavar="FILE", help="also write the run log here")
     identify.set_defaults(func=cmd_identify)
     watch = sub.add_parser("watch", help="live view of a run's telemetry")
-    watch.add_argument("endpoint", nargs="?", default="tcp://127.0.0.1:9872",
-                       help="the publisher's endpoint (default tcp://127.0.0.1:9872)")
+    watch.add_argument("endpoint", nargs="?", default=endpoints.TELEMETRY,
+                       help=f"the publisher's endpoint (default {endpoints.TELEMETRY})")
     watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 from test_emulator_link import STEP, check_claims, run_rows
 
-from emulator.launch import EmulatorProcess
 from rtloop.bringup import Plan, bringup
 from rtloop.config import load_config
 from rtloop.errors import ConfigError, ExitCode, FaultError
+from rtloop.launch import EmulatorProcess
 
 RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.exit(main())"]
 LIMIT = "joints.joint1.limits.position=1.5"

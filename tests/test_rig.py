@@ -16,11 +16,12 @@ import pytest
 from test_emulator_link import run_rows
 
 from drivers import make_driver
-from emulator.daq_card import Amplifier
-from emulator.launch import EmulatorProcess
-from emulator.server import DaqServer, make_card, parse_settings
+from emulator.config import load_emulator_config, parse_settings
+from emulator.output import Amplifier
+from emulator.server import DaqServer, make_card
 from rtloop.config import load_config
 from rtloop.errors import ConfigError, DriverError, ExitCode
+from rtloop.launch import EmulatorProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = str(ROOT / "configs" / "step.toml")
@@ -86,7 +87,7 @@ def test_the_old_silent_mismatch_is_now_a_config_error_exit_2():
 
 class ServerThread:
     def __init__(self, endpoint: str, *overrides: str) -> None:
-        cfg = load_config(STEP, list(overrides))
+        cfg = load_emulator_config(STEP, list(overrides))
         self.card = make_card(cfg, parse_settings(cfg))
         self.server = DaqServer(self.card, "lockstep", cfg.run.period, endpoint)
         self._stop = False

@@ -20,7 +20,7 @@ STATUS_5    27     8   int32 tachometer (counts), int16 V_in * 10, int16 reserve
 Scaling follows the firmware: a float is multiplied by its scale and cast to an integer, and the
 C cast truncates toward zero, so ``encode`` truncates (``int()``), and ``decode`` divides. Where
 the firmware's cast would overflow (undefined in C) ``encode`` saturates at the integer's range.
-``drivers/vesc.dbc`` describes the same frames for cantools, SavvyCAN and candump users.
+``rtloop/wire/vesc.dbc`` describes the same frames for cantools, SavvyCAN and candump users.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+
+from rtloop.settings import Section
 
 SET_DUTY = 0
 SET_CURRENT = 1
@@ -249,3 +251,18 @@ class Mounting:
     def pid_pos(self, position: float) -> float:
         """pid_pos (deg, 0..360) of a joint position."""
         return math.degrees(self.motor_angle(position)) % 360.0
+
+
+def parse_mounting(j: Section) -> Mounting:
+    """One ``[driver.can.joints.<joint>]`` table (the driver's and the emulated drive's view of
+    the same drive); finishes ``j``."""
+    mount = Mounting(
+        controller_id=j.integer("controller_id", ge=0, le=254),
+        gear_ratio=j.number("gear_ratio", 1.0, gt=0.0),
+        sign=j.integer("sign", 1, ge=-1, le=1),
+        pole_pairs=j.integer("pole_pairs", 1, ge=1, le=1000),
+    )
+    if mount.sign == 0:
+        raise j.error("sign", "must be 1 or -1 (got 0)")
+    j.finish()
+    return mount

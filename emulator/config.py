@@ -1,0 +1,169 @@
+"""What the emulator reads of a run's config: the file ``rtloop run`` reads, without the
+controller's schema (like hardware, the emulator knows nothing of the controller).
+
+- ``[run]``: period, clock and seed (:func:`rtloop.run_settings.parse_run`, the same checks and
+  defaults as the run's);
+- ``[plant]`` (:func:`emulator.plant.parse_plant_settings`);
+- ``[driver] kind`` (the card, or the CAN drives) and the joints' names, in order;
+- ``[rig]``, the rig table (:func:`rtloop.rig.parse_rig`: the same parser, hence the same rig, as
+  the run's and its driver's);
+- ``[emulator]`` for the card (:func:`parse_settings`; ``[emulator.truth]``: where the hardware
+  differs from the rig on purpose), ``[driver.can]`` for the CAN drives
+  (:func:`parse_can_settings`).
+
+The tables it does not read (controllers, signals, telemetry) are the run's: ``rtloop emulator``
+validates the whole file with :mod:`rtloop.config` before it starts the emulator, and
+:mod:`rtloop.config` validates the emulator's tables with the parsers below.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from emulator.can_drive import DriveParams, parse_drive
+from emulator.daq_card import WATCHDOG
+from emulator.plant import PlantSettings, parse_plant_settings
+from rtloop import endpoints
+from rtloop.errors import ConfigError
+from rtloop.rig import JointRig, RigSettings, parse_rig, parse_truth, resolve_include
+from rtloop.run_settings import RunSettings, parse_run
+from rtloop.security import CurveServer, parse_curve_server
+from rtloop.settings import Section, apply_overrides, read_toml
+from rtloop.wire import vesc
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """The tables of a run's config that every emulator reads, plus the raw table."""
+
+    file: str
+    raw: dict[str, Any]
+    run: RunSettings
+    plant: PlantSettings
+    driver_kind: str
+    joints: tuple[str, ...]
+    rig: RigSettings
+
+    @property
+    def physics_step(self) -> float:
+        return self.run.period / self.plant.substeps
+
+
+def parse_emulator_config(data: dict[str, Any], file: str) -> EmulatorConfig:
+    """Validate the emulator's part of a config table (after overrides)."""
+    data = resolve_include(data, file)
+    top = Section(data, file)
+    run = parse_run(top.section("run", required=True))
+    plant = parse_plant_settings(top.section("plant", required=True), run.period)
+    driver_kind = top.section("driver").string("kind", "inprocess")
+    joints = tuple(name for name, _ in top.section("joints", required=True).tables())
+    rig = parse_rig(top.section("rig"), joints)
+    return EmulatorConfig(file, data, run, plant, driver_kind, joints, rig)
+
+
+def load_emulator_config(path: str | Path, overrides: Sequence[str] = (),
+                         name: str | None = None) -> EmulatorConfig:
+    """Read, override and validate a config file; ``name`` is the file to name in messages (a
+    launcher's copy of a config gives the original's). Raises ConfigError."""
+    file = name or str(path)
+    return parse_emulator_config(apply_overrides(read_toml(path), overrides, file), file)
+
+
+# ---------------------------------------------------------------------------- the card
+
+
+def check_endpoint(s: Section, name: str, endpoint: str) -> str:
+    """An ``ipc://`` or ``tcp://host:port`` endpoint (``*`` as the port picks a free one)."""
+    if not endpoint.startswith(("ipc://", "tcp://")) or len(endpoint) > 200:
+        raise s.error(name, f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
+    return endpoint
+
+
+@dataclass(frozen=True)
+class EmulatorSettings:
+    """``[emulator]``: where the card listens, its watchdog, ideal sensors or not, and the
+    hardware's joints as they truly are (``[emulator.truth]`` over the rig table)."""
+
+    endpoint: str
+    watchdog: float
+    ideal_sensors: bool
+    hardware: tuple[JointRig, ...] | None  # None: exactly the rig ([rig]), no deviation
+    hold_cpu_dma_latency: bool = True
+    curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
+
+
+# Keys of the tables the rig table replaced: a config that still has them is told where they went.
+MOVED_TO_RIG = ("pot_channels", "tacho_channels", "ad_bits", "da_bits", "da_range", "supply",
+                "enable_bit", "ready_bit", "amplifier_gain", "amplifier_offset")
+
+
+def moved_to_rig(s: Section, name: str) -> None:
+    """A key of the sensor or calibration tables that ``[rig]`` replaced: say where it went."""
+    if s.has(name):
+        raise s.error(name, "the sensors, calibration and amplifier are written once, in [rig] "
+                            "(per joint: [rig.joints.<name>]); a deliberate difference of the "
+                            "emulated hardware goes in [emulator.truth]")
+
+
+def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
+    """Validate ``[emulator]`` (the run validates it at load, whatever the driver; errors name
+    the file and key). ``[emulator.can]`` is the CAN drives' table, read where it is used."""
+    moved_to_rig(s, "sensors")
+    card = s.section("card")
+    for name in MOVED_TO_RIG:
+        moved_to_rig(card, name)
+    settings = EmulatorSettings(
+        endpoint=check_endpoint(s, "endpoint", s.string("endpoint", endpoints.DAQ_EMULATOR)),
+        watchdog=card.number("watchdog", WATCHDOG, ge=0.0),
+        ideal_sensors=card.boolean("ideal_sensors", False),
+        hardware=parse_truth(s.section("truth"), rig),
+        hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
+        curve=parse_curve_server(s.section("curve")),
+    )
+    card.finish()
+    s.ignore("can")
+    s.finish()
+    return settings
+
+
+def parse_settings(config: EmulatorConfig) -> EmulatorSettings:
+    """Validate ``[emulator]`` of the emulator's part of a config."""
+    return parse_emulator(Section(config.raw, config.file).section("emulator"), config.rig)
+
+
+# ---------------------------------------------------------------------------- the CAN drives
+
+
+@dataclass(frozen=True)
+class CanDrivesSettings:
+    """What the emulated CAN drives read of ``[driver.can]``: the bus's channel, where its
+    socketcand server listens, each joint's drive (in joint order) and ``[driver.can.emulator]``."""
+
+    channel: str
+    host: str
+    port: int
+    mounts: tuple[vesc.Mounting, ...]
+    drive: DriveParams
+
+
+def parse_can_settings(config: EmulatorConfig) -> CanDrivesSettings:
+    """Validate the drives' part of ``[driver.can]``; the rest of the table is the driver's."""
+    if config.driver_kind != "can":
+        raise ConfigError(config.file, "driver.kind",
+                          f'the CAN drive emulator needs kind = "can" (got {config.driver_kind!r})')
+    s = Section(config.raw, config.file).section("driver").section("can")
+    js = s.section("joints", required=True)
+    mounts = {name: vesc.parse_mounting(j) for name, j in js.tables()}
+    missing = [name for name in config.joints if name not in mounts]
+    if missing:
+        raise js.error(missing[0], "needs one table per joint")
+    return CanDrivesSettings(
+        channel=s.string("channel", endpoints.CAN_CHANNEL),
+        host=s.string("host", endpoints.CAN_EMULATOR_HOST),
+        port=s.integer("port", endpoints.CAN_EMULATOR_PORT, ge=0, le=65535),
+        mounts=tuple(mounts[name] for name in config.joints),
+        drive=parse_drive(s.section("emulator")),
+    )
