@@ -98,6 +98,8 @@ class InProcessDriver(Driver):
             if params.output else None
         self.amplifiers = [OutputStage(output_params(rig, j)) for j in hardware] \
             if params.output else None
+        # The card's amplifier this path models saturates at its supply (on or off the stage).
+        self._supply = [j.supply for j in hardware]
 
     def open(self) -> None:
         self.plant.reset()
@@ -118,6 +120,10 @@ class InProcessDriver(Driver):
         else:
             positions, velocities = list(self.plant.positions), list(self.plant.velocities)
         return Sample(self.ticks * self.period, positions, velocities)
+
+    def voltage_bounds(self) -> list[float]:
+        """The amplifiers' supply (``[rig] supply``, or ``[emulator.truth]``'s)."""
+        return self._supply
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)

@@ -56,7 +56,9 @@ def parse_emulator_config(data: dict[str, Any], file: str) -> EmulatorConfig:
     """Validate the emulator's part of a config table (after overrides)."""
     data = resolve_include(data, file)
     top = Section(data, file)
-    run = parse_run(top.section("run", required=True))
+    run_section = top.section("run", required=True)
+    run_section.ignore("table_dirs")  # the run's (the files its signals may read)
+    run = parse_run(run_section)
     plant = parse_plant_settings(top.section("plant", required=True), run.period)
     driver_kind = top.section("driver").string("kind", "inprocess")
     joints = tuple(name for name, _ in top.section("joints", required=True).tables())

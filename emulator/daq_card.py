@@ -327,7 +327,9 @@ class DaqCard:
             "ai": {"channels": AI_CHANNELS, "maxdata": self.maxdata,
                    "ranges": [list(r) for r in AI_RANGES]},
             "ao": {"channels": self.dof, "maxdata": self.ao_maxdata,
-                   "ranges": [[0.0, self.output.params.da_range]]},
+                   "ranges": [[0.0, self.output.params.da_range]],
+                   # the amplifiers' +-V at the motor (the least of them)
+                   "supply": min(stage.params.supply for stage in self.outputs)},
             "di": DIO_BITS, "do": DIO_BITS,
             "enable_bit": self.params.enable_bit, "ready_bit": self.params.ready_bit,
             **({"calibration": self.calibration} if self.calibration is not None else {}),

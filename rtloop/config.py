@@ -17,6 +17,7 @@ kind's parameters turning into unknown keys.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,7 @@ from rtloop import endpoints
 from rtloop.errors import ConfigError
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.settings import (
+    FileAccess,
     Section,
     apply_overrides,
     read_toml,
@@ -36,7 +38,11 @@ from rtloop.settings import (
 
 @dataclass(frozen=True)
 class JointSettings:
-    """``[joints.<name>]``: one joint's limits, signals and controller (all validated)."""
+    """``[joints.<name>]``: one joint's limits, signals and controller (all validated).
+
+    ``vmax`` (eq. (9)) and ``[limits]`` are what the safety envelope (:mod:`rtloop.envelope`)
+    enforces every tick; the reference's range over the run lies within ``position_limit``.
+    """
 
     name: str
     vmax: float
@@ -125,11 +131,16 @@ def _parse_telemetry(s: Section) -> TelemetrySettings:
     return telemetry
 
 
-def parse_joint(name: str, s: Section, period: float) -> JointSettings:
-    """Validate one ``[joints.<name>]`` table (also used for run-time changes)."""
-    from rtloop import control, signals
 
-    vmax = s.number("vmax", 12.0, gt=0.0, le=1000.0)
+
+def parse_joint(name: str, s: Section, period: float, duration: float = math.inf,
+                ) -> JointSettings:
+    """Validate one ``[joints.<name>]`` table (also used for run-time changes, where ``s``
+    carries no file access: a table file cannot be read there). The reference's range over
+    ``0 <= t <= duration`` must lie within the position limit."""
+    from rtloop import control, envelope, signals
+
+    vmax = s.number("vmax", 12.0, gt=0.0, le=envelope.MAX_VMAX)
     reference = signals.parse_signal(s.section("reference", required=True))
     disturbance = signals.parse_signal(s.section("disturbance")) if s.has("disturbance") \
         else signals.parse_signal(Section({"kind": "hold", "value": 0.0}, s.file,
@@ -137,11 +148,19 @@ def parse_joint(name: str, s: Section, period: float) -> JointSettings:
     c = s.section("controller", required=True)
     kind, params = control.parse_controller(c, period)
     limits = s.section("limits")
-    position_limit = limits.number("position", None, gt=0.0) if limits.has("position") else None
-    speed_limit = limits.number("speed", None, gt=0.0) if limits.has("speed") else None
-    plausibility = limits.number("plausibility", 0.05, ge=0.0)
+    position_limit = limits.number("position", None, gt=0.0, le=envelope.MAX_POSITION) \
+        if limits.has("position") else None
+    speed_limit = limits.number("speed", None, gt=0.0, le=envelope.MAX_SPEED) \
+        if limits.has("speed") else None
+    plausibility = limits.number("plausibility", 0.05, ge=0.0, le=envelope.MAX_POSITION)
     plausibility_window = limits.integer("plausibility_window", 20, ge=2, le=100_000)
     limits.finish()
+    if position_limit is not None:
+        lo, hi = reference.bounds(duration)
+        if lo < -position_limit or hi > position_limit:
+            raise s.error("reference", f"ranges over [{lo:g}, {hi:g}] rad, beyond the position "
+                                       f"limit +-{position_limit:g} rad "
+                                       f"({s.key('limits.position')})")
     s.finish()
     return JointSettings(name, vmax, reference, disturbance, kind, params, position_limit,
                          speed_limit, plausibility, plausibility_window)
@@ -171,14 +190,21 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
 
     data = resolve_include(data, file)
     top = Section(data, file)
-    run = parse_run(top.section("run", required=True))
-    rig = plants.parse_plant_settings(top.section("plant", required=True), run.period)
-    plant_kind, plant, substeps = rig.kind, rig.params, rig.substeps
+    run_section = top.section("run", required=True)
+    # Files the config names (table CSVs): under its own directory, or those it allows.
+    table_dirs = run_section.raw("table_dirs", [])
+    if not isinstance(table_dirs, list) or not all(isinstance(d, str) for d in table_dirs):
+        raise run_section.error("table_dirs", "must be an array of directory names")
+    top.files = FileAccess.for_config(file, table_dirs)
+    run = parse_run(run_section)
+    plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
+    plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
     driver_section.finish()
     joints_section = top.section("joints", required=True)
-    joints = [parse_joint(name, js, run.period) for name, js in joints_section.tables()]
+    joints = [parse_joint(name, js, run.period, run.duration)
+              for name, js in joints_section.tables()]
     if not joints:
         raise joints_section.error("", "needs at least one [joints.<name>] table")
     dof = plant.dof
