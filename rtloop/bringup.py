@@ -326,12 +326,14 @@ def _round(value: float) -> float:
 
 def model_config(config: Any) -> Any:
     """The config's own model of the rig: the in-process plant with the rig table's sensors and
-    the card's output stage, without any ``[emulator.truth]``, in lockstep."""
+    the card's output stage (an in-process config's own switches), without any
+    ``[emulator.truth]``, in lockstep."""
     from drivers.inprocess import InProcessParams
 
-    sensors = config.driver.sensors if config.driver_kind == "inprocess" else True
+    inprocess = config.driver_kind == "inprocess"  # its own switches; a card: both modelled
+    params = config.driver if inprocess else InProcessParams(sensors=True, output=True)
     emulator = replace(config.emulator, hardware=None) if config.emulator is not None else None
-    return replace(config, driver_kind="inprocess", driver=InProcessParams(sensors, True),
+    return replace(config, driver_kind="inprocess", driver=params,
                    emulator=emulator, run=replace(config.run, clock="lockstep"))
 
 

@@ -127,3 +127,17 @@ def test_bringup_in_the_realtime_clock_gives_the_model_s_figures():
     (report,) = bringup(config, Plan(hold=0.2, rest=0.5))
     assert not report.differs
     assert report.rig.slope == report.model.slope and report.rig.offset == report.model.offset
+
+
+def test_bringup_measures_each_joint_of_the_2_link_arm_on_its_own():
+    """Each joint with the other at 0 V; a per-joint truth shows on that joint only. (The
+    in-process config's own switches, no D/A here, are the model's too: exact figures.)"""
+    two_link = str(Path(STEP).parent / "two_link.toml")
+    plain = bringup(load_config(two_link), Plan())
+    assert [r.name for r in plain] == ["shoulder", "elbow"]
+    assert not any(r.differs for r in plain)
+    shoulder, elbow = bringup(load_config(two_link, ["emulator.truth.joints.elbow.pot_gain=1.2"]),
+                              Plan())
+    assert not shoulder.differs
+    assert elbow.corrected["pot_gain"] == pytest.approx(1.2, rel=0.05)
+    assert {k for k, v in elbow.corrected.items() if v != elbow.configured[k]} == {"pot_gain"}
