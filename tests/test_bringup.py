@@ -26,9 +26,10 @@ DRILL = ("emulator.truth.motor_reversed=true", "emulator.truth.pot_gain=2.0",
          "emulator.truth.amplifier_offset=4.875")
 
 
-def _bringup_cli(tmp_path: Path, *overrides: str) -> tuple[subprocess.CompletedProcess, dict]:
+def _bringup_cli(tmp_path: Path, *overrides: str, config: str | Path = STEP,
+                 ) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path / "rig-calibrated.toml"
-    args = [*RTLOOP, "bringup", STEP, "--out", str(out)]
+    args = [*RTLOOP, "bringup", str(config), "--out", str(out)]
     for override in overrides:
         args += ["--set", override]
     done = subprocess.run(args, capture_output=True, text=True, timeout=120)
@@ -52,11 +53,11 @@ def test_bringup_finds_a_reversed_motor_a_pot_gain_of_2_and_a_0_3_volt_offset(tm
         assert joint["tacho_gain"] == 5.0 and joint["dead_band"] == 0.0  # right: unchanged
         assert f"--set rig.include={tmp_path / 'rig-calibrated.toml'}" in done.stdout
         # With the believed calibration experiment 1 runs away (the reversed motor: positive
-        # feedback) into the pot's rail.
+        # feedback) into the position limit.
         wrong = subprocess.run([*RTLOOP, "run", STEP, "--no-log",
                                 *[a for o in link for a in ("--set", o)]],
                                capture_output=True, text=True, timeout=120)
-        assert wrong.returncode == ExitCode.SENSOR, wrong.stderr
+        assert wrong.returncode == ExitCode.LIMIT, wrong.stderr
     # The same hardware (the truth is absolute) started with the corrected config, as the
     # emulator must be (its hello serves the calibration it was given): experiment 1 meets the
     # paper's claims.
@@ -104,7 +105,12 @@ def test_bringup_measures_a_dead_band_and_a_tacho_gain():
 
 
 def test_bringup_refuses_to_start_without_position_limits(tmp_path):
-    done, table = _bringup_cli(tmp_path)
+    text = Path(STEP).read_text()
+    start = text.index("[joints.joint1.limits]")
+    end = text.index("[joints.joint1.controller]")
+    unlimited = tmp_path / "unlimited.toml"  # the shipped configs have limits: take them out
+    unlimited.write_text(text[:start] + text[end:])
+    done, table = _bringup_cli(tmp_path, config=unlimited)
     assert done.returncode == ExitCode.CONFIG and not table
     assert "joints.joint1.limits.position: bring-up refuses to move a joint" in done.stderr
     with pytest.raises(ConfigError, match="vmax"):  # and pulses beyond vmax
@@ -114,7 +120,8 @@ def test_bringup_refuses_to_start_without_position_limits(tmp_path):
 
 
 def test_bringup_stops_the_joint_at_its_position_limit():
-    config = load_config(STEP, ["joints.joint1.limits.position=0.05"])
+    config = load_config(STEP, ["joints.joint1.limits.position=0.05",
+                                'joints.joint1.reference={kind="hold", value=0.0}'])
     with pytest.raises(FaultError, match="beyond the limit") as info:
         bringup(config, Plan())
     assert info.value.exit_code == ExitCode.LIMIT
