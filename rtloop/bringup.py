@@ -16,8 +16,10 @@ Every figure is compared with the same experiment run on the config's own model 
 (the in-process plant with the rig table's sensors and amplifier, same seed): a correct rig gives
 the model's figures exactly, so what differs is the rig. The velocity-per-volt ratio through the
 tacho and through the potentiometer tell three suspects apart (the amplifier and motor, the
-tacho, the potentiometer): the explanation with the fewest differences wins; when all three
-differ, the tacho's gain (a datasheet value) is trusted and the report says so.
+tacho, the potentiometer): the explanation with the fewest differences wins; when none has fewer
+than two, the tacho's gain (a datasheet value) is trusted and the report says so. (Two ratios
+for three suspects: several gains wrong at once can be put on the wrong key; a second bring-up
+with the corrected file shows it.)
 
 It prints a table of measured against configured and writes a corrected ``[rig]`` file (only the
 keys that differ change) that a run uses in one step: ``--set rig.include=FILE``.
@@ -292,8 +294,8 @@ class Explanation:
 
 def _explain(rig: Figures, model: Figures) -> Explanation:
     """Velocity per volt through the tacho and through the potentiometer, against the model's,
-    tell the three suspects apart: the explanation with the fewest differences wins; when all
-    three differ, the tacho's gain is trusted."""
+    tell the three suspects apart: the explanation with the fewest differences wins; when none
+    has fewer than two (all three tie), the tacho's gain is trusted."""
     through_tacho = rig.slope / model.slope
     through_pot = through_tacho * rig.pot_per_tacho / model.pot_per_tacho
     which = {(False, False): "motor", (False, True): "tacho",

@@ -148,3 +148,24 @@ def test_bringup_measures_each_joint_of_the_2_link_arm_on_its_own():
     assert not shoulder.differs
     assert elbow.corrected["pot_gain"] == pytest.approx(1.2, rel=0.05)
     assert {k for k, v in elbow.corrected.items() if v != elbow.configured[k]} == {"pot_gain"}
+
+
+@pytest.mark.parametrize("truth, key, value", [
+    ("emulator.truth.amplifier_gain=3.0", "amplifier_gain", 3.0),  # both sensors see it
+    ("emulator.truth.pot_gain=1.2", "pot_gain", 1.2),  # only the pot disagrees
+    ("emulator.truth.tacho_gain=4.0", "tacho_gain", 4.0),  # only the tacho disagrees
+])
+def test_one_wrong_gain_is_put_on_its_own_key(truth, key, value):
+    (report,) = bringup(load_config(STEP, [truth]), Plan())
+    changed = {k for k in report.corrected if report.corrected[k] != report.configured[k]}
+    assert changed == {key} and not report.notes
+    assert report.corrected[key] == pytest.approx(value, rel=0.03)
+
+
+def test_figures_no_single_explanation_fits_are_said_to_be_ambiguous():
+    """Two sensors against the model: a tacho 1.5x and a pot 1.2x off fit no explanation with
+    fewer than two differences, so bring-up says it cannot tell, and trusts the tacho."""
+    (report,) = bringup(load_config(STEP, ["emulator.truth.tacho_gain=7.5",
+                                           "emulator.truth.pot_gain=1.8"]), Plan())
+    assert report.differs and report.corrected["tacho_gain"] == 5.0
+    assert any("cannot all be told apart" in note for note in report.notes)
