@@ -148,6 +148,10 @@ def test_bringup_measures_each_joint_of_the_2_link_arm_on_its_own():
     assert not shoulder.differs
     assert elbow.corrected["pot_gain"] == pytest.approx(1.2, rel=0.05)
     assert {k for k, v in elbow.corrected.items() if v != elbow.configured[k]} == {"pot_gain"}
+    (only,) = bringup(load_config(two_link), Plan(hold=0.3), ["elbow"])  # --joint elbow
+    assert only.name == "elbow"
+    with pytest.raises(ConfigError, match="no joint 'wrist'"):
+        bringup(load_config(two_link), Plan(), ["wrist"])
 
 
 @pytest.mark.parametrize("truth, key, value", [
