@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 from rtloop.errors import ExitCode, FaultError
 
@@ -40,6 +41,12 @@ def check_rails(codes: Sequence[int], maxdata: int, sensor: str) -> None:
             raise FaultError(f"joint {joint + 1}: the {sensor} reads the A/D rail (code {code} "
                              f"of 0..{maxdata}): disconnected, or beyond its range",
                              ExitCode.SENSOR)
+
+
+class VoltageBounds(Protocol):
+    """Per joint, the largest ``|V|`` the hardware can apply (a list, or :data:`NO_BOUND`)."""
+
+    def __getitem__(self, joint: int) -> float: ...
 
 
 class _NoBound:
@@ -66,7 +73,7 @@ class Driver:
     def write(self, voltages: Sequence[float]) -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def voltage_bounds(self) -> Sequence[float]:
+    def voltage_bounds(self) -> VoltageBounds:
         """Per joint, the largest ``|V|`` (V) the hardware can apply now; after ``open()``, and
         each tick (a drive's V_in moves). ``inf``: this driver knows no bound (a test double)."""
         return NO_BOUND

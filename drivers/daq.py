@@ -133,6 +133,7 @@ class DaqDriver(Driver):
     def _connect(self) -> None:
         if self.socket is not None:
             self.socket.close(0)
+        assert self.context is not None  # open() made it
         sock = self.context.socket(zmq.REQ)
         if self.params.curve is not None:
             secure_client(sock, self.params.curve)
@@ -149,9 +150,11 @@ class DaqDriver(Driver):
         data = msgpack.packb(message)
         attempts = self.params.retries + 1 if attempts is None else attempts
         for _ in range(attempts):
+            sock = self.socket
+            assert sock is not None  # open() connected it
             try:
-                self.socket.send(data)
-                reply = self.socket.recv()
+                sock.send(data)
+                reply = sock.recv()
                 break
             except zmq.ZMQError:  # Again (a timeout), or a socket left in a bad state
                 self._connect()  # a fresh socket: a lost reply must not wedge REQ

@@ -57,7 +57,7 @@ def parse_emulator_config(data: dict[str, Any], file: str) -> EmulatorConfig:
     data = resolve_include(data, file)
     top = Section(data, file)
     run_section = top.section("run", required=True)
-    run_section.ignore("table_dirs")  # the run's (the files its signals may read)
+    run_section.ignore("table_dirs")  # the schema's: where the run's table files may be read
     run = parse_run(run_section)
     plant = parse_plant_settings(top.section("plant", required=True), run.period)
     driver_kind = top.section("driver").string("kind", "inprocess")

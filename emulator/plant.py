@@ -447,9 +447,10 @@ MAX_PHYSICS_SUBSTEPS = 1000  # physics steps per control tick
 
 
 def parse_plant_settings(s: Section, period: float) -> PlantSettings:
-    """Validate ``[plant]`` for a run of control period ``period`` (s); finishes ``s``."""
+    """Validate ``[plant]`` for a run of control period ``period`` (s); finishes ``s``. The
+    physics step is bounded below, and in steps per tick, so that no config makes one tick take
+    forever."""
     kind, params = s.choose(PLANTS)
-    # Bounded below, and in steps per tick, so that no config makes one tick take forever.
     physics_step = s.number("physics_step", 0.0005, ge=MIN_PHYSICS_STEP, le=period)
     substeps = round(period / physics_step)
     if substeps > MAX_PHYSICS_SUBSTEPS:

@@ -30,10 +30,16 @@ from rtloop.settings import (
     FileAccess,
     Section,
     apply_overrides,
+    read_setting,
+    read_settings,
     read_toml,
+    setting,
 )
 
 # ---------------------------------------------------------------------------- top level
+
+
+DEFAULT_VMAX = 12.0  # V: the voltage space (9) of a joint without a vmax key
 
 
 @dataclass(frozen=True)
@@ -65,12 +71,15 @@ class TelemetrySettings:
     until a subscriber is connected, at most that long (0: start at once).
     """
 
-    enabled: bool = False
-    endpoint: str = endpoints.TELEMETRY
-    topic: str = "rtloop"
-    decimation: int = 1
-    sndhwm: int = 1000
-    wait_for_subscriber: float = 0.0
+    enabled: bool = setting(False, "publish every tick")
+    endpoint: str = setting(endpoints.TELEMETRY, "tcp://HOST:PORT or ipc://PATH; a warning if "
+                                                 "not loopback")
+    topic: str = setting("rtloop", "the first frame of every message")
+    decimation: int = setting(1, "publish every n-th tick", ge=1, le=100_000)
+    sndhwm: int = setting(1000, "queued per subscriber; it misses what is beyond",
+                          ge=1, le=10_000_000)
+    wait_for_subscriber: float = setting(0.0, "s: hold the start until a subscriber is there",
+                                         ge=0.0, le=3600.0)
     curve: Any = None  # rtloop.security.CurveServer: encrypt, admit only allowed subscribers
 
 
@@ -78,8 +87,9 @@ class TelemetrySettings:
 class ControlSettings:
     """``[control]``: the run-time tuning channel (rtloop/control_channel.py)."""
 
-    enabled: bool = False
-    endpoint: str = endpoints.CONTROL
+    enabled: bool = setting(False, "open the run-time tuning channel")
+    endpoint: str = setting(endpoints.CONTROL, "tcp://HOST:PORT or ipc://PATH; a warning if "
+                                               "not loopback")
     curve: Any = None  # rtloop.security.CurveServer, for an endpoint beyond loopback
 
 
@@ -105,9 +115,7 @@ class Config:
 def _parse_control(s: Section) -> ControlSettings:
     from rtloop.security import parse_curve_server
 
-    d = ControlSettings()
-    control = ControlSettings(s.boolean("enabled", d.enabled), s.string("endpoint", d.endpoint),
-                              parse_curve_server(s.section("curve")))
+    control = read_settings(ControlSettings, s, curve=parse_curve_server(s.section("curve")))
     s.finish()
     return control
 
@@ -115,22 +123,13 @@ def _parse_control(s: Section) -> ControlSettings:
 def _parse_telemetry(s: Section) -> TelemetrySettings:
     from rtloop.security import parse_curve_server
 
-    endpoint = s.string("endpoint", TelemetrySettings.endpoint)
+    endpoint = read_setting(TelemetrySettings, s, "endpoint")
     if not endpoint.startswith(("tcp://", "ipc://")):
         raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
-    telemetry = TelemetrySettings(
-        enabled=s.boolean("enabled", False),
-        endpoint=endpoint,
-        topic=s.string("topic", TelemetrySettings.topic),
-        decimation=s.integer("decimation", 1, ge=1, le=100_000),
-        sndhwm=s.integer("sndhwm", 1000, ge=1, le=10_000_000),
-        wait_for_subscriber=s.number("wait_for_subscriber", 0.0, ge=0.0, le=3600.0),
-        curve=parse_curve_server(s.section("curve")),
-    )
+    telemetry = read_settings(TelemetrySettings, s, endpoint=endpoint,
+                              curve=parse_curve_server(s.section("curve")))
     s.finish()
     return telemetry
-
-
 
 
 def parse_joint(name: str, s: Section, period: float, duration: float = math.inf,
@@ -140,7 +139,7 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
     ``0 <= t <= duration`` must lie within the position limit."""
     from rtloop import control, envelope, signals
 
-    vmax = s.number("vmax", 12.0, gt=0.0, le=envelope.MAX_VMAX)
+    vmax = s.number("vmax", DEFAULT_VMAX, gt=0.0, le=envelope.MAX_VMAX)
     reference = signals.parse_signal(s.section("reference", required=True))
     disturbance = signals.parse_signal(s.section("disturbance")) if s.has("disturbance") \
         else signals.parse_signal(Section({"kind": "hold", "value": 0.0}, s.file,
@@ -152,8 +151,10 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
         if limits.has("position") else None
     speed_limit = limits.number("speed", None, gt=0.0, le=envelope.MAX_SPEED) \
         if limits.has("speed") else None
-    plausibility = limits.number("plausibility", 0.05, ge=0.0, le=envelope.MAX_POSITION)
-    plausibility_window = limits.integer("plausibility_window", 20, ge=2, le=100_000)
+    plausibility = limits.number("plausibility", JointSettings.plausibility, ge=0.0,
+                                 le=envelope.MAX_POSITION)
+    plausibility_window = limits.integer("plausibility_window", JointSettings.plausibility_window,
+                                         ge=2, le=100_000)
     limits.finish()
     if position_limit is not None:
         lo, hi = reference.bounds(duration)
@@ -183,7 +184,7 @@ def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    import drivers
+    from drivers.registry import DRIVERS
     from emulator import plant as plants
     from emulator.config import parse_emulator
     from rtloop.rig import parse_rig, resolve_include
@@ -200,7 +201,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
-    driver_kind, driver = driver_section.choose(drivers.DRIVERS, default="inprocess")
+    driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
     driver_section.finish()
     joints_section = top.section("joints", required=True)
     joints = [parse_joint(name, js, run.period, run.duration)

@@ -33,10 +33,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtloop.errors import ConfigError, ExitCode, FaultError
 from rtloop.safety import Plausibility, SafetyLatch
+
+if TYPE_CHECKING:
+    from drivers.base import VoltageBounds
 
 MAX_VMAX = 1000.0  # V: the largest vmax any parser accepts (the hardware's bound is lower)
 MAX_POSITION = 1e4  # rad: the largest position limit (and plausibility tolerance)
@@ -80,7 +83,7 @@ class Envelope:
                 check.reset()
         self.latch.reset()
 
-    def admit(self, bounds: Sequence[float], file: str) -> None:
+    def admit(self, bounds: VoltageBounds, file: str) -> None:
         """Refuse (exit 2) a ``vmax`` above what the open driver's hardware can apply."""
         for j, vmax in enumerate(self.vmax):
             self.hardware[j] = bounds[j]

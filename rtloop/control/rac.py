@@ -33,6 +33,7 @@ reads no clock. The per-tick path is plain Python floats.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import linalg
@@ -41,8 +42,8 @@ from rtloop.control.derivative import FilteredDerivative
 from rtloop.control.reference_model import InnerLoopGains, ReferenceModel, discretise_zoh
 from rtloop.settings import MAX_GAIN, Section
 
-GAIN = {"ge": 0.0, "le": MAX_GAIN}  # an adaptation gain: finite, bounded
-SIGNED = {"ge": -MAX_GAIN, "le": MAX_GAIN}  # an initial value of a gain
+GAIN: dict[str, Any] = {"ge": 0.0, "le": MAX_GAIN}  # an adaptation gain: finite, bounded
+SIGNED: dict[str, Any] = {"ge": -MAX_GAIN, "le": MAX_GAIN}  # an initial value of a gain
 
 
 def error_model_matrix(b: list[float], alpha: list[float], alpha0: list[float]) -> np.ndarray:
@@ -107,12 +108,12 @@ class RacParams:
     mu_initial: tuple[float, ...]
     mu_proportional: tuple[float, ...]
     mu_integral: tuple[float, ...]
-    mu0_initial: tuple[float, float]
-    mu0_proportional: tuple[float, float]
-    mu0_integral: tuple[float, float]
+    mu0_initial: tuple[float, ...]  # 2 values
+    mu0_proportional: tuple[float, ...]  # 2 values
+    mu0_integral: tuple[float, ...]  # 2 values
     derivative_cutoff_hz: float
     saturation: str = "paper"
-    antiwindup_gain: float = 0.0
+    antiwindup_gain: float = 20.0  # back_calculation only
 
     @property
     def order(self) -> int:
@@ -151,8 +152,9 @@ def parse(s: Section, period: float) -> RacParams:
         mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, **GAIN)),
         mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, **GAIN)),
         derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
-        saturation=r.string("saturation", "paper", choices=SATURATION_MODES),
-        antiwindup_gain=r.number("antiwindup_gain", 20.0, ge=0.0, le=MAX_GAIN),
+        saturation=r.string("saturation", RacParams.saturation, choices=SATURATION_MODES),
+        antiwindup_gain=r.number("antiwindup_gain", RacParams.antiwindup_gain, ge=0.0,
+                                 le=MAX_GAIN),
     )
     r.finish()
     return params
