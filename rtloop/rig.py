@@ -111,8 +111,12 @@ PHYSICAL_KEYS = ("pot_gain", "pot_offset", "pot_noise", "filter_hz", "tacho_gain
 JOINT_KEYS = PHYSICAL_KEYS + ("pot_range", "tacho_range")
 
 
+MAX_GAIN = 1e3  # |V/rad|, |V per rad/s|, |V/V|: beyond any pot, tacho or amplifier
+MAX_VOLTS = 100.0  # an offset or a noise level, V
+
+
 def _nonzero(s: Section, name: str, default: float) -> float:
-    value = s.number(name, default)
+    value = s.number(name, default, ge=-MAX_GAIN, le=MAX_GAIN)
     if value == 0.0:
         raise s.error(name, "must not be 0 (a negative gain: the sensor or motor is reversed)")
     return value
@@ -128,9 +132,10 @@ def _read_joint_keys(s: Section, values: dict[str, Any], keys: Sequence[str],
         d = out[name]
         if name in ("pot_gain", "tacho_gain", "amplifier_gain"):
             out[name] = _nonzero(s, name, d)
-        elif name in ("pot_noise", "filter_hz", "tacho_noise", "tacho_ripple_cycles",
-                      "dead_band"):
-            out[name] = s.number(name, d, ge=0.0)
+        elif name in ("pot_noise", "tacho_noise", "dead_band"):
+            out[name] = s.number(name, d, ge=0.0, le=MAX_VOLTS)
+        elif name in ("filter_hz", "tacho_ripple_cycles"):
+            out[name] = s.number(name, d, ge=0.0, le=1e6)
         elif name == "tacho_ripple":
             out[name] = s.number(name, d, ge=0.0, lt=1.0)
         elif name == "amplifier_offset":
@@ -138,11 +143,11 @@ def _read_joint_keys(s: Section, values: dict[str, Any], keys: Sequence[str],
         elif name == "supply":
             out[name] = s.number(name, d, gt=0.0, le=1000.0)
         elif name == "pot_offset":
-            out[name] = s.number(name, d)
-        elif name in ("pot_range", "tacho_range"):
-            out[name] = s.integer(name, d, ge=0, le=15)
-        elif name in WIRING_KEYS:
+            out[name] = s.number(name, d, ge=-MAX_VOLTS, le=MAX_VOLTS)
+        elif name in ("pot_range", "tacho_range"):  # comedi's range numbers
             out[name] = s.integer(name, d, ge=0, le=63)
+        elif name in WIRING_KEYS:  # comedi's channel numbers
+            out[name] = s.integer(name, d, ge=0, le=255)
         else:  # pragma: no cover - a key of the tables above without a reader
             raise AssertionError(name)
     return out
@@ -194,8 +199,8 @@ def parse_rig(s: Section, names: Sequence[str]) -> RigSettings:
         raise s.error("da_range", f"must be 10 or 5 (the D/A's jumper settings; got {da_range:g})")
     ad_bits = s.integer("ad_bits", 12, ge=8, le=24)
     da_bits = s.integer("da_bits", 12, ge=1, le=16)
-    enable_bit = s.integer("enable_bit", 0, ge=-1, le=63)
-    ready_bit = s.integer("ready_bit", 0, ge=-1, le=63)
+    enable_bit = s.integer("enable_bit", 0, ge=-1, le=31)
+    ready_bit = s.integer("ready_bit", 0, ge=-1, le=31)
     for name in WIRING_KEYS:
         if s.has(name):
             raise s.error(name, "a channel is one joint's: set it in [rig.joints.<name>]")

@@ -239,3 +239,18 @@ def test_a_malformed_or_foreign_calibration_in_a_hello_is_one_line_never_a_crash
         problem = calibration_mismatch(mine, served)
         assert problem is not None and words in problem and "\n" not in problem
         assert len(problem) < 200
+
+
+@pytest.mark.parametrize("override, key, words", [
+    ("rig.pot_gain=1e6", "rig.pot_gain", "must be <= 1000"),
+    ("rig.joints.joint1.amplifier_gain=-2000", "rig.joints.joint1.amplifier_gain", ">= -1000"),
+    ("rig.pot_noise=1e9", "rig.pot_noise", "must be <= 100"),
+    ("rig.joints.joint1.pot_channel=256", "rig.joints.joint1.pot_channel", "must be <= 255"),
+    ("rig.tacho_range=64", "rig.tacho_range", "must be <= 63"),
+    ("rig.enable_bit=32", "rig.enable_bit", "must be <= 31"),
+    ("emulator.truth.tacho_gain=1e9", "emulator.truth.tacho_gain", "must be <= 1000"),
+])
+def test_every_rig_value_is_bounded(override, key, words):
+    with pytest.raises(ConfigError) as info:
+        load_config(STEP, [override])
+    assert info.value.key == key and words in str(info.value)
