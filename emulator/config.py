@@ -8,7 +8,7 @@ controller's schema (like hardware, the emulator knows nothing of the controller
 - ``[rig]``, the rig table (:func:`rtloop.rig.parse_rig`: the same parser, hence the same rig, as
   the run's and its driver's);
 - ``[emulator]`` for the card (:func:`parse_settings`; ``[emulator.truth]``: where the hardware
-  differs from the rig on purpose), ``[driver.can]`` for the CAN drives
+  differs from the rig on purpose); ``[driver.can]`` and ``[emulator.can]`` for the CAN drives
   (:func:`parse_can_settings`).
 
 The tables it does not read (controllers, signals, telemetry) are the run's: ``rtloop emulator``
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from emulator.can_drive import DriveParams, parse_drive
+from emulator.can_drive import DriveParams, DriveSetup, parse_emulator_can
 from emulator.daq_card import WATCHDOG
 from emulator.plant import PlantSettings, parse_plant_settings
 from rtloop import endpoints
@@ -141,31 +141,42 @@ def parse_settings(config: EmulatorConfig) -> EmulatorSettings:
 
 @dataclass(frozen=True)
 class CanDrivesSettings:
-    """What the emulated CAN drives read of ``[driver.can]``: the bus's channel, where its
-    socketcand server listens, each joint's drive (in joint order) and ``[driver.can.emulator]``."""
+    """What the emulated CAN drives read: ``[driver.can]``'s channel and where its socketcand
+    server listens, ``[emulator.can]``'s app settings, and each joint's drive (in joint order)
+    as ``[emulator.can.joints.<joint>]`` makes it over what ``[driver.can.joints.<joint>]``
+    believes."""
 
     channel: str
     host: str
     port: int
-    mounts: tuple[vesc.Mounting, ...]
     drive: DriveParams
+    setups: tuple[DriveSetup, ...]
+
+
+@dataclass(frozen=True)
+class Believed:
+    """The joints' drives as ``[driver.can.joints]`` describes them (the same parser as the
+    driver's): the defaults of what the emulated drives are."""
+
+    joints: dict[str, vesc.Mounting]
+    sources: dict[str, vesc.PositionSource]
 
 
 def parse_can_settings(config: EmulatorConfig) -> CanDrivesSettings:
-    """Validate the drives' part of ``[driver.can]``; the rest of the table is the driver's."""
+    """Validate the drives' tables; the rest of ``[driver.can]`` is the driver's."""
     if config.driver_kind != "can":
         raise ConfigError(config.file, "driver.kind",
                           f'the CAN drive emulator needs kind = "can" (got {config.driver_kind!r})')
     s = Section(config.raw, config.file).section("driver").section("can")
-    js = s.section("joints", required=True)
-    mounts = {name: vesc.parse_mounting(j) for name, j in js.tables()}
-    missing = [name for name in config.joints if name not in mounts]
-    if missing:
-        raise js.error(missing[0], "needs one table per joint")
+    drives = {name: vesc.parse_joint_drive(j)
+              for name, j in s.section("joints", required=True).tables()}
+    believed = Believed({n: mount for n, (mount, _) in drives.items()},
+                        {n: source for n, (_, source) in drives.items()})
+    drive, setups = parse_emulator_can(config.raw, config.file, config.joints, believed)
     return CanDrivesSettings(
         channel=s.string("channel", endpoints.CAN_CHANNEL),
         host=s.string("host", endpoints.CAN_EMULATOR_HOST),
         port=s.integer("port", endpoints.CAN_EMULATOR_PORT, ge=0, le=65535),
-        mounts=tuple(mounts[name] for name in config.joints),
-        drive=parse_drive(s.section("emulator")),
+        drive=drive,
+        setups=tuple(setups),
     )

@@ -184,7 +184,7 @@ def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    from drivers.registry import DRIVERS
+    from drivers.registry import DRIVERS, check_clock
     from emulator import plant as plants
     from emulator.config import parse_emulator
     from rtloop.rig import parse_rig, resolve_include
@@ -203,6 +203,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
     driver_section.finish()
+    check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
     joints_section = top.section("joints", required=True)
     joints = [parse_joint(name, js, run.period, run.duration)
               for name, js in joints_section.tables()]
