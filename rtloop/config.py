@@ -191,13 +191,9 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
 
     data = resolve_include(data, file)
     top = Section(data, file)
-    run_section = top.section("run", required=True)
+    run = parse_run(top.section("run", required=True))
     # Files the config names (table CSVs): under its own directory, or those it allows.
-    table_dirs = run_section.raw("table_dirs", [])
-    if not isinstance(table_dirs, list) or not all(isinstance(d, str) for d in table_dirs):
-        raise run_section.error("table_dirs", "must be an array of directory names")
-    top.files = FileAccess.for_config(file, table_dirs)
-    run = parse_run(run_section)
+    top.files = FileAccess.for_config(file, run.table_dirs)
     plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
