@@ -11,8 +11,8 @@ clock, ``write`` also advances the hardware (or its emulator) by exactly one per
 A driver says whether what it talks to can be stepped (:attr:`Driver.steppable`): an emulator
 or an in-process plant can, a real bus or card cannot (its time is the world's). The ``lockstep``
 clock with a driver that cannot be stepped is refused where the config is built
-(:func:`drivers.check_clock` from :mod:`rtloop.config`), before anything is opened: one line,
-exit 2.
+(:func:`drivers.registry.check_clock` from :mod:`rtloop.config`), before anything is opened:
+one line, exit 2.
 
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
 says what was lost.
@@ -71,7 +71,8 @@ class Driver:
     kind = "abstract"
     #: True if the other end can be stepped (an emulator, an in-process plant); a real card's
     #: driver sets it False. Where it depends on the config, the parsed params say it (and the
-    #: hardware's name for messages, ``link``): ``CanParams.steppable``. See drivers.steppable.
+    #: hardware's name for messages, ``link``): ``CanParams.steppable``. See
+    #: drivers.registry.steppable.
     steppable: bool = True
 
     def open(self) -> None:

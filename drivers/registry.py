@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivers import can, daq, inprocess
+from drivers import can, comedi, daq, inprocess
 from rtloop.errors import ConfigError
 
 # kind -> (parse(section) -> params, class(params, config))
@@ -17,6 +17,7 @@ BACKENDS: dict[str, tuple[Any, Any]] = {
     "inprocess": (inprocess.parse, inprocess.InProcessDriver),
     "can": (can.parse, can.CanDriver),
     "daq": (daq.parse, daq.DaqDriver),
+    "comedi": (comedi.parse, comedi.ComediDriver),
 }
 
 DRIVERS = {kind: parse for kind, (parse, _) in BACKENDS.items()}

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from rtloop.rig import AO_RANGES, JointRig, RigSettings
-from rtloop.wire.daq import comedi_to_phys, dac_code
+from rtloop.wire.daq import dac_code, dac_output
 
 __all__ = ["AO_RANGES", "Amplifier", "OutputParams", "OutputStage", "output_params"]
 _RIG = JointRig(0, 0, 0)  # the defaults are the rig table's (rtloop/rig.py), not written again
@@ -75,8 +75,7 @@ class OutputStage:
         return dac_code(volts, p.gain, p.offset, p.da_range, self.maxdata)
 
     def motor_voltage(self, code: int) -> float:
-        return self.amplifier.output(comedi_to_phys(code, 0.0, self.params.da_range,
-                                                    self.maxdata))
+        return self.amplifier.output(dac_output(code, 0.0, self.params.da_range, self.maxdata))
 
     def apply(self, volts: float) -> float:
         return self.motor_voltage(self.code(volts))

@@ -12,12 +12,14 @@ from __future__ import annotations
 import collections
 import enum
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from drivers.base import Driver
+from rtloop.changes import ChangeAssembly
+from rtloop.changes import apply as apply_change
 from rtloop.config import Config
 from rtloop.control import make_controller
 from rtloop.envelope import Envelope, clamp  # noqa: F401 - clamp: the voltage space (9)
@@ -103,8 +105,9 @@ class RunResult:
     exit_code: ExitCode
     reason: str
     message: str
-    ticks: int
+    ticks: int  # the grid position reached (ticks run + ticks skipped by the overrun policy)
     wall_time: float
+    ticks_run: int = 0  # the ticks that ran: the rows of the run log
     summary: dict[str, Any] = field(default_factory=dict)
 
 
@@ -158,18 +161,19 @@ class Loop:
         # compute time of its phases; ``timing.live()`` is for telemetry.
         self.timing = clock.timing
         self.recorder = recorder
+        # The run's companion process's messages (rtloop.session.RingRecorder: stop requests,
+        # run-time changes, the run log's failure), looked at each tick boundary; or None.
+        self.inbox: Any = None
         # Other consumers of each tick's row (telemetry): ``record(row)`` must never block.
         self.sinks = list(sinks or [])
         self.period = config.run.period
         self.joints = config.joints
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
                             for j in config.joints]
-        self.controller_settings = [j.controller for j in config.joints]
-        # Anti-windup: controllers that want to know what the clamp cut off (else None).
-        self.saturation_feedback: list[Callable[[float], None] | None] = [
-            getattr(c, "saturation", None) for c in self.controllers]
-        # Run-time changes, appended by the control channel's thread, taken at a tick boundary.
+        # Run-time changes: records of rtloop.changes (plain numbers, prepared off this thread),
+        # appended by the control channel, applied at a tick boundary.
         self.changes: collections.deque = collections.deque()
+        self.change_assembly = ChangeAssembly()
         self.last_row: list[float] | None = None
         self.references = [j.reference for j in config.joints]
         self.disturbances = [j.disturbance for j in config.joints]
@@ -180,7 +184,8 @@ class Loop:
         for joint, controller in zip(config.joints, self.controllers):
             self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
         self.state = RunState.CONFIGURED
-        self.ticks_done = 0
+        self.ticks_done = 0  # the grid position reached: the last tick run + 1
+        self.ticks_run = 0  # the ticks that ran (rows in the log); fewer after skipped ones
         self.last_written: list[float] = [0.0] * len(config.joints)
         self._stop_reason: str | None = None
 
@@ -208,6 +213,8 @@ class Loop:
         """
         if self.changes:
             self._apply_changes(k)
+        if self.inbox is not None and self.inbox.pending():
+            self.inbox.take_messages(k)
         clock_ns = time.perf_counter_ns
         t = k * self.period
         envelope = self.envelope
@@ -228,9 +235,7 @@ class Loop:
             requested = command + disturbance  # the disturbance enters before the saturation
             # eq. (9) and the hardware's bound; nothing but 0 V while the latch is tripped
             applied = envelope.voltage(j, requested, hardware[j])
-            feedback = self.saturation_feedback[j]
-            if feedback is not None:
-                feedback(requested - applied)
+            controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
             voltages.append(applied)
             error = reference - q
             self.metrics[j].update(error, controller.desired - q, applied, applied != requested)
@@ -248,23 +253,12 @@ class Loop:
                            write_done - control_done, clock_ns() - write_done)
         self.last_row = row
         self.ticks_done = k + 1
+        self.ticks_run += 1
 
     def _apply_changes(self, k: int) -> None:
         """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
         while self.changes:
-            change = self.changes.popleft()
-            j = change["joint"]
-            if change["controller"] is not None:
-                change["controller"].adopt_state(self.controllers[j])
-                self.controllers[j] = change["controller"]
-                self.saturation_feedback[j] = getattr(change["controller"], "saturation", None)
-                self.controller_settings[j] = change["controller_settings"]
-            self.references[j] = change["reference"]
-            self.disturbances[j] = change["disturbance"]
-            self.vmax[j] = change["vmax"]
-            if self.recorder is not None:
-                self.recorder.event("set", tick=k, t=k * self.period, key=change["key"],
-                                    value=change["value"])
+            apply_change(self, self.changes.popleft(), k)
 
     # ------------------------------------------------------------------ the run
 
@@ -317,7 +311,8 @@ class Loop:
         finally:
             self.clock.stop()  # gives back SCHED_FIFO, mlockall, gc, ... whatever happened
         wall = time.perf_counter() - started
-        result = RunResult(exit_code, reason, message, self.ticks_done, wall)
+        result = RunResult(exit_code, reason, message, self.ticks_done, wall,
+                           ticks_run=self.ticks_run)
         result.summary = self.summary(result)
         if self.recorder is not None:
             if exit_code != ExitCode.OK:
@@ -353,7 +348,8 @@ class Loop:
     def summary(self, result: RunResult) -> dict[str, Any]:
         run = self.config.run
         return {
-            "ticks": result.ticks,
+            "ticks": result.ticks,  # grid positions reached (ticks run + skipped)
+            "ticks_run": result.ticks_run,  # the rows of the log
             "clock": self.clock.name,
             "period": run.period,
             "simulated_time": result.ticks * run.period,

@@ -1,7 +1,10 @@
 """Telemetry: every tick (or every n-th) published on a ZeroMQ PUB socket as a msgpack map.
 
-The :class:`Publisher` is a sink of the loop (:attr:`rtloop.loop.Loop.sinks`): ``record(row)``
-packs the row and hands it to ZeroMQ without ever waiting. The socket keeps at most ``sndhwm``
+In ``rtloop run`` the :class:`Publisher` lives in the run's companion process
+(:mod:`rtloop.companion`), fed from the ring the loop writes, so subscriptions and their floods
+cost that process and never the loop's; it can also be a sink of an in-process loop
+(:attr:`rtloop.loop.Loop.sinks`). ``record(row)`` packs the row and hands it to ZeroMQ without
+ever waiting. The socket keeps at most ``sndhwm``
 messages per subscriber; beyond that ZeroMQ drops them for that subscriber only (PUB
 semantics), and ``linger = 0`` while the run lasts, so a slow, stuck or absent subscriber never
 holds up the loop. A subscriber sees what it missed as gaps in ``seq``. The run log does not
@@ -32,16 +35,13 @@ from __future__ import annotations
 import numbers
 import time
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import msgpack
 import zmq
 
 from rtloop.config import TelemetrySettings
-from rtloop.security import is_loopback, secure_server
-
-if TYPE_CHECKING:
-    from zmq.auth.thread import ThreadAuthenticator
+from rtloop.security import SharedAuthenticator, is_loopback, secure_server
 
 LAYOUT_VERSION = 1
 TIMING_RATE_HZ = 10.0  # how often the timing statistics ride along
@@ -116,7 +116,7 @@ class Publisher:
         self._timing_every = max(1, round(1.0 / (TIMING_RATE_HZ * period * self.decimation)))
         self._context = context or zmq.Context.instance()
         self._socket: zmq.Socket | None = None
-        self._auth: ThreadAuthenticator | None = None  # ZAP, with [telemetry.curve]
+        self._auth: SharedAuthenticator | None = None  # ZAP, with [telemetry.curve]
         self._packer = msgpack.Packer(use_bin_type=True)
         self.endpoint = self.settings.endpoint  # the bound address (a port chosen by "*")
         self.ticks = 0  # rows seen
