@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from emulator.can_drive import DriveParams, DriveSetup, parse_emulator_can
-from emulator.daq_card import WATCHDOG
+from emulator.daq_card import WALL_WATCHDOG, WATCHDOG
 from emulator.plant import PlantSettings, parse_plant_settings
 from rtloop import endpoints
 from rtloop.errors import ConfigError
@@ -91,6 +91,7 @@ class EmulatorSettings:
     watchdog: float
     ideal_sensors: bool
     hardware: tuple[JointRig, ...] | None  # None: exactly the rig ([rig]), no deviation
+    wall_watchdog: float = WALL_WATCHDOG  # s of wall-clock time (lockstep too); 0: none
     hold_cpu_dma_latency: bool = True
     curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
 
@@ -119,6 +120,7 @@ def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
         endpoint=check_endpoint(s, "endpoint", s.string("endpoint", endpoints.DAQ_EMULATOR)),
         watchdog=card.number("watchdog", WATCHDOG, ge=0.0),
         ideal_sensors=card.boolean("ideal_sensors", False),
+        wall_watchdog=card.number("wall_watchdog", WALL_WATCHDOG, ge=0.0, le=3600.0),
         hardware=parse_truth(s.section("truth"), rig),
         hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
         curve=parse_curve_server(s.section("curve")),

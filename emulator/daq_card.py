@@ -5,7 +5,7 @@ Subdevices, numbered as comedi's ``pcl818`` driver numbers them:
 
 - 0, A/D: 16 single-ended channels, ``ad_bits`` (12) bits, raw codes 0..maxdata, bipolar ranges
   only, chosen per read by a gain code: 0 = +-10 V, 1 = +-5 V, 2 = +-2.5 V, 3 = +-1.25 V (the
-  +-10 V jumper setting). Conversion is comedi's (:func:`emulator.sensors.comedi_from_phys`):
+  +-10 V jumper setting). Conversion is comedi's (:func:`rtloop.wire.daq.comedi_from_phys`):
   nearest code, clipped at the rails.
 - 1, D/A: one 12-bit unipolar channel per joint (the PCL-818L has one; a 2-link arm gets two, as
   a PCL-718 has), 0..``da_range`` V (10, or 5 with the jumper).
@@ -19,7 +19,9 @@ the controller's output and the PWM stage, as in the paper; a ``dead_band`` (0 b
 negative gain (a reversed motor) model a rig that is not as calibrated. Disabled, it outputs 0 V.
 Its watchdog
 disables it when no D/A write arrives within ``watchdog`` seconds of card time (the controller
-went silent); writing the enable bit again re-enables it.
+went silent), or within ``wall_watchdog`` seconds of wall-clock time: in lockstep card time stops
+when the controller does, so only the wall clock sees a controller that died (the server checks
+it, :meth:`DaqCard.check_wall_watchdog`); writing the enable bit again re-enables it.
 
 The sensors are :class:`emulator.sensors.SensorChain` (potentiometer with noise, the 10 Hz RC
 filter at the physics rate, tacho with ripple and noise). Everything above (wiring, resolution,
@@ -37,6 +39,7 @@ it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the mo
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -62,6 +65,7 @@ from rtloop.wire.daq import (
 )
 
 WATCHDOG = 0.1  # s without a D/A write before the amplifier disables itself (default)
+WALL_WATCHDOG = 0.5  # s of wall-clock time without one (lockstep too; default)
 AI_CHANNELS = 16
 DIO_BITS = 16
 __all__ = ["AI_RANGES", "CardError", "CardParams", "DaqCard", "check_card_wiring", "parse_card"]
@@ -80,6 +84,7 @@ class CardParams:
     enable_bit: int
     ready_bit: int
     watchdog: float
+    wall_watchdog: float = 0.5  # s of wall-clock time (lockstep too); 0: none
     ao_channels: tuple[int, ...] | None = None  # None: joint j on D/A channel j
 
     def outputs(self, dof: int) -> tuple[OutputParams, ...]:
@@ -88,9 +93,9 @@ class CardParams:
 
 def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None = None,
                ) -> CardParams:
-    """``[emulator.card]`` (``watchdog``) and the rig table's wiring, checked against what
-    this card has (errors name the rig's keys); ``hardware``: the joints as they truly are
-    (``[emulator.truth]``), the rig's by default. The caller finishes ``s``."""
+    """``[emulator.card]`` (``watchdog``, ``wall_watchdog``) and the rig table's wiring,
+    checked against what this card has (errors name the rig's keys); ``hardware``: the joints
+    as they truly are (``[emulator.truth]``), the rig's by default. The caller finishes ``s``."""
     check_card_wiring(rig, s.file)
     joints = tuple(hardware) if hardware is not None else rig.joints
     return CardParams(
@@ -101,6 +106,9 @@ def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None
         enable_bit=rig.enable_bit,
         ready_bit=rig.ready_bit,
         watchdog=s.number("watchdog", WATCHDOG, ge=0.0),
+        # Wall-clock seconds (lockstep too): longer than the card-time watchdog so that a loaded
+        # machine pausing a lockstep run between two requests does not trip it.
+        wall_watchdog=s.number("wall_watchdog", WALL_WATCHDOG, ge=0.0, le=3600.0),
         ao_channels=tuple(j.ao_channel for j in rig.joints),
     )
 
@@ -154,6 +162,7 @@ class DaqCard:
         self.wiring = {c: (True, j) for j, c in enumerate(params.pot_channels)}
         self.wiring.update({c: (False, j) for j, c in enumerate(params.tacho_channels)})
         self._watchdog_steps = round(params.watchdog / h) if params.watchdog > 0 else 0
+        self.wall_clock = time.monotonic  # injectable: the wall-clock watchdog's time
         self._fault_seed = seed + 1  # its own stream: a fault never shifts the sensors' draws
         # Faults model the wiring, not the card's state: a reset keeps them (``clear`` ends them).
         self.frozen: dict[int, float] = {}
@@ -174,6 +183,7 @@ class DaqCard:
         self.watchdog_tripped = False
         self.steps = 0
         self._last_write = 0
+        self._last_write_wall = self.wall_clock()
         self.motor = [0.0] * self.dof
         self._fault_noise = GaussianNoise(self._fault_seed)
 
@@ -201,6 +211,7 @@ class DaqCard:
                 raise CardError(f"D/A code {value} out of 0..{self.ao_maxdata}")
             self.ao_codes[channel] = value
             self._last_write = self.steps
+            self._last_write_wall = self.wall_clock()
         elif subdevice == SUBDEV_DO:
             if not 0 <= channel < DIO_BITS or value not in (0, 1):
                 raise CardError(f"DO bit {channel} = {value}: bits are 0..{DIO_BITS - 1}, "
@@ -210,6 +221,7 @@ class DaqCard:
                 self.enabled = bool(value)
                 self.watchdog_tripped = False
                 self._last_write = self.steps
+                self._last_write_wall = self.wall_clock()
         else:
             raise CardError(f"subdevice {subdevice} cannot be written (1 = D/A, 3 = DO)")
         self._update_motor()
@@ -228,6 +240,17 @@ class DaqCard:
             self.enabled = False
             self.watchdog_tripped = True
             self._update_motor()
+
+    def check_wall_watchdog(self) -> bool:
+        """Disable the amplifier if no D/A write came for ``wall_watchdog`` s of wall-clock
+        time; True if it tripped now. Called by the server between requests."""
+        limit = self.params.wall_watchdog
+        if limit > 0 and self.enabled and self.wall_clock() - self._last_write_wall > limit:
+            self.enabled = False
+            self.watchdog_tripped = True
+            self._update_motor()
+            return True
+        return False
 
     def advance(self, periods: int = 1) -> None:
         """Lockstep: ``periods`` control periods of physics steps."""
