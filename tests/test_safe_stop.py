@@ -24,7 +24,7 @@ import msgpack
 import pytest
 import zmq
 
-from drivers import make_driver, vesc
+from drivers import make_driver
 from emulator import can_server
 from emulator.can_drive import CanDriveEmulator, DriveParams
 from emulator.plant import IdentifiedParams, make_plant
@@ -34,6 +34,7 @@ from rtloop.config import load_config
 from rtloop.errors import ExitCode
 from rtloop.loop import Loop
 from rtloop.runlog import LogError, read_log
+from rtloop.wire import vesc
 
 ROOT = Path(__file__).resolve().parents[1]
 CAN_STEP = ROOT / "configs" / "can_step.toml"
