@@ -5,8 +5,11 @@ controller's schema (like hardware, the emulator knows nothing of the controller
   defaults as the run's);
 - ``[plant]`` (:func:`emulator.plant.parse_plant_settings`);
 - ``[driver] kind`` (the card, or the CAN drives) and the joints' names, in order;
-- ``[emulator]`` for the card (:func:`parse_settings`); ``[driver.can]`` and
-  ``[emulator.can]`` for the CAN drives (:func:`parse_can_settings`).
+- ``[rig]``, the rig table (:func:`rtloop.rig.parse_rig`: the same parser, hence the same rig, as
+  the run's and its driver's);
+- ``[emulator]`` for the card (:func:`parse_settings`; ``[emulator.truth]``: where the hardware
+  differs from the rig on purpose); ``[driver.can]`` and ``[emulator.can]`` for the CAN drives
+  (:func:`parse_can_settings`).
 
 The tables it does not read (controllers, signals, telemetry) are the run's: ``rtloop emulator``
 validates the whole file with :mod:`rtloop.config` before it starts the emulator, and
@@ -21,11 +24,11 @@ from pathlib import Path
 from typing import Any
 
 from emulator.can_drive import DriveParams, DriveSetup, parse_emulator_can
-from emulator.daq_card import CardParams, parse_card, parse_card_sensors
+from emulator.daq_card import WALL_WATCHDOG, WATCHDOG
 from emulator.plant import PlantSettings, parse_plant_settings
-from emulator.sensors import SensorParams
 from rtloop import endpoints
 from rtloop.errors import ConfigError
+from rtloop.rig import JointRig, RigSettings, parse_rig, parse_truth, resolve_include
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.security import CurveServer, parse_curve_server
 from rtloop.settings import Section, apply_overrides, read_toml
@@ -42,6 +45,7 @@ class EmulatorConfig:
     plant: PlantSettings
     driver_kind: str
     joints: tuple[str, ...]
+    rig: RigSettings
 
     @property
     def physics_step(self) -> float:
@@ -50,12 +54,14 @@ class EmulatorConfig:
 
 def parse_emulator_config(data: dict[str, Any], file: str) -> EmulatorConfig:
     """Validate the emulator's part of a config table (after overrides)."""
+    data = resolve_include(data, file)
     top = Section(data, file)
     run = parse_run(top.section("run", required=True))
     plant = parse_plant_settings(top.section("plant", required=True), run.period)
     driver_kind = top.section("driver").string("kind", "inprocess")
     joints = tuple(name for name, _ in top.section("joints", required=True).tables())
-    return EmulatorConfig(file, data, run, plant, driver_kind, joints)
+    rig = parse_rig(top.section("rig"), joints)
+    return EmulatorConfig(file, data, run, plant, driver_kind, joints, rig)
 
 
 def load_emulator_config(path: str | Path, overrides: Sequence[str] = (),
@@ -78,30 +84,56 @@ def check_endpoint(s: Section, name: str, endpoint: str) -> str:
 
 @dataclass(frozen=True)
 class EmulatorSettings:
-    """``[emulator]``: where the card listens, the card, the sensors wired to it."""
+    """``[emulator]``: where the card listens, its watchdog, ideal sensors or not, and the
+    hardware's joints as they truly are (``[emulator.truth]`` over the rig table)."""
 
     endpoint: str
-    card: CardParams
-    sensors: SensorParams
+    watchdog: float
+    ideal_sensors: bool
+    hardware: tuple[JointRig, ...] | None  # None: exactly the rig ([rig]), no deviation
+    wall_watchdog: float = WALL_WATCHDOG  # s of wall-clock time (lockstep too); 0: none
     hold_cpu_dma_latency: bool = True
     curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
 
 
-def parse_settings(config: EmulatorConfig) -> EmulatorSettings:
-    """Validate ``[emulator]`` (errors name the file and key). Sub-tables other than ``card``
-    and ``sensors`` are left to the other emulators."""
-    data = config.raw.get("emulator", {})
-    s = Section(data, config.file, "emulator")
+# Keys of the tables the rig table replaced: a config that still has them is told where they went.
+MOVED_TO_RIG = ("pot_channels", "tacho_channels", "ad_bits", "da_bits", "da_range", "supply",
+                "enable_bit", "ready_bit", "amplifier_gain", "amplifier_offset")
+
+
+def moved_to_rig(s: Section, name: str) -> None:
+    """A key of the sensor or calibration tables that ``[rig]`` replaced: say where it went."""
+    if s.has(name):
+        raise s.error(name, "the sensors, calibration and amplifier are written once, in [rig] "
+                            "(per joint: [rig.joints.<name>]); a deliberate difference of the "
+                            "emulated hardware goes in [emulator.truth]")
+
+
+def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
+    """Validate ``[emulator]`` (the run validates it at load, whatever the driver; errors name
+    the file and key). ``[emulator.can]`` is the CAN drives' table, read where it is used."""
+    moved_to_rig(s, "sensors")
+    card = s.section("card")
+    for name in MOVED_TO_RIG:
+        moved_to_rig(card, name)
     settings = EmulatorSettings(
         endpoint=check_endpoint(s, "endpoint", s.string("endpoint", endpoints.DAQ_EMULATOR)),
-        card=parse_card(s.section("card"), config.plant.dof),
-        sensors=parse_card_sensors(s.section("sensors")),
+        watchdog=card.number("watchdog", WATCHDOG, ge=0.0),
+        ideal_sensors=card.boolean("ideal_sensors", False),
+        wall_watchdog=card.number("wall_watchdog", WALL_WATCHDOG, ge=0.0, le=3600.0),
+        hardware=parse_truth(s.section("truth"), rig),
         hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
         curve=parse_curve_server(s.section("curve")),
     )
-    s.ignore(*(k for k, v in data.items() if isinstance(v, dict)))
+    card.finish()
+    s.ignore("can")
     s.finish()
     return settings
+
+
+def parse_settings(config: EmulatorConfig) -> EmulatorSettings:
+    """Validate ``[emulator]`` of the emulator's part of a config."""
+    return parse_emulator(Section(config.raw, config.file).section("emulator"), config.rig)
 
 
 # ---------------------------------------------------------------------------- the CAN drives

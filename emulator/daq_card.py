@@ -5,7 +5,7 @@ Subdevices, numbered as comedi's ``pcl818`` driver numbers them:
 
 - 0, A/D: 16 single-ended channels, ``ad_bits`` (12) bits, raw codes 0..maxdata, bipolar ranges
   only, chosen per read by a gain code: 0 = +-10 V, 1 = +-5 V, 2 = +-2.5 V, 3 = +-1.25 V (the
-  +-10 V jumper setting). Conversion is comedi's (:func:`emulator.sensors.comedi_from_phys`):
+  +-10 V jumper setting). Conversion is comedi's (:func:`rtloop.wire.daq.comedi_from_phys`):
   nearest code, clipped at the rails.
 - 1, D/A: one 12-bit unipolar channel per joint (the PCL-818L has one; a 2-link arm gets two, as
   a PCL-718 has), 0..``da_range`` V (10, or 5 with the jumper).
@@ -15,16 +15,22 @@ Subdevices, numbered as comedi's ``pcl818`` driver numbers them:
 Behind each D/A channel sits a PWM amplifier (:class:`emulator.output.Amplifier`): its input
 maps 0..da_range V to -supply..+supply (``motor = gain (v_dac - offset)``, offset da_range / 2,
 gain supply / (da_range / 2)) and it saturates at +-supply, 12 V: so the saturation sits between
-the controller's output and the PWM stage, as in the paper. Disabled, it outputs 0 V. Its watchdog
+the controller's output and the PWM stage, as in the paper; a ``dead_band`` (0 by default) and a
+negative gain (a reversed motor) model a rig that is not as calibrated. Disabled, it outputs 0 V.
+Its watchdog
 disables it when no D/A write arrives within ``watchdog`` seconds of card time (the controller
 went silent), or within ``wall_watchdog`` seconds of wall-clock time: in lockstep card time stops
 when the controller does, so only the wall clock sees a controller that died (the server checks
 it, :meth:`DaqCard.check_wall_watchdog`); writing the enable bit again re-enables it.
 
 The sensors are :class:`emulator.sensors.SensorChain` (potentiometer with noise, the 10 Hz RC
-filter at the physics rate, tacho with ripple and noise), wired to A/D channels by
-``pot_channels`` / ``tacho_channels``. :class:`emulator.output.OutputStage` is one joint's D/A +
-amplifier (the host's code for a voltage, the motor's voltage for a code), used by the card and
+filter at the physics rate, tacho with ripple and noise). Everything above (wiring, resolution,
+sensors, amplifiers, DIO bits) is the rig table's (``[rig]``, :mod:`rtloop.rig`), the very table
+the drivers convert with; ``[emulator.truth]`` gives the hardware's true values where it should
+differ, and :meth:`DaqCard.info` reports the rig's calibration in the hello. ``[emulator.card]``
+keeps the card's own ``watchdog`` and ``ideal_sensors``. :class:`emulator.output.OutputStage` is
+one joint's D/A + amplifier (the host's code for a voltage, the motor's voltage for a code), used
+by the card and
 by the in-process driver alike.
 
 Faults (for tests and drills): freeze an A/D channel at its present voltage, add white noise to
@@ -34,18 +40,22 @@ it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the mo
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from emulator.output import OutputParams, OutputStage, parse_output
+from emulator.output import OutputParams, OutputStage, output_params
 from emulator.plant import Plant
 from emulator.sensors import (
+    AI_RANGES,
     Adc,
     GaussianNoise,
     SensorChain,
     SensorParams,
-    parse_sensors,
+    check_ranges,
 )
+from rtloop.errors import ConfigError
+from rtloop.rig import JointRig, RigSettings
 from rtloop.settings import Section
 from rtloop.wire.daq import (
     SUBDEV_AI,
@@ -54,63 +64,73 @@ from rtloop.wire.daq import (
     SUBDEV_DO,
 )
 
+WATCHDOG = 0.1  # s without a D/A write before the amplifier disables itself (default)
+WALL_WATCHDOG = 0.5  # s of wall-clock time without one (lockstep too; default)
 AI_CHANNELS = 16
 DIO_BITS = 16
-AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25))  # gain codes 0-3
+__all__ = ["AI_RANGES", "CardError", "CardParams", "DaqCard", "check_card_wiring", "parse_card"]
 
 
 @dataclass(frozen=True)
 class CardParams:
-    """``[emulator.card]``: wiring, resolution, output stage, DIO bits, watchdog."""
+    """The card as wired: channels per joint, resolution, each joint's output stage (its true
+    amplifier), DIO bits (-1: none; an amplifier without an enable bit is always on), and
+    ``[emulator.card]``'s watchdog."""
 
     pot_channels: tuple[int, ...]
     tacho_channels: tuple[int, ...]
     ad_bits: int
-    output: OutputParams
+    output: OutputParams | tuple[OutputParams, ...]
     enable_bit: int
     ready_bit: int
     watchdog: float
-    wall_watchdog: float
+    wall_watchdog: float = 0.5  # s of wall-clock time (lockstep too); 0: none
+    ao_channels: tuple[int, ...] | None = None  # None: joint j on D/A channel j
+
+    def outputs(self, dof: int) -> tuple[OutputParams, ...]:
+        return self.output if isinstance(self.output, tuple) else (self.output,) * dof
 
 
-def parse_card(s: Section, dof: int) -> CardParams:
-    """Validate ``[emulator.card]`` for a plant of ``dof`` joints."""
-    pot = s.raw("pot_channels", [2 * j for j in range(dof)])
-    tacho = s.raw("tacho_channels", [2 * j + 1 for j in range(dof)])
-    wiring = {}
-    for name, channels in (("pot_channels", pot), ("tacho_channels", tacho)):
-        if not (isinstance(channels, list) and len(channels) == dof
-                and all(isinstance(c, int) and not isinstance(c, bool) for c in channels)):
-            raise s.error(name, f"must be an array of {dof} integer channel numbers")
-        for c in channels:
-            if not 0 <= c < AI_CHANNELS:
-                raise s.error(name, f"channel {c} does not exist (0..{AI_CHANNELS - 1})")
-            if c in wiring:
-                raise s.error(name, f"channel {c} is wired twice")
-            wiring[c] = name
-    params = CardParams(
-        pot_channels=tuple(pot), tacho_channels=tuple(tacho),
-        ad_bits=s.integer("ad_bits", 12, ge=8, le=24),
-        output=parse_output(s),
-        enable_bit=s.integer("enable_bit", 0, ge=0, le=DIO_BITS - 1),
-        ready_bit=s.integer("ready_bit", 0, ge=0, le=DIO_BITS - 1),
-        watchdog=s.number("watchdog", 0.1, ge=0.0),
+def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None = None,
+               ) -> CardParams:
+    """``[emulator.card]`` (``watchdog``, ``wall_watchdog``) and the rig table's wiring,
+    checked against what this card has (errors name the rig's keys); ``hardware``: the joints
+    as they truly are (``[emulator.truth]``), the rig's by default. The caller finishes ``s``."""
+    check_card_wiring(rig, s.file)
+    joints = tuple(hardware) if hardware is not None else rig.joints
+    return CardParams(
+        pot_channels=tuple(j.pot_channel for j in rig.joints),
+        tacho_channels=tuple(j.tacho_channel for j in rig.joints),
+        ad_bits=rig.ad_bits,
+        output=tuple(output_params(rig, j) for j in joints),
+        enable_bit=rig.enable_bit,
+        ready_bit=rig.ready_bit,
+        watchdog=s.number("watchdog", WATCHDOG, ge=0.0),
         # Wall-clock seconds (lockstep too): longer than the card-time watchdog so that a loaded
         # machine pausing a lockstep run between two requests does not trip it.
-        wall_watchdog=s.number("wall_watchdog", 0.5, ge=0.0, le=3600.0),
+        wall_watchdog=s.number("wall_watchdog", WALL_WATCHDOG, ge=0.0, le=3600.0),
+        ao_channels=tuple(j.ao_channel for j in rig.joints),
     )
-    s.finish()
-    return params
 
 
-def parse_card_sensors(s: Section) -> SensorParams:
-    """``[emulator.sensors]``: :func:`emulator.sensors.parse_sensors` without ``bits`` and
-    ``adc_range``, which on the card are ``ad_bits`` and the driver's range codes."""
-    for name in ("bits", "adc_range"):
-        if s.has(name):
-            raise s.error(name, "not a sensor setting on the card: the A/D resolution is "
-                                "[emulator.card] ad_bits, its range the driver's range code")
-    return parse_sensors(s)
+def check_card_wiring(rig: RigSettings, file: str) -> None:
+    """The rig's channels, range codes and DIO bits exist on this card (ConfigError naming the
+    rig's key otherwise): the in-process driver, which models the same card, checks them too."""
+    check_ranges(rig, file)
+    dof = len(rig.joints)
+    for name, joint in zip(rig.names, rig.joints):
+        key = f"rig.joints.{name}"
+        for item in ("pot_channel", "tacho_channel"):
+            if getattr(joint, item) >= AI_CHANNELS:
+                raise ConfigError(file, f"{key}.{item}", f"channel {getattr(joint, item)} does "
+                                  f"not exist on the card (0..{AI_CHANNELS - 1})")
+        if joint.ao_channel >= dof:
+            raise ConfigError(file, f"{key}.ao_channel", f"the card has one D/A channel per "
+                              f"joint (0..{dof - 1}; got {joint.ao_channel})")
+    for item in ("enable_bit", "ready_bit"):
+        if getattr(rig, item) >= DIO_BITS:
+            raise ConfigError(file, f"rig.{item}", f"the card has DIO bits 0..{DIO_BITS - 1} "
+                                                   f"(got {getattr(rig, item)})")
 
 
 class CardError(ValueError):
@@ -123,16 +143,21 @@ class DaqCard:
     ``substeps`` physics steps of ``h`` make one control period (:meth:`advance`).
     """
 
-    def __init__(self, params: CardParams, sensors: SensorParams, plant: Plant, h: float,
-                 substeps: int, seed: int) -> None:
+    def __init__(self, params: CardParams, sensors: SensorParams | Sequence[SensorParams],
+                 plant: Plant, h: float, substeps: int, seed: int,
+                 calibration: dict[str, Any] | None = None) -> None:
         self.params, self.plant, self.h, self.substeps = params, plant, h, substeps
         self.dof = plant.dof
         self.sensors = SensorChain(sensors, self.dof, h, seed)
-        self._sensing = sensors.enabled  # off: ideal sensor voltages (still through the A/D)
+        # off: ideal sensor voltages (still through the A/D)
+        self._sensing = self.sensors.params.enabled
         self.maxdata = (1 << params.ad_bits) - 1
         self.adcs = [Adc(params.ad_bits, hi) for _, hi in AI_RANGES]
-        self.output = OutputStage(params.output)
+        self.outputs = [OutputStage(p) for p in params.outputs(self.dof)]
+        self.output = self.outputs[0]
         self.ao_maxdata = self.output.maxdata
+        self.ao = list(params.ao_channels or range(self.dof))  # joint j's D/A channel
+        self.calibration = calibration  # what the hello reports (the rig as calibrated)
         # A/D channel -> (reads the pot?, joint)
         self.wiring = {c: (True, j) for j, c in enumerate(params.pot_channels)}
         self.wiring.update({c: (False, j) for j, c in enumerate(params.tacho_channels)})
@@ -150,9 +175,11 @@ class DaqCard:
         """Power-on: plant at rest, sensors settled, amplifier off, D/A at its 0 V code."""
         self.plant.reset()
         self.sensors.reset(self.plant.positions)
-        self.ao_codes = [self.output.code(0.0)] * self.dof
+        self.ao_codes = [0] * self.dof
+        for j, channel in enumerate(self.ao):
+            self.ao_codes[channel] = self.outputs[j].code(0.0)
         self.do_bits = 0
-        self.enabled = False
+        self.enabled = self.params.enable_bit < 0  # no enable bit: always on
         self.watchdog_tripped = False
         self.steps = 0
         self._last_write = 0
@@ -171,9 +198,9 @@ class DaqCard:
         if not self.enabled:
             self.motor = [0.0] * self.dof
             return
-        motor_voltage = self.output.motor_voltage
-        self.motor = [0.0 if j in self.ao_disconnected else motor_voltage(code)
-                      for j, code in enumerate(self.ao_codes)]
+        codes, off = self.ao_codes, self.ao_disconnected
+        self.motor = [0.0 if c in off else stage.motor_voltage(codes[c])
+                      for stage, c in zip(self.outputs, self.ao)]
 
     def write(self, subdevice: int, channel: int, value: int) -> None:
         """A D/A code (subdevice 1) or a DO bit (subdevice 3)."""
@@ -255,7 +282,8 @@ class DaqCard:
             if wired is None:
                 v = 0.0
             elif not self._sensing:
-                p, j = self.sensors.params, wired[1]
+                j = wired[1]
+                p = self.sensors.joints[j]
                 v = (p.pot_gain * self.plant.positions[j] + p.pot_offset if wired[0]
                      else p.tacho_gain * self.plant.velocities[j])
             elif wired[0]:
@@ -322,8 +350,10 @@ class DaqCard:
             "ai": {"channels": AI_CHANNELS, "maxdata": self.maxdata,
                    "ranges": [list(r) for r in AI_RANGES]},
             "ao": {"channels": self.dof, "maxdata": self.ao_maxdata,
-                   "ranges": [[0.0, self.params.output.da_range]],
-                   "supply": self.params.output.supply},  # the amplifier's +-V at the motor
+                   "ranges": [[0.0, self.output.params.da_range]],
+                   # the amplifiers' +-V at the motor (the least of them)
+                   "supply": min(stage.params.supply for stage in self.outputs)},
             "di": DIO_BITS, "do": DIO_BITS,
             "enable_bit": self.params.enable_bit, "ready_bit": self.params.ready_bit,
+            **({"calibration": self.calibration} if self.calibration is not None else {}),
         }

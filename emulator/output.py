@@ -2,8 +2,10 @@
 
 The amplifier maps 0..da_range V at its input onto -supply..+supply (``motor = gain (v_dac -
 offset)``, offset da_range / 2, gain supply / (da_range / 2)) and saturates at +-supply, 12 V: so
-the saturation sits between the controller's output and the PWM stage, as in the paper.
-Disabled, it outputs 0 V. Part of the rig's physics, with :mod:`emulator.plant` and
+the saturation sits between the controller's output and the PWM stage, as in the paper; a
+``dead_band`` (0 by default) and a negative gain (a reversed motor) model a rig that is not as
+calibrated. Disabled, it outputs 0 V. The values are the rig table's (``[rig]``,
+:mod:`rtloop.rig`; :func:`output_params`). Part of the rig's physics, with :mod:`emulator.plant` and
 :mod:`emulator.sensors`: the emulated card (:mod:`emulator.daq_card`) and the in-process driver
 both use it, so the two paths share the arithmetic.
 """
@@ -12,50 +14,50 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtloop.settings import Section
+from rtloop.rig import AO_RANGES, JointRig, RigSettings
 from rtloop.wire.daq import dac_code, dac_output
 
-AO_RANGES = (10.0, 5.0)  # unipolar 0..10 V or 0..5 V (jumper)
+__all__ = ["AO_RANGES", "Amplifier", "OutputParams", "OutputStage", "output_params"]
+_RIG = JointRig(0, 0, 0)  # the defaults are the rig table's (rtloop/rig.py), not written again
 
 
 class Amplifier:
     """The PWM amplifier behind one D/A channel: ``gain (v_dac - offset)``, saturated at
-    +-``supply``; 0 V when disabled."""
+    +-``supply``, then a dead band (``|v| <= dead_band`` gives 0 V, beyond it ``v`` less the
+    band: the motor's static friction, the PWM stage's minimum pulse); 0 V when disabled. A
+    negative gain is a reversed motor."""
 
-    def __init__(self, gain: float, offset: float, supply: float) -> None:
-        self.gain, self.offset, self.supply = gain, offset, supply
+    def __init__(self, gain: float, offset: float, supply: float, dead_band: float = 0.0) -> None:
+        self.gain, self.offset, self.supply, self.dead_band = gain, offset, supply, dead_band
 
     def output(self, v_dac: float) -> float:
         v = self.gain * (v_dac - self.offset)
         supply = self.supply
-        return supply if v > supply else -supply if v < -supply else v
+        v = supply if v > supply else -supply if v < -supply else v
+        band = self.dead_band
+        if band:
+            v = 0.0 if -band <= v <= band else v - band if v > 0 else v + band
+        return v
 
 
 @dataclass(frozen=True)
 class OutputParams:
-    """The D/A and amplifier: bits, range (V), supply (V), gain (V/V), offset (V at the D/A)."""
+    """The D/A and amplifier: bits, range (V), supply (V), gain (V/V), offset (V at the D/A),
+    dead band (V at the motor)."""
 
     enabled: bool = True
-    da_bits: int = 12
-    da_range: float = 10.0
-    supply: float = 12.0
-    gain: float = 2.4
-    offset: float = 5.0
+    da_bits: int = RigSettings.da_bits
+    da_range: float = RigSettings.da_range
+    supply: float = _RIG.supply
+    gain: float = _RIG.amplifier_gain
+    offset: float = _RIG.amplifier_offset
+    dead_band: float = _RIG.dead_band
 
 
-def parse_output(s: Section, enabled: bool | None = None) -> OutputParams:
-    """``da_bits``, ``da_range`` (10 or 5), ``supply``, and ``amplifier_gain`` /
-    ``amplifier_offset`` (default: the range's full scale onto +-supply); with ``enabled`` a
-    default, also the ``enabled`` switch. The caller finishes ``s``."""
-    on = s.boolean("enabled", enabled) if enabled is not None else True
-    da_bits = s.integer("da_bits", 12, ge=1, le=16)
-    da_range = s.number("da_range", 10.0)
-    if da_range not in AO_RANGES:
-        raise s.error("da_range", f"must be 10 or 5 (the D/A's jumper settings; got {da_range:g})")
-    supply = s.number("supply", 12.0, gt=0.0, le=1000.0)
-    return OutputParams(on, da_bits, da_range, supply,
-                        s.number("amplifier_gain", supply / (da_range / 2.0), gt=0.0),
-                        s.number("amplifier_offset", da_range / 2.0, ge=0.0, le=da_range))
+def output_params(rig: RigSettings, joint: JointRig, enabled: bool = True) -> OutputParams:
+    """One joint's D/A and amplifier from the rig table (:mod:`rtloop.rig`)."""
+    return OutputParams(enabled, rig.da_bits, rig.da_range, joint.supply, joint.amplifier_gain,
+                        joint.amplifier_offset, joint.dead_band)
 
 
 class OutputStage:
@@ -66,7 +68,7 @@ class OutputStage:
     def __init__(self, params: OutputParams) -> None:
         self.params = params
         self.maxdata = (1 << params.da_bits) - 1
-        self.amplifier = Amplifier(params.gain, params.offset, params.supply)
+        self.amplifier = Amplifier(params.gain, params.offset, params.supply, params.dead_band)
 
     def code(self, volts: float) -> int:
         p = self.params

@@ -9,7 +9,9 @@ client that reached another service can tell):
 - every ``hello`` and ``io`` reply carries ``boot``, a random id of the serving process: a
   client that sees it change knows the emulator restarted under it.
 - ``hello`` -> ``protocol``, ``clock``, ``period_ns``, ``physics_step_ns``, ``time_ns`` and the
-  card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts).
+  card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts), and
+  ``calibration``: the rig table's calibration it serves (:func:`rtloop.rig.calibration`,
+  dotted keys such as ``rig.joints.joint1.pot_gain``), which the driver compares with its own.
 - ``reset`` -> plant, sensors and card back to power-on (amplifier off), time 0; injected
   faults stay until ``clear``.
 - ``io`` with ``write``: [[subdevice, channel, value], ...] (D/A codes, DO bits), ``advance``:
@@ -51,12 +53,14 @@ from emulator.config import (
     load_emulator_config,
     parse_settings,
 )
-from emulator.daq_card import CardError, DaqCard
+from emulator.daq_card import CardError, DaqCard, parse_card
 from emulator.plant import make_plant
+from emulator.sensors import sensor_params
 from rtloop import endpoints
 from rtloop.endpoints import EMULATOR_SERVICE
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.process import hold_dma_latency, on_stop_signals, parent_watch
+from rtloop.rig import calibration
 from rtloop.security import CurveServer, curve_server_socket, is_loopback, start_authenticator
 from rtloop.settings import Section
 from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, unpack
@@ -66,11 +70,19 @@ MAX_LAG = 0.2  # s: a realtime emulator further behind than this skips ahead (a 
 
 
 def make_card(config: EmulatorConfig, settings: EmulatorSettings) -> DaqCard:
-    """The config's plant inside the card, at the config's physics step and seed."""
+    """The config's plant inside the card, at the config's physics step and seed, with the rig
+    table's sensors, wiring and amplifiers (the true ones of ``[emulator.truth]``); its hello
+    reports the rig's calibration, which the driver compares with its own."""
     h = config.physics_step
     plant = make_plant(config.plant.kind, config.plant.params, h)
-    return DaqCard(settings.card, settings.sensors, plant, h, config.plant.substeps,
-                   config.run.seed)
+    rig = config.rig
+    card = parse_card(Section({"watchdog": settings.watchdog,
+                               "wall_watchdog": settings.wall_watchdog}, config.file,
+                              "emulator.card"), rig, settings.hardware)
+    hardware = settings.hardware or rig.joints
+    sensors = [sensor_params(j, not settings.ideal_sensors) for j in hardware]
+    return DaqCard(card, sensors, plant, h, config.plant.substeps, config.run.seed,
+                   calibration=calibration(rig))
 
 
 class RequestError(ValueError):

@@ -428,6 +428,12 @@ Real-time data-acquisition control loops with hardware-in-the-loop emulation.
 Start with: rtloop run configs/step.toml (and rtloop watch in a second terminal)."""
 
 
+def cmd_bringup(args: argparse.Namespace) -> int:
+    from rtloop.bringup import main as bringup
+
+    return bringup(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtloop", description=DESCRIPTION,
                                      epilog="rtloop COMMAND --help: the options of a command.",
@@ -564,6 +570,14 @@ def build_parser() -> argparse.ArgumentParser:
                                           "its plant")
     add_arguments(emu)
     emu.set_defaults(func=cmd_emulator)
+
+    from rtloop.bringup import add_arguments as bringup_arguments
+
+    bring = sub.add_parser("bringup", help="measure a new rig's sensors, sign, gains, offset "
+                                           "and dead band with small pulses; write a corrected "
+                                           "[rig] calibration")
+    bringup_arguments(bring)
+    bring.set_defaults(func=cmd_bringup)
     return parser
 
 

@@ -5,8 +5,10 @@ dotted key it is reading, so that any error names both (exit code 2, no tracebac
 driver, controller and signal kind validates its own table (python-can style: each interface
 owns its parameters); this module holds the mechanism and the top-level layout:
 
-``[run]`` (:mod:`rtloop.run_settings`), ``[plant]``, ``[driver]`` and one
-``[joints.<name>]`` table per joint, in the plant's joint order.
+``[run]`` (:mod:`rtloop.run_settings`), ``[plant]``, ``[driver]``, ``[rig]`` (the sensors,
+calibration and amplifier of every joint, :mod:`rtloop.rig`), ``[emulator]`` (the emulated
+hardware, validated whatever the driver) and one ``[joints.<name>]`` table per joint, in the
+plant's joint order.
 
 A kind-specific table sits beside the ``kind`` key, named after the kind (``[plant.arm]``,
 ``[joints.j1.controller.rac]``), so that ``--set plant.kind=arm`` switches kinds without the other
@@ -107,6 +109,8 @@ class Config:
     joints: list[JointSettings] = field(default_factory=list)
     control: ControlSettings = field(default_factory=ControlSettings)
     telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
+    rig: Any = None  # rtloop.rig.RigSettings
+    emulator: Any = None  # emulator.server.EmulatorSettings
 
 
 def _parse_control(s: Section) -> ControlSettings:
@@ -165,35 +169,38 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
 
 
 def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
-                           driver: Any) -> None:
+                           driver: Any, rig: Any) -> None:
     """The tables the run's own emulator child will read, validated now with the emulator's
     parsers (so their errors are config errors at load): ``[driver.can]``'s drives for a CAN
-    run, ``[emulator]`` for a daq run without an ``endpoint`` (it starts its emulator)."""
+    run; for a daq run without an ``endpoint`` (it starts its emulator), the rig's wiring on the
+    emulated card (``[emulator]`` itself is validated whatever the driver)."""
     from emulator import config as emulator
+    from emulator.daq_card import check_card_wiring
 
     if driver_kind == "can":
         emulator.parse_can_settings(emulator.parse_emulator_config(data, file))
     elif driver_kind == "daq" and driver.endpoint is None:
-        emulator.parse_settings(emulator.parse_emulator_config(data, file))
+        check_card_wiring(rig, file)
 
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
     from drivers.registry import DRIVERS, check_clock
     from emulator import plant as plants
+    from emulator.config import parse_emulator
+    from rtloop.rig import parse_rig, resolve_include
 
+    data = resolve_include(data, file)
     top = Section(data, file)
     run = parse_run(top.section("run", required=True))
     # Files the config names (table CSVs): under its own directory, or those it allows.
     top.files = FileAccess.for_config(file, run.table_dirs)
-    rig = plants.parse_plant_settings(top.section("plant", required=True), run.period)
-    plant_kind, plant, substeps = rig.kind, rig.params, rig.substeps
+    plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
+    plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
     driver_section.finish()
     check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
-    top.ignore("emulator")  # the hardware side's table: see _check_emulator_tables
-
     joints_section = top.section("joints", required=True)
     joints = []
     for name, js in joints_section.tables():
@@ -208,10 +215,12 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                                           f"the config names {len(joints)}")
     control = _parse_control(top.section("control"))
     telemetry = _parse_telemetry(top.section("telemetry"))
+    rig_table = parse_rig(top.section("rig"), [j.name for j in joints])
+    emulator = parse_emulator(top.section("emulator"), rig_table)
     top.finish()
-    _check_emulator_tables(data, file, driver_kind, driver)
+    _check_emulator_tables(data, file, driver_kind, driver, rig_table)
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
-                  control, telemetry)
+                  control, telemetry, rig_table, emulator)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:

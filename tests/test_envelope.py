@@ -168,8 +168,9 @@ def test_vmax_above_the_in_process_output_stage_supply_is_refused(tmp_path, caps
 
 def test_vmax_above_the_card_supply_told_by_the_emulator_hello_is_refused(tmp_path, capsys):
     # The card's amplifier saturates at 10 V here: its hello says so, the daq driver reports it.
+    # (The card's supply is the rig table's; one that really differs is [emulator.truth]'s.)
     code = main(["run", str(STEP), *OFFLINE_ARGS, "--set", 'driver.kind="daq"', "--set",
-                 "emulator.card.supply=10.0", "--set", "run.duration=0.1",
+                 "emulator.truth.supply=10.0", "--set", "run.duration=0.1",
                  "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == ExitCode.CONFIG
