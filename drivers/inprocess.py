@@ -81,12 +81,9 @@ class InProcessDriver(Driver):
         self.last_written = list(voltages)
         if self.output is not None:
             voltages = [self.output.apply(v) for v in voltages]
-        plant, sensors, h = self.plant, self.sensors, self.h
-        chain = self.params.sensors.enabled
-        for _ in range(self.substeps):
-            plant.step(voltages, h)
-            if chain:
-                sensors.step(plant.positions, plant.velocities)
+        paths = self.plant.advance(voltages, self.h, self.substeps)
+        if self.params.sensors.enabled:  # the chain after each physics step, in one call
+            self.sensors.advance(paths, self.plant.velocities)
         self.ticks += 1
 
     def safe_stop(self) -> None:

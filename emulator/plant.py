@@ -63,11 +63,23 @@ class Plant:
     def step(self, voltages: Sequence[float], h: float) -> None:  # pragma: no cover
         raise NotImplementedError
 
+    def advance(self, voltages: Sequence[float], h: float, steps: int) -> list[list[float]]:
+        """``steps`` calls of :meth:`step` with the voltages held (one control period); returns
+        each joint's positions after each step (``paths[j][k]``), which the sensor chain's
+        filter integrates (:meth:`emulator.sensors.SensorChain.advance`)."""
+        paths: list[list[float]] = [[] for _ in range(self.dof)]
+        for _ in range(steps):
+            self.step(voltages, h)
+            for path, q in zip(paths, self.positions):
+                path.append(q)
+        return paths
+
 
 # ---------------------------------------------------------------------------- identified
 
 
 MAX_ORDER = 20  # of an identified plant: far beyond any actuator model (rtloop.ident's too)
+MAX_JOINTS = 16  # identical independent copies of T(s) in one rig (the daq card wires 8)
 
 
 @dataclass(frozen=True)
@@ -78,8 +90,11 @@ class IdentifiedParams:
     den: tuple[float, ...] = (1.0, 24.15, 1.201e-12)
     gravity_voltage: float = 0.0625
     initial_position: float = 0.0
+    joints: int = 1  # identical, independent copies of T(s): a rig of n joints (benchmarks)
 
-    dof = 1
+    @property
+    def dof(self) -> int:
+        return self.joints
 
 
 def parse_identified(s: Section) -> IdentifiedParams:
@@ -102,7 +117,8 @@ def parse_identified(s: Section) -> IdentifiedParams:
                              "(fewer numerator than denominator coefficients)")
     params = IdentifiedParams(tuple(num), tuple(den),
                               s.number("gravity_voltage", d.gravity_voltage),
-                              s.number("initial_position", d.initial_position))
+                              s.number("initial_position", d.initial_position),
+                              s.integer("joints", d.joints, ge=1, le=MAX_JOINTS))
     s.finish()
     return params
 
@@ -151,12 +167,12 @@ class IdentifiedPlant(Plant):
 
     The output is the joint angle; the velocity is its exact derivative ``C (A x + B u)`` (a
     tacho on the same shaft), which the relative-degree-1 zero of (62) makes depend on u.
+    With ``joints = n``, n identical independent copies, each with its own state and input.
     """
-
-    dof = 1
 
     def __init__(self, params: IdentifiedParams, h: float) -> None:
         self.params = params
+        self.dof = params.joints
         a, b, c, _ = signal.tf2ss(params.num, params.den)
         self._a, self._b, self._c = a, b, c
         ad, bd, *_ = signal.cont2discrete((a, b, c, np.zeros((1, 1))), h, method="zoh")
@@ -180,10 +196,16 @@ class IdentifiedPlant(Plant):
         return [float(v) for v in x]
 
     def reset(self) -> None:
-        self.state = list(self._x0)
-        self.input = 0.0
-        self.positions = [self.output(self.state)]
-        self.velocities = [self._velocity(self.state, 0.0)]
+        n = self.dof
+        self.states = [list(self._x0) for _ in range(n)]
+        self.inputs = [0.0] * n
+        self.positions = [self.output(self._x0)] * n
+        self.velocities = [self._velocity(self._x0, 0.0)] * n
+
+    @property
+    def state(self) -> list[float]:
+        """Joint 0's state (the 1-joint plant's)."""
+        return self.states[0]
 
     def output(self, state: Sequence[float]) -> float:
         return sum(c * x for c, x in zip(self._c_row, state))
@@ -192,28 +214,47 @@ class IdentifiedPlant(Plant):
         return sum(c * x for c, x in zip(self._ca, state)) + self._cb * u
 
     def step(self, voltages: Sequence[float], h: float) -> None:
+        self.advance(voltages, h, 1)
+
+    def advance(self, voltages: Sequence[float], h: float, steps: int) -> list[list[float]]:
+        """``steps`` exact ZOH steps per joint, on local floats (the hot path of a lockstep
+        run): each joint's positions after each step, as :meth:`Plant.advance`."""
         if h != self.h:
             raise ValueError(f"IdentifiedPlant was discretised at h = {self.h}, not {h}")
-        q = self.positions[0]
-        u = voltages[0] - self.params.gravity_voltage * math.cos(q)
-        x = self.state
-        if len(x) == 2:  # the paper's T(s): unrolled, it is the hot path of a lockstep run
-            (a11, a12), (a21, a22) = self._ad
-            b1, b2 = self._bd
-            x0 = a11 * x[0] + a12 * x[1] + b1 * u
-            x1 = a21 * x[0] + a22 * x[1] + b2 * u
-            self.state = [x0, x1]
-            self.input = u
-            # output() and _velocity() written out: the same operations, in the same order
-            (c0, c1), (d0, d1) = self._c_row, self._ca
-            self.positions[0] = c0 * x0 + c1 * x1
-            self.velocities[0] = d0 * x0 + d1 * x1 + self._cb * u
-            return
-        self.state = [sum(a * xi for a, xi in zip(row, x)) + bk * u
-                      for row, bk in zip(self._ad, self._bd)]
-        self.input = u
-        self.positions[0] = self.output(self.state)
-        self.velocities[0] = self._velocity(self.state, u)
+        gravity, cos = self.params.gravity_voltage, math.cos
+        paths = []
+        for j in range(self.dof):
+            q, x, v = self.positions[j], self.states[j], voltages[j]
+            path = []
+            if len(x) == 2:  # the paper's T(s), unrolled; the same operations in the same order
+                (a11, a12), (a21, a22) = self._ad
+                b1, b2 = self._bd
+                (c0, c1), (d0, d1) = self._c_row, self._ca
+                x0, x1 = x
+                for _ in range(steps):
+                    u = v - gravity * cos(q)
+                    x0, x1 = a11 * x0 + a12 * x1 + b1 * u, a21 * x0 + a22 * x1 + b2 * u
+                    q = c0 * x0 + c1 * x1
+                    path.append(q)
+                x = [x0, x1]
+                w = d0 * x0 + d1 * x1 + self._cb * u
+            else:
+                for _ in range(steps):
+                    u = v - gravity * cos(q)
+                    x = [sum(a * xi for a, xi in zip(row, x)) + bk * u
+                         for row, bk in zip(self._ad, self._bd)]
+                    q = self.output(x)
+                    path.append(q)
+                w = self._velocity(x, u)
+            self.states[j], self.inputs[j] = x, u
+            self.positions[j], self.velocities[j] = q, w
+            paths.append(path)
+        return paths
+
+    @property
+    def input(self) -> float:
+        """Joint 0's last input to T(s) (the voltage less the gravity load)."""
+        return self.inputs[0]
 
 
 # ---------------------------------------------------------------------------- arm
@@ -500,6 +541,82 @@ class ArmPlant(Plant):
         self.velocities = [n1, n2]
         res = self.params.resistance
         self.currents = [(v1 - self._kb_r[0] * n1) / res[0], (v2 - self._kb_r[1] * n2) / res[1]]
+
+
+    def advance(self, voltages: Sequence[float], h: float, steps: int) -> list[list[float]]:
+        """A control period of closed-form steps on local floats (L = 0, no Coulomb friction:
+        the shipped arms), the same operations as :meth:`_step_one_link` and
+        :meth:`_step_two_link` in the same order; else step by step (:meth:`Plant.advance`)."""
+        if self._fast is None or any(self.params.coulomb_friction):
+            return super().advance(voltages, h, steps)
+        if self._n == 1:
+            return [self._advance_one_link(voltages[0], h, steps)]
+        return self._advance_two_link(voltages[0], voltages[1], h, steps)
+
+    def _advance_one_link(self, v: float, h: float, steps: int) -> list[float]:
+        drive, damping, g1, inv_d11 = self._drive[0] * v, self._damping[0], self._g1, self._inv_d11
+        cos, half, sixth = math.cos, 0.5 * h, h / 6.0
+        q, w = self.positions[0], self.velocities[0]
+        path = []
+        for _ in range(steps):
+            a1 = (drive - damping * w - g1 * cos(q)) * inv_d11
+            w2 = w + half * a1
+            a2 = (drive - damping * w2 - g1 * cos(q + half * w)) * inv_d11
+            w3 = w + half * a2
+            a3 = (drive - damping * w3 - g1 * cos(q + half * w2)) * inv_d11
+            w4 = w + h * a3
+            a4 = (drive - damping * w4 - g1 * cos(q + h * w3)) * inv_d11
+            q, w = (q + sixth * (w + 2.0 * w2 + 2.0 * w3 + w4),
+                    w + sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4))
+            path.append(q)
+        self.positions, self.velocities = [q], [w]
+        self.currents = [(v - self._kb_r[0] * w) / self.params.resistance[0]]
+        return path
+
+    def _advance_two_link(self, v1: float, v2: float, h: float,
+                          steps: int) -> list[list[float]]:
+        drive1, drive2 = self._drive[0] * v1, self._drive[1] * v2
+        damping1, damping2 = self._damping
+        d11_0, d11_c, d12_0, d12_c, d22 = (self._d11_0, self._d11_c, self._d12_0, self._d12_c,
+                                           self._d22)
+        hc0, g1a, g12 = self._hc, self._g1a, self._g12
+        cos, sin = math.cos, math.sin
+
+        def accelerations(q1: float, q2: float, w1: float, w2: float) -> tuple[float, float]:
+            # _acceleration_two_link without the friction it has none of here
+            t1 = drive1 - damping1 * w1
+            t2 = drive2 - damping2 * w2
+            c2 = cos(q2)
+            d11 = d11_0 + d11_c * c2
+            d12 = d12_0 + d12_c * c2
+            hc = -hc0 * sin(q2)
+            g2 = g12 * cos(q1 + q2)
+            r1 = t1 - hc * w2 * (2.0 * w1 + w2) - g1a * cos(q1) - g2
+            r2 = t2 + hc * w1 * w1 - g2
+            det = d11 * d22 - d12 * d12
+            return (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
+
+        f, half, sixth = accelerations, 0.5 * h, h / 6.0
+        (q1, q2), (w1, w2) = self.positions, self.velocities
+        path1, path2 = [], []
+        for _ in range(steps):
+            a1, b1 = f(q1, q2, w1, w2)
+            w1b, w2b = w1 + half * a1, w2 + half * b1
+            a2, b2 = f(q1 + half * w1, q2 + half * w2, w1b, w2b)
+            w1c, w2c = w1 + half * a2, w2 + half * b2
+            a3, b3 = f(q1 + half * w1b, q2 + half * w2b, w1c, w2c)
+            w1d, w2d = w1 + h * a3, w2 + h * b3
+            a4, b4 = f(q1 + h * w1c, q2 + h * w2c, w1d, w2d)
+            q1, q2 = (q1 + sixth * (w1 + 2.0 * w1b + 2.0 * w1c + w1d),
+                      q2 + sixth * (w2 + 2.0 * w2b + 2.0 * w2c + w2d))
+            w1, w2 = (w1 + sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+                      w2 + sixth * (b1 + 2.0 * b2 + 2.0 * b3 + b4))
+            path1.append(q1)
+            path2.append(q2)
+        self.positions, self.velocities = [q1, q2], [w1, w2]
+        res = self.params.resistance
+        self.currents = [(v1 - self._kb_r[0] * w1) / res[0], (v2 - self._kb_r[1] * w2) / res[1]]
+        return [path1, path2]
 
 
 def linearise_one_link(params: ArmParams) -> tuple[float, float]:

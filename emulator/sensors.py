@@ -43,6 +43,16 @@ class GaussianNoise:
         self._next += 1
         return value
 
+    def take(self, count: int) -> list[float]:
+        """The next ``count`` samples, the same as ``count`` calls."""
+        values = self._block[self._next:self._next + count]
+        self._next += len(values)
+        while len(values) < count:
+            self._block = self._rng.standard_normal(self.BLOCK).tolist()
+            self._next = min(self.BLOCK, count - len(values))
+            values += self._block[:self._next]
+        return values
+
 
 @dataclass(frozen=True)
 class SensorParams:
@@ -169,6 +179,40 @@ class SensorChain:
                 tacho *= 1.0 + p.tacho_ripple * math.sin(p.tacho_ripple_cycles * positions[j])
             if p.tacho_noise:
                 tacho += p.tacho_noise * noise()
+            self.tacho[j] = tacho
+
+    def advance(self, paths: list[list[float]], velocities: list[float]) -> None:
+        """The physics steps of one control period at once: the same as :meth:`step` after each
+        step of ``paths`` (joint j's positions after each step, :meth:`Plant.advance`), with
+        ``velocities`` the last step's. Only the last step's tacho reading survives, so only it
+        is computed; the noise stream is drawn as :meth:`step` draws it (step by step, joint by
+        joint, pot then tacho), in one slice."""
+        p = self.params
+        steps = len(paths[0]) if paths else 0
+        if not steps:
+            return
+        per_joint = (1 if p.pot_noise else 0) + (1 if p.tacho_noise else 0)
+        stride = per_joint * self.dof
+        draws = self._noise.take(stride * steps) if stride else []
+        gain, offset, sigma, alpha = p.pot_gain, p.pot_offset, p.pot_noise, self._alpha
+        last = (steps - 1) * stride
+        for j, path in enumerate(paths):
+            y = self.pot_filtered[j]
+            if sigma:
+                for q, n in zip(path, draws[j * per_joint::stride]):
+                    pot = gain * q + offset
+                    pot += sigma * n
+                    y += alpha * (pot - y)
+            else:
+                for q in path:
+                    pot = gain * q + offset
+                    y += alpha * (pot - y)
+            self.pot_filtered[j] = y
+            tacho = p.tacho_gain * velocities[j]
+            if p.tacho_ripple:
+                tacho *= 1.0 + p.tacho_ripple * math.sin(p.tacho_ripple_cycles * path[-1])
+            if p.tacho_noise:
+                tacho += p.tacho_noise * draws[last + j * per_joint + per_joint - 1]
             self.tacho[j] = tacho
 
     def measure(self) -> tuple[list[float], list[float]]:
