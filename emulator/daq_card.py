@@ -275,13 +275,11 @@ class DaqCard:
             for _ in range(n):  # the watchdog trips on the way: step by step
                 self.step()
             return
-        plant, motor, h = self.plant, self.motor, self.h  # the same steps as step(), inlined
-        plant_step = plant.step
-        sense = self.sensors.step if self._sensing else None
-        for _ in range(n):
-            plant_step(motor, h)
-            if sense is not None:
-                sense(plant.positions, plant.velocities)
+        # the same steps as step(), a control period at a time (Plant/SensorChain.advance)
+        for _ in range(periods):
+            paths = self.plant.advance(self.motor, self.h, self.substeps)
+            if self._sensing:
+                self.sensors.advance(paths, self.plant.velocities)
         self.steps += n
 
     # ----------------------------------------------------------------- inputs
