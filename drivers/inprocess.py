@@ -63,12 +63,16 @@ class InProcessDriver(Driver):
 
     def read(self) -> Sample:
         if self.params.sensors.enabled:
-            adc = self.sensors.adc
-            if adc.bits:
-                check_rails([adc.to_raw(v) for v in self.sensors.pot_filtered], adc.maxdata,
-                            "potentiometer")
-                check_rails([adc.to_raw(v) for v in self.sensors.tacho], adc.maxdata, "tacho")
-            positions, velocities = self.sensors.measure()
+            adc, p = self.sensors.adc, self.params.sensors
+            if adc.bits:  # SensorChain.measure(), its A/D codes converted once
+                pot = [adc.to_raw(v) for v in self.sensors.pot_filtered]
+                tacho = [adc.to_raw(v) for v in self.sensors.tacho]
+                check_rails(pot, adc.maxdata, "potentiometer")
+                check_rails(tacho, adc.maxdata, "tacho")
+                positions = [(adc.to_phys(c) - p.pot_offset) / p.pot_gain for c in pot]
+                velocities = [adc.to_phys(c) / p.tacho_gain for c in tacho]
+            else:
+                positions, velocities = self.sensors.measure()
         else:
             positions, velocities = list(self.plant.positions), list(self.plant.velocities)
         return Sample(self.ticks * self.period, positions, velocities)

@@ -62,7 +62,13 @@ class LogHistogram:
     def record(self, value: int) -> None:
         if value < 0:
             value = 0
-        index = bin_index(value)
+        if value < _LINEAR:  # bin_index(value), inlined: six of these a tick
+            index = value
+        else:
+            shift = value.bit_length() - SUB_BITS - 1
+            index = (shift << SUB_BITS) + (value >> shift)
+            if index >= NBINS:
+                index = NBINS - 1
         self.counts[index] += 1
         if self.count == 0 or value < self.min:
             self.min = value

@@ -179,3 +179,27 @@ def test_a_rig_needs_one_joint_section_per_plant_joint():
     del data["joints"]["joint3"]
     with pytest.raises(ConfigError, match="3 joint"):
         parse_config(data, "rig.toml")
+
+
+def test_histogram_record_bins_as_bin_index():
+    from rtloop.timing import NBINS, LogHistogram, bin_index
+    rng = random.Random(2)
+    values = [0, -5, 1, 63, 64, 65, 127, 128, 10**6, 2**46, 2**60]
+    values += [rng.randrange(0, 2 ** rng.randrange(1, 62)) for _ in range(3000)]
+    for value in values:
+        histogram = LogHistogram()
+        histogram.record(value)
+        assert histogram.counts[bin_index(value)] == 1 and sum(histogram.counts) == 1
+    assert bin_index(2**60) == NBINS - 1
+
+
+def test_inprocess_read_is_the_sensor_chains_measure():
+    config = parse_config(rig_of(2, sensors=True), "rig.toml")
+    driver = make_driver(config)
+    driver.open()
+    rng = random.Random(4)
+    for _ in range(200):
+        driver.write([rng.uniform(-12.0, 12.0), rng.uniform(-12.0, 12.0)])
+        sample = driver.read()
+        assert (sample.positions, sample.velocities) == driver.sensors.measure()
+    assert sample.velocities[0] != 0.0
