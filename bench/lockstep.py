@@ -5,9 +5,12 @@
 Experiment 1 (20 s = 4000 ticks, configs/step.toml) in lockstep in-process through the real
 loop, on the identified plant (T(s) of (62)) and the 1-link arm, and the 2-link arm of
 configs/two_link.toml: best wall time of N runs, with and without the run log, and the ratio
-to real time. With ``--before REF`` (a git ref, e.g. the commit a change started from) the
-same runs of that commit's code (``git archive`` into a temporary directory, run there in a
-child process) come first, then this tree's, and the speed-up of each case.
+to real time; also by the process's CPU time (``time.process_time``: the loop's thread and the
+run log's), which another job on the machine inflates less than the wall time. With
+``--before REF`` (a git ref, e.g. the commit a change started from) the same runs of that
+commit's code (``git archive`` into a temporary directory) run too, each tree in its own child
+processes, the two alternating run by run so that the machine's load drifts over both alike;
+then the speed-up of each case.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import subprocess
 import sys
 import tarfile
 import tempfile
+import time
 from io import BytesIO
 from pathlib import Path
 
@@ -26,8 +30,8 @@ CASES = (("identified", "step.toml", "identified"), ("arm, 1 link", "step.toml",
          ("arm, 2 links", "two_link.toml", "arm"))
 
 
-def measure(tree: Path, repeat: int) -> dict[str, float]:
-    """Best wall time (s) per case and log setting, with ``tree``'s code."""
+def measure(tree: Path, repeat: int) -> dict[str, list[float]]:
+    """Best wall and CPU time (s) per case and log setting, with ``tree``'s code."""
     sys.path.insert(0, str(tree))
     from drivers import make_driver
     from rtloop.clock import LockstepClock
@@ -35,7 +39,7 @@ def measure(tree: Path, repeat: int) -> dict[str, float]:
     from rtloop.loop import Loop
     from rtloop.runlog import Recorder
 
-    def once(config_name: str, plant: str, with_log: bool) -> float:
+    def once(config_name: str, plant: str, with_log: bool) -> tuple[float, float]:
         config = load_config(tree / "configs" / config_name, [f"plant.kind={plant}"])
         loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
         with tempfile.TemporaryDirectory() as tmp:
@@ -43,40 +47,43 @@ def measure(tree: Path, repeat: int) -> dict[str, float]:
                 loop.recorder = Recorder(Path(tmp) / "bench.rtlog",
                                          {"format": "rtloop-log", "columns": loop.columns})
                 loop.recorder.open()
+            cpu = time.process_time()
             result = loop.run()
+            cpu = time.process_time() - cpu
         assert result.exit_code == 0, result.message
-        return result.wall_time
+        return result.wall_time, cpu
 
     out = {}
     for name, config_name, plant in CASES:
         for with_log in (False, True):
-            out[f"{name}|{with_log}"] = min(once(config_name, plant, with_log)
-                                            for _ in range(repeat))
+            runs = [once(config_name, plant, with_log) for _ in range(repeat)]
+            out[f"{name}|{with_log}"] = [min(w for w, _ in runs), min(c for _, c in runs)]
     return out
 
 
-def before(ref: str, repeat: int) -> dict[str, float]:
-    """:func:`measure` of commit ``ref``'s tree, in a child process."""
-    archive = subprocess.run(["git", "-C", str(HERE), "archive", ref], check=True,
-                             capture_output=True).stdout
-    with tempfile.TemporaryDirectory() as tmp:
-        with tarfile.open(fileobj=BytesIO(archive)) as tar:
-            tar.extractall(tmp, filter="data")
-        child = subprocess.run([sys.executable, __file__, "--tree", tmp, "--repeat",
-                                str(repeat), "--json"], check=True, capture_output=True,
-                               text=True, cwd=tmp)
-    return json.loads(child.stdout)
+def child(tree: Path) -> dict[str, list[float]]:
+    """One :func:`measure` run of each case with ``tree``'s code, in a child process."""
+    out = subprocess.run([sys.executable, __file__, "--tree", str(tree), "--repeat", "1",
+                          "--json"], check=True, capture_output=True, text=True, cwd=tree)
+    return json.loads(out.stdout)
 
 
-def show(label: str, walls: dict[str, float], reference: dict[str, float] | None) -> None:
+def best(runs: list[dict[str, list[float]]]) -> dict[str, list[float]]:
+    return {key: [min(r[key][0] for r in runs), min(r[key][1] for r in runs)]
+            for key in runs[0]}
+
+
+def show(label: str, times: dict[str, list[float]],
+         reference: dict[str, list[float]] | None) -> None:
     print(label)
-    for key, wall in walls.items():
+    print("  case          log       wall ms  x real time   CPU ms  x real time (CPU)")
+    for key, (wall, cpu) in times.items():
         name, with_log = key.split("|")
         line = (f"  {name:13s} {'run log' if with_log == 'True' else 'no log ':8s}"
-                f"{wall * 1000:7.1f} ms {20.0 / wall:6.0f}x real time ({wall / 4000 * 1e6:5.1f}"
-                " us/tick)")
+                f"{wall * 1000:8.1f} {20.0 / wall:8.0f}x   {cpu * 1000:8.1f} {20.0 / cpu:8.0f}x")
         if reference:
-            line += f"  {reference[key] / wall:4.2f}x faster"
+            line += (f"   {reference[key][0] / wall:4.2f}x faster (wall), "
+                     f"{reference[key][1] / cpu:4.2f}x (CPU)")
         print(line)
 
 
@@ -91,10 +98,21 @@ def main() -> None:
         print(json.dumps(measure(args.tree, args.repeat)))
         return
     print(f"experiment 1, 20 s = 4000 ticks, lockstep in-process, best of {args.repeat}")
-    reference = before(args.before, args.repeat) if args.before else None
-    if reference:
-        show(f"before ({args.before})", reference, None)
-    show("this tree", measure(args.tree, args.repeat), reference)
+    if not args.before:
+        show("this tree", measure(args.tree, args.repeat), None)
+        return
+    archive = subprocess.run(["git", "-C", str(HERE), "archive", args.before], check=True,
+                             capture_output=True).stdout
+    with tempfile.TemporaryDirectory() as tmp:
+        with tarfile.open(fileobj=BytesIO(archive)) as tar:
+            tar.extractall(tmp, filter="data")
+        runs: dict[str, list] = {"before": [], "after": []}
+        for _ in range(args.repeat):  # alternating: the load drifts over both alike
+            runs["before"].append(child(Path(tmp)))
+            runs["after"].append(child(args.tree))
+    reference = best(runs["before"])
+    show(f"before ({args.before})", reference, None)
+    show("this tree", best(runs["after"]), reference)
 
 
 if __name__ == "__main__":
