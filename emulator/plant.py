@@ -12,6 +12,12 @@ file), stepped by its exact zero-order-hold discretisation at the physics step. 
 gravity (Section 4.4: 0.25 N m at the arm's end) enters as a voltage-equivalent load
 ``gravity_voltage * cos(q)`` subtracted from the input; its default, 0.0625 V, is 0.25 N m
 times ``R r / Km`` of the default arm motor below.
+``joints = n`` (1..16) makes a rig of n identical, independent copies (the cost of a joint:
+bench/joints.py).
+
+``advance(voltages, h, steps)`` takes a control period's physics steps in one call, on local
+floats (the hot path of a lockstep run), and returns each joint's positions after each step for
+the sensor chain's filter; the same operations as ``steps`` calls of ``step``, in the same order.
 
 ``arm``: the electrically driven arm of eqs. (1)-(8) in a vertical plane, 1 link (the paper's
 joint, second link released) or the 2-link elbow (coupled D(q), C(q, q'), G(q)), integrated with
