@@ -56,15 +56,15 @@ def rig(n: int | str, driver: str, clock: str, period: float, seconds: float) ->
     return data
 
 
-def run(data: dict) -> dict:
+def run(data: dict) -> tuple[dict, str]:
+    """The run's timing statistics, and why it stopped early ("" when it ran to its end: a
+    realtime run that misses ticks may trip the envelope's plausibility check)."""
     config = parse_config(data, "bench-joints.toml")
     clock = make_clock(config.run.clock, config.run.period, config.run.realtime,
                        config.run.overrun)
     loop = Loop(config, make_driver(config), clock)
     result = loop.run()
-    if result.exit_code != 0:
-        raise SystemExit(f"run failed: {result.message}")
-    return result.summary["timing"]
+    return result.summary["timing"], "" if result.exit_code == 0 else result.message
 
 
 def row(label: str, timing: dict, period: float) -> str:
@@ -84,9 +84,10 @@ def table(title: str, driver: str, clock: str, period: float, seconds: float,
     for n in rigs:
         if driver == "daq" and isinstance(n, int) and n > CARD_JOINTS:
             continue
-        timing = run(rig(n, driver, clock, period, seconds))
-        out[n] = timing
-        print(row(str(n), timing, period))
+        timing, failed = run(rig(n, driver, clock, period, seconds))
+        print(row(str(n), timing, period) + (f"  stopped: {failed[:60]}" if failed else ""))
+        if not failed:
+            out[n] = timing
     counts = [n for n in out if isinstance(n, int)]
     if len(counts) > 1:
         a, b = counts[0], counts[-1]
