@@ -15,6 +15,7 @@ import math
 import random
 
 import pytest
+from runs import CONFIGS
 
 from drivers import make_driver
 from emulator.plant import ArmPlant, IdentifiedParams, IdentifiedPlant, parse_arm, parse_identified
@@ -23,7 +24,6 @@ from rtloop.clock import LockstepClock
 from rtloop.config import ConfigError, parse_config
 from rtloop.loop import Loop
 from rtloop.settings import Section, read_toml
-from tests.runs import CONFIGS
 
 H = 0.0005
 
