@@ -63,10 +63,12 @@ def build_drives(config: Config, bus: can.BusABC):
 
 def serve(config: Config, host: str = "127.0.0.1", port: int = 0, once: bool = False,
           ready: Callable[[str, int], None] | None = None,
-          stop: threading.Event | None = None) -> dict[str, dict[str, int]]:
+          stop: threading.Event | None = None) -> dict[str, dict]:
     """Serve the emulated drives of ``config`` until ``stop`` (or the client left, ``once``).
 
-    ``ready(host, port)`` is called once the server accepts. Returns the counters.
+    ``ready(host, port)`` is called once the server accepts. Returns the counters, each
+    drive's last commanded duty (``duty_set``, by controller id) and the voltages the drives
+    apply when it ends (``voltages``, plant side).
     """
     from emulator.socketcand_server import SocketcandServer
 
@@ -96,7 +98,9 @@ def serve(config: Config, host: str = "127.0.0.1", port: int = 0, once: bool = F
         drives.receive(0.05)  # the client's last frames (its safe stop) still reach the drives
         drive_bus.shutdown()
         hub_bus.shutdown()
-    return {"drives": dict(drives.stats), "socketcand": dict(server.stats)}
+    return {"drives": dict(drives.stats), "socketcand": dict(server.stats),
+            "duty_set": {d.mount.controller_id: d.duty_set for d in drives.drives},
+            "voltages": drives.applied_voltages()}
 
 
 def _load(path: str, overrides: list[str]) -> Config:
@@ -155,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{d['commands']} commands, {d['frames_out']} frames out, ignored "
           f"{d['foreign']} foreign / {d['unknown']} unknown / {d['malformed']} malformed, "
           f"{d['timeouts']} command timeouts; socketcand: {s['connections']} connections, "
-          f"{s['malformed']} malformed, {s['unsupported']} unsupported", file=sys.stderr)
+          f"{s['malformed']} malformed, {s['unsupported']} unsupported; motors at "
+          f"{', '.join(f'{v:+.2f}' for v in stats['voltages'])} V", file=sys.stderr)
     return 0
 
 
