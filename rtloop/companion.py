@@ -209,8 +209,8 @@ class Companion:
                                        context)
             try:
                 endpoint = self.publisher.bind()
-            except TelemetryError as exc:
-                raise _NotReady(str(exc), 2) from None
+            except TelemetryError as exc:  # in use: its own exit code (issue 15)
+                raise _NotReady(str(exc), 9) from None
             self.notes.append(f"telemetry: {endpoint} topic {settings.topic!r}"
                               + (f", every {settings.decimation} ticks"
                                  if settings.decimation > 1 else ""))
@@ -228,7 +228,7 @@ class Companion:
                 self.channel.start()
             except (zmq.ZMQError, ValueError) as exc:
                 raise _NotReady(f"cannot open the control channel on {args.control}: {exc}",
-                                2) from None
+                                9) from None
             self.notes.append(f"control channel: {self.channel.endpoint}")
 
     # -------------------------------------------------------------- the run

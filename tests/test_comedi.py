@@ -16,6 +16,7 @@ import re
 from pathlib import Path
 
 import pytest
+from runs import OFFLINE_ARGS
 
 from drivers import comedilib
 from emulator.sensors import comedi_from_phys as emulator_from_phys
@@ -132,7 +133,8 @@ def test_comedi_open_refuses_what_is_not_a_comedi_device():
 
 
 def _run(tmp_path: Path, capsys, *overrides: str, clock: str = "realtime") -> tuple[int, str]:
-    args = ["run", str(CONFIGS / "step.toml"), "--clock", clock, "--duration", "0.05",
+    args = ["run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+            "--clock", clock, "--duration", "0.05",
             "--log", str(tmp_path / "run.rtlog"), "--set", "driver.kind=comedi",
             "--set", "run.realtime.priority=0", "--set", "run.realtime.mlockall=false",
             "--set", "run.realtime.cpu_dma_latency=false"]

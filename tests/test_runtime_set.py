@@ -14,7 +14,7 @@ import threading
 
 import pytest
 from controller_cases import CASES, step_config
-from runs import CONFIGS
+from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop import changes
@@ -227,7 +227,7 @@ SIGNALS = {
 
 @pytest.mark.parametrize("target", ["reference", "disturbance"])
 def test_every_signal_kind_takes_over_at_the_next_tick(live, target):
-    loop, channel = live(load_config(CONFIGS / "step.toml"))
+    loop, channel = live(load_config(CONFIGS / "step.toml", OFFLINE))
     assert {s.split("_")[0] for s in SIGNALS} == {"hold", "step", "steps", "ramp", "sine",
                                                   "cycloid", "table"}
     column = loop.columns.index(f"joint1.{target}")
@@ -285,7 +285,7 @@ def test_a_pd_gain_set_in_a_running_loop_changes_the_voltage_and_the_run_ends_no
 
 
 def test_keys_outside_joints_are_refused_with_the_reason():
-    config = load_config(CONFIGS / "step.toml")
+    config = load_config(CONFIGS / "step.toml", OFFLINE)
     for key in ("run.period", "plant.kind", "driver.kind", "control.endpoint",
                 "telemetry.enabled", "joints", "joints.joint1"):
         with pytest.raises(changes.ChangeRefused, match="only a joint.s keys can"):
