@@ -40,7 +40,9 @@ def measure(tree: Path, repeat: int) -> dict[str, list[float]]:
     from rtloop.runlog import Recorder
 
     def once(config_name: str, plant: str, with_log: bool) -> tuple[float, float]:
-        config = load_config(tree / "configs" / config_name, [f"plant.kind={plant}"])
+        config = load_config(tree / "configs" / config_name,
+                             [f"plant.kind={plant}", "run.clock=lockstep",
+                              "driver.kind=inprocess"])
         loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
         with tempfile.TemporaryDirectory() as tmp:
             if with_log:

@@ -124,7 +124,8 @@ def rig_of(n: int, sensors: bool) -> dict:
     joint = data["joints"].pop("joint1")
     for j in range(n):
         data["joints"][f"joint{j + 1}"] = copy.deepcopy(joint)
-    data["run"]["duration"] = 6.0  # past the first two disturbance steps
+    data["run"].update(duration=6.0, clock="lockstep")  # past the first two disturbance steps
+    data["driver"]["kind"] = "inprocess"
     return data
 
 
