@@ -130,12 +130,9 @@ class InProcessDriver(Driver):
         if self.codes is not None and self.amplifiers is not None:
             voltages = [amplifier.motor_voltage(stage.code(v))
                         for stage, amplifier, v in zip(self.codes, self.amplifiers, voltages)]
-        plant, sensors, h = self.plant, self.sensors, self.h
-        chain = self.params.sensors
-        for _ in range(self.substeps):
-            plant.step(voltages, h)
-            if chain:
-                sensors.step(plant.positions, plant.velocities)
+        paths = self.plant.advance(voltages, self.h, self.substeps)
+        if self.params.sensors:  # the chain after each physics step, in one call
+            self.sensors.advance(paths, self.plant.velocities)
         self.ticks += 1
 
     def safe_stop(self) -> None:

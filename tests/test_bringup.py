@@ -11,6 +11,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import STEP, check_claims, run_rows
 
 from rtloop.bringup import Plan, bringup
@@ -30,7 +31,7 @@ def _bringup_cli(tmp_path: Path, *overrides: str, config: str | Path = STEP,
                  ) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path / "rig-calibrated.toml"
     args = [*RTLOOP, "bringup", str(config), "--out", str(out)]
-    for override in overrides:
+    for override in (*OFFLINE, *overrides):  # lockstep, unless the test says otherwise
         args += ["--set", override]
     done = subprocess.run(args, capture_output=True, text=True, timeout=120)
     table = tomllib.loads(out.read_text()) if out.exists() else {}
@@ -38,7 +39,7 @@ def _bringup_cli(tmp_path: Path, *overrides: str, config: str | Path = STEP,
 
 
 def test_bringup_finds_a_reversed_motor_a_pot_gain_of_2_and_a_0_3_volt_offset(tmp_path):
-    raw = load_config(STEP, list(DRILL)).raw
+    raw = load_config(STEP, [*OFFLINE, *DRILL]).raw
     with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:  # by hand
         link = ['driver.kind="daq"', f'driver.daq.endpoint="{child.ready["endpoint"]}"',
                 "driver.daq.timeout=1.0"]
@@ -54,7 +55,7 @@ def test_bringup_finds_a_reversed_motor_a_pot_gain_of_2_and_a_0_3_volt_offset(tm
         assert f"--set rig.include={tmp_path / 'rig-calibrated.toml'}" in done.stdout
         # With the believed calibration experiment 1 runs away (the reversed motor: positive
         # feedback) into the position limit.
-        wrong = subprocess.run([*RTLOOP, "run", STEP, "--no-log",
+        wrong = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log",
                                 *[a for o in link for a in ("--set", o)]],
                                capture_output=True, text=True, timeout=120)
         assert wrong.returncode == ExitCode.LIMIT, wrong.stderr
@@ -62,7 +63,7 @@ def test_bringup_finds_a_reversed_motor_a_pot_gain_of_2_and_a_0_3_volt_offset(tm
     # emulator must be (its hello serves the calibration it was given): experiment 1 meets the
     # paper's claims.
     include = f'rig.include="{tmp_path}/rig-calibrated.toml"'
-    raw = load_config(STEP, [*DRILL, include]).raw
+    raw = load_config(STEP, [*OFFLINE, *DRILL, include]).raw
     with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:
         link = ['driver.kind="daq"', f'driver.daq.endpoint="{child.ready["endpoint"]}"',
                 "driver.daq.timeout=1.0"]
@@ -86,7 +87,7 @@ def test_bringup_against_a_correct_rig_reports_no_difference(tmp_path):
     ("emulator.truth.motor_reversed=true", "motor", "amplifier_gain", -2.4),
 ])
 def test_bringup_tells_a_reversed_motor_from_a_reversed_sensor(truth, reversed_, key, value):
-    config = load_config(STEP, [truth, LIMIT])
+    config = load_config(STEP, [*OFFLINE, truth, LIMIT])
     (report,) = bringup(config, Plan())
     assert report.reversed == reversed_
     assert report.corrected[key] == value
@@ -95,7 +96,7 @@ def test_bringup_tells_a_reversed_motor_from_a_reversed_sensor(truth, reversed_,
 
 
 def test_bringup_measures_a_dead_band_and_a_tacho_gain():
-    config = load_config(STEP, ["emulator.truth.dead_band=0.3", "emulator.truth.tacho_gain=6.0",
+    config = load_config(STEP, [*OFFLINE, "emulator.truth.dead_band=0.3", "emulator.truth.tacho_gain=6.0",
                                 LIMIT])
     (report,) = bringup(config, Plan())
     assert report.reversed is None
@@ -114,13 +115,13 @@ def test_bringup_refuses_to_start_without_position_limits(tmp_path):
     assert done.returncode == ExitCode.CONFIG and not table
     assert "joints.joint1.limits.position: bring-up refuses to move a joint" in done.stderr
     with pytest.raises(ConfigError, match="vmax"):  # and pulses beyond vmax
-        bringup(load_config(STEP, [LIMIT, "joints.joint1.vmax=0.5"]), Plan())
+        bringup(load_config(STEP, [*OFFLINE, LIMIT, "joints.joint1.vmax=0.5"]), Plan())
     with pytest.raises(ConfigError, match="driver.kind"):  # a CAN drive has no pot or tacho
         bringup(load_config(str(Path(STEP).parent / "can_step.toml"), [LIMIT]), Plan())
 
 
 def test_bringup_stops_the_joint_at_its_position_limit():
-    config = load_config(STEP, ["joints.joint1.limits.position=0.05",
+    config = load_config(STEP, [*OFFLINE, "joints.joint1.limits.position=0.05",
                                 'joints.joint1.reference={kind="hold", value=0.0}'])
     with pytest.raises(FaultError, match="beyond the limit") as info:
         bringup(config, Plan())
@@ -129,7 +130,7 @@ def test_bringup_stops_the_joint_at_its_position_limit():
 
 def test_bringup_in_the_realtime_clock_gives_the_model_s_figures():
     """Realtime against the in-process rig: time is the plant's, so the figures are exact."""
-    config = load_config(STEP, [LIMIT, 'run.clock="realtime"', "run.realtime.priority=0",
+    config = load_config(STEP, [*OFFLINE, LIMIT, 'run.clock="realtime"', "run.realtime.priority=0",
                                 "run.realtime.mlockall=false"])
     (report,) = bringup(config, Plan(hold=0.2, rest=0.5))
     assert not report.differs
@@ -140,18 +141,18 @@ def test_bringup_measures_each_joint_of_the_2_link_arm_on_its_own():
     """Each joint with the other at 0 V; a per-joint truth shows on that joint only. (The
     in-process config's own switches, no D/A here, are the model's too: exact figures.)"""
     two_link = str(Path(STEP).parent / "two_link.toml")
-    plain = bringup(load_config(two_link), Plan())
+    plain = bringup(load_config(two_link, OFFLINE), Plan())
     assert [r.name for r in plain] == ["shoulder", "elbow"]
     assert not any(r.differs for r in plain)
-    shoulder, elbow = bringup(load_config(two_link, ["emulator.truth.joints.elbow.pot_gain=1.2"]),
+    shoulder, elbow = bringup(load_config(two_link, [*OFFLINE, "emulator.truth.joints.elbow.pot_gain=1.2"]),
                               Plan())
     assert not shoulder.differs
     assert elbow.corrected["pot_gain"] == pytest.approx(1.2, rel=0.05)
     assert {k for k, v in elbow.corrected.items() if v != elbow.configured[k]} == {"pot_gain"}
-    (only,) = bringup(load_config(two_link), Plan(hold=0.3), ["elbow"])  # --joint elbow
+    (only,) = bringup(load_config(two_link, OFFLINE), Plan(hold=0.3), ["elbow"])  # --joint elbow
     assert only.name == "elbow"
     with pytest.raises(ConfigError, match="no joint 'wrist'"):
-        bringup(load_config(two_link), Plan(), ["wrist"])
+        bringup(load_config(two_link, OFFLINE), Plan(), ["wrist"])
 
 
 @pytest.mark.parametrize("truth, key, value", [
@@ -160,7 +161,7 @@ def test_bringup_measures_each_joint_of_the_2_link_arm_on_its_own():
     ("emulator.truth.tacho_gain=4.0", "tacho_gain", 4.0),  # only the tacho disagrees
 ])
 def test_one_wrong_gain_is_put_on_its_own_key(truth, key, value):
-    (report,) = bringup(load_config(STEP, [truth]), Plan())
+    (report,) = bringup(load_config(STEP, [*OFFLINE, truth]), Plan())
     changed = {k for k in report.corrected if report.corrected[k] != report.configured[k]}
     assert changed == {key} and not report.notes
     assert report.corrected[key] == pytest.approx(value, rel=0.03)
@@ -169,7 +170,7 @@ def test_one_wrong_gain_is_put_on_its_own_key(truth, key, value):
 def test_figures_no_single_explanation_fits_are_said_to_be_ambiguous():
     """Two sensors against the model: a tacho 1.5x and a pot 1.2x off fit no explanation with
     fewer than two differences, so bring-up says it cannot tell, and trusts the tacho."""
-    (report,) = bringup(load_config(STEP, ["emulator.truth.tacho_gain=7.5",
+    (report,) = bringup(load_config(STEP, [*OFFLINE, "emulator.truth.tacho_gain=7.5",
                                            "emulator.truth.pot_gain=1.8"]), Plan())
     assert report.differs and report.corrected["tacho_gain"] == 5.0
     assert any("cannot all be told apart" in note for note in report.notes)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import run_rows
 
 from drivers import make_driver
@@ -30,7 +31,7 @@ RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.ex
 
 
 def test_each_joint_takes_the_top_level_keys_and_its_own_overrides():
-    config = load_config(TWO_LINK, ["rig.pot_gain=2.0", "rig.joints.elbow.pot_gain=3.0",
+    config = load_config(TWO_LINK, [*OFFLINE, "rig.pot_gain=2.0", "rig.joints.elbow.pot_gain=3.0",
                                     "rig.joints.elbow.tacho_range=1",
                                     "rig.joints.shoulder.amplifier_gain=-2.4"])
     shoulder, elbow = config.rig.joints
@@ -69,7 +70,7 @@ def test_each_joint_takes_the_top_level_keys_and_its_own_overrides():
 def test_every_rig_and_emulator_key_is_validated_at_load_whatever_the_driver(override, key,
                                                                               words, driver):
     with pytest.raises(ConfigError) as info:
-        load_config(STEP, [override, f'driver.kind="{driver}"'])
+        load_config(STEP, [*OFFLINE, override, f'driver.kind="{driver}"'])
     assert info.value.key == key and info.value.file == STEP
     assert words in str(info.value)
 
@@ -77,7 +78,7 @@ def test_every_rig_and_emulator_key_is_validated_at_load_whatever_the_driver(ove
 def test_the_old_silent_mismatch_is_now_a_config_error_exit_2():
     """`--set driver.kind=daq --set emulator.sensors.pot_gain=2.0` used to exit 0 with the true
     angle 0.75 x the measured one."""
-    done = subprocess.run([*RTLOOP, "run", STEP, "--no-log", "--set", 'driver.kind="daq"',
+    done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log", "--set", 'driver.kind="daq"',
                            "--set", "emulator.sensors.pot_gain=2.0"],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == ExitCode.CONFIG
@@ -115,7 +116,7 @@ def test_a_driver_refuses_an_emulator_serving_another_calibration_naming_the_key
         tmp_path, served, key):
     server = ServerThread(f"ipc://{tmp_path}/daq.ipc", served)
     try:
-        driver = make_driver(load_config(STEP, [
+        driver = make_driver(load_config(STEP, [*OFFLINE, 
             'driver.kind="daq"', f'driver.daq.endpoint="{server.server.endpoint}"']))
         with pytest.raises(DriverError, match=f"serves {key}") as info:
             driver.open()
@@ -123,7 +124,7 @@ def test_a_driver_refuses_an_emulator_serving_another_calibration_naming_the_key
         driver.close()
         assert server.card.steps == 0 and not server.card.enabled  # nothing moved
         # The same emulator and a driver that believes what it serves: no complaint.
-        same = make_driver(load_config(STEP, [served, 'driver.kind="daq"',
+        same = make_driver(load_config(STEP, [*OFFLINE, served, 'driver.kind="daq"',
                                               f'driver.daq.endpoint="{server.server.endpoint}"']))
         same.open()
         same.close()
@@ -132,15 +133,15 @@ def test_a_driver_refuses_an_emulator_serving_another_calibration_naming_the_key
 
 
 def test_a_hand_started_emulator_with_another_calibration_ends_the_run_at_open_exit_3(tmp_path):
-    raw = load_config(STEP, ["rig.joints.joint1.pot_gain=2.0"]).raw
+    raw = load_config(STEP, [*OFFLINE, "rig.joints.joint1.pot_gain=2.0"]).raw
     with EmulatorProcess(raw, args=["--endpoint", f"ipc://{tmp_path}/hand.ipc"]) as child:
-        done = subprocess.run([*RTLOOP, "run", STEP, "--no-log", "--set", 'driver.kind="daq"',
+        done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log", "--set", 'driver.kind="daq"',
                                "--set", f'driver.daq.endpoint="{child.ready["endpoint"]}"'],
                               capture_output=True, text=True, timeout=60)
     assert done.returncode == ExitCode.DRIVER
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "serves rig.joints.joint1.pot_gain = 2.0" in lines[0]
-    assert "0 ticks" in done.stdout  # refused at open: not a single write
+    assert "nothing ran" in lines[0]  # refused at open: not a single write
 
 
 TRUTH = ("emulator.truth.pot_gain=1.6", "emulator.truth.tacho_gain=5.3",
@@ -159,7 +160,7 @@ def test_the_truth_is_the_same_hardware_in_process_and_through_the_emulator():
 
 
 def test_a_true_pot_gain_scales_what_the_calibrated_driver_reads():
-    config = load_config(STEP, ["emulator.truth.pot_gain=2.0", "emulator.truth.pot_noise=0",
+    config = load_config(STEP, [*OFFLINE, "emulator.truth.pot_gain=2.0", "emulator.truth.pot_noise=0",
                                 "emulator.truth.filter_hz=0"])
     driver = make_driver(config)
     with driver:
@@ -171,7 +172,7 @@ def test_a_true_pot_gain_scales_what_the_calibrated_driver_reads():
 
 
 def test_a_truth_on_the_amplifier_needs_the_modelled_output_stage_in_process():
-    config = load_config(STEP, ["driver.inprocess.output.enabled=false",
+    config = load_config(STEP, [*OFFLINE, "driver.inprocess.output.enabled=false",
                                 "emulator.truth.motor_reversed=true"])
     with pytest.raises(ConfigError) as info:
         make_driver(config)
@@ -194,7 +195,7 @@ def _rig_file(path: Path, text: str) -> Path:
 def test_rig_include_lays_a_calibration_file_over_the_rig_table(tmp_path):
     cal = _rig_file(tmp_path / "cal.toml", "[rig.joints.joint1]\npot_gain = 2.0\n"
                                            "amplifier_offset = 4.875\n")
-    config = load_config(STEP, [f'rig.include="{cal}"'])
+    config = load_config(STEP, [*OFFLINE, f'rig.include="{cal}"'])
     joint = config.rig.joints[0]
     assert (joint.pot_gain, joint.amplifier_offset, joint.tacho_gain) == (2.0, 4.875, 5.0)
     assert config.raw["rig"]["joints"]["joint1"]["pot_gain"] == 2.0  # the run log records it
@@ -215,17 +216,17 @@ def test_rig_include_lays_a_calibration_file_over_the_rig_table(tmp_path):
 def test_a_bad_calibration_file_is_a_config_error_naming_its_key(tmp_path, text, key):
     cal = _rig_file(tmp_path / "cal.toml", text)
     with pytest.raises(ConfigError) as info:
-        load_config(STEP, [f'rig.include="{cal}"'])
+        load_config(STEP, [*OFFLINE, f'rig.include="{cal}"'])
     assert info.value.key == key
     with pytest.raises(ConfigError, match="no such file"):
-        load_config(STEP, [f'rig.include="{tmp_path / "missing.toml"}"'])
+        load_config(STEP, [*OFFLINE, f'rig.include="{tmp_path / "missing.toml"}"'])
 
 
 def test_a_malformed_or_foreign_calibration_in_a_hello_is_one_line_never_a_crash():
     from rtloop.rig import calibration, calibration_mismatch
 
-    mine = calibration(load_config(TWO_LINK).rig)
-    assert calibration_mismatch(mine, calibration(load_config(TWO_LINK).rig)) is None
+    mine = calibration(load_config(TWO_LINK, OFFLINE).rig)
+    assert calibration_mismatch(mine, calibration(load_config(TWO_LINK, OFFLINE).rig)) is None
     joints = mine["joints"]
     for served, words in [
         ("x", "malformed"),
@@ -252,5 +253,5 @@ def test_a_malformed_or_foreign_calibration_in_a_hello_is_one_line_never_a_crash
 ])
 def test_every_rig_value_is_bounded(override, key, words):
     with pytest.raises(ConfigError) as info:
-        load_config(STEP, [override])
+        load_config(STEP, [*OFFLINE, override])
     assert info.value.key == key and words in str(info.value)
