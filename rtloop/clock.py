@@ -21,6 +21,10 @@ phase.
   still ahead: the phase is kept, the skipped points are counted as missed), ``catch_up`` (the
   late ticks run back to back) or ``trip`` (as skip, and a safe stop with exit code 7 after
   ``consecutive`` overruns in a row or ``total`` in all).
+- With ``[run.realtime] stall_us`` > 0, a :class:`StallProbe` records each tick that woke later
+  than that, or followed a tick that computed longer, with what the thread and the machine did
+  meanwhile (page faults, context switches, run-queue wait, each CPU's busy, IRQ and steal time),
+  into buffers allocated at start; ``timing.summary()["stalls"]`` parses and classifies them.
 
 The time source, the sleep and the OS calls are injectable (``now``, ``sleep``, ``system``) so
 that tests feed known times and refuse privileges without touching the wall clock.
@@ -35,6 +39,7 @@ import os
 import struct
 import sys
 import time
+from array import array
 from collections.abc import Callable
 from fractions import Fraction
 from typing import Any
@@ -116,6 +121,24 @@ class System:
     def set_timer_slack(self, ns: int) -> None:
         self._check(self.libc().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0))
 
+    def rusage_buffer(self) -> Any:
+        """A ``struct rusage`` (18 longs on Linux) for :meth:`thread_rusage` to fill."""
+        return (ctypes.c_long * 18)()
+
+    def thread_rusage(self, out: Any) -> None:
+        """getrusage(RUSAGE_THREAD) into ``out`` (no Python object per call but the int)."""
+        self.libc().getrusage(1, ctypes.byref(out))
+
+    def open_probe(self, path: str) -> int:
+        return os.open(path, os.O_RDONLY)
+
+    def read_probe(self, fd: int, buffer: bytearray) -> int:
+        """Read a /proc file from its start into a preallocated buffer; the length read."""
+        return os.preadv(fd, [buffer], 0)
+
+    def close_probe(self, fd: int) -> None:
+        os.close(fd)
+
     def hold_dma_latency(self) -> Any:
         """Open /dev/cpu_dma_latency and write 0 (us): the request holds while it is open."""
         f = open(DMA_LATENCY_PATH, "wb", buffering=0)  # noqa: SIM115 - held for the run
@@ -129,6 +152,194 @@ class System:
 
 def _report(message: str) -> None:
     print(f"rtloop: {message}", file=sys.stderr)
+
+
+# A row of StallProbe.rows: the tick, its lateness, the previous tick's phases (ns), the
+# thread's rusage deltas from the previous wake-up to this one, and the window of the /proc reads.
+STALL_FIELDS = ("tick", "wake_ns", "lateness", "read", "control", "write", "publish", "minflt", "majflt",
+                "nvcsw", "nivcsw", "base_ns", "after_ns")
+_RUSAGE = {"minflt": 8, "majflt": 9, "nvcsw": 16, "nivcsw": 17}  # struct rusage, in longs
+USER_HZ = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+_CPU_COLUMNS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+
+
+class StallProbe:
+    """Explains the stalls of a realtime run, at a tiny cost per tick, off by default.
+
+    Per tick (after the wake-up): one getrusage(RUSAGE_THREAD) into one of two preallocated
+    structs, so the deltas between two wake-ups (the previous tick's compute and this sleep)
+    are at hand. Every ``every`` ticks, before the sleep (in the slack): the loop thread's
+    ``/proc/thread-self/schedstat`` (run time, run-queue wait) and ``/proc/stat`` (each CPU's
+    busy, IRQ and steal time) into a baseline buffer. A stall (lateness, or the previous tick's
+    compute, above ``threshold_ns``) copies the baseline into its slot and, before the next
+    sleep, reads the same files after it. Nothing is parsed, printed or grown during the run:
+    ``capacity`` slots are allocated at start, further stalls are only counted; ``summary()``
+    parses and classifies them at the end.
+    """
+
+    FILES = (("/proc/thread-self/schedstat", 256), ("/proc/stat", 16384))
+
+    def __init__(self, threshold_ns: int, system: System, now: Callable[[], int],
+                 capacity: int = 256, every: int = 20) -> None:
+        self.threshold_ns, self.system, self.now = threshold_ns, system, now
+        self.capacity, self.every = capacity, every
+        width = len(STALL_FIELDS)
+        self.rows = array("q", bytes(8 * width * capacity))
+        self.lengths = array("q", bytes(8 * 4 * capacity))  # before/after length per file
+        self.before = [[bytearray(n) for _, n in self.FILES] for _ in range(capacity)]
+        self.after = [[bytearray(n) for _, n in self.FILES] for _ in range(capacity)]
+        # Two baselines, so a stall in the compute before a fresh baseline has an older one.
+        self.base = [[bytearray(n) for _, n in self.FILES] for _ in range(2)]
+        self.base_lengths = [[0, 0], [0, 0]]
+        self.base_tick, self.base_ns = [-1, -1], [0, 0]
+        self.usage = [system.rusage_buffer(), system.rusage_buffer()]
+        self.flip = 0
+        self.recorded = 0  # stalls with a slot
+        self.seen = 0  # all stalls
+        self.pending = -1  # the slot whose after-reads are due before the next sleep
+        self.fds: list[int] = []
+
+    def open(self) -> None:
+        self.fds = [self.system.open_probe(path) for path, _ in self.FILES]
+        self.system.thread_rusage(self.usage[self.flip])
+
+    def close(self) -> None:
+        while self.fds:
+            self.system.close_probe(self.fds.pop())
+
+    def before_sleep(self, tick: int) -> None:
+        """In the slack before the sleep: a pending stall's after-reads, a periodic baseline."""
+        read, fds = self.system.read_probe, self.fds
+        slot = self.pending
+        if slot >= 0:
+            after = self.after[slot]
+            self.lengths[4 * slot + 2] = read(fds[0], after[0])
+            self.lengths[4 * slot + 3] = read(fds[1], after[1])
+            self.rows[len(STALL_FIELDS) * (slot + 1) - 1] = self.now()
+            self.pending = -1
+        if tick % self.every == 0:
+            b = (tick // self.every) & 1
+            base, lengths = self.base[b], self.base_lengths[b]
+            self.base_ns[b] = self.now()
+            lengths[0] = read(fds[0], base[0])
+            lengths[1] = read(fds[1], base[1])
+            self.base_tick[b] = tick
+
+    def after_wake(self, tick: int, wake_ns: int, lateness_ns: int, timing: TimingStats,
+                   ) -> None:
+        """After the wake-up of ``tick``: the rusage deltas; a stall takes a slot."""
+        self.flip ^= 1
+        now_usage, last_usage = self.usage[self.flip], self.usage[self.flip ^ 1]
+        self.system.thread_rusage(now_usage)
+        compute = (timing.last_read + timing.last_control + timing.last_write
+                   + timing.last_publish)
+        if lateness_ns <= self.threshold_ns and compute <= self.threshold_ns:
+            return
+        self.seen += 1
+        if self.recorded >= self.capacity:
+            return
+        slot = self.recorded
+        self.recorded += 1
+        # The newest baseline taken before the previous tick's compute (tick < this one).
+        b = 0 if self.base_tick[0] > self.base_tick[1] else 1
+        if self.base_tick[b] >= tick or self.base_tick[b] < 0:
+            b ^= 1
+        rows, i = self.rows, len(STALL_FIELDS) * slot
+        rows[i], rows[i + 1], rows[i + 2] = tick, wake_ns, lateness_ns
+        rows[i + 3], rows[i + 4] = timing.last_read, timing.last_control
+        rows[i + 5], rows[i + 6] = timing.last_write, timing.last_publish
+        for j, index in enumerate(_RUSAGE.values()):
+            rows[i + 7 + j] = now_usage[index] - last_usage[index]
+        if 0 <= self.base_tick[b] < tick + 1:
+            before = self.before[slot]
+            for f in range(len(self.FILES)):
+                n = self.base_lengths[b][f]
+                before[f][:n] = self.base[b][f][:n]
+                self.lengths[4 * slot + f] = n
+            rows[i + 11] = self.base_ns[b]
+        self.pending = slot
+
+    # ------------------------------------------------------------------ at the end
+
+    def summary(self, cpu: int = -1) -> dict[str, Any]:
+        """The stalls, parsed: counts per cause and one record each (the first ``capacity``)."""
+        records = [self.record(slot, cpu) for slot in range(self.recorded)]
+        causes: dict[str, int] = {}
+        for r in records:
+            causes[r["cause"]] = causes.get(r["cause"], 0) + 1
+        return {"threshold_us": self.threshold_ns / 1e3, "stalls": self.seen,
+                "recorded": self.recorded, "causes": causes, "records": records}
+
+    def record(self, slot: int, cpu: int = -1) -> dict[str, Any]:
+        width = len(STALL_FIELDS)
+        row = dict(zip(STALL_FIELDS, self.rows[width * slot:width * (slot + 1)]))
+        out: dict[str, Any] = {"tick": row["tick"], "wake_ns": row["wake_ns"],
+                               "lateness_us": row["lateness"] / 1e3}
+        out.update({f"{p}_us": row[p] / 1e3 for p in ("read", "control", "write", "publish")})
+        out.update({k: row[k] for k in _RUSAGE})
+        n = self.lengths[4 * slot:4 * slot + 4]
+        before, after = self.before[slot], self.after[slot]
+        if n[0] and n[2] and row["after_ns"] > row["base_ns"] > 0:
+            window_ns = row["after_ns"] - row["base_ns"]
+            out["window_ms"] = window_ns / 1e6
+            run0, wait0 = _schedstat(before[0][:n[0]])
+            run1, wait1 = _schedstat(after[0][:n[2]])
+            out["ran_us"], out["runqueue_wait_us"] = (run1 - run0) / 1e3, (wait1 - wait0) / 1e3
+            cpus0, cpus1 = _cpu_times(before[1][:n[1]]), _cpu_times(after[1][:n[3]])
+            out["cpus"] = {}
+            for name, t1 in cpus1.items():
+                t0 = cpus0.get(name, t1)
+                d = {c: (t1[c] - t0[c]) * 1e3 / USER_HZ for c in _CPU_COLUMNS}  # ms
+                total = sum(d.values()) or 1.0
+                out["cpus"][name] = {"busy_pct": round(100 * (total - d["idle"]) / total, 1),
+                                     "irq_ms": d["irq"] + d["softirq"], "steal_ms": d["steal"]}
+        out["cause"] = classify(out, self.threshold_ns / 1e3, cpu)
+        return out
+
+
+def _schedstat(data: bytes | bytearray) -> tuple[int, int]:
+    run, wait, *_ = data.split()
+    return int(run), int(wait)
+
+
+def _cpu_times(data: bytes | bytearray) -> dict[str, dict[str, int]]:
+    out = {}
+    for line in bytes(data).decode("ascii", "replace").splitlines():
+        name, *values = line.split()
+        if not name.startswith("cpu") or name == "cpu":
+            continue
+        out[name] = dict(zip(_CPU_COLUMNS, map(int, values)))
+    return out
+
+
+def classify(stall: dict[str, Any], threshold_us: float, cpu: int = -1) -> str:
+    """The likeliest cause of one stall record (see bench/README.md, "Stalls"):
+
+    - ``compute: PHASE``: the previous tick computed longer than the threshold in PHASE (for
+      read/write through a link, the peer's share is in it), `` (page faults)`` if it faulted;
+    - ``page faults``: the thread faulted between the two wake-ups (ours: memory not prefaulted);
+    - ``steal (VM)``: the hypervisor reported steal time on the loop's CPU in the window;
+    - ``preempted (kernel)``: the thread was runnable and waited on the run queue (a higher
+      priority task: a kernel thread, an IRQ thread) or was switched out involuntarily;
+    - ``late wake-up (VM)``: none of these: the thread neither ran nor waited on the run queue,
+      the timer fired late, which on this guest is the vCPU not running (steal is accounted in
+      10 ms ticks and misses shorter episodes).
+    """
+    faults = stall.get("minflt", 0) or stall.get("majflt", 0)
+    phases = {p: stall[f"{p}_us"] for p in ("read", "control", "write", "publish")}
+    if sum(phases.values()) > threshold_us:
+        cause = "compute: " + max(phases, key=lambda p: phases[p])
+        return cause + " (page faults)" if faults else cause
+    if faults:
+        return "page faults"
+    cpus = stall.get("cpus", {})
+    mine = cpus.get(f"cpu{cpu}") if cpu >= 0 else None
+    if (mine or {}).get("steal_ms", 0) > 0 or (cpu < 0 and any(
+            c["steal_ms"] > 0 for c in cpus.values())):
+        return "steal (VM)"
+    if stall.get("nivcsw", 0) or stall.get("runqueue_wait_us", 0) > threshold_us / 2:
+        return "preempted (kernel)"
+    return "late wake-up (VM)"
 
 
 class RealtimeClock:
@@ -157,6 +368,7 @@ class RealtimeClock:
         self.start_ns = 0
         self.busy_wait_ns = 0
         self.consecutive = 0
+        self.stalls: StallProbe | None = None
         self._undo: list[tuple[str, Callable[[], None]]] = []
 
     # ------------------------------------------------------------------ the schedule
@@ -174,6 +386,9 @@ class RealtimeClock:
     def wait(self, tick: int) -> int:
         """Return when tick ``tick`` is due; its lateness (ns) goes into ``timing``."""
         now, deadline = self.now, self.start_ns + tick * self._num // self._den
+        stalls = self.stalls
+        if stalls is not None:
+            stalls.before_sleep(tick)
         t = now()
         wake = deadline - self.busy_wait_ns
         if t < wake:
@@ -183,6 +398,8 @@ class RealtimeClock:
             t = now()
         lateness = t - deadline
         self.timing.woke(t, lateness)
+        if stalls is not None:
+            stalls.after_wake(tick, t, lateness, self.timing)
         return lateness
 
     def next_tick(self, tick: int) -> int:
@@ -284,8 +501,19 @@ class RealtimeClock:
                 if enabled:
                     gc.enable()
             attempt("gc frozen", freeze, thaw)
+        if s.stall_us > 0:
+            def probe() -> StallProbe:
+                stalls = StallProbe(round(s.stall_us * 1e3), system, self.now)
+                stalls.open()
+                self.stalls = self.timing.stalls = stalls
+                return stalls
+
+            def unprobe(stalls: StallProbe) -> None:
+                stalls.close()  # its records stay for timing.summary()
+                self.stalls = None
+            attempt(f"stall probe {s.stall_us:g} us", probe, unprobe)
         self.timing.setup = {"granted": granted, "refused": refused,
-                             "busy_wait_us": self.busy_wait_ns / 1e3}
+                             "busy_wait_us": self.busy_wait_ns / 1e3, "cpu": s.cpu}
 
 
 CLOCKS = {"lockstep": LockstepClock, "realtime": RealtimeClock}

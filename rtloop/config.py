@@ -47,6 +47,9 @@ class RealtimeSettings:
     gc_freeze: bool = True  # gc.collect(); gc.freeze(); gc.disable() for the run
     cpu_dma_latency: bool = True  # hold /dev/cpu_dma_latency at 0 (no deep C-states)
     busy_wait_us: float = 250.0  # sleep to deadline - this, then spin; only under SCHED_FIFO
+    # Record every tick later, or whose previous tick computed longer, than this (us), with
+    # what the thread and the machine did meanwhile (rtloop.clock.StallProbe); 0: off.
+    stall_us: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -206,6 +209,7 @@ def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
         gc_freeze=s.boolean("gc_freeze", d.gc_freeze),
         cpu_dma_latency=s.boolean("cpu_dma_latency", d.cpu_dma_latency),
         busy_wait_us=busy_wait_us,
+        stall_us=s.number("stall_us", d.stall_us, ge=0.0, le=1e6),
     )
     s.finish()
     return settings

@@ -144,6 +144,8 @@ class TimingStats:
         # Set by the clock: what the real-time set-up got (shown in the summary).
         self.setup: dict[str, Any] = {}
         self.policy = ""
+        # Set by the realtime clock with [run.realtime] stall_us: a rtloop.clock.StallProbe.
+        self.stalls: Any = None
 
     def woke(self, wake_ns: int, lateness_ns: int) -> None:
         """A tick started at ``wake_ns`` (the clock's time), ``lateness_ns`` after its deadline;
@@ -189,6 +191,8 @@ class TimingStats:
         for name, histogram in self.phase.items():
             out[f"{name}_us"] = histogram.summary_us()
         out["realtime"] = dict(self.setup)
+        if self.stalls is not None:
+            out["stalls"] = self.stalls.summary(self.setup.get("cpu", -1))
         return out
 
     def live(self) -> dict[str, float]:
