@@ -109,6 +109,8 @@ def run_rtloop_clock(seconds: float, period: float, settings: RealtimeSettings,
     figures = {name: summary["lateness_us"][name] for name in ("p50", "p99", "p999", "max")}
     figures.update(ticks=summary["ticks"], overruns=summary["overruns"],
                    missed=summary["missed"], refused=list(summary["realtime"]["refused"]))
+    if "stalls" in summary:
+        figures["stalls"] = summary["stalls"]
     return figures
 
 
@@ -214,8 +216,9 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
     load = start_load(args, cpu) if name == "loaded" else None
     try:
         settings = RealtimeSettings(priority=args.priority, cpu=cpu,
-                                    busy_wait_us=args.busy_wait_us)
-        sleep_only = RealtimeSettings(priority=args.priority, cpu=cpu, busy_wait_us=0.0)
+                                    busy_wait_us=args.busy_wait_us, stall_us=args.stall_us)
+        sleep_only = RealtimeSettings(priority=args.priority, cpu=cpu, busy_wait_us=0.0,
+                                      stall_us=args.stall_us)
         results = {
             "cyclictest": run_cyclictest(args.seconds, args.period_us, args.priority, cpu),
             "rtloop": run_rtloop_clock(args.seconds, period, settings),
@@ -223,11 +226,13 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         }
         rac_overrides = [f"run.period={period!r}", f"run.realtime.priority={args.priority}",
                          f"run.realtime.cpu={cpu}",
-                         f"run.realtime.busy_wait_us={args.busy_wait_us!r}", *args.rac_set]
+                         f"run.realtime.busy_wait_us={args.busy_wait_us!r}",
+                         f"run.realtime.stall_us={args.stall_us!r}", *args.rac_set]
         results["rac_inprocess"] = run_rac(args.seconds, args.config, rac_overrides)["timing"]
         # The same without the recorder thread: what the log writer costs the tick in the GIL.
-        results["rac_inprocess_no_log"] = run_rac(args.seconds, args.config, rac_overrides,
-                                                  log=False)["timing"]
+        if not args.no_log_run:
+            results["rac_inprocess_no_log"] = run_rac(args.seconds, args.config,
+                                                      rac_overrides, log=False)["timing"]
         if args.telemetry:
             results["rac_telemetry"] = run_rac(args.seconds, args.config, rac_overrides,
                                                telemetry="subscriber")["timing"]
@@ -238,6 +243,11 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         if not args.no_emulator:
             results["rac_emulator"] = run_rac(args.seconds, args.config,
                                               rac_overrides + ["driver.kind=daq"])["timing"]
+            if args.emulator_before:  # the emulator child as it was: SCHED_OTHER, any CPU
+                results["rac_emulator_other"] = run_rac(
+                    args.seconds, args.config,
+                    rac_overrides + ["driver.kind=daq", "run.realtime.emulator_priority=0"],
+                )["timing"]
     finally:
         stop_group(load)
     ct, rt, so = results["cyclictest"], results["rtloop"], results["rtloop_sleep_only"]
@@ -251,11 +261,13 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         refused = f"; refused: {', '.join(r['refused'])}" if r["refused"] else ""
         print(f"    {label}: {r['ticks']} ticks, {r['overruns']} overruns, "
               f"{r['missed']} missed{refused}")
+        print_stalls(r.get("stalls"))
     for key, label in (("rac_inprocess", "RAC + in-process plant"),
                        ("rac_inprocess_no_log", "the same, no run log"),
                        ("rac_telemetry", "RAC + log + telemetry, 1 subscriber"),
                        ("rac_telemetry_flood", "the same under a subscription flood"),
-                       ("rac_emulator", "RAC + emulator process")):
+                       ("rac_emulator", "RAC + emulator process (FIFO below, other CPU)"),
+                       ("rac_emulator_other", "the same, emulator at SCHED_OTHER")):
         if key in results:
             print_rac(label, results[key], args.period_us)
     return results
@@ -271,6 +283,27 @@ def print_rac(label: str, timing: dict[str, Any], period_us: float) -> None:
     late = timing["lateness_us"]
     print(f"      lateness p99 {late['p99']:.1f} / max {late['max']:.1f} us; "
           f"{timing['ticks']} ticks, {timing['overruns']} overruns, {timing['missed']} missed")
+    print_stalls(timing.get("stalls"))
+
+
+def print_stalls(stalls: dict[str, Any] | None) -> None:
+    """The stall probe's count per cause, and the three worst stalls with their evidence."""
+    if not stalls:
+        return
+    causes = ", ".join(f"{n} {cause}" for cause, n in sorted(stalls["causes"].items(),
+                                                             key=lambda item: -item[1]))
+    print(f"      stalls over {stalls['threshold_us']:g} us: {stalls['stalls']}"
+          f"{' (' + causes + ')' if causes else ''}")
+    worst = sorted(stalls["records"], key=lambda r: -(r["lateness_us"] + r["read_us"]
+                                                      + r["control_us"] + r["write_us"]))
+    for r in worst[:3]:
+        cpus = " ".join(f"{name} busy {c['busy_pct']:.0f} % steal {c['steal_ms']:.0f} ms"
+                        for name, c in r.get("cpus", {}).items())
+        print(f"        tick {r['tick']}: late {r['lateness_us']:.0f} us, read/control/write "
+              f"{r['read_us']:.0f}/{r['control_us']:.0f}/{r['write_us']:.0f} us, "
+              f"faults {r['minflt']}+{r['majflt']}, switches {r['nvcsw']}+{r['nivcsw']} invol., "
+              f"run-queue wait {r.get('runqueue_wait_us', float('nan')):.0f} us; {cpus}: "
+              f"{r['cause']}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -282,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cpu", type=int, help="CPU to measure on (default: the last one)")
     parser.add_argument("--busy-wait-us", type=float, default=250.0,
                         help="rtloop's spin before each deadline (250)")
+    parser.add_argument("--stall-us", type=float, default=1000.0,
+                        help="record and explain every tick later or longer than this "
+                        "([run.realtime] stall_us; 0: off; 1000)")
     parser.add_argument("--conditions", default="idle,loaded", help="idle,loaded")
     parser.add_argument("--stress", default="--cpu 1 --vm 1 --vm-bytes 128M",
                         help="stress-ng workers for 'loaded' (pinned to the other CPUs)")
@@ -291,6 +327,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="override for the full-tick run (repeatable)")
     parser.add_argument("--no-emulator", action="store_true",
                         help="skip the full tick against the emulator process (driver daq)")
+    parser.add_argument("--emulator-before", action="store_true",
+                        help="also the emulator run with the child at SCHED_OTHER on any CPU "
+                        "(run.realtime.emulator_priority = 0), as it was before issue 16")
+    parser.add_argument("--no-log-run", action="store_true",
+                        help="skip the in-process run without its log")
     parser.add_argument("--telemetry", action="store_true",
                         help="also the full tick with telemetry and one subscriber, and under "
                         "a subscription flood")

@@ -397,6 +397,23 @@ def _serve_can(args: Any) -> int:
     return can_server.main(argv)
 
 
+def place_for_realtime(realtime: Any) -> None:
+    """A realtime run's emulator (``[run.realtime] emulator_priority``, ``cpu``): SCHED_FIFO
+    below the loop, on the CPUs other than the loop's when it is pinned and there are others,
+    so the loop's every read waits on a peer that the other CPU's load cannot delay. This
+    process exits with the run: nothing to undo. A refusal is a note and the run goes on."""
+    cpu, fifo = realtime.cpu, realtime.emulator_fifo
+    try:
+        others = os.sched_getaffinity(0) - {cpu}
+        if cpu >= 0 and others:
+            os.sched_setaffinity(0, others)
+        if fifo > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+    except OSError as exc:
+        print(f"emulator: note: SCHED_FIFO {fifo} / CPUs other than {cpu} refused "
+              f"({exc.strerror}); serving at the default priority", file=sys.stderr)
+
+
 def run(args: Any) -> int:
     """Load the config, bind, print one JSON line ``{"ready": true, "endpoint": ...}`` on
     stdout, serve until SIGINT/SIGTERM/SIGHUP (or the parent's end). Raises ConfigError."""
@@ -418,6 +435,8 @@ def run(args: Any) -> int:
         endpoint = check_endpoint(Section({}, "command line", ""), "--endpoint",
                                   args.endpoint)
     clock = args.clock or config.run.clock
+    if clock == "realtime":
+        place_for_realtime(config.run.realtime)  # before ZeroMQ's threads: they inherit it
     card = make_card(config, settings)
     try:
         server = DaqServer(card, clock, config.run.period, endpoint, curve=settings.curve)

@@ -47,9 +47,20 @@ class RealtimeSettings:
     gc_freeze: bool = True  # gc.collect(); gc.freeze(); gc.disable() for the run
     cpu_dma_latency: bool = True  # hold /dev/cpu_dma_latency at 0 (no deep C-states)
     busy_wait_us: float = 250.0  # sleep to deadline - this, then spin; only under SCHED_FIFO
+    # The emulator child's SCHED_FIFO priority in a realtime run (emulator.server): -1 one
+    # below the loop's (SCHED_OTHER if the loop is), 0 SCHED_OTHER; with ``cpu`` set it runs
+    # on the other CPUs, so the loop waits on a peer that stress on its CPU cannot delay.
+    emulator_priority: int = -1
     # Record every tick later, or whose previous tick computed longer, than this (us), with
     # what the thread and the machine did meanwhile (rtloop.clock.StallProbe); 0: off.
     stall_us: float = 0.0
+
+    @property
+    def emulator_fifo(self) -> int:
+        """The emulator child's SCHED_FIFO priority; 0: SCHED_OTHER."""
+        if self.emulator_priority >= 0:
+            return self.emulator_priority
+        return max(0, self.priority - 1)
 
 
 @dataclass(frozen=True)
@@ -209,6 +220,7 @@ def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
         gc_freeze=s.boolean("gc_freeze", d.gc_freeze),
         cpu_dma_latency=s.boolean("cpu_dma_latency", d.cpu_dma_latency),
         busy_wait_us=busy_wait_us,
+        emulator_priority=s.integer("emulator_priority", d.emulator_priority, ge=-1, le=99),
         stall_us=s.number("stall_us", d.stall_us, ge=0.0, le=1e6),
     )
     s.finish()

@@ -1,0 +1,76 @@
+"""Where a realtime run puts its emulator child: SCHED_FIFO below the loop (or what
+``[run.realtime] emulator_priority`` says) on the CPUs other than the loop's, every thread of
+it (ZeroMQ's I/O threads start after the placement and inherit it). Read back from
+/proc/PID/task/*/stat and sched_getaffinity; needs root for SCHED_FIFO."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from emulator.launch import EmulatorProcess
+from rtloop.config import RealtimeSettings, load_config
+
+ROOT = Path(__file__).resolve().parent.parent
+STEP = ROOT / "configs" / "step.toml"
+CPUS = os.sched_getaffinity(0)
+
+needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root")
+
+
+def policies(pid: int) -> set[tuple[int, int]]:
+    """(policy, rt_priority) of every thread of ``pid`` (fields 41 and 40 of stat)."""
+    out = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        out.add((int(fields[38]), int(fields[37])))
+    return out
+
+
+def zmq_threads(pid: int) -> list[int]:
+    return [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()
+            if (t / "comm").read_text().startswith("ZMQ")]
+
+
+def start(*overrides: str) -> EmulatorProcess:
+    """The emulator child (a context manager that starts it) of a realtime config."""
+    raw = load_config(STEP, ['run.clock="realtime"', *overrides]).raw
+    return EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"])
+
+
+def test_the_default_is_one_below_the_loop():
+    assert RealtimeSettings(priority=80).emulator_fifo == 79
+    assert RealtimeSettings(priority=0).emulator_fifo == 0
+    assert RealtimeSettings(priority=80, emulator_priority=0).emulator_fifo == 0
+    assert RealtimeSettings(priority=80, emulator_priority=30).emulator_fifo == 30
+
+
+@needs_root
+@pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs")
+def test_emulator_runs_fifo_below_the_loop_on_the_other_cpus():
+    cpu = max(CPUS)
+    with start("run.realtime.priority=60", f"run.realtime.cpu={cpu}") as child:
+        pid = child.process.pid
+        assert os.sched_getaffinity(pid) == CPUS - {cpu}
+        threads = zmq_threads(pid)
+        assert threads, "ZeroMQ's I/O thread"
+        for tid in [pid, *threads]:
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+            assert os.sched_getparam(tid).sched_priority == 59
+            assert os.sched_getaffinity(tid) == CPUS - {cpu}
+
+
+@needs_root
+def test_emulator_priority_zero_and_no_cpu_leave_it_as_it_was():
+    with start("run.realtime.emulator_priority=0", "run.realtime.cpu=-1") as child:
+        pid = child.process.pid
+        assert policies(pid) == {(os.SCHED_OTHER, 0)}
+        assert os.sched_getaffinity(pid) == CPUS
+
+
+def test_lockstep_emulator_stays_at_normal_priority():
+    raw = load_config(STEP, ["run.realtime.cpu=0"]).raw
+    with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:
+        assert policies(child.process.pid) == {(os.SCHED_OTHER, 0)}
