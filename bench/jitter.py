@@ -89,6 +89,79 @@ def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int) -> d
     return figures
 
 
+class SchedTrace:
+    """``perf record -e sched:sched_switch`` on the measured CPU on CLOCK_MONOTONIC (the
+    clock's time source) while a run lasts: what ran on the loop's CPU during each stall."""
+
+    def __init__(self, cpu: int, enabled: bool) -> None:
+        self.cpu, self.enabled = cpu, enabled and shutil.which("perf") is not None
+        self.switches: list[tuple[int, str, int]] = []  # (ns, next comm, next pid)
+        self._dir = tempfile.TemporaryDirectory(prefix="rtloop-jitter-perf-")
+        self._path = Path(self._dir.name) / "sched.data"
+        self._proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> SchedTrace:
+        if self.enabled:
+            self._proc = subprocess.Popen(
+                ["perf", "record", "-q", "-k", "CLOCK_MONOTONIC", "-e", "sched:sched_switch",
+                 "-C", str(self.cpu), "-o", str(self._path)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            time.sleep(0.5)
+            if self._proc.poll() is not None:
+                self.enabled, self._proc = False, None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._proc is None:
+            self._dir.cleanup()
+            return
+        self._proc.send_signal(signal.SIGINT)
+        self._proc.wait(timeout=30)
+        out = subprocess.run(["perf", "script", "-i", str(self._path), "--ns", "-F",
+                              "time,trace"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            stamp, _, trace = line.partition(":")
+            fields = dict(f.split("=", 1) for f in trace.split("==>")[-1].split()
+                          if "=" in f)
+            with contextlib.suppress(ValueError, KeyError):
+                self.switches.append((round(float(stamp) * 1e9), fields["next_comm"],
+                                      int(fields["next_pid"])))
+        self._dir.cleanup()
+
+    def who_ran(self, start_ns: int, end_ns: int) -> dict[str, float]:
+        """us per task (comm) on the CPU in [start, end), the loop's own thread left out."""
+        out: dict[str, float] = {}
+        me = os.getpid()
+        for (t0, comm, pid), (t1, _, _) in zip(self.switches, self.switches[1:]):
+            overlap = min(t1, end_ns) - max(t0, start_ns)
+            if overlap > 0 and pid != me:
+                name = "idle" if pid == 0 else comm
+                out[name] = out.get(name, 0.0) + overlap / 1e3
+        return out
+
+    def explain(self, stalls: dict[str, Any] | None, period_ns: int) -> None:
+        """Each stall record gets ``on_cpu`` (who ran from the previous deadline to the wake)
+        and, where another task held the CPU for most of it, that as its cause."""
+        if not stalls or not self.switches:
+            return
+        causes: dict[str, int] = {}
+        for r in stalls["records"]:
+            deadline = r["wake_ns"] - round(r["lateness_us"] * 1e3)
+            on_cpu = self.who_ran(deadline - period_ns, r["wake_ns"])
+            r["on_cpu"] = {k: round(v, 1) for k, v in sorted(on_cpu.items(),
+                                                             key=lambda kv: -kv[1])}
+            others = {k: v for k, v in on_cpu.items() if k != "idle"}
+            late = r["lateness_us"]
+            # Runnable and waiting while another task ran: that task preempted the loop.
+            # Not runnable (no run-queue wait) while "another task ran": the vCPU was gone and
+            # the guest charged the lost time to the task that was current; the VM's.
+            if (others and r["cause"] in ("preempted (kernel)", "late wake-up (VM)")
+                    and r.get("runqueue_wait_us", 0) > late / 2):
+                r["cause"] = f"preempted by {max(others, key=lambda k: others[k])}"
+            causes[r["cause"]] = causes.get(r["cause"], 0) + 1
+        stalls["causes"] = causes
+
+
 def run_rtloop_clock(seconds: float, period: float, settings: RealtimeSettings,
                      ) -> dict[str, Any]:
     """The realtime clock with a trivial tick (a float update)."""
@@ -219,20 +292,30 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
                                     busy_wait_us=args.busy_wait_us, stall_us=args.stall_us)
         sleep_only = RealtimeSettings(priority=args.priority, cpu=cpu, busy_wait_us=0.0,
                                       stall_us=args.stall_us)
+        period_ns = round(period * 1e9)
+
+        def traced(run: Any, *run_args: Any, timing: bool = False) -> dict[str, Any]:
+            with SchedTrace(cpu, args.perf) as trace:
+                figures = run(*run_args)
+            out = figures["timing"] if timing else figures
+            trace.explain(out.get("stalls"), period_ns)
+            return out
+
         results = {
             "cyclictest": run_cyclictest(args.seconds, args.period_us, args.priority, cpu),
-            "rtloop": run_rtloop_clock(args.seconds, period, settings),
-            "rtloop_sleep_only": run_rtloop_clock(args.seconds, period, sleep_only),
+            "rtloop": traced(run_rtloop_clock, args.seconds, period, settings),
+            "rtloop_sleep_only": traced(run_rtloop_clock, args.seconds, period, sleep_only),
         }
         rac_overrides = [f"run.period={period!r}", f"run.realtime.priority={args.priority}",
                          f"run.realtime.cpu={cpu}",
                          f"run.realtime.busy_wait_us={args.busy_wait_us!r}",
                          f"run.realtime.stall_us={args.stall_us!r}", *args.rac_set]
-        results["rac_inprocess"] = run_rac(args.seconds, args.config, rac_overrides)["timing"]
+        results["rac_inprocess"] = traced(run_rac, args.seconds, args.config, rac_overrides,
+                                          timing=True)
         # The same without the recorder thread: what the log writer costs the tick in the GIL.
         if not args.no_log_run:
-            results["rac_inprocess_no_log"] = run_rac(args.seconds, args.config,
-                                                      rac_overrides, log=False)["timing"]
+            results["rac_inprocess_no_log"] = traced(run_rac, args.seconds, args.config,
+                                                     rac_overrides, False, timing=True)
         if args.telemetry:
             results["rac_telemetry"] = run_rac(args.seconds, args.config, rac_overrides,
                                                telemetry="subscriber")["timing"]
@@ -241,13 +324,14 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         # The same RAC tick through the DAQ driver against the emulator process, which the
         # run starts as its own child (realtime: the card integrates on its own clock).
         if not args.no_emulator:
-            results["rac_emulator"] = run_rac(args.seconds, args.config,
-                                              rac_overrides + ["driver.kind=daq"])["timing"]
+            results["rac_emulator"] = traced(run_rac, args.seconds, args.config,
+                                             rac_overrides + ["driver.kind=daq"], timing=True)
             if args.emulator_before:  # the emulator child as it was: SCHED_OTHER, any CPU
-                results["rac_emulator_other"] = run_rac(
-                    args.seconds, args.config,
-                    rac_overrides + ["driver.kind=daq", "run.realtime.emulator_priority=0"],
-                )["timing"]
+                results["rac_emulator_other"] = traced(
+                    run_rac, args.seconds, args.config,
+                    rac_overrides + ["driver.kind=daq", "run.realtime.emulator_priority=0",
+                                     "run.realtime.place_threads=false"],
+                    timing=True)
     finally:
         stop_group(load)
     ct, rt, so = results["cyclictest"], results["rtloop"], results["rtloop_sleep_only"]
@@ -267,7 +351,7 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
                        ("rac_telemetry", "RAC + log + telemetry, 1 subscriber"),
                        ("rac_telemetry_flood", "the same under a subscription flood"),
                        ("rac_emulator", "RAC + emulator process (FIFO below, other CPU)"),
-                       ("rac_emulator_other", "the same, emulator at SCHED_OTHER")):
+                       ("rac_emulator_other", "the same, emulator and I/O thread at SCHED_OTHER")):
         if key in results:
             print_rac(label, results[key], args.period_us)
     return results
@@ -304,6 +388,9 @@ def print_stalls(stalls: dict[str, Any] | None) -> None:
               f"faults {r['minflt']}+{r['majflt']}, switches {r['nvcsw']}+{r['nivcsw']} invol., "
               f"run-queue wait {r.get('runqueue_wait_us', float('nan')):.0f} us; {cpus}: "
               f"{r['cause']}")
+        if "on_cpu" in r:
+            ran = ", ".join(f"{k} {v:.0f}" for k, v in list(r["on_cpu"].items())[:4])
+            print(f"          on the CPU from the previous deadline to the wake-up (us): {ran}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -318,6 +405,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stall-us", type=float, default=1000.0,
                         help="record and explain every tick later or longer than this "
                         "([run.realtime] stall_us; 0: off; 1000)")
+    parser.add_argument("--perf", action="store_true",
+                        help="trace the CPU's context switches (perf record sched:sched_switch)"
+                        " to name what ran during each stall")
     parser.add_argument("--conditions", default="idle,loaded", help="idle,loaded")
     parser.add_argument("--stress", default="--cpu 1 --vm 1 --vm-bytes 128M",
                         help="stress-ng workers for 'loaded' (pinned to the other CPUs)")
@@ -329,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="skip the full tick against the emulator process (driver daq)")
     parser.add_argument("--emulator-before", action="store_true",
                         help="also the emulator run with the child at SCHED_OTHER on any CPU "
-                        "(run.realtime.emulator_priority = 0), as it was before issue 16")
+                        "and the loop's other threads as they were before issue 16")
     parser.add_argument("--no-log-run", action="store_true",
                         help="skip the in-process run without its log")
     parser.add_argument("--telemetry", action="store_true",

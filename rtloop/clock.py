@@ -32,12 +32,14 @@ that tests feed known times and refuse privileges without touching the wall cloc
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
 import os
 import struct
 import sys
+import threading
 import time
 from array import array
 from collections.abc import Callable
@@ -108,6 +110,19 @@ class System:
 
     def set_affinity(self, cpus: set[int]) -> None:
         os.sched_setaffinity(0, cpus)
+
+    def other_threads(self) -> list[int]:
+        """This process's threads but the calling one (e.g. a driver's ZeroMQ I/O thread)."""
+        me = threading.get_native_id()
+        return [int(t) for t in os.listdir("/proc/self/task") if int(t) != me]
+
+    def get_thread(self, tid: int) -> tuple[int, int, set[int]]:
+        return (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority,
+                os.sched_getaffinity(tid))
+
+    def set_thread(self, tid: int, policy: int, priority: int, cpus: set[int]) -> None:
+        os.sched_setaffinity(tid, cpus)
+        os.sched_setscheduler(tid, policy, os.sched_param(priority))
 
     def mlockall(self) -> None:
         self._check(self.libc().mlockall(_MCL_CURRENT | _MCL_FUTURE))
@@ -476,6 +491,25 @@ class RealtimeClock:
                 return before
             fifo = attempt(f"SCHED_FIFO {s.priority}", raise_priority,
                            lambda before: system.set_scheduler(*before))
+        if fifo and s.place_threads and s.priority > 1:
+            def place() -> dict[int, tuple[int, int, set[int]]]:
+                before = {tid: system.get_thread(tid) for tid in system.other_threads()}
+                cpus = {s.cpu} if s.cpu >= 0 else system.get_affinity()
+                placed: dict[int, tuple[int, int, set[int]]] = {}
+                try:
+                    for tid, state in before.items():
+                        system.set_thread(tid, os.SCHED_FIFO, s.priority - 1, cpus)
+                        placed[tid] = state
+                except OSError:
+                    restore(placed)
+                    raise
+                return placed
+
+            def restore(placed: dict[int, tuple[int, int, set[int]]]) -> None:
+                for tid, state in placed.items():
+                    with contextlib.suppress(ProcessLookupError):  # the thread has ended
+                        system.set_thread(tid, *state)
+            attempt(f"other threads at SCHED_FIFO {s.priority - 1}", place, restore)
         # Spinning only pays under SCHED_FIFO: a SCHED_OTHER thread is preempted mid-spin.
         self.busy_wait_ns = round(s.busy_wait_us * 1e3) if fifo else 0
         if s.mlockall:

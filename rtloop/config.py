@@ -47,6 +47,10 @@ class RealtimeSettings:
     gc_freeze: bool = True  # gc.collect(); gc.freeze(); gc.disable() for the run
     cpu_dma_latency: bool = True  # hold /dev/cpu_dma_latency at 0 (no deep C-states)
     busy_wait_us: float = 250.0  # sleep to deadline - this, then spin; only under SCHED_FIFO
+    # The process's other threads (a driver's ZeroMQ I/O thread, which every exchange with
+    # the emulator goes through) on the loop's CPU at SCHED_FIFO one below the loop: they run
+    # while the loop waits on them and never behind the other CPU's load.
+    place_threads: bool = True
     # The emulator child's SCHED_FIFO priority in a realtime run (emulator.server): -1 one
     # below the loop's (SCHED_OTHER if the loop is), 0 SCHED_OTHER; with ``cpu`` set it runs
     # on the other CPUs, so the loop waits on a peer that stress on its CPU cannot delay.
@@ -220,6 +224,7 @@ def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
         gc_freeze=s.boolean("gc_freeze", d.gc_freeze),
         cpu_dma_latency=s.boolean("cpu_dma_latency", d.cpu_dma_latency),
         busy_wait_us=busy_wait_us,
+        place_threads=s.boolean("place_threads", d.place_threads),
         emulator_priority=s.integer("emulator_priority", d.emulator_priority, ge=-1, le=99),
         stall_us=s.number("stall_us", d.stall_us, ge=0.0, le=1e6),
     )

@@ -1,4 +1,6 @@
-"""Where a realtime run puts its emulator child: SCHED_FIFO below the loop (or what
+"""Where a realtime run puts its threads and its emulator child. The loop's process's other
+threads (a driver's ZeroMQ I/O thread) on the loop's CPU at SCHED_FIFO one below it, given back
+at stop. The emulator child: SCHED_FIFO below the loop (or what
 ``[run.realtime] emulator_priority`` says) on the CPUs other than the loop's, every thread of
 it (ZeroMQ's I/O threads start after the placement and inherit it). Read back from
 /proc/PID/task/*/stat and sched_getaffinity; needs root for SCHED_FIFO."""
@@ -6,12 +8,15 @@ it (ZeroMQ's I/O threads start after the placement and inherit it). Read back fr
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 import pytest
+from test_scheduler import ALL_ON, FakeSystem, FakeTime
 
 from emulator.launch import EmulatorProcess
-from rtloop.config import RealtimeSettings, load_config
+from rtloop.clock import RealtimeClock
+from rtloop.config import OverrunSettings, RealtimeSettings, load_config
 
 ROOT = Path(__file__).resolve().parent.parent
 STEP = ROOT / "configs" / "step.toml"
@@ -74,3 +79,76 @@ def test_lockstep_emulator_stays_at_normal_priority():
     raw = load_config(STEP, ["run.realtime.cpu=0"]).raw
     with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:
         assert policies(child.process.pid) == {(os.SCHED_OTHER, 0)}
+
+
+# ------------------------------------------------------------ the loop process's other threads
+
+
+def test_the_loops_other_threads_are_placed_and_given_back():
+    system = FakeSystem()
+    system.state["threads"][4243] = (os.SCHED_OTHER, 0, frozenset({0, 1}))
+    before = dict(system.state["threads"])
+    clock = RealtimeClock(0.005, ALL_ON, system=system, now=FakeTime(step=1000).now,
+                          sleep=FakeTime().sleep, report=lambda _: None)
+    clock.start()
+    assert set(system.state["threads"].values()) == {(os.SCHED_FIFO, 79, frozenset({1}))}
+    real_set = system.set_thread
+
+    def ended(tid, *state):  # thread 4243 ends during the run: giving it back finds nobody
+        if tid == 4243:
+            raise ProcessLookupError(3, "No such process")
+        real_set(tid, *state)
+    system.set_thread = ended
+    messages: list[str] = []
+    clock.report = messages.append
+    clock.stop()
+    assert messages == []
+    del system.state["threads"][4243]
+    assert system.state["threads"] == {4242: before[4242]}
+
+
+def test_a_refused_thread_placement_gives_back_what_it_had_placed():
+    system = FakeSystem()
+    system.state["threads"][4243] = (os.SCHED_OTHER, 0, frozenset({0, 1}))
+    before = dict(system.state["threads"])
+    calls = []
+    real_set = system.set_thread
+
+    def second_refused(tid, *state):
+        calls.append(tid)
+        if len(calls) == 2:
+            raise PermissionError(1, "Operation not permitted")
+        real_set(tid, *state)
+    system.set_thread = second_refused
+    messages: list[str] = []
+    clock = RealtimeClock(0.005, ALL_ON, system=system, now=FakeTime().now,
+                          sleep=FakeTime().sleep, report=messages.append)
+    clock.start()
+    assert system.state["threads"] == before  # the first was put back at once
+    assert any("other threads at SCHED_FIFO 79 refused" in m for m in messages)
+    clock.stop()
+    assert system.state["threads"] == before
+
+
+@needs_root
+def test_a_real_thread_runs_below_the_loop_on_its_cpu_and_is_given_back():
+    cpu = min(CPUS)
+    stop = threading.Event()
+    thread = threading.Thread(target=stop.wait)
+    thread.start()
+    tid = thread.native_id
+    try:
+        before = os.sched_getscheduler(tid), os.sched_getaffinity(tid)
+        clock = RealtimeClock(0.001, RealtimeSettings(priority=10, cpu=cpu, mlockall=False),
+                              OverrunSettings("catch_up"), report=lambda _: None)
+        clock.start()
+        try:
+            during = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority,
+                      os.sched_getaffinity(tid))
+        finally:
+            clock.stop()
+        assert during == (os.SCHED_FIFO, 9, {cpu})
+        assert (os.sched_getscheduler(tid), os.sched_getaffinity(tid)) == before
+    finally:
+        stop.set()
+        thread.join()

@@ -69,7 +69,8 @@ class FakeSystem(System):
         super().__init__()
         self.refuse = set(refuse)
         self.state = {"scheduler": (os.SCHED_OTHER, 0), "affinity": {0, 1},
-                      "slack": 50_000, "mlocked": False}
+                      "slack": 50_000, "mlocked": False,
+                      "threads": {4242: (os.SCHED_OTHER, 0, frozenset({0, 1}))}}
         self.dma: io.BytesIO | None = None
 
     def _gate(self, name: str) -> None:
@@ -91,6 +92,18 @@ class FakeSystem(System):
     def set_affinity(self, cpus):
         self._gate("affinity")
         self.state["affinity"] = set(cpus)
+
+    def other_threads(self):
+        return sorted(self.state["threads"])
+
+    def get_thread(self, tid):
+        policy, priority, cpus = self.state["threads"][tid]
+        return policy, priority, set(cpus)
+
+    def set_thread(self, tid, policy, priority, cpus):
+        self._gate("threads")
+        self.state["threads"] = {**self.state["threads"], tid: (policy, priority,
+                                                                frozenset(cpus))}
 
     def mlockall(self):
         self._gate("mlockall")
@@ -318,8 +331,8 @@ def test_everything_granted_is_undone_at_stop(tmp_path):
                                       duration=0.05, step=1_000)  # spins: time must move
     assert result.exit_code == ExitCode.OK and loop.messages == []
     assert result.summary["timing"]["realtime"]["granted"] == [
-        "cpu 1 affinity", "SCHED_FIFO 80", "mlockall", "cpu_dma_latency 0",
-        "timer slack 1 ns", "gc frozen"]
+        "cpu 1 affinity", "SCHED_FIFO 80", "other threads at SCHED_FIFO 79", "mlockall",
+        "cpu_dma_latency 0", "timer slack 1 ns", "gc frozen"]
     assert system.state == FakeSystem().state
     assert system.dma is not None and system.dma.closed
     assert gc.isenabled() == was_enabled and gc.get_freeze_count() == 0
@@ -359,6 +372,8 @@ def test_real_set_up_is_granted_and_undone():
     setup = clock.timing.setup
     steps = {f"cpu {cpu} affinity", "SCHED_FIFO 10", "mlockall", "cpu_dma_latency 0",
              "timer slack 1 ns", "gc frozen"}
+    if "SCHED_FIFO 10" in setup["granted"]:  # then pytest's other threads go below it
+        steps.add("other threads at SCHED_FIFO 9")
     assert set(setup["granted"]) | set(setup["refused"]) == steps
     if "SCHED_FIFO 10" in setup["granted"]:
         assert during[0] == os.SCHED_FIFO and clock.busy_wait_ns == 100_000
