@@ -461,6 +461,11 @@ def run(args: Any) -> int:
         return bool(stop)
 
     latency_fd = hold_cpu_dma_latency() if settings.hold_cpu_dma_latency else None
+    if clock == "realtime":  # no full collection of the imports' objects mid-request
+        import gc
+
+        gc.collect()
+        gc.freeze()
     print(json.dumps({"ready": True, "endpoint": server.endpoint, "clock": clock,
                       "protocol": PROTOCOL, "pid": os.getpid()}), flush=True)
     try:
