@@ -240,9 +240,14 @@ def run_rac(seconds: float, config: str, overrides: list[str], log: bool = True,
             for child in children:
                 child.kill()
                 child.wait()
-        if code != 0 or not summary_path.exists():
+        if not summary_path.exists():
             raise SystemExit(f"jitter: rtloop run {config} ended with exit code {code}")
-        return json.loads(summary_path.read_text())
+        summary = json.loads(summary_path.read_text())
+        if code != 0:  # a fault (e.g. a stall tripped a check): its figures up to the fault
+            print(f"  note: rtloop run {config} {' '.join(overrides[-3:])} ended with exit "
+                  f"code {code} after {summary['timing']['ticks']} ticks")
+            summary["timing"]["exit_code"] = code
+        return summary
 
 
 def start_load(args: argparse.Namespace, cpu: int) -> subprocess.Popen | None:
@@ -304,8 +309,10 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         results = {
             "cyclictest": run_cyclictest(args.seconds, args.period_us, args.priority, cpu),
             "rtloop": traced(run_rtloop_clock, args.seconds, period, settings),
-            "rtloop_sleep_only": traced(run_rtloop_clock, args.seconds, period, sleep_only),
         }
+        results["rtloop_sleep_only"] = (results["rtloop"] if args.no_sleep_only else
+                                        traced(run_rtloop_clock, args.seconds, period,
+                                               sleep_only))
         rac_overrides = [f"run.period={period!r}", f"run.realtime.priority={args.priority}",
                          f"run.realtime.cpu={cpu}",
                          f"run.realtime.busy_wait_us={args.busy_wait_us!r}",
@@ -365,8 +372,10 @@ def print_rac(label: str, timing: dict[str, Any], period_us: float) -> None:
           f"{tick['p999']:.1f} / max {tick['max']:.1f} us; p99 = "
           f"{100 * tick['p99'] / period_us:.2f} % of the period (p99: {phases} us)")
     late = timing["lateness_us"]
+    ended = f"; EXIT {timing['exit_code']}" if timing.get("exit_code") else ""
     print(f"      lateness p99 {late['p99']:.1f} / max {late['max']:.1f} us; "
-          f"{timing['ticks']} ticks, {timing['overruns']} overruns, {timing['missed']} missed")
+          f"{timing['ticks']} ticks, {timing['overruns']} overruns, {timing['missed']} "
+          f"missed{ended}")
     print_stalls(timing.get("stalls"))
 
 
@@ -420,6 +429,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--emulator-before", action="store_true",
                         help="also the emulator run with the child at SCHED_OTHER on any CPU "
                         "and the loop's other threads as they were before issue 16")
+    parser.add_argument("--no-sleep-only", action="store_true",
+                        help="skip the clock run without the spin (its rows repeat the spin's)")
     parser.add_argument("--no-log-run", action="store_true",
                         help="skip the in-process run without its log")
     parser.add_argument("--telemetry", action="store_true",

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -48,21 +49,31 @@ def main() -> int:
     parser.add_argument("--config", default=str(ROOT / "configs" / "step.toml"))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--no-load", action="store_true", help="do not load the other core")
+    parser.add_argument("--cpu", type=int, help="the loop's CPU (default: the last one)")
+    parser.add_argument("--stall-us", type=float, default=1000.0,
+                        help="explain every tick later or longer than this (0: off; 1000)")
     args = parser.parse_args()
 
     seconds = args.minutes * 60.0
+    cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
     load = None
     if not args.no_load:
         if shutil.which("stress-ng") is None:
             print("stress-ng not found: apt-get install -y stress-ng (or pass --no-load)")
             return 2
-        load = subprocess.Popen(["stress-ng", "--cpu", "1", "--timeout", f"{int(seconds) + 60}s",
-                                 "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        others = sorted(os.sched_getaffinity(0) - {cpu}) or [cpu]
+        load = subprocess.Popen(["stress-ng", "--cpu", "1", "--taskset",
+                                 ",".join(map(str, others)), "--timeout",
+                                 f"{int(seconds) + 60}s", "--quiet"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     with tempfile.TemporaryDirectory(prefix="rtloop-soak-") as tmp:
         log, summary = Path(tmp) / "soak.rtlog", Path(tmp) / "soak.json"
         command = [sys.executable, "-m", "rtloop.cli", "run", args.config, "--clock", "realtime",
                    "--duration", str(seconds), "--log", str(log), "--summary", str(summary)]
-        for s in args.set:
+        # The loop on its own CPU (the companion and the emulator then run on the others),
+        # and the stall probe on: each stall is explained in the summary.
+        for s in [f"run.realtime.cpu={cpu}", f"run.realtime.stall_us={args.stall_us!r}",
+                  *args.set]:
             command += ["--set", s]
         print("running:", " ".join(command[2:]), f"({args.minutes:g} min, other core "
               f"{'idle' if load is None else 'loaded by stress-ng'})", flush=True)
@@ -105,6 +116,12 @@ def main() -> int:
         print(f"  overruns: {timing['overruns']}; lateness p50 {late['p50']:.1f} / p99 "
               f"{late['p99']:.1f} / p99.9 {late['p999']:.1f} / max {late['max']:.1f} us; "
               f"tick p99 {tick['p99']:.1f} us, max {tick['max']:.1f} us")
+        stalls = timing.get("stalls")
+        if stalls:
+            causes = ", ".join(f"{n} {c}" for c, n in sorted(stalls["causes"].items(),
+                                                             key=lambda item: -item[1]))
+            print(f"  stalls over {stalls['threshold_us']:g} us: {stalls['stalls']} "
+                  f"({causes or 'none'})")
     else:
         print("  (no timing statistics in the summary)")
     if warm:
