@@ -29,6 +29,24 @@ class RealtimeSettings:
     cpu_dma_latency: bool = setting(True, "hold /dev/cpu_dma_latency at 0 (no deep C-states)")
     busy_wait_us: float = setting(250.0, "spin before each deadline (SCHED_FIFO only); "
                                          "< the period", ge=0.0)
+    # The process's other threads (a driver's ZeroMQ I/O thread, which every exchange with the
+    # emulator goes through) on the loop's CPU at SCHED_FIFO one below the loop: they run while
+    # the loop waits on them, never behind the other CPU's load.
+    place_threads: bool = setting(True, "the other threads of the loop's process on cpu at "
+                                        "SCHED_FIFO priority - 1")
+    # The emulator child's SCHED_FIFO priority in a realtime run: with ``cpu`` set it runs on
+    # the other CPUs, so the loop waits on a peer that stress on its own CPU cannot delay.
+    emulator_priority: int = setting(-1, "the emulator child's SCHED_FIFO priority; -1: "
+                                         "priority - 1, 0: SCHED_OTHER", ge=-1, le=99)
+    stall_us: float = setting(0.0, "> 0: explain every tick later, or after a tick longer, "
+                                   "than this (us); 0: off", ge=0.0, le=1e6)
+
+    @property
+    def emulator_fifo(self) -> int:
+        """The emulator child's SCHED_FIFO priority; 0: SCHED_OTHER."""
+        if self.emulator_priority >= 0:
+            return self.emulator_priority
+        return max(0, self.priority - 1)
 
 
 @dataclass(frozen=True)

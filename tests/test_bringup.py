@@ -96,7 +96,8 @@ def test_bringup_tells_a_reversed_motor_from_a_reversed_sensor(truth, reversed_,
 
 
 def test_bringup_measures_a_dead_band_and_a_tacho_gain():
-    config = load_config(STEP, [*OFFLINE, "emulator.truth.dead_band=0.3", "emulator.truth.tacho_gain=6.0",
+    config = load_config(STEP, [*OFFLINE, "emulator.truth.dead_band=0.3",
+                                "emulator.truth.tacho_gain=6.0",
                                 LIMIT])
     (report,) = bringup(config, Plan())
     assert report.reversed is None
@@ -144,7 +145,8 @@ def test_bringup_measures_each_joint_of_the_2_link_arm_on_its_own():
     plain = bringup(load_config(two_link, OFFLINE), Plan())
     assert [r.name for r in plain] == ["shoulder", "elbow"]
     assert not any(r.differs for r in plain)
-    shoulder, elbow = bringup(load_config(two_link, [*OFFLINE, "emulator.truth.joints.elbow.pot_gain=1.2"]),
+    shoulder, elbow = bringup(load_config(two_link, [
+        *OFFLINE, "emulator.truth.joints.elbow.pot_gain=1.2"]),
                               Plan())
     assert not shoulder.differs
     assert elbow.corrected["pot_gain"] == pytest.approx(1.2, rel=0.05)

@@ -78,7 +78,8 @@ def test_every_rig_and_emulator_key_is_validated_at_load_whatever_the_driver(ove
 def test_the_old_silent_mismatch_is_now_a_config_error_exit_2():
     """`--set driver.kind=daq --set emulator.sensors.pot_gain=2.0` used to exit 0 with the true
     angle 0.75 x the measured one."""
-    done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log", "--set", 'driver.kind="daq"',
+    done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log",
+                           "--set", 'driver.kind="daq"',
                            "--set", "emulator.sensors.pot_gain=2.0"],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == ExitCode.CONFIG
@@ -116,7 +117,7 @@ def test_a_driver_refuses_an_emulator_serving_another_calibration_naming_the_key
         tmp_path, served, key):
     server = ServerThread(f"ipc://{tmp_path}/daq.ipc", served)
     try:
-        driver = make_driver(load_config(STEP, [*OFFLINE, 
+        driver = make_driver(load_config(STEP, [*OFFLINE,
             'driver.kind="daq"', f'driver.daq.endpoint="{server.server.endpoint}"']))
         with pytest.raises(DriverError, match=f"serves {key}") as info:
             driver.open()
@@ -135,7 +136,8 @@ def test_a_driver_refuses_an_emulator_serving_another_calibration_naming_the_key
 def test_a_hand_started_emulator_with_another_calibration_ends_the_run_at_open_exit_3(tmp_path):
     raw = load_config(STEP, [*OFFLINE, "rig.joints.joint1.pot_gain=2.0"]).raw
     with EmulatorProcess(raw, args=["--endpoint", f"ipc://{tmp_path}/hand.ipc"]) as child:
-        done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log", "--set", 'driver.kind="daq"',
+        done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log",
+                               "--set", 'driver.kind="daq"',
                                "--set", f'driver.daq.endpoint="{child.ready["endpoint"]}"'],
                               capture_output=True, text=True, timeout=60)
     assert done.returncode == ExitCode.DRIVER
@@ -160,7 +162,8 @@ def test_the_truth_is_the_same_hardware_in_process_and_through_the_emulator():
 
 
 def test_a_true_pot_gain_scales_what_the_calibrated_driver_reads():
-    config = load_config(STEP, [*OFFLINE, "emulator.truth.pot_gain=2.0", "emulator.truth.pot_noise=0",
+    config = load_config(STEP, [*OFFLINE, "emulator.truth.pot_gain=2.0",
+                                "emulator.truth.pot_noise=0",
                                 "emulator.truth.filter_hz=0"])
     driver = make_driver(config)
     with driver:
