@@ -28,6 +28,7 @@ fresh socket (a retry carries the same ``seq``, so the card does not run it twic
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +44,8 @@ from emulator.server import PROTOCOL, unpack
 from rtloop.errors import ConfigError, DriverError
 from rtloop.security import CurveClient, parse_curve_client, secure_client
 from rtloop.settings import Section
+from rtloop.wire import shm
+from rtloop.wire.shm import ShmClient
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,7 @@ class DaqParams:
     enable_bit: int = 0
     ready_bit: int = 0
     curve: CurveClient | None = None  # for an emulator with [emulator.curve]
+    child_link: str = "shm"  # the link to the driver's own child: shm (faster) or ipc
 
 
 def parse(s: Section) -> DaqParams:
@@ -81,8 +85,17 @@ def parse(s: Section) -> DaqParams:
         return tuple(values)
 
     endpoint = s.string("endpoint", "") or None
-    if endpoint is not None and not endpoint.startswith(("ipc://", "tcp://")):
-        raise s.error("endpoint", f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
+    if endpoint is not None and not endpoint.startswith(("ipc://", "tcp://", shm.SCHEME)):
+        raise s.error("endpoint", f"must be ipc://PATH, tcp://HOST:PORT or shm://NAME "
+                                  f"(got {endpoint!r})")
+    if endpoint is not None and endpoint.startswith(shm.SCHEME):
+        try:
+            shm.path_of(endpoint)
+        except shm.LinkError as exc:
+            raise s.error("endpoint", str(exc)) from None
+    link = s.string("child_link", "shm")
+    if link not in ("shm", "ipc"):
+        raise s.error("child_link", f"must be \"shm\" or \"ipc\" (got {link!r})")
     params = DaqParams(
         endpoint=endpoint,
         timeout=s.number("timeout", d.timeout, gt=0.0, le=60.0),
@@ -101,7 +114,10 @@ def parse(s: Section) -> DaqParams:
         enable_bit=s.integer("enable_bit", d.enable_bit, ge=-1, le=63),
         ready_bit=s.integer("ready_bit", d.ready_bit, ge=-1, le=63),
         curve=parse_curve_client(s.section("curve")),
+        child_link=link,
     )
+    if params.curve is not None and endpoint is not None and endpoint.startswith(shm.SCHEME):
+        raise s.error("curve", "CURVE is for the network: a shm:// link stays on this machine")
     s.finish()
     return params
 
@@ -131,7 +147,7 @@ class DaqDriver(Driver):
         self.endpoint = params.endpoint or ""
         self.child: Any = None
         self.context: zmq.Context | None = None
-        self.socket: zmq.Socket | None = None
+        self.link: ShmClient | ZmqClient | None = None
         self.hello: dict[str, Any] = {}
         self._enabled = False  # the amplifier: enabled by the first write
         self._boot: int | None = None  # the emulator process's id, from its hello
@@ -152,17 +168,13 @@ class DaqDriver(Driver):
     # ------------------------------------------------------------------ the link
 
     def _connect(self) -> None:
-        if self.socket is not None:
-            self.socket.close(0)
-        sock = self.context.socket(zmq.REQ)
-        if self.params.curve is not None:
-            secure_client(sock, self.params.curve)
-        for option, value in ((zmq.LINGER, 0), (zmq.RCVTIMEO, self._timeout_ms),
-                              (zmq.SNDTIMEO, self._timeout_ms),
-                              (zmq.MAXMSGSIZE, 64 * 1024)):
-            sock.setsockopt(option, value)
-        sock.connect(self.endpoint)
-        self.socket = sock
+        """The transport the endpoint's scheme names: shared memory or a ZeroMQ socket."""
+        if self.endpoint.startswith(shm.SCHEME):
+            self.link: ShmClient | ZmqClient = ShmClient(self.endpoint)
+        else:
+            assert self.context is not None  # open() made it
+            self.link = ZmqClient(self.context, self.endpoint, self.params.curve,
+                                  self._timeout_ms)
 
     def _exchange(self, message: dict[str, Any], what: str, attempts: int | None = None,
                   ) -> dict[str, Any]:
@@ -170,15 +182,12 @@ class DaqDriver(Driver):
         data = msgpack.packb(message)
         attempts = self.params.retries + 1 if attempts is None else attempts
         for _ in range(attempts):
-            try:
-                self.socket.send(data)
-                reply = self.socket.recv()
+            reply = self.link.exchange(data, self.params.timeout)
+            if reply is not None:
                 break
-            except zmq.ZMQError:  # Again (a timeout), or a socket left in a bad state
-                self._connect()  # a fresh socket: a lost reply must not wedge REQ
-                if self.child is not None and not self.child.alive():
-                    raise DriverError(f"the emulator process died ({self.child.describe_exit()})"
-                                      f" during the {what} exchange") from None
+            if self.child is not None and not self.child.alive():
+                raise DriverError(f"the emulator process died ({self.child.describe_exit()})"
+                                  f" during the {what} exchange") from None
         else:
             raise DriverError(f"the emulator at {self.endpoint} did not answer the {what} request "
                               f"within {attempts} x {self._timeout_ms} ms: it is dead, stopped "
@@ -213,8 +222,9 @@ class DaqDriver(Driver):
 
             self.child = EmulatorProcess(self.config.raw,
                                          config_name=str(Path(self.config.file).resolve()))
-            self.child.args = ["--endpoint", self.child.ipc_endpoint("daq"),
-                               "--clock", self.config.run.clock]
+            endpoint = (f"{shm.SCHEME}{self.child.directory.name}"
+                        if self.params.child_link == "shm" else self.child.ipc_endpoint("daq"))
+            self.child.args = ["--endpoint", endpoint, "--clock", self.config.run.clock]
             self.endpoint = self.child.start()["endpoint"]
         self._connect()
         self.hello = self._exchange({"op": "hello"}, "hello")
@@ -327,7 +337,7 @@ class DaqDriver(Driver):
         """The 0 V codes and the amplifier disabled, one bounded attempt; never raises."""
         self.last_written = [0.0] * self.dof
         self._pending = None
-        if self.socket is None or not hasattr(self, "_ao_scale"):
+        if self.link is None or not hasattr(self, "_ao_scale"):
             return
         writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(self.last_written))]
         if self.params.enable_bit >= 0:
@@ -340,11 +350,55 @@ class DaqDriver(Driver):
             pass
 
     def close(self) -> None:
-        if self.socket is not None:
-            self.socket.close(0)
-            self.socket = None
+        if self.link is not None:
+            self.link.close()
+            self.link = None
         if self.context is not None:
             self.context.term()
             self.context = None
         if self.child is not None:
             self.child.stop()
+            if self.endpoint.startswith(shm.SCHEME):  # a killed child leaves its file
+                with contextlib.suppress(OSError):
+                    shm.path_of(self.endpoint).unlink()
+
+
+class ZmqClient:
+    """The ZeroMQ REQ link (ipc:// or tcp://): one request, its reply, or None at the timeout;
+    a fresh socket after a timeout (a lost reply must not wedge REQ)."""
+
+    def __init__(self, context: zmq.Context, endpoint: str, curve: CurveClient | None,
+                 timeout_ms: int) -> None:
+        self.context, self.endpoint, self.curve = context, endpoint, curve
+        self.timeout_ms = timeout_ms
+        self.socket: zmq.Socket | None = None
+        self._connect()
+
+    def _connect(self) -> None:
+        if self.socket is not None:
+            self.socket.close(0)
+        sock = self.context.socket(zmq.REQ)
+        if self.curve is not None:
+            secure_client(sock, self.curve)
+        for option, value in ((zmq.LINGER, 0), (zmq.RCVTIMEO, self.timeout_ms),
+                              (zmq.SNDTIMEO, self.timeout_ms),
+                              (zmq.MAXMSGSIZE, 64 * 1024)):
+            sock.setsockopt(option, value)
+        sock.connect(self.endpoint)
+        self.socket = sock
+
+    def exchange(self, data: bytes, timeout: float) -> bytes | None:
+        """The reply to ``data``, or None (the socket's own timeout, ``timeout_ms``)."""
+        sock = self.socket
+        assert sock is not None
+        try:
+            sock.send(data)
+            return sock.recv()
+        except zmq.ZMQError:  # Again (a timeout), or a socket left in a bad state
+            self._connect()
+            return None
+
+    def close(self) -> None:
+        if self.socket is not None:
+            self.socket.close(0)
+            self.socket = None

@@ -62,6 +62,7 @@ from rtloop.security import (
     start_authenticator,
 )
 from rtloop.settings import Section
+from rtloop.wire import shm
 
 PROTOCOL = 1
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:9873"
@@ -82,9 +83,16 @@ def unpack(data: bytes) -> Any:
 
 
 def check_endpoint(s: Section, name: str, endpoint: str) -> str:
-    """An ``ipc://`` or ``tcp://host:port`` endpoint (``*`` as the port picks a free one)."""
-    if not endpoint.startswith(("ipc://", "tcp://")) or len(endpoint) > 200:
-        raise s.error(name, f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
+    """An ``ipc://``, ``tcp://host:port`` (``*`` as the port picks a free one) or ``shm://NAME``
+    endpoint (:mod:`rtloop.wire.shm`, this machine only)."""
+    if not endpoint.startswith(("ipc://", "tcp://", shm.SCHEME)) or len(endpoint) > 200:
+        raise s.error(name, f"must be ipc://PATH, tcp://HOST:PORT or shm://NAME "
+                            f"(got {endpoint!r})")
+    if endpoint.startswith(shm.SCHEME):
+        try:
+            shm.path_of(endpoint)
+        except shm.LinkError as exc:
+            raise s.error(name, str(exc)) from None
     return endpoint
 
 
@@ -142,6 +150,96 @@ def _number(msg: dict, name: str, default: float) -> float:
     return float(value)
 
 
+MULTIPART, DROPPED = object(), object()  # what a link's receive says instead of a request
+LOCKSTEP_SPIN = 0.0  # s: the shm link's busy wait for the next request (0: see rtloop.wire.shm)
+
+
+class ZmqLink:
+    """The server's ZeroMQ REP socket (ipc:// or tcp://): one request, then its reply."""
+
+    def __init__(self, endpoint: str, context: zmq.Context, curve: CurveServer | None) -> None:
+        self.context, self.curve = context, curve
+        self._timeout_ms = 100
+        self.socket = self._bind(endpoint)
+        self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    def _bind(self, endpoint: str) -> zmq.Socket:
+        sock = self.context.socket(zmq.REP)
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.RCVHWM, 1000)
+        sock.setsockopt(zmq.SNDHWM, 1000)
+        sock.setsockopt(zmq.RCVTIMEO, self._timeout_ms)
+        if self.curve is not None:
+            curve_server_socket(sock, self.curve)
+        sock.bind(endpoint)
+        return sock
+
+    def receive(self, timeout: float) -> Any:
+        """A request's bytes, None after ``timeout`` s, or MULTIPART (answer it an error)."""
+        timeout_ms = max(1, round(timeout * 1000))
+        sock = self.socket
+        if timeout_ms != self._timeout_ms:
+            sock.setsockopt(zmq.RCVTIMEO, timeout_ms)
+            self._timeout_ms = timeout_ms
+        try:
+            body = sock.recv()
+        except zmq.Again:
+            return None
+        if sock.getsockopt(zmq.RCVMORE):  # a multi-part request: not ours
+            while sock.getsockopt(zmq.RCVMORE):
+                sock.recv()
+            return MULTIPART
+        return body
+
+    def send(self, reply: bytes) -> bool:
+        try:
+            self.socket.send(reply, zmq.NOBLOCK)
+            return True
+        except zmq.ZMQError:  # the client went away: its loss
+            return False
+
+    def drop_pending(self) -> None:
+        """Drop whatever queued up: a fresh socket on the same endpoint."""
+        self.socket.close(0)
+        self.socket = self._bind(self.endpoint)
+
+    def close(self) -> None:
+        self.socket.close(0)
+        if self.endpoint.startswith("ipc://"):
+            try:
+                os.unlink(self.endpoint[len("ipc://"):])
+            except OSError:
+                pass
+
+
+class ShmLink:
+    """The server's shared-memory link (:mod:`rtloop.wire.shm`): the same requests, replies."""
+
+    def __init__(self, endpoint: str, spin: float) -> None:
+        self.server = shm.ShmServer(endpoint, MAX_MESSAGE)
+        self.endpoint, self.spin = self.server.endpoint, spin
+        self._malformed = 0
+
+    def receive(self, timeout: float) -> Any:
+        """A request's bytes, None after ``timeout`` s, or DROPPED (one malformed: counted)."""
+        body = self.server.receive(timeout, self.spin)
+        if body is None and self.server.malformed != self._malformed:
+            self._malformed = self.server.malformed
+            return DROPPED
+        return body
+
+    def send(self, reply: bytes) -> bool:
+        self.server.send(reply)
+        return True
+
+    def drop_pending(self) -> None:
+        self.server.drop_pending()
+
+    def close(self) -> None:
+        self.server.close()
+
+
 class DaqServer:
     """Serves one :class:`DaqCard` on ``endpoint`` with the ``lockstep`` or ``realtime`` clock."""
 
@@ -154,9 +252,16 @@ class DaqServer:
         self._own_context = context is None
         self.context = context or zmq.Context()
         self.curve = curve
-        self._auth = start_authenticator(self.context, curve) if curve else None
-        self.socket = self._bind(endpoint)
-        self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+        if endpoint.startswith(shm.SCHEME):
+            if curve is not None:
+                raise ValueError("CURVE is for the network: shm:// stays on this machine")
+            self._auth = None
+            self.link: ZmqLink | ShmLink = ShmLink(
+                endpoint, LOCKSTEP_SPIN if clock == "lockstep" else 0.0)
+        else:
+            self._auth = start_authenticator(self.context, curve) if curve else None
+            self.link = ZmqLink(endpoint, self.context, curve)
+        self.endpoint = self.link.endpoint
         self.counters = {"requests": 0, "errors": 0, "dropped": 0, "retried": 0, "stalls": 0}
         self.last_error = ""
         self._silent_until = 0.0
@@ -170,63 +275,48 @@ class DaqServer:
             "hello": self._hello, "reset": self._reset, "io": self._io,
             "fault": self._fault, "status": self._status}
 
-    def _bind(self, endpoint: str) -> zmq.Socket:
-        sock = self.context.socket(zmq.REP)
-        sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.RCVHWM, 1000)
-        sock.setsockopt(zmq.SNDHWM, 1000)
-        sock.setsockopt(zmq.RCVTIMEO, 100)  # ms: wake up to check for a stop
-        if self.curve is not None:
-            curve_server_socket(sock, self.curve)
-        sock.bind(endpoint)
-        return sock
-
     # ------------------------------------------------------------------ serving
 
     def serve(self, should_stop: Callable[[], bool] = lambda: False) -> None:
         """Answer requests until ``should_stop()`` (checked at least every 100 ms)."""
         realtime = self.clock == "realtime"
+        wait = 0.1  # s: wake up to check for a stop
         if realtime:
-            self.socket.setsockopt(zmq.RCVTIMEO, 1)  # the physics needs a turn every ms
+            wait = 0.001  # the physics needs a turn every ms
             self._start_ns = time.monotonic_ns() - self.card.steps * self.h_ns
-        sock = self.socket
+        link = self.link
         while not should_stop():
             if realtime:
                 self._catch_up()
             if self._silent_until:
                 self._keep_silent(should_stop)
-                sock = self.socket
                 continue
-            try:
-                body = sock.recv()
-            except zmq.Again:
+            body = link.receive(wait)
+            if body is None:
                 continue
-            if sock.getsockopt(zmq.RCVMORE):  # a multi-part request: not ours
-                while sock.getsockopt(zmq.RCVMORE):
-                    sock.recv()
-                self.counters["requests"] += 1
+            self.counters["requests"] += 1
+            if body is DROPPED:  # malformed at the link's level: no reply to send
+                self.counters["dropped"] += 1
+                self._error("a malformed message on the shared-memory link (too long or torn)")
+                continue
+            if body is MULTIPART:
                 reply = self._error("a request is one msgpack frame")
             else:
                 if realtime:
                     self._catch_up()
-                self.counters["requests"] += 1
                 reply = self.reply(body)
-            try:
-                sock.send(reply, zmq.NOBLOCK)
-            except zmq.ZMQError:  # the client went away: its loss
+            if not link.send(reply):
                 self.counters["dropped"] += 1
 
     def _keep_silent(self, should_stop: Callable[[], bool]) -> None:
-        """The ``silence`` fault: answer nothing until it ends, then drop whatever queued up
-        (a fresh socket on the same endpoint), as a card that was unplugged would."""
+        """The ``silence`` fault: answer nothing until it ends, then drop whatever queued up,
+        as a card that was unplugged would."""
         while time.monotonic() < self._silent_until and not should_stop():
             if self.clock == "realtime":
                 self._catch_up()
             time.sleep(0.001)
         self._silent_until = 0.0
-        self.socket.close(0)
-        self.socket = self._bind(self.endpoint)
+        self.link.drop_pending()
 
     def _catch_up(self) -> None:
         card = self.card
@@ -323,16 +413,11 @@ class DaqServer:
                 **self.counters}
 
     def close(self) -> None:
-        self.socket.close(0)
+        self.link.close()
         if self._auth is not None:
             self._auth.stop()
         if self._own_context:
             self.context.term()
-        if self.endpoint.startswith("ipc://"):
-            try:
-                os.unlink(self.endpoint[len("ipc://"):])
-            except OSError:
-                pass
 
 
 def warn_if_not_loopback(endpoint: str, curve: bool = False) -> None:
@@ -421,7 +506,7 @@ def run(args: Any) -> int:
     card = make_card(config, settings)
     try:
         server = DaqServer(card, clock, config.run.period, endpoint, curve=settings.curve)
-    except zmq.ZMQError as exc:
+    except (zmq.ZMQError, OSError, ValueError) as exc:
         print(f"emulator: cannot listen on {endpoint}: {exc}", file=sys.stderr)
         return int(ExitCode.DRIVER)
     warn_if_not_loopback(server.endpoint, settings.curve is not None)

@@ -1,0 +1,286 @@
+"""A request/reply link in shared memory for an emulator on the same machine: ``shm://NAME``.
+
+Beside ZeroMQ (which stays for the network), the same messages (the card's msgpack maps) go
+through two seqlock'd mailboxes in one file, ``/dev/shm/rtloop-link-NAME``, that the server
+creates and the client maps. One request is outstanding at a time (the driver is a REQ client),
+so a mailbox per direction is enough; no queue, no lock, no allocation in the file.
+
+File layout (little-endian)::
+
+    0    magic b"RTLINK01", u32 version, u32 capacity (payload bytes of each mailbox)
+    64   the request mailbox:  u32 doorbell, u32 0, u64 id, u32 length, u32 crc32
+    128  the reply mailbox:    u32 doorbell, u32 0, u64 id, u32 length, u32 crc32
+    192  the request's payload (capacity bytes), then the reply's
+
+A mailbox is written as a seqlock: ``id`` = 0 (being written), the payload, its length and
+CRC, then ``id`` = the message's number, last; a reader copies the payload between two reads of
+``id`` and takes it only if both equal, are new, and the CRC matches (so a copy torn by the
+writer, or by a weakly ordered CPU, is read again, never used). A reply carries the id of the
+request it answers, so a late reply to an earlier attempt is never taken for this one's.
+
+The wake-up: the writer then increments the mailbox's doorbell and wakes its waiter with a
+futex (``FUTEX_WAKE`` through ctypes' ``syscall``, on the shared page: it works between
+processes); the reader spins for a bounded time (a reply through the emulator is back in tens of
+microseconds) and then sleeps in ``FUTEX_WAIT`` on the doorbell, up to its timeout. Where the
+futex is not available (not Linux on x86_64/aarch64) the sleep is a 50 us ``time.sleep`` poll.
+
+Robustness, as the ZeroMQ path: a client's attempt that times out is retried as a new message
+(the request's own ``seq`` makes the server answer it from its cache, not run it twice), after
+mapping the file again by name, so an emulator restarted on the same NAME (it replaces the file
+atomically) answers the retry, with its new boot id. A dead or stopped server is a timeout. The
+server drops and counts a message whose length is beyond the capacity or whose CRC never
+matches. NAME is one path component of letters, digits, ``_ . -`` (no ``/``, no ``..``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import mmap
+import os
+import platform
+import re
+import struct
+import time
+import zlib
+from pathlib import Path
+
+MAGIC = b"RTLINK01"
+VERSION = 1
+SCHEME = "shm://"
+DIRECTORY = Path("/dev/shm")
+PREFIX = "rtloop-link-"
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+_HEADER = struct.Struct("<8sII")
+_BOX = struct.Struct("<IIQII")  # doorbell, 0, id, length, crc
+_ID = struct.Struct("<Q")
+_DOORBELL = struct.Struct("<I")
+REQUEST_BOX, REPLY_BOX, PAYLOAD = 64, 128, 192
+DEFAULT_SPIN = 0.0  # s: a reader's busy wait before it sleeps (measured: on 2 shared cores a
+# spin steals the CPU the other end needs; bench/daq_roundtrip.py --spin measures it)
+
+_FUTEX_SYSCALL = {"x86_64": 202, "aarch64": 98}.get(platform.machine())
+_FUTEX_WAIT, _FUTEX_WAKE = 0, 1
+
+
+class LinkError(Exception):
+    """A name that is not valid, or a file that is not a link."""
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+def _libc_syscall():  # type: ignore[no-untyped-def]
+    if _FUTEX_SYSCALL is None:
+        return None
+    try:
+        syscall = ctypes.CDLL(None, use_errno=True).syscall
+    except (OSError, AttributeError):
+        return None
+    syscall.restype = ctypes.c_long
+    return syscall
+
+
+_SYSCALL = _libc_syscall()
+
+
+def path_of(endpoint: str) -> Path:
+    """The file of ``shm://NAME``; LinkError if NAME is not one plain path component."""
+    name = endpoint[len(SCHEME):] if endpoint.startswith(SCHEME) else endpoint
+    if not _NAME.fullmatch(name) or ".." in name:
+        raise LinkError(f"shm://NAME: NAME must be 1-100 letters, digits, '_', '.', '-', "
+                        f"not starting with '.' or '-' and without '..' (got {name!r:.120})")
+    return DIRECTORY / (PREFIX + name)
+
+
+class _Mailboxes:
+    """The mapped file, its two mailboxes and their futex words."""
+
+    def __init__(self, path: Path, mine: int, theirs: int) -> None:
+        fd = os.open(path, os.O_RDWR)
+        try:
+            size = os.fstat(fd).st_size
+            self.inode = os.fstat(fd).st_ino
+            if size < PAYLOAD:
+                raise LinkError(f"{path}: not a link (too short)")
+            self._mm = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        magic, version, capacity = _HEADER.unpack_from(self._mm, 0)
+        if magic != MAGIC or version != VERSION or size != PAYLOAD + 2 * capacity:
+            self._mm.close()
+            raise LinkError(f"{path}: not an rtloop link (or another version)")
+        self.path, self.capacity = path, capacity
+        self._out, self._in = mine, theirs  # the mailbox this end writes, the one it reads
+        self._out_data = PAYLOAD if mine == REQUEST_BOX else PAYLOAD + capacity
+        self._in_data = PAYLOAD + capacity if mine == REQUEST_BOX else PAYLOAD
+        self._words = {box: ctypes.c_uint32.from_buffer(self._mm, box)
+                       for box in (REQUEST_BOX, REPLY_BOX)}
+        self._addresses = {box: ctypes.addressof(word) for box, word in self._words.items()}
+        self.seen = _ID.unpack_from(self._mm, theirs + 8)[0]  # what was there is not for us
+        self.torn = 0  # copies read again because the writer was in the middle of it
+
+    def post(self, message_id: int, data: bytes) -> None:
+        """Write ``data`` as message ``message_id`` into this end's mailbox and ring."""
+        if len(data) > self.capacity:
+            raise ValueError(f"{len(data)} bytes exceed the link's {self.capacity}")
+        mm, box = self._mm, self._out
+        _ID.pack_into(mm, box + 8, 0)  # being written
+        mm[self._out_data:self._out_data + len(data)] = data
+        struct.pack_into("<II", mm, box + 16, len(data), zlib.crc32(data))
+        _ID.pack_into(mm, box + 8, message_id)  # committed
+        word = self._words[box]
+        word.value = (word.value + 1) & 0xFFFFFFFF
+        if _SYSCALL is not None:
+            _SYSCALL(_FUTEX_SYSCALL, ctypes.c_void_p(self._addresses[box]), _FUTEX_WAKE, 1,
+                     None, None, 0)
+
+    def take(self) -> tuple[int, bytes] | None | bool:
+        """The other end's message if a new, whole one is there: ``(id, data)``; None if there
+        is none; False if its length is beyond the capacity (malformed)."""
+        mm, box = self._mm, self._in
+        for _ in range(100):
+            _, _, first, length, crc = _BOX.unpack_from(mm, box)
+            if first == 0 or first == self.seen:
+                return None
+            if length > self.capacity:
+                self.seen = first
+                return False
+            data = mm[self._in_data:self._in_data + length]
+            if _ID.unpack_from(mm, box + 8)[0] == first and zlib.crc32(data) == crc:
+                self.seen = first
+                return first, data
+            self.torn += 1
+        self.seen = _ID.unpack_from(mm, box + 8)[0]
+        return False  # never whole: a writer that died in the middle, or garbage
+
+    def wait(self, deadline: float, spin: float) -> tuple[int, bytes] | None | bool:
+        """:meth:`take` once something arrives, or None at ``deadline`` (time.monotonic)."""
+        word = self._words[self._in]
+        spin_until = min(time.monotonic() + spin, deadline)
+        while True:
+            ring = word.value
+            got = self.take()
+            if got is not None:
+                return got
+            now = time.monotonic()
+            if now >= deadline:
+                return None
+            if now < spin_until:
+                continue
+            left = min(deadline - now, 0.1)
+            if _SYSCALL is None:
+                time.sleep(min(left, 50e-6))
+                continue
+            timeout = _Timespec(int(left), int((left % 1.0) * 1e9))
+            _SYSCALL(_FUTEX_SYSCALL, ctypes.c_void_p(self._addresses[self._in]), _FUTEX_WAIT,
+                     ring, ctypes.byref(timeout), None, 0)
+
+    def skip(self) -> None:
+        """Whatever is in the other end's mailbox now is not answered (the silence fault)."""
+        self.seen = _ID.unpack_from(self._mm, self._in + 8)[0]
+
+    def close(self) -> None:
+        self._words.clear()
+        self._mm.close()
+
+
+class ShmServer:
+    """The server's end: creates the file (replacing any earlier one atomically), waits for
+    requests (:meth:`receive`), answers the last one (:meth:`send`)."""
+
+    def __init__(self, endpoint: str, capacity: int = 64 * 1024) -> None:
+        path = path_of(endpoint)
+        self.endpoint = SCHEME + path.name[len(PREFIX):]
+        temporary = path.with_name(f".{path.name}.{os.getpid()}")
+        fd = os.open(temporary, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.write(fd, _HEADER.pack(MAGIC, VERSION, capacity))
+            os.ftruncate(fd, PAYLOAD + 2 * capacity)
+            os.pwrite(fd, bytes(PAYLOAD + 2 * capacity - _HEADER.size), _HEADER.size)
+        finally:
+            os.close(fd)
+        os.rename(temporary, path)  # a client retrying maps this one, never a half-made file
+        self.path = path
+        self._boxes = _Mailboxes(path, REPLY_BOX, REQUEST_BOX)
+        self._answering = 0
+        self.malformed = 0  # requests dropped: too long, or never whole
+
+    def receive(self, timeout: float, spin: float = 0.0) -> bytes | None:
+        """The next request's bytes, or None after ``timeout`` s (or a malformed one, counted
+        in :attr:`malformed` and not answered)."""
+        got = self._boxes.wait(time.monotonic() + timeout, spin)
+        if got is None:
+            return None
+        if got is False:
+            self.malformed += 1
+            return None
+        self._answering, data = got
+        return data
+
+    def send(self, data: bytes) -> None:
+        """The reply to the request :meth:`receive` returned last."""
+        self._boxes.post(self._answering, data)
+
+    def drop_pending(self) -> None:
+        self._boxes.skip()
+
+    def close(self) -> None:
+        inode = self._boxes.inode
+        self._boxes.close()
+        try:
+            if os.stat(self.path).st_ino == inode:  # not a newer server's file
+                os.unlink(self.path)
+        except OSError:
+            pass
+
+
+class ShmClient:
+    """The client's end: :meth:`exchange` one request for its reply, or None at the timeout."""
+
+    def __init__(self, endpoint: str, spin: float = DEFAULT_SPIN) -> None:
+        self.path = path_of(endpoint)
+        self.spin = spin
+        self._boxes: _Mailboxes | None = None
+        self._next_id = int.from_bytes(os.urandom(4), "big") << 24  # not a previous client's
+
+    def _map(self) -> _Mailboxes | None:
+        """The file as it is now (a restarted server's new one), or None if there is none."""
+        if self._boxes is not None:
+            try:
+                if os.stat(self.path).st_ino == self._boxes.inode:
+                    return self._boxes
+            except OSError:
+                return self._boxes  # gone: keep waiting on the old one (it may come back)
+            self._boxes.close()
+            self._boxes = None
+        try:
+            self._boxes = _Mailboxes(self.path, REQUEST_BOX, REPLY_BOX)
+        except (OSError, LinkError):
+            return None
+        return self._boxes
+
+    def exchange(self, data: bytes, timeout: float) -> bytes | None:
+        """Post ``data``, return the reply to it; None if none came within ``timeout`` s (the
+        next call maps the file again, so a restarted server is reached)."""
+        deadline = time.monotonic() + timeout
+        boxes = self._boxes or self._map()
+        if boxes is None:
+            time.sleep(timeout)  # no server (yet): an attempt's worth of waiting, as a socket
+            return None
+        self._next_id += 1
+        boxes.post(self._next_id, data)
+        while True:
+            got = boxes.wait(deadline, self.spin)
+            if got is None or got is False:
+                self._map()
+                return None
+            reply_id, reply = got
+            if reply_id == self._next_id:
+                return reply
+            # a late reply to an earlier attempt: wait on for this one's
+
+    def close(self) -> None:
+        if self._boxes is not None:
+            self._boxes.close()
+            self._boxes = None
