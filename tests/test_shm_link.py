@@ -1,0 +1,235 @@
+"""The shared-memory link (shm://NAME, rtloop/wire/shm.py): the same logs as ipc bit for bit in
+lockstep, the same endings for a killed, stopped or restarted emulator, bad input dropped and
+counted, names that cannot leave /dev/shm."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import struct
+import subprocess
+import threading
+import time
+import uuid
+
+import msgpack
+import numpy as np
+import pytest
+
+from emulator.server import DaqServer, make_card, parse_settings
+from rtloop.config import load_config
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.wire import shm
+from test_emulator_link import (
+    CYCLOID,
+    RTLOOP,
+    STEP,
+    WITHOUT_RAC,
+    _check_log_up_to_the_kill,
+    _children,
+    _wait_for_rows,
+    check_claims,
+    run_rows,
+)
+
+
+@pytest.fixture
+def name():
+    n = f"test-{uuid.uuid4().hex[:12]}"
+    yield n
+    with contextlib.suppress(OSError):
+        shm.path_of(n).unlink()
+
+
+class ShmServerThread:
+    def __init__(self, endpoint: str) -> None:
+        cfg = load_config(STEP)
+        self.server = DaqServer(make_card(cfg, parse_settings(cfg)), "lockstep",
+                                cfg.run.period, endpoint)
+        self._stop = False
+        self.thread = threading.Thread(target=self.server.serve, args=(lambda: self._stop,))
+        self.thread.start()
+
+    def close(self) -> None:
+        self._stop = True
+        self.thread.join()
+        self.server.close()
+
+
+@pytest.mark.parametrize("plant", ["identified", "arm"])
+def test_the_experiments_over_shm_give_the_ipc_log_bit_for_bit(plant, tmp_path):
+    """The three experiments in lockstep: the driver's own child over shm (the default) and over
+    ipc give the same log, to the bit, and the paper's claims hold."""
+    kind = f'plant.kind="{plant}"'
+    for path in (STEP, WITHOUT_RAC, CYCLOID):
+        over = {}
+        for link in ("shm", "ipc"):
+            _, columns, over[link] = run_rows(path, kind, 'driver.kind="daq"',
+                                              "driver.daq.timeout=1.0",
+                                              f'driver.daq.child_link="{link}"')
+        assert over["shm"].shape == (4000, len(columns))
+        np.testing.assert_array_equal(over["shm"], over["ipc"])
+        check_claims(path, columns, over["shm"])
+
+
+def test_a_hand_started_emulator_over_shm_serves_a_run(name):
+    server = ShmServerThread(f"shm://{name}")
+    try:
+        _, columns, got = run_rows(STEP, "run.duration=1.0", 'driver.kind="daq"',
+                                   f'driver.daq.endpoint="shm://{name}"')
+        _, _, want = run_rows(STEP, "run.duration=1.0", 'driver.kind="daq"',
+                              'driver.daq.child_link="ipc"')
+        np.testing.assert_array_equal(got, want)
+        assert server.server.counters["errors"] == 0
+    finally:
+        server.close()
+    assert not shm.path_of(name).exists()  # the server removes its file
+
+
+def test_a_retried_request_over_shm_is_answered_again_not_run_twice(name):
+    server = ShmServerThread(f"shm://{name}")
+    client = shm.ShmClient(f"shm://{name}")
+    try:
+        request = msgpack.packb({"op": "io", "seq": 7, "write": [], "advance": 1,
+                                 "read": [[0, 0, 0]]})
+        first = msgpack.unpackb(client.exchange(request, 5.0))
+        again = msgpack.unpackb(client.exchange(request, 5.0))  # a retry: a new message
+        assert first == again and first["time_ns"] == 5_000_000
+        status = msgpack.unpackb(client.exchange(msgpack.packb({"op": "status"}), 5.0))
+        assert status["retried"] == 1 and status["time_ns"] == 5_000_000
+    finally:
+        client.close()
+        server.close()
+
+
+def test_malformed_requests_over_shm_are_dropped_or_refused_and_counted(name):
+    server = ShmServerThread(f"shm://{name}")
+    client = shm.ShmClient(f"shm://{name}")
+    try:
+        refused = msgpack.unpackb(client.exchange(b"\xc1 not msgpack", 5.0))
+        assert refused["ok"] is False
+        boxes = client._boxes
+        counters = server.server.counters
+        # Written behind the client's back: a length beyond the mailbox, then a torn message
+        # (its CRC never matches). Each is dropped (no reply) and counted.
+        for message_id, length, crc in ((1 << 40, boxes.capacity + 1, 0),
+                                        ((1 << 40) + 1, 4, 12345)):
+            dropped = counters["dropped"]
+            struct.pack_into("<QII", boxes._mm, shm.REQUEST_BOX + 8, message_id, length, crc)
+            boxes._words[shm.REQUEST_BOX].value += 1
+            deadline = time.monotonic() + 10.0
+            while counters["dropped"] == dropped and time.monotonic() < deadline:
+                time.sleep(0.001)
+            assert counters["dropped"] == dropped + 1
+        with pytest.raises(ValueError):
+            boxes.post(99, b"x" * (boxes.capacity + 1))  # the writer checks its size too
+        status = msgpack.unpackb(client.exchange(msgpack.packb({"op": "status"}), 5.0))
+        assert status["dropped"] == 2 and status["errors"] == 3 and status["requests"] == 4
+        assert msgpack.unpackb(client.exchange(msgpack.packb({"op": "hello"}), 5.0))["ok"]
+    finally:
+        client.close()
+        server.close()
+
+
+@pytest.mark.parametrize("bad", ["../etc/passwd", "a/b", "..", ".hidden", "", "x" * 101,
+                                 "a..b", "-rf", "a b", "name\x00", "/tmp/x"])
+def test_a_shm_name_cannot_leave_dev_shm(bad):
+    with pytest.raises(shm.LinkError):
+        shm.path_of(f"shm://{bad}")
+    if "\x00" not in bad:
+        with pytest.raises(ConfigError, match="driver.daq.endpoint"):
+            load_config(STEP, ['driver.kind="daq"', f'driver.daq.endpoint="shm://{bad}"'])
+
+
+def test_the_emulator_refuses_a_bad_shm_name_as_a_config_error():
+    done = subprocess.run([*RTLOOP, "emulator", STEP, "--endpoint", "shm://../../etc/x"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == ExitCode.CONFIG, done.stderr
+    assert "--endpoint" in done.stderr and "NAME" in done.stderr
+
+
+def _run_against(endpoint: str, log, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                             "--set", f'driver.daq.endpoint="{endpoint}"',
+                             "--set", "driver.daq.timeout=0.2", *extra,
+                             "--duration", "3600", "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _emulator(endpoint: str) -> subprocess.Popen:
+    p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready = json.loads(p.stdout.readline())
+    assert ready["ready"] and ready["endpoint"] == endpoint
+    return p
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
+def test_a_killed_or_stopped_emulator_over_shm_ends_the_run_with_exit_3(name, tmp_path, how):
+    endpoint = f"shm://{name}"
+    emulator = _emulator(endpoint)
+    log = tmp_path / "run.rtlog"
+    run = None
+    try:
+        run = _run_against(endpoint, log)
+        _wait_for_rows(log, 200, run)
+        os.kill(emulator.pid, getattr(signal, how))
+        out, err = run.communicate(timeout=30)
+    finally:
+        for p in (run, emulator):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    assert run.returncode == ExitCode.DRIVER, err
+    assert f"the emulator at {endpoint} did not answer" in err
+    assert "dead, stopped or silent" in err
+    _check_log_up_to_the_kill(log)
+
+
+def test_the_driver_s_own_child_killed_over_shm_is_named(tmp_path):
+    log = tmp_path / "run.rtlog"
+    run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+                            "--set", 'driver.daq.child_link="shm"',
+                            "--set", "driver.daq.timeout=0.2",
+                            "--duration", "3600", "--log", str(log)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_rows(log, 200, run)
+        (child,) = _children(run.pid)
+        cmdline = open(f"/proc/{child}/cmdline", "rb").read()
+        assert b"shm://" in cmdline
+        os.kill(child, signal.SIGKILL)
+        out, err = run.communicate(timeout=20)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == ExitCode.DRIVER, err
+    assert "the emulator process died" in err and "killed by SIGKILL" in err
+    _check_log_up_to_the_kill(log)
+    leftovers = [p for p in shm.DIRECTORY.glob(shm.PREFIX + "rtloop-emulator-*")
+                 if str(p.name) in cmdline.decode()]
+    assert leftovers == []  # the driver removed the killed child's file
+
+
+def test_an_emulator_restarted_over_shm_is_noticed_and_the_run_stops(name, tmp_path):
+    endpoint = f"shm://{name}"
+    first, second, run = _emulator(endpoint), None, None
+    log = tmp_path / "run.rtlog"
+    try:
+        run = _run_against(endpoint, log, "--set", "driver.daq.retries=20",
+                           "--set", "driver.daq.timeout=0.5")
+        _wait_for_rows(log, 200, run)
+        first.kill()
+        first.wait()
+        second = _emulator(endpoint)
+        out, err = run.communicate(timeout=60)
+    finally:
+        for p in (run, first, second):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    assert run.returncode == ExitCode.DRIVER, err
+    assert "restarted during the run" in err
+    _check_log_up_to_the_kill(log)
