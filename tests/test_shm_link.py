@@ -233,3 +233,16 @@ def test_an_emulator_restarted_over_shm_is_noticed_and_the_run_stops(name, tmp_p
     assert run.returncode == ExitCode.DRIVER, err
     assert "restarted during the run" in err
     _check_log_up_to_the_kill(log)
+
+
+def test_1_khz_through_the_emulator_over_shm_meets_the_paper_s_claims():
+    """issue 16 item 3: a 1 ms period (the 0.5 ms physics step divides it), the controller
+    discretised for it (the reference model's ZOH, the RAC's aleph chain and the derivative
+    filters all take the run's period), through the emulator process over shm in lockstep:
+    the in-process log to the bit, and experiment 1's claims."""
+    khz = ["run.period=0.001"]
+    _, columns, local = run_rows(STEP, *khz)
+    _, _, remote = run_rows(STEP, *khz, 'driver.kind="daq"', "driver.daq.timeout=1.0")
+    assert remote.shape == (20000, len(columns))
+    np.testing.assert_array_equal(remote, local)
+    check_claims(STEP, columns, remote)
