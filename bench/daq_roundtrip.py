@@ -1,18 +1,19 @@
-"""The DAQ link's speed: one tick's exchange over ipc and tcp loopback, and the paper's 20 s
+"""The DAQ link's speed: one tick's exchange over ipc, tcp loopback and shared memory, and the paper's 20 s
 experiment through the emulator process against the in-process backend, in one invocation.
 
     python bench/daq_roundtrip.py [--ticks 5000] [--repeat 3] [--realtime 5] [--json FILE]
 
 1. Round trip of one lockstep tick's exchange (D/A write + advance one period + read the pot,
    the tacho and the ready bit), as the driver does it, over ``ipc://`` and over
-   ``tcp://127.0.0.1``: median, p99, max in us. Also the same exchange without the advance
+   ``tcp://127.0.0.1`` and over ``shm://`` (rtloop/wire/shm.py): median, p99, max in us. Also the same exchange without the advance
    (the link and the request handling alone, no physics).
 2. ``configs/step.toml`` (20 s) in lockstep, in-process vs through the emulator process
    (``driver.kind = daq``, its own child): the loop's ticks alone (first to last tick), and the
    whole run including starting and stopping the child; each as a multiple of real time, best
    and median of ``--repeat``.
-3. A realtime run of ``--realtime`` seconds through the emulator: per-tick read and write
-   exchange times, and the tracking against the same run in lockstep.
+3. A realtime run of ``--realtime`` seconds through the emulator (its own child over ipc, then
+   over shm), at 5 ms and at 1 ms: the full tick's p50/p99/p99.9/max, overruns and missed
+   ticks, per-tick read and write exchange times, the tracking against the run in lockstep.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ EXTRA: list[str] = []  # --set overrides for every run (e.g. --no-latency-hold)
 def round_trips(transport: str, ticks: int) -> dict[str, dict[str, float]]:
     config = load_config(STEP, ['driver.kind="daq"', *EXTRA])
     child = EmulatorProcess(config.raw)
-    endpoint = child.ipc_endpoint() if transport == "ipc" else "tcp://127.0.0.1:*"
+    endpoint = {"ipc": child.ipc_endpoint(), "tcp": "tcp://127.0.0.1:*",
+                "shm": f"shm://{child.directory.name}"}[transport]
     child.args = ["--endpoint", endpoint]
     child.start()
     try:
@@ -113,9 +115,10 @@ def experiment(kind: str, overrides: list[str] = ()) -> dict[str, float]:
             "iae": result.summary["joints"]["joint1"]["iae"]}
 
 
-def realtime(seconds: float) -> dict[str, object]:
+def realtime(seconds: float, link: str = "shm", period: float = 0.005) -> dict[str, object]:
     config = load_config(STEP, ['driver.kind="daq"', 'run.clock="realtime"',
-                                f"run.duration={seconds}", *EXTRA])
+                                f"run.duration={seconds}", f'driver.daq.child_link="{link}"',
+                                f"run.period={period}", *EXTRA])
     driver = make_driver(config)
     reads, writes = [], []
     read, write = driver.read, driver.write
@@ -134,8 +137,11 @@ def realtime(seconds: float) -> dict[str, object]:
     driver.read, driver.write = timed_read, timed_write
     loop = Loop(config, driver, make_clock("realtime", config.run.period))
     result = loop.run()
-    lockstep = experiment("inprocess", [f"run.duration={seconds}"])
+    lockstep = experiment("inprocess", [f"run.duration={seconds}", f"run.period={period}"])
+    timing = result.summary["timing"]
     return {"exit": result.reason, "ticks": result.ticks, "wall_s": result.wall_time,
+            "tick_us": timing["tick_us"], "overruns": timing["overruns"],
+            "missed": timing["missed"],
             "read": percentiles(reads), "write": percentiles(writes),
             "iae": result.summary["joints"]["joint1"]["iae"], "iae_lockstep": lockstep["iae"]}
 
@@ -156,7 +162,7 @@ def main() -> int:
           "machine shows in the p99 and the ratios)")
 
     print("1. one lockstep tick's exchange (D/A + advance 5 ms + 3 reads), us")
-    for transport in ("ipc", "tcp"):
+    for transport in ("ipc", "tcp", "shm"):
         figures[transport] = r = round_trips(transport, args.ticks)
         for name, p in r.items():
             print(f"   {transport} {name:16s} median {p['median_us']:7.1f}  p99 "
@@ -177,15 +183,21 @@ def main() -> int:
     print("   through the process / in-process (ticks, best): "
           f"{best['daq'] / best['inprocess']:.2f}")
 
-    if args.realtime > 0:
-        figures["realtime"] = r = realtime(args.realtime)
-        print(f"3. realtime, {args.realtime:g} s through the emulator: {r['exit']}, "
-              f"{r['ticks']} ticks in {r['wall_s']:.2f} s wall (with the child's start)")
-        for name in ("read", "write"):
-            p = r[name]
-            print(f"   {name:5s} exchange median {p['median_us']:7.1f}  p99 {p['p99_us']:7.1f}  "
-                  f"max {p['max_us']:8.1f} us")
-        print(f"   IAE {r['iae']:.4f} rad s (lockstep in-process: {r['iae_lockstep']:.4f})")
+    for period in (0.005, 0.001) if args.realtime > 0 else ():
+        for link in ("ipc", "shm"):
+            figures[f"realtime_{link}_{period * 1e3:g}ms"] = r = realtime(args.realtime, link,
+                                                                            period)
+            t = r["tick_us"]
+            print(f"3. realtime, {args.realtime:g} s at {period * 1e3:g} ms through the "
+                  f"emulator over {link}: {r['exit']}, {r['ticks']} ticks; full tick p50 "
+                  f"{t['p50']:.1f} p99 {t['p99']:.1f} p99.9 {t['p999']:.1f} max {t['max']:.1f} "
+                  f"us; {r['overruns']} overruns, {r['missed']} missed; load "
+                  f"{os.getloadavg()[0]:.2f}")
+            for name in ("read", "write"):
+                p = r[name]
+                print(f"   {name:5s} exchange median {p['median_us']:7.1f}  p99 "
+                      f"{p['p99_us']:7.1f}  max {p['max_us']:8.1f} us")
+            print(f"   IAE {r['iae']:.4f} rad s (lockstep in-process: {r['iae_lockstep']:.4f})")
     figures["loadavg_after"] = os.getloadavg()[0]
     print(f"load average {os.getloadavg()[0]:.2f}")
     if args.json:
