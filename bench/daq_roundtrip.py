@@ -1,12 +1,12 @@
-"""The DAQ link's speed: one tick's exchange over ipc, tcp loopback and shared memory, and the paper's 20 s
-experiment through the emulator process against the in-process backend, in one invocation.
+"""The DAQ link's speed: one tick's exchange over ipc, tcp loopback and shared memory, and the
+paper's 20 s experiment through the emulator process against the in-process backend, in one invocation.
 
     python bench/daq_roundtrip.py [--ticks 5000] [--repeat 3] [--realtime 5] [--json FILE]
 
 1. Round trip of one lockstep tick's exchange (D/A write + advance one period + read the pot,
-   the tacho and the ready bit), as the driver does it, over ``ipc://`` and over
-   ``tcp://127.0.0.1`` and over ``shm://`` (rtloop/wire/shm.py): median, p99, max in us. Also the same exchange without the advance
-   (the link and the request handling alone, no physics).
+   the tacho and the ready bit), as the driver does it, over ``ipc://``, ``tcp://127.0.0.1``
+   and ``shm://`` (rtloop/wire/shm.py): median, p99, max in us. Also the same exchange without
+   the advance (the link and the request handling alone, no physics).
 2. ``configs/step.toml`` (20 s) in lockstep, in-process vs through the emulator process
    (``driver.kind = daq``, its own child): the loop's ticks alone (first to last tick), and the
    whole run including starting and stopping the child; each as a multiple of real time, best

@@ -17,11 +17,6 @@ import uuid
 import msgpack
 import numpy as np
 import pytest
-
-from emulator.server import DaqServer, make_card, parse_settings
-from rtloop.config import load_config
-from rtloop.errors import ConfigError, ExitCode
-from rtloop.wire import shm
 from test_emulator_link import (
     CYCLOID,
     RTLOOP,
@@ -33,6 +28,11 @@ from test_emulator_link import (
     check_claims,
     run_rows,
 )
+
+from emulator.server import DaqServer, make_card, parse_settings
+from rtloop.config import load_config
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.wire import shm
 
 
 @pytest.fixture
