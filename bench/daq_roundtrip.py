@@ -1,5 +1,6 @@
 """The DAQ link's speed: one tick's exchange over ipc, tcp loopback and shared memory, and the
-paper's 20 s experiment through the emulator process against the in-process backend, in one invocation.
+paper's 20 s experiment through the emulator process against the in-process backend, in one
+invocation.
 
     python bench/daq_roundtrip.py [--ticks 5000] [--repeat 3] [--realtime 5] [--json FILE]
 
