@@ -152,18 +152,24 @@ def test_the_loop_process_has_no_threads_but_its_own(tmp_path):
     assert len(read_log(tmp_path / "a.rtlog").data) == 4000
 
 
-def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path):
-    """The daq driver's own ZeroMQ socket brings libzmq's two threads (its I/O thread and its
-    reaper, not Python threads, no GIL) and one socket: those, and nothing else."""
+@pytest.mark.parametrize("link", ["shm", "ipc"])
+def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path, link):
+    """Over ipc the daq driver's own ZeroMQ socket brings libzmq's two threads (its I/O thread
+    and its reaper, not Python threads, no GIL) and one socket: those, and nothing else. Over
+    shm (its child's default link since issue 16) not even those: one task, no socket."""
     proc = probe(tmp_path, "run", CONFIGS / "step.toml", "--clock", "lockstep",
                  "--duration", "1", "--log", tmp_path / "a.rtlog",
                  "--telemetry", f"ipc://{tmp_path}/tl", "--set", 'driver.kind="daq"',
+                 "--set", f'driver.daq.child_link="{link}"',
                  sample="10,150", stdout=subprocess.DEVNULL)
     assert proc.wait(timeout=120) == 0
     for s in json.loads((tmp_path / "probe.json").read_text())["samples"]:
         assert s["threads"] == ["MainThread"], s
-        assert sorted(s["tasks"][1:]) == ["ZMQbg/IO/0", "ZMQbg/Reaper"], s
-        assert len(s["sockets"]) == 1, s
+        if link == "ipc":
+            assert sorted(s["tasks"][1:]) == ["ZMQbg/IO/0", "ZMQbg/Reaper"], s
+            assert len(s["sockets"]) == 1, s
+        else:
+            assert len(s["tasks"]) == 1 and s["sockets"] == [], s
 
 
 def test_with_the_can_driver_one_thread_and_the_drivers_socket(tmp_path):

@@ -208,9 +208,8 @@ def test_the_driver_s_own_child_killed_over_shm_is_named(tmp_path):
     assert run.returncode == ExitCode.DRIVER, err
     assert "the emulator process died" in err and "killed by SIGKILL" in err
     _check_log_up_to_the_kill(log)
-    leftovers = [p for p in shm.DIRECTORY.glob(shm.PREFIX + "rtloop-emulator-*")
-                 if str(p.name) in cmdline.decode()]
-    assert leftovers == []  # the driver removed the killed child's file
+    (endpoint,) = [a for a in cmdline.decode().split("\0") if a.startswith("shm://")]
+    assert not shm.path_of(endpoint).exists()  # the driver removed the killed child's file
 
 
 def test_an_emulator_restarted_over_shm_is_noticed_and_the_run_stops(name, tmp_path):
