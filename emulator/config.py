@@ -32,7 +32,7 @@ from rtloop.rig import JointRig, RigSettings, parse_rig, parse_truth, resolve_in
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.security import CurveServer, parse_curve_server
 from rtloop.settings import Section, apply_overrides, read_toml
-from rtloop.wire import vesc
+from rtloop.wire import shm, vesc
 
 
 @dataclass(frozen=True)
@@ -76,9 +76,16 @@ def load_emulator_config(path: str | Path, overrides: Sequence[str] = (),
 
 
 def check_endpoint(s: Section, name: str, endpoint: str) -> str:
-    """An ``ipc://`` or ``tcp://host:port`` endpoint (``*`` as the port picks a free one)."""
-    if not endpoint.startswith(("ipc://", "tcp://")) or len(endpoint) > 200:
-        raise s.error(name, f"must be ipc://PATH or tcp://HOST:PORT (got {endpoint!r})")
+    """An ``ipc://``, ``tcp://host:port`` (``*`` as the port picks a free one) or ``shm://NAME``
+    endpoint (:mod:`rtloop.wire.shm`, this machine only)."""
+    if not endpoint.startswith(("ipc://", "tcp://", shm.SCHEME)) or len(endpoint) > 200:
+        raise s.error(name, f"must be ipc://PATH, tcp://HOST:PORT or shm://NAME "
+                            f"(got {endpoint!r})")
+    if endpoint.startswith(shm.SCHEME):
+        try:
+            shm.path_of(endpoint)
+        except shm.LinkError as exc:
+            raise s.error(name, str(exc)) from None
     return endpoint
 
 
