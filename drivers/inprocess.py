@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from drivers.base import Driver, Sample, check_rails
 from emulator.output import OutputStage, output_params
 from emulator.plant import make_plant
-from emulator.sensors import AI_RANGES, Adc, SensorChain, check_ranges, sensor_params
+from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
 from rtloop.settings import Section
 
@@ -88,8 +88,9 @@ class InProcessDriver(Driver):
         self.calibration = rig.joints
         self.sensors = SensorChain([sensor_params(j, params.sensors) for j in hardware],
                                    self.plant.dof, self.h, config.run.seed)
-        self.pot_adcs = [Adc(rig.ad_bits, AI_RANGES[j.pot_range][1]) for j in rig.joints]
-        self.tacho_adcs = [Adc(rig.ad_bits, AI_RANGES[j.tacho_range][1]) for j in rig.joints]
+        table = ai_ranges(rig.da_range)  # the card's range jumper: the A/D table with the D/A's
+        self.pot_adcs = [Adc(rig.ad_bits, table[j.pot_range][1]) for j in rig.joints]
+        self.tacho_adcs = [Adc(rig.ad_bits, table[j.tacho_range][1]) for j in rig.joints]
         self.maxdata = self.pot_adcs[0].maxdata
         self.ticks = 0
         self.last_written: list[float] = [0.0] * self.plant.dof

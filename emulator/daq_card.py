@@ -52,6 +52,7 @@ from emulator.sensors import (
     GaussianNoise,
     SensorChain,
     SensorParams,
+    ai_ranges,
     check_ranges,
 )
 from rtloop.errors import ConfigError
@@ -152,7 +153,9 @@ class DaqCard:
         # off: ideal sensor voltages (still through the A/D)
         self._sensing = self.sensors.params.enabled
         self.maxdata = (1 << params.ad_bits) - 1
-        self.adcs = [Adc(params.ad_bits, hi) for _, hi in AI_RANGES]
+        # the range jumper sets the A/D table and the D/A's range together
+        self.ai_ranges = ai_ranges(params.outputs(self.dof)[0].da_range)
+        self.adcs = [Adc(params.ad_bits, hi) for _, hi in self.ai_ranges]
         self.outputs = [OutputStage(p) for p in params.outputs(self.dof)]
         self.output = self.outputs[0]
         self.ao_maxdata = self.output.maxdata
@@ -297,8 +300,8 @@ class DaqCard:
         if subdevice == SUBDEV_AI:
             if not 0 <= channel < AI_CHANNELS:
                 raise CardError(f"no A/D channel {channel} (0..{AI_CHANNELS - 1})")
-            if not 0 <= range_code < len(AI_RANGES):
-                raise CardError(f"no A/D range {range_code} (0..{len(AI_RANGES) - 1})")
+            if not 0 <= range_code < len(self.ai_ranges):
+                raise CardError(f"no A/D range {range_code} (0..{len(self.ai_ranges) - 1})")
             return self.adcs[range_code].to_raw(self.voltage(channel))
         if not 0 <= channel < DIO_BITS:
             raise CardError(f"no DIO bit {channel} (0..{DIO_BITS - 1})")
@@ -346,7 +349,7 @@ class DaqCard:
         return {
             "board": "pcl818l-emulator",
             "ai": {"channels": AI_CHANNELS, "maxdata": self.maxdata,
-                   "ranges": [list(r) for r in AI_RANGES]},
+                   "ranges": [list(r) for r in self.ai_ranges]},
             "ao": {"channels": self.dof, "maxdata": self.ao_maxdata,
                    "ranges": [[0.0, self.output.params.da_range]],
                    # the amplifiers' +-V at the motor (the least of them)

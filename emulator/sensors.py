@@ -29,8 +29,21 @@ from rtloop.errors import ConfigError
 from rtloop.rig import JointRig, RigSettings
 from rtloop.wire.daq import comedi_from_phys, comedi_to_phys
 
-# The A/D's bipolar ranges, by gain code (comedi's range table of the emulated card).
-AI_RANGES = ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25))
+# The A/D's bipolar ranges by gain code, as comedi's pcl818 driver gives them for the pcl818l
+# board: the card's range jumper (comedi_config option [4]) selects the table and moves the
+# D/A's range with it, so the rig's ``da_range`` names the jumper. 5 V (the card as shipped):
+# range_pcl818l_l_ai; 10 V (option [4] = 1 or 10, the paper's rig, the rig's default):
+# range_pcl818l_h_ai.
+PCL818L_AI_RANGES = {
+    5.0: ((-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25), (-0.625, 0.625)),
+    10.0: ((-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25)),
+}
+AI_RANGES = PCL818L_AI_RANGES[10.0]  # the rig's default jumper
+
+
+def ai_ranges(da_range: float) -> tuple[tuple[float, float], ...]:
+    """The A/D range table that goes with the D/A range ``da_range`` (the same jumper)."""
+    return PCL818L_AI_RANGES[da_range]
 
 
 def check_ranges(rig: RigSettings, file: str) -> None:

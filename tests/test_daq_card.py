@@ -258,3 +258,32 @@ def test_card_config_errors_name_the_key(rig, card, key):
     with pytest.raises(ConfigError) as info:
         make_card(QUIET, rig, **card)
     assert info.value.key == key and info.value.file == "test.toml"
+
+
+@pytest.mark.parametrize(("da_range", "table"), [
+    (10.0, [(-10.0, 10.0), (-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25)]),  # range_pcl818l_h_ai
+    (5.0, [(-5.0, 5.0), (-2.5, 2.5), (-1.25, 1.25), (-0.625, 0.625)]),  # range_pcl818l_l_ai
+])
+def test_the_range_jumper_sets_the_a_d_table_with_the_d_a_range_as_on_the_pcl818l(
+        da_range, table):
+    """comedi's pcl818 driver, board pcl818l: option [4] = 1 or 10 (the jumper) gives the
+    +-10 V A/D table and the 0..10 V D/A; without it, +-5 V and 0..5 V. The emulated card's
+    hello reports the table of its jumper, and its A/D converts on it."""
+    from pathlib import Path
+
+    from emulator.config import load_emulator_config, parse_settings
+    from emulator.server import make_card
+
+    step = Path(__file__).resolve().parents[1] / "configs" / "step.toml"
+    config = load_emulator_config(step, [f"rig.da_range={da_range}"])
+    card = make_card(config, parse_settings(config))
+    info = card.info()
+    assert [tuple(r) for r in info["ai"]["ranges"]] == table
+    assert info["ao"]["ranges"] == [[0.0, da_range]]
+    lo, hi = table[3]
+    volts = hi * 0.99  # just inside the smallest range: a reading, on that range's scale
+    card.inject("disconnect", SUBDEV_AI, 5, volts=volts)
+    code = card.read(SUBDEV_AI, 5, 3)
+    assert 0 < code < 4095 and abs(comedi_to_phys(code, lo, hi, 4095) - volts) <= (hi - lo) / 4095
+    card.inject("disconnect", SUBDEV_AI, 5, volts=table[0][1] + 0.1)  # beyond range 0: the rail
+    assert card.read(SUBDEV_AI, 5, 0) == 4095

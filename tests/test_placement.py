@@ -12,11 +12,12 @@ import threading
 from pathlib import Path
 
 import pytest
-from emulator.launch import EmulatorProcess
 from test_scheduler import ALL_ON, FakeSystem, FakeTime
 
 from rtloop.clock import RealtimeClock
-from rtloop.config import OverrunSettings, RealtimeSettings, load_config
+from rtloop.config import load_config
+from rtloop.launch import EmulatorProcess
+from rtloop.run_settings import OverrunSettings, RealtimeSettings
 
 ROOT = Path(__file__).resolve().parent.parent
 STEP = ROOT / "configs" / "step.toml"
@@ -76,7 +77,7 @@ def test_emulator_priority_zero_and_no_cpu_leave_it_as_it_was():
 
 
 def test_lockstep_emulator_stays_at_normal_priority():
-    raw = load_config(STEP, ["run.realtime.cpu=0"]).raw
+    raw = load_config(STEP, ['run.clock="lockstep"', "run.realtime.cpu=0"]).raw
     with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:
         assert policies(child.process.pid) == {(os.SCHED_OTHER, 0)}
 

@@ -17,6 +17,7 @@ import uuid
 import msgpack
 import numpy as np
 import pytest
+from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import (
     CYCLOID,
     RTLOOP,
@@ -29,7 +30,8 @@ from test_emulator_link import (
     run_rows,
 )
 
-from emulator.server import DaqServer, make_card, parse_settings
+from emulator.config import load_emulator_config, parse_settings
+from emulator.server import DaqServer, make_card
 from rtloop.config import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.wire import shm
@@ -45,7 +47,7 @@ def name():
 
 class ShmServerThread:
     def __init__(self, endpoint: str) -> None:
-        cfg = load_config(STEP)
+        cfg = load_emulator_config(STEP, OFFLINE)
         self.server = DaqServer(make_card(cfg, parse_settings(cfg)), "lockstep",
                                 cfg.run.period, endpoint)
         self._stop = False
@@ -140,7 +142,7 @@ def test_a_shm_name_cannot_leave_dev_shm(bad):
         shm.path_of(f"shm://{bad}")
     if "\x00" not in bad:
         with pytest.raises(ConfigError, match="driver.daq.endpoint"):
-            load_config(STEP, ['driver.kind="daq"', f'driver.daq.endpoint="shm://{bad}"'])
+            load_config(STEP, [*OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="shm://{bad}"'])
 
 
 def test_the_emulator_refuses_a_bad_shm_name_as_a_config_error():
@@ -151,7 +153,7 @@ def test_the_emulator_refuses_a_bad_shm_name_as_a_config_error():
 
 
 def _run_against(endpoint: str, log, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+    return subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                              "--set", f'driver.daq.endpoint="{endpoint}"',
                              "--set", "driver.daq.timeout=0.2", *extra,
                              "--duration", "3600", "--log", str(log)],
@@ -159,7 +161,7 @@ def _run_against(endpoint: str, log, *extra: str) -> subprocess.Popen:
 
 
 def _emulator(endpoint: str) -> subprocess.Popen:
-    p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--endpoint", endpoint],
+    p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep", "--endpoint", endpoint],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     ready = json.loads(p.stdout.readline())
     assert ready["ready"] and ready["endpoint"] == endpoint
@@ -190,7 +192,7 @@ def test_a_killed_or_stopped_emulator_over_shm_ends_the_run_with_exit_3(name, tm
 
 def test_the_driver_s_own_child_killed_over_shm_is_named(tmp_path):
     log = tmp_path / "run.rtlog"
-    run = subprocess.Popen([*RTLOOP, "run", STEP, "--set", 'driver.kind="daq"',
+    run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
                             "--set", 'driver.daq.child_link="shm"',
                             "--set", "driver.daq.timeout=0.2",
                             "--duration", "3600", "--log", str(log)],

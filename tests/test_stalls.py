@@ -10,7 +10,7 @@ import time
 from test_scheduler import FakeTime as _FakeTime
 
 from rtloop.clock import RealtimeClock, System, classify
-from rtloop.config import OverrunSettings, RealtimeSettings
+from rtloop.run_settings import OverrunSettings, RealtimeSettings
 
 PERIOD = 0.005
 
