@@ -573,9 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from rtloop.bringup import add_arguments as bringup_arguments
 
-    bring = sub.add_parser("bringup", help="measure a new rig's sensors, sign, gains, offset "
-                                           "and dead band with small pulses; write a corrected "
-                                           "[rig] calibration")
+    bring = sub.add_parser("bringup", help="measure a new rig with small pulses, write its "
+                                           "corrected [rig]")
     bringup_arguments(bring)
     bring.set_defaults(func=cmd_bringup)
     return parser

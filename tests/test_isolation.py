@@ -414,6 +414,8 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
                 status = request(control, {"op": "status"}, 500)
             except TimeoutError:
                 pass
+        while request(control, {"op": "status"})["value"]["tick"] < 5:  # a change mid-run
+            time.sleep(0.02)
         reply = request(control, {"op": "set", "key": "joints.joint1.controller.K",
                                   "value": "[80.0, 18.0]"}, 5000)
         assert reply == {"ok": True, "value": [80.0, 18.0]}
@@ -434,7 +436,11 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
     assert applied["change"] == asked["change"] and applied["tick"] >= asked["tick"]
     c = {n: run.columns.index(f"joint1.{n}") for n in ("position", "velocity", "nu",
                                                      "voltage_command")}
-    k = applied["tick"]
+    # the row of the applied tick, by its time (a realtime run may have skipped grid points, so
+    # a row's index need not be its tick)
+    ticks = [round(row[0] / run.header["period"]) for row in run.data]
+    k = ticks.index(applied["tick"])
+    assert k >= 1  # there is a row before the change to compare with
     for row in run.data[k:k + 10]:
         assert row[c["voltage_command"]] == pytest.approx(
             -80 * row[c["position"]] - 18 * row[c["velocity"]] + 80 * row[c["nu"]])

@@ -257,10 +257,15 @@ def test_a_pd_gain_set_in_a_running_loop_changes_the_voltage_and_the_run_ends_no
     runner = threading.Thread(target=lambda: results.append(loop.run()))
     runner.start()
     try:
+        while loop.ticks_done < 5 and runner.is_alive():  # a change mid-run, not before tick 0
+            runner.join(0.01)
         reply = request(channel.endpoint, {"op": "set", "key": "joints.joint1.controller.pd.kp",
                                            "value": "20"}, timeout_ms=5000)
         assert reply == {"ok": True, "value": 20}
         while not loop.controllers[0].kp == 20.0 and runner.is_alive():
+            runner.join(0.01)
+        applied_at = loop.ticks_done
+        while loop.ticks_done < applied_at + 8 and runner.is_alive():  # rows after the change
             runner.join(0.01)
         assert request(channel.endpoint, {"op": "status"})["ok"]
     finally:
@@ -271,6 +276,7 @@ def test_a_pd_gain_set_in_a_running_loop_changes_the_voltage_and_the_run_ends_no
     assert result.exit_code == ExitCode.INTERRUPTED, result.message
     log = read_log(tmp_path / "pd.rtlog")
     (applied,) = [e for e in log.events if e["event"] == "set"]
+    assert applied["tick"] >= 5
     # From the tick of the change on, V = 20 (nu_d - q) - 0.5 q'.
     c = {n: log.columns.index(f"joint1.{n}") for n in ("reference", "position", "velocity",
                                                        "voltage_command")}
