@@ -8,18 +8,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 from runs import OFFLINE, OFFLINE_ARGS
-from test_emulator_link import run_rows
+from test_emulator_link import ServerThread, run_rows
 
 from drivers import make_driver
-from emulator.config import load_emulator_config, parse_settings
 from emulator.output import Amplifier
-from emulator.server import DaqServer, make_card
 from rtloop.config import load_config
 from rtloop.errors import ConfigError, DriverError, ExitCode
 from rtloop.launch import EmulatorProcess
@@ -87,21 +84,6 @@ def test_the_old_silent_mismatch_is_now_a_config_error_exit_2():
         in done.stderr
 
 
-class ServerThread:
-    def __init__(self, endpoint: str, *overrides: str) -> None:
-        cfg = load_emulator_config(STEP, list(overrides))
-        self.card = make_card(cfg, parse_settings(cfg))
-        self.server = DaqServer(self.card, "lockstep", cfg.run.period, endpoint)
-        self._stop = False
-        self.thread = threading.Thread(target=self.server.serve, args=(lambda: self._stop,))
-        self.thread.start()
-
-    def close(self) -> None:
-        self._stop = True
-        self.thread.join()
-        self.server.close()
-
-
 @pytest.mark.parametrize("served, key", [
     ("rig.pot_gain=2.0", "rig.joints.joint1.pot_gain = 2.0, this run's config says 1.5"),
     ("rig.joints.joint1.pot_offset=0.1", "rig.joints.joint1.pot_offset = 0.1"),
@@ -115,7 +97,7 @@ class ServerThread:
 ])
 def test_a_driver_refuses_an_emulator_serving_another_calibration_naming_the_key(
         tmp_path, served, key):
-    server = ServerThread(f"ipc://{tmp_path}/daq.ipc", served)
+    server = ServerThread(f"ipc://{tmp_path}/daq.ipc", "lockstep", served)
     try:
         driver = make_driver(load_config(STEP, [*OFFLINE,
             'driver.kind="daq"', f'driver.daq.endpoint="{server.server.endpoint}"']))

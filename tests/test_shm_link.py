@@ -10,7 +10,6 @@ import os
 import signal
 import struct
 import subprocess
-import threading
 import time
 import uuid
 
@@ -23,6 +22,7 @@ from test_emulator_link import (
     RTLOOP,
     STEP,
     WITHOUT_RAC,
+    ServerThread,
     _check_log_up_to_the_kill,
     _children,
     _wait_for_rows,
@@ -30,8 +30,6 @@ from test_emulator_link import (
     run_rows,
 )
 
-from emulator.config import load_emulator_config, parse_settings
-from emulator.server import DaqServer, make_card
 from rtloop.config import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.wire import shm
@@ -43,21 +41,6 @@ def name():
     yield n
     with contextlib.suppress(OSError):
         shm.path_of(n).unlink()
-
-
-class ShmServerThread:
-    def __init__(self, endpoint: str) -> None:
-        cfg = load_emulator_config(STEP, OFFLINE)
-        self.server = DaqServer(make_card(cfg, parse_settings(cfg)), "lockstep",
-                                cfg.run.period, endpoint)
-        self._stop = False
-        self.thread = threading.Thread(target=self.server.serve, args=(lambda: self._stop,))
-        self.thread.start()
-
-    def close(self) -> None:
-        self._stop = True
-        self.thread.join()
-        self.server.close()
 
 
 @pytest.mark.parametrize("plant", ["identified", "arm"])
@@ -77,7 +60,7 @@ def test_the_experiments_over_shm_give_the_ipc_log_bit_for_bit(plant, tmp_path):
 
 
 def test_a_hand_started_emulator_over_shm_serves_a_run(name):
-    server = ShmServerThread(f"shm://{name}")
+    server = ServerThread(f"shm://{name}")
     try:
         _, columns, got = run_rows(STEP, "run.duration=1.0", 'driver.kind="daq"',
                                    f'driver.daq.endpoint="shm://{name}"')
@@ -91,7 +74,7 @@ def test_a_hand_started_emulator_over_shm_serves_a_run(name):
 
 
 def test_a_retried_request_over_shm_is_answered_again_not_run_twice(name):
-    server = ShmServerThread(f"shm://{name}")
+    server = ServerThread(f"shm://{name}")
     client = shm.ShmClient(f"shm://{name}")
     try:
         request = msgpack.packb({"op": "io", "seq": 7, "write": [], "advance": 1,
@@ -107,7 +90,7 @@ def test_a_retried_request_over_shm_is_answered_again_not_run_twice(name):
 
 
 def test_malformed_requests_over_shm_are_dropped_or_refused_and_counted(name):
-    server = ShmServerThread(f"shm://{name}")
+    server = ServerThread(f"shm://{name}")
     client = shm.ShmClient(f"shm://{name}")
     try:
         refused = msgpack.unpackb(client.exchange(b"\xc1 not msgpack", 5.0))
