@@ -310,9 +310,9 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
             "cyclictest": run_cyclictest(args.seconds, args.period_us, args.priority, cpu),
             "rtloop": traced(run_rtloop_clock, args.seconds, period, settings),
         }
-        results["rtloop_sleep_only"] = (results["rtloop"] if args.no_sleep_only else
-                                        traced(run_rtloop_clock, args.seconds, period,
-                                               sleep_only))
+        if not args.no_sleep_only:
+            results["rtloop_sleep_only"] = traced(run_rtloop_clock, args.seconds, period,
+                                                  sleep_only)
         rac_overrides = [f"run.period={period!r}", f"run.realtime.priority={args.priority}",
                          f"run.realtime.cpu={cpu}",
                          f"run.realtime.busy_wait_us={args.busy_wait_us!r}",
@@ -341,14 +341,19 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
                     timing=True)
     finally:
         stop_group(load)
-    ct, rt, so = results["cyclictest"], results["rtloop"], results["rtloop_sleep_only"]
+    ct, rt = results["cyclictest"], results["rtloop"]
+    so = results.get("rtloop_sleep_only")  # None with --no-sleep-only: no row, not the spin's
     print(f"    {'lateness (us)':<26}{'p50':>10}{'p99':>10}{'p99.9':>10}{'max':>10}")
     print(row("cyclictest", ct))
     print(row(f"rtloop (spin {args.busy_wait_us:g} us)", rt))
-    print(row("rtloop (sleep only)", so))
+    if so is not None:
+        print(row("rtloop (sleep only)", so))
     print(ratio_row("rtloop / cyclictest", rt, ct))
-    print(ratio_row("sleep only / cyclictest", so, ct))
+    if so is not None:
+        print(ratio_row("sleep only / cyclictest", so, ct))
     for label, r in (("rtloop", rt), ("sleep only", so)):
+        if r is None:
+            continue
         refused = f"; refused: {', '.join(r['refused'])}" if r["refused"] else ""
         print(f"    {label}: {r['ticks']} ticks, {r['overruns']} overruns, "
               f"{r['missed']} missed{refused}")
