@@ -401,13 +401,19 @@ T = TypeVar("T")
 
 def setting(default: Any, doc: str, *, gt: float | None = None, ge: float | None = None,
             lt: float | None = None, le: float | None = None,
-            choices: Sequence[str] | None = None) -> Any:
-    """One key of a table, declared as a dataclass field: its default, bounds (numbers),
-    choices (strings) and a one-line doc."""
+            choices: Sequence[str] | None = None, length: int | None = None,
+            min_length: int = 0) -> Any:
+    """One key of a table, declared as a dataclass field: its default (``dataclasses.MISSING``:
+    required; ``None`` on an optional ``X | None`` field: unset), bounds (numbers, and each
+    element of an array of numbers), choices (strings), the length of an array, and a one-line
+    doc."""
     bounds = {"gt": gt, "ge": ge, "lt": lt, "le": le}
+    if isinstance(default, (list, tuple)):
+        default = tuple(default)  # a frozen dataclass's default must not be shared mutable
     return dataclasses.field(default=default, metadata={
         "doc": doc, "bounds": {k: v for k, v in bounds.items() if v is not None},
-        "choices": tuple(choices) if choices is not None else None})
+        "choices": tuple(choices) if choices is not None else None,
+        "length": length, "min_length": min_length})
 
 
 def declared_keys(cls: type) -> dict[str, dataclasses.Field]:
@@ -415,14 +421,44 @@ def declared_keys(cls: type) -> dict[str, dataclasses.Field]:
     return {f.name: f for f in dataclasses.fields(cls) if "doc" in f.metadata}
 
 
-def read_setting(cls: type, s: Section, name: str) -> Any:
-    """The key ``name`` of ``s`` as the dataclass ``cls`` declares it with :func:`setting`: by
-    its annotated type (bool, int, float, str, or an array of strings: ``tuple[str, ...]``),
-    bounds, choices and default (none: required)."""
-    f = declared_keys(cls)[name]
+def _declared_type(cls: type, name: str) -> tuple[Any, bool]:
+    """The annotated type of a declared key, and whether it is optional (``X | None``)."""
     kind = typing.get_type_hints(cls)[name]
-    bounds = f.metadata["bounds"]
+    args = typing.get_args(kind)
+    if type(None) in args and len(args) == 2:
+        return next(a for a in args if a is not type(None)), True
+    return kind, False
+
+
+def read_setting(cls: type, s: Section, name: str, **adjust: Any) -> Any:
+    """The key ``name`` of ``s`` as the dataclass ``cls`` declares it with :func:`setting`: by
+    its annotated type (bool, int, float, str, an array of strings ``tuple[str, ...]`` or of
+    numbers ``tuple[float, ...]``, any of them optional as ``X | None``), bounds, choices,
+    length and default (none: required; ``None``: unset unless given).
+
+    ``adjust`` replaces, for this read only, what depends on other keys: a ``default``, a bound
+    (``lt=nyquist``), an array's ``length`` (the RAC's ``b`` has ``p`` elements). The
+    declaration keeps the static form, which the key reference shows.
+    """
+    f = declared_keys(cls)[name]
+    kind, optional = _declared_type(cls, name)
+    meta = {**f.metadata, "bounds": dict(f.metadata["bounds"])}
     default = _MISSING if f.default is dataclasses.MISSING else f.default
+    for key, value in adjust.items():
+        if key == "default":
+            default = value
+        elif key in ("gt", "ge", "lt", "le"):
+            meta["bounds"][key] = value
+        elif key in ("length", "min_length", "choices"):
+            meta[key] = value
+        else:
+            raise TypeError(f"read_setting: cannot adjust {key!r}")
+    if optional and default is None:
+        if not s.has(name):
+            s.ignore(name)
+            return None
+        default = _MISSING
+    bounds = meta["bounds"]
     if kind is bool:
         return s.boolean(name, default)
     if kind is int:
@@ -430,24 +466,30 @@ def read_setting(cls: type, s: Section, name: str) -> Any:
     if kind is float:
         return s.number(name, default, **bounds)
     if kind is str:
-        return s.string(name, default, choices=f.metadata["choices"])
+        return s.string(name, default, choices=meta["choices"])
+    if kind == tuple[float, ...]:
+        value = s.numbers(name, list(default) if isinstance(default, tuple) else default,
+                          length=meta["length"], min_length=meta["min_length"], **bounds)
+        return tuple(value)
     if kind == tuple[str, ...]:
         value = s.raw(name, default)
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
             raise s.error(name, f"must be an array of strings (got {_type_name(value)})")
         return tuple(value)
-    raise TypeError(f"{cls.__name__}.{name}: a declared key is a bool, int, float, str or "
-                    "tuple[str, ...]")
+    raise TypeError(f"{cls.__name__}.{name}: a declared key is a bool, int, float, str, "
+                    "tuple[str, ...] or tuple[float, ...], or one of them | None")
 
 
-def read_settings(cls: type[T], s: Section, **given: Any) -> T:
+def read_settings(cls: type[T], s: Section, /,
+                  adjust: Mapping[str, Mapping[str, Any]] | None = None, **given: Any) -> T:
     """``cls`` read from ``s``: each key it declares with :func:`setting`
-    (:func:`read_setting`), and the fields in ``given`` (sub-tables, keys with checks of their
+    (:func:`read_setting`, with ``adjust[name]`` for the keys whose default, bounds or length
+    depend on others), and the fields in ``given`` (sub-tables, keys with checks of their
     own) as they are. Does not finish ``s``."""
     values = dict(given)
     for name in declared_keys(cls):
         if name not in values:
-            values[name] = read_setting(cls, s, name)
+            values[name] = read_setting(cls, s, name, **(adjust or {}).get(name, {}))
     return cls(**values)
 
 
@@ -460,12 +502,20 @@ def key_reference(table: str, cls: type) -> str:
     choices as a comment. The README's key reference is this text (tests/test_settings.py)."""
     rows = []
     for name, f in declared_keys(cls).items():
-        left = f"# {name} (required)" if f.default is dataclasses.MISSING \
-            else f"{name} = {toml_value(f.default)}"
+        if f.default is dataclasses.MISSING:
+            left = f"# {name} (required)"
+        elif f.default is None:
+            left = f"# {name} (unset)"
+        else:
+            left = f"{name} = {toml_value(f.default)}"
         note = f.metadata["doc"]
         bounds = f.metadata["bounds"]
         limits = [f"{word} {_number_text(bounds[key])}" for key, word in
                   (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if key in bounds]
+        if f.metadata.get("length") is not None:
+            limits.append(f"{f.metadata['length']} elements")
+        elif f.metadata.get("min_length"):
+            limits.append(f"at least {f.metadata['min_length']} elements")
         if f.metadata["choices"]:
             limits.append("one of " + ", ".join(map(toml_value, f.metadata["choices"])))
         rows.append((left, f"{note} ({'; '.join(limits)})" if limits else note))

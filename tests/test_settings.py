@@ -76,6 +76,37 @@ def test_a_declared_key_keeps_its_type_and_bounds():
             read_settings(Table, Section(data, "t.toml"))
 
 
+def test_arrays_optional_keys_and_adjusted_reads():
+    @dataclasses.dataclass(frozen=True, kw_only=True)  # a required key may follow defaults
+    class Table:
+        gains: tuple[float, ...] = setting((1.0, 2.0), "V/rad", ge=0.0, length=2)
+        points: tuple[float, ...] = setting(dataclasses.MISSING, "s", min_length=1)
+        stop: float | None = setting(None, "s; unset: never", gt=0.0)
+        cutoff: float = setting(20.0, "Hz, < Nyquist", gt=0.0)
+
+    t = read_settings(Table, Section({"points": [0, 1]}, "t.toml"))
+    assert t == Table(points=(0.0, 1.0)) and t.gains == (1.0, 2.0) and t.stop is None
+    assert read_settings(Table, Section({"points": [1], "stop": 2}, "t.toml")).stop == 2.0
+    for data, problem in (({"points": []}, "at least 1 elements"),
+                          ({"points": [1], "gains": [1.0]}, "must have 2 elements"),
+                          ({"points": [1], "gains": [1.0, -1.0]}, r"gains\[1\]: must be >= 0"),
+                          ({"points": [1], "stop": 0}, "stop: must be > 0"),
+                          ({}, "points: missing")):
+        with pytest.raises(ConfigError, match=problem):
+            read_settings(Table, Section(data, "t.toml"))
+    # what depends on another key is adjusted at the read, the declaration keeps its static form
+    adjusted = read_settings(Table, Section({"points": [1], "gains": [1, 2, 3]}, "t.toml"),
+                             adjust={"gains": {"length": 3}, "cutoff": {"default": 5.0}})
+    assert adjusted.gains == (1.0, 2.0, 3.0) and adjusted.cutoff == 5.0
+    with pytest.raises(ConfigError, match=r"cutoff: must be < 10"):
+        read_settings(Table, Section({"points": [1], "cutoff": 15}, "t.toml"),
+                      adjust={"cutoff": {"lt": 10.0}})
+    block = key_reference("t", Table)
+    assert "# stop (unset)" in block and "# points (required)" in block
+    assert "gains = [1.0, 2.0]" in block and "2 elements" in block
+    assert tomllib.loads(block)["t"] == {"gains": [1.0, 2.0], "cutoff": 20.0}
+
+
 def test_the_rac_parser_defaults_are_the_dataclass_defaults():
     """RacParams once said antiwindup_gain = 0.0 while the parser said 20.0."""
     config = load_config(CONFIGS / "step.toml")
@@ -86,3 +117,88 @@ def test_the_rac_parser_defaults_are_the_dataclass_defaults():
     defaults = {f.name: f.default for f in dataclasses.fields(rac.RacParams)}
     for name in ("saturation", "antiwindup_gain"):
         assert getattr(params, name) == defaults[name]
+
+
+# --------------------------------------------------------------- every key read is declared
+
+READERS = ("number", "integer", "boolean", "string", "numbers")
+
+
+def _keys_read_by_hand(monkeypatch, load) -> set[str]:
+    """The dotted keys that ``load()`` reads with a typed :class:`Section` method called from
+    anywhere but :func:`settings.read_setting` (a declared key) or :meth:`Section.choose` (the
+    ``kind`` of a registry): the keys whose default and bounds are written in a parser."""
+    import sys
+
+    from rtloop import settings
+
+    declared = {settings.read_setting.__code__, Section.choose.__code__}
+    by_hand: set[str] = set()
+    for reader in READERS:
+        original = getattr(Section, reader)
+
+        def wrapper(self, name, *args, _original=original, **kwargs):
+            if sys._getframe(1).f_code not in declared:
+                by_hand.add(self.key(name))
+            return _original(self, name, *args, **kwargs)
+
+        monkeypatch.setattr(Section, reader, wrapper)
+    load()
+    return by_hand
+
+
+def _loads():
+    """Every shipped config, with each driver kind, and every controller kind."""
+    from controller_cases import CASES
+
+    from rtloop.config import load_config
+    from rtloop.ident_cli import load_identify_config
+    loads = {}
+    for path in sorted(CONFIGS.glob("*.toml")):
+        load = load_identify_config if path.name == "identify.toml" else load_config
+        loads[path.name] = lambda path=path, load=load: load(path)
+    for kind in ("inprocess", "daq", "comedi"):
+        loads[f"step.toml driver {kind}"] = lambda kind=kind: load_config(
+            CONFIGS / "step.toml", [f'driver.kind="{kind}"'])
+    for case, make in CASES.items():
+        loads[f"controller {case}"] = make
+    return loads
+
+
+# Tables whose keys are still read by hand (the default and bounds in a parser, not declared):
+# each line goes when its tables are declared. The test fails on any key read by hand that is
+# not under one of these prefixes.
+NOT_YET_DECLARED = (
+    "plant.",              # decl-rig: [plant.identified], [plant.arm]
+    "rig.",                # decl-rig: [rig], [rig.joints.*]
+    "emulator.truth.",     # decl-rig
+    "joints.*",            # decl-rig: [joints.*] vmax, limits (not the controller)
+    "joints.*.controller", # decl-control: every controller kind's table
+    "joints.*.reference",  # decl-control: the signals
+    "joints.*.disturbance",  # decl-control
+    "identify.",           # decl-control: [identify]
+    "driver.kind",         # decl-daq
+    "driver.daq.",         # decl-daq
+    "driver.comedi.",      # decl-daq
+    "driver.inprocess.",   # decl-daq
+    "emulator.",           # decl-daq: [emulator] (the card)
+    "driver.can.",         # decl-can
+    "emulator.can.",       # decl-can
+)
+
+
+def _pending(key: str) -> bool:
+    import re
+    for prefix in NOT_YET_DECLARED:
+        pattern = re.escape(prefix).replace(r"\*", r"[^.]+")
+        if re.match(pattern, key):
+            return True
+    return False
+
+
+@pytest.mark.parametrize("case", list(_loads()))
+def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
+    """Item 8 of issue 14: a key read with its default and bounds spelled in a parser is a
+    second source of truth; every key must come from a declaration (``settings.setting``)."""
+    by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
+    assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
