@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tarfile
@@ -24,6 +25,12 @@ import tempfile
 import time
 from io import BytesIO
 from pathlib import Path
+
+# As `rtloop run` (rtloop/cli.py) before numpy loads: one OpenBLAS thread. Otherwise the worker
+# threads it starts for the plant's and controllers' set-up (scipy) spin after it, and the
+# process's CPU time counts their spinning as the loop's. Children inherit it.
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
 
 HERE = Path(__file__).resolve().parents[1]
 CASES = (("identified", "step.toml", "identified"), ("arm, 1 link", "step.toml", "arm"),
@@ -99,9 +106,11 @@ def main() -> None:
     if args.json:
         print(json.dumps(measure(args.tree, args.repeat)))
         return
-    print(f"experiment 1, 20 s = 4000 ticks, lockstep in-process, best of {args.repeat}")
+    print(f"experiment 1, 20 s = 4000 ticks, lockstep in-process, best of {args.repeat}; "
+          f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())} at the start")
     if not args.before:
         show("this tree", measure(args.tree, args.repeat), None)
+        print(f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())} at the end")
         return
     archive = subprocess.run(["git", "-C", str(HERE), "archive", args.before], check=True,
                              capture_output=True).stdout
@@ -115,6 +124,7 @@ def main() -> None:
     reference = best(runs["before"])
     show(f"before ({args.before})", reference, None)
     show("this tree", best(runs["after"]), reference)
+    print(f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())} at the end")
 
 
 if __name__ == "__main__":
