@@ -29,6 +29,7 @@ from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
 from rtloop.settings import Section
+from rtloop.wire.daq import comedi_from_phys, comedi_to_phys, dac_code, dac_output
 
 # The old tables' keys: the rig table holds them now.
 _MOVED = ("pot_gain", "pot_offset", "pot_noise", "filter_hz", "tacho_gain", "tacho_noise",
@@ -101,6 +102,17 @@ class InProcessDriver(Driver):
             if params.output else None
         # The card's amplifier this path models saturates at its supply (on or off the stage).
         self._supply = [j.supply for j in hardware]
+        # What read() converts with, per joint, as plain numbers (the hot path of a lockstep
+        # run): each A/D's range and the calibration that turns volts into q and q'.
+        self._conversions = [(-pot.span, pot.span, -tacho.span, tacho.span, c.pot_offset,
+                              c.pot_gain, c.tacho_gain)
+                             for pot, tacho, c in zip(self.pot_adcs, self.tacho_adcs,
+                                                      self.calibration)]
+        # The output stage's numbers per joint: the host's calibration (the D/A code) and the
+        # card's amplifier behind the D/A (the motor's voltage).
+        self._stages = [(c.params.gain, c.params.offset, c.params.da_range, c.maxdata,
+                         a.params.da_range, a.maxdata, a.amplifier.output)
+                        for c, a in zip(self.codes, self.amplifiers)] if params.output else None
 
     def open(self) -> None:
         self.plant.reset()
@@ -108,18 +120,28 @@ class InProcessDriver(Driver):
         self.ticks = 0
 
     def read(self) -> Sample:
-        if self.params.sensors:
-            sensors = self.sensors
-            pot = [adc.to_raw(v) for adc, v in zip(self.pot_adcs, sensors.pot_filtered)]
-            tacho = [adc.to_raw(v) for adc, v in zip(self.tacho_adcs, sensors.tacho)]
-            check_rails(pot, self.maxdata, "potentiometer")
-            check_rails(tacho, self.maxdata, "tacho")
-            positions = [(adc.to_phys(raw) - c.pot_offset) / c.pot_gain
-                         for adc, raw, c in zip(self.pot_adcs, pot, self.calibration)]
-            velocities = [adc.to_phys(raw) / c.tacho_gain
-                          for adc, raw, c in zip(self.tacho_adcs, tacho, self.calibration)]
-        else:
-            positions, velocities = list(self.plant.positions), list(self.plant.velocities)
+        if not self.params.sensors:
+            return Sample(self.ticks * self.period, list(self.plant.positions),
+                          list(self.plant.velocities))
+        # Each A/D code as the card reads it (comedi's from_phys), at a rail a SENSOR fault
+        # (check_rails, pots before tachos), then comedi's to_phys and the calibration.
+        maxdata, sensors = self.maxdata, self.sensors
+        pot, tacho, positions, velocities, at_rail = [], [], [], [], False
+        for (pot_lo, pot_hi, tacho_lo, tacho_hi, offset, pot_gain, tacho_gain), v, w in zip(
+                self._conversions, sensors.pot_filtered, sensors.tacho):
+            pot_code = comedi_from_phys(v, pot_lo, pot_hi, maxdata)
+            tacho_code = comedi_from_phys(w, tacho_lo, tacho_hi, maxdata)
+            pot.append(pot_code)
+            tacho.append(tacho_code)
+            if not (0 < pot_code < maxdata and 0 < tacho_code < maxdata):
+                at_rail = True
+            positions.append((comedi_to_phys(pot_code, pot_lo, pot_hi, maxdata) - offset)
+                             / pot_gain)
+            velocities.append(comedi_to_phys(tacho_code, tacho_lo, tacho_hi, maxdata)
+                              / tacho_gain)
+        if at_rail:
+            check_rails(pot, maxdata, "potentiometer")
+            check_rails(tacho, maxdata, "tacho")
         return Sample(self.ticks * self.period, positions, velocities)
 
     def voltage_bounds(self) -> list[float]:
@@ -128,9 +150,13 @@ class InProcessDriver(Driver):
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)
-        if self.codes is not None and self.amplifiers is not None:
-            voltages = [amplifier.motor_voltage(stage.code(v))
-                        for stage, amplifier, v in zip(self.codes, self.amplifiers, voltages)]
+        if self._stages is not None:  # the D/A code, then what the amplifier makes of it
+            motor = []
+            for (gain, offset, da_range, maxdata, card_range, card_maxdata, output), v in zip(
+                    self._stages, voltages):
+                code = dac_code(v, gain, offset, da_range, maxdata)
+                motor.append(output(dac_output(code, 0.0, card_range, card_maxdata)))
+            voltages = motor
         paths = self.plant.advance(voltages, self.h, self.substeps)
         if self.params.sensors:  # the chain after each physics step, in one call
             self.sensors.advance(paths, self.plant.velocities)

@@ -188,6 +188,9 @@ class IdentifiedPlant(Plant):
         self._c_row = [float(v) for v in c[0]]
         self._ca = [float(v) for v in (c @ a)[0]]
         self._cb = float((c @ b)[0, 0])
+        # The paper's second-order T(s): its coefficients in one tuple, for advance()'s loop.
+        self._second_order = (*self._ad[0], *self._ad[1], *self._bd, *self._c_row, *self._ca,
+                              self._cb) if len(self._bd) == 2 else None
         self._x0 = self._rest_state(params.initial_position)
         self.reset()
 
@@ -228,14 +231,14 @@ class IdentifiedPlant(Plant):
         if h != self.h:
             raise ValueError(f"IdentifiedPlant was discretised at h = {self.h}, not {h}")
         gravity, cos = self.params.gravity_voltage, math.cos
+        positions, velocities, states, inputs = (self.positions, self.velocities, self.states,
+                                                 self.inputs)
         paths = []
         for j in range(self.dof):
-            q, x, v = self.positions[j], self.states[j], voltages[j]
+            q, x, v = positions[j], states[j], voltages[j]
             path = []
-            if len(x) == 2:  # the paper's T(s), unrolled; the same operations in the same order
-                (a11, a12), (a21, a22) = self._ad
-                b1, b2 = self._bd
-                (c0, c1), (d0, d1) = self._c_row, self._ca
+            if self._second_order is not None:  # unrolled; the same operations, same order
+                a11, a12, a21, a22, b1, b2, c0, c1, d0, d1, cb = self._second_order
                 x0, x1 = x
                 for _ in range(steps):
                     u = v - gravity * cos(q)
@@ -243,7 +246,7 @@ class IdentifiedPlant(Plant):
                     q = c0 * x0 + c1 * x1
                     path.append(q)
                 x = [x0, x1]
-                w = d0 * x0 + d1 * x1 + self._cb * u
+                w = d0 * x0 + d1 * x1 + cb * u
             else:
                 for _ in range(steps):
                     u = v - gravity * cos(q)
@@ -252,8 +255,8 @@ class IdentifiedPlant(Plant):
                     q = self.output(x)
                     path.append(q)
                 w = self._velocity(x, u)
-            self.states[j], self.inputs[j] = x, u
-            self.positions[j], self.velocities[j] = q, w
+            states[j], inputs[j] = x, u
+            positions[j], velocities[j] = q, w
             paths.append(path)
         return paths
 
@@ -581,38 +584,56 @@ class ArmPlant(Plant):
 
     def _advance_two_link(self, v1: float, v2: float, h: float,
                           steps: int) -> list[list[float]]:
+        """RK4 as :meth:`_step_two_link`, each of its four evaluations of
+        :meth:`_acceleration_two_link` (without the friction these arms have none of) written
+        out in the loop: a function call per evaluation cost a fifth of the time."""
         drive1, drive2 = self._drive[0] * v1, self._drive[1] * v2
         damping1, damping2 = self._damping
         d11_0, d11_c, d12_0, d12_c, d22 = (self._d11_0, self._d11_c, self._d12_0, self._d12_c,
                                            self._d22)
         hc0, g1a, g12 = self._hc, self._g1a, self._g12
-        cos, sin = math.cos, math.sin
-
-        def accelerations(q1: float, q2: float, w1: float, w2: float) -> tuple[float, float]:
-            # _acceleration_two_link without the friction it has none of here
-            t1 = drive1 - damping1 * w1
-            t2 = drive2 - damping2 * w2
-            c2 = cos(q2)
-            d11 = d11_0 + d11_c * c2
-            d12 = d12_0 + d12_c * c2
-            hc = -hc0 * sin(q2)
-            g2 = g12 * cos(q1 + q2)
-            r1 = t1 - hc * w2 * (2.0 * w1 + w2) - g1a * cos(q1) - g2
-            r2 = t2 + hc * w1 * w1 - g2
-            det = d11 * d22 - d12 * d12
-            return (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
-
-        f, half, sixth = accelerations, 0.5 * h, h / 6.0
+        cos, sin, half, sixth = math.cos, math.sin, 0.5 * h, h / 6.0
         (q1, q2), (w1, w2) = self.positions, self.velocities
         path1, path2 = [], []
         for _ in range(steps):
-            a1, b1 = f(q1, q2, w1, w2)
+            # k1 at (q, w): D(q2) [a, b] = torque - C(q, w) w - G(q), solved by Cramer's rule
+            c2 = cos(q2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(q2)
+            g2 = g12 * cos(q1 + q2)
+            r1 = drive1 - damping1 * w1 - hc * w2 * (2.0 * w1 + w2) - g1a * cos(q1) - g2
+            r2 = drive2 - damping2 * w2 + hc * w1 * w1 - g2
+            det = d11 * d22 - d12 * d12
+            a1, b1 = (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
             w1b, w2b = w1 + half * a1, w2 + half * b1
-            a2, b2 = f(q1 + half * w1, q2 + half * w2, w1b, w2b)
+            # k2 at (q + h/2 w, w + h/2 k1)
+            p1, p2 = q1 + half * w1, q2 + half * w2
+            c2 = cos(p2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(p2)
+            g2 = g12 * cos(p1 + p2)
+            r1 = drive1 - damping1 * w1b - hc * w2b * (2.0 * w1b + w2b) - g1a * cos(p1) - g2
+            r2 = drive2 - damping2 * w2b + hc * w1b * w1b - g2
+            det = d11 * d22 - d12 * d12
+            a2, b2 = (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
             w1c, w2c = w1 + half * a2, w2 + half * b2
-            a3, b3 = f(q1 + half * w1b, q2 + half * w2b, w1c, w2c)
+            # k3 at (q + h/2 w_b, w + h/2 k2)
+            p1, p2 = q1 + half * w1b, q2 + half * w2b
+            c2 = cos(p2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(p2)
+            g2 = g12 * cos(p1 + p2)
+            r1 = drive1 - damping1 * w1c - hc * w2c * (2.0 * w1c + w2c) - g1a * cos(p1) - g2
+            r2 = drive2 - damping2 * w2c + hc * w1c * w1c - g2
+            det = d11 * d22 - d12 * d12
+            a3, b3 = (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
             w1d, w2d = w1 + h * a3, w2 + h * b3
-            a4, b4 = f(q1 + h * w1c, q2 + h * w2c, w1d, w2d)
+            # k4 at (q + h w_c, w + h k3)
+            p1, p2 = q1 + h * w1c, q2 + h * w2c
+            c2 = cos(p2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(p2)
+            g2 = g12 * cos(p1 + p2)
+            r1 = drive1 - damping1 * w1d - hc * w2d * (2.0 * w1d + w2d) - g1a * cos(p1) - g2
+            r2 = drive2 - damping2 * w2d + hc * w1d * w1d - g2
+            det = d11 * d22 - d12 * d12
+            a4, b4 = (d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det
             q1, q2 = (q1 + sixth * (w1 + 2.0 * w1b + 2.0 * w1c + w1d),
                       q2 + sixth * (w2 + 2.0 * w2b + 2.0 * w2c + w2d))
             w1, w2 = (w1 + sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4),

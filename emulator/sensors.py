@@ -150,6 +150,11 @@ class SensorChain:
             tau = 1.0 / (2.0 * math.pi * p.filter_hz) if p.filter_hz > 0 else 0.0
             self._alpha.append(1.0 - math.exp(-h / tau) if tau > 0 else 1.0)
         self.adc = Adc(self.params.bits, self.params.adc_range)
+        # Where each joint's draws sit among one physics step's (pot, then tacho, if noisy).
+        self._offsets, self._stride = [], 0
+        for p in self.joints:
+            self._offsets.append(self._stride)
+            self._stride += (1 if p.pot_noise else 0) + (1 if p.tacho_noise else 0)
         self.reset()
 
     def reset(self, positions: list[float] | None = None) -> None:
@@ -182,31 +187,25 @@ class SensorChain:
         steps = len(paths[0]) if paths else 0
         if not steps:
             return
-        offsets, stride = [], 0  # where each joint's draws sit among one physics step's
-        for p in self.joints:
-            offsets.append(stride)
-            stride += (1 if p.pot_noise else 0) + (1 if p.tacho_noise else 0)
+        stride, pot_filtered, tacho_out = self._stride, self.pot_filtered, self.tacho
         draws = self._noise.take(stride * steps) if stride else []
         last = (steps - 1) * stride
-        for j, (path, p) in enumerate(zip(paths, self.joints)):
-            y, alpha = self.pot_filtered[j], self._alpha[j]
-            gain, offset, sigma = p.pot_gain, p.pot_offset, p.pot_noise
-            if sigma:
-                for q, n in zip(path, draws[offsets[j]::stride]):
-                    pot = gain * q + offset
-                    pot += sigma * n
-                    y += alpha * (pot - y)
+        for j, (path, p, alpha, first) in enumerate(zip(paths, self.joints, self._alpha,
+                                                        self._offsets)):
+            y, gain, offset, sigma = pot_filtered[j], p.pot_gain, p.pot_offset, p.pot_noise
+            if sigma:  # pot = gain q + offset + sigma n, then the RC filter: as step() does
+                for q, n in zip(path, draws[first::stride]):
+                    y += alpha * (gain * q + offset + sigma * n - y)
             else:
                 for q in path:
-                    pot = gain * q + offset
-                    y += alpha * (pot - y)
-            self.pot_filtered[j] = y
+                    y += alpha * (gain * q + offset - y)
+            pot_filtered[j] = y
             tacho = p.tacho_gain * velocities[j]
             if p.tacho_ripple:
                 tacho *= 1.0 + p.tacho_ripple * math.sin(p.tacho_ripple_cycles * path[-1])
             if p.tacho_noise:
-                tacho += p.tacho_noise * draws[last + offsets[j] + (1 if sigma else 0)]
-            self.tacho[j] = tacho
+                tacho += p.tacho_noise * draws[last + first + (1 if sigma else 0)]
+            tacho_out[j] = tacho
 
     def measure(self) -> tuple[list[float], list[float]]:
         """Positions and velocities as the A/D and each joint's own calibration give them."""

@@ -218,10 +218,11 @@ class Loop:
             self.inbox.take_messages(k)
         clock_ns = time.perf_counter_ns
         t = k * self.period
-        envelope = self.envelope
+        envelope, driver = self.envelope, self.driver
+        references, disturbances, metrics = self.references, self.disturbances, self.metrics
         started = clock_ns()
-        sample = self.driver.read()  # read
-        hardware = self.driver.voltage_bounds()  # what the hardware can apply now, per joint
+        sample = driver.read()  # read
+        hardware = driver.voltage_bounds()  # what the hardware can apply now, per joint
         read_done = clock_ns()
         positions, velocities = sample.positions, sample.velocities
         # the hardware's own time between samples: a stall stretches it (0: the driver has none)
@@ -231,21 +232,21 @@ class Loop:
         for j, controller in enumerate(self.controllers):
             q, qd = positions[j], velocities[j]
             envelope.check_sensor(j, q, qd, dt)  # finite, plausible, within the limits
-            reference = envelope.reference(j, self.references[j].value(t), t)  # clipped
+            reference = envelope.reference(j, references[j].value(t), t)  # clipped
             command = controller.step(reference, q, qd)  # control
             envelope.check_command(j, command, t)
-            disturbance = self.disturbances[j].value(t)
+            disturbance = disturbances[j].value(t)
             requested = command + disturbance  # the disturbance enters before the saturation
             # eq. (9) and the hardware's bound; nothing but 0 V while the latch is tripped
             applied = envelope.voltage(j, requested, hardware[j])
             controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
             voltages.append(applied)
-            error = reference - q
-            self.metrics[j].update(error, controller.desired - q, applied, applied != requested)
-            row += (reference, controller.desired, q, qd, error, command, disturbance, applied)
+            error, desired = reference - q, controller.desired
+            metrics[j].update(error, desired - q, applied, applied != requested)
+            row += (reference, desired, q, qd, error, command, disturbance, applied)
             row += controller.signals()
         control_done = clock_ns()
-        self.driver.write(voltages)  # write
+        driver.write(voltages)  # write
         write_done = clock_ns()
         self.last_written = voltages
         if self.recorder is not None:

@@ -24,6 +24,7 @@ _SUB = 1 << SUB_BITS
 _LINEAR = 2 * _SUB  # values below this have a bin of their own
 _MAX_SHIFT = 40  # regular bins up to 2**46 ns (19.5 h); the last bin takes everything above
 NBINS = (_MAX_SHIFT + 2) * _SUB
+_EMPTY_MIN = 1 << 63  # above every value (the last bin takes all beyond 2**46 ns)
 
 PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))
 PHASES = ("read", "control", "write", "publish")
@@ -54,15 +55,20 @@ class LogHistogram:
         self.counts = [0] * NBINS
         self.count = 0
         self.total = 0
-        self.min = 0
         self.max = 0
-        self._low = NBINS  # the occupied bins, so percentiles walk only those
-        self._high = -1
+        self._min = _EMPTY_MIN
+
+    @property
+    def min(self) -> int:
+        """The least value recorded (0 for an empty histogram)."""
+        return self._min if self.count else 0
 
     def record(self, value: int) -> None:
-        if value < 0:
-            value = 0
-        if value < _LINEAR:  # bin_index(value), inlined: six of these a tick
+        # bin_index(value), inlined (six of these a tick); the occupied bins are those of
+        # min to max, so nothing more is tracked here
+        if value < _LINEAR:
+            if value < 0:
+                value = 0
             index = value
         else:
             shift = value.bit_length() - SUB_BITS - 1
@@ -70,16 +76,12 @@ class LogHistogram:
             if index >= NBINS:
                 index = NBINS - 1
         self.counts[index] += 1
-        if self.count == 0 or value < self.min:
-            self.min = value
-        if value > self.max:
-            self.max = value
         self.count += 1
         self.total += value
-        if index < self._low:
-            self._low = index
-        if index > self._high:
-            self._high = index
+        if value > self.max:
+            self.max = value
+        if value < self._min:
+            self._min = value
 
     def mean(self) -> float:
         return self.total / self.count if self.count else 0.0
@@ -90,14 +92,14 @@ class LogHistogram:
         percentile. All 0 for an empty histogram."""
         if not self.count:
             return [0 for _ in fractions]
-        low = self._low
-        cumulative = list(accumulate(self.counts[low:self._high + 1]))
+        low = bin_index(self._min)
+        cumulative = list(accumulate(self.counts[low:bin_index(self.max) + 1]))
         out = []
         for q in fractions:
             rank = max(1, math.ceil(q * self.count))
             index = low + bisect_left(cumulative, rank)
             top = bin_range(index)[1] - 1 if index < NBINS - 1 else self.max  # last: open
-            out.append(max(self.min, min(top, self.max)))
+            out.append(max(self._min, min(top, self.max)))
         return out
 
     def summary_us(self) -> dict[str, float]:

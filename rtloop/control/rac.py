@@ -33,6 +33,7 @@ reads no clock. The per-tick path is plain Python floats.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import mul
 from typing import Any
 
 import numpy as np
@@ -309,22 +310,25 @@ class RobustAdaptiveController(Controller):
         self.theta = theta
 
         # (41) as (63)/(67): proportional plus integral adaptation.
-        mu, mu_initial = self.mu, self._mu_initial
+        mu, mu_initial, mu_integrals = self.mu, self._mu_initial, self.mu_integrals
         mu_proportional, mu_integral = self._mu_proportional, self._mu_integral
         lam = 0.0
         for j in range(1, p + 1):
             regressor = xi[p - j] * theta
-            self.mu_integrals[j - 1] += dt * regressor
+            mu_integrals[j - 1] += dt * regressor
             mu[j - 1] = (mu_initial[j - 1] + mu_proportional[j - 1] * regressor
-                         + mu_integral[j - 1] * self.mu_integrals[j - 1])
+                         + mu_integral[j - 1] * mu_integrals[j - 1])
             lam -= mu[j - 1] * xi[p - j]
-        mu0, mu0_initial = self.mu0, self._mu0_initial
+        mu0, mu0_initial, mu0_integrals = self.mu0, self._mu0_initial, self.mu0_integrals
         mu0_proportional, mu0_integral = self._mu0_proportional, self._mu0_integral
-        for i, d_i in enumerate((delta_1, delta_2)):
-            regressor = d_i * theta
-            self.mu0_integrals[i] += dt * regressor
-            mu0[i] = (mu0_initial[i] + mu0_proportional[i] * regressor
-                      + mu0_integral[i] * self.mu0_integrals[i])
+        regressor = delta_1 * theta
+        mu0_integrals[0] += dt * regressor
+        mu0[0] = (mu0_initial[0] + mu0_proportional[0] * regressor
+                  + mu0_integral[0] * mu0_integrals[0])
+        regressor = delta_2 * theta
+        mu0_integrals[1] += dt * regressor
+        mu0[1] = (mu0_initial[1] + mu0_proportional[1] * regressor
+                  + mu0_integral[1] * mu0_integrals[1])
         # (33) Lambda = -mu0 . delta - sum_j mu_j xi^(p-j)
         lam -= mu0[0] * delta_1 + mu0[1] * delta_2
         self.corrective_rate = lam
@@ -337,9 +341,11 @@ class RobustAdaptiveController(Controller):
         # Advance the states held over the period: aleph chain (21) and the reference model.
         state = self.aleph_state
         if self._saturation == "freeze":
-            self._held = (state, list(self.mu_integrals), list(self.mu0_integrals))
-        self.aleph_state = [sum(a * s for a, s in zip(row, state)) + bk * lam
-                            for row, bk in zip(self._aleph_a, self._aleph_b)]
+            self._held = (state, list(mu_integrals), list(mu0_integrals))
+        advanced = []  # a loop, not a comprehension: p is 1 or 2, a comprehension's frame costs
+        for row, bk in zip(self._aleph_a, self._aleph_b):
+            advanced.append(sum(map(mul, row, state)) + bk * lam)
+        self.aleph_state = advanced
         model.advance(reference)
         return self.voltage
 
