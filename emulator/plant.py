@@ -591,14 +591,14 @@ class ArmPlant(Plant):
         damping1, damping2 = self._damping
         d11_0, d11_c, d12_0, d12_c, d22 = (self._d11_0, self._d11_c, self._d12_0, self._d12_c,
                                            self._d22)
-        hc0, g1a, g12 = self._hc, self._g1a, self._g12
+        minus_hc0, g1a, g12 = -self._hc, self._g1a, self._g12  # -hc0 sin(q2): (-hc0) sin(q2)
         cos, sin, half, sixth = math.cos, math.sin, 0.5 * h, h / 6.0
         (q1, q2), (w1, w2) = self.positions, self.velocities
         path1, path2 = [], []
         for _ in range(steps):
             # k1 at (q, w): D(q2) [a, b] = torque - C(q, w) w - G(q), solved by Cramer's rule
             c2 = cos(q2)
-            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(q2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, minus_hc0 * sin(q2)
             g2 = g12 * cos(q1 + q2)
             r1 = drive1 - damping1 * w1 - hc * w2 * (2.0 * w1 + w2) - g1a * cos(q1) - g2
             r2 = drive2 - damping2 * w2 + hc * w1 * w1 - g2
@@ -608,7 +608,7 @@ class ArmPlant(Plant):
             # k2 at (q + h/2 w, w + h/2 k1)
             p1, p2 = q1 + half * w1, q2 + half * w2
             c2 = cos(p2)
-            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(p2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, minus_hc0 * sin(p2)
             g2 = g12 * cos(p1 + p2)
             r1 = drive1 - damping1 * w1b - hc * w2b * (2.0 * w1b + w2b) - g1a * cos(p1) - g2
             r2 = drive2 - damping2 * w2b + hc * w1b * w1b - g2
@@ -618,7 +618,7 @@ class ArmPlant(Plant):
             # k3 at (q + h/2 w_b, w + h/2 k2)
             p1, p2 = q1 + half * w1b, q2 + half * w2b
             c2 = cos(p2)
-            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(p2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, minus_hc0 * sin(p2)
             g2 = g12 * cos(p1 + p2)
             r1 = drive1 - damping1 * w1c - hc * w2c * (2.0 * w1c + w2c) - g1a * cos(p1) - g2
             r2 = drive2 - damping2 * w2c + hc * w1c * w1c - g2
@@ -628,7 +628,7 @@ class ArmPlant(Plant):
             # k4 at (q + h w_c, w + h k3)
             p1, p2 = q1 + h * w1c, q2 + h * w2c
             c2 = cos(p2)
-            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, -hc0 * sin(p2)
+            d11, d12, hc = d11_0 + d11_c * c2, d12_0 + d12_c * c2, minus_hc0 * sin(p2)
             g2 = g12 * cos(p1 + p2)
             r1 = drive1 - damping1 * w1d - hc * w2d * (2.0 * w1d + w2d) - g1a * cos(p1) - g2
             r2 = drive2 - damping2 * w2d + hc * w1d * w1d - g2

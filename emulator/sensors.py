@@ -150,11 +150,16 @@ class SensorChain:
             tau = 1.0 / (2.0 * math.pi * p.filter_hz) if p.filter_hz > 0 else 0.0
             self._alpha.append(1.0 - math.exp(-h / tau) if tau > 0 else 1.0)
         self.adc = Adc(self.params.bits, self.params.adc_range)
-        # Where each joint's draws sit among one physics step's (pot, then tacho, if noisy).
-        self._offsets, self._stride = [], 0
-        for p in self.joints:
-            self._offsets.append(self._stride)
-            self._stride += (1 if p.pot_noise else 0) + (1 if p.tacho_noise else 0)
+        # advance()'s numbers per joint, with where its draws sit among one physics step's
+        # (the pot's, then the tacho's, each if noisy)
+        self._stride, self._per_joint = 0, []
+        for p, alpha in zip(self.joints, self._alpha):
+            pot_draw = self._stride
+            tacho_draw = pot_draw + (1 if p.pot_noise else 0)
+            self._stride = tacho_draw + (1 if p.tacho_noise else 0)
+            self._per_joint.append((p.pot_gain, p.pot_offset, p.pot_noise, alpha, pot_draw,
+                                    p.tacho_gain, p.tacho_ripple, p.tacho_ripple_cycles,
+                                    p.tacho_noise, tacho_draw))
         self.reset()
 
     def reset(self, positions: list[float] | None = None) -> None:
@@ -190,21 +195,22 @@ class SensorChain:
         stride, pot_filtered, tacho_out = self._stride, self.pot_filtered, self.tacho
         draws = self._noise.take(stride * steps) if stride else []
         last = (steps - 1) * stride
-        for j, (path, p, alpha, first) in enumerate(zip(paths, self.joints, self._alpha,
-                                                        self._offsets)):
-            y, gain, offset, sigma = pot_filtered[j], p.pot_gain, p.pot_offset, p.pot_noise
+        for j, path in enumerate(paths):
+            (gain, offset, sigma, alpha, pot_draw, tacho_gain, ripple, ripple_cycles, tacho_sigma,
+             tacho_draw) = self._per_joint[j]
+            y = pot_filtered[j]
             if sigma:  # pot = gain q + offset + sigma n, then the RC filter: as step() does
-                for q, n in zip(path, draws[first::stride]):
+                for q, n in zip(path, draws[pot_draw::stride]):
                     y += alpha * (gain * q + offset + sigma * n - y)
             else:
                 for q in path:
                     y += alpha * (gain * q + offset - y)
             pot_filtered[j] = y
-            tacho = p.tacho_gain * velocities[j]
-            if p.tacho_ripple:
-                tacho *= 1.0 + p.tacho_ripple * math.sin(p.tacho_ripple_cycles * path[-1])
-            if p.tacho_noise:
-                tacho += p.tacho_noise * draws[last + first + (1 if sigma else 0)]
+            tacho = tacho_gain * velocities[j]
+            if ripple:
+                tacho *= 1.0 + ripple * math.sin(ripple_cycles * path[-1])
+            if tacho_sigma:
+                tacho += tacho_sigma * draws[last + tacho_draw]
             tacho_out[j] = tacho
 
     def measure(self) -> tuple[list[float], list[float]]:

@@ -288,7 +288,7 @@ class Loop:
             self.state = RunState.RUNNING
             self.clock.start()
             wait, tick, next_tick = self.clock.wait, self.tick, self.clock.next_tick
-            recorder_error = self._recorder_error
+            recorder = self.recorder
             k = 0
             while k < ticks:
                 wait(k)
@@ -297,9 +297,8 @@ class Loop:
                     exit_code, reason = ExitCode.INTERRUPTED, "interrupted"
                     message = f"stopped by {self._stop_reason}"
                     break
-                log_error = recorder_error()
-                if log_error is not None:
-                    raise FaultError(log_error, ExitCode.LOG)
+                if recorder is not None and recorder.error is not None:
+                    raise FaultError(recorder.error, ExitCode.LOG)
                 k = next_tick(k)  # the overrun policy: k + 1, or a later grid point; may trip
         except RtloopError as exc:  # a fault, a driver error, the hardware refusing the config
             exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
@@ -342,9 +341,6 @@ class Loop:
         """Clear a latched fault (the operator's explicit reset): the loop can run again."""
         if self.state is RunState.FAULT:
             self.state = RunState.CONFIGURED
-
-    def _recorder_error(self) -> str | None:
-        return None if self.recorder is None else self.recorder.error
 
     def _safe_stop(self) -> str | None:
         """The driver's safe stop, then close; returns the driver's account of the stop."""

@@ -135,10 +135,15 @@ class TimingStats:
 
     def __init__(self, period_ns: int) -> None:
         self.period_ns = period_ns
-        self.lateness = LogHistogram()
+        self._lateness = LogHistogram()
         self.phase = {name: LogHistogram() for name in PHASES}
+        self._phases = tuple(self.phase[name] for name in PHASES)
         self.tick = LogHistogram()  # read + control + write + publish
-        self.period = Welford()  # between successive wake-ups of executed ticks
+        self._period = Welford()  # between successive wake-ups of executed ticks
+        # Wake-ups exactly on their deadline one period after the previous (every one of the
+        # lockstep clock's virtual time), not yet entered into lateness and period: they are,
+        # all at once, when either is read. The same figures as one record a tick, for less.
+        self._on_grid = 0
         self.ticks = 0
         self.overruns = 0
         self.missed = 0
@@ -155,25 +160,64 @@ class TimingStats:
         # Set by the realtime clock with [run.realtime] stall_us: a rtloop.clock.StallProbe.
         self.stalls: Any = None
 
+    @property
+    def lateness(self) -> LogHistogram:
+        """How late each tick woke (ns)."""
+        if self._on_grid:
+            self._settle()
+        return self._lateness
+
+    @property
+    def period(self) -> Welford:
+        """The time between successive wake-ups of executed ticks (ns)."""
+        if self._on_grid:
+            self._settle()
+        return self._period
+
     def woke(self, wake_ns: int, lateness_ns: int) -> None:
         """A tick started at ``wake_ns`` (the clock's time), ``lateness_ns`` after its deadline;
         the period is the time since the previous tick started."""
-        self.lateness.record(lateness_ns)
         self.last_lateness = lateness_ns
-        if self._last_wake >= 0:
-            self.period.add(wake_ns - self._last_wake)
-        self._last_wake = wake_ns
         self.ticks += 1
+        if lateness_ns == 0 and wake_ns - self._last_wake == self.period_ns \
+                and self._last_wake >= 0:
+            self._on_grid += 1  # on its deadline, one period on: entered when read
+            self._last_wake = wake_ns
+            return
+        if self._on_grid:
+            self._settle()
+        self._lateness.record(lateness_ns)
+        if self._last_wake >= 0:
+            self._period.add(wake_ns - self._last_wake)
+        self._last_wake = wake_ns
+
+    def _settle(self) -> None:
+        """Enter the pending on-grid wake-ups: n times lateness 0 and the period, as n calls of
+        record(0) and add(period_ns) would (in one go where that is exact: n equal values into
+        an empty or already constant Welford leave mean and m2 as they are)."""
+        n, self._on_grid = self._on_grid, 0
+        lateness, period = self._lateness, self._period
+        lateness.counts[0] += n
+        lateness.count += n
+        lateness._min = 0
+        if period.count == 0:
+            period.add(self.period_ns)
+            n -= 1
+        if period.mean == self.period_ns and period._m2 == 0.0:
+            period.count += n
+        else:
+            for _ in range(n):
+                period.add(self.period_ns)
 
     def phases(self, read_ns: int, control_ns: int, write_ns: int, publish_ns: int) -> None:
         """The compute time of each phase of one tick."""
-        phase = self.phase
+        read, control, write, publish = self._phases
         self.last_read, self.last_control = read_ns, control_ns
         self.last_write, self.last_publish = write_ns, publish_ns
-        phase["read"].record(read_ns)
-        phase["control"].record(control_ns)
-        phase["write"].record(write_ns)
-        phase["publish"].record(publish_ns)
+        read.record(read_ns)
+        control.record(control_ns)
+        write.record(write_ns)
+        publish.record(publish_ns)
         self.tick.record(read_ns + control_ns + write_ns + publish_ns)
 
     def overran(self, tick: int, missed: int) -> None:
