@@ -4,9 +4,13 @@
 
 Experiment 1 (20 s = 4000 ticks, configs/step.toml) in lockstep in-process through the real
 loop, on the identified plant (T(s) of (62)) and the 1-link arm, and the 2-link arm of
-configs/two_link.toml: best wall time of N runs, with and without the run log, and the ratio
-to real time; also by the process's CPU time (``time.process_time``: the loop's thread and the
-run log's), which another job on the machine inflates less than the wall time. With
+configs/two_link.toml: best wall time of N runs, and the ratio to real time; also by the
+process's CPU time (``time.process_time``), which another job on the machine inflates less
+than the wall time. Three ways with the log: none; the in-process recorder thread
+(``rtloop.runlog.Recorder``, what ``rtloop identify`` uses: its thread's CPU time counts); and
+as ``rtloop run --log`` does it (``rtloop.session.RunSession``: each row into the ring, the
+companion process writes the log: this process's CPU time is the loop's, the companion's is
+its own, on the other CPU; the wall time waits for the companion whenever the ring is full). With
 ``--before REF`` (a git ref, e.g. the commit a change started from) the same runs of that
 commit's code (``git archive`` into a temporary directory) run too, each tree in its own child
 processes, the two alternating run by run so that the machine's load drifts over both alike;
@@ -37,6 +41,9 @@ CASES = (("identified", "step.toml", "identified"), ("arm, 1 link", "step.toml",
          ("arm, 2 links", "two_link.toml", "arm"))
 
 
+MODES = ("no log", "run log", "ring log")
+
+
 def measure(tree: Path, repeat: int) -> dict[str, list[float]]:
     """Best wall and CPU time (s) per case and log setting, with ``tree``'s code."""
     sys.path.insert(0, str(tree))
@@ -45,28 +52,36 @@ def measure(tree: Path, repeat: int) -> dict[str, list[float]]:
     from rtloop.config import load_config
     from rtloop.loop import Loop
     from rtloop.runlog import Recorder
+    from rtloop.session import RunSession, SessionOptions
 
-    def once(config_name: str, plant: str, with_log: bool) -> tuple[float, float]:
-        config = load_config(tree / "configs" / config_name,
-                             [f"plant.kind={plant}", "run.clock=lockstep",
-                              "driver.kind=inprocess"])
-        loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
+    def once(config_name: str, plant: str, mode: str) -> tuple[float, float]:
+        overrides = [f"plant.kind={plant}", "run.clock=lockstep", "driver.kind=inprocess",
+                     "telemetry.enabled=false"]
+        config = load_config(tree / "configs" / config_name, overrides)
         with tempfile.TemporaryDirectory() as tmp:
-            if with_log:
-                loop.recorder = Recorder(Path(tmp) / "bench.rtlog",
-                                         {"format": "rtloop-log", "columns": loop.columns})
-                loop.recorder.open()
-            cpu = time.process_time()
-            result = loop.run()
-            cpu = time.process_time() - cpu
+            if mode == "ring log":  # as `rtloop run --log`: the ring, the companion writes
+                with RunSession(config, SessionOptions(log_path=Path(tmp) / "bench.rtlog"),
+                                overrides=overrides) as session:
+                    cpu = time.process_time()  # this process: the loop (the companion apart)
+                    result = session.run()
+                    cpu = time.process_time() - cpu
+            else:
+                loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
+                if mode == "run log":  # the in-process recorder thread (rtloop identify's)
+                    loop.recorder = Recorder(Path(tmp) / "bench.rtlog",
+                                             {"format": "rtloop-log", "columns": loop.columns})
+                    loop.recorder.open()
+                cpu = time.process_time()
+                result = loop.run()
+                cpu = time.process_time() - cpu
         assert result.exit_code == 0, result.message
         return result.wall_time, cpu
 
     out = {}
     for name, config_name, plant in CASES:
-        for with_log in (False, True):
-            runs = [once(config_name, plant, with_log) for _ in range(repeat)]
-            out[f"{name}|{with_log}"] = [min(w for w, _ in runs), min(c for _, c in runs)]
+        for mode in MODES:
+            runs = [once(config_name, plant, mode) for _ in range(repeat)]
+            out[f"{name}|{mode}"] = [min(w for w, _ in runs), min(c for _, c in runs)]
     return out
 
 
@@ -85,10 +100,10 @@ def best(runs: list[dict[str, list[float]]]) -> dict[str, list[float]]:
 def show(label: str, times: dict[str, list[float]],
          reference: dict[str, list[float]] | None) -> None:
     print(label)
-    print("  case          log       wall ms  x real time   CPU ms  x real time (CPU)")
+    print("  case          log        wall ms  x real time   CPU ms  x real time (CPU)")
     for key, (wall, cpu) in times.items():
-        name, with_log = key.split("|")
-        line = (f"  {name:13s} {'run log' if with_log == 'True' else 'no log ':8s}"
+        name, mode = key.split("|")
+        line = (f"  {name:13s} {mode:9s}"
                 f"{wall * 1000:8.1f} {20.0 / wall:8.0f}x   {cpu * 1000:8.1f} {20.0 / cpu:8.0f}x")
         if reference:
             line += (f"   {reference[key][0] / wall:4.2f}x faster (wall), "

@@ -130,13 +130,14 @@ class RingWriter(_Ring):
     def try_put(self, kind: int, pack: struct.Struct, *values: object) -> bool:
         """Commit one record of ``kind`` whose payload is ``pack.pack(*values)``; False (and
         nothing written) if the ring is full."""
-        if not self.has_room():
+        position = self.position
+        if position >= self._free_until and not self.has_room():
             self.full += 1
             return False
-        position = self.position
-        offset = self._offset(position)
+        slot = position % self.capacity
+        offset = SLOTS_OFFSET + slot * self.slot_size  # _offset(position), once a tick
         mm = self._mm
-        payload = self._payloads[position % self.capacity]
+        payload = self._payloads[slot]
         pack.pack_into(payload, 0, *values)
         _SLOT_TAIL.pack_into(mm, offset + 8, kind, pack.size, zlib.crc32(payload), 0)
         _INDEX.pack_into(mm, offset, position + 1)  # commit: seq last
@@ -203,4 +204,6 @@ class RingReader(_Ring):
 
     def pending(self) -> bool:
         """Whether the next record is committed (one slot header read)."""
-        return _INDEX.unpack_from(self._mm, self._offset(self.position))[0] == self.position + 1
+        position = self.position  # _offset(position) inline: called every tick
+        offset = SLOTS_OFFSET + (position % self.capacity) * self.slot_size
+        return _INDEX.unpack_from(self._mm, offset)[0] == position + 1
