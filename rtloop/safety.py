@@ -53,14 +53,16 @@ class Plausibility:
     def update(self, position: float, velocity: float, dt: float = 0.0) -> float:
         """``dt``: the hardware's time since the previous sample (a stalled loop sees a longer
         one, and the position moved for all of it); 0 or less: one period."""
-        if self._count:
-            self._integral += 0.5 * (dt if dt > 0.0 else self.period) * (
-                velocity + self._last_velocity)
+        count, integral = self._count, self._integral  # locals: every joint, every tick
+        if count:
+            integral += 0.5 * (dt if dt > 0.0 else self.period) * (velocity + self._last_velocity)
+            self._integral = integral
         self._last_velocity = velocity
-        i = self._count % self.window
-        oldest_position, oldest_travel = self._positions[i], self._travel[i]
-        self._positions[i], self._travel[i] = position, self._integral
-        self._count += 1
-        if self._count <= self.window:
+        i = count % self.window
+        positions, travel = self._positions, self._travel
+        oldest_position, oldest_travel = positions[i], travel[i]
+        positions[i], travel[i] = position, integral
+        self._count = count = count + 1
+        if count <= self.window:
             return 0.0
-        return abs((position - oldest_position) - (self._integral - oldest_travel))
+        return abs((position - oldest_position) - (integral - oldest_travel))

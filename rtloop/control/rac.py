@@ -286,10 +286,11 @@ class RobustAdaptiveController(Controller):
         model = self.reference_model
         if not model.started:
             model.start(position, velocity)
-        self.desired, self.desired_velocity = model.position, model.velocity
+        desired, desired_velocity = model.position, model.velocity
+        self.desired, self.desired_velocity = desired, desired_velocity
 
         # (17) errors and their derivatives: xi, xi' measured; xi'' .. xi^(p+1) filtered.
-        xi = [position - model.position, velocity - model.velocity]
+        xi = [position - desired, velocity - desired_velocity]
         for d in self._derivatives:
             xi.append(d.update(xi[-1]))
         self.error_derivatives = xi
@@ -334,12 +335,12 @@ class RobustAdaptiveController(Controller):
         self.corrective_rate = lam
 
         # (50) nu = nu_d + aleph; (13) V = -K x + K0 nu.
-        self.aleph = self.aleph_state[0]
-        self.nu = reference + self.aleph
-        self.voltage = self.gains.voltage(position, velocity, self.nu)
+        state = self.aleph_state
+        self.aleph = aleph = state[0]
+        self.nu = nu = reference + aleph
+        self.voltage = voltage = self.gains.voltage(position, velocity, nu)
 
         # Advance the states held over the period: aleph chain (21) and the reference model.
-        state = self.aleph_state
         if self._saturation == "freeze":
             self._held = (state, list(mu_integrals), list(mu0_integrals))
         advanced = []  # a loop, not a comprehension: p is 1 or 2, a comprehension's frame costs
@@ -347,7 +348,7 @@ class RobustAdaptiveController(Controller):
             advanced.append(sum(map(mul, row, state)) + bk * lam)
         self.aleph_state = advanced
         model.advance(reference)
-        return self.voltage
+        return voltage
 
     def clamp_feedback(self, excess: float) -> None:
         """The loop's clamp cut ``excess`` volts off this tick's request (0 when it did not).
