@@ -22,8 +22,14 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import sys
 from pathlib import Path
+
+# As `rtloop run` (rtloop/cli.py) before numpy loads: one OpenBLAS thread (its idle workers
+# spin on the other CPU after scipy's set-up, beside the tick being measured).
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -107,6 +113,7 @@ def main() -> None:
     parser.add_argument("--no-emulator", action="store_true")
     parser.add_argument("--no-realtime", action="store_true")
     args = parser.parse_args()
+    print(f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())} at the start")
     rigs = [*COUNTS, "arm1", "arm2"]
     drivers = ["inprocess"] + ([] if args.no_emulator else ["daq"])
     for driver in drivers:
