@@ -5,10 +5,10 @@ The bus is ``can.Bus(interface, channel, ...)`` from ``[driver.can]``: ``socketc
 ``socketcan`` (a real bus: ``interface = "socketcan"``, ``channel = "can0"``), ``virtual``
 (in-process tests) or any other python-can interface; the code below is the same for all.
 
-Per joint (``[driver.can.joints.<joint>]``) a drive: its controller id, the gear ratio (motor
-turns per joint turn), the sign, the motor's pole pairs (:class:`rtloop.wire.vesc.Mounting`), and
-where the joint's position comes from (``position_source``; what the firmware's values are:
-:mod:`rtloop.wire.vesc`):
+Per joint (``[driver.can.joints.<joint>]``, :class:`rtloop.wire.vesc.JointDrive`) a drive: its
+controller id, the gear ratio (motor turns per joint turn), the sign, the motor's pole pairs
+(:class:`rtloop.wire.vesc.Mounting`), and where the joint's position comes from
+(``position_source``; what the firmware's values are: :mod:`rtloop.wire.vesc`):
 
 - ``"tachometer"`` (the default; any BLDC or FOC drive, with or without sensors): STATUS_5's
   count of 60-degree electrical steps, ``6 x pole_pairs x gear_ratio`` per joint turn; it never
@@ -73,7 +73,7 @@ import socket
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -83,7 +83,7 @@ from drivers.base import Driver, Sample
 from rtloop import endpoints
 from rtloop.errors import ConfigError, DriverError
 from rtloop.launch import EmulatorProcess
-from rtloop.settings import Section
+from rtloop.settings import Section, read_setting, read_settings, setting
 from rtloop.wire import vesc
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -99,27 +99,61 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(text.split()) or type(exc).__name__
 
 
-@dataclass(frozen=True)
-class CanParams:
-    """``[driver.can]``: the python-can bus, the drives per joint, the timeouts."""
+@dataclass(frozen=True, kw_only=True)
+class CanParams(vesc.CanLink):
+    """``[driver.can]``: the python-can bus (:class:`rtloop.wire.vesc.CanLink`, which the
+    emulated drive reads too), the timeouts, the host's bounds on what it sends and accepts,
+    and the drives per joint (``[driver.can.joints.<joint>]``). The timeouts are written in ms
+    as the drives' settings are; the properties give them in s."""
 
-    interface: str
-    channel: str
-    bitrate: int | None
-    host: str
-    port: int
-    tcp_tune: bool
-    host_id: int
-    ping_timeout: float
-    status_timeout: float
-    lockstep_timeout: float
-    command_timeout: float
-    max_duty: float
-    v_in_range: tuple[float, float]  # V: a STATUS_5 V_in outside it is a driver fault
-    v_in_rate: float  # V/s: the fastest plausible change of V_in between STATUS_5 frames
-    spawn_emulator: bool
-    joints: dict[str, vesc.Mounting]
-    sources: dict[str, vesc.PositionSource]
+    ping_timeout_ms: float = setting(1000.0, "at open: each drive must PONG within this",
+                                     gt=0.0, le=60_000.0)
+    status_timeout_ms: float = setting(100.0, "realtime: no status for this long, the drive "
+                                              "is silent (exit 3)", gt=0.0, le=60_000.0)
+    lockstep_timeout_ms: float = setting(2000.0, "lockstep: wall time to wait for the status "
+                                                 "after a command", gt=0.0, le=60_000.0)
+    # The drives' own command timeout (VESC app setting timeout_msec, 1000 ms by default): a
+    # safe stop the drive does not confirm is repeated this long, after which the drive
+    # releases its motor by itself.
+    command_timeout_ms: float = setting(1000.0, "the drives' own command timeout (VESC Tool: "
+                                                "App Settings > General > Timeout)",
+                                        gt=0.0, le=60_000.0)
+    # The host's bound, not the firmware's: [emulator.can] max_duty is the emulated drive's
+    # l_max_duty, which clamps whatever comes.
+    max_duty: float = setting(0.95, "the host's bound on |duty| sent (the firmware clamps at "
+                                    "its own, 0.95): vmax must fit in max_duty x V_in",
+                              gt=0.0, le=1.0)
+    # The default is the VESC firmware's own input limits (l_min_vin 8 V, l_max_vin 57 V:
+    # MCCONF_L_MIN_VOLTAGE / MCCONF_L_MAX_VOLTAGE of vedderb/bldc motor/mcconf_default.h; a
+    # board's hwconf may narrow them).
+    v_in_range: tuple[float, ...] = setting((8.0, 57.0), "V, [min, max]: a STATUS_5 V_in "
+                                            "outside it is a driver fault (exit 3)",
+                                            gt=0.0, le=1000.0, length=2)
+    v_in_rate: float = setting(100.0, "V/s: the fastest plausible change of V_in between two "
+                                      "STATUS_5 frames", gt=0.0, le=1e6)
+    spawn_emulator: bool = setting(False, "socketcand on loopback: start python -m "
+                                          "emulator.can_server for the run; elsewhere nothing")
+    joints: dict[str, vesc.JointDrive] = field(default_factory=dict)
+
+    @property
+    def ping_timeout(self) -> float:
+        """s: ``ping_timeout_ms``."""
+        return self.ping_timeout_ms * 1e-3
+
+    @property
+    def status_timeout(self) -> float:
+        """s: ``status_timeout_ms``."""
+        return self.status_timeout_ms * 1e-3
+
+    @property
+    def lockstep_timeout(self) -> float:
+        """s: ``lockstep_timeout_ms``."""
+        return self.lockstep_timeout_ms * 1e-3
+
+    @property
+    def command_timeout(self) -> float:
+        """s: ``command_timeout_ms``."""
+        return self.command_timeout_ms * 1e-3
 
     @property
     def steppable(self) -> bool:
@@ -137,59 +171,32 @@ class CanParams:
 
 
 def parse(s: Section) -> CanParams:
-    interface = s.string("interface", "socketcand", choices=sorted(can.VALID_INTERFACES))
-    host = s.string("host", endpoints.CAN_EMULATOR_HOST)
-    # Only a socketcand bus on this machine can be the emulator's; a real bus has real drives.
-    spawn = s.boolean("spawn_emulator", False) and interface == "socketcand" and host in LOOPBACK
-    joints: dict[str, vesc.Mounting] = {}
-    sources: dict[str, vesc.PositionSource] = {}
-    ids: set[int] = set()
-    js = s.section("joints", required=True)
-    for name, j in js.tables():
-        mount, source = vesc.parse_joint_drive(j)
-        if mount.controller_id in ids:
-            raise j.error("controller_id", f"{mount.controller_id} is used by another joint")
-        ids.add(mount.controller_id)
-        joints[name] = mount
-        sources[name] = source
-    params = CanParams(
-        interface=interface,
-        channel=s.string("channel", endpoints.CAN_CHANNEL),
-        bitrate=s.integer("bitrate", ge=1000, le=8_000_000) if s.has("bitrate") else None,
-        host=host,
-        port=s.integer("port", endpoints.CAN_EMULATOR_PORT, ge=0, le=65535),
-        tcp_tune=s.boolean("tcp_tune", True),
-        host_id=s.integer("host_id", 254, ge=0, le=254),
-        ping_timeout=s.number("ping_timeout_ms", 1000.0, gt=0.0, le=60_000.0) * 1e-3,
-        status_timeout=s.number("status_timeout_ms", 100.0, gt=0.0, le=60_000.0) * 1e-3,
-        lockstep_timeout=s.number("lockstep_timeout_ms", 2000.0, gt=0.0, le=60_000.0) * 1e-3,
-        # The drives' own command timeout (VESC app setting timeout_msec, 1000 ms by default):
-        # a safe stop the drive does not confirm is repeated this long, after which the drive
-        # has released its motor by itself.
-        command_timeout=s.number("command_timeout_ms", 1000.0, gt=0.0, le=60_000.0) * 1e-3,
-        max_duty=s.number("max_duty", 0.95, gt=0.0, le=1.0),
-        v_in_range=_v_in_range(s),
-        v_in_rate=s.number("v_in_rate", 100.0, gt=0.0, le=1e6),
-        spawn_emulator=spawn,
-        joints=joints,
-        sources=sources,
-    )
     if s.has("emulator"):
         raise s.error("emulator", "the emulated drive's settings moved to [emulator.can]")
+    # python-can's interfaces are checked at the read, not listed in the key reference (they
+    # change with its version).
+    interface = read_setting(CanParams, s, "interface", choices=sorted(can.VALID_INTERFACES))
+    host = read_setting(CanParams, s, "host")
+    # Only a socketcand bus on this machine can be the emulator's; a real bus has real drives.
+    spawn = (read_setting(CanParams, s, "spawn_emulator") and interface == "socketcand"
+             and host in LOOPBACK)
+    joints: dict[str, vesc.JointDrive] = {}
+    ids: set[int] = set()
+    for name, j in s.section("joints", required=True).tables():
+        drive = vesc.parse_joint_drive(j)
+        if drive.controller_id in ids:
+            raise j.error("controller_id", f"{drive.controller_id} is used by another joint")
+        ids.add(drive.controller_id)
+        joints[name] = drive
+    params = read_settings(CanParams, s, interface=interface, host=host, spawn_emulator=spawn,
+                           joints=joints)
+    lo, hi = params.v_in_range
+    if lo >= hi:
+        raise s.error("v_in_range", f"must be [min, max] with min < max (got [{lo:g}, {hi:g}])")
     if params.host_id in ids:
         raise s.error("host_id", f"{params.host_id} is also a drive's controller_id")
     s.finish()
     return params
-
-
-def _v_in_range(s: Section) -> tuple[float, float]:
-    """``v_in_range = [min, max]`` V; the default is the VESC firmware's own input limits
-    (``l_min_vin`` 8 V, ``l_max_vin`` 57 V: ``MCCONF_L_MIN_VOLTAGE`` / ``MCCONF_L_MAX_VOLTAGE``
-    of vedderb/bldc ``motor/mcconf_default.h``; a board's hwconf may narrow them)."""
-    lo, hi = s.numbers("v_in_range", [8.0, 57.0], length=2, gt=0.0, le=1000.0)
-    if lo >= hi:
-        raise s.error("v_in_range", f"must be [min, max] with min < max (got [{lo:g}, {hi:g}])")
-    return lo, hi
 
 
 # V_in's resolution in STATUS_5 (int16, x 10): a change of one count is always plausible.
@@ -236,8 +243,7 @@ class CanDriver(Driver):
         self.params = params
         self.config = config
         self.names = names
-        self.mounts = [params.joints[n] for n in names]
-        self.sources = [params.sources[n] for n in names]
+        self.mounts = [params.joints[n] for n in names]  # and their position sources
         self.vmax = [j.vmax for j in config.joints]
         # |duty| <= min(max_duty, vmax / nominal V_in) per joint, set at open.
         self.duty_limit = [params.max_duty] * len(names)
@@ -310,17 +316,18 @@ class CanDriver(Driver):
 
     def describe_position(self, i: int) -> str:
         """``joint1 (id 1) from the tachometer, 5040 counts/turn (1.25 mrad)``."""
-        m, src = self.mounts[i], self.sources[i]
+        m = self.mounts[i]
         counts = m.counts_per_joint_turn
         text = (f"{self.names[i]} (id {m.controller_id}) from the tachometer, 6 x "
                 f"{m.pole_pairs} pole pairs x gear {m.gear_ratio:g} = {counts:g} counts/turn "
                 f"({2e3 * math.pi / counts:.3g} mrad)")
-        if src.uses_pid_pos:
-            pid_res = math.radians(1.0 / vesc.PID_POS_SCALE) * src.ang_div / m.gear_ratio
+        if m.uses_pid_pos:
+            pid_res = math.radians(1.0 / vesc.PID_POS_SCALE) * m.p_pid_ang_div / m.gear_ratio
             text = (f"{self.names[i]} (id {m.controller_id}) from the encoder's pid_pos "
-                    f"(ang_div {src.ang_div:g}, gear {m.gear_ratio:g}: {pid_res * 1e3:.3g} mrad"
-                    + (", a DC motor)" if src.motor_type == "dc" else ")"))
-            if src.source == "both":
+                    f"(ang_div {m.p_pid_ang_div:g}, gear {m.gear_ratio:g}: "
+                    f"{pid_res * 1e3:.3g} mrad"
+                    + (", a DC motor)" if m.motor_type == "dc" else ")"))
+            if m.position_source == "both":
                 text += f", checked against the tachometer ({counts:g} counts/turn)"
         return text
 
@@ -481,7 +488,7 @@ class CanDriver(Driver):
         for i, (mount, s) in enumerate(zip(self.mounts, self._states)):
             positions.append(mount.joint_position(self._motor_degrees(i)))
             # A DC motor's "ERPM" is its encoder's RPM from pll_run(-angle): the sign flips.
-            dc = self.sources[i].motor_type == "dc"
+            dc = self.mounts[i].motor_type == "dc"
             velocities.append(mount.joint_velocity(-s.erpm if dc else s.erpm))
             raw.append((s.erpm, s.pid_pos, s.tachometer, s.duty, s.v_in))
         t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
@@ -687,25 +694,25 @@ class CanDriver(Driver):
             gap = self.period if self.lockstep or s.pid_stamp is None else stamp - s.pid_stamp
             gap = gap if 0.0 < gap < 10.0 else self.period
             motor_deg_per_s = abs(s.erpm) / mount.pole_pairs * 6.0  # RPM * 360 / 60
-            s.pid_step = max(s.pid_step, motor_deg_per_s * gap / self.sources[i].ang_div)
+            s.pid_step = max(s.pid_step, motor_deg_per_s * gap / self.mounts[i].p_pid_ang_div)
         s.pid_pos, s.pid_stamp = pid_pos, stamp
 
     def _motor_degrees(self, i: int) -> float:
         """The motor angle (deg) since open, from the joint's position source."""
-        s, mount, name, src = self._states[i], self.mounts[i], self.names[i], self.sources[i]
+        s, mount, name = self._states[i], self.mounts[i], self.names[i]
         tacho = (s.tachometer - s.tacho_zero) * mount.tacho_step
-        if not src.uses_pid_pos:
+        if not mount.uses_pid_pos:
             return tacho
         if s.pid_step > 90.0:
             raise DriverError(f"joint {name}: the shaft turns {s.pid_step:.0f} degrees of "
                               "pid_pos between two status frames, more than a quarter of its "
                               "turn: the status rate is too low for the shaft speed to unwrap "
                               "pid_pos (raise CAN Status Rate 1, or use the tachometer)")
-        pid = (s.pid_unwrapped - s.pid_zero) * src.ang_div
-        if src.source == "both" and abs(pid - tacho) > 2.0 * mount.tacho_step:
+        pid = (s.pid_unwrapped - s.pid_zero) * mount.p_pid_ang_div
+        if mount.position_source == "both" and abs(pid - tacho) > 2.0 * mount.tacho_step:
             raise DriverError(f"joint {name}: pid_pos and the tachometer disagree by "
                               f"{pid - tacho:+.1f} motor degrees (more than two tachometer "
                               f"steps of {mount.tacho_step:.3g}): the status rate is too low "
                               "for the shaft speed, or the drive has no encoder, or another "
-                              f"p_pid_ang_div than {src.ang_div:g}")
+                              f"p_pid_ang_div than {mount.p_pid_ang_div:g}")
         return pid

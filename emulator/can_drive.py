@@ -53,13 +53,13 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import can
 
 from rtloop.errors import ConfigError
-from rtloop.settings import Section
+from rtloop.settings import Section, declared_keys, read_settings, setting
 from rtloop.wire import vesc
 
 SENSORS = ("encoder", "hall", "sensorless")
@@ -70,77 +70,78 @@ BUSY_S = 0.25  # s of wall time since the last command: a run is still going, a 
 
 @dataclass(frozen=True)
 class DriveParams:
-    """``[emulator.can]``: the drives' app configuration (the firmware's defaults) and supply."""
+    """``[emulator.can]``: the drives' app configuration (the firmware's defaults) and supply.
 
-    v_in: float = 24.0  # V, supply; max duty 0.95 gives +-22.8 V, room for the paper's +-12 V
-    status_msgs_r1: int = 0  # APPCONF_CAN_STATUS_MSGS_R1: bits of STATUS..STATUS_6, none
-    status_rate_1_hz: int = 50  # APPCONF_CAN_STATUS_RATE_1
-    status_msgs_r2: int = 0  # APPCONF_CAN_STATUS_MSGS_R2
-    status_rate_2_hz: int = 5  # APPCONF_CAN_STATUS_RATE_2
-    timeout_ms: float = 1000.0  # APPCONF_TIMEOUT_MSEC: release the motor without a SET_* frame
-    max_duty: float = 0.95  # MCCONF_L_MAX_DUTY
-    min_duty: float = 0.005  # MCCONF_L_MIN_DUTY
-    temperature: float = 25.0  # deg C reported for the FETs and the motor
-    current_loop_gain: float = 1.0  # V per A of current error, per physics step (SET_CURRENT)
+    The drive's own settings, not the driver's: ``max_duty`` here is the firmware's
+    ``l_max_duty``, which clamps every SET_DUTY; ``[driver.can] max_duty`` is the host's bound
+    on what it sends. ``timeout_ms`` is the drive's command timeout; ``[driver.can]
+    command_timeout_ms`` is how long the driver's safe stop expects it to be."""
+
+    v_in: float = setting(24.0, "V, the supply; max_duty 0.95 gives +-22.8 V, room for the "
+                                "paper's +-12 V", gt=0.0, lt=3276.7)
+    status_msgs_r1: int = setting(0, "CAN Messages Rate 1: bits 0..5 = STATUS..STATUS_6; a "
+                                     "stock drive sends none (APPCONF_CAN_STATUS_MSGS_R1)",
+                                  ge=0, le=0x3F)
+    status_rate_1_hz: int = setting(50, "CAN Status Rate 1 (APPCONF_CAN_STATUS_RATE_1)",
+                                    ge=1, le=SYSTEM_TICK_HZ)
+    status_msgs_r2: int = setting(0, "CAN Messages Rate 2 (APPCONF_CAN_STATUS_MSGS_R2)",
+                                  ge=0, le=0x3F)
+    status_rate_2_hz: int = setting(5, "CAN Status Rate 2 (APPCONF_CAN_STATUS_RATE_2)",
+                                    ge=1, le=SYSTEM_TICK_HZ)
+    timeout_ms: float = setting(1000.0, "release the motor after this long without a SET_* "
+                                        "frame (APPCONF_TIMEOUT_MSEC)", gt=0.0)
+    max_duty: float = setting(0.95, "the firmware's duty clamp (MCCONF_L_MAX_DUTY), not the "
+                                    "host's [driver.can] max_duty", gt=0.0, le=1.0)
+    min_duty: float = setting(0.005, "below it the bridge is off, 0 V (MCCONF_L_MIN_DUTY); < "
+                                     "max_duty", ge=0.0, lt=1.0)
+    temperature: float = setting(25.0, "deg C reported for the FETs and the motor",
+                                 ge=-3276.8, le=3276.7)
+    current_loop_gain: float = setting(1.0, "V per A of current error, per physics step "
+                                            "(SET_CURRENT)", gt=0.0)
 
 
 @dataclass(frozen=True)
 class DriveSetup:
-    """One emulated drive: how it sits on its joint and how its position sensing is set up."""
+    """One emulated drive, ``[emulator.can.joints.<joint>]``: how it sits on its joint (the
+    keys of :class:`rtloop.wire.vesc.Mounting`, by default what ``[driver.can.joints.<joint>]``
+    believes) and how its position sensing is set up (the keys below: how the drive is, which
+    the driver's ``encoder``, ``motor_type`` and ``p_pid_ang_div`` only believe)."""
 
     mount: vesc.Mounting
-    position_sensor: str = "sensorless"  # "encoder" | "hall" | "sensorless"
-    motor_type: str = "foc"  # "foc" | "bldc" | "dc" (brushed: no commutation, no tachometer)
-    encoder_offset_deg: float = 0.0  # what the encoder reads (motor deg) at the joint's zero
-    electrical_offset_deg: float = 0.0  # the rotor's electrical angle at the joint's zero
-    p_pid_offset: float = 0.0  # deg, subtracted from pid_pos (VESC Tool: position offset)
-    p_pid_ang_div: float = 1.0  # pid_pos's angle divider
+    position_sensor: str = setting("sensorless", "FOC: how the drive senses the rotor; "
+                                   "default encoder if the driver's table says encoder = true",
+                                   choices=SENSORS)
+    motor_type: str = setting("foc", "how the drive drives its motor (dc: brushed, no "
+                                     "tachometer); default the driver's motor_type",
+                              choices=MOTOR_TYPES)
+    encoder_offset_deg: float = setting(0.0, "what the encoder reads (motor deg) at the "
+                                             "joint's zero", ge=-360.0, le=360.0)
+    electrical_offset_deg: float = setting(0.0, "the rotor's electrical angle at the joint's "
+                                                "zero", ge=-360.0, le=360.0)
+    p_pid_offset: float = setting(0.0, "deg, subtracted from pid_pos (VESC Tool: position "
+                                       "offset)", ge=-360.0, le=360.0)
+    p_pid_ang_div: float = setting(1.0, "pid_pos's angle divider as set on the drive",
+                                   gt=0.0, le=1e6)
 
 
 def parse_drive(s: Section) -> DriveParams:
     """``[emulator.can]`` without its ``joints`` tables."""
-    d = DriveParams()
-    params = DriveParams(
-        v_in=s.number("v_in", d.v_in, gt=0.0, lt=3276.7),
-        status_msgs_r1=s.integer("status_msgs_r1", d.status_msgs_r1, ge=0, le=0x3F),
-        status_rate_1_hz=s.integer("status_rate_1_hz", d.status_rate_1_hz, ge=1,
-                                   le=SYSTEM_TICK_HZ),
-        status_msgs_r2=s.integer("status_msgs_r2", d.status_msgs_r2, ge=0, le=0x3F),
-        status_rate_2_hz=s.integer("status_rate_2_hz", d.status_rate_2_hz, ge=1,
-                                   le=SYSTEM_TICK_HZ),
-        timeout_ms=s.number("timeout_ms", d.timeout_ms, gt=0.0),
-        max_duty=s.number("max_duty", d.max_duty, gt=0.0, le=1.0),
-        min_duty=s.number("min_duty", d.min_duty, ge=0.0, lt=1.0),
-        temperature=s.number("temperature", d.temperature, ge=-3276.8, le=3276.7),
-        current_loop_gain=s.number("current_loop_gain", d.current_loop_gain, gt=0.0),
-    )
+    params = read_settings(DriveParams, s)
     if params.min_duty >= params.max_duty:
         raise s.error("min_duty", f"must be < max_duty = {params.max_duty:g}")
     return params
 
 
-def parse_setup(s: Section, believed: vesc.Mounting, encoder: bool = False,
-                motor_type: str = "foc") -> DriveSetup:
+def parse_setup(s: Section, believed: vesc.JointDrive) -> DriveSetup:
     """``[emulator.can.joints.<joint>]``; what is not given is what the driver believes (its
     mounting, whether there is an encoder, the motor type)."""
-    mount = vesc.Mounting(
-        controller_id=s.integer("controller_id", believed.controller_id, ge=0, le=254),
-        gear_ratio=s.number("gear_ratio", believed.gear_ratio, gt=0.0),
-        sign=s.integer("sign", believed.sign, ge=-1, le=1),
-        pole_pairs=s.integer("pole_pairs", believed.pole_pairs, ge=1, le=1000),
-    )
+    mount = read_settings(vesc.Mounting, s, adjust={
+        name: {"default": getattr(believed, name)} for name in declared_keys(vesc.Mounting)})
     if mount.sign == 0:
         raise s.error("sign", "must be 1 or -1 (got 0)")
-    setup = DriveSetup(
-        mount=mount,
-        position_sensor=s.string("position_sensor", "encoder" if encoder else "sensorless",
-                                 choices=SENSORS),
-        motor_type=s.string("motor_type", motor_type, choices=MOTOR_TYPES),
-        encoder_offset_deg=s.number("encoder_offset_deg", 0.0, ge=-360.0, le=360.0),
-        electrical_offset_deg=s.number("electrical_offset_deg", 0.0, ge=-360.0, le=360.0),
-        p_pid_offset=s.number("p_pid_offset", 0.0, ge=-360.0, le=360.0),
-        p_pid_ang_div=s.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
-    )
+    setup = read_settings(DriveSetup, s, mount=mount, adjust={
+        "position_sensor": {"default": "encoder" if believed.encoder else "sensorless"},
+        "motor_type": {"default": believed.motor_type}})
     if setup.motor_type == "dc" and setup.position_sensor == "hall":
         raise s.error("position_sensor", 'a DC motor has no hall sensors: "encoder" or '
                                          '"sensorless" (no position at all)')
@@ -149,23 +150,20 @@ def parse_setup(s: Section, believed: vesc.Mounting, encoder: bool = False,
 
 
 def parse_emulator_can(data: dict, file: str, joints: Sequence[str],
-                       driver) -> tuple[DriveParams, list[DriveSetup]]:
+                       believed: Mapping[str, vesc.JointDrive],
+                       ) -> tuple[DriveParams, list[DriveSetup]]:
     """``[emulator.can]`` of a CAN config's table ``data``: the bus settings and one drive per
-    joint (in the order of ``joints``), the defaults from what the driver believes (``driver``:
-    ``joints`` and ``sources`` of ``[driver.can.joints]``, as
-    :func:`rtloop.wire.vesc.parse_joint_drive` reads them). Errors name the file and key."""
-    if sorted(driver.joints) != sorted(joints):
+    joint (in the order of ``joints``), the defaults from what the driver believes
+    (``believed``: ``[driver.can.joints]`` as :func:`rtloop.wire.vesc.parse_joint_drive` reads
+    it). Errors name the file and key."""
+    if sorted(believed) != sorted(joints):
         raise ConfigError(file, "driver.can.joints", f"needs one table per joint "
-                          f"({', '.join(joints)}), got {', '.join(driver.joints) or 'none'}")
+                          f"({', '.join(joints)}), got {', '.join(believed) or 'none'}")
     top = Section(data.get("emulator", {}), file, "emulator")
     s = top.section("can")
     params = parse_drive(s)
     js = s.section("joints")
-    setups = []
-    for name in joints:
-        source = driver.sources[name]
-        setups.append(parse_setup(js.section(name), driver.joints[name], source.encoder,
-                                  source.motor_type))
+    setups = [parse_setup(js.section(name), believed[name]) for name in joints]
     extra = [n for n in js.data if n not in joints]
     if extra:
         raise js.error(extra[0], f"no such joint (the joints are {', '.join(joints)})")

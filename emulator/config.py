@@ -31,7 +31,7 @@ from rtloop.errors import ConfigError
 from rtloop.rig import JointRig, RigSettings, parse_rig, parse_truth, resolve_include
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.security import CurveServer, parse_curve_server
-from rtloop.settings import Section, apply_overrides, read_toml
+from rtloop.settings import Section, apply_overrides, read_setting, read_toml
 from rtloop.wire import shm, vesc
 
 
@@ -160,30 +160,21 @@ class CanDrivesSettings:
     setups: tuple[DriveSetup, ...]
 
 
-@dataclass(frozen=True)
-class Believed:
-    """The joints' drives as ``[driver.can.joints]`` describes them (the same parser as the
-    driver's): the defaults of what the emulated drives are."""
-
-    joints: dict[str, vesc.Mounting]
-    sources: dict[str, vesc.PositionSource]
-
-
 def parse_can_settings(config: EmulatorConfig) -> CanDrivesSettings:
-    """Validate the drives' tables; the rest of ``[driver.can]`` is the driver's."""
+    """Validate the drives' tables; the rest of ``[driver.can]`` is the driver's (its link keys
+    are declared once, :class:`rtloop.wire.vesc.CanLink`, and read here as the driver reads
+    them)."""
     if config.driver_kind != "can":
         raise ConfigError(config.file, "driver.kind",
                           f'the CAN drive emulator needs kind = "can" (got {config.driver_kind!r})')
     s = Section(config.raw, config.file).section("driver").section("can")
-    drives = {name: vesc.parse_joint_drive(j)
-              for name, j in s.section("joints", required=True).tables()}
-    believed = Believed({n: mount for n, (mount, _) in drives.items()},
-                        {n: source for n, (_, source) in drives.items()})
+    believed = {name: vesc.parse_joint_drive(j)
+                for name, j in s.section("joints", required=True).tables()}
     drive, setups = parse_emulator_can(config.raw, config.file, config.joints, believed)
     return CanDrivesSettings(
-        channel=s.string("channel", endpoints.CAN_CHANNEL),
-        host=s.string("host", endpoints.CAN_EMULATOR_HOST),
-        port=s.integer("port", endpoints.CAN_EMULATOR_PORT, ge=0, le=65535),
+        channel=read_setting(vesc.CanLink, s, "channel"),
+        host=read_setting(vesc.CanLink, s, "host"),
+        port=read_setting(vesc.CanLink, s, "port"),
         drive=drive,
         setups=tuple(setups),
     )

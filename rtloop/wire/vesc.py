@@ -46,9 +46,10 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 
-from rtloop.settings import Section
+from rtloop import endpoints
+from rtloop.settings import Section, read_settings, setting
 
 SET_DUTY = 0
 SET_CURRENT = 1
@@ -289,13 +290,18 @@ class Mounting:
     motor's pole pairs (ERPM = pole_pairs * RPM).
 
     The driver and the emulated drive use the same conversions, so a test of them here covers
-    both ends of the link.
+    both ends of the link. The fields are the keys of ``[driver.can.joints.<joint>]`` (what the
+    driver believes), declared once: ``[emulator.can.joints.<joint>]`` reads the same keys for
+    how the emulated drive really is, by default what the driver believes.
     """
 
-    controller_id: int
-    gear_ratio: float = 1.0
-    sign: int = 1
-    pole_pairs: int = 1
+    controller_id: int = setting(MISSING, "VESC Tool: App Settings > General > VESC ID",
+                                 ge=0, le=254)
+    gear_ratio: float = setting(1.0, "motor turns per joint turn", gt=0.0)
+    sign: int = setting(1, "-1 if positive duty turns the joint negative (1 or -1)",
+                        ge=-1, le=1)
+    pole_pairs: int = setting(1, "ERPM = pole_pairs x RPM (the motor's poles / 2)",
+                              ge=1, le=1000)
 
     def motor_angle(self, position: float) -> float:
         """Motor shaft angle (rad) of a joint position (rad)."""
@@ -333,62 +339,68 @@ MOTOR_TYPES = ("foc", "bldc", "dc")  # mc_configuration.motor_type: FOC, BLDC, D
 
 
 @dataclass(frozen=True)
-class PositionSource:
-    """``position_source``, ``encoder`` and ``p_pid_ang_div`` of one joint (module docstring)."""
+class JointDrive(Mounting):
+    """``[driver.can.joints.<joint>]``: the drive's mounting and where the joint's position
+    comes from (``position_source``, ``encoder``, ``p_pid_ang_div``, ``motor_type``: what the
+    driver believes of the drive; see :mod:`drivers.can`)."""
 
-    source: str = "tachometer"
-    encoder: bool = False
-    ang_div: float = 1.0
-    motor_type: str = "foc"  # "foc" | "bldc" | "dc" (brushed)
+    position_source: str = setting("tachometer", "tachometer: any BLDC/FOC drive; pid_pos, "
+                                   "both: only with an encoder", choices=SOURCES)
+    encoder: bool = setting(False, "the drive has an encoder (pid_pos is then its angle, not "
+                                   "the electrical phase)")
+    p_pid_ang_div: float = setting(1.0, "pid_pos's angle divider, as set on the drive (FOC "
+                                        "only)", gt=0.0, le=1e6)
+    motor_type: str = setting("foc", "the drive's motor type; dc: a brushed motor (no "
+                                     "tachometer: pid_pos with an encoder)", choices=MOTOR_TYPES)
 
     @property
     def uses_pid_pos(self) -> bool:
-        return self.source != "tachometer"
+        return self.position_source != "tachometer"
 
 
-def parse_mounting(j: Section) -> Mounting:
-    """The mounting keys of a joint's drive table (the caller finishes ``j``)."""
-    mount = Mounting(
-        controller_id=j.integer("controller_id", ge=0, le=254),
-        gear_ratio=j.number("gear_ratio", 1.0, gt=0.0),
-        sign=j.integer("sign", 1, ge=-1, le=1),
-        pole_pairs=j.integer("pole_pairs", 1, ge=1, le=1000),
-    )
-    if mount.sign == 0:
+def parse_joint_drive(j: Section) -> JointDrive:
+    """One ``[driver.can.joints.<joint>]`` table, checked against what the firmware sends for
+    that motor and sensor; finishes ``j``."""
+    drive = read_settings(JointDrive, j)
+    if drive.sign == 0:
         raise j.error("sign", "must be 1 or -1 (got 0)")
-    return mount
-
-
-def parse_position_source(j: Section, mount: Mounting) -> PositionSource:
-    """``position_source``, ``encoder``, ``p_pid_ang_div``, ``motor_type`` of a joint's table,
-    checked against what the firmware sends for that motor and sensor."""
-    source = PositionSource(
-        source=j.string("position_source", "tachometer", choices=SOURCES),
-        encoder=j.boolean("encoder", False),
-        ang_div=j.number("p_pid_ang_div", 1.0, gt=0.0, le=1e6),
-        motor_type=j.string("motor_type", "foc", choices=MOTOR_TYPES),
-    )
-    if source.motor_type == "dc" and source.source != "pid_pos":
+    if drive.motor_type == "dc" and drive.position_source != "pid_pos":
         raise j.error("position_source", "a DC (brushed) motor's tachometer never counts "
                       "(mcpwm.c update_rpm_tacho runs for BLDC commutation only): use "
                       "\"pid_pos\" with encoder = true")
-    if source.motor_type == "dc" and mount.pole_pairs != 1:
+    if drive.motor_type == "dc" and drive.pole_pairs != 1:
         raise j.error("pole_pairs", "a DC motor's RPM is its encoder's shaft RPM, no pole "
                       "pairs: leave it 1")
-    if source.motor_type != "foc" and source.ang_div != 1.0:
+    if drive.motor_type != "foc" and drive.p_pid_ang_div != 1.0:
         raise j.error("p_pid_ang_div", f"only FOC divides pid_pos (mcpwm_foc.c); a "
-                      f"{source.motor_type} drive sends the encoder's angle: leave it 1")
-    if source.uses_pid_pos and not source.encoder:
-        raise j.error("position_source", f"{source.source!r} needs encoder = true: without "
-                      "an encoder the firmware's pid_pos is the rotor's electrical phase "
-                      "(mcpwm_foc.c), not a shaft angle; use \"tachometer\"")
-    return source
-
-
-def parse_joint_drive(j: Section) -> tuple[Mounting, PositionSource]:
-    """One ``[driver.can.joints.<joint>]`` table: the drive's mounting and position source;
-    finishes ``j``."""
-    mount = parse_mounting(j)
-    source = parse_position_source(j, mount)
+                      f"{drive.motor_type} drive sends the encoder's angle: leave it 1")
+    if drive.uses_pid_pos and not drive.encoder:
+        raise j.error("position_source", f"{drive.position_source!r} needs encoder = true: "
+                      "without an encoder the firmware's pid_pos is the rotor's electrical "
+                      "phase (mcpwm_foc.c), not a shaft angle; use \"tachometer\"")
     j.finish()
-    return mount, source
+    return drive
+
+
+# ---------------------------------------------------------------------------- the link
+# What both ends read of [driver.can]: the bus, and where the emulated drive's socketcand server
+# listens (the driver declares the rest of the table over this, drivers.can.CanParams).
+
+
+@dataclass(frozen=True, kw_only=True)
+class CanLink:
+    """The link keys of ``[driver.can]``: the python-can bus (``can.Bus(interface, channel,
+    ...)``) and the host's id on it."""
+
+    interface: str = setting("socketcand", "a python-can interface: socketcand, socketcan, "
+                                           "virtual, pcan, kvaser, ... (can.VALID_INTERFACES)")
+    channel: str = setting(endpoints.CAN_CHANNEL, "the bus the socketcand server (or "
+                                                  "SocketCAN) offers")
+    bitrate: int | None = setting(None, "bit/s, for interfaces that set it; unset: the bus's "
+                                        "own", ge=1000, le=8_000_000)
+    host: str = setting(endpoints.CAN_EMULATOR_HOST, "socketcand only: the server's host")
+    port: int = setting(endpoints.CAN_EMULATOR_PORT, "socketcand only; a spawned emulator "
+                                                     "picks a free port", ge=0, le=65535)
+    tcp_tune: bool = setting(True, "socketcand only: python-can's TCP_NODELAY and quick ACKs")
+    host_id: int = setting(254, "our id in PING frames (the PONG comes back to it); no "
+                                "drive's controller_id", ge=0, le=254)
