@@ -80,7 +80,6 @@ from typing import Any
 import can
 
 from drivers.base import Driver, Sample
-from rtloop import endpoints
 from rtloop.errors import ConfigError, DriverError
 from rtloop.launch import EmulatorProcess
 from rtloop.settings import Section, read_setting, read_settings, setting
@@ -106,33 +105,29 @@ class CanParams(vesc.CanLink):
     and the drives per joint (``[driver.can.joints.<joint>]``). The timeouts are written in ms
     as the drives' settings are; the properties give them in s."""
 
-    ping_timeout_ms: float = setting(1000.0, "at open: each drive must PONG within this",
+    ping_timeout_ms: float = setting(1000.0, "open: each drive must PONG within this",
                                      gt=0.0, le=60_000.0)
-    status_timeout_ms: float = setting(100.0, "realtime: no status for this long, the drive "
-                                              "is silent (exit 3)", gt=0.0, le=60_000.0)
-    lockstep_timeout_ms: float = setting(2000.0, "lockstep: wall time to wait for the status "
-                                                 "after a command", gt=0.0, le=60_000.0)
+    status_timeout_ms: float = setting(100.0, "realtime: no status this long: silent",
+                                       gt=0.0, le=60_000.0)
+    lockstep_timeout_ms: float = setting(2000.0, "lockstep: wall time to wait for a status",
+                                         gt=0.0, le=60_000.0)
     # The drives' own command timeout (VESC app setting timeout_msec, 1000 ms by default): a
     # safe stop the drive does not confirm is repeated this long, after which the drive
     # releases its motor by itself.
-    command_timeout_ms: float = setting(1000.0, "the drives' own command timeout (VESC Tool: "
-                                                "App Settings > General > Timeout)",
+    command_timeout_ms: float = setting(1000.0, "the drives' own (VESC Tool: Timeout)",
                                         gt=0.0, le=60_000.0)
     # The host's bound, not the firmware's: [emulator.can] max_duty is the emulated drive's
     # l_max_duty, which clamps whatever comes.
-    max_duty: float = setting(0.95, "the host's bound on |duty| sent (the firmware clamps at "
-                                    "its own, 0.95): vmax must fit in max_duty x V_in",
+    max_duty: float = setting(0.95, "the host's |duty| bound: vmax <= max_duty x V_in",
                               gt=0.0, le=1.0)
     # The default is the VESC firmware's own input limits (l_min_vin 8 V, l_max_vin 57 V:
     # MCCONF_L_MIN_VOLTAGE / MCCONF_L_MAX_VOLTAGE of vedderb/bldc motor/mcconf_default.h; a
     # board's hwconf may narrow them).
-    v_in_range: tuple[float, ...] = setting((8.0, 57.0), "V, [min, max]: a STATUS_5 V_in "
-                                            "outside it is a driver fault (exit 3)",
+    v_in_range: tuple[float, ...] = setting((8.0, 57.0), "V, [min, max]: beyond, a driver fault",
                                             gt=0.0, le=1000.0, length=2)
-    v_in_rate: float = setting(100.0, "V/s: the fastest plausible change of V_in between two "
-                                      "STATUS_5 frames", gt=0.0, le=1e6)
-    spawn_emulator: bool = setting(False, "socketcand on loopback: start python -m "
-                                          "emulator.can_server for the run; elsewhere nothing")
+    v_in_rate: float = setting(100.0, "V/s: the fastest plausible change of V_in",
+                               gt=0.0, le=1e6)
+    spawn_emulator: bool = setting(False, "socketcand on loopback: start the emulated drive")
     joints: dict[str, vesc.JointDrive] = field(default_factory=dict)
 
     @property

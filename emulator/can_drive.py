@@ -77,27 +77,20 @@ class DriveParams:
     on what it sends. ``timeout_ms`` is the drive's command timeout; ``[driver.can]
     command_timeout_ms`` is how long the driver's safe stop expects it to be."""
 
-    v_in: float = setting(24.0, "V, the supply; max_duty 0.95 gives +-22.8 V, room for the "
-                                "paper's +-12 V", gt=0.0, lt=3276.7)
-    status_msgs_r1: int = setting(0, "CAN Messages Rate 1: bits 0..5 = STATUS..STATUS_6; a "
-                                     "stock drive sends none (APPCONF_CAN_STATUS_MSGS_R1)",
+    v_in: float = setting(24.0, "V, the supply", gt=0.0, lt=3276.7)
+    status_msgs_r1: int = setting(0, "CAN Messages Rate 1: bit 0..5 STATUS..STATUS_6",
                                   ge=0, le=0x3F)
-    status_rate_1_hz: int = setting(50, "CAN Status Rate 1 (APPCONF_CAN_STATUS_RATE_1)",
-                                    ge=1, le=SYSTEM_TICK_HZ)
-    status_msgs_r2: int = setting(0, "CAN Messages Rate 2 (APPCONF_CAN_STATUS_MSGS_R2)",
-                                  ge=0, le=0x3F)
-    status_rate_2_hz: int = setting(5, "CAN Status Rate 2 (APPCONF_CAN_STATUS_RATE_2)",
-                                    ge=1, le=SYSTEM_TICK_HZ)
-    timeout_ms: float = setting(1000.0, "release the motor after this long without a SET_* "
-                                        "frame (APPCONF_TIMEOUT_MSEC)", gt=0.0)
-    max_duty: float = setting(0.95, "the firmware's duty clamp (MCCONF_L_MAX_DUTY), not the "
-                                    "host's [driver.can] max_duty", gt=0.0, le=1.0)
-    min_duty: float = setting(0.005, "below it the bridge is off, 0 V (MCCONF_L_MIN_DUTY); < "
-                                     "max_duty", ge=0.0, lt=1.0)
-    temperature: float = setting(25.0, "deg C reported for the FETs and the motor",
+    status_rate_1_hz: int = setting(50, "Hz, CAN Status Rate 1", ge=1, le=SYSTEM_TICK_HZ)
+    status_msgs_r2: int = setting(0, "CAN Messages Rate 2", ge=0, le=0x3F)
+    status_rate_2_hz: int = setting(5, "Hz, CAN Status Rate 2", ge=1, le=SYSTEM_TICK_HZ)
+    timeout_ms: float = setting(1000.0, "no SET_* this long: the motor is released", gt=0.0)
+    max_duty: float = setting(0.95, "the firmware's duty clamp (not the host's)",
+                              gt=0.0, le=1.0)
+    min_duty: float = setting(0.005, "below it 0 V; < max_duty", ge=0.0, lt=1.0)
+    temperature: float = setting(25.0, "deg C of the FETs and the motor",
                                  ge=-3276.8, le=3276.7)
-    current_loop_gain: float = setting(1.0, "V per A of current error, per physics step "
-                                            "(SET_CURRENT)", gt=0.0)
+    current_loop_gain: float = setting(1.0, "SET_CURRENT: V per A of error, per step",
+                                     gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -108,20 +101,17 @@ class DriveSetup:
     the driver's ``encoder``, ``motor_type`` and ``p_pid_ang_div`` only believe)."""
 
     mount: vesc.Mounting
-    position_sensor: str = setting("sensorless", "FOC: how the drive senses the rotor; "
-                                   "default encoder if the driver's table says encoder = true",
+    position_sensor: str = setting("sensorless", "default: encoder if the driver's encoder",
                                    choices=SENSORS)
-    motor_type: str = setting("foc", "how the drive drives its motor (dc: brushed, no "
-                                     "tachometer); default the driver's motor_type",
+    motor_type: str = setting("foc", "default: the driver's motor_type",
                               choices=MOTOR_TYPES)
-    encoder_offset_deg: float = setting(0.0, "what the encoder reads (motor deg) at the "
-                                             "joint's zero", ge=-360.0, le=360.0)
-    electrical_offset_deg: float = setting(0.0, "the rotor's electrical angle at the joint's "
-                                                "zero", ge=-360.0, le=360.0)
-    p_pid_offset: float = setting(0.0, "deg, subtracted from pid_pos (VESC Tool: position "
-                                       "offset)", ge=-360.0, le=360.0)
-    p_pid_ang_div: float = setting(1.0, "pid_pos's angle divider as set on the drive",
-                                   gt=0.0, le=1e6)
+    encoder_offset_deg: float = setting(0.0, "motor deg the encoder reads at the zero",
+                                         ge=-360.0, le=360.0)
+    electrical_offset_deg: float = setting(0.0, "deg, the electrical angle at the zero",
+                                            ge=-360.0, le=360.0)
+    p_pid_offset: float = setting(0.0, "deg, subtracted from pid_pos",
+                                   ge=-360.0, le=360.0)
+    p_pid_ang_div: float = setting(1.0, "pid_pos's divider on the drive", gt=0.0, le=1e6)
 
 
 def parse_drive(s: Section) -> DriveParams:

@@ -11,14 +11,19 @@ import tomllib
 import pytest
 from runs import CONFIGS, ROOT
 
+from drivers.can import CanParams
+from emulator.can_drive import DriveParams, DriveSetup
 from rtloop.config import ControlSettings, TelemetrySettings, load_config
 from rtloop.control import rac
 from rtloop.errors import ConfigError
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
+from rtloop.wire import vesc
 
 TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
-          "telemetry": TelemetrySettings, "control": ControlSettings}
+          "telemetry": TelemetrySettings, "control": ControlSettings,
+          "driver.can": CanParams, "driver.can.joints.joint1": vesc.JointDrive,
+          "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup}
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -35,13 +40,13 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
     for part in table.split("."):
         data = data[part]
     defaults = {name: f.default for name, f in declared_keys(cls).items()
-                if f.default is not dataclasses.MISSING}
+                if f.default is not dataclasses.MISSING and f.default is not None}  # None: unset
     data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     assert data == defaults and data  # every declared default, nothing else
 
 
 @pytest.mark.parametrize("cls", [RealtimeSettings, OverrunSettings, TelemetrySettings,
-                                 ControlSettings])
+                                 ControlSettings, DriveParams])
 def test_an_empty_table_reads_as_the_dataclass_defaults(cls):
     assert read_settings(cls, Section({}, "t.toml", "t")) == cls()
 
@@ -162,7 +167,32 @@ def _loads():
             CONFIGS / "step.toml", [f'driver.kind="{kind}"'])
     for case, make in CASES.items():
         loads[f"controller {case}"] = make
+    for case, overrides in CAN_VARIANTS.items():
+        loads[f"can_step.toml {case}"] = lambda overrides=overrides: load_config(
+            CONFIGS / "can_step.toml", overrides)
     return loads
+
+
+# The CAN paths configs/can_step.toml (socketcand on loopback, the tachometer) does not reach.
+_J, _E = "driver.can.joints.joint1", "emulator.can.joints.joint1"
+CAN_VARIANTS = {
+    "encoder pid_pos": [f"{_J}.encoder=true", f'{_J}.position_source="pid_pos"',
+                        f"{_J}.p_pid_ang_div=2.0", f"{_E}.encoder_offset_deg=90.0",
+                        f"{_E}.p_pid_offset=10.0", f"{_E}.p_pid_ang_div=2.0"],
+    "both sources, bldc": [f"{_J}.encoder=true", f'{_J}.position_source="both"',
+                           f'{_J}.motor_type="bldc"'],
+    "dc motor": [f"{_J}.encoder=true", f'{_J}.position_source="pid_pos"', f"{_J}.pole_pairs=1",
+                 f'{_J}.motor_type="dc"', f'{_E}.position_sensor="encoder"'],
+    "emulated drive unlike the belief": [f"{_E}.controller_id=3", f"{_E}.gear_ratio=100.0",
+                                         f"{_E}.sign=-1", f"{_E}.pole_pairs=4",
+                                         "emulator.can.status_msgs_r2=2",
+                                         "emulator.can.temperature=40.0"],
+    "socketcan with a bitrate": ['driver.can.interface="socketcan"', "driver.can.bitrate=500000",
+                                 'run.clock="realtime"'],
+    "socketcand elsewhere": ['driver.can.host="192.0.2.7"', "driver.can.spawn_emulator=false",
+                             "driver.can.tcp_tune=false", 'run.clock="realtime"'],
+    "virtual": ['driver.can.interface="virtual"', "driver.can.host_id=200"],
+}
 
 
 # Tables whose keys are still read by hand (the default and bounds in a parser, not declared):
@@ -182,8 +212,6 @@ NOT_YET_DECLARED = (
     "driver.comedi.",      # decl-daq
     "driver.inprocess.",   # decl-daq
     "emulator.",           # decl-daq: [emulator] (the card)
-    "driver.can.",         # decl-can
-    "emulator.can.",       # decl-can
 )
 
 
@@ -202,3 +230,61 @@ def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
     assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
+
+
+# --------------------------------------------------------------- the CAN tables
+
+
+def test_the_can_tables_read_no_key_by_hand(monkeypatch):
+    """[driver.can], [emulator.can] and their joints, on every CAN path, whatever the other
+    tables still pending (``emulator.`` covers ``emulator.can.`` until [emulator] is done)."""
+    loads = _loads()
+    for case in ["can_step.toml", *(f"can_step.toml {c}" for c in CAN_VARIANTS)]:
+        by_hand = _keys_read_by_hand(monkeypatch, loads[case])
+        monkeypatch.undo()
+        assert not sorted(k for k in by_hand if k.startswith(("driver.can", "emulator.can"))), case
+
+
+def _can_settings(*overrides):
+    from emulator.config import load_emulator_config, parse_can_settings
+    return parse_can_settings(load_emulator_config(CONFIGS / "can_step.toml", overrides))
+
+
+def test_the_emulated_drive_is_by_default_what_the_driver_believes():
+    believed = [f"{_J}.controller_id=5", f"{_J}.gear_ratio=50.0", f"{_J}.sign=-1",
+                f"{_J}.pole_pairs=4", f"{_J}.encoder=true", f'{_J}.position_source="pid_pos"',
+                f'{_J}.motor_type="bldc"']
+    setup = _can_settings(*believed, "emulator.can.joints.joint1={}").setups[0]
+    assert setup.mount == vesc.Mounting(5, 50.0, -1, 4)
+    assert (setup.position_sensor, setup.motor_type) == ("encoder", "bldc")
+    assert setup.p_pid_ang_div == 1.0  # the drive's own divider, not the driver's belief
+    # what the emulated table says wins, with the same bounds as the driver's table
+    setup = _can_settings(*believed, f"{_E}.gear_ratio=60.0", f'{_E}.position_sensor="hall"',
+                          f"{_E}.sign=1").setups[0]
+    assert setup.mount == vesc.Mounting(5, 60.0, 1, 4) and setup.position_sensor == "hall"
+    for override, problem in ((f"{_E}.gear_ratio=0", "must be > 0"),
+                              (f"{_E}.sign=0", "must be 1 or -1"),
+                              (f"{_E}.controller_id=255", "must be <= 254")):
+        with pytest.raises(ConfigError) as err:
+            load_config(CONFIGS / "can_step.toml", [override])
+        assert err.value.key == override.split("=")[0] and problem in err.value.problem
+
+
+def test_the_driver_reads_ms_as_written_and_keeps_its_own_max_duty():
+    config = load_config(CONFIGS / "can_step.toml", ["driver.can.ping_timeout_ms=250",
+                                                     "emulator.can.max_duty=0.5"])
+    can = config.driver
+    assert can.ping_timeout_ms == 250.0 and can.ping_timeout == 0.25
+    assert (can.status_timeout, can.lockstep_timeout, can.command_timeout) == (0.1, 2.0, 1.0)
+    assert can.bitrate is None and can.v_in_range == (8.0, 57.0)
+    # two keys of one name, two things: the host's bound and the firmware's clamp
+    assert can.max_duty == 0.95 and _can_settings("emulator.can.max_duty=0.5").drive.max_duty == 0.5
+    assert load_config(CONFIGS / "can_step.toml", ["driver.can.bitrate=500000"]
+                       ).driver.bitrate == 500_000
+    for override, problem in (("driver.can.bitrate=999", "must be >= 1000"),
+                              ("driver.can.bitrate=1.5", "an integer"),
+                              ("driver.can.v_in_range=[8.0]", "must have 2 elements"),
+                              ("driver.can.ping_timeout_ms=0", "must be > 0")):
+        with pytest.raises(ConfigError) as err:
+            load_config(CONFIGS / "can_step.toml", [override])
+        assert err.value.key == override.split("=")[0] and problem in err.value.problem

@@ -298,9 +298,9 @@ class Mounting:
     controller_id: int = setting(MISSING, "VESC Tool: App Settings > General > VESC ID",
                                  ge=0, le=254)
     gear_ratio: float = setting(1.0, "motor turns per joint turn", gt=0.0)
-    sign: int = setting(1, "-1 if positive duty turns the joint negative (1 or -1)",
+    sign: int = setting(1, "1, or -1 if positive duty turns the joint negative",
                         ge=-1, le=1)
-    pole_pairs: int = setting(1, "ERPM = pole_pairs x RPM (the motor's poles / 2)",
+    pole_pairs: int = setting(1, "the motor's poles / 2: ERPM = pole_pairs x RPM",
                               ge=1, le=1000)
 
     def motor_angle(self, position: float) -> float:
@@ -344,14 +344,13 @@ class JointDrive(Mounting):
     comes from (``position_source``, ``encoder``, ``p_pid_ang_div``, ``motor_type``: what the
     driver believes of the drive; see :mod:`drivers.can`)."""
 
-    position_source: str = setting("tachometer", "tachometer: any BLDC/FOC drive; pid_pos, "
-                                   "both: only with an encoder", choices=SOURCES)
-    encoder: bool = setting(False, "the drive has an encoder (pid_pos is then its angle, not "
-                                   "the electrical phase)")
-    p_pid_ang_div: float = setting(1.0, "pid_pos's angle divider, as set on the drive (FOC "
-                                        "only)", gt=0.0, le=1e6)
-    motor_type: str = setting("foc", "the drive's motor type; dc: a brushed motor (no "
-                                     "tachometer: pid_pos with an encoder)", choices=MOTOR_TYPES)
+    position_source: str = setting("tachometer", "pid_pos and both need an encoder",
+                                   choices=SOURCES)
+    encoder: bool = setting(False, "the drive has one: pid_pos is its angle, not the phase")
+    p_pid_ang_div: float = setting(1.0, "pid_pos's divider, as set on the drive (FOC only)",
+                                  gt=0.0, le=1e6)
+    motor_type: str = setting("foc", "dc: a brushed motor (no tachometer)",
+                              choices=MOTOR_TYPES)
 
     @property
     def uses_pid_pos(self) -> bool:
@@ -392,15 +391,12 @@ class CanLink:
     """The link keys of ``[driver.can]``: the python-can bus (``can.Bus(interface, channel,
     ...)``) and the host's id on it."""
 
-    interface: str = setting("socketcand", "a python-can interface: socketcand, socketcan, "
-                                           "virtual, pcan, kvaser, ... (can.VALID_INTERFACES)")
-    channel: str = setting(endpoints.CAN_CHANNEL, "the bus the socketcand server (or "
-                                                  "SocketCAN) offers")
-    bitrate: int | None = setting(None, "bit/s, for interfaces that set it; unset: the bus's "
-                                        "own", ge=1000, le=8_000_000)
-    host: str = setting(endpoints.CAN_EMULATOR_HOST, "socketcand only: the server's host")
-    port: int = setting(endpoints.CAN_EMULATOR_PORT, "socketcand only; a spawned emulator "
-                                                     "picks a free port", ge=0, le=65535)
-    tcp_tune: bool = setting(True, "socketcand only: python-can's TCP_NODELAY and quick ACKs")
-    host_id: int = setting(254, "our id in PING frames (the PONG comes back to it); no "
-                                "drive's controller_id", ge=0, le=254)
+    interface: str = setting("socketcand", "python-can's: socketcan, virtual, pcan, ...")
+    channel: str = setting(endpoints.CAN_CHANNEL, "the bus (socketcand's or SocketCAN's)")
+    bitrate: int | None = setting(None, "bit/s, if the interface sets it; unset: the bus's",
+                                  ge=1000, le=8_000_000)
+    host: str = setting(endpoints.CAN_EMULATOR_HOST, "socketcand: the server's host")
+    port: int = setting(endpoints.CAN_EMULATOR_PORT, "socketcand: its port (a spawned one: any "
+                                                     "free)", ge=0, le=65535)
+    tcp_tune: bool = setting(True, "socketcand: TCP_NODELAY and quick ACKs")
+    host_id: int = setting(254, "our id in PING frames, no drive's", ge=0, le=254)

@@ -66,7 +66,7 @@ def _number(x: float) -> str:
     return f"{x:g}" if isinstance(x, float) else str(x)
 
 
-def dbc_text(controller_ids: Sequence[int], host_id: int = 254) -> str:
+def dbc_text(controller_ids: Sequence[int], host_id: int = vesc.CanLink.host_id) -> str:
     """The DBC of the drives ``controller_ids`` talking to the host ``host_id``."""
     ids = list(dict.fromkeys(controller_ids))
     if not ids or any(not 0 <= i <= 254 for i in ids) or not 0 <= host_id <= 254:
@@ -117,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", type=int, action="append", required=True, metavar="N",
                         dest="ids", help="a drive's controller id, 0..254 (repeatable)")
-    parser.add_argument("--host-id", type=int, default=254,
-                        help="the host's id in PING frames (default 254, [driver.can] host_id)")
+    parser.add_argument("--host-id", type=int, default=vesc.CanLink.host_id,
+                        help="the host's id in PING frames (default %(default)s, [driver.can] "
+                             "host_id)")
     parser.add_argument("--out", metavar="FILE.dbc",
                         help="where to write it (default vesc_<ids>.dbc; - for stdout)")
 
