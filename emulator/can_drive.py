@@ -77,20 +77,27 @@ class DriveParams:
     on what it sends. ``timeout_ms`` is the drive's command timeout; ``[driver.can]
     command_timeout_ms`` is how long the driver's safe stop expects it to be."""
 
-    v_in: float = setting(24.0, "V, the supply", gt=0.0, lt=3276.7)
+    # The defaults are the firmware's (appconf_default.h, mcconf_default.h) but the supply: 24 V
+    # with max duty 0.95 gives +-22.8 V, room for the paper's +-12 V.
+    v_in: float = setting(24.0, "V, the supply", gt=0.0, lt=3276.7)  # int16 x 10 in STATUS_5
     status_msgs_r1: int = setting(0, "CAN Messages Rate 1: bit 0..5 STATUS..STATUS_6",
-                                  ge=0, le=0x3F)
-    status_rate_1_hz: int = setting(50, "Hz, CAN Status Rate 1", ge=1, le=SYSTEM_TICK_HZ)
-    status_msgs_r2: int = setting(0, "CAN Messages Rate 2", ge=0, le=0x3F)
-    status_rate_2_hz: int = setting(5, "Hz, CAN Status Rate 2", ge=1, le=SYSTEM_TICK_HZ)
-    timeout_ms: float = setting(1000.0, "no SET_* this long: the motor is released", gt=0.0)
+                                  ge=0, le=0x3F)  # APPCONF_CAN_STATUS_MSGS_R1: none
+    status_rate_1_hz: int = setting(50, "Hz, CAN Status Rate 1",
+                                    ge=1, le=SYSTEM_TICK_HZ)  # APPCONF_CAN_STATUS_RATE_1
+    status_msgs_r2: int = setting(0, "CAN Messages Rate 2",
+                                  ge=0, le=0x3F)  # APPCONF_CAN_STATUS_MSGS_R2
+    status_rate_2_hz: int = setting(5, "Hz, CAN Status Rate 2",
+                                    ge=1, le=SYSTEM_TICK_HZ)  # APPCONF_CAN_STATUS_RATE_2
+    timeout_ms: float = setting(1000.0, "no SET_* this long: the motor is released",
+                                gt=0.0)  # APPCONF_TIMEOUT_MSEC
     max_duty: float = setting(0.95, "the firmware's duty clamp (not the host's)",
-                              gt=0.0, le=1.0)
-    min_duty: float = setting(0.005, "below it 0 V; < max_duty", ge=0.0, lt=1.0)
+                              gt=0.0, le=1.0)  # MCCONF_L_MAX_DUTY
+    min_duty: float = setting(0.005, "below it 0 V; < max_duty",
+                              ge=0.0, lt=1.0)  # MCCONF_L_MIN_DUTY
     temperature: float = setting(25.0, "deg C of the FETs and the motor",
-                                 ge=-3276.8, le=3276.7)
+                                 ge=-3276.8, le=3276.7)  # int16 x 10 in STATUS_4
     current_loop_gain: float = setting(1.0, "SET_CURRENT: V per A of error, per step",
-                                     gt=0.0)
+                                       gt=0.0)
 
 
 @dataclass(frozen=True)
