@@ -3,6 +3,9 @@ other branches' test set-ups apart)."""
 
 from __future__ import annotations
 
+import os
+import pty
+import subprocess
 import sys
 from pathlib import Path
 
@@ -34,3 +37,35 @@ def run_cli(*args: str) -> int:
     if argv[:1] == ["run"]:
         argv[2:2] = OFFLINE_ARGS
     return main(argv)
+
+
+def read_terminal(master: int) -> str:
+    """Everything written to a pseudo-terminal until its last writer closes it (then EIO),
+    decoded; closes ``master``."""
+    out = b""
+    while True:
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:
+            break
+        if not chunk:
+            break
+        out += chunk
+    os.close(master)
+    return out.decode()
+
+
+def start_on_a_terminal(argv: list[str], cwd: Path = ROOT) -> tuple[subprocess.Popen, int]:
+    """``argv`` started with its stdout on a pseudo-terminal (stderr dropped): the process and
+    the terminal's master side, for :func:`read_terminal`."""
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(argv, cwd=cwd, stdout=slave, stderr=subprocess.DEVNULL)
+    os.close(slave)
+    return proc, master
+
+
+def on_a_terminal(argv: list[str], cwd: Path = ROOT, timeout: float = 120) -> tuple[int, str]:
+    """Run ``argv`` with its stdout on a pseudo-terminal: its exit code and what it showed."""
+    proc, master = start_on_a_terminal(argv, cwd)
+    text = read_terminal(master)
+    return proc.wait(timeout=timeout), text

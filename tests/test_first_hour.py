@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import pty
 import re
 import shlex
 import shutil
@@ -17,13 +16,13 @@ import sys
 import threading
 import time
 import tomllib
-from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import scipy.io
 import zmq
+from helpers_telemetry import on_a_terminal
 from runs import CONFIGS, OFFLINE, OFFLINE_ARGS, ROOT
 
 from rtloop import compare
@@ -314,26 +313,9 @@ def test_compare_with_no_cluster_listening_is_one_line_exit_3(tmp_path):
     assert "Traceback" not in done.stderr
 
 
-def _on_a_terminal(argv: list[str], cwd: Path = ROOT) -> tuple[int, str]:
-    master, slave = pty.openpty()
-    proc = subprocess.Popen(argv, cwd=cwd, stdout=slave, stderr=subprocess.DEVNULL)
-    os.close(slave)
-    out = b""
-    while True:
-        try:
-            chunk = os.read(master, 65536)
-        except OSError:
-            break
-        if not chunk:
-            break
-        out += chunk
-    os.close(master)
-    return proc.wait(timeout=120), out.decode()
-
-
 def test_compare_shows_progress_names_logs_and_legends_after_the_variants(tmp_path):
     keep = tmp_path / "logs"
-    code, text = _on_a_terminal([PYTHON, "-m", "rtloop.cli", "compare",
+    code, text = on_a_terminal([PYTHON, "-m", "rtloop.cli", "compare",
                                  str(CONFIGS / "step.toml"), "--set", "run.duration=1",
                                  "--variant", "pid", "joints.joint1.controller.kind=pid",
                                  "--keep", str(keep)])

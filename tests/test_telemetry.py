@@ -4,8 +4,6 @@ subscriber when it is slow (never in the run log), a run log that survives kill 
 from __future__ import annotations
 
 import json
-import os
-import pty
 import signal
 import subprocess
 import textwrap
@@ -15,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from helpers_telemetry import CONFIGS, PYTHON, ROOT, make_loop, run_cli
+from helpers_telemetry import CONFIGS, PYTHON, ROOT, make_loop, on_a_terminal, run_cli
 from runs import OFFLINE, OFFLINE_ARGS
 
 from rtloop.config import TelemetrySettings, load_config
@@ -329,21 +327,8 @@ def test_progress_line_on_a_terminal_only(tmp_path):
     args = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
             "--no-log",
             "--duration", "2"]
-    master, slave = pty.openpty()
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=slave, stderr=subprocess.DEVNULL)
-    os.close(slave)
-    out = b""
-    while True:
-        try:
-            chunk = os.read(master, 65536)
-        except OSError:
-            break
-        if not chunk:
-            break
-        out += chunk
-    os.close(master)
-    assert proc.wait(timeout=60) == 0
-    text = out.decode()
+    code, text = on_a_terminal(args, timeout=60)
+    assert code == 0
     assert "\r" in text
     last = [line for line in text.replace("\r", "\n").splitlines() if line.startswith("t ")][-1]
     assert "t    1.995 / 2.000 s" in last and "joint1 e" in last and " V" in last

@@ -10,7 +10,7 @@ import time
 import msgpack
 import pytest
 import zmq
-from helpers_telemetry import PYTHON, ROOT, make_loop
+from helpers_telemetry import PYTHON, ROOT, make_loop, read_terminal, start_on_a_terminal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -291,30 +291,16 @@ def test_watch_bad_endpoint_and_existing_record_exit_2(tmp_path):
 
 
 def test_on_a_terminal_the_view_is_redrawn_in_place(tmp_path):
-    import pty
-
     endpoint = f"ipc://{tmp_path}/tty.ipc"
-    master, slave = pty.openpty()
-    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "watch", endpoint, "--count", "40"],
-                            cwd=ROOT, stdout=slave, stderr=subprocess.DEVNULL)
-    os.close(slave)
+    proc, master = start_on_a_terminal([PYTHON, "-m", "rtloop.cli", "watch", endpoint,
+                                        "--count", "40"])
     try:
         publisher, _ = _publish_run(endpoint, 0.2, zmq.Context.instance())
-        out = b""
-        while True:
-            try:
-                chunk = os.read(master, 65536)
-            except OSError:
-                break
-            if not chunk:
-                break
-            out += chunk
+        text = read_terminal(master)
         assert proc.wait(timeout=60) == 0
         publisher.close()
     finally:
         proc.kill()
-        os.close(master)
-    text = out.decode()
     assert "\x1b[H\x1b[J" in text  # cleared and redrawn, not scrolled
     assert "rtloop watch  " + endpoint in text and "joint1" in text
     assert "received 40, dropped 0, malformed 0, restarts 0" in text
