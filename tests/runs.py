@@ -9,6 +9,8 @@ wall clock or binds a fixed port that other test processes on the machine may ho
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 from rtloop.cli import main
@@ -45,3 +47,16 @@ def run_cli(config: str | Path, directory: Path, *overrides: str, name: str = "r
     code = main(args)
     # a run that fails before its first tick leaves no log (nothing ran)
     return Run(code, json.loads(summary.read_text()), read_log(log) if log.exists() else None)
+
+
+def start_can_drives(*args: str, config: Path = CONFIGS / "can_step.toml",
+                     ) -> tuple[subprocess.Popen, str]:
+    """The CAN drives' emulator started by hand (``python -m emulator.can_server CONFIG --port 0
+    ARGS``), as an operator would: the process and the port its ready line names."""
+    server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(config),
+                               "--port", "0", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    line = server.stdout.readline()
+    ready = json.loads(line)
+    assert ready["ready"] is True, line
+    return server, str(ready["port"])

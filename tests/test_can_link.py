@@ -456,7 +456,8 @@ def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
                                  "--duration", "600", "--log", str(log),
                                  "--set", "driver.can.spawn_emulator=false",
                                  "--set", f"driver.can.port={port}",
-                                 "--set", "driver.can.lockstep_timeout_ms=500.0"],
+                                 "--set", "driver.can.lockstep_timeout_ms=500.0",
+                                 "--set", "telemetry.enabled=false"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
         deadline = time.monotonic() + 60.0
@@ -488,7 +489,8 @@ def _run_against(port: str, log: Path) -> subprocess.Popen:
                              "--duration", "600", "--log", str(log),
                              "--set", "driver.can.spawn_emulator=false",
                              "--set", f"driver.can.port={port}",
-                             "--set", "driver.can.lockstep_timeout_ms=500.0"],
+                             "--set", "driver.can.lockstep_timeout_ms=500.0",
+                                 "--set", "telemetry.enabled=false"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60.0
     while logged_ticks(log) <= 200:  # it runs: ticks logged

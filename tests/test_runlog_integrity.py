@@ -198,7 +198,8 @@ def test_events_lost_are_counted_apart_from_rows(tmp_path):
 def test_a_sigkilled_run_is_readable_to_its_last_whole_record(tmp_path):
     log_path = tmp_path / "killed.rtlog"
     run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
-                             "--clock", "lockstep", "--duration", "3600", "--log", str(log_path)],
+                             "--clock", "lockstep", "--duration", "3600", "--log", str(log_path),
+                             "--set", "telemetry.enabled=false"],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60.0

@@ -23,6 +23,7 @@ import can
 import msgpack
 import pytest
 import zmq
+from runs import start_can_drives
 
 from drivers import make_driver
 from emulator import can_server
@@ -188,16 +189,6 @@ def test_every_run_delivers_its_final_duty_0_to_the_drive(clock):
             assert commands >= driver.ticks + 1, n
 
 
-def _drive_process(*args: str) -> tuple[subprocess.Popen, str]:
-    server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(CAN_STEP),
-                               "--port", "0", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
-    line = server.stdout.readline()
-    ready = json.loads(line)
-    assert ready["ready"] is True, line
-    return server, str(ready["port"])
-
-
 def _rows(path: Path) -> int:
     try:
         return len(read_log(path).data)
@@ -208,7 +199,7 @@ def _rows(path: Path) -> int:
 def _run_against(port: str, log: Path, *overrides: str) -> subprocess.Popen:
     args = [sys.executable, "-m", "rtloop.cli", "run", str(CAN_STEP), "--duration", "600",
             "--log", str(log), "--set", "driver.can.spawn_emulator=false",
-            "--set", f"driver.can.port={port}"]
+            "--set", f"driver.can.port={port}", "--set", "telemetry.enabled=false"]
     for o in overrides:
         args += ["--set", o]
     run_ = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -237,7 +228,7 @@ def test_a_stalled_drive_ends_the_run_with_exit_3_and_the_safe_stop_stated(tmp_p
     as a driver fault (not as a frozen sensor), says that duty 0 went unconfirmed for the
     drive's command timeout, and every one of those frames reaches the drive once it runs
     again: it does not hold the old voltage."""
-    server, port = _drive_process("--clock", clock)
+    server, port = start_can_drives("--clock", clock)
     log = tmp_path / "stalled.rtlog"
     try:
         overrides = [f'run.clock="{clock}"', "driver.can.lockstep_timeout_ms=500.0"]
@@ -266,7 +257,7 @@ def test_a_stalled_drive_ends_the_run_with_exit_3_and_the_safe_stop_stated(tmp_p
 
 
 def test_a_drive_that_answers_confirms_the_safe_stop_in_the_log(tmp_path):
-    server, port = _drive_process()
+    server, port = start_can_drives()
     log = tmp_path / "interrupted.rtlog"
     try:
         run_ = _run_against(port, log)
@@ -283,7 +274,7 @@ def test_a_drive_that_answers_confirms_the_safe_stop_in_the_log(tmp_path):
 
 
 def test_a_sigkilled_lockstep_run_leaves_the_can_drive_released_within_its_timeout(tmp_path):
-    server, port = _drive_process()
+    server, port = start_can_drives()
     try:
         run_ = _run_against(port, tmp_path / "killed.rtlog")
         run_.send_signal(signal.SIGKILL)  # no safe stop at all: the drive holds its duty
@@ -309,7 +300,8 @@ def test_a_sigkilled_lockstep_run_leaves_the_card_at_0_v_within_its_wall_watchdo
         run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
                                  "--clock", "lockstep", "--duration", "3600", "--log", str(log),
                                  "--set", 'driver.kind="daq"',
-                                 "--set", f'driver.daq.endpoint="{endpoint}"'],
+                                 "--set", f'driver.daq.endpoint="{endpoint}"',
+                                 "--set", "telemetry.enabled=false"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         deadline = time.monotonic() + 60.0
         while _rows(log) <= 50:

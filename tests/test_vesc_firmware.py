@@ -8,7 +8,6 @@ from rest, a drive in another clock refused."""
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import os
 import re
@@ -20,6 +19,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from runs import start_can_drives
 from test_can_link import ENCODER, VirtualDrive, column, run, virtual_config
 
 from emulator import can_server
@@ -316,7 +316,8 @@ def stock_config(tmp_path: Path) -> Path:
 
 def test_a_stock_drive_is_refused_at_open_naming_the_vesc_tool_setting(tmp_path):
     done = subprocess.run([sys.executable, "-m", "rtloop.cli", "run", str(stock_config(tmp_path)),
-                           "--no-log", "--set", "driver.can.ping_timeout_ms=300.0"],
+                           "--no-log", "--set", "driver.can.ping_timeout_ms=300.0",
+                           "--set", "telemetry.enabled=false"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == ExitCode.DRIVER, done.stderr
     assert "is silent: no STATUS, STATUS_4, STATUS_5" in done.stderr
@@ -355,25 +356,16 @@ def test_a_realtime_drive_streaming_too_slowly_is_refused_at_open():
     assert "CAN Status Rate 1 >= 200 Hz" in result.message
 
 
-def _hand_started(*args: str) -> tuple[subprocess.Popen, str]:
-    server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(STEP),
-                               "--port", "0", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
-    line = server.stdout.readline()
-    ready = json.loads(line)
-    assert ready["ready"] is True, line
-    return server, str(ready["port"])
-
-
 def _run_on(port: str, log: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rtloop.cli", "run", str(STEP), "--duration",
                            "1.0", "--log", str(log), "--set", "driver.can.spawn_emulator=false",
-                           "--set", f"driver.can.port={port}", *extra],
+                           "--set", f"driver.can.port={port}",
+                           "--set", "telemetry.enabled=false", *extra],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
 
 
 def test_a_second_run_on_a_hand_started_drive_starts_from_rest(tmp_path):
-    server, port = _hand_started()
+    server, port = start_can_drives()
     try:
         first = _run_on(port, tmp_path / "first.rtlog")
         second = _run_on(port, tmp_path / "second.rtlog")
@@ -392,7 +384,7 @@ def test_a_second_run_on_a_hand_started_drive_starts_from_rest(tmp_path):
 @pytest.mark.parametrize("drive_clock, run_clock", [("realtime", "lockstep"),
                                                    ("lockstep", "realtime")])
 def test_a_hand_started_drive_in_another_clock_is_refused(drive_clock, run_clock, tmp_path):
-    server, port = _hand_started("--clock", drive_clock)
+    server, port = start_can_drives("--clock", drive_clock)
     try:
         done = _run_on(port, tmp_path / "refused.rtlog", "--clock", run_clock)
     finally:
