@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 import tomllib
+import uuid
 from pathlib import Path
 
 import msgpack
@@ -31,6 +32,7 @@ from rtloop.launch import EmulatorProcess
 from rtloop.loop import Loop
 from rtloop.runlog import read_log
 from rtloop.settings import write_toml
+from rtloop.wire import shm
 from rtloop.wire.daq import MAX_MESSAGE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -430,15 +432,49 @@ def _check_log_up_to_the_kill(log: Path) -> None:
     assert run.end is not None and run.end["exit_code"] == ExitCode.DRIVER
 
 
-def test_killing_the_embedded_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path):
+@pytest.fixture(params=["ipc", "shm"])
+def link(request, tmp_path):
+    """An endpoint for an emulator started by hand, over each local transport."""
+    if request.param == "ipc":
+        yield f"ipc://{tmp_path}/hand.ipc"
+        return
+    name = f"test-{uuid.uuid4().hex[:12]}"
+    yield f"shm://{name}"
+    with contextlib.suppress(OSError):
+        shm.path_of(name).unlink()
+
+
+def _start_emulator(endpoint: str) -> subprocess.Popen:
+    p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep", "--endpoint", endpoint],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready = json.loads(p.stdout.readline())
+    assert ready["ready"] and ready["endpoint"] == endpoint
+    return p
+
+
+def _run_against(endpoint: str, log: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
+                             "--set", f'driver.daq.endpoint="{endpoint}"',
+                             "--set", "driver.daq.timeout=0.2", *extra,
+                             "--duration", "3600", "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("child_link", ["shm", "ipc"])
+def test_killing_the_embedded_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path,
+                                                                                child_link):
     log = tmp_path / "run.rtlog"
     run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
+                            "--set", f'driver.daq.child_link="{child_link}"',
                             "--set", "driver.daq.timeout=0.2",
                             "--duration", "3600", "--log", str(log)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_rows(log, 200, run)
         (child,) = _children(run.pid)
+        endpoints = [a for a in open(f"/proc/{child}/cmdline", "rb").read().decode().split("\0")
+                     if a.startswith(f"{child_link}://")]
+        assert len(endpoints) == 1  # the child serves the link asked for
         os.kill(child, signal.SIGKILL)
         killed = time.monotonic()
         out, err = run.communicate(timeout=20)
@@ -449,27 +485,22 @@ def test_killing_the_embedded_emulator_ends_the_run_in_a_safe_stop_with_exit_3(t
     assert run.returncode == ExitCode.DRIVER, err
     assert "the emulator process died" in err and "killed by SIGKILL" in err
     _check_log_up_to_the_kill(log)
+    if child_link == "shm":
+        assert not shm.path_of(endpoints[0]).exists()  # the driver removed the killed child's file
 
 
-def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
-    endpoint = f"ipc://{tmp_path}/hand.ipc"
-    emulator = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep",
-                                 "--endpoint", endpoint],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
+def test_killing_or_stopping_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path, link,
+                                                                                  how):
+    emulator = _start_emulator(link)
     log = tmp_path / "run.rtlog"
     run = None
     try:
-        ready = json.loads(emulator.stdout.readline())
-        assert ready["ready"] and ready["endpoint"] == endpoint
-        run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
-                                "--set", f'driver.daq.endpoint="{endpoint}"',
-                                "--set", "driver.daq.timeout=0.2",
-                                "--duration", "3600", "--log", str(log)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        run = _run_against(link, log)
         _wait_for_rows(log, 200, run)
-        emulator.kill()
+        os.kill(emulator.pid, getattr(signal, how))
         killed = time.monotonic()
-        out, err = run.communicate(timeout=20)
+        out, err = run.communicate(timeout=30)
     finally:
         for p in (run, emulator):
             if p is not None and p.poll() is None:
@@ -477,7 +508,7 @@ def test_killing_an_emulator_started_by_hand_ends_the_run_with_exit_3(tmp_path):
                 p.wait()
     assert time.monotonic() - killed < 10.0
     assert run.returncode == ExitCode.DRIVER, err
-    assert f"the emulator at {endpoint} did not answer" in err
+    assert f"the emulator at {link} did not answer" in err and "dead, stopped or silent" in err
     _check_log_up_to_the_kill(log)
 
 
@@ -507,30 +538,18 @@ def test_a_hung_emulator_ends_the_run_in_a_safe_stop_with_exit_3(tmp_path):
     _check_log_up_to_the_kill(log)
 
 
-def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path):
+def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path, link):
     """A new emulator process on the same endpoint answers the driver: its plant is not the
     run's (time 0, at rest), so the run must stop, not drive on."""
-    endpoint = f"ipc://{tmp_path}/again.ipc"
-
-    def start_emulator():
-        p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep",
-                              "--endpoint", endpoint],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert json.loads(p.stdout.readline())["ready"]
-        return p
-
-    first, second, run = start_emulator(), None, None
+    first, second, run = _start_emulator(link), None, None
     log = tmp_path / "run.rtlog"
     try:
-        run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
-                                "--set", f'driver.daq.endpoint="{endpoint}"',
-                                "--set", "driver.daq.timeout=0.5", "--set", "driver.daq.retries=20",
-                                "--duration", "3600", "--log", str(log)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        run = _run_against(link, log, "--set", "driver.daq.timeout=0.5",
+                           "--set", "driver.daq.retries=20")
         _wait_for_rows(log, 200, run)
         first.kill()
         first.wait()
-        second = start_emulator()
+        second = _start_emulator(link)
         out, err = run.communicate(timeout=60)
     finally:
         for p in (run, first, second):

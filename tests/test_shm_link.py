@@ -1,13 +1,10 @@
 """The shared-memory link (shm://NAME, rtloop/wire/shm.py): the same logs as ipc bit for bit in
-lockstep, the same endings for a killed, stopped or restarted emulator, bad input dropped and
-counted, names that cannot leave /dev/shm."""
+lockstep, bad input dropped and counted, names that cannot leave /dev/shm. (A killed, stopped or
+restarted emulator over shm: tests/test_emulator_link.py, for each transport.)"""
 
 from __future__ import annotations
 
 import contextlib
-import json
-import os
-import signal
 import struct
 import subprocess
 import time
@@ -16,16 +13,13 @@ import uuid
 import msgpack
 import numpy as np
 import pytest
-from runs import OFFLINE, OFFLINE_ARGS
+from runs import OFFLINE
 from test_emulator_link import (
     CYCLOID,
     RTLOOP,
     STEP,
     WITHOUT_RAC,
     ServerThread,
-    _check_log_up_to_the_kill,
-    _children,
-    _wait_for_rows,
     check_claims,
     run_rows,
 )
@@ -133,90 +127,6 @@ def test_the_emulator_refuses_a_bad_shm_name_as_a_config_error():
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == ExitCode.CONFIG, done.stderr
     assert "--endpoint" in done.stderr and "NAME" in done.stderr
-
-
-def _run_against(endpoint: str, log, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
-                             "--set", f'driver.daq.endpoint="{endpoint}"',
-                             "--set", "driver.daq.timeout=0.2", *extra,
-                             "--duration", "3600", "--log", str(log)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _emulator(endpoint: str) -> subprocess.Popen:
-    p = subprocess.Popen([*RTLOOP, "emulator", STEP, "--clock", "lockstep", "--endpoint", endpoint],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ready = json.loads(p.stdout.readline())
-    assert ready["ready"] and ready["endpoint"] == endpoint
-    return p
-
-
-@pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
-def test_a_killed_or_stopped_emulator_over_shm_ends_the_run_with_exit_3(name, tmp_path, how):
-    endpoint = f"shm://{name}"
-    emulator = _emulator(endpoint)
-    log = tmp_path / "run.rtlog"
-    run = None
-    try:
-        run = _run_against(endpoint, log)
-        _wait_for_rows(log, 200, run)
-        os.kill(emulator.pid, getattr(signal, how))
-        out, err = run.communicate(timeout=30)
-    finally:
-        for p in (run, emulator):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
-    assert run.returncode == ExitCode.DRIVER, err
-    assert f"the emulator at {endpoint} did not answer" in err
-    assert "dead, stopped or silent" in err
-    _check_log_up_to_the_kill(log)
-
-
-def test_the_driver_s_own_child_killed_over_shm_is_named(tmp_path):
-    log = tmp_path / "run.rtlog"
-    run = subprocess.Popen([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',
-                            "--set", 'driver.daq.child_link="shm"',
-                            "--set", "driver.daq.timeout=0.2",
-                            "--duration", "3600", "--log", str(log)],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        _wait_for_rows(log, 200, run)
-        (child,) = _children(run.pid)
-        cmdline = open(f"/proc/{child}/cmdline", "rb").read()
-        assert b"shm://" in cmdline
-        os.kill(child, signal.SIGKILL)
-        out, err = run.communicate(timeout=20)
-    finally:
-        if run.poll() is None:
-            run.kill()
-    assert run.returncode == ExitCode.DRIVER, err
-    assert "the emulator process died" in err and "killed by SIGKILL" in err
-    _check_log_up_to_the_kill(log)
-    (endpoint,) = [a for a in cmdline.decode().split("\0") if a.startswith("shm://")]
-    assert not shm.path_of(endpoint).exists()  # the driver removed the killed child's file
-
-
-def test_an_emulator_restarted_over_shm_is_noticed_and_the_run_stops(name, tmp_path):
-    endpoint = f"shm://{name}"
-    first, second, run = _emulator(endpoint), None, None
-    log = tmp_path / "run.rtlog"
-    try:
-        run = _run_against(endpoint, log, "--set", "driver.daq.retries=20",
-                           "--set", "driver.daq.timeout=0.5")
-        _wait_for_rows(log, 200, run)
-        first.kill()
-        first.wait()
-        second = _emulator(endpoint)
-        out, err = run.communicate(timeout=60)
-    finally:
-        for p in (run, first, second):
-            if p is not None and p.poll() is None:
-                p.kill()
-                p.wait()
-    assert run.returncode == ExitCode.DRIVER, err
-    assert "restarted during the run" in err
-    _check_log_up_to_the_kill(log)
 
 
 def test_1_khz_through_the_emulator_over_shm_meets_the_paper_s_claims():
