@@ -2,9 +2,8 @@
 
 The paper's PCL-818L (comedi's ``pcl818`` kernel driver, board ``pcl818l``) or any card comedi
 supports (NI PCI-6xxx through ``ni_pcimio``, Advantech PCI-17xx through ``adv_pci1710``, ...),
-through the real comedilib (:mod:`drivers.comedilib`, Debian's ``libcomedi0``). The wiring and
-calibration keys are the ``daq`` driver's (:class:`Wiring`), so a config moves from the emulated
-card to the real one by changing ``[driver] kind``:
+through the real comedilib (:mod:`drivers.comedilib`, Debian's ``libcomedi0``). Its table
+(:class:`ComediParams`) holds the wiring and calibration keys too:
 
 - position ``q = (comedi_to_phys(raw) - pot_offset) / pot_gain``, velocity
   ``q' = comedi_to_phys(raw) / tacho_gain``, with the ranges the DEVICE reports
@@ -31,90 +30,67 @@ from typing import Any
 from drivers import comedilib
 from drivers.base import Driver, Sample, check_rails
 from rtloop.errors import ConfigError, DriverError
-from rtloop.settings import Section
-
-
-@dataclass(frozen=True)
-class Wiring:
-    """Which channels and ranges carry each joint, and the calibration that turns codes into
-    units: the keys of the ``daq`` driver (None: the default wiring, joint j on A/D 2j and 2j+1,
-    D/A j)."""
-
-    pot_channels: tuple[int, ...] | None = None
-    tacho_channels: tuple[int, ...] | None = None
-    ao_channels: tuple[int, ...] | None = None
-    pot_range: int = 0
-    tacho_range: int = 0
-    pot_gain: float = 1.5
-    pot_offset: float = 0.0
-    tacho_gain: float = 5.0
-    amplifier_gain: float = 2.4
-    amplifier_offset: float = 5.0
-    enable_bit: int = 0
-    ready_bit: int = 0
-
-
-def parse_wiring(s: Section) -> Wiring:
-    d = Wiring()
-
-    def channels(name: str) -> tuple[int, ...] | None:
-        if not s.has(name):
-            return None
-        values = s.raw(name)
-        if not isinstance(values, list) or len(values) > 64 or not all(
-                isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 256 for v in values):
-            raise s.error(name, "must be an array of channel numbers (integers 0..255)")
-        return tuple(values)
-
-    return Wiring(
-        pot_channels=channels("pot_channels"),
-        tacho_channels=channels("tacho_channels"),
-        ao_channels=channels("ao_channels"),
-        pot_range=s.integer("pot_range", d.pot_range, ge=0, le=63),
-        tacho_range=s.integer("tacho_range", d.tacho_range, ge=0, le=63),
-        pot_gain=s.number("pot_gain", d.pot_gain, gt=0.0, le=1e3),
-        pot_offset=s.number("pot_offset", d.pot_offset, ge=-100.0, le=100.0),
-        tacho_gain=s.number("tacho_gain", d.tacho_gain, gt=0.0, le=1e3),
-        amplifier_gain=s.number("amplifier_gain", d.amplifier_gain, gt=0.0, le=1e3),
-        amplifier_offset=s.number("amplifier_offset", d.amplifier_offset, ge=-100.0,
-                                  le=100.0),
-        enable_bit=s.integer("enable_bit", d.enable_bit, ge=-1, le=31),
-        ready_bit=s.integer("ready_bit", d.ready_bit, ge=-1, le=31),
-    )
+from rtloop.settings import Section, read_setting, read_settings, setting
 
 
 @dataclass(frozen=True)
 class ComediParams:
     """``[driver.comedi]``: the device, its subdevices (-1: found by type), the analog
-    reference of the inputs, and the wiring and calibration shared with the ``daq`` driver."""
+    reference of the inputs; then which channels and ranges carry each joint and the
+    calibration that turns codes into units (unset channels: joint j on A/D 2j and 2j + 1,
+    D/A j)."""
 
-    wiring: Wiring
-    device: str = "/dev/comedi0"
-    library: str = ""  # "": found by name (libcomedi.so.0)
-    ai_subdevice: int = -1
-    ao_subdevice: int = -1
-    di_subdevice: int = -1
-    do_subdevice: int = -1
-    aref: str = "ground"
-    supply: float = 12.0  # V: the amplifier's supply, the most it applies to a motor
+    device: str = setting("/dev/comedi0", "the card's device node, under /dev/")
+    library: str = setting("", "a path to libcomedi; \"\": found by name (libcomedi.so.0)")
+    ai_subdevice: int = setting(-1, "the A/D subdevice; -1: the first the device reports",
+                                ge=-1, le=63)
+    ao_subdevice: int = setting(-1, "the D/A subdevice; -1: found by type", ge=-1, le=63)
+    di_subdevice: int = setting(-1, "the DI subdevice; -1: found by type (or a DIO one)",
+                                ge=-1, le=63)
+    do_subdevice: int = setting(-1, "the DO subdevice; -1: found by type (or a DIO one)",
+                                ge=-1, le=63)
+    aref: str = setting("ground", "the analog reference of the inputs",
+                        choices=sorted(comedilib.AREFS))
+    supply: float = setting(12.0, "V: the amplifier's supply, the most it applies to a motor",
+                            gt=0.0, le=1000.0)
+    pot_channels: tuple[int, ...] | None = setting(None, "each joint's potentiometer A/D "
+                                                         "channel (0..255); unset: 2j")
+    tacho_channels: tuple[int, ...] | None = setting(None, "each joint's tacho A/D channel; "
+                                                           "unset: 2j + 1")
+    ao_channels: tuple[int, ...] | None = setting(None, "each joint's D/A channel; unset: j")
+    pot_range: int = setting(0, "the pots' range index in the device's own table", ge=0, le=63)
+    tacho_range: int = setting(0, "the tachos' range index", ge=0, le=63)
+    pot_gain: float = setting(1.5, "V/rad: q = (v - pot_offset) / pot_gain", gt=0.0, le=1e3)
+    pot_offset: float = setting(0.0, "V", ge=-100.0, le=100.0)
+    tacho_gain: float = setting(5.0, "V per rad/s", gt=0.0, le=1e3)
+    amplifier_gain: float = setting(2.4, "V/V: the D/A's v = V / amplifier_gain + "
+                                         "amplifier_offset", gt=0.0, le=1e3)
+    amplifier_offset: float = setting(5.0, "V", ge=-100.0, le=100.0)
+    enable_bit: int = setting(0, "the DO bit that enables the amplifier; -1: not wired",
+                              ge=-1, le=31)
+    ready_bit: int = setting(0, "the DI bit of its ready signal; -1: not wired", ge=-1, le=31)
+
+
+def _channel_numbers(s: Section, name: str) -> tuple[int, ...] | None:
+    """An array of at most 64 channel numbers, or None if absent (integers: not read_setting's
+    arrays of numbers)."""
+    if not s.has(name):
+        return None
+    values = s.raw(name)
+    if not isinstance(values, list) or len(values) > 64 or not all(
+            isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 256 for v in values):
+        raise s.error(name, "must be an array of channel numbers (integers 0..255)")
+    return tuple(values)
 
 
 def parse(s: Section) -> ComediParams:
-    d = ComediParams(Wiring())
-    device = s.string("device", d.device)
+    device = read_setting(ComediParams, s, "device")
     if not device.startswith("/dev/") or len(device) > 256:
         raise s.error("device", f"must be a device node under /dev/ (got {device[:80]!r})")
-    params = ComediParams(
-        wiring=parse_wiring(s),
-        device=device,
-        library=s.string("library", d.library),
-        ai_subdevice=s.integer("ai_subdevice", d.ai_subdevice, ge=-1, le=63),
-        ao_subdevice=s.integer("ao_subdevice", d.ao_subdevice, ge=-1, le=63),
-        di_subdevice=s.integer("di_subdevice", d.di_subdevice, ge=-1, le=63),
-        do_subdevice=s.integer("do_subdevice", d.do_subdevice, ge=-1, le=63),
-        aref=s.string("aref", d.aref, choices=sorted(comedilib.AREFS)),
-        supply=s.number("supply", d.supply, gt=0.0, le=1000.0),
-    )
+    params = read_settings(ComediParams, s, device=device,
+                           pot_channels=_channel_numbers(s, "pot_channels"),
+                           tacho_channels=_channel_numbers(s, "tacho_channels"),
+                           ao_channels=_channel_numbers(s, "ao_channels"))
     s.finish()
     return params
 
@@ -128,7 +104,7 @@ class ComediDriver(Driver):
     def __init__(self, params: ComediParams, config: Any) -> None:
         self.params, self.config = params, config
         self.dof = config.plant.dof
-        w = params.wiring
+        w = params
         self.pot = self._channels(w.pot_channels, [2 * j for j in range(self.dof)],
                                   "pot_channels")
         self.tacho = self._channels(w.tacho_channels, [2 * j + 1 for j in range(self.dof)],
@@ -171,7 +147,7 @@ class ComediDriver(Driver):
         except DriverError:
             self.close()
             raise
-        self._enabled = p.wiring.enable_bit < 0  # enabled by the first write, as the daq driver
+        self._enabled = p.enable_bit < 0  # enabled by the first write, as the daq driver
 
     def _subdevice(self, given: int, types: Sequence[int], what: str) -> int:
         lib, h = self.lib, self.handle
@@ -212,7 +188,7 @@ class ComediDriver(Driver):
 
     def _describe(self) -> None:
         """Find the subdevices, check the wiring against them, read ranges and maxdata."""
-        lib, h, w = self.lib, self.handle, self.params.wiring
+        lib, h, w = self.lib, self.handle, self.params
         p = self.params
         self.ai = self._subdevice(p.ai_subdevice, [comedilib.SUBD_AI], "analog input")
         self.aos = self._subdevice(p.ao_subdevice, [comedilib.SUBD_AO], "analog output")
@@ -259,7 +235,7 @@ class ComediDriver(Driver):
     def voltage_bounds(self) -> list[float]:
         """Per joint, the most the hardware applies: the amplifier's ``supply``, or less where
         the D/A's range through the amplifier's calibration cannot command that much."""
-        w = self.params.wiring
+        w = self.params
         return [min(self.params.supply, abs(w.amplifier_gain)
                     * max(r.max - w.amplifier_offset, w.amplifier_offset - r.min))
                 for r in self.ao_ranges]
@@ -274,7 +250,7 @@ class ComediDriver(Driver):
         return self._code.value
 
     def read(self) -> Sample:
-        w, lib = self.params.wiring, self.lib
+        w, lib = self.params, self.lib
         pot = [self._read_code(self.ai, c, w.pot_range) for c in self.pot]
         tacho = [self._read_code(self.ai, c, w.tacho_range) for c in self.tacho]
         for codes, maxdata, sensor in ((pot, self.pot_maxdata, "potentiometer"),
@@ -292,7 +268,7 @@ class ComediDriver(Driver):
 
     def codes(self, voltages: Sequence[float]) -> list[int]:
         """The D/A codes of motor voltages (comedilib's ``comedi_from_phys``); NaN -> 0 V."""
-        w = self.params.wiring
+        w = self.params
         return [self.lib.comedi_from_phys((0.0 if v != v else v) / w.amplifier_gain
                                           + w.amplifier_offset, self._ao_structs[j],
                                           self.ao_maxdata[j])
@@ -306,7 +282,7 @@ class ComediDriver(Driver):
                 raise DriverError(f"comedi_data_write(subdevice {self.aos}, channel {channel})"
                                   f" failed: {comedilib.last_error(self.lib)}")
         if not self._enabled:  # the run's first write: the codes, then the amplifier on
-            self._digital_out(self.params.wiring.enable_bit, True)
+            self._digital_out(self.params.enable_bit, True)
             self._enabled = True
 
     def _digital_in(self, bit: int) -> bool:
@@ -332,8 +308,8 @@ class ComediDriver(Driver):
         try:
             for channel, code in zip(self.ao, self.codes(self.last_written)):
                 self.lib.comedi_data_write(self.handle, self.aos, channel, 0, self.aref, code)
-            if self.params.wiring.enable_bit >= 0:
-                self._digital_out(self.params.wiring.enable_bit, False)
+            if self.params.enable_bit >= 0:
+                self._digital_out(self.params.enable_bit, False)
         except Exception:  # noqa: BLE001 - a dead card must not hide the reason of the stop
             pass
 

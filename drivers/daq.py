@@ -47,7 +47,7 @@ from rtloop.endpoints import EMULATOR_SERVICE, wrong_service
 from rtloop.errors import DriverError
 from rtloop.rig import calibration, calibration_mismatch
 from rtloop.security import CurveClient, parse_curve_client, secure_client
-from rtloop.settings import Section
+from rtloop.settings import Section, read_setting, read_settings, setting
 from rtloop.wire import shm
 from rtloop.wire.daq import (
     PROTOCOL,
@@ -57,6 +57,7 @@ from rtloop.wire.daq import (
     SUBDEV_DO,
     comedi_to_phys,
     dac_code,
+    endpoint_problem,
     unpack,
 )
 from rtloop.wire.shm import ShmClient
@@ -66,12 +67,15 @@ from rtloop.wire.shm import ShmClient
 class DaqParams:
     """``[driver.daq]``: the link (the wiring and calibration are the rig table's)."""
 
-    endpoint: str | None = None
-    timeout: float = 0.05
-    retries: int = 2
-    reset: bool = True
+    endpoint: str | None = setting(None, "ipc://PATH, tcp://HOST:PORT or shm://NAME of a "
+                                         "running emulator; unset: start a child")
+    child_link: str = setting("shm", "the link to that child: shared memory (faster) or ipc",
+                              choices=("shm", "ipc"))
+    timeout: float = setting(0.05, "s per attempt of an exchange", gt=0.0, le=60.0)
+    retries: int = setting(2, "more attempts, each on a fresh socket (the seq makes a retry "
+                              "safe)", ge=0, le=100)
+    reset: bool = setting(True, "reset the emulated plant at the start")
     curve: CurveClient | None = None  # for an emulator with [emulator.curve]
-    child_link: str = "shm"  # the link to the driver's own child: shm (faster) or ipc
 
 
 _MOVED = ("pot_channels", "tacho_channels", "ao_channels", "pot_range", "tacho_range",
@@ -80,31 +84,15 @@ _MOVED = ("pot_channels", "tacho_channels", "ao_channels", "pot_range", "tacho_r
 
 
 def parse(s: Section) -> DaqParams:
-    d = DaqParams()
     for name in _MOVED:
         if s.has(name):
             raise s.error(name, "the wiring and calibration are written once, in [rig] (per "
                                 "joint: [rig.joints.<name>])")
-    endpoint = s.string("endpoint", "") or None
-    if endpoint is not None and not endpoint.startswith(("ipc://", "tcp://", shm.SCHEME)):
-        raise s.error("endpoint", f"must be ipc://PATH, tcp://HOST:PORT or shm://NAME "
-                                  f"(got {endpoint!r})")
-    if endpoint is not None and endpoint.startswith(shm.SCHEME):
-        try:
-            shm.path_of(endpoint)
-        except shm.LinkError as exc:
-            raise s.error("endpoint", str(exc)) from None
-    link = s.string("child_link", "shm")
-    if link not in ("shm", "ipc"):
-        raise s.error("child_link", f"must be \"shm\" or \"ipc\" (got {link!r})")
-    params = DaqParams(
-        endpoint=endpoint,
-        timeout=s.number("timeout", d.timeout, gt=0.0, le=60.0),
-        retries=s.integer("retries", d.retries, ge=0, le=100),
-        reset=s.boolean("reset", d.reset),
-        curve=parse_curve_client(s.section("curve")),
-        child_link=link,
-    )
+    endpoint = read_setting(DaqParams, s, "endpoint") or None  # "": none, as absent
+    if endpoint is not None and (problem := endpoint_problem(endpoint)) is not None:
+        raise s.error("endpoint", problem)
+    params = read_settings(DaqParams, s, endpoint=endpoint,
+                           curve=parse_curve_client(s.section("curve")))
     if params.curve is not None and endpoint is not None and endpoint.startswith(shm.SCHEME):
         raise s.error("curve", "CURVE is for the network: a shm:// link stays on this machine")
     s.finish()

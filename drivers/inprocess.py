@@ -28,7 +28,7 @@ from emulator.output import OutputStage, output_params
 from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
-from rtloop.settings import Section
+from rtloop.settings import Section, read_setting, setting
 
 # The old tables' keys: the rig table holds them now.
 _MOVED = ("pot_gain", "pot_offset", "pot_noise", "filter_hz", "tacho_gain", "tacho_noise",
@@ -38,11 +38,28 @@ _AMPLIFIER_KEYS = ("amplifier_gain", "amplifier_offset", "supply", "dead_band")
 
 
 @dataclass(frozen=True)
-class InProcessParams:
-    """``[driver.inprocess]``: ideal sensors or the rig's, the card's output stage or not."""
+class InProcessSensors:
+    """``[driver.inprocess.sensors]``: the rig's sensor chain, or the plant's true state."""
 
-    sensors: bool = True
-    output: bool = False
+    enabled: bool = setting(True, "read through the rig's sensors and A/D (noise, filter, "
+                                  "codes); false: the plant's true state")
+
+
+@dataclass(frozen=True)
+class InProcessOutput:
+    """``[driver.inprocess.output]``: the card's output stage, or the voltage as computed."""
+
+    enabled: bool = setting(False, "each voltage through the card's D/A and PWM amplifier "
+                                   "(the emulator process's log to the bit)")
+
+
+@dataclass(frozen=True)
+class InProcessParams:
+    """``[driver.inprocess]``: ideal sensors or the rig's, the card's output stage or not (the
+    ``enabled`` keys of its two tables)."""
+
+    sensors: bool = InProcessSensors.enabled
+    output: bool = InProcessOutput.enabled
 
 
 def _moved(s: Section) -> None:
@@ -56,7 +73,8 @@ def parse(s: Section) -> InProcessParams:
     sensors, output = s.section("sensors"), s.section("output")
     _moved(sensors)
     _moved(output)
-    params = InProcessParams(sensors.boolean("enabled", True), output.boolean("enabled", False))
+    params = InProcessParams(read_setting(InProcessSensors, sensors, "enabled"),
+                             read_setting(InProcessOutput, output, "enabled"))
     sensors.finish()
     output.finish()
     s.finish()

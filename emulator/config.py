@@ -19,20 +19,29 @@ validates the whole file with :mod:`rtloop.config` before it starts the emulator
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from emulator.can_drive import DriveParams, DriveSetup, parse_emulator_can
-from emulator.daq_card import WALL_WATCHDOG, WATCHDOG
+from emulator.daq_card import CardSettings
 from emulator.plant import PlantSettings, parse_plant_settings
 from rtloop import endpoints
+from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
 from rtloop.rig import JointRig, RigSettings, parse_rig, parse_truth, resolve_include
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.security import CurveServer, parse_curve_server
-from rtloop.settings import Section, apply_overrides, read_toml
-from rtloop.wire import shm, vesc
+from rtloop.settings import (
+    Section,
+    apply_overrides,
+    read_setting,
+    read_settings,
+    read_toml,
+    setting,
+)
+from rtloop.wire import vesc
+from rtloop.wire.daq import endpoint_problem
 
 
 @dataclass(frozen=True)
@@ -58,7 +67,7 @@ def parse_emulator_config(data: dict[str, Any], file: str) -> EmulatorConfig:
     top = Section(data, file)
     run = parse_run(top.section("run", required=True))
     plant = parse_plant_settings(top.section("plant", required=True), run.period)
-    driver_kind = top.section("driver").string("kind", "inprocess")
+    driver_kind = read_setting(DriverSettings, top.section("driver"), "kind")
     joints = tuple(name for name, _ in top.section("joints", required=True).tables())
     rig = parse_rig(top.section("rig"), joints)
     return EmulatorConfig(file, data, run, plant, driver_kind, joints, rig)
@@ -76,30 +85,26 @@ def load_emulator_config(path: str | Path, overrides: Sequence[str] = (),
 
 
 def check_endpoint(s: Section, name: str, endpoint: str) -> str:
-    """An ``ipc://``, ``tcp://host:port`` (``*`` as the port picks a free one) or ``shm://NAME``
-    endpoint (:mod:`rtloop.wire.shm`, this machine only)."""
-    if not endpoint.startswith(("ipc://", "tcp://", shm.SCHEME)) or len(endpoint) > 200:
-        raise s.error(name, f"must be ipc://PATH, tcp://HOST:PORT or shm://NAME "
-                            f"(got {endpoint!r})")
-    if endpoint.startswith(shm.SCHEME):
-        try:
-            shm.path_of(endpoint)
-        except shm.LinkError as exc:
-            raise s.error(name, str(exc)) from None
+    """``endpoint``, the key ``name`` of ``s``, if it is one the card can listen on
+    (:func:`rtloop.wire.daq.endpoint_problem`); else a ConfigError naming the key."""
+    if (problem := endpoint_problem(endpoint)) is not None:
+        raise s.error(name, problem)
     return endpoint
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class EmulatorSettings:
-    """``[emulator]``: where the card listens, its watchdog, ideal sensors or not, and the
-    hardware's joints as they truly are (``[emulator.truth]`` over the rig table)."""
+    """``[emulator]``: where the card listens and whether it holds the CPUs awake,
+    ``[emulator.card]``'s own keys, and the hardware's joints as they truly are
+    (``[emulator.truth]`` over the rig table)."""
 
-    endpoint: str
-    watchdog: float
-    ideal_sensors: bool
-    hardware: tuple[JointRig, ...] | None  # None: exactly the rig ([rig]), no deviation
-    wall_watchdog: float = WALL_WATCHDOG  # s of wall-clock time (lockstep too); 0: none
-    hold_cpu_dma_latency: bool = True
+    endpoint: str = setting(endpoints.DAQ_EMULATOR, "where the card listens: ipc://PATH, "
+                                                    "tcp://HOST:PORT (port *: a free one) or "
+                                                    "shm://NAME; a warning if not loopback")
+    hold_cpu_dma_latency: bool = setting(True, "hold /dev/cpu_dma_latency at 0 while serving, "
+                                               "where permitted")
+    card: CardSettings = field(default_factory=CardSettings)
+    hardware: tuple[JointRig, ...] | None = None  # None: exactly the rig ([rig]), no deviation
     curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys
 
 
@@ -123,13 +128,11 @@ def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
     card = s.section("card")
     for name in MOVED_TO_RIG:
         moved_to_rig(card, name)
-    settings = EmulatorSettings(
-        endpoint=check_endpoint(s, "endpoint", s.string("endpoint", endpoints.DAQ_EMULATOR)),
-        watchdog=card.number("watchdog", WATCHDOG, ge=0.0),
-        ideal_sensors=card.boolean("ideal_sensors", False),
-        wall_watchdog=card.number("wall_watchdog", WALL_WATCHDOG, ge=0.0, le=3600.0),
+    settings = read_settings(
+        EmulatorSettings, s,
+        endpoint=check_endpoint(s, "endpoint", read_setting(EmulatorSettings, s, "endpoint")),
+        card=read_settings(CardSettings, card),
         hardware=parse_truth(s.section("truth"), rig),
-        hold_cpu_dma_latency=s.boolean("hold_cpu_dma_latency", True),
         curve=parse_curve_server(s.section("curve")),
     )
     card.finish()

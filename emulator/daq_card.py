@@ -28,10 +28,9 @@ filter at the physics rate, tacho with ripple and noise). Everything above (wiri
 sensors, amplifiers, DIO bits) is the rig table's (``[rig]``, :mod:`rtloop.rig`), the very table
 the drivers convert with; ``[emulator.truth]`` gives the hardware's true values where it should
 differ, and :meth:`DaqCard.info` reports the rig's calibration in the hello. ``[emulator.card]``
-keeps the card's own ``watchdog`` and ``ideal_sensors``. :class:`emulator.output.OutputStage` is
-one joint's D/A + amplifier (the host's code for a voltage, the motor's voltage for a code), used
-by the card and
-by the in-process driver alike.
+keeps the card's own keys (:class:`CardSettings`: the watchdogs, ``ideal_sensors``).
+:class:`emulator.output.OutputStage` is one joint's D/A + amplifier (the host's code for a
+voltage, the motor's voltage for a code), used by the card and by the in-process driver alike.
 
 Faults (for tests and drills): freeze an A/D channel at its present voltage, add white noise to
 it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the motor sees 0 V).
@@ -57,7 +56,7 @@ from emulator.sensors import (
 )
 from rtloop.errors import ConfigError
 from rtloop.rig import JointRig, RigSettings
-from rtloop.settings import Section
+from rtloop.settings import Section, read_settings, setting
 from rtloop.wire.daq import (
     SUBDEV_AI,
     SUBDEV_AO,
@@ -65,11 +64,25 @@ from rtloop.wire.daq import (
     SUBDEV_DO,
 )
 
-WATCHDOG = 0.1  # s without a D/A write before the amplifier disables itself (default)
-WALL_WATCHDOG = 0.5  # s of wall-clock time without one (lockstep too; default)
 AI_CHANNELS = 16
 DIO_BITS = 16
-__all__ = ["AI_RANGES", "CardError", "CardParams", "DaqCard", "check_card_wiring", "parse_card"]
+__all__ = ["AI_RANGES", "CardError", "CardParams", "CardSettings", "DaqCard", "card_params",
+           "check_card_wiring", "parse_card"]
+
+
+@dataclass(frozen=True)
+class CardSettings:
+    """``[emulator.card]``: the card's own keys (its wiring and sensors are the rig table's)."""
+
+    watchdog: float = setting(0.1, "s of card time without a D/A write before the amplifier "
+                                   "disables itself; 0: none", ge=0.0)
+    # Longer than the card-time watchdog, so that a loaded machine pausing a lockstep run
+    # between two requests does not trip it.
+    wall_watchdog: float = setting(0.5, "s of wall-clock time without one (lockstep too: card "
+                                        "time stops with a dead controller); 0: none",
+                                   ge=0.0, le=3600.0)
+    ideal_sensors: bool = setting(False, "the shaft's true angle and speed through the "
+                                         "calibration (no noise, no filter)")
 
 
 @dataclass(frozen=True)
@@ -84,8 +97,8 @@ class CardParams:
     output: OutputParams | tuple[OutputParams, ...]
     enable_bit: int
     ready_bit: int
-    watchdog: float
-    wall_watchdog: float = 0.5  # s of wall-clock time (lockstep too); 0: none
+    watchdog: float  # s of card time (CardSettings); 0: none
+    wall_watchdog: float  # s of wall-clock time (lockstep too); 0: none
     ao_channels: tuple[int, ...] | None = None  # None: joint j on D/A channel j
 
     def outputs(self, dof: int) -> tuple[OutputParams, ...]:
@@ -94,10 +107,17 @@ class CardParams:
 
 def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None = None,
                ) -> CardParams:
-    """``[emulator.card]`` (``watchdog``, ``wall_watchdog``) and the rig table's wiring,
-    checked against what this card has (errors name the rig's keys); ``hardware``: the joints
-    as they truly are (``[emulator.truth]``), the rig's by default. The caller finishes ``s``."""
-    check_card_wiring(rig, s.file)
+    """``[emulator.card]`` (:class:`CardSettings`) and the rig table's wiring: see
+    :func:`card_params`. The caller finishes ``s``."""
+    return card_params(read_settings(CardSettings, s), rig, hardware, s.file)
+
+
+def card_params(card: CardSettings, rig: RigSettings,
+                hardware: Sequence[JointRig] | None = None, file: str = "") -> CardParams:
+    """The card of ``[emulator.card]`` with the rig table's wiring, checked against what this
+    card has (errors name ``file`` and the rig's keys); ``hardware``: the joints as they truly
+    are (``[emulator.truth]``), the rig's by default."""
+    check_card_wiring(rig, file)
     joints = tuple(hardware) if hardware is not None else rig.joints
     return CardParams(
         pot_channels=tuple(j.pot_channel for j in rig.joints),
@@ -106,10 +126,8 @@ def parse_card(s: Section, rig: RigSettings, hardware: Sequence[JointRig] | None
         output=tuple(output_params(rig, j) for j in joints),
         enable_bit=rig.enable_bit,
         ready_bit=rig.ready_bit,
-        watchdog=s.number("watchdog", WATCHDOG, ge=0.0),
-        # Wall-clock seconds (lockstep too): longer than the card-time watchdog so that a loaded
-        # machine pausing a lockstep run between two requests does not trip it.
-        wall_watchdog=s.number("wall_watchdog", WALL_WATCHDOG, ge=0.0, le=3600.0),
+        watchdog=card.watchdog,
+        wall_watchdog=card.wall_watchdog,
         ao_channels=tuple(j.ao_channel for j in rig.joints),
     )
 

@@ -53,7 +53,7 @@ from emulator.config import (
     load_emulator_config,
     parse_settings,
 )
-from emulator.daq_card import CardError, DaqCard, parse_card
+from emulator.daq_card import CardError, DaqCard, card_params
 from emulator.plant import make_plant
 from emulator.sensors import sensor_params
 from rtloop import endpoints
@@ -77,11 +77,9 @@ def make_card(config: EmulatorConfig, settings: EmulatorSettings) -> DaqCard:
     h = config.physics_step
     plant = make_plant(config.plant.kind, config.plant.params, h)
     rig = config.rig
-    card = parse_card(Section({"watchdog": settings.watchdog,
-                               "wall_watchdog": settings.wall_watchdog}, config.file,
-                              "emulator.card"), rig, settings.hardware)
+    card = card_params(settings.card, rig, settings.hardware, config.file)
     hardware = settings.hardware or rig.joints
-    sensors = [sensor_params(j, not settings.ideal_sensors) for j in hardware]
+    sensors = [sensor_params(j, not settings.card.ideal_sensors) for j in hardware]
     return DaqCard(card, sensors, plant, h, config.plant.substeps, config.run.seed,
                    calibration=calibration(rig))
 

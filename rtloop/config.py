@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from rtloop import endpoints
+from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
 from rtloop.names import joint_name_problem
 from rtloop.run_settings import RunSettings, parse_run
@@ -198,7 +199,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
-    driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
+    driver_kind, driver = driver_section.choose(DRIVERS, default=DriverSettings.kind)
     driver_section.finish()
     check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
     joints_section = top.section("joints", required=True)

@@ -13,30 +13,33 @@ client needs its own secret file and the server's public ``.key``.
 from __future__ import annotations
 
 import ipaddress
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 from pathlib import Path
 
 import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from rtloop.settings import Section
+from rtloop.settings import Section, read_setting, read_settings, setting
 
 
 @dataclass(frozen=True)
 class CurveServer:
-    """A server's own secret certificate and the directory of allowed client public keys."""
+    """A server's ``curve`` table (``[control]``, ``[telemetry]``, ``[emulator]``): its own
+    secret certificate and the directory of allowed client public keys (paths relative to the
+    config's directory)."""
 
-    secret_key: str
-    allowed_clients: str
+    secret_key: str = setting(MISSING, "this server's NAME.key_secret (rtloop keys)")
+    allowed_clients: str = setting(MISSING, "the directory of the allowed clients' .key files")
 
 
 @dataclass(frozen=True)
 class CurveClient:
-    """A client's own secret certificate and the server's public certificate."""
+    """A client's ``curve`` table (``[driver.daq]``): its own secret certificate and the
+    server's public certificate."""
 
-    secret_key: str
-    server_key: str
+    secret_key: str = setting(MISSING, "this client's NAME.key_secret (rtloop keys)")
+    server_key: str = setting(MISSING, "the server's public NAME.key")
 
 
 def is_loopback(endpoint: str) -> bool:
@@ -59,17 +62,19 @@ def parse_curve_server(s: Section) -> CurveServer | None:
     """``curve = { secret_key = "...", allowed_clients = "dir" }`` or absent (None)."""
     if not s.data:
         return None
-    base = Path(s.file).parent
-    secret = _existing(s, "secret_key", base)
-    clients = _existing(s, "allowed_clients", base, directory=True)
+    curve = read_settings(CurveServer, s, secret_key=_existing(CurveServer, s, "secret_key"),
+                          allowed_clients=_existing(CurveServer, s, "allowed_clients",
+                                                    directory=True))
     s.finish()
-    return CurveServer(secret, clients)
+    return curve
 
 
-def _existing(s: Section, name: str, base: Path, directory: bool = False) -> str:
-    path = Path(s.string(name))
+def _existing(cls: type, s: Section, name: str, directory: bool = False) -> str:
+    """The key ``name`` (declared by ``cls``): a file, or a directory, that exists; relative
+    paths are the config's directory's."""
+    path = Path(read_setting(cls, s, name))
     if not path.is_absolute():
-        path = base / path
+        path = Path(s.file).parent / path
     if not (path.is_dir() if directory else path.is_file()):
         raise s.error(name, f"{path}: no such {'directory' if directory else 'file'}")
     return str(path)
@@ -79,8 +84,8 @@ def parse_curve_client(s: Section) -> CurveClient | None:
     """``curve = { secret_key = "...", server_key = "..." }`` or absent (None)."""
     if not s.data:
         return None
-    base = Path(s.file).parent
-    client = CurveClient(_existing(s, "secret_key", base), _existing(s, "server_key", base))
+    client = read_settings(CurveClient, s, secret_key=_existing(CurveClient, s, "secret_key"),
+                           server_key=_existing(CurveClient, s, "server_key"))
     s.finish()
     return client
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import tomllib
 
 import pytest
@@ -151,6 +152,7 @@ def _loads():
     """Every shipped config, with each driver kind, and every controller kind."""
     from controller_cases import CASES
 
+    from emulator.config import load_emulator_config, parse_settings
     from rtloop.config import load_config
     from rtloop.ident_cli import load_identify_config
     loads = {}
@@ -162,6 +164,17 @@ def _loads():
             CONFIGS / "step.toml", [f'driver.kind="{kind}"'])
     for case, make in CASES.items():
         loads[f"controller {case}"] = make
+    # The emulator process's own reading of a config (python -m emulator): [driver] kind, the card.
+    loads["step.toml as the emulator reads it"] = lambda: parse_settings(
+        load_emulator_config(CONFIGS / "step.toml"))
+    # The curve tables are read only when given (their files need only exist to load).
+    key, keys = json.dumps(str(CONFIGS / "step.toml")), json.dumps(str(CONFIGS))
+    server = f"{{secret_key = {key}, allowed_clients = {keys}}}"
+    loads["step.toml daq to a running emulator, CURVE"] = lambda: load_config(
+        CONFIGS / "step.toml", ['driver.kind="daq"', 'driver.daq.endpoint="tcp://10.0.0.2:9874"',
+                                f"driver.daq.curve={{secret_key = {key}, server_key = {key}}}",
+                                f"emulator.curve={server}", f"control.curve={server}",
+                                f"telemetry.curve={server}"])
     return loads
 
 
@@ -177,11 +190,6 @@ NOT_YET_DECLARED = (
     "joints.*.reference",  # decl-control: the signals
     "joints.*.disturbance",  # decl-control
     "identify.",           # decl-control: [identify]
-    "driver.kind",         # decl-daq
-    "driver.daq.",         # decl-daq
-    "driver.comedi.",      # decl-daq
-    "driver.inprocess.",   # decl-daq
-    "emulator.",           # decl-daq: [emulator] (the card)
     "driver.can.",         # decl-can
     "emulator.can.",       # decl-can
 )

@@ -6,6 +6,8 @@ protocol) both speak, so neither end imports the other.
   :func:`comedi_from_phys`), a D/A's output for a code (:func:`dac_output`) and the host side of
   the output stage (:func:`dac_code`): the A/D of the in-process path, the emulated card and the
   driver convert with these very functions.
+- Where the card listens (:func:`endpoint_problem`: one check for ``[emulator] endpoint`` and
+  ``[driver.daq] endpoint``).
 - The exchange: small msgpack maps with str keys over ZeroMQ REQ/REP, at most
   :data:`MAX_MESSAGE` bytes, read back with bounded lengths (:func:`unpack`); the request and
   reply fields are described in :mod:`emulator.server`.
@@ -18,11 +20,30 @@ from typing import Any
 
 import msgpack
 
+from rtloop.wire import shm
+
 PROTOCOL = 1
 SUBDEV_AI, SUBDEV_AO, SUBDEV_DI, SUBDEV_DO = 0, 1, 2, 3
 MAX_MESSAGE = 64 * 1024  # bytes: zmq.MAXMSGSIZE on both ends of the link
 UNPACK_LIMITS: dict[str, Any] = {"max_str_len": 1024, "max_bin_len": 0, "max_ext_len": 0,
                  "max_array_len": 512, "max_map_len": 32}
+
+
+MAX_ENDPOINT = 200  # characters of an endpoint (an ipc:// path, a host name)
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """What is wrong with ``endpoint`` as the card link's address, or None: an ``ipc://PATH``,
+    ``tcp://HOST:PORT`` (``*`` as the port: a free one, for the emulator) or ``shm://NAME``
+    (:mod:`rtloop.wire.shm`, this machine only) of at most :data:`MAX_ENDPOINT` characters."""
+    if not endpoint.startswith(("ipc://", "tcp://", shm.SCHEME)) or len(endpoint) > MAX_ENDPOINT:
+        return f"must be ipc://PATH, tcp://HOST:PORT or shm://NAME (got {endpoint!r})"
+    if endpoint.startswith(shm.SCHEME):
+        try:
+            shm.path_of(endpoint)
+        except shm.LinkError as exc:
+            return str(exc)
+    return None
 
 
 def unpack(data: bytes) -> Any:
