@@ -42,7 +42,7 @@ class ComediParams:
 
     device: str = setting("/dev/comedi0", "the card's device node, under /dev/")
     library: str = setting("", "a path to libcomedi; \"\": found by name (libcomedi.so.0)")
-    ai_subdevice: int = setting(-1, "the A/D subdevice; -1: the first the device reports",
+    ai_subdevice: int = setting(-1, "the A/D subdevice; -1: found by type",
                                 ge=-1, le=63)
     ao_subdevice: int = setting(-1, "the D/A subdevice; -1: found by type", ge=-1, le=63)
     di_subdevice: int = setting(-1, "the DI subdevice; -1: found by type (or a DIO one)",
@@ -63,8 +63,8 @@ class ComediParams:
     pot_gain: float = setting(1.5, "V/rad: q = (v - pot_offset) / pot_gain", gt=0.0, le=1e3)
     pot_offset: float = setting(0.0, "V", ge=-100.0, le=100.0)
     tacho_gain: float = setting(5.0, "V per rad/s", gt=0.0, le=1e3)
-    amplifier_gain: float = setting(2.4, "V/V: the D/A's v = V / amplifier_gain + "
-                                         "amplifier_offset", gt=0.0, le=1e3)
+    amplifier_gain: float = setting(2.4, "V/V: the D/A gets V / gain + offset",
+                                      gt=0.0, le=1e3)
     amplifier_offset: float = setting(5.0, "V", ge=-100.0, le=100.0)
     enable_bit: int = setting(0, "the DO bit that enables the amplifier; -1: not wired",
                               ge=-1, le=31)

@@ -67,13 +67,12 @@ from rtloop.wire.shm import ShmClient
 class DaqParams:
     """``[driver.daq]``: the link (the wiring and calibration are the rig table's)."""
 
-    endpoint: str | None = setting(None, "ipc://PATH, tcp://HOST:PORT or shm://NAME of a "
-                                         "running emulator; unset: start a child")
+    endpoint: str | None = setting(None, "a running emulator's ipc://, tcp:// or shm:// "
+                                         "endpoint; unset: start a child")
     child_link: str = setting("shm", "the link to that child: shared memory (faster) or ipc",
                               choices=("shm", "ipc"))
     timeout: float = setting(0.05, "s per attempt of an exchange", gt=0.0, le=60.0)
-    retries: int = setting(2, "more attempts, each on a fresh socket (the seq makes a retry "
-                              "safe)", ge=0, le=100)
+    retries: int = setting(2, "more attempts, each on a fresh socket", ge=0, le=100)
     reset: bool = setting(True, "reset the emulated plant at the start")
     curve: CurveClient | None = None  # for an emulator with [emulator.curve]
 

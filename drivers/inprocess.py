@@ -41,16 +41,16 @@ _AMPLIFIER_KEYS = ("amplifier_gain", "amplifier_offset", "supply", "dead_band")
 class InProcessSensors:
     """``[driver.inprocess.sensors]``: the rig's sensor chain, or the plant's true state."""
 
-    enabled: bool = setting(True, "read through the rig's sensors and A/D (noise, filter, "
-                                  "codes); false: the plant's true state")
+    enabled: bool = setting(True, "the rig's sensors and A/D; false: the plant's true "
+                                  "state")
 
 
 @dataclass(frozen=True)
 class InProcessOutput:
     """``[driver.inprocess.output]``: the card's output stage, or the voltage as computed."""
 
-    enabled: bool = setting(False, "each voltage through the card's D/A and PWM amplifier "
-                                   "(the emulator process's log to the bit)")
+    enabled: bool = setting(False, "through the card's D/A and amplifier (the emulator's "
+                                   "log to the bit)")
 
 
 @dataclass(frozen=True)

@@ -98,11 +98,9 @@ class EmulatorSettings:
     ``[emulator.card]``'s own keys, and the hardware's joints as they truly are
     (``[emulator.truth]`` over the rig table)."""
 
-    endpoint: str = setting(endpoints.DAQ_EMULATOR, "where the card listens: ipc://PATH, "
-                                                    "tcp://HOST:PORT (port *: a free one) or "
-                                                    "shm://NAME; a warning if not loopback")
-    hold_cpu_dma_latency: bool = setting(True, "hold /dev/cpu_dma_latency at 0 while serving, "
-                                               "where permitted")
+    endpoint: str = setting(endpoints.DAQ_EMULATOR, "where the card listens: ipc://, "
+                                                    "tcp:// (port *: a free one), shm://")
+    hold_cpu_dma_latency: bool = setting(True, "hold /dev/cpu_dma_latency at 0 while it serves")
     card: CardSettings = field(default_factory=CardSettings)
     hardware: tuple[JointRig, ...] | None = None  # None: exactly the rig ([rig]), no deviation
     curve: CurveServer | None = None  # encrypt, admit only the allowed drivers' keys

@@ -74,15 +74,15 @@ __all__ = ["AI_RANGES", "CardError", "CardParams", "CardSettings", "DaqCard", "c
 class CardSettings:
     """``[emulator.card]``: the card's own keys (its wiring and sensors are the rig table's)."""
 
-    watchdog: float = setting(0.1, "s of card time without a D/A write before the amplifier "
+    watchdog: float = setting(0.1, "s of card time without a D/A write: the amplifier "
                                    "disables itself; 0: none", ge=0.0)
     # Longer than the card-time watchdog, so that a loaded machine pausing a lockstep run
     # between two requests does not trip it.
-    wall_watchdog: float = setting(0.5, "s of wall-clock time without one (lockstep too: card "
-                                        "time stops with a dead controller); 0: none",
+    wall_watchdog: float = setting(0.5, "s of wall-clock time without one (lockstep too); "
+                                        "0: none",
                                    ge=0.0, le=3600.0)
-    ideal_sensors: bool = setting(False, "the shaft's true angle and speed through the "
-                                         "calibration (no noise, no filter)")
+    ideal_sensors: bool = setting(False, "the true angle and speed through the calibration "
+                                         "(no noise, no filter)")
 
 
 @dataclass(frozen=True)

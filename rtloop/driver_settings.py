@@ -20,6 +20,6 @@ DRIVER_KINDS = ("can", "comedi", "daq", "inprocess")
 class DriverSettings:
     """``[driver]``: the backend's kind; its own keys are in ``[driver.<kind>]``."""
 
-    kind: str = setting("inprocess", "the plant in this process, the emulated or a real card "
-                                     "(daq, comedi), VESC drives on a CAN bus",
+    kind: str = setting("inprocess", "the plant in this process, a card (daq: emulated, "
+                                     "comedi: real), VESC drives (can)",
                         choices=DRIVER_KINDS)

@@ -12,14 +12,24 @@ import tomllib
 import pytest
 from runs import CONFIGS, ROOT
 
+from drivers.comedi import ComediParams
+from drivers.daq import DaqParams
+from drivers.inprocess import InProcessOutput, InProcessSensors
+from emulator.config import EmulatorSettings
+from emulator.daq_card import CardSettings
 from rtloop.config import ControlSettings, TelemetrySettings, load_config
 from rtloop.control import rac
+from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
 
 TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
-          "telemetry": TelemetrySettings, "control": ControlSettings}
+          "telemetry": TelemetrySettings, "control": ControlSettings,
+          "driver": DriverSettings, "driver.inprocess.sensors": InProcessSensors,
+          "driver.inprocess.output": InProcessOutput, "driver.daq": DaqParams,
+          "driver.comedi": ComediParams, "emulator": EmulatorSettings,
+          "emulator.card": CardSettings}
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -35,14 +45,16 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
     data = tomllib.loads(key_reference(table, cls))
     for part in table.split("."):
         data = data[part]
-    defaults = {name: f.default for name, f in declared_keys(cls).items()
-                if f.default is not dataclasses.MISSING}
+    defaults = {name: f.default for name, f in declared_keys(cls).items()  # unset: commented
+                if f.default is not dataclasses.MISSING and f.default is not None}
     data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     assert data == defaults and data  # every declared default, nothing else
 
 
 @pytest.mark.parametrize("cls", [RealtimeSettings, OverrunSettings, TelemetrySettings,
-                                 ControlSettings])
+                                 ControlSettings, DriverSettings, InProcessSensors,
+                                 InProcessOutput, DaqParams, ComediParams, EmulatorSettings,
+                                 CardSettings])
 def test_an_empty_table_reads_as_the_dataclass_defaults(cls):
     assert read_settings(cls, Section({}, "t.toml", "t")) == cls()
 
