@@ -222,3 +222,84 @@ def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
     assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
+
+
+# ------------------------------------------------ the driver and emulator tables (decl-daq)
+
+
+def test_the_declared_driver_kinds_are_the_registrys():
+    """[driver] kind is declared where the emulator can read it (it may not import the
+    registry): the declaration's choices and default must be the registry's kinds."""
+    from drivers.registry import DRIVERS
+
+    kind = declared_keys(DriverSettings)["kind"]
+    assert kind.metadata["choices"] == tuple(sorted(DRIVERS)) and kind.default in DRIVERS
+
+
+@pytest.mark.parametrize("loader", ["run", "emulator"])
+def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declaration(loader):
+    """The emulator process (python -m emulator) reads [driver] kind and [emulator] with the
+    run's declarations: the same refusals, naming the same file and key. It once took any
+    kind."""
+    from emulator.config import load_emulator_config, parse_settings
+
+    def load(*overrides):
+        if loader == "run":
+            return load_config(CONFIGS / "step.toml", list(overrides)).emulator
+        return parse_settings(load_emulator_config(CONFIGS / "step.toml", list(overrides)))
+
+    with pytest.raises(ConfigError, match=r"step\.toml: driver\.kind: must be one of 'can', "
+                                          r"'comedi', 'daq', 'inprocess' \(got 'dac'\)"):
+        load('driver.kind="dac"')
+    for override, problem in (
+            ("emulator.card.wall_watchdog=3601", r"emulator\.card\.wall_watchdog: must be <= 3600"),
+            ("emulator.card.watchdog=-0.1", r"emulator\.card\.watchdog: must be >= 0"),
+            ("emulator.card.ideal_sensors=1", r"emulator\.card\.ideal_sensors: must be true or"),
+            ("emulator.hold_cpu_dma_latency=0", r"emulator\.hold_cpu_dma_latency: must be true"),
+            ('emulator.endpoint="udp://x"', r"emulator\.endpoint: must be ipc://PATH")):
+        with pytest.raises(ConfigError, match=problem):
+            load(override)
+    settings = load("emulator.card.watchdog=0.25", "emulator.card.ideal_sensors=true")
+    assert settings.card == CardSettings(watchdog=0.25, ideal_sensors=True)
+    assert load().card == CardSettings() and load().endpoint == "tcp://127.0.0.1:9874"
+
+
+@pytest.mark.parametrize("override, problem", [
+    # one endpoint check for both ends of the card link: the driver's copy had no length cap
+    ('driver.daq.endpoint="tcp://' + "h" * 300 + ':9874"', r"driver\.daq\.endpoint: must be ipc"),
+    ('emulator.endpoint="tcp://' + "h" * 300 + ':9874"', r"emulator\.endpoint: must be ipc"),
+    ('driver.daq.endpoint="udp://x"', r"driver\.daq\.endpoint: must be ipc://PATH"),
+    ('driver.daq.endpoint="shm://../x"', r"driver\.daq\.endpoint: shm://NAME: NAME must"),
+    ('driver.daq.child_link="tcp"', r"driver\.daq\.child_link: must be one of 'shm', 'ipc'"),
+    ("driver.daq.timeout=0", r"driver\.daq\.timeout: must be > 0"),
+    ("driver.daq.timeout=61", r"driver\.daq\.timeout: must be <= 60"),
+    ("driver.daq.retries=101", r"driver\.daq\.retries: must be <= 100"),
+    ("driver.daq.reset=1", r"driver\.daq\.reset: must be true or false"),
+    ("driver.inprocess.sensors.enabled=0", r"driver\.inprocess\.sensors\.enabled: must be true"),
+    ("driver.inprocess.output.enabled=0", r"driver\.inprocess\.output\.enabled: must be true"),
+    ("driver.comedi.pot_range=64", r"driver\.comedi\.pot_range: must be <= 63"),
+    ("driver.comedi.pot_gain=0", r"driver\.comedi\.pot_gain: must be > 0"),
+    ("driver.comedi.supply=1001", r"driver\.comedi\.supply: must be <= 1000"),
+    ("driver.comedi.ready_bit=-2", r"driver\.comedi\.ready_bit: must be >= -1"),
+    ("driver.comedi.pot_channels=[1.5]", r"driver\.comedi\.pot_channels: must be an array of "
+                                         r"channel numbers"),
+    ('driver.comedi.aref="floating"', r"driver\.comedi\.aref: must be one of 'common', 'diff'"),
+    ('driver.comedi.device="/etc/passwd"', r"driver\.comedi\.device: must be a device node"),
+])
+def test_the_driver_tables_keep_their_bounds_and_messages(override, problem):
+    with pytest.raises(ConfigError, match=r"step\.toml: " + problem):
+        load_config(CONFIGS / "step.toml", [override])
+
+
+def test_the_driver_tables_read_their_declared_defaults():
+    from drivers.comedi import parse as parse_comedi
+    from drivers.daq import parse as parse_daq
+    from drivers.inprocess import InProcessParams
+    from drivers.inprocess import parse as parse_inprocess
+
+    assert parse_daq(Section({}, "t.toml", "driver.daq")) == DaqParams()
+    assert parse_daq(Section({"endpoint": ""}, "t.toml", "driver.daq")).endpoint is None
+    assert parse_comedi(Section({}, "t.toml", "driver.comedi")) == ComediParams()
+    assert parse_comedi(Section({"pot_channels": [3]}, "t.toml", "c")).pot_channels == (3,)
+    assert parse_inprocess(Section({}, "t.toml", "driver.inprocess")) == InProcessParams()
+    assert InProcessParams() == InProcessParams(sensors=True, output=False)
