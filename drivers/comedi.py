@@ -104,12 +104,11 @@ class ComediDriver(Driver):
     def __init__(self, params: ComediParams, config: Any) -> None:
         self.params, self.config = params, config
         self.dof = config.plant.dof
-        w = params
-        self.pot = self._channels(w.pot_channels, [2 * j for j in range(self.dof)],
+        self.pot = self._channels(params.pot_channels, [2 * j for j in range(self.dof)],
                                   "pot_channels")
-        self.tacho = self._channels(w.tacho_channels, [2 * j + 1 for j in range(self.dof)],
+        self.tacho = self._channels(params.tacho_channels, [2 * j + 1 for j in range(self.dof)],
                                     "tacho_channels")
-        self.ao = self._channels(w.ao_channels, list(range(self.dof)), "ao_channels")
+        self.ao = self._channels(params.ao_channels, list(range(self.dof)), "ao_channels")
         self.aref = comedilib.AREFS[params.aref]
         self.lib: Any = None
         self.handle: int | None = None
@@ -188,16 +187,15 @@ class ComediDriver(Driver):
 
     def _describe(self) -> None:
         """Find the subdevices, check the wiring against them, read ranges and maxdata."""
-        lib, h, w = self.lib, self.handle, self.params
-        p = self.params
+        lib, h, p = self.lib, self.handle, self.params
         self.ai = self._subdevice(p.ai_subdevice, [comedilib.SUBD_AI], "analog input")
         self.aos = self._subdevice(p.ao_subdevice, [comedilib.SUBD_AO], "analog output")
         digital_in = [comedilib.SUBD_DI, comedilib.SUBD_DIO]
         digital_out = [comedilib.SUBD_DO, comedilib.SUBD_DIO]
         self.di = (self._subdevice(p.di_subdevice, digital_in, "digital input")
-                   if w.ready_bit >= 0 else -1)
+                   if p.ready_bit >= 0 else -1)
         self.do = (self._subdevice(p.do_subdevice, digital_out, "digital output")
-                   if w.enable_bit >= 0 else -1)
+                   if p.enable_bit >= 0 else -1)
         for name, subdevice, channels in (("pot_channels", self.ai, self.pot),
                                           ("tacho_channels", self.ai, self.tacho),
                                           ("ao_channels", self.aos, self.ao)):
@@ -206,13 +204,13 @@ class ComediDriver(Driver):
             if bad:
                 raise DriverError(f"{p.device} has no channel {bad[0]} for "
                                   f"driver.comedi.{name} (subdevice {subdevice} has {n})")
-        for name, subdevice, bit in (("ready_bit", self.di, w.ready_bit),
-                                     ("enable_bit", self.do, w.enable_bit)):
+        for name, subdevice, bit in (("ready_bit", self.di, p.ready_bit),
+                                     ("enable_bit", self.do, p.enable_bit)):
             if bit >= 0 and bit >= lib.comedi_get_n_channels(h, subdevice):
                 raise DriverError(f"{p.device} has no digital line {bit} for "
                                   f"driver.comedi.{name}")
-        self.pot_ranges = [self._range(self.ai, c, w.pot_range, "pot_range") for c in self.pot]
-        self.tacho_ranges = [self._range(self.ai, c, w.tacho_range, "tacho_range")
+        self.pot_ranges = [self._range(self.ai, c, p.pot_range, "pot_range") for c in self.pot]
+        self.tacho_ranges = [self._range(self.ai, c, p.tacho_range, "tacho_range")
                              for c in self.tacho]
         self.ao_ranges = [self._range(self.aos, c, 0, "the D/A") for c in self.ao]
         self.pot_maxdata = [lib.comedi_get_maxdata(h, self.ai, c) for c in self.pot]
@@ -235,9 +233,9 @@ class ComediDriver(Driver):
     def voltage_bounds(self) -> list[float]:
         """Per joint, the most the hardware applies: the amplifier's ``supply``, or less where
         the D/A's range through the amplifier's calibration cannot command that much."""
-        w = self.params
-        return [min(self.params.supply, abs(w.amplifier_gain)
-                    * max(r.max - w.amplifier_offset, w.amplifier_offset - r.min))
+        p = self.params
+        return [min(p.supply, abs(p.amplifier_gain)
+                    * max(r.max - p.amplifier_offset, p.amplifier_offset - r.min))
                 for r in self.ao_ranges]
 
     # ------------------------------------------------------------------ the tick
@@ -250,27 +248,27 @@ class ComediDriver(Driver):
         return self._code.value
 
     def read(self) -> Sample:
-        w, lib = self.params, self.lib
-        pot = [self._read_code(self.ai, c, w.pot_range) for c in self.pot]
-        tacho = [self._read_code(self.ai, c, w.tacho_range) for c in self.tacho]
+        p, lib = self.params, self.lib
+        pot = [self._read_code(self.ai, c, p.pot_range) for c in self.pot]
+        tacho = [self._read_code(self.ai, c, p.tacho_range) for c in self.tacho]
         for codes, maxdata, sensor in ((pot, self.pot_maxdata, "potentiometer"),
                                        (tacho, self.tacho_maxdata, "tacho")):
             for j, code in enumerate(codes):
                 check_rails([code], maxdata[j], sensor)
         positions = [(lib.comedi_to_phys(raw, self._pot_structs[j], self.pot_maxdata[j])
-                      - w.pot_offset) / w.pot_gain for j, raw in enumerate(pot)]
+                      - p.pot_offset) / p.pot_gain for j, raw in enumerate(pot)]
         velocities = [lib.comedi_to_phys(raw, self._tacho_structs[j], self.tacho_maxdata[j])
-                      / w.tacho_gain for j, raw in enumerate(tacho)]
-        if w.ready_bit >= 0 and self._enabled and not self._digital_in(w.ready_bit):
+                      / p.tacho_gain for j, raw in enumerate(tacho)]
+        if p.ready_bit >= 0 and self._enabled and not self._digital_in(p.ready_bit):
             raise DriverError("the amplifier is disabled (its ready line is low): no torque on "
                               "the joints")
         return Sample(time.monotonic(), positions, velocities, tuple(pot + tacho))
 
     def codes(self, voltages: Sequence[float]) -> list[int]:
         """The D/A codes of motor voltages (comedilib's ``comedi_from_phys``); NaN -> 0 V."""
-        w = self.params
-        return [self.lib.comedi_from_phys((0.0 if v != v else v) / w.amplifier_gain
-                                          + w.amplifier_offset, self._ao_structs[j],
+        p = self.params
+        return [self.lib.comedi_from_phys((0.0 if v != v else v) / p.amplifier_gain
+                                          + p.amplifier_offset, self._ao_structs[j],
                                           self.ao_maxdata[j])
                 for j, v in enumerate(voltages)]
 
