@@ -24,6 +24,7 @@ from rtloop.control import rac
 from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
+from rtloop.security import CurveClient, CurveServer
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
 from rtloop.wire import vesc
 
@@ -34,7 +35,8 @@ TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": O
           "driver.comedi": ComediParams, "emulator": EmulatorSettings,
           "emulator.card": CardSettings,
           "driver.can": CanParams, "driver.can.joints.joint1": vesc.JointDrive,
-          "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup}
+          "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
+          "control.curve": CurveServer, "driver.daq.curve": CurveClient}
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -53,7 +55,10 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
     defaults = {name: f.default for name, f in declared_keys(cls).items()
                 if f.default is not dataclasses.MISSING and f.default is not None}  # None: unset
     data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    assert data == defaults and data  # every declared default, nothing else
+    assert data == defaults  # every declared default, nothing else
+    block = key_reference(table, cls)  # and every key, a required or unset one as a comment
+    assert [line.split()[1 if line.startswith("#") else 0] for line in block.splitlines()[1:]] \
+        == list(declared_keys(cls))
 
 
 @pytest.mark.parametrize("cls", [RealtimeSettings, OverrunSettings, TelemetrySettings,
