@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from emulator.can_drive import DriveParams, DriveSetup, parse_emulator_can
+from emulator.can_drive import DriveParams, DriveSetup, parse_drive, parse_emulator_can
 from emulator.daq_card import CardSettings
 from emulator.plant import PlantSettings, parse_plant_settings
 from rtloop import endpoints
@@ -159,6 +159,32 @@ class CanDrivesSettings:
     port: int
     drive: DriveParams
     setups: tuple[DriveSetup, ...]
+
+
+def check_can_tables(config: EmulatorConfig) -> None:
+    """Validate ``[emulator.can]`` whatever the driver, so that a typo there is reported the
+    day it is written, not the day someone switches to ``kind = "can"``. Its joints describe
+    the drives of ``[driver.can.joints]``, so without those they are refused."""
+    if config.driver_kind == "can":
+        parse_can_settings(config)
+        return
+    top = Section(config.raw, config.file)
+    emulator = top.section("emulator")
+    if not emulator.has("can"):
+        return
+    driver_can = top.section("driver").section("can")
+    if driver_can.has("joints"):
+        believed = {name: vesc.parse_joint_drive(j)
+                    for name, j in driver_can.section("joints").tables()}
+        parse_emulator_can(config.raw, config.file, config.joints, believed)
+        return
+    s = emulator.section("can")
+    parse_drive(s)
+    joints = s.section("joints")
+    if joints.data:
+        raise joints.error(next(iter(joints.data)), "an emulated drive stands for one of "
+                           "[driver.can.joints], and there are none")
+    s.finish()
 
 
 def parse_can_settings(config: EmulatorConfig) -> CanDrivesSettings:

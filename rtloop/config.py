@@ -172,15 +172,14 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
 def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
                            driver: Any, rig: Any) -> None:
     """The tables the run's own emulator child will read, validated now with the emulator's
-    parsers (so their errors are config errors at load): ``[driver.can]``'s drives for a CAN
-    run; for a daq run without an ``endpoint`` (it starts its emulator), the rig's wiring on the
+    parsers (so their errors are config errors at load): ``[emulator.can]``, the drives'
+    emulation, whatever the driver (against ``[driver.can.joints]``); for a daq run without an ``endpoint`` (it starts its emulator), the rig's wiring on the
     emulated card (``[emulator]`` itself is validated whatever the driver)."""
     from emulator import config as emulator
     from emulator.daq_card import check_card_wiring
 
-    if driver_kind == "can":
-        emulator.parse_can_settings(emulator.parse_emulator_config(data, file))
-    elif driver_kind == "daq" and driver.endpoint is None:
+    emulator.check_can_tables(emulator.parse_emulator_config(data, file))
+    if driver_kind == "daq" and driver.endpoint is None:
         check_card_wiring(rig, file)
 
 

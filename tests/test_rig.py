@@ -62,6 +62,10 @@ def test_each_joint_takes_the_top_level_keys_and_its_own_overrides():
      "must be <= 10"),
     ("rig.tacho_ripple=1.0", "rig.tacho_ripple", "must be < 1"),
     ("rig.joints.joint1.tacho_channel=0", "rig.joints.joint1.tacho_channel", "wired twice"),
+    ("emulator.can.v_inn=24.0", "emulator.can.v_inn", "did you mean 'v_in'"),
+    ("emulator.can.min_duty=0.99", "emulator.can.min_duty", "must be < max_duty"),
+    ("emulator.can.joints.joint1.sign=-1", "emulator.can.joints.joint1",
+     "stands for one of [driver.can.joints]"),
 ])
 @pytest.mark.parametrize("driver", ["inprocess", "daq"])
 def test_every_rig_and_emulator_key_is_validated_at_load_whatever_the_driver(override, key,
