@@ -171,10 +171,11 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
 
 def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
                            driver: Any, rig: Any) -> None:
-    """The tables the run's own emulator child will read, validated now with the emulator's
-    parsers (so their errors are config errors at load): ``[emulator.can]``, the drives'
-    emulation, whatever the driver (against ``[driver.can.joints]``); for a daq run without an ``endpoint`` (it starts its emulator), the rig's wiring on the
-    emulated card (``[emulator]`` itself is validated whatever the driver)."""
+    """The tables an emulator will read, validated now with the emulator's parsers (so their
+    errors are config errors at load): ``[emulator.can]``, the drives' emulation, whatever the
+    driver (against ``[driver.can.joints]``); for a daq run without an ``endpoint`` (it starts
+    its emulator), the rig's wiring on the emulated card (``[emulator]`` itself is validated
+    whatever the driver)."""
     from emulator import config as emulator
     from emulator.daq_card import check_card_wiring
 
