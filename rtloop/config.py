@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from rtloop import endpoints
+from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
 from rtloop.names import joint_name_problem
 from rtloop.run_settings import RunSettings, parse_run
@@ -170,16 +171,16 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
 
 def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
                            driver: Any, rig: Any) -> None:
-    """The tables the run's own emulator child will read, validated now with the emulator's
-    parsers (so their errors are config errors at load): ``[driver.can]``'s drives for a CAN
-    run; for a daq run without an ``endpoint`` (it starts its emulator), the rig's wiring on the
-    emulated card (``[emulator]`` itself is validated whatever the driver)."""
+    """The tables an emulator will read, validated now with the emulator's parsers (so their
+    errors are config errors at load): ``[emulator.can]``, the drives' emulation, whatever the
+    driver (against ``[driver.can.joints]``); for a daq run without an ``endpoint`` (it starts
+    its emulator), the rig's wiring on the emulated card (``[emulator]`` itself is validated
+    whatever the driver)."""
     from emulator import config as emulator
     from emulator.daq_card import check_card_wiring
 
-    if driver_kind == "can":
-        emulator.parse_can_settings(emulator.parse_emulator_config(data, file))
-    elif driver_kind == "daq" and driver.endpoint is None:
+    emulator.check_can_tables(emulator.parse_emulator_config(data, file))
+    if driver_kind == "daq" and driver.endpoint is None:
         check_card_wiring(rig, file)
 
 
@@ -198,7 +199,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
-    driver_kind, driver = driver_section.choose(DRIVERS, default="inprocess")
+    driver_kind, driver = driver_section.choose(DRIVERS, default=DriverSettings.kind)
     driver_section.finish()
     check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
     joints_section = top.section("joints", required=True)
