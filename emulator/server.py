@@ -442,19 +442,23 @@ def _serve_can(args: Any) -> int:
 
 
 def place_for_realtime(realtime: Any) -> None:
-    """A realtime run's emulator (``[run.realtime] emulator_priority``, ``cpu``): SCHED_FIFO
-    below the loop, on the CPUs other than the loop's when it is pinned and there are others,
-    so the loop's every read waits on a peer that the other CPU's load cannot delay. This
-    process exits with the run: nothing to undo. A refusal is a note and the run goes on."""
+    """A realtime run's emulator (``[run.realtime] emulator_priority``, ``emulator_cpu``,
+    ``cpu``): SCHED_FIFO below the loop, so that the loop's every read waits on a peer that
+    other load cannot delay; when the loop is pinned, on its CPU (``same``: the emulator runs
+    while the loop waits for it) or on the others (``other``). This process exits with the
+    run: nothing to undo. A refusal is a note and the run goes on."""
     cpu, fifo = realtime.cpu, realtime.emulator_fifo
     try:
-        others = os.sched_getaffinity(0) - {cpu}
-        if cpu >= 0 and others:
-            os.sched_setaffinity(0, others)
+        cpus = os.sched_getaffinity(0)
+        if cpu >= 0 and realtime.emulator_cpu == "same":
+            os.sched_setaffinity(0, {cpu})
+        elif cpu >= 0 and cpus - {cpu}:
+            os.sched_setaffinity(0, cpus - {cpu})
         if fifo > 0:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
     except OSError as exc:
-        print(f"emulator: note: SCHED_FIFO {fifo} / CPUs other than {cpu} refused "
+        print(f"emulator: note: SCHED_FIFO {fifo} / CPU placement ({realtime.emulator_cpu} "
+              f"as cpu {cpu}) refused "
               f"({exc.strerror}); serving at the default priority", file=sys.stderr)
 
 

@@ -13,6 +13,7 @@ from rtloop.settings import Section, read_setting, read_settings, setting
 
 OVERRUN_POLICIES = ("skip", "catch_up", "trip")
 CLOCKS = ("lockstep", "realtime")
+EMULATOR_CPUS = ("same", "other")
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,14 @@ class RealtimeSettings:
     # the other CPUs, so the loop waits on a peer that stress on its own CPU cannot delay.
     emulator_priority: int = setting(-1, "the emulator child's SCHED_FIFO priority; -1: "
                                          "priority - 1, 0: SCHED_OTHER", ge=-1, le=99)
+    # Where the emulator child runs when ``cpu`` is set: "same" (the loop's CPU: while the loop
+    # waits in an exchange the emulator has that CPU, so the exchange never waits on another
+    # vCPU, which on a VM may be descheduled by the host for milliseconds, or on another CPU's
+    # kernel work that a non-preemptible kernel finishes first) or "other" (the CPUs other
+    # than the loop's, where a slow emulator cannot delay the loop's wake-up).
+    emulator_cpu: str = setting("same", "the emulator child's CPU when cpu is set: the loop's "
+                                        "(same) or the others (other)",
+                                choices=EMULATOR_CPUS)
     stall_us: float = setting(0.0, "> 0: explain every tick later, or after a tick longer, "
                                    "than this (us); 0: off", ge=0.0, le=1e6)
 

@@ -40,9 +40,10 @@ class CurveClient:
 
 
 def is_loopback(endpoint: str) -> bool:
-    """True for ipc://, inproc:// and tcp on a loopback address (or ``localhost``); False for
-    anything that may be reached from beyond this machine (``*``, 0.0.0.0, a host name)."""
-    if endpoint.startswith(("ipc://", "inproc://")):
+    """True for ipc://, inproc://, shm:// (a file in /dev/shm) and tcp on a loopback address
+    (or ``localhost``); False for anything that may be reached from beyond this machine
+    (``*``, 0.0.0.0, a host name)."""
+    if endpoint.startswith(("ipc://", "inproc://", "shm://")):
         return True
     if not endpoint.startswith("tcp://"):
         return False

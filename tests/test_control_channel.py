@@ -165,6 +165,7 @@ def test_loopback_detection():
     assert is_loopback("tcp://127.0.0.1:9873") and is_loopback("ipc:///tmp/x")
     assert is_loopback("tcp://localhost:1") and is_loopback("tcp://[::1]:5")
     assert is_loopback("tcp://127.3.4.5:1")
+    assert is_loopback("shm://rtloop-emulator-x")  # a file in /dev/shm: this machine only
     assert not is_loopback("tcp://0.0.0.0:9873") and not is_loopback("tcp://192.0.2.7:1")
     assert not is_loopback("tcp://*:9873") and not is_loopback("tcp://robot-pc:1")
 

@@ -1,7 +1,8 @@
 """Where a realtime run puts its threads and its emulator child. The loop's process's other
 threads (a driver's ZeroMQ I/O thread) on the loop's CPU at SCHED_FIFO one below it, given back
 at stop. The emulator child: SCHED_FIFO below the loop (or what
-``[run.realtime] emulator_priority`` says) on the CPUs other than the loop's, every thread of
+``[run.realtime] emulator_priority`` says) on the loop's CPU (or, ``emulator_cpu = "other"``,
+on the others), every thread of
 it (ZeroMQ's I/O threads start after the placement and inherit it). Read back from
 /proc/PID/task/*/stat and sched_getaffinity; needs root for SCHED_FIFO."""
 
@@ -55,17 +56,23 @@ def test_the_default_is_one_below_the_loop():
 
 @needs_root
 @pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs")
-def test_emulator_runs_fifo_below_the_loop_on_the_other_cpus():
+@pytest.mark.parametrize("where", ["same", "other", None])
+def test_emulator_runs_fifo_below_the_loop_on_its_cpu_or_the_others(where):
+    """By default (``emulator_cpu = "same"``) on the loop's CPU: while the loop waits in an
+    exchange the emulator has that CPU, and no exchange waits on another vCPU (bench/README.md,
+    the read stalls); ``"other"``: on the CPUs other than the loop's."""
     cpu = max(CPUS)
-    with start("run.realtime.priority=60", f"run.realtime.cpu={cpu}") as child:
+    choice = [] if where is None else [f'run.realtime.emulator_cpu="{where}"']
+    expected = CPUS - {cpu} if where == "other" else {cpu}
+    with start("run.realtime.priority=60", f"run.realtime.cpu={cpu}", *choice) as child:
         pid = child.process.pid
-        assert os.sched_getaffinity(pid) == CPUS - {cpu}
+        assert os.sched_getaffinity(pid) == expected
         threads = zmq_threads(pid)
         assert threads, "ZeroMQ's I/O thread"
         for tid in [pid, *threads]:
             assert os.sched_getscheduler(tid) == os.SCHED_FIFO
             assert os.sched_getparam(tid).sched_priority == 59
-            assert os.sched_getaffinity(tid) == CPUS - {cpu}
+            assert os.sched_getaffinity(tid) == expected
 
 
 @needs_root

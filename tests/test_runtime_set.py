@@ -124,6 +124,7 @@ def live(tmp_path):
     for loop, channel in opened:
         channel.close()
         loop.recorder.close({})
+        loop.driver.close()  # a daq driver's emulator child (realtime, SCHED_FIFO) ends here
 
 
 def expected_refusal(rest, kind):
