@@ -25,8 +25,11 @@ running (``rtloop emulator CONFIG`` in another terminal, or on another host over
 
 One exchange per tick in ``lockstep``: ``write`` sends the D/A codes, "advance one period" and
 the reads of the next tick, whose codes ``read`` then returns (the card's time does not move in
-between). In ``realtime`` ``read`` and ``write`` are an exchange each, and the card runs on its
-own clock. Every exchange waits at most ``timeout`` per attempt, ``retries`` more attempts on a
+between). In ``realtime`` the card runs on its own clock; ``read`` is an exchange, and ``write``
+sends its D/A codes and returns, as a card's register write does: the next exchange (the next
+tick's read, or the safe stop) first takes the write's reply, with the same checks and retries,
+so a refused or lost write ends the run one tick later, and the tick does not wait a round trip
+for an acknowledgement. Every exchange waits at most ``timeout`` per attempt, ``retries`` more attempts on a
 fresh socket (a retry carries the same ``seq``, so the card does not run it twice); then a
 :class:`rtloop.errors.DriverError` says the emulator is dead or silent.
 """
@@ -140,6 +143,7 @@ class DaqDriver(Driver):
         self._boot: int | None = None  # the emulator process's id, from its hello
         self._seq = 0
         self._pending: Sample | None = None
+        self._unanswered: tuple[bytes, str] | None = None  # a posted request (realtime write)
         self._timeout_ms = max(1, round(params.timeout * 1000))
         self.last_written: list[float] = [0.0] * dof
         self._supply = [0.0] * dof  # the amplifier's supply: unknown (0 V) until the hello
@@ -158,21 +162,53 @@ class DaqDriver(Driver):
     def _exchange(self, message: dict[str, Any], what: str, attempts: int | None = None,
                   ) -> dict[str, Any]:
         """Send one request, return its reply; DriverError after the bounded wait."""
+        self._settle()
         data = msgpack.packb(message)
         attempts = self.params.retries + 1 if attempts is None else attempts
+        return self._answer(self._attempts(data, what, attempts), what)
+
+    def _post(self, message: dict[str, Any], what: str) -> None:
+        """Send one request and return at once: the next exchange takes its reply first
+        (:meth:`_settle`), with the same checks, retries and errors as :meth:`_exchange`."""
+        self._settle()
+        data = msgpack.packb(message)
+        assert self.link is not None  # open() connected it
+        if self.link.post(data):
+            self._unanswered = (data, what)
+        else:  # no server (yet): the bounded attempts of a plain exchange
+            self._answer(self._attempts(data, what, self.params.retries + 1), what)
+
+    def _settle(self) -> None:
+        """The reply to a posted request (:meth:`_post`), checked; a lost one is sent again
+        (the same ``seq``: the card does not run it twice)."""
+        if self._unanswered is None:
+            return
+        data, what = self._unanswered
+        self._unanswered = None
+        self._answer(self._attempts(data, what, self.params.retries + 1, posted=True), what)
+
+    def _attempts(self, data: bytes, what: str, attempts: int, posted: bool = False) -> bytes:
+        """The reply to ``data`` (already posted: collect its reply first), at most
+        ``attempts`` waits of ``timeout``; DriverError then."""
         link = self.link
         assert link is not None  # open() connected it
-        for _ in range(attempts):
-            reply = link.exchange(data, self.params.timeout)
+        timeout = self.params.timeout
+        for attempt in range(attempts):
+            if posted and attempt == 0:
+                reply = link.collect(timeout)
+            else:
+                reply = link.exchange(data, timeout)
             if reply is not None:
-                break
+                return reply
             if self.child is not None and not self.child.alive():
                 raise DriverError(f"the emulator process died ({self.child.describe_exit()})"
                                   f" during the {what} exchange") from None
-        else:
-            raise DriverError(f"the emulator at {self.endpoint} did not answer the {what} request "
-                              f"within {attempts} x {self._timeout_ms} ms: it is dead, stopped "
-                              "or silent")
+        raise DriverError(f"the emulator at {self.endpoint} did not answer the {what} request "
+                          f"within {attempts} x {self._timeout_ms} ms: it is dead, stopped "
+                          "or silent")
+
+    def _answer(self, reply: bytes, what: str) -> dict[str, Any]:
+        """The checked reply: one of this service's, and ``ok``."""
         try:
             answer = unpack(reply)
         except ValueError as exc:
@@ -217,6 +253,7 @@ class DaqDriver(Driver):
             self._exchange({"op": "reset"}, "reset")
         self._seq = 0
         self._pending = None
+        self._unanswered = None
         # The amplifier is enabled by the first write, with the first D/A codes: not at open,
         # where the real-time set-up that follows (mlockall, gc) could outlast its watchdog.
         self._enabled = self.enable_bit < 0
@@ -315,8 +352,9 @@ class DaqDriver(Driver):
             reply = self._io("write", writes, advance=1, read=True)
             self._enabled = True
             self._pending = self._sample(reply)
-        else:
-            self._io("write", writes)
+        else:  # as a card's D/A register write: out at once, its reply checked at the next read
+            self._seq += 1
+            self._post({"op": "io", "seq": self._seq, "write": writes}, "write")
             self._enabled = True
 
     def safe_stop(self) -> None:
@@ -328,6 +366,10 @@ class DaqDriver(Driver):
         writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(self.last_written))]
         if self.enable_bit >= 0:
             writes.append([SUBDEV_DO, self.enable_bit, 0])
+        try:
+            self._settle()  # the last write's reply (a refusal or a lost link: stop anyway)
+        except Exception:  # noqa: BLE001 - the stop's own attempt follows
+            pass
         self._seq += 1
         try:
             self._exchange({"op": "io", "seq": self._seq, "write": writes}, "safe stop",
@@ -336,6 +378,7 @@ class DaqDriver(Driver):
             pass
 
     def close(self) -> None:
+        self._unanswered = None
         if self.link is not None:
             self.link.close()
             self.link = None
@@ -373,16 +416,29 @@ class ZmqClient:
         sock.connect(self.endpoint)
         self.socket = sock
 
-    def exchange(self, data: bytes, timeout: float) -> bytes | None:
-        """The reply to ``data``, or None (the socket's own timeout, ``timeout_ms``)."""
-        sock = self.socket
-        assert sock is not None
+    def post(self, data: bytes) -> bool:
+        """Send ``data`` (its reply: :meth:`collect`); False (and a fresh socket) if refused."""
+        assert self.socket is not None
         try:
-            sock.send(data)
-            return sock.recv()
+            self.socket.send(data)
+            return True
         except zmq.ZMQError:  # Again (a timeout), or a socket left in a bad state
             self._connect()
+            return False
+
+    def collect(self, timeout: float) -> bytes | None:
+        """The reply to the request sent last, or None (the socket's own timeout,
+        ``timeout_ms``; then a fresh socket: a late reply must not wedge REQ)."""
+        assert self.socket is not None
+        try:
+            return self.socket.recv()
+        except zmq.ZMQError:
+            self._connect()
             return None
+
+    def exchange(self, data: bytes, timeout: float) -> bytes | None:
+        """The reply to ``data``, or None."""
+        return self.collect(timeout) if self.post(data) else None
 
     def close(self) -> None:
         if self.socket is not None:

@@ -257,18 +257,26 @@ class DaqCard:
 
     def advance(self, periods: int = 1) -> None:
         """Lockstep: ``periods`` control periods of physics steps."""
-        n = periods * self.substeps
+        for _ in range(periods):
+            self.run(self.substeps)
+
+    def run(self, steps: int) -> None:
+        """``steps`` physics steps with the amplifiers' outputs held: the same as as many
+        :meth:`step` calls, bit for bit, on the plant's and the sensors' batch paths
+        (Plant/SensorChain.advance) unless the watchdog trips on the way. A control period
+        in lockstep, and a realtime card's catching up to the present before a request (at
+        about a third of the cost of stepping one by one)."""
         if (self._watchdog_steps and self.enabled
-                and self.steps + n - self._last_write > self._watchdog_steps):
-            for _ in range(n):  # the watchdog trips on the way: step by step
+                and self.steps + steps - self._last_write > self._watchdog_steps):
+            for _ in range(steps):  # the watchdog trips on the way: step by step
                 self.step()
             return
-        # the same steps as step(), a control period at a time (Plant/SensorChain.advance)
-        for _ in range(periods):
-            paths = self.plant.advance(self.motor, self.h, self.substeps)
-            if self._sensing:
-                self.sensors.advance(paths, self.plant.velocities)
-        self.steps += n
+        if steps <= 0:
+            return
+        paths = self.plant.advance(self.motor, self.h, steps)
+        if self._sensing:
+            self.sensors.advance(paths, self.plant.velocities)
+        self.steps += steps
 
     # ----------------------------------------------------------------- inputs
 

@@ -285,9 +285,8 @@ class DaqServer:
             self.counters["stalls"] += 1
             self._start_ns += lag * self.h_ns
             return
-        step = card.step
-        for _ in range(lag):
-            step()
+        if lag > 0:
+            card.run(lag)
 
     def reply(self, body: bytes) -> bytes:
         """The packed reply to one packed request; errors become ``ok: false`` and count."""

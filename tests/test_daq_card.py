@@ -3,6 +3,7 @@ the D/A + amplifier's saturation, the enable and its watchdog, noise levels, fau
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -287,3 +288,32 @@ def test_the_range_jumper_sets_the_a_d_table_with_the_d_a_range_as_on_the_pcl818
     assert 0 < code < 4095 and abs(comedi_to_phys(code, lo, hi, 4095) - volts) <= (hi - lo) / 4095
     card.inject("disconnect", SUBDEV_AI, 5, volts=table[0][1] + 0.1)  # beyond range 0: the rail
     assert card.read(SUBDEV_AI, 5, 0) == 4095
+
+
+def _state(card: DaqCard) -> tuple:
+    """Everything a read or the next step depends on."""
+    s = card.sensors
+    return (card.steps, card.enabled, card.watchdog_tripped, list(card.motor),
+            list(card.plant.positions), list(card.plant.velocities),
+            copy.deepcopy(card.plant.states), list(s.pot_filtered), list(s.tacho),
+            s._noise.take(3))
+
+
+@pytest.mark.parametrize("steps", [1, 2, 7, 10, 23, 401])
+def test_a_realtime_catch_up_of_n_steps_is_n_steps_to_the_bit(steps):
+    """``run(n)`` (a realtime card catching up to the present before a request, on the
+    batch paths) leaves the card as n ``step()`` calls do, noise draws included; past the
+    watchdog (401 steps of silence > 0.1 s) it trips at the same step."""
+    cards = []
+    for _ in range(2):
+        card = make_card(SensorParams(), watchdog=0.1)  # the rig's noise and 10 Hz filter
+        card.write(SUBDEV_DO, card.params.enable_bit, 1)
+        card.write(SUBDEV_AO, 0, 3000)
+        card.advance(3)
+        cards.append(card)
+    batch, stepped = cards
+    batch.run(steps)
+    for _ in range(steps):
+        stepped.step()
+    assert _state(batch) == _state(stepped)
+    assert batch.watchdog_tripped == (steps > 200 - 30)  # 0.1 s = 200 steps after the write

@@ -261,16 +261,23 @@ class ShmClient:
             return None
         return self._boxes
 
-    def exchange(self, data: bytes, timeout: float) -> bytes | None:
-        """Post ``data``, return the reply to it; None if none came within ``timeout`` s (the
-        next call maps the file again, so a restarted server is reached)."""
-        deadline = time.monotonic() + timeout
+    def post(self, data: bytes) -> bool:
+        """Post ``data`` as a new request (its reply: :meth:`collect`); False if there is no
+        server (yet)."""
         boxes = self._boxes or self._map()
         if boxes is None:
-            time.sleep(timeout)  # no server (yet): an attempt's worth of waiting, as a socket
-            return None
+            return False
         self._next_id += 1
         boxes.post(self._next_id, data)
+        return True
+
+    def collect(self, timeout: float) -> bytes | None:
+        """The reply to the request posted last; None if none came within ``timeout`` s (the
+        next post maps the file again, so a restarted server is reached)."""
+        deadline = time.monotonic() + timeout
+        boxes = self._boxes
+        if boxes is None:
+            return None
         while True:
             got = boxes.wait(deadline, self.spin)
             if got is None or got is False:
@@ -280,6 +287,13 @@ class ShmClient:
             if reply_id == self._next_id:
                 return reply
             # a late reply to an earlier attempt: wait on for this one's
+
+    def exchange(self, data: bytes, timeout: float) -> bytes | None:
+        """Post ``data``, return the reply to it; None if none came within ``timeout`` s."""
+        if not self.post(data):
+            time.sleep(timeout)  # no server (yet): an attempt's worth of waiting, as a socket
+            return None
+        return self.collect(timeout)
 
     def close(self) -> None:
         if self._boxes is not None:

@@ -1,0 +1,89 @@
+"""A realtime write through the daq driver goes out at once, as a card's D/A register write
+does, and the next exchange takes its reply first, with the same checks: over shm and ipc,
+with an emulator that is not being served while the driver writes (so a write that waited
+for its reply could only fail), the write returns, runs once when serving resumes, and the
+next read or safe stop takes its reply; a write nobody answers ends the run at the next read,
+naming the write."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import uuid
+
+import pytest
+from runs import OFFLINE
+from test_emulator_link import STEP, ServerThread
+
+from drivers import make_driver
+from rtloop.config import load_config
+from rtloop.errors import DriverError
+from rtloop.wire import shm
+
+
+class PausableServer(ServerThread):
+    """A realtime DaqServer whose serving thread can stop and start again."""
+
+    def pause(self) -> None:
+        self._stop = True
+        self.thread.join()
+
+    def resume(self) -> None:
+        self._stop = False
+        self.thread = threading.Thread(target=self.server.serve, args=(lambda: self._stop,))
+        self.thread.start()
+
+
+@pytest.fixture(params=["shm", "ipc"])
+def served(request, tmp_path):
+    name = f"test-{uuid.uuid4().hex[:12]}"
+    endpoint = f"shm://{name}" if request.param == "shm" else f"ipc://{tmp_path}/rt.ipc"
+    s = PausableServer(endpoint, "realtime")
+    yield s
+    if not s._stop:
+        s.close()
+    else:
+        s.server.close()
+    with contextlib.suppress(OSError):
+        shm.path_of(name).unlink()
+
+
+def _driver(served: PausableServer, timeout: float, retries: int):
+    driver = make_driver(load_config(STEP, [
+        *OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="{served.server.endpoint}"',
+        'run.clock="realtime"', f"driver.daq.timeout={timeout}", f"driver.daq.retries={retries}"]))
+    driver.open()
+    driver.read()
+    return driver
+
+
+def test_a_realtime_write_returns_at_once_and_the_next_read_takes_its_reply(served):
+    driver = _driver(served, timeout=2.0, retries=0)  # a write that waited would fail: 1 attempt
+    card, counters = served.card, served.server.counters
+    zero = card.ao_codes[0]
+    served.pause()  # nobody answers from here
+    before = counters["requests"]
+    driver.write([12.0])  # returns without a reply
+    assert card.ao_codes == [zero] and counters["requests"] == before  # not taken yet
+    served.resume()
+    sample = driver.read()  # first the write's reply, then the read's
+    assert card.ao_codes == [4095] and card.enabled and card.motor == [12.0]
+    assert counters["requests"] == before + 2 and counters["retried"] == 0  # the write ran once
+    assert sample.time > 0
+    driver.write([0.0])
+    driver.safe_stop()  # takes the write's reply, then the stop's: confirmed
+    assert card.motor == [0.0] and not card.enabled
+    assert counters["requests"] == before + 4
+    driver.close()
+
+
+def test_a_realtime_write_nobody_answers_ends_the_run_at_the_next_read(served):
+    driver = _driver(served, timeout=0.05, retries=1)
+    served.pause()
+    driver.write([1.0])
+    with pytest.raises(DriverError, match="did not answer the write request within 2 x 50 ms"):
+        driver.read()
+    served.resume()
+    driver.safe_stop()  # nothing pending any more: the stop itself, confirmed
+    assert served.card.motor == [0.0] and not served.card.enabled
+    driver.close()
