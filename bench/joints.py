@@ -35,6 +35,7 @@ from rtloop.loop import Loop  # noqa: E402
 from rtloop.settings import read_toml  # noqa: E402
 
 COUNTS = (1, 2, 4, 8, 16)
+REALTIME: dict = {}  # [run.realtime] keys for every rig (bench/goals.py: priority, cpu)
 CARD_JOINTS = 8  # 16 A/D channels, a pot and a tacho per joint
 
 
@@ -52,6 +53,7 @@ def rig(n: int | str, driver: str, clock: str, period: float, seconds: float) ->
             for j in range(n):
                 data["joints"][f"joint{j + 1}"] = copy.deepcopy(joint)
     data["run"].update(clock=clock, period=period, duration=seconds)
+    data["run"].setdefault("realtime", {}).update(REALTIME)
     data["driver"]["kind"] = driver
     return data
 

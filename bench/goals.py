@@ -1,0 +1,237 @@
+"""Every performance goal of issue 16 in one invocation, one table: each goal, the figure
+measured, the baseline of the same invocation (cyclictest, or the goal's own target where no
+C program compares), the ratio, met or not.
+
+    sudo python bench/goals.py                 # 60 s per realtime measurement, ~10 min
+    sudo python bench/goals.py --seconds 5     # a short trial (~2 min)
+    sudo python bench/goals.py --json out.json
+
+In order, on one CPU (the last one; ``--cpu``) at SCHED_FIFO 80:
+
+1. idle, 5 ms: cyclictest, then the rtloop realtime clock with a trivial tick
+   (``bench/jitter.py``): p99.9 and max lateness against cyclictest's, overruns;
+2. the same with stress-ng on the other CPU(s) (``--stress``, jitter.py's default);
+3. the full RAC tick (configs/step.toml) through the local emulator process (the daq
+   driver's own child over shm, on the loop's CPU one priority below): tick p99 < 250 us;
+4. the same at 1 kHz (period 1 ms, after cyclictest at 1 ms): p99 < 200 us, 0 overruns;
+5. the cost of a joint (``bench/joints.py``): n = 1..16 joints realtime at 5 ms in-process and
+   1..8 through the emulator (``--joint-seconds`` each): the most whose tick p99 fits 20 %;
+6. lockstep throughput (``bench/lockstep.py``): experiment 1 on the identified plant and the 1-
+   and 2-link arm, best of 3, no log, as x real time (wall; CPU in the notes).
+
+Every realtime run has the stall probe on (``[run.realtime] stall_us`` 1000 us): each stall's
+cause is counted under the table (the VM's, the kernel's, another process's, ours). `uptime`
+is printed before and after: the figures are the machine's as much as rtloop's unless it was
+quiet. Needs root (SCHED_FIFO, mlockall), cyclictest and stress-ng::
+
+    apt-get update && apt-get install -y rt-tests stress-ng
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+INSTALL = "apt-get update && apt-get install -y rt-tests stress-ng"
+TOOLS = (("cyclictest", "rt-tests"), ("stress-ng", "stress-ng"), ("uptime", "procps"))
+
+
+def uptime() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+class Table:
+    """The rows: goal, measured, baseline, ratio, met (True / False / None: no goal)."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict[str, Any]] = []
+        self.notes: list[str] = []
+
+    def add(self, goal: str, measured: float, unit: str, baseline: float | None = None,
+            baseline_label: str = "", met: bool | None = None) -> None:
+        ratio = measured / baseline if baseline else None
+        self.rows.append({"goal": goal, "measured": measured, "unit": unit,
+                          "baseline": baseline, "baseline_label": baseline_label,
+                          "ratio": ratio, "met": met})
+
+    def print(self) -> None:
+        print(f"\n{'goal':<58}{'measured':>14}  {'baseline':<30}{'ratio':>7}  met")
+        for r in self.rows:
+            measured = f"{r['measured']:.1f} {r['unit']}".rstrip()
+            base = ("" if r["baseline"] is None
+                    else f"{r['baseline_label']} {r['baseline']:.1f}".strip())
+            ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
+            met = {True: "MET", False: "not met", None: "-"}[r["met"]]
+            print(f"{r['goal']:<58}{measured:>14}  {base:<30}{ratio:>7}  {met}")
+        for note in self.notes:
+            print(f"  {note}")
+
+
+def causes(label: str, figures: dict[str, Any]) -> str:
+    """One line: the stall probe's count per cause of a run."""
+    stalls = figures.get("stalls")
+    if not stalls:
+        return f"{label}: no stall over the threshold"
+    counted = ", ".join(f"{n} {cause}" for cause, n in sorted(stalls["causes"].items(),
+                                                            key=lambda item: -item[1]))
+    return f"{label}: {stalls['stalls']} stalls over {stalls['threshold_us']:g} us ({counted})"
+
+
+def clock_rows(table: Table, condition: str, ct: dict, rt: dict, seconds: float) -> None:
+    where = f"{condition}, 5 ms, {seconds:g} s"
+    table.add(f"{where}: rtloop clock p99.9 <= cyclictest's", rt["p999"], "us", ct["p999"],
+              "cyclictest", rt["p999"] <= ct["p999"])
+    table.add(f"{where}: rtloop clock max <= cyclictest's", rt["max"], "us", ct["max"],
+              "cyclictest", rt["max"] <= ct["max"])
+    table.add(f"{where}: 0 overruns", rt["overruns"], "", None, "", rt["overruns"] == 0)
+    table.notes.append(causes(f"{condition} clock", rt))
+
+
+def rac(jitter: Any, seconds: float, overrides: list[str]) -> dict[str, Any]:
+    """The full RAC tick through the emulator child (jitter.run_rac), its timing."""
+    return jitter.run_rac(seconds, str(ROOT / "configs" / "step.toml"),
+                          [*overrides, "driver.kind=daq", "telemetry.enabled=false"])["timing"]
+
+
+def joints_rows(table: Table, seconds: float, priority: int, cpu: int) -> None:
+    import joints
+
+    joints.REALTIME.update(priority=priority, cpu=cpu, stall_us=0.0)
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        fits = {}
+        for driver in ("inprocess", "daq"):
+            timing = joints.table(driver, driver, "realtime", 0.005, seconds,
+                                  list(joints.COUNTS))
+            fits[driver] = max([n for n, t in timing.items()
+                                if t["tick_us"]["p99"] <= 0.2 * 5000] or [0])
+    table.add(f"joints within 20 % of 5 ms at p99, in-process: >= 16 ({seconds:g} s each)",
+              fits["inprocess"], "", 16, "the goal", fits["inprocess"] >= 16)
+    table.add(f"joints within 20 % of 5 ms at p99, through the emulator (of 8)",
+              fits["daq"], "", None, "", None)
+    table.notes.append("joints (bench/joints.py, tick p50 / p99 us):"
+                       + "".join(f"\n    {line}" for line in out.getvalue().splitlines()
+                                 if line.strip()))
+
+
+def lockstep_rows(table: Table, repeat: int) -> None:
+    import lockstep
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        best = lockstep.measure(ROOT, repeat)
+    for name, goal in (("identified", 300), ("arm, 1 link", 100), ("arm, 2 links", 100)):
+        wall, cpu = best[f"{name}|False"]
+        table.add(f"lockstep, {name}: >= {goal}x real time (best of {repeat}, no log)",
+                  20.0 / wall, "x", goal, "the goal", 20.0 / wall >= goal)
+        table.notes.append(f"lockstep {name}: {20.0 / wall:.0f}x on wall time, "
+                           f"{20.0 / cpu:.0f}x on the process's CPU time")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0,
+                        help="per realtime measurement (60; the goals are stated for 60 s)")
+    parser.add_argument("--joint-seconds", type=float, default=4.0,
+                        help="per joint count in the joints' realtime runs (4)")
+    parser.add_argument("--cpu", type=int, help="the measured CPU (default: the last one)")
+    parser.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (80)")
+    parser.add_argument("--stress", default="--cpu 1 --vm 1 --vm-bytes 128M",
+                        help="stress-ng workers on the other CPUs for the loaded condition")
+    parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    args = parser.parse_args(argv)
+
+    missing = [f"{tool} (package {package})" for tool, package in TOOLS
+               if shutil.which(tool) is None]
+    if missing:
+        print(f"goals: missing {', '.join(missing)}; install with:\n    {INSTALL}",
+              file=sys.stderr)
+        return 2
+    try:
+        import jitter
+    except ImportError as exc:
+        print(f"goals: cannot import the project ({exc}); from the checkout: "
+              "pip install -e .", file=sys.stderr)
+        return 2
+    if os.geteuid() != 0:
+        print("goals: not root: SCHED_FIFO, mlockall and /dev/cpu_dma_latency will be refused "
+              "and the figures will not be the goals'", file=sys.stderr)
+    os.chdir(ROOT)  # the emulator and companion children run `python -m` from the checkout
+    cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
+    started = time.monotonic()
+    print(f"before: {uptime()}")
+    print(f"{args.seconds:g} s per realtime measurement, cpu {cpu}, SCHED_FIFO {args.priority}")
+    table = Table()
+    jargs = argparse.Namespace(stress=args.stress)
+    realtime = jitter.RealtimeSettings(priority=args.priority, cpu=cpu, busy_wait_us=250.0,
+                                       stall_us=1000.0)
+    base = [f"run.realtime.priority={args.priority}", f"run.realtime.cpu={cpu}",
+            "run.realtime.stall_us=1000.0"]
+    s = args.seconds
+    figures: dict[str, Any] = {}
+
+    print("1. idle, 5 ms: cyclictest, the rtloop clock")
+    figures["idle_cyclictest"] = ct = jitter.run_cyclictest(s, 5000, args.priority, cpu)
+    figures["idle_clock"] = rt = jitter.run_rtloop_clock(s, 0.005, realtime)
+    clock_rows(table, "idle", ct, rt, s)
+
+    print("2. loaded (stress-ng on the other CPUs), 5 ms: cyclictest, the rtloop clock")
+    load = jitter.start_load(jargs, cpu)
+    try:
+        figures["loaded_cyclictest"] = lct = jitter.run_cyclictest(s, 5000, args.priority, cpu)
+        figures["loaded_clock"] = lrt = jitter.run_rtloop_clock(s, 0.005, realtime)
+    finally:
+        jitter.stop_group(load)
+    clock_rows(table, "loaded", lct, lrt, s)
+
+    print("3. the RAC tick through the emulator process, 5 ms")
+    figures["rac_emulator_5ms"] = t5 = rac(jitter, s, [*base, "run.period=0.005"])
+    table.add(f"RAC tick through the emulator, 5 ms, {s:g} s: p99 < 250 us",
+              t5["tick_us"]["p99"], "us", ct["p99"], "cyclictest p99", t5["tick_us"]["p99"] < 250)
+    table.add("  the same: overruns", t5["overruns"], "", None, "", None)
+    table.notes.append(causes("RAC through the emulator, 5 ms", t5))
+
+    print("4. 1 kHz: cyclictest at 1 ms, the RAC tick through the emulator process")
+    figures["cyclictest_1ms"] = ct1 = jitter.run_cyclictest(s, 1000, args.priority, cpu)
+    figures["rac_emulator_1ms"] = t1 = rac(jitter, s, [*base, "run.period=0.001"])
+    table.add(f"1 kHz through the emulator, {s:g} s: tick p99 < 200 us", t1["tick_us"]["p99"],
+              "us", ct1["p99"], "cyclictest 1 ms p99", t1["tick_us"]["p99"] < 200)
+    table.add(f"1 kHz through the emulator, {s:g} s: 0 overruns", t1["overruns"], "", None, "",
+              t1["overruns"] == 0)
+    table.notes.append(causes("RAC through the emulator, 1 ms", t1))
+    for label, t in (("5 ms", t5), ("1 ms", t1)):
+        phases = ", ".join(f"{p} {t[f'{p}_us']['p99']:.0f}" for p in ("read", "control",
+                                                                     "write", "publish"))
+        table.notes.append(f"RAC through the emulator, {label}: tick p50 {t['tick_us']['p50']:.0f}"
+                           f" / p99.9 {t['tick_us']['p999']:.0f} / max {t['tick_us']['max']:.0f}"
+                           f" us, p99 per phase {phases} us; {t['ticks']} ticks, "
+                           f"{t['missed']} missed" + (f", EXIT {t['exit_code']}"
+                                                      if t.get("exit_code") else ""))
+
+    print("5. the cost of a joint (bench/joints.py, realtime 5 ms)")
+    joints_rows(table, args.joint_seconds, args.priority, cpu)
+    print("6. lockstep throughput (bench/lockstep.py)")
+    lockstep_rows(table, 3)
+
+    table.print()
+    print(f"\nafter: {uptime()}  ({(time.monotonic() - started) / 60:.1f} min)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": table.rows, "notes": table.notes,
+                                               "figures": figures}, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
