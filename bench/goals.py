@@ -68,14 +68,15 @@ class Table:
                           "ratio": ratio, "met": met})
 
     def print(self) -> None:
-        print(f"\n{'goal':<58}{'measured':>14}  {'baseline':<30}{'ratio':>7}  met")
+        print(f"\n{'goal':<72}{'measured':>14}  {'baseline':<30}{'ratio':>7}  met")
         for r in self.rows:
-            measured = f"{r['measured']:.1f} {r['unit']}".rstrip()
+            value = r["measured"]
+            measured = (f"{value:.0f}" if not r["unit"] else f"{value:.1f} {r['unit']}")
             base = ("" if r["baseline"] is None
                     else f"{r['baseline_label']} {r['baseline']:.1f}".strip())
             ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
             met = {True: "MET", False: "not met", None: "-"}[r["met"]]
-            print(f"{r['goal']:<58}{measured:>14}  {base:<30}{ratio:>7}  {met}")
+            print(f"{r['goal']:<72}{measured:>14}  {base:<30}{ratio:>7}  {met}")
         for note in self.notes:
             print(f"  {note}")
 
@@ -119,7 +120,7 @@ def joints_rows(table: Table, seconds: float, priority: int, cpu: int) -> None:
                                 if t["tick_us"]["p99"] <= 0.2 * 5000] or [0])
     table.add(f"joints within 20 % of 5 ms at p99, in-process: >= 16 ({seconds:g} s each)",
               fits["inprocess"], "", 16, "the goal", fits["inprocess"] >= 16)
-    table.add(f"joints within 20 % of 5 ms at p99, through the emulator (of 8)",
+    table.add("joints within 20 % of 5 ms at p99, through the emulator (of 8)",
               fits["daq"], "", None, "", None)
     table.notes.append("joints (bench/joints.py, tick p50 / p99 us):"
                        + "".join(f"\n    {line}" for line in out.getvalue().splitlines()
@@ -150,6 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (80)")
     parser.add_argument("--stress", default="--cpu 1 --vm 1 --vm-bytes 128M",
                         help="stress-ng workers on the other CPUs for the loaded condition")
+    parser.add_argument("--perf", action="store_true",
+                        help="trace the CPU (perf record, bench/jitter.py's SchedTrace) during "
+                        "each realtime run to name what ran, or that the CPU was silent, in "
+                        "each stall")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = parser.parse_args(argv)
 
@@ -182,22 +187,29 @@ def main(argv: list[str] | None = None) -> int:
     s = args.seconds
     figures: dict[str, Any] = {}
 
+    def traced(period: float, run: Any, *run_args: Any) -> dict[str, Any]:
+        with jitter.SchedTrace(cpu, args.perf) as trace:
+            out = run(*run_args)
+        trace.explain(out.get("stalls"), round(period * 1e9))
+        return out
+
     print("1. idle, 5 ms: cyclictest, the rtloop clock")
     figures["idle_cyclictest"] = ct = jitter.run_cyclictest(s, 5000, args.priority, cpu)
-    figures["idle_clock"] = rt = jitter.run_rtloop_clock(s, 0.005, realtime)
+    figures["idle_clock"] = rt = traced(0.005, jitter.run_rtloop_clock, s, 0.005, realtime)
     clock_rows(table, "idle", ct, rt, s)
 
     print("2. loaded (stress-ng on the other CPUs), 5 ms: cyclictest, the rtloop clock")
     load = jitter.start_load(jargs, cpu)
     try:
         figures["loaded_cyclictest"] = lct = jitter.run_cyclictest(s, 5000, args.priority, cpu)
-        figures["loaded_clock"] = lrt = jitter.run_rtloop_clock(s, 0.005, realtime)
+        figures["loaded_clock"] = lrt = traced(0.005, jitter.run_rtloop_clock, s, 0.005,
+                                               realtime)
     finally:
         jitter.stop_group(load)
     clock_rows(table, "loaded", lct, lrt, s)
 
     print("3. the RAC tick through the emulator process, 5 ms")
-    figures["rac_emulator_5ms"] = t5 = rac(jitter, s, [*base, "run.period=0.005"])
+    figures["rac_emulator_5ms"] = t5 = traced(0.005, rac, jitter, s, [*base, "run.period=0.005"])
     table.add(f"RAC tick through the emulator, 5 ms, {s:g} s: p99 < 250 us",
               t5["tick_us"]["p99"], "us", ct["p99"], "cyclictest p99", t5["tick_us"]["p99"] < 250)
     table.add("  the same: overruns", t5["overruns"], "", None, "", None)
@@ -205,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print("4. 1 kHz: cyclictest at 1 ms, the RAC tick through the emulator process")
     figures["cyclictest_1ms"] = ct1 = jitter.run_cyclictest(s, 1000, args.priority, cpu)
-    figures["rac_emulator_1ms"] = t1 = rac(jitter, s, [*base, "run.period=0.001"])
+    figures["rac_emulator_1ms"] = t1 = traced(0.001, rac, jitter, s, [*base, "run.period=0.001"])
     table.add(f"1 kHz through the emulator, {s:g} s: tick p99 < 200 us", t1["tick_us"]["p99"],
               "us", ct1["p99"], "cyclictest 1 ms p99", t1["tick_us"]["p99"] < 200)
     table.add(f"1 kHz through the emulator, {s:g} s: 0 overruns", t1["overruns"], "", None, "",

@@ -90,20 +90,31 @@ def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int) -> d
 
 
 class SchedTrace:
-    """``perf record -e sched:sched_switch`` on the measured CPU on CLOCK_MONOTONIC (the
-    clock's time source) while a run lasts: what ran on the loop's CPU during each stall."""
+    """``perf record -e sched:sched_switch`` (and the wake-ups and the local timer interrupt)
+    on the measured CPU on CLOCK_MONOTONIC (the clock's time source) while a run lasts: what
+    ran on the loop's CPU during each stall, and where the CPU was silent. The emulator child
+    runs on that CPU too (``[run.realtime] emulator_cpu = "same"``), so an exchange with it
+    shows there whole: a stall in the read with no event at all for a millisecond or more (no
+    switch, no wake-up, not even the 250 Hz scheduler tick of a busy CPU) is the vCPU not
+    running, the VM's; one where a task held the CPU while the loop or the emulator had been
+    woken is that task's (the kernel runs ``preempt=none`` here: a task inside a system call
+    keeps the CPU until it leaves it)."""
+
+    EVENTS = ("sched:sched_switch", "sched:sched_wakeup", "irq_vectors:local_timer_entry")
 
     def __init__(self, cpu: int, enabled: bool) -> None:
         self.cpu, self.enabled = cpu, enabled and shutil.which("perf") is not None
         self.switches: list[tuple[int, str, int]] = []  # (ns, next comm, next pid)
+        self.events: list[int] = []  # ns of every event on the CPU
         self._dir = tempfile.TemporaryDirectory(prefix="rtloop-jitter-perf-")
         self._path = Path(self._dir.name) / "sched.data"
         self._proc: subprocess.Popen | None = None
 
     def __enter__(self) -> SchedTrace:
         if self.enabled:
+            events = [arg for event in self.EVENTS for arg in ("-e", event)]
             self._proc = subprocess.Popen(
-                ["perf", "record", "-q", "-k", "CLOCK_MONOTONIC", "-e", "sched:sched_switch",
+                ["perf", "record", "-q", "-k", "CLOCK_MONOTONIC", *events,
                  "-C", str(self.cpu), "-o", str(self._path)],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             time.sleep(0.5)
@@ -118,15 +129,25 @@ class SchedTrace:
         self._proc.send_signal(signal.SIGINT)
         self._proc.wait(timeout=30)
         out = subprocess.run(["perf", "script", "-i", str(self._path), "--ns", "-F",
-                              "time,trace"], capture_output=True, text=True).stdout
+                              "time,event,trace"], capture_output=True, text=True).stdout
         for line in out.splitlines():
             stamp, _, trace = line.partition(":")
+            with contextlib.suppress(ValueError):
+                ns = round(float(stamp) * 1e9)
+                self.events.append(ns)
+            if "sched_switch" not in trace:
+                continue
             fields = dict(f.split("=", 1) for f in trace.split("==>")[-1].split()
                           if "=" in f)
             with contextlib.suppress(ValueError, KeyError):
-                self.switches.append((round(float(stamp) * 1e9), fields["next_comm"],
-                                      int(fields["next_pid"])))
+                self.switches.append((ns, fields["next_comm"], int(fields["next_pid"])))
         self._dir.cleanup()
+
+    def silent(self, start_ns: int, end_ns: int) -> float:
+        """The longest interval (us) in [start, end) with no event on the CPU."""
+        inside = [t for t in self.events if start_ns <= t < end_ns]
+        edges = [start_ns, *inside, end_ns]
+        return max(b - a for a, b in zip(edges, edges[1:])) / 1e3
 
     def who_ran(self, start_ns: int, end_ns: int) -> dict[str, float]:
         """us per task (comm) on the CPU in [start, end), the loop's own thread left out."""
@@ -145,9 +166,19 @@ class SchedTrace:
         if not stalls or not self.switches:
             return
         causes: dict[str, int] = {}
+        threshold = stalls["threshold_us"]
         for r in stalls["records"]:
             deadline = r["wake_ns"] - round(r["lateness_us"] * 1e3)
             on_cpu = self.who_ran(deadline - period_ns, r["wake_ns"])
+            # A compute stall is the previous tick's: from its deadline, for its compute time.
+            computed = sum(r[f"{p}_us"] for p in ("read", "control", "write", "publish"))
+            if r["cause"].startswith("compute"):
+                start = deadline - period_ns
+                r["silent_us"] = round(self.silent(start, start + round(computed * 1e3)), 1)
+            else:
+                r["silent_us"] = round(self.silent(deadline, r["wake_ns"]), 1)
+            if r["cause"].startswith("compute") and r["silent_us"] > threshold:
+                r["cause"] += " (CPU silent: VM)"
             r["on_cpu"] = {k: round(v, 1) for k, v in sorted(on_cpu.items(),
                                                              key=lambda kv: -kv[1])}
             others = {k: v for k, v in on_cpu.items() if k != "idle"}
@@ -333,6 +364,11 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
         if not args.no_emulator:
             results["rac_emulator"] = traced(run_rac, args.seconds, args.config,
                                              rac_overrides + ["driver.kind=daq"], timing=True)
+            if args.emulator_other_cpu:  # as in session 2: FIFO below, on the other CPU
+                results["rac_emulator_other_cpu"] = traced(
+                    run_rac, args.seconds, args.config,
+                    rac_overrides + ["driver.kind=daq", 'run.realtime.emulator_cpu="other"'],
+                    timing=True)
             if args.emulator_before:  # the emulator child as it was: SCHED_OTHER, any CPU
                 results["rac_emulator_other"] = traced(
                     run_rac, args.seconds, args.config,
@@ -362,7 +398,8 @@ def condition(name: str, args: argparse.Namespace, cpu: int) -> dict[str, Any]:
                        ("rac_inprocess_no_log", "the same, no run log"),
                        ("rac_telemetry", "RAC + log + telemetry, 1 subscriber"),
                        ("rac_telemetry_flood", "the same under a subscription flood"),
-                       ("rac_emulator", "RAC + emulator process (FIFO below, other CPU)"),
+                       ("rac_emulator", "RAC + emulator process (FIFO below, the loop's CPU)"),
+                       ("rac_emulator_other_cpu", "the same, emulator on the other CPU"),
                        ("rac_emulator_other", "the same, emulator and I/O thread at SCHED_OTHER")):
         if key in results:
             print_rac(label, results[key], args.period_us)
@@ -404,7 +441,8 @@ def print_stalls(stalls: dict[str, Any] | None) -> None:
               f"{r['cause']}")
         if "on_cpu" in r:
             ran = ", ".join(f"{k} {v:.0f}" for k, v in list(r["on_cpu"].items())[:4])
-            print(f"          on the CPU from the previous deadline to the wake-up (us): {ran}")
+            print(f"          on the CPU from the previous deadline to the wake-up (us): {ran}; "
+                  f"longest silence {r['silent_us']:.0f} us")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,6 +472,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--emulator-before", action="store_true",
                         help="also the emulator run with the child at SCHED_OTHER on any CPU "
                         "and the loop's other threads as they were before issue 16")
+    parser.add_argument("--emulator-other-cpu", action="store_true",
+                        help="also the emulator run with the child on the other CPU "
+                        "(run.realtime.emulator_cpu = other)")
     parser.add_argument("--no-sleep-only", action="store_true",
                         help="skip the clock run without the spin (its rows repeat the spin's)")
     parser.add_argument("--no-log-run", action="store_true",

@@ -29,9 +29,9 @@ between). In ``realtime`` the card runs on its own clock; ``read`` is an exchang
 sends its D/A codes and returns, as a card's register write does: the next exchange (the next
 tick's read, or the safe stop) first takes the write's reply, with the same checks and retries,
 so a refused or lost write ends the run one tick later, and the tick does not wait a round trip
-for an acknowledgement. Every exchange waits at most ``timeout`` per attempt, ``retries`` more attempts on a
-fresh socket (a retry carries the same ``seq``, so the card does not run it twice); then a
-:class:`rtloop.errors.DriverError` says the emulator is dead or silent.
+for an acknowledgement. Every exchange waits at most ``timeout`` per attempt, ``retries`` more
+attempts on a fresh socket (a retry carries the same ``seq``, so the card does not run it
+twice); then a :class:`rtloop.errors.DriverError` says the emulator is dead or silent.
 """
 
 from __future__ import annotations
