@@ -5,6 +5,7 @@ C program compares), the ratio, met or not.
     sudo python bench/goals.py                 # 60 s per realtime measurement, ~10 min
     sudo python bench/goals.py --seconds 5     # a short trial (~2 min)
     sudo python bench/goals.py --json out.json
+    sudo python bench/goals.py --install       # apt-get install rt-tests stress-ng if missing
 
 In order, on one CPU (the last one; ``--cpu``) at SCHED_FIFO 80:
 
@@ -155,14 +156,22 @@ def main(argv: list[str] | None = None) -> int:
                         help="trace the CPU (perf record, bench/jitter.py's SchedTrace) during "
                         "each realtime run to name what ran, or that the CPU was silent, in "
                         "each stall")
+    parser.add_argument("--install", action="store_true",
+                        help=f"if cyclictest or stress-ng is missing, run: {INSTALL}")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = parser.parse_args(argv)
+    sys.stdout.reconfigure(line_buffering=True)  # the progress lines as they happen, piped too
 
     missing = [f"{tool} (package {package})" for tool, package in TOOLS
                if shutil.which(tool) is None]
+    if missing and args.install:
+        print(f"goals: missing {', '.join(missing)}: {INSTALL}", flush=True)
+        subprocess.run(INSTALL, shell=True)
+        missing = [f"{tool} (package {package})" for tool, package in TOOLS
+                   if shutil.which(tool) is None]
     if missing:
-        print(f"goals: missing {', '.join(missing)}; install with:\n    {INSTALL}",
-              file=sys.stderr)
+        print(f"goals: missing {', '.join(missing)}; install with:\n    {INSTALL}\n"
+              "(or run this with --install)", file=sys.stderr)
         return 2
     try:
         import jitter
