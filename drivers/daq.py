@@ -178,14 +178,15 @@ class DaqDriver(Driver):
         else:  # no server (yet): the bounded attempts of a plain exchange
             self._answer(self._attempts(data, what, self.params.retries + 1), what)
 
-    def _settle(self) -> None:
+    def _settle(self, attempts: int | None = None) -> None:
         """The reply to a posted request (:meth:`_post`), checked; a lost one is sent again
-        (the same ``seq``: the card does not run it twice)."""
+        (the same ``seq``: the card does not run it twice), ``retries`` times by default."""
         if self._unanswered is None:
             return
         data, what = self._unanswered
         self._unanswered = None
-        self._answer(self._attempts(data, what, self.params.retries + 1, posted=True), what)
+        attempts = self.params.retries + 1 if attempts is None else attempts
+        self._answer(self._attempts(data, what, attempts, posted=True), what)
 
     def _attempts(self, data: bytes, what: str, attempts: int, posted: bool = False) -> bytes:
         """The reply to ``data`` (already posted: collect its reply first), at most
@@ -367,7 +368,7 @@ class DaqDriver(Driver):
         if self.enable_bit >= 0:
             writes.append([SUBDEV_DO, self.enable_bit, 0])
         try:
-            self._settle()  # the last write's reply (a refusal or a lost link: stop anyway)
+            self._settle(attempts=1)  # the last write's reply (refused, or lost: stop anyway)
         except Exception:  # noqa: BLE001 - the stop's own attempt follows
             pass
         self._seq += 1
