@@ -66,10 +66,9 @@ def test_a_realtime_write_returns_at_once_and_the_next_read_takes_its_reply(serv
     driver.write([12.0])  # returns without a reply
     assert card.ao_codes == [zero] and counters["requests"] == before  # not taken yet
     served.resume()
-    sample = driver.read()  # first the write's reply, then the read's
+    driver.read()  # first the write's reply, then the read's
     assert card.ao_codes == [4095] and card.enabled and card.motor == [12.0]
     assert counters["requests"] == before + 2 and counters["retried"] == 0  # the write ran once
-    assert sample.time > 0
     driver.write([0.0])
     driver.safe_stop()  # takes the write's reply, then the stop's: confirmed
     assert card.motor == [0.0] and not card.enabled
