@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import MISSING, dataclass
 from typing import Any
 
 from rtloop.control import inner_loop, pd, pid, rac
 from rtloop.control.base import Controller
-from rtloop.settings import Section
+from rtloop.control.reference_model import InnerLoopSettings
+from rtloop.settings import Section, read_setting, setting
 
-__all__ = ["CONTROLLERS", "Controller", "make_controller", "parse_controller"]
+__all__ = ["CONTROLLERS", "Controller", "ControllerSettings", "make_controller",
+           "parse_controller"]
 
 # kind -> (parse(section, period) -> params, the Controller subclass built from them)
 CONTROLLERS: dict[str, tuple[Callable[[Section, float], Any], type[Controller]]] = {
@@ -27,9 +30,21 @@ CONTROLLERS: dict[str, tuple[Callable[[Section, float], Any], type[Controller]]]
 }
 
 
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerSettings(InnerLoopSettings):
+    """The ``[joints.<name>.controller]`` table's own keys: the inner loop's ``K``, ``K0``
+    (:class:`rtloop.control.reference_model.InnerLoopSettings`) and the ``kind``, whose keys
+    sit in the sub-table named after it (``[joints.<name>.controller.rac]``)."""
+
+    kind: str = setting(MISSING, "the control law; its keys: [joints.NAME.controller.<kind>]",
+                        choices=sorted(CONTROLLERS))
+
+
 def parse_controller(s: Section, period: float) -> tuple[str, Any]:
     """Validate a ``controller`` table: its ``kind``, shared keys and its own sub-table."""
-    kind = s.string("kind", choices=sorted(CONTROLLERS))
+    kind = read_setting(ControllerSettings, s, "kind")
     for other, (parse, _) in CONTROLLERS.items():  # validate the other kinds' tables too
         if other != kind and s.has(other):
             parse(s, period)

@@ -17,12 +17,22 @@ RAC are); a PID baseline would be a module of its own.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 
 from rtloop.control.base import Controller, ParameterLayout
-from rtloop.settings import MAX_GAIN, Section
+from rtloop.settings import MAX_GAIN, Section, read_settings, setting
 
 MAX_HOLD = 60.0  # s, the longest sample-and-hold
+
+
+@dataclass(frozen=True)
+class PdSettings:
+    """``[controller.pd]``, the keys (``hold`` in seconds; the params hold it in ticks)."""
+
+    kp: float = setting(MISSING, "V/rad", gt=0.0, le=MAX_GAIN)
+    kd: float = setting(0.0, "V s/rad, on the measured velocity", ge=0.0, le=MAX_GAIN)
+    hold: float = setting(0.0, "s, the voltage held between computations, a multiple of "
+                               "run.period; 0: every tick", ge=0.0, le=MAX_HOLD)
 
 
 @dataclass(frozen=True)
@@ -34,14 +44,13 @@ class PdParams:
 
 def parse(s: Section, period: float) -> PdParams:
     t = s.section("pd", required=True)
-    kp = t.number("kp", gt=0.0, le=MAX_GAIN)
-    kd = t.number("kd", 0.0, ge=0.0, le=MAX_GAIN)
-    hold = t.number("hold", 0.0, ge=0.0, le=MAX_HOLD)
-    ticks = max(1, round(hold / period))
-    if hold and abs(ticks * period - hold) > 1e-9 * hold:
-        raise t.error("hold", f"must be a multiple of run.period = {period:g} s (got {hold:g} s)")
+    keys = read_settings(PdSettings, t)
+    ticks = max(1, round(keys.hold / period))
+    if keys.hold and abs(ticks * period - keys.hold) > 1e-9 * keys.hold:
+        raise t.error("hold", f"must be a multiple of run.period = {period:g} s "
+                              f"(got {keys.hold:g} s)")
     t.finish()
-    return PdParams(kp, kd, ticks)
+    return PdParams(keys.kp, keys.kd, ticks)
 
 
 class PdRegulator(Controller):

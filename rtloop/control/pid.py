@@ -22,64 +22,84 @@ The loop reports the saturation through :meth:`PidController.clamp_feedback` aft
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 
 from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
-from rtloop.settings import MAX_GAIN, Section
+from rtloop.settings import (
+    MAX_GAIN,
+    Section,
+    declared_keys,
+    read_setting,
+    read_settings,
+    setting,
+)
 
 ANTIWINDUP = ("back_calculation", "conditional", "none")
 DERIVATIVES = ("tacho", "filtered")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PidParams:
-    kp: float
-    ki: float
-    kd: float
-    antiwindup: str
-    tracking_gain: float
-    derivative: str
-    derivative_cutoff_hz: float
-    gravity_voltage: float
+    """``[controller.pid]``: the PID law's keys, declared here."""
+
+    kp: float = setting(MISSING, "V/rad, the proportional gain", gt=0.0, le=MAX_GAIN)
+    ki: float = setting(0.0, "V/(rad s), the integral gain", ge=0.0, le=MAX_GAIN)
+    kd: float = setting(0.0, "V s/rad, the derivative gain (on the measured velocity)",
+                        ge=0.0, le=MAX_GAIN)
+    antiwindup: str = setting("back_calculation", "what the integrator does while saturated",
+                              choices=ANTIWINDUP)
+    tracking_gain: float | None = setting(None, "1/s, kt of back_calculation; unset: ki / kp",
+                                          ge=0.0, le=MAX_GAIN)
+    derivative: str = setting("tacho", "the velocity: the tacho's, or the filtered derivative "
+                                       "of the position", choices=DERIVATIVES)
+    derivative_cutoff_hz: float = setting(20.0, "Hz, the filtered derivative's cut-off; "
+                                                "< 0.5 / run.period", gt=0.0)
+    gravity_voltage: float = setting(0.0, "V, the gravity feedforward g cos(q)",
+                                     ge=-MAX_GAIN, le=MAX_GAIN)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PdGravityParams(PidParams):
+    """``[controller.pd_gravity]``: the PID law with no integrator (its keys are not read) and
+    the gravity model required."""
+
+    ki: float = 0.0
+    antiwindup: str = "none"
+    tracking_gain: float = 0.0
+    gravity_voltage: float = setting(MISSING, "V, the gravity compensation g cos(q)",
+                                     ge=-MAX_GAIN, le=MAX_GAIN)
 
 
 _FIELDS = ("kp", "ki", "kd", "antiwindup", "tracking_gain", "derivative",
            "derivative_cutoff_hz", "gravity_voltage")  # the numeric form, one float each
 
 
-def _parse(s: Section, period: float, kind: str) -> PidParams:
+def _parse(s: Section, period: float, kind: str, cls: type[PidParams]) -> PidParams:
     t = s.section(kind)
-    kp = t.number("kp", gt=0.0, le=MAX_GAIN)
-    ki = 0.0 if kind == "pd_gravity" else t.number("ki", 0.0, ge=0.0, le=MAX_GAIN)
-    kd = t.number("kd", 0.0, ge=0.0, le=MAX_GAIN)
-    params = PidParams(
-        kp=kp, ki=ki, kd=kd,
-        antiwindup="none" if kind == "pd_gravity" else
-        t.string("antiwindup", "back_calculation", choices=ANTIWINDUP),
-        tracking_gain=0.0 if kind == "pd_gravity" else
-        t.number("tracking_gain", ki / kp, ge=0.0, le=MAX_GAIN),
-        derivative=t.string("derivative", "tacho", choices=DERIVATIVES),
-        derivative_cutoff_hz=t.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=0.5 / period),
-        gravity_voltage=t.number("gravity_voltage", ge=-MAX_GAIN, le=MAX_GAIN)
-        if kind == "pd_gravity" else t.number("gravity_voltage", 0.0, ge=-MAX_GAIN, le=MAX_GAIN),
-    )
+    keys = declared_keys(cls)
+    kp = read_setting(cls, t, "kp")
+    ki = read_setting(cls, t, "ki") if "ki" in keys else cls.ki
+    params = read_settings(cls, t, adjust={"tracking_gain": {"default": ki / kp},
+                                           "derivative_cutoff_hz": {"lt": 0.5 / period}},
+                           kp=kp, ki=ki)
     t.finish()
     return params
 
 
 def parse_pid(s: Section, period: float) -> PidParams:
-    return _parse(s, period, "pid")
+    return _parse(s, period, "pid", PidParams)
 
 
 def parse_pd_gravity(s: Section, period: float) -> PidParams:
-    return _parse(s, period, "pd_gravity")
+    return _parse(s, period, "pd_gravity", PdGravityParams)
 
 
 class PidController(Controller):
     """PID with anti-windup, see the module docstring. ``desired`` is the reference itself."""
 
     kind = "pid"
+    params_class: type[PidParams] = PidParams  # pd_gravity's has its own defaults
     signal_names = ("proportional", "integral", "derivative", "gravity", "saturation_excess")
 
     def __init__(self, params: PidParams, period: float) -> None:
@@ -99,12 +119,12 @@ class PidController(Controller):
     @classmethod
     def decode(cls, fields: dict[str, list[float]]) -> PidParams:
         f = {name: fields[name][0] for name in _FIELDS}
-        return PidParams(kp=f["kp"], ki=f["ki"], kd=f["kd"],
-                         antiwindup=ANTIWINDUP[int(f["antiwindup"])],
-                         tracking_gain=f["tracking_gain"],
-                         derivative=DERIVATIVES[int(f["derivative"])],
-                         derivative_cutoff_hz=f["derivative_cutoff_hz"],
-                         gravity_voltage=f["gravity_voltage"])
+        return cls.params_class(kp=f["kp"], ki=f["ki"], kd=f["kd"],
+                                antiwindup=ANTIWINDUP[int(f["antiwindup"])],
+                                tracking_gain=f["tracking_gain"],
+                                derivative=DERIVATIVES[int(f["derivative"])],
+                                derivative_cutoff_hz=f["derivative_cutoff_hz"],
+                                gravity_voltage=f["gravity_voltage"])
 
     def _load(self, fields: dict[str, list[float]]) -> None:
         antiwindup = choice(ANTIWINDUP, fields["antiwindup"][0], "antiwindup")
@@ -159,3 +179,4 @@ class PdGravityController(PidController):
     """PD plus gravity compensation: the PID law with ``ki = 0`` (its parser sets it)."""
 
     kind = "pd_gravity"
+    params_class = PdGravityParams

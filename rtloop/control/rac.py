@@ -32,7 +32,7 @@ reads no clock. The per-tick path is plain Python floats.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 from typing import Any
 
 import numpy as np
@@ -46,7 +46,7 @@ from rtloop.control.reference_model import (
     discretise_zoh,
     reference_model_coefficients,
 )
-from rtloop.settings import MAX_GAIN, Section
+from rtloop.settings import MAX_GAIN, Section, read_setting, read_settings, setting
 
 GAIN: dict[str, Any] = {"ge": 0.0, "le": MAX_GAIN}  # an adaptation gain: finite, bounded
 SIGNED: dict[str, Any] = {"ge": -MAX_GAIN, "le": MAX_GAIN}  # an initial value of a gain
@@ -104,64 +104,86 @@ def aleph_chain_matrices(b: list[float], period: float) -> tuple[np.ndarray, np.
 SATURATION_MODES = ("paper", "back_calculation", "freeze")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RacParams:
-    """Validated parameters of one joint's RAC (the config's ``controller`` table)."""
+    """Validated parameters of one joint's RAC: ``gains`` (``K``, ``K0`` of the controller
+    table) and the keys of ``[controller.rac]``, declared here. The defaults shown are those of
+    p = 1: the arrays of p values (``b``, ``mu_*``) are p long and zero by default, sized at the
+    read. ``theta_weights`` is given, or computed from ``[controller.rac.lyapunov]``
+    (:class:`LyapunovSettings`)."""
 
     gains: InnerLoopGains
-    b: tuple[float, ...]
-    theta_weights: tuple[float, ...]
-    mu_initial: tuple[float, ...]
-    mu_proportional: tuple[float, ...]
-    mu_integral: tuple[float, ...]
-    mu0_initial: tuple[float, ...]  # 2 values
-    mu0_proportional: tuple[float, ...]  # 2 values
-    mu0_integral: tuple[float, ...]  # 2 values
-    derivative_cutoff_hz: float
-    saturation: str = "paper"
-    antiwindup_gain: float = 20.0  # 1/s; the parser's default is this one
+    p: int = setting(1, "the order p: the length of b and of the mu arrays", ge=1, le=8)
+    b: tuple[float, ...] = setting((0.0,), "b_1..b_p of (20), p values (default: p zeros)",
+                                   ge=0.0, le=MAX_GAIN)
+    theta_weights: tuple[float, ...] | None = setting(
+        None, "the p + 2 weights of z in theta (42); unset: from [...rac.lyapunov]", **SIGNED)
+    mu_initial: tuple[float, ...] = setting((0.0,), "mu_j(0) of (41), p values", **SIGNED)
+    mu_proportional: tuple[float, ...] = setting(
+        (0.0,), "rho_bar_j of (63), the proportional adaptation, p values", **GAIN)
+    mu_integral: tuple[float, ...] = setting(
+        (0.0,), "rho_j^-1 of (63), the integral adaptation, p values", **GAIN)
+    mu0_initial: tuple[float, ...] = setting((0.0, 0.0), "mu0_i(0) of (41)", length=2,
+                                             **SIGNED)
+    mu0_proportional: tuple[float, ...] = setting((0.0, 0.0), "rho_bar_0i of (63)", length=2,
+                                                  **GAIN)
+    mu0_integral: tuple[float, ...] = setting((0.0, 0.0), "rho_0i^-1 of (63)", length=2,
+                                              **GAIN)
+    derivative_cutoff_hz: float = setting(
+        20.0, "Hz, the filtered derivatives that give xi'' ..; < 0.5 / run.period", gt=0.0)
+    saturation: str = setting("paper", "the paper's law, or beyond it: back_calculation, "
+                                       "freeze", choices=SATURATION_MODES)
+    antiwindup_gain: float = setting(20.0, "1/s, k_aw of back_calculation", ge=0.0,
+                                     le=MAX_GAIN)
 
     @property
     def order(self) -> int:
         return len(self.b)
 
 
+@dataclass(frozen=True)
+class LyapunovSettings:
+    """``[controller.rac.lyapunov]``: theta's weights (42) as the last row of P solving the
+    Lyapunov equation (37), for Am of (36). The defaults shown are those of p = 1."""
+
+    alpha: tuple[float, ...] = setting(MISSING, "alpha_1..alpha_p of Am (36), p values",
+                                       **SIGNED)
+    alpha0: tuple[float, ...] = setting(MISSING, "alpha0 of Am (36)", length=2, **SIGNED)
+    Q_diagonal: tuple[float, ...] = setting((1.0, 1.0, 1.0), "the diagonal of Q in (37), "
+                                            "p + 2 values (default: ones)", gt=0.0, le=MAX_GAIN)
+
+
+def _p_values(p: int, fill: float = 0.0) -> dict[str, Any]:
+    """The read of an array of p values: its length, and its default."""
+    return {"length": p, "default": (fill,) * p}
+
+
 def parse(s: Section, period: float) -> RacParams:
     """Read ``K``, ``K0`` and the ``[controller.rac]`` table."""
     gains = InnerLoopGains.parse(s)
     r = s.section("rac")
-    p = r.integer("p", 1, ge=1, le=8)
-    b = r.numbers("b", [0.0] * p, length=p, ge=0.0, le=MAX_GAIN)
+    p = read_setting(RacParams, r, "p")
+    b = read_setting(RacParams, r, "b", **_p_values(p))
     if r.has("theta_weights") and r.has("lyapunov"):
         raise r.error("lyapunov", "give either theta_weights or lyapunov, not both")
     if r.has("lyapunov"):
         ly = r.section("lyapunov")
-        alpha = ly.numbers("alpha", length=p, ge=-MAX_GAIN, le=MAX_GAIN)
-        alpha0 = ly.numbers("alpha0", length=2, ge=-MAX_GAIN, le=MAX_GAIN)
-        q_diag = ly.numbers("Q_diagonal", [1.0] * (p + 2), length=p + 2, gt=0.0, le=MAX_GAIN)
+        form = read_settings(LyapunovSettings, ly, adjust={
+            "alpha": {"length": p}, "Q_diagonal": _p_values(p + 2, 1.0)})
         ly.finish()
         try:
-            weights = lyapunov_weights(b, alpha, alpha0, np.diag(q_diag))
+            weights = lyapunov_weights(list(b), list(form.alpha), list(form.alpha0),
+                                       np.diag(form.Q_diagonal))
         except ValueError as exc:
             raise ly.error("alpha", str(exc)) from None
     else:
-        weights = r.numbers("theta_weights", length=p + 2, ge=-MAX_GAIN, le=MAX_GAIN)
-    nyquist = 0.5 / period
-    params = RacParams(
-        gains=gains,
-        b=tuple(b),
-        theta_weights=tuple(weights),
-        mu_initial=tuple(r.numbers("mu_initial", [0.0] * p, length=p, **SIGNED)),
-        mu_proportional=tuple(r.numbers("mu_proportional", [0.0] * p, length=p, **GAIN)),
-        mu_integral=tuple(r.numbers("mu_integral", [0.0] * p, length=p, **GAIN)),
-        mu0_initial=tuple(r.numbers("mu0_initial", [0.0, 0.0], length=2, **SIGNED)),
-        mu0_proportional=tuple(r.numbers("mu0_proportional", [0.0, 0.0], length=2, **GAIN)),
-        mu0_integral=tuple(r.numbers("mu0_integral", [0.0, 0.0], length=2, **GAIN)),
-        derivative_cutoff_hz=r.number("derivative_cutoff_hz", 20.0, gt=0.0, lt=nyquist),
-        saturation=r.string("saturation", RacParams.saturation, choices=SATURATION_MODES),
-        antiwindup_gain=r.number("antiwindup_gain", RacParams.antiwindup_gain, ge=0.0,
-                                 le=MAX_GAIN),
-    )
+        weights = read_setting(RacParams, r, "theta_weights", length=p + 2)
+        if weights is None:  # one of the two forms is required
+            raise r.error("theta_weights", "missing (required)")
+    params = read_settings(RacParams, r, adjust={
+        "mu_initial": _p_values(p), "mu_proportional": _p_values(p),
+        "mu_integral": _p_values(p), "derivative_cutoff_hz": {"lt": 0.5 / period}},
+        gains=gains, p=p, b=b, theta_weights=tuple(weights))
     r.finish()
     return params
 
@@ -216,7 +238,7 @@ class RobustAdaptiveController(Controller):
             return fields[name][0], fields[name][1]
 
         return RacParams(
-            gains=InnerLoopGains(*f["K"]), b=f["b"], theta_weights=f["theta_weights"],
+            gains=InnerLoopGains(*f["K"]), p=len(f["b"]), b=f["b"], theta_weights=f["theta_weights"],
             mu_initial=f["mu_initial"], mu_proportional=f["mu_proportional"],
             mu_integral=f["mu_integral"], mu0_initial=pair("mu0_initial"),
             mu0_proportional=pair("mu0_proportional"), mu0_integral=pair("mu0_integral"),

@@ -12,12 +12,23 @@ tracking error is zero.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 
 import numpy as np
 from scipy import signal
 
-from rtloop.settings import MAX_GAIN, Section
+from rtloop.settings import MAX_GAIN, Section, read_setting, setting
+
+
+@dataclass(frozen=True)
+class InnerLoopSettings:
+    """The keys of (13) in the ``controller`` table itself, shared by ``rac`` and
+    ``without_rac`` (the kinds that run the reference model)."""
+
+    K: tuple[float, ...] = setting(MISSING, "[k1, k2] of (13), V/rad and V s/rad (rac and "
+                                            "without_rac)", gt=0.0, le=MAX_GAIN, length=2)
+    K0: float | None = setting(None, "K0 of (13), V/rad; unset: k1 (unit DC gain)",
+                               gt=0.0, le=MAX_GAIN)
 
 
 @dataclass(frozen=True)
@@ -30,8 +41,10 @@ class InnerLoopGains:
 
     @classmethod
     def parse(cls, s: Section) -> InnerLoopGains:
-        k1, k2 = s.numbers("K", length=2, gt=0.0, le=MAX_GAIN)
-        return cls(k1, k2, s.number("K0", k1, gt=0.0, le=MAX_GAIN))
+        """``K`` and ``K0`` of the controller table ``s``, as :class:`InnerLoopSettings`
+        declares them."""
+        k1, k2 = read_setting(InnerLoopSettings, s, "K")
+        return cls(k1, k2, read_setting(InnerLoopSettings, s, "K0", default=k1))
 
     def voltage(self, position: float, velocity: float, nu: float) -> float:
         """Eq. (13): ``V = -k1 q - k2 q' + K0 nu``."""
