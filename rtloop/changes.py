@@ -217,7 +217,8 @@ def encode_signal(signal: signals.Signal) -> list[float]:
         return [_SIGNAL_CODES["steps"], float(len(signal.times)), signal.initial,
                 *signal.times, *signal.values]
     if isinstance(signal, signals.Ramp):
-        return [_SIGNAL_CODES["ramp"], signal.slope, signal.start, signal.stop, signal.initial]
+        stop = math.inf if signal.stop is None else signal.stop  # None: it rises for ever
+        return [_SIGNAL_CODES["ramp"], signal.slope, signal.start, stop, signal.initial]
     if isinstance(signal, signals.Sine):
         return [_SIGNAL_CODES["sine"], signal.amplitude, signal.frequency, signal.phase,
                 signal.offset, signal.start]
@@ -254,7 +255,7 @@ def decode_signal(values: Any) -> signals.Signal:
         if kind == "step":
             return signals.Step(v[1], v[2], v[3])
         if kind == "ramp":
-            return signals.Ramp(v[1], v[2], v[3], v[4])
+            return signals.Ramp(v[1], v[2], None if v[3] == math.inf else v[3], v[4])
         if kind == "sine":
             if not v[2] > 0.0:
                 raise ValueError("a sine's frequency must be > 0")

@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -53,24 +53,37 @@ from rtloop.ident import (
     write_model,
 )
 from rtloop.loop import Loop, RunResult, stop_on_signals
-from rtloop.settings import Section, apply_overrides, read_toml
+from rtloop.settings import Section, apply_overrides, read_setting, read_toml, setting
 
 MAX_SET_POINTS = 10_000
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class IdentifySettings:
-    """``[identify]``, validated."""
+    """``[identify]``: its keys, declared here, and validated."""
 
-    joint: str
-    sample_time: float
-    structure: ArxStructure
-    c: float
-    forgetting: float
-    dwell: float
-    steps: tuple[float, ...]
-    validation_steps: tuple[float, ...]
-    out: str
+    # joint and out: None is "unset", their defaults come at the read (the first joint, the
+    # config's name); the settings always hold a string.
+    joint: str = setting(None, "the joint identified; unset: the first")
+    sample_time: float = setting(0.05, "s, the model's sample time, a multiple of run.period",
+                                 gt=0.0, le=10.0)
+    na: int = setting(ArxStructure.na, "the ARX model's order of A (56)", ge=1, le=10)
+    nb: int = setting(ArxStructure.nb, "... of B", ge=1, le=10)
+    delay: int = setting(ArxStructure.delay, "... its delay, in samples", ge=0, le=10)
+    c: float = setting(1000.0, "P(0) = c I of RLS (60)", gt=0.0, le=1e12)
+    forgetting: float = setting(1.0, "RLS's forgetting factor", gt=0.0, le=1.0)
+    dwell: float = setting(MISSING, "s each set point is held, a multiple of sample_time, "
+                                    "at least 10 samples", gt=0.0, le=3600.0)
+    steps: tuple[float, ...] = setting(MISSING, "rad, the set points of the estimation",
+                                       min_length=2)
+    validation_steps: tuple[float, ...] = setting(MISSING, "rad, then those of the validation",
+                                                  min_length=1)
+    out: str = setting(None, "the model file, relative to the config's folder; unset: "
+                                    "models/<config name>.toml in the current directory")
+
+    @property
+    def structure(self) -> ArxStructure:
+        return ArxStructure(self.na, self.nb, self.delay)
 
     @property
     def duration(self) -> float:
@@ -86,32 +99,28 @@ class IdentifySettings:
 
 
 def parse_identify(s: Section, first_joint: str, config_file: str) -> IdentifySettings:
-    na = s.integer("na", 2, ge=1, le=10)
-    nb = s.integer("nb", 2, ge=1, le=10)
-    delay = s.integer("delay", 1, ge=0, le=10)
-    sample_time = s.number("sample_time", 0.05, gt=0.0, le=10.0)
-    dwell = s.number("dwell", gt=0.0, le=3600.0)
+    def read(name: str, **adjust: Any) -> Any:
+        return read_setting(IdentifySettings, s, name, **adjust)
+
+    na, nb, delay, sample_time, dwell = (read(name) for name in
+                                         ("na", "nb", "delay", "sample_time", "dwell"))
     if dwell < 10 * sample_time:
         raise s.error("dwell", f"must hold each set point for at least 10 samples "
                                f"({10 * sample_time:g} s)")
-    steps = s.numbers("steps", min_length=2)
-    validation = s.numbers("validation_steps", min_length=1)
+    steps = read("steps")
+    validation = read("validation_steps")
     if len(steps) + len(validation) > MAX_SET_POINTS:
         raise s.error("steps", f"at most {MAX_SET_POINTS} set points in all")
     if abs(round(dwell / sample_time) * sample_time - dwell) > 1e-9 * dwell:
         raise s.error("dwell", f"must be a multiple of sample_time = {sample_time:g} s")
+    joint, c, forgetting = read("joint", default=first_joint), read("c"), read("forgetting")
+    out = read("out") if s.has("out") else None
     settings = IdentifySettings(
-        joint=s.string("joint", first_joint),
-        sample_time=sample_time,
-        structure=ArxStructure(na, nb, delay),
-        c=s.number("c", 1000.0, gt=0.0, le=1e12),
-        forgetting=s.number("forgetting", 1.0, gt=0.0, le=1.0),
-        dwell=dwell,
-        steps=tuple(steps),
-        validation_steps=tuple(validation),
+        joint=joint, sample_time=sample_time, na=na, nb=nb, delay=delay, c=c,
+        forgetting=forgetting, dwell=dwell, steps=steps, validation_steps=validation,
         # written here: relative to the config's folder (the README's rule); else the default
         # in the current directory
-        out=str(Path(config_file).parent / s.string("out")) if s.has("out")
+        out=str(Path(config_file).parent / out) if out is not None
         else str(Path("models") / f"{Path(config_file).stem}.toml"),
     )
     s.finish()
@@ -242,9 +251,7 @@ def _analyse_or_why(estimator: OnlineArxEstimator, settings: IdentifySettings,
 
 def settings_record(settings: IdentifySettings) -> dict[str, Any]:
     """``settings`` as plain values, for the run log's header."""
-    record = asdict(settings)
-    record.update(record.pop("structure"))
-    return record
+    return asdict(settings)
 
 
 def result_from_log(path: str | Path) -> IdentificationResult:
@@ -258,11 +265,10 @@ def result_from_log(path: str | Path) -> IdentificationResult:
     if not isinstance(record, dict):
         raise LogError(f"{path}: not the log of an identification run (no 'identify' header)")
     try:
-        record = dict(record)
-        structure = ArxStructure(record.pop("na"), record.pop("nb"), record.pop("delay"))
         values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
                                   for k, v in record.items()}
-        settings = IdentifySettings(structure=structure, **values)
+        settings = IdentifySettings(**values)
+        settings.structure  # noqa: B018 - checks the orders as ArxStructure does
     except (TypeError, KeyError, ValueError) as exc:
         raise LogError(f"{path}: unreadable 'identify' header ({exc})") from None
     factor = round(settings.sample_time / log.header["period"])

@@ -23,9 +23,9 @@ import bisect
 import csv
 import io
 import math
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 
-from rtloop.settings import Section
+from rtloop.settings import Section, read_setting, read_settings, setting
 
 
 class Signal:
@@ -45,9 +45,9 @@ class Signal:
 
 @dataclass(frozen=True)
 class Hold(Signal):
-    """A constant ``value``."""
+    """A constant ``level``, the key ``value`` of :class:`HoldSettings`."""
 
-    level: float = 0.0
+    level: float
 
     def value(self, t: float) -> float:
         return self.level
@@ -60,9 +60,9 @@ class Hold(Signal):
 class Step(Signal):
     """``initial`` before ``time``, ``final`` from ``time`` on (u(t - time) of (65))."""
 
-    time: float = 0.0
-    initial: float = 0.0
-    final: float = 1.0
+    time: float = setting(0.0, "s, when it jumps")
+    initial: float = setting(0.0, "the value before time")
+    final: float = setting(1.0, "the value from time on")
 
     def value(self, t: float) -> float:
         return self.final if t >= self.time else self.initial
@@ -78,9 +78,10 @@ class Step(Signal):
 class Steps(Signal):
     """``initial + sum_i values[i] u(t - times[i])``, e.g. the disturbance (65)."""
 
-    times: tuple[float, ...]
-    values: tuple[float, ...]
-    initial: float = 0.0
+    times: tuple[float, ...] = setting(MISSING, "s, when each step comes (at most 1000)",
+                                       min_length=1)
+    values: tuple[float, ...] = setting(MISSING, "the height of each step, as many as times")
+    initial: float = setting(0.0, "the value before the first step")
 
     def value(self, t: float) -> float:
         total = self.initial
@@ -102,19 +103,23 @@ class Steps(Signal):
 
 @dataclass(frozen=True)
 class Ramp(Signal):
-    """``initial`` until ``start``, then rising at ``slope`` per second until ``stop`` (held)."""
+    """``initial`` until ``start``, then rising at ``slope`` per second until ``stop`` (held;
+    None: for ever)."""
 
-    slope: float
-    start: float = 0.0
-    stop: float = math.inf
-    initial: float = 0.0
+    slope: float = setting(MISSING, "per second, from start on")
+    start: float = setting(0.0, "s, when it starts rising")
+    stop: float | None = setting(None, "s, when it stops rising (then held); unset: never")
+    initial: float = setting(0.0, "the value until start")
 
     def value(self, t: float) -> float:
-        return self.initial + self.slope * (min(max(t, self.start), self.stop) - self.start)
+        t = max(t, self.start)
+        if self.stop is not None and t > self.stop:
+            t = self.stop
+        return self.initial + self.slope * (t - self.start)
 
     def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
-        ends = (self.value(0.0), self.value(min(horizon, self.stop))) if self.slope \
-            else (self.initial, self.initial)
+        end = horizon if self.stop is None else min(horizon, self.stop)
+        ends = (self.value(0.0), self.value(end)) if self.slope else (self.initial, self.initial)
         return min(ends), max(ends)
 
 
@@ -122,11 +127,11 @@ class Ramp(Signal):
 class Sine(Signal):
     """``offset + amplitude sin(2 pi frequency (t - start) + phase)`` from ``start`` on."""
 
-    amplitude: float
-    frequency: float
-    phase: float = 0.0
-    offset: float = 0.0
-    start: float = 0.0
+    amplitude: float = setting(MISSING, "the amplitude")
+    frequency: float = setting(MISSING, "Hz", gt=0.0)
+    phase: float = setting(0.0, "rad, at start")
+    offset: float = setting(0.0, "the mean")
+    start: float = setting(0.0, "s, when it starts oscillating (the value at phase before)")
 
     def value(self, t: float) -> float:
         if t < self.start:
@@ -148,10 +153,10 @@ class Cycloid(Signal):
     pi/2 after, is ``distance = pi/2, duration = 10``.
     """
 
-    distance: float
-    duration: float
-    start: float = 0.0
-    initial: float = 0.0
+    distance: float = setting(MISSING, "the length of the move")
+    duration: float = setting(MISSING, "s, the time of the move", gt=0.0)
+    start: float = setting(0.0, "s, when it starts moving")
+    initial: float = setting(0.0, "the value before the move")
 
     def value(self, t: float) -> float:
         s = min(max(t - self.start, 0.0), self.duration)
@@ -170,7 +175,7 @@ class Table(Signal):
 
     times: tuple[float, ...]
     values: tuple[float, ...]
-    interpolation: str = "linear"
+    interpolation: str  # one of INTERPOLATIONS, as TableSettings declares it
 
     def value(self, t: float) -> float:
         i = bisect.bisect_right(self.times, t)
@@ -218,10 +223,42 @@ def _read_csv_points(s: Section, name: str) -> list[list[float]]:
     return points
 
 
+INTERPOLATIONS = ("linear", "hold")
+
+
+@dataclass(frozen=True)
+class HoldSettings:
+    """The keys of a ``hold`` (the signal, :class:`Hold`, names it ``level``)."""
+
+    value: float = setting(0.0, "the constant value")
+
+
+@dataclass(frozen=True)
+class TableSettings:
+    """The keys of a ``table`` (the signal, :class:`Table`, holds the points as times and
+    values): exactly one of ``points`` and ``file``."""
+
+    points: tuple[tuple[float, float], ...] | None = setting(
+        None, "[[t, value], ...], t in s strictly increasing; or file")
+    file: str | None = setting(None, "a CSV of t, value rows (a header row allowed), relative "
+                                     "to the config's folder; or points")
+    interpolation: str = setting("linear", "between the points (held beyond the ends)",
+                                 choices=INTERPOLATIONS)
+
+
+@dataclass(frozen=True)
+class _Point:
+    """One ``[t, value]`` of a table's ``points``."""
+
+    t: float = setting(MISSING, "s")
+    v: float = setting(MISSING, "the value at t")
+
+
 def _parse_table(s: Section) -> Table:
     if s.has("file") == s.has("points"):
         raise s.error("points", "give exactly one of 'points' or 'file'")
     if s.has("file"):
+        read_setting(TableSettings, s, "file")  # a string (the files' rules: FileAccess)
         points = _read_csv_points(s, "file")
     else:
         raw = s.raw("points")
@@ -231,14 +268,15 @@ def _parse_table(s: Section) -> Table:
         for i, p in enumerate(raw):
             if not (isinstance(p, list) and len(p) == 2):
                 raise s.error(f"points[{i}]", "must be a [time, value] pair")
-            sub = Section({"t": p[0], "v": p[1]}, s.file, s.key(f"points[{i}]"))
-            points.append([sub.number("t"), sub.number("v")])
+            point = read_settings(_Point, Section({"t": p[0], "v": p[1]}, s.file,
+                                                  s.key(f"points[{i}]")))
+            points.append([point.t, point.v])
     if not 1 <= len(points) <= MAX_TABLE_POINTS:
         raise s.error("points", f"needs 1 to {MAX_TABLE_POINTS} points (got {len(points)})")
     times = [p[0] for p in points]
     if any(b <= a for a, b in zip(times, times[1:])):
         raise s.error("points", "times must be strictly increasing")
-    interpolation = s.string("interpolation", "linear", choices=("linear", "hold"))
+    interpolation = read_setting(TableSettings, s, "interpolation")
     return Table(tuple(times), tuple(p[1] for p in points), interpolation)
 
 
@@ -246,36 +284,41 @@ MAX_STEPS = 1000  # a steps signal sums every step each tick: bounded (a table h
 
 
 def _parse_steps(s: Section) -> Steps:
-    times = s.numbers("times", min_length=1)
+    times = read_setting(Steps, s, "times")
     if len(times) > MAX_STEPS:
         raise s.error("times", f"has {len(times)} steps; at most {MAX_STEPS} (a table with "
                                "interpolation = \"hold\" takes more)")
-    values = s.numbers("values", length=len(times))
-    return Steps(tuple(times), tuple(values), s.number("initial", 0.0))
+    return read_settings(Steps, s, adjust={"values": {"length": len(times)}}, times=times)
 
 
 _PARSERS = {
-    "hold": lambda s: Hold(s.number("value", 0.0)),
-    "step": lambda s: Step(s.number("time", 0.0), s.number("initial", 0.0),
-                           s.number("final", 1.0)),
+    "hold": lambda s: Hold(read_setting(HoldSettings, s, "value")),
+    "step": lambda s: read_settings(Step, s),
     "steps": _parse_steps,
-    "ramp": lambda s: Ramp(s.number("slope"), s.number("start", 0.0),
-                           s.number("stop", math.inf) if s.has("stop") else math.inf,
-                           s.number("initial", 0.0)),
-    "sine": lambda s: Sine(s.number("amplitude"), s.number("frequency", gt=0.0),
-                           s.number("phase", 0.0), s.number("offset", 0.0),
-                           s.number("start", 0.0)),
-    "cycloid": lambda s: Cycloid(s.number("distance"), s.number("duration", gt=0.0),
-                                 s.number("start", 0.0), s.number("initial", 0.0)),
+    "ramp": lambda s: read_settings(Ramp, s),
+    "sine": lambda s: read_settings(Sine, s),
+    "cycloid": lambda s: read_settings(Cycloid, s),
     "table": _parse_table,
 }
 
 KINDS = tuple(_PARSERS)
 
+# The classes that declare each kind's keys (beside ``kind``, in the same table).
+KEYS = {"hold": HoldSettings, "step": Step, "steps": Steps, "ramp": Ramp, "sine": Sine,
+        "cycloid": Cycloid, "table": TableSettings}
+
+
+@dataclass(frozen=True)
+class SignalSettings:
+    """A signal's table (``[joints.<name>.reference]``, ``[joints.<name>.disturbance]``):
+    ``kind``, and that kind's keys beside it (:data:`KEYS`)."""
+
+    kind: str = setting(MISSING, "the signal; its keys beside it", choices=KINDS)
+
 
 def parse_signal(s: Section) -> Signal:
     """Build a signal from its table (``kind`` and that kind's keys, in the same table)."""
-    kind = s.string("kind", choices=KINDS)
+    kind = read_setting(SignalSettings, s, "kind")
     signal = _PARSERS[kind](s)
     s.finish()
     return signal

@@ -49,8 +49,9 @@ class PidParams:
                         ge=0.0, le=MAX_GAIN)
     antiwindup: str = setting("back_calculation", "what the integrator does while saturated",
                               choices=ANTIWINDUP)
-    tracking_gain: float | None = setting(None, "1/s, kt of back_calculation; unset: ki / kp",
-                                          ge=0.0, le=MAX_GAIN)
+    # None: unset, the default ki / kp comes at the read (the params always hold a number)
+    tracking_gain: float = setting(None, "1/s, kt of back_calculation; unset: ki / kp",
+                                   ge=0.0, le=MAX_GAIN)
     derivative: str = setting("tacho", "the velocity: the tacho's, or the filtered derivative "
                                        "of the position", choices=DERIVATIVES)
     derivative_cutoff_hz: float = setting(20.0, "Hz, the filtered derivative's cut-off; "

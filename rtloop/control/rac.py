@@ -116,7 +116,7 @@ class RacParams:
     p: int = setting(1, "the order p: the length of b and of the mu arrays", ge=1, le=8)
     b: tuple[float, ...] = setting((0.0,), "b_1..b_p of (20), p values (default: p zeros)",
                                    ge=0.0, le=MAX_GAIN)
-    theta_weights: tuple[float, ...] | None = setting(
+    theta_weights: tuple[float, ...] = setting(  # None: read by parse, or from lyapunov
         None, "the p + 2 weights of z in theta (42); unset: from [...rac.lyapunov]", **SIGNED)
     mu_initial: tuple[float, ...] = setting((0.0,), "mu_j(0) of (41), p values", **SIGNED)
     mu_proportional: tuple[float, ...] = setting(
@@ -177,9 +177,9 @@ def parse(s: Section, period: float) -> RacParams:
         except ValueError as exc:
             raise ly.error("alpha", str(exc)) from None
     else:
-        weights = read_setting(RacParams, r, "theta_weights", length=p + 2)
-        if weights is None:  # one of the two forms is required
+        if not r.has("theta_weights"):  # one of the two forms is required
             raise r.error("theta_weights", "missing (required)")
+        weights = read_setting(RacParams, r, "theta_weights", length=p + 2)
     params = read_settings(RacParams, r, adjust={
         "mu_initial": _p_values(p), "mu_proportional": _p_values(p),
         "mu_integral": _p_values(p), "derivative_cutoff_hz": {"lt": 0.5 / period}},
@@ -238,7 +238,8 @@ class RobustAdaptiveController(Controller):
             return fields[name][0], fields[name][1]
 
         return RacParams(
-            gains=InnerLoopGains(*f["K"]), p=len(f["b"]), b=f["b"], theta_weights=f["theta_weights"],
+            gains=InnerLoopGains(*f["K"]), p=len(f["b"]), b=f["b"],
+            theta_weights=f["theta_weights"],
             mu_initial=f["mu_initial"], mu_proportional=f["mu_proportional"],
             mu_integral=f["mu_integral"], mu0_initial=pair("mu0_initial"),
             mu0_proportional=pair("mu0_proportional"), mu0_integral=pair("mu0_integral"),
