@@ -72,14 +72,14 @@ class IdentifySettings:
     delay: int = setting(ArxStructure.delay, "... its delay, in samples", ge=0, le=10)
     c: float = setting(1000.0, "P(0) = c I of RLS (60)", gt=0.0, le=1e12)
     forgetting: float = setting(1.0, "RLS's forgetting factor", gt=0.0, le=1.0)
-    dwell: float = setting(MISSING, "s each set point is held, a multiple of sample_time, "
-                                    "at least 10 samples", gt=0.0, le=3600.0)
+    dwell: float = setting(MISSING, "s per set point, a multiple of sample_time, "
+                                    ">= 10 samples", gt=0.0, le=3600.0)
     steps: tuple[float, ...] = setting(MISSING, "rad, the set points of the estimation",
                                        min_length=2)
     validation_steps: tuple[float, ...] = setting(MISSING, "rad, then those of the validation",
                                                   min_length=1)
-    out: str = setting(None, "the model file, relative to the config's folder; unset: "
-                                    "models/<config name>.toml in the current directory")
+    out: str = setting(None, "the model file, relative to the config; unset: "
+                                    "./models/<config name>.toml")
 
     @property
     def structure(self) -> ArxStructure:

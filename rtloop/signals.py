@@ -240,8 +240,8 @@ class TableSettings:
 
     points: tuple[tuple[float, float], ...] | None = setting(
         None, "[[t, value], ...], t in s strictly increasing; or file")
-    file: str | None = setting(None, "a CSV of t, value rows (a header row allowed), relative "
-                                     "to the config's folder; or points")
+    file: str | None = setting(None, "a CSV of t, value rows, relative to the config's "
+                                     "folder; or points")
     interpolation: str = setting("linear", "between the points (held beyond the ends)",
                                  choices=INTERPOLATIONS)
 

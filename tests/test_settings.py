@@ -11,14 +11,26 @@ import tomllib
 import pytest
 from runs import CONFIGS, ROOT
 
+from rtloop import signals
 from rtloop.config import ControlSettings, TelemetrySettings, load_config
-from rtloop.control import rac
+from rtloop.control import ControllerSettings, pd, pid, rac
 from rtloop.errors import ConfigError
+from rtloop.ident_cli import IdentifySettings
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
 
 TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
-          "telemetry": TelemetrySettings, "control": ControlSettings}
+          "telemetry": TelemetrySettings, "control": ControlSettings,
+          # decl-control: the controllers (NAME: a joint), the signals, [identify]
+          "joints.NAME.controller": ControllerSettings,
+          "joints.NAME.controller.rac": rac.RacParams,
+          "joints.NAME.controller.rac.lyapunov": rac.LyapunovSettings,
+          "joints.NAME.controller.pid": pid.PidParams,
+          "joints.NAME.controller.pd_gravity": pid.PdGravityParams,
+          "joints.NAME.controller.pd": pd.PdSettings,
+          "joints.NAME.reference": signals.SignalSettings,
+          **{f"signal.{kind}": cls for kind, cls in signals.KEYS.items()},
+          "identify": IdentifySettings}
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -35,9 +47,10 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
     for part in table.split("."):
         data = data[part]
     defaults = {name: f.default for name, f in declared_keys(cls).items()
-                if f.default is not dataclasses.MISSING}
+                if f.default is not dataclasses.MISSING and f.default is not None}
     data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    assert data == defaults and data  # every declared default, nothing else
+    assert data == defaults and declared_keys(cls)  # every declared default, nothing else
+    # (a table may have none: [joints.NAME.controller] is kind, K and K0, all without one)
 
 
 @pytest.mark.parametrize("cls", [RealtimeSettings, OverrunSettings, TelemetrySettings,

@@ -38,7 +38,7 @@ class ControllerSettings(InnerLoopSettings):
     (:class:`rtloop.control.reference_model.InnerLoopSettings`) and the ``kind``, whose keys
     sit in the sub-table named after it (``[joints.<name>.controller.rac]``)."""
 
-    kind: str = setting(MISSING, "the control law; its keys: [joints.NAME.controller.<kind>]",
+    kind: str = setting(MISSING, "the law; its keys: [joints.NAME.controller.<kind>]",
                         choices=sorted(CONTROLLERS))
 
 

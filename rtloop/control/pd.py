@@ -31,8 +31,8 @@ class PdSettings:
 
     kp: float = setting(MISSING, "V/rad", gt=0.0, le=MAX_GAIN)
     kd: float = setting(0.0, "V s/rad, on the measured velocity", ge=0.0, le=MAX_GAIN)
-    hold: float = setting(0.0, "s, the voltage held between computations, a multiple of "
-                               "run.period; 0: every tick", ge=0.0, le=MAX_HOLD)
+    hold: float = setting(0.0, "s the voltage is held, a multiple of run.period; "
+                               "0: none", ge=0.0, le=MAX_HOLD)
 
 
 @dataclass(frozen=True)

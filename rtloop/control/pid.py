@@ -43,17 +43,17 @@ DERIVATIVES = ("tacho", "filtered")
 class PidParams:
     """``[controller.pid]``: the PID law's keys, declared here."""
 
-    kp: float = setting(MISSING, "V/rad, the proportional gain", gt=0.0, le=MAX_GAIN)
-    ki: float = setting(0.0, "V/(rad s), the integral gain", ge=0.0, le=MAX_GAIN)
-    kd: float = setting(0.0, "V s/rad, the derivative gain (on the measured velocity)",
+    kp: float = setting(MISSING, "V/rad", gt=0.0, le=MAX_GAIN)
+    ki: float = setting(0.0, "V/(rad s)", ge=0.0, le=MAX_GAIN)
+    kd: float = setting(0.0, "V s/rad, on the measured velocity",
                         ge=0.0, le=MAX_GAIN)
-    antiwindup: str = setting("back_calculation", "what the integrator does while saturated",
+    antiwindup: str = setting("back_calculation", "the integrator while saturated",
                               choices=ANTIWINDUP)
     # None: unset, the default ki / kp comes at the read (the params always hold a number)
     tracking_gain: float = setting(None, "1/s, kt of back_calculation; unset: ki / kp",
                                    ge=0.0, le=MAX_GAIN)
-    derivative: str = setting("tacho", "the velocity: the tacho's, or the filtered derivative "
-                                       "of the position", choices=DERIVATIVES)
+    derivative: str = setting("tacho", "the velocity: the tacho, or the position's "
+                                       "filtered derivative", choices=DERIVATIVES)
     derivative_cutoff_hz: float = setting(20.0, "Hz, the filtered derivative's cut-off; "
                                                 "< 0.5 / run.period", gt=0.0)
     gravity_voltage: float = setting(0.0, "V, the gravity feedforward g cos(q)",

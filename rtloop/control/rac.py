@@ -117,12 +117,12 @@ class RacParams:
     b: tuple[float, ...] = setting((0.0,), "b_1..b_p of (20), p values (default: p zeros)",
                                    ge=0.0, le=MAX_GAIN)
     theta_weights: tuple[float, ...] = setting(  # None: read by parse, or from lyapunov
-        None, "the p + 2 weights of z in theta (42); unset: from [...rac.lyapunov]", **SIGNED)
+        None, "the weights of z in theta (42), p + 2 values; unset: lyapunov", **SIGNED)
     mu_initial: tuple[float, ...] = setting((0.0,), "mu_j(0) of (41), p values", **SIGNED)
     mu_proportional: tuple[float, ...] = setting(
-        (0.0,), "rho_bar_j of (63), the proportional adaptation, p values", **GAIN)
+        (0.0,), "rho_bar_j of (63), p values", **GAIN)
     mu_integral: tuple[float, ...] = setting(
-        (0.0,), "rho_j^-1 of (63), the integral adaptation, p values", **GAIN)
+        (0.0,), "rho_j^-1 of (63), p values", **GAIN)
     mu0_initial: tuple[float, ...] = setting((0.0, 0.0), "mu0_i(0) of (41)", length=2,
                                              **SIGNED)
     mu0_proportional: tuple[float, ...] = setting((0.0, 0.0), "rho_bar_0i of (63)", length=2,
@@ -130,9 +130,9 @@ class RacParams:
     mu0_integral: tuple[float, ...] = setting((0.0, 0.0), "rho_0i^-1 of (63)", length=2,
                                               **GAIN)
     derivative_cutoff_hz: float = setting(
-        20.0, "Hz, the filtered derivatives that give xi'' ..; < 0.5 / run.period", gt=0.0)
-    saturation: str = setting("paper", "the paper's law, or beyond it: back_calculation, "
-                                       "freeze", choices=SATURATION_MODES)
+        20.0, "Hz, of the derivatives that give xi''; < 0.5 / run.period", gt=0.0)
+    saturation: str = setting("paper", "the paper's law, or beyond it",
+                                 choices=SATURATION_MODES)
     antiwindup_gain: float = setting(20.0, "1/s, k_aw of back_calculation", ge=0.0,
                                      le=MAX_GAIN)
 
@@ -149,8 +149,8 @@ class LyapunovSettings:
     alpha: tuple[float, ...] = setting(MISSING, "alpha_1..alpha_p of Am (36), p values",
                                        **SIGNED)
     alpha0: tuple[float, ...] = setting(MISSING, "alpha0 of Am (36)", length=2, **SIGNED)
-    Q_diagonal: tuple[float, ...] = setting((1.0, 1.0, 1.0), "the diagonal of Q in (37), "
-                                            "p + 2 values (default: ones)", gt=0.0, le=MAX_GAIN)
+    Q_diagonal: tuple[float, ...] = setting((1.0, 1.0, 1.0), "Q of (37), p + 2 values "
+                                            "(default: ones)", gt=0.0, le=MAX_GAIN)
 
 
 def _p_values(p: int, fill: float = 0.0) -> dict[str, Any]:

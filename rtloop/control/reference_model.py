@@ -25,8 +25,8 @@ class InnerLoopSettings:
     """The keys of (13) in the ``controller`` table itself, shared by ``rac`` and
     ``without_rac`` (the kinds that run the reference model)."""
 
-    K: tuple[float, ...] = setting(MISSING, "[k1, k2] of (13), V/rad and V s/rad (rac and "
-                                            "without_rac)", gt=0.0, le=MAX_GAIN, length=2)
+    K: tuple[float, ...] = setting(MISSING, "[k1, k2] of (13), V/rad, V s/rad; rac and "
+                                            "without_rac", gt=0.0, le=MAX_GAIN, length=2)
     K0: float | None = setting(None, "K0 of (13), V/rad; unset: k1 (unit DC gain)",
                                gt=0.0, le=MAX_GAIN)
 
