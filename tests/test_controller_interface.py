@@ -138,3 +138,34 @@ def test_the_clamp_hook_is_clamp_feedback_and_the_old_name_is_gone():
     for _, cls in CONTROLLERS.values():
         assert callable(cls.clamp_feedback)
         assert not callable(getattr(cls, "saturation", None))  # `saturation` is a mode key only
+
+
+def test_numbers_beyond_a_declared_bound_are_refused_and_change_nothing(built):
+    """A change record meets the bounds of the key it is named after, from the declaration the
+    config's parser reads (rtloop.settings.setting): a gain of 1e300, a negative adaptation
+    gain, a zero cut-off are refused by the loop's side too, the controller unchanged."""
+    from rtloop.settings import declared_keys
+
+    kind, params = built
+    c = make_controller(kind, params, PERIOD)
+    drive(c, 50)
+    values = list(c.parameters())
+    declared = declared_keys(c.keys) if c.keys is not None else {}
+    offsets, i, bads = {}, 0, []
+    for name, n in c.parameter_layout.fields:
+        offsets[name], i = i, i + n
+        bounds = declared[name].metadata["bounds"] if name in declared else {}
+        for key, bound in bounds.items():  # just beyond each bound, in the first element
+            v = {"gt": bound, "ge": bound - 1.0, "lt": bound, "le": 2.0 * bound + 1.0}[key]
+            bads.append((name, values[:offsets[name]] + [v] + values[offsets[name] + 1:]))
+    if kind == "without_rac":
+        assert not bads  # K, K0 and the model: no key of its own
+        return
+    checked = {name for name, _ in bads}
+    assert checked >= ({"kp", "kd"} if kind.startswith("p") else {"b", "mu_integral"})
+    twin = copy.deepcopy(c)
+    for name, bad in bads:
+        with pytest.raises(ValueError, match=f"{kind}: {name} must be"):
+            c.load_parameters(bad)
+    assert c.parameters() == twin.parameters()
+    assert drive(c, 20, 50) == drive(twin, 20, 50)

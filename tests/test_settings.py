@@ -145,7 +145,10 @@ def _keys_read_by_hand(monkeypatch, load) -> set[str]:
 
     from rtloop import settings
 
-    declared = {settings.read_setting.__code__, Section.choose.__code__}
+    # FileAccess.read_text reads a declared file key (signals.TableSettings.file) by its own
+    # rules: a path under the config's directory.
+    declared = {settings.read_setting.__code__, Section.choose.__code__,
+                settings.FileAccess.read_text.__code__}
     by_hand: set[str] = set()
     for reader in READERS:
         original = getattr(Section, reader)
@@ -160,8 +163,35 @@ def _keys_read_by_hand(monkeypatch, load) -> set[str]:
     return by_hand
 
 
+# The signal kinds the shipped configs do not reach (they have step, steps, cycloid and the
+# default hold), as a reference and as a disturbance.
+SIGNALS = {
+    "reference hold": '{kind = "hold", value = 0.5}',
+    "reference ramp": '{kind = "ramp", slope = 0.1, start = 1.0, stop = 5.0, initial = 0.0}',
+    "reference sine": '{kind = "sine", amplitude = 0.5, frequency = 0.5, phase = 0.1, '
+                      'offset = 0.2, start = 1.0}',
+    "reference table": '{kind = "table", points = [[0.0, 0.0], [1.0, 0.5]], '
+                       'interpolation = "hold"}',
+    "disturbance sine": '{kind = "sine", amplitude = 1.0, frequency = 2.0}',
+    "disturbance ramp": '{kind = "ramp", slope = -0.1}',
+}
+
+
+def _load_table_file():
+    """A table reference read from a CSV file (a directory run.table_dirs allows)."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as folder:
+        csv = Path(folder) / "reference.csv"
+        csv.write_text("t,value\n0.0,0.0\n1.0,0.5\n", encoding="utf-8")
+        return load_config(CONFIGS / "step.toml", [
+            f'run.table_dirs=["{folder}"]',
+            f'joints.joint1.reference={{kind = "table", file = "{csv}"}}'])
+
+
 def _loads():
-    """Every shipped config, with each driver kind, and every controller kind."""
+    """Every shipped config, with each driver kind, every controller kind and signal kind."""
     from controller_cases import CASES
 
     from rtloop.config import load_config
@@ -175,6 +205,11 @@ def _loads():
             CONFIGS / "step.toml", [f'driver.kind="{kind}"'])
     for case, make in CASES.items():
         loads[f"controller {case}"] = make
+    for case, value in SIGNALS.items():
+        target = case.split()[0]
+        loads[case] = lambda target=target, value=value: load_config(
+            CONFIGS / "step.toml", [f"joints.joint1.{target}={value}"])
+    loads["reference table file"] = _load_table_file
     return loads
 
 
@@ -186,10 +221,6 @@ NOT_YET_DECLARED = (
     "rig.",                # decl-rig: [rig], [rig.joints.*]
     "emulator.truth.",     # decl-rig
     "joints.*",            # decl-rig: [joints.*] vmax, limits (not the controller)
-    "joints.*.controller", # decl-control: every controller kind's table
-    "joints.*.reference",  # decl-control: the signals
-    "joints.*.disturbance",  # decl-control
-    "identify.",           # decl-control: [identify]
     "driver.kind",         # decl-daq
     "driver.daq.",         # decl-daq
     "driver.comedi.",      # decl-daq

@@ -19,8 +19,14 @@ first tick and what a change loads are made the same way.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from typing import Any, ClassVar
+
+from rtloop.settings import declared_keys
+
+_BOUNDS = (("gt", operator.gt, ">"), ("ge", operator.ge, ">="), ("lt", operator.lt, "<"),
+           ("le", operator.le, "<="))
 
 
 class ParameterLayout:
@@ -65,12 +71,16 @@ class Controller:
       tick's request (0 when none), for anti-windup; the default ignores it;
     - the parameter forms of the module docstring.
 
-    A subclass sets ``kind``, builds its structure (e.g. p filters) in ``__init__`` before
+    A subclass sets ``kind`` and ``keys`` (the dataclass that declares its table's keys with
+    :func:`rtloop.settings.setting`: a field of the numeric form named after a declared key is
+    checked against that key's bounds at every load, so a change record meets the config's
+    bounds, from the one declaration), builds its structure (e.g. p filters) in ``__init__`` before
     calling ``super().__init__``, and implements ``layout``, ``encode``, ``decode``, ``_load``,
     ``reset`` and ``step``.
     """
 
     kind: ClassVar[str] = ""
+    keys: ClassVar[type | None] = None
     signal_names: tuple[str, ...] = ()
 
     def __init__(self, params: Any, period: float) -> None:
@@ -123,8 +133,27 @@ class Controller:
         values = values.tolist() if hasattr(values, "tolist") else [float(v) for v in values]
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"{self.kind}: a parameter is not finite")
-        self._load(self.parameter_layout.unpack(values))
+        fields = self.parameter_layout.unpack(values)
+        self._check_bounds(fields)
+        self._load(fields)
         self._values[:] = values
+
+    def _check_bounds(self, fields: dict[str, list[float]]) -> None:
+        """Each field named after a key of :attr:`keys` within that key's declared bounds (the
+        static ones: a bound that depends on the period, such as a cut-off below Nyquist, is
+        the config parser's)."""
+        declared = declared_keys(self.keys) if self.keys is not None else {}
+        for name, numbers in fields.items():
+            if name not in declared:
+                continue
+            bounds = declared[name].metadata["bounds"]
+            for key, ok, word in _BOUNDS:
+                if key not in bounds:
+                    continue
+                bad = [v for v in numbers if not ok(v, bounds[key])]
+                if bad:
+                    raise ValueError(f"{self.kind}: {name} must be {word} {bounds[key]:g} "
+                                     f"(got {bad[0]:g})")
 
     def parameters(self) -> tuple[float, ...]:
         """The numeric form in use."""

@@ -57,6 +57,7 @@ class PdRegulator(Controller):
     """``V = kp (nu_d - q) - kd q'``, recomputed every ``hold_ticks`` ticks and held."""
 
     kind = "pd"
+    keys = PdSettings
     signal_names = ("hold_phase",)
 
     def __init__(self, params: PdParams, period: float) -> None:

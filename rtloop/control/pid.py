@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, dataclass
+from typing import ClassVar
 
 from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
@@ -101,6 +102,7 @@ class PidController(Controller):
 
     kind = "pid"
     params_class: type[PidParams] = PidParams  # pd_gravity's has its own defaults
+    keys: ClassVar[type | None] = params_class
     signal_names = ("proportional", "integral", "derivative", "gravity", "saturation_excess")
 
     def __init__(self, params: PidParams, period: float) -> None:
@@ -130,9 +132,7 @@ class PidController(Controller):
     def _load(self, fields: dict[str, list[float]]) -> None:
         antiwindup = choice(ANTIWINDUP, fields["antiwindup"][0], "antiwindup")
         derivative = choice(DERIVATIVES, fields["derivative"][0], "derivative")
-        cutoff = fields["derivative_cutoff_hz"][0]
-        if not cutoff > 0.0:
-            raise ValueError(f"derivative_cutoff_hz must be > 0 (got {cutoff!r})")
+        cutoff = fields["derivative_cutoff_hz"][0]  # > 0: checked as declared (base class)
         self.kp, self.ki, self.kd = fields["kp"][0], fields["ki"][0], fields["kd"][0]
         self.antiwindup, self.derivative_source = antiwindup, derivative
         self.tracking_gain = fields["tracking_gain"][0]
@@ -181,3 +181,4 @@ class PdGravityController(PidController):
 
     kind = "pd_gravity"
     params_class = PdGravityParams
+    keys = params_class

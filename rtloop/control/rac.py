@@ -192,6 +192,7 @@ class RobustAdaptiveController(Controller):
     """The RAC of Section 3 for one joint (see the module docstring for the equations)."""
 
     kind = "rac"
+    keys = RacParams
 
     def __init__(self, params: RacParams, period: float) -> None:
         p = params.order
@@ -255,9 +256,7 @@ class RobustAdaptiveController(Controller):
 
     def _load(self, fields: dict[str, list[float]]) -> None:
         saturation = choice(SATURATION_MODES, fields["saturation"][0], "saturation")
-        cutoff = fields["derivative_cutoff_hz"][0]
-        if not cutoff > 0.0:
-            raise ValueError(f"derivative_cutoff_hz must be > 0 (got {cutoff!r})")
+        cutoff = fields["derivative_cutoff_hz"][0]  # > 0: checked as declared (base class)
         p = self.p
         self.gains = InnerLoopGains(*fields["K"])
         self.reference_model.load(self.gains, fields["reference_model"])
