@@ -14,11 +14,8 @@ A normal run config (plant, driver, joints, a stabilising controller such as ``p
    part and reports the fit; prints the models, poles and zeros; writes the model file that the
    ``identified`` plant reads, and with ``--plot DIR`` the figures of :mod:`rtloop.ident_plots`.
 
-``[identify]`` keys: ``joint`` (default: the first), ``sample_time`` (s, a multiple of
-``run.period``; default 0.05), ``na``, ``nb``, ``delay`` (ARX orders; default 2, 2, 1 as (56)),
-``c`` (P(0) = c I; default 1000), ``forgetting`` (default 1), ``dwell`` (s), ``steps``,
-``validation_steps`` (rad), ``out`` (model file, relative to the config's folder; default
-``models/<config name>.toml`` in the current directory).
+``[identify]``'s keys, their defaults and bounds are declared once, in
+:class:`IdentifySettings` (the README's key reference is generated from it).
 """
 
 from __future__ import annotations
