@@ -71,12 +71,12 @@ class Controller:
       tick's request (0 when none), for anti-windup; the default ignores it;
     - the parameter forms of the module docstring.
 
-    A subclass sets ``kind`` and ``keys`` (the dataclass that declares its table's keys with
-    :func:`rtloop.settings.setting`: a field of the numeric form named after a declared key is
-    checked against that key's bounds at every load, so a change record meets the config's
-    bounds, from the one declaration), builds its structure (e.g. p filters) in ``__init__`` before
-    calling ``super().__init__``, and implements ``layout``, ``encode``, ``decode``, ``_load``,
-    ``reset`` and ``step``.
+    A subclass sets ``kind`` and ``keys``, builds its structure (e.g. p filters) in ``__init__``
+    before calling ``super().__init__``, and implements ``layout``, ``encode``, ``decode``,
+    ``_load``, ``reset`` and ``step``. ``keys`` is the dataclass that declares the kind's table
+    (:func:`rtloop.settings.setting`): every load checks a field of the numeric form named after
+    a declared key against that key's bounds, so a change record meets the bounds the config's
+    parser applies, from the one declaration.
     """
 
     kind: ClassVar[str] = ""
