@@ -246,3 +246,57 @@ def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
     assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
+
+
+# --------------------------------------------------------------- decl-control's tables
+
+
+def _controller(table, period=0.005):
+    from rtloop.control import parse_controller
+
+    return parse_controller(Section(copy.deepcopy(table), "t.toml", "controller"), period)[1]
+
+
+def test_what_depends_on_another_key_is_read_as_before():
+    """The defaults, lengths and bounds that depend on another key (adjusted at the read)."""
+    rac2 = {"kind": "rac", "K": [64.0, 16.0], "rac": {"p": 2, "theta_weights": [1, 2, 3, 4]}}
+    params = _controller(rac2)
+    assert params.gains.k0 == 64.0  # K0: k1
+    assert params.b == params.mu_initial == params.mu_integral == (0.0, 0.0)  # p zeros
+    for change, problem in (
+            ({"b": [0.0]}, r"controller\.rac\.b: must have 2 elements"),
+            ({"theta_weights": [1, 2, 3]}, r"rac\.theta_weights: must have 4 elements"),
+            ({"theta_weights": None}, r"controller\.rac\.theta_weights: missing \(required\)"),
+            ({"derivative_cutoff_hz": 100.0}, r"derivative_cutoff_hz: must be < 100")):
+        table = copy.deepcopy(rac2)
+        table["rac"].update(change)
+        table["rac"] = {k: v for k, v in table["rac"].items() if v is not None}
+        with pytest.raises(ConfigError, match=problem):
+            _controller(table)
+    lyapunov = {"kind": "rac", "K": [64.0, 16.0],
+                "rac": {"p": 2, "lyapunov": {"alpha": [50.0, 24.0], "alpha0": [35.0, 10.0],
+                                             "Q_diagonal": [1.0, 1.0, 1.0]}}}
+    with pytest.raises(ConfigError, match=r"lyapunov\.Q_diagonal: must have 4 elements"):
+        _controller(lyapunov)
+    pid_table = {"kind": "pid", "pid": {"kp": 64.0, "ki": 128.0}}
+    assert _controller(pid_table).tracking_gain == 2.0  # ki / kp
+    gravity = {"kind": "pd_gravity", "pd_gravity": {"kp": 64.0}}
+    with pytest.raises(ConfigError, match=r"pd_gravity\.gravity_voltage: missing \(required\)"):
+        _controller(gravity)
+    gravity["pd_gravity"].update(gravity_voltage=0.5, ki=1.0)  # no integrator: not a key
+    with pytest.raises(ConfigError, match=r"pd_gravity\.ki: unknown key"):
+        _controller(gravity)
+
+
+def test_an_unset_ramp_stop_rises_for_ever_and_an_identify_default_is_the_configs():
+    from rtloop.ident_cli import parse_identify
+
+    ramp = signals.parse_signal(Section({"kind": "ramp", "slope": 0.5}, "t.toml", "r"))
+    assert ramp.stop is None and ramp.value(1e6) == 5e5 and ramp.bounds(10.0) == (0.0, 5.0)
+    table = {"dwell": 1.0, "steps": [0.1, 0.2], "validation_steps": [0.3]}
+    settings = parse_identify(Section(dict(table), "cfg/x.toml", "identify"), "j1", "cfg/x.toml")
+    assert settings.joint == "j1" and settings.out == "models/x.toml"
+    assert (settings.na, settings.nb, settings.delay) == (2, 2, 1) and settings.c == 1000.0
+    settings = parse_identify(Section({**table, "out": "m.toml", "joint": "j2"}, "cfg/x.toml",
+                                      "identify"), "j1", "cfg/x.toml")
+    assert settings.joint == "j2" and settings.out == "cfg/m.toml"
