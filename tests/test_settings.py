@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import tomllib
 
 import pytest
@@ -277,6 +278,21 @@ def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
 
 
 # --------------------------------------------------------------- decl-control's tables
+
+_CONTROL_KEYS = re.compile(r"joints\.[^.]+\.(controller|reference|disturbance)(\.|$)|identify\.")
+
+
+def test_the_controller_signal_and_identify_tables_read_no_key_by_hand(monkeypatch):
+    """Every controller kind and form, every signal kind, [identify]: no key read by hand,
+    whatever the other tables still pending (``joints.*`` covers the joints' own keys until
+    vmax and limits are declared)."""
+    loads = _loads()
+    cases = ["identify.toml", "step.toml", "cycloid.toml", "two_link.toml",
+             *(c for c in loads if c.startswith(("controller ", "reference ", "disturbance ")))]
+    for case in cases:
+        by_hand = _keys_read_by_hand(monkeypatch, loads[case])
+        monkeypatch.undo()
+        assert not sorted(k for k in by_hand if _CONTROL_KEYS.match(k)), case
 
 
 def _controller(table, period=0.005):
