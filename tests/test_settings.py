@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import re
 import tomllib
 
@@ -13,20 +14,32 @@ import pytest
 from runs import CONFIGS, ROOT
 
 from drivers.can import CanParams
+from drivers.comedi import ComediParams
+from drivers.daq import DaqParams
+from drivers.inprocess import InProcessOutput, InProcessSensors
 from emulator.can_drive import DriveParams, DriveSetup
+from emulator.config import EmulatorSettings
+from emulator.daq_card import CardSettings
 from rtloop import signals
 from rtloop.config import ControlSettings, TelemetrySettings, load_config
 from rtloop.control import ControllerSettings, pd, pid, rac
+from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
 from rtloop.ident_cli import IdentifySettings
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
+from rtloop.security import CurveClient, CurveServer
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
 from rtloop.wire import vesc
 
 TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
           "telemetry": TelemetrySettings, "control": ControlSettings,
+          "driver": DriverSettings, "driver.inprocess.sensors": InProcessSensors,
+          "driver.inprocess.output": InProcessOutput, "driver.daq": DaqParams,
+          "driver.comedi": ComediParams, "emulator": EmulatorSettings,
+          "emulator.card": CardSettings,
           "driver.can": CanParams, "driver.can.joints.joint1": vesc.JointDrive,
           "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
+          "control.curve": CurveServer, "driver.daq.curve": CurveClient,
           # decl-control: the controllers (NAME: a joint), the signals, [identify]
           "joints.NAME.controller": ControllerSettings,
           "joints.NAME.controller.rac": rac.RacParams,
@@ -55,12 +68,16 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
     defaults = {name: f.default for name, f in declared_keys(cls).items()
                 if f.default is not dataclasses.MISSING and f.default is not None}  # None: unset
     data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    assert data == defaults and declared_keys(cls)  # every declared default, nothing else
-    # (a table may have none: [joints.NAME.controller] is kind, K and K0, all without one)
+    assert data == defaults  # every declared default, nothing else
+    block = key_reference(table, cls)  # and every key, a required or unset one as a comment
+    assert [line.split()[1 if line.startswith("#") else 0] for line in block.splitlines()[1:]] \
+        == list(declared_keys(cls))
 
 
 @pytest.mark.parametrize("cls", [RealtimeSettings, OverrunSettings, TelemetrySettings,
-                                 ControlSettings, DriveParams])
+                                 ControlSettings, DriverSettings, InProcessSensors,
+                                 InProcessOutput, DaqParams, ComediParams, EmulatorSettings,
+                                 CardSettings, DriveParams])
 def test_an_empty_table_reads_as_the_dataclass_defaults(cls):
     assert read_settings(cls, Section({}, "t.toml", "t")) == cls()
 
@@ -200,6 +217,7 @@ def _loads():
     """Every shipped config, with each driver kind, every controller kind and signal kind."""
     from controller_cases import CASES
 
+    from emulator.config import load_emulator_config, parse_settings
     from rtloop.config import load_config
     from rtloop.ident_cli import load_identify_config
     loads = {}
@@ -216,6 +234,17 @@ def _loads():
         loads[case] = lambda target=target, value=value: load_config(
             CONFIGS / "step.toml", [f"joints.joint1.{target}={value}"])
     loads["reference table file"] = _load_table_file
+    # The emulator process's own reading of a config (python -m emulator): [driver] kind, the card.
+    loads["step.toml as the emulator reads it"] = lambda: parse_settings(
+        load_emulator_config(CONFIGS / "step.toml"))
+    # The curve tables are read only when given (their files need only exist to load).
+    key, keys = json.dumps(str(CONFIGS / "step.toml")), json.dumps(str(CONFIGS))
+    server = f"{{secret_key = {key}, allowed_clients = {keys}}}"
+    loads["step.toml daq to a running emulator, CURVE"] = lambda: load_config(
+        CONFIGS / "step.toml", ['driver.kind="daq"', 'driver.daq.endpoint="tcp://10.0.0.2:9874"',
+                                f"driver.daq.curve={{secret_key = {key}, server_key = {key}}}",
+                                f"emulator.curve={server}", f"control.curve={server}",
+                                f"telemetry.curve={server}"])
     for case, overrides in CAN_VARIANTS.items():
         loads[f"can_step.toml {case}"] = lambda overrides=overrides: load_config(
             CONFIGS / "can_step.toml", overrides)
@@ -252,11 +281,6 @@ NOT_YET_DECLARED = (
     "rig.",                # decl-rig: [rig], [rig.joints.*]
     "emulator.truth.",     # decl-rig
     "joints.*",            # decl-rig: [joints.*] vmax, limits (not the controller)
-    "driver.kind",         # decl-daq
-    "driver.daq.",         # decl-daq
-    "driver.comedi.",      # decl-daq
-    "driver.inprocess.",   # decl-daq
-    "emulator.",           # decl-daq: [emulator] (the card)
 )
 
 
@@ -344,6 +368,87 @@ def test_an_unset_ramp_stop_rises_for_ever_and_an_identify_default_is_the_config
     settings = parse_identify(Section({**table, "out": "m.toml", "joint": "j2"}, "cfg/x.toml",
                                       "identify"), "j1", "cfg/x.toml")
     assert settings.joint == "j2" and settings.out == "cfg/m.toml"
+
+
+# ------------------------------------------------ the driver and emulator tables (decl-daq)
+
+
+def test_the_declared_driver_kinds_are_the_registrys():
+    """[driver] kind is declared where the emulator can read it (it may not import the
+    registry): the declaration's choices and default must be the registry's kinds."""
+    from drivers.registry import DRIVERS
+
+    kind = declared_keys(DriverSettings)["kind"]
+    assert kind.metadata["choices"] == tuple(sorted(DRIVERS)) and kind.default in DRIVERS
+
+
+@pytest.mark.parametrize("loader", ["run", "emulator"])
+def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declaration(loader):
+    """The emulator process (python -m emulator) reads [driver] kind and [emulator] with the
+    run's declarations: the same refusals, naming the same file and key. It once took any
+    kind."""
+    from emulator.config import load_emulator_config, parse_settings
+
+    def load(*overrides):
+        if loader == "run":
+            return load_config(CONFIGS / "step.toml", list(overrides)).emulator
+        return parse_settings(load_emulator_config(CONFIGS / "step.toml", list(overrides)))
+
+    with pytest.raises(ConfigError, match=r"step\.toml: driver\.kind: must be one of 'can', "
+                                          r"'comedi', 'daq', 'inprocess' \(got 'dac'\)"):
+        load('driver.kind="dac"')
+    for override, problem in (
+            ("emulator.card.wall_watchdog=3601", r"emulator\.card\.wall_watchdog: must be <= 3600"),
+            ("emulator.card.watchdog=-0.1", r"emulator\.card\.watchdog: must be >= 0"),
+            ("emulator.card.ideal_sensors=1", r"emulator\.card\.ideal_sensors: must be true or"),
+            ("emulator.hold_cpu_dma_latency=0", r"emulator\.hold_cpu_dma_latency: must be true"),
+            ('emulator.endpoint="udp://x"', r"emulator\.endpoint: must be ipc://PATH")):
+        with pytest.raises(ConfigError, match=problem):
+            load(override)
+    settings = load("emulator.card.watchdog=0.25", "emulator.card.ideal_sensors=true")
+    assert settings.card == CardSettings(watchdog=0.25, ideal_sensors=True)
+    assert load().card == CardSettings() and load().endpoint == "tcp://127.0.0.1:9874"
+
+
+@pytest.mark.parametrize("override, problem", [
+    # one endpoint check for both ends of the card link: the driver's copy had no length cap
+    ('driver.daq.endpoint="tcp://' + "h" * 300 + ':9874"', r"driver\.daq\.endpoint: must be ipc"),
+    ('emulator.endpoint="tcp://' + "h" * 300 + ':9874"', r"emulator\.endpoint: must be ipc"),
+    ('driver.daq.endpoint="udp://x"', r"driver\.daq\.endpoint: must be ipc://PATH"),
+    ('driver.daq.endpoint="shm://../x"', r"driver\.daq\.endpoint: shm://NAME: NAME must"),
+    ('driver.daq.child_link="tcp"', r"driver\.daq\.child_link: must be one of 'shm', 'ipc'"),
+    ("driver.daq.timeout=0", r"driver\.daq\.timeout: must be > 0"),
+    ("driver.daq.timeout=61", r"driver\.daq\.timeout: must be <= 60"),
+    ("driver.daq.retries=101", r"driver\.daq\.retries: must be <= 100"),
+    ("driver.daq.reset=1", r"driver\.daq\.reset: must be true or false"),
+    ("driver.inprocess.sensors.enabled=0", r"driver\.inprocess\.sensors\.enabled: must be true"),
+    ("driver.inprocess.output.enabled=0", r"driver\.inprocess\.output\.enabled: must be true"),
+    ("driver.comedi.pot_range=64", r"driver\.comedi\.pot_range: must be <= 63"),
+    ("driver.comedi.pot_gain=0", r"driver\.comedi\.pot_gain: must be > 0"),
+    ("driver.comedi.supply=1001", r"driver\.comedi\.supply: must be <= 1000"),
+    ("driver.comedi.ready_bit=-2", r"driver\.comedi\.ready_bit: must be >= -1"),
+    ("driver.comedi.pot_channels=[1.5]", r"driver\.comedi\.pot_channels: must be an array of "
+                                         r"channel numbers"),
+    ('driver.comedi.aref="floating"', r"driver\.comedi\.aref: must be one of 'common', 'diff'"),
+    ('driver.comedi.device="/etc/passwd"', r"driver\.comedi\.device: must be a device node"),
+])
+def test_the_driver_tables_keep_their_bounds_and_messages(override, problem):
+    with pytest.raises(ConfigError, match=r"step\.toml: " + problem):
+        load_config(CONFIGS / "step.toml", [override])
+
+
+def test_the_driver_tables_read_their_declared_defaults():
+    from drivers.comedi import parse as parse_comedi
+    from drivers.daq import parse as parse_daq
+    from drivers.inprocess import InProcessParams
+    from drivers.inprocess import parse as parse_inprocess
+
+    assert parse_daq(Section({}, "t.toml", "driver.daq")) == DaqParams()
+    assert parse_daq(Section({"endpoint": ""}, "t.toml", "driver.daq")).endpoint is None
+    assert parse_comedi(Section({}, "t.toml", "driver.comedi")) == ComediParams()
+    assert parse_comedi(Section({"pot_channels": [3]}, "t.toml", "c")).pot_channels == (3,)
+    assert parse_inprocess(Section({}, "t.toml", "driver.inprocess")) == InProcessParams()
+    assert InProcessParams() == InProcessParams(sensors=True, output=False)
 
 
 # --------------------------------------------------------------- the CAN tables
