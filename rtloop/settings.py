@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -421,9 +422,16 @@ def declared_keys(cls: type) -> dict[str, dataclasses.Field]:
     return {f.name: f for f in dataclasses.fields(cls) if "doc" in f.metadata}
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    # Once per class: get_type_hints compiles every string annotation (``from __future__ import
+    # annotations``) again at each call, ten times the cost of reading a table.
+    return typing.get_type_hints(cls)
+
+
 def _declared_type(cls: type, name: str) -> tuple[Any, bool]:
     """The annotated type of a declared key, and whether it is optional (``X | None``)."""
-    kind = typing.get_type_hints(cls)[name]
+    kind = _type_hints(cls)[name]
     args = typing.get_args(kind)
     if type(None) in args and len(args) == 2:
         return next(a for a in args if a is not type(None)), True

@@ -13,7 +13,7 @@ from dataclasses import MISSING, dataclass
 from typing import Any
 
 from rtloop.control import inner_loop, pd, pid, rac
-from rtloop.control.base import Controller, resolved
+from rtloop.control.base import Controller
 from rtloop.control.reference_model import InnerLoopSettings
 from rtloop.settings import Section, read_setting, setting
 
@@ -32,7 +32,6 @@ CONTROLLERS: dict[str, tuple[Callable[[Section, float], Any], type[Controller]]]
 
 
 
-@resolved
 @dataclass(frozen=True, kw_only=True)
 class ControllerSettings(InnerLoopSettings):
     """The ``[joints.<name>.controller]`` table's own keys: the inner loop's ``K``, ``K0``

@@ -20,24 +20,10 @@ from __future__ import annotations
 
 import math
 import operator
-import typing
 from collections.abc import Sequence
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 from rtloop.settings import declared_keys
-
-D = TypeVar("D", bound=type)
-
-
-def resolved(cls: D) -> D:
-    """A declaration of keys (a dataclass of :func:`rtloop.settings.setting` fields) with its
-    annotations evaluated once, here. A workaround: ``read_setting`` looks the key's type up
-    with ``typing.get_type_hints`` at every read, which compiles each string annotation of
-    ``from __future__ import annotations`` again; the controller tables are read at every
-    run-time ``set``, on a thread of the loop's process. (A cache of the declared types in
-    rtloop.settings makes this unneeded.)"""
-    cls.__annotations__ = typing.get_type_hints(cls)
-    return cls
 
 _BOUNDS = (("gt", operator.gt, ">"), ("ge", operator.ge, ">="), ("lt", operator.lt, "<"),
            ("le", operator.le, "<="))

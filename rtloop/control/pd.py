@@ -19,13 +19,12 @@ from __future__ import annotations
 
 from dataclasses import MISSING, dataclass
 
-from rtloop.control.base import Controller, ParameterLayout, resolved
+from rtloop.control.base import Controller, ParameterLayout
 from rtloop.settings import MAX_GAIN, Section, read_settings, setting
 
 MAX_HOLD = 60.0  # s, the longest sample-and-hold
 
 
-@resolved
 @dataclass(frozen=True)
 class PdSettings:
     """``[controller.pd]``, the keys (``hold`` in seconds; the params hold it in ticks)."""

@@ -25,7 +25,7 @@ import math
 from dataclasses import MISSING, dataclass
 from typing import ClassVar
 
-from rtloop.control.base import Controller, ParameterLayout, choice, resolved
+from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
 from rtloop.settings import (
     MAX_GAIN,
@@ -40,7 +40,6 @@ ANTIWINDUP = ("back_calculation", "conditional", "none")
 DERIVATIVES = ("tacho", "filtered")
 
 
-@resolved
 @dataclass(frozen=True, kw_only=True)
 class PidParams:
     """``[controller.pid]``: the PID law's keys, declared here."""
@@ -62,7 +61,6 @@ class PidParams:
                                      ge=-MAX_GAIN, le=MAX_GAIN)
 
 
-@resolved
 @dataclass(frozen=True, kw_only=True)
 class PdGravityParams(PidParams):
     """``[controller.pd_gravity]``: the PID law with no integrator (its keys are not read) and

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from scipy import linalg
 
-from rtloop.control.base import Controller, ParameterLayout, choice, resolved
+from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
 from rtloop.control.reference_model import (
     InnerLoopGains,
@@ -104,7 +104,6 @@ def aleph_chain_matrices(b: list[float], period: float) -> tuple[np.ndarray, np.
 SATURATION_MODES = ("paper", "back_calculation", "freeze")
 
 
-@resolved
 @dataclass(frozen=True, kw_only=True)
 class RacParams:
     """Validated parameters of one joint's RAC: ``gains`` (``K``, ``K0`` of the controller
@@ -142,7 +141,6 @@ class RacParams:
         return len(self.b)
 
 
-@resolved
 @dataclass(frozen=True)
 class LyapunovSettings:
     """``[controller.rac.lyapunov]``: theta's weights (42) as the last row of P solving the

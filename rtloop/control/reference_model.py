@@ -17,11 +17,9 @@ from dataclasses import MISSING, dataclass
 import numpy as np
 from scipy import signal
 
-from rtloop.control.base import resolved
 from rtloop.settings import MAX_GAIN, Section, read_setting, setting
 
 
-@resolved
 @dataclass(frozen=True)
 class InnerLoopSettings:
     """The keys of (13) in the ``controller`` table itself, shared by ``rac`` and
