@@ -15,7 +15,8 @@ import warnings
 
 import numpy as np
 
-from rtloop.ident_cli import load_identify_config, run_identification
+from rtloop.ident_cli import run_identification
+from rtloop.identify_config import load_identify_config
 
 
 def main(argv: list[str]) -> None:

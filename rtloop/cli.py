@@ -124,18 +124,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                              ring_seconds=args.ring_seconds)
     session = RunSession(config, options, args.config, overrides)
     try:
-        with session:
-            for line in session.warnings:
-                print(f"rtloop: {line}", file=sys.stderr)
-            for line in session.notes:
-                print(line, flush=True)
-            told = len(session.warnings)
-            result = session.run()
-            for line in session.warnings[told:]:  # the companion's, at its end
-                print(line, file=sys.stderr)
+        result = session.run_and_tell()
     except StartError as exc:
-        for line in session.warnings:
-            print(f"rtloop: {line}", file=sys.stderr)
         print(f"rtloop: {exc}; not starting (exit {int(exc.exit_code)})", file=sys.stderr)
         return int(exc.exit_code)
     if args.summary:

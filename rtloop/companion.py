@@ -196,7 +196,12 @@ class Companion:
 
         args = self.args
         try:
-            config = load_config(args.config, args.set or [])
+            if args.identify:  # the effective config of `rtloop identify`, as it loaded it
+                from rtloop.identify_config import load_identify_config
+
+                config, _ = load_identify_config(args.config, args.set or [])
+            else:
+                config = load_config(args.config, args.set or [])
         except ConfigError as exc:
             raise _NotReady(f"config error: {exc}", 2) from None
         context: zmq.Context = zmq.Context.instance()
@@ -350,6 +355,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--loop-pid", type=int, required=True)
     parser.add_argument("--config", required=True)
     parser.add_argument("--set", action="append", metavar="KEY=VALUE")
+    parser.add_argument("--identify", action="store_true",
+                        help="the config is an `rtloop identify` one")
     parser.add_argument("--log")
     parser.add_argument("--telemetry", metavar="ENDPOINT")
     parser.add_argument("--control", metavar="ENDPOINT")

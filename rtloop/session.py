@@ -36,7 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -313,6 +313,10 @@ class SessionOptions:
     control: str | bool | None = None  # --control [ENDPOINT]
     progress: bool = False  # stdout is a terminal
     ring_seconds: float = RING_SECONDS
+    # An `rtloop identify` config ([identify] sets the reference and duration): the companion
+    # loads it as the command did; ``header`` goes into the run log's header as it is.
+    identify: bool = False
+    header: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 class StartError(Exception):
@@ -398,7 +402,7 @@ class RunSession:
             out_path, in_path = directory / "out.ring", directory / "in.ring"
             ring.create(out_path, records, 8 * (TIMING_FIELDS + len(loop.columns)))
             ring.create(in_path, 64, 8 * CHANGE_FLOATS)
-            header = run_header(config, loop.columns)
+            header = {**run_header(config, loop.columns), **options.header}
             (directory / "header.msgpack").write_bytes(msgpack.packb(plain(header),
                                                                      use_bin_type=True))
         except (OSError, ValueError) as exc:
@@ -407,6 +411,8 @@ class RunSession:
                 "--duration", repr(config.run.duration), "--config", self.config_file]
         for o in self.overrides:
             argv += ["--set", o]
+        if options.identify:
+            argv.append("--identify")
         if options.log_path:
             argv += ["--log", str(options.log_path)]
         if telemetry.enabled:
@@ -443,6 +449,28 @@ class RunSession:
         if others:
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(companion.process.pid, others)
+
+    def run_and_tell(self, before: Callable[[RunSession], None] | None = None) -> Any:
+        """Start, say the notes (stdout) and warnings (stderr), call ``before`` (e.g. to add a
+        sink to the loop), run, say the companion's last words, stop: the RunResult. A start
+        that fails raises :class:`StartError` after the warnings were said."""
+        try:
+            with self:
+                for line in self.warnings:
+                    print(f"rtloop: {line}", file=sys.stderr)
+                for line in self.notes:
+                    print(line, flush=True)
+                told = len(self.warnings)
+                if before is not None:
+                    before(self)
+                result = self.run()
+                for line in self.warnings[told:]:  # the companion's, at its end
+                    print(line, file=sys.stderr)
+        except StartError:
+            for line in self.warnings:
+                print(f"rtloop: {line}", file=sys.stderr)
+            raise
+        return result
 
     def run(self) -> Any:
         """The run itself (signals ask for a safe stop); its :class:`RunResult`. After it,

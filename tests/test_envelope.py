@@ -295,7 +295,7 @@ def test_a_v_in_range_upside_down_is_a_config_error():
 @pytest.mark.parametrize("name", ["step", "step_without_rac", "cycloid", "two_link", "can_step",
                                   "identify"])
 def test_every_shipped_config_sets_position_and_speed_limits(name):
-    from rtloop.ident_cli import load_identify_config
+    from rtloop.identify_config import load_identify_config
 
     path = CONFIGS / f"{name}.toml"
     config = load_identify_config(path)[0] if name == "identify" else load_config(path)

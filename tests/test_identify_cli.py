@@ -30,7 +30,7 @@ def run_cli(*argv: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def identified(tmp_path_factory):
     """`rtloop identify configs/identify.toml` on the identified plant T(s) (62)."""
-    from rtloop.ident_cli import load_identify_config
+    from rtloop.identify_config import load_identify_config
 
     config, _ = load_identify_config(IDENTIFY)
     assert config.plant_kind == "identified" and config.driver.sensors  # the rig's sensor chain

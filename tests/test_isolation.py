@@ -153,6 +153,29 @@ def test_the_loop_process_has_no_threads_but_its_own(tmp_path):
     assert len(read_log(tmp_path / "a.rtlog").data) == 4000
 
 
+def test_the_identification_experiment_runs_isolated_like_a_run(tmp_path):
+    """`rtloop identify` is a run like any other: the log (with its [identify] header) and the
+    telemetry in the companion, the loop's process alone with its thread."""
+    from rtloop.identify_config import load_identify_config
+
+    config, settings = load_identify_config(CONFIGS / "identify.toml")
+    log = tmp_path / "identify.rtlog"
+    proc = probe(tmp_path, "identify", CONFIGS / "identify.toml", "--log", log,
+                 "--out", tmp_path / "model.toml", "--set", "telemetry.enabled=true",
+                 "--set", f'telemetry.endpoint="ipc://{tmp_path}/tl"', sample="10,2000",
+                 stdout=subprocess.DEVNULL)
+    assert proc.wait(timeout=120) == 0
+    result = json.loads((tmp_path / "probe.json").read_text())
+    assert len(result["samples"]) == 2
+    for s in result["samples"]:
+        assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1, s
+        assert s["sockets"] == [], s
+    run = read_log(log)
+    assert len(run.data) == config.run.ticks and consecutive_ticks(run) == config.run.ticks
+    assert run.header["identify"]["dwell"] == settings.dwell
+    assert (tmp_path / "model.toml").exists()
+
+
 @pytest.mark.parametrize("link", ["shm", "ipc"])
 def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path, link):
     """Over ipc the daq driver's own ZeroMQ socket brings libzmq's two threads (its I/O thread

@@ -25,7 +25,7 @@ from rtloop.config import ControlSettings, TelemetrySettings, load_config
 from rtloop.control import ControllerSettings, pd, pid, rac
 from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
-from rtloop.ident_cli import IdentifySettings
+from rtloop.identify_config import IdentifySettings
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.security import CurveClient, CurveServer
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
@@ -219,7 +219,7 @@ def _loads():
 
     from emulator.config import load_emulator_config, parse_settings
     from rtloop.config import load_config
-    from rtloop.ident_cli import load_identify_config
+    from rtloop.identify_config import load_identify_config
     loads = {}
     for path in sorted(CONFIGS.glob("*.toml")):
         load = load_identify_config if path.name == "identify.toml" else load_config
@@ -357,7 +357,7 @@ def test_what_depends_on_another_key_is_read_as_before():
 
 
 def test_an_unset_ramp_stop_rises_for_ever_and_an_identify_default_is_the_configs():
-    from rtloop.ident_cli import parse_identify
+    from rtloop.identify_config import parse_identify
 
     ramp = signals.parse_signal(Section({"kind": "ramp", "slope": 0.5}, "t.toml", "r"))
     assert ramp.stop is None and ramp.value(1e6) == 5e5 and ramp.bounds(10.0) == (0.0, 5.0)
