@@ -14,11 +14,9 @@ A normal run config (plant, driver, joints, a stabilising controller such as ``p
    part and reports the fit; prints the models, poles and zeros; writes the model file that the
    ``identified`` plant reads, and with ``--plot DIR`` the figures of :mod:`rtloop.ident_plots`.
 
-``[identify]`` keys: ``joint`` (default: the first), ``sample_time`` (s, a multiple of
-``run.period``; default 0.05), ``na``, ``nb``, ``delay`` (ARX orders; default 2, 2, 1 as (56)),
-``c`` (P(0) = c I; default 1000), ``forgetting`` (default 1), ``dwell`` (s), ``steps``,
-``validation_steps`` (rad), ``out`` (model file, relative to the config's folder; default
-``models/<config name>.toml`` in the current directory).
+``[identify]``'s keys, their defaults and bounds are declared once, in
+:class:`rtloop.identify_config.IdentifySettings` (the README's key reference is generated
+from it).
 """
 
 from __future__ import annotations
@@ -35,10 +33,9 @@ import numpy as np
 import rtloop
 from drivers import make_driver
 from rtloop.clock import make_clock
-from rtloop.config import Config, parse_config
-from rtloop.errors import ConfigError, ExitCode
+from rtloop.config import Config
+from rtloop.errors import ExitCode
 from rtloop.ident import (
-    ArxStructure,
     IdentificationError,
     IdentifiedModel,
     OnlineArxEstimator,
@@ -52,105 +49,8 @@ from rtloop.ident import (
     simulate_arx,
     write_model,
 )
-from rtloop.loop import Loop, RunResult, stop_on_signals
-from rtloop.settings import Section, apply_overrides, read_toml
-
-MAX_SET_POINTS = 10_000
-
-
-@dataclass(frozen=True)
-class IdentifySettings:
-    """``[identify]``, validated."""
-
-    joint: str
-    sample_time: float
-    structure: ArxStructure
-    c: float
-    forgetting: float
-    dwell: float
-    steps: tuple[float, ...]
-    validation_steps: tuple[float, ...]
-    out: str
-
-    @property
-    def duration(self) -> float:
-        return self.dwell * (len(self.steps) + len(self.validation_steps))
-
-    @property
-    def estimation_samples(self) -> int:
-        return round(self.dwell * len(self.steps) / self.sample_time)
-
-    def reference_points(self) -> list[list[float]]:
-        levels = self.steps + self.validation_steps
-        return [[i * self.dwell, level] for i, level in enumerate(levels)]
-
-
-def parse_identify(s: Section, first_joint: str, config_file: str) -> IdentifySettings:
-    na = s.integer("na", 2, ge=1, le=10)
-    nb = s.integer("nb", 2, ge=1, le=10)
-    delay = s.integer("delay", 1, ge=0, le=10)
-    sample_time = s.number("sample_time", 0.05, gt=0.0, le=10.0)
-    dwell = s.number("dwell", gt=0.0, le=3600.0)
-    if dwell < 10 * sample_time:
-        raise s.error("dwell", f"must hold each set point for at least 10 samples "
-                               f"({10 * sample_time:g} s)")
-    steps = s.numbers("steps", min_length=2)
-    validation = s.numbers("validation_steps", min_length=1)
-    if len(steps) + len(validation) > MAX_SET_POINTS:
-        raise s.error("steps", f"at most {MAX_SET_POINTS} set points in all")
-    if abs(round(dwell / sample_time) * sample_time - dwell) > 1e-9 * dwell:
-        raise s.error("dwell", f"must be a multiple of sample_time = {sample_time:g} s")
-    settings = IdentifySettings(
-        joint=s.string("joint", first_joint),
-        sample_time=sample_time,
-        structure=ArxStructure(na, nb, delay),
-        c=s.number("c", 1000.0, gt=0.0, le=1e12),
-        forgetting=s.number("forgetting", 1.0, gt=0.0, le=1.0),
-        dwell=dwell,
-        steps=tuple(steps),
-        validation_steps=tuple(validation),
-        # written here: relative to the config's folder (the README's rule); else the default
-        # in the current directory
-        out=str(Path(config_file).parent / s.string("out")) if s.has("out")
-        else str(Path("models") / f"{Path(config_file).stem}.toml"),
-    )
-    s.finish()
-    return settings
-
-
-def load_identify_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (),
-                         ) -> tuple[Config, IdentifySettings]:
-    """Read the config, take out ``[identify]``, set the reference and duration it implies,
-    validate the rest as a run config. Errors name the file and key (ConfigError)."""
-    file = str(path)
-    data = apply_overrides(read_toml(path), overrides, file)
-    top = Section(data, file)
-    joints = data.get("joints")
-    first = next(iter(joints), "") if isinstance(joints, dict) else ""
-    settings = parse_identify(top.section("identify", required=True), first, file)
-    data = {k: v for k, v in data.items() if k != "identify"}
-    run = data.get("run")
-    if isinstance(run, dict):
-        if "duration" in run:
-            raise ConfigError(file, "run.duration", "is set by [identify]: dwell x number of "
-                                                    "set points; remove it")
-        run["duration"] = settings.duration
-    if isinstance(joints, dict):
-        joint = joints.get(settings.joint)
-        if not isinstance(joint, dict):
-            raise ConfigError(file, "identify.joint", f"no joint {settings.joint!r} "
-                                                      f"(joints: {', '.join(joints)})")
-        if "reference" in joint:
-            raise ConfigError(file, f"joints.{settings.joint}.reference",
-                              "is set by [identify] (steps, validation_steps); remove it")
-        joint["reference"] = {"kind": "table", "interpolation": "hold",
-                              "points": settings.reference_points()}
-    config = parse_config(data, file)
-    ratio = settings.sample_time / config.run.period
-    if round(ratio) < 1 or abs(round(ratio) - ratio) > 1e-9 * ratio:
-        raise ConfigError(file, "identify.sample_time", f"must be a multiple of run.period = "
-                                                        f"{config.run.period:g} s")
-    return config, settings
+from rtloop.identify_config import IdentifySettings, load_identify_config
+from rtloop.loop import Loop, RunResult
 
 
 @dataclass
@@ -211,16 +111,24 @@ def analyse(estimator: OnlineArxEstimator, settings: IdentifySettings) -> Identi
         estimator.factor, unsettled)
 
 
-def make_experiment(config: Config, settings: IdentifySettings,
-                    ) -> tuple[Loop, OnlineArxEstimator]:
-    """The ordinary loop of ``config`` (driver registry, clock) with the estimator as a sink."""
-    loop = Loop(config, make_driver(config), make_clock(config.run.clock, config.run.period))
+def add_estimator(loop: Loop, config: Config, settings: IdentifySettings) -> OnlineArxEstimator:
+    """The experiment's estimator, a sink of ``loop``: applied voltage in, measured angle out,
+    decimated to the sample time."""
     factor = round(settings.sample_time / config.run.period)
     estimator = OnlineArxEstimator(loop.columns, settings.joint, factor, settings.structure,
                                    settings.c, settings.forgetting,
                                    settings.estimation_samples, config.run.ticks // factor)
     loop.sinks.append(estimator)
-    return loop, estimator
+    return estimator
+
+
+def make_experiment(config: Config, settings: IdentifySettings,
+                    ) -> tuple[Loop, OnlineArxEstimator]:
+    """The ordinary loop of ``config`` (driver registry, clock) with the estimator as a sink,
+    without a companion (a sweep's, a test's)."""
+    loop = Loop(config, make_driver(config), make_clock(config.run.clock, config.run.period,
+                                                        config.run.realtime, config.run.overrun))
+    return loop, add_estimator(loop, config, settings)
 
 
 def run_identification(config: Config, settings: IdentifySettings,
@@ -242,9 +150,7 @@ def _analyse_or_why(estimator: OnlineArxEstimator, settings: IdentifySettings,
 
 def settings_record(settings: IdentifySettings) -> dict[str, Any]:
     """``settings`` as plain values, for the run log's header."""
-    record = asdict(settings)
-    record.update(record.pop("structure"))
-    return record
+    return asdict(settings)
 
 
 def result_from_log(path: str | Path) -> IdentificationResult:
@@ -258,11 +164,10 @@ def result_from_log(path: str | Path) -> IdentificationResult:
     if not isinstance(record, dict):
         raise LogError(f"{path}: not the log of an identification run (no 'identify' header)")
     try:
-        record = dict(record)
-        structure = ArxStructure(record.pop("na"), record.pop("nb"), record.pop("delay"))
         values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
                                   for k, v in record.items()}
-        settings = IdentifySettings(structure=structure, **values)
+        settings = IdentifySettings(**values)
+        settings.structure  # noqa: B018 - checks the orders as ArxStructure does
     except (TypeError, KeyError, ValueError) as exc:
         raise LogError(f"{path}: unreadable 'identify' header ({exc})") from None
     factor = round(settings.sample_time / log.header["period"])
@@ -325,26 +230,29 @@ def report(result: IdentificationResult) -> list[str]:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from rtloop.runlog import Recorder, run_header
+    """The experiment as ``rtloop run`` runs a config: its own session (the log, telemetry and
+    progress in the companion process, the loop alone in this one), the estimator a sink."""
+    from rtloop.session import RunSession, SessionOptions, StartError
 
-    config, settings = load_identify_config(args.config, list(args.set or []))
-    loop, estimator = make_experiment(config, settings)
+    overrides = list(args.set or [])
+    config, settings = load_identify_config(args.config, overrides)
     if note := _hold_note(config, settings):
         print(note)
-    if args.log:
-        header = run_header(config, loop.columns)
-        header["identify"] = settings_record(settings)
-        recorder = Recorder(args.log, header)
-        try:
-            recorder.open()
-        except OSError as exc:
-            print(f"rtloop: cannot write the run log {args.log}: {exc.strerror or exc}; "
-                  "not starting", file=sys.stderr)
-            return ExitCode.LOG
-        loop.recorder = recorder
+    options = SessionOptions(log_path=Path(args.log) if args.log else None,
+                             progress=sys.stdout.isatty(), identify=True,
+                             header={"identify": settings_record(settings)})
+    session = RunSession(config, options, args.config, overrides)
+    experiment: dict[str, OnlineArxEstimator] = {}
 
-    with stop_on_signals(loop):
-        run = loop.run()
+    def attach(started: RunSession) -> None:
+        experiment["estimator"] = add_estimator(started.loop, config, settings)
+
+    try:
+        run = session.run_and_tell(attach)
+    except StartError as exc:
+        print(f"rtloop: {exc}; not starting (exit {int(exc.exit_code)})", file=sys.stderr)
+        return int(exc.exit_code)
+    estimator = experiment["estimator"]
     print(f"{run.reason}: {run.message} ({run.ticks} ticks, {run.ticks * config.run.period:g} s)")
     if run.exit_code != ExitCode.OK:
         print(f"rtloop: the experiment did not complete: {run.message} "
