@@ -14,11 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtloop.rig import AO_RANGES, JointRig, RigSettings
+from rtloop.rig import AO_RANGES, JointKeys, JointRig, RigSettings
 from rtloop.wire.daq import dac_code, dac_output
 
 __all__ = ["AO_RANGES", "Amplifier", "OutputParams", "OutputStage", "output_params"]
-_RIG = JointRig(0, 0, 0)  # the defaults are the rig table's (rtloop/rig.py), not written again
+_RIG = JointKeys()  # the defaults are the rig table's (rtloop/rig.py), not written again
 
 
 class Amplifier:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtloop.errors import ConfigError
-from rtloop.rig import JointRig, RigSettings
+from rtloop.rig import JointKeys, JointRig, RigSettings
 from rtloop.wire.daq import comedi_from_phys, comedi_to_phys
 
 # The A/D's bipolar ranges by gain code, as comedi's pcl818 driver gives them for the pcl818l
@@ -84,7 +84,7 @@ class GaussianNoise:
         return values
 
 
-_RIG = JointRig(0, 0, 0)  # the defaults are the rig table's (rtloop/rig.py), not written again
+_RIG = JointKeys()  # the defaults are the rig table's (rtloop/rig.py), not written again
 
 
 @dataclass(frozen=True)

@@ -16,34 +16,10 @@ Where the emulated hardware should deliberately differ from what the operator be
 the hardware's true value of any physical key of the rig, plus ``motor_reversed``: absolute
 values, never offsets from the rig, so that a corrected calibration meets the same hardware.
 
-The per-joint keys (defaults for the paper's rig):
-
-===================== ======= ===========================================================
-key                   default meaning
-===================== ======= ===========================================================
-pot_gain              1.5     V/rad of the shaft potentiometer (negative: reads reversed)
-pot_offset            0.0     V at q = 0
-pot_noise             0.02    V std of the potentiometer's white noise, per physics step
-filter_hz             10.0    cut-off of the potentiometer's RC filter; 0 = none
-tacho_gain            5.0     V per rad/s of the tacho-generator (negative: reversed)
-tacho_noise           0.005   V std
-tacho_ripple          0.0     fraction of the reading
-tacho_ripple_cycles   12.0    ripple periods per radian of the joint
-pot_range             0       A/D range (gain) code of the potentiometer's channel
-tacho_range           0       A/D range code of the tacho's channel
-amplifier_gain        2.4     motor V per D/A V: supply / (da_range / 2); negative: the motor
-                              turns the joint negative for positive volts (reversed)
-amplifier_offset      5.0     D/A volts that give 0 V at the motor: da_range / 2
-supply                12.0    V: the amplifier saturates at +-supply
-dead_band             0.0     V at the motor: |output| below it gives 0 V (friction, PWM)
-pot_channel           2j      A/D channel of joint j's potentiometer (joint tables only)
-tacho_channel         2j + 1  A/D channel of its tacho (joint tables only)
-ao_channel            j       D/A channel of its amplifier (joint tables only)
-===================== ======= ===========================================================
-
-Card-wide keys: ``ad_bits`` (12), ``da_bits`` (12), ``da_range`` (10 V, or 5 with the jumper),
-``enable_bit`` (DO bit enabling the amplifiers, 0; -1: none) and ``ready_bit`` (DI bit reading
-back "enabled", 0; -1: none).
+The keys are declared once, with their defaults, bounds and docs: :class:`JointKeys` (every
+joint's, at the top of ``[rig]``; one joint's, in ``[rig.joints.<name>]``; the hardware's, in
+``[emulator.truth]``), the card-wide keys of :class:`RigSettings` and the channels of
+:class:`JointWiring`. The README's key reference is generated from them.
 
 ``include = "FILE"``: lay the ``[rig]`` table of FILE (``rtloop bringup``'s corrected
 calibration) over this one; a relative path is read from this config's directory.
@@ -52,104 +28,132 @@ calibration) over this one; a relative path is read from this config's directory
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from rtloop.errors import ConfigError
-from rtloop.settings import Section, read_toml
+from rtloop.settings import Section, declared_keys, read_setting, read_settings, read_toml, setting
 
 AO_RANGES = (10.0, 5.0)  # the D/A's jumper settings: 0..10 V or 0..5 V
+MAX_GAIN = 1e3  # |V/rad|, |V per rad/s|, |V/V|: beyond any pot, tacho or amplifier
+MAX_VOLTS = 100.0  # an offset or a noise level, V
 
 
 @dataclass(frozen=True)
-class JointRig:
-    """One joint's sensors, calibration and amplifier (see the module's table)."""
+class JointKeys:
+    """The keys of one joint's sensors, calibration and amplifier, at the defaults of the
+    paper's rig. ``amplifier_gain`` and ``amplifier_offset`` default to what the card-wide
+    ``da_range`` and ``supply`` give (``supply / (da_range / 2)``, ``da_range / 2``); the offset
+    is at most ``da_range``."""
+
+    pot_gain: float = setting(1.5, "V/rad of the shaft potentiometer; negative: it reads "
+                                   "reversed; not 0", ge=-MAX_GAIN, le=MAX_GAIN)
+    pot_offset: float = setting(0.0, "V at q = 0", ge=-MAX_VOLTS, le=MAX_VOLTS)
+    pot_noise: float = setting(0.02, "V std of the potentiometer's white noise, per physics "
+                                     "step", ge=0.0, le=MAX_VOLTS)
+    filter_hz: float = setting(10.0, "Hz, cut-off of the potentiometer's RC filter; 0: none",
+                               ge=0.0, le=1e6)
+    tacho_gain: float = setting(5.0, "V per rad/s of the tacho-generator; negative: reversed; "
+                                     "not 0", ge=-MAX_GAIN, le=MAX_GAIN)
+    tacho_noise: float = setting(0.005, "V std of the tacho's white noise", ge=0.0,
+                                 le=MAX_VOLTS)
+    tacho_ripple: float = setting(0.0, "the tacho's ripple, a fraction of the reading",
+                                  ge=0.0, lt=1.0)
+    tacho_ripple_cycles: float = setting(12.0, "ripple periods per radian of the joint",
+                                         ge=0.0, le=1e6)
+    pot_range: int = setting(0, "A/D range (gain) code of the potentiometer's channel",
+                             ge=0, le=63)
+    tacho_range: int = setting(0, "A/D range code of the tacho's channel", ge=0, le=63)
+    amplifier_gain: float = setting(2.4, "motor V per D/A V; unset: supply / (da_range / 2); "
+                                         "negative: a reversed motor; not 0",
+                                    ge=-MAX_GAIN, le=MAX_GAIN)
+    amplifier_offset: float = setting(5.0, "D/A V that give 0 V at the motor, at most da_range; "
+                                           "unset: da_range / 2", ge=0.0, le=max(AO_RANGES))
+    supply: float = setting(12.0, "V: the amplifier saturates at +-supply", gt=0.0, le=1000.0)
+    dead_band: float = setting(0.0, "V at the motor: |output| below it gives 0 V (friction, "
+                                    "PWM)", ge=0.0, le=MAX_VOLTS)
+
+
+@dataclass(frozen=True, kw_only=True)
+class JointRig(JointKeys):
+    """One joint of the rig: its keys (:class:`JointKeys`) and its channels
+    (:class:`JointWiring`, resolved)."""
 
     pot_channel: int
     tacho_channel: int
     ao_channel: int
-    pot_gain: float = 1.5
-    pot_offset: float = 0.0
-    pot_noise: float = 0.02
-    filter_hz: float = 10.0
-    tacho_gain: float = 5.0
-    tacho_noise: float = 0.005
-    tacho_ripple: float = 0.0
-    tacho_ripple_cycles: float = 12.0
-    pot_range: int = 0
-    tacho_range: int = 0
-    amplifier_gain: float = 2.4
-    amplifier_offset: float = 5.0
-    supply: float = 12.0
-    dead_band: float = 0.0
 
 
 @dataclass(frozen=True)
-class RigSettings:
-    """``[rig]``: the joints (in the config's joint order) and the card-wide settings."""
+class JointWiring:
+    """``[rig.joints.<name>]``'s own keys, besides any key of :class:`JointKeys` for this joint:
+    the channels of the j-th joint (from 0)."""
 
+    pot_channel: int | None = setting(None, "A/D channel of the potentiometer; unset: 2j",
+                                      ge=0, le=255)
+    tacho_channel: int | None = setting(None, "A/D channel of the tacho; unset: 2j + 1",
+                                        ge=0, le=255)
+    ao_channel: int | None = setting(None, "D/A channel of the amplifier; unset: j",
+                                     ge=0, le=255)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RigSettings(JointKeys):
+    """``[rig]``: its top-level joint keys (:class:`JointKeys`: every joint's default, as read;
+    a joint's own values are in ``joints``), the card-wide keys, and the joints (in the
+    config's joint order)."""
+
+    ad_bits: int = setting(12, "bits of the A/D", ge=8, le=24)
+    da_bits: int = setting(12, "bits of the D/A", ge=1, le=16)
+    da_range: float = setting(10.0, "V: the D/A's range, its jumper: 10 or 5")
+    enable_bit: int = setting(0, "DO bit enabling the amplifiers; -1: none", ge=-1, le=31)
+    ready_bit: int = setting(0, "DI bit reading back \"enabled\"; -1: none", ge=-1, le=31)
+    include: str | None = setting(None, "a [rig] file laid over this table (rtloop bringup's "
+                                        "corrected calibration); relative: to the config's "
+                                        "directory")
     names: tuple[str, ...]
     joints: tuple[JointRig, ...]
-    ad_bits: int = 12
-    da_bits: int = 12
-    da_range: float = 10.0
-    enable_bit: int = 0
-    ready_bit: int = 0
+
+
+@dataclass(frozen=True)
+class TruthSettings:
+    """``[emulator.truth]``'s own key (and ``[emulator.truth.joints.<name>]``'s), besides the
+    true value of any of the rig's :data:`PHYSICAL_KEYS`."""
+
+    motor_reversed: bool | None = setting(None, "the motor turns the joint negative (true) or "
+                                                "positive (false) for a positive amplifier "
+                                                "output, whatever the rig's gain says; unset: "
+                                                "as the gain says")
 
 
 # What a driver converts with: reported by the emulator's hello and compared by the driver.
 CALIBRATION_KEYS = ("pot_channel", "tacho_channel", "ao_channel", "pot_range", "tacho_range",
                     "pot_gain", "pot_offset", "tacho_gain", "amplifier_gain", "amplifier_offset")
 CARD_CALIBRATION_KEYS = ("da_range", "enable_bit", "ready_bit")
-WIRING_KEYS = ("pot_channel", "tacho_channel", "ao_channel")
+WIRING_KEYS = tuple(declared_keys(JointWiring))
+JOINT_KEYS = tuple(declared_keys(JointKeys))
 # The hardware's physical keys: what [emulator.truth] may give a true value of.
-PHYSICAL_KEYS = ("pot_gain", "pot_offset", "pot_noise", "filter_hz", "tacho_gain", "tacho_noise",
-                 "tacho_ripple", "tacho_ripple_cycles", "amplifier_gain", "amplifier_offset",
-                 "supply", "dead_band")
-JOINT_KEYS = PHYSICAL_KEYS + ("pot_range", "tacho_range")
+PHYSICAL_KEYS = tuple(k for k in JOINT_KEYS if k not in ("pot_range", "tacho_range"))
+CARD_KEYS = tuple(k for k in declared_keys(RigSettings) if k not in JOINT_KEYS)
+NONZERO_KEYS = ("pot_gain", "tacho_gain", "amplifier_gain")
 
 
-MAX_GAIN = 1e3  # |V/rad|, |V per rad/s|, |V/V|: beyond any pot, tacho or amplifier
-MAX_VOLTS = 100.0  # an offset or a noise level, V
-
-
-def _nonzero(s: Section, name: str, default: float) -> float:
-    value = s.number(name, default, ge=-MAX_GAIN, le=MAX_GAIN)
-    if value == 0.0:
-        raise s.error(name, "must not be 0 (a negative gain: the sensor or motor is reversed)")
-    return value
-
-
-def _read_joint_keys(s: Section, values: dict[str, Any], keys: Sequence[str],
+def _read_joint_keys(s: Section, defaults: Mapping[str, Any], keys: Sequence[str],
                      da_range: float) -> dict[str, Any]:
-    """Read the ``keys`` present in ``s`` over ``values`` (the defaults), with their bounds."""
-    out = dict(values)
+    """The joint keys ``keys`` of ``s`` as :class:`JointKeys` declares them, each absent one
+    ``defaults[key]``; the amplifier's offset within ``da_range``, no gain 0."""
+    out = {}
     for name in keys:
-        if not s.has(name):
-            continue
-        d = out[name]
-        if name in ("pot_gain", "tacho_gain", "amplifier_gain"):
-            out[name] = _nonzero(s, name, d)
-        elif name in ("pot_noise", "tacho_noise", "dead_band"):
-            out[name] = s.number(name, d, ge=0.0, le=MAX_VOLTS)
-        elif name in ("filter_hz", "tacho_ripple_cycles"):
-            out[name] = s.number(name, d, ge=0.0, le=1e6)
-        elif name == "tacho_ripple":
-            out[name] = s.number(name, d, ge=0.0, lt=1.0)
-        elif name == "amplifier_offset":
-            out[name] = s.number(name, d, ge=0.0, le=da_range)
-        elif name == "supply":
-            out[name] = s.number(name, d, gt=0.0, le=1000.0)
-        elif name == "pot_offset":
-            out[name] = s.number(name, d, ge=-MAX_VOLTS, le=MAX_VOLTS)
-        elif name in ("pot_range", "tacho_range"):  # comedi's range numbers
-            out[name] = s.integer(name, d, ge=0, le=63)
-        elif name in WIRING_KEYS:  # comedi's channel numbers
-            out[name] = s.integer(name, d, ge=0, le=255)
-        else:  # pragma: no cover - a key of the tables above without a reader
-            raise AssertionError(name)
+        adjust = {"le": da_range} if name == "amplifier_offset" else {}
+        if name in defaults:
+            adjust["default"] = defaults[name]
+        value = read_setting(JointKeys, s, name, **adjust)
+        if name in NONZERO_KEYS and value == 0.0:
+            raise s.error(name, "must not be 0 (a negative gain: the sensor or motor is "
+                                "reversed)")
+        out[name] = value
     return out
 
 
@@ -193,23 +197,18 @@ def resolve_include(data: dict[str, Any], file: str) -> dict[str, Any]:
 def parse_rig(s: Section, names: Sequence[str]) -> RigSettings:
     """Validate ``[rig]`` for the joints ``names`` (in order); ``include`` is already laid
     over (:func:`resolve_include`)."""
-    s.ignore("include")
-    da_range = s.number("da_range", 10.0)
+    da_range = read_setting(RigSettings, s, "da_range")
     if da_range not in AO_RANGES:
         raise s.error("da_range", f"must be 10 or 5 (the D/A's jumper settings; got {da_range:g})")
-    ad_bits = s.integer("ad_bits", 12, ge=8, le=24)
-    da_bits = s.integer("da_bits", 12, ge=1, le=16)
-    enable_bit = s.integer("enable_bit", 0, ge=-1, le=31)
-    ready_bit = s.integer("ready_bit", 0, ge=-1, le=31)
+    card = {name: read_setting(RigSettings, s, name) for name in CARD_KEYS if name != "da_range"}
     for name in WIRING_KEYS:
         if s.has(name):
             raise s.error(name, "a channel is one joint's: set it in [rig.joints.<name>]")
-    supply = s.number("supply", 12.0, gt=0.0, le=1000.0) if s.has("supply") else 12.0
-    defaults = {k: v for k, v in asdict(JointRig(0, 0, 0)).items() if k not in WIRING_KEYS}
-    defaults["supply"] = supply
-    defaults["amplifier_gain"] = supply / (da_range / 2.0)
-    defaults["amplifier_offset"] = da_range / 2.0
-    common = _read_joint_keys(s, defaults, [k for k in JOINT_KEYS if k != "supply"], da_range)
+    supply = read_setting(RigSettings, s, "supply")
+    defaults = {name: f.default for name, f in declared_keys(JointKeys).items()}
+    defaults.update(supply=supply, amplifier_gain=supply / (da_range / 2.0),
+                    amplifier_offset=da_range / 2.0)
+    common = _read_joint_keys(s, defaults, JOINT_KEYS, da_range)
     per_joint = s.section("joints")
     unknown = [n for n in per_joint.data if n not in names]
     if unknown:
@@ -218,17 +217,17 @@ def parse_rig(s: Section, names: Sequence[str]) -> RigSettings:
     joints = []
     for j, name in enumerate(names):
         js = per_joint.section(name)
-        values = {"pot_channel": 2 * j, "tacho_channel": 2 * j + 1, "ao_channel": j, **common}
-        values = _read_joint_keys(js, values, JOINT_KEYS + WIRING_KEYS, da_range)
-        js.ignore(*JOINT_KEYS, *WIRING_KEYS)
+        values = _read_joint_keys(js, common, JOINT_KEYS, da_range)
+        wiring = read_settings(JointWiring, js, adjust={
+            "pot_channel": {"default": 2 * j}, "tacho_channel": {"default": 2 * j + 1},
+            "ao_channel": {"default": j}})
         js.finish()
-        joints.append(JointRig(**values))
+        joints.append(JointRig(**values, **asdict(wiring)))
     per_joint.finish()
     _check_wiring(per_joint, names, joints)
-    s.ignore(*JOINT_KEYS)  # known keys, for "did you mean" on a typo
     s.finish()
-    return RigSettings(tuple(names), tuple(joints), ad_bits, da_bits, da_range, enable_bit,
-                       ready_bit)
+    return RigSettings(**common, **card, da_range=da_range, names=tuple(names),
+                       joints=tuple(joints))
 
 
 def _check_wiring(s: Section, names: Sequence[str], joints: Sequence[JointRig]) -> None:
@@ -246,14 +245,12 @@ def _check_wiring(s: Section, names: Sequence[str], joints: Sequence[JointRig]) 
 
 def parse_truth(s: Section, rig: RigSettings) -> tuple[JointRig, ...] | None:
     """``[emulator.truth]``: the emulated hardware's joints, the rig's unless a key here gives
-    the true value (top level: every joint; ``[emulator.truth.joints.<name>]``: one).
-    ``motor_reversed = true``: the motor turns the joint negative for a positive amplifier
-    output whatever the rig's gain says (false: positive). None when the table is empty."""
+    the true value (top level: every joint; ``[emulator.truth.joints.<name>]``: one), and
+    ``motor_reversed`` (:class:`TruthSettings`). None when the table is empty."""
     if not s.data:
         return None
-    keys = PHYSICAL_KEYS
-    common = {k: s.raw(k) for k in keys if s.has(k)}  # checked per joint below
-    reversed_all = s.boolean("motor_reversed", None) if s.has("motor_reversed") else None
+    common = _read_joint_keys(s, {}, [k for k in PHYSICAL_KEYS if s.has(k)], rig.da_range)
+    top = read_settings(TruthSettings, s)
     per_joint = s.section("joints")
     unknown = [n for n in per_joint.data if n not in rig.names]
     if unknown:
@@ -261,20 +258,17 @@ def parse_truth(s: Section, rig: RigSettings) -> tuple[JointRig, ...] | None:
                                           f"{', '.join(rig.names)})")
     hardware = []
     for name, joint in zip(rig.names, rig.joints):
-        values = _read_joint_keys(Section(common, s.file, s.path), asdict(joint), keys,
-                                  rig.da_range)
         js = per_joint.section(name)
-        values = _read_joint_keys(js, values, keys, rig.da_range)
-        reverse = js.boolean("motor_reversed", None) if js.has("motor_reversed") \
-            else reversed_all
-        js.ignore(*keys, "motor_reversed")
+        values = _read_joint_keys(js, {**asdict(joint), **common}, PHYSICAL_KEYS, rig.da_range)
+        reverse = read_setting(TruthSettings, js, "motor_reversed")
+        reverse = top.motor_reversed if reverse is None else reverse
         js.finish()
         if reverse is not None:
             gain = abs(values["amplifier_gain"])
             values["amplifier_gain"] = -gain if reverse else gain
-        hardware.append(JointRig(**values))
+        hardware.append(replace(joint, **values))
     per_joint.finish()
-    s.ignore(*keys, "motor_reversed")
+    s.ignore(*PHYSICAL_KEYS)  # known keys, for "did you mean" on a typo
     s.finish()
     return tuple(hardware)
 
