@@ -44,6 +44,7 @@ into the motor's identified inertia): ``Kb / r = 12``, so ``Bm = 0.644 Km r / R 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -51,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from rtloop.settings import Section
+from rtloop.settings import Section, read_setting, read_settings, setting
 
 GRAVITY = 9.81
 
@@ -90,28 +91,49 @@ MAX_JOINTS = 16  # identical independent copies of T(s) in one rig (the daq card
 
 @dataclass(frozen=True)
 class IdentifiedParams:
-    """A strictly proper transfer function, volts -> rad, and a gravity load in volts."""
+    """``[plant.identified]``: a strictly proper transfer function T(s), volts -> rad (``num``,
+    ``den``; or a ``model`` file; or the state-space form ``A``, ``B``, ``C``), a gravity load
+    in volts, and the number of joints. ``num`` and ``den`` are the T(s) simulated, whichever
+    form gave it."""
 
-    num: tuple[float, ...] = (-0.01216, 1.91)
-    den: tuple[float, ...] = (1.0, 24.15, 1.201e-12)
-    gravity_voltage: float = 0.0625
-    initial_position: float = 0.0
-    joints: int = 1  # identical, independent copies of T(s): a rig of n joints (benchmarks)
+    num: tuple[float, ...] = setting((-0.01216, 1.91), "T(s)'s numerator, highest power first "
+                                                       "(eq. (62))", min_length=1)
+    den: tuple[float, ...] = setting((1.0, 24.15, 1.201e-12), "its denominator, at most "
+                                     f"{MAX_ORDER + 1} coefficients", min_length=2)
+    gravity_voltage: float = setting(0.0625, "V: the payload's gravity, gravity_voltage cos(q) "
+                                             "less at the input")
+    initial_position: float = setting(0.0, "rad: q at the start")
+    joints: int = setting(1, "identical, independent copies of T(s): a rig of n joints",
+                          ge=1, le=MAX_JOINTS)
+    model: str | None = setting(None, "a model file rtloop identify wrote, in place of num and "
+                                      "den; relative: to the config's directory")
+    A: tuple[tuple[float, ...], ...] | None = setting(
+        None, "n x n, as rows: x' = A x + B V, q = C x, in place of num and den")
+    B: tuple[float, ...] | None = setting(None, "n: the state-space form's input vector")
+    C: tuple[float, ...] | None = setting(None, "n: its output vector")
 
     @property
     def dof(self) -> int:
         return self.joints
 
 
+@dataclass(frozen=True)
+class _MatrixRow:
+    """One row of ``A``, read as a table of its own so that an error names ``A[i]``."""
+
+    row: tuple[float, ...] = setting(dataclasses.MISSING, "a row of A")
+
+
 def parse_identified(s: Section) -> IdentifiedParams:
-    d = IdentifiedParams()
+    model, a, b, c = None, None, None, None
     if s.has("model"):  # a model file written by `rtloop identify` (rtloop/ident.py)
-        num, den = _read_model_file(s)
+        model = read_setting(IdentifiedParams, s, "model")
+        num, den = _read_model_file(s, model)
     elif s.has("A"):
-        num, den = _read_state_space(s)
+        num, den, a, b, c = _read_state_space(s)
     else:
-        num = s.numbers("num", list(d.num), min_length=1)
-        den = s.numbers("den", list(d.den), min_length=2)
+        num = list(read_setting(IdentifiedParams, s, "num"))
+        den = list(read_setting(IdentifiedParams, s, "den"))
     if len(den) > MAX_ORDER + 1:  # bounds the plant's state (and scipy's work on it)
         raise s.error("den", f"has {len(den)} coefficients; at most {MAX_ORDER + 1}")
     if den[0] == 0.0:
@@ -121,15 +143,13 @@ def parse_identified(s: Section) -> IdentifiedParams:
     if len(num) >= len(den):
         raise s.error("num", "the transfer function must be strictly proper "
                              "(fewer numerator than denominator coefficients)")
-    params = IdentifiedParams(tuple(num), tuple(den),
-                              s.number("gravity_voltage", d.gravity_voltage),
-                              s.number("initial_position", d.initial_position),
-                              s.integer("joints", d.joints, ge=1, le=MAX_JOINTS))
+    params = read_settings(IdentifiedParams, s, num=tuple(num), den=tuple(den), model=model,
+                           A=a, B=b, C=c)
     s.finish()
     return params
 
 
-def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
+def _read_model_file(s: Section, name: str) -> tuple[list[float], list[float]]:
     """``model = "file.toml"`` (relative to the config file): its validated continuous T(s).
 
     It takes the place of ``num`` and ``den`` (left unread), so that
@@ -139,16 +159,18 @@ def _read_model_file(s: Section) -> tuple[list[float], list[float]]:
     from rtloop.model_file import read_model
 
     s.ignore("num", "den")
-    path = Path(s.string("model"))
+    path = Path(name)
     if not path.is_absolute():
         path = Path(s.file).parent / path
     model = read_model(path)  # a ConfigError names the model file and its key
     return list(model.num), list(model.den)
 
 
-def _read_state_space(s: Section) -> tuple[list[float], list[float]]:
+def _read_state_space(s: Section) -> tuple[list[float], list[float], tuple[tuple[float, ...], ...],
+                                           tuple[float, ...], tuple[float, ...]]:
     """``A`` (n x n), ``B`` (n), ``C`` (n) of ``x' = A x + B V, q = C x``: converted to T(s)
-    with scipy (single input, single output, D = 0). It takes the place of ``num``/``den``."""
+    with scipy (single input, single output, D = 0). It takes the place of ``num``/``den``;
+    returns T(s) and the three as read."""
     s.ignore("num", "den")
     raw = s.raw("A")
     if not (isinstance(raw, list) and raw and all(isinstance(r, list) for r in raw)):
@@ -156,16 +178,19 @@ def _read_state_space(s: Section) -> tuple[list[float], list[float]]:
     n = len(raw)
     if n > MAX_ORDER:
         raise s.error("A", f"is {n} x {n}; at most {MAX_ORDER} x {MAX_ORDER}")
-    rows = [Section({"row": r}, s.file, s.key(f"A[{i}]")).numbers("row", length=n)
-            for i, r in enumerate(raw)]
-    b = s.numbers("B", length=n)
-    c = s.numbers("C", length=n)
+    rows = tuple(read_setting(_MatrixRow, Section({"row": r}, s.file, s.key(f"A[{i}]")), "row",
+                              length=n) for i, r in enumerate(raw))
+    for name in ("B", "C"):  # optional keys, but the state-space form needs both
+        if not s.has(name):
+            raise s.error(name, "missing (required)")
+    b = read_setting(IdentifiedParams, s, "B", length=n)
+    c = read_setting(IdentifiedParams, s, "C", length=n)
     num, den = signal.ss2tf(np.array(rows), np.array(b)[:, None], np.array([c]),
                             np.zeros((1, 1)))
     num = [float(v) for v in np.trim_zeros(np.round(num[0], 15), "f")] or [0.0]
     if not any(num):
         raise s.error("C", "the output does not see the state: C (sI - A)^-1 B is 0")
-    return num, [float(v) for v in den]
+    return num, [float(v) for v in den], rows, b, c
 
 
 class IdentifiedPlant(Plant):
@@ -266,73 +291,60 @@ class IdentifiedPlant(Plant):
 # ---------------------------------------------------------------------------- arm
 
 
-_ARM_DEFAULTS: dict[int, dict[str, list[float]]] = {
-    1: {
-        "resistance": [3.0], "inductance": [0.0], "torque_constant": [0.1],
-        "back_emf_constant": [0.1], "rotor_inertia": [1.452807e-4],
-        "rotor_damping": [1.788830e-4], "gear_reduction": [120.0],
-        "link_mass": [0.0], "link_length": [0.0863], "link_com": [0.0431],
-        "link_inertia": [0.0], "viscous_friction": [0.0], "coulomb_friction": [0.0],
-        "initial_position": [0.0],
-    },
-    2: {
-        "resistance": [3.0, 3.0], "inductance": [0.0, 0.0], "torque_constant": [0.1, 0.1],
-        "back_emf_constant": [0.1, 0.1], "rotor_inertia": [1.452807e-4, 1.452807e-4],
-        "rotor_damping": [1.788830e-4, 1.788830e-4], "gear_reduction": [120.0, 120.0],
-        "link_mass": [0.5, 0.3], "link_length": [0.3, 0.25], "link_com": [0.15, 0.125],
-        "link_inertia": [3.75e-3, 1.5625e-3], "viscous_friction": [0.0, 0.0],
-        "coulomb_friction": [0.0, 0.0], "initial_position": [0.0, 0.0],
-    },
-}
-
-
 @dataclass(frozen=True)
 class ArmParams:
-    """Per-joint motor and link parameters (SI units, joint side unless named rotor_)."""
+    """``[plant.arm]``: per-joint motor and link parameters, one value per link (SI units,
+    joint side unless named rotor_). The defaults are the 1-link arm's (the paper's joint, see
+    the module's derivation); with ``links = 2`` each per-link default is repeated, but those
+    of :data:`TWO_LINK_DEFAULTS` (an elbow arm's links and payload)."""
 
-    links: int
-    resistance: tuple[float, ...]
-    inductance: tuple[float, ...]
-    torque_constant: tuple[float, ...]
-    back_emf_constant: tuple[float, ...]
-    rotor_inertia: tuple[float, ...]
-    rotor_damping: tuple[float, ...]
-    gear_reduction: tuple[float, ...]
-    link_mass: tuple[float, ...]
-    link_length: tuple[float, ...]
-    link_com: tuple[float, ...]
-    link_inertia: tuple[float, ...]
-    viscous_friction: tuple[float, ...]
-    coulomb_friction: tuple[float, ...]
-    initial_position: tuple[float, ...]
-    payload_mass: float
-    coulomb_velocity: float
-    gravity: float
+    links: int = setting(1, "1: the paper's joint; 2: the elbow arm (coupled D(q), C, G)",
+                         ge=1, le=2)
+    resistance: tuple[float, ...] = setting((3.0,), "ohm, R of (3)", gt=0.0)
+    inductance: tuple[float, ...] = setting((0.0,), "H, L of (3); 0: the singular limit (7) "
+                                                    "(on every joint or none)", ge=0.0)
+    torque_constant: tuple[float, ...] = setting((0.1,), "N m/A, Km of (2)", gt=0.0)
+    back_emf_constant: tuple[float, ...] = setting((0.1,), "V s/rad, Kb of (3)", gt=0.0)
+    rotor_inertia: tuple[float, ...] = setting((1.452807e-4,), "kg m^2, Jm of (2)", gt=0.0)
+    rotor_damping: tuple[float, ...] = setting((1.788830e-4,), "N m s/rad, Bm of (2)", ge=0.0)
+    gear_reduction: tuple[float, ...] = setting((120.0,), "1 / r: theta' = q' / r", gt=0.0)
+    link_mass: tuple[float, ...] = setting((0.0,), "kg", ge=0.0)
+    link_length: tuple[float, ...] = setting((0.0863,), "m", gt=0.0)
+    link_com: tuple[float, ...] = setting((0.0431,), "m from the joint to the link's centre of "
+                                                     "mass", ge=0.0)
+    link_inertia: tuple[float, ...] = setting((0.0,), "kg m^2 about the centre of mass", ge=0.0)
+    viscous_friction: tuple[float, ...] = setting((0.0,), "N m s/rad", ge=0.0)
+    coulomb_friction: tuple[float, ...] = setting((0.0,), "N m, smoothed: fc tanh(q' / "
+                                                          "coulomb_velocity)", ge=0.0)
+    initial_position: tuple[float, ...] = setting((0.0,), "rad: q at the start")
+    payload_mass: float = setting(0.2953, "kg, a point mass at the last link's end (Section "
+                                          "4.4)", ge=0.0)
+    coulomb_velocity: float = setting(1e-3, "rad/s, the smoothing of the Coulomb friction",
+                                      gt=0.0)
+    gravity: float = setting(GRAVITY, "m/s^2", ge=0.0)
 
     @property
     def dof(self) -> int:
         return self.links
 
 
+# The 2-link elbow arm's defaults where they are not the 1-link ones repeated.
+TWO_LINK_DEFAULTS: dict[str, object] = {
+    "link_mass": (0.5, 0.3), "link_length": (0.3, 0.25), "link_com": (0.15, 0.125),
+    "link_inertia": (3.75e-3, 1.5625e-3), "payload_mass": 0.1,
+}
+
+
 def parse_arm(s: Section) -> ArmParams:
-    links = s.integer("links", 1, ge=1, le=2)
-    defaults = _ARM_DEFAULTS[links]
-    positive = {"resistance", "torque_constant", "back_emf_constant", "rotor_inertia",
-                "gear_reduction", "link_length"}
-    values = {}
-    for name, default in defaults.items():
-        if name in positive:
-            values[name] = tuple(s.numbers(name, default, length=links, gt=0.0))
-        elif name == "initial_position":
-            values[name] = tuple(s.numbers(name, default, length=links))
-        else:
-            values[name] = tuple(s.numbers(name, default, length=links, ge=0.0))
-    params = ArmParams(
-        links=links, **values,
-        payload_mass=s.number("payload_mass", 0.2953 if links == 1 else 0.1, ge=0.0),
-        coulomb_velocity=s.number("coulomb_velocity", 1e-3, gt=0.0),
-        gravity=s.number("gravity", GRAVITY, ge=0.0),
-    )
+    links = read_setting(ArmParams, s, "links")
+    adjust: dict[str, dict[str, object]] = {}
+    for f in dataclasses.fields(ArmParams):
+        if isinstance(f.default, tuple):  # one value per link
+            adjust[f.name] = {"length": links, "default": f.default * links}
+    if links == 2:
+        for name, default in TWO_LINK_DEFAULTS.items():
+            adjust.setdefault(name, {})["default"] = default
+    params = read_settings(ArmParams, s, adjust, links=links)
     s.finish()
     return params
 
@@ -653,12 +665,20 @@ def make_plant(kind: str, params: IdentifiedParams | ArmParams, h: float) -> Pla
     return _CLASSES[kind](params, h)
 
 
-@dataclass(frozen=True)
-class PlantSettings:
-    """``[plant]``: the kind, its validated table, and the physics steps per control period
-    (``physics_step``, default 0.5 ms, must divide ``run.period``)."""
+MIN_PHYSICS_STEP = 1e-6  # s
+MAX_PHYSICS_SUBSTEPS = 1000  # physics steps per control tick
 
-    kind: str
+
+@dataclass(frozen=True, kw_only=True)
+class PlantSettings:
+    """``[plant]``: the kind, its validated table (``[plant.<kind>]``), and the physics steps
+    per control period (``physics_step`` must divide ``run.period``)."""
+
+    kind: str = setting(dataclasses.MISSING, "the plant model: a transfer function or the "
+                                             "arm of (1)-(8)", choices=sorted(PLANTS))
+    physics_step: float = setting(0.0005, "s, a fixed physics step; it divides run.period, "
+                                          f"at most {MAX_PHYSICS_SUBSTEPS} per period",
+                                  ge=MIN_PHYSICS_STEP)
     params: IdentifiedParams | ArmParams
     substeps: int
 
@@ -667,16 +687,12 @@ class PlantSettings:
         return self.params.dof
 
 
-MIN_PHYSICS_STEP = 1e-6  # s
-MAX_PHYSICS_SUBSTEPS = 1000  # physics steps per control tick
-
-
 def parse_plant_settings(s: Section, period: float) -> PlantSettings:
     """Validate ``[plant]`` for a run of control period ``period`` (s); finishes ``s``. The
     physics step is bounded below, and in steps per tick, so that no config makes one tick take
     forever."""
     kind, params = s.choose(PLANTS)
-    physics_step = s.number("physics_step", 0.0005, ge=MIN_PHYSICS_STEP, le=period)
+    physics_step = read_setting(PlantSettings, s, "physics_step", le=period)
     substeps = round(period / physics_step)
     if substeps > MAX_PHYSICS_SUBSTEPS:
         raise s.error("physics_step", f"gives {substeps} physics steps per tick, at most "
@@ -685,4 +701,4 @@ def parse_plant_settings(s: Section, period: float) -> PlantSettings:
         raise s.error("physics_step", f"must divide run.period = {period:g} s "
                                       f"(got {physics_step:g} s)")
     s.finish()
-    return PlantSettings(kind, params, substeps)
+    return PlantSettings(kind=kind, physics_step=physics_step, params=params, substeps=substeps)

@@ -7,14 +7,14 @@ made). Below both the identification and the emulator's plant, so neither import
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Any, TypeAlias
 
 import numpy as np
 
 from rtloop.errors import ConfigError
-from rtloop.settings import Section, read_toml
+from rtloop.settings import Section, read_setting, read_toml, setting
 
 Numbers: TypeAlias = Sequence[float] | np.ndarray  # coefficients or samples: a list, an array
 
@@ -47,8 +47,31 @@ class ModelFile:
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def _polynomial(s: Section, name: str, min_length: int) -> list[float]:
-    values = s.numbers(name, min_length=min_length)
+@dataclass(frozen=True)
+class _Header:
+    """The top level of a model file."""
+
+    format: str = setting(MISSING, f"{MODEL_FORMAT!r}: an rtloop model file")
+    version: int = setting(MISSING, f"the format's version, {MODEL_VERSION}")
+
+
+@dataclass(frozen=True)
+class _Polynomials:
+    """``[continuous]`` (T(s)) and ``[discrete]`` (T(z)): highest power first."""
+
+    num: tuple[float, ...] = setting(MISSING, "the numerator", min_length=1)
+    den: tuple[float, ...] = setting(MISSING, "the denominator", min_length=2)
+
+
+@dataclass(frozen=True)
+class _Discrete(_Polynomials):
+    """``[discrete]``: T(z) and its sample time."""
+
+    sample_time: float = setting(MISSING, "s", gt=0.0, le=60.0)
+
+
+def _polynomial(s: Section, name: str) -> list[float]:
+    values = list(read_setting(_Polynomials, s, name))
     if len(values) > MAX_COEFFICIENTS:
         raise s.error(name, f"has {len(values)} coefficients; at most {MAX_COEFFICIENTS}")
     return values
@@ -66,13 +89,13 @@ def read_model(path: str | Path) -> ModelFile:
         raise ConfigError(str(path), "", f"larger than {MAX_MODEL_BYTES // 1024} KB: "
                                          "not a model file")
     top = Section(read_toml(path), str(path))
-    if top.string("format") != MODEL_FORMAT:
+    if read_setting(_Header, top, "format") != MODEL_FORMAT:
         raise top.error("format", f"must be {MODEL_FORMAT!r} (not an rtloop model file)")
-    version = top.integer("version")
+    version = read_setting(_Header, top, "version")
     if version != MODEL_VERSION:
         raise top.error("version", f"this rtloop reads version {MODEL_VERSION} (got {version})")
     cont = top.section("continuous", required=True)
-    num, den = _polynomial(cont, "num", 1), _polynomial(cont, "den", 2)
+    num, den = _polynomial(cont, "num"), _polynomial(cont, "den")
     cont.finish()
     if den[0] == 0.0:
         raise cont.error("den", "leading coefficient must not be 0")
@@ -83,8 +106,8 @@ def read_model(path: str | Path) -> ModelFile:
     sample_time, num_d, den_d = None, [], []
     if top.has("discrete"):
         disc = top.section("discrete")
-        sample_time = disc.number("sample_time", gt=0.0, le=60.0)
-        num_d, den_d = _polynomial(disc, "num", 1), _polynomial(disc, "den", 2)
+        sample_time = read_setting(_Discrete, disc, "sample_time")
+        num_d, den_d = _polynomial(disc, "num"), _polynomial(disc, "den")
         disc.ignore("na", "nb", "delay")
         disc.finish()
     info = top.section("identification").data if top.has("identification") else {}
