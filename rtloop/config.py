@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rtloop import endpoints
+from rtloop import endpoints, envelope
 from rtloop.errors import ConfigError
 from rtloop.names import joint_name_problem
 from rtloop.run_settings import RunSettings, parse_run
@@ -40,27 +40,43 @@ from rtloop.settings import (
 # ---------------------------------------------------------------------------- top level
 
 
-DEFAULT_VMAX = 12.0  # V: the voltage space (9) of a joint without a vmax key
-
-
 @dataclass(frozen=True)
+class JointLimits:
+    """``[joints.<name>.limits]``: what the safety envelope (:mod:`rtloop.envelope`) trips on,
+    every tick."""
+
+    position: float | None = setting(None, "rad: trip (exit 5) when |q| exceeds it; the "
+                                           "reference stays within it; unset: off",
+                                     gt=0.0, le=envelope.MAX_POSITION)
+    speed: float | None = setting(None, "rad/s: trip (exit 5) when |q'| exceeds it; unset: off",
+                                  gt=0.0, le=envelope.MAX_SPEED)
+    plausibility: float = setting(0.05, "rad: trip (exit 4) when q moves unlike the integral of "
+                                        "q' by more over the window (a frozen, noisy or "
+                                        "disconnected sensor); 0: off",
+                                  ge=0.0, le=envelope.MAX_POSITION)
+    plausibility_window: int = setting(20, "ticks of that window", ge=2, le=100_000)
+
+
+@dataclass(frozen=True, kw_only=True)
 class JointSettings:
     """``[joints.<name>]``: one joint's limits, signals and controller (all validated).
 
-    ``vmax`` (eq. (9)) and ``[limits]`` are what the safety envelope (:mod:`rtloop.envelope`)
-    enforces every tick; the reference's range over the run lies within ``position_limit``.
+    ``vmax`` (eq. (9)) and ``[limits]`` (:class:`JointLimits`, as read) are what the safety
+    envelope (:mod:`rtloop.envelope`) enforces every tick; the reference's range over the run
+    lies within ``position_limit``.
     """
 
     name: str
-    vmax: float
+    vmax: float = setting(12.0, "V: the voltage space (9), |V| at most this", gt=0.0,
+                          le=envelope.MAX_VMAX)
     reference: Any
     disturbance: Any
     controller_kind: str
     controller: Any
-    position_limit: float | None = None
-    speed_limit: float | None = None
-    plausibility: float = 0.05  # rad over plausibility_window ticks; 0 = off
-    plausibility_window: int = 20
+    position_limit: float | None
+    speed_limit: float | None
+    plausibility: float
+    plausibility_window: int
 
 
 @dataclass(frozen=True)
@@ -138,25 +154,19 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
     """Validate one ``[joints.<name>]`` table (also used for run-time changes, where ``s``
     carries no file access: a table file cannot be read there). The reference's range over
     ``0 <= t <= duration`` must lie within the position limit."""
-    from rtloop import control, envelope, signals
+    from rtloop import control, signals
 
-    vmax = s.number("vmax", DEFAULT_VMAX, gt=0.0, le=envelope.MAX_VMAX)
+    vmax = read_setting(JointSettings, s, "vmax")
     reference = signals.parse_signal(s.section("reference", required=True))
     disturbance = signals.parse_signal(s.section("disturbance")) if s.has("disturbance") \
         else signals.parse_signal(Section({"kind": "hold", "value": 0.0}, s.file,
                                           s.key("disturbance")))
     c = s.section("controller", required=True)
     kind, params = control.parse_controller(c, period)
-    limits = s.section("limits")
-    position_limit = limits.number("position", None, gt=0.0, le=envelope.MAX_POSITION) \
-        if limits.has("position") else None
-    speed_limit = limits.number("speed", None, gt=0.0, le=envelope.MAX_SPEED) \
-        if limits.has("speed") else None
-    plausibility = limits.number("plausibility", JointSettings.plausibility, ge=0.0,
-                                 le=envelope.MAX_POSITION)
-    plausibility_window = limits.integer("plausibility_window", JointSettings.plausibility_window,
-                                         ge=2, le=100_000)
-    limits.finish()
+    limits_section = s.section("limits")
+    limits = read_settings(JointLimits, limits_section)
+    limits_section.finish()
+    position_limit = limits.position
     if position_limit is not None:
         lo, hi = reference.bounds(duration)
         if lo < -position_limit or hi > position_limit:
@@ -164,8 +174,11 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
                                        f"limit +-{position_limit:g} rad "
                                        f"({s.key('limits.position')})")
     s.finish()
-    return JointSettings(name, vmax, reference, disturbance, kind, params, position_limit,
-                         speed_limit, plausibility, plausibility_window)
+    return JointSettings(name=name, vmax=vmax, reference=reference, disturbance=disturbance,
+                         controller_kind=kind, controller=params,
+                         position_limit=limits.position, speed_limit=limits.speed,
+                         plausibility=limits.plausibility,
+                         plausibility_window=limits.plausibility_window)
 
 
 def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
