@@ -300,7 +300,8 @@ class ArmParams:
 
     links: int = setting(1, "1: the paper's joint; 2: the elbow arm (coupled D(q), C, G)",
                          ge=1, le=2)
-    resistance: tuple[float, ...] = setting((3.0,), "ohm, R of (3)", gt=0.0)
+    resistance: tuple[float, ...] = setting((3.0,), "ohm, R of (3); each array: one value per "
+                                                    "link", gt=0.0)
     inductance: tuple[float, ...] = setting((0.0,), "H, L of (3); 0: the singular limit (7) "
                                                     "(on every joint or none)", ge=0.0)
     torque_constant: tuple[float, ...] = setting((0.1,), "N m/A, Km of (2)", gt=0.0)

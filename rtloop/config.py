@@ -67,7 +67,8 @@ class JointSettings:
     """
 
     name: str
-    vmax: float = setting(12.0, "V: the voltage space (9), |V| at most this", gt=0.0,
+    vmax: float = setting(12.0, "V: the voltage space (9), |V| at most this; at most what the "
+                                "hardware can apply (checked at open)", gt=0.0,
                           le=envelope.MAX_VMAX)
     reference: Any
     disturbance: Any

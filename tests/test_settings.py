@@ -11,14 +11,25 @@ import tomllib
 import pytest
 from runs import CONFIGS, ROOT
 
-from rtloop.config import ControlSettings, TelemetrySettings, load_config
+from emulator.plant import ArmParams, IdentifiedParams, PlantSettings
+from rtloop.config import (
+    ControlSettings,
+    JointLimits,
+    JointSettings,
+    TelemetrySettings,
+    load_config,
+)
 from rtloop.control import rac
 from rtloop.errors import ConfigError
+from rtloop.rig import JointWiring, RigSettings, TruthSettings
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
 
 TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
-          "telemetry": TelemetrySettings, "control": ControlSettings}
+          "telemetry": TelemetrySettings, "control": ControlSettings,
+          "plant": PlantSettings, "plant.identified": IdentifiedParams, "plant.arm": ArmParams,
+          "rig": RigSettings, "rig.joints.NAME": JointWiring, "emulator.truth": TruthSettings,
+          "joints.NAME": JointSettings, "joints.NAME.limits": JointLimits}
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -35,13 +46,13 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
     for part in table.split("."):
         data = data[part]
     defaults = {name: f.default for name, f in declared_keys(cls).items()
-                if f.default is not dataclasses.MISSING}
+                if f.default is not dataclasses.MISSING and f.default is not None}  # None: unset
     data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    assert data == defaults and data  # every declared default, nothing else
+    assert data == defaults and declared_keys(cls)  # every declared default, nothing else
 
 
 @pytest.mark.parametrize("cls", [RealtimeSettings, OverrunSettings, TelemetrySettings,
-                                 ControlSettings])
+                                 ControlSettings, JointLimits, JointWiring, TruthSettings])
 def test_an_empty_table_reads_as_the_dataclass_defaults(cls):
     assert read_settings(cls, Section({}, "t.toml", "t")) == cls()
 
@@ -162,17 +173,48 @@ def _loads():
             CONFIGS / "step.toml", [f'driver.kind="{kind}"'])
     for case, make in CASES.items():
         loads[f"controller {case}"] = make
+    step = CONFIGS / "step.toml"
+    # The plant forms and rig tables the shipped configs skip (two_link.toml: the 2-link arm).
+    for name, overrides in {
+        "plant arm 1 link": ['plant.kind="arm"', "plant.arm.links=1"],
+        "plant identified state space": ["plant.identified.A=[[0.0, 1.0], [0.0, -24.15]]",
+                                         "plant.identified.B=[0.0, 1.91]",
+                                         "plant.identified.C=[1.0, 0.0]"],
+        "rig per joint and truth": ["rig.joints.joint1.pot_gain=2.0",
+                                    "rig.joints.joint1.pot_channel=4",
+                                    "emulator.truth.pot_gain=2.0",
+                                    "emulator.truth.motor_reversed=true",
+                                    "emulator.truth.joints.joint1.dead_band=0.1",
+                                    "emulator.truth.joints.joint1.motor_reversed=false"],
+    }.items():
+        loads[name] = lambda overrides=overrides: load_config(step, overrides)
+    loads["plant identified model file, rig include"] = _load_with_model_and_rig_files
     return loads
+
+
+def _load_with_model_and_rig_files():
+    """step.toml with ``[plant.identified] model`` (a model file with its [discrete] table)
+    and ``[rig] include`` (a rig file), both written to a temporary directory."""
+    import tempfile
+    from pathlib import Path
+
+    from rtloop.config import load_config
+    with tempfile.TemporaryDirectory() as tmp:
+        model, rig = Path(tmp) / "m.toml", Path(tmp) / "rig.toml"
+        model.write_text('format = "rtloop-model"\nversion = 1\n'
+                         "[continuous]\nnum = [1.91]\nden = [1.0, 24.15, 0.0]\n"
+                         "[discrete]\nsample_time = 0.005\nnum = [0.0, 1e-5]\n"
+                         "den = [1.0, -1.9, 0.9]\n", encoding="utf-8")
+        rig.write_text("[rig]\npot_gain = 1.6\n[rig.joints.joint1]\ntacho_gain = 4.9\n",
+                       encoding="utf-8")
+        return load_config(CONFIGS / "step.toml", [f'plant.identified.model="{model}"',
+                                                   f'rig.include="{rig}"'])
 
 
 # Tables whose keys are still read by hand (the default and bounds in a parser, not declared):
 # each line goes when its tables are declared. The test fails on any key read by hand that is
 # not under one of these prefixes.
 NOT_YET_DECLARED = (
-    "plant.",              # decl-rig: [plant.identified], [plant.arm]
-    "rig.",                # decl-rig: [rig], [rig.joints.*]
-    "emulator.truth.",     # decl-rig
-    "joints.*",            # decl-rig: [joints.*] vmax, limits (not the controller)
     "joints.*.controller", # decl-control: every controller kind's table
     "joints.*.reference",  # decl-control: the signals
     "joints.*.disturbance",  # decl-control
