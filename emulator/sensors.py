@@ -100,11 +100,11 @@ class SensorParams:
     tacho_noise: float = _RIG.tacho_noise  # V, std
     tacho_ripple: float = _RIG.tacho_ripple  # fraction of the reading
     tacho_ripple_cycles: float = _RIG.tacho_ripple_cycles  # ripple periods per radian
-    bits: int = 12  # 0 = no quantisation
+    bits: int = RigSettings.ad_bits  # 0 = no quantisation
     adc_range: float = 10.0  # V, bipolar +-range
 
 
-def sensor_params(joint: JointRig, enabled: bool = True, bits: int = 12,
+def sensor_params(joint: JointRig, enabled: bool = True, bits: int = RigSettings.ad_bits,
                   adc_range: float = 10.0) -> SensorParams:
     """The sensor chain of one joint of the rig table (:mod:`rtloop.rig`)."""
     return SensorParams(enabled, joint.pot_gain, joint.pot_offset, joint.pot_noise,
