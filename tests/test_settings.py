@@ -244,3 +244,84 @@ def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
     assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
+
+
+# --------------------------------------------------- what depends on another key (decl-rig)
+
+
+def test_the_arm_defaults_and_lengths_follow_links():
+    """``[plant.arm]`` declares the 1-link arm; with 2 links each per-link default is repeated
+    but the elbow arm's links and payload, and every array has one value per link."""
+    from emulator.plant import TWO_LINK_DEFAULTS, parse_arm
+
+    one = parse_arm(Section({}, "t.toml", "plant.arm"))
+    assert one == ArmParams() and one.payload_mass == 0.2953
+    two = parse_arm(Section({"links": 2}, "t.toml", "plant.arm"))
+    assert two.link_length == (0.3, 0.25) and two.payload_mass == 0.1
+    assert two.resistance == (3.0, 3.0) and two.rotor_inertia == (1.452807e-4,) * 2
+    for name, f in declared_keys(ArmParams).items():
+        if isinstance(f.default, tuple):
+            assert len(getattr(two, name)) == 2
+            expected = TWO_LINK_DEFAULTS.get(name, f.default * 2)
+            assert getattr(two, name) == expected, name
+    with pytest.raises(ConfigError, match=r"plant\.arm\.resistance: must have 2 elements"):
+        parse_arm(Section({"links": 2, "resistance": [3.0]}, "t.toml", "plant.arm"))
+    with pytest.raises(ConfigError, match=r"plant\.arm\.link_length\[1\]: must be > 0"):
+        parse_arm(Section({"links": 2, "link_length": [0.3, 0.0]}, "t.toml", "plant.arm"))
+
+
+def test_the_rig_defaults_and_bounds_follow_da_range_and_supply():
+    from rtloop.rig import parse_rig
+
+    def rig(**keys):
+        return parse_rig(Section(keys, "t.toml", "rig"), ["a", "b"])
+
+    five = rig(da_range=5.0, supply=24.0, joints={"b": {"supply": 6.0}})
+    assert [(j.amplifier_gain, j.amplifier_offset) for j in five.joints] == [(9.6, 2.5)] * 2
+    assert [j.supply for j in five.joints] == [24.0, 6.0]
+    assert [(j.pot_channel, j.tacho_channel, j.ao_channel) for j in five.joints] == \
+        [(0, 1, 0), (2, 3, 1)]
+    with pytest.raises(ConfigError, match=r"rig\.amplifier_offset: must be <= 5 \(got 6\)"):
+        rig(da_range=5.0, amplifier_offset=6.0)
+    with pytest.raises(ConfigError, match=r"rig\.joints\.b\.amplifier_offset: must be <= 5"):
+        rig(da_range=5.0, joints={"b": {"amplifier_offset": 6.0}})
+    with pytest.raises(ConfigError, match=r"rig\.joints\.a\.tacho_gain: must not be 0"):
+        rig(joints={"a": {"tacho_gain": 0.0}})
+    with pytest.raises(ConfigError, match=r"rig\.da_range: must be 10 or 5"):
+        rig(da_range=7.5)
+
+
+def test_the_truth_defaults_are_the_rig_and_its_bounds_the_rig_table():
+    from rtloop.rig import parse_rig, parse_truth
+
+    rig = parse_rig(Section({"da_range": 5.0, "pot_gain": 1.2}, "t.toml", "rig"), ["a", "b"])
+    truth = parse_truth(Section({"pot_gain": 2.0, "motor_reversed": True,
+                                 "joints": {"b": {"motor_reversed": False, "pot_noise": 0.0}}},
+                                "t.toml", "emulator.truth"), rig)
+    assert [j.pot_gain for j in truth] == [2.0, 2.0]
+    assert [j.amplifier_gain for j in truth] == [-4.8, 4.8]
+    assert [j.pot_noise for j in truth] == [0.02, 0.0]
+    assert truth[0].pot_channel == 0 and truth[1].ao_channel == 1  # the rig's wiring
+    assert parse_truth(Section({}, "t.toml", "emulator.truth"), rig) is None
+    with pytest.raises(ConfigError, match=r"emulator\.truth\.amplifier_offset: must be <= 5"):
+        parse_truth(Section({"amplifier_offset": 5.5}, "t.toml", "emulator.truth"), rig)
+    with pytest.raises(ConfigError, match=r"emulator\.truth\.joints\.a\.pot_range"):
+        parse_truth(Section({"joints": {"a": {"pot_range": 1}}}, "t.toml", "emulator.truth"),
+                    rig)  # a range code is the card's, not the hardware's truth
+
+
+def test_the_physics_step_is_bounded_by_the_period_and_the_state_space_needs_b_and_c():
+    from emulator.plant import parse_identified, parse_plant_settings
+
+    plant = parse_plant_settings(Section({"kind": "identified"}, "t.toml", "plant"), 0.005)
+    assert plant.physics_step == 0.0005 and plant.substeps == 10
+    with pytest.raises(ConfigError, match=r"plant\.physics_step: must be <= 0\.001 \(got 0\.002"):
+        parse_plant_settings(Section({"kind": "arm", "physics_step": 0.002}, "t.toml", "plant"),
+                             0.001)
+    for missing in ("B", "C"):
+        keys = {"A": [[0.0, 1.0], [0.0, -1.0]], "B": [0.0, 1.0], "C": [1.0, 0.0]}
+        del keys[missing]
+        with pytest.raises(ConfigError, match=rf"p\.{missing}: missing \(required\)"):
+            parse_identified(Section(keys, "t.toml", "p"))
+    with pytest.raises(ConfigError, match=r"p\.B: unknown key"):  # B without A: not read
+        parse_identified(Section({"B": [1.0]}, "t.toml", "p"))
