@@ -180,17 +180,21 @@ def _read_state_space(s: Section) -> tuple[list[float], list[float], tuple[tuple
         raise s.error("A", f"is {n} x {n}; at most {MAX_ORDER} x {MAX_ORDER}")
     rows = tuple(read_setting(_MatrixRow, Section({"row": r}, s.file, s.key(f"A[{i}]")), "row",
                               length=n) for i, r in enumerate(raw))
-    for name in ("B", "C"):  # optional keys, but the state-space form needs both
-        if not s.has(name):
-            raise s.error(name, "missing (required)")
-    b = read_setting(IdentifiedParams, s, "B", length=n)
-    c = read_setting(IdentifiedParams, s, "C", length=n)
+    b, c = (_required_vector(s, name, n) for name in ("B", "C"))
     num, den = signal.ss2tf(np.array(rows), np.array(b)[:, None], np.array([c]),
                             np.zeros((1, 1)))
     num = [float(v) for v in np.trim_zeros(np.round(num[0], 15), "f")] or [0.0]
     if not any(num):
         raise s.error("C", "the output does not see the state: C (sI - A)^-1 B is 0")
     return num, [float(v) for v in den], rows, b, c
+
+
+def _required_vector(s: Section, name: str, n: int) -> tuple[float, ...]:
+    """``B`` or ``C``: optional keys of ``[plant.identified]``, but the state-space form needs
+    both, of ``n`` elements."""
+    if not s.has(name):
+        raise s.error(name, "missing (required)")
+    return read_setting(IdentifiedParams, s, name, length=n)
 
 
 class IdentifiedPlant(Plant):

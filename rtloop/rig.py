@@ -63,9 +63,6 @@ class JointKeys:
                                   ge=0.0, lt=1.0)
     tacho_ripple_cycles: float = setting(12.0, "ripple periods per radian of the joint",
                                          ge=0.0, le=1e6)
-    pot_range: int = setting(0, "A/D range (gain) code of the potentiometer's channel",
-                             ge=0, le=63)
-    tacho_range: int = setting(0, "A/D range code of the tacho's channel", ge=0, le=63)
     amplifier_gain: float = setting(2.4, "motor V per D/A V; unset: supply / (da_range / 2); "
                                          "negative: a reversed motor; not 0",
                                     ge=-MAX_GAIN, le=MAX_GAIN)
@@ -74,6 +71,9 @@ class JointKeys:
     supply: float = setting(12.0, "V: the amplifier saturates at +-supply", gt=0.0, le=1000.0)
     dead_band: float = setting(0.0, "V at the motor: |output| below it gives 0 V (friction, "
                                     "PWM)", ge=0.0, le=MAX_VOLTS)
+    pot_range: int = setting(0, "A/D range (gain) code of the potentiometer's channel",
+                             ge=0, le=63)
+    tacho_range: int = setting(0, "A/D range code of the tacho's channel", ge=0, le=63)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -249,8 +249,8 @@ def parse_truth(s: Section, rig: RigSettings) -> tuple[JointRig, ...] | None:
     ``motor_reversed`` (:class:`TruthSettings`). None when the table is empty."""
     if not s.data:
         return None
-    common = _read_joint_keys(s, {}, [k for k in PHYSICAL_KEYS if s.has(k)], rig.da_range)
     top = read_settings(TruthSettings, s)
+    common = _read_joint_keys(s, {}, [k for k in PHYSICAL_KEYS if s.has(k)], rig.da_range)
     per_joint = s.section("joints")
     unknown = [n for n in per_joint.data if n not in rig.names]
     if unknown:
