@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import tomllib
 
 import pytest
@@ -273,6 +274,21 @@ def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
     assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
+
+
+# ------------------------------------------------- the rig, plant and joint tables (decl-rig)
+
+_RIG_TABLES = re.compile(r"(plant|rig|emulator\.truth)\.|joints\.[^.]+\.(vmax$|limits\.)")
+
+
+def test_the_rig_plant_and_joint_tables_read_no_key_by_hand(monkeypatch):
+    """[plant] and its kinds, [rig] and its joints, [emulator.truth], [joints.*] vmax and
+    limits, on every load case, whatever the other tables still pending (``emulator.`` covers
+    ``emulator.truth.`` until [emulator] is done)."""
+    for case, load in _loads().items():
+        by_hand = _keys_read_by_hand(monkeypatch, load)
+        monkeypatch.undo()
+        assert not sorted(k for k in by_hand if _RIG_TABLES.match(k)), case
 
 
 # --------------------------------------------------- what depends on another key (decl-rig)
