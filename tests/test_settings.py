@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import re
 import tomllib
 
 import pytest
@@ -20,6 +21,7 @@ from emulator.can_drive import DriveParams, DriveSetup
 from emulator.config import EmulatorSettings
 from emulator.daq_card import CardSettings
 from emulator.plant import ArmParams, IdentifiedParams, PlantSettings
+from rtloop import signals
 from rtloop.config import (
     ControlSettings,
     JointLimits,
@@ -27,9 +29,10 @@ from rtloop.config import (
     TelemetrySettings,
     load_config,
 )
-from rtloop.control import rac
+from rtloop.control import ControllerSettings, pd, pid, rac
 from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
+from rtloop.ident_cli import IdentifySettings
 from rtloop.rig import JointWiring, RigSettings, TruthSettings
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.security import CurveClient, CurveServer
@@ -47,7 +50,17 @@ TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": O
           "joints.NAME": JointSettings, "joints.NAME.limits": JointLimits,
           "driver.can": CanParams, "driver.can.joints.joint1": vesc.JointDrive,
           "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
-          "control.curve": CurveServer, "driver.daq.curve": CurveClient}
+          "control.curve": CurveServer, "driver.daq.curve": CurveClient,
+          # decl-control: the controllers (NAME: a joint), the signals, [identify]
+          "joints.NAME.controller": ControllerSettings,
+          "joints.NAME.controller.rac": rac.RacParams,
+          "joints.NAME.controller.rac.lyapunov": rac.LyapunovSettings,
+          "joints.NAME.controller.pid": pid.PidParams,
+          "joints.NAME.controller.pd_gravity": pid.PdGravityParams,
+          "joints.NAME.controller.pd": pd.PdSettings,
+          "joints.NAME.reference": signals.SignalSettings,
+          **{f"signal.{kind}": cls for kind, cls in signals.KEYS.items()},
+          "identify": IdentifySettings}
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -167,7 +180,10 @@ def _keys_read_by_hand(monkeypatch, load) -> set[str]:
 
     from rtloop import settings
 
-    declared = {settings.read_setting.__code__, Section.choose.__code__}
+    # FileAccess.read_text reads a declared file key (signals.TableSettings.file) by its own
+    # rules: a path under the config's directory.
+    declared = {settings.read_setting.__code__, Section.choose.__code__,
+                settings.FileAccess.read_text.__code__}
     by_hand: set[str] = set()
     for reader in READERS:
         original = getattr(Section, reader)
@@ -182,8 +198,35 @@ def _keys_read_by_hand(monkeypatch, load) -> set[str]:
     return by_hand
 
 
+# The signal kinds the shipped configs do not reach (they have step, steps, cycloid and the
+# default hold), as a reference and as a disturbance.
+SIGNALS = {
+    "reference hold": '{kind = "hold", value = 0.5}',
+    "reference ramp": '{kind = "ramp", slope = 0.1, start = 1.0, stop = 5.0, initial = 0.0}',
+    "reference sine": '{kind = "sine", amplitude = 0.5, frequency = 0.5, phase = 0.1, '
+                      'offset = 0.2, start = 1.0}',
+    "reference table": '{kind = "table", points = [[0.0, 0.0], [1.0, 0.5]], '
+                       'interpolation = "hold"}',
+    "disturbance sine": '{kind = "sine", amplitude = 1.0, frequency = 2.0}',
+    "disturbance ramp": '{kind = "ramp", slope = -0.1}',
+}
+
+
+def _load_table_file():
+    """A table reference read from a CSV file (a directory run.table_dirs allows)."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as folder:
+        csv = Path(folder) / "reference.csv"
+        csv.write_text("t,value\n0.0,0.0\n1.0,0.5\n", encoding="utf-8")
+        return load_config(CONFIGS / "step.toml", [
+            f'run.table_dirs=["{folder}"]',
+            f'joints.joint1.reference={{kind = "table", file = "{csv}"}}'])
+
+
 def _loads():
-    """Every shipped config, with each driver kind, and every controller kind."""
+    """Every shipped config, with each driver kind, every controller kind and signal kind."""
     from controller_cases import CASES
 
     from emulator.config import load_emulator_config, parse_settings
@@ -214,6 +257,11 @@ def _loads():
     }.items():
         loads[name] = lambda overrides=overrides: load_config(step, overrides)
     loads["plant identified model file, rig include"] = _load_with_model_and_rig_files
+    for case, value in SIGNALS.items():
+        target = case.split()[0]
+        loads[case] = lambda target=target, value=value: load_config(
+            CONFIGS / "step.toml", [f"joints.joint1.{target}={value}"])
+    loads["reference table file"] = _load_table_file
     # The emulator process's own reading of a config (python -m emulator): [driver] kind, the card.
     loads["step.toml as the emulator reads it"] = lambda: parse_settings(
         load_emulator_config(CONFIGS / "step.toml"))
@@ -275,12 +323,7 @@ def _load_with_model_and_rig_files():
 # Tables whose keys are still read by hand (the default and bounds in a parser, not declared):
 # each line goes when its tables are declared. The test fails on any key read by hand that is
 # not under one of these prefixes.
-NOT_YET_DECLARED = (
-    "joints.*.controller", # decl-control: every controller kind's table
-    "joints.*.reference",  # decl-control: the signals
-    "joints.*.disturbance",  # decl-control
-    "identify.",           # decl-control: [identify]
-)
+NOT_YET_DECLARED: tuple[str, ...] = ()  # none left: every table is declared
 
 
 def _pending(key: str) -> bool:
@@ -379,6 +422,75 @@ def test_the_physics_step_is_bounded_by_the_period_and_the_state_space_needs_b_a
             parse_identified(Section(keys, "t.toml", "p"))
     with pytest.raises(ConfigError, match=r"p\.B: unknown key"):  # B without A: not read
         parse_identified(Section({"B": [1.0]}, "t.toml", "p"))
+
+
+# --------------------------------------------------------------- decl-control's tables
+
+_CONTROL_KEYS = re.compile(r"joints\.[^.]+\.(controller|reference|disturbance)(\.|$)|identify\.")
+
+
+def test_the_controller_signal_and_identify_tables_read_no_key_by_hand(monkeypatch):
+    """Every controller kind and form, every signal kind, [identify]: no key read by hand,
+    whatever the other tables still pending (``joints.*`` covers the joints' own keys until
+    vmax and limits are declared)."""
+    loads = _loads()
+    cases = ["identify.toml", "step.toml", "cycloid.toml", "two_link.toml",
+             *(c for c in loads if c.startswith(("controller ", "reference ", "disturbance ")))]
+    for case in cases:
+        by_hand = _keys_read_by_hand(monkeypatch, loads[case])
+        monkeypatch.undo()
+        assert not sorted(k for k in by_hand if _CONTROL_KEYS.match(k)), case
+
+
+def _controller(table, period=0.005):
+    from rtloop.control import parse_controller
+
+    return parse_controller(Section(copy.deepcopy(table), "t.toml", "controller"), period)[1]
+
+
+def test_what_depends_on_another_key_is_read_as_before():
+    """The defaults, lengths and bounds that depend on another key (adjusted at the read)."""
+    rac2 = {"kind": "rac", "K": [64.0, 16.0], "rac": {"p": 2, "theta_weights": [1, 2, 3, 4]}}
+    params = _controller(rac2)
+    assert params.gains.k0 == 64.0  # K0: k1
+    assert params.b == params.mu_initial == params.mu_integral == (0.0, 0.0)  # p zeros
+    for change, problem in (
+            ({"b": [0.0]}, r"controller\.rac\.b: must have 2 elements"),
+            ({"theta_weights": [1, 2, 3]}, r"rac\.theta_weights: must have 4 elements"),
+            ({"theta_weights": None}, r"controller\.rac\.theta_weights: missing \(required\)"),
+            ({"derivative_cutoff_hz": 100.0}, r"derivative_cutoff_hz: must be < 100")):
+        table = copy.deepcopy(rac2)
+        table["rac"].update(change)
+        table["rac"] = {k: v for k, v in table["rac"].items() if v is not None}
+        with pytest.raises(ConfigError, match=problem):
+            _controller(table)
+    lyapunov = {"kind": "rac", "K": [64.0, 16.0],
+                "rac": {"p": 2, "lyapunov": {"alpha": [50.0, 24.0], "alpha0": [35.0, 10.0],
+                                             "Q_diagonal": [1.0, 1.0, 1.0]}}}
+    with pytest.raises(ConfigError, match=r"lyapunov\.Q_diagonal: must have 4 elements"):
+        _controller(lyapunov)
+    pid_table = {"kind": "pid", "pid": {"kp": 64.0, "ki": 128.0}}
+    assert _controller(pid_table).tracking_gain == 2.0  # ki / kp
+    gravity = {"kind": "pd_gravity", "pd_gravity": {"kp": 64.0}}
+    with pytest.raises(ConfigError, match=r"pd_gravity\.gravity_voltage: missing \(required\)"):
+        _controller(gravity)
+    gravity["pd_gravity"].update(gravity_voltage=0.5, ki=1.0)  # no integrator: not a key
+    with pytest.raises(ConfigError, match=r"pd_gravity\.ki: unknown key"):
+        _controller(gravity)
+
+
+def test_an_unset_ramp_stop_rises_for_ever_and_an_identify_default_is_the_configs():
+    from rtloop.ident_cli import parse_identify
+
+    ramp = signals.parse_signal(Section({"kind": "ramp", "slope": 0.5}, "t.toml", "r"))
+    assert ramp.stop is None and ramp.value(1e6) == 5e5 and ramp.bounds(10.0) == (0.0, 5.0)
+    table = {"dwell": 1.0, "steps": [0.1, 0.2], "validation_steps": [0.3]}
+    settings = parse_identify(Section(dict(table), "cfg/x.toml", "identify"), "j1", "cfg/x.toml")
+    assert settings.joint == "j1" and settings.out == "models/x.toml"
+    assert (settings.na, settings.nb, settings.delay) == (2, 2, 1) and settings.c == 1000.0
+    settings = parse_identify(Section({**table, "out": "m.toml", "joint": "j2"}, "cfg/x.toml",
+                                      "identify"), "j1", "cfg/x.toml")
+    assert settings.joint == "j2" and settings.out == "cfg/m.toml"
 
 
 # ------------------------------------------------ the driver and emulator tables (decl-daq)
