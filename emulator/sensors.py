@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtloop.errors import ConfigError
-from rtloop.rig import JointRig, RigSettings
+from rtloop.rig import JointKeys, JointRig, RigSettings
 from rtloop.wire.daq import comedi_from_phys, comedi_to_phys
 
 # The A/D's bipolar ranges by gain code, as comedi's pcl818 driver gives them for the pcl818l
@@ -84,7 +84,7 @@ class GaussianNoise:
         return values
 
 
-_RIG = JointRig(0, 0, 0)  # the defaults are the rig table's (rtloop/rig.py), not written again
+_RIG = JointKeys()  # the defaults are the rig table's (rtloop/rig.py), not written again
 
 
 @dataclass(frozen=True)
@@ -100,11 +100,11 @@ class SensorParams:
     tacho_noise: float = _RIG.tacho_noise  # V, std
     tacho_ripple: float = _RIG.tacho_ripple  # fraction of the reading
     tacho_ripple_cycles: float = _RIG.tacho_ripple_cycles  # ripple periods per radian
-    bits: int = 12  # 0 = no quantisation
+    bits: int = RigSettings.ad_bits  # 0 = no quantisation
     adc_range: float = 10.0  # V, bipolar +-range
 
 
-def sensor_params(joint: JointRig, enabled: bool = True, bits: int = 12,
+def sensor_params(joint: JointRig, enabled: bool = True, bits: int = RigSettings.ad_bits,
                   adc_range: float = 10.0) -> SensorParams:
     """The sensor chain of one joint of the rig table (:mod:`rtloop.rig`)."""
     return SensorParams(enabled, joint.pot_gain, joint.pot_offset, joint.pot_noise,

@@ -20,12 +20,20 @@ from drivers.inprocess import InProcessOutput, InProcessSensors
 from emulator.can_drive import DriveParams, DriveSetup
 from emulator.config import EmulatorSettings
 from emulator.daq_card import CardSettings
+from emulator.plant import ArmParams, IdentifiedParams, PlantSettings
 from rtloop import signals
-from rtloop.config import ControlSettings, TelemetrySettings, load_config
+from rtloop.config import (
+    ControlSettings,
+    JointLimits,
+    JointSettings,
+    TelemetrySettings,
+    load_config,
+)
 from rtloop.control import ControllerSettings, pd, pid, rac
 from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
 from rtloop.identify_config import IdentifySettings
+from rtloop.rig import JointWiring, RigSettings, TruthSettings
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.security import CurveClient, CurveServer
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
@@ -37,6 +45,9 @@ TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": O
           "driver.inprocess.output": InProcessOutput, "driver.daq": DaqParams,
           "driver.comedi": ComediParams, "emulator": EmulatorSettings,
           "emulator.card": CardSettings,
+          "plant": PlantSettings, "plant.identified": IdentifiedParams, "plant.arm": ArmParams,
+          "rig": RigSettings, "rig.joints.NAME": JointWiring, "emulator.truth": TruthSettings,
+          "joints.NAME": JointSettings, "joints.NAME.limits": JointLimits,
           "driver.can": CanParams, "driver.can.joints.joint1": vesc.JointDrive,
           "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
           "control.curve": CurveServer, "driver.daq.curve": CurveClient,
@@ -77,7 +88,8 @@ def test_the_key_reference_reads_back_as_the_defaults(table):
 @pytest.mark.parametrize("cls", [RealtimeSettings, OverrunSettings, TelemetrySettings,
                                  ControlSettings, DriverSettings, InProcessSensors,
                                  InProcessOutput, DaqParams, ComediParams, EmulatorSettings,
-                                 CardSettings, DriveParams])
+                                 CardSettings, DriveParams, JointLimits, JointWiring,
+                                 TruthSettings])
 def test_an_empty_table_reads_as_the_dataclass_defaults(cls):
     assert read_settings(cls, Section({}, "t.toml", "t")) == cls()
 
@@ -229,6 +241,22 @@ def _loads():
             CONFIGS / "step.toml", [f'driver.kind="{kind}"'])
     for case, make in CASES.items():
         loads[f"controller {case}"] = make
+    step = CONFIGS / "step.toml"
+    # The plant forms and rig tables the shipped configs skip (two_link.toml: the 2-link arm).
+    for name, overrides in {
+        "plant arm 1 link": ['plant.kind="arm"', "plant.arm.links=1"],
+        "plant identified state space": ["plant.identified.A=[[0.0, 1.0], [0.0, -24.15]]",
+                                         "plant.identified.B=[0.0, 1.91]",
+                                         "plant.identified.C=[1.0, 0.0]"],
+        "rig per joint and truth": ["rig.joints.joint1.pot_gain=2.0",
+                                    "rig.joints.joint1.pot_channel=4",
+                                    "emulator.truth.pot_gain=2.0",
+                                    "emulator.truth.motor_reversed=true",
+                                    "emulator.truth.joints.joint1.dead_band=0.1",
+                                    "emulator.truth.joints.joint1.motor_reversed=false"],
+    }.items():
+        loads[name] = lambda overrides=overrides: load_config(step, overrides)
+    loads["plant identified model file, rig include"] = _load_with_model_and_rig_files
     for case, value in SIGNALS.items():
         target = case.split()[0]
         loads[case] = lambda target=target, value=value: load_config(
@@ -273,15 +301,29 @@ CAN_VARIANTS = {
 }
 
 
+def _load_with_model_and_rig_files():
+    """step.toml with ``[plant.identified] model`` (a model file with its [discrete] table)
+    and ``[rig] include`` (a rig file), both written to a temporary directory."""
+    import tempfile
+    from pathlib import Path
+
+    from rtloop.config import load_config
+    with tempfile.TemporaryDirectory() as tmp:
+        model, rig = Path(tmp) / "m.toml", Path(tmp) / "rig.toml"
+        model.write_text('format = "rtloop-model"\nversion = 1\n'
+                         "[continuous]\nnum = [1.91]\nden = [1.0, 24.15, 0.0]\n"
+                         "[discrete]\nsample_time = 0.005\nnum = [0.0, 1e-5]\n"
+                         "den = [1.0, -1.9, 0.9]\n", encoding="utf-8")
+        rig.write_text("[rig]\npot_gain = 1.6\n[rig.joints.joint1]\ntacho_gain = 4.9\n",
+                       encoding="utf-8")
+        return load_config(CONFIGS / "step.toml", [f'plant.identified.model="{model}"',
+                                                   f'rig.include="{rig}"'])
+
+
 # Tables whose keys are still read by hand (the default and bounds in a parser, not declared):
 # each line goes when its tables are declared. The test fails on any key read by hand that is
 # not under one of these prefixes.
-NOT_YET_DECLARED = (
-    "plant.",              # decl-rig: [plant.identified], [plant.arm]
-    "rig.",                # decl-rig: [rig], [rig.joints.*]
-    "emulator.truth.",     # decl-rig
-    "joints.*",            # decl-rig: [joints.*] vmax, limits (not the controller)
-)
+NOT_YET_DECLARED: tuple[str, ...] = ()  # none left: every table is declared
 
 
 def _pending(key: str) -> bool:
@@ -299,6 +341,87 @@ def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
     assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
+
+
+# --------------------------------------------------- what depends on another key (decl-rig)
+
+
+def test_the_arm_defaults_and_lengths_follow_links():
+    """``[plant.arm]`` declares the 1-link arm; with 2 links each per-link default is repeated
+    but the elbow arm's links and payload, and every array has one value per link."""
+    from emulator.plant import TWO_LINK_DEFAULTS, parse_arm
+
+    one = parse_arm(Section({}, "t.toml", "plant.arm"))
+    assert one == ArmParams() and one.payload_mass == 0.2953
+    two = parse_arm(Section({"links": 2}, "t.toml", "plant.arm"))
+    assert two.link_length == (0.3, 0.25) and two.payload_mass == 0.1
+    assert two.resistance == (3.0, 3.0) and two.rotor_inertia == (1.452807e-4,) * 2
+    for name, f in declared_keys(ArmParams).items():
+        if isinstance(f.default, tuple):
+            assert len(getattr(two, name)) == 2
+            expected = TWO_LINK_DEFAULTS.get(name, f.default * 2)
+            assert getattr(two, name) == expected, name
+    with pytest.raises(ConfigError, match=r"plant\.arm\.resistance: must have 2 elements"):
+        parse_arm(Section({"links": 2, "resistance": [3.0]}, "t.toml", "plant.arm"))
+    with pytest.raises(ConfigError, match=r"plant\.arm\.link_length\[1\]: must be > 0"):
+        parse_arm(Section({"links": 2, "link_length": [0.3, 0.0]}, "t.toml", "plant.arm"))
+
+
+def test_the_rig_defaults_and_bounds_follow_da_range_and_supply():
+    from rtloop.rig import parse_rig
+
+    def rig(**keys):
+        return parse_rig(Section(keys, "t.toml", "rig"), ["a", "b"])
+
+    five = rig(da_range=5.0, supply=24.0, joints={"b": {"supply": 6.0}})
+    assert [(j.amplifier_gain, j.amplifier_offset) for j in five.joints] == [(9.6, 2.5)] * 2
+    assert [j.supply for j in five.joints] == [24.0, 6.0]
+    assert [(j.pot_channel, j.tacho_channel, j.ao_channel) for j in five.joints] == \
+        [(0, 1, 0), (2, 3, 1)]
+    with pytest.raises(ConfigError, match=r"rig\.amplifier_offset: must be <= 5 \(got 6\)"):
+        rig(da_range=5.0, amplifier_offset=6.0)
+    with pytest.raises(ConfigError, match=r"rig\.joints\.b\.amplifier_offset: must be <= 5"):
+        rig(da_range=5.0, joints={"b": {"amplifier_offset": 6.0}})
+    with pytest.raises(ConfigError, match=r"rig\.joints\.a\.tacho_gain: must not be 0"):
+        rig(joints={"a": {"tacho_gain": 0.0}})
+    with pytest.raises(ConfigError, match=r"rig\.da_range: must be 10 or 5"):
+        rig(da_range=7.5)
+
+
+def test_the_truth_defaults_are_the_rig_and_its_bounds_the_rig_table():
+    from rtloop.rig import parse_rig, parse_truth
+
+    rig = parse_rig(Section({"da_range": 5.0, "pot_gain": 1.2}, "t.toml", "rig"), ["a", "b"])
+    truth = parse_truth(Section({"pot_gain": 2.0, "motor_reversed": True,
+                                 "joints": {"b": {"motor_reversed": False, "pot_noise": 0.0}}},
+                                "t.toml", "emulator.truth"), rig)
+    assert [j.pot_gain for j in truth] == [2.0, 2.0]
+    assert [j.amplifier_gain for j in truth] == [-4.8, 4.8]
+    assert [j.pot_noise for j in truth] == [0.02, 0.0]
+    assert truth[0].pot_channel == 0 and truth[1].ao_channel == 1  # the rig's wiring
+    assert parse_truth(Section({}, "t.toml", "emulator.truth"), rig) is None
+    with pytest.raises(ConfigError, match=r"emulator\.truth\.amplifier_offset: must be <= 5"):
+        parse_truth(Section({"amplifier_offset": 5.5}, "t.toml", "emulator.truth"), rig)
+    with pytest.raises(ConfigError, match=r"emulator\.truth\.joints\.a\.pot_range"):
+        parse_truth(Section({"joints": {"a": {"pot_range": 1}}}, "t.toml", "emulator.truth"),
+                    rig)  # a range code is the card's, not the hardware's truth
+
+
+def test_the_physics_step_is_bounded_by_the_period_and_the_state_space_needs_b_and_c():
+    from emulator.plant import parse_identified, parse_plant_settings
+
+    plant = parse_plant_settings(Section({"kind": "identified"}, "t.toml", "plant"), 0.005)
+    assert plant.physics_step == 0.0005 and plant.substeps == 10
+    with pytest.raises(ConfigError, match=r"plant\.physics_step: must be <= 0\.001 \(got 0\.002"):
+        parse_plant_settings(Section({"kind": "arm", "physics_step": 0.002}, "t.toml", "plant"),
+                             0.001)
+    for missing in ("B", "C"):
+        keys = {"A": [[0.0, 1.0], [0.0, -1.0]], "B": [0.0, 1.0], "C": [1.0, 0.0]}
+        del keys[missing]
+        with pytest.raises(ConfigError, match=rf"p\.{missing}: missing \(required\)"):
+            parse_identified(Section(keys, "t.toml", "p"))
+    with pytest.raises(ConfigError, match=r"p\.B: unknown key"):  # B without A: not read
+        parse_identified(Section({"B": [1.0]}, "t.toml", "p"))
 
 
 # --------------------------------------------------------------- decl-control's tables
