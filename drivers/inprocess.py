@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from drivers.base import Driver, Sample, check_rails
 from emulator.output import OutputStage, output_params
@@ -128,9 +129,11 @@ class InProcessDriver(Driver):
                                                       self.calibration)]
         # The output stage's numbers per joint: the host's calibration (the D/A code) and the
         # card's amplifier behind the D/A (the motor's voltage).
-        self._stages = [(c.params.gain, c.params.offset, c.params.da_range, c.maxdata,
-                         a.params.da_range, a.maxdata, a.amplifier.output)
-                        for c, a in zip(self.codes, self.amplifiers)] if params.output else None
+        self._stages: list[tuple[Any, ...]] | None = None
+        if self.codes is not None and self.amplifiers is not None:
+            self._stages = [(c.params.gain, c.params.offset, c.params.da_range, c.maxdata,
+                             a.params.da_range, a.maxdata, a.amplifier.output)
+                            for c, a in zip(self.codes, self.amplifiers)]
 
     def open(self) -> None:
         self.plant.reset()
