@@ -134,7 +134,7 @@ def lockstep_rows(table: Table, repeat: int) -> None:
     with contextlib.redirect_stdout(io.StringIO()):
         best = lockstep.measure(ROOT, repeat)
     for name, goal in (("identified", 300), ("arm, 1 link", 100), ("arm, 2 links", 100)):
-        wall, cpu = best[f"{name}|False"]
+        wall, cpu = best[f"{name}|no log"]
         table.add(f"lockstep, {name}: >= {goal}x real time (best of {repeat}, no log)",
                   20.0 / wall, "x", goal, "the goal", 20.0 / wall >= goal)
         table.notes.append(f"lockstep {name}: {20.0 / wall:.0f}x on wall time, "
@@ -241,12 +241,13 @@ def main(argv: list[str] | None = None) -> int:
                            f"{t['missed']} missed" + (f", EXIT {t['exit_code']}"
                                                       if t.get("exit_code") else ""))
 
-    print("5. the cost of a joint (bench/joints.py, realtime 5 ms)")
-    joints_rows(table, args.joint_seconds, args.priority, cpu)
-    print("6. lockstep throughput (bench/lockstep.py)")
-    lockstep_rows(table, 3)
-
-    table.print()
+    try:  # the figures so far are printed whatever happens to the last two
+        print("5. the cost of a joint (bench/joints.py, realtime 5 ms)")
+        joints_rows(table, args.joint_seconds, args.priority, cpu)
+        print("6. lockstep throughput (bench/lockstep.py)")
+        lockstep_rows(table, 3)
+    finally:
+        table.print()
     print(f"\nafter: {uptime()}  ({(time.monotonic() - started) / 60:.1f} min)")
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": table.rows, "notes": table.notes,

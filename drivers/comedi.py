@@ -3,15 +3,20 @@
 The paper's PCL-818L (comedi's ``pcl818`` kernel driver, board ``pcl818l``) or any card comedi
 supports (NI PCI-6xxx through ``ni_pcimio``, Advantech PCI-17xx through ``adv_pci1710``, ...),
 through the real comedilib (:mod:`drivers.comedilib`, Debian's ``libcomedi0``). Its table
-(:class:`ComediParams`) holds the wiring and calibration keys too:
+(:class:`ComediParams`) says which device and subdevices; the wiring and calibration are the rig's,
+written once in ``[rig]`` (per joint ``[rig.joints.<name>]``), as for the emulated card:
 
+- each joint's potentiometer on A/D ``pot_channel`` at range code ``pot_range`` (the card's gain
+  code: comedi's pcl818 takes the PCL-818L's own), its tacho on ``tacho_channel``, its amplifier
+  on D/A ``ao_channel``;
 - position ``q = (comedi_to_phys(raw) - pot_offset) / pot_gain``, velocity
   ``q' = comedi_to_phys(raw) / tacho_gain``, with the ranges the DEVICE reports
   (``comedi_get_range``) and its ``maxdata`` (``comedi_get_maxdata``), converted by comedilib's
   own ``comedi_to_phys``; a code at a rail (0 or maxdata, NaN in comedilib) is a sensor fault;
 - the D/A code ``comedi_from_phys(V / amplifier_gain + amplifier_offset)`` on the D/A's range 0;
 - the amplifier enabled by DO bit ``enable_bit`` with the run's first write, its ready signal read
-  on DI bit ``ready_bit`` (``comedi_dio_bitfield2``; -1: not wired).
+  on DI bit ``ready_bit`` (``comedi_dio_bitfield2``; -1: not wired), the most it applies the
+  joint's ``supply``.
 
 Subdevices are found by type (``comedi_find_subdevice_by_type``: the first AI, AO, DI and DO,
 or a DIO subdevice for the digital lines) unless given. Real hardware is never stepped: a
@@ -29,16 +34,15 @@ from typing import Any
 
 from drivers import comedilib
 from drivers.base import Driver, Sample, check_rails
-from rtloop.errors import ConfigError, DriverError
+from rtloop.errors import DriverError
+from rtloop.rig import moved_to_rig
 from rtloop.settings import Section, read_setting, read_settings, setting
 
 
 @dataclass(frozen=True)
 class ComediParams:
-    """``[driver.comedi]``: the device, its subdevices (-1: found by type), the analog
-    reference of the inputs; then which channels and ranges carry each joint and the
-    calibration that turns codes into units (unset channels: joint j on A/D 2j and 2j + 1,
-    D/A j)."""
+    """``[driver.comedi]``: the device, its subdevices (-1: found by type) and the analog
+    reference of the inputs. The wiring and calibration are ``[rig]``'s."""
 
     device: str = setting("/dev/comedi0", "the card's device node, under /dev/")
     library: str = setting("", "a path to libcomedi; \"\": found by name (libcomedi.so.0)")
@@ -51,46 +55,21 @@ class ComediParams:
                                 ge=-1, le=63)
     aref: str = setting("ground", "the analog reference of the inputs",
                         choices=sorted(comedilib.AREFS))
-    supply: float = setting(12.0, "V: the amplifier's supply, the most it applies to a motor",
-                            gt=0.0, le=1000.0)
-    pot_channels: tuple[int, ...] | None = setting(None, "each joint's potentiometer A/D "
-                                                         "channel (0..255); unset: 2j")
-    tacho_channels: tuple[int, ...] | None = setting(None, "each joint's tacho A/D channel; "
-                                                           "unset: 2j + 1")
-    ao_channels: tuple[int, ...] | None = setting(None, "each joint's D/A channel; unset: j")
-    pot_range: int = setting(0, "the pots' range index in the device's own table", ge=0, le=63)
-    tacho_range: int = setting(0, "the tachos' range index", ge=0, le=63)
-    pot_gain: float = setting(1.5, "V/rad: q = (v - pot_offset) / pot_gain", gt=0.0, le=1e3)
-    pot_offset: float = setting(0.0, "V", ge=-100.0, le=100.0)
-    tacho_gain: float = setting(5.0, "V per rad/s", gt=0.0, le=1e3)
-    amplifier_gain: float = setting(2.4, "V/V: the D/A gets V / gain + offset",
-                                      gt=0.0, le=1e3)
-    amplifier_offset: float = setting(5.0, "V", ge=-100.0, le=100.0)
-    enable_bit: int = setting(0, "the DO bit that enables the amplifier; -1: not wired",
-                              ge=-1, le=31)
-    ready_bit: int = setting(0, "the DI bit of its ready signal; -1: not wired", ge=-1, le=31)
 
 
-def _channel_numbers(s: Section, name: str) -> tuple[int, ...] | None:
-    """An array of at most 64 channel numbers, or None if absent (integers: not read_setting's
-    arrays of numbers)."""
-    if not s.has(name):
-        return None
-    values = s.raw(name)
-    if not isinstance(values, list) or len(values) > 64 or not all(
-            isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 256 for v in values):
-        raise s.error(name, "must be an array of channel numbers (integers 0..255)")
-    return tuple(values)
+# The keys this table held before the rig's calibration was written once.
+MOVED_TO_RIG = ("supply", "pot_channels", "tacho_channels", "ao_channels", "pot_range",
+                "tacho_range", "pot_gain", "pot_offset", "tacho_gain", "amplifier_gain",
+                "amplifier_offset", "enable_bit", "ready_bit")
 
 
 def parse(s: Section) -> ComediParams:
+    for name in MOVED_TO_RIG:
+        moved_to_rig(s, name)
     device = read_setting(ComediParams, s, "device")
     if not device.startswith("/dev/") or len(device) > 256:
         raise s.error("device", f"must be a device node under /dev/ (got {device[:80]!r})")
-    params = read_settings(ComediParams, s, device=device,
-                           pot_channels=_channel_numbers(s, "pot_channels"),
-                           tacho_channels=_channel_numbers(s, "tacho_channels"),
-                           ao_channels=_channel_numbers(s, "ao_channels"))
+    params = read_settings(ComediParams, s, device=device)
     s.finish()
     return params
 
@@ -103,27 +82,18 @@ class ComediDriver(Driver):
 
     def __init__(self, params: ComediParams, config: Any) -> None:
         self.params, self.config = params, config
+        self.rig = config.rig
+        self.joints = self.rig.joints  # each joint's wiring and calibration (rtloop.rig)
         self.dof = config.plant.dof
-        self.pot = self._channels(params.pot_channels, [2 * j for j in range(self.dof)],
-                                  "pot_channels")
-        self.tacho = self._channels(params.tacho_channels, [2 * j + 1 for j in range(self.dof)],
-                                    "tacho_channels")
-        self.ao = self._channels(params.ao_channels, list(range(self.dof)), "ao_channels")
+        self.pot = [j.pot_channel for j in self.joints]
+        self.tacho = [j.tacho_channel for j in self.joints]
+        self.ao = [j.ao_channel for j in self.joints]
         self.aref = comedilib.AREFS[params.aref]
         self.lib: Any = None
         self.handle: int | None = None
         self.description = ""
         self._enabled = False
         self.last_written: list[float] = [0.0] * self.dof
-
-    def _channels(self, given: tuple[int, ...] | None, default: list[int], name: str,
-                  ) -> list[int]:
-        if given is None:
-            return default
-        if len(given) != self.dof:
-            raise ConfigError(self.config.file, f"driver.comedi.{name}",
-                              f"needs one channel per joint ({self.dof}, got {len(given)})")
-        return list(given)
 
     # ------------------------------------------------------------------ open
 
@@ -146,7 +116,7 @@ class ComediDriver(Driver):
         except DriverError:
             self.close()
             raise
-        self._enabled = p.enable_bit < 0  # enabled by the first write, as the daq driver
+        self._enabled = self.rig.enable_bit < 0  # enabled by the first write, as the daq driver
 
     def _subdevice(self, given: int, types: Sequence[int], what: str) -> int:
         lib, h = self.lib, self.handle
@@ -187,31 +157,31 @@ class ComediDriver(Driver):
 
     def _describe(self) -> None:
         """Find the subdevices, check the wiring against them, read ranges and maxdata."""
-        lib, h, p = self.lib, self.handle, self.params
+        lib, h, p, rig = self.lib, self.handle, self.params, self.rig
         self.ai = self._subdevice(p.ai_subdevice, [comedilib.SUBD_AI], "analog input")
         self.aos = self._subdevice(p.ao_subdevice, [comedilib.SUBD_AO], "analog output")
         digital_in = [comedilib.SUBD_DI, comedilib.SUBD_DIO]
         digital_out = [comedilib.SUBD_DO, comedilib.SUBD_DIO]
         self.di = (self._subdevice(p.di_subdevice, digital_in, "digital input")
-                   if p.ready_bit >= 0 else -1)
+                   if rig.ready_bit >= 0 else -1)
         self.do = (self._subdevice(p.do_subdevice, digital_out, "digital output")
-                   if p.enable_bit >= 0 else -1)
-        for name, subdevice, channels in (("pot_channels", self.ai, self.pot),
-                                          ("tacho_channels", self.ai, self.tacho),
-                                          ("ao_channels", self.aos, self.ao)):
+                   if rig.enable_bit >= 0 else -1)
+        for name, subdevice, channels in (("pot_channel", self.ai, self.pot),
+                                          ("tacho_channel", self.ai, self.tacho),
+                                          ("ao_channel", self.aos, self.ao)):
             n = lib.comedi_get_n_channels(h, subdevice)
-            bad = [c for c in channels if c >= n]
-            if bad:
-                raise DriverError(f"{p.device} has no channel {bad[0]} for "
-                                  f"driver.comedi.{name} (subdevice {subdevice} has {n})")
-        for name, subdevice, bit in (("ready_bit", self.di, p.ready_bit),
-                                     ("enable_bit", self.do, p.enable_bit)):
+            for joint, c in zip(self.rig.names, channels):
+                if c >= n:
+                    raise DriverError(f"{p.device} has no channel {c} for rig.joints.{joint}."
+                                      f"{name} (subdevice {subdevice} has {n})")
+        for name, subdevice, bit in (("ready_bit", self.di, rig.ready_bit),
+                                     ("enable_bit", self.do, rig.enable_bit)):
             if bit >= 0 and bit >= lib.comedi_get_n_channels(h, subdevice):
-                raise DriverError(f"{p.device} has no digital line {bit} for "
-                                  f"driver.comedi.{name}")
-        self.pot_ranges = [self._range(self.ai, c, p.pot_range, "pot_range") for c in self.pot]
-        self.tacho_ranges = [self._range(self.ai, c, p.tacho_range, "tacho_range")
-                             for c in self.tacho]
+                raise DriverError(f"{p.device} has no digital line {bit} for rig.{name}")
+        self.pot_ranges = [self._range(self.ai, j.pot_channel, j.pot_range, "rig pot_range")
+                           for j in self.joints]
+        self.tacho_ranges = [self._range(self.ai, j.tacho_channel, j.tacho_range,
+                                         "rig tacho_range") for j in self.joints]
         self.ao_ranges = [self._range(self.aos, c, 0, "the D/A") for c in self.ao]
         self.pot_maxdata = [lib.comedi_get_maxdata(h, self.ai, c) for c in self.pot]
         self.tacho_maxdata = [lib.comedi_get_maxdata(h, self.ai, c) for c in self.tacho]
@@ -233,10 +203,9 @@ class ComediDriver(Driver):
     def voltage_bounds(self) -> list[float]:
         """Per joint, the most the hardware applies: the amplifier's ``supply``, or less where
         the D/A's range through the amplifier's calibration cannot command that much."""
-        p = self.params
-        return [min(p.supply, abs(p.amplifier_gain)
-                    * max(r.max - p.amplifier_offset, p.amplifier_offset - r.min))
-                for r in self.ao_ranges]
+        return [min(j.supply, abs(j.amplifier_gain)
+                    * max(r.max - j.amplifier_offset, j.amplifier_offset - r.min))
+                for j, r in zip(self.joints, self.ao_ranges)]
 
     # ------------------------------------------------------------------ the tick
 
@@ -248,29 +217,29 @@ class ComediDriver(Driver):
         return self._code.value
 
     def read(self) -> Sample:
-        p, lib = self.params, self.lib
-        pot = [self._read_code(self.ai, c, p.pot_range) for c in self.pot]
-        tacho = [self._read_code(self.ai, c, p.tacho_range) for c in self.tacho]
+        lib, joints = self.lib, self.joints
+        pot = [self._read_code(self.ai, j.pot_channel, j.pot_range) for j in joints]
+        tacho = [self._read_code(self.ai, j.tacho_channel, j.tacho_range) for j in joints]
         for codes, maxdata, sensor in ((pot, self.pot_maxdata, "potentiometer"),
                                        (tacho, self.tacho_maxdata, "tacho")):
             for j, code in enumerate(codes):
                 check_rails([code], maxdata[j], sensor)
         positions = [(lib.comedi_to_phys(raw, self._pot_structs[j], self.pot_maxdata[j])
-                      - p.pot_offset) / p.pot_gain for j, raw in enumerate(pot)]
+                      - joints[j].pot_offset) / joints[j].pot_gain for j, raw in enumerate(pot)]
         velocities = [lib.comedi_to_phys(raw, self._tacho_structs[j], self.tacho_maxdata[j])
-                      / p.tacho_gain for j, raw in enumerate(tacho)]
-        if p.ready_bit >= 0 and self._enabled and not self._digital_in(p.ready_bit):
+                      / joints[j].tacho_gain for j, raw in enumerate(tacho)]
+        ready = self.rig.ready_bit
+        if ready >= 0 and self._enabled and not self._digital_in(ready):
             raise DriverError("the amplifier is disabled (its ready line is low): no torque on "
                               "the joints")
         return Sample(time.monotonic(), positions, velocities, tuple(pot + tacho))
 
     def codes(self, voltages: Sequence[float]) -> list[int]:
         """The D/A codes of motor voltages (comedilib's ``comedi_from_phys``); NaN -> 0 V."""
-        p = self.params
-        return [self.lib.comedi_from_phys((0.0 if v != v else v) / p.amplifier_gain
-                                          + p.amplifier_offset, self._ao_structs[j],
+        return [self.lib.comedi_from_phys((0.0 if v != v else v) / joint.amplifier_gain
+                                          + joint.amplifier_offset, self._ao_structs[j],
                                           self.ao_maxdata[j])
-                for j, v in enumerate(voltages)]
+                for j, (joint, v) in enumerate(zip(self.joints, voltages))]
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)
@@ -280,7 +249,7 @@ class ComediDriver(Driver):
                 raise DriverError(f"comedi_data_write(subdevice {self.aos}, channel {channel})"
                                   f" failed: {comedilib.last_error(self.lib)}")
         if not self._enabled:  # the run's first write: the codes, then the amplifier on
-            self._digital_out(self.params.enable_bit, True)
+            self._digital_out(self.rig.enable_bit, True)
             self._enabled = True
 
     def _digital_in(self, bit: int) -> bool:
@@ -306,8 +275,8 @@ class ComediDriver(Driver):
         try:
             for channel, code in zip(self.ao, self.codes(self.last_written)):
                 self.lib.comedi_data_write(self.handle, self.aos, channel, 0, self.aref, code)
-            if self.params.enable_bit >= 0:
-                self._digital_out(self.params.enable_bit, False)
+            if self.rig.enable_bit >= 0:
+                self._digital_out(self.rig.enable_bit, False)
         except Exception:  # noqa: BLE001 - a dead card must not hide the reason of the stop
             pass
 

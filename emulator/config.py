@@ -29,7 +29,14 @@ from emulator.plant import PlantSettings, parse_plant_settings
 from rtloop import endpoints
 from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
-from rtloop.rig import JointRig, RigSettings, parse_rig, parse_truth, resolve_include
+from rtloop.rig import (
+    JointRig,
+    RigSettings,
+    moved_to_rig,
+    parse_rig,
+    parse_truth,
+    resolve_include,
+)
 from rtloop.run_settings import RunSettings, parse_run
 from rtloop.security import CurveServer, parse_curve_server
 from rtloop.settings import (
@@ -109,14 +116,6 @@ class EmulatorSettings:
 # Keys of the tables the rig table replaced: a config that still has them is told where they went.
 MOVED_TO_RIG = ("pot_channels", "tacho_channels", "ad_bits", "da_bits", "da_range", "supply",
                 "enable_bit", "ready_bit", "amplifier_gain", "amplifier_offset")
-
-
-def moved_to_rig(s: Section, name: str) -> None:
-    """A key of the sensor or calibration tables that ``[rig]`` replaced: say where it went."""
-    if s.has(name):
-        raise s.error(name, "the sensors, calibration and amplifier are written once, in [rig] "
-                            "(per joint: [rig.joints.<name>]); a deliberate difference of the "
-                            "emulated hardware goes in [emulator.truth]")
 
 
 def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:

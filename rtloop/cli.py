@@ -360,6 +360,17 @@ def _add_curve_client_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server-key", metavar="NAME.key", help="the server's CURVE public key")
 
 
+def cmd_settings(args: argparse.Namespace) -> int:
+    from rtloop.key_tables import reference
+
+    try:
+        print(reference(args.table))
+    except KeyError as exc:
+        print(f"rtloop: {exc.args[0]}", file=sys.stderr)
+        return ExitCode.CONFIG
+    return 0
+
+
 def cmd_keys(args: argparse.Namespace) -> int:
     from rtloop.security import generate_keys
 
@@ -471,6 +482,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="ms to wait for the answer; exit 3 without one (default 2000)")
         _add_curve_client_options(c)
         c.set_defaults(func=cmd_control)
+
+    settings = sub.add_parser("settings", help="every config table's keys: defaults, bounds, "
+                                               "docs")
+    settings.add_argument("table", nargs="*", help="e.g. run.realtime, driver.daq, "
+                                                    "joints.NAME.controller.rac (default: all)")
+    settings.set_defaults(func=cmd_settings)
 
     keys = sub.add_parser("keys", help="generate a CURVE key pair (NAME.key, NAME.key_secret)")
     keys.add_argument("directory", help="where to write the pair, e.g. keys (created if absent)")

@@ -4,7 +4,7 @@
 settings and the defaults of every joint; ``[rig.joints.<name>]`` overrides any per-joint key for
 one joint (and is the only place for its channels). The same table is read by everyone:
 
-- the drivers (``inprocess``, ``daq``, later ``comedi``) convert codes and volts with its
+- the drivers (``inprocess``, ``daq``, ``comedi``) convert codes and volts with its
   calibration (:data:`CALIBRATION_KEYS`);
 - the emulated hardware (the in-process plant and the emulator's card) *is* this rig: its
   sensors, A/D, D/A and amplifier are built from the same values, so the two agree by
@@ -320,3 +320,11 @@ def with_joint(rig: RigSettings, index: int, **changes: Any) -> RigSettings:
     joints = list(rig.joints)
     joints[index] = replace(joints[index], **changes)
     return replace(rig, joints=tuple(joints))
+
+
+def moved_to_rig(s: Section, name: str) -> None:
+    """A key of the sensor or calibration tables that ``[rig]`` replaced: say where it went."""
+    if s.has(name):
+        raise s.error(name, "the sensors, calibration and amplifier are written once, in [rig] "
+                            "(per joint: [rig.joints.<name>]); a deliberate difference of the "
+                            "emulated hardware goes in [emulator.truth]")

@@ -175,13 +175,37 @@ def test_lockstep_on_a_real_card_is_refused_before_anything_opens(tmp_path, caps
 
 @pytest.mark.parametrize(("key", "value"), [
     ("device", '"/etc/passwd"'), ("device", '"relative/comedi0"'), ("aref", '"floating"'),
-    ("ai_subdevice", "99"), ("pot_channels", "[1, 2, 3]"), ("enable_bit", "40"),
+    ("ai_subdevice", "99"),
 ])
 def test_bad_keys_name_the_key(tmp_path, capsys, key, value):
     code, err = _run(tmp_path, capsys, f"driver.comedi.{key}={value}")
-    if key == "device" and value == '"/etc/passwd"':  # under /dev/? no: refused at load
-        assert code == 2 and "driver.comedi.device" in err
-    elif key == "pot_channels":  # a valid list, but not one channel per joint: refused at build
-        assert code == 2 and "driver.comedi.pot_channels" in err
-    else:
-        assert code == 2 and f"driver.comedi.{key}" in err
+    assert code == 2 and f"driver.comedi.{key}" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("key", ["pot_channels", "pot_gain", "tacho_range", "amplifier_offset",
+                                 "supply", "enable_bit", "ready_bit"])
+def test_the_calibration_is_the_rig_s_not_a_second_copy_in_the_driver_table(tmp_path, capsys,
+                                                                           key):
+    """The wiring and calibration are written once, in [rig]: the comedi table that once held
+    its own copy refuses them, naming [rig]."""
+    value = "[1]" if key.endswith("channels") else "1"
+    code, err = _run(tmp_path, capsys, f"driver.comedi.{key}={value}")
+    assert code == 2 and f"driver.comedi.{key}" in err
+    assert "written once, in [rig]" in err
+
+
+def test_the_driver_converts_with_each_joint_s_rig_calibration():
+    """What the comedi driver will read and write with: the rig's per-joint wiring and
+    calibration, the same values the emulated card is built from."""
+    from drivers import make_driver
+    from rtloop.config import load_config
+
+    config = load_config(CONFIGS / "two_link.toml", [
+        'driver.kind="comedi"', 'run.clock="realtime"',
+        "rig.joints.elbow.pot_channel=7", "rig.joints.elbow.pot_gain=-2.0",
+        "rig.joints.shoulder.amplifier_gain=3.0", "rig.enable_bit=2"])
+    driver = make_driver(config)
+    shoulder, elbow = config.rig.joints
+    assert driver.pot == [shoulder.pot_channel, 7] and driver.ao == [0, 1]
+    assert [j.pot_gain for j in driver.joints] == [shoulder.pot_gain, -2.0]
+    assert driver.joints[0].amplifier_gain == 3.0 and driver.rig.enable_bit == 2

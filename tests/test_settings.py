@@ -13,54 +13,28 @@ import tomllib
 import pytest
 from runs import CONFIGS, ROOT
 
-from drivers.can import CanParams
 from drivers.comedi import ComediParams
 from drivers.daq import DaqParams
 from drivers.inprocess import InProcessOutput, InProcessSensors
-from emulator.can_drive import DriveParams, DriveSetup
+from emulator.can_drive import DriveParams
 from emulator.config import EmulatorSettings
 from emulator.daq_card import CardSettings
-from emulator.plant import ArmParams, IdentifiedParams, PlantSettings
+from emulator.plant import ArmParams
 from rtloop import signals
 from rtloop.config import (
     ControlSettings,
     JointLimits,
-    JointSettings,
     TelemetrySettings,
     load_config,
 )
-from rtloop.control import ControllerSettings, pd, pid, rac
+from rtloop.control import rac
 from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
-from rtloop.identify_config import IdentifySettings
-from rtloop.rig import JointWiring, RigSettings, TruthSettings
+from rtloop.key_tables import TABLES
+from rtloop.rig import JointWiring, TruthSettings
 from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
-from rtloop.security import CurveClient, CurveServer
 from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
 from rtloop.wire import vesc
-
-TABLES = {"run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
-          "telemetry": TelemetrySettings, "control": ControlSettings,
-          "driver": DriverSettings, "driver.inprocess.sensors": InProcessSensors,
-          "driver.inprocess.output": InProcessOutput, "driver.daq": DaqParams,
-          "driver.comedi": ComediParams, "emulator": EmulatorSettings,
-          "emulator.card": CardSettings,
-          "plant": PlantSettings, "plant.identified": IdentifiedParams, "plant.arm": ArmParams,
-          "rig": RigSettings, "rig.joints.NAME": JointWiring, "emulator.truth": TruthSettings,
-          "joints.NAME": JointSettings, "joints.NAME.limits": JointLimits,
-          "driver.can": CanParams, "driver.can.joints.joint1": vesc.JointDrive,
-          "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
-          "control.curve": CurveServer, "driver.daq.curve": CurveClient,
-          # decl-control: the controllers (NAME: a joint), the signals, [identify]
-          "joints.NAME.controller": ControllerSettings,
-          "joints.NAME.controller.rac": rac.RacParams,
-          "joints.NAME.controller.rac.lyapunov": rac.LyapunovSettings,
-          "joints.NAME.controller.pid": pid.PidParams,
-          "joints.NAME.controller.pd_gravity": pid.PdGravityParams,
-          "joints.NAME.controller.pd": pd.PdSettings,
-          "joints.NAME.reference": signals.SignalSettings,
-          **{f"signal.{kind}": cls for kind, cls in signals.KEYS.items()},
-          "identify": IdentifySettings}
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -546,12 +520,10 @@ def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declara
     ("driver.daq.reset=1", r"driver\.daq\.reset: must be true or false"),
     ("driver.inprocess.sensors.enabled=0", r"driver\.inprocess\.sensors\.enabled: must be true"),
     ("driver.inprocess.output.enabled=0", r"driver\.inprocess\.output\.enabled: must be true"),
-    ("driver.comedi.pot_range=64", r"driver\.comedi\.pot_range: must be <= 63"),
-    ("driver.comedi.pot_gain=0", r"driver\.comedi\.pot_gain: must be > 0"),
-    ("driver.comedi.supply=1001", r"driver\.comedi\.supply: must be <= 1000"),
-    ("driver.comedi.ready_bit=-2", r"driver\.comedi\.ready_bit: must be >= -1"),
-    ("driver.comedi.pot_channels=[1.5]", r"driver\.comedi\.pot_channels: must be an array of "
-                                         r"channel numbers"),
+    # the calibration the comedi table once held is the rig's (one table)
+    ("driver.comedi.pot_range=1", r"driver\.comedi\.pot_range: the sensors, calibration and "
+                                  r"amplifier are written once, in \[rig\]"),
+    ("driver.comedi.ai_subdevice=64", r"driver\.comedi\.ai_subdevice: must be <= 63"),
     ('driver.comedi.aref="floating"', r"driver\.comedi\.aref: must be one of 'common', 'diff'"),
     ('driver.comedi.device="/etc/passwd"', r"driver\.comedi\.device: must be a device node"),
 ])
@@ -569,7 +541,6 @@ def test_the_driver_tables_read_their_declared_defaults():
     assert parse_daq(Section({}, "t.toml", "driver.daq")) == DaqParams()
     assert parse_daq(Section({"endpoint": ""}, "t.toml", "driver.daq")).endpoint is None
     assert parse_comedi(Section({}, "t.toml", "driver.comedi")) == ComediParams()
-    assert parse_comedi(Section({"pot_channels": [3]}, "t.toml", "c")).pot_channels == (3,)
     assert parse_inprocess(Section({}, "t.toml", "driver.inprocess")) == InProcessParams()
     assert InProcessParams() == InProcessParams(sensors=True, output=False)
 
@@ -630,3 +601,47 @@ def test_the_driver_reads_ms_as_written_and_keeps_its_own_max_duty():
         with pytest.raises(ConfigError) as err:
             load_config(CONFIGS / "can_step.toml", [override])
         assert err.value.key == override.split("=")[0] and problem in err.value.problem
+
+
+def test_every_declaration_is_a_listed_table():
+    """rtloop.key_tables is the one list of the declared tables (`rtloop settings`, the README):
+    a class of the three packages that declares keys is a table there, or a part of one (a
+    base class it extends), or a table's keys resolved (rig.JointRig: a joint's keys and its
+    channels), or private to a file format (model files)."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    listed = set(TABLES.values())
+    parts = {base for cls in listed for base in cls.__mro__}
+    missing = []
+    for package in ("rtloop", "drivers", "emulator"):
+        root = importlib.import_module(package)
+        for info in pkgutil.walk_packages(root.__path__, f"{package}."):
+            if info.name.endswith("__main__"):
+                continue
+            module = importlib.import_module(info.name)
+            for name, cls in inspect.getmembers(module, inspect.isclass):
+                if cls.__module__ != module.__name__ or name.startswith("_"):
+                    continue
+                keys = set(declared_keys(cls)) if dataclasses.is_dataclass(cls) else set()
+                resolved = any(base in parts and dataclasses.is_dataclass(base)
+                               and keys <= set(declared_keys(base))
+                               for base in cls.__mro__[1:])  # a table's keys, resolved
+                if keys and cls not in parts and not resolved:
+                    missing.append(f"{module.__name__}.{name}")
+    assert not missing, "add these to rtloop.key_tables.TABLES"
+
+
+def test_rtloop_settings_prints_the_reference_of_a_table_or_all(capsys):
+    from rtloop.cli import main
+
+    assert main(["settings", "run.realtime", "driver.daq"]) == 0
+    out = capsys.readouterr().out
+    assert out == key_reference("run.realtime", RealtimeSettings) + "\n\n" + \
+        key_reference("driver.daq", DaqParams) + "\n"
+    assert main(["settings"]) == 0
+    everything = tomllib.loads(capsys.readouterr().out)  # the whole reference is TOML
+    assert everything["run"]["period"] == RunSettings.period and "identify" in everything
+    assert main(["settings", "run.realtim"]) == 2
+    assert "no declared table 'run.realtim'" in capsys.readouterr().err
