@@ -67,7 +67,7 @@ def measure(tree: Path, repeat: int) -> dict[str, list[float]]:
                     cpu = time.process_time() - cpu
             else:
                 loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
-                if mode == "run log":  # the in-process recorder thread (rtloop identify's)
+                if mode == "run log":  # the in-process recorder thread (the companion's writer)
                     loop.recorder = Recorder(Path(tmp) / "bench.rtlog",
                                              {"format": "rtloop-log", "columns": loop.columns})
                     loop.recorder.open()
