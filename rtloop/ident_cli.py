@@ -6,8 +6,9 @@ A normal run config (plant, driver, joints, a stabilising controller such as ``p
 1. builds the set-point sequence: ``steps`` (estimation) then ``validation_steps``, each held for
    ``dwell`` seconds, as the identified joint's reference (a held table), and sets
    ``run.duration`` to its length (so neither may be in the config);
-2. runs it through the ordinary :class:`rtloop.loop.Loop` and driver registry (any driver;
-   lockstep by default), the loop's clamp keeping the excitation within +-Vmax, with an
+2. runs it as ``rtloop run`` runs a config (a :class:`rtloop.session.RunSession`: the loop
+   alone in its process, the log and telemetry in the companion; any driver, lockstep by
+   default), the loop's clamp keeping the excitation within +-Vmax, with an
    :class:`rtloop.ident.OnlineArxEstimator` as a sink: applied voltage in, measured angle out,
    decimated to ``sample_time``, RLS (60) online on the estimation part;
 3. converts the final estimate to continuous time (ZOH d2c), simulates it on the validation
