@@ -183,26 +183,26 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
                          plausibility_window=limits.plausibility_window)
 
 
-def _check_emulator_tables(data: dict[str, Any], file: str, driver_kind: str,
-                           driver: Any, rig: Any) -> None:
+def _check_emulator_tables(part: Any, driver: Any) -> None:
     """The tables an emulator will read, validated now with the emulator's parsers (so their
     errors are config errors at load): ``[emulator.can]``, the drives' emulation, whatever the
     driver (against ``[driver.can.joints]``); for a daq run without an ``endpoint`` (it starts
     its emulator), the rig's wiring on the emulated card (``[emulator]`` itself is validated
-    whatever the driver)."""
-    from emulator import config as emulator
+    whatever the driver). ``part``: the emulator's part of the config, as the run parsed it
+    (an :class:`emulator.config.EmulatorConfig`)."""
+    from emulator.config import check_can_tables
     from emulator.daq_card import check_card_wiring
 
-    emulator.check_can_tables(emulator.parse_emulator_config(data, file))
-    if driver_kind == "daq" and driver.endpoint is None:
-        check_card_wiring(rig, file)
+    check_can_tables(part)
+    if part.driver_kind == "daq" and driver.endpoint is None:
+        check_card_wiring(part.rig, part.file)
 
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
     from drivers.registry import DRIVERS, check_clock
     from emulator import plant as plants
-    from emulator.config import parse_emulator
+    from emulator.config import EmulatorConfig, parse_emulator
     from rtloop.rig import parse_rig, resolve_include
 
     data = resolve_include(data, file)
@@ -233,7 +233,10 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     rig_table = parse_rig(top.section("rig"), [j.name for j in joints])
     emulator = parse_emulator(top.section("emulator"), rig_table)
     top.finish()
-    _check_emulator_tables(data, file, driver_kind, driver, rig_table)
+    # the emulator's part, from what was parsed above (not parsed a second time)
+    part = EmulatorConfig(file, data, run, plant_table, driver_kind,
+                          tuple(j.name for j in joints), rig_table)
+    _check_emulator_tables(part, driver)
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
                   control, telemetry, rig_table, emulator)
 
