@@ -160,6 +160,12 @@ class CanDrivesSettings:
     setups: tuple[DriveSetup, ...]
 
 
+def _believed(driver_can: Section) -> dict[str, vesc.JointDrive]:
+    """What ``[driver.can.joints]`` believes of each drive (the emulated ones' defaults)."""
+    return {name: vesc.parse_joint_drive(j)
+            for name, j in driver_can.section("joints", required=True).tables()}
+
+
 def check_can_tables(config: EmulatorConfig) -> None:
     """Validate ``[emulator.can]`` whatever the driver, so that a typo there is reported the
     day it is written, not the day someone switches to ``kind = "can"``. Its joints describe
@@ -173,9 +179,7 @@ def check_can_tables(config: EmulatorConfig) -> None:
         return
     driver_can = top.section("driver").section("can")
     if driver_can.has("joints"):
-        believed = {name: vesc.parse_joint_drive(j)
-                    for name, j in driver_can.section("joints").tables()}
-        parse_emulator_can(config.raw, config.file, config.joints, believed)
+        parse_emulator_can(config.raw, config.file, config.joints, _believed(driver_can))
         return
     s = emulator.section("can")
     parse_drive(s)
@@ -194,9 +198,7 @@ def parse_can_settings(config: EmulatorConfig) -> CanDrivesSettings:
         raise ConfigError(config.file, "driver.kind",
                           f'the CAN drive emulator needs kind = "can" (got {config.driver_kind!r})')
     s = Section(config.raw, config.file).section("driver").section("can")
-    believed = {name: vesc.parse_joint_drive(j)
-                for name, j in s.section("joints", required=True).tables()}
-    drive, setups = parse_emulator_can(config.raw, config.file, config.joints, believed)
+    drive, setups = parse_emulator_can(config.raw, config.file, config.joints, _believed(s))
     return CanDrivesSettings(
         channel=read_setting(vesc.CanLink, s, "channel"),
         host=read_setting(vesc.CanLink, s, "host"),
