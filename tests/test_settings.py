@@ -7,7 +7,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import re
 import tomllib
 
 import pytest
@@ -294,30 +293,15 @@ def _load_with_model_and_rig_files():
                                                    f'rig.include="{rig}"'])
 
 
-# Tables whose keys are still read by hand (the default and bounds in a parser, not declared):
-# each line goes when its tables are declared. The test fails on any key read by hand that is
-# not under one of these prefixes.
-NOT_YET_DECLARED: tuple[str, ...] = ()  # none left: every table is declared
-
-
-def _pending(key: str) -> bool:
-    import re
-    for prefix in NOT_YET_DECLARED:
-        pattern = re.escape(prefix).replace(r"\*", r"[^.]+")
-        if re.match(pattern, key):
-            return True
-    return False
-
-
 @pytest.mark.parametrize("case", list(_loads()))
 def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
     """Item 8 of issue 14: a key read with its default and bounds spelled in a parser is a
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
-    assert not sorted(k for k in by_hand if not _pending(k)), "declare these keys"
+    assert not sorted(by_hand), "declare these keys"
 
 
-# --------------------------------------------------- what depends on another key (decl-rig)
+# ------------------------------------------ what depends on another key: the rig and the plant
 
 
 def test_the_arm_defaults_and_lengths_follow_links():
@@ -398,23 +382,7 @@ def test_the_physics_step_is_bounded_by_the_period_and_the_state_space_needs_b_a
         parse_identified(Section({"B": [1.0]}, "t.toml", "p"))
 
 
-# --------------------------------------------------------------- decl-control's tables
-
-_CONTROL_KEYS = re.compile(r"joints\.[^.]+\.(controller|reference|disturbance)(\.|$)|identify\.")
-
-
-def test_the_controller_signal_and_identify_tables_read_no_key_by_hand(monkeypatch):
-    """Every controller kind and form, every signal kind, [identify]: no key read by hand,
-    whatever the other tables still pending (``joints.*`` covers the joints' own keys until
-    vmax and limits are declared)."""
-    loads = _loads()
-    cases = ["identify.toml", "step.toml", "cycloid.toml", "two_link.toml",
-             *(c for c in loads if c.startswith(("controller ", "reference ", "disturbance ")))]
-    for case in cases:
-        by_hand = _keys_read_by_hand(monkeypatch, loads[case])
-        monkeypatch.undo()
-        assert not sorted(k for k in by_hand if _CONTROL_KEYS.match(k)), case
-
+# ------------------------------------------------ the controllers, the signals, [identify]
 
 def _controller(table, period=0.005):
     from rtloop.control import parse_controller
@@ -467,7 +435,7 @@ def test_an_unset_ramp_stop_rises_for_ever_and_an_identify_default_is_the_config
     assert settings.joint == "j2" and settings.out == "cfg/m.toml"
 
 
-# ------------------------------------------------ the driver and emulator tables (decl-daq)
+# ------------------------------------------------------- the driver and emulator tables
 
 
 def test_the_declared_driver_kinds_are_the_registrys():
@@ -546,16 +514,6 @@ def test_the_driver_tables_read_their_declared_defaults():
 
 
 # --------------------------------------------------------------- the CAN tables
-
-
-def test_the_can_tables_read_no_key_by_hand(monkeypatch):
-    """[driver.can], [emulator.can] and their joints, on every CAN path, whatever the other
-    tables still pending (``emulator.`` covers ``emulator.can.`` until [emulator] is done)."""
-    loads = _loads()
-    for case in ["can_step.toml", *(f"can_step.toml {c}" for c in CAN_VARIANTS)]:
-        by_hand = _keys_read_by_hand(monkeypatch, loads[case])
-        monkeypatch.undo()
-        assert not sorted(k for k in by_hand if k.startswith(("driver.can", "emulator.can"))), case
 
 
 def _can_settings(*overrides):
