@@ -144,26 +144,31 @@ class InProcessDriver(Driver):
         if not self.params.sensors:
             return Sample(self.ticks * self.period, list(self.plant.positions),
                           list(self.plant.velocities))
-        # Each A/D code as the card reads it (comedi's from_phys), at a rail a SENSOR fault
-        # (check_rails, pots before tachos), then comedi's to_phys and the calibration.
+        # Each A/D code as the card reads it (comedi's from_phys), then comedi's to_phys and the
+        # calibration; a code at a rail is a SENSOR fault (_rail_fault: pots before tachos).
         maxdata, sensors = self.maxdata, self.sensors
-        pot, tacho, positions, velocities, at_rail = [], [], [], [], False
+        positions, velocities = [], []
         for (pot_lo, pot_hi, tacho_lo, tacho_hi, offset, pot_gain, tacho_gain), v, w in zip(
                 self._conversions, sensors.pot_filtered, sensors.tacho):
             pot_code = comedi_from_phys(v, pot_lo, pot_hi, maxdata)
             tacho_code = comedi_from_phys(w, tacho_lo, tacho_hi, maxdata)
-            pot.append(pot_code)
-            tacho.append(tacho_code)
             if not (0 < pot_code < maxdata and 0 < tacho_code < maxdata):
-                at_rail = True
+                self._rail_fault()
             positions.append((comedi_to_phys(pot_code, pot_lo, pot_hi, maxdata) - offset)
                              / pot_gain)
             velocities.append(comedi_to_phys(tacho_code, tacho_lo, tacho_hi, maxdata)
                               / tacho_gain)
-        if at_rail:
-            check_rails(pot, maxdata, "potentiometer")
-            check_rails(tacho, maxdata, "tacho")
         return Sample(self.ticks * self.period, positions, velocities)
+
+    def _rail_fault(self) -> None:
+        """The SENSOR fault of a code at a rail: every joint's pot checked before the tachos."""
+        sensors, maxdata = self.sensors, self.maxdata
+        pot = [comedi_from_phys(v, c[0], c[1], maxdata)
+               for c, v in zip(self._conversions, sensors.pot_filtered)]
+        tacho = [comedi_from_phys(w, c[2], c[3], maxdata)
+                 for c, w in zip(self._conversions, sensors.tacho)]
+        check_rails(pot, maxdata, "potentiometer")
+        check_rails(tacho, maxdata, "tacho")
 
     def voltage_bounds(self) -> list[float]:
         """The amplifiers' supply (``[rig] supply``, or ``[emulator.truth]``'s)."""

@@ -259,6 +259,29 @@ class IdentifiedPlant(Plant):
         run): each joint's positions after each step, as :meth:`Plant.advance`."""
         if h != self.h:
             raise ValueError(f"IdentifiedPlant was discretised at h = {self.h}, not {h}")
+        if self._second_order is None:
+            return self._advance_any_order(voltages, steps)
+        # The paper's second-order T(s), unrolled: the same operations in the same order.
+        a11, a12, a21, a22, b1, b2, c0, c1, d0, d1, cb = self._second_order
+        gravity, cos = self.params.gravity_voltage, math.cos
+        positions, velocities, states, inputs = (self.positions, self.velocities, self.states,
+                                                 self.inputs)
+        paths = []
+        for j in range(self.dof):
+            q, v = positions[j], voltages[j]
+            x0, x1 = states[j]
+            path = []
+            for _ in range(steps):
+                u = v - gravity * cos(q)
+                x0, x1 = a11 * x0 + a12 * x1 + b1 * u, a21 * x0 + a22 * x1 + b2 * u
+                q = c0 * x0 + c1 * x1
+                path.append(q)
+            states[j], inputs[j] = [x0, x1], u
+            positions[j], velocities[j] = q, d0 * x0 + d1 * x1 + cb * u
+            paths.append(path)
+        return paths
+
+    def _advance_any_order(self, voltages: Sequence[float], steps: int) -> list[list[float]]:
         gravity, cos = self.params.gravity_voltage, math.cos
         positions, velocities, states, inputs = (self.positions, self.velocities, self.states,
                                                  self.inputs)
@@ -266,26 +289,14 @@ class IdentifiedPlant(Plant):
         for j in range(self.dof):
             q, x, v = positions[j], states[j], voltages[j]
             path = []
-            if self._second_order is not None:  # unrolled; the same operations, same order
-                a11, a12, a21, a22, b1, b2, c0, c1, d0, d1, cb = self._second_order
-                x0, x1 = x
-                for _ in range(steps):
-                    u = v - gravity * cos(q)
-                    x0, x1 = a11 * x0 + a12 * x1 + b1 * u, a21 * x0 + a22 * x1 + b2 * u
-                    q = c0 * x0 + c1 * x1
-                    path.append(q)
-                x = [x0, x1]
-                w = d0 * x0 + d1 * x1 + cb * u
-            else:
-                for _ in range(steps):
-                    u = v - gravity * cos(q)
-                    x = [sum(a * xi for a, xi in zip(row, x)) + bk * u
-                         for row, bk in zip(self._ad, self._bd)]
-                    q = self.output(x)
-                    path.append(q)
-                w = self._velocity(x, u)
+            for _ in range(steps):
+                u = v - gravity * cos(q)
+                x = [sum(a * xi for a, xi in zip(row, x)) + bk * u
+                     for row, bk in zip(self._ad, self._bd)]
+                q = self.output(x)
+                path.append(q)
             states[j], inputs[j] = x, u
-            positions[j], velocities[j] = q, w
+            positions[j], velocities[j] = q, self._velocity(x, u)
             paths.append(path)
         return paths
 

@@ -48,7 +48,7 @@ from typing import Any
 from rtloop.errors import ExitCode, FaultError
 from rtloop.process import DMA_LATENCY_PATH, hold_dma_latency
 from rtloop.run_settings import OverrunSettings, RealtimeSettings
-from rtloop.timing import TimingStats
+from rtloop.timing import BATCH_TICKS, TimingStats
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
@@ -61,7 +61,8 @@ class LockstepClock:
 
     def __init__(self, period: float) -> None:
         self.period_ns = round(period * 1e9)
-        self.timing = TimingStats(self.period_ns)
+        # the tick's phases entered a batch at a time: nothing waits for them in virtual time
+        self.timing = TimingStats(self.period_ns, batch=BATCH_TICKS)
         self.timing.policy = "none (virtual time)"
 
     def start(self) -> None:

@@ -4,12 +4,14 @@ took, how many ticks overran or were missed, and the period actually achieved.
 - :class:`LogHistogram`: integer nanoseconds in log-scale bins (HDR-histogram style: 32 bins per
   octave, so a bin is at most 1/32 = 3.1 % of its value wide; exact below 64 ns), from 0 to about
   19.5 hours; percentiles (the upper edge of the bin holding the rank, never above the maximum),
-  exact count, mean, min and max. Recording is a few integer operations on plain ints.
+  exact count, mean, min and max. Recording is a few integer operations on plain ints;
+  :meth:`LogHistogram.record_many` enters a batch sorted, a bin at a time, for the same figures.
 - :class:`Welford`: running mean and standard deviation (Welford's update), for the period.
 - :class:`TimingStats`: one run's figures. The clock records wake-ups (``woke``) and overruns;
-  the loop records the compute time of each phase of the tick (``phases``). ``summary()`` is the
-  nested map that goes into the JSON summary and the run log's closing record; ``live()`` is a
-  flat map of plain numbers for telemetry, to call a few times a second.
+  the loop records the compute time of each phase of the tick (``phases``), at once or (the
+  lockstep clock's ``batch``) a batch of ticks at a time. ``summary()`` is the nested map that
+  goes into the JSON summary and the run log's closing record; ``live()`` is a flat map of plain
+  numbers for telemetry, to call a few times a second.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_left
 from itertools import accumulate
+from operator import add
 from typing import Any
 
 SUB_BITS = 5  # 2**5 = 32 bins per octave
@@ -28,6 +31,9 @@ _EMPTY_MIN = 1 << 63  # above every value (the last bin takes all beyond 2**46 n
 
 PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))
 PHASES = ("read", "control", "write", "publish")
+# Ticks whose phases a batched TimingStats holds at most (the lockstep clock's): 4 ints a tick,
+# ~300 kB at most; entering a full batch takes ~1 ms, once every 10 s of simulated time at 5 ms.
+BATCH_TICKS = 2048
 
 
 def bin_index(value: int) -> int:
@@ -83,6 +89,31 @@ class LogHistogram:
         if value < self._min:
             self._min = value
 
+    def record_many(self, values: list[int]) -> None:
+        """What :meth:`record` of each of ``values`` gives (``values`` is sorted in place, its
+        negative values set to 0 as record() counts them): the count, total, min and max by
+        C-level built-ins, the bins one occupied bin at a time, its values found by bisection.
+        A few operations per bin instead of a dozen per value."""
+        if not values:
+            return
+        values.sort()
+        n = len(values)
+        if values[0] < 0:
+            negatives = bisect_left(values, 0)
+            values[:negatives] = [0] * negatives
+        self.count += n
+        self.total += sum(values)
+        if values[-1] > self.max:
+            self.max = values[-1]
+        if values[0] < self._min:
+            self._min = values[0]
+        counts, first = self.counts, 0
+        while first < n:
+            index = bin_index(values[first])
+            end = n if index == NBINS - 1 else bisect_left(values, bin_range(index)[1], first)
+            counts[index] += end - first
+            first = end
+
     def mean(self) -> float:
         return self.total / self.count if self.count else 0.0
 
@@ -131,14 +162,25 @@ class Welford:
 
 
 class TimingStats:
-    """The timing figures of one run (see the module docstring); all times in ns."""
+    """The timing figures of one run (see the module docstring); all times in ns.
 
-    def __init__(self, period_ns: int) -> None:
+    ``batch`` > 0 (the lockstep clock's): the phases of up to that many ticks wait in a list
+    and enter their histograms together (:meth:`LogHistogram.record_many`), whenever the list
+    is full or a figure is read: the same figures as a record per phase per tick, at a fraction
+    of the cost, which a lockstep run's throughput pays for. 0 (the realtime clock's): each
+    tick's phases are recorded as it ends, so that no tick pays for a batch.
+    """
+
+    def __init__(self, period_ns: int, batch: int = 0) -> None:
         self.period_ns = period_ns
         self._lateness = LogHistogram()
-        self.phase = {name: LogHistogram() for name in PHASES}
-        self._phases = tuple(self.phase[name] for name in PHASES)
-        self.tick = LogHistogram()  # read + control + write + publish
+        self._phase = {name: LogHistogram() for name in PHASES}
+        self._phases = tuple(self._phase[name] for name in PHASES)
+        self._tick = LogHistogram()  # read + control + write + publish
+        # The phases not yet entered, four a tick (read, control, write, publish), up to
+        # ``batch`` ticks; None: recorded at once.
+        self._pending: list[int] | None = [] if batch > 0 else None
+        self._pending_limit = 4 * batch
         self._period = Welford()  # between successive wake-ups of executed ticks
         # Wake-ups exactly on their deadline one period after the previous (every one of the
         # lockstep clock's virtual time), not yet entered into lateness and period: they are,
@@ -173,6 +215,20 @@ class TimingStats:
         if self._on_grid:
             self._settle()
         return self._period
+
+    @property
+    def phase(self) -> dict[str, LogHistogram]:
+        """The compute time of each phase of the tick (ns), by name (:data:`PHASES`)."""
+        if self._pending:
+            self._enter_phases()
+        return self._phase
+
+    @property
+    def tick(self) -> LogHistogram:
+        """The compute time of the whole tick, read + control + write + publish (ns)."""
+        if self._pending:
+            self._enter_phases()
+        return self._tick
 
     def woke(self, wake_ns: int, lateness_ns: int) -> None:
         """A tick started at ``wake_ns`` (the clock's time), ``lateness_ns`` after its deadline;
@@ -211,14 +267,30 @@ class TimingStats:
 
     def phases(self, read_ns: int, control_ns: int, write_ns: int, publish_ns: int) -> None:
         """The compute time of each phase of one tick."""
-        read, control, write, publish = self._phases
         self.last_read, self.last_control = read_ns, control_ns
         self.last_write, self.last_publish = write_ns, publish_ns
+        pending = self._pending
+        if pending is not None:  # entered with the batch
+            pending += (read_ns, control_ns, write_ns, publish_ns)
+            if len(pending) >= self._pending_limit:
+                self._enter_phases()
+            return
+        read, control, write, publish = self._phases
         read.record(read_ns)
         control.record(control_ns)
         write.record(write_ns)
         publish.record(publish_ns)
-        self.tick.record(read_ns + control_ns + write_ns + publish_ns)
+        self._tick.record(read_ns + control_ns + write_ns + publish_ns)
+
+    def _enter_phases(self) -> None:
+        """Enter the pending ticks' phases, as one :meth:`phases` record each would have."""
+        pending, self._pending = self._pending, []
+        assert pending is not None
+        columns = [pending[i::4] for i in range(4)]  # read, control, write, publish
+        read, control, write, publish = columns
+        self._tick.record_many(list(map(add, map(add, read, control), map(add, write, publish))))
+        for histogram, values in zip(self._phases, columns):
+            histogram.record_many(values)
 
     def overran(self, tick: int, missed: int) -> None:
         """Tick ``tick`` ended after the next one was due; ``missed`` grid points are skipped."""

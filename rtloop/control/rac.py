@@ -304,6 +304,8 @@ class RobustAdaptiveController(Controller):
 
     def step(self, reference: float, position: float, velocity: float) -> float:
         """One tick: measured q, q' and nu_d in, the voltage command V of (13) out."""
+        if self.p == 1:
+            return self._step_first_order(reference, position, velocity)
         p, dt = self.p, self.period
         model = self.reference_model
         if not model.started:
@@ -369,6 +371,60 @@ class RobustAdaptiveController(Controller):
         for row, bk in zip(self._aleph_a, self._aleph_b):
             advanced.append(sum(map(mul, row, state)) + bk * lam)
         self.aleph_state = advanced
+        model.advance(reference)
+        return voltage
+
+    def _step_first_order(self, reference: float, position: float, velocity: float) -> float:
+        """:meth:`step` for p = 1, the paper's experiments: its loops written out for p = 1 (half
+        the time of the tick's control law in a lockstep run), the same floating-point
+        operations in the same order, so the same values to the bit
+        (tests/test_lockstep_fast_path.py checks it against the equations as they read)."""
+        dt, model = self.period, self.reference_model
+        if not model.started:
+            model.start(position, velocity)
+        desired, desired_velocity = model.position, model.velocity
+        self.desired, self.desired_velocity = desired, desired_velocity
+
+        # (17): xi, xi' measured, xi'' filtered; (20) with b1; (30), (42) theta = w . z.
+        xi, xi_dot = position - desired, velocity - desired_velocity
+        xi_ddot = self._derivatives[0].update(xi_dot)
+        self.error_derivatives = [xi, xi_dot, xi_ddot]
+        b1 = self._b[0]
+        delta_1, delta_2 = xi_dot - b1 * xi, xi_ddot - b1 * xi_dot
+        self.delta = [delta_1, delta_2]
+        w = self._w
+        theta = w[1] * delta_1 + w[2] * delta_2
+        theta += w[0] * xi
+        self.theta = theta
+
+        # (41) as (63): mu1 on xi, mu0 on delta; (33) Lambda, from 0.0 as step() sums it.
+        mu, mu_integrals = self.mu, self.mu_integrals
+        regressor = xi * theta
+        mu_integrals[0] += dt * regressor
+        mu[0] = mu_1 = (self._mu_initial[0] + self._mu_proportional[0] * regressor
+                        + self._mu_integral[0] * mu_integrals[0])
+        mu0, mu0_initial, mu0_integrals = self.mu0, self._mu0_initial, self.mu0_integrals
+        mu0_proportional, mu0_integral = self._mu0_proportional, self._mu0_integral
+        regressor = delta_1 * theta
+        mu0_integrals[0] += dt * regressor
+        mu0[0] = (mu0_initial[0] + mu0_proportional[0] * regressor
+                  + mu0_integral[0] * mu0_integrals[0])
+        regressor = delta_2 * theta
+        mu0_integrals[1] += dt * regressor
+        mu0[1] = (mu0_initial[1] + mu0_proportional[1] * regressor
+                  + mu0_integral[1] * mu0_integrals[1])
+        lam = 0.0 - mu_1 * xi
+        lam -= mu0[0] * delta_1 + mu0[1] * delta_2
+        self.corrective_rate = lam
+
+        # (50), (13); then the aleph integrator (21) over the period (0.0 + ...: as sum()).
+        state = self.aleph_state
+        self.aleph = aleph = state[0]
+        self.nu = nu = reference + aleph
+        self.voltage = voltage = self.gains.voltage(position, velocity, nu)
+        if self._saturation == "freeze":
+            self._held = (state, list(mu_integrals), list(mu0_integrals))
+        self.aleph_state = [0.0 + self._aleph_a[0][0] * aleph + self._aleph_b[0] * lam]
         model.advance(reference)
         return voltage
 
