@@ -15,8 +15,9 @@ from __future__ import annotations
 import math
 import random
 
+import numpy as np
 import pytest
-from runs import CONFIGS, OFFLINE
+from runs import CONFIGS, OFFLINE, run_cli
 from test_advance import zoh_reference
 
 from drivers import make_driver
@@ -36,8 +37,8 @@ CASES = [("step.toml", ()), ("step.toml", ('plant.kind="arm"',)), ("cycloid.toml
          ("two_link.toml", ()), ("step_without_rac.toml", ())]
 
 
-def config_of(name: str, extra: tuple[str, ...]):
-    return load_config(CONFIGS / name, [*OFFLINE, *extra, f"run.duration={TICKS * 0.005}"])
+def config_of(name: str, extra: tuple[str, ...], ticks: int = TICKS):
+    return load_config(CONFIGS / name, [*OFFLINE, *extra, f"run.duration={ticks * 0.005}"])
 
 
 # ------------------------------------------------------------------ the straightforward tick
@@ -128,11 +129,11 @@ def hidden_state(driver) -> tuple:
             sensors.pot_filtered, sensors.tacho)
 
 
-def reference_run(name: str, extra: tuple[str, ...]) -> tuple[list[list[float]], list[dict],
-                                                              tuple]:
+def reference_run(name: str, extra: tuple[str, ...], ticks: int = TICKS,
+                  ) -> tuple[list[list[float]], list[dict], tuple]:
     """The rows, each joint's figures of merit and the plant's and sensors' state at the end,
     of the tick as written before issue 16.5."""
-    config = config_of(name, extra)
+    config = config_of(name, extra, ticks)
     driver = make_driver(config)
     period = config.run.period
     controllers = [make_controller(j.controller_kind, j.controller, period)
@@ -172,6 +173,11 @@ def reference_run(name: str, extra: tuple[str, ...]) -> tuple[list[list[float]],
     return rows, [m.summary() for m in metrics], hidden_state(driver)
 
 
+def bits(rows: list[list[float]]) -> bytes:
+    """The rows' float64s as a log holds them: == on floats takes -0.0 for 0.0, a log not."""
+    return np.asarray(rows, dtype=np.float64).tobytes()
+
+
 class Rows:
     def __init__(self) -> None:
         self.rows: list[list[float]] = []
@@ -190,18 +196,38 @@ def test_the_fast_tick_gives_the_straightforward_ticks_rows_to_the_bit(name, ext
     assert result.exit_code == 0, result.message
     rows, metrics, state = reference_run(name, extra)
     assert len(sink.rows) == len(rows) == TICKS
-    assert sink.rows == rows  # every float, to the bit (== on floats; no NaN in a row)
+    assert sink.rows == rows  # every float (== on floats; no NaN in a row)
+    assert bits(sink.rows) == bits(rows)  # to the bit, the sign of a zero too
     assert [m.summary() for m in loop.metrics] == metrics
     assert hidden_state(loop.driver) == state  # below the A/D's resolution too
     assert max(abs(r[3]) for r in rows) > 0.01  # joint 1 moved: the run did something
 
 
-@pytest.mark.parametrize("order", [1, 2, 3])
+@pytest.mark.parametrize("plant", ["identified", "arm"])
+def test_experiment_1_whole_logs_the_straightforward_ticks_rows_to_the_bit(tmp_path, plant):
+    """The paper's experiment 1 whole (20 s, 4000 ticks: the disturbance's three steps, the
+    saturated stretches, 2048-tick timing batches and the noise's blocks), as `rtloop run
+    --log` writes it (the ring, the companion's log file), read back: every float of every
+    row is the straightforward tick's, bit for bit, and so are the figures of merit."""
+    extra = (f'plant.kind="{plant}"',)
+    run = run_cli("step.toml", tmp_path, *extra)
+    assert run.code == 0, run.summary.get("message")
+    rows, metrics, _ = reference_run("step.toml", extra, ticks=4000)
+    assert run.log.intact and run.log.data.shape == (4000, len(rows[0]))
+    assert run.log.data.tobytes() == bits(rows)
+    assert {key: run.joint()[key] for key in metrics[0]} == metrics[0]  # JSON: exact
+    assert run.summary["timing"]["tick_us"]["max"] > 0.0  # the batched phases were entered
+    assert run.summary["joints"]["joint1"]["saturation_fraction"] > 0.0  # it saturated
+
+
+# p = 1 as shipped (b1 = 0, the paper's) and with every gain nonzero (the p = 1 step's own code
+# sees b1 too); p = 2, 3 (the general step)
+@pytest.mark.parametrize(("order", "own_gains"), [(1, False), (1, True), (2, True), (3, True)])
 @pytest.mark.parametrize("saturation", ["paper", "freeze", "back_calculation"])
-def test_the_rac_step_is_its_equations_as_they_read(order, saturation):
+def test_the_rac_step_is_its_equations_as_they_read(order, own_gains, saturation):
     config = config_of("step.toml", (f"joints.joint1.controller.rac.saturation=\"{saturation}\"",))
     params = config.joints[0].controller
-    if order != params.order:
+    if own_gains:
         import dataclasses
         params = dataclasses.replace(
             params, b=tuple([0.5] * order), theta_weights=tuple([1.0] * (order + 2)),

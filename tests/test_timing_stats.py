@@ -155,3 +155,67 @@ def test_format_summary_says_less_in_virtual_time():
     assert len(lockstep) == 1 and lockstep[0].startswith("tick compute")
     assert len(realtime) == 4
     assert "refused: mlockall" in realtime[-1]
+
+
+# ------------------------------------------------------------------ phases entered in batches
+
+
+def histogram_figures(h: LogHistogram) -> tuple:
+    return (list(h.counts), h.count, h.total, h.min, h.max, h.summary_us())
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(st.integers(min_value=-100, max_value=200),
+                          st.integers(min_value=0, max_value=2**62)), max_size=300))
+def test_record_many_gives_what_a_record_per_value_gives(values):
+    one_by_one, batch = LogHistogram(), LogHistogram()
+    one_by_one.record(777)  # on top of what is already there
+    batch.record(777)
+    for v in values:
+        one_by_one.record(v)
+    batch.record_many(list(values))
+    assert histogram_figures(batch) == histogram_figures(one_by_one)
+
+
+def phase_figures(stats: TimingStats) -> tuple:
+    return (tuple(histogram_figures(h) for h in stats.phase.values()),
+            histogram_figures(stats.tick),
+            (stats.last_read, stats.last_control, stats.last_write, stats.last_publish))
+
+
+@pytest.mark.parametrize("batch", [1, 3, 64])
+def test_phases_entered_in_batches_give_one_records_figures(batch):
+    """The lockstep clock's batched TimingStats: whenever read (the summary, live(), phase,
+    tick), mid-batch or after many full ones, the same figures as a record per phase per tick;
+    the last tick's phases (the ring's) at once."""
+    rng = np.random.default_rng(batch)
+    at_once, batched = TimingStats(5_000_000), TimingStats(5_000_000, batch=batch)
+    for k in range(1000):
+        phases = [int(v) for v in rng.lognormal(math.log(3_000), 1.5, size=4)]
+        if k % 97 == 0:  # the extremes: nothing, a negative, beyond the last bin
+            phases[k % 4] = [0, -3, 10**15, 63][k % 4]
+        at_once.phases(*phases)
+        batched.phases(*phases)
+        assert (batched.last_read, batched.last_publish) == (phases[0], phases[3])
+        assert len(batched._pending) < 4 * batch  # never more than a batch held
+        if rng.random() < 0.02:
+            assert phase_figures(batched) == phase_figures(at_once), k
+        if rng.random() < 0.01:
+            assert batched.live() == at_once.live() and batched.summary() == at_once.summary()
+    assert phase_figures(batched) == phase_figures(at_once)
+    assert batched.summary() == at_once.summary()
+
+
+def test_the_realtime_clock_records_each_ticks_phases_as_it_ends():
+    """No tick of a paced run pays for entering a batch: the realtime clock's TimingStats
+    holds nothing back (the lockstep clock's does)."""
+    from rtloop.clock import LockstepClock, RealtimeClock
+    from rtloop.run_settings import RealtimeSettings
+
+    realtime = RealtimeClock(0.005, RealtimeSettings()).timing
+    realtime.phases(1_000, 2_000, 3_000, 500)
+    assert realtime._pending is None and realtime._tick.count == 1
+    lockstep = LockstepClock(0.005).timing
+    lockstep.phases(1_000, 2_000, 3_000, 500)
+    assert lockstep._pending == [1_000, 2_000, 3_000, 500] and lockstep._tick.count == 0
+    assert lockstep.tick.max == 6_500 and lockstep._pending == []
