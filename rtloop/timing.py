@@ -32,7 +32,7 @@ _EMPTY_MIN = 1 << 63  # above every value (the last bin takes all beyond 2**46 n
 PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))
 PHASES = ("read", "control", "write", "publish")
 # Ticks whose phases a batched TimingStats holds at most (the lockstep clock's): 4 ints a tick,
-# ~300 kB at most; entering a full batch takes ~1 ms, once every 10 s of simulated time at 5 ms.
+# ~300 kB at most; entering a full batch takes ~1.5 ms, once every 10 s of simulated time at 5 ms.
 BATCH_TICKS = 2048
 
 
@@ -92,8 +92,8 @@ class LogHistogram:
     def record_many(self, values: list[int]) -> None:
         """What :meth:`record` of each of ``values`` gives (``values`` is sorted in place, its
         negative values set to 0 as record() counts them): the count, total, min and max by
-        C-level built-ins, the bins one occupied bin at a time, its values found by bisection.
-        A few operations per bin instead of a dozen per value."""
+        C-level built-ins, the bins one occupied bin at a time, its values found by bisection:
+        the work per value is the sort's, in C, and a few operations per bin are Python's."""
         if not values:
             return
         values.sort()
@@ -166,8 +166,8 @@ class TimingStats:
 
     ``batch`` > 0 (the lockstep clock's): the phases of up to that many ticks wait in a list
     and enter their histograms together (:meth:`LogHistogram.record_many`), whenever the list
-    is full or a figure is read: the same figures as a record per phase per tick, at a fraction
-    of the cost, which a lockstep run's throughput pays for. 0 (the realtime clock's): each
+    is full or a figure is read: the same figures as a record per phase per tick, for about
+    1 us a tick less (5 % of a lockstep run of experiment 1). 0 (the realtime clock's): each
     tick's phases are recorded as it ends, so that no tick pays for a batch.
     """
 
@@ -284,8 +284,10 @@ class TimingStats:
 
     def _enter_phases(self) -> None:
         """Enter the pending ticks' phases, as one :meth:`phases` record each would have."""
-        pending, self._pending = self._pending, []
-        assert pending is not None
+        pending = self._pending
+        if not pending:  # nothing held back (or not batched)
+            return
+        self._pending = []
         columns = [pending[i::4] for i in range(4)]  # read, control, write, publish
         read, control, write, publish = columns
         self._tick.record_many(list(map(add, map(add, read, control), map(add, write, publish))))
