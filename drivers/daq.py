@@ -25,7 +25,13 @@ running (``rtloop emulator CONFIG`` in another terminal, or on another host over
 
 One exchange per tick in ``lockstep``: ``write`` sends the D/A codes, "advance one period" and
 the reads of the next tick, whose codes ``read`` then returns (the card's time does not move in
-between). In ``realtime`` the card runs on its own clock; ``read`` is an exchange, and ``write``
+between). In ``realtime`` the card runs on its own clock. Over ``shm://`` (``scan``, the
+default) the driver starts the card's pacer-clocked scan of its channels at open (the ``scan``
+request: the card acquires them at every physics step, as a comedi command with a timer does),
+and ``read`` takes the newest scan from the shared memory, with no request and no process
+switch; a scan older than ``scan_age`` (the card is late: a stall, a fault, a restart) is waited
+for up to ``timeout``, then asked for by an exchange, with that exchange's checks, retries and
+errors. Otherwise ``read`` is an exchange. ``write``
 sends its D/A codes and returns, as a card's register write does: the next exchange (the next
 tick's read, or the safe stop) first takes the write's reply, with the same checks and retries,
 so a refused or lost write ends the run one tick later, and the tick does not wait a round trip
@@ -37,6 +43,7 @@ twice); then a :class:`rtloop.errors.DriverError` says the emulator is dead or s
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +84,11 @@ class DaqParams:
     timeout: float = setting(0.05, "s per attempt of an exchange", gt=0.0, le=60.0)
     retries: int = setting(2, "more attempts, each on a fresh socket", ge=0, le=100)
     reset: bool = setting(True, "reset the emulated plant at the start")
+    scan: bool = setting(True, "realtime over shm://: read the card's newest scan, acquired "
+                               "on its own clock, instead of asking for each sample")
+    scan_age: float = setting(0.002, "s: the oldest scan a read takes (at least two physics "
+                                     "steps); older, it waits for the next, then asks",
+                              gt=0.0, le=1.0)
     curve: CurveClient | None = None  # for an emulator with [emulator.curve]
 
 
@@ -132,6 +144,11 @@ class DaqDriver(Driver):
         self._pending: Sample | None = None
         self._unanswered: tuple[bytes, str] | None = None  # a posted request (realtime write)
         self._timeout_ms = max(1, round(params.timeout * 1000))
+        self._scanning = False  # the card publishes its scans (realtime over shm, at open)
+        physics_step = config.run.period / config.physics_substeps
+        self._scan_age_ns = round(max(params.scan_age, 2 * physics_step) * 1e9)
+        self.late_scans = 0  # reads that found the newest scan too old and asked instead
+        self._written_ns = -1  # card time the last write took effect at (its reply's time_ns)
         self.last_written: list[float] = [0.0] * dof
         self._supply = [0.0] * dof  # the amplifier's supply: unknown (0 V) until the hello
 
@@ -173,7 +190,8 @@ class DaqDriver(Driver):
         data, what = self._unanswered
         self._unanswered = None
         attempts = self.params.retries + 1 if attempts is None else attempts
-        self._answer(self._attempts(data, what, attempts, posted=True), what)
+        answer = self._answer(self._attempts(data, what, attempts, posted=True), what)
+        self._written_ns = answer.get("time_ns", self._written_ns)
 
     def _attempts(self, data: bytes, what: str, attempts: int, posted: bool = False) -> bytes:
         """The reply to ``data`` (already posted: collect its reply first), at most
@@ -239,12 +257,42 @@ class DaqDriver(Driver):
         self._boot = self.hello.get("boot")
         if self.params.reset:
             self._exchange({"op": "reset"}, "reset")
+        self._scanning = self._start_scan()
         self._seq = 0
         self._pending = None
         self._unanswered = None
         # The amplifier is enabled by the first write, with the first D/A codes: not at open,
         # where the real-time set-up that follows (mlockall, gc) could outlast its watchdog.
         self._enabled = self.enable_bit < 0
+
+    def _start_scan(self) -> bool:
+        """Realtime over shm://: ask the card to publish its scans of this driver's channels;
+        True if it does (a server that refuses the ``scan`` request is asked per sample)."""
+        if self.lockstep or not self.params.scan or not isinstance(self.link, ShmClient):
+            return False
+        reply = self._attempts(msgpack.packb({"op": "scan", "read": self._reads}), "scan",
+                               self.params.retries + 1)
+        try:
+            return unpack(reply).get("ok") is True
+        except (ValueError, AttributeError):
+            return False
+
+    def _newest_scan(self) -> Sample | None:
+        """The card's newest scan if it was acquired within ``scan_age`` and after the last
+        write took effect (a read sees what the write did, the amplifier's enable included),
+        waiting up to ``timeout`` for one; None if none came (the caller asks the card)."""
+        self._settle()  # the last write's reply first: a refused write ends the run here
+        link = self.link
+        assert isinstance(link, ShmClient)
+        now = time.monotonic_ns()
+        since, deadline = now - self._scan_age_ns, now + round(self.params.timeout * 1e9)
+        while (got := link.scan(since, max(0, deadline - time.monotonic_ns()) * 1e-9)):
+            reply = self._answer(got[1], "scan")
+            if reply.get("time_ns", 0) > self._written_ns:
+                return self._sample(reply)
+            since = got[0] + 1  # acquired before the write took effect: the next one
+        self.late_scans += 1
+        return None
 
     def _check_hello(self, hello: dict[str, Any]) -> None:
         where = f"the emulator at {self.endpoint}"
@@ -322,6 +370,8 @@ class DaqDriver(Driver):
     def read(self) -> Sample:
         if self._pending is not None:
             sample, self._pending = self._pending, None
+            return sample
+        if self._scanning and (sample := self._newest_scan()) is not None:
             return sample
         return self._sample(self._io("read", [], read=True))
 

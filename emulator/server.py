@@ -18,6 +18,13 @@ client that reached another service can tell):
   n control periods (``lockstep`` only), ``read``: [[subdevice, channel, range], ...], done in
   that order -> ``read``: [codes or bits], ``time_ns``. An ``io`` with the ``seq`` of the one
   before it is a retry: it gets the same reply again and is not executed twice.
+- ``scan`` with ``read``: [[subdevice, channel, range], ...] (``realtime`` over ``shm://``
+  only; ``[]`` stops it): from now on the card acquires these channels at every physics step on
+  its own clock, as a pacer-clocked comedi command does (``scan_begin_src`` TRIG_TIMER into the
+  card's buffer), and the newest scan is published in the link's scan mailbox
+  (:meth:`rtloop.wire.shm.ShmServer.publish_scan`: ``ok``, ``boot``, ``time_ns``, ``read``,
+  ``service``, as an ``io`` reply), so a driver reads it without a request. A ``reset`` or the
+  ``silence`` fault stops the publishing (an unplugged card acquires nothing).
 - ``fault`` with ``action``: ``freeze`` / ``noise`` (``std`` V) / ``disconnect`` (``volts``) on
   ``subdevice``/``channel``, ``silence`` (answer nothing for ``seconds``, default forever, then
   drop what queued up meanwhile), or ``clear``.
@@ -59,12 +66,12 @@ from emulator.sensors import sensor_params
 from rtloop import endpoints
 from rtloop.endpoints import EMULATOR_SERVICE
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.process import hold_dma_latency, on_stop_signals, parent_watch
+from rtloop.process import hold_dma_latency, on_stop_signals, online_cpus, parent_watch
 from rtloop.rig import calibration
 from rtloop.security import CurveServer, curve_server_socket, is_loopback, start_authenticator
 from rtloop.settings import Section
 from rtloop.wire import shm
-from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, unpack
+from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, SUBDEV_AI, SUBDEV_DI, SUBDEV_DO, unpack
 
 MAX_ADVANCE = 100_000  # control periods in one request
 MAX_LAG = 0.2  # s: a realtime emulator further behind than this skips ahead (a stall)
@@ -219,12 +226,13 @@ class DaqServer:
         self._silent_until = 0.0
         self._last_seq: Any = None
         self._last_reply = b""
+        self._scan: list[list[int]] = []  # the channels each physics step acquires (``scan``)
         self._start_ns = time.monotonic_ns()
         # Told in every hello and io reply: a driver that sees it change knows a new process
         # answers at its endpoint (an emulator restarted mid-run) and stops.
         self.boot = int.from_bytes(os.urandom(6), "big")
         self._ops: dict[str, Callable[[dict], dict]] = {
-            "hello": self._hello, "reset": self._reset, "io": self._io,
+            "hello": self._hello, "reset": self._reset, "io": self._io, "scan": self._scan_op,
             "fault": self._fault, "status": self._status}
 
     # ------------------------------------------------------------------ serving
@@ -247,7 +255,11 @@ class DaqServer:
             if self._silent_until:
                 self._keep_silent(should_stop)
                 continue
-            body = link.receive(wait)
+            timeout = wait
+            if self._scan:  # wake at the next physics step to acquire it
+                timeout = max(20e-6, (self._start_ns + (self.card.steps + 1) * self.h_ns
+                                      - time.monotonic_ns()) * 1e-9)
+            body = link.receive(timeout)
             if body is None:
                 continue
             self.counters["requests"] += 1
@@ -270,21 +282,36 @@ class DaqServer:
         while time.monotonic() < self._silent_until and not should_stop():
             self.card.check_wall_watchdog()
             if self.clock == "realtime":
-                self._catch_up()
+                self._catch_up(publish=False)
             time.sleep(0.001)
         self._silent_until = 0.0
         self.link.drop_pending()
 
-    def _catch_up(self) -> None:
+    def _catch_up(self, publish: bool = True) -> None:
+        """Realtime: the card's physics up to the present; then its newest scan, if scanning."""
         card = self.card
         due = (time.monotonic_ns() - self._start_ns) // self.h_ns
         lag = due - card.steps
         if lag * self.h_ns > MAX_LAG * 1e9:
             self.counters["stalls"] += 1
             self._start_ns += lag * self.h_ns
-            return
-        if lag > 0:
+        elif lag > 0:
             card.run(lag)
+        else:
+            return
+        if publish and self._scan:
+            self._publish_scan()
+
+    def _publish_scan(self) -> None:
+        """The scan's channels now, in the link's scan mailbox, stamped with the time of the
+        physics step they were acquired at (CLOCK_MONOTONIC ns)."""
+        card, steps = self.card, self.card.steps
+        read = card.read
+        scan = {"ok": True, "boot": self.boot, "time_ns": steps * self.h_ns,
+                "read": [read(s, c, r) for s, c, r in self._scan],
+                "service": EMULATOR_SERVICE}
+        assert isinstance(self.link, ShmLink)  # _scan_op refuses the others
+        self.link.server.publish_scan(self._start_ns + steps * self.h_ns, msgpack.packb(scan))
 
     def reply(self, body: bytes) -> bytes:
         """The packed reply to one packed request; errors become ``ok: false`` and count."""
@@ -323,6 +350,7 @@ class DaqServer:
 
     def _reset(self, msg: dict) -> dict:
         self.card.reset()
+        self._scan = []
         self._last_seq = None
         self._start_ns = time.monotonic_ns()
         return {"ok": True, "time_ns": 0}
@@ -348,6 +376,23 @@ class DaqServer:
         return {"ok": True, "seq": msg.get("seq"), "boot": self.boot,
                 "time_ns": card.steps * self.h_ns,
                 "read": [read(s, c, r) for s, c, r in reads]}
+
+    def _scan_op(self, msg: dict) -> dict:
+        if self.clock != "realtime" or not isinstance(self.link, ShmLink):
+            raise RequestError("scan: a realtime card over the shm:// link acquires on its own "
+                               "clock (in lockstep, or over a socket, read with io)")
+        reads = msg.get("read", [])
+        if not isinstance(reads, list) or len(reads) > 64:
+            raise RequestError("scan: read must be an array of at most 64 channels")
+        reads = [_ints(r, 3, "read") for r in reads]
+        for subdevice, channel, range_code in reads:
+            if subdevice not in (SUBDEV_AI, SUBDEV_DI, SUBDEV_DO):
+                raise RequestError(f"scan: subdevice {subdevice} cannot be read")
+            self.card.read(subdevice, channel, range_code)  # CardError if there is none
+        self._scan = reads
+        if reads:
+            self._publish_scan()  # the first one now: a read right after finds one
+        return {"ok": True, "boot": self.boot, "time_ns": self.card.steps * self.h_ns}
 
     def _fault(self, msg: dict) -> dict:
         action = msg.get("action")
@@ -446,7 +491,7 @@ def place_for_realtime(realtime: Any) -> None:
     run: nothing to undo. A refusal is a note and the run goes on."""
     cpu, fifo = realtime.cpu, realtime.emulator_fifo
     try:
-        cpus = os.sched_getaffinity(0)
+        cpus = online_cpus()  # not this process's mask: it may be the loop's, inherited
         if cpu >= 0 and realtime.emulator_cpu == "same":
             os.sched_setaffinity(0, {cpu})
         elif cpu >= 0 and cpus - {cpu}:

@@ -57,3 +57,19 @@ def parent_watch() -> Callable[[], bool]:
     started this one has ended (this one was handed to another parent)."""
     parent = os.getppid()
     return lambda: os.getppid() != parent
+
+
+def online_cpus(path: str = "/sys/devices/system/cpu/online") -> set[int]:
+    """The CPUs the kernel has online (``0-3,6``), whatever this process's affinity mask: a
+    child that inherited its parent's pinning can still place itself on the others. Falls back
+    to this process's mask where the file cannot be read."""
+    try:
+        with open(path) as f:
+            text = f.read().strip()
+        cpus: set[int] = set()
+        for part in text.split(","):
+            first, _, last = part.partition("-")
+            cpus.update(range(int(first), int(last or first) + 1))
+        return cpus
+    except (OSError, ValueError):
+        return os.sched_getaffinity(0)

@@ -3,7 +3,8 @@ does, and the next exchange takes its reply first, with the same checks: over sh
 with an emulator that is not being served while the driver writes (so a write that waited
 for its reply could only fail), the write returns, runs once when serving resumes, and the
 next read or safe stop takes its reply; a write nobody answers ends the run at the next read,
-naming the write."""
+naming the write. Over shm the read is the card's newest scan (no request): it counts none, and
+it is one acquired after the write took effect."""
 
 from __future__ import annotations
 
@@ -66,13 +67,16 @@ def test_a_realtime_write_returns_at_once_and_the_next_read_takes_its_reply(serv
     driver.write([12.0])  # returns without a reply
     assert card.ao_codes == [zero] and counters["requests"] == before  # not taken yet
     served.resume()
-    driver.read()  # first the write's reply, then the read's
+    read_requests = 0 if served.server.endpoint.startswith(shm.SCHEME) else 1  # shm: a scan
+    sample = driver.read()  # first the write's reply, then the read's
     assert card.ao_codes == [4095] and card.enabled and card.motor == [12.0]
-    assert counters["requests"] == before + 2 and counters["retried"] == 0  # the write ran once
+    assert counters["requests"] == before + 1 + read_requests  # the write ran once
+    assert counters["retried"] == 0
+    assert sample.raw[-1] == 1  # the ready bit: the sample is one after the enable
     driver.write([0.0])
     driver.safe_stop()  # takes the write's reply, then the stop's: confirmed
     assert card.motor == [0.0] and not card.enabled
-    assert counters["requests"] == before + 4
+    assert counters["requests"] == before + 3 + read_requests
     driver.close()
 
 

@@ -10,7 +10,14 @@ File layout (little-endian)::
     0    magic b"RTLINK01", u32 version, u32 capacity (payload bytes of each mailbox)
     64   the request mailbox:  u32 doorbell, u32 0, u64 id, u32 length, u32 crc32
     128  the reply mailbox:    u32 doorbell, u32 0, u64 id, u32 length, u32 crc32
-    192  the request's payload (capacity bytes), then the reply's
+    192  the scan mailbox:     u32 doorbell, u32 0, u64 id, u32 length, u32 crc32
+    256  the request's payload (capacity bytes), then the reply's, then the scan's
+
+The third mailbox is the server's alone to write: its newest *scan* (a realtime card's A/D
+channels acquired on its own clock, :mod:`emulator.server`), read by the client without a
+request (:meth:`ShmClient.scan`), so that a tick's read costs no round trip, no process switch.
+Its id is the scan's acquisition time on CLOCK_MONOTONIC in ns (system-wide, so both ends
+compare it with their own clock): a reader asks for the newest scan acquired at or after a time.
 
 A mailbox is written as a seqlock: ``id`` = 0 (being written), the payload, its length and
 CRC, then ``id`` = the message's number, last; a reader copies the payload between two reads of
@@ -46,7 +53,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 MAGIC = b"RTLINK01"
-VERSION = 1
+VERSION = 2  # 2: the scan mailbox
 SCHEME = "shm://"
 DIRECTORY = Path("/dev/shm")
 PREFIX = "rtloop-link-"
@@ -55,7 +62,7 @@ _HEADER = struct.Struct("<8sII")
 _BOX = struct.Struct("<IIQII")  # doorbell, 0, id, length, crc
 _ID = struct.Struct("<Q")
 _DOORBELL = struct.Struct("<I")
-REQUEST_BOX, REPLY_BOX, PAYLOAD = 64, 128, 192
+REQUEST_BOX, REPLY_BOX, SCAN_BOX, PAYLOAD = 64, 128, 192, 256
 DEFAULT_SPIN = 0.0  # s: a reader's busy wait before it sleeps (measured: on 2 shared cores a
 # spin steals the CPU the other end needs; bench/daq_roundtrip.py --spin measures it)
 
@@ -108,26 +115,29 @@ class _Mailboxes:
         finally:
             os.close(fd)
         magic, version, capacity = _HEADER.unpack_from(self._mm, 0)
-        if magic != MAGIC or version != VERSION or size != PAYLOAD + 2 * capacity:
+        if magic != MAGIC or version != VERSION or size != PAYLOAD + 3 * capacity:
             self._mm.close()
             raise LinkError(f"{path}: not an rtloop link (or another version)")
         self.path, self.capacity = path, capacity
         self._out, self._in = mine, theirs  # the mailbox this end writes, the one it reads
         self._out_data = PAYLOAD if mine == REQUEST_BOX else PAYLOAD + capacity
         self._in_data = PAYLOAD + capacity if mine == REQUEST_BOX else PAYLOAD
+        self._scan_data = PAYLOAD + 2 * capacity
         self._words = {box: ctypes.c_uint32.from_buffer(self._mm, box)
-                       for box in (REQUEST_BOX, REPLY_BOX)}
+                       for box in (REQUEST_BOX, REPLY_BOX, SCAN_BOX)}
         self._addresses = {box: ctypes.addressof(word) for box, word in self._words.items()}
         self.seen = _ID.unpack_from(self._mm, theirs + 8)[0]  # what was there is not for us
         self.torn = 0  # copies read again because the writer was in the middle of it
 
-    def post(self, message_id: int, data: bytes) -> None:
-        """Write ``data`` as message ``message_id`` into this end's mailbox and ring."""
+    def post(self, message_id: int, data: bytes, scan: bool = False) -> None:
+        """Write ``data`` as message ``message_id`` into this end's mailbox (``scan``: the
+        scan mailbox) and ring."""
         if len(data) > self.capacity:
             raise ValueError(f"{len(data)} bytes exceed the link's {self.capacity}")
-        mm, box = self._mm, self._out
+        mm = self._mm
+        box, at = (SCAN_BOX, self._scan_data) if scan else (self._out, self._out_data)
         _ID.pack_into(mm, box + 8, 0)  # being written
-        mm[self._out_data:self._out_data + len(data)] = data
+        mm[at:at + len(data)] = data
         struct.pack_into("<II", mm, box + 16, len(data), zlib.crc32(data))
         _ID.pack_into(mm, box + 8, message_id)  # committed
         word = self._words[box]
@@ -139,29 +149,42 @@ class _Mailboxes:
     def take(self) -> tuple[int, bytes] | None | Literal[False]:
         """The other end's message if a new, whole one is there: ``(id, data)``; None if there
         is none; False if its length is beyond the capacity (malformed)."""
-        mm, box = self._mm, self._in
+        got = self._copy(self._in, self._in_data, self.seen)
+        if got is not None:
+            self.seen = got[0] if got is not False else _ID.unpack_from(self._mm, self._in + 8)[0]
+        return got
+
+    def newest_scan(self, since: int) -> tuple[int, bytes] | None | Literal[False]:
+        """The scan mailbox's message if it is whole and its id is at least ``since``."""
+        return self._copy(SCAN_BOX, self._scan_data, 0, since)
+
+    def _copy(self, box: int, at: int, seen: int, since: int = 0,
+              ) -> tuple[int, bytes] | None | Literal[False]:
+        """The seqlock read of mailbox ``box`` (payload at ``at``): ``(id, data)``, None if it
+        holds nothing new (id 0, ``seen`` or below ``since``), False if malformed."""
+        mm = self._mm
         for _ in range(100):
             _, _, first, length, crc = _BOX.unpack_from(mm, box)
-            if first == 0 or first == self.seen:
+            if first == 0 or first == seen or first < since:
                 return None
             if length > self.capacity:
-                self.seen = first
                 return False
-            data = mm[self._in_data:self._in_data + length]
+            data = mm[at:at + length]
             if _ID.unpack_from(mm, box + 8)[0] == first and zlib.crc32(data) == crc:
-                self.seen = first
                 return first, data
             self.torn += 1
-        self.seen = _ID.unpack_from(mm, box + 8)[0]
         return False  # never whole: a writer that died in the middle, or garbage
 
-    def wait(self, deadline: float, spin: float) -> tuple[int, bytes] | None | Literal[False]:
-        """:meth:`take` once something arrives, or None at ``deadline`` (time.monotonic)."""
-        word = self._words[self._in]
+    def wait(self, deadline: float, spin: float, since: int | None = None,
+             ) -> tuple[int, bytes] | None | Literal[False]:
+        """:meth:`take` once something arrives, or None at ``deadline`` (time.monotonic);
+        with ``since``: :meth:`newest_scan` instead."""
+        box = self._in if since is None else SCAN_BOX
+        word = self._words[box]
         spin_until = min(time.monotonic() + spin, deadline)
         while True:
             ring = word.value
-            got = self.take()
+            got = self.take() if since is None else self.newest_scan(since)
             if got is not None:
                 return got
             now = time.monotonic()
@@ -174,7 +197,7 @@ class _Mailboxes:
                 time.sleep(min(left, 50e-6))
                 continue
             timeout = _Timespec(int(left), int((left % 1.0) * 1e9))
-            _SYSCALL(_FUTEX_SYSCALL, ctypes.c_void_p(self._addresses[self._in]), _FUTEX_WAIT,
+            _SYSCALL(_FUTEX_SYSCALL, ctypes.c_void_p(self._addresses[box]), _FUTEX_WAIT,
                      ring, ctypes.byref(timeout), None, 0)
 
     def skip(self) -> None:
@@ -197,8 +220,8 @@ class ShmServer:
         fd = os.open(temporary, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
         try:
             os.write(fd, _HEADER.pack(MAGIC, VERSION, capacity))
-            os.ftruncate(fd, PAYLOAD + 2 * capacity)
-            os.pwrite(fd, bytes(PAYLOAD + 2 * capacity - _HEADER.size), _HEADER.size)
+            os.ftruncate(fd, PAYLOAD + 3 * capacity)
+            os.pwrite(fd, bytes(PAYLOAD + 3 * capacity - _HEADER.size), _HEADER.size)
         finally:
             os.close(fd)
         os.rename(temporary, path)  # a client retrying maps this one, never a half-made file
@@ -222,6 +245,11 @@ class ShmServer:
     def send(self, data: bytes) -> None:
         """The reply to the request :meth:`receive` returned last."""
         self._boxes.post(self._answering, data)
+
+    def publish_scan(self, acquired_ns: int, data: bytes) -> None:
+        """``data`` as the newest scan, acquired at ``acquired_ns`` (CLOCK_MONOTONIC, ns;
+        increasing): the client's :meth:`ShmClient.scan` reads it without a request."""
+        self._boxes.post(acquired_ns, data, scan=True)
 
     def drop_pending(self) -> None:
         self._boxes.skip()
@@ -287,6 +315,18 @@ class ShmClient:
             if reply_id == self._next_id:
                 return reply
             # a late reply to an earlier attempt: wait on for this one's
+
+    def scan(self, since_ns: int, timeout: float) -> tuple[int, bytes] | None:
+        """The server's newest scan acquired at or after ``since_ns`` (CLOCK_MONOTONIC, ns) as
+        ``(acquired_ns, data)``, waiting up to ``timeout`` s for one; None if none came (or the
+        link is not mapped, or the scan is malformed: the caller asks by a request instead)."""
+        boxes = self._boxes or self._map()
+        if boxes is None:
+            return None
+        got = boxes.newest_scan(since_ns)
+        if got is None and timeout > 0:
+            got = boxes.wait(time.monotonic() + timeout, self.spin, since=since_ns)
+        return got or None
 
     def exchange(self, data: bytes, timeout: float) -> bytes | None:
         """Post ``data``, return the reply to it; None if none came within ``timeout`` s."""
