@@ -18,6 +18,7 @@ from test_scheduler import ALL_ON, FakeSystem, FakeTime
 from rtloop.clock import RealtimeClock
 from rtloop.config import load_config
 from rtloop.launch import EmulatorProcess
+from rtloop.process import online_cpus
 from rtloop.run_settings import OverrunSettings, RealtimeSettings
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -73,6 +74,29 @@ def test_emulator_runs_fifo_below_the_loop_on_its_cpu_or_the_others(where):
             assert os.sched_getscheduler(tid) == os.SCHED_FIFO
             assert os.sched_getparam(tid).sched_priority == 59
             assert os.sched_getaffinity(tid) == expected
+
+
+@pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs")
+def test_other_means_the_other_cpus_even_when_the_parent_pinned_itself_first():
+    """The child inherits its parent's mask: a loop already pinned to its CPU once left the
+    emulator nothing to move to ("the others" of {cpu} alone), and it stayed on the loop's."""
+    cpu = max(CPUS)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        with start("run.realtime.emulator_priority=0", f"run.realtime.cpu={cpu}",
+                   'run.realtime.emulator_cpu="other"') as child:
+            assert os.sched_getaffinity(child.process.pid) == online_cpus() - {cpu}
+    finally:
+        os.sched_setaffinity(0, CPUS)
+
+
+def test_the_online_cpus_are_read_as_the_kernel_writes_them(tmp_path):
+    online = tmp_path / "online"
+    online.write_text("0-3,6,8-9\n")
+    assert online_cpus(str(online)) == {0, 1, 2, 3, 6, 8, 9}
+    online.write_text("garbage")
+    assert online_cpus(str(online)) == os.sched_getaffinity(0)  # unreadable: this mask
+    assert online_cpus(str(tmp_path / "absent")) == os.sched_getaffinity(0)
 
 
 @needs_root

@@ -1,0 +1,264 @@
+"""The realtime card's scans over shm (``scan`` request, the link's scan mailbox, the driver's
+read without a request), and how each way a scan can be missing, late, torn or false ends.
+
+- the mailbox: the newest scan at or after a time, nothing older; a torn or over-long one is
+  never taken; a reader waiting for one is woken by it; a link of another version is refused;
+- the card: ``scan`` is for a realtime card over shm only, its channel list is checked like an
+  ``io`` read's, a reset and the ``silence`` fault stop the publishing;
+- the driver: a read is the newest scan (no request), one acquired after the last write took
+  effect; a card that stops publishing but answers is asked by an exchange (counted in
+  ``late_scans``); one that answers nothing ends the read as an exchange does; a malformed scan
+  is a malformed reply (exit 3); a server that refuses ``scan``, or ``scan = false``, is read
+  by exchange every tick.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+import threading
+import time
+import uuid
+
+import msgpack
+import pytest
+from runs import OFFLINE
+from test_emulator_link import STEP
+from test_posted_write import PausableServer
+
+from drivers import make_driver
+from rtloop.config import load_config
+from rtloop.errors import DriverError
+from rtloop.wire import shm
+from rtloop.wire.daq import SUBDEV_AI
+
+
+@pytest.fixture
+def name():
+    name = f"test-{uuid.uuid4().hex[:12]}"
+    yield name
+    with contextlib.suppress(OSError):
+        shm.path_of(name).unlink()
+
+
+# ---------------------------------------------------------------------------- the mailbox
+
+
+def test_a_reader_gets_the_newest_scan_at_or_after_a_time_and_nothing_older(name):
+    server, client = shm.ShmServer(f"shm://{name}", 1024), shm.ShmClient(f"shm://{name}")
+    try:
+        assert client.scan(0, 0.0) is None  # none published yet
+        server.publish_scan(1_000, b"first")
+        assert client.scan(0, 0.0) == (1_000, b"first")
+        assert client.scan(1_000, 0.0) == (1_000, b"first")  # at the time: taken
+        assert client.scan(1_001, 0.0) is None  # older than asked: not taken
+        server.publish_scan(2_000, b"second")
+        assert client.scan(1_001, 0.0) == (2_000, b"second")
+        assert client.scan(0, 0.0) == (2_000, b"second")  # always the newest, read again
+        assert client.post(b"request") and server.receive(1.0) == b"request"  # its own box
+    finally:
+        client.close()
+        server.close()
+
+
+def test_a_reader_waiting_for_a_scan_is_woken_by_it(name):
+    server, client = shm.ShmServer(f"shm://{name}", 1024), shm.ShmClient(f"shm://{name}")
+    publisher = threading.Timer(0.05, server.publish_scan, (5_000, b"late"))
+    publisher.start()
+    try:
+        assert client.scan(5_000, 30.0) == (5_000, b"late")
+    finally:
+        publisher.join()
+        client.close()
+        server.close()
+
+
+@pytest.mark.parametrize("damage", ["crc", "length"])
+def test_a_torn_or_over_long_scan_is_never_taken(name, damage):
+    server, client = shm.ShmServer(f"shm://{name}", 64), shm.ShmClient(f"shm://{name}")
+    try:
+        server.publish_scan(7_000, b"whole")
+        mm = server._boxes._mm
+        length, crc = struct.unpack_from("<II", mm, shm.SCAN_BOX + 16)
+        if damage == "crc":
+            struct.pack_into("<II", mm, shm.SCAN_BOX + 16, length, crc ^ 1)
+        else:
+            struct.pack_into("<II", mm, shm.SCAN_BOX + 16, 65, crc)  # beyond the capacity
+        assert client.scan(0, 0.0) is None
+        assert client.scan(0, 0.02) is None  # waited: still never taken
+        server.publish_scan(8_000, b"again")
+        assert client.scan(0, 0.0) == (8_000, b"again")
+    finally:
+        client.close()
+        server.close()
+
+
+def test_a_link_file_of_the_first_version_is_not_mapped(name):
+    path = shm.path_of(name)
+    path.write_bytes(struct.pack("<8sII", shm.MAGIC, 1, 64).ljust(shm.PAYLOAD + 3 * 64, b"\0"))
+    client = shm.ShmClient(f"shm://{name}")
+    assert not client.post(b"x") and client.scan(0, 0.0) is None
+
+
+# ---------------------------------------------------------------------------- the card
+
+
+@pytest.fixture
+def served(name):
+    s = PausableServer(f"shm://{name}", "realtime")
+    yield s
+    if not s._stop:
+        s.close()
+    else:
+        s.server.close()
+
+
+def _request(server, message):
+    return msgpack.unpackb(server.reply(msgpack.packb(message)))
+
+
+@pytest.mark.parametrize("read, error", [
+    ("all", "read must be an array"),
+    ([[0, 0]], "each item must be [3 integers]"),
+    ([[0, 0, True]], "each item must be [3 integers]"),
+    ([[0, 99, 0]], "no A/D channel 99"),
+    ([[0, 0, 9]], "no A/D range 9"),
+    ([[1, 0, 0]], "subdevice 1 cannot be read"),
+    ([[0, 0, 0]] * 65, "at most 64 channels"),
+])
+def test_a_scan_list_is_checked_as_an_io_read_is(served, read, error):
+    served.pause()
+    reply = _request(served.server, {"op": "scan", "read": read})
+    assert reply["ok"] is False and error in reply["error"]
+    assert served.server._scan == []  # nothing scanned
+
+
+def test_scan_is_for_a_realtime_card_over_shm_only(tmp_path, name):
+    from test_emulator_link import ServerThread
+
+    for endpoint, clock in ((f"shm://{name}-l", "lockstep"), (f"ipc://{tmp_path}/rt", "realtime")):
+        s = ServerThread(endpoint, clock)
+        try:
+            reply = _request(s.server, {"op": "scan", "read": [[SUBDEV_AI, 0, 0]]})
+            assert reply["ok"] is False and "realtime card over the shm:// link" in reply["error"]
+        finally:
+            s.close()
+
+
+def test_a_reset_or_the_silence_fault_stops_the_publishing(served):
+    client = shm.ShmClient(served.server.endpoint)
+    served.pause()
+    assert _request(served.server, {"op": "scan", "read": [[SUBDEV_AI, 0, 0]]})["ok"] is True
+    acquired, data = client.scan(0, 0.0)  # the first one at once
+    scan = msgpack.unpackb(data)
+    assert scan["boot"] == served.server.boot and scan["read"] == [served.card.read(0, 0, 0)]
+    served.resume()
+    assert client.scan(acquired + 1, 30.0) is not None  # acquired on its own clock
+    served.pause()
+    _request(served.server, {"op": "reset"})
+    served.resume()
+    time.sleep(0.02)  # several physics steps of serving
+    assert client.scan(time.monotonic_ns(), 0.05) is None  # after a reset: none
+    served.pause()
+    _request(served.server, {"op": "scan", "read": [[SUBDEV_AI, 0, 0]]})
+    _request(served.server, {"op": "fault", "action": "silence"})
+    served.resume()
+    time.sleep(0.02)
+    assert client.scan(time.monotonic_ns(), 0.05) is None  # silenced: none
+    client.close()
+
+
+# ---------------------------------------------------------------------------- the driver
+
+
+def _driver(served, *overrides: str):
+    driver = make_driver(load_config(STEP, [
+        *OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="{served.server.endpoint}"',
+        'run.clock="realtime"', *overrides]))
+    driver.open()
+    return driver
+
+
+def test_a_read_is_the_newest_scan_and_no_request(served):
+    driver = _driver(served)
+    try:
+        assert driver._scanning
+        counters = served.server.counters
+        before = counters["requests"]
+        served.pause()
+        served.card.inject("freeze", SUBDEV_AI, 0)  # the pot's code now fixed: the scan's too
+        frozen = served.card.read(SUBDEV_AI, 0, 0)
+        served.resume()
+        driver.write([0.0])  # the amplifier on; the next read sees it
+        samples = [driver.read() for _ in range(5)]
+        assert counters["requests"] == before + 1  # the write; the five reads were scans
+        assert all(s.raw[0] == frozen and s.raw[-1] == 1 for s in samples)
+        assert driver.late_scans == 0
+    finally:
+        driver.safe_stop()
+        driver.close()
+
+
+def test_a_card_that_stops_publishing_but_answers_is_asked(served):
+    driver = _driver(served)
+    try:
+        served.server._scan = []  # as if its acquisition stopped: requests are still answered
+        before = served.server.counters["requests"]
+        time.sleep(0.01)  # the newest scan is now older than scan_age
+        sample = driver.read()
+        assert driver.late_scans == 1 and served.server.counters["requests"] == before + 1
+        assert len(sample.raw) == 3
+    finally:
+        driver.safe_stop()
+        driver.close()
+
+
+def test_a_card_that_answers_nothing_ends_the_read_as_an_exchange_does(served):
+    driver = _driver(served, "driver.daq.timeout=0.05", "driver.daq.retries=1")
+    served.pause()
+    time.sleep(0.01)  # the newest scan is now older than scan_age
+    with pytest.raises(DriverError, match="did not answer the read request within 2 x 50 ms"):
+        driver.read()
+    assert driver.late_scans == 1
+    served.resume()
+    driver.safe_stop()
+    assert served.card.motor == [0.0]
+    driver.close()
+
+
+def test_a_malformed_scan_is_a_malformed_reply(served):
+    driver = _driver(served)
+    served.pause()
+    served.server.link.server.publish_scan(time.monotonic_ns(), b"\xc1")  # never valid msgpack
+    with pytest.raises(DriverError, match="malformed reply"):
+        driver.read()
+    served.resume()
+    driver.close()
+
+
+def test_a_scan_of_another_process_is_refused_as_a_restart(served):
+    driver = _driver(served)
+    served.pause()
+    false = {"ok": True, "boot": served.server.boot + 1, "time_ns": 10**12, "read": [1, 1, 1],
+             "service": "rtloop-emulator"}
+    served.server.link.server.publish_scan(time.monotonic_ns(), msgpack.packb(false))
+    with pytest.raises(DriverError, match="restarted during the run"):
+        driver.read()
+    served.resume()
+    driver.close()
+
+
+@pytest.mark.parametrize("how", ["scan = false", "refused"])
+def test_without_scans_every_read_is_an_exchange(served, how):
+    if how == "refused":  # a server of the protocol that has no scans
+        del served.server._ops["scan"]
+    driver = _driver(served, *(["driver.daq.scan=false"] if how == "scan = false" else []))
+    try:
+        assert not driver._scanning
+        before = served.server.counters["requests"]
+        for _ in range(3):
+            driver.read()
+        assert served.server.counters["requests"] == before + 3
+    finally:
+        driver.safe_stop()
+        driver.close()
