@@ -14,16 +14,14 @@ read without a request), and how each way a scan can be missing, late, torn or f
 
 from __future__ import annotations
 
-import contextlib
 import struct
 import threading
 import time
-import uuid
 
 import msgpack
 import pytest
 from runs import OFFLINE
-from test_emulator_link import STEP
+from test_emulator_link import STEP, ServerThread
 from test_posted_write import PausableServer
 
 from drivers import make_driver
@@ -32,20 +30,11 @@ from rtloop.errors import DriverError
 from rtloop.wire import shm
 from rtloop.wire.daq import SUBDEV_AI
 
-
-@pytest.fixture
-def name():
-    name = f"test-{uuid.uuid4().hex[:12]}"
-    yield name
-    with contextlib.suppress(OSError):
-        shm.path_of(name).unlink()
-
-
 # ---------------------------------------------------------------------------- the mailbox
 
 
-def test_a_reader_gets_the_newest_scan_at_or_after_a_time_and_nothing_older(name):
-    server, client = shm.ShmServer(f"shm://{name}", 1024), shm.ShmClient(f"shm://{name}")
+def test_a_reader_gets_the_newest_scan_at_or_after_a_time_and_nothing_older(shm_name):
+    server, client = shm.ShmServer(f"shm://{shm_name}", 1024), shm.ShmClient(f"shm://{shm_name}")
     try:
         assert client.scan(0, 0.0) is None  # none published yet
         server.publish_scan(1_000, b"first")
@@ -61,8 +50,8 @@ def test_a_reader_gets_the_newest_scan_at_or_after_a_time_and_nothing_older(name
         server.close()
 
 
-def test_a_reader_waiting_for_a_scan_is_woken_by_it(name):
-    server, client = shm.ShmServer(f"shm://{name}", 1024), shm.ShmClient(f"shm://{name}")
+def test_a_reader_waiting_for_a_scan_is_woken_by_it(shm_name):
+    server, client = shm.ShmServer(f"shm://{shm_name}", 1024), shm.ShmClient(f"shm://{shm_name}")
     publisher = threading.Timer(0.05, server.publish_scan, (5_000, b"late"))
     publisher.start()
     try:
@@ -74,8 +63,8 @@ def test_a_reader_waiting_for_a_scan_is_woken_by_it(name):
 
 
 @pytest.mark.parametrize("damage", ["crc", "length"])
-def test_a_torn_or_over_long_scan_is_never_taken(name, damage):
-    server, client = shm.ShmServer(f"shm://{name}", 64), shm.ShmClient(f"shm://{name}")
+def test_a_torn_or_over_long_scan_is_never_taken(shm_name, damage):
+    server, client = shm.ShmServer(f"shm://{shm_name}", 64), shm.ShmClient(f"shm://{shm_name}")
     try:
         server.publish_scan(7_000, b"whole")
         mm = server._boxes._mm
@@ -93,10 +82,10 @@ def test_a_torn_or_over_long_scan_is_never_taken(name, damage):
         server.close()
 
 
-def test_a_link_file_of_the_first_version_is_not_mapped(name):
-    path = shm.path_of(name)
+def test_a_link_file_of_the_first_version_is_not_mapped(shm_name):
+    path = shm.path_of(shm_name)
     path.write_bytes(struct.pack("<8sII", shm.MAGIC, 1, 64).ljust(shm.PAYLOAD + 3 * 64, b"\0"))
-    client = shm.ShmClient(f"shm://{name}")
+    client = shm.ShmClient(f"shm://{shm_name}")
     assert not client.post(b"x") and client.scan(0, 0.0) is None
 
 
@@ -104,8 +93,8 @@ def test_a_link_file_of_the_first_version_is_not_mapped(name):
 
 
 @pytest.fixture
-def served(name):
-    s = PausableServer(f"shm://{name}", "realtime")
+def served(shm_name):
+    s = PausableServer(f"shm://{shm_name}", "realtime")
     yield s
     if not s._stop:
         s.close()
@@ -133,10 +122,9 @@ def test_a_scan_list_is_checked_as_an_io_read_is(served, read, error):
     assert served.server._scan == []  # nothing scanned
 
 
-def test_scan_is_for_a_realtime_card_over_shm_only(tmp_path, name):
-    from test_emulator_link import ServerThread
-
-    for endpoint, clock in ((f"shm://{name}-l", "lockstep"), (f"ipc://{tmp_path}/rt", "realtime")):
+def test_scan_is_for_a_realtime_card_over_shm_only(tmp_path, shm_name):
+    for endpoint, clock in ((f"shm://{shm_name}-l", "lockstep"),
+                            (f"ipc://{tmp_path}/rt", "realtime")):
         s = ServerThread(endpoint, clock)
         try:
             reply = _request(s.server, {"op": "scan", "read": [[SUBDEV_AI, 0, 0]]})

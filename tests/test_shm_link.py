@@ -4,11 +4,9 @@ restarted emulator over shm: tests/test_emulator_link.py, for each transport.)""
 
 from __future__ import annotations
 
-import contextlib
 import struct
 import subprocess
 import time
-import uuid
 
 import msgpack
 import numpy as np
@@ -29,14 +27,6 @@ from rtloop.errors import ConfigError, ExitCode
 from rtloop.wire import shm
 
 
-@pytest.fixture
-def name():
-    n = f"test-{uuid.uuid4().hex[:12]}"
-    yield n
-    with contextlib.suppress(OSError):
-        shm.path_of(n).unlink()
-
-
 @pytest.mark.parametrize("plant", ["identified", "arm"])
 def test_the_experiments_over_shm_give_the_ipc_log_bit_for_bit(plant, tmp_path):
     """The three experiments in lockstep: the driver's own child over shm (the default) and over
@@ -53,23 +43,23 @@ def test_the_experiments_over_shm_give_the_ipc_log_bit_for_bit(plant, tmp_path):
         check_claims(path, columns, over["shm"])
 
 
-def test_a_hand_started_emulator_over_shm_serves_a_run(name):
-    server = ServerThread(f"shm://{name}")
+def test_a_hand_started_emulator_over_shm_serves_a_run(shm_name):
+    server = ServerThread(f"shm://{shm_name}")
     try:
         _, columns, got = run_rows(STEP, "run.duration=1.0", 'driver.kind="daq"',
-                                   f'driver.daq.endpoint="shm://{name}"')
+                                   f'driver.daq.endpoint="shm://{shm_name}"')
         _, _, want = run_rows(STEP, "run.duration=1.0", 'driver.kind="daq"',
                               'driver.daq.child_link="ipc"')
         np.testing.assert_array_equal(got, want)
         assert server.server.counters["errors"] == 0
     finally:
         server.close()
-    assert not shm.path_of(name).exists()  # the server removes its file
+    assert not shm.path_of(shm_name).exists()  # the server removes its file
 
 
-def test_a_retried_request_over_shm_is_answered_again_not_run_twice(name):
-    server = ServerThread(f"shm://{name}")
-    client = shm.ShmClient(f"shm://{name}")
+def test_a_retried_request_over_shm_is_answered_again_not_run_twice(shm_name):
+    server = ServerThread(f"shm://{shm_name}")
+    client = shm.ShmClient(f"shm://{shm_name}")
     try:
         request = msgpack.packb({"op": "io", "seq": 7, "write": [], "advance": 1,
                                  "read": [[0, 0, 0]]})
@@ -83,9 +73,9 @@ def test_a_retried_request_over_shm_is_answered_again_not_run_twice(name):
         server.close()
 
 
-def test_malformed_requests_over_shm_are_dropped_or_refused_and_counted(name):
-    server = ServerThread(f"shm://{name}")
-    client = shm.ShmClient(f"shm://{name}")
+def test_malformed_requests_over_shm_are_dropped_or_refused_and_counted(shm_name):
+    server = ServerThread(f"shm://{shm_name}")
+    client = shm.ShmClient(f"shm://{shm_name}")
     try:
         refused = msgpack.unpackb(client.exchange(b"\xc1 not msgpack", 5.0))
         assert refused["ok"] is False
@@ -113,7 +103,7 @@ def test_malformed_requests_over_shm_are_dropped_or_refused_and_counted(name):
 
 
 @pytest.mark.parametrize("bad", ["../etc/passwd", "a/b", "..", ".hidden", "", "x" * 101,
-                                 "a..b", "-rf", "a b", "name\x00", "/tmp/x"])
+                                 "a..b", "-rf", "a b", "shm_name\x00", "/tmp/x"])
 def test_a_shm_name_cannot_leave_dev_shm(bad):
     with pytest.raises(shm.LinkError):
         shm.path_of(f"shm://{bad}")
