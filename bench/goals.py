@@ -221,7 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     figures["rac_emulator_5ms"] = t5 = traced(0.005, rac, jitter, s, [*base, "run.period=0.005"])
     table.add(f"RAC tick through the emulator, 5 ms, {s:g} s: p99 < 250 us",
               t5["tick_us"]["p99"], "us", ct["p99"], "cyclictest p99", t5["tick_us"]["p99"] < 250)
-    table.add("  the same: overruns", t5["overruns"], "", None, "", None)
+    table.add("  the same: overruns (baseline: cyclictest late by > period - tick p50)",
+              t5["overruns"], "",
+              jitter.late_beyond(ct, 5000 - t5["tick_us"]["p50"]), "cyclictest", None)
     table.notes.append(causes("RAC through the emulator, 5 ms", t5))
 
     print("4. 1 kHz: cyclictest at 1 ms, the RAC tick through the emulator process")
@@ -229,7 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     figures["rac_emulator_1ms"] = t1 = traced(0.001, rac, jitter, s, [*base, "run.period=0.001"])
     table.add(f"1 kHz through the emulator, {s:g} s: tick p99 < 200 us", t1["tick_us"]["p99"],
               "us", ct1["p99"], "cyclictest 1 ms p99", t1["tick_us"]["p99"] < 200)
-    table.add(f"1 kHz through the emulator, {s:g} s: 0 overruns", t1["overruns"], "", None, "",
+    table.add(f"1 kHz through the emulator, {s:g} s: 0 overruns (baseline: the same)",
+              t1["overruns"], "",
+              jitter.late_beyond(ct1, 1000 - t1["tick_us"]["p50"]), "cyclictest",
               t1["overruns"] == 0)
     table.notes.append(causes("RAC through the emulator, 1 ms", t1))
     for label, t in (("5 ms", t5), ("1 ms", t1)):

@@ -86,7 +86,17 @@ def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int) -> d
     figures = histogram_percentiles(histogram, thread["cycles"], thread["max"])
     figures["ticks"] = thread["cycles"]
     figures["command"] = " ".join(cmd[:-1])
+    figures["histogram"] = {us: n for us, n in histogram.items() if n}  # for late_beyond
+    figures["overflows"] = max(0, thread["cycles"] - sum(histogram.values()))
     return figures
+
+
+def late_beyond(cyclictest: dict[str, Any], budget_us: float) -> int:
+    """How many of cyclictest's wake-ups came more than ``budget_us`` late: were its cycle to
+    compute for (period - budget), each of these would have been an overrun, so this is the
+    count a C loop on the same CPU in the same invocation shows against rtloop's overruns."""
+    late = sum(n for us, n in cyclictest["histogram"].items() if us > budget_us)
+    return late + cyclictest.get("overflows", 0)
 
 
 class SchedTrace:

@@ -33,7 +33,8 @@ client that reached another service can tell):
 Clocks. ``lockstep``: time moves only by ``advance``, so a run is reproducible and as fast as the
 link allows. ``realtime``: the card integrates at its physics step on CLOCK_MONOTONIC, catching
 up to the present before each request, so a read returns the latest sample, like hardware (a lag
-beyond 0.2 s is counted as a stall and skipped, not replayed).
+beyond 0.2 s is counted as a stall and skipped, not replayed); while it scans, it also wakes at
+every physics step to acquire and publish the scan.
 
 Limits: ``zmq.MAXMSGSIZE`` (a larger message drops its sender's connection, inside ZeroMQ),
 bounded msgpack lengths; a malformed request gets an error reply and is counted, never a crash.
