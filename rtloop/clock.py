@@ -123,6 +123,37 @@ class System:
         os.sched_setaffinity(tid, cpus)
         os.sched_setscheduler(tid, policy, os.sched_param(priority))
 
+    def foreign_tasks(self) -> list[int]:
+        """The threads of every other process on the machine: not this process's, nor its
+        descendants' (the emulator child and the companion place themselves)."""
+        parent: dict[int, int] = {}
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    with open(f"/proc/{entry}/stat", "rb") as f:
+                        parent[int(entry)] = int(f.read().rsplit(b")", 1)[1].split()[1])
+                except (OSError, ValueError, IndexError):
+                    continue  # ended meanwhile
+        ours = {os.getpid()}
+        grew = True  # to a fixed point: a descendant's pid may be lower than its parent's
+        while grew:
+            grew = False
+            for pid, ppid in parent.items():
+                if ppid in ours and pid not in ours:
+                    ours.add(pid)
+                    grew = True
+        tasks = []
+        for pid in parent.keys() - ours:
+            with contextlib.suppress(OSError):
+                tasks += [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        return tasks
+
+    def get_task_affinity(self, tid: int) -> set[int]:
+        return os.sched_getaffinity(tid)
+
+    def set_task_affinity(self, tid: int, cpus: set[int]) -> None:
+        os.sched_setaffinity(tid, cpus)
+
     def mlockall(self) -> None:
         self._check(self.libc().mlockall(_MCL_CURRENT | _MCL_FUTURE))
 
@@ -503,6 +534,24 @@ class RealtimeClock:
                     with contextlib.suppress(ProcessLookupError):  # the thread has ended
                         system.set_thread(tid, *state)
             attempt(f"other threads at SCHED_FIFO {s.priority - 1}", place, restore)
+        if s.cpu >= 0 and s.isolate:
+            def isolate() -> dict[int, set[int]]:
+                moved: dict[int, set[int]] = {}
+                for tid in system.foreign_tasks():
+                    try:
+                        cpus = system.get_task_affinity(tid)
+                        if s.cpu in cpus and cpus != {s.cpu}:  # pinned there alone: left
+                            system.set_task_affinity(tid, cpus - {s.cpu})
+                            moved[tid] = cpus
+                    except OSError:  # ended meanwhile, or a per-CPU kernel thread
+                        continue
+                return moved
+
+            def give_back(moved: dict[int, set[int]]) -> None:
+                for tid, cpus in moved.items():
+                    with contextlib.suppress(OSError):  # ended meanwhile
+                        system.set_task_affinity(tid, cpus)
+            attempt(f"other processes off cpu {s.cpu}", isolate, give_back)
         # Spinning only pays under SCHED_FIFO: a SCHED_OTHER thread is preempted mid-spin.
         self.busy_wait_ns = round(s.busy_wait_us * 1e3) if fifo else 0
         if s.mlockall:

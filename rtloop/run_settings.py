@@ -47,6 +47,13 @@ class RealtimeSettings:
     emulator_cpu: str = setting("same", "the emulator child's CPU when cpu is set: the loop's "
                                         "(same) or the others (other)",
                                 choices=EMULATOR_CPUS)
+    # As `tuna --isolate` or a cpuset shield would (no isolcpus on a VM one cannot boot): the
+    # kernel here is preempt=none, so a task of another process inside a system call on the
+    # loop's CPU keeps it until it leaves the kernel (the "preempted (kernel)" stalls of
+    # bench/README.md). Per-CPU kernel threads cannot move; a task pinned to that CPU alone is
+    # left; this process's descendants (the emulator, the companion) place themselves.
+    isolate: bool = setting(False, "with cpu set: move the other processes' threads off it "
+                                   "for the run (given back at the end)")
     stall_us: float = setting(0.0, "> 0: explain every tick later, or after a tick longer, "
                                    "than this (us); 0: off", ge=0.0, le=1e6)
 

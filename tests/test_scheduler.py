@@ -14,8 +14,10 @@ import io
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
 
@@ -72,7 +74,11 @@ class FakeSystem(System):
         self.refuse = set(refuse)
         self.state = {"scheduler": (os.SCHED_OTHER, 0), "affinity": {0, 1},
                       "slack": 50_000, "mlocked": False,
-                      "threads": {4242: (os.SCHED_OTHER, 0, frozenset({0, 1}))}}
+                      "threads": {4242: (os.SCHED_OTHER, 0, frozenset({0, 1}))},
+                      # other processes' threads: movable, pinned to cpu 1 alone, on cpu 0
+                      "tasks": {7001: frozenset({0, 1}), 7002: frozenset({1}),
+                                7003: frozenset({0})}}
+        self.per_cpu_kthread = 7004  # sched_setaffinity: EINVAL
         self.dma: io.BytesIO | None = None
 
     def _gate(self, name: str) -> None:
@@ -106,6 +112,22 @@ class FakeSystem(System):
         self._gate("threads")
         self.state["threads"] = {**self.state["threads"], tid: (policy, priority,
                                                                 frozenset(cpus))}
+
+    def foreign_tasks(self):
+        return [*sorted(self.state["tasks"]), self.per_cpu_kthread, 7005]  # 7005: ended
+
+    def get_task_affinity(self, tid):
+        if tid == self.per_cpu_kthread:
+            return {0, 1}
+        if tid not in self.state["tasks"]:
+            raise ProcessLookupError(errno.ESRCH, "No such process")
+        return set(self.state["tasks"][tid])
+
+    def set_task_affinity(self, tid, cpus):
+        if tid == self.per_cpu_kthread:
+            raise OSError(errno.EINVAL, "Invalid argument")
+        self._gate("tasks")
+        self.state["tasks"] = {**self.state["tasks"], tid: frozenset(cpus)}
 
     def mlockall(self):
         self._gate("mlockall")
@@ -351,6 +373,55 @@ def test_a_failing_undo_is_reported_not_raised():
     assert len(messages) == 1 and "could not undo SCHED_FIFO 80" in messages[0]
     assert system.state["mlocked"] is False and system.state["affinity"] == {0, 1}
     assert gc.get_freeze_count() == 0
+
+
+def test_isolate_moves_the_other_processes_threads_off_the_cpu_and_gives_them_back():
+    system = FakeSystem()
+    clock = RealtimeClock(0.005, replace(ALL_ON, isolate=True), system=system,
+                          now=FakeTime().now, sleep=FakeTime().sleep)
+    clock.start()
+    assert "other processes off cpu 1" in clock.timing.setup["granted"]
+    assert system.state["tasks"] == {7001: {0}, 7002: {1}, 7003: {0}}  # 7002: pinned there
+    clock.stop()
+    assert system.state == FakeSystem().state
+    for settings in (replace(ALL_ON, isolate=True, cpu=-1), ALL_ON):  # no cpu; not asked
+        clock = RealtimeClock(0.005, settings, system=system, now=FakeTime().now,
+                              sleep=FakeTime().sleep)
+        clock.start()
+        assert system.state["tasks"] == FakeSystem().state["tasks"]
+        clock.stop()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_isolate_moves_a_real_other_process_and_leaves_this_ones_children():
+    """A process of someone else (double-forked: its parent is not this process) leaves the
+    loop's CPU for the run and gets it back; this process's own child (as the emulator child
+    is) is left where it placed itself."""
+    cpu = max(os.sched_getaffinity(0))
+    sleep = [sys.executable, "-c", "import time; time.sleep(60)"]
+    child = subprocess.Popen(sleep)
+    launcher = subprocess.run(
+        [sys.executable, "-c", "import subprocess, sys; "
+         f"print(subprocess.Popen({sleep!r}, start_new_session=True).pid)"],
+        capture_output=True, text=True, check=True)
+    foreign = int(launcher.stdout)
+    try:
+        before, ours = os.sched_getaffinity(foreign), os.sched_getaffinity(child.pid)
+        assert cpu in before and cpu in ours
+        clock = RealtimeClock(0.005, RealtimeSettings(priority=0, cpu=cpu, mlockall=False,
+                                                      cpu_dma_latency=False, gc_freeze=False,
+                                                      isolate=True))
+        clock.start()
+        try:
+            assert os.sched_getaffinity(foreign) == before - {cpu}
+            assert os.sched_getaffinity(child.pid) == ours
+        finally:
+            clock.stop()
+        assert os.sched_getaffinity(foreign) == before
+    finally:
+        os.kill(foreign, signal.SIGKILL)
+        child.kill()
+        child.wait()
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to ask for SCHED_FIFO for real")
