@@ -77,7 +77,7 @@ class LockstepClock:
         return tick + 1
 
     def stop(self) -> None:
-        pass
+        self.timing.settle()  # the batch held back: within the run's wall time
 
 
 class System:

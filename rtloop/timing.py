@@ -282,6 +282,13 @@ class TimingStats:
         publish.record(publish_ns)
         self._tick.record(read_ns + control_ns + write_ns + publish_ns)
 
+    def settle(self) -> None:
+        """Enter everything held back (on-grid wake-ups, batched phases), as reading a figure
+        would: the lockstep clock's stop() does, so that a run's wall time counts it."""
+        if self._on_grid:
+            self._settle()
+        self._enter_phases()
+
     def _enter_phases(self) -> None:
         """Enter the pending ticks' phases, as one :meth:`phases` record each would have."""
         pending = self._pending

@@ -219,3 +219,16 @@ def test_the_realtime_clock_records_each_ticks_phases_as_it_ends():
     lockstep.phases(1_000, 2_000, 3_000, 500)
     assert lockstep._pending == [1_000, 2_000, 3_000, 500] and lockstep._tick.count == 0
     assert lockstep.tick.max == 6_500 and lockstep._pending == []
+
+
+def test_the_lockstep_clock_enters_what_it_held_back_when_it_stops():
+    """A run's wall time ends after the clock's stop(): entering the last batch is in it."""
+    from rtloop.clock import LockstepClock
+
+    clock = LockstepClock(0.005)
+    for k in range(10):
+        clock.wait(k)
+        clock.timing.phases(1_000, 2_000, 3_000, 500 + k)
+    clock.stop()
+    assert clock.timing._pending == [] and clock.timing._on_grid == 0
+    assert clock.timing._tick.count == 10 and clock.timing._lateness.count == 10
