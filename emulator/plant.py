@@ -282,6 +282,7 @@ class IdentifiedPlant(Plant):
         return paths
 
     def _advance_any_order(self, voltages: Sequence[float], steps: int) -> list[list[float]]:
+        """:meth:`advance` for any order: the ZOH step as a matrix-vector product each step."""
         gravity, cos = self.params.gravity_voltage, math.cos
         positions, velocities, states, inputs = (self.positions, self.velocities, self.states,
                                                  self.inputs)
