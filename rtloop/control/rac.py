@@ -375,9 +375,9 @@ class RobustAdaptiveController(Controller):
         return voltage
 
     def _step_first_order(self, reference: float, position: float, velocity: float) -> float:
-        """:meth:`step` for p = 1, the paper's experiments: its loops written out for p = 1 (half
-        the time of the tick's control law in a lockstep run), the same floating-point
-        operations in the same order, so the same values to the bit
+        """:meth:`step` for p = 1, the paper's experiments, with its loops written out: a
+        lockstep run of experiment 1 is 13 % faster for it. The same floating-point operations
+        in the same order, so the same values to the bit, the sign of a zero included
         (tests/test_lockstep_fast_path.py checks it against the equations as they read)."""
         dt, model = self.period, self.reference_model
         if not model.started:
@@ -417,7 +417,8 @@ class RobustAdaptiveController(Controller):
         lam -= mu0[0] * delta_1 + mu0[1] * delta_2
         self.corrective_rate = lam
 
-        # (50), (13); then the aleph integrator (21) over the period (0.0 + ...: as sum()).
+        # (50), (13); then the aleph integrator (21) over the period (0.0 + ...: what step()'s
+        # sum() of the one term gives).
         state = self.aleph_state
         self.aleph = aleph = state[0]
         self.nu = nu = reference + aleph
