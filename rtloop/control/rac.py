@@ -334,7 +334,7 @@ class RobustAdaptiveController(Controller):
             theta += w[i] * xi[i]
         self.theta = theta
 
-        # (41) as (63)/(67): proportional plus integral adaptation.
+        # (41) as (63)/(67): proportional plus integral adaptation (mu0: _adapt_mu0).
         mu, mu_initial, mu_integrals = self.mu, self._mu_initial, self.mu_integrals
         mu_proportional, mu_integral = self._mu_proportional, self._mu_integral
         lam = 0.0
@@ -344,18 +344,8 @@ class RobustAdaptiveController(Controller):
             mu[j - 1] = (mu_initial[j - 1] + mu_proportional[j - 1] * regressor
                          + mu_integral[j - 1] * mu_integrals[j - 1])
             lam -= mu[j - 1] * xi[p - j]
-        mu0, mu0_initial, mu0_integrals = self.mu0, self._mu0_initial, self.mu0_integrals
-        mu0_proportional, mu0_integral = self._mu0_proportional, self._mu0_integral
-        regressor = delta_1 * theta
-        mu0_integrals[0] += dt * regressor
-        mu0[0] = (mu0_initial[0] + mu0_proportional[0] * regressor
-                  + mu0_integral[0] * mu0_integrals[0])
-        regressor = delta_2 * theta
-        mu0_integrals[1] += dt * regressor
-        mu0[1] = (mu0_initial[1] + mu0_proportional[1] * regressor
-                  + mu0_integral[1] * mu0_integrals[1])
         # (33) Lambda = -mu0 . delta - sum_j mu_j xi^(p-j)
-        lam -= mu0[0] * delta_1 + mu0[1] * delta_2
+        lam -= self._adapt_mu0(delta_1, delta_2, theta)
         self.corrective_rate = lam
 
         # (50) nu = nu_d + aleph; (13) V = -K x + K0 nu.
@@ -366,13 +356,28 @@ class RobustAdaptiveController(Controller):
 
         # Advance the states held over the period: aleph chain (21) and the reference model.
         if self._saturation == "freeze":
-            self._held = (state, list(mu_integrals), list(mu0_integrals))
+            self._held = (state, list(mu_integrals), list(self.mu0_integrals))
         advanced = []  # a loop, not a comprehension: p is 1 or 2, a comprehension's frame costs
         for row, bk in zip(self._aleph_a, self._aleph_b):
             advanced.append(sum(map(mul, row, state)) + bk * lam)
         self.aleph_state = advanced
         model.advance(reference)
         return voltage
+
+    def _adapt_mu0(self, delta_1: float, delta_2: float, theta: float) -> float:
+        """(41) as (63) for mu0 on delta (both steps'); returns mu0 . delta for (33)."""
+        dt, mu0, mu0_integrals = self.period, self.mu0, self.mu0_integrals
+        mu0_initial, mu0_proportional, mu0_integral = (self._mu0_initial, self._mu0_proportional,
+                                                       self._mu0_integral)
+        regressor = delta_1 * theta
+        mu0_integrals[0] += dt * regressor
+        mu0[0] = (mu0_initial[0] + mu0_proportional[0] * regressor
+                  + mu0_integral[0] * mu0_integrals[0])
+        regressor = delta_2 * theta
+        mu0_integrals[1] += dt * regressor
+        mu0[1] = (mu0_initial[1] + mu0_proportional[1] * regressor
+                  + mu0_integral[1] * mu0_integrals[1])
+        return mu0[0] * delta_1 + mu0[1] * delta_2
 
     def _step_first_order(self, reference: float, position: float, velocity: float) -> float:
         """:meth:`step` for p = 1, the paper's experiments, with its loops written out: a
@@ -403,18 +408,8 @@ class RobustAdaptiveController(Controller):
         mu_integrals[0] += dt * regressor
         mu[0] = mu_1 = (self._mu_initial[0] + self._mu_proportional[0] * regressor
                         + self._mu_integral[0] * mu_integrals[0])
-        mu0, mu0_initial, mu0_integrals = self.mu0, self._mu0_initial, self.mu0_integrals
-        mu0_proportional, mu0_integral = self._mu0_proportional, self._mu0_integral
-        regressor = delta_1 * theta
-        mu0_integrals[0] += dt * regressor
-        mu0[0] = (mu0_initial[0] + mu0_proportional[0] * regressor
-                  + mu0_integral[0] * mu0_integrals[0])
-        regressor = delta_2 * theta
-        mu0_integrals[1] += dt * regressor
-        mu0[1] = (mu0_initial[1] + mu0_proportional[1] * regressor
-                  + mu0_integral[1] * mu0_integrals[1])
         lam = 0.0 - mu_1 * xi
-        lam -= mu0[0] * delta_1 + mu0[1] * delta_2
+        lam -= self._adapt_mu0(delta_1, delta_2, theta)
         self.corrective_rate = lam
 
         # (50), (13); then the aleph integrator (21) over the period (0.0 + ...: what step()'s
@@ -424,7 +419,7 @@ class RobustAdaptiveController(Controller):
         self.nu = nu = reference + aleph
         self.voltage = voltage = self.gains.voltage(position, velocity, nu)
         if self._saturation == "freeze":
-            self._held = (state, list(mu_integrals), list(mu0_integrals))
+            self._held = (state, list(mu_integrals), list(self.mu0_integrals))
         self.aleph_state = [0.0 + self._aleph_a[0][0] * aleph + self._aleph_b[0] * lam]
         model.advance(reference)
         return voltage
