@@ -2,12 +2,14 @@
 the bit: every shipped config's rows and figures of merit, run through the real loop, equal those
 of the tick as it was written before, step by step (the plant one physics step at a time, the
 sensor chain after each, the A/D and the output stage through their classes, the RAC as its
-equations read); and the timing statistics' bulk entry of on-grid wake-ups gives the figures of
-one record a wake-up.
+equations read, for p = 1 as for any p), compared as bytes (the sign of a zero too), and the
+paper's experiment 1 whole as its run log holds it; and the timing statistics' bulk entry of
+on-grid wake-ups gives the figures of one record a wake-up.
 
 The straightforward formulation is written out here (``reference_*``), independent of the code
 it checks; each piece of the fast path that it replaces has its own comparison in
-tests/test_advance.py (plant and sensor advance, the histogram's bins).
+tests/test_advance.py (plant and sensor advance, the histogram's bins) and
+tests/test_timing_stats.py (the tick's phases entered in batches).
 """
 
 from __future__ import annotations
