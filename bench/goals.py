@@ -7,7 +7,9 @@ C program compares), the ratio, met or not.
     sudo python bench/goals.py --json out.json
     sudo python bench/goals.py --install       # apt-get install rt-tests stress-ng if missing
 
-In order, on one CPU (the last one; ``--cpu``) at SCHED_FIFO 80:
+In order, on one CPU (the last one; ``--cpu``) at SCHED_FIFO 80, with the other processes'
+threads moved off that CPU while each measurement runs (``[run.realtime] isolate`` for rtloop,
+the same code around cyclictest, so both see the same machine; ``--no-isolate``: left there):
 
 1. idle, 5 ms: cyclictest, then the rtloop realtime clock with a trivial tick
    (``bench/jitter.py``): p99.9 and max lateness against cyclictest's, overruns;
@@ -108,10 +110,10 @@ def rac(jitter: Any, seconds: float, overrides: list[str]) -> dict[str, Any]:
                           [*overrides, "driver.kind=daq", "telemetry.enabled=false"])["timing"]
 
 
-def joints_rows(table: Table, seconds: float, priority: int, cpu: int) -> None:
+def joints_rows(table: Table, seconds: float, priority: int, cpu: int, isolate: bool) -> None:
     import joints
 
-    joints.REALTIME.update(priority=priority, cpu=cpu, stall_us=0.0)
+    joints.REALTIME.update(priority=priority, cpu=cpu, stall_us=0.0, isolate=isolate)
     with contextlib.redirect_stdout(io.StringIO()) as out:
         fits = {}
         for driver in ("inprocess", "daq"):
@@ -158,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
                         "each stall")
     parser.add_argument("--install", action="store_true",
                         help=f"if cyclictest or stress-ng is missing, run: {INSTALL}")
+    parser.add_argument("--no-isolate", dest="isolate", action="store_false",
+                        help="leave the other processes on the measured CPU (default: moved "
+                             "off it, for rtloop by [run.realtime] isolate and for cyclictest "
+                             "by the same code)")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = parser.parse_args(argv)
     sys.stdout.reconfigure(line_buffering=True)  # the progress lines as they happen, piped too
@@ -190,11 +196,16 @@ def main(argv: list[str] | None = None) -> int:
     table = Table()
     jargs = argparse.Namespace(stress=args.stress)
     realtime = jitter.RealtimeSettings(priority=args.priority, cpu=cpu, busy_wait_us=250.0,
-                                       stall_us=1000.0)
+                                       stall_us=1000.0, isolate=args.isolate)
     base = [f"run.realtime.priority={args.priority}", f"run.realtime.cpu={cpu}",
-            "run.realtime.stall_us=1000.0"]
+            "run.realtime.stall_us=1000.0", f"run.realtime.isolate={str(args.isolate).lower()}"]
+    print(f"the other processes {'moved off' if args.isolate else 'left on'} cpu {cpu} while "
+          "rtloop and cyclictest run (--no-isolate)")
     s = args.seconds
     figures: dict[str, Any] = {}
+
+    def cyclictest(period_us: int) -> dict[str, Any]:
+        return jitter.run_cyclictest(s, period_us, args.priority, cpu, args.isolate)
 
     def traced(period: float, run: Any, *run_args: Any) -> dict[str, Any]:
         with jitter.SchedTrace(cpu, args.perf) as trace:
@@ -203,14 +214,14 @@ def main(argv: list[str] | None = None) -> int:
         return out
 
     print("1. idle, 5 ms: cyclictest, the rtloop clock")
-    figures["idle_cyclictest"] = ct = jitter.run_cyclictest(s, 5000, args.priority, cpu)
+    figures["idle_cyclictest"] = ct = cyclictest(5000)
     figures["idle_clock"] = rt = traced(0.005, jitter.run_rtloop_clock, s, 0.005, realtime)
     clock_rows(table, "idle", ct, rt, s)
 
     print("2. loaded (stress-ng on the other CPUs), 5 ms: cyclictest, the rtloop clock")
     load = jitter.start_load(jargs, cpu)
     try:
-        figures["loaded_cyclictest"] = lct = jitter.run_cyclictest(s, 5000, args.priority, cpu)
+        figures["loaded_cyclictest"] = lct = cyclictest(5000)
         figures["loaded_clock"] = lrt = traced(0.005, jitter.run_rtloop_clock, s, 0.005,
                                                realtime)
     finally:
@@ -227,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     table.notes.append(causes("RAC through the emulator, 5 ms", t5))
 
     print("4. 1 kHz: cyclictest at 1 ms, the RAC tick through the emulator process")
-    figures["cyclictest_1ms"] = ct1 = jitter.run_cyclictest(s, 1000, args.priority, cpu)
+    figures["cyclictest_1ms"] = ct1 = cyclictest(1000)
     figures["rac_emulator_1ms"] = t1 = traced(0.001, rac, jitter, s, [*base, "run.period=0.001"])
     table.add(f"1 kHz through the emulator, {s:g} s: tick p99 < 200 us", t1["tick_us"]["p99"],
               "us", ct1["p99"], "cyclictest 1 ms p99", t1["tick_us"]["p99"] < 200)
@@ -247,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:  # the figures so far are printed whatever happens to the last two
         print("5. the cost of a joint (bench/joints.py, realtime 5 ms)")
-        joints_rows(table, args.joint_seconds, args.priority, cpu)
+        joints_rows(table, args.joint_seconds, args.priority, cpu, args.isolate)
         print("6. lockstep throughput (bench/lockstep.py)")
         lockstep_rows(table, 3)
     finally:

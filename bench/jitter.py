@@ -41,6 +41,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -70,8 +71,11 @@ def histogram_percentiles(histogram: dict[int, int], cycles: int, maximum: float
     return out
 
 
-def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int) -> dict[str, Any]:
-    with tempfile.TemporaryDirectory() as tmp:
+def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int,
+                   isolate: bool = False) -> dict[str, Any]:
+    """cyclictest on ``cpu``; ``isolate``: with the other processes' threads moved off that CPU
+    while it runs, as rtloop's ``[run.realtime] isolate`` does for a run (the same code)."""
+    with tempfile.TemporaryDirectory() as tmp, isolated(cpu, isolate):
         report = Path(tmp) / "cyclictest.json"
         histogram_us = max(10 * period_us, 20_000)
         cmd = ["cyclictest", "-m", "-p", str(priority), "-i", str(period_us), "-a", str(cpu),
@@ -89,6 +93,25 @@ def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int) -> d
     figures["histogram"] = {us: n for us, n in histogram.items() if n}  # for late_beyond
     figures["overflows"] = max(0, thread["cycles"] - sum(histogram.values()))
     return figures
+
+
+@contextlib.contextmanager
+def isolated(cpu: int, enabled: bool = True) -> Iterator[None]:
+    """The other processes' threads off ``cpu`` for the block, by the realtime clock's own
+    set-up step (``[run.realtime] isolate``) and nothing else of it."""
+    if not enabled:
+        yield
+        return
+    clock = RealtimeClock(0.005, RealtimeSettings(priority=0, cpu=cpu, mlockall=False,
+                                                  gc_freeze=False, cpu_dma_latency=False,
+                                                  isolate=True), report=print)
+    mask = os.sched_getaffinity(0)
+    clock.start()
+    os.sched_setaffinity(0, mask)  # the clock pinned this process too; cyclictest has its -a
+    try:
+        yield
+    finally:
+        clock.stop()
 
 
 def late_beyond(cyclictest: dict[str, Any], budget_us: float) -> int:

@@ -148,7 +148,7 @@ class DaqDriver(Driver):
         physics_step = config.run.period / config.physics_substeps
         self._scan_age_ns = round(max(params.scan_age, 2 * physics_step) * 1e9)
         self.late_scans = 0  # reads that found the newest scan too old and asked instead
-        self._written_ns = -1  # card time the last write took effect at (its reply's time_ns)
+        self._written_seq = 0  # the seq of the last write: a scan after it carries one as high
         self.last_written: list[float] = [0.0] * dof
         self._supply = [0.0] * dof  # the amplifier's supply: unknown (0 V) until the hello
 
@@ -173,11 +173,16 @@ class DaqDriver(Driver):
 
     def _post(self, message: dict[str, Any], what: str) -> None:
         """Send one request and return at once: the next exchange takes its reply first
-        (:meth:`_settle`), with the same checks, retries and errors as :meth:`_exchange`."""
+        (:meth:`_settle`), with the same checks, retries and errors as :meth:`_exchange`. A
+        scanning card is not woken for it: it wakes at every physics step and takes it then,
+        and the loop's CPU sends no wake-up (on another CPU: an interrupt there and back)."""
         self._settle()
         data = msgpack.packb(message)
-        assert self.link is not None  # open() connected it
-        if self.link.post(data):
+        link = self.link
+        assert link is not None  # open() connected it
+        posted = (link.post(data, wake=False) if self._scanning and isinstance(link, ShmClient)
+                  else link.post(data))
+        if posted:
             self._unanswered = (data, what)
         else:  # no server (yet): the bounded attempts of a plain exchange
             self._answer(self._attempts(data, what, self.params.retries + 1), what)
@@ -190,8 +195,7 @@ class DaqDriver(Driver):
         data, what = self._unanswered
         self._unanswered = None
         attempts = self.params.retries + 1 if attempts is None else attempts
-        answer = self._answer(self._attempts(data, what, attempts, posted=True), what)
-        self._written_ns = answer.get("time_ns", self._written_ns)
+        self._answer(self._attempts(data, what, attempts, posted=True), what)
 
     def _attempts(self, data: bytes, what: str, attempts: int, posted: bool = False) -> bytes:
         """The reply to ``data`` (already posted: collect its reply first), at most
@@ -258,7 +262,7 @@ class DaqDriver(Driver):
         if self.params.reset:
             self._exchange({"op": "reset"}, "reset")
         self._scanning = self._start_scan()
-        self._seq = 0
+        self._seq = self._written_seq = 0
         self._pending = None
         self._unanswered = None
         # The amplifier is enabled by the first write, with the first D/A codes: not at open,
@@ -279,8 +283,9 @@ class DaqDriver(Driver):
 
     def _newest_scan(self) -> Sample | None:
         """The card's newest scan if it was acquired within ``scan_age`` and after the last
-        write took effect (a read sees what the write did, the amplifier's enable included),
-        waiting up to ``timeout`` for one; None if none came (the caller asks the card)."""
+        write took effect (its ``seq``, the last request the card carried out, is at least the
+        write's: a read sees what the write did, the amplifier's enable included), waiting up
+        to ``timeout`` for one; None if none came (the caller asks the card)."""
         self._settle()  # the last write's reply first: a refused write ends the run here
         link = self.link
         assert isinstance(link, ShmClient)
@@ -288,7 +293,8 @@ class DaqDriver(Driver):
         since, deadline = now - self._scan_age_ns, now + round(self.params.timeout * 1e9)
         while (got := link.scan(since, max(0, deadline - time.monotonic_ns()) * 1e-9)):
             reply = self._answer(got[1], "scan")
-            if reply.get("time_ns", 0) > self._written_ns:
+            seq = reply.get("seq")
+            if isinstance(seq, int) and seq >= self._written_seq:
                 return self._sample(reply)
             since = got[0] + 1  # acquired before the write took effect: the next one
         self.late_scans += 1
@@ -392,6 +398,7 @@ class DaqDriver(Driver):
             self._pending = self._sample(reply)
         else:  # as a card's D/A register write: out at once, its reply checked at the next read
             self._seq += 1
+            self._written_seq = self._seq
             self._post({"op": "io", "seq": self._seq, "write": writes}, "write")
             self._enabled = True
 

@@ -23,8 +23,10 @@ client that reached another service can tell):
   its own clock, as a pacer-clocked comedi command does (``scan_begin_src`` TRIG_TIMER into the
   card's buffer), and the newest scan is published in the link's scan mailbox
   (:meth:`rtloop.wire.shm.ShmServer.publish_scan`: ``ok``, ``boot``, ``time_ns``, ``read``,
-  ``service``, as an ``io`` reply), so a driver reads it without a request. A ``reset`` or the
-  ``silence`` fault stops the publishing (an unplugged card acquires nothing).
+  ``service``, as an ``io`` reply, and ``seq``: that of the last ``io`` carried out, so a driver
+  can take a scan that shows its last write; an ``io`` that writes publishes one at once), so a
+  driver reads it without a request. A ``reset`` or the ``silence`` fault stops the publishing
+  (an unplugged card acquires nothing).
 - ``fault`` with ``action``: ``freeze`` / ``noise`` (``std`` V) / ``disconnect`` (``volts``) on
   ``subdevice``/``channel``, ``silence`` (answer nothing for ``seconds``, default forever, then
   drop what queued up meanwhile), or ``clear``.
@@ -228,6 +230,7 @@ class DaqServer:
         self._last_seq: Any = None
         self._last_reply = b""
         self._scan: list[list[int]] = []  # the channels each physics step acquires (``scan``)
+        self._applied_seq = 0  # the seq of the last io carried out, told in every scan
         self._start_ns = time.monotonic_ns()
         # Told in every hello and io reply: a driver that sees it change knows a new process
         # answers at its endpoint (an emulator restarted mid-run) and stops.
@@ -308,7 +311,8 @@ class DaqServer:
         physics step they were acquired at (CLOCK_MONOTONIC ns)."""
         card, steps = self.card, self.card.steps
         read = card.read
-        scan = {"ok": True, "boot": self.boot, "time_ns": steps * self.h_ns,
+        scan = {"ok": True, "boot": self.boot, "seq": self._applied_seq,
+                "time_ns": steps * self.h_ns,
                 "read": [read(s, c, r) for s, c, r in self._scan],
                 "service": EMULATOR_SERVICE}
         assert isinstance(self.link, ShmLink)  # _scan_op refuses the others
@@ -352,6 +356,7 @@ class DaqServer:
     def _reset(self, msg: dict) -> dict:
         self.card.reset()
         self._scan = []
+        self._applied_seq = 0
         self._last_seq = None
         self._start_ns = time.monotonic_ns()
         return {"ok": True, "time_ns": 0}
@@ -373,6 +378,11 @@ class DaqServer:
             card.write(subdevice, channel, value)
         if advance:
             card.advance(advance)
+        seq = msg.get("seq")
+        if isinstance(seq, int) and not isinstance(seq, bool):
+            self._applied_seq = seq
+        if writes and self._scan:  # at once, a scan that shows what the write did
+            self._publish_scan()
         read = card.read
         return {"ok": True, "seq": msg.get("seq"), "boot": self.boot,
                 "time_ns": card.steps * self.h_ns,

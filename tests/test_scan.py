@@ -227,8 +227,8 @@ def test_a_malformed_scan_is_a_malformed_reply(served):
 def test_a_scan_of_another_process_is_refused_as_a_restart(served):
     driver = _driver(served)
     served.pause()
-    false = {"ok": True, "boot": served.server.boot + 1, "time_ns": 10**12, "read": [1, 1, 1],
-             "service": "rtloop-emulator"}
+    false = {"ok": True, "boot": served.server.boot + 1, "seq": 10**6, "time_ns": 10**12,
+             "read": [1, 1, 1], "service": "rtloop-emulator"}
     served.server.link.server.publish_scan(time.monotonic_ns(), msgpack.packb(false))
     with pytest.raises(DriverError, match="restarted during the run"):
         driver.read()
@@ -247,6 +247,44 @@ def test_without_scans_every_read_is_an_exchange(served, how):
         for _ in range(3):
             driver.read()
         assert served.server.counters["requests"] == before + 3
+    finally:
+        driver.safe_stop()
+        driver.close()
+
+
+def test_a_write_publishes_a_scan_that_shows_it_at_once(served):
+    client = shm.ShmClient(served.server.endpoint)
+    served.pause()
+    scan = [[SUBDEV_AI, 0, 0], [2, served.card.params.ready_bit, 0]]
+    assert _request(served.server, {"op": "scan", "read": scan})["ok"] is True
+    before = msgpack.unpackb(client.scan(0, 0.0)[1])
+    assert before["read"][1] == 0 and before["seq"] == 0  # the amplifier off
+    reply = _request(served.server, {"op": "io", "seq": 41, "write": [
+        [3, served.card.params.enable_bit, 1]]})
+    assert reply["ok"] is True
+    after = msgpack.unpackb(client.scan(0, 0.0)[1])  # no physics step has passed: the write's
+    assert after["seq"] == 41 and after["read"][1] == 1 and after["time_ns"] == before["time_ns"]
+    client.close()
+
+
+def test_a_scanning_drivers_write_wakes_nobody(served, monkeypatch):
+    """The card polls at every physics step: the write rings no futex (on another CPU, an
+    interrupt there and back), and is still carried out and answered."""
+    driver = _driver(served)
+    try:
+        wakes = []
+        real = shm._SYSCALL
+
+        def syscall(number, address, op, *rest):
+            if op == shm._FUTEX_WAKE:
+                wakes.append(address)
+            return real(number, address, op, *rest)
+
+        monkeypatch.setattr(shm, "_SYSCALL", syscall)
+        driver.write([3.0])
+        assert wakes == []
+        sample = driver.read()  # the write's reply, then a scan after it
+        assert served.card.motor == [pytest.approx(3.0, abs=0.01)] and sample.raw[-1] == 1
     finally:
         driver.safe_stop()
         driver.close()

@@ -129,9 +129,9 @@ class _Mailboxes:
         self.seen = _ID.unpack_from(self._mm, theirs + 8)[0]  # what was there is not for us
         self.torn = 0  # copies read again because the writer was in the middle of it
 
-    def post(self, message_id: int, data: bytes, scan: bool = False) -> None:
+    def post(self, message_id: int, data: bytes, scan: bool = False, wake: bool = True) -> None:
         """Write ``data`` as message ``message_id`` into this end's mailbox (``scan``: the
-        scan mailbox) and ring."""
+        scan mailbox) and ring (``wake``: and wake the other end if it sleeps)."""
         if len(data) > self.capacity:
             raise ValueError(f"{len(data)} bytes exceed the link's {self.capacity}")
         mm = self._mm
@@ -142,7 +142,7 @@ class _Mailboxes:
         _ID.pack_into(mm, box + 8, message_id)  # committed
         word = self._words[box]
         word.value = (word.value + 1) & 0xFFFFFFFF
-        if _SYSCALL is not None:
+        if wake and _SYSCALL is not None:
             _SYSCALL(_FUTEX_SYSCALL, ctypes.c_void_p(self._addresses[box]), _FUTEX_WAKE, 1,
                      None, None, 0)
 
@@ -289,14 +289,14 @@ class ShmClient:
             return None
         return self._boxes
 
-    def post(self, data: bytes) -> bool:
+    def post(self, data: bytes, wake: bool = True) -> bool:
         """Post ``data`` as a new request (its reply: :meth:`collect`); False if there is no
-        server (yet)."""
+        server (yet). ``wake=False``: no futex wake-up, for a server that polls anyway."""
         boxes = self._boxes or self._map()
         if boxes is None:
             return False
         self._next_id += 1
-        boxes.post(self._next_id, data)
+        boxes.post(self._next_id, data, wake=wake)
         return True
 
     def collect(self, timeout: float) -> bytes | None:
