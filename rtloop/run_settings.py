@@ -39,11 +39,12 @@ class RealtimeSettings:
     # the other CPUs, so the loop waits on a peer that stress on its own CPU cannot delay.
     emulator_priority: int = setting(-1, "the emulator child's SCHED_FIFO priority; -1: "
                                          "priority - 1, 0: SCHED_OTHER", ge=-1, le=99)
-    # Where the emulator child runs when ``cpu`` is set: "same" (the loop's CPU: while the loop
-    # waits in an exchange the emulator has that CPU, so the exchange never waits on another
-    # vCPU, which on a VM may be descheduled by the host for milliseconds, or on another CPU's
-    # kernel work that a non-preemptible kernel finishes first) or "other" (the CPUs other
-    # than the loop's, where a slow emulator cannot delay the loop's wake-up).
+    # Where the emulator child runs when ``cpu`` is set: "same" (the loop's CPU: it runs while
+    # the loop sleeps, and an exchange never waits on another vCPU, which on a VM the host may
+    # deschedule for milliseconds, or on another CPU's kernel work that a non-preemptible
+    # kernel finishes first) or "other" (the CPUs other than the loop's: its physics steps'
+    # timer never interrupts the loop's CPU, but it shares that CPU's load). Measured with the
+    # card's scans over shm (bench/README.md), "same" had the tighter tick.
     emulator_cpu: str = setting("same", "the emulator child's CPU when cpu is set: the loop's "
                                         "(same) or the others (other)",
                                 choices=EMULATOR_CPUS)
