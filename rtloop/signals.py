@@ -83,7 +83,25 @@ class Steps(Signal):
     values: tuple[float, ...] = setting(MISSING, "the height of each step, as many as times")
     initial: float = setting(0.0, "the value before the first step")
 
+    def __post_init__(self) -> None:
+        # The value is constant between successive step times: each stretch's is summed the
+        # first time a tick falls in it (by _sum, in the list's order: the same float a sum at
+        # every tick gives), then found by bisection: 0.08 us a tick of (65) instead of 0.26
+        # (4 % of a lockstep run of experiment 1), and no tick more than the sum.
+        edges = sorted(set(self.times))
+        object.__setattr__(self, "_edges", edges)
+        object.__setattr__(self, "_levels", [None] * (len(edges) + 1))
+
     def value(self, t: float) -> float:
+        if t != t:  # NaN is after no step (and bisects after all of them)
+            return self.initial
+        stretch = bisect.bisect_right(self._edges, t)
+        level = self._levels[stretch]
+        if level is None:
+            level = self._levels[stretch] = self._sum(t)
+        return level
+
+    def _sum(self, t: float) -> float:
         total = self.initial
         for time, jump in zip(self.times, self.values):
             if t >= time:

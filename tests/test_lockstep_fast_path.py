@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import random
+import struct
 
 import numpy as np
 import pytest
@@ -32,6 +33,7 @@ from rtloop.control.rac import RobustAdaptiveController
 from rtloop.envelope import Envelope
 from rtloop.errors import FaultError
 from rtloop.loop import JointMetrics, Loop
+from rtloop.signals import Steps
 from rtloop.timing import LogHistogram, TimingStats, Welford
 
 TICKS = 300  # 1.5 s: the reference step (0.5 s) and the disturbance's first step are in it
@@ -247,6 +249,33 @@ def test_the_rac_step_is_its_equations_as_they_read(order, own_gains, saturation
         straightforward.clamp_feedback(excess)
         assert fast.signals() == straightforward.signals(), tick
         assert fast.aleph_state == straightforward.aleph_state, tick
+
+
+def reference_steps_value(signal: Steps, t: float) -> float:
+    """Steps.value as it was: every step summed at every tick, in the list's order."""
+    total = signal.initial
+    for time, jump in zip(signal.times, signal.values):
+        if t >= time:
+            total += jump
+    return total
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_steps_looked_up_by_stretch_are_the_sum_at_every_tick_to_the_bit(seed):
+    """Times unsorted and repeated (0.0 and -0.0 too), jumps whose sum depends on their order;
+    asked in any order of t, on and between the step times, before, after, inf, NaN."""
+    rng = random.Random(seed)
+    times = [rng.choice([0.0, -0.0, 1.0, 2.5]) if rng.random() < 0.3 else rng.uniform(-5, 5)
+             for _ in range(rng.randint(1, 12))]
+    values = [rng.choice([1e16, -1e16, 1.0, 0.1, -0.0]) * rng.uniform(0.5, 2.0)
+              for _ in times]
+    signal = Steps(tuple(times), tuple(values), rng.choice([0.0, -0.0, 3.3]))
+    asked = [*times, *(rng.uniform(-6, 6) for _ in range(200)), -math.inf, math.inf,
+             math.nan, -0.0, 0.0]
+    rng.shuffle(asked)
+    for t in asked * 2:  # the second time from the stretches' stored values
+        got, want = signal.value(t), reference_steps_value(signal, t)
+        assert struct.pack("d", got) == struct.pack("d", want), t
 
 
 def test_a_rail_fault_names_the_pots_before_the_tachos():
