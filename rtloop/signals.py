@@ -87,7 +87,7 @@ class Steps(Signal):
         # The value is constant between successive step times: each stretch's is summed the
         # first time a tick falls in it (by _sum, in the list's order: the same float a sum at
         # every tick gives), then found by bisection: 0.08 us a tick of (65) instead of 0.26
-        # (4 % of a lockstep run of experiment 1), and no tick more than the sum.
+        # (4 % of a lockstep run of experiment 1), and no tick more than the sum and a bisection.
         edges = sorted(set(self.times))
         object.__setattr__(self, "_edges", edges)
         object.__setattr__(self, "_levels", [None] * (len(edges) + 1))
