@@ -216,15 +216,17 @@ class SchedTrace:
                                                              key=lambda kv: -kv[1])}
             others = {k: v for k, v in on_cpu.items() if k != "idle"}
             late = r["lateness_us"]
-            # Runnable and waiting while another task ran: that task preempted the loop.
-            # Not runnable (no run-queue wait) while "another task ran", or the CPU silent for
-            # most of the wait (no switch, no wake-up, no timer tick: the task "ran" only in
-            # the guest's books): the vCPU was gone and the guest charged the lost time to the
-            # task that was current; the VM's.
-            if (others and r["cause"] in ("preempted (kernel)", "late wake-up (VM)")
+            # Runnable and waiting while another task ran (for most of the wait): that task
+            # preempted the loop. Not runnable (no run-queue wait) while "another task ran", the
+            # CPU idle while the loop was runnable, or the CPU silent for most of the wait (no
+            # switch, no wake-up, no timer tick: the task "ran" only in the guest's books): the
+            # vCPU was gone and the guest charged the lost time to the task that was current;
+            # the VM's.
+            holder = max(others, key=lambda k: others[k]) if others else ""
+            if (holder and r["cause"] in ("preempted (kernel)", "late wake-up (VM)")
                     and r.get("runqueue_wait_us", 0) > late / 2
-                    and r["silent_us"] < late / 2):
-                r["cause"] = f"preempted by {max(others, key=lambda k: others[k])}"
+                    and r["silent_us"] < late / 2 and others[holder] > late / 2):
+                r["cause"] = f"preempted by {holder}"
             causes[r["cause"]] = causes.get(r["cause"], 0) + 1
         stalls["causes"] = causes
 
