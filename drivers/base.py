@@ -94,6 +94,11 @@ class Driver:
         hardware took it returns one line saying so (logged as a ``safe_stop`` event)."""
         return None
 
+    def counters(self) -> dict[str, int]:
+        """What this driver counted during the run that its user should see (the summary's
+        ``driver`` map and its line at the end of a run); none by default."""
+        return {}
+
     def close(self) -> None:
         """Release the link (after safe_stop)."""
 

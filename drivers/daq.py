@@ -147,6 +147,7 @@ class DaqDriver(Driver):
         self._scanning = False  # the card publishes its scans (realtime over shm, at open)
         physics_step = config.run.period / config.physics_substeps
         self._scan_age_ns = round(max(params.scan_age, 2 * physics_step) * 1e9)
+        self.scan_reads = 0  # reads that took the card's scan
         self.late_scans = 0  # reads that found the newest scan too old and asked instead
         self._written_seq = 0  # the seq of the last write: a scan after it carries one as high
         self.last_written: list[float] = [0.0] * dof
@@ -295,6 +296,7 @@ class DaqDriver(Driver):
             reply = self._answer(got[1], "scan")
             seq = reply.get("seq")
             if isinstance(seq, int) and seq >= self._written_seq:
+                self.scan_reads += 1
                 return self._sample(reply)
             since = got[0] + 1  # acquired before the write took effect: the next one
         self.late_scans += 1
@@ -380,6 +382,12 @@ class DaqDriver(Driver):
         if self._scanning and (sample := self._newest_scan()) is not None:
             return sample
         return self._sample(self._io("read", [], read=True))
+
+    def counters(self) -> dict[str, int]:
+        """With the card's scans: how many reads took one, and how many asked (a late scan)."""
+        if not self._scanning:
+            return {}
+        return {"scan_reads": self.scan_reads, "late_scans": self.late_scans}
 
     def codes(self, voltages: Sequence[float]) -> list[int]:
         """The D/A codes of motor voltages, with the amplifier's calibration."""

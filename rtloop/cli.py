@@ -104,6 +104,10 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None, described: st
 
         for line in format_summary(timing, summary["clock"]):
             print(f"  {line}")
+    driver = summary.get("driver") or {}
+    if "scan_reads" in driver:
+        print(f"  card: {driver['scan_reads']} reads from its scans, {driver['late_scans']} "
+              "asked for (the newest scan was late)")
     if log_path is not None:
         print(f"  log: {log_path}")
         print(f"next: rtloop plot {log_path}")

@@ -368,4 +368,5 @@ class Loop:
             "message": result.message,
             "joints": {j.name: m.summary() for j, m in zip(self.joints, self.metrics)},
             "timing": self.timing.summary(),
+            "driver": self.driver.counters(),
         }

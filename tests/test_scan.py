@@ -181,7 +181,7 @@ def test_a_read_is_the_newest_scan_and_no_request(served):
         samples = [driver.read() for _ in range(5)]
         assert counters["requests"] == before + 1  # the write; the five reads were scans
         assert all(s.raw[0] == frozen and s.raw[-1] == 1 for s in samples)
-        assert driver.late_scans == 0
+        assert driver.counters() == {"scan_reads": 5, "late_scans": 0}
     finally:
         driver.safe_stop()
         driver.close()
@@ -194,7 +194,8 @@ def test_a_card_that_stops_publishing_but_answers_is_asked(served):
         before = served.server.counters["requests"]
         time.sleep(0.01)  # the newest scan is now older than scan_age
         sample = driver.read()
-        assert driver.late_scans == 1 and served.server.counters["requests"] == before + 1
+        assert driver.counters() == {"scan_reads": 0, "late_scans": 1}
+        assert served.server.counters["requests"] == before + 1
         assert len(sample.raw) == 3
     finally:
         driver.safe_stop()
@@ -242,7 +243,7 @@ def test_without_scans_every_read_is_an_exchange(served, how):
         del served.server._ops["scan"]
     driver = _driver(served, *(["driver.daq.scan=false"] if how == "scan = false" else []))
     try:
-        assert not driver._scanning
+        assert not driver._scanning and driver.counters() == {}
         before = served.server.counters["requests"]
         for _ in range(3):
             driver.read()
@@ -288,3 +289,23 @@ def test_a_scanning_drivers_write_wakes_nobody(served, monkeypatch):
     finally:
         driver.safe_stop()
         driver.close()
+
+
+def test_a_realtime_run_s_summary_counts_its_reads_from_scans(served, capsys):
+    """Every tick's read is counted once: from a scan, or asked for; both in the summary's
+    ``driver`` map and in its line at the end of the run."""
+    from rtloop.cli import _print_summary
+    from rtloop.clock import make_clock
+    from rtloop.loop import Loop
+
+    config = load_config(STEP, [
+        *OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="{served.server.endpoint}"',
+        'run.clock="realtime"', "run.duration=0.1", "run.realtime.priority=0",
+        "run.realtime.mlockall=false"])
+    loop = Loop(config, make_driver(config), make_clock("realtime", config.run.period,
+                                                        config.run.realtime))
+    result = loop.run()
+    counts = result.summary["driver"]
+    assert counts["scan_reads"] + counts["late_scans"] == result.ticks_run > 0
+    _print_summary(result.summary, None)
+    assert f"card: {counts['scan_reads']} reads from its scans" in capsys.readouterr().out
