@@ -379,8 +379,8 @@ class DaqDriver(Driver):
         if self._pending is not None:
             sample, self._pending = self._pending, None
             return sample
-        if self._scanning and (sample := self._newest_scan()) is not None:
-            return sample
+        if self._scanning and (scanned := self._newest_scan()) is not None:
+            return scanned
         return self._sample(self._io("read", [], read=True))
 
     def counters(self) -> dict[str, int]:

@@ -23,7 +23,7 @@ import bisect
 import csv
 import io
 import math
-from dataclasses import MISSING, dataclass
+from dataclasses import MISSING, dataclass, field
 
 from rtloop.settings import Section, read_setting, read_settings, setting
 
@@ -82,6 +82,9 @@ class Steps(Signal):
                                        min_length=1)
     values: tuple[float, ...] = setting(MISSING, "the height of each step, as many as times")
     initial: float = setting(0.0, "the value before the first step")
+    _edges: list[float] = field(init=False, repr=False, compare=False, default_factory=list)
+    _levels: list[float | None] = field(init=False, repr=False, compare=False,
+                                        default_factory=list)
 
     def __post_init__(self) -> None:
         # The value is constant between successive step times: each stretch's is summed the
