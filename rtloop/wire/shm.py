@@ -1,9 +1,10 @@
 """A request/reply link in shared memory for an emulator on the same machine: ``shm://NAME``.
 
 Beside ZeroMQ (which stays for the network), the same messages (the card's msgpack maps) go
-through two seqlock'd mailboxes in one file, ``/dev/shm/rtloop-link-NAME``, that the server
+through seqlock'd mailboxes in one file, ``/dev/shm/rtloop-link-NAME``, that the server
 creates and the client maps. One request is outstanding at a time (the driver is a REQ client),
-so a mailbox per direction is enough; no queue, no lock, no allocation in the file.
+so a mailbox per direction is enough, plus one for the card's newest scan; no queue, no lock,
+no allocation in the file.
 
 File layout (little-endian)::
 
