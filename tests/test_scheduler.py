@@ -402,7 +402,8 @@ def test_isolate_moves_a_real_other_process_and_leaves_this_ones_children():
     child = subprocess.Popen(sleep)
     launcher = subprocess.run(
         [sys.executable, "-c", "import subprocess, sys; "
-         f"print(subprocess.Popen({sleep!r}, start_new_session=True).pid)"],
+         f"print(subprocess.Popen({sleep!r}, start_new_session=True, stdin=subprocess.DEVNULL, "
+         "stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).pid)"],  # else run() waits 60 s
         capture_output=True, text=True, check=True)
     foreign = int(launcher.stdout)
     try:
