@@ -81,10 +81,12 @@ def test_a_realtime_write_returns_at_once_and_the_next_read_takes_its_reply(serv
 
 
 def test_a_realtime_write_nobody_answers_ends_the_run_at_the_next_read(served):
-    driver = _driver(served, timeout=0.05, retries=1)
+    # 0.2 s, not less: the open's own exchanges (hello, reset, a read) use it too, and a loaded
+    # CI machine once took longer than 50 ms to answer one of them
+    driver = _driver(served, timeout=0.2, retries=1)
     served.pause()
     driver.write([1.0])
-    with pytest.raises(DriverError, match="did not answer the write request within 2 x 50 ms"):
+    with pytest.raises(DriverError, match="did not answer the write request within 2 x 200 ms"):
         driver.read()
     served.resume()
     driver.safe_stop()  # nothing pending any more: the stop itself, confirmed

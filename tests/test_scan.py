@@ -203,10 +203,10 @@ def test_a_card_that_stops_publishing_but_answers_is_asked(served):
 
 
 def test_a_card_that_answers_nothing_ends_the_read_as_an_exchange_does(served):
-    driver = _driver(served, "driver.daq.timeout=0.05", "driver.daq.retries=1")
+    driver = _driver(served, "driver.daq.timeout=0.2", "driver.daq.retries=1")  # see posted_write
     served.pause()
     time.sleep(0.01)  # the newest scan is now older than scan_age
-    with pytest.raises(DriverError, match="did not answer the read request within 2 x 50 ms"):
+    with pytest.raises(DriverError, match="did not answer the read request within 2 x 200 ms"):
         driver.read()
     assert driver.late_scans == 1
     served.resume()
