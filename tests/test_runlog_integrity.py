@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -197,6 +198,8 @@ def test_events_lost_are_counted_apart_from_rows(tmp_path):
 
 def test_a_sigkilled_run_is_readable_to_its_last_whole_record(tmp_path):
     log_path = tmp_path / "killed.rtlog"
+    shm = Path("/dev/shm")
+    shm_before = set(os.listdir(shm)) if shm.is_dir() else None
     run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
                              "--clock", "lockstep", "--duration", "3600", "--log", str(log_path),
                              "--set", "telemetry.enabled=false"],
@@ -216,6 +219,14 @@ def test_a_sigkilled_run_is_readable_to_its_last_whole_record(tmp_path):
     finally:
         run_.kill()
         run_.wait()
+        # What a power cut would have taken with it (/dev/shm is memory): the run's ring and
+        # its emulator's link, which no process was left to remove.
+        left = set(os.listdir(shm)) - shm_before if shm_before is not None else set()
+        for path in (shm / name for name in left if name.startswith("rtloop-")):
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
     log = read_log(log_path)
     assert len(log.data) > 200 and log.truncated and log.end is None
     t = log.column("t")
