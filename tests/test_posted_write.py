@@ -8,9 +8,7 @@ it is one acquired after the write took effect."""
 
 from __future__ import annotations
 
-import contextlib
 import threading
-import uuid
 
 import pytest
 from runs import OFFLINE
@@ -34,26 +32,35 @@ class PausableServer(ServerThread):
         self.thread = threading.Thread(target=self.server.serve, args=(lambda: self._stop,))
         self.thread.start()
 
+    def close(self) -> None:
+        """Stop serving (if it still does) and close the server."""
+        if self._stop:
+            self.server.close()
+        else:
+            super().close()
+
+    def config(self, *overrides: str):
+        """A realtime run's config whose daq driver talks to this server."""
+        return load_config(STEP, [
+            *OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="{self.server.endpoint}"',
+            'run.clock="realtime"', *overrides])
+
+    def open_driver(self, *overrides: str):
+        driver = make_driver(self.config(*overrides))
+        driver.open()
+        return driver
+
 
 @pytest.fixture(params=["shm", "ipc"])
-def served(request, tmp_path):
-    name = f"test-{uuid.uuid4().hex[:12]}"
-    endpoint = f"shm://{name}" if request.param == "shm" else f"ipc://{tmp_path}/rt.ipc"
+def served(request, tmp_path, shm_name):
+    endpoint = f"shm://{shm_name}" if request.param == "shm" else f"ipc://{tmp_path}/rt.ipc"
     s = PausableServer(endpoint, "realtime")
     yield s
-    if not s._stop:
-        s.close()
-    else:
-        s.server.close()
-    with contextlib.suppress(OSError):
-        shm.path_of(name).unlink()
+    s.close()
 
 
 def _driver(served: PausableServer, timeout: float, retries: int):
-    driver = make_driver(load_config(STEP, [
-        *OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="{served.server.endpoint}"',
-        'run.clock="realtime"', f"driver.daq.timeout={timeout}", f"driver.daq.retries={retries}"]))
-    driver.open()
+    driver = served.open_driver(f"driver.daq.timeout={timeout}", f"driver.daq.retries={retries}")
     driver.read()
     return driver
 

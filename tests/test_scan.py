@@ -20,12 +20,11 @@ import time
 
 import msgpack
 import pytest
-from runs import OFFLINE
-from test_emulator_link import STEP, ServerThread
+from test_emulator_link import ServerThread
 from test_posted_write import PausableServer
+from test_shm_wakeup import record_futex
 
 from drivers import make_driver
-from rtloop.config import load_config
 from rtloop.errors import DriverError
 from rtloop.wire import shm
 from rtloop.wire.daq import SUBDEV_AI
@@ -96,10 +95,7 @@ def test_a_link_file_of_the_first_version_is_not_mapped(shm_name):
 def served(shm_name):
     s = PausableServer(f"shm://{shm_name}", "realtime")
     yield s
-    if not s._stop:
-        s.close()
-    else:
-        s.server.close()
+    s.close()
 
 
 def _request(server, message):
@@ -159,16 +155,8 @@ def test_a_reset_or_the_silence_fault_stops_the_publishing(served):
 # ---------------------------------------------------------------------------- the driver
 
 
-def _driver(served, *overrides: str):
-    driver = make_driver(load_config(STEP, [
-        *OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="{served.server.endpoint}"',
-        'run.clock="realtime"', *overrides]))
-    driver.open()
-    return driver
-
-
 def test_a_read_is_the_newest_scan_and_no_request(served):
-    driver = _driver(served)
+    driver = served.open_driver()
     try:
         assert driver._scanning
         counters = served.server.counters
@@ -188,7 +176,7 @@ def test_a_read_is_the_newest_scan_and_no_request(served):
 
 
 def test_a_card_that_stops_publishing_but_answers_is_asked(served):
-    driver = _driver(served)
+    driver = served.open_driver()
     try:
         served.server._scan = []  # as if its acquisition stopped: requests are still answered
         before = served.server.counters["requests"]
@@ -203,7 +191,8 @@ def test_a_card_that_stops_publishing_but_answers_is_asked(served):
 
 
 def test_a_card_that_answers_nothing_ends_the_read_as_an_exchange_does(served):
-    driver = _driver(served, "driver.daq.timeout=0.2", "driver.daq.retries=1")  # see posted_write
+    # 0.2 s per attempt: see test_posted_write
+    driver = served.open_driver("driver.daq.timeout=0.2", "driver.daq.retries=1")
     served.pause()
     time.sleep(0.01)  # the newest scan is now older than scan_age
     with pytest.raises(DriverError, match="did not answer the read request within 2 x 200 ms"):
@@ -216,7 +205,7 @@ def test_a_card_that_answers_nothing_ends_the_read_as_an_exchange_does(served):
 
 
 def test_a_malformed_scan_is_a_malformed_reply(served):
-    driver = _driver(served)
+    driver = served.open_driver()
     served.pause()
     served.server.link.server.publish_scan(time.monotonic_ns(), b"\xc1")  # never valid msgpack
     with pytest.raises(DriverError, match="malformed reply"):
@@ -226,7 +215,7 @@ def test_a_malformed_scan_is_a_malformed_reply(served):
 
 
 def test_a_scan_of_another_process_is_refused_as_a_restart(served):
-    driver = _driver(served)
+    driver = served.open_driver()
     served.pause()
     false = {"ok": True, "boot": served.server.boot + 1, "seq": 10**6, "time_ns": 10**12,
              "read": [1, 1, 1], "service": "rtloop-emulator"}
@@ -241,7 +230,7 @@ def test_a_scan_of_another_process_is_refused_as_a_restart(served):
 def test_without_scans_every_read_is_an_exchange(served, how):
     if how == "refused":  # a server of the protocol that has no scans
         del served.server._ops["scan"]
-    driver = _driver(served, *(["driver.daq.scan=false"] if how == "scan = false" else []))
+    driver = served.open_driver(*(["driver.daq.scan=false"] if how == "scan = false" else []))
     try:
         assert not driver._scanning and driver.counters() == {}
         before = served.server.counters["requests"]
@@ -271,17 +260,9 @@ def test_a_write_publishes_a_scan_that_shows_it_at_once(served):
 def test_a_scanning_drivers_write_wakes_nobody(served, monkeypatch):
     """The card polls at every physics step: the write rings no futex (on another CPU, an
     interrupt there and back), and is still carried out and answered."""
-    driver = _driver(served)
+    driver = served.open_driver()
     try:
-        wakes = []
-        real = shm._SYSCALL
-
-        def syscall(number, address, op, *rest):
-            if op == shm._FUTEX_WAKE:
-                wakes.append(address)
-            return real(number, address, op, *rest)
-
-        monkeypatch.setattr(shm, "_SYSCALL", syscall)
+        wakes = record_futex(monkeypatch, shm._FUTEX_WAKE)
         driver.write([3.0])
         assert wakes == []
         sample = driver.read()  # the write's reply, then a scan after it
@@ -298,10 +279,8 @@ def test_a_realtime_run_s_summary_counts_its_reads_from_scans(served, capsys):
     from rtloop.clock import make_clock
     from rtloop.loop import Loop
 
-    config = load_config(STEP, [
-        *OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="{served.server.endpoint}"',
-        'run.clock="realtime"', "run.duration=0.1", "run.realtime.priority=0",
-        "run.realtime.mlockall=false"])
+    config = served.config("run.duration=0.1", "run.realtime.priority=0",
+                           "run.realtime.mlockall=false")
     loop = Loop(config, make_driver(config), make_clock("realtime", config.run.period,
                                                         config.run.realtime))
     result = loop.run()
