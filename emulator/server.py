@@ -74,7 +74,7 @@ from rtloop.rig import calibration
 from rtloop.security import CurveServer, curve_server_socket, is_loopback, start_authenticator
 from rtloop.settings import Section
 from rtloop.wire import shm
-from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, SUBDEV_AI, SUBDEV_DI, SUBDEV_DO, unpack
+from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, unpack
 
 MAX_ADVANCE = 100_000  # control periods in one request
 MAX_LAG = 0.2  # s: a realtime emulator further behind than this skips ahead (a stall)
@@ -396,10 +396,8 @@ class DaqServer:
         if not isinstance(reads, list) or len(reads) > 64:
             raise RequestError("scan: read must be an array of at most 64 channels")
         reads = [_ints(r, 3, "read") for r in reads]
-        for subdevice, channel, range_code in reads:
-            if subdevice not in (SUBDEV_AI, SUBDEV_DI, SUBDEV_DO):
-                raise RequestError(f"scan: subdevice {subdevice} cannot be read")
-            self.card.read(subdevice, channel, range_code)  # CardError if there is none
+        for subdevice, channel, range_code in reads:  # what io's read would refuse
+            self.card.read(subdevice, channel, range_code)  # CardError
         self._scan = reads
         if reads:
             self._publish_scan()  # the first one now: a read right after finds one
