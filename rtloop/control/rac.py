@@ -348,21 +348,27 @@ class RobustAdaptiveController(Controller):
         lam -= self._adapt_mu0(delta_1, delta_2, theta)
         self.corrective_rate = lam
 
-        # (50) nu = nu_d + aleph; (13) V = -K x + K0 nu.
-        state = self.aleph_state
-        self.aleph = aleph = state[0]
-        self.nu = nu = reference + aleph
-        self.voltage = voltage = self.gains.voltage(position, velocity, nu)
+        state, _, voltage = self._command(reference, position, velocity)
 
         # Advance the states held over the period: aleph chain (21) and the reference model.
-        if self._saturation == "freeze":
-            self._held = (state, list(mu_integrals), list(self.mu0_integrals))
         advanced = []  # a loop, not a comprehension: p is 1 or 2, a comprehension's frame costs
         for row, bk in zip(self._aleph_a, self._aleph_b):
             advanced.append(sum(map(mul, row, state)) + bk * lam)
         self.aleph_state = advanced
         model.advance(reference)
         return voltage
+
+    def _command(self, reference: float, position: float, velocity: float,
+                 ) -> tuple[list[float], float, float]:
+        """(50) nu = nu_d + aleph; (13) V = -K x + K0 nu (both steps'); with ``freeze``, the
+        states this tick started from are held. Returns the aleph state, aleph and V."""
+        state = self.aleph_state
+        self.aleph = aleph = state[0]
+        self.nu = nu = reference + aleph
+        self.voltage = voltage = self.gains.voltage(position, velocity, nu)
+        if self._saturation == "freeze":
+            self._held = (state, list(self.mu_integrals), list(self.mu0_integrals))
+        return state, aleph, voltage
 
     def _adapt_mu0(self, delta_1: float, delta_2: float, theta: float) -> float:
         """(41) as (63) for mu0 on delta (both steps'); returns mu0 . delta for (33)."""
@@ -414,12 +420,7 @@ class RobustAdaptiveController(Controller):
 
         # (50), (13); then the aleph integrator (21) over the period (0.0 + ...: what step()'s
         # sum() of the one term gives).
-        state = self.aleph_state
-        self.aleph = aleph = state[0]
-        self.nu = nu = reference + aleph
-        self.voltage = voltage = self.gains.voltage(position, velocity, nu)
-        if self._saturation == "freeze":
-            self._held = (state, list(mu_integrals), list(self.mu0_integrals))
+        _, aleph, voltage = self._command(reference, position, velocity)
         self.aleph_state = [0.0 + self._aleph_a[0][0] * aleph + self._aleph_b[0] * lam]
         model.advance(reference)
         return voltage
