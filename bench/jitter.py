@@ -48,7 +48,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing, too
 
-from rtloop.clock import RealtimeClock  # noqa: E402
+from rtloop.clock import RealtimeClock, System, give_back, isolate_cpu  # noqa: E402
 from rtloop.run_settings import OverrunSettings, RealtimeSettings  # noqa: E402
 from rtloop.timing import PERCENTILES  # noqa: E402
 
@@ -97,21 +97,13 @@ def run_cyclictest(seconds: float, period_us: int, priority: int, cpu: int,
 
 @contextlib.contextmanager
 def isolated(cpu: int, enabled: bool = True) -> Iterator[None]:
-    """The other processes' threads off ``cpu`` for the block, by the realtime clock's own
-    set-up step (``[run.realtime] isolate``) and nothing else of it."""
-    if not enabled:
-        yield
-        return
-    clock = RealtimeClock(0.005, RealtimeSettings(priority=0, cpu=cpu, mlockall=False,
-                                                  gc_freeze=False, cpu_dma_latency=False,
-                                                  isolate=True), report=print)
-    mask = os.sched_getaffinity(0)
-    clock.start()
-    os.sched_setaffinity(0, mask)  # the clock pinned this process too; cyclictest has its -a
+    """The other processes' threads off ``cpu`` for the block, by the same code as the
+    realtime clock's ``[run.realtime] isolate`` step."""
+    moved = isolate_cpu(cpu, System()) if enabled else {}
     try:
         yield
     finally:
-        clock.stop()
+        give_back(moved, System())
 
 
 def late_beyond(cyclictest: dict[str, Any], budget_us: float) -> int:

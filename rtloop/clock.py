@@ -382,6 +382,29 @@ def classify(stall: dict[str, Any], threshold_us: float, cpu: int = -1) -> str:
     return "late wake-up (VM)"
 
 
+def isolate_cpu(cpu: int, system: System) -> dict[int, set[int]]:
+    """Move every thread of every other process off ``cpu`` (``[run.realtime] isolate``);
+    returns what was moved, with the mask each had, for :func:`give_back`. A thread pinned to
+    ``cpu`` alone is left; one that ended meanwhile, or a per-CPU kernel thread, is skipped."""
+    moved: dict[int, set[int]] = {}
+    for tid in system.foreign_tasks():
+        try:
+            cpus = system.get_task_affinity(tid)
+            if cpu in cpus and cpus != {cpu}:
+                system.set_task_affinity(tid, cpus - {cpu})
+                moved[tid] = cpus
+        except OSError:
+            continue
+    return moved
+
+
+def give_back(moved: dict[int, set[int]], system: System) -> None:
+    """Each moved thread its mask again (one that ended meanwhile is skipped)."""
+    for tid, cpus in moved.items():
+        with contextlib.suppress(OSError):
+            system.set_task_affinity(tid, cpus)
+
+
 class RealtimeClock:
     """Deadlines on an integer-ns grid from ``start()``; see the module docstring."""
 
@@ -536,23 +559,8 @@ class RealtimeClock:
                         system.set_thread(tid, *state)
             attempt(f"other threads at SCHED_FIFO {s.priority - 1}", place, restore)
         if s.cpu >= 0 and s.isolate:
-            def isolate() -> dict[int, set[int]]:
-                moved: dict[int, set[int]] = {}
-                for tid in system.foreign_tasks():
-                    try:
-                        cpus = system.get_task_affinity(tid)
-                        if s.cpu in cpus and cpus != {s.cpu}:  # pinned there alone: left
-                            system.set_task_affinity(tid, cpus - {s.cpu})
-                            moved[tid] = cpus
-                    except OSError:  # ended meanwhile, or a per-CPU kernel thread
-                        continue
-                return moved
-
-            def give_back(moved: dict[int, set[int]]) -> None:
-                for tid, cpus in moved.items():
-                    with contextlib.suppress(OSError):  # ended meanwhile
-                        system.set_task_affinity(tid, cpus)
-            attempt(f"other processes off cpu {s.cpu}", isolate, give_back)
+            attempt(f"other processes off cpu {s.cpu}", lambda: isolate_cpu(s.cpu, system),
+                    lambda moved: give_back(moved, system))
         # Spinning only pays under SCHED_FIFO: a SCHED_OTHER thread is preempted mid-spin.
         self.busy_wait_ns = round(s.busy_wait_us * 1e3) if fifo else 0
         if s.mlockall:
