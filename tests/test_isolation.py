@@ -50,6 +50,11 @@ def probe(tmp_path: Path, *args: str, sample: str = "", mark: str = "", ticks_fd
     return subprocess.Popen((wrap or []) + argv, cwd=ROOT, **popen)
 
 
+def probed(tmp_path: Path) -> dict:
+    """What the probe of :func:`probe` wrote: the run's pid, its samples, ..."""
+    return json.loads((tmp_path / "probe.json").read_text())
+
+
 def companions_of(marker: str) -> list[int]:
     """Pids of companion processes whose command line holds ``marker`` (a path of the test)."""
     pids = []
@@ -144,7 +149,7 @@ def test_the_loop_process_has_no_threads_but_its_own(tmp_path):
                  "--control", f"ipc://{tmp_path}/ctl", sample="10,2000,3990",
                  stdout=subprocess.DEVNULL)
     assert proc.wait(timeout=120) == 0
-    result = json.loads((tmp_path / "probe.json").read_text())
+    result = probed(tmp_path)
     assert len(result["samples"]) == 3
     for s in result["samples"]:
         assert s["threads"] == ["MainThread"], s
@@ -165,7 +170,7 @@ def test_the_identification_experiment_runs_isolated_like_a_run(tmp_path):
                  "--set", f'telemetry.endpoint="ipc://{tmp_path}/tl"', sample="10,2000",
                  stdout=subprocess.DEVNULL)
     assert proc.wait(timeout=120) == 0
-    result = json.loads((tmp_path / "probe.json").read_text())
+    result = probed(tmp_path)
     assert len(result["samples"]) == 2
     for s in result["samples"]:
         assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1, s
@@ -187,7 +192,7 @@ def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path
                  "--set", f'driver.daq.child_link="{link}"',
                  sample="10,150", stdout=subprocess.DEVNULL)
     assert proc.wait(timeout=120) == 0
-    for s in json.loads((tmp_path / "probe.json").read_text())["samples"]:
+    for s in probed(tmp_path)["samples"]:
         assert s["threads"] == ["MainThread"], s
         if link == "ipc":
             assert sorted(s["tasks"][1:]) == ["ZMQbg/IO/0", "ZMQbg/Reaper"], s
@@ -204,7 +209,7 @@ def test_with_the_can_driver_one_thread_and_the_drivers_socket(tmp_path):
                  "--telemetry", f"ipc://{tmp_path}/tl", sample="10,150",
                  stdout=subprocess.DEVNULL)
     assert proc.wait(timeout=120) == 0
-    for s in json.loads((tmp_path / "probe.json").read_text())["samples"]:
+    for s in probed(tmp_path)["samples"]:
         assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1, s
         assert len(s["sockets"]) == 1, s
 
@@ -231,7 +236,7 @@ def test_a_tick_makes_no_system_call_for_telemetry_or_the_log(tmp_path):
         assert sub.poll(5000)  # the subscriber got ticks: telemetry was really on
     finally:
         sub.close()
-    pid = json.loads((tmp_path / "probe.json").read_text())["pid"]
+    pid = probed(tmp_path)["pid"]
     lines = (traces / f"t.{pid}").read_text().splitlines()
     first = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/1000" in line)
     last = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/1099" in line)
@@ -264,7 +269,7 @@ def test_subscription_attacks_land_in_the_companion(tmp_path):
                   "--duration", "1", "--log", tmp_path / "quiet.rtlog", "--telemetry", endpoint,
                   stdout=subprocess.DEVNULL)
     assert quiet.wait(timeout=120) == 0
-    baseline = json.loads((tmp_path / "probe.json").read_text())["vm_hwm_kb"]
+    baseline = probed(tmp_path)["vm_hwm_kb"]
     proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                  "--duration", "60", "--log", log, "--telemetry", endpoint,
                  "--summary", tmp_path / "s.json",
@@ -279,7 +284,7 @@ def test_subscription_attacks_land_in_the_companion(tmp_path):
         attacker.kill()
         attacker.wait()
         proc.kill()
-    result = json.loads((tmp_path / "probe.json").read_text())
+    result = probed(tmp_path)
     first, last = result["samples"]
     # The loop's peak memory, the whole run: within 30 MB of the same run without the attack
     # (main's single process: +500 MB, taken before the first tick).
@@ -411,7 +416,7 @@ def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
         proc.kill()
     assert proc.returncode == ExitCode.INTERRUPTED, err
     assert "stopped by the control channel" in err
-    samples = json.loads((tmp_path / "probe.json").read_text())["samples"]
+    samples = probed(tmp_path)["samples"]
     assert [s for s in samples if before <= s["tick"] <= after]  # seen during the flood
     for s in samples:
         assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1 and not s["sockets"], s
