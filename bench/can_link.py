@@ -30,10 +30,10 @@ import can  # noqa: E402
 from drivers import make_driver  # noqa: E402
 from emulator import can_server  # noqa: E402
 from emulator.config import parse_emulator_config  # noqa: E402
-from rtloop.clock import make_clock  # noqa: E402
-from rtloop.config import load_config  # noqa: E402
-from rtloop.launch import EmulatorProcess  # noqa: E402
-from rtloop.loop import Loop  # noqa: E402
+from rtloop.config.schema import load_config  # noqa: E402
+from rtloop.core.clock import make_clock  # noqa: E402
+from rtloop.core.loop import Loop  # noqa: E402
+from rtloop.system.launch import EmulatorProcess  # noqa: E402
 from rtloop.wire import vesc  # noqa: E402
 
 STEP = ROOT / "configs" / "can_step.toml"

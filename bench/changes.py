@@ -20,10 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers import make_driver  # noqa: E402
-from rtloop import changes  # noqa: E402
-from rtloop.clock import LockstepClock  # noqa: E402
-from rtloop.config import load_config  # noqa: E402
-from rtloop.loop import Loop  # noqa: E402
+from rtloop.config.schema import load_config  # noqa: E402
+from rtloop.core import changes  # noqa: E402
+from rtloop.core.clock import LockstepClock  # noqa: E402
+from rtloop.core.loop import Loop  # noqa: E402
 
 STEP = ROOT / "configs" / "step.toml"
 TABLE = "[" + ", ".join(f"[{i * 0.01:.2f}, {i * 1e-3:.4f}]"

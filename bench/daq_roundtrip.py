@@ -31,10 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers import make_driver  # noqa: E402
-from rtloop.clock import make_clock  # noqa: E402
-from rtloop.config import load_config  # noqa: E402
-from rtloop.launch import EmulatorProcess  # noqa: E402
-from rtloop.loop import Loop  # noqa: E402
+from rtloop.config.schema import load_config  # noqa: E402
+from rtloop.core.clock import make_clock  # noqa: E402
+from rtloop.core.loop import Loop  # noqa: E402
+from rtloop.system.launch import EmulatorProcess  # noqa: E402
 
 STEP = str(ROOT / "configs" / "step.toml")
 

@@ -23,11 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers import make_driver  # noqa: E402
-from rtloop.clock import LockstepClock  # noqa: E402
-from rtloop.config import load_config  # noqa: E402
+from rtloop.config.schema import load_config  # noqa: E402
 from rtloop.control import make_controller  # noqa: E402
-from rtloop.loop import Loop  # noqa: E402
-from rtloop.runlog import Recorder  # noqa: E402
+from rtloop.core.clock import LockstepClock  # noqa: E402
+from rtloop.core.loop import Loop  # noqa: E402
+from rtloop.runner.runlog import Recorder  # noqa: E402
 
 
 def percentile(values: list[float], q: float) -> float:

@@ -15,8 +15,8 @@ import warnings
 
 import numpy as np
 
-from rtloop.ident_cli import run_identification
-from rtloop.identify_config import load_identify_config
+from rtloop.identify.config import load_identify_config
+from rtloop.tools.ident_cli import run_identification
 
 
 def main(argv: list[str]) -> None:

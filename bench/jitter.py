@@ -48,9 +48,9 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing, too
 
-from rtloop.clock import RealtimeClock, System, give_back, isolate_cpu  # noqa: E402
-from rtloop.run_settings import OverrunSettings, RealtimeSettings  # noqa: E402
-from rtloop.timing import PERCENTILES  # noqa: E402
+from rtloop.core.clock import RealtimeClock, System, give_back, isolate_cpu  # noqa: E402
+from rtloop.core.timing import PERCENTILES  # noqa: E402
+from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings  # noqa: E402
 
 INSTALL = "apt-get update && apt-get install -y rt-tests stress-ng"
 
@@ -277,7 +277,7 @@ def run_rac(seconds: float, config: str, overrides: list[str], log: bool = True,
             telemetry: str = "") -> dict[str, Any]:
     """``rtloop run CONFIG --clock realtime`` in this process, with its run log or without;
     ``telemetry``: "subscriber" (one subscriber process) or "flood" (and the adversary)."""
-    from rtloop.cli import main
+    from rtloop.tools.cli import main
 
     with tempfile.TemporaryDirectory() as tmp:
         summary_path = Path(tmp) / "summary.json"

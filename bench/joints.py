@@ -26,7 +26,7 @@ import os
 import sys
 from pathlib import Path
 
-# As `rtloop run` (rtloop/cli.py) before numpy loads: one OpenBLAS thread (its idle workers
+# As `rtloop run` (rtloop/tools/cli.py) before numpy loads: one OpenBLAS thread (its idle workers
 # spin on the other CPU after scipy's set-up, beside the tick being measured).
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
@@ -35,10 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers import make_driver  # noqa: E402
-from rtloop.clock import make_clock  # noqa: E402
-from rtloop.config import parse_config  # noqa: E402
-from rtloop.loop import Loop  # noqa: E402
-from rtloop.settings import read_toml  # noqa: E402
+from rtloop.config.schema import parse_config  # noqa: E402
+from rtloop.core.clock import make_clock  # noqa: E402
+from rtloop.core.loop import Loop  # noqa: E402
+from rtloop.settings.declare import read_toml  # noqa: E402
 
 COUNTS = (1, 2, 4, 8, 16)
 REALTIME: dict = {}  # [run.realtime] keys for every rig (bench/goals.py: priority, cpu)

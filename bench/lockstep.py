@@ -7,8 +7,9 @@ loop, on the identified plant (T(s) of (62)) and the 1-link arm, and the 2-link 
 configs/two_link.toml: best wall time of N runs, and the ratio to real time; also by the
 process's CPU time (``time.process_time``), which another job on the machine inflates less
 than the wall time. Three ways with the log: none; the in-process recorder thread
-(``rtloop.runlog.Recorder``, what ``rtloop identify`` uses: its thread's CPU time counts); and
-as ``rtloop run --log`` does it (``rtloop.session.RunSession``: each row into the ring, the
+(``rtloop.runner.runlog.Recorder``, what ``rtloop identify`` uses: its thread's CPU time counts);
+and
+as ``rtloop run --log`` does it (``rtloop.runner.session.RunSession``: each row into the ring, the
 companion process writes the log: this process's CPU time is the loop's, the companion's is
 its own, on the other CPU; the wall time waits for the companion whenever the ring is full). With
 ``--before REF`` (a git ref, e.g. the commit a change started from) the same runs of that
@@ -30,7 +31,8 @@ import time
 from io import BytesIO
 from pathlib import Path
 
-# As `rtloop run` (rtloop/cli.py) before numpy loads: one OpenBLAS thread. Otherwise the worker
+# As `rtloop run` (rtloop/tools/cli.py) before numpy loads: one OpenBLAS thread. Otherwise the
+# worker
 # threads it starts for the plant's and controllers' set-up (scipy) spin after it, and the
 # process's CPU time counts their spinning as the loop's. Children inherit it.
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -48,11 +50,11 @@ def measure(tree: Path, repeat: int) -> dict[str, list[float]]:
     """Best wall and CPU time (s) per case and log setting, with ``tree``'s code."""
     sys.path.insert(0, str(tree))
     from drivers import make_driver
-    from rtloop.clock import LockstepClock
-    from rtloop.config import load_config
-    from rtloop.loop import Loop
-    from rtloop.runlog import Recorder
-    from rtloop.session import RunSession, SessionOptions
+    from rtloop.config.schema import load_config
+    from rtloop.core.clock import LockstepClock
+    from rtloop.core.loop import Loop
+    from rtloop.runner.runlog import Recorder
+    from rtloop.runner.session import RunSession, SessionOptions
 
     def once(config_name: str, plant: str, mode: str) -> tuple[float, float]:
         overrides = [f"plant.kind={plant}", "run.clock=lockstep", "driver.kind=inprocess",

@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from rtloop.runlog import read_log  # noqa: E402
+from rtloop.runner.runlog import read_log  # noqa: E402
 
 
 def rss_kib(pid: int) -> int | None:
@@ -68,7 +68,7 @@ def main() -> int:
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     with tempfile.TemporaryDirectory(prefix="rtloop-soak-") as tmp:
         log, summary = Path(tmp) / "soak.rtlog", Path(tmp) / "soak.json"
-        command = [sys.executable, "-m", "rtloop.cli", "run", args.config, "--clock", "realtime",
+        command = [sys.executable, "-m", "rtloop", "run", args.config, "--clock", "realtime",
                    "--duration", str(seconds), "--log", str(log), "--summary", str(summary)]
         # The loop on its own CPU (the companion and the emulator then run on the others),
         # and the stall probe on: each stall is explained in the summary.

@@ -35,10 +35,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from drivers import make_driver  # noqa: E402
-from rtloop.clock import make_clock  # noqa: E402
-from rtloop.config import TelemetrySettings, load_config  # noqa: E402
-from rtloop.loop import Loop  # noqa: E402
-from rtloop.telemetry import Publisher  # noqa: E402
+from rtloop.config.schema import TelemetrySettings, load_config  # noqa: E402
+from rtloop.core.clock import make_clock  # noqa: E402
+from rtloop.core.loop import Loop  # noqa: E402
+from rtloop.runner.telemetry import Publisher  # noqa: E402
 
 SUBSCRIBER = textwrap.dedent("""
     import json, sys, time

@@ -11,7 +11,7 @@ from drivers.base import Driver, Sample
 
 
 def make_driver(config: Any) -> Driver:
-    """The driver of ``config.driver_kind`` (a validated :class:`rtloop.config.Config`)."""
+    """The driver of ``config.driver_kind`` (a validated :class:`rtloop.config.schema.Config`)."""
     from drivers.registry import BACKENDS
 
     return BACKENDS[config.driver_kind][1](config.driver, config)

@@ -1,7 +1,7 @@
 """The driver protocol: how the loop reads the joints and writes the voltages.
 
 A driver is opened once, then each tick ``read()`` returns a :class:`Sample` and ``write()``
-applies the voltages (already within the safety envelope, :mod:`rtloop.envelope`: +-Vmax of
+applies the voltages (already within the safety envelope, :mod:`rtloop.core.envelope`: +-Vmax of
 eq. (9), and within ``voltage_bounds()``, what the driver says its hardware can apply: the
 card's amplifier supply, a drive's ``V_in x`` its duty limit; known after ``open()``).
 ``safe_stop()`` writes zero volts whatever state the link is in and never raises; ``close()``
@@ -11,7 +11,7 @@ clock, ``write`` also advances the hardware (or its emulator) by exactly one per
 A driver says whether what it talks to can be stepped (:attr:`Driver.steppable`): an emulator
 or an in-process plant can, a real bus or card cannot (its time is the world's). The ``lockstep``
 clock with a driver that cannot be stepped is refused where the config is built
-(:func:`drivers.registry.check_clock` from :mod:`rtloop.config`), before anything is opened:
+(:func:`drivers.registry.check_clock` from :mod:`rtloop.config.schema`), before anything is opened:
 one line, exit 2.
 
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that

@@ -58,7 +58,8 @@ gear and the sign.
   and counted in ``stats``.
 
 With ``spawn_emulator = true`` and a socketcand bus on a loopback host, open starts
-``python -m emulator.can_server`` as a child (:class:`rtloop.launch.EmulatorProcess`) and close
+``python -m emulator.can_server`` as a child (:class:`rtloop.system.launch.EmulatorProcess`) and
+close
 stops it; on any other bus the key does nothing, so ``interface = "socketcan"``, ``channel =
 "can0"`` and the realtime clock are the only changes a real drive needs (README: "Real
 hardware: bringing up a VESC").
@@ -81,8 +82,8 @@ import can
 
 from drivers.base import Driver, Sample
 from rtloop.errors import ConfigError, DriverError
-from rtloop.launch import EmulatorProcess
-from rtloop.settings import Section, read_setting, read_settings, setting
+from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import vesc
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")

@@ -35,8 +35,8 @@ from typing import Any
 from drivers import comedilib
 from drivers.base import Driver, Sample, check_rails
 from rtloop.errors import DriverError
-from rtloop.rig import moved_to_rig
-from rtloop.settings import Section, read_setting, read_settings, setting
+from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from rtloop.settings.rig import moved_to_rig
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class ComediDriver(Driver):
     def __init__(self, params: ComediParams, config: Any) -> None:
         self.params, self.config = params, config
         self.rig = config.rig
-        self.joints = self.rig.joints  # each joint's wiring and calibration (rtloop.rig)
+        self.joints = self.rig.joints  # each joint's wiring and calibration (rtloop.settings.rig)
         self.dof = config.plant.dof
         self.pot = [j.pot_channel for j in self.joints]
         self.tacho = [j.tacho_channel for j in self.joints]

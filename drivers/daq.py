@@ -5,7 +5,7 @@ Channel level, as comedi is: each joint's potentiometer and tacho are A/D channe
 range (gain) code, its motor command one D/A channel, the amplifier's enable a DO bit and its
 ready signal a DI bit. The card tells its ranges and resolution in its hello (as
 ``comedi_get_range`` / ``comedi_get_maxdata`` would); the wiring and calibration of the rig
-table (``[rig]``, per joint ``[rig.joints.<name>]``, :mod:`rtloop.rig`: the same table the
+table (``[rig]``, per joint ``[rig.joints.<name>]``, :mod:`rtloop.settings.rig`: the same table the
 emulated card is built from) turn codes into physical units with comedi's ``to_phys`` /
 ``from_phys`` (:func:`rtloop.wire.daq.comedi_to_phys`, the very function the card and the
 in-process path use):
@@ -19,7 +19,7 @@ The emulator's hello reports the calibration it serves; where it differs from th
 table the driver refuses at open with one line naming the key (a :class:`DriverError`, exit 3).
 
 No ``endpoint``: :meth:`DaqDriver.open` starts its own emulator as a child process
-(:mod:`rtloop.launch`) on a private ``ipc://`` path, with the run's effective config, waits
+(:mod:`rtloop.system.launch`) on a private ``ipc://`` path, with the run's effective config, waits
 for it to be ready, and stops it in :meth:`close`. With an ``endpoint`` it connects to one already
 running (``rtloop emulator CONFIG`` in another terminal, or on another host over tcp).
 
@@ -53,11 +53,11 @@ import msgpack
 import zmq
 
 from drivers.base import Driver, Sample, check_rails
-from rtloop.endpoints import EMULATOR_SERVICE, wrong_service
 from rtloop.errors import DriverError
-from rtloop.rig import calibration, calibration_mismatch
-from rtloop.security import CurveClient, parse_curve_client, secure_client
-from rtloop.settings import Section, read_setting, read_settings, setting
+from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from rtloop.settings.rig import calibration, calibration_mismatch
+from rtloop.system.endpoints import EMULATOR_SERVICE, wrong_service
+from rtloop.system.security import CurveClient, parse_curve_client, secure_client
 from rtloop.wire import shm
 from rtloop.wire.daq import (
     PROTOCOL,
@@ -248,7 +248,7 @@ class DaqDriver(Driver):
     def open(self) -> None:
         self.context = zmq.Context()
         if self.params.endpoint is None:
-            from rtloop.launch import EmulatorProcess
+            from rtloop.system.launch import EmulatorProcess
 
             self.child = EmulatorProcess(self.config.raw,
                                          config_name=str(Path(self.config.file).resolve()))

@@ -5,7 +5,8 @@ period and steps the plant (``emulator/plant.py``) ``physics_substeps`` times, t
 (``emulator/sensors.py``: potentiometer noise, 10 Hz RC filter, tacho) with it; ``read`` returns
 what the A/D shows, converted with the rig table's calibration as the ``daq`` driver converts
 (comedi's ``to_phys`` on each joint's range, then ``pot_gain``/``pot_offset``/``tacho_gain``).
-The sensors, A/D, D/A and amplifier are the rig table's (``[rig]``, :mod:`rtloop.rig`), so this
+The sensors, A/D, D/A and amplifier are the rig table's (``[rig]``, :mod:`rtloop.settings.rig`), so
+this
 path and the emulator process model one rig; ``[emulator.truth]`` makes the modelled hardware
 differ from the calibration on purpose here as there. With ``[driver.inprocess.sensors]
 enabled = false`` it reads the plant's true state. Time is the plant's simulated time, in
@@ -29,7 +30,7 @@ from emulator.output import OutputStage, output_params
 from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
-from rtloop.settings import Section, read_setting, setting
+from rtloop.settings.declare import Section, read_setting, setting
 from rtloop.wire.daq import comedi_from_phys, comedi_to_phys, dac_code, dac_output
 
 # The old tables' keys: the rig table holds them now.

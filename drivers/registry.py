@@ -1,5 +1,5 @@
 """The driver registry: ``[driver] kind`` -> the backend's parser and class (python-can style:
-each backend owns its table ``[driver.<kind>]``). The schema (:mod:`rtloop.config`) reads
+each backend owns its table ``[driver.<kind>]``). The schema (:mod:`rtloop.config.schema`) reads
 :data:`DRIVERS` and :func:`check_clock`; :func:`drivers.make_driver` builds from
 :data:`BACKENDS`. Importing this module imports every backend, the in-process one (and so the
 emulator's physics) too, which is why the package itself does not import it: ``import

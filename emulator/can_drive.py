@@ -59,7 +59,7 @@ from dataclasses import dataclass
 import can
 
 from rtloop.errors import ConfigError
-from rtloop.settings import Section, declared_keys, read_settings, setting
+from rtloop.settings.declare import Section, declared_keys, read_settings, setting
 from rtloop.wire import vesc
 
 SENSORS = ("encoder", "hall", "sensorless")

@@ -8,7 +8,7 @@ private python-can ``virtual`` bus and serves that bus with the socketcand proto
 (:mod:`emulator.socketcand_server`) on 127.0.0.1, channel ``[driver.can] channel``. The
 controller connects with python-can's stock ``socketcand`` interface. Once it accepts it prints
 one JSON line on stdout, ``{"ready": true, "endpoint": "tcp://HOST:PORT", "port": PORT,
-"channel": ..., ...}`` (the ready line of :mod:`rtloop.launch`, which starts it as the CAN
+"channel": ..., ...}`` (the ready line of :mod:`rtloop.system.launch`, which starts it as the CAN
 driver's child), and its counters on stderr when it ends (SIGINT / SIGTERM / SIGHUP, the end of
 its parent with ``--exit-with-parent``, or with ``--once`` when its client has gone).
 """
@@ -32,8 +32,8 @@ from emulator.config import (
     parse_can_settings,
 )
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.process import on_stop_signals, parent_watch
-from rtloop.security import is_loopback
+from rtloop.system.process import on_stop_signals, parent_watch
+from rtloop.system.security import is_loopback
 
 QUEUE_SIZE = 4096  # frames waiting at the drives, or for the TCP clients
 

@@ -1,19 +1,21 @@
 """What the emulator reads of a run's config: the file ``rtloop run`` reads, without the
 controller's schema (like hardware, the emulator knows nothing of the controller).
 
-- ``[run]``: period, clock and seed (:func:`rtloop.run_settings.parse_run`, the same checks and
+- ``[run]``: period, clock and seed (:func:`rtloop.settings.run_settings.parse_run`, the same checks
+and
   defaults as the run's);
 - ``[plant]`` (:func:`emulator.plant.parse_plant_settings`);
 - ``[driver] kind`` (the card, or the CAN drives) and the joints' names, in order;
-- ``[rig]``, the rig table (:func:`rtloop.rig.parse_rig`: the same parser, hence the same rig, as
+- ``[rig]``, the rig table (:func:`rtloop.settings.rig.parse_rig`: the same parser, hence the same
+rig, as
   the run's and its driver's);
 - ``[emulator]`` for the card (:func:`parse_settings`; ``[emulator.truth]``: where the hardware
   differs from the rig on purpose); ``[driver.can]`` and ``[emulator.can]`` for the CAN drives
   (:func:`parse_can_settings`).
 
 The tables it does not read (controllers, signals, telemetry) are the run's: ``rtloop emulator``
-validates the whole file with :mod:`rtloop.config` before it starts the emulator, and
-:mod:`rtloop.config` validates the emulator's tables with the parsers below.
+validates the whole file with :mod:`rtloop.config.schema` before it starts the emulator, and
+:mod:`rtloop.config.schema` validates the emulator's tables with the parsers below.
 """
 
 from __future__ import annotations
@@ -26,20 +28,8 @@ from typing import Any
 from emulator.can_drive import DriveParams, DriveSetup, parse_drive, parse_emulator_can
 from emulator.daq_card import CardSettings
 from emulator.plant import PlantSettings, parse_plant_settings
-from rtloop import endpoints
-from rtloop.driver_settings import DriverSettings
 from rtloop.errors import ConfigError
-from rtloop.rig import (
-    JointRig,
-    RigSettings,
-    moved_to_rig,
-    parse_rig,
-    parse_truth,
-    resolve_include,
-)
-from rtloop.run_settings import RunSettings, parse_run
-from rtloop.security import CurveServer, parse_curve_server
-from rtloop.settings import (
+from rtloop.settings.declare import (
     Section,
     apply_overrides,
     read_setting,
@@ -47,6 +37,18 @@ from rtloop.settings import (
     read_toml,
     setting,
 )
+from rtloop.settings.driver_settings import DriverSettings
+from rtloop.settings.rig import (
+    JointRig,
+    RigSettings,
+    moved_to_rig,
+    parse_rig,
+    parse_truth,
+    resolve_include,
+)
+from rtloop.settings.run_settings import RunSettings, parse_run
+from rtloop.system import endpoints
+from rtloop.system.security import CurveServer, parse_curve_server
 from rtloop.wire import vesc
 from rtloop.wire.daq import endpoint_problem
 

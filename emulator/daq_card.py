@@ -25,7 +25,8 @@ it, :meth:`DaqCard.check_wall_watchdog`); writing the enable bit again re-enable
 
 The sensors are :class:`emulator.sensors.SensorChain` (potentiometer with noise, the 10 Hz RC
 filter at the physics rate, tacho with ripple and noise). Everything above (wiring, resolution,
-sensors, amplifiers, DIO bits) is the rig table's (``[rig]``, :mod:`rtloop.rig`), the very table
+sensors, amplifiers, DIO bits) is the rig table's (``[rig]``, :mod:`rtloop.settings.rig`), the very
+table
 the drivers convert with; ``[emulator.truth]`` gives the hardware's true values where it should
 differ, and :meth:`DaqCard.info` reports the rig's calibration in the hello. ``[emulator.card]``
 keeps the card's own keys (:class:`CardSettings`: the watchdogs, ``ideal_sensors``).
@@ -55,8 +56,8 @@ from emulator.sensors import (
     check_ranges,
 )
 from rtloop.errors import ConfigError
-from rtloop.rig import JointRig, RigSettings
-from rtloop.settings import Section, read_settings, setting
+from rtloop.settings.declare import Section, read_settings, setting
+from rtloop.settings.rig import JointRig, RigSettings
 from rtloop.wire.daq import (
     SUBDEV_AI,
     SUBDEV_AO,

@@ -5,7 +5,8 @@ offset)``, offset da_range / 2, gain supply / (da_range / 2)) and saturates at +
 the saturation sits between the controller's output and the PWM stage, as in the paper; a
 ``dead_band`` (0 by default) and a negative gain (a reversed motor) model a rig that is not as
 calibrated. Disabled, it outputs 0 V. The values are the rig table's (``[rig]``,
-:mod:`rtloop.rig`; :func:`output_params`). Part of the rig's physics, with :mod:`emulator.plant` and
+:mod:`rtloop.settings.rig`; :func:`output_params`). Part of the rig's physics, with
+:mod:`emulator.plant` and
 :mod:`emulator.sensors`: the emulated card (:mod:`emulator.daq_card`) and the in-process driver
 both use it, so the two paths share the arithmetic.
 """
@@ -14,11 +15,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtloop.rig import AO_RANGES, JointKeys, JointRig, RigSettings
+from rtloop.settings.rig import AO_RANGES, JointKeys, JointRig, RigSettings
 from rtloop.wire.daq import dac_code, dac_output
 
 __all__ = ["AO_RANGES", "Amplifier", "OutputParams", "OutputStage", "output_params"]
-_RIG = JointKeys()  # the defaults are the rig table's (rtloop/rig.py), not written again
+_RIG = JointKeys()  # the defaults are the rig table's (rtloop/settings/rig.py), not written again
 
 
 class Amplifier:
@@ -55,7 +56,7 @@ class OutputParams:
 
 
 def output_params(rig: RigSettings, joint: JointRig, enabled: bool = True) -> OutputParams:
-    """One joint's D/A and amplifier from the rig table (:mod:`rtloop.rig`)."""
+    """One joint's D/A and amplifier from the rig table (:mod:`rtloop.settings.rig`)."""
     return OutputParams(enabled, rig.da_bits, rig.da_range, joint.supply, joint.amplifier_gain,
                         joint.amplifier_offset, joint.dead_band)
 

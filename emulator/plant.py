@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from rtloop.settings import Section, read_setting, read_settings, setting
+from rtloop.settings.declare import Section, read_setting, read_settings, setting
 
 GRAVITY = 9.81
 
@@ -85,7 +85,8 @@ class Plant:
 # ---------------------------------------------------------------------------- identified
 
 
-MAX_ORDER = 20  # of an identified plant: far beyond any actuator model (rtloop.ident's too)
+# of an identified plant: far beyond any actuator model (rtloop.identify.estimator's too)
+MAX_ORDER = 20
 MAX_JOINTS = 16  # identical independent copies of T(s) in one rig (the daq card wires 8)
 
 
@@ -126,7 +127,7 @@ class _MatrixRow:
 
 def parse_identified(s: Section) -> IdentifiedParams:
     model, a, b, c = None, None, None, None
-    if s.has("model"):  # a model file written by `rtloop identify` (rtloop/ident.py)
+    if s.has("model"):  # a model file written by `rtloop identify` (rtloop/identify/estimator.py)
         model = read_setting(IdentifiedParams, s, "model")
         num, den = _read_model_file(s, model)
     elif s.has("A"):
@@ -156,7 +157,7 @@ def _read_model_file(s: Section, name: str) -> tuple[list[float], list[float]]:
     ``--set plant.identified.model=...`` switches a config such as step.toml to it."""
     from pathlib import Path
 
-    from rtloop.model_file import read_model
+    from rtloop.settings.model_file import read_model
 
     s.ignore("num", "den")
     path = Path(name)

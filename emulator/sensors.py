@@ -9,7 +9,8 @@
 - A/D (:class:`Adc`): ``bits`` over the bipolar range +-``adc_range``, comedi's convention
   ``phys = min + raw (max - min) / maxdata``, clipping at the rails.
 
-The values come from the rig table (``[rig]``, :mod:`rtloop.rig`; :func:`sensor_params`), one
+The values come from the rig table (``[rig]``, :mod:`rtloop.settings.rig`; :func:`sensor_params`),
+one
 :class:`SensorParams` per joint. Every imperfection switches off on its own (noise 0,
 ``filter_hz = 0``, ``ripple = 0``, ``bits = 0`` for no quantisation), and ``enabled = false``
 turns the whole chain into ideal sensors. The noise comes from numpy's PCG64 seeded with the
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtloop.errors import ConfigError
-from rtloop.rig import JointKeys, JointRig, RigSettings
+from rtloop.settings.rig import JointKeys, JointRig, RigSettings
 from rtloop.wire.daq import comedi_from_phys, comedi_to_phys
 
 # The A/D's bipolar ranges by gain code, as comedi's pcl818 driver gives them for the pcl818l
@@ -84,7 +85,7 @@ class GaussianNoise:
         return values
 
 
-_RIG = JointKeys()  # the defaults are the rig table's (rtloop/rig.py), not written again
+_RIG = JointKeys()  # the defaults are the rig table's (rtloop/settings/rig.py), not written again
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,7 @@ class SensorParams:
 
 def sensor_params(joint: JointRig, enabled: bool = True, bits: int = RigSettings.ad_bits,
                   adc_range: float = 10.0) -> SensorParams:
-    """The sensor chain of one joint of the rig table (:mod:`rtloop.rig`)."""
+    """The sensor chain of one joint of the rig table (:mod:`rtloop.settings.rig`)."""
     return SensorParams(enabled, joint.pot_gain, joint.pot_offset, joint.pot_noise,
                         joint.filter_hz, joint.tacho_gain, joint.tacho_noise, joint.tacho_ripple,
                         joint.tacho_ripple_cycles, bits, adc_range)

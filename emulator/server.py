@@ -10,7 +10,7 @@ client that reached another service can tell):
   client that sees it change knows the emulator restarted under it.
 - ``hello`` -> ``protocol``, ``clock``, ``period_ns``, ``physics_step_ns``, ``time_ns`` and the
   card (``board``, ``ai``: channels, maxdata, ranges; ``ao``; ``di``/``do`` bit counts), and
-  ``calibration``: the rig table's calibration it serves (:func:`rtloop.rig.calibration`,
+  ``calibration``: the rig table's calibration it serves (:func:`rtloop.settings.rig.calibration`,
   dotted keys such as ``rig.joints.joint1.pot_gain``), which the driver compares with its own.
 - ``reset`` -> plant, sensors and card back to power-on (amplifier off), time 0; injected
   faults stay until ``clear``.
@@ -66,13 +66,18 @@ from emulator.config import (
 from emulator.daq_card import CardError, DaqCard, card_params
 from emulator.plant import make_plant
 from emulator.sensors import sensor_params
-from rtloop import endpoints
-from rtloop.endpoints import EMULATOR_SERVICE
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.process import hold_dma_latency, on_stop_signals, online_cpus, parent_watch
-from rtloop.rig import calibration
-from rtloop.security import CurveServer, curve_server_socket, is_loopback, start_authenticator
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
+from rtloop.settings.rig import calibration
+from rtloop.system import endpoints
+from rtloop.system.endpoints import EMULATOR_SERVICE
+from rtloop.system.process import hold_dma_latency, on_stop_signals, online_cpus, parent_watch
+from rtloop.system.security import (
+    CurveServer,
+    curve_server_socket,
+    is_loopback,
+    start_authenticator,
+)
 from rtloop.wire import shm
 from rtloop.wire.daq import MAX_MESSAGE, PROTOCOL, unpack
 

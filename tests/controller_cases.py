@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from runs import CONFIGS
 
-from rtloop.config import Config, parse_config
-from rtloop.settings import read_toml
+from rtloop.config.schema import Config, parse_config
+from rtloop.settings.declare import read_toml
 
 
 def step_config(kind: str, table: dict | None = None, joint_extra: dict | None = None) -> Config:

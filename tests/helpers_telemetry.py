@@ -12,9 +12,9 @@ from pathlib import Path
 from runs import OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
-from rtloop.clock import make_clock
-from rtloop.config import load_config
-from rtloop.loop import Loop
+from rtloop.config.schema import load_config
+from rtloop.core.clock import make_clock
+from rtloop.core.loop import Loop
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
@@ -31,7 +31,7 @@ def run_cli(*args: str) -> int:
     """``rtloop ARGS`` in this process; returns the exit code. ``rtloop run CONFIG ...`` runs
     in lockstep, in-process, without telemetry (:data:`runs.OFFLINE_ARGS`) unless the
     test's own options say otherwise (they come after)."""
-    from rtloop.cli import main
+    from rtloop.tools.cli import main
 
     argv = [str(a) for a in args]
     if argv[:1] == ["run"]:

@@ -1,7 +1,7 @@
 """Test helper: ``rtloop run`` in this process, observed from inside the loop's process.
 
 ``python tests/probe_run.py PROBE.json [--sample K,K,...] [--mark A:B] [--ticks-fd FD] -- ARGS``
-runs ``rtloop.cli.main(ARGS)`` unchanged, with ``Loop.tick`` wrapped so that, from inside the
+runs ``rtloop.tools.cli.main(ARGS)`` unchanged, with ``Loop.tick`` wrapped so that, from inside the
 loop process while the run is going on:
 
 - at each tick of ``--sample`` it notes the Python threads (``threading.enumerate()``), the OS
@@ -26,8 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from rtloop.cli import main  # noqa: E402, I001 - first, as the rtloop command imports it
-from rtloop import loop as loop_module  # noqa: E402
+from rtloop.tools.cli import main  # noqa: E402, I001 - first, as the rtloop command imports it
+from rtloop.core import loop as loop_module  # noqa: E402
 
 
 def tasks() -> list[str]:

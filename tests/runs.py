@@ -13,8 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rtloop.cli import main
-from rtloop.runlog import RunLog, read_log
+from rtloop.runner.runlog import RunLog, read_log
+from rtloop.tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

@@ -20,10 +20,10 @@ from runs import CONFIGS
 from drivers import make_driver
 from emulator.plant import ArmPlant, IdentifiedParams, IdentifiedPlant, parse_arm, parse_identified
 from emulator.sensors import GaussianNoise, SensorChain, SensorParams
-from rtloop.clock import LockstepClock
-from rtloop.config import ConfigError, parse_config
-from rtloop.loop import Loop
-from rtloop.settings import Section, read_toml
+from rtloop.config.schema import ConfigError, parse_config
+from rtloop.core.clock import LockstepClock
+from rtloop.core.loop import Loop
+from rtloop.settings.declare import Section, read_toml
 
 H = 0.0005
 
@@ -183,7 +183,7 @@ def test_a_rig_needs_one_joint_section_per_plant_joint():
 
 
 def test_histogram_record_bins_as_bin_index():
-    from rtloop.timing import NBINS, LogHistogram, bin_index
+    from rtloop.core.timing import NBINS, LogHistogram, bin_index
     rng = random.Random(2)
     values = [0, -5, 1, 63, 64, 65, 127, 128, 10**6, 2**46, 2**60]
     values += [rng.randrange(0, 2 ** rng.randrange(1, 62)) for _ in range(3000)]

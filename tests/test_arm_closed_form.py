@@ -12,7 +12,7 @@ import random
 import pytest
 
 from emulator.plant import ArmPlant, parse_arm
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
 
 
 @pytest.mark.parametrize("links", [1, 2])

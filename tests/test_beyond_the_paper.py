@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from runs import CONFIGS
 
-from rtloop import compare
-from rtloop.cli import main
 from rtloop.control.pid import PidController, parse_pd_gravity, parse_pid
 from rtloop.errors import ConfigError
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
+from rtloop.tools import compare
+from rtloop.tools.cli import main
 
 STEP = str(CONFIGS / "step.toml")
 T = 0.005

@@ -14,12 +14,12 @@ import pytest
 from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import STEP, check_claims, run_rows
 
-from rtloop.bringup import Plan, bringup
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
 from rtloop.errors import ConfigError, ExitCode, FaultError
-from rtloop.launch import EmulatorProcess
+from rtloop.system.launch import EmulatorProcess
+from rtloop.tools.bringup import Plan, bringup
 
-RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.exit(main())"]
+RTLOOP = [sys.executable, "-c", "import sys; from rtloop.tools.cli import main; sys.exit(main())"]
 LIMIT = "joints.joint1.limits.position=1.5"
 # The drill of the issue: a reversed motor, a pot of 2.0 V/rad where 1.5 is believed, and an
 # amplifier whose 0 V sits at 4.875 V of the D/A, not 5: +0.3 V at the motor for a 0 V command.

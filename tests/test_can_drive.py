@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from emulator.can_drive import CanDriveEmulator, DriveParams
 from emulator.plant import ArmParams, IdentifiedParams, make_plant, parse_arm
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
 from rtloop.wire import vesc
 
 H = 0.0005

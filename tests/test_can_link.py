@@ -30,11 +30,11 @@ from drivers import make_driver
 from emulator import can_server
 from emulator.config import load_emulator_config, parse_emulator_config
 from emulator.socketcand_server import format_frame, parse_send
-from rtloop.clock import make_clock
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
+from rtloop.core.clock import make_clock
+from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.loop import Loop
-from rtloop.runlog import LogError, read_log
+from rtloop.runner.runlog import LogError, read_log
 from rtloop.wire import vesc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -396,7 +396,7 @@ def test_every_joint_needs_a_drive(override):
 
 
 def rtloop(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rtloop.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "rtloop", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -452,7 +452,7 @@ def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
         assert ready["ready"] is True, line
         port = str(ready["port"])
         log = tmp_path / "killed.rtlog"
-        run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
+        run_ = subprocess.Popen([sys.executable, "-m", "rtloop", "run", str(STEP),
                                  "--duration", "600", "--log", str(log),
                                  "--set", "driver.can.spawn_emulator=false",
                                  "--set", f"driver.can.port={port}",
@@ -485,7 +485,7 @@ def _drive_process(port: str = "0") -> tuple[subprocess.Popen, str]:
 
 
 def _run_against(port: str, log: Path) -> subprocess.Popen:
-    run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
+    run_ = subprocess.Popen([sys.executable, "-m", "rtloop", "run", str(STEP),
                              "--duration", "600", "--log", str(log),
                              "--set", "driver.can.spawn_emulator=false",
                              "--set", f"driver.can.port={port}",

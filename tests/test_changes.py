@@ -1,4 +1,4 @@
-"""rtloop.changes: run-time changes as fixed-length plain-number records, prepared outside the
+"""rtloop.core.changes: run-time changes as fixed-length plain-number records, prepared outside the
 loop and applied at a tick boundary (issue 12 items 1-3); the control channel survives any
 request (issue 12 item 3)."""
 
@@ -17,13 +17,14 @@ from hypothesis import strategies as st
 from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
-from rtloop import changes, signals
-from rtloop.clock import LockstepClock
-from rtloop.config import load_config, parse_config
-from rtloop.control_channel import ControlChannel, request
+from rtloop.config.schema import load_config, parse_config
+from rtloop.control import signals
+from rtloop.core import changes
+from rtloop.core.clock import LockstepClock
+from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError
-from rtloop.loop import Loop
-from rtloop.settings import Section, read_toml
+from rtloop.runner.control_channel import ControlChannel, request
+from rtloop.settings.declare import Section, read_toml
 
 
 class Events:

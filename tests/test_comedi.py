@@ -19,7 +19,7 @@ import pytest
 from runs import OFFLINE_ARGS
 
 from drivers import comedilib
-from rtloop.cli import main
+from rtloop.tools.cli import main
 from rtloop.wire.daq import comedi_from_phys as emulator_from_phys
 from rtloop.wire.daq import comedi_to_phys as emulator_to_phys
 
@@ -198,7 +198,7 @@ def test_the_driver_converts_with_each_joint_s_rig_calibration():
     """What the comedi driver will read and write with: the rig's per-joint wiring and
     calibration, the same values the emulated card is built from."""
     from drivers import make_driver
-    from rtloop.config import load_config
+    from rtloop.config.schema import load_config
 
     config = load_config(CONFIGS / "two_link.toml", [
         'driver.kind="comedi"', 'run.clock="realtime"',

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from runs import CONFIGS
 
-from rtloop.cli import main
-from rtloop.config import load_config, parse_config
+from rtloop.config.schema import load_config, parse_config
 from rtloop.control.rac import lyapunov_weights
 from rtloop.errors import ConfigError
-from rtloop.settings import apply_overrides, parse_override
+from rtloop.settings.declare import apply_overrides, parse_override
+from rtloop.tools.cli import main
 
 STEP = CONFIGS / "step.toml"
 
@@ -111,7 +111,7 @@ def test_joint_count_must_match_the_plant():
     ["--set", "bogus=1"],
 ])
 def test_cli_config_error_is_one_line_exit_2_no_traceback(args):
-    proc = subprocess.run([sys.executable, "-m", "rtloop.cli", "run", str(STEP), "--no-log",
+    proc = subprocess.run([sys.executable, "-m", "rtloop", "run", str(STEP), "--no-log",
                            *args], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()

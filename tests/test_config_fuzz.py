@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from runs import CONFIGS
 
-from rtloop.config import parse_config
+from rtloop.config.schema import parse_config
 from rtloop.errors import ConfigError
 
 
@@ -103,7 +103,7 @@ def test_a_mutated_config_loads_or_names_file_and_key(case):
     ("plant.identified.den=[0, 1, 2]", "plant.identified.den"),
 ])
 def test_the_command_line_says_one_line_and_exits_2(override, key, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "rtloop.cli", "run",
+    proc = subprocess.run([sys.executable, "-m", "rtloop", "run",
                            str(CONFIGS / "step.toml"), "--no-log", "--set", override],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr

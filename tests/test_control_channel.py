@@ -10,11 +10,11 @@ from hypothesis import strategies as st
 from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
-from rtloop.clock import LockstepClock
-from rtloop.config import load_config
-from rtloop.control_channel import ControlChannel, request
-from rtloop.loop import Loop
-from rtloop.runlog import Recorder, read_log
+from rtloop.config.schema import load_config
+from rtloop.core.clock import LockstepClock
+from rtloop.core.loop import Loop
+from rtloop.runner.control_channel import ControlChannel, request
+from rtloop.runner.runlog import Recorder, read_log
 
 
 @pytest.fixture
@@ -160,7 +160,7 @@ def test_client_times_out_cleanly_without_a_server(tmp_path):
 
 
 def test_loopback_detection():
-    from rtloop.security import is_loopback
+    from rtloop.system.security import is_loopback
 
     assert is_loopback("tcp://127.0.0.1:9873") and is_loopback("ipc:///tmp/x")
     assert is_loopback("tcp://localhost:1") and is_loopback("tcp://[::1]:5")
@@ -171,7 +171,7 @@ def test_loopback_detection():
 
 
 def test_curve_admits_only_the_allowed_client_keys(tmp_path):
-    from rtloop.security import CurveClient, CurveServer, generate_keys
+    from rtloop.system.security import CurveClient, CurveServer, generate_keys
 
     keys, allowed = tmp_path / "keys", tmp_path / "allowed"
     server_public, server_secret = generate_keys(keys, "server")

@@ -142,9 +142,9 @@ def test_the_clamp_hook_is_clamp_feedback_and_the_old_name_is_gone():
 
 def test_numbers_beyond_a_declared_bound_are_refused_and_change_nothing(built):
     """A change record meets the bounds of the key it is named after, from the declaration the
-    config's parser reads (rtloop.settings.setting): a gain of 1e300, a negative adaptation
+    config's parser reads (rtloop.settings.declare.setting): a gain of 1e300, a negative adaptation
     gain, a zero cut-off are refused by the loop's side too, the controller unchanged."""
-    from rtloop.settings import declared_keys
+    from rtloop.settings.declare import declared_keys
 
     kind, params = built
     c = make_controller(kind, params, PERIOD)

@@ -19,8 +19,8 @@ from emulator.output import OutputParams, OutputStage
 from emulator.plant import IdentifiedParams, IdentifiedPlant
 from emulator.sensors import Adc, SensorParams
 from rtloop.errors import ConfigError
-from rtloop.rig import parse_rig
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
+from rtloop.settings.rig import parse_rig
 from rtloop.wire.daq import (
     SUBDEV_AI,
     SUBDEV_AO,

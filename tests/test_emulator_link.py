@@ -25,20 +25,20 @@ from runs import OFFLINE, OFFLINE_ARGS
 from drivers import make_driver
 from emulator.config import load_emulator_config, parse_settings
 from emulator.server import DaqServer, make_card
-from rtloop.clock import make_clock
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
+from rtloop.core.clock import make_clock
+from rtloop.core.loop import Loop
 from rtloop.errors import DriverError, ExitCode
-from rtloop.launch import EmulatorProcess
-from rtloop.loop import Loop
-from rtloop.runlog import read_log
-from rtloop.settings import write_toml
+from rtloop.runner.runlog import read_log
+from rtloop.settings.declare import write_toml
+from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import shm
 from rtloop.wire.daq import MAX_MESSAGE
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP, WITHOUT_RAC, CYCLOID = (str(ROOT / "configs" / f"{n}.toml")
                               for n in ("step", "step_without_rac", "cycloid"))
-RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.exit(main())"]
+RTLOOP = [sys.executable, "-c", "import sys; from rtloop.tools.cli import main; sys.exit(main())"]
 
 
 class ServerThread:
@@ -393,7 +393,7 @@ def test_ideal_output_stage_off_still_close_to_the_card():
 
 def _children(pid: int) -> list[int]:
     """The run's child processes but its companion (the run log's and telemetry's process,
-    rtloop/companion.py): the emulator it started."""
+    rtloop/runner/companion.py): the emulator it started."""
     try:
         text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
     except OSError:
@@ -404,7 +404,7 @@ def _children(pid: int) -> list[int]:
             cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
         except OSError:
             continue
-        if b"rtloop.companion" not in cmdline:
+        if b"rtloop.runner.companion" not in cmdline:
             children.append(child)
     return children
 
@@ -599,7 +599,7 @@ def test_config_errors_of_the_emulator_exit_2_naming_file_and_key(tmp_path):
 
 def test_curve_on_the_emulator_link_admits_only_the_allowed_driver_keys(tmp_path):
     """For an emulator on another host: encrypted, and only allowed drivers get an answer."""
-    from rtloop.security import CurveServer, generate_keys
+    from rtloop.system.security import CurveServer, generate_keys
 
     keys, allowed = tmp_path / "keys", tmp_path / "allowed"
     card_public, card_secret = generate_keys(keys, "card")
@@ -688,9 +688,9 @@ def test_a_sensor_fault_injected_mid_run_ends_in_a_safe_stop(server, client, tmp
     """The card's fault injection while the joint moves: frozen or noisy potentiometer (the
     plausibility check), a wire pulled to a rail (out of range). Zero volts at the card, the
     amplifier off, exit 4, every tick before the fault in the log."""
-    from rtloop.clock import LockstepClock
-    from rtloop.loop import Loop
-    from rtloop.runlog import Recorder
+    from rtloop.core.clock import LockstepClock
+    from rtloop.core.loop import Loop
+    from rtloop.runner.runlog import Recorder
 
     config = _daq_config(server.server.endpoint)
     driver = make_driver(config)

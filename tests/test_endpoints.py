@@ -1,4 +1,4 @@
-"""Default endpoints: one per service, written once (rtloop/endpoints.py) and used by the
+"""Default endpoints: one per service, written once (rtloop/system/endpoints.py) and used by the
 schema, the command line and the README; every reply names its service and every client checks
 it, so a client pointed at the wrong service says what answered (exit 3)."""
 
@@ -21,17 +21,17 @@ from runs import CONFIGS, ROOT
 from drivers import make_driver
 from emulator.config import load_emulator_config, parse_can_settings, parse_settings
 from emulator.server import DaqServer, make_card
-from rtloop import endpoints
-from rtloop.cli import build_parser, main
-from rtloop.clock import LockstepClock
-from rtloop.config import ControlSettings, TelemetrySettings, load_config
-from rtloop.control_channel import ControlChannel, request
-from rtloop.endpoints import WrongService
+from rtloop.config.schema import ControlSettings, TelemetrySettings, load_config
+from rtloop.core.clock import LockstepClock
+from rtloop.core.loop import Loop
 from rtloop.errors import DriverError, ExitCode
-from rtloop.loop import Loop
+from rtloop.runner.control_channel import ControlChannel, request
+from rtloop.system import endpoints
+from rtloop.system.endpoints import WrongService
+from rtloop.tools.cli import build_parser, main
 
 STEP = CONFIGS / "step.toml"
-RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.exit(main())"]
+RTLOOP = [sys.executable, "-c", "import sys; from rtloop.tools.cli import main; sys.exit(main())"]
 DEFAULTS = {"telemetry": endpoints.TELEMETRY, "control": endpoints.CONTROL,
             "DAQ emulator": endpoints.DAQ_EMULATOR, "CAN emulator": endpoints.CAN_EMULATOR}
 

@@ -1,4 +1,4 @@
-"""The safety envelope (rtloop/envelope.py): every value that reaches an actuator passes it.
+"""The safety envelope (rtloop/core/envelope.py): every value that reaches an actuator passes it.
 
 Each attack of issue 12 item 2 as a test that reproduces it: a vmax above what the hardware can
 apply (the card's supply, in-process and through the emulator's hello; the CAN drive's
@@ -22,12 +22,12 @@ from test_can_link import Rows, Sniffer, VirtualDrive, run, virtual_config
 from drivers.base import Driver, Sample
 from emulator import can_server
 from emulator.config import parse_emulator_config
-from rtloop.cli import main
-from rtloop.clock import LockstepClock
-from rtloop.config import load_config
-from rtloop.envelope import Envelope
+from rtloop.config.schema import load_config
+from rtloop.core.clock import LockstepClock
+from rtloop.core.envelope import Envelope
+from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.loop import Loop
+from rtloop.tools.cli import main
 from rtloop.wire import vesc
 
 STEP = CONFIGS / "step.toml"
@@ -259,7 +259,7 @@ def test_whatever_v_in_a_frame_claims_the_duty_stays_within_vmax_over_the_nomina
 
     driver_ref: list = []
     from drivers import make_driver
-    from rtloop.clock import make_clock
+    from rtloop.core.clock import make_clock
 
     driver = make_driver(config)
     driver_ref.append(driver)
@@ -295,7 +295,7 @@ def test_a_v_in_range_upside_down_is_a_config_error():
 @pytest.mark.parametrize("name", ["step", "step_without_rac", "cycloid", "two_link", "can_step",
                                   "identify"])
 def test_every_shipped_config_sets_position_and_speed_limits(name):
-    from rtloop.identify_config import load_identify_config
+    from rtloop.identify.config import load_identify_config
 
     path = CONFIGS / f"{name}.toml"
     config = load_identify_config(path)[0] if name == "identify" else load_config(path)

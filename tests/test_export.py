@@ -11,7 +11,7 @@ import pytest
 import scipy.io
 from helpers_telemetry import CONFIGS, run_cli
 
-from rtloop.runlog import LogError, export_csv, export_mat, matlab_name, read_log
+from rtloop.runner.runlog import LogError, export_csv, export_mat, matlab_name, read_log
 
 
 @pytest.fixture(scope="module")

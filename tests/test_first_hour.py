@@ -25,11 +25,11 @@ import zmq
 from helpers_telemetry import on_a_terminal
 from runs import CONFIGS, OFFLINE, OFFLINE_ARGS, ROOT
 
-from rtloop import compare
-from rtloop.cli import build_parser, main
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.runlog import export_mat, read_log
+from rtloop.runner.runlog import export_mat, read_log
+from rtloop.tools import compare
+from rtloop.tools.cli import build_parser, main
 
 PYTHON = sys.executable
 README = (ROOT / "README.md").read_text()
@@ -37,7 +37,7 @@ MISSION_CONFIGS = ("step.toml", "step_without_rac.toml", "cycloid.toml", "two_li
 
 
 def _rtloop(*args, cwd=ROOT, timeout=120, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([PYTHON, "-m", "rtloop.cli", *map(str, args)], cwd=cwd,
+    return subprocess.run([PYTHON, "-m", "rtloop", *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout, **kw)
 
 
@@ -197,7 +197,7 @@ def test_gitignore_keeps_keys_runs_and_models_out_of_git():
                           capture_output=True, text=True)
     assert done.stdout.split() == paths
     kept = subprocess.run(["git", "check-ignore", "--no-index", "configs/step.toml",
-                           "rtloop/cli.py"], cwd=ROOT, capture_output=True, text=True)
+                           "rtloop/tools/cli.py"], cwd=ROOT, capture_output=True, text=True)
     assert kept.stdout == ""
 
 
@@ -222,14 +222,14 @@ def test_the_readme_curve_example_works_as_written_from_the_repository_root(tmp_
     assert len(commands) == 3
     (tmp_path / "configs").mkdir()
     for command in commands:  # as written, from the root
-        argv = shlex.split(command.replace("rtloop ", f"{shlex.quote(PYTHON)} -m rtloop.cli "))
+        argv = shlex.split(command.replace("rtloop ", f"{shlex.quote(PYTHON)} -m rtloop "))
         for part in " ".join(argv).split(" && "):
             subprocess.run(shlex.split(part), cwd=tmp_path, check=True, capture_output=True)
     port = _free_port()
     config = (CONFIGS / "step.toml").read_text() + (
         f'\n[control]\nenabled = true\nendpoint = "tcp://127.0.0.1:{port}"\n{curve}\n')
     (tmp_path / "configs" / "remote.toml").write_text(config)
-    run = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", "configs/remote.toml",
+    run = subprocess.Popen([PYTHON, "-m", "rtloop", "run", "configs/remote.toml",
                             "--set", 'driver.kind="inprocess"', "--set",
                             "telemetry.enabled=false", "--duration", "60", "--no-log",
                             "--set", "run.realtime.mlockall=false"],
@@ -315,7 +315,7 @@ def test_compare_with_no_cluster_listening_is_one_line_exit_3(tmp_path):
 
 def test_compare_shows_progress_names_logs_and_legends_after_the_variants(tmp_path):
     keep = tmp_path / "logs"
-    code, text = on_a_terminal([PYTHON, "-m", "rtloop.cli", "compare",
+    code, text = on_a_terminal([PYTHON, "-m", "rtloop", "compare",
                                  str(CONFIGS / "step.toml"), "--set", "run.duration=1",
                                  "--variant", "pid", "joints.joint1.controller.kind=pid",
                                  "--keep", str(keep)])

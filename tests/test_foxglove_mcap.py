@@ -17,9 +17,9 @@ from mcap.reader import make_reader
 from runs import OFFLINE_ARGS
 from websockets.sync.client import connect
 
-from rtloop.foxglove import parse_url
-from rtloop.mcap_export import EVENTS_TOPIC, nanoseconds
-from rtloop.runlog import read_log
+from rtloop.runner.runlog import read_log
+from rtloop.tools.foxglove import parse_url
+from rtloop.tools.mcap_export import EVENTS_TOPIC, nanoseconds
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server accepts (not the older .websocket.v1)
 
@@ -90,12 +90,12 @@ def test_a_foxglove_port_in_use_is_one_line_exit_9(tmp_path):
 
     with socket.create_server(("127.0.0.1", 0)) as busy:
         port = busy.getsockname()[1]
-        done = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", f"ipc://{tmp_path}/x.ipc",
+        done = subprocess.run([PYTHON, "-m", "rtloop", "watch", f"ipc://{tmp_path}/x.ipc",
                                "--foxglove", f"ws://127.0.0.1:{port}", "--count", "1"],
                               cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 9, done.stderr
     assert len(done.stderr.splitlines()) == 1 and "cannot serve Foxglove" in done.stderr
-    bad = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", "--foxglove", "http://x:1"],
+    bad = subprocess.run([PYTHON, "-m", "rtloop", "watch", "--foxglove", "http://x:1"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "ws://HOST:PORT" in bad.stderr
 
@@ -116,7 +116,7 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
     rows, with the wall-clock stamp as log time."""
     endpoint = f"ipc://{tmp_path}/t.ipc"
     log_path = tmp_path / "run.rtlog"
-    watch = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "watch", endpoint,
+    watch = subprocess.Popen([PYTHON, "-m", "rtloop", "watch", endpoint,
                               "--foxglove", "ws://127.0.0.1:0"], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     run = None
@@ -126,7 +126,7 @@ def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_ru
                      open_timeout=10) as ws:
             assert ws.subprotocol == SUBPROTOCOL
             assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
-            run = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run",
+            run = subprocess.Popen([PYTHON, "-m", "rtloop", "run",
                                     str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
                                     "--clock", "realtime", "--duration", "600",
                                     "--telemetry", endpoint, "--log", str(log_path),

@@ -1,4 +1,5 @@
-"""rtloop.ident: ZOH d2c / c2d against the paper's (61)/(62), ARX, RLS (60), validation, the
+"""rtloop.identify.estimator: ZOH d2c / c2d against the paper's (61)/(62), ARX, RLS (60),
+validation, the
 model file and the `identified` plant reading it, the PD regulator of the experiment."""
 
 from __future__ import annotations
@@ -9,9 +10,9 @@ import warnings
 import numpy as np
 import pytest
 
-from rtloop import ident, model_file
 from rtloop.errors import ConfigError
-from rtloop.settings import Section
+from rtloop.identify import estimator as ident
+from rtloop.settings.declare import Section, model_file
 
 TS = 0.05
 # The paper's (61) at Ts = 50 ms and (62), as printed.

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 from runs import OFFLINE, OFFLINE_ARGS
 
-from rtloop import ident, model_file
-from rtloop.cli import main
-from rtloop.config import load_config
-from rtloop.runlog import read_log
+from rtloop.config.schema import load_config
+from rtloop.identify import estimator as ident
+from rtloop.runner.runlog import read_log
+from rtloop.settings import model_file
+from rtloop.tools.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 IDENTIFY = ROOT / "configs" / "identify.toml"
@@ -30,7 +31,7 @@ def run_cli(*argv: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def identified(tmp_path_factory):
     """`rtloop identify configs/identify.toml` on the identified plant T(s) (62)."""
-    from rtloop.identify_config import load_identify_config
+    from rtloop.identify.config import load_identify_config
 
     config, _ = load_identify_config(IDENTIFY)
     assert config.plant_kind == "identified" and config.driver.sensors  # the rig's sensor chain
@@ -82,7 +83,7 @@ def test_identify_writes_the_figures(identified):
 def test_the_run_log_replayed_offline_gives_the_online_estimate(identified):
     """The estimator is a sink: replaying the logged rows (result_from_log, for `rtloop plot`)
     reproduces the online RLS exactly, and the log holds every tick of the experiment."""
-    from rtloop.ident_cli import result_from_log
+    from rtloop.tools.ident_cli import result_from_log
 
     code, out, _, model_path, _, log_path = identified
     assert code == 0
@@ -110,8 +111,8 @@ def test_rtloop_plot_of_an_identification_log_adds_figs_4_and_5(identified, tmp_
 
 
 def test_result_from_log_refuses_a_log_of_another_run(tmp_path):
-    from rtloop.ident_cli import result_from_log
-    from rtloop.runlog import LogError
+    from rtloop.runner.runlog import LogError
+    from rtloop.tools.ident_cli import result_from_log
 
     log = tmp_path / "step.rtlog"
     code, _, _ = run_cli("run", str(ROOT / "configs" / "step.toml"), *OFFLINE_ARGS,
@@ -124,8 +125,8 @@ def test_result_from_log_refuses_a_log_of_another_run(tmp_path):
 
 def run_step(config: Path, model: Path) -> tuple[dict, np.ndarray, list[str]]:
     from drivers import make_driver
-    from rtloop.clock import make_clock
-    from rtloop.loop import Loop
+    from rtloop.core.clock import make_clock
+    from rtloop.core.loop import Loop
 
     cfg = load_config(config, [*OFFLINE, f"plant.identified.model={model}"])
     assert cfg.plant.num != (-0.01216, 1.91)  # really the identified model

@@ -16,13 +16,13 @@ from hypothesis import strategies as st
 from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
-from rtloop.cli import main
-from rtloop.clock import LockstepClock
-from rtloop.config import load_config
-from rtloop.control_channel import ControlChannel, request
+from rtloop.config.schema import load_config
+from rtloop.core.clock import LockstepClock
+from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.loop import Loop
-from rtloop.settings import MAX_DEPTH, parse_override, parse_toml, read_text_file
+from rtloop.runner.control_channel import ControlChannel, request
+from rtloop.settings.declare import MAX_DEPTH, parse_override, parse_toml, read_text_file
+from rtloop.tools.cli import main
 
 STEP = CONFIGS / "step.toml"
 DEEP = 500
@@ -76,7 +76,7 @@ def test_any_nesting_parses_within_the_depth_or_is_a_config_error(value, wrap):
     except ConfigError as exc:
         assert "nested deeper" in exc.problem
         return
-    from rtloop.settings import depth
+    from rtloop.settings.declare import depth
 
     assert depth(data) <= MAX_DEPTH
 
@@ -247,7 +247,7 @@ def test_bounded_reading_refuses_what_is_not_a_regular_text_file(tmp_path):
 def test_any_bytes_read_as_toml_are_data_or_one_config_error(tmp_path_factory, data):
     path = tmp_path_factory.mktemp("toml") / "any.toml"
     path.write_bytes(data)
-    from rtloop.settings import read_toml
+    from rtloop.settings.declare import read_toml
 
     try:
         assert isinstance(read_toml(path), dict)

@@ -24,9 +24,9 @@ import pytest
 import zmq
 from runs import OFFLINE_ARGS
 
-from rtloop import ring
+from rtloop.core import ring
 from rtloop.errors import ExitCode
-from rtloop.runlog import read_log
+from rtloop.runner.runlog import read_log
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
@@ -65,7 +65,7 @@ def companions_of(marker: str) -> list[int]:
             cmdline = (entry / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"rtloop.companion" in cmdline and any(marker.encode() in a for a in cmdline):
+        if b"rtloop.runner.companion" in cmdline and any(marker.encode() in a for a in cmdline):
             pids.append(int(entry.name))
     return pids
 
@@ -161,7 +161,7 @@ def test_the_loop_process_has_no_threads_but_its_own(tmp_path):
 def test_the_identification_experiment_runs_isolated_like_a_run(tmp_path):
     """`rtloop identify` is a run like any other: the log (with its [identify] header) and the
     telemetry in the companion, the loop's process alone with its thread."""
-    from rtloop.identify_config import load_identify_config
+    from rtloop.identify.config import load_identify_config
 
     config, settings = load_identify_config(CONFIGS / "identify.toml")
     log = tmp_path / "identify.rtlog"
@@ -336,7 +336,7 @@ def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
     """The companion stopped (SIGSTOP) under a realtime run with a 0.1 s ring: the ring fills
     and the run stops safely with exit 8 and the reason, instead of blocking or dropping."""
     log = tmp_path / "full.rtlog"
-    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop", "run", str(CONFIGS / "step.toml"),
                              *OFFLINE_ARGS,
                              "--clock", "realtime", "--duration", "60", "--log", str(log),
                              "--summary", str(tmp_path / "s.json"), "--ring-seconds", "0.1"],
@@ -364,8 +364,8 @@ def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
     """CURVE on both channels (one ZAP authenticator in the companion): both answer allowed
     clients; 300 handshakes with unknown keys meanwhile never reach the loop's process (one
     thread, no socket there while it happens), and the channel answers after them."""
-    from rtloop.control_channel import request
-    from rtloop.security import CurveClient, generate_keys, secure_client
+    from rtloop.runner.control_channel import request
+    from rtloop.system.security import CurveClient, generate_keys, secure_client
 
     keys, allowed = tmp_path / "keys", tmp_path / "allowed"
     server_public, server_secret = generate_keys(keys, "robot")
@@ -424,13 +424,13 @@ def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
 
 def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_path):
     """``rtloop set`` on a running ``rtloop run --control``: the companion parses and prepares
-    the change (rtloop.changes), the loop takes its plain-number records from the in-ring at a
+    the change (rtloop.core.changes), the loop takes its plain-number records from the in-ring at a
     tick boundary; from that tick on the voltage follows the new gains, and the log holds the
     request (key, value) and the tick it was applied at, under one change number."""
-    from rtloop.control_channel import request
+    from rtloop.runner.control_channel import request
 
     control, log = f"ipc://{tmp_path}/ctl", tmp_path / "set.rtlog"
-    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop", "run", str(CONFIGS / "step.toml"),
                              *OFFLINE_ARGS,
                              "--clock", "realtime", "--duration", "60", "--log", str(log),
                              "--control", control], cwd=ROOT, stdout=subprocess.DEVNULL,
@@ -482,7 +482,7 @@ def test_a_dead_companion_stops_the_run_with_exit_8_and_says_so(tmp_path):
     sees why, and stops safely with exit 8 naming the companion, instead of running on with
     nothing written."""
     log = tmp_path / "orphan.rtlog"
-    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop", "run", str(CONFIGS / "step.toml"),
                              *OFFLINE_ARGS,
                              "--clock", "realtime", "--duration", "60", "--log", str(log),
                              "--ring-seconds", "0.2"],
@@ -508,7 +508,7 @@ def test_a_run_that_cannot_start_leaves_no_companion_and_says_why_in_one_line(tm
     taken = busy.getsockopt_string(zmq.LAST_ENDPOINT)
     log = tmp_path / "never.rtlog"
     try:
-        proc = subprocess.run([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+        proc = subprocess.run([PYTHON, "-m", "rtloop", "run", str(CONFIGS / "step.toml"),
                                *OFFLINE_ARGS,
                                "--log", str(log), "--control", taken,
                                "--telemetry", f"ipc://{tmp_path}/tl"],

@@ -105,6 +105,7 @@ def test_the_emulator_loads_nothing_of_the_controller():
     loaded = imported_by("import emulator.server, emulator.can_server")
     assert "emulator.server" in loaded
     controller = {m for m in loaded if m.split(".")[0] == "drivers"
-                  or m in ("rtloop.config", "rtloop.loop", "rtloop.clock", "rtloop.ident")
+                  or m in ("rtloop.config.schema", "rtloop.core.loop", "rtloop.core.clock",
+                           "rtloop.identify.estimator")
                   or m == "rtloop.control" or m.startswith("rtloop.control.")}
     assert not controller, sorted(controller)

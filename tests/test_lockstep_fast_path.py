@@ -26,15 +26,15 @@ from test_advance import zoh_reference
 from drivers import make_driver
 from drivers.base import Sample, check_rails
 from emulator.plant import IdentifiedPlant
-from rtloop.clock import LockstepClock
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
 from rtloop.control import make_controller
 from rtloop.control.rac import RobustAdaptiveController
-from rtloop.envelope import Envelope
+from rtloop.control.signals import Steps
+from rtloop.core.clock import LockstepClock
+from rtloop.core.envelope import Envelope
+from rtloop.core.loop import JointMetrics, Loop
+from rtloop.core.timing import LogHistogram, TimingStats, Welford
 from rtloop.errors import FaultError
-from rtloop.loop import JointMetrics, Loop
-from rtloop.signals import Steps
-from rtloop.timing import LogHistogram, TimingStats, Welford
 
 TICKS = 300  # 1.5 s: the reference step (0.5 s) and the disturbance's first step are in it
 CASES = [("step.toml", ()), ("step.toml", ('plant.kind="arm"',)), ("cycloid.toml", ()),

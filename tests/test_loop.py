@@ -15,12 +15,12 @@ from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
 from drivers.base import Driver, Sample
-from rtloop.cli import main
-from rtloop.clock import LockstepClock
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
+from rtloop.core.clock import LockstepClock
+from rtloop.core.loop import Loop, RunState, clamp
 from rtloop.errors import ExitCode
-from rtloop.loop import Loop, RunState, clamp
-from rtloop.runlog import Recorder, read_log
+from rtloop.runner.runlog import Recorder, read_log
+from rtloop.tools.cli import main
 
 STEP = CONFIGS / "step.toml"
 any_float = st.floats(allow_nan=True, allow_infinity=True)

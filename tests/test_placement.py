@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 from test_scheduler import ALL_ON, FakeSystem, FakeTime
 
-from rtloop.clock import RealtimeClock
-from rtloop.config import load_config
-from rtloop.launch import EmulatorProcess
-from rtloop.process import online_cpus
-from rtloop.run_settings import OverrunSettings, RealtimeSettings
+from rtloop.config.schema import load_config
+from rtloop.core.clock import RealtimeClock
+from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings
+from rtloop.system.launch import EmulatorProcess
+from rtloop.system.process import online_cpus
 
 ROOT = Path(__file__).resolve().parent.parent
 STEP = ROOT / "configs" / "step.toml"

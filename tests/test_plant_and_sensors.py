@@ -16,7 +16,7 @@ from emulator.plant import (
     parse_arm,
 )
 from emulator.sensors import Adc, SensorChain, SensorParams
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
 
 H = 0.0005
 

@@ -8,8 +8,8 @@ import pytest
 from helpers_telemetry import CONFIGS, run_cli
 from matplotlib.image import imread
 
-from rtloop.plots import compare_figure, joint_figures, label_of, plot_logs
-from rtloop.runlog import read_log
+from rtloop.runner.runlog import read_log
+from rtloop.tools.plots import compare_figure, joint_figures, label_of, plot_logs
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from runs import OFFLINE
 from test_emulator_link import STEP, ServerThread
 
 from drivers import make_driver
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
 from rtloop.errors import DriverError
 from rtloop.wire import shm
 

@@ -17,14 +17,14 @@ from test_emulator_link import ServerThread, run_rows
 
 from drivers import make_driver
 from emulator.output import Amplifier
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
 from rtloop.errors import ConfigError, DriverError, ExitCode
-from rtloop.launch import EmulatorProcess
+from rtloop.system.launch import EmulatorProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = str(ROOT / "configs" / "step.toml")
 TWO_LINK = str(ROOT / "configs" / "two_link.toml")
-RTLOOP = [sys.executable, "-c", "import sys; from rtloop.cli import main; sys.exit(main())"]
+RTLOOP = [sys.executable, "-c", "import sys; from rtloop.tools.cli import main; sys.exit(main())"]
 
 
 def test_each_joint_takes_the_top_level_keys_and_its_own_overrides():
@@ -212,7 +212,7 @@ def test_a_bad_calibration_file_is_a_config_error_naming_its_key(tmp_path, text,
 
 
 def test_a_malformed_or_foreign_calibration_in_a_hello_is_one_line_never_a_crash():
-    from rtloop.rig import calibration, calibration_mismatch
+    from rtloop.settings.rig import calibration, calibration_mismatch
 
     mine = calibration(load_config(TWO_LINK, OFFLINE).rig)
     assert calibration_mismatch(mine, calibration(load_config(TWO_LINK, OFFLINE).rig)) is None

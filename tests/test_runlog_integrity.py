@@ -1,4 +1,4 @@
-"""The run log proves its integrity (rtloop/runlog.py, issue 12 item 6): every record framed
+"""The run log proves its integrity (rtloop/runner/runlog.py, issue 12 item 6): every record framed
 with a marker, a length, counters and a CRC-32; a damaged record costs that record alone, the
 reader finds the next good one, and ``rtloop export`` names every damaged or missing stretch
 (rows lost, ticks, times) and exits 8 under ``--strict``. A log cut short (a crash, SIGKILL) is
@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rtloop.errors import ExitCode
-from rtloop.runlog import SYNC, LogError, Recorder, read_log
+from rtloop.runner.runlog import SYNC, LogError, Recorder, read_log
 
 
 @pytest.fixture(scope="module")
@@ -200,7 +200,7 @@ def test_a_sigkilled_run_is_readable_to_its_last_whole_record(tmp_path):
     log_path = tmp_path / "killed.rtlog"
     shm = Path("/dev/shm")
     shm_before = set(os.listdir(shm)) if shm.is_dir() else None
-    run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+    run_ = subprocess.Popen([sys.executable, "-m", "rtloop", "run", str(CONFIGS / "step.toml"),
                              "--clock", "lockstep", "--duration", "3600", "--log", str(log_path),
                              "--set", "telemetry.enabled=false"],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

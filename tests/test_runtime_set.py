@@ -17,15 +17,15 @@ from controller_cases import CASES, step_config
 from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
-from rtloop import changes
-from rtloop.clock import LockstepClock
-from rtloop.config import load_config, parse_config, parse_joint
+from rtloop.config.schema import load_config, parse_config, parse_joint
 from rtloop.control import CONTROLLERS
-from rtloop.control_channel import ControlChannel, request
+from rtloop.core import changes
+from rtloop.core.clock import LockstepClock
+from rtloop.core.loop import Loop
 from rtloop.errors import ExitCode
-from rtloop.loop import Loop
-from rtloop.runlog import Recorder, read_log
-from rtloop.settings import Section
+from rtloop.runner.control_channel import ControlChannel, request
+from rtloop.runner.runlog import Recorder, read_log
+from rtloop.settings.declare import Section
 
 PERIOD = 0.005
 

@@ -31,11 +31,11 @@ from emulator.can_drive import CanDriveEmulator, DriveParams
 from emulator.config import load_emulator_config
 from emulator.plant import IdentifiedParams, make_plant
 from emulator.socketcand_server import SocketcandServer
-from rtloop.clock import make_clock
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
+from rtloop.core.clock import make_clock
+from rtloop.core.loop import Loop
 from rtloop.errors import ExitCode
-from rtloop.loop import Loop
-from rtloop.runlog import LogError, read_log
+from rtloop.runner.runlog import LogError, read_log
 from rtloop.wire import vesc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -197,7 +197,7 @@ def _rows(path: Path) -> int:
 
 
 def _run_against(port: str, log: Path, *overrides: str) -> subprocess.Popen:
-    args = [sys.executable, "-m", "rtloop.cli", "run", str(CAN_STEP), "--duration", "600",
+    args = [sys.executable, "-m", "rtloop", "run", str(CAN_STEP), "--duration", "600",
             "--log", str(log), "--set", "driver.can.spawn_emulator=false",
             "--set", f"driver.can.port={port}", "--set", "telemetry.enabled=false"]
     for o in overrides:
@@ -289,7 +289,7 @@ def test_a_sigkilled_lockstep_run_leaves_the_can_drive_released_within_its_timeo
 
 def test_a_sigkilled_lockstep_run_leaves_the_card_at_0_v_within_its_wall_watchdog(tmp_path):
     endpoint = f"ipc://{tmp_path}/card.ipc"
-    emulator = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "emulator", str(STEP),
+    emulator = subprocess.Popen([sys.executable, "-m", "rtloop", "emulator", str(STEP),
                                  "--endpoint", endpoint, "--clock", "lockstep"], cwd=ROOT,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = tmp_path / "run.rtlog"
@@ -297,7 +297,7 @@ def test_a_sigkilled_lockstep_run_leaves_the_card_at_0_v_within_its_wall_watchdo
     ctx = zmq.Context()
     try:
         assert json.loads(emulator.stdout.readline())["ready"]
-        run_ = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run", str(STEP),
+        run_ = subprocess.Popen([sys.executable, "-m", "rtloop", "run", str(STEP),
                                  "--clock", "lockstep", "--duration", "3600", "--log", str(log),
                                  "--set", 'driver.kind="daq"',
                                  "--set", f'driver.daq.endpoint="{endpoint}"',

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtloop.safety import Plausibility, SafetyLatch
+from rtloop.core.safety import Plausibility, SafetyLatch
 
 
 def test_latch_boots_tripped_keeps_the_first_reason_until_reset():
@@ -64,7 +64,7 @@ def test_a_ramp_by_hand():
 def test_plausibility_integrates_over_the_hardware_s_time_across_a_stall():
     """A stalled loop (one sample 60 ms after the last, at 5 ms) sees the joint where its speed
     took it: not a sensor fault. With the period assumed instead, the same motion trips."""
-    from rtloop.safety import Plausibility
+    from rtloop.core.safety import Plausibility
 
     speed, period = 1.0, 0.005
     times = [k * period for k in range(30)] + [0.205 + k * period for k in range(30)]
@@ -78,7 +78,7 @@ def test_plausibility_integrates_over_the_hardware_s_time_across_a_stall():
 
 
 def test_plausibility_over_the_hardware_s_time_still_catches_a_frozen_sensor():
-    from rtloop.safety import Plausibility
+    from rtloop.core.safety import Plausibility
 
     check, worst = Plausibility(0.005, 20), 0.0
     for _ in range(60):  # the pot frozen at 0.1 rad while the tacho says 1 rad/s

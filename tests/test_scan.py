@@ -275,9 +275,9 @@ def test_a_scanning_drivers_write_wakes_nobody(served, monkeypatch):
 def test_a_realtime_run_s_summary_counts_its_reads_from_scans(served, capsys):
     """Every tick's read is counted once: from a scan, or asked for; both in the summary's
     ``driver`` map and in its line at the end of the run."""
-    from rtloop.cli import _print_summary
-    from rtloop.clock import make_clock
-    from rtloop.loop import Loop
+    from rtloop.core.clock import make_clock
+    from rtloop.core.loop import Loop
+    from rtloop.tools.cli import _print_summary
 
     config = served.config("run.duration=0.1", "run.realtime.priority=0",
                            "run.realtime.mlockall=false")

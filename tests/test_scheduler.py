@@ -26,13 +26,13 @@ import pytest
 from runs import OFFLINE, OFFLINE_ARGS
 
 from drivers.inprocess import InProcessDriver
-from rtloop.cli import main
-from rtloop.clock import LockstepClock, RealtimeClock, System, make_clock
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
+from rtloop.core.clock import LockstepClock, RealtimeClock, System, make_clock
+from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.loop import Loop
-from rtloop.run_settings import OverrunSettings, RealtimeSettings
-from rtloop.runlog import Recorder, read_log
+from rtloop.runner.runlog import Recorder, read_log
+from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings
+from rtloop.tools.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 STEP = ROOT / "configs" / "step.toml"
@@ -464,7 +464,7 @@ def test_cli_without_capabilities_degrades_gracefully(tmp_path):
     summary = tmp_path / "summary.json"
     proc = subprocess.run(
         ["setpriv", "--bounding-set", "-all", "--inh-caps", "-all", sys.executable, "-m",
-         "rtloop.cli", "run", str(STEP), *OFFLINE_ARGS, "--clock", "realtime", "--duration", "0.05",
+         "rtloop", "run", str(STEP), *OFFLINE_ARGS, "--clock", "realtime", "--duration", "0.05",
          "--no-log", "--summary", str(summary), "--set", "run.realtime.cpu=0",
          "--set", "run.overrun.policy=catch_up"],  # all 10 ticks run, however loaded
         capture_output=True, text=True, timeout=120)

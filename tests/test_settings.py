@@ -19,20 +19,19 @@ from emulator.can_drive import DriveParams
 from emulator.config import EmulatorSettings
 from emulator.daq_card import CardSettings
 from emulator.plant import ArmParams
-from rtloop import signals
-from rtloop.config import (
+from rtloop.config.schema import (
     ControlSettings,
     JointLimits,
     TelemetrySettings,
     load_config,
 )
-from rtloop.control import rac
-from rtloop.driver_settings import DriverSettings
+from rtloop.control import rac, signals
 from rtloop.errors import ConfigError
-from rtloop.key_tables import TABLES
-from rtloop.rig import JointWiring, TruthSettings
-from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
-from rtloop.settings import Section, declared_keys, key_reference, read_settings, setting
+from rtloop.settings.declare import Section, declared_keys, key_reference, read_settings, setting
+from rtloop.settings.driver_settings import DriverSettings
+from rtloop.settings.rig import JointWiring, TruthSettings
+from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
+from rtloop.tools.key_tables import TABLES
 from rtloop.wire import vesc
 
 
@@ -151,7 +150,7 @@ def _keys_read_by_hand(monkeypatch, load) -> set[str]:
     ``kind`` of a registry): the keys whose default and bounds are written in a parser."""
     import sys
 
-    from rtloop import settings
+    from rtloop.settings import declare as settings
 
     # FileAccess.read_text reads a declared file key (signals.TableSettings.file) by its own
     # rules: a path under the config's directory.
@@ -203,8 +202,8 @@ def _loads():
     from controller_cases import CASES
 
     from emulator.config import load_emulator_config, parse_settings
-    from rtloop.config import load_config
-    from rtloop.identify_config import load_identify_config
+    from rtloop.config.schema import load_config
+    from rtloop.identify.config import load_identify_config
     loads = {}
     for path in sorted(CONFIGS.glob("*.toml")):
         load = load_identify_config if path.name == "identify.toml" else load_config
@@ -280,7 +279,7 @@ def _load_with_model_and_rig_files():
     import tempfile
     from pathlib import Path
 
-    from rtloop.config import load_config
+    from rtloop.config.schema import load_config
     with tempfile.TemporaryDirectory() as tmp:
         model, rig = Path(tmp) / "m.toml", Path(tmp) / "rig.toml"
         model.write_text('format = "rtloop-model"\nversion = 1\n'
@@ -326,7 +325,7 @@ def test_the_arm_defaults_and_lengths_follow_links():
 
 
 def test_the_rig_defaults_and_bounds_follow_da_range_and_supply():
-    from rtloop.rig import parse_rig
+    from rtloop.settings.rig import parse_rig
 
     def rig(**keys):
         return parse_rig(Section(keys, "t.toml", "rig"), ["a", "b"])
@@ -347,7 +346,7 @@ def test_the_rig_defaults_and_bounds_follow_da_range_and_supply():
 
 
 def test_the_truth_defaults_are_the_rig_and_its_bounds_the_rig_table():
-    from rtloop.rig import parse_rig, parse_truth
+    from rtloop.settings.rig import parse_rig, parse_truth
 
     rig = parse_rig(Section({"da_range": 5.0, "pot_gain": 1.2}, "t.toml", "rig"), ["a", "b"])
     truth = parse_truth(Section({"pot_gain": 2.0, "motor_reversed": True,
@@ -422,7 +421,7 @@ def test_what_depends_on_another_key_is_read_as_before():
 
 
 def test_an_unset_ramp_stop_rises_for_ever_and_an_identify_default_is_the_configs():
-    from rtloop.identify_config import parse_identify
+    from rtloop.identify.config import parse_identify
 
     ramp = signals.parse_signal(Section({"kind": "ramp", "slope": 0.5}, "t.toml", "r"))
     assert ramp.stop is None and ramp.value(1e6) == 5e5 and ramp.bounds(10.0) == (0.0, 5.0)
@@ -562,7 +561,8 @@ def test_the_driver_reads_ms_as_written_and_keeps_its_own_max_duty():
 
 
 def test_every_declaration_is_a_listed_table():
-    """rtloop.key_tables is the one list of the declared tables (`rtloop settings`, the README):
+    """rtloop.tools.key_tables is the one list of the declared tables (`rtloop settings`, the
+    README):
     a class of the three packages that declares keys is a table there, or a part of one (a
     base class it extends), or a table's keys resolved (rig.JointRig: a joint's keys and its
     channels), or private to a file format (model files)."""
@@ -588,11 +588,11 @@ def test_every_declaration_is_a_listed_table():
                                for base in cls.__mro__[1:])  # a table's keys, resolved
                 if keys and cls not in parts and not resolved:
                     missing.append(f"{module.__name__}.{name}")
-    assert not missing, "add these to rtloop.key_tables.TABLES"
+    assert not missing, "add these to rtloop.tools.key_tables.TABLES"
 
 
 def test_rtloop_settings_prints_the_reference_of_a_table_or_all(capsys):
-    from rtloop.cli import main
+    from rtloop.tools.cli import main
 
     assert main(["settings", "run.realtime", "driver.daq"]) == 0
     out = capsys.readouterr().out

@@ -22,7 +22,7 @@ from test_emulator_link import (
     run_rows,
 )
 
-from rtloop.config import load_config
+from rtloop.config.schema import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.wire import shm
 

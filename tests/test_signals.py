@@ -6,9 +6,9 @@ import math
 
 import pytest
 
+from rtloop.control.signals import parse_signal
 from rtloop.errors import ConfigError
-from rtloop.settings import FileAccess, Section
-from rtloop.signals import parse_signal
+from rtloop.settings.declare import FileAccess, Section
 
 
 def sig(**table):

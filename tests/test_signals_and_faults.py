@@ -12,7 +12,7 @@ import pytest
 from runs import CONFIGS, OFFLINE_ARGS
 
 from rtloop.errors import ExitCode
-from rtloop.runlog import LogError, read_log
+from rtloop.runner.runlog import LogError, read_log
 
 
 def wait_for_rows(path, rows: int, proc, timeout: float = 60.0) -> None:
@@ -32,7 +32,7 @@ def wait_for_rows(path, rows: int, proc, timeout: float = 60.0) -> None:
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
 def test_a_signal_stops_the_run_safely_with_exit_130_and_a_complete_log(tmp_path, signum):
     log, summary = tmp_path / "sig.rtlog", tmp_path / "sig.json"
-    proc = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run",
+    proc = subprocess.Popen([sys.executable, "-m", "rtloop", "run",
                              str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
     "--clock", "realtime", "--duration",
                              "60", "--log", str(log), "--summary", str(summary)],
@@ -65,7 +65,7 @@ def small_disk(tmp_path):
 
 def test_a_full_disk_mid_run_stops_safely_with_exit_8(small_disk):
     log, summary = small_disk / "full.rtlog", small_disk.parent / "full.json"
-    proc = subprocess.run([sys.executable, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+    proc = subprocess.run([sys.executable, "-m", "rtloop", "run", str(CONFIGS / "step.toml"),
                            *OFFLINE_ARGS,
                            "--log", str(log), "--summary", str(summary)],
                           capture_output=True, text=True, timeout=120)
@@ -84,13 +84,13 @@ def test_an_unwritable_log_directory_refuses_to_start_and_says_why(tmp_path):
     locked.mkdir()
     locked.chmod(0o500)
     target = locked / "sub" / "x.rtlog"
-    proc = subprocess.run([sys.executable, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+    proc = subprocess.run([sys.executable, "-m", "rtloop", "run", str(CONFIGS / "step.toml"),
                            *OFFLINE_ARGS,
                            "--log", str(target)], capture_output=True, text=True, timeout=60)
     locked.chmod(0o700)
     if proc.returncode == 0:  # root ignores directory permissions: use a path that cannot be
         (tmp_path / "file").write_text("x")
-        proc = subprocess.run([sys.executable, "-m", "rtloop.cli", "run",
+        proc = subprocess.run([sys.executable, "-m", "rtloop", "run",
                                str(CONFIGS / "step.toml"), *OFFLINE_ARGS, "--log",
                                str(tmp_path / "file" / "x.rtlog")],
                               capture_output=True, text=True, timeout=60)

@@ -9,8 +9,8 @@ import time
 
 from test_scheduler import FakeTime as _FakeTime
 
-from rtloop.clock import RealtimeClock, System, classify
-from rtloop.run_settings import OverrunSettings, RealtimeSettings
+from rtloop.core.clock import RealtimeClock, System, classify
+from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings
 
 PERIOD = 0.005
 

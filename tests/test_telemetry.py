@@ -16,10 +16,10 @@ import zmq
 from helpers_telemetry import CONFIGS, PYTHON, ROOT, make_loop, on_a_terminal, run_cli
 from runs import OFFLINE, OFFLINE_ARGS
 
-from rtloop.config import TelemetrySettings, load_config
+from rtloop.config.schema import TelemetrySettings, load_config
 from rtloop.errors import ConfigError
-from rtloop.runlog import read_log
-from rtloop.telemetry import LAYOUT_VERSION, Publisher, loopback_warning, numbers_only
+from rtloop.runner.runlog import read_log
+from rtloop.runner.telemetry import LAYOUT_VERSION, Publisher, loopback_warning, numbers_only
 
 # A subscriber that knows nothing of rtloop: pyzmq and msgpack only. It reports, per message,
 # the frames, the key and value types (for PlotJuggler's rules) and the map flattened with "/"
@@ -167,7 +167,7 @@ def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     last whole tick, with consecutive ticks from 0, closed by the companion (loop_lost)."""
     log = tmp_path / "killed.rtlog"
     proc = subprocess.Popen(
-        [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+        [PYTHON, "-m", "rtloop", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
          "--clock", "realtime", "--set", "run.overrun.policy=catch_up",  # no gaps in t
          "--duration", "60", "--log", str(log), "--telemetry", f"ipc://{tmp_path}/k.ipc"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -324,7 +324,7 @@ def test_bad_telemetry_config_exits_2_and_a_busy_endpoint_exits_9(tmp_path, caps
 def test_progress_line_on_a_terminal_only(tmp_path):
     """On a pseudo-terminal `rtloop run` shows the progress line (time, error, voltage with the
     saturation marker), ending with the last state; through a pipe it does not."""
-    args = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+    args = [PYTHON, "-m", "rtloop", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
             "--no-log",
             "--duration", "2"]
     code, text = on_a_terminal(args, timeout=60)
@@ -339,7 +339,7 @@ def test_progress_line_on_a_terminal_only(tmp_path):
 
 
 def test_progress_marks_saturation():
-    from rtloop.progress import Progress
+    from rtloop.runner.progress import Progress
 
     loop = make_loop("step.toml", 0.1)
     p = Progress(loop.columns, None, 20.0)
@@ -360,8 +360,8 @@ def test_progress_marks_saturation():
 def test_curve_telemetry_reaches_only_allowed_subscribers(tmp_path):
     import zmq
 
-    from rtloop.config import TelemetrySettings
-    from rtloop.security import CurveClient, CurveServer, generate_keys, secure_client
+    from rtloop.config.schema import TelemetrySettings
+    from rtloop.system.security import CurveClient, CurveServer, generate_keys, secure_client
 
     keys, allowed = tmp_path / "keys", tmp_path / "allowed"
     server_public, server_secret = generate_keys(keys, "robot")

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtloop.timing import (
+from rtloop.core.timing import (
     NBINS,
     LogHistogram,
     TimingStats,
@@ -209,8 +209,8 @@ def test_phases_entered_in_batches_give_one_records_figures(batch):
 def test_the_realtime_clock_records_each_ticks_phases_as_it_ends():
     """No tick of a paced run pays for entering a batch: the realtime clock's TimingStats
     holds nothing back (the lockstep clock's does)."""
-    from rtloop.clock import LockstepClock, RealtimeClock
-    from rtloop.run_settings import RealtimeSettings
+    from rtloop.core.clock import LockstepClock, RealtimeClock
+    from rtloop.settings.run_settings import RealtimeSettings
 
     realtime = RealtimeClock(0.005, RealtimeSettings()).timing
     realtime.phases(1_000, 2_000, 3_000, 500)
@@ -223,7 +223,7 @@ def test_the_realtime_clock_records_each_ticks_phases_as_it_ends():
 
 def test_the_lockstep_clock_enters_what_it_held_back_when_it_stops():
     """A run's wall time ends after the clock's stop(): entering the last batch is in it."""
-    from rtloop.clock import LockstepClock
+    from rtloop.core.clock import LockstepClock
 
     clock = LockstepClock(0.005)
     for k in range(10):

@@ -27,7 +27,7 @@ from emulator.can_drive import CanDriveEmulator, DriveParams, DriveSetup, Firmwa
 from emulator.config import parse_emulator_config
 from emulator.plant import IdentifiedParams, make_plant
 from rtloop.errors import ExitCode
-from rtloop.runlog import read_log
+from rtloop.runner.runlog import read_log
 from rtloop.wire import vesc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -207,7 +207,7 @@ def test_the_realtime_drive_sleeps_until_its_next_status_set(rig):
 
 def test_a_broadcast_ping_is_answered_by_every_drive_with_255(rig):
     from emulator.plant import parse_arm
-    from rtloop.settings import Section
+    from rtloop.settings.declare import Section
 
     r = rig(DriveParams())
     arm = make_plant("arm", parse_arm(Section({"links": 2}, "t")), H)
@@ -315,7 +315,7 @@ def stock_config(tmp_path: Path) -> Path:
 
 
 def test_a_stock_drive_is_refused_at_open_naming_the_vesc_tool_setting(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "rtloop.cli", "run", str(stock_config(tmp_path)),
+    done = subprocess.run([sys.executable, "-m", "rtloop", "run", str(stock_config(tmp_path)),
                            "--no-log", "--set", "driver.can.ping_timeout_ms=300.0",
                            "--set", "telemetry.enabled=false"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -357,7 +357,7 @@ def test_a_realtime_drive_streaming_too_slowly_is_refused_at_open():
 
 
 def _run_on(port: str, log: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rtloop.cli", "run", str(STEP), "--duration",
+    return subprocess.run([sys.executable, "-m", "rtloop", "run", str(STEP), "--duration",
                            "1.0", "--log", str(log), "--set", "driver.can.spawn_emulator=false",
                            "--set", f"driver.can.port={port}",
                            "--set", "telemetry.enabled=false", *extra],
@@ -454,7 +454,7 @@ J = "driver.can.joints.joint1."
     ([J + 'motor_type="bldc"', J + "p_pid_ang_div=2.0"], J + "p_pid_ang_div"),  # FOC only
 ])
 def test_a_dc_drive_needs_pid_pos_with_an_encoder(overrides, key):
-    from rtloop.config import load_config
+    from rtloop.config.schema import load_config
     from rtloop.errors import ConfigError
 
     with pytest.raises(ConfigError) as err:

@@ -211,7 +211,7 @@ def test_the_shipped_dbc_is_the_generated_one_for_id_1():
 
 
 def test_rtloop_dbc_writes_the_dbc_of_other_ids(tmp_path):
-    from rtloop.cli import main
+    from rtloop.tools.cli import main
 
     out = tmp_path / "two.dbc"
     assert main(["dbc", "--id", "2", "--id", "3", "--host-id", "200", "--out", str(out)]) == 0

@@ -14,10 +14,10 @@ from helpers_telemetry import PYTHON, ROOT, make_loop, read_terminal, start_on_a
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtloop.config import TelemetrySettings
-from rtloop.runlog import read_log
-from rtloop.telemetry import Publisher
-from rtloop.watch import MAX_MESSAGE_BYTES, LivePlot, Watcher, WatchState, decode, render
+from rtloop.config.schema import TelemetrySettings
+from rtloop.runner.runlog import read_log
+from rtloop.runner.telemetry import Publisher
+from rtloop.tools.watch import MAX_MESSAGE_BYTES, LivePlot, Watcher, WatchState, decode, render
 
 TOPIC = b"rtloop"
 
@@ -254,7 +254,7 @@ def test_live_plot_follows_the_messages():
 def test_rtloop_watch_command_records_and_exits(tmp_path):
     endpoint = f"ipc://{tmp_path}/cli.ipc"
     record = tmp_path / "cli.rtlog"
-    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "watch", endpoint, "--count", "40",
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop", "watch", endpoint, "--count", "40",
                              "--record", str(record)], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
@@ -272,7 +272,7 @@ def test_rtloop_watch_command_records_and_exits(tmp_path):
 
 def test_watch_plot_without_a_display_exits_2(tmp_path):
     env = dict(os.environ, MPLBACKEND="Agg")
-    done = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", f"ipc://{tmp_path}/p.ipc",
+    done = subprocess.run([PYTHON, "-m", "rtloop", "watch", f"ipc://{tmp_path}/p.ipc",
                            "--plot"], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=60)
     assert done.returncode == 2
@@ -280,19 +280,19 @@ def test_watch_plot_without_a_display_exits_2(tmp_path):
 
 
 def test_watch_bad_endpoint_and_existing_record_exit_2(tmp_path):
-    done = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", "nonsense://x"], cwd=ROOT,
+    done = subprocess.run([PYTHON, "-m", "rtloop", "watch", "nonsense://x"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "cannot connect to nonsense://x" in done.stderr
     existing = tmp_path / "x.rtlog"
     existing.write_text("keep me")
-    done = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", "--record", str(existing)],
+    done = subprocess.run([PYTHON, "-m", "rtloop", "watch", "--record", str(existing)],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and existing.read_text() == "keep me"
 
 
 def test_on_a_terminal_the_view_is_redrawn_in_place(tmp_path):
     endpoint = f"ipc://{tmp_path}/tty.ipc"
-    proc, master = start_on_a_terminal([PYTHON, "-m", "rtloop.cli", "watch", endpoint,
+    proc, master = start_on_a_terminal([PYTHON, "-m", "rtloop", "watch", endpoint,
                                         "--count", "40"])
     try:
         publisher, _ = _publish_run(endpoint, 0.2, zmq.Context.instance())

@@ -15,7 +15,7 @@ from typing import Any
 from rtloop.control import inner_loop, pd, pid, rac
 from rtloop.control.base import Controller
 from rtloop.control.reference_model import InnerLoopSettings
-from rtloop.settings import Section, read_setting, setting
+from rtloop.settings.declare import Section, read_setting, setting
 
 __all__ = ["CONTROLLERS", "Controller", "ControllerSettings", "make_controller",
            "parse_controller"]

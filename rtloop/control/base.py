@@ -23,7 +23,7 @@ import operator
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
-from rtloop.settings import declared_keys
+from rtloop.settings.declare import declared_keys
 
 _BOUNDS = (("gt", operator.gt, ">"), ("ge", operator.ge, ">="), ("lt", operator.lt, "<"),
            ("le", operator.le, "<="))
@@ -74,7 +74,8 @@ class Controller:
     A subclass sets ``kind`` and ``keys``, builds its structure (e.g. p filters) in ``__init__``
     before calling ``super().__init__``, and implements ``layout``, ``encode``, ``decode``,
     ``_load``, ``reset`` and ``step``. ``keys`` is the dataclass that declares the kind's table
-    (:func:`rtloop.settings.setting`): every load checks a field of the numeric form named after
+    (:func:`rtloop.settings.declare.setting`): every load checks a field of the numeric form named
+    after
     a declared key against that key's bounds, so a change record meets the bounds the config's
     parser applies, from the one declaration.
     """

@@ -15,7 +15,7 @@ from rtloop.control.reference_model import (
     ReferenceModel,
     reference_model_coefficients,
 )
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
 
 
 @dataclass(frozen=True)

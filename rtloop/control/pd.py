@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import MISSING, dataclass
 
 from rtloop.control.base import Controller, ParameterLayout
-from rtloop.settings import MAX_GAIN, Section, read_settings, setting
+from rtloop.settings.declare import MAX_GAIN, Section, read_settings, setting
 
 MAX_HOLD = 60.0  # s, the longest sample-and-hold
 

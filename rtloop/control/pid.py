@@ -27,7 +27,7 @@ from typing import ClassVar
 
 from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
-from rtloop.settings import (
+from rtloop.settings.declare import (
     MAX_GAIN,
     Section,
     declared_keys,

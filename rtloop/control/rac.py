@@ -47,7 +47,7 @@ from rtloop.control.reference_model import (
     discretise_zoh,
     reference_model_coefficients,
 )
-from rtloop.settings import MAX_GAIN, Section, read_setting, read_settings, setting
+from rtloop.settings.declare import MAX_GAIN, Section, read_setting, read_settings, setting
 
 GAIN: dict[str, Any] = {"ge": 0.0, "le": MAX_GAIN}  # an adaptation gain: finite, bounded
 SIGNED: dict[str, Any] = {"ge": -MAX_GAIN, "le": MAX_GAIN}  # an initial value of a gain

@@ -17,7 +17,7 @@ from dataclasses import MISSING, dataclass
 import numpy as np
 from scipy import signal
 
-from rtloop.settings import MAX_GAIN, Section, read_setting, setting
+from rtloop.settings.declare import MAX_GAIN, Section, read_setting, setting
 
 
 @dataclass(frozen=True)

@@ -48,8 +48,8 @@ import math
 import struct
 from dataclasses import MISSING, dataclass
 
-from rtloop import endpoints
-from rtloop.settings import Section, read_settings, setting
+from rtloop.settings.declare import Section, read_settings, setting
+from rtloop.system import endpoints
 
 SET_DUTY = 0
 SET_CURRENT = 1

@@ -1,0 +1,7 @@
+"""``python -m rtloop``: the ``rtloop`` command."""
+
+import sys
+
+from rtloop.tools.cli import main
+
+sys.exit(main())

@@ -1,0 +1,139 @@
+"""The safety envelope: the one place between every controller and every driver.
+
+Every value that reaches an actuator passes :meth:`Envelope.voltage`, and every measurement and
+reference the controllers see passes :meth:`Envelope.check_sensor` and
+:meth:`Envelope.reference`, each tick, whatever the controller, the signal or a run-time change
+computed:
+
+- the voltage space (9): ``|V| <= vmax`` of the joint (a NaN becomes 0 V, inf the rail), and
+  ``|V| <=`` what the hardware can apply at this tick (``Driver.voltage_bounds()``: the card's
+  amplifier supply, the CAN drive's ``V_in x`` its duty limit); nothing but 0 V while the
+  safety latch is tripped (it boots tripped, a fault latches it: :class:`SafetyLatch`);
+- at start (:meth:`Envelope.admit`, after the driver is open and knows its hardware):
+  ``vmax <=`` the hardware's bound, else a config error naming ``joints.<name>.vmax`` and the
+  file (exit 2): a vmax the hardware cannot apply would clip silently and make the log lie;
+- the sensors: a non-finite value (exit 4), q moving unlike the integral of q'
+  (:class:`rtloop.core.safety.Plausibility`, exit 4), ``|q|`` beyond ``limits.position`` or
+  ``|q'|`` beyond ``limits.speed`` (exit 5), all in the tick that reads them;
+- the reference nu_d clipped to ``+-limits.position`` (the config refuses at load a reference
+  whose range exceeds it, :func:`rtloop.config.schema.parse_joint`; the clip holds for whatever a
+  signal returns at run time); a non-finite reference or controller output is exit 6.
+
+The values the envelope holds (``vmax``, the limits) are plain lists read each tick, so a
+change swapped in at a tick boundary is enforced from that tick on, and the hardware's bound
+holds whatever ``vmax`` a change brings. The log's ``voltage_applied`` is the value returned
+by :meth:`Envelope.voltage`: what the hardware was told after every clamp.
+
+The bounds the parsers put on what the envelope takes are declared once, with the settings
+(:data:`rtloop.settings.declare.MAX_VMAX`, ``MAX_POSITION``, ``MAX_SPEED``, ``MAX_GAIN``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from rtloop.core.safety import Plausibility, SafetyLatch
+from rtloop.errors import ConfigError, ExitCode, FaultError
+
+if TYPE_CHECKING:
+    from drivers.base import VoltageBounds
+
+def clamp(voltage: float, vmax: float) -> float:
+    """The voltage space (9): ``|V| <= vmax``; a NaN becomes 0 V (inf clamps to the rail)."""
+    if voltage != voltage:
+        return 0.0
+    return vmax if voltage > vmax else -vmax if voltage < -vmax else voltage
+
+
+class Envelope:
+    """The per-joint limits of a run and their checks (see the module docstring)."""
+
+    def __init__(self, joints: Sequence[Any], period: float) -> None:
+        self.names = [j.name for j in joints]
+        self.vmax = [j.vmax for j in joints]
+        self.position_limit = [math.inf if j.position_limit is None else j.position_limit
+                               for j in joints]
+        self.speed_limit = [math.inf if j.speed_limit is None else j.speed_limit
+                            for j in joints]
+        self.plausibility_tolerance = [j.plausibility for j in joints]
+        self.plausibility_ms = [j.plausibility_window * period * 1e3 for j in joints]
+        self.plausibility = [Plausibility(period, j.plausibility_window)
+                             if j.plausibility > 0 else None for j in joints]
+        # What the hardware can apply, per joint (V), as admit() found it at start.
+        self.hardware = [math.inf] * len(joints)
+        # Boots tripped: no volts leave the envelope before the run arms it; a fault latches it.
+        self.latch = SafetyLatch()
+
+    # ------------------------------------------------------------------ at start
+
+    def arm(self) -> None:
+        """The operator's explicit reset at the start of a run: the latch cleared, the
+        plausibility windows emptied (a window must not span two runs)."""
+        for check in self.plausibility:
+            if check is not None:
+                check.reset()
+        self.latch.reset()
+
+    def admit(self, bounds: VoltageBounds, file: str) -> None:
+        """Refuse (exit 2) a ``vmax`` above what the open driver's hardware can apply."""
+        for j, vmax in enumerate(self.vmax):
+            self.hardware[j] = bounds[j]
+            self.check_vmax(j, vmax, file)
+
+    def check_vmax(self, j: int, vmax: float, file: str) -> None:
+        """A ConfigError naming ``joints.<name>.vmax`` in ``file`` if the hardware cannot
+        apply ``vmax`` (for a run-time change too)."""
+        bound = self.hardware[j]
+        if not 0.0 < vmax <= bound:
+            raise ConfigError(file, f"joints.{self.names[j]}.vmax",
+                              f"{vmax:g} V is more than the hardware can apply ({bound:g} V: "
+                              "the amplifier's supply, or the drive's V_in x max duty)")
+
+    # ------------------------------------------------------------------ every tick
+
+    def check_sensor(self, j: int, position: float, velocity: float, dt: float = 0.0) -> None:
+        """Finite, plausible (exit 4) and within the position and speed limits (exit 5).
+        ``dt``: the hardware's time since the previous sample (0: one period)."""
+        if position - position != 0.0 or velocity - velocity != 0.0:
+            raise FaultError(f"joint {self.names[j]}: sensor value not finite "
+                             f"(position {position}, velocity {velocity})", ExitCode.SENSOR)
+        check = self.plausibility[j]
+        if check is not None:
+            mismatch = check.update(position, velocity, dt)
+            if mismatch > self.plausibility_tolerance[j]:
+                raise FaultError(f"joint {self.names[j]}: the position moved {mismatch:.3f} rad "
+                                 f"unlike the velocity over {self.plausibility_ms[j]:.0f} ms "
+                                 f"(limit {self.plausibility_tolerance[j]:g} rad): a frozen, "
+                                 "noisy or disconnected sensor?", ExitCode.SENSOR)
+        limit = self.position_limit[j]
+        if position > limit or position < -limit:
+            raise FaultError(f"joint {self.names[j]}: position {position:.4f} rad beyond its "
+                             f"limit +-{limit:g} rad", ExitCode.LIMIT)
+        limit = self.speed_limit[j]
+        if velocity > limit or velocity < -limit:
+            raise FaultError(f"joint {self.names[j]}: speed {velocity:.4f} rad/s beyond its "
+                             f"limit +-{limit:g} rad/s", ExitCode.LIMIT)
+
+    def reference(self, j: int, reference: float, t: float) -> float:
+        """The reference nu_d clipped to the position limit; a non-finite one is exit 6."""
+        if reference - reference != 0.0:
+            raise FaultError(f"joint {self.names[j]}: the reference is not finite "
+                             f"({reference}) at t = {t:.3f} s", ExitCode.CONTROLLER)
+        limit = self.position_limit[j]
+        return limit if reference > limit else -limit if reference < -limit else reference
+
+    def check_command(self, j: int, command: float, t: float) -> None:
+        """The controller's voltage must be finite (exit 6): NaN would otherwise read as 0 V."""
+        if command - command != 0.0:
+            raise FaultError(f"joint {self.names[j]}: the controller's voltage is not finite "
+                             f"({command}) at t = {t:.3f} s", ExitCode.CONTROLLER)
+
+    def voltage(self, j: int, requested: float, hardware: float) -> float:
+        """What joint ``j``'s actuator is told: ``requested`` within ``+-vmax`` and within
+        ``+-hardware`` (what the hardware can apply at this tick); 0 V while latched."""
+        if self.latch.tripped:
+            return 0.0
+        vmax = self.vmax[j]
+        return clamp(requested, vmax if vmax < hardware else hardware)

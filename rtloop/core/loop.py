@@ -1,0 +1,374 @@
+"""The control loop: one tick reads read -> control -> disturbance -> envelope -> write -> record.
+
+:meth:`Loop.tick` is the whole data flow of a tick, in order, in one function. :meth:`Loop.run` is
+the run's life: a small state machine (configured -> armed -> running -> stopping -> stopped, or
+fault, latched), with every way out of ``running`` writing zero volts through the driver's
+``safe_stop()``, closing the run log and saying why with a distinct exit code
+(:class:`rtloop.errors.ExitCode`).
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import time
+from collections.abc import Sequence
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from drivers.base import Driver
+from rtloop.config.schema import Config
+from rtloop.control import make_controller
+from rtloop.core.changes import ChangeAssembly
+from rtloop.core.changes import apply as apply_change
+from rtloop.core.envelope import Envelope, clamp  # noqa: F401 - clamp: the voltage space (9)
+from rtloop.core.safety import SafetyLatch
+from rtloop.core.timing import TimingStats
+from rtloop.errors import ExitCode, FaultError, RtloopError
+from rtloop.system.process import on_stop_signals
+
+# Per-joint columns of every row (then the controller's ``signal_names``).
+JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
+                 "disturbance", "voltage_applied")
+
+
+def stop_on_signals(loop: Loop) -> AbstractContextManager[None]:
+    """While inside, SIGINT, SIGTERM and SIGHUP ask ``loop`` to stop at its next tick boundary
+    (a safe stop, exit 130); the previous handlers come back on the way out."""
+    return on_stop_signals(loop.request_stop)
+
+
+class RunState(enum.Enum):
+    CONFIGURED = "configured"
+    ARMED = "armed"
+    RUNNING = "running"
+    STOPPING = "stopping"
+    STOPPED = "stopped"
+    FAULT = "fault"
+
+
+class JointMetrics:
+    """Per-joint figures of merit, accumulated in constant memory, one update a tick.
+
+    ``error`` is against the reference nu_d, ``error_desired`` against the reference model's yd.
+    """
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.ticks = 0
+        self.saturated = 0
+        self.max_error = self.final_error = self.iae = self.ise = 0.0
+        self.max_error_desired = self.final_error_desired = 0.0
+        self.iae_desired = self.ise_desired = 0.0
+        self.min_voltage = float("inf")
+        self.max_voltage = float("-inf")
+
+    def update(self, error: float, error_desired: float, voltage: float, saturated: bool) -> None:
+        dt = self.period
+        a, ad = abs(error), abs(error_desired)
+        self.ticks += 1
+        self.final_error, self.final_error_desired = a, ad
+        if a > self.max_error:
+            self.max_error = a
+        if ad > self.max_error_desired:
+            self.max_error_desired = ad
+        self.iae += a * dt
+        self.ise += a * a * dt
+        self.iae_desired += ad * dt
+        self.ise_desired += ad * ad * dt
+        if voltage < self.min_voltage:
+            self.min_voltage = voltage
+        if voltage > self.max_voltage:
+            self.max_voltage = voltage
+        if saturated:
+            self.saturated += 1
+
+    def summary(self) -> dict[str, float]:
+        n = max(self.ticks, 1)
+        return {
+            "max_abs_error": self.max_error, "final_abs_error": self.final_error,
+            "iae": self.iae, "ise": self.ise,
+            "max_abs_error_desired": self.max_error_desired,
+            "final_abs_error_desired": self.final_error_desired,
+            "iae_desired": self.iae_desired, "ise_desired": self.ise_desired,
+            "min_voltage": self.min_voltage if self.ticks else 0.0,
+            "max_voltage": self.max_voltage if self.ticks else 0.0,
+            "saturation_fraction": self.saturated / n,
+        }
+
+
+@dataclass
+class RunResult:
+    """How a run ended."""
+
+    exit_code: ExitCode
+    reason: str
+    message: str
+    ticks: int  # the grid position reached (ticks run + ticks skipped by the overrun policy)
+    wall_time: float
+    ticks_run: int = 0  # the ticks that ran: the rows of the run log
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+class Clock(Protocol):
+    """What the loop asks of its clock (:mod:`rtloop.core.clock`: ``lockstep``, ``realtime``)."""
+
+    name: str
+    timing: TimingStats  # wake-ups and overruns (the clock's), the tick's phases (the loop's)
+
+    def start(self) -> None: ...
+
+    def wait(self, tick: int) -> int:
+        """Return when tick ``tick`` is due; its lateness in ns."""
+        ...
+
+    def next_tick(self, tick: int) -> int:
+        """The tick after ``tick`` (the overrun policy: ``tick + 1`` or a later one; may raise
+        FaultError)."""
+        ...
+
+    def stop(self) -> None: ...
+
+
+class Sink(Protocol):
+    """A consumer of each tick's row (telemetry, an online estimator): never blocks."""
+
+    def record(self, row: Sequence[float]) -> None: ...
+
+
+class RunRecorder(Sink, Protocol):
+    """The run log's writer (:class:`rtloop.runner.runlog.Recorder`): rows, events, the end;
+    ``error``
+    is set (never raised) once writing failed."""
+
+    error: str | None
+
+    def event(self, kind: str, **fields: Any) -> None: ...
+
+    def close(self, end: dict[str, Any]) -> None: ...
+
+
+class Loop:
+    """One run of the controllers of ``config`` against ``driver`` on ``clock``."""
+
+    def __init__(self, config: Config, driver: Driver, clock: Clock,
+                 recorder: RunRecorder | None = None,
+                 sinks: Sequence[Sink] | None = None) -> None:
+        self.config = config
+        self.driver = driver
+        self.clock = clock
+        # The run's timing statistics: the clock records wake-ups and overruns, the tick the
+        # compute time of its phases; ``timing.live()`` is for telemetry.
+        self.timing = clock.timing
+        self.recorder = recorder
+        # The run's companion process's messages (rtloop.runner.session.RingRecorder: stop requests,
+        # run-time changes, the run log's failure), looked at each tick boundary; or None.
+        self.inbox: Any = None
+        # Other consumers of each tick's row (telemetry): ``record(row)`` must never block.
+        self.sinks = list(sinks or [])
+        self.period = config.run.period
+        self.joints = config.joints
+        self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
+                            for j in config.joints]
+        # Run-time changes: records of rtloop.core.changes (plain numbers, prepared off this
+        # thread),
+        # appended by the control channel, applied at a tick boundary.
+        self.changes: collections.deque = collections.deque()
+        self.change_assembly = ChangeAssembly()
+        self.last_row: list[float] | None = None
+        self.references = [j.reference for j in config.joints]
+        self.disturbances = [j.disturbance for j in config.joints]
+        # The safety envelope: every sensor value, reference and voltage of a tick passes it.
+        self.envelope = Envelope(config.joints, self.period)
+        self.metrics = [JointMetrics(self.period) for _ in config.joints]
+        self.columns = ["t"]
+        for joint, controller in zip(config.joints, self.controllers):
+            self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
+        self.state = RunState.CONFIGURED
+        self.ticks_done = 0  # the grid position reached: the last tick run + 1
+        self.ticks_run = 0  # the ticks that ran (rows in the log); fewer after skipped ones
+        self._last_sample_time = 0.0
+        self.last_written: list[float] = [0.0] * len(config.joints)
+        self._stop_reason: str | None = None
+
+    @property
+    def vmax(self) -> list[float]:
+        """The envelope's per-joint vmax (set an item to change one; the list is its own)."""
+        return self.envelope.vmax
+
+    @property
+    def latch(self) -> SafetyLatch:
+        """The envelope's safety latch: boots tripped, a fault latches it until reset."""
+        return self.envelope.latch
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to stop at the next tick boundary (safe to call from a signal handler)."""
+        self._stop_reason = reason
+
+    # ------------------------------------------------------------------ the tick
+
+    def tick(self, k: int) -> None:
+        """One tick: read -> control -> disturbance -> envelope -> write -> record -> publish.
+
+        The compute time of each phase (read, control with the envelope, write, record +
+        publish) goes into ``self.timing``.
+        """
+        if self.changes:
+            self._apply_changes(k)
+        if self.inbox is not None and self.inbox.pending():
+            self.inbox.take_messages(k)
+        clock_ns = time.perf_counter_ns
+        t = k * self.period
+        envelope, driver = self.envelope, self.driver
+        references, disturbances, metrics = self.references, self.disturbances, self.metrics
+        started = clock_ns()
+        sample = driver.read()  # read
+        hardware = driver.voltage_bounds()  # what the hardware can apply now, per joint
+        read_done = clock_ns()
+        positions, velocities = sample.positions, sample.velocities
+        # the hardware's own time between samples: a stall stretches it (0: the driver has none)
+        dt, self._last_sample_time = sample.time - self._last_sample_time, sample.time
+        row = [t]
+        voltages = []
+        for j, controller in enumerate(self.controllers):
+            q, qd = positions[j], velocities[j]
+            envelope.check_sensor(j, q, qd, dt)  # finite, plausible, within the limits
+            reference = envelope.reference(j, references[j].value(t), t)  # clipped
+            command = controller.step(reference, q, qd)  # control
+            envelope.check_command(j, command, t)
+            disturbance = disturbances[j].value(t)
+            requested = command + disturbance  # the disturbance enters before the saturation
+            # eq. (9) and the hardware's bound; nothing but 0 V while the latch is tripped
+            applied = envelope.voltage(j, requested, hardware[j])
+            controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
+            voltages.append(applied)
+            error, desired = reference - q, controller.desired
+            metrics[j].update(error, desired - q, applied, applied != requested)
+            row += (reference, desired, q, qd, error, command, disturbance, applied)
+            row += controller.signals()
+        control_done = clock_ns()
+        driver.write(voltages)  # write
+        write_done = clock_ns()
+        self.last_written = voltages
+        if self.recorder is not None:
+            self.recorder.record(row)  # record
+        for sink in self.sinks:
+            sink.record(row)  # publish
+        self.timing.phases(read_done - started, control_done - read_done,
+                           write_done - control_done, clock_ns() - write_done)
+        self.last_row = row
+        self.ticks_done = k + 1
+        self.ticks_run += 1
+
+    def _apply_changes(self, k: int) -> None:
+        """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
+        while self.changes:
+            apply_change(self, self.changes.popleft(), k)
+
+    # ------------------------------------------------------------------ the run
+
+    def run(self) -> RunResult:
+        """Arm, run every tick (or until stopped or faulted), safe-stop, close the log.
+
+        Arming is the explicit reset of the safety latch (the operator starting the run); a
+        loop whose last run faulted stays latched and refuses until :meth:`reset`.
+        """
+        ticks = self.config.run.ticks
+        exit_code, reason, message = ExitCode.OK, "completed", "the trajectory ran to its end"
+        started = time.perf_counter()
+        if self.state is RunState.FAULT:
+            raise RuntimeError(f"the safety latch is tripped ({self.latch.reason}): "
+                               "reset() before running again")
+        self.envelope.arm()
+        self._last_sample_time = 0.0  # a plausibility interval must not span two runs
+        self.state = RunState.ARMED
+        try:
+            self.driver.open()
+            # vmax within what the open driver's hardware can apply, else a config error
+            self.envelope.admit(self.driver.voltage_bounds(), self.config.file)
+            self.state = RunState.RUNNING
+            self.clock.start()
+            wait, tick, next_tick = self.clock.wait, self.tick, self.clock.next_tick
+            recorder = self.recorder
+            k = 0
+            while k < ticks:
+                wait(k)
+                tick(k)
+                if self._stop_reason is not None:
+                    exit_code, reason = ExitCode.INTERRUPTED, "interrupted"
+                    message = f"stopped by {self._stop_reason}"
+                    break
+                if recorder is not None and recorder.error is not None:
+                    raise FaultError(recorder.error, ExitCode.LOG)
+                k = next_tick(k)  # the overrun policy: k + 1, or a later grid point; may trip
+        except RtloopError as exc:  # a fault, a driver error, the hardware refusing the config
+            exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
+        except KeyboardInterrupt:
+            exit_code, reason, message = ExitCode.INTERRUPTED, "interrupted", "stopped by SIGINT"
+        except Exception as exc:  # noqa: BLE001 - a bug still ends in a safe stop
+            exit_code, reason = ExitCode.INTERNAL, "internal"
+            message = f"internal error: {type(exc).__name__}: {exc}"
+        self.state = RunState.STOPPING if exit_code in (ExitCode.OK, ExitCode.INTERRUPTED) \
+            else RunState.FAULT
+        self.latch.trip(message)  # outputs off from here until the next arming
+        stop_account = None
+        try:
+            stop_account = self._safe_stop()
+        finally:
+            self.clock.stop()  # gives back SCHED_FIFO, mlockall, gc, ... whatever happened
+        if stop_account and exit_code != ExitCode.OK:  # confirmed by the hardware, or not
+            message = f"{message}; {stop_account}"
+        wall = time.perf_counter() - started
+        result = RunResult(exit_code, reason, message, self.ticks_done, wall,
+                           ticks_run=self.ticks_run)
+        result.summary = self.summary(result)
+        if self.recorder is not None:
+            if exit_code != ExitCode.OK:
+                self.recorder.event(reason, tick=self.ticks_done, message=message)
+            if stop_account:
+                self.recorder.event("safe_stop", tick=self.ticks_done, message=stop_account,
+                                    confirmed=stop_account.startswith("safe stop confirmed"))
+            self.recorder.close(result.summary)
+            if self.recorder.error and exit_code == ExitCode.OK:
+                result.exit_code, result.reason = ExitCode.LOG, "log"
+                result.message = self.recorder.error
+                result.summary.update(exit_code=int(ExitCode.LOG), exit_reason="log",
+                                      message=self.recorder.error)
+        if self.state is RunState.STOPPING:
+            self.state = RunState.STOPPED
+        return result
+
+    def reset(self) -> None:
+        """Clear a latched fault (the operator's explicit reset): the loop can run again."""
+        if self.state is RunState.FAULT:
+            self.state = RunState.CONFIGURED
+
+    def _safe_stop(self) -> str | None:
+        """The driver's safe stop, then close; returns the driver's account of the stop."""
+        self.last_written = [0.0] * len(self.joints)
+        try:
+            account = self.driver.safe_stop()
+            return account if isinstance(account, str) else None
+        finally:
+            try:
+                self.driver.close()
+            except Exception:  # noqa: BLE001 - closing a dead link must not hide the reason
+                pass
+
+    def summary(self, result: RunResult) -> dict[str, Any]:
+        run = self.config.run
+        return {
+            "ticks": result.ticks,  # grid positions reached (ticks run + skipped)
+            "ticks_run": result.ticks_run,  # the rows of the log
+            "clock": self.clock.name,
+            "period": run.period,
+            "simulated_time": result.ticks * run.period,
+            "wall_time": result.wall_time,
+            "exit_reason": result.reason,
+            "exit_code": int(result.exit_code),
+            "message": result.message,
+            "joints": {j.name: m.summary() for j, m in zip(self.joints, self.metrics)},
+            "timing": self.timing.summary(),
+            "driver": self.driver.counters(),
+        }

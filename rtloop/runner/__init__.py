@@ -1,0 +1,10 @@
+"""The run's orchestration: the processes and links around the real-time loop.
+
+:mod:`~rtloop.runner.session` starts a run (the loop's process, its companion, the emulator
+child), :mod:`~rtloop.runner.companion` drains the rings into the run log, telemetry and the
+control channel, :mod:`~rtloop.runner.runlog` is the log's format, :mod:`~rtloop.runner.telemetry`
+and :mod:`~rtloop.runner.control_channel` the two sockets, :mod:`~rtloop.runner.progress` the
+terminal line.
+
+It may import the core and everything below it; never :mod:`rtloop.tools`.
+"""

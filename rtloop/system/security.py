@@ -1,0 +1,190 @@
+"""CURVE encryption and authentication for the sockets that leave the machine.
+
+Every socket binds loopback or ipc by default. When one must listen beyond the machine (an
+emulator on another host, a control channel reached from a lab PC), CURVE encrypts it and a ZAP
+authenticator lets in only the clients whose public keys sit in an allow-list directory.
+
+Keys (``rtloop keys DIR --name NAME``) are ZeroMQ certificate files made by
+``zmq.auth.create_certificates``: ``NAME.key`` (public, give it away) and ``NAME.key_secret``
+(keep it). A server needs its secret file and a directory of allowed clients' ``.key`` files; a
+client needs its own secret file and the server's public ``.key``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from dataclasses import MISSING, dataclass
+from pathlib import Path
+
+import zmq
+import zmq.auth
+from zmq.auth.thread import ThreadAuthenticator
+
+from rtloop.settings.declare import Section, read_setting, read_settings, setting
+
+
+@dataclass(frozen=True)
+class CurveServer:
+    """A server's ``curve`` table (``[control]``, ``[telemetry]``, ``[emulator]``): its own
+    secret certificate and the directory of allowed client public keys (paths relative to the
+    config's directory)."""
+
+    secret_key: str = setting(MISSING, "this server's NAME.key_secret (rtloop keys)")
+    allowed_clients: str = setting(MISSING, "the directory of the allowed clients' .key files")
+
+
+@dataclass(frozen=True)
+class CurveClient:
+    """A client's ``curve`` table (``[driver.daq]``): its own secret certificate and the
+    server's public certificate."""
+
+    secret_key: str = setting(MISSING, "this client's NAME.key_secret (rtloop keys)")
+    server_key: str = setting(MISSING, "the server's public NAME.key")
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for ipc://, inproc://, shm:// (a file in /dev/shm) and tcp on a loopback address
+    (or ``localhost``); False for anything that may be reached from beyond this machine
+    (``*``, 0.0.0.0, a host name)."""
+    if endpoint.startswith(("ipc://", "inproc://", "shm://")):
+        return True
+    if not endpoint.startswith("tcp://"):
+        return False
+    host = endpoint[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def parse_curve_server(s: Section) -> CurveServer | None:
+    """``curve = { secret_key = "...", allowed_clients = "dir" }`` or absent (None)."""
+    if not s.data:
+        return None
+    curve = read_settings(CurveServer, s, secret_key=_existing(CurveServer, s, "secret_key"),
+                          allowed_clients=_existing(CurveServer, s, "allowed_clients",
+                                                    directory=True))
+    s.finish()
+    return curve
+
+
+def _existing(cls: type, s: Section, name: str, directory: bool = False) -> str:
+    """The key ``name`` (declared by ``cls``): a file, or a directory, that exists; relative
+    paths are the config's directory's."""
+    path = Path(read_setting(cls, s, name))
+    if not path.is_absolute():
+        path = Path(s.file).parent / path
+    if not (path.is_dir() if directory else path.is_file()):
+        raise s.error(name, f"{path}: no such {'directory' if directory else 'file'}")
+    return str(path)
+
+
+def parse_curve_client(s: Section) -> CurveClient | None:
+    """``curve = { secret_key = "...", server_key = "..." }`` or absent (None)."""
+    if not s.data:
+        return None
+    client = read_settings(CurveClient, s, secret_key=_existing(CurveClient, s, "secret_key"),
+                           server_key=_existing(CurveClient, s, "server_key"))
+    s.finish()
+    return client
+
+
+def generate_keys(directory: str | Path, name: str) -> tuple[Path, Path]:
+    """Write ``NAME.key`` and ``NAME.key_secret`` into ``directory``; returns both paths."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    public, secret = zmq.auth.create_certificates(str(directory), name)
+    Path(secret).chmod(0o600)
+    return Path(public), Path(secret)
+
+
+class SharedAuthenticator:
+    """A hold on the one ZAP authenticator of a context (see :func:`secure_server`).
+
+    ZeroMQ serves ZAP on a single ``inproc://zeromq.zap.01`` endpoint per context, so two
+    ``ThreadAuthenticator`` on one context cannot both start ("Address already in use"): the
+    control channel and telemetry with CURVE at once share this one, each socket in a ZAP
+    domain of its own (its own allow-list). ``stop()`` gives the hold back; the last one stops
+    the authenticator's thread.
+    """
+
+    def __init__(self, context: zmq.Context, auth: ThreadAuthenticator) -> None:
+        self.context, self.auth = context, auth
+        self.holds = 0
+        self.domains: dict[str, str] = {}  # allow-list directory -> ZAP domain
+
+    def domain(self, allowed_clients: str) -> str:
+        domain = self.domains.get(allowed_clients)
+        if domain is None:
+            domain = self.domains[allowed_clients] = f"rtloop-{len(self.domains)}"
+            self.auth.configure_curve(domain=domain, location=allowed_clients)
+        return domain
+
+    def stop(self) -> None:
+        self.holds -= 1
+        if self.holds <= 0 and _AUTHENTICATORS.get(id(self.context)) is self:
+            del _AUTHENTICATORS[id(self.context)]
+            self.auth.stop()
+
+
+_AUTHENTICATORS: dict[int, SharedAuthenticator] = {}
+
+
+def shared_authenticator(context: zmq.Context) -> SharedAuthenticator:
+    """The running authenticator of ``context`` (started on first use), with one more hold."""
+    shared = _AUTHENTICATORS.get(id(context))
+    if shared is None:
+        auth = ThreadAuthenticator(context)
+        auth.start()
+        shared = _AUTHENTICATORS[id(context)] = SharedAuthenticator(context, auth)
+    shared.holds += 1
+    return shared
+
+
+def secure_server(socket: zmq.Socket, curve: CurveServer,
+                  context: zmq.Context) -> SharedAuthenticator:
+    """Make ``socket`` (before bind) a CURVE server that admits only the allowed clients.
+
+    Returns a hold on the context's one authenticator; ``stop()`` it when the socket closes.
+    """
+    shared = shared_authenticator(context)
+    try:
+        socket.zap_domain = shared.domain(curve.allowed_clients).encode()
+        curve_server_socket(socket, curve)
+    except ValueError:
+        shared.stop()
+        raise
+    return shared
+
+
+def start_authenticator(context: zmq.Context, curve: CurveServer) -> ThreadAuthenticator:
+    """The ZAP authenticator of ``context``: CURVE clients whose public key is in the
+    allow-list directory get in, no one else (every ZAP domain)."""
+    auth = ThreadAuthenticator(context)
+    auth.start()
+    auth.configure_curve(domain="*", location=curve.allowed_clients)
+    return auth
+
+
+def curve_server_socket(socket: zmq.Socket, curve: CurveServer) -> None:
+    """The CURVE server options of ``socket`` (before bind), for a context whose
+    authenticator already runs (a socket bound again)."""
+    public, secret = zmq.auth.load_certificate(curve.secret_key)
+    if secret is None:
+        raise ValueError(f"{curve.secret_key} holds no secret key")
+    socket.curve_secretkey = secret
+    socket.curve_publickey = public
+    socket.curve_server = True
+
+
+def secure_client(socket: zmq.Socket, curve: CurveClient) -> None:
+    """Make ``socket`` (before connect) a CURVE client of the server whose key is given."""
+    public, secret = zmq.auth.load_certificate(curve.secret_key)
+    if secret is None:
+        raise ValueError(f"{curve.secret_key} holds no secret key")
+    server_public, _ = zmq.auth.load_certificate(curve.server_key)
+    socket.curve_secretkey = secret
+    socket.curve_publickey = public
+    socket.curve_serverkey = server_public
