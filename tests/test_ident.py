@@ -12,7 +12,8 @@ import pytest
 
 from rtloop.errors import ConfigError
 from rtloop.identify import estimator as ident
-from rtloop.settings.declare import Section, model_file
+from rtloop.settings import model_file
+from rtloop.settings.declare import Section
 
 TS = 0.05
 # The paper's (61) at Ts = 50 ms and (62), as printed.
