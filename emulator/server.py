@@ -29,7 +29,7 @@ client that reached another service can tell):
   (an unplugged card acquires nothing).
 - ``fault`` with ``action``: ``freeze`` / ``noise`` (``std`` V) / ``disconnect`` (``volts``) on
   ``subdevice``/``channel``, ``silence`` (answer nothing for ``seconds``, default forever, then
-  drop what queued up meanwhile), or ``clear``.
+  drop what queued up meanwhile), or ``clear``; its numbers finite (``seconds`` may be inf).
 - ``status`` -> counters: requests, errors (malformed or refused), dropped, retried, stalls.
 
 Clocks. ``lockstep``: time moves only by ``advance``, so a run is reproducible and as fast as the
@@ -105,11 +105,16 @@ def _ints(item: Any, n: int, what: str) -> list[int]:
     return item
 
 
-def _number(msg: dict, name: str, default: float) -> float:
+def _number(msg: dict, name: str, default: float, forever: bool = False) -> float:
+    """The finite number ``name`` of ``msg`` (``forever``: +inf too, e.g. a silence's
+    ``seconds``); NaN and infinities would reach the card's arithmetic as they are."""
     value = msg.get(name, default)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise RequestError(f"{name} must be a number")
-    return float(value)
+    value = float(value)
+    if not (math.isfinite(value) or (forever and value == math.inf)):
+        raise RequestError(f"{name} must be a finite number (got {value!r})")
+    return value
 
 
 MULTIPART, DROPPED = object(), object()  # what a link's receive says instead of a request
@@ -408,7 +413,7 @@ class DaqServer:
         if not isinstance(action, str):
             raise RequestError("fault: give an 'action'")
         if action == "silence":
-            seconds = _number(msg, "seconds", math.inf)
+            seconds = _number(msg, "seconds", math.inf, forever=True)
             self._silent_until = time.monotonic() + seconds if seconds > 0 else 0.0
         else:
             subdevice, channel = msg.get("subdevice", 0), msg.get("channel", 0)

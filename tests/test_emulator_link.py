@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -128,6 +129,10 @@ def test_a_retried_io_is_answered_again_without_running_twice(client):
     msgpack.packb({"op": "io", "read": [[0, 0, 0]] * 600}),  # longer than the bounded array
     msgpack.packb({"op": "fault", "action": "melt"}),
     msgpack.packb({"op": "fault"}),
+    msgpack.packb({"op": "fault", "action": "disconnect", "volts": math.nan}),
+    msgpack.packb({"op": "fault", "action": "disconnect", "volts": -math.inf}),
+    msgpack.packb({"op": "fault", "action": "noise", "std": math.inf}),
+    msgpack.packb({"op": "fault", "action": "silence", "seconds": math.nan}),
     msgpack.packb({"op": "io"}) + b"trailing",
 ])
 def test_a_malformed_request_gets_an_error_reply_and_is_counted(client, request_bytes):
@@ -136,6 +141,18 @@ def test_a_malformed_request_gets_an_error_reply_and_is_counted(client, request_
     status = client({"op": "status"})
     assert status["errors"] == 1
     assert client({"op": "hello"})["ok"]  # and the card still answers
+
+
+def test_a_fault_with_a_value_that_is_not_finite_is_refused_by_name(client):
+    """``volts: NaN`` would make the channel read NaN (and so the run's sensor); refused, and
+    nothing injected: the channel reads as before."""
+    client({"op": "reset"})
+    before = client({"op": "io", "read": [[0, 0, 0]]})["read"]
+    for name, action in (("volts", "disconnect"), ("std", "noise")):
+        reply = client({"op": "fault", "action": action, "subdevice": 0, "channel": 0,
+                        name: math.nan})
+        assert not reply["ok"] and f"{name} must be a finite number" in reply["error"]
+    assert client({"op": "io", "read": [[0, 0, 0]]})["read"] == before
 
 
 def test_a_multi_part_or_oversized_message_does_not_take_the_server_down(server, client):
