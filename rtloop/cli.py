@@ -318,7 +318,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_control(args: argparse.Namespace) -> int:
     """``rtloop get KEY`` / ``set KEY VALUE`` / ``stop`` / ``status``: one request, one reply."""
-    from rtloop.control_channel import request
+    from rtloop.control_channel import HandshakeRefused, request
 
     message: dict[str, Any] = {"op": args.command}
     if args.command in ("get", "set"):
@@ -334,7 +334,8 @@ def cmd_control(args: argparse.Namespace) -> int:
         # (a TimeoutError is an OSError too: caught first)
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.DRIVER
-    except (OSError, ValueError) as exc:  # a missing or unreadable key file
+    except (OSError, ValueError, HandshakeRefused) as exc:  # a key file, a key missing or
+        # refused, a request too long
         print(f"rtloop: {exc}", file=sys.stderr)
         return ExitCode.CONFIG
     if not reply.get("ok"):

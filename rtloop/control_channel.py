@@ -29,8 +29,10 @@ Requests and replies are msgpack maps of at most :data:`MAX_MESSAGE` bytes:
 ``{"ok": true, "value": ...}`` or ``{"ok": false, "error": str}`` (one line, at most
 :data:`MAX_ERROR` characters), each with ``"service": "rtloop-control"`` (a client checks it:
 another service at the endpoint is told, not obeyed). A malformed request gets an error reply
-and is counted; no request ends the server (it answers ``status`` and ``stop`` after anything);
-nothing is unpickled.
+and is counted, an over-long one (up to :data:`MAX_RECEIVE` bytes; ZeroMQ drops the
+connection of a longer one) a reply that says the limit; no request ends the server (it
+answers ``status`` and ``stop`` after anything); nothing is unpickled. A client whose CURVE
+handshake fails is told why (a key needed, a key not allowed) instead of hearing nothing.
 """
 
 from __future__ import annotations
@@ -50,13 +52,17 @@ from rtloop.security import (
     CurveClient,
     CurveServer,
     SharedAuthenticator,
+    handshake_refusal,
     is_loopback,
     secure_client,
     secure_server,
+    watch_handshakes,
 )
 
 MAX_MESSAGE = 64 * 1024
+MAX_RECEIVE = 1024 * 1024  # ZMQ_MAXMSGSIZE: a request up to this long is told MAX_MESSAGE
 MAX_ERROR = 400  # characters of an error reply
+OPS = ("get", "set", "stop", "status")
 
 
 class ChangeQueue(Protocol):
@@ -113,7 +119,7 @@ class ControlChannel:
                   "controller", file=sys.stderr)
         sock = self._context.socket(zmq.REP)
         sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_RECEIVE)
         if self.curve is not None:
             self._auth = secure_server(sock, self.curve, self._context)
         try:
@@ -168,7 +174,9 @@ class ControlChannel:
         try:
             if len(frames) != 1:
                 raise ValueError("send one frame")
-            # MAXMSGSIZE already bounds the frame; unpackb takes no size limit of its own.
+            if len(frames[0]) > MAX_MESSAGE:  # MAXMSGSIZE bounds it to MAX_RECEIVE
+                raise ValueError(f"{len(frames[0])} bytes: a request is at most "
+                                 f"{MAX_MESSAGE} bytes")
             request = msgpack.unpackb(frames[0], raw=False, strict_map_key=True)
             if not isinstance(request, dict):
                 raise ValueError("a request is a map")
@@ -190,6 +198,9 @@ class ControlChannel:
 
     def handle(self, request: dict[str, Any]) -> dict[str, Any]:
         op = request.get("op")
+        if op not in OPS:
+            raise ValueError("a request needs an 'op': get, set, stop or status" if op is None
+                             else f"unknown op {_printable(op)}: use get, set, stop or status")
         if op == "status":
             loop = self.loop
             return {"value": {"tick": loop.ticks_done, "t": loop.ticks_done * loop.period,
@@ -203,12 +214,10 @@ class ControlChannel:
             raise ValueError("'key' must be a non-empty string")
         if op == "get":
             return {"value": self.get(key)}
-        if op == "set":
-            value = request.get("value")
-            if not isinstance(value, str):
-                raise ValueError("'value' must be TOML text, e.g. \"1.5\" or \"[64, 16]\"")
-            return {"value": self.set(key, value)}
-        raise ValueError(f"unknown op {op!r}: use get, set, stop or status")
+        value = request.get("value")  # a set
+        if not isinstance(value, str):
+            raise ValueError("'value' must be TOML text, e.g. \"1.5\" or \"[64, 16]\"")
+        return {"value": self.set(key, value)}
 
     def _joint_key(self, key: str) -> tuple[str, str]:
         parts = key.split(".", 2)
@@ -252,17 +261,34 @@ class ControlChannel:
         return value
 
 
+def _printable(value: Any) -> str:
+    """A value of a request, quoted in a reply: its repr, at most 80 characters."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
 def _one_line(text: str) -> str:
     """An error reply: one line, bounded (it may quote the request, never a file)."""
     text = " ".join(text.split())
     return text if len(text) <= MAX_ERROR else text[:MAX_ERROR - 3] + "..."
 
 
+class HandshakeRefused(Exception):
+    """The server at the endpoint refused our handshake (CURVE needed, or not, or our key is
+    not allowed): it will never answer this client."""
+
+
 def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
             curve: CurveClient | None = None) -> dict[str, Any]:
     """Send one request to a running loop's control channel and return its reply (without
-    ``service``, checked); raises TimeoutError (also when CURVE refuses us: the server then
-    says nothing), WrongService when another service answered (an emulator, say)."""
+    ``service``, checked); raises TimeoutError when nothing answers, HandshakeRefused when
+    the server refused our handshake (CURVE: a server says nothing to a client it refuses),
+    WrongService when another service answered (an emulator, say), ValueError for a request
+    longer than :data:`MAX_MESSAGE` (never sent)."""
+    data = msgpack.packb(message, use_bin_type=True)
+    if len(data) > MAX_MESSAGE:
+        raise ValueError(f"the request is {len(data)} bytes: the control channel takes at "
+                         f"most {MAX_MESSAGE}")
     context: zmq.Context = zmq.Context.instance()
     sock = context.socket(zmq.REQ)
     if curve is not None:
@@ -271,12 +297,16 @@ def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
     sock.setsockopt(zmq.RCVTIMEO, timeout_ms)
     sock.setsockopt(zmq.SNDTIMEO, timeout_ms)
     sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE)
+    monitor = watch_handshakes(sock)
     try:
         sock.connect(endpoint)
-        sock.send(msgpack.packb(message, use_bin_type=True))
+        sock.send(data)
         try:
             data = sock.recv()
         except zmq.Again:
+            refusal = handshake_refusal(monitor, endpoint, curve)
+            if refusal is not None:
+                raise HandshakeRefused(refusal) from None
             raise TimeoutError(f"no rtloop run answers on {endpoint}") from None
         try:
             reply = msgpack.unpackb(data, raw=False)
@@ -290,4 +320,6 @@ def request(endpoint: str, message: dict[str, Any], timeout_ms: int = 2000,
         del reply["service"]
         return reply
     finally:
+        sock.disable_monitor()
+        monitor.close(0)
         sock.close(0)

@@ -179,6 +179,41 @@ def curve_server_socket(socket: zmq.Socket, curve: CurveServer) -> None:
     socket.curve_server = True
 
 
+HANDSHAKE_EVENTS = (zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+                    | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+
+
+def watch_handshakes(socket: zmq.Socket) -> zmq.Socket:
+    """A monitor of ``socket`` (before connect) for its failed handshakes, for
+    :func:`handshake_refusal` once an answer did not come."""
+    return socket.get_monitor_socket(HANDSHAKE_EVENTS)
+
+
+def handshake_refusal(monitor: zmq.Socket, endpoint: str,
+                      curve: CurveClient | None) -> str | None:
+    """Why the server at ``endpoint`` never answered, if the monitor saw it refuse our
+    handshake (one line; a CURVE server says nothing to a client it refuses); else None."""
+    from zmq.utils.monitor import recv_monitor_message
+
+    why = None
+    while monitor.poll(0):
+        event = recv_monitor_message(monitor)
+        kind, value = event["event"], event["value"]
+        if kind == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL \
+                and value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH:
+            why = (f"{endpoint} admits only CURVE clients: give your secret key and the "
+                   "server's public key (--curve-key NAME.key_secret --server-key SERVER.key; "
+                   "rtloop keys makes a pair)") if curve is None else \
+                  f"{endpoint} does not speak CURVE: leave out --curve-key and --server-key"
+        elif kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            why = (f"{endpoint} refused the CURVE key {curve.secret_key if curve else ''}: its "
+                   "public key is not among the server's allowed_clients")
+        elif why is None:
+            why = (f"the handshake with {endpoint} failed"
+                   + (" (is --server-key the server's public key?)" if curve else ""))
+    return why
+
+
 def secure_client(socket: zmq.Socket, curve: CurveClient) -> None:
     """Make ``socket`` (before connect) a CURVE client of the server whose key is given."""
     public, secret = zmq.auth.load_certificate(curve.secret_key)

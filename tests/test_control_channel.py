@@ -10,9 +10,10 @@ from hypothesis import strategies as st
 from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
+from rtloop.cli import main
 from rtloop.clock import LockstepClock
 from rtloop.config import load_config
-from rtloop.control_channel import ControlChannel, request
+from rtloop.control_channel import ControlChannel, HandshakeRefused, request
 from rtloop.loop import Loop
 from rtloop.runlog import Recorder, read_log
 
@@ -144,14 +145,38 @@ def test_malformed_requests_get_an_error_reply_and_are_counted(tuned, frames):
     assert request(channel.endpoint, {"op": "status"})["ok"]  # still serving
 
 
-def test_an_oversize_request_is_dropped_and_the_channel_still_serves(tuned):
+def test_an_over_long_request_is_told_the_limit_and_the_channel_still_serves(tuned):
+    """70 KB (a value of 70 000 characters) gets a reply naming the 64 KB limit, not silence
+    (the client said "no rtloop run answers"); our own client does not even send it; only
+    beyond the receive cap (1 MB) does ZeroMQ drop the connection."""
+    from rtloop.control_channel import MAX_MESSAGE, MAX_RECEIVE
+
     loop, channel, _ = tuned
     sock = zmq.Context.instance().socket(zmq.REQ)
     sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RCVTIMEO, 2000)
     sock.connect(channel.endpoint)
-    sock.send(b"x" * 200_000)  # beyond MAXMSGSIZE: zmq drops the connection
+    sock.send(msgpack.packb({"op": "set", "key": "joints.joint1.controller.K",
+                             "value": "[" + " " * 70_000 + "1, 2]"}))
+    reply = msgpack.unpackb(sock.recv(), raw=False)
+    assert not reply["ok"] and f"a request is at most {MAX_MESSAGE} bytes" in reply["error"]
+    sock.send(b"x" * (MAX_RECEIVE + 1))  # beyond MAXMSGSIZE: zmq drops the connection
     sock.close()
+    with pytest.raises(ValueError, match=f"the control channel takes at most {MAX_MESSAGE}"):
+        request(channel.endpoint, {"op": "set", "key": "joints.joint1.controller.K",
+                                   "value": "x" * 70_000})
     assert request(channel.endpoint, {"op": "status"})["ok"]
+    assert not loop.changes and channel.rejected == 1
+
+
+def test_an_unknown_or_missing_op_is_named_as_such(tuned):
+    _, channel, _ = tuned
+    for message, words in [({"op": "fly", "key": "joints.joint1.vmax"}, "unknown op 'fly'"),
+                           ({"op": ["x"] * 100}, "unknown op ['x', 'x',"),
+                           ({"key": "joints.joint1.vmax"}, "a request needs an 'op'")]:
+        reply = request(channel.endpoint, message)
+        assert not reply["ok"] and words in reply["error"], reply
+        assert "use get, set, stop or status" in reply["error"] or "needs an 'op'" in words
 
 
 def test_client_times_out_cleanly_without_a_server(tmp_path):
@@ -170,7 +195,7 @@ def test_loopback_detection():
     assert not is_loopback("tcp://*:9873") and not is_loopback("tcp://robot-pc:1")
 
 
-def test_curve_admits_only_the_allowed_client_keys(tmp_path):
+def test_curve_admits_only_the_allowed_client_keys(tmp_path, capsys):
     from rtloop.security import CurveClient, CurveServer, generate_keys
 
     keys, allowed = tmp_path / "keys", tmp_path / "allowed"
@@ -189,13 +214,25 @@ def test_curve_admits_only_the_allowed_client_keys(tmp_path):
         good = CurveClient(str(client_secret), str(server_public))
         assert request(channel.endpoint, {"op": "status"}, 2000, good)["ok"]
         bad = CurveClient(str(stranger_secret), str(server_public))
-        with pytest.raises(TimeoutError):
+        with pytest.raises(HandshakeRefused, match="not among the server's allowed_clients"):
             request(channel.endpoint, {"op": "status"}, 300, bad)
-        with pytest.raises(TimeoutError):
+        with pytest.raises(HandshakeRefused, match=r"admits only CURVE clients.*--curve-key"):
             request(channel.endpoint, {"op": "status"}, 300)  # plaintext
         assert channel.requests == 1
+        # `rtloop status` without a key: told the key is needed (exit 2), not "no rtloop run
+        # answers"
+        assert main(["status", "--endpoint", channel.endpoint, "--timeout", "300"]) == 2
+        err = capsys.readouterr().err
+        assert "admits only CURVE clients" in err and "--curve-key" in err
     finally:
         channel.close()
+    plain = ControlChannel(loop, "tcp://127.0.0.1:0")
+    plain.start()
+    try:  # and a CURVE client of a plain channel is told it speaks no CURVE
+        with pytest.raises(HandshakeRefused, match="does not speak CURVE"):
+            request(plain.endpoint, {"op": "status"}, 300, good)
+    finally:
+        plain.close()
 
 
 def test_config_curve_table_names_missing_files(tmp_path):
