@@ -232,8 +232,11 @@ class Companion:
             try:
                 self.channel.start()
             except (zmq.ZMQError, ValueError) as exc:
-                raise _NotReady(f"cannot open the control channel on {args.control}: {exc}",
-                                9) from None
+                from rtloop.endpoints import taken
+
+                raise _NotReady(taken(f"cannot open the control channel on {args.control}: "
+                                      f"{exc}", args.control, "--control",
+                                      "[control] endpoint"), 9) from None
             self.notes.append(f"control channel: {self.channel.endpoint}")
 
     # -------------------------------------------------------------- the run

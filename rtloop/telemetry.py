@@ -44,6 +44,7 @@ import msgpack
 import zmq
 
 from rtloop.config import TelemetrySettings
+from rtloop.endpoints import taken
 from rtloop.security import SharedAuthenticator, is_loopback, secure_server
 
 LAYOUT_VERSION = 1
@@ -156,8 +157,10 @@ class Publisher:
         except zmq.ZMQError as exc:
             sock.close(0)
             self._stop_auth()
-            raise TelemetryError(f"cannot bind the telemetry endpoint "
-                                 f"{self.settings.endpoint}: {exc}") from None
+            raise TelemetryError(taken(f"cannot bind the telemetry endpoint "
+                                       f"{self.settings.endpoint}: {exc}",
+                                       self.settings.endpoint, "--telemetry",
+                                       "[telemetry] endpoint")) from None
         self._socket = sock
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         return self.endpoint

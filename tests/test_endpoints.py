@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import socket
 import subprocess
@@ -16,7 +17,7 @@ import time
 import msgpack
 import pytest
 import zmq
-from runs import CONFIGS, ROOT
+from runs import CONFIGS, OFFLINE_ARGS, ROOT
 
 from drivers import make_driver
 from emulator.config import load_emulator_config, parse_can_settings, parse_settings
@@ -137,6 +138,27 @@ def test_the_daq_driver_pointed_at_a_control_channel_says_so(control_endpoint):
     assert str(raised.value) == (f"{control_endpoint} is a run's control channel, "
                                  "not an rtloop emulator")
     assert raised.value.exit_code == ExitCode.DRIVER
+
+
+def test_a_taken_port_says_what_holds_it_and_how_to_choose_another(control_endpoint, capsys):
+    """Exit 9 names the holder when it can tell (a run's control channel answers a status
+    request; any other listener by its pid, from /proc) and the option and key that choose
+    another endpoint; one line."""
+    code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", "--control", control_endpoint])
+    err = capsys.readouterr().err
+    assert code == ExitCode.ENDPOINT and err.count("\n") == 1, err
+    assert f"cannot open the control channel on {control_endpoint}: Address already in use" \
+           in err and "; held by another rtloop run (its control channel answers there); " \
+           "choose another with --control ENDPOINT or [control] endpoint in the config" in err
+    with socket.socket() as listener:  # not ZeroMQ: found by its pid
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        taken = f"tcp://127.0.0.1:{listener.getsockname()[1]}"
+        code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", "--telemetry", taken])
+    err = capsys.readouterr().err
+    assert code == ExitCode.ENDPOINT and err.count("\n") == 1, err
+    assert f"held by another process (pid {os.getpid()}: " in err
+    assert "choose another with --telemetry ENDPOINT or [telemetry] endpoint" in err
 
 
 @pytest.fixture
