@@ -365,12 +365,17 @@ def watch(endpoint: str, topic: str, record: str | None = None, plot: bool = Fal
     stream = stream or sys.stdout
     tty = stream.isatty()
     bridge = None
+    notes: list[str] = []  # kept on a terminal's screen (stderr's lines are drawn over)
     if foxglove:
-        from rtloop.foxglove import FoxgloveBridge
+        from rtloop.foxglove import SUBPROTOCOLS, FoxgloveBridge, loopback_warning
 
         bridge = FoxgloveBridge(foxglove)  # first: a busy port fails before anything else
+        warning = loopback_warning(foxglove)
+        if warning:
+            print(f"rtloop watch: warning: {warning}", file=sys.stderr)
+            notes.append(f"warning: {warning}")
         stream.write(f"foxglove: {bridge.url} (in Foxglove: Open connection, Foxglove "
-                     "WebSocket, this URL)\n")
+                     f"WebSocket, this URL; subprotocol {SUBPROTOCOLS[0]})\n")
         stream.flush()
     watcher = Watcher(endpoint, topic, record, curve=curve)
     if bridge is not None:
@@ -383,6 +388,10 @@ def watch(endpoint: str, topic: str, record: str | None = None, plot: bool = Fal
 
     def show(now: float, rate: float) -> None:
         screen = render(watcher.state, endpoint, topic, now, rate)
+        if tty and bridge is not None:
+            refused = [f"foxglove: {bridge.log.refused} client(s) refused; the last: "
+                       f"{bridge.log.last}"] if bridge.log.refused else []
+            screen = "\n".join([screen, *notes, *refused])
         # a terminal is redrawn in place; a pipe gets one status line a refresh
         stream.write("\x1b[H\x1b[J" + screen + "\n" if tty else screen.splitlines()[1] + "\n")
         stream.flush()

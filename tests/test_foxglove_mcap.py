@@ -95,9 +95,57 @@ def test_a_foxglove_port_in_use_is_one_line_exit_9(tmp_path):
                               cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 9, done.stderr
     assert len(done.stderr.splitlines()) == 1 and "cannot serve Foxglove" in done.stderr
+    assert "choose another port with --foxglove ws://127.0.0.1:PORT" in done.stderr
     bad = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", "--foxglove", "http://x:1"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "ws://HOST:PORT" in bad.stderr
+
+
+def _handshake(port: int, subprotocol: str) -> bytes:
+    """The server's first bytes in answer to a WebSocket upgrade offering ``subprotocol``."""
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(("GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                      "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                      f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {subprotocol}"
+                      "\r\n\r\n").encode())
+        return sock.recv(4096)
+
+
+def test_a_client_of_the_old_subprotocol_is_told_which_one_the_bridge_speaks(capsys):
+    """A client offering only foxglove.websocket.v1 (@foxglove/ws-protocol 0.8's) gets HTTP
+    400 from the SDK, which said only "handshake failed": the bridge names the subprotocols it
+    speaks (those the SDK accepts, asked here) and which clients speak them."""
+    from rtloop.foxglove import OLD_SUBPROTOCOL, SUBPROTOCOLS, FoxgloveBridge
+
+    bridge = FoxgloveBridge("ws://127.0.0.1:0")
+    try:
+        for subprotocol in SUBPROTOCOLS:
+            assert _handshake(bridge.server.port, subprotocol).startswith(b"HTTP/1.1 101")
+        assert _handshake(bridge.server.port, OLD_SUBPROTOCOL).startswith(b"HTTP/1.1 400")
+        deadline = time.monotonic() + 10
+        while not bridge.log.refused and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        bridge.close()
+    err = capsys.readouterr().err
+    assert bridge.log.refused == 1 and err.count("\n") == 1, err
+    assert "was refused at the WebSocket handshake (HTTP 400)" in err
+    assert f"speaks the subprotocol {' or '.join(SUBPROTOCOLS)}" in err
+    assert "the Foxglove app" in err and f"offers only {OLD_SUBPROTOCOL}" in err
+    assert "@foxglove/ws-protocol" in err and "Dropping client" not in err
+
+
+@pytest.mark.parametrize("host, warned", [("0.0.0.0", True), ("127.0.0.1", False)])
+def test_foxglove_beyond_this_machine_warns_as_telemetry_and_control_do(tmp_path, host, warned):
+    done = subprocess.run([PYTHON, "-m", "rtloop.cli", "watch", f"ipc://{tmp_path}/x.ipc",
+                           "--foxglove", f"ws://{host}:0", "--count", "0"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    warning = (f"rtloop watch: warning: Foxglove on ws://{host}:0 is reachable from beyond this "
+               "machine, without authentication")
+    assert (warning in done.stderr) == warned, done.stderr
 
 
 def _foxglove_url(watch: subprocess.Popen) -> str:
