@@ -166,9 +166,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         return ExitCode.CONFIG
     for problem in log.problems():  # every damaged or missing stretch: where, rows lost
         print(f"rtloop: {args.log}: {problem}", file=sys.stderr)
-    if log.truncated:
-        print(f"rtloop: note: {args.log} ends without its closing record (the run did not "
-              f"end cleanly); exporting the {len(log.data)} whole ticks", file=sys.stderr)
+    unfinished = log.unfinished()  # killed, lost or cut: said with its last tick
+    if unfinished:
+        print(f"rtloop: {args.log}: the run did not end by itself: {unfinished}; exporting the "
+              f"{len(log.data)} whole ticks", file=sys.stderr)
     if not args.csv and not args.mat and not args.mcap:
         print("rtloop export: give --csv FILE, --mat FILE and/or --mcap FILE", file=sys.stderr)
         return ExitCode.CONFIG
@@ -194,8 +195,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"rtloop: cannot write {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return ExitCode.LOG
-    if args.strict and not log.intact:
-        print(f"rtloop: {args.log} is damaged or cut short (--strict)", file=sys.stderr)
+    if args.strict and (not log.intact or unfinished):
+        print(f"rtloop: {args.log} is damaged, cut short or of a run that did not end by itself "
+              "(--strict)", file=sys.stderr)
         return ExitCode.LOG
     return 0
 
@@ -526,8 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--mcap", metavar="FILE", help="write an MCAP file (Foxglove, "
                         "PlotJuggler; optional extra 'foxglove')")
     export.add_argument("--strict", action="store_true",
-                        help="exit 8 if the log is damaged, cut short or misses rows (every "
-                             "such stretch is reported either way; the good rows are exported)")
+                        help="exit 8 if the log is damaged, cut short or misses rows, or its "
+                             "run did not end by itself (killed, lost): each is reported either "
+                             "way; the good rows are exported")
     export.set_defaults(func=cmd_export)
 
     identify = sub.add_parser("identify", help="identify the actuator in closed loop (RLS, "

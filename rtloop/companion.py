@@ -366,6 +366,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import atexit
+    import gc
+
+    atexit.register(gc.freeze)  # a quick exit: the last collections skip numpy's objects
     args = parse_args(argv)
     companion = Companion(args)
 

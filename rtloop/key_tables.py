@@ -23,13 +23,14 @@ from rtloop.control import ControllerSettings, pd, pid, rac
 from rtloop.driver_settings import DriverSettings
 from rtloop.identify_config import IdentifySettings
 from rtloop.rig import JointWiring, RigSettings, TruthSettings
-from rtloop.run_settings import OverrunSettings, RealtimeSettings, RunSettings
+from rtloop.run_settings import CompanionSettings, OverrunSettings, RealtimeSettings, RunSettings
 from rtloop.security import CurveClient, CurveServer
 from rtloop.settings import key_reference
 from rtloop.wire import vesc
 
 TABLES: dict[str, type] = {
     "run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
+    "run.companion": CompanionSettings,
     "telemetry": TelemetrySettings, "control": ControlSettings,
     "control.curve": CurveServer,
     "plant": PlantSettings, "plant.identified": IdentifiedParams, "plant.arm": ArmParams,

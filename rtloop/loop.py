@@ -147,6 +147,12 @@ class RunRecorder(Sink, Protocol):
 
     def close(self, end: dict[str, Any]) -> None: ...
 
+    def explain(self, message: str) -> str:
+        """After the safe stop, off the real-time path: ``message`` (a failure of this
+        recorder, exit 8) with what only a system call can tell (what became of the process
+        that writes the log)."""
+        ...
+
 
 class Loop:
     """One run of the controllers of ``config`` against ``driver`` on ``clock``."""
@@ -315,6 +321,8 @@ class Loop:
             stop_account = self._safe_stop()
         finally:
             self.clock.stop()  # gives back SCHED_FIFO, mlockall, gc, ... whatever happened
+        if exit_code == ExitCode.LOG and self.recorder is not None:
+            message = self.recorder.explain(message)
         if stop_account and exit_code != ExitCode.OK:  # confirmed by the hardware, or not
             message = f"{message}; {stop_account}"
         wall = time.perf_counter() - started

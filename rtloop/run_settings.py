@@ -1,5 +1,6 @@
 """``[run]``: how long, how fast, which clock, which seed, where the log goes; ``[run.realtime]``
-and ``[run.overrun]`` for the ``realtime`` clock.
+and ``[run.overrun]`` for the ``realtime`` clock; ``[run.companion]``, how long the loop waits on
+its companion process.
 
 Below the schema (:mod:`rtloop.config`): the clock reads these settings, and the emulator reads
 the run's period, clock and seed from the same table with the same checks and defaults.
@@ -79,6 +80,23 @@ class OverrunSettings:
 
 
 @dataclass(frozen=True)
+class CompanionSettings:
+    """``[run.companion]``: how long the loop gives its companion process (the run log,
+    telemetry, the control channel: :mod:`rtloop.companion`) before its silence stops the run
+    safely with exit 8."""
+
+    # Each realtime tick reads the out-ring's reader index (memory only): records waiting and
+    # the index still for this long of the loop's own running time is a companion killed,
+    # stopped or stuck. In lockstep the tick waits for the companion instead.
+    stale_ms: float = setting(100.0, "realtime: the companion taking no tick for this long "
+                                     "stops the run (exit 8); at least two periods",
+                              ge=1.0, le=60_000.0)
+    end_wait: float = setting(5.0, "s the end of a run waits for the companion to finish the "
+                                   "log while it makes no progress; then exit 8",
+                              gt=0.0, le=600.0)
+
+
+@dataclass(frozen=True)
 class RunSettings:
     """``[run]``: how long, how fast, which clock, which seed, where the log goes."""
 
@@ -92,6 +110,7 @@ class RunSettings:
                                               "table files may be read")
     realtime: RealtimeSettings = field(default_factory=RealtimeSettings)
     overrun: OverrunSettings = field(default_factory=OverrunSettings)
+    companion: CompanionSettings = field(default_factory=CompanionSettings)
 
     @property
     def ticks(self) -> int:
@@ -104,7 +123,8 @@ def parse_run(s: Section) -> RunSettings:
     overrun = s.section("overrun")
     run = read_settings(RunSettings, s, period=period,
                         realtime=_parse_realtime(s.section("realtime"), period),
-                        overrun=read_settings(OverrunSettings, overrun))
+                        overrun=read_settings(OverrunSettings, overrun),
+                        companion=_parse_companion(s.section("companion"), period))
     if run.duration < period:
         raise s.error("duration", f"must be at least one period ({period:g} s)")
     overrun.finish()
@@ -117,5 +137,14 @@ def _parse_realtime(s: Section, period: float) -> RealtimeSettings:
     if settings.busy_wait_us * 1e-6 >= period:
         raise s.error("busy_wait_us", f"must be less than run.period = {period * 1e6:g} us "
                                       f"(got {settings.busy_wait_us:g})")
+    s.finish()
+    return settings
+
+
+def _parse_companion(s: Section, period: float) -> CompanionSettings:
+    settings = read_settings(CompanionSettings, s)
+    if settings.stale_ms * 1e-3 < 2 * period:
+        raise s.error("stale_ms", f"must be at least two periods ({2e3 * period:g} ms; got "
+                                  f"{settings.stale_ms:g})")
     s.finish()
     return settings

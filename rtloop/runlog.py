@@ -126,12 +126,16 @@ class LogWriter:
     ``rows`` and ``records`` count what was framed. The header goes out twice.
     """
 
-    def __init__(self, file: BinaryIO, header: dict[str, Any]) -> None:
+    def __init__(self, file: BinaryIO, header: dict[str, Any] | None, *, records: int = 0,
+                 rows: int = 0) -> None:
+        """``header`` None: continue a log whose whole records (``records`` of them, ``rows``
+        rows) end where ``file`` is (:func:`log_tail`)."""
         self.file = file
-        self.rows = 0
-        self.records = 0
+        self.rows = rows
+        self.records = records
         self._packer = msgpack.Packer(use_bin_type=True)
-        self.file.write(self.pack(header) + self.pack(header))
+        if header is not None:
+            self.file.write(self.pack(header) + self.pack(header))
 
     def pack(self, item: Sequence[float] | dict[str, Any]) -> bytes:
         """The framed record of a row (a sequence) or a map; counts it."""
@@ -334,6 +338,24 @@ class RunLog:
         """One line per damaged or missing stretch."""
         return [d.describe() for d in self.damage]
 
+    def unfinished(self) -> str | None:
+        """Why the run of this log did not end by itself (its loop process killed or lost, the
+        log cut short), with its last tick; None for a run that ended by itself (completed,
+        stopped or faulted: the loop safe-stopped and wrote the closing record)."""
+        if self.end is not None and self.end.get("exit_reason") != "loop_lost":
+            return None
+        last = "no tick logged"
+        if len(self.data):
+            t = float(self.data[-1, 0])
+            period = self.header.get("period")
+            last = f"its last tick {round(t / period)} (t = {t:.6g} s)" \
+                if isinstance(period, (int, float)) and period > 0 else f"its last t = {t:.6g} s"
+        if self.end is None:
+            return f"it ends without its closing record (the run and its companion killed or " \
+                   f"crashed); {last}"
+        why = self.end.get("message") or "it ended without its end record"
+        return f"its loop process was killed or lost ({why}): no safe stop is recorded; {last}"
+
 
 class LogError(Exception):
     """The file is not a readable rtloop run log."""
@@ -359,11 +381,10 @@ def _unpack(payload: bytes) -> Any:
     return msgpack.unpackb(payload, raw=False, strict_map_key=True)
 
 
-def _records(buf: mmap.mmap):
-    """(offset, seq, rows_before, object) of each good record, and (offset, size) of each
-    stretch between them that is not one (None as the object)."""
+def _records(buf: mmap.mmap, pos: int = 0):
+    """(offset, seq, rows_before, object) of each good record from ``pos`` on, and (offset,
+    None, None, size) of each stretch between them that is not one."""
     size = len(buf)
-    pos = 0
     bad_from: int | None = None
     header_size = _FRAME.size
     while pos < size:
@@ -472,6 +493,76 @@ def _read_framed(path: Path, buf: mmap.mmap) -> RunLog:
     if end_rows is not None and end_rows != last_rows:
         damage.append(Damage("missing", len(buf), 0, end_rows - last_rows, None, last_row, None))
     return _assemble(path, header, rows, events, end, truncated, damage)
+
+
+@dataclass
+class LogTail:
+    """Where another writer left a log: its whole records end at ``offset`` (a partial record
+    after it is to be cut off), ``records`` and ``rows`` of them; the time of its last row
+    (None: none), and the event maps after that row. ``closed``: it ends with its closing map
+    (a companion's loss note does not count: ``offset`` is before it)."""
+
+    offset: int
+    records: int
+    rows: int
+    last_t: float | None
+    events: list[dict[str, Any]]
+    closed: bool
+
+
+TAIL_WINDOW = 1 << 20  # bytes read back from the end of a log to find its last row
+
+
+def log_tail(path: str | Path) -> LogTail:
+    """:class:`LogTail` of the log at ``path``, from its last bytes (a larger stretch only if
+    they hold no row). Raises LogError for a file with no whole record."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            window = TAIL_WINDOW
+            while True:
+                start = max(0, len(buf) - window)
+                tail = _tail_from(buf, buf.find(SYNC, start) if start else 0)
+                if tail is not None and (tail.last_t is not None or start == 0):
+                    return tail
+                if start == 0:
+                    raise LogError(f"{path}: no whole record to continue from")
+                window *= 8
+    except (OSError, ValueError) as exc:  # ValueError: mmap of an empty file
+        raise LogError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+
+
+def _tail_from(buf: mmap.mmap, pos: int) -> LogTail | None:
+    if pos < 0:
+        return None
+    tail: LogTail | None = None
+    before_loss: tuple[int, int, int] | None = None  # a loss note: where it starts, its counters
+    for offset, seq, rows_before, obj in _records(buf, pos):
+        if seq is None:
+            continue  # damage inside the file, or the torn tail: cut off after the last good
+        end = offset + _FRAME.size + _FRAME.unpack_from(buf, offset)[1]
+        if tail is None:
+            tail = LogTail(end, seq + 1, rows_before, None, [], False)
+        tail.offset, tail.records, tail.rows, tail.closed = end, seq + 1, rows_before, False
+        if isinstance(obj, list):
+            tail.rows += 1
+            tail.events = []
+            if obj and isinstance(obj[0], (int, float)):
+                tail.last_t = float(obj[0])
+            before_loss = None
+        elif isinstance(obj, dict) and "end" in obj:
+            end_map = obj["end"] if isinstance(obj["end"], dict) else {}
+            if end_map.get("exit_reason") == "loop_lost":  # continue before the loss note
+                tail.offset, tail.records, tail.rows = before_loss or (offset, seq, rows_before)
+                if before_loss is not None:
+                    tail.events = tail.events[:-1]
+            else:
+                tail.closed = True
+            before_loss = None
+        elif isinstance(obj, dict) and obj.get("format") != FORMAT:
+            tail.events.append(obj)
+            before_loss = (offset, seq, rows_before) if obj.get("event") == "loop_lost" else None
+    return tail
 
 
 def _partial(buf: mmap.mmap, offset: int) -> bool:

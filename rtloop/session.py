@@ -20,12 +20,24 @@ control channel and its CURVE/ZAP authentication) lives in the companion
 outcome: in real time the run faults at once with exit 8 ("the run log's ring is full: the
 recorder fell behind"), never a blocked tick or a lost row; in lockstep (virtual time, where
 waiting costs nothing real) the tick waits for room, at most :data:`LOCKSTEP_FULL_WAIT` s.
+
+The loop watches its companion (:class:`CompanionWatch`): in real time each tick reads the
+out-ring's reader index, memory only, and a companion that takes no tick for ``[run.companion]
+stale_ms`` (killed, stopped, stuck) stops the run safely with exit 8, its state named after the
+stop (its wait status, /proc). The end of a run waits for the companion to finish the log only
+while it makes progress (``end_wait``). A companion that did not finish is ended (SIGKILL) and
+the loop process writes the rest of the log itself (:meth:`RingRecorder.finish_log`): the ring
+is in shared memory and outlives the companion, and its slots keep the records the companion
+read but had not written yet, so the log holds every tick that reached the driver.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import dataclasses
+import functools
+import gc
 import json
 import math
 import os
@@ -49,7 +61,8 @@ from rtloop.runlog import plain, run_header
 
 RING_FULL = "the run log's ring is full: the recorder fell behind"
 LOCKSTEP_FULL_WAIT = 30.0  # s a lockstep tick waits for the companion before it is a fault
-CLOSE_WAIT = 10.0  # s, after the safe stop, for room for the end record and the companion
+KILL_WAIT = 5.0  # s for a companion to be gone after SIGKILL before the loop writes its log
+ENDING_WAIT = 0.5  # s for a companion that stopped taking ticks but runs, to say if it ends
 READY_TIMEOUT = 60.0  # s for the companion's ready line
 RING_SECONDS = 10.0  # default ring length: this many seconds of ticks
 MIN_RECORDS = 16
@@ -58,10 +71,43 @@ TIMING_FIELDS = 7
 LOG_FAILED = 7  # in-ring kind: the run log cannot be written (utf-8 message)
 
 
+@functools.cache
+def freeze_at_exit() -> None:
+    """Once per process: at its exit, every object into gc's permanent generation, so that the
+    interpreter's last collections skip numpy's and scipy's (1.6-2 s of a run's exit on this
+    machine under load, 0.2 s so): a run that stopped ends at once."""
+    atexit.register(gc.freeze)
+
+
 def shm_directory() -> Path:
     """A private directory (mode 700) for the rings: on /dev/shm when there is one."""
     base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
     return Path(tempfile.mkdtemp(prefix="rtloop-run-", dir=base))
+
+
+class CompanionWatch:
+    """Whether the companion still takes the ticks, decided from memory reads alone.
+
+    :meth:`look`, once a tick: the out-ring's reader index (``consumed``), the records written
+    so far and the tick's time (s). The index must move whenever records wait for it; the time
+    since it last moved is counted, each look adding at most ``max_step`` s, so that a stall of
+    the whole machine (the loop itself woke late) is not held against the companion.
+    """
+
+    def __init__(self, bound: float, max_step: float) -> None:
+        self.bound, self.max_step = bound, max_step
+        self.consumed = -1
+        self.waited = 0.0
+        self.last = math.inf
+
+    def look(self, consumed: int, written: int, now: float) -> bool:
+        """True once records have waited with the index still for more than ``bound`` s."""
+        step, self.last = min(max(now - self.last, 0.0), self.max_step), now
+        if consumed != self.consumed or consumed >= written:
+            self.consumed, self.waited = consumed, 0.0
+            return False
+        self.waited += step
+        return self.waited > self.bound
 
 
 class RingRecorder:
@@ -69,40 +115,55 @@ class RingRecorder:
     out-ring, the companion's messages (stop, changes, the log's failure) from the in-ring.
 
     ``record(row)`` packs the row and the tick's timing into the next slot: memory stores
-    only. ``error`` is set when the ring is full or the companion says the log failed; the
-    loop checks it after every tick and faults with exit 8.
+    only, and with ``watch`` a look at the companion (:class:`CompanionWatch`, memory reads
+    only). ``error`` is set when the ring is full, the companion took no tick for the watch's
+    bound or says the log failed; the loop checks it after every tick and faults with exit 8.
+    ``log_path``: the run log the companion writes, which the loop finishes if the companion
+    does not (:meth:`close`); ``end_wait``: s the end waits for a companion that makes no
+    progress.
     """
 
     def __init__(self, out_path: Path, in_path: Path, columns: Sequence[str], timing: Any,
-                 lockstep: bool, companion: Companion | None = None) -> None:
+                 lockstep: bool, companion: Companion | None = None,
+                 watch: CompanionWatch | None = None, log_path: Path | None = None,
+                 end_wait: float = 5.0) -> None:
         self.out = ring.RingWriter(out_path)
         self.inbox = ring.RingReader(in_path)
         self.row = struct.Struct(f"<{TIMING_FIELDS + len(columns)}d")
         self.timing = timing
         self.lockstep = lockstep
         self.companion = companion
+        self.watch = watch
+        self.log_path = log_path
+        self.end_wait = end_wait
         self.error: str | None = None
+        self.log_failed = False  # the companion said the log cannot be written
         self.loop: Any = None  # for stop requests and changes
+        # What did not fit the ring (the row of the tick that found it full, the events after
+        # it), for the loop to write if it finishes the log; and what it says about that.
+        self.unsent: list[Any] = []
+        self.notes: list[str] = []
         self._packer = msgpack.Packer(use_bin_type=True)
 
     # -------------------------------------------------------------- out: rows and events
 
     def record(self, row: Sequence[float]) -> None:
         """Commit one tick's row; never blocks in real time (a full ring sets ``error``)."""
+        watch = self.watch
+        if watch is not None and self.error is None and watch.look(
+                self.out.consumed(), self.out.position,
+                row[0] + self.timing.last_lateness * 1e-9):  # the tick's time: its due + late
+            self.error = f"no tick reached the companion process for {watch.bound * 1e3:g} ms"
         if self._put_row(row):
             return
         if not (self.lockstep and self._wait_for_room(LOCKSTEP_FULL_WAIT) and self._put_row(row)):
+            self.unsent.append(row)
             self._full()
 
     def _full(self) -> None:
-        """The ring is full: the recorder fell behind, or its process is gone (one waitpid,
-        on this failure path only)."""
-        if self.error:
-            return
-        companion = self.companion
-        if companion is not None and not companion.alive():
-            self.error = companion.failure() or "the companion process ended"
-        else:
+        """The ring is full: the recorder fell behind, or its process is gone (said after the
+        stop: :meth:`explain`)."""
+        if not self.error:
             self.error = RING_FULL
 
     def _put_row(self, row: Sequence[float]) -> bool:
@@ -115,29 +176,68 @@ class RingRecorder:
         """Commit an event (a change applied, the reason a run ended): rare, not per tick."""
         self._message(ring.EVENT, {"event": kind, **fields})
 
+    def explain(self, message: str) -> str:
+        """After the safe stop: a failure of the companion's side said with its state (killed
+        by signal N, exited with N, stopped), when that is what it is."""
+        companion = self.companion
+        if companion is None or self.log_failed or message != self.error:
+            return message
+        if companion.alive() and not companion.stopped():
+            companion.wait(ENDING_WAIT)  # it may be on its way out (asked to stop, it closes)
+        state = companion.state()
+        if self.watch is not None and message.startswith("no tick reached"):
+            ms = f"{self.watch.bound * 1e3:g} ms"
+            self.error = f"the companion process is running but took no tick for {ms} " \
+                "(starved of CPU, or stuck)" if state == "is running" else \
+                f"the companion process {state}; no tick reached the run log, telemetry " \
+                f"or control channel for {ms}"
+        elif message == RING_FULL and state != "is running":
+            self.error = f"the companion process {state}; the run log's ring filled up " \
+                "without it"
+        return self.error
+
     def close(self, summary: dict[str, Any] | None) -> None:
         """Commit the end record (the run's summary), then wait for the companion to write
-        it and exit; a failure it reports becomes ``error``."""
-        self._message(ring.END, summary if summary is not None else {})
-        if self.companion is not None:
-            self._wait_for_companion()
-            self.take_messages()
-            failure = self.companion.failure()
+        it and exit; a failure it reports becomes ``error``. A companion that does not finish
+        (it ended before the end record, is stopped, or made no progress for ``end_wait`` s)
+        is a failure too: it is ended and the loop writes the rest of the log itself."""
+        summary = summary if summary is not None else {}
+        self._message(ring.END, summary)
+        companion = self.companion
+        if companion is None:
+            return
+        self._wait_for_companion()
+        self.take_messages()
+        code = companion.process.poll() if companion.process is not None else 0
+        if code is not None and (self.log_failed or code == 0 and not self.unsent
+                                 and self.out.consumed() >= self.out.position):
+            failure = companion.failure()  # it finished (or said why it could not)
             if failure and not self.error:
                 self.error = failure
+            return
+        state = companion.state()
+        companion.kill()
+        loop, found = self.loop, None
+        if self.error is None:  # found here, at the end: logged with the rest
+            self.error = "the companion process did not finish the run log: " + (
+                f"no progress for {self.end_wait:g} s after the run's end (it is running: "
+                "stuck)" if state == "is running" else f"it {state}")
+            found = (loop.ticks_done if loop is not None else 0, self.error)
+        if self.log_path is not None and not companion.alive():
+            self.finish_log(summary, loop.ticks_run if loop is not None else None, found)
 
     def _wait_for_companion(self) -> None:
         """Until the companion has written everything and exited: as long as it makes
         progress through the ring (a lockstep run may leave it far behind), else at most
-        CLOSE_WAIT s (1 s if it is already known to be stuck)."""
-        patience = 1.0 if self.error == RING_FULL else CLOSE_WAIT
+        ``end_wait`` s; not at all once it is stopped (SIGSTOP)."""
+        companion = self.companion
         consumed, since = self.out.consumed(), time.monotonic()
-        while self.companion is not None and self.companion.alive():
-            self.companion.wait(0.1)
+        while companion is not None and companion.alive() and not companion.stopped():
+            companion.wait(0.05)
             now, position = time.monotonic(), self.out.consumed()
             if position != consumed:
                 consumed, since = position, now
-            elif now - since > patience:
+            elif now - since > self.end_wait:
                 return
 
     def _message(self, kind: int, value: dict[str, Any]) -> None:
@@ -145,14 +245,113 @@ class RingRecorder:
             data = self._packer.pack(value)
         except (TypeError, ValueError, OverflowError):
             data = self._packer.pack(plain(value))
-        if self.out.put_message(kind, data):
-            return
+        if not self.unsent and self.out.put_message(kind, data):
+            return  # (once something did not fit, what follows waits behind it, in order)
         running = self.loop is not None and self.loop.state.value == "running"
-        wait = (1.0 if self.error == RING_FULL else CLOSE_WAIT) if not running \
-            else LOCKSTEP_FULL_WAIT if self.lockstep else 0.0
+        gone = self.companion is not None and (not self.companion.alive()
+                                               or self.companion.stopped())
+        wait = 0.0 if self.unsent or (gone and not running) else \
+            self.end_wait if not running else LOCKSTEP_FULL_WAIT if self.lockstep else 0.0
         if not (wait and self._wait_for_room(wait, len(data) // self.out.payload_bytes + 1)
                 and self.out.put_message(kind, data)):
+            if kind != ring.END:  # (the loop writes its own end if it finishes the log)
+                self.unsent.append(value)
             self._full()
+
+    def finish_log(self, summary: dict[str, Any], ticks_run: int | None,
+                   failure: tuple[int, str] | None = None) -> None:
+        """The companion is gone before the end of the log: continue the log after its last
+        whole record (a record it was writing when it died is cut off) with the records the
+        ring still holds after the log's last row, what did not fit the ring, and the end
+        (:func:`rtloop.runlog.log_tail`; the reader's checksums and counters hold).
+
+        ``ticks_run``: the rows the loop recorded, so that rows the ring no longer holds are
+        counted as missing there; ``failure``: (tick, message) of a failure found at the end,
+        logged as an event and, over a run that completed, in the end's summary (exit 8)."""
+        from rtloop.runlog import LogError, LogWriter, log_tail
+
+        assert self.log_path is not None
+        try:
+            tail = log_tail(self.log_path)
+        except LogError as exc:
+            self.notes.append(f"rtloop: the loop process cannot finish the run log: {exc}")
+            return
+        if tail.closed:
+            return  # the companion wrote the end before it went
+        left, start = self._left_in_ring()
+        found = None
+        if tail.last_t is None and start == 0:
+            found = -1  # the log has no row yet and the ring holds every record from the first
+        elif tail.last_t is not None:
+            found = next((i for i in range(len(left) - 1, -1, -1)
+                          if left[i][0] == ring.ROW and left[i][1][0] == tail.last_t), None)
+        if found is None:  # the ring no longer holds the log's last row: the rows after its time
+            first = next((i for i, (kind, item) in enumerate(left) if kind == ring.ROW
+                          and (tail.last_t is None or item[0] > tail.last_t)), len(left))
+            left = left[first:]
+        else:
+            left = left[found + 1:]
+            matched = 0  # events the log has after its last row (the companion wrote them)
+            for event in tail.events:
+                if matched < len(left) and left[matched] == (ring.EVENT, event):
+                    matched += 1
+            left = left[matched:]
+        items = [item for kind, item in left if kind != ring.END] + self.unsent
+        rows = sum(1 for item in items if isinstance(item, list))
+        # (rows lost only if the ring was written over before the log caught up)
+        lost = max(0, ticks_run - tail.rows - rows) if ticks_run is not None else 0
+        end = plain(summary)
+        if failure is not None:
+            tick, message = failure
+            items.append({"event": "log", "tick": tick, "message": message})
+            if end.get("exit_code") == int(ExitCode.OK):
+                end.update(exit_code=int(ExitCode.LOG), exit_reason="log", message=message)
+        try:
+            with open(self.log_path, "r+b") as f:
+                f.truncate(tail.offset)
+                f.seek(tail.offset)
+                writer = LogWriter(f, None, records=tail.records + lost, rows=tail.rows + lost)
+                f.write(b"".join([*(writer.pack(plain(item)) for item in items),
+                                  writer.end(end)]))
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as exc:
+            self.notes.append(f"rtloop: the loop process cannot finish the run log "
+                              f"{self.log_path}: {exc.strerror or exc}")
+            return
+        self.notes.append(f"rtloop: the loop process wrote the end of the run log: {rows} "
+                          f"tick{'s' if rows != 1 else ''} the companion had not"
+                          + (f" ({lost} lost)" if lost else ""))
+
+    def _left_in_ring(self) -> tuple[list[tuple[int, Any]], int]:
+        """Every record the out-ring's slots still hold, oldest first, as (kind, the row as a
+        list | the event map), and the position of the first: the records the companion read
+        are there until the loop writes over them."""
+        reader = ring.RingReader(self.out.path)
+        start = max(0, self.out.position - self.out.capacity)
+        reader.position = start  # (a reader of our own; the companion's is gone)
+        left: list[tuple[int, Any]] = []
+        parts: list[bytes] = []
+        try:
+            while (record := reader.get()) is not None:
+                kind, payload = record
+                if kind == ring.EVENT_PART:
+                    parts.append(payload)
+                    continue
+                if parts:  # (the first parts of a message at the start may be overwritten)
+                    payload, parts = b"".join(parts) + payload, []
+                if kind == ring.ROW and len(payload) == self.row.size:
+                    left.append((kind, list(self.row.unpack(payload)[TIMING_FIELDS:])))
+                elif kind in (ring.EVENT, ring.END):
+                    try:
+                        value = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+                    except (ValueError, msgpack.UnpackException):
+                        continue
+                    if isinstance(value, dict):
+                        left.append((kind, value))
+        finally:
+            reader.close()
+        return left, start
 
     def _wait_for_room(self, seconds: float, records: int = 1) -> bool:
         deadline = time.monotonic() + seconds
@@ -178,6 +377,7 @@ class RingRecorder:
             if kind == ring.STOP and self.loop is not None:
                 self.loop.request_stop(payload.decode("utf-8", "replace") or "the companion")
             elif kind == LOG_FAILED:
+                self.log_failed = True
                 self.error = self.error or payload.decode("utf-8", "replace")
             elif kind == ring.CHANGE and self.loop is not None:
                 self._apply_change(payload, k)
@@ -263,7 +463,34 @@ class Companion:
         code = None if self.process is None else self.process.poll()
         if code is None:
             return "still running"
-        return f"killed by signal {-code}" if code < 0 else f"exit {code}"
+        return f"killed by signal {-code}" if code < 0 else f"exited with {code}"
+
+    def state(self) -> str:
+        """What became of the process, for a message: "ended (killed by signal 9)", "ended
+        (exited with 3: its last words)", "is stopped (SIGSTOP)", "is running", ... (a waitpid
+        and /proc: not for the tick)."""
+        if self.process is None:
+            return "never started"
+        code = self.process.poll()
+        if code is not None:
+            return f"ended ({self.describe()}{self.tail() if code > 0 else ''})"
+        return {"T": "is stopped (SIGSTOP)", "t": "is stopped (traced)",
+                "D": "is blocked in the kernel (uninterruptible sleep)"}.get(
+                    _task_state(self.process.pid), "is running")
+
+    def stopped(self) -> bool:
+        """Whether the process is stopped (SIGSTOP, a tracer): it will not move by itself."""
+        return self.process is not None and self.process.poll() is None \
+            and _task_state(self.process.pid) in ("T", "t")
+
+    def kill(self) -> None:
+        """SIGKILL (a stopped process too) and reap it, at most KILL_WAIT s: gone, it writes
+        nothing more."""
+        process = self.process
+        if process is not None and process.poll() is None:
+            process.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(timeout=KILL_WAIT)
 
     def notes(self) -> list[str]:
         """What the companion told its stderr for the operator (``rtloop: ...`` lines, e.g.
@@ -302,6 +529,16 @@ class Companion:
                 process.wait()
         if process.stdout is not None:
             process.stdout.close()
+
+
+def _task_state(pid: int) -> str:
+    """The state letter of /proc/PID/stat (R, S, D, T, t, Z, ...); "" if it cannot be read."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_bytes()
+    except OSError:
+        return ""
+    fields = stat[stat.rfind(b")") + 1:].split()
+    return fields[0].decode("ascii", "replace") if fields else ""
 
 
 @dataclasses.dataclass
@@ -434,8 +671,13 @@ class RunSession:
                              ExitCode(int(ready.get("exit", ExitCode.INTERNAL))))
         self.notes += [str(n) for n in ready.get("notes", [])]
         self.warnings += [str(w) for w in ready.get("warnings", [])]
-        self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing,
-                                     config.run.clock == "lockstep", companion)
+        settings, lockstep = config.run.companion, config.run.clock == "lockstep"
+        # in real time, a look at the companion each tick; each look counts at most two periods
+        # (or the tick's own time of an overrun) against it
+        watch = None if lockstep else CompanionWatch(settings.stale_ms * 1e-3,
+                                                     2 * config.run.period)
+        self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing, lockstep,
+                                     companion, watch, options.log_path, settings.end_wait)
         self.recorder.loop = loop
         self.stack.callback(self.recorder.release)
         loop.recorder = loop.inbox = self.recorder
@@ -477,8 +719,11 @@ class RunSession:
         ``warnings`` holds what the companion said at its end."""
         from rtloop.loop import stop_on_signals
 
+        freeze_at_exit()
         with stop_on_signals(self.loop):
             result = self.loop.run()
         if self.companion is not None:
             self.warnings += self.companion.notes()
+        if self.recorder is not None:
+            self.warnings += self.recorder.notes
         return result

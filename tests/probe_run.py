@@ -9,9 +9,11 @@ loop process while the run is going on:
 - for the ticks A <= k < B of ``--mark`` it calls ``os.stat("/rtloop-probe-mark/K")`` before the
   tick, a marker an strace of the process can find (the stat fails: nothing else happens);
 - with ``--ticks-fd`` it writes each tick number whose ``driver.write`` returned (8 bytes) to
-  that fd, so that a test that SIGKILLs the run knows which ticks reached the driver.
+  that fd, so that a test that SIGKILLs the run knows which ticks reached the driver, and -1
+  once ``driver.safe_stop`` returned.
 
-PROBE.json gets ``{"pid", "exit_code", "samples": [...], "vm_hwm_kb"}`` when main returns.
+PROBE.json gets ``{"pid", "exit_code", "samples": [...], "vm_hwm_kb", "last_written"}`` when
+main returns (``last_written``: the driver's last voltages, after its safe stop).
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ def probe() -> int:
     ticks_fd = opts.ticks_fd
     pack = struct.Struct("<q").pack
     current = [0]
+    drivers: list = []
 
     def tick(self: loop_module.Loop, k: int) -> None:
         if k in mark:
@@ -84,19 +87,30 @@ def probe() -> int:
             samples.append({"tick": k, "threads": [t.name for t in threading.enumerate()],
                             "tasks": tasks(), "sockets": sockets(), "vm_hwm_kb": vm_hwm_kb()})
         current[0] = k
+        if not drivers:
+            drivers.append(self.driver)
         if ticks_fd is not None and not hasattr(self.driver, "_probe_write"):
             write = self.driver._probe_write = self.driver.write
+            safe_stop = self.driver.safe_stop
 
             def written(voltages: object) -> None:
                 write(voltages)
                 os.write(ticks_fd, pack(current[0]))  # reached the driver, not yet logged
+
+            def stopped() -> object:
+                account = safe_stop()
+                os.write(ticks_fd, pack(-1))
+                return account
             self.driver.write = written
+            self.driver.safe_stop = stopped
         original_tick(self, k)
 
     loop_module.Loop.tick = tick  # type: ignore[method-assign]
     code = main(run_args)
+    last = list(getattr(drivers[0], "last_written", [])) if drivers else None
     Path(opts.out).write_text(json.dumps({"pid": os.getpid(), "exit_code": code,
-                                          "samples": samples, "vm_hwm_kb": vm_hwm_kb()}))
+                                          "samples": samples, "vm_hwm_kb": vm_hwm_kb(),
+                                          "last_written": last}))
     return code
 
 

@@ -334,7 +334,8 @@ def test_sigkill_of_the_loop_process_leaves_every_tick_that_reached_the_driver(t
 
 def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
     """The companion stopped (SIGSTOP) under a realtime run with a 0.1 s ring: the ring fills
-    and the run stops safely with exit 8 and the reason, instead of blocking or dropping."""
+    (or the loop's watch of the companion trips first) and the run stops safely with exit 8
+    naming the stopped companion, instead of blocking; the loop writes the log's rest."""
     log = tmp_path / "full.rtlog"
     proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
                              *OFFLINE_ARGS,
@@ -354,10 +355,14 @@ def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
         proc.kill()
         kill_companions(str(log))
     assert proc.returncode == ExitCode.LOG, err
-    assert "the run log's ring is full: the recorder fell behind (exit 8)" in err
+    assert "the companion process is stopped (SIGSTOP)" in err, err
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["exit_reason"] == "log" and summary["ticks"] < 12000
-    consecutive_ticks(read_log(log))  # what was written is whole, in order
+    # every tick that ran, but the few the companion had read and not yet written when the
+    # loop wrote over their slots (a ring this short holds no more): counted where they were
+    run = read_log(log)
+    assert len(run.data) + run.rows_lost == summary["ticks_run"], run.problems()
+    assert {d.kind for d in run.damage} <= {"missing"} and run.end["exit_code"] == 8
 
 
 def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):

@@ -1,0 +1,510 @@
+"""The loop watches its companion (rtloop/session.py): killed, stopped, exited or stuck, the run
+stops safely within the bound with exit 8 naming what became of it, and the loop writes the
+rest of the log itself, so that the log holds every tick that reached the driver; the end of a
+run never waits silently on a companion that does not finish; ``rtloop export`` says a run that
+did not end by itself is such, and ``--strict`` refuses it.
+
+The realtime runs use the in-process plant, observed from inside the loop's process by
+tests/probe_run.py (the ticks whose ``driver.write`` returned, the safe stop, the last voltages).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from runs import OFFLINE_ARGS
+from test_isolation import companions_of, kill_companions, probe, probed
+
+from rtloop import ring
+from rtloop.cli import main
+from rtloop.config import load_config
+from rtloop.errors import ConfigError, ExitCode
+from rtloop.runlog import FORMAT, LogWriter, read_log
+from rtloop.session import TIMING_FIELDS, Companion, CompanionWatch, RingRecorder
+from rtloop.timing import TimingStats
+
+ROOT = Path(__file__).resolve().parent.parent
+STEP = ROOT / "configs" / "step.toml"
+PYTHON = sys.executable
+PERIOD = 0.005
+
+
+# ------------------------------------------------------------------ the watch itself, fake time
+
+# Times and bounds that binary floating point holds exactly, so that the tick a look trips at
+# is exact: a period of 2**-7 s, a bound of 16 periods.
+T = 2.0 ** -7
+BOUND = 16 * T
+
+
+def looks(watch: CompanionWatch, steps) -> list[bool]:
+    """``watch.look`` for each (consumed, written, now) of ``steps``."""
+    return [watch.look(consumed, written, now) for consumed, written, now in steps]
+
+
+def test_a_companion_that_keeps_up_or_has_nothing_to_take_is_never_stale():
+    watch = CompanionWatch(BOUND, 2 * T)
+    # it takes each row within a tick: one behind at each look
+    assert not any(looks(watch, [(k, k + 1, k * T) for k in range(100_000)]))
+    # caught up and idle: the index still, nothing waiting
+    assert not any(looks(watch, [(7, 7, (100_000 + k) * T) for k in range(1000)]))
+
+
+def test_a_companion_that_stops_taking_is_stale_after_the_bound_exactly():
+    watch = CompanionWatch(BOUND, 2 * T)
+    steps = [(k, k, k * T) for k in range(50)]  # keeps up to tick 49, then nothing moves
+    steps += [(49, k, k * T) for k in range(50, 100)]
+    result = looks(watch, steps)
+    first = result.index(True)
+    # the index last moved at tick 49; 16 periods later the records have waited the bound,
+    # one more period and they waited longer: tick 49 + 17
+    assert first == 49 + 17 and all(result[first:])
+
+
+def test_a_stall_of_the_whole_machine_is_not_held_against_the_companion():
+    """The loop itself wakes a second late (the machine stalled): a look counts at most
+    max_step, so the companion, which could not run either, is not stale; it is, only if it
+    still does not move for the bound once the loop runs again."""
+    watch = CompanionWatch(BOUND, 2 * T)
+    assert not any(looks(watch, [(k, k + 1, k * T) for k in range(10)]))
+    assert not watch.look(9, 11, 9 * T + 1.0)  # a second later, two rows waiting
+    assert not watch.look(11, 12, 10 * T + 1.0)  # it moved: counting starts again
+    # the ticks a catch-up policy runs back to back after a stall: little time, no trip
+    assert not any(looks(watch, [(11, 12 + i, 10 * T + 1.0 + i * 1e-5) for i in range(200)]))
+    # a companion that does not move once the machine runs again: the bound, then stale
+    watch = CompanionWatch(BOUND, 2 * T)
+    watch.look(5, 5, 0.0)
+    result = looks(watch, [(5, 6, 1.0 + k * T) for k in range(30)])
+    assert result.index(True) == 15  # the first look counts 2 T (its cap), then T each: 17 T
+
+
+def test_the_loops_own_overruns_delay_the_trip_but_never_make_one():
+    """Ticks that run every 3 periods (skip policy under load): each look counts at most 2
+    periods, so the trip comes later in wall time than the bound, never sooner."""
+    watch = CompanionWatch(BOUND, 2 * T)
+    watch.look(0, 0, 0.0)
+    result = looks(watch, [(0, 1, 3 * k * T) for k in range(1, 20)])
+    assert result.index(True) == 8  # 9 looks x 2 T > 16 T, at 27 T of wall time
+
+
+# ------------------------------------------------------------------ the settings
+
+
+def test_the_companion_bounds_are_declared_settings_checked_with_their_key():
+    config = load_config(STEP)
+    assert config.run.companion.stale_ms == 100.0 and config.run.companion.end_wait == 5.0
+    assert load_config(STEP, ["run.companion.stale_ms=250"]).run.companion.stale_ms == 250.0
+    for override, problem in (("run.companion.stale_ms=5", "at least two periods (10 ms"),
+                              ("run.companion.stale_ms=0", "must be >= 1"),
+                              ("run.companion.stale_ms=1e9", "must be <= 60000"),
+                              ('run.companion.stale_ms="x"', "must be a number"),
+                              ("run.companion.end_wait=0", "must be > 0"),
+                              ("run.companion.stale=100", "unknown key")):
+        with pytest.raises(ConfigError) as info:
+            load_config(STEP, [override])
+        assert problem in str(info.value), (override, str(info.value))
+        assert info.value.key.startswith("run.companion.")
+    # a period of 0.1 s: 100 ms is less than two of them
+    with pytest.raises(ConfigError, match="run.companion.stale_ms: must be at least two"):
+        load_config(STEP, ["run.period=0.1"])
+
+
+def test_a_bad_stale_bound_is_exit_2_naming_the_key(tmp_path, capsys):
+    code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log",
+                 "--set", "run.companion.stale_ms=-1"])
+    assert code == ExitCode.CONFIG
+    assert "run.companion.stale_ms" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ what became of it
+
+
+def companion_running(tmp_path: Path, code: str) -> Companion:
+    """A session's Companion whose process is ``python -c CODE`` (a real process)."""
+    companion = Companion([], tmp_path, None)
+    with open(companion.stderr_path, "wb") as err:
+        companion.process = subprocess.Popen([PYTHON, "-c", code], stderr=err)
+    return companion
+
+
+def test_the_companions_state_is_read_off_its_wait_status_and_proc(tmp_path):
+    exited = companion_running(tmp_path, "import sys; sys.exit('rtloop: no disk')")
+    exited.process.wait()
+    assert exited.state() == "ended (exited with 1: rtloop: no disk)"
+    crashed = companion_running(tmp_path, "import sys; sys.exit(3)")
+    crashed.process.wait()
+    assert crashed.state().startswith("ended (exited with 3")
+    sleeper = companion_running(tmp_path, "import time; time.sleep(60)")
+    try:
+        assert sleeper.state() == "is running" and not sleeper.stopped()
+        os.kill(sleeper.process.pid, signal.SIGSTOP)
+        deadline = time.monotonic() + 10
+        while not sleeper.stopped() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sleeper.state() == "is stopped (SIGSTOP)" and sleeper.stopped()
+        sleeper.kill()  # a stopped process too: gone, reaped
+        assert sleeper.state() == "ended (killed by signal 9)" and not sleeper.alive()
+    finally:
+        sleeper.process.kill()
+        sleeper.process.wait()
+
+
+# ------------------------------------------------------------------ the loop finishes the log
+
+COLUMNS = ["t", "joint1.position"]
+HEADER = {"format": FORMAT, "version": 2, "columns": COLUMNS, "period": PERIOD}
+
+
+class Rig:
+    """A run's two rings and its log as the loop and the companion leave them: the loop put
+    ``ticks`` rows (and events) into the out-ring, the companion took ``taken`` records and
+    wrote ``written`` of them into the log (the last of them cut after ``torn`` bytes)."""
+
+    def __init__(self, tmp_path: Path, capacity: int = 256) -> None:
+        self.out, self.inbox = tmp_path / "out.ring", tmp_path / "in.ring"
+        self.log = tmp_path / "run.rtlog"
+        ring.create(self.out, capacity, 8 * (TIMING_FIELDS + len(COLUMNS)))
+        ring.create(self.inbox, 4, 64)
+        self.writer = ring.RingWriter(self.out)
+        self.row = struct.Struct(f"<{TIMING_FIELDS + len(COLUMNS)}d")
+        self.records: list = []  # what went into the ring, in order
+
+    def put_row(self, k: int) -> None:
+        row = [k * PERIOD, 0.5 * k]
+        assert self.writer.try_put(ring.ROW, self.row, *([0.0] * TIMING_FIELDS), *row)
+        self.records.append(row)
+
+    def put_event(self, event: dict) -> None:
+        import msgpack
+
+        assert self.writer.put_message(ring.EVENT, msgpack.packb(event))
+        self.records.append(event)
+
+    def companion(self, taken: int, written: int, torn: int = 0, tail: list = ()) -> None:
+        """The companion took ``taken`` records and wrote ``written`` of them (plus ``tail``,
+        records of its own) to the log; the next one cut after ``torn`` bytes."""
+        reader = ring.RingReader(self.out)
+        for _ in range(taken):
+            assert reader.get() is not None
+        reader.close()
+        with open(self.log, "wb") as f:
+            log = LogWriter(f, HEADER)
+            f.write(b"".join(log.pack(item) for item in [*self.records[:written], *tail]))
+            if torn:
+                f.write(log.pack(self.records[written])[:torn])
+
+    def recorder(self) -> RingRecorder:
+        return RingRecorder(self.out, self.inbox, COLUMNS, TimingStats(5_000_000), False,
+                            log_path=self.log)
+
+
+def test_the_loop_finishes_a_log_cut_mid_record_with_every_row_once(tmp_path):
+    rig = Rig(tmp_path)
+    for k in range(100):
+        rig.put_row(k)
+        if k == 60:
+            rig.put_event({"event": "set", "tick": 60, "change": 1})
+    # The companion took 91 records (rows 0..89 and the event), wrote rows 0..69 and the
+    # event, and died inside row 70's record: its slots still hold what it had taken.
+    rig.companion(taken=91, written=71, torn=13)
+    recorder = rig.recorder()
+    recorder.finish_log({"exit_code": 8, "exit_reason": "log", "ticks": 100}, ticks_run=100)
+    recorder.release()
+    log = read_log(rig.log)
+    assert log.intact and log.problems() == [], log.problems()
+    assert [row[0] for row in log.data] == [k * PERIOD for k in range(100)]
+    assert log.events == [{"event": "set", "tick": 60, "change": 1}]
+    assert log.end == {"exit_code": 8, "exit_reason": "log", "ticks": 100}
+    assert recorder.notes == ["rtloop: the loop process wrote the end of the run log: 30 ticks "
+                              "the companion had not"]
+
+
+def test_events_the_log_holds_after_its_last_row_are_not_written_twice(tmp_path):
+    rig = Rig(tmp_path)
+    for k in range(20):
+        rig.put_row(k)
+    rig.put_event({"event": "fault", "tick": 20, "message": "a"})
+    rig.put_event({"event": "safe_stop", "tick": 20, "message": "b"})
+    # written: the rows, the first event, one of the companion's own (a request), then dead
+    rig.companion(taken=22, written=21, tail=[{"event": "request", "key": "x"}])
+    recorder = rig.recorder()
+    recorder.finish_log({"ticks": 20}, ticks_run=20, failure=(20, "the companion ended"))
+    recorder.release()
+    log = read_log(rig.log)
+    assert log.intact and len(log.data) == 20
+    assert [e["event"] for e in log.events] == ["fault", "request", "safe_stop", "log"]
+    assert log.events[-1] == {"event": "log", "tick": 20, "message": "the companion ended"}
+
+
+def test_a_completed_run_whose_companion_failed_at_the_end_ends_as_exit_8(tmp_path):
+    rig = Rig(tmp_path)
+    for k in range(10):
+        rig.put_row(k)
+    rig.companion(taken=0, written=0)
+    recorder = rig.recorder()
+    recorder.finish_log({"exit_code": 0, "exit_reason": "completed", "message": "ran"},
+                        ticks_run=10, failure=(10, "it is stopped (SIGSTOP)"))
+    recorder.release()
+    log = read_log(rig.log)
+    assert log.intact and len(log.data) == 10
+    assert log.end == {"exit_code": 8, "exit_reason": "log",
+                       "message": "it is stopped (SIGSTOP)"}
+
+
+def test_rows_the_ring_no_longer_holds_are_counted_missing_where_they_were(tmp_path):
+    """The log fell more than a ring behind (its last row written over): the rows after it
+    that the ring still holds are written, and the counters say exactly how many are not."""
+    rig = Rig(tmp_path, capacity=16)
+    reader = ring.RingReader(rig.out)
+    for k in range(100):
+        rig.put_row(k)
+        assert reader.get() is not None  # taken at once, written to the log much later
+    reader.close()
+    rig.companion(taken=0, written=40)  # the log holds rows 0..39; the ring rows 84..99
+    recorder = rig.recorder()
+    recorder.finish_log({"ticks": 100}, ticks_run=100)
+    recorder.release()
+    log = read_log(rig.log)
+    assert [row[0] for row in log.data] == [k * PERIOD for k in [*range(40), *range(84, 100)]]
+    assert log.rows_lost == 44 and not log.intact
+    assert log.problems() == ["missing: 44 rows (ticks 40..83, between tick 39 (t = 0.195 s) "
+                              "and tick 84 (t = 0.42 s))"]
+
+
+def test_a_log_the_companion_closed_as_lost_is_continued_before_its_loss_note(tmp_path):
+    """A companion asked to stop (SIGTERM) mid-run drains, notes the loop as lost and exits;
+    the loop goes on for a moment, then finishes the log: its rows follow, the note is gone."""
+    rig = Rig(tmp_path)
+    for k in range(30):
+        rig.put_row(k)
+    lost = {"event": "loop_lost", "tick": 20, "message": "the companion was stopped"}
+    rig.companion(taken=20, written=20, tail=[lost])
+    with open(rig.log, "ab") as f:  # its closing record (after the header twice, 20 rows, a note)
+        f.write(LogWriter(f, None, records=23, rows=20).end(
+            {"exit_reason": "loop_lost", "message": "the companion was stopped"}))
+    closed = read_log(rig.log)
+    assert closed.intact and closed.events == [lost] and closed.end["exit_reason"] == "loop_lost"
+    recorder = rig.recorder()
+    recorder.finish_log({"exit_code": 8, "ticks": 30}, ticks_run=30)
+    recorder.release()
+    log = read_log(rig.log)
+    assert log.intact and len(log.data) == 30 and log.events == []
+    assert log.end == {"exit_code": 8, "ticks": 30}
+
+
+def test_the_end_never_waits_silently_on_a_companion_that_makes_no_progress(tmp_path):
+    """A companion that runs but takes nothing (a real process that never reads the ring): the
+    end waits ``end_wait`` s without progress, then it is a failure (exit 8), the process is
+    ended and the loop writes the log's rest."""
+    rig = Rig(tmp_path)
+    for k in range(10):
+        rig.put_row(k)
+    rig.companion(taken=0, written=0)
+    companion = companion_running(tmp_path, "import time; time.sleep(60)")
+    recorder = RingRecorder(rig.out, rig.inbox, COLUMNS, TimingStats(5_000_000), False,
+                            companion, log_path=rig.log, end_wait=0.3)
+    started = time.monotonic()
+    try:
+        recorder.close({"exit_code": 0, "exit_reason": "completed"})
+    finally:
+        companion.process.kill()
+        companion.process.wait()
+    took = time.monotonic() - started
+    recorder.release()
+    assert 0.3 <= took < 3.0, took
+    assert recorder.error == ("the companion process did not finish the run log: no progress "
+                              "for 0.3 s after the run's end (it is running: stuck)")
+    assert companion.process.returncode == -signal.SIGKILL
+    log = read_log(rig.log)
+    assert log.intact and len(log.data) == 10 and log.end["exit_code"] == 8
+
+
+# ------------------------------------------------------------------ real runs, realtime
+
+
+def start_run(tmp_path: Path, *args: str, duration: str = "30"):
+    """A realtime ``rtloop run`` (in-process plant, the log on) under the probe, and the file
+    of the ticks that reached its driver."""
+    log, ticks = tmp_path / "run.rtlog", tmp_path / "ticks"
+    fd = os.open(ticks, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        proc = probe(tmp_path, "run", STEP, *OFFLINE_ARGS, "--clock", "realtime",
+                     "--duration", duration, "--log", log, "--summary", tmp_path / "s.json",
+                     *args, ticks_fd=fd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                     text=True)
+    finally:
+        os.close(fd)
+    return proc, log, ticks
+
+
+def reached(ticks: Path) -> list[int]:
+    """The ticks whose driver.write returned, in order (-1: the safe stop returned)."""
+    data = ticks.read_bytes()
+    return list(struct.unpack(f"<{len(data) // 8}q", data[:len(data) // 8 * 8]))
+
+
+def wait_for_ticks(ticks: Path, n: int, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + 120
+    while ticks.stat().st_size < 8 * n:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+
+
+@contextlib.contextmanager
+def cleaned(proc: subprocess.Popen, log: Path):
+    try:
+        yield
+    finally:
+        for pid in companions_of(str(log)):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+        proc.kill()
+        kill_companions(str(log))
+
+
+def assert_every_tick_that_reached_the_driver_is_logged(tmp_path: Path, log: Path,
+                                                        ticks: Path) -> dict:
+    """The safe stop came after the last write and left 0 V; the log, intact, has one row
+    for each tick that reached the driver and nothing else; the summary counts them."""
+    went = reached(ticks)
+    assert went[-1] == -1 and -1 not in went[:-1]  # the safe stop, after every write
+    assert probed(tmp_path)["last_written"] == [0.0]
+    run = read_log(log)
+    assert run.intact and run.problems() == [], run.problems()
+    assert [round(t / PERIOD) for t in run.column("t")] == went[:-1]
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["ticks_run"] == len(went) - 1 and run.end["ticks_run"] == len(went) - 1
+    assert run.end["exit_code"] == ExitCode.LOG
+    return summary
+
+
+@pytest.mark.parametrize("signum, state", [(signal.SIGKILL, "ended (killed by signal 9)"),
+                                           (signal.SIGSTOP, "is stopped (SIGSTOP)")])
+def test_a_companion_killed_or_stopped_mid_run_stops_it_within_half_a_second(
+        tmp_path, signum, state):
+    """The companion SIGKILLed or SIGSTOPped in a realtime run: the loop sees its ring index
+    stand still, stops safely (0 V) with exit 8 naming the companion's state, ends a stopped
+    one, and writes the ticks the companion had not: all within 0.5 s of the signal."""
+    proc, log, ticks = start_run(tmp_path)
+    with cleaned(proc, log):
+        wait_for_ticks(ticks, 100, proc)
+        os.kill(companions_of(str(log))[0], signum)
+        sent = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
+        assert not companions_of(str(log))  # none left behind, the stopped one included
+    assert proc.returncode == ExitCode.LOG, err
+    assert took < 0.5, (took, err)
+    assert f"the companion process {state}; no tick reached the run log, telemetry or " \
+           "control channel for 100 ms" in err, err
+    assert "the loop process wrote the end of the run log" in err
+    assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
+    events = read_log(log).events
+    assert [e["event"] for e in events] == ["log"] and state in events[0]["message"]
+
+
+def test_an_8_s_run_with_its_companion_stopped_throughout_is_exit_8_not_0(tmp_path):
+    """SIGSTOP of the companion as the first tick reaches the driver: the run stops at once
+    (it ran 8 s and then waited silently ~14 s to end with exit 0 "completed")."""
+    proc, log, ticks = start_run(tmp_path, duration="8")
+    with cleaned(proc, log):
+        wait_for_ticks(ticks, 1, proc)
+        os.kill(companions_of(str(log))[0], signal.SIGSTOP)
+        sent = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
+    assert proc.returncode == ExitCode.LOG, err
+    assert "the companion process is stopped (SIGSTOP)" in err and took < 2.0, (took, err)
+    assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
+
+
+def test_the_end_of_a_run_does_not_hide_a_companion_stopped_during_it(tmp_path):
+    """With the watch's bound longer than the run, the companion SIGSTOPped mid-run: the run
+    completes its 2 s, its end finds the companion stopped at once (no wait), ends it, writes
+    the log's rest, and the run is exit 8, not 0."""
+    proc, log, ticks = start_run(tmp_path, "--set", "run.companion.stale_ms=60000",
+                                 duration="2")
+    with cleaned(proc, log):
+        wait_for_ticks(ticks, 50, proc)
+        os.kill(companions_of(str(log))[0], signal.SIGSTOP)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == ExitCode.LOG, err
+    message = "the companion process did not finish the run log: it is stopped (SIGSTOP)"
+    assert message in err, err
+    summary = assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
+    assert summary["exit_reason"] == "log" and summary["message"] == message
+    assert summary["wall_time"] < 2 + 1.5  # (the end did not wait for it)
+    run = read_log(log)
+    assert run.end["message"] == message and run.events[-1]["message"] == message
+
+
+def test_a_companion_that_exits_mid_run_stops_it_and_is_named_with_its_code(tmp_path):
+    """SIGTERM of the companion alone: it closes the log as if the loop were lost and exits
+    with 0 while the loop still runs. The run stops (exit 8, "exited with 0"), and the loop
+    continues the log before the companion's loss note: every tick, once, intact."""
+    proc, log, ticks = start_run(tmp_path)
+    with cleaned(proc, log):
+        wait_for_ticks(ticks, 100, proc)
+        os.kill(companions_of(str(log))[0], signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == ExitCode.LOG, err
+    assert "the companion process ended (exited with 0" in err, err
+    assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
+    assert "loop_lost" not in [e["event"] for e in read_log(log).events]
+
+
+# ------------------------------------------------------------------ export of a killed run
+
+
+def test_export_strict_of_a_sigkilled_default_run_says_killed_and_its_last_tick(tmp_path,
+                                                                                capsys):
+    """A default run (the daq driver and its emulator child, realtime) SIGKILLed: the
+    companion closes the log as the loop's loss, whole; export says the run did not end by
+    itself, with its last tick, and --strict is exit 8 (it was 0)."""
+    log = tmp_path / "killed.rtlog"
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(STEP), "--duration", "60",
+                             "--log", str(log), "--set", "telemetry.enabled=false"],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    children: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while not log.exists() or log.stat().st_size < 20_000:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.02)
+        children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                    .read_text().split()]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+        while (run := read_log(log)).end is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        proc.wait()
+        for pid in children:  # the emulator child and the companion end by themselves
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    assert run.end["exit_reason"] == "loop_lost" and run.intact  # whole, and yet not ended
+    last = round(run.data[-1, 0] / run.header["period"])
+    capsys.readouterr()
+    assert main(["export", str(log), "--csv", str(tmp_path / "k.csv")]) == 0
+    assert main(["export", str(log), "--csv", str(tmp_path / "k.csv"), "--strict"]) \
+        == ExitCode.LOG
+    err = capsys.readouterr().err
+    assert "the run did not end by itself: its loop process was killed or lost" in err, err
+    assert f"its last tick {last} (t = " in err and "(--strict)" in err, err
+    # a run that ended by itself passes --strict, a faulted one (safe-stopped) too
+    assert main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "1", "--log",
+                 str(tmp_path / "fault.rtlog"), "--set", "joints.joint1.limits.position=0.05"]) \
+        == ExitCode.LIMIT
+    assert main(["export", str(tmp_path / "fault.rtlog"), "--csv", str(tmp_path / "f.csv"),
+                 "--strict"]) == 0
