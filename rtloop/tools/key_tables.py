@@ -24,12 +24,18 @@ from rtloop.identify.config import IdentifySettings
 from rtloop.settings.declare import key_reference
 from rtloop.settings.driver_settings import DriverSettings
 from rtloop.settings.rig import JointWiring, RigSettings, TruthSettings
-from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings, RunSettings
+from rtloop.settings.run_settings import (
+    CompanionSettings,
+    OverrunSettings,
+    RealtimeSettings,
+    RunSettings,
+)
 from rtloop.system.security import CurveClient, CurveServer
 from rtloop.wire import vesc
 
 TABLES: dict[str, type] = {
     "run": RunSettings, "run.realtime": RealtimeSettings, "run.overrun": OverrunSettings,
+    "run.companion": CompanionSettings,
     "telemetry": TelemetrySettings, "control": ControlSettings,
     "control.curve": CurveServer,
     "plant": PlantSettings, "plant.identified": IdentifiedParams, "plant.arm": ArmParams,
