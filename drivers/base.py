@@ -3,7 +3,9 @@
 A driver is opened once, then each tick ``read()`` returns a :class:`Sample` and ``write()``
 applies the voltages (already within the safety envelope, :mod:`rtloop.envelope`: +-Vmax of
 eq. (9), and within ``voltage_bounds()``, what the driver says its hardware can apply: the
-card's amplifier supply, a drive's ``V_in x`` its duty limit; known after ``open()``).
+card's D/A range through the amplifier's gain and offset, within its supply; a drive's ``V_in
+x`` its duty limit; known after ``open()``). ``motor_voltage()`` is what the motor then gets,
+as the rig table says it (the D/A's resolution, the amplifier's dead band): what the log holds.
 ``safe_stop()`` writes zero volts whatever state the link is in and never raises; ``close()``
 releases the link. A driver is a context manager (``close`` on exit). In the ``lockstep``
 clock, ``write`` also advances the hardware (or its emulator) by exactly one period.
@@ -88,6 +90,17 @@ class Driver:
         """Per joint, the largest ``|V|`` (V) the hardware can apply now; after ``open()``, and
         each tick (a drive's V_in moves). ``inf``: this driver knows no bound (a test double)."""
         return NO_BOUND
+
+    def bound_reasons(self) -> Sequence[str]:
+        """Per joint, what sets ``voltage_bounds()`` (the keys that do), for the words that
+        refuse a ``vmax`` above it; empty: the envelope's general words."""
+        return ()
+
+    def motor_voltage(self, joint: int, volts: float) -> float:
+        """The voltage joint ``joint``'s motor gets when it is told ``volts`` (within the
+        bound), as this driver's rig table says it: the D/A's code through the amplifier, its
+        saturation and dead band; the log's ``voltage_applied``. By default ``volts``."""
+        return volts
 
     def safe_stop(self) -> str | None:
         """Zero volts on every joint; must not raise. A driver that can tell whether the

@@ -15,8 +15,10 @@ written once in ``[rig]`` (per joint ``[rig.joints.<name>]``), as for the emulat
   own ``comedi_to_phys``; a code at a rail (0 or maxdata, NaN in comedilib) is a sensor fault;
 - the D/A code ``comedi_from_phys(V / amplifier_gain + amplifier_offset)`` on the D/A's range 0;
 - the amplifier enabled by DO bit ``enable_bit`` with the run's first write, its ready signal read
-  on DI bit ``ready_bit`` (``comedi_dio_bitfield2``; -1: not wired), the most it applies the
-  joint's ``supply``.
+  on DI bit ``ready_bit`` (``comedi_dio_bitfield2``; -1: not wired); the most it gives the
+  motor is the D/A's range through the amplifier's gain and offset, within the joint's
+  ``supply`` (``voltage_bounds``), and what it gives for a voltage (``motor_voltage``: the log's
+  ``voltage_applied``) the code's through the same amplifier.
 
 Subdevices are found by type (``comedi_find_subdevice_by_type``: the first AI, AO, DI and DO,
 or a DIO subdevice for the digital lines) unless given. Real hardware is never stepped: a
@@ -35,8 +37,9 @@ from typing import Any
 from drivers import comedilib
 from drivers.base import Driver, Sample, check_rails
 from rtloop.errors import DriverError
-from rtloop.rig import moved_to_rig
+from rtloop.rig import motor_bound, moved_to_rig
 from rtloop.settings import Section, read_setting, read_settings, setting
+from rtloop.wire.daq import amplifier_output, dac_output
 
 
 @dataclass(frozen=True)
@@ -201,11 +204,20 @@ class ComediDriver(Driver):
                             f"{span(self.ao_ranges[0])}")
 
     def voltage_bounds(self) -> list[float]:
-        """Per joint, the most the hardware applies: the amplifier's ``supply``, or less where
-        the D/A's range through the amplifier's calibration cannot command that much."""
-        return [min(j.supply, abs(j.amplifier_gain)
-                    * max(r.max - j.amplifier_offset, j.amplifier_offset - r.min))
-                for j, r in zip(self.joints, self.ao_ranges)]
+        """Per joint, what the amplifier can give the motor: the D/A's range (comedi's) through
+        the rig's amplifier calibration, within its supply (:func:`rtloop.rig.motor_bound`)."""
+        return [motor_bound(self.rig, j, r.min, r.max)[0] for j, r in enumerate(self.ao_ranges)]
+
+    def bound_reasons(self) -> list[str]:
+        return [motor_bound(self.rig, j, r.min, r.max)[1] for j, r in enumerate(self.ao_ranges)]
+
+    def motor_voltage(self, joint: int, volts: float) -> float:
+        """The D/A code's voltage (linear over the channel's range) through the amplifier, as
+        the rig table says them."""
+        j, r = self.joints[joint], self.ao_ranges[joint]
+        code = self.code(joint, volts)
+        return amplifier_output(dac_output(code, r.min, r.max, self.ao_maxdata[joint]),
+                                j.amplifier_gain, j.amplifier_offset, j.supply, j.dead_band)
 
     # ------------------------------------------------------------------ the tick
 
@@ -234,12 +246,17 @@ class ComediDriver(Driver):
                               "the joints")
         return Sample(time.monotonic(), positions, velocities, tuple(pot + tacho))
 
+    def code(self, j: int, volts: float) -> int:
+        """Joint ``j``'s D/A code for a motor voltage (comedilib's ``comedi_from_phys``);
+        NaN -> 0 V."""
+        joint = self.joints[j]
+        return self.lib.comedi_from_phys((0.0 if volts != volts else volts)
+                                         / joint.amplifier_gain + joint.amplifier_offset,
+                                         self._ao_structs[j], self.ao_maxdata[j])
+
     def codes(self, voltages: Sequence[float]) -> list[int]:
-        """The D/A codes of motor voltages (comedilib's ``comedi_from_phys``); NaN -> 0 V."""
-        return [self.lib.comedi_from_phys((0.0 if v != v else v) / joint.amplifier_gain
-                                          + joint.amplifier_offset, self._ao_structs[j],
-                                          self.ao_maxdata[j])
-                for j, (joint, v) in enumerate(zip(self.joints, voltages))]
+        """The D/A codes of motor voltages, per joint (:meth:`code`)."""
+        return [self.code(j, v) for j, v in enumerate(voltages)]
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)

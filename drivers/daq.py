@@ -13,7 +13,10 @@ in-process path use):
 - position ``q = (to_phys(raw) - pot_offset) / pot_gain`` (V/rad, V),
 - velocity ``q' = to_phys(raw) / tacho_gain`` (V per rad/s),
 - D/A code ``from_phys(V / amplifier_gain + amplifier_offset)`` on the D/A's 0..10 V range
-  (:func:`rtloop.wire.daq.dac_code`): the amplifier maps 0..10 V onto -12..+12 V.
+  (:func:`rtloop.wire.daq.dac_code`): the amplifier maps 0..10 V onto -12..+12 V; the most it
+  gives the motor (``voltage_bounds``) is the D/A's range through ``amplifier_gain`` about
+  ``amplifier_offset``, within the supply, and what it gives for a voltage (``motor_voltage``,
+  the log's ``voltage_applied``) the code's output through the same amplifier.
 
 The emulator's hello reports the calibration it serves; where it differs from this run's rig
 table the driver refuses at open with one line naming the key (a :class:`DriverError`, exit 3).
@@ -55,7 +58,7 @@ import zmq
 from drivers.base import Driver, Sample, check_rails
 from rtloop.endpoints import EMULATOR_SERVICE, wrong_service
 from rtloop.errors import DriverError
-from rtloop.rig import calibration, calibration_mismatch
+from rtloop.rig import calibration, calibration_mismatch, motor_bound
 from rtloop.security import CurveClient, parse_curve_client, secure_client
 from rtloop.settings import Section, read_setting, read_settings, setting
 from rtloop.wire import shm
@@ -65,8 +68,10 @@ from rtloop.wire.daq import (
     SUBDEV_AO,
     SUBDEV_DI,
     SUBDEV_DO,
+    amplifier_output,
     comedi_to_phys,
     dac_code,
+    dac_output,
     endpoint_problem,
     unpack,
 )
@@ -151,7 +156,9 @@ class DaqDriver(Driver):
         self.late_scans = 0  # reads that found the newest scan too old and asked instead
         self._written_seq = 0  # the seq of the last write: a scan after it carries one as high
         self.last_written: list[float] = [0.0] * dof
-        self._supply = [0.0] * dof  # the amplifier's supply: unknown (0 V) until the hello
+        # What the amplifier can give each motor: unknown (0 V) until the hello.
+        self._bounds = [0.0] * dof
+        self._bound_reasons = ["no hello from the card yet"] * dof
 
     # ------------------------------------------------------------------ the link
 
@@ -345,14 +352,31 @@ class DaqDriver(Driver):
             supply = float(ao["supply"])  # the amplifier's saturation: what it can apply
             if not 0.0 < supply < float("inf"):
                 raise DriverError(f"{where} reports an amplifier supply of {supply} V")
-            self._supply = [supply] * self.dof
+            bounds = [motor_bound(self.rig, j, 0.0, hi, supply,
+                                  "the card's amplifier supply, as its hello says")
+                      for j in range(self.dof)]
+            self._bounds = [bound for bound, _ in bounds]
+            self._bound_reasons = [why for _, why in bounds]
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise DriverError(f"{where} sent an unexpected hello ({type(exc).__name__}: "
                               f"{exc})") from None
 
     def voltage_bounds(self) -> list[float]:
-        """The amplifier's supply, as the card's hello told it (+-V at the motor)."""
-        return self._supply
+        """Per joint, what the amplifier can give the motor: the card's D/A range (its hello)
+        through the rig's amplifier calibration, within the supply (the rig's and the hello's;
+        :func:`rtloop.rig.motor_bound`)."""
+        return self._bounds
+
+    def bound_reasons(self) -> list[str]:
+        return self._bound_reasons
+
+    def motor_voltage(self, joint: int, volts: float) -> float:
+        """The D/A code's voltage through the amplifier, as the rig table says them."""
+        hi, maxdata = self._ao_scale
+        j = self.joints[joint]
+        code = dac_code(volts, j.amplifier_gain, j.amplifier_offset, hi, maxdata)
+        return amplifier_output(dac_output(code, 0.0, hi, maxdata), j.amplifier_gain,
+                                j.amplifier_offset, j.supply, j.dead_band)
 
     def _sample(self, reply: dict[str, Any]) -> Sample:
         codes = reply.get("read")

@@ -29,8 +29,15 @@ from emulator.output import OutputStage, output_params
 from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
+from rtloop.rig import motor_bound
 from rtloop.settings import Section, read_setting, setting
-from rtloop.wire.daq import comedi_from_phys, comedi_to_phys, dac_code, dac_output
+from rtloop.wire.daq import (
+    amplifier_output,
+    comedi_from_phys,
+    comedi_to_phys,
+    dac_code,
+    dac_output,
+)
 
 # The old tables' keys: the rig table holds them now.
 _MOVED = ("pot_gain", "pot_offset", "pot_noise", "filter_hz", "tacho_gain", "tacho_noise",
@@ -119,8 +126,14 @@ class InProcessDriver(Driver):
             if params.output else None
         self.amplifiers = [OutputStage(output_params(rig, j)) for j in hardware] \
             if params.output else None
-        # The card's amplifier this path models saturates at its supply (on or off the stage).
-        self._supply = [j.supply for j in hardware]
+        # What the amplifier can give each motor, as the rig table says it (on or off the
+        # stage): the D/A's range through its gain and offset, within the supply (the true one,
+        # where [emulator.truth] gives it).
+        bounds = [motor_bound(rig, j, 0.0, rig.da_range, true.supply,
+                              f"the amplifier's true supply (emulator.truth) {true.supply:g} V")
+                  for j, true in enumerate(hardware)]
+        self._bounds = [bound for bound, _ in bounds]
+        self._bound_reasons = [why for _, why in bounds]
         # What read() converts with, per joint, as plain numbers (the hot path of a lockstep
         # run): each A/D's range and the calibration that turns volts into q and q'.
         self._conversions = [(-pot.span, pot.span, -tacho.span, tacho.span, c.pot_offset,
@@ -130,7 +143,11 @@ class InProcessDriver(Driver):
         # The output stage's numbers per joint: the host's calibration (the D/A code) and the
         # card's amplifier behind the D/A (the motor's voltage).
         self._stages: list[tuple[Any, ...]] | None = None
+        # The whole stage as the calibration believes it (what the log says the motor got).
+        self._believed: list[tuple[float, float, float, int, float, float]] | None = None
         if self.codes is not None and self.amplifiers is not None:
+            self._believed = [(c.params.gain, c.params.offset, c.params.da_range, c.maxdata,
+                               c.params.supply, c.params.dead_band) for c in self.codes]
             self._stages = [(c.params.gain, c.params.offset, c.params.da_range, c.maxdata,
                              a.params.da_range, a.maxdata, a.amplifier.output)
                             for c, a in zip(self.codes, self.amplifiers)]
@@ -171,8 +188,21 @@ class InProcessDriver(Driver):
         check_rails(tacho, maxdata, "tacho")
 
     def voltage_bounds(self) -> list[float]:
-        """The amplifiers' supply (``[rig] supply``, or ``[emulator.truth]``'s)."""
-        return self._supply
+        """Per joint, what the amplifier can give the motor (:func:`rtloop.rig.motor_bound`)."""
+        return self._bounds
+
+    def bound_reasons(self) -> list[str]:
+        return self._bound_reasons
+
+    def motor_voltage(self, joint: int, volts: float) -> float:
+        """Through the output stage: the rig table's D/A code and amplifier; off it, the plant
+        gets ``volts``."""
+        if self._believed is None:
+            return volts
+        gain, offset, da_range, maxdata, supply, band = self._believed[joint]
+        code = dac_code(volts, gain, offset, da_range, maxdata)
+        return amplifier_output(dac_output(code, 0.0, da_range, maxdata), gain, offset, supply,
+                                band)
 
     def write(self, voltages: Sequence[float]) -> None:
         self.last_written = list(voltages)

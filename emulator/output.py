@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from rtloop.rig import AO_RANGES, JointKeys, JointRig, RigSettings
-from rtloop.wire.daq import dac_code, dac_output
+from rtloop.wire.daq import amplifier_output, dac_code, dac_output
 
 __all__ = ["AO_RANGES", "Amplifier", "OutputParams", "OutputStage", "output_params"]
 _RIG = JointKeys()  # the defaults are the rig table's (rtloop/rig.py), not written again
@@ -31,13 +31,7 @@ class Amplifier:
         self.gain, self.offset, self.supply, self.dead_band = gain, offset, supply, dead_band
 
     def output(self, v_dac: float) -> float:
-        v = self.gain * (v_dac - self.offset)
-        supply = self.supply
-        v = supply if v > supply else -supply if v < -supply else v
-        band = self.dead_band
-        if band:
-            v = 0.0 if -band <= v <= band else v - band if v > 0 else v + band
-        return v
+        return amplifier_output(v_dac, self.gain, self.offset, self.supply, self.dead_band)
 
 
 @dataclass(frozen=True)

@@ -7,11 +7,13 @@ computed:
 
 - the voltage space (9): ``|V| <= vmax`` of the joint (a NaN becomes 0 V, inf the rail), and
   ``|V| <=`` what the hardware can apply at this tick (``Driver.voltage_bounds()``: the card's
-  amplifier supply, the CAN drive's ``V_in x`` its duty limit); nothing but 0 V while the
-  safety latch is tripped (it boots tripped, a fault latches it: :class:`SafetyLatch`);
+  D/A range through the amplifier's gain and offset, within its supply; the CAN drive's ``V_in
+  x`` its duty limit); nothing but 0 V while the safety latch is tripped (it boots tripped, a
+  fault latches it: :class:`SafetyLatch`);
 - at start (:meth:`Envelope.admit`, after the driver is open and knows its hardware):
-  ``vmax <=`` the hardware's bound, else a config error naming ``joints.<name>.vmax`` and the
-  file (exit 2): a vmax the hardware cannot apply would clip silently and make the log lie;
+  ``vmax <=`` the hardware's bound, else a config error naming ``joints.<name>.vmax``, the keys
+  that set the bound (``Driver.bound_reasons()``) and the file (exit 2): a vmax the hardware
+  cannot apply would clip silently and make the log lie;
 - the sensors: a non-finite value (exit 4), q moving unlike the integral of q'
   (:class:`rtloop.safety.Plausibility`, exit 4), ``|q|`` beyond ``limits.position`` or
   ``|q'|`` beyond ``limits.speed`` (exit 5), all in the tick that reads them;
@@ -21,8 +23,9 @@ computed:
 
 The values the envelope holds (``vmax``, the limits) are plain lists read each tick, so a
 change swapped in at a tick boundary is enforced from that tick on, and the hardware's bound
-holds whatever ``vmax`` a change brings. The log's ``voltage_applied`` is the value returned
-by :meth:`Envelope.voltage`: what the hardware was told after every clamp.
+holds whatever ``vmax`` a change brings. The hardware is told the value returned by
+:meth:`Envelope.voltage`; the log's ``voltage_applied`` is what the motor gets for it as the
+rig table says it (``Driver.motor_voltage()``: the D/A's code through the amplifier).
 
 The bounds the parsers put on what the envelope takes are declared here once
 (:data:`MAX_VMAX`, :data:`MAX_POSITION`, :data:`MAX_SPEED`); the controllers' gains are bounded
@@ -68,8 +71,10 @@ class Envelope:
         self.plausibility_ms = [j.plausibility_window * period * 1e3 for j in joints]
         self.plausibility = [Plausibility(period, j.plausibility_window)
                              if j.plausibility > 0 else None for j in joints]
-        # What the hardware can apply, per joint (V), as admit() found it at start.
+        # What the hardware can apply, per joint (V), as admit() found it at start, and what
+        # sets it (the keys, for the words refusing a vmax above it).
         self.hardware = [math.inf] * len(joints)
+        self.hardware_reasons = [""] * len(joints)
         # Boots tripped: no volts leave the envelope before the run arms it; a fault latches it.
         self.latch = SafetyLatch()
 
@@ -83,10 +88,13 @@ class Envelope:
                 check.reset()
         self.latch.reset()
 
-    def admit(self, bounds: VoltageBounds, file: str) -> None:
-        """Refuse (exit 2) a ``vmax`` above what the open driver's hardware can apply."""
+    def admit(self, bounds: VoltageBounds, file: str, reasons: Sequence[str] = ()) -> None:
+        """Refuse (exit 2) a ``vmax`` above what the open driver's hardware can apply;
+        ``reasons``: per joint, what sets that bound (``Driver.bound_reasons()``)."""
         for j, vmax in enumerate(self.vmax):
             self.hardware[j] = bounds[j]
+            if j < len(reasons):
+                self.hardware_reasons[j] = reasons[j]
             self.check_vmax(j, vmax, file)
 
     def check_vmax(self, j: int, vmax: float, file: str) -> None:
@@ -94,9 +102,11 @@ class Envelope:
         apply ``vmax`` (for a run-time change too)."""
         bound = self.hardware[j]
         if not 0.0 < vmax <= bound:
+            why = self.hardware_reasons[j] or "the amplifier's supply, or the drive's V_in x " \
+                                              "max duty"
             raise ConfigError(file, f"joints.{self.names[j]}.vmax",
                               f"{vmax:g} V is more than the hardware can apply ({bound:g} V: "
-                              "the amplifier's supply, or the drive's V_in x max duty)")
+                              f"{why})")
 
     # ------------------------------------------------------------------ every tick
 

@@ -219,6 +219,7 @@ class Loop:
         clock_ns = time.perf_counter_ns
         t = k * self.period
         envelope, driver = self.envelope, self.driver
+        at_motor = driver.motor_voltage
         references, disturbances, metrics = self.references, self.disturbances, self.metrics
         started = clock_ns()
         sample = driver.read()  # read
@@ -241,9 +242,10 @@ class Loop:
             applied = envelope.voltage(j, requested, hardware[j])
             controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
             voltages.append(applied)
+            motor = at_motor(j, applied)  # what the motor gets, as the rig table says it
             error, desired = reference - q, controller.desired
-            metrics[j].update(error, desired - q, applied, applied != requested)
-            row += (reference, desired, q, qd, error, command, disturbance, applied)
+            metrics[j].update(error, desired - q, motor, applied != requested)
+            row += (reference, desired, q, qd, error, command, disturbance, motor)
             row += controller.signals()
         control_done = clock_ns()
         driver.write(voltages)  # write
@@ -284,7 +286,8 @@ class Loop:
         try:
             self.driver.open()
             # vmax within what the open driver's hardware can apply, else a config error
-            self.envelope.admit(self.driver.voltage_bounds(), self.config.file)
+            self.envelope.admit(self.driver.voltage_bounds(), self.config.file,
+                                self.driver.bound_reasons())
             self.state = RunState.RUNNING
             self.clock.start()
             wait, tick, next_tick = self.clock.wait, self.tick, self.clock.next_tick

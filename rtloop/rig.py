@@ -28,6 +28,7 @@ calibration) over this one; a relative path is read from this config's directory
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -281,6 +282,35 @@ def calibration(rig: RigSettings) -> dict[str, Any]:
     out["joints"] = {name: {key: getattr(joint, key) for key in CALIBRATION_KEYS}
                      for name, joint in zip(rig.names, rig.joints)}
     return out
+
+
+def rig_key(rig: RigSettings, index: int, key: str) -> str:
+    """The dotted key that sets joint ``index``'s ``key``: ``rig.joints.<name>.key`` where the
+    joint has its own value, else the top of ``[rig]``'s."""
+    if getattr(rig.joints[index], key) == getattr(rig, key):
+        return f"rig.{key}"
+    return f"rig.joints.{rig.names[index]}.{key}"
+
+
+def motor_bound(rig: RigSettings, index: int, lo: float, hi: float,
+                supply: float = math.inf, supply_is: str = "") -> tuple[float, str]:
+    """The largest ``|V|`` joint ``index``'s amplifier gives its motor in both directions, as
+    the rig table says it: the D/A's ``lo..hi`` V through ``amplifier_gain`` about
+    ``amplifier_offset``, within ``+-supply`` (the rig's, and ``supply``, what the hardware
+    reports, ``supply_is``); with the words naming what sets it (the keys), for a message."""
+    joint = rig.joints[index]
+    gain, offset = abs(joint.amplifier_gain), joint.amplifier_offset
+    through = min(gain * (offset - lo), gain * (hi - offset))
+    bound = min(through, joint.supply, supply)
+    if bound == joint.supply:
+        why = f"{rig_key(rig, index, 'supply')} = {joint.supply:g} V"
+    elif bound == through:
+        why = (f"{rig_key(rig, index, 'amplifier_gain')} = {joint.amplifier_gain:g} V/V on the "
+               f"D/A's {lo:g}..{hi:g} V about {rig_key(rig, index, 'amplifier_offset')} = "
+               f"{offset:g} V")
+    else:
+        why = supply_is
+    return bound, why
 
 
 def _dotted(table: dict[str, Any]) -> dict[str, Any]:

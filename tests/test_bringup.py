@@ -61,14 +61,14 @@ def test_bringup_finds_a_reversed_motor_a_pot_gain_of_2_and_a_0_3_volt_offset(tm
         assert wrong.returncode == ExitCode.LIMIT, wrong.stderr
     # The same hardware (the truth is absolute) started with the corrected config, as the
     # emulator must be (its hello serves the calibration it was given): experiment 1 meets the
-    # paper's claims.
+    # paper's claims, within the 11.7 V the amplifier's offset leaves for the negative side.
     include = f'rig.include="{tmp_path}/rig-calibrated.toml"'
     raw = load_config(STEP, [*OFFLINE, *DRILL, include]).raw
     with EmulatorProcess(raw, args=["--endpoint", "tcp://127.0.0.1:*"]) as child:
         link = ['driver.kind="daq"', f'driver.daq.endpoint="{child.ready["endpoint"]}"',
                 "driver.daq.timeout=1.0"]
-        _, columns, data = run_rows(STEP, *link, include)
-    check_claims(STEP, columns, data)
+        _, columns, data = run_rows(STEP, *link, include, "joints.joint1.vmax=11.6")
+    check_claims(STEP, columns, data, vmax=11.6)
 
 
 def test_bringup_against_a_correct_rig_reports_no_difference(tmp_path):

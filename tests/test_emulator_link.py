@@ -325,16 +325,18 @@ def _column(columns, data, name):
     return data[:, columns.index(name)]
 
 
-def check_claims(path: str, columns, data) -> None:
-    """The paper's claims, as the foundation states them."""
+def check_claims(path: str, columns, data, vmax: float = 12.0) -> None:
+    """The paper's claims, as the foundation states them (``vmax``: a rig whose amplifier
+    cannot give 12 V, within half a D/A step at the motor: the log holds the code's voltage)."""
     t = data[:, 0]
     error = np.abs(_column(columns, data, "joint1.error"))
     applied = _column(columns, data, "joint1.voltage_applied")
-    assert np.max(np.abs(applied)) <= 12.0
+    half_step = 0.0 if vmax == 12.0 else 0.5 * 2.4 * 10.0 / 4095  # 12 V is the last code's
+    assert np.max(np.abs(applied)) <= vmax + half_step
     if path == CYCLOID:
         assert error.max() < 0.1
         return
-    assert np.max(np.abs(applied)) == 12.0  # it saturates
+    assert np.max(np.abs(applied)) == pytest.approx(vmax, abs=half_step)  # it saturates
     if path == STEP:
         for end in (10.0, 16.0, 20.0):
             window = (t >= end - 1.0) & (t < end)

@@ -177,6 +177,99 @@ def test_vmax_above_the_card_supply_told_by_the_emulator_hello_is_refused(tmp_pa
     assert "joints.joint1.vmax: 12 V is more than the hardware can apply (10 V" in err
 
 
+# ------------------------------------------------- what the D/A and the amplifier can give
+
+SLOW_AMPLIFIER = "rig.joints.joint1.amplifier_gain=1.92"  # 0..10 V at the D/A: +-9.6 V
+
+
+@pytest.mark.parametrize("link", [("driver.inprocess.output.enabled=true",),
+                                  ("driver.inprocess.output.enabled=false",),
+                                  ('driver.kind="daq"',)],
+                         ids=["in-process stage", "in-process", "emulator"])
+def test_vmax_12_with_a_1_92_amplifier_is_refused_naming_both_keys(tmp_path, capsys, link):
+    # The D/A's 0..10 V through 1.92 V/V about 5 V: the motor gets at most +-9.6 V, whatever
+    # the 12 V supply allows; on or off the modelled stage, through the card's hello too.
+    args = ["run", str(STEP), *OFFLINE_ARGS, "--set", SLOW_AMPLIFIER, "--set",
+            "run.duration=0.1", "--out", str(tmp_path)]
+    for override in link:
+        args += ["--set", override]
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == ExitCode.CONFIG, err
+    assert f"{STEP}: joints.joint1.vmax: 12 V is more than the hardware can apply (9.6 V: " \
+           "rig.joints.joint1.amplifier_gain = 1.92 V/V on the D/A's 0..10 V" in err
+    assert "Traceback" not in err and not list(tmp_path.iterdir())  # nothing ran
+
+
+# A slow amplifier; a dead band with an offset off the D/A's middle (-0.24 V at the motor for a
+# 0 V code's worth of calibration, 9.4 V the most it gives the negative side).
+RIGS = [(SLOW_AMPLIFIER, "joints.joint1.vmax=9.6"),
+        ("rig.dead_band=0.4", "rig.amplifier_offset=5.1", "rig.amplifier_gain=1.92",
+         "joints.joint1.vmax=9.4")]
+
+
+class PlantInputs:
+    """Keeps what a plant is given each time it advances (a control period, in lockstep)."""
+
+    def __init__(self, plant) -> None:
+        self.voltages: list[list[float]] = []
+        advance = plant.advance
+
+        def recorded(voltages, h, steps):
+            self.voltages.append(list(voltages))
+            return advance(voltages, h, steps)
+
+        plant.advance = recorded
+
+
+def applied_against_the_plant(config, driver, plant):
+    """voltage_applied of each tick and what the plant got in that tick's period."""
+    rows = Rows()
+    inputs = PlantInputs(plant)
+    loop = Loop(config, driver, LockstepClock(config.run.period), sinks=[rows])
+    result = loop.run()
+    assert result.exit_code == ExitCode.OK, result.message
+    applied = [r[loop.columns.index("joint1.voltage_applied")] for r in rows.rows]
+    return applied, [v[0] for v in inputs.voltages]
+
+
+@pytest.mark.parametrize("rig", RIGS, ids=["1.92 V/V", "dead band, offset"])
+@pytest.mark.parametrize("stage", [True, False], ids=["stage", "no stage"])
+def test_voltage_applied_is_what_the_in_process_plant_gets(rig, stage):
+    from drivers import make_driver
+
+    config = load_config(STEP, [*OFFLINE, "run.duration=6.0", *rig,
+                                f"driver.inprocess.output.enabled={str(stage).lower()}"])
+    driver = make_driver(config)
+    applied, plant = applied_against_the_plant(config, driver, driver.plant)
+    assert len(applied) == len(plant) == config.run.ticks
+    assert applied == plant  # every tick, to the bit
+    # it saturated: vmax at the amplifier, less the dead band at the motor (the modelled stage)
+    band = config.rig.joints[0].dead_band if stage else 0.0
+    assert max(map(abs, applied)) == pytest.approx(config.joints[0].vmax - band, abs=0.003)
+
+
+@pytest.mark.parametrize("rig", RIGS, ids=["1.92 V/V", "dead band, offset"])
+def test_voltage_applied_is_what_the_emulator_s_plant_gets(tmp_path, rig):
+    from test_emulator_link import ServerThread
+
+    from drivers import make_driver
+
+    server = ServerThread(f"ipc://{tmp_path}/daq.ipc", "lockstep", *rig)
+    try:
+        config = load_config(STEP, [*OFFLINE, "run.duration=6.0", *rig, 'driver.kind="daq"',
+                                    f'driver.daq.endpoint="{server.server.endpoint}"',
+                                    "driver.daq.timeout=1.0"])
+        applied, plant = applied_against_the_plant(config, make_driver(config),
+                                                   server.card.plant)
+    finally:
+        server.close()
+    assert len(applied) == len(plant) == config.run.ticks
+    assert applied == plant
+    band = config.rig.joints[0].dead_band
+    assert max(map(abs, applied)) == pytest.approx(config.joints[0].vmax - band, abs=0.003)
+
+
 # ---------------------------------------------------------------------------- CAN: V_in
 
 

@@ -168,9 +168,13 @@ def reference_run(name: str, extra: tuple[str, ...], ticks: int = TICKS,
             applied = envelope.voltage(j, requested, hardware[j])
             controller.clamp_feedback(requested - applied)
             voltages.append(applied)
+            # the log holds what the motor gets as the rig table says it: the calibration's
+            # D/A code through the calibration's amplifier (the plant's input, off the stage)
+            stage = driver.codes[j] if driver.codes is not None else None
+            motor = applied if stage is None else stage.motor_voltage(stage.code(applied))
             error = reference - q
-            metrics[j].update(error, controller.desired - q, applied, applied != requested)
-            row += (reference, controller.desired, q, qd, error, command, disturbance, applied)
+            metrics[j].update(error, controller.desired - q, motor, applied != requested)
+            row += (reference, controller.desired, q, qd, error, command, disturbance, motor)
             row += controller.signals()
         reference_write(driver, voltages)
         rows.append(row)

@@ -192,8 +192,10 @@ def test_rig_include_lays_a_calibration_file_over_the_rig_table(tmp_path):
     copy = tmp_path / "copy.toml"
     copy.write_text(Path(STEP).read_text().replace("[rig]\n", '[rig]\ninclude = "cal.toml"\n'))
     assert load_config(copy).rig.joints[0].pot_gain == 2.0
-    # Through the daq driver's own child: the child sees the same calibration, no mismatch.
-    result, _, _ = run_rows(str(copy), 'driver.kind="daq"', "run.duration=0.5")
+    # Through the daq driver's own child: the child sees the same calibration, no mismatch
+    # (the offset leaves the D/A's 0 V at -11.7 V on the motor: vmax within it).
+    result, _, _ = run_rows(str(copy), 'driver.kind="daq"', "run.duration=0.5",
+                            "joints.joint1.vmax=11.7")
     assert result.ticks == 100
 
 

@@ -3,9 +3,10 @@ protocol) both speak, so neither end imports the other.
 
 - Subdevices, numbered as comedi's ``pcl818`` driver numbers them: 0 A/D, 1 D/A, 2 DI, 3 DO.
 - comedi's conversions between raw codes and volts (:func:`comedi_to_phys`,
-  :func:`comedi_from_phys`), a D/A's output for a code (:func:`dac_output`) and the host side of
-  the output stage (:func:`dac_code`): the A/D of the in-process path, the emulated card and the
-  driver convert with these very functions.
+  :func:`comedi_from_phys`), a D/A's output for a code (:func:`dac_output`), the host side of
+  the output stage (:func:`dac_code`) and the amplifier behind it (:func:`amplifier_output`):
+  the in-process path, the emulated card and the driver convert with these very functions (the
+  driver, to log the voltage its rig table says the motor gets).
 - Where the card listens (:func:`endpoint_problem`: one check for ``[emulator] endpoint`` and
   ``[driver.daq] endpoint``).
 - The exchange: small msgpack maps with str keys over ZeroMQ REQ/REP, at most
@@ -95,3 +96,15 @@ def dac_code(volts: float, gain: float, offset: float, da_range: float, maxdata:
     """The host side of the output stage: the D/A code for a motor voltage, with the amplifier's
     calibration (``v_dac = volts / gain + offset``) and comedi's ``from_phys``."""
     return comedi_from_phys(volts / gain + offset, 0.0, da_range, maxdata)
+
+
+def amplifier_output(v_dac: float, gain: float, offset: float, supply: float,
+                     dead_band: float) -> float:
+    """The card side of the output stage: the motor's voltage for ``v_dac`` at the amplifier's
+    input, ``gain (v_dac - offset)`` saturated at +-``supply``, then the dead band (``|v| <=
+    dead_band`` gives 0 V, beyond it ``v`` less the band)."""
+    v = gain * (v_dac - offset)
+    v = supply if v > supply else -supply if v < -supply else v
+    if dead_band:
+        v = 0.0 if -dead_band <= v <= dead_band else v - dead_band if v > 0 else v + dead_band
+    return v
