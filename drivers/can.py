@@ -51,9 +51,11 @@ gear and the sign.
   than 3 periods is waited for); a drive whose last status is older than ``status_timeout_ms``
   is silent.
 - A silent drive, a lost link or a failing send raise :class:`rtloop.errors.DriverError`
-  (exit code 3). safe_stop sends duty 0 to every drive until each reports duty 0 in its STATUS
-  or for ``command_timeout_ms`` (the drive's own timeout, which covers a controller that dies),
-  says which, and never raises; close ends the socketcand link in order, after the last frame.
+  (exit code 3). safe_stop sends duty 0 to every drive each period until each reports duty 0 in
+  its STATUS or for ``command_timeout_ms`` (the drive's own timeout, which covers a controller
+  that dies), whatever the bus says meanwhile (a failed send, a spoofed V_in: counted, not the
+  end of the stop), says which, and never raises; close ends the socketcand link in order,
+  after the last frame.
 - Frames that are not for this driver (other ids, standard frames, wrong lengths) are ignored
   and counted in ``stats``.
 
@@ -248,7 +250,9 @@ class CanDriver(Driver):
         self.bus: can.BusABC | None = None
         self.server: EmulatorProcess | None = None
         self.ticks = 0
-        self.stats = {"frames_in": 0, "frames_out": 0, "foreign": 0, "malformed": 0}
+        self.stats = {"frames_in": 0, "frames_out": 0, "foreign": 0, "malformed": 0,
+                      "stop_errors": 0}
+        self._stop_error = ""  # the last of the safe stop's stop_errors
         self._states = [_DriveState() for _ in self.mounts]
         self._opened_at = 0.0
         self._hello: tuple[str, float, bool] | None = None  # the emulated drive's clock,
@@ -504,8 +508,12 @@ class CanDriver(Driver):
         self.ticks += 1
 
     def safe_stop(self) -> str | None:
-        """Duty 0 to every drive, until each confirms it in its STATUS (duty 0 reported) or
-        until the drives' command timeout; returns what happened, in one line. Never raises."""
+        """Duty 0 to every drive each period, until each confirms it in its STATUS (duty 0
+        reported) or until the drives' command timeout, whatever the bus says meanwhile: a
+        send or receive that fails, or a frame that fails its checks (another node's, a
+        spoofed or faulty V_in), is counted (``stats["stop_errors"]``) and the stop goes on,
+        since a lost duty 0 leaves the last duty on the motor until that timeout. Returns what
+        happened, in one line. Never raises."""
         if self.bus is None:
             return None
         p = self.params
@@ -513,6 +521,7 @@ class CanDriver(Driver):
         start = time.monotonic()
         deadline = start + p.command_timeout
         confirmed = [False] * len(self.mounts)
+        self.stats["stop_errors"], self._stop_error = 0, ""
         for s in self._states:
             s.fresh = 0
         while True:
@@ -523,36 +532,43 @@ class CanDriver(Driver):
                     self.bus.send(can.Message(
                         arbitration_id=vesc.frame_id(vesc.SET_DUTY, mount.controller_id),
                         data=vesc.encode_set_duty(0.0), is_extended_id=True))
-                except Exception as exc:  # noqa: BLE001 - the link is gone: the drive's timeout
-                    return (f"safe stop not confirmed: the CAN link is gone ({exc}); the "
-                            f"drives release their motors after their command timeout "
-                            f"({p.command_timeout * 1e3:g} ms)")
+                except Exception as exc:  # noqa: BLE001 - counted; sent again next period
+                    self._count_stop_error(f"send: {_one_line(exc)}")
             if self.ticks == 0:  # no command was ever sent: nothing to take back
                 return None
-            try:
-                self._confirm(confirmed, min(time.monotonic() + self.period, deadline))
-            except Exception as exc:  # noqa: BLE001 - DriverError, or anything the bus raises
-                return (f"safe stop not confirmed: the CAN link failed ({exc}); the drives "
-                        f"release their motors after their command timeout "
-                        f"({p.command_timeout * 1e3:g} ms)")
+            self._confirm(confirmed, min(time.monotonic() + self.period, deadline))
+            errors = self.stats["stop_errors"]
+            ignored = (f"; {errors} failed send{'s' if errors > 1 else ''} or bad frame"
+                       f"{'s' if errors > 1 else ''} on the way, gone past (the last: "
+                       f"{self._stop_error})") if errors else ""
             if all(confirmed):
                 return (f"safe stop confirmed: the drive of {', '.join(names)} reported duty 0 "
-                        f"after {(time.monotonic() - start) * 1e3:.0f} ms")
+                        f"after {(time.monotonic() - start) * 1e3:.0f} ms{ignored}")
             if time.monotonic() >= deadline:
                 silent = [n for n, done in zip(names, confirmed) if not done]
                 return (f"safe stop not confirmed: no status with duty 0 from the drive of "
                         f"{', '.join(silent)}; duty 0 sent every {self.period * 1e3:g} ms for "
                         f"{p.command_timeout * 1e3:g} ms, the drive's command timeout, after "
-                        "which it releases its motor by itself")
+                        f"which it releases its motor by itself{ignored}")
+
+    def _count_stop_error(self, what: str) -> None:
+        self.stats["stop_errors"] += 1
+        self._stop_error = what
 
     def _confirm(self, confirmed: list[bool], until: float) -> None:
-        """Read status frames until ``until`` or every drive has reported duty 0."""
+        """Read status frames until ``until`` or every drive has reported duty 0; what fails
+        on the way (the link, a frame's checks) is counted, not raised."""
         while not all(confirmed) and (remaining := until - time.monotonic()) > 0:
-            msg = self._recv(remaining)
+            try:
+                msg = self._recv(remaining)
+                if msg is not None:
+                    self._handle(msg)
+            except Exception as exc:  # noqa: BLE001 - DriverError, or anything the bus raises
+                self._count_stop_error(_one_line(exc))
+                msg = None
             if msg is None:
                 time.sleep(min(remaining, 1e-3))  # a closed socket reads as "nothing", at once
                 continue
-            self._handle(msg)
             for i, s in enumerate(self._states):
                 # A STATUS received since the stop was sent; duty is in steps of 1e-3.
                 if s.fresh & _STATUS_BITS[vesc.STATUS] and abs(s.duty) < 5e-4:

@@ -189,6 +189,62 @@ def test_every_run_delivers_its_final_duty_0_to_the_drive(clock):
             assert commands >= driver.ticks + 1, n
 
 
+class SpoofingNode:
+    """A second node on the drive's bus: from the drive's ``after``-th command on, it answers
+    every SET_DUTY to the drive with a STATUS_5 of its own in the drive's name, claiming
+    ``v_in`` (the drive's supply is 24 V)."""
+
+    def __init__(self, channel: str, v_in: float, after: int = 20) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.v_in, self.after, self.commands, self.spoofed = v_in, after, 0, 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+
+    def _serve(self) -> None:
+        tachometer = 0  # the drive's, as its own STATUS_5 said last: only V_in is a lie
+        while not self.stop.is_set():
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                continue
+            if msg.arbitration_id == vesc.frame_id(vesc.STATUS_5, 1):
+                tachometer = vesc.decode_status_5(msg.data).tachometer
+            if msg.arbitration_id != vesc.frame_id(vesc.SET_DUTY, 1):
+                continue
+            self.commands += 1
+            if self.commands > self.after:
+                self.bus.send(can.Message(arbitration_id=vesc.frame_id(vesc.STATUS_5, 1),
+                                          data=vesc.encode_status_5(tachometer, self.v_in),
+                                          is_extended_id=True))
+                self.spoofed += 1
+
+    def __enter__(self) -> SpoofingNode:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        self.bus.shutdown()
+
+
+def test_a_safe_stop_under_a_spoofed_v_in_is_confirmed_every_time():
+    """The spoofed V_in trips the run (exit 3), and the safe stop goes on through the frames
+    that keep failing the V_in check: duty 0 again each period, confirmed by the drive's own
+    status, in 10 of 10 tries, and the drive's last command is duty 0."""
+    from test_can_link import VirtualDrive, run, virtual_config
+
+    for attempt in range(10):
+        config = virtual_config("run.duration=1.0", "driver.can.command_timeout_ms=300.0",
+                                "driver.can.lockstep_timeout_ms=500.0")
+        drive = VirtualDrive(config)
+        with SpoofingNode(config.driver.channel, 24.5) as spoofer:
+            result, _, _, driver = run(config, drive)
+        assert result.exit_code == ExitCode.DRIVER, (attempt, result.message)
+        assert "V_in = 24.5 V" in result.message, attempt
+        assert "safe stop confirmed" in result.message, (attempt, result.message)
+        assert spoofer.spoofed > 0 and drive.emu.drives[0].duty_now == 0.0, attempt
+
+
 def _rows(path: Path) -> int:
     try:
         return len(read_log(path).data)
