@@ -22,7 +22,11 @@ joint's, at the top of ``[rig]``; one joint's, in ``[rig.joints.<name>]``; the h
 :class:`JointWiring`. The README's key reference is generated from them.
 
 ``include = "FILE"``: lay the ``[rig]`` table of FILE (``rtloop bringup``'s corrected
-calibration) over this one; a relative path is read from this config's directory.
+calibration) over this one; a relative path is read from this config's directory. The include
+changes what the drivers believe, never the emulated hardware: that is fixed by the config's own
+``[rig]`` and ``[emulator.truth]`` (:func:`pin_hardware` writes the own table's value of every
+physical key the include changes into ``[emulator.truth]``), so a corrected calibration meets the
+same hardware. (The wiring and the card-wide keys are the card's as the rig says them, for both.)
 """
 
 from __future__ import annotations
@@ -192,6 +196,40 @@ def resolve_include(data: dict[str, Any], file: str) -> dict[str, Any]:
                                                     "another")
     data = dict(data)
     data["rig"] = _merge(rig, table)
+    return pin_hardware(data, rig, file)
+
+
+def pin_hardware(data: dict[str, Any], own: dict[str, Any], file: str) -> dict[str, Any]:
+    """The emulated hardware stays what the config's own ``[rig]`` (``own``) and
+    ``[emulator.truth]`` say, whatever an include lays over the rig: each physical key whose
+    value the include changes, on a joint whose truth does not name it, is written into
+    ``[emulator.truth.joints.<name>]`` with the own table's value. The returned table says the
+    hardware itself (the run log, the emulator's child read it), and resolving it again
+    changes nothing."""
+    joints = data.get("joints")
+    emulator = data.get("emulator", {})
+    if not isinstance(joints, dict) or not isinstance(emulator, dict):
+        return data  # the config's own parse says what is wrong
+    truth = emulator.get("truth", {})
+    truth_joints = truth.get("joints", {}) if isinstance(truth, dict) else None
+    if not isinstance(truth, dict) or not isinstance(truth_joints, dict):
+        return data
+    names = list(joints)
+    built = parse_rig(Section({"rig": own}, file).section("rig"), names)
+    laid = parse_rig(Section(data, file).section("rig"), names)
+    pins: dict[str, dict[str, Any]] = {}
+    for name, mine, theirs in zip(names, built.joints, laid.joints):
+        named = truth_joints.get(name, {})
+        if not isinstance(named, dict):
+            return data
+        for key in PHYSICAL_KEYS:
+            if key in truth or key in named or getattr(mine, key) == getattr(theirs, key):
+                continue
+            pins.setdefault(name, {})[key] = getattr(mine, key)
+    if not pins:
+        return data
+    data = dict(data)
+    data["emulator"] = _merge(emulator, {"truth": {"joints": pins}})
     return data
 
 

@@ -6,6 +6,7 @@ to differ; every table is validated at load whatever the driver; [rig] include."
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,7 @@ from test_emulator_link import ServerThread, run_rows
 
 from drivers import make_driver
 from emulator.output import Amplifier
-from rtloop.config import load_config
+from rtloop.config import load_config, parse_config
 from rtloop.errors import ConfigError, DriverError, ExitCode
 from rtloop.launch import EmulatorProcess
 
@@ -197,6 +198,60 @@ def test_rig_include_lays_a_calibration_file_over_the_rig_table(tmp_path):
     result, _, _ = run_rows(str(copy), 'driver.kind="daq"', "run.duration=0.5",
                             "joints.joint1.vmax=11.7")
     assert result.ticks == 100
+
+
+# The drill of the bring-up: an amplifier 20 % low and a tacho 10 % high, the rest as believed.
+LOW_AMPLIFIER = ("emulator.truth.amplifier_gain=1.92", "emulator.truth.tacho_gain=5.5")
+
+
+def hardware_of(config) -> list[dict]:
+    """The emulated hardware's joints as the run builds them (in-process), and as the
+    emulator process does from the run's effective config (what its child is given)."""
+    from dataclasses import asdict
+
+    from emulator.config import parse_emulator_config, parse_settings
+
+    mine = config.emulator.hardware or config.rig.joints
+    part = parse_emulator_config(config.raw, config.file)
+    child = parse_settings(part).hardware or part.rig.joints
+    assert [asdict(j) for j in mine] == [asdict(j) for j in child]
+    return [asdict(j) for j in mine]
+
+
+@pytest.mark.parametrize("config, truth, text", [
+    (STEP, LOW_AMPLIFIER,  # what bring-up wrote for that drill: wrong, and it must not matter
+     "[rig.joints.joint1]\npot_gain = 1.3653\namplifier_gain = 2.1135\n"),
+    (STEP, LOW_AMPLIFIER, "[rig]\npot_gain = 1.3653\ntacho_gain = 5.5\nsupply = 10.0\n"
+                          "amplifier_offset = 4.9\npot_noise = 0.1\ndead_band = 0.5\n"),
+    (STEP, (), "[rig]\namplifier_gain = 2.0\nfilter_hz = 5.0\n"),
+    (TWO_LINK, ("emulator.truth.joints.elbow.pot_gain=1.2",),
+     "[rig]\npot_gain = 1.4\n[rig.joints.elbow]\npot_gain = 1.1\ntacho_gain = 4.0\n"),
+], ids=["bring-up's file", "top level", "no truth", "2-link"])
+def test_a_rig_include_never_changes_the_emulated_hardware(tmp_path, config, truth, text):
+    """The hardware is the config's own [rig] and [emulator.truth]: an include changes what the
+    drivers believe (the rig), in this process and in the emulator's child alike, never the
+    hardware, whatever keys it lays over (top level, per joint, ones the truth names too)."""
+    cal = _rig_file(tmp_path / "cal.toml", text)
+    without = load_config(config, [*OFFLINE, *truth])
+    included = load_config(config, [*OFFLINE, *truth, f'rig.include="{cal}"'])
+    assert included.rig != without.rig  # the belief moved
+    assert hardware_of(included) == hardware_of(without)  # the hardware did not
+    # and resolving the effective config again (the emulator's child does) changes nothing
+    assert parse_config(copy.deepcopy(included.raw), included.file).raw == included.raw
+
+
+def test_the_emulated_hardware_under_a_corrected_include_is_the_truth_s(tmp_path):
+    cal = _rig_file(tmp_path / "cal.toml", "[rig.joints.joint1]\npot_gain = 1.3653\n"
+                                           "amplifier_gain = 2.1135\n")
+    config = load_config(STEP, [*OFFLINE, *LOW_AMPLIFIER, f'rig.include="{cal}"'])
+    (joint,) = hardware_of(config)
+    assert (joint["pot_gain"], joint["amplifier_gain"], joint["tacho_gain"]) == (1.5, 1.92, 5.5)
+    assert (config.rig.joints[0].pot_gain, config.rig.joints[0].amplifier_gain) == \
+        (1.3653, 2.1135)
+    # The in-process plant's sensors and amplifier are that hardware's.
+    driver = make_driver(config)
+    assert driver.sensors.joints[0].pot_gain == 1.5
+    assert driver.amplifiers[0].params.gain == 1.92
 
 
 @pytest.mark.parametrize("text, key", [
