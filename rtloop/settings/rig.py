@@ -22,12 +22,17 @@ joint's, at the top of ``[rig]``; one joint's, in ``[rig.joints.<name>]``; the h
 :class:`JointWiring`. The README's key reference is generated from them.
 
 ``include = "FILE"``: lay the ``[rig]`` table of FILE (``rtloop bringup``'s corrected
-calibration) over this one; a relative path is read from this config's directory.
+calibration) over this one; a relative path is read from this config's directory. The include
+changes what the drivers believe, never the emulated hardware: that is fixed by the config's own
+``[rig]`` and ``[emulator.truth]`` (:func:`pin_hardware` writes the own table's value of every
+physical key the include changes into ``[emulator.truth]``), so a corrected calibration meets the
+same hardware. (The wiring and the card-wide keys are the card's as the rig says them, for both.)
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -198,6 +203,40 @@ def resolve_include(data: dict[str, Any], file: str) -> dict[str, Any]:
                                                     "another")
     data = dict(data)
     data["rig"] = _merge(rig, table)
+    return pin_hardware(data, rig, file)
+
+
+def pin_hardware(data: dict[str, Any], own: dict[str, Any], file: str) -> dict[str, Any]:
+    """The emulated hardware stays what the config's own ``[rig]`` (``own``) and
+    ``[emulator.truth]`` say, whatever an include lays over the rig: each physical key whose
+    value the include changes, on a joint whose truth does not name it, is written into
+    ``[emulator.truth.joints.<name>]`` with the own table's value. The returned table says the
+    hardware itself (the run log, the emulator's child read it), and resolving it again
+    changes nothing."""
+    joints = data.get("joints")
+    emulator = data.get("emulator", {})
+    if not isinstance(joints, dict) or not isinstance(emulator, dict):
+        return data  # the config's own parse says what is wrong
+    truth = emulator.get("truth", {})
+    truth_joints = truth.get("joints", {}) if isinstance(truth, dict) else None
+    if not isinstance(truth, dict) or not isinstance(truth_joints, dict):
+        return data
+    names = list(joints)
+    built = parse_rig(Section({"rig": own}, file).section("rig"), names)
+    laid = parse_rig(Section(data, file).section("rig"), names)
+    pins: dict[str, dict[str, Any]] = {}
+    for name, mine, theirs in zip(names, built.joints, laid.joints):
+        named = truth_joints.get(name, {})
+        if not isinstance(named, dict):
+            return data
+        for key in PHYSICAL_KEYS:
+            if key in truth or key in named or getattr(mine, key) == getattr(theirs, key):
+                continue
+            pins.setdefault(name, {})[key] = getattr(mine, key)
+    if not pins:
+        return data
+    data = dict(data)
+    data["emulator"] = _merge(emulator, {"truth": {"joints": pins}})
     return data
 
 
@@ -288,6 +327,35 @@ def calibration(rig: RigSettings) -> dict[str, Any]:
     out["joints"] = {name: {key: getattr(joint, key) for key in CALIBRATION_KEYS}
                      for name, joint in zip(rig.names, rig.joints)}
     return out
+
+
+def rig_key(rig: RigSettings, index: int, key: str) -> str:
+    """The dotted key that sets joint ``index``'s ``key``: ``rig.joints.<name>.key`` where the
+    joint has its own value, else the top of ``[rig]``'s."""
+    if getattr(rig.joints[index], key) == getattr(rig, key):
+        return f"rig.{key}"
+    return f"rig.joints.{rig.names[index]}.{key}"
+
+
+def motor_bound(rig: RigSettings, index: int, lo: float, hi: float,
+                supply: float = math.inf, supply_is: str = "") -> tuple[float, str]:
+    """The largest ``|V|`` joint ``index``'s amplifier gives its motor in both directions, as
+    the rig table says it: the D/A's ``lo..hi`` V through ``amplifier_gain`` about
+    ``amplifier_offset``, within ``+-supply`` (the rig's, and ``supply``, what the hardware
+    reports, ``supply_is``); with the words naming what sets it (the keys), for a message."""
+    joint = rig.joints[index]
+    gain, offset = abs(joint.amplifier_gain), joint.amplifier_offset
+    through = min(gain * (offset - lo), gain * (hi - offset))
+    bound = min(through, joint.supply, supply)
+    if bound == joint.supply:
+        why = f"{rig_key(rig, index, 'supply')} = {joint.supply:g} V"
+    elif bound == through:
+        why = (f"{rig_key(rig, index, 'amplifier_gain')} = {joint.amplifier_gain:g} V/V on the "
+               f"D/A's {lo:g}..{hi:g} V about {rig_key(rig, index, 'amplifier_offset')} = "
+               f"{offset:g} V")
+    else:
+        why = supply_is
+    return bound, why
 
 
 def _dotted(table: dict[str, Any]) -> dict[str, Any]:
