@@ -10,8 +10,12 @@ from rtloop.settings import read_toml
 
 
 def step_config(kind: str, table: dict | None = None, joint_extra: dict | None = None) -> Config:
-    """configs/step.toml with the joint's controller kind set (and its table replaced)."""
+    """configs/step.toml with the joint's controller kind set (and its table replaced), in the
+    offline shape of :data:`runs.OFFLINE` (lockstep, the in-process plant, no telemetry)."""
     data = read_toml(CONFIGS / "step.toml")
+    data["run"]["clock"] = "lockstep"
+    data.setdefault("driver", {})["kind"] = "inprocess"
+    data.setdefault("telemetry", {})["enabled"] = False
     joint = data["joints"]["joint1"]
     joint["controller"]["kind"] = kind
     if table is not None:

@@ -9,6 +9,7 @@ import os
 
 import numpy as np
 import pytest
+from controller_cases import CASES
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
@@ -17,7 +18,7 @@ from drivers import make_driver
 from drivers.base import Driver, Sample
 from rtloop.cli import main
 from rtloop.clock import LockstepClock
-from rtloop.config import load_config
+from rtloop.config import load_config, parse_config
 from rtloop.errors import ExitCode
 from rtloop.loop import Loop, RunState, clamp
 from rtloop.runlog import Recorder, read_log
@@ -260,3 +261,103 @@ def test_a_sensor_at_the_a_d_rail_is_out_of_range_and_stops_safely(run_config, d
     assert "reads the A/D rail" in run.summary["message"]
     # it failed before its first tick: no empty log is left behind (issue 15)
     assert run.summary["ticks"] == 0 and run.log is None
+
+
+# ---------------------------------------------------------------------------- anti-windup
+
+
+def told_the_clamp(controller, told: list) -> None:
+    """Record, in order, each step of a real controller and each excess the loop's clamp tells
+    it (``clamp_feedback``); the controller still gets both."""
+    step, feedback = controller.step, controller.clamp_feedback
+
+    def recorded_step(reference, position, velocity):
+        told.append("step")
+        return step(reference, position, velocity)
+
+    def recorded_feedback(excess):
+        told.append(excess)
+        feedback(excess)
+
+    controller.step, controller.clamp_feedback = recorded_step, recorded_feedback
+
+
+class Rows:
+    """A sink that keeps every row (the loop's publish step)."""
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def record(self, row) -> None:
+        self.rows.append(list(row))
+
+
+def run_told(config, *ending: ExitCode):
+    """Run ``config`` in lockstep with each controller's clamp feedback recorded (the run must
+    end OK, or as ``ending`` allows): the loop, the rows, and per joint what its controller
+    was told."""
+    rows = Rows()
+    loop = Loop(config, make_driver(config), LockstepClock(config.run.period), sinks=[rows])
+    told = [[] for _ in loop.controllers]
+    for controller, record in zip(loop.controllers, told):
+        told_the_clamp(controller, record)
+    result = loop.run()
+    assert result.exit_code in (ExitCode.OK, *ending), result.message
+    data = np.array(rows.rows)
+    return loop, data, told
+
+
+def cut_off(loop, data, joint: str):
+    """Per tick, what the clamp cut off joint's request: command + disturbance - applied."""
+    def column(name):
+        return data[:, loop.columns.index(f"{joint}.{name}")]
+    return column("voltage_command") + column("disturbance") - column("voltage_applied")
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_every_controller_is_told_after_its_step_what_the_clamp_cut_off(case):
+    """The anti-windup path of every controller: each tick, after its step, exactly the volts
+    the envelope cut off its request (0.0 when none), the sign kept."""
+    raw = CASES[case]().raw  # 12 V, a 1 rad step at 0 s, 20 V of disturbance from 4 s
+    raw["run"]["duration"] = 5.0
+    config = parse_config(raw, str(STEP))
+    # (the RAC of p = 2 with these weights overshoots the 2 rad limit in the end: exit 5)
+    ending = (ExitCode.LIMIT,) if case == "rac_lyapunov_p2" else ()
+    loop, data, (told,) = run_told(config, *ending)
+    assert told[0::2] == ["step"] * len(data)  # one step, then its clamp feedback, each tick
+    excess = np.array(told[1::2])
+    np.testing.assert_array_equal(excess, cut_off(loop, data, "joint1"))
+    saturated = excess != 0.0
+    assert saturated.any()
+    assert np.all(np.abs(data[saturated, loop.columns.index("joint1.voltage_applied")]) == 12.0)
+
+
+def test_each_joint_s_controller_is_told_its_own_joint_s_cut():
+    config = load_config(CONFIGS / "two_link.toml", [  # the elbow saturates, the shoulder not
+        *OFFLINE, "run.duration=2",
+        'joints.elbow.reference={kind = "step", time = 0.5, initial = 0.0, final = -0.5}'])
+    loop, data, (shoulder, elbow) = run_told(config)
+    for joint, told in (("shoulder", shoulder), ("elbow", elbow)):
+        np.testing.assert_array_equal(np.array(told[1::2]), cut_off(loop, data, joint))
+    assert np.array(shoulder[1::2]).tolist() != np.array(elbow[1::2]).tolist()
+
+
+class BoundedHardware(ScriptedHardware):
+    """Scripted hardware that can apply at most 5 V now (a drive's low V_in)."""
+
+    def voltage_bounds(self):
+        return [5.0]
+
+
+def test_the_cut_told_includes_the_hardware_s_bound_and_the_tripped_latch():
+    config = load_config(STEP, OFFLINE)
+    loop = Loop(config, BoundedHardware([(0.0, 0.0)] * 3), LockstepClock(config.run.period))
+    told = []
+    told_the_clamp(loop.controllers[0], told)
+    loop.tick(0)  # the latch boots tripped: the whole request is cut off
+    command = loop.last_row[loop.columns.index("joint1.voltage_command")]
+    assert command == pytest.approx(64.0) and told == ["step", command]
+    loop.envelope.arm()
+    loop.tick(1)  # vmax is 12 V, the hardware's bound 5 V now: 5 V goes out
+    command = loop.last_row[loop.columns.index("joint1.voltage_command")]
+    assert loop.driver.written[-1] == [5.0] and told[2:] == ["step", command - 5.0]
