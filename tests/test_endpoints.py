@@ -177,13 +177,12 @@ def test_clients_refuse_a_server_that_names_no_service(foreign_endpoint):
 # ---------------------------------------------------------------------------- side by side
 
 
-def free(p: int) -> bool:
+def ephemeral_endpoint() -> str:
+    """A loopback endpoint on a port the kernel just gave out (and took back): free, and none
+    of the defaults, which a user's run on this machine may hold."""
     with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", p))
-        except OSError:
-            return False
-    return True
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
 
 
 def wait_for(what, check, seconds: float = 60.0):
@@ -196,43 +195,44 @@ def wait_for(what, check, seconds: float = 60.0):
     raise AssertionError(f"{what}: not within {seconds:g} s")
 
 
-def test_the_emulator_and_a_run_with_its_control_channel_side_by_side_on_the_defaults(tmp_path):
+@pytest.mark.realtime
+def test_the_emulator_and_a_run_with_its_control_channel_side_by_side(tmp_path):
     """`rtloop emulator configs/step.toml` and `rtloop run ... --set driver.kind=daq
-    --set driver.daq.endpoint=<the emulator's default> --control`, both on their defaults (on
-    purpose: they used to clash); `rtloop status` reaches the run, and pointed at the emulator
-    says what answered."""
-    taken = [e for e in (endpoints.DAQ_EMULATOR, endpoints.CONTROL) if not free(port(e))]
-    if taken:
-        pytest.skip(f"another process on this machine holds {', '.join(taken)}")
-    emulator = subprocess.Popen([*RTLOOP, "emulator", str(STEP)], cwd=ROOT, text=True,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    --set driver.daq.endpoint=<the emulator's> --control <endpoint>`, both on tcp, on ports of
+    their own (the defaults are a user's; that they differ is the first test here); `rtloop
+    status` reaches the run, and pointed at the emulator says what answered."""
+    emulator = subprocess.Popen([*RTLOOP, "emulator", str(STEP), "--endpoint", "tcp://127.0.0.1:*"],
+                                cwd=ROOT, text=True, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)
     run = None
+    control = ephemeral_endpoint()
     try:
         ready = json.loads(emulator.stdout.readline() or "{}")
-        if not ready and "Address already in use" in emulator.stderr.read():
-            pytest.skip(f"{endpoints.DAQ_EMULATOR} was taken meanwhile")
-        assert ready["endpoint"] == endpoints.DAQ_EMULATOR
+        assert ready, emulator.stderr.read()
+        daq = ready["endpoint"]
+        assert daq.startswith("tcp://127.0.0.1:")
         run = subprocess.Popen([*RTLOOP, "run", str(STEP), "--set", 'driver.kind="daq"',
-                                "--set", f'driver.daq.endpoint="{endpoints.DAQ_EMULATOR}"',
-                                "--control", "--duration", "3600", "--no-log"],
+                                "--set", f'driver.daq.endpoint="{daq}"',
+                                "--set", "telemetry.enabled=false",
+                                "--control", control, "--duration", "3600", "--no-log"],
                                cwd=ROOT, text=True, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE)
 
         def status() -> dict | None:
             assert run.poll() is None, run.communicate()[1]
-            done = subprocess.run([*RTLOOP, "status"], cwd=ROOT, capture_output=True,
-                                  text=True, timeout=30)
+            done = subprocess.run([*RTLOOP, "status", "--endpoint", control], cwd=ROOT,
+                                  capture_output=True, text=True, timeout=30)
             return json.loads(done.stdout) if done.returncode == 0 else None
         state = wait_for("the run's control channel answers", status)
         assert state["state"] in ("armed", "running")
         wait_for("the run ticks through the emulator", lambda: status()["tick"] > 0)
-        wrong = subprocess.run([*RTLOOP, "status", "--endpoint", endpoints.DAQ_EMULATOR],
+        wrong = subprocess.run([*RTLOOP, "status", "--endpoint", daq],
                                cwd=ROOT, capture_output=True, text=True, timeout=30)
         assert wrong.returncode == 3
-        assert wrong.stderr.strip() == (f"rtloop: {endpoints.DAQ_EMULATOR} is an rtloop "
-                                        "emulator, not a run's control channel")
-        assert subprocess.run([*RTLOOP, "stop"], cwd=ROOT, capture_output=True,
-                              timeout=30).returncode == 0
+        assert wrong.stderr.strip() == f"rtloop: {daq} is an rtloop emulator, not a run's " \
+                                       "control channel"
+        assert subprocess.run([*RTLOOP, "stop", "--endpoint", control], cwd=ROOT,
+                              capture_output=True, timeout=30).returncode == 0
         out, err = run.communicate(timeout=60)
         assert run.returncode == ExitCode.INTERRUPTED, err
         assert emulator.poll() is None  # the emulator serves on, for the next run
