@@ -692,6 +692,58 @@ def linearise_one_link(params: ArmParams) -> tuple[float, float]:
     return 1.0 / m_volts, n_volts / m_volts
 
 
+# ---------------------------------------------------------------------------- driven in torque
+
+
+@dataclass(frozen=True)
+class Motor:
+    """One joint's motor as a torque-commanded drive sees it (a CiA 402 servo drive, an ODrive):
+    its current loop, taken as ideal, makes the motor torque it is asked for by putting on the
+    armature the voltage that drives that current at the present speed (L = 0, eq. (7)):
+    ``V = R tau / Km + Kb theta'`` with ``theta' = gear q'``. Every plant takes volts, so a
+    drive turns its torque into volts with :meth:`voltage` each physics step, held over the step
+    (a current loop of about the physics rate) and bounded by its supply.
+
+    ``inertia`` is what the drive's tuning sees at the motor shaft: the rotor and the joint's
+    load reflected through the gear (at the plant's initial position)."""
+
+    resistance: float  # ohm
+    torque_constant: float  # N m/A
+    back_emf_constant: float  # V s/rad
+    gear_reduction: float  # motor turns per joint turn
+    inertia: float  # kg m^2 at the motor shaft
+
+    def voltage(self, torque: float, velocity: float) -> float:
+        """The armature voltage that makes ``torque`` (N m at the motor shaft) at the joint
+        velocity ``velocity`` (rad/s)."""
+        return (self.resistance * torque / self.torque_constant
+                + self.back_emf_constant * self.gear_reduction * velocity)
+
+    def torque(self, voltage: float, velocity: float) -> float:
+        """The motor torque (N m) that ``voltage`` makes at the joint velocity ``velocity``."""
+        return self.torque_constant * (voltage - self.back_emf_constant * self.gear_reduction
+                                       * velocity) / self.resistance
+
+
+def motors(plant: Plant) -> list[Motor]:
+    """The motor behind each joint of ``plant``: an arm's own (its motor and link data); for a
+    transfer function, the default arm's, whose linearisation T(s) of (62) is (the module's
+    derivation)."""
+    if isinstance(plant, ArmPlant):
+        p = plant.params
+        if plant.dof == 1:
+            load = [1.0 / plant._inv_d11]
+        else:
+            q2 = p.initial_position[1]
+            load = [plant._d11_0 + plant._d11_c * math.cos(q2), plant._d22]
+        # Joint side (D_jj + Jm / r^2) to the motor side: times r^2.
+        return [Motor(res, km, kb, g, d / g**2) for res, km, kb, g, d in
+                zip(p.resistance, p.torque_constant, p.back_emf_constant, p.gear_reduction,
+                    load)]
+    arm = motors(ArmPlant(ArmParams(), 1e-3))[0]
+    return [arm] * plant.dof
+
+
 # ---------------------------------------------------------------------------- registry
 
 PLANTS = {"identified": parse_identified, "arm": parse_arm}
