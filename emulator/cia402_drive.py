@@ -74,6 +74,8 @@ EDS = "cia402.eds"  # package data of rtloop.wire
 
 POWER_ON = (co.SWITCHED_ON, co.OPERATION_ENABLED, co.QUICK_STOP_ACTIVE, co.FAULT_REACTION_ACTIVE)
 STANDSTILL = 0.1  # rad/s at the motor: a ramp to zero has stopped the motor
+CATCH_UP = 0.01  # s of physics between two frames at most (realtime)
+MAX_LAG = 0.05  # s the drive time may fall behind the wall clock before it slips
 
 
 @dataclass(frozen=True)
@@ -855,7 +857,7 @@ class Cia402Emulator:
         self.stats = {"frames_in": 0, "frames_out": 0, "sdo": 0, "aborts": 0, "syncs": 0,
                       "rpdos": 0, "tpdos": 0, "emcys": 0, "heartbeats": 0, "nmt": 0,
                       "foreign": 0, "malformed": 0, "rejected": 0, "send_errors": 0,
-                      "restarts": 0}
+                      "restarts": 0, "slips": 0}
         self.wall_clock: Callable[[], float] = time.monotonic
         self.drives = [Cia402Drive(s, params, m, self._send, self.stats)
                        for s, m in zip(setups, motors(plant))]
@@ -1006,13 +1008,22 @@ class Cia402Emulator:
         return n
 
     def run(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> None:
-        """Serve until ``stop`` is set: lockstep, SYNCs drive time; realtime, the wall clock."""
+        """Serve until ``stop`` is set: lockstep, SYNCs drive time; realtime, the wall clock.
+
+        Realtime on a machine too busy to keep up: the plant catches up at most
+        ``CATCH_UP`` s between two frames (the frames are answered in time), and a drive time
+        more than ``MAX_LAG`` s behind the wall clock slips to it (counted in ``slips``)."""
         self.wall_clock = clock
         self._t0 = clock()
         while not stop.is_set():
             msg = self.bus.recv(0.001)
             if not self.lockstep:
-                self.advance_to(clock() - self._t0)
+                now = clock() - self._t0
+                if now - self.time > MAX_LAG:
+                    self._t0 += now - self.time - self.h
+                    self.stats["slips"] += 1
+                    now = clock() - self._t0
+                self.advance_to(min(now, self.time + CATCH_UP))
             if msg is not None:
                 self.handle(msg)
             self.service()
