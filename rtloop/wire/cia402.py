@@ -31,6 +31,7 @@ on its own ramp, then disable voltage, confirmed by the statusword.
 
 from __future__ import annotations
 
+import math
 import struct
 import threading
 import time
@@ -356,7 +357,7 @@ class Units:
 
     @property
     def increments_per_rad(self) -> float:
-        return self.increments_per_turn * self.gear_ratio / (2.0 * 3.141592653589793)
+        return self.increments_per_turn * self.gear_ratio / (2.0 * math.pi)
 
     def position(self, increments: int) -> float:
         return increments / self.increments_per_rad
@@ -366,12 +367,12 @@ class Units:
 
     def velocity(self, value: int) -> float:
         if self.velocity_rpm:  # motor rpm
-            return value * (2.0 * 3.141592653589793 / 60.0) / self.gear_ratio
+            return value * (2.0 * math.pi / 60.0) / self.gear_ratio
         return value / self.increments_per_rad
 
     def velocity_value(self, velocity: float) -> int:
         if self.velocity_rpm:
-            return round(velocity * self.gear_ratio * 60.0 / (2.0 * 3.141592653589793))
+            return round(velocity * self.gear_ratio * 60.0 / (2.0 * math.pi))
         return round(velocity * self.increments_per_rad)
 
     def torque(self, per_mille: int) -> float:
@@ -458,6 +459,10 @@ class DriveConfig:
     following_error_timeout_ms: int | None = None  # 0x6066
     max_torque: int | None = None  # per mille (0x6072)
     timeout: float = 0.5  # s: each SDO-confirmed state transition
+    # The drive watches the master's heartbeat (0x1016) and faults without it (0x6007 = 1):
+    # the master's node id and the time it may be silent (ms); None: no watch.
+    master_id: int | None = None
+    master_timeout_ms: int = 0
 
 
 @dataclass(frozen=True)
@@ -514,9 +519,9 @@ def _optional(node: canopen.RemoteNode, index: int, subindex: int, value: int, b
 
 def interpolation_period(cycle: float) -> tuple[int, int]:
     """0x60C2 of a cycle: (value, index), value x 10^index s, value 1..255."""
-    for index in (-6, -5, -4, -3, -2, -1, 0):
+    for index in (0, -1, -2, -3, -4, -5, -6):  # the coarsest exact one
         value = round(cycle / 10.0**index)
-        if value <= 255 and abs(value * 10.0**index - cycle) <= 1e-9 + 1e-6 * cycle:
+        if 1 <= value <= 255 and abs(value * 10.0**index - cycle) <= 1e-9 + 1e-6 * cycle:
             return value, index
     raise ValueError(f"a cycle of {cycle:g} s is no 0x60C2 value x 10^index s")
 
@@ -571,6 +576,10 @@ def open_drive(network: canopen.Network, node: canopen.RemoteNode, config: Drive
         download(node, FOLLOWING_ERROR_TIMEOUT, 0, config.following_error_timeout_ms, 16)
     if config.max_torque is not None:
         download(node, MAX_TORQUE, 0, config.max_torque, 16)
+    if config.master_id is not None:
+        download(node, CONSUMER_HEARTBEAT, 1,
+                 (config.master_id << 16) | config.master_timeout_ms, 32)
+        download(node, ABORT_CONNECTION_OPTION, 0, 1, 16, signed=True)  # a fault
     pdos = cyclic_mapping(config.mode)
     for pdo in pdos:
         configure_pdo(node, pdo)
@@ -590,6 +599,12 @@ def open_drive(network: canopen.Network, node: canopen.RemoteNode, config: Drive
         raise Cia402Error(node_id, f"modes of operation display 0x6061 = {display}, not the "
                                    f"mode set ({config.mode})")
     return OpenDrive(node, config, units, pdos, position)
+
+
+def produce_heartbeat(network: canopen.Network, master_id: int, period: float) -> object:
+    """The master's own heartbeat (operational, every ``period`` s), which a drive opened with
+    ``master_id`` watches; a python-can periodic task (``.stop()`` ends it)."""
+    return network.send_periodic(HEARTBEAT + master_id, bytes((OPERATIONAL,)), period)
 
 
 # Why a drive stays where it is, by state.
@@ -895,11 +910,13 @@ def safe_stop(exchange: CyclicExchange, cycles: int, timeout: float,
     drives = exchange.drives
     last: list[Feedback | None] = [None] * len(drives)
     command = [QUICK_STOP] * len(drives)
+    disabled = [False] * len(drives)  # disable voltage sent (a drive may get there alone)
     reason = ""
     for _ in range(max(cycles, 1)):
         try:
             for i, d in enumerate(drives):
                 exchange.send(d, command[i], hold_target(d, last[i]))
+                disabled[i] = command[i] == DISABLE_VOLTAGE
             exchange.sync()
             feedback = exchange.collect(timeout, during=", during the safe stop")
         except DriveFault as exc:
@@ -907,12 +924,10 @@ def safe_stop(exchange: CyclicExchange, cycles: int, timeout: float,
             break
         last = list(feedback)
         for i, fb in enumerate(feedback):
-            state = fb.state
-            if state == QUICK_STOP_ACTIVE and abs(fb.velocity) <= stopped_velocity:
-                command[i] = DISABLE_VOLTAGE  # the quick stop is done: power off
-            elif state in (SWITCH_ON_DISABLED, FAULT):
-                command[i] = DISABLE_VOLTAGE
-        if all(fb is not None and fb.state in (SWITCH_ON_DISABLED, FAULT) for fb in last):
+            if fb.state in (SWITCH_ON_DISABLED, FAULT) or (
+                    fb.state == QUICK_STOP_ACTIVE and abs(fb.velocity) <= stopped_velocity):
+                command[i] = DISABLE_VOLTAGE  # the quick stop is done: the power stage off
+        if all(fb.state in (SWITCH_ON_DISABLED, FAULT) for fb in feedback) and all(disabled):
             break
     results = []
     for d, seen in zip(drives, last):
