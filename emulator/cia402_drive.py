@@ -67,7 +67,7 @@ import canopen
 from canopen import objectdictionary as od_types
 
 from emulator.plant import Motor, Plant, motors
-from rtloop.settings import Section, read_settings, setting
+from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.wire import cia402 as co
 
 EDS = "cia402.eds"  # package data of rtloop.wire

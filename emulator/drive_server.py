@@ -8,7 +8,8 @@ serves that bus with the socketcand protocol (:mod:`emulator.socketcand_server`)
 as ``python -m emulator.can_server`` serves the VESC drives: python-can's stock ``socketcand``
 interface connects to it, and the drives speak only their protocol, like hardware. Once it
 accepts it prints one JSON line on stdout (``{"ready": true, "endpoint": "tcp://HOST:PORT",
-"port": PORT, "channel": ..., ...}``, the ready line of :mod:`rtloop.launch`), and its counters
+"port": PORT, "channel": ..., ...}``, the ready line of :mod:`rtloop.system.launch`), and its
+counters
 on stderr when it ends (SIGINT / SIGTERM / SIGHUP, its parent's end with ``--exit-with-parent``,
 or with ``--once`` when its client has gone).
 """
@@ -30,10 +31,10 @@ import can
 
 from emulator.plant import PlantSettings, make_plant, parse_plant_settings
 from rtloop.errors import ConfigError, ExitCode
-from rtloop.process import on_stop_signals, parent_watch
-from rtloop.run_settings import RunSettings, parse_run
-from rtloop.security import is_loopback
-from rtloop.settings import Section, apply_overrides, read_toml
+from rtloop.settings.declare import Section, apply_overrides, read_toml
+from rtloop.settings.run_settings import RunSettings, parse_run
+from rtloop.system.process import on_stop_signals, parent_watch
+from rtloop.system.security import is_loopback
 
 QUEUE_SIZE = 4096  # frames waiting at the drives, or for the TCP clients
 KINDS = ("cia402",)

@@ -9,7 +9,7 @@ import math
 import pytest
 
 from emulator.plant import ArmParams, IdentifiedParams, Motor, make_plant, motors, parse_arm
-from rtloop.settings import Section
+from rtloop.settings.declare import Section
 
 H = 0.0005
 
