@@ -1,0 +1,65 @@
+# The docs site: `pip install -e '.[docs]' && mkdocs build --strict` (.ci/run does, into a
+# temporary directory). The reference pages are generated from the code at build time
+# (docs/gen_parts.py); the API pages from the docstrings (mkdocstrings).
+site_name: rtloop
+site_description: Real-time data-acquisition control loops in Python, with hardware-in-the-loop emulation
+docs_dir: docs
+exclude_docs: |
+  *.py
+strict: true
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+theme:
+  name: material
+  font: false  # the system's fonts: the site needs no network to render
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+
+hooks:
+  - docs/gen_parts.py
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: sphinx
+            extensions:
+              - !relative $config_dir/docs/gen_roles.py:SphinxRoles
+            show_root_heading: true
+            show_root_full_path: true
+            show_source: false
+            show_signature_annotations: true
+            separate_signature: false
+            show_if_no_docstring: true
+            members_order: source
+            filters: ["!^_"]
+            heading_level: 3
+
+nav:
+  - Home: index.md
+  - Reference:
+      - Configuration keys: reference/config.md
+      - Commands: reference/cli.md
+      - Python API: reference/api.md
+      - Exit codes: reference/exit-codes.md
+      - Endpoints: reference/endpoints.md
+  - Explanation:
+      - Layers: explanation/layers.md

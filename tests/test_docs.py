@@ -1,0 +1,147 @@
+"""The docs site: its reference pages are generated from the code (docs/gen_parts.py), so each
+declared table, command, option, exit code, endpoint and import contract appears on its page
+without editing one; and the site builds with every warning an error (.ci/run builds it too,
+after installing the `docs` extra; here the build runs where mkdocs is installed)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tomllib
+
+import pytest
+from runs import ROOT
+
+from rtloop.errors import ExitCode
+from rtloop.settings.declare import key_reference
+from rtloop.system import endpoints
+from rtloop.tools.cli import build_parser
+from rtloop.tools.key_tables import TABLES
+
+DOCS = ROOT / "docs"
+
+
+def _load_parts():
+    spec = importlib.util.spec_from_file_location("gen_parts", DOCS / "gen_parts.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+parts = _load_parts()
+
+
+def _pages() -> dict[str, str]:
+    return {str(p.relative_to(DOCS)): p.read_text(encoding="utf-8")
+            for p in sorted(DOCS.rglob("*.md"))}
+
+
+def test_every_declared_table_is_on_the_configuration_page_as_rtloop_settings_prints_it():
+    page = parts.fill(_pages()["reference/config.md"])
+    for table, cls in TABLES.items():
+        assert f"```toml\n{key_reference(table, cls)}\n```" in page, table
+        assert f"Declared by `{cls.__module__}.{cls.__qualname__}`" in page
+
+
+def test_a_how_to_page_shows_the_keys_of_the_tables_it_names():
+    text = parts.fill("<!-- rtloop:keys driver.comedi run.realtime -->")
+    assert key_reference("driver.comedi", TABLES["driver.comedi"]) in text
+    assert key_reference("run.realtime", TABLES["run.realtime"]) in text
+    with pytest.raises(ValueError, match="no declared table 'driver.nope'"):
+        parts.fill("<!-- rtloop:keys driver.nope -->")
+
+
+def test_every_command_and_every_option_is_on_the_commands_page():
+    page = parts.fill(_pages()["reference/cli.md"])
+    commands = build_parser()._subparsers._group_actions[0].choices
+    assert len(commands) >= 13
+    for name, sub in commands.items():
+        start = page.index(f"## rtloop {name} ")
+        end = page.find("\n## ", start + 1)
+        section = page[start:end if end != -1 else None]
+        assert f"usage: rtloop {name}" in section, name
+        for action in sub._actions:
+            for option in action.option_strings:
+                if option not in ("-h", "--help"):
+                    assert f"`{option}" in section, f"rtloop {name} {option}"
+            if action.help and not action.option_strings:
+                assert parts.escape(action.help.split(",")[0]) in section, (name, action.dest)
+
+
+def test_every_exit_code_is_on_its_page_with_its_reason():
+    page = parts.fill(_pages()["reference/exit-codes.md"])
+    for code in ExitCode:
+        row = re.search(rf"^\| {code.value} \| `{code.name}` \| (.+) \|$", page, re.M)
+        assert row and len(row.group(1)) > 10, code
+
+
+def test_every_default_endpoint_is_on_its_page_with_the_key_that_moves_it():
+    page = parts.fill(_pages()["reference/endpoints.md"])
+    for name in ("TELEMETRY", "CONTROL", "DAQ_EMULATOR", "CAN_EMULATOR_PORT"):
+        row = re.search(rf"^\| `{name}` \| `{getattr(endpoints, name)}` \| (.*) \|$", page, re.M)
+        assert row, name
+        assert "[" in row.group(1), f"{name}: its comment names the key that moves it"
+    for service in endpoints.SERVICES:
+        assert f"| `{service}` |" in page
+
+
+def test_the_api_page_documents_what_rtloop_exports_and_the_base_classes():
+    page = parts.fill(_pages()["reference/api.md"])
+    import rtloop
+
+    for name in getattr(rtloop, "__all__", []):
+        assert f"::: rtloop.{name}\n" in page
+    for path in ("rtloop.control.base.Controller", "drivers.base.Driver",
+                 "emulator.plant.Plant", "rtloop.control.signals.Signal"):
+        assert f"::: {path}\n" in page
+        module, _, name = path.rpartition(".")
+        assert isinstance(getattr(importlib.import_module(module), name), type)
+
+
+def test_the_layers_are_pyprojects_import_contracts():
+    text = parts.layers()
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    for contract in contracts["contracts"]:
+        assert f"**{contract['name']}**" in text
+    for package in ("rtloop.tools", "rtloop.runner", "rtloop.core", "rtloop.settings",
+                    "drivers", "emulator", "rtloop.errors"):
+        assert re.search(rf"^\| \d+ \| `{re.escape(package)}` \| \w", text, re.M), package
+
+
+def test_an_unknown_generated_part_fails_the_build():
+    with pytest.raises(ValueError, match="unknown generated part rtloop:nope"):
+        parts.fill("# A page\n\n<!-- rtloop:nope -->\n", "x.md")
+
+
+def test_the_docstrings_sphinx_roles_become_code():
+    assert parts.plain_roles("see :class:`~rtloop.core.loop.Loop` and :func:`setting`") == \
+        "see `rtloop.core.loop.Loop` and `setting`"
+
+
+def test_every_generated_part_a_page_asks_for_exists():
+    asked = {m.group(1) for text in _pages().values() for m in parts.MARKER.finditer(text)}
+    assert asked <= set(parts.PARTS)
+    assert {"config", "cli", "exit-codes", "endpoints", "api", "layers"} <= asked
+
+
+@pytest.mark.slow
+def test_the_docs_site_builds_with_every_warning_an_error(tmp_path):
+    mkdocs = shutil.which("mkdocs", path=os.path.dirname(sys.executable))
+    if mkdocs is None:
+        pytest.skip("mkdocs is not installed (pip install -e '.[docs]'); .ci/run builds it")
+    site = tmp_path / "site"
+    done = subprocess.run([mkdocs, "build", "--strict", "--site-dir", str(site)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert "WARNING" not in done.stderr
+    pages = {str(p.relative_to(site)) for p in site.rglob("index.html")}
+    for page in _pages():
+        name = page.removesuffix(".md")
+        assert ("index.html" if name == "index" else f"{name}/index.html") in pages, page
+    api = (site / "reference" / "api" / "index.html").read_text()
+    assert "clamp_feedback" in api and "voltage_bounds" in api  # the docstrings rendered
