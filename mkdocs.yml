@@ -21,6 +21,9 @@ theme:
     - navigation.top
     - content.code.copy
 
+extra_css:
+  - stylesheets/extra.css
+
 hooks:
   - docs/gen_parts.py
 
@@ -55,11 +58,28 @@ plugins:
 
 nav:
   - Home: index.md
+  - Tutorial: tutorial.md
+  - How-to guides:
+      - Tune a running loop: how-to/tuning.md
+      - Identify the actuator: how-to/identify.md
+      - Bring up a rig: how-to/bringup.md
+      - A real card through comedi: how-to/comedi.md
+      - A VESC on CAN: how-to/vesc.md
+      - The emulator by hand: how-to/emulator.md
+      - Real-time set-up: how-to/realtime.md
+      - CURVE across hosts: how-to/curve.md
+      - Sweeps on a Dask cluster: how-to/cluster.md
+      - Foxglove, PlotJuggler, MATLAB: how-to/foxglove.md
   - Reference:
       - Configuration keys: reference/config.md
       - Commands: reference/cli.md
       - Python API: reference/api.md
       - Exit codes: reference/exit-codes.md
       - Endpoints: reference/endpoints.md
+      - Files and messages: reference/formats.md
   - Explanation:
-      - Layers: explanation/layers.md
+      - The architecture: explanation/architecture.md
+      - Safety: explanation/safety.md
+      - The clocks: explanation/clocks.md
+      - The emulated hardware: explanation/emulator.md
+      - The security model: explanation/security.md

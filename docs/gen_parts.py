@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
-MARKER = re.compile(r"^<!-- rtloop:([a-z-]+)((?: [^ ]+)*) -->$", re.M)
+MARKER = re.compile(r"^<!-- rtloop:([a-z-]+)((?: [^ \n]+)*) -->$", re.M)
 ROLE = re.compile(r":(?:py:)?(?:class|func|meth|data|attr|mod|exc|obj|const):`~?([^`]+)`")
 
 # The base classes a new kind subclasses, documented from their docstrings.
@@ -302,6 +302,12 @@ def fill(markdown: str, page: str = "a page") -> str:
 
 
 def on_page_markdown(markdown: str, page: Any, **kwargs: Any) -> str:
-    """MkDocs: fill the generated parts of each page before it is rendered."""
-    return fill(markdown, page.file.src_uri)
+    """MkDocs: fill the generated parts of each page before it is rendered (a part that
+    cannot be made fails the build, in one line)."""
+    from mkdocs.exceptions import PluginError
+
+    try:
+        return fill(markdown, page.file.src_uri)
+    except (ValueError, KeyError) as exc:
+        raise PluginError(f"{page.file.src_uri}: {exc}") from None
 
