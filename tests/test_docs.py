@@ -47,6 +47,18 @@ def test_every_declared_table_is_on_the_configuration_page_as_rtloop_settings_pr
         assert f"Declared by `{cls.__module__}.{cls.__qualname__}`" in page
 
 
+def test_no_page_pastes_a_key_reference_by_hand():
+    """A key's default, doc and bounds come from its declaration alone: a hand-copied line of
+    `rtloop settings` (``key = value  # doc (bounds)``) in a page or the README would go stale."""
+    pasted = re.compile(r"^#? ?\w+ (= .+|\((required|unset)\)) +# .*\((>|>=|<|<=|one of|at least"
+                        r"|\d+ elements)[ ;)]", re.M)
+    for name, text in {"README.md": (ROOT / "README.md").read_text(), **_pages()}.items():
+        found = pasted.search(text)
+        assert found is None, f"{name}: {found.group(0)!r}: use <!-- rtloop:keys TABLE -->"
+    generated = parts.fill("<!-- rtloop:keys run.realtime -->")
+    assert pasted.search(generated)  # what the check looks for is what the generator writes
+
+
 def test_a_how_to_page_shows_the_keys_of_the_tables_it_names():
     text = parts.fill("<!-- rtloop:keys driver.comedi run.realtime -->")
     assert key_reference("driver.comedi", TABLES["driver.comedi"]) in text

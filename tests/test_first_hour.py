@@ -33,6 +33,8 @@ from rtloop.tools.cli import build_parser, main
 
 PYTHON = sys.executable
 README = (ROOT / "README.md").read_text()
+DOCS = ROOT / "docs"
+PAGES = {p.relative_to(DOCS).as_posix(): p.read_text() for p in sorted(DOCS.rglob("*.md"))}
 MISSION_CONFIGS = ("step.toml", "step_without_rac.toml", "cycloid.toml", "two_link.toml")
 
 
@@ -201,24 +203,29 @@ def test_gitignore_keeps_keys_runs_and_models_out_of_git():
     assert kept.stdout == ""
 
 
-def _readme_curve_example() -> tuple[list[str], str, list[str]]:
-    """The README's CURVE example: its shell commands, the config's curve line and the
+def _code_lines(page: str) -> list[str]:
+    """The lines of a page's fenced code blocks."""
+    return [line.strip() for block in re.findall(r"^```\w*\n(.*?)^```$", page, re.M | re.S)
+            for line in block.splitlines()]
+
+
+def _docs_curve_example() -> tuple[list[str], str, list[str]]:
+    """The CURVE how-to's example: its shell commands, the config's curve line and the
     client's key options."""
-    section = README[README.index("### Beyond this machine: CURVE"):]
-    section = section[:section.index("\n## ")]
-    commands = [line.split("#")[0].strip() for line in section.splitlines()
-                if line.startswith(("    rtloop keys", "    mkdir"))]
-    curve = next(line.strip() for line in section.splitlines()
-                 if line.strip().startswith("curve = { secret_key"))
-    client = re.search(r"(--curve-key \S+) (--server-key \S+)", section)
+    page = PAGES["how-to/curve.md"]
+    lines = _code_lines(page)
+    commands = [line.split("#")[0].strip() for line in lines
+                if line.startswith(("rtloop keys", "mkdir"))]
+    curve = next(line for line in lines if line.startswith("curve = { secret_key"))
+    client = re.search(r"(--curve-key \S+) (--server-key \S+)", page)
     return commands, curve, " ".join(client.groups()).split()
 
 
-def test_the_readme_curve_example_works_as_written_from_the_repository_root(tmp_path):
-    """In a copy of the repository's layout: the README's key commands, its [control] table in
-    a config under configs/ (its paths relative to configs/), a run from the root, and `rtloop
-    status` with the client's keys as the README gives them (relative to the root)."""
-    commands, curve, client_keys = _readme_curve_example()
+def test_the_docs_curve_example_works_as_written_from_the_repository_root(tmp_path):
+    """In a copy of the repository's layout: the CURVE how-to's key commands, its [control]
+    table in a config under configs/ (its paths relative to configs/), a run from the root, and
+    `rtloop status` with the client's keys as the page gives them (relative to the root)."""
+    commands, curve, client_keys = _docs_curve_example()
     assert len(commands) == 3
     (tmp_path / "configs").mkdir()
     for command in commands:  # as written, from the root
@@ -263,14 +270,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_identify_writes_where_its_help_and_the_readme_say(tmp_path):
+def test_identify_writes_where_its_help_and_the_docs_say(tmp_path):
     """No --out and no [identify] out: models/<config name>.toml of the current directory;
     [identify] out in the config: relative to the config's folder; --out: to the current
-    directory; as `rtloop identify --help` and the README say."""
+    directory; as `rtloop identify --help`, the README and the identify how-to say."""
     helptext = build_parser()._subparsers._group_actions[0].choices["identify"].format_help()
     helptext = " ".join(helptext.split())
     assert "[identify] out key, relative to the config's folder" in helptext
-    assert "identify.out" not in README
+    for name, text in {"README.md": README, **PAGES}.items():
+        assert "identify.out" not in text, name
+    page = " ".join(PAGES["how-to/identify.md"].split())
+    assert "else to the config's `[identify] out` key (relative to the config's folder)" in page
     short = ["--set", "identify.steps=[0.3, 0.6]", "--set", "identify.validation_steps=[0.4]"]
     done = _rtloop("identify", CONFIGS / "identify.toml", *short, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
@@ -388,20 +398,26 @@ def test_the_control_commands_exit_3_when_nothing_answers(tmp_path, command):
     assert "no rtloop run answers" in done.stderr and len(done.stderr.splitlines()) == 1
 
 
-def test_the_readme_says_python_3_11_the_venv_line_and_the_full_synopsis():
+def test_the_readme_says_python_3_11_the_venv_line_and_the_tutorial_the_full_synopsis():
     assert "Python >= 3.11" in README
     assert "python3 -m venv .venv && . .venv/bin/activate" in README
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert project["requires-python"] == ">=3.11"
-    running = README[README.index("## Running"):]
-    synopsis = running[:running.index("\n\n", running.index("rtloop run CONFIG"))]
+    tutorial = PAGES["tutorial.md"]
+    assert "python3 -m venv .venv && . .venv/bin/activate" in tutorial
+    synopsis = next(block for block in re.findall(r"^```\w*\n(.*?)^```$", tutorial,
+                                                  re.M | re.S)
+                    if block.startswith("rtloop run CONFIG"))
     for option in ("--control", "--telemetry", "--plot", "--clock", "--set", "--summary"):
         assert option in synopsis
-    assert "relative to the current directory" in README
+    for text in (README, tutorial):
+        assert "relative to the current directory" in text
     # no sentence ends in a colon with a heading right after it
-    assert not re.search(r":\n## ", README)
-    speed = README.index("Speed figures of the link")
-    assert re.search(r"\d+ us median", README[speed:speed + 400])
+    for name, text in {"README.md": README, **PAGES}.items():
+        assert not re.search(r":\n#+ ", text), name
+    vesc = PAGES["how-to/vesc.md"]
+    speed = vesc.index("Speed figures of the link")
+    assert re.search(r"\d+ us median", vesc[speed:speed + 400])
 
 
 def test_pyproject_license_is_an_spdx_string():

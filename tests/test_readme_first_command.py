@@ -56,10 +56,12 @@ SUBSCRIBER = textwrap.dedent("""\
 
 
 def _readme_first_command() -> str:
+    """The first line of a code block in the README's set-up that runs rtloop."""
     readme = (ROOT / "README.md").read_text()
     setup = readme[readme.index("## Set-up"):]
-    command = next(line.strip() for line in setup.splitlines()
-                   if line.startswith("    ") and "rtloop run" in line)
+    blocks = re.findall(r"^```\w*\n(.*?)^```$", setup, re.M | re.S)
+    command = next(line.strip() for block in blocks for line in block.splitlines()
+                   if "rtloop run" in line)
     assert command == "pip install -e . && rtloop run configs/step.toml"
     return command
 

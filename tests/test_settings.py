@@ -1,6 +1,6 @@
 """Defaults written once: the tables whose keys are declared as dataclass fields (default,
-bounds, doc) are read from that declaration, the README's key reference is generated from it,
-and where a parser still spells a default, it is the dataclass's."""
+bounds, doc) are read from that declaration, the docs' key reference is generated from it
+(tests/test_docs.py), and where a parser still spells a default, it is the dataclass's."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import json
 import tomllib
 
 import pytest
-from runs import CONFIGS, ROOT
+from runs import CONFIGS
 
 from drivers.comedi import ComediParams
 from drivers.daq import DaqParams
@@ -33,13 +33,6 @@ from rtloop.settings.rig import JointWiring, TruthSettings
 from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.tools.key_tables import TABLES
 from rtloop.wire import vesc
-
-
-@pytest.mark.parametrize("table", TABLES)
-def test_the_readme_key_reference_is_generated_from_the_declarations(table):
-    block = key_reference(table, TABLES[table])
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    assert block in readme, f"README.md: paste this block for [{table}]:\n{block}"
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -562,7 +555,7 @@ def test_the_driver_reads_ms_as_written_and_keeps_its_own_max_duty():
 
 def test_every_declaration_is_a_listed_table():
     """rtloop.tools.key_tables is the one list of the declared tables (`rtloop settings`, the
-    README):
+    docs):
     a class of the three packages that declares keys is a table there, or a part of one (a
     base class it extends), or a table's keys resolved (rig.JointRig: a joint's keys and its
     channels), or private to a file format (model files)."""

@@ -235,11 +235,11 @@ def _candump_line(packet: int, controller_id: int, data: bytes) -> str:
             + " ".join(f"{b:02X}" for b in data))
 
 
-def test_the_readmes_cantools_decode_call_decodes_set_duty(tmp_path):
+def test_the_docs_cantools_decode_call_decodes_set_duty(tmp_path):
     from rtloop.wire.vesc_dbc import SED_MARK_EXTENDED
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert f"candump can0 | {SED_MARK_EXTENDED} | cantools decode rtloop/wire/vesc.dbc" in readme
+    page = (Path(__file__).resolve().parents[1] / "docs" / "how-to" / "vesc.md").read_text()
+    assert f"candump can0 | {SED_MARK_EXTENDED} | cantools decode rtloop/wire/vesc.dbc" in page
     dump = tmp_path / "candump.txt"
     dump.write_text("\n".join([
         _candump_line(vesc.SET_DUTY, 1, vesc.encode_set_duty(0.25)),
