@@ -59,10 +59,9 @@ gear and the sign.
 
 With ``spawn_emulator = true`` and a socketcand bus on a loopback host, open starts
 ``python -m emulator.can_server`` as a child (:class:`rtloop.system.launch.EmulatorProcess`) and
-close
-stops it; on any other bus the key does nothing, so ``interface = "socketcan"``, ``channel =
-"can0"`` and the realtime clock are the only changes a real drive needs (README: "Real
-hardware: bringing up a VESC").
+close stops it; on any other bus the key does nothing, so ``interface = "socketcan"``,
+``channel = "can0"`` and the realtime clock are the only changes a real drive needs (the docs'
+VESC how-to: "Then a real VESC").
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, read_setting, setting
 from rtloop.wire.daq import comedi_from_phys, comedi_to_phys, dac_code, dac_output
 
-# The old tables' keys: the rig table holds them now.
+# Keys of the rig table: refused here, with where they are read.
 _MOVED = ("pot_gain", "pot_offset", "pot_noise", "filter_hz", "tacho_gain", "tacho_noise",
           "tacho_ripple", "tacho_ripple_cycles", "bits", "adc_range", "da_bits", "da_range",
           "supply", "amplifier_gain", "amplifier_offset")

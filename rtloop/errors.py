@@ -1,6 +1,6 @@
 """Errors that end a run, and the exit code each reason maps to.
 
-One table, so that the CLI, the loop and the README agree. A run that ends for any reason other
+One table, so that the CLI, the loop and the docs agree. A run that ends for any reason other
 than `OK` has written zero volts through the driver's `safe_stop()` first.
 """
 

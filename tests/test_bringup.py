@@ -21,7 +21,7 @@ from rtloop.tools.bringup import Plan, bringup
 
 RTLOOP = [sys.executable, "-c", "import sys; from rtloop.tools.cli import main; sys.exit(main())"]
 LIMIT = "joints.joint1.limits.position=1.5"
-# The drill of the issue: a reversed motor, a pot of 2.0 V/rad where 1.5 is believed, and an
+# The drill: a reversed motor, a pot of 2.0 V/rad where 1.5 is believed, and an
 # amplifier whose 0 V sits at 4.875 V of the D/A, not 5: +0.3 V at the motor for a 0 V command.
 DRILL = ("emulator.truth.motor_reversed=true", "emulator.truth.pot_gain=2.0",
          "emulator.truth.amplifier_offset=4.875")

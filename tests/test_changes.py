@@ -1,6 +1,5 @@
 """rtloop.core.changes: run-time changes as fixed-length plain-number records, prepared outside the
-loop and applied at a tick boundary (issue 12 items 1-3); the control channel survives any
-request (issue 12 item 3)."""
+loop and applied at a tick boundary; the control channel survives any request."""
 
 from __future__ import annotations
 
@@ -468,7 +467,7 @@ def test_a_value_whose_design_is_not_finite_is_refused_before_the_loop_sees_it()
 
 
 @pytest.mark.parametrize("value", [
-    '{kind = "hold", value = 1e9}',  # issue 12: a reference of 1e9 rad was accepted
+    '{kind = "hold", value = 1e9}',  # far beyond any limit
     '{kind = "step", final = 2.5}',
     '{kind = "sine", amplitude = 1.5, frequency = 0.1, offset = 1.0}',
     '{kind = "ramp", slope = 0.2}',  # beyond the limit within the run's 20 s

@@ -44,7 +44,7 @@ STEP = CONFIGS / "step.toml"
     ("plant.arm.links=3", "plant.arm.links", "must be <= 2"),
     ("plant.kind=\"arm\"", None, None),  # valid: the arm's table is there
     ("plant.identified.num=[1, 2, 3]", "plant.identified.num", "strictly proper"),
-    # The sensor chain is the rig table's now (written once for every driver and the emulator).
+    # The sensor chain is the rig table's (written once for every driver and the emulator).
     ("rig.ad_bits=4", "rig.ad_bits", "must be >= 8"),
     ("rig.filter=10", "rig.filter", "did you mean 'filter_hz'"),
     ("driver.inprocess.sensors.bits=12", "driver.inprocess.sensors.bits", "written once, in [rig]"),

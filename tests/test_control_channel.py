@@ -84,8 +84,8 @@ def test_an_out_of_range_value_is_refused_and_the_loop_goes_on(tuned):
     loop.tick(0)
     for key, value, words in [
         ("joints.joint1.controller.rac.mu_integral", "[-1]", "must be >= 0"),
-        # vmax and the order p are refused whatever the value (issue 12: vmax is checked
-        # against the hardware at start; issue 15: "p cannot change", not a message about b)
+        # vmax and the order p are refused whatever the value (vmax is checked against the
+        # hardware at start; p's refusal names p, not b)
         ("joints.joint1.vmax", "0", "vmax cannot change while running"),
         ("joints.joint1.controller.kind", '"pid"', "kind cannot change"),
         ("joints.joint1.controller.rac.p", "2", "p cannot change while running"),

@@ -1,4 +1,4 @@
-"""The controller interface, enforced over the registry (issue 14 item 6): every kind is a
+"""The controller interface, enforced over the registry: every kind is a
 :class:`rtloop.control.base.Controller` with its registry name, a numeric parameter form that
 round-trips, a load that keeps the state, and a refusal of numbers that do not fit."""
 

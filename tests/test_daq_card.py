@@ -239,8 +239,8 @@ def test_ideal_sensors_read_the_shaft_through_the_a_d_only():
     assert card.read(SUBDEV_AI, 1, 0) == Adc(12, 10.0).to_raw(5.0 * qd)
 
 
-# The wiring moved from [emulator.card] to the rig table (one table for the drivers and the
-# card), so the errors of the same mistakes now name the rig's keys.
+# The wiring is the rig table's (one table for the drivers and the card), so the errors name
+# the rig's keys.
 @pytest.mark.parametrize("rig, card, key", [
     ({"joints": {"joint1": {"pot_channel": 0, "tacho_channel": 0}}}, {},
      "rig.joints.joint1.tacho_channel"),

@@ -581,7 +581,7 @@ def test_a_realtime_run_through_the_emulator_works_end_to_end(tmp_path):
 
 
 def test_config_errors_of_the_emulator_exit_2_naming_file_and_key(tmp_path):
-    # The card's resolution and the wiring are the rig table's now ([rig], read by both ends).
+    # The card's resolution and the wiring are the rig table's ([rig], read by both ends).
     bad = subprocess.run([*RTLOOP, "emulator", STEP, "--set", "rig.ad_bits=40"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == ExitCode.CONFIG

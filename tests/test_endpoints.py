@@ -192,8 +192,8 @@ def wait_for(what, check, seconds: float = 60.0):
 def test_the_emulator_and_a_run_with_its_control_channel_side_by_side_on_the_defaults(tmp_path):
     """`rtloop emulator configs/step.toml` and `rtloop run ... --set driver.kind=daq
     --set driver.daq.endpoint=<the emulator's default> --control`, both on their defaults (on
-    purpose: they used to clash); `rtloop status` reaches the run, and pointed at the emulator
-    says what answered."""
+    purpose: the two must not share a port); `rtloop status` reaches the run, and pointed at
+    the emulator says what answered."""
     taken = [e for e in (endpoints.DAQ_EMULATOR, endpoints.CONTROL) if not free(port(e))]
     if taken:
         pytest.skip(f"another process on this machine holds {', '.join(taken)}")

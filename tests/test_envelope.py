@@ -1,6 +1,6 @@
 """The safety envelope (rtloop/core/envelope.py): every value that reaches an actuator passes it.
 
-Each attack of issue 12 item 2 as a test that reproduces it: a vmax above what the hardware can
+Each attack on it as a test that reproduces it: a vmax above what the hardware can
 apply (the card's supply, in-process and through the emulator's hello; the CAN drive's
 V_in x max duty) is refused at start with exit 2; a spoofed STATUS_5 V_in never makes the
 driver send |duty| above vmax / nominal V_in; limits trip within one tick; a reference beyond

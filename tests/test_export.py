@@ -44,7 +44,7 @@ def test_mat_round_trip(log_path, tmp_path):
         np.testing.assert_array_equal(getattr(joint, signal), log.column(name), err_msg=name)
     np.testing.assert_array_equal(mat["data"], log.data)
     assert [str(c) for c in mat["column_names"]] == log.columns
-    assert "columns" not in mat  # an Octave built-in (issue 15)
+    assert "columns" not in mat  # an Octave built-in
     assert mat["period"] == 0.005 and not mat["truncated"]
     assert str(mat["config_file"]).endswith("step.toml")
     assert mat["t"].shape == (len(log.data),)

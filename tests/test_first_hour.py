@@ -1,6 +1,7 @@
-"""Issue 15: the mission's shape by default, and a first hour without surprises, point by point.
+"""The mission's shape by default, and a first hour without surprises, point by point.
 
-Each test is one thing a new user met trying the README; each fails if its fix is undone.
+Each test is one thing a new user meets trying the README and the docs; each fails if its fix
+is undone.
 """
 
 from __future__ import annotations

@@ -211,7 +211,7 @@ def test_identify_needs_an_identify_table(tmp_path):
 
 def test_a_fault_during_the_experiment_safe_stops_and_writes_no_model(tmp_path):
     # A speed limit below the saturated steps' 0.95 rad/s (a position limit inside the set
-    # points is now refused at load: the reference would cross it).
+    # points is refused at load: the reference would cross it).
     code, out, err = run_cli("identify", str(IDENTIFY), "--set",
                              "joints.joint1.limits.speed=0.5", "--out",
                              str(tmp_path / "m.toml"))

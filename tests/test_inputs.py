@@ -1,4 +1,4 @@
-"""Every input bounded (issue 12 item 3): TOML nesting from files, --set and the control channel;
+"""Every input bounded: TOML nesting from files, --set and the control channel;
 the files a config names (table CSVs, model files); physics_step. Each attack as a test: refused
 in one line, exit 2, no traceback, never echoing a file's contents, never hanging, and the
 control channel still answering after it."""

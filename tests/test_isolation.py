@@ -1,4 +1,4 @@
-"""The real-time process holds the tick and the driver, nothing else (issue 12, items 1 and 4).
+"""The real-time process holds the tick and the driver, nothing else.
 
 Each test runs a real ``rtloop run`` (in a subprocess, observed from inside the loop's process
 by tests/probe_run.py where the property is about that process) and would fail if the loop's
@@ -185,7 +185,7 @@ def test_the_identification_experiment_runs_isolated_like_a_run(tmp_path):
 def test_with_the_daq_driver_only_the_drivers_socket_and_libzmq_threads(tmp_path, link):
     """Over ipc the daq driver's own ZeroMQ socket brings libzmq's two threads (its I/O thread
     and its reaper, not Python threads, no GIL) and one socket: those, and nothing else. Over
-    shm (its child's default link since issue 16) not even those: one task, no socket."""
+    shm (its child's default link) not even those: one task, no socket."""
     proc = probe(tmp_path, "run", CONFIGS / "step.toml", *OFFLINE_ARGS, "--clock", "lockstep",
                  "--duration", "1", "--log", tmp_path / "a.rtlog",
                  "--telemetry", f"ipc://{tmp_path}/tl", "--set", 'driver.kind="daq"',
@@ -501,7 +501,7 @@ def test_a_dead_companion_stops_the_run_with_exit_8_and_says_so(tmp_path):
 
 def test_a_run_that_cannot_start_leaves_no_companion_and_says_why_in_one_line(tmp_path):
     """The control endpoint is taken: the companion says so in its ready line, the session
-    stops it and removes what it made; one line, exit 9 (an endpoint in use, issue 15), no log
+    stops it and removes what it made; one line, exit 9 (an endpoint in use), no log
     written."""
     busy = zmq.Context.instance().socket(zmq.REP)
     busy.bind("tcp://127.0.0.1:*")

@@ -1,6 +1,6 @@
-"""The lockstep tick's fast path (issue 16.5) computes what the straightforward one computed, to
-the bit: every shipped config's rows and figures of merit, run through the real loop, equal those
-of the tick as it was written before, step by step (the plant one physics step at a time, the
+"""The lockstep tick's fast path computes what the straightforward one computes, to the bit:
+every shipped config's rows and figures of merit, run through the real loop, equal those of the
+tick written step by step (the plant one physics step at a time, the
 sensor chain after each, the A/D and the output stage through their classes, the RAC as its
 equations read, for p = 1 as for any p), compared as bytes (the sign of a zero too), and the
 paper's experiment 1 whole as its run log holds it; and the timing statistics' bulk entry of
@@ -136,7 +136,7 @@ def hidden_state(driver) -> tuple:
 def reference_run(name: str, extra: tuple[str, ...], ticks: int = TICKS,
                   ) -> tuple[list[list[float]], list[dict], tuple]:
     """The rows, each joint's figures of merit and the plant's and sensors' state at the end,
-    of the tick as written before issue 16.5."""
+    of the tick written step by step (the straightforward formulation)."""
     config = config_of(name, extra, ticks)
     driver = make_driver(config)
     period = config.run.period

@@ -104,7 +104,7 @@ def test_a_speed_limit_stops_safely_with_exit_5():
 def test_huge_sensor_values_are_clamped_or_stop_safely():
     loop, hardware, result = run_scripted([(1e300, -1e300)] * 3)
     assert all(abs(v[0]) <= 12.0 for v in hardware.written)
-    # step.toml's limits (+-2 rad, +-1.5 rad/s) trip first now
+    # step.toml's limits (+-2 rad, +-1.5 rad/s) may trip first
     assert result.exit_code in (ExitCode.OK, ExitCode.CONTROLLER, ExitCode.LIMIT)
 
 
@@ -258,5 +258,5 @@ def test_a_sensor_at_the_a_d_rail_is_out_of_range_and_stops_safely(run_config, d
     run = run_config("step.toml", f'driver.kind="{driver}"', "plant.identified.initial_position=7")
     assert run.code == ExitCode.SENSOR
     assert "reads the A/D rail" in run.summary["message"]
-    # it failed before its first tick: no empty log is left behind (issue 15)
+    # it failed before its first tick: no empty log is left behind
     assert run.summary["ticks"] == 0 and run.log is None

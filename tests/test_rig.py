@@ -77,8 +77,8 @@ def test_every_rig_and_emulator_key_is_validated_at_load_whatever_the_driver(ove
 
 
 def test_the_old_silent_mismatch_is_now_a_config_error_exit_2():
-    """`--set driver.kind=daq --set emulator.sensors.pot_gain=2.0` used to exit 0 with the true
-    angle 0.75 x the measured one."""
+    """`--set driver.kind=daq --set emulator.sensors.pot_gain=2.0` names a table the rig table
+    replaced: a config error, exit 2 (a run would measure the angle 0.75 x the true one)."""
     done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--no-log",
                            "--set", 'driver.kind="daq"',
                            "--set", "emulator.sensors.pot_gain=2.0"],

@@ -1,4 +1,4 @@
-"""The run log proves its integrity (rtloop/runner/runlog.py, issue 12 item 6): every record framed
+"""The run log proves its integrity (rtloop/runner/runlog.py): every record framed
 with a marker, a length, counters and a CRC-32; a damaged record costs that record alone, the
 reader finds the next good one, and ``rtloop export`` names every damaged or missing stretch
 (rows lost, ticks, times) and exits 8 under ``--strict``. A log cut short (a crash, SIGKILL) is

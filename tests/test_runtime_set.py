@@ -1,6 +1,6 @@
 """A live ``set`` on every key of every controller kind's table, and on every other joint key:
 applied (the controller's numbers and the log show it from the next tick) or refused in one
-line, and the run goes on (issue 12 item 2, issue 14 item 6).
+line, and the run goes on.
 
 The keys are not listed by hand: a recording Section sees every key the config's own parser
 reads (defaults included), with its type and bounds, so a key added to a parser is walked too.
@@ -243,8 +243,8 @@ def test_every_signal_kind_takes_over_at_the_next_tick(live, target):
 
 
 def test_a_pd_gain_set_in_a_running_loop_changes_the_voltage_and_the_run_ends_normally(tmp_path):
-    """The issue's reproduction: ``rtloop set joints.joint1.controller.pd.kp 20`` used to end
-    the run with exit 1 (PdRegulator had no adopt_state). Here in a real run()."""
+    """``rtloop set joints.joint1.controller.pd.kp 20`` in a real run(): the PD regulator takes
+    the new gain at a tick boundary, the voltage changes and the run ends normally."""
     config = step_config("pd", {"kp": 120.0, "kd": 0.5})
     config = parse_config({**config.raw, "run": {**config.raw["run"], "duration": 3600.0}},
                           config.file)

@@ -1,4 +1,4 @@
-"""A safe stop that arrives (issue 12 items 5 and 6): the CAN driver's duty 0 reaches the drive
+"""A safe stop that arrives: the CAN driver's duty 0 reaches the drive
 and is confirmed from its status, or repeated until the drive's command timeout, and the run
 says which; the socketcand server never drops what a client sent; the emulated card's watchdog
 and the emulated drive's command timeout act on wall-clock time in lockstep, so a controller

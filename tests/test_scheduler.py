@@ -514,7 +514,7 @@ def test_cli_prints_and_keeps_the_timing(tmp_path, capsys):
     assert main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "0.5", "--log", str(log),
                  "--summary", str(summary)]) == 0
     out = capsys.readouterr().out
-    # virtual time: no lateness, and the compute time is not shown as a deadline (issue 15)
+    # virtual time: no lateness, and the compute time is not shown as a deadline
     assert "compute per tick (wall clock; lockstep has no deadlines): p50" in out
     assert "lateness" not in out
     timing = json.loads(summary.read_text())["timing"]

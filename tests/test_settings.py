@@ -287,7 +287,7 @@ def _load_with_model_and_rig_files():
 
 @pytest.mark.parametrize("case", list(_loads()))
 def test_every_key_a_config_reads_is_declared_once(case, monkeypatch):
-    """Item 8 of issue 14: a key read with its default and bounds spelled in a parser is a
+    """A key read with its default and bounds spelled in a parser is a
     second source of truth; every key must come from a declaration (``settings.setting``)."""
     by_hand = _keys_read_by_hand(monkeypatch, _loads()[case])
     assert not sorted(by_hand), "declare these keys"

@@ -120,7 +120,7 @@ def test_the_emulator_refuses_a_bad_shm_name_as_a_config_error():
 
 
 def test_1_khz_through_the_emulator_over_shm_meets_the_paper_s_claims():
-    """issue 16 item 3: a 1 ms period (the 0.5 ms physics step divides it), the controller
+    """A 1 ms period (the 0.5 ms physics step divides it), the controller
     discretised for it (the reference model's ZOH, the RAC's aleph chain and the derivative
     filters all take the run's period), through the emulator process over shm in lockstep:
     the in-process log to the bit, and experiment 1's claims."""

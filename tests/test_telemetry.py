@@ -98,7 +98,7 @@ def test_a_plain_msgpack_client_receives_every_tick_in_order(tmp_path):
         timing = {k for k in flat if k.startswith("timing/")}  # the loop's live statistics
         assert set(flat) == set(expected) | {"seq", "layout", "decimation", "stamp",
                                              "run_start"} | timing
-        assert flat["stamp"] == flat["run_start"] + flat["t"]  # the wall clock's (issue 15)
+        assert flat["stamp"] == flat["run_start"] + flat["t"]  # on the wall clock, across runs
     assert "joint1/position" in messages[0]["flat"] and "joint1/mu0_2" in messages[0]["flat"]
     # about ten times a second: every 20th tick at 5 ms
     with_timing = [m["flat"]["seq"] for m in messages if "timing/overruns" in m["flat"]]
@@ -304,7 +304,7 @@ def test_telemetry_table_is_validated(tmp_path):
 
 
 def test_bad_telemetry_config_exits_2_and_a_busy_endpoint_exits_9(tmp_path, capsys):
-    """A busy endpoint is not a config error: its own exit code (9, issue 15), one line, before
+    """A busy endpoint is not a config error: its own exit code (9), one line, before
     the run starts (no log)."""
     assert run_cli("run", CONFIGS / "step.toml", "--set", "telemetry.decimation=-1") == 2
     assert "telemetry.decimation" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""The VESC as its firmware is (issue 13): the emulated drive's tachometer and pid_pos against a
+"""The VESC as its firmware is: the emulated drive's tachometer and pid_pos against a
 line-by-line port of the firmware's interrupt, its status defaults (none) and rates, the
 broadcast PING, the run's hello (the clock check, a fresh rig per run); and through the CAN
 path: experiment 1 on a sensorless 7-pole-pair drive and on an encoder zeroed 90 degrees away,
@@ -121,7 +121,7 @@ def test_tachometer_and_pid_pos_are_the_firmware_interrupts(setup):
 
 
 def test_without_an_encoder_pid_pos_is_the_electrical_phase_not_the_shaft():
-    # The issue's case: sensorless, 7 pole pairs. 30 motor degrees are 210 electrical degrees.
+    # Sensorless, 7 pole pairs. 30 motor degrees are 210 electrical degrees.
     position = FirmwarePosition(DriveSetup(vesc.Mounting(1, 1.0, pole_pairs=7), "sensorless"))
     q = math.radians(30.0)
     assert position.pid_pos(q) == pytest.approx(210.0)

@@ -81,7 +81,7 @@ def parse_identify(s: Section, first_joint: str, config_file: str) -> IdentifySe
     settings = IdentifySettings(
         joint=joint, sample_time=sample_time, na=na, nb=nb, delay=delay, c=c,
         forgetting=forgetting, dwell=dwell, steps=steps, validation_steps=validation,
-        # written here: relative to the config's folder (the README's rule); else the default
+        # written here: relative to the config's folder (the paths' one rule); else the default
         # in the current directory
         out=str(Path(config_file).parent / out) if out is not None
         else str(Path("models") / f"{Path(config_file).stem}.toml"),

@@ -218,7 +218,7 @@ class Companion:
                                        context)
             try:
                 endpoint = self.publisher.bind()
-            except TelemetryError as exc:  # in use: its own exit code (issue 15)
+            except TelemetryError as exc:  # in use: its own exit code, not a config error
                 raise _NotReady(str(exc), 9) from None
             self.notes.append(f"telemetry: {endpoint} topic {settings.topic!r}"
                               + (f", every {settings.decimation} ticks"

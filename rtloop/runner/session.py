@@ -5,7 +5,7 @@ process (and, through the driver, the emulator child it spawns) on one
 :class:`contextlib.ExitStack`, so that whatever fails at whatever step, everything started is
 stopped in reverse order and ``cli.py`` is only argparse and printing.
 
-The process split (issue 12): this process, after set-up, runs only the tick and the driver.
+The process split: this process, after set-up, runs only the tick and the driver.
 Everything else a run does (packing and writing the run log, telemetry, the progress line, the
 control channel and its CURVE/ZAP authentication) lives in the companion
 (:mod:`rtloop.runner.companion`), a child process started and stopped with the run. Between them:

@@ -4,8 +4,8 @@ outside.
 
 A table's plain keys can be declared once, as the fields of a frozen dataclass made with
 :func:`setting` (default, bounds, choices, a one-line doc): :func:`read_settings` then reads the
-table from that declaration and :func:`declared_keys` lists it (the README's key reference is
-tested against it), so the default is written in one place, not in the dataclass and again in
+table from that declaration and :func:`declared_keys` lists it (the docs' key reference is
+generated from it), so the default is written in one place, not in the dataclass and again in
 the parser.
 
 This is the bottom layer of the project's settings: it imports nothing of rtloop but its errors,
@@ -511,7 +511,7 @@ def _number_text(value: float) -> str:
 
 def key_reference(table: str, cls: type) -> str:
     """The keys ``cls`` declares as a TOML block: each at its default, its doc, bounds and
-    choices as a comment. The README's key reference is this text (tests/test_settings.py)."""
+    choices as a comment: what ``rtloop settings`` prints and the docs' key reference shows."""
     rows = []
     for name, f in declared_keys(cls).items():
         if f.default is dataclasses.MISSING:

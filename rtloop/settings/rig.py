@@ -19,7 +19,7 @@ values, never offsets from the rig, so that a corrected calibration meets the sa
 The keys are declared once, with their defaults, bounds and docs: :class:`JointKeys` (every
 joint's, at the top of ``[rig]``; one joint's, in ``[rig.joints.<name>]``; the hardware's, in
 ``[emulator.truth]``), the card-wide keys of :class:`RigSettings` and the channels of
-:class:`JointWiring`. The README's key reference is generated from them.
+:class:`JointWiring`. The docs' key reference is generated from them.
 
 ``include = "FILE"``: lay the ``[rig]`` table of FILE (``rtloop bringup``'s corrected
 calibration) over this one; a relative path is read from this config's directory.

@@ -1,7 +1,7 @@
 """Where each service of rtloop listens by default, and the name each one gives in its replies.
 
 One place, so that no two services share a port by default, the command line's defaults and the
-README say the same, and a client that reaches the wrong service can say which one answered
+docs say the same, and a client that reaches the wrong service can say which one answered
 ("tcp://127.0.0.1:9874 is an rtloop emulator, not a run's control channel").
 
 Every default binds loopback; each one is a key of the config (named beside it) or an option.

@@ -27,7 +27,7 @@ from rtloop.system import endpoints  # noqa: E402
 
 
 def in_config_folder(config_file: str, path: str) -> Path:
-    """A path written in a config file (or its ``--set``), resolved by the README's rule:
+    """A path written in a config file (or its ``--set``), resolved by the paths' one rule:
     relative to the config file's folder."""
     return Path(config_file).parent / path
 

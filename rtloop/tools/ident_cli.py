@@ -18,7 +18,7 @@ A normal run config (plant, driver, joints, a stabilising controller such as ``p
    :mod:`rtloop.tools.ident_plots`.
 
 ``[identify]``'s keys, their defaults and bounds are declared once, in
-:class:`rtloop.identify.config.IdentifySettings` (the README's key reference is generated
+:class:`rtloop.identify.config.IdentifySettings` (the docs' key reference is generated
 from it).
 """
 

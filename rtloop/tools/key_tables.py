@@ -1,8 +1,7 @@
 """Every table of a config whose keys are declared once (:func:`rtloop.settings.declare.setting`),
-by its
-TOML name: what ``rtloop settings [TABLE]`` prints, and what the README's key reference is
-generated from (tests/test_settings.py checks every block, and that no declaration is missing
-here).
+by its TOML name: what ``rtloop settings [TABLE]`` prints, and what the docs' key reference is
+generated from at build time (docs/gen_parts.py; tests/test_settings.py checks that no
+declaration is missing here).
 
 ``NAME`` stands for a joint's name; a signal's keys (``[joints.NAME.reference]``,
 ``[joints.NAME.disturbance]``) are listed per kind as ``signal.<kind>``.

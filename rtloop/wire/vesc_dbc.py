@@ -10,7 +10,7 @@ below 0x800.
 cantools' CLI (``cantools decode``, 45.x) looks an id up as a standard frame when it is
 <= 0x7FF, whatever candump printed, so SET_DUTY and SET_CURRENT come out "Unknown frame id";
 marking candump's extended ids (8 hex digits; a VESC uses none of bits 29-31) with that bit
-makes them decode (:data:`CANDUMP_DECODE`, the README shows it).
+makes them decode (:data:`CANDUMP_DECODE`, the VESC how-to shows it).
 """
 
 from __future__ import annotations
