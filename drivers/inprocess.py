@@ -6,11 +6,10 @@ period and steps the plant (``emulator/plant.py``) ``physics_substeps`` times, t
 what the A/D shows, converted with the rig table's calibration as the ``daq`` driver converts
 (comedi's ``to_phys`` on each joint's range, then ``pot_gain``/``pot_offset``/``tacho_gain``).
 The sensors, A/D, D/A and amplifier are the rig table's (``[rig]``, :mod:`rtloop.settings.rig`), so
-this
-path and the emulator process model one rig; ``[emulator.truth]`` makes the modelled hardware
-differ from the calibration on purpose here as there. With ``[driver.inprocess.sensors]
-enabled = false`` it reads the plant's true state. Time is the plant's simulated time, in
-either clock.
+this path and the emulator process model one rig; ``[emulator.truth]`` makes the modelled hardware
+differ from the calibration on purpose here as there. With
+``[driver.inprocess.sensors] enabled = false`` it reads the plant's true state. Time is the plant's
+simulated time, in either clock.
 
 With ``[driver.inprocess.output] enabled = true`` each voltage also goes through the 12-bit D/A
 and the PWM amplifier of the emulated card (:class:`emulator.daq_card.OutputStage`: the D/A code

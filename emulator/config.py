@@ -2,13 +2,11 @@
 controller's schema (like hardware, the emulator knows nothing of the controller).
 
 - ``[run]``: period, clock and seed (:func:`rtloop.settings.run_settings.parse_run`, the same checks
-and
-  defaults as the run's);
+  and defaults as the run's);
 - ``[plant]`` (:func:`emulator.plant.parse_plant_settings`);
 - ``[driver] kind`` (the card, or the CAN drives) and the joints' names, in order;
 - ``[rig]``, the rig table (:func:`rtloop.settings.rig.parse_rig`: the same parser, hence the same
-rig, as
-  the run's and its driver's);
+  rig, as the run's and its driver's);
 - ``[emulator]`` for the card (:func:`parse_settings`; ``[emulator.truth]``: where the hardware
   differs from the rig on purpose); ``[driver.can]`` and ``[emulator.can]`` for the CAN drives
   (:func:`parse_can_settings`).

@@ -17,21 +17,20 @@ maps 0..da_range V to -supply..+supply (``motor = gain (v_dac - offset)``, offse
 gain supply / (da_range / 2)) and it saturates at +-supply, 12 V: so the saturation sits between
 the controller's output and the PWM stage, as in the paper; a ``dead_band`` (0 by default) and a
 negative gain (a reversed motor) model a rig that is not as calibrated. Disabled, it outputs 0 V.
-Its watchdog
-disables it when no D/A write arrives within ``watchdog`` seconds of card time (the controller
-went silent), or within ``wall_watchdog`` seconds of wall-clock time: in lockstep card time stops
-when the controller does, so only the wall clock sees a controller that died (the server checks
-it, :meth:`DaqCard.check_wall_watchdog`); writing the enable bit again re-enables it.
+Its watchdog disables it when no D/A write arrives within ``watchdog`` seconds of card time (the
+controller went silent), or within ``wall_watchdog`` seconds of wall-clock time: in lockstep card
+time stops when the controller does, so only the wall clock sees a controller that died (the server
+checks it, :meth:`DaqCard.check_wall_watchdog`); writing the enable bit again re-enables it.
 
 The sensors are :class:`emulator.sensors.SensorChain` (potentiometer with noise, the 10 Hz RC
 filter at the physics rate, tacho with ripple and noise). Everything above (wiring, resolution,
 sensors, amplifiers, DIO bits) is the rig table's (``[rig]``, :mod:`rtloop.settings.rig`), the very
-table
-the drivers convert with; ``[emulator.truth]`` gives the hardware's true values where it should
-differ, and :meth:`DaqCard.info` reports the rig's calibration in the hello. ``[emulator.card]``
-keeps the card's own keys (:class:`CardSettings`: the watchdogs, ``ideal_sensors``).
-:class:`emulator.output.OutputStage` is one joint's D/A + amplifier (the host's code for a
-voltage, the motor's voltage for a code), used by the card and by the in-process driver alike.
+table the drivers convert with; ``[emulator.truth]`` gives the hardware's true values where it
+should differ, and :meth:`DaqCard.info` reports the rig's calibration in the hello.
+``[emulator.card]`` keeps the card's own keys (:class:`CardSettings`: the watchdogs,
+``ideal_sensors``). :class:`emulator.output.OutputStage` is one joint's D/A + amplifier (the host's
+code for a voltage, the motor's voltage for a code), used by the card and by the in-process driver
+alike.
 
 Faults (for tests and drills): freeze an A/D channel at its present voltage, add white noise to
 it, disconnect it (it reads a fixed voltage) or disconnect a D/A channel (the motor sees 0 V).

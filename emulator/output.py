@@ -6,9 +6,8 @@ the saturation sits between the controller's output and the PWM stage, as in the
 ``dead_band`` (0 by default) and a negative gain (a reversed motor) model a rig that is not as
 calibrated. Disabled, it outputs 0 V. The values are the rig table's (``[rig]``,
 :mod:`rtloop.settings.rig`; :func:`output_params`). Part of the rig's physics, with
-:mod:`emulator.plant` and
-:mod:`emulator.sensors`: the emulated card (:mod:`emulator.daq_card`) and the in-process driver
-both use it, so the two paths share the arithmetic.
+:mod:`emulator.plant` and :mod:`emulator.sensors`: the emulated card (:mod:`emulator.daq_card`) and
+the in-process driver both use it, so the two paths share the arithmetic.
 """
 
 from __future__ import annotations

@@ -10,12 +10,10 @@
   ``phys = min + raw (max - min) / maxdata``, clipping at the rails.
 
 The values come from the rig table (``[rig]``, :mod:`rtloop.settings.rig`; :func:`sensor_params`),
-one
-:class:`SensorParams` per joint. Every imperfection switches off on its own (noise 0,
-``filter_hz = 0``, ``ripple = 0``, ``bits = 0`` for no quantisation), and ``enabled = false``
-turns the whole chain into ideal sensors. The noise comes from numpy's PCG64 seeded with the
-run's seed, drawn in blocks (:class:`GaussianNoise`): reproducible for a given seed, and cheap
-per sample.
+one :class:`SensorParams` per joint. Every imperfection switches off on its own (noise 0,
+``filter_hz = 0``, ``ripple = 0``, ``bits = 0`` for no quantisation), and ``enabled = false`` turns
+the whole chain into ideal sensors. The noise comes from numpy's PCG64 seeded with the run's seed,
+drawn in blocks (:class:`GaussianNoise`): reproducible for a given seed, and cheap per sample.
 """
 
 from __future__ import annotations

@@ -75,8 +75,7 @@ class Controller:
     before calling ``super().__init__``, and implements ``layout``, ``encode``, ``decode``,
     ``_load``, ``reset`` and ``step``. ``keys`` is the dataclass that declares the kind's table
     (:func:`rtloop.settings.declare.setting`): every load checks a field of the numeric form named
-    after
-    a declared key against that key's bounds, so a change record meets the bounds the config's
+    after a declared key against that key's bounds, so a change record meets the bounds the config's
     parser applies, from the one declaration.
     """
 

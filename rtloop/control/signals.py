@@ -12,9 +12,8 @@ Every signal knows its range over a run, :meth:`Signal.bounds` (``t`` from 0 to 
 that a reference beyond a joint's position limit is refused at load (the envelope,
 :mod:`rtloop.core.envelope`, also clips it in the tick). A ``table`` file is read through the
 config's :class:`rtloop.settings.declare.FileAccess`: a regular UTF-8 file under the config's
-directory
-(or one ``run.table_dirs`` allows), at most 16 MB and :data:`MAX_TABLE_POINTS` rows; a run-time
-change (the control channel) reads no file at all: its tables come by value (``points``).
+directory (or one ``run.table_dirs`` allows), at most 16 MB and :data:`MAX_TABLE_POINTS` rows; a
+run-time change (the control channel) reads no file at all: its tables come by value (``points``).
 Errors name the row, never echo its contents.
 """
 

@@ -4,10 +4,9 @@ A ``set`` of the control channel becomes one or more fixed-length float64 record
 
 - :func:`prepare` (outside the loop process, or at least off its thread): parses the TOML value
   (:func:`rtloop.settings.declare.apply_overrides`, the ``--set`` path), validates it with the
-  config's
-  own parser (the same bounds, the same one-line errors), does the design work (scipy: the
-  reference model's and the aleph chain's ZOH) and encodes the result as records, or refuses in
-  one line (:class:`ChangeRefused`, :class:`rtloop.errors.ConfigError`);
+  config's own parser (the same bounds, the same one-line errors), does the design work (scipy: the
+  reference model's and the aleph chain's ZOH) and encodes the result as records, or refuses in one
+  line (:class:`ChangeRefused`, :class:`rtloop.errors.ConfigError`);
 - :func:`apply` (inside the loop, at a tick boundary): plain numbers only. A controller loads its
   new numeric form and keeps its state (:meth:`rtloop.control.base.Controller.load_parameters`);
   a reference or disturbance is rebuilt from its numbers. The loop logs a ``set`` event.

@@ -139,8 +139,7 @@ class Sink(Protocol):
 
 class RunRecorder(Sink, Protocol):
     """The run log's writer (:class:`rtloop.runner.runlog.Recorder`): rows, events, the end;
-    ``error``
-    is set (never raised) once writing failed."""
+    ``error`` is set (never raised) once writing failed."""
 
     error: str | None
 
@@ -172,8 +171,7 @@ class Loop:
         self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
                             for j in config.joints]
         # Run-time changes: records of rtloop.core.changes (plain numbers, prepared off this
-        # thread),
-        # appended by the control channel, applied at a tick boundary.
+        # thread), appended by the control channel, applied at a tick boundary.
         self.changes: collections.deque = collections.deque()
         self.change_assembly = ChangeAssembly()
         self.last_row: list[float] | None = None

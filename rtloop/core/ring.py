@@ -1,11 +1,10 @@
 """A single-producer, single-consumer ring of fixed-size records in shared memory.
 
 Between the loop process and its companion (:mod:`rtloop.runner.companion`): the loop writes each
-tick's
-row into the next free slot and goes on; the companion reads the slots in order. The models are
-LinuxCNC's halsampler/halstreamer FIFO and ros2_control's RealtimePublisher: the real-time side
-never blocks, never takes a lock, never makes a system call, never allocates a buffer (it packs
-into a preallocated slot of a file mapped from /dev/shm); a full ring is reported to the caller
+tick's row into the next free slot and goes on; the companion reads the slots in order. The models
+are LinuxCNC's halsampler/halstreamer FIFO and ros2_control's RealtimePublisher: the real-time side
+never blocks, never takes a lock, never makes a system call, never allocates a buffer (it packs into
+a preallocated slot of a file mapped from /dev/shm); a full ring is reported to the caller
 (:meth:`RingWriter.try_put` returns False), never waited on and never overwritten.
 
 File layout (little-endian)::

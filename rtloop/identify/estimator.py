@@ -22,9 +22,9 @@
   decimates one joint's applied voltage and measured angle to the model's sample time and runs
   the RLS online, keeping the parameter history (the paper's Fig. 4).
 - The model file (TOML, :func:`write_model` / :func:`rtloop.settings.model_file.read_model`) is what
-the
-  ``identified`` plant reads: ``[continuous] num, den`` (used), ``[discrete] sample_time, num,
-  den`` (kept for reference) and ``[identification]`` (how it was made).
+  the ``identified`` plant reads: ``[continuous] num, den`` (used),
+  ``[discrete] sample_time, num, den`` (kept for reference) and ``[identification]`` (how it was
+  made).
 
 numpy / scipy throughout: this is design-time work, off the per-tick path except for the
 estimator's one small update per model sample.

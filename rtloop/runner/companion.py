@@ -1,23 +1,20 @@
 """The companion process of a run: everything but the tick and the driver.
 
 ``python -m rtloop.runner.companion --dir DIR --loop-pid PID --config FILE [--set K=V ...] [--log
-PATH]
-[--telemetry ENDPOINT] [--control ENDPOINT] [--progress-fd FD] [--duration S]``, started and
+PATH] [--telemetry ENDPOINT] [--control ENDPOINT] [--progress-fd FD] [--duration S]``, started and
 stopped by :class:`rtloop.runner.session.RunSession`. It attaches to the run's two rings in DIR
 (:mod:`rtloop.core.ring`), then:
 
 - writes the run log (:class:`rtloop.runner.runlog.Recorder`, header from ``DIR/header.msgpack``);
 - publishes telemetry (:class:`rtloop.runner.telemetry.Publisher`) with the loop's live timing
-figures,
-  rebuilt here from the timing each row carries;
+  figures, rebuilt here from the timing each row carries;
 - drives the progress line (:mod:`rtloop.runner.progress`) on the terminal's fd it was given;
 - serves the control channel (:mod:`rtloop.runner.control_channel`): status and live gets from the
-rows
-  it reads, stop and changes into the in-ring; the config is parsed here (the file and the same
+  rows it reads, stop and changes into the in-ring; the config is parsed here (the file and the same
   overrides), so parsing and scipy work for a change never run in the loop's process;
 - runs the one ZAP authenticator for both CURVE sockets
-(:func:`rtloop.system.security.secure_server`):
-  a handshake flood costs this process, not the loop's.
+  (:func:`rtloop.system.security.secure_server`): a handshake flood costs this process, not the
+  loop's.
 
 It says it is ready with one JSON line on stdout (``{"ready": true, "notes": [...]}``, or
 ``{"ready": false, "error": ..., "exit": code}``), then reads the out-ring until the end record.

@@ -12,14 +12,13 @@ terminal reads and sets controller parameters and the reference, or stops the ru
 The server is a thread with a ZeroMQ REP socket (:data:`rtloop.system.endpoints.CONTROL` by default;
 loopback or ipc, a warning otherwise unless CURVE is configured: ``[control.curve]``, see
 :mod:`rtloop.system.security`). A ``set`` goes through :func:`rtloop.core.changes.prepare` in the
-server's
-thread: validated exactly as the config file is (the same parser, so the same ranges and
-one-line errors), designed (scipy) and encoded as plain-number records, which are queued; the
-loop applies them at the start of its next tick (a tick boundary) with
-:func:`rtloop.core.changes.apply`, the controller keeping its state, and logs a ``set`` event (the
-channel logs the ``request`` it accepted, with the key and value, under the same change
-number). The loop never waits for the channel. What can and cannot change while running is
-listed in :mod:`rtloop.core.changes`; a refused key is answered with the reason, in one line.
+server's thread: validated exactly as the config file is (the same parser, so the same ranges and
+one-line errors), designed (scipy) and encoded as plain-number records, which are queued; the loop
+applies them at the start of its next tick (a tick boundary) with :func:`rtloop.core.changes.apply`,
+the controller keeping its state, and logs a ``set`` event (the channel logs the ``request`` it
+accepted, with the key and value, under the same change number). The loop never waits for the
+channel. What can and cannot change while running is listed in :mod:`rtloop.core.changes`; a refused
+key is answered with the reason, in one line.
 
 In ``rtloop run`` the server runs in the run's companion process (:mod:`rtloop.runner.companion`),
 attached to a view of the loop there: requests, their parsing and design work and their CURVE

@@ -3,8 +3,8 @@
 A sink whose ``record(row)`` only keeps a reference to the latest row; a thread of its own
 formats and prints it a few times a second. In ``rtloop run`` it runs in the run's companion
 process (:mod:`rtloop.runner.companion`), on a copy of the terminal's file descriptor, so the loop's
-process never writes to the terminal during the run.
-``rtloop run`` uses it only when stdout is a terminal: a pipe or a file gets the summary alone.
+process never writes to the terminal during the run. ``rtloop run`` uses it only when stdout is a
+terminal: a pipe or a file gets the summary alone.
 """
 
 from __future__ import annotations

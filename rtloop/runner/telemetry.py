@@ -2,14 +2,13 @@
 
 In ``rtloop run`` the :class:`Publisher` lives in the run's companion process
 (:mod:`rtloop.runner.companion`), fed from the ring the loop writes, so subscriptions and their
-floods
-cost that process and never the loop's; it can also be a sink of an in-process loop
+floods cost that process and never the loop's; it can also be a sink of an in-process loop
 (:attr:`rtloop.core.loop.Loop.sinks`). ``record(row)`` packs the row and hands it to ZeroMQ without
-ever waiting. The socket keeps at most ``sndhwm``
-messages per subscriber; beyond that ZeroMQ drops them for that subscriber only (PUB
-semantics), and ``linger = 0`` while the run lasts, so a slow, stuck or absent subscriber never
-holds up the loop. A subscriber sees what it missed as gaps in ``seq``. The run log does not
-depend on any of this: the recorder has its own queue (:mod:`rtloop.runner.runlog`).
+ever waiting. The socket keeps at most ``sndhwm`` messages per subscriber; beyond that ZeroMQ drops
+them for that subscriber only (PUB semantics), and ``linger = 0`` while the run lasts, so a slow,
+stuck or absent subscriber never holds up the loop. A subscriber sees what it missed as gaps in
+``seq``. The run log does not depend on any of this: the recorder has its own queue
+(:mod:`rtloop.runner.runlog`).
 
 Wire format, layout version 1 (:data:`LAYOUT_VERSION`), two frames ``[topic, payload]``:
 

@@ -1,8 +1,7 @@
 """``[driver] kind``: which backend talks to the rig, declared once.
 
 Below the schema and the emulator alike: the schema (:mod:`rtloop.config.schema`) chooses the
-backend
-of this kind from the registry (:mod:`drivers.registry`, whose kinds a test holds equal to
+backend of this kind from the registry (:mod:`drivers.registry`, whose kinds a test holds equal to
 :data:`DRIVER_KINDS`), and the emulator, which may not import the drivers, reads the same key to
 serve the card or the CAN drives.
 """

@@ -2,8 +2,7 @@
 and ``[run.overrun]`` for the ``realtime`` clock.
 
 Below the schema (:mod:`rtloop.config.schema`): the clock reads these settings, and the emulator
-reads
-the run's period, clock and seed from the same table with the same checks and defaults.
+reads the run's period, clock and seed from the same table with the same checks and defaults.
 """
 
 from __future__ import annotations

@@ -10,8 +10,7 @@ A normal run config (plant, driver, joints, a stabilising controller such as ``p
    alone in its process, the log and telemetry in the companion; any driver, lockstep by
    default), the loop's clamp keeping the excitation within +-Vmax, with an
    :class:`rtloop.identify.estimator.OnlineArxEstimator` as a sink: applied voltage in, measured
-   angle out,
-   decimated to ``sample_time``, RLS (60) online on the estimation part;
+   angle out, decimated to ``sample_time``, RLS (60) online on the estimation part;
 3. converts the final estimate to continuous time (ZOH d2c), simulates it on the validation
    part and reports the fit; prints the models, poles and zeros; writes the model file that the
    ``identified`` plant reads, and with ``--plot DIR`` the figures of

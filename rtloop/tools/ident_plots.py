@@ -6,9 +6,8 @@
   validation steps, with the fit, like the paper's Fig. 5.
 - :func:`plot_identification`: both, for an :class:`rtloop.tools.ident_cli.IdentificationResult`:
   the one ``rtloop identify --plot DIR`` just computed, or one replayed from the run log of
-  ``rtloop identify --log FILE`` by :func:`rtloop.tools.ident_cli.result_from_log` (how ``rtloop
-  plot``
-  can draw them from a log).
+  ``rtloop identify --log FILE`` by :func:`rtloop.tools.ident_cli.result_from_log` (how
+  ``rtloop plot`` can draw them from a log).
 """
 
 from __future__ import annotations
