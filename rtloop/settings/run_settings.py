@@ -3,8 +3,7 @@ and ``[run.overrun]`` for the ``realtime`` clock; ``[run.companion]``, how long 
 its companion process.
 
 Below the schema (:mod:`rtloop.config.schema`): the clock reads these settings, and the emulator
-reads
-the run's period, clock and seed from the same table with the same checks and defaults.
+reads the run's period, clock and seed from the same table with the same checks and defaults.
 """
 
 from __future__ import annotations
