@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, ClassVar, Protocol
 
 from rtloop.errors import ExitCode, FaultError
 
@@ -74,6 +74,16 @@ class Driver:
     #: hardware's name for messages, ``link``): ``CanParams.steppable``. See
     #: drivers.registry.steppable.
     steppable: bool = True
+    #: The command interfaces (:mod:`rtloop.settings.interfaces`) every joint of this backend's
+    #: hardware accepts: a D/A card's, a VESC's are volts. A backend whose joints differ, or
+    #: depend on its table, overrides :meth:`joint_interfaces`.
+    command_interfaces: ClassVar[tuple[str, ...]] = ("voltage",)
+
+    @classmethod
+    def joint_interfaces(cls, params: Any, joints: Sequence[str]) -> list[tuple[str, ...]]:
+        """Per joint (``joints``: their names, in order), the command interfaces this backend
+        with these parsed ``params`` accepts: checked at load against each joint's actuator."""
+        return [cls.command_interfaces] * len(joints)
 
     def open(self) -> None:
         """Connect; raises DriverError if the hardware does not answer."""
@@ -82,16 +92,21 @@ class Driver:
         raise NotImplementedError
 
     def write(self, voltages: Sequence[float]) -> None:  # pragma: no cover - interface
+        """Each joint's command, in its actuator's unit (volts unless declared otherwise)."""
         raise NotImplementedError
 
     def voltage_bounds(self) -> VoltageBounds:
         """Per joint, the largest ``|V|`` (V) the hardware can apply now; after ``open()``, and
-        each tick (a drive's V_in moves). ``inf``: this driver knows no bound (a test double)."""
+        each tick (a drive's V_in moves). ``inf``: this driver knows no bound (a test double).
+        For a joint commanded in another interface, the largest command in its unit (``inf``
+        when the hardware has none of its own)."""
         return NO_BOUND
 
     def safe_stop(self) -> str | None:
-        """Zero volts on every joint; must not raise. A driver that can tell whether the
-        hardware took it returns one line saying so (logged as a ``safe_stop`` event)."""
+        """Each joint's safe value (:mod:`rtloop.settings.interfaces`: 0 V, 0 A, 0 N m,
+        0 rad/s, or the present position held); must not raise. A driver that can tell
+        whether the hardware took it returns one line saying so (logged as a ``safe_stop``
+        event)."""
         return None
 
     def counters(self) -> dict[str, int]:

@@ -21,16 +21,19 @@ as computed (and ``[emulator.truth]`` may then not change the amplifier).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from drivers.base import Driver, Sample, check_rails
+from emulator.drive import Drive
 from emulator.output import OutputStage, output_params
 from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, read_setting, setting
+from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
 from rtloop.wire.daq import comedi_from_phys, comedi_to_phys, dac_code, dac_output
 
 # The old tables' keys: the rig table holds them now.
@@ -88,6 +91,9 @@ class InProcessDriver(Driver):
     """Plant + sensor chain in this process; see the module docstring."""
 
     kind = "inprocess"
+    # Every interface: the plant's emulated drives (emulator.drive) take them, as far as the
+    # plant allows (checked at load too: emulator.plant.plant_interfaces).
+    command_interfaces = NAMES
 
     def __init__(self, params: InProcessParams, config) -> None:
         self.params = params
@@ -95,6 +101,12 @@ class InProcessDriver(Driver):
         self.substeps = config.physics_substeps
         self.h = self.period / self.substeps
         self.plant = make_plant(config.plant_kind, config.plant, self.h)
+        self.interfaces = [j.actuator.command for j in config.joints]
+        loops = config.plant_settings
+        self.drive = Drive(self.plant, self.interfaces, self.h, self.substeps,
+                           *((loops.velocity_loop_hz, loops.position_loop_hz) if loops else ()))
+        # A rig of voltage joints steps the plant itself (the drive would too, one call more).
+        self._advance = self.drive.advance if not self.drive.voltage_only else None
         rig = config.rig
         check_ranges(rig, config.file)
         truth = config.emulator.hardware if config.emulator is not None else None
@@ -120,8 +132,10 @@ class InProcessDriver(Driver):
             if params.output else None
         self.amplifiers = [OutputStage(output_params(rig, j)) for j in hardware] \
             if params.output else None
-        # The card's amplifier this path models saturates at its supply (on or off the stage).
-        self._supply = [j.supply for j in hardware]
+        # The card's amplifier this path models saturates at its supply (on or off the stage);
+        # a joint in another interface has a drive with no bound of its own (the envelope's).
+        self._supply = [j.supply if i == VOLTAGE else math.inf
+                        for j, i in zip(hardware, self.interfaces)]
         # What read() converts with, per joint, as plain numbers (the hot path of a lockstep
         # run): each A/D's range and the calibration that turns volts into q and q'.
         self._conversions = [(-pot.span, pot.span, -tacho.span, tacho.span, c.pot_offset,
@@ -138,6 +152,7 @@ class InProcessDriver(Driver):
 
     def open(self) -> None:
         self.plant.reset()
+        self.drive.reset()
         self.sensors.reset(self.plant.positions)
         self.ticks = 0
 
@@ -176,6 +191,7 @@ class InProcessDriver(Driver):
         return self._supply
 
     def write(self, voltages: Sequence[float]) -> None:
+        """Each joint's command (volts, or its actuator's unit) held for one period."""
         self.last_written = list(voltages)
         if self._stages is not None:  # the D/A code, then what the amplifier makes of it
             motor = []
@@ -183,11 +199,19 @@ class InProcessDriver(Driver):
                     self._stages, voltages):
                 code = dac_code(v, gain, offset, da_range, maxdata)
                 motor.append(output(dac_output(code, 0.0, card_range, card_maxdata)))
+            if self._advance is not None:  # a drive's command, not the card's D/A
+                motor = [m if i == VOLTAGE else v
+                         for m, v, i in zip(motor, voltages, self.interfaces)]
             voltages = motor
-        paths = self.plant.advance(voltages, self.h, self.substeps)
+        if self._advance is not None:
+            paths = self._advance(voltages)
+        else:
+            paths = self.plant.advance(voltages, self.h, self.substeps)
         if self.params.sensors:  # the chain after each physics step, in one call
             self.sensors.advance(paths, self.plant.velocities)
         self.ticks += 1
 
     def safe_stop(self) -> None:
-        self.last_written = [0.0] * self.plant.dof
+        """Each joint's safe value: 0, or the present position held (a position command)."""
+        self.last_written = [q if INTERFACES[i].holds_position else 0.0
+                             for q, i in zip(self.plant.positions, self.interfaces)]

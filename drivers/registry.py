@@ -7,6 +7,7 @@ drivers.daq`` stays free of the emulator."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from drivers import can, comedi, daq, inprocess
@@ -33,6 +34,12 @@ def steppable(kind: str, params: Any = None) -> bool:
         return own
     value = getattr(BACKENDS[kind][1], "steppable", True)
     return value if isinstance(value, bool) else True
+
+
+def command_interfaces(kind: str, params: Any, joints: Sequence[str]) -> list[tuple[str, ...]]:
+    """Per joint, the command interfaces the driver of ``kind`` with these parsed ``params``
+    accepts (:meth:`drivers.base.Driver.joint_interfaces`)."""
+    return BACKENDS[kind][1].joint_interfaces(params, joints)
 
 
 def check_clock(kind: str, params: Any, clock: str, file: str) -> None:

@@ -48,6 +48,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy import signal
@@ -58,11 +59,18 @@ GRAVITY = 9.81
 
 
 class Plant:
-    """Interface of every plant: ``dof``, ``positions``, ``velocities``, reset, step."""
+    """Interface of every plant: ``dof``, ``positions``, ``velocities``, reset, step.
+
+    Every plant takes volts. One whose joints' motors it models (the arm) takes each joint's
+    motor torque too (:meth:`advance_torques`), which an emulated drive's current loop, and the
+    velocity and position loops around it, drive (:class:`emulator.drive.Drive`):
+    :attr:`command_interfaces` says which a drive can emulate on it."""
 
     dof: int
     positions: list[float]
     velocities: list[float]
+    #: The command interfaces (:mod:`rtloop.settings.interfaces`) a drive can emulate on it.
+    command_interfaces: ClassVar[tuple[str, ...]] = ("voltage",)
 
     def reset(self) -> None:  # pragma: no cover - interface
         raise NotImplementedError
@@ -80,6 +88,24 @@ class Plant:
             for path, q in zip(paths, self.positions):
                 path.append(q)
         return paths
+
+    def advance_torques(self, inputs: Sequence[float], torque: Sequence[bool], h: float,
+                        steps: int) -> list[list[float]]:
+        """As :meth:`advance`, where joint ``j`` takes ``inputs[j]`` as its motor's torque on
+        the joint side (N m, an ideal current loop) if ``torque[j]``, else as volts."""
+        raise NotImplementedError(f"{type(self).__name__} takes volts only")
+
+    def torque_constants(self) -> list[float]:
+        """Per joint, the motor torque on the joint side per ampere (N m/A: ``Km / r``)."""
+        raise NotImplementedError(f"{type(self).__name__} models no motor")
+
+    def rest_inertias(self) -> list[float]:
+        """Per joint, the inertia a drive's velocity loop is tuned on (kg m^2, joint side)."""
+        raise NotImplementedError(f"{type(self).__name__} models no motor")
+
+    def mechanical_damping(self) -> list[float]:
+        """Per joint, the viscous damping without the back EMF (N m s/rad, joint side)."""
+        raise NotImplementedError(f"{type(self).__name__} models no motor")
 
 
 # ---------------------------------------------------------------------------- identified
@@ -370,7 +396,7 @@ def parse_arm(s: Section) -> ArmParams:
     return params
 
 
-def _with_payload(mass: float, com: float, inertia: float, length: float,
+def with_payload(mass: float, com: float, inertia: float, length: float,
                   payload: float) -> tuple[float, float, float]:
     """The last link with a point payload at its end: combined mass, centre, inertia."""
     total = mass + payload
@@ -382,7 +408,11 @@ def _with_payload(mass: float, com: float, inertia: float, length: float,
 
 
 class ArmPlant(Plant):
-    """Eqs. (1)-(8), 1 or 2 links, RK4; state q, q' (and the currents when L > 0)."""
+    """Eqs. (1)-(8), 1 or 2 links, RK4; state q, q' (and the currents when L > 0). A joint
+    driven in torque (:meth:`advance_torques`) has the current its motor's torque needs,
+    whatever its winding's voltage: the current loop of its drive, taken as ideal."""
+
+    command_interfaces = ("voltage", "current", "torque", "velocity", "position")
 
     def __init__(self, params: ArmParams, h: float) -> None:
         self.params = params
@@ -390,7 +420,7 @@ class ArmPlant(Plant):
         self.h = h
         masses, coms, inertias = (list(params.link_mass), list(params.link_com),
                                   list(params.link_inertia))
-        masses[-1], coms[-1], inertias[-1] = _with_payload(
+        masses[-1], coms[-1], inertias[-1] = with_payload(
             masses[-1], coms[-1], inertias[-1], params.link_length[-1], params.payload_mass)
         self._m, self._lc, self._i = masses, coms, inertias
         self._r = [1.0 / g for g in params.gear_reduction]
@@ -418,6 +448,10 @@ class ArmPlant(Plant):
         self._damping = [km / r * kbr / res + br + b for km, r, kbr, res, br, b in
                          zip(p.torque_constant, self._r, self._kb_r, p.resistance, self._br,
                              p.viscous_friction)]
+        # Driven in torque: the rotor's and the joint's viscous damping, no back EMF (the
+        # current loop overcomes it); the current per N m on the joint side, r / Km.
+        self._mechanical = [br + b for br, b in zip(self._br, p.viscous_friction)]
+        self._amps_per_torque = [r / km for r, km in zip(self._r, p.torque_constant)]
         m, lc, inertia, g = self._m, self._lc, self._i, p.gravity
         if self._n == 1:
             self._inv_d11 = 1.0 / (m[0] * lc[0] ** 2 + inertia[0] + self._jr[0])
@@ -477,7 +511,8 @@ class ArmPlant(Plant):
         det = d11 * d22 - d12 * d12
         return [(d22 * r1 - d12 * r2) / det, (d11 * r2 - d12 * r1) / det]
 
-    def _derivative(self, state: list[float], voltages: Sequence[float]) -> list[float]:
+    def _derivative(self, state: list[float], voltages: Sequence[float],
+                    torque: Sequence[bool] | None = None) -> list[float]:
         n = self._n
         q, qd = state[:n], state[n:2 * n]
         if self._electrical:
@@ -486,22 +521,37 @@ class ArmPlant(Plant):
             di = [(v - res * ii - kb * w / r) / L for v, res, ii, kb, w, r, L in
                   zip(voltages, p.resistance, i, p.back_emf_constant, qd, self._r,
                       p.inductance)]
+            if torque is not None:  # the current loop holds these joints' currents
+                di = [0.0 if t else d for t, d in zip(torque, di)]
             return qd + self.accelerations(q, qd, i) + di
-        return qd + self.accelerations(q, qd, self.currents_static(voltages, qd))
+        currents = self.currents_static(voltages, qd)
+        if torque is not None:
+            currents = [u * a if t else i for u, a, t, i in
+                        zip(voltages, self._amps_per_torque, torque, currents)]
+        return qd + self.accelerations(q, qd, currents)
 
     def step(self, voltages: Sequence[float], h: float) -> None:
         """One RK4 step of ``h`` with the voltages held."""
         if self._fast is not None:
             self._fast(voltages, h)
             return
+        self._rk4(voltages, None, h)
+
+    def _rk4(self, inputs: Sequence[float], torque: Sequence[bool] | None, h: float) -> None:
+        """One RK4 step of :meth:`_derivative`, any model (L > 0, Coulomb friction), with the
+        inputs held: volts, or where ``torque[j]``, joint ``j``'s motor torque."""
+        if torque is not None:
+            held = [u * a for u, a in zip(inputs, self._amps_per_torque)]
+            if self._electrical:  # the current loop sets these joints' currents
+                self.currents = [i if t else c for i, t, c in zip(held, torque, self.currents)]
         state = self.positions + self.velocities
         if self._electrical:
             state += self.currents
         f = self._derivative
-        k1 = f(state, voltages)
-        k2 = f([s + 0.5 * h * k for s, k in zip(state, k1)], voltages)
-        k3 = f([s + 0.5 * h * k for s, k in zip(state, k2)], voltages)
-        k4 = f([s + h * k for s, k in zip(state, k3)], voltages)
+        k1 = f(state, inputs, torque)
+        k2 = f([s + 0.5 * h * k for s, k in zip(state, k1)], inputs, torque)
+        k3 = f([s + 0.5 * h * k for s, k in zip(state, k2)], inputs, torque)
+        k4 = f([s + h * k for s, k in zip(state, k3)], inputs, torque)
         new = [s + h / 6.0 * (a + 2.0 * b + 2.0 * c + d)
                for s, a, b, c, d in zip(state, k1, k2, k3, k4)]
         n = self._n
@@ -509,7 +559,9 @@ class ArmPlant(Plant):
         if self._electrical:
             self.currents = new[2 * n:]
         else:
-            self.currents = self.currents_static(voltages, self.velocities)
+            self.currents = self.currents_static(inputs, self.velocities)
+            if torque is not None:
+                self.currents = [i if t else c for i, t, c in zip(held, torque, self.currents)]
 
 
     # The closed-form L = 0 steps: the same RK4 and dynamics as :meth:`accelerations`, unrolled
@@ -588,12 +640,66 @@ class ArmPlant(Plant):
         :meth:`_step_two_link` in the same order; else step by step (:meth:`Plant.advance`)."""
         if self._fast is None or any(self.params.coulomb_friction):
             return super().advance(voltages, h, steps)
+        res, kb_r = self.params.resistance, self._kb_r
         if self._n == 1:
-            return [self._advance_one_link(voltages[0], h, steps)]
-        return self._advance_two_link(voltages[0], voltages[1], h, steps)
+            v = voltages[0]
+            path = self._advance_one_link(self._drive[0] * v, self._damping[0], h, steps)
+            self.currents = [(v - kb_r[0] * self.velocities[0]) / res[0]]
+            return [path]
+        v1, v2 = voltages[0], voltages[1]
+        paths = self._advance_two_link(self._drive[0] * v1, self._drive[1] * v2,
+                                       self._damping[0], self._damping[1], h, steps)
+        w1, w2 = self.velocities
+        self.currents = [(v1 - kb_r[0] * w1) / res[0], (v2 - kb_r[1] * w2) / res[1]]
+        return paths
 
-    def _advance_one_link(self, v: float, h: float, steps: int) -> list[float]:
-        drive, damping, g1, inv_d11 = self._drive[0] * v, self._damping[0], self._g1, self._inv_d11
+    def advance_torques(self, inputs: Sequence[float], torque: Sequence[bool], h: float,
+                        steps: int) -> list[list[float]]:
+        """As :meth:`advance`, where joint ``j`` takes ``inputs[j]`` as its motor's torque on
+        the joint side (N m) if ``torque[j]``: the current ``r tau / Km`` whatever the winding's
+        voltage (an ideal current loop), so no back EMF brakes it; else volts. The same closed
+        form steps as :meth:`advance` (L = 0 or every joint in torque, no Coulomb friction),
+        else RK4 of the full model step by step."""
+        torques = [u if t else self._drive[j] * u for j, (u, t) in enumerate(zip(inputs, torque))]
+        damping = [m if t else d for m, d, t in zip(self._mechanical, self._damping, torque)]
+        closed_form = (not self._electrical or all(torque)) \
+            and not any(self.params.coulomb_friction)
+        if not closed_form:
+            paths: list[list[float]] = [[] for _ in range(self.dof)]
+            for _ in range(steps):
+                self._rk4(inputs, torque, h)
+                for path, q in zip(paths, self.positions):
+                    path.append(q)
+            return paths
+        if self._n == 1:
+            paths = [self._advance_one_link(torques[0], damping[0], h, steps)]
+        else:
+            paths = self._advance_two_link(torques[0], torques[1], damping[0], damping[1], h,
+                                           steps)
+        res, kb_r = self.params.resistance, self._kb_r
+        self.currents = [u * a if t else (u - kb * w) / r for u, a, t, kb, w, r in
+                         zip(inputs, self._amps_per_torque, torque, kb_r, self.velocities, res)]
+        return paths
+
+    def torque_constants(self) -> list[float]:
+        return [1.0 / a for a in self._amps_per_torque]
+
+    def rest_inertias(self) -> list[float]:
+        """Each joint's diagonal of ``D(q) + Jm / r^2`` at the initial position."""
+        if self._n == 1:
+            return [1.0 / self._inv_d11]
+        c2 = math.cos(self.params.initial_position[1])
+        return [self._d11_0 + self._d11_c * c2, self._d22]
+
+    def mechanical_damping(self) -> list[float]:
+        return list(self._mechanical)
+
+    def _advance_one_link(self, drive: float, damping: float, h: float,
+                          steps: int) -> list[float]:
+        """``steps`` RK4 steps of the 1-link arm whose motor torque is ``drive - damping q'``
+        (a voltage's, or a torque's: :meth:`_precompute`); positions and velocities set, the
+        caller sets the current."""
+        g1, inv_d11 = self._g1, self._inv_d11
         cos, half, sixth = math.cos, 0.5 * h, h / 6.0
         q, w = self.positions[0], self.velocities[0]
         path = []
@@ -609,16 +715,14 @@ class ArmPlant(Plant):
                     w + sixth * (a1 + 2.0 * a2 + 2.0 * a3 + a4))
             path.append(q)
         self.positions, self.velocities = [q], [w]
-        self.currents = [(v - self._kb_r[0] * w) / self.params.resistance[0]]
         return path
 
-    def _advance_two_link(self, v1: float, v2: float, h: float,
-                          steps: int) -> list[list[float]]:
+    def _advance_two_link(self, drive1: float, drive2: float, damping1: float, damping2: float,
+                          h: float, steps: int) -> list[list[float]]:
         """RK4 as :meth:`_step_two_link`, each of its four evaluations of
         :meth:`_acceleration_two_link` (without the friction these arms have none of) written
-        out in the loop: a function call per evaluation cost a fifth of the time."""
-        drive1, drive2 = self._drive[0] * v1, self._drive[1] * v2
-        damping1, damping2 = self._damping
+        out in the loop: a function call per evaluation cost a fifth of the time. Joint j's
+        motor torque is ``drive_j - damping_j q'_j``; the caller sets the currents."""
         d11_0, d11_c, d12_0, d12_c, d22 = (self._d11_0, self._d11_c, self._d12_0, self._d12_c,
                                            self._d22)
         minus_hc0, g1a, g12 = -self._hc, self._g1a, self._g12  # -hc0 sin(q2): (-hc0) sin(q2)
@@ -671,8 +775,6 @@ class ArmPlant(Plant):
             path1.append(q1)
             path2.append(q2)
         self.positions, self.velocities = [q1, q2], [w1, w2]
-        res = self.params.resistance
-        self.currents = [(v1 - self._kb_r[0] * w1) / res[0], (v2 - self._kb_r[1] * w2) / res[1]]
         return [path1, path2]
 
 
@@ -683,7 +785,7 @@ def linearise_one_link(params: ArmParams) -> tuple[float, float]:
         raise ValueError("linearise_one_link needs links = 1")
     r = 1.0 / params.gear_reduction[0]
     res, km, kb = params.resistance[0], params.torque_constant[0], params.back_emf_constant[0]
-    mass, com, inertia = _with_payload(params.link_mass[0], params.link_com[0],
+    mass, com, inertia = with_payload(params.link_mass[0], params.link_com[0],
                                        params.link_inertia[0], params.link_length[0],
                                        params.payload_mass)
     d = mass * com**2 + inertia
@@ -696,12 +798,17 @@ def linearise_one_link(params: ArmParams) -> tuple[float, float]:
 # ---------------------------------------------------------------------------- registry
 
 PLANTS = {"identified": parse_identified, "arm": parse_arm}
-_CLASSES = {"identified": IdentifiedPlant, "arm": ArmPlant}
+_CLASSES: dict[str, Any] = {"identified": IdentifiedPlant, "arm": ArmPlant}
 
 
 def make_plant(kind: str, params: IdentifiedParams | ArmParams, h: float) -> Plant:
     """Build the plant ``kind`` with its validated parameters and physics step ``h``."""
     return _CLASSES[kind](params, h)
+
+
+def plant_interfaces(kind: str, params: IdentifiedParams | ArmParams) -> tuple[str, ...]:
+    """The command interfaces an emulated drive can drive the plant ``kind`` with."""
+    return _CLASSES[kind].command_interfaces
 
 
 MIN_PHYSICS_STEP = 1e-6  # s
@@ -718,6 +825,13 @@ class PlantSettings:
     physics_step: float = setting(0.0005, "s, a fixed physics step; it divides run.period, "
                                           f"at most {MAX_PHYSICS_SUBSTEPS} per period",
                                   ge=MIN_PHYSICS_STEP)
+    velocity_loop_hz: float = setting(20.0, "Hz: an emulated drive's velocity loop (a joint "
+                                            "commanded in velocity or position), a PI with "
+                                            "its double pole there; at most 0.05 / physics_step",
+                                      gt=0.0)
+    position_loop_hz: float = setting(4.0, "Hz: an emulated drive's position loop (a joint "
+                                           "commanded in position) around it, a P; at most "
+                                           "velocity_loop_hz / 4", gt=0.0)
     params: IdentifiedParams | ArmParams
     substeps: int
 
@@ -739,5 +853,8 @@ def parse_plant_settings(s: Section, period: float) -> PlantSettings:
     if abs(substeps * physics_step - period) > 1e-9 * period:
         raise s.error("physics_step", f"must divide run.period = {period:g} s "
                                       f"(got {physics_step:g} s)")
+    velocity_hz = read_setting(PlantSettings, s, "velocity_loop_hz", le=0.05 / physics_step)
+    position_hz = read_setting(PlantSettings, s, "position_loop_hz", le=velocity_hz / 4)
     s.finish()
-    return PlantSettings(kind=kind, physics_step=physics_step, params=params, substeps=substeps)
+    return PlantSettings(kind=kind, physics_step=physics_step, velocity_loop_hz=velocity_hz,
+                         position_loop_hz=position_hz, params=params, substeps=substeps)

@@ -18,7 +18,7 @@ class ExitCode(enum.IntEnum):
     DRIVER = 3  # the driver failed: link lost, emulator or drive dead or silent
     SENSOR = 4  # a sensor value was not finite or out of its range
     LIMIT = 5  # a joint position or speed limit was exceeded
-    CONTROLLER = 6  # the controller produced a non-finite voltage
+    CONTROLLER = 6  # the controller produced a non-finite command
     OVERRUN = 7  # the overrun policy tripped
     LOG = 8  # the run log could not be written
     ENDPOINT = 9  # a telemetry or control endpoint is in use (or cannot be bound); not started

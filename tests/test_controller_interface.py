@@ -85,7 +85,7 @@ def test_a_load_keeps_the_state_and_takes_the_new_numbers(built):
     c = make_controller(kind, params, PERIOD)
     drive(c, 200)
     state = state_of(c)
-    assert state
+    assert state or kind == "forward"  # the reference itself: no state
     new = [v * 1.25 if i < 2 else v for i, v in enumerate(c.parameters())]  # two gains
     c.load_parameters(new)
     assert c.parameters() == tuple(new)
@@ -158,8 +158,8 @@ def test_numbers_beyond_a_declared_bound_are_refused_and_change_nothing(built):
         for key, bound in bounds.items():  # just beyond each bound, in the first element
             v = {"gt": bound, "ge": bound - 1.0, "lt": bound, "le": 2.0 * bound + 1.0}[key]
             bads.append((name, values[:offsets[name]] + [v] + values[offsets[name] + 1:]))
-    if kind == "without_rac":
-        assert not bads  # K, K0 and the model: no key of its own
+    if kind in ("without_rac", "forward"):
+        assert not bads  # K, K0 and the model; the command interface: no bounded key
         return
     checked = {name for name, _ in bads}
     assert checked >= ({"kp", "kd"} if kind.startswith("p") else {"b", "mu_integral"})

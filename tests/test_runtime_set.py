@@ -18,7 +18,7 @@ from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop.config.schema import load_config, parse_config, parse_joint
-from rtloop.control import CONTROLLERS
+from rtloop.control import CONTROLLERS, across_joints
 from rtloop.core import changes
 from rtloop.core.clock import LockstepClock
 from rtloop.core.loop import Loop
@@ -101,7 +101,8 @@ def new_value(how, bounds, value):
 
 
 def test_the_cases_cover_every_registered_kind():
-    assert {c().joints[0].controller_kind for c in CASES.values()} == set(CONTROLLERS)
+    assert {c().joints[0].controller_kind for c in CASES.values()} == \
+        {k for k in CONTROLLERS if not across_joints(k)}  # a law across joints: its own test
 
 
 @pytest.fixture
@@ -134,12 +135,16 @@ def expected_refusal(rest, kind):
         return "vmax cannot change while running"
     if parts[0] == "limits":
         return "limits cannot change while running"
+    if parts[0] == "actuator":
+        return "actuator cannot change while running"
     if parts[:2] == ["controller", "kind"]:
         return "kind cannot change while running"
     if parts[0] == "controller" and parts[1] in CONTROLLERS and parts[1] != kind:
         return f"runs the {kind} controller"
     if parts[:3] == ["controller", "rac", "p"]:
         return "p cannot change while running"
+    if parts[0] == "controller" and parts[-1] == "output":  # the command interface
+        return "no effect" if kind == "forward" else "command interface cannot change"
     if parts[0] in ("reference", "disturbance") and parts[1] == "kind":
         # the parser's own one-line error (the other kind's keys remain, or its own are
         # missing): a kind is changed with the whole table
@@ -208,7 +213,8 @@ def test_every_joint_key_is_applied_or_refused_in_one_line(live, case, tmp_path)
     # The walk covered the joint's keys of every family.
     assert any(k.endswith(".vmax") for k in refused)
     assert any(".limits." in k for k in refused)
-    assert any(k.startswith(f"joints.joint1.controller.{kind}.") or k in own for k in applied)
+    assert any(k.startswith(f"joints.joint1.controller.{kind}.") or k in own for k in applied) \
+        or kind == "forward"  # it has no parameter but its command interface
     assert any(".reference." in k for k in applied) and any(".disturbance." in k for k in applied)
 
 

@@ -17,6 +17,7 @@ kind's parameters turning into unknown keys.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from rtloop.settings.declare import (
     setting,
 )
 from rtloop.settings.driver_settings import DriverSettings
+from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
 from rtloop.settings.names import joint_name_problem
 from rtloop.settings.run_settings import RunSettings, parse_run
 from rtloop.system import endpoints
@@ -61,13 +63,29 @@ class JointLimits:
     plausibility_window: int = setting(20, "ticks of that window", ge=2, le=100_000)
 
 
+@dataclass(frozen=True)
+class ActuatorSettings:
+    """``[joints.<name>.actuator]``: what the joint's actuator takes, in the manner of
+    ros2_control's command interfaces (:mod:`rtloop.settings.interfaces`): the controller's
+    output and the driver's joint must agree with it (checked at load). A voltage is bounded by
+    ``joints.<name>.vmax``; any other command by ``max``, in its own unit."""
+
+    command: str = setting(VOLTAGE, "what it takes: voltage (V), current (A), torque (N m, "
+                                    "joint side), velocity (rad/s) or position (rad)",
+                           choices=NAMES)
+    max: float | None = setting(None, "|command| at most this, in its unit; required but for "
+                                      "a voltage (whose bound is joints.NAME.vmax)", gt=0.0)
+
+
 @dataclass(frozen=True, kw_only=True)
 class JointSettings:
-    """``[joints.<name>]``: one joint's limits, signals and controller (all validated).
+    """``[joints.<name>]``: one joint's actuator, limits, signals and controller (all
+    validated; no controller when a law across joints, ``[controller]``, drives the rig).
 
-    ``vmax`` (eq. (9)) and ``[limits]`` (:class:`JointLimits`, as read) are what the safety
-    envelope (:mod:`rtloop.core.envelope`) enforces every tick; the reference's range over the run
-    lies within ``position_limit``.
+    ``vmax`` (eq. (9)), or the actuator's ``max`` for a command that is not a voltage, and
+    ``[limits]`` (:class:`JointLimits`, as read) are what the safety envelope
+    (:mod:`rtloop.core.envelope`) enforces every tick; the reference's range over the run lies
+    within ``position_limit``.
     """
 
     name: str
@@ -76,12 +94,20 @@ class JointSettings:
                           le=MAX_VMAX)
     reference: Any
     disturbance: Any
-    controller_kind: str
+    controller_kind: str | None
     controller: Any
     position_limit: float | None
     speed_limit: float | None
     plausibility: float
     plausibility_window: int
+    actuator: ActuatorSettings = field(default_factory=ActuatorSettings)
+
+    @property
+    def command_bound(self) -> float:
+        """|command| at most this, in the actuator's unit: vmax, or the actuator's max."""
+        if self.actuator.command == VOLTAGE or self.actuator.max is None:
+            return self.vmax
+        return self.actuator.max
 
 
 @dataclass(frozen=True)
@@ -132,6 +158,10 @@ class Config:
     telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
     rig: Any = None  # rtloop.settings.rig.RigSettings
     emulator: Any = None  # emulator.server.EmulatorSettings
+    # A law across every joint ([controller]), or None: each joint has its own.
+    controller_kind: str | None = None
+    controller: Any = None
+    plant_settings: Any = None  # emulator.plant.PlantSettings: [plant] whole (the drives' loops)
 
 
 def _parse_control(s: Section) -> ControlSettings:
@@ -154,21 +184,82 @@ def _parse_telemetry(s: Section) -> TelemetrySettings:
     return telemetry
 
 
+def parse_actuator(s: Section, joint: Section) -> ActuatorSettings:
+    """``[joints.<name>.actuator]`` (``s``) of the joint table ``joint``: a voltage is bounded
+    by the joint's ``vmax``, any other command by the actuator's ``max``, never both."""
+    command = read_setting(ActuatorSettings, s, "command")
+    interface = INTERFACES[command]
+    if command == VOLTAGE:
+        if s.has("max"):
+            raise s.error("max", f"a voltage is bounded by {joint.key('vmax')}, not by "
+                                 f"{s.key('max')}")
+        actuator = ActuatorSettings(command)
+    else:
+        if joint.has("vmax"):
+            raise joint.error("vmax", f"bounds a voltage, and {s.key('command')} = "
+                                      f"{command!r}: its bound is {s.key('max')} "
+                                      f"({interface.unit})")
+        if not s.has("max"):
+            raise s.error("max", f"missing (required for a {command} command: |command| at "
+                                 f"most this, {interface.unit})")
+        actuator = ActuatorSettings(command, read_setting(ActuatorSettings, s, "max",
+                                                          le=interface.largest))
+    s.finish()
+    return actuator
+
+
+def check_output(kind: str, params: Any, controller_key: str, joint: Section,
+                 actuator: ActuatorSettings) -> None:
+    """A ConfigError naming both keys if the controller's output is not what the joint's
+    actuator takes."""
+    from rtloop.control import CONTROLLERS
+
+    output = CONTROLLERS[kind][1].output_interface(params)
+    if output != actuator.command:
+        key = f"{controller_key}.{kind}.output" if _has_output(kind) else f"{controller_key}.kind"
+        raise joint.error("actuator.command", f"the actuator takes {actuator.command}, the "
+                                              f"{kind} controller outputs {output} ({key})")
+
+
+def _has_output(kind: str) -> bool:
+    """Whether the controller ``kind``'s table declares an ``output`` key."""
+    from rtloop.control import CONTROLLERS
+
+    keys = CONTROLLERS[kind][1].keys
+    return keys is not None and "output" in {f.name for f in dataclasses.fields(keys)}
+
+
 def parse_joint(name: str, s: Section, period: float, duration: float = math.inf,
-                ) -> JointSettings:
+                rig_controller: str | None = None) -> JointSettings:
     """Validate one ``[joints.<name>]`` table (also used for run-time changes, where ``s``
     carries no file access: a table file cannot be read there). The reference's range over
-    ``0 <= t <= duration`` must lie within the position limit."""
+    ``0 <= t <= duration`` must lie within the position limit. ``rig_controller``: the key of
+    the law across joints that drives this joint (``"controller"``), or None: the joint has
+    its own ``controller`` table."""
     from rtloop import control
     from rtloop.control import signals
 
     vmax = read_setting(JointSettings, s, "vmax")
+    actuator = parse_actuator(s.section("actuator"), s)
     reference = signals.parse_signal(s.section("reference", required=True))
     disturbance = signals.parse_signal(s.section("disturbance")) if s.has("disturbance") \
         else signals.parse_signal(Section({"kind": "hold", "value": 0.0}, s.file,
                                           s.key("disturbance")))
-    c = s.section("controller", required=True)
-    kind, params = control.parse_controller(c, period)
+    kind: str | None = None
+    params: Any = None
+    if rig_controller is not None:
+        if s.has("controller"):
+            raise s.error("controller", f"the law across every joint ([{rig_controller}]) "
+                                        "drives this joint: a joint's own controller cannot be "
+                                        f"beside it (keep {rig_controller} or "
+                                        f"{s.key('controller')})")
+    else:
+        if not s.has("controller"):
+            raise s.error("controller", "missing (required; or a [controller] table for a law "
+                                        "across every joint)")
+        c = s.section("controller", required=True)
+        kind, params = control.parse_controller(c, period)
+        check_output(kind, params, s.key("controller"), s, actuator)
     limits_section = s.section("limits")
     limits = read_settings(JointLimits, limits_section)
     limits_section.finish()
@@ -179,12 +270,73 @@ def parse_joint(name: str, s: Section, period: float, duration: float = math.inf
             raise s.error("reference", f"ranges over [{lo:g}, {hi:g}] rad, beyond the position "
                                        f"limit +-{position_limit:g} rad "
                                        f"({s.key('limits.position')})")
+    if actuator.command == "position" and position_limit is not None \
+            and actuator.max is not None and actuator.max > position_limit:
+        raise s.error("actuator.max", f"{actuator.max:g} rad is beyond the position limit "
+                                      f"+-{position_limit:g} rad ({s.key('limits.position')})")
     s.finish()
     return JointSettings(name=name, vmax=vmax, reference=reference, disturbance=disturbance,
                          controller_kind=kind, controller=params,
                          position_limit=limits.position, speed_limit=limits.speed,
                          plausibility=limits.plausibility,
-                         plausibility_window=limits.plausibility_window)
+                         plausibility_window=limits.plausibility_window, actuator=actuator)
+
+
+def _parse_rig_controller(top: Section, period: float) -> tuple[str | None, Any]:
+    """``[controller]``, a law across every joint, or (None, None) without one."""
+    from rtloop import control
+
+    if not top.has("controller"):
+        return None, None
+    return control.parse_rig_controller(top.section("controller"), period)
+
+
+def _check_rig_controller(top: Section, kind: str, params: Any,
+                          joints: list[JointSettings]) -> None:
+    """The law across joints drives every joint: its structure fits their count, its output
+    is what each joint's actuator takes (a ConfigError naming both keys)."""
+    from rtloop import control
+
+    s = top.section("controller")
+    cls = control.CONTROLLERS[kind][1]
+    assert issubclass(cls, control.JointsController)  # parse_rig_controller chose it
+    problem = cls.joints_problem(params, len(joints))
+    if problem is not None:
+        raise s.error(*problem)
+    output = cls.output_interface(params)
+    key = s.key(f"{kind}.output") if _has_output(kind) else s.key("kind")
+    for joint in joints:
+        if joint.actuator.command != output:
+            raise ConfigError(s.file, f"joints.{joint.name}.actuator.command",
+                              f"the actuator takes {joint.actuator.command}, the {kind} "
+                              f"controller outputs {output} ({key})")
+
+
+def _check_interfaces(file: str, joints: list[JointSettings], driver_kind: str, driver: Any,
+                      plant: Any) -> None:
+    """Each joint's actuator command is one its driver's joint accepts, and, for a run whose
+    other end is stepped (an emulator, the in-process plant), one the plant can be driven by:
+    else a ConfigError naming both keys."""
+    from drivers.registry import command_interfaces, steppable
+    from emulator.plant import plant_interfaces
+
+    names = [j.name for j in joints]
+    accepted = command_interfaces(driver_kind, driver, names)
+    for joint, takes in zip(joints, accepted):
+        command = joint.actuator.command
+        if command not in takes:
+            raise ConfigError(file, f"joints.{joint.name}.actuator.command",
+                              f"{command!r}: the {driver_kind} driver's joint {joint.name} "
+                              f"takes {', '.join(takes)} (driver.kind)")
+    if not steppable(driver_kind, driver):
+        return
+    driven_by = plant_interfaces(plant.kind, plant.params)
+    for joint in joints:
+        command = joint.actuator.command
+        if command not in driven_by:
+            raise ConfigError(file, f"joints.{joint.name}.actuator.command",
+                              f"{command!r}: the {plant.kind} plant the run steps is driven by "
+                              f"{', '.join(driven_by)} only (plant.kind)")
 
 
 def _check_emulator_tables(part: Any, driver: Any) -> None:
@@ -220,18 +372,23 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     driver_kind, driver = driver_section.choose(DRIVERS, default=DriverSettings.kind)
     driver_section.finish()
     check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
+    rig_kind, rig_params = _parse_rig_controller(top, run.period)
     joints_section = top.section("joints", required=True)
     joints = []
     for name, js in joints_section.tables():
         if problem := joint_name_problem(name):
             raise ConfigError(file, f"joints.{name}", f"the joint name {problem}")
-        joints.append(parse_joint(name, js, run.period, run.duration))
+        joints.append(parse_joint(name, js, run.period, run.duration,
+                                  "controller" if rig_kind is not None else None))
     if not joints:
         raise joints_section.error("", "needs at least one [joints.<name>] table")
     dof = plant.dof
     if len(joints) != dof:
         raise ConfigError(file, "joints", f"the {plant_kind} plant has {dof} joint(s), "
                                           f"the config names {len(joints)}")
+    if rig_kind is not None:
+        _check_rig_controller(top, rig_kind, rig_params, joints)
+    _check_interfaces(file, joints, driver_kind, driver, plant_table)
     control = _parse_control(top.section("control"))
     telemetry = _parse_telemetry(top.section("telemetry"))
     rig_table = parse_rig(top.section("rig"), [j.name for j in joints])
@@ -242,7 +399,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                           tuple(j.name for j in joints), rig_table)
     _check_emulator_tables(part, driver)
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
-                  control, telemetry, rig_table, emulator)
+                  control, telemetry, rig_table, emulator, rig_kind, rig_params, plant_table)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:

@@ -1,5 +1,7 @@
 """The controller interface, enforced: every kind of :data:`rtloop.control.CONTROLLERS` is a
-subclass of :class:`Controller`, which holds the defaults and the parameter mechanism.
+subclass of :class:`Controller` (one joint's law) or of :class:`JointsController` (a law across
+every joint), both of :class:`Parameterised`, which holds the defaults and the parameter
+mechanism.
 
 A controller's parameters have two forms:
 
@@ -24,6 +26,7 @@ from collections.abc import Sequence
 from typing import Any, ClassVar
 
 from rtloop.settings.declare import declared_keys
+from rtloop.settings.interfaces import VOLTAGE
 
 _BOUNDS = (("gt", operator.gt, ">"), ("ge", operator.ge, ">="), ("lt", operator.lt, "<"),
            ("le", operator.le, "<="))
@@ -59,39 +62,39 @@ def choice(options: Sequence[str], code: float, what: str) -> str:
     return options[i]
 
 
-class Controller:
-    """One joint's control law: pure computation, no I/O, no clock, no globals.
+class Parameterised:
+    """The parameter mechanism every controller shares, per joint (:class:`Controller`) or
+    across joints (:class:`JointsController`): the two forms of the module docstring.
 
-    - ``step(reference, position, velocity) -> voltage``: one tick; nu_d and the measured q, q'
-      in, the voltage command out (before the loop's disturbance and clamp);
-    - ``desired``: the desired output yd of the tick just computed;
-    - ``signal_names`` and ``signals()``: every internal signal of that tick, for the run log;
-    - ``reset()``: back to the state before the first tick (parameters kept);
-    - ``clamp_feedback(excess)``: told after the loop's clamp how many volts it cut off this
-      tick's request (0 when none), for anti-windup; the default ignores it;
-    - the parameter forms of the module docstring.
-
-    A subclass sets ``kind`` and ``keys``, builds its structure (e.g. p filters) in ``__init__``
-    before calling ``super().__init__``, and implements ``layout``, ``encode``, ``decode``,
-    ``_load``, ``reset`` and ``step``. ``keys`` is the dataclass that declares the kind's table
-    (:func:`rtloop.settings.declare.setting`): every load checks a field of the numeric form named
-    after
-    a declared key against that key's bounds, so a change record meets the bounds the config's
-    parser applies, from the one declaration.
+    A subclass sets ``kind`` and ``keys``, builds its structure in ``__init__`` before calling
+    :meth:`_start`, and implements ``layout``, ``encode``, ``decode``, ``_load`` and ``reset``.
+    ``keys`` is the dataclass that declares the kind's table
+    (:func:`rtloop.settings.declare.setting`): every load checks a field of the numeric form
+    named after a declared key against that key's bounds, so a change record meets the bounds
+    the config's parser applies, from the one declaration. ``command_interface`` is what it
+    outputs (:mod:`rtloop.settings.interfaces`), checked at load against each joint's actuator:
+    a class's default, or per instance (:meth:`output_interface` of its params).
     """
 
     kind: ClassVar[str] = ""
     keys: ClassVar[type | None] = None
-    signal_names: tuple[str, ...] = ()
+    command_interface: str = VOLTAGE
 
-    def __init__(self, params: Any, period: float) -> None:
+    def _start(self, params: Any, period: float) -> None:
+        """Take ``params`` as a change would (encode, then load), then reset."""
         self.period = period
-        self.desired = 0.0
+        self.command_interface = self.output_interface(params)
         self.parameter_layout = self.layout(params)
         self.parameter_count = self.parameter_layout.size
         self._values = [0.0] * self.parameter_count
         self.load_parameters(self.encode(params, period))
         self.reset()
+
+    @classmethod
+    def output_interface(cls, params: Any) -> str:
+        """The command interface a controller of ``params`` outputs (the class's by default;
+        a kind whose output is a setting reads it from its params)."""
+        return cls.command_interface
 
     # ---------------------------------------------------------------- the parameter forms
 
@@ -113,6 +116,8 @@ class Controller:
     @classmethod
     def structure_change(cls, old: Any, new: Any) -> str | None:
         """Why ``new`` cannot replace ``old`` in a running controller, or None if it can."""
+        if cls.output_interface(old) != cls.output_interface(new):
+            return "its command interface cannot change while running"
         if cls.layout(old) != cls.layout(new):
             return "its structure cannot change while running"
         return None
@@ -165,17 +170,83 @@ class Controller:
         """The params in use, decoded from the numeric form."""
         return self.decode(self.parameter_layout.unpack(self._values))
 
-    # ---------------------------------------------------------------- the tick
-
     def reset(self) -> None:
         raise NotImplementedError
+
+
+class Controller(Parameterised):
+    """One joint's control law: pure computation, no I/O, no clock, no globals.
+
+    - ``step(reference, position, velocity) -> command``: one tick; nu_d and the measured q, q'
+      in, the command out in its interface's unit (volts by default), before the loop's
+      disturbance and clamp;
+    - ``desired``: the desired output yd of the tick just computed;
+    - ``signal_names`` and ``signals()``: every internal signal of that tick, for the run log;
+    - ``reset()``: back to the state before the first tick (parameters kept);
+    - ``clamp_feedback(excess)``: told after the loop's clamp how much it cut off this tick's
+      request (0 when none, in the command's unit), for anti-windup; the default ignores it;
+    - the parameter forms of the module docstring (:class:`Parameterised`).
+
+    A subclass builds its structure (e.g. p filters) in ``__init__`` before calling
+    ``super().__init__``, and implements what :class:`Parameterised` asks and ``step``.
+    """
+
+    signal_names: tuple[str, ...] = ()
+
+    def __init__(self, params: Any, period: float) -> None:
+        self.desired = 0.0
+        self._start(params, period)
+
+    # ---------------------------------------------------------------- the tick
 
     def step(self, reference: float, position: float, velocity: float) -> float:
         raise NotImplementedError
 
     def clamp_feedback(self, excess: float) -> None:
-        """The loop's clamp cut ``excess`` volts off this tick's request (0 when it did not)."""
+        """The loop's clamp cut ``excess`` off this tick's request (0 when it did not)."""
 
     def signals(self) -> tuple[float, ...]:
         """The values of :attr:`signal_names` at the last tick."""
+        return ()
+
+
+class JointsController(Parameterised):
+    """A control law across every joint of the rig (declared once, ``[controller]``): the
+    whole joint vector in, every joint's command out, in the manner of ros2_control's
+    ``controller_interface::ControllerInterface`` (command and state interfaces claimed across
+    joints, ``update(time, period)``). Pure computation, as :class:`Controller`:
+
+    - ``update(t, references, positions, velocities) -> commands``: one tick at time ``t``
+      (the period is the constructor's); each joint's nu_d, q and q' in, each joint's command
+      out (a list, in joint order, in :attr:`command_interface`'s unit);
+    - ``desired``: each joint's desired output yd of the tick just computed;
+    - ``signal_names`` and ``joint_signals(j)``: joint ``j``'s internal signals of that tick,
+      for the run log's columns ``<joint>.<signal>``;
+    - ``clamp_feedback(excesses)``: what the loop's clamp cut off each joint's request;
+    - ``reset()`` and the parameter forms (:class:`Parameterised`): a run-time change loads a
+      new numeric form at a tick boundary, the state kept.
+    """
+
+    signal_names: tuple[str, ...] = ()
+
+    def __init__(self, params: Any, period: float, joints: int) -> None:
+        self.joints = joints
+        self.desired = [0.0] * joints
+        self._start(params, period)
+
+    @classmethod
+    def joints_problem(cls, params: Any, joints: int) -> tuple[str, str] | None:
+        """Why ``params`` cannot drive a rig of ``joints`` joints, as (the key in the
+        ``[controller]`` table, the problem), or None if they can."""
+        return None
+
+    def update(self, t: float, references: Sequence[float], positions: Sequence[float],
+               velocities: Sequence[float]) -> list[float]:
+        raise NotImplementedError
+
+    def clamp_feedback(self, excesses: Sequence[float]) -> None:
+        """The loop's clamp cut ``excesses[j]`` off joint ``j``'s request this tick."""
+
+    def joint_signals(self, joint: int) -> tuple[float, ...]:
+        """The values of :attr:`signal_names` for ``joint`` at the last update."""
         return ()

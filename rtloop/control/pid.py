@@ -17,6 +17,11 @@ What an engineer would use instead of the RAC, tuned on the same plant. With ``e
   required): the textbook PD plus gravity compensation of robot arms.
 
 The loop reports the saturation through :meth:`PidController.clamp_feedback` after each clamp.
+
+``output`` is the command interface the law outputs (:mod:`rtloop.settings.interfaces`): volts
+by default; a current or a torque for a joint whose drive closes the current loop, a velocity
+for one whose drive closes the velocity loop (then ``V`` above is a speed command, ``kp`` in
+1/s). The gains, the feedforward and the saturation excess are in that interface's unit.
 """
 
 from __future__ import annotations
@@ -38,16 +43,21 @@ from rtloop.settings.declare import (
 
 ANTIWINDUP = ("back_calculation", "conditional", "none")
 DERIVATIVES = ("tacho", "filtered")
+# What the law may output (:mod:`rtloop.settings.interfaces`): an effort, or a speed for a drive
+# that closes its own velocity loop (a position command would need no PID of ours).
+OUTPUTS = ("voltage", "current", "torque", "velocity")
 
 
 @dataclass(frozen=True, kw_only=True)
 class PidParams:
     """``[controller.pid]``: the PID law's keys, declared here."""
 
-    kp: float = setting(MISSING, "V/rad", gt=0.0, le=MAX_GAIN)
+    kp: float = setting(MISSING, "V/rad (or the output's unit per rad)", gt=0.0, le=MAX_GAIN)
     ki: float = setting(0.0, "V/(rad s)", ge=0.0, le=MAX_GAIN)
     kd: float = setting(0.0, "V s/rad, on the measured velocity",
                         ge=0.0, le=MAX_GAIN)
+    output: str = setting("voltage", "the command interface it outputs, in whose unit the gains "
+                                     "are: the joint's actuator must take it", choices=OUTPUTS)
     antiwindup: str = setting("back_calculation", "the integrator while saturated",
                               choices=ANTIWINDUP)
     # None: unset, the default ki / kp comes at the read (the params always hold a number)
@@ -57,8 +67,8 @@ class PidParams:
                                        "filtered derivative", choices=DERIVATIVES)
     derivative_cutoff_hz: float = setting(20.0, "Hz, the filtered derivative's cut-off; "
                                                 "< 0.5 / run.period", gt=0.0)
-    gravity_voltage: float = setting(0.0, "V, the gravity feedforward g cos(q)",
-                                     ge=-MAX_GAIN, le=MAX_GAIN)
+    gravity_voltage: float = setting(0.0, "V (the output's unit), the gravity feedforward "
+                                          "g cos(q)", ge=-MAX_GAIN, le=MAX_GAIN)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -74,7 +84,8 @@ class PdGravityParams(PidParams):
 
 
 _FIELDS = ("kp", "ki", "kd", "antiwindup", "tracking_gain", "derivative",
-           "derivative_cutoff_hz", "gravity_voltage")  # the numeric form, one float each
+           "derivative_cutoff_hz", "gravity_voltage", "output")  # the numeric form, a float each
+_CHOICES = {"antiwindup": ANTIWINDUP, "derivative": DERIVATIVES, "output": OUTPUTS}
 
 
 def _parse(s: Section, period: float, kind: str, cls: type[PidParams]) -> PidParams:
@@ -110,13 +121,16 @@ class PidController(Controller):
         super().__init__(params, period)
 
     @classmethod
+    def output_interface(cls, params: PidParams) -> str:
+        return params.output
+
+    @classmethod
     def layout(cls, params: PidParams) -> ParameterLayout:
         return ParameterLayout(*((name, 1) for name in _FIELDS))
 
     @classmethod
     def encode(cls, params: PidParams, period: float) -> list[float]:
-        return [float(ANTIWINDUP.index(params.antiwindup)) if name == "antiwindup" else
-                float(DERIVATIVES.index(params.derivative)) if name == "derivative" else
+        return [float(_CHOICES[name].index(getattr(params, name))) if name in _CHOICES else
                 getattr(params, name) for name in _FIELDS]
 
     @classmethod
@@ -127,11 +141,15 @@ class PidController(Controller):
                                 tracking_gain=f["tracking_gain"],
                                 derivative=DERIVATIVES[int(f["derivative"])],
                                 derivative_cutoff_hz=f["derivative_cutoff_hz"],
-                                gravity_voltage=f["gravity_voltage"])
+                                gravity_voltage=f["gravity_voltage"],
+                                output=OUTPUTS[int(f["output"])])
 
     def _load(self, fields: dict[str, list[float]]) -> None:
         antiwindup = choice(ANTIWINDUP, fields["antiwindup"][0], "antiwindup")
         derivative = choice(DERIVATIVES, fields["derivative"][0], "derivative")
+        if choice(OUTPUTS, fields["output"][0], "output") != self.command_interface:
+            raise ValueError(f"{self.kind}: the command interface cannot change while running "
+                             f"(it outputs {self.command_interface})")
         cutoff = fields["derivative_cutoff_hz"][0]  # > 0: checked as declared (base class)
         self.kp, self.ki, self.kd = fields["kp"][0], fields["ki"][0], fields["kd"][0]
         self.antiwindup, self.derivative_source = antiwindup, derivative

@@ -13,17 +13,20 @@ A ``set`` of the control channel becomes one or more fixed-length float64 record
   a reference or disturbance is rebuilt from its numbers. The loop logs a ``set`` event.
 
 What can change while running: a joint's controller parameters (gains, adaptation, filters,
-modes), its reference and its disturbance. What cannot, refused with the reason: ``vmax`` and
-``limits.*`` (the safety envelope and the start-up checks), the controller's kind and the RAC's
-order p (they size the logged signals), another kind's table or a key the running kind does not
-read (no effect), anything outside ``joints.*``. A ``table`` signal goes by value (``points``,
-at most :data:`MAX_TABLE_POINTS` of them), never by file.
+modes), its reference and its disturbance; the parameters of a law across joints
+(``controller.<kind>.*``: gains, its model of the arm), loaded at one tick boundary, the state
+kept. What cannot, refused with the reason: ``vmax``, ``limits.*`` and ``actuator.*`` (the
+safety envelope and the start-up checks), a controller's kind, its command interface and the
+RAC's order p (they size the logged signals), another kind's table or a key the running kind
+does not read (no effect), anything else outside ``joints.*``. A ``table`` signal goes by
+value (``points``, at most :data:`MAX_TABLE_POINTS` of them), never by file.
 
 A record (:data:`CHANGE_FLOATS` floats) is a header then a slice of the change's payload::
 
     [target, joint, change, part, parts, length, payload[part * PAYLOAD_FLOATS:...], 0...]
 
-``target`` is :data:`CONTROLLER`, :data:`REFERENCE` or :data:`DISTURBANCE`; ``change`` numbers
+``target`` is :data:`CONTROLLER`, :data:`REFERENCE`, :data:`DISTURBANCE` or
+:data:`RIG_CONTROLLER` (the law across joints; its ``joint`` is 0); ``change`` numbers
 the changes of the preparing process from 1; a change spans ``parts`` records in order and is
 applied when its last part arrives, all at once (:class:`ChangeAssembly`). A record that does not
 fit (a damaged or out-of-order one) changes nothing: the loop logs ``change_refused`` and runs on.
@@ -40,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from rtloop.config.schema import Config
-from rtloop.control import CONTROLLERS, parse_controller, signals
+from rtloop.control import CONTROLLERS, parse_controller, parse_rig_controller, signals
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, apply_overrides
 
@@ -53,9 +56,9 @@ MAX_PAYLOAD = 2 * MAX_TABLE_POINTS + 8  # floats of one change (a RAC of p = 8 n
 MAX_VALUE_TEXT = 64 * 1024
 MAX_KEY_PARTS = 32
 
-CONTROLLER, REFERENCE, DISTURBANCE = 1, 2, 3
+CONTROLLER, REFERENCE, DISTURBANCE, RIG_CONTROLLER = 1, 2, 3, 4
 TARGETS = {"controller": CONTROLLER, "reference": REFERENCE, "disturbance": DISTURBANCE}
-TARGET_NAMES = {code: name for name, code in TARGETS.items()}
+TARGET_NAMES = {**{code: name for name, code in TARGETS.items()}, RIG_CONTROLLER: "controller"}
 SOURCE = "control channel"  # the "file" of a change's ConfigError
 
 _change_ids = itertools.count(1)
@@ -75,6 +78,8 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
     Returns the records and the config with the change made (the next ``prepare`` builds on
     it). Raises :class:`ChangeRefused` or ConfigError (one line) for anything refused.
     """
+    if isinstance(key, str) and key.split(".", 1)[0] == "controller":
+        return _prepare_rig_controller(config, key, value_text)
     j, name, rest = _joint_key(config, key)
     old = config.joints[j]
     target = rest.split(".", 1)[0]
@@ -86,7 +91,11 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
                                  [f"{key}={value_text}"], SOURCE)
     except RecursionError:
         raise ChangeRefused(f"{key}: the value is nested too deep") from None
-    _refuse_fixed(key, rest, old.controller_kind)
+    if target == "controller" and config.controller_kind is not None:
+        raise ChangeRefused(f"{key}: the law across every joint ([controller], "
+                            f"{config.controller_kind}) drives this joint: its keys are "
+                            f"controller.{config.controller_kind}.*")
+    _refuse_fixed(key, rest, old.controller_kind or "")
     if target not in TARGETS:
         raise ConfigError(SOURCE, key, "unknown key (a joint's keys that change while running: "
                                        "controller.*, reference, disturbance)")
@@ -134,6 +143,54 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
     return encode_records(TARGETS[target], j, payload), updated
 
 
+def _prepare_rig_controller(config: Config, key: str,
+                            value_text: str) -> tuple[list[np.ndarray], Config]:
+    """:func:`prepare` for a key of the law across joints, ``controller.<kind>.*``."""
+    kind = config.controller_kind
+    if kind is None:
+        raise ChangeRefused(f"{_printable(key)}: this run has no law across joints; a joint's "
+                            "controller keys are joints.<name>.controller.*")
+    _check_key(key)
+    if not isinstance(value_text, str) or len(value_text) > MAX_VALUE_TEXT:
+        raise ChangeRefused(f"{key}: the value must be TOML text of at most "
+                            f"{MAX_VALUE_TEXT} characters")
+    parts = key.split(".")
+    if len(parts) < 3 or parts[1] != kind:
+        what = "the controller kind" if parts[1:2] == ["kind"] else None
+        raise ChangeRefused(f"{key}: {what} cannot change while running" if what else
+                            f"{key}: the rig runs the {kind} controller; only its keys "
+                            f"(controller.{kind}.*) change while running")
+    try:
+        tables = apply_overrides({"controller": config.raw["controller"]},
+                                 [f"{key}={value_text}"], SOURCE)
+    except RecursionError:
+        raise ChangeRefused(f"{key}: the value is nested too deep") from None
+    period = config.run.period
+    new_kind, params = parse_rig_controller(Section(tables["controller"], SOURCE, "controller"),
+                                            period)
+    cls = CONTROLLERS[kind][1]
+    reason = cls.structure_change(config.controller, params)
+    if new_kind != kind or reason:
+        raise ChangeRefused(f"{key}: {reason or 'the controller kind cannot change'}")
+    if params == config.controller:
+        raise ChangeRefused(f"{key}: no effect (the value already in use)")
+    payload = cls.encode(params, period)
+    if len(payload) > MAX_PAYLOAD:
+        raise ChangeRefused(f"{key}: {len(payload)} numbers, at most {MAX_PAYLOAD} can change "
+                            "at once")
+    updated = replace(config, raw={**config.raw, "controller": tables["controller"]},
+                      controller=params)
+    return encode_records(RIG_CONTROLLER, 0, payload), updated
+
+
+def _check_key(key: str) -> None:
+    if key.count(".") >= MAX_KEY_PARTS:
+        raise ChangeRefused(f"{_printable(key)}: a key of more than {MAX_KEY_PARTS} parts")
+    if not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
+        raise ChangeRefused(f"{_printable(key)}: a key is dotted names of letters, digits, "
+                            "'_' and '-'")
+
+
 def _joint_key(config: Config, key: str) -> tuple[int, str, str]:
     names = [j.name for j in config.joints]
     parts = key.split(".", 2) if isinstance(key, str) else []
@@ -141,11 +198,7 @@ def _joint_key(config: Config, key: str) -> tuple[int, str, str]:
         raise ChangeRefused(f"{_printable(key)}: cannot change while running, only a joint's "
                             f"keys can (keys look like joints.<name>.<key>, joints are "
                             f"{', '.join(names)}; the run, plant and driver are fixed at start)")
-    if key.count(".") >= MAX_KEY_PARTS:
-        raise ChangeRefused(f"{_printable(key)}: a key of more than {MAX_KEY_PARTS} parts")
-    if not all(_KEY_PART.fullmatch(p) for p in key.split(".")):
-        raise ChangeRefused(f"{_printable(key)}: a key is dotted names of letters, digits, "
-                            "'_' and '-'")
+    _check_key(key)
     return names.index(parts[1]), parts[1], parts[2]
 
 
@@ -157,6 +210,10 @@ def _refuse_fixed(key: str, rest: str, kind: str) -> None:
                             "what the hardware can apply at start)")
     if parts[0] == "limits":
         raise ChangeRefused(f"{key}: limits cannot change while running")
+    if parts[0] == "actuator":
+        raise ChangeRefused(f"{key}: the actuator cannot change while running (its command "
+                            "interface and bound are checked against the controller, the "
+                            "driver and the hardware at start)")
     if parts[0] != "controller" or len(parts) < 2:
         return
     if parts[1] == "kind":
@@ -340,9 +397,15 @@ def apply(loop: Any, record: np.ndarray, k: int) -> None:
         if payload is None:
             return
         target, joint, change = int(header[0]), int(header[1]), int(header[2])
-        if joint >= len(loop.controllers):
-            raise ValueError(f"joint {joint}: the run has {len(loop.controllers)} joint(s)")
-        if target == CONTROLLER:
+        if joint >= len(loop.joints):
+            raise ValueError(f"joint {joint}: the run has {len(loop.joints)} joint(s)")
+        if target == RIG_CONTROLLER:
+            if loop.rig_controller is None:
+                raise ValueError("the run has no law across joints")
+            loop.rig_controller.load_parameters(payload)
+        elif target == CONTROLLER:
+            if joint >= len(loop.controllers):
+                raise ValueError(f"joint {joint} has no controller of its own")
             loop.controllers[joint].load_parameters(payload)
         elif target == REFERENCE:
             loop.references[joint] = decode_signal(payload)
@@ -353,5 +416,6 @@ def apply(loop: Any, record: np.ndarray, k: int) -> None:
             loop.recorder.event("change_refused", tick=k, t=t, message=str(exc))
         return
     if loop.recorder is not None:
-        loop.recorder.event("set", tick=k, t=t, change=change, joint=loop.joints[joint].name,
+        loop.recorder.event("set", tick=k, t=t, change=change,
+                            joint=None if target == RIG_CONTROLLER else loop.joints[joint].name,
                             target=TARGET_NAMES[target])

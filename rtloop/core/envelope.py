@@ -9,12 +9,17 @@ computed:
   ``|V| <=`` what the hardware can apply at this tick (``Driver.voltage_bounds()``: the card's
   amplifier supply, the CAN drive's ``V_in x`` its duty limit); nothing but 0 V while the
   safety latch is tripped (it boots tripped, a fault latches it: :class:`SafetyLatch`);
+- a joint whose actuator takes another command interface (:mod:`rtloop.settings.interfaces`:
+  current, torque, velocity, position) is bounded the same way in its own unit, by its
+  actuator's ``max`` (and the driver's bound for it, if any); its safe value, for a NaN and
+  while latched, is the interface's: 0 A, 0 N m, 0 rad/s, or the present position held;
 - at start (:meth:`Envelope.admit`, after the driver is open and knows its hardware):
   ``vmax <=`` the hardware's bound, else a config error naming ``joints.<name>.vmax`` and the
   file (exit 2): a vmax the hardware cannot apply would clip silently and make the log lie;
 - the sensors: a non-finite value (exit 4), q moving unlike the integral of q'
   (:class:`rtloop.core.safety.Plausibility`, exit 4), ``|q|`` beyond ``limits.position`` or
-  ``|q'|`` beyond ``limits.speed`` (exit 5), all in the tick that reads them;
+  ``|q'|`` beyond ``limits.speed`` (exit 5), all in the tick that reads them, whatever the
+  command interface;
 - the reference nu_d clipped to ``+-limits.position`` (the config refuses at load a reference
   whose range exceeds it, :func:`rtloop.config.schema.parse_joint`; the clip holds for whatever a
   signal returns at run time); a non-finite reference or controller output is exit 6.
@@ -36,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 from rtloop.core.safety import Plausibility, SafetyLatch
 from rtloop.errors import ConfigError, ExitCode, FaultError
+from rtloop.settings.interfaces import INTERFACES, VOLTAGE
 
 if TYPE_CHECKING:
     from drivers.base import VoltageBounds
@@ -52,7 +58,10 @@ class Envelope:
 
     def __init__(self, joints: Sequence[Any], period: float) -> None:
         self.names = [j.name for j in joints]
-        self.vmax = [j.vmax for j in joints]
+        # Each joint's command interface, and its bound in that unit (vmax for a voltage).
+        self.interfaces = [INTERFACES[j.actuator.command] for j in joints]
+        self.holds_position = [i.holds_position for i in self.interfaces]
+        self.vmax = [j.command_bound for j in joints]
         self.position_limit = [math.inf if j.position_limit is None else j.position_limit
                                for j in joints]
         self.speed_limit = [math.inf if j.speed_limit is None else j.speed_limit
@@ -84,8 +93,16 @@ class Envelope:
 
     def check_vmax(self, j: int, vmax: float, file: str) -> None:
         """A ConfigError naming ``joints.<name>.vmax`` in ``file`` if the hardware cannot
-        apply ``vmax`` (for a run-time change too)."""
+        apply ``vmax`` (for a run-time change too); for a joint in another interface, its
+        ``actuator.max`` against the driver's bound in that unit."""
         bound = self.hardware[j]
+        interface = self.interfaces[j]
+        if interface.name != VOLTAGE:
+            if not 0.0 < vmax <= bound:
+                raise ConfigError(file, f"joints.{self.names[j]}.actuator.max",
+                                  f"{vmax:g} {interface.unit} is more than the driver's joint "
+                                  f"can take ({bound:g} {interface.unit})")
+            return
         if not 0.0 < vmax <= bound:
             raise ConfigError(file, f"joints.{self.names[j]}.vmax",
                               f"{vmax:g} V is more than the hardware can apply ({bound:g} V: "
@@ -125,10 +142,12 @@ class Envelope:
         return limit if reference > limit else -limit if reference < -limit else reference
 
     def check_command(self, j: int, command: float, t: float) -> None:
-        """The controller's voltage must be finite (exit 6): NaN would otherwise read as 0 V."""
+        """The controller's command must be finite (exit 6): NaN would otherwise read as the
+        safe value."""
         if command - command != 0.0:
-            raise FaultError(f"joint {self.names[j]}: the controller's voltage is not finite "
-                             f"({command}) at t = {t:.3f} s", ExitCode.CONTROLLER)
+            raise FaultError(f"joint {self.names[j]}: the controller's "
+                             f"{self.interfaces[j].name} is not finite ({command}) at "
+                             f"t = {t:.3f} s", ExitCode.CONTROLLER)
 
     def voltage(self, j: int, requested: float, hardware: float) -> float:
         """What joint ``j``'s actuator is told: ``requested`` within ``+-vmax`` and within
@@ -137,3 +156,18 @@ class Envelope:
             return 0.0
         vmax = self.vmax[j]
         return clamp(requested, vmax if vmax < hardware else hardware)
+
+    def command(self, j: int, requested: float, hardware: float, position: float) -> float:
+        """:meth:`voltage` for a joint of any command interface, in its unit: ``requested``
+        within ``+-max`` and the driver's bound; the interface's safe value for a NaN and while
+        latched (0, or ``position``, the present one, for a position command)."""
+        if not self.holds_position[j]:
+            return self.voltage(j, requested, hardware)
+        if self.latch.tripped or requested != requested:
+            return position
+        bound = self.vmax[j]
+        return clamp(requested, bound if bound < hardware else hardware)
+
+    def safe_value(self, j: int, position: float) -> float:
+        """Joint ``j``'s safe value: 0 in its unit, or ``position`` held (a position command)."""
+        return position if self.holds_position[j] else 0.0

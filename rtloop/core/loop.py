@@ -19,18 +19,28 @@ from typing import Any, Protocol
 
 from drivers.base import Driver
 from rtloop.config.schema import Config
-from rtloop.control import make_controller
+from rtloop.control import make_controller, make_rig_controller
 from rtloop.core.changes import ChangeAssembly
 from rtloop.core.changes import apply as apply_change
 from rtloop.core.envelope import Envelope, clamp  # noqa: F401 - clamp: the voltage space (9)
 from rtloop.core.safety import SafetyLatch
 from rtloop.core.timing import TimingStats
 from rtloop.errors import ExitCode, FaultError, RtloopError
+from rtloop.settings.interfaces import INTERFACES
 from rtloop.system.process import on_stop_signals
 
-# Per-joint columns of every row (then the controller's ``signal_names``).
+# Per-joint columns of every row (then the controller's ``signal_names``), for a joint whose
+# actuator takes volts; another command interface names its two columns after itself
+# (``torque_command``, ``torque_applied``: :func:`joint_columns`).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
                  "disturbance", "voltage_applied")
+
+
+def joint_columns(interface: str) -> tuple[str, ...]:
+    """A joint's columns (before its controller's signals) for its command interface."""
+    i = INTERFACES[interface]
+    return ("reference", "desired", "position", "velocity", "error", i.command_column,
+            "disturbance", i.applied_column)
 
 
 def stop_on_signals(loop: Loop) -> AbstractContextManager[None]:
@@ -51,11 +61,13 @@ class RunState(enum.Enum):
 class JointMetrics:
     """Per-joint figures of merit, accumulated in constant memory, one update a tick.
 
-    ``error`` is against the reference nu_d, ``error_desired`` against the reference model's yd.
+    ``error`` is against the reference nu_d, ``error_desired`` against the reference model's yd;
+    the least and greatest command applied are named after its interface (``min_voltage``).
     """
 
-    def __init__(self, period: float) -> None:
+    def __init__(self, period: float, interface: str = "voltage") -> None:
         self.period = period
+        self.interface = interface
         self.ticks = 0
         self.saturated = 0
         self.max_error = self.final_error = self.iae = self.ise = 0.0
@@ -84,7 +96,7 @@ class JointMetrics:
         if saturated:
             self.saturated += 1
 
-    def summary(self) -> dict[str, float]:
+    def summary(self) -> dict[str, Any]:
         n = max(self.ticks, 1)
         return {
             "max_abs_error": self.max_error, "final_abs_error": self.final_error,
@@ -92,8 +104,9 @@ class JointMetrics:
             "max_abs_error_desired": self.max_error_desired,
             "final_abs_error_desired": self.final_error_desired,
             "iae_desired": self.iae_desired, "ise_desired": self.ise_desired,
-            "min_voltage": self.min_voltage if self.ticks else 0.0,
-            "max_voltage": self.max_voltage if self.ticks else 0.0,
+            "command_interface": self.interface,
+            f"min_{self.interface}": self.min_voltage if self.ticks else 0.0,
+            f"max_{self.interface}": self.max_voltage if self.ticks else 0.0,
             "saturation_fraction": self.saturated / n,
         }
 
@@ -169,8 +182,12 @@ class Loop:
         self.sinks = list(sinks or [])
         self.period = config.run.period
         self.joints = config.joints
-        self.controllers = [make_controller(j.controller_kind, j.controller, self.period)
-                            for j in config.joints]
+        # One law across every joint ([controller]), or one per joint.
+        self.rig_controller = None if config.controller_kind is None else make_rig_controller(
+            config.controller_kind, config.controller, self.period, len(config.joints))
+        self.controllers = [] if self.rig_controller is not None else [
+            make_controller(j.controller_kind or "", j.controller, self.period)
+            for j in config.joints]
         # Run-time changes: records of rtloop.core.changes (plain numbers, prepared off this
         # thread),
         # appended by the control channel, applied at a tick boundary.
@@ -179,17 +196,23 @@ class Loop:
         self.last_row: list[float] | None = None
         self.references = [j.reference for j in config.joints]
         self.disturbances = [j.disturbance for j in config.joints]
-        # The safety envelope: every sensor value, reference and voltage of a tick passes it.
+        # The safety envelope: every sensor value, reference and command of a tick passes it.
         self.envelope = Envelope(config.joints, self.period)
-        self.metrics = [JointMetrics(self.period) for _ in config.joints]
+        # A joint commanded in position has a safe value that is not 0 (it holds its position).
+        self._holds_position = any(self.envelope.holds_position)
+        self.metrics = [JointMetrics(self.period, j.actuator.command) for j in config.joints]
         self.columns = ["t"]
-        for joint, controller in zip(config.joints, self.controllers):
-            self.columns += [f"{joint.name}.{c}" for c in JOINT_COLUMNS + controller.signal_names]
+        for j, joint in enumerate(config.joints):
+            signals = self.rig_controller.signal_names if self.rig_controller is not None \
+                else self.controllers[j].signal_names
+            self.columns += [f"{joint.name}.{c}"
+                             for c in joint_columns(joint.actuator.command) + signals]
         self.state = RunState.CONFIGURED
         self.ticks_done = 0  # the grid position reached: the last tick run + 1
         self.ticks_run = 0  # the ticks that ran (rows in the log); fewer after skipped ones
         self._last_sample_time = 0.0
         self.last_written: list[float] = [0.0] * len(config.joints)
+        self.last_positions: Sequence[float] = ()  # the last tick's, for the safe values
         self._stop_reason: str | None = None
 
     @property
@@ -227,10 +250,14 @@ class Loop:
         hardware = driver.voltage_bounds()  # what the hardware can apply now, per joint
         read_done = clock_ns()
         positions, velocities = sample.positions, sample.velocities
+        self.last_positions = positions
         # the hardware's own time between samples: a stall stretches it (0: the driver has none)
         dt, self._last_sample_time = sample.time - self._last_sample_time, sample.time
         row = [t]
-        voltages = []
+        voltages: list[float] = []  # each joint's command after the envelope, in its unit
+        if self.rig_controller is not None:
+            self._control_across(t, positions, velocities, dt, hardware, row, voltages)
+        holds_position = self._holds_position
         for j, controller in enumerate(self.controllers):
             q, qd = positions[j], velocities[j]
             envelope.check_sensor(j, q, qd, dt)  # finite, plausible, within the limits
@@ -239,8 +266,10 @@ class Loop:
             envelope.check_command(j, command, t)
             disturbance = disturbances[j].value(t)
             requested = command + disturbance  # the disturbance enters before the saturation
-            # eq. (9) and the hardware's bound; nothing but 0 V while the latch is tripped
-            applied = envelope.voltage(j, requested, hardware[j])
+            # eq. (9) and the hardware's bound, each in the command's unit; nothing but the
+            # safe value (0 V, or the position held) while the latch is tripped
+            applied = envelope.command(j, requested, hardware[j], q) if holds_position \
+                else envelope.voltage(j, requested, hardware[j])
             controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
             voltages.append(applied)
             error, desired = reference - q, controller.desired
@@ -260,6 +289,40 @@ class Loop:
         self.last_row = row
         self.ticks_done = k + 1
         self.ticks_run += 1
+
+    def _control_across(self, t: float, positions: Sequence[float],
+                        velocities: Sequence[float], dt: float, hardware: Any,
+                        row: list[float], applied_out: list[float]) -> None:
+        """The control phase of a law across joints: every joint's sensors and reference
+        through the envelope, then the law once on the whole vector, then each joint's command
+        through the envelope (as the per-joint path of :meth:`tick`, in the same order)."""
+        envelope, disturbances, metrics = self.envelope, self.disturbances, self.metrics
+        controller = self.rig_controller
+        assert controller is not None
+        n = len(self.joints)
+        references = []
+        for j in range(n):
+            envelope.check_sensor(j, positions[j], velocities[j], dt)
+            references.append(envelope.reference(j, self.references[j].value(t), t))
+        commands = controller.update(t, references, positions, velocities)  # control
+        if len(commands) != n:
+            raise FaultError(f"the {controller.kind} controller gave {len(commands)} commands "
+                             f"for {n} joint(s)", ExitCode.CONTROLLER)
+        excesses = []
+        for j in range(n):
+            command, q = commands[j], positions[j]
+            envelope.check_command(j, command, t)
+            disturbance = disturbances[j].value(t)
+            requested = command + disturbance
+            applied = envelope.command(j, requested, hardware[j], q)
+            excesses.append(requested - applied)
+            applied_out.append(applied)
+            reference, desired = references[j], controller.desired[j]
+            error = reference - q
+            metrics[j].update(error, desired - q, applied, applied != requested)
+            row += (reference, desired, q, velocities[j], error, command, disturbance, applied)
+            row += controller.joint_signals(j)
+        controller.clamp_feedback(excesses)
 
     def _apply_changes(self, k: int) -> None:
         """Take the queued run-time changes (prepared off this thread) at this tick boundary."""
@@ -346,7 +409,8 @@ class Loop:
 
     def _safe_stop(self) -> str | None:
         """The driver's safe stop, then close; returns the driver's account of the stop."""
-        self.last_written = [0.0] * len(self.joints)
+        positions = self.last_positions or [0.0] * len(self.joints)
+        self.last_written = [self.envelope.safe_value(j, q) for j, q in enumerate(positions)]
         try:
             account = self.driver.safe_stop()
             return account if isinstance(account, str) else None

@@ -221,9 +221,17 @@ class ControlChannel:
 
     def get(self, key: str) -> Any:
         """A config value as the run uses it now (what ``set`` changes), else a live signal of
-        the last tick (a column of the run log, e.g. ``joints.joint1.position``)."""
+        the last tick (a column of the run log, e.g. ``joints.joint1.position``); or a key of
+        the law across joints (``controller.<kind>.*``)."""
+        if key.split(".", 1)[0] == "controller" and "controller" in self.config.raw:
+            value: Any = self.config.raw
+            for part in key.split("."):
+                if not isinstance(value, dict) or part not in value:
+                    raise KeyError(f"{key}: not set in the config")
+                value = value[part]
+            return value
         name, rest = self._joint_key(key)
-        value: Any = self.config.raw["joints"][name]
+        value = self.config.raw["joints"][name]
         for part in rest.split("."):
             if not isinstance(value, dict) or part not in value:
                 break
@@ -241,9 +249,8 @@ class ControlChannel:
         from rtloop.core.changes import CHANGE, prepare  # here: the client needs no scipy
 
         records, config = prepare(self.config, key, text)
-        name, rest = self._joint_key(key)
-        value: Any = config.raw["joints"][name]
-        for part in rest.split("."):
+        value: Any = config.raw
+        for part in key.split("."):
             value = value[part]
         if self.loop.recorder is not None:
             self.loop.recorder.event("request", change=int(records[0][CHANGE]), key=key,

@@ -14,6 +14,8 @@ import threading
 from collections.abc import Sequence
 from typing import Any, TextIO
 
+from rtloop.settings.interfaces import INTERFACES
+
 
 class Progress:
     """Prints ``\\r``-refreshed lines of the last row to ``stream`` every ``interval`` s."""
@@ -25,15 +27,19 @@ class Progress:
         self.interval = interval
         self._live = getattr(timing, "live", None)
         index = {name: i for i, name in enumerate(columns)}
-        # (name, error, command, disturbance, applied): column indices
-        self._joints: list[tuple[str, int, int, int, int]] = []
+        # (name, error, command, disturbance, applied, how the command shows): column indices
+        self._joints: list[tuple[str, int, int, int, int, str]] = []
         for name in dict.fromkeys(c.partition(".")[0] for c in columns[1:]):
-            try:
-                e, c, d, a = (index[f"{name}.{s}"] for s in (
-                    "error", "voltage_command", "disturbance", "voltage_applied"))
-                self._joints.append((name, e, c, d, a))
-            except KeyError:
-                continue
+            for interface in INTERFACES.values():  # its columns name its command interface
+                try:
+                    e, c, d, a = (index[f"{name}.{s}"] for s in (
+                        "error", interface.command_column, "disturbance",
+                        interface.applied_column))
+                except KeyError:
+                    continue
+                label = "V" if interface.unit == "V" else interface.name
+                self._joints.append((name, e, c, d, a, f"{label} {{:+6.2f}} {interface.unit}"))
+                break
         self._row: Sequence[float] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -45,9 +51,9 @@ class Progress:
     def line(self, row: Sequence[float]) -> str:
         """One progress line for ``row``."""
         parts = [f"t {row[0]:8.3f} / {self.duration:.3f} s"]
-        for name, error, command, disturbance, applied in self._joints:
+        for name, error, command, disturbance, applied, shown in self._joints:
             saturated = abs(row[command] + row[disturbance] - row[applied]) > 1e-9
-            parts.append(f"{name} e {row[error]:+.4f} rad V {row[applied]:+6.2f} V"
+            parts.append(f"{name} e {row[error]:+.4f} rad {shown.format(row[applied])}"
                          f"{' SAT' if saturated else '    '}")
         if self._live is not None:
             try:

@@ -11,9 +11,11 @@ before this record; ``crc32`` (zlib) covers ``length``, ``seq``, ``rows_before``
 fails its checksum. The records are, in order:
 
 1. the header map (:func:`run_header`), twice (a damaged bit in the one that names the columns
-   costs nothing): ``{"format": "rtloop-log", "version": 2, "columns": [...], "config": {...},
-   "settings": {...}, ...}`` (``config`` the raw table, after overrides; ``settings`` what the
-   run validated and used, every default filled in);
+   costs nothing): ``{"format": "rtloop-log", "version": 2, "columns": [...], "units": {...},
+   "config": {...}, "settings": {...}, ...}`` (``units`` the unit of each column it knows,
+   ``"<joint>.voltage_applied": "V"``, ``"<joint>.torque_applied": "N m"``: a joint's command
+   columns are named after its command interface; ``config`` the raw table, after overrides;
+   ``settings`` what the run validated and used, every default filled in);
 2. one array per tick, the values in ``columns`` order (``t`` first);
 3. event maps ``{"event": "fault", "tick": k, "message": ...}`` where something happened;
 4. a closing map ``{"end": {...}, "rows": N}``: the run's summary and the number of tick rows
@@ -96,10 +98,14 @@ def run_header(config: Config, columns: list[str]) -> dict[str, Any]:
                                     "position_limit": j.position_limit,
                                     "speed_limit": j.speed_limit,
                                     "plausibility": j.plausibility,
-                                    "plausibility_window": j.plausibility_window}
+                                    "plausibility_window": j.plausibility_window,
+                                    "actuator": plain(j.actuator)}
                            for j in config.joints}}
+    if config.controller_kind is not None:  # a law across every joint
+        settings["controller_kind"] = config.controller_kind
+        settings["controller"] = plain(config.controller)
     return {
-        "format": FORMAT, "version": VERSION, "columns": columns,
+        "format": FORMAT, "version": VERSION, "columns": columns, "units": column_units(config),
         "config_file": config.file, "config": config.raw, "settings": settings,
         "started": _dt.datetime.now(_dt.UTC).isoformat(),
         "period": config.run.period, "clock": config.run.clock, "seed": config.run.seed,
@@ -108,6 +114,21 @@ def run_header(config: Config, columns: list[str]) -> dict[str, Any]:
                      "numpy": np.__version__, "scipy": scipy.__version__,
                      "msgpack": ".".join(map(str, msgpack.version))},
     }
+
+
+def column_units(config: Config) -> dict[str, str]:
+    """The unit of each command column (``<joint>.voltage_command``: "V", ``<joint>.
+    torque_applied``: "N m", and ``<joint>.disturbance``, in the command's unit) and of the
+    measurements, for readers that plot or convert them."""
+    from rtloop.settings.interfaces import units
+
+    out = {"t": "s"}
+    for j in config.joints:
+        out.update({f"{j.name}.{c}": "rad" for c in ("reference", "desired", "position",
+                                                     "error")})
+        out[f"{j.name}.velocity"] = "rad/s"
+        out.update({f"{j.name}.{c}": u for c, u in units(j.actuator.command).items()})
+    return out
 
 
 _STOP = object()

@@ -28,6 +28,10 @@ Wire format, layout version 1 (:data:`LAYOUT_VERSION`), two frames ``[topic, pay
                 mu1, mu0_1, mu0_2, ...>},
      "timing": {...}}        # the loop's live timing statistics, ~10 times a second, if any
 
+A joint commanded in another interface than volts (:mod:`rtloop.settings.interfaces`) names its
+two command signals after it, in its unit: ``"torque_command"``, ``"torque_applied"`` (N m),
+``"velocity_command"`` (rad/s), ... (the run log's header has every column's unit, ``units``).
+
 A joint's map holds the run log's columns ``<joint>.<signal>`` (:attr:`Loop.columns`), so
 PlotJuggler, which flattens nested maps, shows ``joint1/position``. That is exactly what its ZMQ
 subscriber with the msgpack parser reads; the three-frame form (timestamp as a third frame) is

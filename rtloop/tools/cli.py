@@ -23,6 +23,7 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import rtloop  # noqa: E402
 from rtloop.config.schema import Config, load_config  # noqa: E402
 from rtloop.errors import ConfigError, ExitCode  # noqa: E402
+from rtloop.settings.interfaces import INTERFACES  # noqa: E402
 from rtloop.system import endpoints  # noqa: E402
 
 
@@ -88,10 +89,12 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None, described: st
     print(f"  {summary['ticks']} ticks, {sim:.3f} s simulated, {wall:.3f} s wall"
           f" ({summary['clock']}{ratio})")
     for name, m in summary["joints"].items():
+        interface = INTERFACES[m.get("command_interface", "voltage")]
+        label = "V" if interface.unit == "V" else interface.name
         print(f"  {name}: max|e| {m['max_abs_error']:.4f} rad, final |e| "
               f"{m['final_abs_error']:.4f} rad, IAE {m['iae']:.4f} rad s, "
-              f"V [{m['min_voltage']:+.2f}, {m['max_voltage']:+.2f}] V, "
-              f"saturated {100 * m['saturation_fraction']:.1f} %")
+              f"{label} [{m[f'min_{interface.name}']:+.2f}, {m[f'max_{interface.name}']:+.2f}] "
+              f"{interface.unit}, saturated {100 * m['saturation_fraction']:.1f} %")
     timing = summary.get("timing")
     if timing and lockstep:
         # virtual time: no tick has a deadline, so no lateness, overruns or set-up; the

@@ -35,6 +35,7 @@ from rtloop.config.schema import Config, parse_config
 from rtloop.errors import ConfigError
 from rtloop.runner.runlog import RunLog, read_log
 from rtloop.settings.declare import MAX_CONFIG_BYTES, read_text_file
+from rtloop.settings.interfaces import INTERFACES
 
 
 @dataclass
@@ -226,8 +227,10 @@ def joint_metrics(log: RunLog, config: Config, joint: str, band: float = 0.02
     reference = log.column(f"{joint}.reference")
     position = log.column(f"{joint}.position")
     error = log.column(f"{joint}.error")
-    applied = log.column(f"{joint}.voltage_applied")
-    requested = log.column(f"{joint}.voltage_command") + log.column(f"{joint}.disturbance")
+    interface = INTERFACES[settings.actuator.command]  # the command columns are named after it
+    applied = log.column(f"{joint}.{interface.applied_column}")
+    requested = (log.column(f"{joint}.{interface.command_column}")
+                 + log.column(f"{joint}.disturbance"))
     end = t[-1] + dt if len(t) else 0.0
     jumps = sorted(set(settings.reference.jumps()) | set(settings.disturbance.jumps()))
     edges = [j for j in jumps if j < end] + [end]
@@ -254,7 +257,8 @@ def joint_metrics(log: RunLog, config: Config, joint: str, band: float = 0.02
         "overshoot": max(overshoot) if overshoot else 0.0,
         "jumps": [float(j) for j in edges[:-1]],
         "settling_times": settling,
-        "time_in_saturation": float(np.count_nonzero(np.abs(requested) > settings.vmax) * dt),
+        "time_in_saturation": float(np.count_nonzero(np.abs(requested) > settings.command_bound)
+                                    * dt),
         "energy": float((applied**2).sum() * dt),
     }
 
@@ -301,23 +305,26 @@ def build_comparison_figure(results: list[CaseResult]) -> Any:
     for col, joint in enumerate(joints):
         top, mid, bottom = axes[0][col], axes[1][col], axes[2][col]
         _, first, config = shown[0]
+        settings = next(j for j in config.joints if j.name == joint)
+        interface = INTERFACES[settings.actuator.command]
         top.plot(first.column("t"), first.column(f"{joint}.reference"), "k--", lw=1,
                  label="reference")
-        for label, log, _ in shown:
+        for label, log, case_config in shown:
             t = log.column("t")
             top.plot(t, log.column(f"{joint}.position"), lw=1, label=label)
             mid.plot(t, log.column(f"{joint}.position") - log.column(f"{joint}.desired"), lw=1,
                      label=label)
-            bottom.plot(t, log.column(f"{joint}.voltage_applied"), lw=1, label=label)
-        vmax = next(j.vmax for j in config.joints if j.name == joint)
-        for v in (vmax, -vmax):
+            command = next(j for j in case_config.joints if j.name == joint).actuator.command
+            bottom.plot(t, log.column(f"{joint}.{INTERFACES[command].applied_column}"), lw=1,
+                        label=label)
+        for v in (settings.command_bound, -settings.command_bound):
             bottom.axhline(v, color="r", ls=":", lw=1)
         top.set_title(f"{joint}: response")
         top.set_ylabel("position (rad)")
         mid.set_title(f"{joint}: tracking error xi = q - yd")
         mid.set_ylabel("xi (rad)")
-        bottom.set_title(f"{joint}: applied voltage")
-        bottom.set_ylabel("V")
+        bottom.set_title(f"{joint}: applied {interface.name}")
+        bottom.set_ylabel(interface.unit)
         bottom.set_xlabel("t (s)")
         for ax in (top, mid, bottom):
             ax.legend(fontsize=8)

@@ -18,8 +18,22 @@ from emulator.can_drive import DriveParams, DriveSetup
 from emulator.config import EmulatorSettings
 from emulator.daq_card import CardSettings
 from emulator.plant import ArmParams, IdentifiedParams, PlantSettings
-from rtloop.config.schema import ControlSettings, JointLimits, JointSettings, TelemetrySettings
-from rtloop.control import ControllerSettings, pd, pid, rac, signals
+from rtloop.config.schema import (
+    ActuatorSettings,
+    ControlSettings,
+    JointLimits,
+    JointSettings,
+    TelemetrySettings,
+)
+from rtloop.control import (
+    ControllerSettings,
+    RigControllerSettings,
+    computed_torque,
+    pd,
+    pid,
+    rac,
+    signals,
+)
 from rtloop.identify.config import IdentifySettings
 from rtloop.settings.declare import key_reference
 from rtloop.settings.driver_settings import DriverSettings
@@ -40,7 +54,10 @@ TABLES: dict[str, type] = {
     "rig": RigSettings, "rig.joints.NAME": JointWiring,
     "emulator": EmulatorSettings, "emulator.card": CardSettings, "emulator.truth": TruthSettings,
     "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
-    "joints.NAME": JointSettings, "joints.NAME.limits": JointLimits,
+    "controller": RigControllerSettings,
+    "controller.computed_torque": computed_torque.ComputedTorqueSettings,
+    "joints.NAME": JointSettings, "joints.NAME.actuator": ActuatorSettings,
+    "joints.NAME.limits": JointLimits,
     "joints.NAME.controller": ControllerSettings,
     "joints.NAME.controller.rac": rac.RacParams,
     "joints.NAME.controller.rac.lyapunov": rac.LyapunovSettings,
