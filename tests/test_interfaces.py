@@ -66,8 +66,10 @@ def test_a_controller_whose_output_the_actuator_does_not_take_is_refused_naming_
     assert "joints.joint1.controller.kind" in str(error) and "outputs voltage" in str(error)
 
 
-def test_a_torque_controller_on_the_default_voltage_actuator_is_refused_through_the_cli(capsys):
-    code = main(["run", str(STEP), *OFFLINE_ARGS, "--set", 'plant.kind="arm"',
+def test_a_torque_controller_on_the_default_voltage_actuator_is_refused_through_the_cli(
+        capsys, tmp_path):
+    code = main(["run", str(STEP), *OFFLINE_ARGS, "--log", str(tmp_path / "run.rtlog"),
+                 "--set", 'plant.kind="arm"',
                  "--set", 'joints.joint1.controller.kind="pid"',
                  "--set", 'joints.joint1.controller.pid.output="torque"'])
     err = capsys.readouterr().err
