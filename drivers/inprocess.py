@@ -20,16 +20,19 @@ as computed (and ``[emulator.truth]`` may then not change the amplifier).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from drivers.base import Driver, Sample, check_rails
+from emulator.drive import Drive
 from emulator.output import OutputStage, output_params
 from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, read_setting, setting
+from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
 from rtloop.settings.rig import motor_bound
 from rtloop.wire.daq import (
     amplifier_output,
@@ -94,6 +97,9 @@ class InProcessDriver(Driver):
     """Plant + sensor chain in this process; see the module docstring."""
 
     kind = "inprocess"
+    # Every interface: the plant's emulated drives (emulator.drive) take them, as far as the
+    # plant allows (checked at load too: emulator.plant.plant_interfaces).
+    command_interfaces = NAMES
 
     def __init__(self, params: InProcessParams, config) -> None:
         self.params = params
@@ -101,6 +107,12 @@ class InProcessDriver(Driver):
         self.substeps = config.physics_substeps
         self.h = self.period / self.substeps
         self.plant = make_plant(config.plant_kind, config.plant, self.h)
+        self.interfaces = [j.actuator.command for j in config.joints]
+        loops = config.plant_settings
+        self.drive = Drive(self.plant, self.interfaces, self.h, self.substeps,
+                           *((loops.velocity_loop_hz, loops.position_loop_hz) if loops else ()))
+        # A rig of voltage joints steps the plant itself (the drive would too, one call more).
+        self._advance = self.drive.advance if not self.drive.voltage_only else None
         rig = config.rig
         check_ranges(rig, config.file)
         truth = config.emulator.hardware if config.emulator is not None else None
@@ -126,12 +138,14 @@ class InProcessDriver(Driver):
             if params.output else None
         self.amplifiers = [OutputStage(output_params(rig, j)) for j in hardware] \
             if params.output else None
-        # What the amplifier can give each motor, as the rig table says it (on or off the
-        # stage): the D/A's range through its gain and offset, within the supply (the true one,
-        # where [emulator.truth] gives it).
+        # What the amplifier can give each voltage joint's motor, as the rig table says it (on
+        # or off the stage): the D/A's range through its gain and offset, within the supply (the
+        # true one, where [emulator.truth] gives it). A joint in another interface has a drive
+        # with no bound of its own (the envelope's).
         bounds = [motor_bound(rig, j, 0.0, rig.da_range, true.supply,
                               f"the amplifier's true supply (emulator.truth) {true.supply:g} V")
-                  for j, true in enumerate(hardware)]
+                  if interface == VOLTAGE else (math.inf, "")
+                  for j, (true, interface) in enumerate(zip(hardware, self.interfaces))]
         self._bounds = [bound for bound, _ in bounds]
         self._bound_reasons = [why for _, why in bounds]
         # What read() converts with, per joint, as plain numbers (the hot path of a lockstep
@@ -154,6 +168,7 @@ class InProcessDriver(Driver):
 
     def open(self) -> None:
         self.plant.reset()
+        self.drive.reset()
         self.sensors.reset(self.plant.positions)
         self.ticks = 0
 
@@ -198,7 +213,7 @@ class InProcessDriver(Driver):
     def motor_voltage(self, joint: int, volts: float) -> float:
         """Through the output stage: the rig table's D/A code and amplifier; off it, the plant
         gets ``volts``."""
-        if self._believed is None:
+        if self._believed is None or self.interfaces[joint] != VOLTAGE:
             return volts
         gain, offset, da_range, maxdata, supply, band = self._believed[joint]
         code = dac_code(volts, gain, offset, da_range, maxdata)
@@ -206,6 +221,7 @@ class InProcessDriver(Driver):
                                 band)
 
     def write(self, voltages: Sequence[float]) -> None:
+        """Each joint's command (volts, or its actuator's unit) held for one period."""
         self.last_written = list(voltages)
         if self._stages is not None:  # the D/A code, then what the amplifier makes of it
             motor = []
@@ -213,11 +229,19 @@ class InProcessDriver(Driver):
                     self._stages, voltages):
                 code = dac_code(v, gain, offset, da_range, maxdata)
                 motor.append(output(dac_output(code, 0.0, card_range, card_maxdata)))
+            if self._advance is not None:  # a drive's command, not the card's D/A
+                motor = [m if i == VOLTAGE else v
+                         for m, v, i in zip(motor, voltages, self.interfaces)]
             voltages = motor
-        paths = self.plant.advance(voltages, self.h, self.substeps)
+        if self._advance is not None:
+            paths = self._advance(voltages)
+        else:
+            paths = self.plant.advance(voltages, self.h, self.substeps)
         if self.params.sensors:  # the chain after each physics step, in one call
             self.sensors.advance(paths, self.plant.velocities)
         self.ticks += 1
 
     def safe_stop(self) -> None:
-        self.last_written = [0.0] * self.plant.dof
+        """Each joint's safe value: 0, or the present position held (a position command)."""
+        self.last_written = [q if INTERFACES[i].holds_position else 0.0
+                             for q, i in zip(self.plant.positions, self.interfaces)]

@@ -321,10 +321,13 @@ def cut_off(loop, data, joint: str):
     return column("voltage_command") + column("disturbance") - written
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+VOLTAGE_CASES = sorted(c for c in CASES if CASES[c]().joints[0].actuator.command == "voltage")
+
+
+@pytest.mark.parametrize("case", VOLTAGE_CASES)
 def test_every_controller_is_told_after_its_step_what_the_clamp_cut_off(case):
-    """The anti-windup path of every controller: each tick, after its step, exactly the volts
-    the envelope cut off its request (0.0 when none), the sign kept."""
+    """The anti-windup path of every voltage controller: each tick, after its step, exactly
+    the volts the envelope cut off its request (0.0 when none), the sign kept."""
     raw = CASES[case]().raw  # 12 V, a 1 rad step at 0 s, 20 V of disturbance from 4 s
     raw["run"]["duration"] = 5.0
     config = parse_config(raw, str(STEP))
