@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -19,6 +20,7 @@ from runs import ROOT
 from rtloop.errors import ExitCode
 from rtloop.settings.declare import key_reference
 from rtloop.system import endpoints
+from rtloop.tools import compare
 from rtloop.tools.cli import build_parser
 from rtloop.tools.key_tables import TABLES
 
@@ -57,6 +59,59 @@ def test_no_page_pastes_a_key_reference_by_hand():
         assert found is None, f"{name}: {found.group(0)!r}: use <!-- rtloop:keys TABLE -->"
     generated = parts.fill("<!-- rtloop:keys run.realtime -->")
     assert pasted.search(generated)  # what the check looks for is what the generator writes
+
+
+PLACEHOLDER = re.compile(r"\[-|\.\.\.|\$|\b[A-Z]{4,}\b|/abs/path")
+
+
+def _commands_in_code_blocks() -> list[tuple[str, list[str]]]:
+    """Every ``rtloop ...`` line of a fenced code block in the README and the pages (a trailing
+    backslash joins the next line; a comment is cut), as (where, argv); synopses (``[...]``,
+    ``CONFIG``) and placeholders (``....``, ``$VAR``, ``HOST``, ``/abs/path``) left out."""
+    texts = {"README.md": (ROOT / "README.md").read_text(), **_pages()}
+    found = []
+    for name, text in texts.items():
+        for block in re.findall(r"^ *```(?:sh|text)?\n(.*?)^ *```$", text, re.M | re.S):
+            joined = re.sub(r"\\\n\s*", " ", block)
+            for line in joined.splitlines():
+                line = line.strip()
+                if not line.startswith("rtloop ") or PLACEHOLDER.search(line):
+                    continue
+                argv = shlex.split(line.split("  #")[0])
+                found.append((f"{name}: {line}", argv[1:]))
+    return found
+
+
+def test_every_command_the_docs_show_parses_and_its_config_and_overrides_load():
+    """Each command as the README or a page writes it: the real parser takes it, and a run's
+    config with its ``--set`` overrides loads (every key exists, every value is in bounds)."""
+    from rtloop.config.schema import load_config
+    from rtloop.identify.config import load_identify_config
+
+    commands = _commands_in_code_blocks()
+    assert len(commands) >= 40
+    parser = build_parser()
+    loaded = 0
+    for where, argv in commands:
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit:
+            pytest.fail(f"{where}: rtloop's parser refuses it")
+        config = getattr(args, "config", None)
+        overrides = list(getattr(args, "set", None) or [])
+        if args.command == "identify":
+            load_identify_config(ROOT / config, overrides)
+            loaded += 1
+        elif args.command in ("run", "bringup", "emulator"):
+            load_config(ROOT / config, overrides)
+            loaded += 1
+        elif args.command == "compare":
+            cases = compare.expand_cases([str(ROOT / c) for c in args.configs],
+                                         args.variant or [], args.sweep or [], overrides)
+            for case in cases:
+                load_config(case.config, case.overrides)
+                loaded += 1
+    assert loaded >= 20
 
 
 def test_a_how_to_page_shows_the_keys_of_the_tables_it_names():
