@@ -179,6 +179,16 @@ def test_the_layers_are_pyprojects_import_contracts():
         assert re.search(rf"^\| \d+ \| `{re.escape(package)}` \| \w", text, re.M), package
 
 
+def test_the_readmes_links_to_the_docs_reach_their_pages():
+    """mkdocs checks the pages' links; the README is no page of the site, so its links here."""
+    links = re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", (ROOT / "README.md").read_text())
+    assert len(links) >= 15
+    for link in links:
+        assert (ROOT / link).is_file(), link
+    assert {f"docs/{page}" for page in _pages() if page.startswith(("how-to/", "explanation/"))} \
+        <= set(links)  # every guide and explanation is linked from the README
+
+
 def test_an_unknown_generated_part_fails_the_build():
     with pytest.raises(ValueError, match="unknown generated part rtloop:nope"):
         parts.fill("# A page\n\n<!-- rtloop:nope -->\n", "x.md")
