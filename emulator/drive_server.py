@@ -36,7 +36,7 @@ from rtloop.security import is_loopback
 from rtloop.settings import Section, apply_overrides, read_toml
 
 QUEUE_SIZE = 4096  # frames waiting at the drives, or for the TCP clients
-KINDS = ("cia402",)
+KINDS = ("cia402", "odrive")
 
 
 class Drives(Protocol):
@@ -88,6 +88,10 @@ def build_drives(config: DriveConfig, kind: str, bus: can.BusABC) -> Drives:
         from emulator.cia402_drive import Cia402Emulator, parse_drives
         params, setups = parse_drives(table, config.joints)
         return Cia402Emulator(bus, plant, setups, params, h, period)
+    if kind == "odrive":
+        from emulator.odrive import OdriveEmulator, parse_axes
+        odrive, axes = parse_axes(table, config.joints)
+        return OdriveEmulator(bus, plant, axes, odrive, h, period)
     raise ConfigError(config.file, "--kind", f"no drive kind {kind!r} ({', '.join(KINDS)})")
 
 
