@@ -199,3 +199,20 @@ def test_a_drive_without_its_power_supply_never_leaves_switch_on_disabled(drive_
         assert "power stage has no supply" in message
     finally:
         network.disconnect()
+
+
+@pytest.mark.parametrize("kind, table, key", [
+    ("cia402", "[emulator.cia402]\nsuply_voltage = 12.0\n", "emulator.cia402.suply_voltage"),
+    ("cia402", "[emulator.cia402.joints.joint1]\nnode_id = 200\n",
+     "emulator.cia402.joints.joint1.node_id"),
+    ("odrive", "[emulator.odrive.joints.joint2]\nnode_id = 1\n", "emulator.odrive.joints"),
+])
+def test_the_drive_server_names_a_bad_key_and_exits_2(tmp_path, capsys, kind, table, key):
+    from emulator import drive_server
+
+    config = tmp_path / "bad.toml"
+    config.write_text('[run]\nperiod = 0.005\nduration = 1.0\n[plant]\nkind = "identified"\n'
+                      "[joints.joint1]\n" + table)
+    assert drive_server.main([str(config), "--kind", kind, "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("emulator: config error:") and key in err and str(config) in err

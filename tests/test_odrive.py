@@ -353,6 +353,9 @@ def test_the_frames_on_the_bus_decode_with_cantools_and_the_dbc(rig):
     assert [round(d["Input_Vel"], 5) for d in sent] == [round(1.0 + 0.01 * k, 5)
                                                          for k in range(100)]
     assert sent[-1]["Input_Torque_FF"] == pytest.approx(0.099)
+    # What the axis took (set_input_vel_callback's order) is what the DBC reads.
+    assert (r.axis.input_vel, r.axis.input_torque) == pytest.approx(
+        (sent[-1]["Input_Vel"], sent[-1]["Input_Torque_FF"]))
     estimates = decoded[f"Axis{NODE}_Get_Encoder_Estimates"]
     assert len(estimates) == 50 + 1  # every 10 ms of drive time (100 periods), the answer
     assert (estimates[-1]["Pos_Estimate"], estimates[-1]["Vel_Estimate"]) == pytest.approx(
