@@ -74,7 +74,8 @@ def drive_process(tmp_path):
 
 def connect(port: int) -> canopen.Network:
     network = canopen.Network()
-    network.connect(interface="socketcand", channel="can0", host="127.0.0.1", port=port)
+    network.connect(interface="socketcand", channel="can0", host="127.0.0.1", port=port,
+                    tcp_tune=True)  # TCP_NODELAY, quick ACKs: no 40 ms Nagle stalls
     return network
 
 

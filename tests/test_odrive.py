@@ -393,7 +393,7 @@ def test_an_odrive_over_the_socketcand_link(tmp_path):
     try:
         ready = json.loads(proc.stdout.readline())
         bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1",
-                      port=ready["port"])
+                      port=ready["port"], tcp_tune=True)
         try:
             def send(cmd, data=b""):
                 bus.send(can.Message(arbitration_id=od.frame_id(NODE, cmd), data=data,
