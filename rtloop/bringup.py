@@ -14,17 +14,23 @@ config's clock) and measures:
 
 Every figure is compared with the same experiment run on the config's own model of the rig
 (the in-process plant with the rig table's sensors and amplifier, same seed): a correct rig gives
-the model's figures exactly, so what differs is the rig. The velocity-per-volt ratio through the
-tacho and through the potentiometer tell three suspects apart (the amplifier and motor, the
-tacho, the potentiometer): the explanation with the fewest differences wins; when none has fewer
-than two, the tacho's gain (a datasheet value) is trusted and the report says so. (Two ratios
-for three suspects: several gains wrong at once can be put on the wrong key; a second bring-up
-with the corrected file shows it.)
+the model's figures exactly, so what differs is the rig. The pulses measure two ratios against
+the model, the velocity per volt through the tacho (the amplifier-and-motor's ratio times the
+tacho's) and the pot against the tacho (the pot's over the tacho's), not the three gains on
+their own: the explanation with a single wrong gain is taken when there is one; when every
+explanation needs two (an amplifier 20 % low and a tacho 10 % high, say), none of the three is
+written and the report says which independent measurement tells them apart (``--known``: the
+amplifier's gain from a voltmeter on the motor leads, the tacho's from a known speed, the pot's
+from two known angles); given one, the other two follow from the ratios.
 
-It prints a table of measured against configured and writes a corrected ``[rig]`` file (only the
-keys that differ change) that a run uses in one step: ``--set rig.include=FILE``.
-It refuses to start without position limits (``joints.<name>.limits.position``); a limit
-reached stops the joint at 0 V (exit 5).
+It prints a table of measured against configured and writes a corrected ``[rig]`` file (only
+the keys that differ change; the table's figure of a key is the file's value, to the digit)
+that a run uses in one step: ``--set rig.include=FILE``. A sensor noisier than the model's gets
+its noise key corrected and the ``limits.plausibility`` its run needs (the configured tolerance
+plus :data:`PLAUSIBILITY_MARGIN` standard deviations of the extra mismatch the noise makes at
+rest); an amplifier that cannot give the joint's ``vmax`` gets the vmax to set. It refuses to
+start without position limits (``joints.<name>.limits.position``); a limit reached stops the
+joint at 0 V (exit 5).
 """
 
 from __future__ import annotations
@@ -39,11 +45,13 @@ from typing import Any
 import numpy as np
 
 from rtloop.errors import ConfigError, ExitCode, FaultError, RtloopError
+from rtloop.safety import Plausibility
 
 LEVELS = (0.25, 0.5, 0.75, 1.0)  # fractions of --volts, each pulsed + then -
 GAIN_TOLERANCE = 0.05  # relative: a gain closer than this to the model's is "the same"
 VOLT_TOLERANCE = 0.05  # V: an offset or dead band within this of the model's is "the same"
 NOISE_RATIO = 2.0  # noise within a factor of the model's is "the same"
+MAX_KNOWN_GAIN = 1e3  # |V/V|, |V per rad/s|, |V/rad|: as the rig table bounds them
 
 
 @dataclass(frozen=True)
@@ -125,6 +133,7 @@ class Figures:
     commands: np.ndarray  # V of each segment (the rest, then the pulses)
     speeds: np.ndarray  # rad/s: its steady velocity through the tacho
     pot_per_tacho: float  # d(pot angle) / d(integral of the tacho's velocity)
+    plausibility_noise: float  # rad rms at rest of the run's plausibility mismatch
     # From fit(): velocity = slope dead_zone(command + offset, dead_band) + load.
     slope: float = 0.0  # rad/s per V (signed): the velocity per volt
     offset: float = 0.0  # V: the motor sees command + offset
@@ -160,14 +169,28 @@ def _detrended_std(y: np.ndarray) -> float:
     return float(np.std(residual))
 
 
-def figures(record: Record, plan: Plan, period: float, filter_hz: float) -> Figures:
-    """The figures of one experiment before the amplifier's fit (see the module docstring)."""
+def _mismatch_at_rest(q: np.ndarray, v: np.ndarray, period: float, window: int, settle: int,
+                      rest: int) -> float:
+    """The rms of what a run's plausibility check (:class:`rtloop.safety.Plausibility`, its
+    ``window``) sees at rest: the sensors' noise as that check meets it."""
+    check = Plausibility(period, window)
+    seen = [check.update(float(position), float(velocity))
+            for position, velocity in zip(q[:rest + 1], v[:rest + 1])]
+    quiet = seen[max(settle, window + 1):]
+    return float(np.sqrt(np.mean(np.square(quiet)))) if quiet else 0.0
+
+
+def figures(record: Record, plan: Plan, period: float, filter_hz: float,
+            window: int = 20) -> Figures:
+    """The figures of one experiment before the amplifier's fit (see the module docstring);
+    ``window``: the ticks of the joint's plausibility check."""
     segments = plan.segments(period)
     q, v = record.positions, record.velocities
     rest = segments[0][1]
     settle = min(rest // 3, rest - 10)
     pot_noise = _detrended_std(q[settle:rest + 1])
     tacho_noise = _detrended_std(v[settle:rest + 1])
+    plausibility_noise = _mismatch_at_rest(q, v, period, window, settle, rest)
     # Steady velocity of each segment: the mean over its second half (the readings after its
     # writes: reading k follows write k - 1).
     commands, speeds, start = [], [], 0
@@ -188,15 +211,38 @@ def figures(record: Record, plan: Plan, period: float, filter_hz: float) -> Figu
         integral = filtered
     moved = slice(rest, None)
     pot_per_tacho = float(np.polyfit(integral[moved], q[moved] - q[rest], 1)[0])
-    return Figures(pot_noise, tacho_noise, np.array(commands), np.array(speeds), pot_per_tacho)
+    return Figures(pot_noise, tacho_noise, np.array(commands), np.array(speeds), pot_per_tacho,
+                   plausibility_noise)
 
 
 # ---------------------------------------------------------------------------- the verdict
 
+CALIBRATION_KEYS = ("pot_gain", "tacho_gain", "amplifier_gain", "amplifier_offset", "dead_band")
+NOISE_KEYS = ("pot_noise", "tacho_noise")
+# The three suspects, in the order an independent measurement of one is taken (--known).
+GAINS = ("amplifier_gain", "tacho_gain", "pot_gain")
+# How far beyond the configured tolerance the plausibility check must reach for a sensor
+# noisier than the model's: this many standard deviations of the extra mismatch (the largest
+# of a long run's ticks stays below it).
+PLAUSIBILITY_MARGIN = 6.0
+# How each gain is measured on its own, for the note that asks for it.
+HOW_TO_MEASURE = {
+    "amplifier_gain": "a voltmeter on the motor leads at a known D/A voltage: V at the motor "
+                      "/ (V at the D/A - amplifier_offset)",
+    "tacho_gain": "the tacho's volts at a known speed (an optical tachometer on the shaft)",
+    "pot_gain": "the pot's volts at two known angles (a protractor, or two end stops): their "
+                "difference / the angle's",
+}
+
 
 @dataclass
 class JointReport:
-    """Measured against configured for one joint, and its corrected calibration."""
+    """Measured against configured for one joint, and its corrected calibration:
+    ``corrected`` holds what the file writes (the calibration keys the pulses measured, the
+    noise keys that differ), ``measured`` the table's text of each key (the file's value, to
+    the digit, where it writes the measurement), ``unmeasured`` the keys the pulses cannot tell
+    apart (not written: ``notes`` says which measurement tells them), ``plausibility`` the
+    ``limits.plausibility`` a noisier sensor needs (None: the configured one does)."""
 
     name: str
     rig: Figures
@@ -206,6 +252,9 @@ class JointReport:
     reversed: str | None = None  # "motor", "tacho", "potentiometer"
     notes: list[str] = field(default_factory=list)
     rows: list[tuple[str, str, str, bool]] = field(default_factory=list)
+    measured: dict[str, str] = field(default_factory=dict)
+    unmeasured: list[str] = field(default_factory=list)
+    plausibility: float | None = None
 
     @property
     def differs(self) -> bool:
@@ -216,60 +265,123 @@ def _off(ratio: float) -> bool:
     return abs(ratio - 1.0) > GAIN_TOLERANCE
 
 
-def judge(name: str, rig: Figures, model: Figures, joint: Any) -> JointReport:
-    """Explain the rig's figures against the model's; correct the calibration ``joint``."""
-    configured = {"pot_gain": joint.pot_gain, "tacho_gain": joint.tacho_gain,
-                  "amplifier_gain": joint.amplifier_gain,
-                  "amplifier_offset": joint.amplifier_offset, "dead_band": joint.dead_band}
+VOLT_KEYS = ("amplifier_offset", "dead_band")  # written to 0.1 mV; the others to 5 digits
+
+
+def _rounded(key: str, value: float) -> float:
+    """A measured value as the file writes it (and the table shows it)."""
+    return round(value, 4) + 0.0 if key in VOLT_KEYS else _round(value)
+
+
+def _text(key: str, value: float) -> str:
+    return repr(_rounded(key, value))
+
+
+def judge(name: str, rig: Figures, model: Figures, joint: Any,
+          known: dict[str, float] | None = None, plausibility: float = 0.0) -> JointReport:
+    """Explain the rig's figures against the model's; correct the calibration ``joint``.
+    ``known``: gains measured independently (true values, V/V, V per rad/s, V/rad);
+    ``plausibility``: the joint's configured ``limits.plausibility`` (rad)."""
+    configured = {key: getattr(joint, key) for key in (*CALIBRATION_KEYS, *NOISE_KEYS)}
+    ratios = {key: abs(value) / abs(configured[key]) for key, value in (known or {}).items()}
     # The model's load: its velocity at rest, 0 V at its (exact) motor. The rig's tacho reads
     # the same load scaled by its own gain: fitted once with the model's, then with the tacho's
     # ratio the first fit explains.
     load = float(model.speeds[0])
     model = model.fit(load)
     rig = rig.fit(load)
-    rig = rig.fit(load * _explain(rig, model).tacho_signed)
-    report = JointReport(name, rig, model, configured, dict(configured))
-    x = _explain(rig, model)
-    report.reversed = x.reversed
-    through_tacho, motor, tacho, pot = x.through_tacho, x.motor, x.tacho, x.pot
-    motor_sign, tacho_sign, pot_sign = x.signs
-    if x.ambiguous:
-        report.notes.append("the amplifier/motor, the tacho and the potentiometer cannot all be "
-                            "told apart: the tacho's gain was trusted")
-    c = report.corrected
-    for key, ratio, sign in (("amplifier_gain", motor, motor_sign), ("tacho_gain", tacho,
-                             tacho_sign), ("pot_gain", pot, pot_sign)):
-        if _off(ratio) or sign < 0:  # within the tolerance only the sign changes
-            c[key] = _round(configured[key] * (ratio if _off(ratio) else 1.0) * sign)
-    offset = rig.offset - model.offset  # command volts (the model's: the D/A's rounding)
-    if abs(offset) > VOLT_TOLERANCE:
-        c["amplifier_offset"] = _round(joint.amplifier_offset - offset / joint.amplifier_gain)
-    band = None
-    if rig.dead_band is not None and model.dead_band is not None:
-        band = rig.dead_band - model.dead_band
-        if abs(band) > VOLT_TOLERANCE:
-            c["dead_band"] = _round(max(0.0, joint.dead_band + band * motor))
-    else:
+    rig = rig.fit(load * _explain(rig, model, ratios).tacho_signed)
+    x = _explain(rig, model, ratios)
+    report = JointReport(name, rig, model, configured, {}, x.reversed)
+    report.notes += x.notes
+    c, text = report.corrected, report.measured
+    flags: dict[str, bool] = {}
+    for key, ratio, sign in zip(GAINS, (x.motor, x.tacho, x.pot), x.signs):
+        if x.ambiguous:  # only the sign is measured
+            report.unmeasured.append(key)
+            flags[key] = sign < 0
+            if sign < 0:
+                c[key] = -configured[key]
+            text[key] = f"{_text(key, -configured[key])} (sign)" if sign < 0 else "?"
+            continue
+        value = _rounded(key, configured[key] * ratio * sign)
+        flags[key] = _off(ratio) or sign < 0
+        c[key] = value if _off(ratio) else configured[key] * sign  # within the tolerance
+        text[key] = _text(key, c[key] if flags[key] else value)  # only the sign changes
+    # The offset: the motor sees (command + offset) x its gain's ratio, in the calibration's
+    # command volts, so the D/A's 0 V point moves by offset / amplifier_gain (whatever the
+    # amplifier's true gain; the model's offset is the D/A's rounding).
+    offset = rig.offset - model.offset
+    value = _rounded("amplifier_offset", joint.amplifier_offset - offset / joint.amplifier_gain)
+    flags["amplifier_offset"] = abs(offset) > VOLT_TOLERANCE
+    c["amplifier_offset"] = value if flags["amplifier_offset"] else joint.amplifier_offset
+    text["amplifier_offset"] = _text("amplifier_offset", value)
+    # The dead band, in command volts, is the motor's through the amplifier's gain ratio.
+    band = None if rig.dead_band is None or model.dead_band is None \
+        else rig.dead_band - model.dead_band
+    flags["dead_band"] = band is not None and abs(band) > VOLT_TOLERANCE
+    if band is None:
+        report.unmeasured.append("dead_band")
+        text["dead_band"] = "-"
         report.notes.append("the dead band was not measured (one direction never moved): "
                             "raise --volts")
+    elif flags["dead_band"] and x.ambiguous:
+        report.unmeasured.append("dead_band")
+        text["dead_band"] = "?"
+    else:
+        value = _rounded("dead_band", max(0.0, joint.dead_band + band * x.motor))
+        c["dead_band"] = value if flags["dead_band"] else joint.dead_band
+        text["dead_band"] = _text("dead_band", value)
+    # The noise, scaled by what was seen at rest against the model's (the A/D's own
+    # quantization in both: a slight underestimate of a much noisier sensor's).
+    beyond = False
+    for key, seen, expected in (("pot_noise", rig.pot_noise, model.pot_noise),
+                                ("tacho_noise", rig.tacho_noise, model.tacho_noise)):
+        flags[key] = not _similar_noise(seen, expected)
+        beyond = beyond or (flags[key] and seen > expected)
+        if expected > 0.0 and configured[key] > 0.0:
+            text[key] = _text(key, configured[key] * seen / expected)
+            if flags[key]:
+                c[key] = _rounded(key, configured[key] * seen / expected)
+        else:
+            text[key] = "-"
+    if beyond:
+        extra = math.sqrt(max(0.0, rig.plausibility_noise ** 2 - model.plausibility_noise ** 2))
+        needed = _round_up(plausibility + PLAUSIBILITY_MARGIN * extra)
+        if needed > plausibility:
+            report.plausibility = needed
+            report.notes.append(
+                f"the sensors are noisier than the model: the plausibility check needs "
+                f"joints.{name}.limits.plausibility = {needed:g} rad (configured "
+                f"{plausibility:g}; --set joints.{name}.limits.plausibility={needed:g}), or "
+                "find the noise (a worn pot track, a ground loop, an unshielded cable)")
+    if x.ambiguous:
+        missing = [k for k in report.unmeasured if k != "dead_band" or flags["dead_band"]]
+        report.notes.append(
+            f"the pulses measure the amplifier x the tacho ({abs(x.through_tacho):.4g} of the "
+            f"model's) and the pot against the tacho ({abs(x.pot_per_tacho):.4g}), not each "
+            f"gain: {', '.join(missing)} not written. Measure one gain on its own and give it:")
+        report.notes += [f"  --known {name}.{k}=VALUE: {HOW_TO_MEASURE[k]}" for k in GAINS]
     sign_text = "positive" if report.reversed is None else f"{report.reversed} reversed"
+
+    def row(label: str, key: str) -> tuple[str, str, str, bool]:
+        return label, text[key], repr(configured[key]), flags[key]
+
     report.rows = [
         ("sign (+V gives +velocity)", sign_text, "positive", report.reversed is not None),
         ("pot noise at rest (mrad)", f"{rig.pot_noise * 1e3:.3f}", f"{model.pot_noise * 1e3:.3f}",
-         not _similar_noise(rig.pot_noise, model.pot_noise)),
+         False),
         ("tacho noise at rest (rad/s)", f"{rig.tacho_noise:.5f}", f"{model.tacho_noise:.5f}",
-         not _similar_noise(rig.tacho_noise, model.tacho_noise)),
+         False),
         ("velocity per volt (rad/s/V)", f"{rig.slope:+.5f}", f"{model.slope:+.5f}",
-         _off(through_tacho)),
-        ("pot_gain (V/rad)", f"{abs(joint.pot_gain * pot):.4f}", f"{abs(joint.pot_gain):.4f}",
-         _off(pot)),
-        ("tacho_gain (V per rad/s)", f"{abs(joint.tacho_gain * tacho):.4f}",
-         f"{abs(joint.tacho_gain):.4f}", _off(tacho)),
-        ("amplifier_gain (V/V)", f"{abs(joint.amplifier_gain * motor):.4f}",
-         f"{abs(joint.amplifier_gain):.4f}", _off(motor)),
-        ("amplifier offset (V)", f"{offset:+.3f}", "+0.000", abs(offset) > VOLT_TOLERANCE),
-        ("dead band (V)", "-" if band is None else f"{max(0.0, joint.dead_band + band):.3f}",
-         f"{joint.dead_band:.3f}", band is not None and abs(band) > VOLT_TOLERANCE),
+         _off(x.through_tacho)),
+        row("pot_gain (V/rad)", "pot_gain"),
+        row("tacho_gain (V per rad/s)", "tacho_gain"),
+        row("amplifier_gain (V/V)", "amplifier_gain"),
+        row("amplifier_offset (V at the D/A)", "amplifier_offset"),
+        row("dead_band (V at the motor)", "dead_band"),
+        row("pot_noise (V)", "pot_noise"),
+        row("tacho_noise (V)", "tacho_noise"),
     ]
     return report
 
@@ -277,40 +389,58 @@ def judge(name: str, rig: Figures, model: Figures, joint: Any) -> JointReport:
 @dataclass(frozen=True)
 class Explanation:
     """The simplest account of a rig's figures against the model's: what is reversed and the
-    true/configured ratio of the amplifier-and-motor, the tacho and the potentiometer."""
+    true/configured ratio of the amplifier-and-motor, the tacho and the potentiometer
+    (``ambiguous``: the pulses cannot tell them apart, and nothing measured one on its own;
+    the ratios are then the tacho-trusting account, for the load's fit only)."""
 
     through_tacho: float  # velocity per volt through the tacho, rig / model (signed)
+    pot_per_tacho: float  # the pot against the tacho's integral, rig / model (signed)
     reversed: str | None
     signs: tuple[float, float, float]  # motor, tacho, pot: -1 where reversed
     motor: float
     tacho: float
     pot: float
     ambiguous: bool
+    notes: tuple[str, ...] = ()
 
     @property
     def tacho_signed(self) -> float:
         return self.tacho * self.signs[1]
 
 
-def _explain(rig: Figures, model: Figures) -> Explanation:
-    """Velocity per volt through the tacho and through the potentiometer, against the model's,
-    tell the three suspects apart: the explanation with the fewest differences wins; when none
-    has fewer than two (all three tie), the tacho's gain is trusted."""
+def _explain(rig: Figures, model: Figures, known: dict[str, float] | None = None,
+             ) -> Explanation:
+    """Velocity per volt through the tacho (the amplifier's ratio times the tacho's) and the
+    pot against the tacho (the pot's ratio over the tacho's) are all the pulses measure: with
+    one gain's ratio ``known`` (measured on its own) the other two follow; without, the
+    explanation with the fewest differences wins, and when none has fewer than two the three
+    cannot be told apart (``ambiguous``)."""
     through_tacho = rig.slope / model.slope
-    through_pot = through_tacho * rig.pot_per_tacho / model.pot_per_tacho
+    pot_per_tacho = rig.pot_per_tacho / model.pot_per_tacho
+    through_pot = through_tacho * pot_per_tacho
     which = {(False, False): "motor", (False, True): "tacho",
              (True, False): "potentiometer"}.get((through_tacho > 0, through_pot > 0))
-    motor_sign, tacho_sign, pot_sign = (-1.0 if which == s else 1.0
-                                        for s in ("motor", "tacho", "potentiometer"))
+    signs = (-1.0 if which == "motor" else 1.0, -1.0 if which == "tacho" else 1.0,
+             -1.0 if which == "potentiometer" else 1.0)
     mt, mp = abs(through_tacho), abs(through_pot)
+    known = known or {}
+    given = [key for key in GAINS if key in known]
+    if given:  # (motor/amplifier, tacho, pot) from the one measured on its own
+        r = known[given[0]]
+        motor = {"amplifier_gain": r, "tacho_gain": mt / r, "pot_gain": mp / r}[given[0]]
+        ratios = dict(zip(GAINS, (motor, mt / motor, mp / motor)))
+        notes = tuple(f"the --known {key} disagrees with the pulses and the --known "
+                      f"{given[0]}: {known[key]:.4g} of the configured gain, they say "
+                      f"{ratios[key]:.4g}" for key in given[1:] if _off(known[key] / ratios[key]))
+        return Explanation(through_tacho, pot_per_tacho, which, signs, motor,
+                           ratios["tacho_gain"], ratios["pot_gain"], False, notes)
     # (motor/amplifier, tacho, pot) ratios under each explanation.
     explanations = [(mt, 1.0, mp / mt), (1.0, mt, mp), (mp, mt / mp, 1.0)]
     counts = [sum(_off(r) for r in e) for e in explanations]
     best = min(counts)
-    ambiguous = best >= 2 and counts.count(best) == 3
+    ambiguous = best >= 2  # then every explanation needs two: a one-parameter family
     motor, tacho, pot = explanations[0 if ambiguous else counts.index(best)]
-    return Explanation(through_tacho, which, (motor_sign, tacho_sign, pot_sign), motor, tacho,
-                       pot, ambiguous)
+    return Explanation(through_tacho, pot_per_tacho, which, signs, motor, tacho, pot, ambiguous)
 
 
 def _similar_noise(rig: float, model: float) -> bool:
@@ -321,6 +451,14 @@ def _similar_noise(rig: float, model: float) -> bool:
 
 def _round(value: float) -> float:
     return float(f"{value:.5g}")
+
+
+def _round_up(value: float) -> float:
+    """Up to two significant digits (a tolerance to set: never below what was asked)."""
+    if value <= 0.0:
+        return value
+    step = 10.0 ** (math.floor(math.log10(value)) - 1)
+    return float(f"{math.ceil(value / step - 1e-9) * step:.2g}")
 
 
 # ---------------------------------------------------------------------------- the command
@@ -357,21 +495,23 @@ def check_config(config: Any, plan: Plan) -> list[tuple[float, float | None]]:
     return limits
 
 
-def bringup(config: Any, plan: Plan, joints: list[str] | None = None) -> list[JointReport]:
-    """Measure each joint (all, or those named) on the rig and on the model; the reports."""
+def bringup(config: Any, plan: Plan, joints: list[str] | None = None,
+            known: dict[str, dict[str, float]] | None = None) -> list[JointReport]:
+    """Measure each joint (all, or those named) on the rig and on the model; the reports.
+    ``known``: per joint, gains measured on their own (``--known``)."""
     from drivers import make_driver
     from rtloop.clock import make_clock
 
     limits = check_config(config, plan)
     names = [j.name for j in config.joints]
-    for name in joints or []:
+    for name in [*(joints or []), *(known or {})]:
         if name not in names:
             raise ConfigError(config.file, "joints", f"no joint {name!r} (the config's: "
                                                      f"{', '.join(names)})")
     model = model_config(config)
     period, dof = config.run.period, len(names)
     reports = []
-    for index, name in enumerate(names):
+    for index, (name, settings) in enumerate(zip(names, config.joints)):
         if joints and name not in joints:
             continue
         rig_joint = config.rig.joints[index]
@@ -379,17 +519,38 @@ def bringup(config: Any, plan: Plan, joints: list[str] | None = None) -> list[Jo
         measured = run_experiment(make_driver(config), clock, plan, period, dof, index, limits)
         expected = run_experiment(make_driver(model), make_clock("lockstep", period), plan,
                                   period, dof, index)
-        reports.append(judge(name, figures(measured, plan, period, rig_joint.filter_hz),
-                             figures(expected, plan, period, rig_joint.filter_hz), rig_joint))
+        window = settings.plausibility_window
+        report = judge(name, figures(measured, plan, period, rig_joint.filter_hz, window),
+                       figures(expected, plan, period, rig_joint.filter_hz, window), rig_joint,
+                       (known or {}).get(name), settings.plausibility)
+        _check_vmax(config, index, report)
+        reports.append(report)
     return reports
+
+
+def _check_vmax(config: Any, index: int, report: JointReport) -> None:
+    """A note when the corrected amplifier cannot give the motor the joint's vmax (a run with
+    the file refuses it): the vmax to set."""
+    from rtloop.rig import motor_bound, with_joint
+
+    amplifier = {k: report.corrected[k] for k in ("amplifier_gain", "amplifier_offset")
+                 if k in report.corrected}
+    rig = with_joint(config.rig, index, **amplifier)
+    bound, why = motor_bound(rig, index, 0.0, rig.da_range)
+    vmax = config.joints[index].vmax
+    if bound < vmax:
+        most = math.floor(bound * 100.0) / 100.0
+        report.notes.append(f"with this calibration the amplifier gives the motor at most "
+                            f"{bound:.4g} V ({why}): set joints.{report.name}.vmax <= {most:g} "
+                            f"(configured {vmax:g}; a run refuses more)")
 
 
 def format_reports(reports: list[JointReport]) -> str:
     lines = []
     for report in reports:
-        lines.append(f"{report.name}:{'':24}{'measured':>14}{'configured':>14}")
+        lines.append(f"{report.name}:{'':30}{'measured':>14}{'configured':>14}")
         for label, measured, configured, differs in report.rows:
-            lines.append(f"  {label:<29}{measured:>14}{configured:>14}"
+            lines.append(f"  {label:<35}{measured:>14}{configured:>14}"
                          f"{'   DIFFERS' if differs else ''}")
         if report.reversed == "motor":
             lines.append("  motor or sensor reversed: the potentiometer and the tacho agree, "
@@ -402,18 +563,53 @@ def format_reports(reports: list[JointReport]) -> str:
 
 
 def calibration_toml(config: Any, reports: list[JointReport]) -> str:
-    """The corrected ``[rig.joints.<name>]`` tables, each key commented with what was
-    configured."""
+    """The corrected ``[rig.joints.<name>]`` tables: each key the pulses measured (changed
+    where it differs, commented with what was configured, or with what was measured where the
+    difference is within the tolerance), the noise keys that differ, and a comment for each
+    key that was not measured."""
     lines = [f"# rtloop bringup of {config.file}: the rig's calibration as measured (only the",
              "# keys that differed from the config changed). Use it with",
              f"#   rtloop run {config.file} --set rig.include=THIS_FILE"]
     for report in reports:
         lines += ["", f"[rig.joints.{report.name}]"]
-        for key, value in report.corrected.items():
-            was = report.configured[key]
-            note = "" if value == was else f"  # configured {was!r}"
+        for key in (*CALIBRATION_KEYS, *NOISE_KEYS):
+            if key in report.unmeasured and key not in report.corrected:
+                lines.append(f"# {key}: not measured, configured {report.configured[key]!r} "
+                             "(see the notes of rtloop bringup)")
+                continue
+            if key not in report.corrected:
+                continue
+            value, was = report.corrected[key], report.configured[key]
+            seen = report.measured[key]
+            if value != was:
+                note = f"  # configured {was!r}"
+            elif seen != repr(value):
+                note = f"  # measured {seen}: the same within the tolerance"
+            else:
+                note = ""
             lines.append(f"{key} = {value!r}{note}")
     return "\n".join(lines) + "\n"
+
+
+def parse_known(items: list[str], names: list[str]) -> dict[str, dict[str, float]]:
+    """``--known JOINT.KEY=VALUE`` (``KEY=VALUE``: every joint): gains measured on their own,
+    per joint. ConfigError naming the option."""
+    known: dict[str, dict[str, float]] = {}
+    for item in items:
+        where, _, text = item.partition("=")
+        joint, _, key = where.rpartition(".")
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if key not in GAINS or not 0.0 < abs(value) <= MAX_KNOWN_GAIN:
+            raise ConfigError("command line", "--known",
+                              f"{item!r}: give JOINT.KEY=VALUE, KEY one of {', '.join(GAINS)}, "
+                              f"VALUE the gain measured on its own (0 < |VALUE| <= "
+                              f"{MAX_KNOWN_GAIN:g})")
+        for name in [joint] if joint else names:
+            known.setdefault(name, {})[key] = abs(value)
+    return known
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -429,6 +625,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="measure only this joint (repeatable; default all)")
     parser.add_argument("--out", metavar="FILE",
                         help="the corrected calibration (default RUN_OUT/rig-calibrated.toml)")
+    parser.add_argument("--known", action="append", default=[], metavar="JOINT.KEY=VALUE",
+                        help="a gain measured on its own (amplifier_gain: a voltmeter on the "
+                             "motor; tacho_gain: a known speed; pot_gain: known angles), which "
+                             "tells the three gains apart where the pulses cannot "
+                             "(repeatable; KEY=VALUE: every joint)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -443,8 +644,9 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError("command line", "--volts/--hold", "--volts must be > 0 and --hold "
                                                             "0.05..60 s")
     plan = Plan(volts=args.volts, hold=args.hold)
+    known = parse_known(args.known, [j.name for j in config.joints])
     try:
-        reports = bringup(config, plan, args.joint)
+        reports = bringup(config, plan, args.joint, known)
     except RtloopError as exc:
         if isinstance(exc, ConfigError):
             raise
@@ -459,10 +661,16 @@ def main(args: argparse.Namespace) -> int:
         print(f"rtloop bringup: cannot write {out}: {exc}", file=sys.stderr)
         return int(ExitCode.LOG)
     differing = [r.name for r in reports if r.differs]
+    unmeasured = [f"{r.name}.{k}" for r in reports for k in r.unmeasured]
     if differing:
         print(f"the rig differs from the config's calibration ({', '.join(differing)}): "
               f"corrected calibration in {out}")
     else:
         print(f"no difference from the config's calibration; written unchanged to {out}")
-    print(f"use it: rtloop run {args.config} --set rig.include={out.resolve()}")
+    if unmeasured:
+        print(f"not measured, not written: {', '.join(unmeasured)} (see the notes)")
+    settings = [f" --set joints.{r.name}.limits.plausibility={r.plausibility:g}"
+                for r in reports if r.plausibility is not None]
+    print(f"use it: rtloop run {args.config} --set rig.include={out.resolve()}"
+          + "".join(settings))
     return int(ExitCode.OK)

@@ -10,6 +10,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import STEP, check_claims, run_rows
@@ -28,9 +29,12 @@ DRILL = ("emulator.truth.motor_reversed=true", "emulator.truth.pot_gain=2.0",
 
 
 def _bringup_cli(tmp_path: Path, *overrides: str, config: str | Path = STEP,
-                 ) -> tuple[subprocess.CompletedProcess, dict]:
+                 known: tuple[str, ...] | list[str] = ()) -> tuple[subprocess.CompletedProcess,
+                                                                  dict]:
     out = tmp_path / "rig-calibrated.toml"
     args = [*RTLOOP, "bringup", str(config), "--out", str(out)]
+    for item in known:
+        args += ["--known", item]
     for override in (*OFFLINE, *overrides):  # lockstep, unless the test says otherwise
         args += ["--set", override]
     done = subprocess.run(args, capture_output=True, text=True, timeout=120)
@@ -171,8 +175,185 @@ def test_one_wrong_gain_is_put_on_its_own_key(truth, key, value):
 
 def test_figures_no_single_explanation_fits_are_said_to_be_ambiguous():
     """Two sensors against the model: a tacho 1.5x and a pot 1.2x off fit no explanation with
-    fewer than two differences, so bring-up says it cannot tell, and trusts the tacho."""
-    (report,) = bringup(load_config(STEP, [*OFFLINE, "emulator.truth.tacho_gain=7.5",
-                                           "emulator.truth.pot_gain=1.8"]), Plan())
-    assert report.differs and report.corrected["tacho_gain"] == 5.0
-    assert any("cannot all be told apart" in note for note in report.notes)
+    fewer than two differences, so bring-up writes none of the three gains and says which
+    independent measurement tells them apart; given one, it finds the other two."""
+    truth = [*OFFLINE, "emulator.truth.tacho_gain=7.5", "emulator.truth.pot_gain=1.8"]
+    (report,) = bringup(load_config(STEP, truth), Plan())
+    assert report.differs
+    assert set(report.unmeasured) == {"amplifier_gain", "tacho_gain", "pot_gain"}
+    assert not set(report.unmeasured) & set(report.corrected)
+    assert any("not each gain" in note for note in report.notes)
+    assert any("--known joint1.tacho_gain=VALUE" in note for note in report.notes)
+    (known,) = bringup(load_config(STEP, truth), Plan(), known={"joint1": {"tacho_gain": 7.5}})
+    assert not known.unmeasured
+    assert known.corrected["pot_gain"] == pytest.approx(1.8, rel=0.02)
+    assert known.corrected["tacho_gain"] == 7.5 and known.corrected["amplifier_gain"] == 2.4
+
+
+# ------------------------------------------ what a bring-up writes, and experiment 1 with it
+
+# An amplifier 20 % low and a tacho 10 % high: the pulses see the amplifier x the tacho (0.88)
+# and the pot against the tacho (1 / 1.1), which no single wrong gain explains.
+LOW_AMPLIFIER = ("emulator.truth.amplifier_gain=1.92", "emulator.truth.tacho_gain=5.5")
+TRUE_GAINS = {"amplifier_gain": 1.92, "tacho_gain": 5.5, "pot_gain": 1.5}
+NOISY_POT = ("emulator.truth.pot_noise=0.1",)  # 5x the model's
+
+
+def _written(table: dict) -> dict:
+    return table["rig"]["joints"]["joint1"]
+
+
+class _Rows:
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def record(self, row) -> None:
+        self.rows.append(list(row))
+
+
+def experiment_1(*overrides: str):
+    """Experiment 1 in lockstep, in process, on the emulated hardware: the result, and per tick
+    the time, the reference and the plant's true angle when the driver read the sensors."""
+    from drivers import make_driver
+    from rtloop.clock import LockstepClock
+    from rtloop.loop import Loop
+
+    config = load_config(STEP, [*OFFLINE, *overrides])
+    driver = make_driver(config)
+    true: list[float] = []
+    read = driver.read
+
+    def reading():
+        true.append(driver.plant.positions[0])
+        return read()
+
+    driver.read = reading
+    rows = _Rows()
+    loop = Loop(config, driver, LockstepClock(config.run.period), sinks=[rows])
+    result = loop.run()
+    data = np.array(rows.rows)
+    reference = data[:, loop.columns.index("joint1.reference")]
+    return result, data[:, 0], reference, np.array(true[:len(data)])
+
+
+def meets_the_claims_on_the_true_position(t, reference, true) -> bool:
+    """The paper's claims for experiment 1 (tests/test_emulator_link.check_claims), on the
+    plant's true angle, not the log's measured one."""
+    error = np.abs(reference - true)
+    return all(error[(t >= end - 1.0) & (t < end)].max() < 0.03 for end in (10.0, 16.0, 20.0))
+
+
+def test_experiment_1_with_the_file_bring_up_used_to_write_misses_the_claims_on_the_truth(
+        tmp_path):
+    # What bring-up wrote for the drill before it stopped guessing: the log met the claims,
+    # the joint stood at 0.912 rad.
+    guessed = tmp_path / "guessed.toml"
+    guessed.write_text("[rig.joints.joint1]\npot_gain = 1.3653\namplifier_gain = 2.1135\n")
+    result, t, reference, true = experiment_1(*LOW_AMPLIFIER, f'rig.include="{guessed}"',
+                                              "joints.joint1.vmax=10.5")
+    assert result.exit_code == ExitCode.OK, result.message
+    assert true[-1] == pytest.approx(0.912, abs=0.01)
+    assert not meets_the_claims_on_the_true_position(t, reference, true)
+
+
+def test_an_amplifier_20_low_and_a_tacho_10_high_write_no_wrong_value(tmp_path):
+    """The two cannot be told apart by the pulses: nothing is written for the three gains, the
+    notes say which measurement tells them, every value written is the hardware's, and
+    experiment 1 with the file meets the claims on the true position. A second bring-up with
+    the file still sees the difference (the hardware does not match it)."""
+    done, table = _bringup_cli(tmp_path, *LOW_AMPLIFIER, LIMIT)
+    assert done.returncode == 0, done.stderr
+    written = _written(table)
+    assert not {"amplifier_gain", "tacho_gain", "pot_gain"} & set(written), written
+    assert written["amplifier_offset"] == 5.0 and written["dead_band"] == 0.0  # as true
+    assert "not each gain" in done.stdout and "not measured, not written" in done.stdout
+    for key in ("amplifier_gain", "tacho_gain", "pot_gain"):
+        assert f"--known joint1.{key}=VALUE" in done.stdout
+    include = f'rig.include="{tmp_path / "rig-calibrated.toml"}"'
+    result, t, reference, true = experiment_1(*LOW_AMPLIFIER, include)
+    assert result.exit_code == ExitCode.OK, result.message
+    assert meets_the_claims_on_the_true_position(t, reference, true)
+    (again,) = bringup(load_config(STEP, [*OFFLINE, *LOW_AMPLIFIER, LIMIT, include]), Plan())
+    assert again.differs and again.unmeasured
+
+
+def test_a_gain_measured_on_its_own_tells_the_other_two_and_experiment_1_meets_the_claims(
+        tmp_path):
+    """With the amplifier's gain from a voltmeter (--known), the pulses give the tacho's and the
+    pot's: the file holds the hardware's gains, says the vmax the amplifier allows, experiment
+    1 with it meets the claims on the true position, and a second bring-up with the file
+    reports no difference."""
+    out = tmp_path / "rig-calibrated.toml"
+    done, table = _bringup_cli(tmp_path, *LOW_AMPLIFIER, LIMIT,
+                               known=["joint1.amplifier_gain=1.92"])  # the voltmeter's
+    assert done.returncode == 0, done.stderr
+    written = _written(table)
+    for key, value in TRUE_GAINS.items():
+        assert written[key] == pytest.approx(value, rel=0.01), (key, written)
+    assert "set joints.joint1.vmax <= 9.6" in done.stdout
+    include = f'rig.include="{out}"'
+    result, t, reference, true = experiment_1(*LOW_AMPLIFIER, include, "joints.joint1.vmax=9.6")
+    assert result.exit_code == ExitCode.OK, result.message
+    assert meets_the_claims_on_the_true_position(t, reference, true)
+    second, _ = _bringup_cli(tmp_path / "again", *LOW_AMPLIFIER, LIMIT, include)
+    assert second.returncode == 0, second.stderr
+    assert "DIFFERS" not in second.stdout and "no difference" in second.stdout
+
+
+def _table_values(stdout: str) -> dict[str, tuple[str, bool]]:
+    """The table's measured column for each rig key's row, and whether it DIFFERS."""
+    out = {}
+    for line in stdout.splitlines():
+        words = line.split()
+        if words and "_" in words[0] and "(" in line and not words[0].startswith("--"):
+            differs = words[-1] == "DIFFERS"
+            measured = words[-3] if differs else words[-2]
+            out[words[0]] = (measured, differs)
+    return out
+
+
+@pytest.mark.parametrize("truth", [
+    ("emulator.truth.dead_band=0.5", "emulator.truth.amplifier_gain=2.3"),
+    ("emulator.truth.pot_gain=1.2", "emulator.truth.amplifier_offset=4.9"),
+    NOISY_POT,
+], ids=["dead band", "pot and offset", "noisy pot"])
+def test_the_table_and_the_file_agree_to_the_digit(tmp_path, truth):
+    done, table = _bringup_cli(tmp_path, *truth, LIMIT)
+    assert done.returncode == 0, done.stderr
+    text = (tmp_path / "rig-calibrated.toml").read_text()
+    rows = _table_values(done.stdout)
+    written = _written(table)
+    assert any(differs for _, differs in rows.values())
+    for key, value in written.items():
+        measured, differs = rows[key]
+        if differs:  # what the table says was measured is what the file writes
+            assert measured == repr(value), (key, measured, value)
+        elif measured != repr(value):  # within the tolerance: the file says what was measured
+            assert f"{key} = {value!r}  # measured {measured}: the same" in text, (key, text)
+    for key, (_, differs) in rows.items():
+        if differs:
+            assert key in written, key  # a difference found is a difference written
+
+
+def test_a_noisy_pot_gets_the_plausibility_to_use_and_experiment_1_runs_with_it(tmp_path):
+    """A pot 5x noisier than the model's: experiment 1 trips the plausibility check on noise;
+    bring-up finds it, writes the pot's noise and the limits.plausibility value to use, with
+    which experiment 1 runs to the end and meets the claims on the true position; a second
+    bring-up with the file reports no difference."""
+    out = tmp_path / "rig-calibrated.toml"
+    tripped, _, _, _ = experiment_1(*NOISY_POT)
+    assert tripped.exit_code == ExitCode.SENSOR and "unlike the velocity" in tripped.message
+    done, table = _bringup_cli(tmp_path, *NOISY_POT, LIMIT)
+    assert done.returncode == 0, done.stderr
+    use = done.stdout.splitlines()[-1]  # the line to use it
+    (setting,) = [w for w in use.split() if w.startswith("joints.joint1.limits.plausibility=")]
+    plausibility = float(setting.split("=")[1])
+    assert 0.05 < plausibility <= 0.2
+    assert f"joints.joint1.limits.plausibility = {plausibility:g} rad" in done.stdout  # why
+    assert _written(table)["pot_noise"] == pytest.approx(0.1, rel=0.25)
+    include = f'rig.include="{out}"'
+    result, t, reference, true = experiment_1(*NOISY_POT, include, setting)
+    assert result.exit_code == ExitCode.OK, result.message
+    assert meets_the_claims_on_the_true_position(t, reference, true)
+    second, _ = _bringup_cli(tmp_path / "again", *NOISY_POT, LIMIT, include)
+    assert "DIFFERS" not in second.stdout and "no difference" in second.stdout
