@@ -111,7 +111,9 @@ class InProcessDriver(Driver):
                     if getattr(believed, key) != getattr(true, key):
                         raise ConfigError(config.file, f"emulator.truth.{key}",
                                           "the amplifier is not modelled in-process without "
-                                          "[driver.inprocess.output] enabled = true")
+                                          "[driver.inprocess.output] enabled = true, and the "
+                                          "hardware's (the truth's, or the config's own [rig] "
+                                          "under a rig.include) differs from the calibration")
         self.calibration = rig.joints
         self.sensors = SensorChain([sensor_params(j, params.sensors) for j in hardware],
                                    self.plant.dof, self.h, config.run.seed)

@@ -357,3 +357,16 @@ def test_a_noisy_pot_gets_the_plausibility_to_use_and_experiment_1_runs_with_it(
     assert meets_the_claims_on_the_true_position(t, reference, true)
     second, _ = _bringup_cli(tmp_path / "again", *NOISY_POT, LIMIT, include)
     assert "DIFFERS" not in second.stdout and "no difference" in second.stdout
+
+
+def test_a_known_gain_is_checked_as_a_setting():
+    from rtloop.bringup import parse_known
+
+    assert parse_known(["joint1.amplifier_gain=-1.92", "pot_gain=1.5"], ["joint1"]) == {
+        "joint1": {"amplifier_gain": 1.92, "pot_gain": 1.5}}
+    for bad in ("joint1.supply=12", "joint1.tacho_gain=0", "joint1.tacho_gain=nan",
+                "joint1.tacho_gain=1e9", "tacho_gain"):
+        with pytest.raises(ConfigError, match="--known"):
+            parse_known([bad], ["joint1"])
+    with pytest.raises(ConfigError, match="no joint 'wrist'"):
+        bringup(load_config(STEP, [*OFFLINE, LIMIT]), Plan(), known={"wrist": {"pot_gain": 1.5}})
