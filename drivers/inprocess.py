@@ -25,6 +25,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from rtloop.settings.declare.interfaces import INTERFACES, NAMES, VOLTAGE
+
 from drivers.base import Driver, Sample, check_rails
 from emulator.drive import Drive
 from emulator.output import OutputStage, output_params
@@ -32,7 +34,6 @@ from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, read_setting, setting
-from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
 from rtloop.settings.rig import motor_bound
 from rtloop.wire.daq import (
     amplifier_output,
@@ -123,7 +124,9 @@ class InProcessDriver(Driver):
                     if getattr(believed, key) != getattr(true, key):
                         raise ConfigError(config.file, f"emulator.truth.{key}",
                                           "the amplifier is not modelled in-process without "
-                                          "[driver.inprocess.output] enabled = true")
+                                          "[driver.inprocess.output] enabled = true, and the "
+                                          "hardware's (the truth's, or the config's own [rig] "
+                                          "under a rig.include) differs from the calibration")
         self.calibration = rig.joints
         self.sensors = SensorChain([sensor_params(j, params.sensors) for j in hardware],
                                    self.plant.dof, self.h, config.run.seed)
