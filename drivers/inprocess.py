@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from rtloop.settings.declare.interfaces import INTERFACES, NAMES, VOLTAGE
+from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
 
 from drivers.base import Driver, Sample, check_rails
 from emulator.drive import Drive
