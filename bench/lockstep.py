@@ -62,8 +62,8 @@ def measure(tree: Path, repeat: int) -> dict[str, list[float]]:
         config = load_config(tree / "configs" / config_name, overrides)
         with tempfile.TemporaryDirectory() as tmp:
             if mode == "ring log":  # as `rtloop run --log`: the ring, the companion writes
-                with RunSession(config, SessionOptions(log_path=Path(tmp) / "bench.rtlog"),
-                                overrides=overrides) as session:
+                with RunSession(config,
+                                SessionOptions(log_path=Path(tmp) / "bench.rtlog")) as session:
                     cpu = time.process_time()  # this process: the loop (the companion apart)
                     result = session.run()
                     cpu = time.process_time() - cpu

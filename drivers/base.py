@@ -21,11 +21,12 @@ says what was lost.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, ClassVar, Protocol
 
 from rtloop.errors import ExitCode, FaultError
+from rtloop.settings.declare import Section, read_settings
 
 
 @dataclass
@@ -66,14 +67,44 @@ NO_BOUND = _NoBound()
 
 
 class Driver:
-    """Base class of the backends (one module each, chosen by ``[driver] kind``)."""
+    """Base class of the backends, built-in or a plugin's (one module each, chosen by
+    ``[driver] kind``, resolved by :data:`rtloop.settings.registry.DRIVERS`).
 
-    kind = "abstract"
+    A driver kind of one's own (an installed plugin in the entry-point group
+    ``rtloop.drivers``, or ``kind = "package.module:Class"``) is a subclass that provides:
+
+    - ``kind``: its name, the name of its table ``[driver.<kind>]``;
+    - ``keys``: the frozen dataclass declaring that table's keys with
+      :func:`rtloop.settings.declare.setting` (``rtloop settings`` prints it), or None;
+      ``tables``: its sub-tables' declarations by name, if any;
+    - ``parse(s) -> params`` (a classmethod): ``s`` is ``[driver.<kind>]``; the default reads
+      ``keys`` from it (None without them) and rejects unknown keys;
+    - ``__init__(params, config)``: the validated params and the whole validated config
+      (:class:`rtloop.config.schema.Config`: ``run.period``, ``joints``, ...); nothing opened;
+    - ``read()`` and ``write(voltages)`` (required), and where it applies ``open``,
+      ``voltage_bounds``, ``safe_stop``, ``close``, ``counters``, ``steppable``: see each.
+
+    ``rtloop.testing.check_driver`` runs the contract the built-ins pass on a kind. A parser or
+    constructor that raises is a config error naming the key (exit 2); a ``read`` or ``write``
+    that raises ends the run in a safe stop with exit 3.
+    """
+
+    kind: ClassVar[str] = "abstract"
+    keys: ClassVar[type | None] = None
+    tables: ClassVar[Mapping[str, type]] = {}
+    required: ClassVar[tuple[str, ...]] = ("read", "write")  # what a kind must write itself
     #: True if the other end can be stepped (an emulator, an in-process plant); a real card's
     #: driver sets it False. Where it depends on the config, the parsed params say it (and the
     #: hardware's name for messages, ``link``): ``CanParams.steppable``. See
     #: drivers.registry.steppable.
     steppable: bool = True
+
+    @classmethod
+    def parse(cls, s: Section) -> Any:
+        """The validated params of ``[driver.<kind>]`` (``s``): ``keys`` read from it."""
+        params = read_settings(cls.keys, s) if cls.keys is not None else None
+        s.finish()
+        return params
 
     def open(self) -> None:
         """Connect; raises DriverError if the hardware does not answer."""

@@ -229,6 +229,9 @@ class CanDriver(Driver):
     """VESC drives over python-can; see the module docstring."""
 
     kind = "can"
+    parse = staticmethod(parse)
+    keys = CanParams
+    tables = {"joints.joint1": vesc.JointDrive}
 
     def __init__(self, params: CanParams, config) -> None:
         names = [j.name for j in config.joints]

@@ -78,6 +78,8 @@ class ComediDriver(Driver):
     """See the module docstring."""
 
     kind = "comedi"
+    parse = staticmethod(parse)
+    keys = ComediParams
     steppable = False  # a real card runs on its own time: never in lockstep
 
     def __init__(self, params: ComediParams, config: Any) -> None:

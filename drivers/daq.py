@@ -117,6 +117,9 @@ class DaqDriver(Driver):
     """See the module docstring."""
 
     kind = "daq"
+    parse = staticmethod(parse)
+    keys = DaqParams
+    tables = {"curve": CurveClient}
 
     def __init__(self, params: DaqParams, config: Any) -> None:
         self.params, self.config = params, config

@@ -88,6 +88,8 @@ class InProcessDriver(Driver):
     """Plant + sensor chain in this process; see the module docstring."""
 
     kind = "inprocess"
+    parse = staticmethod(parse)
+    tables = {"sensors": InProcessSensors, "output": InProcessOutput}
 
     def __init__(self, params: InProcessParams, config) -> None:
         self.params = params

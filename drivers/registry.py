@@ -1,26 +1,16 @@
-"""The driver registry: ``[driver] kind`` -> the backend's parser and class (python-can style:
-each backend owns its table ``[driver.<kind>]``). The schema (:mod:`rtloop.config.schema`) reads
-:data:`DRIVERS` and :func:`check_clock`; :func:`drivers.make_driver` builds from
-:data:`BACKENDS`. Importing this module imports every backend, the in-process one (and so the
-emulator's physics) too, which is why the package itself does not import it: ``import
-drivers.daq`` stays free of the emulator."""
+"""What the schema asks of a driver kind before anything is opened: whether its hardware can be
+stepped (:func:`steppable`), and the refusal of the ``lockstep`` clock with real hardware
+(:func:`check_clock`). The kinds themselves are resolved by the drivers' registry,
+:data:`rtloop.settings.registry.DRIVERS` (built-ins, installed plugins, import paths), which
+imports a backend only when a config names it: ``import drivers.daq`` stays free of the
+emulator's physics, which the in-process backend steps."""
 
 from __future__ import annotations
 
 from typing import Any
 
-from drivers import can, comedi, daq, inprocess
 from rtloop.errors import ConfigError
-
-# kind -> (parse(section) -> params, class(params, config))
-BACKENDS: dict[str, tuple[Any, Any]] = {
-    "inprocess": (inprocess.parse, inprocess.InProcessDriver),
-    "can": (can.parse, can.CanDriver),
-    "daq": (daq.parse, daq.DaqDriver),
-    "comedi": (comedi.parse, comedi.ComediDriver),
-}
-
-DRIVERS = {kind: parse for kind, (parse, _) in BACKENDS.items()}
+from rtloop.settings.registry import DRIVERS
 
 
 def steppable(kind: str, params: Any = None) -> bool:
@@ -31,7 +21,7 @@ def steppable(kind: str, params: Any = None) -> bool:
     own = getattr(params, "steppable", None)
     if isinstance(own, bool):
         return own
-    value = getattr(BACKENDS[kind][1], "steppable", True)
+    value = getattr(DRIVERS.load(kind), "steppable", True)
     return value if isinstance(value, bool) else True
 
 

@@ -38,6 +38,7 @@ from rtloop.settings.declare import (
     setting,
 )
 from rtloop.settings.driver_settings import DriverSettings
+from rtloop.settings.registry import DRIVERS, KindError
 from rtloop.settings.rig import (
     JointRig,
     RigSettings,
@@ -76,7 +77,12 @@ def parse_emulator_config(data: dict[str, Any], file: str) -> EmulatorConfig:
     top = Section(data, file)
     run = parse_run(top.section("run", required=True))
     plant = parse_plant_settings(top.section("plant", required=True), run.period)
-    driver_kind = read_setting(DriverSettings, top.section("driver"), "kind")
+    driver = top.section("driver")
+    driver_kind = DRIVERS.canonical(read_setting(DriverSettings, driver, "kind"))
+    try:  # a name the run knows (the emulator does not import the drivers)
+        DRIVERS.check_name(driver_kind)
+    except KindError as exc:
+        raise driver.error("kind", str(exc)) from None
     joints = tuple(name for name, _ in top.section("joints", required=True).tables())
     rig = parse_rig(top.section("rig"), joints)
     return EmulatorConfig(file, data, run, plant, driver_kind, joints, rig)

@@ -46,23 +46,57 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy import signal
 
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from rtloop.settings.registry import PLANTS
 
 GRAVITY = 9.81
 
 
 class Plant:
-    """Interface of every plant: ``dof``, ``positions``, ``velocities``, reset, step."""
+    """Interface of every plant: ``dof``, ``positions``, ``velocities``, reset, step.
 
+    A plant kind of one's own (an installed plugin in the entry-point group ``rtloop.plants``,
+    or ``kind = "package.module:Class"``; resolved by :data:`rtloop.settings.registry.PLANTS`
+    in the run's process and in an emulator's alike) is a subclass that provides:
+
+    - ``kind``: its name, the name of its table ``[plant.<kind>]``;
+    - ``keys``: the frozen dataclass declaring that table's keys with
+      :func:`rtloop.settings.declare.setting` (``rtloop settings`` prints it), or None;
+      ``tables``: its sub-tables' declarations by name, if any;
+    - ``parse(s) -> params`` (a classmethod): ``s`` is ``[plant.<kind>]``; the default reads
+      ``keys`` from it and rejects unknown keys. The params say the joint count as ``dof``
+      (an int, 1 to :data:`MAX_JOINTS`; 1 when they have no ``dof``);
+    - ``__init__(params, h)``: ``h`` is the fixed physics step (s); ``dof``, ``positions``
+      and ``velocities`` (lists of ``dof`` floats: rad, rad/s, joint side) set;
+    - ``reset()`` and ``step(voltages, h)`` (required): one physics step with the voltages
+      held; deterministic, so that a lockstep run is reproducible to the bit. ``advance``
+      has a default made of ``step``.
+
+    ``rtloop.testing.check_plant`` runs the contract the built-ins pass on a kind. A parser or
+    constructor that raises is a config error naming the key (exit 2).
+    """
+
+    kind: ClassVar[str] = ""
+    keys: ClassVar[type | None] = None
+    tables: ClassVar[Mapping[str, type]] = {}
+    required: ClassVar[tuple[str, ...]] = ("reset", "step")  # what a kind must write itself
     dof: int
     positions: list[float]
     velocities: list[float]
+
+    @classmethod
+    def parse(cls, s: Section) -> Any:
+        """The validated params of ``[plant.<kind>]`` (``s``): ``keys`` read from it."""
+        params = read_settings(cls.keys, s) if cls.keys is not None else None
+        s.finish()
+        return params
 
     def reset(self) -> None:  # pragma: no cover - interface
         raise NotImplementedError
@@ -205,6 +239,10 @@ class IdentifiedPlant(Plant):
     tacho on the same shaft), which the relative-degree-1 zero of (62) makes depend on u.
     With ``joints = n``, n identical independent copies, each with its own state and input.
     """
+
+    kind = "identified"
+    keys = IdentifiedParams
+    parse = staticmethod(parse_identified)
 
     def __init__(self, params: IdentifiedParams, h: float) -> None:
         self.params = params
@@ -383,6 +421,10 @@ def _with_payload(mass: float, com: float, inertia: float, length: float,
 
 class ArmPlant(Plant):
     """Eqs. (1)-(8), 1 or 2 links, RK4; state q, q' (and the currents when L > 0)."""
+
+    kind = "arm"
+    keys = ArmParams
+    parse = staticmethod(parse_arm)
 
     def __init__(self, params: ArmParams, h: float) -> None:
         self.params = params
@@ -693,15 +735,13 @@ def linearise_one_link(params: ArmParams) -> tuple[float, float]:
     return 1.0 / m_volts, n_volts / m_volts
 
 
-# ---------------------------------------------------------------------------- registry
-
-PLANTS = {"identified": parse_identified, "arm": parse_arm}
-_CLASSES = {"identified": IdentifiedPlant, "arm": ArmPlant}
+# ---------------------------------------------------------------------------- the [plant] table
 
 
-def make_plant(kind: str, params: IdentifiedParams | ArmParams, h: float) -> Plant:
-    """Build the plant ``kind`` with its validated parameters and physics step ``h``."""
-    return _CLASSES[kind](params, h)
+def make_plant(kind: str, params: Any, h: float) -> Plant:
+    """Build the plant ``kind`` (as the config names it: :data:`rtloop.settings.registry.PLANTS`)
+    with its validated parameters and physics step ``h``."""
+    return PLANTS.load(kind)(params, h)
 
 
 MIN_PHYSICS_STEP = 1e-6  # s
@@ -714,23 +754,23 @@ class PlantSettings:
     per control period (``physics_step`` must divide ``run.period``)."""
 
     kind: str = setting(dataclasses.MISSING, "the plant model: a transfer function or the "
-                                             "arm of (1)-(8)", choices=sorted(PLANTS))
+                                             "arm of (1)-(8)", kinds=PLANTS)
     physics_step: float = setting(0.0005, "s, a fixed physics step; it divides run.period, "
                                           f"at most {MAX_PHYSICS_SUBSTEPS} per period",
                                   ge=MIN_PHYSICS_STEP)
-    params: IdentifiedParams | ArmParams
+    params: Any  # what the kind's parse returned: IdentifiedParams, ArmParams, a plugin's
     substeps: int
 
     @property
     def dof(self) -> int:
-        return self.params.dof
+        return getattr(self.params, "dof", 1)
 
 
 def parse_plant_settings(s: Section, period: float) -> PlantSettings:
     """Validate ``[plant]`` for a run of control period ``period`` (s); finishes ``s``. The
     physics step is bounded below, and in steps per tick, so that no config makes one tick take
     forever."""
-    kind, params = s.choose(PLANTS)
+    kind, params = s.choose(PLANTS, PlantSettings)
     physics_step = read_setting(PlantSettings, s, "physics_step", le=period)
     substeps = round(period / physics_step)
     if substeps > MAX_PHYSICS_SUBSTEPS:
@@ -740,4 +780,12 @@ def parse_plant_settings(s: Section, period: float) -> PlantSettings:
         raise s.error("physics_step", f"must divide run.period = {period:g} s "
                                       f"(got {physics_step:g} s)")
     s.finish()
+    cls = PLANTS.load(kind)
+    if not PLANTS.is_builtin(cls):  # a plugin: its joint count, and that it builds
+        dof = getattr(params, "dof", 1)
+        if isinstance(dof, bool) or not isinstance(dof, int) or not 1 <= dof <= MAX_JOINTS:
+            raise s.error(cls.kind, f"the {kind} plant's params give dof = {dof!r}: an "
+                                    f"integer from 1 to {MAX_JOINTS}")
+        with PLANTS.guard(cls, s, "kind", "its constructor"):
+            cls(params, physics_step)
     return PlantSettings(kind=kind, physics_step=physics_step, params=params, substeps=substeps)

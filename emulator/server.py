@@ -56,6 +56,7 @@ from typing import Any
 import msgpack
 import zmq
 
+from emulator import add_arguments
 from emulator.config import (
     EmulatorConfig,
     EmulatorSettings,
@@ -69,7 +70,6 @@ from emulator.sensors import sensor_params
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.settings.declare import Section
 from rtloop.settings.rig import calibration
-from rtloop.system import endpoints
 from rtloop.system.endpoints import EMULATOR_SERVICE
 from rtloop.system.process import hold_dma_latency, on_stop_signals, online_cpus, parent_watch
 from rtloop.system.security import (
@@ -461,21 +461,6 @@ def hold_cpu_dma_latency() -> Any:
 
 class _Stop(Exception):
     """Raised by the signal handler to leave the serving loop."""
-
-
-def add_arguments(parser: Any) -> None:
-    """The command line of ``rtloop emulator`` and ``python -m emulator``."""
-    parser.add_argument("config", help="the run's TOML config ([plant], [run], [emulator])")
-    parser.add_argument("--endpoint", help="override [emulator] endpoint (default "
-                                           f"{endpoints.DAQ_EMULATOR}), e.g. ipc:///tmp/daq.ipc")
-    parser.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
-    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override any config key, as for rtloop run (repeatable)")
-    parser.add_argument("--exit-with-parent", action="store_true",
-                        help="stop when the process that started this one ends")
-    parser.add_argument("--config-name", metavar="PATH",
-                        help="the config's original path, for messages and relative paths "
-                             "(when CONFIG is a launcher's copy of it)")
 
 
 def _serve_can(args: Any) -> int:

@@ -15,10 +15,10 @@ class ExitCode(enum.IntEnum):
     OK = 0  # the trajectory ran to its end
     INTERNAL = 1  # a bug: an exception nobody expected (reported, still safe-stopped)
     CONFIG = 2  # a bad config file, key, type or value; nothing was started
-    DRIVER = 3  # the driver failed: link lost, emulator or drive dead or silent
+    DRIVER = 3  # the driver failed: link lost, emulator or drive dead or silent, or it raised
     SENSOR = 4  # a sensor value was not finite or out of its range
     LIMIT = 5  # a joint position or speed limit was exceeded
-    CONTROLLER = 6  # the controller produced a non-finite voltage
+    CONTROLLER = 6  # a controller or signal failed: a non-finite output, or its code raised
     OVERRUN = 7  # the overrun policy tripped
     LOG = 8  # the run log could not be written
     ENDPOINT = 9  # a telemetry or control endpoint is in use (or cannot be bound); not started

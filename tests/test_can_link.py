@@ -27,6 +27,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers import make_driver
+from drivers.base import Driver
 from emulator import can_server
 from emulator.config import load_emulator_config, parse_emulator_config
 from emulator.socketcand_server import format_frame, parse_send
@@ -354,21 +355,32 @@ def test_lockstep_on_a_real_bus_is_refused_before_anything_is_opened(real, monke
     assert not make_driver(config).steppable and opened == []
 
 
-def test_a_driver_class_that_cannot_be_stepped_is_refused_in_lockstep(monkeypatch):
+class RealCard(Driver):
+    """A driver kind of real hardware: it cannot be stepped."""
+
+    kind = "realcard"
+    steppable = False
+
+    def read(self):
+        raise AssertionError("never opened")
+
+    def write(self, voltages):
+        raise AssertionError("never opened")
+
+
+def test_a_driver_class_that_cannot_be_stepped_is_refused_in_lockstep():
     # The general mechanism: a real card's driver sets Driver.steppable = False (no params rule).
     from drivers import registry
-    from drivers.base import Driver
 
-    class RealCard(Driver):
-        kind = "realcard"
-        steppable = False
-
-    monkeypatch.setitem(registry.BACKENDS, "realcard", (lambda s: None, RealCard))
-    assert not registry.steppable("realcard") and registry.steppable("inprocess")
+    card = f"{__name__}:RealCard"  # a kind by its import path
+    assert not registry.steppable(card) and registry.steppable("inprocess")
     with pytest.raises(ConfigError) as err:
-        registry.check_clock("realcard", None, "lockstep", "rig.toml")
-    assert err.value.key == "run.clock" and "the realcard driver's hardware" in str(err.value)
-    registry.check_clock("realcard", None, "realtime", "rig.toml")  # realtime: fine
+        registry.check_clock(card, None, "lockstep", "rig.toml")
+    assert err.value.key == "run.clock" and f"the {card} driver's hardware" in str(err.value)
+    registry.check_clock(card, None, "realtime", "rig.toml")  # realtime: fine
+    with pytest.raises(ConfigError) as err:  # from a config, the same refusal
+        load_config(STEP, [f'driver.kind="{card}"', "driver.realcard={}"])
+    assert err.value.key == "run.clock"
     # The CAN driver's answer depends on its params: the class's property is not an answer.
     assert registry.steppable("can", load_config(STEP).driver)
     assert not registry.steppable("can", load_config(STEP, ['run.clock="realtime"',

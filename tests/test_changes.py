@@ -25,6 +25,7 @@ from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError
 from rtloop.runner.control_channel import ControlChannel, request
 from rtloop.settings.declare import Section, read_toml
+from rtloop.settings.registry import SIGNALS
 
 
 class Events:
@@ -75,7 +76,7 @@ def test_every_signal_kind_round_trips_through_records(table):
 
 
 def test_kinds_are_all_encoded():
-    assert set(signals.KINDS) == {t["kind"] for t in SIGNAL_TABLES}
+    assert set(SIGNALS.builtins) == {t["kind"] for t in SIGNAL_TABLES}
 
 
 def points(n, scale=0.001):
@@ -366,7 +367,7 @@ near_valid = st.one_of(  # keys with values of the right shape, right or wrong i
     st.tuples(st.just("joints.joint1.controller.rac.saturation"),
               st.sampled_from(['"paper"', '"freeze"', '"back_calculation"', '"other"'])),
     st.tuples(st.sampled_from(["joints.joint1.reference", "joints.joint1.disturbance"]),
-              st.tuples(st.sampled_from(list(signals.KINDS)), number, number).map(
+              st.tuples(st.sampled_from(list(SIGNALS.builtins)), number, number).map(
                   lambda t: f'{{kind = "{t[0]}", value = {t[1]}, time = {t[2]}, '
                             f'final = {t[1]}}}' if t[0] in ("hold", "step") else
                   f'{{kind = "{t[0]}", slope = {t[1]}, amplitude = {t[1]}, frequency = {t[2]}}}'

@@ -10,8 +10,9 @@ import math
 import pytest
 from controller_cases import CASES
 
-from rtloop.control import CONTROLLERS, make_controller
+from rtloop.control import make_controller
 from rtloop.control.base import Controller
+from rtloop.settings.registry import CONTROLLERS
 
 PERIOD = 0.005
 REQUIRED = ("layout", "encode", "decode", "_load", "reset", "step")
@@ -56,7 +57,7 @@ def built(request):
 
 def test_every_kind_is_a_controller_named_as_registered(built):
     kind, params = built
-    cls = CONTROLLERS[kind][1]
+    cls = CONTROLLERS.load(kind)
     assert issubclass(cls, Controller) and cls.kind == kind
     for name in REQUIRED:  # the base class's abstract parts are all written
         assert getattr(cls, name) is not getattr(Controller, name), (kind, name)
@@ -81,7 +82,7 @@ def test_loading_the_same_numbers_mid_run_changes_nothing(built):
 
 def test_a_load_keeps_the_state_and_takes_the_new_numbers(built):
     kind, params = built
-    cls = CONTROLLERS[kind][1]
+    cls = CONTROLLERS.load(kind)
     c = make_controller(kind, params, PERIOD)
     drive(c, 200)
     state = state_of(c)
@@ -130,12 +131,12 @@ def test_reset_goes_back_to_a_fresh_controller(built):
 
 
 def test_pd_gravity_is_its_own_kind_and_pid_keeps_its_name():
-    assert CONTROLLERS["pd_gravity"][1].kind == "pd_gravity"
-    assert CONTROLLERS["pid"][1].kind == "pid"
+    assert CONTROLLERS.load("pd_gravity").kind == "pd_gravity"
+    assert CONTROLLERS.load("pid").kind == "pid"
 
 
 def test_the_clamp_hook_is_clamp_feedback_and_the_old_name_is_gone():
-    for _, cls in CONTROLLERS.values():
+    for cls in map(CONTROLLERS.load, CONTROLLERS.builtins):
         assert callable(cls.clamp_feedback)
         assert not callable(getattr(cls, "saturation", None))  # `saturation` is a mode key only
 
@@ -169,3 +170,16 @@ def test_numbers_beyond_a_declared_bound_are_refused_and_change_nothing(built):
             c.load_parameters(bad)
     assert c.parameters() == twin.parameters()
     assert drive(c, 20, 50) == drive(twin, 20, 50)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_every_kind_passes_the_plugin_authors_kit(case):
+    """rtloop.testing.check_controller, the contract a plugin's controller is held to, on the
+    built-in kinds (their tables as step.toml, or the case, gives them)."""
+    from rtloop.testing import check_controller
+
+    table = CASES[case]().raw["joints"]["joint1"]["controller"]
+    kind = table["kind"]
+    shared = {k: v for k, v in table.items() if k != "kind" and not isinstance(v, dict)
+              and kind in ("rac", "without_rac")}  # the kinds that read K, K0
+    check_controller(CONTROLLERS.load(kind), table.get(kind, {}), shared=shared)

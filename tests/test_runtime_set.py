@@ -18,7 +18,6 @@ from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop.config.schema import load_config, parse_config, parse_joint
-from rtloop.control import CONTROLLERS
 from rtloop.core import changes
 from rtloop.core.clock import LockstepClock
 from rtloop.core.loop import Loop
@@ -26,6 +25,8 @@ from rtloop.errors import ExitCode
 from rtloop.runner.control_channel import ControlChannel, request
 from rtloop.runner.runlog import Recorder, read_log
 from rtloop.settings.declare import Section
+from rtloop.settings.registry import CONTROLLERS
+from rtloop.settings.registry import SIGNALS as SIGNAL_KINDS
 
 PERIOD = 0.005
 
@@ -93,7 +94,9 @@ def new_value(how, bounds, value):
     if how == "integer":
         return str(value + 1)
     if how == "string":
-        choices = bounds["choices"]
+        # a kind (no frozen choices: its registry's built-ins), or one of the key's choices
+        choices = bounds["choices"] or [
+            *(CONTROLLERS.builtins if value in CONTROLLERS.builtins else SIGNAL_KINDS.builtins)]
         return f'"{choices[(choices.index(value) + 1) % len(choices)]}"'
     if how == "boolean":
         return "false" if value else "true"
@@ -101,7 +104,7 @@ def new_value(how, bounds, value):
 
 
 def test_the_cases_cover_every_registered_kind():
-    assert {c().joints[0].controller_kind for c in CASES.values()} == set(CONTROLLERS)
+    assert {c().joints[0].controller_kind for c in CASES.values()} == set(CONTROLLERS.builtins)
 
 
 @pytest.fixture
@@ -136,7 +139,7 @@ def expected_refusal(rest, kind):
         return "limits cannot change while running"
     if parts[:2] == ["controller", "kind"]:
         return "kind cannot change while running"
-    if parts[0] == "controller" and parts[1] in CONTROLLERS and parts[1] != kind:
+    if parts[0] == "controller" and parts[1] in CONTROLLERS.builtins and parts[1] != kind:
         return f"runs the {kind} controller"
     if parts[:3] == ["controller", "rac", "p"]:
         return "p cannot change while running"
@@ -155,7 +158,7 @@ def test_every_joint_key_is_applied_or_refused_in_one_line(live, case, tmp_path)
     joint_table = config.raw["joints"]["joint1"]
     walked = keys_read(lambda s: parse_joint("joint1", s, PERIOD), joint_table, "joints.joint1")
     # The running kind's own keys, read by its parser alone: each must take effect.
-    own = keys_read(lambda s: CONTROLLERS[kind][0](s, PERIOD), joint_table["controller"],
+    own = keys_read(lambda s: CONTROLLERS.load(kind).parse(s, PERIOD), joint_table["controller"],
                     "joints.joint1.controller")
     assert own and set(own) <= set(walked)
     k, applied, refused = 0, [], []
@@ -182,7 +185,7 @@ def test_every_joint_key_is_applied_or_refused_in_one_line(live, case, tmp_path)
         applied.append(key)
         controller, settings = loop.controllers[0], channel.config.joints[0]
         if rest.startswith("controller."):
-            cls = CONTROLLERS[kind][1]
+            cls = CONTROLLERS.load(kind)
             assert controller.parameters() != before, key
             assert controller.parameters() == tuple(cls.encode(settings.controller, PERIOD))
             assert controller.params == settings.controller

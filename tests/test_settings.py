@@ -439,11 +439,12 @@ def test_an_unset_ramp_stop_rises_for_ever_and_an_identify_default_is_the_config
 
 def test_the_declared_driver_kinds_are_the_registrys():
     """[driver] kind is declared where the emulator can read it (it may not import the
-    registry): the declaration's choices and default must be the registry's kinds."""
-    from drivers.registry import DRIVERS
+    drivers): the declaration's kinds are the drivers' registry, its default a built-in."""
+    from rtloop.settings.registry import DRIVERS
 
     kind = declared_keys(DriverSettings)["kind"]
-    assert kind.metadata["choices"] == tuple(sorted(DRIVERS)) and kind.default in DRIVERS
+    assert kind.metadata["kinds"] is DRIVERS and kind.default in DRIVERS.builtins
+    assert kind.metadata["choices"] is None  # no frozen list: plugins and import paths too
 
 
 @pytest.mark.parametrize("loader", ["run", "emulator"])
@@ -459,7 +460,9 @@ def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declara
         return parse_settings(load_emulator_config(CONFIGS / "step.toml", list(overrides)))
 
     with pytest.raises(ConfigError, match=r"step\.toml: driver\.kind: must be one of 'can', "
-                                          r"'comedi', 'daq', 'inprocess' \(got 'dac'\)"):
+                                          r"'comedi', 'daq', 'inprocess' \(built in\), or a "
+                                          r"class as 'package.module:Class' \(got 'dac'\) "
+                                          r"\(did you mean 'daq'\?\)"):
         load('driver.kind="dac"')
     for override, problem in (
             ("emulator.card.wall_watchdog=3601", r"emulator\.card\.wall_watchdog: must be <= 3600"),

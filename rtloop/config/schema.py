@@ -38,6 +38,7 @@ from rtloop.settings.declare import (
 )
 from rtloop.settings.driver_settings import DriverSettings
 from rtloop.settings.names import joint_name_problem
+from rtloop.settings.registry import DRIVERS
 from rtloop.settings.run_settings import RunSettings, parse_run
 from rtloop.system import endpoints
 
@@ -204,7 +205,7 @@ def _check_emulator_tables(part: Any, driver: Any) -> None:
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    from drivers.registry import DRIVERS, check_clock
+    from drivers.registry import check_clock
     from emulator import plant as plants
     from emulator.config import EmulatorConfig, parse_emulator
     from rtloop.settings.rig import parse_rig, resolve_include
@@ -217,7 +218,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
-    driver_kind, driver = driver_section.choose(DRIVERS, default=DriverSettings.kind)
+    driver_kind, driver = driver_section.choose(DRIVERS, DriverSettings)
     driver_section.finish()
     check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
     joints_section = top.section("joints", required=True)
@@ -245,8 +246,11 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                   control, telemetry, rig_table, emulator)
 
 
-def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
-    """Read, override and validate a config file. Raises ConfigError naming file and key."""
-    file = str(path)
+def load_config(path: str | Path, overrides: Sequence[str] = (),
+                name: str | None = None) -> Config:
+    """Read, override and validate a config file. Raises ConfigError naming file and key;
+    ``name`` is the file to name in messages and to resolve relative paths from (a run's copy
+    of a config gives the original's)."""
+    file = name or str(path)
     data = apply_overrides(read_toml(path), overrides, file)
     return parse_config(data, file)

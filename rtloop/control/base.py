@@ -1,5 +1,6 @@
-"""The controller interface, enforced: every kind of :data:`rtloop.control.CONTROLLERS` is a
-subclass of :class:`Controller`, which holds the defaults and the parameter mechanism.
+"""The controller interface, enforced: every kind of the controllers' registry
+(:data:`rtloop.settings.registry.CONTROLLERS`) is a subclass of :class:`Controller`, which holds
+the defaults and the parameter mechanism.
 
 A controller's parameters have two forms:
 
@@ -20,10 +21,10 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
-from rtloop.settings.declare import declared_keys
+from rtloop.settings.declare import Section, declared_keys, read_settings
 
 _BOUNDS = (("gt", operator.gt, ">"), ("ge", operator.ge, ">="), ("lt", operator.lt, "<"),
            ("le", operator.le, "<="))
@@ -78,11 +79,34 @@ class Controller:
     after
     a declared key against that key's bounds, so a change record meets the bounds the config's
     parser applies, from the one declaration.
+
+    A kind of one's own (an installed plugin in the entry-point group ``rtloop.controllers``,
+    or ``kind = "package.module:Class"`` in the config) is such a subclass: ``kind`` is its
+    name and the name of its table ``[joints.<name>.controller.<kind>]``; ``parse(s, period)``
+    (a classmethod; ``s`` is the whole controller table, whose ``K``, ``K0`` are shared) makes
+    the params, by default ``keys`` read from that table; ``tables`` declares its sub-tables,
+    if any, for ``rtloop settings``. ``rtloop.testing.check_controller`` runs the contract the
+    built-ins pass. A parser, design or constructor that raises is a config error naming the
+    key (exit 2); a ``step`` that raises or returns a non-finite voltage ends the run in a
+    safe stop with exit 6; one that takes too long is an overrun under ``[run.overrun]``.
     """
 
     kind: ClassVar[str] = ""
     keys: ClassVar[type | None] = None
+    tables: ClassVar[Mapping[str, type]] = {}
+    # what a kind must write itself (the registry refuses a class that does not)
+    required: ClassVar[tuple[str, ...]] = ("layout", "encode", "decode", "_load", "reset",
+                                           "step")
     signal_names: tuple[str, ...] = ()
+
+    @classmethod
+    def parse(cls, s: Section, period: float) -> Any:
+        """The validated params of the controller table ``s``: by default ``keys`` read from
+        the kind's own table ``[<s>.<kind>]`` (None without keys), unknown keys refused."""
+        table = s.section(cls.kind)
+        params = read_settings(cls.keys, table) if cls.keys is not None else None
+        table.finish()
+        return params
 
     def __init__(self, params: Any, period: float) -> None:
         self.period = period

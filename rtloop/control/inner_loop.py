@@ -35,6 +35,7 @@ class InnerLoopController(Controller):
     """Eq. (13) with nu = nu_d."""
 
     kind = "without_rac"
+    parse = staticmethod(parse)
     signal_names = ("desired_velocity", "xi", "xi_dot", "aleph", "nu")
 
     def __init__(self, params: InnerLoopParams, period: float) -> None:

@@ -58,6 +58,7 @@ class PdRegulator(Controller):
 
     kind = "pd"
     keys = PdSettings
+    parse = staticmethod(parse)
     signal_names = ("hold_phase",)
 
     def __init__(self, params: PdParams, period: float) -> None:

@@ -103,6 +103,7 @@ class PidController(Controller):
     kind = "pid"
     params_class: type[PidParams] = PidParams  # pd_gravity's has its own defaults
     keys: ClassVar[type | None] = params_class
+    parse = staticmethod(parse_pid)
     signal_names = ("proportional", "integral", "derivative", "gravity", "saturation_excess")
 
     def __init__(self, params: PidParams, period: float) -> None:
@@ -182,3 +183,4 @@ class PdGravityController(PidController):
     kind = "pd_gravity"
     params_class = PdGravityParams
     keys = params_class
+    parse = staticmethod(parse_pd_gravity)

@@ -194,6 +194,8 @@ class RobustAdaptiveController(Controller):
 
     kind = "rac"
     keys = RacParams
+    tables = {"lyapunov": LyapunovSettings}
+    parse = staticmethod(parse)
 
     def __init__(self, params: RacParams, period: float) -> None:
         p = params.order

@@ -10,7 +10,11 @@ Kinds: ``hold`` (a constant), ``step``, ``steps`` (a sum of steps: (65) is
 
 Every signal knows its range over a run, :meth:`Signal.bounds` (``t`` from 0 to a horizon), so
 that a reference beyond a joint's position limit is refused at load (the envelope,
-:mod:`rtloop.core.envelope`, also clips it in the tick). A ``table`` file is read through the
+:mod:`rtloop.core.envelope`, also clips it in the tick), and its numeric form, plain numbers
+(:meth:`Signal.encode`, :meth:`Signal.decode`), in which a run-time change reaches the loop.
+The kinds are resolved by the signals' registry, :data:`rtloop.settings.registry.SIGNALS`:
+the built-ins below, installed plugins (entry-point group ``rtloop.signals``) and import
+paths ``package.module:Class``. A ``table`` file is read through the
 config's :class:`rtloop.settings.declare.FileAccess`: a regular UTF-8 file under the config's
 directory
 (or one ``run.table_dirs`` allows), at most 16 MB and :data:`MAX_TABLE_POINTS` rows; a run-time
@@ -24,15 +28,58 @@ import bisect
 import csv
 import io
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import MISSING, dataclass, field
+from typing import Any, ClassVar
 
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from rtloop.settings.registry import SIGNALS
 
 
 class Signal:
-    """A scalar function of time (seconds since the start of the run)."""
+    """A scalar function of time (seconds since the start of the run).
+
+    A signal kind of one's own (an installed plugin in the entry-point group
+    ``rtloop.signals``, or ``kind = "package.module:Class"``) is a subclass that provides:
+
+    - ``kind``: its name;
+    - its keys, beside ``kind`` in the signal's table: declared with
+      :func:`rtloop.settings.declare.setting` on ``keys`` (a frozen dataclass), or on the
+      class itself when it is a frozen dataclass of them (then the default ``parse`` reads
+      them: ``Step`` is one);
+    - ``parse(s) -> Signal`` (a classmethod): ``s`` is the signal's table;
+    - ``value(t)`` (plain floats: it runs every tick), ``bounds(horizon)`` (never narrower
+      than the values it takes), ``jumps()`` if it has any;
+    - ``encode() -> list[float]`` and ``decode(numbers) -> Signal`` (a classmethod; raises
+      ValueError for numbers that do not fit): its numeric form, in which a run-time change
+      of its keys reaches the loop (a change keeps a plugin's kind: it never loads code).
+      Two signals of equal keys compare equal (a dataclass does).
+
+    ``rtloop.testing.check_signal`` runs the contract the built-ins pass on a kind. A parser
+    that raises is a config error naming the key (exit 2); a ``value`` that raises, or is not
+    finite, ends the run in a safe stop with exit 6.
+    """
+
+    kind: ClassVar[str] = ""
+    keys: ClassVar[type | None] = None
+    tables: ClassVar[Mapping[str, type]] = {}
+    required: ClassVar[tuple[str, ...]] = ("value", "bounds", "encode", "decode")
+
+    @classmethod
+    def parse(cls, s: Section) -> Any:
+        """The signal of its table ``s``: the keys the class declares, read from it."""
+        return read_settings(cls, s)
 
     def value(self, t: float) -> float:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def encode(self) -> list[float]:  # pragma: no cover - interface
+        """The numbers that make this signal again through :meth:`decode`."""
+        raise NotImplementedError
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Signal:  # pragma: no cover - interface
+        """The signal of :meth:`encode`'s numbers; ValueError if they do not fit."""
         raise NotImplementedError
 
     def jumps(self) -> tuple[float, ...]:
@@ -45,16 +92,36 @@ class Signal:
 
 
 @dataclass(frozen=True)
+class HoldSettings:
+    """The keys of a ``hold`` (the signal, :class:`Hold`, names it ``level``)."""
+
+    value: float = setting(0.0, "the constant value")
+
+
+@dataclass(frozen=True)
 class Hold(Signal):
     """A constant ``level``, the key ``value`` of :class:`HoldSettings`."""
 
     level: float
+    kind: ClassVar[str] = "hold"
+    keys: ClassVar[type | None] = HoldSettings
+
+    @classmethod
+    def parse(cls, s: Section) -> Hold:
+        return cls(read_setting(HoldSettings, s, "value"))
 
     def value(self, t: float) -> float:
         return self.level
 
     def bounds(self, horizon: float = math.inf) -> tuple[float, float]:
         return self.level, self.level
+
+    def encode(self) -> list[float]:
+        return [self.level]
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Hold:
+        return cls(*_fixed(numbers, 1, "hold"))
 
 
 @dataclass(frozen=True)
@@ -64,9 +131,17 @@ class Step(Signal):
     time: float = setting(0.0, "s, when it jumps")
     initial: float = setting(0.0, "the value before time")
     final: float = setting(1.0, "the value from time on")
+    kind: ClassVar[str] = "step"
 
     def value(self, t: float) -> float:
         return self.final if t >= self.time else self.initial
+
+    def encode(self) -> list[float]:
+        return [self.time, self.initial, self.final]
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Step:
+        return cls(*_fixed(numbers, 3, "step"))
 
     def jumps(self) -> tuple[float, ...]:
         return (self.time,) if self.final != self.initial else ()
@@ -86,6 +161,19 @@ class Steps(Signal):
     _edges: list[float] = field(init=False, repr=False, compare=False, default_factory=list)
     _levels: list[float | None] = field(init=False, repr=False, compare=False,
                                         default_factory=list)
+    kind: ClassVar[str] = "steps"
+
+    @classmethod
+    def parse(cls, s: Section) -> Steps:
+        return _parse_steps(s)
+
+    def encode(self) -> list[float]:
+        return [float(len(self.times)), self.initial, *self.times, *self.values]
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Steps:
+        times, values, initial = _points(numbers, "steps")
+        return cls(times, values, initial)
 
     def __post_init__(self) -> None:
         # The value is constant between successive step times: each stretch's is summed the
@@ -132,6 +220,16 @@ class Ramp(Signal):
     start: float = setting(0.0, "s, when it starts rising")
     stop: float | None = setting(None, "s, when it stops rising (then held); unset: never")
     initial: float = setting(0.0, "the value until start")
+    kind: ClassVar[str] = "ramp"
+
+    def encode(self) -> list[float]:
+        stop = math.inf if self.stop is None else self.stop  # None: it rises for ever
+        return [self.slope, self.start, stop, self.initial]
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Ramp:
+        slope, start, stop, initial = _fixed(numbers, 4, "ramp", infinite=2)
+        return cls(slope, start, None if stop == math.inf else stop, initial)
 
     def value(self, t: float) -> float:
         t = max(t, self.start)
@@ -154,6 +252,17 @@ class Sine(Signal):
     phase: float = setting(0.0, "rad, at start")
     offset: float = setting(0.0, "the mean")
     start: float = setting(0.0, "s, when it starts oscillating (the value at phase before)")
+    kind: ClassVar[str] = "sine"
+
+    def encode(self) -> list[float]:
+        return [self.amplitude, self.frequency, self.phase, self.offset, self.start]
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Sine:
+        v = _fixed(numbers, 5, "sine")
+        if not v[1] > 0.0:
+            raise ValueError("a sine's frequency must be > 0")
+        return cls(*v)
 
     def value(self, t: float) -> float:
         if t < self.start:
@@ -179,6 +288,17 @@ class Cycloid(Signal):
     duration: float = setting(MISSING, "s, the time of the move", gt=0.0)
     start: float = setting(0.0, "s, when it starts moving")
     initial: float = setting(0.0, "the value before the move")
+    kind: ClassVar[str] = "cycloid"
+
+    def encode(self) -> list[float]:
+        return [self.distance, self.duration, self.start, self.initial]
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Cycloid:
+        v = _fixed(numbers, 4, "cycloid")
+        if not v[1] > 0.0:
+            raise ValueError("a cycloid's duration must be > 0")
+        return cls(*v)
 
     def value(self, t: float) -> float:
         s = min(max(t - self.start, 0.0), self.duration)
@@ -190,6 +310,22 @@ class Cycloid(Signal):
         return min(self.initial, end), max(self.initial, end)
 
 
+INTERPOLATIONS = ("linear", "hold")
+
+
+@dataclass(frozen=True)
+class TableSettings:
+    """The keys of a ``table`` (the signal, :class:`Table`, holds the points as times and
+    values): exactly one of ``points`` and ``file``."""
+
+    points: tuple[tuple[float, float], ...] | None = setting(
+        None, "[[t, value], ...], t in s strictly increasing; or file")
+    file: str | None = setting(None, "a CSV of t, value rows, relative to the config's "
+                                     "folder; or points")
+    interpolation: str = setting("linear", "between the points (held beyond the ends)",
+                                 choices=INTERPOLATIONS)
+
+
 @dataclass(frozen=True)
 class Table(Signal):
     """Piecewise ``linear`` (or ``hold``: zero-order) through (time, value) points; held
@@ -198,6 +334,25 @@ class Table(Signal):
     times: tuple[float, ...]
     values: tuple[float, ...]
     interpolation: str  # one of INTERPOLATIONS, as TableSettings declares it
+    kind: ClassVar[str] = "table"
+    keys: ClassVar[type | None] = TableSettings
+
+    @classmethod
+    def parse(cls, s: Section) -> Table:
+        return _parse_table(s)
+
+    def encode(self) -> list[float]:
+        return [float(len(self.times)), float(INTERPOLATIONS.index(self.interpolation)),
+                *self.times, *self.values]
+
+    @classmethod
+    def decode(cls, numbers: Sequence[float]) -> Table:
+        times, values, mode = _points(numbers, "table")
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("a table's times must be strictly increasing")
+        if mode not in (0.0, 1.0):
+            raise ValueError(f"interpolation: {mode!r} is not an integer in 0..1")
+        return cls(times, values, INTERPOLATIONS[int(mode)])
 
     def value(self, t: float) -> float:
         i = bisect.bisect_right(self.times, t)
@@ -245,29 +400,6 @@ def _read_csv_points(s: Section, name: str) -> list[list[float]]:
     return points
 
 
-INTERPOLATIONS = ("linear", "hold")
-
-
-@dataclass(frozen=True)
-class HoldSettings:
-    """The keys of a ``hold`` (the signal, :class:`Hold`, names it ``level``)."""
-
-    value: float = setting(0.0, "the constant value")
-
-
-@dataclass(frozen=True)
-class TableSettings:
-    """The keys of a ``table`` (the signal, :class:`Table`, holds the points as times and
-    values): exactly one of ``points`` and ``file``."""
-
-    points: tuple[tuple[float, float], ...] | None = setting(
-        None, "[[t, value], ...], t in s strictly increasing; or file")
-    file: str | None = setting(None, "a CSV of t, value rows, relative to the config's "
-                                     "folder; or points")
-    interpolation: str = setting("linear", "between the points (held beyond the ends)",
-                                 choices=INTERPOLATIONS)
-
-
 @dataclass(frozen=True)
 class _Point:
     """One ``[t, value]`` of a table's ``points``."""
@@ -313,34 +445,47 @@ def _parse_steps(s: Section) -> Steps:
     return read_settings(Steps, s, adjust={"values": {"length": len(times)}}, times=times)
 
 
-_PARSERS = {
-    "hold": lambda s: Hold(read_setting(HoldSettings, s, "value")),
-    "step": lambda s: read_settings(Step, s),
-    "steps": _parse_steps,
-    "ramp": lambda s: read_settings(Ramp, s),
-    "sine": lambda s: read_settings(Sine, s),
-    "cycloid": lambda s: read_settings(Cycloid, s),
-    "table": _parse_table,
-}
+def _fixed(numbers: Sequence[float], count: int, kind: str,
+           infinite: int | None = None) -> list[float]:
+    """``count`` finite numbers as plain floats (``infinite``: the index of one that may be
+    +-inf); ValueError naming the ``kind`` otherwise."""
+    v = [float(x) for x in numbers]
+    if len(v) != count:
+        raise ValueError(f"a {kind} signal has {count} numbers (got {len(v)})")
+    if not all(math.isfinite(x) or (i == infinite and x == x) for i, x in enumerate(v)):
+        raise ValueError(f"a {kind} signal's numbers must be finite")
+    return v
 
-KINDS = tuple(_PARSERS)
 
-# The classes that declare each kind's keys (beside ``kind``, in the same table).
-KEYS = {"hold": HoldSettings, "step": Step, "steps": Steps, "ramp": Ramp, "sine": Sine,
-        "cycloid": Cycloid, "table": TableSettings}
+def _points(numbers: Sequence[float], kind: str,
+            ) -> tuple[tuple[float, ...], tuple[float, ...], float]:
+    """``[n, extra, *times, *values]`` of a steps or table signal: its n (at least 1) times
+    and values, and the extra number; ValueError if the numbers do not fit."""
+    v = [float(x) for x in numbers]
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError(f"a {kind} signal's numbers must be finite")
+    n = v[0] if v else 0.0
+    if len(v) < 4 or n != int(n) or len(v) != 2 + 2 * int(n):
+        raise ValueError(f"a {kind} signal of {n:g} points needs 2 + 2 x {n:g} numbers "
+                         f"(got {len(v)})")
+    count = int(n)
+    return tuple(v[2:2 + count]), tuple(v[2 + count:]), v[1]
 
 
 @dataclass(frozen=True)
 class SignalSettings:
     """A signal's table (``[joints.<name>.reference]``, ``[joints.<name>.disturbance]``):
-    ``kind``, and that kind's keys beside it (:data:`KEYS`)."""
+    ``kind``, and that kind's keys beside it (``rtloop settings signal.<kind>``)."""
 
-    kind: str = setting(MISSING, "the signal; its keys beside it", choices=KINDS)
+    kind: str = setting(MISSING, "the signal; its keys beside it", kinds=SIGNALS)
 
 
 def parse_signal(s: Section) -> Signal:
     """Build a signal from its table (``kind`` and that kind's keys, in the same table)."""
-    kind = read_setting(SignalSettings, s, "kind")
-    signal = _PARSERS[kind](s)
+    kind, cls = SIGNALS.resolve(s, SignalSettings)
+    signal = SIGNALS.parse(cls, s)
+    if not isinstance(signal, Signal):
+        raise s.error("kind", f"the {kind} signal's parse returned {type(signal).__name__}, "
+                              "not a Signal")
     s.finish()
     return signal

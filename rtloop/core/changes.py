@@ -17,7 +17,10 @@ modes), its reference and its disturbance. What cannot, refused with the reason:
 ``limits.*`` (the safety envelope and the start-up checks), the controller's kind and the RAC's
 order p (they size the logged signals), another kind's table or a key the running kind does not
 read (no effect), anything outside ``joints.*``. A ``table`` signal goes by value (``points``,
-at most :data:`MAX_TABLE_POINTS` of them), never by file.
+at most :data:`MAX_TABLE_POINTS` of them), never by file. A change never loads code: a
+reference or disturbance may become another built-in kind, but a plugin's kind or an import
+path is set in the config file only (a plugin signal's own keys may change), and no kind the
+run has not loaded is ever imported (:func:`rtloop.settings.registry.no_new_code`).
 
 A record (:data:`CHANGE_FLOATS` floats) is a header then a slice of the change's payload::
 
@@ -40,9 +43,10 @@ from typing import Any
 import numpy as np
 
 from rtloop.config.schema import Config
-from rtloop.control import CONTROLLERS, parse_controller, signals
+from rtloop.control import parse_controller, signals
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, apply_overrides
+from rtloop.settings.registry import CONTROLLERS, SIGNALS, no_new_code
 
 CHANGE_FLOATS = 128  # one record, float64
 TARGET, JOINT, CHANGE, PART, PARTS, LENGTH = range(6)  # the header's fields
@@ -73,8 +77,14 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
     """Validate ``key = value_text`` against ``config`` and encode it as change records.
 
     Returns the records and the config with the change made (the next ``prepare`` builds on
-    it). Raises :class:`ChangeRefused` or ConfigError (one line) for anything refused.
+    it). Raises :class:`ChangeRefused` or ConfigError (one line) for anything refused. No kind
+    the run has not loaded is imported meanwhile.
     """
+    with no_new_code():
+        return _prepare(config, key, value_text)
+
+
+def _prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray], Config]:
     j, name, rest = _joint_key(config, key)
     old = config.joints[j]
     target = rest.split(".", 1)[0]
@@ -91,13 +101,13 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
         raise ConfigError(SOURCE, key, "unknown key (a joint's keys that change while running: "
                                        "controller.*, reference, disturbance)")
     table = tables["joints"][name]
+    _refuse_new_kind(key, target, table.get(target), config.raw["joints"][name].get(target),
+                     old.controller_kind)
     joint = Section(table, SOURCE, f"joints.{name}")
     period = config.run.period
     if target == "controller":
         kind, params = parse_controller(joint.section("controller", required=True), period)
-        if kind != old.controller_kind:
-            raise ChangeRefused(f"{key}: the controller kind cannot change while running")
-        cls = CONTROLLERS[kind][1]
+        cls = CONTROLLERS.load(kind)
         reason = cls.structure_change(old.controller, params)
         if reason:
             raise ChangeRefused(f"{key}: {reason}")
@@ -118,8 +128,8 @@ def prepare(config: Config, key: str, value_text: str) -> tuple[list[np.ndarray]
                                     f"position limit +-{old.position_limit:g} rad "
                                     f"(joints.{name}.limits.position)")
         payload = encode_signal(signal)
-        try:
-            decode_signal(payload)  # what the loop will check, checked here first
+        try:  # what the loop will check, checked here first
+            decode_signal(payload, getattr(old, target))
         except ValueError as exc:
             raise ChangeRefused(f"{key}: {exc}") from None
         new_joint = replace(old, reference=signal) if target == "reference" \
@@ -161,12 +171,30 @@ def _refuse_fixed(key: str, rest: str, kind: str) -> None:
         return
     if parts[1] == "kind":
         raise ChangeRefused(f"{key}: the controller kind cannot change while running")
-    if parts[1] in CONTROLLERS and parts[1] != kind:
+    own = CONTROLLERS.load(kind).kind  # the name of its table (an import path's too)
+    if parts[1] != own and (parts[1] in CONTROLLERS.names() or ":" in parts[1]):
         raise ChangeRefused(f"{key}: this joint runs the {kind} controller; the {parts[1]} "
                             "table would have no effect, it cannot change while running")
     if kind == "rac" and parts[1:] == ["rac", "p"]:
         raise ChangeRefused(f"{key}: p cannot change while running (the RAC's order sizes "
                             "its state and the logged signals)")
+
+
+def _refuse_new_kind(key: str, target: str, new: Any, old: Any, controller_kind: str) -> None:
+    """Refuse, before anything is parsed (and so imported), a table whose ``kind`` would load
+    code: another controller kind, or a signal kind that is neither built in nor the one in
+    use at ``target``."""
+    kind = new.get("kind") if isinstance(new, dict) else None
+    if target == "controller":
+        if isinstance(kind, str) and kind != controller_kind:
+            raise ChangeRefused(f"{key}: the controller kind cannot change while running")
+        return
+    running = old.get("kind", "hold") if isinstance(old, dict) else "hold"
+    if not isinstance(kind, str) or kind == running or kind in SIGNALS.builtins:
+        return  # (not a string: the parser refuses it)
+    raise ChangeRefused(f"{_printable(key)}: a {target} of kind {_printable(kind)} is not a "
+                        "built-in kind: the control channel never loads code (a plugin's kind "
+                        "or an import path is set in the config file)")
 
 
 def _refuse_signal_by_file(key: str, table: Any, target: str) -> None:
@@ -203,77 +231,39 @@ def encode_records(target: int, joint: int, payload: list[float]) -> list[np.nda
     return records
 
 
-# The numeric form of a signal: its kind's code (index in signals.KINDS), then its numbers.
-_SIGNAL_CODES = {kind: float(i) for i, kind in enumerate(signals.KINDS)}
+# The numeric form of a signal: its kind's code (a built-in's index in the registry's list, or
+# PLUGIN_SIGNAL: the plugin kind running at that target), then the numbers of its encode().
+PLUGIN_SIGNAL = -1.0
 
 
 def encode_signal(signal: signals.Signal) -> list[float]:
     """The numeric form of a reference or disturbance (see :func:`decode_signal`)."""
-    if isinstance(signal, signals.Hold):
-        return [_SIGNAL_CODES["hold"], signal.level]
-    if isinstance(signal, signals.Step):
-        return [_SIGNAL_CODES["step"], signal.time, signal.initial, signal.final]
-    if isinstance(signal, signals.Steps):
-        return [_SIGNAL_CODES["steps"], float(len(signal.times)), signal.initial,
-                *signal.times, *signal.values]
-    if isinstance(signal, signals.Ramp):
-        stop = math.inf if signal.stop is None else signal.stop  # None: it rises for ever
-        return [_SIGNAL_CODES["ramp"], signal.slope, signal.start, stop, signal.initial]
-    if isinstance(signal, signals.Sine):
-        return [_SIGNAL_CODES["sine"], signal.amplitude, signal.frequency, signal.phase,
-                signal.offset, signal.start]
-    if isinstance(signal, signals.Cycloid):
-        return [_SIGNAL_CODES["cycloid"], signal.distance, signal.duration, signal.start,
-                signal.initial]
-    if isinstance(signal, signals.Table):
-        return [_SIGNAL_CODES["table"], float(len(signal.times)),
-                0.0 if signal.interpolation == "linear" else 1.0, *signal.times, *signal.values]
-    raise TypeError(f"no numeric form for {type(signal).__name__}")
+    cls = type(signal)
+    builtins = list(SIGNALS.builtins)
+    code = float(builtins.index(cls.kind)) if cls.kind in builtins \
+        and SIGNALS.load(cls.kind) is cls else PLUGIN_SIGNAL
+    return [code, *(float(x) for x in signal.encode())]
 
 
 # ---------------------------------------------------------------------------- inside the loop
 
 
-def decode_signal(values: Any) -> signals.Signal:
-    """The signal of a numeric form (plain numbers; raises ValueError if they do not fit)."""
-    numbers = np.asarray(values, dtype=np.float64)
-    if not numbers.size:
+def decode_signal(values: Any, current: signals.Signal | None = None) -> signals.Signal:
+    """The signal of a numeric form (plain numbers; raises ValueError if they do not fit).
+    ``current`` is the signal running at the target: a plugin's numbers are of its kind."""
+    numbers = np.asarray(values, dtype=np.float64).tolist()  # plain floats for the tick
+    if not numbers:
         raise ValueError("a signal needs numbers")
-    kind = signals.KINDS[_index(float(numbers[0]), len(signals.KINDS), "signal kind")]
-    finite = np.isfinite(numbers)
-    if kind == "ramp" and numbers.size > 3 and numbers[3] == math.inf:
-        finite[3] = True  # a ramp may rise for ever (stop = inf)
-    if not finite.all():
-        raise ValueError(f"a {kind} signal's numbers must be finite")
-    v = numbers.tolist()  # plain floats for the signal's per-tick arithmetic
-    fixed = {"hold": 2, "step": 4, "ramp": 5, "sine": 6, "cycloid": 5}
-    if kind in fixed:
-        if len(v) != fixed[kind]:
-            raise ValueError(f"a {kind} signal has {fixed[kind] - 1} numbers (got {len(v) - 1})")
-        if kind == "hold":
-            return signals.Hold(v[1])
-        if kind == "step":
-            return signals.Step(v[1], v[2], v[3])
-        if kind == "ramp":
-            return signals.Ramp(v[1], v[2], None if v[3] == math.inf else v[3], v[4])
-        if kind == "sine":
-            if not v[2] > 0.0:
-                raise ValueError("a sine's frequency must be > 0")
-            return signals.Sine(v[1], v[2], v[3], v[4], v[5])
-        if not v[2] > 0.0:
-            raise ValueError("a cycloid's duration must be > 0")
-        return signals.Cycloid(v[1], v[2], v[3], v[4])
-    n = _index(v[1], MAX_PAYLOAD, "point count")
-    head = 3
-    if len(v) != head + 2 * n or n < 1:
-        raise ValueError(f"a {kind} signal of {n} points needs {head + 2 * n} numbers "
-                         f"(got {len(v)})")
-    times, levels = tuple(v[head:head + n]), tuple(v[head + n:])
-    if kind == "steps":
-        return signals.Steps(times, levels, v[2])
-    if n > 1 and not (np.diff(numbers[head:head + n]) > 0.0).all():
-        raise ValueError("a table's times must be strictly increasing")
-    return signals.Table(times, levels, ("linear", "hold")[_index(v[2], 2, "interpolation")])
+    if numbers[0] == PLUGIN_SIGNAL:
+        cls = type(current) if current is not None else None
+        if cls is None or SIGNALS.is_builtin(cls):
+            raise ValueError("a plugin signal's numbers, but no plugin signal runs there")
+    else:
+        builtins = list(SIGNALS.builtins)
+        cls = SIGNALS.load(builtins[_index(numbers[0], len(builtins), "signal kind")])
+    if any(v != v for v in numbers):
+        raise ValueError(f"a {cls.kind} signal's numbers must not be NaN")
+    return cls.decode(numbers[1:])
 
 
 def _index(value: float, count: int, what: str) -> int:
@@ -345,9 +335,9 @@ def apply(loop: Any, record: np.ndarray, k: int) -> None:
         if target == CONTROLLER:
             loop.controllers[joint].load_parameters(payload)
         elif target == REFERENCE:
-            loop.references[joint] = decode_signal(payload)
+            loop.references[joint] = decode_signal(payload, loop.references[joint])
         else:
-            loop.disturbances[joint] = decode_signal(payload)
+            loop.disturbances[joint] = decode_signal(payload, loop.disturbances[joint])
     except ValueError as exc:
         if loop.recorder is not None:
             loop.recorder.event("change_refused", tick=k, t=t, message=str(exc))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import enum
 import time
+import traceback
 from collections.abc import Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
@@ -27,6 +28,10 @@ from rtloop.core.safety import SafetyLatch
 from rtloop.core.timing import TimingStats
 from rtloop.errors import ExitCode, FaultError, RtloopError
 from rtloop.system.process import on_stop_signals
+
+# The envelope's checks of what a part gave it, by the part (Loop._failure).
+_ENVELOPE_INPUTS = {"check_sensor": "the driver", "check_command": "the controller",
+                    "voltage": "the controller", "reference": "the reference signal"}
 
 # Per-joint columns of every row (then the controller's ``signal_names``).
 JOINT_COLUMNS = ("reference", "desired", "position", "velocity", "error", "voltage_command",
@@ -306,9 +311,9 @@ class Loop:
             exit_code, reason, message = exc.exit_code, exc.exit_code.name.lower(), str(exc)
         except KeyboardInterrupt:
             exit_code, reason, message = ExitCode.INTERRUPTED, "interrupted", "stopped by SIGINT"
-        except Exception as exc:  # noqa: BLE001 - a bug still ends in a safe stop
-            exit_code, reason = ExitCode.INTERNAL, "internal"
-            message = f"internal error: {type(exc).__name__}: {exc}"
+        except BaseException as exc:  # noqa: BLE001 - a kind's failure, a bug: a safe stop
+            exit_code, message = self._failure(exc)  # (a kind's SystemExit too)
+            reason = exit_code.name.lower()
         self.state = RunState.STOPPING if exit_code in (ExitCode.OK, ExitCode.INTERRUPTED) \
             else RunState.FAULT
         self.latch.trip(message)  # outputs off from here until the next arming
@@ -338,6 +343,38 @@ class Loop:
         if self.state is RunState.STOPPING:
             self.state = RunState.STOPPED
         return result
+
+    def _failure(self, exc: BaseException) -> tuple[ExitCode, str]:
+        """What an exception nobody expected means: the exit code and message of a failure
+        of the part whose code raised it (found in its traceback, off the per-tick path): a
+        controller's or a signal's is exit 6, the driver's (its plant's too) exit 3, a
+        non-number a kind returned (the envelope could not compare it) that kind's code; any
+        other is a bug of rtloop's (exit 1)."""
+        what = f"{type(exc).__name__}: {exc}"
+        t = f" at t = {self.ticks_done * self.period:.3f} s"
+        for frame, _ in traceback.walk_tb(exc.__traceback__):
+            owner = frame.f_locals.get("self", frame.f_locals.get("cls"))
+            if owner is self.driver:
+                return ExitCode.DRIVER, f"the {self.config.driver_kind} driver failed: {what}"
+            part = self._part(owner)
+            if part is not None:
+                return ExitCode.CONTROLLER, f"{part} failed{t}: {what}"
+            if owner is self.envelope and frame.f_code.co_name in _ENVELOPE_INPUTS:
+                source = _ENVELOPE_INPUTS[frame.f_code.co_name]
+                code = ExitCode.DRIVER if source == "the driver" else ExitCode.CONTROLLER
+                return code, f"{source} gave a value that is not a number{t}: {what}"
+        return ExitCode.INTERNAL, f"internal error: {what}"
+
+    def _part(self, owner: Any) -> str | None:
+        """``owner`` (the ``self`` or ``cls`` of a frame) as the run's controller or signal it
+        is (by the joint), else None."""
+        for joints, what in ((self.controllers, "controller"), (self.references, "reference"),
+                             (self.disturbances, "disturbance")):
+            for j, part in enumerate(joints):
+                if owner is part or owner is type(part):
+                    kind = getattr(part, "kind", "") or type(part).__qualname__
+                    return f"joint {self.joints[j].name}: the {kind} {what}"
+        return None
 
     def reset(self) -> None:
         """Clear a latched fault (the operator's explicit reset): the loop can run again."""

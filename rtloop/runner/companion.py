@@ -1,10 +1,9 @@
 """The companion process of a run: everything but the tick and the driver.
 
-``python -m rtloop.runner.companion --dir DIR --loop-pid PID --config FILE [--set K=V ...] [--log
-PATH]
-[--telemetry ENDPOINT] [--control ENDPOINT] [--progress-fd FD] [--duration S]``, started and
-stopped by :class:`rtloop.runner.session.RunSession`. It attaches to the run's two rings in DIR
-(:mod:`rtloop.core.ring`), then:
+``python -m rtloop.runner.companion --dir DIR --loop-pid PID --config FILE [--config-name NAME]
+[--log PATH] [--telemetry ENDPOINT] [--control ENDPOINT] [--progress-fd FD] [--duration S]``,
+started and stopped by :class:`rtloop.runner.session.RunSession`. It attaches to the run's two
+rings in DIR (:mod:`rtloop.core.ring`), then:
 
 - writes the run log (:class:`rtloop.runner.runlog.Recorder`, header from ``DIR/header.msgpack``);
 - publishes telemetry (:class:`rtloop.runner.telemetry.Publisher`) with the loop's live timing
@@ -12,9 +11,9 @@ figures,
   rebuilt here from the timing each row carries;
 - drives the progress line (:mod:`rtloop.runner.progress`) on the terminal's fd it was given;
 - serves the control channel (:mod:`rtloop.runner.control_channel`): status and live gets from the
-rows
-  it reads, stop and changes into the in-ring; the config is parsed here (the file and the same
-  overrides), so parsing and scipy work for a change never run in the loop's process;
+  rows it reads, stop and changes into the in-ring; the config is parsed here (FILE: what the
+  run's config was made of, from a file or a dict, after its overrides, with NAME for messages
+  and relative paths), so parsing and scipy work for a change never run in the loop's process;
 - runs the one ZAP authenticator for both CURVE sockets
 (:func:`rtloop.system.security.secure_server`):
   a handshake flood costs this process, not the loop's.
@@ -200,12 +199,7 @@ class Companion:
 
         args = self.args
         try:
-            if args.identify:  # the effective config of `rtloop identify`, as it loaded it
-                from rtloop.identify.config import load_identify_config
-
-                config, _ = load_identify_config(args.config, args.set or [])
-            else:
-                config = load_config(args.config, args.set or [])
+            config = load_config(args.config, name=args.config_name)
         except ConfigError as exc:
             raise _NotReady(f"config error: {exc}", 2) from None
         context: zmq.Context = zmq.Context.instance()
@@ -357,10 +351,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                                      description="the companion process of an rtloop run")
     parser.add_argument("--dir", required=True, help="the run's ring directory")
     parser.add_argument("--loop-pid", type=int, required=True)
-    parser.add_argument("--config", required=True)
-    parser.add_argument("--set", action="append", metavar="KEY=VALUE")
-    parser.add_argument("--identify", action="store_true",
-                        help="the config is an `rtloop identify` one")
+    parser.add_argument("--config", required=True,
+                        help="the run's config as it was made (overrides applied), as TOML")
+    parser.add_argument("--config-name", help="the config's own name, for messages and "
+                                              "relative paths")
     parser.add_argument("--log")
     parser.add_argument("--telemetry", metavar="ENDPOINT")
     parser.add_argument("--control", metavar="ENDPOINT")

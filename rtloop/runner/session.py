@@ -46,6 +46,8 @@ from rtloop.core import ring
 from rtloop.core.changes import CHANGE_FLOATS
 from rtloop.errors import ExitCode
 from rtloop.runner.runlog import plain, run_header
+from rtloop.settings.declare import write_toml
+from rtloop.system.launch import child_environment
 
 RING_FULL = "the run log's ring is full: the recorder fell behind"
 LOCKSTEP_FULL_WAIT = 30.0  # s a lockstep tick waits for the companion before it is a fault
@@ -205,15 +207,11 @@ class Companion:
         self.stderr_path = directory / "companion.err"
 
     def start(self) -> None:
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parent.parent)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"]
-                                    if env.get("PYTHONPATH") else "")
         with open(self.stderr_path, "wb") as err:
             self.process = subprocess.Popen(
                 [sys.executable, "-m", "rtloop.runner.companion", *self.argv],
                 stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE, stderr=err, env=env,
+                stdout=subprocess.PIPE, stderr=err, env=child_environment(),
                 pass_fds=(self.progress_fd,) if self.progress_fd is not None else (),
                 start_new_session=True)
 
@@ -314,10 +312,7 @@ class SessionOptions:
     control: str | bool | None = None  # --control [ENDPOINT]
     progress: bool = False  # stdout is a terminal
     ring_seconds: float = RING_SECONDS
-    # An `rtloop identify` config ([identify] sets the reference and duration): the companion
-    # loads it as the command did; ``header`` goes into the run log's header as it is.
-    identify: bool = False
-    header: dict[str, Any] = dataclasses.field(default_factory=dict)
+    header: dict[str, Any] = dataclasses.field(default_factory=dict)  # into the log's header
 
 
 class StartError(Exception):
@@ -333,12 +328,15 @@ class RunSession:
 
     ``with RunSession(config, options) as session: result = session.run()``; ``notes`` are
     the lines to print before the run (endpoints), ``warnings`` those for stderr.
+
+    ``config`` is validated (:class:`rtloop.config.schema.Config`), from a file or a dict; the
+    companion gets what it was made of (``config.raw``, written as TOML beside the rings, with
+    ``config.file`` as the name its messages and relative paths go by) and parses it with the
+    same schema, so it resolves every kind as this process did.
     """
 
-    def __init__(self, config: Any, options: SessionOptions, config_file: str = "",
-                 overrides: Sequence[str] = ()) -> None:
+    def __init__(self, config: Any, options: SessionOptions) -> None:
         self.config, self.options = config, options
-        self.config_file, self.overrides = config_file or config.file, list(overrides)
         self.stack = contextlib.ExitStack()
         self.loop: Any = None
         self.recorder: RingRecorder | None = None
@@ -406,14 +404,12 @@ class RunSession:
             header = {**run_header(config, loop.columns), **options.header}
             (directory / "header.msgpack").write_bytes(msgpack.packb(plain(header),
                                                                      use_bin_type=True))
-        except (OSError, ValueError) as exc:
+            write_toml(config.raw, directory / "config.toml")
+        except (OSError, ValueError, TypeError) as exc:
             raise StartError(f"cannot make the run's rings: {exc}", ExitCode.LOG) from None
         argv = ["--dir", str(directory), "--loop-pid", str(os.getpid()),
-                "--duration", repr(config.run.duration), "--config", self.config_file]
-        for o in self.overrides:
-            argv += ["--set", o]
-        if options.identify:
-            argv.append("--identify")
+                "--duration", repr(config.run.duration),
+                "--config", str(directory / "config.toml"), "--config-name", config.file]
         if options.log_path:
             argv += ["--log", str(options.log_path)]
         if telemetry.enabled:

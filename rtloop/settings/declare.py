@@ -32,7 +32,7 @@ import os
 import stat
 import tomllib
 import typing
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -167,19 +167,13 @@ class Section:
         for name in list(self.data):
             yield name, self.section(name)
 
-    def choose(self, registry: Mapping[str, Callable[[Section], Any]], default: str | None = None,
-               ) -> tuple[str, Any]:
-        """Read ``kind``, then let that kind parse its own table ``[<this>.<kind>]``.
-
-        The tables of the other registered kinds are allowed, and validated too, so that a typo
-        there does not wait for the day someone switches kinds.
-        """
-        kind = self.string("kind", default if default is not None else _MISSING,
-                           choices=sorted(registry))
-        for other in registry:
-            if other != kind and self.has(other):
-                registry[other](self.section(other))
-        return kind, registry[kind](self.section(kind))
+    def choose(self, registry: Any, declared: type, *args: Any) -> tuple[str, Any]:
+        """Read ``kind`` (the key ``declared`` declares), then let that kind parse its own
+        table (``[<this>.<kind>]``); ``args`` go to its parser. ``registry`` is the family's
+        :class:`rtloop.settings.registry.Registry`, which also validates the tables of the other
+        kinds present here, so that a typo there does not wait for the day someone switches
+        kinds."""
+        return registry.choose(self, declared, *args)
 
     def finish(self) -> None:
         """Reject any key of this table that nothing read."""
@@ -407,18 +401,20 @@ T = TypeVar("T")
 def setting(default: Any, doc: str, *, gt: float | None = None, ge: float | None = None,
             lt: float | None = None, le: float | None = None,
             choices: Sequence[str] | None = None, length: int | None = None,
-            min_length: int = 0) -> Any:
+            min_length: int = 0, kinds: Any = None) -> Any:
     """One key of a table, declared as a dataclass field: its default (``dataclasses.MISSING``:
     required; ``None`` on an optional ``X | None`` field: unset), bounds (numbers, and each
     element of an array of numbers), choices (strings), the length of an array, and a one-line
-    doc."""
+    doc. ``kinds``: a ``kind`` key, whose value the family's registry
+    (:class:`rtloop.settings.registry.Registry`) resolves: its built-ins, installed plugins and
+    import paths (read as a string here; the key reference lists the built-ins)."""
     bounds = {"gt": gt, "ge": ge, "lt": lt, "le": le}
     if isinstance(default, (list, tuple)):
         default = tuple(default)  # a frozen dataclass's default must not be shared mutable
     return dataclasses.field(default=default, metadata={
         "doc": doc, "bounds": {k: v for k, v in bounds.items() if v is not None},
         "choices": tuple(choices) if choices is not None else None,
-        "length": length, "min_length": min_length})
+        "length": length, "min_length": min_length, "kinds": kinds})
 
 
 def declared_keys(cls: type) -> dict[str, dataclasses.Field]:
@@ -530,6 +526,9 @@ def key_reference(table: str, cls: type) -> str:
             limits.append(f"at least {f.metadata['min_length']} elements")
         if f.metadata["choices"]:
             limits.append("one of " + ", ".join(map(toml_value, f.metadata["choices"])))
+        if f.metadata.get("kinds") is not None:
+            limits.append("one of " + ", ".join(map(toml_value, f.metadata["kinds"].builtins))
+                          + ", an installed plugin's name, or \"package.module:Class\"")
         rows.append((left, f"{note} ({'; '.join(limits)})" if limits else note))
     width = max(len(left) for left, _ in rows)
     return "\n".join([f"[{table}]", *(f"{left.ljust(width)}  # {note}" for left, note in rows)])

@@ -1,10 +1,9 @@
 """``[driver] kind``: which backend talks to the rig, declared once.
 
-Below the schema and the emulator alike: the schema (:mod:`rtloop.config.schema`) chooses the
-backend
-of this kind from the registry (:mod:`drivers.registry`, whose kinds a test holds equal to
-:data:`DRIVER_KINDS`), and the emulator, which may not import the drivers, reads the same key to
-serve the card or the CAN drives.
+Below the schema and the emulator alike: the schema (:mod:`rtloop.config.schema`) resolves the
+kind through the drivers' registry (:data:`rtloop.settings.registry.DRIVERS`: the built-ins,
+installed plugins, an import path), and the emulator, which may not import the drivers, reads
+the same key as a string to serve the card or the CAN drives.
 """
 
 from __future__ import annotations
@@ -12,9 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from rtloop.settings.declare import setting
-
-# The registry's kinds, sorted as Section.choose lists them in its message.
-DRIVER_KINDS = ("can", "comedi", "daq", "inprocess")
+from rtloop.settings.registry import DRIVERS
 
 
 @dataclass(frozen=True)
@@ -23,4 +20,4 @@ class DriverSettings:
 
     kind: str = setting("inprocess", "the plant in this process, a card (daq: emulated, "
                                      "comedi: real), VESC drives (can)",
-                        choices=DRIVER_KINDS)
+                        kinds=DRIVERS)

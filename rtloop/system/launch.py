@@ -8,6 +8,9 @@ it is ready by printing one JSON line with ``"ready": true`` (and whatever it wa
 e.g. its ``endpoint``) on stdout, and nothing more there (the pipe is not read after that
 line); its stderr goes to a file in the same directory, whose tail is quoted if it dies.
 The child ends with its parent (``--exit-with-parent``), so a killed run leaves none behind.
+Its ``PYTHONPATH`` is this process's ``sys.path`` (:func:`child_environment`), so it imports
+what this one does: a plugin's kind, or a ``package.module:Class`` of a config, resolves in
+the child as it did here, wherever this process found it.
 ``stop()`` waits ``stop_grace`` for the child to end by itself, then sends SIGTERM, then SIGKILL
 after ``stop_timeout``, and removes the directory (with ``echo_stderr``, after printing what the
 child said there: the CAN drives' counters).
@@ -36,6 +39,20 @@ from typing import Any
 
 from rtloop.errors import DriverError
 from rtloop.settings.declare import write_toml
+
+
+def child_environment() -> dict[str, str]:
+    """This process's environment for a child of the run (the companion, an emulator), with
+    ``PYTHONPATH`` set to this process's ``sys.path`` in its order (the current directory for
+    its empty entry): the child finds every module and installed plugin this process finds,
+    those of directories added to ``sys.path`` at run time too (the kinds of a config resolve
+    the same way in every process of a run)."""
+    entries: list[str] = []
+    for entry in sys.path:
+        entry = entry or os.getcwd()
+        if isinstance(entry, str) and entry not in entries:
+            entries.append(entry)
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(entries)}
 
 
 class EmulatorProcess:
@@ -73,7 +90,7 @@ class EmulatorProcess:
         with open(self.log_path, "wb") as log:
             self.process = subprocess.Popen(argv, stdin=subprocess.DEVNULL,
                                             stdout=subprocess.PIPE, stderr=log,
-                                            start_new_session=True)
+                                            env=child_environment(), start_new_session=True)
         deadline = time.monotonic() + self.ready_timeout
         line = b""
         out = self.process.stdout

@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import signal
 import struct
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import BinaryIO
@@ -27,7 +28,12 @@ DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
 @contextmanager
 def on_stop_signals(handler: Callable[[str], None]) -> Iterator[None]:
     """While inside, each of :data:`STOP_SIGNALS` calls ``handler(name)`` (e.g. "SIGTERM"); an
-    exception the handler raises comes out of whatever the main thread was blocked in."""
+    exception the handler raises comes out of whatever the main thread was blocked in. In
+    another thread (``rtloop.run`` from a worker thread), where Python takes no signal
+    handler, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
 
     def on_signal(signum: int, _frame: object) -> None:
         handler(signal.Signals(signum).name)

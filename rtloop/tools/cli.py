@@ -126,7 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = SessionOptions(log_path=log_path, telemetry=args.telemetry,
                              control=args.control, progress=sys.stdout.isatty(),
                              ring_seconds=args.ring_seconds)
-    session = RunSession(config, options, args.config, overrides)
+    session = RunSession(config, options)
     try:
         result = session.run_and_tell()
     except StartError as exc:
@@ -575,7 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
     vesc_dbc.add_arguments(dbc)
     dbc.set_defaults(func=vesc_dbc.run)
 
-    from emulator.server import add_arguments
+    from emulator import add_arguments
 
     emu = sub.add_parser("emulator", help="serve the emulated card or CAN drive, and "
                                           "its plant")

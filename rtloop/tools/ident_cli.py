@@ -242,9 +242,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
     if note := _hold_note(config, settings):
         print(note)
     options = SessionOptions(log_path=Path(args.log) if args.log else None,
-                             progress=sys.stdout.isatty(), identify=True,
+                             progress=sys.stdout.isatty(),
                              header={"identify": settings_record(settings)})
-    session = RunSession(config, options, args.config, overrides)
+    session = RunSession(config, options)
     experiment: dict[str, OnlineArxEstimator] = {}
 
     def attach(started: RunSession) -> None:
