@@ -27,6 +27,7 @@ from rtloop.core.envelope import Envelope, clamp  # noqa: F401 - clamp: the volt
 from rtloop.core.safety import SafetyLatch
 from rtloop.core.timing import TimingStats
 from rtloop.errors import ExitCode, FaultError, RtloopError
+from rtloop.settings.registry import CONTROLLERS, SIGNALS
 from rtloop.system.process import on_stop_signals
 
 # The envelope's checks of what a part gave it, by the part (Loop._failure).
@@ -367,13 +368,17 @@ class Loop:
 
     def _part(self, owner: Any) -> str | None:
         """``owner`` (the ``self`` or ``cls`` of a frame) as the run's controller or signal it
-        is (by the joint), else None."""
+        is (by the joint; or by its base class, a controller of every joint), else None."""
         for joints, what in ((self.controllers, "controller"), (self.references, "reference"),
                              (self.disturbances, "disturbance")):
             for j, part in enumerate(joints):
                 if owner is part or owner is type(part):
                     kind = getattr(part, "kind", "") or type(part).__qualname__
                     return f"joint {self.joints[j].name}: the {kind} {what}"
+        for registry in (CONTROLLERS, SIGNALS):
+            cls = owner if isinstance(owner, type) else type(owner)
+            if issubclass(cls, registry.base_classes()):
+                return f"the {getattr(cls, 'kind', '') or cls.__qualname__} {registry.family}"
         return None
 
     def reset(self) -> None:
