@@ -25,8 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
-
 from drivers.base import Driver, Sample, check_rails
 from emulator.drive import Drive
 from emulator.output import OutputStage, output_params
@@ -34,6 +32,7 @@ from emulator.plant import make_plant
 from emulator.sensors import Adc, SensorChain, ai_ranges, check_ranges, sensor_params
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, read_setting, setting
+from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
 from rtloop.settings.rig import motor_bound
 from rtloop.wire.daq import (
     amplifier_output,
@@ -101,6 +100,8 @@ class InProcessDriver(Driver):
     # Every interface: the plant's emulated drives (emulator.drive) take them, as far as the
     # plant allows (checked at load too: emulator.plant.plant_interfaces).
     command_interfaces = NAMES
+    parse = staticmethod(parse)
+    tables = {"sensors": InProcessSensors, "output": InProcessOutput}
 
     def __init__(self, params: InProcessParams, config) -> None:
         self.params = params

@@ -150,7 +150,7 @@ def test_its_parameter_form_round_trips_and_a_load_keeps_the_state(output):
     config = built(output)
     law = make_rig_controller(config.controller_kind, config.controller, PERIOD, 2)
     assert isinstance(law, ComputedTorqueController) and law.kind == "computed_torque"
-    assert CONTROLLERS["computed_torque"][1] is ComputedTorqueController
+    assert CONTROLLERS.load("computed_torque") is ComputedTorqueController
     assert law.command_interface == output
     assert law.params == config.controller  # the numeric form decodes to the params
     assert law.parameters() == tuple(ComputedTorqueController.encode(config.controller, PERIOD))

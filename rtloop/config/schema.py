@@ -40,6 +40,7 @@ from rtloop.settings.declare import (
 from rtloop.settings.driver_settings import DriverSettings
 from rtloop.settings.interfaces import INTERFACES, NAMES, VOLTAGE
 from rtloop.settings.names import joint_name_problem
+from rtloop.settings.registry import DRIVERS
 from rtloop.settings.run_settings import RunSettings, parse_run
 from rtloop.system import endpoints
 
@@ -214,7 +215,7 @@ def check_output(kind: str, params: Any, controller_key: str, joint: Section,
     actuator takes."""
     from rtloop.control import CONTROLLERS
 
-    output = CONTROLLERS[kind][1].output_interface(params)
+    output = CONTROLLERS.load(kind).output_interface(params)
     if output != actuator.command:
         key = f"{controller_key}.{kind}.output" if _has_output(kind) else f"{controller_key}.kind"
         raise joint.error("actuator.command", f"the actuator takes {actuator.command}, the "
@@ -225,7 +226,7 @@ def _has_output(kind: str) -> bool:
     """Whether the controller ``kind``'s table declares an ``output`` key."""
     from rtloop.control import CONTROLLERS
 
-    keys = CONTROLLERS[kind][1].keys
+    keys = CONTROLLERS.load(kind).keys
     return keys is not None and "output" in {f.name for f in dataclasses.fields(keys)}
 
 
@@ -298,7 +299,7 @@ def _check_rig_controller(top: Section, kind: str, params: Any,
     from rtloop import control
 
     s = top.section("controller")
-    cls = control.CONTROLLERS[kind][1]
+    cls = control.CONTROLLERS.load(kind)
     assert issubclass(cls, control.JointsController)  # parse_rig_controller chose it
     problem = cls.joints_problem(params, len(joints))
     if problem is not None:
@@ -356,7 +357,7 @@ def _check_emulator_tables(part: Any, driver: Any) -> None:
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    from drivers.registry import DRIVERS, check_clock
+    from drivers.registry import check_clock
     from emulator import plant as plants
     from emulator.config import EmulatorConfig, parse_emulator
     from rtloop.settings.rig import parse_rig, resolve_include
@@ -369,7 +370,7 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
     plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
-    driver_kind, driver = driver_section.choose(DRIVERS, default=DriverSettings.kind)
+    driver_kind, driver = driver_section.choose(DRIVERS, DriverSettings)
     driver_section.finish()
     check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
     rig_kind, rig_params = _parse_rig_controller(top, run.period)
@@ -402,8 +403,11 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                   control, telemetry, rig_table, emulator, rig_kind, rig_params, plant_table)
 
 
-def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
-    """Read, override and validate a config file. Raises ConfigError naming file and key."""
-    file = str(path)
+def load_config(path: str | Path, overrides: Sequence[str] = (),
+                name: str | None = None) -> Config:
+    """Read, override and validate a config file. Raises ConfigError naming file and key;
+    ``name`` is the file to name in messages and to resolve relative paths from (a run's copy
+    of a config gives the original's)."""
+    file = name or str(path)
     data = apply_overrides(read_toml(path), overrides, file)
     return parse_config(data, file)

@@ -1,44 +1,33 @@
-"""Controllers, chosen by ``kind``: one instance per joint (``[joints.<name>.controller]``), or
-one across every joint of the rig (``[controller]``, and then no joint has a controller table).
+"""Controllers, chosen by ``kind``: one instance per joint in ``[joints.<name>.controller]``, or
+one law across every joint in ``[controller]``.
 
 Every kind is a subclass of :class:`rtloop.control.base.Controller` (a joint's law) or of
 :class:`rtloop.control.base.JointsController` (a law across joints): the interface, its
-defaults and the numeric parameter form that run-time changes load (see there), registered
-below with the parser of its table.
+defaults and the numeric parameter form that run-time changes load (see there), resolved by
+the controllers' registry, :data:`rtloop.settings.registry.CONTROLLERS`: the built-ins,
+installed plugins (entry-point group ``rtloop.controllers``) and import paths
+``package.module:Class``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import MISSING, dataclass
 from typing import Any
 
-from rtloop.control import computed_torque, forward, inner_loop, pd, pid, rac
-from rtloop.control.base import Controller, JointsController, Parameterised
+from rtloop.control.base import Controller, JointsController
 from rtloop.control.reference_model import InnerLoopSettings
-from rtloop.settings.declare import Section, read_setting, setting
+from rtloop.settings.declare import Section, setting
+from rtloop.settings.registry import CONTROLLERS, KindError
 
-__all__ = ["CONTROLLERS", "Controller", "ControllerSettings", "JointsController",
-           "RigControllerSettings", "across_joints", "make_controller", "make_rig_controller",
-           "parse_controller", "parse_rig_controller"]
-
-# kind -> (parse(section, period) -> params, the class built from them: a Controller subclass,
-# one per joint, or a JointsController subclass, one for the rig)
-CONTROLLERS: dict[str, tuple[Callable[[Section, float], Any], type[Parameterised]]] = {
-    "rac": (rac.parse, rac.RobustAdaptiveController),
-    "without_rac": (inner_loop.parse, inner_loop.InnerLoopController),
-    "pid": (pid.parse_pid, pid.PidController),
-    "pd_gravity": (pid.parse_pd_gravity, pid.PdGravityController),
-    "pd": (pd.parse, pd.PdRegulator),  # the identification experiment's regulator
-    "forward": (forward.parse, forward.ForwardController),  # for a drive's own position loop
-    "computed_torque": (computed_torque.parse, computed_torque.ComputedTorqueController),
-}
+__all__ = ["Controller", "ControllerSettings", "JointsController", "RigControllerSettings",
+           "across_joints", "make_controller", "make_rig_controller", "parse_controller",
+           "parse_rig_controller"]
 
 
 def across_joints(kind: str) -> bool:
     """Whether ``kind`` is a law across every joint (declared in ``[controller]``)."""
-    return issubclass(CONTROLLERS[kind][1], JointsController)
+    return issubclass(CONTROLLERS.load(kind), JointsController)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -48,7 +37,7 @@ class ControllerSettings(InnerLoopSettings):
     sit in the sub-table named after it (``[joints.<name>.controller.rac]``)."""
 
     kind: str = setting(MISSING, "the law; its keys: [joints.NAME.controller.<kind>]",
-                        choices=sorted(k for k in CONTROLLERS if not across_joints(k)))
+                        kinds=CONTROLLERS)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -57,54 +46,69 @@ class RigControllerSettings:
     its keys sit in the sub-table named after its ``kind`` (``[controller.computed_torque]``)."""
 
     kind: str = setting(MISSING, "the law across joints; its keys: [controller.<kind>]",
-                        choices=sorted(k for k in CONTROLLERS if across_joints(k)))
+                        kinds=CONTROLLERS)
 
 
-def _read_kind(s: Section, cls: type, across: bool) -> str:
-    """The ``kind`` of a controller table; a law of the other sort is told where it belongs."""
+def _check_sort(s: Section, across: bool) -> None:
+    """A law of the other sort is told where it belongs."""
     raw = s.raw("kind", None)
-    if isinstance(raw, str) and raw in CONTROLLERS and across_joints(raw) != across:
-        if across:
-            raise s.error("kind", f"{raw!r} is one joint's law: [joints.NAME.controller] kind = "
-                                  f"{raw!r} (a [controller] table is a law across every joint)")
+    if not isinstance(raw, str):
+        return
+    try:
+        other_sort = across_joints(raw) != across
+    except KindError:
+        return  # the registry's own message, when the kind is read
+    if other_sort and across:
+        raise s.error("kind", f"{raw!r} is one joint's law: [joints.NAME.controller] kind = "
+                              f"{raw!r} (a [controller] table is a law across every joint)")
+    if other_sort:
         raise s.error("kind", f"{raw!r} is a law across every joint: declare it once for the "
                               f"rig, [controller] kind = {raw!r}")
-    return read_setting(cls, s, "kind")
 
 
-def _parse(s: Section, period: float, kind: str, across: bool) -> Any:
-    for other, (parse, _) in CONTROLLERS.items():  # validate the other kinds' tables too
-        if other != kind and across_joints(other) == across and s.has(other):
-            parse(s, period)
-    params = CONTROLLERS[kind][0](s, period)
+def _parse(s: Section, period: float, declared: type, joints: int | None) -> tuple[str, Any]:
+    """A controller table of either sort: its kind, its params (the other kinds' sub-tables
+    present are validated too). A plugin's parser, design work or constructor that raises is a
+    ConfigError naming the table."""
+    _check_sort(s, across=joints is not None)
+    kind, params = CONTROLLERS.choose(s, declared, period)
     s.finish()
+    cls = CONTROLLERS.load(kind)
+    with CONTROLLERS.guard(cls, s, cls.kind, "its design (encode)"):
+        numbers = [float(x) for x in cls.encode(params, period)]
     # The design (ZOH, ...) of extreme but finite values can still overflow: refuse it here,
     # with the file and key, rather than when the loop builds the controller.
-    if not all(math.isfinite(x) for x in CONTROLLERS[kind][1].encode(params, period)):
-        raise s.error(kind, "the controller designed from these values has non-finite numbers "
-                            "(a gain too large?)")
-    return params
+    if not all(math.isfinite(x) for x in numbers):
+        raise s.error(cls.kind, "the controller designed from these values has non-finite "
+                                "numbers (a gain too large?)")
+    if not CONTROLLERS.is_builtin(cls):  # a plugin's constructor fails here, not in the loop
+        with CONTROLLERS.guard(cls, s, "kind", "its constructor"):
+            if joints is None:
+                cls(params, period)
+            elif joints:
+                cls(params, period, joints)
+    return kind, params
 
 
 def parse_controller(s: Section, period: float) -> tuple[str, Any]:
     """Validate a joint's ``controller`` table: its ``kind``, shared keys and its sub-table."""
-    kind = _read_kind(s, ControllerSettings, across=False)
-    return kind, _parse(s, period, kind, across=False)
+    return _parse(s, period, ControllerSettings, None)
 
 
-def parse_rig_controller(s: Section, period: float) -> tuple[str, Any]:
-    """Validate the ``[controller]`` table of a law across joints: ``kind`` and its sub-table."""
-    kind = _read_kind(s, RigControllerSettings, across=True)
-    return kind, _parse(s, period, kind, across=True)
+def parse_rig_controller(s: Section, period: float, joints: int = 0) -> tuple[str, Any]:
+    """Validate the ``[controller]`` table of a law across ``joints`` joints."""
+    return _parse(s, period, RigControllerSettings, joints)
 
 
 def make_controller(kind: str, params: Any, period: float) -> Controller:
-    cls = CONTROLLERS[kind][1]
+    """The controller ``kind`` (as the config names it) built from its validated params."""
+    cls = CONTROLLERS.load(kind)
     assert issubclass(cls, Controller)
     return cls(params, period)
 
 
 def make_rig_controller(kind: str, params: Any, period: float, joints: int) -> JointsController:
-    cls = CONTROLLERS[kind][1]
+    """The law across joints ``kind`` built from its validated params for ``joints`` joints."""
+    cls = CONTROLLERS.load(kind)
     assert issubclass(cls, JointsController)
     return cls(params, period, joints)

@@ -1,7 +1,7 @@
-"""The controller interface, enforced: every kind of :data:`rtloop.control.CONTROLLERS` is a
-subclass of :class:`Controller` (one joint's law) or of :class:`JointsController` (a law across
-every joint), both of :class:`Parameterised`, which holds the defaults and the parameter
-mechanism.
+"""The controller interface, enforced: every kind of the controllers' registry
+(:data:`rtloop.settings.registry.CONTROLLERS`) is a subclass of :class:`Controller` (one joint's
+law) or of :class:`JointsController` (a law across every joint), both of :class:`Parameterised`,
+which holds the defaults and the parameter mechanism.
 
 A controller's parameters have two forms:
 
@@ -22,10 +22,10 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
-from rtloop.settings.declare import declared_keys
+from rtloop.settings.declare import Section, declared_keys, read_settings
 from rtloop.settings.interfaces import VOLTAGE
 
 _BOUNDS = (("gt", operator.gt, ">"), ("ge", operator.ge, ">="), ("lt", operator.lt, "<"),
@@ -74,11 +74,34 @@ class Parameterised:
     the config's parser applies, from the one declaration. ``command_interface`` is what it
     outputs (:mod:`rtloop.settings.interfaces`), checked at load against each joint's actuator:
     a class's default, or per instance (:meth:`output_interface` of its params).
+
+    A kind of one's own (an installed plugin in the entry-point group ``rtloop.controllers``,
+    or ``kind = "package.module:Class"`` in the config) is such a subclass: ``kind`` is its
+    name and the name of its table (``[joints.<name>.controller.<kind>]``, or
+    ``[controller.<kind>]`` for a law across joints); ``parse(s, period)`` (a classmethod; ``s``
+    is the whole controller table, whose ``K``, ``K0`` are shared) makes the params, by default
+    ``keys`` read from that table; ``tables`` declares its sub-tables, if any, for ``rtloop
+    settings``. ``rtloop.testing.check_controller`` runs the contract the built-ins pass. A
+    parser, design or constructor that raises is a config error naming the key (exit 2); a
+    step that raises or returns a non-finite command ends the run in a safe stop with exit 6;
+    one that takes too long is an overrun under ``[run.overrun]``.
     """
 
     kind: ClassVar[str] = ""
     keys: ClassVar[type | None] = None
     command_interface: str = VOLTAGE
+    tables: ClassVar[Mapping[str, type]] = {}
+    # what a kind must write itself (the registry refuses a class that does not)
+    required: ClassVar[tuple[str, ...]] = ("layout", "encode", "decode", "_load", "reset")
+
+    @classmethod
+    def parse(cls, s: Section, period: float) -> Any:
+        """The validated params of the controller table ``s``: by default ``keys`` read from
+        the kind's own table ``[<s>.<kind>]`` (None without keys), unknown keys refused."""
+        table = s.section(cls.kind)
+        params = read_settings(cls.keys, table) if cls.keys is not None else None
+        table.finish()
+        return params
 
     def _start(self, params: Any, period: float) -> None:
         """Take ``params`` as a change would (encode, then load), then reset."""
@@ -192,6 +215,7 @@ class Controller(Parameterised):
     """
 
     signal_names: tuple[str, ...] = ()
+    required: ClassVar[tuple[str, ...]] = (*Parameterised.required, "step")
 
     def __init__(self, params: Any, period: float) -> None:
         self.desired = 0.0
@@ -228,6 +252,7 @@ class JointsController(Parameterised):
     """
 
     signal_names: tuple[str, ...] = ()
+    required: ClassVar[tuple[str, ...]] = (*Parameterised.required, "update")
 
     def __init__(self, params: Any, period: float, joints: int) -> None:
         self.joints = joints

@@ -159,6 +159,7 @@ class ComputedTorqueController(JointsController):
 
     kind = "computed_torque"
     keys = ComputedTorqueSettings
+    parse = staticmethod(parse)
     signal_names = ("desired_velocity", "xi", "xi_dot", "acceleration", "torque", "integral")
 
     def __init__(self, params: ComputedTorqueParams, period: float, joints: int) -> None:

@@ -35,6 +35,7 @@ class ForwardController(Controller):
 
     kind = "forward"
     keys = ForwardParams
+    parse = staticmethod(parse)
     command_interface = "position"
 
     @classmethod
