@@ -44,6 +44,7 @@ import contextlib
 import contextvars
 import dataclasses
 import difflib
+import functools
 import importlib
 import re
 from collections.abc import Iterator, Mapping, Sequence
@@ -61,6 +62,15 @@ MAX_KIND = 200  # characters of a kind: a name or an import path
 # Set while the control channel prepares a run-time change: only kinds already loaded (and the
 # built-ins, rtloop's own code) resolve; a plugin or an import path is never imported then.
 _NO_NEW_CODE: contextvars.ContextVar[bool] = contextvars.ContextVar("no_new_code", default=False)
+
+
+@functools.cache
+def _entry_points() -> Any:
+    """Every installed distribution's entry points, scanned once for the four families (a
+    scan reads every distribution's metadata on ``sys.path``: tens of milliseconds)."""
+    from importlib.metadata import entry_points
+
+    return entry_points()
 
 
 class KindError(ValueError):
@@ -149,17 +159,16 @@ class Registry:
         installed distributions costs tens of milliseconds); a name two distributions claim
         with different classes has both."""
         if self._plugins is None:
-            from importlib.metadata import entry_points
-
             found: dict[str, list[Plugin]] = {}
-            for point in entry_points(group=self.group):
+            for point in _entry_points().select(group=self.group):
                 dist = getattr(point, "dist", None)
                 plugin = Plugin(point.name, point.value,
                                 f"{dist.name} {dist.version}" if dist is not None else "?")
                 same = found.setdefault(point.name, [])
                 if all(p.target != plugin.target for p in same):  # a path seen twice: once
                     same.append(plugin)
-            self._plugins = {name: tuple(p) for name, p in sorted(found.items())}
+            self._plugins = {name: tuple(sorted(p, key=lambda p: p.distribution))
+                             for name, p in sorted(found.items())}
         return self._plugins
 
     def names(self) -> list[str]:
@@ -169,6 +178,7 @@ class Registry:
     def refresh(self) -> None:
         """Forget the installed plugins and the loaded classes (after ``sys.path`` changed)."""
         self._plugins, self._classes = None, {}
+        _entry_points.cache_clear()
 
     def loaded(self) -> dict[str, type[Any]]:
         """The kinds this process has loaded so far, by the name a config gave."""
@@ -271,7 +281,8 @@ class Registry:
         if base is None or base is cls:
             names = " or ".join(f"{b.__module__}.{b.__qualname__}" for b in bases)
             raise KindError(f"{origin}: {cls.__qualname__} is not a subclass of {names}")
-        missing = [m for m in getattr(base, "required", ())
+        # what the base itself lists (a base that lists none, say a subclass of another, none)
+        missing = [m for m in vars(base).get("required", ())
                    if _function(getattr(cls, m, None)) is _function(getattr(base, m, None))]
         if missing:
             raise KindError(f"{origin}: {cls.__qualname__} does not implement "
@@ -293,12 +304,17 @@ class Registry:
                             "another kind (its table would be that kind's): choose another")
 
     def _is_kind(self, kind: str, cls: type) -> bool:
-        """Whether the registered kind ``kind`` is ``cls`` (an import path to a built-in or
-        an installed plugin's class is that kind, by another name)."""
-        try:
-            return self.load(kind) is cls
-        except KindError:
-            return False
+        """Whether the registered kind ``kind`` (a built-in, or one of the installed plugins
+        of that name) is ``cls``: an import path to its class is that kind, by another name."""
+        targets = [self.builtins[kind]] if kind in self.builtins else \
+            [p.target for p in self.installed().get(kind, ())]
+        for target in targets:
+            try:
+                if import_target(target) is cls:
+                    return True
+            except KindError:
+                continue
+        return False
 
     def is_builtin(self, cls: type) -> bool:
         """Whether ``cls`` is one of rtloop's own kinds (its bugs are not a config's)."""
