@@ -229,6 +229,7 @@ class CanDriver(Driver):
     """VESC drives over python-can; see the module docstring."""
 
     kind = "can"
+    command_interfaces = ("voltage",)  # a duty: the voltage it represents at V_in
 
     def __init__(self, params: CanParams, config) -> None:
         names = [j.name for j in config.joints]

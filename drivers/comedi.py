@@ -78,6 +78,7 @@ class ComediDriver(Driver):
     """See the module docstring."""
 
     kind = "comedi"
+    command_interfaces = ("voltage",)  # the D/A's volts through the amplifier
     steppable = False  # a real card runs on its own time: never in lockstep
 
     def __init__(self, params: ComediParams, config: Any) -> None:

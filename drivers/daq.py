@@ -117,6 +117,9 @@ class DaqDriver(Driver):
     """See the module docstring."""
 
     kind = "daq"
+    # The card's D/A drives a voltage amplifier: volts (a torque amplifier behind it would still
+    # be volts at the card).
+    command_interfaces = ("voltage",)
 
     def __init__(self, params: DaqParams, config: Any) -> None:
         self.params, self.config = params, config

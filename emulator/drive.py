@@ -14,8 +14,11 @@ controller modes), each at the physics step:
 - ``position``: a P around that velocity loop, ``velocity = 2 pi position_loop_hz (q* - q)``.
 
 :class:`Drive` is the whole of it for one plant: the in-process driver steps it, and an emulated
-drive on a bus (CiA 402, ODrive) can step it the same way with the command its protocol brings.
-A rig of voltage joints only is the plant's own :meth:`~emulator.plant.Plant.advance`, unchanged.
+drive on a bus (CiA 402, ODrive) can step it the same way with the command its protocol brings
+(its ``torques`` after each period: the torque each joint's current loop made, for a drive's
+current limit or its following-error check); a drive that changes its mode of operation builds a
+new :class:`Drive` over the same plant (its loops start afresh, as a real drive's do). A rig of
+voltage joints only is the plant's own :meth:`~emulator.plant.Plant.advance`, unchanged.
 """
 
 from __future__ import annotations

@@ -8,7 +8,9 @@ calibrated. Disabled, it outputs 0 V. The values are the rig table's (``[rig]``,
 :mod:`rtloop.settings.rig`; :func:`output_params`). Part of the rig's physics, with
 :mod:`emulator.plant` and
 :mod:`emulator.sensors`: the emulated card (:mod:`emulator.daq_card`) and the in-process driver
-both use it, so the two paths share the arithmetic.
+both use it, so the two paths share the arithmetic. It takes volts only, as the card does: a
+joint commanded in current, torque, velocity or position is driven by an emulated drive
+instead (:mod:`emulator.drive`), never through the card's D/A.
 """
 
 from __future__ import annotations

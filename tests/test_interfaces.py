@@ -370,3 +370,14 @@ def test_the_velocity_loop_bandwidth_is_declared_with_bounds():
     data["plant"]["velocity_loop_hz"], data["plant"]["position_loop_hz"] = 8.0, 4.0
     assert refused(data).key == "plant.position_loop_hz"
 
+
+
+def test_telemetry_names_a_joints_command_signals_after_its_interface():
+    from rtloop.runner.telemetry import Publisher
+
+    config = interface_config("torque")
+    loop = Loop(config, Servo([(0.1, 0.0)]), LockstepClock(config.run.period))
+    loop.run()
+    message = Publisher(loop.columns).message(loop.last_row, 9)
+    assert {"torque_command", "torque_applied", "disturbance"} <= set(message["joint1"])
+    assert not any(k.startswith("voltage") for k in message["joint1"])

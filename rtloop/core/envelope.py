@@ -151,7 +151,9 @@ class Envelope:
 
     def voltage(self, j: int, requested: float, hardware: float) -> float:
         """What joint ``j``'s actuator is told: ``requested`` within ``+-vmax`` and within
-        ``+-hardware`` (what the hardware can apply at this tick); 0 V while latched."""
+        ``+-hardware`` (what the hardware can apply at this tick); 0 V while latched. The same
+        for a current, torque or velocity command in its unit (``vmax[j]`` is its actuator's
+        ``max``): their safe value is 0 too; a position command goes through :meth:`command`."""
         if self.latch.tripped:
             return 0.0
         vmax = self.vmax[j]

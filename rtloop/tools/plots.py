@@ -27,6 +27,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from rtloop.runner.runlog import RunLog, read_log
+from rtloop.settings.interfaces import INTERFACES
 
 
 def joints_of(log: RunLog) -> list[str]:
@@ -35,13 +36,28 @@ def joints_of(log: RunLog) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def command_of(log: RunLog, joint: str) -> tuple[str, str]:
+    """The joint's command interface and its unit, as the run validated them (a log of a
+    voltage rig, or written before the header kept them: voltage, V)."""
+    settings = log.header.get("settings")
+    joints = settings.get("joints") if isinstance(settings, dict) else None
+    validated = joints.get(joint) if isinstance(joints, dict) else None
+    actuator = validated.get("actuator") if isinstance(validated, dict) else None
+    command = actuator.get("command") if isinstance(actuator, dict) else None
+    interface = INTERFACES.get(command) if isinstance(command, str) else None
+    return (interface.name, interface.unit) if interface else ("voltage", "V")
+
+
 def vmax_of(log: RunLog, joint: str) -> float | None:
-    """The joint's voltage limit as the run validated it (the header's ``settings``); for a log
-    written before the header kept them, the config's explicit ``vmax``; None if unknown."""
+    """The joint's voltage limit as the run validated it (the header's ``settings``), or its
+    actuator's bound for another command interface; for a log written before the header kept
+    them, the config's explicit ``vmax``; None if unknown."""
     settings = log.header.get("settings")
     joints = settings.get("joints") if isinstance(settings, dict) else None
     validated = joints.get(joint) if isinstance(joints, dict) else None
     value = validated.get("vmax") if isinstance(validated, dict) else None
+    if command_of(log, joint)[0] != "voltage" and isinstance(validated, dict):
+        value = validated["actuator"].get("max")
     if value is None:
         config = log.header.get("config")
         joints = config.get("joints") if isinstance(config, dict) else None
@@ -81,13 +97,13 @@ def _finish(fig: Figure, title: str) -> Figure:
 
 
 def _voltage_axes(ax, t: np.ndarray, voltage: np.ndarray, vmax: float | None,
-                  label: str | None = None) -> None:
+                  label: str | None = None, unit: str = "V") -> None:
     ax.plot(t, voltage, lw=1, label=label)
     if vmax is not None:
         for v in (vmax, -vmax):
             ax.axhline(v, color="tab:red", ls="--", lw=1)
         ax.set_ylim(-1.25 * vmax, 1.25 * vmax)
-    ax.set_ylabel("V (V)")
+    ax.set_ylabel("V (V)" if unit == "V" else unit)
 
 
 def joint_figures(log: RunLog, joint: str, title: str = "") -> dict[str, Figure]:
@@ -118,8 +134,9 @@ def joint_figures(log: RunLog, joint: str, title: str = "") -> dict[str, Figure]
     fig = Figure(figsize=(8, 4.5))
     ax = fig.add_subplot()
     vmax = vmax_of(log, joint)
-    _voltage_axes(ax, t, col("voltage_applied"), vmax, "applied V")
-    ax.set_title("Applied voltage" + (f" (+-{vmax:g} V)" if vmax else ""))
+    command, unit = command_of(log, joint)  # the columns are named after it
+    _voltage_axes(ax, t, col(f"{command}_applied"), vmax, f"applied {unit}", unit)
+    ax.set_title(f"Applied {command}" + (f" (+-{vmax:g} {unit})" if vmax else ""))
     ax.set_xlabel("t (s)")
     figures["voltage"] = _finish(fig, f"{head}{joint}")
 
@@ -161,7 +178,8 @@ def compare_figure(logs: Sequence[RunLog], labels: Sequence[str], joint: str) ->
         t = log.column("t")
         response.plot(t, log.column(f"{joint}.position"), lw=1, label=label)
         error.plot(t, _tracking_error(log, joint), lw=1, label=label)
-        voltage.plot(t, log.column(f"{joint}.voltage_applied"), lw=1, label=label)
+        voltage.plot(t, log.column(f"{joint}.{command_of(log, joint)[0]}_applied"), lw=1,
+                     label=label)
     vmax = vmax_of(first, joint)
     if vmax is not None:
         for v in (vmax, -vmax):

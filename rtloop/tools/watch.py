@@ -139,10 +139,12 @@ def render(state: WatchState, endpoint: str, topic: str, now: float, rate: float
     lines.append(f"{'joint':<10}{'reference':>10}{'position':>10}{'error':>10}{'voltage':>9}")
     for name in joints_of(msg):
         j = msg[name]
-        applied = j.get("voltage_applied")
-        saturated = all(_number(j.get(k)) for k in ("voltage_command", "disturbance")) \
+        # a joint's command signals are named after its command interface (volts by default)
+        command = next((k for k in j if k.endswith("_command")), "voltage_command")
+        applied = j.get(command.replace("_command", "_applied"))
+        saturated = all(_number(j.get(k)) for k in (command, "disturbance")) \
             and _number(applied) \
-            and abs(j["voltage_command"] + j["disturbance"] - applied) > 1e-9
+            and abs(j[command] + j["disturbance"] - applied) > 1e-9
         lines.append(f"{name:<10}{_fmt(j.get('reference'), '+10.4f')}"
                      f"{_fmt(j.get('position'), '+10.4f')}{_fmt(j.get('error'), '+10.4f')}"
                      f"{_fmt(applied, '+9.2f')}{' SAT' if saturated else ''}")
