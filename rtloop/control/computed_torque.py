@@ -39,6 +39,7 @@ from rtloop.control.reference_model import (
     ReferenceModel,
     reference_model_coefficients,
 )
+from rtloop.errors import ConfigError
 from rtloop.settings.declare import MAX_GAIN, Section, read_setting, setting
 
 OUTPUTS = ("voltage", "current", "torque")
@@ -88,6 +89,9 @@ def parse(s: Section, period: float) -> ComputedTorqueParams:
              for name in ("kp", "kd", "ki")}
     params = ComputedTorqueParams(read_setting(ComputedTorqueSettings, t, "output"), k1, k2,
                                   gains["kp"], gains["kd"], gains["ki"], model)
+    if not ArmModel(model).finite():  # extreme but valid values can still overflow
+        raise ConfigError(model_section.file, model_section.path, "the arm model's inertias "
+                          "and gains are not finite (a value too large?)")
     t.finish()
     return params
 
@@ -134,6 +138,13 @@ class ArmModel:
         self.d22 = m[1] * lc[1] ** 2 + inertia[1] + rotor[1]
         self.hc = m[1] * l1 * lc[1]
         self.g1a, self.g12 = (m[0] * lc[0] + m[1] * l1) * g, m[1] * lc[1] * g
+
+    def finite(self) -> bool:
+        """Whether every number of the model is finite."""
+        numbers = [*self.damping, *self.coulomb, *self.volts_per_torque, *self.back_emf,
+                   *self.amps_per_torque, self.d11_0, self.d11_c, self.d12_0, self.d12_c,
+                   self.d22, self.hc, self.g1a, self.g12]
+        return all(math.isfinite(x) for x in numbers)
 
     def torques(self, q: Sequence[float], qd: Sequence[float],
                 v: Sequence[float]) -> list[float]:

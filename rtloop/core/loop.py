@@ -234,8 +234,11 @@ class Loop:
     def tick(self, k: int) -> None:
         """One tick: read -> control -> disturbance -> envelope -> write -> record -> publish.
 
-        The compute time of each phase (read, control with the envelope, write, record +
-        publish) goes into ``self.timing``.
+        The control is each joint's controller in turn, or, for a law across joints, that law
+        once on the whole joint vector (:meth:`_control_across`: the same steps, each joint's
+        sensors and reference through the envelope before it, each command after). The compute
+        time of each phase (read, control with the envelope, write, record + publish) goes into
+        ``self.timing``.
         """
         if self.changes:
             self._apply_changes(k)
