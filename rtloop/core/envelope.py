@@ -62,6 +62,12 @@ class Envelope:
         self.interfaces = [INTERFACES[j.actuator.command] for j in joints]
         self.holds_position = [i.holds_position for i in self.interfaces]
         self.vmax = [j.command_bound for j in joints]
+        # The positions the last tick read, which a position command's safe value holds (the
+        # loop sets them each tick when a joint takes one); and each joint's clamp, in its
+        # unit: voltage() (a safe value of 0), or position_command() (the position held).
+        self.positions: Sequence[float] = [0.0] * len(joints)
+        self.clamps = [self.position_command if hold else self.voltage
+                       for hold in self.holds_position]
         self.position_limit = [math.inf if j.position_limit is None else j.position_limit
                                for j in joints]
         self.speed_limit = [math.inf if j.speed_limit is None else j.speed_limit
@@ -169,6 +175,10 @@ class Envelope:
             return position
         bound = self.vmax[j]
         return clamp(requested, bound if bound < hardware else hardware)
+
+    def position_command(self, j: int, requested: float, hardware: float) -> float:
+        """:meth:`command` of a position command, holding the position the tick read."""
+        return self.command(j, requested, hardware, self.positions[j])
 
     def safe_value(self, j: int, position: float) -> float:
         """Joint ``j``'s safe value: 0 in its unit, or ``position`` held (a position command)."""

@@ -198,8 +198,9 @@ class Loop:
         self.disturbances = [j.disturbance for j in config.joints]
         # The safety envelope: every sensor value, reference and command of a tick passes it.
         self.envelope = Envelope(config.joints, self.period)
-        # A joint commanded in position has a safe value that is not 0 (it holds its position).
-        self._holds_position = any(self.envelope.holds_position)
+        # A law across joints, or a joint whose safe value is not 0 (a position command holds
+        # the position the tick read): the tick's one test of either.
+        self._special = self.rig_controller is not None or any(self.envelope.holds_position)
         self.metrics = [JointMetrics(self.period, j.actuator.command) for j in config.joints]
         self.columns = ["t"]
         for j, joint in enumerate(config.joints):
@@ -212,7 +213,6 @@ class Loop:
         self.ticks_run = 0  # the ticks that ran (rows in the log); fewer after skipped ones
         self._last_sample_time = 0.0
         self.last_written: list[float] = [0.0] * len(config.joints)
-        self.last_positions: Sequence[float] = ()  # the last tick's, for the safe values
         self._stop_reason: str | None = None
 
     @property
@@ -253,14 +253,15 @@ class Loop:
         hardware = driver.voltage_bounds()  # what the hardware can apply now, per joint
         read_done = clock_ns()
         positions, velocities = sample.positions, sample.velocities
-        self.last_positions = positions
         # the hardware's own time between samples: a stall stretches it (0: the driver has none)
         dt, self._last_sample_time = sample.time - self._last_sample_time, sample.time
         row = [t]
         voltages: list[float] = []  # each joint's command after the envelope, in its unit
-        if self.rig_controller is not None:
-            self._control_across(t, positions, velocities, dt, hardware, row, voltages)
-        holds_position = self._holds_position
+        if self._special:
+            envelope.positions = positions  # what a position command's safe value holds
+            if self.rig_controller is not None:
+                self._control_across(t, positions, velocities, dt, hardware, row, voltages)
+        clamps = envelope.clamps  # each joint's, in its command's unit
         for j, controller in enumerate(self.controllers):
             q, qd = positions[j], velocities[j]
             envelope.check_sensor(j, q, qd, dt)  # finite, plausible, within the limits
@@ -271,8 +272,7 @@ class Loop:
             requested = command + disturbance  # the disturbance enters before the saturation
             # eq. (9) and the hardware's bound, each in the command's unit; nothing but the
             # safe value (0 V, or the position held) while the latch is tripped
-            applied = envelope.command(j, requested, hardware[j], q) if holds_position \
-                else envelope.voltage(j, requested, hardware[j])
+            applied = clamps[j](j, requested, hardware[j])
             controller.clamp_feedback(requested - applied)  # what was cut off: anti-windup
             voltages.append(applied)
             error, desired = reference - q, controller.desired
@@ -312,12 +312,13 @@ class Loop:
             raise FaultError(f"the {controller.kind} controller gave {len(commands)} commands "
                              f"for {n} joint(s)", ExitCode.CONTROLLER)
         excesses = []
+        clamps = envelope.clamps
         for j in range(n):
             command, q = commands[j], positions[j]
             envelope.check_command(j, command, t)
             disturbance = disturbances[j].value(t)
             requested = command + disturbance
-            applied = envelope.command(j, requested, hardware[j], q)
+            applied = clamps[j](j, requested, hardware[j])
             excesses.append(requested - applied)
             applied_out.append(applied)
             reference, desired = references[j], controller.desired[j]
@@ -412,8 +413,8 @@ class Loop:
 
     def _safe_stop(self) -> str | None:
         """The driver's safe stop, then close; returns the driver's account of the stop."""
-        positions = self.last_positions or [0.0] * len(self.joints)
-        self.last_written = [self.envelope.safe_value(j, q) for j, q in enumerate(positions)]
+        self.last_written = [self.envelope.safe_value(j, q)
+                             for j, q in enumerate(self.envelope.positions)]
         try:
             account = self.driver.safe_stop()
             return account if isinstance(account, str) else None
