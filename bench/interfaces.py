@@ -1,111 +1,98 @@
-"""The per-joint tick's control phase before and after a change, in one invocation.
+"""The per-joint tick's control phase against an earlier commit's, in one process.
 
-    python bench/interfaces.py --before REF [--repeat N] [--seconds S]
+    python bench/interfaces.py --before REF [--blocks N] [--ticks T]
 
 configs/step.toml (the RAC on T(s) of (62)) and configs/two_link.toml (a RAC per joint on the
-2-link arm), lockstep, in process, no log: p50 and p99 of the control phase (the controllers
-and the envelope, ``control_us`` of the run's timing) and of the whole tick, the process's CPU
-time per tick (which another job on the machine inflates less than the phases' wall-clock
-figures) and the control phase's mean; the best of N runs of S simulated seconds each, with
-this tree's code and with REF's (``git archive`` into a temporary directory), each run in its
-own child process, the two trees alternating run by run so that the machine's load drifts over
-both alike. Also configs/two_link_computed_torque.toml (the law across joints) with this
-tree's code, where it exists.
+2-link arm), lockstep, in process, no log. One loop per config; its ticks alternate, block by
+block (T ticks a block, 2 N blocks), between this tree's ``Loop.tick`` and REF's (its source,
+``git show REF:rtloop/core/loop.py``, compiled in this tree's module), so that both tick the same
+objects and the machine's load drifts over both alike: the control phase (the controllers and the
+envelope, ``timing.last_control``) of each tick, the median of each block, then the median and
+the best of those per tree. The same code against itself (``--before HEAD``) shows the noise.
+configs/two_link_computed_torque.toml (the law across joints) with this tree's tick alone.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import ast
 import os
+import statistics
 import subprocess
-import sys
-import tarfile
-import tempfile
-import time
-from io import BytesIO
+import types
 from pathlib import Path
 
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 HERE = Path(__file__).resolve().parents[1]
-CASES = ("step.toml", "two_link.toml", "two_link_computed_torque.toml")
+OFFLINE = ['run.clock="lockstep"', 'driver.kind="inprocess"', "telemetry.enabled=false",
+           "run.duration=1000"]
 
 
-def measure(tree: Path, seconds: float) -> dict[str, list[float]]:
-    """Control-phase and tick p50, p99 (us) per case, with ``tree``'s code."""
-    sys.path.insert(0, str(tree))
+def tick_of(ref: str) -> types.FunctionType:
+    """``Loop.tick`` as REF wrote it, compiled with this tree's module globals."""
+    import rtloop.core.loop as module
+
+    source = subprocess.run(["git", "-C", str(HERE), "show", f"{ref}:rtloop/core/loop.py"],
+                            check=True, capture_output=True, text=True).stdout
+    loop = next(n for n in ast.parse(source).body
+                if isinstance(n, ast.ClassDef) and n.name == "Loop")
+    tick = next(n for n in loop.body if isinstance(n, ast.FunctionDef) and n.name == "tick")
+    namespace = dict(vars(module))
+    exec(compile(ast.Module(body=[tick], type_ignores=[]), f"{ref}:loop.py", "exec"),
+         namespace)
+    return namespace["tick"]
+
+
+def blocks(name: str, ticks: dict[str, object], count: int, size: int) -> dict[str, list]:
+    """Each tick function's block medians of the control phase (ns), alternating."""
     from drivers import make_driver
     from rtloop.config.schema import load_config
     from rtloop.core.clock import LockstepClock
     from rtloop.core.loop import Loop
 
-    out = {}
-    for name in CASES:
-        if not (tree / "configs" / name).exists():
-            continue
-        config = load_config(tree / "configs" / name, [
-            "run.clock=\"lockstep\"", "driver.kind=\"inprocess\"", "telemetry.enabled=false",
-            f"run.duration={seconds}"])
-        loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
-        cpu = time.process_time()
-        result = loop.run()
-        cpu = time.process_time() - cpu
-        assert result.exit_code == 0, result.message
-        timing = result.summary["timing"]
-        out[name] = [timing["control_us"]["p50"], timing["control_us"]["p99"],
-                     timing["tick_us"]["p50"], timing["tick_us"]["p99"],
-                     cpu / result.ticks_run * 1e6, timing["control_us"]["mean"]]
+    config = load_config(HERE / "configs" / name, OFFLINE)
+    loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
+    loop.driver.open()
+    loop.envelope.arm()
+    bound = {label: types.MethodType(f, loop) if f is not None else loop.tick
+             for label, f in ticks.items()}
+    out: dict[str, list] = {label: [] for label in bound}
+    k = 0
+    for i in range(count):
+        order = list(bound.items()) if i % 2 else list(reversed(bound.items()))
+        for label, tick in order:
+            phases = []
+            for _ in range(size):
+                tick(k)
+                phases.append(loop.timing.last_control)
+                k += 1
+            out[label].append(statistics.median(phases))
     return out
-
-
-def child(tree: Path, seconds: float) -> dict[str, list[float]]:
-    out = subprocess.run([sys.executable, __file__, "--tree", str(tree), "--seconds",
-                          str(seconds), "--json"], check=True, capture_output=True, text=True,
-                         cwd=tree)
-    return json.loads(out.stdout)
-
-
-def best(runs: list[dict[str, list[float]]]) -> dict[str, list[float]]:
-    return {key: [min(r[key][i] for r in runs) for i in range(6)] for key in runs[0]}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--before", metavar="REF", required=False)
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--seconds", type=float, default=5.0)
-    parser.add_argument("--tree", type=Path, default=HERE, help=argparse.SUPPRESS)
-    parser.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--before", metavar="REF", required=True)
+    parser.add_argument("--blocks", type=int, default=40, help="blocks per tree")
+    parser.add_argument("--ticks", type=int, default=200, help="ticks per block")
     args = parser.parse_args()
-    if args.json:
-        print(json.dumps(measure(args.tree, args.seconds)))
-        return
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
-    print(f"lockstep, in process, no log, {args.seconds:g} s a run, best of {args.repeat}; "
-          f"load average {load} at the start")
-    trees = {"after": HERE}
-    with tempfile.TemporaryDirectory() as tmp:
-        if args.before:
-            archive = subprocess.run(["git", "-C", str(HERE), "archive", args.before],
-                                     check=True, capture_output=True).stdout
-            with tarfile.open(fileobj=BytesIO(archive)) as tar:
-                tar.extractall(tmp, filter="data")
-            trees = {"before": Path(tmp), "after": HERE}
-        runs: dict[str, list] = {name: [] for name in trees}
-        for _ in range(args.repeat):
-            for name, tree in trees.items():
-                runs[name].append(child(tree, args.seconds))
-    figures = {name: best(r) for name, r in runs.items()}
-    print("  case                            tree     control p50   p99 (us)   tick p50   p99"
-          "   CPU/tick   control mean (us)")
-    for case in CASES:
-        for name in trees:
-            if case in figures[name]:
-                c50, c99, t50, t99, cpu, mean = figures[name][case]
-                print(f"  {case:31s} {name:7s} {c50:10.2f} {c99:8.2f}   {t50:9.2f} {t99:7.2f}"
-                      f"   {cpu:8.2f}   {mean:8.2f}")
+    print(f"control phase per tick (ns), {args.blocks} blocks of {args.ticks} ticks per tree, "
+          f"alternating; load average {load} at the start")
+    before = tick_of(args.before)
+    print("  case                            tree      median of blocks   best block")
+    for name in ("step.toml", "two_link.toml"):
+        for label, medians in blocks(name, {"before": before, "after": None}, args.blocks,
+                                     args.ticks).items():
+            print(f"  {name:31s} {label:8s} {statistics.median(medians):12.0f} "
+                  f"{min(medians):12.0f}")
+    name = "two_link_computed_torque.toml"
+    if (HERE / "configs" / name).exists():
+        (medians,) = blocks(name, {"after": None}, args.blocks, args.ticks).values()
+        print(f"  {name:31s} {'after':8s} {statistics.median(medians):12.0f} "
+              f"{min(medians):12.0f}")
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     print(f"load average {load} at the end")
 
