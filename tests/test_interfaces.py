@@ -381,3 +381,11 @@ def test_telemetry_names_a_joints_command_signals_after_its_interface():
     message = Publisher(loop.columns).message(loop.last_row, 9)
     assert {"torque_command", "torque_applied", "disturbance"} <= set(message["joint1"])
     assert not any(k.startswith("voltage") for k in message["joint1"])
+
+
+def test_bring_up_refuses_an_actuator_that_does_not_take_volts():
+    from rtloop.tools.bringup import Plan, check_config
+
+    with pytest.raises(ConfigError, match="bring-up steps a voltage amplifier") as info:
+        check_config(interface_config("torque"), Plan())
+    assert info.value.key == "joints.joint1.actuator.command"

@@ -346,6 +346,10 @@ def check_config(config: Any, plan: Plan) -> list[tuple[float, float | None]]:
                           f"tacho rig (inprocess, daq, comedi), not {config.driver_kind!r}")
     limits = []
     for joint in config.joints:
+        if joint.actuator.command != "voltage":  # its steps are volts at the amplifier
+            raise ConfigError(config.file, f"joints.{joint.name}.actuator.command",
+                              f"bring-up steps a voltage amplifier, and this actuator takes "
+                              f"{joint.actuator.command}")
         if joint.position_limit is None:
             raise ConfigError(config.file, f"joints.{joint.name}.limits.position",
                               "bring-up refuses to move a joint without a position limit "
