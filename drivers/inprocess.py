@@ -17,6 +17,11 @@ and the PWM amplifier of the emulated card (:class:`emulator.daq_card.OutputStag
 from the calibration, the motor's voltage from the true amplifier), so that a run matches the
 same run through the emulator process to the bit. Off by default: the voltage reaches the plant
 as computed (and ``[emulator.truth]`` may then not change the amplifier).
+
+A joint whose actuator takes another command interface (``[joints.<name>.actuator]``: current,
+torque, velocity, position) is driven through the emulated drive of :mod:`emulator.drive` (an
+ideal current loop, the velocity and position loops of ``[plant]``), never through the card's
+D/A; the plant must model the joint's motor (the arm: its ``plant_interfaces``).
 """
 
 from __future__ import annotations
