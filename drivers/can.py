@@ -233,6 +233,7 @@ class CanDriver(Driver):
     parse = staticmethod(parse)
     keys = CanParams
     tables = {"joints.joint1": vesc.JointDrive}
+    command_interfaces = ("voltage",)  # a duty: the voltage it represents at V_in
 
     def __init__(self, params: CanParams, config) -> None:
         names = [j.name for j in config.joints]

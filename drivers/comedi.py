@@ -83,6 +83,7 @@ class ComediDriver(Driver):
     kind = "comedi"
     parse = staticmethod(parse)
     keys = ComediParams
+    command_interfaces = ("voltage",)  # the D/A's volts through the amplifier
     steppable = False  # a real card runs on its own time: never in lockstep
 
     def __init__(self, params: ComediParams, config: Any) -> None:

@@ -370,3 +370,22 @@ def test_the_velocity_loop_bandwidth_is_declared_with_bounds():
     data["plant"]["velocity_loop_hz"], data["plant"]["position_loop_hz"] = 8.0, 4.0
     assert refused(data).key == "plant.position_loop_hz"
 
+
+
+def test_telemetry_names_a_joints_command_signals_after_its_interface():
+    from rtloop.runner.telemetry import Publisher
+
+    config = interface_config("torque")
+    loop = Loop(config, Servo([(0.1, 0.0)]), LockstepClock(config.run.period))
+    loop.run()
+    message = Publisher(loop.columns).message(loop.last_row, 9)
+    assert {"torque_command", "torque_applied", "disturbance"} <= set(message["joint1"])
+    assert not any(k.startswith("voltage") for k in message["joint1"])
+
+
+def test_bring_up_refuses_an_actuator_that_does_not_take_volts():
+    from rtloop.tools.bringup import Plan, check_config
+
+    with pytest.raises(ConfigError, match="bring-up steps a voltage amplifier") as info:
+        check_config(interface_config("torque"), Plan())
+    assert info.value.key == "joints.joint1.actuator.command"
