@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from drivers import can, comedi, daq, inprocess
+from drivers import canopen as canopen_driver
 from rtloop.errors import ConfigError
 
 # kind -> (parse(section) -> params, class(params, config))
@@ -19,6 +20,7 @@ BACKENDS: dict[str, tuple[Any, Any]] = {
     "can": (can.parse, can.CanDriver),
     "daq": (daq.parse, daq.DaqDriver),
     "comedi": (comedi.parse, comedi.ComediDriver),
+    "canopen": (canopen_driver.parse, canopen_driver.CanopenDriver),
 }
 
 DRIVERS = {kind: parse for kind, (parse, _) in BACKENDS.items()}

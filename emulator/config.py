@@ -133,7 +133,7 @@ def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
         curve=parse_curve_server(s.section("curve")),
     )
     card.finish()
-    s.ignore("can")
+    s.ignore("can", "cia402")  # the drive servers read their own tables
     s.finish()
     return settings
 
