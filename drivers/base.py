@@ -87,6 +87,13 @@ class Driver:
         with these parsed ``params`` accepts: checked at load against each joint's actuator."""
         return [cls.command_interfaces] * len(joints)
 
+    @classmethod
+    def interface_key(cls, joint: str) -> str:
+        """The config key that decides what joint ``joint`` accepts (for the load's message
+        when its actuator takes something else): the driver's kind, unless a backend's joint
+        table decides it."""
+        return "driver.kind"
+
     def open(self) -> None:
         """Connect; raises DriverError if the hardware does not answer."""
 

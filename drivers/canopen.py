@@ -177,6 +177,10 @@ class CanopenDriver(Driver):
         return [(MODE_INTERFACES[params.joints[n].mode],) if n in params.joints
                 else tuple(MODE_INTERFACES.values()) for n in joints]
 
+    @classmethod
+    def interface_key(cls, joint: str) -> str:
+        return f"driver.canopen.joints.{joint}.mode"
+
     def __init__(self, params: CanopenParams, config: Any) -> None:
         names = [j.name for j in config.joints]
         if sorted(params.joints) != sorted(names):

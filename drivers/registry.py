@@ -44,6 +44,11 @@ def command_interfaces(kind: str, params: Any, joints: Sequence[str]) -> list[tu
     return BACKENDS[kind][1].joint_interfaces(params, joints)
 
 
+def interface_key(kind: str, joint: str) -> str:
+    """The key that decides joint ``joint``'s command interfaces under the driver ``kind``."""
+    return BACKENDS[kind][1].interface_key(joint)
+
+
 def check_clock(kind: str, params: Any, clock: str, file: str) -> None:
     """Lockstep with real hardware is a config error (``run.clock``, exit 2): checked where the
     config is built, before any bus, card or socket is opened."""

@@ -317,7 +317,7 @@ def _check_interfaces(file: str, joints: list[JointSettings], driver_kind: str, 
     """Each joint's actuator command is one its driver's joint accepts, and, for a run whose
     other end is stepped (an emulator, the in-process plant), one the plant can be driven by:
     else a ConfigError naming both keys."""
-    from drivers.registry import command_interfaces, steppable
+    from drivers.registry import command_interfaces, interface_key, steppable
     from emulator.plant import plant_interfaces
 
     names = [j.name for j in joints]
@@ -327,7 +327,8 @@ def _check_interfaces(file: str, joints: list[JointSettings], driver_kind: str, 
         if command not in takes:
             raise ConfigError(file, f"joints.{joint.name}.actuator.command",
                               f"{command!r}: the {driver_kind} driver's joint {joint.name} "
-                              f"takes {', '.join(takes)} (driver.kind)")
+                              f"takes {', '.join(takes)} "
+                              f"({interface_key(driver_kind, joint.name)})")
     if not steppable(driver_kind, driver):
         return
     driven_by = plant_interfaces(plant.kind, plant.params)
