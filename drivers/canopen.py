@@ -109,7 +109,7 @@ class CanopenParams:
     heartbeat_timeout_ms: float | None = setting(None, "no heartbeat this long: lost (unset: "
                                                        "three heartbeat periods)",
                                                  gt=0.0, le=60_000.0)
-    tpdo_timeout_ms: float = setting(20.0, "realtime: the TPDOs of a SYNC within this",
+    tpdo_timeout_ms: float = setting(50.0, "realtime: the TPDOs of a SYNC within this",
                                      gt=0.0, le=60_000.0)
     lockstep_timeout_ms: float = setting(2000.0, "lockstep: wall time to wait for the TPDOs",
                                          gt=0.0, le=60_000.0)

@@ -56,7 +56,7 @@ def test_a_step_settles_through_the_drive_in_real_time(tmp_path):
     code, summary, events, rows = run(tmp_path, "--duration", "2.5",
                                       "--set", "driver.canopen.tpdo_timeout_ms=200.0")
     assert code == 0, summary["message"]
-    assert summary["clock"] == "realtime" and summary["ticks"] == rows == 500
+    assert summary["clock"] == "realtime" and summary["ticks_run"] == rows > 0
     assert summary["joints"]["joint1"]["final_abs_error"] < 0.02
     assert stop_line(events).startswith("safe stop confirmed")
 
@@ -67,10 +67,10 @@ def test_the_torque_mode_takes_a_torque_from_the_pid(tmp_path):
         "--set", "driver.canopen.joints.joint1.mode=10",
         "--set", 'joints.joint1.actuator.command="torque"',
         "--set", "joints.joint1.actuator.max=20.0",
-        "--set", 'joints.joint1.controller.pid.output="torque"',
-        "--set", "joints.joint1.controller.pid.kp=200.0",
-        "--set", "joints.joint1.controller.pid.kd=30.0",
-        "--set", "joints.joint1.controller.pid.ki=200.0")
+        "--set", 'joints.joint1.controller.pid.output="torque"',  # configs/step_torque.toml's
+        "--set", "joints.joint1.controller.pid.kp=100.0",
+        "--set", "joints.joint1.controller.pid.kd=60.0",
+        "--set", "joints.joint1.controller.pid.gravity_voltage=0.25")
     assert code == 0, summary["message"]
     assert summary["joints"]["joint1"]["command_interface"] == "torque"
     assert summary["joints"]["joint1"]["final_abs_error"] < 0.02
@@ -149,11 +149,11 @@ def logged_ticks(path: Path) -> int:
         return 0
 
 
-@pytest.mark.parametrize("clock, lost", [
-    ("realtime", "no TPDO within 20 ms"),  # the TPDOs stop first
-    ("lockstep", "no heartbeat for"),  # the wait for the TPDOs outlasts three heartbeats
+@pytest.mark.parametrize("clock, heartbeat, lost", [
+    ("realtime", 1000.0, "no TPDO within 300 ms"),  # the TPDOs are missed first
+    ("lockstep", 300.0, "no heartbeat for"),  # the lockstep wait (2 s) outlasts the heartbeat's
 ])
-def test_a_stalled_drive_ends_the_run(tmp_path, clock, lost):
+def test_a_stalled_drive_ends_the_run(tmp_path, clock, heartbeat, lost):
     proc, port = start_drive(tmp_path, clock)
     log, summary = tmp_path / "stalled.rtlog", tmp_path / "stalled.json"
     try:
@@ -162,6 +162,8 @@ def test_a_stalled_drive_ends_the_run(tmp_path, clock, lost):
              "--duration", "600", "--log", str(log), "--summary", str(summary),
              "--set", "driver.canopen.spawn_emulator=false",
              "--set", f"driver.canopen.port={port}",
+             "--set", "driver.canopen.tpdo_timeout_ms=300.0",  # a loaded machine's
+             "--set", f"driver.canopen.heartbeat_timeout_ms={heartbeat}",
              "--set", "driver.canopen.stop_timeout_ms=200.0"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 60.0

@@ -10,6 +10,7 @@ declaration is missing here).
 from __future__ import annotations
 
 from drivers.can import CanParams
+from drivers.canopen import CanopenParams, JointNode
 from drivers.comedi import ComediParams
 from drivers.daq import DaqParams
 from drivers.inprocess import InProcessOutput, InProcessSensors
@@ -56,6 +57,7 @@ TABLES: dict[str, type] = {
     "driver.inprocess.output": InProcessOutput, "driver.daq": DaqParams,
     "driver.daq.curve": CurveClient, "driver.comedi": ComediParams,
     "driver.can": CanParams, "driver.can.joints.joint1": vesc.JointDrive,
+    "driver.canopen": CanopenParams, "driver.canopen.joints.joint1": JointNode,
     "rig": RigSettings, "rig.joints.NAME": JointWiring,
     "emulator": EmulatorSettings, "emulator.card": CardSettings, "emulator.truth": TruthSettings,
     "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
