@@ -452,7 +452,7 @@ def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declara
         return parse_settings(load_emulator_config(CONFIGS / "step.toml", list(overrides)))
 
     with pytest.raises(ConfigError, match=r"step\.toml: driver\.kind: must be one of 'can', "
-                                          r"'comedi', 'daq', 'inprocess' \(got 'dac'\)"):
+                                          r"'canopen', 'comedi', 'daq', 'inprocess' \(got 'dac'\)"):
         load('driver.kind="dac"')
     for override, problem in (
             ("emulator.card.wall_watchdog=3601", r"emulator\.card\.wall_watchdog: must be <= 3600"),

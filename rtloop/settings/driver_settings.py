@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from rtloop.settings.declare import setting
 
 # The registry's kinds, sorted as Section.choose lists them in its message.
-DRIVER_KINDS = ("can", "comedi", "daq", "inprocess")
+DRIVER_KINDS = ("can", "canopen", "comedi", "daq", "inprocess")
 
 
 @dataclass(frozen=True)
@@ -21,5 +21,6 @@ class DriverSettings:
     """``[driver]``: the backend's kind; its own keys are in ``[driver.<kind>]``."""
 
     kind: str = setting("inprocess", "the plant in this process, a card (daq: emulated, "
-                                     "comedi: real), VESC drives (can)",
+                                     "comedi: real), VESC drives (can), CiA 402 drives "
+                                     "(canopen)",
                         choices=DRIVER_KINDS)

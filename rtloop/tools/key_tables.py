@@ -14,6 +14,7 @@ from drivers.canopen import CanopenParams, JointNode
 from drivers.comedi import ComediParams
 from drivers.daq import DaqParams
 from drivers.inprocess import InProcessOutput, InProcessSensors
+from emulator import cia402_drive
 from emulator.can_drive import DriveParams, DriveSetup
 from emulator.config import EmulatorSettings
 from emulator.daq_card import CardSettings
@@ -29,6 +30,7 @@ from rtloop.control import (
     ControllerSettings,
     RigControllerSettings,
     computed_torque,
+    forward,
     pd,
     pid,
     rac,
@@ -61,6 +63,8 @@ TABLES: dict[str, type] = {
     "rig": RigSettings, "rig.joints.NAME": JointWiring,
     "emulator": EmulatorSettings, "emulator.card": CardSettings, "emulator.truth": TruthSettings,
     "emulator.can": DriveParams, "emulator.can.joints.joint1": DriveSetup,
+    "emulator.cia402": cia402_drive.DriveParams,
+    "emulator.cia402.joints.joint1": cia402_drive.DriveSetup,
     "controller": RigControllerSettings,
     "controller.computed_torque": computed_torque.ComputedTorqueSettings,
     "joints.NAME": JointSettings, "joints.NAME.actuator": ActuatorSettings,
@@ -71,6 +75,7 @@ TABLES: dict[str, type] = {
     "joints.NAME.controller.pid": pid.PidParams,
     "joints.NAME.controller.pd_gravity": pid.PdGravityParams,
     "joints.NAME.controller.pd": pd.PdSettings,
+    "joints.NAME.controller.forward": forward.ForwardParams,
     "joints.NAME.reference": signals.SignalSettings,
     **{f"signal.{kind}": cls for kind, cls in signals.KEYS.items()},
     "identify": IdentifySettings,
