@@ -184,3 +184,15 @@ def test_a_stalled_drive_ends_the_run(tmp_path, clock, heartbeat, lost):
         proc.send_signal(signal.SIGCONT)
         proc.kill()
         proc.wait()
+
+
+def test_the_units_are_the_drives_read_at_open(tmp_path, capsys):
+    """Another encoder and gear on the drive's side (0x608F, 0x6091): the driver reads them over
+    SDO and the step is the same 1 rad; a driver assuming 4096 increments would step 4x."""
+    code, summary, _, _ = run(tmp_path, "--clock", "lockstep", "--duration", "3",
+                              "--set", "emulator.cia402.joints.joint1.encoder_increments=1000",
+                              "--set", "emulator.cia402.joints.joint1.gear_motor_revolutions=240",
+                              "--set", "emulator.cia402.joints.joint1.gear_shaft_revolutions=2")
+    assert code == 0, summary["message"]
+    assert summary["joints"]["joint1"]["final_abs_error"] < 0.02
+    assert "1000 increments a motor turn, gear 120" in capsys.readouterr().err
