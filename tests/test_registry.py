@@ -48,7 +48,8 @@ def test_an_unknown_kind_lists_the_built_ins_the_plugins_and_the_import_path(tmp
         with pytest.raises(KindError) as err:
             CONTROLLERS.load("state_fedback")
     assert str(err.value) == (
-        "must be one of 'pd', 'pd_gravity', 'pid', 'rac', 'without_rac' (built in), "
+        "must be one of 'computed_torque', 'forward', 'pd', 'pd_gravity', 'pid', 'rac', "
+        "'without_rac' (built in), "
         "'faulty', 'ghost', 'nostep', 'state_feedback' (installed plugins), or a class as "
         "'package.module:Class' (got 'state_fedback') (did you mean 'state_feedback'?)")
 

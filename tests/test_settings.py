@@ -453,9 +453,9 @@ def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declara
         return parse_settings(load_emulator_config(CONFIGS / "step.toml", list(overrides)))
 
     with pytest.raises(ConfigError, match=r"step\.toml: driver\.kind: must be one of 'can', "
-                                          r"'comedi', 'daq', 'inprocess' \(built in\), or a "
-                                          r"class as 'package.module:Class' \(got 'dac'\) "
-                                          r"\(did you mean 'daq'\?\)"):
+                                          r"'canopen', 'comedi', 'daq', 'inprocess' \(built "
+                                          r"in\), or a class as 'package.module:Class' "
+                                          r"\(got 'dac'\) \(did you mean 'daq'\?\)"):
         load('driver.kind="dac"')
     for override, problem in (
             ("emulator.card.wall_watchdog=3601", r"emulator\.card\.wall_watchdog: must be <= 3600"),

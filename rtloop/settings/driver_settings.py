@@ -19,5 +19,6 @@ class DriverSettings:
     """``[driver]``: the backend's kind; its own keys are in ``[driver.<kind>]``."""
 
     kind: str = setting("inprocess", "the plant in this process, a card (daq: emulated, "
-                                     "comedi: real), VESC drives (can)",
+                                     "comedi: real), VESC drives (can), CiA 402 drives "
+                                     "(canopen)",
                         kinds=DRIVERS)

@@ -420,6 +420,7 @@ DRIVERS = Registry(
         "can": "drivers.can:CanDriver",
         "daq": "drivers.daq:DaqDriver",
         "comedi": "drivers.comedi:ComediDriver",
+        "canopen": "drivers.canopen:CanopenDriver",  # CiA 402 drives
     },
     own_table=True)
 
