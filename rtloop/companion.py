@@ -41,6 +41,7 @@ import numpy as np
 from rtloop import ring
 
 POLL_SECONDS = 0.001  # idle sleep between looks at the ring
+MARK_EVERY = 256  # records read between two markers to the log's writer (release_logged)
 LOG_FAILED = 7  # in-ring kind (rtloop.session.LOG_FAILED)
 TIMING_FIELDS = 7  # rtloop.session.TIMING_FIELDS
 
@@ -146,7 +147,10 @@ class Companion:
                                       raw=False, strict_map_key=False)
         self.columns: list[str] = list(self.header["columns"])
         self.period = float(self.header["period"])
-        self.rows = ring.RingReader(self.directory / "out.ring")
+        # With a log, the out-ring's slots are given back once the log holds their records
+        # (release_logged): a companion that dies leaves the rest in the ring for the loop.
+        self.rows = ring.RingReader(self.directory / "out.ring", keep=bool(args.log))
+        self._marked = 0
         self.inbox = InRing(self.directory / "in.ring")
         self.row = struct.Struct(f"<{TIMING_FIELDS + len(self.columns)}d")
         self.timing = TimingReplica(self.period)
@@ -245,10 +249,13 @@ class Companion:
             record = self.rows.get_message()
             if record is None:
                 self._check_log()
+                self.release_logged()
                 if os.getppid() != loop_pid or self.terminated:
                     return self._loop_lost()
                 time.sleep(POLL_SECONDS)
                 continue
+            if self.rows.position - self._marked >= MARK_EVERY:
+                self.release_logged()
             kind, payload = record
             if kind == ring.ROW:
                 self._row(payload)
@@ -280,6 +287,19 @@ class Companion:
         name = str(event.pop("event"))
         if self.recorder is not None:
             self.recorder.event(name, **{str(k): v for k, v in event.items()})
+
+    def release_logged(self) -> None:
+        """Give the out-ring's slots back up to what the log holds: a marker after the records
+        read so far goes to the log's writer, and the slots before its last written marker go
+        back (all of them without a log, or once it failed)."""
+        rows, recorder = self.rows, self.recorder
+        if recorder is None or recorder.error:
+            rows.release(rows.position)
+            return
+        if rows.position != self._marked:
+            recorder.mark(rows.position)
+            self._marked = rows.position
+        rows.release(recorder.marked)
 
     def _check_log(self) -> None:
         recorder = self.recorder

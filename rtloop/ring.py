@@ -11,7 +11,8 @@ File layout (little-endian)::
 
     0    magic b"RTRING01", u32 version, u32 slot size, u64 capacity, u32 payload bytes
     64   u64 the writer's index (records committed; a hint: the slots' seq are the truth)
-    128  u64 the reader's index (records consumed; the writer's free space)
+    128  u64 the reader's index (records consumed)
+    136  u64 the reader's release index (slots given back: the writer's free space)
     192  capacity slots of ``slot size`` bytes, each:
          u64 seq, u32 kind, u32 length (payload bytes used), u32 crc32 of the payload area,
          u32 0,
@@ -25,6 +26,10 @@ it torn. The reader gives a slot back (its index) only after the CRC check of it
 control dependency that keeps the copy before that store on ARM too. A reader that attaches
 after the writer died (SIGKILL) therefore drains exactly the records that were committed: a
 record cut in the middle fails its seq or CRC and ends the drain.
+
+A reader that keeps what it read (``keep``: the companion, until the run log holds it) gives
+slots back later, with :meth:`RingReader.release`: until then the writer does not write over
+them, so that whoever finishes its work after it died finds them in the ring.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ MAGIC = b"RTRING01"
 VERSION = 1
 _HEADER = struct.Struct("<8sIIQI")
 _INDEX = struct.Struct("<Q")
-WRITER_OFFSET, READER_OFFSET, SLOTS_OFFSET = 64, 128, 192
+WRITER_OFFSET, READER_OFFSET, RELEASE_OFFSET, SLOTS_OFFSET = 64, 128, 136, 192
 _SLOT = struct.Struct("<QIIII")  # seq, kind, length, crc, 0
 _SLOT_TAIL = struct.Struct("<IIII")  # what follows seq
 SLOT_HEADER = _SLOT.size  # 24
@@ -121,10 +126,14 @@ class RingWriter(_Ring):
         """How many records the reader has taken so far (its index)."""
         return _INDEX.unpack_from(self._mm, READER_OFFSET)[0]
 
+    def released(self) -> int:
+        """How many slots the reader has given back (its release index)."""
+        return _INDEX.unpack_from(self._mm, RELEASE_OFFSET)[0]
+
     def has_room(self) -> bool:
         if self.position < self._free_until:
             return True
-        self._free_until = _INDEX.unpack_from(self._mm, READER_OFFSET)[0] + self.capacity
+        self._free_until = _INDEX.unpack_from(self._mm, RELEASE_OFFSET)[0] + self.capacity
         return self.position < self._free_until
 
     def try_put(self, kind: int, pack: struct.Struct, *values: object) -> bool:
@@ -156,8 +165,8 @@ class RingWriter(_Ring):
         them, or none if they do not fit now (not for the tick: events and the end)."""
         chunk = self.payload_bytes
         parts = [data[i:i + chunk] for i in range(0, len(data), chunk)] or [b""]
-        reader = _INDEX.unpack_from(self._mm, READER_OFFSET)[0]
-        if self.position + len(parts) > reader + self.capacity:
+        released = _INDEX.unpack_from(self._mm, RELEASE_OFFSET)[0]
+        if self.position + len(parts) > released + self.capacity:
             self.full += 1
             return False
         for i, part in enumerate(parts):
@@ -166,16 +175,18 @@ class RingWriter(_Ring):
 
 
 class RingReader(_Ring):
-    """The consumer side: :meth:`get` returns the next committed record or None."""
+    """The consumer side: :meth:`get` returns the next committed record or None; with
+    ``keep``, the slots are given back only by :meth:`release`."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, keep: bool = False) -> None:
         super().__init__(path)
         self.position = _INDEX.unpack_from(self._mm, READER_OFFSET)[0]
+        self.keep = keep
         self._parts: list[bytes] = []
 
     def get(self) -> tuple[int, bytes] | None:
         """``(kind, payload bytes)`` of the next committed record, or None if there is none
-        (yet). The slot is given back to the writer at once."""
+        (yet). The slot is given back to the writer at once (unless ``keep``)."""
         position = self.position
         offset = self._offset(position)
         seq, kind, length, crc, _ = _SLOT.unpack_from(self._mm, offset)
@@ -188,7 +199,13 @@ class RingReader(_Ring):
         payload = payload[:length]
         self.position = position + 1
         _INDEX.pack_into(self._mm, READER_OFFSET, self.position)
+        if not self.keep:
+            _INDEX.pack_into(self._mm, RELEASE_OFFSET, self.position)
         return kind, payload
+
+    def release(self, position: int) -> None:
+        """Give the slots before ``position`` (at most the records read) back to the writer."""
+        _INDEX.pack_into(self._mm, RELEASE_OFFSET, min(position, self.position))
 
     def get_message(self) -> tuple[int, bytes] | None:
         """Like :meth:`get`, with ``EVENT_PART`` records joined to the record that ends them."""

@@ -157,6 +157,7 @@ class Recorder:
         self.path = Path(path)
         self.header = header
         self.rows_written = 0
+        self.marked = 0  # the value of the last marker whose records are written (mark())
         self.error: str | None = None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
@@ -185,6 +186,11 @@ class Recorder:
     def event(self, kind: str, **fields: Any) -> None:
         self._queue.put({"event": kind, **fields})
 
+    def mark(self, value: int) -> None:
+        """Queue a marker: once everything queued before it is written (and flushed),
+        ``marked`` is ``value``."""
+        self._queue.put(_Mark(value))
+
     def close(self, end: dict[str, Any]) -> None:
         """Queue the closing map, wait for the writer to drain, fsync and close."""
         if self._thread is None:
@@ -209,11 +215,14 @@ class Recorder:
                 except queue.Empty:
                     pass
                 chunks = []
+                marked = None
                 for item in items:
                     if item is _STOP:
                         stop = True
                         break
-                    if isinstance(item, _End):
+                    if isinstance(item, _Mark):
+                        marked = item.value
+                    elif isinstance(item, _End):
                         chunks.append(writer.end(item.summary))
                     else:
                         chunks.append(writer.pack(item))
@@ -221,6 +230,8 @@ class Recorder:
                 if self.error is None:
                     f.write(b"".join(chunks))
                     f.flush()
+                    if marked is not None:
+                        self.marked = marked
             os.fsync(f.fileno())
         except Exception as exc:  # noqa: BLE001 - a disk error, or anything: the loop must know
             text = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
@@ -237,6 +248,11 @@ class Recorder:
 @dataclass(frozen=True)
 class _End:
     summary: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class _Mark:
+    value: int
 
 
 # ---------------------------------------------------------------------------- reading

@@ -278,25 +278,24 @@ class RingRecorder:
             return
         if tail.closed:
             return  # the companion wrote the end before it went
-        left, start = self._left_in_ring()
-        found = None
-        if tail.last_t is None and start == 0:
-            found = -1  # the log has no row yet and the ring holds every record from the first
-        elif tail.last_t is not None:
-            found = next((i for i in range(len(left) - 1, -1, -1)
-                          if left[i][0] == ring.ROW and left[i][1][0] == tail.last_t), None)
-        if found is None:  # the ring no longer holds the log's last row: the rows after its time
-            first = next((i for i, (kind, item) in enumerate(left) if kind == ring.ROW
-                          and (tail.last_t is None or item[0] > tail.last_t)), len(left))
-            left = left[first:]
-        else:
+        # What follows the log's last row in the ring; if the ring no longer holds that row,
+        # what the log cannot hold yet: the slots not given back (the companion gives them back
+        # once the log holds their records), later than that row.
+        left = self._left_in_ring()
+        found = next((i for i in range(len(left) - 1, -1, -1) if left[i][1] == ring.ROW
+                      and left[i][2][0] == tail.last_t), None) if tail.last_t is not None else None
+        if found is not None:
             left = left[found + 1:]
-            matched = 0  # events the log has after its last row (the companion wrote them)
-            for event in tail.events:
-                if matched < len(left) and left[matched] == (ring.EVENT, event):
-                    matched += 1
-            left = left[matched:]
-        items = [item for kind, item in left if kind != ring.END] + self.unsent
+        else:
+            released = self.out.released()
+            left = [r for r in left if r[0] >= released and not (
+                r[1] == ring.ROW and tail.last_t is not None and r[2][0] <= tail.last_t)]
+        matched = 0  # events the log has after its last row (the companion wrote them)
+        for event in tail.events:
+            if matched < len(left) and left[matched][1:] == (ring.EVENT, event):
+                matched += 1
+        left = left[matched:]
+        items = [item for _, kind, item in left if kind != ring.END] + self.unsent
         rows = sum(1 for item in items if isinstance(item, list))
         # (rows lost only if the ring was written over before the log caught up)
         lost = max(0, ticks_run - tail.rows - rows) if ticks_run is not None else 0
@@ -323,14 +322,13 @@ class RingRecorder:
                           f"tick{'s' if rows != 1 else ''} the companion had not"
                           + (f" ({lost} lost)" if lost else ""))
 
-    def _left_in_ring(self) -> tuple[list[tuple[int, Any]], int]:
-        """Every record the out-ring's slots still hold, oldest first, as (kind, the row as a
-        list | the event map), and the position of the first: the records the companion read
-        are there until the loop writes over them."""
-        reader = ring.RingReader(self.out.path)
-        start = max(0, self.out.position - self.out.capacity)
-        reader.position = start  # (a reader of our own; the companion's is gone)
-        left: list[tuple[int, Any]] = []
+    def _left_in_ring(self) -> list[tuple[int, int, Any]]:
+        """Every record the out-ring's slots still hold, oldest first, as (position, kind, the
+        row as a list | the event map): the records the companion read are there until the
+        loop writes over them (at most until the companion gave their slots back)."""
+        reader = ring.RingReader(self.out.path, keep=True)
+        reader.position = max(0, self.out.position - self.out.capacity)  # (a reader of ours)
+        left: list[tuple[int, int, Any]] = []
         parts: list[bytes] = []
         try:
             while (record := reader.get()) is not None:
@@ -340,28 +338,37 @@ class RingRecorder:
                     continue
                 if parts:  # (the first parts of a message at the start may be overwritten)
                     payload, parts = b"".join(parts) + payload, []
+                position = reader.position - 1
                 if kind == ring.ROW and len(payload) == self.row.size:
-                    left.append((kind, list(self.row.unpack(payload)[TIMING_FIELDS:])))
+                    left.append((position, kind, list(self.row.unpack(payload)[TIMING_FIELDS:])))
                 elif kind in (ring.EVENT, ring.END):
                     try:
                         value = msgpack.unpackb(payload, raw=False, strict_map_key=False)
                     except (ValueError, msgpack.UnpackException):
                         continue
                     if isinstance(value, dict):
-                        left.append((kind, value))
+                        left.append((position, kind, value))
         finally:
             reader.close()
-        return left, start
+        return left
 
     def _wait_for_room(self, seconds: float, records: int = 1) -> bool:
-        deadline = time.monotonic() + seconds
+        """Room for ``records`` within ``seconds``; False at once if the companion ended or
+        is stopped (looked at every 50 ms)."""
+        now = time.monotonic()
+        deadline, look = now + seconds, now
+        companion = self.companion
         while True:
             self.out._free_until = 0  # read the reader's index afresh
             if self.out.has_room() and self.out._free_until - self.out.position >= records:
                 return True
-            if time.monotonic() > deadline or (self.companion is not None
-                                                and not self.companion.alive()):
+            now = time.monotonic()
+            if now > deadline or (companion is not None and not companion.alive()):
                 return False
+            if companion is not None and now >= look:
+                if companion.stopped():
+                    return False
+                look = now + 0.05
             time.sleep(0.0005)
 
     # -------------------------------------------------------------- in: the companion's

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import pytest
 from runs import OFFLINE_ARGS
-from test_isolation import companions_of, kill_companions, probe, probed
+from test_isolation import MEMORY_SYSCALLS, companions_of, kill_companions, probe, probed
 
 from rtloop import ring
 from rtloop.cli import main
@@ -160,6 +161,29 @@ def test_the_companions_state_is_read_off_its_wait_status_and_proc(tmp_path):
 
 # ------------------------------------------------------------------ the loop finishes the log
 
+
+def test_a_keeping_reader_s_slots_are_not_written_over_until_it_gives_them_back(tmp_path):
+    """The companion reads with ``keep``: what it read stays in the ring (the writer finds no
+    room there) until it gives the slots back, once the log holds their records."""
+    path = tmp_path / "r"
+    ring.create(path, 4, 16)
+    writer, reader = ring.RingWriter(path), ring.RingReader(path, keep=True)
+    record = struct.Struct("<2d")
+    assert all(writer.try_put(ring.ROW, record, k, k) for k in range(4))
+    assert [record.unpack(reader.get()[1])[0] for _ in range(3)] == [0, 1, 2]
+    assert writer.consumed() == 3 and writer.released() == 0
+    assert not writer.try_put(ring.ROW, record, 4, 4)  # read, not given back: no room
+    reader.release(2)
+    assert writer.released() == 2
+    assert writer.try_put(ring.ROW, record, 4, 4) and writer.try_put(ring.ROW, record, 5, 5)
+    assert not writer.try_put(ring.ROW, record, 6, 6)
+    assert not writer.put_message(ring.EVENT, b"x")  # a message counts the same room
+    reader.release(99)  # never beyond what it read
+    assert writer.released() == 3
+    writer.close()
+    reader.close()
+
+
 COLUMNS = ["t", "joint1.position"]
 HEADER = {"format": FORMAT, "version": 2, "columns": COLUMNS, "period": PERIOD}
 
@@ -189,12 +213,15 @@ class Rig:
         assert self.writer.put_message(ring.EVENT, msgpack.packb(event))
         self.records.append(event)
 
-    def companion(self, taken: int, written: int, torn: int = 0, tail: list = ()) -> None:
+    def companion(self, taken: int, written: int, torn: int = 0, tail: list = (),
+                  keep: bool = True) -> None:
         """The companion took ``taken`` records and wrote ``written`` of them (plus ``tail``,
-        records of its own) to the log; the next one cut after ``torn`` bytes."""
-        reader = ring.RingReader(self.out)
+        records of its own) to the log, the next one cut after ``torn`` bytes; it gave back
+        the slots of those it wrote (``keep``, as rtloop.companion does), or of all it took."""
+        reader = ring.RingReader(self.out, keep=keep)
         for _ in range(taken):
             assert reader.get() is not None
+        reader.release(written)
         reader.close()
         with open(self.log, "wb") as f:
             log = LogWriter(f, HEADER)
@@ -261,15 +288,16 @@ def test_a_completed_run_whose_companion_failed_at_the_end_ends_as_exit_8(tmp_pa
 
 
 def test_rows_the_ring_no_longer_holds_are_counted_missing_where_they_were(tmp_path):
-    """The log fell more than a ring behind (its last row written over): the rows after it
-    that the ring still holds are written, and the counters say exactly how many are not."""
+    """Had the ring been written over before the log held its rows (a reader that gives the
+    slots back as it reads): the rows the ring still holds are written, and the counters say
+    exactly how many are not there."""
     rig = Rig(tmp_path, capacity=16)
     reader = ring.RingReader(rig.out)
     for k in range(100):
         rig.put_row(k)
-        assert reader.get() is not None  # taken at once, written to the log much later
+        assert reader.get() is not None  # taken and given back at once, logged much later
     reader.close()
-    rig.companion(taken=0, written=40)  # the log holds rows 0..39; the ring rows 84..99
+    rig.companion(taken=0, written=40, keep=False)  # the log: rows 0..39; the ring: 84..99
     recorder = rig.recorder()
     recorder.finish_log({"ticks": 100}, ticks_run=100)
     recorder.release()
@@ -463,6 +491,31 @@ def test_a_companion_that_exits_mid_run_stops_it_and_is_named_with_its_code(tmp_
     assert "loop_lost" not in [e["event"] for e in read_log(log).events]
 
 
+def test_in_lockstep_a_stopped_companion_ends_the_wait_for_room_at_once(tmp_path):
+    """Lockstep (no watch: the tick waits for the companion): SIGSTOP of the companion fills
+    the ring, and the wait for room sees it stopped instead of waiting its 30 s; exit 8 naming
+    it, and the loop writes the log's rest: every tick that reached the driver."""
+    log, ticks = tmp_path / "run.rtlog", tmp_path / "ticks"
+    fd = os.open(ticks, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        proc = probe(tmp_path, "run", STEP, *OFFLINE_ARGS, "--duration", "3600", "--log", log,
+                     "--summary", tmp_path / "s.json", ticks_fd=fd, stdout=subprocess.PIPE,
+                     stderr=subprocess.PIPE, text=True)
+    finally:
+        os.close(fd)
+    with cleaned(proc, log):
+        wait_for_ticks(ticks, 3000, proc)
+        os.kill(companions_of(str(log))[0], signal.SIGSTOP)
+        sent = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
+        assert not companions_of(str(log))
+    assert proc.returncode == ExitCode.LOG, err
+    assert "the companion process is stopped (SIGSTOP); the run log's ring filled up without " \
+           "it" in err and took < 5.0, (took, err)
+    assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
+
+
 # ------------------------------------------------------------------ export of a killed run
 
 
@@ -504,7 +557,32 @@ def test_export_strict_of_a_sigkilled_default_run_says_killed_and_its_last_tick(
     assert f"its last tick {last} (t = " in err and "(--strict)" in err, err
     # a run that ended by itself passes --strict, a faulted one (safe-stopped) too
     assert main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "1", "--log",
-                 str(tmp_path / "fault.rtlog"), "--set", "joints.joint1.limits.position=0.05"]) \
+                 str(tmp_path / "fault.rtlog"), "--set", "joints.joint1.limits.speed=0.5"]) \
         == ExitCode.LIMIT
     assert main(["export", str(tmp_path / "fault.rtlog"), "--csv", str(tmp_path / "f.csv"),
                  "--strict"]) == 0
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="strace is not installed")
+def test_the_realtime_tick_watches_its_companion_without_a_system_call(tmp_path):
+    """strace of a realtime run with the log on (the companion watched each tick): between
+    ticks 300 and 400 the loop's thread makes no system call but the clock's sleep (and the
+    allocator's memory calls, if any): the watch is memory reads alone."""
+    traces = tmp_path / "trace"
+    traces.mkdir()
+    proc = probe(tmp_path, "run", STEP, *OFFLINE_ARGS, "--clock", "realtime", "--duration", "2.5",
+                 "--log", tmp_path / "a.rtlog", "--set", 'run.overrun.policy="catch_up"',
+                 mark="300:400",
+                 wrap=["strace", "-ff", "-qq", "-o", str(traces / "t")],
+                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    pid = probed(tmp_path)["pid"]
+    lines = (traces / f"t.{pid}").read_text().splitlines()
+    first = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/300" in line)
+    last = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/399" in line)
+    calls = [line.split("(", 1)[0] for line in lines[first:last + 1]
+             if "rtloop-probe-mark/" not in line]
+    assert set(calls) <= MEMORY_SYSCALLS | {"clock_nanosleep"}, calls
+    assert calls.count("clock_nanosleep") <= 100  # (one sleep a tick, at most)
+    assert len(read_log(tmp_path / "a.rtlog").data) == 500
