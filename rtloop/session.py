@@ -102,11 +102,11 @@ class CompanionWatch:
 
     def look(self, consumed: int, written: int, now: float) -> bool:
         """True once records have waited with the index still for more than ``bound`` s."""
-        step, self.last = min(max(now - self.last, 0.0), self.max_step), now
+        step, self.last = now - self.last, now  # (the tick's wake-up times only increase)
         if consumed != self.consumed or consumed >= written:
             self.consumed, self.waited = consumed, 0.0
             return False
-        self.waited += step
+        self.waited += step if step < self.max_step else self.max_step
         return self.waited > self.bound
 
 
@@ -150,9 +150,9 @@ class RingRecorder:
     def record(self, row: Sequence[float]) -> None:
         """Commit one tick's row; never blocks in real time (a full ring sets ``error``)."""
         watch = self.watch
-        if watch is not None and self.error is None and watch.look(
-                self.out.consumed(), self.out.position,
-                row[0] + self.timing.last_lateness * 1e-9):  # the tick's time: its due + late
+        if watch is not None and watch.look(self.out.consumed(), self.out.position,
+                                            row[0] + self.timing.last_lateness * 1e-9) \
+                and self.error is None:  # (the tick's time: when it was due, and how late)
             self.error = f"no tick reached the companion process for {watch.bound * 1e3:g} ms"
         if self._put_row(row):
             return

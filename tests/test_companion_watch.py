@@ -21,11 +21,13 @@ import sys
 import time
 from pathlib import Path
 
+import msgpack
 import pytest
 from runs import OFFLINE_ARGS
 from test_isolation import MEMORY_SYSCALLS, companions_of, kill_companions, probe, probed
 
 from rtloop import ring
+from rtloop.changes import CHANGE_FLOATS
 from rtloop.cli import main
 from rtloop.config import load_config
 from rtloop.errors import ConfigError, ExitCode
@@ -159,6 +161,45 @@ def test_the_companions_state_is_read_off_its_wait_status_and_proc(tmp_path):
         sleeper.process.wait()
 
 
+def test_the_companion_gives_slots_back_only_once_the_log_holds_their_records(tmp_path):
+    """A run's companion process on rings of our own (we are its loop): bursts of rows
+    through the out-ring; whenever it has read them all, the slots it gave back are never
+    more than the rows its log holds (the rest stays in the ring for the loop, should the
+    companion die now)."""
+    directory = tmp_path / "rtloop-run-test"
+    directory.mkdir()
+    (directory / "header.msgpack").write_bytes(msgpack.packb(HEADER))
+    ring.create(directory / "out.ring", 1024, 8 * (TIMING_FIELDS + len(COLUMNS)))
+    ring.create(directory / "in.ring", 64, 8 * CHANGE_FLOATS)
+    log = tmp_path / "c.rtlog"
+    companion = Companion(["--dir", str(directory), "--loop-pid", str(os.getpid()),
+                           "--config", str(STEP), "--log", str(log)], directory, None)
+    companion.start()
+    writer = ring.RingWriter(directory / "out.ring")
+    row = struct.Struct(f"<{TIMING_FIELDS + len(COLUMNS)}d")
+    k = 0
+    try:
+        assert companion.wait_ready()["ready"]
+        for _ in range(40):
+            for _ in range(40):
+                assert writer.try_put(ring.ROW, row, *([0.0] * TIMING_FIELDS), k * PERIOD, 0.0)
+                k += 1
+            deadline = time.monotonic() + 10
+            while writer.consumed() < writer.position and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            released = writer.released()
+            assert released <= len(read_log(log).data), (released, k)
+            time.sleep(0.002)  # (less than the log writer's batch: it is often asleep)
+        assert writer.put_message(ring.END, msgpack.packb({"ticks": k}))
+        companion.wait(30)
+    finally:
+        companion.stop()
+        writer.close()
+    assert companion.process.returncode == 0
+    run = read_log(log)
+    assert run.intact and len(run.data) == k == 1600
+
+
 # ------------------------------------------------------------------ the loop finishes the log
 
 
@@ -214,10 +255,11 @@ class Rig:
         self.records.append(event)
 
     def companion(self, taken: int, written: int, torn: int = 0, tail: list = (),
-                  keep: bool = True) -> None:
+                  keep: bool = True, cut: dict | None = None) -> None:
         """The companion took ``taken`` records and wrote ``written`` of them (plus ``tail``,
-        records of its own) to the log, the next one cut after ``torn`` bytes; it gave back
-        the slots of those it wrote (``keep``, as rtloop.companion does), or of all it took."""
+        records of its own) to the log, the next one (or ``cut``, one of its own) cut after
+        ``torn`` bytes; it gave back the slots of those it wrote (``keep``, as
+        rtloop.companion does), or of all it took."""
         reader = ring.RingReader(self.out, keep=keep)
         for _ in range(taken):
             assert reader.get() is not None
@@ -227,7 +269,7 @@ class Rig:
             log = LogWriter(f, HEADER)
             f.write(b"".join(log.pack(item) for item in [*self.records[:written], *tail]))
             if torn:
-                f.write(log.pack(self.records[written])[:torn])
+                f.write(log.pack(cut if cut is not None else self.records[written])[:torn])
 
     def recorder(self) -> RingRecorder:
         return RingRecorder(self.out, self.inbox, COLUMNS, TimingStats(5_000_000), False,
@@ -253,6 +295,21 @@ def test_the_loop_finishes_a_log_cut_mid_record_with_every_row_once(tmp_path):
     assert log.end == {"exit_code": 8, "exit_reason": "log", "ticks": 100}
     assert recorder.notes == ["rtloop: the loop process wrote the end of the run log: 30 ticks "
                               "the companion had not"]
+
+
+def test_a_long_record_of_the_companions_own_cut_mid_write_is_cut_off(tmp_path):
+    """What the loop appends is shorter than the companion's torn last record (a request of
+    its own, not in the ring): the torn bytes are cut off, not left behind the end."""
+    rig = Rig(tmp_path)
+    for k in range(10):
+        rig.put_row(k)
+    request = {"event": "request", "key": "joints.joint1.controller.K", "value": "x" * 4000}
+    rig.companion(taken=10, written=10, torn=3000, cut=request)
+    recorder = rig.recorder()
+    recorder.finish_log({"ticks": 10}, ticks_run=10)
+    recorder.release()
+    log = read_log(rig.log)
+    assert log.intact and log.problems() == [] and len(log.data) == 10 and log.events == []
 
 
 def test_events_the_log_holds_after_its_last_row_are_not_written_twice(tmp_path):
@@ -465,13 +522,16 @@ def test_the_end_of_a_run_does_not_hide_a_companion_stopped_during_it(tmp_path):
     with cleaned(proc, log):
         wait_for_ticks(ticks, 50, proc)
         os.kill(companions_of(str(log))[0], signal.SIGSTOP)
+        sent = time.monotonic()
         _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
     assert proc.returncode == ExitCode.LOG, err
     message = "the companion process did not finish the run log: it is stopped (SIGSTOP)"
     assert message in err, err
+    # the rest of the 2 s, and no wait at the end (end_wait is 5 s)
+    assert took < 2 + 1.5, (took, err)
     summary = assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
     assert summary["exit_reason"] == "log" and summary["message"] == message
-    assert summary["wall_time"] < 2 + 1.5  # (the end did not wait for it)
     run = read_log(log)
     assert run.end["message"] == message and run.events[-1]["message"] == message
 
@@ -484,9 +544,11 @@ def test_a_companion_that_exits_mid_run_stops_it_and_is_named_with_its_code(tmp_
     with cleaned(proc, log):
         wait_for_ticks(ticks, 100, proc)
         os.kill(companions_of(str(log))[0], signal.SIGTERM)
+        sent = time.monotonic()
         _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
     assert proc.returncode == ExitCode.LOG, err
-    assert "the companion process ended (exited with 0" in err, err
+    assert "the companion process ended (exited with 0" in err and took < 2.0, (took, err)
     assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
     assert "loop_lost" not in [e["event"] for e in read_log(log).events]
 
