@@ -21,6 +21,9 @@ If the loop process dies (its parent changes: SIGKILL), it drains every committe
 them, notes ``loop_lost`` in the log (an event, and a closing record with ``exit_reason =
 "loop_lost"`` in place of the run's summary) and exits; a run log that fails to write is told
 to the loop through the in-ring (exit 8 at its next tick) while the ring keeps being drained.
+With a log, the out-ring's slots go back to the loop only once the log holds their records
+(:meth:`Companion.release_logged`): if this process dies, the loop finds in the ring every
+record it had not written yet, and finishes the log itself (:mod:`rtloop.session`).
 """
 
 from __future__ import annotations

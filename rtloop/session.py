@@ -440,15 +440,19 @@ class Companion:
                 if not chunk:
                     break
                 line += chunk
+            elif self.stopped():  # (SIGSTOP: it will not say anything)
+                break
         try:
             ready = json.loads(line.decode("utf-8", "replace").splitlines()[0])
         except (ValueError, IndexError):
             ready = None
         if not isinstance(ready, dict):
-            self.wait(2.0)
+            stopped = self.stopped()
+            if not stopped:
+                self.wait(2.0)
+            how = "stopped (SIGSTOP)" if stopped else self.describe()
             ready = {"ready": False, "exit": int(ExitCode.INTERNAL),
-                     "error": f"the companion process failed to start ({self.describe()})"
-                              f"{self.tail()}"}
+                     "error": f"the companion process failed to start ({how}){self.tail()}"}
         self.ready = ready
         return ready
 

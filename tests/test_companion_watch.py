@@ -200,6 +200,24 @@ def test_the_companion_gives_slots_back_only_once_the_log_holds_their_records(tm
     assert run.intact and len(run.data) == k == 1600
 
 
+def test_a_companion_stopped_before_it_is_ready_is_said_at_once(tmp_path):
+    """The wait for the companion's ready line (60 s) ends as soon as it is stopped."""
+    companion = Companion([], tmp_path, None)
+    with open(companion.stderr_path, "wb") as err:
+        companion.process = subprocess.Popen([PYTHON, "-c", "import time; time.sleep(60)"],
+                                             stdout=subprocess.PIPE, stderr=err)
+    try:
+        os.kill(companion.process.pid, signal.SIGSTOP)
+        started = time.monotonic()
+        ready = companion.wait_ready()
+        assert time.monotonic() - started < 5.0
+        assert ready["ready"] is False
+        assert ready["error"] == "the companion process failed to start (stopped (SIGSTOP))"
+    finally:
+        companion.stop()
+    assert companion.process.returncode is not None
+
+
 # ------------------------------------------------------------------ the loop finishes the log
 
 

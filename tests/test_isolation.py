@@ -358,11 +358,10 @@ def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
     assert "the companion process is stopped (SIGSTOP)" in err, err
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["exit_reason"] == "log" and summary["ticks"] < 12000
-    # every tick that ran, but the few the companion had read and not yet written when the
-    # loop wrote over their slots (a ring this short holds no more): counted where they were
+    # every tick that ran: the ring kept what the companion had read but not written
     run = read_log(log)
-    assert len(run.data) + run.rows_lost == summary["ticks_run"], run.problems()
-    assert {d.kind for d in run.damage} <= {"missing"} and run.end["exit_code"] == 8
+    assert run.intact and len(run.data) == summary["ticks_run"], run.problems()
+    assert run.end["exit_code"] == 8
 
 
 def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
