@@ -223,7 +223,7 @@ class RingRecorder:
                 f"no progress for {self.end_wait:g} s after the run's end (it is running: "
                 "stuck)" if state == "is running" else f"it {state}")
             found = (loop.ticks_done if loop is not None else 0, self.error)
-        if self.log_path is not None and not companion.alive():
+        if self.log_path is not None and not self.log_failed and not companion.alive():
             self.finish_log(summary, loop.ticks_run if loop is not None else None, found)
 
     def _wait_for_companion(self) -> None:
@@ -683,8 +683,8 @@ class RunSession:
         self.notes += [str(n) for n in ready.get("notes", [])]
         self.warnings += [str(w) for w in ready.get("warnings", [])]
         settings, lockstep = config.run.companion, config.run.clock == "lockstep"
-        # in real time, a look at the companion each tick; each look counts at most two periods
-        # (or the tick's own time of an overrun) against it
+        # in real time, a look at the companion each tick, each counting at most two periods
+        # against it (a tick that woke later: the machine stalled, not only the companion)
         watch = None if lockstep else CompanionWatch(settings.stale_ms * 1e-3,
                                                      2 * config.run.period)
         self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing, lockstep,
