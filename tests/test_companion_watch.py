@@ -620,10 +620,15 @@ def test_export_strict_of_a_sigkilled_default_run_says_killed_and_its_last_tick(
         proc.wait(30)
         while (run := read_log(log)).end is None and time.monotonic() < deadline:
             time.sleep(0.05)
+        # the emulator child and the companion end by themselves (the companion removes the
+        # run's rings as it goes)
+        while any(Path(f"/proc/{pid}").exists() for pid in children) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         proc.kill()
         proc.wait()
-        for pid in children:  # the emulator child and the companion end by themselves
+        for pid in children:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
     assert run.end["exit_reason"] == "loop_lost" and run.intact  # whole, and yet not ended
