@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -20,12 +21,14 @@ import sys
 import time
 from pathlib import Path
 
+import msgpack
 import pytest
 from runs import OFFLINE_ARGS
-from test_isolation import companions_of, kill_companions, probe, probed
+from test_isolation import MEMORY_SYSCALLS, companions_of, kill_companions, probe, probed
 
 from rtloop.config.schema import load_config
 from rtloop.core import ring
+from rtloop.core.changes import CHANGE_FLOATS
 from rtloop.core.timing import TimingStats
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.runner.runlog import FORMAT, LogWriter, read_log
@@ -158,7 +161,87 @@ def test_the_companions_state_is_read_off_its_wait_status_and_proc(tmp_path):
         sleeper.process.wait()
 
 
+def test_the_companion_gives_slots_back_only_once_the_log_holds_their_records(tmp_path):
+    """A run's companion process on rings of our own (we are its loop): bursts of rows
+    through the out-ring; whenever it has read them all, the slots it gave back are never
+    more than the rows its log holds (the rest stays in the ring for the loop, should the
+    companion die now)."""
+    directory = tmp_path / "rtloop-run-test"
+    directory.mkdir()
+    (directory / "header.msgpack").write_bytes(msgpack.packb(HEADER))
+    ring.create(directory / "out.ring", 1024, 8 * (TIMING_FIELDS + len(COLUMNS)))
+    ring.create(directory / "in.ring", 64, 8 * CHANGE_FLOATS)
+    log = tmp_path / "c.rtlog"
+    companion = Companion(["--dir", str(directory), "--loop-pid", str(os.getpid()),
+                           "--config", str(STEP), "--log", str(log)], directory, None)
+    companion.start()
+    writer = ring.RingWriter(directory / "out.ring")
+    row = struct.Struct(f"<{TIMING_FIELDS + len(COLUMNS)}d")
+    k = 0
+    try:
+        assert companion.wait_ready()["ready"]
+        for _ in range(40):
+            for _ in range(40):
+                assert writer.try_put(ring.ROW, row, *([0.0] * TIMING_FIELDS), k * PERIOD, 0.0)
+                k += 1
+            deadline = time.monotonic() + 10
+            while writer.consumed() < writer.position and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            released = writer.released()
+            assert released <= len(read_log(log).data), (released, k)
+            time.sleep(0.002)  # (less than the log writer's batch: it is often asleep)
+        assert writer.put_message(ring.END, msgpack.packb({"ticks": k}))
+        companion.wait(30)
+    finally:
+        companion.stop()
+        writer.close()
+    assert companion.process.returncode == 0
+    run = read_log(log)
+    assert run.intact and len(run.data) == k == 1600
+
+
+def test_a_companion_stopped_before_it_is_ready_is_said_at_once(tmp_path):
+    """The wait for the companion's ready line (60 s) ends as soon as it is stopped."""
+    companion = Companion([], tmp_path, None)
+    with open(companion.stderr_path, "wb") as err:
+        companion.process = subprocess.Popen([PYTHON, "-c", "import time; time.sleep(60)"],
+                                             stdout=subprocess.PIPE, stderr=err)
+    try:
+        os.kill(companion.process.pid, signal.SIGSTOP)
+        started = time.monotonic()
+        ready = companion.wait_ready()
+        assert time.monotonic() - started < 5.0
+        assert ready["ready"] is False
+        assert ready["error"] == "the companion process failed to start (stopped (SIGSTOP))"
+    finally:
+        companion.stop()
+    assert companion.process.returncode is not None
+
+
 # ------------------------------------------------------------------ the loop finishes the log
+
+
+def test_a_keeping_reader_s_slots_are_not_written_over_until_it_gives_them_back(tmp_path):
+    """The companion reads with ``keep``: what it read stays in the ring (the writer finds no
+    room there) until it gives the slots back, once the log holds their records."""
+    path = tmp_path / "r"
+    ring.create(path, 4, 16)
+    writer, reader = ring.RingWriter(path), ring.RingReader(path, keep=True)
+    record = struct.Struct("<2d")
+    assert all(writer.try_put(ring.ROW, record, k, k) for k in range(4))
+    assert [record.unpack(reader.get()[1])[0] for _ in range(3)] == [0, 1, 2]
+    assert writer.consumed() == 3 and writer.released() == 0
+    assert not writer.try_put(ring.ROW, record, 4, 4)  # read, not given back: no room
+    reader.release(2)
+    assert writer.released() == 2
+    assert writer.try_put(ring.ROW, record, 4, 4) and writer.try_put(ring.ROW, record, 5, 5)
+    assert not writer.try_put(ring.ROW, record, 6, 6)
+    assert not writer.put_message(ring.EVENT, b"x")  # a message counts the same room
+    reader.release(99)  # never beyond what it read
+    assert writer.released() == 3
+    writer.close()
+    reader.close()
+
 
 COLUMNS = ["t", "joint1.position"]
 HEADER = {"format": FORMAT, "version": 2, "columns": COLUMNS, "period": PERIOD}
@@ -189,18 +272,22 @@ class Rig:
         assert self.writer.put_message(ring.EVENT, msgpack.packb(event))
         self.records.append(event)
 
-    def companion(self, taken: int, written: int, torn: int = 0, tail: list = ()) -> None:
+    def companion(self, taken: int, written: int, torn: int = 0, tail: list = (),
+                  keep: bool = True, cut: dict | None = None) -> None:
         """The companion took ``taken`` records and wrote ``written`` of them (plus ``tail``,
-        records of its own) to the log; the next one cut after ``torn`` bytes."""
-        reader = ring.RingReader(self.out)
+        records of its own) to the log, the next one (or ``cut``, one of its own) cut after
+        ``torn`` bytes; it gave back the slots of those it wrote (``keep``, as
+        rtloop.runner.companion does), or of all it took."""
+        reader = ring.RingReader(self.out, keep=keep)
         for _ in range(taken):
             assert reader.get() is not None
+        reader.release(written)
         reader.close()
         with open(self.log, "wb") as f:
             log = LogWriter(f, HEADER)
             f.write(b"".join(log.pack(item) for item in [*self.records[:written], *tail]))
             if torn:
-                f.write(log.pack(self.records[written])[:torn])
+                f.write(log.pack(cut if cut is not None else self.records[written])[:torn])
 
     def recorder(self) -> RingRecorder:
         return RingRecorder(self.out, self.inbox, COLUMNS, TimingStats(5_000_000), False,
@@ -226,6 +313,21 @@ def test_the_loop_finishes_a_log_cut_mid_record_with_every_row_once(tmp_path):
     assert log.end == {"exit_code": 8, "exit_reason": "log", "ticks": 100}
     assert recorder.notes == ["rtloop: the loop process wrote the end of the run log: 30 ticks "
                               "the companion had not"]
+
+
+def test_a_long_record_of_the_companions_own_cut_mid_write_is_cut_off(tmp_path):
+    """What the loop appends is shorter than the companion's torn last record (a request of
+    its own, not in the ring): the torn bytes are cut off, not left behind the end."""
+    rig = Rig(tmp_path)
+    for k in range(10):
+        rig.put_row(k)
+    request = {"event": "request", "key": "joints.joint1.controller.K", "value": "x" * 4000}
+    rig.companion(taken=10, written=10, torn=3000, cut=request)
+    recorder = rig.recorder()
+    recorder.finish_log({"ticks": 10}, ticks_run=10)
+    recorder.release()
+    log = read_log(rig.log)
+    assert log.intact and log.problems() == [] and len(log.data) == 10 and log.events == []
 
 
 def test_events_the_log_holds_after_its_last_row_are_not_written_twice(tmp_path):
@@ -261,15 +363,16 @@ def test_a_completed_run_whose_companion_failed_at_the_end_ends_as_exit_8(tmp_pa
 
 
 def test_rows_the_ring_no_longer_holds_are_counted_missing_where_they_were(tmp_path):
-    """The log fell more than a ring behind (its last row written over): the rows after it
-    that the ring still holds are written, and the counters say exactly how many are not."""
+    """Had the ring been written over before the log held its rows (a reader that gives the
+    slots back as it reads): the rows the ring still holds are written, and the counters say
+    exactly how many are not there."""
     rig = Rig(tmp_path, capacity=16)
     reader = ring.RingReader(rig.out)
     for k in range(100):
         rig.put_row(k)
-        assert reader.get() is not None  # taken at once, written to the log much later
+        assert reader.get() is not None  # taken and given back at once, logged much later
     reader.close()
-    rig.companion(taken=0, written=40)  # the log holds rows 0..39; the ring rows 84..99
+    rig.companion(taken=0, written=40, keep=False)  # the log: rows 0..39; the ring: 84..99
     recorder = rig.recorder()
     recorder.finish_log({"ticks": 100}, ticks_run=100)
     recorder.release()
@@ -437,13 +540,16 @@ def test_the_end_of_a_run_does_not_hide_a_companion_stopped_during_it(tmp_path):
     with cleaned(proc, log):
         wait_for_ticks(ticks, 50, proc)
         os.kill(companions_of(str(log))[0], signal.SIGSTOP)
+        sent = time.monotonic()
         _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
     assert proc.returncode == ExitCode.LOG, err
     message = "the companion process did not finish the run log: it is stopped (SIGSTOP)"
     assert message in err, err
+    # the rest of the 2 s, and no wait at the end (end_wait is 5 s)
+    assert took < 2 + 1.5, (took, err)
     summary = assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
     assert summary["exit_reason"] == "log" and summary["message"] == message
-    assert summary["wall_time"] < 2 + 1.5  # (the end did not wait for it)
     run = read_log(log)
     assert run.end["message"] == message and run.events[-1]["message"] == message
 
@@ -456,11 +562,38 @@ def test_a_companion_that_exits_mid_run_stops_it_and_is_named_with_its_code(tmp_
     with cleaned(proc, log):
         wait_for_ticks(ticks, 100, proc)
         os.kill(companions_of(str(log))[0], signal.SIGTERM)
+        sent = time.monotonic()
         _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
     assert proc.returncode == ExitCode.LOG, err
-    assert "the companion process ended (exited with 0" in err, err
+    assert "the companion process ended (exited with 0" in err and took < 2.0, (took, err)
     assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
     assert "loop_lost" not in [e["event"] for e in read_log(log).events]
+
+
+def test_in_lockstep_a_stopped_companion_ends_the_wait_for_room_at_once(tmp_path):
+    """Lockstep (no watch: the tick waits for the companion): SIGSTOP of the companion fills
+    the ring, and the wait for room sees it stopped instead of waiting its 30 s; exit 8 naming
+    it, and the loop writes the log's rest: every tick that reached the driver."""
+    log, ticks = tmp_path / "run.rtlog", tmp_path / "ticks"
+    fd = os.open(ticks, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        proc = probe(tmp_path, "run", STEP, *OFFLINE_ARGS, "--duration", "3600", "--log", log,
+                     "--summary", tmp_path / "s.json", ticks_fd=fd, stdout=subprocess.PIPE,
+                     stderr=subprocess.PIPE, text=True)
+    finally:
+        os.close(fd)
+    with cleaned(proc, log):
+        wait_for_ticks(ticks, 3000, proc)
+        os.kill(companions_of(str(log))[0], signal.SIGSTOP)
+        sent = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
+        assert not companions_of(str(log))
+    assert proc.returncode == ExitCode.LOG, err
+    assert "the companion process is stopped (SIGSTOP); the run log's ring filled up without " \
+           "it" in err and took < 5.0, (took, err)
+    assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
 
 
 # ------------------------------------------------------------------ export of a killed run
@@ -487,10 +620,15 @@ def test_export_strict_of_a_sigkilled_default_run_says_killed_and_its_last_tick(
         proc.wait(30)
         while (run := read_log(log)).end is None and time.monotonic() < deadline:
             time.sleep(0.05)
+        # the emulator child and the companion end by themselves (the companion removes the
+        # run's rings as it goes)
+        while any(Path(f"/proc/{pid}").exists() for pid in children) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         proc.kill()
         proc.wait()
-        for pid in children:  # the emulator child and the companion end by themselves
+        for pid in children:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
     assert run.end["exit_reason"] == "loop_lost" and run.intact  # whole, and yet not ended
@@ -504,7 +642,32 @@ def test_export_strict_of_a_sigkilled_default_run_says_killed_and_its_last_tick(
     assert f"its last tick {last} (t = " in err and "(--strict)" in err, err
     # a run that ended by itself passes --strict, a faulted one (safe-stopped) too
     assert main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "1", "--log",
-                 str(tmp_path / "fault.rtlog"), "--set", "joints.joint1.limits.position=0.05"]) \
+                 str(tmp_path / "fault.rtlog"), "--set", "joints.joint1.limits.speed=0.5"]) \
         == ExitCode.LIMIT
     assert main(["export", str(tmp_path / "fault.rtlog"), "--csv", str(tmp_path / "f.csv"),
                  "--strict"]) == 0
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="strace is not installed")
+def test_the_realtime_tick_watches_its_companion_without_a_system_call(tmp_path):
+    """strace of a realtime run with the log on (the companion watched each tick): between
+    ticks 300 and 400 the loop's thread makes no system call but the clock's sleep (and the
+    allocator's memory calls, if any): the watch is memory reads alone."""
+    traces = tmp_path / "trace"
+    traces.mkdir()
+    proc = probe(tmp_path, "run", STEP, *OFFLINE_ARGS, "--clock", "realtime", "--duration", "2.5",
+                 "--log", tmp_path / "a.rtlog", "--set", 'run.overrun.policy="catch_up"',
+                 mark="300:400",
+                 wrap=["strace", "-ff", "-qq", "-o", str(traces / "t")],
+                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    pid = probed(tmp_path)["pid"]
+    lines = (traces / f"t.{pid}").read_text().splitlines()
+    first = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/300" in line)
+    last = next(i for i, line in enumerate(lines) if "rtloop-probe-mark/399" in line)
+    calls = [line.split("(", 1)[0] for line in lines[first:last + 1]
+             if "rtloop-probe-mark/" not in line]
+    assert set(calls) <= MEMORY_SYSCALLS | {"clock_nanosleep"}, calls
+    assert calls.count("clock_nanosleep") <= 100  # (one sleep a tick, at most)
+    assert len(read_log(tmp_path / "a.rtlog").data) == 500

@@ -109,7 +109,7 @@ def test_a_reader_after_the_writer_was_killed_drains_every_committed_record(tmp_
     that attaches afterwards gets exactly 0..n-1, no more, nothing torn."""
     path = tmp_path / "r"
     ring.create(path, 1 << 16, 64)
-    script = (f"import struct, sys\nsys.path.insert(0, {str(ROOT)!r})\nfrom rtloop import ring\n"
+    script = (f"import struct, sys\nsys.path.insert(0, {str(ROOT)!r})\nfrom rtloop.core import ring\n"
               f"w = ring.RingWriter({str(path)!r}); s = struct.Struct('<8d'); k = 0\n"
               "print('go', flush=True)\n"
               "while w.try_put(ring.ROW, s, k, *[k * 0.5] * 7): k += 1\n"
@@ -358,11 +358,10 @@ def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
     assert "the companion process is stopped (SIGSTOP)" in err, err
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["exit_reason"] == "log" and summary["ticks"] < 12000
-    # every tick that ran, but the few the companion had read and not yet written when the
-    # loop wrote over their slots (a ring this short holds no more): counted where they were
+    # every tick that ran: the ring kept what the companion had read but not written
     run = read_log(log)
-    assert len(run.data) + run.rows_lost == summary["ticks_run"], run.problems()
-    assert {d.kind for d in run.damage} <= {"missing"} and run.end["exit_code"] == 8
+    assert run.intact and len(run.data) == summary["ticks_run"], run.problems()
+    assert run.end["exit_code"] == 8
 
 
 def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):

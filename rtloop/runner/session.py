@@ -104,11 +104,11 @@ class CompanionWatch:
 
     def look(self, consumed: int, written: int, now: float) -> bool:
         """True once records have waited with the index still for more than ``bound`` s."""
-        step, self.last = min(max(now - self.last, 0.0), self.max_step), now
+        step, self.last = now - self.last, now  # (the tick's wake-up times only increase)
         if consumed != self.consumed or consumed >= written:
             self.consumed, self.waited = consumed, 0.0
             return False
-        self.waited += step
+        self.waited += step if step < self.max_step else self.max_step
         return self.waited > self.bound
 
 
@@ -152,9 +152,9 @@ class RingRecorder:
     def record(self, row: Sequence[float]) -> None:
         """Commit one tick's row; never blocks in real time (a full ring sets ``error``)."""
         watch = self.watch
-        if watch is not None and self.error is None and watch.look(
-                self.out.consumed(), self.out.position,
-                row[0] + self.timing.last_lateness * 1e-9):  # the tick's time: its due + late
+        if watch is not None and watch.look(self.out.consumed(), self.out.position,
+                                            row[0] + self.timing.last_lateness * 1e-9) \
+                and self.error is None:  # (the tick's time: when it was due, and how late)
             self.error = f"no tick reached the companion process for {watch.bound * 1e3:g} ms"
         if self._put_row(row):
             return
@@ -225,7 +225,7 @@ class RingRecorder:
                 f"no progress for {self.end_wait:g} s after the run's end (it is running: "
                 "stuck)" if state == "is running" else f"it {state}")
             found = (loop.ticks_done if loop is not None else 0, self.error)
-        if self.log_path is not None and not companion.alive():
+        if self.log_path is not None and not self.log_failed and not companion.alive():
             self.finish_log(summary, loop.ticks_run if loop is not None else None, found)
 
     def _wait_for_companion(self) -> None:
@@ -280,25 +280,24 @@ class RingRecorder:
             return
         if tail.closed:
             return  # the companion wrote the end before it went
-        left, start = self._left_in_ring()
-        found = None
-        if tail.last_t is None and start == 0:
-            found = -1  # the log has no row yet and the ring holds every record from the first
-        elif tail.last_t is not None:
-            found = next((i for i in range(len(left) - 1, -1, -1)
-                          if left[i][0] == ring.ROW and left[i][1][0] == tail.last_t), None)
-        if found is None:  # the ring no longer holds the log's last row: the rows after its time
-            first = next((i for i, (kind, item) in enumerate(left) if kind == ring.ROW
-                          and (tail.last_t is None or item[0] > tail.last_t)), len(left))
-            left = left[first:]
-        else:
+        # What follows the log's last row in the ring; if the ring no longer holds that row,
+        # what the log cannot hold yet: the slots not given back (the companion gives them back
+        # once the log holds their records), later than that row.
+        left = self._left_in_ring()
+        found = next((i for i in range(len(left) - 1, -1, -1) if left[i][1] == ring.ROW
+                      and left[i][2][0] == tail.last_t), None) if tail.last_t is not None else None
+        if found is not None:
             left = left[found + 1:]
-            matched = 0  # events the log has after its last row (the companion wrote them)
-            for event in tail.events:
-                if matched < len(left) and left[matched] == (ring.EVENT, event):
-                    matched += 1
-            left = left[matched:]
-        items = [item for kind, item in left if kind != ring.END] + self.unsent
+        else:
+            released = self.out.released()
+            left = [r for r in left if r[0] >= released and not (
+                r[1] == ring.ROW and tail.last_t is not None and r[2][0] <= tail.last_t)]
+        matched = 0  # events the log has after its last row (the companion wrote them)
+        for event in tail.events:
+            if matched < len(left) and left[matched][1:] == (ring.EVENT, event):
+                matched += 1
+        left = left[matched:]
+        items = [item for _, kind, item in left if kind != ring.END] + self.unsent
         rows = sum(1 for item in items if isinstance(item, list))
         # (rows lost only if the ring was written over before the log caught up)
         lost = max(0, ticks_run - tail.rows - rows) if ticks_run is not None else 0
@@ -325,14 +324,13 @@ class RingRecorder:
                           f"tick{'s' if rows != 1 else ''} the companion had not"
                           + (f" ({lost} lost)" if lost else ""))
 
-    def _left_in_ring(self) -> tuple[list[tuple[int, Any]], int]:
-        """Every record the out-ring's slots still hold, oldest first, as (kind, the row as a
-        list | the event map), and the position of the first: the records the companion read
-        are there until the loop writes over them."""
-        reader = ring.RingReader(self.out.path)
-        start = max(0, self.out.position - self.out.capacity)
-        reader.position = start  # (a reader of our own; the companion's is gone)
-        left: list[tuple[int, Any]] = []
+    def _left_in_ring(self) -> list[tuple[int, int, Any]]:
+        """Every record the out-ring's slots still hold, oldest first, as (position, kind, the
+        row as a list | the event map): the records the companion read are there until the
+        loop writes over them (at most until the companion gave their slots back)."""
+        reader = ring.RingReader(self.out.path, keep=True)
+        reader.position = max(0, self.out.position - self.out.capacity)  # (a reader of ours)
+        left: list[tuple[int, int, Any]] = []
         parts: list[bytes] = []
         try:
             while (record := reader.get()) is not None:
@@ -342,28 +340,37 @@ class RingRecorder:
                     continue
                 if parts:  # (the first parts of a message at the start may be overwritten)
                     payload, parts = b"".join(parts) + payload, []
+                position = reader.position - 1
                 if kind == ring.ROW and len(payload) == self.row.size:
-                    left.append((kind, list(self.row.unpack(payload)[TIMING_FIELDS:])))
+                    left.append((position, kind, list(self.row.unpack(payload)[TIMING_FIELDS:])))
                 elif kind in (ring.EVENT, ring.END):
                     try:
                         value = msgpack.unpackb(payload, raw=False, strict_map_key=False)
                     except (ValueError, msgpack.UnpackException):
                         continue
                     if isinstance(value, dict):
-                        left.append((kind, value))
+                        left.append((position, kind, value))
         finally:
             reader.close()
-        return left, start
+        return left
 
     def _wait_for_room(self, seconds: float, records: int = 1) -> bool:
-        deadline = time.monotonic() + seconds
+        """Room for ``records`` within ``seconds``; False at once if the companion ended or
+        is stopped (looked at every 50 ms)."""
+        now = time.monotonic()
+        deadline, look = now + seconds, now
+        companion = self.companion
         while True:
             self.out._free_until = 0  # read the reader's index afresh
             if self.out.has_room() and self.out._free_until - self.out.position >= records:
                 return True
-            if time.monotonic() > deadline or (self.companion is not None
-                                                and not self.companion.alive()):
+            now = time.monotonic()
+            if now > deadline or (companion is not None and not companion.alive()):
                 return False
+            if companion is not None and now >= look:
+                if companion.stopped():
+                    return False
+                look = now + 0.05
             time.sleep(0.0005)
 
     # -------------------------------------------------------------- in: the companion's
@@ -432,15 +439,19 @@ class Companion:
                 if not chunk:
                     break
                 line += chunk
+            elif self.stopped():  # (SIGSTOP: it will not say anything)
+                break
         try:
             ready = json.loads(line.decode("utf-8", "replace").splitlines()[0])
         except (ValueError, IndexError):
             ready = None
         if not isinstance(ready, dict):
-            self.wait(2.0)
+            stopped = self.stopped()
+            if not stopped:
+                self.wait(2.0)
+            how = "stopped (SIGSTOP)" if stopped else self.describe()
             ready = {"ready": False, "exit": int(ExitCode.INTERNAL),
-                     "error": f"the companion process failed to start ({self.describe()})"
-                              f"{self.tail()}"}
+                     "error": f"the companion process failed to start ({how}){self.tail()}"}
         self.ready = ready
         return ready
 
@@ -478,9 +489,11 @@ class Companion:
                     _task_state(self.process.pid), "is running")
 
     def stopped(self) -> bool:
-        """Whether the process is stopped (SIGSTOP, a tracer): it will not move by itself."""
+        """Whether the process is stopped (SIGSTOP): it will not move by itself. A tracer's
+        stop ("t") is not: strace stops it at every system call and lets it go on; one that
+        holds it is the watch's to see (no progress within ``stale_ms``)."""
         return self.process is not None and self.process.poll() is None \
-            and _task_state(self.process.pid) in ("T", "t")
+            and _task_state(self.process.pid) == "T"
 
     def kill(self) -> None:
         """SIGKILL (a stopped process too) and reap it, at most KILL_WAIT s: gone, it writes
@@ -669,8 +682,8 @@ class RunSession:
         self.notes += [str(n) for n in ready.get("notes", [])]
         self.warnings += [str(w) for w in ready.get("warnings", [])]
         settings, lockstep = config.run.companion, config.run.clock == "lockstep"
-        # in real time, a look at the companion each tick; each look counts at most two periods
-        # (or the tick's own time of an overrun) against it
+        # in real time, a look at the companion each tick, each counting at most two periods
+        # against it (a tick that woke later: the machine stalled, not only the companion)
         watch = None if lockstep else CompanionWatch(settings.stale_ms * 1e-3,
                                                      2 * config.run.period)
         self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing, lockstep,
