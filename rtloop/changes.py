@@ -350,7 +350,10 @@ def apply(loop: Any, record: np.ndarray, k: int) -> None:
             loop.disturbances[joint] = decode_signal(payload)
     except ValueError as exc:
         if loop.recorder is not None:
-            loop.recorder.event("change_refused", tick=k, t=t, message=str(exc))
+            number = header[2]  # the change's number, for whoever waits for its outcome
+            known = {"change": int(number)} if number.is_integer() and 0 < number < 2**53 \
+                else {}
+            loop.recorder.event("change_refused", tick=k, t=t, message=str(exc), **known)
         return
     if loop.recorder is not None:
         loop.recorder.event("set", tick=k, t=t, change=change, joint=loop.joints[joint].name,

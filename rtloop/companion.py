@@ -43,6 +43,7 @@ from rtloop import ring
 POLL_SECONDS = 0.001  # idle sleep between looks at the ring
 LOG_FAILED = 7  # in-ring kind (rtloop.session.LOG_FAILED)
 TIMING_FIELDS = 7  # rtloop.session.TIMING_FIELDS
+CHANGE = 2  # rtloop.changes.CHANGE: a change record's number (not imported: scipy with it)
 
 
 class RemoteState:
@@ -67,7 +68,8 @@ class LoopView:
         self.changes = ChangeOutbox(inbox)
 
     def request_stop(self, reason: str) -> None:
-        self.inbox.put([reason.encode("utf-8")], ring.STOP)
+        if not self.inbox.put([reason.encode("utf-8")], ring.STOP):
+            raise ValueError("the loop has not taken the previous requests yet; try again")
 
 
 class InRing:
@@ -95,15 +97,67 @@ class InRing:
 
 class ChangeOutbox:
     """Run-time changes (records of :mod:`rtloop.changes`, float64) into the in-ring, all the
-    records of one change or none; the loop applies them at its next tick boundary."""
+    records of one change or none; the loop applies them at its next tick boundary.
+
+    :meth:`confirm` waits for the loop's word on a change: its ``set`` event (the tick it was
+    applied at) or ``change_refused``, which this process's main thread reads from the
+    out-ring and passes on (:meth:`settle`), or the end of the run (:meth:`end`): a change the
+    loop never took is refused, so that the control channel answers ok only for a change
+    applied and logged."""
 
     def __init__(self, inbox: InRing) -> None:
+        import threading
+
         self.inbox = inbox
+        self._settled = threading.Condition()
+        self._outcomes: dict[int, int | str] = {}  # change -> tick applied, or why not
+        self._pending: set[int] = set()
+        self.ended: str | None = None  # why the run ended, once it has
 
     def extend(self, records: Any) -> None:
+        change = int(records[0][CHANGE])
         payloads = [np.asarray(r, dtype="<f8").tobytes() for r in records]
-        if not self.inbox.put(payloads, ring.CHANGE):
-            raise ValueError("the loop has not taken the previous changes yet; try again")
+        with self._settled:
+            if self.ended is not None:
+                raise ValueError(f"the run ended ({self.ended}); nothing was changed")
+            if not self.inbox.put(payloads, ring.CHANGE):
+                raise ValueError("the loop has not taken the previous changes yet; try again")
+            self._pending.add(change)
+
+    def confirm(self, change: int, timeout: float) -> int:
+        """The tick at which the loop applied ``change``; ValueError saying why it was not, or
+        that the loop has not taken it within ``timeout`` s (then it stays queued)."""
+        with self._settled:
+            self._settled.wait_for(lambda: change in self._outcomes, timeout)
+            outcome = self._outcomes.pop(change, None)
+        if isinstance(outcome, int):
+            return outcome
+        if outcome is None:
+            raise ValueError(f"not confirmed: the loop has not taken the change within "
+                             f"{timeout:g} s; it stays queued for its next tick boundary (the "
+                             "run log says whether it was applied)")
+        raise ValueError(outcome)
+
+    def settle(self, change: int, outcome: int | str) -> None:
+        """The loop's word on ``change``: the tick it was applied at, or why it was not."""
+        with self._settled:
+            if change in self._pending:
+                self._pending.discard(change)
+                self._outcomes[change] = outcome
+                self._settled.notify_all()
+
+    def end(self, why: str) -> list[int]:
+        """The run has ended: every change the loop did not take is refused with ``why``;
+        returns them (for the log)."""
+        with self._settled:
+            self.ended = why
+            left = sorted(self._pending)
+            for change in left:
+                self._outcomes[change] = f"the run ended before the loop took it ({why}); " \
+                                         "nothing was changed"
+            self._pending.clear()
+            self._settled.notify_all()
+        return left
 
     def append(self, record: Any) -> None:
         self.extend([record])
@@ -283,6 +337,12 @@ class Companion:
         name = str(event.pop("event"))
         if self.recorder is not None:
             self.recorder.event(name, **{str(k): v for k, v in event.items()})
+        change = event.get("change")
+        if self.view is not None and name in ("set", "change_refused") \
+                and isinstance(change, int):  # logged first: an ok is in the log
+            tick = event.get("tick")
+            self.view.changes.settle(change, tick if name == "set" and isinstance(tick, int)
+                                     else f"refused by the loop: {event.get('message')}")
 
     def _check_log(self) -> None:
         recorder = self.recorder
@@ -295,6 +355,8 @@ class Companion:
             reason = summary.get("exit_reason") if isinstance(summary, dict) else None
             self.view.state.value = "stopped" if reason in ("completed", "interrupted") \
                 else "fault"
+            message = summary.get("message") if isinstance(summary, dict) else None
+            self._refuse_pending(f"{reason}: {message}" if message else str(reason))
         self.close(summary if isinstance(summary, dict) else {})
         return 8 if self.recorder is not None and self.recorder.error else 0
 
@@ -309,6 +371,7 @@ class Companion:
         why = "the companion was stopped" if self.terminated else \
             f"the loop process (pid {self.args.loop_pid}) ended without its end record"
         ticks = self.timing.stats.ticks
+        self._refuse_pending(why)
         if self.recorder is not None:
             self.recorder.event("loop_lost", tick=ticks, message=why)
         # The loop wrote no summary; the closing record says why, and (run log v2) how many
@@ -320,6 +383,15 @@ class Companion:
             shutil.rmtree(self.directory, ignore_errors=True)
         print(f"rtloop companion: {why}; {ticks} ticks written", file=sys.stderr)
         return 0
+
+    def _refuse_pending(self, why: str) -> None:
+        """The run has ended: the changes the loop did not take are refused (and logged)."""
+        if self.view is None:
+            return
+        for change in self.view.changes.end(why):
+            if self.recorder is not None:
+                self.recorder.event("change_refused", tick=self.timing.stats.ticks,
+                                    change=change, message=f"the run ended first ({why})")
 
     def close(self, summary: dict[str, Any] | None) -> None:
         if self.channel is not None:

@@ -22,7 +22,10 @@ listed in :mod:`rtloop.changes`; a refused key is answered with the reason, in o
 
 In ``rtloop run`` the server runs in the run's companion process (:mod:`rtloop.companion`),
 attached to a view of the loop there: requests, their parsing and design work and their CURVE
-handshakes never touch the loop's process.
+handshakes never touch the loop's process. There a ``set`` is answered once the loop has had its
+say: ok with the ``tick`` it was applied at (the log holds its ``set`` event by then), or refused
+with the reason (the loop refused it, or the run ended before the loop took it, a stop racing
+it included), so that no ok is a change that never happened.
 
 Requests and replies are msgpack maps of at most :data:`MAX_MESSAGE` bytes:
 ``{"op": "get" | "set" | "stop" | "status", "key": str, "value": TOML text}`` ->
@@ -63,6 +66,9 @@ MAX_MESSAGE = 64 * 1024
 MAX_RECEIVE = 1024 * 1024  # ZMQ_MAXMSGSIZE: a request up to this long is told MAX_MESSAGE
 MAX_ERROR = 400  # characters of an error reply
 OPS = ("get", "set", "stop", "status")
+# s a set waits for the loop's word on it (a tick boundary, then the companion reading the
+# event): within a client's default 2 s
+CONFIRM_SECONDS = 1.5
 
 
 class ChangeQueue(Protocol):
@@ -217,7 +223,8 @@ class ControlChannel:
         value = request.get("value")  # a set
         if not isinstance(value, str):
             raise ValueError("'value' must be TOML text, e.g. \"1.5\" or \"[64, 16]\"")
-        return {"value": self.set(key, value)}
+        applied, tick = self.set(key, value)
+        return {"value": applied} if tick is None else {"value": applied, "tick": tick}
 
     def _joint_key(self, key: str) -> tuple[str, str]:
         parts = key.split(".", 2)
@@ -244,8 +251,11 @@ class ControlChannel:
             return None if row is None else row[self.loop.columns.index(column)]
         raise KeyError(f"{key}: not set in the config, and not a signal of the run")
 
-    def set(self, key: str, text: str) -> Any:
-        """Validate, prepare and queue a change; the loop applies it at its next tick."""
+    def set(self, key: str, text: str) -> tuple[Any, int | None]:
+        """Validate, prepare and queue a change; the loop applies it at its next tick. Where
+        the loop's queue confirms (the companion's), wait for the loop's word: the value and
+        the tick it was applied at, or a ValueError saying why it was not; else (a loop in
+        this process) the value and None (queued)."""
         from rtloop.changes import CHANGE, prepare  # here: the client needs no scipy
 
         records, config = prepare(self.config, key, text)
@@ -253,12 +263,24 @@ class ControlChannel:
         value: Any = config.raw["joints"][name]
         for part in rest.split("."):
             value = value[part]
+        change = int(records[0][CHANGE])
         if self.loop.recorder is not None:
-            self.loop.recorder.event("request", change=int(records[0][CHANGE]), key=key,
-                                     value=value, tick=self.loop.ticks_done)
-        self.loop.changes.extend(records)
+            self.loop.recorder.event("request", change=change, key=key, value=value,
+                                     tick=self.loop.ticks_done)
+        queue = self.loop.changes
+        queue.extend(records)
+        confirm = getattr(queue, "confirm", None)
+        if confirm is None:
+            self.config = config
+            return value, None
+        try:
+            tick = confirm(change, CONFIRM_SECONDS)
+        except ValueError as exc:
+            if str(exc).startswith("not confirmed"):
+                self.config = config  # queued: the next change builds on it
+            raise
         self.config = config
-        return value
+        return value, tick
 
 
 def _printable(value: Any) -> str:

@@ -208,10 +208,10 @@ def handshake_refusal(monitor: zmq.Socket, endpoint: str,
         elif kind == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
             why = (f"{endpoint} refused the CURVE key {curve.secret_key if curve else ''}: its "
                    "public key is not among the server's allowed_clients")
-        elif why is None:
-            why = (f"the handshake with {endpoint} failed"
-                   + (" (is --server-key the server's public key?)" if curve else ""))
-    return why
+        elif curve is not None and value == zmq.PROTOCOL_ERROR_ZMTP_CRYPTOGRAPHIC:
+            why = (f"the CURVE handshake with {endpoint} failed: is {curve.server_key} the "
+                   "server's public key?")
+    return why  # other failures (a server going away) say nothing for sure
 
 
 def secure_client(socket: zmq.Socket, curve: CurveClient) -> None:

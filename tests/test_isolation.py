@@ -446,7 +446,7 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
             time.sleep(0.02)
         reply = request(control, {"op": "set", "key": "joints.joint1.controller.K",
                                   "value": "[80.0, 18.0]"}, 5000)
-        assert reply == {"ok": True, "value": [80.0, 18.0]}
+        assert reply == {"ok": True, "value": [80.0, 18.0], "tick": reply["tick"]}
         refused = request(control, {"op": "set", "key": "joints.joint1.vmax", "value": "3"})
         assert not refused["ok"] and "vmax cannot change" in refused["error"]
         start = request(control, {"op": "status"})["value"]["tick"]
@@ -462,6 +462,7 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
     (applied,) = [e for e in run.events if e["event"] == "set"]
     assert asked["key"] == "joints.joint1.controller.K" and asked["value"] == [80.0, 18.0]
     assert applied["change"] == asked["change"] and applied["tick"] >= asked["tick"]
+    assert applied["tick"] == reply["tick"]  # the reply says when the loop applied it
     c = {n: run.columns.index(f"joint1.{n}") for n in ("position", "velocity", "nu",
                                                      "voltage_command")}
     # the row of the applied tick, by its time (a realtime run may have skipped grid points, so
@@ -532,3 +533,71 @@ def test_the_log_header_holds_the_validated_settings(tmp_path):
     assert joint["plausibility_window"] == 20 and settings["driver_kind"] == "inprocess"
     assert settings["run"]["period"] == 0.005 and settings["run"]["clock"] == "lockstep"
     assert run.log.header["config"]["joints"]["joint1"]["vmax"] == 10.0
+
+
+def test_every_set_answered_ok_is_applied_and_logged_even_racing_a_stop(tmp_path):
+    """128 sets (of the reference) from four clients at once while a fifth stops a run of the
+    daq driver: each set answered is either ok (then the log holds its request and the loop's
+    ``set``, at the reply's tick) or refused with the reason (the run ended first); none is
+    answered ok and lost (97 of 128 were applied on main). Sets sent once the run has ended
+    find no channel (a timeout)."""
+    import threading
+
+    from rtloop.control_channel import request
+
+    control, log = f"ipc://{tmp_path}/ctl", tmp_path / "race.rtlog"
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"),
+                             *OFFLINE_ARGS, "--clock", "realtime", "--duration", "60",
+                             "--set", 'driver.kind="daq"', "--log", str(log),
+                             "--control", control],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    replies: dict[float, dict] = {}
+    lost: list[float] = []
+    try:
+        deadline, status = time.monotonic() + 120, None
+        while (status is None or status["value"]["tick"] < 5) and time.monotonic() < deadline \
+                and proc.poll() is None:
+            try:
+                status = request(control, {"op": "status"}, 500)
+            except TimeoutError:
+                pass
+            time.sleep(0.02)
+        assert status is not None and status["value"]["tick"] >= 5, proc.poll()
+
+        def client(first: int) -> None:
+            for i in range(first, 128, 4):
+                level = (i + 1) / 1000  # a hold: cheap to prepare, so many meet the stop
+                try:
+                    replies[level] = request(control, {
+                        "op": "set", "key": "joints.joint1.reference",
+                        "value": f'{{kind = "hold", value = {level}}}'}, 10_000)
+                except TimeoutError:  # the run has ended: no channel any more
+                    lost.append(level)
+                    return
+        clients = [threading.Thread(target=client, args=(n,)) for n in range(4)]
+        for c in clients:
+            c.start()
+        while len(replies) < 48 and any(c.is_alive() for c in clients):
+            time.sleep(0.001)
+        assert request(control, {"op": "stop"}, 10_000)["ok"]
+        for c in clients:
+            c.join(120)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == ExitCode.INTERRUPTED, err
+    assert len(replies) >= 48 and len(replies) + len(lost) <= 128, (len(replies), lost)
+    run = read_log(log)
+    asked = {e["value"]["value"]: e for e in run.events if e["event"] == "request"}
+    applied = {e["change"]: e for e in run.events if e["event"] == "set"}
+    for level, reply in replies.items():
+        if reply["ok"]:
+            assert level in asked, (level, reply)
+            change = asked[level]["change"]
+            assert change in applied, (level, reply)
+            assert reply["tick"] == applied[change]["tick"]
+        else:
+            assert "the run ended" in reply["error"] or "try again" in reply["error"], reply
+            assert level not in asked or asked[level]["change"] not in applied
+    assert sum(reply["ok"] for reply in replies.values()) >= 48
