@@ -442,14 +442,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    companion = Companion(args)
-
-    def on_term(_signum: int, _frame: object) -> None:
-        companion.terminated = True
-
-    signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the terminal's ^C is for the loop
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    # Until it is ready SIGTERM ends it at once (the session stopping a start that failed or
+    # was interrupted): whatever it waits for (a subscriber, a file) cannot keep it alive.
+    try:
+        companion = Companion(args)
+    except ring.RingError as exc:  # another user's ring, or one others may write
+        print(json.dumps({"ready": False, "error": str(exc), "exit": 3}), flush=True)
+        return 3
     try:
         companion.start()
     except _NotReady as exc:
@@ -457,6 +458,11 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
         companion.close({"exit_reason": "not started"})
         return exc.exit_code
+
+    def on_term(_signum: int, _frame: object) -> None:
+        companion.terminated = True
+
+    signal.signal(signal.SIGTERM, on_term)  # from here: drain the ring, close the log
     print(json.dumps({"ready": True, "pid": os.getpid(), "notes": companion.notes,
                       "warnings": companion.warnings}), flush=True)
     return companion.serve()

@@ -15,7 +15,8 @@ class ExitCode(enum.IntEnum):
     OK = 0  # the trajectory ran to its end
     INTERNAL = 1  # a bug: an exception nobody expected (reported, still safe-stopped)
     CONFIG = 2  # a bad config file, key, type or value; nothing was started
-    DRIVER = 3  # the driver failed: link lost, emulator or drive dead or silent
+    DRIVER = 3  # the driver failed: link lost, emulator or drive dead or silent; or shared
+    # memory (a shm:// link, a ring) that is not private to the run's user
     SENSOR = 4  # a sensor value was not finite or out of its range
     LIMIT = 5  # a joint position or speed limit was exceeded
     CONTROLLER = 6  # the controller produced a non-finite voltage

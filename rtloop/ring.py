@@ -25,12 +25,17 @@ it torn. The reader gives a slot back (its index) only after the CRC check of it
 control dependency that keeps the copy before that store on ARM too. A reader that attaches
 after the writer died (SIGKILL) therefore drains exactly the records that were committed: a
 record cut in the middle fails its seq or CRC and ends the drain.
+
+Shared memory is trusted only when it is private to the run's user (:func:`not_private`): a
+ring (and the folder it is in) owned by another user, or writable by group or others, is
+refused at open, so that no one else's file becomes the loop's log or its source of commands.
 """
 
 from __future__ import annotations
 
 import mmap
 import os
+import stat
 import struct
 import zlib
 from pathlib import Path
@@ -51,7 +56,59 @@ ROW, EVENT, EVENT_PART, END, CHANGE, STOP = 1, 2, 3, 4, 5, 6
 
 
 class RingError(Exception):
-    """A ring file that is missing, too small or not a ring."""
+    """A ring file that is missing, too small, not a ring, or not private to this user."""
+
+
+def _user(uid: int) -> str:
+    import pwd
+
+    try:
+        return f"{pwd.getpwuid(uid).pw_name} (uid {uid})"
+    except KeyError:
+        return f"uid {uid}"
+
+
+def not_private(path: str | Path, status: os.stat_result, folder: bool = False) -> str | None:
+    """Why the shared-memory file (or ``folder``) ``path`` of ``status`` (``fstat`` of the
+    open file, ``lstat`` of a folder) cannot be trusted by this process, in one line; None if
+    it can. A file must be a regular file of this process's user, writable by no one else; a
+    folder this user's or root's, not a symlink, and writable by no one else unless sticky (as
+    /dev/shm is: there no one can remove or replace another's file)."""
+    me, mode = os.geteuid(), stat.S_IMODE(status.st_mode)
+    if folder:
+        kind_ok = stat.S_ISDIR(status.st_mode)
+        owner_ok = status.st_uid in (me, 0)
+        mode_ok = not mode & 0o022 or bool(mode & stat.S_ISVTX)
+    else:
+        kind_ok = stat.S_ISREG(status.st_mode)
+        owner_ok = status.st_uid == me
+        mode_ok = not mode & 0o022
+    if kind_ok and owner_ok and mode_ok:
+        return None
+    what = ("" if kind_ok else "not a folder, " if folder else "not a regular file, ")
+    return (f"{path}: {what}owned by {_user(status.st_uid)} with mode {mode:04o}; shared memory "
+            f"is trusted only when it is this run's user's ({_user(me)}) and no one else may "
+            "write it")
+
+
+def open_private(path: str | Path, error: type[Exception]) -> int:
+    """``os.open`` read-write of the shared-memory file ``path``, no symlink followed, checked
+    by :func:`not_private` (the file, then its folder); raises ``error`` with the reason."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError as exc:
+        raise error(f"{path}: {exc.strerror}") from None
+    try:
+        problem = not_private(path, os.fstat(fd)) or not_private(
+            path.parent, os.lstat(path.parent), folder=True)
+    except OSError as exc:
+        os.close(fd)
+        raise error(f"{path}: {exc.strerror}") from None
+    if problem is not None:
+        os.close(fd)
+        raise error(problem)
+    return fd
 
 
 def create(path: str | Path, capacity: int, payload_bytes: int) -> None:
@@ -72,10 +129,7 @@ def create(path: str | Path, capacity: int, payload_bytes: int) -> None:
 class _Ring:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        try:
-            fd = os.open(self.path, os.O_RDWR)
-        except OSError as exc:
-            raise RingError(f"{path}: {exc.strerror}") from None
+        fd = open_private(self.path, RingError)
         try:
             size = os.fstat(fd).st_size
             if size < SLOTS_OFFSET:

@@ -45,6 +45,7 @@ import msgpack
 from rtloop import ring
 from rtloop.changes import CHANGE_FLOATS
 from rtloop.errors import ExitCode
+from rtloop.process import on_stop_signals
 from rtloop.runlog import plain, run_header
 
 RING_FULL = "the run log's ring is full: the recorder fell behind"
@@ -342,6 +343,7 @@ class RunSession:
         self.loop: Any = None
         self.recorder: RingRecorder | None = None
         self.companion: Companion | None = None
+        self._state = "starting"  # then "started", or "cleaning up" after a failed start
         self.notes: list[str] = []
         self.warnings: list[str] = []
 
@@ -360,11 +362,25 @@ class RunSession:
 
     def __enter__(self) -> RunSession:
         try:
+            # From the start: a stop signal unwinds what was started (companion, rings), and
+            # once started asks the loop to stop, instead of killing this process with its
+            # companion left orphaned and its rings in /dev/shm.
+            self.stack.enter_context(on_stop_signals(self._stop_signal))
             self._start()
         except BaseException:
+            self._state = "cleaning up"  # a second signal does not cut the clean-up short
             self.stack.close()
             raise
+        self._state = "started"
         return self
+
+    def _stop_signal(self, name: str) -> None:
+        if self._state == "started":
+            self.loop.request_stop(name)  # the run stops at its next tick
+        elif self._state == "starting":
+            self._state = "cleaning up"
+            raise StartError(f"stopped by {name} before the run started",
+                             ExitCode.INTERRUPTED)
 
     def __exit__(self, *exc: object) -> None:
         self.stack.close()
@@ -434,8 +450,11 @@ class RunSession:
                              ExitCode(int(ready.get("exit", ExitCode.INTERNAL))))
         self.notes += [str(n) for n in ready.get("notes", [])]
         self.warnings += [str(w) for w in ready.get("warnings", [])]
-        self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing,
-                                     config.run.clock == "lockstep", companion)
+        try:
+            self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing,
+                                         config.run.clock == "lockstep", companion)
+        except ring.RingError as exc:  # not private any more: someone else's
+            raise StartError(str(exc), ExitCode.DRIVER) from None
         self.recorder.loop = loop
         self.stack.callback(self.recorder.release)
         loop.recorder = loop.inbox = self.recorder

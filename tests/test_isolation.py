@@ -139,6 +139,47 @@ def test_a_reader_after_the_writer_was_killed_drains_every_committed_record(tmp_
     assert zlib.crc32(b"") == 0
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to give a file to another user")
+def test_a_ring_or_its_folder_that_is_not_private_is_refused(tmp_path):
+    """A ring another user owns, or one group or others may write (or whose folder they may
+    write, without the sticky bit), is refused at open naming owner and mode: it would be the
+    loop's log, or its source of stops and changes. The companion says so and exits 3."""
+    folder = tmp_path / "run"
+    folder.mkdir(mode=0o700)
+    path = folder / "out.ring"
+    ring.create(path, 8, 16)
+    for side in (ring.RingReader, ring.RingWriter):
+        side(path).close()  # private: opened
+    os.chown(path, 65534, -1)
+    for side in (ring.RingReader, ring.RingWriter):
+        with pytest.raises(ring.RingError, match=r"owned by nobody \(uid 65534\) with mode "
+                                                 "0600; shared memory is trusted only"):
+            side(path)
+    os.chown(path, 0, -1)
+    os.chmod(path, 0o606)
+    with pytest.raises(ring.RingError, match="owned by root \\(uid 0\\) with mode 0606"):
+        ring.RingReader(path)
+    os.chmod(path, 0o600)
+    folder.chmod(0o777)
+    with pytest.raises(ring.RingError, match=f"{folder}: owned by root \\(uid 0\\) with mode 0777"):
+        ring.RingReader(path)
+    folder.chmod(0o1777)  # sticky, as /dev/shm: no one can replace our file there
+    ring.RingReader(path).close()
+    folder.chmod(0o700)
+    os.symlink(path, folder / "link.ring")  # no symlink followed
+    with pytest.raises(ring.RingError):
+        ring.RingReader(folder / "link.ring")
+    ring.create(folder / "in.ring", 8, 16)
+    (folder / "header.msgpack").write_bytes(msgpack.packb({"columns": ["t"], "period": 0.005}))
+    os.chown(folder / "in.ring", 65534, -1)
+    done = subprocess.run([PYTHON, "-m", "rtloop.companion", "--dir", str(folder),
+                           "--loop-pid", str(os.getpid()), "--config", str(CONFIGS / "step.toml")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    ready = json.loads(done.stdout)
+    assert done.returncode == 3 and ready["exit"] == 3 and not ready["ready"], done
+    assert "in.ring: owned by nobody (uid 65534) with mode 0600" in ready["error"]
+
+
 # ------------------------------------------------------------------------- the loop's process
 
 def test_the_loop_process_has_no_threads_but_its_own(tmp_path):

@@ -4,6 +4,7 @@ restarted emulator over shm: tests/test_emulator_link.py, for each transport.)""
 
 from __future__ import annotations
 
+import os
 import struct
 import subprocess
 import time
@@ -11,7 +12,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from runs import OFFLINE
+from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import (
     CYCLOID,
     RTLOOP,
@@ -22,6 +23,7 @@ from test_emulator_link import (
     run_rows,
 )
 
+from rtloop.cli import main
 from rtloop.config import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.wire import shm
@@ -110,6 +112,40 @@ def test_a_shm_name_cannot_leave_dev_shm(bad):
     if "\x00" not in bad:
         with pytest.raises(ConfigError, match="driver.daq.endpoint"):
             load_config(STEP, [*OFFLINE, 'driver.kind="daq"', f'driver.daq.endpoint="shm://{bad}"'])
+
+
+NOBODY = 65534
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to give a file to another user")
+def test_another_user_s_link_file_is_refused_not_served_as_the_card(shm_name, capsys):
+    """The attack: the link file at the run's name is another user's (nobody, mode 0600), and
+    that user serves it. A root run took its scans as sensors and wrote every D/A value to it,
+    exit 0; now it refuses at once, one line naming the owner and the mode, exit 3. A file of
+    ours that group or others may write is refused as well."""
+    server = ServerThread(f"shm://{shm_name}")
+    path = shm.path_of(shm_name)
+    args = ["run", str(STEP), *OFFLINE_ARGS, "--no-log", "--duration", "0.1",
+            "--set", 'driver.kind="daq"', "--set", f'driver.daq.endpoint="shm://{shm_name}"',
+            "--set", "driver.daq.timeout=0.2"]
+    try:
+        os.chown(path, NOBODY, -1)
+        assert main(args) == ExitCode.DRIVER
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"shm://{shm_name}: {path}: owned by nobody " \
+            "(uid 65534) with mode 0600; shared memory is trusted only when it is this run's " \
+            "user's (root (uid 0))" in err, err
+        for mode in (0o620, 0o602):
+            os.chown(path, 0, -1)
+            os.chmod(path, mode)
+            assert main(args) == ExitCode.DRIVER
+            err = capsys.readouterr().err
+            assert f"owned by root (uid 0) with mode {mode:04o}" in err, err
+        os.chmod(path, 0o600)  # ours again: served
+        assert main(args) == ExitCode.OK, capsys.readouterr().err
+        assert server.server.counters["errors"] == 0
+    finally:
+        server.close()
 
 
 def test_the_emulator_refuses_a_bad_shm_name_as_a_config_error():

@@ -38,6 +38,11 @@ mapping the file again by name, so an emulator restarted on the same NAME (it re
 atomically) answers the retry, with its new boot id. A dead or stopped server is a timeout. The
 server drops and counts a message whose length is beyond the capacity or whose CRC never
 matches. NAME is one path component of letters, digits, ``_ . -`` (no ``/``, no ``..``).
+
+Trust: either end maps the file only if it is private to its user (:func:`rtloop.ring.
+not_private`: this user's, writable by no one else, no symlink followed); another user's file
+at the name is refused (:class:`LinkNotTrusted`, a driver error: exit 3), never served as the
+card, since whoever owns it reads every D/A write and writes every sensor.
 """
 
 from __future__ import annotations
@@ -52,6 +57,9 @@ import time
 import zlib
 from pathlib import Path
 from typing import Any, Literal
+
+from rtloop.errors import DriverError
+from rtloop.ring import open_private
 
 MAGIC = b"RTLINK01"
 VERSION = 2  # 2: the scan mailbox
@@ -73,6 +81,10 @@ _FUTEX_WAIT, _FUTEX_WAKE = 0, 1
 
 class LinkError(Exception):
     """A name that is not valid, or a file that is not a link."""
+
+
+class LinkNotTrusted(LinkError, DriverError):
+    """The file at the link's name is another user's, or others may write it."""
 
 
 class _Timespec(ctypes.Structure):
@@ -106,7 +118,7 @@ class _Mailboxes:
     """The mapped file, its two mailboxes and their futex words."""
 
     def __init__(self, path: Path, mine: int, theirs: int) -> None:
-        fd = os.open(path, os.O_RDWR)
+        fd = open_private(path, LinkNotTrusted)
         try:
             size = os.fstat(fd).st_size
             self.inode = os.fstat(fd).st_ino
@@ -284,8 +296,14 @@ class ShmClient:
                 return self._boxes  # gone: keep waiting on the old one (it may come back)
             self._boxes.close()
             self._boxes = None
+        if not self.path.exists():
+            return None  # no server (yet)
         try:
             self._boxes = _Mailboxes(self.path, REQUEST_BOX, REPLY_BOX)
+        except LinkNotTrusted as exc:
+            if not self.path.exists():
+                return None  # removed meanwhile (a server restarting)
+            raise LinkNotTrusted(f"{SCHEME}{self.path.name[len(PREFIX):]}: {exc}") from None
         except (OSError, LinkError):
             return None
         return self._boxes
