@@ -7,6 +7,7 @@ process again served telemetry, the run log, the control channel or ZAP itself.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -642,3 +643,89 @@ def test_every_set_answered_ok_is_applied_and_logged_even_racing_a_stop(tmp_path
             assert "the run ended" in reply["error"] or "try again" in reply["error"], reply
             assert level not in asked or asked[level]["change"] not in applied
     assert sum(reply["ok"] for reply in replies.values()) >= 48
+
+
+def descendants(pid: int) -> dict[int, list[bytes]]:
+    """Every live descendant of ``pid``, with its command line."""
+    parent: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                parent[int(entry.name)] = int((entry / "stat").read_bytes().rsplit(b")", 1)[1]
+                                              .split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+    ours, grew = {pid}, True
+    while grew:
+        grew = False
+        for child, ppid in parent.items():
+            if ppid in ours and child not in ours:
+                ours.add(child)
+                grew = True
+    found = {}
+    for child in ours - {pid}:
+        with contextlib.suppress(OSError):
+            found[child] = (Path("/proc") / str(child) / "cmdline").read_bytes().split(b"\0")
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        return not (Path("/proc") / str(pid) / "stat").read_bytes().rsplit(b")", 1)[1] \
+            .split()[0] == b"Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("when", ["starting", "running"])
+def test_sigterm_of_a_run_leaves_no_process_and_nothing_in_dev_shm(tmp_path, when):
+    """SIGTERM of `rtloop run` while its companion waits (for a telemetry subscriber, as it
+    waited on a FIFO) or while it runs (the daq driver's emulator child over shm): the run ends
+    with exit 130 and leaves no process (companion, emulator child) and no /dev/shm entry (its
+    rings, the child's link file); the companion was left orphaned, blocked, and the rings
+    stayed."""
+    log = tmp_path / "term.rtlog"
+    argv = [PYTHON, "-m", "rtloop.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+            "--log", str(log), "--telemetry", f"ipc://{tmp_path}/tl"]
+    if when == "starting":
+        argv += ["--set", "telemetry.wait_for_subscriber=120"]
+    else:
+        argv += ["--clock", "realtime", "--duration", "600", "--set", 'driver.kind="daq"']
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        def shm_entries(children: dict[int, list[bytes]]) -> list[Path]:
+            """The rings' folder (the companion's --dir), the child's link file."""
+            owned = [Path(a.decode()) for argv in children.values() for a in argv
+                     if a.startswith(b"/dev/shm/rtloop-run-")]
+            return owned + [Path("/dev/shm") / f"rtloop-link-{Path(a.decode()).parent.name}"
+                            for argv in children.values() for a in argv
+                            if b"rtloop-emulator-" in a and a.endswith(b".toml")]
+
+        deadline, wanted = time.monotonic() + 120, 1 if when == "starting" else 2
+        while time.monotonic() < deadline and proc.poll() is None:
+            children = descendants(proc.pid)
+            owned = shm_entries(children)
+            if len(owned) == wanted and all(p.exists() for p in owned):
+                break
+            time.sleep(0.05)
+        if when == "running":
+            time.sleep(1.0)  # ticking
+        children = descendants(proc.pid)
+        owned = shm_entries(children)
+        assert any(b"rtloop.companion" in a for a in children.values()), children
+        assert len(owned) == wanted and all(p.exists() for p in owned), (owned, children)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        deadline = time.monotonic() + 10
+        while any(alive(pid) for pid in children) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        for pid in descendants(proc.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    assert proc.returncode == ExitCode.INTERRUPTED, err
+    assert "stopped by SIGTERM" in err
+    assert not [pid for pid in children if alive(pid)], children
+    assert not [p for p in owned if p.exists()], owned
