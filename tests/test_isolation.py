@@ -7,6 +7,7 @@ process again served telemetry, the run log, the control channel or ZAP itself.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -109,7 +110,8 @@ def test_a_reader_after_the_writer_was_killed_drains_every_committed_record(tmp_
     that attaches afterwards gets exactly 0..n-1, no more, nothing torn."""
     path = tmp_path / "r"
     ring.create(path, 1 << 16, 64)
-    script = (f"import struct, sys\nsys.path.insert(0, {str(ROOT)!r})\nfrom rtloop.core import ring\n"
+    script = (f"import struct, sys\nsys.path.insert(0, {str(ROOT)!r})\n"
+              "from rtloop.core import ring\n"
               f"w = ring.RingWriter({str(path)!r}); s = struct.Struct('<8d'); k = 0\n"
               "print('go', flush=True)\n"
               "while w.try_put(ring.ROW, s, k, *[k * 0.5] * 7): k += 1\n"
@@ -137,6 +139,47 @@ def test_a_reader_after_the_writer_was_killed_drains_every_committed_record(tmp_
     writer.close()
     reader.close()
     assert zlib.crc32(b"") == 0
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to give a file to another user")
+def test_a_ring_or_its_folder_that_is_not_private_is_refused(tmp_path):
+    """A ring another user owns, or one group or others may write (or whose folder they may
+    write, without the sticky bit), is refused at open naming owner and mode: it would be the
+    loop's log, or its source of stops and changes. The companion says so and exits 3."""
+    folder = tmp_path / "run"
+    folder.mkdir(mode=0o700)
+    path = folder / "out.ring"
+    ring.create(path, 8, 16)
+    for side in (ring.RingReader, ring.RingWriter):
+        side(path).close()  # private: opened
+    os.chown(path, 65534, -1)
+    for side in (ring.RingReader, ring.RingWriter):
+        with pytest.raises(ring.RingError, match=r"owned by nobody \(uid 65534\) with mode "
+                                                 "0600; shared memory is trusted only"):
+            side(path)
+    os.chown(path, 0, -1)
+    os.chmod(path, 0o606)
+    with pytest.raises(ring.RingError, match="owned by root \\(uid 0\\) with mode 0606"):
+        ring.RingReader(path)
+    os.chmod(path, 0o600)
+    folder.chmod(0o777)
+    with pytest.raises(ring.RingError, match=f"{folder}: owned by root \\(uid 0\\) with mode 0777"):
+        ring.RingReader(path)
+    folder.chmod(0o1777)  # sticky, as /dev/shm: no one can replace our file there
+    ring.RingReader(path).close()
+    folder.chmod(0o700)
+    os.symlink(path, folder / "link.ring")  # no symlink followed
+    with pytest.raises(ring.RingError):
+        ring.RingReader(folder / "link.ring")
+    ring.create(folder / "in.ring", 8, 16)
+    (folder / "header.msgpack").write_bytes(msgpack.packb({"columns": ["t"], "period": 0.005}))
+    os.chown(folder / "in.ring", 65534, -1)
+    done = subprocess.run([PYTHON, "-m", "rtloop.runner.companion", "--dir", str(folder),
+                           "--loop-pid", str(os.getpid()), "--config", str(CONFIGS / "step.toml")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    ready = json.loads(done.stdout)
+    assert done.returncode == 3 and ready["exit"] == 3 and not ready["ready"], done
+    assert "in.ring: owned by nobody (uid 65534) with mode 0600" in ready["error"]
 
 
 # ------------------------------------------------------------------------- the loop's process
@@ -450,7 +493,7 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
             time.sleep(0.02)
         reply = request(control, {"op": "set", "key": "joints.joint1.controller.K",
                                   "value": "[80.0, 18.0]"}, 5000)
-        assert reply == {"ok": True, "value": [80.0, 18.0]}
+        assert reply == {"ok": True, "value": [80.0, 18.0], "tick": reply["tick"]}
         refused = request(control, {"op": "set", "key": "joints.joint1.vmax", "value": "3"})
         assert not refused["ok"] and "vmax cannot change" in refused["error"]
         start = request(control, {"op": "status"})["value"]["tick"]
@@ -466,6 +509,7 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
     (applied,) = [e for e in run.events if e["event"] == "set"]
     assert asked["key"] == "joints.joint1.controller.K" and asked["value"] == [80.0, 18.0]
     assert applied["change"] == asked["change"] and applied["tick"] >= asked["tick"]
+    assert applied["tick"] == reply["tick"]  # the reply says when the loop applied it
     c = {n: run.columns.index(f"joint1.{n}") for n in ("position", "velocity", "nu",
                                                      "voltage_command")}
     # the row of the applied tick, by its time (a realtime run may have skipped grid points, so
@@ -536,3 +580,158 @@ def test_the_log_header_holds_the_validated_settings(tmp_path):
     assert joint["plausibility_window"] == 20 and settings["driver_kind"] == "inprocess"
     assert settings["run"]["period"] == 0.005 and settings["run"]["clock"] == "lockstep"
     assert run.log.header["config"]["joints"]["joint1"]["vmax"] == 10.0
+
+
+def test_every_set_answered_ok_is_applied_and_logged_even_racing_a_stop(tmp_path):
+    """128 sets (of the reference) from four clients at once while a fifth stops a run of the
+    daq driver: each set answered is either ok (then the log holds its request and the loop's
+    ``set``, at the reply's tick) or refused with the reason (the run ended first); none is
+    answered ok and lost (97 of 128 were applied on main). Sets sent once the run has ended
+    find no channel (a timeout)."""
+    import threading
+
+    from rtloop.runner.control_channel import request
+
+    control, log = f"ipc://{tmp_path}/ctl", tmp_path / "race.rtlog"
+    proc = subprocess.Popen([PYTHON, "-m", "rtloop.tools.cli", "run", str(CONFIGS / "step.toml"),
+                             *OFFLINE_ARGS, "--clock", "realtime", "--duration", "60",
+                             "--set", 'driver.kind="daq"', "--log", str(log),
+                             "--control", control],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    replies: dict[float, dict] = {}
+    lost: list[float] = []
+    try:
+        deadline, status = time.monotonic() + 120, None
+        while (status is None or status["value"]["tick"] < 5) and time.monotonic() < deadline \
+                and proc.poll() is None:
+            try:
+                status = request(control, {"op": "status"}, 500)
+            except TimeoutError:
+                pass
+            time.sleep(0.02)
+        assert status is not None and status["value"]["tick"] >= 5, proc.poll()
+
+        def client(first: int) -> None:
+            for i in range(first, 128, 4):
+                level = (i + 1) / 1000  # a hold: cheap to prepare, so many meet the stop
+                try:
+                    replies[level] = request(control, {
+                        "op": "set", "key": "joints.joint1.reference",
+                        "value": f'{{kind = "hold", value = {level}}}'}, 10_000)
+                except TimeoutError:  # the run has ended: no channel any more
+                    lost.append(level)
+                    return
+        clients = [threading.Thread(target=client, args=(n,)) for n in range(4)]
+        for c in clients:
+            c.start()
+        while len(replies) < 48 and any(c.is_alive() for c in clients):
+            time.sleep(0.001)
+        assert request(control, {"op": "stop"}, 10_000)["ok"]
+        for c in clients:
+            c.join(120)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == ExitCode.INTERRUPTED, err
+    assert len(replies) >= 48 and len(replies) + len(lost) <= 128, (len(replies), lost)
+    run = read_log(log)
+    asked = {e["value"]["value"]: e for e in run.events if e["event"] == "request"}
+    applied = {e["change"]: e for e in run.events if e["event"] == "set"}
+    for level, reply in replies.items():
+        if reply["ok"]:
+            assert level in asked, (level, reply)
+            change = asked[level]["change"]
+            assert change in applied, (level, reply)
+            assert reply["tick"] == applied[change]["tick"]
+        else:
+            assert "the run ended" in reply["error"] or "try again" in reply["error"], reply
+            assert level not in asked or asked[level]["change"] not in applied
+    assert sum(reply["ok"] for reply in replies.values()) >= 48
+
+
+def descendants(pid: int) -> dict[int, list[bytes]]:
+    """Every live descendant of ``pid``, with its command line."""
+    parent: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                parent[int(entry.name)] = int((entry / "stat").read_bytes().rsplit(b")", 1)[1]
+                                              .split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+    ours, grew = {pid}, True
+    while grew:
+        grew = False
+        for child, ppid in parent.items():
+            if ppid in ours and child not in ours:
+                ours.add(child)
+                grew = True
+    found = {}
+    for child in ours - {pid}:
+        with contextlib.suppress(OSError):
+            found[child] = (Path("/proc") / str(child) / "cmdline").read_bytes().split(b"\0")
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        return not (Path("/proc") / str(pid) / "stat").read_bytes().rsplit(b")", 1)[1] \
+            .split()[0] == b"Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("when", ["starting", "running"])
+def test_sigterm_of_a_run_leaves_no_process_and_nothing_in_dev_shm(tmp_path, when):
+    """SIGTERM of `rtloop run` while its companion waits (for a telemetry subscriber, as it
+    waited on a FIFO) or while it runs (the daq driver's emulator child over shm): the run ends
+    with exit 130 and leaves no process (companion, emulator child) and no /dev/shm entry (its
+    rings, the child's link file); the companion was left orphaned, blocked, and the rings
+    stayed."""
+    log = tmp_path / "term.rtlog"
+    argv = [PYTHON, "-m", "rtloop.tools.cli", "run", str(CONFIGS / "step.toml"), *OFFLINE_ARGS,
+            "--log", str(log), "--telemetry", f"ipc://{tmp_path}/tl"]
+    if when == "starting":
+        argv += ["--set", "telemetry.wait_for_subscriber=120"]
+    else:
+        argv += ["--clock", "realtime", "--duration", "600", "--set", 'driver.kind="daq"']
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        def shm_entries(children: dict[int, list[bytes]]) -> list[Path]:
+            """The rings' folder (the companion's --dir), the child's link file."""
+            owned = {Path(a.decode()) for argv in children.values() for a in argv
+                     if a.startswith(b"/dev/shm/rtloop-run-")}  # (its config is in it)
+            owned = [p for p in owned if p.parent == Path("/dev/shm")]
+            return owned + [Path("/dev/shm") / f"rtloop-link-{Path(a.decode()).parent.name}"
+                            for argv in children.values() for a in argv
+                            if b"rtloop-emulator-" in a and a.endswith(b".toml")]
+
+        deadline, wanted = time.monotonic() + 120, 1 if when == "starting" else 2
+        while time.monotonic() < deadline and proc.poll() is None:
+            children = descendants(proc.pid)
+            owned = shm_entries(children)
+            if len(owned) == wanted and all(p.exists() for p in owned):
+                break
+            time.sleep(0.05)
+        if when == "running":
+            time.sleep(1.0)  # ticking
+        children = descendants(proc.pid)
+        owned = shm_entries(children)
+        assert any(b"rtloop.runner.companion" in a for a in children.values()), children
+        assert len(owned) == wanted and all(p.exists() for p in owned), (owned, children)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        deadline = time.monotonic() + 10
+        while any(alive(pid) for pid in children) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        for pid in descendants(proc.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    assert proc.returncode == ExitCode.INTERRUPTED, err
+    assert "stopped by SIGTERM" in err
+    assert not [pid for pid in children if alive(pid)], children
+    assert not [p for p in owned if p.exists()], owned

@@ -255,7 +255,9 @@ def test_every_signal_kind_takes_over_at_the_next_tick(live, target):
 def test_a_pd_gain_set_in_a_running_loop_changes_the_voltage_and_the_run_ends_normally(tmp_path):
     """``rtloop set joints.joint1.controller.pd.kp 20`` in a real run(): the PD regulator takes
     the new gain at a tick boundary, the voltage changes and the run ends normally."""
-    config = step_config("pd", {"kp": 120.0, "kd": 0.5})
+    # no disturbance: with kp 20 its 20 V step at 4 s would hold the joint 1 rad off, at its
+    # limit, if the loop (in lockstep, as fast as it goes) got there before the stop
+    config = step_config("pd", {"kp": 120.0, "kd": 0.5}, {"disturbance": None})
     config = parse_config({**config.raw, "run": {**config.raw["run"], "duration": 3600.0}},
                           config.file)
     loop = Loop(config, make_driver(config), LockstepClock(config.run.period))

@@ -30,6 +30,11 @@ record cut in the middle fails its seq or CRC and ends the drain.
 A reader that keeps what it read (``keep``: the companion, until the run log holds it) gives
 slots back later, with :meth:`RingReader.release`: until then the writer does not write over
 them, so that whoever finishes its work after it died finds them in the ring.
+
+Shared memory is trusted only when it is private to the run's user
+(:mod:`rtloop.system.private`): a ring (and the folder it is in) owned by another user, or
+writable by group or others, is refused at open, so that no one else's file becomes the loop's
+log or its source of commands.
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ import os
 import struct
 import zlib
 from pathlib import Path
+
+from rtloop.system.private import open_private
 
 MAGIC = b"RTRING01"
 VERSION = 1
@@ -56,7 +63,7 @@ ROW, EVENT, EVENT_PART, END, CHANGE, STOP = 1, 2, 3, 4, 5, 6
 
 
 class RingError(Exception):
-    """A ring file that is missing, too small or not a ring."""
+    """A ring file that is missing, too small, not a ring, or not private to this user."""
 
 
 def create(path: str | Path, capacity: int, payload_bytes: int) -> None:
@@ -77,10 +84,7 @@ def create(path: str | Path, capacity: int, payload_bytes: int) -> None:
 class _Ring:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        try:
-            fd = os.open(self.path, os.O_RDWR)
-        except OSError as exc:
-            raise RingError(f"{path}: {exc.strerror}") from None
+        fd = open_private(self.path, RingError)
         try:
             size = os.fstat(fd).st_size
             if size < SLOTS_OFFSET:

@@ -60,6 +60,7 @@ from rtloop.errors import ExitCode
 from rtloop.runner.runlog import plain, run_header
 from rtloop.settings.declare import write_toml
 from rtloop.system.launch import child_environment
+from rtloop.system.process import on_stop_signals
 
 RING_FULL = "the run log's ring is full: the recorder fell behind"
 LOCKSTEP_FULL_WAIT = 30.0  # s a lockstep tick waits for the companion before it is a fault
@@ -591,6 +592,7 @@ class RunSession:
         self.loop: Any = None
         self.recorder: RingRecorder | None = None
         self.companion: Companion | None = None
+        self._state = "starting"  # then "started", or "cleaning up" after a failed start
         self.notes: list[str] = []
         self.warnings: list[str] = []
 
@@ -609,11 +611,25 @@ class RunSession:
 
     def __enter__(self) -> RunSession:
         try:
+            # From the start: a stop signal unwinds what was started (companion, rings), and
+            # once started asks the loop to stop, instead of killing this process with its
+            # companion left orphaned and its rings in /dev/shm.
+            self.stack.enter_context(on_stop_signals(self._stop_signal))
             self._start()
         except BaseException:
+            self._state = "cleaning up"  # a second signal does not cut the clean-up short
             self.stack.close()
             raise
+        self._state = "started"
         return self
+
+    def _stop_signal(self, name: str) -> None:
+        if self._state == "started":
+            self.loop.request_stop(name)  # the run stops at its next tick
+        elif self._state == "starting":
+            self._state = "cleaning up"
+            raise StartError(f"stopped by {name} before the run started",
+                             ExitCode.INTERRUPTED)
 
     def __exit__(self, *exc: object) -> None:
         self.stack.close()
@@ -686,8 +702,12 @@ class RunSession:
         # against it (a tick that woke later: the machine stalled, not only the companion)
         watch = None if lockstep else CompanionWatch(settings.stale_ms * 1e-3,
                                                      2 * config.run.period)
-        self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing, lockstep,
-                                     companion, watch, options.log_path, settings.end_wait)
+        try:
+            self.recorder = RingRecorder(out_path, in_path, loop.columns, loop.timing,
+                                         lockstep, companion, watch, options.log_path,
+                                         settings.end_wait)
+        except ring.RingError as exc:  # not private any more: someone else's
+            raise StartError(str(exc), ExitCode.DRIVER) from None
         self.recorder.loop = loop
         self.stack.callback(self.recorder.release)
         loop.recorder = loop.inbox = self.recorder
