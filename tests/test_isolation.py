@@ -23,11 +23,11 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from runs import OFFLINE_ARGS
 
 from rtloop.core import ring
 from rtloop.errors import ExitCode
 from rtloop.runner.runlog import read_log
+from runs import OFFLINE_ARGS
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"

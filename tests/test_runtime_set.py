@@ -14,7 +14,6 @@ import threading
 
 import pytest
 from controller_cases import CASES, step_config
-from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop.config.schema import load_config, parse_config, parse_joint
@@ -28,6 +27,7 @@ from rtloop.runner.runlog import Recorder, read_log
 from rtloop.settings.declare import Section
 from rtloop.settings.registry import CONTROLLERS
 from rtloop.settings.registry import SIGNALS as SIGNAL_KINDS
+from runs import CONFIGS, OFFLINE
 
 PERIOD = 0.005
 

@@ -12,7 +12,6 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import (
     CYCLOID,
     RTLOOP,
@@ -27,6 +26,7 @@ from rtloop.config.schema import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.tools.cli import main
 from rtloop.wire import shm
+from runs import OFFLINE, OFFLINE_ARGS
 
 
 @pytest.mark.parametrize("plant", ["identified", "arm"])
