@@ -129,6 +129,7 @@ def test_bringup_stops_the_joint_at_its_position_limit():
     assert info.value.exit_code == ExitCode.LIMIT
 
 
+@pytest.mark.realtime
 def test_bringup_in_the_realtime_clock_gives_the_model_s_figures():
     """Realtime against the in-process rig: time is the plant's, so the figures are exact."""
     config = load_config(STEP, [*OFFLINE, LIMIT, 'run.clock="realtime"', "run.realtime.priority=0",

@@ -400,6 +400,11 @@ def rtloop(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout)
 
 
+# The link-failure runs' drives release their motors after 200 ms without a command (both
+# ends read it), so that the run's safe stop, which sends 0 until then, ends within 200 ms.
+SHORT_COMMAND_TIMEOUT = "driver.can.command_timeout_ms=200.0"
+
+
 def logged_ticks(path: Path) -> int:
     try:
         return len(read_log(path).data)
@@ -436,6 +441,7 @@ def test_experiment_1_through_the_emulated_drive_process(tmp_path):
     assert np.max(np.abs(v)) <= 12.0 and np.sum(np.abs(v) >= 12.0) > 10  # it saturates
 
 
+@pytest.mark.realtime
 def test_realtime_over_socketcand():
     done = rtloop("run", str(STEP), "--clock", "realtime", "--duration", "0.5", "--no-log",
                   "--set", "driver.can.status_timeout_ms=500.0")
@@ -445,7 +451,8 @@ def test_realtime_over_socketcand():
 
 def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
     server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(STEP),
-                               "--port", "0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                               "--port", "0", "--set", SHORT_COMMAND_TIMEOUT], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
     try:
         line = server.stdout.readline()
         ready = json.loads(line)
@@ -457,6 +464,7 @@ def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
                                  "--set", "driver.can.spawn_emulator=false",
                                  "--set", f"driver.can.port={port}",
                                  "--set", "driver.can.lockstep_timeout_ms=500.0",
+                                 "--set", SHORT_COMMAND_TIMEOUT,
                                  "--set", "telemetry.enabled=false"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
@@ -477,7 +485,8 @@ def test_the_emulator_process_dying_ends_the_run_in_a_safe_stop(tmp_path):
 
 def _drive_process(port: str = "0") -> tuple[subprocess.Popen, str]:
     server = subprocess.Popen([sys.executable, "-m", "emulator.can_server", str(STEP),
-                               "--port", port], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                               "--port", port, "--set", SHORT_COMMAND_TIMEOUT], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)
     line = server.stdout.readline()
     ready = json.loads(line)
     assert ready["ready"] is True, line
@@ -490,7 +499,7 @@ def _run_against(port: str, log: Path) -> subprocess.Popen:
                              "--set", "driver.can.spawn_emulator=false",
                              "--set", f"driver.can.port={port}",
                              "--set", "driver.can.lockstep_timeout_ms=500.0",
-                                 "--set", "telemetry.enabled=false"],
+                             "--set", SHORT_COMMAND_TIMEOUT, "--set", "telemetry.enabled=false"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60.0
     while logged_ticks(log) <= 200:  # it runs: ticks logged

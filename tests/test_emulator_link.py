@@ -228,6 +228,7 @@ def test_faults_sent_over_the_link_act_on_the_driver_s_readings_and_survive_its_
     driver.close()
 
 
+@pytest.mark.realtime
 def test_the_amplifier_watchdog_ends_a_run_whose_controller_stalls(tmp_path):
     s = ServerThread(f"ipc://{tmp_path}/rt.ipc", "realtime", "emulator.card.watchdog=0.25")
     try:
@@ -281,6 +282,7 @@ def _holds_cpu_dma_latency(pid: int) -> bool:
 
 @pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK),
                     reason="needs a writable /dev/cpu_dma_latency")
+@pytest.mark.realtime
 def test_the_emulator_holds_cpu_dma_latency_while_it_serves_unless_told_not_to():
     for hold in (True, False):
         raw = load_config(STEP, [*OFFLINE,
@@ -561,6 +563,7 @@ def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path
     _check_log_up_to_the_kill(log)
 
 
+@pytest.mark.realtime
 def test_a_realtime_run_through_the_emulator_works_end_to_end(tmp_path):
     summary = tmp_path / "summary.json"
     done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',

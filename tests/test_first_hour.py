@@ -75,6 +75,7 @@ def test_a_lockstep_summary_names_what_ran_and_prints_no_deadline_statistics(tmp
     assert out[-1] == f"next: rtloop plot {log}"
 
 
+@pytest.mark.realtime
 def test_a_realtime_summary_names_the_spawned_emulator_and_gives_its_timing(tmp_path, capsys):
     log = tmp_path / "run.rtlog"
     assert main(["run", str(CONFIGS / "step.toml"), "--duration", "0.1", "--log", str(log),
@@ -107,6 +108,7 @@ def test_a_telemetry_or_control_endpoint_in_use_is_one_line_exit_9_before_the_ru
 # ------------------------------------------------------------ 3. PlotJuggler across reruns
 
 
+@pytest.mark.realtime
 def test_the_telemetry_time_goes_on_from_one_run_to_the_next(tmp_path):
     """Two realtime runs on one endpoint: each message's `stamp` is the run's wall-clock start
     + t (constant offset within a run), and the rerun's stamps all come after the first run's,

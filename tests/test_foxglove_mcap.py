@@ -109,6 +109,7 @@ def _foxglove_url(watch: subprocess.Popen) -> str:
     raise AssertionError("no foxglove line")
 
 
+@pytest.mark.realtime
 def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_run(tmp_path):
     """`rtloop watch --foxglove` bridges a realtime run's telemetry: a Foxglove WebSocket
     client (the protocol spoken with the `websockets` package) sees /joint1 and /timing

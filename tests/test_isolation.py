@@ -332,6 +332,7 @@ def test_sigkill_of_the_loop_process_leaves_every_tick_that_reached_the_driver(t
     assert run.end["exit_reason"] == "loop_lost" and run.end["ticks"] == n
 
 
+@pytest.mark.realtime
 def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
     """The companion stopped (SIGSTOP) under a realtime run with a 0.1 s ring: the ring fills
     and the run stops safely with exit 8 and the reason, instead of blocking or dropping."""
@@ -360,6 +361,7 @@ def test_a_full_ring_stops_the_run_with_exit_8(tmp_path):
     consecutive_ticks(read_log(log))  # what was written is whole, in order
 
 
+@pytest.mark.realtime
 def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
     """CURVE on both channels (one ZAP authenticator in the companion): both answer allowed
     clients; 300 handshakes with unknown keys meanwhile never reach the loop's process (one
@@ -422,6 +424,7 @@ def test_curve_on_control_and_telemetry_at_once_and_a_handshake_flood(tmp_path):
         assert s["threads"] == ["MainThread"] and len(s["tasks"]) == 1 and not s["sockets"], s
 
 
+@pytest.mark.realtime
 def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_path):
     """``rtloop set`` on a running ``rtloop run --control``: the companion parses and prepares
     the change (rtloop.changes), the loop takes its plain-number records from the in-ring at a
@@ -477,6 +480,7 @@ def test_a_set_through_the_companion_reaches_the_loop_at_a_tick_boundary(tmp_pat
         -80 * before[c["position"]] - 18 * before[c["velocity"]] + 80 * before[c["nu"]])
 
 
+@pytest.mark.realtime
 def test_a_dead_companion_stops_the_run_with_exit_8_and_says_so(tmp_path):
     """SIGKILL of the companion mid-run (realtime, 0.2 s ring): the loop finds the ring full,
     sees why, and stops safely with exit 8 naming the companion, instead of running on with

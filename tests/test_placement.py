@@ -21,6 +21,9 @@ from rtloop.launch import EmulatorProcess
 from rtloop.process import online_cpus
 from rtloop.run_settings import OverrunSettings, RealtimeSettings
 
+# real SCHED_FIFO placements of realtime emulator children and threads
+pytestmark = pytest.mark.realtime
+
 ROOT = Path(__file__).resolve().parent.parent
 STEP = ROOT / "configs" / "step.toml"
 CPUS = os.sched_getaffinity(0)

@@ -19,6 +19,9 @@ from rtloop.config import load_config
 from rtloop.errors import DriverError
 from rtloop.wire import shm
 
+# realtime cards served in a thread, on the wall clock
+pytestmark = pytest.mark.realtime
+
 
 class PausableServer(ServerThread):
     """A realtime DaqServer whose serving thread can stop and start again."""

@@ -154,6 +154,7 @@ def test_frames_sent_just_before_a_reset_reach_the_bus(socketcand):
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+@pytest.mark.realtime
 def test_every_run_delivers_its_final_duty_0_to_the_drive(clock):
     """Many short runs over socketcand: each ends with duty 0 received by the drive (the last
     command it took), after every tick's command. Realtime, the drive streams its status, so
@@ -223,6 +224,7 @@ def _commands(stderr: str) -> int:
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+@pytest.mark.realtime
 def test_a_stalled_drive_ends_the_run_with_exit_3_and_the_safe_stop_stated(tmp_path, clock):
     """SIGSTOP of the drive process: the TCP link stays up and nothing answers. The run ends
     as a driver fault (not as a frozen sensor), says that duty 0 went unconfirmed for the

@@ -29,6 +29,9 @@ from rtloop.errors import DriverError
 from rtloop.wire import shm
 from rtloop.wire.daq import SUBDEV_AI
 
+# realtime cards served in a thread, on the wall clock
+pytestmark = pytest.mark.realtime
+
 # ---------------------------------------------------------------------------- the mailbox
 
 

@@ -393,6 +393,7 @@ def test_isolate_moves_the_other_processes_threads_off_the_cpu_and_gives_them_ba
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+@pytest.mark.realtime
 def test_isolate_moves_a_real_other_process_and_leaves_this_ones_children():
     """A process of someone else (double-forked: its parent is not this process) leaves the
     loop's CPU for the run and gets it back; this process's own child (as the emulator child
@@ -426,6 +427,7 @@ def test_isolate_moves_a_real_other_process_and_leaves_this_ones_children():
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to ask for SCHED_FIFO for real")
+@pytest.mark.realtime
 def test_real_set_up_is_granted_and_undone():
     before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority,
               os.sched_getaffinity(0), System().get_timer_slack(), gc.isenabled())
@@ -460,6 +462,7 @@ def test_real_set_up_is_granted_and_undone():
 
 @pytest.mark.skipif(os.geteuid() != 0 or shutil.which("setpriv") is None,
                     reason="needs root and setpriv (util-linux) to drop the capabilities")
+@pytest.mark.realtime
 def test_cli_without_capabilities_degrades_gracefully(tmp_path):
     summary = tmp_path / "summary.json"
     proc = subprocess.run(
@@ -509,6 +512,7 @@ def test_lockstep_clock_is_virtual_time():
     assert gc.isenabled()  # the realtime settings do not touch a lockstep run
 
 
+@pytest.mark.realtime
 def test_cli_prints_and_keeps_the_timing(tmp_path, capsys):
     log, summary = tmp_path / "run.rtlog", tmp_path / "summary.json"
     assert main(["run", str(STEP), *OFFLINE_ARGS, "--duration", "0.5", "--log", str(log),

@@ -30,6 +30,7 @@ def wait_for_rows(path, rows: int, proc, timeout: float = 60.0) -> None:
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.realtime
 def test_a_signal_stops_the_run_safely_with_exit_130_and_a_complete_log(tmp_path, signum):
     log, summary = tmp_path / "sig.rtlog", tmp_path / "sig.json"
     proc = subprocess.Popen([sys.executable, "-m", "rtloop.cli", "run",

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import time
 
+import pytest
 from test_scheduler import FakeTime as _FakeTime
 
 from rtloop.clock import RealtimeClock, System, classify
@@ -151,6 +152,7 @@ def test_unexplained_late_wake_up_is_the_vms():
     assert classify(stall, 1000, 1) == "late wake-up (VM)"
 
 
+@pytest.mark.realtime
 def test_the_real_probe_records_a_driver_that_sleeps():
     """The real /proc files and getrusage, no privileges asked: a tick that sleeps 3 ms."""
     clock = RealtimeClock(PERIOD, RealtimeSettings(**QUIET, stall_us=1000),

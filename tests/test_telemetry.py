@@ -162,6 +162,7 @@ def test_a_slow_subscriber_loses_messages_the_run_log_keeps_every_tick(tmp_path)
         assert m["t"] == run.data[m["seq"], 0]
 
 
+@pytest.mark.realtime
 def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     """A realtime run (telemetry on) killed with SIGKILL mid-run: the log reads back to its
     last whole tick, with consecutive ticks from 0, closed by the companion (loop_lost)."""

@@ -336,6 +336,7 @@ def test_a_status_rate_below_the_loop_rate_is_named(tmp_path):
     assert "CAN Status Rate 1 >= 200 Hz" in result.message
 
 
+@pytest.mark.realtime
 def test_a_realtime_drive_streaming_too_slowly_is_refused_at_open():
     config = virtual_config('run.clock="realtime"', "emulator.can.status_rate_1_hz=50")
     bus = can.Bus(interface="virtual", channel=config.driver.channel)
