@@ -1,14 +1,15 @@
-"""Shared fixtures, the suite's hold on the default ports, and the realtime tests' group."""
+"""Shared fixtures, the check that no test takes a default port, the realtime tests' group."""
 
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import itertools
-import selectors
-import socket
-import threading
-import time
+import os
+import shutil
+import tempfile
 import uuid
+from pathlib import Path
 
 import pytest
 from runs import run_cli
@@ -18,63 +19,28 @@ from rtloop.wire import shm
 
 # The ports rtloop's services bind by default (rtloop/endpoints.py). A user's `rtloop run` or
 # `rtloop emulator` on this machine holds them, so no test may bind or reach them: every
-# endpoint a test opens is an ipc path under its tmp dir or an ephemeral port.
+# endpoint a test opens is an ipc path under its tmp dir or an ephemeral port. The check
+# (tests/guard/sitecustomize.py) runs in the test processes and in every Python process they
+# start; what it refused fails the session.
 DEFAULT_PORTS = sorted({int(e.rsplit(":", 1)[1]) for e in (
     endpoints.TELEMETRY, endpoints.CONTROL, endpoints.DAQ_EMULATOR, endpoints.CAN_EMULATOR)})
-
-
-class PortGuard:
-    """Holds the default ports for the whole session, listening on loopback, so that a test
-    (or a process it starts) that binds one fails with "Address already in use", and one that
-    connects to one is noticed: the session then fails, naming the port. A port another process
-    holds already (a user's run) stays unavailable to the tests all the same; its
-    connections are that process's to see."""
-
-    def __init__(self, ports: list[int]) -> None:
-        self.held: dict[int, socket.socket] = {}
-        self.taken: list[int] = []  # held by another process when the session started
-        self.connections: list[tuple[int, str]] = []  # (port, when)
-        for port in ports:
-            s = socket.socket()
-            try:
-                s.bind(("127.0.0.1", port))
-                s.listen(16)
-            except OSError:
-                s.close()
-                self.taken.append(port)
-                continue
-            self.held[port] = s
-        self._selector = selectors.DefaultSelector()
-        for port, s in self.held.items():
-            self._selector.register(s, selectors.EVENT_READ, port)
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="port-guard", daemon=True)
-        self._thread.start()
-
-    def _serve(self) -> None:
-        while not self._done.is_set():
-            for key, _ in self._selector.select(timeout=0.2):
-                with contextlib.suppress(OSError):
-                    connection, _ = key.fileobj.accept()  # type: ignore[union-attr]
-                    connection.close()
-                    self.connections.append((key.data, time.strftime("%H:%M:%S")))
-
-    def close(self) -> None:
-        self._done.set()
-        self._thread.join(5)
-        self._selector.close()
-        for s in self.held.values():
-            s.close()
-
-
-_guard = pytest.StashKey[PortGuard]()
+GUARD = Path(__file__).resolve().parent / "guard"
+_spec = importlib.util.spec_from_file_location("port_guard", GUARD / "sitecustomize.py")
+port_guard = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(port_guard)
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    # One process holds the ports: the only one, or xdist's controller (its workers, and what
-    # they start, find them taken).
+    # The only process, or xdist's controller, sets the check up for the session; its workers
+    # (and what they start) inherit it through the environment.
     if not hasattr(config, "workerinput"):
-        config.stash[_guard] = PortGuard(DEFAULT_PORTS)
+        log = Path(tempfile.mkdtemp(prefix="rtloop-ports-")) / "refused.log"
+        log.touch()
+        os.environ[port_guard.LOG_VARIABLE] = str(log)
+        os.environ[port_guard.PORTS_VARIABLE] = ",".join(map(str, DEFAULT_PORTS))
+        os.environ["PYTHONPATH"] = os.pathsep.join(
+            p for p in (str(GUARD), os.environ.get("PYTHONPATH")) if p)
+    port_guard.install()
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -86,30 +52,26 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
-    guard = session.config.stash.get(_guard, None)
-    if guard is None:
+    log = os.environ.get(port_guard.LOG_VARIABLE)
+    if hasattr(session.config, "workerinput") or not log or not os.path.exists(log):
         return
-    guard.close()
-    if guard.connections:
-        ports = sorted({port for port, _ in guard.connections})
-        first = guard.connections[0][1]
-        session.config.stash[_reached] = (f"a test reached the default port(s) {ports} "
-                                          f"({len(guard.connections)} connections, the first at "
-                                          f"{first}): tests must use their own endpoints")
+    refused = Path(log).read_text(encoding="utf-8").splitlines()
+    shutil.rmtree(Path(log).parent, ignore_errors=True)
+    if refused:
+        session.config.stash[_refused] = refused
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
-_reached = pytest.StashKey[str]()
+_refused = pytest.StashKey[list]()
 
 
 def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
-    guard = config.stash.get(_guard, None)
-    if guard is not None and guard.taken:
-        terminalreporter.write_line(f"default port(s) {guard.taken} were held by another "
-                                    "process: the suite ran beside it")
-    message = config.stash.get(_reached, None)
-    if message:
-        terminalreporter.write_line(f"FAILED: {message}", red=True, bold=True)
+    refused = config.stash.get(_refused, [])
+    if refused:
+        terminalreporter.write_line(f"FAILED: {len(refused)} bind(s) or connect(s) to the "
+                                    f"default ports {DEFAULT_PORTS}:", red=True, bold=True)
+        for line in sorted(set(refused)):
+            terminalreporter.write_line(f"  {line}")
 
 
 @pytest.fixture
