@@ -12,6 +12,7 @@ import uuid
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 from runs import run_cli
 
 from rtloop import endpoints
@@ -25,6 +26,12 @@ from rtloop.wire import shm
 DEFAULT_PORTS = sorted({int(e.rsplit(":", 1)[1]) for e in (
     endpoints.TELEMETRY, endpoints.CONTROL, endpoints.DAQ_EMULATOR, endpoints.CAN_EMULATOR)})
 GUARD = Path(__file__).resolve().parent / "guard"
+
+# No wall-clock assertions: an example is never failed for its duration on a loaded machine or
+# beside xdist's other worker. The mutation runs (.ci/mutation.sh) take fewer, fixed examples.
+settings.register_profile("rtloop", deadline=None)
+settings.register_profile("mutation", deadline=None, max_examples=20, derandomize=True)
+settings.load_profile("rtloop")
 _spec = importlib.util.spec_from_file_location("port_guard", GUARD / "sitecustomize.py")
 port_guard = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(port_guard)
