@@ -416,6 +416,7 @@ def last_second(t, e, end):
     return np.max(np.abs(e[(t >= end - 1.0) & (t < end)]))
 
 
+@pytest.mark.slow  # experiment 1 in full, twice, through the drive process over socketcand
 def test_experiment_1_through_the_emulated_drive_process(tmp_path):
     logs = {}
     for kind in ("rac", "without_rac"):

@@ -346,6 +346,7 @@ def check_claims(path: str, columns, data) -> None:
         assert error[window].min() > 0.2
 
 
+@pytest.mark.slow  # the paper's experiments in full, through the emulator process
 @pytest.mark.parametrize("plant", ["identified", "arm"])
 def test_the_experiments_through_the_emulator_process_match_the_in_process_log(plant):
     """Each paper experiment in lockstep through an emulator process gives the in-process
