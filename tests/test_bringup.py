@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import STEP, check_claims, run_rows
 
 from rtloop.config.schema import load_config
 from rtloop.errors import ConfigError, ExitCode, FaultError
 from rtloop.system.launch import EmulatorProcess
 from rtloop.tools.bringup import Plan, bringup
+from runs import OFFLINE, OFFLINE_ARGS
 
 RTLOOP = [sys.executable, "-c", "import sys; from rtloop.tools.cli import main; sys.exit(main())"]
 LIMIT = "joints.joint1.limits.position=1.5"
@@ -133,6 +133,7 @@ def test_bringup_stops_the_joint_at_its_position_limit():
     assert info.value.exit_code == ExitCode.LIMIT
 
 
+@pytest.mark.realtime
 def test_bringup_in_the_realtime_clock_gives_the_model_s_figures():
     """Realtime against the in-process rig: time is the plant's, so the figures are exact."""
     config = load_config(STEP, [*OFFLINE, LIMIT, 'run.clock="realtime"', "run.realtime.priority=0",

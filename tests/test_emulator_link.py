@@ -21,7 +21,6 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from runs import OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
 from emulator.config import load_emulator_config, parse_settings
@@ -35,6 +34,7 @@ from rtloop.settings.declare import write_toml
 from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import shm
 from rtloop.wire.daq import MAX_MESSAGE
+from runs import OFFLINE, OFFLINE_ARGS
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP, WITHOUT_RAC, CYCLOID = (str(ROOT / "configs" / f"{n}.toml")
@@ -245,6 +245,7 @@ def test_faults_sent_over_the_link_act_on_the_driver_s_readings_and_survive_its_
     driver.close()
 
 
+@pytest.mark.realtime
 def test_the_amplifier_watchdog_ends_a_run_whose_controller_stalls(tmp_path):
     s = ServerThread(f"ipc://{tmp_path}/rt.ipc", "realtime", "emulator.card.watchdog=0.25")
     try:
@@ -298,6 +299,7 @@ def _holds_cpu_dma_latency(pid: int) -> bool:
 
 @pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK),
                     reason="needs a writable /dev/cpu_dma_latency")
+@pytest.mark.realtime
 def test_the_emulator_holds_cpu_dma_latency_while_it_serves_unless_told_not_to():
     for hold in (True, False):
         raw = load_config(STEP, [*OFFLINE,
@@ -363,6 +365,7 @@ def check_claims(path: str, columns, data, vmax: float = 12.0) -> None:
         assert error[window].min() > 0.2
 
 
+@pytest.mark.slow  # the paper's experiments in full, through the emulator process
 @pytest.mark.parametrize("plant", ["identified", "arm"])
 def test_the_experiments_through_the_emulator_process_match_the_in_process_log(plant):
     """Each paper experiment in lockstep through an emulator process gives the in-process
@@ -580,6 +583,7 @@ def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path
     _check_log_up_to_the_kill(log)
 
 
+@pytest.mark.realtime
 def test_a_realtime_run_through_the_emulator_works_end_to_end(tmp_path):
     summary = tmp_path / "summary.json"
     done = subprocess.run([*RTLOOP, "run", STEP, *OFFLINE_ARGS, "--set", 'driver.kind="daq"',

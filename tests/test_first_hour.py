@@ -24,13 +24,13 @@ import pytest
 import scipy.io
 import zmq
 from helpers_telemetry import on_a_terminal
-from runs import CONFIGS, OFFLINE, OFFLINE_ARGS, ROOT
 
 from rtloop.config.schema import load_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.runner.runlog import export_mat, read_log
 from rtloop.tools import compare
 from rtloop.tools.cli import build_parser, main
+from runs import CONFIGS, OFFLINE, OFFLINE_ARGS, ROOT
 
 PYTHON = sys.executable
 README = (ROOT / "README.md").read_text()
@@ -78,6 +78,7 @@ def test_a_lockstep_summary_names_what_ran_and_prints_no_deadline_statistics(tmp
     assert out[-1] == f"next: rtloop plot {log}"
 
 
+@pytest.mark.realtime
 def test_a_realtime_summary_names_the_spawned_emulator_and_gives_its_timing(tmp_path, capsys):
     log = tmp_path / "run.rtlog"
     assert main(["run", str(CONFIGS / "step.toml"), "--duration", "0.1", "--log", str(log),
@@ -110,6 +111,7 @@ def test_a_telemetry_or_control_endpoint_in_use_is_one_line_exit_9_before_the_ru
 # ------------------------------------------------------------ 3. PlotJuggler across reruns
 
 
+@pytest.mark.realtime
 def test_the_telemetry_time_goes_on_from_one_run_to_the_next(tmp_path):
     """Two realtime runs on one endpoint: each message's `stamp` is the run's wall-clock start
     + t (constant offset within a run), and the rerun's stamps all come after the first run's,

@@ -14,12 +14,12 @@ import time
 import pytest
 from helpers_telemetry import CONFIGS, PYTHON, ROOT, run_cli
 from mcap.reader import make_reader
-from runs import OFFLINE_ARGS
 from websockets.sync.client import connect
 
 from rtloop.runner.runlog import read_log
 from rtloop.tools.foxglove import parse_url
 from rtloop.tools.mcap_export import EVENTS_TOPIC, nanoseconds
+from runs import OFFLINE_ARGS
 
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk's server accepts (not the older .websocket.v1)
 
@@ -157,6 +157,7 @@ def _foxglove_url(watch: subprocess.Popen) -> str:
     raise AssertionError("no foxglove line")
 
 
+@pytest.mark.realtime
 def test_a_foxglove_client_receives_the_advertised_channels_and_messages_of_a_run(tmp_path):
     """`rtloop watch --foxglove` bridges a realtime run's telemetry: a Foxglove WebSocket
     client (the protocol spoken with the `websockets` package) sees /joint1 and /timing

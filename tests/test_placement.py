@@ -21,6 +21,9 @@ from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings
 from rtloop.system.launch import EmulatorProcess
 from rtloop.system.process import online_cpus
 
+# real SCHED_FIFO placements of realtime emulator children and threads
+pytestmark = pytest.mark.realtime
+
 ROOT = Path(__file__).resolve().parent.parent
 STEP = ROOT / "configs" / "step.toml"
 CPUS = os.sched_getaffinity(0)

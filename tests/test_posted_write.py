@@ -11,13 +11,16 @@ from __future__ import annotations
 import threading
 
 import pytest
-from runs import OFFLINE
 from test_emulator_link import STEP, ServerThread
 
 from drivers import make_driver
 from rtloop.config.schema import load_config
 from rtloop.errors import DriverError
 from rtloop.wire import shm
+from runs import OFFLINE
+
+# realtime cards served in a thread, on the wall clock
+pytestmark = pytest.mark.realtime
 
 
 class PausableServer(ServerThread):

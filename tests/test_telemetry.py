@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import zmq
 from helpers_telemetry import CONFIGS, PYTHON, ROOT, make_loop, on_a_terminal, run_cli
-from runs import OFFLINE, OFFLINE_ARGS
 
 from rtloop.config.schema import TelemetrySettings, load_config
 from rtloop.errors import ConfigError
 from rtloop.runner.runlog import read_log
 from rtloop.runner.telemetry import LAYOUT_VERSION, Publisher, loopback_warning, numbers_only
+from runs import OFFLINE, OFFLINE_ARGS
 
 # A subscriber that knows nothing of rtloop: pyzmq and msgpack only. It reports, per message,
 # the frames, the key and value types (for PlotJuggler's rules) and the map flattened with "/"
@@ -162,6 +162,7 @@ def test_a_slow_subscriber_loses_messages_the_run_log_keeps_every_tick(tmp_path)
         assert m["t"] == run.data[m["seq"], 0]
 
 
+@pytest.mark.realtime
 def test_kill_9_of_a_running_run_leaves_a_readable_log(tmp_path):
     """A realtime run (telemetry on) killed with SIGKILL mid-run: the log reads back to its
     last whole tick, with consecutive ticks from 0, closed by the companion (loop_lost)."""

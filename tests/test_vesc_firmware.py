@@ -19,7 +19,6 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from runs import start_can_drives
 from test_can_link import ENCODER, VirtualDrive, column, run, virtual_config
 
 from emulator import can_server
@@ -29,6 +28,7 @@ from emulator.plant import IdentifiedParams, make_plant
 from rtloop.errors import ExitCode
 from rtloop.runner.runlog import read_log
 from rtloop.wire import vesc
+from runs import start_can_drives
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = ROOT / "configs" / "can_step.toml"
@@ -336,6 +336,7 @@ def test_a_status_rate_below_the_loop_rate_is_named(tmp_path):
     assert "CAN Status Rate 1 >= 200 Hz" in result.message
 
 
+@pytest.mark.realtime
 def test_a_realtime_drive_streaming_too_slowly_is_refused_at_open():
     config = virtual_config('run.clock="realtime"', "emulator.can.status_rate_1_hz=50")
     bus = can.Bus(interface="virtual", channel=config.driver.channel)
