@@ -16,6 +16,13 @@ clock with a driver that cannot be stepped is refused where the config is built
 (:func:`drivers.registry.check_clock` from :mod:`rtloop.config.schema`), before anything is opened:
 one line, exit 2.
 
+A driver says what it needs of the config. :attr:`Driver.reports_si`: its device reports each
+joint's position and velocity in SI units (rad, rad/s), so no ``[rig]`` sensor chain converts
+them and its keys size nothing (a drive on a bus, a smart servo). :attr:`Driver.needs_plant`:
+False when its device brings its own physics (a smart servo, a simulator of its own): the
+config then has no ``[plant]`` and no ``[rig]``, its joints are the config's
+``[joints.<name>]``, and no joint count is checked against a plant's.
+
 A driver that loses its hardware raises :class:`rtloop.errors.DriverError` with a message that
 says what was lost.
 """
@@ -44,11 +51,13 @@ class Sample:
 def check_rails(codes: Sequence[int], maxdata: int, sensor: str) -> None:
     """A/D codes at a rail (0 or maxdata) are out of range, not measurements: a disconnected
     or broken wire, or a joint beyond what the sensor covers. Raises a SENSOR fault."""
+    keys = "pot_gain, pot_range" if sensor == "potentiometer" else f"{sensor}_gain, " \
+        f"{sensor}_range"
     for joint, code in enumerate(codes):
         if code <= 0 or code >= maxdata:
             raise FaultError(f"joint {joint + 1}: the {sensor} reads the A/D rail (code {code} "
-                             f"of 0..{maxdata}): disconnected, or beyond its range",
-                             ExitCode.SENSOR)
+                             f"of 0..{maxdata}): disconnected, or beyond its range (the rig's "
+                             f"{keys} size it)", ExitCode.SENSOR)
 
 
 class VoltageBounds(Protocol):
@@ -80,6 +89,13 @@ class Driver:
     #: hardware accepts: a D/A card's, a VESC's are volts. A backend whose joints differ, or
     #: depend on its table, overrides :meth:`joint_interfaces`.
     command_interfaces: ClassVar[tuple[str, ...]] = ("voltage",)
+    #: True if the device reports SI positions and velocities: the rig's sensor chain (its
+    #: gains and A/D ranges, checked at load against the joints' limits) is not read. Where
+    #: it depends on the config, the parsed params say it (``InProcessParams.reports_si``).
+    reports_si: ClassVar[bool] = False
+    #: False if the device brings its own physics: no ``[plant]`` (nor ``[rig]``) in its
+    #: config; the joints are the config's.
+    needs_plant: ClassVar[bool] = True
 
     @classmethod
     def joint_interfaces(cls, params: Any, joints: Sequence[str]) -> list[tuple[str, ...]]:

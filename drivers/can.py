@@ -230,6 +230,7 @@ class CanDriver(Driver):
     """VESC drives over python-can; see the module docstring."""
 
     kind = "can"
+    reports_si = True  # the drives' positions and speeds, not the rig's sensor chain
 
     def __init__(self, params: CanParams, config) -> None:
         names = [j.name for j in config.joints]

@@ -73,6 +73,11 @@ class InProcessParams:
     sensors: bool = InProcessSensors.enabled
     output: bool = InProcessOutput.enabled
 
+    @property
+    def reports_si(self) -> bool:
+        """Without the sensor chain it reads the plant's true state, in SI units."""
+        return not self.sensors
+
 
 def _moved(s: Section) -> None:
     for name in _MOVED:

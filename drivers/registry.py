@@ -36,6 +36,26 @@ def steppable(kind: str, params: Any = None) -> bool:
     return value if isinstance(value, bool) else True
 
 
+def reports_si(kind: str, params: Any = None) -> bool:
+    """Whether the driver of ``kind`` reads SI positions and velocities from its device, not
+    through the rig's sensor chain (:attr:`drivers.base.Driver.reports_si`; the params answer
+    where it depends on the config)."""
+    own = getattr(params, "reports_si", None)
+    if isinstance(own, bool):
+        return own
+    return bool(getattr(BACKENDS[kind][1], "reports_si", False))
+
+
+def needs_plant(kind: str, params: Any = None) -> bool:
+    """Whether a config with the driver of ``kind`` has a ``[plant]``
+    (:attr:`drivers.base.Driver.needs_plant`; the params answer where it depends on the
+    config)."""
+    own = getattr(params, "needs_plant", None)
+    if isinstance(own, bool):
+        return own
+    return bool(getattr(BACKENDS[kind][1], "needs_plant", True))
+
+
 def command_interfaces(kind: str, params: Any, joints: Sequence[str]) -> list[tuple[str, ...]]:
     """Per joint, the command interfaces the driver of ``kind`` with these parsed ``params``
     accepts (:meth:`drivers.base.Driver.joint_interfaces`)."""

@@ -1,4 +1,5 @@
-"""Plant models, chosen by ``[plant] kind``: ``identified`` (a transfer function) or ``arm``.
+"""Plant models, chosen by ``[plant] kind``: ``identified`` (a transfer function), ``arm``, or
+``state_space`` (any linear model per joint).
 
 Every plant has ``dof`` joints, ``positions`` and ``velocities`` (rad, rad/s, joint side),
 ``reset()`` and ``step(voltages, h)``: one fixed physics step of ``h`` seconds with the voltages
@@ -18,6 +19,14 @@ bench/joints.py).
 ``advance(voltages, h, steps)`` takes a control period's physics steps in one call, on local
 floats (the hot path of a lockstep run), and returns each joint's positions after each step for
 the sensor chain's filter; the same operations as ``steps`` calls of ``step``, in the same order.
+
+``state_space``: per joint (``[plant.state_space.joints.<name>]``, the config's joints in its
+order), a continuous model of any order up to :data:`MAX_ORDER`, ``A``, ``B``, ``C``, ``D`` or
+``num``/``den``, stepped by its exact ZOH discretisation; C's first row is q, its second (if
+given) q', else q' is q's exact derivative (:class:`StateSpaceJoint`). Its input is the joint's
+command, volts or torque (``input``): a mass-spring-damper ``m q'' + c q' + k q = tau`` is
+``A = [[0, 1], [-k/m, -c/m]]``, ``B = [0, 1/m]``, ``C = [[1, 0], [0, 1]]`` with
+``input = "torque"``.
 
 ``arm``: the electrically driven arm of eqs. (1)-(8) in a vertical plane, 1 link (the paper's
 joint, second link released) or the 2-link elbow (coupled D(q), C(q, q'), G(q)), integrated with
@@ -48,11 +57,12 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 from scipy import signal
 
+from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 
 GRAVITY = 9.81
@@ -70,7 +80,7 @@ class Plant:
     positions: list[float]
     velocities: list[float]
     #: The command interfaces (:mod:`rtloop.settings.interfaces`) a drive can emulate on it.
-    command_interfaces: ClassVar[tuple[str, ...]] = ("voltage",)
+    command_interfaces: tuple[str, ...] = ("voltage",)
 
     def reset(self) -> None:  # pragma: no cover - interface
         raise NotImplementedError
@@ -332,6 +342,239 @@ class IdentifiedPlant(Plant):
     def input(self) -> float:
         """Joint 0's last input to T(s) (the voltage less the gravity load)."""
         return self.inputs[0]
+
+
+# ---------------------------------------------------------------------------- state space
+
+# the largest |coefficient| of a state-space joint: far beyond any physical model, and small
+# enough that x' = A x + B u stays within a float for any state the loop can see
+MAX_COEFFICIENT = 1e12
+STATE_SPACE_INPUTS = ("voltage", "torque")
+
+
+@dataclass(frozen=True)
+class StateSpaceJoint:
+    """``[plant.state_space.joints.<name>]``: one joint's continuous linear model of any order
+    n (1..MAX_ORDER), ``x' = A x + B u`` with u the joint's command, as ``A``, ``B``, ``C``,
+    ``D``, or as a strictly proper transfer function ``num``/``den`` (u -> q).
+
+    The outputs: ``C``'s first row (plus ``D``'s first element times u) is the position q; a
+    second row, with ``D``'s second element, is the velocity q'. With one row (or a transfer
+    function), q' is q's exact derivative ``C A x + C B u``, which asks ``D = 0`` (a step of u
+    would make a jump of q)."""
+
+    A: tuple[tuple[float, ...], ...] | None = setting(
+        None, "n x n, as rows: x' = A x + B u (n at most 20)")
+    B: tuple[float, ...] | None = setting(None, "n: the input column, as n numbers",
+                                          ge=-MAX_COEFFICIENT, le=MAX_COEFFICIENT)
+    C: tuple[tuple[float, ...], ...] | None = setting(
+        None, "as rows of n: [q's row] or [q's row, q''s row]")
+    D: tuple[float, ...] | None = setting(None, "one per row of C: u's direct part of the "
+                                                "output; unset: 0",
+                                          ge=-MAX_COEFFICIENT, le=MAX_COEFFICIENT)
+    num: tuple[float, ...] | None = setting(None, "T(s) = q / u's numerator, highest power "
+                                                  "first, in place of A, B, C, D",
+                                            min_length=1, ge=-MAX_COEFFICIENT,
+                                            le=MAX_COEFFICIENT)
+    den: tuple[float, ...] | None = setting(None, "its denominator, at most 21 coefficients",
+                                            min_length=2, ge=-MAX_COEFFICIENT,
+                                            le=MAX_COEFFICIENT)
+
+
+@dataclass(frozen=True)
+class StateSpaceModel:
+    """One joint's validated model: the matrices as arrays, and whether C gives q' itself."""
+
+    a: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    c: tuple[tuple[float, ...], ...]
+    d: tuple[float, ...]
+
+    @property
+    def order(self) -> int:
+        return len(self.b)
+
+
+@dataclass(frozen=True)
+class StateSpaceParams:
+    """``[plant.state_space]``: what every joint's input u is (``input``), and one table per
+    joint, ``[plant.state_space.joints.<name>]`` (:class:`StateSpaceJoint`), named and ordered
+    as the config's ``[joints.<name>]``."""
+
+    input: str = setting("voltage", "what u is: voltage (V) or torque (N m, joint side, an "
+                                    "ideal current loop); the joints' actuators take it",
+                         choices=STATE_SPACE_INPUTS)
+    names: tuple[str, ...] = ()
+    models: tuple[StateSpaceModel, ...] = ()
+
+    @property
+    def dof(self) -> int:
+        return len(self.models)
+
+    @property
+    def command_interfaces(self) -> tuple[str, ...]:
+        return (self.input,)
+
+
+@dataclass(frozen=True)
+class _CoefficientRow:
+    """One row of a state-space joint's ``A`` or ``C``, read as a table of its own."""
+
+    row: tuple[float, ...] = setting(dataclasses.MISSING, "a row of the matrix",
+                                     ge=-MAX_COEFFICIENT, le=MAX_COEFFICIENT)
+
+
+def _read_rows(s: Section, name: str, columns: int) -> tuple[tuple[float, ...], ...]:
+    """``name`` of ``s``: an array of rows of ``columns`` finite numbers each, every one within
+    +-MAX_COEFFICIENT; an error names the row (``A[1]``) or the element (``A[1][0]``)."""
+    raw = s.raw(name)
+    if not (isinstance(raw, list) and raw and all(isinstance(r, list) for r in raw)):
+        raise s.error(name, "must be an array of rows, e.g. [[0, 1], [-4, -0.5]]")
+    rows = []
+    for i, row in enumerate(raw):
+        key = s.key(f"{name}[{i}]")
+        try:
+            rows.append(read_setting(_CoefficientRow, Section({"row": row}, s.file, key), "row",
+                                     length=columns))
+        except ConfigError as e:  # "A[1].row[0]" is A[1][0] in the file
+            raise ConfigError(e.file, key + e.key[len(key) + len(".row"):], e.problem) from None
+    return tuple(rows)
+
+
+def _parse_state_space_joint(s: Section) -> StateSpaceModel:
+    """One joint's table: A, B, C (D) or num/den, validated, as a :class:`StateSpaceModel`."""
+    if s.has("num") or s.has("den"):
+        for name in ("A", "B", "C", "D"):
+            if s.has(name):
+                raise s.error(name, "a joint's model is A, B, C, D or num, den, not both")
+        num = read_setting(StateSpaceJoint, s, "num")
+        den = read_setting(StateSpaceJoint, s, "den")
+        if num is None or den is None:
+            raise s.error("den" if den is None else "num", "missing (required with "
+                          f"{'num' if den is None else 'den'})")
+        if len(den) > MAX_ORDER + 1:
+            raise s.error("den", f"has {len(den)} coefficients; at most {MAX_ORDER + 1}")
+        if den[0] == 0.0:
+            raise s.error("den", "leading coefficient must not be 0")
+        num = tuple(np.trim_zeros(np.array(num), "f")) or (0.0,)
+        if len(num) >= len(den):
+            raise s.error("num", "the transfer function must be strictly proper (fewer "
+                                 "numerator than denominator coefficients)")
+        if not any(num):
+            raise s.error("num", "is 0: the joint would never move")
+        a, b, c, _ = signal.tf2ss(num, den)
+        s.finish()
+        return StateSpaceModel(tuple(tuple(float(v) for v in row) for row in a),
+                               tuple(float(v) for v in b[:, 0]),
+                               (tuple(float(v) for v in c[0]),), (0.0,))
+    if not s.has("A"):
+        raise s.error("A", "missing (a joint's model is A, B, C, D or num, den)")
+    raw = s.raw("A")
+    n = len(raw) if isinstance(raw, list) else 0
+    if n > MAX_ORDER:
+        raise s.error("A", f"is {n} x {n}; at most {MAX_ORDER} x {MAX_ORDER}")
+    a = _read_rows(s, "A", n)
+    if not s.has("B"):
+        raise s.error("B", "missing (required with A)")
+    b = read_setting(StateSpaceJoint, s, "B", length=n)
+    if not s.has("C"):
+        raise s.error("C", "missing (required with A)")
+    c = _read_rows(s, "C", n)
+    if len(c) > 2:
+        raise s.error("C", f"has {len(c)} rows; one (q) or two (q, q')")
+    d = read_setting(StateSpaceJoint, s, "D", length=len(c)) or (0.0,) * len(c)
+    if len(c) == 1 and d[0] != 0.0:
+        raise s.error("D", "must be 0 when C gives q only (q' is then q's derivative, and u's "
+                           "direct part would make q jump): give q''s row in C")
+    am, bm, c0 = np.array(a), np.array(b), np.array(c[0])
+    # u reaches q: some Markov parameter C A^k B (k < n), or D, is not 0
+    markov, x = [], bm
+    for _ in range(n):
+        markov.append(float(c0 @ x))
+        x = am @ x
+    if d[0] == 0.0 and not any(markov):
+        raise s.error("C", "q does not see the input: C[0] (sI - A)^-1 B is 0")
+    s.finish()
+    return StateSpaceModel(a, b, c, d)
+
+
+def parse_state_space(s: Section) -> StateSpaceParams:
+    joints = s.section("joints", required=True)
+    names, models = [], []
+    for name, js in joints.tables():
+        names.append(name)
+        models.append(_parse_state_space_joint(js))
+    if not names:
+        raise joints.error("", "needs at least one [plant.state_space.joints.<name>] table")
+    if len(names) > MAX_JOINTS:
+        raise joints.error("", f"has {len(names)} joints; at most {MAX_JOINTS}")
+    params = read_settings(StateSpaceParams, s, names=tuple(names), models=tuple(models))
+    s.finish()
+    return params
+
+
+class StateSpacePlant(Plant):
+    """Each joint's :class:`StateSpaceModel`, stepped by its exact zero-order-hold
+    discretisation at the physics step (scipy's ``cont2discrete``, ``zoh``); u is the joint's
+    command, volts or its motor's torque (``[plant.state_space] input``), as read."""
+
+    def __init__(self, params: StateSpaceParams, h: float) -> None:
+        self.params, self.h = params, h
+        self.dof = params.dof
+        self.command_interfaces = params.command_interfaces
+        # per joint: (Ad rows, Bd, q's row, q's d, q''s row, q''s d), on plain floats
+        self._joints: list[tuple[list[list[float]], list[float], list[float], float,
+                                 list[float], float]] = []
+        for model in params.models:
+            a, b = np.array(model.a), np.array(model.b)[:, None]
+            c, d = np.array(model.c), np.array(model.d)[:, None]
+            ad, bd, *_ = signal.cont2discrete((a, b, c, d), h, method="zoh")
+            if not (np.all(np.isfinite(ad)) and np.all(np.isfinite(bd))):
+                raise ValueError(f"the model's exact step at h = {h:g} s overflows")
+            if len(model.c) == 2:
+                velocity, dv = [float(v) for v in c[1]], float(d[1, 0])
+            else:  # q's exact derivative C A x + C B u
+                velocity, dv = [float(v) for v in (c[:1] @ a)[0]], float((c[:1] @ b)[0, 0])
+            self._joints.append(([[float(v) for v in row] for row in ad],
+                                 [float(v) for v in bd[:, 0]], [float(v) for v in c[0]],
+                                 float(d[0, 0]), velocity, dv))
+        self.reset()
+
+    def reset(self) -> None:
+        self.states = [[0.0] * m.order for m in self.params.models]
+        self.positions = [0.0] * self.dof
+        self.velocities = [0.0] * self.dof
+
+    def step(self, voltages: Sequence[float], h: float) -> None:
+        self.advance(voltages, h, 1)
+
+    def advance(self, voltages: Sequence[float], h: float, steps: int) -> list[list[float]]:
+        """``steps`` exact ZOH steps per joint with u held, on local floats; each joint's
+        positions after each step (:meth:`Plant.advance`)."""
+        if h != self.h:
+            raise ValueError(f"StateSpacePlant was discretised at h = {self.h}, not {h}")
+        paths = []
+        for j, (ad, bd, cq, dq, cv, dv) in enumerate(self._joints):
+            x, u = self.states[j], voltages[j]
+            path = []
+            q = self.positions[j]
+            for _ in range(steps):
+                x = [sum(a * xi for a, xi in zip(row, x)) + bk * u for row, bk in zip(ad, bd)]
+                q = sum(c * xi for c, xi in zip(cq, x)) + dq * u
+                path.append(q)
+            self.states[j] = x
+            self.positions[j] = q
+            self.velocities[j] = sum(c * xi for c, xi in zip(cv, x)) + dv * u
+            paths.append(path)
+        return paths
+
+    def advance_torques(self, inputs: Sequence[float], torque: Sequence[bool], h: float,
+                        steps: int) -> list[list[float]]:
+        """A torque-input model (``input = "torque"``) takes each joint's torque as its u."""
+        if self.params.input != "torque" or not all(torque):
+            raise NotImplementedError("this state-space plant takes "
+                                      f"{self.params.input} only")
+        return self.advance(inputs, h, steps)
 
 
 # ---------------------------------------------------------------------------- arm
@@ -849,17 +1092,24 @@ def motors(plant: Plant) -> list[Motor]:
 
 # ---------------------------------------------------------------------------- registry
 
-PLANTS = {"identified": parse_identified, "arm": parse_arm}
-_CLASSES: dict[str, Any] = {"identified": IdentifiedPlant, "arm": ArmPlant}
+PLANTS = {"identified": parse_identified, "arm": parse_arm, "state_space": parse_state_space}
+_CLASSES: dict[str, Any] = {"identified": IdentifiedPlant, "arm": ArmPlant,
+                            "state_space": StateSpacePlant}
+
+PlantParams = IdentifiedParams | ArmParams | StateSpaceParams
 
 
-def make_plant(kind: str, params: IdentifiedParams | ArmParams, h: float) -> Plant:
+def make_plant(kind: str, params: PlantParams, h: float) -> Plant:
     """Build the plant ``kind`` with its validated parameters and physics step ``h``."""
     return _CLASSES[kind](params, h)
 
 
-def plant_interfaces(kind: str, params: IdentifiedParams | ArmParams) -> tuple[str, ...]:
-    """The command interfaces an emulated drive can drive the plant ``kind`` with."""
+def plant_interfaces(kind: str, params: PlantParams) -> tuple[str, ...]:
+    """The command interfaces an emulated drive can drive the plant ``kind`` with: its
+    params' where they say it (a state-space model's input), else its class's."""
+    own = getattr(params, "command_interfaces", None)
+    if isinstance(own, tuple):
+        return own
     return _CLASSES[kind].command_interfaces
 
 
@@ -872,8 +1122,9 @@ class PlantSettings:
     """``[plant]``: the kind, its validated table (``[plant.<kind>]``), and the physics steps
     per control period (``physics_step`` must divide ``run.period``)."""
 
-    kind: str = setting(dataclasses.MISSING, "the plant model: a transfer function or the "
-                                             "arm of (1)-(8)", choices=sorted(PLANTS))
+    kind: str = setting(dataclasses.MISSING, "the plant model: a transfer function, the "
+                                             "arm of (1)-(8), or a state-space model per "
+                                             "joint", choices=sorted(PLANTS))
     physics_step: float = setting(0.0005, "s, a fixed physics step; it divides run.period, "
                                           f"at most {MAX_PHYSICS_SUBSTEPS} per period",
                                   ge=MIN_PHYSICS_STEP)
@@ -884,7 +1135,7 @@ class PlantSettings:
     position_loop_hz: float = setting(4.0, "Hz: an emulated drive's position loop (a joint "
                                            "commanded in position) around it, a P; at most "
                                            "velocity_loop_hz / 4", gt=0.0)
-    params: IdentifiedParams | ArmParams
+    params: PlantParams
     substeps: int
 
     @property

@@ -10,6 +10,10 @@ calibration and amplifier of every joint, :mod:`rtloop.settings.rig`), ``[emulat
 hardware, validated whatever the driver) and one ``[joints.<name>]`` table per joint, in the
 plant's joint order.
 
+A driver whose device brings its own physics and reports SI positions and velocities (its
+class's ``needs_plant = False``, :mod:`drivers.base`) has no ``[plant]``, ``[rig]`` or
+``[emulator]``: its joints are the config's ``[joints.<name>]``.
+
 A kind-specific table sits beside the ``kind`` key, named after the kind (``[plant.arm]``,
 ``[joints.j1.controller.rac]``), so that ``--set plant.kind=arm`` switches kinds without the other
 kind's parameters turning into unknown keys.
@@ -148,7 +152,7 @@ class Config:
     file: str
     raw: dict[str, Any]
     run: RunSettings
-    plant_kind: str
+    plant_kind: str | None  # None: the driver's device brings its own physics (no [plant])
     plant: Any
     physics_substeps: int
     driver_kind: str
@@ -162,6 +166,7 @@ class Config:
     controller_kind: str | None = None
     controller: Any = None
     plant_settings: Any = None  # emulator.plant.PlantSettings: [plant] whole (the drives' loops)
+    warnings: tuple[str, ...] = ()  # what the run says on stderr before it starts
 
 
 def _parse_control(s: Section) -> ControlSettings:
@@ -312,6 +317,68 @@ def _check_rig_controller(top: Section, kind: str, params: Any,
                               f"controller outputs {output} ({key})")
 
 
+def _refuse_unused(top: Section, driver_kind: str) -> None:
+    """A driver whose device brings its own physics reads no ``[plant]``, ``[rig]`` or
+    ``[emulator]``: any of them in its config would seem to matter and would not, so it is
+    refused, naming the key."""
+    for name, what in (("plant", "a [plant]"), ("rig", "a [rig] sensor chain"),
+                       ("emulator", "an [emulator]")):
+        if top.has(name):
+            raise top.error(name, f"the {driver_kind} driver's device brings its own physics "
+                                  f"and reports SI positions and velocities: {what} would not "
+                                  "be used (remove it)")
+
+
+def _check_plant_joints(file: str, plant: Any, joints: list[JointSettings]) -> None:
+    """The plant has the config's joints: as many, and where the plant names its joints (a
+    state-space plant's tables), the same names in the same order."""
+    dof = plant.dof
+    if len(joints) != dof:
+        raise ConfigError(file, "joints", f"the {plant.kind} plant has {dof} joint(s), "
+                                          f"the config names {len(joints)}")
+    names = getattr(plant.params, "names", ())
+    config_names = tuple(j.name for j in joints)
+    if names and tuple(names) != config_names:
+        raise ConfigError(file, f"plant.{plant.kind}.joints",
+                          f"names {', '.join(names)}; the config's joints are "
+                          f"{', '.join(config_names)} (the same, in the same order)")
+
+
+def sensor_span_warnings(file: str, rig: Any, joints: list[JointSettings]) -> list[str]:
+    """Where a joint's sensor cannot read its own limits: the tacho's gain times the speed
+    limit, the potentiometer's times the position limit plus its offset, at or beyond its A/D
+    range. The joint would then read the rail (a sensor fault, exit 4) before the envelope
+    trips: one line each, naming the gain's key and the limit's, with a gain that fits (the
+    run's warnings)."""
+    from emulator.sensors import ai_ranges
+    from rtloop.settings.rig import rig_key
+
+    table = ai_ranges(rig.da_range)
+    lines = []
+    for j, (joint, wiring) in enumerate(zip(joints, rig.joints)):
+        checks = (("tacho", joint.speed_limit, wiring.tacho_gain, 0.0, wiring.tacho_range,
+                   "speed", "rad/s", "V per rad/s"),
+                  ("pot", joint.position_limit, wiring.pot_gain, wiring.pot_offset,
+                   wiring.pot_range, "position", "rad", "V/rad"))
+        for sensor, limit, gain, offset, code, what, unit, gain_unit in checks:
+            if limit is None or code >= len(table):  # the driver refuses a code beyond it
+                continue
+            span = table[code][1]
+            reach = abs(offset) + abs(gain) * limit
+            if reach < span:
+                continue
+            fits = (f"|{sensor}_gain| below {(span - abs(offset)) / limit:.4g} {gain_unit} "
+                    "fits") if span > abs(offset) else \
+                f"{rig_key(rig, j, 'pot_offset')} is itself beyond the range"
+            lines.append(f"{file}: {rig_key(rig, j, f'{sensor}_gain')}: {gain:g} {gain_unit} "
+                         f"reads the {what} limit {limit:g} {unit} "
+                         f"(joints.{joint.name}.limits.{what}) as {reach:g} V, at or beyond its "
+                         f"A/D range +-{span:g} V ({rig_key(rig, j, f'{sensor}_range')} = "
+                         f"{code}): the {sensor} reads the rail (a sensor fault) before the "
+                         f"limit trips; {fits}")
+    return lines
+
+
 def _check_interfaces(file: str, joints: list[JointSettings], driver_kind: str, driver: Any,
                       plant: Any) -> None:
     """Each joint's actuator command is one its driver's joint accepts, and, for a run whose
@@ -328,7 +395,7 @@ def _check_interfaces(file: str, joints: list[JointSettings], driver_kind: str, 
             raise ConfigError(file, f"joints.{joint.name}.actuator.command",
                               f"{command!r}: the {driver_kind} driver's joint {joint.name} "
                               f"takes {', '.join(takes)} (driver.kind)")
-    if not steppable(driver_kind, driver):
+    if plant is None or not steppable(driver_kind, driver):
         return
     driven_by = plant_interfaces(plant.kind, plant.params)
     for joint in joints:
@@ -356,7 +423,7 @@ def _check_emulator_tables(part: Any, driver: Any) -> None:
 
 def parse_config(data: dict[str, Any], file: str) -> Config:
     """Validate a whole config table (after overrides) into a :class:`Config`."""
-    from drivers.registry import DRIVERS, check_clock
+    from drivers.registry import DRIVERS, check_clock, needs_plant, reports_si
     from emulator import plant as plants
     from emulator.config import EmulatorConfig, parse_emulator
     from rtloop.settings.rig import parse_rig, resolve_include
@@ -366,12 +433,18 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
     run = parse_run(top.section("run", required=True))
     # Files the config names (table CSVs): under its own directory, or those it allows.
     top.files = FileAccess.for_config(file, run.table_dirs)
-    plant_table = plants.parse_plant_settings(top.section("plant", required=True), run.period)
-    plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
     driver_section = top.section("driver")
     driver_kind, driver = driver_section.choose(DRIVERS, default=DriverSettings.kind)
     driver_section.finish()
     check_clock(driver_kind, driver, run.clock, file)  # real hardware is never stepped
+    plant_table: plants.PlantSettings | None = None
+    plant_kind, plant, substeps = None, None, 1
+    if needs_plant(driver_kind, driver):
+        plant_table = plants.parse_plant_settings(top.section("plant", required=True),
+                                                  run.period)
+        plant_kind, plant, substeps = plant_table.kind, plant_table.params, plant_table.substeps
+    else:
+        _refuse_unused(top, driver_kind)
     rig_kind, rig_params = _parse_rig_controller(top, run.period)
     joints_section = top.section("joints", required=True)
     joints = []
@@ -382,24 +455,26 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                                   "controller" if rig_kind is not None else None))
     if not joints:
         raise joints_section.error("", "needs at least one [joints.<name>] table")
-    dof = plant.dof
-    if len(joints) != dof:
-        raise ConfigError(file, "joints", f"the {plant_kind} plant has {dof} joint(s), "
-                                          f"the config names {len(joints)}")
+    if plant_table is not None:
+        _check_plant_joints(file, plant_table, joints)
     if rig_kind is not None:
         _check_rig_controller(top, rig_kind, rig_params, joints)
     _check_interfaces(file, joints, driver_kind, driver, plant_table)
     control = _parse_control(top.section("control"))
     telemetry = _parse_telemetry(top.section("telemetry"))
     rig_table = parse_rig(top.section("rig"), [j.name for j in joints])
+    warnings = () if reports_si(driver_kind, driver) else \
+        tuple(sensor_span_warnings(file, rig_table, joints))
     emulator = parse_emulator(top.section("emulator"), rig_table)
     top.finish()
-    # the emulator's part, from what was parsed above (not parsed a second time)
-    part = EmulatorConfig(file, data, run, plant_table, driver_kind,
-                          tuple(j.name for j in joints), rig_table)
-    _check_emulator_tables(part, driver)
+    if plant_table is not None:
+        # the emulator's part, from what was parsed above (not parsed a second time)
+        part = EmulatorConfig(file, data, run, plant_table, driver_kind,
+                              tuple(j.name for j in joints), rig_table)
+        _check_emulator_tables(part, driver)
     return Config(file, data, run, plant_kind, plant, substeps, driver_kind, driver, joints,
-                  control, telemetry, rig_table, emulator, rig_kind, rig_params, plant_table)
+                  control, telemetry, rig_table, emulator, rig_kind, rig_params, plant_table,
+                  warnings)
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:

@@ -613,6 +613,7 @@ class RunSession:
         from rtloop.core.loop import Loop
 
         config, options = self.config, self.options
+        self.warnings += [f"warning: {line}" for line in config.warnings]
         telemetry, control = self.telemetry_settings(), self.control_endpoint()
         if telemetry.enabled:
             from rtloop.runner.telemetry import loopback_warning

@@ -21,6 +21,14 @@ joint's, at the top of ``[rig]``; one joint's, in ``[rig.joints.<name>]``; the h
 ``[emulator.truth]``), the card-wide keys of :class:`RigSettings` and the channels of
 :class:`JointWiring`. The docs' key reference is generated from them.
 
+The sensor chain is sized by its keys: a sensor reads ``gain x`` its quantity (plus the pot's
+offset) on an A/D range of the card's table (``pot_range``, ``tacho_range``: code 0 is
+``+-da_range``, +-10 V by default; each next code half the span), and a reading at a rail is a
+sensor fault. The defaults are the paper's rig (a tacho of 5 V per rad/s reads up to 2 rad/s);
+a faster joint wants a smaller gain. A run warns, naming both keys, where a sensor reaches the
+rail within the joint's own limits (``joints.<name>.limits.speed``, ``position``): it would
+read the rail, a sensor fault, before the limit trips.
+
 ``include = "FILE"``: lay the ``[rig]`` table of FILE (``rtloop bringup``'s corrected
 calibration) over this one; a relative path is read from this config's directory. The include
 changes what the drivers believe, never the emulated hardware: that is fixed by the config's own
@@ -68,7 +76,9 @@ class JointKeys:
     filter_hz: float = setting(10.0, "Hz, cut-off of the potentiometer's RC filter; 0: none",
                                ge=0.0, le=1e6)
     tacho_gain: float = setting(5.0, "V per rad/s of the tacho-generator; negative: reversed; "
-                                     "not 0", ge=-MAX_GAIN, le=MAX_GAIN)
+                                     "not 0; |gain| x the fastest q' within the tacho's A/D "
+                                     "range (5: up to 2 rad/s on +-10 V)",
+                                ge=-MAX_GAIN, le=MAX_GAIN)
     tacho_noise: float = setting(0.005, "V std of the tacho's white noise", ge=0.0,
                                  le=MAX_VOLTS)
     tacho_ripple: float = setting(0.0, "the tacho's ripple, a fraction of the reading",
@@ -83,7 +93,8 @@ class JointKeys:
     supply: float = setting(12.0, "V: the amplifier saturates at +-supply", gt=0.0, le=1000.0)
     dead_band: float = setting(0.0, "V at the motor: |output| below it gives 0 V (friction, "
                                     "PWM)", ge=0.0, le=MAX_VOLTS)
-    pot_range: int = setting(0, "A/D range (gain) code of the potentiometer's channel",
+    pot_range: int = setting(0, "A/D range (gain) code of the potentiometer's channel (the "
+                                "card's table: 0 is +-da_range, each next one half)",
                              ge=0, le=63)
     tacho_range: int = setting(0, "A/D range code of the tacho's channel", ge=0, le=63)
 

@@ -72,7 +72,8 @@ def describe_run(config: Config, driver: Any = None) -> str:
     clock = config.run.clock
     clock_text = clock + (" (virtual time, as fast as it computes)" if clock == "lockstep"
                           else " (paced at the period)")
-    return (f"driver {driver_text}, plant {config.plant_kind}, clock {clock_text}, "
+    plant = config.plant_kind or "none (the device's own physics)"
+    return (f"driver {driver_text}, plant {plant}, clock {clock_text}, "
             f"period {config.run.period * 1e3:g} ms")
 
 

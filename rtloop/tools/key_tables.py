@@ -16,7 +16,13 @@ from drivers.inprocess import InProcessOutput, InProcessSensors
 from emulator.can_drive import DriveParams, DriveSetup
 from emulator.config import EmulatorSettings
 from emulator.daq_card import CardSettings
-from emulator.plant import ArmParams, IdentifiedParams, PlantSettings
+from emulator.plant import (
+    ArmParams,
+    IdentifiedParams,
+    PlantSettings,
+    StateSpaceJoint,
+    StateSpaceParams,
+)
 from rtloop.config.schema import (
     ActuatorSettings,
     ControlSettings,
@@ -52,6 +58,7 @@ TABLES: dict[str, type] = {
     "telemetry": TelemetrySettings, "control": ControlSettings,
     "control.curve": CurveServer,
     "plant": PlantSettings, "plant.identified": IdentifiedParams, "plant.arm": ArmParams,
+    "plant.state_space": StateSpaceParams, "plant.state_space.joints.NAME": StateSpaceJoint,
     "driver": DriverSettings, "driver.inprocess.sensors": InProcessSensors,
     "driver.inprocess.output": InProcessOutput, "driver.daq": DaqParams,
     "driver.daq.curve": CurveClient, "driver.comedi": ComediParams,
