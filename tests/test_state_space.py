@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from runs import CONFIGS, run_cli
 
 from drivers import registry
 from drivers.base import Driver, Sample
@@ -21,7 +22,6 @@ from rtloop.config.schema import load_config, parse_config
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.settings.declare import Section, read_toml
 from rtloop.tools.cli import main
-from tests.runs import CONFIGS, run_cli
 
 MSD = "mass_spring_damper.toml"
 # T(s) of (62), the identified plant of configs/step.toml
