@@ -234,6 +234,7 @@ class CanDriver(Driver):
     keys = CanParams
     tables = {"joints.joint1": vesc.JointDrive}
     command_interfaces = ("voltage",)  # a duty: the voltage it represents at V_in
+    reports_si = True  # the drives' positions and speeds, not the rig's sensor chain
 
     def __init__(self, params: CanParams, config) -> None:
         names = [j.name for j in config.joints]

@@ -173,6 +173,7 @@ class CanopenDriver(Driver):
     parse = staticmethod(parse)
     keys = CanopenParams
     tables = {"joints.NAME": JointNode}
+    reports_si = True  # the drives' positions and speeds (their factors), not the rig's sensors
 
     @classmethod
     def joint_interfaces(cls, params: Any, joints: Sequence[str]) -> list[tuple[str, ...]]:

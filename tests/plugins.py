@@ -55,10 +55,14 @@ def environment(site: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
 
 
-@contextlib.contextmanager
-def on_sys_path(site: Path) -> Iterator[None]:
+def on_sys_path(site: Path) -> contextlib.AbstractContextManager[None]:
     """While inside, ``site`` is on this process's ``sys.path`` and the registries see it;
     after, neither the package nor anything loaded from it remains."""
+    return _on_path(site, NAME)
+
+
+@contextlib.contextmanager
+def _on_path(site: Path, name: str) -> Iterator[None]:
     from rtloop.settings.registry import REGISTRIES
 
     sys.path.insert(0, str(site))
@@ -68,7 +72,52 @@ def on_sys_path(site: Path) -> Iterator[None]:
         yield
     finally:
         sys.path.remove(str(site))
-        for name in [m for m in sys.modules if m == NAME or m.startswith(f"{NAME}.")]:
-            del sys.modules[name]
+        for module in [m for m in sys.modules if m == name or m.startswith(f"{name}.")]:
+            del sys.modules[module]
         for registry in REGISTRIES.values():
             registry.refresh()
+
+
+LAB = ROOT / "examples" / "rtloop-lab"
+
+
+def install_lab(directory: Path) -> Path:
+    """examples/rtloop-lab installed into ``directory/lab-site`` (returned) as pip installs it:
+    its package and a dist-info with the entry points its pyproject.toml declares."""
+    import tomllib
+
+    project = tomllib.loads((LAB / "pyproject.toml").read_text())["project"]
+    site = directory / "lab-site"
+    shutil.copytree(LAB / "src" / "rtloop_lab", site / "rtloop_lab",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    info = site / f"rtloop_lab-{project['version']}.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {project['name']}\n"
+                                   f"Version: {project['version']}\n")
+    (info / "entry_points.txt").write_text("".join(
+        f"[{group}]\n" + "".join(f"{name} = {target}\n" for name, target in points.items())
+        + "\n" for group, points in project["entry-points"].items()))
+    return site
+
+
+@contextlib.contextmanager
+def lab_installed(directory: Path) -> Iterator[None]:
+    """While inside, rtloop-lab is installed for this process and every process it starts
+    (``sys.path``, ``PYTHONPATH``), unless it already is (``pip install -e
+    examples/rtloop-lab``); after, nothing of it remains."""
+    import importlib.metadata
+
+    if "lqr" in {e.name for e in importlib.metadata.entry_points(group="rtloop.controllers")}:
+        yield
+        return
+    site = install_lab(directory)
+    before = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(site), before) if p)
+    try:
+        with _on_path(site, "rtloop_lab"):
+            yield
+    finally:
+        if before is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = before

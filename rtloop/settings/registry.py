@@ -429,6 +429,7 @@ PLANTS = Registry(
     builtins={
         "identified": "emulator.plant:IdentifiedPlant",
         "arm": "emulator.plant:ArmPlant",
+        "state_space": "emulator.plant:StateSpacePlant",  # A, B, C, D (or num/den) per joint
     },
     own_table=True)
 
