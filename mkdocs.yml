@@ -44,6 +44,7 @@ plugins:
           paths: [.]
           options:
             docstring_style: sphinx
+            preload_modules: [drivers, emulator]  # rtloop exports their base classes
             extensions:
               - !relative $config_dir/docs/gen_roles.py:SphinxRoles
             show_root_heading: true
@@ -61,6 +62,8 @@ nav:
   - Tutorial: tutorial.md
   - How-to guides:
       - Tune a running loop: how-to/tuning.md
+      - Write a controller, driver, plant or signal: how-to/plugins.md
+      - Command interfaces and laws across joints: how-to/command-interfaces.md
       - Identify the actuator: how-to/identify.md
       - Bring up a rig: how-to/bringup.md
       - A real card through comedi: how-to/comedi.md

@@ -17,10 +17,18 @@ the same code around cyclictest, so both see the same machine; ``--no-isolate``:
 3. the full RAC tick (configs/step.toml) through the local emulator process (the daq
    driver's own child over shm, on the loop's CPU one priority below): tick p99 < 250 us;
 4. the same at 1 kHz (period 1 ms, after cyclictest at 1 ms): p99 < 200 us, 0 overruns;
+   at 2 kHz (period 0.5 ms, after cyclictest at 0.5 ms): p99 < 250 us, overruns at or below
+   cyclictest's late wake-ups beyond the same budget; and the 7-joint arm of
+   configs/arm7.toml at 1 kHz: p99 < 300 us, overruns at or below cyclictest's;
 5. the cost of a joint (``bench/joints.py``): n = 1..16 joints realtime at 5 ms in-process and
    1..8 through the emulator (``--joint-seconds`` each): the most whose tick p99 fits 20 %;
 6. lockstep throughput (``bench/lockstep.py``): experiment 1 on the identified plant and the 1-
    and 2-link arm, best of 3, no log, as x real time (wall; CPU in the notes).
+
+With ``--stress`` given (or ``--long``), the loaded measurements also take the full RAC tick
+through the emulator under the load, and the rows add p99.99 and max of the clock and of the
+tick against cyclictest's p99.99 and max under the same load (``--seconds 600 --long``: the
+long loaded run; LinuxCNC's latency test asks for hours).
 
 Every realtime run has the stall probe on (``[run.realtime] stall_us`` 1000 us): each stall's
 cause is counted under the table (the VM's, the kernel's, another process's, ours). `uptime`
@@ -98,6 +106,8 @@ def clock_rows(table: Table, condition: str, ct: dict, rt: dict, seconds: float)
     where = f"{condition}, 5 ms, {seconds:g} s"
     table.add(f"{where}: rtloop clock p99.9 <= cyclictest's", rt["p999"], "us", ct["p999"],
               "cyclictest", rt["p999"] <= ct["p999"])
+    table.add(f"{where}: rtloop clock p99.99 <= cyclictest's", rt["p9999"], "us",
+              ct["p9999"], "cyclictest", rt["p9999"] <= ct["p9999"])
     table.add(f"{where}: rtloop clock max <= cyclictest's", rt["max"], "us", ct["max"],
               "cyclictest", rt["max"] <= ct["max"])
     table.add(f"{where}: 0 overruns", rt["overruns"], "", None, "", rt["overruns"] == 0)
@@ -108,6 +118,12 @@ def rac(jitter: Any, seconds: float, overrides: list[str]) -> dict[str, Any]:
     """The full RAC tick through the emulator child (jitter.run_rac), its timing."""
     return jitter.run_rac(seconds, str(ROOT / "configs" / "step.toml"),
                           [*overrides, "driver.kind=daq", "telemetry.enabled=false"])["timing"]
+
+
+def arm7(jitter: Any, seconds: float, overrides: list[str]) -> dict[str, Any]:
+    """configs/arm7.toml (7 RAC joints at 1 kHz) through the emulator child, its timing."""
+    return jitter.run_rac(seconds, str(ROOT / "configs" / "arm7.toml"),
+                          [*overrides, "telemetry.enabled=false"])["timing"]
 
 
 def joints_rows(table: Table, seconds: float, priority: int, cpu: int, isolate: bool) -> None:
@@ -164,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="leave the other processes on the measured CPU (default: moved "
                              "off it, for rtloop by [run.realtime] isolate and for cyclictest "
                              "by the same code)")
+    parser.add_argument("--long", action="store_true",
+                        help="the loaded measurements take the full RAC tick too (p99.99, max)")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = parser.parse_args(argv)
     sys.stdout.reconfigure(line_buffering=True)  # the progress lines as they happen, piped too
@@ -224,9 +242,29 @@ def main(argv: list[str] | None = None) -> int:
         figures["loaded_cyclictest"] = lct = cyclictest(5000)
         figures["loaded_clock"] = lrt = traced(0.005, jitter.run_rtloop_clock, s, 0.005,
                                                realtime)
+        if args.long:
+            figures["loaded_rac"] = ltick = traced(0.005, rac, jitter, s,
+                                                   [*base, "run.period=0.005"])
     finally:
         jitter.stop_group(load)
     clock_rows(table, "loaded", lct, lrt, s)
+    if args.long:
+        # the tick's wake-up lateness plus its compute is what a C loop's lateness compares to
+        tick = ltick["tick_us"]
+        table.add(f"loaded, 5 ms, {s:g} s: RAC tick through the emulator p99.99 (baseline: "
+                  "cyclictest's lateness)", tick["p9999"], "us", lct["p9999"], "cyclictest",
+                  None)
+        table.add(f"loaded, 5 ms, {s:g} s: RAC tick max", tick["max"], "us", lct["max"],
+                  "cyclictest", None)
+        table.add(f"loaded, 5 ms, {s:g} s: RAC wake-up lateness p99.99 <= cyclictest's",
+                  ltick["lateness_us"]["p9999"], "us", lct["p9999"], "cyclictest",
+                  ltick["lateness_us"]["p9999"] <= lct["p9999"])
+        table.add(f"loaded, 5 ms, {s:g} s: RAC wake-up lateness max <= cyclictest's",
+                  ltick["lateness_us"]["max"], "us", lct["max"], "cyclictest",
+                  ltick["lateness_us"]["max"] <= lct["max"])
+        table.add(f"loaded, 5 ms, {s:g} s: RAC overruns", ltick["overruns"], "",
+                  jitter.late_beyond(lct, 5000 - tick["p50"]), "cyclictest", None)
+        table.notes.append(causes("loaded RAC through the emulator, 5 ms", ltick))
 
     print("3. the RAC tick through the emulator process, 5 ms")
     figures["rac_emulator_5ms"] = t5 = traced(0.005, rac, jitter, s, [*base, "run.period=0.005"])
@@ -247,7 +285,28 @@ def main(argv: list[str] | None = None) -> int:
               jitter.late_beyond(ct1, 1000 - t1["tick_us"]["p50"]), "cyclictest",
               t1["overruns"] == 0)
     table.notes.append(causes("RAC through the emulator, 1 ms", t1))
-    for label, t in (("5 ms", t5), ("1 ms", t1)):
+
+    print("4b. 2 kHz: cyclictest at 0.5 ms, the RAC tick through the emulator process")
+    figures["cyclictest_05ms"] = ct05 = cyclictest(500)
+    figures["rac_emulator_05ms"] = t05 = traced(0.0005, rac, jitter, s,
+                                                [*base, "run.period=0.0005"])
+    table.add(f"2 kHz through the emulator, {s:g} s: tick p99 < 250 us", t05["tick_us"]["p99"],
+              "us", ct05["p99"], "cyclictest 0.5 ms p99", t05["tick_us"]["p99"] < 250)
+    late05 = jitter.late_beyond(ct05, 500 - t05["tick_us"]["p50"])
+    table.add(f"2 kHz through the emulator, {s:g} s: overruns <= cyclictest's late wake-ups",
+              t05["overruns"], "", late05, "cyclictest", t05["overruns"] <= late05)
+    table.notes.append(causes("RAC through the emulator, 0.5 ms", t05))
+
+    print("4c. the 7-joint arm (configs/arm7.toml) at 1 kHz through the emulator process")
+    figures["arm7_1ms"] = t7 = traced(0.001, arm7, jitter, s, base)
+    table.add(f"7 joints at 1 kHz through the emulator, {s:g} s: tick p99 < 300 us",
+              t7["tick_us"]["p99"], "us", ct1["p99"], "cyclictest 1 ms p99",
+              t7["tick_us"]["p99"] < 300)
+    late7 = jitter.late_beyond(ct1, 1000 - t7["tick_us"]["p50"])
+    table.add(f"7 joints at 1 kHz, {s:g} s: overruns <= cyclictest's late wake-ups",
+              t7["overruns"], "", late7, "cyclictest", t7["overruns"] <= late7)
+    table.notes.append(causes("7 joints through the emulator, 1 ms", t7))
+    for label, t in (("5 ms", t5), ("1 ms", t1), ("0.5 ms", t05), ("7 joints, 1 ms", t7)):
         phases = ", ".join(f"{p} {t[f'{p}_us']['p99']:.0f}" for p in ("read", "control",
                                                                      "write", "publish"))
         table.notes.append(f"RAC through the emulator, {label}: tick p50 {t['tick_us']['p50']:.0f}"

@@ -240,7 +240,8 @@ def run_rtloop_clock(seconds: float, period: float, settings: RealtimeSettings,
     finally:
         clock.stop()
     summary = clock.timing.summary()
-    figures = {name: summary["lateness_us"][name] for name in ("p50", "p99", "p999", "max")}
+    figures = {name: summary["lateness_us"][name]
+               for name in ("p50", "p99", "p999", "p9999", "max")}
     figures.update(ticks=summary["ticks"], overruns=summary["overruns"],
                    missed=summary["missed"], refused=list(summary["realtime"]["refused"]))
     if "stalls" in summary:

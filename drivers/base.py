@@ -133,6 +133,8 @@ class Driver:
         params = read_settings(cls.keys, s) if cls.keys is not None else None
         s.finish()
         return params
+
+    @classmethod
     def interface_key(cls, joint: str) -> str:
         """The config key that decides what joint ``joint`` accepts (for the load's message
         when its actuator takes something else): the driver's kind, unless a backend's joint

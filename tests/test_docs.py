@@ -15,7 +15,6 @@ import sys
 import tomllib
 
 import pytest
-from runs import ROOT
 
 from rtloop.errors import ExitCode
 from rtloop.settings.declare import key_reference
@@ -23,6 +22,7 @@ from rtloop.system import endpoints
 from rtloop.tools import compare
 from rtloop.tools.cli import build_parser
 from rtloop.tools.key_tables import TABLES
+from runs import ROOT
 
 DOCS = ROOT / "docs"
 
@@ -82,9 +82,17 @@ def _commands_in_code_blocks() -> list[tuple[str, list[str]]]:
     return found
 
 
-def test_every_command_the_docs_show_parses_and_its_config_and_overrides_load():
+def test_every_command_the_docs_show_parses_and_its_config_and_overrides_load(tmp_path):
     """Each command as the README or a page writes it: the real parser takes it, and a run's
-    config with its ``--set`` overrides loads (every key exists, every value is in bounds)."""
+    config with its ``--set`` overrides loads (every key exists, every value is in bounds; the
+    example package's configs with the package installed, as its page says)."""
+    from plugins import lab_installed
+
+    with lab_installed(tmp_path):
+        _check_commands()
+
+
+def _check_commands() -> None:
     from rtloop.config.schema import load_config
     from rtloop.identify.config import load_identify_config
 

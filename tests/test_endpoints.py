@@ -1,6 +1,7 @@
 """Default endpoints: one per service, written once (rtloop/system/endpoints.py) and used by the
-schema, the command line and the README; every reply names its service and every client checks
-it, so a client pointed at the wrong service says what answered (exit 3)."""
+schema, the command line and the docs (their endpoints page is generated from the module:
+tests/test_docs.py); every reply names its service and every client checks it, so a client
+pointed at the wrong service says what answered (exit 3)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ import time
 import msgpack
 import pytest
 import zmq
-from runs import CONFIGS, OFFLINE_ARGS, ROOT
 
 from drivers import make_driver
 from emulator.config import load_emulator_config, parse_can_settings, parse_settings
@@ -30,6 +30,7 @@ from rtloop.runner.control_channel import ControlChannel, request
 from rtloop.system import endpoints
 from rtloop.system.endpoints import WrongService
 from rtloop.tools.cli import build_parser, main
+from runs import CONFIGS, OFFLINE_ARGS, ROOT
 
 STEP = CONFIGS / "step.toml"
 RTLOOP = [sys.executable, "-c", "import sys; from rtloop.tools.cli import main; sys.exit(main())"]
@@ -63,20 +64,12 @@ def test_the_schema_the_emulators_and_the_command_line_default_to_the_endpoints_
     assert parser.parse_args(["run", "c.toml", "--telemetry"]).telemetry == endpoints.TELEMETRY
 
 
-def test_the_readme_table_of_default_endpoints_is_the_endpoints_module():
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    rows = dict(re.findall(r"^\| ([^|]+?) \| `(tcp://[^`]+)` \|", readme, re.M))
-    assert rows == {"telemetry (every tick, PUB)": endpoints.TELEMETRY,
-                    "control channel": endpoints.CONTROL,
-                    "DAQ emulator (the card)": endpoints.DAQ_EMULATOR,
-                    "CAN emulator (socketcand)": endpoints.CAN_EMULATOR}
-
-
-def test_every_loopback_endpoint_in_the_readme_and_configs_is_its_service_default():
+def test_every_loopback_endpoint_in_the_readme_docs_and_configs_is_its_service_default():
     """A line that names an emulator (or the daq driver's endpoint) uses an emulator's port,
     never the control channel's or the telemetry's: the clash this module ended."""
     emulators = {port(endpoints.DAQ_EMULATOR), port(endpoints.CAN_EMULATOR)}
-    files = [ROOT / "README.md", *sorted(CONFIGS.glob("*.toml"))]
+    files = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")),
+             *sorted(CONFIGS.glob("*.toml"))]
     seen = 0
     for path in files:
         for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):

@@ -255,8 +255,9 @@ def test_the_docs_curve_example_works_as_written_from_the_repository_root(tmp_pa
         assert status.returncode == 0, (status.stderr, run.poll())
         assert json.loads(status.stdout)["state"] == "running"
         stranger = _rtloop("status", "--endpoint", f"tcp://127.0.0.1:{port}", "--timeout",
-                           "300", cwd=tmp_path)  # no keys: no answer
-        assert stranger.returncode == ExitCode.DRIVER
+                           "300", cwd=tmp_path)  # no keys: told which it needs
+        assert stranger.returncode == ExitCode.CONFIG
+        assert "admits only CURVE clients" in stranger.stderr and "--curve-key" in stranger.stderr
         assert _rtloop("stop", *client, cwd=tmp_path).returncode == 0
         assert run.wait(timeout=30) == ExitCode.INTERRUPTED
     finally:

@@ -591,7 +591,7 @@ def test_cyclictest_histogram_percentiles():
     jitter = load_bench()
     histogram = {20: 500, 30: 490, 90: 9}  # and one cycle beyond the histogram
     figures = jitter.histogram_percentiles(histogram, cycles=1000, maximum=2500)
-    assert figures == {"p50": 20.0, "p99": 30.0, "p999": 90.0, "max": 2500.0}
+    assert figures == {"p50": 20.0, "p99": 30.0, "p999": 90.0, "p9999": 2500.0, "max": 2500.0}
     assert jitter.histogram_percentiles({5: 1}, 2, 700)["p99"] == 700.0  # rank in the overflow
 
 

@@ -29,7 +29,7 @@ _MAX_SHIFT = 40  # regular bins up to 2**46 ns (19.5 h); the last bin takes ever
 NBINS = (_MAX_SHIFT + 2) * _SUB
 _EMPTY_MIN = 1 << 63  # above every value (the last bin takes all beyond 2**46 ns)
 
-PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999))
+PERCENTILES = (("p50", 0.5), ("p99", 0.99), ("p999", 0.999), ("p9999", 0.9999))
 PHASES = ("read", "control", "write", "publish")
 # Ticks whose phases a batched TimingStats holds at most (the lockstep clock's): 4 ints a tick,
 # ~300 kB at most; entering a full batch takes ~1.5 ms, once every 10 s of simulated time at 5 ms.
@@ -134,7 +134,8 @@ class LogHistogram:
         return out
 
     def summary_us(self) -> dict[str, float]:
-        """p50, p99, p999 (p99.9), max, min and mean in microseconds."""
+        """p50, p99, p999 (p99.9), p9999 (p99.99: a long run's tail), max, min and mean in
+        microseconds."""
         values = self.percentiles(tuple(q for _, q in PERCENTILES))
         out = {name: v / 1e3 for (name, _), v in zip(PERCENTILES, values)}
         out.update(max=self.max / 1e3, min=self.min / 1e3, mean=self.mean() / 1e3)

@@ -414,7 +414,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     """Run ``bench/<name>.py`` of the checkout this package runs from, with its options."""
     import subprocess
 
-    bench = Path(__file__).resolve().parent.parent / "bench"
+    bench = Path(__file__).resolve().parents[2] / "bench"  # rtloop/tools/cli.py -> the checkout
     script = bench / f"{args.name}.py"
     if not script.is_file():
         found = sorted(p.stem for p in bench.glob("*.py")) if bench.is_dir() else []

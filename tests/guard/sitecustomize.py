@@ -12,8 +12,11 @@ run started while the suite runs gets them.
 from __future__ import annotations
 
 import errno
+import importlib.abc
+import importlib.util
 import os
 import socket
+import sys
 from typing import Any
 
 PORTS_VARIABLE = "RTLOOP_TEST_GUARDED_PORTS"  # "9872,9873,..."
@@ -77,18 +80,44 @@ def install() -> None:
     socket.socket.bind = guarded_bind  # type: ignore[method-assign]
     socket.socket.connect = guarded_connect  # type: ignore[method-assign]
     socket.socket.connect_ex = guarded_connect_ex  # type: ignore[method-assign]
-    try:
-        import zmq
-    except ImportError:
-        return
+    # ZeroMQ is guarded when it is imported, not imported here: a process that never uses it
+    # (`import rtloop`, `rtloop --help`) must not load it because of the guard
+    if "zmq" in sys.modules:
+        _guard_zmq(sys.modules["zmq"])
+    else:
+        sys.meta_path.insert(0, _GuardZmqOnImport())
+
+
+class _GuardZmqOnImport(importlib.abc.MetaPathFinder):
+    """Finds ``zmq`` as the other finders do, and guards it once its module has run."""
+
+    def find_spec(self, name: str, path: Any, target: Any = None) -> Any:
+        if name != "zmq":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec("zmq")
+        if spec is None or spec.loader is None:
+            return spec
+        run = spec.loader.exec_module
+
+        def exec_module(module: Any) -> None:
+            run(module)
+            _guard_zmq(module)
+
+        spec.loader.exec_module = exec_module  # type: ignore[method-assign]
+        return spec
+
+
+def _guard_zmq(zmq: Any) -> None:
+    """Refuse binds and connects of ZeroMQ sockets to the guarded ports."""
     zmq_bind, zmq_connect = zmq.Socket.bind, zmq.Socket.connect
 
-    def guarded_zmq_bind(self: zmq.Socket, addr: str) -> Any:
+    def guarded_zmq_bind(self: Any, addr: str) -> Any:
         if why := refused("bind", addr):
             raise zmq.ZMQError(errno.EADDRINUSE, why)
         return zmq_bind(self, addr)
 
-    def guarded_zmq_connect(self: zmq.Socket, addr: str) -> Any:
+    def guarded_zmq_connect(self: Any, addr: str) -> Any:
         if why := refused("connect", addr):
             raise zmq.ZMQError(errno.ECONNREFUSED, why)
         return zmq_connect(self, addr)
