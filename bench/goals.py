@@ -1,4 +1,4 @@
-"""Every performance goal of issue 16 in one invocation, one table: each goal, the figure
+"""Every performance goal in one invocation, one table: each goal, the figure
 measured, the baseline of the same invocation (cyclictest, or the goal's own target where no
 C program compares), the ratio, met or not.
 

@@ -18,7 +18,7 @@ it runs, one after the other, on the same CPU at the same SCHED_FIFO priority an
 5. with ``--telemetry``: the same run with the log and telemetry on and one subscriber process
    draining it, then the same under a subscription flood from another process (10
    subscriptions with 1 MB topics, then 20 000 small distinct ones, repeated while the run
-   lasts): the attack of issue 12, which on the single-process design froze ticks.
+   lasts): the attack that froze ticks when the loop and the telemetry shared a process.
 
 It prints the lateness percentiles (p50 / p99 / p99.9 / max, us) of 1-3 and their ratios
 rtloop / cyclictest, and the RAC tick's figures. Needs root (or CAP_SYS_NICE + CAP_IPC_LOCK) for
@@ -249,7 +249,7 @@ def run_rtloop_clock(seconds: float, period: float, settings: RealtimeSettings,
     return figures
 
 
-# A subscriber that drains the telemetry (pyzmq only), and the adversary of issue 12.
+# A subscriber that drains the telemetry (pyzmq only), and the subscription flood.
 SUBSCRIBER = """
 import sys, zmq
 sub = zmq.Context().socket(zmq.SUB)
@@ -502,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="skip the full tick against the emulator process (driver daq)")
     parser.add_argument("--emulator-before", action="store_true",
                         help="also the emulator run with the child at SCHED_OTHER on any CPU "
-                        "and the loop's other threads as they were before issue 16")
+                        "and the loop's other threads unplaced (the placement's baseline)")
     parser.add_argument("--emulator-other-cpu", action="store_true",
                         help="also the emulator run with the child on the other CPU "
                         "(run.realtime.emulator_cpu = other)")

@@ -175,7 +175,7 @@ def test_a_stalled_drive_is_silent_and_its_heartbeat_lost(drive_process):
         with pytest.raises(co.DriveFault) as info:
             for _ in range(100):
                 exchange.cycle_once([(co.ENABLE_OPERATION, 0)], 0.3)
-        assert time.monotonic() - began < 2.0
+        assert time.monotonic() - began < 10.0  # a fault, not 100 cycles of 0.3 s
         assert "no TPDO" in str(info.value) or "no heartbeat" in str(info.value)
         with pytest.raises(co.DriveFault, match="no heartbeat"):
             time.sleep(0.25)

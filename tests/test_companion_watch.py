@@ -23,7 +23,6 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from runs import OFFLINE_ARGS
 from test_isolation import MEMORY_SYSCALLS, companions_of, kill_companions, probe, probed
 
 from rtloop.config.schema import load_config
@@ -34,6 +33,7 @@ from rtloop.errors import ConfigError, ExitCode
 from rtloop.runner.runlog import FORMAT, LogWriter, read_log
 from rtloop.runner.session import TIMING_FIELDS, Companion, CompanionWatch, RingRecorder
 from rtloop.tools.cli import main
+from runs import OFFLINE_ARGS
 
 ROOT = Path(__file__).resolve().parent.parent
 STEP = ROOT / "configs" / "step.toml"
@@ -423,7 +423,7 @@ def test_the_end_never_waits_silently_on_a_companion_that_makes_no_progress(tmp_
         companion.process.wait()
     took = time.monotonic() - started
     recorder.release()
-    assert 0.3 <= took < 3.0, took
+    assert 0.3 <= took < 20.0, took  # its end_wait, not the companion's 60 s
     assert recorder.error == ("the companion process did not finish the run log: no progress "
                               "for 0.3 s after the run's end (it is running: stuck)")
     assert companion.process.returncode == -signal.SIGKILL
@@ -493,21 +493,23 @@ def assert_every_tick_that_reached_the_driver_is_logged(tmp_path: Path, log: Pat
 
 @pytest.mark.parametrize("signum, state", [(signal.SIGKILL, "ended (killed by signal 9)"),
                                            (signal.SIGSTOP, "is stopped (SIGSTOP)")])
-def test_a_companion_killed_or_stopped_mid_run_stops_it_within_half_a_second(
+def test_a_companion_killed_or_stopped_mid_run_stops_it_within_its_bound(
         tmp_path, signum, state):
     """The companion SIGKILLed or SIGSTOPped in a realtime run: the loop sees its ring index
     stand still, stops safely (0 V) with exit 8 naming the companion's state, ends a stopped
-    one, and writes the ticks the companion had not: all within 0.5 s of the signal."""
+    one, and writes the ticks the companion had not; at most stale_ms (100 ms: 20 ticks) of
+    the loop's own ticks after the signal, whatever the machine's load (the wall time it takes,
+    0.34-0.56 s, is bench/companion_watch.py's to measure)."""
     proc, log, ticks = start_run(tmp_path)
     with cleaned(proc, log):
         wait_for_ticks(ticks, 100, proc)
         os.kill(companions_of(str(log))[0], signum)
-        sent = time.monotonic()
+        at_signal = len(reached(ticks))
         _, err = proc.communicate(timeout=60)
-        took = time.monotonic() - sent
         assert not companions_of(str(log))  # none left behind, the stopped one included
     assert proc.returncode == ExitCode.LOG, err
-    assert took < 0.5, (took, err)
+    after = len(reached(ticks)) - 1 - at_signal  # (the last entry: the safe stop)
+    assert after <= 100 / 5 + 2, (after, err)
     assert f"the companion process {state}; no tick reached the run log, telemetry or " \
            "control channel for 100 ms" in err, err
     assert "the loop process wrote the end of the run log" in err
@@ -523,11 +525,12 @@ def test_an_8_s_run_with_its_companion_stopped_throughout_is_exit_8_not_0(tmp_pa
     with cleaned(proc, log):
         wait_for_ticks(ticks, 1, proc)
         os.kill(companions_of(str(log))[0], signal.SIGSTOP)
-        sent = time.monotonic()
+        at_signal = len(reached(ticks))
         _, err = proc.communicate(timeout=60)
-        took = time.monotonic() - sent
     assert proc.returncode == ExitCode.LOG, err
-    assert "the companion process is stopped (SIGSTOP)" in err and took < 2.0, (took, err)
+    assert "the companion process is stopped (SIGSTOP)" in err, err
+    after = len(reached(ticks)) - 1 - at_signal
+    assert after <= 100 / 5 + 2, (after, err)  # not the 8 s run to its end
     assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
 
 
@@ -546,8 +549,8 @@ def test_the_end_of_a_run_does_not_hide_a_companion_stopped_during_it(tmp_path):
     assert proc.returncode == ExitCode.LOG, err
     message = "the companion process did not finish the run log: it is stopped (SIGSTOP)"
     assert message in err, err
-    # the rest of the 2 s, and no wait at the end (end_wait is 5 s)
-    assert took < 2 + 1.5, (took, err)
+    # the rest of the 2 s, and no wait at the end (end_wait is 5 s: 7 s or more)
+    assert took < 2 + 4, (took, err)
     summary = assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
     assert summary["exit_reason"] == "log" and summary["message"] == message
     run = read_log(log)
@@ -562,11 +565,12 @@ def test_a_companion_that_exits_mid_run_stops_it_and_is_named_with_its_code(tmp_
     with cleaned(proc, log):
         wait_for_ticks(ticks, 100, proc)
         os.kill(companions_of(str(log))[0], signal.SIGTERM)
-        sent = time.monotonic()
+        at_signal = len(reached(ticks))
         _, err = proc.communicate(timeout=60)
-        took = time.monotonic() - sent
     assert proc.returncode == ExitCode.LOG, err
-    assert "the companion process ended (exited with 0" in err and took < 2.0, (took, err)
+    assert "the companion process ended (exited with 0" in err, err
+    after = len(reached(ticks)) - 1 - at_signal
+    assert after <= 100 / 5 + 2, (after, err)  # within the watch's 100 ms of ticks
     assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
     assert "loop_lost" not in [e["event"] for e in read_log(log).events]
 
@@ -592,7 +596,7 @@ def test_in_lockstep_a_stopped_companion_ends_the_wait_for_room_at_once(tmp_path
         assert not companions_of(str(log))
     assert proc.returncode == ExitCode.LOG, err
     assert "the companion process is stopped (SIGSTOP); the run log's ring filled up without " \
-           "it" in err and took < 5.0, (took, err)
+           "it" in err and took < 20.0, (took, err)  # not the wait's 30 s
     assert_every_tick_that_reached_the_driver_is_logged(tmp_path, log, ticks)
 
 

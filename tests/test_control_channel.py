@@ -7,7 +7,6 @@ import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop.config.schema import load_config
@@ -16,6 +15,7 @@ from rtloop.core.loop import Loop
 from rtloop.runner.control_channel import ControlChannel, HandshakeRefused, request
 from rtloop.runner.runlog import Recorder, read_log
 from rtloop.tools.cli import main
+from runs import CONFIGS, OFFLINE
 
 
 @pytest.fixture
@@ -275,3 +275,33 @@ def fuzz_channel():
     config = load_config(CONFIGS / "step.toml", OFFLINE)
     loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
     return loop, ControlChannel(loop, "inproc://unused")
+
+
+@pytest.mark.parametrize("bad", ["fifo", "folder", "huge"])
+@pytest.mark.parametrize("table", ["control", "telemetry"])
+def test_an_allow_list_with_a_key_file_that_is_no_key_file_is_refused_at_load(tmp_path, bad,
+                                                                              table):
+    """ZeroMQ's authenticator reads every ``*.key`` of the allow-list folder whole: a FIFO
+    there hung `rtloop run` for good, silently. It is refused at load, exit 2, naming the key
+    and the file, before anything is opened."""
+    import os
+
+    from rtloop.errors import ConfigError
+    from rtloop.system.security import generate_keys
+
+    _, secret = generate_keys(tmp_path / "keys", "server")
+    clients = tmp_path / "clients"
+    generate_keys(clients, "alice")
+    entry = clients / "x.key"
+    if bad == "fifo":
+        os.mkfifo(entry)
+    elif bad == "folder":
+        entry.mkdir()
+    else:
+        entry.write_text("#" * (1 << 17))
+    with pytest.raises(ConfigError) as caught:
+        load_config(CONFIGS / "step.toml", [*OFFLINE, f"{table}.enabled=true",
+                                            f'{table}.curve.secret_key="{secret}"',
+                                            f'{table}.curve.allowed_clients="{clients}"'])
+    assert caught.value.key == f"{table}.curve.allowed_clients"
+    assert str(entry) in str(caught.value)

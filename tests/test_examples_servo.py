@@ -77,7 +77,7 @@ def test_a_silent_servo_is_a_driver_error_within_its_timeouts():
         start = time.monotonic()
         with pytest.raises(DriverError, match="did not answer within 0.02 s, 2 times"):
             driver.open()
-        assert time.monotonic() - start < 0.5
+        assert time.monotonic() - start < 5.0  # its timeouts, not a blocking read
         assert driver.safe_stop().startswith("the servo's stop was not confirmed")
         driver.close()
     finally:

@@ -739,3 +739,42 @@ def test_sigterm_of_a_run_leaves_no_process_and_nothing_in_dev_shm(tmp_path, whe
     assert "stopped by SIGTERM" in err
     assert not [pid for pid in children if alive(pid)], children
     assert not [p for p in owned if p.exists()], owned
+
+
+@pytest.mark.realtime
+@pytest.mark.skipif(os.geteuid() != 0 or len(os.sched_getaffinity(0)) < 2,
+                    reason="moving other processes' threads needs root and two CPUs")
+def test_a_killed_isolated_run_gives_the_other_processes_their_cpu_back(tmp_path):
+    """``[run.realtime] isolate = true`` moves every other process off the loop's CPU; the
+    loop's own undo gives the masks back, but a SIGKILL of the loop skips it: the companion,
+    which sees its parent die, gives them back (a mask of 0x3 stayed 0x1 for good)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    loop_cpu = cpus[-1]
+    other = subprocess.Popen([PYTHON, "-c", "import time; time.sleep(120)"])
+    log = tmp_path / "isolated.rtlog"
+    run = subprocess.Popen(
+        [PYTHON, "-m", "rtloop.tools.cli", "run", str(CONFIGS / "step.toml"), "--clock",
+         "realtime", "--set", 'driver.kind="inprocess"', "--set", "telemetry.enabled=false",
+         "--set", f"run.realtime.cpu={loop_cpu}", "--set", "run.realtime.isolate=true",
+         "--duration", "120", "--log", str(log)],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while loop_cpu in os.sched_getaffinity(other.pid) and time.monotonic() < deadline \
+                and run.poll() is None:
+            time.sleep(0.05)
+        assert loop_cpu not in os.sched_getaffinity(other.pid), "isolate did not move it"
+        companions = companions_of(str(log))
+        assert companions
+        run.kill()
+        run.wait(timeout=30)
+        deadline = time.monotonic() + 60
+        while any(alive(pid) for pid in companions) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(alive(pid) for pid in companions)
+        assert os.sched_getaffinity(other.pid) == set(cpus)
+    finally:
+        for process in (run, other):
+            process.kill()
+            process.wait(timeout=30)
+        kill_companions(str(log))

@@ -7,13 +7,13 @@ to differ; every table is validated at load whatever the driver; [rig] include."
 from __future__ import annotations
 
 import copy
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from runs import OFFLINE, OFFLINE_ARGS
 from test_emulator_link import ServerThread, run_rows
 
 from drivers import make_driver
@@ -21,6 +21,7 @@ from emulator.output import Amplifier
 from rtloop.config.schema import load_config, parse_config
 from rtloop.errors import ConfigError, DriverError, ExitCode
 from rtloop.system.launch import EmulatorProcess
+from runs import OFFLINE, OFFLINE_ARGS
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = str(ROOT / "configs" / "step.toml")
@@ -180,6 +181,32 @@ def test_the_amplifier_s_dead_band_and_a_reversed_motor():
 def _rig_file(path: Path, text: str) -> Path:
     path.write_text(text)
     return path
+
+
+@pytest.mark.parametrize("what", ["system file", "fifo", "folder", "huge", "deep", "binary"])
+def test_a_rig_include_that_is_no_calibration_file_is_refused_unread(tmp_path, what):
+    """An include is read only if it is a .toml file, regular, small, text and shallow: a
+    system file (/etc/shadow) is refused before it is opened, so the error cannot tell of its
+    contents (it gave the line and column of its first bad byte); a FIFO does not block."""
+    target = {"system file": "../../../../../../etc/shadow", "fifo": tmp_path / "x.toml",
+              "folder": tmp_path / "d.toml", "huge": tmp_path / "big.toml",
+              "deep": tmp_path / "deep.toml", "binary": tmp_path / "bin.toml"}[what]
+    if what == "fifo":
+        os.mkfifo(target)
+    elif what == "folder":
+        os.mkdir(target)
+    elif what == "huge":
+        target.write_text("[rig]\n" + "# pad\n" * 400_000)
+    elif what == "deep":
+        target.write_text("[rig]\nx = " + "[" * 64 + "]" * 64 + "\n")
+    elif what == "binary":
+        target.write_bytes(b"[rig]\n\xff\xfe\x00")
+    with pytest.raises(ConfigError) as caught:
+        load_config(STEP, [*OFFLINE, f'rig.include="{target}"'])
+    message = str(caught.value)
+    assert "line" not in message and "column" not in message, message
+    if what == "system file":
+        assert caught.value.key == "rig.include" and "not a .toml" in message
 
 
 def test_rig_include_lays_a_calibration_file_over_the_rig_table(tmp_path):

@@ -36,6 +36,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import gc
+import json
 import os
 import sys
 import threading
@@ -43,6 +44,7 @@ import time
 from array import array
 from collections.abc import Callable
 from fractions import Fraction
+from pathlib import Path
 from typing import Any
 
 from rtloop.core.timing import BATCH_TICKS, TimingStats
@@ -405,6 +407,35 @@ def give_back(moved: dict[int, set[int]], system: System) -> None:
             system.set_task_affinity(tid, cpus)
 
 
+ISOLATED_FILE = "isolated.json"  # in a run's shared-memory folder: what isolate moved
+MAX_ISOLATED_BYTES = 1 << 20
+
+
+def write_isolated(directory: Path, moved: dict[int, set[int]]) -> None:
+    """Write what :func:`isolate_cpu` moved (thread id -> its mask) into ``directory`` (the
+    run's folder), whole or not at all, for :func:`give_back_isolated`."""
+    path = directory / ISOLATED_FILE
+    part = path.with_suffix(".part")
+    part.write_text(json.dumps({str(tid): sorted(cpus) for tid, cpus in moved.items()}))
+    part.rename(path)
+
+
+def give_back_isolated(directory: Path, system: System | None = None) -> int:
+    """The masks :func:`write_isolated` recorded in ``directory``, given back (by the run's
+    companion, when the loop's process died before its own undo); how many threads. A file
+    that is missing, too large or not such a map gives nothing back."""
+    path = directory / ISOLATED_FILE
+    try:
+        if path.stat().st_size > MAX_ISOLATED_BYTES:
+            return 0
+        data = json.loads(path.read_text())
+        moved = {int(tid): {int(c) for c in cpus} for tid, cpus in data.items()}
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0
+    give_back(moved, system or System())
+    return len(moved)
+
+
 class RealtimeClock:
     """Deadlines on an integer-ns grid from ``start()``; see the module docstring."""
 
@@ -433,6 +464,9 @@ class RealtimeClock:
         self.consecutive = 0
         self.stalls: StallProbe | None = None
         self._undo: list[tuple[str, Callable[[], None]]] = []
+        #: Told what ``isolate`` moved (thread id -> its mask), as soon as it is moved: the
+        #: run's companion gives the masks back if this process dies before its own undo.
+        self.on_isolated: Callable[[dict[int, set[int]]], None] | None = None
 
     # ------------------------------------------------------------------ the schedule
 
@@ -559,7 +593,12 @@ class RealtimeClock:
                         system.set_thread(tid, *state)
             attempt(f"other threads at SCHED_FIFO {s.priority - 1}", place, restore)
         if s.cpu >= 0 and s.isolate:
-            attempt(f"other processes off cpu {s.cpu}", lambda: isolate_cpu(s.cpu, system),
+            def isolate() -> dict[int, set[int]]:
+                moved = isolate_cpu(s.cpu, system)
+                if self.on_isolated is not None:
+                    self.on_isolated(moved)
+                return moved
+            attempt(f"other processes off cpu {s.cpu}", isolate,
                     lambda moved: give_back(moved, system))
         # Spinning only pays under SCHED_FIFO: a SCHED_OTHER thread is preempted mid-spin.
         self.busy_wait_ns = round(s.busy_wait_us * 1e3) if fifo else 0

@@ -397,6 +397,14 @@ class Companion:
         # The loop wrote no summary; the closing record says why, and (run log v2) how many
         # rows came before it, so a reader knows the log is whole up to the loss.
         self.close({"exit_reason": "loop_lost", "message": why, "ticks": ticks})
+        if not self.terminated:
+            from rtloop.core.clock import give_back_isolated
+
+            # the loop's undo of [run.realtime] isolate died with it: the other processes get
+            # the loop's CPU back from here
+            if moved := give_back_isolated(self.directory):
+                print(f"rtloop companion: {moved} threads of other processes given back the "
+                      "loop's CPU", file=sys.stderr)
         if not self.terminated and self.directory.name.startswith("rtloop-run-"):
             import shutil  # the loop's session cannot remove its rings any more
 

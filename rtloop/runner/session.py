@@ -636,7 +636,7 @@ class RunSession:
 
     def _start(self) -> None:
         from drivers import make_driver
-        from rtloop.core.clock import make_clock
+        from rtloop.core.clock import RealtimeClock, make_clock, write_isolated
         from rtloop.core.loop import Loop
 
         config, options = self.config, self.options
@@ -666,6 +666,8 @@ class RunSession:
             directory = shm_directory()
             self.stack.callback(shutil.rmtree, directory, True)
             out_path, in_path = directory / "out.ring", directory / "in.ring"
+            if isinstance(clock, RealtimeClock):
+                clock.on_isolated = functools.partial(write_isolated, directory)
             ring.create(out_path, records, 8 * (TIMING_FIELDS + len(loop.columns)))
             ring.create(in_path, 64, 8 * CHANGE_FLOATS)
             header = {**run_header(config, loop.columns), **options.header}

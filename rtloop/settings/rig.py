@@ -200,6 +200,11 @@ def resolve_include(data: dict[str, Any], file: str) -> dict[str, Any]:
     if not isinstance(name, str) or not name:
         raise ConfigError(file, "rig.include", "must be the path of a [rig] TOML file")
     path = Path(name)
+    if path.suffix != ".toml":
+        # only a calibration file is read: a path to anything else (a system file) is refused
+        # before it is opened, so no error can tell of its contents
+        raise ConfigError(file, "rig.include", f"{name}: not a .toml rig calibration file "
+                                               "(rtloop bringup writes one)")
     if not path.is_absolute():
         path = Path(file).parent / path
     included = read_toml(path)

@@ -66,8 +66,33 @@ def parse_curve_server(s: Section) -> CurveServer | None:
     curve = read_settings(CurveServer, s, secret_key=_existing(CurveServer, s, "secret_key"),
                           allowed_clients=_existing(CurveServer, s, "allowed_clients",
                                                     directory=True))
+    _check_key_files(s, "allowed_clients", Path(curve.allowed_clients))
     s.finish()
     return curve
+
+
+MAX_KEY_FILES, MAX_KEY_BYTES = 10_000, 64 * 1024
+
+
+def _check_key_files(s: Section, name: str, folder: Path) -> None:
+    """Every ``*.key`` in the allow-list ``folder`` (what ZeroMQ's authenticator reads) is a
+    regular file of at most MAX_KEY_BYTES, and there are at most MAX_KEY_FILES: a FIFO there
+    would block the authenticator's read for good (a run that never starts), a huge file or
+    folder would be read whole."""
+    import stat
+
+    count = 0
+    for path in folder.glob("*.key"):
+        count += 1
+        if count > MAX_KEY_FILES:
+            raise s.error(name, f"{folder}: more than {MAX_KEY_FILES} .key files")
+        status = path.lstat()
+        if not stat.S_ISREG(status.st_mode):
+            raise s.error(name, f"{path}: not a regular file (a key file is a small text file "
+                                "that rtloop keys writes)")
+        if status.st_size > MAX_KEY_BYTES:
+            raise s.error(name, f"{path}: {status.st_size} bytes, more than a key file's "
+                                f"{MAX_KEY_BYTES}")
 
 
 def _existing(cls: type, s: Section, name: str, directory: bool = False) -> str:
