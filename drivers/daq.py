@@ -97,6 +97,9 @@ class DaqParams:
     curve: CurveClient | None = None  # for an emulator with [emulator.curve]
 
 
+# The safe stop's attempts at most (each of driver.daq.timeout): a dead link must not hold the
+# stop for retries x timeout, however many retries the run's exchanges are allowed.
+SAFE_STOP_ATTEMPTS = 3
 _MOVED = ("pot_channels", "tacho_channels", "ao_channels", "pot_range", "tacho_range",
           "pot_gain", "pot_offset", "tacho_gain", "amplifier_gain", "amplifier_offset",
           "enable_bit", "ready_bit")
@@ -440,12 +443,14 @@ class DaqDriver(Driver):
             self._post({"op": "io", "seq": self._seq, "write": writes}, "write")
             self._enabled = True
 
-    def safe_stop(self) -> None:
-        """The 0 V codes and the amplifier disabled, one bounded attempt; never raises."""
+    def safe_stop(self) -> str | None:
+        """The 0 V codes and the amplifier disabled, within the link's bounded attempts
+        (``retries`` + 1 of ``timeout`` each); never raises. Says whether the card's reply
+        confirmed it."""
         self.last_written = [0.0] * self.dof
         self._pending = None
         if self.link is None or not hasattr(self, "_ao_scale"):
-            return
+            return None
         writes = [[SUBDEV_AO, c, code] for c, code in zip(self.ao, self.codes(self.last_written))]
         if self.enable_bit >= 0:
             writes.append([SUBDEV_DO, self.enable_bit, 0])
@@ -454,11 +459,16 @@ class DaqDriver(Driver):
         except Exception:  # noqa: BLE001 - the stop's own attempt follows
             pass
         self._seq += 1
+        attempts = min(self.params.retries + 1, SAFE_STOP_ATTEMPTS)
         try:
             self._exchange({"op": "io", "seq": self._seq, "write": writes}, "safe stop",
-                           attempts=1)
+                           attempts=attempts)
         except Exception:  # noqa: BLE001 - the link may be gone; the amplifier's watchdog acts
-            pass
+            return (f"safe stop not confirmed: the card did not answer {attempts} x "
+                    f"{self.params.timeout:g} s; an amplifier with a watchdog disables itself "
+                    "once the writes stop (the emulated card's: emulator.card.watchdog)")
+        return "safe stop confirmed by the card: 0 V on every D/A channel" + (
+            ", the amplifier's enable bit cleared" if self.enable_bit >= 0 else "")
 
     def close(self) -> None:
         self._unanswered = None

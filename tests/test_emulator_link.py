@@ -445,12 +445,17 @@ def _wait_for_rows(log: Path, rows: int, process: subprocess.Popen, limit: float
     raise AssertionError("the run did not get going")
 
 
-def _check_log_up_to_the_kill(log: Path) -> None:
+def _check_log_up_to_the_kill(log: Path, confirmed: bool = False) -> None:
+    """Every tick up to the loss, the driver's error, the safe stop as it went: confirmed by a
+    card that answers (``confirmed``: a new emulator at the endpoint), else said not to be."""
     run = read_log(log)
     t = run.column("t")
     assert len(t) >= 200
     np.testing.assert_allclose(t, np.arange(len(t)) * 0.005)  # every tick, none missing
-    assert [e["event"] for e in run.events] == ["driver"]
+    assert [e["event"] for e in run.events] == ["driver", "safe_stop"]
+    said = "safe stop confirmed by the card" if confirmed else \
+        "safe stop not confirmed: the card did not answer"
+    assert run.events[1]["message"].startswith(said), run.events[1]["message"]
     assert run.end is not None and run.end["exit_code"] == ExitCode.DRIVER
 
 
@@ -580,7 +585,7 @@ def test_an_emulator_restarted_under_a_run_is_noticed_and_the_run_stops(tmp_path
                 p.wait()
     assert run.returncode == ExitCode.DRIVER, err
     assert "restarted during the run" in err
-    _check_log_up_to_the_kill(log)
+    _check_log_up_to_the_kill(log, confirmed=True)
 
 
 @pytest.mark.realtime

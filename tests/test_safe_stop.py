@@ -182,10 +182,11 @@ def test_every_run_delivers_its_final_duty_0_to_the_drive(clock):
         stats = box["stats"]
         assert stats["duty_set"] == {1: 0.0}, n  # the last command the drive took: duty 0
         commands = stats["drives"]["commands"]
-        if clock == "lockstep":  # every tick's, then the safe stop, confirmed at once
-            assert result.ticks == 10 and commands == 10 + 1, n
-            # the run's hello and the PING, the ticks, the stop: nothing else, nothing lost
-            assert stats["socketcand"]["frames_in"] == 2 + 10 + 1, n
+        if clock == "lockstep":  # every tick's, then the safe stop (sent again each period
+            # until its status confirms it: once on a quiet machine, twice on a busy one)
+            assert result.ticks == 10 and 10 + 1 <= commands <= 10 + 3, (n, commands)
+            # the run's hello and the PING, the ticks, the stops: nothing else, nothing lost
+            assert stats["socketcand"]["frames_in"] == 2 + commands, n
         else:  # (a late tick may be skipped: the driver counts the commands it wrote)
             assert commands >= driver.ticks + 1, n
 
