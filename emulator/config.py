@@ -139,7 +139,7 @@ def parse_emulator(s: Section, rig: RigSettings) -> EmulatorSettings:
         curve=parse_curve_server(s.section("curve")),
     )
     card.finish()
-    s.ignore("can", "cia402")  # the drive servers read their own tables
+    s.ignore("can", "cia402", "odrive")  # the drive servers read their own tables
     s.finish()
     return settings
 

@@ -453,8 +453,8 @@ def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declara
         return parse_settings(load_emulator_config(CONFIGS / "step.toml", list(overrides)))
 
     with pytest.raises(ConfigError, match=r"step\.toml: driver\.kind: must be one of 'can', "
-                                          r"'canopen', 'comedi', 'daq', 'inprocess' \(built "
-                                          r"in\), or a class as 'package.module:Class' "
+                                          r"'canopen', 'comedi', 'daq', 'inprocess', "
+                                          r"'odrive' \(built in\), or a class as 'package.module:Class' "
                                           r"\(got 'dac'\) \(did you mean 'daq'\?\)"):
         load('driver.kind="dac"')
     for override, problem in (

@@ -20,5 +20,5 @@ class DriverSettings:
 
     kind: str = setting("inprocess", "the plant in this process, a card (daq: emulated, "
                                      "comedi: real), VESC drives (can), CiA 402 drives "
-                                     "(canopen)",
+                                     "(canopen), ODrive axes (odrive)",
                         kinds=DRIVERS)

@@ -421,6 +421,7 @@ DRIVERS = Registry(
         "daq": "drivers.daq:DaqDriver",
         "comedi": "drivers.comedi:ComediDriver",
         "canopen": "drivers.canopen:CanopenDriver",  # CiA 402 drives
+        "odrive": "drivers.odrive:OdriveDriver",  # ODrive axes, CAN Simple
     },
     own_table=True)
 
