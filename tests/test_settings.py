@@ -454,7 +454,8 @@ def test_the_run_and_the_emulator_read_driver_kind_and_emulator_from_one_declara
 
     with pytest.raises(ConfigError, match=r"step\.toml: driver\.kind: must be one of 'can', "
                                           r"'canopen', 'comedi', 'daq', 'inprocess', "
-                                          r"'odrive' \(built in\), or a class as 'package.module:Class' "
+                                          r"'odrive' \(built in\), or a class as "
+                                          r"'package.module:Class' "
                                           r"\(got 'dac'\) \(did you mean 'daq'\?\)"):
         load('driver.kind="dac"')
     for override, problem in (
