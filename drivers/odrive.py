@@ -469,7 +469,10 @@ class OdriveDriver(Driver):
     # ------------------------------------------------------------------ the heartbeats
 
     def _check_heartbeats(self) -> None:
-        """DriverError for an axis whose heartbeat is late, or in error, or not closed loop."""
+        """DriverError for an axis whose heartbeat is late, or in error, or not closed loop
+        (the frames waiting read first: a loop that stalled finds the heartbeats of its
+        stall)."""
+        self._drain()
         now = time.monotonic()
         limit = self.params.heartbeat_timeout_ms * 1e-3
         for i, a in enumerate(self.axes):
