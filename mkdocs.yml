@@ -66,6 +66,7 @@ nav:
       - A real card through comedi: how-to/comedi.md
       - A VESC on CAN: how-to/vesc.md
       - A CiA 402 drive on CANopen: how-to/cia402.md
+      - An ODrive on CAN: how-to/odrive.md
       - The emulator by hand: how-to/emulator.md
       - Real-time set-up: how-to/realtime.md
       - CURVE across hosts: how-to/curve.md
