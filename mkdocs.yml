@@ -46,6 +46,7 @@ plugins:
             docstring_style: sphinx
             extensions:
               - !relative $config_dir/docs/gen_roles.py:SphinxRoles
+            preload_modules: [drivers, emulator]  # rtloop re-exports their classes
             show_root_heading: true
             show_root_full_path: true
             show_source: false
