@@ -466,6 +466,12 @@ class OdriveDriver(Driver):
                 out.append(math.inf)
         return out
 
+    def bound_reasons(self) -> list[str]:
+        return [f"the axis's vel_limit {j.vel_limit:g} turn/s of the motor through gear "
+                f"{j.gear_ratio:g} (driver.odrive.joints.{n}.vel_limit)"
+                if j.control_mode == "velocity" and j.vel_limit is not None else ""
+                for n, j in zip(self.names, self.joints)]
+
     # ------------------------------------------------------------------ the heartbeats
 
     def _check_heartbeats(self) -> None:

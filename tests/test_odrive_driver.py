@@ -70,15 +70,38 @@ def test_a_step_settles_through_the_odrive_in_lockstep(tmp_path, capsys):
     assert "in closed loop after" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("mode, sets", [
+    ("torque", TORQUE),  # configs/step_torque.toml's gains; the drive's torque at the motor
+    ("position", ["--set", 'driver.odrive.joints.joint1.control_mode="position"',
+                  "--set", 'joints.joint1.actuator.command="position"',
+                  "--set", "joints.joint1.actuator.max=2.0",
+                  "--set", "driver.odrive.joints.joint1.vel_limit=25.0",  # 1.3 rad/s
+                  "--set", 'joints.joint1.controller.kind="forward"']),  # the drive's loop
+])
+def test_a_step_settles_in_each_control_mode(tmp_path, mode, sets):
+    code, summary, events, _ = run(tmp_path, "--clock", "lockstep", "--duration", "3", *sets)
+    assert code == 0, summary["message"]
+    assert summary["joints"]["joint1"]["command_interface"] == mode
+    assert summary["joints"]["joint1"]["final_abs_error"] < 0.02
+    assert stop_line(events).startswith("safe stop confirmed")
+
+
 @pytest.mark.realtime
-def test_a_step_settles_through_the_odrive_in_real_time(tmp_path):
+@pytest.mark.parametrize("estimates", ["request", "cyclic"])
+def test_a_step_settles_through_the_odrive_in_real_time(tmp_path, estimates):
+    """Asked each tick, or the axis's own every 5 ms (encoder_rate_ms), the newest taken."""
     code, summary, events, rows = run(tmp_path, "--duration", "2.5",
+                                      "--set", f'driver.odrive.estimates="{estimates}"',
+                                      "--set", "emulator.odrive.encoder_rate_ms="
+                                               f"{5 if estimates == 'cyclic' else 0}",
                                       "--set", "driver.odrive.estimates_timeout_ms=300.0",
                                       "--set", "emulator.odrive.joints.joint1.watchdog_timeout=2.0",
                                       "--set", "driver.odrive.watchdog_timeout_ms=2000.0")
     assert code == 0, summary["message"]
     assert summary["clock"] == "realtime" and summary["ticks_run"] == rows > 0
     assert summary["joints"]["joint1"]["final_abs_error"] < 0.02
+    requests = summary["driver"]["requests"]  # at open, and one a tick when asked
+    assert requests > rows if estimates == "request" else requests < 100
     assert stop_line(events).startswith("safe stop confirmed")
 
 
