@@ -1,6 +1,6 @@
 """The driver interface, enforced with the plugin author's kit (rtloop.testing.check_driver)
 on the built-in drivers that need no hardware: the in-process plant, the emulated card (its
-emulator child), the emulated VESC drives (theirs)."""
+emulator child), the emulated VESC drives and ODrive (theirs)."""
 
 from __future__ import annotations
 
@@ -28,6 +28,13 @@ def test_the_emulated_vesc_drives():
     data["telemetry"] = {"enabled": False}
     data["run"]["duration"] = 1.0
     check_driver(DRIVERS.load("can"), data["driver"]["can"], config=data)
+
+
+def test_the_emulated_odrive():
+    data = read_toml(CONFIGS / "odrive_step.toml")
+    data["telemetry"] = {"enabled": False}
+    data["run"].update(duration=1.0, clock="lockstep")
+    check_driver(DRIVERS.load("odrive"), data["driver"]["odrive"], config=data)
 
 
 def test_a_realtime_config_is_run_as_given():
