@@ -365,3 +365,49 @@ def test_the_frames_on_the_bus_decode_with_the_dbc(tmp_path):
     assert states[0] == od.CLOSED_LOOP_CONTROL and set(states[1:]) == {od.IDLE}
     heartbeats = [d["Axis_State"] for d in decoded["Axis0_Heartbeat"]]
     assert od.CLOSED_LOOP_CONTROL in heartbeats and heartbeats[-1] == od.IDLE
+
+
+# ---------------------------------------------------------------- in process, a virtual bus
+
+
+def test_the_components_errors_are_asked_for_and_named(tmp_path):
+    """The heartbeat flags the motor's and the controller's errors: the driver asks for both
+    words (Get_Motor_Error, Get_Controller_Error) and names their bits as the firmware does.
+    The emulated axis on python-can's virtual bus, in a thread; its errors set on it."""
+    from drivers import make_driver
+    from emulator import drive_server
+    from rtloop.config.schema import load_config
+    from rtloop.errors import DriverError
+
+    channel = f"test-odrive-driver-{tmp_path.name}"
+    sets = ['run.clock="lockstep"', 'driver.odrive.interface="virtual"',
+            f'driver.odrive.channel="{channel}"', "driver.odrive.spawn_emulator=false",
+            "emulator.odrive.heartbeat_rate_ms=10"]
+    bus = can.Bus(interface="virtual", channel=channel)
+    emu = drive_server.build_drives(drive_server.load_config(STEP, sets), "odrive", bus)
+    stop = threading.Event()
+    thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    thread.start()
+    driver = make_driver(load_config(STEP, sets))
+    try:
+        driver.open()
+        for _ in range(20):
+            driver.read()
+            driver.write([0.1])
+        axis = emu.axes[0]
+        axis.motor_error |= 0x1000  # CURRENT_LIMIT_VIOLATION
+        axis.controller_error |= od.CONTROLLER_OVERSPEED
+        axis.fail(od.ERROR_MOTOR_FAILED | od.ERROR_CONTROLLER_FAILED)
+        with pytest.raises(DriverError) as raised:
+            for _ in range(10_000):  # until a heartbeat tells (every 10 ms of wall time)
+                driver.read()
+                driver.write([0.1])
+        assert str(raised.value) == (
+            "joint joint1 (node 0) left closed loop: IDLE, MOTOR_FAILED CONTROLLER_FAILED "
+            "(motor: CURRENT_LIMIT_VIOLATION) (controller: OVERSPEED)")
+        assert driver.safe_stop().startswith("safe stop confirmed")
+    finally:
+        driver.close()
+        stop.set()
+        thread.join(2.0)
+        bus.shutdown()
