@@ -144,6 +144,7 @@ def test_a_mode_that_is_not_the_actuators_command_is_refused_naming_both_keys(ca
     ("driver.odrive.watchdog_timeout_ms=5.0", "driver.odrive.watchdog_timeout_ms"),
     ('driver.odrive.estimates="cyclic"', "driver.odrive.estimates"),  # lockstep
     ("driver.odrive.heartbeat_timeout=1.0", "driver.odrive.heartbeat_timeout"),
+    ('driver.odrive.interface="socketcan"', "run.clock"),  # a real bus cannot be stepped
 ])
 def test_a_bad_key_exits_2_naming_it(capsys, override, key):
     code = main(["run", str(STEP), "--clock", "lockstep", "--no-log", "--set", override])
