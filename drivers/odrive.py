@@ -20,7 +20,8 @@ of the axis's configuration CAN Simple can set (``Set_Limits``: ``vel_limit`` wi
   Set_Input_Vel in turn/s, Set_Input_Pos in turns; the joint's value through the gear), which
   feeds the axis's watchdog, and with ``estimates = "request"`` a Get_Encoder_Estimates
   request (a frame without data: the firmware answers it as a remote frame, and socketcand
-  carries no remote frames); ``read`` takes the answers (realtime: within
+  carries no remote frames; ``remote_requests``: a remote frame, for a firmware that answers
+  only those); ``read`` takes the answers (realtime: within
   ``estimates_timeout_ms``; lockstep: ``lockstep_timeout_ms`` of wall time). With
   ``estimates = "cyclic"`` (realtime only) the axes send them by themselves
   (``axis.config.can.encoder_rate_ms``) and ``read`` takes the newest, which must be younger
@@ -72,10 +73,13 @@ INPUT_MODES = {"passthrough": od.PASSTHROUGH, "vel_ramp": od.VEL_RAMP,
                "torque_ramp": od.TORQUE_RAMP}
 SETPOINT = {"torque": od.SET_INPUT_TORQUE, "velocity": od.SET_INPUT_VEL,
             "position": od.SET_INPUT_POS}
+REQUESTS = (od.GET_ENCODER_ESTIMATES, od.GET_MOTOR_ERROR, od.GET_ENCODER_ERROR,
+            od.GET_CONTROLLER_ERROR)
 RESEND = 0.05  # s between two Set_Axis_State of a safe stop, and two feeds while waiting
 SLICE = 0.02  # s: a wait looks at the heartbeats at least this often
 COMPONENT_WAIT = 0.1  # s for the motor / encoder / controller error words
 TURN = 2.0 * math.pi
+ERROR_ENCODER_FAILED = 0x100  # rtloop.wire.odrive.AXIS_ERRORS
 
 
 @dataclass(frozen=True)
@@ -123,6 +127,9 @@ class OdriveParams:
     port: int = setting(29536, "socketcand: its port (a spawned one: any free)", ge=0,
                         le=65535)
     spawn_emulator: bool = setting(False, "socketcand on loopback: start the emulated ODrive")
+    remote_requests: bool = setting(False, "the Get_ requests as remote frames (firmware "
+                                           "that answers only those; not over socketcand), "
+                                           "not frames without data")
     estimates: str = setting("request", "Get_Encoder_Estimates: asked each tick, or the axes' "
                                         "own (encoder_rate_ms; realtime only)",
                              choices=("request", "cyclic"))
@@ -179,6 +186,8 @@ def parse(s: Section) -> OdriveParams:
         joints[name] = axis
     params = read_settings(OdriveParams, s, interface=interface, host=host, spawn_emulator=spawn,
                            joints=joints)
+    if params.remote_requests and interface == "socketcand":
+        raise s.error("remote_requests", "socketcand carries no remote frames")
     s.finish()
     return params
 
@@ -494,9 +503,12 @@ class OdriveDriver(Driver):
     def _errors(self, i: int, hb: od.Heartbeat) -> str:
         """The axis error by name, with the motor's, encoder's and controller's where the
         heartbeat flags them (asked for; a component that does not answer: its flag)."""
-        wanted = [cmd for cmd, flag in ((od.GET_MOTOR_ERROR, hb.motor_error),
-                                        (od.GET_ENCODER_ERROR, hb.encoder_error),
-                                        (od.GET_CONTROLLER_ERROR, hb.controller_error)) if flag]
+        e = hb.axis_error  # firmware whose heartbeat leaves the flags reserved still says
+        wanted = [cmd for cmd, flag in (  # MOTOR_FAILED, ENCODER_FAILED, CONTROLLER_FAILED
+            (od.GET_MOTOR_ERROR, hb.motor_error or e & od.ERROR_MOTOR_FAILED),
+            (od.GET_ENCODER_ERROR, hb.encoder_error or e & ERROR_ENCODER_FAILED),
+            (od.GET_CONTROLLER_ERROR, hb.controller_error or e & od.ERROR_CONTROLLER_FAILED))
+            if flag]
         a, node = self.axes[i], self.joints[i].node_id
         try:
             for cmd in wanted:
@@ -584,11 +596,15 @@ class OdriveDriver(Driver):
     # ------------------------------------------------------------------ frames
 
     def _send(self, node_id: int, cmd: int, data: bytes = b"") -> None:
+        """A frame to the axis; one without ``data`` is a request (with ``remote_requests``,
+        a remote frame of the answer's length)."""
         if self.bus is None:
             raise DriverError("the CAN bus is not open")
+        remote = not data and self.params.remote_requests and cmd in REQUESTS
         try:
             self.bus.send(can.Message(arbitration_id=od.frame_id(node_id, cmd), data=data,
-                                      is_extended_id=False))
+                                      is_extended_id=False, is_remote_frame=remote,
+                                      dlc=8 if remote else len(data)))
         except (can.CanError, OSError) as exc:
             raise DriverError(f"CAN send failed ({self.params.link}): {_one_line(exc)}") from None
         self.stats["frames_out"] += 1

@@ -145,6 +145,7 @@ def test_a_mode_that_is_not_the_actuators_command_is_refused_naming_both_keys(ca
     ('driver.odrive.estimates="cyclic"', "driver.odrive.estimates"),  # lockstep
     ("driver.odrive.heartbeat_timeout=1.0", "driver.odrive.heartbeat_timeout"),
     ('driver.odrive.interface="socketcan"', "run.clock"),  # a real bus cannot be stepped
+    ("driver.odrive.remote_requests=true", "driver.odrive.remote_requests"),  # socketcand
 ])
 def test_a_bad_key_exits_2_naming_it(capsys, override, key):
     code = main(["run", str(STEP), "--clock", "lockstep", "--no-log", "--set", override])
@@ -371,10 +372,12 @@ def test_the_frames_on_the_bus_decode_with_the_dbc(tmp_path):
 # ---------------------------------------------------------------- in process, a virtual bus
 
 
-def test_the_components_errors_are_asked_for_and_named(tmp_path):
+@pytest.mark.parametrize("remote", [False, True])
+def test_the_components_errors_are_asked_for_and_named(tmp_path, remote):
     """The heartbeat flags the motor's and the controller's errors: the driver asks for both
     words (Get_Motor_Error, Get_Controller_Error) and names their bits as the firmware does.
-    The emulated axis on python-can's virtual bus, in a thread; its errors set on it."""
+    The emulated axis on python-can's virtual bus, in a thread; its errors set on it. The
+    requests as frames without data, or as remote frames (``remote_requests``)."""
     from drivers import make_driver
     from emulator import drive_server
     from rtloop.config.schema import load_config
@@ -383,8 +386,10 @@ def test_the_components_errors_are_asked_for_and_named(tmp_path):
     channel = f"test-odrive-driver-{tmp_path.name}"
     sets = ['run.clock="lockstep"', 'driver.odrive.interface="virtual"',
             f'driver.odrive.channel="{channel}"', "driver.odrive.spawn_emulator=false",
-            "emulator.odrive.heartbeat_rate_ms=10"]
+            "emulator.odrive.heartbeat_rate_ms=10",
+            f"driver.odrive.remote_requests={'true' if remote else 'false'}"]
     bus = can.Bus(interface="virtual", channel=channel)
+    sniffer = can.Bus(interface="virtual", channel=channel, rx_queue_size=100_000)
     emu = drive_server.build_drives(drive_server.load_config(STEP, sets), "odrive", bus)
     stop = threading.Event()
     thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
@@ -407,8 +412,16 @@ def test_the_components_errors_are_asked_for_and_named(tmp_path):
             "joint joint1 (node 0) left closed loop: IDLE, MOTOR_FAILED CONTROLLER_FAILED "
             "(motor: CURRENT_LIMIT_VIOLATION) (controller: OVERSPEED)")
         assert driver.safe_stop().startswith("safe stop confirmed")
+        assert emu.stats["requests"] > 20  # each tick's, answered
+        requests = []
+        while (m := sniffer.recv(0.0)) is not None:
+            if od.split_id(m.arbitration_id)[1] == od.GET_ENCODER_ESTIMATES and (
+                    m.is_remote_frame or not m.data):
+                requests.append(m.is_remote_frame)
+        assert len(requests) > 20 and set(requests) == {remote}
     finally:
         driver.close()
         stop.set()
         thread.join(2.0)
+        sniffer.shutdown()
         bus.shutdown()
