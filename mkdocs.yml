@@ -47,6 +47,7 @@ plugins:
             preload_modules: [drivers, emulator]  # rtloop exports their base classes
             extensions:
               - !relative $config_dir/docs/gen_roles.py:SphinxRoles
+            preload_modules: [drivers, emulator]  # rtloop re-exports their classes
             show_root_heading: true
             show_root_full_path: true
             show_source: false
@@ -69,6 +70,7 @@ nav:
       - A real card through comedi: how-to/comedi.md
       - A VESC on CAN: how-to/vesc.md
       - A CiA 402 drive on CANopen: how-to/cia402.md
+      - An ODrive on CAN: how-to/odrive.md
       - The emulator by hand: how-to/emulator.md
       - Real-time set-up: how-to/realtime.md
       - CURVE across hosts: how-to/curve.md
