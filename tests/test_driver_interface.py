@@ -5,11 +5,11 @@ emulator child), the emulated VESC drives and ODrive (theirs)."""
 from __future__ import annotations
 
 import pytest
-from runs import CONFIGS
 
 from rtloop.settings.declare import read_toml
 from rtloop.settings.registry import DRIVERS
 from rtloop.testing import check_driver, minimal_config
+from runs import CONFIGS
 
 
 @pytest.mark.parametrize("table", [{}, {"sensors": {"enabled": False}},

@@ -10,7 +10,6 @@ import json
 import tomllib
 
 import pytest
-from runs import CONFIGS
 
 from drivers.comedi import ComediParams
 from drivers.daq import DaqParams
@@ -33,6 +32,7 @@ from rtloop.settings.rig import JointWiring, TruthSettings
 from rtloop.settings.run_settings import OverrunSettings, RealtimeSettings, RunSettings, parse_run
 from rtloop.tools.key_tables import TABLES
 from rtloop.wire import vesc
+from runs import CONFIGS
 
 
 @pytest.mark.parametrize("table", TABLES)
