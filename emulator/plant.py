@@ -60,8 +60,8 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
-from scipy import signal
 
+from rtloop import lti
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 from rtloop.settings.registry import PLANTS
@@ -251,6 +251,8 @@ def _read_state_space(s: Section) -> tuple[list[float], list[float], tuple[tuple
     rows = tuple(read_setting(_MatrixRow, Section({"row": r}, s.file, s.key(f"A[{i}]")), "row",
                               length=n) for i, r in enumerate(raw))
     b, c = (_required_vector(s, name, n) for name in ("B", "C"))
+    from scipy import signal  # here: this form only (scipy.signal costs 1-2 s to import)
+
     num, den = signal.ss2tf(np.array(rows), np.array(b)[:, None], np.array([c]),
                             np.zeros((1, 1)))
     num = [float(v) for v in np.trim_zeros(np.round(num[0], 15), "f")] or [0.0]
@@ -282,9 +284,9 @@ class IdentifiedPlant(Plant):
     def __init__(self, params: IdentifiedParams, h: float) -> None:
         self.params = params
         self.dof = params.joints
-        a, b, c, _ = signal.tf2ss(params.num, params.den)
+        a, b, c, _ = lti.tf2ss(params.num, params.den)
         self._a, self._b, self._c = a, b, c
-        ad, bd, *_ = signal.cont2discrete((a, b, c, np.zeros((1, 1))), h, method="zoh")
+        ad, bd = lti.zoh(a, b, h)
         self.h = h
         self._ad = [[float(v) for v in row] for row in ad]
         self._bd = [float(v) for v in bd[:, 0]]
@@ -499,7 +501,7 @@ def _parse_state_space_joint(s: Section) -> StateSpaceModel:
                                  "numerator than denominator coefficients)")
         if not any(num):
             raise s.error("num", "is 0: the joint would never move")
-        a, b, c, _ = signal.tf2ss(num, den)
+        a, b, c, _ = lti.tf2ss(num, den)
         s.finish()
         return StateSpaceModel(tuple(tuple(float(v) for v in row) for row in a),
                                tuple(float(v) for v in b[:, 0]),
@@ -552,8 +554,9 @@ def parse_state_space(s: Section) -> StateSpaceParams:
 
 class StateSpacePlant(Plant):
     """Each joint's :class:`StateSpaceModel`, stepped by its exact zero-order-hold
-    discretisation at the physics step (scipy's ``cont2discrete``, ``zoh``); u is the joint's
-    command, volts or its motor's torque (``[plant.state_space] input``), as read."""
+    discretisation at the physics step (:func:`rtloop.lti.zoh`: scipy's ``cont2discrete``,
+    ``zoh``); u is the joint's command, volts or its motor's torque (``[plant.state_space]
+    input``), as read."""
 
     kind = "state_space"
     keys = StateSpaceParams
@@ -570,7 +573,7 @@ class StateSpacePlant(Plant):
         for model in params.models:
             a, b = np.array(model.a), np.array(model.b)[:, None]
             c, d = np.array(model.c), np.array(model.d)[:, None]
-            ad, bd, *_ = signal.cont2discrete((a, b, c, d), h, method="zoh")
+            ad, bd = lti.zoh(a, b, h)
             if not (np.all(np.isfinite(ad)) and np.all(np.isfinite(bd))):
                 raise ValueError(f"the model's exact step at h = {h:g} s overflows")
             if len(model.c) == 2:

@@ -15,8 +15,8 @@ from __future__ import annotations
 from dataclasses import MISSING, dataclass
 
 import numpy as np
-from scipy import signal
 
+from rtloop import lti
 from rtloop.settings.declare import MAX_GAIN, Section, read_setting, setting
 
 
@@ -60,10 +60,7 @@ def reference_model_matrices(gains: InnerLoopGains) -> tuple[np.ndarray, np.ndar
 
 def discretise_zoh(a: np.ndarray, b: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation ``(Ad, Bd)`` of ``x' = a x + b u``."""
-    n = a.shape[0]
-    ad, bd, *_ = signal.cont2discrete((a, b, np.eye(n), np.zeros((n, b.shape[1]))), period,
-                                      method="zoh")
-    return ad, bd
+    return lti.zoh(a, b, period)
 
 
 def reference_model_coefficients(gains: InnerLoopGains, period: float) -> list[float]:
