@@ -55,12 +55,14 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-
-import can
+from typing import TYPE_CHECKING
 
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, declared_keys, read_settings, setting
 from rtloop.wire import vesc
+
+if TYPE_CHECKING:  # python-can itself only where frames are sent: not for a daq run's config
+    import can
 
 SENSORS = ("encoder", "hall", "sensorless")
 MOTOR_TYPES = vesc.MOTOR_TYPES
@@ -305,8 +307,11 @@ class CanDriveEmulator:
 
     def __init__(self, bus: can.BusABC, plant, setups: Sequence[DriveSetup | vesc.Mounting],
                  params: DriveParams, physics_step: float, period: float | None = None) -> None:
+        import can
+
         if len(setups) != plant.dof:
             raise ValueError(f"{len(setups)} drives for a plant of {plant.dof} joints")
+        self._message, self._send_errors = can.Message, (can.CanError, OSError)
         drive_setups = [s if isinstance(s, DriveSetup) else DriveSetup(s) for s in setups]
         self.bus = bus
         self.plant = plant
@@ -509,10 +514,10 @@ class CanDriveEmulator:
 
     def _send(self, arbitration_id: int, data: bytes) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                      is_extended_id=True))
+            self.bus.send(self._message(arbitration_id=arbitration_id, data=data,
+                                        is_extended_id=True))
             self.stats["frames_out"] += 1
-        except (can.CanError, OSError):
+        except self._send_errors:
             self.stats["send_errors"] += 1
 
     # ------------------------------------------------------------------ running

@@ -501,11 +501,11 @@ def _parse_state_space_joint(s: Section) -> StateSpaceModel:
                                  "numerator than denominator coefficients)")
         if not any(num):
             raise s.error("num", "is 0: the joint would never move")
-        a, b, c, _ = lti.tf2ss(num, den)
+        ta, tb, tc, _ = lti.tf2ss(num, den)
         s.finish()
-        return StateSpaceModel(tuple(tuple(float(v) for v in row) for row in a),
-                               tuple(float(v) for v in b[:, 0]),
-                               (tuple(float(v) for v in c[0]),), (0.0,))
+        return StateSpaceModel(tuple(tuple(float(v) for v in row) for row in ta),
+                               tuple(float(v) for v in tb[:, 0]),
+                               (tuple(float(v) for v in tc[0]),), (0.0,))
     if not s.has("A"):
         raise s.error("A", "missing (a joint's model is A, B, C, D or num, den)")
     raw = s.raw("A")

@@ -49,10 +49,12 @@ def tf2ss(num: Sequence[float], den: Sequence[float]) -> tuple[np.ndarray, np.nd
         return (np.array([], float), np.array([], float), np.array([], float),
                 np.array([], float))
     num_a = np.hstack((np.zeros((num_a.shape[0], k - m), dtype=num_a.dtype), num_a))
-    d = np.atleast_2d(num_a[:, 0]) if num_a.shape[-1] > 0 else np.array([[0]], float)
+    d = np.atleast_2d(num_a[:, 0]) if num_a.shape[-1] > 0 \
+        else np.array([[0]], float)
     if k == 1:
-        d = d.reshape(num_a.shape)
-        return np.zeros((1, 1)), np.zeros((1, d.shape[1])), np.zeros((d.shape[0], 1)), d
+        rows, columns = num_a.shape
+        return np.zeros((1, 1)), np.zeros((1, columns)), np.zeros((rows, 1)), \
+            d.reshape((rows, columns))
     a = np.r_[-np.array([den_a[1:]]), np.eye(k - 2, k - 1)]
     b = np.eye(k - 1, 1)
     c = num_a[:, 1:] - np.outer(num_a[:, 0], den_a[1:])

@@ -15,12 +15,14 @@ from __future__ import annotations
 import ipaddress
 from dataclasses import MISSING, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zmq
-import zmq.auth
-from zmq.auth.thread import ThreadAuthenticator
 
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
+
+if TYPE_CHECKING:  # zmq.auth (its thread: asyncio, 40 ms) only where CURVE is used
+    from zmq.auth.thread import ThreadAuthenticator
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,8 @@ def parse_curve_client(s: Section) -> CurveClient | None:
 
 def generate_keys(directory: str | Path, name: str) -> tuple[Path, Path]:
     """Write ``NAME.key`` and ``NAME.key_secret`` into ``directory``; returns both paths."""
+    import zmq.auth
+
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     public, secret = zmq.auth.create_certificates(str(directory), name)
@@ -136,6 +140,8 @@ def shared_authenticator(context: zmq.Context) -> SharedAuthenticator:
     """The running authenticator of ``context`` (started on first use), with one more hold."""
     shared = _AUTHENTICATORS.get(id(context))
     if shared is None:
+        from zmq.auth.thread import ThreadAuthenticator
+
         auth = ThreadAuthenticator(context)
         auth.start()
         shared = _AUTHENTICATORS[id(context)] = SharedAuthenticator(context, auth)
@@ -162,6 +168,8 @@ def secure_server(socket: zmq.Socket, curve: CurveServer,
 def start_authenticator(context: zmq.Context, curve: CurveServer) -> ThreadAuthenticator:
     """The ZAP authenticator of ``context``: CURVE clients whose public key is in the
     allow-list directory get in, no one else (every ZAP domain)."""
+    from zmq.auth.thread import ThreadAuthenticator
+
     auth = ThreadAuthenticator(context)
     auth.start()
     auth.configure_curve(domain="*", location=curve.allowed_clients)
@@ -171,6 +179,8 @@ def start_authenticator(context: zmq.Context, curve: CurveServer) -> ThreadAuthe
 def curve_server_socket(socket: zmq.Socket, curve: CurveServer) -> None:
     """The CURVE server options of ``socket`` (before bind), for a context whose
     authenticator already runs (a socket bound again)."""
+    import zmq.auth
+
     public, secret = zmq.auth.load_certificate(curve.secret_key)
     if secret is None:
         raise ValueError(f"{curve.secret_key} holds no secret key")
@@ -216,6 +226,8 @@ def handshake_refusal(monitor: zmq.Socket, endpoint: str,
 
 def secure_client(socket: zmq.Socket, curve: CurveClient) -> None:
     """Make ``socket`` (before connect) a CURVE client of the server whose key is given."""
+    import zmq.auth
+
     public, secret = zmq.auth.load_certificate(curve.secret_key)
     if secret is None:
         raise ValueError(f"{curve.secret_key} holds no secret key")

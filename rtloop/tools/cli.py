@@ -12,7 +12,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 # Before numpy and scipy load: their OpenBLAS would start a worker thread each in the loop's
 # process (idle, but threads beside the tick); the loop's matrices are 2x2 to 4x4, where BLAS
@@ -21,10 +21,11 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import rtloop  # noqa: E402
-from rtloop.config.schema import Config, load_config  # noqa: E402
 from rtloop.errors import ConfigError, ExitCode  # noqa: E402
-from rtloop.settings.interfaces import INTERFACES  # noqa: E402
 from rtloop.system import endpoints  # noqa: E402
+
+if TYPE_CHECKING:  # the schema (and the kinds it registers) only for the commands that load one
+    from rtloop.config.schema import Config
 
 
 def in_config_folder(config_file: str, path: str) -> Path:
@@ -89,6 +90,8 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None, described: st
     print(f"{summary['exit_reason']}: {summary['message']}")
     print(f"  {summary['ticks']} ticks, {sim:.3f} s simulated, {wall:.3f} s wall"
           f" ({summary['clock']}{ratio})")
+    from rtloop.settings.interfaces import INTERFACES
+
     for name, m in summary["joints"].items():
         interface = INTERFACES[m.get("command_interface", "voltage")]
         label = "V" if interface.unit == "V" else interface.name
@@ -118,6 +121,7 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None, described: st
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from rtloop.config.schema import load_config
     from rtloop.runner.session import RunSession, SessionOptions, StartError
 
     overrides = list(args.set or [])
@@ -293,6 +297,7 @@ def _identification_plots(logs: list[str], directory: Any) -> list[Path]:
 def cmd_compare(args: argparse.Namespace) -> int:
     import tempfile
 
+    from rtloop.config.schema import load_config
     from rtloop.tools import compare
 
     cases = compare.expand_cases(args.configs, args.variant or [], args.sweep or [],
@@ -428,6 +433,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_emulator(args: argparse.Namespace) -> int:
     from emulator.server import run
+    from rtloop.config.schema import load_config
 
     # The whole file, with the run's schema, as rtloop run will read it: the emulator itself
     # reads only its tables, and a typo elsewhere should not wait for the run to be told.
@@ -446,7 +452,15 @@ def cmd_bringup(args: argparse.Namespace) -> int:
     return bringup(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``rtloop`` command line. ``command``: the one command given (``""``: none, as for
+    ``rtloop --help``); the commands whose arguments other modules declare (``dbc``,
+    ``bringup``: numpy, the wire's tables) get them only when they are the one given, so a
+    command imports only what it uses. ``None``: every command in full (the docs, the tests)."""
+
+    def full(name: str) -> bool:
+        return command is None or command == name
+
     parser = argparse.ArgumentParser(prog="rtloop", description=DESCRIPTION,
                                      epilog="rtloop COMMAND --help: the options of a command.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -577,11 +591,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("args", nargs=argparse.REMAINDER, help="its options, e.g. --seconds 5")
     bench.set_defaults(func=cmd_bench)
 
-    from rtloop.wire import vesc_dbc
-
     dbc = sub.add_parser("dbc", help="write the DBC of the VESC frames for given controller ids")
-    vesc_dbc.add_arguments(dbc)
-    dbc.set_defaults(func=vesc_dbc.run)
+    if full("dbc"):
+        from rtloop.wire import vesc_dbc
+
+        vesc_dbc.add_arguments(dbc)
+        dbc.set_defaults(func=vesc_dbc.run)
 
     from emulator import add_arguments
 
@@ -590,17 +605,21 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(emu)
     emu.set_defaults(func=cmd_emulator)
 
-    from rtloop.tools.bringup import add_arguments as bringup_arguments
-
     bring = sub.add_parser("bringup", help="measure a new rig with small pulses, write its "
                                            "corrected [rig]")
-    bringup_arguments(bring)
-    bring.set_defaults(func=cmd_bringup)
+    if full("bringup"):
+        from rtloop.tools.bringup import add_arguments as bringup_arguments
+
+        bringup_arguments(bring)
+        bring.set_defaults(func=cmd_bringup)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    # the command is the first word that is not an option (rtloop's own are --help, --version)
+    command = next((word for word in argv if not word.startswith("-")), "")
+    args = build_parser(command).parse_args(argv)
     try:
         return args.func(args)
     except ConfigError as exc:
