@@ -139,6 +139,13 @@ class Driver:
         table decides it."""
         return "driver.kind"
 
+    def launch(self) -> None:
+        """Start, without waiting for it, what :meth:`open` needs beside this process (the
+        emulator child of a run), so that its start-up overlaps the rest of the run's set-up
+        (the session calls it first); :meth:`open` then waits for it, and :meth:`close` stops
+        it, opened or not. Nothing by default; must not raise a DriverError that open() would
+        not (a failure to start is open()'s to tell)."""
+
     def open(self) -> None:
         """Connect; raises DriverError if the hardware does not answer."""
 

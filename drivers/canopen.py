@@ -218,16 +218,30 @@ class CanopenDriver(Driver):
 
     # ------------------------------------------------------------------ open / close
 
+    def launch(self) -> None:
+        """With ``spawn_emulator``: start the emulated drives' server (open() waits for it)."""
+        p = self.params
+        if not p.spawn_emulator or self.server is not None:
+            return
+        self.server = EmulatorProcess(
+            self.config.raw, module="emulator.drive_server",
+            args=["--kind", "cia402", "--port", "0", "--once", "--host", p.host],
+            config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
+            echo_stderr=True)
+        try:
+            self.server.spawn()
+        except BaseException:
+            self.server.stop()  # its directory
+            self.server = None
+            raise
+
     def open(self) -> None:
         p = self.params
         port = p.port
         if p.spawn_emulator:
-            self.server = EmulatorProcess(
-                self.config.raw, module="emulator.drive_server",
-                args=["--kind", "cia402", "--port", "0", "--once", "--host", p.host],
-                config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
-                echo_stderr=True)
-            port = self.server.start()["port"]
+            self.launch()
+            assert self.server is not None
+            port = self.server.wait_ready()["port"]
         where = self._connect(port)
         network = self.network
         assert network is not None

@@ -146,6 +146,7 @@ class DaqDriver(Driver):
             self._reads.append([SUBDEV_DI, self.ready_bit, 0])
         self.endpoint = params.endpoint or ""
         self.child: Any = None
+        self._launched: Any = None  # the child launch() started, until open() waits for it
         self.context: zmq.Context | None = None
         self.link: ShmClient | ZmqClient | None = None
         self.hello: dict[str, Any] = {}
@@ -258,17 +259,30 @@ class DaqDriver(Driver):
 
     # ------------------------------------------------------------------ the protocol
 
+    def launch(self) -> None:
+        """Without an endpoint: start the emulator child of the run (open() waits for it)."""
+        if self.params.endpoint is not None or self._launched is not None:
+            return
+        from rtloop.system.launch import EmulatorProcess
+
+        child = EmulatorProcess(self.config.raw, config_name=str(Path(self.config.file).resolve()))
+        endpoint = (f"{shm.SCHEME}{child.directory.name}"
+                    if self.params.child_link == "shm" else child.ipc_endpoint("daq"))
+        child.args = ["--endpoint", endpoint, "--clock", self.config.run.clock]
+        try:
+            child.spawn()
+        except BaseException:
+            child.stop()  # its directory
+            raise
+        self.child = self._launched = child
+
     def open(self) -> None:
         self.context = zmq.Context()
         if self.params.endpoint is None:
-            from rtloop.system.launch import EmulatorProcess
-
-            self.child = EmulatorProcess(self.config.raw,
-                                         config_name=str(Path(self.config.file).resolve()))
-            endpoint = (f"{shm.SCHEME}{self.child.directory.name}"
-                        if self.params.child_link == "shm" else self.child.ipc_endpoint("daq"))
-            self.child.args = ["--endpoint", endpoint, "--clock", self.config.run.clock]
-            self.endpoint = self.child.start()["endpoint"]
+            self.launch()
+            child, self._launched = self._launched, None
+            assert child is not None
+            self.endpoint = child.wait_ready()["endpoint"]
         self._connect()
         self.hello = self._exchange({"op": "hello"}, "hello")
         self._check_hello(self.hello)
@@ -462,6 +476,7 @@ class DaqDriver(Driver):
 
     def close(self) -> None:
         self._unanswered = None
+        self._launched = None
         if self.link is not None:
             self.link.close()
             self.link = None

@@ -479,6 +479,14 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                   warnings)
 
 
+def load_telemetry(path: str | Path, name: str | None = None) -> TelemetrySettings:
+    """Only the ``[telemetry]`` table of a config file, validated as :func:`load_config` does:
+    for the companion of a run without its control channel, whose config the run validated
+    whole (the controllers' design is not done again there)."""
+    file = name or str(path)
+    return _parse_telemetry(Section(read_toml(path), file).section("telemetry"))
+
+
 def load_config(path: str | Path, overrides: Sequence[str] = (),
                 name: str | None = None) -> Config:
     """Read, override and validate a config file. Raises ConfigError naming file and key;

@@ -37,7 +37,6 @@ from operator import mul
 from typing import Any
 
 import numpy as np
-from scipy import linalg
 
 from rtloop.control.base import Controller, ParameterLayout, choice
 from rtloop.control.derivative import FilteredDerivative
@@ -84,6 +83,8 @@ def lyapunov_weights(b: list[float], alpha: list[float], alpha0: list[float],
     eig = np.linalg.eigvals(am)
     if not np.all(eig.real < 0.0):
         raise ValueError(f"Am of eq. (36) is not Hurwitz (eigenvalues {np.round(eig, 4)})")
+    from scipy import linalg  # here: a process that only parses the config does without it
+
     p_matrix = linalg.solve_continuous_lyapunov(am.T, -q)
     return [float(v) for v in p_matrix[-1, :]]
 

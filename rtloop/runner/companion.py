@@ -254,19 +254,24 @@ class Companion:
 
         import zmq
 
-        from rtloop.config.schema import load_config
+        from rtloop.config.schema import load_config, load_telemetry
         from rtloop.errors import ConfigError
 
         args = self.args
+        config: Any = None
         try:
-            config = load_config(args.config, name=args.config_name)
+            if args.control:  # the channel reads and changes the config: the whole of it
+                config = load_config(args.config, name=args.config_name)
+                telemetry = config.telemetry
+            else:  # the loop's process validated it: only what this process uses
+                telemetry = load_telemetry(args.config, name=args.config_name)
         except ConfigError as exc:
             raise _NotReady(f"config error: {exc}", 2) from None
         context: zmq.Context = zmq.Context.instance()
         if args.telemetry:
             from rtloop.runner.telemetry import Publisher, TelemetryError
 
-            settings = dataclasses.replace(config.telemetry, enabled=True,
+            settings = dataclasses.replace(telemetry, enabled=True,
                                            endpoint=args.telemetry)
             self.publisher = Publisher(self.columns, settings, self.timing, self.period,
                                        context)

@@ -593,6 +593,7 @@ class RunSession:
         self.recorder: RingRecorder | None = None
         self.companion: Companion | None = None
         self._state = "starting"  # then "started", or "cleaning up" after a failed start
+        self._ran = False  # run() called: the loop opens and closes the driver
         self.notes: list[str] = []
         self.warnings: list[str] = []
 
@@ -656,6 +657,15 @@ class RunSession:
                                      "beyond this machine, without CURVE; anyone who reaches "
                                      "it can change the controller")
         driver = make_driver(config)
+        # Its emulator child (if it has one) starts now: the child's start-up overlaps the
+        # loop's build and the companion's; the loop's open() waits for it. A start that fails
+        # before the run stops it; a launch that fails is tried again by open(), which tells
+        # the failure as the run's, as without the launch.
+        launch = getattr(driver, "launch", None)
+        if launch is not None:
+            with contextlib.suppress(Exception):
+                launch()
+            self.stack.callback(self._close_unrun, driver)
         clock = make_clock(config.run.clock, config.run.period, config.run.realtime,
                            config.run.overrun)
         self.loop = loop = Loop(config, driver, clock)
@@ -713,6 +723,13 @@ class RunSession:
         self.stack.callback(self.recorder.release)
         loop.recorder = loop.inbox = self.recorder
 
+    def _close_unrun(self, driver: Any) -> None:
+        """The driver of a run that never ran (a failed start): what launch() started stops
+        (a run closes its driver itself)."""
+        if not self._ran:
+            with contextlib.suppress(Exception):
+                driver.close()
+
     def _keep_off_the_loops_cpu(self, companion: Companion) -> None:
         """With ``[run.realtime] cpu`` set, the companion runs on the other CPUs (if any)."""
         cpu = self.config.run.realtime.cpu
@@ -751,6 +768,7 @@ class RunSession:
         from rtloop.core.loop import stop_on_signals
 
         freeze_at_exit()
+        self._ran = True  # the loop's run closes its driver, whatever happens in it
         with stop_on_signals(self.loop):
             result = self.loop.run()
         if self.companion is not None:

@@ -69,6 +69,7 @@ class EmulatorProcess:
         self.echo_stderr = echo_stderr  # at stop, print what the child said on stderr
         self.directory = Path(tempfile.mkdtemp(prefix="rtloop-emulator-"))
         self.process: subprocess.Popen | None = None
+        self._spawned = 0.0  # time.monotonic() at spawn()
         self.ready: dict[str, Any] = {}
 
     def ipc_endpoint(self, name: str = "link") -> str:
@@ -79,8 +80,9 @@ class EmulatorProcess:
     def log_path(self) -> Path:
         return self.directory / "stderr.log"
 
-    def start(self) -> dict[str, Any]:
-        """Start the child and wait for its ready line; DriverError if it fails or is late."""
+    def spawn(self) -> None:
+        """Start the child without waiting for it (:meth:`wait_ready` then waits): its start-up
+        overlaps whatever this process does meanwhile (the rest of a run's set-up)."""
         config_path = self.directory / "config.toml"
         write_toml(self.config, config_path)
         argv = [sys.executable, "-m", self.module, str(config_path), "--exit-with-parent",
@@ -91,7 +93,18 @@ class EmulatorProcess:
             self.process = subprocess.Popen(argv, stdin=subprocess.DEVNULL,
                                             stdout=subprocess.PIPE, stderr=log,
                                             env=child_environment(), start_new_session=True)
-        deadline = time.monotonic() + self.ready_timeout
+        self._spawned = time.monotonic()
+
+    def start(self) -> dict[str, Any]:
+        """Start the child and wait for its ready line; DriverError if it fails or is late."""
+        self.spawn()
+        return self.wait_ready()
+
+    def wait_ready(self) -> dict[str, Any]:
+        """The ready line of the child :meth:`spawn` started (``ready_timeout`` from its
+        start); DriverError if it fails or is late."""
+        assert self.process is not None, "spawn() first"
+        deadline = self._spawned + self.ready_timeout
         line = b""
         out = self.process.stdout
         assert out is not None  # stdout=PIPE
