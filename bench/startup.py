@@ -2,6 +2,11 @@
 
     python bench/startup.py               # 10 repetitions of each
     python bench/startup.py --repeat 3 --json out.json
+    python bench/startup.py --against /tmp/old  # and another checkout's, interleaved
+
+With ``--against DIR`` every figure is measured for both checkouts in turn, run by run (this
+one, then DIR's, with DIR first on PYTHONPATH and its own configs), so that both see the same
+load: the before and after of a change in one invocation on a shared machine.
 
 - ``rtloop --help``: from the command to its exit;
 - the first tick of ``rtloop run configs/step.toml`` (realtime, its own emulator process and
@@ -29,20 +34,43 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
 import zmq
 
-ROOT = Path(__file__).resolve().parents[1]
-STEP = ROOT / "configs" / "step.toml"
+HERE = Path(__file__).resolve().parents[1]
 RTLOOP = [sys.executable, "-m", "rtloop"]
 
 
-def timed(argv: list[str], expect: int | None = 0) -> float:
+@dataclass(frozen=True)
+class Tree:
+    """A checkout of rtloop to measure: its modules (first on PYTHONPATH) and its configs."""
+
+    root: Path
+    env: dict[str, str] | None = None  # None: this interpreter's own rtloop
+
+    @classmethod
+    def at(cls, root: Path) -> Tree:
+        path = [str(root), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+        return cls(root, {**os.environ, "PYTHONPATH": os.pathsep.join(path)})
+
+    @property
+    def step(self) -> Path:
+        return self.root / "configs" / "step.toml"
+
+    def run(self, argv: list[str], **kw: object) -> subprocess.CompletedProcess:
+        return subprocess.run(argv, cwd=self.root, env=self.env, **kw)  # type: ignore[call-overload]
+
+    def popen(self, argv: list[str], **kw: object) -> subprocess.Popen:
+        return subprocess.Popen(argv, cwd=self.root, env=self.env, **kw)  # type: ignore[call-overload]
+
+
+def timed(tree: Tree, argv: list[str], expect: int | None = 0) -> float:
     """Seconds from starting ``argv`` to its exit (its code checked against ``expect``)."""
     started = time.perf_counter()
-    done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    done = tree.run(argv, capture_output=True, text=True, timeout=120)
     elapsed = time.perf_counter() - started
     if expect is not None and done.returncode != expect:
         raise SystemExit(f"{' '.join(argv)}: exit {done.returncode}, not {expect}:\n"
@@ -50,7 +78,7 @@ def timed(argv: list[str], expect: int | None = 0) -> float:
     return elapsed
 
 
-def first_tick(directory: Path, n: int) -> tuple[float, float]:
+def first_tick(tree: Tree, directory: Path, n: int) -> tuple[float, float]:
     """Seconds from the command to tick 0 of a realtime run, and to the run's exit."""
     endpoint = f"ipc://{directory}/telemetry-{n}.ipc"
     context = zmq.Context.instance()
@@ -59,13 +87,13 @@ def first_tick(directory: Path, n: int) -> tuple[float, float]:
     sub.setsockopt(zmq.RECONNECT_IVL, 5)  # the publisher binds after we connect
     sub.connect(endpoint)
     # the run holds its start until this subscriber is there (it connects within ms of the
-    # bind), so that tick 0's message is not published before anyone listens
-    argv = [*RTLOOP, "run", str(STEP), "--clock", "realtime", "--duration", "0.5", "--no-log",
-            "--telemetry", endpoint, "--set", "telemetry.wait_for_subscriber=30"]
+    # bind), so that tick 0's message is not published before anyone listens; polled, so
+    # that the first message is read as it arrives
+    argv = [*RTLOOP, "run", str(tree.step), "--clock", "realtime", "--duration", "0.5",
+            "--no-log", "--telemetry", endpoint, "--set", "telemetry.wait_for_subscriber=30"]
     wall_started = time.time()
     started = time.perf_counter()
-    run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                           text=True)
+    run = tree.popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     tick0 = None
     try:
         deadline = time.monotonic() + 60
@@ -84,48 +112,51 @@ def first_tick(directory: Path, n: int) -> tuple[float, float]:
     return tick0, time.perf_counter() - started
 
 
-def control_commands(directory: Path, repeat: int) -> dict[str, list[float]]:
-    """``rtloop status`` / ``get`` / ``set`` against one live run, ``repeat`` times each."""
-    control = f"ipc://{directory}/control.ipc"
-    run = subprocess.Popen([*RTLOOP, "run", str(STEP), "--clock", "realtime", "--duration",
-                            "3600", "--no-log", "--set", "telemetry.enabled=false",
-                            "--control", control], cwd=ROOT, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-    times: dict[str, list[float]] = {"status": [], "get": [], "set": []}
-    try:
+class LiveRun:
+    """A realtime run of step.toml with its control channel on an ipc path, for the small
+    commands (``with LiveRun(tree, directory) as run: run.status()``)."""
+
+    key = "joints.joint1.controller.K"
+
+    def __init__(self, tree: Tree, directory: Path) -> None:
+        self.tree = tree
+        self.control = f"ipc://{directory}/control-{abs(hash(tree.root))}.ipc"
+        self.sets = 0
+
+    def __enter__(self) -> LiveRun:
+        self.run = self.tree.popen([*RTLOOP, "run", str(self.tree.step), "--clock", "realtime",
+                                    "--duration", "3600", "--no-log", "--set",
+                                    "telemetry.enabled=false", "--control", self.control],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 60
-        while subprocess.run([*RTLOOP, "status", "--endpoint", control], cwd=ROOT,
-                             capture_output=True).returncode != 0:
-            if time.monotonic() > deadline or run.poll() is not None:
+        while self.tree.run([*RTLOOP, "status", "--endpoint", self.control],
+                            capture_output=True).returncode != 0:
+            if time.monotonic() > deadline or self.run.poll() is not None:
                 raise SystemExit("the run's control channel never answered")
             time.sleep(0.2)
-        key = "joints.joint1.controller.K"
-        for n in range(repeat):
-            times["status"].append(timed([*RTLOOP, "status", "--endpoint", control]))
-            times["get"].append(timed([*RTLOOP, "get", key, "--endpoint", control]))
-            # a value other than the one in use each time: an unchanged one is refused
-            value = f"[{64 + (n + 1) % 2}, 16]"
-            times["set"].append(timed([*RTLOOP, "set", key, value, "--endpoint", control]))
-    finally:
-        subprocess.run([*RTLOOP, "stop", "--endpoint", control], cwd=ROOT, capture_output=True)
+        return self
+
+    def command(self, name: str) -> float:
+        argv = [*RTLOOP, name]
+        if name in ("get", "set"):
+            argv.append(self.key)
+        if name == "set":  # a value other than the one in use each time: one unchanged is refused
+            self.sets += 1
+            argv.append(f"[{64 + self.sets % 2}, 16]")
+        return timed(self.tree, [*argv, "--endpoint", self.control])
+
+    def __exit__(self, *exc: object) -> None:
+        self.tree.run([*RTLOOP, "stop", "--endpoint", self.control], capture_output=True)
         try:
-            run.wait(timeout=30)
+            self.run.wait(timeout=30)
         except subprocess.TimeoutExpired:
-            run.kill()
-    return times
+            self.run.kill()
 
 
-def refused_port(repeat: int) -> list[float]:
+def refused_port(tree: Tree, port: int) -> float:
     """A run whose telemetry port another process holds: the command to its exit 9."""
-    holder = socket.socket()
-    holder.bind(("127.0.0.1", 0))
-    holder.listen()
-    port = holder.getsockname()[1]
-    try:
-        return [timed([*RTLOOP, "run", str(STEP), "--no-log", "--telemetry",
-                       f"tcp://127.0.0.1:{port}"], expect=9) for _ in range(repeat)]
-    finally:
-        holder.close()
+    return timed(tree, [*RTLOOP, "run", str(tree.step), "--no-log", "--telemetry",
+                        f"tcp://127.0.0.1:{port}"], expect=9)
 
 
 def uptime() -> str:
@@ -140,37 +171,58 @@ def figures(values: list[float]) -> dict[str, float]:
     return {"min": min(values), "median": statistics.median(values), "max": max(values)}
 
 
+def measure(trees: list[Tree], repeat: int) -> dict[str, list[dict[str, list[float]]]]:
+    """Every figure, ``repeat`` times, for each tree in turn within each repetition."""
+    times: list[dict[str, list[float]]] = [{} for _ in trees]
+
+    def add(i: int, name: str, value: float) -> None:
+        times[i].setdefault(name, []).append(value)
+
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))  # an ephemeral port of this invocation, held
+    holder.listen()
+    with tempfile.TemporaryDirectory() as tmp:
+        directory = Path(tmp)
+        for n in range(repeat):
+            for i, tree in enumerate(trees):
+                add(i, "baseline: python -c pass", timed(tree, [sys.executable, "-c", "pass"]))
+                add(i, "baseline: python -c 'import numpy'",
+                    timed(tree, [sys.executable, "-c", "import numpy"]))
+                add(i, "rtloop --help", timed(tree, [*RTLOOP, "--help"]))
+                tick0, whole = first_tick(tree, directory, n)
+                add(i, "first tick of rtloop run configs/step.toml", tick0)
+                add(i, "rtloop run configs/step.toml --duration 0.5, whole", whole)
+                add(i, "a taken telemetry port, to exit 9",
+                    refused_port(tree, holder.getsockname()[1]))
+        for i, tree in enumerate(trees):  # one live run at a time (two would share the CPUs)
+            with LiveRun(tree, directory) as live:
+                for _ in range(repeat):
+                    for name in ("status", "get", "set"):
+                        add(i, f"rtloop {name} (a live run)", live.command(name))
+    holder.close()
+    return times
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--json", help="write the figures here")
+    parser.add_argument("--against", type=Path, metavar="DIR",
+                        help="also measure the rtloop of this checkout, interleaved (e.g. the "
+                             "commit before a change)")
     args = parser.parse_args()
+    trees = [Tree(HERE)] + ([Tree.at(args.against.resolve())] if args.against else [])
     print(f"before: {uptime()}")
-    results: dict[str, dict[str, float]] = {}
-    # the baseline, in the same invocation: the interpreter's own start-up and numpy's import
-    results["baseline: python -c pass"] = figures([timed([sys.executable, "-c", "pass"])
-                                                   for _ in range(args.repeat)])
-    results["baseline: python -c 'import numpy'"] = figures(
-        [timed([sys.executable, "-c", "import numpy"]) for _ in range(args.repeat)])
-    results["rtloop --help"] = figures([timed([*RTLOOP, "--help"])
-                                        for _ in range(args.repeat)])
-    with tempfile.TemporaryDirectory() as tmp:
-        directory = Path(tmp)
-        ticks, runs = [], []
-        for n in range(args.repeat):
-            tick0, whole = first_tick(directory, n)
-            ticks.append(tick0)
-            runs.append(whole)
-        results["first tick of rtloop run configs/step.toml"] = figures(ticks)
-        results["rtloop run configs/step.toml --duration 0.5, whole"] = figures(runs)
-        for name, values in control_commands(directory, args.repeat).items():
-            results[f"rtloop {name} (a live run)"] = figures(values)
-    results["a taken telemetry port, to exit 9"] = figures(refused_port(args.repeat))
-    width = max(len(name) for name in results)
-    print(f"{'':{width}}  {'min':>8} {'median':>8} {'max':>8}  (s, {args.repeat} runs each)")
-    for name, f in results.items():
-        print(f"{name:{width}}  {f['min']:8.3f} {f['median']:8.3f} {f['max']:8.3f}")
-    print(f"after: {uptime()}")
+    times = measure(trees, args.repeat)
+    results: dict[str, dict[str, dict[str, float]]] = {}
+    for tree, measured in zip(trees, times):
+        print(f"\nrtloop of {tree.root}")
+        table = results[str(tree.root)] = {name: figures(v) for name, v in measured.items()}
+        width = max(len(name) for name in table)
+        print(f"{'':{width}}  {'min':>8} {'median':>8} {'max':>8}  (s, {args.repeat} runs each)")
+        for name, f in table.items():
+            print(f"{name:{width}}  {f['min']:8.3f} {f['median']:8.3f} {f['max']:8.3f}")
+    print(f"\nafter: {uptime()}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0

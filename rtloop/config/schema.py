@@ -479,12 +479,15 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                   warnings)
 
 
-def load_telemetry(path: str | Path, name: str | None = None) -> TelemetrySettings:
-    """Only the ``[telemetry]`` table of a config file, validated as :func:`load_config` does:
-    for the companion of a run without its control channel, whose config the run validated
-    whole (the controllers' design is not done again there)."""
+def load_telemetry(path: str | Path, name: str | None = None,
+                   overrides: Sequence[str] = ()) -> TelemetrySettings:
+    """Only the ``[telemetry]`` table of a config file (after ``overrides``), validated as
+    :func:`load_config` does: for the companion of a run without its control channel, whose
+    config the run validated whole (the controllers' design is not done again there), and for
+    a look at the telemetry endpoint before a run is set up."""
     file = name or str(path)
-    return _parse_telemetry(Section(read_toml(path), file).section("telemetry"))
+    data = apply_overrides(read_toml(path), overrides, file)
+    return _parse_telemetry(Section(data, file).section("telemetry"))
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = (),
