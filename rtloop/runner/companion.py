@@ -12,7 +12,9 @@ rings in DIR (:mod:`rtloop.core.ring`), then:
 - serves the control channel (:mod:`rtloop.runner.control_channel`): status and live gets from the
   rows it reads, stop and changes into the in-ring; the config is parsed here (FILE: what the
   run's config was made of, from a file or a dict, after its overrides, with NAME for messages
-  and relative paths), so parsing and scipy work for a change never run in the loop's process;
+  and relative paths), so parsing and scipy work for a change never run in the loop's process
+  (without the control channel only its ``[telemetry]`` table is read: the loop's process
+  validated the rest, and its controllers' design is not done again here);
 - runs the one ZAP authenticator for both CURVE sockets
   (:func:`rtloop.system.security.secure_server`): a handshake flood costs this process, not the
   loop's.
