@@ -43,12 +43,7 @@ def holder(endpoint: str, timeout_ms: int = 300) -> str:
     """What holds ``endpoint`` (a bind refused: in use), as far as this machine can tell: a
     run's control channel or an emulator that answers a status request there, else the
     listening process found in /proc (a run's companion by its command line), else "another
-    process". A listener found in /proc whose command line is not rtloop's (nor an
-    emulator's) is not asked (it would not answer: ``timeout_ms`` lost)."""
-    pid = _listener(endpoint)
-    argv = _command_line(pid) if pid is not None else None
-    if pid is not None and argv is not None and not _may_be_rtloop(argv):
-        return _another(pid, argv)  # not rtloop's: no status request (it would not answer)
+    process"."""
     import msgpack
     import zmq
 
@@ -68,30 +63,14 @@ def holder(endpoint: str, timeout_ms: int = 300) -> str:
         pass
     finally:
         sock.close(0)
+    pid = _listener(endpoint)
     if pid is None:
         return "another process"
-    if argv is None:
-        return f"another process (pid {pid})"
-    return _another(pid, argv)
-
-
-def _may_be_rtloop(argv: list[bytes]) -> bool:
-    """Whether a command line may be an rtloop service's (a word of it names the ``rtloop``
-    command or an rtloop or emulator module)."""
-    return any(word.startswith((b"rtloop", b"emulator")) or word.endswith(b"/rtloop")
-               for arg in argv for word in arg.split())
-
-
-def _command_line(pid: int) -> list[bytes] | None:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read(4096).split(b"\0")
+            argv = f.read(4096).split(b"\0")
     except OSError:
-        return None
-
-
-def _another(pid: int, argv: list[bytes]) -> str:
-    """The words for the process ``pid`` (command line ``argv``) holding an endpoint."""
+        return f"another process (pid {pid})"
     if b"rtloop.runner.companion" in argv:
         return f"another rtloop run (its companion process, pid {pid})"
     command = " ".join(" ".join(a.decode("utf-8", "replace") for a in argv).split())[:80]
