@@ -12,7 +12,9 @@ rings in DIR (:mod:`rtloop.core.ring`), then:
 - serves the control channel (:mod:`rtloop.runner.control_channel`): status and live gets from the
   rows it reads, stop and changes into the in-ring; the config is parsed here (FILE: what the
   run's config was made of, from a file or a dict, after its overrides, with NAME for messages
-  and relative paths), so parsing and scipy work for a change never run in the loop's process;
+  and relative paths), so parsing and scipy work for a change never run in the loop's process
+  (without the control channel only its ``[telemetry]`` table is read: the loop's process
+  validated the rest, and its controllers' design is not done again here);
 - runs the one ZAP authenticator for both CURVE sockets
   (:func:`rtloop.system.security.secure_server`): a handshake flood costs this process, not the
   loop's.
@@ -254,19 +256,24 @@ class Companion:
 
         import zmq
 
-        from rtloop.config.schema import load_config
+        from rtloop.config.schema import load_config, load_telemetry
         from rtloop.errors import ConfigError
 
         args = self.args
+        config: Any = None
         try:
-            config = load_config(args.config, name=args.config_name)
+            if args.control:  # the channel reads and changes the config: the whole of it
+                config = load_config(args.config, name=args.config_name)
+                telemetry = config.telemetry
+            else:  # the loop's process validated it: only what this process uses
+                telemetry = load_telemetry(args.config, name=args.config_name)
         except ConfigError as exc:
             raise _NotReady(f"config error: {exc}", 2) from None
         context: zmq.Context = zmq.Context.instance()
         if args.telemetry:
             from rtloop.runner.telemetry import Publisher, TelemetryError
 
-            settings = dataclasses.replace(config.telemetry, enabled=True,
+            settings = dataclasses.replace(telemetry, enabled=True,
                                            endpoint=args.telemetry)
             self.publisher = Publisher(self.columns, settings, self.timing, self.period,
                                        context)
