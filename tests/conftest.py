@@ -29,7 +29,8 @@ GUARD = Path(__file__).resolve().parent / "guard"
 
 # No wall-clock assertions: an example is never failed for its duration on a loaded machine or
 # beside xdist's other worker. The mutation runs (.ci/mutation.sh) take fewer, fixed examples.
-settings.register_profile("rtloop", deadline=None)
+# derandomize: the examples are the same on every run (a deterministic suite; a failure repeats)
+settings.register_profile("rtloop", deadline=None, derandomize=True)
 settings.register_profile("mutation", deadline=None, max_examples=20, derandomize=True)
 settings.load_profile("rtloop")
 _spec = importlib.util.spec_from_file_location("port_guard", GUARD / "sitecustomize.py")

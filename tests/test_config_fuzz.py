@@ -12,10 +12,10 @@ import tomllib
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS
 
 from rtloop.config.schema import parse_config
 from rtloop.errors import ConfigError
+from runs import CONFIGS
 
 
 def _runnable(name: str) -> bool:
@@ -50,7 +50,9 @@ values = st.one_of(
     st.lists(st.one_of(st.floats(allow_nan=True), st.integers(), st.text(max_size=3)),
              max_size=5),
     st.dictionaries(st.text(max_size=6), st.integers(), max_size=3),
-    st.sampled_from([0, -1, 0.0, -0.005, 1e308, "", [], {}, [0.0], "nan"]),
+    # copied: a mutation that adds a key to a drawn {} must not change the constant (it grew
+    # across examples, and once held itself: a RecursionError in paths())
+    st.sampled_from([0, -1, 0.0, -0.005, 1e308, "", [], {}, [0.0], "nan"]).map(copy.deepcopy),
 )
 
 

@@ -148,7 +148,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         overrides.append(f"run.duration={args.duration!r}")
     refused = _telemetry_taken(args.config, overrides, args.telemetry)
-    if refused:  # said at once, not after the run's set-up (its companion would find it)
+    if refused:  # said before the run's set-up (its companion would find it late)
+        from rtloop.config.schema import load_config
+
+        load_config(args.config, overrides)  # a bad config is said first (exit 2), as always
         print(f"rtloop: {refused}; not starting (exit {int(ExitCode.ENDPOINT)})",
               file=sys.stderr)
         return int(ExitCode.ENDPOINT)
