@@ -9,11 +9,13 @@ the position limit is refused at load and clipped in the tick; gains are bounded
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 
 import can
 import pytest
+from controller_cases import CASES
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
@@ -24,9 +26,9 @@ from emulator import can_server
 from emulator.config import parse_emulator_config
 from rtloop.config.schema import load_config
 from rtloop.core.clock import LockstepClock
-from rtloop.core.envelope import Envelope
+from rtloop.core.envelope import Envelope, clamp
 from rtloop.core.loop import Loop
-from rtloop.errors import ConfigError, ExitCode
+from rtloop.errors import ConfigError, ExitCode, FaultError
 from rtloop.tools.cli import main
 from rtloop.wire import vesc
 
@@ -491,3 +493,178 @@ def test_arming_a_run_empties_the_plausibility_window():
     assert loop.run().exit_code == ExitCode.OK
     hardware.samples, hardware.k = [(0.0, 0.0)], 0
     assert loop.run().exit_code == ExitCode.OK
+
+
+# ---------------------------------------------------------------------------- each check alone
+
+
+def envelope(*overrides):
+    """The envelope of configs/step.toml (vmax 12 V, +-2 rad, +-1.5 rad/s), armed."""
+    config = load_config(STEP, [*OFFLINE, *overrides])
+    env = Envelope(config.joints, config.run.period)
+    env.arm()
+    return env
+
+
+def position_envelope():
+    """The envelope of a joint whose drive takes a position (max 1.5 rad), armed."""
+    config = CASES["forward"]()
+    env = Envelope(config.joints, config.run.period)
+    env.arm()
+    return env
+
+
+@pytest.mark.parametrize(("requested", "applied"), [
+    (5.0, 5.0), (-5.0, -5.0), (12.0, 12.0), (12.5, 12.0), (-12.5, -12.0),
+    (math.inf, 12.0), (-math.inf, -12.0), (math.nan, 0.0)])
+def test_clamp_keeps_what_fits_cuts_to_the_rail_and_makes_nan_zero(requested, applied):
+    assert clamp(requested, 12.0) == applied
+
+
+def test_the_voltage_is_within_vmax_or_the_hardware_whichever_is_less_and_0_when_latched():
+    env = envelope()
+    assert env.voltage(0, 20.0, math.inf) == 12.0 and env.voltage(0, -20.0, 15.0) == -12.0
+    assert env.voltage(0, 20.0, 5.0) == 5.0 and env.voltage(0, -20.0, 5.0) == -5.0
+    assert env.voltage(0, 3.0, 5.0) == 3.0 and env.voltage(0, math.nan, 5.0) == 0.0
+    assert env.command(0, 20.0, 5.0, 1.0) == 5.0  # not a position command: the position unused
+    assert env.safe_value(0, 1.0) == 0.0
+    env.latch.trip("a fault")
+    assert env.voltage(0, 3.0, 5.0) == 0.0 and env.command(0, 3.0, 5.0, 1.0) == 0.0
+
+
+def test_a_position_command_is_bounded_and_its_safe_value_is_the_position_held():
+    env = position_envelope()
+    env.positions = [0.25]
+    assert env.position_command(0, 1.0, math.inf) == 1.0
+    assert env.position_command(0, 2.0, math.inf) == 1.5  # its actuator's max
+    assert env.position_command(0, -2.0, 1.0) == -1.0  # the driver's bound, the lesser
+    assert env.position_command(0, 1.2, 1.25) == 1.2
+    assert env.position_command(0, math.nan, 1.0) == 0.25  # NaN: hold where it is
+    assert env.command(0, math.nan, 1.0, 0.75) == 0.75
+    assert env.safe_value(0, 0.75) == 0.75
+    env.latch.trip("a fault")
+    assert env.position_command(0, 1.0, 1.0) == 0.25 and env.command(0, 1.0, 1.0, -0.5) == -0.5
+
+
+def test_the_envelope_boots_tripped_until_armed():
+    config = load_config(STEP, OFFLINE)
+    env = Envelope(config.joints, config.run.period)
+    assert env.voltage(0, 3.0, math.inf) == 0.0
+    env.arm()
+    assert env.voltage(0, 3.0, math.inf) == 3.0
+
+
+@pytest.mark.parametrize(("position", "velocity", "code"), [
+    (2.0, 0.0, None), (-2.0, 0.0, None), (0.0, 1.5, None), (0.0, -1.5, None),
+    (2.001, 0.0, ExitCode.LIMIT), (-2.001, 0.0, ExitCode.LIMIT),
+    (0.0, 1.501, ExitCode.LIMIT), (0.0, -1.501, ExitCode.LIMIT),
+    (math.nan, 0.0, ExitCode.SENSOR), (0.0, math.nan, ExitCode.SENSOR),
+    (math.inf, 0.0, ExitCode.SENSOR), (0.0, -math.inf, ExitCode.SENSOR)])
+def test_a_sensor_value_at_its_limit_passes_and_beyond_it_trips(position, velocity, code):
+    env = envelope("joints.joint1.limits.plausibility=0")  # the limits alone
+    if code is None:
+        env.check_sensor(0, position, velocity)
+        return
+    with pytest.raises(FaultError) as caught:
+        env.check_sensor(0, position, velocity)
+    assert caught.value.exit_code == code and "joint joint1" in str(caught.value)
+
+
+def test_a_joint_without_limits_takes_any_finite_value():
+    config = load_config(STEP, [*OFFLINE, "joints.joint1.limits.plausibility=0"])
+    joint = dataclasses.replace(config.joints[0], position_limit=None, speed_limit=None)
+    env = Envelope([joint], config.run.period)
+    env.check_sensor(0, 1e300, -1e300)
+    assert env.reference(0, -1e300, 0.0) == -1e300
+
+
+def test_the_plausibility_check_trips_beyond_its_tolerance_and_0_turns_it_off():
+    # a window of 20 ticks; the position jumps 0.1 rad while the tacho says still
+    for tolerance, trips in (("0.05", True), ("0.1", False), ("0", False)):
+        env = envelope(f"joints.joint1.limits.plausibility={tolerance}")
+        for _ in range(20):
+            env.check_sensor(0, 0.0, 0.0)
+        if trips:
+            with pytest.raises(FaultError, match=r"moved 0\.100 rad .* over 100 ms") as caught:
+                env.check_sensor(0, 0.1, 0.0)
+            assert caught.value.exit_code == ExitCode.SENSOR
+        else:
+            env.check_sensor(0, 0.1, 0.0)
+
+
+def test_the_plausibility_check_integrates_over_the_hardware_s_own_sample_time():
+    # 1 rad/s for 20 samples 10 ms apart (a stall stretches the sampling): 0.2 rad travelled,
+    # which one period of 5 ms per sample would count as 0.1 rad
+    env = envelope("joints.joint1.limits.plausibility=0.05")
+    for i in range(21):
+        env.check_sensor(0, 0.01 * i, 1.0, 0.01)
+    with pytest.raises(FaultError):
+        envelope_run = envelope("joints.joint1.limits.plausibility=0.05")
+        for i in range(21):
+            envelope_run.check_sensor(0, 0.01 * i, 1.0)
+
+
+def test_arming_empties_the_plausibility_window():
+    env = envelope("joints.joint1.limits.plausibility=0.05")
+    for _ in range(20):
+        env.check_sensor(0, 1.0, 0.0)
+    env.arm()
+    for _ in range(21):
+        env.check_sensor(0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(("reference", "clipped"), [
+    (1.5, 1.5), (2.0, 2.0), (2.5, 2.0), (-2.5, -2.0), (-2.0, -2.0), (-1.0, -1.0)])
+def test_the_reference_is_clipped_to_the_position_limit(reference, clipped):
+    assert envelope().reference(0, reference, 0.0) == clipped
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_reference_or_command_is_a_controller_fault(value):
+    env = envelope()
+    with pytest.raises(FaultError, match=r"joint joint1: the reference is not finite .* at "
+                                         r"t = 0\.250 s") as caught:
+        env.reference(0, value, 0.25)
+    assert caught.value.exit_code == ExitCode.CONTROLLER
+    with pytest.raises(FaultError, match=r"joint joint1: the controller's voltage is not "
+                                         r"finite .* at t = 0\.250 s") as caught:
+        env.check_command(0, value, 0.25)
+    assert caught.value.exit_code == ExitCode.CONTROLLER
+    env.check_command(0, 1e300, 0.25)
+
+
+@pytest.mark.parametrize(("vmax", "bound", "admitted"), [
+    (12.0, 12.0, True), (12.0, 12.5, True), (0.5, 12.0, True), (12.0, 11.99, False),
+    (0.0, 12.0, False), (-1.0, 12.0, False)])
+def test_a_vmax_is_admitted_only_within_what_the_hardware_can_apply(vmax, bound, admitted):
+    env = envelope("joints.joint1.vmax=0.5")
+    env.admit([bound], "rig.toml")  # the bound the open driver tells; then a vmax changed
+    if admitted:
+        env.check_vmax(0, vmax, "rig.toml")
+        return
+    with pytest.raises(ConfigError) as caught:
+        env.check_vmax(0, vmax, "rig.toml")
+    assert caught.value.file == "rig.toml" and caught.value.key == "joints.joint1.vmax"
+
+
+def test_admit_keeps_the_hardware_s_bound_and_names_what_sets_it():
+    env = envelope()
+    env.admit([12.0], "rig.toml", ["rig.supply = 12"])
+    assert env.voltage(0, 20.0, math.inf) == 12.0
+    with pytest.raises(ConfigError, match=r"13 V is more than the hardware can apply \(12 V: "
+                                          r"rig\.supply = 12\)"):
+        env.check_vmax(0, 13.0, "rig.toml")
+    with pytest.raises(ConfigError, match=r"more than the hardware can apply \(11 V: the "
+                                          r"amplifier's supply, or the drive's V_in x max duty"):
+        envelope().admit([11.0], "rig.toml")  # no reasons told: what usually sets it
+
+
+def test_the_max_of_another_command_interface_is_admitted_within_the_driver_s_bound():
+    env = position_envelope()
+    env.admit([1.5], "arm.toml")
+    with pytest.raises(ConfigError) as caught:
+        env.admit([1.4], "arm.toml")
+    assert caught.value.key == "joints.joint1.actuator.max"
+    assert "1.5 rad is more than the driver's joint can take (1.4 rad)" in str(caught.value)
+    with pytest.raises(ConfigError):
+        env.check_vmax(0, 0.0, "arm.toml")

@@ -18,7 +18,7 @@ from drivers import make_driver
 from drivers.base import Driver, Sample
 from rtloop.config.schema import load_config, parse_config
 from rtloop.core.clock import LockstepClock
-from rtloop.core.loop import Loop, RunState, clamp
+from rtloop.core.loop import JointMetrics, Loop, RunState, clamp
 from rtloop.errors import ExitCode
 from rtloop.runner.runlog import Recorder, read_log
 from rtloop.tools.cli import main
@@ -371,3 +371,364 @@ def test_the_cut_told_includes_the_hardware_s_bound_and_the_tripped_latch():
     loop.tick(1)  # vmax is 12 V, the hardware's bound 5 V now: 5 V goes out
     command = loop.last_row[loop.columns.index("joint1.voltage_command")]
     assert loop.driver.written[-1] == [5.0] and told[2:] == ["step", command - 5.0]
+
+
+# ---------------------------------------------------------------------------- figures of merit
+
+
+def test_joint_metrics_accumulate_the_errors_and_the_commands_of_each_tick():
+    metrics = JointMetrics(0.5, "torque")
+    assert metrics.summary()["min_torque"] == 0.0 and metrics.summary()["max_torque"] == 0.0
+    assert metrics.summary()["saturation_fraction"] == 0.0
+    for error, desired, command, saturated in ((1.0, -2.0, 3.0, False), (-3.0, 0.5, -4.0, True),
+                                               (2.0, 1.0, 1.0, False), (0.5, -0.25, 2.0, True)):
+        metrics.update(error, desired, command, saturated)
+    assert metrics.summary() == {
+        "max_abs_error": 3.0, "final_abs_error": 0.5,
+        "iae": (1.0 + 3.0 + 2.0 + 0.5) * 0.5, "ise": (1.0 + 9.0 + 4.0 + 0.25) * 0.5,
+        "max_abs_error_desired": 2.0, "final_abs_error_desired": 0.25,
+        "iae_desired": (2.0 + 0.5 + 1.0 + 0.25) * 0.5,
+        "ise_desired": (4.0 + 0.25 + 1.0 + 0.0625) * 0.5,
+        "command_interface": "torque", "min_torque": -4.0, "max_torque": 3.0,
+        "saturation_fraction": 0.5}
+
+
+def test_a_run_s_summary_says_how_far_it_went_on_which_clock_and_why_it_ended():
+    loop, hardware, result = run_scripted([(0.0, 0.0)] * 3 + [(float("nan"), 0.0)])
+    summary = result.summary
+    assert (result.ticks, result.ticks_run, summary["ticks"], summary["ticks_run"]) == (3, 3, 3, 3)
+    assert summary["clock"] == "lockstep" and summary["period"] == 0.005
+    assert summary["simulated_time"] == pytest.approx(0.015)
+    assert summary["exit_reason"] == "sensor" and summary["exit_code"] == 4
+    assert summary["message"] == result.message and "not finite" in result.message
+    assert summary["joints"]["joint1"]["command_interface"] == "voltage"
+    assert summary["joints"]["joint1"]["max_voltage"] == 12.0  # the step saturates at once
+    assert summary["driver"] == {} and summary["timing"] == loop.timing.summary()
+    assert 0.0 <= summary["wall_time"] == result.wall_time
+
+
+def test_every_tick_is_logged_read_control_envelope_write_in_that_order():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.015",
+                                "joints.joint1.limits.plausibility=0"])
+    hardware, rows = ScriptedHardware([(0.25, 0.5)] * 3), Rows()
+    loop = Loop(config, hardware, LockstepClock(config.run.period), sinks=[rows])
+    result = loop.run()
+    assert result.exit_code == ExitCode.OK and result.reason == "completed"
+    assert result.message == "the trajectory ran to its end" and loop.state is RunState.STOPPED
+    assert [r[0] for r in rows.rows] == [0.0, 0.005, 0.01]
+    row = dict(zip(loop.columns, rows.rows[-1]))
+    assert (row["joint1.reference"], row["joint1.position"], row["joint1.velocity"]) == \
+           (1.0, 0.25, 0.5)
+    assert row["joint1.error"] == 0.75 and row["joint1.disturbance"] == 0.0
+    assert row["joint1.voltage_applied"] == 12.0 == hardware.written[-2][0]
+    assert row["joint1.voltage_command"] > 12.0
+    assert loop.ticks_done == loop.ticks_run == 3 and loop.last_row == rows.rows[-1]
+
+
+# ---------------------------------------------------------------------------- whose failure
+
+
+class Raises:
+    """A reference, disturbance or controller step that raises at t >= 0.01 s."""
+
+    kind = "raising"
+
+    def value(self, t):
+        if t >= 0.01:
+            raise ZeroDivisionError("by zero")
+        return 0.0
+
+
+def test_a_signal_that_raises_is_exit_6_naming_the_joint_and_the_signal():
+    for attribute, what in (("references", "reference"), ("disturbances", "disturbance")):
+        config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+        hardware = ScriptedHardware([(0.0, 0.0)])
+        loop = Loop(config, hardware, LockstepClock(config.run.period))
+        getattr(loop, attribute)[0] = Raises()
+        result = loop.run()
+        assert result.exit_code == ExitCode.CONTROLLER and result.reason == "controller"
+        assert result.message == f"joint joint1: the raising {what} failed at t = 0.010 s: " \
+                                 "ZeroDivisionError: by zero"
+        assert hardware.written[-1] == [0.0] and loop.state is RunState.FAULT
+
+
+def test_a_controller_that_raises_or_returns_a_non_number_is_exit_6():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    loop = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period))
+    steps = []
+
+    class Failing(type(loop.controllers[0])):  # the run's RAC, failing in its third step
+        def step(self, reference, position, velocity):
+            steps.append(reference)
+            if len(steps) > 2:
+                raise ZeroDivisionError("in the law")
+            return super().step(reference, position, velocity)
+
+    loop.controllers[0].__class__ = Failing
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONTROLLER
+    assert result.message.startswith("joint joint1: the rac controller failed at t = 0.010 s: "
+                                     "ZeroDivisionError")
+    loop = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period))
+    loop.controllers[0].step = lambda r, q, qd: "12 V"
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONTROLLER
+    assert result.message.startswith("the controller gave a value that is not a number at "
+                                     "t = 0.000 s: TypeError")
+
+
+class Unreadable(ScriptedHardware):
+    """Hardware whose read raises from tick ``k``, or gives a position that is not a number."""
+
+    def __init__(self, k, position=None):
+        super().__init__([(0.0, 0.0)])
+        self.fail_at, self.position = k, position
+
+    def read(self) -> Sample:
+        if self.k >= self.fail_at:
+            if self.position is None:
+                raise OSError("the card is gone")
+            return Sample(self.k * 0.005, [self.position], [0.0])
+        return super().read()
+
+
+def test_a_driver_that_raises_or_reads_a_non_number_is_exit_3():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    for hardware, message in (
+            (Unreadable(2), "the inprocess driver failed: OSError: the card is gone"),
+            (Unreadable(2, "0.5"), "the driver gave a value that is not a number at "
+                                   "t = 0.010 s: TypeError")):
+        loop = Loop(config, hardware, LockstepClock(config.run.period))
+        result = loop.run()
+        assert result.exit_code == ExitCode.DRIVER and result.reason == "driver"
+        assert result.message.startswith(message), result.message
+        assert hardware.safe_stops == 1 and result.ticks == 2
+
+
+def test_a_failure_of_none_of_the_run_s_parts_is_an_internal_error_still_safe_stopped():
+    class Sink:
+        def record(self, row):
+            raise KeyError("column")
+
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    hardware = ScriptedHardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period), sinks=[Sink()])
+    result = loop.run()
+    assert result.exit_code == ExitCode.INTERNAL and result.reason == "internal"
+    assert result.message == "internal error: KeyError: 'column'"
+    assert hardware.safe_stops == 1 and loop.state is RunState.FAULT
+
+
+def test_ctrl_c_in_a_tick_is_a_safe_stop_with_exit_130():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    hardware = ScriptedHardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    step, steps = loop.controllers[0].step, []
+
+    def interrupted(r, q, qd):
+        steps.append(r)
+        if len(steps) == 4:
+            raise KeyboardInterrupt
+        return step(r, q, qd)
+
+    loop.controllers[0].step = interrupted
+    result = loop.run()
+    assert (result.exit_code, result.reason, result.message) == \
+           (ExitCode.INTERRUPTED, "interrupted", "stopped by SIGINT")
+    assert result.ticks == 3 and hardware.safe_stops == 1 and loop.state is RunState.STOPPED
+    assert loop.run().exit_code == ExitCode.OK  # a stop, not a fault: no reset needed
+
+
+# ---------------------------------------------------------------------------- the end of a run
+
+
+class Book:
+    """A run log's writer that keeps what it is told, and fails when told to."""
+
+    def __init__(self, fail_at=None):
+        self.rows, self.events, self.end = [], [], None
+        self.error, self.fail_at = None, fail_at
+
+    def record(self, row):
+        self.rows.append(row)
+        if len(self.rows) == self.fail_at:
+            self.error = "the disk is full"
+
+    def event(self, kind, **fields):
+        self.events.append((kind, fields))
+
+    def close(self, end):
+        self.end = end
+
+    def explain(self, message):
+        return f"{message} (explained)"
+
+
+class Confirming(ScriptedHardware):
+    """Hardware whose safe stop says the hardware confirmed it, and that counts frames."""
+
+    def safe_stop(self):
+        super().safe_stop()
+        return "safe stop confirmed by the drive"
+
+    def counters(self):
+        return {"frames": self.k}
+
+
+def test_the_log_gets_the_end_the_reason_and_the_safe_stop_s_account():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    book = Book()
+    loop = Loop(config, Confirming([(0.0, 0.0)] * 3 + [(9.0, 0.0)]),
+                LockstepClock(config.run.period), recorder=book)
+    result = loop.run()
+    assert result.exit_code == ExitCode.LIMIT and len(book.rows) == 3
+    assert result.message.endswith("; safe stop confirmed by the drive")
+    assert [kind for kind, _ in book.events] == ["limit", "safe_stop"]
+    assert book.events[0][1] == {"tick": 3, "message": result.message}
+    assert book.events[1][1] == {"tick": 3, "message": "safe stop confirmed by the drive",
+                                 "confirmed": True}
+    assert book.end is result.summary and book.end["driver"] == {"frames": 3}
+    # a run that ends well: no reason event, the account not in its message, still logged
+    book = Book()
+    loop = Loop(config, Confirming([(0.0, 0.0)]), LockstepClock(config.run.period),
+                recorder=book)
+    result = loop.run()
+    assert result.exit_code == ExitCode.OK and result.message == "the trajectory ran to its end"
+    assert [kind for kind, _ in book.events] == ["safe_stop"] and len(book.rows) == 10
+
+
+def test_a_log_that_fails_mid_run_is_exit_8_at_once_explained_after_the_safe_stop():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    book = Book(fail_at=4)
+    hardware = ScriptedHardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period), recorder=book)
+    result = loop.run()
+    assert (result.exit_code, result.reason) == (ExitCode.LOG, "log")
+    assert result.message == "the disk is full (explained)" and result.ticks == 4
+    assert hardware.safe_stops == 1 and loop.state is RunState.FAULT
+
+
+def test_a_log_that_fails_while_closing_turns_a_good_run_into_exit_8():
+    class FailsAtClose(Book):
+        def close(self, end):
+            super().close(end)
+            self.error = "could not sync"
+
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    book = FailsAtClose()
+    result = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period),
+                  recorder=book).run()
+    assert (result.exit_code, result.reason, result.message) == \
+           (ExitCode.LOG, "log", "could not sync")
+    assert result.summary["exit_code"] == 8 and result.summary["exit_reason"] == "log"
+    assert result.summary["message"] == "could not sync"
+
+
+def test_the_safe_stop_closes_the_driver_even_when_closing_fails():
+    class BadClose(ScriptedHardware):
+        closed = 0
+
+        def close(self):
+            self.closed += 1
+            raise OSError("already gone")
+
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    hardware = BadClose([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    assert loop.run().exit_code == ExitCode.OK and hardware.closed == 1
+    assert loop.last_written == [0.0]
+
+
+# ---------------------------------------------------------------------------- a law across joints
+
+
+CT = CONFIGS / "two_link_computed_torque.toml"
+
+
+class TwoJoints(Driver):
+    """Two scripted joints behind hardware that can apply ``bound`` volts on each."""
+
+    kind = "scripted"
+
+    def __init__(self, samples, bound=(math.inf, math.inf)):
+        self.samples, self.bound = list(samples), list(bound)
+        self.written: list[list[float]] = []
+        self.k = 0
+
+    def read(self) -> Sample:
+        q, qd = self.samples[min(self.k, len(self.samples) - 1)]
+        return Sample(self.k * 0.005, list(q), list(qd))
+
+    def voltage_bounds(self):
+        return self.bound
+
+    def write(self, voltages):
+        self.written.append(list(voltages))
+        self.k += 1
+
+
+def across(samples, *overrides, bound=(math.inf, math.inf)):
+    config = load_config(CT, [*OFFLINE, "run.duration=0.05",
+                              "joints.shoulder.limits.plausibility=0",
+                              "joints.elbow.limits.plausibility=0", *overrides])
+    hardware = TwoJoints(samples, bound)
+    return Loop(config, hardware, LockstepClock(config.run.period), sinks=[Rows()]), hardware
+
+
+def test_a_law_across_joints_gets_every_joint_through_the_envelope_and_is_told_each_cut():
+    loop, hardware = across([((0.1, -0.2), (0.3, -0.4))], bound=(5.0, 12.0))
+    law = loop.rig_controller
+    told = []
+    feedback = law.clamp_feedback
+    law.clamp_feedback = lambda excesses: (told.append(list(excesses)), feedback(excesses))
+    update = law.update
+    law.update = lambda t, r, q, qd: [20.0, -3.0] if t > 0 else update(t, r, q, qd)
+    loop.envelope.arm()
+    loop.tick(0)
+    loop.tick(1)
+    assert hardware.written[-1] == [5.0, -3.0]  # the shoulder's hardware bound, the elbow's own
+    assert told[-1] == [15.0, 0.0]
+    row = dict(zip(loop.columns, loop.last_row))
+    for name, q, qd, command, applied in (("shoulder", 0.1, 0.3, 20.0, 5.0),
+                                          ("elbow", -0.2, -0.4, -3.0, -3.0)):
+        assert (row[f"{name}.position"], row[f"{name}.velocity"]) == (q, qd)
+        assert row[f"{name}.error"] == row[f"{name}.reference"] - q
+        assert (row[f"{name}.voltage_command"], row[f"{name}.voltage_applied"]) == \
+               (command, applied)
+        assert row[f"{name}.desired"] == law.desired[["shoulder", "elbow"].index(name)]
+    assert row["shoulder.disturbance"] == 0.0  # the shoulder's step comes at 4 s
+    metrics = [m.summary() for m in loop.metrics]
+    assert metrics[0]["max_voltage"] == 5.0 and metrics[1]["min_voltage"] == -3.0
+    assert metrics[0]["saturation_fraction"] > metrics[1]["saturation_fraction"]
+    assert len(loop.last_row) == len(loop.columns)
+
+
+def test_a_law_across_joints_checks_each_joint_s_sensors_before_it_runs():
+    loop, hardware = across([((0.0, 0.0), (0.0, 0.0))] * 2 + [((0.0, 2.5), (0.0, 0.0))])
+    result = loop.run()
+    assert result.exit_code == ExitCode.LIMIT and "joint elbow: position 2.5000" in result.message
+    assert result.ticks == 2 and len(hardware.written) == 2 and loop.last_written == [0.0, 0.0]
+
+
+def test_a_law_across_joints_that_gives_too_few_or_non_finite_commands_is_exit_6():
+    loop, hardware = across([((0.0, 0.0), (0.0, 0.0))])
+    loop.rig_controller.update = lambda t, r, q, qd: [1.0]
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONTROLLER
+    assert result.message == "the computed_torque controller gave 1 commands for 2 joint(s)"
+    loop, hardware = across([((0.0, 0.0), (0.0, 0.0))])
+    loop.rig_controller.update = lambda t, r, q, qd: [1.0, math.nan]
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONTROLLER and "joint elbow" in result.message
+
+
+def test_a_law_across_joints_gets_the_references_clipped_to_each_joint_s_limit():
+    loop, hardware = across([((0.0, 0.0), (0.0, 0.0))],
+                            'joints.elbow.reference={kind = "hold", value = -1.0}')
+    seen = []
+    update = loop.rig_controller.update
+    loop.rig_controller.update = lambda t, r, q, qd: (seen.append(list(r)), update(t, r, q, qd))[1]
+    loop.references[1] = type("Far", (), {"value": lambda self, t: -9.0})()
+    loop.envelope.arm()
+    loop.tick(0)
+    assert seen == [[0.0, -2.0]]
