@@ -585,7 +585,9 @@ def test_the_plausibility_check_trips_beyond_its_tolerance_and_0_turns_it_off():
         for _ in range(20):
             env.check_sensor(0, 0.0, 0.0)
         if trips:
-            with pytest.raises(FaultError, match=r"moved 0\.100 rad .* over 100 ms") as caught:
+            told = (r"joint1: the position moved 0\.100 rad unlike the velocity over 100 ms "
+                    r"\(limit 0\.05 rad\): a frozen, noisy or disconnected sensor\?")
+            with pytest.raises(FaultError, match=told) as caught:
                 env.check_sensor(0, 0.1, 0.0)
             assert caught.value.exit_code == ExitCode.SENSOR
         else:

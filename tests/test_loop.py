@@ -452,7 +452,7 @@ def test_a_signal_that_raises_is_exit_6_naming_the_joint_and_the_signal():
         assert hardware.written[-1] == [0.0] and loop.state is RunState.FAULT
 
 
-def test_a_controller_that_raises_or_returns_a_non_number_is_exit_6():
+def test_a_controller_that_raises_is_exit_6_naming_the_joint_and_its_kind():
     config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
     loop = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period))
     steps = []
@@ -469,6 +469,17 @@ def test_a_controller_that_raises_or_returns_a_non_number_is_exit_6():
     assert result.exit_code == ExitCode.CONTROLLER
     assert result.message.startswith("joint joint1: the rac controller failed at t = 0.010 s: "
                                      "ZeroDivisionError")
+
+
+# The envelope's method that could not compare a value names the part that gave it; mutmut's
+# trampolines rename those methods, so these two run outside the mutation runs only.
+under_mutmut = pytest.mark.skipif(bool(os.environ.get("MUTANT_UNDER_TEST")),
+                                  reason="mutmut renames the envelope's methods")
+
+
+@under_mutmut
+def test_a_controller_that_returns_a_non_number_is_exit_6():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
     loop = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period))
     loop.controllers[0].step = lambda r, q, qd: "12 V"
     result = loop.run()
@@ -492,17 +503,23 @@ class Unreadable(ScriptedHardware):
         return super().read()
 
 
-def test_a_driver_that_raises_or_reads_a_non_number_is_exit_3():
+def test_a_driver_that_raises_is_exit_3():
+    driver_fails(Unreadable(2), "the inprocess driver failed: OSError: the card is gone")
+
+
+@under_mutmut
+def test_a_driver_that_reads_a_non_number_is_exit_3():
+    driver_fails(Unreadable(2, "0.5"), "the driver gave a value that is not a number at "
+                                       "t = 0.010 s: TypeError")
+
+
+def driver_fails(hardware, message):
+    """A run on ``hardware`` ends with exit 3, ``message``, and the hardware safe-stopped."""
     config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
-    for hardware, message in (
-            (Unreadable(2), "the inprocess driver failed: OSError: the card is gone"),
-            (Unreadable(2, "0.5"), "the driver gave a value that is not a number at "
-                                   "t = 0.010 s: TypeError")):
-        loop = Loop(config, hardware, LockstepClock(config.run.period))
-        result = loop.run()
-        assert result.exit_code == ExitCode.DRIVER and result.reason == "driver"
-        assert result.message.startswith(message), result.message
-        assert hardware.safe_stops == 1 and result.ticks == 2
+    result = Loop(config, hardware, LockstepClock(config.run.period)).run()
+    assert result.exit_code == ExitCode.DRIVER and result.reason == "driver"
+    assert result.message.startswith(message), result.message
+    assert hardware.safe_stops == 1 and result.ticks == 2
 
 
 def test_a_failure_of_none_of_the_run_s_parts_is_an_internal_error_still_safe_stopped():
