@@ -670,11 +670,11 @@ class TwoJoints(Driver):
     def __init__(self, samples, bound=(math.inf, math.inf)):
         self.samples, self.bound = list(samples), list(bound)
         self.written: list[list[float]] = []
-        self.k = 0
+        self.k, self.step = 0, 0.005
 
     def read(self) -> Sample:
         q, qd = self.samples[min(self.k, len(self.samples) - 1)]
-        return Sample(self.k * 0.005, list(q), list(qd))
+        return Sample(self.k * self.step, list(q), list(qd))
 
     def voltage_bounds(self):
         return self.bound
@@ -693,7 +693,9 @@ def across(samples, *overrides, bound=(math.inf, math.inf)):
 
 
 def test_a_law_across_joints_gets_every_joint_through_the_envelope_and_is_told_each_cut():
-    loop, hardware = across([((0.1, -0.2), (0.3, -0.4))], bound=(5.0, 12.0))
+    loop, hardware = across([((0.1, -0.2), (0.3, -0.4))],
+                            'joints.elbow.disturbance={kind="step", time=0.0, final=0.5}',
+                            bound=(5.0, 12.0))
     law = loop.rig_controller
     told = []
     feedback = law.clamp_feedback
@@ -703,11 +705,13 @@ def test_a_law_across_joints_gets_every_joint_through_the_envelope_and_is_told_e
     loop.envelope.arm()
     loop.tick(0)
     loop.tick(1)
-    assert hardware.written[-1] == [5.0, -3.0]  # the shoulder's hardware bound, the elbow's own
+    # the shoulder cut to its hardware's bound; the elbow's disturbance added before the clamp
+    assert hardware.written[-1] == [5.0, -2.5]
     assert told[-1] == [15.0, 0.0]
     row = dict(zip(loop.columns, loop.last_row))
+    assert row["elbow.disturbance"] == 0.5
     for name, q, qd, command, applied in (("shoulder", 0.1, 0.3, 20.0, 5.0),
-                                          ("elbow", -0.2, -0.4, -3.0, -3.0)):
+                                          ("elbow", -0.2, -0.4, -3.0, -2.5)):
         assert (row[f"{name}.position"], row[f"{name}.velocity"]) == (q, qd)
         assert row[f"{name}.error"] == row[f"{name}.reference"] - q
         assert (row[f"{name}.voltage_command"], row[f"{name}.voltage_applied"]) == \
@@ -715,7 +719,10 @@ def test_a_law_across_joints_gets_every_joint_through_the_envelope_and_is_told_e
         assert row[f"{name}.desired"] == law.desired[["shoulder", "elbow"].index(name)]
     assert row["shoulder.disturbance"] == 0.0  # the shoulder's step comes at 4 s
     metrics = [m.summary() for m in loop.metrics]
-    assert metrics[0]["max_voltage"] == 5.0 and metrics[1]["min_voltage"] == -3.0
+    assert metrics[0]["max_voltage"] == 5.0 and metrics[1]["min_voltage"] == -2.5
+    for j, name in enumerate(("shoulder", "elbow")):
+        assert metrics[j]["final_abs_error_desired"] == \
+               abs(row[f"{name}.desired"] - row[f"{name}.position"])
     assert metrics[0]["saturation_fraction"] > metrics[1]["saturation_fraction"]
     assert len(loop.last_row) == len(loop.columns)
 
@@ -749,3 +756,42 @@ def test_a_law_across_joints_gets_the_references_clipped_to_each_joint_s_limit()
     loop.envelope.arm()
     loop.tick(0)
     assert seen == [[0.0, -2.0]]
+
+
+def test_a_law_across_joints_integrates_each_velocity_over_the_hardware_s_sample_time():
+    # both joints at 1 rad/s, sampled every 10 ms (a stalled loop): the plausibility check
+    # integrates q' over the hardware's time between samples, not over one period
+    samples = [((0.01 * k, -0.01 * k), (1.0, -1.0)) for k in range(40)]
+    loop, hardware = across(samples, "run.duration=0.15",
+                            "joints.shoulder.limits.plausibility=0.05",
+                            "joints.elbow.limits.plausibility=0.05")
+    hardware.step = 0.01
+    assert loop.run().exit_code == ExitCode.OK and loop.ticks_run == 30  # past the 20-tick window
+
+
+def test_a_non_finite_reference_of_a_law_across_joints_says_when():
+    loop, hardware = across([((0.0, 0.0), (0.0, 0.0))])
+    loop.references[1] = type("Lost", (), {"value": lambda self, t: math.nan if t > 0 else 0.0})()
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONTROLLER
+    assert result.message == "joint elbow: the reference is not finite (nan) at t = 0.005 s"
+
+
+class Nameless:
+    """A signal without a kind, whose value is a class method: it raises from t = 0.01 s."""
+
+    @classmethod
+    def value(cls, t):
+        if t >= 0.01:
+            raise ValueError("no value")
+        return 0.0
+
+
+def test_a_part_without_a_kind_is_named_by_its_class_and_a_class_method_is_its_own():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    loop = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period))
+    loop.references[0] = Nameless()
+    result = loop.run()
+    assert result.exit_code == ExitCode.CONTROLLER
+    assert result.message == "joint joint1: the Nameless reference failed at t = 0.010 s: " \
+                             "ValueError: no value"
