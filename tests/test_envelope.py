@@ -604,6 +604,9 @@ def test_the_plausibility_check_integrates_over_the_hardware_s_own_sample_time()
         envelope_run = envelope("joints.joint1.limits.plausibility=0.05")
         for i in range(21):
             envelope_run.check_sensor(0, 0.01 * i, 1.0)
+    env = envelope("joints.joint1.limits.plausibility=0.05")
+    for i in range(40):  # no time told: one period (5 ms) between samples
+        env.check_sensor(0, 0.005 * i, 1.0)
 
 
 def test_arming_empties_the_plausibility_window():
@@ -666,7 +669,10 @@ def test_the_max_of_another_command_interface_is_admitted_within_the_driver_s_bo
     env.admit([1.5], "arm.toml")
     with pytest.raises(ConfigError) as caught:
         env.admit([1.4], "arm.toml")
-    assert caught.value.key == "joints.joint1.actuator.max"
+    assert caught.value.key == "joints.joint1.actuator.max" and caught.value.file == "arm.toml"
     assert "1.5 rad is more than the driver's joint can take (1.4 rad)" in str(caught.value)
-    with pytest.raises(ConfigError):
-        env.check_vmax(0, 0.0, "arm.toml")
+    env.check_vmax(0, 0.5, "arm.toml")  # a max changed at run time, within the bound
+    env.check_vmax(0, 1.4, "arm.toml")
+    for refused in (0.0, 1.41):
+        with pytest.raises(ConfigError):
+            env.check_vmax(0, refused, "arm.toml")

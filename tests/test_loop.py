@@ -795,3 +795,15 @@ def test_a_part_without_a_kind_is_named_by_its_class_and_a_class_method_is_its_o
     assert result.exit_code == ExitCode.CONTROLLER
     assert result.message == "joint joint1: the Nameless reference failed at t = 0.010 s: " \
                              "ValueError: no value"
+
+
+def test_a_position_joint_is_told_the_position_it_read_while_latched_and_its_max_after():
+    config = CASES["forward"]()  # the drive closes its own position loop; max 1.5 rad
+    hardware = ScriptedHardware([(0.25, 0.0)] * 3)
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    loop.tick(0)  # never armed: the position held, whatever the law asked
+    assert hardware.written == [[0.25]]
+    loop.envelope.arm()
+    loop.references[0] = type("Far", (), {"value": lambda self, t: 2.5})()
+    loop.tick(1)  # 2.5 rad within the 3 rad limit; the command cut to the 1.5 rad max
+    assert hardware.written[-1] == [1.5]
