@@ -594,6 +594,15 @@ def test_the_plausibility_check_trips_beyond_its_tolerance_and_0_turns_it_off():
             env.check_sensor(0, 0.1, 0.0)
 
 
+def test_the_plausibility_window_is_the_joint_s_own():
+    env = envelope("joints.joint1.limits.plausibility=0.05",
+                   "joints.joint1.limits.plausibility_window=5")
+    for _ in range(5):
+        env.check_sensor(0, 0.0, 0.0)
+    with pytest.raises(FaultError, match="over 25 ms"):  # 5 ticks of 5 ms, not the default 20
+        env.check_sensor(0, 0.1, 0.0)
+
+
 def test_the_plausibility_check_integrates_over_the_hardware_s_own_sample_time():
     # 1 rad/s for 20 samples 10 ms apart (a stall stretches the sampling): 0.2 rad travelled,
     # which one period of 5 ms per sample would count as 0.1 rad
