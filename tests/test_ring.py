@@ -188,3 +188,39 @@ def test_a_slot_whose_seq_length_or_payload_does_not_match_is_not_read(pair):
         assert reader.get() is None and reader.position == 0 and writer.consumed() == 0
     writer._mm[offset:offset + writer.slot_size] = slot
     assert reader.get() == (ring.ROW, PAIR.pack(1.0, 2.0))
+
+
+def test_a_keeping_reader_gives_slots_back_only_when_it_releases_them(tmp_path):
+    path = tmp_path / "r"
+    ring.create(path, 4, 16)
+    writer, reader = ring.RingWriter(path), ring.RingReader(path, keep=True)
+    try:
+        assert all(writer.try_put(ring.ROW, PAIR, k, k) for k in range(4))
+        assert [PAIR.unpack(r[1])[0] for r in iter(reader.get, None)] == [0, 1, 2, 3]
+        assert writer.consumed() == 4 and writer.released() == 0  # read, still kept
+        assert not writer.try_put(ring.ROW, PAIR, 4, 4)
+        reader.release(2)  # the first two are in the run log now
+        assert writer.released() == 2
+        assert writer.try_put(ring.ROW, PAIR, 4, 4) and writer.try_put(ring.ROW, PAIR, 5, 5)
+        assert not writer.try_put(ring.ROW, PAIR, 6, 6)
+        reader.release(9)  # at most what was read
+        assert writer.released() == 4
+    finally:
+        writer.close()
+        reader.close()
+
+
+def test_pending_tells_a_committed_record_at_any_slot(pair):
+    writer, reader = pair
+    for k in range(3):
+        writer.try_put(ring.ROW, PAIR, k, k)
+        assert reader.pending()
+        assert reader.get() is not None and not reader.pending()  # slot k + 1 not written yet
+
+
+def test_closing_twice_is_harmless(tmp_path):
+    path = tmp_path / "r"
+    ring.create(path, 4, 16)
+    reader = ring.RingReader(path)
+    reader.close()
+    reader.close()
