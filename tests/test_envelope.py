@@ -18,7 +18,6 @@ import pytest
 from controller_cases import CASES
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 from test_can_link import Rows, Sniffer, VirtualDrive, run, virtual_config
 
 from drivers.base import Driver, Sample
@@ -31,6 +30,7 @@ from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError, ExitCode, FaultError
 from rtloop.tools.cli import main
 from rtloop.wire import vesc
+from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 
 STEP = CONFIGS / "step.toml"
 

@@ -12,7 +12,6 @@ import pytest
 from controller_cases import CASES
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 
 from drivers import make_driver
 from drivers.base import Driver, Sample
@@ -22,6 +21,7 @@ from rtloop.core.loop import JointMetrics, Loop, RunState, clamp
 from rtloop.errors import ExitCode
 from rtloop.runner.runlog import Recorder, read_log
 from rtloop.tools.cli import main
+from runs import CONFIGS, OFFLINE, OFFLINE_ARGS
 
 STEP = CONFIGS / "step.toml"
 any_float = st.floats(allow_nan=True, allow_infinity=True)

@@ -120,17 +120,12 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None, described: st
         print(f"next: rtloop plot {log_path}")
 
 
-def _telemetry_taken(config_file: str, overrides: list[str], telemetry: str | None) -> str | None:
+def _telemetry_taken(config: Any, telemetry: str | None) -> str | None:
     """Why the run's telemetry endpoint (``--telemetry``, else an enabled ``[telemetry]``) cannot
-    be bound, if its tcp:// port is held now; None otherwise, and for a config that does not
-    read (the whole load says why)."""
-    from rtloop.config.schema import load_telemetry
+    be bound, if its tcp:// port is held now; None otherwise."""
     from rtloop.runner.telemetry import TelemetryError, probe_tcp
 
-    try:
-        settings = load_telemetry(config_file, overrides=overrides)
-    except (ConfigError, OSError):
-        return None
+    settings = config.telemetry
     endpoint = telemetry or (settings.endpoint if settings.enabled else None)
     if not endpoint:
         return None
@@ -147,18 +142,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"run.clock={json.dumps(args.clock)}")
     if args.duration is not None:
         overrides.append(f"run.duration={args.duration!r}")
-    refused = _telemetry_taken(args.config, overrides, args.telemetry)
-    if refused:  # said before the run's set-up (its companion would find it late)
-        from rtloop.config.schema import load_config
+    from rtloop.config.schema import load_config
 
-        load_config(args.config, overrides)  # a bad config is said first (exit 2), as always
+    config = load_config(args.config, overrides)  # a bad config is said first (exit 2)
+    refused = _telemetry_taken(config, args.telemetry)
+    if refused:  # said before the run's set-up (its companion would find it late)
         print(f"rtloop: {refused}; not starting (exit {int(ExitCode.ENDPOINT)})",
               file=sys.stderr)
         return int(ExitCode.ENDPOINT)
-    from rtloop.config.schema import load_config
     from rtloop.runner.session import RunSession, SessionOptions, StartError
 
-    config = load_config(args.config, overrides)
     log_path = None if args.no_log else _log_path(config, args.out, args.log)
     options = SessionOptions(log_path=log_path, telemetry=args.telemetry,
                              control=args.control, progress=sys.stdout.isatty(),
