@@ -228,7 +228,10 @@ def test_a_fault_latches_until_an_explicit_reset():
     loop.reset()
     hardware.k = 0
     hardware.samples = [(0.0, 0.0)] * 30
-    assert loop.run().exit_code == ExitCode.OK
+    again = loop.run()
+    assert again.exit_code == ExitCode.OK
+    # the second run counts its own ticks (it counted the first run's too)
+    assert again.ticks == again.ticks_run == loop.config.run.ticks
 
 
 def test_a_frozen_position_while_the_tacho_says_moving_stops_safely():

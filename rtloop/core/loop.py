@@ -360,6 +360,7 @@ class Loop:
                                "reset() before running again")
         self.envelope.arm()
         self._last_sample_time = 0.0  # a plausibility interval must not span two runs
+        self.ticks_done = self.ticks_run = 0  # a second run counts its own ticks
         self.state = RunState.ARMED
         try:
             self.driver.open()
