@@ -77,6 +77,34 @@ class _NoBound:
 NO_BOUND = _NoBound()
 
 
+# Hosts of a socketcand server on this machine: the emulated drives' (only those are stepped).
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+class CanBusKeys:
+    """What the keys of a python-can bus (``interface``, ``channel``, ``host``, ``port``: a
+    bus drive's settings dataclass subclasses this) say of it."""
+
+    interface: str
+    channel: str
+    host: str
+    port: int
+
+    @property
+    def steppable(self) -> bool:
+        """Only the emulated drives' paths can be stepped: python-can's ``virtual`` bus, or
+        ``socketcand`` on this machine; any other interface (``socketcan``, ``pcan``,
+        ``kvaser``, ...) or a remote socketcand is a real bus with real drives."""
+        return self.interface == "virtual" or (self.interface == "socketcand"
+                                               and self.host in LOOPBACK)
+
+    @property
+    def link(self) -> str:
+        """The bus, for messages: ``the CAN bus socketcan can0``."""
+        where = f"the CAN bus {self.interface} {self.channel}"
+        return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
+
+
 class Driver:
     """Base class of the backends, built-in or a plugin's (one module each, chosen by
     ``[driver] kind``, resolved by :data:`rtloop.settings.registry.DRIVERS`).

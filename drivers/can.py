@@ -81,13 +81,12 @@ from typing import Any
 
 import can
 
-from drivers.base import Driver, Sample
+from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import vesc
 
-LOOPBACK = ("127.0.0.1", "localhost", "::1")
 # What enables the status frames on a VESC (App Settings > General in VESC Tool).
 STATUS_SETTING = ("VESC Tool, App Settings > General: CAN Messages Rate 1 = STATUS 1, 4 and 5 "
                   "(can_status_msgs_r1 = 0x19), CAN Status Rate 1 >= {rate:g} Hz (the loop rate)")
@@ -101,7 +100,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 @dataclass(frozen=True, kw_only=True)
-class CanParams(vesc.CanLink):
+class CanParams(vesc.CanLink, CanBusKeys):
     """``[driver.can]``: the python-can bus (:class:`rtloop.wire.vesc.CanLink`, which the
     emulated drive reads too), the timeouts, the host's bounds on what it sends and accepts,
     and the drives per joint (``[driver.can.joints.<joint>]``). The timeouts are written in ms
@@ -152,19 +151,6 @@ class CanParams(vesc.CanLink):
         """s: ``command_timeout_ms``."""
         return self.command_timeout_ms * 1e-3
 
-    @property
-    def steppable(self) -> bool:
-        """Only the emulated drive's paths can be stepped: python-can's ``virtual`` bus, or
-        ``socketcand`` on this machine; any other interface (``socketcan``, ``pcan``,
-        ``kvaser``, ...) or a remote socketcand is a real bus with real drives."""
-        return self.interface == "virtual" or (self.interface == "socketcand"
-                                               and self.host in LOOPBACK)
-
-    @property
-    def link(self) -> str:
-        """The bus, for messages: ``the CAN bus socketcan can0``."""
-        where = f"the CAN bus {self.interface} {self.channel}"
-        return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
 
 
 def parse(s: Section) -> CanParams:

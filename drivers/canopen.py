@@ -50,13 +50,12 @@ from typing import Any
 import can
 import canopen
 
-from drivers.base import Driver, Sample
+from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import cia402 as co
 
-LOOPBACK = ("127.0.0.1", "localhost", "::1")
 # mode of operation -> the command interface it takes
 MODE_INTERFACES = {co.CYCLIC_SYNCHRONOUS_TORQUE: "torque",
                    co.CYCLIC_SYNCHRONOUS_VELOCITY: "velocity",
@@ -88,7 +87,7 @@ class JointNode:
 
 
 @dataclass(frozen=True, kw_only=True)
-class CanopenParams:
+class CanopenParams(CanBusKeys):
     """``[driver.canopen]``: the python-can bus, the timeouts (ms, as the drives' settings
     are) and the drives per joint."""
 
@@ -117,18 +116,6 @@ class CanopenParams:
                                      gt=0.0, le=60_000.0)
     joints: dict[str, JointNode] = field(default_factory=dict)
 
-    @property
-    def steppable(self) -> bool:
-        """Only the emulated drives' paths can be stepped: python-can's ``virtual`` bus, or
-        ``socketcand`` on this machine."""
-        return self.interface == "virtual" or (self.interface == "socketcand"
-                                               and self.host in LOOPBACK)
-
-    @property
-    def link(self) -> str:
-        """The bus, for messages."""
-        where = f"the CAN bus {self.interface} {self.channel}"
-        return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
 
 
 def parse(s: Section) -> CanopenParams:

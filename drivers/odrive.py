@@ -59,13 +59,12 @@ from typing import Any
 
 import can
 
-from drivers.base import Driver, Sample
+from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import odrive as od
 
-LOOPBACK = ("127.0.0.1", "localhost", "::1")
 # control mode -> the firmware's, and the command interface it takes (the same name)
 CONTROL_MODES = {"torque": od.TORQUE_CONTROL, "velocity": od.VELOCITY_CONTROL,
                  "position": od.POSITION_CONTROL}
@@ -115,7 +114,7 @@ class AxisJoint:
 
 
 @dataclass(frozen=True, kw_only=True)
-class OdriveParams:
+class OdriveParams(CanBusKeys):
     """``[driver.odrive]``: the python-can bus, the timeouts (ms) and the axes per joint."""
 
     interface: str = setting("socketcand", "python-can's: socketcand, socketcan, pcan, ...")
@@ -150,18 +149,6 @@ class OdriveParams:
                                                 le=3_600_000.0)
     joints: dict[str, AxisJoint] = field(default_factory=dict)
 
-    @property
-    def steppable(self) -> bool:
-        """Only the emulated ODrive's paths can be stepped: python-can's ``virtual`` bus, or
-        ``socketcand`` on this machine."""
-        return self.interface == "virtual" or (self.interface == "socketcand"
-                                               and self.host in LOOPBACK)
-
-    @property
-    def link(self) -> str:
-        """The bus, for messages."""
-        where = f"the CAN bus {self.interface} {self.channel}"
-        return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
 
 
 def parse(s: Section) -> OdriveParams:
