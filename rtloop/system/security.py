@@ -224,18 +224,27 @@ def watch_handshakes(socket: zmq.Socket) -> zmq.Socket:
     return socket.get_monitor_socket(HANDSHAKE_EVENTS)
 
 
-def handshake_refusal(monitor: zmq.Socket, endpoint: str,
-                      curve: CurveClient | None) -> str | None:
+def handshake_refusal(monitor: zmq.Socket, endpoint: str, curve: CurveClient | None,
+                      grace_ms: int = 200) -> str | None:
     """Why the server at ``endpoint`` never answered, if the monitor saw it refuse our
-    handshake (one line; a CURVE server says nothing to a client it refuses); else None."""
+    handshake (one line; a CURVE server says nothing to a client it refuses); else None. The
+    monitor's events may still be on their way (a busy machine): it is read for up to
+    ``grace_ms`` more until a refusal is seen."""
+    import time
+
     from zmq.utils.monitor import recv_monitor_message
 
     why = None
-    while monitor.poll(0):
+    deadline = time.monotonic() + grace_ms / 1e3
+    while monitor.poll(0 if why is not None else
+                       max(0, round((deadline - time.monotonic()) * 1e3))):
         event = recv_monitor_message(monitor)
         kind, value = event["event"], event["value"]
-        if kind == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL \
-                and value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH:
+        # a keyless client's handshake that fails is a server that demands CURVE: libzmq says
+        # so (mechanism mismatch) or, as often, the server closes first (no detail)
+        mismatch = kind == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL \
+            and value == zmq.PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH
+        if mismatch or (curve is None and kind == zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL):
             why = (f"{endpoint} admits only CURVE clients: give your secret key and the "
                    "server's public key (--curve-key NAME.key_secret --server-key SERVER.key; "
                    "rtloop keys makes a pair)") if curve is None else \
