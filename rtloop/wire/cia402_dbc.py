@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 from rtloop.wire import cia402 as co
+from rtloop.wire.dbc_file import write_dbc
 
 HOST = "RTLOOP"
 MODE_NAMES = {"csp": co.CYCLIC_SYNCHRONOUS_POSITION, "csv": co.CYCLIC_SYNCHRONOUS_VELOCITY,
@@ -89,22 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=sorted(MODE_NAMES), default="csv")
     parser.add_argument("--out", metavar="FILE.dbc", help="where to write it (- for stdout)")
     args = parser.parse_args(argv)
-    try:
-        text = dbc_text(args.ids, MODE_NAMES[args.mode])
-    except ValueError as exc:
-        print(f"cia402_dbc: {exc}", file=sys.stderr)
-        return 2
-    out = args.out or f"cia402_{args.mode}_{'_'.join(map(str, dict.fromkeys(args.ids)))}.dbc"
-    if out == "-":
-        sys.stdout.write(text)
-        return 0
-    try:
-        Path(out).write_text(text, encoding="ascii")
-    except OSError as exc:
-        print(f"cia402_dbc: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
-    return 0
+    return write_dbc(lambda: dbc_text(args.ids, MODE_NAMES[args.mode]), args.out,
+                     f"cia402_{args.mode}", args.ids, "cia402_dbc")
 
 
 if __name__ == "__main__":

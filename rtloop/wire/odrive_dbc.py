@@ -16,9 +16,9 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 from rtloop.wire import odrive as od
+from rtloop.wire.dbc_file import write_dbc
 
 HOST = "RTLOOP"
 F32, I32, U32, I16, U8, BIT, U64 = "f32", "i32", "u32", "i16", "u8", "bit", "u64"
@@ -111,22 +111,7 @@ def main(argv: list[str] | None = None) -> int:
                         dest="ids", help="an axis's node id, 0..63 (repeatable)")
     parser.add_argument("--out", metavar="FILE.dbc", help="where to write it (- for stdout)")
     args = parser.parse_args(argv)
-    try:
-        text = dbc_text(args.ids)
-    except ValueError as exc:
-        print(f"odrive_dbc: {exc}", file=sys.stderr)
-        return 2
-    out = args.out or f"odrive_{'_'.join(map(str, dict.fromkeys(args.ids)))}.dbc"
-    if out == "-":
-        sys.stdout.write(text)
-        return 0
-    try:
-        Path(out).write_text(text, encoding="ascii")
-    except OSError as exc:
-        print(f"odrive_dbc: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
-    return 0
+    return write_dbc(lambda: dbc_text(args.ids), args.out, "odrive", args.ids, "odrive_dbc")
 
 
 if __name__ == "__main__":

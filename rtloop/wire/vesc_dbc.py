@@ -18,9 +18,9 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 from rtloop.wire import vesc
+from rtloop.wire.dbc_file import write_dbc
 
 EXTENDED = 0x80000000
 HOST = "RTLOOP"
@@ -125,22 +125,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        text = dbc_text(args.ids, args.host_id)
-    except ValueError as exc:
-        print(f"rtloop dbc: {exc}", file=sys.stderr)
-        return 2
-    out = args.out or f"vesc_{'_'.join(map(str, dict.fromkeys(args.ids)))}.dbc"
-    if out == "-":
-        sys.stdout.write(text)
-        return 0
-    try:
-        Path(out).write_text(text, encoding="ascii")
-    except OSError as exc:
-        print(f"rtloop dbc: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
-    return 0
+    return write_dbc(lambda: dbc_text(args.ids, args.host_id), args.out, "vesc", args.ids,
+                     "rtloop dbc")
 
 
 if __name__ == "__main__":
