@@ -32,10 +32,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 from rtloop.errors import ExitCode, FaultError
 from rtloop.settings.declare import Section, read_settings
+from rtloop.system.launch import EmulatorProcess
 
 
 @dataclass
@@ -103,6 +105,43 @@ class CanBusKeys:
         """The bus, for messages: ``the CAN bus socketcan can0``."""
         where = f"the CAN bus {self.interface} {self.channel}"
         return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
+
+
+class SpawnsDriveServer:
+    """A bus driver whose config may spawn its emulated drives' server (``spawn_emulator``):
+    :meth:`launch` starts it without waiting, :meth:`server_port` waits for its port. The
+    driver's ``close`` stops ``server``."""
+
+    server_module: ClassVar[str] = "emulator.drive_server"
+    server_args: ClassVar[tuple[str, ...]] = ()  # before --port 0 --once --host HOST
+    params: Any
+    config: Any
+    server: EmulatorProcess | None
+
+    def launch(self) -> None:
+        """With ``spawn_emulator``: start the emulated drives' server (open() waits for it)."""
+        p = self.params
+        if not p.spawn_emulator or self.server is not None:
+            return
+        self.server = EmulatorProcess(
+            self.config.raw, module=self.server_module,
+            args=[*self.server_args, "--port", "0", "--once", "--host", p.host],
+            config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
+            echo_stderr=True)
+        try:
+            self.server.spawn()
+        except BaseException:
+            self.server.stop()  # its directory
+            self.server = None
+            raise
+
+    def server_port(self) -> int:
+        """The port to connect to: the spawned server's, once it is ready, else the config's."""
+        if not self.params.spawn_emulator:
+            return int(self.params.port)
+        self.launch()
+        assert self.server is not None
+        return int(self.server.wait_ready()["port"])
 
 
 class Driver:

@@ -76,12 +76,11 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import can
 
-from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample
+from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample, SpawnsDriveServer
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
@@ -212,10 +211,11 @@ class _DriveState:
         self.pid_zero = 0.0  # pid_unwrapped at open
 
 
-class CanDriver(Driver):
+class CanDriver(SpawnsDriveServer, Driver):
     """VESC drives over python-can; see the module docstring."""
 
     kind = "can"
+    server_module = "emulator.can_server"
     parse = staticmethod(parse)
     keys = CanParams
     tables = {"joints.joint1": vesc.JointDrive}
@@ -258,30 +258,10 @@ class CanDriver(Driver):
 
     # ------------------------------------------------------------------ open / close
 
-    def launch(self) -> None:
-        """With ``spawn_emulator``: start the emulated drives' server (open() waits for it)."""
-        p = self.params
-        if not p.spawn_emulator or self.server is not None:
-            return
-        self.server = EmulatorProcess(
-            self.config.raw, module="emulator.can_server",
-            args=["--port", "0", "--once", "--host", p.host],
-            config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
-            echo_stderr=True)
-        try:
-            self.server.spawn()
-        except BaseException:
-            self.server.stop()  # its directory
-            self.server = None
-            raise
 
     def open(self) -> None:
         p = self.params
-        port = p.port
-        if p.spawn_emulator:
-            self.launch()
-            assert self.server is not None
-            port = self.server.wait_ready()["port"]
+        port = self.server_port()
         where = self._open_bus(port)
         self._states = [_DriveState() for _ in self.mounts]
         self._hello = None

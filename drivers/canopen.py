@@ -50,7 +50,7 @@ from typing import Any
 import can
 import canopen
 
-from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample
+from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample, SpawnsDriveServer
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
@@ -153,10 +153,11 @@ def parse(s: Section) -> CanopenParams:
     return params
 
 
-class CanopenDriver(Driver):
+class CanopenDriver(SpawnsDriveServer, Driver):
     """CiA 402 drives over ``canopen``; see the module docstring."""
 
     kind = "canopen"
+    server_args = ("--kind", "cia402")
     parse = staticmethod(parse)
     keys = CanopenParams
     tables = {"joints.NAME": JointNode}
@@ -205,30 +206,10 @@ class CanopenDriver(Driver):
 
     # ------------------------------------------------------------------ open / close
 
-    def launch(self) -> None:
-        """With ``spawn_emulator``: start the emulated drives' server (open() waits for it)."""
-        p = self.params
-        if not p.spawn_emulator or self.server is not None:
-            return
-        self.server = EmulatorProcess(
-            self.config.raw, module="emulator.drive_server",
-            args=["--kind", "cia402", "--port", "0", "--once", "--host", p.host],
-            config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
-            echo_stderr=True)
-        try:
-            self.server.spawn()
-        except BaseException:
-            self.server.stop()  # its directory
-            self.server = None
-            raise
 
     def open(self) -> None:
         p = self.params
-        port = p.port
-        if p.spawn_emulator:
-            self.launch()
-            assert self.server is not None
-            port = self.server.wait_ready()["port"]
+        port = self.server_port()
         where = self._connect(port)
         network = self.network
         assert network is not None

@@ -54,12 +54,11 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import can
 
-from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample
+from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample, SpawnsDriveServer
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings.declare import Section, read_setting, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
@@ -194,10 +193,11 @@ class _Axis:
         self.errors: dict[int, int] = {}  # Get_*_Error answers by command
 
 
-class OdriveDriver(Driver):
+class OdriveDriver(SpawnsDriveServer, Driver):
     """ODrive axes over CAN Simple; see the module docstring."""
 
     kind = "odrive"
+    server_args = ("--kind", "odrive")
     parse = staticmethod(parse)
     keys = OdriveParams
     tables = {"joints.NAME": AxisJoint}
@@ -257,14 +257,7 @@ class OdriveDriver(Driver):
 
     def open(self) -> None:
         p = self.params
-        port = p.port
-        if p.spawn_emulator:
-            self.server = EmulatorProcess(
-                self.config.raw, module="emulator.drive_server",
-                args=["--kind", "odrive", "--port", "0", "--once", "--host", p.host],
-                config_name=str(Path(self.config.file).resolve()), stop_grace=2.0,
-                echo_stderr=True)
-            port = self.server.start()["port"]
+        port = self.server_port()  # (its emulated ODrive started by launch(), in parallel)
         where = self._connect(port)
         self.axes = [_Axis() for _ in self.joints]
         self.ticks = 0
