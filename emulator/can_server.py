@@ -60,7 +60,7 @@ def serve(config: EmulatorConfig, host: str = "127.0.0.1", port: int = 0, once: 
     drive's last commanded duty (``duty_set``, by controller id) and the voltages the drives
     apply when it ends (``voltages``, plant side).
     """
-    from emulator.socketcand_server import SocketcandServer
+    from emulator.socketcand_server import SocketcandServer, serve_drives
 
     settings = parse_can_settings(config)
     stop = stop or threading.Event()
@@ -76,18 +76,7 @@ def serve(config: EmulatorConfig, host: str = "127.0.0.1", port: int = 0, once: 
         drive_bus.shutdown()
         hub_bus.shutdown()
         raise
-    runner = threading.Thread(target=drives.run, args=(stop,), daemon=True, name="can-drives")
-    runner.start()
-    try:
-        if ready is not None:
-            ready(server.host, server.port)
-        server.serve(stop, once=once)
-    finally:
-        stop.set()
-        runner.join(2.0)
-        drives.receive(0.05)  # the client's last frames (its safe stop) still reach the drives
-        drive_bus.shutdown()
-        hub_bus.shutdown()
+    serve_drives(drives, server, (drive_bus, hub_bus), stop, once, ready, "can-drives")
     return {"drives": dict(drives.stats), "socketcand": dict(server.stats),
             "duty_set": {d.mount.controller_id: d.duty_set for d in drives.drives},
             "voltages": drives.applied_voltages()}

@@ -100,7 +100,7 @@ def serve(config: DriveConfig, kind: str, channel: str = "can0", host: str = "12
           port: int = 0, once: bool = False, ready: Callable[[str, int], None] | None = None,
           stop: threading.Event | None = None) -> dict[str, dict]:
     """Serve the emulated drives until ``stop`` (or the client left, ``once``); the counters."""
-    from emulator.socketcand_server import SocketcandServer
+    from emulator.socketcand_server import SocketcandServer, serve_drives
 
     stop = stop or threading.Event()
     name = f"rtloop-drives-{uuid.uuid4().hex}"  # a private virtual bus: drives + server only
@@ -113,18 +113,7 @@ def serve(config: DriveConfig, kind: str, channel: str = "can0", host: str = "12
         drive_bus.shutdown()
         hub_bus.shutdown()
         raise
-    runner = threading.Thread(target=drives.run, args=(stop,), daemon=True, name="drives")
-    runner.start()
-    try:
-        if ready is not None:
-            ready(server.host, server.port)
-        server.serve(stop, once=once)
-    finally:
-        stop.set()
-        runner.join(2.0)
-        drives.receive(0.05)  # the client's last frames (its safe stop) still reach the drives
-        drive_bus.shutdown()
-        hub_bus.shutdown()
+    serve_drives(drives, server, (drive_bus, hub_bus), stop, once, ready, "drives")
     return {"drives": dict(drives.stats), "socketcand": dict(server.stats)}
 
 

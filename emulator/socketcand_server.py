@@ -32,6 +32,8 @@ import selectors
 import socket
 import threading
 import time
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import can
 
@@ -281,3 +283,31 @@ class SocketcandServer:
                 continue
             if lines:
                 self._broadcast("".join(lines), frames=len(lines))
+
+
+class Drives(Protocol):
+    """Emulated drives on the server's private bus: stepped by ``run`` until stopped."""
+
+    def run(self, stop: threading.Event) -> None: ...
+
+    def receive(self, timeout: float = 0.0) -> int: ...
+
+
+def serve_drives(drives: Drives, server: SocketcandServer, buses: Sequence[can.BusABC],
+                 stop: threading.Event, once: bool, ready: Callable[[str, int], None] | None,
+                 name: str) -> None:
+    """Run ``drives`` in a thread of their own (``name``) while ``server`` serves (``ready``
+    told its address), until ``stop`` or, ``once``, the client's end; then the drives take the
+    client's last frames (its safe stop) and ``buses`` are shut down."""
+    runner = threading.Thread(target=drives.run, args=(stop,), daemon=True, name=name)
+    runner.start()
+    try:
+        if ready is not None:
+            ready(server.host, server.port)
+        server.serve(stop, once=once)
+    finally:
+        stop.set()
+        runner.join(2.0)
+        drives.receive(0.05)  # the client's last frames (its safe stop) still reach the drives
+        for bus in buses:
+            bus.shutdown()
