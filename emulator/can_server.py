@@ -32,6 +32,7 @@ from emulator.config import (
     parse_can_settings,
 )
 from rtloop.errors import ConfigError, ExitCode
+from rtloop.system import options
 from rtloop.system.process import on_stop_signals, parent_watch
 from rtloop.system.security import is_loopback
 
@@ -87,8 +88,9 @@ def main(argv: list[str] | None = None) -> int:
                                      description=__doc__.splitlines()[0])
     parser.add_argument("config", help="the run's TOML config (with [driver] kind = \"can\")")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (loopback)")
-    parser.add_argument("--port", type=int, help="TCP port (default [driver.can] port; "
-                                                 "0: any free port, told in the ready line)")
+    parser.add_argument("--port", type=options.number(int, 0, 65535),
+                        help="TCP port (default [driver.can] port; 0: any free port, told in "
+                             "the ready line)")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
     parser.add_argument("--once", action="store_true", help="exit when the client has gone")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

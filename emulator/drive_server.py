@@ -33,6 +33,7 @@ from emulator.plant import PlantSettings, make_plant, parse_plant_settings
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.settings.declare import Section, apply_overrides, read_toml
 from rtloop.settings.run_settings import RunSettings, parse_run
+from rtloop.system import options
 from rtloop.system.process import on_stop_signals, parent_watch
 from rtloop.system.security import is_loopback
 
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--kind", choices=KINDS, required=True, help="the drives to emulate")
     parser.add_argument("--channel", default="can0", help="the bus the server offers")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (loopback)")
-    parser.add_argument("--port", type=int, default=0,
+    parser.add_argument("--port", type=options.number(int, 0, 65535), default=0,
                         help="TCP port (0: any free port, told in the ready line)")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
     parser.add_argument("--once", action="store_true", help="exit when the client has gone")

@@ -154,6 +154,71 @@ def test_a_taken_port_says_what_holds_it_and_how_to_choose_another(control_endpo
     assert "choose another with --telemetry ENDPOINT or [telemetry] endpoint" in err
 
 
+def test_a_taken_port_is_said_before_the_rest_of_the_config_is_checked(tmp_path, capsys):
+    """The run's endpoints are looked at first, from [telemetry], [control] and the options
+    alone: a taken port is exit 9 even when a joint's table is wrong (the controllers are not
+    designed for nothing), while a bad [telemetry] or [control] value is exit 2 before any
+    port is tried."""
+    busy = zmq.Context.instance().socket(zmq.PUB)
+    busy.setsockopt(zmq.LINGER, 0)
+    busy.bind("tcp://127.0.0.1:*")
+    taken = busy.getsockopt_string(zmq.LAST_ENDPOINT)
+    try:
+        bad_joint = ["--set", "joints.joint1.controller.rac.K=[1.0]"]
+        for option in (["--telemetry", taken], ["--control", taken],
+                       ["--set", f"telemetry.endpoint={json.dumps(taken)}",
+                        "--set", "telemetry.enabled=true"],
+                       ["--set", f"control.endpoint={json.dumps(taken)}",
+                        "--set", "control.enabled=true"]):
+            code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", *bad_joint, *option])
+            err = capsys.readouterr().err
+            assert code == ExitCode.ENDPOINT, err
+            assert f"{taken}: Address already in use" in err and "not starting" in err
+        for key in ("telemetry.decimation=0", "control.endpoint=\"udp://x\"",
+                    "telemetry.nonsense=1"):
+            code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", "--telemetry", taken,
+                         "--set", key])
+            err = capsys.readouterr().err
+            assert code == ExitCode.CONFIG and key.split("=")[0] in err, err
+        # with the port free the same bad joint is the config error it is
+        code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", *bad_joint])
+        assert code == ExitCode.CONFIG and "joints.joint1.controller.rac.K" in \
+            capsys.readouterr().err
+    finally:
+        busy.close(0)
+
+
+@pytest.mark.parametrize("holder", ["plain socket", "publisher", "curve server"])
+def test_a_holder_that_cannot_answer_is_told_without_waiting_for_a_reply(holder):
+    """What holds a port is asked with a status request; a listener that is no ZeroMQ peer, a
+    socket that cannot reply (a PUB) or a CURVE server that refuses the handshake is told
+    from /proc at once, not after the request's timeout (an hour here: a hang if waited)."""
+    context = zmq.Context()
+    with socket.socket() as listener:
+        if holder == "plain socket":
+            listener.bind(("127.0.0.1", 0))
+            listener.listen()
+            endpoint = f"tcp://127.0.0.1:{listener.getsockname()[1]}"
+        else:
+            sock = context.socket(zmq.PUB if holder == "publisher" else zmq.REP)
+            sock.setsockopt(zmq.LINGER, 0)
+            if holder == "curve server":
+                public, secret = zmq.curve_keypair()
+                sock.curve_server = True
+                sock.curve_secretkey = secret
+            sock.bind("tcp://127.0.0.1:*")
+            endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        try:
+            start = time.monotonic()
+            said = endpoints.holder(endpoint, timeout_ms=3_600_000)
+            assert time.monotonic() - start < 60  # a hang guard: it returns in milliseconds
+            assert said.startswith(f"another process (pid {os.getpid()}: "), said
+        finally:
+            if holder != "plain socket":
+                sock.close(0)
+            context.term()
+
+
 @pytest.fixture
 def foreign_endpoint():
     """A REP socket that answers every request with a map that names no service."""

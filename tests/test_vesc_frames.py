@@ -226,7 +226,9 @@ def test_rtloop_dbc_writes_the_dbc_of_other_ids(tmp_path):
     erpm = db.get_message_by_name("VESC_STATUS_2").get_signal_by_name("erpm")  # drive 2
     assert erpm.unit == "erpm" and "pole pairs" in erpm.comment  # electrical, not shaft RPM
     assert main(["dbc", "--id", "200", "--host-id", "200", "--out", str(out)]) == 2
-    assert main(["dbc", "--id", "255", "--out", str(out)]) == 2
+    with pytest.raises(SystemExit) as refused:  # argparse: the option's bounds
+        main(["dbc", "--id", "255", "--out", str(out)])
+    assert refused.value.code == 2
 
 
 def _candump_line(packet: int, controller_id: int, data: bytes) -> str:

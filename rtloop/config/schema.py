@@ -135,6 +135,11 @@ class TelemetrySettings:
                                          ge=0.0, le=3600.0)
     curve: Any = None  # rtloop.system.security.CurveServer: encrypt, admit only allowed subscribers
 
+    def endpoint_for(self, option: str | None) -> str | None:
+        """The run's endpoint with ``--telemetry`` (``option``, None if not given): it, else
+        the table's when enabled, else None (no telemetry)."""
+        return option or (self.endpoint if self.enabled else None)
+
 
 @dataclass(frozen=True)
 class ControlSettings:
@@ -144,6 +149,13 @@ class ControlSettings:
     endpoint: str = setting(endpoints.CONTROL, "tcp://HOST:PORT or ipc://PATH; a warning if "
                                                "not loopback")
     curve: Any = None  # rtloop.system.security.CurveServer, for an endpoint beyond loopback
+
+    def endpoint_for(self, option: str | bool | None) -> str | None:
+        """The run's endpoint with ``--control [ENDPOINT]`` (``option``: the endpoint, True when
+        given bare, None if not given): None when neither it nor the table enables the channel."""
+        if not (option or self.enabled):
+            return None
+        return option if isinstance(option, str) else self.endpoint
 
 
 @dataclass(frozen=True)
@@ -170,10 +182,19 @@ class Config:
     warnings: tuple[str, ...] = ()  # what the run says on stderr before it starts
 
 
+def _parse_endpoint(s: Section, declared: type) -> str:
+    """A service's ``endpoint``: tcp://HOST:PORT or ipc://PATH (what its socket can bind)."""
+    endpoint: str = read_setting(declared, s, "endpoint")
+    if not endpoint.startswith(("tcp://", "ipc://")):
+        raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
+    return endpoint
+
+
 def _parse_control(s: Section) -> ControlSettings:
     from rtloop.system.security import parse_curve_server
 
-    control = read_settings(ControlSettings, s, curve=parse_curve_server(s.section("curve")))
+    control = read_settings(ControlSettings, s, endpoint=_parse_endpoint(s, ControlSettings),
+                            curve=parse_curve_server(s.section("curve")))
     s.finish()
     return control
 
@@ -181,10 +202,8 @@ def _parse_control(s: Section) -> ControlSettings:
 def _parse_telemetry(s: Section) -> TelemetrySettings:
     from rtloop.system.security import parse_curve_server
 
-    endpoint = read_setting(TelemetrySettings, s, "endpoint")
-    if not endpoint.startswith(("tcp://", "ipc://")):
-        raise s.error("endpoint", f"must be tcp://HOST:PORT or ipc://PATH (got {endpoint!r})")
-    telemetry = read_settings(TelemetrySettings, s, endpoint=endpoint,
+    telemetry = read_settings(TelemetrySettings, s,
+                              endpoint=_parse_endpoint(s, TelemetrySettings),
                               curve=parse_curve_server(s.section("curve")))
     s.finish()
     return telemetry
@@ -479,15 +498,15 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                   warnings)
 
 
-def load_telemetry(path: str | Path, name: str | None = None,
-                   overrides: Sequence[str] = ()) -> TelemetrySettings:
-    """Only the ``[telemetry]`` table of a config file (after ``overrides``), validated as
-    :func:`load_config` does: for the companion of a run without its control channel, whose
-    config the run validated whole (the controllers' design is not done again there), and for
-    a look at the telemetry endpoint before a run is set up."""
+def load_endpoint_tables(path: str | Path, overrides: Sequence[str] = (),
+                         name: str | None = None) -> tuple[TelemetrySettings, ControlSettings]:
+    """Only the ``[telemetry]`` and ``[control]`` tables of a config file (after
+    ``overrides``), validated as :func:`load_config` does: for the companion of a run without
+    its control channel, whose config the run validated whole (the controllers' design is not
+    done again there), and for a look at the run's endpoints before anything else is done."""
     file = name or str(path)
-    data = apply_overrides(read_toml(path), overrides, file)
-    return _parse_telemetry(Section(data, file).section("telemetry"))
+    top = Section(apply_overrides(read_toml(path), overrides, file), file)
+    return _parse_telemetry(top.section("telemetry")), _parse_control(top.section("control"))
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = (),

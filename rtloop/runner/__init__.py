@@ -8,3 +8,8 @@ terminal line.
 
 It may import the core and everything below it; never :mod:`rtloop.tools`.
 """
+
+# ``--ring-seconds`` (``SessionOptions.ring_seconds``): seconds of ticks the ring to the companion
+# holds; here, not in the session, so that the command line reads it without importing a run.
+RING_SECONDS = 10.0
+RING_SECONDS_BOUNDS = (0.1, 3600.0)

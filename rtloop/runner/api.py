@@ -126,7 +126,8 @@ def run(config: str | os.PathLike[str] | Mapping[str, Any], overrides: Sequence[
     :class:`rtloop.runner.session.StartError`, whose ``exit_code`` is the CLI's. A run that
     started returns, however it ended: a fault is its ``exit_code``, after the safe stop.
     """
-    from rtloop.runner.session import RING_SECONDS, RunSession, SessionOptions
+    from rtloop.runner import RING_SECONDS
+    from rtloop.runner.session import RunSession, SessionOptions
 
     overrides = list(overrides)
     if clock is not None:

@@ -256,7 +256,7 @@ class Companion:
 
         import zmq
 
-        from rtloop.config.schema import load_config, load_telemetry
+        from rtloop.config.schema import load_config, load_endpoint_tables
         from rtloop.errors import ConfigError
 
         args = self.args
@@ -266,7 +266,7 @@ class Companion:
                 config = load_config(args.config, name=args.config_name)
                 telemetry = config.telemetry
             else:  # the loop's process validated it: only what this process uses
-                telemetry = load_telemetry(args.config, name=args.config_name)
+                telemetry, _ = load_endpoint_tables(args.config, name=args.config_name)
         except ConfigError as exc:
             raise _NotReady(f"config error: {exc}", 2) from None
         context: zmq.Context = zmq.Context.instance()
@@ -297,11 +297,9 @@ class Companion:
             try:
                 self.channel.start()
             except (zmq.ZMQError, ValueError) as exc:
-                from rtloop.system.endpoints import taken
+                from rtloop.system.endpoints import control_refused
 
-                raise _NotReady(taken(f"cannot open the control channel on {args.control}: "
-                                      f"{exc}", args.control, "--control",
-                                      "[control] endpoint"), 9) from None
+                raise _NotReady(control_refused(args.control, exc), 9) from None
             self.notes.append(f"control channel: {self.channel.endpoint}")
 
     # -------------------------------------------------------------- the run

@@ -57,6 +57,7 @@ import msgpack
 from rtloop.core import ring
 from rtloop.core.changes import CHANGE_FLOATS
 from rtloop.errors import ExitCode
+from rtloop.runner import RING_SECONDS, RING_SECONDS_BOUNDS
 from rtloop.runner.runlog import plain, run_header
 from rtloop.settings.declare import write_toml
 from rtloop.system.launch import child_environment
@@ -67,7 +68,6 @@ LOCKSTEP_FULL_WAIT = 30.0  # s a lockstep tick waits for the companion before it
 KILL_WAIT = 5.0  # s for a companion to be gone after SIGKILL before the loop writes its log
 ENDING_WAIT = 0.5  # s for a companion that stopped taking ticks but runs, to say if it ends
 READY_TIMEOUT = 60.0  # s for the companion's ready line
-RING_SECONDS = 10.0  # default ring length: this many seconds of ticks
 MIN_RECORDS = 16
 # Before a row in its record: lateness, read, control, write, record (ns), overruns, missed.
 TIMING_FIELDS = 7
@@ -565,6 +565,12 @@ class SessionOptions:
     ring_seconds: float = RING_SECONDS
     header: dict[str, Any] = dataclasses.field(default_factory=dict)  # into the log's header
 
+    def __post_init__(self) -> None:
+        low, high = RING_SECONDS_BOUNDS
+        if not (low <= self.ring_seconds <= high):  # NaN too
+            raise ValueError(f"ring_seconds must be within [{low:g}, {high:g}] s "
+                             f"(got {self.ring_seconds!r})")
+
 
 class StartError(Exception):
     """The run cannot start (the companion could not open the log, bind a socket, ...)."""
@@ -605,10 +611,7 @@ class RunSession:
         return settings
 
     def control_endpoint(self) -> str | None:
-        control = self.options.control
-        if not (control or self.config.control.enabled):
-            return None
-        return control if isinstance(control, str) else self.config.control.endpoint
+        return self.config.control.endpoint_for(self.options.control)
 
     def __enter__(self) -> RunSession:
         try:

@@ -48,7 +48,7 @@ import msgpack
 import zmq
 
 from rtloop.config.schema import TelemetrySettings
-from rtloop.system.endpoints import taken
+from rtloop.system import endpoints
 from rtloop.system.security import SharedAuthenticator, is_loopback, secure_server
 
 LAYOUT_VERSION = 1
@@ -65,33 +65,6 @@ CLOSE_LINGER_MS = 500  # at the end of a run, at most this long to flush to subs
 
 class TelemetryError(Exception):
     """The publisher cannot bind its endpoint (in use, bad address, no permission)."""
-
-
-def bind_refused(endpoint: str, exc: Exception) -> str:
-    """The one line of a telemetry endpoint that cannot be bound (exit 9)."""
-    return taken(f"cannot bind the telemetry endpoint {endpoint}: {exc}", endpoint,
-                 "--telemetry", "[telemetry] endpoint")
-
-
-def probe_tcp(endpoint: str) -> None:
-    """Raise TelemetryError (the words of :meth:`Publisher.bind`) if the ``tcp://`` endpoint
-    cannot be bound now, as the run's publisher would find it: said before a run is set up
-    (its companion binds it for real). Other endpoints are left to that bind (an ipc path is
-    checked for its owner there)."""
-    if not endpoint.startswith("tcp://"):
-        return
-    context = zmq.Context()
-    try:
-        sock = context.socket(zmq.XPUB)
-        sock.setsockopt(zmq.LINGER, 0)
-        try:
-            sock.bind(endpoint)
-        except zmq.ZMQError as exc:
-            raise TelemetryError(bind_refused(endpoint, exc)) from None
-        finally:
-            sock.close(0)
-    finally:
-        context.term()  # the listener is closed before the publisher binds
 
 
 def loopback_warning(endpoint: str, curve: bool = False) -> str | None:
@@ -188,7 +161,7 @@ class Publisher:
         except zmq.ZMQError as exc:
             sock.close(0)
             self._stop_auth()
-            raise TelemetryError(bind_refused(self.settings.endpoint, exc)) from None
+            raise TelemetryError(endpoints.telemetry_refused(self.settings.endpoint, exc)) from None
         self._socket = sock
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         return self.endpoint

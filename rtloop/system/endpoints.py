@@ -44,25 +44,11 @@ def holder(endpoint: str, timeout_ms: int = 300) -> str:
     run's control channel or an emulator that answers a status request there, else the
     listening process found in /proc (a run's companion by its command line), else "another
     process"."""
-    import msgpack
-    import zmq
-
-    sock: zmq.Socket = zmq.Context.instance().socket(zmq.REQ)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.setsockopt(zmq.MAXMSGSIZE, 1 << 16)
-    try:
-        sock.connect(endpoint)
-        sock.send(msgpack.packb({"op": "status"}))
-        if sock.poll(timeout_ms):
-            reply = msgpack.unpackb(sock.recv(), raw=False)
-            if isinstance(reply, dict) and reply.get("service") == CONTROL_SERVICE:
-                return "another rtloop run (its control channel answers there)"
-            if isinstance(reply, dict) and reply.get("service") == EMULATOR_SERVICE:
-                return "an rtloop emulator"
-    except (zmq.ZMQError, ValueError, msgpack.UnpackException):
-        pass
-    finally:
-        sock.close(0)
+    service = _status_service(endpoint, timeout_ms)
+    if service == CONTROL_SERVICE:
+        return "another rtloop run (its control channel answers there)"
+    if service == EMULATOR_SERVICE:
+        return "an rtloop emulator"
     pid = _listener(endpoint)
     if pid is None:
         return "another process"
@@ -75,6 +61,44 @@ def holder(endpoint: str, timeout_ms: int = 300) -> str:
         return f"another rtloop run (its companion process, pid {pid})"
     command = " ".join(" ".join(a.decode("utf-8", "replace") for a in argv).split())[:80]
     return f"another process (pid {pid}: {command})"
+
+
+# A ZeroMQ peer greets within a millisecond or so of the connection on this machine: a listener
+# silent this long is not one, and is not waited for the whole timeout.
+GREETING_MS = 100
+
+
+def _status_service(endpoint: str, timeout_ms: int) -> Any:
+    """The ``service`` of the reply to a status request at ``endpoint``, or None. Returns as soon
+    as the ZeroMQ handshake fails (a PUB, a CURVE server) or no ZeroMQ peer greets (a plain
+    socket), so that a refused bind is said at once."""
+    import msgpack
+    import zmq
+
+    sock: zmq.Socket = zmq.Context.instance().socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.MAXMSGSIZE, 1 << 16)
+    monitor = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED
+                                      | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+                                      | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+                                      | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+                                      | zmq.EVENT_DISCONNECTED)
+    try:
+        sock.connect(endpoint)
+        sock.send(msgpack.packb({"op": "status"}))
+        if not monitor.poll(min(GREETING_MS, timeout_ms)):
+            return None
+        event = int.from_bytes(monitor.recv_multipart()[0][:2], "little")
+        if event != zmq.EVENT_HANDSHAKE_SUCCEEDED or not sock.poll(timeout_ms):
+            return None
+        reply = msgpack.unpackb(sock.recv(), raw=False)
+        return reply.get("service") if isinstance(reply, dict) else None
+    except (zmq.ZMQError, ValueError, msgpack.UnpackException):
+        return None
+    finally:
+        sock.disable_monitor()
+        monitor.close(0)
+        sock.close(0)
 
 
 def _listener(endpoint: str) -> int | None:
@@ -127,3 +151,38 @@ def taken(message: str, endpoint: str, option: str, key: str) -> str:
         message += f"; held by {holder(endpoint)}"
     return (f"{message}; choose another with {option} ENDPOINT or {key} in the config "
             "(another port, or an ipc:// path)")
+
+
+def telemetry_refused(endpoint: str, exc: Exception) -> str:
+    """The one line of a telemetry endpoint that cannot be bound (exit 9)."""
+    return taken(f"cannot bind the telemetry endpoint {endpoint}: {exc}", endpoint,
+                 "--telemetry", "[telemetry] endpoint")
+
+
+def control_refused(endpoint: str, exc: Exception) -> str:
+    """The one line of a control channel's endpoint that cannot be bound (exit 9)."""
+    return taken(f"cannot open the control channel on {endpoint}: {exc}", endpoint,
+                 "--control", "[control] endpoint")
+
+
+def bind_error(endpoint: str) -> Exception | None:
+    """The error a bind of the ``tcp://`` ``endpoint`` meets now (in use, no such address), or
+    None: for a look before a run is set up, whose companion binds it for real. Other
+    endpoints are left to that bind (an ipc path is checked for its owner there)."""
+    if not endpoint.startswith("tcp://"):
+        return None
+    import zmq
+
+    context = zmq.Context()
+    try:
+        sock = context.socket(zmq.XPUB)
+        sock.setsockopt(zmq.LINGER, 0)
+        try:
+            sock.bind(endpoint)
+        except zmq.ZMQError as exc:
+            return exc
+        finally:
+            sock.close(0)
+    finally:
+        context.term()  # the listener is closed before the run binds
+    return None

@@ -46,6 +46,7 @@ import numpy as np
 
 from rtloop.core.safety import Plausibility
 from rtloop.errors import ConfigError, ExitCode, FaultError, RtloopError
+from rtloop.system import options
 
 LEVELS = (0.25, 0.5, 0.75, 1.0)  # fractions of --volts, each pulsed + then -
 GAIN_TOLERANCE = 0.05  # relative: a gain closer than this to the model's is "the same"
@@ -621,9 +622,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key (repeatable)")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), help="override run.clock")
-    parser.add_argument("--volts", type=float, default=Plan.volts,
+    parser.add_argument("--volts", type=options.number(float, 0.001, 1000.0), default=Plan.volts,
                         help="the largest pulse, V (default 1; at most the joint's vmax)")
-    parser.add_argument("--hold", type=float, default=Plan.hold,
+    parser.add_argument("--hold", type=options.number(float, 0.05, 60.0), default=Plan.hold,
                         help="seconds per pulse (default 1)")
     parser.add_argument("--joint", action="append", metavar="NAME",
                         help="measure only this joint (repeatable; default all)")
@@ -644,9 +645,6 @@ def main(args: argparse.Namespace) -> int:
     if args.clock:
         overrides.append(f'run.clock="{args.clock}"')
     config = load_config(args.config, overrides)
-    if not (0.0 < args.volts <= 1000.0) or not (0.05 <= args.hold <= 60.0):
-        raise ConfigError("command line", "--volts/--hold", "--volts must be > 0 and --hold "
-                                                            "0.05..60 s")
     plan = Plan(volts=args.volts, hold=args.hold)
     known = parse_known(args.known, [j.name for j in config.joints])
     try:

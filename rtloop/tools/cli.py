@@ -22,7 +22,8 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import rtloop  # noqa: E402
 from rtloop.errors import ConfigError, ExitCode  # noqa: E402
-from rtloop.system import endpoints  # noqa: E402
+from rtloop.runner import RING_SECONDS, RING_SECONDS_BOUNDS  # noqa: E402
+from rtloop.system import endpoints, options  # noqa: E402
 
 if TYPE_CHECKING:  # the schema (and the kinds it registers) only for the commands that load one
     from rtloop.config.schema import Config
@@ -120,19 +121,18 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None, described: st
         print(f"next: rtloop plot {log_path}")
 
 
-def _telemetry_taken(config: Any, telemetry: str | None) -> str | None:
-    """Why the run's telemetry endpoint (``--telemetry``, else an enabled ``[telemetry]``) cannot
-    be bound, if its tcp:// port is held now; None otherwise."""
-    from rtloop.runner.telemetry import TelemetryError, probe_tcp
+def _endpoint_refused(args: argparse.Namespace, overrides: list[str]) -> str | None:
+    """Why the run's telemetry or control endpoint cannot be bound, if its tcp:// port is held
+    now (read off ``[telemetry]``, ``[control]`` and the options alone); None otherwise."""
+    from rtloop.config.schema import load_endpoint_tables
+    from rtloop.system.endpoints import bind_error, control_refused, telemetry_refused
 
-    settings = config.telemetry
-    endpoint = telemetry or (settings.endpoint if settings.enabled else None)
-    if not endpoint:
-        return None
-    try:
-        probe_tcp(endpoint)
-    except TelemetryError as exc:
-        return str(exc)
+    telemetry, control = load_endpoint_tables(args.config, overrides)
+    for endpoint, refused in ((telemetry.endpoint_for(args.telemetry), telemetry_refused),
+                              (control.endpoint_for(args.control), control_refused)):
+        exc = bind_error(endpoint) if endpoint else None
+        if endpoint and exc:
+            return refused(endpoint, exc)
     return None
 
 
@@ -142,14 +142,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"run.clock={json.dumps(args.clock)}")
     if args.duration is not None:
         overrides.append(f"run.duration={args.duration!r}")
-    from rtloop.config.schema import load_config
-
-    config = load_config(args.config, overrides)  # a bad config is said first (exit 2)
-    refused = _telemetry_taken(config, args.telemetry)
-    if refused:  # said before the run's set-up (its companion would find it late)
+    # A port another process holds is said first, before the rest of the config is checked
+    # and the controllers are designed (its companion would find it only after the set-up);
+    # a bad [telemetry] or [control] table or override is a config error here (exit 2).
+    refused = _endpoint_refused(args, overrides)
+    if refused:
         print(f"rtloop: {refused}; not starting (exit {int(ExitCode.ENDPOINT)})",
               file=sys.stderr)
         return int(ExitCode.ENDPOINT)
+    from rtloop.config.schema import load_config
+
+    config = load_config(args.config, overrides)
     from rtloop.runner.session import RunSession, SessionOptions, StartError
 
     log_path = None if args.no_log else _log_path(config, args.out, args.log)
@@ -502,13 +505,15 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                      help="override any config key, e.g. --set plant.kind=arm (repeatable)")
     run.add_argument("--summary", metavar="FILE.json", help="write the JSON summary here")
     run.add_argument("--control", nargs="?", const=True, metavar="ENDPOINT",
+                     type=options.endpoint,
                      help=f"open the run-time tuning channel (default {endpoints.CONTROL})")
-    run.add_argument("--telemetry", nargs="?", const=endpoints.TELEMETRY,
+    run.add_argument("--telemetry", nargs="?", const=endpoints.TELEMETRY, type=options.endpoint,
                      metavar="ENDPOINT", help="publish every tick on ZeroMQ (default "
                      f"{endpoints.TELEMETRY}; also [telemetry] in the config)")
     run.add_argument("--plot", action="store_true",
                      help="write the paper's figures of the run log at the end")
-    run.add_argument("--ring-seconds", type=float, default=10.0, metavar="S",
+    run.add_argument("--ring-seconds", type=options.number(float, *RING_SECONDS_BOUNDS),
+                     default=RING_SECONDS, metavar="S",
                      help="seconds of ticks the ring to the companion process (run log, "
                      "telemetry) holds before the run stops with exit 8 (default 10)")
     run.set_defaults(func=cmd_run)
@@ -522,10 +527,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             c.add_argument("key", help="e.g. joints.joint1.controller.rac.mu_integral")
         if name == "set":
             c.add_argument("value", help="TOML, e.g. 1.5, '[64, 16]', '{kind=\"hold\"}'")
-        c.add_argument("--endpoint", default=endpoints.CONTROL,
+        c.add_argument("--endpoint", default=endpoints.CONTROL, type=options.endpoint,
                        help=f"the run's control channel (default {endpoints.CONTROL}, as "
                             "`rtloop run --control`)")
-        c.add_argument("--timeout", type=int, default=2000,
+        c.add_argument("--timeout", type=options.number(int, 1, 3_600_000), default=2000,
                        help="ms to wait for the answer; exit 3 without one (default 2000)")
         _add_curve_client_options(c)
         c.set_defaults(func=cmd_control)
@@ -552,10 +557,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                       help="a case: the first config with these overrides (repeatable)")
     comp.add_argument("--sweep", action="append", metavar="KEY=V1,V2,...",
                       help="sweep a key over values; several sweeps make a grid")
-    comp.add_argument("--jobs", type=int, help="parallel runs (default: all cores)")
+    comp.add_argument("--jobs", type=options.number(int, 1, 1024),
+                      help="parallel runs (default: all cores)")
     comp.add_argument("--cluster", metavar="ADDRESS",
                       help="run the cases on a Dask cluster (optional extra 'cluster')")
-    comp.add_argument("--band", type=float, default=0.02,
+    comp.add_argument("--band", type=options.number(float, 1e-9, 100.0), default=0.02,
                       help="settling band in rad (default 0.02)")
     comp.add_argument("--out", metavar="FIG.png", help="write the comparison figure")
     comp.add_argument("--json", metavar="FILE", help="write the figures as JSON")
@@ -589,12 +595,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     identify.set_defaults(func=cmd_identify)
     watch = sub.add_parser("watch", help="live view of a run's telemetry (or serve it to "
                                          "Foxglove)")
-    watch.add_argument("endpoint", nargs="?", default=endpoints.TELEMETRY,
+    watch.add_argument("endpoint", nargs="?", default=endpoints.TELEMETRY, type=options.endpoint,
                        help=f"the publisher's endpoint (default {endpoints.TELEMETRY})")
     watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")
-    watch.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    watch.add_argument("--count", type=options.number(int, 1, 10**12), metavar="N",
+                       help="stop after N messages")
     watch.add_argument("--foxglove", nargs="?", const="ws://127.0.0.1:8765", metavar="URL",
                        help="also serve the run to Foxglove over its WebSocket protocol "
                             "(default ws://127.0.0.1:8765; optional extra 'foxglove')")

@@ -15,6 +15,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from rtloop.system import options
 from rtloop.wire import cia402 as co
 from rtloop.wire.dbc_file import write_dbc
 
@@ -84,8 +85,8 @@ def dbc_text(node_ids: Sequence[int], mode: int = co.CYCLIC_SYNCHRONOUS_VELOCITY
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m rtloop.wire.cia402_dbc",
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("--id", type=int, action="append", required=True, metavar="N",
-                        dest="ids", help="a drive's node id, 1..127 (repeatable)")
+    parser.add_argument("--id", type=options.number(int, 1, 127), action="append", required=True,
+                        metavar="N", dest="ids", help="a drive's node id, 1..127 (repeatable)")
     parser.add_argument("--mode", choices=sorted(MODE_NAMES), default="csv")
     parser.add_argument("--out", metavar="FILE.dbc", help="where to write it (- for stdout)")
     args = parser.parse_args(argv)

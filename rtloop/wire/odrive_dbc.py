@@ -17,6 +17,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from rtloop.system import options
 from rtloop.wire import odrive as od
 from rtloop.wire.dbc_file import write_dbc
 
@@ -107,8 +108,8 @@ def dbc_text(node_ids: Sequence[int]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m rtloop.wire.odrive_dbc",
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("--id", type=int, action="append", required=True, metavar="N",
-                        dest="ids", help="an axis's node id, 0..63 (repeatable)")
+    parser.add_argument("--id", type=options.number(int, 0, 63), action="append", required=True,
+                        metavar="N", dest="ids", help="an axis's node id, 0..63 (repeatable)")
     parser.add_argument("--out", metavar="FILE.dbc", help="where to write it (- for stdout)")
     args = parser.parse_args(argv)
     return write_dbc(lambda: dbc_text(args.ids), args.out, "odrive", args.ids, "odrive_dbc")

@@ -19,6 +19,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from rtloop.system import options
 from rtloop.wire import vesc
 from rtloop.wire.dbc_file import write_dbc
 
@@ -115,9 +116,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--id", type=int, action="append", required=True, metavar="N",
-                        dest="ids", help="a drive's controller id, 0..254 (repeatable)")
-    parser.add_argument("--host-id", type=int, default=vesc.CanLink.host_id,
+    parser.add_argument("--id", type=options.number(int, 0, 254), action="append", required=True,
+                        metavar="N", dest="ids",
+                        help="a drive's controller id, 0..254 (repeatable)")
+    parser.add_argument("--host-id", type=options.number(int, 0, 255),
+                        default=vesc.CanLink.host_id,
                         help="the host's id in PING frames (default %(default)s, [driver.can] "
                              "host_id)")
     parser.add_argument("--out", metavar="FILE.dbc",
