@@ -154,36 +154,30 @@ def test_a_taken_port_says_what_holds_it_and_how_to_choose_another(control_endpo
     assert "choose another with --telemetry ENDPOINT or [telemetry] endpoint" in err
 
 
-def test_a_taken_port_is_said_before_the_rest_of_the_config_is_checked(tmp_path, capsys):
-    """The run's endpoints are looked at first, from [telemetry], [control] and the options
-    alone: a taken port is exit 9 even when a joint's table is wrong (the controllers are not
-    designed for nothing), while a bad [telemetry] or [control] value is exit 2 before any
-    port is tried."""
+def test_a_taken_port_is_said_after_the_config_check_without_the_design(capsys):
+    """The run's endpoints are looked at first, from [telemetry], [control] and the options;
+    a taken port is exit 9 once the config is checked (a bad config is exit 2 first, whatever
+    the port), without the controllers' design (a plugin's design that fails is left for the
+    run that can start to find)."""
     busy = zmq.Context.instance().socket(zmq.PUB)
     busy.setsockopt(zmq.LINGER, 0)
     busy.bind("tcp://127.0.0.1:*")
     taken = busy.getsockopt_string(zmq.LAST_ENDPOINT)
+    ways = (["--telemetry", taken], ["--control", taken],
+            ["--set", f"telemetry.endpoint={json.dumps(taken)}", "--set", "telemetry.enabled=true"],
+            ["--set", f"control.endpoint={json.dumps(taken)}", "--set", "control.enabled=true"])
     try:
-        bad_joint = ["--set", "joints.joint1.controller.rac.K=[1.0]"]
-        for option in (["--telemetry", taken], ["--control", taken],
-                       ["--set", f"telemetry.endpoint={json.dumps(taken)}",
-                        "--set", "telemetry.enabled=true"],
-                       ["--set", f"control.endpoint={json.dumps(taken)}",
-                        "--set", "control.enabled=true"]):
-            code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", *bad_joint, *option])
+        for way in ways:
+            code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", *way])
             err = capsys.readouterr().err
             assert code == ExitCode.ENDPOINT, err
             assert f"{taken}: Address already in use" in err and "not starting" in err
-        for key in ("telemetry.decimation=0", "control.endpoint=\"udp://x\"",
-                    "telemetry.nonsense=1"):
-            code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", "--telemetry", taken,
-                         "--set", key])
-            err = capsys.readouterr().err
-            assert code == ExitCode.CONFIG and key.split("=")[0] in err, err
-        # with the port free the same bad joint is the config error it is
-        code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", *bad_joint])
-        assert code == ExitCode.CONFIG and "joints.joint1.controller.rac.K" in \
-            capsys.readouterr().err
+        for key in ("joints.joint1.controller.rac.K=[1.0]", "telemetry.decimation=0",
+                    'control.endpoint="udp://x"', "telemetry.nonsense=1", "run.period=-1"):
+            for way in ways[:2]:
+                code = main(["run", str(STEP), *OFFLINE_ARGS, "--no-log", *way, "--set", key])
+                err = capsys.readouterr().err
+                assert code == ExitCode.CONFIG and key.split("=")[0] in err, err
     finally:
         busy.close(0)
 

@@ -11,7 +11,10 @@ installed plugins (entry-point group ``rtloop.controllers``) and import paths
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
+from collections.abc import Iterator
 from dataclasses import MISSING, dataclass
 from typing import Any
 
@@ -22,7 +25,21 @@ from rtloop.settings.registry import CONTROLLERS, KindError
 
 __all__ = ["Controller", "ControllerSettings", "JointsController", "RigControllerSettings",
            "across_joints", "make_controller", "make_rig_controller", "parse_controller",
-           "parse_rig_controller"]
+           "parse_rig_controller", "without_design"]
+
+_designing = contextvars.ContextVar("designing", default=True)
+
+
+@contextlib.contextmanager
+def without_design() -> Iterator[None]:
+    """Inside, a config is validated without the controllers' design (``encode``: the ZOH of
+    the RAC's models, scipy): for a look at a config before a run that will not start (its
+    port is taken), which finds every error but a design that overflows."""
+    token = _designing.set(False)
+    try:
+        yield
+    finally:
+        _designing.reset(token)
 
 
 def across_joints(kind: str) -> bool:
@@ -74,6 +91,8 @@ def _parse(s: Section, period: float, declared: type, joints: int | None) -> tup
     kind, params = CONTROLLERS.choose(s, declared, period)
     s.finish()
     cls = CONTROLLERS.load(kind)
+    if not _designing.get():
+        return kind, params
     with CONTROLLERS.guard(cls, s, cls.kind, "its design (encode)"):
         numbers = [float(x) for x in cls.encode(params, period)]
     # The design (ZOH, ...) of extreme but finite values can still overflow: refuse it here,

@@ -142,16 +142,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"run.clock={json.dumps(args.clock)}")
     if args.duration is not None:
         overrides.append(f"run.duration={args.duration!r}")
-    # A port another process holds is said first, before the rest of the config is checked
-    # and the controllers are designed (its companion would find it only after the set-up);
-    # a bad [telemetry] or [control] table or override is a config error here (exit 2).
+    from rtloop.config.schema import load_config
+
+    # A port another process holds is found first (its companion would find it only after the
+    # set-up) and said at once: after the config's check (a bad config is exit 2 first) but
+    # without the controllers' design, which a run that does not start has no use for.
     refused = _endpoint_refused(args, overrides)
     if refused:
+        from rtloop.control import without_design
+
+        with without_design():
+            load_config(args.config, overrides)
         print(f"rtloop: {refused}; not starting (exit {int(ExitCode.ENDPOINT)})",
               file=sys.stderr)
         return int(ExitCode.ENDPOINT)
-    from rtloop.config.schema import load_config
-
     config = load_config(args.config, overrides)
     from rtloop.runner.session import RunSession, SessionOptions, StartError
 
