@@ -6,6 +6,7 @@ C program compares), the ratio, met or not.
     sudo python bench/goals.py --seconds 5     # a short trial (~2 min)
     sudo python bench/goals.py --json out.json
     sudo python bench/goals.py --install       # apt-get install rt-tests stress-ng if missing
+    sudo python bench/goals.py --seconds 600 --long --only loaded   # the long loaded run, 30 min
 
 In order, on one CPU (the last one; ``--cpu``) at SCHED_FIFO 80, with the other processes'
 threads moved off that CPU while each measurement runs (``[run.realtime] isolate`` for rtloop,
@@ -27,8 +28,9 @@ the same code around cyclictest, so both see the same machine; ``--no-isolate``:
 
 With ``--stress`` given (or ``--long``), the loaded measurements also take the full RAC tick
 through the emulator under the load, and the rows add p99.99 and max of the clock and of the
-tick against cyclictest's p99.99 and max under the same load (``--seconds 600 --long``: the
-long loaded run; LinuxCNC's latency test asks for hours).
+tick against cyclictest's p99.99 and max under the same load (``--seconds 600 --long --only
+loaded``: the long loaded run, 30 min; LinuxCNC's latency test asks for hours). ``--only PART``
+measures only that part of the table (repeatable).
 
 Every realtime run has the stall probe on (``[run.realtime] stall_us`` 1000 us): each stall's
 cause is counted under the table (the VM's, the kernel's, another process's, ours). `uptime`
@@ -151,12 +153,16 @@ def lockstep_rows(table: Table, repeat: int) -> None:
 
     with contextlib.redirect_stdout(io.StringIO()):
         best = lockstep.measure(ROOT, repeat)
-    for name, goal in (("identified", 300), ("arm, 1 link", 100), ("arm, 2 links", 100)):
+    for name, goal in (("identified", 600), ("arm, 1 link", 200), ("arm, 2 links", 200)):
         wall, cpu = best[f"{name}|no log"]
         table.add(f"lockstep, {name}: >= {goal}x real time (best of {repeat}, no log)",
                   20.0 / wall, "x", goal, "the goal", 20.0 / wall >= goal)
         table.notes.append(f"lockstep {name}: {20.0 / wall:.0f}x on wall time, "
                            f"{20.0 / cpu:.0f}x on the process's CPU time")
+
+
+# The parts of the table, in order: 1, 2, 3-4c, 5 and 6 of the module's docstring.
+PARTS = ("idle", "loaded", "rates", "joints", "lockstep")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,8 +188,12 @@ def main(argv: list[str] | None = None) -> int:
                              "by the same code)")
     parser.add_argument("--long", action="store_true",
                         help="the loaded measurements take the full RAC tick too (p99.99, max)")
+    parser.add_argument("--only", action="append", choices=PARTS, metavar="PART",
+                        help=f"measure only this part (repeatable; {', '.join(PARTS)}; "
+                             "default all)")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = parser.parse_args(argv)
+    parts = set(args.only or PARTS)
     sys.stdout.reconfigure(line_buffering=True)  # the progress lines as they happen, piped too
 
     missing = [f"{tool} (package {package})" for tool, package in TOOLS
@@ -212,7 +222,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"before: {uptime()}")
     print(f"{args.seconds:g} s per realtime measurement, cpu {cpu}, SCHED_FIFO {args.priority}")
     table = Table()
-    jargs = argparse.Namespace(stress=args.stress)
     realtime = jitter.RealtimeSettings(priority=args.priority, cpu=cpu, busy_wait_us=250.0,
                                        stall_us=1000.0, isolate=args.isolate)
     base = [f"run.realtime.priority={args.priority}", f"run.realtime.cpu={cpu}",
@@ -221,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
           "rtloop and cyclictest run (--no-isolate)")
     s = args.seconds
     figures: dict[str, Any] = {}
+    ct: dict[str, Any] = {}
 
     def cyclictest(period_us: int) -> dict[str, Any]:
         return jitter.run_cyclictest(s, period_us, args.priority, cpu, args.isolate)
@@ -231,13 +241,38 @@ def main(argv: list[str] | None = None) -> int:
         trace.explain(out.get("stalls"), round(period * 1e9))
         return out
 
-    print("1. idle, 5 ms: cyclictest, the rtloop clock")
-    figures["idle_cyclictest"] = ct = cyclictest(5000)
-    figures["idle_clock"] = rt = traced(0.005, jitter.run_rtloop_clock, s, 0.005, realtime)
-    clock_rows(table, "idle", ct, rt, s)
+    if "idle" in parts or "rates" in parts:  # the rates' baseline too
+        print("1. idle, 5 ms: cyclictest, the rtloop clock")
+        figures["idle_cyclictest"] = ct = cyclictest(5000)
+    if "idle" in parts:
+        figures["idle_clock"] = rt = traced(0.005, jitter.run_rtloop_clock, s, 0.005, realtime)
+        clock_rows(table, "idle", ct, rt, s)
+    if "loaded" in parts:
+        loaded_rows(table, figures, args, jitter, cyclictest, traced, realtime, base)
+    if "rates" in parts:
+        rates_rows(table, figures, ct, jitter, cyclictest, traced, base, s)
+    try:  # the figures so far are printed whatever happens to the last two
+        if "joints" in parts:
+            print("5. the cost of a joint (bench/joints.py, realtime 5 ms)")
+            joints_rows(table, args.joint_seconds, args.priority, cpu, args.isolate)
+        if "lockstep" in parts:
+            print("6. lockstep throughput (bench/lockstep.py)")
+            lockstep_rows(table, 3)
+    finally:
+        table.print()
+    print(f"\nafter: {uptime()}  ({(time.monotonic() - started) / 60:.1f} min)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": table.rows, "notes": table.notes,
+                                               "figures": figures}, indent=2, default=str))
+    return 0
 
+
+def loaded_rows(table: Table, figures: dict[str, Any], args: argparse.Namespace, jitter: Any,
+                cyclictest: Any, traced: Any, realtime: Any, base: list[str]) -> None:
+    """2: the clock (and with --long the RAC tick) under stress-ng, against cyclictest's."""
+    s = args.seconds
     print("2. loaded (stress-ng on the other CPUs), 5 ms: cyclictest, the rtloop clock")
-    load = jitter.start_load(jargs, cpu)
+    load = jitter.start_load(argparse.Namespace(stress=args.stress), realtime.cpu)
     try:
         figures["loaded_cyclictest"] = lct = cyclictest(5000)
         figures["loaded_clock"] = lrt = traced(0.005, jitter.run_rtloop_clock, s, 0.005,
@@ -266,6 +301,10 @@ def main(argv: list[str] | None = None) -> int:
                   jitter.late_beyond(lct, 5000 - tick["p50"]), "cyclictest", None)
         table.notes.append(causes("loaded RAC through the emulator, 5 ms", ltick))
 
+
+def rates_rows(table: Table, figures: dict[str, Any], ct: dict[str, Any], jitter: Any,
+               cyclictest: Any, traced: Any, base: list[str], s: float) -> None:
+    """3-4c: the RAC tick through the emulator at 5 ms, 1 kHz, 2 kHz; 7 joints at 1 kHz."""
     print("3. the RAC tick through the emulator process, 5 ms")
     figures["rac_emulator_5ms"] = t5 = traced(0.005, rac, jitter, s, [*base, "run.period=0.005"])
     table.add(f"RAC tick through the emulator, 5 ms, {s:g} s: p99 < 250 us",
@@ -314,19 +353,6 @@ def main(argv: list[str] | None = None) -> int:
                            f" us, p99 per phase {phases} us; {t['ticks']} ticks, "
                            f"{t['missed']} missed" + (f", EXIT {t['exit_code']}"
                                                       if t.get("exit_code") else ""))
-
-    try:  # the figures so far are printed whatever happens to the last two
-        print("5. the cost of a joint (bench/joints.py, realtime 5 ms)")
-        joints_rows(table, args.joint_seconds, args.priority, cpu, args.isolate)
-        print("6. lockstep throughput (bench/lockstep.py)")
-        lockstep_rows(table, 3)
-    finally:
-        table.print()
-    print(f"\nafter: {uptime()}  ({(time.monotonic() - started) / 60:.1f} min)")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"rows": table.rows, "notes": table.notes,
-                                               "figures": figures}, indent=2, default=str))
-    return 0
 
 
 if __name__ == "__main__":
