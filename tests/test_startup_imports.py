@@ -53,3 +53,18 @@ def test_the_control_commands_against_no_run_import_neither(command, tmp_path):
 @pytest.mark.parametrize("command", ["run", "bringup", "dbc", "emulator", "watch"])
 def test_a_commands_help_imports_neither(command):
     assert heavy(imported(["-m", "rtloop.tools.cli", command, "--help"], 0)) == []
+
+
+def test_a_taken_port_is_refused_without_designing_the_controllers():
+    """The refusal of a taken telemetry port (exit 9) checks the config but designs nothing:
+    no scipy (the RAC's ZOH), so it is said at once."""
+    import socket
+
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        taken = f"tcp://127.0.0.1:{listener.getsockname()[1]}"
+        modules = imported(["-m", "rtloop.tools.cli", "run", "configs/step.toml", "--no-log",
+                            "--telemetry", taken], ExitCode.ENDPOINT)
+    assert heavy(modules) == []
+    assert "rtloop.config.schema" in modules  # the config was checked all the same
