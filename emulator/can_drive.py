@@ -57,6 +57,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from emulator.bus_drives import BusDrives, check_joint_tables
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import Section, declared_keys, read_settings, setting
 from rtloop.wire import vesc
@@ -163,12 +164,8 @@ def parse_emulator_can(data: dict, file: str, joints: Sequence[str],
     params = parse_drive(s)
     js = s.section("joints")
     setups = [parse_setup(js.section(name), believed[name]) for name in joints]
-    extra = [n for n in js.data if n not in joints]
-    if extra:
-        raise js.error(extra[0], f"no such joint (the joints are {', '.join(joints)})")
-    ids = [d.mount.controller_id for d in setups]
-    if len(set(ids)) != len(ids):
-        raise js.error("", f"two drives share a controller id ({ids})")
+    check_joint_tables(js, joints, [d.mount.controller_id for d in setups],
+                       "two drives share a controller id")
     s.finish()
     return params, setups
 
@@ -296,7 +293,7 @@ class _StatusGroup:
         return self.mask != 0 and t >= self.sent * self.interval - 1e-9
 
 
-class CanDriveEmulator:
+class CanDriveEmulator(BusDrives):
     """The drives of ``setups`` on ``bus`` (one per plant joint, in order) driving ``plant``.
 
     ``period`` set: lockstep (see the module docstring); ``None``: the drives' time is moved by
@@ -307,31 +304,17 @@ class CanDriveEmulator:
 
     def __init__(self, bus: can.BusABC, plant, setups: Sequence[DriveSetup | vesc.Mounting],
                  params: DriveParams, physics_step: float, period: float | None = None) -> None:
-        import can
-
-        if len(setups) != plant.dof:
-            raise ValueError(f"{len(setups)} drives for a plant of {plant.dof} joints")
-        self._message, self._send_errors = can.Message, (can.CanError, OSError)
+        super().__init__(bus, plant, len(setups), "drives", physics_step, period,
+                         extended_id=True)
         drive_setups = [s if isinstance(s, DriveSetup) else DriveSetup(s) for s in setups]
-        self.bus = bus
-        self.plant = plant
         self.params = params
-        self.h = physics_step
-        self.period = period
-        self.substeps = round(period / physics_step) if period is not None else 0
         self.drives = [_Drive(j, s) for j, s in enumerate(drive_setups)]
         self._by_id = {d.mount.controller_id: d for d in self.drives}
         self.stats = {"frames_in": 0, "frames_out": 0, "commands": 0, "pings": 0,
                       "foreign": 0, "unknown": 0, "malformed": 0, "unsupported": 0,
                       "timeouts": 0, "send_errors": 0, "runs": 0, "refused_runs": 0, "busy": 0}
-        self.wall_clock: Callable[[], float] = time.monotonic  # injectable, for tests
         self._last_command_wall = -math.inf  # wall_clock() of the last SET_* frame
-        self._t0 = 0.0  # realtime: the wall clock at drive time 0
         self._restart()
-
-    @property
-    def lockstep(self) -> bool:
-        return self.period is not None
 
     @property
     def clock(self) -> str:
@@ -339,21 +322,17 @@ class CanDriveEmulator:
 
     def applied_voltages(self) -> list[float]:
         """The voltages (plant side) of the last physics step."""
-        return list(self._voltages)
+        return list(self.voltages)
 
     def _restart(self) -> None:
         """Power-on at rest: the plant's initial state, drive time 0, the counters at boot."""
-        self.plant.reset()
-        self.time = 0.0
-        self.steps = 0  # physics steps done
-        self._voltages = [0.0] * self.plant.dof
+        super()._restart()
         p = self.params
         self._groups = [_StatusGroup(p.status_msgs_r1, p.status_rate_1_hz),
                         _StatusGroup(p.status_msgs_r2, p.status_rate_2_hz)]
         for d in self.drives:
             d.reset()
             d.position.boot(self.plant.positions[d.joint])
-        self._t0 = self.wall_clock()
         self._send_due_status()  # the status threads' set at time 0
 
     # ------------------------------------------------------------------ frames in
@@ -426,9 +405,7 @@ class CanDriveEmulator:
         if self.lockstep and all(d.commanded for d in self.drives):
             for d in self.drives:
                 d.commanded = False
-            for _ in range(self.substeps):
-                self._physics_step()
-                self._send_due_status()
+            self._step_period()
 
     # ------------------------------------------------------------------ time
 
@@ -441,22 +418,18 @@ class CanDriveEmulator:
             if d.mode != OFF and now - d.last_command_wall > limit:
                 d.mode = OFF
                 d.duty_now = 0.0
-                self._voltages[j] = 0.0
+                self.voltages[j] = 0.0
                 self.stats["timeouts"] += 1
 
     def advance_to(self, t: float) -> None:
         """Realtime: integrate up to drive time ``t`` in physics steps, status sets when due."""
-        h = self.h
         self._send_due_status()
-        while self.time + h <= t + 1e-12:
-            self._physics_step()
-            self._send_due_status()
+        super().advance_to(t)
 
-    def _physics_step(self) -> None:
+    def _control(self, h: float) -> None:
         p = self.params
-        plant = self.plant
-        currents = getattr(plant, "currents", None)
-        voltages = self._voltages
+        currents = getattr(self.plant, "currents", None)
+        voltages = self.voltages
         for j, d in enumerate(self.drives):
             if d.mode != OFF and self.time - d.last_command > p.timeout_ms * 1e-3:
                 d.mode = OFF  # the firmware's timeout: release the motor until the next command
@@ -471,9 +444,9 @@ class CanDriveEmulator:
             else:
                 d.duty_now = 0.0
             voltages[j] = d.mount.sign * d.duty_now * p.v_in
-        plant.step(voltages, self.h)
-        self.steps += 1
-        self.time = self.steps * self.h
+
+    def _stepped(self, h: float) -> None:
+        self._send_due_status()
 
     def next_status_due(self) -> float:
         """Drive time of the next status set (a group that sends nothing is never due; with
@@ -512,29 +485,13 @@ class CanDriveEmulator:
                 data = bytes(8)
             self._send(vesc.frame_id(packet, cid), data)
 
-    def _send(self, arbitration_id: int, data: bytes) -> None:
-        try:
-            self.bus.send(self._message(arbitration_id=arbitration_id, data=data,
-                                        is_extended_id=True))
-            self.stats["frames_out"] += 1
-        except self._send_errors:
-            self.stats["send_errors"] += 1
-
     # ------------------------------------------------------------------ running
-
-    def receive(self, timeout: float = 0.0) -> int:
-        """Handle every frame waiting on the bus (the first within ``timeout``); how many."""
-        n = 0
-        msg = self.bus.recv(timeout)
-        while msg is not None:
-            self.handle(msg)
-            n += 1
-            msg = self.bus.recv(0.0)
-        return n
 
     def run(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> None:
         """Serve until ``stop`` is set: lockstep, frames drive time; realtime, the wall clock
-        (restarted at each run's hello)."""
+        (restarted at each run's hello). Not :meth:`BusDrives.run`'s loop: the firmware has no
+        slip, its bus waits until the next status set, and in lockstep the wall clock serves
+        only the command timeout (:meth:`expire_commands`)."""
         if self.lockstep:
             wake = min(0.1, self.params.timeout_ms * 1e-3 / 5)
             while not stop.is_set():

@@ -56,8 +56,6 @@ rest, as a power cycle of the bench would; with a power stage on, only the drive
 from __future__ import annotations
 
 import math
-import threading
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -66,6 +64,7 @@ import can
 import canopen
 from canopen import objectdictionary as od_types
 
+from emulator.bus_drives import BusDrives, check_joint_tables
 from emulator.plant import Motor, Plant, motors
 from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.wire import cia402 as co
@@ -74,8 +73,6 @@ EDS = "cia402.eds"  # package data of rtloop.wire
 
 POWER_ON = (co.SWITCHED_ON, co.OPERATION_ENABLED, co.QUICK_STOP_ACTIVE, co.FAULT_REACTION_ACTIVE)
 STANDSTILL = 0.1  # rad/s at the motor: a ramp to zero has stopped the motor
-CATCH_UP = 0.01  # s of physics between two frames at most (realtime)
-MAX_LAG = 0.05  # s the drive time may fall behind the wall clock before it slips
 
 
 @dataclass(frozen=True)
@@ -121,12 +118,7 @@ def parse_drives(s: Section, joints: Sequence[str]) -> tuple[DriveParams, list[D
         j = js.section(name)
         setups.append(read_settings(DriveSetup, j, adjust={"node_id": {"default": i + 1}}))
         j.finish()
-    extra = [n for n in js.data if n not in joints]
-    if extra:
-        raise js.error(extra[0], f"no such joint (the joints are {', '.join(joints)})")
-    ids = [d.node_id for d in setups]
-    if len(set(ids)) != len(ids):
-        raise js.error("", f"two drives share a node id ({ids})")
+    check_joint_tables(js, joints, [d.node_id for d in setups], "two drives share a node id")
     params = read_settings(DriveParams, s)
     s.finish()
     return params, setups
@@ -837,7 +829,7 @@ class Cia402Drive:
 # ---------------------------------------------------------------------------- the rig
 
 
-class Cia402Emulator:
+class Cia402Emulator(BusDrives):
     """The drives of ``setups`` on ``bus`` (one per plant joint, in order) driving ``plant``.
 
     ``period`` set: lockstep (each SYNC one period); ``None``: realtime, time moved by
@@ -846,37 +838,22 @@ class Cia402Emulator:
 
     def __init__(self, bus: can.BusABC, plant: Plant, setups: Sequence[DriveSetup],
                  params: DriveParams, physics_step: float, period: float | None = None) -> None:
-        if len(setups) != plant.dof:
-            raise ValueError(f"{len(setups)} drives for a plant of {plant.dof} joints")
-        self.bus = bus
-        self.plant = plant
+        super().__init__(bus, plant, len(setups), "drives", physics_step, period,
+                         extended_id=False)
         self.params = params
-        self.h = physics_step
-        self.period = period
-        self.substeps = round(period / physics_step) if period is not None else 0
         self.stats = {"frames_in": 0, "frames_out": 0, "sdo": 0, "aborts": 0, "syncs": 0,
                       "rpdos": 0, "tpdos": 0, "emcys": 0, "heartbeats": 0, "nmt": 0,
                       "foreign": 0, "malformed": 0, "rejected": 0, "send_errors": 0,
                       "restarts": 0, "slips": 0}
-        self.wall_clock: Callable[[], float] = time.monotonic
         self.drives = [Cia402Drive(s, params, m, self._send, self.stats)
                        for s, m in zip(setups, motors(plant))]
         self._by_id = {d.node_id: d for d in self.drives}
         for d in self.drives:
             d.lockstep = self.lockstep
-        self._t0 = 0.0
         self._restart()
 
-    @property
-    def lockstep(self) -> bool:
-        return self.period is not None
-
     def _restart(self) -> None:
-        self.plant.reset()
-        self.time = 0.0
-        self.steps = 0
-        self.voltages = [0.0] * self.plant.dof
-        self._t0 = self.wall_clock()
+        super()._restart()
         self._update_drives()
 
     def _update_drives(self, h: float | None = None) -> None:
@@ -946,8 +923,7 @@ class Cia402Emulator:
         for d in self.drives:
             d.sync_received()
         if self.lockstep:
-            for _ in range(self.substeps):
-                self._physics_step()
+            self._step_period()
         for d in self.drives:
             d.sync_transmit()
 
@@ -967,66 +943,17 @@ class Cia402Emulator:
 
     # ------------------------------------------------------------------ time
 
-    def advance_to(self, t: float) -> None:
-        """Realtime: integrate up to drive time ``t`` in physics steps."""
-        while self.time + self.h <= t + 1e-12:
-            self._physics_step()
-
-    def _physics_step(self) -> None:
-        h = self.h
+    def _control(self, h: float) -> None:
         for j, d in enumerate(self.drives):
             self.voltages[j] = d.control(h)
-        self.plant.step(self.voltages, h)
-        self.steps += 1
-        self.time = self.steps * h
+
+    def _stepped(self, h: float) -> None:
         self._update_drives(h)
 
     def service(self) -> None:
         wall = self.wall_clock()
         for d in self.drives:
             d.service(wall)
-
-    # ------------------------------------------------------------------ frames out
-
-    def _send(self, can_id: int, data: bytes) -> None:
-        try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-            self.stats["frames_out"] += 1
-        except (can.CanError, OSError):
-            self.stats["send_errors"] += 1
-
-    # ------------------------------------------------------------------ running
-
-    def receive(self, timeout: float = 0.0) -> int:
-        """Handle every frame waiting on the bus (the first within ``timeout``); how many."""
-        n = 0
-        msg = self.bus.recv(timeout)
-        while msg is not None:
-            self.handle(msg)
-            n += 1
-            msg = self.bus.recv(0.0)
-        return n
-
-    def run(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> None:
-        """Serve until ``stop`` is set: lockstep, SYNCs drive time; realtime, the wall clock.
-
-        Realtime on a machine too busy to keep up: the plant catches up at most
-        ``CATCH_UP`` s between two frames (the frames are answered in time), and a drive time
-        more than ``MAX_LAG`` s behind the wall clock slips to it (counted in ``slips``)."""
-        self.wall_clock = clock
-        self._t0 = clock()
-        while not stop.is_set():
-            msg = self.bus.recv(0.001)
-            if not self.lockstep:
-                now = clock() - self._t0
-                if now - self.time > MAX_LAG:
-                    self._t0 += now - self.time - self.h
-                    self.stats["slips"] += 1
-                    now = clock() - self._t0
-                self.advance_to(min(now, self.time + CATCH_UP))
-            if msg is not None:
-                self.handle(msg)
-            self.service()
 
 
 # ---------------------------------------------------------------------------- SDO

@@ -41,19 +41,16 @@ emulator's convention for a run from rest, as a power cycle of the bench would).
 from __future__ import annotations
 
 import math
-import threading
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import can
 
+from emulator.bus_drives import BusDrives, check_joint_tables
 from emulator.plant import Motor, Plant, motors
 from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.wire import odrive as od
 
-CATCH_UP = 0.01  # s of physics between two frames at most (realtime)
-MAX_LAG = 0.05  # s the drive time may fall behind the wall clock before it slips
 SETPOINTS = (od.SET_INPUT_POS, od.SET_INPUT_VEL, od.SET_INPUT_TORQUE)
 
 
@@ -104,12 +101,7 @@ def parse_axes(s: Section, joints: Sequence[str]) -> tuple[OdriveParams, list[Ax
         j = js.section(name)
         setups.append(read_settings(AxisSetup, j, adjust={"node_id": {"default": i}}))
         j.finish()
-    extra = [n for n in js.data if n not in joints]
-    if extra:
-        raise js.error(extra[0], f"no such joint (the joints are {', '.join(joints)})")
-    ids = [a.node_id for a in setups]
-    if len(set(ids)) != len(ids):
-        raise js.error("", f"two axes share a node id ({ids})")
+    check_joint_tables(js, joints, [a.node_id for a in setups], "two axes share a node id")
     params = read_settings(OdriveParams, s)
     s.finish()
     return params, setups
@@ -323,42 +315,27 @@ class OdriveAxis:
         return torque
 
 
-class OdriveEmulator:
+class OdriveEmulator(BusDrives):
     """The axes of ``setups`` on ``bus`` (one per plant joint, in order) driving ``plant``;
     ``period`` set: lockstep. ``stats`` counts the frames by what became of them."""
 
     def __init__(self, bus: can.BusABC, plant: Plant, setups: Sequence[AxisSetup],
                  params: OdriveParams, physics_step: float, period: float | None = None) -> None:
-        if len(setups) != plant.dof:
-            raise ValueError(f"{len(setups)} axes for a plant of {plant.dof} joints")
-        self.bus = bus
-        self.plant = plant
+        super().__init__(bus, plant, len(setups), "axes", physics_step, period,
+                         extended_id=False)
         self.params = params
-        self.h = physics_step
-        self.period = period
-        self.substeps = round(period / physics_step) if period is not None else 0
         self.stats = {"frames_in": 0, "frames_out": 0, "commands": 0, "requests": 0,
                       "setpoints": 0, "foreign": 0, "unknown": 0, "heartbeats": 0,
                       "estimates": 0, "watchdog": 0, "send_errors": 0, "restarts": 0,
                       "slips": 0}
-        self.wall_clock: Callable[[], float] = time.monotonic
         self.axes = [OdriveAxis(s, params, m) for s, m in zip(setups, motors(plant))]
-        self._t0 = 0.0
         self._restart()
 
-    @property
-    def lockstep(self) -> bool:
-        return self.period is not None
-
     def _restart(self) -> None:
-        self.plant.reset()
-        self.time = 0.0
-        self.steps = 0
-        self.voltages = [0.0] * self.plant.dof
-        self._t0 = wall = self.wall_clock()
+        super()._restart()
         for j, a in enumerate(self.axes):
             a.q, a.w = self.plant.positions[j], self.plant.velocities[j]
-            a.boot(a.q, wall)
+            a.boot(a.q, self._t0)
 
     def _axis(self, node_id: int) -> OdriveAxis | None:
         for a in self.axes:
@@ -395,9 +372,7 @@ class OdriveEmulator:
             if self.lockstep and all(a.setpoint_since_step for a in self.axes):
                 for a in self.axes:
                     a.setpoint_since_step = False
-                for _ in range(self.substeps):
-                    self._physics_step()
-                    self._send_due_estimates()
+                self._step_period()
             return
         self.stats["commands"] += 1
         if cmd == od.SET_AXIS_STATE:
@@ -465,22 +440,15 @@ class OdriveEmulator:
 
     # ------------------------------------------------------------------ time
 
-    def advance_to(self, t: float) -> None:
-        """Realtime: integrate up to drive time ``t`` in physics steps."""
-        while self.time + self.h <= t + 1e-12:
-            self._physics_step()
-            self._send_due_estimates()
-
-    def _physics_step(self) -> None:
-        h = self.h
+    def _control(self, h: float) -> None:
         for j, a in enumerate(self.axes):
             self.voltages[j] = a.step(h, self.time)
-        self.plant.step(self.voltages, h)
-        self.steps += 1
-        self.time = self.steps * h
+
+    def _stepped(self, h: float) -> None:
         for j, a in enumerate(self.axes):
             q = self.plant.positions[j]
             a.w, a.q = (q - a.q) / h, q  # the encoder's velocity: its position's difference
+        self._send_due_estimates()
 
     def _send_due_estimates(self) -> None:
         rate = self.params.encoder_rate_ms * 1e-3
@@ -506,42 +474,3 @@ class OdriveEmulator:
                 a.next_heartbeat = max(a.next_heartbeat + rate, wall)
                 self.stats["heartbeats"] += 1
                 self._send(od.frame_id(a.node_id, od.HEARTBEAT), od.encode_heartbeat(a.heartbeat()))
-
-    # ------------------------------------------------------------------ frames out
-
-    def _send(self, arbitration_id: int, data: bytes) -> None:
-        try:
-            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                      is_extended_id=False))
-            self.stats["frames_out"] += 1
-        except (can.CanError, OSError):
-            self.stats["send_errors"] += 1
-
-    # ------------------------------------------------------------------ running
-
-    def receive(self, timeout: float = 0.0) -> int:
-        n = 0
-        msg = self.bus.recv(timeout)
-        while msg is not None:
-            self.handle(msg)
-            n += 1
-            msg = self.bus.recv(0.0)
-        return n
-
-    def run(self, stop: threading.Event, clock: Callable[[], float] = time.monotonic) -> None:
-        """Serve until ``stop`` is set (realtime on a busy machine: as
-        :meth:`emulator.cia402_drive.Cia402Emulator.run`)."""
-        self.wall_clock = clock
-        self._t0 = clock()
-        while not stop.is_set():
-            msg = self.bus.recv(0.001)
-            if not self.lockstep:
-                now = clock() - self._t0
-                if now - self.time > MAX_LAG:
-                    self._t0 += now - self.time - self.h
-                    self.stats["slips"] += 1
-                    now = clock() - self._t0
-                self.advance_to(min(now, self.time + CATCH_UP))
-            if msg is not None:
-                self.handle(msg)
-            self.service()
