@@ -89,6 +89,7 @@ class CanBusKeys:
 
     interface: str
     channel: str
+    bitrate: int | None
     host: str
     port: int
 
@@ -100,11 +101,16 @@ class CanBusKeys:
         return self.interface == "virtual" or (self.interface == "socketcand"
                                                and self.host in LOOPBACK)
 
+    def where(self, port: int) -> str:
+        """The bus, for every message of its driver: ``socketcan can0``, ``socketcand can0 at
+        127.0.0.1:29536`` (``port``: the server's, a spawned one's once it is known)."""
+        where = f"{self.interface} {self.channel}"
+        return where + (f" at {self.host}:{port}" if self.interface == "socketcand" else "")
+
     @property
     def link(self) -> str:
-        """The bus, for messages: ``the CAN bus socketcan can0``."""
-        where = f"the CAN bus {self.interface} {self.channel}"
-        return where + (f" at {self.host}:{self.port}" if self.interface == "socketcand" else "")
+        """The bus as the config names it, for messages: ``the CAN bus socketcan can0``."""
+        return f"the CAN bus {self.where(self.port)}"
 
 
 class SpawnsDriveServer:

@@ -68,7 +68,6 @@ VESC how-to: "Then a real VESC").
 
 from __future__ import annotations
 
-import logging
 import math
 import select
 import socket
@@ -76,26 +75,19 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import can
 
-from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample, SpawnsDriveServer
-from rtloop.errors import ConfigError, DriverError
-from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from drivers.base import CanBusKeys, Sample
+from drivers.bus import FrameBusDriver, one_line, read_bus_keys
+from rtloop.errors import DriverError
+from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import vesc
 
 # What enables the status frames on a VESC (App Settings > General in VESC Tool).
 STATUS_SETTING = ("VESC Tool, App Settings > General: CAN Messages Rate 1 = STATUS 1, 4 and 5 "
                   "(can_status_msgs_r1 = 0x19), CAN Status Rate 1 >= {rate:g} Hz (the loop rate)")
-
-
-def _one_line(exc: BaseException) -> str:
-    """A python-can error as one line: python-can's socketcand client puts the whole traceback
-    into some of its messages (``Failed to receive: ... Traceback (most recent call last):``)."""
-    text = str(exc).split("Traceback (most recent call last)")[0]
-    return " ".join(text.split()) or type(exc).__name__
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -155,13 +147,7 @@ class CanParams(vesc.CanLink, CanBusKeys):
 def parse(s: Section) -> CanParams:
     if s.has("emulator"):
         raise s.error("emulator", "the emulated drive's settings moved to [emulator.can]")
-    # python-can's interfaces are checked at the read, not listed in the key reference (they
-    # change with its version).
-    interface = read_setting(CanParams, s, "interface", choices=sorted(can.VALID_INTERFACES))
-    host = read_setting(CanParams, s, "host")
-    # Only a socketcand bus on this machine can be the emulator's; a real bus has real drives.
-    spawn = (read_setting(CanParams, s, "spawn_emulator") and interface == "socketcand"
-             and host in LOOPBACK)
+    bus = read_bus_keys(CanParams, s)
     joints: dict[str, vesc.JointDrive] = {}
     ids: set[int] = set()
     for name, j in s.section("joints", required=True).tables():
@@ -170,8 +156,7 @@ def parse(s: Section) -> CanParams:
             raise j.error("controller_id", f"{drive.controller_id} is used by another joint")
         ids.add(drive.controller_id)
         joints[name] = drive
-    params = read_settings(CanParams, s, interface=interface, host=host, spawn_emulator=spawn,
-                           joints=joints)
+    params = read_settings(CanParams, s, **bus, joints=joints)
     lo, hi = params.v_in_range
     if lo >= hi:
         raise s.error("v_in_range", f"must be [min, max] with min < max (got [{lo:g}, {hi:g}])")
@@ -211,7 +196,7 @@ class _DriveState:
         self.pid_zero = 0.0  # pid_unwrapped at open
 
 
-class CanDriver(SpawnsDriveServer, Driver):
+class CanDriver(FrameBusDriver):
     """VESC drives over python-can; see the module docstring."""
 
     kind = "can"
@@ -223,11 +208,7 @@ class CanDriver(SpawnsDriveServer, Driver):
     reports_si = True  # the drives' positions and speeds, not the rig's sensor chain
 
     def __init__(self, params: CanParams, config) -> None:
-        names = [j.name for j in config.joints]
-        if sorted(params.joints) != sorted(names):
-            raise ConfigError(config.file, "driver.can.joints",
-                              f"needs one table per joint ({', '.join(names)}), "
-                              f"got {', '.join(params.joints) or 'none'}")
+        names = self.joint_names(params, config)
         self.params = params
         self.config = config
         self.names = names
@@ -250,19 +231,13 @@ class CanDriver(SpawnsDriveServer, Driver):
         # period and whether it is busy with another run
         self._opening = False  # the hello's reply is taken only while opening
 
-    # Driver.steppable is a class attribute; here it depends on the bus the config names.
-    @property
-    def steppable(self) -> bool:  # type: ignore[override]
-        """:attr:`CanParams.steppable`: the emulated drive's paths only."""
-        return self.params.steppable
-
     # ------------------------------------------------------------------ open / close
 
 
     def open(self) -> None:
         p = self.params
         port = self.server_port()
-        where = self._open_bus(port)
+        where = self._open_bus(port, p.ping_timeout, p.tcp_tune)
         self._states = [_DriveState() for _ in self.mounts]
         self._hello = None
         self._opening = True
@@ -380,32 +355,6 @@ class CanDriver(SpawnsDriveServer, Driver):
                                   f"{self.period * 1e3:g} ms: set "
                                   + STATUS_SETTING.format(rate=rate))
 
-    def _open_bus(self, port: int) -> str:
-        """``can.Bus`` from the config; returns where it is, for messages."""
-        p = self.params
-        kwargs: dict[str, Any] = {"interface": p.interface, "channel": p.channel}
-        if p.bitrate is not None:
-            kwargs["bitrate"] = p.bitrate
-        where = f"{p.interface} {p.channel}"
-        if p.interface == "socketcand":
-            kwargs.update(host=p.host, port=port, tcp_tune=p.tcp_tune)
-            where += f" at {p.host}:{port}"
-            # A TCP read that ends mid-frame is normal; the stock client warns of each one, and
-            # logs each failure with its traceback before raising it: the DriverError says it,
-            # once, in one line (_one_line).
-            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
-            # The stock client retries a refused connect for 10 s, logging each try: ask once.
-            try:
-                socket.create_connection((p.host, port), timeout=p.ping_timeout).close()
-            except OSError as exc:
-                raise DriverError(f"cannot reach the socketcand server at {p.host}:{port}: "
-                                  f"{exc.strerror or exc}") from None
-        try:
-            self.bus = can.Bus(**kwargs)
-        except Exception as exc:  # noqa: BLE001 - every interface fails its own way
-            raise DriverError(f"cannot open the CAN bus ({where}): {_one_line(exc)}") from None
-        return where
-
     def _wait_fresh(self) -> None:
         """Realtime: status older than 3 periods (2 status sets at least: open refuses a drive
         slower than 1.5 periods) is a stalled drive, not a late one: wait for the next (until
@@ -421,21 +370,10 @@ class CanDriver(SpawnsDriveServer, Driver):
                                         for s in states),
                             oldest + self.params.status_timeout + 1e-3 - now)
 
-    def close(self) -> None:
-        if self.bus is not None:
-            try:
-                self._drain_link()
-                self.bus.shutdown()
-            except Exception:  # noqa: BLE001 - closing a dead link must not hide the reason
-                pass
-            self.bus = None
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
-
-    def _drain_link(self, timeout: float = 0.2) -> None:
-        """Close a socketcand link in order: our FIN goes after the last frames we sent, then
-        what the server still sends is read until it closes too (at most ``timeout``).
+    def _end_link(self, timeout: float = 0.2) -> None:
+        """Close a socketcand link in order (before ``close`` shuts the bus down): our FIN goes
+        after the last frames we sent, then what the server still sends is read until it
+        closes too (at most ``timeout``).
 
         python-can's socketcand client closes its socket as it is; a socket closed with unread
         data sends a reset, which may overtake (and discard) our last frames at the server.
@@ -475,8 +413,7 @@ class CanDriver(SpawnsDriveServer, Driver):
             dc = self.mounts[i].motor_type == "dc"
             velocities.append(mount.joint_velocity(-s.erpm if dc else s.erpm))
             raw.append((s.erpm, s.pid_pos, s.tachometer, s.duty, s.v_in))
-        t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
-        return Sample(t, positions, velocities, tuple(raw))
+        return Sample(self.sample_time(), positions, velocities, tuple(raw))
 
     def voltage_bounds(self) -> list[float]:
         """``V_in x`` the duty limit per joint: what the duty sent can represent at this V_in."""
@@ -518,7 +455,7 @@ class CanDriver(SpawnsDriveServer, Driver):
                         arbitration_id=vesc.frame_id(vesc.SET_DUTY, mount.controller_id),
                         data=vesc.encode_set_duty(0.0), is_extended_id=True))
                 except Exception as exc:  # noqa: BLE001 - counted; sent again next period
-                    self._count_stop_error(f"send: {_one_line(exc)}")
+                    self._count_stop_error(f"send: {one_line(exc)}")
             if self.ticks == 0:  # no command was ever sent: nothing to take back
                 return None
             self._confirm(confirmed, min(time.monotonic() + self.period, deadline))
@@ -549,7 +486,7 @@ class CanDriver(SpawnsDriveServer, Driver):
                 if msg is not None:
                     self._handle(msg)
             except Exception as exc:  # noqa: BLE001 - DriverError, or anything the bus raises
-                self._count_stop_error(_one_line(exc))
+                self._count_stop_error(one_line(exc))
                 msg = None
             if msg is None:
                 time.sleep(min(remaining, 1e-3))  # a closed socket reads as "nothing", at once
@@ -562,30 +499,8 @@ class CanDriver(SpawnsDriveServer, Driver):
     # ------------------------------------------------------------------ frames
 
     def _send(self, arbitration_id: int, data: bytes) -> None:
-        if self.bus is None:
-            raise DriverError("the CAN bus is not open")
-        try:
-            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data,
-                                      is_extended_id=True))
-        except (can.CanError, OSError) as exc:
-            raise DriverError(f"CAN send failed ({self.params.interface} "
-                              f"{self.params.channel}): {_one_line(exc)}") from None
-        self.stats["frames_out"] += 1
-
-    def _recv(self, timeout: float) -> can.Message | None:
-        if self.bus is None:
-            raise DriverError("the CAN bus is not open")
-        try:
-            return self.bus.recv(timeout)
-        except (can.CanError, OSError) as exc:
-            raise DriverError(f"CAN receive failed ({self.params.interface} "
-                              f"{self.params.channel}): {_one_line(exc)}") from None
-
-    def _drain(self) -> None:
-        msg = self._recv(0.0)
-        while msg is not None:
-            self._handle(msg)
-            msg = self._recv(0.0)
+        """An extended frame to the bus (:meth:`FrameBusDriver._put`)."""
+        self._put(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=True))
 
     def _receive_until(self, done, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

@@ -36,9 +36,7 @@ other bus the key does nothing (the docs' CiA 402 how-to).
 
 from __future__ import annotations
 
-import logging
 import math
-import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -50,9 +48,10 @@ from typing import Any
 import can
 import canopen
 
-from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample, SpawnsDriveServer
-from rtloop.errors import ConfigError, DriverError
-from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from drivers.base import CanBusKeys, Sample
+from drivers.bus import BusDriver, one_line, open_bus, read_bus_keys
+from rtloop.errors import DriverError
+from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import cia402 as co
 
@@ -120,10 +119,7 @@ class CanopenParams(CanBusKeys):
 
 def parse(s: Section) -> CanopenParams:
     """``[driver.canopen]`` and its joints' tables; finishes ``s``."""
-    interface = read_setting(CanopenParams, s, "interface", choices=sorted(can.VALID_INTERFACES))
-    host = read_setting(CanopenParams, s, "host")
-    spawn = (read_setting(CanopenParams, s, "spawn_emulator") and interface == "socketcand"
-             and host in LOOPBACK)
+    bus = read_bus_keys(CanopenParams, s)
     joints: dict[str, JointNode] = {}
     ids: set[int] = set()
     for name, j in s.section("joints", required=True).tables():
@@ -147,13 +143,12 @@ def parse(s: Section) -> CanopenParams:
         j.finish()
         ids.add(node.node_id)
         joints[name] = node
-    params = read_settings(CanopenParams, s, interface=interface, host=host, spawn_emulator=spawn,
-                           joints=joints)
+    params = read_settings(CanopenParams, s, **bus, joints=joints)
     s.finish()
     return params
 
 
-class CanopenDriver(SpawnsDriveServer, Driver):
+class CanopenDriver(BusDriver):
     """CiA 402 drives over ``canopen``; see the module docstring."""
 
     kind = "canopen"
@@ -174,11 +169,7 @@ class CanopenDriver(SpawnsDriveServer, Driver):
         return f"driver.canopen.joints.{joint}.mode"
 
     def __init__(self, params: CanopenParams, config: Any) -> None:
-        names = [j.name for j in config.joints]
-        if sorted(params.joints) != sorted(names):
-            raise ConfigError(config.file, "driver.canopen.joints",
-                              f"needs one table per joint ({', '.join(names)}), "
-                              f"got {', '.join(params.joints) or 'none'}")
+        names = self.joint_names(params, config)
         self.params = params
         self.config = config
         self.names = names
@@ -196,11 +187,6 @@ class CanopenDriver(SpawnsDriveServer, Driver):
         self._opened_at = 0.0
         self.stats = {"syncs": 0, "rpdos": 0}
 
-    @property
-    def steppable(self) -> bool:  # type: ignore[override]
-        """:attr:`CanopenParams.steppable`: the emulated drives' paths only."""
-        return self.params.steppable
-
     def _where(self, i: int) -> str:
         return f"joint {self.names[i]} (node {self.nodes[i].node_id})"
 
@@ -210,9 +196,9 @@ class CanopenDriver(SpawnsDriveServer, Driver):
     def open(self) -> None:
         p = self.params
         port = self.server_port()
-        where = self._connect(port)
-        network = self.network
-        assert network is not None
+        network = canopen.Network()
+        _, where = open_bus(p, port, p.sdo_timeout_ms * 1e-3, network.connect)
+        self.network, self.where = network, where
         drives = []
         for i, joint in enumerate(self.nodes):
             node = network.add_node(joint.node_id, joint.eds or shipped_eds())
@@ -244,29 +230,6 @@ class CanopenDriver(SpawnsDriveServer, Driver):
                   f"({1e3 / u.increments_per_rad:.3g} mrad), rated torque "
                   f"{u.rated_torque:g} N m", file=sys.stderr, flush=True)
 
-    def _connect(self, port: int) -> str:
-        p = self.params
-        kwargs: dict[str, Any] = {"interface": p.interface, "channel": p.channel}
-        if p.bitrate is not None:
-            kwargs["bitrate"] = p.bitrate
-        where = f"{p.interface} {p.channel}"
-        if p.interface == "socketcand":
-            kwargs.update(host=p.host, port=port, tcp_tune=True)  # no Nagle, quick ACKs
-            where += f" at {p.host}:{port}"
-            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
-            try:
-                socket.create_connection((p.host, port), timeout=p.sdo_timeout_ms * 1e-3).close()
-            except OSError as exc:
-                raise DriverError(f"cannot reach the socketcand server at {p.host}:{port}: "
-                                  f"{exc.strerror or exc}") from None
-        network = canopen.Network()
-        try:
-            network.connect(**kwargs)
-        except Exception as exc:  # noqa: BLE001 - every interface fails its own way
-            raise DriverError(f"cannot open the CAN bus ({where}): {exc}") from None
-        self.network = network
-        return where
-
     def close(self) -> None:
         if self.exchange is not None:
             self.exchange.close()
@@ -277,9 +240,7 @@ class CanopenDriver(SpawnsDriveServer, Driver):
             except Exception:  # noqa: BLE001 - closing a dead link must not hide the reason
                 pass
             self.network = None
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+        self.stop_server()
 
     # ------------------------------------------------------------------ the tick
 
@@ -294,8 +255,7 @@ class CanopenDriver(SpawnsDriveServer, Driver):
             positions.append(d.units.position(fb.position - d.position))
             velocities.append(d.units.velocity(fb.velocity))
             raw.append((fb.statusword, fb.position, fb.velocity, fb.torque))
-        t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
-        return Sample(t, positions, velocities, tuple(raw))
+        return Sample(self.sample_time(), positions, velocities, tuple(raw))
 
     def write(self, commands: Sequence[float]) -> None:
         targets = []
@@ -322,7 +282,7 @@ class CanopenDriver(SpawnsDriveServer, Driver):
                 exchange.send(d, cw, target)
             exchange.sync()
         except (can.CanError, OSError) as exc:
-            raise DriverError(f"CAN send failed ({self.params.link}): {exc}") from None
+            raise DriverError(f"CAN send failed ({self.where}): {one_line(exc)}") from None
         self.stats["rpdos"] += len(targets)
         self.stats["syncs"] += 1
         self._synced = True

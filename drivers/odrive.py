@@ -47,9 +47,7 @@ other bus the key does nothing (the docs' ODrive how-to).
 
 from __future__ import annotations
 
-import logging
 import math
-import socket
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -58,9 +56,10 @@ from typing import Any
 
 import can
 
-from drivers.base import LOOPBACK, CanBusKeys, Driver, Sample, SpawnsDriveServer
+from drivers.base import CanBusKeys, Sample
+from drivers.bus import FrameBusDriver, one_line, read_bus_keys
 from rtloop.errors import ConfigError, DriverError
-from rtloop.settings.declare import Section, read_setting, read_settings, setting
+from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
 from rtloop.wire import odrive as od
 
@@ -152,10 +151,7 @@ class OdriveParams(CanBusKeys):
 
 def parse(s: Section) -> OdriveParams:
     """``[driver.odrive]`` and its joints' tables; finishes ``s``."""
-    interface = read_setting(OdriveParams, s, "interface", choices=sorted(can.VALID_INTERFACES))
-    host = read_setting(OdriveParams, s, "host")
-    spawn = (read_setting(OdriveParams, s, "spawn_emulator") and interface == "socketcand"
-             and host in LOOPBACK)
+    bus = read_bus_keys(OdriveParams, s)
     joints: dict[str, AxisJoint] = {}
     ids: set[int] = set()
     for name, j in s.section("joints", required=True).tables():
@@ -170,9 +166,8 @@ def parse(s: Section) -> OdriveParams:
         j.finish()
         ids.add(axis.node_id)
         joints[name] = axis
-    params = read_settings(OdriveParams, s, interface=interface, host=host, spawn_emulator=spawn,
-                           joints=joints)
-    if params.remote_requests and interface == "socketcand":
+    params = read_settings(OdriveParams, s, **bus, joints=joints)
+    if params.remote_requests and params.interface == "socketcand":
         raise s.error("remote_requests", "socketcand carries no remote frames")
     s.finish()
     return params
@@ -193,7 +188,7 @@ class _Axis:
         self.errors: dict[int, int] = {}  # Get_*_Error answers by command
 
 
-class OdriveDriver(SpawnsDriveServer, Driver):
+class OdriveDriver(FrameBusDriver):
     """ODrive axes over CAN Simple; see the module docstring."""
 
     kind = "odrive"
@@ -214,11 +209,7 @@ class OdriveDriver(SpawnsDriveServer, Driver):
         return f"driver.odrive.joints.{joint}.control_mode"
 
     def __init__(self, params: OdriveParams, config: Any) -> None:
-        names = [j.name for j in config.joints]
-        if sorted(params.joints) != sorted(names):
-            raise ConfigError(config.file, "driver.odrive.joints",
-                              f"needs one table per joint ({', '.join(names)}), "
-                              f"got {', '.join(params.joints) or 'none'}")
+        names = self.joint_names(params, config)
         self.lockstep = config.run.clock == "lockstep"
         self.period = config.run.period
         if self.lockstep and params.estimates == "cyclic":
@@ -245,11 +236,6 @@ class OdriveDriver(SpawnsDriveServer, Driver):
         self.stats = {"frames_in": 0, "frames_out": 0, "requests": 0, "foreign": 0,
                       "malformed": 0}
 
-    @property
-    def steppable(self) -> bool:  # type: ignore[override]
-        """:attr:`OdriveParams.steppable`: the emulated ODrive's paths only."""
-        return self.params.steppable
-
     def _where(self, i: int) -> str:
         return f"joint {self.names[i]} (node {self.joints[i].node_id})"
 
@@ -258,7 +244,7 @@ class OdriveDriver(SpawnsDriveServer, Driver):
     def open(self) -> None:
         p = self.params
         port = self.server_port()  # (its emulated ODrive started by launch(), in parallel)
-        where = self._connect(port)
+        where = self._open_bus(port, p.open_timeout_ms * 1e-3)
         self.axes = [_Axis() for _ in self.joints]
         self.ticks = 0
         self._closed_loop = False
@@ -339,38 +325,6 @@ class OdriveDriver(SpawnsDriveServer, Driver):
             self._request()  # feeds the watchdogs (a request steps nothing)
             self._receive_until(lambda: False, min(remaining, RESEND), watch=False)
 
-    def _connect(self, port: int) -> str:
-        p = self.params
-        kwargs: dict[str, Any] = {"interface": p.interface, "channel": p.channel}
-        if p.bitrate is not None:
-            kwargs["bitrate"] = p.bitrate
-        where = f"{p.interface} {p.channel}"
-        if p.interface == "socketcand":
-            kwargs.update(host=p.host, port=port, tcp_tune=True)  # no Nagle, quick ACKs
-            where += f" at {p.host}:{port}"
-            logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.CRITICAL)
-            try:
-                socket.create_connection((p.host, port), timeout=p.open_timeout_ms * 1e-3).close()
-            except OSError as exc:
-                raise DriverError(f"cannot reach the socketcand server at {p.host}:{port}: "
-                                  f"{exc.strerror or exc}") from None
-        try:
-            self.bus = can.Bus(**kwargs)
-        except Exception as exc:  # noqa: BLE001 - every interface fails its own way
-            raise DriverError(f"cannot open the CAN bus ({where}): {_one_line(exc)}") from None
-        return where
-
-    def close(self) -> None:
-        if self.bus is not None:
-            try:
-                self.bus.shutdown()
-            except Exception:  # noqa: BLE001 - closing a dead link must not hide the reason
-                pass
-            self.bus = None
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
-
     # ------------------------------------------------------------------ the tick
 
     def read(self) -> Sample:
@@ -393,8 +347,7 @@ class OdriveDriver(SpawnsDriveServer, Driver):
             positions.append(j.rad(a.position - a.zero))
             velocities.append(j.rad(a.velocity))
             raw.append((a.heartbeat.axis_state if a.heartbeat else 0, a.position, a.velocity))
-        t = self.ticks * self.period if self.lockstep else time.monotonic() - self._opened_at
-        return Sample(t, positions, velocities, tuple(raw))
+        return Sample(self.sample_time(), positions, velocities, tuple(raw))
 
     def write(self, commands: Sequence[float]) -> None:
         self._send_setpoints(commands)
@@ -544,7 +497,7 @@ class OdriveDriver(SpawnsDriveServer, Driver):
                 self._receive_until(lambda: False, min(RESEND, max(0.0, deadline - now)),
                                     watch=False)
             except Exception as exc:  # noqa: BLE001 - the stop never raises
-                failures = _one_line(exc)
+                failures = one_line(exc)
                 time.sleep(min(RESEND, max(0.0, deadline - time.monotonic())))
             for i, a in enumerate(self.axes):
                 hb = a.heartbeat
@@ -578,31 +531,10 @@ class OdriveDriver(SpawnsDriveServer, Driver):
     def _send(self, node_id: int, cmd: int, data: bytes = b"") -> None:
         """A frame to the axis; one without ``data`` is a request (with ``remote_requests``,
         a remote frame of the answer's length)."""
-        if self.bus is None:
-            raise DriverError("the CAN bus is not open")
         remote = not data and self.params.remote_requests and cmd in REQUESTS
-        try:
-            self.bus.send(can.Message(arbitration_id=od.frame_id(node_id, cmd), data=data,
-                                      is_extended_id=False, is_remote_frame=remote,
-                                      dlc=8 if remote else len(data)))
-        except (can.CanError, OSError) as exc:
-            raise DriverError(f"CAN send failed ({self.params.link}): {_one_line(exc)}") from None
-        self.stats["frames_out"] += 1
-
-    def _recv(self, timeout: float) -> can.Message | None:
-        if self.bus is None:
-            raise DriverError("the CAN bus is not open")
-        try:
-            return self.bus.recv(timeout)
-        except (can.CanError, OSError) as exc:
-            raise DriverError(f"CAN receive failed ({self.params.link}): "
-                              f"{_one_line(exc)}") from None
-
-    def _drain(self) -> None:
-        msg = self._recv(0.0)
-        while msg is not None:
-            self._handle(msg)
-            msg = self._recv(0.0)
+        self._put(can.Message(arbitration_id=od.frame_id(node_id, cmd), data=data,
+                              is_extended_id=False, is_remote_frame=remote,
+                              dlc=8 if remote else len(data)))
 
     def _receive_until(self, done: Callable[[], bool], timeout: float, watch: bool) -> bool:
         """Frames until ``done()`` or ``timeout``; ``watch``: the heartbeats checked at least
@@ -661,9 +593,3 @@ def _hint(hb: od.Heartbeat) -> str:
                 "motor.config.pre_calibrated = encoder.config.pre_calibrated = True and "
                 "save_configuration())")
     return ""
-
-
-def _one_line(exc: BaseException) -> str:
-    """A python-can error as one line (its socketcand client puts tracebacks in messages)."""
-    text = str(exc).split("Traceback (most recent call last)")[0]
-    return " ".join(text.split()) or type(exc).__name__
