@@ -4,6 +4,7 @@ plumbing around that protocol is here, once.
 
 - :func:`read_bus_keys`: the ``interface``, ``host`` and ``spawn_emulator`` of a bus driver's
   table, read first (``spawn_emulator`` only counts for a socketcand bus on this machine).
+- :func:`take_id`: no two joints' drives with one id.
 - :func:`open_bus`: the bus opened from :class:`drivers.base.CanBusKeys` (a socketcand server
   asked once for a connection first), and its name for messages (:meth:`CanBusKeys.where`).
 - :class:`BusDriver`: the base of the three: one table per joint, ``steppable`` from the
@@ -47,6 +48,14 @@ def read_bus_keys(keys: type, s: Section) -> dict[str, Any]:
     spawn = (read_setting(keys, s, "spawn_emulator") and interface == "socketcand"
              and host in LOOPBACK)
     return {"interface": interface, "host": host, "spawn_emulator": spawn}
+
+
+def take_id(j: Section, key: str, value: int, ids: set[int]) -> None:
+    """Add ``value``, the drive id of joint table ``j`` (its key ``key``: a node or controller
+    id), to ``ids``, those of the tables before it; a config error if one of them has it."""
+    if value in ids:
+        raise j.error(key, f"{value} is used by another joint")
+    ids.add(value)
 
 
 def open_bus(p: CanBusKeys, port: int, timeout: float, connect: Callable[..., T],

@@ -79,7 +79,7 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.base import CanBusKeys, Sample
-from drivers.bus import FrameBusDriver, one_line, read_bus_keys
+from drivers.bus import FrameBusDriver, one_line, read_bus_keys, take_id
 from rtloop.errors import DriverError
 from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
@@ -152,9 +152,7 @@ def parse(s: Section) -> CanParams:
     ids: set[int] = set()
     for name, j in s.section("joints", required=True).tables():
         drive = vesc.parse_joint_drive(j)
-        if drive.controller_id in ids:
-            raise j.error("controller_id", f"{drive.controller_id} is used by another joint")
-        ids.add(drive.controller_id)
+        take_id(j, "controller_id", drive.controller_id, ids)
         joints[name] = drive
     params = read_settings(CanParams, s, **bus, joints=joints)
     lo, hi = params.v_in_range

@@ -49,7 +49,7 @@ import can
 import canopen
 
 from drivers.base import CanBusKeys, Sample
-from drivers.bus import BusDriver, one_line, open_bus, read_bus_keys
+from drivers.bus import BusDriver, one_line, open_bus, read_bus_keys, take_id
 from rtloop.errors import DriverError
 from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
@@ -127,8 +127,7 @@ def parse(s: Section) -> CanopenParams:
         if node.mode not in MODE_INTERFACES:
             raise j.error("mode", f"{node.mode} is no cyclic synchronous mode (10 torque, 9 "
                                   "velocity, 8 position)")
-        if node.node_id in ids:
-            raise j.error("node_id", f"{node.node_id} is used by another joint")
+        take_id(j, "node_id", node.node_id, ids)
         if node.following_error_window is not None and node.mode != co.CYCLIC_SYNCHRONOUS_POSITION:
             raise j.error("following_error_window", "only cyclic synchronous position (mode 8) "
                                                     "checks a following error")
@@ -141,7 +140,6 @@ def parse(s: Section) -> CanopenParams:
             node = JointNode(node.node_id, str(path), node.mode, node.following_error_window,
                              node.following_error_timeout_ms)
         j.finish()
-        ids.add(node.node_id)
         joints[name] = node
     params = read_settings(CanopenParams, s, **bus, joints=joints)
     s.finish()

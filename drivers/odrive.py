@@ -57,7 +57,7 @@ from typing import Any
 import can
 
 from drivers.base import CanBusKeys, Sample
-from drivers.bus import FrameBusDriver, one_line, read_bus_keys
+from drivers.bus import FrameBusDriver, one_line, read_bus_keys, take_id
 from rtloop.errors import ConfigError, DriverError
 from rtloop.settings.declare import Section, read_settings, setting
 from rtloop.system.launch import EmulatorProcess
@@ -161,10 +161,8 @@ def parse(s: Section) -> OdriveParams:
                 missing = b if getattr(axis, b) is None else a
                 raise j.error(missing, f"needed with {a if missing == b else b}: CAN Simple "
                                        "sets both in one frame")
-        if axis.node_id in ids:
-            raise j.error("node_id", f"{axis.node_id} is used by another joint")
+        take_id(j, "node_id", axis.node_id, ids)
         j.finish()
-        ids.add(axis.node_id)
         joints[name] = axis
     params = read_settings(OdriveParams, s, **bus, joints=joints)
     if params.remote_requests and params.interface == "socketcand":

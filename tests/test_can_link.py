@@ -34,7 +34,7 @@ from emulator.socketcand_server import format_frame, parse_send
 from rtloop.config.schema import load_config
 from rtloop.core.clock import make_clock
 from rtloop.core.loop import Loop
-from rtloop.errors import ConfigError, ExitCode
+from rtloop.errors import ConfigError, DriverError, ExitCode
 from rtloop.runner.runlog import LogError, read_log
 from rtloop.wire import vesc
 
@@ -160,6 +160,28 @@ def test_closed_loop_over_the_virtual_bus_tracks_the_in_process_plant():
     w = column(columns, data, "joint1.velocity")
     assert np.max(np.abs(w - column(columns, ref_data, "joint1.velocity"))) < 0.05
     assert driver.stats["foreign"] == 0 and driver.stats["malformed"] == 0
+
+
+def test_a_bus_that_fails_under_the_driver_is_named_as_its_open_names_it():
+    # A send or a receive that fails is a DriverError naming the bus as the odrive and
+    # canopen drivers name theirs (drivers.bus): interface, channel (and a socketcand's host
+    # and port). python-can's virtual bus refuses both once it is shut down.
+    config = virtual_config()
+    driver = make_driver(config)
+    with VirtualDrive(config):
+        try:
+            driver.open()
+            driver.bus.shutdown()
+            with pytest.raises(DriverError) as sent:
+                driver.write([0.0])
+            with pytest.raises(DriverError) as received:
+                driver.read()
+        finally:
+            driver.close()
+    where = f"(virtual {config.driver.channel}): "
+    assert str(sent.value).startswith("CAN send failed " + where), sent.value
+    assert str(received.value).startswith("CAN receive failed " + where), received.value
+    assert "\n" not in str(sent.value) + str(received.value)
 
 
 def test_the_arm_plant_behind_the_drive():

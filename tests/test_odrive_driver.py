@@ -425,3 +425,34 @@ def test_the_components_errors_are_asked_for_and_named(tmp_path, remote):
         thread.join(2.0)
         sniffer.shutdown()
         bus.shutdown()
+
+
+def test_a_failing_send_names_the_bus_as_the_other_bus_drivers_do(tmp_path):
+    """A send that fails is a DriverError naming the bus by interface and channel (and a
+    socketcand's host and the port it was opened on), the words of the can and canopen
+    drivers (drivers.bus). The emulated axis on python-can's virtual bus, in a thread."""
+    from drivers import make_driver
+    from emulator import drive_server
+    from rtloop.config.schema import load_config
+    from rtloop.errors import DriverError
+
+    channel = f"test-odrive-send-{tmp_path.name}"
+    sets = ['run.clock="lockstep"', 'driver.odrive.interface="virtual"',
+            f'driver.odrive.channel="{channel}"', "driver.odrive.spawn_emulator=false"]
+    bus = can.Bus(interface="virtual", channel=channel)
+    emu = drive_server.build_drives(drive_server.load_config(STEP, sets), "odrive", bus)
+    stop = threading.Event()
+    thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    thread.start()
+    driver = make_driver(load_config(STEP, sets))
+    try:
+        driver.open()
+        driver.bus.shutdown()  # the virtual bus refuses to send once shut down
+        with pytest.raises(DriverError) as raised:
+            driver.write([0.0])
+    finally:
+        driver.close()
+        stop.set()
+        thread.join(2.0)
+        bus.shutdown()
+    assert str(raised.value).startswith(f"CAN send failed (virtual {channel}): "), raised.value
