@@ -15,7 +15,10 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
@@ -372,47 +375,64 @@ def test_the_frames_on_the_bus_decode_with_the_dbc(tmp_path):
 # ---------------------------------------------------------------- in process, a virtual bus
 
 
+@contextmanager
+def virtual_axis(channel: str, *sets: str) -> Iterator[tuple[Any, Any]]:
+    """The emulated axis of the step config with ``sets`` on python-can's virtual bus
+    ``channel``, served by a thread, and the driver of that config (not opened yet): the axis
+    and the driver, closed and stopped after."""
+    from drivers import make_driver
+    from emulator import drive_server
+    from rtloop.config.schema import load_config
+
+    overrides = ['run.clock="lockstep"', 'driver.odrive.interface="virtual"',
+                 f'driver.odrive.channel="{channel}"', "driver.odrive.spawn_emulator=false",
+                 *sets]
+    bus = can.Bus(interface="virtual", channel=channel)
+    emu = drive_server.build_drives(drive_server.load_config(STEP, overrides), "odrive", bus)
+    stop = threading.Event()
+    thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    thread.start()
+    driver = make_driver(load_config(STEP, overrides))
+    try:
+        yield emu, driver
+    finally:
+        driver.close()
+        stop.set()
+        thread.join(2.0)
+        bus.shutdown()
+
+
 @pytest.mark.parametrize("remote", [False, True])
 def test_the_components_errors_are_asked_for_and_named(tmp_path, remote):
     """The heartbeat flags the motor's and the controller's errors: the driver asks for both
     words (Get_Motor_Error, Get_Controller_Error) and names their bits as the firmware does.
     The emulated axis on python-can's virtual bus, in a thread; its errors set on it. The
     requests as frames without data, or as remote frames (``remote_requests``)."""
-    from drivers import make_driver
-    from emulator import drive_server
-    from rtloop.config.schema import load_config
     from rtloop.errors import DriverError
 
     channel = f"test-odrive-driver-{tmp_path.name}"
-    sets = ['run.clock="lockstep"', 'driver.odrive.interface="virtual"',
-            f'driver.odrive.channel="{channel}"', "driver.odrive.spawn_emulator=false",
-            "emulator.odrive.heartbeat_rate_ms=10",
-            f"driver.odrive.remote_requests={'true' if remote else 'false'}"]
-    bus = can.Bus(interface="virtual", channel=channel)
     sniffer = can.Bus(interface="virtual", channel=channel, rx_queue_size=100_000)
-    emu = drive_server.build_drives(drive_server.load_config(STEP, sets), "odrive", bus)
-    stop = threading.Event()
-    thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
-    thread.start()
-    driver = make_driver(load_config(STEP, sets))
     try:
-        driver.open()
-        for _ in range(20):
-            driver.read()
-            driver.write([0.1])
-        axis = emu.axes[0]
-        axis.motor_error |= 0x1000  # CURRENT_LIMIT_VIOLATION
-        axis.controller_error |= od.CONTROLLER_OVERSPEED
-        axis.fail(od.ERROR_MOTOR_FAILED | od.ERROR_CONTROLLER_FAILED)
-        with pytest.raises(DriverError) as raised:
-            for _ in range(10_000):  # until a heartbeat tells (every 10 ms of wall time)
+        with virtual_axis(channel, "emulator.odrive.heartbeat_rate_ms=10",
+                          "driver.odrive.remote_requests="
+                          + ("true" if remote else "false")) as (emu, driver):
+            driver.open()
+            for _ in range(20):
                 driver.read()
                 driver.write([0.1])
-        assert str(raised.value) == (
-            "joint joint1 (node 0) left closed loop: IDLE, MOTOR_FAILED CONTROLLER_FAILED "
-            "(motor: CURRENT_LIMIT_VIOLATION) (controller: OVERSPEED)")
-        assert driver.safe_stop().startswith("safe stop confirmed")
-        assert emu.stats["requests"] > 20  # each tick's, answered
+            axis = emu.axes[0]
+            axis.motor_error |= 0x1000  # CURRENT_LIMIT_VIOLATION
+            axis.controller_error |= od.CONTROLLER_OVERSPEED
+            axis.fail(od.ERROR_MOTOR_FAILED | od.ERROR_CONTROLLER_FAILED)
+            with pytest.raises(DriverError) as raised:
+                for _ in range(10_000):  # until a heartbeat tells (every 10 ms of wall time)
+                    driver.read()
+                    driver.write([0.1])
+            assert str(raised.value) == (
+                "joint joint1 (node 0) left closed loop: IDLE, MOTOR_FAILED CONTROLLER_FAILED "
+                "(motor: CURRENT_LIMIT_VIOLATION) (controller: OVERSPEED)")
+            assert driver.safe_stop().startswith("safe stop confirmed")
+            assert emu.stats["requests"] > 20  # each tick's, answered
         requests = []
         while (m := sniffer.recv(0.0)) is not None:
             if od.split_id(m.arbitration_id)[1] == od.GET_ENCODER_ESTIMATES and (
@@ -420,39 +440,19 @@ def test_the_components_errors_are_asked_for_and_named(tmp_path, remote):
                 requests.append(m.is_remote_frame)
         assert len(requests) > 20 and set(requests) == {remote}
     finally:
-        driver.close()
-        stop.set()
-        thread.join(2.0)
         sniffer.shutdown()
-        bus.shutdown()
 
 
 def test_a_failing_send_names_the_bus_as_the_other_bus_drivers_do(tmp_path):
     """A send that fails is a DriverError naming the bus by interface and channel (and a
     socketcand's host and the port it was opened on), the words of the can and canopen
     drivers (drivers.bus). The emulated axis on python-can's virtual bus, in a thread."""
-    from drivers import make_driver
-    from emulator import drive_server
-    from rtloop.config.schema import load_config
     from rtloop.errors import DriverError
 
     channel = f"test-odrive-send-{tmp_path.name}"
-    sets = ['run.clock="lockstep"', 'driver.odrive.interface="virtual"',
-            f'driver.odrive.channel="{channel}"', "driver.odrive.spawn_emulator=false"]
-    bus = can.Bus(interface="virtual", channel=channel)
-    emu = drive_server.build_drives(drive_server.load_config(STEP, sets), "odrive", bus)
-    stop = threading.Event()
-    thread = threading.Thread(target=emu.run, args=(stop,), daemon=True)
-    thread.start()
-    driver = make_driver(load_config(STEP, sets))
-    try:
+    with virtual_axis(channel) as (_, driver):
         driver.open()
         driver.bus.shutdown()  # the virtual bus refuses to send once shut down
         with pytest.raises(DriverError) as raised:
             driver.write([0.0])
-    finally:
-        driver.close()
-        stop.set()
-        thread.join(2.0)
-        bus.shutdown()
     assert str(raised.value).startswith(f"CAN send failed (virtual {channel}): "), raised.value
