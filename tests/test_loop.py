@@ -810,3 +810,147 @@ def test_a_position_joint_is_told_the_position_it_read_while_latched_and_its_max
     loop.references[0] = type("Far", (), {"value": lambda self, t: 2.5})()
     loop.tick(1)  # 2.5 rad within the 3 rad limit; the command cut to the 1.5 rad max
     assert hardware.written[-1] == [1.5]
+
+
+# ------------------------------------------------------- the tick's wiring, each path alone
+
+
+def test_a_non_finite_command_names_the_joint_its_interface_and_the_time():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    loop = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period))
+    step = loop.controllers[0].step
+    loop.controllers[0].step = lambda r, q, qd: step(r, q, qd) if loop.ticks_run < 2 else math.nan
+    result = loop.run()
+    assert (result.exit_code, result.ticks) == (ExitCode.CONTROLLER, 2)
+    assert result.message == "joint joint1: the controller's voltage is not finite (nan) at " \
+                             "t = 0.010 s"
+
+
+class Sparse(ScriptedHardware):
+    """Hardware that samples every 10 ms (twice the period: a slow card) while moving at a
+    steady 1 rad/s: its position is consistent with its velocity over its own sample time."""
+
+    def read(self) -> Sample:
+        t = self.k * 0.010
+        return Sample(t, [1.0 * t], [1.0])
+
+
+def test_the_plausibility_check_uses_the_hardware_s_own_sample_time():
+    """Over the card's 10 ms the position moved 10 mrad as the velocity says; over the period
+    (5 ms) it would be twice the velocity's travel, and the check would trip (exit 4)."""
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.3",
+                                "joints.joint1.limits.plausibility=0.05"])
+    result = Loop(config, Sparse([]), LockstepClock(config.run.period)).run()
+    assert result.exit_code == ExitCode.OK, result.message
+    class Undated(Sparse):  # the same motion, without the hardware's time
+        def read(self) -> Sample:
+            sample = super().read()
+            return Sample(0.0, sample.positions, sample.velocities)
+
+    result = Loop(config, Undated([]), LockstepClock(config.run.period)).run()
+    assert result.exit_code == ExitCode.SENSOR and "unlike the velocity" in result.message
+
+
+def test_the_figures_of_merit_are_each_tick_s_error_against_the_desired_and_the_clamp():
+    """The summary's desired-trajectory figures are |desired - q| of the logged rows, and the
+    saturation fraction counts the ticks whose command the envelope cut."""
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05",
+                                "joints.joint1.limits.plausibility=0"])
+    rows = Rows()
+    loop = Loop(config, ScriptedHardware([(0.25, 0.0)]), LockstepClock(config.run.period),
+                sinks=[rows])
+    result = loop.run()
+    column = loop.columns.index
+    desired = [r[column("joint1.desired")] - r[column("joint1.position")] for r in rows.rows]
+    cut = [r[column("joint1.voltage_command")] + r[column("joint1.disturbance")]
+           != r[column("joint1.voltage_applied")] for r in rows.rows]
+    figures = result.summary["joints"]["joint1"]
+    assert figures["max_abs_error_desired"] == max(abs(d) for d in desired) < 1.0
+    assert figures["final_abs_error_desired"] == abs(desired[-1])
+    assert figures["saturation_fraction"] == sum(cut) / len(cut) == 1.0  # 64 V asked of 12
+    assert loop.last_written == loop.driver.written[-1] == [0.0]  # the safe stop's
+
+
+def test_each_tick_leaves_what_it_wrote_and_the_state_of_the_run():
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.02"])
+    hardware = ScriptedHardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    seen = []
+
+    class Looking(Rows):
+        def record(self, row) -> None:
+            seen.append((loop.state, list(loop.last_written), list(hardware.written[-1])))
+
+    loop.sinks.append(Looking())
+    assert loop.run().exit_code == ExitCode.OK
+    assert [s for s, _, _ in seen] == [RunState.RUNNING] * 4
+    assert all(mine == written for _, mine, written in seen)
+    assert loop.state is RunState.STOPPED
+
+
+def test_a_tick_hands_its_own_index_to_the_inbox_and_times_each_phase(monkeypatch):
+    """The inbox acts at the tick boundary with the tick's index (a change is logged at it);
+    each phase's compute time is the difference of the clock readings around it."""
+    import time as time_module
+
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    loop = Loop(config, ScriptedHardware([(0.0, 0.0)]), LockstepClock(config.run.period))
+    taken = []
+
+    class Inbox:
+        def pending(self) -> bool:
+            return True
+
+        def take_messages(self, k) -> None:
+            taken.append(k)
+
+    loop.inbox = Inbox()
+    readings = iter([1_000, 3_000, 7_000, 15_000, 31_000])
+    monkeypatch.setattr(time_module, "perf_counter_ns", lambda: next(readings))
+    loop.tick(7)
+    monkeypatch.undo()
+    assert taken == [7]
+    timing = loop.timing
+    assert (timing.last_read, timing.last_control, timing.last_write, timing.last_publish) \
+        == (2_000, 4_000, 8_000, 16_000)
+
+
+def test_a_fault_latches_until_reset_and_a_safe_stop_account_is_only_words():
+    class Odd(ScriptedHardware):
+        def safe_stop(self):
+            super().safe_stop()
+            return 1  # not an account: never appended to the message
+
+    loop, hardware, result = run_scripted([(0.0, 0.0), (float("nan"), 0.0)])
+    assert loop.state is RunState.FAULT
+    with pytest.raises(RuntimeError, match="reset\\(\\) before running again"):
+        loop.run()
+    loop.reset()
+    assert loop.state is RunState.CONFIGURED
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    odd = Loop(config, Odd([(0.0, 0.0), (float("nan"), 0.0)]), LockstepClock(config.run.period))
+    result = odd.run()
+    assert result.exit_code == ExitCode.SENSOR and not result.message.endswith("; 1")
+    assert 0.0 <= result.wall_time < 3600.0  # the run's own wall time, not the clock's reading
+
+
+def test_a_stop_signal_during_a_run_is_a_safe_stop_at_the_next_tick():
+    import signal
+
+    from rtloop.core.loop import stop_on_signals
+
+    config = load_config(STEP, [*OFFLINE, "run.duration=0.05"])
+    hardware = ScriptedHardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    step = loop.controllers[0].step
+
+    def signalled(r, q, qd):
+        if loop.ticks_run == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return step(r, q, qd)
+
+    loop.controllers[0].step = signalled
+    with stop_on_signals(loop):
+        result = loop.run()
+    assert (result.exit_code, result.message) == (ExitCode.INTERRUPTED, "stopped by SIGTERM")
+    assert result.ticks == 3 and hardware.safe_stops == 1
