@@ -6,6 +6,10 @@ bounds, parts out of order or of two changes), and the numeric form of a signal 
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
 import numpy as np
 import pytest
 from plugins import install, on_sys_path
@@ -18,6 +22,7 @@ from rtloop.core import changes
 from rtloop.core.clock import LockstepClock
 from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError
+from rtloop.settings.declare import setting
 from rtloop.settings.registry import SIGNALS
 
 STEP = load_config(CONFIGS / "step.toml", OFFLINE)
@@ -490,3 +495,40 @@ def test_a_signal_a_joint_has_none_of_may_be_set():
     records, after = changes.prepare(bare, "joints.joint1.disturbance",
                                      '{kind = "hold", value = 0.5}')
     assert after.joints[0].disturbance == signals.Hold(0.5)
+
+
+@dataclass(frozen=True)
+class Strict(signals.Signal):
+    """A signal of one's own whose numbers are checked more strictly than its keys."""
+
+    level: float = setting(0.0, "the constant value")
+    kind: ClassVar[str] = "strict"
+
+    def value(self, t):
+        return self.level
+
+    def bounds(self, horizon=math.inf):
+        return self.level, self.level
+
+    def encode(self):
+        return [self.level]
+
+    @classmethod
+    def decode(cls, numbers):
+        if len(numbers) != 1 or not abs(numbers[0]) <= 1.0:
+            raise ValueError("a strict signal's level is within +-1")
+        return cls(numbers[0])
+
+
+def test_numbers_the_loop_would_refuse_are_refused_when_prepared():
+    config = load_config(CONFIGS / "step.toml", [
+        *OFFLINE, f'joints.joint1.disturbance={{kind = "{__name__}:Strict", level = 0.5}}'])
+    loop = make_loop(config)
+    assert type(loop.disturbances[0]) is Strict
+    assert refusal(config, "joints.joint1.disturbance.level", "2.0") == (
+        REFUSED, "joints.joint1.disturbance.level: a strict signal's level is within +-1")
+    records, config = changes.prepare(config, "joints.joint1.disturbance.level", "-1.0")
+    assert records[0][changes.HEADER_FLOATS:changes.HEADER_FLOATS + 2].tolist() == [
+        changes.PLUGIN_SIGNAL, -1.0]
+    changes.apply(loop, records[0], 1)
+    assert loop.disturbances[0] == Strict(-1.0) == config.joints[0].disturbance
