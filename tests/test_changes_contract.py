@@ -7,6 +7,7 @@ bounds, parts out of order or of two changes), and the numeric form of a signal 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -56,6 +57,11 @@ def make_loop(config=STEP):
     loop.recorder = Events()
     loop.driver.open()
     return loop
+
+
+def safe_id(text):
+    """A test id that names the case and goes through a command line as is (mutmut's)."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)[:40]
 
 
 def refusal(config, key, value):
@@ -196,7 +202,7 @@ REFUSALS = [
 
 
 @pytest.mark.parametrize("config, key, value, error, message", REFUSALS,
-                         ids=[f"{i}-{str(r[1])[:40]}" for i, r in enumerate(REFUSALS)])
+                         ids=[safe_id(f"{i}-{r[1]}") for i, r in enumerate(REFUSALS)])
 def test_each_refusal_is_its_own_exact_line(config, key, value, error, message):
     assert refusal(config, key, value) == (error, message)
 
@@ -321,7 +327,7 @@ def refused_event(loop, r, k=3):
     (record(payload=(0.0, np.nan)), "a hold signal's numbers must not be NaN"),
     (record(payload=(-1.0, 0.5)), "a plugin signal's numbers, but no plugin signal runs there"),
     (record(length=0), "a signal needs numbers"),
-], ids=lambda x: x if isinstance(x, str) else None)
+], ids=lambda x: safe_id(x) if isinstance(x, str) else None)
 def test_a_record_that_does_not_fit_is_refused_with_its_reason(r, message):
     loop = make_loop()
     event = refused_event(loop, r)
