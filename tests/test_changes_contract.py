@@ -167,6 +167,8 @@ REFUSALS = [
      "computed_torque) drives this joint: its keys are controller.computed_torque.*"),
     (CT, "controller.kind", '"rac"', REFUSED,
      "controller.kind: the controller kind cannot change while running"),
+    (CT, "controller.kind.x", "1", REFUSED,
+     "controller.kind.x: the controller kind cannot change while running"),
     (CT, "controller.rac.p", "2", REFUSED, "controller.rac.p: the rig runs the computed_torque "
      "controller; only its keys (controller.computed_torque.*) change while running"),
     (CT, "controller", "1", REFUSED, "controller: the rig runs the computed_torque "
@@ -208,12 +210,17 @@ def test_each_refusal_is_its_own_exact_line(config, key, value, error, message):
 
 
 def test_at_the_bounds_a_change_is_prepared():
-    """The longest value text, a reference at the position limit itself, the most key parts."""
+    """The longest value text (a joint's, the law's), a reference at the position limit."""
     value = '{kind = "hold", value = -2.0}'
     records, config = changes.prepare(STEP, "joints.joint1.reference",
                                       value + " " * (64 * 1024 - len(value)))
     assert config.joints[0].reference == signals.Hold(-2.0)
     assert len(records) == 1 and records[0][changes.LENGTH] == 2.0
+    value = "[1500.0, 1400.0]"
+    records, config = changes.prepare(CT, "controller.computed_torque.kp",
+                                      value + " " * (64 * 1024 - len(value)))
+    assert config.controller.kp == (1500.0, 1400.0)
+    assert int(records[0][changes.TARGET]) == changes.RIG_CONTROLLER
 
 
 def _header(record):
