@@ -14,7 +14,6 @@ from typing import ClassVar
 import numpy as np
 import pytest
 from plugins import install, on_sys_path
-from runs import CONFIGS, OFFLINE
 
 from drivers import make_driver
 from rtloop.config.schema import load_config, parse_config
@@ -25,6 +24,7 @@ from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import setting
 from rtloop.settings.registry import SIGNALS
+from runs import CONFIGS, OFFLINE
 
 STEP = load_config(CONFIGS / "step.toml", OFFLINE)
 CT = load_config(CONFIGS / "two_link_computed_torque.toml", OFFLINE)  # a law across joints
