@@ -923,7 +923,8 @@ def test_a_fault_latches_until_reset_and_a_safe_stop_account_is_only_words():
 
     loop, hardware, result = run_scripted([(0.0, 0.0), (float("nan"), 0.0)])
     assert loop.state is RunState.FAULT
-    with pytest.raises(RuntimeError, match="reset\\(\\) before running again"):
+    with pytest.raises(RuntimeError, match=r"^the safety latch is tripped \(.+\): reset\(\) "
+                                           r"before running again$"):
         loop.run()
     loop.reset()
     assert loop.state is RunState.CONFIGURED
@@ -954,3 +955,18 @@ def test_a_stop_signal_during_a_run_is_a_safe_stop_at_the_next_tick():
         result = loop.run()
     assert (result.exit_code, result.message) == (ExitCode.INTERRUPTED, "stopped by SIGTERM")
     assert result.ticks == 3 and hardware.safe_stops == 1
+
+
+def test_a_fresh_loop_has_run_nothing_and_each_joint_s_figures_are_in_its_unit():
+    config = load_config(CONFIGS / "step_torque.toml", [*OFFLINE, "run.duration=0.02"])
+    hardware = ScriptedHardware([(0.0, 0.0)])
+    loop = Loop(config, hardware, LockstepClock(config.run.period))
+    assert (loop.ticks_done, loop.ticks_run, loop.last_row) == (0, 0, None)
+    assert loop.last_written == [0.0] and loop.state is RunState.CONFIGURED
+    assert JointMetrics(0.005).summary()["command_interface"] == "voltage"  # the default
+    states = []
+    hardware.open = lambda: states.append(loop.state)  # armed while the driver opens
+    result = loop.run()
+    assert states == [RunState.ARMED]
+    figures = result.summary["joints"]["joint1"]
+    assert figures["command_interface"] == "torque" and "max_torque" in figures
