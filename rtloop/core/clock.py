@@ -332,8 +332,9 @@ class StallProbe:
             for name, t1 in cpus1.items():
                 t0 = cpus0.get(name, t1)
                 d = {c: (t1[c] - t0[c]) * 1e3 / USER_HZ for c in _CPU_COLUMNS}  # ms
-                total = sum(d.values()) or 1.0
-                out["cpus"][name] = {"busy_pct": round(100 * (total - d["idle"]) / total, 1),
+                total = sum(d.values())  # 0: no tick of this CPU accounted in the window
+                busy = round(100 * (total - d["idle"]) / total, 1) if total else 0.0
+                out["cpus"][name] = {"busy_pct": busy,
                                      "irq_ms": d["irq"] + d["softirq"], "steal_ms": d["steal"]}
         out["cause"] = classify(out, self.threshold_ns / 1e3, cpu)
         return out
