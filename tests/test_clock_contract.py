@@ -19,6 +19,7 @@ import errno
 import json
 import os
 import subprocess
+import sys
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -778,3 +779,22 @@ def test_trip_at_a_total_of_one():
     clock, message = trip_run(OverrunSettings("trip", consecutive=5, total=1), [0, 3_000])
     assert message.startswith("tick 1 overran: it ended 3 us after tick 2 was due; 1 overruns "
                               "in a row (limit 5), 1 in all (limit 1)")
+
+
+@needs_root
+def test_mlockall_locks_every_page_and_munlockall_unlocks_them():
+    """In a small child process (locking this one's memory would be a few hundred MB)."""
+    script = ("from rtloop.core.clock import System\n"
+              "def locked():\n"
+              "    status = open('/proc/self/status').read().split('VmLck:')[1]\n"
+              "    return int(status.split()[0])\n"
+              "s = System()\n"
+              "s.mlockall()\n"
+              "during = locked()\n"
+              "s.munlockall()\n"
+              "print(during, locked())\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=60, cwd=os.getcwd())
+    assert out.returncode == 0, out.stderr
+    during, after = map(int, out.stdout.split())
+    assert during > 0 and after == 0
