@@ -15,11 +15,11 @@ No wall-clock assertions: fake time everywhere but the System wrappers, which as
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import json
 import os
 import subprocess
-import sys
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -341,6 +341,7 @@ def test_timer_slack_round_trips_on_the_calling_thread():
 def test_a_refused_libc_call_raises_oserror_with_its_errno():
     system = System()
     system._check(0)  # success: nothing
+    ctypes.set_errno(0)  # what an earlier call left is not this call's errno
     with pytest.raises(OSError) as refused:
         system._check(system.libc().mlockall(0))  # no flags: EINVAL, nothing locked
     assert refused.value.errno == errno.EINVAL
@@ -532,7 +533,7 @@ def test_isolate_skips_a_thread_that_ended_and_goes_on():
             return [7005, 7004, 7001, 7003]  # 7005 ended, 7004 a per-CPU kernel thread
     system = Ended()
     assert isolate_cpu(1, system) == {7001: {0, 1}}
-    give_back({7005: {0, 1}, 7001: {0, 1}}, system)  # 7005: no such thread, skipped
+    give_back({7004: {0, 1}, 7001: {0, 1}}, system)  # 7004 refuses (EINVAL): skipped
     assert system.state["tasks"][7001] == {0, 1}
 
 
@@ -781,20 +782,18 @@ def test_trip_at_a_total_of_one():
                               "in a row (limit 5), 1 in all (limit 1)")
 
 
+def locked_kb() -> int:
+    return int(Path("/proc/self/status").read_text().split("VmLck:")[1].split()[0])
+
+
 @needs_root
 def test_mlockall_locks_every_page_and_munlockall_unlocks_them():
-    """In a small child process (locking this one's memory would be a few hundred MB)."""
-    script = ("from rtloop.core.clock import System\n"
-              "def locked():\n"
-              "    status = open('/proc/self/status').read().split('VmLck:')[1]\n"
-              "    return int(status.split()[0])\n"
-              "s = System()\n"
-              "s.mlockall()\n"
-              "during = locked()\n"
-              "s.munlockall()\n"
-              "print(during, locked())\n")
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         timeout=60, cwd=os.getcwd())
-    assert out.returncode == 0, out.stderr
-    during, after = map(int, out.stdout.split())
-    assert during > 0 and after == 0
+    """This process's pages (~200 MB) for a moment, as the realtime set-up does for a run."""
+    system = System()
+    assert locked_kb() == 0
+    try:
+        system.mlockall()
+        assert locked_kb() > 0
+    finally:
+        system.munlockall()
+    assert locked_kb() == 0
