@@ -111,7 +111,6 @@ class ScriptedProc(System):
         return len(data)
 
 
-PHASES = {4: (10_000, 20_000, 10_000, 1_000)}
 DEFAULT = (10_000, 20_000, 10_000, 1_000)
 
 
@@ -424,10 +423,7 @@ def test_foreign_tasks_are_other_processes_threads_not_ours_nor_our_descendants(
         assert not {child.pid, grandchild, os.getpid()} & set(tasks)
         assert not set(int(t) for t in os.listdir("/proc/self/task")) & set(tasks)
         assert len(set(tasks)) == len(tasks)
-        others = [p for p in map(int, filter(str.isdigit, os.listdir("/proc")))
-                  if p not in (os.getpid(), child.pid, grandchild, foreign)]
-        # a process that is not ours, besides the one started (a longer-lived one: pid 1)
-        assert any(p in tasks for p in others if p == 1 or os.path.exists(f"/proc/{p}/task"))
+        assert 1 in tasks  # every other process's threads, not only the last one listed
     finally:
         os.kill(foreign, 9)
         child.kill()
