@@ -383,6 +383,9 @@ def test_joint_metrics_accumulate_the_errors_and_the_commands_of_each_tick():
     metrics = JointMetrics(0.5, "torque")
     assert metrics.summary()["min_torque"] == 0.0 and metrics.summary()["max_torque"] == 0.0
     assert metrics.summary()["saturation_fraction"] == 0.0
+    one = JointMetrics(0.5)
+    one.update(0.1, 0.1, 12.0, True)
+    assert one.summary()["saturation_fraction"] == 1.0  # one tick, cut: all of them
     for error, desired, command, saturated in ((1.0, -2.0, 3.0, False), (-3.0, 0.5, -4.0, True),
                                                (2.0, 1.0, 1.0, False), (0.5, -0.25, 2.0, True)):
         metrics.update(error, desired, command, saturated)
