@@ -57,11 +57,6 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.get_closest_marker("realtime"):
             item.add_marker(pytest.mark.xdist_group("realtime"))
-    # The longest work first (the realtime group, one unit of a minute or more, then the slow
-    # tests): xdist hands out work in this order, so that the many short tests fill both
-    # workers to the end instead of one long test running alone at the end.
-    items.sort(key=lambda item: 0 if item.get_closest_marker("realtime")
-               else 1 if item.get_closest_marker("slow") else 2)
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:

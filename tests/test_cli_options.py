@@ -86,7 +86,7 @@ def test_an_option_out_of_its_bounds_is_a_usage_error(path, option, kind):
     ["run", "CONFIG", "--control", "udp://x"], ["run", "CONFIG", "--telemetry", "x"],
     ["status", "--timeout", "-5"], ["set", "k", "1", "--timeout", "1e9"],
     ["status", "--endpoint", "udp://127.0.0.1:1"], ["watch", "udp://x"],
-    ["watch", "--count", "0"], ["compare", "CONFIG", "--jobs", "0"],
+    ["watch", "--count", "-1"], ["compare", "CONFIG", "--jobs", "0"],
     ["compare", "CONFIG", "--band", "nan"], ["bringup", "CONFIG", "--volts", "-1"],
     ["bringup", "CONFIG", "--hold", "inf"]])
 def test_the_command_line_says_the_option_and_exits_2(argv, capsys):

@@ -282,7 +282,8 @@ def test_watch_plot_without_a_display_exits_2(tmp_path):
 def test_watch_bad_endpoint_and_existing_record_exit_2(tmp_path):
     done = subprocess.run([PYTHON, "-m", "rtloop", "watch", "nonsense://x"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2 and "cannot connect to nonsense://x" in done.stderr
+    assert done.returncode == 2 and "argument endpoint: must be tcp://HOST:PORT or ipc://PATH " \
+        "(got 'nonsense://x')" in done.stderr and "Traceback" not in done.stderr
     existing = tmp_path / "x.rtlog"
     existing.write_text("keep me")
     done = subprocess.run([PYTHON, "-m", "rtloop", "watch", "--record", str(existing)],

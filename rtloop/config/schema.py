@@ -498,6 +498,21 @@ def parse_config(data: dict[str, Any], file: str) -> Config:
                   warnings)
 
 
+def check_designs(config: Config) -> None:
+    """The design of each controller of ``config`` (:func:`rtloop.control.check_design`), for a
+    config loaded inside :func:`rtloop.control.without_design`; a ConfigError naming the
+    controller's table as :func:`load_config` would."""
+    from rtloop.control import check_design
+
+    if config.controller_kind is not None:
+        check_design(config.controller_kind, config.controller, config.run.period,
+                     Section({}, config.file, "controller"), 0)
+    for joint in config.joints:
+        if joint.controller_kind is not None:
+            check_design(joint.controller_kind, joint.controller, config.run.period,
+                         Section({}, config.file, f"joints.{joint.name}.controller"))
+
+
 def load_endpoint_tables(path: str | Path, overrides: Sequence[str] = (),
                          name: str | None = None) -> tuple[TelemetrySettings, ControlSettings]:
     """Only the ``[telemetry]`` and ``[control]`` tables of a config file (after

@@ -25,7 +25,7 @@ from rtloop.settings.registry import CONTROLLERS, KindError
 
 __all__ = ["Controller", "ControllerSettings", "JointsController", "RigControllerSettings",
            "across_joints", "make_controller", "make_rig_controller", "parse_controller",
-           "parse_rig_controller", "without_design"]
+           "parse_rig_controller", "check_design", "without_design"]
 
 _designing = contextvars.ContextVar("designing", default=True)
 
@@ -33,8 +33,8 @@ _designing = contextvars.ContextVar("designing", default=True)
 @contextlib.contextmanager
 def without_design() -> Iterator[None]:
     """Inside, a config is validated without the controllers' design (``encode``: the ZOH of
-    the RAC's models, scipy): for a look at a config before a run that will not start (its
-    port is taken), which finds every error but a design that overflows."""
+    the RAC's models, scipy), which :func:`rtloop.config.schema.check_designs` does after: so
+    that ``rtloop run`` tries its ports on a checked config before the design work."""
     token = _designing.set(False)
     try:
         yield
@@ -85,14 +85,23 @@ def _check_sort(s: Section, across: bool) -> None:
 
 def _parse(s: Section, period: float, declared: type, joints: int | None) -> tuple[str, Any]:
     """A controller table of either sort: its kind, its params (the other kinds' sub-tables
-    present are validated too). A plugin's parser, design work or constructor that raises is a
-    ConfigError naming the table."""
+    present are validated too), and its design checked (:func:`check_design`) unless inside
+    :func:`without_design`."""
     _check_sort(s, across=joints is not None)
     kind, params = CONTROLLERS.choose(s, declared, period)
     s.finish()
+    if _designing.get():
+        check_design(kind, params, period, s, joints)
+    return kind, params
+
+
+def check_design(kind: str, params: Any, period: float, s: Section,
+                 joints: int | None = None) -> None:
+    """The design of controller ``kind`` from its validated ``params`` (``encode``: the ZOH,
+    scipy), and a plugin's constructor (for ``joints`` joints of a law across joints; None:
+    one joint's law; 0: not yet known): what raises is a ConfigError naming the table ``s``,
+    and so is a design whose numbers are not finite."""
     cls = CONTROLLERS.load(kind)
-    if not _designing.get():
-        return kind, params
     with CONTROLLERS.guard(cls, s, cls.kind, "its design (encode)"):
         numbers = [float(x) for x in cls.encode(params, period)]
     # The design (ZOH, ...) of extreme but finite values can still overflow: refuse it here,
@@ -106,7 +115,6 @@ def _parse(s: Section, period: float, declared: type, joints: int | None) -> tup
                 cls(params, period)
             elif joints:
                 cls(params, period, joints)
-    return kind, params
 
 
 def parse_controller(s: Section, period: float) -> tuple[str, Any]:

@@ -121,15 +121,13 @@ def _print_summary(summary: dict[str, Any], log_path: Path | None, described: st
         print(f"next: rtloop plot {log_path}")
 
 
-def _endpoint_refused(args: argparse.Namespace, overrides: list[str]) -> str | None:
+def _endpoint_refused(config: Any, args: argparse.Namespace) -> str | None:
     """Why the run's telemetry or control endpoint cannot be bound, if its tcp:// port is held
-    now (read off ``[telemetry]``, ``[control]`` and the options alone); None otherwise."""
-    from rtloop.config.schema import load_endpoint_tables
+    now; None otherwise."""
     from rtloop.system.endpoints import bind_error, control_refused, telemetry_refused
 
-    telemetry, control = load_endpoint_tables(args.config, overrides)
-    for endpoint, refused in ((telemetry.endpoint_for(args.telemetry), telemetry_refused),
-                              (control.endpoint_for(args.control), control_refused)):
+    for endpoint, refused in ((config.telemetry.endpoint_for(args.telemetry), telemetry_refused),
+                              (config.control.endpoint_for(args.control), control_refused)):
         exc = bind_error(endpoint) if endpoint else None
         if endpoint and exc:
             return refused(endpoint, exc)
@@ -142,21 +140,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"run.clock={json.dumps(args.clock)}")
     if args.duration is not None:
         overrides.append(f"run.duration={args.duration!r}")
-    from rtloop.config.schema import load_config
+    from rtloop.config.schema import check_designs, load_config
+    from rtloop.control import without_design
 
-    # A port another process holds is found first (its companion would find it only after the
-    # set-up) and said at once: after the config's check (a bad config is exit 2 first) but
-    # without the controllers' design, which a run that does not start has no use for.
-    refused = _endpoint_refused(args, overrides)
+    # The config is checked first (exit 2), then the run's ports (exit 9: its companion would
+    # find a taken one only after the set-up), then the controllers' design (scipy), which a
+    # run that cannot start has no use for.
+    with without_design():
+        config = load_config(args.config, overrides)
+    refused = _endpoint_refused(config, args)
     if refused:
-        from rtloop.control import without_design
-
-        with without_design():
-            load_config(args.config, overrides)
         print(f"rtloop: {refused}; not starting (exit {int(ExitCode.ENDPOINT)})",
               file=sys.stderr)
         return int(ExitCode.ENDPOINT)
-    config = load_config(args.config, overrides)
+    check_designs(config)
     from rtloop.runner.session import RunSession, SessionOptions, StartError
 
     log_path = None if args.no_log else _log_path(config, args.out, args.log)
@@ -604,7 +601,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     watch.add_argument("--topic", default="rtloop", help="topic (default rtloop)")
     watch.add_argument("--plot", action="store_true", help="open a live matplotlib window")
     watch.add_argument("--record", metavar="FILE", help="save what arrives as a run log")
-    watch.add_argument("--count", type=options.number(int, 1, 10**12), metavar="N",
+    watch.add_argument("--count", type=options.number(int, 0, 10**12), metavar="N",
                        help="stop after N messages")
     watch.add_argument("--foxglove", nargs="?", const="ws://127.0.0.1:8765", metavar="URL",
                        help="also serve the run to Foxglove over its WebSocket protocol "
