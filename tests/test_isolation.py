@@ -622,7 +622,7 @@ def test_every_set_answered_ok_is_applied_and_logged_even_racing_a_stop(tmp_path
                 try:
                     replies[level] = request(control, {
                         "op": "set", "key": "joints.joint1.reference",
-                        "value": f'{{kind = "hold", value = {level}}}'}, 10_000)
+                        "value": f'{{kind = "hold", value = {level}}}'}, 3_000)
                 except TimeoutError:  # the run has ended: no channel any more
                     lost.append(level)
                     return

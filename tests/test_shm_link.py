@@ -31,18 +31,21 @@ from runs import OFFLINE, OFFLINE_ARGS
 
 @pytest.mark.parametrize("plant", ["identified", "arm"])
 def test_the_experiments_over_shm_give_the_ipc_log_bit_for_bit(plant, tmp_path):
-    """The three experiments in lockstep: the driver's own child over shm (the default) and over
-    ipc give the same log, to the bit, and the paper's claims hold."""
+    """The three experiments in lockstep through the driver's own child over shm (the default)
+    give the in-process log, to the bit, and the paper's claims hold; over ipc, the first
+    experiment gives the same log too (a link carries the same messages whatever the
+    experiment: one is enough to tell a link that alters them)."""
     kind = f'plant.kind="{plant}"'
     for path in (STEP, WITHOUT_RAC, CYCLOID):
-        over = {}
-        for link in ("shm", "ipc"):
-            _, columns, over[link] = run_rows(path, kind, 'driver.kind="daq"',
-                                              "driver.daq.timeout=1.0",
-                                              f'driver.daq.child_link="{link}"')
-        assert over["shm"].shape == (4000, len(columns))
-        np.testing.assert_array_equal(over["shm"], over["ipc"])
-        check_claims(path, columns, over["shm"])
+        _, columns, local = run_rows(path, kind)
+        links = ("shm", "ipc") if path == STEP else ("shm",)
+        for link in links:
+            _, link_columns, got = run_rows(path, kind, 'driver.kind="daq"',
+                                            "driver.daq.timeout=1.0",
+                                            f'driver.daq.child_link="{link}"')
+            assert link_columns == columns and got.shape == (4000, len(columns))
+            np.testing.assert_array_equal(got, local)
+        check_claims(path, columns, local)
 
 
 def test_a_hand_started_emulator_over_shm_serves_a_run(shm_name):
