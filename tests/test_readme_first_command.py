@@ -31,8 +31,15 @@ SUBSCRIBER = textwrap.dedent("""\
     sub.setsockopt(zmq.SUBSCRIBE, b"rtloop")
     sub.setsockopt(zmq.RCVHWM, 100000)
     sub.connect("tcp://127.0.0.1:9872")
-    messages, children, last, start = [], {}, None, time.monotonic()
-    while time.monotonic() - start < 90 and (last is None or time.monotonic() - last < 3):
+    messages, children, ended, start = [], {}, None, time.monotonic()
+    while time.monotonic() - start < 90 and (ended is None or time.monotonic() - ended < 0.5):
+        if ended is None and os.path.exists(sys.argv[2]):  # the run's pid, once it started
+            try:  # ended (gone, or a zombie not yet reaped): what is queued, then stop
+                state = open(f"/proc/{open(sys.argv[2]).read().strip()}/stat").read()
+                if state.rsplit(")", 1)[1].split()[0] == "Z":
+                    ended = time.monotonic()
+            except (OSError, IndexError):
+                ended = time.monotonic() if open(sys.argv[2]).read().strip() else None
         for pid in filter(str.isdigit, os.listdir("/proc")):  # the emulator child, if any
             try:
                 argv = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\\0")
@@ -50,7 +57,6 @@ SUBSCRIBER = textwrap.dedent("""\
                 m = msgpack.unpackb(payload)
                 messages.append({"seq": m["seq"], "t": m["t"],
                                  "position": m["joint1"]["position"]})
-                last = time.monotonic()
     json.dump({"messages": messages, "children": children}, open(sys.argv[1], "w"))
 """)
 
@@ -95,7 +101,8 @@ def test_the_readme_first_command_from_a_fresh_clone_runs_the_mission(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     # the second half as written, with a short --duration, beside a plain subscriber
     (tmp_path / "sub.py").write_text(SUBSCRIBER)
-    script = (f"ip link set lo up && {{ python {tmp_path / 'sub.py'} {tmp_path / 'sub.json'} & "
+    script = (f"ip link set lo up && {{ python {tmp_path / 'sub.py'} {tmp_path / 'sub.json'} "
+              f"{tmp_path / 'run.pid'} & "
               f"sleep 1; {run} --duration 1 > {tmp_path / 'run.out'} 2>&1 & echo $! > "
               f"{tmp_path / 'run.pid'}; wait; }}")
     done = subprocess.run([*namespace, "sh", "-c", script], cwd=clone, env=env,
