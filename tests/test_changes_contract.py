@@ -14,13 +14,11 @@ from typing import ClassVar
 import numpy as np
 import pytest
 from plugins import install, on_sys_path
+from test_changes import make_loop
 
-from drivers import make_driver
 from rtloop.config.schema import load_config, parse_config
 from rtloop.control import signals
 from rtloop.core import changes
-from rtloop.core.clock import LockstepClock
-from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError
 from rtloop.settings.declare import setting
 from rtloop.settings.registry import SIGNALS
@@ -37,26 +35,6 @@ BY_FILE = "through the control channel goes by value (points = [[t, v], ...]), n
 KEY_CHARS = "a key is dotted names of letters, digits, '_' and '-'"
 POINTS_1025 = ", ".join(f"[{i}, 0]" for i in range(1025))
 LONG = "a" * 73  # "run." + LONG is 77 characters
-
-
-class Events:
-    """A recorder that keeps its events (the loop logs through ``event``)."""
-
-    def __init__(self):
-        self.events = []
-
-    def event(self, kind, **fields):
-        self.events.append({"event": kind, **fields})
-
-    def record(self, row):
-        pass
-
-
-def make_loop(config=STEP):
-    loop = Loop(config, make_driver(config), LockstepClock(config.run.period))
-    loop.recorder = Events()
-    loop.driver.open()
-    return loop
 
 
 def safe_id(text):
