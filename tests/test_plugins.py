@@ -287,6 +287,9 @@ def test_a_bad_key_in_a_plugins_table_is_refused_with_file_and_key(sites, tmp_pa
     (f"{NAME}.broken:BuildFails", "joints.joint1.controller.kind",
      "its constructor (rtloop_demo_plugins.broken.BuildFails) failed: RuntimeError: the demo "
      "controller cannot be built"),
+    (f"{NAME}.broken:DesignFails", "joints.joint1.controller.design_fails",
+     "its design (encode) (rtloop_demo_plugins.broken.DesignFails) failed: ValueError: the "
+     "demo design does not converge"),
     ("lqr", "joints.joint1.controller.kind", "'nostep', 'state_feedback' (installed plugins)"),
     ("os:system", "joints.joint1.controller.kind", "is builtin_function_or_method"),
 ])
@@ -298,6 +301,8 @@ def test_a_plugin_that_does_not_load_or_lacks_what_its_base_requires_is_a_config
                          f"--set=joints.joint1.controller.state_feedback={table}",
                          *([f"--set=joints.joint1.controller.build_fails={table}"]
                            if kind.endswith("BuildFails") else []),
+                         *([f"--set=joints.joint1.controller.design_fails={table}"]
+                           if kind.endswith("DesignFails") else []),
                          '--set=driver.kind="inprocess"')
     assert code == ExitCode.CONFIG and log is None, err
     lines = err.strip().splitlines()

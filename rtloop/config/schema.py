@@ -518,7 +518,7 @@ def load_endpoint_tables(path: str | Path, overrides: Sequence[str] = (),
     """Only the ``[telemetry]`` and ``[control]`` tables of a config file (after
     ``overrides``), validated as :func:`load_config` does: for the companion of a run without
     its control channel, whose config the run validated whole (the controllers' design is not
-    done again there), and for a look at the run's endpoints before anything else is done."""
+    done again there)."""
     file = name or str(path)
     top = Section(apply_overrides(read_toml(path), overrides, file), file)
     return _parse_telemetry(top.section("telemetry")), _parse_control(top.section("control"))

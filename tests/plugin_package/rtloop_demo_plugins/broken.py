@@ -31,6 +31,14 @@ class ParseFails(StateFeedback):
         return 1 / 0
 
 
+class DesignFails(StateFeedback):
+    kind = "design_fails"
+
+    @classmethod
+    def encode(cls, params, period):
+        raise ValueError("the demo design does not converge")
+
+
 class BuildFails(StateFeedback):
     kind = "build_fails"
 
