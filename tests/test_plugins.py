@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from plugins import NAME, PATHS, environment, install, on_sys_path
-from runs import CONFIGS, ROOT
 
 from rtloop.errors import ConfigError, ExitCode
 from rtloop.runner.runlog import read_log
 from rtloop.settings.declare import key_reference
+from runs import CONFIGS, ROOT
 
 STEP = CONFIGS / "step.toml"
 FAST = ["--clock", "lockstep", "--set", "run.duration=1.0", "--set", "telemetry.enabled=false"]
