@@ -116,7 +116,6 @@ class CanopenParams(CanBusKeys):
     joints: dict[str, JointNode] = field(default_factory=dict)
 
 
-
 def parse(s: Section) -> CanopenParams:
     """``[driver.canopen]`` and its joints' tables; finishes ``s``."""
     bus = read_bus_keys(CanopenParams, s)

@@ -148,7 +148,6 @@ class OdriveParams(CanBusKeys):
     joints: dict[str, AxisJoint] = field(default_factory=dict)
 
 
-
 def parse(s: Section) -> OdriveParams:
     """``[driver.odrive]`` and its joints' tables; finishes ``s``."""
     bus = read_bus_keys(OdriveParams, s)

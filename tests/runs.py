@@ -13,7 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rtloop.runner.runlog import RunLog, read_log
+from rtloop.runner.runlog import LogError, RunLog, read_log
 from rtloop.tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,6 +47,35 @@ def run_cli(config: str | Path, directory: Path, *overrides: str, name: str = "r
     code = main(args)
     # a run that fails before its first tick leaves no log (nothing ran)
     return Run(code, json.loads(summary.read_text()), read_log(log) if log.exists() else None)
+
+
+def run_logged(config: Path, directory: Path, *args: str,
+               name: str = "run") -> tuple[int, dict, list[dict], int]:
+    """``rtloop run CONFIG ARGS`` in process with its log and summary in ``directory``: exit
+    code, summary, the log's events and its row count (the log read whole: a damaged or cut
+    one fails the test)."""
+    log, summary = directory / f"{name}.rtlog", directory / f"{name}.json"
+    code = main(["run", str(config), "--log", str(log), "--summary", str(summary), *args])
+    data = json.loads(summary.read_text())
+    if not log.exists():
+        return code, data, [], 0
+    runlog = read_log(log)
+    assert not runlog.damage and not runlog.truncated
+    return code, data, runlog.events, len(runlog.data)
+
+
+def logged_ticks(path: Path) -> int:
+    """The rows of a run log being written (0 while it has none readable yet)."""
+    try:
+        return len(read_log(path).data)
+    except LogError:
+        return 0
+
+
+def stop_line(events: list[dict]) -> str:
+    """The message of a run log's one ``safe_stop`` event."""
+    (stop,) = [e for e in events if e["event"] == "safe_stop"]
+    return stop["message"]
 
 
 def start_can_drives(*args: str, config: Path = CONFIGS / "can_step.toml",

@@ -35,8 +35,9 @@ from rtloop.config.schema import load_config
 from rtloop.core.clock import make_clock
 from rtloop.core.loop import Loop
 from rtloop.errors import ConfigError, DriverError, ExitCode
-from rtloop.runner.runlog import LogError, read_log
+from rtloop.runner.runlog import read_log
 from rtloop.wire import vesc
+from runs import logged_ticks
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = ROOT / "configs" / "can_step.toml"
@@ -438,12 +439,6 @@ def rtloop(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 # ends read it), so that the run's safe stop, which sends 0 until then, ends within 200 ms.
 SHORT_COMMAND_TIMEOUT = "driver.can.command_timeout_ms=200.0"
 
-
-def logged_ticks(path: Path) -> int:
-    try:
-        return len(read_log(path).data)
-    except LogError:  # not written yet
-        return 0
 
 
 def last_second(t, e, end):

@@ -26,9 +26,10 @@ import numpy as np
 import pytest
 
 from rtloop.errors import ExitCode
-from rtloop.runner.runlog import LogError, read_log
+from rtloop.runner.runlog import read_log
 from rtloop.tools.cli import main
 from rtloop.wire import odrive as od
+from runs import logged_ticks, run_logged, stop_line
 
 ROOT = Path(__file__).resolve().parents[1]
 STEP = ROOT / "configs" / "odrive_step.toml"
@@ -44,21 +45,8 @@ TORQUE = ["--set", 'driver.odrive.joints.joint1.control_mode="torque"',
 
 
 def run(tmp_path: Path, *args: str, name: str = "run") -> tuple[int, dict, list[dict], int]:
-    """``rtloop run configs/odrive_step.toml ARGS`` in process: exit code, summary, the log's
-    events and its rows (the log read whole: a damaged or cut one raises)."""
-    log, summary = tmp_path / f"{name}.rtlog", tmp_path / f"{name}.json"
-    code = main(["run", str(STEP), "--log", str(log), "--summary", str(summary), *args])
-    data = json.loads(summary.read_text())
-    if not log.exists():
-        return code, data, [], 0
-    runlog = read_log(log)
-    assert not runlog.damage and not runlog.truncated
-    return code, data, runlog.events, len(runlog.data)
-
-
-def stop_line(events: list[dict]) -> str:
-    (stop,) = [e for e in events if e["event"] == "safe_stop"]
-    return stop["message"]
+    """``rtloop run configs/odrive_step.toml ARGS`` in process (:func:`runs.run_logged`)."""
+    return run_logged(STEP, tmp_path, *args, name=name)
 
 
 def test_a_step_settles_through_the_odrive_in_lockstep(tmp_path, capsys):
@@ -196,12 +184,6 @@ def stop_drive(proc: subprocess.Popen) -> None:
     proc.kill()
     proc.wait()
 
-
-def logged_ticks(path: Path) -> int:
-    try:
-        return len(read_log(path).data)
-    except LogError:
-        return 0
 
 
 def rtloop(tmp_path: Path, clock: str, *sets: str) -> tuple[subprocess.Popen, Path, Path]:

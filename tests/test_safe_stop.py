@@ -34,9 +34,9 @@ from rtloop.config.schema import load_config
 from rtloop.core.clock import make_clock
 from rtloop.core.loop import Loop
 from rtloop.errors import ExitCode
-from rtloop.runner.runlog import LogError, read_log
+from rtloop.runner.runlog import read_log
 from rtloop.wire import vesc
-from runs import start_can_drives
+from runs import logged_ticks, start_can_drives
 
 ROOT = Path(__file__).resolve().parents[1]
 CAN_STEP = ROOT / "configs" / "can_step.toml"
@@ -247,12 +247,6 @@ def test_a_safe_stop_under_a_spoofed_v_in_is_confirmed_every_time():
         assert spoofer.spoofed > 0 and drive.emu.drives[0].duty_now == 0.0, attempt
 
 
-def _rows(path: Path) -> int:
-    try:
-        return len(read_log(path).data)
-    except LogError:
-        return 0
-
 
 def _run_against(port: str, log: Path, *overrides: str) -> subprocess.Popen:
     args = [sys.executable, "-m", "rtloop", "run", str(CAN_STEP), "--duration", "600",
@@ -263,7 +257,7 @@ def _run_against(port: str, log: Path, *overrides: str) -> subprocess.Popen:
     run_ = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     deadline = time.monotonic() + 60.0
-    while _rows(log) <= 50:
+    while logged_ticks(log) <= 50:
         assert run_.poll() is None, run_.communicate()
         assert time.monotonic() < deadline
         time.sleep(0.02)
@@ -363,7 +357,7 @@ def test_a_sigkilled_lockstep_run_leaves_the_card_at_0_v_within_its_wall_watchdo
                                  "--set", "telemetry.enabled=false"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         deadline = time.monotonic() + 60.0
-        while _rows(log) <= 50:
+        while logged_ticks(log) <= 50:
             assert run_.poll() is None and time.monotonic() < deadline
             time.sleep(0.02)
         run_.send_signal(signal.SIGKILL)  # no safe stop: the amplifier is on at its last code
