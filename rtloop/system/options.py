@@ -22,7 +22,6 @@ def number(kind: type[int] | type[float], low: float, high: float) -> Callable[[
             raise argparse.ArgumentTypeError(f"must be within [{low:g}, {high:g}] (got {text})")
         return value
 
-    parse.__name__ = kind.__name__  # argparse's "invalid int value" for other errors
     return parse
 
 
