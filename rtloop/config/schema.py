@@ -513,15 +513,14 @@ def check_designs(config: Config) -> None:
                          Section({}, config.file, f"joints.{joint.name}.controller"))
 
 
-def load_endpoint_tables(path: str | Path, overrides: Sequence[str] = (),
-                         name: str | None = None) -> tuple[TelemetrySettings, ControlSettings]:
-    """Only the ``[telemetry]`` and ``[control]`` tables of a config file (after
-    ``overrides``), validated as :func:`load_config` does: for the companion of a run without
-    its control channel, whose config the run validated whole (the controllers' design is not
-    done again there)."""
+def load_telemetry(path: str | Path, name: str | None = None,
+                   overrides: Sequence[str] = ()) -> TelemetrySettings:
+    """Only the ``[telemetry]`` table of a config file (after ``overrides``), validated as
+    :func:`load_config` does: for the companion of a run without its control channel, whose
+    config the run validated whole (the controllers' design is not done again there)."""
     file = name or str(path)
-    top = Section(apply_overrides(read_toml(path), overrides, file), file)
-    return _parse_telemetry(top.section("telemetry")), _parse_control(top.section("control"))
+    data = apply_overrides(read_toml(path), overrides, file)
+    return _parse_telemetry(Section(data, file).section("telemetry"))
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = (),

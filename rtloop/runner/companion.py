@@ -256,7 +256,7 @@ class Companion:
 
         import zmq
 
-        from rtloop.config.schema import load_config, load_endpoint_tables
+        from rtloop.config.schema import load_config, load_telemetry
         from rtloop.errors import ConfigError
 
         args = self.args
@@ -266,7 +266,7 @@ class Companion:
                 config = load_config(args.config, name=args.config_name)
                 telemetry = config.telemetry
             else:  # the loop's process validated it: only what this process uses
-                telemetry, _ = load_endpoint_tables(args.config, name=args.config_name)
+                telemetry = load_telemetry(args.config, name=args.config_name)
         except ConfigError as exc:
             raise _NotReady(f"config error: {exc}", 2) from None
         context: zmq.Context = zmq.Context.instance()
