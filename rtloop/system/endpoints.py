@@ -74,21 +74,21 @@ def _status_service(endpoint: str, timeout_ms: int) -> Any:
     socket), so that a refused bind is said at once."""
     import msgpack
     import zmq
+    from zmq.utils.monitor import recv_monitor_message
+
+    from rtloop.system.security import HANDSHAKE_EVENTS
 
     sock: zmq.Socket = zmq.Context.instance().socket(zmq.REQ)
     sock.setsockopt(zmq.LINGER, 0)
     sock.setsockopt(zmq.MAXMSGSIZE, 1 << 16)
-    monitor = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED
-                                      | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
-                                      | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-                                      | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+    monitor = sock.get_monitor_socket(HANDSHAKE_EVENTS | zmq.EVENT_HANDSHAKE_SUCCEEDED
                                       | zmq.EVENT_DISCONNECTED)
     try:
         sock.connect(endpoint)
         sock.send(msgpack.packb({"op": "status"}))
         if not monitor.poll(min(GREETING_MS, timeout_ms)):
             return None
-        event = int.from_bytes(monitor.recv_multipart()[0][:2], "little")
+        event = recv_monitor_message(monitor)["event"]
         if event != zmq.EVENT_HANDSHAKE_SUCCEEDED or not sock.poll(timeout_ms):
             return None
         reply = msgpack.unpackb(sock.recv(), raw=False)
